@@ -1,0 +1,132 @@
+cmake_minimum_required(VERSION 3.25)
+project(pilekit VERSION 0.1.0 LANGUAGES CXX
+        DESCRIPTION "Compute kernels for robots that manipulate objects in clutter")
+
+set(PILEKIT_WITH_CUDA "AUTO" CACHE STRING "Build the CUDA backend: AUTO (when nvcc is found), ON, OFF")
+set_property(CACHE PILEKIT_WITH_CUDA PROPERTY STRINGS AUTO ON OFF)
+option(PILEKIT_BUILD_TESTS "Build the GoogleTest suite" ON)
+option(PILEKIT_BUILD_BENCH "Build the Google Benchmark suite" ON)
+option(PILEKIT_BUILD_EXAMPLES "Build the examples" ON)
+option(BUILD_SHARED_LIBS "Build pilekit as a shared library" ON)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
+
+# ---- CUDA detection -------------------------------------------------------------------------
+set(PILEKIT_HAS_CUDA OFF)
+if(NOT PILEKIT_WITH_CUDA STREQUAL "OFF")
+  if(NOT CMAKE_CUDA_COMPILER AND EXISTS /usr/local/cuda/bin/nvcc)
+    set(CMAKE_CUDA_COMPILER /usr/local/cuda/bin/nvcc)
+  endif()
+  include(CheckLanguage)
+  check_language(CUDA)
+  if(CMAKE_CUDA_COMPILER)
+    if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
+      set(CMAKE_CUDA_ARCHITECTURES 80 90)   # A100 and H100
+    endif()
+    enable_language(CUDA)
+    set(CMAKE_CUDA_STANDARD 17)
+    set(CMAKE_CUDA_STANDARD_REQUIRED ON)
+    find_package(CUDAToolkit REQUIRED)
+    set(PILEKIT_HAS_CUDA ON)
+  elseif(PILEKIT_WITH_CUDA STREQUAL "ON")
+    message(FATAL_ERROR "PILEKIT_WITH_CUDA=ON but no CUDA compiler was found")
+  endif()
+endif()
+message(STATUS "pilekit: CUDA backend ${PILEKIT_HAS_CUDA}")
+
+# ---- dependencies (Debian 12 packages, see deps/debian-packages.txt) -------------------------
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_package(TBB REQUIRED)
+find_package(hwy REQUIRED)
+find_package(CHOLMOD REQUIRED)   # cmake/FindCHOLMOD.cmake (SuiteSparse 5 ships no CMake config)
+
+include(GNUInstallDirs)
+include(CMakePackageConfigHelpers)
+
+# Bit-exact agreement between the SIMD, threaded, scalar-reference and CUDA paths needs every
+# float operation rounded separately: no FMA contraction, no fast-math, anywhere we build.
+set(PILEKIT_FP_FLAGS $<$<COMPILE_LANGUAGE:CXX>:-ffp-contract=off>
+  $<$<COMPILE_LANGUAGE:CUDA>:--fmad=false --extended-lambda -Xcompiler=-ffp-contract=off>)
+
+# ---- the library ----------------------------------------------------------------------------
+file(GLOB PILEKIT_API_SOURCES CONFIGURE_DEPENDS api/src/*.cpp)
+file(GLOB PILEKIT_CPU_SOURCES CONFIGURE_DEPENDS backends/cpu/*.cpp)
+add_library(pilekit ${PILEKIT_API_SOURCES} ${PILEKIT_CPU_SOURCES})
+add_library(pilekit::pilekit ALIAS pilekit)
+if(PILEKIT_HAS_CUDA)
+  file(GLOB PILEKIT_CUDA_SOURCES CONFIGURE_DEPENDS backends/cuda/*.cu)
+  target_sources(pilekit PRIVATE ${PILEKIT_CUDA_SOURCES})
+  target_compile_definitions(pilekit PRIVATE PILEKIT_HAS_CUDA=1)
+  target_link_libraries(pilekit PRIVATE CUDA::cudart_static)
+  set_target_properties(pilekit PROPERTIES CUDA_SEPARABLE_COMPILATION OFF)
+endif()
+target_include_directories(pilekit
+  PUBLIC
+    $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/api/include>
+    $<BUILD_INTERFACE:${CMAKE_CURRENT_BINARY_DIR}/api/include>
+    $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>
+  PRIVATE
+    ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(pilekit
+  PUBLIC Eigen3::Eigen
+  PRIVATE TBB::tbb hwy::hwy CHOLMOD::CHOLMOD)
+target_compile_options(pilekit PRIVATE ${PILEKIT_FP_FLAGS}
+  $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra -Wno-unused-parameter>)
+# Highway targets that have no operator overloads (SVE, RVV) are left out: kernels/ math is
+# written with operators so that the same template serves float and SIMD lanes.
+target_compile_definitions(pilekit PRIVATE "HWY_DISABLED_TARGETS=(HWY_SVE|HWY_SVE2|HWY_SVE_256|HWY_SVE2_128|HWY_RVV)")
+set_target_properties(pilekit PROPERTIES
+  VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}
+  CXX_VISIBILITY_PRESET default)
+
+configure_file(cmake/version.hpp.in ${CMAKE_CURRENT_BINARY_DIR}/api/include/pilekit/version.hpp @ONLY)
+
+# ---- install + package files ----------------------------------------------------------------
+install(TARGETS pilekit EXPORT pilekitTargets
+  LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR}
+  ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}
+  RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR}
+  INCLUDES DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+install(DIRECTORY api/include/pilekit DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/api/include/pilekit/version.hpp
+        DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/pilekit)
+install(EXPORT pilekitTargets NAMESPACE pilekit:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/pilekit)
+configure_package_config_file(cmake/pilekitConfig.cmake.in
+  ${CMAKE_CURRENT_BINARY_DIR}/pilekitConfig.cmake
+  INSTALL_DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/pilekit)
+write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/pilekitConfigVersion.cmake
+  COMPATIBILITY SameMinorVersion)
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekitConfig.cmake
+              ${CMAKE_CURRENT_BINARY_DIR}/pilekitConfigVersion.cmake
+        DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/pilekit)
+configure_file(cmake/pilekit.pc.in ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc @ONLY)
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)
+
+# ---- tests, bench, examples -----------------------------------------------------------------
+if(PILEKIT_BUILD_TESTS OR PILEKIT_BUILD_BENCH OR PILEKIT_BUILD_EXAMPLES)
+  find_package(OpenCVLite REQUIRED)
+  # Shared helpers for tests, bench and examples: data loading (7-Scenes) and scalar references.
+  add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp)
+  target_include_directories(pilekit_testsupport PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/tests)
+  target_link_libraries(pilekit_testsupport PUBLIC pilekit::pilekit OpenCVLite::OpenCVLite)
+  target_compile_options(pilekit_testsupport PRIVATE -ffp-contract=off)
+  target_compile_definitions(pilekit_testsupport PUBLIC
+    PILEKIT_DEFAULT_DATA="${CMAKE_CURRENT_SOURCE_DIR}/../shared/data")
+endif()
+if(PILEKIT_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+if(PILEKIT_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()
+if(PILEKIT_BUILD_EXAMPLES)
+  add_subdirectory(examples)
+endif()

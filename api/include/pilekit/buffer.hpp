@@ -1,0 +1,91 @@
+#pragma once
+/// @file buffer.hpp
+/// Owning memory on one device, with host <-> device copies.
+
+#include <cstddef>
+#include <cstdint>
+#include <vector>
+
+#include "pilekit/device.hpp"
+#include "pilekit/view.hpp"
+
+namespace pilekit {
+
+/// Untyped owning allocation on one device (host memory for Device::cpu(), cudaMalloc'ed memory
+/// for a CUDA device). Move-only.
+class RawBuffer {
+ public:
+  RawBuffer() = default;
+  /// Allocates `bytes` on `device`. Throws kDeviceUnavailable, kOutOfMemory or kResourceLimit.
+  RawBuffer(std::size_t bytes, Device device);
+  ~RawBuffer();
+  RawBuffer(RawBuffer&& other) noexcept;
+  RawBuffer& operator=(RawBuffer&& other) noexcept;
+  RawBuffer(const RawBuffer&) = delete;
+  RawBuffer& operator=(const RawBuffer&) = delete;
+
+  void* data() noexcept { return ptr_; }
+  const void* data() const noexcept { return ptr_; }
+  std::size_t bytes() const noexcept { return bytes_; }
+  Device device() const noexcept { return device_; }
+
+  /// Copies `bytes` from host memory `src` into this buffer at byte offset `offset`.
+  void copy_from_host(const void* src, std::size_t bytes, std::size_t offset = 0);
+  /// Copies `bytes` from this buffer (byte offset `offset`) into host memory `dst`.
+  void copy_to_host(void* dst, std::size_t bytes, std::size_t offset = 0) const;
+  /// Sets every byte to zero.
+  void zero();
+
+ private:
+  void release() noexcept;
+  void* ptr_ = nullptr;
+  std::size_t bytes_ = 0;
+  Device device_ = Device::cpu();
+};
+
+/// Typed owning array of `size()` elements of trivially copyable T on one device.
+template <typename T>
+class DeviceBuffer {
+ public:
+  DeviceBuffer() = default;
+  DeviceBuffer(std::size_t n, Device device) : raw_(n * sizeof(T), device), n_(n) {}
+
+  /// A buffer on `device` holding a copy of `host`.
+  static DeviceBuffer from_host(const std::vector<T>& host, Device device) {
+    DeviceBuffer b(host.size(), device);
+    b.copy_from_host(host.data(), host.size());
+    return b;
+  }
+
+  T* data() noexcept { return static_cast<T*>(raw_.data()); }
+  const T* data() const noexcept { return static_cast<const T*>(raw_.data()); }
+  std::size_t size() const noexcept { return n_; }
+  Device device() const noexcept { return raw_.device(); }
+
+  void copy_from_host(const T* src, std::size_t n) { raw_.copy_from_host(src, n * sizeof(T)); }
+  void copy_to_host(T* dst, std::size_t n) const { raw_.copy_to_host(dst, n * sizeof(T)); }
+  std::vector<T> to_host() const {
+    std::vector<T> out(n_);
+    copy_to_host(out.data(), n_);
+    return out;
+  }
+  void zero() { raw_.zero(); }
+
+  /// Views of the whole buffer.
+  ArrayView<T> view() { return array_view(data(), static_cast<std::int64_t>(n_), device()); }
+  ImageView<T> image(std::int64_t rows, std::int64_t cols) {
+    return image_view(data(), rows, cols, device());
+  }
+  PointsView<T> points(std::int64_t n, std::int64_t point_stride = 3) {
+    return points_view(data(), n, point_stride, device());
+  }
+
+ private:
+  RawBuffer raw_;
+  std::size_t n_ = 0;
+};
+
+/// Blocks until all work queued on `device` has finished (no-op on the CPU).
+void synchronize(Device device);
+
+}  // namespace pilekit

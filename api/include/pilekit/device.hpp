@@ -1,0 +1,71 @@
+#pragma once
+/// @file device.hpp
+/// Devices, and which operations each backend implements.
+
+#include <string>
+
+namespace pilekit {
+
+/// A compute device: the host CPU (threads + SIMD) or one CUDA GPU.
+class Device {
+ public:
+  enum class Type { kCpu = 0, kCuda = 1 };
+
+  /// The host CPU.
+  static Device cpu() noexcept { return Device(Type::kCpu, 0); }
+  /// CUDA GPU number `index` (0-based, as cudaSetDevice counts them).
+  static Device cuda(int index = 0) noexcept { return Device(Type::kCuda, index); }
+
+  Device() noexcept = default;
+  Type type() const noexcept { return type_; }
+  int index() const noexcept { return index_; }
+  bool is_cpu() const noexcept { return type_ == Type::kCpu; }
+  bool is_cuda() const noexcept { return type_ == Type::kCuda; }
+
+  /// True when the device exists and can run work now. The CPU is always available; a CUDA
+  /// device is available when this build has the CUDA backend and the runtime reports at least
+  /// index+1 devices (any runtime error, e.g. no driver, counts as "no GPU").
+  bool is_available() const;
+
+  /// "cpu" or "cuda:N".
+  std::string str() const;
+
+  friend bool operator==(Device a, Device b) noexcept {
+    return a.type_ == b.type_ && a.index_ == b.index_;
+  }
+  friend bool operator!=(Device a, Device b) noexcept { return !(a == b); }
+
+ private:
+  Device(Type t, int i) noexcept : type_(t), index_(i) {}
+  Type type_ = Type::kCpu;
+  int index_ = 0;
+};
+
+/// Number of CUDA devices usable now (0 without the CUDA backend or without a working driver).
+int cuda_device_count();
+
+/// True when this library was compiled with the CUDA backend.
+bool built_with_cuda() noexcept;
+
+/// Public operations, for capability queries.
+enum class Op {
+  kHeightmapFromDepth,
+  kHeightmapFromPoints,
+  kHeightmapFillHoles,
+  kHeightmapDifference,
+};
+
+/// Name of an operation, e.g. "heightmap_from_depth".
+const char* to_string(Op op) noexcept;
+
+/// True when `op` is implemented for `device`'s backend in this build (like ggml's supports_op).
+/// This says nothing about whether the device is present: see Device::is_available().
+bool supports(Op op, Device device) noexcept;
+
+/// Number of worker threads the CPU backend uses (oneTBB's current concurrency).
+int cpu_thread_count();
+
+/// Name of the SIMD instruction set Highway dispatches to on this CPU, e.g. "AVX2".
+std::string cpu_simd_target();
+
+}  // namespace pilekit

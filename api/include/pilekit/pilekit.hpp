@@ -1,0 +1,11 @@
+#pragma once
+/// @file pilekit.hpp
+/// Umbrella header: everything public in pilekit.
+
+#include "pilekit/buffer.hpp"
+#include "pilekit/camera.hpp"
+#include "pilekit/device.hpp"
+#include "pilekit/error.hpp"
+#include "pilekit/heightmap.hpp"
+#include "pilekit/version.hpp"
+#include "pilekit/view.hpp"

@@ -1,0 +1,41 @@
+#include "pilekit/camera.hpp"
+
+#include <cmath>
+
+#include "api/src/validate.hpp"
+
+namespace pilekit {
+
+bool is_rigid(const Transform& T, double tol) {
+  const Eigen::Matrix4d& M = T.matrix();
+  if (!M.allFinite()) return false;
+  if (M(3, 0) != 0 || M(3, 1) != 0 || M(3, 2) != 0 || M(3, 3) != 1) return false;
+  const Eigen::Matrix3d R = M.topLeftCorner<3, 3>();
+  const double err = (R * R.transpose() - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff();
+  return err <= tol && R.determinant() > 0;
+}
+
+Transform transform_from_matrix(const Eigen::Matrix4d& M) {
+  Transform T;
+  T.matrix() = M;
+  return T;
+}
+
+namespace detail {
+
+void check_intrinsics(const CameraIntrinsics& K, const std::string& name) {
+  check_positive(K.fx, (name + ".fx").c_str());
+  check_positive(K.fy, (name + ".fy").c_str());
+  check_finite(K.cx, (name + ".cx").c_str());
+  check_finite(K.cy, (name + ".cy").c_str());
+}
+
+void check_rigid(const Transform& T, const std::string& name) {
+  if (!is_rigid(T, 1e-3))
+    fail(ErrorCode::kInvalidArgument,
+         name + " is not a rigid transform within 1e-3 (need finite entries, last row 0 0 0 1, "
+                "|R R^T - I| <= 1e-3, det R > 0)");
+}
+
+}  // namespace detail
+}  // namespace pilekit

@@ -1,0 +1,78 @@
+#include "pilekit/device.hpp"
+
+#include <tbb/info.h>
+#include <tbb/task_arena.h>
+
+#include "api/src/validate.hpp"
+#include "backends/cpu/cpu_info.hpp"
+#ifdef PILEKIT_HAS_CUDA
+#include "backends/cuda/cuda_runtime_api.hpp"
+#endif
+
+namespace pilekit {
+
+int cuda_device_count() {
+#ifdef PILEKIT_HAS_CUDA
+  static const int count = cuda::device_count();  // the driver is asked once per process
+  return count;
+#else
+  return 0;
+#endif
+}
+
+bool built_with_cuda() noexcept {
+#ifdef PILEKIT_HAS_CUDA
+  return true;
+#else
+  return false;
+#endif
+}
+
+bool Device::is_available() const {
+  if (is_cpu()) return index_ == 0;
+  return index_ >= 0 && index_ < cuda_device_count();
+}
+
+std::string Device::str() const { return is_cpu() ? std::string("cpu") : "cuda:" + std::to_string(index_); }
+
+const char* to_string(Op op) noexcept {
+  switch (op) {
+    case Op::kHeightmapFromDepth: return "heightmap_from_depth";
+    case Op::kHeightmapFromPoints: return "heightmap_from_points";
+    case Op::kHeightmapFillHoles: return "heightmap_fill_holes";
+    case Op::kHeightmapDifference: return "heightmap_difference";
+  }
+  return "unknown";
+}
+
+bool supports(Op op, Device device) noexcept {
+  if (device.is_cpu()) return true;
+  if (!built_with_cuda()) return false;
+  switch (op) {
+    case Op::kHeightmapFromDepth:
+    case Op::kHeightmapFromPoints:
+    case Op::kHeightmapDifference:
+      return true;
+    case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the host
+      return false;
+  }
+  return false;
+}
+
+int cpu_thread_count() { return tbb::this_task_arena::max_concurrency(); }
+
+std::string cpu_simd_target() { return cpu::simd_target_name(); }
+
+namespace detail {
+
+void check_device_usable(Op op, Device device, const std::string& name) {
+  if (!device.is_available())
+    fail(ErrorCode::kDeviceUnavailable,
+         name + " is on " + device.str() + ", which is not available on this machine" +
+             (device.is_cuda() && !built_with_cuda() ? " (pilekit was built without CUDA)" : ""));
+  if (!supports(op, device))
+    fail(ErrorCode::kUnsupported, std::string(to_string(op)) + " is not implemented on " + device.str());
+}
+
+}  // namespace detail
+}  // namespace pilekit

@@ -1,0 +1,86 @@
+#pragma once
+// Argument validation shared by every operation in api/src. Each check throws pilekit::Error
+// naming the argument, before any state changes.
+
+#include <cmath>
+#include <sstream>
+#include <string>
+
+#include "pilekit/camera.hpp"
+#include "pilekit/device.hpp"
+#include "pilekit/error.hpp"
+#include "pilekit/view.hpp"
+
+namespace pilekit {
+namespace detail {
+
+/// Largest number of elements one view may address (indices are 32-bit inside kernels).
+constexpr std::int64_t kMaxViewElements = (std::int64_t{1} << 31) - 1;
+
+[[noreturn]] inline void fail(ErrorCode code, const std::string& msg) { throw Error(code, msg); }
+
+template <typename T>
+std::string str(const T& v) {
+  std::ostringstream s;
+  s << v;
+  return s.str();
+}
+
+inline void check_finite(double v, const char* name) {
+  if (!std::isfinite(v)) fail(ErrorCode::kInvalidArgument, std::string(name) + " must be finite, got " + str(v));
+}
+inline void check_positive(double v, const char* name) {
+  if (!(std::isfinite(v) && v > 0))
+    fail(ErrorCode::kInvalidArgument, std::string(name) + " must be finite and > 0, got " + str(v));
+}
+
+/// Checks a required view: non-null, positive shape, positive non-overlapping row-major strides,
+/// size within limits. `name` is the argument's name for the message.
+template <typename T, int N>
+void check_view(const TensorView<T, N>& v, const std::string& name) {
+  if (v.data == nullptr) fail(ErrorCode::kNullPointer, name + " has a null data pointer");
+  for (int k = 0; k < N; ++k) {
+    if (v.shape[k] <= 0)
+      fail(ErrorCode::kInvalidArgument, name + " has shape[" + str(k) + "] = " + str(v.shape[k]) + " (must be >= 1)");
+    if (v.strides[k] <= 0)
+      fail(ErrorCode::kBadStride, name + " has strides[" + str(k) + "] = " + str(v.strides[k]) + " (must be >= 1)");
+  }
+  for (int k = 0; k + 1 < N; ++k) {
+    // Row-major without overlap: one step along k must skip the whole extent along k+1.
+    if (v.strides[k] < v.shape[k + 1] * v.strides[k + 1])
+      fail(ErrorCode::kBadStride, name + " has strides[" + str(k) + "] = " + str(v.strides[k]) +
+                                      " smaller than shape[" + str(k + 1) + "] * strides[" + str(k + 1) +
+                                      "] = " + str(v.shape[k + 1] * v.strides[k + 1]) + " (rows overlap)");
+  }
+  std::int64_t extent = 1;
+  for (int k = 0; k < N; ++k) {
+    if (v.shape[k] > kMaxViewElements || v.strides[k] > kMaxViewElements)
+      fail(ErrorCode::kResourceLimit, name + " is larger than the limit of 2^31-1 elements");
+    extent += (v.shape[k] - 1) * v.strides[k];
+    if (extent > kMaxViewElements)
+      fail(ErrorCode::kResourceLimit, name + " spans more than the limit of 2^31-1 elements");
+  }
+}
+
+/// Checks that `view` is on `device`.
+template <typename T, int N>
+void check_device(const TensorView<T, N>& v, Device device, const std::string& name) {
+  if (v.device != device)
+    fail(ErrorCode::kDeviceMismatch, name + " is on " + v.device.str() + " but the operation runs on " + device.str());
+}
+
+template <typename T, int N>
+void check_shape(const TensorView<T, N>& v, std::int64_t rows, std::int64_t cols, const std::string& name) {
+  if (v.shape[0] != rows || v.shape[1] != cols)
+    fail(ErrorCode::kShapeMismatch, name + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) + ", expected " +
+                                        str(rows) + " x " + str(cols));
+}
+
+/// Checks that `device` exists now and that this build implements `op` on it.
+void check_device_usable(Op op, Device device, const std::string& name);
+
+void check_intrinsics(const CameraIntrinsics& K, const std::string& name);
+void check_rigid(const Transform& T, const std::string& name);
+
+}  // namespace detail
+}  // namespace pilekit

@@ -1,0 +1,386 @@
+// CPU backend of the heightmap kernels: oneTBB splits the pixel rows into fixed chunks, each chunk
+// accumulating into a private key grid; Highway vectors do the per-pixel math of
+// kernels/heightmap.hpp (the same templates, instantiated on SIMD lanes) and compress the cells
+// that were hit; a scalar loop scatters them with max. Private grids are merged with max, which
+// is order-independent, so the result is bit-identical for any thread count.
+
+#undef HWY_TARGET_INCLUDE
+#define HWY_TARGET_INCLUDE "backends/cpu/heightmap_cpu.cpp"
+#include <hwy/foreach_target.h>  // IWYU pragma: keep
+#include <hwy/highway.h>
+
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "kernels/heightmap.hpp"
+
+HWY_BEFORE_NAMESPACE();
+namespace pilekit {
+namespace cpu {
+namespace HWY_NAMESPACE {
+namespace hn = hwy::HWY_NAMESPACE;
+
+// The shared lane-generic math, compiled for this target (see the .inc file's header).
+#include "kernels/heightmap_lanes.inc"
+
+// Cells hit by one row of contiguous pixels [0, width). Writes, for each valid pixel in order,
+// packed = cell | mask << 31 and ordered = ordered_bits(value); returns how many. `row_term`
+// holds ray_row_term(ray_y, R(i,1), R(i,2)) for i = 0..2. Pixels past the last full vector go
+// through the scalar kernel, which performs the same operations.
+template <typename DepthT>
+std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT ray_x,
+                         const float* row_term, const DepthT* HWY_RESTRICT depth,
+                         const std::uint8_t* HWY_RESTRICT mask, int v, int width,
+                         std::uint32_t* HWY_RESTRICT packed, std::uint32_t* HWY_RESTRICT ordered) {
+  const hn::ScalableTag<float> df;
+  const hn::RebindToSigned<decltype(df)> di;
+  const hn::RebindToUnsigned<decltype(df)> du;
+  const hn::Rebind<std::uint8_t, decltype(df)> du8;
+  const int N = static_cast<int>(hn::Lanes(df));
+
+  const auto r0 = hn::Set(df, p.r[0]), r3 = hn::Set(df, p.r[3]), r6 = hn::Set(df, p.r[6]);
+  const auto tx = hn::Set(df, row_term[0]), ty = hn::Set(df, row_term[1]), tz = hn::Set(df, row_term[2]);
+  const auto t0 = hn::Set(df, p.t[0]), t1 = hn::Set(df, p.t[1]), t2 = hn::Set(df, p.t[2]);
+  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min), inv_cell = hn::Set(df, p.inv_cell);
+  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max), offset = hn::Set(df, p.value_offset);
+  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)), rows_f = hn::Set(df, static_cast<float>(p.rows));
+  const auto zero = hn::Zero(df);
+  const auto cols_i = hn::Set(di, p.cols);
+  const auto sign_bit = hn::Set(du, 0x80000000u);
+
+  std::size_t count = 0;
+  int u = 0;
+  for (; u + N <= width; u += N) {
+    hn::Vec<decltype(df)> z;
+    hn::Mask<decltype(df)> valid;
+    if constexpr (sizeof(DepthT) == 2) {
+      const hn::Rebind<std::uint16_t, decltype(df)> du16;
+      const auto d = hn::PromoteTo(du, hn::LoadU(du16, depth + u));
+      z = hn::ConvertTo(df, hn::BitCast(di, d)) * hn::Set(df, p.depth_scale);
+      valid = hn::RebindMask(df, hn::And(hn::Ne(d, hn::Zero(du)), hn::Ne(d, hn::Set(du, 0xFFFFu))));
+    } else {
+      z = hn::LoadU(df, depth + u);
+      valid = hn::And(hn::Gt(z, zero), hn::Lt(z, hn::Set(df, 3.402823466e+38f)));
+    }
+    const auto rx = hn::LoadU(df, ray_x + u);
+    const auto x = world_coord(world_ray(rx, r0, tx), z, t0);
+    const auto y = world_coord(world_ray(rx, r3, ty), z, t1);
+    const auto zw = world_coord(world_ray(rx, r6, tz), z, t2);
+    const auto gc = grid_coord(x, x_min, inv_cell);
+    const auto gr = grid_coord(y, y_min, inv_cell);
+    auto ok = hn::And(valid, hn::And(hn::Ge(zw, z_lo), hn::Lt(zw, z_hi)));
+    ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
+    ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
+    if (hn::AllFalse(df, ok)) continue;
+    // Lanes outside the grid may convert to garbage; they are dropped by the compress below.
+    const auto gc_safe = hn::IfThenElseZero(ok, gc), gr_safe = hn::IfThenElseZero(ok, gr);
+    const auto cell = hn::ConvertTo(di, gr_safe) * cols_i + hn::ConvertTo(di, gc_safe);
+    auto pk = hn::BitCast(du, cell);
+    if (mask) {
+      const auto m = hn::PromoteTo(du, hn::LoadU(du8, mask + u));
+      pk = hn::Or(pk, hn::IfThenElseZero(hn::Ne(m, hn::Zero(du)), sign_bit));
+    }
+    const auto bits = hn::BitCast(du, zw - offset);
+    const auto flip = hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit);
+    const auto ord = hn::Xor(bits, flip);
+    const auto ok_u = hn::RebindMask(du, ok);
+    hn::CompressStore(pk, ok_u, du, packed + count);
+    count += hn::CompressStore(ord, ok_u, du, ordered + count);
+  }
+  for (; u < width; ++u) {
+    const float z = sizeof(DepthT) == 2 ? kernels::depth_u16_to_m(static_cast<std::uint16_t>(depth[u]), p.depth_scale)
+                                        : static_cast<float>(depth[u]);
+    if (!kernels::depth_valid(z)) continue;
+    float value;
+    const std::int32_t cell = kernels::cell_of_pixel(p, u, v, z, &value);
+    if (cell < 0) continue;
+    packed[count] = static_cast<std::uint32_t>(cell) | ((mask && mask[u]) ? 0x80000000u : 0u);
+    ordered[count] = kernels::ordered_bits(value);
+    ++count;
+  }
+  return count;
+}
+
+std::size_t RowCellsU16(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
+                        const std::uint16_t* depth, const std::uint8_t* mask, int v, int width,
+                        std::uint32_t* packed, std::uint32_t* ordered) {
+  return RowCellsImpl(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
+}
+std::size_t RowCellsF32(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
+                        const float* depth, const std::uint8_t* mask, int v, int width, std::uint32_t* packed,
+                        std::uint32_t* ordered) {
+  return RowCellsImpl(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
+}
+
+// World points (x, y, z interleaved, stride 3) -> cells, same packing as RowCellsImpl.
+std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz,
+                       const std::uint8_t* HWY_RESTRICT mask, std::size_t n, std::uint32_t* HWY_RESTRICT packed,
+                       std::uint32_t* HWY_RESTRICT ordered) {
+  const hn::ScalableTag<float> df;
+  const hn::RebindToSigned<decltype(df)> di;
+  const hn::RebindToUnsigned<decltype(df)> du;
+  const hn::Rebind<std::uint8_t, decltype(df)> du8;
+  const std::size_t N = hn::Lanes(df);
+  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min), inv_cell = hn::Set(df, p.inv_cell);
+  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max), offset = hn::Set(df, p.value_offset);
+  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)), rows_f = hn::Set(df, static_cast<float>(p.rows));
+  const auto zero = hn::Zero(df);
+  const auto cols_i = hn::Set(di, p.cols);
+  const auto sign_bit = hn::Set(du, 0x80000000u);
+  std::size_t count = 0, i = 0;
+  for (; i + N <= n; i += N) {
+    hn::Vec<decltype(df)> x, y, z;
+    hn::LoadInterleaved3(df, xyz + 3 * i, x, y, z);
+    const auto gc = grid_coord(x, x_min, inv_cell);
+    const auto gr = grid_coord(y, y_min, inv_cell);
+    auto ok = hn::And(hn::Ge(z, z_lo), hn::Lt(z, z_hi));
+    ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
+    ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
+    if (hn::AllFalse(df, ok)) continue;
+    const auto gc_safe = hn::IfThenElseZero(ok, gc), gr_safe = hn::IfThenElseZero(ok, gr);
+    auto pk = hn::BitCast(du, hn::ConvertTo(di, gr_safe) * cols_i + hn::ConvertTo(di, gc_safe));
+    if (mask) {
+      const auto m = hn::PromoteTo(du, hn::LoadU(du8, mask + i));
+      pk = hn::Or(pk, hn::IfThenElseZero(hn::Ne(m, hn::Zero(du)), sign_bit));
+    }
+    const auto bits = hn::BitCast(du, z - offset);
+    const auto ord = hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
+    const auto ok_u = hn::RebindMask(du, ok);
+    hn::CompressStore(pk, ok_u, du, packed + count);
+    count += hn::CompressStore(ord, ok_u, du, ordered + count);
+  }
+  for (; i < n; ++i) {
+    float value;
+    const std::int32_t cell = kernels::cell_of_point(p, xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], &value);
+    if (cell < 0) continue;
+    packed[count] = static_cast<std::uint32_t>(cell) | ((mask && mask[i]) ? 0x80000000u : 0u);
+    ordered[count] = kernels::ordered_bits(value);
+    ++count;
+  }
+  return count;
+}
+
+// grid[i] = max(grid[i], other[i]) over n 64-bit keys.
+void MaxInto(std::uint64_t* HWY_RESTRICT grid, const std::uint64_t* HWY_RESTRICT other, std::size_t n) {
+  const hn::ScalableTag<std::uint64_t> d;
+  const std::size_t N = hn::Lanes(d);
+  std::size_t i = 0;
+  for (; i + N <= n; i += N)
+    hn::StoreU(hn::Max(hn::LoadU(d, grid + i), hn::LoadU(d, other + i)), d, grid + i);
+  for (; i < n; ++i) grid[i] = grid[i] > other[i] ? grid[i] : other[i];
+}
+
+}  // namespace HWY_NAMESPACE
+}  // namespace cpu
+}  // namespace pilekit
+HWY_AFTER_NAMESPACE();
+
+#if HWY_ONCE
+#include <algorithm>
+
+#include "backends/cpu/heightmap_cpu.hpp"
+#include "backends/cpu/parallel_for.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+HWY_EXPORT(RowCellsU16);
+HWY_EXPORT(RowCellsF32);
+HWY_EXPORT(PointCells);
+HWY_EXPORT(MaxInto);
+
+namespace {
+
+// Scatter of compressed cells into a private key grid: the one unvectorisable step.
+inline void scatter_max(std::uint64_t* grid, const std::uint32_t* packed, const std::uint32_t* ordered,
+                        std::size_t count) {
+  for (std::size_t k = 0; k < count; ++k) {
+    const std::uint32_t cell = packed[k] & 0x7FFFFFFFu;
+    const std::uint64_t key = kernels::cell_key(ordered[k], packed[k] >> 31);
+    grid[cell] = std::max(grid[cell], key);
+  }
+}
+
+// Private grids for `chunks` workers, reused across calls by the calling thread (no page faults
+// on the hot path). Each worker zeroes its own grid.
+struct KeyGrids {
+  std::vector<std::uint64_t> storage;
+  std::uint64_t* grid(int c, std::size_t cells) { return storage.data() + c * cells; }
+};
+KeyGrids& key_grids(int chunks, std::size_t cells) {
+  thread_local KeyGrids g;
+  if (g.storage.size() < chunks * cells) g.storage.resize(chunks * cells);
+  return g;
+}
+
+// Fewer private grids when the grid is large relative to the input: merging and zeroing a grid
+// must stay cheaper than the points it absorbs.
+int choose_chunks(std::int64_t items, std::size_t cells) {
+  const std::int64_t by_work = items / static_cast<std::int64_t>(4 * cells) + 1;
+  return static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), by_work)));
+}
+
+// Merges the private grids into grid 0, then writes the outputs.
+void merge_and_finalize(KeyGrids& g, int chunks, std::size_t cells, const kernels::HeightmapParams& p,
+                        const HeightmapOutput& out) {
+  std::uint64_t* g0 = g.grid(0, cells);
+  if (chunks > 1) {
+    parallel_chunks(static_cast<std::int64_t>(cells), thread_count(), [&](int, std::int64_t b, std::int64_t e) {
+      for (int c = 1; c < chunks; ++c)
+        HWY_DYNAMIC_DISPATCH(MaxInto)(g0 + b, g.grid(c, cells) + b, static_cast<std::size_t>(e - b));
+    });
+  }
+  for (std::int32_t r = 0; r < p.rows; ++r) {
+    for (std::int32_t c = 0; c < p.cols; ++c) {
+      float h;
+      std::uint8_t m, o;
+      kernels::finalize_cell(g0[static_cast<std::size_t>(r) * p.cols + c], &h, &m, &o);
+      out.height.data[r * out.height.strides[0] + c * out.height.strides[1]] = h;
+      if (out.mask.data) out.mask.data[r * out.mask.strides[0] + c * out.mask.strides[1]] = m;
+      if (out.observed.data) out.observed.data[r * out.observed.strides[0] + c * out.observed.strides[1]] = o;
+    }
+  }
+}
+
+}  // namespace
+
+void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vector<kernels::HeightmapParams>& params,
+                          const HeightmapOutput& out) {
+  const kernels::HeightmapParams& p0 = params.front();
+  const std::size_t cells = static_cast<std::size_t>(p0.rows) * p0.cols;
+  std::int64_t total_rows = 0, pixels = 0, max_width = 0;
+  for (const DepthFrame& f : frames) {
+    total_rows += f.depth.rows();
+    pixels += f.depth.rows() * f.depth.cols();
+    max_width = std::max(max_width, f.depth.cols());
+  }
+  const int chunks = choose_chunks(pixels, cells);
+  KeyGrids& g = key_grids(chunks, cells);
+
+  // Rays of every column, per frame (the same ray_coord the scalar kernel evaluates per pixel).
+  std::vector<std::vector<float>> ray_x(frames.size());
+  for (std::size_t i = 0; i < frames.size(); ++i) {
+    ray_x[i].resize(static_cast<std::size_t>(frames[i].depth.cols()));
+    for (std::size_t u = 0; u < ray_x[i].size(); ++u)
+      ray_x[i][u] = kernels::ray_coord(static_cast<float>(u), params[i].cx, params[i].fx);
+  }
+
+  // All rows of all frames form one index space, split into fixed chunks.
+  parallel_chunks(total_rows, chunks, [&](int c, std::int64_t begin, std::int64_t end) {
+    std::uint64_t* grid = g.grid(c, cells);
+    std::memset(grid, 0, cells * sizeof(std::uint64_t));
+    const std::size_t lanes_slack = 64;
+    std::vector<std::uint32_t> packed(static_cast<std::size_t>(max_width) + lanes_slack);
+    std::vector<std::uint32_t> ordered(packed.size());
+    std::vector<std::uint16_t> row_u16;
+    std::vector<float> row_f32;
+    std::vector<std::uint8_t> row_mask;
+    std::int64_t first = 0;
+    for (std::size_t i = 0; i < frames.size(); ++i) {
+      const DepthFrame& f = frames[i];
+      const kernels::HeightmapParams& p = params[i];
+      const std::int64_t rows = f.depth.rows(), width = f.depth.cols();
+      const std::int64_t vb = std::max<std::int64_t>(begin - first, 0), ve = std::min<std::int64_t>(end - first, rows);
+      for (std::int64_t v = vb; v < ve; ++v) {
+        const float ry = kernels::ray_coord(static_cast<float>(v), p.cy, p.fy);
+        const float row_term[3] = {kernels::ray_row_term(ry, p.r[1], p.r[2]), kernels::ray_row_term(ry, p.r[4], p.r[5]),
+                                   kernels::ray_row_term(ry, p.r[7], p.r[8])};
+        const std::uint8_t* mrow = nullptr;
+        if (f.mask.data) {
+          mrow = f.mask.data + v * f.mask.strides[0];
+          if (f.mask.strides[1] != 1) {  // gather a strided mask row into a contiguous one
+            row_mask.resize(static_cast<std::size_t>(width));
+            for (std::int64_t u = 0; u < width; ++u) row_mask[u] = f.mask.data[v * f.mask.strides[0] + u * f.mask.strides[1]];
+            mrow = row_mask.data();
+          }
+        }
+        std::size_t n;
+        if (f.depth.u16.data) {
+          const ImageView<const std::uint16_t>& d = f.depth.u16;
+          const std::uint16_t* drow = d.data + v * d.strides[0];
+          if (d.strides[1] != 1) {
+            row_u16.resize(static_cast<std::size_t>(width));
+            for (std::int64_t u = 0; u < width; ++u) row_u16[u] = d.data[v * d.strides[0] + u * d.strides[1]];
+            drow = row_u16.data();
+          }
+          n = HWY_DYNAMIC_DISPATCH(RowCellsU16)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
+                                                static_cast<int>(width), packed.data(), ordered.data());
+        } else {
+          const ImageView<const float>& d = f.depth.f32;
+          const float* drow = d.data + v * d.strides[0];
+          if (d.strides[1] != 1) {
+            row_f32.resize(static_cast<std::size_t>(width));
+            for (std::int64_t u = 0; u < width; ++u) row_f32[u] = d.data[v * d.strides[0] + u * d.strides[1]];
+            drow = row_f32.data();
+          }
+          n = HWY_DYNAMIC_DISPATCH(RowCellsF32)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
+                                                static_cast<int>(width), packed.data(), ordered.data());
+        }
+        scatter_max(grid, packed.data(), ordered.data(), n);
+      }
+      first += rows;
+    }
+  });
+  merge_and_finalize(g, chunks, cells, p0, out);
+}
+
+void heightmap_from_points(PointsView<const float> points, ArrayView<const std::uint8_t> mask,
+                           const kernels::HeightmapParams& p, const HeightmapOutput& out) {
+  const std::size_t cells = static_cast<std::size_t>(p.rows) * p.cols;
+  const std::int64_t n = points.shape[0];
+  const int chunks = choose_chunks(n, cells);
+  KeyGrids& g = key_grids(chunks, cells);
+  constexpr std::int64_t kBlock = 4096;  // points gathered into a contiguous xyz block at a time
+  parallel_chunks(n, chunks, [&](int c, std::int64_t begin, std::int64_t end) {
+    std::uint64_t* grid = g.grid(c, cells);
+    std::memset(grid, 0, cells * sizeof(std::uint64_t));
+    std::vector<float> xyz(3 * kBlock);
+    std::vector<std::uint8_t> m(kBlock);
+    std::vector<std::uint32_t> packed(kBlock + 64), ordered(kBlock + 64);
+    for (std::int64_t b = begin; b < end; b += kBlock) {
+      const std::int64_t e = std::min(end, b + kBlock);
+      const float* src = points.data + b * points.strides[0];
+      const float* block = src;
+      if (!(points.strides[0] == 3 && points.strides[1] == 1)) {
+        for (std::int64_t i = b; i < e; ++i)
+          for (int k = 0; k < 3; ++k) xyz[3 * (i - b) + k] = points.data[i * points.strides[0] + k * points.strides[1]];
+        block = xyz.data();
+      }
+      const std::uint8_t* mb = nullptr;
+      if (mask.data) {
+        for (std::int64_t i = b; i < e; ++i) m[i - b] = mask.data[i * mask.strides[0]];
+        mb = m.data();
+      }
+      const std::size_t k = HWY_DYNAMIC_DISPATCH(PointCells)(p, block, mb, static_cast<std::size_t>(e - b),
+                                                              packed.data(), ordered.data());
+      scatter_max(grid, packed.data(), ordered.data(), k);
+    }
+  });
+  merge_and_finalize(g, chunks, cells, p, out);
+}
+
+kernels::DifferenceSums heightmap_difference(ImageView<const float> before, ImageView<const float> after,
+                                         ImageView<const std::uint8_t> ex_before,
+                                         ImageView<const std::uint8_t> ex_after, float threshold,
+                                         ImageView<std::uint8_t> changed_mask) {
+  // 16k cells: one thread, in a fixed order, so the double sum matches the CUDA backend's.
+  kernels::DifferenceSums sums;
+  for (std::int64_t v = 0; v < before.shape[0]; ++v) {
+    for (std::int64_t u = 0; u < before.shape[1]; ++u) {
+      const bool excluded = (ex_before.data && ex_before.data[v * ex_before.strides[0] + u * ex_before.strides[1]]) ||
+                            (ex_after.data && ex_after.data[v * ex_after.strides[0] + u * ex_after.strides[1]]);
+      int state;
+      const float adh = kernels::difference_cell(before.data[v * before.strides[0] + u * before.strides[1]],
+                                                 after.data[v * after.strides[0] + u * after.strides[1]], excluded,
+                                                 threshold, &state);
+      sums.add(state, adh);
+      if (changed_mask.data) changed_mask.data[v * changed_mask.strides[0] + u * changed_mask.strides[1]] = state == 2;
+    }
+  }
+  return sums;
+}
+
+}  // namespace cpu
+}  // namespace pilekit
+#endif  // HWY_ONCE

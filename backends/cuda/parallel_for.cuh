@@ -1,0 +1,32 @@
+#pragma once
+// The CUDA backend's loop: a grid-stride kernel over [0, n) calling a device lambda.
+
+#include <cuda_runtime.h>
+
+#include <algorithm>
+#include <cstdint>
+
+#include "backends/cuda/cuda_check.cuh"
+
+namespace pilekit {
+namespace cuda {
+
+template <typename F>
+__global__ void grid_stride_kernel(std::int64_t n, F f) {
+  for (std::int64_t i = blockIdx.x * static_cast<std::int64_t>(blockDim.x) + threadIdx.x; i < n;
+       i += static_cast<std::int64_t>(blockDim.x) * gridDim.x)
+    f(i);
+}
+
+/// Runs f(i) for i in [0, n) on the current device and stream 0; launch errors are thrown.
+template <typename F>
+void parallel_for(std::int64_t n, F f, cudaStream_t stream = 0) {
+  if (n <= 0) return;
+  constexpr int kThreads = 256;
+  const std::int64_t blocks = std::min<std::int64_t>((n + kThreads - 1) / kThreads, 65535 * 8);
+  grid_stride_kernel<<<static_cast<unsigned>(blocks), kThreads, 0, stream>>>(n, f);
+  PK_CUDA_CHECK(cudaGetLastError());
+}
+
+}  // namespace cuda
+}  // namespace pilekit

@@ -1,0 +1,70 @@
+// CUDA runtime services behind pilekit::RawBuffer and Device (see cuda_runtime_api.hpp).
+
+#include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/cuda_runtime_api.hpp"
+
+namespace pilekit {
+namespace cuda {
+
+int device_count() noexcept {
+  int n = 0;
+  if (cudaGetDeviceCount(&n) != cudaSuccess) {
+    cudaGetLastError();  // clear the sticky error so later calls are not confused by it
+    return 0;
+  }
+  return n;
+}
+
+void* malloc_device(std::size_t bytes, int device) {
+  DeviceGuard g(device);
+  void* p = nullptr;
+  const cudaError_t s = cudaMalloc(&p, bytes);
+  if (s == cudaErrorMemoryAllocation) {
+    cudaGetLastError();
+    throw Error(ErrorCode::kOutOfMemory, "cudaMalloc of " + std::to_string(bytes) + " bytes failed: out of memory");
+  }
+  PK_CUDA_CHECK(s);
+  return p;
+}
+
+void free_device(void* ptr, int device) noexcept {
+  int previous = 0;
+  if (cudaGetDevice(&previous) == cudaSuccess && previous != device) cudaSetDevice(device);
+  cudaFree(ptr);
+  if (previous != device) cudaSetDevice(previous);
+}
+
+void copy_host_to_device(void* dst, const void* src, std::size_t bytes, int device) {
+  DeviceGuard g(device);
+  PK_CUDA_CHECK(cudaMemcpy(dst, src, bytes, cudaMemcpyHostToDevice));
+}
+
+void copy_device_to_host(void* dst, const void* src, std::size_t bytes, int device) {
+  DeviceGuard g(device);
+  PK_CUDA_CHECK(cudaMemcpy(dst, src, bytes, cudaMemcpyDeviceToHost));
+}
+
+void memset_device(void* ptr, int value, std::size_t bytes, int device) {
+  DeviceGuard g(device);
+  PK_CUDA_CHECK(cudaMemset(ptr, value, bytes));
+}
+
+void synchronize(int device) {
+  DeviceGuard g(device);
+  PK_CUDA_CHECK(cudaDeviceSynchronize());
+}
+
+void copy_2d_device_to_host(void* dst, std::size_t dst_pitch, const void* src, std::size_t src_pitch,
+                            std::size_t width_bytes, std::size_t rows, int device) {
+  DeviceGuard g(device);
+  PK_CUDA_CHECK(cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyDeviceToHost));
+}
+
+void copy_2d_host_to_device(void* dst, std::size_t dst_pitch, const void* src, std::size_t src_pitch,
+                            std::size_t width_bytes, std::size_t rows, int device) {
+  DeviceGuard g(device);
+  PK_CUDA_CHECK(cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyHostToDevice));
+}
+
+}  // namespace cuda
+}  // namespace pilekit

@@ -1,0 +1,127 @@
+#pragma once
+// Per-element heightmap math (KERNEL_SPEC section 4), shared by the CPU backend (with V = float
+// and V = a Highway vector of floats), the CUDA backend (V = float) and nothing else.
+// The arithmetic templates use only +, -, *, / so that one definition serves every lane type;
+// each operation is rounded separately (the build turns FMA contraction off) so all backends
+// give bit-identical results.
+
+#include <cstdint>
+#include <cstring>
+
+#include "kernels/pk_hd.hpp"
+
+namespace pilekit {
+namespace kernels {
+
+/// Camera and grid constants for one view, in float32 (converted once from the double API).
+struct HeightmapParams {
+  // Camera.
+  float fx, fy, cx, cy;
+  float depth_scale;  // metres per uint16 unit
+  // T_W_C row-major: r[3*i + j] = R(i, j); t = translation.
+  float r[9];
+  float t[3];
+  // Grid.
+  float x_min, y_min, inv_cell, z_min, z_max;
+  float value_offset;  // subtracted from z: z_min (relative mode) or 0 (absolute mode)
+  std::int32_t rows, cols;
+};
+
+/// Normalised image-plane coordinate of pixel column u (or row v with cy, fy).
+PK_HD float ray_coord(float pixel, float c, float f) { return (pixel - c) / f; }
+
+#include "kernels/heightmap_lanes.inc"
+
+/// uint16 depth -> metres, or a value <= 0 for invalid (0 and 65535).
+PK_HD float depth_u16_to_m(std::uint16_t d, float scale) {
+  return (d == 0 || d == 0xFFFFu) ? 0.0f : static_cast<float>(d) * scale;
+}
+/// True for a usable float depth: finite and > 0.
+PK_HD bool depth_valid(float z) { return z > 0.0f && z < 3.402823466e+38f; }
+
+/// Order-preserving map of float bits to uint32 (a < b <=> key(a) < key(b) for non-NaN floats).
+PK_HD std::uint32_t ordered_bits(float v) {
+  std::uint32_t b;
+  std::memcpy(&b, &v, sizeof b);
+  return (b & 0x80000000u) ? ~b : (b | 0x80000000u);
+}
+PK_HD float from_ordered_bits(std::uint32_t o) {
+  std::uint32_t b = (o & 0x80000000u) ? (o & 0x7FFFFFFFu) : ~o;
+  float v;
+  std::memcpy(&v, &b, sizeof v);
+  return v;
+}
+
+/// A cell's accumulator: max over points of (ordered height, mask bit), compared as one uint64.
+/// 0 is below every real key, so a zeroed grid is an empty heightmap.
+PK_HD std::uint64_t cell_key(std::uint32_t ordered_height, std::uint32_t mask_bit) {
+  return (static_cast<std::uint64_t>(ordered_height) << 32) | mask_bit;
+}
+
+/// Cell index of world point (x, y, z), or -1 when outside the grid or the z range; on success
+/// *value gets the cell value (z - value_offset).
+PK_HD std::int32_t cell_of_point(const HeightmapParams& p, float x, float y, float z, float* value) {
+  if (!(z >= p.z_min && z < p.z_max)) return -1;
+  const float gc = grid_coord(x, p.x_min, p.inv_cell);
+  const float gr = grid_coord(y, p.y_min, p.inv_cell);
+  // Range test on the continuous coordinate: floor(g) in [0, n) <=> 0 <= g < n (NaN fails).
+  if (!(gc >= 0.0f && gc < static_cast<float>(p.cols))) return -1;
+  if (!(gr >= 0.0f && gr < static_cast<float>(p.rows))) return -1;
+  *value = z - p.value_offset;
+  return static_cast<std::int32_t>(gr) * p.cols + static_cast<std::int32_t>(gc);
+}
+
+/// Back-projects pixel (u, v) with depth z [m] into the world and returns its cell (see
+/// cell_of_point). This is the whole per-pixel kernel of heightmap_from_depth.
+PK_HD std::int32_t cell_of_pixel(const HeightmapParams& p, int u, int v, float z, float* value) {
+  const float rx = ray_coord(static_cast<float>(u), p.cx, p.fx);
+  const float ry = ray_coord(static_cast<float>(v), p.cy, p.fy);
+  const float x = world_coord(world_ray(rx, p.r[0], ray_row_term(ry, p.r[1], p.r[2])), z, p.t[0]);
+  const float y = world_coord(world_ray(rx, p.r[3], ray_row_term(ry, p.r[4], p.r[5])), z, p.t[1]);
+  const float zw = world_coord(world_ray(rx, p.r[6], ray_row_term(ry, p.r[7], p.r[8])), z, p.t[2]);
+  return cell_of_point(p, x, y, zw, value);
+}
+
+/// Final value of one cell from its accumulated key.
+PK_HD void finalize_cell(std::uint64_t key, float* height, std::uint8_t* mask, std::uint8_t* observed) {
+  if (key == 0) {
+    *height = 0.0f;
+    *mask = 0;
+    *observed = 0;
+  } else {
+    *height = from_ordered_bits(static_cast<std::uint32_t>(key >> 32));
+    *mask = static_cast<std::uint8_t>(key & 1u);
+    *observed = 1;
+  }
+}
+
+/// Safety-metric contribution of one cell: returns |dh| when the cell changed (|dh| > threshold
+/// and not excluded), 0 otherwise; *state = 0 excluded, 1 compared unchanged, 2 changed.
+PK_HD float difference_cell(float before, float after, bool excluded, float threshold, int* state) {
+  if (excluded) {
+    *state = 0;
+    return 0.0f;
+  }
+  const float dh = after - before;
+  const float adh = dh < 0.0f ? -dh : dh;
+  if (adh > threshold) {
+    *state = 2;
+    return adh;
+  }
+  *state = 1;
+  return 0.0f;
+}
+
+/// Running sums of the safety metric, added cell by cell in row-major order.
+struct DifferenceSums {
+  double sum_abs_dh = 0;  // metres, over changed cells
+  std::int64_t compared = 0, changed = 0;
+  PK_HD void add(int state, float adh) {
+    sum_abs_dh += adh;
+    compared += state > 0;
+    changed += state == 2;
+  }
+};
+
+}  // namespace kernels
+}  // namespace pilekit

@@ -1,0 +1,6 @@
+cmake_minimum_required(VERSION 3.25)
+project(pilekit_downstream LANGUAGES CXX)
+set(CMAKE_CXX_STANDARD 17)
+find_package(pilekit CONFIG REQUIRED)
+add_executable(downstream main.cpp)
+target_link_libraries(downstream PRIVATE pilekit::pilekit)
