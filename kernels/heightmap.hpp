@@ -84,15 +84,10 @@ PK_HD std::int32_t cell_of_pixel(const HeightmapParams& p, int u, int v, float z
 
 /// Final value of one cell from its accumulated key.
 PK_HD void finalize_cell(std::uint64_t key, float* height, std::uint8_t* mask, std::uint8_t* observed) {
-  if (key == 0) {
-    *height = 0.0f;
-    *mask = 0;
-    *observed = 0;
-  } else {
-    *height = from_ordered_bits(static_cast<std::uint32_t>(key >> 32));
-    *mask = static_cast<std::uint8_t>(key & 1u);
-    *observed = 1;
-  }
+  const bool seen = key != 0;  // written without branches: empty and observed cells interleave
+  *height = seen ? from_ordered_bits(static_cast<std::uint32_t>(key >> 32)) : 0.0f;
+  *mask = static_cast<std::uint8_t>(key & 1u);
+  *observed = seen;
 }
 
 /// Safety-metric contribution of one cell: returns |dh| when the cell changed (|dh| > threshold

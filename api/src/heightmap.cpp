@@ -37,7 +37,7 @@ HeightmapSpec HeightmapSpec::reorientbot(double pile_x, double pile_y) {
 namespace {
 
 constexpr int kMaxSide = 16384;
-constexpr std::int64_t kMaxCells = std::int64_t{1} << 24;
+constexpr std::int64_t kMaxCells = std::int64_t{1} << 22;  // 2048 x 2048; cell indices stay exact in float
 
 void check_spec(const HeightmapSpec& s) {
   detail::check_finite(s.center_x, "spec.center_x");
@@ -47,7 +47,7 @@ void check_spec(const HeightmapSpec& s) {
   if (s.cols <= 0) fail(ErrorCode::kInvalidArgument, "spec.cols must be >= 1, got " + str(s.cols));
   if (s.rows > kMaxSide || s.cols > kMaxSide || std::int64_t{s.rows} * s.cols > kMaxCells)
     fail(ErrorCode::kResourceLimit, "spec.rows x spec.cols = " + str(s.rows) + " x " + str(s.cols) +
-                                        " exceeds the limit (each side <= 16384, at most 2^24 cells)");
+                                        " exceeds the limit (each side <= 16384, at most 2^22 cells)");
   detail::check_finite(s.z_min, "spec.z_min");
   detail::check_finite(s.z_max, "spec.z_max");
   if (!(s.z_max > s.z_min))

@@ -24,11 +24,21 @@ namespace hn = hwy::HWY_NAMESPACE;
 // The shared lane-generic math, compiled for this target (see the .inc file's header).
 #include "kernels/heightmap_lanes.inc"
 
+// Cell index floor(gr) * cols + floor(gc) of in-grid lanes (garbage elsewhere, dropped later).
+// The product is an exact integer below 2^22 in float; adding 2^23 leaves it in the low mantissa
+// bits, so no float->int conversion (and its overflow fix-ups) is needed.
+template <class DU, class VF>
+HWY_INLINE hn::Vec<DU> CellIndex(DU du, VF gc, VF gr, VF cols_f) {
+  const hn::RebindToFloat<DU> df;
+  const auto f = hn::Floor(gr) * cols_f + hn::Floor(gc) + hn::Set(df, 8388608.0f);
+  return hn::And(hn::BitCast(du, f), hn::Set(du, 0x007FFFFFu));
+}
+
 // Cells hit by one row of contiguous pixels [0, width). Writes, for each valid pixel in order,
 // packed = cell | mask << 31 and ordered = ordered_bits(value); returns how many. `row_term`
 // holds ray_row_term(ray_y, R(i,1), R(i,2)) for i = 0..2. Pixels past the last full vector go
 // through the scalar kernel, which performs the same operations.
-template <typename DepthT>
+template <bool kHasMask, typename DepthT>
 std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT ray_x,
                          const float* row_term, const DepthT* HWY_RESTRICT depth,
                          const std::uint8_t* HWY_RESTRICT mask, int v, int width,
@@ -46,7 +56,6 @@ std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RES
   const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max), offset = hn::Set(df, p.value_offset);
   const auto cols_f = hn::Set(df, static_cast<float>(p.cols)), rows_f = hn::Set(df, static_cast<float>(p.rows));
   const auto zero = hn::Zero(df);
-  const auto cols_i = hn::Set(di, p.cols);
   const auto sign_bit = hn::Set(du, 0x80000000u);
 
   std::size_t count = 0;
@@ -73,11 +82,8 @@ std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RES
     ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
     ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
     if (hn::AllFalse(df, ok)) continue;
-    // Lanes outside the grid may convert to garbage; they are dropped by the compress below.
-    const auto gc_safe = hn::IfThenElseZero(ok, gc), gr_safe = hn::IfThenElseZero(ok, gr);
-    const auto cell = hn::ConvertTo(di, gr_safe) * cols_i + hn::ConvertTo(di, gc_safe);
-    auto pk = hn::BitCast(du, cell);
-    if (mask) {
+    auto pk = CellIndex(du, gc, gr, cols_f);
+    if (kHasMask) {
       const auto m = hn::PromoteTo(du, hn::LoadU(du8, mask + u));
       pk = hn::Or(pk, hn::IfThenElseZero(hn::Ne(m, hn::Zero(du)), sign_bit));
     }
@@ -85,8 +91,11 @@ std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RES
     const auto flip = hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit);
     const auto ord = hn::Xor(bits, flip);
     const auto ok_u = hn::RebindMask(du, ok);
-    hn::CompressStore(pk, ok_u, du, packed + count);
-    count += hn::CompressStore(ord, ok_u, du, ordered + count);
+    // Compress in registers and store whole vectors (buffers have a vector of slack): AVX-512's
+    // compress-to-memory form is microcoded and slow on Intel cores.
+    hn::StoreU(hn::Compress(pk, ok_u), du, packed + count);
+    hn::StoreU(hn::Compress(ord, ok_u), du, ordered + count);
+    count += hn::CountTrue(du, ok_u);
   }
   for (; u < width; ++u) {
     const float z = sizeof(DepthT) == 2 ? kernels::depth_u16_to_m(static_cast<std::uint16_t>(depth[u]), p.depth_scale)
@@ -105,12 +114,14 @@ std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RES
 std::size_t RowCellsU16(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
                         const std::uint16_t* depth, const std::uint8_t* mask, int v, int width,
                         std::uint32_t* packed, std::uint32_t* ordered) {
-  return RowCellsImpl(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
+  return mask ? RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, packed, ordered)
+              : RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
 }
 std::size_t RowCellsF32(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
                         const float* depth, const std::uint8_t* mask, int v, int width, std::uint32_t* packed,
                         std::uint32_t* ordered) {
-  return RowCellsImpl(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
+  return mask ? RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, packed, ordered)
+              : RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
 }
 
 // World points (x, y, z interleaved, stride 3) -> cells, same packing as RowCellsImpl.
@@ -126,7 +137,6 @@ std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTR
   const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max), offset = hn::Set(df, p.value_offset);
   const auto cols_f = hn::Set(df, static_cast<float>(p.cols)), rows_f = hn::Set(df, static_cast<float>(p.rows));
   const auto zero = hn::Zero(df);
-  const auto cols_i = hn::Set(di, p.cols);
   const auto sign_bit = hn::Set(du, 0x80000000u);
   std::size_t count = 0, i = 0;
   for (; i + N <= n; i += N) {
@@ -138,8 +148,7 @@ std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTR
     ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
     ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
     if (hn::AllFalse(df, ok)) continue;
-    const auto gc_safe = hn::IfThenElseZero(ok, gc), gr_safe = hn::IfThenElseZero(ok, gr);
-    auto pk = hn::BitCast(du, hn::ConvertTo(di, gr_safe) * cols_i + hn::ConvertTo(di, gc_safe));
+    auto pk = CellIndex(du, gc, gr, cols_f);
     if (mask) {
       const auto m = hn::PromoteTo(du, hn::LoadU(du8, mask + i));
       pk = hn::Or(pk, hn::IfThenElseZero(hn::Ne(m, hn::Zero(du)), sign_bit));
@@ -147,8 +156,11 @@ std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTR
     const auto bits = hn::BitCast(du, z - offset);
     const auto ord = hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
     const auto ok_u = hn::RebindMask(du, ok);
-    hn::CompressStore(pk, ok_u, du, packed + count);
-    count += hn::CompressStore(ord, ok_u, du, ordered + count);
+    // Compress in registers and store whole vectors (buffers have a vector of slack): AVX-512's
+    // compress-to-memory form is microcoded and slow on Intel cores.
+    hn::StoreU(hn::Compress(pk, ok_u), du, packed + count);
+    hn::StoreU(hn::Compress(ord, ok_u), du, ordered + count);
+    count += hn::CountTrue(du, ok_u);
   }
   for (; i < n; ++i) {
     float value;
@@ -159,6 +171,38 @@ std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTR
     ++count;
   }
   return count;
+}
+
+// Decodes one row of keys into height / mask / observed (contiguous outputs; mask and observed
+// may be null). Same result as kernels::finalize_cell per cell.
+void FinalizeRow(const std::uint64_t* HWY_RESTRICT keys, std::size_t n, float* HWY_RESTRICT height,
+                 std::uint8_t* HWY_RESTRICT mask, std::uint8_t* HWY_RESTRICT observed) {
+  const hn::ScalableTag<std::uint64_t> d64;
+  const hn::Rebind<std::uint32_t, decltype(d64)> d32;
+  const hn::Rebind<float, decltype(d64)> df;
+  const hn::Rebind<std::uint8_t, decltype(d64)> d8;
+  const std::size_t N = hn::Lanes(d64);
+  std::size_t i = 0;
+  for (; i + N <= n; i += N) {
+    const auto k = hn::LoadU(d64, keys + i);
+    const auto o = hn::TruncateTo(d32, hn::ShiftRight<32>(k));  // ordered height bits, 0 = empty
+    const auto seen = hn::Ne(o, hn::Zero(d32));
+    // Inverse of ordered_bits: top bit set -> clear it; clear -> flip all bits.
+    const auto flip = hn::Or(hn::Not(hn::BitCast(d32, hn::ShiftRight<31>(hn::BitCast(hn::RebindToSigned<decltype(d32)>(), o)))),
+                             hn::Set(d32, 0x80000000u));
+    const auto h = hn::BitCast(df, hn::Xor(o, flip));
+    hn::StoreU(hn::IfThenElseZero(hn::RebindMask(df, seen), h), df, height + i);
+    if (mask) hn::StoreU(hn::TruncateTo(d8, hn::And(k, hn::Set(d64, 1))), d8, mask + i);
+    if (observed) hn::StoreU(hn::TruncateTo(d8, hn::IfThenElseZero(seen, hn::Set(d32, 1))), d8, observed + i);
+  }
+  for (; i < n; ++i) {
+    float h;
+    std::uint8_t m, o;
+    kernels::finalize_cell(keys[i], &h, &m, &o);
+    height[i] = h;
+    if (mask) mask[i] = m;
+    if (observed) observed[i] = o;
+  }
 }
 
 // grid[i] = max(grid[i], other[i]) over n 64-bit keys.
@@ -189,10 +233,13 @@ HWY_EXPORT(RowCellsU16);
 HWY_EXPORT(RowCellsF32);
 HWY_EXPORT(PointCells);
 HWY_EXPORT(MaxInto);
+HWY_EXPORT(FinalizeRow);
 
 namespace {
 
-// Scatter of compressed cells into a private key grid: the one unvectorisable step.
+// Scatter of compressed cells into a private key grid: the one unvectorisable step. (Folding
+// runs of equal cells in a register first was measured slower here: the branch mispredicts cost
+// more than the store-forwarding chains they remove.)
 inline void scatter_max(std::uint64_t* grid, const std::uint32_t* packed, const std::uint32_t* ordered,
                         std::size_t count) {
   for (std::size_t k = 0; k < count; ++k) {
@@ -221,26 +268,32 @@ int choose_chunks(std::int64_t items, std::size_t cells) {
   return static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), by_work)));
 }
 
-// Merges the private grids into grid 0, then writes the outputs.
+// Merges the private grids (cell-wise max) and writes the outputs, rows spread over the threads.
 void merge_and_finalize(KeyGrids& g, int chunks, std::size_t cells, const kernels::HeightmapParams& p,
                         const HeightmapOutput& out) {
-  std::uint64_t* g0 = g.grid(0, cells);
-  if (chunks > 1) {
-    parallel_chunks(static_cast<std::int64_t>(cells), thread_count(), [&](int, std::int64_t b, std::int64_t e) {
-      for (int c = 1; c < chunks; ++c)
-        HWY_DYNAMIC_DISPATCH(MaxInto)(g0 + b, g.grid(c, cells) + b, static_cast<std::size_t>(e - b));
-    });
-  }
-  for (std::int32_t r = 0; r < p.rows; ++r) {
-    for (std::int32_t c = 0; c < p.cols; ++c) {
-      float h;
-      std::uint8_t m, o;
-      kernels::finalize_cell(g0[static_cast<std::size_t>(r) * p.cols + c], &h, &m, &o);
-      out.height.data[r * out.height.strides[0] + c * out.height.strides[1]] = h;
-      if (out.mask.data) out.mask.data[r * out.mask.strides[0] + c * out.mask.strides[1]] = m;
-      if (out.observed.data) out.observed.data[r * out.observed.strides[0] + c * out.observed.strides[1]] = o;
+  parallel_chunks(p.rows, std::min(thread_count(), p.rows), [&](int, std::int64_t rb, std::int64_t re) {
+    for (std::int64_t r = rb; r < re; ++r) {
+      std::uint64_t* row = g.grid(0, cells) + r * p.cols;
+      for (int c = 1; c < chunks; ++c) HWY_DYNAMIC_DISPATCH(MaxInto)(row, g.grid(c, cells) + r * p.cols, p.cols);
+      float* h = out.height.data + r * out.height.strides[0];
+      std::uint8_t* m = out.mask.data ? out.mask.data + r * out.mask.strides[0] : nullptr;
+      std::uint8_t* o = out.observed.data ? out.observed.data + r * out.observed.strides[0] : nullptr;
+      const bool contiguous = out.height.strides[1] == 1 && (!m || out.mask.strides[1] == 1) &&
+                              (!o || out.observed.strides[1] == 1);
+      if (contiguous) {
+        HWY_DYNAMIC_DISPATCH(FinalizeRow)(row, p.cols, h, m, o);
+        continue;
+      }
+      for (std::int32_t c = 0; c < p.cols; ++c) {
+        float hv;
+        std::uint8_t mv, ov;
+        kernels::finalize_cell(row[c], &hv, &mv, &ov);
+        h[c * out.height.strides[1]] = hv;
+        if (m) m[c * out.mask.strides[1]] = mv;
+        if (o) o[c * out.observed.strides[1]] = ov;
+      }
     }
-  }
+  });
 }
 
 }  // namespace

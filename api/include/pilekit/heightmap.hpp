@@ -36,7 +36,7 @@ struct HeightmapSpec {
   double center_x = 0.0;   ///< world x of the heightmap centre [m]
   double center_y = 0.0;   ///< world y of the heightmap centre [m]
   double cell_size = 0.004;  ///< cell edge [m], > 0
-  int rows = 128;          ///< cells along y, >= 1
+  int rows = 128;          ///< cells along y, >= 1 (rows, cols <= 16384 and rows * cols <= 2^22)
   int cols = 128;          ///< cells along x, >= 1
   double z_min = -0.05;    ///< lowest kept z [m] (inclusive)
   double z_max = 0.5;      ///< highest kept z [m] (exclusive), > z_min

@@ -1,0 +1,511 @@
+// Core API: devices and capability queries, errors, rigid transforms, views, owning buffers and the
+// CPU backend's info; plus a GPU round trip when a CUDA device is present.
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <set>
+#include <string>
+#include <type_traits>
+#include <utility>
+#include <vector>
+
+#include "pilekit/pilekit.hpp"
+
+using namespace pilekit;
+
+namespace {
+
+template <typename F>
+::testing::AssertionResult ThrowsCode(F&& f, ErrorCode code, const std::string& needle = "") {
+  try {
+    f();
+  } catch (const Error& e) {
+    if (e.code() != code)
+      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected " << to_string(code)
+                                           << " (" << e.what() << ")";
+    if (std::string(e.what()).find(needle) == std::string::npos)
+      return ::testing::AssertionFailure() << "message \"" << e.what() << "\" lacks \"" << needle << "\"";
+    return ::testing::AssertionSuccess();
+  } catch (const std::exception& e) {
+    return ::testing::AssertionFailure() << "threw a non-pilekit exception: " << e.what();
+  }
+  return ::testing::AssertionFailure() << "did not throw (expected " << to_string(code) << ")";
+}
+
+const ErrorCode kAllCodes[] = {
+    ErrorCode::kInvalidArgument, ErrorCode::kNullPointer,   ErrorCode::kBadStride,     ErrorCode::kShapeMismatch,
+    ErrorCode::kDeviceUnavailable, ErrorCode::kDeviceMismatch, ErrorCode::kUnsupported, ErrorCode::kResourceLimit,
+    ErrorCode::kOutOfMemory,     ErrorCode::kBackendError,  ErrorCode::kIoError,       ErrorCode::kParseError,
+};
+const Op kAllOps[] = {Op::kHeightmapFromDepth, Op::kHeightmapFromPoints, Op::kHeightmapFillHoles,
+                      Op::kHeightmapDifference};
+
+std::string no_gpu_reason() {
+  if (!built_with_cuda()) return "pilekit was built without the CUDA backend";
+  return "the CUDA runtime reports " + std::to_string(cuda_device_count()) + " devices";
+}
+
+}  // namespace
+
+// ---- Device -------------------------------------------------------------------------------------
+
+TEST(CoreDevice, CpuIsAlwaysAvailable) {
+  EXPECT_TRUE(Device::cpu().is_available());
+  EXPECT_TRUE(Device().is_available());
+  EXPECT_TRUE(Device::cpu().is_cpu());
+  EXPECT_FALSE(Device::cpu().is_cuda());
+  EXPECT_EQ(Device::cpu().type(), Device::Type::kCpu);
+  EXPECT_EQ(Device::cpu().index(), 0);
+}
+
+TEST(CoreDevice, Names) {
+  EXPECT_EQ(Device::cpu().str(), "cpu");
+  EXPECT_EQ(Device::cuda(0).str(), "cuda:0");
+  EXPECT_EQ(Device::cuda(1).str(), "cuda:1");
+  EXPECT_EQ(Device::cuda(12).str(), "cuda:12");
+  EXPECT_EQ(Device::cuda().str(), "cuda:0");  // default index
+}
+
+TEST(CoreDevice, Accessors) {
+  const Device d = Device::cuda(3);
+  EXPECT_TRUE(d.is_cuda());
+  EXPECT_FALSE(d.is_cpu());
+  EXPECT_EQ(d.type(), Device::Type::kCuda);
+  EXPECT_EQ(d.index(), 3);
+}
+
+TEST(CoreDevice, Equality) {
+  EXPECT_TRUE(Device::cpu() == Device::cpu());
+  EXPECT_TRUE(Device() == Device::cpu());
+  EXPECT_TRUE(Device::cuda(0) == Device::cuda());
+  EXPECT_TRUE(Device::cuda(2) == Device::cuda(2));
+  EXPECT_FALSE(Device::cuda(0) == Device::cuda(1));
+  EXPECT_FALSE(Device::cpu() == Device::cuda(0));
+  EXPECT_TRUE(Device::cpu() != Device::cuda(0));
+  EXPECT_TRUE(Device::cuda(0) != Device::cuda(1));
+  EXPECT_FALSE(Device::cuda(1) != Device::cuda(1));
+}
+
+TEST(CoreDevice, CudaAvailabilityMatchesDeviceCount) {
+  const int n = cuda_device_count();
+  EXPECT_GE(n, 0);
+  EXPECT_EQ(Device::cuda(0).is_available(), n > 0);
+  EXPECT_EQ(Device::cuda(1).is_available(), n > 1);
+  EXPECT_FALSE(Device::cuda(n).is_available());  // one past the last device
+  EXPECT_FALSE(Device::cuda(-1).is_available());
+  if (!built_with_cuda()) EXPECT_EQ(n, 0);
+  EXPECT_EQ(cuda_device_count(), n);  // stable across calls
+}
+
+// ---- capability queries -------------------------------------------------------------------------
+
+TEST(CoreSupports, EveryOpOnCpu) {
+  for (Op op : kAllOps) EXPECT_TRUE(supports(op, Device::cpu())) << to_string(op);
+}
+
+TEST(CoreSupports, CudaFollowsTheBuildExceptFillHoles) {
+  for (Device d : {Device::cuda(0), Device::cuda(1)}) {
+    for (Op op : kAllOps) {
+      const bool expect = op == Op::kHeightmapFillHoles ? false : built_with_cuda();
+      EXPECT_EQ(supports(op, d), expect) << to_string(op) << " on " << d.str();
+    }
+  }
+}
+
+// ---- names and errors ---------------------------------------------------------------------------
+
+TEST(CoreError, EveryErrorCodeHasADistinctName) {
+  std::set<std::string> names;
+  for (ErrorCode c : kAllCodes) {
+    const std::string n = to_string(c);
+    EXPECT_NE(n, "Unknown") << static_cast<int>(c);
+    EXPECT_FALSE(n.empty()) << static_cast<int>(c);
+    names.insert(n);
+  }
+  EXPECT_EQ(names.size(), sizeof(kAllCodes) / sizeof(kAllCodes[0]));
+  EXPECT_STREQ(to_string(ErrorCode::kInvalidArgument), "InvalidArgument");
+  EXPECT_STREQ(to_string(ErrorCode::kDeviceUnavailable), "DeviceUnavailable");
+  EXPECT_STREQ(to_string(ErrorCode::kResourceLimit), "ResourceLimit");
+  EXPECT_STREQ(to_string(ErrorCode::kParseError), "ParseError");
+  EXPECT_STREQ(to_string(static_cast<ErrorCode>(999)), "Unknown");  // out-of-range value
+}
+
+TEST(CoreError, EveryOpHasADistinctName) {
+  std::set<std::string> names;
+  for (Op op : kAllOps) {
+    const std::string n = to_string(op);
+    EXPECT_NE(n, "unknown") << static_cast<int>(op);
+    EXPECT_FALSE(n.empty()) << static_cast<int>(op);
+    names.insert(n);
+  }
+  EXPECT_EQ(names.size(), sizeof(kAllOps) / sizeof(kAllOps[0]));
+  EXPECT_STREQ(to_string(Op::kHeightmapFromDepth), "heightmap_from_depth");
+  EXPECT_STREQ(to_string(Op::kHeightmapFromPoints), "heightmap_from_points");
+  EXPECT_STREQ(to_string(Op::kHeightmapFillHoles), "heightmap_fill_holes");
+  EXPECT_STREQ(to_string(Op::kHeightmapDifference), "heightmap_difference");
+  EXPECT_STREQ(to_string(static_cast<Op>(999)), "unknown");
+}
+
+TEST(CoreError, CarriesCodeAndMessage) {
+  const Error e(ErrorCode::kBadStride, "view.strides[0] = -3");
+  EXPECT_EQ(e.code(), ErrorCode::kBadStride);
+  EXPECT_NE(std::string(e.what()).find("view.strides[0] = -3"), std::string::npos) << e.what();
+  try {
+    throw Error(ErrorCode::kIoError, "cannot open pose.txt");
+  } catch (const std::runtime_error& re) {  // catchable as a standard exception
+    EXPECT_NE(std::string(re.what()).find("cannot open pose.txt"), std::string::npos) << re.what();
+    const Error* pe = dynamic_cast<const Error*>(&re);
+    ASSERT_NE(pe, nullptr);
+    EXPECT_EQ(pe->code(), ErrorCode::kIoError);
+  }
+}
+
+// ---- rigid transforms ---------------------------------------------------------------------------
+
+namespace {
+Transform rotation_translation() {
+  Transform T = Transform::Identity();
+  T.linear() = Eigen::AngleAxisd(0.7, Eigen::Vector3d(1, -2, 0.5).normalized()).toRotationMatrix();
+  T.translation() = Eigen::Vector3d(0.3, -1.2, 2.5);
+  return T;
+}
+}  // namespace
+
+TEST(CoreRigid, IdentityAndRotationsAreRigid) {
+  EXPECT_TRUE(is_rigid(Transform::Identity()));
+  EXPECT_TRUE(is_rigid(rotation_translation()));
+  EXPECT_TRUE(is_rigid(rotation_translation(), 1e-12));
+}
+
+TEST(CoreRigid, NonRigidIsRejected) {
+  Transform scaled = rotation_translation();
+  scaled.matrix().topLeftCorner<3, 3>() *= 1.01;
+  EXPECT_FALSE(is_rigid(scaled));
+  Transform nan = rotation_translation();
+  nan.matrix()(0, 1) = std::numeric_limits<double>::quiet_NaN();
+  EXPECT_FALSE(is_rigid(nan));
+  Transform inf_t = rotation_translation();
+  inf_t.matrix()(1, 3) = std::numeric_limits<double>::infinity();
+  EXPECT_FALSE(is_rigid(inf_t));
+  Transform reflection = rotation_translation();
+  reflection.matrix().col(2).head<3>() *= -1.0;  // orthonormal but det = -1
+  EXPECT_FALSE(is_rigid(reflection));
+  EXPECT_FALSE(is_rigid(reflection, 10.0));  // no tolerance makes a reflection rigid
+  Transform last_row = rotation_translation();
+  last_row.matrix()(3, 2) = 1e-3;
+  EXPECT_FALSE(is_rigid(last_row));
+  Transform w = rotation_translation();
+  w.matrix()(3, 3) = 1.0 + 1e-9;
+  EXPECT_FALSE(is_rigid(w));
+}
+
+TEST(CoreRigid, ToleranceIsHonoured) {
+  Transform T = rotation_translation();
+  T.matrix().topLeftCorner<3, 3>() *= 1.0004;  // |R R^T - I| = 8.0016e-4
+  EXPECT_TRUE(is_rigid(T));                    // default 1e-3
+  EXPECT_FALSE(is_rigid(T, 7e-4));
+  EXPECT_TRUE(is_rigid(T, 9e-4));
+  Transform U = rotation_translation();
+  U.matrix().topLeftCorner<3, 3>() *= 1.0006;  // 1.2e-3
+  EXPECT_FALSE(is_rigid(U));
+  EXPECT_TRUE(is_rigid(U, 2e-3));
+}
+
+TEST(CoreRigid, TransformFromMatrixRoundTrip) {
+  Eigen::Matrix4d M = Eigen::Matrix4d::Identity();
+  M.topLeftCorner<3, 3>() = rotation_translation().linear();
+  M.topRightCorner<3, 1>() = Eigen::Vector3d(0.25, 0.5, -0.75);
+  const Transform T = transform_from_matrix(M);
+  EXPECT_TRUE(T.matrix() == M);
+  EXPECT_TRUE(T.translation() == Eigen::Vector3d(0.25, 0.5, -0.75));
+  const Eigen::Vector3d p(1.0, 2.0, 3.0);
+  EXPECT_LT((T * p - (M.topLeftCorner<3, 3>() * p + M.topRightCorner<3, 1>())).norm(), 1e-15);
+  EXPECT_TRUE(is_rigid(T));
+  // No re-orthonormalisation: a slightly scaled rotation is kept bit for bit.
+  Eigen::Matrix4d S = M;
+  S.topLeftCorner<3, 3>() *= 1.0001;
+  EXPECT_TRUE(transform_from_matrix(S).matrix() == S);
+}
+
+TEST(CoreRigid, IntrinsicsFromMatrix) {
+  Eigen::Matrix3d K;
+  K << 585.0, 0.0, 320.5, 0.0, 586.0, 240.25, 0.0, 0.0, 1.0;
+  const CameraIntrinsics c = CameraIntrinsics::from_matrix(K);
+  EXPECT_EQ(c.fx, 585.0);
+  EXPECT_EQ(c.fy, 586.0);
+  EXPECT_EQ(c.cx, 320.5);
+  EXPECT_EQ(c.cy, 240.25);
+  const CameraIntrinsics k = CameraIntrinsics::kinect_default();
+  EXPECT_EQ(k.fx, 585.0);
+  EXPECT_EQ(k.fy, 585.0);
+  EXPECT_EQ(k.cx, 320.0);
+  EXPECT_EQ(k.cy, 240.0);
+}
+
+// ---- views --------------------------------------------------------------------------------------
+
+static_assert(std::is_convertible<ImageView<float>, ImageView<const float>>::value, "mutable -> const view");
+static_assert(!std::is_convertible<ImageView<const float>, ImageView<float>>::value, "no const -> mutable view");
+
+TEST(CoreView, DefaultIsEmpty) {
+  const ImageView<float> v;
+  EXPECT_TRUE(v.empty());
+  EXPECT_EQ(v.data, nullptr);
+  EXPECT_EQ(v.device, Device::cpu());
+}
+
+TEST(CoreView, ImageViewStridesAndContiguity) {
+  std::vector<float> buf(64);
+  const ImageView<float> v = image_view(buf.data(), 3, 4);
+  EXPECT_FALSE(v.empty());
+  EXPECT_EQ(v.data, buf.data());
+  EXPECT_EQ(v.shape[0], 3);
+  EXPECT_EQ(v.shape[1], 4);
+  EXPECT_EQ(v.strides[0], 4);
+  EXPECT_EQ(v.strides[1], 1);
+  EXPECT_EQ(v.size(), 12);
+  EXPECT_TRUE(v.is_contiguous());
+  EXPECT_EQ(v.device, Device::cpu());
+
+  const ImageView<float> padded = image_view(buf.data(), 3, 4, Device::cpu(), 6);
+  EXPECT_EQ(padded.strides[0], 6);
+  EXPECT_EQ(padded.strides[1], 1);
+  EXPECT_EQ(padded.size(), 12);
+  EXPECT_FALSE(padded.is_contiguous());
+
+  const ImageView<float> every_second(buf.data(), {3, 4}, {8, 2});
+  EXPECT_FALSE(every_second.is_contiguous());
+  const ImageView<float> one_row(buf.data(), {1, 4}, {100, 1});  // a size-1 dimension's stride is irrelevant
+  EXPECT_TRUE(one_row.is_contiguous());
+  const ImageView<float> transposed(buf.data(), {4, 3}, {1, 4});
+  EXPECT_FALSE(transposed.is_contiguous());
+  const ImageView<float> no_rows(buf.data(), {0, 4}, {4, 1});
+  EXPECT_EQ(no_rows.size(), 0);
+
+  const ImageView<float> on_gpu = image_view(buf.data(), 2, 2, Device::cuda(1));
+  EXPECT_EQ(on_gpu.device, Device::cuda(1));
+}
+
+TEST(CoreView, PointsGridAndArrayViews) {
+  std::vector<float> buf(128);
+  const PointsView<float> p = points_view(buf.data(), 5);
+  EXPECT_EQ(p.shape[0], 5);
+  EXPECT_EQ(p.shape[1], 3);
+  EXPECT_EQ(p.strides[0], 3);
+  EXPECT_EQ(p.strides[1], 1);
+  EXPECT_TRUE(p.is_contiguous());
+  EXPECT_EQ(p.size(), 15);
+  const PointsView<float> padded = points_view(buf.data(), 5, 4);
+  EXPECT_EQ(padded.strides[0], 4);
+  EXPECT_FALSE(padded.is_contiguous());
+
+  const GridView<float> g = grid_view(buf.data(), 2, 3, 4);
+  EXPECT_EQ(g.strides[0], 12);
+  EXPECT_EQ(g.strides[1], 4);
+  EXPECT_EQ(g.strides[2], 1);
+  EXPECT_EQ(g.size(), 24);
+  EXPECT_TRUE(g.is_contiguous());
+
+  const ArrayView<float> a = array_view(buf.data(), 7, Device::cuda(2));
+  EXPECT_EQ(a.shape[0], 7);
+  EXPECT_EQ(a.strides[0], 1);
+  EXPECT_EQ(a.size(), 7);
+  EXPECT_EQ(a.device, Device::cuda(2));
+  EXPECT_TRUE(a.is_contiguous());
+
+  const std::array<std::int64_t, 3> st = contiguous_strides<3>({2, 3, 4});
+  EXPECT_EQ(st, (std::array<std::int64_t, 3>{12, 4, 1}));
+  EXPECT_EQ(contiguous_strides<1>({7}), (std::array<std::int64_t, 1>{1}));
+}
+
+TEST(CoreView, ConstConversionKeepsEverything) {
+  std::vector<std::uint8_t> buf(40);
+  const ImageView<std::uint8_t> v(buf.data(), {4, 5}, {10, 2}, Device::cuda(1));
+  const ImageView<const std::uint8_t> c = v;
+  EXPECT_EQ(c.data, buf.data());
+  EXPECT_EQ(c.shape, v.shape);
+  EXPECT_EQ(c.strides, v.strides);
+  EXPECT_EQ(c.device, Device::cuda(1));
+  EXPECT_EQ(c.size(), 20);
+}
+
+// ---- buffers ------------------------------------------------------------------------------------
+
+TEST(CoreBuffer, CpuRoundTripAndZero) {
+  const std::vector<float> host = {1.5f, -2.0f, 3.25f, 0.0f, 1e30f, -1e-30f, 7.0f};
+  DeviceBuffer<float> b = DeviceBuffer<float>::from_host(host, Device::cpu());
+  EXPECT_EQ(b.size(), host.size());
+  EXPECT_EQ(b.device(), Device::cpu());
+  ASSERT_NE(b.data(), nullptr);
+  EXPECT_EQ(b.to_host(), host);
+  EXPECT_EQ(std::memcmp(b.data(), host.data(), host.size() * sizeof(float)), 0);
+  b.zero();
+  EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
+  std::vector<float> again = {9, 8, 7, 6, 5, 4, 3};
+  b.copy_from_host(again.data(), again.size());
+  std::vector<float> out(again.size(), -1.0f);
+  b.copy_to_host(out.data(), out.size());
+  EXPECT_EQ(out, again);
+}
+
+TEST(CoreBuffer, ViewsOfTheWholeBuffer) {
+  DeviceBuffer<float> b(12, Device::cpu());
+  const ArrayView<float> a = b.view();
+  EXPECT_EQ(a.data, b.data());
+  EXPECT_EQ(a.shape[0], 12);
+  EXPECT_EQ(a.device, Device::cpu());
+  const ImageView<float> im = b.image(3, 4);
+  EXPECT_EQ(im.data, b.data());
+  EXPECT_EQ(im.strides[0], 4);
+  EXPECT_TRUE(im.is_contiguous());
+  const PointsView<float> p = b.points(3, 4);
+  EXPECT_EQ(p.shape[0], 3);
+  EXPECT_EQ(p.strides[0], 4);
+}
+
+TEST(CoreBuffer, CopyRangeErrorsThrowAndLeaveContentsUnchanged) {
+  const std::vector<std::uint8_t> init = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+  RawBuffer raw(init.size(), Device::cpu());
+  ASSERT_EQ(raw.bytes(), init.size());
+  raw.copy_from_host(init.data(), init.size());
+  const std::vector<std::uint8_t> src(64, 0xEE);
+  auto contents = [&] {
+    std::vector<std::uint8_t> v(init.size());
+    raw.copy_to_host(v.data(), v.size());
+    return v;
+  };
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 17); }, ErrorCode::kInvalidArgument, "copy_from_host"));
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 8, 9); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 0, 17); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), std::numeric_limits<std::size_t>::max(), 1); },
+                         ErrorCode::kInvalidArgument));  // offset + bytes wraps around
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(nullptr, 4); }, ErrorCode::kNullPointer));
+  EXPECT_EQ(contents(), init);
+
+  std::vector<std::uint8_t> dst(64, 0x55);
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_to_host(dst.data(), 17); }, ErrorCode::kInvalidArgument, "copy_to_host"));
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_to_host(dst.data(), 4, 14); }, ErrorCode::kInvalidArgument));
+  EXPECT_EQ(dst, std::vector<std::uint8_t>(64, 0x55));
+
+  // In-range partial copies land where asked.
+  raw.copy_from_host(src.data(), 8, 8);
+  std::vector<std::uint8_t> expect = init;
+  for (int i = 8; i < 16; ++i) expect[i] = 0xEE;
+  EXPECT_EQ(contents(), expect);
+  std::uint8_t two[2] = {0, 0};
+  raw.copy_to_host(two, 2, 3);
+  EXPECT_EQ(two[0], 3);
+  EXPECT_EQ(two[1], 4);
+
+  // Typed buffer: one element too many.
+  DeviceBuffer<float> b = DeviceBuffer<float>::from_host({1, 2, 3, 4}, Device::cpu());
+  const std::vector<float> five(5, 9.0f);
+  EXPECT_TRUE(ThrowsCode([&] { b.copy_from_host(five.data(), 5); }, ErrorCode::kInvalidArgument));
+  std::vector<float> out(5, -1.0f);
+  EXPECT_TRUE(ThrowsCode([&] { b.copy_to_host(out.data(), 5); }, ErrorCode::kInvalidArgument));
+  EXPECT_EQ(out, std::vector<float>(5, -1.0f));
+  EXPECT_EQ(b.to_host(), (std::vector<float>{1, 2, 3, 4}));
+}
+
+TEST(CoreBuffer, ZeroSizedBuffer) {
+  RawBuffer raw(0, Device::cpu());
+  EXPECT_EQ(raw.bytes(), 0u);
+  EXPECT_EQ(raw.data(), nullptr);
+  EXPECT_NO_THROW(raw.zero());
+  EXPECT_NO_THROW(raw.copy_from_host(nullptr, 0));
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host("x", 1); }, ErrorCode::kInvalidArgument));
+  const DeviceBuffer<float> b = DeviceBuffer<float>::from_host({}, Device::cpu());
+  EXPECT_EQ(b.size(), 0u);
+  EXPECT_TRUE(b.to_host().empty());
+}
+
+TEST(CoreBuffer, RawBufferMoveLeavesSourceEmpty) {
+  RawBuffer a(32, Device::cpu());
+  void* p = a.data();
+  ASSERT_NE(p, nullptr);
+  RawBuffer b(std::move(a));
+  EXPECT_EQ(b.data(), p);
+  EXPECT_EQ(b.bytes(), 32u);
+  EXPECT_EQ(a.data(), nullptr);  // NOLINT(bugprone-use-after-move): the moved-from state is the point
+  EXPECT_EQ(a.bytes(), 0u);
+  RawBuffer c(8, Device::cpu());
+  c = std::move(b);
+  EXPECT_EQ(c.data(), p);
+  EXPECT_EQ(c.bytes(), 32u);
+  EXPECT_EQ(b.data(), nullptr);  // NOLINT(bugprone-use-after-move)
+  EXPECT_EQ(b.bytes(), 0u);
+}
+
+TEST(CoreBuffer, DeviceBufferMoveLeavesSourceEmpty) {
+  const std::vector<float> host = {1, 2, 3, 4, 5};
+  DeviceBuffer<float> a = DeviceBuffer<float>::from_host(host, Device::cpu());
+  const float* p = a.data();
+  DeviceBuffer<float> b(std::move(a));
+  EXPECT_EQ(b.data(), p);
+  EXPECT_EQ(b.size(), host.size());
+  EXPECT_EQ(b.to_host(), host);
+  EXPECT_EQ(a.data(), nullptr);  // NOLINT(bugprone-use-after-move)
+  EXPECT_EQ(a.size(), 0u) << "a moved-from DeviceBuffer must not report elements it no longer owns";
+  EXPECT_EQ(a.view().shape[0], 0);
+  DeviceBuffer<float> c(2, Device::cpu());
+  c = std::move(b);
+  EXPECT_EQ(c.data(), p);
+  EXPECT_EQ(c.size(), host.size());
+  EXPECT_EQ(c.to_host(), host);
+  EXPECT_EQ(b.data(), nullptr);  // NOLINT(bugprone-use-after-move)
+  EXPECT_EQ(b.size(), 0u) << "a moved-from DeviceBuffer must not report elements it no longer owns";
+}
+
+TEST(CoreBuffer, AbsurdSizesAreRefusedBeforeAllocating) {
+  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(std::size_t{1} << 50, Device::cpu()); }, ErrorCode::kResourceLimit));
+  EXPECT_TRUE(ThrowsCode([] { DeviceBuffer<float> b(std::size_t{1} << 48, Device::cpu()); },
+                         ErrorCode::kResourceLimit));  // 2^50 bytes
+  // n * sizeof(T) must not wrap around to a small allocation: 2^61 doubles are 2^64 bytes.
+  EXPECT_TRUE(ThrowsCode([] { DeviceBuffer<double> b(std::size_t{1} << 61, Device::cpu()); },
+                         ErrorCode::kResourceLimit));
+}
+
+TEST(CoreBuffer, UnavailableCudaDeviceIsRefused) {
+  // A negative index never exists, with or without a GPU.
+  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(-1)); }, ErrorCode::kDeviceUnavailable, "cuda:-1"));
+  if (Device::cuda(0).is_available()) GTEST_SKIP() << "a CUDA device is present";
+  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable, "cuda:0"));
+  EXPECT_TRUE(ThrowsCode([] { DeviceBuffer<float> b(4, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable));
+  EXPECT_TRUE(ThrowsCode([] { (void)DeviceBuffer<float>::from_host({1.0f}, Device::cuda(0)); },
+                         ErrorCode::kDeviceUnavailable));
+  EXPECT_TRUE(ThrowsCode([] { synchronize(Device::cuda(0)); }, ErrorCode::kDeviceUnavailable, "cuda:0"));
+}
+
+TEST(CoreBuffer, SynchronizeCpuIsANoOp) { EXPECT_NO_THROW(synchronize(Device::cpu())); }
+
+// ---- CPU backend info -----------------------------------------------------------------------------
+
+TEST(CoreCpu, ThreadCountAndSimdTarget) {
+  EXPECT_GE(cpu_thread_count(), 1);
+  EXPECT_FALSE(cpu_simd_target().empty());
+}
+
+// ---- CUDA -------------------------------------------------------------------------------------------
+
+TEST(CoreCuda, DeviceBufferRoundTripThroughTheGpu) {
+  if (!Device::cuda(0).is_available()) GTEST_SKIP() << "no CUDA device: " << no_gpu_reason();
+  const Device gpu = Device::cuda(0);
+  std::vector<float> host(1000);
+  for (std::size_t i = 0; i < host.size(); ++i) host[i] = 0.5f * static_cast<float>(i) - 100.0f;
+  DeviceBuffer<float> b = DeviceBuffer<float>::from_host(host, gpu);
+  EXPECT_EQ(b.device(), gpu);
+  EXPECT_EQ(b.size(), host.size());
+  EXPECT_NE(b.data(), nullptr);
+  EXPECT_EQ(b.to_host(), host);
+  b.zero();
+  synchronize(gpu);
+  EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
+  // Range errors are reported before touching device memory.
+  std::vector<float> big(host.size() + 1, 1.0f);
+  EXPECT_TRUE(ThrowsCode([&] { b.copy_from_host(big.data(), big.size()); }, ErrorCode::kInvalidArgument));
+  EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
+}
