@@ -9,7 +9,9 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <algorithm>
 #include <functional>
+#include <iostream>
 #include <limits>
 #include <string>
 #include <vector>
@@ -252,8 +254,8 @@ std::vector<Case> heightmap_cases() {
        {"out.height"}},
       {"out_mask_shape_mismatch", kOutputTargets, [](HmSetup& s) { s.out.mask.shape[0] -= 1; }, SM, {"out.mask"}},
       {"out_mask_rows_overlap", kOutputTargets, [](HmSetup& s) { s.out.mask.strides[0] = 1; }, BS, {"out.mask"}},
-      {"out_observed_shape_mismatch", kOutputTargets, [](HmSetup& s) { s.out.observed.shape[1] += 1; }, SM,
-       {"out.observed"}},
+      {"out_observed_shape_mismatch", kOutputTargets,
+       [](HmSetup& s) { s.out.observed.shape[1] += 1, s.out.observed.strides[0] += 1; }, SM, {"out.observed"}},
       {"out_observed_col_stride_negative", kOutputTargets,
        [](HmSetup& s) {  // a horizontally flipped view, entirely inside the buffer
          s.out.observed.data = s.observed_buf.data() + (s.spec.cols - 1);
@@ -511,6 +513,35 @@ TEST(BadInputAccepted, SlightlyNonOrthonormalPose) {
   expect_written(s, 100);
 }
 
+// The real 7-Scenes poses (camera-to-world, from KinectFusion) are all accepted.
+TEST(BadInputAccepted, SevenScenesPoses) {
+  const std::string dir = testdata::sevenscenes_dir();
+  if (dir.empty()) GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
+  const auto frames = testdata::load_rgbd_folder(dir, 8);
+  ASSERT_FALSE(frames.empty());
+  const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
+  double worst = 0.0;
+  for (const auto& fr : frames) {
+    const Eigen::Matrix3d R = fr.T_W_C.linear();
+    worst = std::max(worst, (R * R.transpose() - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff());
+    EXPECT_TRUE(is_rigid(fr.T_W_C)) << fr.stem;
+    HeightmapSpec spec;
+    spec.center_x = fr.T_W_C.translation().x();
+    spec.center_y = fr.T_W_C.translation().y();
+    spec.cell_size = 0.02;
+    spec.rows = spec.cols = 64;
+    spec.z_min = -3.0;
+    spec.z_max = 3.0;
+    std::vector<float> h(64 * 64, kSentinelF);
+    EXPECT_NO_THROW(heightmap_from_depth({DepthFrame{DepthImage(fr.view()), {}, K, fr.T_W_C}}, spec,
+                                         {image_view(h.data(), 64, 64), {}, {}}))
+        << fr.stem;
+    EXPECT_FALSE(AllFloatsAre(h, kSentinelF, "height")) << fr.stem;
+  }
+  EXPECT_GT(worst, 1e-5) << "the poses are expected to be slightly non-orthonormal";
+  std::cout << "worst |R R^T - I| over the first " << frames.size() << " 7-Scenes poses: " << worst << "\n";
+}
+
 TEST(BadInputAccepted, PoseJustInsideTolerance) {
   HmSetup s;
   scale_pose(s, 1.0004);  // |R R^T - I| = 8e-4 <= 1e-3
@@ -593,7 +624,8 @@ std::vector<DiffCase> difference_cases() {
       {"after_cols_mismatch", [](DiffSetup& s) { s.va.shape[1] -= 1; }, SM, {"after"}},
       {"before_larger_than_rest", [](DiffSetup& s) { s.vb.shape[1] += 1, s.vb.strides[0] += 1; }, SM, {"after"}},
       {"exclude_before_mismatch", [](DiffSetup& s) { s.veb.shape[0] -= 1; }, SM, {"exclude_before"}},
-      {"exclude_after_mismatch", [](DiffSetup& s) { s.vea.shape[1] += 1; }, SM, {"exclude_after"}},
+      {"exclude_after_mismatch", [](DiffSetup& s) { s.vea.shape[1] += 1, s.vea.strides[0] += 1; }, SM,
+       {"exclude_after"}},
       {"changed_mask_mismatch", [](DiffSetup& s) { s.vchanged.shape[0] += 1; }, SM, {"changed_mask"}},
       {"before_row_stride_negative",
        [](DiffSetup& s) {

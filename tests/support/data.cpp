@@ -109,6 +109,12 @@ SyntheticScene make_synthetic_scene(unsigned seed, int rows, int cols, Eigen::Ve
   std::mt19937 rng(seed);
   std::uniform_real_distribution<double> pos(-0.15, 0.15), half(0.02, 0.06), top(0.03, 0.2);
   for (int i = 0; i < n_boxes; ++i) s.boxes.push_back({pos(rng), pos(rng), half(rng), half(rng), top(rng)});
+  render_scene(s);
+  return s;
+}
+
+void render_scene(SyntheticScene& s) {
+  const int rows = s.rows, cols = s.cols, n_boxes = static_cast<int>(s.boxes.size());
   const std::size_t n = static_cast<std::size_t>(rows) * cols;
   s.depth_mm.assign(n, 0);
   s.depth_m.assign(n, 0.0f);
@@ -150,7 +156,6 @@ SyntheticScene make_synthetic_scene(unsigned seed, int rows, int cols, Eigen::Ve
       s.mask[i] = hit == s.target ? 1 : 0;
     }
   }
-  return s;
 }
 
 }  // namespace testdata

@@ -58,6 +58,9 @@ struct SyntheticScene {
 SyntheticScene make_synthetic_scene(unsigned seed = 0, int rows = 480, int cols = 640,
                                     Eigen::Vector3d eye = Eigen::Vector3d(0.05, -0.12, 0.75), int n_boxes = 6);
 
+/// (Re-)renders depth and mask of `s` from its camera, intrinsics and boxes.
+void render_scene(SyntheticScene& s);
+
 /// A camera pose at `eye` looking at `target` (z forward, y down in the image).
 Transform look_at(const Eigen::Vector3d& eye, const Eigen::Vector3d& target);
 

@@ -4,9 +4,13 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <limits>
+#include <string>
+#include <utility>
 #include <vector>
 
 #include "pilekit/device.hpp"
+#include "pilekit/error.hpp"
 #include "pilekit/view.hpp"
 
 namespace pilekit {
@@ -48,7 +52,17 @@ template <typename T>
 class DeviceBuffer {
  public:
   DeviceBuffer() = default;
-  DeviceBuffer(std::size_t n, Device device) : raw_(n * sizeof(T), device), n_(n) {}
+  /// n elements on `device`. Throws kResourceLimit when n * sizeof(T) overflows.
+  DeviceBuffer(std::size_t n, Device device) : raw_(checked_bytes(n), device), n_(n) {}
+  DeviceBuffer(DeviceBuffer&& o) noexcept : raw_(std::move(o.raw_)), n_(o.n_) { o.n_ = 0; }
+  DeviceBuffer& operator=(DeviceBuffer&& o) noexcept {
+    if (this != &o) {
+      raw_ = std::move(o.raw_);
+      n_ = o.n_;
+      o.n_ = 0;
+    }
+    return *this;
+  }
 
   /// A buffer on `device` holding a copy of `host`.
   static DeviceBuffer from_host(const std::vector<T>& host, Device device) {
@@ -81,6 +95,12 @@ class DeviceBuffer {
   }
 
  private:
+  static std::size_t checked_bytes(std::size_t n) {
+    if (n > std::numeric_limits<std::size_t>::max() / sizeof(T))
+      throw Error(ErrorCode::kResourceLimit, "DeviceBuffer: " + std::to_string(n) + " elements of " +
+                                                 std::to_string(sizeof(T)) + " bytes overflow size_t");
+    return n * sizeof(T);
+  }
   RawBuffer raw_;
   std::size_t n_ = 0;
 };

@@ -31,7 +31,8 @@ struct TensorView {
       : data(d), shape(sh), strides(st), device(dev) {}
 
   /// A const view of the same memory.
-  template <typename U = T, typename = std::enable_if_t<!std::is_const<U>::value>>
+  template <typename U = T,
+            typename = std::enable_if_t<!std::is_const<U>::value && std::is_same<U, T>::value>>
   operator TensorView<const U, N>() const {
     return TensorView<const U, N>(data, shape, strides, device);
   }

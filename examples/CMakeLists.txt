@@ -1,0 +1,3 @@
+add_executable(pilekit_demo heightmap_demo.cpp)
+target_link_libraries(pilekit_demo PRIVATE pilekit_testsupport OpenCVLite::OpenCVLite)
+target_include_directories(pilekit_demo PRIVATE ${PROJECT_SOURCE_DIR})
