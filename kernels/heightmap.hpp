@@ -52,10 +52,12 @@ PK_HD float from_ordered_bits(std::uint32_t o) {
   return v;
 }
 
-/// A cell's accumulator: max over points of (ordered height, mask bit), compared as one uint64.
-/// 0 is below every real key, so a zeroed grid is an empty heightmap.
-PK_HD std::uint64_t cell_key(std::uint32_t ordered_height, std::uint32_t mask_bit) {
-  return (static_cast<std::uint64_t>(ordered_height) << 32) | mask_bit;
+/// A cell accumulates two maxima of ordered heights (0 = nothing yet, below every real height):
+/// over all its points, and over its masked points. The cell's mask bit is set when the highest
+/// point is masked, i.e. when the two maxima are equal: the lexicographic max of (height, mask)
+/// that the original "sort by height, scatter" gives, with masked points winning ties.
+PK_HD std::uint32_t fold_max(std::uint32_t acc, std::uint32_t ordered_height) {
+  return acc > ordered_height ? acc : ordered_height;
 }
 
 /// Cell index of world point (x, y, z), or -1 when outside the grid or the z range; on success
@@ -82,11 +84,12 @@ PK_HD std::int32_t cell_of_pixel(const HeightmapParams& p, int u, int v, float z
   return cell_of_point(p, x, y, zw, value);
 }
 
-/// Final value of one cell from its accumulated key.
-PK_HD void finalize_cell(std::uint64_t key, float* height, std::uint8_t* mask, std::uint8_t* observed) {
-  const bool seen = key != 0;  // written without branches: empty and observed cells interleave
-  *height = seen ? from_ordered_bits(static_cast<std::uint32_t>(key >> 32)) : 0.0f;
-  *mask = static_cast<std::uint8_t>(key & 1u);
+/// Final value of one cell from its two accumulators.
+PK_HD void finalize_cell(std::uint32_t height_max, std::uint32_t masked_max, float* height, std::uint8_t* mask,
+                         std::uint8_t* observed) {
+  const bool seen = height_max != 0;  // written without branches: empty and observed cells interleave
+  *height = seen ? from_ordered_bits(height_max) : 0.0f;
+  *mask = seen && masked_max == height_max;
   *observed = seen;
 }
 

@@ -3,6 +3,9 @@
 
 #include <gtest/gtest.h>
 #include <tbb/global_control.h>
+#include <tbb/parallel_for.h>
+
+#include <thread>
 
 #include <cmath>
 #include <cstring>
@@ -311,4 +314,29 @@ TEST(HeightmapFillHoles, MatchesGaussSeidelOnRealHoles) {
     ASSERT_EQ(filled.observed[i], raw.observed[i]);  // observed reports measured cells only
   }
   EXPECT_GT(holes, 20);
+}
+
+TEST(HeightmapThreads, ConcurrentAndNestedCallsMatchSequentialResults) {
+  // Independent calls from several user threads, and calls made from inside oneTBB tasks (where a
+  // waiting thread may pick up another call's work), must not share any scratch state.
+  std::vector<testdata::SyntheticScene> scenes;
+  for (unsigned i = 0; i < 6; ++i) scenes.push_back(testdata::make_synthetic_scene(100 + i, 240, 320));
+  const HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
+  auto build = [&](int i) {
+    const auto& s = scenes[i];
+    return make_heightmap({DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}}, spec);
+  };
+  std::vector<Heightmap> sequential;
+  for (int i = 0; i < 6; ++i) sequential.push_back(build(i));
+  for (int round = 0; round < 3; ++round) {
+    std::vector<Heightmap> threaded(6), nested(6);
+    std::vector<std::thread> threads;
+    for (int i = 0; i < 6; ++i) threads.emplace_back([&, i] { threaded[i] = build(i); });
+    for (auto& t : threads) t.join();
+    tbb::parallel_for(0, 6, [&](int i) { nested[i] = build(i); });
+    for (int i = 0; i < 6; ++i) {
+      expect_same(threaded[i], sequential[i], "std::thread");
+      expect_same(nested[i], sequential[i], "nested in tbb");
+    }
+  }
 }

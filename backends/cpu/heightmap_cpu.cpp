@@ -1,7 +1,7 @@
 // CPU backend of the heightmap kernels: oneTBB splits the pixel rows into fixed chunks, each chunk
-// accumulating into a private key grid; Highway vectors do the per-pixel math of
+// accumulating into private per-cell maxima; Highway vectors do the per-pixel math of
 // kernels/heightmap.hpp (the same templates, instantiated on SIMD lanes) and compress the cells
-// that were hit; a scalar loop scatters them with max. Private grids are merged with max, which
+// that were hit; a scalar loop scatters them with max. Private maxima are merged with max, which
 // is order-independent, so the result is bit-identical for any thread count.
 
 #undef HWY_TARGET_INCLUDE
@@ -173,46 +173,46 @@ std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTR
   return count;
 }
 
-// Decodes one row of keys into height / mask / observed (contiguous outputs; mask and observed
-// may be null). Same result as kernels::finalize_cell per cell.
-void FinalizeRow(const std::uint64_t* HWY_RESTRICT keys, std::size_t n, float* HWY_RESTRICT height,
-                 std::uint8_t* HWY_RESTRICT mask, std::uint8_t* HWY_RESTRICT observed) {
-  const hn::ScalableTag<std::uint64_t> d64;
-  const hn::Rebind<std::uint32_t, decltype(d64)> d32;
-  const hn::Rebind<float, decltype(d64)> df;
-  const hn::Rebind<std::uint8_t, decltype(d64)> d8;
-  const std::size_t N = hn::Lanes(d64);
+// Decodes one row of accumulators into height / mask / observed (contiguous outputs; masked,
+// mask and observed may be null). Same result as kernels::finalize_cell per cell.
+void FinalizeRow(const std::uint32_t* HWY_RESTRICT hmax, const std::uint32_t* HWY_RESTRICT mmax, std::size_t n,
+                 float* HWY_RESTRICT height, std::uint8_t* HWY_RESTRICT mask, std::uint8_t* HWY_RESTRICT observed) {
+  const hn::ScalableTag<std::uint32_t> du;
+  const hn::RebindToFloat<decltype(du)> df;
+  const hn::RebindToSigned<decltype(du)> di;
+  const hn::Rebind<std::uint8_t, decltype(du)> d8;
+  const std::size_t N = hn::Lanes(du);
+  const auto one = hn::Set(du, 1u);
   std::size_t i = 0;
   for (; i + N <= n; i += N) {
-    const auto k = hn::LoadU(d64, keys + i);
-    const auto o = hn::TruncateTo(d32, hn::ShiftRight<32>(k));  // ordered height bits, 0 = empty
-    const auto seen = hn::Ne(o, hn::Zero(d32));
+    const auto o = hn::LoadU(du, hmax + i);
+    const auto seen = hn::Ne(o, hn::Zero(du));
     // Inverse of ordered_bits: top bit set -> clear it; clear -> flip all bits.
-    const auto flip = hn::Or(hn::Not(hn::BitCast(d32, hn::ShiftRight<31>(hn::BitCast(hn::RebindToSigned<decltype(d32)>(), o)))),
-                             hn::Set(d32, 0x80000000u));
-    const auto h = hn::BitCast(df, hn::Xor(o, flip));
-    hn::StoreU(hn::IfThenElseZero(hn::RebindMask(df, seen), h), df, height + i);
-    if (mask) hn::StoreU(hn::TruncateTo(d8, hn::And(k, hn::Set(d64, 1))), d8, mask + i);
-    if (observed) hn::StoreU(hn::TruncateTo(d8, hn::IfThenElseZero(seen, hn::Set(d32, 1))), d8, observed + i);
+    const auto flip = hn::Or(hn::Not(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, o)))), hn::Set(du, 0x80000000u));
+    hn::StoreU(hn::IfThenElseZero(hn::RebindMask(df, seen), hn::BitCast(df, hn::Xor(o, flip))), df, height + i);
+    if (mask) {
+      const auto m = mmax ? hn::IfThenElseZero(hn::And(seen, hn::Eq(hn::LoadU(du, mmax + i), o)), one) : hn::Zero(du);
+      hn::StoreU(hn::DemoteTo(d8, hn::BitCast(di, m)), d8, mask + i);
+    }
+    if (observed) hn::StoreU(hn::DemoteTo(d8, hn::BitCast(di, hn::IfThenElseZero(seen, one))), d8, observed + i);
   }
   for (; i < n; ++i) {
     float h;
     std::uint8_t m, o;
-    kernels::finalize_cell(keys[i], &h, &m, &o);
+    kernels::finalize_cell(hmax[i], mmax ? mmax[i] : 0u, &h, &m, &o);
     height[i] = h;
     if (mask) mask[i] = m;
     if (observed) observed[i] = o;
   }
 }
 
-// grid[i] = max(grid[i], other[i]) over n 64-bit keys.
-void MaxInto(std::uint64_t* HWY_RESTRICT grid, const std::uint64_t* HWY_RESTRICT other, std::size_t n) {
-  const hn::ScalableTag<std::uint64_t> d;
+// grid[i] = max(grid[i], other[i]) over n accumulators.
+void MaxInto(std::uint32_t* HWY_RESTRICT grid, const std::uint32_t* HWY_RESTRICT other, std::size_t n) {
+  const hn::ScalableTag<std::uint32_t> d;
   const std::size_t N = hn::Lanes(d);
   std::size_t i = 0;
-  for (; i + N <= n; i += N)
-    hn::StoreU(hn::Max(hn::LoadU(d, grid + i), hn::LoadU(d, other + i)), d, grid + i);
-  for (; i < n; ++i) grid[i] = grid[i] > other[i] ? grid[i] : other[i];
+  for (; i + N <= n; i += N) hn::StoreU(hn::Max(hn::LoadU(d, grid + i), hn::LoadU(d, other + i)), d, grid + i);
+  for (; i < n; ++i) grid[i] = kernels::fold_max(grid[i], other[i]);
 }
 
 }  // namespace HWY_NAMESPACE
@@ -222,6 +222,8 @@ HWY_AFTER_NAMESPACE();
 
 #if HWY_ONCE
 #include <algorithm>
+#include <memory>
+#include <mutex>
 
 #include "backends/cpu/heightmap_cpu.hpp"
 #include "backends/cpu/parallel_for.hpp"
@@ -237,29 +239,62 @@ HWY_EXPORT(FinalizeRow);
 
 namespace {
 
-// Scatter of compressed cells into a private key grid: the one unvectorisable step. (Folding
-// runs of equal cells in a register first was measured slower here: the branch mispredicts cost
-// more than the store-forwarding chains they remove.)
-inline void scatter_max(std::uint64_t* grid, const std::uint32_t* packed, const std::uint32_t* ordered,
-                        std::size_t count) {
+// Scatter of compressed cells into a chunk's private accumulators: the one unvectorisable step.
+// (Folding runs of equal cells in a register first was measured slower here: its branch
+// mispredicts cost more than the store-forwarding chains it removes.)
+inline void scatter_max(std::uint32_t* hmax, std::uint32_t* mmax, const std::uint32_t* packed,
+                        const std::uint32_t* ordered, std::size_t count) {
   for (std::size_t k = 0; k < count; ++k) {
     const std::uint32_t cell = packed[k] & 0x7FFFFFFFu;
-    const std::uint64_t key = kernels::cell_key(ordered[k], packed[k] >> 31);
-    grid[cell] = std::max(grid[cell], key);
+    hmax[cell] = kernels::fold_max(hmax[cell], ordered[k]);
+    if (packed[k] >> 31) mmax[cell] = kernels::fold_max(mmax[cell], ordered[k]);
   }
 }
 
-// Private grids for `chunks` workers, reused across calls by the calling thread (no page faults
-// on the hot path). Each worker zeroes its own grid.
-struct KeyGrids {
-  std::vector<std::uint64_t> storage;
-  std::uint64_t* grid(int c, std::size_t cells) { return storage.data() + c * cells; }
+// Per-chunk accumulators (all-points max and masked-points max, `cells` each). Kept in a pool and
+// reused across calls so the hot path takes no page faults. A pool rather than thread_local
+// storage: under oneTBB a thread waiting inside one call may run another call's task (nested
+// parallelism), and the two must never share accumulators.
+struct Accumulators {
+  std::vector<std::uint32_t> storage;
+  std::size_t cells = 0;
+  std::uint32_t* hmax(int c) { return storage.data() + 2 * c * cells; }
+  std::uint32_t* mmax(int c) { return storage.data() + (2 * c + 1) * cells; }
 };
-KeyGrids& key_grids(int chunks, std::size_t cells) {
-  thread_local KeyGrids g;
-  if (g.storage.size() < chunks * cells) g.storage.resize(chunks * cells);
-  return g;
-}
+
+class AccumulatorLease {
+ public:
+  AccumulatorLease(int chunks, std::size_t cells) {
+    {
+      std::lock_guard<std::mutex> lock(pool_mutex());
+      if (!pool().empty()) {
+        acc_ = std::move(pool().back());
+        pool().pop_back();
+      }
+    }
+    if (!acc_) acc_ = std::make_unique<Accumulators>();
+    if (acc_->storage.size() < 2 * chunks * cells) acc_->storage.resize(2 * chunks * cells);
+    acc_->cells = cells;
+  }
+  ~AccumulatorLease() {
+    std::lock_guard<std::mutex> lock(pool_mutex());
+    if (pool().size() < 8) pool().push_back(std::move(acc_));  // keep a few; free the rest
+  }
+  AccumulatorLease(const AccumulatorLease&) = delete;
+  AccumulatorLease& operator=(const AccumulatorLease&) = delete;
+  Accumulators& get() { return *acc_; }
+
+ private:
+  static std::mutex& pool_mutex() {
+    static std::mutex m;
+    return m;
+  }
+  static std::vector<std::unique_ptr<Accumulators>>& pool() {
+    static std::vector<std::unique_ptr<Accumulators>> p;
+    return p;
+  }
+  std::unique_ptr<Accumulators> acc_;
+};
 
 // Fewer private grids when the grid is large relative to the input: merging and zeroing a grid
 // must stay cheaper than the points it absorbs.
@@ -268,26 +303,30 @@ int choose_chunks(std::int64_t items, std::size_t cells) {
   return static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), by_work)));
 }
 
-// Merges the private grids (cell-wise max) and writes the outputs, rows spread over the threads.
-void merge_and_finalize(KeyGrids& g, int chunks, std::size_t cells, const kernels::HeightmapParams& p,
+// Merges the chunks' accumulators (cell-wise max) and writes the outputs, rows over the threads.
+void merge_and_finalize(Accumulators& a, int chunks, bool masked, const kernels::HeightmapParams& p,
                         const HeightmapOutput& out) {
   parallel_chunks(p.rows, std::min(thread_count(), p.rows), [&](int, std::int64_t rb, std::int64_t re) {
     for (std::int64_t r = rb; r < re; ++r) {
-      std::uint64_t* row = g.grid(0, cells) + r * p.cols;
-      for (int c = 1; c < chunks; ++c) HWY_DYNAMIC_DISPATCH(MaxInto)(row, g.grid(c, cells) + r * p.cols, p.cols);
+      std::uint32_t* hrow = a.hmax(0) + r * p.cols;
+      std::uint32_t* mrow = masked ? a.mmax(0) + r * p.cols : nullptr;
+      for (int c = 1; c < chunks; ++c) {
+        HWY_DYNAMIC_DISPATCH(MaxInto)(hrow, a.hmax(c) + r * p.cols, p.cols);
+        if (masked) HWY_DYNAMIC_DISPATCH(MaxInto)(mrow, a.mmax(c) + r * p.cols, p.cols);
+      }
       float* h = out.height.data + r * out.height.strides[0];
       std::uint8_t* m = out.mask.data ? out.mask.data + r * out.mask.strides[0] : nullptr;
       std::uint8_t* o = out.observed.data ? out.observed.data + r * out.observed.strides[0] : nullptr;
       const bool contiguous = out.height.strides[1] == 1 && (!m || out.mask.strides[1] == 1) &&
                               (!o || out.observed.strides[1] == 1);
       if (contiguous) {
-        HWY_DYNAMIC_DISPATCH(FinalizeRow)(row, p.cols, h, m, o);
+        HWY_DYNAMIC_DISPATCH(FinalizeRow)(hrow, mrow, p.cols, h, m, o);
         continue;
       }
       for (std::int32_t c = 0; c < p.cols; ++c) {
         float hv;
         std::uint8_t mv, ov;
-        kernels::finalize_cell(row[c], &hv, &mv, &ov);
+        kernels::finalize_cell(hrow[c], mrow ? mrow[c] : 0u, &hv, &mv, &ov);
         h[c * out.height.strides[1]] = hv;
         if (m) m[c * out.mask.strides[1]] = mv;
         if (o) o[c * out.observed.strides[1]] = ov;
@@ -309,7 +348,10 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
     max_width = std::max(max_width, f.depth.cols());
   }
   const int chunks = choose_chunks(pixels, cells);
-  KeyGrids& g = key_grids(chunks, cells);
+  AccumulatorLease lease(chunks, cells);
+  Accumulators& acc = lease.get();
+  bool masked = false;
+  for (const DepthFrame& f : frames) masked = masked || f.mask.data;
 
   // Rays of every column, per frame (the same ray_coord the scalar kernel evaluates per pixel).
   std::vector<std::vector<float>> ray_x(frames.size());
@@ -321,8 +363,10 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
 
   // All rows of all frames form one index space, split into fixed chunks.
   parallel_chunks(total_rows, chunks, [&](int c, std::int64_t begin, std::int64_t end) {
-    std::uint64_t* grid = g.grid(c, cells);
-    std::memset(grid, 0, cells * sizeof(std::uint64_t));
+    std::uint32_t* hmax = acc.hmax(c);
+    std::uint32_t* mmax = acc.mmax(c);
+    std::memset(hmax, 0, cells * sizeof(std::uint32_t));
+    if (masked) std::memset(mmax, 0, cells * sizeof(std::uint32_t));
     const std::size_t lanes_slack = 64;
     std::vector<std::uint32_t> packed(static_cast<std::size_t>(max_width) + lanes_slack);
     std::vector<std::uint32_t> ordered(packed.size());
@@ -370,12 +414,12 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
           n = HWY_DYNAMIC_DISPATCH(RowCellsF32)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
                                                 static_cast<int>(width), packed.data(), ordered.data());
         }
-        scatter_max(grid, packed.data(), ordered.data(), n);
+        scatter_max(hmax, mmax, packed.data(), ordered.data(), n);
       }
       first += rows;
     }
   });
-  merge_and_finalize(g, chunks, cells, p0, out);
+  merge_and_finalize(acc, chunks, masked, p0, out);
 }
 
 void heightmap_from_points(PointsView<const float> points, ArrayView<const std::uint8_t> mask,
@@ -383,11 +427,15 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
   const std::size_t cells = static_cast<std::size_t>(p.rows) * p.cols;
   const std::int64_t n = points.shape[0];
   const int chunks = choose_chunks(n, cells);
-  KeyGrids& g = key_grids(chunks, cells);
+  AccumulatorLease lease(chunks, cells);
+  Accumulators& acc = lease.get();
+  const bool masked = mask.data != nullptr;
   constexpr std::int64_t kBlock = 4096;  // points gathered into a contiguous xyz block at a time
   parallel_chunks(n, chunks, [&](int c, std::int64_t begin, std::int64_t end) {
-    std::uint64_t* grid = g.grid(c, cells);
-    std::memset(grid, 0, cells * sizeof(std::uint64_t));
+    std::uint32_t* hmax = acc.hmax(c);
+    std::uint32_t* mmax = acc.mmax(c);
+    std::memset(hmax, 0, cells * sizeof(std::uint32_t));
+    if (masked) std::memset(mmax, 0, cells * sizeof(std::uint32_t));
     std::vector<float> xyz(3 * kBlock);
     std::vector<std::uint8_t> m(kBlock);
     std::vector<std::uint32_t> packed(kBlock + 64), ordered(kBlock + 64);
@@ -407,10 +455,10 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
       }
       const std::size_t k = HWY_DYNAMIC_DISPATCH(PointCells)(p, block, mb, static_cast<std::size_t>(e - b),
                                                               packed.data(), ordered.data());
-      scatter_max(grid, packed.data(), ordered.data(), k);
+      scatter_max(hmax, mmax, packed.data(), ordered.data(), k);
     }
   });
-  merge_and_finalize(g, chunks, cells, p, out);
+  merge_and_finalize(acc, chunks, masked, p, out);
 }
 
 kernels::DifferenceSums heightmap_difference(ImageView<const float> before, ImageView<const float> after,

@@ -1,6 +1,6 @@
 // CUDA backend of the heightmap kernels: one thread per pixel (or point) evaluates the same
-// kernels/heightmap.hpp functions as the CPU backend and folds its cell key in with a 64-bit
-// atomicMax; max is order-independent, so the result is bit-identical to the CPU backend.
+// kernels/heightmap.hpp functions as the CPU backend and folds its ordered height in with
+// 32-bit atomicMax; max is order-independent, so the result is bit-identical to the CPU backend.
 
 #include <vector>
 
@@ -12,29 +12,35 @@ namespace pilekit {
 namespace cuda {
 namespace {
 
-__device__ __forceinline__ void fold_key(unsigned long long* keys, std::int32_t cell, float value, bool masked) {
-  const std::uint64_t key = kernels::cell_key(kernels::ordered_bits(value), masked ? 1u : 0u);
-  atomicMax(keys + cell, static_cast<unsigned long long>(key));
+__device__ __forceinline__ void fold_point(unsigned int* hmax, unsigned int* mmax, std::int32_t cell, float value,
+                                           bool masked) {
+  const unsigned int o = kernels::ordered_bits(value);
+  atomicMax(hmax + cell, o);
+  if (masked) atomicMax(mmax + cell, o);
 }
 
-struct KeyGrid {
-  explicit KeyGrid(std::size_t cells) : cells(cells) {
-    PK_CUDA_CHECK(cudaMalloc(&keys, cells * sizeof(unsigned long long)));
-    const cudaError_t s = cudaMemsetAsync(keys, 0, cells * sizeof(unsigned long long));
+// The two per-cell maxima (all points, masked points) in one zeroed device allocation.
+struct Accumulators {
+  explicit Accumulators(std::size_t cells) : cells(cells) {
+    PK_CUDA_CHECK(cudaMalloc(&hmax, 2 * cells * sizeof(unsigned int)));
+    const cudaError_t s = cudaMemsetAsync(hmax, 0, 2 * cells * sizeof(unsigned int));
     if (s != cudaSuccess) {
-      cudaFree(keys);
+      cudaFree(hmax);
       PK_CUDA_CHECK(s);
     }
+    mmax = hmax + cells;
   }
-  ~KeyGrid() { cudaFree(keys); }
-  KeyGrid(const KeyGrid&) = delete;
-  KeyGrid& operator=(const KeyGrid&) = delete;
-  unsigned long long* keys = nullptr;
+  ~Accumulators() { cudaFree(hmax); }
+  Accumulators(const Accumulators&) = delete;
+  Accumulators& operator=(const Accumulators&) = delete;
+  unsigned int* hmax = nullptr;
+  unsigned int* mmax = nullptr;
   std::size_t cells;
 };
 
-void finalize(const KeyGrid& g, const kernels::HeightmapParams& p, const HeightmapOutput& out) {
-  const unsigned long long* keys = g.keys;
+void finalize(const Accumulators& a, const kernels::HeightmapParams& p, const HeightmapOutput& out) {
+  const unsigned int* hmax = a.hmax;
+  const unsigned int* mmax = a.mmax;
   const std::int32_t cols = p.cols;
   float* h = out.height.data;
   std::uint8_t* m = out.mask.data;
@@ -42,11 +48,11 @@ void finalize(const KeyGrid& g, const kernels::HeightmapParams& p, const Heightm
   const std::int64_t hs0 = out.height.strides[0], hs1 = out.height.strides[1];
   const std::int64_t ms0 = out.mask.strides[0], ms1 = out.mask.strides[1];
   const std::int64_t os0 = out.observed.strides[0], os1 = out.observed.strides[1];
-  parallel_for(static_cast<std::int64_t>(g.cells), [=] __device__(std::int64_t i) {
+  parallel_for(static_cast<std::int64_t>(a.cells), [=] __device__(std::int64_t i) {
     const std::int64_t r = i / cols, c = i % cols;
     float hv;
     std::uint8_t mv, ov;
-    kernels::finalize_cell(keys[i], &hv, &mv, &ov);
+    kernels::finalize_cell(hmax[i], mmax[i], &hv, &mv, &ov);
     h[r * hs0 + c * hs1] = hv;
     if (m) m[r * ms0 + c * ms1] = mv;
     if (o) o[r * os0 + c * os1] = ov;
@@ -60,8 +66,9 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
                           const HeightmapOutput& out) {
   DeviceGuard guard(out.height.device.index());
   const kernels::HeightmapParams p0 = params.front();
-  KeyGrid g(static_cast<std::size_t>(p0.rows) * p0.cols);
-  unsigned long long* keys = g.keys;
+  Accumulators acc(static_cast<std::size_t>(p0.rows) * p0.cols);
+  unsigned int* hmax = acc.hmax;
+  unsigned int* mmax = acc.mmax;
   for (std::size_t i = 0; i < frames.size(); ++i) {
     const DepthFrame& f = frames[i];
     const kernels::HeightmapParams p = params[i];
@@ -79,17 +86,18 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
       float value;
       const std::int32_t cell = kernels::cell_of_pixel(p, u, v, z, &value);
       if (cell < 0) return;
-      fold_key(keys, cell, value, mask && mask[v * ms0 + u * ms1]);
+      fold_point(hmax, mmax, cell, value, mask && mask[v * ms0 + u * ms1]);
     });
   }
-  finalize(g, p0, out);
+  finalize(acc, p0, out);
 }
 
 void heightmap_from_points(PointsView<const float> points, ArrayView<const std::uint8_t> mask,
                            const kernels::HeightmapParams& p, const HeightmapOutput& out) {
   DeviceGuard guard(out.height.device.index());
-  KeyGrid g(static_cast<std::size_t>(p.rows) * p.cols);
-  unsigned long long* keys = g.keys;
+  Accumulators acc(static_cast<std::size_t>(p.rows) * p.cols);
+  unsigned int* hmax = acc.hmax;
+  unsigned int* mmax = acc.mmax;
   const float* xyz = points.data;
   const std::int64_t s0 = points.strides[0], s1 = points.strides[1];
   const std::uint8_t* m = mask.data;
@@ -99,9 +107,9 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
     const std::int32_t cell =
         kernels::cell_of_point(p, xyz[i * s0], xyz[i * s0 + s1], xyz[i * s0 + 2 * s1], &value);
     if (cell < 0) return;
-    fold_key(keys, cell, value, m && m[i * m0]);
+    fold_point(hmax, mmax, cell, value, m && m[i * m0]);
   });
-  finalize(g, p, out);
+  finalize(acc, p, out);
 }
 
 kernels::DifferenceSums heightmap_difference(ImageView<const float> before, ImageView<const float> after,
