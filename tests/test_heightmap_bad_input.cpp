@@ -775,3 +775,34 @@ TEST(BadInputControl, ValidFillHolesModifiesHeight) {
 }
 
 }  // namespace
+
+// Values that are valid doubles but under- or overflow the float32 kernels are refused too.
+TEST(BadInputFloat32Range, RefusedWithNamedArgumentAndNoWrite) {
+  const auto s = pilekit::testdata::make_synthetic_scene(1, 60, 80);
+  const pilekit::HeightmapSpec good = pilekit::HeightmapSpec::safepicking(0, 0);
+  struct Case {
+    const char* what;
+    double fx, cx, scale, tx, cell;
+  } cases[] = {{"fx tiny", 1e-300, 40, 0.001, 0, 0.004},     {"cx huge", 500, 1e300, 0.001, 0, 0.004},
+               {"scale tiny", 500, 40, 1e-300, 0, 0.004},    {"scale huge", 500, 40, 1e300, 0, 0.004},
+               {"translation huge", 500, 40, 0.001, 1e300, 0.004}, {"cell tiny", 500, 40, 0.001, 0, 1e-40}};
+  for (const Case& c : cases) {
+    pilekit::CameraIntrinsics K{c.fx, c.fx, c.cx, 30};
+    pilekit::Transform T = s.T_W_C;
+    T.translation().x() = c.tx;
+    pilekit::HeightmapSpec spec = good;
+    spec.cell_size = c.cell;
+    std::vector<float> h(128 * 128, -7.0f);
+    try {
+      pilekit::heightmap_from_depth({pilekit::DepthFrame{pilekit::DepthImage(s.depth_u16(), c.scale), {}, K, T}}, spec,
+                                    {pilekit::image_view(h.data(), 128, 128), {}, {}});
+      ADD_FAILURE() << c.what << ": accepted";
+    } catch (const pilekit::Error& e) {
+      EXPECT_EQ(e.code(), pilekit::ErrorCode::kInvalidArgument) << c.what;
+      const std::string msg = e.what();
+      EXPECT_TRUE(msg.find("frames[0]") != std::string::npos || msg.find("spec.cell_size") != std::string::npos)
+          << c.what << ": " << msg;
+    }
+    for (float v : h) ASSERT_EQ(v, -7.0f) << c.what;
+  }
+}

@@ -52,6 +52,8 @@ void check_spec(const HeightmapSpec& s) {
   detail::check_finite(s.z_max, "spec.z_max");
   if (!(s.z_max > s.z_min))
     fail(ErrorCode::kInvalidArgument, "spec.z_max (" + str(s.z_max) + ") must be > spec.z_min (" + str(s.z_min) + ")");
+  if (!(s.cell_size >= 1e-9 && s.cell_size <= 1e9))
+    fail(ErrorCode::kInvalidArgument, "spec.cell_size must be in [1e-9, 1e9] m, got " + str(s.cell_size));
   const double half_x = 0.5 * s.cols * s.cell_size, half_y = 0.5 * s.rows * s.cell_size;
   if (!(std::fabs(s.center_x) + half_x < 1e30 && std::fabs(s.center_y) + half_y < 1e30))
     fail(ErrorCode::kInvalidArgument, "spec extent does not fit in float32");
@@ -101,6 +103,21 @@ kernels::HeightmapParams frame_params(const DepthFrame& f, const HeightmapSpec& 
     p.t[i] = static_cast<float>(M(i, 3));
   }
   return p;
+}
+
+// The kernels run in float32: values that pass the double checks but under- or overflow there
+// (fx = 1e-300, a translation of 1e300, ...) are refused here, naming the argument.
+bool normal_float(float v) { return std::isfinite(v) && std::fabs(v) >= 1e-30f; }
+void check_float32(const kernels::HeightmapParams& p, const std::string& name) {
+  if (!normal_float(p.fx) || !normal_float(p.fy))
+    fail(ErrorCode::kInvalidArgument, name + ".intrinsics.fx/fy is out of float32 range");
+  if (!std::isfinite(p.cx) || !std::isfinite(p.cy))
+    fail(ErrorCode::kInvalidArgument, name + ".intrinsics.cx/cy is out of float32 range");
+  if (!normal_float(p.depth_scale))
+    fail(ErrorCode::kInvalidArgument, name + ".depth.depth_scale is out of float32 range");
+  for (float t : p.t)
+    if (!std::isfinite(t) || std::fabs(t) > 1e15f)
+      fail(ErrorCode::kInvalidArgument, name + ".T_W_C translation is out of range (|t| <= 1e15 m)");
 }
 
 // Runs `build` (which fills out.height/out.mask and an observed grid), then the optional hole
@@ -176,6 +193,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
     detail::check_intrinsics(f.intrinsics, name + ".intrinsics");
     detail::check_rigid(f.T_W_C, name + ".T_W_C");
     params.push_back(frame_params(f, spec));
+    check_float32(params.back(), name);
   }
   build_with_holes(spec, dev, out, [&](const HeightmapOutput& o) {
     if (dev.is_cpu()) {

@@ -15,6 +15,25 @@
 
 #include "kernels/heightmap.hpp"
 
+#ifndef PILEKIT_HEIGHTMAP_CELL_LISTS
+#define PILEKIT_HEIGHTMAP_CELL_LISTS
+namespace pilekit {
+namespace cpu {
+// Cells hit by a run of pixels or points, in input order: cell index and ordered height of every
+// kept point, and the same for the masked points again (few, and kept apart so the main scatter
+// has no per-point branch). Each array has room for the input length plus one vector of slack.
+struct CellLists {
+  std::uint32_t* cell;
+  std::uint32_t* ord;
+  std::size_t n;
+  std::uint32_t* mcell;
+  std::uint32_t* mord;
+  std::size_t mn;
+};
+}  // namespace cpu
+}  // namespace pilekit
+#endif
+
 HWY_BEFORE_NAMESPACE();
 namespace pilekit {
 namespace cpu {
@@ -34,15 +53,13 @@ HWY_INLINE hn::Vec<DU> CellIndex(DU du, VF gc, VF gr, VF cols_f) {
   return hn::And(hn::BitCast(du, f), hn::Set(du, 0x007FFFFFu));
 }
 
-// Cells hit by one row of contiguous pixels [0, width). Writes, for each valid pixel in order,
-// packed = cell | mask << 31 and ordered = ordered_bits(value); returns how many. `row_term`
-// holds ray_row_term(ray_y, R(i,1), R(i,2)) for i = 0..2. Pixels past the last full vector go
-// through the scalar kernel, which performs the same operations.
+// Appends to `out` the cells hit by one row of contiguous pixels [0, width). `row_term` holds
+// ray_row_term(ray_y, R(i,1), R(i,2)) for i = 0..2. Pixels past the last full vector go through
+// the scalar kernel, which performs the same operations.
 template <bool kHasMask, typename DepthT>
-std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT ray_x,
-                         const float* row_term, const DepthT* HWY_RESTRICT depth,
-                         const std::uint8_t* HWY_RESTRICT mask, int v, int width,
-                         std::uint32_t* HWY_RESTRICT packed, std::uint32_t* HWY_RESTRICT ordered) {
+void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT ray_x, const float* row_term,
+                  const DepthT* HWY_RESTRICT depth, const std::uint8_t* HWY_RESTRICT mask, int v, int width,
+                  CellLists* out) {
   const hn::ScalableTag<float> df;
   const hn::RebindToSigned<decltype(df)> di;
   const hn::RebindToUnsigned<decltype(df)> du;
@@ -58,7 +75,7 @@ std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RES
   const auto zero = hn::Zero(df);
   const auto sign_bit = hn::Set(du, 0x80000000u);
 
-  std::size_t count = 0;
+  std::size_t n = out->n, mn = out->mn;
   int u = 0;
   for (; u + N <= width; u += N) {
     hn::Vec<decltype(df)> z;
@@ -82,20 +99,24 @@ std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RES
     ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
     ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
     if (hn::AllFalse(df, ok)) continue;
-    auto pk = CellIndex(du, gc, gr, cols_f);
+    const auto cell = CellIndex(du, gc, gr, cols_f);
+    const auto bits = hn::BitCast(du, zw - offset);
+    const auto ord = hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
+    const auto ok_u = hn::RebindMask(du, ok);
+    // Compress in registers and store whole vectors (the arrays have a vector of slack): AVX-512's
+    // compress-to-memory form is microcoded and slow on Intel cores.
+    hn::StoreU(hn::Compress(cell, ok_u), du, out->cell + n);
+    hn::StoreU(hn::Compress(ord, ok_u), du, out->ord + n);
+    n += hn::CountTrue(du, ok_u);
     if (kHasMask) {
       const auto m = hn::PromoteTo(du, hn::LoadU(du8, mask + u));
-      pk = hn::Or(pk, hn::IfThenElseZero(hn::Ne(m, hn::Zero(du)), sign_bit));
+      const auto mm = hn::And(ok_u, hn::Ne(m, hn::Zero(du)));
+      if (!hn::AllFalse(du, mm)) {
+        hn::StoreU(hn::Compress(cell, mm), du, out->mcell + mn);
+        hn::StoreU(hn::Compress(ord, mm), du, out->mord + mn);
+        mn += hn::CountTrue(du, mm);
+      }
     }
-    const auto bits = hn::BitCast(du, zw - offset);
-    const auto flip = hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit);
-    const auto ord = hn::Xor(bits, flip);
-    const auto ok_u = hn::RebindMask(du, ok);
-    // Compress in registers and store whole vectors (buffers have a vector of slack): AVX-512's
-    // compress-to-memory form is microcoded and slow on Intel cores.
-    hn::StoreU(hn::Compress(pk, ok_u), du, packed + count);
-    hn::StoreU(hn::Compress(ord, ok_u), du, ordered + count);
-    count += hn::CountTrue(du, ok_u);
   }
   for (; u < width; ++u) {
     const float z = sizeof(DepthT) == 2 ? kernels::depth_u16_to_m(static_cast<std::uint16_t>(depth[u]), p.depth_scale)
@@ -104,30 +125,31 @@ std::size_t RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RES
     float value;
     const std::int32_t cell = kernels::cell_of_pixel(p, u, v, z, &value);
     if (cell < 0) continue;
-    packed[count] = static_cast<std::uint32_t>(cell) | ((mask && mask[u]) ? 0x80000000u : 0u);
-    ordered[count] = kernels::ordered_bits(value);
-    ++count;
+    out->cell[n] = static_cast<std::uint32_t>(cell);
+    out->ord[n++] = kernels::ordered_bits(value);
+    if (kHasMask && mask[u]) {
+      out->mcell[mn] = static_cast<std::uint32_t>(cell);
+      out->mord[mn++] = kernels::ordered_bits(value);
+    }
   }
-  return count;
+  out->n = n;
+  out->mn = mn;
 }
 
-std::size_t RowCellsU16(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
-                        const std::uint16_t* depth, const std::uint8_t* mask, int v, int width,
-                        std::uint32_t* packed, std::uint32_t* ordered) {
-  return mask ? RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, packed, ordered)
-              : RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
+void RowCellsU16(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
+                 const std::uint16_t* depth, const std::uint8_t* mask, int v, int width, CellLists* out) {
+  if (mask) RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, out);
+  else RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, out);
 }
-std::size_t RowCellsF32(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
-                        const float* depth, const std::uint8_t* mask, int v, int width, std::uint32_t* packed,
-                        std::uint32_t* ordered) {
-  return mask ? RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, packed, ordered)
-              : RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, packed, ordered);
+void RowCellsF32(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term, const float* depth,
+                 const std::uint8_t* mask, int v, int width, CellLists* out) {
+  if (mask) RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, out);
+  else RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, out);
 }
 
-// World points (x, y, z interleaved, stride 3) -> cells, same packing as RowCellsImpl.
-std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz,
-                       const std::uint8_t* HWY_RESTRICT mask, std::size_t n, std::uint32_t* HWY_RESTRICT packed,
-                       std::uint32_t* HWY_RESTRICT ordered) {
+// Appends to `out` the cells of n world points (x, y, z interleaved, stride 3).
+void PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz, const std::uint8_t* HWY_RESTRICT mask,
+                std::size_t count, CellLists* out) {
   const hn::ScalableTag<float> df;
   const hn::RebindToSigned<decltype(df)> di;
   const hn::RebindToUnsigned<decltype(df)> du;
@@ -138,8 +160,8 @@ std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTR
   const auto cols_f = hn::Set(df, static_cast<float>(p.cols)), rows_f = hn::Set(df, static_cast<float>(p.rows));
   const auto zero = hn::Zero(df);
   const auto sign_bit = hn::Set(du, 0x80000000u);
-  std::size_t count = 0, i = 0;
-  for (; i + N <= n; i += N) {
+  std::size_t n = out->n, mn = out->mn, i = 0;
+  for (; i + N <= count; i += N) {
     hn::Vec<decltype(df)> x, y, z;
     hn::LoadInterleaved3(df, xyz + 3 * i, x, y, z);
     const auto gc = grid_coord(x, x_min, inv_cell);
@@ -148,29 +170,35 @@ std::size_t PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTR
     ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
     ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
     if (hn::AllFalse(df, ok)) continue;
-    auto pk = CellIndex(du, gc, gr, cols_f);
-    if (mask) {
-      const auto m = hn::PromoteTo(du, hn::LoadU(du8, mask + i));
-      pk = hn::Or(pk, hn::IfThenElseZero(hn::Ne(m, hn::Zero(du)), sign_bit));
-    }
+    const auto cell = CellIndex(du, gc, gr, cols_f);
     const auto bits = hn::BitCast(du, z - offset);
     const auto ord = hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
     const auto ok_u = hn::RebindMask(du, ok);
-    // Compress in registers and store whole vectors (buffers have a vector of slack): AVX-512's
-    // compress-to-memory form is microcoded and slow on Intel cores.
-    hn::StoreU(hn::Compress(pk, ok_u), du, packed + count);
-    hn::StoreU(hn::Compress(ord, ok_u), du, ordered + count);
-    count += hn::CountTrue(du, ok_u);
+    hn::StoreU(hn::Compress(cell, ok_u), du, out->cell + n);
+    hn::StoreU(hn::Compress(ord, ok_u), du, out->ord + n);
+    n += hn::CountTrue(du, ok_u);
+    if (mask) {
+      const auto mm = hn::And(ok_u, hn::Ne(hn::PromoteTo(du, hn::LoadU(du8, mask + i)), hn::Zero(du)));
+      if (!hn::AllFalse(du, mm)) {
+        hn::StoreU(hn::Compress(cell, mm), du, out->mcell + mn);
+        hn::StoreU(hn::Compress(ord, mm), du, out->mord + mn);
+        mn += hn::CountTrue(du, mm);
+      }
+    }
   }
-  for (; i < n; ++i) {
+  for (; i < count; ++i) {
     float value;
     const std::int32_t cell = kernels::cell_of_point(p, xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], &value);
     if (cell < 0) continue;
-    packed[count] = static_cast<std::uint32_t>(cell) | ((mask && mask[i]) ? 0x80000000u : 0u);
-    ordered[count] = kernels::ordered_bits(value);
-    ++count;
+    out->cell[n] = static_cast<std::uint32_t>(cell);
+    out->ord[n++] = kernels::ordered_bits(value);
+    if (mask && mask[i]) {
+      out->mcell[mn] = static_cast<std::uint32_t>(cell);
+      out->mord[mn++] = kernels::ordered_bits(value);
+    }
   }
-  return count;
+  out->n = n;
+  out->mn = mn;
 }
 
 // Decodes one row of accumulators into height / mask / observed (contiguous outputs; masked,
@@ -239,16 +267,26 @@ HWY_EXPORT(FinalizeRow);
 
 namespace {
 
-// Scatter of compressed cells into a chunk's private accumulators: the one unvectorisable step.
+// Scatter of the cell lists into a chunk's private accumulators: the one unvectorisable step.
 // (Folding runs of equal cells in a register first was measured slower here: its branch
 // mispredicts cost more than the store-forwarding chains it removes.)
-inline void scatter_max(std::uint32_t* hmax, std::uint32_t* mmax, const std::uint32_t* packed,
-                        const std::uint32_t* ordered, std::size_t count) {
-  for (std::size_t k = 0; k < count; ++k) {
-    const std::uint32_t cell = packed[k] & 0x7FFFFFFFu;
-    hmax[cell] = kernels::fold_max(hmax[cell], ordered[k]);
-    if (packed[k] >> 31) mmax[cell] = kernels::fold_max(mmax[cell], ordered[k]);
+inline void scatter_max(std::uint32_t* acc, const std::uint32_t* cell, const std::uint32_t* ord, std::size_t n) {
+  for (std::size_t k = 0; k < n; ++k) acc[cell[k]] = kernels::fold_max(acc[cell[k]], ord[k]);
+}
+
+// Working arrays for one chunk: cell lists with room for `capacity` points.
+struct ListBuffers {
+  explicit ListBuffers(std::size_t capacity) : storage(4 * (capacity + 64)), cap(capacity + 64) {}
+  CellLists lists() {
+    return {storage.data(), storage.data() + cap, 0, storage.data() + 2 * cap, storage.data() + 3 * cap, 0};
   }
+  std::vector<std::uint32_t> storage;
+  std::size_t cap;
+};
+
+void scatter_lists(const CellLists& l, std::uint32_t* hmax, std::uint32_t* mmax) {
+  scatter_max(hmax, l.cell, l.ord, l.n);
+  scatter_max(mmax, l.mcell, l.mord, l.mn);
 }
 
 // Per-chunk accumulators (all-points max and masked-points max, `cells` each). Kept in a pool and
@@ -367,9 +405,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
     std::uint32_t* mmax = acc.mmax(c);
     std::memset(hmax, 0, cells * sizeof(std::uint32_t));
     if (masked) std::memset(mmax, 0, cells * sizeof(std::uint32_t));
-    const std::size_t lanes_slack = 64;
-    std::vector<std::uint32_t> packed(static_cast<std::size_t>(max_width) + lanes_slack);
-    std::vector<std::uint32_t> ordered(packed.size());
+    ListBuffers buf(static_cast<std::size_t>(max_width));
     std::vector<std::uint16_t> row_u16;
     std::vector<float> row_f32;
     std::vector<std::uint8_t> row_mask;
@@ -392,7 +428,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
             mrow = row_mask.data();
           }
         }
-        std::size_t n;
+        CellLists lists = buf.lists();
         if (f.depth.u16.data) {
           const ImageView<const std::uint16_t>& d = f.depth.u16;
           const std::uint16_t* drow = d.data + v * d.strides[0];
@@ -401,8 +437,8 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
             for (std::int64_t u = 0; u < width; ++u) row_u16[u] = d.data[v * d.strides[0] + u * d.strides[1]];
             drow = row_u16.data();
           }
-          n = HWY_DYNAMIC_DISPATCH(RowCellsU16)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
-                                                static_cast<int>(width), packed.data(), ordered.data());
+          HWY_DYNAMIC_DISPATCH(RowCellsU16)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
+                                            static_cast<int>(width), &lists);
         } else {
           const ImageView<const float>& d = f.depth.f32;
           const float* drow = d.data + v * d.strides[0];
@@ -411,10 +447,10 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
             for (std::int64_t u = 0; u < width; ++u) row_f32[u] = d.data[v * d.strides[0] + u * d.strides[1]];
             drow = row_f32.data();
           }
-          n = HWY_DYNAMIC_DISPATCH(RowCellsF32)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
-                                                static_cast<int>(width), packed.data(), ordered.data());
+          HWY_DYNAMIC_DISPATCH(RowCellsF32)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
+                                            static_cast<int>(width), &lists);
         }
-        scatter_max(hmax, mmax, packed.data(), ordered.data(), n);
+        scatter_lists(lists, hmax, mmax);
       }
       first += rows;
     }
@@ -438,7 +474,7 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
     if (masked) std::memset(mmax, 0, cells * sizeof(std::uint32_t));
     std::vector<float> xyz(3 * kBlock);
     std::vector<std::uint8_t> m(kBlock);
-    std::vector<std::uint32_t> packed(kBlock + 64), ordered(kBlock + 64);
+    ListBuffers buf(kBlock);
     for (std::int64_t b = begin; b < end; b += kBlock) {
       const std::int64_t e = std::min(end, b + kBlock);
       const float* src = points.data + b * points.strides[0];
@@ -453,9 +489,9 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
         for (std::int64_t i = b; i < e; ++i) m[i - b] = mask.data[i * mask.strides[0]];
         mb = m.data();
       }
-      const std::size_t k = HWY_DYNAMIC_DISPATCH(PointCells)(p, block, mb, static_cast<std::size_t>(e - b),
-                                                              packed.data(), ordered.data());
-      scatter_max(hmax, mmax, packed.data(), ordered.data(), k);
+      CellLists lists = buf.lists();
+      HWY_DYNAMIC_DISPATCH(PointCells)(p, block, mb, static_cast<std::size_t>(e - b), &lists);
+      scatter_lists(lists, hmax, mmax);
     }
   });
   merge_and_finalize(acc, chunks, masked, p, out);
