@@ -29,7 +29,7 @@ demo: build
 
 bench: build
 	@mkdir -p $(BENCH_OUT)
-	./$(BUILD)/bench/pilekit_bench --benchmark_min_time=0.2 --benchmark_repetitions=3 \
+	./$(BUILD)/bench/pilekit_bench --benchmark_min_time=0.5 --benchmark_repetitions=5 \
 	  --benchmark_report_aggregates_only=true \
 	  --benchmark_out=$(BENCH_OUT)/bench.json --benchmark_out_format=json
 	python3 bench/ratio_table.py $(BENCH_OUT)/bench.json

@@ -159,6 +159,11 @@ void BM_fill_holes(benchmark::State& st) {
 }
 
 const int kRegistered = [] {
+  benchmark::AddCustomContext("pilekit_version", PILEKIT_VERSION_STRING);
+  benchmark::AddCustomContext("pilekit_build_type", PILEKIT_BUILD_TYPE);
+  benchmark::AddCustomContext("pilekit_cpu_simd", cpu_simd_target());
+  benchmark::AddCustomContext("pilekit_cpu_threads", std::to_string(cpu_thread_count()));
+  benchmark::AddCustomContext("pilekit_cuda_devices", std::to_string(cuda_device_count()));
   benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/pilekit_cpu", BM_depth_cpu)->Unit(benchmark::kMicrosecond);
   benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/scalar_sort_scatter", BM_depth_scalar)->Unit(benchmark::kMicrosecond);
   if (Device::cuda(0).is_available())

@@ -37,7 +37,9 @@ def main():
         return 2
     ctx, rows = load(sys.argv[1])
     print(f"\nmachine: {ctx.get('num_cpus', '?')} CPUs @ {ctx.get('mhz_per_cpu', '?')} MHz, "
-          f"build {ctx.get('library_build_type', '?')}, {ctx.get('date', '')}")
+          f"pilekit {ctx.get('pilekit_version', '?')} ({ctx.get('pilekit_build_type', '?')}, "
+          f"SIMD {ctx.get('pilekit_cpu_simd', '?')}, {ctx.get('pilekit_cpu_threads', '?')} threads, "
+          f"{ctx.get('pilekit_cuda_devices', '0')} CUDA devices), {ctx.get('date', '')}")
     print(f"{'benchmark':52s} {'impl':22s} {'time [us]':>12s} {'x pilekit_cpu':>14s}")
     for key, impls in rows.items():
         base = impls.get("pilekit_cpu")
