@@ -14,12 +14,13 @@ using namespace pilekit;
 namespace {
 
 // Scenario constants: do not change, or results stop being comparable with bench/RESULTS.md.
-constexpr unsigned kSceneSeed = 42;          // synthetic tabletop pile, 6 boxes
+constexpr unsigned kSceneSeed = 42;  // synthetic tabletop pile, 6 boxes
 constexpr int kDepthRows = 480, kDepthCols = 640;
 const Eigen::Vector3d kEye(0.05, -0.12, 0.75);  // camera 0.75 m above the table, slightly off-axis
 
 const testdata::SyntheticScene& scene() {
-  static const testdata::SyntheticScene s = testdata::make_synthetic_scene(kSceneSeed, kDepthRows, kDepthCols, kEye);
+  static const testdata::SyntheticScene s =
+      testdata::make_synthetic_scene(kSceneSeed, kDepthRows, kDepthCols, kEye);
   return s;
 }
 DepthFrame scene_frame() {
@@ -78,7 +79,7 @@ struct Kitchen {
   HeightmapSpec spec;
 };
 const Kitchen* kitchen() {
-  static const Kitchen* k = [] () -> const Kitchen* {
+  static const Kitchen* k = []() -> const Kitchen* {
     const std::string dir = testdata::sevenscenes_dir();
     if (dir.empty()) return nullptr;
     auto* kk = new Kitchen;
@@ -98,7 +99,8 @@ const Kitchen* kitchen() {
 std::vector<DepthFrame> kitchen_frames(int n) {
   std::vector<DepthFrame> v;
   for (int i = 0; i < n; ++i)
-    v.push_back(DepthFrame{DepthImage(kitchen()->frames[i].view()), {}, kitchen()->K, kitchen()->frames[i].T_W_C});
+    v.push_back(DepthFrame{
+        DepthImage(kitchen()->frames[i].view()), {}, kitchen()->K, kitchen()->frames[i].T_W_C});
   return v;
 }
 
@@ -139,9 +141,10 @@ void BM_difference(benchmark::State& st) {
   std::vector<float> b = a.height;
   for (std::size_t i = 0; i < b.size(); i += 3) b[i] += 0.02f;
   for (auto _ : st) {
-    auto d = heightmap_difference(image_view<const float>(a.height.data(), 128, 128),
-                                  image_view<const float>(b.data(), 128, 128),
-                                  image_view<const std::uint8_t>(a.mask.data(), 128, 128), {}, 0.004);
+    auto d =
+        heightmap_difference(image_view<const float>(a.height.data(), 128, 128),
+                             image_view<const float>(b.data(), 128, 128),
+                             image_view<const std::uint8_t>(a.mask.data(), 128, 128), {}, 0.004);
     benchmark::DoNotOptimize(d);
   }
 }
@@ -153,7 +156,8 @@ void BM_fill_holes(benchmark::State& st) {
   std::int64_t filled = 0;
   for (auto _ : st) {
     h = a.height;
-    filled = fill_heightmap_holes(image_view(h.data(), 128, 128), image_view<const std::uint8_t>(a.observed.data(), 128, 128));
+    filled = fill_heightmap_holes(image_view(h.data(), 128, 128),
+                                  image_view<const std::uint8_t>(a.observed.data(), 128, 128));
   }
   st.counters["filled_cells"] = static_cast<double>(filled);
 }
@@ -164,25 +168,46 @@ const int kRegistered = [] {
   benchmark::AddCustomContext("pilekit_cpu_simd", cpu_simd_target());
   benchmark::AddCustomContext("pilekit_cpu_threads", std::to_string(cpu_thread_count()));
   benchmark::AddCustomContext("pilekit_cuda_devices", std::to_string(cuda_device_count()));
-  benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/pilekit_cpu", BM_depth_cpu)->Unit(benchmark::kMicrosecond);
-  benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/scalar_sort_scatter", BM_depth_scalar)->Unit(benchmark::kMicrosecond);
+  benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/pilekit_cpu", BM_depth_cpu)
+      ->Unit(benchmark::kMicrosecond);
+  benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/scalar_sort_scatter",
+                               BM_depth_scalar)
+      ->Unit(benchmark::kMicrosecond);
   if (Device::cuda(0).is_available())
-    benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/pilekit_cuda", BM_depth_cuda)->Unit(benchmark::kMicrosecond)->UseRealTime();
+    benchmark::RegisterBenchmark("Heightmap/depth_640x480_to_128x128/pilekit_cuda", BM_depth_cuda)
+        ->Unit(benchmark::kMicrosecond)
+        ->UseRealTime();
   else
     std::fprintf(stderr, "pilekit_bench: no CUDA device, pilekit_cuda benchmarks skipped\n");
-  benchmark::RegisterBenchmark("Heightmap/points_300k_to_128x128/pilekit_cpu", BM_points, false)->Unit(benchmark::kMicrosecond);
-  benchmark::RegisterBenchmark("Heightmap/points_300k_to_128x128/scalar_sort_scatter", BM_points, true)->Unit(benchmark::kMicrosecond);
+  benchmark::RegisterBenchmark("Heightmap/points_300k_to_128x128/pilekit_cpu", BM_points, false)
+      ->Unit(benchmark::kMicrosecond);
+  benchmark::RegisterBenchmark("Heightmap/points_300k_to_128x128/scalar_sort_scatter", BM_points,
+                               true)
+      ->Unit(benchmark::kMicrosecond);
   if (kitchen()) {
-    benchmark::RegisterBenchmark("Heightmap/7scenes_1frame_to_256x256/pilekit_cpu", BM_kitchen, 1, false)->Unit(benchmark::kMicrosecond);
-    benchmark::RegisterBenchmark("Heightmap/7scenes_1frame_to_256x256/scalar_sort_scatter", BM_kitchen, 1, true)->Unit(benchmark::kMicrosecond);
-    benchmark::RegisterBenchmark("Heightmap/7scenes_8frames_to_256x256/pilekit_cpu", BM_kitchen, 8, false)->Unit(benchmark::kMicrosecond);
-    benchmark::RegisterBenchmark("Heightmap/7scenes_8frames_to_256x256/scalar_sort_scatter", BM_kitchen, 8, true)->Unit(benchmark::kMicrosecond);
+    benchmark::RegisterBenchmark("Heightmap/7scenes_1frame_to_256x256/pilekit_cpu", BM_kitchen, 1,
+                                 false)
+        ->Unit(benchmark::kMicrosecond);
+    benchmark::RegisterBenchmark("Heightmap/7scenes_1frame_to_256x256/scalar_sort_scatter",
+                                 BM_kitchen, 1, true)
+        ->Unit(benchmark::kMicrosecond);
+    benchmark::RegisterBenchmark("Heightmap/7scenes_8frames_to_256x256/pilekit_cpu", BM_kitchen, 8,
+                                 false)
+        ->Unit(benchmark::kMicrosecond);
+    benchmark::RegisterBenchmark("Heightmap/7scenes_8frames_to_256x256/scalar_sort_scatter",
+                                 BM_kitchen, 8, true)
+        ->Unit(benchmark::kMicrosecond);
   } else {
-    std::fprintf(stderr, "pilekit_bench: 7-Scenes frames not found under PILEKIT_DATA=%s, real-data cases skipped\n",
-                 testdata::data_dir().c_str());
+    std::fprintf(
+        stderr,
+        "pilekit_bench: 7-Scenes frames not found under PILEKIT_DATA=%s, real-data cases skipped\n",
+        testdata::data_dir().c_str());
   }
-  benchmark::RegisterBenchmark("HeightmapDifference/128x128/pilekit_cpu", BM_difference)->Unit(benchmark::kMicrosecond);
-  benchmark::RegisterBenchmark("HeightmapFillHoles/128x128_scene_shadows/pilekit_cpu", BM_fill_holes)->Unit(benchmark::kMicrosecond);
+  benchmark::RegisterBenchmark("HeightmapDifference/128x128/pilekit_cpu", BM_difference)
+      ->Unit(benchmark::kMicrosecond);
+  benchmark::RegisterBenchmark("HeightmapFillHoles/128x128_scene_shadows/pilekit_cpu",
+                               BM_fill_holes)
+      ->Unit(benchmark::kMicrosecond);
   return 0;
 }();
 

@@ -35,13 +35,14 @@ void mkdirs(const std::string& path) {
 }
 
 // Colour-mapped float image (0 = black for empty), scaled to [lo, hi], enlarged for viewing.
-std::string save_float(const std::string& name, const float* data, int rows, int cols, float lo, float hi,
-                       const std::uint8_t* valid = nullptr, int scale = 4) {
+std::string save_float(const std::string& name, const float* data, int rows, int cols, float lo,
+                       float hi, const std::uint8_t* valid = nullptr, int scale = 4) {
   cv::Mat u8(rows, cols, CV_8UC1);
   for (int r = 0; r < rows; ++r)
     for (int c = 0; c < cols; ++c) {
       const float v = (data[r * cols + c] - lo) / (hi - lo);
-      u8.at<std::uint8_t>(r, c) = static_cast<std::uint8_t>(std::min(255.0f, std::max(0.0f, v * 255.0f)));
+      u8.at<std::uint8_t>(r, c) =
+          static_cast<std::uint8_t>(std::min(255.0f, std::max(0.0f, v * 255.0f)));
     }
   cv::Mat color;
   cv::applyColorMap(u8, color, cv::COLORMAP_VIRIDIS);
@@ -57,7 +58,8 @@ std::string save_float(const std::string& name, const float* data, int rows, int
   return path;
 }
 
-std::string save_mask(const std::string& name, const std::uint8_t* m, int rows, int cols, bool flip, int scale) {
+std::string save_mask(const std::string& name, const std::uint8_t* m, int rows, int cols, bool flip,
+                      int scale) {
   cv::Mat u8(rows, cols, CV_8UC1);
   for (int i = 0; i < rows * cols; ++i) u8.data[i] = m[i] ? 255 : 0;
   if (flip) cv::flip(u8, u8, 0);
@@ -72,19 +74,29 @@ double ms_since(std::chrono::steady_clock::time_point t0) {
 }
 
 void synthetic() {
-  std::printf("\n[1] built-in synthetic pile: 6 boxes on a table, camera 0.75 m above, 640 x 480\n");
+  std::printf(
+      "\n[1] built-in synthetic pile: 6 boxes on a table, camera 0.75 m above, 640 x 480\n");
   const auto before = testdata::make_synthetic_scene(42);
   const HeightmapSpec spec = HeightmapSpec::safepicking(0.0, 0.0);
   const DepthFrame f0{DepthImage(before.depth_u16()), before.mask_view(), before.K, before.T_W_C};
   auto t0 = std::chrono::steady_clock::now();
   const Heightmap h0 = make_heightmap({f0}, spec);
   const double t_build = ms_since(t0);
-  std::printf("    heightmap 128 x 128 x 4 mm (SafePicking spec) in %.3f ms (first call, cold) on %d CPU thread(s), SIMD %s\n", t_build,
-              cpu_thread_count(), cpu_simd_target().c_str());
-  std::printf("    wrote %s\n", save_float("synthetic_depth", before.depth_m.data(), before.rows, before.cols, 0.5f, 0.8f, nullptr, 1).c_str());
-  std::printf("    wrote %s\n", save_mask("synthetic_target_mask_image", before.mask.data(), before.rows, before.cols, false, 1).c_str());
-  std::printf("    wrote %s\n", save_float("heightmap_before", h0.height.data(), 128, 128, 0.0f, 0.3f, h0.observed.data()).c_str());
-  std::printf("    wrote %s\n", save_mask("heightmap_target_mask", h0.mask.data(), 128, 128, true, 4).c_str());
+  std::printf(
+      "    heightmap 128 x 128 x 4 mm (SafePicking spec) in %.3f ms (first call, cold) on %d CPU "
+      "thread(s), SIMD %s\n",
+      t_build, cpu_thread_count(), cpu_simd_target().c_str());
+  std::printf("    wrote %s\n", save_float("synthetic_depth", before.depth_m.data(), before.rows,
+                                           before.cols, 0.5f, 0.8f, nullptr, 1)
+                                    .c_str());
+  std::printf("    wrote %s\n", save_mask("synthetic_target_mask_image", before.mask.data(),
+                                          before.rows, before.cols, false, 1)
+                                    .c_str());
+  std::printf("    wrote %s\n", save_float("heightmap_before", h0.height.data(), 128, 128, 0.0f,
+                                           0.3f, h0.observed.data())
+                                    .c_str());
+  std::printf("    wrote %s\n",
+              save_mask("heightmap_target_mask", h0.mask.data(), 128, 128, true, 4).c_str());
 
   // A second view from the other side fills the occlusion shadows.
   const auto side = testdata::make_synthetic_scene(42, 480, 640, Eigen::Vector3d(-0.2, 0.15, 0.7));
@@ -93,7 +105,9 @@ void synthetic() {
   std::size_t seen0 = 0, seen2 = 0;
   for (int i = 0; i < 128 * 128; ++i) seen0 += h0.observed[i], seen2 += fused.observed[i];
   std::printf("    two views fused by max: observed cells %zu -> %zu of 16384\n", seen0, seen2);
-  std::printf("    wrote %s\n", save_float("heightmap_two_views", fused.height.data(), 128, 128, 0.0f, 0.3f, fused.observed.data()).c_str());
+  std::printf("    wrote %s\n", save_float("heightmap_two_views", fused.height.data(), 128, 128,
+                                           0.0f, 0.3f, fused.observed.data())
+                                    .c_str());
 
   HeightmapSpec filled_spec = spec;
   filled_spec.fill_holes = true;
@@ -101,27 +115,36 @@ void synthetic() {
   std::size_t n_filled = 0;
   for (int i = 0; i < 128 * 128; ++i) n_filled += !h0.observed[i] && filled.height[i] != 0.0f;
   std::printf("    Laplace hole filling (CHOLMOD): %zu enclosed empty cells filled\n", n_filled);
-  std::printf("    wrote %s\n", save_float("heightmap_holes_filled", filled.height.data(), 128, 128, 0.0f, 0.3f).c_str());
+  std::printf(
+      "    wrote %s\n",
+      save_float("heightmap_holes_filled", filled.height.data(), 128, 128, 0.0f, 0.3f).c_str());
 
   // "After": the same pile with a non-target box pushed 6 cm along x (what a careless extraction
   // does); the safety metric compares the maps outside the target's cells.
   testdata::SyntheticScene after = before;
   after.boxes[1].cx += 0.06;
   testdata::render_scene(after);
-  const Heightmap h1 = make_heightmap({DepthFrame{DepthImage(after.depth_u16()), after.mask_view(), after.K, after.T_W_C}}, spec);
+  const Heightmap h1 = make_heightmap(
+      {DepthFrame{DepthImage(after.depth_u16()), after.mask_view(), after.K, after.T_W_C}}, spec);
   std::vector<std::uint8_t> changed(128 * 128);
   const auto d = heightmap_difference(image_view<const float>(h0.height.data(), 128, 128),
                                       image_view<const float>(h1.height.data(), 128, 128),
                                       image_view<const std::uint8_t>(h0.mask.data(), 128, 128),
-                                      image_view<const std::uint8_t>(h1.mask.data(), 128, 128), spec.cell_size, 0.01,
-                                      image_view(changed.data(), 128, 128));
-  std::printf("    after moving box 1 by 6 cm: changed %.2f %% of compared cells, difference volume %.3f litres\n",
-              d.changed_fraction_percent, d.volume_litres);
+                                      image_view<const std::uint8_t>(h1.mask.data(), 128, 128),
+                                      spec.cell_size, 0.01, image_view(changed.data(), 128, 128));
+  std::printf(
+      "    after moving box 1 by 6 cm: changed %.2f %% of compared cells, difference volume %.3f "
+      "litres\n",
+      d.changed_fraction_percent, d.volume_litres);
   std::vector<float> diff(128 * 128);
   for (int i = 0; i < 128 * 128; ++i) diff[i] = std::fabs(h1.height[i] - h0.height[i]);
-  std::printf("    wrote %s\n", save_float("heightmap_after", h1.height.data(), 128, 128, 0.0f, 0.3f, h1.observed.data()).c_str());
-  std::printf("    wrote %s\n", save_float("heightmap_difference", diff.data(), 128, 128, 0.0f, 0.15f).c_str());
-  std::printf("    wrote %s\n", save_mask("heightmap_difference_mask", changed.data(), 128, 128, true, 4).c_str());
+  std::printf("    wrote %s\n", save_float("heightmap_after", h1.height.data(), 128, 128, 0.0f,
+                                           0.3f, h1.observed.data())
+                                    .c_str());
+  std::printf("    wrote %s\n",
+              save_float("heightmap_difference", diff.data(), 128, 128, 0.0f, 0.15f).c_str());
+  std::printf("    wrote %s\n",
+              save_mask("heightmap_difference_mask", changed.data(), 128, 128, true, 4).c_str());
 }
 
 void kitchen() {
@@ -160,18 +183,25 @@ void kitchen() {
     s33 += all.observed[i];
     if (all.observed[i]) lo = std::min(lo, all.height[i]), hi = std::max(hi, all.height[i]);
   }
-  std::printf("    %zu frames; 1 frame: %zu cells seen (%.3f ms); all %zu fused by max: %zu cells (%.3f ms)\n", frames.size(),
-              s1, t1, frames.size(), s33, t3);
+  std::printf(
+      "    %zu frames; 1 frame: %zu cells seen (%.3f ms); all %zu fused by max: %zu cells (%.3f "
+      "ms)\n",
+      frames.size(), s1, t1, frames.size(), s33, t3);
   std::printf("    max z per cell spans %.2f .. %.2f m in the world frame\n", lo, hi);
-  std::printf("    wrote %s\n", save_float("kitchen_heightmap_1frame", one.height.data(), 256, 256, lo, hi, one.observed.data(), 2).c_str());
-  std::printf("    wrote %s\n", save_float("kitchen_heightmap_33frames", all.height.data(), 256, 256, lo, hi, all.observed.data(), 2).c_str());
+  std::printf("    wrote %s\n", save_float("kitchen_heightmap_1frame", one.height.data(), 256, 256,
+                                           lo, hi, one.observed.data(), 2)
+                                    .c_str());
+  std::printf("    wrote %s\n", save_float("kitchen_heightmap_33frames", all.height.data(), 256,
+                                           256, lo, hi, all.observed.data(), 2)
+                                    .c_str());
 }
 
 }  // namespace
 
 int main(int argc, char** argv) {
   for (int i = 1; i < argc; ++i) {
-    if (!std::strcmp(argv[i], "--out") && i + 1 < argc) g_out = argv[++i];
+    if (!std::strcmp(argv[i], "--out") && i + 1 < argc)
+      g_out = argv[++i];
     else {
       std::fprintf(stderr, "usage: %s [--out DIR]\n", argv[0]);
       return 2;
@@ -179,8 +209,8 @@ int main(int argc, char** argv) {
   }
   try {
     mkdirs(g_out);
-    std::printf("pilekit %s demo: heightmaps (CUDA backend built: %s, CUDA devices: %d)\n", PILEKIT_VERSION_STRING,
-                built_with_cuda() ? "yes" : "no", cuda_device_count());
+    std::printf("pilekit %s demo: heightmaps (CUDA backend built: %s, CUDA devices: %d)\n",
+                PILEKIT_VERSION_STRING, built_with_cuda() ? "yes" : "no", cuda_device_count());
     synthetic();
     kitchen();
     std::printf("\nPNGs are in %s/\n", g_out.c_str());

@@ -62,7 +62,8 @@ PK_HD std::uint32_t fold_max(std::uint32_t acc, std::uint32_t ordered_height) {
 
 /// Cell index of world point (x, y, z), or -1 when outside the grid or the z range; on success
 /// *value gets the cell value (z - value_offset).
-PK_HD std::int32_t cell_of_point(const HeightmapParams& p, float x, float y, float z, float* value) {
+PK_HD std::int32_t cell_of_point(const HeightmapParams& p, float x, float y, float z,
+                                 float* value) {
   if (!(z >= p.z_min && z < p.z_max)) return -1;
   const float gc = grid_coord(x, p.x_min, p.inv_cell);
   const float gr = grid_coord(y, p.y_min, p.inv_cell);
@@ -85,9 +86,10 @@ PK_HD std::int32_t cell_of_pixel(const HeightmapParams& p, int u, int v, float z
 }
 
 /// Final value of one cell from its two accumulators.
-PK_HD void finalize_cell(std::uint32_t height_max, std::uint32_t masked_max, float* height, std::uint8_t* mask,
-                         std::uint8_t* observed) {
-  const bool seen = height_max != 0;  // written without branches: empty and observed cells interleave
+PK_HD void finalize_cell(std::uint32_t height_max, std::uint32_t masked_max, float* height,
+                         std::uint8_t* mask, std::uint8_t* observed) {
+  const bool seen =
+      height_max != 0;  // written without branches: empty and observed cells interleave
   *height = seen ? from_ordered_bits(height_max) : 0.0f;
   *mask = seen && masked_max == height_max;
   *observed = seen;

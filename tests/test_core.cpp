@@ -25,10 +25,11 @@ template <typename F>
     f();
   } catch (const Error& e) {
     if (e.code() != code)
-      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected " << to_string(code)
-                                           << " (" << e.what() << ")";
+      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected "
+                                           << to_string(code) << " (" << e.what() << ")";
     if (std::string(e.what()).find(needle) == std::string::npos)
-      return ::testing::AssertionFailure() << "message \"" << e.what() << "\" lacks \"" << needle << "\"";
+      return ::testing::AssertionFailure()
+             << "message \"" << e.what() << "\" lacks \"" << needle << "\"";
     return ::testing::AssertionSuccess();
   } catch (const std::exception& e) {
     return ::testing::AssertionFailure() << "threw a non-pilekit exception: " << e.what();
@@ -37,9 +38,10 @@ template <typename F>
 }
 
 const ErrorCode kAllCodes[] = {
-    ErrorCode::kInvalidArgument, ErrorCode::kNullPointer,   ErrorCode::kBadStride,     ErrorCode::kShapeMismatch,
-    ErrorCode::kDeviceUnavailable, ErrorCode::kDeviceMismatch, ErrorCode::kUnsupported, ErrorCode::kResourceLimit,
-    ErrorCode::kOutOfMemory,     ErrorCode::kBackendError,  ErrorCode::kIoError,       ErrorCode::kParseError,
+    ErrorCode::kInvalidArgument, ErrorCode::kNullPointer,       ErrorCode::kBadStride,
+    ErrorCode::kShapeMismatch,   ErrorCode::kDeviceUnavailable, ErrorCode::kDeviceMismatch,
+    ErrorCode::kUnsupported,     ErrorCode::kResourceLimit,     ErrorCode::kOutOfMemory,
+    ErrorCode::kBackendError,    ErrorCode::kIoError,           ErrorCode::kParseError,
 };
 const Op kAllOps[] = {Op::kHeightmapFromDepth, Op::kHeightmapFromPoints, Op::kHeightmapFillHoles,
                       Op::kHeightmapDifference};
@@ -248,8 +250,10 @@ TEST(CoreRigid, IntrinsicsFromMatrix) {
 
 // ---- views --------------------------------------------------------------------------------------
 
-static_assert(std::is_convertible<ImageView<float>, ImageView<const float>>::value, "mutable -> const view");
-static_assert(!std::is_convertible<ImageView<const float>, ImageView<float>>::value, "no const -> mutable view");
+static_assert(std::is_convertible<ImageView<float>, ImageView<const float>>::value,
+              "mutable -> const view");
+static_assert(!std::is_convertible<ImageView<const float>, ImageView<float>>::value,
+              "no const -> mutable view");
 
 TEST(CoreView, DefaultIsEmpty) {
   const ImageView<float> v;
@@ -279,7 +283,8 @@ TEST(CoreView, ImageViewStridesAndContiguity) {
 
   const ImageView<float> every_second(buf.data(), {3, 4}, {8, 2});
   EXPECT_FALSE(every_second.is_contiguous());
-  const ImageView<float> one_row(buf.data(), {1, 4}, {100, 1});  // a size-1 dimension's stride is irrelevant
+  const ImageView<float> one_row(buf.data(), {1, 4},
+                                 {100, 1});  // a size-1 dimension's stride is irrelevant
   EXPECT_TRUE(one_row.is_contiguous());
   const ImageView<float> transposed(buf.data(), {4, 3}, {1, 4});
   EXPECT_FALSE(transposed.is_contiguous());
@@ -378,17 +383,23 @@ TEST(CoreBuffer, CopyRangeErrorsThrowAndLeaveContentsUnchanged) {
     raw.copy_to_host(v.data(), v.size());
     return v;
   };
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 17); }, ErrorCode::kInvalidArgument, "copy_from_host"));
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 8, 9); }, ErrorCode::kInvalidArgument));
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 0, 17); }, ErrorCode::kInvalidArgument));
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), std::numeric_limits<std::size_t>::max(), 1); },
-                         ErrorCode::kInvalidArgument));  // offset + bytes wraps around
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 17); }, ErrorCode::kInvalidArgument,
+                         "copy_from_host"));
+  EXPECT_TRUE(
+      ThrowsCode([&] { raw.copy_from_host(src.data(), 8, 9); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(
+      ThrowsCode([&] { raw.copy_from_host(src.data(), 0, 17); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(ThrowsCode(
+      [&] { raw.copy_from_host(src.data(), std::numeric_limits<std::size_t>::max(), 1); },
+      ErrorCode::kInvalidArgument));  // offset + bytes wraps around
   EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(nullptr, 4); }, ErrorCode::kNullPointer));
   EXPECT_EQ(contents(), init);
 
   std::vector<std::uint8_t> dst(64, 0x55);
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_to_host(dst.data(), 17); }, ErrorCode::kInvalidArgument, "copy_to_host"));
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_to_host(dst.data(), 4, 14); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(ThrowsCode([&] { raw.copy_to_host(dst.data(), 17); }, ErrorCode::kInvalidArgument,
+                         "copy_to_host"));
+  EXPECT_TRUE(
+      ThrowsCode([&] { raw.copy_to_host(dst.data(), 4, 14); }, ErrorCode::kInvalidArgument));
   EXPECT_EQ(dst, std::vector<std::uint8_t>(64, 0x55));
 
   // In-range partial copies land where asked.
@@ -430,7 +441,8 @@ TEST(CoreBuffer, RawBufferMoveLeavesSourceEmpty) {
   RawBuffer b(std::move(a));
   EXPECT_EQ(b.data(), p);
   EXPECT_EQ(b.bytes(), 32u);
-  EXPECT_EQ(a.data(), nullptr);  // NOLINT(bugprone-use-after-move): the moved-from state is the point
+  EXPECT_EQ(a.data(),
+            nullptr);  // NOLINT(bugprone-use-after-move): the moved-from state is the point
   EXPECT_EQ(a.bytes(), 0u);
   RawBuffer c(8, Device::cpu());
   c = std::move(b);
@@ -461,7 +473,8 @@ TEST(CoreBuffer, DeviceBufferMoveLeavesSourceEmpty) {
 }
 
 TEST(CoreBuffer, AbsurdSizesAreRefusedBeforeAllocating) {
-  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(std::size_t{1} << 50, Device::cpu()); }, ErrorCode::kResourceLimit));
+  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(std::size_t{1} << 50, Device::cpu()); },
+                         ErrorCode::kResourceLimit));
   EXPECT_TRUE(ThrowsCode([] { DeviceBuffer<float> b(std::size_t{1} << 48, Device::cpu()); },
                          ErrorCode::kResourceLimit));  // 2^50 bytes
   // n * sizeof(T) must not wrap around to a small allocation: 2^61 doubles are 2^64 bytes.
@@ -471,25 +484,31 @@ TEST(CoreBuffer, AbsurdSizesAreRefusedBeforeAllocating) {
 
 TEST(CoreBuffer, UnavailableCudaDeviceIsRefused) {
   // A negative index never exists, with or without a GPU.
-  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(-1)); }, ErrorCode::kDeviceUnavailable, "cuda:-1"));
+  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(-1)); }, ErrorCode::kDeviceUnavailable,
+                         "cuda:-1"));
   if (Device::cuda(0).is_available()) GTEST_SKIP() << "a CUDA device is present";
-  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable, "cuda:0"));
-  EXPECT_TRUE(ThrowsCode([] { DeviceBuffer<float> b(4, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable));
+  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable,
+                         "cuda:0"));
+  EXPECT_TRUE(
+      ThrowsCode([] { DeviceBuffer<float> b(4, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable));
   EXPECT_TRUE(ThrowsCode([] { (void)DeviceBuffer<float>::from_host({1.0f}, Device::cuda(0)); },
                          ErrorCode::kDeviceUnavailable));
-  EXPECT_TRUE(ThrowsCode([] { synchronize(Device::cuda(0)); }, ErrorCode::kDeviceUnavailable, "cuda:0"));
+  EXPECT_TRUE(
+      ThrowsCode([] { synchronize(Device::cuda(0)); }, ErrorCode::kDeviceUnavailable, "cuda:0"));
 }
 
 TEST(CoreBuffer, SynchronizeCpuIsANoOp) { EXPECT_NO_THROW(synchronize(Device::cpu())); }
 
-// ---- CPU backend info -----------------------------------------------------------------------------
+// ---- CPU backend info
+// -----------------------------------------------------------------------------
 
 TEST(CoreCpu, ThreadCountAndSimdTarget) {
   EXPECT_GE(cpu_thread_count(), 1);
   EXPECT_FALSE(cpu_simd_target().empty());
 }
 
-// ---- CUDA -------------------------------------------------------------------------------------------
+// ---- CUDA
+// -------------------------------------------------------------------------------------------
 
 TEST(CoreCuda, DeviceBufferRoundTripThroughTheGpu) {
   if (!Device::cuda(0).is_available()) GTEST_SKIP() << "no CUDA device: " << no_gpu_reason();
@@ -506,6 +525,7 @@ TEST(CoreCuda, DeviceBufferRoundTripThroughTheGpu) {
   EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
   // Range errors are reported before touching device memory.
   std::vector<float> big(host.size() + 1, 1.0f);
-  EXPECT_TRUE(ThrowsCode([&] { b.copy_from_host(big.data(), big.size()); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(
+      ThrowsCode([&] { b.copy_from_host(big.data(), big.size()); }, ErrorCode::kInvalidArgument));
   EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
 }

@@ -5,11 +5,10 @@
 #include <tbb/global_control.h>
 #include <tbb/parallel_for.h>
 
-#include <thread>
-
 #include <cmath>
 #include <cstring>
 #include <random>
+#include <thread>
 
 #include "reference/heightmap_reference.hpp"
 #include "support/data.hpp"
@@ -25,9 +24,9 @@ void expect_same(const Heightmap& a, const Heightmap& b, const char* what) {
     if (std::memcmp(&a.height[i], &b.height[i], sizeof(float)) != 0 || a.mask[i] != b.mask[i] ||
         a.observed[i] != b.observed[i]) {
       if (bad++ < 5)
-        ADD_FAILURE() << what << ": cell " << i << " height " << a.height[i] << " vs " << b.height[i] << ", mask "
-                      << int(a.mask[i]) << " vs " << int(b.mask[i]) << ", observed " << int(a.observed[i]) << " vs "
-                      << int(b.observed[i]);
+        ADD_FAILURE() << what << ": cell " << i << " height " << a.height[i] << " vs "
+                      << b.height[i] << ", mask " << int(a.mask[i]) << " vs " << int(b.mask[i])
+                      << ", observed " << int(a.observed[i]) << " vs " << int(b.observed[i]);
     }
   }
   EXPECT_EQ(bad, 0u) << what;
@@ -44,7 +43,8 @@ std::size_t count_observed(const Heightmap& h) {
 TEST(Heightmap, SyntheticU16MatchesReferenceBitExact) {
   const auto s = testdata::make_synthetic_scene(1);
   DepthFrame f{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C};
-  for (auto spec : {HeightmapSpec::safepicking(0.0, 0.0), HeightmapSpec::reorientbot(0.02, -0.03)}) {
+  for (auto spec :
+       {HeightmapSpec::safepicking(0.0, 0.0), HeightmapSpec::reorientbot(0.02, -0.03)}) {
     const Heightmap got = make_heightmap({f}, spec);
     const Heightmap ref = reference::heightmap_sort_scatter({f}, spec);
     expect_same(got, ref, "u16");
@@ -95,7 +95,8 @@ TEST(Heightmap, MatchesAnalyticBoxTops) {
       for (int b = 0; b < static_cast<int>(s.boxes.size()); ++b) {
         const auto& bx = s.boxes[b];
         const double dx = std::fabs(x - bx.cx) - bx.hx, dy = std::fabs(y - bx.cy) - bx.hy;
-        if ((std::fabs(dx) < 0.012 && dy < 0.012) || (std::fabs(dy) < 0.012 && dx < 0.012)) near_edge = true;
+        if ((std::fabs(dx) < 0.012 && dy < 0.012) || (std::fabs(dy) < 0.012 && dx < 0.012))
+          near_edge = true;
         if (dx < 0 && dy < 0 && bx.top > top) top = bx.top, owner = b;
       }
       if (near_edge || !h.observed[r * spec.cols + c]) continue;
@@ -119,7 +120,8 @@ TEST(Heightmap, SeveralViewsFuseByMaxInAnyOrder) {
   expect_same(ab, reference::heightmap_sort_scatter({fa, fb}, spec), "two views");
   // Fused = cell-wise max of the single-view maps.
   const Heightmap ha = make_heightmap({fa}, spec), hb = make_heightmap({fb}, spec);
-  for (std::size_t i = 0; i < ab.height.size(); ++i) ASSERT_EQ(ab.height[i], std::max(ha.height[i], hb.height[i]));
+  for (std::size_t i = 0; i < ab.height.size(); ++i)
+    ASSERT_EQ(ab.height[i], std::max(ha.height[i], hb.height[i]));
   EXPECT_GT(count_observed(ab), std::max(count_observed(ha), count_observed(hb)));
 }
 
@@ -137,13 +139,15 @@ TEST(Heightmap, StridedViewsGiveTheSameResult) {
   ImageView<const std::uint16_t> dv(depth.data(), {s.rows, s.cols}, {pad_cols, 2});
   ImageView<const std::uint8_t> mv(mask.data(), {s.rows, s.cols}, {pad_cols, 2});
   const HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
-  const Heightmap contiguous = make_heightmap({DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}}, spec);
+  const Heightmap contiguous =
+      make_heightmap({DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}}, spec);
   const Heightmap strided = make_heightmap({DepthFrame{DepthImage(dv), mv, s.K, s.T_W_C}}, spec);
   expect_same(contiguous, strided, "strided input");
   // Strided outputs: write into every second column of a wider buffer.
   std::vector<float> out(static_cast<std::size_t>(spec.rows) * spec.cols * 2, -7.0f);
   ImageView<float> ov(out.data(), {spec.rows, spec.cols}, {2 * spec.cols, 2});
-  heightmap_from_depth({DepthFrame{DepthImage(s.depth_u16()), {}, s.K, s.T_W_C}}, spec, {ov, {}, {}});
+  heightmap_from_depth({DepthFrame{DepthImage(s.depth_u16()), {}, s.K, s.T_W_C}}, spec,
+                       {ov, {}, {}});
   for (int r = 0; r < spec.rows; ++r)
     for (int c = 0; c < spec.cols; ++c) {
       ASSERT_EQ(out[r * 2 * spec.cols + 2 * c], contiguous.at(r, c));
@@ -178,7 +182,8 @@ TEST(Heightmap, PointsMatchReferenceAndDepthPath) {
   std::mt19937 rng(3);
   for (auto& m : mask) m = rng() % 4 == 0;
   for (auto spec : {HeightmapSpec::safepicking(0.0, 0.0), HeightmapSpec::reorientbot(0.05, 0.0)}) {
-    const Heightmap got = make_heightmap(points_view<const float>(xyz.data(), n), array_view<const std::uint8_t>(mask.data(), n), spec);
+    const Heightmap got = make_heightmap(points_view<const float>(xyz.data(), n),
+                                         array_view<const std::uint8_t>(mask.data(), n), spec);
     expect_same(got, reference::heightmap_points_sort_scatter(xyz, mask, spec), "points");
     // Without masks, points from back-projection give exactly the depth path's heightmap.
     const Heightmap pts = make_heightmap(points_view<const float>(xyz.data(), n), {}, spec);
@@ -195,7 +200,8 @@ TEST(Heightmap, PointsMatchReferenceAndDepthPath) {
 
 TEST(Heightmap, SevenScenesFramesMatchReferenceBitExact) {
   const std::string dir = testdata::sevenscenes_dir();
-  if (dir.empty()) GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
+  if (dir.empty())
+    GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
   const auto frames = testdata::load_rgbd_folder(dir);
   ASSERT_EQ(frames.size(), 33u);
   const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
@@ -212,8 +218,8 @@ TEST(Heightmap, SevenScenesFramesMatchReferenceBitExact) {
   std::vector<DepthFrame> views;
   for (const auto& fr : frames) {
     views.push_back(DepthFrame{DepthImage(fr.view()), {}, K, fr.T_W_C});
-    expect_same(make_heightmap({views.back()}, spec), reference::heightmap_sort_scatter({views.back()}, spec),
-                fr.stem.c_str());
+    expect_same(make_heightmap({views.back()}, spec),
+                reference::heightmap_sort_scatter({views.back()}, spec), fr.stem.c_str());
   }
   const Heightmap fused = make_heightmap(views, spec);
   expect_same(fused, reference::heightmap_sort_scatter(views, spec), "33 fused frames");
@@ -224,16 +230,16 @@ TEST(HeightmapDifferenceMetric, CountsChangedCellsAndVolume) {
   const int rows = 32, cols = 40;
   std::vector<float> before(rows * cols, 0.1f), after(before);
   std::vector<std::uint8_t> target(rows * cols, 0);
-  after[5] = 0.13f;    // +3 cm: changed
-  after[6] = 0.105f;   // +5 mm: below the 1 cm threshold
-  after[7] = 0.05f;    // -5 cm: changed
-  after[100] = 0.5f;   // changed but a target cell: excluded
+  after[5] = 0.13f;   // +3 cm: changed
+  after[6] = 0.105f;  // +5 mm: below the 1 cm threshold
+  after[7] = 0.05f;   // -5 cm: changed
+  after[100] = 0.5f;  // changed but a target cell: excluded
   target[100] = 1;
   std::vector<std::uint8_t> changed(rows * cols, 9);
   const auto d = heightmap_difference(image_view<const float>(before.data(), rows, cols),
                                       image_view<const float>(after.data(), rows, cols),
-                                      image_view<const std::uint8_t>(target.data(), rows, cols), {}, 0.004, 0.01,
-                                      image_view(changed.data(), rows, cols));
+                                      image_view<const std::uint8_t>(target.data(), rows, cols), {},
+                                      0.004, 0.01, image_view(changed.data(), rows, cols));
   EXPECT_EQ(d.compared_cells, rows * cols - 1);
   EXPECT_EQ(d.changed_cells, 2);
   EXPECT_NEAR(d.changed_fraction_percent, 200.0 / (rows * cols - 1), 1e-9);
@@ -251,20 +257,25 @@ TEST(HeightmapDifferenceMetric, BeforeAfterOfMovedBox) {
   // A non-target box moves by 3 cm: the metric sees both its old and new footprint.
   auto s0 = testdata::make_synthetic_scene(9, 480, 640, Eigen::Vector3d(0, 0, 0.9), 3);
   const HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
-  const Heightmap h0 = make_heightmap({DepthFrame{DepthImage(s0.depth_f32()), s0.mask_view(), s0.K, s0.T_W_C}}, spec);
-  const auto d_same = heightmap_difference(image_view<const float>(h0.height.data(), 128, 128),
-                                           image_view<const float>(h0.height.data(), 128, 128), {}, {}, 0.004);
+  const Heightmap h0 = make_heightmap(
+      {DepthFrame{DepthImage(s0.depth_f32()), s0.mask_view(), s0.K, s0.T_W_C}}, spec);
+  const auto d_same =
+      heightmap_difference(image_view<const float>(h0.height.data(), 128, 128),
+                           image_view<const float>(h0.height.data(), 128, 128), {}, {}, 0.004);
   EXPECT_EQ(d_same.changed_cells, 0);
   EXPECT_EQ(d_same.volume_litres, 0.0);
   // Same scene with one box shifted.
-  testdata::SyntheticScene s1 = testdata::make_synthetic_scene(9, 480, 640, Eigen::Vector3d(0, 0, 0.9), 3);
+  testdata::SyntheticScene s1 =
+      testdata::make_synthetic_scene(9, 480, 640, Eigen::Vector3d(0, 0, 0.9), 3);
   (void)s1;
   std::vector<float> moved = h0.height;
   for (int r = 0; r < 128; ++r)
-    for (int c = 127; c >= 8; --c) moved[r * 128 + c] = moved[r * 128 + c - 8];  // shift the map 3.2 cm in x
-  const auto d = heightmap_difference(image_view<const float>(h0.height.data(), 128, 128),
-                                      image_view<const float>(moved.data(), 128, 128),
-                                      image_view<const std::uint8_t>(h0.mask.data(), 128, 128), {}, 0.004);
+    for (int c = 127; c >= 8; --c)
+      moved[r * 128 + c] = moved[r * 128 + c - 8];  // shift the map 3.2 cm in x
+  const auto d =
+      heightmap_difference(image_view<const float>(h0.height.data(), 128, 128),
+                           image_view<const float>(moved.data(), 128, 128),
+                           image_view<const std::uint8_t>(h0.mask.data(), 128, 128), {}, 0.004);
   EXPECT_GT(d.changed_cells, 50);
   EXPECT_GT(d.volume_litres, 0.0);
   const auto r = reference::difference(h0.height, moved, h0.mask, 0.004, 0.01);
@@ -283,8 +294,9 @@ TEST(HeightmapFillHoles, ReproducesAPlaneAndLeavesBorderRegionsEmpty) {
   for (int r = 10; r < 30; ++r)
     for (int c = 5; c < 20; ++c) obs[r * cols + c] = 0, h[r * cols + c] = 0;  // enclosed hole
   for (int r = 40; r < 50; ++r)
-    for (int c = 0; c < 6; ++c) obs[r * cols + c] = 0, h[r * cols + c] = 0;   // touches the border
-  const std::int64_t filled = fill_heightmap_holes(image_view(h.data(), rows, cols), image_view<const std::uint8_t>(obs.data(), rows, cols));
+    for (int c = 0; c < 6; ++c) obs[r * cols + c] = 0, h[r * cols + c] = 0;  // touches the border
+  const std::int64_t filled = fill_heightmap_holes(
+      image_view(h.data(), rows, cols), image_view<const std::uint8_t>(obs.data(), rows, cols));
   EXPECT_EQ(filled, 20 * 15);
   for (int r = 10; r < 30; ++r)
     for (int c = 5; c < 20; ++c) ASSERT_NEAR(h[r * cols + c], plane(r, c), 1e-5);
@@ -302,9 +314,11 @@ TEST(HeightmapFillHoles, MatchesGaussSeidelOnRealHoles) {
       for (int u = u0; u < u0 + 25; ++u) s.depth_m[v * 640 + u] = 0;
   }
   HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
-  const Heightmap raw = make_heightmap({DepthFrame{DepthImage(s.depth_f32()), {}, s.K, s.T_W_C}}, spec);
+  const Heightmap raw =
+      make_heightmap({DepthFrame{DepthImage(s.depth_f32()), {}, s.K, s.T_W_C}}, spec);
   spec.fill_holes = true;
-  const Heightmap filled = make_heightmap({DepthFrame{DepthImage(s.depth_f32()), {}, s.K, s.T_W_C}}, spec);
+  const Heightmap filled =
+      make_heightmap({DepthFrame{DepthImage(s.depth_f32()), {}, s.K, s.T_W_C}}, spec);
   std::vector<float> ref = raw.height;
   reference::fill_holes_gauss_seidel(ref, raw.observed, 128, 128);
   int holes = 0;
@@ -320,11 +334,13 @@ TEST(HeightmapThreads, ConcurrentAndNestedCallsMatchSequentialResults) {
   // Independent calls from several user threads, and calls made from inside oneTBB tasks (where a
   // waiting thread may pick up another call's work), must not share any scratch state.
   std::vector<testdata::SyntheticScene> scenes;
-  for (unsigned i = 0; i < 6; ++i) scenes.push_back(testdata::make_synthetic_scene(100 + i, 240, 320));
+  for (unsigned i = 0; i < 6; ++i)
+    scenes.push_back(testdata::make_synthetic_scene(100 + i, 240, 320));
   const HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
   auto build = [&](int i) {
     const auto& s = scenes[i];
-    return make_heightmap({DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}}, spec);
+    return make_heightmap({DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}},
+                          spec);
   };
   std::vector<Heightmap> sequential;
   for (int i = 0; i < 6; ++i) sequential.push_back(build(i));

@@ -1,15 +1,15 @@
 // Bad-input matrix for every public heightmap operation: each case must throw pilekit::Error with
 // the expected code, a message naming the offending argument, and leave every output untouched.
-// Outputs are filled with sentinels (-7.0f for heights, 0xAB for masks) before the call and compared
-// element by element afterwards. Valid-input controls show that the same calls, unmodified, do
-// write the outputs (so the "untouched" checks can fail).
+// Outputs are filled with sentinels (-7.0f for heights, 0xAB for masks) before the call and
+// compared element by element afterwards. Valid-input controls show that the same calls,
+// unmodified, do write the outputs (so the "untouched" checks can fail).
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
-#include <algorithm>
 #include <functional>
 #include <iostream>
 #include <limits>
@@ -30,17 +30,19 @@ const double kInf = std::numeric_limits<double>::infinity();
 // Runs `f` and checks that it throws pilekit::Error with `code` and a message containing every
 // string of `needles`.
 template <typename F>
-::testing::AssertionResult ThrowsError(F&& f, ErrorCode code, const std::vector<std::string>& needles) {
+::testing::AssertionResult ThrowsError(F&& f, ErrorCode code,
+                                       const std::vector<std::string>& needles) {
   try {
     f();
   } catch (const Error& e) {
     if (e.code() != code)
-      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected " << to_string(code)
-                                           << " (message: " << e.what() << ")";
+      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected "
+                                           << to_string(code) << " (message: " << e.what() << ")";
     const std::string msg = e.what();
     for (const std::string& n : needles)
       if (msg.find(n) == std::string::npos)
-        return ::testing::AssertionFailure() << "message \"" << msg << "\" does not name \"" << n << "\"";
+        return ::testing::AssertionFailure()
+               << "message \"" << msg << "\" does not name \"" << n << "\"";
     return ::testing::AssertionSuccess();
   } catch (const std::exception& e) {
     return ::testing::AssertionFailure() << "threw a non-pilekit exception: " << e.what();
@@ -50,22 +52,26 @@ template <typename F>
   return ::testing::AssertionFailure() << "did not throw (expected " << to_string(code) << ")";
 }
 
-::testing::AssertionResult AllFloatsAre(const std::vector<float>& v, float expect, const char* what) {
+::testing::AssertionResult AllFloatsAre(const std::vector<float>& v, float expect,
+                                        const char* what) {
   std::size_t bad = 0, first = 0;
   for (std::size_t i = 0; i < v.size(); ++i)
     if (std::memcmp(&v[i], &expect, sizeof(float)) != 0 && bad++ == 0) first = i;
   if (bad == 0) return ::testing::AssertionSuccess();
-  return ::testing::AssertionFailure() << what << ": " << bad << " of " << v.size() << " elements changed (first at "
-                                       << first << ": " << v[first] << ")";
+  return ::testing::AssertionFailure()
+         << what << ": " << bad << " of " << v.size() << " elements changed (first at " << first
+         << ": " << v[first] << ")";
 }
 
-::testing::AssertionResult AllBytesAre(const std::vector<std::uint8_t>& v, std::uint8_t expect, const char* what) {
+::testing::AssertionResult AllBytesAre(const std::vector<std::uint8_t>& v, std::uint8_t expect,
+                                       const char* what) {
   std::size_t bad = 0, first = 0;
   for (std::size_t i = 0; i < v.size(); ++i)
     if (v[i] != expect && bad++ == 0) first = i;
   if (bad == 0) return ::testing::AssertionSuccess();
-  return ::testing::AssertionFailure() << what << ": " << bad << " of " << v.size() << " elements changed (first at "
-                                       << first << ": " << int(v[first]) << ")";
+  return ::testing::AssertionFailure()
+         << what << ": " << bad << " of " << v.size() << " elements changed (first at " << first
+         << ": " << int(v[first]) << ")";
 }
 
 // A small synthetic scene shared by every case (read only).
@@ -74,9 +80,11 @@ const testdata::SyntheticScene& scene() {
   return s;
 }
 
-// A mask one row and one column larger than the scene, for mis-sized mask views that stay in bounds.
+// A mask one row and one column larger than the scene, for mis-sized mask views that stay in
+// bounds.
 const std::vector<std::uint8_t>& big_mask() {
-  static const std::vector<std::uint8_t> m(static_cast<std::size_t>(scene().rows + 1) * (scene().cols + 1), 1);
+  static const std::vector<std::uint8_t> m(
+      static_cast<std::size_t>(scene().rows + 1) * (scene().cols + 1), 1);
   return m;
 }
 
@@ -155,26 +163,38 @@ enum Target : unsigned {
   kMakeFromPoints = 8u,
 };
 constexpr unsigned kAllTargets = kFromDepth | kFromPoints | kMakeFromDepth | kMakeFromPoints;
-constexpr unsigned kOutputTargets = kFromDepth | kFromPoints;          // cases about caller outputs
-constexpr unsigned kDepthTargets = kFromDepth | kMakeFromDepth;        // cases about frames
-constexpr unsigned kPointTargets = kFromPoints | kMakeFromPoints;      // cases about points_W
+constexpr unsigned kOutputTargets = kFromDepth | kFromPoints;      // cases about caller outputs
+constexpr unsigned kDepthTargets = kFromDepth | kMakeFromDepth;    // cases about frames
+constexpr unsigned kPointTargets = kFromPoints | kMakeFromPoints;  // cases about points_W
 
 const char* target_name(Target t) {
   switch (t) {
-    case kFromDepth: return "FromDepth";
-    case kFromPoints: return "FromPoints";
-    case kMakeFromDepth: return "MakeFromDepth";
-    case kMakeFromPoints: return "MakeFromPoints";
+    case kFromDepth:
+      return "FromDepth";
+    case kFromPoints:
+      return "FromPoints";
+    case kMakeFromDepth:
+      return "MakeFromDepth";
+    case kMakeFromPoints:
+      return "MakeFromPoints";
   }
   return "?";
 }
 
 void run(Target t, const HmSetup& s) {
   switch (t) {
-    case kFromDepth: heightmap_from_depth(s.frames, s.spec, s.out); break;
-    case kFromPoints: heightmap_from_points(s.points, s.point_mask, s.spec, s.out); break;
-    case kMakeFromDepth: (void)make_heightmap(s.frames, s.spec); break;
-    case kMakeFromPoints: (void)make_heightmap(s.points, s.point_mask, s.spec); break;
+    case kFromDepth:
+      heightmap_from_depth(s.frames, s.spec, s.out);
+      break;
+    case kFromPoints:
+      heightmap_from_points(s.points, s.point_mask, s.spec, s.out);
+      break;
+    case kMakeFromDepth:
+      (void)make_heightmap(s.frames, s.spec);
+      break;
+    case kMakeFromPoints:
+      (void)make_heightmap(s.points, s.point_mask, s.spec);
+      break;
   }
 }
 
@@ -212,212 +232,476 @@ void move_all_to(HmSetup& s, Device dev) {
 void scale_pose(HmSetup& s, double k) { s.frames[0].T_W_C.matrix().topLeftCorner<3, 3>() *= k; }
 
 std::vector<Case> heightmap_cases() {
-  const ErrorCode IA = ErrorCode::kInvalidArgument, NP = ErrorCode::kNullPointer, BS = ErrorCode::kBadStride,
-                  SM = ErrorCode::kShapeMismatch, DM = ErrorCode::kDeviceMismatch, RL = ErrorCode::kResourceLimit;
+  const ErrorCode IA = ErrorCode::kInvalidArgument, NP = ErrorCode::kNullPointer,
+                  BS = ErrorCode::kBadStride, SM = ErrorCode::kShapeMismatch,
+                  DM = ErrorCode::kDeviceMismatch, RL = ErrorCode::kResourceLimit;
   const std::int64_t R = scene().rows, C = scene().cols;
   std::vector<Case> v = {
       // ---- spec (every entry point) ----
-      {"cell_size_zero", kAllTargets, [](HmSetup& s) { s.spec.cell_size = 0.0; }, IA, {"spec.cell_size"}},
-      {"cell_size_negative", kAllTargets, [](HmSetup& s) { s.spec.cell_size = -0.004; }, IA, {"spec.cell_size"}},
-      {"cell_size_nan", kAllTargets, [](HmSetup& s) { s.spec.cell_size = kNaN; }, IA, {"spec.cell_size"}},
-      {"cell_size_inf", kAllTargets, [](HmSetup& s) { s.spec.cell_size = kInf; }, IA, {"spec.cell_size"}},
+      {"cell_size_zero",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.cell_size = 0.0; },
+       IA,
+       {"spec.cell_size"}},
+      {"cell_size_negative",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.cell_size = -0.004; },
+       IA,
+       {"spec.cell_size"}},
+      {"cell_size_nan",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.cell_size = kNaN; },
+       IA,
+       {"spec.cell_size"}},
+      {"cell_size_inf",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.cell_size = kInf; },
+       IA,
+       {"spec.cell_size"}},
       {"rows_zero", kAllTargets, [](HmSetup& s) { s.spec.rows = 0; }, IA, {"spec.rows"}},
       {"cols_zero", kAllTargets, [](HmSetup& s) { s.spec.cols = 0; }, IA, {"spec.cols"}},
       {"rows_negative", kAllTargets, [](HmSetup& s) { s.spec.rows = -5; }, IA, {"spec.rows"}},
       {"rows_20000", kAllTargets, [](HmSetup& s) { s.spec.rows = 20000; }, RL, {"spec.rows"}},
       {"cols_20000", kAllTargets, [](HmSetup& s) { s.spec.cols = 20000; }, RL, {"spec.cols"}},
-      {"cells_over_2_pow_24", kAllTargets, [](HmSetup& s) { s.spec.rows = s.spec.cols = 8192; }, RL,
+      {"cells_over_2_pow_24",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.rows = s.spec.cols = 8192; },
+       RL,
        {"spec.rows", "spec.cols"}},
-      {"z_max_equals_z_min", kAllTargets, [](HmSetup& s) { s.spec.z_max = s.spec.z_min; }, IA, {"spec.z_max"}},
-      {"z_max_below_z_min", kAllTargets, [](HmSetup& s) { s.spec.z_max = s.spec.z_min - 0.1; }, IA, {"spec.z_max"}},
+      {"z_max_equals_z_min",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.z_max = s.spec.z_min; },
+       IA,
+       {"spec.z_max"}},
+      {"z_max_below_z_min",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.z_max = s.spec.z_min - 0.1; },
+       IA,
+       {"spec.z_max"}},
       {"z_min_nan", kAllTargets, [](HmSetup& s) { s.spec.z_min = kNaN; }, IA, {"spec.z_min"}},
       {"z_max_inf", kAllTargets, [](HmSetup& s) { s.spec.z_max = kInf; }, IA, {"spec.z_max"}},
-      {"center_x_nan", kAllTargets, [](HmSetup& s) { s.spec.center_x = kNaN; }, IA, {"spec.center_x"}},
-      {"center_y_inf", kAllTargets, [](HmSetup& s) { s.spec.center_y = -kInf; }, IA, {"spec.center_y"}},
-      {"extent_beyond_float32", kAllTargets, [](HmSetup& s) { s.spec.center_x = 1e31; }, IA, {"spec"}},
+      {"center_x_nan",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.center_x = kNaN; },
+       IA,
+       {"spec.center_x"}},
+      {"center_y_inf",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.center_y = -kInf; },
+       IA,
+       {"spec.center_y"}},
+      {"extent_beyond_float32",
+       kAllTargets,
+       [](HmSetup& s) { s.spec.center_x = 1e31; },
+       IA,
+       {"spec"}},
 
       // ---- caller outputs (heightmap_from_depth / heightmap_from_points) ----
-      {"out_height_null", kOutputTargets, [](HmSetup& s) { s.out.height.data = nullptr; }, NP, {"out.height"}},
-      {"out_height_rows_mismatch", kOutputTargets, [](HmSetup& s) { s.out.height.shape[0] += 1; }, SM, {"out.height"}},
-      {"out_height_cols_mismatch", kOutputTargets, [](HmSetup& s) { s.out.height.shape[1] -= 1; }, SM, {"out.height"}},
-      {"out_height_row_stride_zero", kOutputTargets, [](HmSetup& s) { s.out.height.strides[0] = 0; }, BS,
+      {"out_height_null",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.height.data = nullptr; },
+       NP,
        {"out.height"}},
-      {"out_height_row_stride_negative", kOutputTargets,
+      {"out_height_rows_mismatch",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.height.shape[0] += 1; },
+       SM,
+       {"out.height"}},
+      {"out_height_cols_mismatch",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.height.shape[1] -= 1; },
+       SM,
+       {"out.height"}},
+      {"out_height_row_stride_zero",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.height.strides[0] = 0; },
+       BS,
+       {"out.height"}},
+      {"out_height_row_stride_negative",
+       kOutputTargets,
        [](HmSetup& s) {  // a vertically flipped view, entirely inside the buffer
          s.out.height.data = s.height_buf.data() + (s.spec.rows - 1) * s.spec.cols;
          s.out.height.strides[0] = -s.spec.cols;
        },
-       BS, {"out.height"}},
-      {"out_height_rows_overlap", kOutputTargets, [](HmSetup& s) { s.out.height.strides[0] = s.spec.cols - 1; }, BS,
+       BS,
        {"out.height"}},
-      {"out_height_col_stride_zero", kOutputTargets, [](HmSetup& s) { s.out.height.strides[1] = 0; }, BS,
+      {"out_height_rows_overlap",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.height.strides[0] = s.spec.cols - 1; },
+       BS,
        {"out.height"}},
-      {"out_mask_shape_mismatch", kOutputTargets, [](HmSetup& s) { s.out.mask.shape[0] -= 1; }, SM, {"out.mask"}},
-      {"out_mask_rows_overlap", kOutputTargets, [](HmSetup& s) { s.out.mask.strides[0] = 1; }, BS, {"out.mask"}},
-      {"out_observed_shape_mismatch", kOutputTargets,
-       [](HmSetup& s) { s.out.observed.shape[1] += 1, s.out.observed.strides[0] += 1; }, SM, {"out.observed"}},
-      {"out_observed_col_stride_negative", kOutputTargets,
+      {"out_height_col_stride_zero",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.height.strides[1] = 0; },
+       BS,
+       {"out.height"}},
+      {"out_mask_shape_mismatch",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.mask.shape[0] -= 1; },
+       SM,
+       {"out.mask"}},
+      {"out_mask_rows_overlap",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.mask.strides[0] = 1; },
+       BS,
+       {"out.mask"}},
+      {"out_observed_shape_mismatch",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.observed.shape[1] += 1, s.out.observed.strides[0] += 1; },
+       SM,
+       {"out.observed"}},
+      {"out_observed_col_stride_negative",
+       kOutputTargets,
        [](HmSetup& s) {  // a horizontally flipped view, entirely inside the buffer
          s.out.observed.data = s.observed_buf.data() + (s.spec.cols - 1);
          s.out.observed.strides[1] = -1;
        },
-       BS, {"out.observed"}},
-      {"out_mask_on_other_device", kOutputTargets, [](HmSetup& s) { s.out.mask.device = Device::cuda(0); }, DM,
+       BS,
+       {"out.observed"}},
+      {"out_mask_on_other_device",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.mask.device = Device::cuda(0); },
+       DM,
        {"out.mask"}},
-      {"out_observed_on_other_device", kOutputTargets, [](HmSetup& s) { s.out.observed.device = Device::cuda(0); },
-       DM, {"out.observed"}},
-      {"everything_on_unavailable_cuda", kOutputTargets, [](HmSetup& s) { move_all_to(s, Device::cuda(0)); },
-       ErrorCode::kDeviceUnavailable, {"out.height", "cuda:0"}, true},
-      {"fill_holes_with_bad_output", kOutputTargets,
+      {"out_observed_on_other_device",
+       kOutputTargets,
+       [](HmSetup& s) { s.out.observed.device = Device::cuda(0); },
+       DM,
+       {"out.observed"}},
+      {"everything_on_unavailable_cuda",
+       kOutputTargets,
+       [](HmSetup& s) { move_all_to(s, Device::cuda(0)); },
+       ErrorCode::kDeviceUnavailable,
+       {"out.height", "cuda:0"},
+       true},
+      {"fill_holes_with_bad_output",
+       kOutputTargets,
        [](HmSetup& s) {
          s.spec.fill_holes = true;
          s.out.observed.shape[0] += 1;
        },
-       SM, {"out.observed"}},
+       SM,
+       {"out.observed"}},
 
       // ---- frames (heightmap_from_depth / make_heightmap(frames, ...)) ----
       {"frames_empty", kDepthTargets, [](HmSetup& s) { s.frames.clear(); }, IA, {"frames"}},
-      {"depth_null", kDepthTargets, [](HmSetup& s) { s.frames[0].depth = DepthImage(); }, NP, {"frames[0].depth"}},
-      {"depth_both_u16_and_f32", kDepthTargets, [](HmSetup& s) { s.frames[0].depth.f32 = scene().depth_f32(); }, IA,
+      {"depth_null",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth = DepthImage(); },
+       NP,
        {"frames[0].depth"}},
-      {"mask_rows_mismatch", kDepthTargets, [](HmSetup& s) { s.frames[0].mask.shape[0] -= 1; }, SM,
+      {"depth_both_u16_and_f32",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth.f32 = scene().depth_f32(); },
+       IA,
+       {"frames[0].depth"}},
+      {"mask_rows_mismatch",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].mask.shape[0] -= 1; },
+       SM,
        {"frames[0].mask"}},
-      {"mask_cols_mismatch", kDepthTargets,
-       [C, R](HmSetup& s) { s.frames[0].mask = image_view<const std::uint8_t>(big_mask().data(), R, C + 1); }, SM,
+      {"mask_cols_mismatch",
+       kDepthTargets,
+       [C, R](HmSetup& s) {
+         s.frames[0].mask = image_view<const std::uint8_t>(big_mask().data(), R, C + 1);
+       },
+       SM,
        {"frames[0].mask"}},
-      {"mask_larger_than_f32_depth", kDepthTargets,
+      {"mask_larger_than_f32_depth",
+       kDepthTargets,
        [C, R](HmSetup& s) {
          s.frames[0].depth = DepthImage(scene().depth_f32());
          s.frames[0].mask = image_view<const std::uint8_t>(big_mask().data(), R + 1, C + 1);
        },
-       SM, {"frames[0].mask"}},
-      {"mask_row_stride_zero", kDepthTargets, [](HmSetup& s) { s.frames[0].mask.strides[0] = 0; }, BS,
+       SM,
        {"frames[0].mask"}},
-      {"mask_on_other_device", kDepthTargets, [](HmSetup& s) { s.frames[0].mask.device = Device::cuda(0); }, DM,
+      {"mask_row_stride_zero",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].mask.strides[0] = 0; },
+       BS,
        {"frames[0].mask"}},
-      {"depth_rows_zero", kDepthTargets, [](HmSetup& s) { s.frames[0].depth.u16.shape[0] = 0; }, IA,
+      {"mask_on_other_device",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].mask.device = Device::cuda(0); },
+       DM,
+       {"frames[0].mask"}},
+      {"depth_rows_zero",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth.u16.shape[0] = 0; },
+       IA,
        {"frames[0].depth"}},
-      {"depth_row_stride_zero", kDepthTargets, [](HmSetup& s) { s.frames[0].depth.u16.strides[0] = 0; }, BS,
+      {"depth_row_stride_zero",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth.u16.strides[0] = 0; },
+       BS,
        {"frames[0].depth"}},
-      {"depth_row_stride_negative", kDepthTargets,
+      {"depth_row_stride_negative",
+       kDepthTargets,
        [C, R](HmSetup& s) {  // a flipped view of the scene's depth, inside its buffer
          s.frames[0].depth.u16.data = scene().depth_mm.data() + (R - 1) * C;
          s.frames[0].depth.u16.strides[0] = -C;
        },
-       BS, {"frames[0].depth"}},
-      {"depth_rows_overlap", kDepthTargets, [C](HmSetup& s) { s.frames[0].depth.u16.strides[0] = C - 1; }, BS,
+       BS,
        {"frames[0].depth"}},
-      {"depth_f32_col_stride_zero", kDepthTargets,
+      {"depth_rows_overlap",
+       kDepthTargets,
+       [C](HmSetup& s) { s.frames[0].depth.u16.strides[0] = C - 1; },
+       BS,
+       {"frames[0].depth"}},
+      {"depth_f32_col_stride_zero",
+       kDepthTargets,
        [](HmSetup& s) {
          s.frames[0].depth = DepthImage(scene().depth_f32());
          s.frames[0].depth.f32.strides[1] = 0;
        },
-       BS, {"frames[0].depth"}},
-      {"depth_view_over_2_pow_31", kDepthTargets,
+       BS,
+       {"frames[0].depth"}},
+      {"depth_view_over_2_pow_31",
+       kDepthTargets,
        [](HmSetup& s) {
          const std::int64_t big = std::int64_t{1} << 31;
-         s.frames[0].depth.u16 = ImageView<const std::uint16_t>(scene().depth_mm.data(), {1, big}, {big, 1});
+         s.frames[0].depth.u16 =
+             ImageView<const std::uint16_t>(scene().depth_mm.data(), {1, big}, {big, 1});
          s.frames[0].mask = {};
        },
-       RL, {"frames[0].depth"}},
-      {"depth_on_cuda_outputs_on_cpu", kDepthTargets,
-       [](HmSetup& s) { s.frames[0].depth.u16.device = Device::cuda(0); }, DM, {"frames[0].depth"}},
-      {"second_frame_on_cuda", kDepthTargets,
+       RL,
+       {"frames[0].depth"}},
+      {"depth_on_cuda_outputs_on_cpu",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth.u16.device = Device::cuda(0); },
+       DM,
+       {"frames[0].depth"}},
+      {"second_frame_on_cuda",
+       kDepthTargets,
        [](HmSetup& s) {
          s.frames.push_back(s.frames[0]);
          s.frames[1].depth.u16.device = Device::cuda(0);
        },
-       DM, {"frames[1].depth"}},
-      {"depth_scale_zero", kDepthTargets, [](HmSetup& s) { s.frames[0].depth.depth_scale = 0.0; }, IA,
+       DM,
+       {"frames[1].depth"}},
+      {"depth_scale_zero",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth.depth_scale = 0.0; },
+       IA,
        {"frames[0].depth.depth_scale"}},
-      {"depth_scale_negative", kDepthTargets, [](HmSetup& s) { s.frames[0].depth.depth_scale = -0.001; }, IA,
+      {"depth_scale_negative",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth.depth_scale = -0.001; },
+       IA,
        {"frames[0].depth.depth_scale"}},
-      {"depth_scale_nan", kDepthTargets, [](HmSetup& s) { s.frames[0].depth.depth_scale = kNaN; }, IA,
+      {"depth_scale_nan",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].depth.depth_scale = kNaN; },
+       IA,
        {"frames[0].depth.depth_scale"}},
-      {"fx_nan", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fx = kNaN; }, IA, {"frames[0].intrinsics.fx"}},
-      {"fx_inf", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fx = kInf; }, IA, {"frames[0].intrinsics.fx"}},
-      {"fx_zero", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fx = 0.0; }, IA, {"frames[0].intrinsics.fx"}},
-      {"fx_negative", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fx = -585.0; }, IA,
+      {"fx_nan",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fx = kNaN; },
+       IA,
        {"frames[0].intrinsics.fx"}},
-      {"fy_nan", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fy = kNaN; }, IA, {"frames[0].intrinsics.fy"}},
-      {"fy_inf", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fy = -kInf; }, IA,
+      {"fx_inf",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fx = kInf; },
+       IA,
+       {"frames[0].intrinsics.fx"}},
+      {"fx_zero",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fx = 0.0; },
+       IA,
+       {"frames[0].intrinsics.fx"}},
+      {"fx_negative",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fx = -585.0; },
+       IA,
+       {"frames[0].intrinsics.fx"}},
+      {"fy_nan",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fy = kNaN; },
+       IA,
        {"frames[0].intrinsics.fy"}},
-      {"fy_zero", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fy = 0.0; }, IA, {"frames[0].intrinsics.fy"}},
-      {"fy_negative", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.fy = -1.0; }, IA,
+      {"fy_inf",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fy = -kInf; },
+       IA,
        {"frames[0].intrinsics.fy"}},
-      {"cx_nan", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.cx = kNaN; }, IA, {"frames[0].intrinsics.cx"}},
-      {"cx_inf", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.cx = kInf; }, IA, {"frames[0].intrinsics.cx"}},
-      {"cy_nan", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.cy = kNaN; }, IA, {"frames[0].intrinsics.cy"}},
-      {"cy_neg_inf", kDepthTargets, [](HmSetup& s) { s.frames[0].intrinsics.cy = -kInf; }, IA,
+      {"fy_zero",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fy = 0.0; },
+       IA,
+       {"frames[0].intrinsics.fy"}},
+      {"fy_negative",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.fy = -1.0; },
+       IA,
+       {"frames[0].intrinsics.fy"}},
+      {"cx_nan",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.cx = kNaN; },
+       IA,
+       {"frames[0].intrinsics.cx"}},
+      {"cx_inf",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.cx = kInf; },
+       IA,
+       {"frames[0].intrinsics.cx"}},
+      {"cy_nan",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.cy = kNaN; },
+       IA,
        {"frames[0].intrinsics.cy"}},
-      {"second_frame_fx_zero", kDepthTargets,
+      {"cy_neg_inf",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].intrinsics.cy = -kInf; },
+       IA,
+       {"frames[0].intrinsics.cy"}},
+      {"second_frame_fx_zero",
+       kDepthTargets,
        [](HmSetup& s) {
          s.frames.push_back(s.frames[0]);
          s.frames[1].intrinsics.fx = 0.0;
        },
-       IA, {"frames[1].intrinsics.fx"}},
-      {"pose_rotation_scaled_1_01", kDepthTargets, [](HmSetup& s) { scale_pose(s, 1.01); }, IA, {"frames[0].T_W_C"}},
-      {"pose_rotation_scaled_1_0006", kDepthTargets, [](HmSetup& s) { scale_pose(s, 1.0006); }, IA,
+       IA,
+       {"frames[1].intrinsics.fx"}},
+      {"pose_rotation_scaled_1_01",
+       kDepthTargets,
+       [](HmSetup& s) { scale_pose(s, 1.01); },
+       IA,
+       {"frames[0].T_W_C"}},
+      {"pose_rotation_scaled_1_0006",
+       kDepthTargets,
+       [](HmSetup& s) { scale_pose(s, 1.0006); },
+       IA,
        {"frames[0].T_W_C"}},  // |R R^T - I| = 1.2e-3, just over the tolerance
-      {"pose_shear", kDepthTargets,
+      {"pose_shear",
+       kDepthTargets,
        [](HmSetup& s) {
          Eigen::Matrix3d shear = Eigen::Matrix3d::Identity();
          shear(0, 1) = 0.01;
          s.frames[0].T_W_C.matrix().topLeftCorner<3, 3>() = s.frames[0].T_W_C.linear() * shear;
        },
-       IA, {"frames[0].T_W_C"}},
-      {"pose_reflection", kDepthTargets,
-       [](HmSetup& s) { s.frames[0].T_W_C.matrix().col(0).head<3>() *= -1.0; }, IA, {"frames[0].T_W_C"}},
-      {"pose_rotation_nan", kDepthTargets, [](HmSetup& s) { s.frames[0].T_W_C.matrix()(1, 2) = kNaN; }, IA,
+       IA,
        {"frames[0].T_W_C"}},
-      {"pose_translation_inf", kDepthTargets, [](HmSetup& s) { s.frames[0].T_W_C.matrix()(2, 3) = kInf; }, IA,
+      {"pose_reflection",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].T_W_C.matrix().col(0).head<3>() *= -1.0; },
+       IA,
        {"frames[0].T_W_C"}},
-      {"pose_last_row_not_0001", kDepthTargets, [](HmSetup& s) { s.frames[0].T_W_C.matrix()(3, 0) = 0.01; }, IA,
+      {"pose_rotation_nan",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].T_W_C.matrix()(1, 2) = kNaN; },
+       IA,
        {"frames[0].T_W_C"}},
-      {"pose_last_row_w_2", kDepthTargets, [](HmSetup& s) { s.frames[0].T_W_C.matrix()(3, 3) = 2.0; }, IA,
+      {"pose_translation_inf",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].T_W_C.matrix()(2, 3) = kInf; },
+       IA,
        {"frames[0].T_W_C"}},
-      {"second_frame_pose_not_rigid", kDepthTargets,
+      {"pose_last_row_not_0001",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].T_W_C.matrix()(3, 0) = 0.01; },
+       IA,
+       {"frames[0].T_W_C"}},
+      {"pose_last_row_w_2",
+       kDepthTargets,
+       [](HmSetup& s) { s.frames[0].T_W_C.matrix()(3, 3) = 2.0; },
+       IA,
+       {"frames[0].T_W_C"}},
+      {"second_frame_pose_not_rigid",
+       kDepthTargets,
        [](HmSetup& s) {
          s.frames.push_back(s.frames[0]);
          s.frames[1].T_W_C.matrix().topLeftCorner<3, 3>() *= 1.01;
        },
-       IA, {"frames[1].T_W_C"}},
+       IA,
+       {"frames[1].T_W_C"}},
 
       // ---- points (heightmap_from_points / make_heightmap(points, ...)) ----
       {"points_null", kPointTargets, [](HmSetup& s) { s.points.data = nullptr; }, NP, {"points_W"}},
-      {"points_zero_rows", kPointTargets, [](HmSetup& s) { s.points.shape[0] = 0; }, IA, {"points_W"}},
-      {"points_four_columns", kPointTargets,
-       [](HmSetup& s) { s.points = PointsView<const float>(points_xyz().data(), {kPoints, 4}, {4, 1}); }, SM,
+      {"points_zero_rows",
+       kPointTargets,
+       [](HmSetup& s) { s.points.shape[0] = 0; },
+       IA,
        {"points_W"}},
-      {"points_two_columns", kPointTargets, [](HmSetup& s) { s.points.shape[1] = 2; }, SM, {"points_W"}},
-      {"points_row_stride_zero", kPointTargets, [](HmSetup& s) { s.points.strides[0] = 0; }, BS, {"points_W"}},
-      {"points_row_stride_negative", kPointTargets,
+      {"points_four_columns",
+       kPointTargets,
+       [](HmSetup& s) {
+         s.points = PointsView<const float>(points_xyz().data(), {kPoints, 4}, {4, 1});
+       },
+       SM,
+       {"points_W"}},
+      {"points_two_columns",
+       kPointTargets,
+       [](HmSetup& s) { s.points.shape[1] = 2; },
+       SM,
+       {"points_W"}},
+      {"points_row_stride_zero",
+       kPointTargets,
+       [](HmSetup& s) { s.points.strides[0] = 0; },
+       BS,
+       {"points_W"}},
+      {"points_row_stride_negative",
+       kPointTargets,
        [](HmSetup& s) {
          s.points.data = points_xyz().data() + 3 * (kPoints - 1);
          s.points.strides[0] = -3;
        },
-       BS, {"points_W"}},
-      {"points_rows_overlap", kPointTargets, [](HmSetup& s) { s.points.strides[0] = 2; }, BS, {"points_W"}},
-      {"points_col_stride_zero", kPointTargets, [](HmSetup& s) { s.points.strides[1] = 0; }, BS, {"points_W"}},
-      {"points_over_2_pow_31", kPointTargets,
+       BS,
+       {"points_W"}},
+      {"points_rows_overlap",
+       kPointTargets,
+       [](HmSetup& s) { s.points.strides[0] = 2; },
+       BS,
+       {"points_W"}},
+      {"points_col_stride_zero",
+       kPointTargets,
+       [](HmSetup& s) { s.points.strides[1] = 0; },
+       BS,
+       {"points_W"}},
+      {"points_over_2_pow_31",
+       kPointTargets,
        [](HmSetup& s) {
          s.points.shape[0] = std::int64_t{1} << 31;
          s.point_mask = {};
        },
-       RL, {"points_W"}},
-      {"points_on_cuda_outputs_on_cpu", kPointTargets, [](HmSetup& s) { s.points.device = Device::cuda(0); }, DM,
+       RL,
        {"points_W"}},
-      {"point_mask_short", kPointTargets, [](HmSetup& s) { s.point_mask.shape[0] = kPoints - 1; }, SM, {"point_mask"}},
-      {"point_mask_long", kPointTargets, [](HmSetup& s) { s.point_mask.shape[0] = kPoints + 1; }, SM, {"point_mask"}},
-      {"point_mask_stride_zero", kPointTargets, [](HmSetup& s) { s.point_mask.strides[0] = 0; }, BS, {"point_mask"}},
-      {"point_mask_stride_negative", kPointTargets,
+      {"points_on_cuda_outputs_on_cpu",
+       kPointTargets,
+       [](HmSetup& s) { s.points.device = Device::cuda(0); },
+       DM,
+       {"points_W"}},
+      {"point_mask_short",
+       kPointTargets,
+       [](HmSetup& s) { s.point_mask.shape[0] = kPoints - 1; },
+       SM,
+       {"point_mask"}},
+      {"point_mask_long",
+       kPointTargets,
+       [](HmSetup& s) { s.point_mask.shape[0] = kPoints + 1; },
+       SM,
+       {"point_mask"}},
+      {"point_mask_stride_zero",
+       kPointTargets,
+       [](HmSetup& s) { s.point_mask.strides[0] = 0; },
+       BS,
+       {"point_mask"}},
+      {"point_mask_stride_negative",
+       kPointTargets,
        [](HmSetup& s) {
          s.point_mask.data = points_mask().data() + (kPoints - 1);
          s.point_mask.strides[0] = -1;
        },
-       BS, {"point_mask"}},
-      {"point_mask_zero_length", kPointTargets, [](HmSetup& s) { s.point_mask.shape[0] = 0; }, IA, {"point_mask"}},
-      {"point_mask_on_other_device", kPointTargets, [](HmSetup& s) { s.point_mask.device = Device::cuda(0); }, DM,
+       BS,
+       {"point_mask"}},
+      {"point_mask_zero_length",
+       kPointTargets,
+       [](HmSetup& s) { s.point_mask.shape[0] = 0; },
+       IA,
+       {"point_mask"}},
+      {"point_mask_on_other_device",
+       kPointTargets,
+       [](HmSetup& s) { s.point_mask.device = Device::cuda(0); },
+       DM,
        {"point_mask"}},
   };
   return v;
@@ -444,7 +728,9 @@ TEST_P(BadInputHeightmap, ThrowsNamesArgumentAndWritesNothing) {
 }
 
 INSTANTIATE_TEST_SUITE_P(BadInput, BadInputHeightmap, ::testing::ValuesIn(heightmap_params()),
-                         [](const ::testing::TestParamInfo<Param>& info) { return info.param.name; });
+                         [](const ::testing::TestParamInfo<Param>& info) {
+                           return info.param.name;
+                         });
 
 // ---- controls and inputs that must be accepted -------------------------------------------------
 
@@ -500,9 +786,7 @@ TEST(BadInputControl, ValidMakeHeightmapCallsSucceed) {
 TEST(BadInputAccepted, SlightlyNonOrthonormalPose) {
   HmSetup s;
   Eigen::Matrix3d E;
-  E << 8.0e-5, 2.0e-5, -1.0e-5,
-       2.0e-5, -6.0e-5, 3.0e-5,
-       -1.0e-5, 3.0e-5, 4.0e-5;
+  E << 8.0e-5, 2.0e-5, -1.0e-5, 2.0e-5, -6.0e-5, 3.0e-5, -1.0e-5, 3.0e-5, 4.0e-5;
   const Eigen::Matrix3d R = (Eigen::Matrix3d::Identity() + E) * s.frames[0].T_W_C.linear();
   s.frames[0].T_W_C.matrix().topLeftCorner<3, 3>() = R;
   const double err = (R * R.transpose() - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff();
@@ -516,14 +800,16 @@ TEST(BadInputAccepted, SlightlyNonOrthonormalPose) {
 // The real 7-Scenes poses (camera-to-world, from KinectFusion) are all accepted.
 TEST(BadInputAccepted, SevenScenesPoses) {
   const std::string dir = testdata::sevenscenes_dir();
-  if (dir.empty()) GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
+  if (dir.empty())
+    GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
   const auto frames = testdata::load_rgbd_folder(dir, 8);
   ASSERT_FALSE(frames.empty());
   const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
   double worst = 0.0;
   for (const auto& fr : frames) {
     const Eigen::Matrix3d R = fr.T_W_C.linear();
-    worst = std::max(worst, (R * R.transpose() - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff());
+    worst =
+        std::max(worst, (R * R.transpose() - Eigen::Matrix3d::Identity()).cwiseAbs().maxCoeff());
     EXPECT_TRUE(is_rigid(fr.T_W_C)) << fr.stem;
     HeightmapSpec spec;
     spec.center_x = fr.T_W_C.translation().x();
@@ -539,7 +825,8 @@ TEST(BadInputAccepted, SevenScenesPoses) {
     EXPECT_FALSE(AllFloatsAre(h, kSentinelF, "height")) << fr.stem;
   }
   EXPECT_GT(worst, 1e-5) << "the poses are expected to be slightly non-orthonormal";
-  std::cout << "worst |R R^T - I| over the first " << frames.size() << " 7-Scenes poses: " << worst << "\n";
+  std::cout << "worst |R R^T - I| over the first " << frames.size() << " 7-Scenes poses: " << worst
+            << "\n";
 }
 
 TEST(BadInputAccepted, PoseJustInsideTolerance) {
@@ -601,7 +888,9 @@ struct DiffSetup {
   }
   DiffSetup(const DiffSetup&) = delete;
   DiffSetup& operator=(const DiffSetup&) = delete;
-  HeightmapDifference run() const { return heightmap_difference(vb, va, veb, vea, cell_size, threshold, vchanged); }
+  HeightmapDifference run() const {
+    return heightmap_difference(vb, va, veb, vea, cell_size, threshold, vchanged);
+  }
 };
 
 struct DiffCase {
@@ -614,28 +903,47 @@ struct DiffCase {
 void PrintTo(const DiffCase& c, std::ostream* os) { *os << c.name; }
 
 std::vector<DiffCase> difference_cases() {
-  const ErrorCode IA = ErrorCode::kInvalidArgument, NP = ErrorCode::kNullPointer, BS = ErrorCode::kBadStride,
-                  SM = ErrorCode::kShapeMismatch, DM = ErrorCode::kDeviceMismatch;
+  const ErrorCode IA = ErrorCode::kInvalidArgument, NP = ErrorCode::kNullPointer,
+                  BS = ErrorCode::kBadStride, SM = ErrorCode::kShapeMismatch,
+                  DM = ErrorCode::kDeviceMismatch;
   return {
       {"before_null", [](DiffSetup& s) { s.vb.data = nullptr; }, NP, {"before"}},
       {"after_null", [](DiffSetup& s) { s.va.data = nullptr; }, NP, {"after"}},
       {"before_zero_rows", [](DiffSetup& s) { s.vb.shape[0] = 0; }, IA, {"before"}},
       {"after_rows_mismatch", [](DiffSetup& s) { s.va.shape[0] += 1; }, SM, {"after"}},
       {"after_cols_mismatch", [](DiffSetup& s) { s.va.shape[1] -= 1; }, SM, {"after"}},
-      {"before_larger_than_rest", [](DiffSetup& s) { s.vb.shape[1] += 1, s.vb.strides[0] += 1; }, SM, {"after"}},
-      {"exclude_before_mismatch", [](DiffSetup& s) { s.veb.shape[0] -= 1; }, SM, {"exclude_before"}},
-      {"exclude_after_mismatch", [](DiffSetup& s) { s.vea.shape[1] += 1, s.vea.strides[0] += 1; }, SM,
+      {"before_larger_than_rest",
+       [](DiffSetup& s) { s.vb.shape[1] += 1, s.vb.strides[0] += 1; },
+       SM,
+       {"after"}},
+      {"exclude_before_mismatch",
+       [](DiffSetup& s) { s.veb.shape[0] -= 1; },
+       SM,
+       {"exclude_before"}},
+      {"exclude_after_mismatch",
+       [](DiffSetup& s) { s.vea.shape[1] += 1, s.vea.strides[0] += 1; },
+       SM,
        {"exclude_after"}},
-      {"changed_mask_mismatch", [](DiffSetup& s) { s.vchanged.shape[0] += 1; }, SM, {"changed_mask"}},
+      {"changed_mask_mismatch",
+       [](DiffSetup& s) { s.vchanged.shape[0] += 1; },
+       SM,
+       {"changed_mask"}},
       {"before_row_stride_negative",
        [](DiffSetup& s) {
          s.vb.data = s.before.data() + (kDRows - 1) * kDCols;
          s.vb.strides[0] = -kDCols;
        },
-       BS, {"before"}},
+       BS,
+       {"before"}},
       {"after_rows_overlap", [](DiffSetup& s) { s.va.strides[0] = kDCols - 1; }, BS, {"after"}},
-      {"changed_mask_row_stride_zero", [](DiffSetup& s) { s.vchanged.strides[0] = 0; }, BS, {"changed_mask"}},
-      {"exclude_after_col_stride_zero", [](DiffSetup& s) { s.vea.strides[1] = 0; }, BS, {"exclude_after"}},
+      {"changed_mask_row_stride_zero",
+       [](DiffSetup& s) { s.vchanged.strides[0] = 0; },
+       BS,
+       {"changed_mask"}},
+      {"exclude_after_col_stride_zero",
+       [](DiffSetup& s) { s.vea.strides[1] = 0; },
+       BS,
+       {"exclude_after"}},
       {"threshold_negative", [](DiffSetup& s) { s.threshold = -0.01; }, IA, {"threshold"}},
       {"threshold_nan", [](DiffSetup& s) { s.threshold = kNaN; }, IA, {"threshold"}},
       {"threshold_inf", [](DiffSetup& s) { s.threshold = kInf; }, IA, {"threshold"}},
@@ -643,15 +951,22 @@ std::vector<DiffCase> difference_cases() {
       {"cell_size_negative", [](DiffSetup& s) { s.cell_size = -0.004; }, IA, {"cell_size"}},
       {"cell_size_nan", [](DiffSetup& s) { s.cell_size = kNaN; }, IA, {"cell_size"}},
       {"after_on_other_device", [](DiffSetup& s) { s.va.device = Device::cuda(0); }, DM, {"after"}},
-      {"exclude_before_on_other_device", [](DiffSetup& s) { s.veb.device = Device::cuda(0); }, DM,
+      {"exclude_before_on_other_device",
+       [](DiffSetup& s) { s.veb.device = Device::cuda(0); },
+       DM,
        {"exclude_before"}},
-      {"changed_mask_on_other_device", [](DiffSetup& s) { s.vchanged.device = Device::cuda(0); }, DM,
+      {"changed_mask_on_other_device",
+       [](DiffSetup& s) { s.vchanged.device = Device::cuda(0); },
+       DM,
        {"changed_mask"}},
       {"everything_on_unavailable_cuda",
        [](DiffSetup& s) {
-         s.vb.device = s.va.device = s.veb.device = s.vea.device = s.vchanged.device = Device::cuda(0);
+         s.vb.device = s.va.device = s.veb.device = s.vea.device = s.vchanged.device =
+             Device::cuda(0);
        },
-       ErrorCode::kDeviceUnavailable, {"before", "cuda:0"}, true},
+       ErrorCode::kDeviceUnavailable,
+       {"before", "cuda:0"},
+       true},
   };
 }
 
@@ -668,7 +983,9 @@ TEST_P(BadInputDifference, ThrowsNamesArgumentAndWritesNothing) {
 }
 
 INSTANTIATE_TEST_SUITE_P(BadInput, BadInputDifference, ::testing::ValuesIn(difference_cases()),
-                         [](const ::testing::TestParamInfo<DiffCase>& info) { return info.param.name; });
+                         [](const ::testing::TestParamInfo<DiffCase>& info) {
+                           return info.param.name;
+                         });
 
 TEST(BadInputControl, ValidDifferenceWritesChangedMask) {
   DiffSetup s;
@@ -677,8 +994,10 @@ TEST(BadInputControl, ValidDifferenceWritesChangedMask) {
   EXPECT_FALSE(AllBytesAre(s.changed_buf, kSentinelB, "changed_mask buffer"));
   EXPECT_GT(d.changed_cells, 0);
   EXPECT_EQ(d.compared_cells, kDRows * kDCols - 1);
-  for (int i = 0; i < kDRows * kDCols; ++i) ASSERT_TRUE(s.changed_buf[i] == 0 || s.changed_buf[i] == 1) << i;
-  for (std::size_t i = kDRows * kDCols; i < s.changed_buf.size(); ++i) ASSERT_EQ(s.changed_buf[i], kSentinelB);
+  for (int i = 0; i < kDRows * kDCols; ++i)
+    ASSERT_TRUE(s.changed_buf[i] == 0 || s.changed_buf[i] == 1) << i;
+  for (std::size_t i = kDRows * kDCols; i < s.changed_buf.size(); ++i)
+    ASSERT_EQ(s.changed_buf[i], kSentinelB);
   // A zero threshold is allowed (every cell that differs at all counts).
   s.threshold = 0.0;
   ASSERT_NO_THROW(d = s.run());
@@ -702,7 +1021,8 @@ struct FillSetup {
     for (int r = 0; r < kFRows; ++r)
       for (int c = 0; c < kFCols; ++c) height[r * kFCols + c] = 0.1f + 0.002f * r - 0.001f * c;
     for (int r = 4; r < 8; ++r)
-      for (int c = 5; c < 10; ++c) height[r * kFCols + c] = 0.0f, observed[r * kFCols + c] = 0;  // enclosed hole
+      for (int c = 5; c < 10; ++c)
+        height[r * kFCols + c] = 0.0f, observed[r * kFCols + c] = 0;  // enclosed hole
     vh = image_view(height.data(), kFRows, kFCols);
     vo = image_view<const std::uint8_t>(observed.data(), kFRows, kFCols);
   }
@@ -719,8 +1039,9 @@ struct FillCase {
 void PrintTo(const FillCase& c, std::ostream* os) { *os << c.name; }
 
 std::vector<FillCase> fill_cases() {
-  const ErrorCode IA = ErrorCode::kInvalidArgument, NP = ErrorCode::kNullPointer, BS = ErrorCode::kBadStride,
-                  SM = ErrorCode::kShapeMismatch, DM = ErrorCode::kDeviceMismatch;
+  const ErrorCode IA = ErrorCode::kInvalidArgument, NP = ErrorCode::kNullPointer,
+                  BS = ErrorCode::kBadStride, SM = ErrorCode::kShapeMismatch,
+                  DM = ErrorCode::kDeviceMismatch;
   return {
       {"observed_rows_mismatch", [](FillSetup& s) { s.vo.shape[0] += 1; }, SM, {"observed"}},
       {"observed_cols_mismatch", [](FillSetup& s) { s.vo.shape[1] -= 1; }, SM, {"observed"}},
@@ -734,15 +1055,21 @@ std::vector<FillCase> fill_cases() {
          s.vo.data = s.observed.data() + (kFRows - 1) * kFCols;
          s.vo.strides[0] = -kFCols;
        },
-       BS, {"observed"}},
-      {"observed_on_other_device", [](FillSetup& s) { s.vo.device = Device::cuda(0); }, DM, {"observed"}},
-      // Host views only (supports(kHeightmapFillHoles, cuda) is false), whether or not a GPU exists.
+       BS,
+       {"observed"}},
+      {"observed_on_other_device",
+       [](FillSetup& s) { s.vo.device = Device::cuda(0); },
+       DM,
+       {"observed"}},
+      // Host views only (supports(kHeightmapFillHoles, cuda) is false), whether or not a GPU
+      // exists.
       {"views_on_cuda",
        [](FillSetup& s) {
          s.vh.device = Device::cuda(0);
          s.vo.device = Device::cuda(0);
        },
-       ErrorCode::kUnsupported, {"height", "cuda:0"}},
+       ErrorCode::kUnsupported,
+       {"height", "cuda:0"}},
   };
 }
 
@@ -762,7 +1089,9 @@ TEST_P(BadInputFillHoles, ThrowsNamesArgumentAndWritesNothing) {
 }
 
 INSTANTIATE_TEST_SUITE_P(BadInput, BadInputFillHoles, ::testing::ValuesIn(fill_cases()),
-                         [](const ::testing::TestParamInfo<FillCase>& info) { return info.param.name; });
+                         [](const ::testing::TestParamInfo<FillCase>& info) {
+                           return info.param.name;
+                         });
 
 TEST(BadInputControl, ValidFillHolesModifiesHeight) {
   FillSetup s;
@@ -771,7 +1100,8 @@ TEST(BadInputControl, ValidFillHolesModifiesHeight) {
   ASSERT_NO_THROW(filled = fill_heightmap_holes(s.vh, s.vo));
   EXPECT_EQ(filled, 4 * 5);
   EXPECT_NE(s.height, height_before);
-  EXPECT_NEAR(s.height[5 * kFCols + 7], 0.1f + 0.002f * 5 - 0.001f * 7, 1e-5);  // the plane, reproduced
+  EXPECT_NEAR(s.height[5 * kFCols + 7], 0.1f + 0.002f * 5 - 0.001f * 7,
+              1e-5);  // the plane, reproduced
 }
 
 }  // namespace
@@ -783,9 +1113,10 @@ TEST(BadInputFloat32Range, RefusedWithNamedArgumentAndNoWrite) {
   struct Case {
     const char* what;
     double fx, cx, scale, tx, cell;
-  } cases[] = {{"fx tiny", 1e-300, 40, 0.001, 0, 0.004},     {"cx huge", 500, 1e300, 0.001, 0, 0.004},
-               {"scale tiny", 500, 40, 1e-300, 0, 0.004},    {"scale huge", 500, 40, 1e300, 0, 0.004},
-               {"translation huge", 500, 40, 0.001, 1e300, 0.004}, {"cell tiny", 500, 40, 0.001, 0, 1e-40}};
+  } cases[] = {
+      {"fx tiny", 1e-300, 40, 0.001, 0, 0.004},           {"cx huge", 500, 1e300, 0.001, 0, 0.004},
+      {"scale tiny", 500, 40, 1e-300, 0, 0.004},          {"scale huge", 500, 40, 1e300, 0, 0.004},
+      {"translation huge", 500, 40, 0.001, 1e300, 0.004}, {"cell tiny", 500, 40, 0.001, 0, 1e-40}};
   for (const Case& c : cases) {
     pilekit::CameraIntrinsics K{c.fx, c.fx, c.cx, 30};
     pilekit::Transform T = s.T_W_C;
@@ -794,13 +1125,15 @@ TEST(BadInputFloat32Range, RefusedWithNamedArgumentAndNoWrite) {
     spec.cell_size = c.cell;
     std::vector<float> h(128 * 128, -7.0f);
     try {
-      pilekit::heightmap_from_depth({pilekit::DepthFrame{pilekit::DepthImage(s.depth_u16(), c.scale), {}, K, T}}, spec,
-                                    {pilekit::image_view(h.data(), 128, 128), {}, {}});
+      pilekit::heightmap_from_depth(
+          {pilekit::DepthFrame{pilekit::DepthImage(s.depth_u16(), c.scale), {}, K, T}}, spec,
+          {pilekit::image_view(h.data(), 128, 128), {}, {}});
       ADD_FAILURE() << c.what << ": accepted";
     } catch (const pilekit::Error& e) {
       EXPECT_EQ(e.code(), pilekit::ErrorCode::kInvalidArgument) << c.what;
       const std::string msg = e.what();
-      EXPECT_TRUE(msg.find("frames[0]") != std::string::npos || msg.find("spec.cell_size") != std::string::npos)
+      EXPECT_TRUE(msg.find("frames[0]") != std::string::npos ||
+                  msg.find("spec.cell_size") != std::string::npos)
           << c.what << ": " << msg;
     }
     for (float v : h) ASSERT_EQ(v, -7.0f) << c.what;

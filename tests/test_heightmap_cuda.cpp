@@ -12,24 +12,30 @@ using namespace pilekit;
 
 namespace {
 
-#define SKIP_WITHOUT_GPU()                                                                               \
-  if (!Device::cuda(0).is_available())                                                                   \
-  GTEST_SKIP() << "no CUDA device (" << (built_with_cuda() ? "the CUDA runtime reports none or no driver" \
-                                                            : "pilekit built without CUDA")              \
+#define SKIP_WITHOUT_GPU()                                                          \
+  if (!Device::cuda(0).is_available())                                              \
+  GTEST_SKIP() << "no CUDA device ("                                                \
+               << (built_with_cuda() ? "the CUDA runtime reports none or no driver" \
+                                     : "pilekit built without CUDA")                \
                << "): CUDA heightmap tests skipped"
 
 struct GpuOut {
   DeviceBuffer<float> height;
   DeviceBuffer<std::uint8_t> mask, observed;
   GpuOut(int rows, int cols)
-      : height(rows * cols, Device::cuda(0)), mask(rows * cols, Device::cuda(0)), observed(rows * cols, Device::cuda(0)) {}
-  HeightmapOutput view(int rows, int cols) { return {height.image(rows, cols), mask.image(rows, cols), observed.image(rows, cols)}; }
+      : height(rows * cols, Device::cuda(0)),
+        mask(rows * cols, Device::cuda(0)),
+        observed(rows * cols, Device::cuda(0)) {}
+  HeightmapOutput view(int rows, int cols) {
+    return {height.image(rows, cols), mask.image(rows, cols), observed.image(rows, cols)};
+  }
   void expect_equal(const Heightmap& cpu, const char* what) const {
     const auto h = height.to_host();
     const auto m = mask.to_host();
     const auto o = observed.to_host();
     ASSERT_EQ(h.size(), cpu.height.size());
-    EXPECT_EQ(std::memcmp(h.data(), cpu.height.data(), h.size() * sizeof(float)), 0) << what << ": height differs";
+    EXPECT_EQ(std::memcmp(h.data(), cpu.height.data(), h.size() * sizeof(float)), 0)
+        << what << ": height differs";
     EXPECT_EQ(m, cpu.mask) << what << ": mask differs";
     EXPECT_EQ(o, cpu.observed) << what << ": observed differs";
   }
@@ -52,9 +58,12 @@ TEST(HeightmapCuda, DepthU16WithMaskMatchesCpuBitExact) {
   auto mask = DeviceBuffer<std::uint8_t>::from_host(s.mask, gpu);
   for (auto spec : {HeightmapSpec::safepicking(0, 0), HeightmapSpec::reorientbot(0.03, 0.01)}) {
     GpuOut out(spec.rows, spec.cols);
-    heightmap_from_depth({DepthFrame{DepthImage(depth.image(s.rows, s.cols)), mask.image(s.rows, s.cols), s.K, s.T_W_C}},
+    heightmap_from_depth({DepthFrame{DepthImage(depth.image(s.rows, s.cols)),
+                                     mask.image(s.rows, s.cols), s.K, s.T_W_C}},
                          spec, out.view(spec.rows, spec.cols));
-    out.expect_equal(make_heightmap({DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}}, spec), "u16");
+    out.expect_equal(
+        make_heightmap({DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}}, spec),
+        "u16");
   }
 }
 
@@ -74,7 +83,8 @@ TEST(HeightmapCuda, F32MultiViewAndPointsMatchCpuBitExact) {
                                    DepthFrame{DepthImage(b.depth_f32()), {}, b.K, b.T_W_C}},
                                   spec),
                    "f32 two views");
-  const std::vector<float> xyz = reference::backproject(DepthFrame{DepthImage(a.depth_f32()), {}, a.K, a.T_W_C});
+  const std::vector<float> xyz =
+      reference::backproject(DepthFrame{DepthImage(a.depth_f32()), {}, a.K, a.T_W_C});
   const std::int64_t n = static_cast<std::int64_t>(xyz.size() / 3);
   auto dxyz = DeviceBuffer<float>::from_host(xyz, gpu);
   GpuOut pout(spec.rows, spec.cols);
@@ -85,7 +95,8 @@ TEST(HeightmapCuda, F32MultiViewAndPointsMatchCpuBitExact) {
 TEST(HeightmapCuda, SevenScenesFrameMatchesCpuBitExact) {
   SKIP_WITHOUT_GPU();
   const std::string dir = testdata::sevenscenes_dir();
-  if (dir.empty()) GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
+  if (dir.empty())
+    GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
   const auto frames = testdata::load_rgbd_folder(dir, 4);
   const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
   HeightmapSpec spec;
@@ -97,9 +108,11 @@ TEST(HeightmapCuda, SevenScenesFrameMatchesCpuBitExact) {
   spec.z_max = 5;
   std::vector<DeviceBuffer<std::uint16_t>> bufs;
   std::vector<DepthFrame> gpu_frames, cpu_frames;
-  for (const auto& f : frames) bufs.push_back(DeviceBuffer<std::uint16_t>::from_host(f.depth, Device::cuda(0)));
+  for (const auto& f : frames)
+    bufs.push_back(DeviceBuffer<std::uint16_t>::from_host(f.depth, Device::cuda(0)));
   for (std::size_t i = 0; i < frames.size(); ++i) {
-    gpu_frames.push_back(DepthFrame{DepthImage(bufs[i].image(frames[i].rows, frames[i].cols)), {}, K, frames[i].T_W_C});
+    gpu_frames.push_back(DepthFrame{
+        DepthImage(bufs[i].image(frames[i].rows, frames[i].cols)), {}, K, frames[i].T_W_C});
     cpu_frames.push_back(DepthFrame{DepthImage(frames[i].view()), {}, K, frames[i].T_W_C});
   }
   GpuOut out(spec.rows, spec.cols);
@@ -115,20 +128,22 @@ TEST(HeightmapCuda, HoleFillingAndDifferenceMatchCpu) {
   HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
   spec.fill_holes = true;
   GpuOut out(spec.rows, spec.cols);
-  heightmap_from_depth({DepthFrame{DepthImage(depth.image(s.rows, s.cols)), {}, s.K, s.T_W_C}}, spec,
-                       {out.height.image(128, 128), {}, {}});
-  const Heightmap cpu = make_heightmap({DepthFrame{DepthImage(s.depth_u16()), {}, s.K, s.T_W_C}}, spec);
+  heightmap_from_depth({DepthFrame{DepthImage(depth.image(s.rows, s.cols)), {}, s.K, s.T_W_C}},
+                       spec, {out.height.image(128, 128), {}, {}});
+  const Heightmap cpu =
+      make_heightmap({DepthFrame{DepthImage(s.depth_u16()), {}, s.K, s.T_W_C}}, spec);
   EXPECT_EQ(out.height.to_host(), cpu.height);
   std::vector<float> after = cpu.height;
   for (std::size_t i = 0; i < after.size(); i += 11) after[i] += 0.03f;
   auto b = DeviceBuffer<float>::from_host(cpu.height, gpu);
   auto a = DeviceBuffer<float>::from_host(after, gpu);
   DeviceBuffer<std::uint8_t> changed(128 * 128, gpu);
-  const auto dg = heightmap_difference(b.image(128, 128), a.image(128, 128), {}, {}, 0.004, 0.01, changed.image(128, 128));
+  const auto dg = heightmap_difference(b.image(128, 128), a.image(128, 128), {}, {}, 0.004, 0.01,
+                                       changed.image(128, 128));
   std::vector<std::uint8_t> changed_cpu(128 * 128);
   const auto dc = heightmap_difference(image_view<const float>(cpu.height.data(), 128, 128),
-                                       image_view<const float>(after.data(), 128, 128), {}, {}, 0.004, 0.01,
-                                       image_view(changed_cpu.data(), 128, 128));
+                                       image_view<const float>(after.data(), 128, 128), {}, {},
+                                       0.004, 0.01, image_view(changed_cpu.data(), 128, 128));
   EXPECT_EQ(dg.changed_cells, dc.changed_cells);
   EXPECT_EQ(dg.volume_litres, dc.volume_litres);
   EXPECT_EQ(changed.to_host(), changed_cpu);

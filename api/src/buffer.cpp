@@ -12,25 +12,30 @@
 namespace pilekit {
 
 namespace {
-constexpr std::size_t kMaxBufferBytes = std::size_t{1} << 40;  // 1 TiB: refuse absurd sizes up front
+constexpr std::size_t kMaxBufferBytes = std::size_t{1}
+                                        << 40;  // 1 TiB: refuse absurd sizes up front
 
 void check_range(std::size_t offset, std::size_t bytes, std::size_t size, const char* what) {
   if (offset > size || bytes > size - offset)
-    detail::fail(ErrorCode::kInvalidArgument, std::string(what) + ": " + detail::str(bytes) + " bytes at offset " +
-                                                  detail::str(offset) + " exceed the buffer's " + detail::str(size) +
-                                                  " bytes");
+    detail::fail(ErrorCode::kInvalidArgument,
+                 std::string(what) + ": " + detail::str(bytes) + " bytes at offset " +
+                     detail::str(offset) + " exceed the buffer's " + detail::str(size) + " bytes");
 }
 }  // namespace
 
 RawBuffer::RawBuffer(std::size_t bytes, Device device) : device_(device) {
   if (!device.is_available())
-    detail::fail(ErrorCode::kDeviceUnavailable, "RawBuffer: device " + device.str() + " is not available");
+    detail::fail(ErrorCode::kDeviceUnavailable,
+                 "RawBuffer: device " + device.str() + " is not available");
   if (bytes > kMaxBufferBytes)
-    detail::fail(ErrorCode::kResourceLimit, "RawBuffer: bytes = " + detail::str(bytes) + " exceeds the 1 TiB limit");
+    detail::fail(ErrorCode::kResourceLimit,
+                 "RawBuffer: bytes = " + detail::str(bytes) + " exceeds the 1 TiB limit");
   if (bytes == 0) return;
   if (device.is_cpu()) {
     ptr_ = std::malloc(bytes);
-    if (!ptr_) detail::fail(ErrorCode::kOutOfMemory, "RawBuffer: cannot allocate " + detail::str(bytes) + " host bytes");
+    if (!ptr_)
+      detail::fail(ErrorCode::kOutOfMemory,
+                   "RawBuffer: cannot allocate " + detail::str(bytes) + " host bytes");
   } else {
 #ifdef PILEKIT_HAS_CUDA
     ptr_ = cuda::malloc_device(bytes, device.index());
@@ -113,7 +118,8 @@ void RawBuffer::zero() {
 void synchronize(Device device) {
   if (device.is_cpu()) return;
   if (!device.is_available())
-    detail::fail(ErrorCode::kDeviceUnavailable, "synchronize: device " + device.str() + " is not available");
+    detail::fail(ErrorCode::kDeviceUnavailable,
+                 "synchronize: device " + device.str() + " is not available");
 #ifdef PILEKIT_HAS_CUDA
   cuda::synchronize(device.index());
 #endif

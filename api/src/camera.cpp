@@ -33,8 +33,9 @@ void check_intrinsics(const CameraIntrinsics& K, const std::string& name) {
 void check_rigid(const Transform& T, const std::string& name) {
   if (!is_rigid(T, 1e-3))
     fail(ErrorCode::kInvalidArgument,
-         name + " is not a rigid transform within 1e-3 (need finite entries, last row 0 0 0 1, "
-                "|R R^T - I| <= 1e-3, det R > 0)");
+         name +
+             " is not a rigid transform within 1e-3 (need finite entries, last row 0 0 0 1, "
+             "|R R^T - I| <= 1e-3, det R > 0)");
 }
 
 }  // namespace detail

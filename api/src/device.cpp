@@ -33,14 +33,20 @@ bool Device::is_available() const {
   return index_ >= 0 && index_ < cuda_device_count();
 }
 
-std::string Device::str() const { return is_cpu() ? std::string("cpu") : "cuda:" + std::to_string(index_); }
+std::string Device::str() const {
+  return is_cpu() ? std::string("cpu") : "cuda:" + std::to_string(index_);
+}
 
 const char* to_string(Op op) noexcept {
   switch (op) {
-    case Op::kHeightmapFromDepth: return "heightmap_from_depth";
-    case Op::kHeightmapFromPoints: return "heightmap_from_points";
-    case Op::kHeightmapFillHoles: return "heightmap_fill_holes";
-    case Op::kHeightmapDifference: return "heightmap_difference";
+    case Op::kHeightmapFromDepth:
+      return "heightmap_from_depth";
+    case Op::kHeightmapFromPoints:
+      return "heightmap_from_points";
+    case Op::kHeightmapFillHoles:
+      return "heightmap_fill_holes";
+    case Op::kHeightmapDifference:
+      return "heightmap_difference";
   }
   return "unknown";
 }
@@ -53,7 +59,8 @@ bool supports(Op op, Device device) noexcept {
     case Op::kHeightmapFromPoints:
     case Op::kHeightmapDifference:
       return true;
-    case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the host
+    case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
+                                   // host
       return false;
   }
   return false;
@@ -71,7 +78,8 @@ void check_device_usable(Op op, Device device, const std::string& name) {
          name + " is on " + device.str() + ", which is not available on this machine" +
              (device.is_cuda() && !built_with_cuda() ? " (pilekit was built without CUDA)" : ""));
   if (!supports(op, device))
-    fail(ErrorCode::kUnsupported, std::string(to_string(op)) + " is not implemented on " + device.str());
+    fail(ErrorCode::kUnsupported,
+         std::string(to_string(op)) + " is not implemented on " + device.str());
 }
 
 }  // namespace detail

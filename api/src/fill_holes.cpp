@@ -34,8 +34,10 @@ struct Cholmod {
   }
   void check(const void* result, const char* step) {
     if (!result || c.status < CHOLMOD_OK)
-      detail::fail(c.status == CHOLMOD_OUT_OF_MEMORY ? ErrorCode::kOutOfMemory : ErrorCode::kBackendError,
-                   std::string("fill_heightmap_holes: CHOLMOD ") + step + " failed (status " + detail::str(c.status) + ")");
+      detail::fail(
+          c.status == CHOLMOD_OUT_OF_MEMORY ? ErrorCode::kOutOfMemory : ErrorCode::kBackendError,
+          std::string("fill_heightmap_holes: CHOLMOD ") + step + " failed (status " +
+              detail::str(c.status) + ")");
   }
 };
 
@@ -46,12 +48,17 @@ std::int64_t fill_heightmap_holes(ImageView<float> height, ImageView<const std::
   detail::check_view(observed, "observed");
   detail::check_shape(observed, height.shape[0], height.shape[1], "observed");
   if (!height.device.is_cpu())
-    detail::fail(ErrorCode::kUnsupported, "fill_heightmap_holes runs on host views; height is on " + height.device.str());
+    detail::fail(ErrorCode::kUnsupported,
+                 "fill_heightmap_holes runs on host views; height is on " + height.device.str());
   detail::check_device(observed, height.device, "observed");
 
   const std::int64_t rows = height.shape[0], cols = height.shape[1];
-  auto obs = [&](std::int64_t r, std::int64_t c) { return observed.data[r * observed.strides[0] + c * observed.strides[1]] != 0; };
-  auto h = [&](std::int64_t r, std::int64_t c) -> float& { return height.data[r * height.strides[0] + c * height.strides[1]]; };
+  auto obs = [&](std::int64_t r, std::int64_t c) {
+    return observed.data[r * observed.strides[0] + c * observed.strides[1]] != 0;
+  };
+  auto h = [&](std::int64_t r, std::int64_t c) -> float& {
+    return height.data[r * height.strides[0] + c * height.strides[1]];
+  };
 
   // Unknown index of every enclosed empty cell (-1 otherwise): flood the empty regions that touch
   // the border first; whatever empty cell is left is enclosed.
@@ -113,7 +120,8 @@ std::int64_t fill_heightmap_holes(ImageView<float> height, ImageView<const std::
   ch.check(ch.A, "triplet_to_sparse");
   ch.L = cholmod_analyze(ch.A, &ch.c);
   ch.check(ch.L, "analyze");
-  if (!cholmod_factorize(ch.A, ch.L, &ch.c) || ch.c.status != CHOLMOD_OK) ch.check(nullptr, "factorize");
+  if (!cholmod_factorize(ch.A, ch.L, &ch.c) || ch.c.status != CHOLMOD_OK)
+    ch.check(nullptr, "factorize");
   ch.x = cholmod_solve(CHOLMOD_A, ch.L, ch.b, &ch.c);
   ch.check(ch.x, "solve");
   const double* x = static_cast<const double*>(ch.x->x);

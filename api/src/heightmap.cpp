@@ -37,7 +37,8 @@ HeightmapSpec HeightmapSpec::reorientbot(double pile_x, double pile_y) {
 namespace {
 
 constexpr int kMaxSide = 16384;
-constexpr std::int64_t kMaxCells = std::int64_t{1} << 22;  // 2048 x 2048; cell indices stay exact in float
+constexpr std::int64_t kMaxCells = std::int64_t{1}
+                                   << 22;  // 2048 x 2048; cell indices stay exact in float
 
 void check_spec(const HeightmapSpec& s) {
   detail::check_finite(s.center_x, "spec.center_x");
@@ -46,14 +47,17 @@ void check_spec(const HeightmapSpec& s) {
   if (s.rows <= 0) fail(ErrorCode::kInvalidArgument, "spec.rows must be >= 1, got " + str(s.rows));
   if (s.cols <= 0) fail(ErrorCode::kInvalidArgument, "spec.cols must be >= 1, got " + str(s.cols));
   if (s.rows > kMaxSide || s.cols > kMaxSide || std::int64_t{s.rows} * s.cols > kMaxCells)
-    fail(ErrorCode::kResourceLimit, "spec.rows x spec.cols = " + str(s.rows) + " x " + str(s.cols) +
-                                        " exceeds the limit (each side <= 16384, at most 2^22 cells)");
+    fail(ErrorCode::kResourceLimit,
+         "spec.rows x spec.cols = " + str(s.rows) + " x " + str(s.cols) +
+             " exceeds the limit (each side <= 16384, at most 2^22 cells)");
   detail::check_finite(s.z_min, "spec.z_min");
   detail::check_finite(s.z_max, "spec.z_max");
   if (!(s.z_max > s.z_min))
-    fail(ErrorCode::kInvalidArgument, "spec.z_max (" + str(s.z_max) + ") must be > spec.z_min (" + str(s.z_min) + ")");
+    fail(ErrorCode::kInvalidArgument,
+         "spec.z_max (" + str(s.z_max) + ") must be > spec.z_min (" + str(s.z_min) + ")");
   if (!(s.cell_size >= 1e-9 && s.cell_size <= 1e9))
-    fail(ErrorCode::kInvalidArgument, "spec.cell_size must be in [1e-9, 1e9] m, got " + str(s.cell_size));
+    fail(ErrorCode::kInvalidArgument,
+         "spec.cell_size must be in [1e-9, 1e9] m, got " + str(s.cell_size));
   const double half_x = 0.5 * s.cols * s.cell_size, half_y = 0.5 * s.rows * s.cell_size;
   if (!(std::fabs(s.center_x) + half_x < 1e30 && std::fabs(s.center_y) + half_y < 1e30))
     fail(ErrorCode::kInvalidArgument, "spec extent does not fit in float32");
@@ -117,13 +121,15 @@ void check_float32(const kernels::HeightmapParams& p, const std::string& name) {
     fail(ErrorCode::kInvalidArgument, name + ".depth.depth_scale is out of float32 range");
   for (float t : p.t)
     if (!std::isfinite(t) || std::fabs(t) > 1e15f)
-      fail(ErrorCode::kInvalidArgument, name + ".T_W_C translation is out of range (|t| <= 1e15 m)");
+      fail(ErrorCode::kInvalidArgument,
+           name + ".T_W_C translation is out of range (|t| <= 1e15 m)");
 }
 
 // Runs `build` (which fills out.height/out.mask and an observed grid), then the optional hole
 // filling, which needs the observed grid even when the caller did not ask for it.
 template <typename Build>
-void build_with_holes(const HeightmapSpec& spec, Device dev, const HeightmapOutput& out, Build&& build) {
+void build_with_holes(const HeightmapSpec& spec, Device dev, const HeightmapOutput& out,
+                      Build&& build) {
   if (!spec.fill_holes) {
     build(out);
     return;
@@ -144,30 +150,36 @@ void build_with_holes(const HeightmapSpec& spec, Device dev, const HeightmapOutp
   const std::size_t rows = spec.rows, cols = spec.cols;
   std::vector<float> h(rows * cols);
   std::vector<std::uint8_t> ob(rows * cols);
-  cuda::copy_2d_device_to_host(h.data(), cols * sizeof(float), o.height.data, o.height.strides[0] * sizeof(float),
-                               cols * sizeof(float), rows, dev.index());
-  cuda::copy_2d_device_to_host(ob.data(), cols, o.observed.data, o.observed.strides[0], cols, rows, dev.index());
-  fill_heightmap_holes(image_view(h.data(), spec.rows, spec.cols), image_view<const std::uint8_t>(ob.data(), spec.rows, spec.cols));
-  cuda::copy_2d_host_to_device(o.height.data, o.height.strides[0] * sizeof(float), h.data(), cols * sizeof(float),
-                               cols * sizeof(float), rows, dev.index());
+  cuda::copy_2d_device_to_host(h.data(), cols * sizeof(float), o.height.data,
+                               o.height.strides[0] * sizeof(float), cols * sizeof(float), rows,
+                               dev.index());
+  cuda::copy_2d_device_to_host(ob.data(), cols, o.observed.data, o.observed.strides[0], cols, rows,
+                               dev.index());
+  fill_heightmap_holes(image_view(h.data(), spec.rows, spec.cols),
+                       image_view<const std::uint8_t>(ob.data(), spec.rows, spec.cols));
+  cuda::copy_2d_host_to_device(o.height.data, o.height.strides[0] * sizeof(float), h.data(),
+                               cols * sizeof(float), cols * sizeof(float), rows, dev.index());
 #endif
 }
 
 void check_fill_holes_on(Device dev, const HeightmapSpec& spec, const HeightmapOutput& out) {
   if (spec.fill_holes && dev.is_cuda() &&
       (out.height.strides[1] != 1 || (!out.observed.empty() && out.observed.strides[1] != 1)))
-    fail(ErrorCode::kUnsupported, "spec.fill_holes on a CUDA device needs out.height and out.observed with "
-                                  "strides[1] == 1");
+    fail(ErrorCode::kUnsupported,
+         "spec.fill_holes on a CUDA device needs out.height and out.observed with "
+         "strides[1] == 1");
 }
 
 }  // namespace
 
-void heightmap_from_depth(const std::vector<DepthFrame>& frames, const HeightmapSpec& spec, const HeightmapOutput& out) {
+void heightmap_from_depth(const std::vector<DepthFrame>& frames, const HeightmapSpec& spec,
+                          const HeightmapOutput& out) {
   check_spec(spec);
   const Device dev = check_output(out, spec);
   detail::check_device_usable(Op::kHeightmapFromDepth, dev, "out.height");
   check_fill_holes_on(dev, spec, out);
-  if (frames.empty()) fail(ErrorCode::kInvalidArgument, "frames is empty (need at least one depth view)");
+  if (frames.empty())
+    fail(ErrorCode::kInvalidArgument, "frames is empty (need at least one depth view)");
   std::vector<kernels::HeightmapParams> params;
   params.reserve(frames.size());
   for (std::size_t i = 0; i < frames.size(); ++i) {
@@ -206,8 +218,9 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
   });
 }
 
-void heightmap_from_points(PointsView<const float> points_W, ArrayView<const std::uint8_t> point_mask,
-                           const HeightmapSpec& spec, const HeightmapOutput& out) {
+void heightmap_from_points(PointsView<const float> points_W,
+                           ArrayView<const std::uint8_t> point_mask, const HeightmapSpec& spec,
+                           const HeightmapOutput& out) {
   check_spec(spec);
   const Device dev = check_output(out, spec);
   detail::check_device_usable(Op::kHeightmapFromPoints, dev, "out.height");
@@ -219,8 +232,8 @@ void heightmap_from_points(PointsView<const float> points_W, ArrayView<const std
   if (!point_mask.empty()) {
     detail::check_view(point_mask, "point_mask");
     if (point_mask.shape[0] != points_W.shape[0])
-      fail(ErrorCode::kShapeMismatch, "point_mask has " + str(point_mask.shape[0]) + " entries for " +
-                                          str(points_W.shape[0]) + " points");
+      fail(ErrorCode::kShapeMismatch, "point_mask has " + str(point_mask.shape[0]) +
+                                          " entries for " + str(points_W.shape[0]) + " points");
     detail::check_device(point_mask, dev, "point_mask");
   }
   const kernels::HeightmapParams p = grid_params(spec);
@@ -236,7 +249,8 @@ void heightmap_from_points(PointsView<const float> points_W, ArrayView<const std
 }
 
 HeightmapOutput Heightmap::view() {
-  return {image_view(height.data(), spec.rows, spec.cols), image_view(mask.data(), spec.rows, spec.cols),
+  return {image_view(height.data(), spec.rows, spec.cols),
+          image_view(mask.data(), spec.rows, spec.cols),
           image_view(observed.data(), spec.rows, spec.cols)};
 }
 
@@ -266,10 +280,12 @@ Heightmap make_heightmap(PointsView<const float> points_W, ArrayView<const std::
   return h;
 }
 
-HeightmapDifference heightmap_difference(ImageView<const float> before, ImageView<const float> after,
+HeightmapDifference heightmap_difference(ImageView<const float> before,
+                                         ImageView<const float> after,
                                          ImageView<const std::uint8_t> exclude_before,
-                                         ImageView<const std::uint8_t> exclude_after, double cell_size,
-                                         double threshold, ImageView<std::uint8_t> changed_mask) {
+                                         ImageView<const std::uint8_t> exclude_after,
+                                         double cell_size, double threshold,
+                                         ImageView<std::uint8_t> changed_mask) {
   detail::check_view(before, "before");
   const Device dev = before.device;
   detail::check_device_usable(Op::kHeightmapDifference, dev, "before");
@@ -298,17 +314,20 @@ HeightmapDifference heightmap_difference(ImageView<const float> before, ImageVie
   kernels::DifferenceSums sums;
   const float thr = static_cast<float>(threshold);
   if (dev.is_cpu()) {
-    sums = cpu::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
+    sums =
+        cpu::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
   } else {
 #ifdef PILEKIT_HAS_CUDA
-    sums = cuda::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
+    sums =
+        cuda::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
 #endif
   }
   HeightmapDifference r;
   r.changed_cells = sums.changed;
   r.compared_cells = sums.compared;
   r.volume_litres = sums.sum_abs_dh * cell_size * cell_size * 1000.0;
-  r.changed_fraction_percent = sums.compared ? 100.0 * static_cast<double>(sums.changed) / sums.compared : 0.0;
+  r.changed_fraction_percent =
+      sums.compared ? 100.0 * static_cast<double>(sums.changed) / sums.compared : 0.0;
   return r;
 }
 

@@ -27,7 +27,8 @@ std::string str(const T& v) {
 }
 
 inline void check_finite(double v, const char* name) {
-  if (!std::isfinite(v)) fail(ErrorCode::kInvalidArgument, std::string(name) + " must be finite, got " + str(v));
+  if (!std::isfinite(v))
+    fail(ErrorCode::kInvalidArgument, std::string(name) + " must be finite, got " + str(v));
 }
 inline void check_positive(double v, const char* name) {
   if (!(std::isfinite(v) && v > 0))
@@ -41,16 +42,19 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
   if (v.data == nullptr) fail(ErrorCode::kNullPointer, name + " has a null data pointer");
   for (int k = 0; k < N; ++k) {
     if (v.shape[k] <= 0)
-      fail(ErrorCode::kInvalidArgument, name + " has shape[" + str(k) + "] = " + str(v.shape[k]) + " (must be >= 1)");
+      fail(ErrorCode::kInvalidArgument,
+           name + " has shape[" + str(k) + "] = " + str(v.shape[k]) + " (must be >= 1)");
     if (v.strides[k] <= 0)
-      fail(ErrorCode::kBadStride, name + " has strides[" + str(k) + "] = " + str(v.strides[k]) + " (must be >= 1)");
+      fail(ErrorCode::kBadStride,
+           name + " has strides[" + str(k) + "] = " + str(v.strides[k]) + " (must be >= 1)");
   }
   for (int k = 0; k + 1 < N; ++k) {
     // Row-major without overlap: one step along k must skip the whole extent along k+1.
     if (v.strides[k] < v.shape[k + 1] * v.strides[k + 1])
       fail(ErrorCode::kBadStride, name + " has strides[" + str(k) + "] = " + str(v.strides[k]) +
-                                      " smaller than shape[" + str(k + 1) + "] * strides[" + str(k + 1) +
-                                      "] = " + str(v.shape[k + 1] * v.strides[k + 1]) + " (rows overlap)");
+                                      " smaller than shape[" + str(k + 1) + "] * strides[" +
+                                      str(k + 1) + "] = " + str(v.shape[k + 1] * v.strides[k + 1]) +
+                                      " (rows overlap)");
   }
   std::int64_t extent = 1;
   for (int k = 0; k < N; ++k) {
@@ -66,14 +70,16 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
 template <typename T, int N>
 void check_device(const TensorView<T, N>& v, Device device, const std::string& name) {
   if (v.device != device)
-    fail(ErrorCode::kDeviceMismatch, name + " is on " + v.device.str() + " but the operation runs on " + device.str());
+    fail(ErrorCode::kDeviceMismatch,
+         name + " is on " + v.device.str() + " but the operation runs on " + device.str());
 }
 
 template <typename T, int N>
-void check_shape(const TensorView<T, N>& v, std::int64_t rows, std::int64_t cols, const std::string& name) {
+void check_shape(const TensorView<T, N>& v, std::int64_t rows, std::int64_t cols,
+                 const std::string& name) {
   if (v.shape[0] != rows || v.shape[1] != cols)
-    fail(ErrorCode::kShapeMismatch, name + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) + ", expected " +
-                                        str(rows) + " x " + str(cols));
+    fail(ErrorCode::kShapeMismatch, name + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) +
+                                        ", expected " + str(rows) + " x " + str(cols));
 }
 
 /// Checks that `device` exists now and that this build implements `op` on it.

@@ -57,9 +57,9 @@ HWY_INLINE hn::Vec<DU> CellIndex(DU du, VF gc, VF gr, VF cols_f) {
 // ray_row_term(ray_y, R(i,1), R(i,2)) for i = 0..2. Pixels past the last full vector go through
 // the scalar kernel, which performs the same operations.
 template <bool kHasMask, typename DepthT>
-void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT ray_x, const float* row_term,
-                  const DepthT* HWY_RESTRICT depth, const std::uint8_t* HWY_RESTRICT mask, int v, int width,
-                  CellLists* out) {
+void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT ray_x,
+                  const float* row_term, const DepthT* HWY_RESTRICT depth,
+                  const std::uint8_t* HWY_RESTRICT mask, int v, int width, CellLists* out) {
   const hn::ScalableTag<float> df;
   const hn::RebindToSigned<decltype(df)> di;
   const hn::RebindToUnsigned<decltype(df)> du;
@@ -67,11 +67,15 @@ void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT r
   const int N = static_cast<int>(hn::Lanes(df));
 
   const auto r0 = hn::Set(df, p.r[0]), r3 = hn::Set(df, p.r[3]), r6 = hn::Set(df, p.r[6]);
-  const auto tx = hn::Set(df, row_term[0]), ty = hn::Set(df, row_term[1]), tz = hn::Set(df, row_term[2]);
+  const auto tx = hn::Set(df, row_term[0]), ty = hn::Set(df, row_term[1]),
+             tz = hn::Set(df, row_term[2]);
   const auto t0 = hn::Set(df, p.t[0]), t1 = hn::Set(df, p.t[1]), t2 = hn::Set(df, p.t[2]);
-  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min), inv_cell = hn::Set(df, p.inv_cell);
-  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max), offset = hn::Set(df, p.value_offset);
-  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)), rows_f = hn::Set(df, static_cast<float>(p.rows));
+  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min),
+             inv_cell = hn::Set(df, p.inv_cell);
+  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max),
+             offset = hn::Set(df, p.value_offset);
+  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)),
+             rows_f = hn::Set(df, static_cast<float>(p.rows));
   const auto zero = hn::Zero(df);
   const auto sign_bit = hn::Set(du, 0x80000000u);
 
@@ -101,7 +105,8 @@ void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT r
     if (hn::AllFalse(df, ok)) continue;
     const auto cell = CellIndex(du, gc, gr, cols_f);
     const auto bits = hn::BitCast(du, zw - offset);
-    const auto ord = hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
+    const auto ord =
+        hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
     const auto ok_u = hn::RebindMask(du, ok);
     // Compress in registers and store whole vectors (the arrays have a vector of slack): AVX-512's
     // compress-to-memory form is microcoded and slow on Intel cores.
@@ -119,7 +124,8 @@ void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT r
     }
   }
   for (; u < width; ++u) {
-    const float z = sizeof(DepthT) == 2 ? kernels::depth_u16_to_m(static_cast<std::uint16_t>(depth[u]), p.depth_scale)
+    const float z = sizeof(DepthT) == 2 ? kernels::depth_u16_to_m(
+                                              static_cast<std::uint16_t>(depth[u]), p.depth_scale)
                                         : static_cast<float>(depth[u]);
     if (!kernels::depth_valid(z)) continue;
     float value;
@@ -137,27 +143,35 @@ void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT r
 }
 
 void RowCellsU16(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
-                 const std::uint16_t* depth, const std::uint8_t* mask, int v, int width, CellLists* out) {
-  if (mask) RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, out);
-  else RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, out);
+                 const std::uint16_t* depth, const std::uint8_t* mask, int v, int width,
+                 CellLists* out) {
+  if (mask)
+    RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, out);
+  else
+    RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, out);
 }
-void RowCellsF32(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term, const float* depth,
-                 const std::uint8_t* mask, int v, int width, CellLists* out) {
-  if (mask) RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, out);
-  else RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, out);
+void RowCellsF32(const kernels::HeightmapParams& p, const float* ray_x, const float* row_term,
+                 const float* depth, const std::uint8_t* mask, int v, int width, CellLists* out) {
+  if (mask)
+    RowCellsImpl<true>(p, ray_x, row_term, depth, mask, v, width, out);
+  else
+    RowCellsImpl<false>(p, ray_x, row_term, depth, mask, v, width, out);
 }
 
 // Appends to `out` the cells of n world points (x, y, z interleaved, stride 3).
-void PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz, const std::uint8_t* HWY_RESTRICT mask,
-                std::size_t count, CellLists* out) {
+void PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz,
+                const std::uint8_t* HWY_RESTRICT mask, std::size_t count, CellLists* out) {
   const hn::ScalableTag<float> df;
   const hn::RebindToSigned<decltype(df)> di;
   const hn::RebindToUnsigned<decltype(df)> du;
   const hn::Rebind<std::uint8_t, decltype(df)> du8;
   const std::size_t N = hn::Lanes(df);
-  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min), inv_cell = hn::Set(df, p.inv_cell);
-  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max), offset = hn::Set(df, p.value_offset);
-  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)), rows_f = hn::Set(df, static_cast<float>(p.rows));
+  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min),
+             inv_cell = hn::Set(df, p.inv_cell);
+  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max),
+             offset = hn::Set(df, p.value_offset);
+  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)),
+             rows_f = hn::Set(df, static_cast<float>(p.rows));
   const auto zero = hn::Zero(df);
   const auto sign_bit = hn::Set(du, 0x80000000u);
   std::size_t n = out->n, mn = out->mn, i = 0;
@@ -172,13 +186,15 @@ void PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz
     if (hn::AllFalse(df, ok)) continue;
     const auto cell = CellIndex(du, gc, gr, cols_f);
     const auto bits = hn::BitCast(du, z - offset);
-    const auto ord = hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
+    const auto ord =
+        hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
     const auto ok_u = hn::RebindMask(du, ok);
     hn::StoreU(hn::Compress(cell, ok_u), du, out->cell + n);
     hn::StoreU(hn::Compress(ord, ok_u), du, out->ord + n);
     n += hn::CountTrue(du, ok_u);
     if (mask) {
-      const auto mm = hn::And(ok_u, hn::Ne(hn::PromoteTo(du, hn::LoadU(du8, mask + i)), hn::Zero(du)));
+      const auto mm =
+          hn::And(ok_u, hn::Ne(hn::PromoteTo(du, hn::LoadU(du8, mask + i)), hn::Zero(du)));
       if (!hn::AllFalse(du, mm)) {
         hn::StoreU(hn::Compress(cell, mm), du, out->mcell + mn);
         hn::StoreU(hn::Compress(ord, mm), du, out->mord + mn);
@@ -188,7 +204,8 @@ void PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz
   }
   for (; i < count; ++i) {
     float value;
-    const std::int32_t cell = kernels::cell_of_point(p, xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], &value);
+    const std::int32_t cell =
+        kernels::cell_of_point(p, xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], &value);
     if (cell < 0) continue;
     out->cell[n] = static_cast<std::uint32_t>(cell);
     out->ord[n++] = kernels::ordered_bits(value);
@@ -203,8 +220,9 @@ void PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz
 
 // Decodes one row of accumulators into height / mask / observed (contiguous outputs; masked,
 // mask and observed may be null). Same result as kernels::finalize_cell per cell.
-void FinalizeRow(const std::uint32_t* HWY_RESTRICT hmax, const std::uint32_t* HWY_RESTRICT mmax, std::size_t n,
-                 float* HWY_RESTRICT height, std::uint8_t* HWY_RESTRICT mask, std::uint8_t* HWY_RESTRICT observed) {
+void FinalizeRow(const std::uint32_t* HWY_RESTRICT hmax, const std::uint32_t* HWY_RESTRICT mmax,
+                 std::size_t n, float* HWY_RESTRICT height, std::uint8_t* HWY_RESTRICT mask,
+                 std::uint8_t* HWY_RESTRICT observed) {
   const hn::ScalableTag<std::uint32_t> du;
   const hn::RebindToFloat<decltype(du)> df;
   const hn::RebindToSigned<decltype(du)> di;
@@ -216,13 +234,19 @@ void FinalizeRow(const std::uint32_t* HWY_RESTRICT hmax, const std::uint32_t* HW
     const auto o = hn::LoadU(du, hmax + i);
     const auto seen = hn::Ne(o, hn::Zero(du));
     // Inverse of ordered_bits: top bit set -> clear it; clear -> flip all bits.
-    const auto flip = hn::Or(hn::Not(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, o)))), hn::Set(du, 0x80000000u));
-    hn::StoreU(hn::IfThenElseZero(hn::RebindMask(df, seen), hn::BitCast(df, hn::Xor(o, flip))), df, height + i);
+    const auto flip = hn::Or(hn::Not(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, o)))),
+                             hn::Set(du, 0x80000000u));
+    hn::StoreU(hn::IfThenElseZero(hn::RebindMask(df, seen), hn::BitCast(df, hn::Xor(o, flip))), df,
+               height + i);
     if (mask) {
-      const auto m = mmax ? hn::IfThenElseZero(hn::And(seen, hn::Eq(hn::LoadU(du, mmax + i), o)), one) : hn::Zero(du);
+      const auto m =
+          mmax ? hn::IfThenElseZero(hn::And(seen, hn::Eq(hn::LoadU(du, mmax + i), o)), one)
+               : hn::Zero(du);
       hn::StoreU(hn::DemoteTo(d8, hn::BitCast(di, m)), d8, mask + i);
     }
-    if (observed) hn::StoreU(hn::DemoteTo(d8, hn::BitCast(di, hn::IfThenElseZero(seen, one))), d8, observed + i);
+    if (observed)
+      hn::StoreU(hn::DemoteTo(d8, hn::BitCast(di, hn::IfThenElseZero(seen, one))), d8,
+                 observed + i);
   }
   for (; i < n; ++i) {
     float h;
@@ -235,11 +259,13 @@ void FinalizeRow(const std::uint32_t* HWY_RESTRICT hmax, const std::uint32_t* HW
 }
 
 // grid[i] = max(grid[i], other[i]) over n accumulators.
-void MaxInto(std::uint32_t* HWY_RESTRICT grid, const std::uint32_t* HWY_RESTRICT other, std::size_t n) {
+void MaxInto(std::uint32_t* HWY_RESTRICT grid, const std::uint32_t* HWY_RESTRICT other,
+             std::size_t n) {
   const hn::ScalableTag<std::uint32_t> d;
   const std::size_t N = hn::Lanes(d);
   std::size_t i = 0;
-  for (; i + N <= n; i += N) hn::StoreU(hn::Max(hn::LoadU(d, grid + i), hn::LoadU(d, other + i)), d, grid + i);
+  for (; i + N <= n; i += N)
+    hn::StoreU(hn::Max(hn::LoadU(d, grid + i), hn::LoadU(d, other + i)), d, grid + i);
   for (; i < n; ++i) grid[i] = kernels::fold_max(grid[i], other[i]);
 }
 
@@ -270,7 +296,8 @@ namespace {
 // Scatter of the cell lists into a chunk's private accumulators: the one unvectorisable step.
 // (Folding runs of equal cells in a register first was measured slower here: its branch
 // mispredicts cost more than the store-forwarding chains it removes.)
-inline void scatter_max(std::uint32_t* acc, const std::uint32_t* cell, const std::uint32_t* ord, std::size_t n) {
+inline void scatter_max(std::uint32_t* acc, const std::uint32_t* cell, const std::uint32_t* ord,
+                        std::size_t n) {
   for (std::size_t k = 0; k < n; ++k) acc[cell[k]] = kernels::fold_max(acc[cell[k]], ord[k]);
 }
 
@@ -278,7 +305,8 @@ inline void scatter_max(std::uint32_t* acc, const std::uint32_t* cell, const std
 struct ListBuffers {
   explicit ListBuffers(std::size_t capacity) : storage(4 * (capacity + 64)), cap(capacity + 64) {}
   CellLists lists() {
-    return {storage.data(), storage.data() + cap, 0, storage.data() + 2 * cap, storage.data() + 3 * cap, 0};
+    return {storage.data(),           storage.data() + cap,     0,
+            storage.data() + 2 * cap, storage.data() + 3 * cap, 0};
   }
   std::vector<std::uint32_t> storage;
   std::size_t cap;
@@ -338,44 +366,48 @@ class AccumulatorLease {
 // must stay cheaper than the points it absorbs.
 int choose_chunks(std::int64_t items, std::size_t cells) {
   const std::int64_t by_work = items / static_cast<std::int64_t>(4 * cells) + 1;
-  return static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), by_work)));
+  return static_cast<int>(
+      std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), by_work)));
 }
 
 // Merges the chunks' accumulators (cell-wise max) and writes the outputs, rows over the threads.
 void merge_and_finalize(Accumulators& a, int chunks, bool masked, const kernels::HeightmapParams& p,
                         const HeightmapOutput& out) {
-  parallel_chunks(p.rows, std::min(thread_count(), p.rows), [&](int, std::int64_t rb, std::int64_t re) {
-    for (std::int64_t r = rb; r < re; ++r) {
-      std::uint32_t* hrow = a.hmax(0) + r * p.cols;
-      std::uint32_t* mrow = masked ? a.mmax(0) + r * p.cols : nullptr;
-      for (int c = 1; c < chunks; ++c) {
-        HWY_DYNAMIC_DISPATCH(MaxInto)(hrow, a.hmax(c) + r * p.cols, p.cols);
-        if (masked) HWY_DYNAMIC_DISPATCH(MaxInto)(mrow, a.mmax(c) + r * p.cols, p.cols);
-      }
-      float* h = out.height.data + r * out.height.strides[0];
-      std::uint8_t* m = out.mask.data ? out.mask.data + r * out.mask.strides[0] : nullptr;
-      std::uint8_t* o = out.observed.data ? out.observed.data + r * out.observed.strides[0] : nullptr;
-      const bool contiguous = out.height.strides[1] == 1 && (!m || out.mask.strides[1] == 1) &&
-                              (!o || out.observed.strides[1] == 1);
-      if (contiguous) {
-        HWY_DYNAMIC_DISPATCH(FinalizeRow)(hrow, mrow, p.cols, h, m, o);
-        continue;
-      }
-      for (std::int32_t c = 0; c < p.cols; ++c) {
-        float hv;
-        std::uint8_t mv, ov;
-        kernels::finalize_cell(hrow[c], mrow ? mrow[c] : 0u, &hv, &mv, &ov);
-        h[c * out.height.strides[1]] = hv;
-        if (m) m[c * out.mask.strides[1]] = mv;
-        if (o) o[c * out.observed.strides[1]] = ov;
-      }
-    }
-  });
+  parallel_chunks(
+      p.rows, std::min(thread_count(), p.rows), [&](int, std::int64_t rb, std::int64_t re) {
+        for (std::int64_t r = rb; r < re; ++r) {
+          std::uint32_t* hrow = a.hmax(0) + r * p.cols;
+          std::uint32_t* mrow = masked ? a.mmax(0) + r * p.cols : nullptr;
+          for (int c = 1; c < chunks; ++c) {
+            HWY_DYNAMIC_DISPATCH(MaxInto)(hrow, a.hmax(c) + r * p.cols, p.cols);
+            if (masked) HWY_DYNAMIC_DISPATCH(MaxInto)(mrow, a.mmax(c) + r * p.cols, p.cols);
+          }
+          float* h = out.height.data + r * out.height.strides[0];
+          std::uint8_t* m = out.mask.data ? out.mask.data + r * out.mask.strides[0] : nullptr;
+          std::uint8_t* o =
+              out.observed.data ? out.observed.data + r * out.observed.strides[0] : nullptr;
+          const bool contiguous = out.height.strides[1] == 1 && (!m || out.mask.strides[1] == 1) &&
+                                  (!o || out.observed.strides[1] == 1);
+          if (contiguous) {
+            HWY_DYNAMIC_DISPATCH(FinalizeRow)(hrow, mrow, p.cols, h, m, o);
+            continue;
+          }
+          for (std::int32_t c = 0; c < p.cols; ++c) {
+            float hv;
+            std::uint8_t mv, ov;
+            kernels::finalize_cell(hrow[c], mrow ? mrow[c] : 0u, &hv, &mv, &ov);
+            h[c * out.height.strides[1]] = hv;
+            if (m) m[c * out.mask.strides[1]] = mv;
+            if (o) o[c * out.observed.strides[1]] = ov;
+          }
+        }
+      });
 }
 
 }  // namespace
 
-void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vector<kernels::HeightmapParams>& params,
+void heightmap_from_depth(const std::vector<DepthFrame>& frames,
+                          const std::vector<kernels::HeightmapParams>& params,
                           const HeightmapOutput& out) {
   const kernels::HeightmapParams& p0 = params.front();
   const std::size_t cells = static_cast<std::size_t>(p0.rows) * p0.cols;
@@ -414,17 +446,20 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
       const DepthFrame& f = frames[i];
       const kernels::HeightmapParams& p = params[i];
       const std::int64_t rows = f.depth.rows(), width = f.depth.cols();
-      const std::int64_t vb = std::max<std::int64_t>(begin - first, 0), ve = std::min<std::int64_t>(end - first, rows);
+      const std::int64_t vb = std::max<std::int64_t>(begin - first, 0),
+                         ve = std::min<std::int64_t>(end - first, rows);
       for (std::int64_t v = vb; v < ve; ++v) {
         const float ry = kernels::ray_coord(static_cast<float>(v), p.cy, p.fy);
-        const float row_term[3] = {kernels::ray_row_term(ry, p.r[1], p.r[2]), kernels::ray_row_term(ry, p.r[4], p.r[5]),
+        const float row_term[3] = {kernels::ray_row_term(ry, p.r[1], p.r[2]),
+                                   kernels::ray_row_term(ry, p.r[4], p.r[5]),
                                    kernels::ray_row_term(ry, p.r[7], p.r[8])};
         const std::uint8_t* mrow = nullptr;
         if (f.mask.data) {
           mrow = f.mask.data + v * f.mask.strides[0];
           if (f.mask.strides[1] != 1) {  // gather a strided mask row into a contiguous one
             row_mask.resize(static_cast<std::size_t>(width));
-            for (std::int64_t u = 0; u < width; ++u) row_mask[u] = f.mask.data[v * f.mask.strides[0] + u * f.mask.strides[1]];
+            for (std::int64_t u = 0; u < width; ++u)
+              row_mask[u] = f.mask.data[v * f.mask.strides[0] + u * f.mask.strides[1]];
             mrow = row_mask.data();
           }
         }
@@ -434,21 +469,25 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
           const std::uint16_t* drow = d.data + v * d.strides[0];
           if (d.strides[1] != 1) {
             row_u16.resize(static_cast<std::size_t>(width));
-            for (std::int64_t u = 0; u < width; ++u) row_u16[u] = d.data[v * d.strides[0] + u * d.strides[1]];
+            for (std::int64_t u = 0; u < width; ++u)
+              row_u16[u] = d.data[v * d.strides[0] + u * d.strides[1]];
             drow = row_u16.data();
           }
-          HWY_DYNAMIC_DISPATCH(RowCellsU16)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
-                                            static_cast<int>(width), &lists);
+          HWY_DYNAMIC_DISPATCH(RowCellsU16)
+          (p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v), static_cast<int>(width),
+           &lists);
         } else {
           const ImageView<const float>& d = f.depth.f32;
           const float* drow = d.data + v * d.strides[0];
           if (d.strides[1] != 1) {
             row_f32.resize(static_cast<std::size_t>(width));
-            for (std::int64_t u = 0; u < width; ++u) row_f32[u] = d.data[v * d.strides[0] + u * d.strides[1]];
+            for (std::int64_t u = 0; u < width; ++u)
+              row_f32[u] = d.data[v * d.strides[0] + u * d.strides[1]];
             drow = row_f32.data();
           }
-          HWY_DYNAMIC_DISPATCH(RowCellsF32)(p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v),
-                                            static_cast<int>(width), &lists);
+          HWY_DYNAMIC_DISPATCH(RowCellsF32)
+          (p, ray_x[i].data(), row_term, drow, mrow, static_cast<int>(v), static_cast<int>(width),
+           &lists);
         }
         scatter_lists(lists, hmax, mmax);
       }
@@ -481,7 +520,8 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
       const float* block = src;
       if (!(points.strides[0] == 3 && points.strides[1] == 1)) {
         for (std::int64_t i = b; i < e; ++i)
-          for (int k = 0; k < 3; ++k) xyz[3 * (i - b) + k] = points.data[i * points.strides[0] + k * points.strides[1]];
+          for (int k = 0; k < 3; ++k)
+            xyz[3 * (i - b) + k] = points.data[i * points.strides[0] + k * points.strides[1]];
         block = xyz.data();
       }
       const std::uint8_t* mb = nullptr;
@@ -497,22 +537,26 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
   merge_and_finalize(acc, chunks, masked, p, out);
 }
 
-kernels::DifferenceSums heightmap_difference(ImageView<const float> before, ImageView<const float> after,
-                                         ImageView<const std::uint8_t> ex_before,
-                                         ImageView<const std::uint8_t> ex_after, float threshold,
-                                         ImageView<std::uint8_t> changed_mask) {
+kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
+                                             ImageView<const float> after,
+                                             ImageView<const std::uint8_t> ex_before,
+                                             ImageView<const std::uint8_t> ex_after,
+                                             float threshold,
+                                             ImageView<std::uint8_t> changed_mask) {
   // 16k cells: one thread, in a fixed order, so the double sum matches the CUDA backend's.
   kernels::DifferenceSums sums;
   for (std::int64_t v = 0; v < before.shape[0]; ++v) {
     for (std::int64_t u = 0; u < before.shape[1]; ++u) {
-      const bool excluded = (ex_before.data && ex_before.data[v * ex_before.strides[0] + u * ex_before.strides[1]]) ||
-                            (ex_after.data && ex_after.data[v * ex_after.strides[0] + u * ex_after.strides[1]]);
+      const bool excluded =
+          (ex_before.data && ex_before.data[v * ex_before.strides[0] + u * ex_before.strides[1]]) ||
+          (ex_after.data && ex_after.data[v * ex_after.strides[0] + u * ex_after.strides[1]]);
       int state;
-      const float adh = kernels::difference_cell(before.data[v * before.strides[0] + u * before.strides[1]],
-                                                 after.data[v * after.strides[0] + u * after.strides[1]], excluded,
-                                                 threshold, &state);
+      const float adh = kernels::difference_cell(
+          before.data[v * before.strides[0] + u * before.strides[1]],
+          after.data[v * after.strides[0] + u * after.strides[1]], excluded, threshold, &state);
       sums.add(state, adh);
-      if (changed_mask.data) changed_mask.data[v * changed_mask.strides[0] + u * changed_mask.strides[1]] = state == 2;
+      if (changed_mask.data)
+        changed_mask.data[v * changed_mask.strides[0] + u * changed_mask.strides[1]] = state == 2;
     }
   }
   return sums;

@@ -8,12 +8,13 @@
 
 #include "pilekit/error.hpp"
 
-#define PK_CUDA_CHECK(expr)                                                                       \
-  do {                                                                                            \
-    const cudaError_t pk_cuda_status_ = (expr);                                                   \
-    if (pk_cuda_status_ != cudaSuccess)                                                           \
-      throw ::pilekit::Error(::pilekit::ErrorCode::kBackendError,                                 \
-                             std::string(#expr) + " failed: " + cudaGetErrorString(pk_cuda_status_)); \
+#define PK_CUDA_CHECK(expr)                                                        \
+  do {                                                                             \
+    const cudaError_t pk_cuda_status_ = (expr);                                    \
+    if (pk_cuda_status_ != cudaSuccess)                                            \
+      throw ::pilekit::Error(                                                      \
+          ::pilekit::ErrorCode::kBackendError,                                     \
+          std::string(#expr) + " failed: " + cudaGetErrorString(pk_cuda_status_)); \
   } while (0)
 
 namespace pilekit {

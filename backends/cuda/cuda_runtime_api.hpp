@@ -9,17 +9,19 @@ namespace cuda {
 
 /// Devices usable now; any runtime error (no driver, driver too old) counts as 0.
 int device_count() noexcept;
-void* malloc_device(std::size_t bytes, int device);          // throws Error
+void* malloc_device(std::size_t bytes, int device);  // throws Error
 void free_device(void* ptr, int device) noexcept;
 void copy_host_to_device(void* dst, const void* src, std::size_t bytes, int device);
 void copy_device_to_host(void* dst, const void* src, std::size_t bytes, int device);
 void memset_device(void* ptr, int value, std::size_t bytes, int device);
 void synchronize(int device);
 /// Pitched 2-D copies (rows of width_bytes; pitches in bytes).
-void copy_2d_device_to_host(void* dst, std::size_t dst_pitch, const void* src, std::size_t src_pitch,
-                            std::size_t width_bytes, std::size_t rows, int device);
-void copy_2d_host_to_device(void* dst, std::size_t dst_pitch, const void* src, std::size_t src_pitch,
-                            std::size_t width_bytes, std::size_t rows, int device);
+void copy_2d_device_to_host(void* dst, std::size_t dst_pitch, const void* src,
+                            std::size_t src_pitch, std::size_t width_bytes, std::size_t rows,
+                            int device);
+void copy_2d_host_to_device(void* dst, std::size_t dst_pitch, const void* src,
+                            std::size_t src_pitch, std::size_t width_bytes, std::size_t rows,
+                            int device);
 
 }  // namespace cuda
 }  // namespace pilekit

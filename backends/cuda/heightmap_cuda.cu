@@ -12,8 +12,8 @@ namespace pilekit {
 namespace cuda {
 namespace {
 
-__device__ __forceinline__ void fold_point(unsigned int* hmax, unsigned int* mmax, std::int32_t cell, float value,
-                                           bool masked) {
+__device__ __forceinline__ void fold_point(unsigned int* hmax, unsigned int* mmax,
+                                           std::int32_t cell, float value, bool masked) {
   const unsigned int o = kernels::ordered_bits(value);
   atomicMax(hmax + cell, o);
   if (masked) atomicMax(mmax + cell, o);
@@ -38,7 +38,8 @@ struct Accumulators {
   std::size_t cells;
 };
 
-void finalize(const Accumulators& a, const kernels::HeightmapParams& p, const HeightmapOutput& out) {
+void finalize(const Accumulators& a, const kernels::HeightmapParams& p,
+              const HeightmapOutput& out) {
   const unsigned int* hmax = a.hmax;
   const unsigned int* mmax = a.mmax;
   const std::int32_t cols = p.cols;
@@ -62,7 +63,8 @@ void finalize(const Accumulators& a, const kernels::HeightmapParams& p, const He
 
 }  // namespace
 
-void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vector<kernels::HeightmapParams>& params,
+void heightmap_from_depth(const std::vector<DepthFrame>& frames,
+                          const std::vector<kernels::HeightmapParams>& params,
                           const HeightmapOutput& out) {
   DeviceGuard guard(out.height.device.index());
   const kernels::HeightmapParams p0 = params.front();
@@ -81,7 +83,8 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const std::vect
     const std::int64_t ms0 = f.mask.strides[0], ms1 = f.mask.strides[1];
     parallel_for(f.depth.rows() * width, [=] __device__(std::int64_t k) {
       const int v = static_cast<int>(k / width), u = static_cast<int>(k % width);
-      const float z = du16 ? kernels::depth_u16_to_m(du16[v * ds0 + u * ds1], p.depth_scale) : df32[v * ds0 + u * ds1];
+      const float z = du16 ? kernels::depth_u16_to_m(du16[v * ds0 + u * ds1], p.depth_scale)
+                           : df32[v * ds0 + u * ds1];
       if (!kernels::depth_valid(z)) return;
       float value;
       const std::int32_t cell = kernels::cell_of_pixel(p, u, v, z, &value);
@@ -112,10 +115,12 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
   finalize(acc, p, out);
 }
 
-kernels::DifferenceSums heightmap_difference(ImageView<const float> before, ImageView<const float> after,
-                                         ImageView<const std::uint8_t> ex_before,
-                                         ImageView<const std::uint8_t> ex_after, float threshold,
-                                         ImageView<std::uint8_t> changed_mask) {
+kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
+                                             ImageView<const float> after,
+                                             ImageView<const std::uint8_t> ex_before,
+                                             ImageView<const std::uint8_t> ex_after,
+                                             float threshold,
+                                             ImageView<std::uint8_t> changed_mask) {
   DeviceGuard guard(before.device.index());
   const std::int64_t rows = before.shape[0], cols = before.shape[1], n = rows * cols;
   // Per-cell |dh| and state on the device (the shared kernel), then a fixed-order double sum on
@@ -136,7 +141,8 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before, Imag
     const std::uint8_t* eb = ex_before.data;
     const std::uint8_t* ea = ex_after.data;
     std::uint8_t* cm = changed_mask.data;
-    const std::int64_t bs0 = before.strides[0], bs1 = before.strides[1], as0 = after.strides[0], as1 = after.strides[1];
+    const std::int64_t bs0 = before.strides[0], bs1 = before.strides[1], as0 = after.strides[0],
+                       as1 = after.strides[1];
     const std::int64_t ebs0 = ex_before.strides[0], ebs1 = ex_before.strides[1];
     const std::int64_t eas0 = ex_after.strides[0], eas1 = ex_after.strides[1];
     const std::int64_t cs0 = changed_mask.strides[0], cs1 = changed_mask.strides[1];
@@ -144,7 +150,8 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before, Imag
       const std::int64_t v = i / cols, u = i % cols;
       const bool excluded = (eb && eb[v * ebs0 + u * ebs1]) || (ea && ea[v * eas0 + u * eas1]);
       int st;
-      adh[i] = kernels::difference_cell(b[v * bs0 + u * bs1], a[v * as0 + u * as1], excluded, threshold, &st);
+      adh[i] = kernels::difference_cell(b[v * bs0 + u * bs1], a[v * as0 + u * as1], excluded,
+                                        threshold, &st);
       state[i] = static_cast<std::uint8_t>(st);
       if (cm) cm[v * cs0 + u * cs1] = st == 2;
     });

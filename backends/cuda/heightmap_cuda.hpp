@@ -10,13 +10,15 @@ namespace pilekit {
 namespace cuda {
 
 void heightmap_from_depth(const std::vector<DepthFrame>& frames,
-                          const std::vector<kernels::HeightmapParams>& params, const HeightmapOutput& out);
+                          const std::vector<kernels::HeightmapParams>& params,
+                          const HeightmapOutput& out);
 void heightmap_from_points(PointsView<const float> points, ArrayView<const std::uint8_t> mask,
                            const kernels::HeightmapParams& params, const HeightmapOutput& out);
-kernels::DifferenceSums heightmap_difference(ImageView<const float> before, ImageView<const float> after,
-                                         ImageView<const std::uint8_t> ex_before,
-                                         ImageView<const std::uint8_t> ex_after, float threshold,
-                                         ImageView<std::uint8_t> changed_mask);
+kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
+                                             ImageView<const float> after,
+                                             ImageView<const std::uint8_t> ex_before,
+                                             ImageView<const std::uint8_t> ex_after,
+                                             float threshold, ImageView<std::uint8_t> changed_mask);
 
 }  // namespace cuda
 }  // namespace pilekit

@@ -21,7 +21,8 @@ void* malloc_device(std::size_t bytes, int device) {
   const cudaError_t s = cudaMalloc(&p, bytes);
   if (s == cudaErrorMemoryAllocation) {
     cudaGetLastError();
-    throw Error(ErrorCode::kOutOfMemory, "cudaMalloc of " + std::to_string(bytes) + " bytes failed: out of memory");
+    throw Error(ErrorCode::kOutOfMemory,
+                "cudaMalloc of " + std::to_string(bytes) + " bytes failed: out of memory");
   }
   PK_CUDA_CHECK(s);
   return p;
@@ -54,16 +55,20 @@ void synchronize(int device) {
   PK_CUDA_CHECK(cudaDeviceSynchronize());
 }
 
-void copy_2d_device_to_host(void* dst, std::size_t dst_pitch, const void* src, std::size_t src_pitch,
-                            std::size_t width_bytes, std::size_t rows, int device) {
+void copy_2d_device_to_host(void* dst, std::size_t dst_pitch, const void* src,
+                            std::size_t src_pitch, std::size_t width_bytes, std::size_t rows,
+                            int device) {
   DeviceGuard g(device);
-  PK_CUDA_CHECK(cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyDeviceToHost));
+  PK_CUDA_CHECK(
+      cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyDeviceToHost));
 }
 
-void copy_2d_host_to_device(void* dst, std::size_t dst_pitch, const void* src, std::size_t src_pitch,
-                            std::size_t width_bytes, std::size_t rows, int device) {
+void copy_2d_host_to_device(void* dst, std::size_t dst_pitch, const void* src,
+                            std::size_t src_pitch, std::size_t width_bytes, std::size_t rows,
+                            int device) {
   DeviceGuard g(device);
-  PK_CUDA_CHECK(cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyHostToDevice));
+  PK_CUDA_CHECK(
+      cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyHostToDevice));
 }
 
 }  // namespace cuda

@@ -96,7 +96,8 @@ Heightmap heightmap_sort_scatter(const std::vector<DepthFrame>& frames, const He
         const float* p = &pts[3 * k++];
         Sample s;
         if (!locate(spec, p[0], p[1], p[2], &s.cell, &s.value)) continue;
-        s.mask = (!f.mask.empty() && f.mask.data[v * f.mask.strides[0] + u * f.mask.strides[1]]) ? 1 : 0;
+        s.mask =
+            (!f.mask.empty() && f.mask.data[v * f.mask.strides[0] + u * f.mask.strides[1]]) ? 1 : 0;
         samples.push_back(s);
       }
     }
@@ -104,7 +105,8 @@ Heightmap heightmap_sort_scatter(const std::vector<DepthFrame>& frames, const He
   return scatter(samples, spec);
 }
 
-Heightmap heightmap_points_sort_scatter(const std::vector<float>& xyz, const std::vector<std::uint8_t>& mask,
+Heightmap heightmap_points_sort_scatter(const std::vector<float>& xyz,
+                                        const std::vector<std::uint8_t>& mask,
                                         const HeightmapSpec& spec) {
   std::vector<Sample> samples;
   for (std::size_t i = 0; i * 3 < xyz.size(); ++i) {
@@ -116,21 +118,23 @@ Heightmap heightmap_points_sort_scatter(const std::vector<float>& xyz, const std
   return scatter(samples, spec);
 }
 
-void fill_holes_gauss_seidel(std::vector<float>& height, const std::vector<std::uint8_t>& observed, int rows, int cols,
-                             double tol) {
+void fill_holes_gauss_seidel(std::vector<float>& height, const std::vector<std::uint8_t>& observed,
+                             int rows, int cols, double tol) {
   // Enclosed = empty and not 4-connected to an empty border cell.
   std::vector<int> outside(static_cast<std::size_t>(rows) * cols, 0);
   bool changed = true;
   for (int r = 0; r < rows; ++r)
     for (int c = 0; c < cols; ++c)
-      if (!observed[r * cols + c] && (r == 0 || c == 0 || r == rows - 1 || c == cols - 1)) outside[r * cols + c] = 1;
+      if (!observed[r * cols + c] && (r == 0 || c == 0 || r == rows - 1 || c == cols - 1))
+        outside[r * cols + c] = 1;
   while (changed) {  // simple fixed-point flood (small grids only)
     changed = false;
     for (int r = 1; r < rows - 1; ++r)
       for (int c = 1; c < cols - 1; ++c) {
         const int i = r * cols + c;
         if (observed[i] || outside[i]) continue;
-        if (outside[i - 1] || outside[i + 1] || outside[i - cols] || outside[i + cols]) outside[i] = 1, changed = true;
+        if (outside[i - 1] || outside[i + 1] || outside[i - cols] || outside[i + cols])
+          outside[i] = 1, changed = true;
       }
   }
   std::vector<double> h(height.begin(), height.end());
@@ -151,7 +155,8 @@ void fill_holes_gauss_seidel(std::vector<float>& height, const std::vector<std::
 }
 
 HeightmapDifference difference(const std::vector<float>& before, const std::vector<float>& after,
-                               const std::vector<std::uint8_t>& exclude, double cell, double threshold) {
+                               const std::vector<std::uint8_t>& exclude, double cell,
+                               double threshold) {
   HeightmapDifference d;
   double vol = 0;
   for (std::size_t i = 0; i < before.size(); ++i) {

@@ -1,15 +1,16 @@
 #include "support/data.hpp"
 
+#include <dirent.h>
+#include <sys/stat.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
-#include <dirent.h>
 #include <fstream>
 #include <limits>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <random>
-#include <sys/stat.h>
 
 namespace pilekit {
 namespace testdata {
@@ -37,7 +38,8 @@ static std::vector<double> read_numbers(const std::string& file, std::size_t n) 
   double x;
   while (v.size() < n && in >> x) v.push_back(x);
   if (v.size() != n)
-    throw Error(ErrorCode::kParseError, file + ": expected " + std::to_string(n) + " numbers, read " + std::to_string(v.size()));
+    throw Error(ErrorCode::kParseError, file + ": expected " + std::to_string(n) +
+                                            " numbers, read " + std::to_string(v.size()));
   return v;
 }
 
@@ -75,11 +77,14 @@ std::vector<RgbdFrame> load_rgbd_folder(const std::string& dir, int max_frames) 
     f.stem = s;
     const std::string depth_file = dir + "/" + s + suffix;
     cv::Mat m = cv::imread(depth_file, cv::IMREAD_UNCHANGED);
-    if (m.empty() || m.type() != CV_16UC1) throw Error(ErrorCode::kParseError, depth_file + " is not a 16-bit depth PNG");
+    if (m.empty() || m.type() != CV_16UC1)
+      throw Error(ErrorCode::kParseError, depth_file + " is not a 16-bit depth PNG");
     f.rows = m.rows;
     f.cols = m.cols;
     f.depth.resize(static_cast<std::size_t>(m.rows) * m.cols);
-    for (int r = 0; r < m.rows; ++r) std::copy(m.ptr<std::uint16_t>(r), m.ptr<std::uint16_t>(r) + m.cols, f.depth.begin() + r * m.cols);
+    for (int r = 0; r < m.rows; ++r)
+      std::copy(m.ptr<std::uint16_t>(r), m.ptr<std::uint16_t>(r) + m.cols,
+                f.depth.begin() + r * m.cols);
     f.T_W_C = transform_from_matrix(load_matrix4(dir + "/" + s + ".pose.txt"));
     frames.push_back(std::move(f));
   }
@@ -100,7 +105,8 @@ Transform look_at(const Eigen::Vector3d& eye, const Eigen::Vector3d& target) {
   return T;
 }
 
-SyntheticScene make_synthetic_scene(unsigned seed, int rows, int cols, Eigen::Vector3d eye, int n_boxes) {
+SyntheticScene make_synthetic_scene(unsigned seed, int rows, int cols, Eigen::Vector3d eye,
+                                    int n_boxes) {
   SyntheticScene s;
   s.rows = rows;
   s.cols = cols;
@@ -108,7 +114,8 @@ SyntheticScene make_synthetic_scene(unsigned seed, int rows, int cols, Eigen::Ve
   s.T_W_C = look_at(eye, Eigen::Vector3d(0, 0, 0));
   std::mt19937 rng(seed);
   std::uniform_real_distribution<double> pos(-0.15, 0.15), half(0.02, 0.06), top(0.03, 0.2);
-  for (int i = 0; i < n_boxes; ++i) s.boxes.push_back({pos(rng), pos(rng), half(rng), half(rng), top(rng)});
+  for (int i = 0; i < n_boxes; ++i)
+    s.boxes.push_back({pos(rng), pos(rng), half(rng), half(rng), top(rng)});
   render_scene(s);
   return s;
 }
@@ -123,7 +130,8 @@ void render_scene(SyntheticScene& s) {
   const Eigen::Vector3d o = s.T_W_C.translation();
   for (int v = 0; v < rows; ++v) {
     for (int u = 0; u < cols; ++u) {
-      const Eigen::Vector3d ray_c((u - s.K.cx) / s.K.fx, (v - s.K.cy) / s.K.fy, 1.0);  // z = 1 along the axis
+      const Eigen::Vector3d ray_c((u - s.K.cx) / s.K.fx, (v - s.K.cy) / s.K.fy,
+                                  1.0);  // z = 1 along the axis
       const Eigen::Vector3d d = R * ray_c;
       double best = std::numeric_limits<double>::infinity();
       int hit = -1;
@@ -134,7 +142,8 @@ void render_scene(SyntheticScene& s) {
       }
       for (int b = 0; b < n_boxes; ++b) {  // slab test against each box
         const Box& bx = s.boxes[b];
-        const double lo[3] = {bx.cx - bx.hx, bx.cy - bx.hy, 0.0}, hi[3] = {bx.cx + bx.hx, bx.cy + bx.hy, bx.top};
+        const double lo[3] = {bx.cx - bx.hx, bx.cy - bx.hy, 0.0},
+                     hi[3] = {bx.cx + bx.hx, bx.cy + bx.hy, bx.top};
         double t0 = 0, t1 = std::numeric_limits<double>::infinity();
         for (int k = 0; k < 3; ++k) {
           if (std::fabs(d[k]) < 1e-12) {

@@ -18,10 +18,10 @@ std::string sevenscenes_dir();
 
 /// One RGB-D frame of a 7-Scenes-style folder.
 struct RgbdFrame {
-  std::string stem;                 ///< e.g. "frame-000150"
-  std::vector<std::uint16_t> depth; ///< rows x cols, millimetres, 0/65535 invalid
+  std::string stem;                  ///< e.g. "frame-000150"
+  std::vector<std::uint16_t> depth;  ///< rows x cols, millimetres, 0/65535 invalid
   int rows = 0, cols = 0;
-  Transform T_W_C;                  ///< from frame-NNNNNN.pose.txt (camera-to-world)
+  Transform T_W_C;  ///< from frame-NNNNNN.pose.txt (camera-to-world)
   ImageView<const std::uint16_t> view() const { return image_view(depth.data(), rows, cols); }
 };
 
@@ -48,7 +48,9 @@ struct SyntheticScene {
   std::vector<std::uint16_t> depth_mm;
   std::vector<float> depth_m;
   std::vector<std::uint8_t> mask;
-  ImageView<const std::uint16_t> depth_u16() const { return image_view(depth_mm.data(), rows, cols); }
+  ImageView<const std::uint16_t> depth_u16() const {
+    return image_view(depth_mm.data(), rows, cols);
+  }
   ImageView<const float> depth_f32() const { return image_view(depth_m.data(), rows, cols); }
   ImageView<const std::uint8_t> mask_view() const { return image_view(mask.data(), rows, cols); }
 };
@@ -56,7 +58,8 @@ struct SyntheticScene {
 /// Renders a pile of `n_boxes` boxes (seeded) on the table z = 0 around (0, 0), seen from
 /// `eye` looking at the origin. Pixels that miss everything get depth 0 (invalid).
 SyntheticScene make_synthetic_scene(unsigned seed = 0, int rows = 480, int cols = 640,
-                                    Eigen::Vector3d eye = Eigen::Vector3d(0.05, -0.12, 0.75), int n_boxes = 6);
+                                    Eigen::Vector3d eye = Eigen::Vector3d(0.05, -0.12, 0.75),
+                                    int n_boxes = 6);
 
 /// (Re-)renders depth and mask of `s` from its camera, intrinsics and boxes.
 void render_scene(SyntheticScene& s);

@@ -97,8 +97,9 @@ class DeviceBuffer {
  private:
   static std::size_t checked_bytes(std::size_t n) {
     if (n > std::numeric_limits<std::size_t>::max() / sizeof(T))
-      throw Error(ErrorCode::kResourceLimit, "DeviceBuffer: " + std::to_string(n) + " elements of " +
-                                                 std::to_string(sizeof(T)) + " bytes overflow size_t");
+      throw Error(ErrorCode::kResourceLimit, "DeviceBuffer: " + std::to_string(n) +
+                                                 " elements of " + std::to_string(sizeof(T)) +
+                                                 " bytes overflow size_t");
     return n * sizeof(T);
   }
   RawBuffer raw_;

@@ -17,11 +17,11 @@ enum class ErrorCode {
   kDeviceUnavailable,    ///< the requested device does not exist on this machine
   kDeviceMismatch,       ///< arguments live on different devices
   kUnsupported,          ///< the operation is not implemented for this device in this build
-  kResourceLimit,        ///< a request larger than the documented limits (refused before allocating)
-  kOutOfMemory,          ///< an allocation failed
-  kBackendError,         ///< a CUDA or solver call failed
-  kIoError,              ///< a file could not be read or written
-  kParseError,           ///< a file's contents are malformed
+  kResourceLimit,  ///< a request larger than the documented limits (refused before allocating)
+  kOutOfMemory,    ///< an allocation failed
+  kBackendError,   ///< a CUDA or solver call failed
+  kIoError,        ///< a file could not be read or written
+  kParseError,     ///< a file's contents are malformed
 };
 
 /// Short stable name of an error code, e.g. "InvalidArgument".

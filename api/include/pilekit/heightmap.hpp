@@ -33,19 +33,20 @@ enum class ValueMode {
 
 /// Extent, resolution and value convention of a heightmap. Lengths in metres, world frame.
 struct HeightmapSpec {
-  double center_x = 0.0;   ///< world x of the heightmap centre [m]
-  double center_y = 0.0;   ///< world y of the heightmap centre [m]
+  double center_x = 0.0;     ///< world x of the heightmap centre [m]
+  double center_y = 0.0;     ///< world y of the heightmap centre [m]
   double cell_size = 0.004;  ///< cell edge [m], > 0
-  int rows = 128;          ///< cells along y, >= 1 (rows, cols <= 16384 and rows * cols <= 2^22)
-  int cols = 128;          ///< cells along x, >= 1
-  double z_min = -0.05;    ///< lowest kept z [m] (inclusive)
-  double z_max = 0.5;      ///< highest kept z [m] (exclusive), > z_min
+  int rows = 128;            ///< cells along y, >= 1 (rows, cols <= 16384 and rows * cols <= 2^22)
+  int cols = 128;            ///< cells along x, >= 1
+  double z_min = -0.05;      ///< lowest kept z [m] (inclusive)
+  double z_max = 0.5;        ///< highest kept z [m] (exclusive), > z_min
   ValueMode value_mode = ValueMode::kRelativeToZMin;
   /// Fill empty cells enclosed by observed cells by solving Laplace's equation (off by default,
   /// as the original systems did not inpaint). Filled cells get no target-mask bit.
   bool fill_holes = false;
 
-  /// SafePicking's heightmap centred at the grasp point (x, y): 128 x 128 x 4 mm, z in [-0.05, 0.5).
+  /// SafePicking's heightmap centred at the grasp point (x, y): 128 x 128 x 4 mm, z in [-0.05,
+  /// 0.5).
   static HeightmapSpec safepicking(double grasp_x, double grasp_y);
   /// ReorientBot's heightmap centred at the pile centre (x, y): 128 x 128 x 4 mm, absolute z in
   /// [0, 0.5).
@@ -61,7 +62,8 @@ struct DepthImage {
 
   DepthImage() = default;
   /// uint16 depth, `scale` metres per unit.
-  DepthImage(ImageView<const std::uint16_t> depth, double scale = 0.001) : u16(depth), depth_scale(scale) {}
+  DepthImage(ImageView<const std::uint16_t> depth, double scale = 0.001)
+      : u16(depth), depth_scale(scale) {}
   /// float32 depth in metres.
   DepthImage(ImageView<const float> depth) : f32(depth) {}
   std::int64_t rows() const { return u16.empty() ? f32.shape[0] : u16.shape[0]; }
@@ -95,8 +97,9 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
 
 /// Builds a heightmap from world-frame points (n x 3 float), with an optional per-point target
 /// mask (n, non-zero = target). Same conventions and guarantees as heightmap_from_depth.
-void heightmap_from_points(PointsView<const float> points_W, ArrayView<const std::uint8_t> point_mask,
-                           const HeightmapSpec& spec, const HeightmapOutput& out);
+void heightmap_from_points(PointsView<const float> points_W,
+                           ArrayView<const std::uint8_t> point_mask, const HeightmapSpec& spec,
+                           const HeightmapOutput& out);
 
 /// A host-owned heightmap (row-major, rows x cols).
 struct Heightmap {
@@ -104,7 +107,9 @@ struct Heightmap {
   std::vector<float> height;
   std::vector<std::uint8_t> mask;
   std::vector<std::uint8_t> observed;
-  float at(int row, int col) const { return height[static_cast<std::size_t>(row) * spec.cols + col]; }
+  float at(int row, int col) const {
+    return height[static_cast<std::size_t>(row) * spec.cols + col];
+  }
   HeightmapOutput view();
 };
 
@@ -131,7 +136,8 @@ struct HeightmapDifference {
 /// Compares `before` and `after` (same shape, same device), excluding cells where `exclude_before`
 /// or `exclude_after` (optional target masks) is non-zero. A cell changed when |after - before| >
 /// threshold. `changed_mask` (optional) receives 1 for changed cells, 0 elsewhere.
-HeightmapDifference heightmap_difference(ImageView<const float> before, ImageView<const float> after,
+HeightmapDifference heightmap_difference(ImageView<const float> before,
+                                         ImageView<const float> after,
                                          ImageView<const std::uint8_t> exclude_before,
                                          ImageView<const std::uint8_t> exclude_after,
                                          double cell_size, double threshold = 0.01,

@@ -94,8 +94,8 @@ ArrayView<T> array_view(T* data, std::int64_t n, Device device = Device::cpu()) 
 
 /// A contiguous image view of `rows` x `cols`, or with a row stride of `row_stride` elements.
 template <typename T>
-ImageView<T> image_view(T* data, std::int64_t rows, std::int64_t cols, Device device = Device::cpu(),
-                        std::int64_t row_stride = -1) {
+ImageView<T> image_view(T* data, std::int64_t rows, std::int64_t cols,
+                        Device device = Device::cpu(), std::int64_t row_stride = -1) {
   return ImageView<T>(data, {rows, cols}, {row_stride < 0 ? cols : row_stride, 1}, device);
 }
 
