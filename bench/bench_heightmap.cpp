@@ -85,13 +85,7 @@ const Kitchen* kitchen() {
     auto* kk = new Kitchen;
     kk->frames = testdata::load_rgbd_folder(dir, 8);
     kk->K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
-    kk->spec.center_x = kk->frames[0].T_W_C.translation().x();
-    kk->spec.center_y = kk->frames[0].T_W_C.translation().y();
-    kk->spec.cell_size = 0.01;
-    kk->spec.rows = kk->spec.cols = 256;
-    kk->spec.z_min = -3.0;
-    kk->spec.z_max = 3.0;
-    kk->spec.value_mode = ValueMode::kAbsoluteZ;
+    kk->spec = testdata::kitchen_spec(kk->frames);
     return kk;
   }();
   return k;

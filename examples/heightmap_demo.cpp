@@ -157,17 +157,7 @@ void kitchen() {
   std::printf("\n[2] 7-Scenes redkitchen (%s)\n", dir.c_str());
   const auto frames = testdata::load_rgbd_folder(dir);
   const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
-  // 7-Scenes' world frame is not gravity-aligned (z is roughly the first camera's viewing
-  // direction), so this "heightmap" is the scene seen along world z: a 2.56 m square around the
-  // first camera at 1 cm, the largest z per cell.
-  HeightmapSpec spec;
-  spec.center_x = frames[0].T_W_C.translation().x();
-  spec.center_y = frames[0].T_W_C.translation().y();
-  spec.cell_size = 0.01;
-  spec.rows = spec.cols = 256;
-  spec.z_min = -5.0;
-  spec.z_max = 5.0;
-  spec.value_mode = ValueMode::kAbsoluteZ;
+  const HeightmapSpec spec = testdata::kitchen_spec(frames);  // 256 x 256 x 1 cm along world z
   std::vector<DepthFrame> views;
   for (const auto& f : frames) views.push_back(DepthFrame{DepthImage(f.view()), {}, K, f.T_W_C});
   const auto t0 = std::chrono::steady_clock::now();

@@ -206,15 +206,7 @@ TEST(Heightmap, SevenScenesFramesMatchReferenceBitExact) {
   ASSERT_EQ(frames.size(), 33u);
   const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
   EXPECT_EQ(K.fx, 585.0);
-  // The kitchen's floor is not z = 0: a 2.56 m square around the first camera, z in [-3, 3).
-  HeightmapSpec spec;
-  spec.center_x = frames[0].T_W_C.translation().x();
-  spec.center_y = frames[0].T_W_C.translation().y();
-  spec.cell_size = 0.01;
-  spec.rows = spec.cols = 256;
-  spec.z_min = -3.0;
-  spec.z_max = 3.0;
-  spec.value_mode = ValueMode::kAbsoluteZ;
+  const HeightmapSpec spec = testdata::kitchen_spec(frames);
   std::vector<DepthFrame> views;
   for (const auto& fr : frames) {
     views.push_back(DepthFrame{DepthImage(fr.view()), {}, K, fr.T_W_C});
@@ -223,7 +215,7 @@ TEST(Heightmap, SevenScenesFramesMatchReferenceBitExact) {
   }
   const Heightmap fused = make_heightmap(views, spec);
   expect_same(fused, reference::heightmap_sort_scatter(views, spec), "33 fused frames");
-  EXPECT_GT(count_observed(fused), 12000u);  // 15,990 of 65,536 cells are seen by these frames
+  EXPECT_GT(count_observed(fused), 25000u);  // 27,818 of 65,536 cells are seen by these frames
 }
 
 TEST(HeightmapDifferenceMetric, CountsChangedCellsAndVolume) {

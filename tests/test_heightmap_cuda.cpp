@@ -99,13 +99,7 @@ TEST(HeightmapCuda, SevenScenesFrameMatchesCpuBitExact) {
     GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
   const auto frames = testdata::load_rgbd_folder(dir, 4);
   const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
-  HeightmapSpec spec;
-  spec.center_x = frames[0].T_W_C.translation().x();
-  spec.center_y = frames[0].T_W_C.translation().y();
-  spec.cell_size = 0.01;
-  spec.rows = spec.cols = 256;
-  spec.z_min = -5;
-  spec.z_max = 5;
+  const HeightmapSpec spec = testdata::kitchen_spec(frames);
   std::vector<DeviceBuffer<std::uint16_t>> bufs;
   std::vector<DepthFrame> gpu_frames, cpu_frames;
   for (const auto& f : frames)

@@ -53,6 +53,58 @@ HWY_INLINE hn::Vec<DU> CellIndex(DU du, VF gc, VF gr, VF cols_f) {
   return hn::And(hn::BitCast(du, f), hn::Set(du, 0x007FFFFFu));
 }
 
+// The grid half of the per-point kernel on one vector of world points (x, y, z): range tests,
+// cell index, ordered height, and compressed appends to `out` (masked lanes once more to the
+// masked list). Shared by the depth and the point paths.
+struct GridLanes {
+  using DF = hn::ScalableTag<float>;
+  using DU = hn::RebindToUnsigned<DF>;
+  using DI = hn::RebindToSigned<DF>;
+  using VF = hn::Vec<DF>;
+  VF x_min, y_min, inv_cell, z_lo, z_hi, offset, cols_f, rows_f;
+  explicit GridLanes(const kernels::HeightmapParams& p)
+      : x_min(hn::Set(DF(), p.x_min)), y_min(hn::Set(DF(), p.y_min)),
+        inv_cell(hn::Set(DF(), p.inv_cell)), z_lo(hn::Set(DF(), p.z_min)),
+        z_hi(hn::Set(DF(), p.z_max)), offset(hn::Set(DF(), p.value_offset)),
+        cols_f(hn::Set(DF(), static_cast<float>(p.cols))),
+        rows_f(hn::Set(DF(), static_cast<float>(p.rows))) {}
+
+  // `mask` points at this vector's mask bytes, or is null.
+  HWY_INLINE void Append(VF x, VF y, VF z, hn::Mask<DF> valid, const std::uint8_t* mask,
+                         CellLists* out, std::size_t& n, std::size_t& mn) const {
+    const DF df;
+    const DU du;
+    const DI di;
+    const hn::Rebind<std::uint8_t, DF> du8;
+    const auto zero = hn::Zero(df);
+    const auto gc = grid_coord(x, x_min, inv_cell);
+    const auto gr = grid_coord(y, y_min, inv_cell);
+    auto ok = hn::And(valid, hn::And(hn::Ge(z, z_lo), hn::Lt(z, z_hi)));
+    ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
+    ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
+    if (hn::AllFalse(df, ok)) return;
+    const auto cell = CellIndex(du, gc, gr, cols_f);
+    const auto bits = hn::BitCast(du, z - offset);
+    const auto flip =
+        hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), hn::Set(du, 0x80000000u));
+    const auto ord = hn::Xor(bits, flip);  // kernels::ordered_bits, lane-wise
+    const auto ok_u = hn::RebindMask(du, ok);
+    // Compress in registers and store whole vectors (the arrays have a vector of slack): AVX-512's
+    // compress-to-memory form is microcoded and slow on Intel cores.
+    hn::StoreU(hn::Compress(cell, ok_u), du, out->cell + n);
+    hn::StoreU(hn::Compress(ord, ok_u), du, out->ord + n);
+    n += hn::CountTrue(du, ok_u);
+    if (mask) {
+      const auto mm = hn::And(ok_u, hn::Ne(hn::PromoteTo(du, hn::LoadU(du8, mask)), hn::Zero(du)));
+      if (!hn::AllFalse(du, mm)) {
+        hn::StoreU(hn::Compress(cell, mm), du, out->mcell + mn);
+        hn::StoreU(hn::Compress(ord, mm), du, out->mord + mn);
+        mn += hn::CountTrue(du, mm);
+      }
+    }
+  }
+};
+
 // Appends to `out` the cells hit by one row of contiguous pixels [0, width). `row_term` holds
 // ray_row_term(ray_y, R(i,1), R(i,2)) for i = 0..2. Pixels past the last full vector go through
 // the scalar kernel, which performs the same operations.
@@ -63,21 +115,14 @@ void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT r
   const hn::ScalableTag<float> df;
   const hn::RebindToSigned<decltype(df)> di;
   const hn::RebindToUnsigned<decltype(df)> du;
-  const hn::Rebind<std::uint8_t, decltype(df)> du8;
   const int N = static_cast<int>(hn::Lanes(df));
 
   const auto r0 = hn::Set(df, p.r[0]), r3 = hn::Set(df, p.r[3]), r6 = hn::Set(df, p.r[6]);
   const auto tx = hn::Set(df, row_term[0]), ty = hn::Set(df, row_term[1]),
              tz = hn::Set(df, row_term[2]);
   const auto t0 = hn::Set(df, p.t[0]), t1 = hn::Set(df, p.t[1]), t2 = hn::Set(df, p.t[2]);
-  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min),
-             inv_cell = hn::Set(df, p.inv_cell);
-  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max),
-             offset = hn::Set(df, p.value_offset);
-  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)),
-             rows_f = hn::Set(df, static_cast<float>(p.rows));
   const auto zero = hn::Zero(df);
-  const auto sign_bit = hn::Set(du, 0x80000000u);
+  const GridLanes grid(p);
 
   std::size_t n = out->n, mn = out->mn;
   int u = 0;
@@ -97,31 +142,7 @@ void RowCellsImpl(const kernels::HeightmapParams& p, const float* HWY_RESTRICT r
     const auto x = world_coord(world_ray(rx, r0, tx), z, t0);
     const auto y = world_coord(world_ray(rx, r3, ty), z, t1);
     const auto zw = world_coord(world_ray(rx, r6, tz), z, t2);
-    const auto gc = grid_coord(x, x_min, inv_cell);
-    const auto gr = grid_coord(y, y_min, inv_cell);
-    auto ok = hn::And(valid, hn::And(hn::Ge(zw, z_lo), hn::Lt(zw, z_hi)));
-    ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
-    ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
-    if (hn::AllFalse(df, ok)) continue;
-    const auto cell = CellIndex(du, gc, gr, cols_f);
-    const auto bits = hn::BitCast(du, zw - offset);
-    const auto ord =
-        hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
-    const auto ok_u = hn::RebindMask(du, ok);
-    // Compress in registers and store whole vectors (the arrays have a vector of slack): AVX-512's
-    // compress-to-memory form is microcoded and slow on Intel cores.
-    hn::StoreU(hn::Compress(cell, ok_u), du, out->cell + n);
-    hn::StoreU(hn::Compress(ord, ok_u), du, out->ord + n);
-    n += hn::CountTrue(du, ok_u);
-    if (kHasMask) {
-      const auto m = hn::PromoteTo(du, hn::LoadU(du8, mask + u));
-      const auto mm = hn::And(ok_u, hn::Ne(m, hn::Zero(du)));
-      if (!hn::AllFalse(du, mm)) {
-        hn::StoreU(hn::Compress(cell, mm), du, out->mcell + mn);
-        hn::StoreU(hn::Compress(ord, mm), du, out->mord + mn);
-        mn += hn::CountTrue(du, mm);
-      }
-    }
+    grid.Append(x, y, zw, valid, kHasMask ? mask + u : nullptr, out, n, mn);
   }
   for (; u < width; ++u) {
     const float z = sizeof(DepthT) == 2 ? kernels::depth_u16_to_m(
@@ -162,45 +183,13 @@ void RowCellsF32(const kernels::HeightmapParams& p, const float* ray_x, const fl
 void PointCells(const kernels::HeightmapParams& p, const float* HWY_RESTRICT xyz,
                 const std::uint8_t* HWY_RESTRICT mask, std::size_t count, CellLists* out) {
   const hn::ScalableTag<float> df;
-  const hn::RebindToSigned<decltype(df)> di;
-  const hn::RebindToUnsigned<decltype(df)> du;
-  const hn::Rebind<std::uint8_t, decltype(df)> du8;
   const std::size_t N = hn::Lanes(df);
-  const auto x_min = hn::Set(df, p.x_min), y_min = hn::Set(df, p.y_min),
-             inv_cell = hn::Set(df, p.inv_cell);
-  const auto z_lo = hn::Set(df, p.z_min), z_hi = hn::Set(df, p.z_max),
-             offset = hn::Set(df, p.value_offset);
-  const auto cols_f = hn::Set(df, static_cast<float>(p.cols)),
-             rows_f = hn::Set(df, static_cast<float>(p.rows));
-  const auto zero = hn::Zero(df);
-  const auto sign_bit = hn::Set(du, 0x80000000u);
+  const GridLanes grid(p);
   std::size_t n = out->n, mn = out->mn, i = 0;
   for (; i + N <= count; i += N) {
     hn::Vec<decltype(df)> x, y, z;
     hn::LoadInterleaved3(df, xyz + 3 * i, x, y, z);
-    const auto gc = grid_coord(x, x_min, inv_cell);
-    const auto gr = grid_coord(y, y_min, inv_cell);
-    auto ok = hn::And(hn::Ge(z, z_lo), hn::Lt(z, z_hi));
-    ok = hn::And(ok, hn::And(hn::Ge(gc, zero), hn::Lt(gc, cols_f)));
-    ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
-    if (hn::AllFalse(df, ok)) continue;
-    const auto cell = CellIndex(du, gc, gr, cols_f);
-    const auto bits = hn::BitCast(du, z - offset);
-    const auto ord =
-        hn::Xor(bits, hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), sign_bit));
-    const auto ok_u = hn::RebindMask(du, ok);
-    hn::StoreU(hn::Compress(cell, ok_u), du, out->cell + n);
-    hn::StoreU(hn::Compress(ord, ok_u), du, out->ord + n);
-    n += hn::CountTrue(du, ok_u);
-    if (mask) {
-      const auto mm =
-          hn::And(ok_u, hn::Ne(hn::PromoteTo(du, hn::LoadU(du8, mask + i)), hn::Zero(du)));
-      if (!hn::AllFalse(du, mm)) {
-        hn::StoreU(hn::Compress(cell, mm), du, out->mcell + mn);
-        hn::StoreU(hn::Compress(ord, mm), du, out->mord + mn);
-        mn += hn::CountTrue(du, mm);
-      }
-    }
+    grid.Append(x, y, z, hn::FirstN(df, N), mask ? mask + i : nullptr, out, n, mn);
   }
   for (; i < count; ++i) {
     float value;

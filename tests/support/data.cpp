@@ -91,6 +91,18 @@ std::vector<RgbdFrame> load_rgbd_folder(const std::string& dir, int max_frames) 
   return frames;
 }
 
+HeightmapSpec kitchen_spec(const std::vector<RgbdFrame>& frames) {
+  HeightmapSpec spec;
+  spec.center_x = frames.at(0).T_W_C.translation().x();
+  spec.center_y = frames.at(0).T_W_C.translation().y();
+  spec.cell_size = 0.01;
+  spec.rows = spec.cols = 256;
+  spec.z_min = -5.0;
+  spec.z_max = 5.0;
+  spec.value_mode = ValueMode::kAbsoluteZ;
+  return spec;
+}
+
 Transform look_at(const Eigen::Vector3d& eye, const Eigen::Vector3d& target) {
   const Eigen::Vector3d z = (target - eye).normalized();
   Eigen::Vector3d x = z.cross(Eigen::Vector3d(0, 1, 0));  // image x roughly along world -x..+x

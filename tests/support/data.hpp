@@ -33,6 +33,11 @@ CameraIntrinsics load_intrinsics(const std::string& file);
 /// Reads a 4x4 whitespace-separated matrix (tabs, spaces, CRLF all accepted).
 Eigen::Matrix4d load_matrix4(const std::string& file);
 
+/// The heightmap used for the 7-Scenes frames in tests, bench and demo. Their world frame is not
+/// gravity-aligned (z is roughly the first camera's viewing direction), so this is the scene seen
+/// along world z: 256 x 256 cells of 1 cm around the first camera, absolute z in [-5, 5).
+HeightmapSpec kitchen_spec(const std::vector<RgbdFrame>& frames);
+
 /// A box on the table: centre (x, y), half extents, height of its top (it rests on z = 0).
 struct Box {
   double cx, cy, hx, hy, top;
