@@ -46,6 +46,9 @@ find_package(Eigen3 3.3 REQUIRED NO_MODULE)
 find_package(TBB REQUIRED)
 find_package(hwy REQUIRED)
 find_package(CHOLMOD REQUIRED)   # cmake/FindCHOLMOD.cmake (SuiteSparse 5 ships no CMake config)
+find_package(urdfdom REQUIRED)   # URDF -> kinematic chains
+find_package(fcl REQUIRED)       # collision checks of IK solutions
+find_package(assimp REQUIRED)    # collision meshes (STL) named by the URDF
 
 include(GNUInstallDirs)
 include(CMakePackageConfigHelpers)
@@ -76,7 +79,8 @@ target_include_directories(pilekit
     ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(pilekit
   PUBLIC Eigen3::Eigen
-  PRIVATE TBB::tbb hwy::hwy CHOLMOD::CHOLMOD)
+  PRIVATE TBB::tbb hwy::hwy hwy::hwy_contrib CHOLMOD::CHOLMOD ${urdfdom_LIBRARIES} fcl assimp::assimp)
+target_include_directories(pilekit SYSTEM PRIVATE ${urdfdom_INCLUDE_DIRS})
 target_compile_options(pilekit PRIVATE ${PILEKIT_FP_FLAGS}
   $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra -Wno-unused-parameter>)
 # Highway targets that have no operator overloads (SVE, RVV) are left out: kernels/ math is
@@ -119,6 +123,22 @@ if(PILEKIT_BUILD_TESTS OR PILEKIT_BUILD_BENCH OR PILEKIT_BUILD_EXAMPLES)
   target_compile_options(pilekit_testsupport PRIVATE -ffp-contract=off)
   target_compile_definitions(pilekit_testsupport PUBLIC
     PILEKIT_DEFAULT_DATA="${CMAKE_CURRENT_SOURCE_DIR}/../shared/data")
+  # Orocos KDL + kdl_parser: the peer for forward/inverse kinematics in tests and bench.
+  # (kdl_parser's CMake package drags in ROS 2's ament, so its header and library are found
+  # directly.)
+  find_package(orocos_kdl QUIET)
+  find_path(KDL_PARSER_INCLUDE_DIR kdl_parser/kdl_parser.hpp)
+  find_library(KDL_PARSER_LIBRARY kdl_parser)
+  if(orocos_kdl_FOUND AND KDL_PARSER_INCLUDE_DIR AND KDL_PARSER_LIBRARY)
+    add_library(pilekit_kdl_peer INTERFACE)
+    target_link_libraries(pilekit_kdl_peer INTERFACE ${orocos_kdl_LIBRARIES} ${KDL_PARSER_LIBRARY})
+    target_include_directories(pilekit_kdl_peer SYSTEM INTERFACE ${orocos_kdl_INCLUDE_DIRS} ${KDL_PARSER_INCLUDE_DIR})
+    target_compile_definitions(pilekit_kdl_peer INTERFACE PILEKIT_HAVE_KDL=1)
+    message(STATUS "pilekit: Orocos KDL peer found")
+  else()
+    add_library(pilekit_kdl_peer INTERFACE)
+    message(STATUS "pilekit: Orocos KDL peer not found, KDL comparisons are skipped")
+  endif()
 endif()
 if(PILEKIT_BUILD_TESTS)
   enable_testing()

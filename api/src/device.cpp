@@ -47,6 +47,10 @@ const char* to_string(Op op) noexcept {
       return "heightmap_fill_holes";
     case Op::kHeightmapDifference:
       return "heightmap_difference";
+    case Op::kForwardKinematics:
+      return "forward_kinematics";
+    case Op::kInverseKinematics:
+      return "inverse_kinematics";
   }
   return "unknown";
 }
@@ -58,6 +62,8 @@ bool supports(Op op, Device device) noexcept {
     case Op::kHeightmapFromDepth:
     case Op::kHeightmapFromPoints:
     case Op::kHeightmapDifference:
+    case Op::kForwardKinematics:
+    case Op::kInverseKinematics:
       return true;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host

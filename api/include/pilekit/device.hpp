@@ -53,6 +53,8 @@ enum class Op {
   kHeightmapFromPoints,
   kHeightmapFillHoles,
   kHeightmapDifference,
+  kForwardKinematics,
+  kInverseKinematics,
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

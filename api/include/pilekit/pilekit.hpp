@@ -4,8 +4,10 @@
 
 #include "pilekit/buffer.hpp"
 #include "pilekit/camera.hpp"
+#include "pilekit/collision.hpp"
 #include "pilekit/device.hpp"
 #include "pilekit/error.hpp"
 #include "pilekit/heightmap.hpp"
+#include "pilekit/kinematics.hpp"
 #include "pilekit/version.hpp"
 #include "pilekit/view.hpp"

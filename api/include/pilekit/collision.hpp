@@ -1,0 +1,66 @@
+#pragma once
+/// @file collision.hpp
+/// Collision checks of robot configurations (e.g. IK solutions) with FCL: self-collision between
+/// non-adjacent links and collision of the links with scene obstacles, using the URDF's
+/// collision meshes (loaded with assimp).
+
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "pilekit/camera.hpp"
+#include "pilekit/kinematics.hpp"
+
+namespace pilekit {
+
+/// Collision geometry of a robot described by a URDF, posed by a KinematicChain of that URDF.
+/// Links checked: the chain's base, each joint's child link, and every link attached to one of
+/// them by fixed joints or by joints outside the chain (e.g. panda_hand and the fingers, held at
+/// their lower limit). Self-collision pairs: all link pairs that are not parent and child in the
+/// URDF tree. Thread safety: const member functions may run concurrently.
+class RobotCollisionModel {
+ public:
+  /// Loads the collision meshes named in `urdf_path` (paths relative to the URDF's folder, or
+  /// package:// paths resolved against it). Throws kIoError / kParseError / kInvalidArgument
+  /// (the chain's links are not in this URDF).
+  static RobotCollisionModel from_urdf_file(const std::string& urdf_path, const KinematicChain& chain);
+  RobotCollisionModel(RobotCollisionModel&&) noexcept;
+  RobotCollisionModel& operator=(RobotCollisionModel&&) noexcept;
+  ~RobotCollisionModel();
+
+  /// Adds a box obstacle (full edge lengths `size`, centred at `T_base_box`), base frame.
+  void add_box(const Transform& T_base_box, const Eigen::Vector3d& size);
+  /// Adds a triangle-mesh obstacle (vertices 3 x V, triangles 3 x F, indices into vertices).
+  void add_mesh(const Eigen::Matrix3Xd& vertices, const Eigen::Matrix3Xi& triangles,
+                const Transform& T_base_mesh);
+  void clear_scene();
+  int scene_size() const;
+
+  /// Never check this pair (e.g. links whose coarse meshes always touch).
+  void disable_pair(const std::string& link_a, const std::string& link_b);
+  /// Link names with geometry, in the model's order.
+  std::vector<std::string> links() const;
+  /// Self-collision pairs that are checked.
+  std::vector<std::pair<std::string, std::string>> checked_pairs() const;
+
+  /// True when two checked links intersect at configuration q (dof of the chain).
+  bool self_collision(const Eigen::VectorXd& q) const;
+  /// True when any link intersects a scene obstacle at q.
+  bool scene_collision(const Eigen::VectorXd& q) const;
+  /// Names of the colliding (link, link-or-"scene:<index>") pairs at q, for diagnostics.
+  std::vector<std::pair<std::string, std::string>> colliding_pairs(const Eigen::VectorXd& q) const;
+  /// For each column of qs (dof x B): 1 when in collision (self and/or scene as selected), over
+  /// the CPU threads.
+  std::vector<std::uint8_t> check(const Eigen::MatrixXd& qs, bool self = true, bool scene = true) const;
+
+ private:
+  struct Impl;
+  explicit RobotCollisionModel(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace pilekit

@@ -1,0 +1,256 @@
+// CPU backend of batched kinematics: Highway vectors of doubles, one configuration per lane,
+// over the lane-generic kernels (kernels/kinematics_lanes.inc). IK keeps a block of lanes busy:
+// a lane whose attempt ends (converged or out of iterations) takes the target's next seed or the
+// next target, so no lane idles while work remains. oneTBB spreads blocks of targets over threads.
+
+#undef HWY_TARGET_INCLUDE
+#define HWY_TARGET_INCLUDE "backends/cpu/kinematics_cpu.cpp"
+#include <hwy/foreach_target.h>  // IWYU pragma: keep
+#include <hwy/highway.h>
+
+#include <hwy/contrib/math/math-inl.h>
+
+#include "kernels/kinematics.hpp"
+
+HWY_BEFORE_NAMESPACE();
+namespace pilekit {
+namespace cpu {
+namespace HWY_NAMESPACE {
+namespace hn = hwy::HWY_NAMESPACE;
+
+using kernels::ChainParams;
+using kernels::IkStepParams;
+using kernels::kMaxChainDof;
+
+// Lane traits over a full vector of doubles.
+struct VecLanes {
+  using D = hn::ScalableTag<double>;
+  using V = hn::Vec<D>;
+  using M = hn::Mask<D>;
+  static HWY_INLINE V set(double x) { return hn::Set(D(), x); }
+  static HWY_INLINE V load(const double* p) { return hn::LoadU(D(), p); }
+  static HWY_INLINE void store(V v, double* p) { hn::StoreU(v, D(), p); }
+  static HWY_INLINE V sqrt(V x) { return hn::Sqrt(x); }
+  static HWY_INLINE V abs(V x) { return hn::Abs(x); }
+  static HWY_INLINE V min(V a, V b) { return hn::Min(a, b); }
+  static HWY_INLINE V max(V a, V b) { return hn::Max(a, b); }
+  static HWY_INLINE V atan(V x) { return hn::Atan(D(), x); }
+  static HWY_INLINE void sincos(V x, V* s, V* c) {
+    *s = hn::Sin(D(), x);
+    *c = hn::Cos(D(), x);
+  }
+  static HWY_INLINE M lt(V a, V b) { return hn::Lt(a, b); }
+  static HWY_INLINE M le(V a, V b) { return hn::Le(a, b); }
+  static HWY_INLINE M land(M a, M b) { return hn::And(a, b); }
+  static HWY_INLINE M lnot(M a) { return hn::Not(a); }
+  static HWY_INLINE V select(M m, V a, V b) { return hn::IfThenElse(m, a, b); }
+};
+
+// The shared lane-generic math, compiled for this target (see the .inc file's header). Calls
+// are qualified: ADL would also find the pilekit::kernels instantiation of the same templates.
+#include "kernels/kinematics_lanes.inc"
+
+std::size_t Lanes() { return hn::Lanes(hn::ScalableTag<double>()); }
+
+// FK of configurations [0, n) (n a multiple of Lanes()).
+void FkBlock(const ChainParams& c, std::int64_t n, const double* q, std::int64_t qs, double* pos, std::int64_t ps,
+             double* rot, std::int64_t rs, double* jac, std::int64_t js) {
+  const std::int64_t N = static_cast<std::int64_t>(Lanes());
+  for (std::int64_t i = 0; i + N <= n; i += N)
+    HWY_NAMESPACE::fk_lanes<VecLanes>(c, q + i, qs, pos + i, ps, rot + i, rs, jac ? jac + i : nullptr, js);
+}
+
+// One IK iteration over `n` lanes (a multiple of Lanes()) stored with row stride `stride`.
+void IkStepBlock(const ChainParams& c, const IkStepParams& o, const double* target, double* q, double* prev_dh,
+                 double* err, std::int64_t n, std::int64_t stride) {
+  const std::int64_t N = static_cast<std::int64_t>(Lanes());
+  for (std::int64_t i = 0; i + N <= n; i += N)
+    HWY_NAMESPACE::ik_step_lanes<VecLanes>(c, o, target + i, q + i, prev_dh + i, err + i, stride);
+}
+
+}  // namespace HWY_NAMESPACE
+}  // namespace cpu
+}  // namespace pilekit
+HWY_AFTER_NAMESPACE();
+
+#if HWY_ONCE
+#include <algorithm>
+#include <limits>
+#include <vector>
+
+#include "backends/cpu/kinematics_cpu.hpp"
+#include "backends/cpu/parallel_for.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+HWY_EXPORT(Lanes);
+HWY_EXPORT(FkBlock);
+HWY_EXPORT(IkStepBlock);
+
+void forward_kinematics(const kernels::ChainParams& c, std::int64_t B, const double* q, std::int64_t qs, double* pos,
+                        std::int64_t ps, double* rot, std::int64_t rs, double* jac, std::int64_t js) {
+  const std::int64_t N = static_cast<std::int64_t>(HWY_DYNAMIC_DISPATCH(Lanes)());
+  const std::int64_t full = B / N * N;
+  constexpr std::int64_t kGrain = 256;
+  parallel_chunks(full / N, std::max(1, static_cast<int>(std::min<std::int64_t>(thread_count(), full / kGrain + 1))),
+                  [&](int, std::int64_t b, std::int64_t e) {
+                    const std::int64_t i0 = b * N, n = (e - b) * N;
+                    HWY_DYNAMIC_DISPATCH(FkBlock)(c, n, q + i0, qs, pos + i0, ps, rot + i0, rs, jac ? jac + i0 : nullptr, js);
+                  });
+  for (std::int64_t i = full; i < B; ++i)  // tail: the same kernel, one double per lane
+    kernels::fk_lanes<kernels::ScalarLanes>(c, q + i, qs, pos + i, ps, rot + i, rs, jac ? jac + i : nullptr, js);
+}
+
+namespace {
+
+// A block of lanes working through targets [t_begin, t_end).
+class IkLaneBlock {
+ public:
+  IkLaneBlock(const IkProblem& p, const IkOutput& out, std::int64_t t_begin, std::int64_t t_end, int lanes,
+              int vector_lanes)
+      : p_(p), out_(out), next_(t_begin), end_(t_end), L_(lanes), n_(lanes), N_(vector_lanes), dof_(p.chain.dof) {
+    q_.assign(static_cast<std::size_t>(dof_) * L_, 0.0);
+    dh_.assign(q_.size(), 0.0);
+    tgt_.assign(12 * static_cast<std::size_t>(L_), 0.0);
+    err_.assign(2 * static_cast<std::size_t>(L_), 0.0);
+    lane_t_.assign(L_, -1);
+    lane_k_.assign(L_, 0);
+    lane_it_.assign(L_, 0);
+    for (int i = 0; i < L_; ++i) start_next_target(i);
+  }
+
+  void run() {
+    while (active_ > 0) {
+      HWY_DYNAMIC_DISPATCH(IkStepBlock)(p_.chain, p_.step, tgt_.data(), q_.data(), dh_.data(), err_.data(), n_, L_);
+      for (int i = 0; i < n_; ++i)
+        if (lane_t_[i] >= 0) after_step(i);
+      // Out of new targets: pack the lanes still working into the first vectors, so the long
+      // tail of hard targets does not drag idle lanes through every iteration.
+      if (next_ >= end_ && active_ <= n_ - N_) compact();
+    }
+  }
+
+ private:
+  struct Best {
+    bool success = false;
+    double score = std::numeric_limits<double>::infinity();
+    double perr = 0, rerr = 0;
+    std::vector<double> q;
+  };
+
+  void compact() {
+    int k = 0;
+    for (int i = 0; i < n_; ++i) {
+      if (lane_t_[i] < 0) continue;
+      if (k != i) {
+        for (int j = 0; j < dof_; ++j) q_[j * L_ + k] = q_[j * L_ + i], dh_[j * L_ + k] = dh_[j * L_ + i];
+        for (int r = 0; r < 12; ++r) tgt_[r * L_ + k] = tgt_[r * L_ + i];
+        lane_t_[k] = lane_t_[i], lane_k_[k] = lane_k_[i], lane_it_[k] = lane_it_[i];
+        best_[k] = std::move(best_[i]);
+        iters_[k] = iters_[i];
+        lane_t_[i] = -1;
+      }
+      ++k;
+    }
+    n_ = (k + N_ - 1) / N_ * N_;
+  }
+
+  void start_next_target(int i) {
+    if (next_ >= end_) {
+      if (lane_t_[i] >= 0) --active_;
+      lane_t_[i] = -1;
+      return;
+    }
+    if (lane_t_[i] < 0) ++active_;
+    const std::int64_t t = next_++;
+    lane_t_[i] = t;
+    lane_k_[i] = 0;
+    for (int r = 0; r < 12; ++r) tgt_[r * L_ + i] = p_.targets[r * p_.T + t];
+    best_[i] = Best();
+    iters_[i] = 0;
+    start_attempt(i);
+  }
+
+  void start_attempt(int i) {
+    const std::int64_t t = lane_t_[i];
+    for (int j = 0; j < dof_; ++j) {
+      q_[j * L_ + i] = kernels::ik_seed_value(p_.seeding, p_.rng_seed, p_.given, p_.n_given, dof_, p_.chain, t, lane_k_[i], j);
+      dh_[j * L_ + i] = 0.0;
+    }
+    lane_it_[i] = 0;
+  }
+
+  void after_step(int i) {
+    const double perr = err_[i], rerr = err_[L_ + i];
+    const bool ok = perr < p_.step.position_tolerance && rerr < p_.step.rotation_tolerance;
+    const bool out_of_iterations = lane_it_[i] >= p_.max_iterations;
+    if (!ok && !out_of_iterations) {
+      ++lane_it_[i];
+      ++iters_[i];
+      return;
+    }
+    // The attempt ends: q (not updated when ok) is the attempt's result.
+    Best& b = best_[i];
+    double score = perr + rerr;  // unsuccessful attempts: the smallest combined error is kept
+    if (ok) {
+      if (p_.keep == 2) {
+        score = 0;
+        for (int j = 0; j < dof_; ++j) {
+          const double d = q_[j * L_ + i] - p_.reference[j];
+          score += d * d;
+        }
+      }
+    }
+    if ((ok && !b.success) || (ok == b.success && score < b.score)) {
+      b.success = ok;
+      b.score = score;
+      b.perr = perr;
+      b.rerr = rerr;
+      b.q.resize(dof_);
+      for (int j = 0; j < dof_; ++j) b.q[j] = q_[j * L_ + i];
+    }
+    ++lane_k_[i];
+    const bool more = lane_k_[i] < p_.max_seeds && !(ok && p_.keep == 0);
+    if (more) {
+      start_attempt(i);
+      return;
+    }
+    const std::int64_t t = lane_t_[i];
+    out_.success[t] = b.success;
+    for (int j = 0; j < dof_; ++j) out_.q[t * dof_ + j] = b.q[j];
+    out_.position_error[t] = b.perr;
+    out_.rotation_error[t] = b.rerr;
+    out_.iterations[t] = iters_[i];
+    out_.seeds_tried[t] = lane_k_[i];
+    start_next_target(i);
+  }
+
+  const IkProblem& p_;
+  const IkOutput& out_;
+  std::int64_t next_, end_;
+  int L_, n_, N_, dof_;  // lane capacity (row stride), lanes stepped, vector width, joints
+  int active_ = 0;
+  std::vector<double> q_, dh_, tgt_, err_;
+  std::vector<std::int64_t> lane_t_;
+  std::vector<int> lane_k_, lane_it_;
+  std::vector<Best> best_ = std::vector<Best>(static_cast<std::size_t>(L_));
+  std::vector<int> iters_ = std::vector<int>(static_cast<std::size_t>(L_), 0);
+};
+
+}  // namespace
+
+void ik_solve(const IkProblem& p, const IkOutput& out) {
+  const int N = static_cast<int>(HWY_DYNAMIC_DISPATCH(Lanes)());
+  const int lanes = std::max(N, 64 / N * N);  // a block of 64 lanes (or one vector if wider)
+  // One block per thread: refilling lanes keeps them busy, so finer tasks would only add tails.
+  const std::int64_t tasks = std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), p.T / lanes));
+  parallel_chunks(p.T, static_cast<int>(tasks), [&](int, std::int64_t b, std::int64_t e) {
+    IkLaneBlock block(p, out, b, e, lanes, N);
+    block.run();
+  });
+}
+
+}  // namespace cpu
+}  // namespace pilekit
+#endif  // HWY_ONCE
