@@ -476,6 +476,28 @@ TEST(CollisionToy, PrimitivesFixedAndHeldJoints) {
   EXPECT_TRUE(probe(0.0, 0.3, 0.1, q0).empty());
 }
 
+TEST(CollisionToy, DefaultDisabledPairsCollideAtBothMidAndZero) {
+  // The arm points at the held slider at q = atan2(0.3, 0.1) = 1.249 rad.
+  const std::string urdf = write_temp("toy_default.urdf", kToyUrdf);
+  const KinematicChain chain = KinematicChain::from_urdf_file(urdf, "base", "arm");
+  auto limits = [](double lo, double hi) {
+    return std::make_pair(Eigen::VectorXd::Constant(1, lo), Eigen::VectorXd::Constant(1, hi));
+  };
+  // Mid 1.25 hits the slider, zero clamped to 1.0 does not: the pair stays checked.
+  const auto a = limits(1.0, 1.5);
+  const RobotCollisionModel keep =
+      RobotCollisionModel::from_urdf_file(urdf, chain.with_limits(a.first, a.second));
+  EXPECT_TRUE(has_pair(keep.checked_pairs(), "arm", "slider")) << pairs_str(keep.checked_pairs());
+  EXPECT_TRUE(keep.self_collision(Eigen::VectorXd::Constant(1, 1.25)));
+  // Mid 1.25 and zero clamped to 1.2 both hit it: disabled, so never reported.
+  const auto b = limits(1.2, 1.3);
+  const RobotCollisionModel drop =
+      RobotCollisionModel::from_urdf_file(urdf, chain.with_limits(b.first, b.second));
+  EXPECT_FALSE(has_pair(drop.checked_pairs(), "arm", "slider")) << pairs_str(drop.checked_pairs());
+  EXPECT_EQ(drop.checked_pairs().size(), 2u);
+  EXPECT_FALSE(drop.self_collision(Eigen::VectorXd::Constant(1, 1.25)));
+}
+
 TEST(CollisionToy, MeshScaleIsApplied) {
   const std::string finger = testdata::data_dir() + "/panda/meshes/collision/finger.stl";
   if (!file_exists(finger)) GTEST_SKIP() << "finger.stl not found at " << finger;

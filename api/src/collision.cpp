@@ -176,7 +176,7 @@ Transform held_joint_motion(const urdf::Joint& j) {
   const double value =
       (j.type != urdf::Joint::CONTINUOUS && j.limits) ? j.limits->lower : 0.0;
   Eigen::Vector3d axis(j.axis.x, j.axis.y, j.axis.z);
-  return M;
+  if (!(axis.norm() > 0) || value == 0.0) return M;
   axis.normalize();
   if (j.type == urdf::Joint::PRISMATIC)
     M.translation() = value * axis;

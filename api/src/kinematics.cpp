@@ -19,10 +19,19 @@ using detail::str;
 
 namespace {
 
+// Rotation entries within 1e-15 of 0 or +-1 are snapped (cos(pi/2) is 6e-17 in double), so
+// the kernels can skip zero terms of axis-permutation origins; the change is below 1e-15.
+double snap(double v) {
+  if (std::fabs(v) < 1e-15) return 0.0;
+  if (std::fabs(v - 1.0) < 1e-15) return 1.0;
+  if (std::fabs(v + 1.0) < 1e-15) return -1.0;
+  return v;
+}
+
 void store_transform(const Transform& T, double* r, double* p) {
   for (int i = 0; i < 3; ++i) {
-    for (int j = 0; j < 3; ++j) r[3 * i + j] = T.linear()(i, j);
-    p[i] = T.translation()[i];
+    for (int j = 0; j < 3; ++j) r[3 * i + j] = snap(T.linear()(i, j));
+    p[i] = std::fabs(T.translation()[i]) < 1e-15 ? 0.0 : T.translation()[i];
   }
 }
 
