@@ -72,18 +72,20 @@ PK_HD std::uint64_t splitmix64(std::uint64_t x) {
 }
 
 /// Joint j of random seed `attempt` for target `t`: uniform in [lower, upper).
-PK_HD double random_seed_value(std::uint64_t rng_seed, std::int64_t t, int attempt, int j, double lower, double upper) {
-  const std::uint64_t h = splitmix64(rng_seed ^ splitmix64(static_cast<std::uint64_t>(t) * 0x100000001B3ull +
-                                                           static_cast<std::uint64_t>(attempt) * 1315423911ull +
-                                                           static_cast<std::uint64_t>(j)));
+PK_HD double random_seed_value(std::uint64_t rng_seed, std::int64_t t, int attempt, int j,
+                               double lower, double upper) {
+  const std::uint64_t h =
+      splitmix64(rng_seed ^ splitmix64(static_cast<std::uint64_t>(t) * 0x100000001B3ull +
+                                       static_cast<std::uint64_t>(attempt) * 1315423911ull +
+                                       static_cast<std::uint64_t>(j)));
   const double u = static_cast<double>(h >> 11) * (1.0 / 9007199254740992.0);
   return lower + u * (upper - lower);
 }
 
 /// Joint j of seed `attempt` for target t. seeding: 0 = mid-limits first then random, 1 =
 /// random, 2 = the given seeds (dof x n_given, column-major) first then random.
-PK_HD double ik_seed_value(int seeding, std::uint64_t rng_seed, const double* given, int n_given, int dof,
-                           const ChainParams& c, std::int64_t t, int attempt, int j) {
+PK_HD double ik_seed_value(int seeding, std::uint64_t rng_seed, const double* given, int n_given,
+                           int dof, const ChainParams& c, std::int64_t t, int attempt, int j) {
   if (seeding == 0 && attempt == 0) return 0.5 * (c.lower[j] + c.upper[j]);
   if (seeding == 2 && attempt < n_given) return given[attempt * dof + j];
   return random_seed_value(rng_seed, t, attempt, j, c.lower[j], c.upper[j]);

@@ -8,14 +8,15 @@
 /// Pose and joint frames of the chain at q (one lane or one vector of lanes).
 template <class L>
 struct ChainFrames {
-  typename L::V R[9], p[3];                 // T_base_tool
-  typename L::V z[kMaxChainDof][3];         // joint axes in the base frame
-  typename L::V o[kMaxChainDof][3];         // joint origins in the base frame
+  typename L::V R[9], p[3];          // T_base_tool
+  typename L::V z[kMaxChainDof][3];  // joint axes in the base frame
+  typename L::V o[kMaxChainDof][3];  // joint origins in the base frame
 };
 
 /// Forward kinematics with joint frames for the Jacobian. q: dof values at q[j * stride].
 template <class L>
-PK_HD void chain_frames(const ChainParams& c, const double* q, std::int64_t stride, ChainFrames<L>* f) {
+PK_HD void chain_frames(const ChainParams& c, const double* q, std::int64_t stride,
+                        ChainFrames<L>* f) {
   using V = typename L::V;
   V R[9], p[3];
   for (int k = 0; k < 9; ++k) R[k] = L::set((k % 4) == 0 ? 1.0 : 0.0);
@@ -25,7 +26,8 @@ PK_HD void chain_frames(const ChainParams& c, const double* q, std::int64_t stri
     V nR[9], np[3];
     for (int r = 0; r < 3; ++r) {
       for (int col = 0; col < 3; ++col)
-        nR[3 * r + col] = R[3 * r] * L::set(c.origin_r[j][col]) + R[3 * r + 1] * L::set(c.origin_r[j][3 + col]) +
+        nR[3 * r + col] = R[3 * r] * L::set(c.origin_r[j][col]) +
+                          R[3 * r + 1] * L::set(c.origin_r[j][3 + col]) +
                           R[3 * r + 2] * L::set(c.origin_r[j][6 + col]);
       np[r] = R[3 * r] * L::set(c.origin_p[j][0]) + R[3 * r + 1] * L::set(c.origin_p[j][1]) +
               R[3 * r + 2] * L::set(c.origin_p[j][2]) + p[r];
@@ -34,7 +36,8 @@ PK_HD void chain_frames(const ChainParams& c, const double* q, std::int64_t stri
     const double* a = c.axis[j];
     for (int r = 0; r < 3; ++r) {
       f->z[j][r] = c.axis_is_z[j] ? nR[3 * r + 2]
-                                  : nR[3 * r] * L::set(a[0]) + nR[3 * r + 1] * L::set(a[1]) + nR[3 * r + 2] * L::set(a[2]);
+                                  : nR[3 * r] * L::set(a[0]) + nR[3 * r + 1] * L::set(a[1]) +
+                                        nR[3 * r + 2] * L::set(a[2]);
       f->o[j][r] = np[r];
     }
     const V qj = L::load(q + j * stride);
@@ -63,22 +66,26 @@ PK_HD void chain_frames(const ChainParams& c, const double* q, std::int64_t stri
       M[6] = M[6] - s * L::set(a[1]), M[7] = M[7] + s * L::set(a[0]);
       for (int r = 0; r < 3; ++r)
         for (int col = 0; col < 3; ++col)
-          R[3 * r + col] = nR[3 * r] * M[col] + nR[3 * r + 1] * M[3 + col] + nR[3 * r + 2] * M[6 + col];
+          R[3 * r + col] =
+              nR[3 * r] * M[col] + nR[3 * r + 1] * M[3 + col] + nR[3 * r + 2] * M[6 + col];
     }
     for (int r = 0; r < 3; ++r) p[r] = np[r];
   }
   // T_base_tool = T * tip.
   for (int r = 0; r < 3; ++r) {
     for (int col = 0; col < 3; ++col)
-      f->R[3 * r + col] = R[3 * r] * L::set(c.tip_r[col]) + R[3 * r + 1] * L::set(c.tip_r[3 + col]) +
+      f->R[3 * r + col] = R[3 * r] * L::set(c.tip_r[col]) +
+                          R[3 * r + 1] * L::set(c.tip_r[3 + col]) +
                           R[3 * r + 2] * L::set(c.tip_r[6 + col]);
-    f->p[r] = R[3 * r] * L::set(c.tip_p[0]) + R[3 * r + 1] * L::set(c.tip_p[1]) + R[3 * r + 2] * L::set(c.tip_p[2]) + p[r];
+    f->p[r] = R[3 * r] * L::set(c.tip_p[0]) + R[3 * r + 1] * L::set(c.tip_p[1]) +
+              R[3 * r + 2] * L::set(c.tip_p[2]) + p[r];
   }
 }
 
 /// Jacobian column j: (v; w) of the tool frame in the base frame.
 template <class L>
-PK_HD void jacobian_column(const ChainParams& c, const ChainFrames<L>& f, int j, typename L::V* col) {
+PK_HD void jacobian_column(const ChainParams& c, const ChainFrames<L>& f, int j,
+                           typename L::V* col) {
   if (c.prismatic[j]) {
     for (int r = 0; r < 3; ++r) col[r] = f.z[j][r], col[3 + r] = L::set(0.0);
     return;
@@ -93,8 +100,8 @@ PK_HD void jacobian_column(const ChainParams& c, const ChainFrames<L>& f, int j,
 /// Batched FK: position (3 rows), rotation (9 rows) and, when jac != nullptr, the Jacobian
 /// (6*dof rows, row 6 j + r = J(r, j)); each array has its own row stride.
 template <class L>
-PK_HD void fk_lanes(const ChainParams& c, const double* q, std::int64_t qs, double* pos, std::int64_t ps, double* rot,
-                    std::int64_t rs, double* jac, std::int64_t js) {
+PK_HD void fk_lanes(const ChainParams& c, const double* q, std::int64_t qs, double* pos,
+                    std::int64_t ps, double* rot, std::int64_t rs, double* jac, std::int64_t js) {
   ChainFrames<L> f;
   chain_frames<L>(c, q, qs, &f);
   for (int r = 0; r < 3; ++r) L::store(f.p[r], pos + r * ps);
@@ -110,7 +117,8 @@ PK_HD void fk_lanes(const ChainParams& c, const double* q, std::int64_t qs, doub
 /// In-place Cholesky of a 6x6 SPD matrix (lower triangle used) and solve A x = b for `nrhs`
 /// right-hand sides b[k][0..5] (overwritten with x). Returns log-free det = prod L_ii^2 via *det.
 template <class L>
-PK_HD void cholesky6_solve(typename L::V A[6][6], typename L::V b[][6], int nrhs, typename L::V* det) {
+PK_HD void cholesky6_solve(typename L::V A[6][6], typename L::V b[][6], int nrhs,
+                           typename L::V* det) {
   using V = typename L::V;
   V d = L::set(1.0);
   for (int i = 0; i < 6; ++i) {
@@ -144,8 +152,9 @@ PK_HD void cholesky6_solve(typename L::V A[6][6], typename L::V b[][6], int nrhs
 /// (translation in the base frame; rotation in the tool frame, its z part zeroed when the
 /// tool's rotation about z is free).
 template <class L>
-PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const typename L::V* Rt, const typename L::V* pt,
-                      typename L::V* err_pos, typename L::V* err_rot, typename L::V e[6]) {
+PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const typename L::V* Rt,
+                      const typename L::V* pt, typename L::V* err_pos, typename L::V* err_rot,
+                      typename L::V e[6]) {
   using V = typename L::V;
   V ep[3];
   for (int r = 0; r < 3; ++r) ep[r] = pt[r] - f.p[r];
@@ -189,8 +198,8 @@ PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const type
 /// tolerances, q += W J^T (J W J^T + k I)^-1 e - gain (I - J# J) g, clamped to the limits.
 /// target: 12 x stride (row-major R, then p). prev_dh: |dH/dq| of the previous iteration.
 template <class L>
-PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const double* target, double* q, double* prev_dh,
-                         double* err, std::int64_t stride) {
+PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const double* target,
+                         double* q, double* prev_dh, double* err, std::int64_t stride) {
   using V = typename L::V;
   using M = typename L::M;
   ChainFrames<L> f;
@@ -202,7 +211,8 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
   pose_error<L>(o, f, Rt, pt, &ep, &er, e);
   L::store(ep, err);
   L::store(er, err + stride);
-  const M done = L::land(L::lt(ep, L::set(o.position_tolerance)), L::lt(er, L::set(o.rotation_tolerance)));
+  const M done =
+      L::land(L::lt(ep, L::set(o.position_tolerance)), L::lt(er, L::set(o.rotation_tolerance)));
 
   // Jacobian with angular rows in the tool frame (the error's frame).
   V J[6][kMaxChainDof];
@@ -210,7 +220,8 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     V col[6];
     jacobian_column<L>(c, f, j, col);
     for (int r = 0; r < 3; ++r) J[r][j] = col[r];
-    for (int r = 0; r < 3; ++r) J[3 + r][j] = f.R[r] * col[3] + f.R[3 + r] * col[4] + f.R[6 + r] * col[5];
+    for (int r = 0; r < 3; ++r)
+      J[3 + r][j] = f.R[r] * col[3] + f.R[3 + r] * col[4] + f.R[6 + r] * col[5];
     if (o.free_tool_z) J[5][j] = L::set(0.0);
   }
   // Joint-limit weights (Chan and Dubey): H = sum (u-l)^2 / (4 (u-q)(q-l)); a joint moving
@@ -225,7 +236,8 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     const double range = c.upper[j] - c.lower[j];
     const V du = L::max(L::set(c.upper[j]) - qv[j], L::set(1e-9 * range));
     const V dl = L::max(qv[j] - L::set(c.lower[j]), L::set(1e-9 * range));
-    const V dh = L::set(range * range) * (qv[j] + qv[j] - L::set(c.upper[j] + c.lower[j])) / (L::set(4.0) * du * du * dl * dl);
+    const V dh = L::set(range * range) * (qv[j] + qv[j] - L::set(c.upper[j] + c.lower[j])) /
+                 (L::set(4.0) * du * du * dl * dl);
     const V adh = L::abs(dh);
     const V prev = L::load(prev_dh + j * stride);
     const V w_limit = L::set(1.0) - fade * (L::set(1.0) - L::set(1.0) / (L::set(1.0) + adh));
@@ -251,7 +263,8 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
   cholesky6_solve<L>(A0, none, 0, &det0);
   const V m = L::sqrt(L::max(det0, L::set(0.0)));
   const V t = L::set(1.0) - m / L::set(o.manipulability_limit);
-  const V k = L::select(L::lt(m, L::set(o.manipulability_limit)), L::set(o.damping_gain) * t * t, L::set(0.0));
+  const V k = L::select(L::lt(m, L::set(o.manipulability_limit)), L::set(o.damping_gain) * t * t,
+                        L::set(0.0));
   for (int r = 0; r < 6; ++r) A[r][r] = A[r][r] + k + L::set(1e-12);
   // Two right-hand sides: the error, and J g for the null-space projection.
   V rhs[2][6];

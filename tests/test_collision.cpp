@@ -46,10 +46,10 @@ std::string panda_urdf() { return testdata::data_dir() + "/panda/panda.urdf"; }
 
 bool file_exists(const std::string& path) { return static_cast<bool>(std::ifstream(path)); }
 
-#define SKIP_WITHOUT_PANDA()                                                                    \
-  do {                                                                                          \
-    if (!file_exists(panda_urdf()))                                                             \
-      GTEST_SKIP() << "Panda URDF not found at " << panda_urdf()                                \
+#define SKIP_WITHOUT_PANDA()                                                                \
+  do {                                                                                      \
+    if (!file_exists(panda_urdf()))                                                         \
+      GTEST_SKIP() << "Panda URDF not found at " << panda_urdf()                            \
                    << " (set PILEKIT_DATA to the data folder that holds panda/panda.urdf)"; \
   } while (0)
 
@@ -113,10 +113,10 @@ class CollisionPanda : public ::testing::Test {
 
 TEST_F(CollisionPanda, LinksWithGeometry) {
   const RobotCollisionModel m = RobotCollisionModel::from_urdf_file(panda_urdf(), chain_);
-  const std::vector<std::string> expect = {
-      "panda_link0", "panda_link1", "panda_link2", "panda_link3",      "panda_link4",
-      "panda_link5", "panda_link6", "panda_link7", "panda_hand", "panda_leftfinger",
-      "panda_rightfinger"};
+  const std::vector<std::string> expect = {"panda_link0",      "panda_link1",      "panda_link2",
+                                           "panda_link3",      "panda_link4",      "panda_link5",
+                                           "panda_link6",      "panda_link7",      "panda_hand",
+                                           "panda_leftfinger", "panda_rightfinger"};
   EXPECT_EQ(m.links(), expect);
   EXPECT_EQ(m.scene_size(), 0);
 }
@@ -126,8 +126,8 @@ TEST_F(CollisionPanda, CheckedPairsSkipAdjacentAndDefaultDisabled) {
   const auto pairs = m.checked_pairs();
   // Adjacent links (panda_link8 has no geometry, so link7 and the hand are adjacent through it).
   for (int i = 0; i < 7; ++i)
-    EXPECT_FALSE(has_pair(pairs, "panda_link" + std::to_string(i),
-                          "panda_link" + std::to_string(i + 1)));
+    EXPECT_FALSE(
+        has_pair(pairs, "panda_link" + std::to_string(i), "panda_link" + std::to_string(i + 1)));
   EXPECT_FALSE(has_pair(pairs, "panda_link7", "panda_hand"));
   EXPECT_FALSE(has_pair(pairs, "panda_hand", "panda_leftfinger"));
   EXPECT_FALSE(has_pair(pairs, "panda_hand", "panda_rightfinger"));
@@ -238,7 +238,7 @@ TEST_F(CollisionPanda, MeshObstacle) {
   const Eigen::Vector3d hand = chain_.fk(home).translation();
   // A square plate (two triangles), 0.4 m wide, through the hand, normal along base x.
   Eigen::Matrix3Xd v(3, 4);
-  v << 0, 0, 0, 0,  //
+  v << 0, 0, 0, 0,           //
       -0.2, 0.2, 0.2, -0.2,  //
       -0.2, -0.2, 0.2, 0.2;
   Eigen::Matrix3Xi f(3, 2);
@@ -315,8 +315,8 @@ TEST_F(CollisionPanda, BadConfigurationsThrow) {
   EXPECT_TRUE(ThrowsError([&] { m.self_collision(nan_q); }, ErrorCode::kInvalidArgument, "q"));
   EXPECT_TRUE(ThrowsError([&] { m.scene_collision(nan_q); }, ErrorCode::kInvalidArgument));
   EXPECT_TRUE(ThrowsError([&] { m.colliding_pairs(nan_q); }, ErrorCode::kInvalidArgument));
-  EXPECT_TRUE(ThrowsError([&] { m.check(Eigen::MatrixXd::Zero(6, 3)); },
-                          ErrorCode::kShapeMismatch, "qs"));
+  EXPECT_TRUE(
+      ThrowsError([&] { m.check(Eigen::MatrixXd::Zero(6, 3)); }, ErrorCode::kShapeMismatch, "qs"));
   Eigen::MatrixXd qs = Eigen::MatrixXd::Zero(7, 3);
   qs(4, 2) = std::numeric_limits<double>::infinity();
   EXPECT_TRUE(ThrowsError([&] { m.check(qs); }, ErrorCode::kInvalidArgument, "qs"));
@@ -343,8 +343,8 @@ TEST_F(CollisionPanda, BadObstaclesThrowAndLeaveTheSceneUnchanged) {
              "size[2]");
   expect_bad([&] { m.add_box(scaled, Eigen::Vector3d(0.1, 0.1, 0.1)); },
              ErrorCode::kInvalidArgument, "T_base_box");
-  expect_bad([&] { m.add_box(nan_T, Eigen::Vector3d(0.1, 0.1, 0.1)); },
-             ErrorCode::kInvalidArgument, "T_base_box");
+  expect_bad([&] { m.add_box(nan_T, Eigen::Vector3d(0.1, 0.1, 0.1)); }, ErrorCode::kInvalidArgument,
+             "T_base_box");
 
   Eigen::Matrix3Xd v(3, 3);
   v << 0, 1, 0,  //
@@ -375,12 +375,16 @@ TEST(CollisionModel, BadFilesAndChainsThrow) {
         RobotCollisionModel::from_urdf_file("/nonexistent/robot.urdf", KinematicChain::panda());
       },
       ErrorCode::kIoError, "/nonexistent/robot.urdf"));
-  const std::string garbage = write_temp("garbage.urdf", "<robot name=\"x\"><link></robot");
   EXPECT_TRUE(ThrowsError(
-      [&] { RobotCollisionModel::from_urdf_file(garbage, KinematicChain::panda()); },
-      ErrorCode::kParseError));
+      [] { RobotCollisionModel::from_urdf_file(::testing::TempDir(), KinematicChain::panda()); },
+      ErrorCode::kIoError));
+  const std::string garbage = write_temp("garbage.urdf", "<robot name=\"x\"><link></robot");
+  EXPECT_TRUE(
+      ThrowsError([&] { RobotCollisionModel::from_urdf_file(garbage, KinematicChain::panda()); },
+                  ErrorCode::kParseError));
   const std::string toy_xml = R"(<robot name="toy">
-  <link name="a"><collision><geometry><mesh filename="no_such_mesh.stl"/></geometry></collision></link>
+  <link name="a"><collision>
+    <geometry><mesh filename="no_such_mesh.stl"/></geometry></collision></link>
   <link name="b"/>
   <joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/>
     <limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
@@ -398,7 +402,8 @@ TEST(CollisionModel, BadFilesAndChainsThrow) {
   <joint name="j" type="revolute"><parent link="panda_link0"/><child link="zzz"/>
     <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
 </robot>)";
-  const KinematicChain tip_chain = KinematicChain::from_urdf_string(toy_b_xml, "panda_link0", "zzz");
+  const KinematicChain tip_chain =
+      KinematicChain::from_urdf_string(toy_b_xml, "panda_link0", "zzz");
   EXPECT_TRUE(ThrowsError([&] { RobotCollisionModel::from_urdf_file(panda_urdf(), tip_chain); },
                           ErrorCode::kInvalidArgument, "'zzz'"));
 }
@@ -415,7 +420,8 @@ const char* kToyUrdf = R"(<robot name="toy">
   <link name="arm"><collision><origin xyz="0.2 0 0" rpy="0 1.5707963267948966 0"/>
     <geometry><cylinder radius="0.02" length="0.4"/></geometry></collision></link>
   <link name="tool"><collision><geometry><sphere radius="0.03"/></geometry></collision></link>
-  <link name="slider"><collision><geometry><box size="0.05 0.05 0.05"/></geometry></collision></link>
+  <link name="slider"><collision>
+    <geometry><box size="0.05 0.05 0.05"/></geometry></collision></link>
   <joint name="j1" type="revolute"><parent link="base"/><child link="arm"/>
     <origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>
     <limit lower="-2" upper="2" effort="1" velocity="1"/></joint>
@@ -461,8 +467,8 @@ TEST(CollisionToy, PrimitivesFixedAndHeldJoints) {
   // The tool follows the chain joint.
   Eigen::VectorXd q1(1);
   q1 << 0.5;
-  EXPECT_TRUE(has_pair(probe(0.4 * std::cos(0.5), 0.4 * std::sin(0.5), 0.1, q1), "tool",
-                       "scene:0"));
+  EXPECT_TRUE(
+      has_pair(probe(0.4 * std::cos(0.5), 0.4 * std::sin(0.5), 0.1, q1), "tool", "scene:0"));
   EXPECT_TRUE(probe(0.4 * std::cos(0.5), -0.4 * std::sin(0.5), 0.1, q1).empty());
   // Cylinder along the arm's x (collision origin rotation), radius 0.02.
   EXPECT_TRUE(has_pair(probe(0.2, 0, 0.115, q0), "arm", "scene:0"));
@@ -503,14 +509,17 @@ TEST(CollisionToy, MeshScaleIsApplied) {
   if (!file_exists(finger)) GTEST_SKIP() << "finger.stl not found at " << finger;
   // finger.stl spans z in [0, 0.054]; scaled by 4 along z it reaches 0.215.
   auto make = [&](const std::string& scale) {
-    const std::string xml = "<robot name=\"m\"><link name=\"a\"><collision><geometry><mesh "
-                            "filename=\"" + finger + "\" scale=\"" + scale +
-                            "\"/></geometry></collision></link><link name=\"b\"/><joint "
-                            "name=\"j\" type=\"revolute\"><parent link=\"a\"/><child link=\"b\"/>"
-                            "<axis xyz=\"0 0 1\"/><limit lower=\"-1\" upper=\"1\" effort=\"1\" "
-                            "velocity=\"1\"/></joint></robot>";
+    const std::string xml =
+        "<robot name=\"m\"><link name=\"a\"><collision><geometry><mesh "
+        "filename=\"" +
+        finger + "\" scale=\"" + scale +
+        "\"/></geometry></collision></link><link name=\"b\"/><joint "
+        "name=\"j\" type=\"revolute\"><parent link=\"a\"/><child link=\"b\"/>"
+        "<axis xyz=\"0 0 1\"/><limit lower=\"-1\" upper=\"1\" effort=\"1\" "
+        "velocity=\"1\"/></joint></robot>";
     const std::string path = write_temp("scaled_" + scale.substr(4) + ".urdf", xml);
-    return RobotCollisionModel::from_urdf_file(path, KinematicChain::from_urdf_string(xml, "a", "b"));
+    return RobotCollisionModel::from_urdf_file(path,
+                                               KinematicChain::from_urdf_string(xml, "a", "b"));
   };
   RobotCollisionModel plain = make("1 1 1");
   RobotCollisionModel tall = make("1 1 4");
@@ -522,12 +531,13 @@ TEST(CollisionToy, MeshScaleIsApplied) {
   EXPECT_TRUE(tall.scene_collision(q));
 }
 
-// ---- the Panda preset against the URDF chain -----------------------------------------------------
+// ---- the Panda preset against the URDF chain
+// -----------------------------------------------------
 
 TEST(CollisionPandaPreset, MatchesTheUrdfChain) {
   SKIP_WITHOUT_PANDA();
-  const KinematicChain urdf = KinematicChain::from_urdf_file(panda_urdf(), "panda_link0",
-                                                             "panda_link8");
+  const KinematicChain urdf =
+      KinematicChain::from_urdf_file(panda_urdf(), "panda_link0", "panda_link8");
   const KinematicChain preset = KinematicChain::panda();
   ASSERT_EQ(urdf.dof(), preset.dof());
   EXPECT_EQ(urdf.base_link(), preset.base_link());
@@ -553,6 +563,5 @@ TEST(CollisionPandaPreset, MatchesTheUrdfChain) {
   // The README's reference: panda_link8 at (0.088, 0, 0.926) with R = diag(1, -1, -1) at q = 0.
   const Transform T0 = preset.fk(Eigen::VectorXd::Zero(7));
   EXPECT_LT((T0.translation() - Eigen::Vector3d(0.088, 0, 0.926)).norm(), 1e-9);
-  EXPECT_LT((T0.linear() - Eigen::Vector3d(1, -1, -1).asDiagonal().toDenseMatrix()).norm(),
-            1e-9);
+  EXPECT_LT((T0.linear() - Eigen::Vector3d(1, -1, -1).asDiagonal().toDenseMatrix()).norm(), 1e-9);
 }

@@ -21,7 +21,8 @@ Eigen::MatrixXd random_configs(const KinematicChain& c, int n, unsigned seed) {
 }  // namespace
 
 TEST(KinematicsCuda, BatchedFkMatchesCpu) {
-  if (!Device::cuda(0).is_available()) GTEST_SKIP() << "no CUDA device: CUDA kinematics tests skipped";
+  if (!Device::cuda(0).is_available())
+    GTEST_SKIP() << "no CUDA device: CUDA kinematics tests skipped";
   const KinematicChain chain = KinematicChain::panda(KinematicChain::panda_suction_tool());
   const int B = 1000, dof = chain.dof();
   const Eigen::MatrixXd q = random_configs(chain, B, 3);
@@ -30,8 +31,9 @@ TEST(KinematicsCuda, BatchedFkMatchesCpu) {
   for (int j = 0; j < dof; ++j)
     for (int b = 0; b < B; ++b) qh[j * B + b] = q(j, b);
   std::vector<double> pos(3 * B), rot(9 * B), jac(6 * dof * B);
-  forward_kinematics(chain, image_view<const double>(qh.data(), dof, B), image_view(pos.data(), 3, B),
-                     image_view(rot.data(), 9, B), image_view(jac.data(), 6 * dof, B));
+  forward_kinematics(chain, image_view<const double>(qh.data(), dof, B),
+                     image_view(pos.data(), 3, B), image_view(rot.data(), 9, B),
+                     image_view(jac.data(), 6 * dof, B));
   const Device gpu = Device::cuda(0);
   auto qd = DeviceBuffer<double>::from_host(qh, gpu);
   DeviceBuffer<double> pd(3 * B, gpu), rd(9 * B, gpu), jd(6 * dof * B, gpu);
@@ -43,7 +45,8 @@ TEST(KinematicsCuda, BatchedFkMatchesCpu) {
 }
 
 TEST(KinematicsCuda, IkSolvesTheSameTargetsAsCpu) {
-  if (!Device::cuda(0).is_available()) GTEST_SKIP() << "no CUDA device: CUDA kinematics tests skipped";
+  if (!Device::cuda(0).is_available())
+    GTEST_SKIP() << "no CUDA device: CUDA kinematics tests skipped";
   KinematicChain chain = KinematicChain::panda();
   const Eigen::MatrixXd q = random_configs(chain, 2000, 4);
   std::vector<Transform> targets;

@@ -7,13 +7,16 @@
 
 #include <assimp/postprocess.h>
 #include <assimp/scene.h>
+#include <fcl/fcl.h>
+#include <sys/stat.h>
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 #include <urdf_parser/urdf_parser.h>
 
+#include <Eigen/SVD>
 #include <algorithm>
+#include <assimp/Importer.hpp>
 #include <cmath>
-#include <fcl/fcl.h>
 #include <fstream>
 #include <map>
 #include <set>
@@ -22,9 +25,6 @@
 #include <unordered_map>
 #include <utility>
 #include <vector>
-
-#include <Eigen/SVD>
-#include <assimp/Importer.hpp>
 
 #include "api/src/validate.hpp"
 
@@ -70,9 +70,11 @@ Transform orthonormalized(const Transform& T) {
   return out;
 }
 
+/// True for a readable regular file (a directory opens as an ifstream on Linux, so check).
 bool file_exists(const std::string& path) {
-  std::ifstream in(path);
-  return static_cast<bool>(in);
+  struct stat st;
+  if (::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) return false;
+  return static_cast<bool>(std::ifstream(path));
 }
 
 std::string parent_dir(const std::string& path) {
@@ -148,8 +150,8 @@ GeometryPtr load_mesh(const std::string& path, const Eigen::Vector3d& scale) {
   const aiScene* scene =
       importer.ReadFile(path, aiProcess_Triangulate | aiProcess_JoinIdenticalVertices);
   if (scene == nullptr || scene->mRootNode == nullptr)
-    fail(ErrorCode::kIoError, "cannot load collision mesh '" + path +
-                                  "': " + std::string(importer.GetErrorString()));
+    fail(ErrorCode::kIoError,
+         "cannot load collision mesh '" + path + "': " + std::string(importer.GetErrorString()));
   std::vector<fcl::Vector3d> vertices;
   std::vector<fcl::Triangle> triangles;
   collect_triangles(scene, scene->mRootNode, aiMatrix4x4(), scale, vertices, triangles);
@@ -173,8 +175,7 @@ Transform held_joint_motion(const urdf::Joint& j) {
   if (j.type != urdf::Joint::REVOLUTE && j.type != urdf::Joint::CONTINUOUS &&
       j.type != urdf::Joint::PRISMATIC)
     return M;  // fixed; floating / planar at their zero pose
-  const double value =
-      (j.type != urdf::Joint::CONTINUOUS && j.limits) ? j.limits->lower : 0.0;
+  const double value = (j.type != urdf::Joint::CONTINUOUS && j.limits) ? j.limits->lower : 0.0;
   Eigen::Vector3d axis(j.axis.x, j.axis.y, j.axis.z);
   if (!(axis.norm() > 0) || value == 0.0) return M;
   axis.normalize();
@@ -204,18 +205,18 @@ inline bool intersects(const fcl::CollisionGeometryd& a, const Transform& Ta,
 
 struct RobotCollisionModel::Impl {
   KinematicChain chain;
-  std::vector<std::string> link_names;        ///< links with geometry, in model order
-  std::vector<std::vector<int>> link_geoms;   ///< per link: indices into geoms
+  std::vector<std::string> link_names;       ///< links with geometry, in model order
+  std::vector<std::vector<int>> link_geoms;  ///< per link: indices into geoms
   std::vector<LinkGeometry> geoms;
-  std::vector<std::pair<int, int>> pairs;     ///< checked self pairs (i < j), sorted
+  std::vector<std::pair<int, int>> pairs;  ///< checked self pairs (i < j), sorted
   std::vector<Obstacle> scene;
 
   explicit Impl(KinematicChain c) : chain(std::move(c)) {}
 
   void check_q(const Eigen::VectorXd& q) const {
     if (q.size() != chain.dof())
-      fail(ErrorCode::kShapeMismatch, "q has " + str(q.size()) + " values for a chain of " +
-                                          str(chain.dof()) + " joints");
+      fail(ErrorCode::kShapeMismatch,
+           "q has " + str(q.size()) + " values for a chain of " + str(chain.dof()) + " joints");
     if (!q.allFinite()) fail(ErrorCode::kInvalidArgument, "q has a non-finite value");
   }
 
@@ -308,8 +309,8 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
     fail(ErrorCode::kParseError, "URDF '" + urdf_path + "' does not parse: " + e.what());
   }
   if (!model) fail(ErrorCode::kParseError, "URDF '" + urdf_path + "' does not parse");
-  const std::string robot = "' is not a link of robot '" + model->getName() + "' (" + urdf_path +
-                            ")";
+  const std::string robot =
+      "' is not a link of robot '" + model->getName() + "' (" + urdf_path + ")";
   if (!model->getLink(chain.base_link()))
     fail(ErrorCode::kInvalidArgument, "the chain's base link '" + chain.base_link() + robot);
   if (!model->getLink(chain.tip_link()))
@@ -359,11 +360,13 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
             const Eigen::Vector3d scale(mesh.scale.x, mesh.scale.y, mesh.scale.z);
             for (int k = 0; k < 3; ++k)
               if (!(std::isfinite(scale[k]) && scale[k] != 0))
-                fail(ErrorCode::kParseError, "mesh scale of " + what + " must be finite and "
-                                             "non-zero, got " + str(scale[k]));
+                fail(ErrorCode::kParseError, "mesh scale of " + what +
+                                                 " must be finite and "
+                                                 "non-zero, got " +
+                                                 str(scale[k]));
             const std::string path = resolve_mesh_path(mesh.filename, urdf_dir);
-            GeometryPtr& cached = mesh_cache[std::make_tuple(path, scale.x(), scale.y(),
-                                                             scale.z())];
+            GeometryPtr& cached =
+                mesh_cache[std::make_tuple(path, scale.x(), scale.y(), scale.z())];
             if (!cached) cached = load_mesh(path, scale);
             geometry = cached;
             break;
@@ -408,8 +411,9 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
         if (anchor_of.count(j.child_link_name)) continue;  // posed by the chain itself
         const urdf::LinkConstSharedPtr child = model->getLink(j.child_link_name);
         if (!child) continue;
-        stack.push_back({child, cur.T_anchor_link * to_transform(j.parent_to_joint_origin_transform) *
-                                    held_joint_motion(j)});
+        stack.push_back(
+            {child, cur.T_anchor_link * to_transform(j.parent_to_joint_origin_transform) *
+                        held_joint_motion(j)});
       }
     }
   }
@@ -494,8 +498,7 @@ void RobotCollisionModel::add_mesh(const Eigen::Matrix3Xd& vertices,
   const int lo = triangles.minCoeff(), hi = triangles.maxCoeff();
   if (lo < 0 || hi >= vertices.cols())
     fail(ErrorCode::kInvalidArgument, "triangles has an index outside [0, " +
-                                          str(vertices.cols() - 1) + "]: " +
-                                          str(lo < 0 ? lo : hi));
+                                          str(vertices.cols() - 1) + "]: " + str(lo < 0 ? lo : hi));
   detail::check_rigid(T_base_mesh, "T_base_mesh");
   std::vector<fcl::Vector3d> v(vertices.cols());
   for (Eigen::Index i = 0; i < vertices.cols(); ++i) v[i] = vertices.col(i);
@@ -562,8 +565,8 @@ std::vector<std::uint8_t> RobotCollisionModel::check(const Eigen::MatrixXd& qs, 
                                                      bool scene) const {
   const Impl& m = checked(impl_);
   if (qs.rows() != m.chain.dof())
-    fail(ErrorCode::kShapeMismatch, "qs has " + str(qs.rows()) + " rows for a chain of " +
-                                        str(m.chain.dof()) + " joints");
+    fail(ErrorCode::kShapeMismatch,
+         "qs has " + str(qs.rows()) + " rows for a chain of " + str(m.chain.dof()) + " joints");
   if (!qs.allFinite()) fail(ErrorCode::kInvalidArgument, "qs has a non-finite value");
   std::vector<std::uint8_t> out(static_cast<std::size_t>(qs.cols()), 0);
   tbb::parallel_for(tbb::blocked_range<Eigen::Index>(0, qs.cols()),

@@ -4,6 +4,7 @@
 #include <urdf_parser/urdf_parser.h>
 
 #include <cmath>
+#include <filesystem>
 #include <fstream>
 #include <sstream>
 
@@ -18,8 +19,9 @@ using detail::str;
 class KinematicChainBuilder {
  public:
   static KinematicChain make() { return KinematicChain(); }
-  static void set(KinematicChain& c, std::vector<ChainJoint> joints, std::string base, std::string tip,
-                  Transform tip_offset, Transform tool, Eigen::VectorXd lo, Eigen::VectorXd hi) {
+  static void set(KinematicChain& c, std::vector<ChainJoint> joints, std::string base,
+                  std::string tip, Transform tip_offset, Transform tool, Eigen::VectorXd lo,
+                  Eigen::VectorXd hi) {
     c.joints_ = std::move(joints);
     c.base_link_ = std::move(base);
     c.tip_link_ = std::move(tip);
@@ -34,7 +36,8 @@ namespace {
 
 Transform to_transform(const urdf::Pose& p) {
   Transform T = Transform::Identity();
-  T.linear() = Eigen::Quaterniond(p.rotation.w, p.rotation.x, p.rotation.y, p.rotation.z).toRotationMatrix();
+  T.linear() =
+      Eigen::Quaterniond(p.rotation.w, p.rotation.x, p.rotation.y, p.rotation.z).toRotationMatrix();
   T.translation() = Eigen::Vector3d(p.position.x, p.position.y, p.position.z);
   return T;
 }
@@ -42,16 +45,21 @@ Transform to_transform(const urdf::Pose& p) {
 KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, const std::string& base,
                                 const std::string& tip, const Transform& tool) {
   if (!model) fail(ErrorCode::kParseError, "URDF does not parse");
-  if (!model->getLink(base)) fail(ErrorCode::kInvalidArgument, "base_link '" + base + "' is not a link of robot '" + model->getName() + "'");
-  if (!model->getLink(tip)) fail(ErrorCode::kInvalidArgument, "tip_link '" + tip + "' is not a link of robot '" + model->getName() + "'");
+  if (!model->getLink(base))
+    fail(ErrorCode::kInvalidArgument,
+         "base_link '" + base + "' is not a link of robot '" + model->getName() + "'");
+  if (!model->getLink(tip))
+    fail(ErrorCode::kInvalidArgument,
+         "tip_link '" + tip + "' is not a link of robot '" + model->getName() + "'");
   detail::check_rigid(tool, "tool");
   // Walk from the tip up to the base; the base must be an ancestor of the tip (a serial path).
   std::vector<urdf::JointConstSharedPtr> path;
   for (urdf::LinkConstSharedPtr l = model->getLink(tip); l->name != base;) {
     const urdf::JointConstSharedPtr j = l->parent_joint;
     if (!j)
-      fail(ErrorCode::kInvalidArgument, "no serial path from base_link '" + base + "' to tip_link '" + tip +
-                                            "': '" + base + "' is not an ancestor of '" + tip + "'");
+      fail(ErrorCode::kInvalidArgument, "no serial path from base_link '" + base +
+                                            "' to tip_link '" + tip + "': '" + base +
+                                            "' is not an ancestor of '" + tip + "'");
     path.push_back(j);
     l = model->getLink(j->parent_link_name);
   }
@@ -65,51 +73,66 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
       pending = origin;
       continue;
     }
-    if (j.type == urdf::Joint::FLOATING || j.type == urdf::Joint::PLANAR || j.type == urdf::Joint::UNKNOWN)
-      fail(ErrorCode::kInvalidArgument, "joint '" + j.name + "' on the path is floating/planar: not a serial chain");
+    if (j.type == urdf::Joint::FLOATING || j.type == urdf::Joint::PLANAR ||
+        j.type == urdf::Joint::UNKNOWN)
+      fail(ErrorCode::kInvalidArgument,
+           "joint '" + j.name + "' on the path is floating/planar: not a serial chain");
     ChainJoint cj;
     cj.name = j.name;
     cj.child_link = j.child_link_name;
     cj.type = j.type == urdf::Joint::PRISMATIC ? JointType::kPrismatic : JointType::kRevolute;
     cj.origin = origin;
     cj.axis = Eigen::Vector3d(j.axis.x, j.axis.y, j.axis.z);
-    if (!(cj.axis.norm() > 0)) fail(ErrorCode::kParseError, "joint '" + j.name + "' has a zero axis");
+    if (!(cj.axis.norm() > 0))
+      fail(ErrorCode::kParseError, "joint '" + j.name + "' has a zero axis");
     cj.axis.normalize();
     double l = -M_PI, u = M_PI;
     if (j.type != urdf::Joint::CONTINUOUS) {
       if (!j.limits) fail(ErrorCode::kParseError, "joint '" + j.name + "' has no <limit>");
       l = j.limits->lower;
       u = j.limits->upper;
+      if (!(l < u))
+        fail(ErrorCode::kParseError, "joint '" + j.name + "' has <limit lower=" + str(l) +
+                                         " upper=" + str(u) + ">: need lower < upper");
     }
     lo.push_back(l);
     hi.push_back(u);
     joints.push_back(cj);
     pending = Transform::Identity();
   }
-  if (joints.empty()) fail(ErrorCode::kInvalidArgument, "the path from '" + base + "' to '" + tip + "' has no moving joint");
+  if (joints.empty())
+    fail(ErrorCode::kInvalidArgument,
+         "the path from '" + base + "' to '" + tip + "' has no moving joint");
   KinematicChain c = KinematicChainBuilder::make();
-  KinematicChainBuilder::set(c, std::move(joints), base, tip, pending, tool, Eigen::Map<Eigen::VectorXd>(lo.data(), lo.size()),
+  KinematicChainBuilder::set(c, std::move(joints), base, tip, pending, tool,
+                             Eigen::Map<Eigen::VectorXd>(lo.data(), lo.size()),
                              Eigen::Map<Eigen::VectorXd>(hi.data(), hi.size()));
   return c.with_limits(c.lower(), c.upper());  // validates the limits
 }
 
 void check_q(const KinematicChain& c, const Eigen::VectorXd& q) {
   if (q.size() != c.dof())
-    fail(ErrorCode::kShapeMismatch, "q has " + str(q.size()) + " values for a chain of " + str(c.dof()) + " joints");
+    fail(ErrorCode::kShapeMismatch,
+         "q has " + str(q.size()) + " values for a chain of " + str(c.dof()) + " joints");
   if (!q.allFinite()) fail(ErrorCode::kInvalidArgument, "q has a non-finite value");
 }
 
 Transform joint_motion(const ChainJoint& j, double q) {
   Transform M = Transform::Identity();
-  if (j.type == JointType::kRevolute) M.linear() = Eigen::AngleAxisd(q, j.axis).toRotationMatrix();
-  else M.translation() = q * j.axis;
+  if (j.type == JointType::kRevolute)
+    M.linear() = Eigen::AngleAxisd(q, j.axis).toRotationMatrix();
+  else
+    M.translation() = q * j.axis;
   return M;
 }
 
 }  // namespace
 
-KinematicChain KinematicChain::from_urdf_file(const std::string& path, const std::string& base, const std::string& tip,
-                                              const Transform& tool) {
+KinematicChain KinematicChain::from_urdf_file(const std::string& path, const std::string& base,
+                                              const std::string& tip, const Transform& tool) {
+  std::error_code ec;
+  if (!std::filesystem::is_regular_file(path, ec))
+    fail(ErrorCode::kIoError, "URDF file '" + path + "' does not exist or is not a regular file");
   std::ifstream in(path);
   if (!in) fail(ErrorCode::kIoError, "cannot open URDF file '" + path + "'");
   std::stringstream ss;
@@ -117,8 +140,8 @@ KinematicChain KinematicChain::from_urdf_file(const std::string& path, const std
   return from_urdf_string(ss.str(), base, tip, tool);
 }
 
-KinematicChain KinematicChain::from_urdf_string(const std::string& xml, const std::string& base, const std::string& tip,
-                                                const Transform& tool) {
+KinematicChain KinematicChain::from_urdf_string(const std::string& xml, const std::string& base,
+                                                const std::string& tip, const Transform& tool) {
   urdf::ModelInterfaceSharedPtr model;
   try {
     // urdfdom logs parse problems through console_bridge; the Error below is what callers see.
@@ -143,16 +166,17 @@ KinematicChain KinematicChain::panda(const Transform& tool) {
     j.name = "panda_joint" + std::to_string(i + 1);
     j.child_link = "panda_link" + std::to_string(i + 1);
     j.type = JointType::kRevolute;
-    j.origin = Transform(Eigen::AngleAxisd(alpha[i], Eigen::Vector3d::UnitX())) * Eigen::Translation3d(a[i], 0, 0) *
-               Eigen::Translation3d(0, 0, d[i]);
+    j.origin = Transform(Eigen::AngleAxisd(alpha[i], Eigen::Vector3d::UnitX())) *
+               Eigen::Translation3d(a[i], 0, 0) * Eigen::Translation3d(0, 0, d[i]);
     j.axis = Eigen::Vector3d::UnitZ();
     joints.push_back(j);
   }
   Transform flange = Transform::Identity();
   flange.translation() = Eigen::Vector3d(0, 0, 0.107);
   KinematicChain c = KinematicChainBuilder::make();
-  KinematicChainBuilder::set(c, std::move(joints), "panda_link0", "panda_link8", flange, Transform::Identity(),
-                             Eigen::Map<const Eigen::VectorXd>(lo, 7), Eigen::Map<const Eigen::VectorXd>(hi, 7));
+  KinematicChainBuilder::set(c, std::move(joints), "panda_link0", "panda_link8", flange,
+                             Transform::Identity(), Eigen::Map<const Eigen::VectorXd>(lo, 7),
+                             Eigen::Map<const Eigen::VectorXd>(hi, 7));
   return c.with_tool(tool);
 }
 
@@ -169,13 +193,15 @@ Eigen::VectorXd KinematicChain::panda_home() {
   return q;
 }
 
-KinematicChain KinematicChain::with_limits(const Eigen::VectorXd& lower, const Eigen::VectorXd& upper) const {
+KinematicChain KinematicChain::with_limits(const Eigen::VectorXd& lower,
+                                           const Eigen::VectorXd& upper) const {
   if (lower.size() != dof() || upper.size() != dof())
-    fail(ErrorCode::kShapeMismatch, "limits have " + str(lower.size()) + " / " + str(upper.size()) + " values for " +
-                                        str(dof()) + " joints");
+    fail(ErrorCode::kShapeMismatch, "limits have " + str(lower.size()) + " / " + str(upper.size()) +
+                                        " values for " + str(dof()) + " joints");
   for (int i = 0; i < dof(); ++i)
     if (!(std::isfinite(lower[i]) && std::isfinite(upper[i]) && lower[i] < upper[i]))
-      fail(ErrorCode::kInvalidArgument, "limits of joint " + str(i) + " ('" + joints_[i].name + "') must be finite with lower < upper, got [" +
+      fail(ErrorCode::kInvalidArgument, "limits of joint " + str(i) + " ('" + joints_[i].name +
+                                            "') must be finite with lower < upper, got [" +
                                             str(lower[i]) + ", " + str(upper[i]) + "]");
   KinematicChain c = *this;
   c.lower_ = lower;
@@ -202,7 +228,9 @@ std::vector<Transform> KinematicChain::link_poses(const Eigen::VectorXd& q) cons
   return out;
 }
 
-Transform KinematicChain::fk(const Eigen::VectorXd& q) const { return link_poses(q).back() * tool_; }
+Transform KinematicChain::fk(const Eigen::VectorXd& q) const {
+  return link_poses(q).back() * tool_;
+}
 
 Eigen::Matrix<double, 6, Eigen::Dynamic> KinematicChain::jacobian(const Eigen::VectorXd& q) const {
   check_q(*this, q);

@@ -38,7 +38,8 @@ void store_transform(const Transform& T, double* r, double* p) {
 // The chain for kernels; limits shrunk by `shrink` about their centres (1 = as given).
 kernels::ChainParams chain_params(const KinematicChain& chain, double shrink) {
   if (chain.dof() > kernels::kMaxChainDof)
-    fail(ErrorCode::kResourceLimit, "chain has " + str(chain.dof()) + " joints; the kernels support at most " +
+    fail(ErrorCode::kResourceLimit, "chain has " + str(chain.dof()) +
+                                        " joints; the kernels support at most " +
                                         str(kernels::kMaxChainDof));
   kernels::ChainParams c{};
   c.dof = chain.dof();
@@ -57,37 +58,45 @@ kernels::ChainParams chain_params(const KinematicChain& chain, double shrink) {
   return c;
 }
 
-void check_soa(const TensorView<double, 2>& v, std::int64_t rows, std::int64_t B, Device dev, const char* name) {
+void check_soa(const TensorView<double, 2>& v, std::int64_t rows, std::int64_t B, Device dev,
+               const char* name) {
   detail::check_view(v, name);
   if (v.shape[0] != rows || v.shape[1] != B)
-    fail(ErrorCode::kShapeMismatch, std::string(name) + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) +
-                                        ", expected " + str(rows) + " x " + str(B));
-  if (v.strides[1] != 1) fail(ErrorCode::kBadStride, std::string(name) + " must have strides[1] == 1 (batch contiguous)");
+    fail(ErrorCode::kShapeMismatch, std::string(name) + " is " + str(v.shape[0]) + " x " +
+                                        str(v.shape[1]) + ", expected " + str(rows) + " x " +
+                                        str(B));
+  if (v.strides[1] != 1)
+    fail(ErrorCode::kBadStride,
+         std::string(name) + " must have strides[1] == 1 (batch contiguous)");
   detail::check_device(v, dev, name);
 }
 
 }  // namespace
 
-void forward_kinematics(const KinematicChain& chain, ImageView<const double> q, ImageView<double> position,
-                        ImageView<double> rotation, ImageView<double> jacobian) {
+void forward_kinematics(const KinematicChain& chain, ImageView<const double> q,
+                        ImageView<double> position, ImageView<double> rotation,
+                        ImageView<double> jacobian) {
   detail::check_view(q, "q");
   const Device dev = q.device;
   detail::check_device_usable(Op::kForwardKinematics, dev, "q");
   const std::int64_t B = q.shape[1];
   if (q.shape[0] != chain.dof())
-    fail(ErrorCode::kShapeMismatch, "q has " + str(q.shape[0]) + " rows for a chain of " + str(chain.dof()) + " joints");
-  if (q.strides[1] != 1) fail(ErrorCode::kBadStride, "q must have strides[1] == 1 (batch contiguous)");
+    fail(ErrorCode::kShapeMismatch,
+         "q has " + str(q.shape[0]) + " rows for a chain of " + str(chain.dof()) + " joints");
+  if (q.strides[1] != 1)
+    fail(ErrorCode::kBadStride, "q must have strides[1] == 1 (batch contiguous)");
   check_soa(position, 3, B, dev, "position");
   check_soa(rotation, 9, B, dev, "rotation");
   if (!jacobian.empty()) check_soa(jacobian, 6 * chain.dof(), B, dev, "jacobian");
   const kernels::ChainParams c = chain_params(chain, 1.0);
   if (dev.is_cpu()) {
-    cpu::forward_kinematics(c, B, q.data, q.strides[0], position.data, position.strides[0], rotation.data,
-                            rotation.strides[0], jacobian.data, jacobian.strides[0]);
+    cpu::forward_kinematics(c, B, q.data, q.strides[0], position.data, position.strides[0],
+                            rotation.data, rotation.strides[0], jacobian.data, jacobian.strides[0]);
   } else {
 #ifdef PILEKIT_HAS_CUDA
-    cuda::forward_kinematics(dev.index(), c, B, q.data, q.strides[0], position.data, position.strides[0],
-                             rotation.data, rotation.strides[0], jacobian.data, jacobian.strides[0]);
+    cuda::forward_kinematics(dev.index(), c, B, q.data, q.strides[0], position.data,
+                             position.strides[0], rotation.data, rotation.strides[0], jacobian.data,
+                             jacobian.strides[0]);
 #endif
   }
 }
@@ -111,10 +120,14 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
   const IkOptions& o = options_;
   detail::check_positive(o.position_tolerance, "options.position_tolerance");
   detail::check_positive(o.rotation_tolerance, "options.rotation_tolerance");
-  if (o.max_iterations < 1) fail(ErrorCode::kInvalidArgument, "options.max_iterations must be >= 1, got " + str(o.max_iterations));
-  if (o.max_seeds < 1) fail(ErrorCode::kInvalidArgument, "options.max_seeds must be >= 1, got " + str(o.max_seeds));
+  if (o.max_iterations < 1)
+    fail(ErrorCode::kInvalidArgument,
+         "options.max_iterations must be >= 1, got " + str(o.max_iterations));
+  if (o.max_seeds < 1)
+    fail(ErrorCode::kInvalidArgument, "options.max_seeds must be >= 1, got " + str(o.max_seeds));
   if (!(o.limit_shrink > 0 && o.limit_shrink <= 1))
-    fail(ErrorCode::kInvalidArgument, "options.limit_shrink must be in (0, 1], got " + str(o.limit_shrink));
+    fail(ErrorCode::kInvalidArgument,
+         "options.limit_shrink must be in (0, 1], got " + str(o.limit_shrink));
   detail::check_positive(o.manipulability_limit, "options.manipulability_limit");
   if (!(std::isfinite(o.damping_gain) && o.damping_gain >= 0))
     fail(ErrorCode::kInvalidArgument, "options.damping_gain must be finite and >= 0");
@@ -125,21 +138,24 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
   const kernels::ChainParams c = chain_params(chain_, o.limit_shrink);
   if (o.seeding == IkSeeding::kGiven) {
     if (o.given_seeds.rows() != chain_.dof() || o.given_seeds.cols() < 1)
-      fail(ErrorCode::kShapeMismatch, "options.given_seeds is " + str(o.given_seeds.rows()) + " x " +
-                                          str(o.given_seeds.cols()) + ", expected " + str(chain_.dof()) + " x S (S >= 1)");
+      fail(ErrorCode::kShapeMismatch, "options.given_seeds is " + str(o.given_seeds.rows()) +
+                                          " x " + str(o.given_seeds.cols()) + ", expected " +
+                                          str(chain_.dof()) + " x S (S >= 1)");
     for (int k = 0; k < o.given_seeds.cols(); ++k)
       for (int j = 0; j < chain_.dof(); ++j) {
         const double v = o.given_seeds(j, k);
         if (!(std::isfinite(v) && v >= chain_.lower()[j] && v <= chain_.upper()[j]))
-          fail(ErrorCode::kInvalidArgument, "options.given_seeds(" + str(j) + ", " + str(k) + ") = " + str(v) +
-                                                " is outside the limits of joint '" + chain_.joints()[j].name + "'");
+          fail(ErrorCode::kInvalidArgument,
+               "options.given_seeds(" + str(j) + ", " + str(k) + ") = " + str(v) +
+                   " is outside the limits of joint '" + chain_.joints()[j].name + "'");
       }
   }
   if (o.keep == IkKeep::kClosestToReference) {
     if (o.reference.size() != chain_.dof())
-      fail(ErrorCode::kShapeMismatch, "options.reference has " + str(o.reference.size()) + " values for " +
-                                          str(chain_.dof()) + " joints");
-    if (!o.reference.allFinite()) fail(ErrorCode::kInvalidArgument, "options.reference has a non-finite value");
+      fail(ErrorCode::kShapeMismatch, "options.reference has " + str(o.reference.size()) +
+                                          " values for " + str(chain_.dof()) + " joints");
+    if (!o.reference.allFinite())
+      fail(ErrorCode::kInvalidArgument, "options.reference has a non-finite value");
   }
   detail::check_device_usable(Op::kInverseKinematics, device_, "device");
   (void)c;
@@ -161,8 +177,10 @@ IkResult IkSolver::solve(const std::vector<Transform>& targets) const {
   const IkOptions& o = options_;
   cpu::IkProblem p{};
   p.chain = chain_params(chain_, o.limit_shrink);
-  p.step = {o.position_tolerance, o.rotation_tolerance, o.manipulability_limit, o.damping_gain, o.null_space_gain,
-            o.max_rotation_step, o.max_position_step, o.free_tool_z_rotation ? 1 : 0};
+  p.step = {o.position_tolerance,   o.rotation_tolerance,
+            o.manipulability_limit, o.damping_gain,
+            o.null_space_gain,      o.max_rotation_step,
+            o.max_position_step,    o.free_tool_z_rotation ? 1 : 0};
   p.max_iterations = o.max_iterations;
   p.max_seeds = o.max_seeds;
   p.seeding = o.seeding == IkSeeding::kMidThenRandom ? 0 : o.seeding == IkSeeding::kRandom ? 1 : 2;
@@ -180,8 +198,8 @@ IkResult IkSolver::solve(const std::vector<Transform>& targets) const {
   r.rotation_error.assign(T, 0);
   r.iterations.assign(T, 0);
   r.seeds_tried.assign(T, 0);
-  const cpu::IkOutput out{r.success.data(), r.q.data(), r.position_error.data(), r.rotation_error.data(),
-                          r.iterations.data(), r.seeds_tried.data()};
+  const cpu::IkOutput out{r.success.data(),        r.q.data(),          r.position_error.data(),
+                          r.rotation_error.data(), r.iterations.data(), r.seeds_tried.data()};
   if (device_.is_cpu()) {
     cpu::ik_solve(p, out);
   } else {

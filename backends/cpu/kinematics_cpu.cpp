@@ -5,10 +5,9 @@
 
 #undef HWY_TARGET_INCLUDE
 #define HWY_TARGET_INCLUDE "backends/cpu/kinematics_cpu.cpp"
+#include <hwy/contrib/math/math-inl.h>
 #include <hwy/foreach_target.h>  // IWYU pragma: keep
 #include <hwy/highway.h>
-
-#include <hwy/contrib/math/math-inl.h>
 
 #include "kernels/kinematics.hpp"
 
@@ -53,16 +52,17 @@ struct VecLanes {
 std::size_t Lanes() { return hn::Lanes(hn::ScalableTag<double>()); }
 
 // FK of configurations [0, n) (n a multiple of Lanes()).
-void FkBlock(const ChainParams& c, std::int64_t n, const double* q, std::int64_t qs, double* pos, std::int64_t ps,
-             double* rot, std::int64_t rs, double* jac, std::int64_t js) {
+void FkBlock(const ChainParams& c, std::int64_t n, const double* q, std::int64_t qs, double* pos,
+             std::int64_t ps, double* rot, std::int64_t rs, double* jac, std::int64_t js) {
   const std::int64_t N = static_cast<std::int64_t>(Lanes());
   for (std::int64_t i = 0; i + N <= n; i += N)
-    HWY_NAMESPACE::fk_lanes<VecLanes>(c, q + i, qs, pos + i, ps, rot + i, rs, jac ? jac + i : nullptr, js);
+    HWY_NAMESPACE::fk_lanes<VecLanes>(c, q + i, qs, pos + i, ps, rot + i, rs,
+                                      jac ? jac + i : nullptr, js);
 }
 
 // One IK iteration over `n` lanes (a multiple of Lanes()) stored with row stride `stride`.
-void IkStepBlock(const ChainParams& c, const IkStepParams& o, const double* target, double* q, double* prev_dh,
-                 double* err, std::int64_t n, std::int64_t stride) {
+void IkStepBlock(const ChainParams& c, const IkStepParams& o, const double* target, double* q,
+                 double* prev_dh, double* err, std::int64_t n, std::int64_t stride) {
   const std::int64_t N = static_cast<std::int64_t>(Lanes());
   for (std::int64_t i = 0; i + N <= n; i += N)
     HWY_NAMESPACE::ik_step_lanes<VecLanes>(c, o, target + i, q + i, prev_dh + i, err + i, stride);
@@ -88,18 +88,23 @@ HWY_EXPORT(Lanes);
 HWY_EXPORT(FkBlock);
 HWY_EXPORT(IkStepBlock);
 
-void forward_kinematics(const kernels::ChainParams& c, std::int64_t B, const double* q, std::int64_t qs, double* pos,
-                        std::int64_t ps, double* rot, std::int64_t rs, double* jac, std::int64_t js) {
+void forward_kinematics(const kernels::ChainParams& c, std::int64_t B, const double* q,
+                        std::int64_t qs, double* pos, std::int64_t ps, double* rot, std::int64_t rs,
+                        double* jac, std::int64_t js) {
   const std::int64_t N = static_cast<std::int64_t>(HWY_DYNAMIC_DISPATCH(Lanes)());
   const std::int64_t full = B / N * N;
   constexpr std::int64_t kGrain = 256;
-  parallel_chunks(full / N, std::max(1, static_cast<int>(std::min<std::int64_t>(thread_count(), full / kGrain + 1))),
-                  [&](int, std::int64_t b, std::int64_t e) {
-                    const std::int64_t i0 = b * N, n = (e - b) * N;
-                    HWY_DYNAMIC_DISPATCH(FkBlock)(c, n, q + i0, qs, pos + i0, ps, rot + i0, rs, jac ? jac + i0 : nullptr, js);
-                  });
+  parallel_chunks(
+      full / N,
+      std::max(1, static_cast<int>(std::min<std::int64_t>(thread_count(), full / kGrain + 1))),
+      [&](int, std::int64_t b, std::int64_t e) {
+        const std::int64_t i0 = b * N, n = (e - b) * N;
+        HWY_DYNAMIC_DISPATCH(FkBlock)
+        (c, n, q + i0, qs, pos + i0, ps, rot + i0, rs, jac ? jac + i0 : nullptr, js);
+      });
   for (std::int64_t i = full; i < B; ++i)  // tail: the same kernel, one double per lane
-    kernels::fk_lanes<kernels::ScalarLanes>(c, q + i, qs, pos + i, ps, rot + i, rs, jac ? jac + i : nullptr, js);
+    kernels::fk_lanes<kernels::ScalarLanes>(c, q + i, qs, pos + i, ps, rot + i, rs,
+                                            jac ? jac + i : nullptr, js);
 }
 
 namespace {
@@ -107,9 +112,16 @@ namespace {
 // A block of lanes working through targets [t_begin, t_end).
 class IkLaneBlock {
  public:
-  IkLaneBlock(const IkProblem& p, const IkOutput& out, std::int64_t t_begin, std::int64_t t_end, int lanes,
-              int vector_lanes)
-      : p_(p), out_(out), next_(t_begin), end_(t_end), L_(lanes), n_(lanes), N_(vector_lanes), dof_(p.chain.dof) {
+  IkLaneBlock(const IkProblem& p, const IkOutput& out, std::int64_t t_begin, std::int64_t t_end,
+              int lanes, int vector_lanes)
+      : p_(p),
+        out_(out),
+        next_(t_begin),
+        end_(t_end),
+        L_(lanes),
+        n_(lanes),
+        N_(vector_lanes),
+        dof_(p.chain.dof) {
     q_.assign(static_cast<std::size_t>(dof_) * L_, 0.0);
     dh_.assign(q_.size(), 0.0);
     tgt_.assign(12 * static_cast<std::size_t>(L_), 0.0);
@@ -122,7 +134,8 @@ class IkLaneBlock {
 
   void run() {
     while (active_ > 0) {
-      HWY_DYNAMIC_DISPATCH(IkStepBlock)(p_.chain, p_.step, tgt_.data(), q_.data(), dh_.data(), err_.data(), n_, L_);
+      HWY_DYNAMIC_DISPATCH(IkStepBlock)
+      (p_.chain, p_.step, tgt_.data(), q_.data(), dh_.data(), err_.data(), n_, L_);
       for (int i = 0; i < n_; ++i)
         if (lane_t_[i] >= 0) after_step(i);
       // Out of new targets: pack the lanes still working into the first vectors, so the long
@@ -144,7 +157,8 @@ class IkLaneBlock {
     for (int i = 0; i < n_; ++i) {
       if (lane_t_[i] < 0) continue;
       if (k != i) {
-        for (int j = 0; j < dof_; ++j) q_[j * L_ + k] = q_[j * L_ + i], dh_[j * L_ + k] = dh_[j * L_ + i];
+        for (int j = 0; j < dof_; ++j)
+          q_[j * L_ + k] = q_[j * L_ + i], dh_[j * L_ + k] = dh_[j * L_ + i];
         for (int r = 0; r < 12; ++r) tgt_[r * L_ + k] = tgt_[r * L_ + i];
         lane_t_[k] = lane_t_[i], lane_k_[k] = lane_k_[i], lane_it_[k] = lane_it_[i];
         best_[k] = std::move(best_[i]);
@@ -175,7 +189,8 @@ class IkLaneBlock {
   void start_attempt(int i) {
     const std::int64_t t = lane_t_[i];
     for (int j = 0; j < dof_; ++j) {
-      q_[j * L_ + i] = kernels::ik_seed_value(p_.seeding, p_.rng_seed, p_.given, p_.n_given, dof_, p_.chain, t, lane_k_[i], j);
+      q_[j * L_ + i] = kernels::ik_seed_value(p_.seeding, p_.rng_seed, p_.given, p_.n_given, dof_,
+                                              p_.chain, t, lane_k_[i], j);
       dh_[j * L_ + i] = 0.0;
     }
     lane_it_[i] = 0;
@@ -244,7 +259,8 @@ void ik_solve(const IkProblem& p, const IkOutput& out) {
   const int N = static_cast<int>(HWY_DYNAMIC_DISPATCH(Lanes)());
   const int lanes = std::max(N, 64 / N * N);  // a block of 64 lanes (or one vector if wider)
   // One block per thread: refilling lanes keeps them busy, so finer tasks would only add tails.
-  const std::int64_t tasks = std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), p.T / lanes));
+  const std::int64_t tasks =
+      std::max<std::int64_t>(1, std::min<std::int64_t>(thread_count(), p.T / lanes));
   parallel_chunks(p.T, static_cast<int>(tasks), [&](int, std::int64_t b, std::int64_t e) {
     IkLaneBlock block(p, out, b, e, lanes, N);
     block.run();

@@ -15,11 +15,13 @@ namespace cuda {
 
 using kernels::ScalarLanes;
 
-void forward_kinematics(int device, const kernels::ChainParams& c, std::int64_t B, const double* q, std::int64_t qs,
-                        double* pos, std::int64_t ps, double* rot, std::int64_t rs, double* jac, std::int64_t js) {
+void forward_kinematics(int device, const kernels::ChainParams& c, std::int64_t B, const double* q,
+                        std::int64_t qs, double* pos, std::int64_t ps, double* rot, std::int64_t rs,
+                        double* jac, std::int64_t js) {
   DeviceGuard guard(device);
   parallel_for(B, [=] __device__(std::int64_t i) {
-    kernels::fk_lanes<ScalarLanes>(c, q + i, qs, pos + i, ps, rot + i, rs, jac ? jac + i : nullptr, js);
+    kernels::fk_lanes<ScalarLanes>(c, q + i, qs, pos + i, ps, rot + i, rs, jac ? jac + i : nullptr,
+                                   js);
   });
   PK_CUDA_CHECK(cudaDeviceSynchronize());
 }
@@ -32,8 +34,12 @@ struct DeviceArray {
   ~DeviceArray() { cudaFree(ptr); }
   DeviceArray(const DeviceArray&) = delete;
   DeviceArray& operator=(const DeviceArray&) = delete;
-  void upload(const T* src) { PK_CUDA_CHECK(cudaMemcpy(ptr, src, n * sizeof(T), cudaMemcpyHostToDevice)); }
-  void download(T* dst) const { PK_CUDA_CHECK(cudaMemcpy(dst, ptr, n * sizeof(T), cudaMemcpyDeviceToHost)); }
+  void upload(const T* src) {
+    PK_CUDA_CHECK(cudaMemcpy(ptr, src, n * sizeof(T), cudaMemcpyHostToDevice));
+  }
+  void download(T* dst) const {
+    PK_CUDA_CHECK(cudaMemcpy(dst, ptr, n * sizeof(T), cudaMemcpyDeviceToHost));
+  }
   T* ptr = nullptr;
   std::size_t n;
 };
@@ -54,7 +60,8 @@ void ik_solve(int device, const cpu::IkProblem& p, const cpu::IkOutput& out) {
   if (p.reference) reference.upload(p.reference);
   const kernels::ChainParams c = p.chain;
   const kernels::IkStepParams o = p.step;
-  const int max_it = p.max_iterations, max_seeds = p.max_seeds, seeding = p.seeding, keep = p.keep, n_given = p.n_given;
+  const int max_it = p.max_iterations, max_seeds = p.max_seeds, seeding = p.seeding, keep = p.keep,
+            n_given = p.n_given;
   const std::uint64_t rng = p.rng_seed;
   const double* tg = targets.ptr;
   const double* gv = given.ptr;
@@ -66,7 +73,8 @@ void ik_solve(int device, const cpu::IkProblem& p, const cpu::IkOutput& out) {
   int* it_out = iters.ptr;
   int* sd_out = seeds.ptr;
   parallel_for(T, [=] __device__(std::int64_t t) {
-    double target[12], qv[kernels::kMaxChainDof], dh[kernels::kMaxChainDof], err[2], best_q[kernels::kMaxChainDof];
+    double target[12], qv[kernels::kMaxChainDof], dh[kernels::kMaxChainDof], err[2],
+        best_q[kernels::kMaxChainDof];
     for (int r = 0; r < 12; ++r) target[r] = tg[r * T + t];
     bool best_ok = false;
     double best_score = 1e300, best_pe = 0, best_re = 0;

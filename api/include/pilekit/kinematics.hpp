@@ -5,12 +5,11 @@
 /// (thesis §2.5, KERNEL_SPEC section 5). Lengths in metres, angles in radians, poses as
 /// T_base_tool (tool frame to chain base frame).
 
+#include <Eigen/Core>
+#include <Eigen/Geometry>
 #include <cstdint>
 #include <string>
 #include <vector>
-
-#include <Eigen/Core>
-#include <Eigen/Geometry>
 
 #include "pilekit/camera.hpp"
 #include "pilekit/device.hpp"
@@ -95,36 +94,37 @@ void forward_kinematics(const KinematicChain& chain, ImageView<const double> q,
 
 /// How seeds are chosen for each target.
 enum class IkSeeding {
-  kMidThenRandom,  ///< first the middle of the (shrunk) limits, then uniform random (TRAC-IK protocol)
+  kMidThenRandom,  ///< first the middle of the (shrunk) limits, then uniform random (TRAC-IK
+                   ///< protocol)
   kRandom,         ///< uniform random within the (shrunk) limits
   kGiven,          ///< IkOptions::given_seeds, in order (then uniform random if more are needed)
 };
 
 /// Which solution is kept per target.
 enum class IkKeep {
-  kFirstSuccess,         ///< stop at the first seed that meets the tolerances (fastest)
-  kSmallestError,        ///< try every seed, keep the successful one with the smallest error
-  kClosestToReference,   ///< try every seed, keep the successful one nearest IkOptions::reference
+  kFirstSuccess,        ///< stop at the first seed that meets the tolerances (fastest)
+  kSmallestError,       ///< try every seed, keep the successful one with the smallest error
+  kClosestToReference,  ///< try every seed, keep the successful one nearest IkOptions::reference
 };
 
 /// Options of the damped-least-squares IK (defaults = the authors' solver, KERNEL_SPEC §5).
 struct IkOptions {
-  double position_tolerance = 1e-3;                 ///< metres, > 0
+  double position_tolerance = 1e-3;                  ///< metres, > 0
   double rotation_tolerance = 0.017453292519943295;  ///< radians (1 degree), > 0
-  int max_iterations = 50;                          ///< per seed, >= 1
-  int max_seeds = 32;                               ///< attempts per target, >= 1
+  int max_iterations = 50;                           ///< per seed, >= 1
+  int max_seeds = 32;                                ///< attempts per target, >= 1
   IkSeeding seeding = IkSeeding::kMidThenRandom;
-  std::uint64_t rng_seed = 0;                       ///< fixed: results are reproducible
-  Eigen::MatrixXd given_seeds;                      ///< dof x S, for IkSeeding::kGiven
+  std::uint64_t rng_seed = 0;         ///< fixed: results are reproducible
+  Eigen::MatrixXd given_seeds;        ///< dof x S, for IkSeeding::kGiven
   bool free_tool_z_rotation = false;  ///< ignore rotation about the tool z axis (suction grasps)
   double limit_shrink = 0.96;         ///< joint limits shrunk about their centres, in (0, 1]
   IkKeep keep = IkKeep::kFirstSuccess;
   Eigen::VectorXd reference;          ///< dof, for IkKeep::kClosestToReference
   double manipulability_limit = 0.1;  ///< damping k = gain (1 - m/limit)^2 when m < limit
   double damping_gain = 0.001;
-  double null_space_gain = 0.01;      ///< joint-limit avoidance in the null space
-  double max_rotation_step = 0.5;     ///< radians: rotation error clipped per iteration
-  double max_position_step = 0.2;     ///< metres: position error clipped per iteration (ours)
+  double null_space_gain = 0.01;   ///< joint-limit avoidance in the null space
+  double max_rotation_step = 0.5;  ///< radians: rotation error clipped per iteration
+  double max_position_step = 0.2;  ///< metres: position error clipped per iteration (ours)
 
   /// Tolerances of 1e-5 m and 1e-5 rad.
   static IkOptions strict();
