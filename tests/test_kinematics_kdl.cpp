@@ -421,6 +421,20 @@ TEST(Kinematics, BatchedFkBadShapes) {
   expect_error(
       [&] { forward_kinematics(preset(), qv, pv, rv, image_view(jac.data(), 36, B)); },
       ErrorCode::kShapeMismatch, "jacobian", "jacobian with 36 rows");
+  // Columns (the batch) must be contiguous.
+  expect_error(
+      [&] {
+        forward_kinematics(preset(), ImageView<const double>(q.data(), {7, B / 2}, {B, 2}), pv, rv);
+      },
+      ErrorCode::kBadStride, "q", "q with column stride 2");
+  expect_error(
+      [&] {
+        forward_kinematics(preset(), qv, pv, rv,
+                           ImageView<double>(jac.data(), {42, B}, {B, 1}, Device::cuda(0)));
+      },
+      ErrorCode::kDeviceMismatch, "jacobian", "jacobian on another device");
+  expect_error([&] { forward_kinematics(preset(), qv, ImageView<double>(), rv); },
+               ErrorCode::kNullPointer, "position", "position left out");
 }
 
 // ---- (e) inverse kinematics --------------------------------------------------------------------
@@ -429,6 +443,14 @@ namespace {
 const Targets& ik_targets() {  // 10,000 reachable targets, fixed seed
   static const Targets t = make_targets(preset(), 10000, 2024);
   return t;
+}
+/// Unsolved targets whose generating configuration lies outside the limits shrunk by `shrink`.
+int failures_outside_shrunk_limits(const Targets& t, const IkResult& r, double shrink) {
+  const Eigen::VectorXd mid = preset().mid_limits(), half = 0.5 * shrink * (preset().upper() - preset().lower());
+  int n = 0;
+  for (int i = 0; i < static_cast<int>(r.success.size()); ++i)
+    if (!r.success[i]) n += ((t.q.col(i) - mid).cwiseAbs() - half).maxCoeff() > 0;
+  return n;
 }
 }  // namespace
 
@@ -463,9 +485,68 @@ TEST(KinematicsIk, DefaultOptionsSolve10kReachableTargets) {
   EXPECT_EQ(bad, 0);
   EXPECT_EQ(r.solved(), ok);
   const double rate = static_cast<double>(ok) / n;
-  std::printf("[ ik       ] pilekit default: %lld / %d solved (%.2f %%), %.3f s, %.0f targets/s\n",
-              static_cast<long long>(ok), n, 100 * rate, secs, n / secs);
+  const int outside = failures_outside_shrunk_limits(t, r, solver.options().limit_shrink);
+  std::printf("[ ik       ] pilekit default: %lld / %d solved (%.2f %%), %.3f s, %.0f targets/s; "
+              "%d of the %lld failures have their generating configuration outside the %.0f %% "
+              "shrunk limits\n",
+              static_cast<long long>(ok), n, 100 * rate, secs, n / secs, outside,
+              static_cast<long long>(n - ok), 100 * solver.options().limit_shrink);
+  EXPECT_GE(rate, 0.995) << outside << " of the " << n - ok
+                         << " failures come from configurations outside the shrunk limits";
+}
+
+TEST(KinematicsIk, FullLimitsSolve10kReachableTargets) {
+  // The same targets with limit_shrink = 1: the solver may use every configuration the targets
+  // were generated from.
+  const auto& t = ik_targets();
+  IkOptions o;
+  o.limit_shrink = 1.0;
+  const IkResult r = IkSolver(preset(), o).solve(t.T);
+  std::int64_t bad = 0;
+  for (int i = 0; i < static_cast<int>(t.T.size()); ++i) {
+    if (!r.success[i]) continue;
+    const std::string why = check_solution(preset(), r.q.col(i), t.T[i], 1e-3, 1 * kDeg);
+    if (!why.empty() && bad++ < 10) ADD_FAILURE() << "target " << i << ": success but " << why;
+  }
+  EXPECT_EQ(bad, 0);
+  const double rate = static_cast<double>(r.solved()) / t.T.size();
+  std::printf("[ ik       ] pilekit limit_shrink 1: %.2f %% of %zu\n", 100 * rate, t.T.size());
   EXPECT_GE(rate, 0.995);
+}
+
+TEST(KinematicsIk, ReportedErrorsAreThoseOfTheReturnedQ) {
+  // IkResult: q is "the best attempt even when unsuccessful" and position_error / rotation_error
+  // are its errors, so fk(q) must reproduce them for every target, solved or not.
+  const auto& t = ik_targets();
+  const std::vector<Transform> targets(t.T.begin(), t.T.begin() + 2000);
+  const IkResult r = IkSolver(preset()).solve(targets);
+  int mismatched = 0, failed = 0;
+  for (int i = 0; i < static_cast<int>(targets.size()); ++i) {
+    failed += !r.success[i];
+    const Transform F = preset().fk(r.q.col(i));
+    const double pe = (F.translation() - targets[i].translation()).norm();
+    const double re = rotation_angle(F.linear(), targets[i].linear());
+    if (std::abs(pe - r.position_error[i]) > 1e-9 || std::abs(re - r.rotation_error[i]) > 1e-9)
+      if (mismatched++ < 5)
+        ADD_FAILURE() << "target " << i << (r.success[i] ? " (solved)" : " (unsolved)")
+                      << ": reported " << r.position_error[i] << " m, " << r.rotation_error[i]
+                      << " rad; fk(q) gives " << pe << " m, " << re << " rad";
+  }
+  EXPECT_EQ(mismatched, 0) << "of " << failed << " unsolved targets";
+  // max_iterations = 1 from one given seed: one update of q, and its errors reported.
+  IkOptions o;
+  o.seeding = IkSeeding::kGiven;
+  o.given_seeds = preset().mid_limits();
+  o.max_seeds = 1;
+  o.max_iterations = 1;
+  const IkResult one = IkSolver(preset(), o).solve({targets[0]});
+  ASSERT_FALSE(one.success[0]);
+  EXPECT_EQ(one.iterations[0], 1);
+  const Transform F = preset().fk(one.q.col(0));
+  EXPECT_NEAR(one.position_error[0], (F.translation() - targets[0].translation()).norm(), 1e-9)
+      << "q has moved " << (one.q.col(0) - preset().mid_limits()).norm()
+      << " rad from the seed; the seed's own error is "
+      << (preset().fk(preset().mid_limits()).translation() - targets[0].translation()).norm();
 }
 
 TEST(KinematicsIk, IsReproducible) {
@@ -495,8 +576,22 @@ TEST(KinematicsIk, StrictOptionsSolve2kTargets) {
   }
   EXPECT_EQ(bad, 0);
   const double rate = static_cast<double>(ok) / targets.size();
-  std::printf("[ ik       ] pilekit strict: %.2f %% of %zu\n", 100 * rate, targets.size());
-  EXPECT_GE(rate, 0.99);
+  const int outside = failures_outside_shrunk_limits(t, r, o.limit_shrink);
+  std::printf("[ ik       ] pilekit strict: %.2f %% of %zu; %d of the %zu failures have their "
+              "generating configuration outside the shrunk limits\n",
+              100 * rate, targets.size(), outside, targets.size() - ok);
+  EXPECT_GE(rate, 0.99) << outside << " of the " << targets.size() - ok
+                        << " failures come from configurations outside the shrunk limits";
+  // With limit_shrink = 1 (all of the generating configurations allowed).
+  IkOptions full = o;
+  full.limit_shrink = 1.0;
+  const IkResult rf = IkSolver(preset(), full).solve(targets);
+  std::int64_t okf = 0;
+  for (int i = 0; i < static_cast<int>(targets.size()); ++i)
+    okf += rf.success[i] && check_solution(preset(), rf.q.col(i), targets[i], 1e-5, 1e-5).empty();
+  std::printf("[ ik       ] pilekit strict, limit_shrink 1: %.2f %% of %zu\n",
+              100.0 * okf / targets.size(), targets.size());
+  EXPECT_GE(static_cast<double>(okf) / targets.size(), 0.99);
 }
 
 TEST(KinematicsIk, FreeToolZRotation) {
@@ -588,34 +683,34 @@ TEST(KinematicsIk, BadOptionsAndTargetsThrow) {
     };
   };
   const ErrorCode kIA = ErrorCode::kInvalidArgument, kSM = ErrorCode::kShapeMismatch;
-  expect_error([&] { IkSolver(c).solve({}); }, kIA, "targets", "empty target list");
+  expect_error([&] { IkSolver(c).solve({}); }, kIA, "targets is empty", "empty target list");
   Transform nan_t = one[0];
   nan_t.translation()[1] = NAN;
-  expect_error([&] { IkSolver(c).solve({one[0], nan_t}); }, kIA, "target", "non-finite target");
+  expect_error([&] { IkSolver(c).solve({one[0], nan_t}); }, kIA, "targets[1]", "non-finite target");
   Transform inf_t = one[0];
   inf_t.linear()(0, 0) = INFINITY;
-  expect_error([&] { IkSolver(c).solve({inf_t}); }, kIA, "target", "infinite rotation entry");
+  expect_error([&] { IkSolver(c).solve({inf_t}); }, kIA, "targets[0]", "infinite rotation entry");
   Transform scaled = one[0];
   scaled.linear() *= 2.0;
-  expect_error([&] { IkSolver(c).solve({scaled}); }, kIA, "target", "non-rigid target");
+  expect_error([&] { IkSolver(c).solve({scaled}); }, kIA, "targets[0]", "non-rigid target");
   for (double bad : {0.0, -1e-3, double(NAN)}) {
     expect_error(with([bad](IkOptions& o) { o.position_tolerance = bad; }), kIA,
-                 "position_tolerance", "position_tolerance <= 0 / NaN");
+                 "options.position_tolerance", "position_tolerance <= 0 / NaN");
     expect_error(with([bad](IkOptions& o) { o.rotation_tolerance = bad; }), kIA,
-                 "rotation_tolerance", "rotation_tolerance <= 0 / NaN");
+                 "options.rotation_tolerance", "rotation_tolerance <= 0 / NaN");
   }
-  expect_error(with([](IkOptions& o) { o.max_iterations = 0; }), kIA, "max_iterations",
+  expect_error(with([](IkOptions& o) { o.max_iterations = 0; }), kIA, "options.max_iterations",
                "max_iterations 0");
-  expect_error(with([](IkOptions& o) { o.max_seeds = 0; }), kIA, "max_seeds", "max_seeds 0");
-  expect_error(with([](IkOptions& o) { o.limit_shrink = 0.0; }), kIA, "limit_shrink",
+  expect_error(with([](IkOptions& o) { o.max_seeds = 0; }), kIA, "options.max_seeds", "max_seeds 0");
+  expect_error(with([](IkOptions& o) { o.limit_shrink = 0.0; }), kIA, "options.limit_shrink",
                "limit_shrink 0");
-  expect_error(with([](IkOptions& o) { o.limit_shrink = 1.5; }), kIA, "limit_shrink",
+  expect_error(with([](IkOptions& o) { o.limit_shrink = 1.5; }), kIA, "options.limit_shrink",
                "limit_shrink 1.5");
   expect_error(with([](IkOptions& o) {
                  o.seeding = IkSeeding::kGiven;
                  o.given_seeds = Eigen::MatrixXd::Zero(6, 2);
                }),
-               kSM, "given_seeds", "given_seeds with 6 rows");
+               kSM, "options.given_seeds", "given_seeds with 6 rows");
   expect_error(with([](IkOptions& o) {
                  o.seeding = IkSeeding::kGiven;
                  Eigen::MatrixXd s(7, 1);
@@ -623,12 +718,39 @@ TEST(KinematicsIk, BadOptionsAndTargetsThrow) {
                  s(3, 0) = 0.5;  // joint 4's upper limit is -0.0698
                  o.given_seeds = s;
                }),
-               kIA, "given_seeds", "given_seeds outside the limits");
+               kIA, "options.given_seeds(3, 0)", "given_seeds outside the limits");
   expect_error(with([](IkOptions& o) {
                  o.keep = IkKeep::kClosestToReference;
                  o.reference = Eigen::VectorXd::Zero(3);
                }),
-               kSM, "reference", "reference of the wrong size");
+               kSM, "options.reference", "reference of the wrong size");
+  expect_error(with([](IkOptions& o) {
+                 o.keep = IkKeep::kClosestToReference;
+                 o.reference = KinematicChain::panda_home();
+                 o.reference[2] = NAN;
+               }),
+               kIA, "options.reference", "non-finite reference");
+  expect_error(with([](IkOptions& o) {
+                 o.seeding = IkSeeding::kGiven;
+                 o.given_seeds = Eigen::MatrixXd(7, 0);
+               }),
+               kSM, "options.given_seeds", "given_seeds with no column");
+  expect_error(with([](IkOptions& o) {
+                 o.seeding = IkSeeding::kGiven;
+                 o.given_seeds = Eigen::MatrixXd::Zero(7, 1);
+                 o.given_seeds(3, 0) = -1.0;
+                 o.given_seeds(0, 0) = NAN;
+               }),
+               kIA, "options.given_seeds(0, 0)", "non-finite given seed");
+  expect_error(with([](IkOptions& o) { o.max_iterations = -3; }), kIA, "options.max_iterations",
+               "max_iterations < 0");
+  // Given seeds are ignored unless seeding is kGiven; a wrong reference unless kClosestToReference.
+  {
+    IkOptions o;
+    o.given_seeds = Eigen::MatrixXd::Zero(3, 3);
+    o.reference = Eigen::VectorXd::Zero(2);
+    EXPECT_NO_THROW(IkSolver(c, o).solve(one));
+  }
 }
 
 TEST(Kinematics, BadChainsThrow) {

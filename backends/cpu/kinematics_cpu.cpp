@@ -5,9 +5,11 @@
 
 #undef HWY_TARGET_INCLUDE
 #define HWY_TARGET_INCLUDE "backends/cpu/kinematics_cpu.cpp"
-#include <hwy/contrib/math/math-inl.h>
+// clang-format off: foreach_target.h must come first, then highway.h, then the -inl headers.
 #include <hwy/foreach_target.h>  // IWYU pragma: keep
 #include <hwy/highway.h>
+#include <hwy/contrib/math/math-inl.h>
+// clang-format on
 
 #include "kernels/kinematics.hpp"
 
