@@ -197,9 +197,11 @@ PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const type
 /// (written to err[0] = position [m], err[1] = rotation [rad]); when it is not yet within the
 /// tolerances, q += W J^T (J W J^T + k I)^-1 e - gain (I - J# J) g, clamped to the limits.
 /// target: 12 x stride (row-major R, then p). prev_dh: |dH/dq| of the previous iteration.
+/// may_update: 1 where q may take the step, 0 where only the error is wanted (last evaluation).
 template <class L>
 PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const double* target,
-                         double* q, double* prev_dh, double* err, std::int64_t stride) {
+                         double* q, double* prev_dh, double* err, const double* may_update,
+                         std::int64_t stride) {
   using V = typename L::V;
   using M = typename L::M;
   ChainFrames<L> f;
@@ -213,6 +215,8 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
   L::store(er, err + stride);
   const M done =
       L::land(L::lt(ep, L::set(o.position_tolerance)), L::lt(er, L::set(o.rotation_tolerance)));
+  // q stays where the error was measured when it converged or may not move (out of iterations).
+  const M keep = L::lor(done, L::lt(L::load(may_update), L::set(0.5)));
 
   // Jacobian with angular rows in the tool frame (the error's frame).
   V J[6][kMaxChainDof];
@@ -282,6 +286,6 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     for (int r = 0; r < 6; ++r) a = a + J[r][j] * rhs[0][r], b = b + J[r][j] * rhs[1][r];
     const V dq = wgt[j] * a - ns_gain * (g[j] - wgt[j] * b);
     const V qn = L::min(L::max(qv[j] + dq, L::set(c.lower[j])), L::set(c.upper[j]));
-    L::store(L::select(done, qv[j], qn), q + j * stride);
+    L::store(L::select(keep, qv[j], qn), q + j * stride);
   }
 }

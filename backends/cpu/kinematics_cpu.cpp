@@ -43,6 +43,7 @@ struct VecLanes {
   static HWY_INLINE M lt(V a, V b) { return hn::Lt(a, b); }
   static HWY_INLINE M le(V a, V b) { return hn::Le(a, b); }
   static HWY_INLINE M land(M a, M b) { return hn::And(a, b); }
+  static HWY_INLINE M lor(M a, M b) { return hn::Or(a, b); }
   static HWY_INLINE M lnot(M a) { return hn::Not(a); }
   static HWY_INLINE V select(M m, V a, V b) { return hn::IfThenElse(m, a, b); }
 };
@@ -64,10 +65,12 @@ void FkBlock(const ChainParams& c, std::int64_t n, const double* q, std::int64_t
 
 // One IK iteration over `n` lanes (a multiple of Lanes()) stored with row stride `stride`.
 void IkStepBlock(const ChainParams& c, const IkStepParams& o, const double* target, double* q,
-                 double* prev_dh, double* err, std::int64_t n, std::int64_t stride) {
+                 double* prev_dh, double* err, const double* may_update, std::int64_t n,
+                 std::int64_t stride) {
   const std::int64_t N = static_cast<std::int64_t>(Lanes());
   for (std::int64_t i = 0; i + N <= n; i += N)
-    HWY_NAMESPACE::ik_step_lanes<VecLanes>(c, o, target + i, q + i, prev_dh + i, err + i, stride);
+    HWY_NAMESPACE::ik_step_lanes<VecLanes>(c, o, target + i, q + i, prev_dh + i, err + i,
+                                           may_update + i, stride);
 }
 
 }  // namespace HWY_NAMESPACE
@@ -128,6 +131,7 @@ class IkLaneBlock {
     dh_.assign(q_.size(), 0.0);
     tgt_.assign(12 * static_cast<std::size_t>(L_), 0.0);
     err_.assign(2 * static_cast<std::size_t>(L_), 0.0);
+    upd_.assign(static_cast<std::size_t>(L_), 1.0);
     lane_t_.assign(L_, -1);
     lane_k_.assign(L_, 0);
     lane_it_.assign(L_, 0);
@@ -136,8 +140,9 @@ class IkLaneBlock {
 
   void run() {
     while (active_ > 0) {
+      for (int i = 0; i < n_; ++i) upd_[i] = lane_it_[i] < p_.max_iterations ? 1.0 : 0.0;
       HWY_DYNAMIC_DISPATCH(IkStepBlock)
-      (p_.chain, p_.step, tgt_.data(), q_.data(), dh_.data(), err_.data(), n_, L_);
+      (p_.chain, p_.step, tgt_.data(), q_.data(), dh_.data(), err_.data(), upd_.data(), n_, L_);
       for (int i = 0; i < n_; ++i)
         if (lane_t_[i] >= 0) after_step(i);
       // Out of new targets: pack the lanes still working into the first vectors, so the long
@@ -248,7 +253,7 @@ class IkLaneBlock {
   std::int64_t next_, end_;
   int L_, n_, N_, dof_;  // lane capacity (row stride), lanes stepped, vector width, joints
   int active_ = 0;
-  std::vector<double> q_, dh_, tgt_, err_;
+  std::vector<double> q_, dh_, tgt_, err_, upd_;
   std::vector<std::int64_t> lane_t_;
   std::vector<int> lane_k_, lane_it_;
   std::vector<Best> best_ = std::vector<Best>(static_cast<std::size_t>(L_));

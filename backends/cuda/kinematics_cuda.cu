@@ -86,7 +86,8 @@ void ik_solve(int device, const cpu::IkProblem& p, const cpu::IkOutput& out) {
       }
       bool ok = false;
       for (int it = 0;; ++it) {
-        kernels::ik_step_lanes<ScalarLanes>(c, o, target, qv, dh, err, 1);
+        const double may_update = it < max_it ? 1.0 : 0.0;
+        kernels::ik_step_lanes<ScalarLanes>(c, o, target, qv, dh, err, &may_update, 1);
         ok = err[0] < o.position_tolerance && err[1] < o.rotation_tolerance;
         if (ok || it >= max_it) break;
         ++total_it;
