@@ -186,6 +186,58 @@ void kitchen() {
                                     .c_str());
 }
 
+void grasp_ik() {
+  std::printf(
+      "\n[3] suction grasps on the synthetic pile: batched IK for the Panda, FCL collision "
+      "checks\n");
+  // The pile sits 0.5 m in front of the robot base (the scene's origin is its centre).
+  const auto scene = testdata::make_synthetic_scene(42);
+  const Eigen::Vector3d pile(0.5, 0.0, 0.0);
+  const KinematicChain arm = KinematicChain::panda(KinematicChain::panda_suction_tool());
+  std::vector<Transform> grasps;
+  for (const auto& b : scene.boxes) {
+    // Tool z (the suction direction) pointing down onto the box top, 1 cm above it.
+    Transform T = Transform::Identity();
+    T.linear() = Eigen::AngleAxisd(M_PI, Eigen::Vector3d::UnitX()).toRotationMatrix();
+    T.translation() = pile + Eigen::Vector3d(b.cx, b.cy, b.top + 0.01);
+    grasps.push_back(T);
+  }
+  IkOptions opt;
+  opt.free_tool_z_rotation = true;
+  const auto t0 = std::chrono::steady_clock::now();
+  const IkResult r = IkSolver(arm, opt).solve(grasps);
+  const double t_ik = ms_since(t0);
+  std::printf(
+      "    IK for %zu grasp poses (free rotation about the suction axis): %lld solved in %.3f ms\n",
+      grasps.size(), static_cast<long long>(r.solved()), t_ik);
+  const std::string urdf = testdata::data_dir() + "/panda/panda.urdf";
+  struct stat st;
+  if (::stat(urdf.c_str(), &st) != 0) {
+    std::printf("    Panda URDF not found under PILEKIT_DATA: collision checks skipped\n");
+    return;
+  }
+  RobotCollisionModel model = RobotCollisionModel::from_urdf_file(urdf, arm);
+  // The table (top at z = 0) and the boxes, in the robot base frame.
+  model.add_box(Transform(Eigen::Translation3d(pile + Eigen::Vector3d(0, 0, -0.025))),
+                Eigen::Vector3d(0.8, 0.8, 0.05));
+  for (const auto& b : scene.boxes)
+    model.add_box(Transform(Eigen::Translation3d(pile + Eigen::Vector3d(b.cx, b.cy, 0.5 * b.top))),
+                  Eigen::Vector3d(2 * b.hx, 2 * b.hy, b.top));
+  for (std::size_t i = 0; i < grasps.size(); ++i) {
+    const Eigen::VectorXd q = r.q.col(static_cast<Eigen::Index>(i));
+    const bool self = model.self_collision(q), hit = model.scene_collision(q);
+    std::string first;
+    if (self || hit) {
+      const auto pairs = model.colliding_pairs(q);
+      if (!pairs.empty()) first = " (" + pairs[0].first + " - " + pairs[0].second + ")";
+    }
+    std::printf("    box %zu: IK %s (%.2g mm, %.2g deg), self collision %s, scene collision %s%s\n",
+                i, r.success[i] ? "ok" : "failed", 1000 * r.position_error[i],
+                r.rotation_error[i] * 180 / M_PI, self ? "yes" : "no", hit ? "yes" : "no",
+                first.c_str());
+  }
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -199,10 +251,12 @@ int main(int argc, char** argv) {
   }
   try {
     mkdirs(g_out);
-    std::printf("pilekit %s demo: heightmaps (CUDA backend built: %s, CUDA devices: %d)\n",
-                PILEKIT_VERSION_STRING, built_with_cuda() ? "yes" : "no", cuda_device_count());
+    std::printf(
+        "pilekit %s demo: heightmaps and grasp IK (CUDA backend built: %s, CUDA devices: %d)\n",
+        PILEKIT_VERSION_STRING, built_with_cuda() ? "yes" : "no", cuda_device_count());
     synthetic();
     kitchen();
+    grasp_ik();
     std::printf("\nPNGs are in %s/\n", g_out.c_str());
   } catch (const Error& e) {
     std::fprintf(stderr, "demo failed: %s\n", e.what());
