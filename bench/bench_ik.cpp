@@ -31,15 +31,15 @@ using namespace pilekit;
 namespace {
 
 // Scenario constants: do not change, or results stop being comparable with bench/RESULTS.md.
-constexpr unsigned kTargetSeed = 7;        // std::mt19937 seed of the generating configurations
-constexpr int kNumTargets = 10000;         // reachable targets: FK of uniform in-limit configs
-constexpr int kNumTargetsCuda = 16384;     // the CUDA case (its first 10,000 are the same)
-constexpr int kNumTargetsKdl = 500;        // the KDL cases run on the first 500 targets
-constexpr double kPosTol = 1e-3;           // 1 mm
-constexpr double kRotTol = M_PI / 180.0;   // 1 degree
-constexpr int kFkBatch = 4096;             // configurations per FK call
-constexpr unsigned kFkSeed = 11;           // configurations of the FK cases
-constexpr unsigned kKdlRestartSeed = 1;    // random restarts of the KDL cases
+constexpr unsigned kTargetSeed = 7;       // std::mt19937 seed of the generating configurations
+constexpr int kNumTargets = 10000;        // reachable targets: FK of uniform in-limit configs
+constexpr int kNumTargetsCuda = 16384;    // the CUDA case (its first 10,000 are the same)
+constexpr int kNumTargetsKdl = 500;       // the KDL cases run on the first 500 targets
+constexpr double kPosTol = 1e-3;          // 1 mm
+constexpr double kRotTol = M_PI / 180.0;  // 1 degree
+constexpr int kFkBatch = 4096;            // configurations per FK call
+constexpr unsigned kFkSeed = 11;          // configurations of the FK cases
+constexpr unsigned kKdlRestartSeed = 1;   // random restarts of the KDL cases
 // Panda flange (panda_link8), datasheet joint limits: KinematicChain::panda().
 
 const KinematicChain& chain() {
@@ -53,7 +53,8 @@ Eigen::MatrixXd random_configs(int n, unsigned seed) {
   const KinematicChain& c = chain();
   Eigen::MatrixXd q(c.dof(), n);
   for (int i = 0; i < n; ++i)
-    for (int j = 0; j < c.dof(); ++j) q(j, i) = c.lower()[j] + u(rng) * (c.upper()[j] - c.lower()[j]);
+    for (int j = 0; j < c.dof(); ++j)
+      q(j, i) = c.lower()[j] + u(rng) * (c.upper()[j] - c.lower()[j]);
   return q;
 }
 
@@ -88,11 +89,12 @@ bool meets(const Eigen::VectorXd& q, const Transform& T, double pos_tol, double 
 
 void set_target_counters(benchmark::State& st, std::int64_t n, std::int64_t solved) {
   st.SetItemsProcessed(st.iterations() * n);
-  st.counters["targets_per_second"] =
-      benchmark::Counter(static_cast<double>(solved) * st.iterations(), benchmark::Counter::kIsRate);
+  st.counters["targets_per_second"] = benchmark::Counter(
+      static_cast<double>(solved) * st.iterations(), benchmark::Counter::kIsRate);
   st.counters["success_rate"] = static_cast<double>(solved) / n;
-  st.counters["s_per_target"] = benchmark::Counter(
-      static_cast<double>(n) * st.iterations(), benchmark::Counter::kIsRate | benchmark::Counter::kInvert);
+  st.counters["s_per_target"] =
+      benchmark::Counter(static_cast<double>(n) * st.iterations(),
+                         benchmark::Counter::kIsRate | benchmark::Counter::kInvert);
   st.counters["targets"] = static_cast<double>(n);
 }
 
@@ -122,8 +124,10 @@ bool have_urdf() { return static_cast<bool>(std::ifstream(urdf_path())); }
 KDL::Chain kdl_chain() {
   KDL::Tree tree;
   KDL::Chain c;
-  if (!kdl_parser::treeFromFile(urdf_path(), tree) || !tree.getChain("panda_link0", "panda_link8", c))
-    throw std::runtime_error("kdl_parser: cannot build panda_link0 -> panda_link8 from " + urdf_path());
+  if (!kdl_parser::treeFromFile(urdf_path(), tree) ||
+      !tree.getChain("panda_link0", "panda_link8", c))
+    throw std::runtime_error("kdl_parser: cannot build panda_link0 -> panda_link8 from " +
+                             urdf_path());
   return c;
 }
 KDL::Frame to_kdl(const Transform& T) {
@@ -155,7 +159,7 @@ void BM_ik_kdl(benchmark::State& st, KdlIk which) {
   KDL::ChainIkSolverVel_pinv vel(kc);
   KDL::ChainIkSolverPos_NR_JL nr_jl(kc, lo, hi, fk, vel);  // KDL defaults: 100 iterations, eps 1e-6
   KDL::ChainIkSolverPos& solver = which == KdlIk::kLma ? static_cast<KDL::ChainIkSolverPos&>(lma)
-                                                    : static_cast<KDL::ChainIkSolverPos&>(nr_jl);
+                                                       : static_cast<KDL::ChainIkSolverPos&>(nr_jl);
   std::int64_t solved = 0, seeds = 0;
   for (auto _ : st) {
     std::mt19937 rng(kKdlRestartSeed);
@@ -165,9 +169,11 @@ void BM_ik_kdl(benchmark::State& st, KdlIk which) {
     KDL::JntArray seed(7), out(7);
     for (int i = 0; i < kNumTargetsKdl; ++i) {
       for (int s = 0; s < max_seeds; ++s) {
-        if (s == 0) seed.data = c.mid_limits();
+        if (s == 0)
+          seed.data = c.mid_limits();
         else
-          for (int j = 0; j < 7; ++j) seed(j) = c.lower()[j] + u(rng) * (c.upper()[j] - c.lower()[j]);
+          for (int j = 0; j < 7; ++j)
+            seed(j) = c.lower()[j] + u(rng) * (c.upper()[j] - c.lower()[j]);
         ++seeds;
         solver.CartToJnt(seed, goals[i], out);
         if (meets(out.data, t[i], kPosTol, kRotTol)) {
@@ -201,7 +207,8 @@ void BM_fk_kdl(benchmark::State& st) {
     }
     configs += kFkBatch;
   }
-  const double ns = std::chrono::duration<double, std::nano>(std::chrono::steady_clock::now() - t0).count();
+  const double ns =
+      std::chrono::duration<double, std::nano>(std::chrono::steady_clock::now() - t0).count();
   st.SetItemsProcessed(configs);
   st.counters["ns_per_config"] = ns / static_cast<double>(configs);
 }
@@ -211,8 +218,8 @@ void BM_fk_pilekit(benchmark::State& st) {
   const KinematicChain& c = chain();
   const int n = c.dof();
   const Eigen::MatrixXd qm = random_configs(kFkBatch, kFkSeed);
-  std::vector<double> q(static_cast<std::size_t>(n) * kFkBatch), pos(3 * kFkBatch), rot(9 * kFkBatch),
-      jac(static_cast<std::size_t>(6 * n) * kFkBatch);
+  std::vector<double> q(static_cast<std::size_t>(n) * kFkBatch), pos(3 * kFkBatch),
+      rot(9 * kFkBatch), jac(static_cast<std::size_t>(6 * n) * kFkBatch);
   for (int j = 0; j < n; ++j)
     for (int b = 0; b < kFkBatch; ++b) q[j * kFkBatch + b] = qm(j, b);
   const auto qv = image_view<const double>(q.data(), n, kFkBatch);
@@ -225,7 +232,8 @@ void BM_fk_pilekit(benchmark::State& st) {
     benchmark::DoNotOptimize(jac.data());
     configs += kFkBatch;
   }
-  const double ns = std::chrono::duration<double, std::nano>(std::chrono::steady_clock::now() - t0).count();
+  const double ns =
+      std::chrono::duration<double, std::nano>(std::chrono::steady_clock::now() - t0).count();
   st.SetItemsProcessed(configs);
   st.counters["ns_per_config"] = ns / static_cast<double>(configs);
   st.counters["threads"] = cpu_thread_count();
@@ -253,13 +261,15 @@ const int kRegistered = [] {
     benchmark::RegisterBenchmark("IK/panda_10k_targets/kdl_nr_jl", BM_ik_kdl, KdlIk::kNrJl)
         ->Unit(benchmark::kMillisecond)
         ->Iterations(1);
-    benchmark::RegisterBenchmark("FK/panda_batch_4096/kdl", BM_fk_kdl)->Unit(benchmark::kMicrosecond);
+    benchmark::RegisterBenchmark("FK/panda_batch_4096/kdl", BM_fk_kdl)
+        ->Unit(benchmark::kMicrosecond);
   } else {
     std::fprintf(stderr, "pilekit_bench: Panda URDF not found at %s, KDL IK/FK cases skipped\n",
                  urdf_path().c_str());
   }
 #else
-  std::fprintf(stderr, "pilekit_bench: Orocos KDL not found at configure time, KDL cases skipped\n");
+  std::fprintf(stderr,
+               "pilekit_bench: Orocos KDL not found at configure time, KDL cases skipped\n");
 #endif
   if (Device::cuda(0).is_available())
     benchmark::RegisterBenchmark("IK/panda_16k_targets/pilekit_cuda", BM_ik_pilekit, defaults,

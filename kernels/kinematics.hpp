@@ -15,7 +15,8 @@ namespace kernels {
 constexpr int kMaxChainDof = 12;
 
 /// A chain flattened for kernels: per joint the fixed origin (row-major R, p), the unit axis,
-/// the kind; the fixed tip transform (tip offset * tool); the (shrunk) limits for IK.
+/// the kind; the fixed tip transform (tip offset * tool); for IK the shrunk limits (seeds and
+/// the joint-limit cost) and the real limits (the clamp: solutions never leave them).
 struct ChainParams {
   int dof;
   double origin_r[kMaxChainDof][9];
@@ -27,6 +28,8 @@ struct ChainParams {
   double tip_p[3];
   double lower[kMaxChainDof];
   double upper[kMaxChainDof];
+  double q_min[kMaxChainDof];
+  double q_max[kMaxChainDof];
 };
 
 /// Constants of one IK iteration (IkOptions converted once).

@@ -285,7 +285,7 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     V a = L::set(0.0), b = L::set(0.0);
     for (int r = 0; r < 6; ++r) a = a + J[r][j] * rhs[0][r], b = b + J[r][j] * rhs[1][r];
     const V dq = wgt[j] * a - ns_gain * (g[j] - wgt[j] * b);
-    const V qn = L::min(L::max(qv[j] + dq, L::set(c.lower[j])), L::set(c.upper[j]));
+    const V qn = L::min(L::max(qv[j] + dq, L::set(c.q_min[j])), L::set(c.q_max[j]));
     L::store(L::select(keep, qv[j], qn), q + j * stride);
   }
 }

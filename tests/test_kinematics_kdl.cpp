@@ -36,9 +36,9 @@ constexpr double kDeg = M_PI / 180.0;
 
 std::string panda_urdf() { return testdata::data_dir() + "/panda/panda.urdf"; }
 bool have_urdf() { return static_cast<bool>(std::ifstream(panda_urdf())); }
-#define SKIP_WITHOUT_URDF()                                                                   \
-  if (!have_urdf())                                                                           \
-  GTEST_SKIP() << "Panda URDF not found at " << panda_urdf()                                  \
+#define SKIP_WITHOUT_URDF()                                  \
+  if (!have_urdf())                                          \
+  GTEST_SKIP() << "Panda URDF not found at " << panda_urdf() \
                << " (set PILEKIT_DATA to the folder holding panda/panda.urdf)"
 
 /// Angle of the relative rotation A^T B, accurate near 0 (atan2 on the quaternion, not acos).
@@ -225,8 +225,8 @@ TEST(Kinematics, UrdfLimitsAreTheHardLimitsAndPresetTheDatasheet) {
 TEST(Kinematics, ReferenceFkValues) {
   std::vector<std::pair<std::string, KinematicChain>> chains{{"panda() preset", preset()}};
   if (have_urdf())
-    chains.emplace_back("URDF link0->link8", KinematicChain::from_urdf_file(
-                                                 panda_urdf(), "panda_link0", "panda_link8"));
+    chains.emplace_back("URDF link0->link8",
+                        KinematicChain::from_urdf_file(panda_urdf(), "panda_link0", "panda_link8"));
   Eigen::VectorXd q_readme(7);
   q_readme << 0, -M_PI / 4, 0, -3 * M_PI / 4, 0, M_PI / 2, M_PI / 4;
   // Quaternions compared as rotation matrices: xyzw (1, 0, 0, 0) has w = 0, so a sign
@@ -240,8 +240,11 @@ TEST(Kinematics, ReferenceFkValues) {
   };
   const std::vector<Case> cases{
       {"q = 0", Eigen::VectorXd::Zero(7), {0.088, 0, 0.926}, quat_xyzw(1, 0, 0, 0), true},
-      {"panda_home()", KinematicChain::panda_home(), {0.136083, 0, 0.837647},
-       quat_xyzw(0.923880, -0.382683, 0, 0), true},
+      {"panda_home()",
+       KinematicChain::panda_home(),
+       {0.136083, 0, 0.837647},
+       quat_xyzw(0.923880, -0.382683, 0, 0),
+       true},
       {"README q", q_readme, {0.306891, 0, 0.590282}, Eigen::Matrix3d::Identity(), false},
   };
   EXPECT_LE((quat_xyzw(1, 0, 0, 0) - Eigen::Vector3d(1, -1, -1).asDiagonal().toDenseMatrix())
@@ -253,10 +256,11 @@ TEST(Kinematics, ReferenceFkValues) {
       const Transform T = c.fk(k.q);
       EXPECT_LE((T.translation() - k.p).cwiseAbs().maxCoeff(), 1e-6)
           << cname << ", " << k.name << ": position " << T.translation().transpose();
-      if (k.check_R)
+      if (k.check_R) {
         EXPECT_LE((T.linear() - k.R).cwiseAbs().maxCoeff(), 1e-6)
             << cname << ", " << k.name << ": rotation\n"
             << T.linear();
+      }
     }
   }
   // The hand at the README configuration has rotation diag(1, -1, -1).
@@ -267,7 +271,8 @@ TEST(Kinematics, ReferenceFkValues) {
     EXPECT_LE((T.translation() - Eigen::Vector3d(0.306891, 0, 0.590282)).norm(), 1e-6);
   }
   // The suction tool: TCP 0.134 m beyond the flange along its z, rotated 45 degrees about z.
-  const Transform tcp = KinematicChain::panda(KinematicChain::panda_suction_tool()).fk(Eigen::VectorXd::Zero(7));
+  const Transform tcp =
+      KinematicChain::panda(KinematicChain::panda_suction_tool()).fk(Eigen::VectorXd::Zero(7));
   EXPECT_LE((tcp.translation() - Eigen::Vector3d(0.088, 0, 0.926 - 0.134)).norm(), 1e-12);
 }
 
@@ -318,15 +323,14 @@ TEST(KinematicsKdl, JacobianMatchesKdl) {
     KDL::Frame f;
     ASSERT_GE(fk.JntToCart(to_kdl(q.col(i)), f), 0);
     const Eigen::Matrix<double, 6, 7> J_flange = J.data;
-    J.changeRefPoint(f.M * KDL::Vector(tool.translation()[0], tool.translation()[1],
-                                       tool.translation()[2]));
+    J.changeRefPoint(
+        f.M * KDL::Vector(tool.translation()[0], tool.translation()[1], tool.translation()[2]));
     const Eigen::Matrix<double, 6, 7> J_tcp = J.data;
     worst[0] = std::max(worst[0], (urdf.jacobian(q.col(i)) - J_flange).cwiseAbs().maxCoeff());
     worst[1] = std::max(worst[1], (preset().jacobian(q.col(i)) - J_flange).cwiseAbs().maxCoeff());
     worst[2] = std::max(worst[2], (urdf_tool.jacobian(q.col(i)) - J_tcp).cwiseAbs().maxCoeff());
-    worst[3] = std::max(worst[3], (KinematicChain::panda(tool).jacobian(q.col(i)) - J_tcp)
-                                      .cwiseAbs()
-                                      .maxCoeff());
+    worst[3] = std::max(
+        worst[3], (KinematicChain::panda(tool).jacobian(q.col(i)) - J_tcp).cwiseAbs().maxCoeff());
   }
   const char* names[4] = {"URDF chain", "panda() preset", "URDF chain + tool", "preset + tool"};
   for (int k = 0; k < 4; ++k) {
@@ -375,13 +379,16 @@ void check_batched_fk(const KinematicChain& c, int B, bool with_jacobian, std::i
   for (int b = 0; b < B; ++b) {
     for (int r = 0; r < 3; ++r) ASSERT_TRUE(std::isfinite(pos[r * ld + b])) << what << " B=" << B;
     for (int r = 0; r < 9; ++r) ASSERT_TRUE(std::isfinite(rot[r * ld + b])) << what << " B=" << B;
-    if (with_jacobian)
+    if (with_jacobian) {
       for (int r = 0; r < 6 * n; ++r)
         ASSERT_TRUE(std::isfinite(jac[r * ld + b])) << what << " B=" << B;
+    }
   }
   // The padding between rows is not written.
   for (std::int64_t i = 0; i < static_cast<std::int64_t>(pos.size()); ++i)
-    if (i % ld >= B) ASSERT_TRUE(std::isnan(pos[i])) << what << ": padding written";
+    if (i % ld >= B) {
+      ASSERT_TRUE(std::isnan(pos[i])) << what << ": padding written";
+    }
   EXPECT_LE(worst_p, 1e-12) << what << " B=" << B;
   EXPECT_LE(worst_r, 1e-12) << what << " B=" << B;
   EXPECT_LE(worst_j, 1e-12) << what << " B=" << B;
@@ -394,8 +401,8 @@ TEST(Kinematics, BatchedFkMatchesScalarChain) {
       {"preset", preset()},
       {"preset + suction tool", KinematicChain::panda(KinematicChain::panda_suction_tool())}};
   if (have_urdf())
-    chains.emplace_back("URDF link0->hand", KinematicChain::from_urdf_file(
-                                                panda_urdf(), "panda_link0", "panda_hand"));
+    chains.emplace_back("URDF link0->hand",
+                        KinematicChain::from_urdf_file(panda_urdf(), "panda_link0", "panda_hand"));
   for (const auto& [name, c] : chains)
     for (int B : {1, 7, 64, 1000}) {
       check_batched_fk(c, B, true, 0, name.c_str());
@@ -412,15 +419,15 @@ TEST(Kinematics, BatchedFkBadShapes) {
   std::vector<double> q(7 * B, 0.0), pos(3 * B), rot(9 * B), jac(42 * B);
   const auto qv = image_view<const double>(q.data(), 7, B);
   const auto pv = image_view(pos.data(), 3, B), rv = image_view(rot.data(), 9, B);
-  expect_error([&] { forward_kinematics(preset(), image_view<const double>(q.data(), 6, B), pv, rv); },
-               ErrorCode::kShapeMismatch, "q", "q with 6 rows");
+  expect_error(
+      [&] { forward_kinematics(preset(), image_view<const double>(q.data(), 6, B), pv, rv); },
+      ErrorCode::kShapeMismatch, "q", "q with 6 rows");
   expect_error([&] { forward_kinematics(preset(), qv, image_view(pos.data(), 3, B - 1), rv); },
                ErrorCode::kShapeMismatch, "position", "position with B-1 columns");
   expect_error([&] { forward_kinematics(preset(), qv, pv, image_view(rot.data(), 3, B)); },
                ErrorCode::kShapeMismatch, "rotation", "rotation with 3 rows");
-  expect_error(
-      [&] { forward_kinematics(preset(), qv, pv, rv, image_view(jac.data(), 36, B)); },
-      ErrorCode::kShapeMismatch, "jacobian", "jacobian with 36 rows");
+  expect_error([&] { forward_kinematics(preset(), qv, pv, rv, image_view(jac.data(), 36, B)); },
+               ErrorCode::kShapeMismatch, "jacobian", "jacobian with 36 rows");
   // Columns (the batch) must be contiguous.
   expect_error(
       [&] {
@@ -446,7 +453,8 @@ const Targets& ik_targets() {  // 10,000 reachable targets, fixed seed
 }
 /// Unsolved targets whose generating configuration lies outside the limits shrunk by `shrink`.
 int failures_outside_shrunk_limits(const Targets& t, const IkResult& r, double shrink) {
-  const Eigen::VectorXd mid = preset().mid_limits(), half = 0.5 * shrink * (preset().upper() - preset().lower());
+  const Eigen::VectorXd mid = preset().mid_limits(),
+                        half = 0.5 * shrink * (preset().upper() - preset().lower());
   int n = 0;
   for (int i = 0; i < static_cast<int>(r.success.size()); ++i)
     if (!r.success[i]) n += ((t.q.col(i) - mid).cwiseAbs() - half).maxCoeff() > 0;
@@ -486,11 +494,12 @@ TEST(KinematicsIk, DefaultOptionsSolve10kReachableTargets) {
   EXPECT_EQ(r.solved(), ok);
   const double rate = static_cast<double>(ok) / n;
   const int outside = failures_outside_shrunk_limits(t, r, solver.options().limit_shrink);
-  std::printf("[ ik       ] pilekit default: %lld / %d solved (%.2f %%), %.3f s, %.0f targets/s; "
-              "%d of the %lld failures have their generating configuration outside the %.0f %% "
-              "shrunk limits\n",
-              static_cast<long long>(ok), n, 100 * rate, secs, n / secs, outside,
-              static_cast<long long>(n - ok), 100 * solver.options().limit_shrink);
+  std::printf(
+      "[ ik       ] pilekit default: %lld / %d solved (%.2f %%), %.3f s, %.0f targets/s; "
+      "%d of the %lld failures have their generating configuration outside the %.0f %% "
+      "shrunk limits\n",
+      static_cast<long long>(ok), n, 100 * rate, secs, n / secs, outside,
+      static_cast<long long>(n - ok), 100 * solver.options().limit_shrink);
   EXPECT_GE(rate, 0.995) << outside << " of the " << n - ok
                          << " failures come from configurations outside the shrunk limits";
 }
@@ -526,11 +535,13 @@ TEST(KinematicsIk, ReportedErrorsAreThoseOfTheReturnedQ) {
     const Transform F = preset().fk(r.q.col(i));
     const double pe = (F.translation() - targets[i].translation()).norm();
     const double re = rotation_angle(F.linear(), targets[i].linear());
-    if (std::abs(pe - r.position_error[i]) > 1e-9 || std::abs(re - r.rotation_error[i]) > 1e-9)
-      if (mismatched++ < 5)
+    if (std::abs(pe - r.position_error[i]) > 1e-9 || std::abs(re - r.rotation_error[i]) > 1e-9) {
+      if (mismatched++ < 5) {
         ADD_FAILURE() << "target " << i << (r.success[i] ? " (solved)" : " (unsolved)")
                       << ": reported " << r.position_error[i] << " m, " << r.rotation_error[i]
                       << " rad; fk(q) gives " << pe << " m, " << re << " rad";
+      }
+    }
   }
   EXPECT_EQ(mismatched, 0) << "of " << failed << " unsolved targets";
   // max_iterations = 1 from one given seed: one update of q, and its errors reported.
@@ -577,9 +588,10 @@ TEST(KinematicsIk, StrictOptionsSolve2kTargets) {
   EXPECT_EQ(bad, 0);
   const double rate = static_cast<double>(ok) / targets.size();
   const int outside = failures_outside_shrunk_limits(t, r, o.limit_shrink);
-  std::printf("[ ik       ] pilekit strict: %.2f %% of %zu; %d of the %zu failures have their "
-              "generating configuration outside the shrunk limits\n",
-              100 * rate, targets.size(), outside, targets.size() - ok);
+  std::printf(
+      "[ ik       ] pilekit strict: %.2f %% of %zu; %d of the %zu failures have their "
+      "generating configuration outside the shrunk limits\n",
+      100 * rate, targets.size(), outside, targets.size() - ok);
   EXPECT_GE(rate, 0.99) << outside << " of the " << targets.size() - ok
                         << " failures come from configurations outside the shrunk limits";
   // With limit_shrink = 1 (all of the generating configurations allowed).
@@ -602,7 +614,8 @@ TEST(KinematicsIk, FreeToolZRotation) {
   std::mt19937 rng(5);
   std::uniform_real_distribution<double> ang(-M_PI, M_PI);
   std::vector<Transform> rotated;
-  for (const auto& T : t.T) rotated.push_back(T * Eigen::AngleAxisd(ang(rng), Eigen::Vector3d::UnitZ()));
+  for (const auto& T : t.T)
+    rotated.push_back(T * Eigen::AngleAxisd(ang(rng), Eigen::Vector3d::UnitZ()));
   IkOptions o;
   o.free_tool_z_rotation = true;
   const IkSolver solver(c, o);
@@ -639,7 +652,9 @@ TEST(KinematicsIk, ClosestToReferenceIsNoFartherThanFirstSuccess) {
   const IkResult b = IkSolver(preset(), closest).solve(targets);
   int compared = 0, strictly_closer = 0;
   for (int i = 0; i < static_cast<int>(targets.size()); ++i) {
-    if (a.success[i]) EXPECT_TRUE(b.success[i]) << "target " << i;
+    if (a.success[i]) {
+      EXPECT_TRUE(b.success[i]) << "target " << i;
+    }
     if (!(a.success[i] && b.success[i])) continue;
     ++compared;
     const std::string why = check_solution(preset(), b.q.col(i), targets[i], 1e-3, 1 * kDeg);
@@ -701,7 +716,8 @@ TEST(KinematicsIk, BadOptionsAndTargetsThrow) {
   }
   expect_error(with([](IkOptions& o) { o.max_iterations = 0; }), kIA, "options.max_iterations",
                "max_iterations 0");
-  expect_error(with([](IkOptions& o) { o.max_seeds = 0; }), kIA, "options.max_seeds", "max_seeds 0");
+  expect_error(with([](IkOptions& o) { o.max_seeds = 0; }), kIA, "options.max_seeds",
+               "max_seeds 0");
   expect_error(with([](IkOptions& o) { o.limit_shrink = 0.0; }), kIA, "options.limit_shrink",
                "limit_shrink 0");
   expect_error(with([](IkOptions& o) { o.limit_shrink = 1.5; }), kIA, "options.limit_shrink",
@@ -761,7 +777,8 @@ TEST(Kinematics, BadChainsThrow) {
   expect_error([&] { KinematicChain::from_urdf_file(f, "base_link", "panda_link8"); },
                ErrorCode::kInvalidArgument, "base_link", "unknown base link");
   expect_error([&] { KinematicChain::from_urdf_file(f, "panda_leftfinger", "panda_rightfinger"); },
-               ErrorCode::kInvalidArgument, "panda_leftfinger", "non-serial path (finger to finger)");
+               ErrorCode::kInvalidArgument, "panda_leftfinger",
+               "non-serial path (finger to finger)");
   expect_error([&] { KinematicChain::from_urdf_file(f, "panda_link8", "panda_link0"); },
                ErrorCode::kInvalidArgument, "panda_link8", "tip above base");
   expect_error([&] { KinematicChain::from_urdf_file(f, "panda_link8", "panda_hand"); },
@@ -770,8 +787,9 @@ TEST(Kinematics, BadChainsThrow) {
                ErrorCode::kParseError, "URDF", "URDF that does not parse");
   expect_error([&] { KinematicChain::from_urdf_string("not xml at all", "a", "b"); },
                ErrorCode::kParseError, "URDF", "text that is not XML");
-  expect_error([&] { KinematicChain::from_urdf_file(f + ".missing", "panda_link0", "panda_link8"); },
-               ErrorCode::kIoError, ".missing", "missing URDF file");
+  expect_error(
+      [&] { KinematicChain::from_urdf_file(f + ".missing", "panda_link0", "panda_link8"); },
+      ErrorCode::kIoError, ".missing", "missing URDF file");
   Transform scaled = Transform::Identity();
   scaled.linear() *= 3.0;
   expect_error([&] { KinematicChain::from_urdf_file(f, "panda_link0", "panda_link8", scaled); },
@@ -821,9 +839,10 @@ TEST(KinematicsKdl, LmaSuccessRateReportOnly) {
     }
   }
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  std::printf("[ kdl lma  ] KDL LMA (mid-limits then random, %d seeds, datasheet limits, 1 mm / "
-              "1 deg): %d / %d solved (%.1f %%), %.1f us per target\n",
-              max_seeds, ok, n, 100.0 * ok / n, 1e6 * secs / n);
+  std::printf(
+      "[ kdl lma  ] KDL LMA (mid-limits then random, %d seeds, datasheet limits, 1 mm / "
+      "1 deg): %d / %d solved (%.1f %%), %.1f us per target\n",
+      max_seeds, ok, n, 100.0 * ok / n, 1e6 * secs / n);
 #else
   GTEST_SKIP() << "Orocos KDL / kdl_parser not found at configure time";
 #endif

@@ -35,7 +35,7 @@ void store_transform(const Transform& T, double* r, double* p) {
   }
 }
 
-// The chain for kernels; limits shrunk by `shrink` about their centres (1 = as given).
+// The chain for kernels; seed/cost limits shrunk by `shrink` about their centres (1 = as given).
 kernels::ChainParams chain_params(const KinematicChain& chain, double shrink) {
   if (chain.dof() > kernels::kMaxChainDof)
     fail(ErrorCode::kResourceLimit, "chain has " + str(chain.dof()) +
@@ -53,6 +53,8 @@ kernels::ChainParams chain_params(const KinematicChain& chain, double shrink) {
     const double half = 0.5 * (chain.upper()[j] - chain.lower()[j]) * shrink;
     c.lower[j] = std::max(chain.lower()[j], mid - half);  // never outside the limits by rounding
     c.upper[j] = std::min(chain.upper()[j], mid + half);
+    c.q_min[j] = chain.lower()[j];
+    c.q_max[j] = chain.upper()[j];
   }
   store_transform(chain.tip_offset() * chain.tool(), c.tip_r, c.tip_p);
   return c;

@@ -117,7 +117,10 @@ struct IkOptions {
   std::uint64_t rng_seed = 0;         ///< fixed: results are reproducible
   Eigen::MatrixXd given_seeds;        ///< dof x S, for IkSeeding::kGiven
   bool free_tool_z_rotation = false;  ///< ignore rotation about the tool z axis (suction grasps)
-  double limit_shrink = 0.96;         ///< joint limits shrunk about their centres, in (0, 1]
+  /// Joint limits shrunk about their centres, in (0, 1]: seeds are drawn inside the shrunk
+  /// limits and the joint-limit weights / null-space avoidance keep away from them; iterates are
+  /// clamped to the real limits, so solutions near a limit are still found and never leave it.
+  double limit_shrink = 0.96;
   IkKeep keep = IkKeep::kFirstSuccess;
   Eigen::VectorXd reference;          ///< dof, for IkKeep::kClosestToReference
   double manipulability_limit = 0.1;  ///< damping k = gain (1 - m/limit)^2 when m < limit
