@@ -261,7 +261,7 @@ const int kRegistered = [] {
     benchmark::RegisterBenchmark("IK/panda_10k_targets/kdl_nr_jl", BM_ik_kdl, KdlIk::kNrJl)
         ->Unit(benchmark::kMillisecond)
         ->Iterations(1);
-    benchmark::RegisterBenchmark("FK/panda_batch_4096/kdl", BM_fk_kdl)
+    benchmark::RegisterBenchmark("FK/panda_jacobian_batch_4096/kdl", BM_fk_kdl)
         ->Unit(benchmark::kMicrosecond);
   } else {
     std::fprintf(stderr, "pilekit_bench: Panda URDF not found at %s, KDL IK/FK cases skipped\n",

@@ -1,13 +1,20 @@
 #!/usr/bin/env python3
 """Prints a ratio table from Google Benchmark JSON whose names are <Kernel>/<case>/<impl>.
 
-For each <Kernel>/<case>, every impl's time and its ratio to pilekit_cpu (how many times slower
-the other implementation is; > 1 means pilekit_cpu is faster). Uses the median aggregate when the
-run had repetitions, else the single run.
+For each <Kernel>/<case>, every impl's time per iteration and, as "x pilekit_cpu", how many
+times faster pilekit_cpu is than it (> 1: pilekit_cpu is faster). When both report
+items_per_second (e.g. targets or configurations per second, for runs over different batch
+sizes), the ratio is of those rates; otherwise of the times. Suffixes Google Benchmark appends
+(real_time, iterations:N, ...) are ignored. Uses the median aggregate when the run had
+repetitions, else the single run.
 """
+import re
 import json
 import sys
 from collections import OrderedDict
+
+
+SUFFIX = re.compile(r"^(real_time|process_time|manual_time|iterations:\d+|min_time:.*|repeats:\d+|threads:\d+)$")
 
 
 def load(path):
@@ -19,15 +26,14 @@ def load(path):
         agg = b.get("aggregate_name")
         if agg not in (None, "median"):
             continue
-        parts = name.split("/")
+        parts = [p for p in name.split("/") if not SUFFIX.match(p)]
         if len(parts) < 3:
             continue
         key, impl = "/".join(parts[:-1]), parts[-1]
-        t = b["real_time"] if b.get("time_unit") else b["real_time"]
         unit = b.get("time_unit", "ns")
         scale = {"ns": 1e-3, "us": 1.0, "ms": 1e3, "s": 1e6}[unit]
         if agg == "median" or impl not in rows.get(key, {}):
-            rows.setdefault(key, OrderedDict())[impl] = t * scale
+            rows.setdefault(key, OrderedDict())[impl] = (b["real_time"] * scale, b.get("items_per_second"))
     return data.get("context", {}), rows
 
 
@@ -43,8 +49,13 @@ def main():
     print(f"{'benchmark':52s} {'impl':22s} {'time [us]':>12s} {'x pilekit_cpu':>14s}")
     for key, impls in rows.items():
         base = impls.get("pilekit_cpu")
-        for impl, t in impls.items():
-            ratio = f"{t / base:14.2f}" if base else f"{'-':>14s}"
+        for impl, (t, rate) in impls.items():
+            ratio = f"{'-':>14s}"
+            if base:
+                if rate and base[1]:
+                    ratio = f"{base[1] / rate:14.2f}"
+                else:
+                    ratio = f"{t / base[0]:14.2f}"
             print(f"{key:52s} {impl:22s} {t:12.2f} {ratio}")
     return 0
 
