@@ -85,7 +85,7 @@ void check_device_usable(Op op, Device device, const std::string& name) {
              (device.is_cuda() && !built_with_cuda() ? " (pilekit was built without CUDA)" : ""));
   if (!supports(op, device))
     fail(ErrorCode::kUnsupported,
-         std::string(to_string(op)) + " is not implemented on " + device.str());
+         std::string(to_string(op)) + " has no " + device.str() + " backend in this build");
 }
 
 }  // namespace detail

@@ -16,7 +16,7 @@ enum class ErrorCode {
   kShapeMismatch,        ///< arrays that must agree in shape do not
   kDeviceUnavailable,    ///< the requested device does not exist on this machine
   kDeviceMismatch,       ///< arguments live on different devices
-  kUnsupported,          ///< the operation is not implemented for this device in this build
+  kUnsupported,          ///< this build has no backend for the operation on that device
   kResourceLimit,  ///< a request larger than the documented limits (refused before allocating)
   kOutOfMemory,    ///< an allocation failed
   kBackendError,   ///< a CUDA or solver call failed
