@@ -127,6 +127,11 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
          "options.max_iterations must be >= 1, got " + str(o.max_iterations));
   if (o.max_seeds < 1)
     fail(ErrorCode::kInvalidArgument, "options.max_seeds must be >= 1, got " + str(o.max_seeds));
+  if (o.max_iterations > 100000 || o.max_seeds > 100000 ||
+      static_cast<std::int64_t>(o.max_iterations) * o.max_seeds > 100000000)
+    fail(ErrorCode::kResourceLimit, "options.max_iterations x options.max_seeds = " +
+                                        str(o.max_iterations) + " x " + str(o.max_seeds) +
+                                        " exceeds the limit (each <= 1e5, product <= 1e8)");
   if (!(o.limit_shrink > 0 && o.limit_shrink <= 1))
     fail(ErrorCode::kInvalidArgument,
          "options.limit_shrink must be in (0, 1], got " + str(o.limit_shrink));

@@ -224,7 +224,8 @@ class IkLaneBlock {
         }
       }
     }
-    if ((ok && !b.success) || (ok == b.success && score < b.score)) {
+    // The first attempt is always kept, so a result exists even if no error is finite.
+    if (lane_k_[i] == 0 || (ok && !b.success) || (ok == b.success && score < b.score)) {
       b.success = ok;
       b.score = score;
       b.perr = perr;

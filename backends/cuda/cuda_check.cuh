@@ -8,14 +8,22 @@
 
 #include "pilekit/error.hpp"
 
-#define PK_CUDA_CHECK(expr)                                                        \
-  do {                                                                             \
-    const cudaError_t pk_cuda_status_ = (expr);                                    \
-    if (pk_cuda_status_ != cudaSuccess)                                            \
-      throw ::pilekit::Error(                                                      \
-          ::pilekit::ErrorCode::kBackendError,                                     \
-          std::string(#expr) + " failed: " + cudaGetErrorString(pk_cuda_status_)); \
-  } while (0)
+#define PK_CUDA_CHECK(expr) ::pilekit::cuda::check_status((expr), #expr)
+
+namespace pilekit {
+namespace cuda {
+/// Throws for a failed CUDA call: kOutOfMemory for allocation failures, kBackendError otherwise.
+/// The runtime's last-error state is cleared first, so a failure never resurfaces in a later,
+/// unrelated call's launch check.
+inline void check_status(cudaError_t status, const char* what) {
+  if (status == cudaSuccess) return;
+  (void)cudaGetLastError();
+  throw ::pilekit::Error(status == cudaErrorMemoryAllocation ? ::pilekit::ErrorCode::kOutOfMemory
+                                                             : ::pilekit::ErrorCode::kBackendError,
+                         std::string(what) + " failed: " + cudaGetErrorString(status));
+}
+}  // namespace cuda
+}  // namespace pilekit
 
 namespace pilekit {
 namespace cuda {

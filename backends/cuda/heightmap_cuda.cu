@@ -133,9 +133,11 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
     cudaFree(adh);
     PK_CUDA_CHECK(s);
   }
-  std::vector<float> h_adh(n);
-  std::vector<std::uint8_t> h_state(n);
+  std::vector<float> h_adh;
+  std::vector<std::uint8_t> h_state;
   try {
+    h_adh.resize(n);
+    h_state.resize(n);
     const float* b = before.data;
     const float* a = after.data;
     const std::uint8_t* eb = ex_before.data;

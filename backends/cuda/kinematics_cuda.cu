@@ -97,7 +97,7 @@ void ik_solve(int device, const cpu::IkProblem& p, const cpu::IkOutput& out) {
         score = 0;
         for (int j = 0; j < dof; ++j) score += (qv[j] - ref[j]) * (qv[j] - ref[j]);
       }
-      if ((ok && !best_ok) || (ok == best_ok && score < best_score)) {
+      if (k == 0 || (ok && !best_ok) || (ok == best_ok && score < best_score)) {
         best_ok = ok, best_score = score, best_pe = err[0], best_re = err[1];
         for (int j = 0; j < dof; ++j) best_q[j] = qv[j];
       }
