@@ -8,7 +8,7 @@ BENCH_OUT ?= out/bench
 BASELINE ?= bench/baseline.json
 THRESHOLD ?= 25
 
-.PHONY: all deps configure build test demo bench bench-quick bench-compare clean
+.PHONY: all deps configure build test test-main test-asan test-tsan demo bench bench-quick bench-compare clean
 
 all: build
 
@@ -21,8 +21,30 @@ configure: deps
 build: configure
 	cmake --build $(BUILD) -j$(JOBS)
 
-test: build
+# The suite runs three times: under AddressSanitizer + UndefinedBehaviorSanitizer (+ LeakSanitizer)
+# and the threaded kernels under ThreadSanitizer, both built with clang and without CUDA, then
+# the normal build (CUDA compiled and linked when nvcc exists) through ctest, whose summary line
+# closes the output.
+test: test-asan test-tsan test-main
+
+test-main: build
 	cd $(BUILD) && ctest --output-on-failure -j$(JOBS)
+
+SAN_CMAKE = -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPILEKIT_WITH_CUDA=OFF -DPILEKIT_BUILD_BENCH=OFF \
+	-DPILEKIT_BUILD_EXAMPLES=OFF -DCMAKE_C_COMPILER=clang -DCMAKE_CXX_COMPILER=clang++
+
+test-asan: deps
+	cmake -S . -B build-asan $(SAN_CMAKE) -DPILEKIT_SANITIZE=address,undefined
+	cmake --build build-asan -j$(JOBS) --target pilekit_tests
+	ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+	  ./build-asan/tests/pilekit_tests --gtest_brief=1
+
+TSAN_TESTS = Heightmap*:HeightmapThreads*:Kinematics*:Collision*:-*10k*:*Strict*:*ReportedErrors*:*ClosestToReference*:*LmaSuccess*
+test-tsan: deps
+	cmake -S . -B build-tsan $(SAN_CMAKE) -DPILEKIT_SANITIZE=thread
+	cmake --build build-tsan -j$(JOBS) --target pilekit_tests
+	TSAN_OPTIONS="halt_on_error=1 suppressions=$(CURDIR)/tests/tsan.supp" \
+	  ./build-tsan/tests/pilekit_tests --gtest_brief=1 --gtest_filter='$(TSAN_TESTS)'
 
 demo: build
 	./$(BUILD)/examples/pilekit_demo --out out/demo
@@ -46,4 +68,4 @@ bench-compare:
 	python3 bench/compare.py $(BASELINE) $(or $(BENCH_JSON),$(BENCH_OUT)/bench.json) --threshold $(THRESHOLD)
 
 clean:
-	rm -rf $(BUILD) out
+	rm -rf $(BUILD) build-asan build-tsan out

@@ -9,8 +9,6 @@
 #include <assimp/scene.h>
 #include <fcl/fcl.h>
 #include <sys/stat.h>
-#include <tbb/blocked_range.h>
-#include <tbb/parallel_for.h>
 #include <urdf_parser/urdf_parser.h>
 
 #include <Eigen/SVD>
@@ -27,6 +25,7 @@
 #include <vector>
 
 #include "api/src/validate.hpp"
+#include "backends/cpu/parallel_for.hpp"
 
 namespace pilekit {
 
@@ -569,11 +568,9 @@ std::vector<std::uint8_t> RobotCollisionModel::check(const Eigen::MatrixXd& qs, 
          "qs has " + str(qs.rows()) + " rows for a chain of " + str(m.chain.dof()) + " joints");
   if (!qs.allFinite()) fail(ErrorCode::kInvalidArgument, "qs has a non-finite value");
   std::vector<std::uint8_t> out(static_cast<std::size_t>(qs.cols()), 0);
-  tbb::parallel_for(tbb::blocked_range<Eigen::Index>(0, qs.cols()),
-                    [&](const tbb::blocked_range<Eigen::Index>& r) {
-                      for (Eigen::Index b = r.begin(); b != r.end(); ++b)
-                        out[b] = m.in_collision(qs.col(b), self, scene) ? 1 : 0;
-                    });
+  cpu::parallel_for(
+      qs.cols(), [&](std::int64_t b) { out[b] = m.in_collision(qs.col(b), self, scene) ? 1 : 0; },
+      8);
   return out;
 }
 

@@ -5,6 +5,7 @@
 
 #include "api/src/validate.hpp"
 #include "backends/cpu/cpu_info.hpp"
+#include "backends/cpu/parallel_for.hpp"
 #ifdef PILEKIT_HAS_CUDA
 #include "backends/cuda/cuda_runtime_api.hpp"
 #endif
@@ -72,7 +73,7 @@ bool supports(Op op, Device device) noexcept {
   return false;
 }
 
-int cpu_thread_count() { return tbb::this_task_arena::max_concurrency(); }
+int cpu_thread_count() { return cpu::thread_count(); }
 
 std::string cpu_simd_target() { return cpu::simd_target_name(); }
 

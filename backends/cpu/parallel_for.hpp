@@ -7,10 +7,39 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <thread>
+#include <vector>
 
 namespace pilekit {
 namespace cpu {
 
+#ifdef PILEKIT_STD_THREADS
+// ThreadSanitizer builds: oneTBB from Debian is not instrumented, so TSan cannot see its hand-offs
+// and reports every value passed to a task as a race. These builds run the same chunks on
+// std::threads, whose creation and join TSan understands, so races in pilekit's own code show.
+inline int thread_count() {
+  return static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+}
+
+template <typename F>
+void parallel_chunks(std::int64_t n, int chunks, F&& f) {
+  if (n <= 0 || chunks <= 0) return;
+  std::vector<std::thread> workers;
+  for (int c = 1; c < chunks; ++c)
+    workers.emplace_back([&, c] { f(c, n * c / chunks, n * (c + 1) / chunks); });
+  f(0, 0, n / chunks);
+  for (auto& w : workers) w.join();
+}
+
+template <typename F>
+void parallel_for(std::int64_t n, F&& f, std::int64_t grain = 1024) {
+  const int chunks = static_cast<int>(std::max<std::int64_t>(
+      1, std::min<std::int64_t>(thread_count(), n / std::max<std::int64_t>(grain, 1))));
+  parallel_chunks(n, chunks, [&](int, std::int64_t b, std::int64_t e) {
+    for (std::int64_t i = b; i < e; ++i) f(i);
+  });
+}
+#else
 /// Calls f(i) for i in [0, n), spread over the worker threads.
 template <typename F>
 void parallel_for(std::int64_t n, F&& f, std::int64_t grain = 1024) {
@@ -35,6 +64,7 @@ void parallel_chunks(std::int64_t n, int chunks, F&& f) {
 
 /// Worker threads available to this call (oneTBB's arena concurrency).
 inline int thread_count() { return tbb::this_task_arena::max_concurrency(); }
+#endif
 
 }  // namespace cpu
 }  // namespace pilekit
