@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "support/data.hpp"
+#include "support/expect_error.hpp"
 
 using namespace pilekit;
 
@@ -24,23 +25,7 @@ namespace {
 
 const double kNaN = std::numeric_limits<double>::quiet_NaN();
 
-template <typename F>
-::testing::AssertionResult ThrowsError(F&& f, ErrorCode code, const std::string& needle = "") {
-  try {
-    f();
-  } catch (const Error& e) {
-    if (e.code() != code)
-      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected "
-                                           << to_string(code) << " (message: " << e.what() << ")";
-    if (std::string(e.what()).find(needle) == std::string::npos)
-      return ::testing::AssertionFailure()
-             << "message \"" << e.what() << "\" does not name \"" << needle << "\"";
-    return ::testing::AssertionSuccess();
-  } catch (const std::exception& e) {
-    return ::testing::AssertionFailure() << "threw a non-pilekit exception: " << e.what();
-  }
-  return ::testing::AssertionFailure() << "did not throw (expected " << to_string(code) << ")";
-}
+using pilekit::testdata::ThrowsError;
 
 std::string panda_urdf() { return testdata::data_dir() + "/panda/panda.urdf"; }
 

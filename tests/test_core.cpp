@@ -14,28 +14,11 @@
 #include <vector>
 
 #include "pilekit/pilekit.hpp"
+#include "support/expect_error.hpp"
 
 using namespace pilekit;
 
 namespace {
-
-template <typename F>
-::testing::AssertionResult ThrowsCode(F&& f, ErrorCode code, const std::string& needle = "") {
-  try {
-    f();
-  } catch (const Error& e) {
-    if (e.code() != code)
-      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected "
-                                           << to_string(code) << " (" << e.what() << ")";
-    if (std::string(e.what()).find(needle) == std::string::npos)
-      return ::testing::AssertionFailure()
-             << "message \"" << e.what() << "\" lacks \"" << needle << "\"";
-    return ::testing::AssertionSuccess();
-  } catch (const std::exception& e) {
-    return ::testing::AssertionFailure() << "threw a non-pilekit exception: " << e.what();
-  }
-  return ::testing::AssertionFailure() << "did not throw (expected " << to_string(code) << ")";
-}
 
 const ErrorCode kAllCodes[] = {
     ErrorCode::kInvalidArgument, ErrorCode::kNullPointer,       ErrorCode::kBadStride,
@@ -383,23 +366,24 @@ TEST(CoreBuffer, CopyRangeErrorsThrowAndLeaveContentsUnchanged) {
     raw.copy_to_host(v.data(), v.size());
     return v;
   };
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(src.data(), 17); }, ErrorCode::kInvalidArgument,
-                         "copy_from_host"));
-  EXPECT_TRUE(
-      ThrowsCode([&] { raw.copy_from_host(src.data(), 8, 9); }, ErrorCode::kInvalidArgument));
-  EXPECT_TRUE(
-      ThrowsCode([&] { raw.copy_from_host(src.data(), 0, 17); }, ErrorCode::kInvalidArgument));
-  EXPECT_TRUE(ThrowsCode(
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { raw.copy_from_host(src.data(), 17); },
+                                             ErrorCode::kInvalidArgument, "copy_from_host"));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { raw.copy_from_host(src.data(), 8, 9); },
+                                             ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { raw.copy_from_host(src.data(), 0, 17); },
+                                             ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError(
       [&] { raw.copy_from_host(src.data(), std::numeric_limits<std::size_t>::max(), 1); },
       ErrorCode::kInvalidArgument));  // offset + bytes wraps around
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host(nullptr, 4); }, ErrorCode::kNullPointer));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { raw.copy_from_host(nullptr, 4); },
+                                             ErrorCode::kNullPointer));
   EXPECT_EQ(contents(), init);
 
   std::vector<std::uint8_t> dst(64, 0x55);
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_to_host(dst.data(), 17); }, ErrorCode::kInvalidArgument,
-                         "copy_to_host"));
-  EXPECT_TRUE(
-      ThrowsCode([&] { raw.copy_to_host(dst.data(), 4, 14); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { raw.copy_to_host(dst.data(), 17); },
+                                             ErrorCode::kInvalidArgument, "copy_to_host"));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { raw.copy_to_host(dst.data(), 4, 14); },
+                                             ErrorCode::kInvalidArgument));
   EXPECT_EQ(dst, std::vector<std::uint8_t>(64, 0x55));
 
   // In-range partial copies land where asked.
@@ -415,9 +399,11 @@ TEST(CoreBuffer, CopyRangeErrorsThrowAndLeaveContentsUnchanged) {
   // Typed buffer: one element too many.
   DeviceBuffer<float> b = DeviceBuffer<float>::from_host({1, 2, 3, 4}, Device::cpu());
   const std::vector<float> five(5, 9.0f);
-  EXPECT_TRUE(ThrowsCode([&] { b.copy_from_host(five.data(), 5); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.copy_from_host(five.data(), 5); },
+                                             ErrorCode::kInvalidArgument));
   std::vector<float> out(5, -1.0f);
-  EXPECT_TRUE(ThrowsCode([&] { b.copy_to_host(out.data(), 5); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.copy_to_host(out.data(), 5); },
+                                             ErrorCode::kInvalidArgument));
   EXPECT_EQ(out, std::vector<float>(5, -1.0f));
   EXPECT_EQ(b.to_host(), (std::vector<float>{1, 2, 3, 4}));
 }
@@ -428,7 +414,8 @@ TEST(CoreBuffer, ZeroSizedBuffer) {
   EXPECT_EQ(raw.data(), nullptr);
   EXPECT_NO_THROW(raw.zero());
   EXPECT_NO_THROW(raw.copy_from_host(nullptr, 0));
-  EXPECT_TRUE(ThrowsCode([&] { raw.copy_from_host("x", 1); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { raw.copy_from_host("x", 1); },
+                                             ErrorCode::kInvalidArgument));
   const DeviceBuffer<float> b = DeviceBuffer<float>::from_host({}, Device::cpu());
   EXPECT_EQ(b.size(), 0u);
   EXPECT_TRUE(b.to_host().empty());
@@ -473,28 +460,31 @@ TEST(CoreBuffer, DeviceBufferMoveLeavesSourceEmpty) {
 }
 
 TEST(CoreBuffer, AbsurdSizesAreRefusedBeforeAllocating) {
-  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(std::size_t{1} << 50, Device::cpu()); },
-                         ErrorCode::kResourceLimit));
-  EXPECT_TRUE(ThrowsCode([] { DeviceBuffer<float> b(std::size_t{1} << 48, Device::cpu()); },
-                         ErrorCode::kResourceLimit));  // 2^50 bytes
+  EXPECT_TRUE(pilekit::testdata::ThrowsError(
+      [] { RawBuffer r(std::size_t{1} << 50, Device::cpu()); }, ErrorCode::kResourceLimit));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError(
+      [] { DeviceBuffer<float> b(std::size_t{1} << 48, Device::cpu()); },
+      ErrorCode::kResourceLimit));  // 2^50 bytes
   // n * sizeof(T) must not wrap around to a small allocation: 2^61 doubles are 2^64 bytes.
-  EXPECT_TRUE(ThrowsCode([] { DeviceBuffer<double> b(std::size_t{1} << 61, Device::cpu()); },
-                         ErrorCode::kResourceLimit));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError(
+      [] { DeviceBuffer<double> b(std::size_t{1} << 61, Device::cpu()); },
+      ErrorCode::kResourceLimit));
 }
 
 TEST(CoreBuffer, UnavailableCudaDeviceIsRefused) {
   // A negative index never exists, with or without a GPU.
-  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(-1)); }, ErrorCode::kDeviceUnavailable,
-                         "cuda:-1"));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([] { RawBuffer r(16, Device::cuda(-1)); },
+                                             ErrorCode::kDeviceUnavailable, "cuda:-1"));
   if (Device::cuda(0).is_available()) GTEST_SKIP() << "a CUDA device is present";
-  EXPECT_TRUE(ThrowsCode([] { RawBuffer r(16, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable,
-                         "cuda:0"));
-  EXPECT_TRUE(
-      ThrowsCode([] { DeviceBuffer<float> b(4, Device::cuda(0)); }, ErrorCode::kDeviceUnavailable));
-  EXPECT_TRUE(ThrowsCode([] { (void)DeviceBuffer<float>::from_host({1.0f}, Device::cuda(0)); },
-                         ErrorCode::kDeviceUnavailable));
-  EXPECT_TRUE(
-      ThrowsCode([] { synchronize(Device::cuda(0)); }, ErrorCode::kDeviceUnavailable, "cuda:0"));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([] { RawBuffer r(16, Device::cuda(0)); },
+                                             ErrorCode::kDeviceUnavailable, "cuda:0"));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([] { DeviceBuffer<float> b(4, Device::cuda(0)); },
+                                             ErrorCode::kDeviceUnavailable));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError(
+      [] { (void)DeviceBuffer<float>::from_host({1.0f}, Device::cuda(0)); },
+      ErrorCode::kDeviceUnavailable));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([] { synchronize(Device::cuda(0)); },
+                                             ErrorCode::kDeviceUnavailable, "cuda:0"));
 }
 
 TEST(CoreBuffer, SynchronizeCpuIsANoOp) { EXPECT_NO_THROW(synchronize(Device::cpu())); }
@@ -525,7 +515,7 @@ TEST(CoreCuda, DeviceBufferRoundTripThroughTheGpu) {
   EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
   // Range errors are reported before touching device memory.
   std::vector<float> big(host.size() + 1, 1.0f);
-  EXPECT_TRUE(
-      ThrowsCode([&] { b.copy_from_host(big.data(), big.size()); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.copy_from_host(big.data(), big.size()); },
+                                             ErrorCode::kInvalidArgument));
   EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
 }

@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "support/data.hpp"
+#include "support/expect_error.hpp"
 
 using namespace pilekit;
 
@@ -27,30 +28,7 @@ constexpr std::uint8_t kSentinelB = 0xAB;
 const double kNaN = std::numeric_limits<double>::quiet_NaN();
 const double kInf = std::numeric_limits<double>::infinity();
 
-// Runs `f` and checks that it throws pilekit::Error with `code` and a message containing every
-// string of `needles`.
-template <typename F>
-::testing::AssertionResult ThrowsError(F&& f, ErrorCode code,
-                                       const std::vector<std::string>& needles) {
-  try {
-    f();
-  } catch (const Error& e) {
-    if (e.code() != code)
-      return ::testing::AssertionFailure() << "threw " << to_string(e.code()) << ", expected "
-                                           << to_string(code) << " (message: " << e.what() << ")";
-    const std::string msg = e.what();
-    for (const std::string& n : needles)
-      if (msg.find(n) == std::string::npos)
-        return ::testing::AssertionFailure()
-               << "message \"" << msg << "\" does not name \"" << n << "\"";
-    return ::testing::AssertionSuccess();
-  } catch (const std::exception& e) {
-    return ::testing::AssertionFailure() << "threw a non-pilekit exception: " << e.what();
-  } catch (...) {
-    return ::testing::AssertionFailure() << "threw an unknown exception";
-  }
-  return ::testing::AssertionFailure() << "did not throw (expected " << to_string(code) << ")";
-}
+using pilekit::testdata::ThrowsError;
 
 ::testing::AssertionResult AllFloatsAre(const std::vector<float>& v, float expect,
                                         const char* what) {
