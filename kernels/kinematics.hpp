@@ -40,6 +40,31 @@ struct IkStepParams {
   int free_tool_z;
 };
 
+/// A batched IK problem as every backend receives it (plain data, host pointers): T targets
+/// (12 x T SoA: row-major R then p), seeds and the selection rule.
+struct IkProblem {
+  ChainParams chain;  // limits already shrunk
+  IkStepParams step;
+  int max_iterations, max_seeds;
+  int seeding;  // 0 mid then random, 1 random, 2 given
+  std::uint64_t rng_seed;
+  const double* given;  // dof x n_given, column-major (seed k at given + k * dof)
+  int n_given;
+  int keep;                 // 0 first success, 1 smallest error, 2 closest to reference
+  const double* reference;  // dof
+  std::int64_t T;
+  const double* targets;  // 12 x T
+};
+/// Per-target outputs, host arrays of T (q: dof x T column-major).
+struct IkOutput {
+  std::uint8_t* success;
+  double* q;
+  double* position_error;
+  double* rotation_error;
+  int* iterations;
+  int* seeds_tried;
+};
+
 /// Traits for one double per lane.
 struct ScalarLanes {
   using V = double;

@@ -129,9 +129,9 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
     fail(ErrorCode::kInvalidArgument, "options.max_seeds must be >= 1, got " + str(o.max_seeds));
   if (o.max_iterations > 100000 || o.max_seeds > 100000 ||
       static_cast<std::int64_t>(o.max_iterations) * o.max_seeds > 100000000)
-    fail(ErrorCode::kResourceLimit, "options.max_iterations x options.max_seeds = " +
-                                        str(o.max_iterations) + " x " + str(o.max_seeds) +
-                                        " exceeds the limit (each <= 1e5, product <= 1e8)");
+    fail(ErrorCode::kResourceLimit,
+         "options.max_iterations x options.max_seeds = " + str(o.max_iterations) + " x " +
+             str(o.max_seeds) + " exceeds the limit (each <= 1e5, product <= 1e8)");
   if (!(o.limit_shrink > 0 && o.limit_shrink <= 1))
     fail(ErrorCode::kInvalidArgument,
          "options.limit_shrink must be in (0, 1], got " + str(o.limit_shrink));
@@ -182,7 +182,7 @@ IkResult IkSolver::solve(const std::vector<Transform>& targets) const {
     }
   }
   const IkOptions& o = options_;
-  cpu::IkProblem p{};
+  kernels::IkProblem p{};
   p.chain = chain_params(chain_, o.limit_shrink);
   p.step = {o.position_tolerance,   o.rotation_tolerance,
             o.manipulability_limit, o.damping_gain,
@@ -205,8 +205,8 @@ IkResult IkSolver::solve(const std::vector<Transform>& targets) const {
   r.rotation_error.assign(T, 0);
   r.iterations.assign(T, 0);
   r.seeds_tried.assign(T, 0);
-  const cpu::IkOutput out{r.success.data(),        r.q.data(),          r.position_error.data(),
-                          r.rotation_error.data(), r.iterations.data(), r.seeds_tried.data()};
+  const kernels::IkOutput out{r.success.data(),        r.q.data(),          r.position_error.data(),
+                              r.rotation_error.data(), r.iterations.data(), r.seeds_tried.data()};
   if (device_.is_cpu()) {
     cpu::ik_solve(p, out);
   } else {

@@ -5,7 +5,8 @@
 
 #undef HWY_TARGET_INCLUDE
 #define HWY_TARGET_INCLUDE "backends/cpu/kinematics_cpu.cpp"
-// clang-format off: foreach_target.h must come first, then highway.h, then the -inl headers.
+// foreach_target.h must come first, then highway.h, then the -inl headers.
+// clang-format off
 #include <hwy/foreach_target.h>  // IWYU pragma: keep
 #include <hwy/highway.h>
 #include <hwy/contrib/math/math-inl.h>
@@ -117,8 +118,8 @@ namespace {
 // A block of lanes working through targets [t_begin, t_end).
 class IkLaneBlock {
  public:
-  IkLaneBlock(const IkProblem& p, const IkOutput& out, std::int64_t t_begin, std::int64_t t_end,
-              int lanes, int vector_lanes)
+  IkLaneBlock(const kernels::IkProblem& p, const kernels::IkOutput& out, std::int64_t t_begin,
+              std::int64_t t_end, int lanes, int vector_lanes)
       : p_(p),
         out_(out),
         next_(t_begin),
@@ -249,8 +250,8 @@ class IkLaneBlock {
     start_next_target(i);
   }
 
-  const IkProblem& p_;
-  const IkOutput& out_;
+  const kernels::IkProblem& p_;
+  const kernels::IkOutput& out_;
   std::int64_t next_, end_;
   int L_, n_, N_, dof_;  // lane capacity (row stride), lanes stepped, vector width, joints
   int active_ = 0;
@@ -263,7 +264,7 @@ class IkLaneBlock {
 
 }  // namespace
 
-void ik_solve(const IkProblem& p, const IkOutput& out) {
+void ik_solve(const kernels::IkProblem& p, const kernels::IkOutput& out) {
   const int N = static_cast<int>(HWY_DYNAMIC_DISPATCH(Lanes)());
   const int lanes = std::max(N, 64 / N * N);  // a block of 64 lanes (or one vector if wider)
   // One block per thread: refilling lanes keeps them busy, so finer tasks would only add tails.

@@ -46,7 +46,7 @@ struct DeviceArray {
 
 }  // namespace
 
-void ik_solve(int device, const cpu::IkProblem& p, const cpu::IkOutput& out) {
+void ik_solve(int device, const kernels::IkProblem& p, const kernels::IkOutput& out) {
   DeviceGuard guard(device);
   const std::int64_t T = p.T;
   const int dof = p.chain.dof;
