@@ -8,7 +8,7 @@ BENCH_OUT ?= out/bench
 BASELINE ?= bench/baseline.json
 THRESHOLD ?= 25
 
-.PHONY: all deps configure build test test-main test-asan test-tsan demo bench bench-quick bench-compare clean
+.PHONY: all deps configure build test test-main test-asan test-tsan fuzz fuzz-smoke demo bench bench-quick bench-compare clean
 
 all: build
 
@@ -25,7 +25,7 @@ build: configure
 # and the threaded kernels under ThreadSanitizer, both built with clang and without CUDA, then
 # the normal build (CUDA compiled and linked when nvcc exists) through ctest, whose summary line
 # closes the output.
-test: test-asan test-tsan test-main
+test: test-asan fuzz-smoke test-tsan test-main
 
 test-main: build
 	cd $(BUILD) && ctest --output-on-failure -j$(JOBS)
@@ -34,10 +34,27 @@ SAN_CMAKE = -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPILEKIT_WITH_CUDA=OFF -DPILEKIT_
 	-DPILEKIT_BUILD_EXAMPLES=OFF -DCMAKE_C_COMPILER=clang -DCMAKE_CXX_COMPILER=clang++
 
 test-asan: deps
-	cmake -S . -B build-asan $(SAN_CMAKE) -DPILEKIT_SANITIZE=address,undefined
-	cmake --build build-asan -j$(JOBS) --target pilekit_tests
+	cmake -S . -B build-asan $(SAN_CMAKE) -DPILEKIT_SANITIZE=address,undefined -DPILEKIT_BUILD_FUZZ=ON
+	cmake --build build-asan -j$(JOBS) --target pilekit_tests fuzz_urdf_chain fuzz_heightmap_args
 	ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
 	  ./build-asan/tests/pilekit_tests --gtest_brief=1
+
+# libFuzzer targets (ASan + UBSan build) over the corpus kept in tests/fuzz/corpus: `make fuzz`
+# runs each for FUZZ_SECONDS and grows the corpus; the smoke in `make test` runs each briefly.
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS = urdf_chain heightmap_args
+fuzz: test-asan
+	@for t in $(FUZZ_TARGETS); do \
+	  ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=$(FUZZ_SECONDS) -max_len=8192 tests/fuzz/corpus/$$t || exit 1; \
+	done
+
+fuzz-smoke: test-asan
+	@for t in $(FUZZ_TARGETS); do \
+	  mkdir -p build-asan/fuzz-new/$$t; \
+	  ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=10 -max_len=8192 build-asan/fuzz-new/$$t \
+	    tests/fuzz/corpus/$$t > build-asan/fuzz_$$t.log 2>&1 || { tail -40 build-asan/fuzz_$$t.log; exit 1; }; \
+	  echo "fuzz_$$t: $$(tail -1 build-asan/fuzz_$$t.log)"; \
+	done
 
 TSAN_TESTS = Heightmap*:HeightmapThreads*:Kinematics*:Collision*:-*10k*:*Strict*:*ReportedErrors*:*ClosestToReference*:*LmaSuccess*
 test-tsan: deps
