@@ -85,7 +85,6 @@ struct ScalarLanes {
   PK_HD static M le(V a, V b) { return a <= b; }
   PK_HD static M land(M a, M b) { return a && b; }
   PK_HD static M lor(M a, M b) { return a || b; }
-  PK_HD static M lnot(M a) { return !a; }
   PK_HD static V select(M m, V a, V b) { return m ? a : b; }
 };
 

@@ -256,14 +256,13 @@ TEST(HeightmapDifferenceMetric, BeforeAfterOfMovedBox) {
                            image_view<const float>(h0.height.data(), 128, 128), {}, {}, 0.004);
   EXPECT_EQ(d_same.changed_cells, 0);
   EXPECT_EQ(d_same.volume_litres, 0.0);
-  // Same scene with one box shifted.
-  testdata::SyntheticScene s1 =
-      testdata::make_synthetic_scene(9, 480, 640, Eigen::Vector3d(0, 0, 0.9), 3);
-  (void)s1;
-  std::vector<float> moved = h0.height;
-  for (int r = 0; r < 128; ++r)
-    for (int c = 127; c >= 8; --c)
-      moved[r * 128 + c] = moved[r * 128 + c - 8];  // shift the map 3.2 cm in x
+  // The same pile after a non-target box was pushed 3 cm along x, rendered again.
+  testdata::SyntheticScene s1 = s0;
+  s1.boxes[1].cx += 0.03;
+  testdata::render_scene(s1);
+  const Heightmap h1 = make_heightmap(
+      {DepthFrame{DepthImage(s1.depth_f32()), s1.mask_view(), s1.K, s1.T_W_C}}, spec);
+  const std::vector<float>& moved = h1.height;
   const auto d =
       heightmap_difference(image_view<const float>(h0.height.data(), 128, 128),
                            image_view<const float>(moved.data(), 128, 128),

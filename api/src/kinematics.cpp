@@ -36,11 +36,15 @@ void store_transform(const Transform& T, double* r, double* p) {
 }
 
 // The chain for kernels; seed/cost limits shrunk by `shrink` about their centres (1 = as given).
-kernels::ChainParams chain_params(const KinematicChain& chain, double shrink) {
+void check_kernel_dof(const KinematicChain& chain) {
   if (chain.dof() > kernels::kMaxChainDof)
     fail(ErrorCode::kResourceLimit, "chain has " + str(chain.dof()) +
                                         " joints; the kernels support at most " +
                                         str(kernels::kMaxChainDof));
+}
+
+kernels::ChainParams chain_params(const KinematicChain& chain, double shrink) {
+  check_kernel_dof(chain);
   kernels::ChainParams c{};
   c.dof = chain.dof();
   for (int j = 0; j < c.dof; ++j) {
@@ -142,7 +146,7 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
     fail(ErrorCode::kInvalidArgument, "options.null_space_gain must be finite and >= 0");
   detail::check_positive(o.max_rotation_step, "options.max_rotation_step");
   detail::check_positive(o.max_position_step, "options.max_position_step");
-  const kernels::ChainParams c = chain_params(chain_, o.limit_shrink);
+  check_kernel_dof(chain_);
   if (o.seeding == IkSeeding::kGiven) {
     if (o.given_seeds.rows() != chain_.dof() || o.given_seeds.cols() < 1)
       fail(ErrorCode::kShapeMismatch, "options.given_seeds is " + str(o.given_seeds.rows()) +
@@ -165,7 +169,6 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
       fail(ErrorCode::kInvalidArgument, "options.reference has a non-finite value");
   }
   detail::check_device_usable(Op::kInverseKinematics, device_, "device");
-  (void)c;
 }
 
 IkResult IkSolver::solve(const std::vector<Transform>& targets) const {

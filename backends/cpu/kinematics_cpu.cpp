@@ -45,7 +45,6 @@ struct VecLanes {
   static HWY_INLINE M le(V a, V b) { return hn::Le(a, b); }
   static HWY_INLINE M land(M a, M b) { return hn::And(a, b); }
   static HWY_INLINE M lor(M a, M b) { return hn::Or(a, b); }
-  static HWY_INLINE M lnot(M a) { return hn::Not(a); }
   static HWY_INLINE V select(M m, V a, V b) { return hn::IfThenElse(m, a, b); }
 };
 
