@@ -9,6 +9,19 @@ target_compile_options(pilekit_tests PRIVATE -ffp-contract=off)
 gtest_discover_tests(pilekit_tests DISCOVERY_TIMEOUT 60
   PROPERTIES ENVIRONMENT "PILEKIT_DATA=$ENV{PILEKIT_DATA}")
 
+# Comparisons against heavy peers (LibTorch, Open3D, OctoMap): a separate binary so the
+# sanitizer builds (which build only pilekit_tests) need not link uninstrumented peers.
+file(GLOB PILEKIT_PEER_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/peers/test_*.cpp)
+if(PILEKIT_PEER_TEST_SOURCES)
+  add_executable(pilekit_peer_tests ${PILEKIT_PEER_TEST_SOURCES})
+  target_link_libraries(pilekit_peer_tests PRIVATE pilekit_testsupport pilekit_torch_peer
+    pilekit_open3d_peer pilekit_octomap_peer GTest::gtest GTest::gtest_main TBB::tbb)
+  target_include_directories(pilekit_peer_tests PRIVATE ${PROJECT_SOURCE_DIR})
+  target_compile_options(pilekit_peer_tests PRIVATE -ffp-contract=off)
+  gtest_discover_tests(pilekit_peer_tests DISCOVERY_TIMEOUT 120
+    PROPERTIES ENVIRONMENT "PILEKIT_DATA=$ENV{PILEKIT_DATA}")
+endif()
+
 # Each public header must compile on its own, with no CUDA include path (the public API never
 # includes CUDA headers).
 file(GLOB PILEKIT_PUBLIC_HEADERS ${PROJECT_SOURCE_DIR}/api/include/pilekit/*.hpp)
