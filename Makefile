@@ -63,8 +63,11 @@ test-tsan: deps
 	TSAN_OPTIONS="halt_on_error=1 suppressions=$(CURDIR)/tests/tsan.supp" \
 	  ./build-tsan/tests/pilekit_tests --gtest_brief=1 --gtest_filter='$(TSAN_TESTS)'
 
+# The reference pick pipeline on its built-in default (3 procedural piles, seed 7), then the
+# heightmap walkthrough (synthetic pile + 7-Scenes when the data is there).
 demo: build
-	./$(BUILD)/examples/pilekit_demo --out out/demo
+	./$(BUILD)/examples/pilekit_pick_demo --out out/demo
+	./$(BUILD)/examples/pilekit_demo --out out/demo/heightmaps
 
 bench: build
 	@mkdir -p $(BENCH_OUT)

@@ -12,3 +12,26 @@ target_link_libraries(pilekit_sim PUBLIC pilekit::pilekit ${BULLET_LIBRARIES} em
 
 add_executable(pilekit_sim_views sim_views.cpp)
 target_link_libraries(pilekit_sim_views PRIVATE pilekit_sim OpenCVLite::OpenCVLite)
+
+# Planning for the pick pipeline: OMPL RRT-Connect with FCL validity checks.
+find_package(ompl REQUIRED)
+find_package(fcl REQUIRED)
+add_library(pilekit_pick STATIC pick/planner.cpp)
+target_include_directories(pilekit_pick SYSTEM PUBLIC ${OMPL_INCLUDE_DIRS})
+target_link_libraries(pilekit_pick PUBLIC pilekit_sim ${OMPL_LIBRARIES} fcl)
+
+find_package(nlohmann_json 3 REQUIRED)
+add_executable(pilekit_pick_demo pick_demo.cpp)
+target_link_libraries(pilekit_pick_demo PRIVATE pilekit_pick pilekit_testsupport OpenCVLite::OpenCVLite nlohmann_json::nlohmann_json)
+
+if(PILEKIT_BUILD_TESTS)
+  # Smoke runs: one small pile through the whole pipeline, and the sensing front end; each must
+  # finish and write its outputs. A bad data folder must give a clear error and a non-zero exit.
+  add_test(NAME pick_demo_smoke COMMAND pilekit_pick_demo --piles 1 --objects 5 --seed 3
+           --out ${CMAKE_CURRENT_BINARY_DIR}/pick_smoke)
+  add_test(NAME sim_views_smoke COMMAND pilekit_sim_views --objects 4 --out ${CMAKE_CURRENT_BINARY_DIR}/sim_smoke)
+  add_test(NAME pick_demo_bad_data COMMAND pilekit_pick_demo --data /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
+  set_tests_properties(pick_demo_bad_data PROPERTIES PASS_REGULAR_EXPRESSION "error: Panda URDF not found")
+  add_test(NAME pick_demo_bad_ycb COMMAND pilekit_pick_demo --ycb /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
+  set_tests_properties(pick_demo_bad_ycb PROPERTIES PASS_REGULAR_EXPRESSION "error: YCB folder .* does not exist")
+endif()

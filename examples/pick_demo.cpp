@@ -1,0 +1,734 @@
+// Reference robot pipeline: an end-to-end simulated pick from a pile.
+//
+//   pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR] [--target CLASS]
+//                     [--data DIR] [--out DIR] [--noise METRES]
+//
+// Per pile: Bullet settles a pile on a table; a Franka Panda with a suction tool moves a wrist
+// RGB-D camera (rendered with Embree) to viewpoints reached with pilekit IK; pilekit builds
+// heightmaps from the views; a target is chosen (named class or the most occluded object); the
+// suction grasp is the visible-surface centroid with the normal-aligned orientation (thesis eq.
+// 4.1-4.2); then every extraction method (naive joint interpolation, heuristic straight-up,
+// OMPL RRT-Connect with FCL checks) runs on the same pile in Bullet and is scored by the
+// SafePicking safety metrics. Writes PNGs, PLY and summary.json to --out and a table to stdout.
+#include <Eigen/Eigenvalues>
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <optional>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "examples/pick/planner.hpp"
+#include "examples/sim/renderer.hpp"
+#include "examples/sim/world.hpp"
+#include "pilekit/pilekit.hpp"
+
+namespace fs = std::filesystem;
+using pilekit_pick::JointPath;
+using pilekit_pick::JointPlanner;
+using pilekit_sim::ObjectModel;
+using pilekit_sim::RgbdFrame;
+using pilekit_sim::TriMesh;
+
+namespace {
+
+// ---- small utilities ----------------------------------------------------------------------
+
+struct Options {
+  int piles = 3;
+  int objects = 8;
+  unsigned seed = 7;
+  std::string ycb;
+  std::string target_class;
+  std::string data;
+  std::string out = "out/demo";
+  double noise = 0.001;
+  int width = 640, height = 480;
+};
+
+class StageClock {
+ public:
+  void start(const std::string& name) {
+    name_ = name;
+    t0_ = std::chrono::steady_clock::now();
+  }
+  double stop() {
+    const double ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0_).count();
+    ms_[name_] += ms;
+    return ms;
+  }
+  const std::map<std::string, double>& totals() const { return ms_; }
+
+ private:
+  std::string name_;
+  std::chrono::steady_clock::time_point t0_;
+  std::map<std::string, double> ms_;
+};
+
+void progress(int pile, int piles, const std::string& what) {
+  std::printf("[pile %d/%d] %s\n", pile + 1, piles, what.c_str());
+  std::fflush(stdout);
+}
+
+void write_png(const std::string& path, const cv::Mat& m) {
+  if (!cv::imwrite(path, m)) throw std::runtime_error("cannot write '" + path + "'");
+}
+
+void save_views(const std::vector<RgbdFrame>& views, const std::string& prefix) {
+  for (size_t i = 0; i < views.size(); ++i) {
+    const RgbdFrame& f = views[i];
+    cv::Mat rgb(f.height, f.width, CV_8UC3, const_cast<uint8_t*>(f.rgb.data())), bgr;
+    cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
+    cv::Mat depth(f.height, f.width, CV_16UC1), label(f.height, f.width, CV_8UC3);
+    for (int v = 0; v < f.height; ++v)
+      for (int u = 0; u < f.width; ++u) {
+        const size_t k = static_cast<size_t>(v) * f.width + u;
+        depth.at<uint16_t>(v, u) = static_cast<uint16_t>(std::lround(f.depth[k] * 1000.0f));
+        const int l = f.label[k];
+        label.at<cv::Vec3b>(v, u) =
+            l == 0 ? cv::Vec3b(0, 0, 0)
+                   : cv::Vec3b((l * 67) % 256, (l * 151 + 80) % 256, (l * 29 + 160) % 256);
+      }
+    const std::string p = prefix + "_view" + std::to_string(i);
+    write_png(p + "_color.png", bgr);
+    write_png(p + "_depth.png", depth);
+    write_png(p + "_mask.png", label);
+  }
+}
+
+void save_heightmap(const std::string& path, const std::vector<float>& h, int rows, int cols,
+                    float lo, float hi) {
+  cv::Mat u8(rows, cols, CV_8UC1), color;
+  for (int r = 0; r < rows; ++r)
+    for (int c = 0; c < cols; ++c)
+      u8.at<uint8_t>(rows - 1 - r, c) = static_cast<uint8_t>(
+          std::clamp((h[static_cast<size_t>(r) * cols + c] - lo) / (hi - lo), 0.0f, 1.0f) * 255);
+  cv::applyColorMap(u8, color, cv::COLORMAP_VIRIDIS);
+  cv::resize(color, color, cv::Size(cols * 4, rows * 4), 0, 0, cv::INTER_NEAREST);
+  write_png(path, color);
+}
+
+// ---- the scene ----------------------------------------------------------------------------
+
+/// A settled pile: models and poses; every method starts from it.
+struct Pile {
+  std::vector<ObjectModel> models;
+  std::vector<Eigen::Isometry3d> poses;
+  Eigen::Vector2d center;
+  double table_half = 0.4;
+};
+
+// Camera on the wrist: at the TCP, optical axis = tool z (looking out of the suction cup),
+// 5 cm behind the cup so the cup is not in view.
+Eigen::Isometry3d T_tcp_cam() {
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.translation() = Eigen::Vector3d(0.0, 0.0, -0.05);
+  return T;
+}
+
+const pilekit::CameraIntrinsics kCamera{525.0, 525.0, 319.5, 239.5};
+
+struct Robot {
+  pilekit::KinematicChain chain;
+  pilekit::RobotCollisionModel collision;
+  Eigen::VectorXd home;
+};
+
+Robot make_robot(const std::string& data) {
+  const std::string urdf = data + "/panda/panda.urdf";
+  if (!fs::exists(urdf))
+    throw std::runtime_error("Panda URDF not found at '" + urdf +
+                             "' (set --data or PILEKIT_DATA to the shared data folder)");
+  pilekit::KinematicChain chain =
+      pilekit::KinematicChain::panda(pilekit::KinematicChain::panda_suction_tool());
+  auto collision = pilekit::RobotCollisionModel::from_urdf_file(urdf, chain);
+  return Robot{chain, std::move(collision), pilekit::KinematicChain::panda_home()};
+}
+
+// Robot scene obstacles: the table top and every object except `skip` (the target while it is
+// being approached or carried).
+void set_robot_scene(pilekit::RobotCollisionModel& robot, const Pile& pile,
+                     const std::vector<Eigen::Isometry3d>& poses, int skip) {
+  robot.clear_scene();
+  Eigen::Isometry3d table = Eigen::Isometry3d::Identity();
+  table.translation() = Eigen::Vector3d(pile.center.x(), pile.center.y(), -0.02);
+  robot.add_box(table, Eigen::Vector3d(2 * pile.table_half, 2 * pile.table_half, 0.04));
+  for (size_t i = 0; i < pile.models.size(); ++i) {
+    if (static_cast<int>(i) == skip) continue;
+    const TriMesh& m = pile.models[i].visual;
+    Eigen::Matrix3Xd V(3, m.vertices.size());
+    Eigen::Matrix3Xi F(3, m.triangles.size());
+    for (size_t k = 0; k < m.vertices.size(); ++k) V.col(k) = m.vertices[k].cast<double>();
+    for (size_t k = 0; k < m.triangles.size(); ++k) F.col(k) = m.triangles[k];
+    robot.add_mesh(V, F, poses[i]);
+  }
+}
+
+/// IK for one pose, seeded first from `seed` (when given); returns the first collision-free
+/// solution or nothing.
+std::optional<Eigen::VectorXd> solve_ik(const Robot& robot, const Eigen::Isometry3d& T_base_tcp,
+                                        const Eigen::VectorXd* seed, bool check_collision,
+                                        std::uint64_t rng_seed = 1) {
+  pilekit::IkOptions opt;
+  opt.free_tool_z_rotation = true;  // suction (and the camera: any roll of the view is fine)
+  opt.max_seeds = 16;
+  if (seed != nullptr) {
+    opt.seeding = pilekit::IkSeeding::kGiven;
+    opt.given_seeds = *seed;
+  }
+  for (int attempt = 0; attempt < 4; ++attempt) {
+    opt.rng_seed = rng_seed + 101 * attempt;
+    const pilekit::IkSolver solver(robot.chain, opt);
+    const pilekit::IkResult r = solver.solve({T_base_tcp});
+    if (!r.success[0]) continue;
+    const Eigen::VectorXd q = r.q.col(0);
+    if (check_collision &&
+        (robot.collision.self_collision(q) || robot.collision.scene_collision(q)))
+      continue;
+    return q;
+  }
+  return std::nullopt;
+}
+
+/// Cartesian straight line of the TCP from fk(q0) by `delta` (world frame), orientation kept,
+/// waypoints every 1 cm, each solved by IK seeded with the previous one.
+std::optional<JointPath> cartesian_line(const Robot& robot, const Eigen::VectorXd& q0,
+                                        const Eigen::Vector3d& delta) {
+  JointPath path{q0};
+  const Eigen::Isometry3d T0 = robot.chain.fk(q0);
+  const int n = std::max(1, static_cast<int>(std::ceil(delta.norm() / 0.01)));
+  for (int k = 1; k <= n; ++k) {
+    Eigen::Isometry3d T = T0;
+    T.translation() += delta * (static_cast<double>(k) / n);
+    const auto q = solve_ik(robot, T, &path.back(), false);
+    if (!q || (*q - path.back()).cwiseAbs().maxCoeff() > 0.3) return std::nullopt;  // no jumps
+    path.push_back(*q);
+  }
+  return path;
+}
+
+// ---- perception and decision ----------------------------------------------------------------
+
+struct Grasp {
+  int target = -1;         ///< object index
+  Eigen::Vector3d point;   ///< world
+  Eigen::Vector3d normal;  ///< world, towards the camera
+  int pixels = 0;          ///< visible target pixels used
+};
+
+/// Visible pixels of each object over all views.
+std::vector<int> visible_pixels(const std::vector<RgbdFrame>& views, int n) {
+  std::vector<int> count(n, 0);
+  for (const auto& f : views)
+    for (uint16_t l : f.label)
+      if (l >= 1 && l <= n) ++count[l - 1];
+  return count;
+}
+
+/// Target candidates, best first: the named class when given (most visible instance first), else
+/// the most occluded objects (smallest visible / unoccluded pixel ratio in the first view) that
+/// show >= 400 pixels.
+std::vector<int> rank_targets(const Pile& pile, const std::vector<RgbdFrame>& views,
+                              pilekit_sim::Renderer& renderer, const std::vector<int>& handles,
+                              const Eigen::Isometry3d& T_W_C0, const std::string& target_class) {
+  const int n = static_cast<int>(pile.models.size());
+  const std::vector<int> visible = visible_pixels({views[0]}, n);
+  std::vector<std::pair<double, int>> ranked;
+  for (int i = 0; i < n; ++i) {
+    if (visible[i] < 400) continue;
+    double score;
+    if (!target_class.empty()) {
+      if (pile.models[i].name != target_class) continue;
+      score = -visible[i];
+    } else {
+      for (int j = 0; j < static_cast<int>(handles.size()); ++j)
+        renderer.set_visible(handles[j], j == i + 1);  // handle 0 is the table
+      const RgbdFrame alone = renderer.render(kCamera, T_W_C0, views[0].width, views[0].height);
+      int unoccluded = 0;
+      for (uint16_t l : alone.label) unoccluded += l == i + 1;
+      score = static_cast<double>(visible[i]) / std::max(1, unoccluded);
+    }
+    ranked.emplace_back(score, i);
+  }
+  for (int h : handles) renderer.set_visible(h, true);
+  std::sort(ranked.begin(), ranked.end());
+  std::vector<int> order;
+  for (const auto& r : ranked) order.push_back(r.second);
+  return order;
+}
+
+/// Grasp point = the visible target surface point nearest the centroid of the visible target
+/// points (all views); normal = least-variance direction of the points near it, facing the
+/// camera (thesis eq. 4.1-4.2: the suction axis is aligned with the surface normal).
+Grasp grasp_from_views(const std::vector<RgbdFrame>& views,
+                       const std::vector<Eigen::Isometry3d>& T_W_Cs, int target) {
+  std::vector<Eigen::Vector3d> pts, eyes;
+  for (size_t k = 0; k < views.size(); ++k) {
+    const RgbdFrame& f = views[k];
+    for (int v = 0; v < f.height; v += 2)
+      for (int u = 0; u < f.width; u += 2) {
+        const size_t i = static_cast<size_t>(v) * f.width + u;
+        if (f.label[i] != target + 1 || f.depth[i] <= 0) continue;
+        const double z = f.depth[i];
+        pts.push_back(T_W_Cs[k] * Eigen::Vector3d((u - kCamera.cx) / kCamera.fx * z,
+                                                  (v - kCamera.cy) / kCamera.fy * z, z));
+        eyes.push_back(T_W_Cs[k].translation());
+      }
+  }
+  Grasp g;
+  g.target = target;
+  g.pixels = static_cast<int>(pts.size());
+  if (pts.empty()) return g;
+  Eigen::Vector3d c = Eigen::Vector3d::Zero();
+  for (const auto& p : pts) c += p;
+  c /= static_cast<double>(pts.size());
+  size_t nearest = 0;
+  for (size_t i = 1; i < pts.size(); ++i)
+    if ((pts[i] - c).squaredNorm() < (pts[nearest] - c).squaredNorm()) nearest = i;
+  g.point = pts[nearest];
+  Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+  std::vector<Eigen::Vector3d> local;
+  for (const auto& p : pts)
+    if ((p - g.point).norm() < 0.02) local.push_back(p);
+  for (const auto& p : local) mean += p;
+  mean /= static_cast<double>(local.size());
+  Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+  for (const auto& p : local) cov += (p - mean) * (p - mean).transpose();
+  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es(cov);
+  g.normal = es.eigenvectors().col(0);
+  if (g.normal.dot(eyes[nearest] - g.point) < 0) g.normal = -g.normal;
+  return g;
+}
+
+/// TCP pose with the tool z axis along -normal (pushing into the surface) at `p`.
+Eigen::Isometry3d suction_pose(const Eigen::Vector3d& p, const Eigen::Vector3d& normal) {
+  const Eigen::Vector3d z = -normal.normalized();
+  Eigen::Vector3d x = Eigen::Vector3d::UnitX() - z * z.x();
+  if (x.norm() < 1e-6) x = Eigen::Vector3d::UnitY() - z * z.y();
+  x.normalize();
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear().col(0) = x;
+  T.linear().col(1) = z.cross(x);
+  T.linear().col(2) = z;
+  T.translation() = p;
+  return T;
+}
+
+// ---- execution in Bullet --------------------------------------------------------------------
+
+struct ExecResult {
+  bool success = false;
+  std::string failure;
+  double translation_sum = 0;   ///< m, non-target objects, start -> end
+  double max_velocity_sum = 0;  ///< m/s, non-target objects, max over the execution
+  double lift = 0;              ///< m, target z gain
+  double path_length = 0;       ///< rad
+  std::vector<Eigen::Isometry3d> final_poses;
+};
+
+/// Rebuilds the pile, holds the target at the grasp (suction = fixed constraint between the
+/// kinematic tool body and the object), drives the tool along the joint path at <= 1 rad/s and
+/// measures the non-target objects.
+ExecResult execute(const Robot& robot, const Pile& pile, int target, const JointPath& path) {
+  ExecResult r;
+  pilekit_sim::World world;
+  world.add_table(pile.center, pile.table_half);
+  for (size_t i = 0; i < pile.models.size(); ++i) world.add_object(pile.models[i], pile.poses[i]);
+  // The suction cup and hand as one kinematic convex body in the TCP frame (a 3 cm cylinder
+  // behind the contact, then the hand box); the arm links are checked by FCL while planning.
+  TriMesh cup = pilekit_sim::make_cylinder(0.015f, 0.05f, 16);
+  for (auto& v : cup.vertices) v.z() -= 0.026f;
+  TriMesh hand = pilekit_sim::make_box({0.03f, 0.1f, 0.03f});
+  for (auto& v : hand.vertices) v.z() -= 0.09f;
+  const JointPath dense = pilekit_pick::interpolate(path, 0.01);
+  const int tool = world.add_kinematic({cup, hand}, robot.chain.fk(dense.front()));
+  world.attach(target, tool);
+  std::vector<double> vmax(pile.models.size(), 0.0);
+  const double z0 = world.object_pose(target).translation().z();
+  for (size_t k = 1; k < dense.size(); ++k) {
+    const double dq = (dense[k] - dense[k - 1]).cwiseAbs().maxCoeff();
+    world.set_kinematic_pose(tool, robot.chain.fk(dense[k]));
+    world.step(std::max(dq / 1.0, 1.0 / 240.0));
+    for (int i = 0; i < world.num_objects(); ++i)
+      vmax[i] = std::max(vmax[i], world.object_linear_velocity(i).norm());
+  }
+  world.step(0.5);
+  for (int i = 0; i < world.num_objects(); ++i) {
+    r.final_poses.push_back(world.object_pose(i));
+    if (i == target) continue;
+    r.translation_sum += (world.object_pose(i).translation() - pile.poses[i].translation()).norm();
+    r.max_velocity_sum += vmax[i];
+  }
+  r.lift = world.object_pose(target).translation().z() - z0;
+  r.path_length = pilekit_pick::trajectory_length(path);
+  r.success = r.lift > 0.1;
+  if (!r.success) r.failure = "target lifted only " + std::to_string(r.lift) + " m";
+  return r;
+}
+
+/// Heightmap of the pile at `poses` (target hidden), seen from the views' cameras.
+pilekit::Heightmap heightmap_of(pilekit_sim::Renderer& renderer, const std::vector<int>& handles,
+                                const std::vector<Eigen::Isometry3d>& poses, int target,
+                                const std::vector<Eigen::Isometry3d>& T_W_Cs,
+                                const pilekit::HeightmapSpec& spec, int width, int height,
+                                std::vector<RgbdFrame>* frames_out = nullptr) {
+  for (size_t i = 0; i < poses.size(); ++i) renderer.set_pose(handles[i + 1], poses[i]);
+  renderer.set_visible(handles[target + 1], false);
+  std::vector<RgbdFrame> frames;
+  for (const auto& T : T_W_Cs) frames.push_back(renderer.render(kCamera, T, width, height));
+  renderer.set_visible(handles[target + 1], true);
+  std::vector<pilekit::DepthFrame> df;
+  for (size_t k = 0; k < frames.size(); ++k)
+    df.push_back({pilekit::DepthImage(pilekit::image_view<const float>(
+                      frames[k].depth.data(), frames[k].height, frames[k].width)),
+                  {},
+                  kCamera,
+                  T_W_Cs[k]});
+  pilekit::Heightmap h = pilekit::make_heightmap(df, spec);
+  if (frames_out) *frames_out = std::move(frames);
+  return h;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  Options o;
+  if (const char* d = std::getenv("PILEKIT_DATA")) o.data = d;
+  if (o.data.empty()) o.data = PILEKIT_DEFAULT_DATA;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    const bool has_value = i + 1 < argc;
+    auto value = [&]() { return std::string(argv[++i]); };
+    try {
+      if (a == "--piles" && has_value)
+        o.piles = std::stoi(value());
+      else if (a == "--objects" && has_value)
+        o.objects = std::stoi(value());
+      else if (a == "--seed" && has_value)
+        o.seed = static_cast<unsigned>(std::stoul(value()));
+      else if (a == "--ycb" && has_value)
+        o.ycb = value();
+      else if (a == "--target" && has_value)
+        o.target_class = value();
+      else if (a == "--data" && has_value)
+        o.data = value();
+      else if (a == "--out" && has_value)
+        o.out = value();
+      else if (a == "--noise" && has_value)
+        o.noise = std::stod(value());
+      else {
+        std::cerr << "usage: pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR]"
+                     " [--target CLASS] [--data DIR] [--out DIR] [--noise METRES]\n";
+        return 2;
+      }
+    } catch (const std::exception&) {
+      std::cerr << "bad value for " << a << "\n";
+      return 2;
+    }
+  }
+  if (o.piles < 1 || o.objects < 1 || o.objects > 20) {
+    std::cerr << "--piles must be >= 1 and --objects in 1..20\n";
+    return 2;
+  }
+  try {
+    fs::create_directories(o.out);
+    const std::vector<ObjectModel> models =
+        o.ycb.empty() ? pilekit_sim::procedural_models() : pilekit_sim::ycb_models(o.ycb);
+    Robot robot = make_robot(o.data);
+    std::mt19937 rng(o.seed);
+    nlohmann::json summary;
+    summary["options"] = {{"piles", o.piles},
+                          {"objects", o.objects},
+                          {"seed", o.seed},
+                          {"ycb", o.ycb.empty() ? "procedural" : o.ycb},
+                          {"noise_m", o.noise},
+                          {"cpu_threads", pilekit::cpu_thread_count()},
+                          {"simd", pilekit::cpu_simd_target()}};
+    const std::vector<std::string> methods = {"naive", "heuristic", "rrt_connect"};
+    std::map<std::string, std::vector<ExecResult>> results;
+    StageClock clock;
+    std::vector<double> decision_ms;
+
+    for (int p = 0; p < o.piles; ++p) {
+      const std::string prefix = o.out + "/pile" + std::to_string(p);
+      // 1. The pile.
+      progress(p, o.piles, "simulating a pile of " + std::to_string(o.objects) + " objects");
+      Pile pile;
+      pile.center = Eigen::Vector2d(0.5, 0.0);
+      {
+        pilekit_sim::PileOptions popt;
+        popt.num_objects = o.objects;
+        popt.center = pile.center;
+        pilekit_sim::World world;
+        clock.start("physics: pile");
+        const int attempts = pilekit_sim::build_pile(world, models, popt, rng);
+        clock.stop();
+        if (attempts == 0) throw std::runtime_error("no pile settled within 5 attempts");
+        for (int i = 0; i < world.num_objects(); ++i) {
+          pile.models.push_back(world.object_model(i));
+          pile.poses.push_back(world.object_pose(i));
+        }
+      }
+      // 2. Views reached with IK: three viewpoints 0.45 m above the pile, looking at it.
+      progress(p, o.piles, "moving the wrist camera to 3 viewpoints (IK) and rendering RGB-D");
+      pilekit_sim::Renderer renderer;
+      std::vector<int> handles;
+      Eigen::Isometry3d table_pose = Eigen::Isometry3d::Identity();
+      table_pose.translation() = Eigen::Vector3d(pile.center.x(), pile.center.y(), -0.025);
+      handles.push_back(renderer.add_mesh(pilekit_sim::make_box({0.4f, 0.4f, 0.025f}), 0,
+                                          {0.55f, 0.5f, 0.45f}, table_pose));
+      for (size_t i = 0; i < pile.models.size(); ++i)
+        handles.push_back(renderer.add_mesh(pile.models[i].visual, static_cast<uint16_t>(i + 1),
+                                            pile.models[i].color, pile.poses[i]));
+      set_robot_scene(robot.collision, pile, pile.poses, -1);
+      const Eigen::Vector3d look(pile.center.x(), pile.center.y(), 0.05);
+      std::vector<Eigen::Isometry3d> T_W_Cs;
+      std::vector<Eigen::VectorXd> view_q;
+      clock.start("decision: view IK");
+      for (int v = 0; v < 3; ++v) {
+        const double a = M_PI + (v - 1) * 0.6;  // viewpoints on the robot's side of the pile
+        const Eigen::Vector3d eye =
+            look + Eigen::Vector3d(0.25 * std::cos(a), 0.25 * std::sin(a), 0.45);
+        const Eigen::Isometry3d T_W_C = pilekit_sim::look_at(eye, look);
+        const auto q = solve_ik(robot, T_W_C * T_tcp_cam().inverse(), &robot.home, true, 11 + v);
+        if (!q) continue;
+        view_q.push_back(*q);
+        T_W_Cs.push_back(robot.chain.fk(*q) * T_tcp_cam());  // the pose actually reached
+      }
+      clock.stop();
+      if (T_W_Cs.empty()) throw std::runtime_error("no viewpoint is reachable");
+      std::vector<RgbdFrame> views;
+      clock.start("sensing: render");
+      for (const auto& T : T_W_Cs)
+        views.push_back(renderer.render(kCamera, T, o.width, o.height, o.noise, &rng));
+      clock.stop();
+      save_views(views, prefix);
+
+      // 3. Decision: target, grasp, heightmap at the grasp point.
+      // (The occlusion ratio uses ground-truth renders of each object alone, a simulation
+      // shortcut, so it is timed as sensing, not as decision.)
+      clock.start("sensing: occlusion renders");
+      const std::vector<int> candidates =
+          rank_targets(pile, views, renderer, handles, T_W_Cs[0], o.target_class);
+      clock.stop();
+      const auto t_decision = std::chrono::steady_clock::now();
+      // The first candidate whose grasp, pre-grasp (10 cm back along the normal) and straight
+      // approach are reachable without touching anything but the target.
+      int target = -1;
+      Grasp grasp;
+      std::optional<JointPath> approach;
+      for (int c : candidates) {
+        clock.start("decision: grasp");
+        grasp = grasp_from_views(views, T_W_Cs, c);
+        clock.stop();
+        clock.start("decision: grasp IK");
+        set_robot_scene(robot.collision, pile, pile.poses, c);
+        Eigen::Isometry3d T_pre = suction_pose(grasp.point, grasp.normal);
+        T_pre.translation() += 0.1 * grasp.normal;
+        const auto q_pre = solve_ik(robot, T_pre, &view_q[0], true, 3);
+        approach.reset();
+        if (q_pre) approach = cartesian_line(robot, *q_pre, -0.1 * grasp.normal);
+        bool free = approach.has_value();
+        for (size_t k = 0; free && k < approach->size(); ++k)
+          free = !robot.collision.self_collision((*approach)[k]) &&
+                 !robot.collision.scene_collision((*approach)[k]);
+        clock.stop();
+        if (free) {
+          target = c;
+          break;
+        }
+      }
+      nlohmann::json pj;
+      if (target < 0) {
+        progress(p, o.piles, "no candidate target has a collision-free grasp; pile skipped");
+        pj["skipped"] = "no reachable target";
+        summary["piles"].push_back(pj);
+        continue;
+      }
+      clock.start("perception: heightmap");
+      const pilekit::HeightmapSpec hspec =
+          pilekit::HeightmapSpec::safepicking(grasp.point.x(), grasp.point.y());
+      std::vector<pilekit::DepthFrame> dframes;
+      std::vector<std::vector<uint8_t>> masks(views.size());
+      for (size_t k = 0; k < views.size(); ++k) {
+        masks[k].resize(views[k].label.size());
+        for (size_t i = 0; i < masks[k].size(); ++i) masks[k][i] = views[k].label[i] == target + 1;
+        dframes.push_back(
+            {pilekit::DepthImage(pilekit::image_view<const float>(views[k].depth.data(),
+                                                                  views[k].height, views[k].width)),
+             pilekit::image_view<const uint8_t>(masks[k].data(), views[k].height, views[k].width),
+             kCamera, T_W_Cs[k]});
+      }
+      const pilekit::Heightmap hm = pilekit::make_heightmap(dframes, hspec);
+      clock.stop();
+      decision_ms.push_back(
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_decision)
+              .count());
+      save_heightmap(prefix + "_heightmap.png", hm.height, hm.spec.rows, hm.spec.cols, 0.0f, 0.25f);
+      char line[256];
+      std::snprintf(line, sizeof line,
+                    "target %d (%s), grasp at (%.3f, %.3f, %.3f) normal (%.2f, %.2f, %.2f) from "
+                    "%d points",
+                    target + 1, pile.models[target].name.c_str(), grasp.point.x(), grasp.point.y(),
+                    grasp.point.z(), grasp.normal.x(), grasp.normal.y(), grasp.normal.z(),
+                    grasp.pixels);
+      progress(p, o.piles, line);
+      pj["target"] = {{"index", target + 1}, {"class", pile.models[target].name}};
+      pj["grasp_point"] = {grasp.point.x(), grasp.point.y(), grasp.point.z()};
+      const Eigen::VectorXd q_grasp = approach->back();
+
+      // 4. Extraction methods, each executed in a fresh copy of the pile.
+      JointPlanner planner(robot.chain, robot.collision);
+      std::vector<std::pair<TriMesh, Eigen::Isometry3d>> obstacles;
+      for (size_t i = 0; i < pile.models.size(); ++i)
+        if (static_cast<int>(i) != target)
+          obstacles.emplace_back(pile.models[i].visual, pile.poses[i]);
+      planner.set_object_obstacles(obstacles);
+      planner.attach(pile.models[target].visual,
+                     robot.chain.fk(q_grasp).inverse() * pile.poses[target]);
+      const pilekit::Heightmap before =
+          heightmap_of(renderer, handles, pile.poses, target, T_W_Cs, hspec, o.width, o.height);
+      save_heightmap(prefix + "_before.png", before.height, 128, 128, 0.0f, 0.25f);
+      for (const std::string& method : methods) {
+        progress(p, o.piles, "extraction: " + method);
+        std::optional<JointPath> path;
+        std::string plan_failure = "no path";
+        clock.start("planning: " + method);
+        if (method == "naive") {
+          path = JointPath{q_grasp, robot.home};
+        } else if (method == "heuristic") {
+          path = cartesian_line(robot, q_grasp, Eigen::Vector3d(0, 0, 0.3));
+          if (!path) plan_failure = "no IK along the straight-up line";
+        } else {
+          // RRT-Connect to the heuristic's end pose. It starts from the shortest retreat along
+          // the grasp normal (2, 4, ... 10 cm) whose end is collision-free: at the grasp itself
+          // the object still touches its neighbours.
+          std::optional<JointPath> out;
+          for (double d = 0.02; d <= 0.1001; d += 0.02) {
+            out = cartesian_line(robot, q_grasp, d * grasp.normal);
+            if (out && planner.valid(out->back())) break;
+            out.reset();
+          }
+          Eigen::Isometry3d T_up = robot.chain.fk(q_grasp);
+          T_up.translation().z() += 0.3;
+          const auto q_up = out ? solve_ik(robot, T_up, &out->back(), true, 5) : std::nullopt;
+          if (!out) {
+            plan_failure = "no collision-free retreat within 10 cm";
+          } else if (!q_up) {
+            plan_failure = "no IK for the lifted pose";
+          } else if (!planner.valid(*q_up)) {
+            plan_failure = "goal (lifted pose) in collision";
+          } else {
+            const auto rrt = planner.plan(out->back(), *q_up, 1.0);
+            if (rrt) {
+              path = *out;
+              path->insert(path->end(), rrt->begin() + 1, rrt->end());
+            } else {
+              plan_failure = "RRT-Connect found no path in 1 s";
+            }
+          }
+        }
+        clock.stop();
+        ExecResult r;
+        if (!path) {
+          r.failure = plan_failure;
+          progress(p, o.piles, method + ": " + plan_failure);
+        } else {
+          clock.start("physics: execution");
+          r = execute(robot, pile, target, *path);
+          clock.stop();
+          std::vector<RgbdFrame> after_frames;
+          const pilekit::Heightmap after =
+              heightmap_of(renderer, handles, r.final_poses, target, T_W_Cs, hspec, o.width,
+                           o.height, &after_frames);
+          std::vector<uint8_t> changed(128 * 128);
+          const auto d = pilekit::heightmap_difference(
+              pilekit::image_view<const float>(before.height.data(), 128, 128),
+              pilekit::image_view<const float>(after.height.data(), 128, 128),
+              pilekit::image_view<const uint8_t>(hm.mask.data(), 128, 128), {}, 0.004, 0.01,
+              pilekit::image_view<uint8_t>(changed.data(), 128, 128));
+          save_heightmap(prefix + "_after_" + method + ".png", after.height, 128, 128, 0.0f, 0.25f);
+          std::vector<float> diff(128 * 128);
+          for (size_t i = 0; i < diff.size(); ++i)
+            diff[i] = std::abs(after.height[i] - before.height[i]) * (changed[i] ? 1.0f : 0.0f);
+          save_heightmap(prefix + "_difference_" + method + ".png", diff, 128, 128, 0.0f, 0.1f);
+          pj["methods"][method]["heightmap_changed_percent"] = d.changed_fraction_percent;
+          pj["methods"][method]["heightmap_changed_litres"] = d.volume_litres;
+          // Scene at the end of the method: objects as one coloured PLY.
+          std::vector<Eigen::Vector3f> V;
+          std::vector<Eigen::Vector3i> F;
+          std::vector<Eigen::Matrix<unsigned char, 3, 1>> C;
+          for (size_t i = 0; i < pile.models.size(); ++i) {
+            const int base = static_cast<int>(V.size());
+            for (const auto& v : pile.models[i].visual.vertices) {
+              V.push_back((r.final_poses[i].cast<float>() * v));
+              C.push_back((pile.models[i].color * 255.0f).cast<unsigned char>());
+            }
+            for (const auto& t : pile.models[i].visual.triangles)
+              F.push_back(t + Eigen::Vector3i::Constant(base));
+          }
+          pilekit_sim::write_ply(prefix + "_end_" + method + ".ply", V, F, C);
+        }
+        pj["methods"][method]["success"] = r.success;
+        if (!r.failure.empty()) pj["methods"][method]["failure"] = r.failure;
+        pj["methods"][method]["translation_sum_m"] = r.translation_sum;
+        pj["methods"][method]["max_velocity_sum_mps"] = r.max_velocity_sum;
+        pj["methods"][method]["path_length_rad"] = r.path_length;
+        results[method].push_back(r);
+      }
+      summary["piles"].push_back(pj);
+    }
+
+    // Table and summary.
+    std::printf("\n%-12s %8s %14s %16s %12s\n", "method", "success", "translation[m]",
+                "max velocity[m/s]", "path [rad]");
+    for (const std::string& m : methods) {
+      const auto& rs = results[m];
+      int ok = 0;
+      double tr = 0, vel = 0, len = 0;
+      for (const auto& r : rs) {
+        ok += r.success;
+        tr += r.translation_sum;
+        vel += r.max_velocity_sum;
+        len += r.path_length;
+      }
+      const double n = std::max<size_t>(1, rs.size());
+      std::printf("%-12s %5d/%-2zu %14.4f %16.4f %12.3f\n", m.c_str(), ok, rs.size(), tr / n,
+                  vel / n, len / n);
+      summary["methods"][m] = {{"success", ok},
+                               {"runs", rs.size()},
+                               {"mean_translation_sum_m", tr / n},
+                               {"mean_max_velocity_sum_mps", vel / n},
+                               {"mean_path_length_rad", len / n}};
+    }
+    std::printf("\nwall time per stage (all piles):\n");
+    for (const auto& [name, ms] : clock.totals()) {
+      std::printf("  %-28s %10.1f ms\n", name.c_str(), ms);
+      summary["stage_ms"][name] = ms;
+    }
+    double mean_decision = 0;
+    for (double d : decision_ms) mean_decision += d / decision_ms.size();
+    std::printf("perception + decision per pick (no physics, no planning): %.1f ms (mean of %zu)\n",
+                mean_decision, decision_ms.size());
+    summary["decision_ms_mean"] = mean_decision;
+    summary["not_included"] = {
+        "fusion, ICC/ICP pose refinement and the Q-network method are not wired in yet",
+        "instance masks are rendered ground truth: there is no learned detector"};
+    std::ofstream(o.out + "/summary.json") << summary.dump(2) << "\n";
+    std::printf("wrote %s/summary.json\n", o.out.c_str());
+    return 0;
+  } catch (const std::exception& e) {
+    std::cerr << "error: " << e.what() << "\n";
+    return 1;
+  }
+}
