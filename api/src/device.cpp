@@ -52,6 +52,14 @@ const char* to_string(Op op) noexcept {
       return "forward_kinematics";
     case Op::kInverseKinematics:
       return "inverse_kinematics";
+    case Op::kTsdfIntegrate:
+      return "tsdf_integrate";
+    case Op::kTsdfExtractMesh:
+      return "tsdf_extract_mesh";
+    case Op::kTsdfRaycast:
+      return "tsdf_raycast";
+    case Op::kTsdfSaveLoad:
+      return "tsdf_save_load";
   }
   return "unknown";
 }
@@ -68,6 +76,11 @@ bool supports(Op op, Device device) noexcept {
       return true;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
+      return false;
+    case Op::kTsdfIntegrate:  // TSDF volumes live in host memory only in this build (no CUDA
+    case Op::kTsdfExtractMesh:  // backend for them yet): see docs/tsdf.md
+    case Op::kTsdfRaycast:
+    case Op::kTsdfSaveLoad:
       return false;
   }
   return false;

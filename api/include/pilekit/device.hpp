@@ -55,6 +55,10 @@ enum class Op {
   kHeightmapDifference,
   kForwardKinematics,
   kInverseKinematics,
+  kTsdfIntegrate,    ///< TsdfVolume construction, integrate, deintegrate, reset, clear_box
+  kTsdfExtractMesh,  ///< TsdfVolume::extract_mesh
+  kTsdfRaycast,      ///< TsdfVolume::raycast
+  kTsdfSaveLoad,     ///< TsdfVolume::save / load
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

@@ -9,5 +9,6 @@
 #include "pilekit/error.hpp"
 #include "pilekit/heightmap.hpp"
 #include "pilekit/kinematics.hpp"
+#include "pilekit/tsdf.hpp"
 #include "pilekit/version.hpp"
 #include "pilekit/view.hpp"

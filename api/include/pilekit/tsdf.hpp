@@ -1,0 +1,191 @@
+#pragma once
+/// @file tsdf.hpp
+/// Truncated signed distance volume (KERNEL_SPEC section 2): projective TSDF fusion of depth
+/// frames with optional colour and per-voxel instance labels, de-integration, box clearing,
+/// marching-cubes meshing, ray-cast rendering, and crash-safe save/load.
+///
+/// Grid: origin o, voxel size s; voxel index i = floor((p - o) / s), voxel centre o + (i + 0.5) s
+/// (KERNEL_SPEC section 0). Voxels are grouped into blocks of 8 x 8 x 8. Two storages, same
+/// results bit for bit on the same inputs:
+///   - TsdfStorage::kDense: a bounded box [o, o + dims s) with dims rounded up to multiples of 8,
+///     allocated once;
+///   - TsdfStorage::kBlockSparse: unbounded, blocks allocated on first touch (hashed).
+///
+/// Integration of a frame (depth, optional colour and labels, intrinsics, T_W_C):
+///   1. every valid pixel marks the blocks its truncation band passes through (the ray sampled
+///      every half block between depths d - trunc and d + trunc);
+///   2. every voxel of a marked block is projected into the image (nearest pixel); with the
+///      measured depth d and the voxel's camera-frame point (x, y, z):
+///      sdf = d - z (SdfMode::kAlongZ) or (d - z) |(x, y, z)| / z (kAlongRay, the distance along
+///      the viewing ray); voxels with sdf < -truncation (hidden behind the surface) are skipped;
+///      tsdf = min(1, sdf / truncation) in [-1, 1];
+///   3. running average tsdf <- (tsdf w + tsdf_new) / (w + 1), w <- min(w + 1, max_weight);
+///      colour is averaged with the same weights; labels vote (same label: confidence + 1 up to
+///      the cap, another label: confidence - 1, replaced when it would reach 0).
+/// Invalid depth (0, 65535 for uint16; <= 0 / NaN / inf for float) and depths outside
+/// [min_depth, max_depth] are ignored. Arithmetic is float32 without FMA on every backend.
+///
+/// De-integration applies the inverse update (tsdf <- (tsdf w - tsdf_new) / (w - 1), w <- w - 1)
+/// to the same voxels. It is the exact inverse in real arithmetic while no voxel's weight hit the
+/// cap; in float32 it restores the tsdf and colour to within rounding (a few ulps per frame),
+/// the weight exactly, and a voxel whose weight returns to 0 is exactly (0, 0) again. Label
+/// confidences are restored exactly unless a label was replaced in between. Once a voxel's
+/// weight was capped, de-integration is only approximate (the cap loses information).
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "pilekit/camera.hpp"
+#include "pilekit/device.hpp"
+#include "pilekit/heightmap.hpp"  // DepthImage
+#include "pilekit/view.hpp"
+
+namespace pilekit {
+
+/// How voxels are stored.
+enum class TsdfStorage {
+  kDense,        ///< bounded box, allocated at construction
+  kBlockSparse,  ///< hashed 8^3 blocks, allocated on first touch, unbounded
+};
+
+/// Which distance the projective SDF measures.
+enum class SdfMode {
+  kAlongRay,  ///< along the viewing ray through the voxel (Open3D t::VoxelBlockGrid-like)
+  kAlongZ,    ///< along the camera z axis (KinectFusion, Open3D legacy pipelines)
+};
+
+/// Configuration of a TsdfVolume. Lengths in metres, world frame.
+struct TsdfConfig {
+  TsdfStorage storage = TsdfStorage::kBlockSparse;
+  double voxel_size = 0.005;  ///< voxel edge s [m], in [1e-5, 100]
+  double truncation = 0.04;   ///< truncation distance [m], > 0 (ReorientBot: 0.04 at 5 mm)
+  double max_weight = 255.0;  ///< weight cap, in [1, 65535]
+  SdfMode sdf_mode = SdfMode::kAlongRay;
+  Eigen::Vector3d origin = Eigen::Vector3d::Zero();  ///< grid origin o (dense: min corner)
+  std::array<int, 3> dims = {256, 256, 256};  ///< dense only: voxels per axis (rounded up to 8)
+  bool with_color = false;                    ///< keep an RGB average per voxel (12 bytes)
+  bool with_labels = false;                   ///< keep an instance label + confidence (4 bytes)
+  int num_labels = 0;  ///< with_labels: labels in frames must be < num_labels (<= 65536)
+  double min_depth = 0.0;   ///< measured depths below are ignored [m]
+  double max_depth = 10.0;  ///< measured depths above are ignored [m]
+  /// Largest voxel memory the volume may hold [bytes]; a dense volume above it is refused at
+  /// construction, a sparse volume refuses (with no change) an integrate that would grow past it.
+  std::size_t memory_cap_bytes = std::size_t{4} << 30;
+  Device device = Device::cpu();
+};
+
+/// One frame to integrate. Optional images (colour rows x cols x 3 uint8 RGB, labels rows x cols
+/// uint16) must match the depth image's size; leave them empty when not used.
+struct TsdfFrame {
+  DepthImage depth;
+  TensorView<const std::uint8_t, 3> color;
+  ImageView<const std::uint16_t> labels;
+  CameraIntrinsics intrinsics;
+  Transform T_W_C = Transform::Identity();
+};
+
+/// Value of one voxel (host copy).
+struct TsdfVoxelValue {
+  float tsdf = 0, weight = 0;
+  float r = 0, g = 0, b = 0;
+  std::uint16_t label = 0, confidence = 0;
+};
+
+/// Triangle mesh in the world frame. Triangles wind counter-clockwise seen from the free side
+/// (tsdf > 0); normals point to the free side.
+struct TsdfMesh {
+  std::vector<float> vertices;          ///< 3 per vertex [m]
+  std::vector<float> normals;           ///< 3 per vertex, unit
+  std::vector<std::uint8_t> colors;     ///< 3 per vertex (with_color), else empty
+  std::vector<std::uint16_t> labels;    ///< 1 per vertex (with_labels), else empty
+  std::vector<std::int32_t> triangles;  ///< 3 vertex indices per triangle
+  std::size_t vertex_count() const { return vertices.size() / 3; }
+  std::size_t triangle_count() const { return triangles.size() / 3; }
+};
+
+/// Ray-cast images of a volume (host, row-major rows x cols).
+struct TsdfRendering {
+  int rows = 0, cols = 0;
+  std::vector<float> depth;           ///< camera z of the surface [m], 0 where no surface
+  std::vector<float> normals;         ///< 3 per pixel, world frame, 0 where no surface
+  std::vector<std::uint8_t> colors;   ///< 3 per pixel (with_color), else empty
+  std::vector<std::uint16_t> labels;  ///< 1 per pixel (with_labels), else empty
+};
+
+/// A TSDF volume on one device. Move-only. Every operation validates all arguments first and
+/// throws pilekit::Error leaving the volume unchanged.
+class TsdfVolume {
+ public:
+  /// Allocates (dense) or prepares (sparse) a volume. Throws kInvalidArgument for a bad config
+  /// (naming the field) and kResourceLimit when a dense volume exceeds config.memory_cap_bytes.
+  explicit TsdfVolume(const TsdfConfig& config);
+  ~TsdfVolume();
+  TsdfVolume(TsdfVolume&&) noexcept;
+  TsdfVolume& operator=(TsdfVolume&&) noexcept;
+  TsdfVolume(const TsdfVolume&) = delete;
+  TsdfVolume& operator=(const TsdfVolume&) = delete;
+
+  /// Bytes of voxel data per voxel for a configuration: 8 (tsdf + weight as float32) + 12
+  /// (colour) + 4 (label + confidence as uint16).
+  static std::size_t bytes_per_voxel(const TsdfConfig& config);
+  std::size_t bytes_per_voxel() const;
+  /// The configuration (dims as rounded up).
+  const TsdfConfig& config() const;
+  /// Voxel bytes held now (allocated blocks x 512 x bytes_per_voxel).
+  std::size_t memory_bytes() const;
+  /// Allocated blocks (dense: all of them).
+  std::int64_t block_count() const;
+
+  /// Fuses one frame (see the file comment for the exact update). Throws, leaving the volume
+  /// unchanged, for: bad views or sizes (colour/labels not matching the depth), labels >=
+  /// num_labels, non-finite or non-rigid T_W_C, bad intrinsics, colour/labels given to a volume
+  /// without them (kInvalidArgument), sparse growth past the memory cap (kResourceLimit).
+  void integrate(const TsdfFrame& frame);
+  /// Removes a frame integrated before, with the same inputs (see the file comment).
+  void deintegrate(const TsdfFrame& frame);
+  /// Sets every voxel to its initial state (weight 0); a sparse volume frees its blocks.
+  void reset();
+  /// Sets every voxel whose centre lies in the closed box [lo, hi] to its initial state. Blocks
+  /// stay allocated.
+  void clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi);
+
+  /// The voxel with global index i; false (and *out untouched) when it is not allocated.
+  bool voxel(const Eigen::Vector3i& index, TsdfVoxelValue* out) const;
+
+  /// Marching cubes on the tsdf zero level over cells whose 8 corner voxels (voxel centres) all
+  /// have weight > 0. Vertices on shared cell edges are shared; vertex colour is interpolated
+  /// along the edge, the label is that of the nearer end; normals are area-weighted face normals.
+  /// Output order is deterministic (blocks by coordinates).
+  TsdfMesh extract_mesh() const;
+
+  /// Renders the surface (first + to - crossing of the trilinearly interpolated tsdf) seen by a
+  /// camera of `rows` x `cols` pixels with `intrinsics` at T_W_C, between depths min_depth and
+  /// max_depth [m] along each pixel's ray.
+  TsdfRendering raycast(const CameraIntrinsics& intrinsics, const Transform& T_W_C, int rows,
+                        int cols, double min_depth = 0.1, double max_depth = 5.0) const;
+
+  /// Writes the volume to `path`: versioned header, voxel payload, CRC-32 of everything before
+  /// it. Written to a temporary file in the same directory, flushed, then renamed over `path`, so
+  /// a crash leaves either the old or the new file. Throws kIoError.
+  void save(const std::string& path) const;
+  /// Reads a file written by save(). Throws kIoError (unreadable) or kParseError (not a pilekit
+  /// TSDF file, unsupported version, truncated, checksum mismatch, inconsistent header), and
+  /// kResourceLimit when the volume would exceed `memory_cap_bytes`.
+  static TsdfVolume load(const std::string& path, Device device = Device::cpu(),
+                         std::size_t memory_cap_bytes = std::size_t{4} << 30);
+  /// Same from bytes in memory (what load() reads).
+  static TsdfVolume load_from_memory(const void* data, std::size_t size,
+                                     Device device = Device::cpu(),
+                                     std::size_t memory_cap_bytes = std::size_t{4} << 30);
+
+  struct Impl;
+
+ private:
+  explicit TsdfVolume(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace pilekit

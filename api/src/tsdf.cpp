@@ -1,0 +1,326 @@
+// TsdfVolume: validate every argument, convert to float32 kernel parameters, run the backend.
+#include "pilekit/tsdf.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <new>
+
+#include "api/src/tsdf_impl.hpp"
+#include "api/src/validate.hpp"
+
+namespace pilekit {
+
+using detail::fail;
+using detail::str;
+
+namespace detail {
+
+std::size_t tsdf_dense_bytes(const TsdfConfig& c) {
+  return static_cast<std::size_t>(c.dims[0]) * c.dims[1] * c.dims[2] *
+         TsdfVolume::bytes_per_voxel(c);
+}
+
+TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
+  TsdfConfig c = in;
+  auto bad = [&](const std::string& msg) { fail(code, "config." + msg); };
+  if (!(std::isfinite(c.voxel_size) && c.voxel_size >= 1e-5 && c.voxel_size <= 100))
+    bad("voxel_size must be in [1e-5, 100] m, got " + str(c.voxel_size));
+  if (!(std::isfinite(c.truncation) && c.truncation > 0 && c.truncation <= 1e4))
+    bad("truncation must be finite and > 0, got " + str(c.truncation));
+  if (!(std::isfinite(c.max_weight) && c.max_weight >= 1 && c.max_weight <= 65535))
+    bad("max_weight must be in [1, 65535], got " + str(c.max_weight));
+  for (int a = 0; a < 3; ++a)
+    if (!(std::isfinite(c.origin[a]) && std::fabs(c.origin[a]) <= 1e6))
+      bad("origin must be finite with |o| <= 1e6 m");
+  if (c.sdf_mode != SdfMode::kAlongRay && c.sdf_mode != SdfMode::kAlongZ) bad("sdf_mode is invalid");
+  if (c.storage != TsdfStorage::kDense && c.storage != TsdfStorage::kBlockSparse)
+    bad("storage is invalid");
+  if (!(std::isfinite(c.min_depth) && c.min_depth >= 0))
+    bad("min_depth must be finite and >= 0, got " + str(c.min_depth));
+  if (!(std::isfinite(c.max_depth) && c.max_depth > c.min_depth && c.max_depth <= 1e4))
+    bad("max_depth must be finite, > min_depth and <= 1e4, got " + str(c.max_depth));
+  if (c.with_labels && !(c.num_labels >= 1 && c.num_labels <= 65536))
+    bad("num_labels must be in [1, 65536] with labels, got " + str(c.num_labels));
+  if (!c.with_labels) c.num_labels = 0;
+  if (c.memory_cap_bytes == 0) bad("memory_cap_bytes must be > 0");
+  if (c.storage == TsdfStorage::kDense) {
+    double vox = 1;
+    for (int a = 0; a < 3; ++a) {
+      if (!(c.dims[a] >= 1 && c.dims[a] <= (1 << 20)))
+        bad("dims[" + str(a) + "] must be in [1, 2^20], got " + str(c.dims[a]));
+      c.dims[a] = (c.dims[a] + 7) / 8 * 8;
+      vox *= c.dims[a];
+    }
+    const double bytes = vox * static_cast<double>(TsdfVolume::bytes_per_voxel(c));
+    if (bytes > static_cast<double>(c.memory_cap_bytes))
+      fail(code == ErrorCode::kInvalidArgument ? ErrorCode::kResourceLimit : code,
+           "config.dims " + str(c.dims[0]) + " x " + str(c.dims[1]) + " x " + str(c.dims[2]) +
+               " need " + str(bytes) + " bytes, more than config.memory_cap_bytes = " +
+               str(c.memory_cap_bytes));
+    for (int a = 0; a < 3; ++a)
+      if (std::fabs(c.origin[a]) + c.dims[a] * c.voxel_size > 1e6)
+        bad("the dense box must lie within |x| <= 1e6 m");
+  }
+  return c;
+}
+
+kernels::TsdfGridParams tsdf_grid_params(const TsdfConfig& c) {
+  kernels::TsdfGridParams g{};
+  for (int a = 0; a < 3; ++a) g.origin[a] = static_cast<float>(c.origin[a]);
+  g.voxel_size = static_cast<float>(c.voxel_size);
+  g.inv_voxel = static_cast<float>(1.0 / c.voxel_size);
+  g.truncation = static_cast<float>(c.truncation);
+  return g;
+}
+
+}  // namespace detail
+
+namespace {
+
+void check_camera_pose(const Transform& T, const std::string& name) {
+  detail::check_rigid(T, name);
+  if (!(T.translation().cwiseAbs().maxCoeff() <= 1e6))
+    fail(ErrorCode::kInvalidArgument, name + " translation must satisfy |t| <= 1e6 m");
+}
+
+// Validates a frame against the volume; returns the kernel parameters.
+kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame& f) {
+  const TsdfConfig& c = v.config;
+  const bool has_u16 = !f.depth.u16.empty(), has_f32 = !f.depth.f32.empty();
+  if (has_u16 == has_f32)
+    fail(has_u16 ? ErrorCode::kInvalidArgument : ErrorCode::kNullPointer,
+         "frame.depth must hold exactly one of a uint16 or a float32 image");
+  std::int64_t rows, cols;
+  if (has_u16) {
+    detail::check_view(f.depth.u16, "frame.depth");
+    detail::check_device(f.depth.u16, c.device, "frame.depth");
+    if (f.depth.u16.strides[1] != 1) fail(ErrorCode::kBadStride, "frame.depth needs strides[1] == 1");
+    detail::check_positive(f.depth.depth_scale, "frame.depth.depth_scale");
+    if (!(f.depth.depth_scale >= 1e-9 && f.depth.depth_scale <= 1e3))
+      fail(ErrorCode::kInvalidArgument, "frame.depth.depth_scale must be in [1e-9, 1e3]");
+    rows = f.depth.u16.shape[0];
+    cols = f.depth.u16.shape[1];
+  } else {
+    detail::check_view(f.depth.f32, "frame.depth");
+    detail::check_device(f.depth.f32, c.device, "frame.depth");
+    if (f.depth.f32.strides[1] != 1) fail(ErrorCode::kBadStride, "frame.depth needs strides[1] == 1");
+    rows = f.depth.f32.shape[0];
+    cols = f.depth.f32.shape[1];
+  }
+  if (rows > 65535 || cols > 65535)
+    fail(ErrorCode::kResourceLimit, "frame.depth is larger than 65535 x 65535");
+  if (!f.color.empty()) {
+    if (!c.with_color)
+      fail(ErrorCode::kInvalidArgument,
+           "frame.color given but the volume has no colour (config.with_color = false)");
+    detail::check_view(f.color, "frame.color");
+    detail::check_device(f.color, c.device, "frame.color");
+    if (f.color.shape[0] != rows || f.color.shape[1] != cols || f.color.shape[2] != 3)
+      fail(ErrorCode::kShapeMismatch, "frame.color is " + str(f.color.shape[0]) + " x " +
+                                          str(f.color.shape[1]) + " x " + str(f.color.shape[2]) +
+                                          ", expected " + str(rows) + " x " + str(cols) + " x 3");
+  }
+  if (!f.labels.empty()) {
+    if (!c.with_labels)
+      fail(ErrorCode::kInvalidArgument,
+           "frame.labels given but the volume has no labels (config.with_labels = false)");
+    detail::check_view(f.labels, "frame.labels");
+    detail::check_device(f.labels, c.device, "frame.labels");
+    detail::check_shape(f.labels, rows, cols, "frame.labels");
+    if (f.labels.strides[1] != 1) fail(ErrorCode::kBadStride, "frame.labels needs strides[1] == 1");
+    std::uint16_t max_label = 0;
+    for (std::int64_t r = 0; r < rows; ++r) {
+      const std::uint16_t* row = f.labels.data + r * f.labels.strides[0];
+      for (std::int64_t u = 0; u < cols; ++u) max_label = std::max(max_label, row[u]);
+    }
+    if (max_label >= c.num_labels)
+      fail(ErrorCode::kInvalidArgument, "frame.labels holds label " + str(max_label) +
+                                            ", not below config.num_labels = " +
+                                            str(c.num_labels));
+  }
+  detail::check_intrinsics(f.intrinsics, "frame.intrinsics");
+  for (double k : {f.intrinsics.fx, f.intrinsics.fy})
+    if (!(k >= 1e-6 && k <= 1e8))
+      fail(ErrorCode::kInvalidArgument, "frame.intrinsics.fx/fy must be in [1e-6, 1e8]");
+  for (double k : {f.intrinsics.cx, f.intrinsics.cy})
+    if (!(std::fabs(k) <= 1e8))
+      fail(ErrorCode::kInvalidArgument, "frame.intrinsics.cx/cy must satisfy |c| <= 1e8");
+  check_camera_pose(f.T_W_C, "frame.T_W_C");
+
+  kernels::TsdfFrameParams p{};
+  p.fx = static_cast<float>(f.intrinsics.fx);
+  p.fy = static_cast<float>(f.intrinsics.fy);
+  p.cx = static_cast<float>(f.intrinsics.cx);
+  p.cy = static_cast<float>(f.intrinsics.cy);
+  p.depth_scale = static_cast<float>(f.depth.depth_scale);
+  const Eigen::Matrix3d R = f.T_W_C.linear();
+  const Eigen::Vector3d t = f.T_W_C.translation();
+  const Eigen::Matrix3d Rt = R.transpose();
+  const Eigen::Vector3d tc = -(Rt * t);
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) {
+      p.r_wc[3 * i + j] = static_cast<float>(R(i, j));
+      p.r_cw[3 * i + j] = static_cast<float>(Rt(i, j));
+    }
+    p.t_wc[i] = static_cast<float>(t[i]);
+    p.t_cw[i] = static_cast<float>(tc[i]);
+    p.origin[i] = static_cast<float>(c.origin[i]);
+  }
+  p.rows = static_cast<int>(rows);
+  p.cols = static_cast<int>(cols);
+  p.voxel_size = static_cast<float>(c.voxel_size);
+  p.inv_voxel = static_cast<float>(1.0 / c.voxel_size);
+  p.inv_block = static_cast<float>(1.0 / (8.0 * c.voxel_size));
+  p.truncation = static_cast<float>(c.truncation);
+  p.inv_truncation = static_cast<float>(1.0 / c.truncation);
+  p.max_weight = static_cast<float>(c.max_weight);
+  p.min_depth = static_cast<float>(c.min_depth);
+  p.max_depth = static_cast<float>(c.max_depth);
+  p.along_ray = c.sdf_mode == SdfMode::kAlongRay ? 1 : 0;
+  return p;
+}
+
+std::size_t sparse_bytes_for(const TsdfVolume::Impl& v, std::size_t blocks) {
+  const std::size_t chunk = v.store.chunk_blocks();
+  const std::size_t cap_blocks = (blocks + chunk - 1) / chunk * chunk;
+  return cap_blocks * kernels::kTsdfBlockVoxels * TsdfVolume::bytes_per_voxel(v.config);
+}
+
+}  // namespace
+
+TsdfVolume::TsdfVolume(const TsdfConfig& config) {
+  const TsdfConfig c = detail::check_tsdf_config(config);
+  detail::check_device_usable(Op::kTsdfIntegrate, c.device, "config.device");
+  auto impl = std::make_unique<Impl>();
+  impl->config = c;
+  const int nb[3] = {c.dims[0] / 8, c.dims[1] / 8, c.dims[2] / 8};
+  try {
+    impl->store.init(c.storage == TsdfStorage::kDense, nb, c.with_color, c.with_labels);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "allocating the dense TSDF volume failed");
+  }
+  impl_ = std::move(impl);
+}
+
+TsdfVolume::TsdfVolume(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+TsdfVolume::~TsdfVolume() = default;
+TsdfVolume::TsdfVolume(TsdfVolume&&) noexcept = default;
+TsdfVolume& TsdfVolume::operator=(TsdfVolume&&) noexcept = default;
+
+std::size_t TsdfVolume::bytes_per_voxel(const TsdfConfig& c) {
+  return sizeof(kernels::TsdfVoxel) + (c.with_color ? sizeof(kernels::TsdfColor) : 0) +
+         (c.with_labels ? sizeof(kernels::TsdfLabel) : 0);
+}
+std::size_t TsdfVolume::bytes_per_voxel() const { return bytes_per_voxel(impl_->config); }
+const TsdfConfig& TsdfVolume::config() const { return impl_->config; }
+std::size_t TsdfVolume::memory_bytes() const {
+  return impl_->store.capacity_blocks() * kernels::kTsdfBlockVoxels * bytes_per_voxel();
+}
+std::int64_t TsdfVolume::block_count() const { return impl_->store.block_count(); }
+
+namespace {
+void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
+  const kernels::TsdfFrameParams p = check_frame(v, frame);
+  const std::vector<std::uint64_t> keys = cpu::tsdf_touched_blocks(v.store, p, frame);
+  if (sign > 0 && !v.store.dense) {
+    const std::int64_t missing = cpu::tsdf_count_missing(v.store, keys);
+    if (missing > 0) {
+      const std::size_t total = static_cast<std::size_t>(v.store.block_count() + missing);
+      const std::size_t need = sparse_bytes_for(v, total);
+      if (need > v.config.memory_cap_bytes || total > (std::size_t{1} << 31) - 1)
+        fail(ErrorCode::kResourceLimit,
+             "integrate would grow the sparse volume to " + str(total) + " blocks (" + str(need) +
+                 " bytes), more than config.memory_cap_bytes = " +
+                 str(v.config.memory_cap_bytes) + "; the volume is unchanged");
+      try {
+        cpu::tsdf_allocate(v.store, keys);
+      } catch (const std::bad_alloc&) {
+        fail(ErrorCode::kOutOfMemory, "allocating TSDF blocks failed");
+      }
+    }
+  }
+  cpu::tsdf_update(v.store, p, frame, keys, sign);
+}
+}  // namespace
+
+void TsdfVolume::integrate(const TsdfFrame& frame) { integrate_impl(*impl_, frame, 1); }
+void TsdfVolume::deintegrate(const TsdfFrame& frame) { integrate_impl(*impl_, frame, -1); }
+
+void TsdfVolume::reset() {
+  const TsdfConfig& c = impl_->config;
+  if (c.storage == TsdfStorage::kDense) {
+    const std::int64_t n = impl_->store.block_count();
+    for (std::int64_t id = 0; id < n; ++id) {
+      kernels::TsdfBlockRef r = impl_->store.ref(id);
+      std::fill(r.tsdf, r.tsdf + kernels::kTsdfBlockVoxels, kernels::TsdfVoxel{0, 0});
+      if (r.color) std::fill(r.color, r.color + kernels::kTsdfBlockVoxels, kernels::TsdfColor{0, 0, 0});
+      if (r.label) std::fill(r.label, r.label + kernels::kTsdfBlockVoxels, kernels::TsdfLabel{0, 0});
+    }
+  } else {
+    const int nb[3] = {0, 0, 0};
+    impl_->store.init(false, nb, c.with_color, c.with_labels);
+  }
+}
+
+void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi) {
+  for (int a = 0; a < 3; ++a) {
+    if (!std::isfinite(lo[a]) || !std::isfinite(hi[a]))
+      fail(ErrorCode::kInvalidArgument, "clear_box: lo and hi must be finite");
+    if (!(lo[a] <= hi[a])) fail(ErrorCode::kInvalidArgument, "clear_box: need lo <= hi per axis");
+  }
+  const float l[3] = {static_cast<float>(lo[0]), static_cast<float>(lo[1]),
+                      static_cast<float>(lo[2])};
+  const float h[3] = {static_cast<float>(hi[0]), static_cast<float>(hi[1]),
+                      static_cast<float>(hi[2])};
+  cpu::tsdf_clear_box(impl_->store, detail::tsdf_grid_params(impl_->config), l, h);
+}
+
+bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {
+  if (out == nullptr) fail(ErrorCode::kNullPointer, "voxel: out is null");
+  const int bx = i[0] >> 3, by = i[1] >> 3, bz = i[2] >> 3;
+  const std::int64_t id = impl_->store.find(bx, by, bz);
+  if (id < 0) return false;
+  const int l = ((i[0] & 7) << 6) | ((i[1] & 7) << 3) | (i[2] & 7);
+  const cpu::TsdfStore& s = impl_->store;
+  const kernels::TsdfVoxel& v = s.tsdf.block(static_cast<std::size_t>(id))[l];
+  TsdfVoxelValue r;
+  r.tsdf = v.tsdf;
+  r.weight = v.weight;
+  if (s.with_color) {
+    const kernels::TsdfColor& c = s.color.block(static_cast<std::size_t>(id))[l];
+    r.r = c.r;
+    r.g = c.g;
+    r.b = c.b;
+  }
+  if (s.with_labels) {
+    const kernels::TsdfLabel& lb = s.label.block(static_cast<std::size_t>(id))[l];
+    r.label = lb.label;
+    r.confidence = lb.confidence;
+  }
+  *out = r;
+  return true;
+}
+
+TsdfMesh TsdfVolume::extract_mesh() const {
+  return cpu::tsdf_extract_mesh(impl_->store, detail::tsdf_grid_params(impl_->config));
+}
+
+TsdfRendering TsdfVolume::raycast(const CameraIntrinsics& K, const Transform& T_W_C, int rows,
+                                  int cols, double min_depth, double max_depth) const {
+  detail::check_intrinsics(K, "intrinsics");
+  check_camera_pose(T_W_C, "T_W_C");
+  if (rows < 1 || cols < 1 || rows > 65535 || cols > 65535)
+    fail(ErrorCode::kInvalidArgument, "rows and cols must be in [1, 65535]");
+  if (!(std::isfinite(min_depth) && min_depth >= 0 && std::isfinite(max_depth) &&
+        max_depth > min_depth && max_depth <= 1e4))
+    fail(ErrorCode::kInvalidArgument, "need 0 <= min_depth < max_depth <= 1e4");
+  float r[9], t[3];
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) r[3 * i + j] = static_cast<float>(T_W_C.linear()(i, j));
+    t[i] = static_cast<float>(T_W_C.translation()[i]);
+  }
+  return cpu::tsdf_raycast(impl_->store, detail::tsdf_grid_params(impl_->config), K, r, t, rows,
+                           cols, static_cast<float>(min_depth), static_cast<float>(max_depth));
+}
+
+}  // namespace pilekit

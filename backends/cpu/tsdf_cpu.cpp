@@ -1,0 +1,495 @@
+// CPU backend of the TSDF volume: oneTBB over pixels (block marking), blocks (integration,
+// meshing) and pixels (ray casting); the per-voxel math is kernels/tsdf.hpp.
+#include "backends/cpu/tsdf_cpu.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "backends/cpu/parallel_for.hpp"
+#include "kernels/marching_cubes.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+using kernels::kTsdfBlockVoxels;
+using kernels::TsdfBlockRef;
+using kernels::TsdfColor;
+using kernels::TsdfLabel;
+using kernels::TsdfVoxel;
+
+namespace {
+constexpr std::size_t kSparseChunkBlocks = 64;
+
+int chunk_count(std::int64_t n) {
+  return static_cast<int>(std::max<std::int64_t>(
+      1, std::min<std::int64_t>(n, static_cast<std::int64_t>(thread_count()) * 8)));
+}
+}  // namespace
+
+void TsdfStore::init(bool dense_storage, const int dims_blocks[3], bool color_on,
+                     bool labels_on) {
+  dense = dense_storage;
+  with_color = color_on;
+  with_labels = labels_on;
+  hash.clear();
+  keys.clear();
+  std::size_t n = 0, chunk = kSparseChunkBlocks;
+  if (dense) {
+    for (int a = 0; a < 3; ++a) nb[a] = dims_blocks[a];
+    n = static_cast<std::size_t>(nb[0]) * nb[1] * nb[2];
+    chunk = std::max<std::size_t>(n, 1);
+  }
+  tsdf = BlockPool<TsdfVoxel>(kTsdfBlockVoxels, chunk);
+  color = BlockPool<TsdfColor>(kTsdfBlockVoxels, chunk);
+  label = BlockPool<TsdfLabel>(kTsdfBlockVoxels, chunk);
+  if (dense) {
+    tsdf.resize(n);
+    if (with_color) color.resize(n);
+    if (with_labels) label.resize(n);
+    keys.resize(n);
+    for (int x = 0; x < nb[0]; ++x)
+      for (int y = 0; y < nb[1]; ++y)
+        for (int z = 0; z < nb[2]; ++z)
+          keys[(static_cast<std::size_t>(x) * nb[1] + y) * nb[2] + z] =
+              kernels::tsdf_block_key(x, y, z);
+  }
+}
+
+std::int64_t TsdfStore::find(int bx, int by, int bz) const {
+  if (dense) {
+    if (bx < 0 || by < 0 || bz < 0 || bx >= nb[0] || by >= nb[1] || bz >= nb[2]) return -1;
+    return (static_cast<std::int64_t>(bx) * nb[1] + by) * nb[2] + bz;
+  }
+  if (bx < -kernels::kTsdfBlockLimit || bx >= kernels::kTsdfBlockLimit ||
+      by < -kernels::kTsdfBlockLimit || by >= kernels::kTsdfBlockLimit ||
+      bz < -kernels::kTsdfBlockLimit || bz >= kernels::kTsdfBlockLimit)
+    return -1;
+  return hash.find(kernels::tsdf_block_key(bx, by, bz));
+}
+
+TsdfBlockRef TsdfStore::ref(std::int64_t id) {
+  TsdfBlockRef r;
+  r.tsdf = tsdf.block(static_cast<std::size_t>(id));
+  r.color = with_color ? color.block(static_cast<std::size_t>(id)) : nullptr;
+  r.label = with_labels ? label.block(static_cast<std::size_t>(id)) : nullptr;
+  kernels::tsdf_key_to_block(keys[static_cast<std::size_t>(id)], r.b);
+  return r;
+}
+
+namespace {
+
+template <typename DepthT>
+std::vector<std::uint64_t> touched_blocks(const TsdfStore& store,
+                                          const kernels::TsdfFrameParams& p,
+                                          ImageView<const DepthT> depth) {
+  const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
+  const int chunks = chunk_count(rows);
+  std::vector<std::vector<std::uint64_t>> parts(chunks);
+  parallel_chunks(rows, chunks, [&](int c, std::int64_t r0, std::int64_t r1) {
+    constexpr int kCache = 1024;
+    std::uint64_t cache[kCache];
+    std::fill(cache, cache + kCache, BlockHash::kEmpty);
+    std::vector<std::uint64_t>& out = parts[c];
+    for (std::int64_t v = r0; v < r1; ++v) {
+      const DepthT* row = depth.data + v * depth.strides[0];
+      for (std::int64_t u = 0; u < cols; ++u) {
+        const float d = kernels::tsdf_depth_value(row[u], p.depth_scale);
+        if (d == 0.0f || !(d >= p.min_depth && d <= p.max_depth)) continue;
+        kernels::tsdf_pixel_blocks(p, static_cast<int>(u), static_cast<int>(v), d,
+                                   [&](int bx, int by, int bz) {
+                                     if (store.dense &&
+                                         (bx < 0 || by < 0 || bz < 0 || bx >= store.nb[0] ||
+                                          by >= store.nb[1] || bz >= store.nb[2]))
+                                       return;
+                                     const std::uint64_t k = kernels::tsdf_block_key(bx, by, bz);
+                                     const std::size_t slot =
+                                         static_cast<std::size_t>((k * 0x9E3779B97F4A7C15ull) >>
+                                                                  54) &
+                                         (kCache - 1);
+                                     if (cache[slot] == k) return;
+                                     cache[slot] = k;
+                                     out.push_back(k);
+                                   });
+      }
+    }
+  });
+  std::size_t total = 0;
+  for (const auto& v : parts) total += v.size();
+  std::vector<std::uint64_t> keys;
+  keys.reserve(total);
+  for (const auto& v : parts) keys.insert(keys.end(), v.begin(), v.end());
+  std::sort(keys.begin(), keys.end());
+  keys.erase(std::unique(keys.begin(), keys.end()), keys.end());
+  return keys;
+}
+
+template <typename DepthT>
+kernels::TsdfFrameData<DepthT> frame_data(const TsdfFrame& f, ImageView<const DepthT> depth) {
+  kernels::TsdfFrameData<DepthT> d{};
+  d.depth = depth.data;
+  d.depth_stride = depth.strides[0];
+  if (!f.color.empty()) {
+    d.color = f.color.data;
+    d.color_stride_row = f.color.strides[0];
+    d.color_stride_col = f.color.strides[1];
+    d.color_stride_ch = f.color.strides[2];
+  }
+  if (!f.labels.empty()) {
+    d.labels = f.labels.data;
+    d.labels_stride = f.labels.strides[0];
+  }
+  return d;
+}
+
+template <typename DepthT>
+void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
+            ImageView<const DepthT> depth, const std::vector<std::uint64_t>& keys, int sign) {
+  std::vector<TsdfBlockRef> refs;
+  refs.reserve(keys.size());
+  for (std::uint64_t k : keys) {
+    int b[3];
+    kernels::tsdf_key_to_block(k, b);
+    const std::int64_t id = store.find(b[0], b[1], b[2]);
+    if (id >= 0) refs.push_back(store.ref(id));
+  }
+  const kernels::TsdfFrameData<DepthT> fd = frame_data(f, depth);
+  parallel_for(
+      static_cast<std::int64_t>(refs.size()),
+      [&](std::int64_t i) {
+        const TsdfBlockRef& r = refs[static_cast<std::size_t>(i)];
+        for (int l = 0; l < kTsdfBlockVoxels; ++l) kernels::tsdf_update_voxel(p, fd, r, l, sign);
+      },
+      4);
+}
+
+// Voxel lookup by global index for the read kernels; caches the last block.
+struct StoreAccessor {
+  const TsdfStore* s;
+  mutable int cb[3] = {0x7fffffff, 0, 0};
+  mutable const TsdfVoxel* cp = nullptr;
+  const TsdfVoxel* voxel(int ix, int iy, int iz) const {
+    const int bx = ix >> 3, by = iy >> 3, bz = iz >> 3;
+    if (bx != cb[0] || by != cb[1] || bz != cb[2]) {
+      const std::int64_t id = s->find(bx, by, bz);
+      cp = id < 0 ? nullptr : s->tsdf.block(static_cast<std::size_t>(id));
+      cb[0] = bx;
+      cb[1] = by;
+      cb[2] = bz;
+    }
+    return cp == nullptr ? nullptr : cp + ((ix & 7) << 6) + ((iy & 7) << 3) + (iz & 7);
+  }
+  std::int64_t block_id(int ix, int iy, int iz) const { return s->find(ix >> 3, iy >> 3, iz >> 3); }
+};
+
+const kernels::McTable& mc_table() {
+  static const kernels::McTable table = [] {
+    kernels::McTable t;
+    kernels::mc_build_table(&t);
+    return t;
+  }();
+  return table;
+}
+
+int local_index(int lx, int ly, int lz) { return (lx << 6) | (ly << 3) | lz; }
+
+}  // namespace
+
+std::vector<std::uint64_t> tsdf_touched_blocks(const TsdfStore& store,
+                                               const kernels::TsdfFrameParams& p,
+                                               const TsdfFrame& frame) {
+  if (!frame.depth.u16.empty()) return touched_blocks(store, p, frame.depth.u16);
+  return touched_blocks(store, p, frame.depth.f32);
+}
+
+std::int64_t tsdf_count_missing(const TsdfStore& store, const std::vector<std::uint64_t>& keys) {
+  if (store.dense) return 0;
+  std::int64_t n = 0;
+  for (std::uint64_t k : keys) n += store.hash.find(k) < 0;
+  return n;
+}
+
+void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys) {
+  if (store.dense) return;
+  std::size_t n = store.keys.size();
+  std::vector<std::uint64_t> fresh;
+  for (std::uint64_t k : keys)
+    if (store.hash.find(k) < 0) fresh.push_back(k);
+  if (fresh.empty()) return;
+  const std::size_t total = n + fresh.size();
+  // allocate everything first so that a failed allocation leaves the index unchanged
+  store.keys.reserve(total);
+  store.hash.reserve(total);
+  store.tsdf.resize(total);
+  if (store.with_color) store.color.resize(total);
+  if (store.with_labels) store.label.resize(total);
+  for (std::uint64_t k : fresh) {
+    store.hash.insert(k, static_cast<std::int32_t>(n++));
+    store.keys.push_back(k);
+  }
+}
+
+void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,
+                 const std::vector<std::uint64_t>& keys, int sign) {
+  if (!frame.depth.u16.empty())
+    update(store, p, frame, frame.depth.u16, keys, sign);
+  else
+    update(store, p, frame, frame.depth.f32, keys, sign);
+}
+
+void tsdf_clear_box(TsdfStore& store, const kernels::TsdfGridParams& g, const float lo[3],
+                    const float hi[3]) {
+  parallel_for(
+      store.block_count(),
+      [&](std::int64_t id) {
+        TsdfBlockRef r = store.ref(id);
+        for (int l = 0; l < kTsdfBlockVoxels; ++l) {
+          const int ix = r.b[0] * 8 + (l >> 6), iy = r.b[1] * 8 + ((l >> 3) & 7),
+                    iz = r.b[2] * 8 + (l & 7);
+          const float x = g.origin[0] + (static_cast<float>(ix) + 0.5f) * g.voxel_size;
+          const float y = g.origin[1] + (static_cast<float>(iy) + 0.5f) * g.voxel_size;
+          const float z = g.origin[2] + (static_cast<float>(iz) + 0.5f) * g.voxel_size;
+          if (x < lo[0] || y < lo[1] || z < lo[2] || x > hi[0] || y > hi[1] || z > hi[2]) continue;
+          r.tsdf[l] = TsdfVoxel{0.0f, 0.0f};
+          if (r.color) r.color[l] = TsdfColor{0.0f, 0.0f, 0.0f};
+          if (r.label) r.label[l] = TsdfLabel{0, 0};
+        }
+      },
+      4);
+}
+
+TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams& g) {
+  const kernels::McTable& table = mc_table();
+  const std::int64_t nblocks = store.block_count();
+  // deterministic order: blocks by key
+  std::vector<std::int64_t> order(static_cast<std::size_t>(nblocks));
+  for (std::int64_t i = 0; i < nblocks; ++i) order[static_cast<std::size_t>(i)] = i;
+  if (!store.dense)
+    std::sort(order.begin(), order.end(), [&](std::int64_t a, std::int64_t b) {
+      return store.keys[static_cast<std::size_t>(a)] < store.keys[static_cast<std::size_t>(b)];
+    });
+  // neighbours: nbr[id * 8 + (dx | dy << 1 | dz << 2)]
+  std::vector<std::int64_t> nbr(static_cast<std::size_t>(nblocks) * 8);
+  parallel_for(nblocks, [&](std::int64_t id) {
+    int b[3];
+    kernels::tsdf_key_to_block(store.keys[static_cast<std::size_t>(id)], b);
+    for (int k = 0; k < 8; ++k)
+      nbr[static_cast<std::size_t>(id * 8 + k)] =
+          store.find(b[0] + (k & 1), b[1] + ((k >> 1) & 1), b[2] + ((k >> 2) & 1));
+  });
+  const std::size_t nvox = static_cast<std::size_t>(nblocks) * kTsdfBlockVoxels;
+  std::vector<std::uint8_t> used(nvox, 0);
+  std::vector<std::int32_t> vbase(nvox, 0);
+  std::vector<std::int64_t> tri_count(static_cast<std::size_t>(nblocks), 0),
+      vert_count(static_cast<std::size_t>(nblocks), 0);
+
+  // corner voxel of a cell: local coordinates in 0..8 relative to block `id`
+  auto corner = [&](std::int64_t id, int lx, int ly, int lz, std::int64_t* out_id,
+                    int* out_local) -> const TsdfVoxel* {
+    const int k = (lx >> 3) | ((ly >> 3) << 1) | ((lz >> 3) << 2);
+    const std::int64_t nid = k == 0 ? id : nbr[static_cast<std::size_t>(id * 8 + k)];
+    if (nid < 0) return nullptr;
+    const int l = local_index(lx & 7, ly & 7, lz & 7);
+    if (out_id) *out_id = nid;
+    if (out_local) *out_local = l;
+    return store.tsdf.block(static_cast<std::size_t>(nid)) + l;
+  };
+  auto cube_index = [&](std::int64_t id, int lx, int ly, int lz) -> int {
+    int c = 0;
+    for (int k = 0; k < 8; ++k) {
+      const TsdfVoxel* v = corner(id, lx + (k & 1), ly + ((k >> 1) & 1), lz + ((k >> 2) & 1),
+                                  nullptr, nullptr);
+      if (v == nullptr || !(v->weight > 0.0f)) return -1;
+      if (v->tsdf < 0.0f) c |= 1 << k;
+    }
+    return c;
+  };
+
+  // pass 1: triangles per block, mark the cell edges that carry a vertex (owner = lower corner)
+  parallel_for(
+      nblocks,
+      [&](std::int64_t id) {
+        std::int64_t tris = 0;
+        for (int l = 0; l < kTsdfBlockVoxels; ++l) {
+          const int lx = l >> 6, ly = (l >> 3) & 7, lz = l & 7;
+          const int c = cube_index(id, lx, ly, lz);
+          if (c <= 0 || c == 255) continue;
+          for (int j = 0; table.tri[c][j] >= 0; ++j) {
+            const int e = table.tri[c][j];
+            const int a = kernels::mc_edge_corner(e, 0);
+            std::int64_t oid = 0;
+            int ol = 0;
+            corner(id, lx + (a & 1), ly + ((a >> 1) & 1), lz + ((a >> 2) & 1), &oid, &ol);
+            __atomic_fetch_or(&used[static_cast<std::size_t>(oid) * kTsdfBlockVoxels + ol],
+                              static_cast<std::uint8_t>(1u << (e >> 2)), __ATOMIC_RELAXED);
+            if (j % 3 == 0) ++tris;
+          }
+        }
+        tri_count[static_cast<std::size_t>(id)] = tris;
+      },
+      4);
+  parallel_for(
+      nblocks,
+      [&](std::int64_t id) {
+        std::int64_t n = 0;
+        const std::uint8_t* u = used.data() + static_cast<std::size_t>(id) * kTsdfBlockVoxels;
+        for (int l = 0; l < kTsdfBlockVoxels; ++l) n += __builtin_popcount(u[l]);
+        vert_count[static_cast<std::size_t>(id)] = n;
+      },
+      16);
+  std::vector<std::int64_t> vstart(static_cast<std::size_t>(nblocks)),
+      tstart(static_cast<std::size_t>(nblocks));
+  std::int64_t nv = 0, nt = 0;
+  for (std::int64_t id : order) {
+    vstart[static_cast<std::size_t>(id)] = nv;
+    tstart[static_cast<std::size_t>(id)] = nt;
+    nv += vert_count[static_cast<std::size_t>(id)];
+    nt += tri_count[static_cast<std::size_t>(id)];
+  }
+  TsdfMesh mesh;
+  mesh.vertices.resize(static_cast<std::size_t>(nv) * 3);
+  mesh.normals.assign(static_cast<std::size_t>(nv) * 3, 0.0f);
+  if (store.with_color) mesh.colors.resize(static_cast<std::size_t>(nv) * 3);
+  if (store.with_labels) mesh.labels.resize(static_cast<std::size_t>(nv));
+  mesh.triangles.resize(static_cast<std::size_t>(nt) * 3);
+
+  // pass 2: vertices
+  parallel_for(
+      nblocks,
+      [&](std::int64_t id) {
+        std::int64_t v = vstart[static_cast<std::size_t>(id)];
+        int b[3];
+        kernels::tsdf_key_to_block(store.keys[static_cast<std::size_t>(id)], b);
+        const std::size_t base = static_cast<std::size_t>(id) * kTsdfBlockVoxels;
+        for (int l = 0; l < kTsdfBlockVoxels; ++l) {
+          vbase[base + l] = static_cast<std::int32_t>(v);
+          const std::uint8_t m = used[base + l];
+          if (m == 0) continue;
+          const int lx = l >> 6, ly = (l >> 3) & 7, lz = l & 7;
+          const TsdfVoxel& v0 = store.tsdf.block(static_cast<std::size_t>(id))[l];
+          for (int axis = 0; axis < 3; ++axis) {
+            if (!((m >> axis) & 1)) continue;
+            std::int64_t oid = 0;
+            int ol = 0;
+            const TsdfVoxel* v1 = corner(id, lx + (axis == 0), ly + (axis == 1), lz + (axis == 2),
+                                         &oid, &ol);
+            const float t = kernels::mc_edge_t(v0.tsdf, v1->tsdf);
+            const int gi[3] = {b[0] * 8 + lx, b[1] * 8 + ly, b[2] * 8 + lz};
+            float* out = &mesh.vertices[static_cast<std::size_t>(v) * 3];
+            for (int a = 0; a < 3; ++a) {
+              out[a] = g.origin[a] + (static_cast<float>(gi[a]) + 0.5f) * g.voxel_size;
+              if (a == axis) out[a] += t * g.voxel_size;
+            }
+            if (store.with_color) {
+              const TsdfColor& c0 = store.color.block(static_cast<std::size_t>(id))[l];
+              const TsdfColor& c1 = store.color.block(static_cast<std::size_t>(oid))[ol];
+              const float c[3] = {c0.r + t * (c1.r - c0.r), c0.g + t * (c1.g - c0.g),
+                                  c0.b + t * (c1.b - c0.b)};
+              for (int a = 0; a < 3; ++a)
+                mesh.colors[static_cast<std::size_t>(v) * 3 + a] =
+                    static_cast<std::uint8_t>(std::min(255.0f, std::max(0.0f, c[a] + 0.5f)));
+            }
+            if (store.with_labels) {
+              mesh.labels[static_cast<std::size_t>(v)] =
+                  t < 0.5f ? store.label.block(static_cast<std::size_t>(id))[l].label
+                           : store.label.block(static_cast<std::size_t>(oid))[ol].label;
+            }
+            ++v;
+          }
+        }
+      },
+      4);
+  // pass 3: triangles
+  parallel_for(
+      nblocks,
+      [&](std::int64_t id) {
+        std::int64_t t = tstart[static_cast<std::size_t>(id)] * 3;
+        for (int l = 0; l < kTsdfBlockVoxels; ++l) {
+          const int lx = l >> 6, ly = (l >> 3) & 7, lz = l & 7;
+          const int c = cube_index(id, lx, ly, lz);
+          if (c <= 0 || c == 255) continue;
+          for (int j = 0; table.tri[c][j] >= 0; ++j) {
+            const int e = table.tri[c][j];
+            const int a = kernels::mc_edge_corner(e, 0), axis = e >> 2;
+            std::int64_t oid = 0;
+            int ol = 0;
+            corner(id, lx + (a & 1), ly + ((a >> 1) & 1), lz + ((a >> 2) & 1), &oid, &ol);
+            const std::size_t o = static_cast<std::size_t>(oid) * kTsdfBlockVoxels + ol;
+            mesh.triangles[static_cast<std::size_t>(t++)] =
+                vbase[o] + __builtin_popcount(used[o] & ((1u << axis) - 1));
+          }
+        }
+      },
+      4);
+  // area-weighted vertex normals (serial: each vertex sums its triangles in triangle order)
+  for (std::int64_t i = 0; i < nt; ++i) {
+    const std::int32_t* tri = &mesh.triangles[static_cast<std::size_t>(i) * 3];
+    const float* p0 = &mesh.vertices[static_cast<std::size_t>(tri[0]) * 3];
+    const float* p1 = &mesh.vertices[static_cast<std::size_t>(tri[1]) * 3];
+    const float* p2 = &mesh.vertices[static_cast<std::size_t>(tri[2]) * 3];
+    const float e1[3] = {p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]};
+    const float e2[3] = {p2[0] - p0[0], p2[1] - p0[1], p2[2] - p0[2]};
+    const float n[3] = {e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2],
+                        e1[0] * e2[1] - e1[1] * e2[0]};
+    for (int k = 0; k < 3; ++k)
+      for (int a = 0; a < 3; ++a) mesh.normals[static_cast<std::size_t>(tri[k]) * 3 + a] += n[a];
+  }
+  parallel_for(nv, [&](std::int64_t i) {
+    float* n = &mesh.normals[static_cast<std::size_t>(i) * 3];
+    const float len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+    if (len > 0.0f)
+      for (int a = 0; a < 3; ++a) n[a] /= len;
+  });
+  return mesh;
+}
+
+TsdfRendering tsdf_raycast(const TsdfStore& store, const kernels::TsdfGridParams& g,
+                           const CameraIntrinsics& K, const float r_wc[9], const float t_wc[3],
+                           int rows, int cols, float min_depth, float max_depth) {
+  TsdfRendering out;
+  out.rows = rows;
+  out.cols = cols;
+  const std::size_t n = static_cast<std::size_t>(rows) * cols;
+  out.depth.assign(n, 0.0f);
+  out.normals.assign(n * 3, 0.0f);
+  if (store.with_color) out.colors.assign(n * 3, 0);
+  if (store.with_labels) out.labels.assign(n, 0);
+  const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
+              cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
+  parallel_for(
+      rows,
+      [&](std::int64_t v) {
+        StoreAccessor acc{&store};
+        for (int u = 0; u < cols; ++u) {
+          const float rc[3] = {(static_cast<float>(u) - cx) / fx,
+                               (static_cast<float>(v) - cy) / fy, 1.0f};
+          const float len = std::sqrt(rc[0] * rc[0] + rc[1] * rc[1] + 1.0f);
+          float d[3];
+          for (int a = 0; a < 3; ++a)
+            d[a] = (r_wc[3 * a] * rc[0] + r_wc[3 * a + 1] * rc[1] + r_wc[3 * a + 2]) / len;
+          kernels::TsdfHit hit;
+          if (!kernels::tsdf_cast_ray(g, acc, t_wc, d, min_depth * len, max_depth * len, &hit))
+            continue;
+          const std::size_t i = static_cast<std::size_t>(v) * cols + u;
+          out.depth[i] = hit.t / len;
+          for (int a = 0; a < 3; ++a) out.normals[i * 3 + a] = hit.n[a];
+          const std::int64_t id = acc.block_id(hit.voxel[0], hit.voxel[1], hit.voxel[2]);
+          if (id < 0) continue;
+          const int l = local_index(hit.voxel[0] & 7, hit.voxel[1] & 7, hit.voxel[2] & 7);
+          if (store.with_color) {
+            const TsdfColor& c = store.color.block(static_cast<std::size_t>(id))[l];
+            const float cc[3] = {c.r, c.g, c.b};
+            for (int a = 0; a < 3; ++a)
+              out.colors[i * 3 + a] =
+                  static_cast<std::uint8_t>(std::min(255.0f, std::max(0.0f, cc[a] + 0.5f)));
+          }
+          if (store.with_labels)
+            out.labels[i] = store.label.block(static_cast<std::size_t>(id))[l].label;
+        }
+      },
+      1);
+  return out;
+}
+
+}  // namespace cpu
+}  // namespace pilekit

@@ -1,0 +1,61 @@
+#pragma once
+// CPU backend of the TSDF volume: storage (dense block-major array or hashed blocks, both as
+// 8^3 blocks) and the loops over pixels, blocks and voxels. Arguments are validated by api/src.
+#include <cstdint>
+#include <vector>
+
+#include "backends/cpu/block_hash.hpp"
+#include "kernels/tsdf.hpp"
+#include "pilekit/tsdf.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+/// Voxel storage. Dense: nb[0] x nb[1] x nb[2] blocks from block (0, 0, 0) (the origin is the
+/// box's min corner), all allocated in one chunk. Sparse: blocks in allocation order, `keys[id]`
+/// the packed block coordinate of block id.
+struct TsdfStore {
+  bool dense = false;
+  bool with_color = false, with_labels = false;
+  int nb[3] = {0, 0, 0};
+  BlockPool<kernels::TsdfVoxel> tsdf;
+  BlockPool<kernels::TsdfColor> color;
+  BlockPool<kernels::TsdfLabel> label;
+  BlockHash hash;                  // sparse only
+  std::vector<std::uint64_t> keys;  // block id -> key (both storages)
+
+  /// Sets up an empty store (dense: allocates every block).
+  void init(bool dense_storage, const int dims_blocks[3], bool color_on, bool labels_on);
+  std::int64_t block_count() const { return static_cast<std::int64_t>(keys.size()); }
+  /// Id of the block at block coordinates b, or -1.
+  std::int64_t find(int bx, int by, int bz) const;
+  kernels::TsdfBlockRef ref(std::int64_t id);
+  /// Blocks the pools could hold without allocating.
+  std::size_t capacity_blocks() const { return tsdf.capacity(); }
+  std::size_t chunk_blocks() const { return tsdf.chunk_blocks(); }
+};
+
+/// Sorted unique block keys touched by the truncation band of a frame (dense: only those inside
+/// the box).
+std::vector<std::uint64_t> tsdf_touched_blocks(const TsdfStore& store,
+                                               const kernels::TsdfFrameParams& p,
+                                               const TsdfFrame& frame);
+/// Of `keys`, how many are not allocated yet.
+std::int64_t tsdf_count_missing(const TsdfStore& store, const std::vector<std::uint64_t>& keys);
+/// Allocates the missing blocks among `keys` (sparse only).
+void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys);
+/// Integrates (sign 1) or de-integrates (sign -1) the frame into the allocated blocks of `keys`.
+void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,
+                 const std::vector<std::uint64_t>& keys, int sign);
+/// Resets every voxel whose centre lies in [lo, hi].
+void tsdf_clear_box(TsdfStore& store, const kernels::TsdfGridParams& g, const float lo[3],
+                    const float hi[3]);
+/// Marching cubes (see TsdfVolume::extract_mesh).
+TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams& g);
+/// Ray casting (see TsdfVolume::raycast). r_wc row-major camera->world rotation, t_wc position.
+TsdfRendering tsdf_raycast(const TsdfStore& store, const kernels::TsdfGridParams& g,
+                           const CameraIntrinsics& K, const float r_wc[9], const float t_wc[3],
+                           int rows, int cols, float min_depth, float max_depth);
+
+}  // namespace cpu
+}  // namespace pilekit

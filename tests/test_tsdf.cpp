@@ -1,0 +1,576 @@
+// TsdfVolume: analytic scenes (plane, sphere), the scalar reference, dense == sparse,
+// de-integration, clearing, meshing, ray casting, save/load, crash safety, bad input.
+#include <gtest/gtest.h>
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <map>
+#include <random>
+
+#include "pilekit/pilekit.hpp"
+#include "reference/tsdf_reference.hpp"
+#include "support/data.hpp"
+#include "support/expect_error.hpp"
+
+namespace pilekit {
+namespace {
+
+using testdata::ThrowsError;
+
+constexpr int kRows = 120, kCols = 160;
+const CameraIntrinsics kK{150.0, 150.0, 79.5, 59.5};
+
+// Sphere (centre c, radius r) in front of a plane z = plane_z, seen from T_W_C: float depth.
+std::vector<float> render_sphere(const Transform& T_W_C, const Eigen::Vector3d& c, double r,
+                                 double plane_z = 1e9) {
+  std::vector<float> depth(kRows * kCols, 0.0f);
+  const Eigen::Vector3d o = T_W_C.translation();
+  for (int v = 0; v < kRows; ++v)
+    for (int u = 0; u < kCols; ++u) {
+      const Eigen::Vector3d rc((u - kK.cx) / kK.fx, (v - kK.cy) / kK.fy, 1.0);
+      const Eigen::Vector3d d = T_W_C.linear() * rc;  // t along d gives camera depth t
+      double best = 1e18;
+      const Eigen::Vector3d oc = o - c;
+      const double a = d.dot(d), b = 2 * oc.dot(d), cc = oc.dot(oc) - r * r;
+      const double disc = b * b - 4 * a * cc;
+      if (disc >= 0) {
+        const double t = (-b - std::sqrt(disc)) / (2 * a);
+        if (t > 0) best = t;
+      }
+      if (std::fabs(d.z()) > 1e-9) {
+        const double t = (plane_z - o.z()) / d.z();
+        if (t > 0 && t < best) best = t;
+      }
+      if (best < 100) depth[v * kCols + u] = static_cast<float>(best);
+    }
+  return depth;
+}
+
+TsdfFrame frame_of(const std::vector<float>& depth, const Transform& T) {
+  TsdfFrame f;
+  f.depth = DepthImage(image_view<const float>(depth.data(), kRows, kCols));
+  f.intrinsics = kK;
+  f.T_W_C = T;
+  return f;
+}
+
+TsdfConfig small_config(TsdfStorage storage) {
+  TsdfConfig c;
+  c.storage = storage;
+  c.voxel_size = 0.01;
+  c.truncation = 0.04;
+  c.origin = Eigen::Vector3d(-0.4, -0.4, 0.2);
+  c.dims = {80, 80, 80};
+  return c;
+}
+
+std::vector<Transform> ring_views(const Eigen::Vector3d& c, int n, double dist) {
+  std::vector<Transform> out;
+  for (int i = 0; i < n; ++i) {
+    const double a = 2 * M_PI * i / n;
+    const Eigen::Vector3d eye = c + Eigen::Vector3d(dist * std::sin(a), 0.3 * dist * std::cos(3 * a),
+                                                    -dist * std::cos(a));
+    out.push_back(testdata::look_at(eye, c));
+  }
+  return out;
+}
+
+// every voxel of the volume: index -> value (weight > 0 only)
+std::map<std::tuple<int, int, int>, TsdfVoxelValue> observed_voxels(const TsdfVolume& vol,
+                                                                     const TsdfConfig& c) {
+  std::map<std::tuple<int, int, int>, TsdfVoxelValue> m;
+  const int lo = -64, hi = 144;
+  (void)c;
+  TsdfVoxelValue v;
+  for (int x = lo; x < hi; ++x)
+    for (int y = lo; y < hi; ++y)
+      for (int z = lo; z < hi; ++z)
+        if (vol.voxel(Eigen::Vector3i(x, y, z), &v) && v.weight > 0) m[{x, y, z}] = v;
+  return m;
+}
+
+TEST(Tsdf, BytesPerVoxel) {
+  TsdfConfig c;
+  EXPECT_EQ(TsdfVolume::bytes_per_voxel(c), 8u);
+  c.with_color = true;
+  EXPECT_EQ(TsdfVolume::bytes_per_voxel(c), 20u);
+  c.with_labels = true;
+  EXPECT_EQ(TsdfVolume::bytes_per_voxel(c), 24u);
+  c.with_color = false;
+  EXPECT_EQ(TsdfVolume::bytes_per_voxel(c), 12u);
+}
+
+TEST(Tsdf, PlaneSdfValuesAlongZ) {
+  for (SdfMode mode : {SdfMode::kAlongZ, SdfMode::kAlongRay}) {
+    TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+    c.sdf_mode = mode;
+    TsdfVolume vol(c);
+    const Transform T = Transform::Identity();
+    const double plane = 0.6;
+    std::vector<float> depth(kRows * kCols, static_cast<float>(plane));
+    vol.integrate(frame_of(depth, T));
+    int checked = 0;
+    for (int x = 30; x < 50; ++x)
+      for (int y = 30; y < 50; ++y)
+        for (int z = 0; z < 80; ++z) {
+          TsdfVoxelValue v;
+          if (!vol.voxel(Eigen::Vector3i(x, y, z), &v) || v.weight == 0) continue;
+          const Eigen::Vector3d p = c.origin + (Eigen::Vector3d(x, y, z).array() + 0.5).matrix() * c.voxel_size;
+          double sdf = plane - p.z();
+          if (mode == SdfMode::kAlongRay) sdf *= p.norm() / p.z();
+          EXPECT_GE(sdf, -c.truncation - 1e-6);
+          EXPECT_NEAR(v.tsdf, std::min(1.0, sdf / c.truncation), 2e-5) << x << " " << y << " " << z;
+          EXPECT_EQ(v.weight, 1.0f);
+          ++checked;
+        }
+    EXPECT_GT(checked, 400 * 4);
+  }
+}
+
+TEST(Tsdf, MatchesScalarReference) {
+  TsdfConfig c = small_config(TsdfStorage::kDense);
+  c.max_weight = 3;  // the cap is hit on the 4th frame
+  TsdfVolume vol(c);
+  reference::TsdfRefGrid g;
+  g.nx = g.ny = g.nz = 80;
+  g.origin = c.origin;
+  g.voxel = c.voxel_size;
+  g.trunc = c.truncation;
+  g.max_weight = c.max_weight;
+  g.tsdf.assign(80 * 80 * 80, 0.0);
+  g.weight.assign(80 * 80 * 80, 0.0);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 5, 0.5)) {
+    std::vector<float> depth = render_sphere(T, centre, 0.15);
+    std::vector<std::uint16_t> mm(depth.size());
+    for (std::size_t i = 0; i < depth.size(); ++i)
+      mm[i] = static_cast<std::uint16_t>(std::lround(depth[i] * 1000.0));
+    TsdfFrame f;
+    f.depth = DepthImage(image_view<const std::uint16_t>(mm.data(), kRows, kCols), 0.001);
+    f.intrinsics = kK;
+    f.T_W_C = T;
+    vol.integrate(f);
+    reference::tsdf_integrate_reference(g, mm, kRows, kCols, kK, T);
+  }
+  std::int64_t both = 0, off = 0;
+  for (int x = 0; x < 80; ++x)
+    for (int y = 0; y < 80; ++y)
+      for (int z = 0; z < 80; ++z) {
+        TsdfVoxelValue v;
+        ASSERT_TRUE(vol.voxel(Eigen::Vector3i(x, y, z), &v));
+        const std::size_t i = g.index(x, y, z);
+        if (v.weight == 0 && g.weight[i] == 0) continue;
+        ++both;
+        if (v.weight != g.weight[i] || std::fabs(v.tsdf - g.tsdf[i]) > 1e-4) ++off;
+      }
+  EXPECT_GT(both, 20000);
+  // float32 vs double may pick a neighbouring pixel where a voxel projects onto a pixel border
+  EXPECT_LE(off, both / 1000) << off << " of " << both;
+}
+
+TEST(Tsdf, DenseEqualsSparse) {
+  TsdfVolume dense(small_config(TsdfStorage::kDense));
+  TsdfVolume sparse(small_config(TsdfStorage::kBlockSparse));
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 4, 0.45)) {
+    const std::vector<float> d = render_sphere(T, centre, 0.12);
+    dense.integrate(frame_of(d, T));
+    sparse.integrate(frame_of(d, T));
+  }
+  const auto a = observed_voxels(dense, dense.config());
+  const auto b = observed_voxels(sparse, sparse.config());
+  ASSERT_GT(a.size(), 10000u);
+  ASSERT_EQ(a.size(), b.size());
+  for (const auto& kv : a) {
+    auto it = b.find(kv.first);
+    ASSERT_NE(it, b.end());
+    EXPECT_EQ(kv.second.tsdf, it->second.tsdf);
+    EXPECT_EQ(kv.second.weight, it->second.weight);
+  }
+  const TsdfMesh ma = dense.extract_mesh(), mb = sparse.extract_mesh();
+  EXPECT_EQ(ma.vertices, mb.vertices);
+  EXPECT_EQ(ma.triangles, mb.triangles);
+}
+
+TEST(Tsdf, SphereMeshIsOnTheSurfaceAndClosed) {
+  for (TsdfStorage s : {TsdfStorage::kDense, TsdfStorage::kBlockSparse}) {
+    TsdfConfig c = small_config(s);
+    c.sdf_mode = SdfMode::kAlongRay;
+    TsdfVolume vol(c);
+    const Eigen::Vector3d centre(0.013, -0.007, 0.6);
+    const double r = 0.15;
+    for (const Transform& T : ring_views(centre, 12, 0.5))
+      vol.integrate(frame_of(render_sphere(T, centre, r), T));
+    const TsdfMesh m = vol.extract_mesh();
+    ASSERT_GT(m.triangle_count(), 1000u);
+    std::vector<double> err;
+    int bad_normals = 0;
+    for (std::size_t i = 0; i < m.vertex_count(); ++i) {
+      const Eigen::Vector3d p(m.vertices[3 * i], m.vertices[3 * i + 1], m.vertices[3 * i + 2]);
+      err.push_back(std::fabs((p - centre).norm() - r));
+      const Eigen::Vector3d n(m.normals[3 * i], m.normals[3 * i + 1], m.normals[3 * i + 2]);
+      bad_normals += !(n.dot((p - centre).normalized()) > 0.9);  // outward
+    }
+    std::sort(err.begin(), err.end());
+    // projective sdf is biased at grazing angles: bound the bulk tightly and the tail loosely
+    EXPECT_LT(err[err.size() / 2], 0.15 * c.voxel_size);
+    EXPECT_LT(err[err.size() * 95 / 100], 0.5 * c.voxel_size);
+    EXPECT_LT(err.back(), 1.0 * c.voxel_size);
+    EXPECT_LT(bad_normals, static_cast<int>(m.vertex_count() / 50));
+    // manifold and consistently wound: no directed edge twice; an edge used by two triangles is
+    // used in opposite directions; open edges only at the rims of unobserved caps
+    std::map<std::pair<int, int>, int> edges;
+    for (std::size_t t = 0; t < m.triangle_count(); ++t)
+      for (int k = 0; k < 3; ++k) ++edges[{m.triangles[3 * t + k], m.triangles[3 * t + (k + 1) % 3]}];
+    std::size_t twice = 0, open = 0;
+    for (const auto& e : edges) {
+      twice += e.second != 1;
+      open += edges.count({e.first.second, e.first.first}) == 0;
+    }
+    EXPECT_EQ(twice, 0u);
+    EXPECT_LT(open, edges.size() / 50);
+  }
+}
+
+TEST(Tsdf, DeintegrateRestoresTheVolume) {
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  c.with_color = true;
+  c.with_labels = true;
+  c.num_labels = 4;
+  TsdfVolume vol(c);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  const auto views = ring_views(centre, 3, 0.5);
+  std::vector<std::vector<float>> depths;
+  std::vector<std::uint8_t> rgb(kRows * kCols * 3);
+  std::vector<std::uint16_t> labels(kRows * kCols);
+  std::mt19937 rng(3);
+  for (auto& x : rgb) x = static_cast<std::uint8_t>(rng() % 256);
+  for (auto& x : labels) x = static_cast<std::uint16_t>(1 + rng() % 1);
+  auto frame = [&](int i) {
+    TsdfFrame f = frame_of(depths[i], views[i]);
+    f.color = TensorView<const std::uint8_t, 3>(rgb.data(), {kRows, kCols, 3}, {kCols * 3, 3, 1});
+    f.labels = image_view<const std::uint16_t>(labels.data(), kRows, kCols);
+    return f;
+  };
+  for (int i = 0; i < 3; ++i) depths.push_back(render_sphere(views[i], centre, 0.15));
+  vol.integrate(frame(0));
+  vol.integrate(frame(1));
+  const auto before = observed_voxels(vol, c);
+  vol.integrate(frame(2));
+  vol.deintegrate(frame(2));
+  const auto after = observed_voxels(vol, c);
+  ASSERT_EQ(before.size(), after.size());
+  for (const auto& kv : before) {
+    const TsdfVoxelValue& a = kv.second;
+    const TsdfVoxelValue& b = after.at(kv.first);
+    EXPECT_EQ(a.weight, b.weight);
+    EXPECT_NEAR(a.tsdf, b.tsdf, 1e-5);
+    EXPECT_NEAR(a.r, b.r, 1e-3);
+    EXPECT_EQ(a.label, b.label);
+    EXPECT_EQ(a.confidence, b.confidence);
+  }
+  vol.deintegrate(frame(1));
+  vol.deintegrate(frame(0));
+  EXPECT_EQ(observed_voxels(vol, c).size(), 0u);
+  TsdfVoxelValue v;
+  for (int x = 30; x < 50; ++x)
+    if (vol.voxel(Eigen::Vector3i(x, 40, 40), &v)) {
+      EXPECT_EQ(v.tsdf, 0.0f);
+      EXPECT_EQ(v.r, 0.0f);
+    }
+}
+
+TEST(Tsdf, ClearBoxAndReset) {
+  TsdfConfig c = small_config(TsdfStorage::kDense);
+  TsdfVolume vol(c);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 6, 0.5))
+    vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+  const Eigen::Vector3d lo(-0.4, -0.4, 0.2), hi(0.0, 0.4, 1.0);
+  vol.clear_box(lo, hi);
+  std::size_t kept = 0;
+  for (const auto& kv : observed_voxels(vol, c)) {
+    const Eigen::Vector3d p = c.origin + (Eigen::Vector3d(std::get<0>(kv.first), std::get<1>(kv.first),
+                                                          std::get<2>(kv.first))
+                                              .array() +
+                                          0.5)
+                                             .matrix() *
+                                             c.voxel_size;
+    EXPECT_GT(p.x(), 0.0);
+    ++kept;
+  }
+  EXPECT_GT(kept, 1000u);
+  const TsdfMesh m = vol.extract_mesh();
+  for (std::size_t i = 0; i < m.vertex_count(); ++i) EXPECT_GT(m.vertices[3 * i], 0.0);
+  vol.reset();
+  EXPECT_EQ(observed_voxels(vol, c).size(), 0u);
+  EXPECT_EQ(vol.extract_mesh().triangle_count(), 0u);
+}
+
+TEST(Tsdf, RaycastSphereDepthNormalsColourLabels) {
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  c.with_color = true;
+  c.with_labels = true;
+  c.num_labels = 8;
+  TsdfVolume vol(c);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  std::vector<std::uint8_t> rgb(kRows * kCols * 3);
+  for (int i = 0; i < kRows * kCols; ++i) {
+    rgb[3 * i] = 200;
+    rgb[3 * i + 1] = 10;
+    rgb[3 * i + 2] = 90;
+  }
+  std::vector<std::uint16_t> labels(kRows * kCols, 5);
+  for (const Transform& T : ring_views(centre, 8, 0.5)) {
+    const std::vector<float> d = render_sphere(T, centre, 0.15);
+    TsdfFrame f = frame_of(d, T);
+    f.color = TensorView<const std::uint8_t, 3>(rgb.data(), {kRows, kCols, 3}, {kCols * 3, 3, 1});
+    f.labels = image_view<const std::uint16_t>(labels.data(), kRows, kCols);
+    vol.integrate(f);
+  }
+  const Transform T = testdata::look_at(centre + Eigen::Vector3d(0.1, -0.2, -0.45), centre);
+  const std::vector<float> truth = render_sphere(T, centre, 0.15);
+  const TsdfRendering r = vol.raycast(kK, T, kRows, kCols, 0.1, 2.0);
+  int hits = 0, false_hits = 0, bad_normals = 0, truth_hits = 0;
+  std::vector<double> err;
+  for (int i = 0; i < kRows * kCols; ++i) {
+    truth_hits += truth[i] > 0;
+    if (truth[i] == 0.0f) {
+      false_hits += r.depth[i] != 0.0f;  // the silhouette grows by up to a truncation
+      continue;
+    }
+    if (r.depth[i] == 0.0f) continue;
+    ++hits;
+    err.push_back(std::fabs(r.depth[i] - truth[i]));
+    const Eigen::Vector3d rc((i % kCols - kK.cx) / kK.fx, (i / kCols - kK.cy) / kK.fy, 1.0);
+    const Eigen::Vector3d p = T * (rc * r.depth[i]);
+    const Eigen::Vector3d n(r.normals[3 * i], r.normals[3 * i + 1], r.normals[3 * i + 2]);
+    bad_normals += !(n.dot((p - centre).normalized()) > 0.9);
+    EXPECT_NEAR(r.colors[3 * i], 200, 1);
+    EXPECT_NEAR(r.colors[3 * i + 1], 10, 1);
+    EXPECT_NEAR(r.colors[3 * i + 2], 90, 1);
+    EXPECT_EQ(r.labels[i], 5);
+  }
+  EXPECT_GT(hits, truth_hits * 95 / 100);
+  EXPECT_LT(false_hits, truth_hits / 20);
+  EXPECT_LT(bad_normals, hits / 20);
+  std::sort(err.begin(), err.end());
+  EXPECT_LT(err[err.size() / 2], 0.2 * c.voxel_size);
+  EXPECT_LT(err[err.size() * 9 / 10], 0.6 * c.voxel_size);
+}
+
+TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  c.with_labels = true;
+  c.num_labels = 3;
+  TsdfVolume vol(c);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 3, 0.5))
+    vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+  const std::string path = ::testing::TempDir() + "/pk_tsdf_roundtrip.pktsdf";
+  vol.save(path);
+  const TsdfVolume back = TsdfVolume::load(path);
+  EXPECT_EQ(back.config().voxel_size, c.voxel_size);
+  const auto a = observed_voxels(vol, c), b = observed_voxels(back, c);
+  ASSERT_EQ(a.size(), b.size());
+  for (const auto& kv : a) {
+    EXPECT_EQ(kv.second.tsdf, b.at(kv.first).tsdf);
+    EXPECT_EQ(kv.second.weight, b.at(kv.first).weight);
+  }
+  EXPECT_EQ(vol.extract_mesh().vertices, back.extract_mesh().vertices);
+
+  std::ifstream in(path, std::ios::binary);
+  std::vector<char> bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  ASSERT_GT(bytes.size(), 1000u);
+  // truncated, flipped payload byte, foreign file, empty
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load_from_memory(bytes.data(), bytes.size() - 100); },
+                          ErrorCode::kParseError, "checksum"));
+  std::vector<char> flip = bytes;
+  flip[flip.size() / 2] ^= 0x10;
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load_from_memory(flip.data(), flip.size()); },
+                          ErrorCode::kParseError, "checksum"));
+  std::vector<char> foreign = bytes;
+  foreign[0] = 'X';
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load_from_memory(foreign.data(), foreign.size()); },
+                          ErrorCode::kParseError, "magic"));
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load_from_memory(bytes.data(), 10); },
+                          ErrorCode::kParseError, "short"));
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path + ".does-not-exist"); },
+                          ErrorCode::kIoError, "cannot open"));
+  std::remove(path.c_str());
+}
+
+TEST(Tsdf, KilledSaveLeavesThePreviousFileIntact) {
+  const std::string path = ::testing::TempDir() + "/pk_tsdf_crash.pktsdf";
+  TsdfConfig small = small_config(TsdfStorage::kBlockSparse);
+  TsdfVolume first(small);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  const Transform T = ring_views(centre, 1, 0.5)[0];
+  first.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+  first.save(path);
+  const std::size_t first_blocks = TsdfVolume::load(path).block_count();
+  for (int attempt = 0; attempt < 3; ++attempt) {
+    const pid_t pid = fork();
+    ASSERT_GE(pid, 0);
+    if (pid == 0) {
+      // child: a large dense volume saved over the same file, again and again
+      TsdfConfig big;
+      big.storage = TsdfStorage::kDense;
+      big.voxel_size = 0.002;
+      big.origin = Eigen::Vector3d(-0.16, -0.16, 0.44);
+      big.dims = {160, 160, 160};
+      big.with_color = true;
+      TsdfVolume v(big);
+      v.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+      for (;;) v.save(path);
+    }
+    usleep(150000 + attempt * 120000);
+    kill(pid, SIGKILL);
+    int status = 0;
+    waitpid(pid, &status, 0);
+    // the file is the first volume or a complete big one, never a torn one
+    TsdfVolume back = TsdfVolume::load(path);
+    EXPECT_TRUE(back.block_count() == static_cast<std::int64_t>(first_blocks) ||
+                back.config().storage == TsdfStorage::kDense);
+    first.save(path);
+  }
+  std::remove(path.c_str());
+  // leftovers of killed saves are <path>.tmp.<pid>; remove them
+  std::system(("rm -f " + path + ".tmp.*").c_str());
+}
+
+// ---- bad input: clear error, volume unchanged ----------------------------------------------
+
+TEST(TsdfBadInput, Config) {
+  auto make = [](auto edit) {
+    TsdfConfig c = small_config(TsdfStorage::kDense);
+    edit(c);
+    return [c] { TsdfVolume v(c); };
+  };
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.voxel_size = 0; }), ErrorCode::kInvalidArgument,
+                          "voxel_size"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.voxel_size = -0.01; }),
+                          ErrorCode::kInvalidArgument, "voxel_size"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.truncation = 0; }), ErrorCode::kInvalidArgument,
+                          "truncation"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.truncation = NAN; }),
+                          ErrorCode::kInvalidArgument, "truncation"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.max_weight = 0.5; }),
+                          ErrorCode::kInvalidArgument, "max_weight"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) {
+                            c.with_labels = true;
+                            c.num_labels = 0;
+                          }),
+                          ErrorCode::kInvalidArgument, "num_labels"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) {
+                            c.dims = {4096, 4096, 4096};
+                          }),
+                          ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) {
+                            c.memory_cap_bytes = 1000;
+                          }),
+                          ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.device = Device::cuda(0); }),
+                          built_with_cuda() && cuda_device_count() > 0 ? ErrorCode::kUnsupported
+                                                                       : ErrorCode::kDeviceUnavailable,
+                          "config.device"));
+}
+
+class TsdfFrameBadInput : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    c_ = small_config(TsdfStorage::kBlockSparse);
+    c_.with_labels = true;
+    c_.num_labels = 4;
+    vol_ = std::make_unique<TsdfVolume>(c_);
+    T_ = ring_views(centre_, 1, 0.5)[0];
+    depth_ = render_sphere(T_, centre_, 0.15);
+    labels_.assign(kRows * kCols, 1);
+    TsdfFrame f = good();
+    vol_->integrate(f);
+    before_ = observed_voxels(*vol_, c_);
+    blocks_ = vol_->block_count();
+  }
+  TsdfFrame good() {
+    TsdfFrame f = frame_of(depth_, T_);
+    f.labels = image_view<const std::uint16_t>(labels_.data(), kRows, kCols);
+    return f;
+  }
+  void expect_unchanged() {
+    EXPECT_EQ(vol_->block_count(), blocks_);
+    const auto now = observed_voxels(*vol_, c_);
+    ASSERT_EQ(now.size(), before_.size());
+    for (const auto& kv : before_) {
+      EXPECT_EQ(kv.second.tsdf, now.at(kv.first).tsdf);
+      EXPECT_EQ(kv.second.weight, now.at(kv.first).weight);
+    }
+  }
+  Eigen::Vector3d centre_{0, 0, 0.6};
+  TsdfConfig c_;
+  std::unique_ptr<TsdfVolume> vol_;
+  Transform T_;
+  std::vector<float> depth_;
+  std::vector<std::uint16_t> labels_;
+  std::map<std::tuple<int, int, int>, TsdfVoxelValue> before_;
+  std::int64_t blocks_ = 0;
+};
+
+TEST_F(TsdfFrameBadInput, LabelImageSizeMismatch) {
+  TsdfFrame f = good();
+  f.labels = image_view<const std::uint16_t>(labels_.data(), kRows - 1, kCols);
+  EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kShapeMismatch, "frame.labels"));
+  expect_unchanged();
+}
+
+TEST_F(TsdfFrameBadInput, LabelBeyondDeclaredCount) {
+  labels_[kRows * kCols / 2] = 4;
+  TsdfFrame f = good();
+  EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kInvalidArgument, "num_labels"));
+  EXPECT_TRUE(ThrowsError([&] { vol_->deintegrate(f); }, ErrorCode::kInvalidArgument, "num_labels"));
+  expect_unchanged();
+}
+
+TEST_F(TsdfFrameBadInput, NonFiniteOrNonRigidTransform) {
+  TsdfFrame f = good();
+  f.T_W_C.matrix()(0, 3) = NAN;
+  EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kInvalidArgument, "T_W_C"));
+  f = good();
+  f.T_W_C.matrix()(0, 0) = 2.0;
+  EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kInvalidArgument, "T_W_C"));
+  expect_unchanged();
+}
+
+TEST_F(TsdfFrameBadInput, IntrinsicsColourAndDepth) {
+  TsdfFrame f = good();
+  f.intrinsics.fx = 0;
+  EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kInvalidArgument, "fx"));
+  f = good();
+  std::vector<std::uint8_t> rgb(kRows * kCols * 3);
+  f.color = TensorView<const std::uint8_t, 3>(rgb.data(), {kRows, kCols, 3}, {kCols * 3, 3, 1});
+  EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kInvalidArgument, "with_color"));
+  f = good();
+  f.depth = DepthImage();
+  EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kNullPointer, "frame.depth"));
+  expect_unchanged();
+}
+
+TEST_F(TsdfFrameBadInput, SparseGrowthPastTheCap) {
+  TsdfConfig c = c_;
+  c.memory_cap_bytes = static_cast<std::size_t>(blocks_ + 64) * 512 * 12;
+  TsdfVolume vol(c);
+  vol.integrate(good());
+  const std::int64_t n = vol.block_count();
+  const Transform T2 = ring_views(centre_, 2, 0.5)[1];
+  const std::vector<float> d2 = render_sphere(T2, centre_, 0.15, 0.9);
+  TsdfFrame f = frame_of(d2, T2);
+  EXPECT_TRUE(ThrowsError([&] { vol.integrate(f); }, ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  EXPECT_EQ(vol.block_count(), n);
+}
+
+}  // namespace
+}  // namespace pilekit
