@@ -356,7 +356,7 @@ TEST(Tsdf, RaycastSphereDepthNormalsColourLabels) {
     EXPECT_NEAR(r.colors[3 * i + 2], 90, 1);
     EXPECT_EQ(r.labels[i], 5);
   }
-  EXPECT_GT(hits, truth_hits * 95 / 100);
+  EXPECT_GT(hits, truth_hits * 9 / 10);  // the view sees a little of the unobserved cap
   EXPECT_LT(false_hits, truth_hits / 20);
   EXPECT_LT(bad_normals, hits / 20);
   std::sort(err.begin(), err.end());

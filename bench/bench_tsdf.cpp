@@ -1,0 +1,203 @@
+// TSDF benchmarks on the real 7-Scenes frames. Names <Kernel>/<case>/<impl>, impl = pilekit_cpu |
+// open3d (t::geometry::VoxelBlockGrid on the CPU, same frames, same process).
+//   TsdfIntegrate/kitchen_{5mm,1cm}: one 640 x 480 frame per iteration, cycling over the first
+//     kFrames frames (block allocation included; after the first cycle few blocks are new);
+//   TsdfMesh/kitchen_{5mm,1cm}: marching cubes of the volume holding all kFrames frames.
+// Counters: volume_MB (voxel memory of the volume), peak_rss_MB (process peak resident set so
+// far: the Open3D and pilekit cases share the process, so run one filter at a time for a clean
+// figure).
+#include <benchmark/benchmark.h>
+#include <sys/resource.h>
+
+#include <cstdio>
+#include <cstring>
+
+#include "support/data.hpp"
+
+#ifdef PILEKIT_HAVE_OPEN3D
+#include <open3d/Open3D.h>
+#endif
+
+using namespace pilekit;
+
+namespace {
+
+// Scenario constants: do not change, or results stop being comparable with bench/RESULTS_tsdf.md.
+constexpr int kFrames = 8;            // first 8 frames of 7-Scenes redkitchen (frame-000150...)
+constexpr double kTruncation = 0.04;  // ReorientBot's obstacle TSDF (KERNEL_SPEC section 2)
+constexpr double kDepthMax = 3.0;     // metres, both libraries
+
+struct Kitchen {
+  std::vector<testdata::RgbdFrame> frames;
+  CameraIntrinsics K;
+};
+const Kitchen* kitchen() {
+  static const Kitchen* k = []() -> Kitchen* {
+    const std::string dir = testdata::sevenscenes_dir();
+    if (dir.empty()) return nullptr;
+    auto* kk = new Kitchen;
+    kk->frames = testdata::load_rgbd_folder(dir, kFrames);
+    kk->K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
+    return kk;
+  }();
+  return k;
+}
+
+double peak_rss_mb() {
+  struct rusage ru;
+  getrusage(RUSAGE_SELF, &ru);
+  return ru.ru_maxrss / 1024.0;
+}
+
+TsdfConfig config(double voxel) {
+  TsdfConfig c;
+  c.storage = TsdfStorage::kBlockSparse;
+  c.voxel_size = voxel;
+  c.truncation = kTruncation;
+  c.max_depth = kDepthMax;
+  return c;
+}
+TsdfFrame frame(const Kitchen& k, int i) {
+  TsdfFrame f;
+  f.depth = DepthImage(k.frames[i].view(), 0.001);
+  f.intrinsics = k.K;
+  f.T_W_C = k.frames[i].T_W_C;
+  return f;
+}
+
+void BM_integrate_cpu(benchmark::State& st, double voxel) {
+  const Kitchen* k = kitchen();
+  if (!k) return st.SkipWithError("7-Scenes frames not found");
+  TsdfVolume vol(config(voxel));
+  for (int i = 0; i < kFrames; ++i) vol.integrate(frame(*k, i));  // warm-up
+  int i = 0;
+  for (auto _ : st) {
+    vol.integrate(frame(*k, i));
+    i = (i + 1) % kFrames;
+  }
+  st.SetItemsProcessed(st.iterations() * 640 * 480);
+  st.counters["threads"] = cpu_thread_count();
+  st.counters["volume_MB"] = vol.memory_bytes() / 1048576.0;
+  st.counters["peak_rss_MB"] = peak_rss_mb();
+}
+
+void BM_mesh_cpu(benchmark::State& st, double voxel) {
+  const Kitchen* k = kitchen();
+  if (!k) return st.SkipWithError("7-Scenes frames not found");
+  TsdfVolume vol(config(voxel));
+  for (int i = 0; i < kFrames; ++i) vol.integrate(frame(*k, i));
+  std::size_t tris = 0;
+  for (auto _ : st) {
+    TsdfMesh m = vol.extract_mesh();
+    tris = m.triangle_count();
+    benchmark::DoNotOptimize(m.vertices.data());
+  }
+  st.counters["triangles"] = static_cast<double>(tris);
+  st.counters["volume_MB"] = vol.memory_bytes() / 1048576.0;
+  st.counters["peak_rss_MB"] = peak_rss_mb();
+}
+
+#ifdef PILEKIT_HAVE_OPEN3D
+namespace o3c = open3d::core;
+namespace o3t = open3d::t::geometry;
+
+struct O3dFrames {
+  std::vector<o3t::Image> depth;
+  std::vector<o3c::Tensor> extrinsic;
+  o3c::Tensor intrinsic;
+};
+O3dFrames o3d_frames(const Kitchen& k) {
+  O3dFrames f;
+  f.intrinsic = o3c::Tensor::Init<double>({{k.K.fx, 0, k.K.cx}, {0, k.K.fy, k.K.cy}, {0, 0, 1}});
+  for (const auto& fr : k.frames) {
+    o3c::Tensor d({fr.rows, fr.cols, 1}, o3c::UInt16);
+    std::memcpy(d.GetDataPtr(), fr.depth.data(), fr.depth.size() * 2);
+    f.depth.emplace_back(d);
+    const Eigen::Matrix4d T_C_W = fr.T_W_C.inverse().matrix();
+    o3c::Tensor e({4, 4}, o3c::Float64);
+    for (int r = 0; r < 4; ++r)
+      for (int c = 0; c < 4; ++c) e[r][c] = T_C_W(r, c);
+    f.extrinsic.push_back(e);
+  }
+  return f;
+}
+// Open3D's defaults: block resolution 16, float tsdf + float weight (as ours).
+o3t::VoxelBlockGrid o3d_grid(double voxel) {
+  return o3t::VoxelBlockGrid({"tsdf", "weight"}, {o3c::Float32, o3c::Float32}, {{1}, {1}},
+                             static_cast<float>(voxel), 16, 40000, o3c::Device("CPU:0"));
+}
+void o3d_integrate(o3t::VoxelBlockGrid& g, const O3dFrames& f, int i, double voxel) {
+  const float mult = static_cast<float>(kTruncation / voxel);
+  o3c::Tensor coords = g.GetUniqueBlockCoordinates(f.depth[i], f.intrinsic, f.extrinsic[i], 1000.0f,
+                                                   static_cast<float>(kDepthMax), mult);
+  g.Integrate(coords, f.depth[i], f.intrinsic, f.extrinsic[i], 1000.0f,
+              static_cast<float>(kDepthMax), mult);
+}
+
+void BM_integrate_open3d(benchmark::State& st, double voxel) {
+  const Kitchen* k = kitchen();
+  if (!k) return st.SkipWithError("7-Scenes frames not found");
+  const O3dFrames f = o3d_frames(*k);
+  o3t::VoxelBlockGrid g = o3d_grid(voxel);
+  for (int i = 0; i < kFrames; ++i) o3d_integrate(g, f, i, voxel);
+  int i = 0;
+  for (auto _ : st) {
+    o3d_integrate(g, f, i, voxel);
+    i = (i + 1) % kFrames;
+  }
+  st.SetItemsProcessed(st.iterations() * 640 * 480);
+  st.counters["peak_rss_MB"] = peak_rss_mb();
+}
+
+void BM_mesh_open3d(benchmark::State& st, double voxel) {
+  const Kitchen* k = kitchen();
+  if (!k) return st.SkipWithError("7-Scenes frames not found");
+  const O3dFrames f = o3d_frames(*k);
+  o3t::VoxelBlockGrid g = o3d_grid(voxel);
+  for (int i = 0; i < kFrames; ++i) o3d_integrate(g, f, i, voxel);
+  std::int64_t tris = 0;
+  for (auto _ : st) {
+    o3t::TriangleMesh m = g.ExtractTriangleMesh(1.0f);  // weight >= 1: every observed voxel
+    tris = m.GetTriangleIndices().GetLength();
+  }
+  st.counters["triangles"] = static_cast<double>(tris);
+  st.counters["peak_rss_MB"] = peak_rss_mb();
+}
+#endif
+
+}  // namespace
+
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm, 0.005)
+    ->Name("TsdfIntegrate/kitchen_5mm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm, 0.01)
+    ->Name("TsdfIntegrate/kitchen_1cm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_mesh_cpu, kitchen_5mm, 0.005)
+    ->Name("TsdfMesh/kitchen_5mm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_mesh_cpu, kitchen_1cm, 0.01)
+    ->Name("TsdfMesh/kitchen_1cm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+#ifdef PILEKIT_HAVE_OPEN3D
+BENCHMARK_CAPTURE(BM_integrate_open3d, kitchen_5mm, 0.005)
+    ->Name("TsdfIntegrate/kitchen_5mm/open3d")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_open3d, kitchen_1cm, 0.01)
+    ->Name("TsdfIntegrate/kitchen_1cm/open3d")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_mesh_open3d, kitchen_5mm, 0.005)
+    ->Name("TsdfMesh/kitchen_5mm/open3d")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_mesh_open3d, kitchen_1cm, 0.01)
+    ->Name("TsdfMesh/kitchen_1cm/open3d")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+#endif
