@@ -42,7 +42,7 @@ test-asan: deps
 # libFuzzer targets (ASan + UBSan build) over the corpus kept in tests/fuzz/corpus: `make fuzz`
 # runs each for FUZZ_SECONDS and grows the corpus; the smoke in `make test` runs each briefly.
 FUZZ_SECONDS ?= 60
-FUZZ_TARGETS = urdf_chain heightmap_args
+FUZZ_TARGETS = urdf_chain heightmap_args volume_load
 fuzz: test-asan
 	@for t in $(FUZZ_TARGETS); do \
 	  ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=$(FUZZ_SECONDS) -max_len=8192 tests/fuzz/corpus/$$t || exit 1; \

@@ -32,17 +32,17 @@ struct TsdfLabel {
 /// Everything integrate needs about one frame, in float32.
 struct TsdfFrameParams {
   float fx, fy, cx, cy;
-  float depth_scale;   ///< metres per uint16 unit
-  float r_cw[9];       ///< world -> camera rotation (row-major)
-  float t_cw[3];       ///< world -> camera translation
-  float r_wc[9];       ///< camera -> world rotation (row-major)
-  float t_wc[3];       ///< camera -> world translation
+  float depth_scale;  ///< metres per uint16 unit
+  float r_cw[9];      ///< world -> camera rotation (row-major)
+  float t_cw[3];      ///< world -> camera translation
+  float r_wc[9];      ///< camera -> world rotation (row-major)
+  float t_wc[3];      ///< camera -> world translation
   int rows, cols;
-  float origin[3];     ///< grid origin o [m]
-  float voxel_size;    ///< s [m]
-  float inv_voxel;     ///< 1 / s
-  float inv_block;     ///< 1 / (8 s)
-  float truncation;    ///< [m]
+  float origin[3];   ///< grid origin o [m]
+  float voxel_size;  ///< s [m]
+  float inv_voxel;   ///< 1 / s
+  float inv_block;   ///< 1 / (8 s)
+  float truncation;  ///< [m]
   float inv_truncation;
   float max_weight;
   float min_depth, max_depth;  ///< measured depths outside [min, max] are ignored [m]
@@ -121,8 +121,8 @@ PK_HD bool tsdf_observe(const TsdfFrameParams& p, const DepthT* depth, std::int6
         vf < static_cast<float>(p.rows)))
     return false;
   const int u = static_cast<int>(uf), v = static_cast<int>(vf);
-  const float d = tsdf_depth_value(depth[static_cast<std::int64_t>(v) * depth_stride + u],
-                                   p.depth_scale);
+  const float d =
+      tsdf_depth_value(depth[static_cast<std::int64_t>(v) * depth_stride + u], p.depth_scale);
   if (!(d >= p.min_depth && d <= p.max_depth) || d == 0.0f) return false;
   float sdf = d - zc;
   if (p.along_ray) sdf = sdf * (sqrtf(xc * xc + yc * yc + zc * zc) / zc);
@@ -285,10 +285,10 @@ PK_HD bool tsdf_trilinear(const TsdfGridParams& g, const Acc& acc, float x, floa
 
 /// Result of casting one ray.
 struct TsdfHit {
-  float t;         ///< distance along the unit ray [m]
-  float x, y, z;   ///< world point
-  float n[3];      ///< unit normal (gradient of the tsdf), world frame
-  int voxel[3];    ///< nearest voxel to the hit
+  float t;        ///< distance along the unit ray [m]
+  float x, y, z;  ///< world point
+  float n[3];     ///< unit normal (gradient of the tsdf), world frame
+  int voxel[3];   ///< nearest voxel to the hit
 };
 
 /// Marches the unit ray o + t d for t in [t_min, t_max] and returns the first + to - zero

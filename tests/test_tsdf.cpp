@@ -73,8 +73,8 @@ std::vector<Transform> ring_views(const Eigen::Vector3d& c, int n, double dist) 
   std::vector<Transform> out;
   for (int i = 0; i < n; ++i) {
     const double a = 2 * M_PI * i / n;
-    const Eigen::Vector3d eye = c + Eigen::Vector3d(dist * std::sin(a), 0.3 * dist * std::cos(3 * a),
-                                                    -dist * std::cos(a));
+    const Eigen::Vector3d eye =
+        c + Eigen::Vector3d(dist * std::sin(a), 0.3 * dist * std::cos(3 * a), -dist * std::cos(a));
     out.push_back(testdata::look_at(eye, c));
   }
   return out;
@@ -82,7 +82,7 @@ std::vector<Transform> ring_views(const Eigen::Vector3d& c, int n, double dist) 
 
 // every voxel of the volume: index -> value (weight > 0 only)
 std::map<std::tuple<int, int, int>, TsdfVoxelValue> observed_voxels(const TsdfVolume& vol,
-                                                                     const TsdfConfig& c) {
+                                                                    const TsdfConfig& c) {
   std::map<std::tuple<int, int, int>, TsdfVoxelValue> m;
   const int lo = -64, hi = 144;
   (void)c;
@@ -120,7 +120,8 @@ TEST(Tsdf, PlaneSdfValuesAlongZ) {
         for (int z = 0; z < 80; ++z) {
           TsdfVoxelValue v;
           if (!vol.voxel(Eigen::Vector3i(x, y, z), &v) || v.weight == 0) continue;
-          const Eigen::Vector3d p = c.origin + (Eigen::Vector3d(x, y, z).array() + 0.5).matrix() * c.voxel_size;
+          const Eigen::Vector3d p =
+              c.origin + (Eigen::Vector3d(x, y, z).array() + 0.5).matrix() * c.voxel_size;
           double sdf = plane - p.z();
           if (mode == SdfMode::kAlongRay) sdf *= p.norm() / p.z();
           EXPECT_GE(sdf, -c.truncation - 1e-6);
@@ -226,7 +227,8 @@ TEST(Tsdf, SphereMeshIsOnTheSurfaceAndClosed) {
     // used in opposite directions; open edges only at the rims of unobserved caps
     std::map<std::pair<int, int>, int> edges;
     for (std::size_t t = 0; t < m.triangle_count(); ++t)
-      for (int k = 0; k < 3; ++k) ++edges[{m.triangles[3 * t + k], m.triangles[3 * t + (k + 1) % 3]}];
+      for (int k = 0; k < 3; ++k)
+        ++edges[{m.triangles[3 * t + k], m.triangles[3 * t + (k + 1) % 3]}];
     std::size_t twice = 0, open = 0;
     for (const auto& e : edges) {
       twice += e.second != 1;
@@ -295,12 +297,13 @@ TEST(Tsdf, ClearBoxAndReset) {
   vol.clear_box(lo, hi);
   std::size_t kept = 0;
   for (const auto& kv : observed_voxels(vol, c)) {
-    const Eigen::Vector3d p = c.origin + (Eigen::Vector3d(std::get<0>(kv.first), std::get<1>(kv.first),
-                                                          std::get<2>(kv.first))
-                                              .array() +
-                                          0.5)
-                                             .matrix() *
-                                             c.voxel_size;
+    const Eigen::Vector3d p =
+        c.origin +
+        (Eigen::Vector3d(std::get<0>(kv.first), std::get<1>(kv.first), std::get<2>(kv.first))
+             .array() +
+         0.5)
+                .matrix() *
+            c.voxel_size;
     EXPECT_GT(p.x(), 0.0);
     ++kept;
   }
@@ -400,8 +403,8 @@ TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
                           ErrorCode::kParseError, "magic"));
   EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load_from_memory(bytes.data(), 10); },
                           ErrorCode::kParseError, "short"));
-  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path + ".does-not-exist"); },
-                          ErrorCode::kIoError, "cannot open"));
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path + ".does-not-exist"); }, ErrorCode::kIoError,
+                          "cannot open"));
   std::remove(path.c_str());
 }
 
@@ -452,12 +455,12 @@ TEST(TsdfBadInput, Config) {
     edit(c);
     return [c] { TsdfVolume v(c); };
   };
-  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.voxel_size = 0; }), ErrorCode::kInvalidArgument,
-                          "voxel_size"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.voxel_size = 0; }),
+                          ErrorCode::kInvalidArgument, "voxel_size"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.voxel_size = -0.01; }),
                           ErrorCode::kInvalidArgument, "voxel_size"));
-  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.truncation = 0; }), ErrorCode::kInvalidArgument,
-                          "truncation"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.truncation = 0; }),
+                          ErrorCode::kInvalidArgument, "truncation"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.truncation = NAN; }),
                           ErrorCode::kInvalidArgument, "truncation"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.max_weight = 0.5; }),
@@ -471,13 +474,12 @@ TEST(TsdfBadInput, Config) {
                             c.dims = {4096, 4096, 4096};
                           }),
                           ErrorCode::kResourceLimit, "memory_cap_bytes"));
-  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) {
-                            c.memory_cap_bytes = 1000;
-                          }),
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.memory_cap_bytes = 1000; }),
                           ErrorCode::kResourceLimit, "memory_cap_bytes"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.device = Device::cuda(0); }),
-                          built_with_cuda() && cuda_device_count() > 0 ? ErrorCode::kUnsupported
-                                                                       : ErrorCode::kDeviceUnavailable,
+                          built_with_cuda() && cuda_device_count() > 0
+                              ? ErrorCode::kUnsupported
+                              : ErrorCode::kDeviceUnavailable,
                           "config.device"));
 }
 
@@ -531,7 +533,8 @@ TEST_F(TsdfFrameBadInput, LabelBeyondDeclaredCount) {
   labels_[kRows * kCols / 2] = 4;
   TsdfFrame f = good();
   EXPECT_TRUE(ThrowsError([&] { vol_->integrate(f); }, ErrorCode::kInvalidArgument, "num_labels"));
-  EXPECT_TRUE(ThrowsError([&] { vol_->deintegrate(f); }, ErrorCode::kInvalidArgument, "num_labels"));
+  EXPECT_TRUE(
+      ThrowsError([&] { vol_->deintegrate(f); }, ErrorCode::kInvalidArgument, "num_labels"));
   expect_unchanged();
 }
 
@@ -568,7 +571,8 @@ TEST_F(TsdfFrameBadInput, SparseGrowthPastTheCap) {
   const Transform T2 = ring_views(centre_, 2, 0.5)[1];
   const std::vector<float> d2 = render_sphere(T2, centre_, 0.15, 0.9);
   TsdfFrame f = frame_of(d2, T2);
-  EXPECT_TRUE(ThrowsError([&] { vol.integrate(f); }, ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  EXPECT_TRUE(
+      ThrowsError([&] { vol.integrate(f); }, ErrorCode::kResourceLimit, "memory_cap_bytes"));
   EXPECT_EQ(vol.block_count(), n);
 }
 

@@ -32,7 +32,8 @@ TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
   for (int a = 0; a < 3; ++a)
     if (!(std::isfinite(c.origin[a]) && std::fabs(c.origin[a]) <= 1e6))
       bad("origin must be finite with |o| <= 1e6 m");
-  if (c.sdf_mode != SdfMode::kAlongRay && c.sdf_mode != SdfMode::kAlongZ) bad("sdf_mode is invalid");
+  if (c.sdf_mode != SdfMode::kAlongRay && c.sdf_mode != SdfMode::kAlongZ)
+    bad("sdf_mode is invalid");
   if (c.storage != TsdfStorage::kDense && c.storage != TsdfStorage::kBlockSparse)
     bad("storage is invalid");
   if (!(std::isfinite(c.min_depth) && c.min_depth >= 0))
@@ -55,8 +56,8 @@ TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
     if (bytes > static_cast<double>(c.memory_cap_bytes))
       fail(code == ErrorCode::kInvalidArgument ? ErrorCode::kResourceLimit : code,
            "config.dims " + str(c.dims[0]) + " x " + str(c.dims[1]) + " x " + str(c.dims[2]) +
-               " need " + str(bytes) + " bytes, more than config.memory_cap_bytes = " +
-               str(c.memory_cap_bytes));
+               " need " + str(bytes) +
+               " bytes, more than config.memory_cap_bytes = " + str(c.memory_cap_bytes));
     for (int a = 0; a < 3; ++a)
       if (std::fabs(c.origin[a]) + c.dims[a] * c.voxel_size > 1e6)
         bad("the dense box must lie within |x| <= 1e6 m");
@@ -94,7 +95,8 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
   if (has_u16) {
     detail::check_view(f.depth.u16, "frame.depth");
     detail::check_device(f.depth.u16, c.device, "frame.depth");
-    if (f.depth.u16.strides[1] != 1) fail(ErrorCode::kBadStride, "frame.depth needs strides[1] == 1");
+    if (f.depth.u16.strides[1] != 1)
+      fail(ErrorCode::kBadStride, "frame.depth needs strides[1] == 1");
     detail::check_positive(f.depth.depth_scale, "frame.depth.depth_scale");
     if (!(f.depth.depth_scale >= 1e-9 && f.depth.depth_scale <= 1e3))
       fail(ErrorCode::kInvalidArgument, "frame.depth.depth_scale must be in [1e-9, 1e3]");
@@ -103,7 +105,8 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
   } else {
     detail::check_view(f.depth.f32, "frame.depth");
     detail::check_device(f.depth.f32, c.device, "frame.depth");
-    if (f.depth.f32.strides[1] != 1) fail(ErrorCode::kBadStride, "frame.depth needs strides[1] == 1");
+    if (f.depth.f32.strides[1] != 1)
+      fail(ErrorCode::kBadStride, "frame.depth needs strides[1] == 1");
     rows = f.depth.f32.shape[0];
     cols = f.depth.f32.shape[1];
   }
@@ -135,8 +138,7 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
     }
     if (max_label >= c.num_labels)
       fail(ErrorCode::kInvalidArgument, "frame.labels holds label " + str(max_label) +
-                                            ", not below config.num_labels = " +
-                                            str(c.num_labels));
+                                            ", not below config.num_labels = " + str(c.num_labels));
   }
   detail::check_intrinsics(f.intrinsics, "frame.intrinsics");
   for (double k : {f.intrinsics.fx, f.intrinsics.fy})
@@ -230,8 +232,8 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
       if (need > v.config.memory_cap_bytes || total > (std::size_t{1} << 31) - 1)
         fail(ErrorCode::kResourceLimit,
              "integrate would grow the sparse volume to " + str(total) + " blocks (" + str(need) +
-                 " bytes), more than config.memory_cap_bytes = " +
-                 str(v.config.memory_cap_bytes) + "; the volume is unchanged");
+                 " bytes), more than config.memory_cap_bytes = " + str(v.config.memory_cap_bytes) +
+                 "; the volume is unchanged");
       try {
         cpu::tsdf_allocate(v.store, keys);
       } catch (const std::bad_alloc&) {
@@ -253,8 +255,10 @@ void TsdfVolume::reset() {
     for (std::int64_t id = 0; id < n; ++id) {
       kernels::TsdfBlockRef r = impl_->store.ref(id);
       std::fill(r.tsdf, r.tsdf + kernels::kTsdfBlockVoxels, kernels::TsdfVoxel{0, 0});
-      if (r.color) std::fill(r.color, r.color + kernels::kTsdfBlockVoxels, kernels::TsdfColor{0, 0, 0});
-      if (r.label) std::fill(r.label, r.label + kernels::kTsdfBlockVoxels, kernels::TsdfLabel{0, 0});
+      if (r.color)
+        std::fill(r.color, r.color + kernels::kTsdfBlockVoxels, kernels::TsdfColor{0, 0, 0});
+      if (r.label)
+        std::fill(r.label, r.label + kernels::kTsdfBlockVoxels, kernels::TsdfLabel{0, 0});
     }
   } else {
     const int nb[3] = {0, 0, 0};

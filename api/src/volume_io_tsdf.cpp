@@ -84,8 +84,8 @@ std::vector<unsigned char> serialize(const TsdfVolume::Impl& v) {
   put<std::uint32_t>(out, 20, c.sdf_mode == SdfMode::kAlongRay ? 0 : 1);
   put<std::uint32_t>(out, 24, (c.with_color ? 1u : 0u) | (c.with_labels ? 2u : 0u));
   put<std::uint32_t>(out, 28, static_cast<std::uint32_t>(c.num_labels));
-  const double d[9] = {c.voxel_size, c.truncation, c.max_weight, c.origin[0], c.origin[1],
-                       c.origin[2], c.min_depth,  c.max_depth};
+  const double d[9] = {c.voxel_size, c.truncation, c.max_weight, c.origin[0],
+                       c.origin[1],  c.origin[2],  c.min_depth,  c.max_depth};
   for (int i = 0; i < 8; ++i) put<double>(out, 32 + 8 * i, d[i]);
   for (int i = 0; i < 3; ++i) put<std::int32_t>(out, 96 + 4 * i, c.dims[i]);
   put<std::uint64_t>(out, 112, ids.size());
@@ -119,8 +119,7 @@ void TsdfVolume::save(const std::string& path) const {
   const std::vector<unsigned char> bytes = serialize(*impl_);
   const std::string tmp = path + ".tmp." + std::to_string(::getpid());
   const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-  if (fd < 0)
-    fail(ErrorCode::kIoError, "cannot create " + tmp + ": " + std::strerror(errno));
+  if (fd < 0) fail(ErrorCode::kIoError, "cannot create " + tmp + ": " + std::strerror(errno));
   std::size_t done = 0;
   while (done < bytes.size()) {
     const ssize_t w = ::write(fd, bytes.data() + done, bytes.size() - done);
@@ -204,7 +203,8 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
     parse_fail(std::string("inconsistent header: ") + e.what());
   }
   if (c.storage == TsdfStorage::kDense &&
-      (checked.dims[0] != c.dims[0] || checked.dims[1] != c.dims[1] || checked.dims[2] != c.dims[2]))
+      (checked.dims[0] != c.dims[0] || checked.dims[1] != c.dims[1] ||
+       checked.dims[2] != c.dims[2]))
     parse_fail("dense dims are not multiples of 8");
   const std::size_t bb = block_bytes(c);
   const std::size_t payload = size - 4 - kHeaderBytes;

@@ -27,8 +27,7 @@ int chunk_count(std::int64_t n) {
 }
 }  // namespace
 
-void TsdfStore::init(bool dense_storage, const int dims_blocks[3], bool color_on,
-                     bool labels_on) {
+void TsdfStore::init(bool dense_storage, const int dims_blocks[3], bool color_on, bool labels_on) {
   dense = dense_storage;
   with_color = color_on;
   with_labels = labels_on;
@@ -80,8 +79,7 @@ TsdfBlockRef TsdfStore::ref(std::int64_t id) {
 namespace {
 
 template <typename DepthT>
-std::vector<std::uint64_t> touched_blocks(const TsdfStore& store,
-                                          const kernels::TsdfFrameParams& p,
+std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels::TsdfFrameParams& p,
                                           ImageView<const DepthT> depth) {
   const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
   const int chunks = chunk_count(rows);
@@ -96,21 +94,18 @@ std::vector<std::uint64_t> touched_blocks(const TsdfStore& store,
       for (std::int64_t u = 0; u < cols; ++u) {
         const float d = kernels::tsdf_depth_value(row[u], p.depth_scale);
         if (d == 0.0f || !(d >= p.min_depth && d <= p.max_depth)) continue;
-        kernels::tsdf_pixel_blocks(p, static_cast<int>(u), static_cast<int>(v), d,
-                                   [&](int bx, int by, int bz) {
-                                     if (store.dense &&
-                                         (bx < 0 || by < 0 || bz < 0 || bx >= store.nb[0] ||
-                                          by >= store.nb[1] || bz >= store.nb[2]))
-                                       return;
-                                     const std::uint64_t k = kernels::tsdf_block_key(bx, by, bz);
-                                     const std::size_t slot =
-                                         static_cast<std::size_t>((k * 0x9E3779B97F4A7C15ull) >>
-                                                                  54) &
-                                         (kCache - 1);
-                                     if (cache[slot] == k) return;
-                                     cache[slot] = k;
-                                     out.push_back(k);
-                                   });
+        kernels::tsdf_pixel_blocks(
+            p, static_cast<int>(u), static_cast<int>(v), d, [&](int bx, int by, int bz) {
+              if (store.dense && (bx < 0 || by < 0 || bz < 0 || bx >= store.nb[0] ||
+                                  by >= store.nb[1] || bz >= store.nb[2]))
+                return;
+              const std::uint64_t k = kernels::tsdf_block_key(bx, by, bz);
+              const std::size_t slot =
+                  static_cast<std::size_t>((k * 0x9E3779B97F4A7C15ull) >> 54) & (kCache - 1);
+              if (cache[slot] == k) return;
+              cache[slot] = k;
+              out.push_back(k);
+            });
       }
     }
   });
@@ -297,8 +292,8 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
   auto cube_index = [&](std::int64_t id, int lx, int ly, int lz) -> int {
     int c = 0;
     for (int k = 0; k < 8; ++k) {
-      const TsdfVoxel* v = corner(id, lx + (k & 1), ly + ((k >> 1) & 1), lz + ((k >> 2) & 1),
-                                  nullptr, nullptr);
+      const TsdfVoxel* v =
+          corner(id, lx + (k & 1), ly + ((k >> 1) & 1), lz + ((k >> 2) & 1), nullptr, nullptr);
       if (v == nullptr || !(v->weight > 0.0f)) return -1;
       if (v->tsdf < 0.0f) c |= 1 << k;
     }
@@ -371,8 +366,8 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
             if (!((m >> axis) & 1)) continue;
             std::int64_t oid = 0;
             int ol = 0;
-            const TsdfVoxel* v1 = corner(id, lx + (axis == 0), ly + (axis == 1), lz + (axis == 2),
-                                         &oid, &ol);
+            const TsdfVoxel* v1 =
+                corner(id, lx + (axis == 0), ly + (axis == 1), lz + (axis == 2), &oid, &ol);
             const float t = kernels::mc_edge_t(v0.tsdf, v1->tsdf);
             const int gi[3] = {b[0] * 8 + lx, b[1] * 8 + ly, b[2] * 8 + lz};
             float* out = &mesh.vertices[static_cast<std::size_t>(v) * 3];
@@ -461,8 +456,8 @@ TsdfRendering tsdf_raycast(const TsdfStore& store, const kernels::TsdfGridParams
       [&](std::int64_t v) {
         StoreAccessor acc{&store};
         for (int u = 0; u < cols; ++u) {
-          const float rc[3] = {(static_cast<float>(u) - cx) / fx,
-                               (static_cast<float>(v) - cy) / fy, 1.0f};
+          const float rc[3] = {(static_cast<float>(u) - cx) / fx, (static_cast<float>(v) - cy) / fy,
+                               1.0f};
           const float len = std::sqrt(rc[0] * rc[0] + rc[1] * rc[1] + 1.0f);
           float d[3];
           for (int a = 0; a < 3; ++a)

@@ -21,7 +21,7 @@ struct TsdfStore {
   BlockPool<kernels::TsdfVoxel> tsdf;
   BlockPool<kernels::TsdfColor> color;
   BlockPool<kernels::TsdfLabel> label;
-  BlockHash hash;                  // sparse only
+  BlockHash hash;                   // sparse only
   std::vector<std::uint64_t> keys;  // block id -> key (both storages)
 
   /// Sets up an empty store (dense: allocates every block).

@@ -75,7 +75,7 @@ TEST(TsdfOpen3D, SevenScenesSdfAndMesh) {
     std::memcpy(depth.data_.data(), f.depth.data(), f.depth.size() * 2);
     color.Prepare(f.cols, f.rows, 3, 1);
     auto rgbd = open3d::geometry::RGBDImage::CreateFromColorAndDepth(color, depth, 1000.0,
-                                                                      depth_max, false);
+                                                                     depth_max, false);
     o3d.Integrate(*rgbd, intr, f.T_W_C.inverse().matrix());
     TsdfFrame tf;
     tf.depth = DepthImage(f.view(), 0.001);
@@ -101,11 +101,11 @@ TEST(TsdfOpen3D, SevenScenesSdfAndMesh) {
       }
   const double mean_diff = std::accumulate(diff.begin(), diff.end(), 0.0) / diff.size();
   RecordProperty("tsdf_mean_abs_diff", std::to_string(mean_diff));
-  std::printf("voxels: ours %lld, both %lld, equal weight %.2f %%; |tsdf diff| mean %.4f, p95 "
-              "%.4f, p99 %.4f (normalised units)\n",
-              static_cast<long long>(ours), static_cast<long long>(both),
-              100.0 * weight_equal / both, mean_diff, percentile(diff, 0.95),
-              percentile(diff, 0.99));
+  std::printf(
+      "voxels: ours %lld, both %lld, equal weight %.2f %%; |tsdf diff| mean %.4f, p95 "
+      "%.4f, p99 %.4f (normalised units)\n",
+      static_cast<long long>(ours), static_cast<long long>(both), 100.0 * weight_equal / both,
+      mean_diff, percentile(diff, 0.95), percentile(diff, 0.99));
   ASSERT_GT(both, 100000);
   EXPECT_GT(both, ours * 95 / 100);
   EXPECT_LT(mean_diff, 0.02);
@@ -120,7 +120,8 @@ TEST(TsdfOpen3D, SevenScenesSdfAndMesh) {
   for (std::size_t i = 0; i < m.vertex_count(); ++i)
     mine.vertices_.emplace_back(m.vertices[3 * i], m.vertices[3 * i + 1], m.vertices[3 * i + 2]);
   for (std::size_t t = 0; t < m.triangle_count(); ++t)
-    mine.triangles_.emplace_back(m.triangles[3 * t], m.triangles[3 * t + 1], m.triangles[3 * t + 2]);
+    mine.triangles_.emplace_back(m.triangles[3 * t], m.triangles[3 * t + 1],
+                                 m.triangles[3 * t + 2]);
   // ours -> Open3D everywhere; Open3D -> ours where our volume observed the vertex's voxel (Open3D
   // also meshes its far-from-surface voxels, which we never touch)
   const std::vector<double> d1 = to_surface(mine.vertices_, *om);
@@ -132,10 +133,11 @@ TEST(TsdfOpen3D, SevenScenesSdfAndMesh) {
   const std::vector<double> d2 = to_surface(theirs, mine);
   const double m1 = std::accumulate(d1.begin(), d1.end(), 0.0) / d1.size();
   const double m2 = std::accumulate(d2.begin(), d2.end(), 0.0) / d2.size();
-  std::printf("mesh: ours %zu vertices, Open3D %zu (%zu in our observed voxels); ours->O3D mean "
-              "%.4f p95 %.4f voxel; O3D->ours mean %.4f p95 %.4f voxel\n",
-              m.vertex_count(), om->vertices_.size(), theirs.size(), m1 / voxel,
-              percentile(d1, 0.95) / voxel, m2 / voxel, percentile(d2, 0.95) / voxel);
+  std::printf(
+      "mesh: ours %zu vertices, Open3D %zu (%zu in our observed voxels); ours->O3D mean "
+      "%.4f p95 %.4f voxel; O3D->ours mean %.4f p95 %.4f voxel\n",
+      m.vertex_count(), om->vertices_.size(), theirs.size(), m1 / voxel,
+      percentile(d1, 0.95) / voxel, m2 / voxel, percentile(d2, 0.95) / voxel);
   EXPECT_LE(m1, 0.5 * voxel);
   EXPECT_LE(percentile(d1, 0.95), 0.5 * voxel);
   EXPECT_LE(m2, 0.5 * voxel);

@@ -9,8 +9,8 @@
 namespace pilekit {
 namespace reference {
 
-void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm,
-                              int rows, int cols, const CameraIntrinsics& K, const Transform& T_W_C,
+void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm, int rows,
+                              int cols, const CameraIntrinsics& K, const Transform& T_W_C,
                               double depth_scale) {
   // the blocks to update: the library's documented band rule
   kernels::TsdfFrameParams p{};
@@ -32,8 +32,9 @@ void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& 
       const std::uint16_t raw = depth_mm[static_cast<std::size_t>(v) * cols + u];
       if (raw == 0 || raw == 65535) continue;
       const float d = static_cast<float>(raw) * static_cast<float>(depth_scale);
-      kernels::tsdf_pixel_blocks(p, u, v, d,
-                                 [&](int bx, int by, int bz) { blocks.insert({bx, by, bz}); });
+      kernels::tsdf_pixel_blocks(p, u, v, d, [&](int bx, int by, int bz) {
+        blocks.insert({bx, by, bz});
+      });
     }
   const Transform T_C_W = T_W_C.inverse();
   for (const auto& b : blocks) {
@@ -41,7 +42,8 @@ void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& 
       const int x = std::get<0>(b) * 8 + (l >> 6), y = std::get<1>(b) * 8 + ((l >> 3) & 7),
                 z = std::get<2>(b) * 8 + (l & 7);
       if (x < 0 || y < 0 || z < 0 || x >= g.nx || y >= g.ny || z >= g.nz) continue;
-      const Eigen::Vector3d pw = g.origin + (Eigen::Vector3d(x, y, z).array() + 0.5).matrix() * g.voxel;
+      const Eigen::Vector3d pw =
+          g.origin + (Eigen::Vector3d(x, y, z).array() + 0.5).matrix() * g.voxel;
       const Eigen::Vector3d pc = T_C_W * pw;
       if (!(pc.z() > 1e-4)) continue;
       const double uu = std::floor(K.fx * pc.x() / pc.z() + K.cx + 0.5);

@@ -23,8 +23,8 @@ struct TsdfRefGrid {
 };
 
 /// Integrates a uint16 depth frame (millimetres) into the reference grid.
-void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm,
-                              int rows, int cols, const CameraIntrinsics& K, const Transform& T_W_C,
+void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm, int rows,
+                              int cols, const CameraIntrinsics& K, const Transform& T_W_C,
                               double depth_scale = 0.001);
 
 }  // namespace reference

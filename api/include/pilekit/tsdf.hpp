@@ -68,7 +68,7 @@ struct TsdfConfig {
   std::array<int, 3> dims = {256, 256, 256};  ///< dense only: voxels per axis (rounded up to 8)
   bool with_color = false;                    ///< keep an RGB average per voxel (12 bytes)
   bool with_labels = false;                   ///< keep an instance label + confidence (4 bytes)
-  int num_labels = 0;  ///< with_labels: labels in frames must be < num_labels (<= 65536)
+  int num_labels = 0;       ///< with_labels: labels in frames must be < num_labels (<= 65536)
   double min_depth = 0.0;   ///< measured depths below are ignored [m]
   double max_depth = 10.0;  ///< measured depths above are ignored [m]
   /// Largest voxel memory the volume may hold [bytes]; a dense volume above it is refused at

@@ -1,0 +1,137 @@
+// fuse_frames: fuses a folder of RGB-D frames in the 7-Scenes layout (frame-NNNNNN.depth.png,
+// .color.png, .pose.txt, camera-intrinsics.txt) into a block-sparse TSDF volume with colour, and
+// writes the marching-cubes mesh as binary PLY plus a JSON timing summary.
+//
+//   fuse_frames [--in DIR] [--out PREFIX] [--voxel M] [--trunc M] [--max-frames N]
+//
+// Defaults: the 7-Scenes frames of the data folder, out/fuse (out/fuse.ply, out/fuse.json),
+// 5 mm voxels, 4 cm truncation, all frames.
+#include <sys/stat.h>
+
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <string>
+#include <vector>
+
+#include "pilekit/pilekit.hpp"
+#include "support/data.hpp"
+
+using namespace pilekit;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+double ms_since(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+void progress(int done, int total, double ms) {
+  const int width = 40, filled = total > 0 ? width * done / total : width;
+  std::fprintf(stderr, "\r[%.*s%*s] %d/%d frames, %.1f ms/frame", filled,
+               "========================================", width - filled, "", done, total,
+               done > 0 ? ms / done : 0.0);
+  if (done == total) std::fprintf(stderr, "\n");
+}
+void write_ply(const std::string& path, const TsdfMesh& m) {
+  std::ofstream out(path, std::ios::binary);
+  if (!out) throw Error(ErrorCode::kIoError, "cannot write " + path);
+  out << "ply\nformat binary_little_endian 1.0\nelement vertex " << m.vertex_count()
+      << "\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty "
+         "float ny\nproperty float nz\n";
+  if (!m.colors.empty()) out << "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+  out << "element face " << m.triangle_count() << "\nproperty list uchar int vertex_indices\n"
+      << "end_header\n";
+  for (std::size_t i = 0; i < m.vertex_count(); ++i) {
+    out.write(reinterpret_cast<const char*>(&m.vertices[3 * i]), 12);
+    out.write(reinterpret_cast<const char*>(&m.normals[3 * i]), 12);
+    if (!m.colors.empty()) out.write(reinterpret_cast<const char*>(&m.colors[3 * i]), 3);
+  }
+  const unsigned char three = 3;
+  for (std::size_t t = 0; t < m.triangle_count(); ++t) {
+    out.put(static_cast<char>(three));
+    out.write(reinterpret_cast<const char*>(&m.triangles[3 * t]), 12);
+  }
+}
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string in = testdata::sevenscenes_dir(), prefix = "out/fuse";
+  double voxel = 0.005, trunc = 0.04;
+  int max_frames = -1;
+  for (int i = 1; i + 1 < argc; i += 2) {
+    const std::string a = argv[i];
+    if (a == "--in")
+      in = argv[i + 1];
+    else if (a == "--out")
+      prefix = argv[i + 1];
+    else if (a == "--voxel")
+      voxel = std::atof(argv[i + 1]);
+    else if (a == "--trunc")
+      trunc = std::atof(argv[i + 1]);
+    else if (a == "--max-frames")
+      max_frames = std::atoi(argv[i + 1]);
+    else {
+      std::fprintf(stderr, "unknown option %s\n", a.c_str());
+      return 2;
+    }
+  }
+  if (in.empty()) {
+    std::fprintf(stderr, "no input folder (--in DIR; the 7-Scenes data was not found)\n");
+    return 2;
+  }
+  try {
+    const auto t_load = Clock::now();
+    const std::vector<testdata::RgbdFrame> frames = testdata::load_rgbd_folder(in, max_frames);
+    const CameraIntrinsics K = testdata::load_intrinsics(in + "/camera-intrinsics.txt");
+    const double load_ms = ms_since(t_load);
+    TsdfConfig c;
+    c.voxel_size = voxel;
+    c.truncation = trunc;
+    c.with_color = true;
+    c.max_depth = 4.0;
+    TsdfVolume vol(c);
+    double integrate_ms = 0;
+    for (std::size_t i = 0; i < frames.size(); ++i) {
+      const testdata::RgbdFrame& f = frames[i];
+      cv::Mat rgb = cv::imread(in + "/" + f.stem + ".color.png", cv::IMREAD_COLOR);
+      TsdfFrame tf;
+      tf.depth = DepthImage(f.view(), 0.001);
+      tf.intrinsics = K;
+      tf.T_W_C = f.T_W_C;
+      if (rgb.rows == f.rows && rgb.cols == f.cols) {
+        cv::cvtColor(rgb, rgb, cv::COLOR_BGR2RGB);
+        tf.color = TensorView<const std::uint8_t, 3>(
+            rgb.data, {f.rows, f.cols, 3}, {static_cast<std::int64_t>(rgb.step[0]), 3, 1});
+      }
+      const auto t0 = Clock::now();
+      vol.integrate(tf);
+      integrate_ms += ms_since(t0);
+      progress(static_cast<int>(i + 1), static_cast<int>(frames.size()), integrate_ms);
+    }
+    const auto t_mesh = Clock::now();
+    const TsdfMesh mesh = vol.extract_mesh();
+    const double mesh_ms = ms_since(t_mesh);
+    const std::size_t slash = prefix.find_last_of('/');
+    if (slash != std::string::npos) ::mkdir(prefix.substr(0, slash).c_str(), 0755);
+    const auto t_write = Clock::now();
+    write_ply(prefix + ".ply", mesh);
+    const double write_ms = ms_since(t_write);
+    std::ofstream js(prefix + ".json");
+    js << "{\n  \"frames\": " << frames.size() << ",\n  \"voxel_size_m\": " << voxel
+       << ",\n  \"truncation_m\": " << trunc << ",\n  \"blocks\": " << vol.block_count()
+       << ",\n  \"volume_bytes\": " << vol.memory_bytes() << ",\n  \"load_ms\": " << load_ms
+       << ",\n  \"integrate_ms_total\": " << integrate_ms << ",\n  \"integrate_ms_per_frame\": "
+       << (frames.empty() ? 0.0 : integrate_ms / frames.size()) << ",\n  \"mesh_ms\": " << mesh_ms
+       << ",\n  \"write_ply_ms\": " << write_ms << ",\n  \"vertices\": " << mesh.vertex_count()
+       << ",\n  \"triangles\": " << mesh.triangle_count()
+       << ",\n  \"threads\": " << cpu_thread_count() << "\n}\n";
+    std::printf("wrote %s.ply (%zu vertices, %zu triangles) and %s.json\n", prefix.c_str(),
+                mesh.vertex_count(), mesh.triangle_count(), prefix.c_str());
+  } catch (const Error& e) {
+    std::fprintf(stderr, "\nfuse_frames: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}
