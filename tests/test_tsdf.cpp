@@ -476,11 +476,14 @@ TEST(TsdfBadInput, Config) {
                           ErrorCode::kResourceLimit, "memory_cap_bytes"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.memory_cap_bytes = 1000; }),
                           ErrorCode::kResourceLimit, "memory_cap_bytes"));
-  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.device = Device::cuda(0); }),
-                          built_with_cuda() && cuda_device_count() > 0
-                              ? ErrorCode::kUnsupported
-                              : ErrorCode::kDeviceUnavailable,
-                          "config.device"));
+  // a block-sparse volume has no CUDA backend; without a GPU the device itself is refused first
+  EXPECT_TRUE(
+      ThrowsError(make([](TsdfConfig& c) {
+                    c.storage = TsdfStorage::kBlockSparse;
+                    c.device = Device::cuda(0);
+                  }),
+                  cuda_device_count() > 0 ? ErrorCode::kUnsupported : ErrorCode::kDeviceUnavailable,
+                  "config."));
 }
 
 class TsdfFrameBadInput : public ::testing::Test {

@@ -77,9 +77,10 @@ bool supports(Op op, Device device) noexcept {
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
       return false;
-    case Op::kTsdfIntegrate:  // TSDF volumes live in host memory only in this build (no CUDA
-    case Op::kTsdfExtractMesh:  // backend for them yet): see docs/tsdf.md
-    case Op::kTsdfRaycast:
+    case Op::kTsdfIntegrate:  // dense volumes only: a block-sparse volume on CUDA is refused
+    case Op::kTsdfRaycast:    // with kUnsupported at construction (no GPU hash map)
+      return true;
+    case Op::kTsdfExtractMesh:  // a CUDA volume is copied to the host and meshed / saved there
     case Op::kTsdfSaveLoad:
       return false;
   }

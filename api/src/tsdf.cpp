@@ -131,12 +131,19 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
     detail::check_device(f.labels, c.device, "frame.labels");
     detail::check_shape(f.labels, rows, cols, "frame.labels");
     if (f.labels.strides[1] != 1) fail(ErrorCode::kBadStride, "frame.labels needs strides[1] == 1");
-    std::uint16_t max_label = 0;
-    for (std::int64_t r = 0; r < rows; ++r) {
-      const std::uint16_t* row = f.labels.data + r * f.labels.strides[0];
-      for (std::int64_t u = 0; u < cols; ++u) max_label = std::max(max_label, row[u]);
+    std::uint32_t max_label = 0;
+    if (c.device.is_cpu()) {
+      for (std::int64_t r = 0; r < rows; ++r) {
+        const std::uint16_t* row = f.labels.data + r * f.labels.strides[0];
+        for (std::int64_t u = 0; u < cols; ++u)
+          max_label = std::max<std::uint32_t>(max_label, row[u]);
+      }
+    } else {
+#ifdef PILEKIT_HAS_CUDA
+      max_label = cuda::tsdf_max_label(f.labels, c.device.index());
+#endif
     }
-    if (max_label >= c.num_labels)
+    if (max_label >= static_cast<std::uint32_t>(c.num_labels))
       fail(ErrorCode::kInvalidArgument, "frame.labels holds label " + str(max_label) +
                                             ", not below config.num_labels = " + str(c.num_labels));
   }
@@ -197,7 +204,21 @@ TsdfVolume::TsdfVolume(const TsdfConfig& config) {
   impl->config = c;
   const int nb[3] = {c.dims[0] / 8, c.dims[1] / 8, c.dims[2] / 8};
   try {
-    impl->store.init(c.storage == TsdfStorage::kDense, nb, c.with_color, c.with_labels);
+    if (c.device.is_cuda()) {
+      if (c.storage != TsdfStorage::kDense)
+        fail(ErrorCode::kUnsupported,
+             "config.storage: block-sparse TSDF volumes have no CUDA backend; use "
+             "TsdfStorage::kDense on config.device = " +
+                 c.device.str());
+#ifdef PILEKIT_HAS_CUDA
+      impl->gpu = std::make_unique<cuda::TsdfCudaStore>();
+      cuda::tsdf_init(*impl->gpu, c.device.index(), nb, c.with_color, c.with_labels);
+#endif
+      const int none[3] = {0, 0, 0};
+      impl->store.init(false, none, c.with_color, c.with_labels);
+    } else {
+      impl->store.init(c.storage == TsdfStorage::kDense, nb, c.with_color, c.with_labels);
+    }
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "allocating the dense TSDF volume failed");
   }
@@ -216,13 +237,29 @@ std::size_t TsdfVolume::bytes_per_voxel(const TsdfConfig& c) {
 std::size_t TsdfVolume::bytes_per_voxel() const { return bytes_per_voxel(impl_->config); }
 const TsdfConfig& TsdfVolume::config() const { return impl_->config; }
 std::size_t TsdfVolume::memory_bytes() const {
+#ifdef PILEKIT_HAS_CUDA
+  if (impl_->gpu)
+    return static_cast<std::size_t>(impl_->gpu->blocks()) * kernels::kTsdfBlockVoxels *
+           bytes_per_voxel();
+#endif
   return impl_->store.capacity_blocks() * kernels::kTsdfBlockVoxels * bytes_per_voxel();
 }
-std::int64_t TsdfVolume::block_count() const { return impl_->store.block_count(); }
+std::int64_t TsdfVolume::block_count() const {
+#ifdef PILEKIT_HAS_CUDA
+  if (impl_->gpu) return impl_->gpu->blocks();
+#endif
+  return impl_->store.block_count();
+}
 
 namespace {
 void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
   const kernels::TsdfFrameParams p = check_frame(v, frame);
+#ifdef PILEKIT_HAS_CUDA
+  if (v.gpu) {
+    cuda::tsdf_update(*v.gpu, p, frame, sign);
+    return;
+  }
+#endif
   const std::vector<std::uint64_t> keys = cpu::tsdf_touched_blocks(v.store, p, frame);
   if (sign > 0 && !v.store.dense) {
     const std::int64_t missing = cpu::tsdf_count_missing(v.store, keys);
@@ -250,6 +287,9 @@ void TsdfVolume::deintegrate(const TsdfFrame& frame) { integrate_impl(*impl_, fr
 
 void TsdfVolume::reset() {
   const TsdfConfig& c = impl_->config;
+#ifdef PILEKIT_HAS_CUDA
+  if (impl_->gpu) return cuda::tsdf_reset(*impl_->gpu);
+#endif
   if (c.storage == TsdfStorage::kDense) {
     const std::int64_t n = impl_->store.block_count();
     for (std::int64_t id = 0; id < n; ++id) {
@@ -276,16 +316,20 @@ void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi)
                       static_cast<float>(lo[2])};
   const float h[3] = {static_cast<float>(hi[0]), static_cast<float>(hi[1]),
                       static_cast<float>(hi[2])};
+#ifdef PILEKIT_HAS_CUDA
+  if (impl_->gpu)
+    return cuda::tsdf_clear_box(*impl_->gpu, detail::tsdf_grid_params(impl_->config), l, h);
+#endif
   cpu::tsdf_clear_box(impl_->store, detail::tsdf_grid_params(impl_->config), l, h);
 }
 
 bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {
   if (out == nullptr) fail(ErrorCode::kNullPointer, "voxel: out is null");
   const int bx = i[0] >> 3, by = i[1] >> 3, bz = i[2] >> 3;
-  const std::int64_t id = impl_->store.find(bx, by, bz);
+  const cpu::TsdfStore& s = impl_->host();
+  const std::int64_t id = s.find(bx, by, bz);
   if (id < 0) return false;
   const int l = ((i[0] & 7) << 6) | ((i[1] & 7) << 3) | (i[2] & 7);
-  const cpu::TsdfStore& s = impl_->store;
   const kernels::TsdfVoxel& v = s.tsdf.block(static_cast<std::size_t>(id))[l];
   TsdfVoxelValue r;
   r.tsdf = v.tsdf;
@@ -306,7 +350,7 @@ bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {
 }
 
 TsdfMesh TsdfVolume::extract_mesh() const {
-  return cpu::tsdf_extract_mesh(impl_->store, detail::tsdf_grid_params(impl_->config));
+  return cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config));
 }
 
 TsdfRendering TsdfVolume::raycast(const CameraIntrinsics& K, const Transform& T_W_C, int rows,
@@ -323,6 +367,11 @@ TsdfRendering TsdfVolume::raycast(const CameraIntrinsics& K, const Transform& T_
     for (int j = 0; j < 3; ++j) r[3 * i + j] = static_cast<float>(T_W_C.linear()(i, j));
     t[i] = static_cast<float>(T_W_C.translation()[i]);
   }
+#ifdef PILEKIT_HAS_CUDA
+  if (impl_->gpu)
+    return cuda::tsdf_raycast(*impl_->gpu, detail::tsdf_grid_params(impl_->config), K, r, t, rows,
+                              cols, static_cast<float>(min_depth), static_cast<float>(max_depth));
+#endif
   return cpu::tsdf_raycast(impl_->store, detail::tsdf_grid_params(impl_->config), K, r, t, rows,
                            cols, static_cast<float>(min_depth), static_cast<float>(max_depth));
 }

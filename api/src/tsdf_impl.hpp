@@ -1,16 +1,45 @@
 #pragma once
 // TsdfVolume's state, shared by api/src/tsdf.cpp (operations) and api/src/volume_io_tsdf.cpp
 // (save/load).
+#include <memory>
+
 #include "backends/cpu/tsdf_cpu.hpp"
 #include "kernels/tsdf.hpp"
 #include "pilekit/error.hpp"
 #include "pilekit/tsdf.hpp"
+#ifdef PILEKIT_HAS_CUDA
+#include "backends/cuda/tsdf_cuda.hpp"
+#endif
 
 namespace pilekit {
 
 struct TsdfVolume::Impl {
   TsdfConfig config;  // dims rounded up to multiples of 8
-  cpu::TsdfStore store;
+  // CPU volumes: the storage. CUDA volumes: a host copy, refreshed by host() when needed.
+  mutable cpu::TsdfStore store;
+#ifdef PILEKIT_HAS_CUDA
+  std::unique_ptr<cuda::TsdfCudaStore> gpu;
+#endif
+  bool on_gpu() const {
+#ifdef PILEKIT_HAS_CUDA
+    return gpu != nullptr;
+#else
+    return false;
+#endif
+  }
+  /// The voxels in host memory (a CUDA volume is copied to the host first).
+  const cpu::TsdfStore& host() const {
+#ifdef PILEKIT_HAS_CUDA
+    if (gpu) {
+      store.init(true, gpu->nb, config.with_color, config.with_labels);
+      const bool any = store.block_count() > 0;
+      cuda::tsdf_download(*gpu, any ? store.tsdf.block(0) : nullptr,
+                          any && config.with_color ? store.color.block(0) : nullptr,
+                          any && config.with_labels ? store.label.block(0) : nullptr);
+    }
+#endif
+    return store;
+  }
 };
 
 namespace detail {

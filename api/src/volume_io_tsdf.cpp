@@ -63,7 +63,7 @@ std::size_t block_bytes(const TsdfConfig& c) {
 }
 
 std::vector<unsigned char> serialize(const TsdfVolume::Impl& v) {
-  const cpu::TsdfStore& s = v.store;
+  const cpu::TsdfStore& s = v.host();
   const TsdfConfig& c = v.config;
   std::vector<std::int64_t> ids;
   for (std::int64_t id = 0; id < s.block_count(); ++id) {
@@ -214,7 +214,13 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
   if (c.storage == TsdfStorage::kBlockSparse &&
       static_cast<double>(nblocks) * 512.0 * static_cast<double>(bpv) > static_cast<double>(cap))
     fail(ErrorCode::kResourceLimit, "the volume in the file needs more than memory_cap_bytes");
-  TsdfVolume vol(checked);  // device and dense cap checked here
+  if (device.is_cuda() && c.storage != TsdfStorage::kDense)
+    fail(ErrorCode::kUnsupported,
+         "block-sparse TSDF volumes have no CUDA backend; load it on Device::cpu()");
+  detail::check_device_usable(Op::kTsdfIntegrate, device, "device");
+  TsdfConfig host_config = checked;
+  host_config.device = Device::cpu();
+  TsdfVolume vol(host_config);  // dense cap checked here
   Impl& v = *vol.impl_;
   std::vector<std::uint64_t> keys(static_cast<std::size_t>(nblocks));
   for (std::size_t i = 0; i < keys.size(); ++i) {
@@ -260,7 +266,18 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
         if (r.label[l].label >= c.num_labels) parse_fail("label beyond num_labels");
     }
   }
+  if (device.is_cpu()) return vol;
+#ifdef PILEKIT_HAS_CUDA
+  TsdfVolume g(checked);
+  const cpu::TsdfStore& h = v.store;
+  const bool any = h.block_count() > 0;
+  cuda::tsdf_upload(*g.impl_->gpu, any ? h.tsdf.block(0) : nullptr,
+                    any && c.with_color ? h.color.block(0) : nullptr,
+                    any && c.with_labels ? h.label.block(0) : nullptr);
+  return g;
+#else
   return vol;
+#endif
 }
 
 }  // namespace pilekit

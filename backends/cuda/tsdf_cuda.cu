@@ -1,0 +1,217 @@
+// CUDA backend of the dense TSDF volume: one thread per pixel marks the blocks its truncation
+// band touches (plain stores of 1: every writer stores the same value), then one thread per voxel
+// of the marked blocks runs kernels::tsdf_update_voxel; one thread per pixel casts rays.
+#include <algorithm>
+#include <vector>
+
+#include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/parallel_for.cuh"
+#include "backends/cuda/tsdf_cuda.hpp"
+
+namespace pilekit {
+namespace cuda {
+
+using kernels::kTsdfBlockVoxels;
+
+void tsdf_init(TsdfCudaStore& s, int device, const int nb[3], bool color, bool labels) {
+  DeviceGuard guard(device);
+  s.device = device;
+  for (int a = 0; a < 3; ++a) s.nb[a] = nb[a];
+  s.with_color = color;
+  s.with_labels = labels;
+  const std::size_t n = static_cast<std::size_t>(s.blocks());
+  const Device dev = Device::cuda(device);
+  s.tsdf = DeviceBuffer<kernels::TsdfVoxel>(n * kTsdfBlockVoxels, dev);
+  if (color) s.color = DeviceBuffer<kernels::TsdfColor>(n * kTsdfBlockVoxels, dev);
+  if (labels) s.label = DeviceBuffer<kernels::TsdfLabel>(n * kTsdfBlockVoxels, dev);
+  s.flags = DeviceBuffer<std::uint8_t>(std::max<std::size_t>(n, 1), dev);
+  tsdf_reset(s);
+}
+
+std::uint32_t tsdf_max_label(ImageView<const std::uint16_t> labels, int device) {
+  DeviceGuard guard(device);
+  DeviceBuffer<unsigned int> m(1, Device::cuda(device));
+  m.zero();
+  unsigned int* mp = m.data();
+  const std::uint16_t* l = labels.data;
+  const std::int64_t cols = labels.shape[1], st = labels.strides[0];
+  parallel_for(labels.shape[0] * cols, [=] __device__(std::int64_t i) {
+    atomicMax(mp, static_cast<unsigned int>(l[(i / cols) * st + i % cols]));
+  });
+  unsigned int h = 0;
+  m.copy_to_host(&h, 1);
+  return h;
+}
+
+namespace {
+// camera pose passed by value into the ray-casting lambda
+struct RayPose {
+  float r[9], t[3];
+};
+
+template <typename DepthT>
+void update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
+            ImageView<const DepthT> depth, int sign) {
+  PK_CUDA_CHECK(cudaMemsetAsync(s.flags.data(), 0, s.flags.size()));
+  std::uint8_t* flags = s.flags.data();
+  const int nb0 = s.nb[0], nb1 = s.nb[1], nb2 = s.nb[2];
+  const DepthT* d = depth.data;
+  const std::int64_t cols = depth.shape[1], st = depth.strides[0];
+  parallel_for(depth.shape[0] * cols, [=] __device__(std::int64_t i) {
+    const int v = static_cast<int>(i / cols), u = static_cast<int>(i % cols);
+    const float z = kernels::tsdf_depth_value(d[v * st + u], p.depth_scale);
+    if (z == 0.0f || !(z >= p.min_depth && z <= p.max_depth)) return;
+    kernels::tsdf_pixel_blocks(p, u, v, z, [&](int bx, int by, int bz) {
+      if (bx < 0 || by < 0 || bz < 0 || bx >= nb0 || by >= nb1 || bz >= nb2) return;
+      flags[(static_cast<std::int64_t>(bx) * nb1 + by) * nb2 + bz] = 1;
+    });
+  });
+  kernels::TsdfFrameData<DepthT> fd{};
+  fd.depth = depth.data;
+  fd.depth_stride = depth.strides[0];
+  if (!f.color.empty()) {
+    fd.color = f.color.data;
+    fd.color_stride_row = f.color.strides[0];
+    fd.color_stride_col = f.color.strides[1];
+    fd.color_stride_ch = f.color.strides[2];
+  }
+  if (!f.labels.empty()) {
+    fd.labels = f.labels.data;
+    fd.labels_stride = f.labels.strides[0];
+  }
+  kernels::TsdfVoxel* tsdf = s.tsdf.data();
+  kernels::TsdfColor* color = s.with_color ? s.color.data() : nullptr;
+  kernels::TsdfLabel* label = s.with_labels ? s.label.data() : nullptr;
+  parallel_for(s.blocks() * kTsdfBlockVoxels, [=] __device__(std::int64_t i) {
+    const std::int64_t blk = i / kTsdfBlockVoxels;
+    if (!flags[blk]) return;
+    kernels::TsdfBlockRef r;
+    const std::int64_t off = blk * kTsdfBlockVoxels;
+    r.tsdf = tsdf + off;
+    r.color = color ? color + off : nullptr;
+    r.label = label ? label + off : nullptr;
+    r.b[0] = static_cast<int>(blk / (static_cast<std::int64_t>(nb1) * nb2));
+    r.b[1] = static_cast<int>((blk / nb2) % nb1);
+    r.b[2] = static_cast<int>(blk % nb2);
+    kernels::tsdf_update_voxel(p, fd, r, static_cast<int>(i % kTsdfBlockVoxels), sign);
+  });
+  PK_CUDA_CHECK(cudaDeviceSynchronize());
+}
+}  // namespace
+
+void tsdf_update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
+                 int sign) {
+  DeviceGuard guard(s.device);
+  if (!f.depth.u16.empty())
+    update(s, p, f, f.depth.u16, sign);
+  else
+    update(s, p, f, f.depth.f32, sign);
+}
+
+void tsdf_reset(TsdfCudaStore& s) {
+  DeviceGuard guard(s.device);
+  s.tsdf.zero();
+  if (s.with_color) s.color.zero();
+  if (s.with_labels) s.label.zero();
+}
+
+void tsdf_clear_box(TsdfCudaStore& s, const kernels::TsdfGridParams& g, const float lo[3],
+                    const float hi[3]) {
+  DeviceGuard guard(s.device);
+  kernels::TsdfVoxel* tsdf = s.tsdf.data();
+  kernels::TsdfColor* color = s.with_color ? s.color.data() : nullptr;
+  kernels::TsdfLabel* label = s.with_labels ? s.label.data() : nullptr;
+  const int nb1 = s.nb[1], nb2 = s.nb[2];
+  const float l0 = lo[0], l1 = lo[1], l2 = lo[2], h0 = hi[0], h1 = hi[1], h2 = hi[2];
+  parallel_for(s.blocks() * kTsdfBlockVoxels, [=] __device__(std::int64_t i) {
+    const std::int64_t blk = i / kTsdfBlockVoxels;
+    const int l = static_cast<int>(i % kTsdfBlockVoxels);
+    const int ix = static_cast<int>(blk / (static_cast<std::int64_t>(nb1) * nb2)) * 8 + (l >> 6);
+    const int iy = static_cast<int>((blk / nb2) % nb1) * 8 + ((l >> 3) & 7);
+    const int iz = static_cast<int>(blk % nb2) * 8 + (l & 7);
+    const float x = g.origin[0] + (static_cast<float>(ix) + 0.5f) * g.voxel_size;
+    const float y = g.origin[1] + (static_cast<float>(iy) + 0.5f) * g.voxel_size;
+    const float z = g.origin[2] + (static_cast<float>(iz) + 0.5f) * g.voxel_size;
+    if (x < l0 || y < l1 || z < l2 || x > h0 || y > h1 || z > h2) return;
+    tsdf[i] = kernels::TsdfVoxel{0.0f, 0.0f};
+    if (color) color[i] = kernels::TsdfColor{0.0f, 0.0f, 0.0f};
+    if (label) label[i] = kernels::TsdfLabel{0, 0};
+  });
+  PK_CUDA_CHECK(cudaDeviceSynchronize());
+}
+
+void tsdf_download(const TsdfCudaStore& s, kernels::TsdfVoxel* tsdf, kernels::TsdfColor* color,
+                   kernels::TsdfLabel* label) {
+  DeviceGuard guard(s.device);
+  s.tsdf.copy_to_host(tsdf, s.tsdf.size());
+  if (s.with_color && color) s.color.copy_to_host(color, s.color.size());
+  if (s.with_labels && label) s.label.copy_to_host(label, s.label.size());
+}
+
+void tsdf_upload(TsdfCudaStore& s, const kernels::TsdfVoxel* tsdf, const kernels::TsdfColor* color,
+                 const kernels::TsdfLabel* label) {
+  DeviceGuard guard(s.device);
+  s.tsdf.copy_from_host(tsdf, s.tsdf.size());
+  if (s.with_color && color) s.color.copy_from_host(color, s.color.size());
+  if (s.with_labels && label) s.label.copy_from_host(label, s.label.size());
+}
+
+TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams& g,
+                           const CameraIntrinsics& K, const float r_wc[9], const float t_wc[3],
+                           int rows, int cols, float min_depth, float max_depth) {
+  DeviceGuard guard(s.device);
+  const Device dev = Device::cuda(s.device);
+  const std::size_t n = static_cast<std::size_t>(rows) * cols;
+  DeviceBuffer<float> depth(n, dev), normals(n * 3, dev);
+  DeviceBuffer<std::uint8_t> colors(s.with_color ? n * 3 : 1, dev);
+  DeviceBuffer<std::uint16_t> labels(s.with_labels ? n : 1, dev);
+  float* dp = depth.data();
+  float* np = normals.data();
+  std::uint8_t* cp = s.with_color ? colors.data() : nullptr;
+  std::uint16_t* lp = s.with_labels ? labels.data() : nullptr;
+  kernels::TsdfDenseAccessor acc{s.tsdf.data(), {0, 0, 0}, {s.nb[0], s.nb[1], s.nb[2]}};
+  const kernels::TsdfColor* vc = s.with_color ? s.color.data() : nullptr;
+  const kernels::TsdfLabel* vl = s.with_labels ? s.label.data() : nullptr;
+  const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
+              cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
+  RayPose pose;
+  for (int i = 0; i < 9; ++i) pose.r[i] = r_wc[i];
+  for (int i = 0; i < 3; ++i) pose.t[i] = t_wc[i];
+  parallel_for(static_cast<std::int64_t>(n), [=] __device__(std::int64_t i) {
+    const int v = static_cast<int>(i / cols), u = static_cast<int>(i % cols);
+    dp[i] = 0.0f;
+    np[3 * i] = np[3 * i + 1] = np[3 * i + 2] = 0.0f;
+    if (cp) cp[3 * i] = cp[3 * i + 1] = cp[3 * i + 2] = 0;
+    if (lp) lp[i] = 0;
+    const float rc[3] = {(static_cast<float>(u) - cx) / fx, (static_cast<float>(v) - cy) / fy,
+                         1.0f};
+    const float len = sqrtf(rc[0] * rc[0] + rc[1] * rc[1] + 1.0f);
+    float d[3];
+    for (int a = 0; a < 3; ++a)
+      d[a] = (pose.r[3 * a] * rc[0] + pose.r[3 * a + 1] * rc[1] + pose.r[3 * a + 2]) / len;
+    kernels::TsdfHit hit;
+    if (!kernels::tsdf_cast_ray(g, acc, pose.t, d, min_depth * len, max_depth * len, &hit)) return;
+    dp[i] = hit.t / len;
+    for (int a = 0; a < 3; ++a) np[3 * i + a] = hit.n[a];
+    const std::int64_t vi = acc.index(hit.voxel[0], hit.voxel[1], hit.voxel[2]);
+    if (vi < 0) return;
+    if (cp) {
+      const float c3[3] = {vc[vi].r, vc[vi].g, vc[vi].b};
+      for (int a = 0; a < 3; ++a)
+        cp[3 * i + a] = static_cast<std::uint8_t>(fminf(255.0f, fmaxf(0.0f, c3[a] + 0.5f)));
+    }
+    if (lp) lp[i] = vl[vi].label;
+  });
+  PK_CUDA_CHECK(cudaDeviceSynchronize());
+  TsdfRendering out;
+  out.rows = rows;
+  out.cols = cols;
+  out.depth = depth.to_host();
+  out.normals = normals.to_host();
+  if (s.with_color) out.colors = colors.to_host();
+  if (s.with_labels) out.labels = labels.to_host();
+  return out;
+}
+
+}  // namespace cuda
+}  // namespace pilekit

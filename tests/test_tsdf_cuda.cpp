@@ -1,0 +1,71 @@
+// Dense TSDF volume on CUDA vs the same volume on the CPU: same kernels/ functions, no FMA on
+// either side, so integration, clearing and ray casting agree bit for bit. Skips without a GPU.
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+#include "pilekit/pilekit.hpp"
+#include "support/data.hpp"
+
+namespace pilekit {
+namespace {
+
+TEST(TsdfCuda, DenseMatchesCpuBitForBit) {
+  if (cuda_device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  const auto scene = testdata::make_synthetic_scene(7, 240, 320);
+  TsdfConfig c;
+  c.storage = TsdfStorage::kDense;
+  c.voxel_size = 0.004;
+  c.truncation = 0.02;
+  c.origin = Eigen::Vector3d(-0.3, -0.3, -0.05);
+  c.dims = {152, 152, 80};
+  c.with_labels = true;
+  c.num_labels = 2;
+  TsdfVolume cpu_vol(c);
+  c.device = Device::cuda(0);
+  TsdfVolume gpu_vol(c);
+  std::vector<std::uint16_t> labels(scene.mask.begin(), scene.mask.end());
+  auto depth_d = DeviceBuffer<std::uint16_t>::from_host(scene.depth_mm, c.device);
+  auto labels_d = DeviceBuffer<std::uint16_t>::from_host(labels, c.device);
+  TsdfFrame fc;
+  fc.depth = DepthImage(scene.depth_u16(), 0.001);
+  fc.labels = image_view<const std::uint16_t>(labels.data(), scene.rows, scene.cols);
+  fc.intrinsics = scene.K;
+  fc.T_W_C = scene.T_W_C;
+  TsdfFrame fg = fc;
+  fg.depth =
+      DepthImage(ImageView<const std::uint16_t>(depth_d.image(scene.rows, scene.cols)), 0.001);
+  fg.labels = ImageView<const std::uint16_t>(labels_d.image(scene.rows, scene.cols));
+  cpu_vol.integrate(fc);
+  gpu_vol.integrate(fg);
+  cpu_vol.clear_box(Eigen::Vector3d(-0.3, -0.3, -0.05), Eigen::Vector3d(-0.1, 0.3, 0.3));
+  gpu_vol.clear_box(Eigen::Vector3d(-0.3, -0.3, -0.05), Eigen::Vector3d(-0.1, 0.3, 0.3));
+  const TsdfMesh a = cpu_vol.extract_mesh(), b = gpu_vol.extract_mesh();
+  ASSERT_GT(a.triangle_count(), 1000u);
+  EXPECT_EQ(a.vertices, b.vertices);
+  EXPECT_EQ(a.triangles, b.triangles);
+  EXPECT_EQ(a.labels, b.labels);
+  const TsdfRendering ra = cpu_vol.raycast(scene.K, scene.T_W_C, 240, 320, 0.1, 2.0);
+  const TsdfRendering rb = gpu_vol.raycast(scene.K, scene.T_W_C, 240, 320, 0.1, 2.0);
+  EXPECT_EQ(ra.depth, rb.depth);
+  EXPECT_EQ(ra.normals, rb.normals);
+  EXPECT_EQ(ra.labels, rb.labels);
+  gpu_vol.deintegrate(fg);
+  cpu_vol.deintegrate(fc);
+  EXPECT_EQ(cpu_vol.extract_mesh().vertices, gpu_vol.extract_mesh().vertices);
+}
+
+TEST(TsdfCuda, SparseIsRefused) {
+  if (cuda_device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  TsdfConfig c;
+  c.device = Device::cuda(0);
+  try {
+    TsdfVolume v(c);
+    FAIL() << "a block-sparse CUDA volume was accepted";
+  } catch (const Error& e) {
+    EXPECT_EQ(e.code(), ErrorCode::kUnsupported);
+  }
+}
+
+}  // namespace
+}  // namespace pilekit
