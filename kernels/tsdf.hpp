@@ -49,8 +49,6 @@ struct TsdfFrameParams {
   int along_ray;               ///< 1: sdf along the viewing ray, 0: along the camera z axis
 };
 
-PK_HD float floor_div_f(float a) { return floorf(a); }
-
 PK_HD std::uint64_t tsdf_block_key(int bx, int by, int bz) {
   const std::uint64_t m = (std::uint64_t{1} << 21) - 1;
   return ((static_cast<std::uint64_t>(bx + kTsdfBlockLimit) & m) << 42) |

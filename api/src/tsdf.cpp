@@ -15,11 +15,6 @@ using detail::str;
 
 namespace detail {
 
-std::size_t tsdf_dense_bytes(const TsdfConfig& c) {
-  return static_cast<std::size_t>(c.dims[0]) * c.dims[1] * c.dims[2] *
-         TsdfVolume::bytes_per_voxel(c);
-}
-
 TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
   TsdfConfig c = in;
   auto bad = [&](const std::string& msg) { fail(code, "config." + msg); };

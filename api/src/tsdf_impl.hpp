@@ -48,8 +48,6 @@ namespace detail {
 TsdfConfig check_tsdf_config(const TsdfConfig& c, ErrorCode code = ErrorCode::kInvalidArgument);
 /// Grid parameters (float32) of a configuration.
 kernels::TsdfGridParams tsdf_grid_params(const TsdfConfig& c);
-/// Bytes a dense volume of this (rounded) configuration holds.
-std::size_t tsdf_dense_bytes(const TsdfConfig& c);
 }  // namespace detail
 
 }  // namespace pilekit

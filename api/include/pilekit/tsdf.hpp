@@ -117,6 +117,11 @@ struct TsdfRendering {
 
 /// A TSDF volume on one device. Move-only. Every operation validates all arguments first and
 /// throws pilekit::Error leaving the volume unchanged.
+///
+/// Devices: every operation runs on the CPU. On a CUDA device only dense volumes exist (a
+/// block-sparse config is refused with kUnsupported); integrate, deintegrate, reset, clear_box and
+/// raycast run on the GPU (frame views must then be in that GPU's memory); extract_mesh, save and
+/// voxel copy the whole volume to the host first and run on the CPU.
 class TsdfVolume {
  public:
   /// Allocates (dense) or prepares (sparse) a volume. Throws kInvalidArgument for a bad config
