@@ -113,8 +113,9 @@ PK_HD bool tsdf_observe(const TsdfFrameParams& p, const DepthT* depth, std::int6
   const float yc = p.r_cw[3] * xw + p.r_cw[4] * yw + p.r_cw[5] * zw + p.t_cw[1];
   const float zc = p.r_cw[6] * xw + p.r_cw[7] * yw + p.r_cw[8] * zw + p.t_cw[2];
   if (!(zc > 1e-4f)) return false;
-  const float uf = floorf(p.fx * xc / zc + p.cx + 0.5f);
-  const float vf = floorf(p.fy * yc / zc + p.cy + 0.5f);
+  const float inv_z = 1.0f / zc;  // one division per voxel instead of three
+  const float uf = floorf(p.fx * xc * inv_z + p.cx + 0.5f);
+  const float vf = floorf(p.fy * yc * inv_z + p.cy + 0.5f);
   if (!(uf >= 0.0f && vf >= 0.0f && uf < static_cast<float>(p.cols) &&
         vf < static_cast<float>(p.rows)))
     return false;
@@ -123,7 +124,7 @@ PK_HD bool tsdf_observe(const TsdfFrameParams& p, const DepthT* depth, std::int6
       tsdf_depth_value(depth[static_cast<std::int64_t>(v) * depth_stride + u], p.depth_scale);
   if (!(d >= p.min_depth && d <= p.max_depth) || d == 0.0f) return false;
   float sdf = d - zc;
-  if (p.along_ray) sdf = sdf * (sqrtf(xc * xc + yc * yc + zc * zc) / zc);
+  if (p.along_ray) sdf = sdf * (sqrtf(xc * xc + yc * yc + zc * zc) * inv_z);
   if (sdf < -p.truncation) return false;
   *tsdf = fminf(1.0f, sdf * p.inv_truncation);
   *pu = u;
@@ -291,7 +292,7 @@ struct TsdfHit {
 
 /// Marches the unit ray o + t d for t in [t_min, t_max] and returns the first + to - zero
 /// crossing of the trilinear tsdf. Step: max(voxel, 0.8 tsdf * truncation) where the tsdf is
-/// known, one voxel where it is not.
+/// known, one voxel where it is not (half a block inside unallocated blocks).
 template <typename Acc>
 PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o, const float* d,
                          float t_min, float t_max, TsdfHit* hit) {
@@ -303,7 +304,14 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
     float f;
     if (!tsdf_trilinear(g, acc, x, y, z, &f)) {
       have_prev = false;
-      t += min_step;
+      // inside an unallocated block: nothing to find there, take half a block at once
+      const float ix = floorf((x - g.origin[0]) * g.inv_voxel);
+      const float iy = floorf((y - g.origin[1]) * g.inv_voxel);
+      const float iz = floorf((z - g.origin[2]) * g.inv_voxel);
+      const bool empty =
+          !tsdf_block_in_range(ix * 0.125f, iy * 0.125f, iz * 0.125f) ||
+          acc.voxel(static_cast<int>(ix), static_cast<int>(iy), static_cast<int>(iz)) == nullptr;
+      t += empty ? 0.5f * kTsdfBlockSide * min_step : min_step;
       continue;
     }
     if (have_prev && prev_f > 0.0f && f <= 0.0f) {
