@@ -291,7 +291,8 @@ struct TsdfHit {
 };
 
 /// Marches the unit ray o + t d for t in [t_min, t_max] and returns the first + to - zero
-/// crossing of the trilinear tsdf. Step: max(voxel, 0.8 tsdf * truncation) where the tsdf is
+/// crossing of the trilinear tsdf, refined by two false-position steps. Step: max(voxel, 0.5 tsdf
+/// * truncation) where the tsdf is
 /// known, one voxel where it is not (half a block inside unallocated blocks).
 template <typename Acc>
 PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o, const float* d,
@@ -315,7 +316,22 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
       continue;
     }
     if (have_prev && prev_f > 0.0f && f <= 0.0f) {
-      const float ts = prev_t + (t - prev_t) * (prev_f / (prev_f - f));
+      // bracket [prev_t, t]: two false-position refinements, then interpolate
+      float t0 = prev_t, f0 = prev_f, t1 = t, f1 = f;
+      for (int it = 0; it < 2; ++it) {
+        const float tm = t0 + (t1 - t0) * (f0 / (f0 - f1));
+        float fm;
+        if (!tsdf_trilinear(g, acc, o[0] + d[0] * tm, o[1] + d[1] * tm, o[2] + d[2] * tm, &fm))
+          break;
+        if (fm > 0.0f) {
+          t0 = tm;
+          f0 = fm;
+        } else {
+          t1 = tm;
+          f1 = fm;
+        }
+      }
+      const float ts = f0 - f1 != 0.0f ? t0 + (t1 - t0) * (f0 / (f0 - f1)) : t0;
       hit->t = ts;
       hit->x = o[0] + d[0] * ts;
       hit->y = o[1] + d[1] * ts;
@@ -352,7 +368,7 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
     have_prev = true;
     prev_t = t;
     prev_f = f;
-    t += fmaxf(min_step, 0.8f * f * g.truncation);
+    t += fmaxf(min_step, 0.5f * f * g.truncation);
   }
   return false;
 }

@@ -367,6 +367,84 @@ TEST(Tsdf, RaycastSphereDepthNormalsColourLabels) {
   EXPECT_LT(err[err.size() * 9 / 10], 0.6 * c.voxel_size);
 }
 
+// Scalar reference of ray casting: march each sampled pixel's ray in steps of 0.05 voxel with a
+// trilinear interpolation written here in double (voxels read through voxel()), first + to -
+// crossing. The library's adaptive steps must find the same surface.
+TEST(Tsdf, RaycastMatchesScalarMarch) {
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  TsdfVolume vol(c);
+  const Eigen::Vector3d centre(0.02, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 6, 0.5))
+    vol.integrate(frame_of(render_sphere(T, centre, 0.15, 0.8), T));
+  const Transform T = testdata::look_at(centre + Eigen::Vector3d(-0.15, 0.1, -0.45), centre);
+  const TsdfRendering r = vol.raycast(kK, T, kRows, kCols, 0.1, 1.5);
+  auto trilinear = [&](const Eigen::Vector3d& p, double* f) {
+    const Eigen::Vector3d g = (p - c.origin) / c.voxel_size - Eigen::Vector3d::Constant(0.5);
+    const Eigen::Vector3d g0 = g.array().floor();
+    const Eigen::Vector3d a = g - g0;
+    double s = 0;
+    for (int k = 0; k < 8; ++k) {
+      const int dx = k >> 2, dy = (k >> 1) & 1, dz = k & 1;
+      TsdfVoxelValue v;
+      if (!vol.voxel(Eigen::Vector3i(int(g0.x()) + dx, int(g0.y()) + dy, int(g0.z()) + dz), &v) ||
+          v.weight <= 0)
+        return false;
+      s += (dx ? a.x() : 1 - a.x()) * (dy ? a.y() : 1 - a.y()) * (dz ? a.z() : 1 - a.z()) * v.tsdf;
+    }
+    *f = s;
+    return true;
+  };
+  int both = 0, agree = 0, only_one = 0, sampled = 0;
+  std::vector<double> diffs;
+  int lib_only = 0;
+  for (int v = 0; v < kRows; v += 4)
+    for (int u = 0; u < kCols; u += 4) {
+      ++sampled;
+      const Eigen::Vector3d rc((u - kK.cx) / kK.fx, (v - kK.cy) / kK.fy, 1.0);
+      const Eigen::Vector3d d = T.linear() * rc.normalized();
+      const double step = 0.05 * c.voxel_size;
+      double prev_f = 0, prev_t = 0, hit = 0;
+      bool have_prev = false;
+      for (double t = 0.1 * rc.norm(); t <= 1.5 * rc.norm(); t += step) {
+        double f;
+        if (!trilinear(T.translation() + t * d, &f)) {
+          have_prev = false;
+          continue;
+        }
+        if (have_prev && prev_f > 0 && f <= 0) {
+          hit = (prev_t + (t - prev_t) * prev_f / (prev_f - f)) / rc.norm();
+          break;
+        }
+        have_prev = true;
+        prev_f = f;
+        prev_t = t;
+      }
+      const float lib = r.depth[v * kCols + u];
+      if ((hit > 0) != (lib > 0)) {
+        ++only_one;
+        lib_only += lib > 0;
+        continue;
+      }
+      if (hit == 0) continue;
+      ++both;
+      agree += std::fabs(lib - hit) < 0.1 * c.voxel_size;
+      diffs.push_back(std::fabs(lib - hit) / c.voxel_size);
+    }
+  std::sort(diffs.begin(), diffs.end());
+  std::printf(
+      "raycast vs scalar march: %d both, %d only one (%d library only); |diff| median %.3f p90 "
+      "%.3f max %.3f voxel\n",
+      both, only_one, lib_only, diffs[diffs.size() / 2], diffs[diffs.size() * 9 / 10],
+      diffs.back());
+  EXPECT_GT(both, sampled / 4);
+  // The library never finds a surface the fine march does not. It misses some the fine march
+  // finds: slivers of observed voxels shorter than its one-voxel step (half a block through
+  // unallocated blocks) at the edges of the observed region; it then reports the next surface.
+  EXPECT_LE(lib_only, sampled / 100);
+  EXPECT_LE(only_one - lib_only, sampled / 10);
+  EXPECT_GE(agree, both * 90 / 100) << agree << " of " << both;
+}
+
 TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
   TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
   c.with_labels = true;
