@@ -35,3 +35,8 @@ if(PILEKIT_BUILD_TESTS)
   add_test(NAME pick_demo_bad_ycb COMMAND pilekit_pick_demo --ycb /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
   set_tests_properties(pick_demo_bad_ycb PROPERTIES PASS_REGULAR_EXPRESSION "error: YCB folder .* does not exist")
 endif()
+
+# Fuse a 7-Scenes-layout folder into a TSDF: binary PLY mesh + JSON timings.
+add_executable(fuse_frames fuse_frames.cpp)
+target_link_libraries(fuse_frames PRIVATE pilekit_testsupport OpenCVLite::OpenCVLite)
+target_include_directories(fuse_frames PRIVATE ${PROJECT_SOURCE_DIR})

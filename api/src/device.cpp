@@ -52,6 +52,14 @@ const char* to_string(Op op) noexcept {
       return "forward_kinematics";
     case Op::kInverseKinematics:
       return "inverse_kinematics";
+    case Op::kTsdfIntegrate:
+      return "tsdf_integrate";
+    case Op::kTsdfExtractMesh:
+      return "tsdf_extract_mesh";
+    case Op::kTsdfRaycast:
+      return "tsdf_raycast";
+    case Op::kTsdfSaveLoad:
+      return "tsdf_save_load";
   }
   return "unknown";
 }
@@ -68,6 +76,12 @@ bool supports(Op op, Device device) noexcept {
       return true;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
+      return false;
+    case Op::kTsdfIntegrate:  // dense volumes only: a block-sparse volume on CUDA is refused
+    case Op::kTsdfRaycast:    // with kUnsupported at construction (no GPU hash map)
+      return true;
+    case Op::kTsdfExtractMesh:  // a CUDA volume is copied to the host and meshed / saved there
+    case Op::kTsdfSaveLoad:
       return false;
   }
   return false;
