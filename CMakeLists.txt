@@ -58,6 +58,8 @@ find_package(CHOLMOD REQUIRED)   # cmake/FindCHOLMOD.cmake (SuiteSparse 5 ships 
 find_package(urdfdom REQUIRED)   # URDF -> kinematic chains
 find_package(fcl REQUIRED)       # collision checks of IK solutions
 find_package(assimp REQUIRED)    # collision meshes (STL) named by the URDF
+find_package(nlohmann_json 3 REQUIRED)  # safetensors headers (issue 6)
+find_package(BLAS REQUIRED)      # sgemm for network layers; libblas.so.3 resolves to OpenBLAS (issue 6)
 
 include(GNUInstallDirs)
 include(CMakePackageConfigHelpers)
@@ -88,7 +90,8 @@ target_include_directories(pilekit
     ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(pilekit
   PUBLIC Eigen3::Eigen
-  PRIVATE TBB::tbb hwy::hwy hwy::hwy_contrib CHOLMOD::CHOLMOD ${urdfdom_LIBRARIES} fcl assimp::assimp)
+  PRIVATE TBB::tbb hwy::hwy hwy::hwy_contrib CHOLMOD::CHOLMOD ${urdfdom_LIBRARIES} fcl assimp::assimp
+          nlohmann_json::nlohmann_json ${BLAS_LIBRARIES})
 target_include_directories(pilekit SYSTEM PRIVATE ${urdfdom_INCLUDE_DIRS})
 target_compile_options(pilekit PRIVATE ${PILEKIT_FP_FLAGS}
   $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra -Wno-unused-parameter>)
@@ -126,7 +129,8 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc DESTINATION ${CMAKE_INSTALL
 if(PILEKIT_BUILD_TESTS OR PILEKIT_BUILD_BENCH OR PILEKIT_BUILD_EXAMPLES)
   find_package(OpenCVLite REQUIRED)
   # Shared helpers for tests, bench and examples: data loading (7-Scenes) and scalar references.
-  add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp)
+  add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp
+    tests/reference/network_reference.cpp)
   target_include_directories(pilekit_testsupport PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(pilekit_testsupport PUBLIC pilekit::pilekit OpenCVLite::OpenCVLite)
   target_compile_options(pilekit_testsupport PRIVATE -ffp-contract=off)

@@ -52,6 +52,8 @@ const char* to_string(Op op) noexcept {
       return "forward_kinematics";
     case Op::kInverseKinematics:
       return "inverse_kinematics";
+    case Op::kNetworkInference:
+      return "network_inference";
   }
   return "unknown";
 }
@@ -66,6 +68,8 @@ bool supports(Op op, Device device) noexcept {
     case Op::kForwardKinematics:
     case Op::kInverseKinematics:
       return true;
+    case Op::kNetworkInference:  // CPU only in this build (see docs/network.md)
+      return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
       return false;

@@ -55,6 +55,7 @@ enum class Op {
   kHeightmapDifference,
   kForwardKinematics,
   kInverseKinematics,
+  kNetworkInference,  ///< pilekit::nn layers, QNetwork, ReorientScorer (CPU only so far)
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

@@ -9,5 +9,7 @@
 #include "pilekit/error.hpp"
 #include "pilekit/heightmap.hpp"
 #include "pilekit/kinematics.hpp"
+#include "pilekit/network.hpp"
+#include "pilekit/safetensors.hpp"
 #include "pilekit/version.hpp"
 #include "pilekit/view.hpp"

@@ -1,0 +1,235 @@
+#pragma once
+/// @file network.hpp
+/// Network inference with PyTorch's eval-mode semantics (KERNEL_SPEC section 6): the layers
+/// (namespace pilekit::nn), the heightmap encoder, SafePicking's Q-network (FusionNet and its
+/// heightmap-only and pose-only variants) and ReorientBot's pickable and reorientable scorers.
+/// Weights are PyTorch state_dicts (parameter names as listed per class) read from safetensors.
+///
+/// Everything runs on the CPU (oneTBB + OpenBLAS sgemm); float32 throughout. Results agree with
+/// LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit for
+/// bit (the BLAS uses FMA and its own summation order). For a fixed thread count the CPU result
+/// is reproducible run to run.
+///
+/// NaN inputs: NaN propagates as in PyTorch (ReLU, max-pool, sums and softmax keep NaN); a NaN
+/// anywhere in an observation's heightmap makes every Q / score of that call NaN, a NaN in one
+/// object makes all Q NaN (attention mixes objects), a NaN in one candidate row makes only that
+/// row NaN. Inputs are not rejected for being non-finite.
+///
+/// Thread safety: the model classes are immutable after construction; concurrent const calls
+/// on one object are safe.
+
+#include <cstdint>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "pilekit/safetensors.hpp"
+
+namespace pilekit {
+namespace nn {
+
+/// y = x W^T + b for x (rows x in), W (out x in), b (out) or empty. Returns rows x out.
+Tensor linear(const Tensor& x, const Tensor& weight, const Tensor& bias);
+/// Conv2d on x (N x C x H x W) with weight (O x C x kh x kw), bias (O) or empty; zero padding.
+Tensor conv2d(const Tensor& x, const Tensor& weight, const Tensor& bias, int stride = 1,
+              int padding = 0);
+/// MaxPool2d(kernel, stride, padding) on N x C x H x W (floor mode, -inf padding).
+Tensor max_pool2d(const Tensor& x, int kernel, int stride, int padding = 0);
+/// AvgPool2d(kernel, stride, padding) on N x C x H x W (count_include_pad = true).
+Tensor avg_pool2d(const Tensor& x, int kernel, int stride, int padding = 0);
+/// ReLU, elementwise (any shape).
+Tensor relu(const Tensor& x);
+/// Logistic sigmoid, elementwise (any shape).
+Tensor sigmoid(const Tensor& x);
+/// LayerNorm over the last dimension (size of gamma and beta), biased variance.
+Tensor layer_norm(const Tensor& x, const Tensor& gamma, const Tensor& beta, float eps = 1e-5f);
+
+/// Weights of torch.nn.MultiheadAttention (batch_first) with embed dim E.
+struct AttentionWeights {
+  Tensor in_proj_weight;   ///< 3E x E (q, k, v stacked)
+  Tensor in_proj_bias;     ///< 3E
+  Tensor out_proj_weight;  ///< E x E
+  Tensor out_proj_bias;    ///< E
+};
+
+/// Self-attention of x (B x L x E) with `heads` heads; key_padding_mask is B x L (non-zero =
+/// padded key, PyTorch's True) or empty. Returns B x L x E (the attention output only).
+Tensor multihead_self_attention(const Tensor& x, const std::vector<std::uint8_t>& key_padding_mask,
+                                const AttentionWeights& w, int heads);
+
+/// Weights of torch.nn.TransformerEncoderLayer (post-norm, ReLU): self_attn.*, linear1.*,
+/// linear2.*, norm1.*, norm2.*.
+struct EncoderLayerWeights {
+  AttentionWeights self_attn;
+  Tensor linear1_weight, linear1_bias;  ///< F x E, F
+  Tensor linear2_weight, linear2_bias;  ///< E x F, E
+  Tensor norm1_weight, norm1_bias;      ///< E, E
+  Tensor norm2_weight, norm2_bias;      ///< E, E
+  float eps = 1e-5f;
+  /// Reads the layer's tensors named `prefix` + "self_attn.in_proj_weight" etc. from `dict`.
+  static EncoderLayerWeights from_state_dict(const TensorDict& dict, const std::string& prefix,
+                                             int d_model, int d_ff);
+};
+
+/// One post-norm TransformerEncoderLayer in eval mode (dropout off):
+/// x = norm1(x + SA(x)); x = norm2(x + linear2(relu(linear1(x)))). x is B x L x E.
+Tensor transformer_encoder_layer(const Tensor& x, const std::vector<std::uint8_t>& key_padding_mask,
+                                 const EncoderLayerWeights& w, int heads);
+
+}  // namespace nn
+
+/// Input side of the heightmap encoder.
+constexpr int kHeightmapSize = 128;
+/// Width of the encoder's output feature.
+constexpr int kEncoderFeatures = 64;
+
+/// The heightmap encoder of both systems: five [Conv3x3 s1 p1 -> ReLU -> MaxPool2] blocks,
+/// channels C->4->8->16->24->32, then Conv3x3 32->64 -> ReLU -> AvgPool4 -> 64 values.
+/// Parameters (torch.nn.Sequential indices): `<prefix>{0,3,6,9,12,15}.{weight,bias}`.
+class HeightmapEncoder {
+ public:
+  HeightmapEncoder() = default;
+  /// Reads and checks the six convolutions under `prefix` for `channels` input channels.
+  HeightmapEncoder(const TensorDict& dict, const std::string& prefix, int channels);
+  /// Input channels C.
+  int channels() const { return channels_; }
+  /// Encodes n images (n x C x 128 x 128 floats, contiguous) into n x 64 features.
+  Tensor encode(const float* images, int n) const;
+  /// Encodes one C x 128 x 128 (or 1 x C x 128 x 128) tensor into a 64-vector.
+  std::vector<float> encode(const Tensor& image) const;
+
+ private:
+  int channels_ = 0;
+  std::vector<Tensor> w_, b_;
+};
+
+/// SafePicking Q-network variants.
+enum class QNetworkVariant {
+  kFusion,         ///< heightmap + object tokens (the thesis' FusionNet)
+  kHeightmapOnly,  ///< heightmap + action only: one token per action
+  kPoseOnly,       ///< object tokens only, no heightmap
+};
+
+/// Candidate actions of the Q-network: A rows of 6 values (dx, dy, dz [m], droll, dpitch, dyaw
+/// [rad]), residual motions of the end effector.
+struct ActionSet {
+  std::vector<float> values;  ///< A x 6, row-major
+  std::int64_t size() const { return static_cast<std::int64_t>(values.size() / 6); }
+  /// The thesis' 3^6 = 729 actions: each translation in {-0.05, 0, +0.05} m and each rotation in
+  /// {-22.5, 0, +22.5} degrees, enumerated like itertools.product (dx slowest, dyaw fastest).
+  static ActionSet thesis729();
+  /// The code's 486 actions: as thesis729 but dz in {0, +0.05} only.
+  static ActionSet code486();
+  /// An arbitrary set (values.size() must be a multiple of 6).
+  static ActionSet from_values(std::vector<float> values);
+};
+
+/// One SafePicking observation.
+struct QObservation {
+  /// C x 128 x 128 (C = 2: heightmap relative to z_min, target mask), row-major. Unused by
+  /// kPoseOnly (may be empty there).
+  std::vector<float> heightmap;
+  /// n x 50 per present object: class one-hot 7, pose 7 (x, y relative to the grasp point, z,
+  /// quaternion xyzw), grasped flag 1, end-effector history 5 x 7 = 35. 1 <= n <= 8 objects
+  /// (absent objects are simply left out: they are the key-padding mask). Unused by
+  /// kHeightmapOnly.
+  std::vector<float> objects;
+  std::int64_t num_objects() const { return static_cast<std::int64_t>(objects.size() / 50); }
+};
+
+/// The SafePicking Q-network (KERNEL_SPEC section 6, thesis fig. 4.3).
+///
+/// kFusion parameters: `encoder.*` (HeightmapEncoder, C = 2), `fc_raw.{weight,bias}` (64->32),
+/// `fc_obj.*` (56->32, inputs [object 50, action 6]), `fc_fuse.*` (64->32, inputs [object token
+/// 32, raw 32]), `transformer.layers.{0..3}.*` (TransformerEncoderLayer d_model 32, 4 heads,
+/// feed-forward 64), `fc_q.*` (32->2).
+/// kPoseOnly: no encoder, fc_raw or fc_fuse; tokens are relu(fc_obj(.)).
+/// kHeightmapOnly: no fc_obj; `fc_act.*` (6->32); one token per action
+/// relu(fc_fuse([relu(fc_act(a)), raw])).
+/// Q = fc_q(mean over present tokens of transformer(tokens)); column 0 = continue, 1 = terminate.
+///
+/// Computation: the encoder, fc_raw, the raw half of fc_fuse and the object half of fc_obj run
+/// once per observation; per action only fc_obj's action half (6 inputs) and the rest. Absent
+/// objects are never computed (they are masked keys, and PyTorch's output for present tokens
+/// does not depend on them).
+class QNetwork {
+ public:
+  static constexpr int kMaxObjects = 8;
+  static constexpr int kObjectFeatures = 50;
+  static constexpr int kTokenInputs = 56;
+  static constexpr int kModel = 32, kHeads = 4, kFeedForward = 64, kLayers = 4;
+
+  /// Builds the network from a state_dict; throws kParseError naming the missing, extra or
+  /// mis-shaped tensor.
+  QNetwork(const TensorDict& state_dict, QNetworkVariant variant = QNetworkVariant::kFusion);
+  /// Reads the state_dict from a safetensors file.
+  static QNetwork from_safetensors(const std::string& path,
+                                   QNetworkVariant variant = QNetworkVariant::kFusion);
+
+  QNetworkVariant variant() const { return variant_; }
+
+  /// Q-values, A x 2 (row a: continue, terminate for action a). Throws kShapeMismatch for a
+  /// heightmap or object array of the wrong size, kResourceLimit for more than 8 objects,
+  /// kInvalidArgument for zero objects or an empty action set.
+  Tensor score(const QObservation& observation, const ActionSet& actions) const;
+
+ private:
+  QNetworkVariant variant_;
+  HeightmapEncoder encoder_;
+  Tensor raw_w_, raw_b_, obj_w_obj_, obj_w_act_, obj_b_, act_w_, act_b_;
+  Tensor fuse_w_tok_, fuse_w_raw_, fuse_b_, q_w_, q_b_;
+  std::vector<nn::EncoderLayerWeights> layers_;
+};
+
+/// The best entry of a Q table (A x 2): its action row, whether it is the terminate column.
+struct QChoice {
+  std::int64_t action = -1;
+  bool terminate = false;
+  float value = 0.0f;
+};
+/// Largest finite-or-not entry of q (NaN entries are skipped; all NaN gives action = -1).
+QChoice argmax_q(const Tensor& q);
+/// Flat indices of `values` sorted by value, descending when `descending` (stable; NaN last).
+std::vector<std::int64_t> argsort(const std::vector<float>& values, bool descending = true);
+
+/// One object of a ReorientBot scorer query: class one-hot 7 then pose 7 (xyz, quat xyzw).
+struct ScorerObject {
+  std::vector<float> values;  ///< 14 values
+};
+
+/// ReorientBot's MLP scorers over candidate rows: input [encoder 64, class 7, object pose 7,
+/// grasp 6, reorientation pose 7] = 91 -> Linear 128 -> ReLU -> Linear 128 -> ReLU -> Linear
+/// 128 -> ReLU -> heads. Parameters: `encoder.*` (C = 1), `mlp.{0,2,4}.{weight,bias}`, and the
+/// heads `fc_pickable.*` (1, sigmoid) or `fc_success.*` (3, sigmoid) + `fc_length.*` (1).
+/// Rows are the cross product of P reorientation poses and G grasps, row r = p * G + g. The
+/// first layer is split per input block: the scene and object terms once, grasp terms G times,
+/// pose terms P times, then each row is relu(sum of its three terms).
+class ReorientScorer {
+ public:
+  enum class Kind { kPickable, kReorientable };
+  static constexpr int kInputs = 91, kHidden = 128;
+
+  ReorientScorer(const TensorDict& state_dict, Kind kind);
+  static ReorientScorer from_safetensors(const std::string& path, Kind kind);
+  Kind kind() const { return kind_; }
+
+  /// Encodes a 1 x 128 x 128 heightmap (absolute z) once per scene.
+  std::vector<float> encode(const std::vector<float>& heightmap) const;
+
+  /// Scores for an encoded scene: outputs P x G x H with H = 1 (pickable probability) or
+  /// H = 4 (graspable, placeable, reorientable probabilities, trajectory length [rad]).
+  /// grasps G x 6, poses P x 7 (row-major). Throws kShapeMismatch / kInvalidArgument for wrong
+  /// sizes or empty sets, kResourceLimit beyond 2^31 rows.
+  Tensor score_encoded(const std::vector<float>& scene_feature, const ScorerObject& object,
+                       const std::vector<float>& grasps, const std::vector<float>& poses) const;
+  /// encode() then score_encoded().
+  Tensor score(const std::vector<float>& heightmap, const ScorerObject& object,
+               const std::vector<float>& grasps, const std::vector<float>& poses) const;
+
+ private:
+  Kind kind_;
+  HeightmapEncoder encoder_;
+  Tensor w1_scene_, w1_obj_, w1_grasp_, w1_pose_, b1_, w2_, b2_, w3_, b3_, head_w_, head_b_;
+};
+
+}  // namespace pilekit

@@ -1,0 +1,671 @@
+#include "pilekit/network.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+#include <set>
+
+#include "api/src/validate.hpp"
+#include "backends/cpu/network_cpu.hpp"
+#include "backends/cpu/parallel_for.hpp"
+
+namespace pilekit {
+
+using detail::fail;
+using detail::str;
+
+namespace {
+
+std::string shape_string(const std::vector<std::int64_t>& s) {
+  Tensor t;
+  t.shape = s;
+  return t.shape_str();
+}
+
+void expect_shape(const Tensor& t, const std::vector<std::int64_t>& shape, const std::string& who) {
+  if (t.shape != shape)
+    fail(ErrorCode::kShapeMismatch,
+         who + " has shape " + t.shape_str() + ", expected " + shape_string(shape));
+  if (static_cast<std::int64_t>(t.data.size()) != t.numel())
+    fail(ErrorCode::kShapeMismatch,
+         who + " holds " + str(t.data.size()) + " values for shape " + t.shape_str());
+}
+
+/// Takes named parameters out of a state_dict, checking shapes, and finally that nothing is left
+/// over: the message names the tensor.
+class ParamReader {
+ public:
+  ParamReader(const TensorDict& d, std::string what) : dict_(d), what_(std::move(what)) {}
+  const Tensor& get(const std::string& name, const std::vector<std::int64_t>& shape) {
+    auto it = dict_.find(name);
+    if (it == dict_.end())
+      fail(ErrorCode::kParseError,
+           what_ + ": missing tensor '" + name + "' (expected shape " + shape_string(shape) + ")");
+    if (it->second.shape != shape)
+      fail(ErrorCode::kParseError, what_ + ": tensor '" + name + "' has shape " +
+                                       it->second.shape_str() + ", expected " +
+                                       shape_string(shape));
+    if (static_cast<std::int64_t>(it->second.data.size()) != it->second.numel())
+      fail(ErrorCode::kParseError,
+           what_ + ": tensor '" + name + "' holds the wrong number of values");
+    used_.insert(name);
+    return it->second;
+  }
+  void finish() const {
+    for (const auto& kv : dict_)
+      if (!used_.count(kv.first))
+        fail(ErrorCode::kParseError, what_ + ": unexpected tensor '" + kv.first + "' (shape " +
+                                         kv.second.shape_str() + ")");
+  }
+  void mark(const std::string& name) { used_.insert(name); }
+
+ private:
+  const TensorDict& dict_;
+  std::string what_;
+  std::set<std::string> used_;
+};
+
+// Splits the columns [c0, c1) of a row-major (rows x cols) weight into a new (rows x (c1-c0)).
+Tensor columns(const Tensor& w, std::int64_t c0, std::int64_t c1) {
+  const std::int64_t rows = w.shape[0], cols = w.shape[1];
+  Tensor out({rows, c1 - c0});
+  for (std::int64_t r = 0; r < rows; ++r)
+    for (std::int64_t c = c0; c < c1; ++c) out.data[r * (c1 - c0) + c - c0] = w.data[r * cols + c];
+  return out;
+}
+
+// y (n) = W (m x k) x (k) [+ y when accumulate], plain loop (tiny matrices).
+void matvec(const Tensor& W, const float* x, float* y, bool accumulate) {
+  const std::int64_t m = W.shape[0], k = W.shape[1];
+  for (std::int64_t i = 0; i < m; ++i) {
+    const float v = kernels::dot(W.data.data() + i * k, x, static_cast<int>(k));
+    y[i] = accumulate ? y[i] + v : v;
+  }
+}
+
+// One post-norm encoder layer over x (B*L x E), in place.
+void encoder_layer_inplace(float* x, std::int64_t B, int L, const nn::EncoderLayerWeights& w,
+                           int heads, const std::uint8_t* mask) {
+  const int E = static_cast<int>(w.norm1_weight.shape[0]);
+  const int F = static_cast<int>(w.linear1_weight.shape[0]);
+  const std::int64_t T = B * L;
+  std::vector<float> qkv(static_cast<std::size_t>(T) * 3 * E), att(static_cast<std::size_t>(T) * E),
+      hid(static_cast<std::size_t>(T) * F);
+  cpu::gemm_bt(T, 3 * E, E, x, E, w.self_attn.in_proj_weight.data.data(),
+               w.self_attn.in_proj_bias.data.data(), qkv.data(), 3 * E, false);
+  cpu::attention(qkv.data(), B, L, E, heads, mask, att.data());
+  cpu::gemm_bt(T, E, E, att.data(), E, w.self_attn.out_proj_weight.data.data(),
+               w.self_attn.out_proj_bias.data.data(), x, E, false, /*accumulate=*/true);
+  cpu::layer_norm_rows(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
+  cpu::gemm_bt(T, F, E, x, E, w.linear1_weight.data.data(), w.linear1_bias.data.data(), hid.data(),
+               F, true);
+  cpu::gemm_bt(T, E, F, hid.data(), F, w.linear2_weight.data.data(), w.linear2_bias.data.data(), x,
+               E, false, /*accumulate=*/true);
+  cpu::layer_norm_rows(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
+}
+
+void check_positive_dims(const Tensor& t, std::size_t rank, const std::string& who) {
+  if (t.shape.size() != rank)
+    fail(ErrorCode::kShapeMismatch,
+         who + " has rank " + str(t.shape.size()) + ", expected " + str(rank));
+  for (std::int64_t s : t.shape)
+    if (s <= 0) fail(ErrorCode::kInvalidArgument, who + " has an empty dimension " + t.shape_str());
+  if (static_cast<std::int64_t>(t.data.size()) != t.numel())
+    fail(ErrorCode::kShapeMismatch,
+         who + " holds " + str(t.data.size()) + " values for shape " + t.shape_str());
+  if (t.numel() > detail::kMaxViewElements)
+    fail(ErrorCode::kResourceLimit, who + " has more than 2^31-1 elements");
+}
+
+kernels::Conv2dShape window_shape(const Tensor& x, int kh, int kw, int stride, int pad,
+                                  const char* who) {
+  if (stride < 1) fail(ErrorCode::kInvalidArgument, std::string(who) + ": stride must be >= 1");
+  if (pad < 0) fail(ErrorCode::kInvalidArgument, std::string(who) + ": padding must be >= 0");
+  kernels::Conv2dShape s{};
+  s.c_in = static_cast<int>(x.shape[1]);
+  s.h = static_cast<int>(x.shape[2]);
+  s.w = static_cast<int>(x.shape[3]);
+  s.kh = kh;
+  s.kw = kw;
+  s.stride = stride;
+  s.pad = pad;
+  if (s.h + 2 * pad < kh || s.w + 2 * pad < kw)
+    fail(ErrorCode::kInvalidArgument, std::string(who) + ": window " + str(kh) + " x " + str(kw) +
+                                          " larger than the padded input " + x.shape_str());
+  s.oh = (s.h + 2 * pad - kh) / stride + 1;
+  s.ow = (s.w + 2 * pad - kw) / stride + 1;
+  return s;
+}
+
+}  // namespace
+
+// ---- layers ----------------------------------------------------------------------------------
+namespace nn {
+
+Tensor linear(const Tensor& x, const Tensor& weight, const Tensor& bias) {
+  check_positive_dims(x, 2, "linear: x");
+  check_positive_dims(weight, 2, "linear: weight");
+  if (weight.shape[1] != x.shape[1])
+    fail(ErrorCode::kShapeMismatch,
+         "linear: weight " + weight.shape_str() + " does not match x " + x.shape_str());
+  if (!bias.data.empty() || !bias.shape.empty())
+    expect_shape(bias, {weight.shape[0]}, "linear: bias");
+  Tensor y({x.shape[0], weight.shape[0]});
+  cpu::gemm_bt(x.shape[0], static_cast<int>(weight.shape[0]), static_cast<int>(x.shape[1]),
+               x.data.data(), x.shape[1], weight.data.data(),
+               bias.data.empty() ? nullptr : bias.data.data(), y.data.data(), weight.shape[0],
+               false);
+  return y;
+}
+
+Tensor conv2d(const Tensor& x, const Tensor& weight, const Tensor& bias, int stride, int padding) {
+  check_positive_dims(x, 4, "conv2d: x");
+  check_positive_dims(weight, 4, "conv2d: weight");
+  if (weight.shape[1] != x.shape[1])
+    fail(ErrorCode::kShapeMismatch, "conv2d: weight " + weight.shape_str() +
+                                        " does not match the channels of x " + x.shape_str());
+  if (!bias.data.empty() || !bias.shape.empty())
+    expect_shape(bias, {weight.shape[0]}, "conv2d: bias");
+  kernels::Conv2dShape s =
+      window_shape(x, static_cast<int>(weight.shape[2]), static_cast<int>(weight.shape[3]), stride,
+                   padding, "conv2d");
+  s.c_out = static_cast<int>(weight.shape[0]);
+  Tensor y({x.shape[0], s.c_out, s.oh, s.ow});
+  cpu::conv2d(x.data.data(), static_cast<int>(x.shape[0]), s, weight.data.data(),
+              bias.data.empty() ? nullptr : bias.data.data(), y.data.data(), false);
+  return y;
+}
+
+static Tensor pool(const Tensor& x, int kernel, int stride, int padding, bool max) {
+  const char* who = max ? "max_pool2d" : "avg_pool2d";
+  check_positive_dims(x, 4, std::string(who) + ": x");
+  if (kernel < 1) fail(ErrorCode::kInvalidArgument, std::string(who) + ": kernel must be >= 1");
+  if (2 * padding > kernel)
+    fail(ErrorCode::kInvalidArgument, std::string(who) + ": padding must be <= kernel / 2");
+  kernels::Conv2dShape s = window_shape(x, kernel, kernel, stride, padding, who);
+  Tensor y({x.shape[0], x.shape[1], s.oh, s.ow});
+  cpu::pool2d(x.data.data(), static_cast<int>(x.shape[0]), s, max, y.data.data());
+  return y;
+}
+
+Tensor max_pool2d(const Tensor& x, int kernel, int stride, int padding) {
+  return pool(x, kernel, stride, padding, true);
+}
+Tensor avg_pool2d(const Tensor& x, int kernel, int stride, int padding) {
+  return pool(x, kernel, stride, padding, false);
+}
+
+Tensor relu(const Tensor& x) {
+  Tensor y = x;
+  for (float& v : y.data) v = kernels::relu(v);
+  return y;
+}
+
+Tensor sigmoid(const Tensor& x) {
+  Tensor y = x;
+  cpu::sigmoid_inplace(y.data.data(), static_cast<std::int64_t>(y.data.size()));
+  return y;
+}
+
+Tensor layer_norm(const Tensor& x, const Tensor& gamma, const Tensor& beta, float eps) {
+  if (x.shape.empty()) fail(ErrorCode::kShapeMismatch, "layer_norm: x is a scalar");
+  check_positive_dims(x, x.shape.size(), "layer_norm: x");
+  const std::int64_t n = x.shape.back();
+  expect_shape(gamma, {n}, "layer_norm: gamma");
+  expect_shape(beta, {n}, "layer_norm: beta");
+  if (!(eps > 0)) fail(ErrorCode::kInvalidArgument, "layer_norm: eps must be > 0");
+  Tensor y = x;
+  cpu::layer_norm_rows(y.data.data(), y.numel() / n, static_cast<int>(n), gamma.data.data(),
+                       beta.data.data(), eps);
+  return y;
+}
+
+static void check_attention(const AttentionWeights& w, std::int64_t E, const std::string& who) {
+  expect_shape(w.in_proj_weight, {3 * E, E}, who + "in_proj_weight");
+  expect_shape(w.in_proj_bias, {3 * E}, who + "in_proj_bias");
+  expect_shape(w.out_proj_weight, {E, E}, who + "out_proj.weight");
+  expect_shape(w.out_proj_bias, {E}, who + "out_proj.bias");
+}
+
+static void check_tokens(const Tensor& x, const std::vector<std::uint8_t>& mask, int heads,
+                         const char* who) {
+  check_positive_dims(x, 3, std::string(who) + ": x");
+  if (heads < 1 || x.shape[2] % heads != 0)
+    fail(ErrorCode::kInvalidArgument, std::string(who) + ": heads = " + str(heads) +
+                                          " does not divide the embedding " + str(x.shape[2]));
+  if (!mask.empty() && static_cast<std::int64_t>(mask.size()) != x.shape[0] * x.shape[1])
+    fail(ErrorCode::kShapeMismatch,
+         std::string(who) + ": key_padding_mask has " + str(mask.size()) +
+             " entries, expected B * L = " + str(x.shape[0] * x.shape[1]));
+}
+
+Tensor multihead_self_attention(const Tensor& x, const std::vector<std::uint8_t>& mask,
+                                const AttentionWeights& w, int heads) {
+  check_tokens(x, mask, heads, "multihead_self_attention");
+  const std::int64_t B = x.shape[0], L = x.shape[1], E = x.shape[2];
+  check_attention(w, E, "multihead_self_attention: ");
+  std::vector<float> qkv(static_cast<std::size_t>(B * L * 3 * E)),
+      att(static_cast<std::size_t>(B * L * E));
+  cpu::gemm_bt(B * L, static_cast<int>(3 * E), static_cast<int>(E), x.data.data(), E,
+               w.in_proj_weight.data.data(), w.in_proj_bias.data.data(), qkv.data(), 3 * E, false);
+  cpu::attention(qkv.data(), B, static_cast<int>(L), static_cast<int>(E), heads,
+                 mask.empty() ? nullptr : mask.data(), att.data());
+  Tensor y(x.shape);
+  cpu::gemm_bt(B * L, static_cast<int>(E), static_cast<int>(E), att.data(), E,
+               w.out_proj_weight.data.data(), w.out_proj_bias.data.data(), y.data.data(), E, false);
+  return y;
+}
+
+EncoderLayerWeights EncoderLayerWeights::from_state_dict(const TensorDict& dict,
+                                                         const std::string& prefix, int E, int F) {
+  ParamReader r(dict, "TransformerEncoderLayer '" + prefix + "'");
+  EncoderLayerWeights w;
+  w.self_attn.in_proj_weight = r.get(prefix + "self_attn.in_proj_weight", {3 * E, E});
+  w.self_attn.in_proj_bias = r.get(prefix + "self_attn.in_proj_bias", {3 * E});
+  w.self_attn.out_proj_weight = r.get(prefix + "self_attn.out_proj.weight", {E, E});
+  w.self_attn.out_proj_bias = r.get(prefix + "self_attn.out_proj.bias", {E});
+  w.linear1_weight = r.get(prefix + "linear1.weight", {F, E});
+  w.linear1_bias = r.get(prefix + "linear1.bias", {F});
+  w.linear2_weight = r.get(prefix + "linear2.weight", {E, F});
+  w.linear2_bias = r.get(prefix + "linear2.bias", {E});
+  w.norm1_weight = r.get(prefix + "norm1.weight", {E});
+  w.norm1_bias = r.get(prefix + "norm1.bias", {E});
+  w.norm2_weight = r.get(prefix + "norm2.weight", {E});
+  w.norm2_bias = r.get(prefix + "norm2.bias", {E});
+  return w;
+}
+
+Tensor transformer_encoder_layer(const Tensor& x, const std::vector<std::uint8_t>& mask,
+                                 const EncoderLayerWeights& w, int heads) {
+  check_tokens(x, mask, heads, "transformer_encoder_layer");
+  const std::int64_t B = x.shape[0], L = x.shape[1], E = x.shape[2];
+  check_attention(w.self_attn, E, "transformer_encoder_layer: self_attn.");
+  if (w.linear1_weight.shape.size() != 2 || w.linear1_weight.shape[1] != E)
+    fail(ErrorCode::kShapeMismatch,
+         "transformer_encoder_layer: linear1.weight has shape " + w.linear1_weight.shape_str());
+  const std::int64_t F = w.linear1_weight.shape[0];
+  expect_shape(w.linear1_bias, {F}, "transformer_encoder_layer: linear1.bias");
+  expect_shape(w.linear2_weight, {E, F}, "transformer_encoder_layer: linear2.weight");
+  expect_shape(w.linear2_bias, {E}, "transformer_encoder_layer: linear2.bias");
+  expect_shape(w.norm1_weight, {E}, "transformer_encoder_layer: norm1.weight");
+  expect_shape(w.norm1_bias, {E}, "transformer_encoder_layer: norm1.bias");
+  expect_shape(w.norm2_weight, {E}, "transformer_encoder_layer: norm2.weight");
+  expect_shape(w.norm2_bias, {E}, "transformer_encoder_layer: norm2.bias");
+  if (!(w.eps > 0)) fail(ErrorCode::kInvalidArgument, "transformer_encoder_layer: eps must be > 0");
+  Tensor y = x;
+  encoder_layer_inplace(y.data.data(), B, static_cast<int>(L), w, heads,
+                        mask.empty() ? nullptr : mask.data());
+  return y;
+}
+
+}  // namespace nn
+
+// ---- heightmap encoder ---------------------------------------------------------------------
+namespace {
+constexpr int kEncoderChannels[6] = {4, 8, 16, 24, 32, 64};
+std::string encoder_name(const std::string& prefix, int layer, const char* what) {
+  return prefix + str(3 * layer) + "." + what;
+}
+}  // namespace
+
+HeightmapEncoder::HeightmapEncoder(const TensorDict& dict, const std::string& prefix, int channels)
+    : channels_(channels) {
+  if (channels < 1) fail(ErrorCode::kInvalidArgument, "HeightmapEncoder: channels must be >= 1");
+  ParamReader r(dict, "HeightmapEncoder");
+  int c = channels;
+  for (int l = 0; l < 6; ++l) {
+    const int o = kEncoderChannels[l];
+    w_.push_back(r.get(encoder_name(prefix, l, "weight"), {o, c, 3, 3}));
+    b_.push_back(r.get(encoder_name(prefix, l, "bias"), {o}));
+    c = o;
+  }
+}
+
+Tensor HeightmapEncoder::encode(const float* images, int n) const {
+  if (w_.empty()) fail(ErrorCode::kInvalidArgument, "HeightmapEncoder: not loaded");
+  int c = channels_, size = kHeightmapSize;
+  std::vector<float> cur(images, images + static_cast<std::size_t>(n) * c * size * size), conv;
+  for (int l = 0; l < 6; ++l) {
+    kernels::Conv2dShape s{c, size, size, kEncoderChannels[l], 3, 3, 1, 1, size, size};
+    conv.resize(static_cast<std::size_t>(n) * s.c_out * size * size);
+    cpu::conv2d(cur.data(), n, s, w_[l].data.data(), b_[l].data.data(), conv.data(), true);
+    const int k = l < 5 ? 2 : 4;
+    kernels::Conv2dShape p{s.c_out, size, size, 0, k, k, k, 0, size / k, size / k};
+    cur.resize(static_cast<std::size_t>(n) * s.c_out * p.oh * p.ow);
+    cpu::pool2d(conv.data(), n, p, l < 5, cur.data());
+    c = s.c_out;
+    size /= k;
+  }
+  return Tensor({n, kEncoderFeatures}, std::move(cur));
+}
+
+std::vector<float> HeightmapEncoder::encode(const Tensor& image) const {
+  const std::int64_t expect =
+      static_cast<std::int64_t>(channels_) * kHeightmapSize * kHeightmapSize;
+  if (static_cast<std::int64_t>(image.data.size()) != expect || image.numel() != expect)
+    fail(ErrorCode::kShapeMismatch, "HeightmapEncoder::encode: image " + image.shape_str() +
+                                        " is not " + str(channels_) + " x 128 x 128");
+  return encode(image.data.data(), 1).data;
+}
+
+// ---- Q-network ---------------------------------------------------------------------------
+ActionSet ActionSet::from_values(std::vector<float> v) {
+  if (v.size() % 6 != 0)
+    fail(ErrorCode::kShapeMismatch,
+         "ActionSet::from_values: " + str(v.size()) + " values is not a multiple of 6");
+  ActionSet a;
+  a.values = std::move(v);
+  return a;
+}
+
+static ActionSet make_actions(bool z_down) {
+  const float t[3] = {-0.05f, 0.0f, 0.05f};
+  const float r = static_cast<float>(22.5 * M_PI / 180.0);
+  const float rot[3] = {-r, 0.0f, r};
+  ActionSet a;
+  for (int dx = 0; dx < 3; ++dx)
+    for (int dy = 0; dy < 3; ++dy)
+      for (int dz = z_down ? 0 : 1; dz < 3; ++dz)
+        for (int rx = 0; rx < 3; ++rx)
+          for (int ry = 0; ry < 3; ++ry)
+            for (int rz = 0; rz < 3; ++rz)
+              a.values.insert(a.values.end(), {t[dx], t[dy], t[dz], rot[rx], rot[ry], rot[rz]});
+  return a;
+}
+ActionSet ActionSet::thesis729() { return make_actions(true); }
+ActionSet ActionSet::code486() { return make_actions(false); }
+
+QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(variant) {
+  ParamReader r(sd, "QNetwork");
+  const int E = kModel;
+  const bool hm = variant != QNetworkVariant::kPoseOnly;
+  const bool obj = variant != QNetworkVariant::kHeightmapOnly;
+  if (hm) {
+    encoder_ = HeightmapEncoder(sd, "encoder.", 2);
+    for (int l = 0; l < 6; ++l) {
+      r.mark(encoder_name("encoder.", l, "weight"));
+      r.mark(encoder_name("encoder.", l, "bias"));
+    }
+    raw_w_ = r.get("fc_raw.weight", {E, kEncoderFeatures});
+    raw_b_ = r.get("fc_raw.bias", {E});
+    const Tensor& fw = r.get("fc_fuse.weight", {E, 2 * E});
+    fuse_w_tok_ = columns(fw, 0, E);
+    fuse_w_raw_ = columns(fw, E, 2 * E);
+    fuse_b_ = r.get("fc_fuse.bias", {E});
+  }
+  if (obj) {
+    const Tensor& ow = r.get("fc_obj.weight", {E, kTokenInputs});
+    obj_w_obj_ = columns(ow, 0, kObjectFeatures);
+    obj_w_act_ = columns(ow, kObjectFeatures, kTokenInputs);
+    obj_b_ = r.get("fc_obj.bias", {E});
+  } else {
+    act_w_ = r.get("fc_act.weight", {E, 6});
+    act_b_ = r.get("fc_act.bias", {E});
+  }
+  for (int l = 0; l < kLayers; ++l) {
+    const std::string p = "transformer.layers." + str(l) + ".";
+    layers_.push_back(nn::EncoderLayerWeights::from_state_dict(sd, p, E, kFeedForward));
+    for (const char* n :
+         {"self_attn.in_proj_weight", "self_attn.in_proj_bias", "self_attn.out_proj.weight",
+          "self_attn.out_proj.bias", "linear1.weight", "linear1.bias", "linear2.weight",
+          "linear2.bias", "norm1.weight", "norm1.bias", "norm2.weight", "norm2.bias"})
+      r.mark(p + n);
+  }
+  q_w_ = r.get("fc_q.weight", {2, E});
+  q_b_ = r.get("fc_q.bias", {2});
+  r.finish();
+}
+
+QNetwork QNetwork::from_safetensors(const std::string& path, QNetworkVariant variant) {
+  return QNetwork(read_safetensors(path), variant);
+}
+
+Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions) const {
+  const int E = kModel;
+  const bool hm = variant_ != QNetworkVariant::kPoseOnly;
+  const bool obj = variant_ != QNetworkVariant::kHeightmapOnly;
+  // ---- validate everything first
+  const std::int64_t A = actions.size();
+  if (actions.values.size() % 6 != 0)
+    fail(ErrorCode::kShapeMismatch,
+         "QNetwork::score: actions hold " + str(actions.values.size()) + " values, not A x 6");
+  if (A == 0) fail(ErrorCode::kInvalidArgument, "QNetwork::score: the action set is empty");
+  if (A > (std::int64_t{1} << 24))
+    fail(ErrorCode::kResourceLimit, "QNetwork::score: more than 2^24 actions");
+  const std::int64_t hm_size = 2 * kHeightmapSize * kHeightmapSize;
+  if (hm && static_cast<std::int64_t>(ob.heightmap.size()) != hm_size)
+    fail(ErrorCode::kShapeMismatch, "QNetwork::score: observation.heightmap has " +
+                                        str(ob.heightmap.size()) +
+                                        " values, expected 2 x 128 x 128 = " + str(hm_size));
+  std::int64_t n = 1;
+  if (obj) {
+    if (ob.objects.size() % kObjectFeatures != 0)
+      fail(ErrorCode::kShapeMismatch, "QNetwork::score: observation.objects has " +
+                                          str(ob.objects.size()) + " values, not n x 50");
+    n = ob.num_objects();
+    if (n == 0) fail(ErrorCode::kInvalidArgument, "QNetwork::score: observation has no objects");
+    if (n > kMaxObjects)
+      fail(ErrorCode::kResourceLimit, "QNetwork::score: observation has " + str(n) +
+                                          " objects, the model allows at most " + str(kMaxObjects));
+  }
+  // ---- action-independent work, once per observation
+  float raw_term[kModel] = {};
+  if (hm) {
+    const Tensor h = encoder_.encode(ob.heightmap.data(), 1);
+    float raw[kModel];
+    matvec(raw_w_, h.data.data(), raw, false);
+    for (int i = 0; i < E; ++i) raw[i] = kernels::relu(raw[i] + raw_b_.data[i]);
+    matvec(fuse_w_raw_, raw, raw_term, false);
+    for (int i = 0; i < E; ++i) raw_term[i] += fuse_b_.data[i];
+  }
+  const std::int64_t T = A * n;
+  std::vector<float> x(static_cast<std::size_t>(T) * E), act(static_cast<std::size_t>(A) * E);
+  if (obj) {
+    std::vector<float> obj_term(static_cast<std::size_t>(n) * E);
+    for (std::int64_t i = 0; i < n; ++i) {
+      matvec(obj_w_obj_, ob.objects.data() + i * kObjectFeatures, obj_term.data() + i * E, false);
+      for (int c = 0; c < E; ++c) obj_term[i * E + c] += obj_b_.data[c];
+    }
+    // ---- per action: the action half of fc_obj, then the tokens
+    cpu::gemm_bt(A, E, 6, actions.values.data(), 6, obj_w_act_.data.data(), nullptr, act.data(), E,
+                 false);
+    float* tok = hm ? act.data() : x.data();
+    std::vector<float> tokens;
+    if (hm) {
+      tokens.resize(static_cast<std::size_t>(T) * E);
+      tok = tokens.data();
+    }
+    cpu::parallel_for(
+        T,
+        [&](std::int64_t t) {
+          const std::int64_t a = t / n, i = t % n;
+          for (int c = 0; c < E; ++c)
+            tok[t * E + c] = kernels::relu(obj_term[i * E + c] + act[a * E + c]);
+        },
+        512);
+    if (hm) cpu::gemm_bt(T, E, E, tok, E, fuse_w_tok_.data.data(), raw_term, x.data(), E, true);
+  } else {
+    cpu::gemm_bt(A, E, 6, actions.values.data(), 6, act_w_.data.data(), act_b_.data.data(),
+                 act.data(), E, true);
+    cpu::gemm_bt(A, E, E, act.data(), E, fuse_w_tok_.data.data(), raw_term, x.data(), E, true);
+  }
+  for (const auto& layer : layers_)
+    encoder_layer_inplace(x.data(), A, static_cast<int>(n), layer, kHeads, nullptr);
+  // ---- mean over the present tokens, then the Q head
+  std::vector<float> mean(static_cast<std::size_t>(A) * E);
+  cpu::parallel_for(
+      A,
+      [&](std::int64_t a) {
+        for (int c = 0; c < E; ++c) {
+          float s = 0.0f;
+          for (std::int64_t i = 0; i < n; ++i) s += x[(a * n + i) * E + c];
+          mean[a * E + c] = s / static_cast<float>(n);
+        }
+      },
+      256);
+  Tensor q({A, 2});
+  cpu::gemm_bt(A, 2, E, mean.data(), E, q_w_.data.data(), q_b_.data.data(), q.data.data(), 2,
+               false);
+  return q;
+}
+
+QChoice argmax_q(const Tensor& q) {
+  if (q.shape.size() != 2 || q.shape[1] != 2 ||
+      static_cast<std::int64_t>(q.data.size()) != q.numel())
+    fail(ErrorCode::kShapeMismatch, "argmax_q: q has shape " + q.shape_str() + ", expected A x 2");
+  QChoice best;
+  for (std::int64_t i = 0; i < q.numel(); ++i) {
+    const float v = q.data[i];
+    if (v != v) continue;
+    if (best.action < 0 || v > best.value) {
+      best.action = i / 2;
+      best.terminate = (i % 2) == 1;
+      best.value = v;
+    }
+  }
+  return best;
+}
+
+std::vector<std::int64_t> argsort(const std::vector<float>& v, bool descending) {
+  std::vector<std::int64_t> idx(v.size());
+  std::iota(idx.begin(), idx.end(), 0);
+  std::stable_sort(idx.begin(), idx.end(), [&](std::int64_t a, std::int64_t b) {
+    const float x = v[a], y = v[b];
+    if (x != x) return false;
+    if (y != y) return true;
+    return descending ? x > y : x < y;
+  });
+  return idx;
+}
+
+// ---- ReorientBot scorers -----------------------------------------------------------------
+ReorientScorer::ReorientScorer(const TensorDict& sd, Kind kind) : kind_(kind) {
+  ParamReader r(sd, kind == Kind::kPickable ? "PickableScorer" : "ReorientableScorer");
+  encoder_ = HeightmapEncoder(sd, "encoder.", 1);
+  for (int l = 0; l < 6; ++l) {
+    r.mark(encoder_name("encoder.", l, "weight"));
+    r.mark(encoder_name("encoder.", l, "bias"));
+  }
+  const Tensor& w1 = r.get("mlp.0.weight", {kHidden, kInputs});
+  w1_scene_ = columns(w1, 0, 64);
+  w1_obj_ = columns(w1, 64, 78);
+  w1_grasp_ = columns(w1, 78, 84);
+  w1_pose_ = columns(w1, 84, 91);
+  b1_ = r.get("mlp.0.bias", {kHidden});
+  w2_ = r.get("mlp.2.weight", {kHidden, kHidden});
+  b2_ = r.get("mlp.2.bias", {kHidden});
+  w3_ = r.get("mlp.4.weight", {kHidden, kHidden});
+  b3_ = r.get("mlp.4.bias", {kHidden});
+  if (kind == Kind::kPickable) {
+    head_w_ = r.get("fc_pickable.weight", {1, kHidden});
+    head_b_ = r.get("fc_pickable.bias", {1});
+  } else {
+    const Tensor& sw = r.get("fc_success.weight", {3, kHidden});
+    const Tensor& lw = r.get("fc_length.weight", {1, kHidden});
+    head_w_ = Tensor({4, kHidden});
+    std::copy(sw.data.begin(), sw.data.end(), head_w_.data.begin());
+    std::copy(lw.data.begin(), lw.data.end(), head_w_.data.begin() + 3 * kHidden);
+    const Tensor& sb = r.get("fc_success.bias", {3});
+    const Tensor& lb = r.get("fc_length.bias", {1});
+    head_b_ = Tensor({4}, {sb.data[0], sb.data[1], sb.data[2], lb.data[0]});
+  }
+  r.finish();
+}
+
+ReorientScorer ReorientScorer::from_safetensors(const std::string& path, Kind kind) {
+  return ReorientScorer(read_safetensors(path), kind);
+}
+
+std::vector<float> ReorientScorer::encode(const std::vector<float>& heightmap) const {
+  if (heightmap.size() != static_cast<std::size_t>(kHeightmapSize) * kHeightmapSize)
+    fail(ErrorCode::kShapeMismatch, "ReorientScorer::encode: heightmap has " +
+                                        str(heightmap.size()) + " values, expected 128 x 128");
+  return encoder_.encode(heightmap.data(), 1).data;
+}
+
+namespace {
+void check_scorer_rows(const ScorerObject& object, const std::vector<float>& grasps,
+                       const std::vector<float>& poses, const char* who) {
+  if (object.values.size() != 14)
+    fail(ErrorCode::kShapeMismatch,
+         std::string(who) + ": object has " + str(object.values.size()) + " values, expected 14");
+  if (grasps.size() % 6 != 0)
+    fail(ErrorCode::kShapeMismatch,
+         std::string(who) + ": grasps hold " + str(grasps.size()) + " values, not G x 6");
+  if (poses.size() % 7 != 0)
+    fail(ErrorCode::kShapeMismatch,
+         std::string(who) + ": poses hold " + str(poses.size()) + " values, not P x 7");
+  if (grasps.empty()) fail(ErrorCode::kInvalidArgument, std::string(who) + ": no grasps");
+  if (poses.empty()) fail(ErrorCode::kInvalidArgument, std::string(who) + ": no poses");
+  const std::uint64_t rows = static_cast<std::uint64_t>(grasps.size() / 6) * (poses.size() / 7);
+  if (rows > static_cast<std::uint64_t>(detail::kMaxViewElements) / 4)
+    fail(ErrorCode::kResourceLimit,
+         std::string(who) + ": " + str(rows) + " candidate rows exceed the limit of 2^29");
+}
+}  // namespace
+
+Tensor ReorientScorer::score(const std::vector<float>& heightmap, const ScorerObject& object,
+                             const std::vector<float>& grasps,
+                             const std::vector<float>& poses) const {
+  if (heightmap.size() != static_cast<std::size_t>(kHeightmapSize) * kHeightmapSize)
+    fail(ErrorCode::kShapeMismatch, "ReorientScorer::score: heightmap has " +
+                                        str(heightmap.size()) + " values, expected 128 x 128");
+  check_scorer_rows(object, grasps, poses, "ReorientScorer::score");
+  return score_encoded(encode(heightmap), object, grasps, poses);
+}
+
+Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerObject& object,
+                                     const std::vector<float>& grasps,
+                                     const std::vector<float>& poses) const {
+  if (f.size() != static_cast<std::size_t>(kEncoderFeatures))
+    fail(ErrorCode::kShapeMismatch, "ReorientScorer::score_encoded: scene_feature has " +
+                                        str(f.size()) + " values, expected 64");
+  check_scorer_rows(object, grasps, poses, "ReorientScorer::score_encoded");
+  const int H = kHidden;
+  const std::int64_t G = static_cast<std::int64_t>(grasps.size() / 6);
+  const std::int64_t P = static_cast<std::int64_t>(poses.size() / 7);
+  const int outs = kind_ == Kind::kPickable ? 1 : 4;
+  // First layer, split per input block: scene + object once, grasps G times, poses P times.
+  std::vector<float> c(H), gt(static_cast<std::size_t>(G) * H), pt(static_cast<std::size_t>(P) * H);
+  matvec(w1_scene_, f.data(), c.data(), false);
+  matvec(w1_obj_, object.values.data(), c.data(), true);
+  for (int i = 0; i < H; ++i) c[i] += b1_.data[i];
+  cpu::gemm_bt(G, H, 6, grasps.data(), 6, w1_grasp_.data.data(), nullptr, gt.data(), H, false);
+  cpu::gemm_bt(P, H, 7, poses.data(), 7, w1_pose_.data.data(), c.data(), pt.data(), H, false);
+  Tensor out(kind_ == Kind::kPickable ? std::vector<std::int64_t>{P, G, 1}
+                                      : std::vector<std::int64_t>{P, G, 4});
+  const std::int64_t rows = P * G;
+  constexpr std::int64_t kChunk = 4096;
+  std::vector<float> h1(static_cast<std::size_t>(kChunk) * H), h2(h1.size());
+  for (std::int64_t r0 = 0; r0 < rows; r0 += kChunk) {
+    const std::int64_t m = std::min(kChunk, rows - r0);
+    cpu::parallel_for(
+        m,
+        [&](std::int64_t i) {
+          const std::int64_t r = r0 + i, p = r / G, g = r % G;
+          const float* a = pt.data() + p * H;
+          const float* b = gt.data() + g * H;
+          float* y = h1.data() + i * H;
+          for (int j = 0; j < H; ++j) y[j] = kernels::relu(a[j] + b[j]);
+        },
+        256);
+    cpu::gemm_bt(m, H, H, h1.data(), H, w2_.data.data(), b2_.data.data(), h2.data(), H, true);
+    cpu::gemm_bt(m, H, H, h2.data(), H, w3_.data.data(), b3_.data.data(), h1.data(), H, true);
+    float* o = out.data.data() + r0 * outs;
+    cpu::gemm_bt(m, outs, H, h1.data(), H, head_w_.data.data(), head_b_.data.data(), o, outs,
+                 false);
+    if (kind_ == Kind::kPickable) {
+      cpu::sigmoid_inplace(o, m);
+    } else {
+      cpu::parallel_for(
+          m,
+          [&](std::int64_t i) {
+            for (int k = 0; k < 3; ++k) o[i * 4 + k] = kernels::sigmoid(o[i * 4 + k]);
+          },
+          1024);
+    }
+  }
+  return out;
+}
+
+}  // namespace pilekit

@@ -1,0 +1,333 @@
+#include "pilekit/safetensors.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <limits>
+#include <nlohmann/json.hpp>
+#include <utility>
+
+#include "api/src/validate.hpp"
+
+namespace pilekit {
+
+using detail::fail;
+using detail::str;
+
+Tensor::Tensor(std::vector<std::int64_t> s) : shape(std::move(s)) {
+  data.assign(static_cast<std::size_t>(numel()), 0.0f);
+}
+
+Tensor::Tensor(std::vector<std::int64_t> s, std::vector<float> values)
+    : shape(std::move(s)), data(std::move(values)) {
+  if (static_cast<std::int64_t>(data.size()) != numel())
+    fail(ErrorCode::kShapeMismatch, "Tensor: " + str(data.size()) + " values for shape " +
+                                        shape_str() + " (" + str(numel()) + " elements)");
+}
+
+std::int64_t Tensor::numel() const {
+  std::int64_t n = 1;
+  for (std::int64_t s : shape) n *= s;
+  return n;
+}
+
+std::string Tensor::shape_str() const {
+  std::string s = "[";
+  for (std::size_t i = 0; i < shape.size(); ++i) s += (i ? ", " : "") + str(shape[i]);
+  return s + "]";
+}
+
+std::uint16_t float_to_bf16(float v) noexcept {
+  std::uint32_t u;
+  std::memcpy(&u, &v, 4);
+  if (std::isnan(v)) return static_cast<std::uint16_t>((u >> 16) | 0x40);  // keep it a NaN
+  u += 0x7FFF + ((u >> 16) & 1);
+  return static_cast<std::uint16_t>(u >> 16);
+}
+
+float bf16_to_float(std::uint16_t bits) noexcept {
+  const std::uint32_t u = static_cast<std::uint32_t>(bits) << 16;
+  float v;
+  std::memcpy(&v, &u, 4);
+  return v;
+}
+
+float f16_to_float(std::uint16_t h) noexcept {
+  const std::uint32_t sign = static_cast<std::uint32_t>(h & 0x8000) << 16;
+  const int exp = (h >> 10) & 0x1F;
+  const std::uint32_t mant = h & 0x3FF;
+  std::uint32_t u;
+  if (exp == 0x1F) {
+    u = sign | 0x7F800000u | (mant << 13);
+  } else if (exp != 0) {
+    u = sign | (static_cast<std::uint32_t>(exp - 15 + 127) << 23) | (mant << 13);
+  } else if (mant == 0) {
+    u = sign;
+  } else {  // subnormal: mant * 2^-24, exact in float32
+    const float f = static_cast<float>(mant) * 5.9604644775390625e-8f;
+    return sign ? -f : f;
+  }
+  float v;
+  std::memcpy(&v, &u, 4);
+  return v;
+}
+
+std::uint16_t float_to_f16(float v) noexcept {
+  std::uint32_t u;
+  std::memcpy(&u, &v, 4);
+  const std::uint16_t sign = static_cast<std::uint16_t>((u >> 16) & 0x8000);
+  const std::uint32_t a = u & 0x7FFFFFFFu;
+  if (a > 0x7F800000u) return sign | 0x7E00;   // NaN
+  if (a >= 0x477FF000u) return sign | 0x7C00;  // rounds to >= 65520: inf
+  if (a < 0x38800000u) {                       // below the smallest normal half (2^-14)
+    // Subnormal half: value / 2^-24, rounded to nearest even (exact in float arithmetic).
+    const float m = std::fabs(v) * 16777216.0f;
+    return sign | static_cast<std::uint16_t>(std::nearbyint(m));
+  }
+  std::uint32_t r = a - (112u << 23);  // rebias exponent 127 -> 15
+  r += 0xFFF + ((r >> 13) & 1);
+  return sign | static_cast<std::uint16_t>(r >> 13);
+}
+
+namespace {
+
+int element_size(StorageDtype d) { return d == StorageDtype::kF32 ? 4 : 2; }
+
+const char* dtype_name(StorageDtype d) {
+  return d == StorageDtype::kF32 ? "F32" : d == StorageDtype::kBF16 ? "BF16" : "F16";
+}
+
+std::uint64_t read_u64_le(const std::uint8_t* p) {
+  std::uint64_t v = 0;
+  for (int i = 7; i >= 0; --i) v = (v << 8) | p[i];
+  return v;
+}
+
+struct Entry {
+  std::string name;
+  StorageDtype dtype;
+  std::vector<std::int64_t> shape;
+  std::uint64_t begin, end;
+};
+
+}  // namespace
+
+TensorDict parse_safetensors(const void* bytes, std::size_t size) {
+  const auto* p = static_cast<const std::uint8_t*>(bytes);
+  if (p == nullptr && size != 0) fail(ErrorCode::kNullPointer, "safetensors: null data pointer");
+  if (size < 8)
+    fail(ErrorCode::kParseError,
+         "safetensors: file is " + str(size) + " bytes, shorter than the 8-byte header length");
+  const std::uint64_t n = read_u64_le(p);
+  if (n > kMaxSafetensorsHeaderBytes)
+    fail(ErrorCode::kResourceLimit, "safetensors: header length " + str(n) +
+                                        " exceeds the limit of " + str(kMaxSafetensorsHeaderBytes) +
+                                        " bytes");
+  if (n > size - 8)
+    fail(ErrorCode::kParseError, "safetensors: header length " + str(n) +
+                                     " points past the end of the file (" + str(size - 8) +
+                                     " bytes after the length)");
+  const char* hb = reinterpret_cast<const char*>(p + 8);
+  nlohmann::json header = nlohmann::json::parse(hb, hb + n, nullptr, /*allow_exceptions=*/false);
+  if (header.is_discarded())
+    fail(ErrorCode::kParseError, "safetensors: the header is not valid JSON");
+  if (!header.is_object())
+    fail(ErrorCode::kParseError, "safetensors: the header is not a JSON object");
+  const std::uint64_t data_size = size - 8 - n;
+
+  std::vector<Entry> entries;
+  for (auto it = header.begin(); it != header.end(); ++it) {
+    const std::string& name = it.key();
+    const nlohmann::json& e = it.value();
+    const std::string who = "safetensors: tensor '" + name + "'";
+    if (name == "__metadata__") {
+      if (!e.is_object())
+        fail(ErrorCode::kParseError, "safetensors: __metadata__ is not an object");
+      for (auto m = e.begin(); m != e.end(); ++m)
+        if (!m.value().is_string())
+          fail(ErrorCode::kParseError,
+               "safetensors: __metadata__ value '" + m.key() + "' is not a string");
+      continue;
+    }
+    if (!e.is_object()) fail(ErrorCode::kParseError, who + " is not a JSON object");
+    auto d = e.find("dtype");
+    auto s = e.find("shape");
+    auto o = e.find("data_offsets");
+    if (d == e.end() || !d->is_string())
+      fail(ErrorCode::kParseError, who + " has no string 'dtype'");
+    if (s == e.end() || !s->is_array()) fail(ErrorCode::kParseError, who + " has no 'shape' array");
+    if (o == e.end() || !o->is_array() || o->size() != 2)
+      fail(ErrorCode::kParseError, who + " has no two-element 'data_offsets'");
+    Entry en;
+    en.name = name;
+    const std::string dt = d->get<std::string>();
+    if (dt == "F32")
+      en.dtype = StorageDtype::kF32;
+    else if (dt == "BF16")
+      en.dtype = StorageDtype::kBF16;
+    else if (dt == "F16")
+      en.dtype = StorageDtype::kF16;
+    else
+      fail(ErrorCode::kUnsupported,
+           who + " has dtype " + dt + " (pilekit reads F32, BF16 and F16 only)");
+    if (s->size() > static_cast<std::size_t>(kMaxSafetensorsRank))
+      fail(ErrorCode::kResourceLimit,
+           who + " has rank " + str(s->size()) + " (at most " + str(kMaxSafetensorsRank) + ")");
+    std::uint64_t numel = 1;
+    for (const auto& dim : *s) {
+      if (!dim.is_number_unsigned())
+        fail(ErrorCode::kParseError, who + " has a shape entry that is not a non-negative integer");
+      const std::uint64_t v = dim.get<std::uint64_t>();
+      if (v > data_size || (v != 0 && numel > data_size / v)) {
+        numel = data_size + 1;  // larger than anything the file can hold
+        en.shape.push_back(static_cast<std::int64_t>(std::min<std::uint64_t>(v, INT64_MAX)));
+        continue;
+      }
+      numel *= v;
+      en.shape.push_back(static_cast<std::int64_t>(v));
+    }
+    for (const auto& off : *o)
+      if (!off.is_number_unsigned())
+        fail(ErrorCode::kParseError,
+             who + " has a data_offsets entry that is not a non-negative integer");
+    en.begin = (*o)[0].get<std::uint64_t>();
+    en.end = (*o)[1].get<std::uint64_t>();
+    if (en.begin > en.end)
+      fail(ErrorCode::kParseError,
+           who + " has data_offsets [" + str(en.begin) + ", " + str(en.end) + "] with begin > end");
+    if (en.end > data_size)
+      fail(ErrorCode::kParseError, who + " has data_offsets end " + str(en.end) +
+                                       " past the data area of " + str(data_size) +
+                                       " bytes (truncated file?)");
+    if (numel > data_size || en.end - en.begin != numel * element_size(en.dtype))
+      fail(ErrorCode::kParseError, who + " has " + str(en.end - en.begin) +
+                                       " data bytes but its shape " + s->dump() + " needs " +
+                                       (numel > data_size ? std::string("more than the file holds")
+                                                          : str(numel * element_size(en.dtype))) +
+                                       " (" + dtype_name(en.dtype) + ")");
+    entries.push_back(std::move(en));
+  }
+  // No two tensors may share bytes.
+  std::vector<const Entry*> by_offset;
+  for (const Entry& en : entries) by_offset.push_back(&en);
+  std::sort(by_offset.begin(), by_offset.end(), [](const Entry* a, const Entry* b) {
+    return a->begin != b->begin ? a->begin < b->begin : a->end < b->end;
+  });
+  for (std::size_t i = 1; i < by_offset.size(); ++i)
+    if (by_offset[i]->begin < by_offset[i - 1]->end)
+      fail(ErrorCode::kParseError, "safetensors: tensor '" + by_offset[i]->name +
+                                       "' overlaps tensor '" + by_offset[i - 1]->name + "'");
+
+  TensorDict out;
+  const std::uint8_t* data = p + 8 + n;
+  for (const Entry& en : entries) {
+    Tensor t;
+    t.shape = en.shape;
+    const std::size_t count = static_cast<std::size_t>(t.numel());
+    t.data.resize(count);
+    const std::uint8_t* src = data + en.begin;
+    if (en.dtype == StorageDtype::kF32) {
+      for (std::size_t i = 0; i < count; ++i) {
+        std::uint32_t u = static_cast<std::uint32_t>(src[4 * i]) |
+                          static_cast<std::uint32_t>(src[4 * i + 1]) << 8 |
+                          static_cast<std::uint32_t>(src[4 * i + 2]) << 16 |
+                          static_cast<std::uint32_t>(src[4 * i + 3]) << 24;
+        std::memcpy(&t.data[i], &u, 4);
+      }
+    } else {
+      const bool bf = en.dtype == StorageDtype::kBF16;
+      for (std::size_t i = 0; i < count; ++i) {
+        const std::uint16_t h = static_cast<std::uint16_t>(src[2 * i] | src[2 * i + 1] << 8);
+        t.data[i] = bf ? bf16_to_float(h) : f16_to_float(h);
+      }
+    }
+    out.emplace(en.name, std::move(t));
+  }
+  return out;
+}
+
+TensorDict read_safetensors(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) fail(ErrorCode::kIoError, "read_safetensors: cannot open '" + path + "'");
+  f.seekg(0, std::ios::end);
+  const std::streamoff len = f.tellg();
+  if (len < 0) fail(ErrorCode::kIoError, "read_safetensors: cannot size '" + path + "'");
+  f.seekg(0, std::ios::beg);
+  std::vector<std::uint8_t> buf(static_cast<std::size_t>(len));
+  if (len > 0 && !f.read(reinterpret_cast<char*>(buf.data()), len))
+    fail(ErrorCode::kIoError, "read_safetensors: cannot read '" + path + "'");
+  try {
+    return parse_safetensors(buf.data(), buf.size());
+  } catch (const Error& e) {
+    throw Error(e.code(), std::string(e.what()) + " (file '" + path + "')");
+  }
+}
+
+std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, StorageDtype dtype) {
+  nlohmann::json header = nlohmann::json::object();
+  std::uint64_t offset = 0;
+  const int es = element_size(dtype);
+  for (const auto& kv : tensors) {
+    const Tensor& t = kv.second;
+    if (kv.first == "__metadata__")
+      fail(ErrorCode::kInvalidArgument, "serialize_safetensors: '__metadata__' is reserved");
+    for (std::int64_t s : t.shape)
+      if (s < 0)
+        fail(ErrorCode::kInvalidArgument,
+             "serialize_safetensors: tensor '" + kv.first + "' has a negative size");
+    if (static_cast<std::int64_t>(t.data.size()) != t.numel())
+      fail(ErrorCode::kShapeMismatch, "serialize_safetensors: tensor '" + kv.first + "' has " +
+                                          str(t.data.size()) + " values for shape " +
+                                          t.shape_str());
+    const std::uint64_t bytes = static_cast<std::uint64_t>(t.numel()) * es;
+    header[kv.first] = {{"dtype", dtype_name(dtype)},
+                        {"shape", t.shape},
+                        {"data_offsets", {offset, offset + bytes}}};
+    offset += bytes;
+  }
+  std::string h = header.dump();
+  while (h.size() % 8 != 0) h += ' ';
+  std::vector<std::uint8_t> out(8 + h.size() + offset);
+  const std::uint64_t n = h.size();
+  for (int i = 0; i < 8; ++i) out[i] = static_cast<std::uint8_t>(n >> (8 * i));
+  std::memcpy(out.data() + 8, h.data(), h.size());
+  std::uint8_t* dst = out.data() + 8 + h.size();
+  for (const auto& kv : tensors) {
+    for (float v : kv.second.data) {
+      if (dtype == StorageDtype::kF32) {
+        std::uint32_t u;
+        std::memcpy(&u, &v, 4);
+        for (int i = 0; i < 4; ++i) *dst++ = static_cast<std::uint8_t>(u >> (8 * i));
+      } else {
+        const std::uint16_t b = dtype == StorageDtype::kBF16 ? float_to_bf16(v) : float_to_f16(v);
+        *dst++ = static_cast<std::uint8_t>(b);
+        *dst++ = static_cast<std::uint8_t>(b >> 8);
+      }
+    }
+  }
+  return out;
+}
+
+void write_safetensors(const std::string& path, const TensorDict& tensors, StorageDtype dtype) {
+  const std::vector<std::uint8_t> bytes = serialize_safetensors(tensors, dtype);
+  const std::string tmp = path + ".tmp";
+  {
+    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+    if (!f) fail(ErrorCode::kIoError, "write_safetensors: cannot create '" + tmp + "'");
+    f.write(reinterpret_cast<const char*>(bytes.data()),
+            static_cast<std::streamsize>(bytes.size()));
+    f.flush();
+    if (!f) {
+      std::remove(tmp.c_str());
+      fail(ErrorCode::kIoError, "write_safetensors: cannot write '" + tmp + "'");
+    }
+  }
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
+    std::remove(tmp.c_str());
+    fail(ErrorCode::kIoError, "write_safetensors: cannot rename '" + tmp + "' to '" + path + "'");
+  }
+}
+
+}  // namespace pilekit

@@ -1,0 +1,126 @@
+#include "backends/cpu/network_cpu.hpp"
+
+#include <cblas.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+#include "backends/cpu/parallel_for.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+void gemm_bt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* W,
+             const float* bias, float* Y, std::int64_t ldy, bool relu, bool accumulate) {
+  if (M <= 0) return;
+  cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(M), N, K, 1.0f, X,
+              static_cast<int>(ldx), W, K, accumulate ? 1.0f : 0.0f, Y, static_cast<int>(ldy));
+  if (!bias && !relu) return;
+  parallel_for(
+      M,
+      [&](std::int64_t r) {
+        float* y = Y + r * ldy;
+        for (int j = 0; j < N; ++j) {
+          const float v = bias ? y[j] + bias[j] : y[j];
+          y[j] = relu ? kernels::relu(v) : v;
+        }
+      },
+      256);
+}
+
+void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* weight,
+            const float* bias, float* out, bool relu) {
+  const int K = s.c_in * s.kh * s.kw;
+  const std::int64_t P = static_cast<std::int64_t>(s.oh) * s.ow;
+  const std::int64_t in_size = static_cast<std::int64_t>(s.c_in) * s.h * s.w;
+  std::vector<float> col(static_cast<std::size_t>(K) * P);
+  for (int b = 0; b < n; ++b) {
+    const float* img = in + b * in_size;
+    float* o = out + b * s.c_out * P;
+    // col is K x P; out (c_out x P) = weight (c_out x K) col.
+    parallel_for(
+        K,
+        [&](std::int64_t k) {
+          float* c = col.data() + k * P;
+          for (std::int64_t p = 0; p < P; ++p)
+            c[p] = kernels::im2col_value(img, s, static_cast<int>(k), static_cast<int>(p));
+        },
+        1);
+    cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasNoTrans, s.c_out, static_cast<int>(P), K, 1.0f,
+                weight, K, col.data(), static_cast<int>(P), 0.0f, o, static_cast<int>(P));
+    parallel_for(
+        s.c_out,
+        [&](std::int64_t co) {
+          float* y = o + co * P;
+          const float bv = bias ? bias[co] : 0.0f;
+          for (std::int64_t p = 0; p < P; ++p) {
+            const float v = y[p] + bv;
+            y[p] = relu ? kernels::relu(v) : v;
+          }
+        },
+        1);
+  }
+}
+
+void pool2d(const float* in, int n, const kernels::Conv2dShape& s, bool max, float* out) {
+  const std::int64_t in_size = static_cast<std::int64_t>(s.c_in) * s.h * s.w;
+  const std::int64_t out_size = static_cast<std::int64_t>(s.c_in) * s.oh * s.ow;
+  parallel_for(
+      static_cast<std::int64_t>(n) * s.c_in,
+      [&](std::int64_t bc) {
+        const std::int64_t b = bc / s.c_in;
+        const int c = static_cast<int>(bc % s.c_in);
+        const float* img = in + b * in_size;
+        float* o = out + b * out_size + static_cast<std::int64_t>(c) * s.oh * s.ow;
+        for (int oy = 0; oy < s.oh; ++oy)
+          for (int ox = 0; ox < s.ow; ++ox)
+            o[oy * s.ow + ox] = max ? kernels::max_pool_at(img, s, c, oy, ox)
+                                    : kernels::avg_pool_at(img, s, c, oy, ox);
+      },
+      1);
+}
+
+void layer_norm_rows(float* x, std::int64_t rows, int width, const float* gamma, const float* beta,
+                     float eps) {
+  parallel_for(
+      rows,
+      [&](std::int64_t r) { kernels::layer_norm_row(x + r * width, width, gamma, beta, eps); },
+      256);
+}
+
+void attention(const float* qkv, std::int64_t B, int L, int E, int heads, const std::uint8_t* mask,
+               float* out) {
+  const int d = E / heads;
+  const float scale = 1.0f / std::sqrt(static_cast<float>(d));
+  const std::int64_t row = 3 * static_cast<std::int64_t>(E);
+  parallel_for(
+      B * L,
+      [&](std::int64_t t) {
+        const std::int64_t b = t / L;
+        const float* base = qkv + b * L * row;
+        const std::uint8_t* m = mask ? mask + b * L : nullptr;
+        for (int h = 0; h < heads; ++h)
+          kernels::attention_row(qkv + t * row + h * d, base + E + h * d, base + 2 * E + h * d, row,
+                                 d, L, m, scale, out + t * E + h * d);
+      },
+      64);
+}
+
+void add_inplace(float* y, const float* x, std::int64_t n, bool relu) {
+  parallel_for(
+      n,
+      [&](std::int64_t i) {
+        const float v = y[i] + x[i];
+        y[i] = relu ? kernels::relu(v) : v;
+      },
+      1 << 14);
+}
+
+void sigmoid_inplace(float* x, std::int64_t n) {
+  parallel_for(
+      n, [&](std::int64_t i) { x[i] = kernels::sigmoid(x[i]); }, 1 << 14);
+}
+
+}  // namespace cpu
+}  // namespace pilekit

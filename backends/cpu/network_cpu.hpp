@@ -1,0 +1,36 @@
+#pragma once
+// CPU backend of the network layers. Arguments are validated by api/src. Dense products go to
+// the BLAS (OpenBLAS through libblas.so.3); everything else runs the kernels/network.hpp math
+// over oneTBB loops.
+
+#include <cstdint>
+
+#include "kernels/network.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+/// Y[M x N] = X[M x K] W^T (+ bias[N]) (then ReLU when `relu`); W is N x K row-major (a PyTorch
+/// Linear weight). Leading dimensions ldx, ldy in floats. When `accumulate`, Y is added to.
+void gemm_bt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* W,
+             const float* bias, float* Y, std::int64_t ldy, bool relu, bool accumulate = false);
+
+/// Convolution of n images (NCHW), PyTorch semantics, optional fused ReLU.
+void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* weight,
+            const float* bias, float* out, bool relu);
+/// Max or average pooling of n images (s.c_out is ignored; channels = s.c_in).
+void pool2d(const float* in, int n, const kernels::Conv2dShape& s, bool max, float* out);
+/// LayerNorm over the last `width` floats of each of `rows` rows, in place.
+void layer_norm_rows(float* x, std::int64_t rows, int width, const float* gamma, const float* beta,
+                     float eps);
+/// Multi-head attention core: qkv is (B*L) x 3E (q | k | v projections), out is (B*L) x E.
+/// mask is B x L (non-zero = padded key) or null.
+void attention(const float* qkv, std::int64_t B, int L, int E, int heads, const std::uint8_t* mask,
+               float* out);
+/// y[i] = relu(y[i] + x[i]) or y[i] += x[i], over n floats.
+void add_inplace(float* y, const float* x, std::int64_t n, bool relu);
+/// sigmoid in place over n floats.
+void sigmoid_inplace(float* x, std::int64_t n);
+
+}  // namespace cpu
+}  // namespace pilekit

@@ -1,0 +1,127 @@
+#pragma once
+// Per-element math of the network layers (PyTorch inference semantics), shared by the CPU and
+// CUDA backends. Plain functions over raw pointers: no allocation, no containers, no I/O.
+// Layouts: images NCHW row-major; token batches (rows, features) row-major.
+
+#include <cmath>
+#include <cstdint>
+
+#include "kernels/pk_hd.hpp"
+
+namespace pilekit {
+namespace kernels {
+
+/// ReLU with PyTorch's NaN behaviour (NaN stays NaN).
+PK_HD float relu(float x) { return x < 0.0f ? 0.0f : x; }
+
+/// Logistic sigmoid 1 / (1 + exp(-x)) (NaN stays NaN; +-inf give 1 and 0).
+PK_HD float sigmoid(float x) { return 1.0f / (1.0f + expf(-x)); }
+
+/// Geometry of a 2-D convolution or pooling window over one C x H x W image.
+struct Conv2dShape {
+  int c_in, h, w;   ///< input channels and size
+  int c_out;        ///< output channels (convolution only)
+  int kh, kw;       ///< window
+  int stride, pad;  ///< same along both axes
+  int oh, ow;       ///< output size: (h + 2 pad - kh) / stride + 1
+};
+
+/// One element of the im2col matrix: row k = (ci, dy, dx) in PyTorch's weight order, column
+/// p = (oy, ox); zero outside the image (zero padding).
+PK_HD float im2col_value(const float* img, const Conv2dShape& s, int k, int p) {
+  const int ci = k / (s.kh * s.kw), r = k % (s.kh * s.kw);
+  const int dy = r / s.kw, dx = r % s.kw;
+  const int oy = p / s.ow, ox = p % s.ow;
+  const int y = oy * s.stride - s.pad + dy, x = ox * s.stride - s.pad + dx;
+  if (y < 0 || y >= s.h || x < 0 || x >= s.w) return 0.0f;
+  return img[(static_cast<std::int64_t>(ci) * s.h + y) * s.w + x];
+}
+
+/// Direct convolution of one output element (co, oy, ox): bias + sum over (ci, dy, dx) in
+/// PyTorch's weight order (weight c_out x c_in x kh x kw).
+PK_HD float conv2d_at(const float* img, const float* weight, const float* bias,
+                      const Conv2dShape& s, int co, int oy, int ox) {
+  float acc = 0.0f;
+  const int K = s.c_in * s.kh * s.kw;
+  const float* wr = weight + static_cast<std::int64_t>(co) * K;
+  for (int k = 0; k < K; ++k) acc += wr[k] * im2col_value(img, s, k, oy * s.ow + ox);
+  return acc + (bias ? bias[co] : 0.0f);
+}
+
+/// Max over one pooling window of channel c (padding counts as -inf, as in PyTorch); NaN wins.
+PK_HD float max_pool_at(const float* img, const Conv2dShape& s, int c, int oy, int ox) {
+  float m = -INFINITY;
+  for (int dy = 0; dy < s.kh; ++dy)
+    for (int dx = 0; dx < s.kw; ++dx) {
+      const int y = oy * s.stride - s.pad + dy, x = ox * s.stride - s.pad + dx;
+      if (y < 0 || y >= s.h || x < 0 || x >= s.w) continue;
+      const float v = img[(static_cast<std::int64_t>(c) * s.h + y) * s.w + x];
+      if (v > m || v != v) m = v;
+      if (m != m) return m;
+    }
+  return m;
+}
+
+/// Mean over one pooling window of channel c; padding counts as zeros and the divisor is the
+/// full window (PyTorch's default count_include_pad=True).
+PK_HD float avg_pool_at(const float* img, const Conv2dShape& s, int c, int oy, int ox) {
+  float acc = 0.0f;
+  for (int dy = 0; dy < s.kh; ++dy)
+    for (int dx = 0; dx < s.kw; ++dx) {
+      const int y = oy * s.stride - s.pad + dy, x = ox * s.stride - s.pad + dx;
+      if (y < 0 || y >= s.h || x < 0 || x >= s.w) continue;
+      acc += img[(static_cast<std::int64_t>(c) * s.h + y) * s.w + x];
+    }
+  return acc / static_cast<float>(s.kh * s.kw);
+}
+
+/// Dot product of two length-n rows.
+PK_HD float dot(const float* a, const float* b, int n) {
+  float acc = 0.0f;
+  for (int i = 0; i < n; ++i) acc += a[i] * b[i];
+  return acc;
+}
+
+/// LayerNorm of one row of n values, in place: (x - mean) / sqrt(var + eps) * gamma + beta with
+/// the biased variance (PyTorch). `gamma`/`beta` may be null (identity).
+PK_HD void layer_norm_row(float* x, int n, const float* gamma, const float* beta, float eps) {
+  float mean = 0.0f;
+  for (int i = 0; i < n; ++i) mean += x[i];
+  mean /= static_cast<float>(n);
+  float var = 0.0f;
+  for (int i = 0; i < n; ++i) var += (x[i] - mean) * (x[i] - mean);
+  var /= static_cast<float>(n);
+  const float inv = 1.0f / sqrtf(var + eps);
+  for (int i = 0; i < n; ++i) {
+    const float y = (x[i] - mean) * inv;
+    x[i] = (gamma ? y * gamma[i] : y) + (beta ? beta[i] : 0.0f);
+  }
+}
+
+/// Scaled dot-product attention of one query row of one head. q, k, v point at the head's first
+/// feature of token 0; consecutive tokens are `row` floats apart; head width d; L tokens;
+/// `masked[j]` != 0 removes key j (a null mask keeps all). out gets d values. When every key is
+/// masked the softmax has no terms and out is NaN, as in PyTorch.
+PK_HD void attention_row(const float* q, const float* k, const float* v, std::int64_t row, int d,
+                         int L, const std::uint8_t* masked, float scale, float* out) {
+  float m = -INFINITY;
+  for (int j = 0; j < L; ++j) {
+    if (masked && masked[j]) continue;
+    const float s = dot(q, k + j * row, d) * scale;
+    if (s > m || s != s) m = s;
+  }
+  float denom = 0.0f;
+  for (int c = 0; c < d; ++c) out[c] = 0.0f;
+  for (int j = 0; j < L; ++j) {
+    if (masked && masked[j]) continue;
+    const float e = expf(dot(q, k + j * row, d) * scale - m);
+    denom += e;
+    const float* vj = v + j * row;
+    for (int c = 0; c < d; ++c) out[c] += e * vj[c];
+  }
+  const float inv = 1.0f / denom;
+  for (int c = 0; c < d; ++c) out[c] = (m == -INFINITY) ? NAN : out[c] * inv;
+}
+
+}  // namespace kernels
+}  // namespace pilekit

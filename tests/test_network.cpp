@@ -1,0 +1,347 @@
+// Network layers and models against the scalar double-precision references in
+// tests/reference/network_reference.cpp (no splits, padded tokens included), plus bad input.
+// Tolerance: |got - ref| <= 1e-4 * max(|ref|, 1) per element.
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "pilekit/pilekit.hpp"
+#include "reference/network_reference.hpp"
+#include "support/expect_error.hpp"
+
+namespace pilekit {
+namespace {
+
+using testdata::ThrowsError;
+namespace ref = reference;
+
+constexpr double kTol = 1e-4;
+
+::testing::AssertionResult Close(const std::vector<float>& got, const ref::Vec& want) {
+  if (got.size() != want.size())
+    return ::testing::AssertionFailure() << "size " << got.size() << " vs " << want.size();
+  for (std::size_t i = 0; i < got.size(); ++i)
+    if (!(std::fabs(got[i] - want[i]) <= kTol * std::max(std::fabs(want[i]), 1.0)))
+      return ::testing::AssertionFailure()
+             << "element " << i << ": " << got[i] << " vs reference " << want[i];
+  return ::testing::AssertionSuccess();
+}
+
+Tensor random_tensor(std::vector<std::int64_t> shape, unsigned seed, float a = 1.0f) {
+  Tensor t(std::move(shape));
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> u(-a, a);
+  for (float& v : t.data) v = u(rng);
+  return t;
+}
+
+ref::Vec as_vec(const Tensor& t) { return ref::Vec(t.data.begin(), t.data.end()); }
+
+TEST(NetworkLayers, Conv2dGeneralKernelStridePadding) {
+  struct Case {
+    int n, c, h, w, o, kh, kw, stride, pad;
+  };
+  for (const Case& k : {Case{1, 3, 9, 7, 5, 3, 3, 1, 1}, Case{2, 2, 10, 11, 4, 5, 3, 2, 2},
+                        Case{1, 1, 6, 6, 2, 1, 1, 3, 0}, Case{3, 4, 8, 8, 6, 4, 2, 2, 1}}) {
+    const Tensor x = random_tensor({k.n, k.c, k.h, k.w}, 1);
+    const Tensor w = random_tensor({k.o, k.c, k.kh, k.kw}, 2);
+    const Tensor b = random_tensor({k.o}, 3);
+    const Tensor y = nn::conv2d(x, w, b, k.stride, k.pad);
+    const std::int64_t per = static_cast<std::int64_t>(k.c) * k.h * k.w;
+    ref::Vec want;
+    int oh = 0, ow = 0;
+    for (int i = 0; i < k.n; ++i) {
+      const ref::Vec img(x.data.begin() + i * per, x.data.begin() + (i + 1) * per);
+      const ref::Vec r = ref::conv2d(img, k.c, k.h, k.w, w, b, k.stride, k.pad, &oh, &ow);
+      want.insert(want.end(), r.begin(), r.end());
+    }
+    EXPECT_EQ(y.shape, (std::vector<std::int64_t>{k.n, k.o, oh, ow}));
+    EXPECT_TRUE(Close(y.data, want)) << k.kh << "x" << k.kw << " s" << k.stride << " p" << k.pad;
+  }
+}
+
+TEST(NetworkLayers, PoolsReluSigmoid) {
+  const Tensor x = random_tensor({2, 3, 9, 8}, 4);
+  for (bool max : {true, false})
+    for (int k : {2, 3}) {
+      const int pad = k / 2;
+      const Tensor y = max ? nn::max_pool2d(x, k, k, pad) : nn::avg_pool2d(x, k, k, pad);
+      ref::Vec want;
+      int oh, ow;
+      for (int i = 0; i < 2; ++i) {
+        const ref::Vec img(x.data.begin() + i * 216, x.data.begin() + (i + 1) * 216);
+        const ref::Vec r = ref::pool2d(img, 3, 9, 8, k, k, pad, max, &oh, &ow);
+        want.insert(want.end(), r.begin(), r.end());
+      }
+      EXPECT_EQ(y.shape, (std::vector<std::int64_t>{2, 3, oh, ow}));
+      EXPECT_TRUE(Close(y.data, want)) << (max ? "max" : "avg") << k;
+    }
+  EXPECT_TRUE(Close(nn::relu(x).data, ref::relu(as_vec(x))));
+  const Tensor s = nn::sigmoid(x);
+  for (std::size_t i = 0; i < s.data.size(); ++i)
+    EXPECT_NEAR(s.data[i], 1.0 / (1.0 + std::exp(-static_cast<double>(x.data[i]))), 1e-6);
+}
+
+TEST(NetworkLayers, LinearAndLayerNorm) {
+  const Tensor x = random_tensor({37, 19}, 5, 3.0f);
+  const Tensor w = random_tensor({23, 19}, 6), b = random_tensor({23}, 7);
+  EXPECT_TRUE(Close(nn::linear(x, w, b).data, ref::linear(as_vec(x), 37, w, b)));
+  EXPECT_TRUE(Close(nn::linear(x, w, Tensor()).data, ref::linear(as_vec(x), 37, w, Tensor())));
+  const Tensor g = random_tensor({19}, 8), be = random_tensor({19}, 9);
+  EXPECT_TRUE(Close(nn::layer_norm(x, g, be).data, ref::layer_norm(as_vec(x), 19, g, be, 1e-5)));
+}
+
+nn::EncoderLayerWeights random_layer(unsigned seed) {
+  const TensorDict sd = ref::random_qnetwork(QNetworkVariant::kPoseOnly, seed);
+  return nn::EncoderLayerWeights::from_state_dict(sd, "transformer.layers.1.", 32, 64);
+}
+
+TEST(NetworkLayers, AttentionAndEncoderLayerWithKeyPaddingMask) {
+  const int B = 5, L = 8, E = 32;
+  const Tensor x = random_tensor({B, L, E}, 10, 2.0f);
+  std::vector<std::uint8_t> mask(B * L, 0);
+  for (int b = 0; b < B; ++b)
+    for (int j = b + 1; j < L; ++j) mask[b * L + j] = 1;  // sequence b has b+1 present keys
+  const auto w = random_layer(11);
+  const Tensor sa = nn::multihead_self_attention(x, mask, w.self_attn, 4);
+  const Tensor enc = nn::transformer_encoder_layer(x, mask, w, 4);
+  const Tensor enc_nomask = nn::transformer_encoder_layer(x, {}, w, 4);
+  for (int b = 0; b < B; ++b) {
+    const ref::Vec xs(x.data.begin() + b * L * E, x.data.begin() + (b + 1) * L * E);
+    const std::vector<std::uint8_t> m(mask.begin() + b * L, mask.begin() + (b + 1) * L);
+    auto slice = [&](const Tensor& t) {
+      return std::vector<float>(t.data.begin() + b * L * E, t.data.begin() + (b + 1) * L * E);
+    };
+    EXPECT_TRUE(Close(slice(sa), ref::self_attention(xs, L, E, 4, m, w.self_attn))) << b;
+    EXPECT_TRUE(Close(slice(enc), ref::encoder_layer(xs, L, E, 4, m, w))) << b;
+    EXPECT_TRUE(Close(slice(enc_nomask), ref::encoder_layer(xs, L, E, 4, {}, w))) << b;
+  }
+}
+
+TEST(NetworkLayers, FullyMaskedSequenceGivesNaNAsInPyTorch) {
+  const Tensor x = random_tensor({1, 3, 32}, 12);
+  const auto w = random_layer(13);
+  const Tensor y = nn::multihead_self_attention(x, {1, 1, 1}, w.self_attn, 4);
+  for (float v : y.data) EXPECT_TRUE(std::isnan(v));
+}
+
+QObservation random_observation(int n, unsigned seed) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> u(0.0f, 0.3f), p(-0.3f, 0.3f);
+  QObservation ob;
+  ob.heightmap.resize(2 * 128 * 128);
+  for (int i = 0; i < 128 * 128; ++i) {
+    ob.heightmap[i] = u(rng);
+    ob.heightmap[128 * 128 + i] = (rng() % 7 == 0) ? 1.0f : 0.0f;
+  }
+  for (int i = 0; i < n; ++i) {
+    std::vector<float> o(50, 0.0f);
+    o[rng() % 7] = 1.0f;
+    for (int k = 7; k < 14; ++k) o[k] = p(rng);
+    o[14] = i == 0 ? 1.0f : 0.0f;
+    for (int k = 15; k < 50; ++k) o[k] = p(rng);
+    ob.objects.insert(ob.objects.end(), o.begin(), o.end());
+  }
+  return ob;
+}
+
+TEST(NetworkModels, QNetworkVariantsMatchTheUnsplitReference) {
+  const ActionSet actions = ActionSet::code486();
+  for (QNetworkVariant v :
+       {QNetworkVariant::kFusion, QNetworkVariant::kHeightmapOnly, QNetworkVariant::kPoseOnly}) {
+    const TensorDict sd = ref::random_qnetwork(v, 20 + static_cast<int>(v));
+    const QNetwork net(sd, v);
+    for (int n : {1, 5, 8}) {
+      const QObservation ob = random_observation(n, 30 + n);
+      const Tensor q = net.score(ob, actions);
+      ASSERT_EQ(q.shape, (std::vector<std::int64_t>{486, 2}));
+      for (int a : {0, 1, 200, 485}) {
+        const ref::Vec want = ref::qnetwork(sd, v, ob, actions.values.data() + 6 * a);
+        EXPECT_TRUE(Close({q.data[2 * a], q.data[2 * a + 1]}, want))
+            << "variant " << static_cast<int>(v) << " n " << n << " action " << a;
+      }
+    }
+  }
+}
+
+TEST(NetworkModels, ActionPresetsAndArgHelpers) {
+  const ActionSet t = ActionSet::thesis729(), c = ActionSet::code486();
+  EXPECT_EQ(t.size(), 729);
+  EXPECT_EQ(c.size(), 486);
+  for (std::int64_t a = 0; a < c.size(); ++a) EXPECT_GE(c.values[6 * a + 2], 0.0f);
+  EXPECT_FLOAT_EQ(t.values[3], static_cast<float>(-22.5 * M_PI / 180));
+  Tensor q({3, 2}, {0.1f, 0.5f, NAN, -1.0f, 0.7f, 0.2f});
+  const QChoice best = argmax_q(q);
+  EXPECT_EQ(best.action, 2);
+  EXPECT_FALSE(best.terminate);
+  EXPECT_FLOAT_EQ(best.value, 0.7f);
+  EXPECT_EQ(argsort(q.data), (std::vector<std::int64_t>{4, 1, 5, 0, 3, 2}));
+  EXPECT_EQ(argsort(q.data, false), (std::vector<std::int64_t>{3, 0, 5, 1, 4, 2}));
+}
+
+TEST(NetworkModels, ScorersMatchTheUnsplitReference) {
+  std::mt19937 rng(40);
+  std::uniform_real_distribution<float> u(-0.5f, 0.5f);
+  std::vector<float> hm(128 * 128);
+  for (float& v : hm) v = 0.25f + u(rng) * 0.5f;
+  ScorerObject obj{std::vector<float>(14, 0.0f)};
+  obj.values[3] = 1.0f;
+  for (int k = 7; k < 14; ++k) obj.values[k] = u(rng);
+  std::vector<float> grasps(5 * 6), poses(11 * 7);
+  for (float& v : grasps) v = u(rng);
+  for (float& v : poses) v = u(rng);
+  for (bool pickable : {true, false}) {
+    const TensorDict sd = ref::random_scorer(pickable, pickable ? 41 : 42);
+    const ReorientScorer s(
+        sd, pickable ? ReorientScorer::Kind::kPickable : ReorientScorer::Kind::kReorientable);
+    const Tensor out = s.score(hm, obj, grasps, poses);
+    const int H = pickable ? 1 : 4;
+    ASSERT_EQ(out.shape, (std::vector<std::int64_t>{11, 5, H}));
+    const ref::Vec f = ref::encoder(ref::Vec(hm.begin(), hm.end()), 1, sd);
+    EXPECT_TRUE(Close(s.encode(hm), f));
+    for (int p = 0; p < 11; ++p)
+      for (int g = 0; g < 5; ++g) {
+        const ref::Vec want =
+            ref::scorer_row(sd, pickable, f, obj, grasps.data() + 6 * g, poses.data() + 7 * p);
+        const std::vector<float> got(out.data.begin() + (p * 5 + g) * H,
+                                     out.data.begin() + (p * 5 + g + 1) * H);
+        EXPECT_TRUE(Close(got, want)) << "pose " << p << " grasp " << g;
+      }
+  }
+}
+
+TEST(NetworkModels, LoadsFromSafetensorsInEveryStorageType) {
+  const TensorDict sd = ref::random_qnetwork(QNetworkVariant::kFusion, 50);
+  const QObservation ob = random_observation(4, 51);
+  const ActionSet all = ActionSet::thesis729();
+  const ActionSet a =
+      ActionSet::from_values(std::vector<float>(all.values.begin(), all.values.begin() + 60));
+  const Tensor q32 = QNetwork(sd).score(ob, a);
+  const std::string path = ::testing::TempDir() + "/pilekit_qnet.safetensors";
+  for (StorageDtype dt : {StorageDtype::kF32, StorageDtype::kBF16, StorageDtype::kF16}) {
+    write_safetensors(path, sd, dt);
+    const Tensor q = QNetwork::from_safetensors(path).score(ob, a);
+    // The half types change the weights; the expected Q is that of the rounded weights.
+    const auto bytes = serialize_safetensors(sd, dt);
+    const Tensor want = QNetwork(parse_safetensors(bytes.data(), bytes.size())).score(ob, a);
+    EXPECT_EQ(q.data, want.data);
+    if (dt == StorageDtype::kF32) EXPECT_EQ(q.data, q32.data);
+  }
+  std::remove(path.c_str());
+}
+
+TEST(NetworkModels, RepeatableResults) {
+  const TensorDict sd = ref::random_scorer(true, 60);
+  const ReorientScorer s(sd, ReorientScorer::Kind::kPickable);
+  std::vector<float> hm(128 * 128, 0.1f), grasps(32 * 6, 0.2f), poses(300 * 7, -0.1f);
+  const ScorerObject obj{std::vector<float>(14, 0.3f)};
+  EXPECT_EQ(s.score(hm, obj, grasps, poses).data, s.score(hm, obj, grasps, poses).data);
+}
+
+TEST(NetworkBadInput, StateDictProblemsNameTheTensor) {
+  const TensorDict good = ref::random_qnetwork(QNetworkVariant::kFusion, 70);
+  TensorDict missing = good;
+  missing.erase("transformer.layers.2.norm1.bias");
+  EXPECT_TRUE(ThrowsError([&] { QNetwork n(missing); }, ErrorCode::kParseError,
+                          std::vector<std::string>{"missing", "transformer.layers.2.norm1.bias"}));
+  TensorDict extra = good;
+  extra["fc_extra.weight"] = Tensor({2});
+  EXPECT_TRUE(ThrowsError([&] { QNetwork n(extra); }, ErrorCode::kParseError,
+                          std::vector<std::string>{"unexpected", "fc_extra.weight"}));
+  TensorDict shape = good;
+  shape["encoder.6.weight"] = Tensor({16, 8, 3, 1});
+  EXPECT_TRUE(ThrowsError([&] { QNetwork n(shape); }, ErrorCode::kParseError, "encoder.6.weight"));
+  // a pose-only dict is not a fusion net, and the other way round
+  EXPECT_TRUE(ThrowsError([&] { QNetwork n(ref::random_qnetwork(QNetworkVariant::kPoseOnly, 1)); },
+                          ErrorCode::kParseError, "missing"));
+  EXPECT_TRUE(ThrowsError([&] { QNetwork n(good, QNetworkVariant::kPoseOnly); },
+                          ErrorCode::kParseError, "unexpected"));
+  const TensorDict sg = ref::random_scorer(true, 71);
+  EXPECT_TRUE(ThrowsError([&] { ReorientScorer s(sg, ReorientScorer::Kind::kReorientable); },
+                          ErrorCode::kParseError, "fc_success.weight"));
+  // wrong dtype in the file
+  const std::string h = R"({"fc_q.bias":{"dtype":"I64","shape":[2],"data_offsets":[0,16]}})";
+  std::vector<std::uint8_t> b(8 + h.size() + 16, 0);
+  b[0] = static_cast<std::uint8_t>(h.size());
+  std::copy(h.begin(), h.end(), b.begin() + 8);
+  EXPECT_TRUE(ThrowsError([&] { parse_safetensors(b.data(), b.size()); }, ErrorCode::kUnsupported,
+                          "fc_q.bias"));
+}
+
+TEST(NetworkBadInput, WrongObservationsAreRejectedAndNothingChanges) {
+  const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 80));
+  const QObservation good = random_observation(3, 81);
+  const ActionSet actions = ActionSet::code486();
+  const Tensor before = net.score(good, actions);
+  QObservation ob = good;
+  ob.heightmap.pop_back();
+  EXPECT_TRUE(ThrowsError([&] { net.score(ob, actions); }, ErrorCode::kShapeMismatch, "heightmap"));
+  ob = good;
+  ob.objects.push_back(1.0f);
+  EXPECT_TRUE(ThrowsError([&] { net.score(ob, actions); }, ErrorCode::kShapeMismatch, "objects"));
+  ob = random_observation(9, 82);
+  EXPECT_TRUE(ThrowsError([&] { net.score(ob, actions); }, ErrorCode::kResourceLimit, "at most 8"));
+  ob = random_observation(0, 83);
+  EXPECT_TRUE(
+      ThrowsError([&] { net.score(ob, actions); }, ErrorCode::kInvalidArgument, "no objects"));
+  EXPECT_TRUE(
+      ThrowsError([&] { net.score(good, ActionSet{}); }, ErrorCode::kInvalidArgument, "empty"));
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        ActionSet::from_values({1, 2, 3});
+      },
+      ErrorCode::kShapeMismatch, "multiple of 6"));
+  EXPECT_EQ(net.score(good, actions).data, before.data);  // the network is unchanged
+
+  const ReorientScorer s(ref::random_scorer(true, 84), ReorientScorer::Kind::kPickable);
+  std::vector<float> hm(128 * 128, 0.1f), grasps(6, 0.1f), poses(7, 0.1f);
+  const ScorerObject obj{std::vector<float>(14, 0.0f)};
+  EXPECT_TRUE(ThrowsError([&] { s.score(std::vector<float>(100), obj, grasps, poses); },
+                          ErrorCode::kShapeMismatch, "heightmap"));
+  EXPECT_TRUE(ThrowsError([&] { s.score(hm, ScorerObject{{1.0f}}, grasps, poses); },
+                          ErrorCode::kShapeMismatch, "object"));
+  EXPECT_TRUE(
+      ThrowsError([&] { s.score(hm, obj, {}, poses); }, ErrorCode::kInvalidArgument, "grasps"));
+  EXPECT_TRUE(
+      ThrowsError([&] { s.score(hm, obj, grasps, {}); }, ErrorCode::kInvalidArgument, "poses"));
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        s.score(hm, obj, {1, 2}, poses);
+      },
+      ErrorCode::kShapeMismatch, "grasps"));
+  EXPECT_TRUE(ThrowsError([&] { s.score_encoded({1.0f}, obj, grasps, poses); },
+                          ErrorCode::kShapeMismatch, "scene_feature"));
+  // layer arguments
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        nn::linear(Tensor({2, 3}), Tensor({4, 5}), Tensor());
+      },
+      ErrorCode::kShapeMismatch, "weight"));
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        nn::conv2d(Tensor({1, 2, 4, 4}), Tensor({3, 2, 5, 5}), Tensor());
+      },
+      ErrorCode::kInvalidArgument, "window"));
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        nn::max_pool2d(Tensor({1, 1, 4, 4}), 2, 0);
+      },
+      ErrorCode::kInvalidArgument, "stride"));
+}
+
+TEST(NetworkModels, NaNInputsPropagateAsDocumented) {
+  const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 90));
+  QObservation ob = random_observation(3, 91);
+  ob.heightmap[1000] = NAN;
+  for (float v : net.score(ob, ActionSet::code486()).data) EXPECT_TRUE(std::isnan(v));
+  const ReorientScorer s(ref::random_scorer(true, 92), ReorientScorer::Kind::kPickable);
+  std::vector<float> hm(128 * 128, 0.1f), grasps(2 * 6, 0.1f), poses(3 * 7, 0.1f);
+  poses[7] = NAN;  // pose 1
+  const Tensor out = s.score(hm, ScorerObject{std::vector<float>(14, 0.0f)}, grasps, poses);
+  for (int r = 0; r < 6; ++r) EXPECT_EQ(std::isnan(out.data[r]), r / 2 == 1) << r;
+}
+
+}  // namespace
+}  // namespace pilekit

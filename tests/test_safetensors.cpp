@@ -1,0 +1,188 @@
+// safetensors reader/writer: round trips in F32/BF16/F16, conversions against the IEEE
+// definitions, and every malformed-file case the reader must reject (issue 6, issue 8).
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstring>
+#include <fstream>
+#include <random>
+#include <string>
+
+#include "pilekit/pilekit.hpp"
+#include "support/expect_error.hpp"
+
+namespace pilekit {
+namespace {
+
+using testdata::ThrowsError;
+
+TensorDict sample_dict(unsigned seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> n(0.0f, 2.0f);
+  TensorDict d;
+  d["a.weight"] = Tensor({3, 4});
+  d["a.bias"] = Tensor({4});
+  d["scalar"] = Tensor(std::vector<std::int64_t>{});
+  d["empty"] = Tensor({0, 5});
+  for (auto& kv : d)
+    for (float& v : kv.second.data) v = n(rng);
+  return d;
+}
+
+// An image built by hand from a JSON header and data bytes.
+std::vector<std::uint8_t> image(const std::string& header, std::size_t data_bytes,
+                                std::uint64_t claimed_len = UINT64_MAX) {
+  const std::uint64_t n = claimed_len == UINT64_MAX ? header.size() : claimed_len;
+  std::vector<std::uint8_t> b(8 + header.size() + data_bytes, 0);
+  for (int i = 0; i < 8; ++i) b[i] = static_cast<std::uint8_t>(n >> (8 * i));
+  std::memcpy(b.data() + 8, header.data(), header.size());
+  return b;
+}
+
+TEST(Safetensors, RoundTripF32IsExact) {
+  const TensorDict d = sample_dict(1);
+  const auto bytes = serialize_safetensors(d);
+  const TensorDict r = parse_safetensors(bytes.data(), bytes.size());
+  ASSERT_EQ(r.size(), d.size());
+  for (const auto& kv : d) {
+    ASSERT_TRUE(r.count(kv.first)) << kv.first;
+    EXPECT_EQ(r.at(kv.first).shape, kv.second.shape) << kv.first;
+    EXPECT_EQ(r.at(kv.first).data, kv.second.data) << kv.first;
+  }
+}
+
+TEST(Safetensors, RoundTripHalfTypesMatchTheirRounding) {
+  const TensorDict d = sample_dict(2);
+  for (StorageDtype dt : {StorageDtype::kBF16, StorageDtype::kF16}) {
+    const auto bytes = serialize_safetensors(d, dt);
+    const TensorDict r = parse_safetensors(bytes.data(), bytes.size());
+    for (const auto& kv : d)
+      for (std::size_t i = 0; i < kv.second.data.size(); ++i) {
+        const float v = kv.second.data[i], got = r.at(kv.first).data[i];
+        // relative error bound of the format: 2^-8 (bf16) and 2^-11 (f16), for normal values
+        const float tol = std::fabs(v) * (dt == StorageDtype::kBF16 ? 1.0f / 256 : 1.0f / 2048);
+        EXPECT_LE(std::fabs(got - v), tol) << kv.first << "[" << i << "]";
+      }
+  }
+}
+
+TEST(Safetensors, HalfConversionsAreExactOnEveryBitPattern) {
+  for (std::uint32_t h = 0; h < 65536; ++h) {
+    const auto bits = static_cast<std::uint16_t>(h);
+    const float f = f16_to_float(bits);
+    const float b = bf16_to_float(bits);
+    if (std::isnan(f)) {
+      EXPECT_TRUE(std::isnan(f16_to_float(float_to_f16(f))));
+    } else {
+      EXPECT_EQ(float_to_f16(f), bits) << h;  // every half is a float: round trip is identity
+    }
+    if (!std::isnan(b)) EXPECT_EQ(float_to_bf16(b), bits) << h;
+  }
+  // Reference values from the IEEE definitions.
+  EXPECT_EQ(f16_to_float(0x3C00), 1.0f);
+  EXPECT_EQ(f16_to_float(0x0001), std::ldexp(1.0f, -24));
+  EXPECT_EQ(f16_to_float(0x7BFF), 65504.0f);
+  EXPECT_EQ(float_to_f16(65520.0f), 0x7C00);                      // rounds to inf
+  EXPECT_EQ(float_to_f16(1.0f + std::ldexp(1.0f, -11)), 0x3C00);  // tie to even
+  EXPECT_EQ(float_to_bf16(1.0f + std::ldexp(1.0f, -8)), 0x3F80);  // tie to even
+}
+
+TEST(Safetensors, ReadsWhatItWritesThroughAFile) {
+  const TensorDict d = sample_dict(3);
+  const std::string path = ::testing::TempDir() + "/pilekit_st_roundtrip.safetensors";
+  write_safetensors(path, d);
+  const TensorDict r = read_safetensors(path);
+  EXPECT_EQ(r.at("a.weight").data, d.at("a.weight").data);
+  std::remove(path.c_str());
+}
+
+TEST(Safetensors, AcceptsMetadataAndAnyTensorOrder) {
+  const std::string h =
+      R"({"__metadata__":{"format":"pt"},"b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]},)"
+      R"("a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}})";
+  auto b = image(h, 8);
+  const float one = 1.0f, two = 2.0f;
+  std::memcpy(b.data() + 8 + h.size(), &one, 4);
+  std::memcpy(b.data() + 8 + h.size() + 4, &two, 4);
+  const TensorDict r = parse_safetensors(b.data(), b.size());
+  EXPECT_EQ(r.at("a").data[0], 1.0f);
+  EXPECT_EQ(r.at("b").data[0], 2.0f);
+}
+
+TEST(SafetensorsBadInput, TruncatedAndOversizedHeaders) {
+  const auto good = serialize_safetensors(sample_dict(4));
+  EXPECT_TRUE(
+      ThrowsError([&] { parse_safetensors(good.data(), 5); }, ErrorCode::kParseError, "8-byte"));
+  // header length past the end of the file
+  EXPECT_TRUE(ThrowsError([&] { parse_safetensors(good.data(), 40); }, ErrorCode::kParseError,
+                          "past the end"));
+  auto past = image("{}", 0, 1000);
+  EXPECT_TRUE(ThrowsError([&] { parse_safetensors(past.data(), past.size()); },
+                          ErrorCode::kParseError, "past the end"));
+  auto huge = image("{}", 0, kMaxSafetensorsHeaderBytes + 1);
+  EXPECT_TRUE(ThrowsError([&] { parse_safetensors(huge.data(), huge.size()); },
+                          ErrorCode::kResourceLimit, "exceeds the limit"));
+  auto max64 = image("{}", 0, UINT64_MAX - 3);
+  EXPECT_TRUE(ThrowsError([&] { parse_safetensors(max64.data(), max64.size()); },
+                          ErrorCode::kResourceLimit, "exceeds the limit"));
+  // truncated data: the last tensor's bytes are cut off
+  EXPECT_TRUE(ThrowsError([&] { parse_safetensors(good.data(), good.size() - 1); },
+                          ErrorCode::kParseError, "truncated"));
+  EXPECT_TRUE(ThrowsError([&] { read_safetensors("/nonexistent/x.safetensors"); },
+                          ErrorCode::kIoError, "cannot open"));
+}
+
+TEST(SafetensorsBadInput, MalformedEntriesNameTheTensor) {
+  struct Case {
+    std::string header;
+    std::size_t data;
+    ErrorCode code;
+    std::string needle;
+  };
+  const std::vector<Case> cases = {
+      {"not json", 0, ErrorCode::kParseError, "not valid JSON"},
+      {"[1,2]", 0, ErrorCode::kParseError, "not a JSON object"},
+      {R"({"w":{"dtype":"F64","shape":[1],"data_offsets":[0,8]}})", 8, ErrorCode::kUnsupported,
+       "'w'"},
+      {R"({"w":{"shape":[1],"data_offsets":[0,4]}})", 4, ErrorCode::kParseError, "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}})", 4, ErrorCode::kParseError,
+       "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[2],"data_offsets":[0,4]}})", 8, ErrorCode::kParseError,
+       "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[1],"data_offsets":[8,4]}})", 8, ErrorCode::kParseError,
+       "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4,8]}})", 8, ErrorCode::kParseError,
+       "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})", 4, ErrorCode::kParseError,
+       "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[4294967296,4294967296],"data_offsets":[0,4]}})", 4,
+       ErrorCode::kParseError, "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[1,1,1,1,1,1,1,1,1],"data_offsets":[0,4]}})", 4,
+       ErrorCode::kResourceLimit, "'w'"},
+      {R"({"u":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
+       R"("w":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}})",
+       12, ErrorCode::kParseError, "overlaps"},
+      {R"({"__metadata__":{"a":1}})", 0, ErrorCode::kParseError, "__metadata__"},
+  };
+  for (const Case& c : cases) {
+    const auto b = image(c.header, c.data);
+    EXPECT_TRUE(ThrowsError([&] { parse_safetensors(b.data(), b.size()); }, c.code, c.needle))
+        << c.header;
+  }
+}
+
+TEST(SafetensorsBadInput, FailedWriteLeavesTheOldFile) {
+  const std::string path = ::testing::TempDir() + "/pilekit_st_keep.safetensors";
+  const TensorDict d = sample_dict(5);
+  write_safetensors(path, d);
+  TensorDict bad = d;
+  bad["bad"].shape = {3};  // 0 values for 3 elements
+  EXPECT_TRUE(
+      ThrowsError([&] { write_safetensors(path, bad); }, ErrorCode::kShapeMismatch, "'bad'"));
+  EXPECT_EQ(read_safetensors(path).at("a.weight").data, d.at("a.weight").data);
+  std::remove(path.c_str());
+}
+
+}  // namespace
+}  // namespace pilekit
