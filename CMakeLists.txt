@@ -78,7 +78,7 @@ if(PILEKIT_HAS_CUDA)
   file(GLOB PILEKIT_CUDA_SOURCES CONFIGURE_DEPENDS backends/cuda/*.cu)
   target_sources(pilekit PRIVATE ${PILEKIT_CUDA_SOURCES})
   target_compile_definitions(pilekit PRIVATE PILEKIT_HAS_CUDA=1)
-  target_link_libraries(pilekit PRIVATE CUDA::cudart_static)
+  target_link_libraries(pilekit PRIVATE CUDA::cudart_static CUDA::cublas)  # cuBLAS: scorer MLP (issue 6)
   set_target_properties(pilekit PROPERTIES CUDA_SEPARABLE_COMPILATION OFF)
 endif()
 target_include_directories(pilekit

@@ -35,14 +35,14 @@ SAN_CMAKE = -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPILEKIT_WITH_CUDA=OFF -DPILEKIT_
 
 test-asan: deps
 	cmake -S . -B build-asan $(SAN_CMAKE) -DPILEKIT_SANITIZE=address,undefined -DPILEKIT_BUILD_FUZZ=ON
-	cmake --build build-asan -j$(JOBS) --target pilekit_tests fuzz_urdf_chain fuzz_heightmap_args
+	cmake --build build-asan -j$(JOBS) --target pilekit_tests fuzz_urdf_chain fuzz_heightmap_args fuzz_safetensors
 	ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
 	  ./build-asan/tests/pilekit_tests --gtest_brief=1
 
 # libFuzzer targets (ASan + UBSan build) over the corpus kept in tests/fuzz/corpus: `make fuzz`
 # runs each for FUZZ_SECONDS and grows the corpus; the smoke in `make test` runs each briefly.
 FUZZ_SECONDS ?= 60
-FUZZ_TARGETS = urdf_chain heightmap_args
+FUZZ_TARGETS = urdf_chain heightmap_args safetensors
 fuzz: test-asan
 	@for t in $(FUZZ_TARGETS); do \
 	  ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=$(FUZZ_SECONDS) -max_len=8192 tests/fuzz/corpus/$$t || exit 1; \

@@ -54,6 +54,8 @@ const char* to_string(Op op) noexcept {
       return "inverse_kinematics";
     case Op::kNetworkInference:
       return "network_inference";
+    case Op::kReorientScorerRows:
+      return "reorient_scorer_rows";
   }
   return "unknown";
 }
@@ -67,6 +69,7 @@ bool supports(Op op, Device device) noexcept {
     case Op::kHeightmapDifference:
     case Op::kForwardKinematics:
     case Op::kInverseKinematics:
+    case Op::kReorientScorerRows:
       return true;
     case Op::kNetworkInference:  // CPU only in this build (see docs/network.md)
       return false;

@@ -8,6 +8,9 @@
 #include "api/src/validate.hpp"
 #include "backends/cpu/network_cpu.hpp"
 #include "backends/cpu/parallel_for.hpp"
+#ifdef PILEKIT_HAS_CUDA
+#include "backends/cuda/network_cuda.hpp"
+#endif
 
 namespace pilekit {
 
@@ -605,22 +608,25 @@ void check_scorer_rows(const ScorerObject& object, const std::vector<float>& gra
 }  // namespace
 
 Tensor ReorientScorer::score(const std::vector<float>& heightmap, const ScorerObject& object,
-                             const std::vector<float>& grasps,
-                             const std::vector<float>& poses) const {
+                             const std::vector<float>& grasps, const std::vector<float>& poses,
+                             Device device) const {
   if (heightmap.size() != static_cast<std::size_t>(kHeightmapSize) * kHeightmapSize)
     fail(ErrorCode::kShapeMismatch, "ReorientScorer::score: heightmap has " +
                                         str(heightmap.size()) + " values, expected 128 x 128");
   check_scorer_rows(object, grasps, poses, "ReorientScorer::score");
-  return score_encoded(encode(heightmap), object, grasps, poses);
+  detail::check_device_usable(Op::kReorientScorerRows, device, "ReorientScorer::score: device");
+  return score_encoded(encode(heightmap), object, grasps, poses, device);
 }
 
 Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerObject& object,
                                      const std::vector<float>& grasps,
-                                     const std::vector<float>& poses) const {
+                                     const std::vector<float>& poses, Device device) const {
   if (f.size() != static_cast<std::size_t>(kEncoderFeatures))
     fail(ErrorCode::kShapeMismatch, "ReorientScorer::score_encoded: scene_feature has " +
                                         str(f.size()) + " values, expected 64");
   check_scorer_rows(object, grasps, poses, "ReorientScorer::score_encoded");
+  detail::check_device_usable(Op::kReorientScorerRows, device,
+                              "ReorientScorer::score_encoded: device");
   const int H = kHidden;
   const std::int64_t G = static_cast<std::int64_t>(grasps.size() / 6);
   const std::int64_t P = static_cast<std::int64_t>(poses.size() / 7);
@@ -635,6 +641,14 @@ Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerOb
   Tensor out(kind_ == Kind::kPickable ? std::vector<std::int64_t>{P, G, 1}
                                       : std::vector<std::int64_t>{P, G, 4});
   const std::int64_t rows = P * G;
+#ifdef PILEKIT_HAS_CUDA
+  if (device.is_cuda()) {
+    cuda::scorer_mlp(device.index(), pt.data(), P, gt.data(), G, w2_.data.data(), b2_.data.data(),
+                     w3_.data.data(), b3_.data.data(), head_w_.data.data(), head_b_.data.data(),
+                     outs, kind_ == Kind::kPickable ? 1 : 3, out.data.data());
+    return out;
+  }
+#endif
   constexpr std::int64_t kChunk = 4096;
   std::vector<float> h1(static_cast<std::size_t>(kChunk) * H), h2(h1.size());
   for (std::int64_t r0 = 0; r0 < rows; r0 += kChunk) {

@@ -55,7 +55,8 @@ enum class Op {
   kHeightmapDifference,
   kForwardKinematics,
   kInverseKinematics,
-  kNetworkInference,  ///< pilekit::nn layers, QNetwork, ReorientScorer (CPU only so far)
+  kNetworkInference,    ///< pilekit::nn layers, QNetwork, heightmap encoder (CPU only)
+  kReorientScorerRows,  ///< ReorientScorer's MLP over candidate rows (CPU and CUDA)
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

@@ -5,7 +5,8 @@
 /// heightmap-only and pose-only variants) and ReorientBot's pickable and reorientable scorers.
 /// Weights are PyTorch state_dicts (parameter names as listed per class) read from safetensors.
 ///
-/// Everything runs on the CPU (oneTBB + OpenBLAS sgemm); float32 throughout. Results agree with
+/// Everything runs on the CPU (oneTBB + OpenBLAS sgemm), float32 throughout, except that the
+/// scorers' row MLP can also run on a CUDA device (Op::kReorientScorerRows). Results agree with
 /// LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit for
 /// bit (the BLAS uses FMA and its own summation order). For a fixed thread count the CPU result
 /// is reproducible run to run.
@@ -23,6 +24,7 @@
 #include <utility>
 #include <vector>
 
+#include "pilekit/device.hpp"
 #include "pilekit/safetensors.hpp"
 
 namespace pilekit {
@@ -216,15 +218,20 @@ class ReorientScorer {
   /// Encodes a 1 x 128 x 128 heightmap (absolute z) once per scene.
   std::vector<float> encode(const std::vector<float>& heightmap) const;
 
-  /// Scores for an encoded scene: outputs P x G x H with H = 1 (pickable probability) or
+  /// Scores for an encoded scene on `device` (host inputs and output in every case; on a CUDA
+  /// device the rows are formed and the MLP run there, cuBLAS FP32 without TF32, and the
+  /// outputs copied back; the encoder and first-layer block terms stay on the host). Outputs
+  /// P x G x H with H = 1 (pickable probability) or
   /// H = 4 (graspable, placeable, reorientable probabilities, trajectory length [rad]).
   /// grasps G x 6, poses P x 7 (row-major). Throws kShapeMismatch / kInvalidArgument for wrong
   /// sizes or empty sets, kResourceLimit beyond 2^31 rows.
   Tensor score_encoded(const std::vector<float>& scene_feature, const ScorerObject& object,
-                       const std::vector<float>& grasps, const std::vector<float>& poses) const;
+                       const std::vector<float>& grasps, const std::vector<float>& poses,
+                       Device device = Device::cpu()) const;
   /// encode() then score_encoded().
   Tensor score(const std::vector<float>& heightmap, const ScorerObject& object,
-               const std::vector<float>& grasps, const std::vector<float>& poses) const;
+               const std::vector<float>& grasps, const std::vector<float>& poses,
+               Device device = Device::cpu()) const;
 
  private:
   Kind kind_;
