@@ -11,9 +11,24 @@
 namespace pilekit {
 namespace cpu {
 
+namespace {
+GemmBackend g_backend = GemmBackend::kHighway;
+}  // namespace
+
+void set_gemm_backend(GemmBackend b) { g_backend = b; }
+GemmBackend gemm_backend() { return g_backend; }
+
 void gemm_bt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* W,
              const float* bias, float* Y, std::int64_t ldy, bool relu, bool accumulate) {
   if (M <= 0) return;
+  if (g_backend == GemmBackend::kHighway) {
+    std::vector<float> wt(static_cast<std::size_t>(N) * K);  // N x K -> K x N (small: weights)
+    for (int n = 0; n < N; ++n)
+      for (int k = 0; k < K; ++k)
+        wt[static_cast<std::size_t>(k) * N + n] = W[static_cast<std::size_t>(n) * K + k];
+    gemm_wt(M, N, K, X, ldx, wt.data(), bias, Y, ldy, relu, accumulate);
+    return;
+  }
   cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, static_cast<int>(M), N, K, 1.0f, X,
               static_cast<int>(ldx), W, K, accumulate ? 1.0f : 0.0f, Y, static_cast<int>(ldy));
   if (!bias && !relu) return;
@@ -47,8 +62,11 @@ void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* 
             c[p] = kernels::im2col_value(img, s, static_cast<int>(k), static_cast<int>(p));
         },
         1);
-    cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasNoTrans, s.c_out, static_cast<int>(P), K, 1.0f,
-                weight, K, col.data(), static_cast<int>(P), 0.0f, o, static_cast<int>(P));
+    if (g_backend == GemmBackend::kHighway)
+      gemm_wt(s.c_out, static_cast<int>(P), K, weight, K, col.data(), nullptr, o, P, false);
+    else
+      cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasNoTrans, s.c_out, static_cast<int>(P), K, 1.0f,
+                  weight, K, col.data(), static_cast<int>(P), 0.0f, o, static_cast<int>(P));
     parallel_for(
         s.c_out,
         [&](std::int64_t co) {

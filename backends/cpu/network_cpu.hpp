@@ -1,7 +1,7 @@
 #pragma once
-// CPU backend of the network layers. Arguments are validated by api/src. Dense products go to
-// the BLAS (OpenBLAS through libblas.so.3); everything else runs the kernels/network.hpp math
-// over oneTBB loops.
+// CPU backend of the network layers. Arguments are validated by api/src. Dense products run
+// pilekit's Highway GEMM (gemm_cpu.cpp) or, when selected, the BLAS (OpenBLAS through
+// libblas.so.3); everything else runs the kernels/network.hpp math over oneTBB loops.
 
 #include <cstdint>
 
@@ -14,6 +14,16 @@ namespace cpu {
 /// Linear weight). Leading dimensions ldx, ldy in floats. When `accumulate`, Y is added to.
 void gemm_bt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* W,
              const float* bias, float* Y, std::int64_t ldy, bool relu, bool accumulate = false);
+
+/// Y[M x N] = X[M x K] Wt (+ bias[N]) (then ReLU), Wt K x N row-major: the Highway GEMM.
+void gemm_wt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* Wt,
+             const float* bias, float* Y, std::int64_t ldy, bool relu, bool accumulate = false);
+
+/// Which GEMM gemm_bt and conv2d use: pilekit's Highway kernel (default) or the BLAS. For
+/// benchmarks; not thread-safe to change while layers run.
+enum class GemmBackend { kHighway, kBlas };
+void set_gemm_backend(GemmBackend b);
+GemmBackend gemm_backend();
 
 /// Convolution of n images (NCHW), PyTorch semantics, optional fused ReLU.
 void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* weight,
