@@ -3,6 +3,7 @@
 // Tolerance: |got - ref| <= 1e-4 * max(|ref|, 1) per element.
 
 #include <gtest/gtest.h>
+#include <tbb/task_arena.h>
 
 #include <cmath>
 #include <random>
@@ -238,6 +239,29 @@ TEST(NetworkModels, RepeatableResults) {
   std::vector<float> hm(128 * 128, 0.1f), grasps(32 * 6, 0.2f), poses(300 * 7, -0.1f);
   const ScorerObject obj{std::vector<float>(14, 0.3f)};
   EXPECT_EQ(s.score(hm, obj, grasps, poses).data, s.score(hm, obj, grasps, poses).data);
+}
+
+TEST(NetworkModels, BitIdenticalForOneAndTwoThreads) {
+  const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 61));
+  const QObservation ob = random_observation(6, 62);
+  const ReorientScorer s(ref::random_scorer(false, 63), ReorientScorer::Kind::kReorientable);
+  std::vector<float> hm(128 * 128), grasps(32 * 6), poses(500 * 7);
+  std::mt19937 rng(64);
+  std::uniform_real_distribution<float> u(-0.5f, 0.5f);
+  for (auto* v : {&hm, &grasps, &poses})
+    for (float& x : *v) x = u(rng);
+  const ScorerObject obj{std::vector<float>(14, 0.2f)};
+  Tensor q1, s1;
+  tbb::task_arena one(1);
+  one.execute([&] {
+    q1 = net.score(ob, ActionSet::thesis729());
+    s1 = s.score(hm, obj, grasps, poses);
+  });
+  tbb::task_arena two(2);
+  two.execute([&] {
+    EXPECT_EQ(net.score(ob, ActionSet::thesis729()).data, q1.data);
+    EXPECT_EQ(s.score(hm, obj, grasps, poses).data, s1.data);
+  });
 }
 
 TEST(NetworkBadInput, StateDictProblemsNameTheTensor) {
