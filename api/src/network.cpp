@@ -107,6 +107,60 @@ void encoder_layer_inplace(float* x, std::int64_t B, int L, const nn::EncoderLay
   cpu::layer_norm_rows(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
 }
 
+std::vector<float> transposed(const Tensor& W) {  // N x K -> K x N
+  const std::int64_t N = W.shape[0], K = W.shape[1];
+  std::vector<float> t(static_cast<std::size_t>(N * K));
+  for (std::int64_t n = 0; n < N; ++n)
+    for (std::int64_t k = 0; k < K; ++k) t[k * N + n] = W.data[n * K + k];
+  return t;
+}
+
+// An encoder layer's weights transposed for gemm_wt, built once per call and shared read-only.
+struct PackedLayer {
+  const nn::EncoderLayerWeights* w;
+  std::vector<float> in_t, out_t, l1_t, l2_t;
+  explicit PackedLayer(const nn::EncoderLayerWeights& l)
+      : w(&l),
+        in_t(transposed(l.self_attn.in_proj_weight)),
+        out_t(transposed(l.self_attn.out_proj_weight)),
+        l1_t(transposed(l.linear1_weight)),
+        l2_t(transposed(l.linear2_weight)) {}
+};
+
+// The same layer as encoder_layer_inplace on one thread (the caller parallelises over
+// independent sequences); scratch holds T * (3E + E + F) floats.
+void encoder_layer_serial(float* x, std::int64_t B, int L, const PackedLayer& p, int heads,
+                          float* scratch) {
+  const nn::EncoderLayerWeights& w = *p.w;
+  const int E = static_cast<int>(w.norm1_weight.shape[0]);
+  const int F = static_cast<int>(w.linear1_weight.shape[0]);
+  const std::int64_t T = B * L;
+  float* qkv = scratch;
+  float* att = qkv + T * 3 * E;
+  float* hid = att + T * E;
+  cpu::gemm_wt_serial(T, 3 * E, E, x, E, p.in_t.data(), w.self_attn.in_proj_bias.data.data(), qkv,
+                      3 * E, false);
+  const int d = E / heads;
+  const float scale = 1.0f / std::sqrt(static_cast<float>(d));
+  for (std::int64_t t = 0; t < T; ++t) {
+    const float* base = qkv + (t / L) * L * 3 * E;
+    for (int h = 0; h < heads; ++h)
+      kernels::attention_row(qkv + t * 3 * E + h * d, base + E + h * d, base + 2 * E + h * d, 3 * E,
+                             d, L, nullptr, scale, att + t * E + h * d);
+  }
+  cpu::gemm_wt_serial(T, E, E, att, E, p.out_t.data(), w.self_attn.out_proj_bias.data.data(), x, E,
+                      false, true);
+  for (std::int64_t t = 0; t < T; ++t)
+    kernels::layer_norm_row(x + t * E, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(),
+                            w.eps);
+  cpu::gemm_wt_serial(T, F, E, x, E, p.l1_t.data(), w.linear1_bias.data.data(), hid, F, true);
+  cpu::gemm_wt_serial(T, E, F, hid, F, p.l2_t.data(), w.linear2_bias.data.data(), x, E, false,
+                      true);
+  for (std::int64_t t = 0; t < T; ++t)
+    kernels::layer_norm_row(x + t * E, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(),
+                            w.eps);
+}
+
 void check_positive_dims(const Tensor& t, std::size_t rank, const std::string& who) {
   if (t.shape.size() != rank)
     fail(ErrorCode::kShapeMismatch,
@@ -492,23 +546,33 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions) const {
                  act.data(), E, true);
     cpu::gemm_bt(A, E, E, act.data(), E, fuse_w_tok_.data.data(), raw_term, x.data(), E, true);
   }
-  for (const auto& layer : layers_)
-    encoder_layer_inplace(x.data(), A, static_cast<int>(n), layer, kHeads, nullptr);
-  // ---- mean over the present tokens, then the Q head
-  std::vector<float> mean(static_cast<std::size_t>(A) * E);
-  cpu::parallel_for(
-      A,
-      [&](std::int64_t a) {
-        for (int c = 0; c < E; ++c) {
-          float s = 0.0f;
-          for (std::int64_t i = 0; i < n; ++i) s += x[(a * n + i) * E + c];
-          mean[a * E + c] = s / static_cast<float>(n);
-        }
-      },
-      256);
+  // ---- the transformer, mean and head: fixed chunks of actions, each on one thread through
+  // every layer (cache-resident, no synchronisation between layers).
+  std::vector<PackedLayer> packed;
+  for (const auto& layer : layers_) packed.emplace_back(layer);
+  const std::vector<float> q_t = transposed(q_w_);
   Tensor q({A, 2});
-  cpu::gemm_bt(A, 2, E, mean.data(), E, q_w_.data.data(), q_b_.data.data(), q.data.data(), 2,
-               false);
+  const std::int64_t per_sub = std::max<std::int64_t>(1, 256 / n);  // ~256 tokens per step
+  const int chunks = static_cast<int>(
+      std::min<std::int64_t>((A + per_sub - 1) / per_sub, 4 * cpu::thread_count()));
+  cpu::parallel_chunks(A, chunks, [&](int, std::int64_t b, std::int64_t e) {
+    std::vector<float> scratch(static_cast<std::size_t>(per_sub * n) * (4 * E + kFeedForward));
+    std::vector<float> mean(static_cast<std::size_t>(per_sub) * E);
+    for (std::int64_t a0 = b; a0 < e; a0 += per_sub) {
+      const std::int64_t m = std::min(per_sub, e - a0);
+      float* xs = x.data() + a0 * n * E;
+      for (const PackedLayer& p : packed)
+        encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.data());
+      for (std::int64_t a = 0; a < m; ++a)
+        for (int c = 0; c < E; ++c) {
+          float acc = 0.0f;
+          for (std::int64_t i = 0; i < n; ++i) acc += xs[(a * n + i) * E + c];
+          mean[a * E + c] = acc / static_cast<float>(n);
+        }
+      cpu::gemm_wt_serial(m, 2, E, mean.data(), E, q_t.data(), q_b_.data.data(),
+                          q.data.data() + a0 * 2, 2, false);
+    }
+  });
   return q;
 }
 
@@ -649,36 +713,32 @@ Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerOb
     return out;
   }
 #endif
-  constexpr std::int64_t kChunk = 4096;
-  std::vector<float> h1(static_cast<std::size_t>(kChunk) * H), h2(h1.size());
-  for (std::int64_t r0 = 0; r0 < rows; r0 += kChunk) {
-    const std::int64_t m = std::min(kChunk, rows - r0);
-    cpu::parallel_for(
-        m,
-        [&](std::int64_t i) {
-          const std::int64_t r = r0 + i, p = r / G, g = r % G;
-          const float* a = pt.data() + p * H;
-          const float* b = gt.data() + g * H;
-          float* y = h1.data() + i * H;
-          for (int j = 0; j < H; ++j) y[j] = kernels::relu(a[j] + b[j]);
-        },
-        256);
-    cpu::gemm_bt(m, H, H, h1.data(), H, w2_.data.data(), b2_.data.data(), h2.data(), H, true);
-    cpu::gemm_bt(m, H, H, h2.data(), H, w3_.data.data(), b3_.data.data(), h1.data(), H, true);
-    float* o = out.data.data() + r0 * outs;
-    cpu::gemm_bt(m, outs, H, h1.data(), H, head_w_.data.data(), head_b_.data.data(), o, outs,
-                 false);
-    if (kind_ == Kind::kPickable) {
-      cpu::sigmoid_inplace(o, m);
-    } else {
-      cpu::parallel_for(
-          m,
-          [&](std::int64_t i) {
-            for (int k = 0; k < 3; ++k) o[i * 4 + k] = kernels::sigmoid(o[i * 4 + k]);
-          },
-          1024);
+  // Fixed chunks of rows, each on one thread through every layer, in sub-blocks of 1024 rows
+  // (two 512 KB activation buffers that stay in L2).
+  constexpr std::int64_t kSub = 1024;
+  const std::vector<float> w2t = transposed(w2_), w3t = transposed(w3_), ht = transposed(head_w_);
+  const int chunks =
+      static_cast<int>(std::min<std::int64_t>((rows + kSub - 1) / kSub, 4 * cpu::thread_count()));
+  cpu::parallel_chunks(rows, chunks, [&](int, std::int64_t b, std::int64_t e) {
+    std::vector<float> h1(static_cast<std::size_t>(kSub) * H), h2(h1.size());
+    for (std::int64_t r0 = b; r0 < e; r0 += kSub) {
+      const std::int64_t m = std::min(kSub, e - r0);
+      for (std::int64_t i = 0; i < m; ++i) {
+        const std::int64_t r = r0 + i, p = r / G, g = r % G;
+        const float* pa = pt.data() + p * H;
+        const float* gb = gt.data() + g * H;
+        float* y = h1.data() + i * H;
+        for (int j = 0; j < H; ++j) y[j] = kernels::relu(pa[j] + gb[j]);
+      }
+      cpu::gemm_wt_serial(m, H, H, h1.data(), H, w2t.data(), b2_.data.data(), h2.data(), H, true);
+      cpu::gemm_wt_serial(m, H, H, h2.data(), H, w3t.data(), b3_.data.data(), h1.data(), H, true);
+      float* o = out.data.data() + r0 * outs;
+      cpu::gemm_wt_serial(m, outs, H, h1.data(), H, ht.data(), head_b_.data.data(), o, outs, false);
+      const int sig = kind_ == Kind::kPickable ? 1 : 3;
+      for (std::int64_t i = 0; i < m; ++i)
+        for (int k = 0; k < sig; ++k) o[i * outs + k] = kernels::sigmoid(o[i * outs + k]);
     }
-  }
+  });
   return out;
 }
 

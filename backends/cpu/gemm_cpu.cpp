@@ -1,8 +1,9 @@
 // Dense products of the network layers on the CPU: Y = X Wt (+ bias) (then ReLU), Wt K x N
 // row-major. Highway vectors with runtime dispatch (AVX-512 / AVX2 / SSE4): register blocks of
-// 4 rows x 4 vectors, fused multiply-add along K, oneTBB over (row block, column block) tiles.
-// Each output's sum runs over k in order inside one tile, so results do not depend on the
-// thread count. (OpenBLAS, the alternative, is selectable for comparison: see network_cpu.hpp.)
+// 4 rows x 4 vectors (8 x 2 for narrow outputs), fused multiply-add along K, oneTBB over (row
+// block, column block) tiles. Each output's sum runs over k in order inside one tile, so results do
+// not depend on the thread count. (OpenBLAS, the alternative, is selectable for comparison: see
+// network_cpu.hpp.)
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE
@@ -58,8 +59,11 @@ HWY_INLINE void RowBlock(const float* HWY_RESTRICT X, std::int64_t ldx,
   const hn::ScalableTag<float> d;
   const int L = static_cast<int>(hn::Lanes(d));
   int j = c0;
-  for (; j + 4 * L <= c1; j += 4 * L)
-    Block<R, 4>(d, X, ldx, Wt, K, N, j, Y, ldy, bias, relu, accumulate);
+  if constexpr (R <= 4)
+    for (; j + 4 * L <= c1; j += 4 * L)
+      Block<R, 4>(d, X, ldx, Wt, K, N, j, Y, ldy, bias, relu, accumulate);
+  for (; j + 2 * L <= c1; j += 2 * L)
+    Block<R, 2>(d, X, ldx, Wt, K, N, j, Y, ldy, bias, relu, accumulate);
   for (; j + L <= c1; j += L) Block<R, 1>(d, X, ldx, Wt, K, N, j, Y, ldy, bias, relu, accumulate);
   for (; j < c1; ++j)
     for (int r = 0; r < R; ++r) {
@@ -76,6 +80,12 @@ void GemmTile(const float* HWY_RESTRICT X, std::int64_t ldx, const float* HWY_RE
               int N, std::int64_t r0, std::int64_t r1, int c0, int c1, float* HWY_RESTRICT Y,
               std::int64_t ldy, const float* HWY_RESTRICT bias, bool relu, bool accumulate) {
   std::int64_t r = r0;
+  // Narrow outputs (at most two vectors wide, e.g. the Q-network's 32 features on AVX-512): 8-row
+  // blocks, so that each loaded weight vector feeds 8 FMAs.
+  const hn::ScalableTag<float> d;
+  if (c1 - c0 <= static_cast<int>(2 * hn::Lanes(d)))
+    for (; r + 8 <= r1; r += 8)
+      RowBlock<8>(X + r * ldx, ldx, Wt, K, N, c0, c1, Y + r * ldy, ldy, bias, relu, accumulate);
   for (; r + 4 <= r1; r += 4)
     RowBlock<4>(X + r * ldx, ldx, Wt, K, N, c0, c1, Y + r * ldy, ldy, bias, relu, accumulate);
   for (; r < r1; ++r)
@@ -88,6 +98,8 @@ void GemmTile(const float* HWY_RESTRICT X, std::int64_t ldx, const float* HWY_RE
 HWY_AFTER_NAMESPACE();
 
 #if HWY_ONCE
+#include <cblas.h>
+
 #include <algorithm>
 
 #include "backends/cpu/network_cpu.hpp"
@@ -118,6 +130,24 @@ void gemm_wt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, con
         (X, ldx, Wt, K, N, r0, r1, c0, c1, Y, ldy, bias, relu, accumulate);
       },
       1);
+}
+
+void gemm_wt_serial(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* Wt,
+                    const float* bias, float* Y, std::int64_t ldy, bool relu, bool accumulate) {
+  if (M <= 0 || N <= 0) return;
+  if (gemm_backend() == GemmBackend::kBlas) {  // the comparison path (OpenBLAS, its own threads)
+    cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasNoTrans, static_cast<int>(M), N, K, 1.0f, X,
+                static_cast<int>(ldx), Wt, N, accumulate ? 1.0f : 0.0f, Y, static_cast<int>(ldy));
+    for (std::int64_t r = 0; r < M; ++r)
+      for (int j = 0; j < N; ++j) {
+        float v = Y[r * ldy + j];
+        if (bias) v += bias[j];
+        if (relu) v = v < 0.0f ? 0.0f : v;
+        Y[r * ldy + j] = v;
+      }
+    return;
+  }
+  HWY_DYNAMIC_DISPATCH(GemmTile)(X, ldx, Wt, K, N, 0, M, 0, N, Y, ldy, bias, relu, accumulate);
 }
 
 }  // namespace cpu

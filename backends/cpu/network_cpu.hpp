@@ -19,6 +19,11 @@ void gemm_bt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, con
 void gemm_wt(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* Wt,
              const float* bias, float* Y, std::int64_t ldy, bool relu, bool accumulate = false);
 
+/// gemm_wt on the calling thread only (for callers that parallelise over independent rows).
+void gemm_wt_serial(std::int64_t M, int N, int K, const float* X, std::int64_t ldx, const float* Wt,
+                    const float* bias, float* Y, std::int64_t ldy, bool relu,
+                    bool accumulate = false);
+
 /// Which GEMM gemm_bt and conv2d use: pilekit's Highway kernel (default) or the BLAS. For
 /// benchmarks; not thread-safe to change while layers run.
 enum class GemmBackend { kHighway, kBlas };
