@@ -191,9 +191,6 @@ BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 486, 486)
 BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 729, 729)
     ->Name("FusionNet/729/pilekit_cpu")
     ->Unit(benchmark::kMillisecond);
-BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 486b, 486, true)
-    ->Name("FusionNet/486/pilekit_cpu_openblas")
-    ->Unit(benchmark::kMillisecond);
 #ifdef PILEKIT_HAVE_TORCH
 BENCHMARK_CAPTURE(BM_FusionNet_torch, 486, 486, false)
     ->Name("FusionNet/486/torch")
@@ -217,9 +214,6 @@ BENCHMARK_CAPTURE(BM_Scorer_pilekit, p1310720, true, kPosesFull)
     ->Name("PickableScorer/1310720/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)
     ->Iterations(3);
-BENCHMARK_CAPTURE(BM_Scorer_pilekit, p40960b, true, kPosesSmall, true)
-    ->Name("PickableScorer/40960/pilekit_cpu_openblas")
-    ->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_Scorer_pilekit, r32000, false, kReorientPoses)
     ->Name("ReorientableScorer/32000/pilekit_cpu")
     ->Unit(benchmark::kMillisecond);
@@ -235,3 +229,11 @@ BENCHMARK_CAPTURE(BM_Scorer_torch, r32000, false, kReorientPoses)
     ->Name("ReorientableScorer/32000/torch")
     ->Unit(benchmark::kMillisecond);
 #endif
+// Last: OpenBLAS keeps its pthread pool spinning after a call, which slows whatever runs next
+// (LibTorch shares that OpenBLAS), so these comparison cases run after all the others.
+BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 486b, 486, true)
+    ->Name("FusionNet/486/pilekit_cpu_openblas")
+    ->Unit(benchmark::kMillisecond);
+BENCHMARK_CAPTURE(BM_Scorer_pilekit, p40960b, true, kPosesSmall, true)
+    ->Name("PickableScorer/40960/pilekit_cpu_openblas")
+    ->Unit(benchmark::kMillisecond);
