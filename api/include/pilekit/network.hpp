@@ -5,11 +5,11 @@
 /// heightmap-only and pose-only variants) and ReorientBot's pickable and reorientable scorers.
 /// Weights are PyTorch state_dicts (parameter names as listed per class) read from safetensors.
 ///
-/// Everything runs on the CPU (oneTBB + OpenBLAS sgemm), float32 throughout, except that the
-/// scorers' row MLP can also run on a CUDA device (Op::kReorientScorerRows). Results agree with
-/// LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit for
-/// bit (the BLAS uses FMA and its own summation order). For a fixed thread count the CPU result
-/// is reproducible run to run.
+/// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout, except that
+/// the scorers' row MLP can also run on a CUDA device (Op::kReorientScorerRows). Results agree
+/// with LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit
+/// for bit (the GEMM uses FMA and its own summation order). The CPU results are bit-identical
+/// for any thread count and run to run (every output is summed in a fixed order).
 ///
 /// NaN inputs: NaN propagates as in PyTorch (ReLU, max-pool, sums and softmax keep NaN); a NaN
 /// anywhere in an observation's heightmap makes every Q / score of that call NaN, a NaN in one
