@@ -60,6 +60,10 @@ const char* to_string(Op op) noexcept {
       return "tsdf_raycast";
     case Op::kTsdfSaveLoad:
       return "tsdf_save_load";
+    case Op::kNetworkInference:
+      return "network_inference";
+    case Op::kReorientScorerRows:
+      return "reorient_scorer_rows";
   }
   return "unknown";
 }
@@ -73,7 +77,10 @@ bool supports(Op op, Device device) noexcept {
     case Op::kHeightmapDifference:
     case Op::kForwardKinematics:
     case Op::kInverseKinematics:
+    case Op::kReorientScorerRows:
       return true;
+    case Op::kNetworkInference:  // CPU only in this build (see docs/network.md)
+      return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
       return false;

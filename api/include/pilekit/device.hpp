@@ -59,6 +59,8 @@ enum class Op {
   kTsdfExtractMesh,  ///< TsdfVolume::extract_mesh
   kTsdfRaycast,      ///< TsdfVolume::raycast
   kTsdfSaveLoad,     ///< TsdfVolume::save / load
+  kNetworkInference,    ///< pilekit::nn layers, QNetwork, heightmap encoder (CPU only)
+  kReorientScorerRows,  ///< ReorientScorer's MLP over candidate rows (CPU and CUDA)
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

@@ -10,5 +10,7 @@
 #include "pilekit/heightmap.hpp"
 #include "pilekit/kinematics.hpp"
 #include "pilekit/tsdf.hpp"
+#include "pilekit/network.hpp"
+#include "pilekit/safetensors.hpp"
 #include "pilekit/version.hpp"
 #include "pilekit/view.hpp"
