@@ -94,6 +94,16 @@ target_compile_options(pilekit PRIVATE ${PILEKIT_FP_FLAGS}
   $<$<COMPILE_LANGUAGE:CXX>:-Wall -Wextra -Wno-unused-parameter>)
 # Highway targets that have no operator overloads (SVE, RVV) are left out: kernels/ math is
 # written with operators so that the same template serves float and SIMD lanes.
+# OctoMap (optional, PRIVATE): OccupancyMap::save_octomap_bt writes .bt files through it.
+find_package(octomap QUIET)
+if(octomap_FOUND)
+  target_link_libraries(pilekit PRIVATE ${OCTOMAP_LIBRARIES})
+  target_include_directories(pilekit SYSTEM PRIVATE ${OCTOMAP_INCLUDE_DIRS})
+  target_compile_definitions(pilekit PRIVATE PILEKIT_WITH_OCTOMAP=1)
+  message(STATUS "pilekit: OctoMap found, .bt export enabled (${octomap_VERSION})")
+else()
+  message(STATUS "pilekit: OctoMap not found, OccupancyMap::save_octomap_bt throws kUnsupported")
+endif()
 target_compile_definitions(pilekit PRIVATE "HWY_DISABLED_TARGETS=(HWY_SVE|HWY_SVE2|HWY_SVE_256|HWY_SVE2_128|HWY_RVV)")
 set_target_properties(pilekit PROPERTIES
   VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}
@@ -126,7 +136,8 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc DESTINATION ${CMAKE_INSTALL
 if(PILEKIT_BUILD_TESTS OR PILEKIT_BUILD_BENCH OR PILEKIT_BUILD_EXAMPLES)
   find_package(OpenCVLite REQUIRED)
   # Shared helpers for tests, bench and examples: data loading (7-Scenes) and scalar references.
-  add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp)
+  add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp
+    tests/reference/occupancy_reference.cpp)
   target_include_directories(pilekit_testsupport PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(pilekit_testsupport PUBLIC pilekit::pilekit OpenCVLite::OpenCVLite)
   target_compile_options(pilekit_testsupport PRIVATE -ffp-contract=off)

@@ -52,6 +52,12 @@ const char* to_string(Op op) noexcept {
       return "forward_kinematics";
     case Op::kInverseKinematics:
       return "inverse_kinematics";
+    case Op::kOccupancyUpdate:
+      return "occupancy_update";
+    case Op::kInstanceFusion:
+      return "instance_fusion";
+    case Op::kSurroundingGrids:
+      return "surrounding_grids";
   }
   return "unknown";
 }
@@ -66,6 +72,10 @@ bool supports(Op op, Device device) noexcept {
     case Op::kForwardKinematics:
     case Op::kInverseKinematics:
       return true;
+    case Op::kOccupancyUpdate:  // maps live in host memory (CPU backend only, see occupancy.hpp)
+    case Op::kInstanceFusion:
+    case Op::kSurroundingGrids:
+      return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
       return false;

@@ -55,6 +55,9 @@ enum class Op {
   kHeightmapDifference,
   kForwardKinematics,
   kInverseKinematics,
+  kOccupancyUpdate,     ///< OccupancyMap updates (ray carving, projective)
+  kInstanceFusion,      ///< InstanceMap integrate / tracking
+  kSurroundingGrids,    ///< surrounding_grids
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

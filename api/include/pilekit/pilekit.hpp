@@ -8,6 +8,8 @@
 #include "pilekit/device.hpp"
 #include "pilekit/error.hpp"
 #include "pilekit/heightmap.hpp"
+#include "pilekit/instance_map.hpp"
 #include "pilekit/kinematics.hpp"
+#include "pilekit/occupancy.hpp"
 #include "pilekit/version.hpp"
 #include "pilekit/view.hpp"

@@ -1,0 +1,153 @@
+#pragma once
+/// @file instance_map.hpp
+/// Object-level (instance) occupancy fusion and surrounding grids (MoreFusion §3.3.1, eq. 3.1 and
+/// 3.2, fig. 3.3; KERNEL_SPEC section 1).
+///
+/// An InstanceMap holds one background OccupancyMap and one block-sparse OccupancyMap per object
+/// instance. Per frame (depth, instance-label image, class id per label, intrinsics, T_W_C):
+///  1. Tracking: each mapped instance's grid is ray cast into the camera (a pixel is in the
+///     rendered mask when its ray meets an occupied voxel of that instance before 1.1 x the
+///     pixel's measured depth, or before 1 m where the depth is invalid). Each detected mask
+///     (label l) is compared with every rendered mask of the same class: IoU = |M_l and R_i| /
+///     |M_l or R_i|, coverage = |M_l and R_i| / |R_i|, counted over the pixels used (every
+///     pixel_stride-th row and column) that are not labelled uncertain (those are in neither mask:
+///     an eroded border would otherwise cut the IoU of small objects). The instance with the best
+///     IoU is taken unless IoU < 0.4 and coverage < 0.9 (both thresholds configurable), in which
+///     case a new instance is created. Several masks may match one instance (they are then fused
+///     into it).
+///  2. Fusion: pixels labelled `uncertain_label` are skipped entirely. For every other valid
+///     pixel a ray is carved in the background grid (OctoMap semantics, see occupancy.hpp); its
+///     end voxel is a hit in the background when the label is 0, and a miss (free) in the
+///     background plus a hit in the instance's grid when the label is an instance. Instance grids
+///     receive hits only: free-space rays update the background grid alone. Within one frame a
+///     background voxel that is both a label-0 end point and passed/instance end point is a hit.
+///
+/// Validation (before anything changes): label image size, labels outside [0, class_ids.size()]
+/// other than the uncertain label, finite rigid T_W_C, intrinsics, depth views; growth past a
+/// memory cap is refused with the whole map unchanged (kResourceLimit).
+#include <cstdint>
+#include <memory>
+#include <vector>
+
+#include "pilekit/occupancy.hpp"
+
+namespace pilekit {
+
+/// Configuration of an InstanceMap.
+struct InstanceMapConfig {
+  /// The background grid (MoreFusion: 1 cm). Default: block-sparse, 1 cm, origin 0.
+  OccupancyMapConfig background = [] {
+    OccupancyMapConfig c;
+    c.voxel_size = 0.01;
+    return c;
+  }();
+  /// Pitch of each instance's grid [m]; <= 0: the background's voxel size. Instance grids share
+  /// the background's origin and sensor model and are always block-sparse.
+  double instance_voxel_size = -1.0;
+  /// Memory cap of each instance grid [bytes].
+  std::uint64_t instance_memory_cap_bytes = std::uint64_t{256} << 20;
+  /// Label value of "uncertain" pixels (eroded mask borders), skipped entirely. Must not be in
+  /// [0, number of labels].
+  std::int32_t uncertain_label = -1;
+  double iou_threshold = 0.4;       ///< new instance when IoU < this ...
+  double coverage_threshold = 0.9;  ///< ... and coverage < this
+  /// Only instances of the mask's class are candidates for matching.
+  bool match_class = true;
+  /// Use every pixel_stride-th row and column (MoreFusion: 2), >= 1. Tracking uses the same pixels.
+  int pixel_stride = 1;
+  /// Ray-carving max range [m] for the background (<= 0: none).
+  double max_range = -1.0;
+  /// Tracking: rendered rays end at render_depth_factor x measured depth, or at
+  /// render_invalid_range [m] for invalid depth pixels.
+  double render_depth_factor = 1.1;
+  double render_invalid_range = 1.0;
+};
+
+/// One frame for InstanceMap::integrate.
+struct InstanceFrame {
+  DepthImage depth;
+  /// Per-pixel label, same size as depth: 0 = no instance, 1..n = detected mask l,
+  /// config.uncertain_label = skipped.
+  ImageView<const std::int32_t> labels;
+  /// class_ids[l - 1] is the class of mask l; its size n is the number of labels.
+  std::vector<int> class_ids;
+  CameraIntrinsics intrinsics;
+  Transform T_W_C = Transform::Identity();
+};
+
+/// What integrate() decided for each mask.
+struct InstanceFusionResult {
+  /// instance_of_label[l - 1]: the instance id mask l was fused into, or -1 when mask l has no
+  /// valid pixel in this frame.
+  std::vector<int> instance_of_label;
+  std::vector<double> iou;            ///< best IoU against a rendered instance (0 when none)
+  std::vector<double> coverage;       ///< coverage of that instance's rendered mask
+  std::vector<std::uint8_t> created;  ///< 1 when a new instance was created for the mask
+  OccupancyUpdateStats background;    ///< the background update's counts
+};
+
+/// Per-object occupancy fusion with mask tracking (CPU backend).
+class InstanceMap {
+ public:
+  explicit InstanceMap(const InstanceMapConfig& config, Device device = Device::cpu());
+  ~InstanceMap();
+  InstanceMap(InstanceMap&&) noexcept;
+  InstanceMap& operator=(InstanceMap&&) noexcept;
+
+  /// Tracks the frame's masks against the map, then fuses the frame (see the file comment).
+  InstanceFusionResult integrate(const InstanceFrame& frame);
+
+  /// Renders instance `id`'s mask by ray casting its grid into the camera (tracking's rule): a
+  /// rows x cols image, 1 where rendered, 0 elsewhere (and on pixels skipped by pixel_stride).
+  std::vector<std::uint8_t> render_mask(int id, const DepthImage& depth,
+                                        const CameraIntrinsics& intrinsics,
+                                        const Transform& T_W_C) const;
+
+  /// Number of instances created so far (ids are 0 .. count - 1).
+  int instance_count() const;
+  /// Class id of instance `id`.
+  int class_of(int id) const;
+  /// The grid of instance `id`.
+  const OccupancyMap& instance(int id) const;
+  /// The background grid.
+  const OccupancyMap& background() const;
+  const InstanceMapConfig& config() const;
+
+  struct Impl;
+  const Impl& impl() const { return *impl_; }
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+/// Options of surrounding_grids.
+struct SurroundingGridOptions {
+  int grid_size = 32;  ///< G: cells per axis (G^3 cells), 1 .. 256
+  /// Cells whose centre has z < ground_z are marked no-entry (free channel 1, unknown 0) when
+  /// ground_no_entry is set (the table surface under a pile).
+  bool ground_no_entry = false;
+  double ground_z = 0.0;
+  double other_threshold = 0.97;  ///< "other" when another instance's p >= this
+};
+
+/// Channels around one target instance: G^3 floats each, index (ix * G + iy) * G + iz (z
+/// fastest); cell (ix, iy, iz) has centre origin + ((ix, iy, iz) + 0.5) * pitch (world frame).
+/// Values are looked up in the voxel (of each grid) that holds the cell centre.
+struct SurroundingGrids {
+  int grid_size = 0;
+  double pitch = 0;            ///< object diagonal / G [m]
+  Eigen::Vector3d origin;      ///< corner of cell (0, 0, 0): center - G / 2 * pitch
+  std::vector<float> self;     ///< 1 where the target's grid is occupied (p > threshold), else 0
+  std::vector<float> other;    ///< 1 where another instance has p >= other_threshold, else 0
+  std::vector<float> free;     ///< 1 - p of the background where observed, 0 where unknown
+  std::vector<float> unknown;  ///< 1 where neither the background nor any instance observed
+};
+
+/// Surrounding grids of instance `target` (MoreFusion fig. 3.3): G^3 cells centred at `center_W`
+/// with pitch = object_diagonal / G. Throws kInvalidArgument for a bad id, diagonal <= 0,
+/// non-finite centre or G out of range.
+SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
+                                   const Eigen::Vector3d& center_W, double object_diagonal,
+                                   const SurroundingGridOptions& options = {});
+
+}  // namespace pilekit

@@ -1,0 +1,188 @@
+#pragma once
+/// @file occupancy.hpp
+/// Log-odds occupancy maps (KERNEL_SPEC sections 0 and 1; OctoMap's sensor model by default).
+///
+/// Voxel grid: origin o (world, metres), pitch s; the voxel of a point p is
+/// i = floor((p - o) / s) (evaluated in float32 as (p - o) * (1/s)), its centre o + (i + 0.5) s.
+/// Each voxel holds a log-odds value L or "unknown" (never updated). Hit: L += log(p_hit /
+/// (1 - p_hit)), miss: L += log(p_miss / (1 - p_miss)), then L is clamped to the log-odds of
+/// [clamp_min, clamp_max]. A voxel is occupied when its probability is > occupied_threshold, free
+/// when it is observed and not occupied, unknown otherwise.
+///
+/// Two update modes (OccupancyUpdateMode):
+///  - kRayCarving (default), OctoMap's insertPointCloud semantics: for every point a 3-D DDA from
+///    the sensor origin's voxel to the point's voxel; the voxels it passes (the origin voxel
+///    included, the end voxel not) are misses and the end voxel is a hit. A point farther than
+///    max_range (> 0) gives a ray shortened to max_range and no hit. Within one update every voxel
+///    changes at most once: a voxel that is both hit and passed gets the hit only, and a voxel
+///    passed by many rays gets one miss (as OctoMap's KeySets do).
+///  - kProjective: no ray traversal; every voxel of the map's region (dense: the whole box;
+///    block-sparse: the allocated blocks plus the blocks the rays reach) is projected into the
+///    depth image (nearest pixel) and compared along the camera z axis: in front of the measured
+///    depth by more than `projective_band` it is a miss, within the band a hit, behind it is not
+///    touched. Cost grows with the voxels in view, not with the rays; surfaces seen at grazing
+///    angles and voxels between pixels can differ from ray carving, and it needs a depth image.
+///
+/// Storage (OccupancyStorage): kDense, a bounded box allocated at construction (voxels outside it
+/// are ignored; the box is rounded up to whole 8^3 blocks), or kBlockSparse, hashed 8^3 blocks
+/// allocated on demand (unbounded within |i| < 2^22). Both give identical values for voxels inside
+/// a dense box. Memory is capped (memory_cap_bytes): a dense box beyond the cap is refused at
+/// construction and a sparse update that would grow past it is refused, map unchanged, before
+/// any voxel changes (ErrorCode::kResourceLimit).
+///
+/// Determinism: the result of an update does not depend on the thread count or scheduling (each
+/// voxel receives one order-independent update per call).
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "pilekit/camera.hpp"
+#include "pilekit/device.hpp"
+#include "pilekit/heightmap.hpp"
+#include "pilekit/view.hpp"
+
+namespace pilekit {
+
+/// Inverse sensor model in probabilities (OctoMap's defaults). All in (0, 1).
+struct OccupancySensorModel {
+  double prob_hit = 0.7;            ///< P(occupied | hit): log-odds +0.8473
+  double prob_miss = 0.4;           ///< P(occupied | miss): log-odds -0.4055
+  double clamp_min = 0.12;          ///< lower clamp: log-odds -1.9924
+  double clamp_max = 0.97;          ///< upper clamp: log-odds +3.4761
+  double occupied_threshold = 0.5;  ///< occupied when p > this
+};
+
+/// How an occupancy map stores its voxels.
+enum class OccupancyStorage {
+  kDense,        ///< one bounded box, allocated at construction
+  kBlockSparse,  ///< hashed 8 x 8 x 8 blocks, allocated on demand
+};
+
+/// Three-valued voxel state.
+enum class VoxelState : std::uint8_t { kUnknown = 0, kFree = 1, kOccupied = 2 };
+
+/// Geometry, storage and sensor model of an OccupancyMap.
+struct OccupancyMapConfig {
+  double voxel_size = 0.02;                          ///< s [m], > 0
+  Eigen::Vector3d origin = Eigen::Vector3d::Zero();  ///< o [m], world frame
+  OccupancyStorage storage = OccupancyStorage::kBlockSparse;
+  /// Dense only: voxels along x, y, z from the origin (each >= 1; rounded up to multiples of 8).
+  Eigen::Vector3i dense_dims = Eigen::Vector3i(256, 256, 256);
+  OccupancySensorModel model;
+  /// Largest voxel storage (bytes) the map may hold: dense at construction, sparse on growth.
+  std::uint64_t memory_cap_bytes = std::uint64_t{2} << 30;
+};
+
+/// The two update modes, see the file comment.
+enum class OccupancyUpdateMode { kRayCarving, kProjective };
+
+/// Options of one update.
+struct OccupancyUpdateOptions {
+  OccupancyUpdateMode mode = OccupancyUpdateMode::kRayCarving;
+  /// Rays longer than this [m] are shortened to it and carry no hit; <= 0: no limit.
+  double max_range = -1.0;
+  /// Depth updates use every pixel_stride-th row and column (MoreFusion used 2); >= 1.
+  int pixel_stride = 1;
+  /// Ray carving: rays go to the centres of the distinct end voxels instead of to every point
+  /// (OctoMap's insertPointCloud(..., discretize = true)): far fewer rays, slightly different free
+  /// space. Off by default.
+  bool discretize = false;
+  /// Projective mode: half thickness of the hit band along z [m]; <= 0 means 0.5 * sqrt(3) * s.
+  double projective_band = -1.0;
+};
+
+/// Counts after an update (what changed in this call).
+struct OccupancyUpdateStats {
+  std::int64_t rays = 0;         ///< rays cast (points used)
+  std::int64_t hit_voxels = 0;   ///< distinct voxels updated as hits
+  std::int64_t miss_voxels = 0;  ///< distinct voxels updated as misses
+  std::int64_t new_blocks = 0;   ///< blocks allocated (block-sparse)
+};
+
+/// One observed voxel: its key i and its log-odds value.
+struct OccupancyVoxel {
+  Eigen::Vector3i key;
+  float log_odds;
+};
+
+/// A log-odds occupancy map on one device (the CPU backend today; see supports()).
+/// Not synchronised: one writer at a time; const queries may run concurrently with each other.
+class OccupancyMap {
+ public:
+  /// Validates `config` (voxel size, model probabilities, dense box within the memory cap) and
+  /// allocates a dense box. Throws pilekit::Error (kInvalidArgument, kResourceLimit,
+  /// kUnsupported for a device without this operation).
+  explicit OccupancyMap(const OccupancyMapConfig& config, Device device = Device::cpu());
+  ~OccupancyMap();
+  OccupancyMap(OccupancyMap&&) noexcept;
+  OccupancyMap& operator=(OccupancyMap&&) noexcept;
+  OccupancyMap(const OccupancyMap& other);
+  OccupancyMap& operator=(const OccupancyMap& other);
+
+  /// Inserts world-frame points (n x 3 float, metres) measured from `sensor_origin_W`. Non-finite
+  /// points are skipped. The projective mode needs a depth image and is refused here.
+  OccupancyUpdateStats insert_points(PointsView<const float> points_W,
+                                     const Eigen::Vector3d& sensor_origin_W,
+                                     const OccupancyUpdateOptions& options = {});
+  /// Inserts one depth image seen by a pinhole camera at T_W_C (camera to world); the sensor
+  /// origin is T_W_C's translation. Invalid depth is skipped (uint16 0 / 65535, float <= 0 or
+  /// non-finite).
+  OccupancyUpdateStats insert_depth(const DepthImage& depth, const CameraIntrinsics& intrinsics,
+                                    const Transform& T_W_C,
+                                    const OccupancyUpdateOptions& options = {});
+
+  /// Voxel key of a world point, floor((p - o) / s) in float32 as in the kernels.
+  Eigen::Vector3i key_of(const Eigen::Vector3d& p_W) const;
+  /// Centre of voxel `key` [m, world].
+  Eigen::Vector3d center_of(const Eigen::Vector3i& key) const;
+  /// Log-odds of a voxel; NaN when unknown (never updated or outside a dense box).
+  float log_odds_at(const Eigen::Vector3i& key) const;
+  /// Occupancy probability of a voxel; NaN when unknown.
+  float probability_at(const Eigen::Vector3i& key) const;
+  /// State of a voxel.
+  VoxelState state_at(const Eigen::Vector3i& key) const;
+  /// State of the voxel holding world point p.
+  VoxelState state(const Eigen::Vector3d& p_W) const { return state_at(key_of(p_W)); }
+  /// Every observed voxel, sorted by key (x, then y, then z).
+  std::vector<OccupancyVoxel> observed_voxels() const;
+  /// Number of voxels in each state among the stored ones (unknown counts stored-but-unknown).
+  std::int64_t count(VoxelState s) const;
+  /// Bytes of voxel storage held now (log-odds + per-update scratch, 6 bytes per voxel, and the
+  /// block table).
+  std::uint64_t memory_bytes() const;
+  /// Allocated 8^3 blocks (dense: all blocks of the box).
+  std::int64_t block_count() const;
+  /// Forgets every observation (dense keeps its allocation).
+  void clear();
+
+  const OccupancyMapConfig& config() const;
+  Device device() const;
+  /// Log-odds constants in use (hit, miss, clamp min, clamp max, occupied threshold).
+  float log_odds_hit() const;
+  float log_odds_miss() const;
+  float log_odds_min() const;
+  float log_odds_max() const;
+  float log_odds_occupied() const;
+
+  /// Writes the map as an OctoMap binary tree (.bt, occupied/free bits, readable by octovis and
+  /// octomap::OcTree::readBinary) at the map's resolution. The map's origin must be a multiple of
+  /// the voxel size on every axis so that voxels coincide with OctoMap's cells
+  /// (kInvalidArgument otherwise). Builds without liboctomap throw kUnsupported.
+  void save_octomap_bt(const std::string& path) const;
+  /// True when this build can write .bt files (liboctomap was found at configure time).
+  static bool octomap_export_available() noexcept;
+
+  /// Implementation detail (backends reach the storage through it).
+  struct Impl;
+  Impl& impl() { return *impl_; }
+  const Impl& impl() const { return *impl_; }
+
+ private:
+  std::unique_ptr<Impl> impl_;
+};
+
+/// log(p / (1 - p)) as float.
+float occupancy_log_odds(double p);
+
+}  // namespace pilekit

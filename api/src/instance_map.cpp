@@ -1,0 +1,304 @@
+#include "pilekit/instance_map.hpp"
+
+#include <cmath>
+
+#include "api/src/occupancy_impl.hpp"
+#include "api/src/validate.hpp"
+#include "backends/cpu/instance_cpu.hpp"
+
+namespace pilekit {
+
+using detail::fail;
+using detail::str;
+
+struct InstanceMap::Impl {
+  InstanceMapConfig cfg;
+  Device device;
+  OccupancyMap background;
+  std::vector<OccupancyMap> instances;
+  std::vector<int> classes;
+  OccupancyMapConfig instance_cfg;
+
+  Impl(const InstanceMapConfig& c, Device d) : cfg(c), device(d), background(c.background, d) {
+    instance_cfg = c.background;
+    instance_cfg.storage = OccupancyStorage::kBlockSparse;
+    if (c.instance_voxel_size > 0) instance_cfg.voxel_size = c.instance_voxel_size;
+    instance_cfg.memory_cap_bytes = c.instance_memory_cap_bytes;
+  }
+};
+
+namespace {
+
+void check_instance_config(const InstanceMapConfig& c) {
+  detail::check_occupancy_config(c.background);
+  if (!std::isfinite(c.instance_voxel_size))
+    fail(ErrorCode::kInvalidArgument, "config.instance_voxel_size must be finite");
+  if (!(c.iou_threshold >= 0 && c.iou_threshold <= 1))
+    fail(ErrorCode::kInvalidArgument, "config.iou_threshold must be in [0, 1]");
+  if (!(c.coverage_threshold >= 0 && c.coverage_threshold <= 1))
+    fail(ErrorCode::kInvalidArgument, "config.coverage_threshold must be in [0, 1]");
+  if (c.pixel_stride < 1) fail(ErrorCode::kInvalidArgument, "config.pixel_stride must be >= 1");
+  if (!std::isfinite(c.max_range))
+    fail(ErrorCode::kInvalidArgument, "config.max_range must be finite (<= 0 for none)");
+  detail::check_positive(c.render_depth_factor, "config.render_depth_factor");
+  detail::check_positive(c.render_invalid_range, "config.render_invalid_range");
+  if (c.uncertain_label == 0)
+    fail(ErrorCode::kInvalidArgument, "config.uncertain_label must not be 0 (0 = no instance)");
+}
+
+cpu::FrameCamera frame_camera(const CameraIntrinsics& K, const Transform& T, int rows, int cols) {
+  cpu::FrameCamera cam;
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) cam.r_wc[3 * a + b] = static_cast<float>(T.linear()(a, b));
+    cam.t_wc[a] = static_cast<float>(T.translation()(a));
+  }
+  cam.fx = static_cast<float>(K.fx);
+  cam.fy = static_cast<float>(K.fy);
+  cam.cx = static_cast<float>(K.cx);
+  cam.cy = static_cast<float>(K.cy);
+  cam.rows = rows;
+  cam.cols = cols;
+  return cam;
+}
+
+}  // namespace
+
+InstanceMap::InstanceMap(const InstanceMapConfig& config, Device device) {
+  check_instance_config(config);
+  detail::check_device_usable(Op::kInstanceFusion, device, "device");
+  impl_ = std::make_unique<Impl>(config, device);
+}
+InstanceMap::~InstanceMap() = default;
+InstanceMap::InstanceMap(InstanceMap&&) noexcept = default;
+InstanceMap& InstanceMap::operator=(InstanceMap&&) noexcept = default;
+
+int InstanceMap::instance_count() const { return static_cast<int>(impl_->instances.size()); }
+const OccupancyMap& InstanceMap::background() const { return impl_->background; }
+const InstanceMapConfig& InstanceMap::config() const { return impl_->cfg; }
+
+int InstanceMap::class_of(int id) const {
+  if (id < 0 || id >= instance_count())
+    fail(ErrorCode::kInvalidArgument, "class_of: id " + str(id) + " is not an instance (0 .. " +
+                                          str(instance_count() - 1) + ")");
+  return impl_->classes[id];
+}
+
+const OccupancyMap& InstanceMap::instance(int id) const {
+  if (id < 0 || id >= instance_count())
+    fail(ErrorCode::kInvalidArgument, "instance: id " + str(id) + " is not an instance (0 .. " +
+                                          str(instance_count() - 1) + ")");
+  return impl_->instances[id];
+}
+
+std::vector<std::uint8_t> InstanceMap::render_mask(int id, const DepthImage& depth,
+                                                   const CameraIntrinsics& K,
+                                                   const Transform& T_W_C) const {
+  const OccupancyMap& inst = instance(id);
+  detail::check_depth_image(depth, impl_->device, "depth");
+  detail::check_intrinsics(K, "intrinsics");
+  detail::check_rigid(T_W_C, "T_W_C");
+  const int rows = static_cast<int>(depth.rows()), cols = static_cast<int>(depth.cols());
+  const std::vector<float> d = cpu::depth_to_metres(depth);
+  std::vector<std::uint8_t> out(static_cast<std::size_t>(rows) * cols, 0);
+  cpu::render_instance_mask(inst.impl().store, d.data(), frame_camera(K, T_W_C, rows, cols),
+                            impl_->cfg.pixel_stride,
+                            static_cast<float>(impl_->cfg.render_depth_factor),
+                            static_cast<float>(impl_->cfg.render_invalid_range), out.data());
+  return out;
+}
+
+InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
+  Impl& m = *impl_;
+  const InstanceMapConfig& cfg = m.cfg;
+  // ---- validation: everything before any change -----------------------------------------------
+  detail::check_depth_image(f.depth, m.device, "frame.depth");
+  detail::check_view(f.labels, "frame.labels");
+  detail::check_device(f.labels, m.device, "frame.labels");
+  detail::check_shape(f.labels, f.depth.rows(), f.depth.cols(), "frame.labels");
+  detail::check_intrinsics(f.intrinsics, "frame.intrinsics");
+  detail::check_rigid(f.T_W_C, "frame.T_W_C");
+  const int n_labels = static_cast<int>(f.class_ids.size());
+  if (cfg.uncertain_label >= 0 && cfg.uncertain_label <= n_labels)
+    fail(ErrorCode::kInvalidArgument,
+         "config.uncertain_label = " + str(cfg.uncertain_label) +
+             " collides with a label in [0, frame.class_ids.size() = " + str(n_labels) + "]");
+  const int rows = static_cast<int>(f.depth.rows()), cols = static_cast<int>(f.depth.cols());
+  for (int v = 0; v < rows; ++v)
+    for (int u = 0; u < cols; ++u) {
+      const std::int32_t l = f.labels.data[v * f.labels.strides[0] + u * f.labels.strides[1]];
+      if ((l < 0 || l > n_labels) && l != cfg.uncertain_label)
+        fail(ErrorCode::kInvalidArgument,
+             "frame.labels: pixel (" + str(v) + ", " + str(u) + ") has label " + str(l) +
+                 ", beyond the declared count (frame.class_ids.size() = " + str(n_labels) +
+                 ") and not config.uncertain_label");
+    }
+  auto label_at = [&](int v, int u) {
+    return f.labels.data[v * f.labels.strides[0] + u * f.labels.strides[1]];
+  };
+
+  // ---- tracking -------------------------------------------------------------------------------
+  const int stride = cfg.pixel_stride;
+  const std::vector<float> depth = cpu::depth_to_metres(f.depth);
+  const cpu::FrameCamera cam = frame_camera(f.intrinsics, f.T_W_C, rows, cols);
+  const int n_inst = static_cast<int>(m.instances.size());
+  std::vector<std::vector<std::uint8_t>> rendered(n_inst);
+  for (int i = 0; i < n_inst; ++i) {
+    if (cfg.match_class) {
+      bool wanted = false;
+      for (int c : f.class_ids) wanted = wanted || c == m.classes[i];
+      if (!wanted) continue;
+    }
+    rendered[i].assign(static_cast<std::size_t>(rows) * cols, 0);
+    cpu::render_instance_mask(m.instances[i].impl().store, depth.data(), cam, stride,
+                              static_cast<float>(cfg.render_depth_factor),
+                              static_cast<float>(cfg.render_invalid_range), rendered[i].data());
+  }
+  std::vector<std::int64_t> mask_area(n_labels + 1, 0), rend_area(n_inst, 0);
+  std::vector<std::int64_t> inter(static_cast<std::size_t>(n_labels + 1) * std::max(n_inst, 1), 0);
+  for (int v = 0; v < rows; v += stride)
+    for (int u = 0; u < cols; u += stride) {
+      const std::int32_t l = label_at(v, u);
+      if (l == cfg.uncertain_label) continue;  // don't-care pixels: in neither mask
+      const bool labelled = l > 0 && l <= n_labels;
+      if (labelled) ++mask_area[l];
+      const std::size_t px = static_cast<std::size_t>(v) * cols + u;
+      for (int i = 0; i < n_inst; ++i)
+        if (!rendered[i].empty() && rendered[i][px]) {
+          ++rend_area[i];
+          if (labelled) ++inter[static_cast<std::size_t>(l) * n_inst + i];
+        }
+    }
+  InstanceFusionResult res;
+  res.instance_of_label.assign(n_labels, -1);
+  res.iou.assign(n_labels, 0.0);
+  res.coverage.assign(n_labels, 0.0);
+  res.created.assign(n_labels, 0);
+  std::vector<int> new_classes;
+  for (int l = 1; l <= n_labels; ++l) {
+    if (mask_area[l] == 0) continue;
+    int best = -1;
+    double best_iou = -1, best_cov = 0;
+    for (int i = 0; i < n_inst; ++i) {
+      if (rendered[i].empty() || (cfg.match_class && m.classes[i] != f.class_ids[l - 1])) continue;
+      const double in = static_cast<double>(inter[static_cast<std::size_t>(l) * n_inst + i]);
+      const double uni = static_cast<double>(mask_area[l] + rend_area[i]) - in;
+      const double iou = uni > 0 ? in / uni : 0.0;
+      if (iou > best_iou) {
+        best_iou = iou;
+        best = i;
+        best_cov = rend_area[i] > 0 ? in / static_cast<double>(rend_area[i]) : 0.0;
+      }
+    }
+    if (best >= 0) {
+      res.iou[l - 1] = best_iou;
+      res.coverage[l - 1] = best_cov;
+    }
+    if (best < 0 || (best_iou < cfg.iou_threshold && best_cov < cfg.coverage_threshold)) {
+      res.instance_of_label[l - 1] = n_inst + static_cast<int>(new_classes.size());
+      res.created[l - 1] = 1;
+      new_classes.push_back(f.class_ids[l - 1]);
+    } else {
+      res.instance_of_label[l - 1] = best;
+    }
+  }
+
+  // ---- points: background rays (end free for instance pixels), instance end points ------------
+  float r[9], t[3];
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) r[3 * a + b] = cam.r_wc[3 * a + b];
+    t[a] = cam.t_wc[a];
+  }
+  const int n_total = n_inst + static_cast<int>(new_classes.size());
+  std::vector<float> pts;
+  std::vector<std::uint8_t> end_free;
+  std::vector<std::vector<float>> inst_pts(n_total);
+  pts.reserve(3 * static_cast<std::size_t>(rows / stride + 1) * (cols / stride + 1));
+  for (int v = 0; v < rows; v += stride)
+    for (int u = 0; u < cols; u += stride) {
+      const std::int32_t l = label_at(v, u);
+      if (l == cfg.uncertain_label) continue;
+      const float z = depth[static_cast<std::size_t>(v) * cols + u];
+      if (!(z > 0.0f)) continue;
+      float p[3];
+      kernels::occ_backproject(float(u), float(v), z, cam.fx, cam.fy, cam.cx, cam.cy, r, t, p);
+      pts.insert(pts.end(), p, p + 3);
+      end_free.push_back(l > 0 ? 1 : 0);
+      if (l > 0) {
+        // Beyond max range an end point is no hit in the background; nor in its instance.
+        if (cfg.max_range > 0) {
+          const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
+          const float mr = static_cast<float>(cfg.max_range);
+          if (dx * dx + dy * dy + dz * dz > mr * mr) continue;
+        }
+        std::vector<float>& ip = inst_pts[res.instance_of_label[l - 1]];
+        ip.insert(ip.end(), p, p + 3);
+      }
+    }
+  // Memory caps of the instance grids, checked before anything changes.
+  std::vector<OccupancyMap> fresh;
+  for (std::size_t k = 0; k < new_classes.size(); ++k) fresh.emplace_back(m.instance_cfg, m.device);
+  for (int i = 0; i < n_total; ++i) {
+    const OccupancyMap& g = i < n_inst ? m.instances[i] : fresh[i - n_inst];
+    const cpu::OccupancyStore& s = g.impl().store;
+    const std::int64_t need = cpu::new_blocks_for_points(
+        s, inst_pts[i].data(), static_cast<std::int64_t>(inst_pts[i].size() / 3));
+    if (static_cast<std::uint64_t>(s.block_count() + need) > s.cap_blocks)
+      fail(ErrorCode::kResourceLimit, "instance " + str(i) + "'s grid would need " +
+                                          str(s.block_count() + need) +
+                                          " blocks, more than config.instance_memory_cap_bytes "
+                                          "allows; map unchanged");
+  }
+  // The background may refuse (cap) with itself unchanged; nothing else has changed yet.
+  res.background = cpu::occupancy_insert_points(
+      m.background.impl().store, pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3, t,
+      static_cast<float>(cfg.max_range), false, end_free.data(), false);
+  for (int i = 0; i < n_total; ++i) {
+    OccupancyMap& g = i < n_inst ? m.instances[i] : fresh[i - n_inst];
+    if (inst_pts[i].empty()) continue;
+    cpu::occupancy_insert_points(g.impl().store, inst_pts[i].data(),
+                                 static_cast<std::int64_t>(inst_pts[i].size() / 3), 3, t, -1.0f,
+                                 false, nullptr, true);
+  }
+  for (std::size_t k = 0; k < new_classes.size(); ++k) {
+    m.instances.push_back(std::move(fresh[k]));
+    m.classes.push_back(new_classes[k]);
+  }
+  return res;
+}
+
+SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
+                                   const Eigen::Vector3d& center_W, double object_diagonal,
+                                   const SurroundingGridOptions& o) {
+  if (target < 0 || target >= map.instance_count())
+    fail(ErrorCode::kInvalidArgument, "surrounding_grids: target " + str(target) +
+                                          " is not an instance (0 .. " +
+                                          str(map.instance_count() - 1) + ")");
+  for (int a = 0; a < 3; ++a) detail::check_finite(center_W[a], "center_W");
+  detail::check_positive(object_diagonal, "object_diagonal");
+  if (o.grid_size < 1 || o.grid_size > 256)
+    fail(ErrorCode::kInvalidArgument,
+         "options.grid_size = " + str(o.grid_size) + " (must be in 1 .. 256)");
+  if (!(o.other_threshold > 0 && o.other_threshold < 1))
+    fail(ErrorCode::kInvalidArgument, "options.other_threshold must be in (0, 1)");
+  detail::check_finite(o.ground_z, "options.ground_z");
+  SurroundingGrids g;
+  g.grid_size = o.grid_size;
+  g.pitch = object_diagonal / o.grid_size;
+  g.origin = center_W - Eigen::Vector3d::Constant(0.5 * o.grid_size * g.pitch);
+  const std::size_t n = static_cast<std::size_t>(o.grid_size) * o.grid_size * o.grid_size;
+  g.self.assign(n, 0);
+  g.other.assign(n, 0);
+  g.free.assign(n, 0);
+  g.unknown.assign(n, 0);
+  std::vector<cpu::SurroundingSource> src;
+  src.push_back({&map.background().impl().store, 2});
+  for (int i = 0; i < map.instance_count(); ++i)
+    src.push_back({&map.instance(i).impl().store, i == target ? 0 : 1});
+  const double org[3] = {g.origin[0], g.origin[1], g.origin[2]};
+  cpu::sample_surrounding(src, org, g.pitch, o.grid_size, occupancy_log_odds(o.other_threshold),
+                          o.ground_no_entry, o.ground_z, g.self.data(), g.other.data(),
+                          g.free.data(), g.unknown.data());
+  return g;
+}
+
+}  // namespace pilekit

@@ -1,0 +1,341 @@
+#include "pilekit/occupancy.hpp"
+
+#include <cmath>
+#include <cstdio>
+#include <limits>
+
+#include "api/src/occupancy_impl.hpp"
+#include "api/src/validate.hpp"
+
+#ifdef PILEKIT_WITH_OCTOMAP
+#include <octomap/OcTree.h>
+#endif
+
+namespace pilekit {
+
+using detail::fail;
+using detail::str;
+
+float occupancy_log_odds(double p) { return static_cast<float>(std::log(p / (1.0 - p))); }
+
+namespace detail {
+
+void check_occupancy_config(const OccupancyMapConfig& c) {
+  check_positive(c.voxel_size, "config.voxel_size");
+  for (int a = 0; a < 3; ++a) check_finite(c.origin[a], "config.origin");
+  const OccupancySensorModel& m = c.model;
+  const double ps[5] = {m.prob_hit, m.prob_miss, m.clamp_min, m.clamp_max, m.occupied_threshold};
+  const char* names[5] = {"config.model.prob_hit", "config.model.prob_miss",
+                          "config.model.clamp_min", "config.model.clamp_max",
+                          "config.model.occupied_threshold"};
+  for (int i = 0; i < 5; ++i)
+    if (!(ps[i] > 0.0 && ps[i] < 1.0))
+      fail(ErrorCode::kInvalidArgument,
+           std::string(names[i]) + " must be a probability in (0, 1), got " + str(ps[i]));
+  if (!(m.clamp_min < m.clamp_max))
+    fail(ErrorCode::kInvalidArgument, "config.model.clamp_min must be < config.model.clamp_max");
+  if (c.storage == OccupancyStorage::kDense) {
+    for (int a = 0; a < 3; ++a)
+      if (c.dense_dims[a] < 1)
+        fail(ErrorCode::kInvalidArgument,
+             "config.dense_dims[" + str(a) + "] = " + str(c.dense_dims[a]) + " (must be >= 1)");
+    const double v = c.voxel_size;
+    for (int a = 0; a < 3; ++a)
+      if (std::abs(c.origin[a] / v) + c.dense_dims[a] >= kernels::kOccMaxKey)
+        fail(ErrorCode::kInvalidArgument,
+             "config.dense_dims / config.origin reach beyond the key "
+             "range |i| < 2^20 voxels");
+  }
+}
+
+std::uint64_t dense_bytes(const Eigen::Vector3i& dims) {
+  std::uint64_t n = 1;
+  for (int a = 0; a < 3; ++a)
+    n *=
+        static_cast<std::uint64_t>((dims[a] + kernels::kOccBlockEdge - 1) / kernels::kOccBlockEdge);
+  return n * kernels::kOccBlockVoxels * kOccBytesPerVoxel;
+}
+
+}  // namespace detail
+
+void OccupancyMap::Impl::init(const OccupancyMapConfig& c, Device d) {
+  cfg = c;
+  device = d;
+  cpu::OccupancyStore& s = store;
+  for (int a = 0; a < 3; ++a) s.origin[a] = static_cast<float>(c.origin[a]);
+  s.voxel = static_cast<float>(c.voxel_size);
+  s.inv_voxel = static_cast<float>(1.0 / c.voxel_size);
+  s.model = {occupancy_log_odds(c.model.prob_hit), occupancy_log_odds(c.model.prob_miss),
+             occupancy_log_odds(c.model.clamp_min), occupancy_log_odds(c.model.clamp_max)};
+  s.occupied_log_odds = occupancy_log_odds(c.model.occupied_threshold);
+  const std::uint64_t per_block =
+      kernels::kOccBlockVoxels * kOccBytesPerVoxel + kOccTableBytesPerBlock;
+  s.cap_blocks = c.memory_cap_bytes / per_block;
+  // Storage indices must stay below 2^31 blocks of voxels.
+  s.cap_blocks =
+      std::min<std::uint64_t>(s.cap_blocks, (std::uint64_t{1} << 31) / kernels::kOccBlockVoxels);
+  if (c.storage == OccupancyStorage::kDense) {
+    const int e = kernels::kOccBlockEdge;
+    s.reset_dense((c.dense_dims[0] + e - 1) / e, (c.dense_dims[1] + e - 1) / e,
+                  (c.dense_dims[2] + e - 1) / e);
+  } else {
+    s.dense = false;
+  }
+}
+
+OccupancyMap::OccupancyMap(const OccupancyMapConfig& config, Device device) {
+  detail::check_occupancy_config(config);
+  detail::check_device_usable(Op::kOccupancyUpdate, device, "device");
+  if (config.storage == OccupancyStorage::kDense) {
+    const std::uint64_t bytes = detail::dense_bytes(config.dense_dims);
+    if (bytes > config.memory_cap_bytes)
+      fail(ErrorCode::kResourceLimit,
+           "config.dense_dims " + str(config.dense_dims.transpose()) + " need " + str(bytes) +
+               " bytes, more than config.memory_cap_bytes = " + str(config.memory_cap_bytes));
+    if (bytes / kOccBytesPerVoxel > (std::uint64_t{1} << 31))
+      fail(ErrorCode::kResourceLimit, "config.dense_dims: more than 2^31 voxels");
+  }
+  impl_ = std::make_unique<Impl>();
+  impl_->init(config, device);
+}
+
+OccupancyMap::~OccupancyMap() = default;
+OccupancyMap::OccupancyMap(OccupancyMap&&) noexcept = default;
+OccupancyMap& OccupancyMap::operator=(OccupancyMap&&) noexcept = default;
+OccupancyMap::OccupancyMap(const OccupancyMap& o) : impl_(std::make_unique<Impl>(*o.impl_)) {}
+OccupancyMap& OccupancyMap::operator=(const OccupancyMap& o) {
+  if (this != &o) impl_ = std::make_unique<Impl>(*o.impl_);
+  return *this;
+}
+
+namespace detail {
+
+void check_update_options(const OccupancyUpdateOptions& o, const char* name) {
+  const std::string n(name);
+  if (std::isnan(o.max_range) || std::isinf(o.max_range))
+    fail(ErrorCode::kInvalidArgument, n + ".max_range must be finite (<= 0 for no limit)");
+  if (o.pixel_stride < 1)
+    fail(ErrorCode::kInvalidArgument,
+         n + ".pixel_stride = " + str(o.pixel_stride) + " (must be >= 1)");
+  if (!std::isfinite(o.projective_band))
+    fail(ErrorCode::kInvalidArgument, n + ".projective_band must be finite");
+}
+
+void check_depth_image(const DepthImage& depth, Device device, const std::string& name) {
+  const bool has16 = !depth.u16.empty(), has32 = !depth.f32.empty();
+  if (has16 == has32)
+    fail(ErrorCode::kInvalidArgument, name + " must set exactly one of u16 and f32");
+  if (has16) {
+    check_view(depth.u16, name + ".u16");
+    check_device(depth.u16, device, name + ".u16");
+    check_positive(depth.depth_scale, (name + ".depth_scale").c_str());
+  } else {
+    check_view(depth.f32, name + ".f32");
+    check_device(depth.f32, device, name + ".f32");
+  }
+}
+
+}  // namespace detail
+
+OccupancyUpdateStats OccupancyMap::Impl::insert_points(const float* pts, std::int64_t n,
+                                                       std::int64_t stride,
+                                                       const Eigen::Vector3d& origin,
+                                                       const OccupancyUpdateOptions& o) {
+  const float org[3] = {static_cast<float>(origin[0]), static_cast<float>(origin[1]),
+                        static_cast<float>(origin[2])};
+  return cpu::occupancy_insert_points(store, pts, n, stride, org, static_cast<float>(o.max_range),
+                                      o.discretize);
+}
+
+OccupancyUpdateStats OccupancyMap::insert_points(PointsView<const float> points_W,
+                                                 const Eigen::Vector3d& sensor_origin_W,
+                                                 const OccupancyUpdateOptions& options) {
+  detail::check_view(points_W, "points_W");
+  detail::check_device(points_W, impl_->device, "points_W");
+  if (points_W.shape[1] != 3)
+    fail(ErrorCode::kShapeMismatch,
+         "points_W has " + str(points_W.shape[1]) + " columns, expected 3 (x, y, z)");
+  for (int a = 0; a < 3; ++a) detail::check_finite(sensor_origin_W[a], "sensor_origin_W");
+  detail::check_update_options(options, "options");
+  if (options.mode == OccupancyUpdateMode::kProjective)
+    fail(ErrorCode::kInvalidArgument,
+         "options.mode = kProjective needs a depth image: use insert_depth");
+  if (points_W.strides[1] == 1)
+    return impl_->insert_points(points_W.data, points_W.shape[0], points_W.strides[0],
+                                sensor_origin_W, options);
+  std::vector<float> packed(3 * points_W.shape[0]);
+  for (std::int64_t i = 0; i < points_W.shape[0]; ++i)
+    for (int a = 0; a < 3; ++a)
+      packed[3 * i + a] = points_W.data[i * points_W.strides[0] + a * points_W.strides[1]];
+  return impl_->insert_points(packed.data(), points_W.shape[0], 3, sensor_origin_W, options);
+}
+
+OccupancyUpdateStats OccupancyMap::Impl::insert_depth(const DepthImage& depth,
+                                                      const CameraIntrinsics& K,
+                                                      const Transform& T_W_C,
+                                                      const OccupancyUpdateOptions& o) {
+  if (o.mode == OccupancyUpdateMode::kRayCarving) {
+    const std::vector<float> pts = cpu::depth_to_points(depth, K, T_W_C, o.pixel_stride);
+    return insert_points(pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3,
+                         T_W_C.translation(), o);
+  }
+  const std::vector<float> d = cpu::depth_to_metres(depth);
+  float r[9], t[3];
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) r[3 * a + b] = static_cast<float>(T_W_C.linear()(a, b));
+    t[a] = static_cast<float>(T_W_C.translation()(a));
+  }
+  const float band =
+      o.projective_band > 0 ? static_cast<float>(o.projective_band) : 0.8660254f * store.voxel;
+  return cpu::occupancy_projective(
+      store, d.data(), static_cast<int>(depth.rows()), static_cast<int>(depth.cols()),
+      static_cast<float>(K.fx), static_cast<float>(K.fy), static_cast<float>(K.cx),
+      static_cast<float>(K.cy), r, t, band, static_cast<float>(o.max_range), o.pixel_stride);
+}
+
+OccupancyUpdateStats OccupancyMap::insert_depth(const DepthImage& depth,
+                                                const CameraIntrinsics& intrinsics,
+                                                const Transform& T_W_C,
+                                                const OccupancyUpdateOptions& options) {
+  detail::check_depth_image(depth, impl_->device, "depth");
+  detail::check_intrinsics(intrinsics, "intrinsics");
+  detail::check_rigid(T_W_C, "T_W_C");
+  detail::check_update_options(options, "options");
+  return impl_->insert_depth(depth, intrinsics, T_W_C, options);
+}
+
+Eigen::Vector3i OccupancyMap::key_of(const Eigen::Vector3d& p) const {
+  const cpu::OccupancyStore& s = impl_->store;
+  Eigen::Vector3i k;
+  for (int a = 0; a < 3; ++a)
+    k[a] = kernels::occ_floor(
+        kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel));
+  return k;
+}
+
+Eigen::Vector3d OccupancyMap::center_of(const Eigen::Vector3i& k) const {
+  const OccupancyMapConfig& c = impl_->cfg;
+  return c.origin + (k.cast<double>() + Eigen::Vector3d::Constant(0.5)) * c.voxel_size;
+}
+
+float OccupancyMap::Impl::log_odds_at(const Eigen::Vector3i& key) const {
+  for (int a = 0; a < 3; ++a)
+    if (key[a] <= -kernels::kOccMaxKey || key[a] >= kernels::kOccMaxKey)
+      return std::numeric_limits<float>::quiet_NaN();
+  const int k[3] = {key[0], key[1], key[2]};
+  const std::int64_t v = store.voxel_index(k);
+  return v < 0 ? std::numeric_limits<float>::quiet_NaN() : store.log_odds[v];
+}
+
+float OccupancyMap::log_odds_at(const Eigen::Vector3i& key) const {
+  return impl_->log_odds_at(key);
+}
+
+float OccupancyMap::probability_at(const Eigen::Vector3i& key) const {
+  const float l = log_odds_at(key);
+  return std::isnan(l) ? l : static_cast<float>(1.0 / (1.0 + std::exp(-static_cast<double>(l))));
+}
+
+VoxelState OccupancyMap::state_at(const Eigen::Vector3i& key) const {
+  return impl_->state_of(log_odds_at(key));
+}
+
+std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
+  const cpu::OccupancyStore& s = impl_->store;
+  std::vector<OccupancyVoxel> out;
+  const std::int64_t nb = s.block_count();
+  for (std::int64_t b = 0; b < nb; ++b) {
+    int bc[3];
+    s.block_of(b, bc);
+    for (int k = 0; k < kernels::kOccBlockVoxels; ++k) {
+      const float l = s.log_odds[b * kernels::kOccBlockVoxels + k];
+      if (std::isnan(l)) continue;
+      const Eigen::Vector3i key((bc[0] << 3) + (k >> 6), (bc[1] << 3) + ((k >> 3) & 7),
+                                (bc[2] << 3) + (k & 7));
+      out.push_back({key, l});
+    }
+  }
+  std::sort(out.begin(), out.end(), [](const OccupancyVoxel& a, const OccupancyVoxel& b) {
+    return std::tie(a.key[0], a.key[1], a.key[2]) < std::tie(b.key[0], b.key[1], b.key[2]);
+  });
+  return out;
+}
+
+std::int64_t OccupancyMap::count(VoxelState st) const {
+  std::int64_t n = 0;
+  for (float l : impl_->store.log_odds) n += impl_->state_of(l) == st;
+  return n;
+}
+
+std::uint64_t OccupancyMap::memory_bytes() const {
+  const cpu::OccupancyStore& s = impl_->store;
+  return s.log_odds.capacity() * sizeof(float) + s.marks.capacity() * sizeof(std::uint16_t) +
+         (s.dense ? 0
+                  : s.table.bytes() + s.block_keys.capacity() * 8 + s.block_coords.capacity() * 4);
+}
+
+std::int64_t OccupancyMap::block_count() const { return impl_->store.block_count(); }
+void OccupancyMap::clear() { impl_->store.clear(); }
+const OccupancyMapConfig& OccupancyMap::config() const { return impl_->cfg; }
+Device OccupancyMap::device() const { return impl_->device; }
+float OccupancyMap::log_odds_hit() const { return impl_->store.model.hit; }
+float OccupancyMap::log_odds_miss() const { return impl_->store.model.miss; }
+float OccupancyMap::log_odds_min() const { return impl_->store.model.lmin; }
+float OccupancyMap::log_odds_max() const { return impl_->store.model.lmax; }
+float OccupancyMap::log_odds_occupied() const { return impl_->store.occupied_log_odds; }
+
+bool OccupancyMap::octomap_export_available() noexcept {
+#ifdef PILEKIT_WITH_OCTOMAP
+  return true;
+#else
+  return false;
+#endif
+}
+
+void OccupancyMap::save_octomap_bt(const std::string& path) const {
+#ifndef PILEKIT_WITH_OCTOMAP
+  (void)path;
+  fail(ErrorCode::kUnsupported,
+       "save_octomap_bt: pilekit was built without liboctomap (install liboctomap-dev and "
+       "re-configure)");
+#else
+  const OccupancyMapConfig& c = impl_->cfg;
+  for (int a = 0; a < 3; ++a) {
+    const double r = c.origin[a] / c.voxel_size;
+    if (std::abs(r - std::round(r)) > 1e-6)
+      fail(ErrorCode::kInvalidArgument,
+           "save_octomap_bt: config.origin must be a multiple of config.voxel_size on every axis "
+           "so that voxels coincide with OctoMap cells");
+  }
+  if (path.empty()) fail(ErrorCode::kInvalidArgument, "save_octomap_bt: path is empty");
+  const std::vector<OccupancyVoxel> vox = observed_voxels();
+  octomap::OcTree tree(c.voxel_size);
+  tree.setOccupancyThres(c.model.occupied_threshold);
+  tree.setProbHit(c.model.prob_hit);
+  tree.setProbMiss(c.model.prob_miss);
+  tree.setClampingThresMin(c.model.clamp_min);
+  tree.setClampingThresMax(c.model.clamp_max);
+  for (const OccupancyVoxel& v : vox) {
+    const Eigen::Vector3d p = center_of(v.key);
+    octomap::OcTreeKey key;
+    if (!tree.coordToKeyChecked(octomap::point3d(static_cast<float>(p[0]), static_cast<float>(p[1]),
+                                                 static_cast<float>(p[2])),
+                                key))
+      fail(ErrorCode::kInvalidArgument,
+           "save_octomap_bt: voxel " + str(v.key.transpose()) + " lies outside OctoMap's range");
+    tree.setNodeValue(key, v.log_odds, true);
+  }
+  tree.updateInnerOccupancy();
+  const std::string tmp = path + ".tmp";
+  if (!tree.writeBinary(tmp)) {
+    std::remove(tmp.c_str());
+    fail(ErrorCode::kIoError, "save_octomap_bt: cannot write " + tmp);
+  }
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
+    std::remove(tmp.c_str());
+    fail(ErrorCode::kIoError, "save_octomap_bt: cannot rename " + tmp + " to " + path);
+  }
+#endif
+}
+
+}  // namespace pilekit

@@ -1,0 +1,170 @@
+#include "backends/cpu/instance_cpu.hpp"
+
+#include <algorithm>
+#include <cmath>
+
+#include "backends/cpu/parallel_for.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+namespace {
+
+/// Clips the segment a -> b (voxel units) to the box [lo, hi]; false when it misses the box.
+bool clip_segment(const float a[3], const float b[3], const float lo[3], const float hi[3],
+                  float ca[3], float cb[3]) {
+  float t0 = 0.0f, t1 = 1.0f;
+  for (int k = 0; k < 3; ++k) {
+    const float d = b[k] - a[k];
+    if (d == 0.0f) {
+      if (a[k] < lo[k] || a[k] > hi[k]) return false;
+      continue;
+    }
+    float ta = (lo[k] - a[k]) / d, tb = (hi[k] - a[k]) / d;
+    if (ta > tb) std::swap(ta, tb);
+    t0 = std::max(t0, ta);
+    t1 = std::min(t1, tb);
+    if (t0 > t1) return false;
+  }
+  for (int k = 0; k < 3; ++k) {
+    ca[k] = a[k] + (b[k] - a[k]) * t0;
+    cb[k] = a[k] + (b[k] - a[k]) * t1;
+  }
+  return true;
+}
+
+}  // namespace
+
+void render_instance_mask(const OccupancyStore& s, const float* depth_m, const FrameCamera& cam,
+                          int stride, float depth_factor, float invalid_range, std::uint8_t* out) {
+  const std::int64_t nb = s.block_count();
+  if (nb == 0) return;
+  // Box of the allocated blocks (voxel units), a conservative bound of the occupied voxels.
+  int lo[3] = {1 << 30, 1 << 30, 1 << 30}, hi[3] = {-(1 << 30), -(1 << 30), -(1 << 30)};
+  for (std::int64_t b = 0; b < nb; ++b) {
+    int bc[3];
+    s.block_of(b, bc);
+    for (int k = 0; k < 3; ++k) {
+      lo[k] = std::min(lo[k], bc[k] << kernels::kOccBlockShift);
+      hi[k] = std::max(hi[k], (bc[k] + 1) << kernels::kOccBlockShift);
+    }
+  }
+  const float flo[3] = {float(lo[0]), float(lo[1]), float(lo[2])};
+  const float fhi[3] = {float(hi[0]), float(hi[1]), float(hi[2])};
+  // Pixel box of the projected corners (the whole image when a corner is behind the camera).
+  int u0 = 0, u1 = cam.cols - 1, v0 = 0, v1 = cam.rows - 1;
+  {
+    float umin = 1e30f, umax = -1e30f, vmin = 1e30f, vmax = -1e30f;
+    bool behind = false;
+    for (int c = 0; c < 8; ++c) {
+      float p[3];
+      for (int k = 0; k < 3; ++k)
+        p[k] = s.origin[k] + float((c >> k) & 1 ? hi[k] : lo[k]) * s.voxel - cam.t_wc[k];
+      float pc[3];
+      for (int k = 0; k < 3; ++k)  // R^T (p - t)
+        pc[k] = cam.r_wc[k] * p[0] + cam.r_wc[3 + k] * p[1] + cam.r_wc[6 + k] * p[2];
+      if (!(pc[2] > 1e-4f)) {
+        behind = true;
+        break;
+      }
+      const float u = cam.fx * pc[0] / pc[2] + cam.cx, v = cam.fy * pc[1] / pc[2] + cam.cy;
+      umin = std::min(umin, u);
+      umax = std::max(umax, u);
+      vmin = std::min(vmin, v);
+      vmax = std::max(vmax, v);
+    }
+    if (!behind) {
+      if (umax < -1.0f || vmax < -1.0f || umin > float(cam.cols) || vmin > float(cam.rows)) return;
+      u0 = std::max(0, int(std::floor(umin)) - 1);
+      u1 = std::min(cam.cols - 1, int(std::ceil(umax)) + 1);
+      v0 = std::max(0, int(std::floor(vmin)) - 1);
+      v1 = std::min(cam.rows - 1, int(std::ceil(vmax)) + 1);
+    }
+  }
+  v0 = (v0 + stride - 1) / stride * stride;
+  u0 = (u0 + stride - 1) / stride * stride;
+  if (v0 > v1 || u0 > u1) return;
+  float q0[3];
+  for (int k = 0; k < 3; ++k) q0[k] = kernels::occ_to_grid(cam.t_wc[k], s.origin[k], s.inv_voxel);
+  const float occ = s.occupied_log_odds;
+  const std::int64_t nrows = (v1 - v0) / stride + 1;
+  parallel_for(
+      nrows,
+      [&](std::int64_t ri) {
+        const int v = v0 + static_cast<int>(ri) * stride;
+        for (int u = u0; u <= u1; u += stride) {
+          const float d = depth_m[static_cast<std::int64_t>(v) * cam.cols + u];
+          const float z = d > 0.0f ? d * depth_factor : invalid_range;
+          float p[3];
+          kernels::occ_backproject(float(u), float(v), z, cam.fx, cam.fy, cam.cx, cam.cy, cam.r_wc,
+                                   cam.t_wc, p);
+          float q1[3];
+          for (int k = 0; k < 3; ++k) q1[k] = kernels::occ_to_grid(p[k], s.origin[k], s.inv_voxel);
+          float a[3], b[3];
+          if (!clip_segment(q0, q1, flo, fhi, a, b)) continue;
+          kernels::OccDda dda;
+          dda.init(a, b);
+          int key[3];
+          bool found = false;
+          while (!found && dda.next(key)) {
+            const std::int64_t i = s.voxel_index(key);
+            found = i >= 0 && s.log_odds[i] > occ;  // NaN compares false
+          }
+          if (!found) {
+            const int e[3] = {kernels::occ_floor(b[0]), kernels::occ_floor(b[1]),
+                              kernels::occ_floor(b[2])};
+            const std::int64_t i = s.voxel_index(e);
+            found = i >= 0 && s.log_odds[i] > occ;
+          }
+          if (found) out[static_cast<std::int64_t>(v) * cam.cols + u] = 1;
+        }
+      },
+      1);
+}
+
+void sample_surrounding(const std::vector<SurroundingSource>& sources, const double origin[3],
+                        double pitch, int G, float other_log_odds, bool ground, double ground_z,
+                        float* self, float* other, float* free_ch, float* unknown) {
+  const std::int64_t n = static_cast<std::int64_t>(G) * G * G;
+  parallel_for(
+      n,
+      [&](std::int64_t c) {
+        const int ix = static_cast<int>(c / (std::int64_t(G) * G)),
+                  iy = static_cast<int>((c / G) % G), iz = static_cast<int>(c % G);
+        const double p[3] = {origin[0] + (ix + 0.5) * pitch, origin[1] + (iy + 0.5) * pitch,
+                             origin[2] + (iz + 0.5) * pitch};
+        float vs = 0, vo = 0, vf = 0;
+        bool seen = false;
+        for (const SurroundingSource& src : sources) {
+          const OccupancyStore& s = *src.store;
+          int k[3];
+          for (int a = 0; a < 3; ++a)
+            k[a] = kernels::occ_floor(
+                kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel));
+          const std::int64_t i = s.voxel_index(k);
+          const float l = i < 0 ? NAN : s.log_odds[i];
+          if (std::isnan(l)) continue;
+          seen = true;
+          if (src.role == 0) {
+            if (l > s.occupied_log_odds) vs = 1.0f;
+          } else if (src.role == 1) {
+            if (l >= other_log_odds) vo = 1.0f;
+          } else {
+            vf = static_cast<float>(1.0 - 1.0 / (1.0 + std::exp(-static_cast<double>(l))));
+          }
+        }
+        float vu = seen ? 0.0f : 1.0f;
+        if (ground && p[2] < ground_z) {
+          vf = 1.0f;
+          vu = 0.0f;
+        }
+        self[c] = vs;
+        other[c] = vo;
+        free_ch[c] = vf;
+        unknown[c] = vu;
+      },
+      256);
+}
+
+}  // namespace cpu
+}  // namespace pilekit

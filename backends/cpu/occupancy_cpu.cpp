@@ -1,0 +1,508 @@
+#include "backends/cpu/occupancy_cpu.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "backends/cpu/parallel_for.hpp"
+#include "pilekit/error.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+namespace {
+
+using kernels::kOccBlockShift;
+using kernels::kOccBlockVoxels;
+
+constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
+
+int chunk_count(std::int64_t n) {
+  // Fixed chunking: per-chunk lists are independent of the thread count.
+  return static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(64, n / 512)));
+}
+
+/// Marks voxel storage index v in update epoch e: returns true when this call changed the mark
+/// to `want` (the first touch in this update), false when the voxel is already a hit or a miss.
+/// Concurrent callers on one voxel: exactly one wins.
+inline bool claim(std::uint16_t* marks, std::int64_t v, std::uint16_t hit, std::uint16_t want) {
+  std::uint16_t cur = __atomic_load_n(marks + v, __ATOMIC_RELAXED);
+  while (true) {
+    if (cur == hit || cur == want) return false;
+    if (__atomic_compare_exchange_n(marks + v, &cur, want, false, __ATOMIC_RELAXED,
+                                    __ATOMIC_RELAXED))
+      return true;
+  }
+}
+
+/// Caches the last block looked up by one ray.
+struct BlockCursor {
+  const OccupancyStore* s;
+  int bx = 1 << 30, by = 0, bz = 0;
+  std::int64_t base = -1;
+  /// Storage index of voxel k, or -1 (no block).
+  std::int64_t index(const int k[3]) {
+    const int x = k[0] >> kOccBlockShift, y = k[1] >> kOccBlockShift, z = k[2] >> kOccBlockShift;
+    if (x != bx || y != by || z != bz) {
+      bx = x;
+      by = y;
+      bz = z;
+      const std::int64_t b = s->block_index(x, y, z);
+      base = b < 0 ? -1 : b * kOccBlockVoxels;
+    }
+    return base < 0 ? -1 : base + kernels::occ_voxel_offset(k[0], k[1], k[2]);
+  }
+};
+
+void next_epoch(OccupancyStore& s) {
+  if (s.epoch >= 32766) {
+    std::fill(s.marks.begin(), s.marks.end(), std::uint16_t{0});
+    s.epoch = 0;
+  }
+  ++s.epoch;
+}
+
+/// Grid coordinates of point i; false when non-finite or out of the key range.
+inline bool grid_point(const OccupancyStore& s, const float* p, float q[3]) {
+  for (int a = 0; a < 3; ++a) {
+    q[a] = kernels::occ_to_grid(p[a], s.origin[a], s.inv_voxel);
+    if (!kernels::occ_in_key_range(q[a])) return false;  // also false for NaN
+  }
+  return true;
+}
+
+/// Allocates the given (unique, new) block keys in a sparse store, or throws kResourceLimit and
+/// leaves the store as it was.
+void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
+                     const std::vector<std::int32_t>& coords) {
+  if (keys.empty()) return;
+  const std::uint64_t total = static_cast<std::uint64_t>(s.block_count()) + keys.size();
+  if (total > s.cap_blocks)
+    throw Error(ErrorCode::kResourceLimit,
+                "occupancy map: this update needs " + std::to_string(total) +
+                    " blocks, more than memory_cap_bytes allows (" + std::to_string(s.cap_blocks) +
+                    " blocks); map unchanged");
+  std::int64_t b = s.block_count();
+  s.log_odds.resize(total * kOccBlockVoxels, kNan);
+  s.marks.resize(total * kOccBlockVoxels, std::uint16_t{0});
+  for (std::size_t i = 0; i < keys.size(); ++i, ++b) {
+    s.table.insert(keys[i], static_cast<std::int32_t>(b));
+    s.block_keys.push_back(keys[i]);
+    s.block_coords.insert(s.block_coords.end(), coords.begin() + 3 * i, coords.begin() + 3 * i + 3);
+  }
+}
+
+/// Per-chunk block collection with a small direct-mapped cache against repeats.
+struct BlockCollector {
+  std::vector<std::uint64_t> keys;
+  std::vector<std::int32_t> coords;
+  std::uint64_t cache[256];
+  BlockCollector() { std::fill(cache, cache + 256, ~std::uint64_t{0}); }
+  void add(const OccupancyStore& s, int bx, int by, int bz) {
+    const std::uint64_t key = kernels::occ_pack_block(bx, by, bz);
+    const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 56;
+    if (cache[slot] == key) return;
+    cache[slot] = key;
+    if (s.table.find(key) >= 0) return;
+    keys.push_back(key);
+    coords.push_back(bx);
+    coords.push_back(by);
+    coords.push_back(bz);
+  }
+};
+
+/// Merges chunk collections into unique new keys (first-seen order over chunks).
+void merge_new_blocks(const OccupancyStore& s, std::vector<BlockCollector>& parts,
+                      std::vector<std::uint64_t>& keys, std::vector<std::int32_t>& coords) {
+  BlockTable seen;
+  for (BlockCollector& p : parts)
+    for (std::size_t i = 0; i < p.keys.size(); ++i)
+      if (seen.insert(p.keys[i], 0)) {
+        keys.push_back(p.keys[i]);
+        coords.insert(coords.end(), p.coords.begin() + 3 * i, p.coords.begin() + 3 * i + 3);
+      }
+}
+
+/// Sparse only: allocates every block a segment list reaches (coarse DDA over blocks), so that
+/// the fine pass finds its blocks; voxels it still misses (float edge cases) go to an overflow
+/// list handled serially.
+void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
+                       const std::vector<float>& q1, const std::vector<std::uint8_t>& hit,
+                       std::int64_t n, bool hits_only = false) {
+  const int chunks = chunk_count(n);
+  std::vector<BlockCollector> parts(chunks);
+  const float inv_edge = 1.0f / static_cast<float>(kernels::kOccBlockEdge);
+  const float* o = q0.data();
+  parallel_chunks(n, chunks, [&](int c, std::int64_t b, std::int64_t e) {
+    BlockCollector& col = parts[c];
+    const float c0[3] = {o[0] * inv_edge, o[1] * inv_edge, o[2] * inv_edge};
+    if (!hits_only)
+      col.add(s, kernels::occ_floor(c0[0]), kernels::occ_floor(c0[1]), kernels::occ_floor(c0[2]));
+    for (std::int64_t i = b; i < e; ++i) {
+      const float* p = &q1[3 * i];
+      const float c1[3] = {p[0] * inv_edge, p[1] * inv_edge, p[2] * inv_edge};
+      col.add(s, kernels::occ_floor(c1[0]), kernels::occ_floor(c1[1]), kernels::occ_floor(c1[2]));
+      if (hits_only) continue;
+      kernels::OccDda dda;
+      dda.init(c0, c1);
+      int k[3];
+      while (dda.next(k)) col.add(s, k[0], k[1], k[2]);
+    }
+  });
+  std::vector<std::uint64_t> keys;
+  std::vector<std::int32_t> coords;
+  merge_new_blocks(s, parts, keys, coords);
+  allocate_blocks(s, keys, coords);
+}
+
+OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std::int64_t>>& hits,
+                                 std::vector<std::vector<std::int64_t>>& misses) {
+  OccupancyUpdateStats st;
+  float* L = s.log_odds.data();
+  const kernels::OccModel m = s.model;
+  const int parts = static_cast<int>(hits.size());
+  parallel_for(
+      parts,
+      [&](std::int64_t c) {
+        for (std::int64_t v : hits[c]) L[v] = kernels::occ_update(L[v], m.hit, m.lmin, m.lmax);
+        for (std::int64_t v : misses[c]) L[v] = kernels::occ_update(L[v], m.miss, m.lmin, m.lmax);
+      },
+      1);
+  for (int c = 0; c < parts; ++c) {
+    st.hit_voxels += static_cast<std::int64_t>(hits[c].size());
+    st.miss_voxels += static_cast<std::int64_t>(misses[c].size());
+  }
+  return st;
+}
+
+}  // namespace
+
+void OccupancyStore::block_of(std::int64_t b, int out[3]) const {
+  if (dense) {
+    out[2] = static_cast<int>(b % nb[2]);
+    out[1] = static_cast<int>((b / nb[2]) % nb[1]);
+    out[0] = static_cast<int>(b / (static_cast<std::int64_t>(nb[1]) * nb[2]));
+  } else {
+    out[0] = block_coords[3 * b];
+    out[1] = block_coords[3 * b + 1];
+    out[2] = block_coords[3 * b + 2];
+  }
+}
+
+void OccupancyStore::reset_dense(int nbx, int nby, int nbz) {
+  dense = true;
+  nb[0] = nbx;
+  nb[1] = nby;
+  nb[2] = nbz;
+  const std::size_t n = static_cast<std::size_t>(nbx) * nby * nbz * kOccBlockVoxels;
+  log_odds.assign(n, kNan);
+  marks.assign(n, 0);
+  epoch = 0;
+}
+
+void OccupancyStore::clear() {
+  if (dense) {
+    std::fill(log_odds.begin(), log_odds.end(), kNan);
+    std::fill(marks.begin(), marks.end(), std::uint16_t{0});
+  } else {
+    log_odds.clear();
+    marks.clear();
+    log_odds.shrink_to_fit();
+    marks.shrink_to_fit();
+    table.clear();
+    block_keys.clear();
+    block_coords.clear();
+  }
+  epoch = 0;
+}
+
+OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts, std::int64_t n,
+                                             std::int64_t stride, const float origin_W[3],
+                                             float max_range, bool discretize,
+                                             const std::uint8_t* end_free, bool hits_only) {
+  OccupancyUpdateStats stats;
+  float o[3];
+  if (!grid_point(s, origin_W, o) || n <= 0) return stats;
+  const float max_vox = max_range > 0 ? max_range * s.inv_voxel : -1.0f;
+
+  // 1. Segment ends in voxel units (parallel), and the hit flag after the max-range rule.
+  std::vector<float> qp;
+  std::vector<std::uint8_t> efree;
+  std::int64_t m = 0;
+  if (discretize) {
+    // OctoMap's discretize: one ray per distinct end voxel, to that voxel's centre.
+    BlockTable seen;
+    qp.reserve(3 * 4096);
+    for (std::int64_t i = 0; i < n; ++i) {
+      float q[3];
+      if (!grid_point(s, pts + i * stride, q)) continue;
+      const int k[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                        kernels::occ_floor(q[2])};
+      const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
+      if (!seen.insert(key, 0)) continue;
+      for (int a = 0; a < 3; ++a) qp.push_back(static_cast<float>(k[a]) + 0.5f);
+      ++m;
+    }
+  } else {
+    qp.resize(3 * n);
+    std::vector<std::uint8_t> ok(n);
+    parallel_for(n, [&](std::int64_t i) { ok[i] = grid_point(s, pts + i * stride, &qp[3 * i]); });
+    if (end_free) efree.resize(n);
+    for (std::int64_t i = 0; i < n; ++i)
+      if (ok[i]) {
+        if (m != i) std::memcpy(&qp[3 * m], &qp[3 * i], 3 * sizeof(float));
+        if (end_free) efree[m] = end_free[i];
+        ++m;
+      }
+    qp.resize(3 * m);
+  }
+  stats.rays = m;
+  if (m == 0) return stats;
+  std::vector<float> q1(3 * m);
+  std::vector<std::uint8_t> hit(m);
+  // hit[i]: 1 = end voxel is a hit, 2 = end voxel is a miss (instance end point in the
+  // background), 0 = no end voxel (beyond max range).
+  parallel_for(m, [&](std::int64_t i) {
+    const bool in_range = kernels::occ_ray_end(o, &qp[3 * i], max_vox, &q1[3 * i]);
+    hit[i] = !in_range ? 0 : (!efree.empty() && efree[i] ? 2 : 1);
+  });
+
+  // 2. Sparse: allocate the blocks the segments reach (refused as a whole past the cap).
+  const std::int64_t blocks_before = s.block_count();
+  std::vector<float> q0v(o, o + 3);
+  if (!s.dense) allocate_for_rays(s, q0v, q1, hit, m, hits_only);
+
+  next_epoch(s);
+  const std::uint16_t hit_mark = static_cast<std::uint16_t>(2 * s.epoch);
+  const std::uint16_t miss_mark = static_cast<std::uint16_t>(2 * s.epoch + 1);
+  std::uint16_t* marks = s.marks.data();
+
+  // 3. Hits first (so that a voxel both hit and passed keeps the hit only), then the rays.
+  const int chunks = chunk_count(m);
+  std::vector<std::vector<std::int64_t>> hits(chunks), misses(chunks), overflow(chunks);
+  parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
+    BlockCursor cur{&s};
+    for (std::int64_t i = b; i < e; ++i) {
+      if (hit[i] != 1) continue;
+      const float* q = &q1[3 * i];
+      const int k[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                        kernels::occ_floor(q[2])};
+      const std::int64_t v = cur.index(k);
+      if (v >= 0 && claim(marks, v, hit_mark, hit_mark)) hits[c].push_back(v);
+    }
+  });
+  if (!hits_only)
+    parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
+      BlockCursor cur{&s};
+      std::vector<std::int64_t>& out = misses[c];
+      for (std::int64_t i = b; i < e; ++i) {
+        if (hit[i] == 2) {
+          const float* q = &q1[3 * i];
+          const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                             kernels::occ_floor(q[2])};
+          const std::int64_t v = cur.index(ke);
+          if (v >= 0 && claim(marks, v, hit_mark, miss_mark)) out.push_back(v);
+        }
+        kernels::OccDda dda;
+        dda.init(o, &q1[3 * i]);
+        int k[3];
+        while (dda.next(k)) {
+          const std::int64_t v = cur.index(k);
+          if (v < 0) {
+            if (!s.dense) {
+              overflow[c].push_back(k[0]);
+              overflow[c].push_back(k[1]);
+              overflow[c].push_back(k[2]);
+            }
+            continue;
+          }
+          if (claim(marks, v, hit_mark, miss_mark)) out.push_back(v);
+        }
+      }
+    });
+
+  // 4. Sparse overflow (voxels of blocks the coarse pass did not reach): serial.
+  if (!s.dense) {
+    std::vector<BlockCollector> col(1);
+    for (auto& ov : overflow)
+      for (std::size_t j = 0; j < ov.size(); j += 3)
+        col[0].add(s, static_cast<int>(ov[j]) >> kOccBlockShift,
+                   static_cast<int>(ov[j + 1]) >> kOccBlockShift,
+                   static_cast<int>(ov[j + 2]) >> kOccBlockShift);
+    std::vector<std::uint64_t> keys;
+    std::vector<std::int32_t> coords;
+    merge_new_blocks(s, col, keys, coords);
+    try {
+      allocate_blocks(s, keys, coords);
+    } catch (const Error&) {
+      // Roll back this update's blocks; marks are scratch and the epoch moves on.
+      s.log_odds.resize(blocks_before * kOccBlockVoxels);
+      s.marks.resize(blocks_before * kOccBlockVoxels);
+      s.block_keys.resize(blocks_before);
+      s.block_coords.resize(3 * blocks_before);
+      s.table.clear();
+      for (std::int64_t b = 0; b < blocks_before; ++b)
+        s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+      throw;
+    }
+    marks = s.marks.data();
+    for (auto& ov : overflow)
+      for (std::size_t j = 0; j < ov.size(); j += 3) {
+        const int k[3] = {static_cast<int>(ov[j]), static_cast<int>(ov[j + 1]),
+                          static_cast<int>(ov[j + 2])};
+        const std::int64_t v = s.voxel_index(k);
+        if (v >= 0 && claim(marks, v, hit_mark, miss_mark)) misses[0].push_back(v);
+      }
+  }
+
+  // 5. One update per distinct voxel.
+  OccupancyUpdateStats applied = apply_lists(s, hits, misses);
+  stats.hit_voxels = applied.hit_voxels;
+  stats.miss_voxels = applied.miss_voxels;
+  stats.new_blocks = s.block_count() - blocks_before;
+  return stats;
+}
+
+OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_m, int rows,
+                                          int cols, float fx, float fy, float cx, float cy,
+                                          const float r_wc[9], const float t_wc[3], float band,
+                                          float max_range, int pixel_stride) {
+  OccupancyUpdateStats stats;
+  const std::int64_t blocks_before = s.block_count();
+  if (!s.dense) {
+    // The blocks the rays of the (strided) pixels reach, up to the measured depth + band.
+    std::vector<float> pts;
+    for (int v = 0; v < rows; v += pixel_stride)
+      for (int u = 0; u < cols; u += pixel_stride) {
+        float d = depth_m[static_cast<std::int64_t>(v) * cols + u];
+        if (!(d > 0.0f)) continue;
+        if (max_range > 0.0f && d > max_range) d = max_range;
+        d += band;
+        float p[3];
+        kernels::occ_backproject(static_cast<float>(u), static_cast<float>(v), d, fx, fy, cx, cy,
+                                 r_wc, t_wc, p);
+        pts.insert(pts.end(), p, p + 3);
+      }
+    const std::int64_t n = static_cast<std::int64_t>(pts.size() / 3);
+    std::vector<float> q1(pts.size());
+    std::vector<std::uint8_t> hit(n, 1);
+    float o[3];
+    if (!grid_point(s, t_wc, o)) return stats;
+    std::int64_t m = 0;
+    for (std::int64_t i = 0; i < n; ++i)
+      if (grid_point(s, &pts[3 * i], &q1[3 * m])) ++m;
+    q1.resize(3 * m);
+    std::vector<float> q0v(o, o + 3);
+    allocate_for_rays(s, q0v, q1, hit, m);
+  }
+  // T_C_W from T_W_C.
+  float rcw[9], tcw[3];
+  for (int a = 0; a < 3; ++a)
+    for (int b = 0; b < 3; ++b) rcw[3 * a + b] = r_wc[3 * b + a];
+  for (int a = 0; a < 3; ++a)
+    tcw[a] = -(rcw[3 * a] * t_wc[0] + (rcw[3 * a + 1] * t_wc[1] + rcw[3 * a + 2] * t_wc[2]));
+  const std::int64_t nb = s.block_count();
+  float* L = s.log_odds.data();
+  const kernels::OccModel m = s.model;
+  auto depth_at = [&](int r, int c) { return depth_m[static_cast<std::int64_t>(r) * cols + c]; };
+  const int chunks = static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(256, nb)));
+  std::vector<std::int64_t> nh(chunks, 0), nm(chunks, 0);
+  parallel_chunks(nb, chunks, [&](int ch, std::int64_t b0, std::int64_t b1) {
+    for (std::int64_t b = b0; b < b1; ++b) {
+      int bc[3];
+      s.block_of(b, bc);
+      for (int k = 0; k < kOccBlockVoxels; ++k) {
+        const int ix = (bc[0] << kOccBlockShift) + (k >> (2 * kOccBlockShift));
+        const int iy = (bc[1] << kOccBlockShift) + ((k >> kOccBlockShift) & 7);
+        const int iz = (bc[2] << kOccBlockShift) + (k & 7);
+        const float c[3] = {s.origin[0] + (static_cast<float>(ix) + 0.5f) * s.voxel,
+                            s.origin[1] + (static_cast<float>(iy) + 0.5f) * s.voxel,
+                            s.origin[2] + (static_cast<float>(iz) + 0.5f) * s.voxel};
+        const int r = kernels::occ_projective(c, rcw, tcw, fx, fy, cx, cy, rows, cols, band,
+                                              max_range, depth_at);
+        float* l = L + b * kOccBlockVoxels + k;
+        if (r == kernels::kOccHit) {
+          *l = kernels::occ_update(*l, m.hit, m.lmin, m.lmax);
+          ++nh[ch];
+        } else if (r == kernels::kOccMiss) {
+          *l = kernels::occ_update(*l, m.miss, m.lmin, m.lmax);
+          ++nm[ch];
+        }
+      }
+    }
+  });
+  for (int c = 0; c < chunks; ++c) {
+    stats.hit_voxels += nh[c];
+    stats.miss_voxels += nm[c];
+  }
+  stats.new_blocks = s.block_count() - blocks_before;
+  return stats;
+}
+
+std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n) {
+  if (s.dense) return 0;
+  BlockTable seen;
+  std::int64_t count = 0;
+  for (std::int64_t i = 0; i < n; ++i) {
+    float q[3];
+    if (!grid_point(s, pts + 3 * i, q)) continue;
+    const int b[3] = {kernels::occ_floor(q[0]) >> kOccBlockShift,
+                      kernels::occ_floor(q[1]) >> kOccBlockShift,
+                      kernels::occ_floor(q[2]) >> kOccBlockShift};
+    if (s.block_index(b[0], b[1], b[2]) >= 0) continue;
+    count += seen.insert(kernels::occ_pack_block(b[0], b[1], b[2]), 0);
+  }
+  return count;
+}
+
+std::vector<float> depth_to_metres(const DepthImage& depth) {
+  const int rows = static_cast<int>(depth.rows()), cols = static_cast<int>(depth.cols());
+  std::vector<float> out(static_cast<std::size_t>(rows) * cols);
+  const float scale = static_cast<float>(depth.depth_scale);
+  parallel_for(
+      rows,
+      [&](std::int64_t v) {
+        for (int u = 0; u < cols; ++u) {
+          float d;
+          if (!depth.u16.empty()) {
+            const std::uint16_t r =
+                depth.u16.data[v * depth.u16.strides[0] + u * depth.u16.strides[1]];
+            d = (r == 0 || r == 65535) ? 0.0f : static_cast<float>(r) * scale;
+          } else {
+            d = depth.f32.data[v * depth.f32.strides[0] + u * depth.f32.strides[1]];
+            if (!std::isfinite(d) || !(d > 0.0f)) d = 0.0f;
+          }
+          out[static_cast<std::size_t>(v) * cols + u] = d;
+        }
+      },
+      8);
+  return out;
+}
+
+std::vector<float> depth_to_points(const DepthImage& depth, const CameraIntrinsics& K,
+                                   const Transform& T_W_C, int stride) {
+  const std::vector<float> d = depth_to_metres(depth);
+  const int rows = static_cast<int>(depth.rows()), cols = static_cast<int>(depth.cols());
+  float r[9], t[3];
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) r[3 * a + b] = static_cast<float>(T_W_C.linear()(a, b));
+    t[a] = static_cast<float>(T_W_C.translation()(a));
+  }
+  const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
+              cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
+  std::vector<float> pts;
+  pts.reserve(3 * static_cast<std::size_t>((rows / stride + 1) * (cols / stride + 1)));
+  for (int v = 0; v < rows; v += stride)
+    for (int u = 0; u < cols; u += stride) {
+      const float z = d[static_cast<std::size_t>(v) * cols + u];
+      if (!(z > 0.0f)) continue;
+      float p[3];
+      kernels::occ_backproject(static_cast<float>(u), static_cast<float>(v), z, fx, fy, cx, cy, r,
+                               t, p);
+      pts.insert(pts.end(), p, p + 3);
+    }
+  return pts;
+}
+
+}  // namespace cpu
+}  // namespace pilekit

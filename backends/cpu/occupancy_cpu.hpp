@@ -1,0 +1,145 @@
+#pragma once
+// CPU backend of the occupancy map: the voxel store (dense box or hashed 8^3 blocks) and the
+// update loops. Arguments are validated by api/src before these run.
+
+#include <algorithm>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+#include "kernels/occupancy.hpp"
+#include "pilekit/occupancy.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+/// Open-addressing hash table block key -> block index (linear probing, power-of-two capacity).
+/// Inserted serially; looked up concurrently.
+class BlockTable {
+ public:
+  static constexpr std::uint64_t kEmpty = ~std::uint64_t{0};
+  BlockTable() { rehash(1024); }
+  std::int64_t find(std::uint64_t key) const {
+    std::uint64_t h = hash(key) & mask_;
+    while (true) {
+      const std::uint64_t k = keys_[h];
+      if (k == key) return vals_[h];
+      if (k == kEmpty) return -1;
+      h = (h + 1) & mask_;
+    }
+  }
+  /// Inserts key -> val when absent; returns true when inserted.
+  bool insert(std::uint64_t key, std::int32_t val) {
+    if ((size_ + 1) * 2 > keys_.size()) rehash(keys_.size() * 2);
+    std::uint64_t h = hash(key) & mask_;
+    while (keys_[h] != kEmpty) {
+      if (keys_[h] == key) return false;
+      h = (h + 1) & mask_;
+    }
+    keys_[h] = key;
+    vals_[h] = val;
+    ++size_;
+    return true;
+  }
+  void clear() {
+    std::fill(keys_.begin(), keys_.end(), kEmpty);
+    size_ = 0;
+  }
+  std::size_t size() const { return size_; }
+  std::uint64_t bytes() const {
+    return keys_.size() * (sizeof(std::uint64_t) + sizeof(std::int32_t));
+  }
+
+ private:
+  static std::uint64_t hash(std::uint64_t k) {
+    k ^= k >> 31;
+    k *= 0x9E3779B97F4A7C15ull;
+    return k ^ (k >> 29);
+  }
+  void rehash(std::size_t cap) {
+    std::vector<std::uint64_t> ok;
+    std::vector<std::int32_t> ov;
+    ok.swap(keys_);
+    ov.swap(vals_);
+    keys_.assign(cap, kEmpty);
+    vals_.assign(cap, -1);
+    mask_ = cap - 1;
+    size_ = 0;
+    for (std::size_t i = 0; i < ok.size(); ++i)
+      if (ok[i] != kEmpty) insert(ok[i], ov[i]);
+  }
+  std::vector<std::uint64_t> keys_;
+  std::vector<std::int32_t> vals_;
+  std::uint64_t mask_ = 0;
+  std::size_t size_ = 0;
+};
+
+/// Voxel storage shared by both layouts: blocks of 512 voxels, block b's voxel k at b * 512 + k.
+struct OccupancyStore {
+  bool dense = false;
+  int nb[3] = {0, 0, 0};        // dense: blocks per axis
+  float origin[3] = {0, 0, 0};  // o [m]
+  float voxel = 0.02f, inv_voxel = 50.0f;
+  kernels::OccModel model{};
+  float occupied_log_odds = 0.0f;
+  std::vector<float> log_odds;       // NaN = unknown
+  std::vector<std::uint16_t> marks;  // per-update scratch: 2e = hit, 2e + 1 = miss in update e
+  std::uint16_t epoch = 0;
+  BlockTable table;                        // sparse: block key -> block index
+  std::vector<std::uint64_t> block_keys;   // sparse: key of each block
+  std::vector<std::int32_t> block_coords;  // sparse: bx, by, bz of each block
+  std::uint64_t cap_blocks = 0;            // most blocks the memory cap allows
+
+  std::int64_t block_count() const {
+    return static_cast<std::int64_t>(log_odds.size() / kernels::kOccBlockVoxels);
+  }
+  /// Block index of block coordinates, or -1 (outside the dense box / not allocated).
+  std::int64_t block_index(int bx, int by, int bz) const {
+    if (dense) {
+      if (bx < 0 || by < 0 || bz < 0 || bx >= nb[0] || by >= nb[1] || bz >= nb[2]) return -1;
+      return (static_cast<std::int64_t>(bx) * nb[1] + by) * nb[2] + bz;
+    }
+    return table.find(kernels::occ_pack_block(bx, by, bz));
+  }
+  /// Storage index of voxel key k, or -1.
+  std::int64_t voxel_index(const int k[3]) const {
+    const std::int64_t b =
+        block_index(k[0] >> kernels::kOccBlockShift, k[1] >> kernels::kOccBlockShift,
+                    k[2] >> kernels::kOccBlockShift);
+    return b < 0 ? -1 : b * kernels::kOccBlockVoxels + kernels::occ_voxel_offset(k[0], k[1], k[2]);
+  }
+  /// Block coordinates of block b.
+  void block_of(std::int64_t b, int out[3]) const;
+  void reset_dense(int nbx, int nby, int nbz);
+  void clear();
+};
+
+/// Ray-carving update from n points (xyz at pts + i * stride) seen from `origin_W`.
+/// max_range <= 0: unlimited. Throws kResourceLimit (store unchanged) when block-sparse growth
+/// would pass cap_blocks. end_free (optional, per point, not with discretize): the end voxel of
+/// point i is a miss instead of a hit (a hit from another point still wins). hits_only: no rays,
+/// only the end voxels are updated (instance grids).
+OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts, std::int64_t n,
+                                             std::int64_t stride, const float origin_W[3],
+                                             float max_range, bool discretize,
+                                             const std::uint8_t* end_free = nullptr,
+                                             bool hits_only = false);
+
+/// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
+std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n);
+
+/// Projective update of one float depth image (metres, <= 0 invalid; rows x cols contiguous).
+/// r_cw, t_cw: T_C_W (row-major rotation). Sparse stores first allocate the blocks the rays reach.
+OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_m, int rows,
+                                          int cols, float fx, float fy, float cx, float cy,
+                                          const float r_wc[9], const float t_wc[3], float band,
+                                          float max_range, int pixel_stride);
+
+/// World points (packed xyz) of the valid pixels of a depth image on every stride-th row/col.
+std::vector<float> depth_to_points(const DepthImage& depth, const CameraIntrinsics& K,
+                                   const Transform& T_W_C, int stride);
+/// Depth as float metres (<= 0 invalid), contiguous rows x cols.
+std::vector<float> depth_to_metres(const DepthImage& depth);
+
+}  // namespace cpu
+}  // namespace pilekit

@@ -1,0 +1,264 @@
+// Occupancy benchmarks on the first 7-Scenes redkitchen frame. Names <Kernel>/<case>/<impl>,
+// impl = pilekit_cpu | octomap, so bench/ratio_table.py prints the ratios. Both run in this
+// process on the same float points (every 2nd row and column of the frame: about 67k points) at
+// the same resolution; OctoMap is the Debian liboctomap (insertPointCloud, OpenMP as built).
+//
+//   Occupancy/insert_67k_2cm/*            fresh map per iteration (sparse blocks allocated inside)
+//   Occupancy/insert_67k_2cm_steady/*     into a map that already holds the frame (dense box for
+//                                         pilekit), the per-frame cost of a running map
+//   Occupancy/insert_67k_2cm_discretize/* one ray per distinct end voxel (OctoMap's discretize)
+//   Occupancy/projective_2cm/pilekit_cpu  the projective mode on the same frame (dense box)
+//   InstanceFusion/10_instances_1cm/*     InstanceMap::integrate of a frame with 10 masks (tracking
+//                                         + fusion) vs a single background occupancy update of
+//                                         the same pixels (impl single_occupancy_update)
+// Counters: rays, voxels updated, peak_rss_mb (the process's high-water mark after the run).
+
+#include <benchmark/benchmark.h>
+#include <sys/resource.h>
+
+#include <cstdio>
+
+#include "support/data.hpp"
+
+#ifdef PILEKIT_HAVE_OCTOMAP
+#include <octomap/OcTree.h>
+#endif
+
+using namespace pilekit;
+
+namespace {
+
+// Scenario constants: do not change, or results stop being comparable with bench/RESULTS.md.
+constexpr double kVoxel = 0.02;  // 2 cm, the OctoMap comparison
+constexpr int kStride = 2;       // every 2nd row/column: ~67k points of the 640 x 480 frame
+constexpr int kInstances = 10;
+constexpr double kInstanceVoxel = 0.01;  // MoreFusion's 1 cm
+
+struct Kitchen {
+  bool ok = false;
+  std::vector<testdata::RgbdFrame> frames;
+  CameraIntrinsics K;
+  std::vector<float> points;  // world xyz of the strided valid pixels of frame 0
+  Eigen::Vector3d origin;
+};
+
+const Kitchen& kitchen() {
+  static const Kitchen k = [] {
+    Kitchen k;
+    const std::string dir = testdata::sevenscenes_dir();
+    if (dir.empty()) return k;
+    k.frames = testdata::load_rgbd_folder(dir, 1);
+    k.K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
+    const auto& f = k.frames[0];
+    for (int v = 0; v < f.rows; v += kStride)
+      for (int u = 0; u < f.cols; u += kStride) {
+        const std::uint16_t d = f.depth[v * f.cols + u];
+        if (d == 0 || d == 65535) continue;
+        const double z = d * 0.001;
+        const Eigen::Vector3d p =
+            f.T_W_C * Eigen::Vector3d((u - k.K.cx) / k.K.fx * z, (v - k.K.cy) / k.K.fy * z, z);
+        for (int a = 0; a < 3; ++a) k.points.push_back(static_cast<float>(p[a]));
+      }
+    k.origin = f.T_W_C.translation();
+    k.ok = true;
+    return k;
+  }();
+  return k;
+}
+
+double peak_rss_mb() {
+  rusage r{};
+  getrusage(RUSAGE_SELF, &r);
+  return r.ru_maxrss / 1024.0;
+}
+
+OccupancyMapConfig sparse_config() {
+  OccupancyMapConfig c;
+  c.voxel_size = kVoxel;
+  return c;
+}
+
+OccupancyMapConfig dense_config() {
+  // A 6.4 x 6.4 x 6.4 m box around the kitchen frames (320^3 voxels of 2 cm, 196 MB).
+  OccupancyMapConfig c;
+  c.voxel_size = kVoxel;
+  c.storage = OccupancyStorage::kDense;
+  c.origin = Eigen::Vector3d(-3.2, -3.2, -2.0);
+  c.dense_dims = Eigen::Vector3i(320, 320, 320);
+  return c;
+}
+
+void counters(benchmark::State& st, const OccupancyUpdateStats& s) {
+  st.counters["rays"] = static_cast<double>(s.rays);
+  st.counters["voxels"] = static_cast<double>(s.hit_voxels + s.miss_voxels);
+  st.counters["threads"] = cpu_thread_count();
+  st.counters["peak_rss_mb"] = peak_rss_mb();
+}
+
+void BM_insert_pilekit(benchmark::State& st, bool steady, bool discretize) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  const PointsView<const float> pts = points_view(k.points.data(), k.points.size() / 3);
+  OccupancyUpdateOptions o;
+  o.discretize = discretize;
+  OccupancyUpdateStats s;
+  if (steady) {
+    OccupancyMap m(dense_config());
+    m.insert_points(pts, k.origin, o);
+    for (auto _ : st) s = m.insert_points(pts, k.origin, o);
+    st.counters["map_mb"] = m.memory_bytes() / 1048576.0;
+  } else {
+    for (auto _ : st) {
+      OccupancyMap m(sparse_config());
+      s = m.insert_points(pts, k.origin, o);
+      benchmark::DoNotOptimize(m.block_count());
+      st.counters["map_mb"] = m.memory_bytes() / 1048576.0;
+    }
+  }
+  counters(st, s);
+}
+
+#ifdef PILEKIT_HAVE_OCTOMAP
+void BM_insert_octomap(benchmark::State& st, bool steady, bool discretize) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  octomap::Pointcloud cloud;
+  for (std::size_t i = 0; i + 2 < k.points.size(); i += 3)
+    cloud.push_back(k.points[i], k.points[i + 1], k.points[i + 2]);
+  const octomap::point3d org(float(k.origin[0]), float(k.origin[1]), float(k.origin[2]));
+  if (steady) {
+    octomap::OcTree tree(kVoxel);
+    tree.insertPointCloud(cloud, org, -1, false, discretize);
+    for (auto _ : st) tree.insertPointCloud(cloud, org, -1, false, discretize);
+    st.counters["map_mb"] = tree.memoryUsage() / 1048576.0;
+  } else {
+    for (auto _ : st) {
+      octomap::OcTree tree(kVoxel);
+      tree.insertPointCloud(cloud, org, -1, false, discretize);
+      benchmark::DoNotOptimize(tree.size());
+      st.counters["map_mb"] = tree.memoryUsage() / 1048576.0;
+    }
+  }
+  st.counters["rays"] = static_cast<double>(cloud.size());
+  st.counters["peak_rss_mb"] = peak_rss_mb();
+}
+#endif
+
+void BM_projective(benchmark::State& st) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  OccupancyMap m(dense_config());
+  OccupancyUpdateOptions o;
+  o.mode = OccupancyUpdateMode::kProjective;
+  const auto& f = k.frames[0];
+  OccupancyUpdateStats s;
+  for (auto _ : st) s = m.insert_depth(DepthImage(f.view()), k.K, f.T_W_C, o);
+  counters(st, s);
+}
+
+// A synthetic labelled frame for instance fusion: the 7-Scenes frame's depth, with 10 masks cut
+// as a 5 x 2 grid of rectangles in the image (labels 1..10, 3 px uncertain borders).
+struct LabelledFrame {
+  std::vector<std::int32_t> labels;
+  std::vector<int> classes;
+};
+
+const LabelledFrame& labelled() {
+  static const LabelledFrame lf = [] {
+    LabelledFrame lf;
+    const auto& f = kitchen().frames[0];
+    lf.labels.assign(f.rows * f.cols, 0);
+    for (int l = 0; l < kInstances; ++l) {
+      const int c0 = 40 + (l % 5) * 115, r0 = 60 + (l / 5) * 200;
+      for (int r = r0; r < r0 + 150; ++r)
+        for (int c = c0; c < c0 + 90; ++c) {
+          const bool border = r < r0 + 3 || r >= r0 + 147 || c < c0 + 3 || c >= c0 + 87;
+          lf.labels[r * f.cols + c] = border ? -1 : l + 1;
+        }
+      lf.classes.push_back(l);
+    }
+    return lf;
+  }();
+  return lf;
+}
+
+InstanceMapConfig instance_config() {
+  InstanceMapConfig c;
+  c.background.voxel_size = kInstanceVoxel;
+  c.pixel_stride = kStride;
+  return c;
+}
+
+void BM_instance_fusion(benchmark::State& st) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  const auto& f = k.frames[0];
+  const LabelledFrame& lf = labelled();
+  InstanceFrame fr;
+  fr.depth = DepthImage(f.view());
+  fr.labels = image_view(lf.labels.data(), f.rows, f.cols);
+  fr.class_ids = lf.classes;
+  fr.intrinsics = k.K;
+  fr.T_W_C = f.T_W_C;
+  // Steady state: the map already holds the frame's 10 instances, so tracking renders them all.
+  InstanceMap map(instance_config());
+  map.integrate(fr);
+  InstanceFusionResult r;
+  for (auto _ : st) r = map.integrate(fr);
+  counters(st, r.background);
+  st.counters["instances"] = map.instance_count();
+}
+
+void BM_instance_single_update(benchmark::State& st) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  const auto& f = k.frames[0];
+  OccupancyMap m(instance_config().background);
+  OccupancyUpdateOptions o;
+  o.pixel_stride = kStride;
+  m.insert_depth(DepthImage(f.view()), k.K, f.T_W_C, o);
+  OccupancyUpdateStats s;
+  for (auto _ : st) s = m.insert_depth(DepthImage(f.view()), k.K, f.T_W_C, o);
+  counters(st, s);
+}
+
+}  // namespace
+
+BENCHMARK_CAPTURE(BM_insert_pilekit, fresh, false, false)
+    ->Name("Occupancy/insert_67k_2cm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_pilekit, steady, true, false)
+    ->Name("Occupancy/insert_67k_2cm_steady/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_pilekit, discretize, false, true)
+    ->Name("Occupancy/insert_67k_2cm_discretize/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+#ifdef PILEKIT_HAVE_OCTOMAP
+BENCHMARK_CAPTURE(BM_insert_octomap, fresh, false, false)
+    ->Name("Occupancy/insert_67k_2cm/octomap")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_octomap, steady, true, false)
+    ->Name("Occupancy/insert_67k_2cm_steady/octomap")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_octomap, discretize, false, true)
+    ->Name("Occupancy/insert_67k_2cm_discretize/octomap")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+#endif
+BENCHMARK(BM_projective)
+    ->Name("Occupancy/projective_2cm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK(BM_instance_fusion)
+    ->Name("InstanceFusion/10_instances_1cm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK(BM_instance_single_update)
+    ->Name("InstanceFusion/10_instances_1cm/single_occupancy_update")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();

@@ -1,0 +1,197 @@
+#pragma once
+// Per-voxel math of the occupancy map (KERNEL_SPEC sections 0 and 1), shared by the CPU backend,
+// the CUDA backend and the scalar reference: voxel keys, the log-odds update, the 3-D DDA of a
+// ray segment (Amanatides & Woo, with OctoMap's choice of axis on ties and its stopping rule) and
+// the projective per-voxel test. All float32, each operation rounded (no FMA contraction).
+
+#include <cmath>
+#include <cstdint>
+
+#include "kernels/pk_hd.hpp"
+
+namespace pilekit {
+namespace kernels {
+
+constexpr int kOccBlockShift = 3;                   // blocks of 8 x 8 x 8 voxels
+constexpr int kOccBlockEdge = 1 << kOccBlockShift;  // 8
+constexpr int kOccBlockVoxels = kOccBlockEdge * kOccBlockEdge * kOccBlockEdge;  // 512
+constexpr int kOccMaxKey = 1 << 20;  // |voxel key| limit: voxel and block keys pack in 21 bits
+constexpr float kOccBig = 3.0e38f;
+
+/// Log-odds sensor model: additive hit/miss terms and the clamping range.
+struct OccModel {
+  float hit, miss, lmin, lmax;
+};
+
+/// Adds `delta` to the stored log-odds `l` (NaN = never observed, read as 0) and clamps.
+PK_HD float occ_update(float l, float delta, float lmin, float lmax) {
+  const float base = (l != l) ? 0.0f : l;
+  float r = base + delta;
+  r = r < lmin ? lmin : r;
+  r = r > lmax ? lmax : r;
+  return r;
+}
+
+PK_HD int occ_floor(float x) {
+  const int i = static_cast<int>(x);
+  return (x < static_cast<float>(i)) ? i - 1 : i;
+}
+
+/// Voxel-unit coordinate q = (p - o) * inv_s (float, per axis).
+PK_HD float occ_to_grid(float p, float o, float inv_s) { return (p - o) * inv_s; }
+
+/// True when the grid coordinate is finite and within the key range.
+PK_HD bool occ_in_key_range(float q) {
+  return q > -static_cast<float>(kOccMaxKey) && q < static_cast<float>(kOccMaxKey);
+}
+
+/// Packs block coordinates (21 bits each, two's complement) into one 64-bit key.
+PK_HD std::uint64_t occ_pack_block(int bx, int by, int bz) {
+  const std::uint64_t m = (std::uint64_t{1} << 21) - 1;
+  return ((static_cast<std::uint64_t>(static_cast<std::uint32_t>(bx)) & m) << 42) |
+         ((static_cast<std::uint64_t>(static_cast<std::uint32_t>(by)) & m) << 21) |
+         (static_cast<std::uint64_t>(static_cast<std::uint32_t>(bz)) & m);
+}
+
+/// Linear voxel index inside its block (z fastest).
+PK_HD int occ_voxel_offset(int x, int y, int z) {
+  const int m = kOccBlockEdge - 1;
+  return ((x & m) << (2 * kOccBlockShift)) | ((y & m) << kOccBlockShift) | (z & m);
+}
+
+/// Traversal of the voxels a segment q0 -> q1 (voxel units) passes, OctoMap's computeRayKeys
+/// semantics: the start voxel is emitted unless it is the end voxel; the end voxel is never
+/// emitted; traversal stops on reaching the end voxel or when the next boundary lies beyond the
+/// segment's end (t > 1). Usage: init(), then `while (next(k)) visit(k)`.
+struct OccDda {
+  int key[3];
+  int end[3];
+  int step[3];
+  float tmax[3];
+  float tdelta[3];
+  int budget;    // steps left (guards against float drift)
+  bool pending;  // the start voxel is still to be emitted
+
+  PK_HD void init(const float q0[3], const float q1[3]) {
+    int total = 0;
+    bool same = true;
+    for (int a = 0; a < 3; ++a) {
+      key[a] = occ_floor(q0[a]);
+      end[a] = occ_floor(q1[a]);
+      same = same && key[a] == end[a];
+      const int dk = end[a] - key[a];
+      total += dk < 0 ? -dk : dk;
+      const float d = q1[a] - q0[a];
+      if (d > 0.0f) {
+        step[a] = 1;
+        tmax[a] = (static_cast<float>(key[a] + 1) - q0[a]) / d;
+        tdelta[a] = 1.0f / d;
+      } else if (d < 0.0f) {
+        step[a] = -1;
+        tmax[a] = (static_cast<float>(key[a]) - q0[a]) / d;
+        tdelta[a] = -1.0f / d;
+      } else {
+        step[a] = 0;
+        tmax[a] = kOccBig;
+        tdelta[a] = kOccBig;
+      }
+    }
+    pending = !same;
+    budget = same ? 0 : total + 3;
+  }
+
+  /// Writes the next passed voxel to k and returns true, or returns false when done.
+  PK_HD bool next(int k[3]) {
+    if (pending) {
+      pending = false;
+      k[0] = key[0];
+      k[1] = key[1];
+      k[2] = key[2];
+      return true;
+    }
+    if (budget <= 0) return false;
+    --budget;
+    int dim;
+    if (tmax[0] < tmax[1])
+      dim = tmax[0] < tmax[2] ? 0 : 2;
+    else
+      dim = tmax[1] < tmax[2] ? 1 : 2;
+    key[dim] += step[dim];
+    tmax[dim] += tdelta[dim];
+    if (key[0] == end[0] && key[1] == end[1] && key[2] == end[2]) {
+      budget = 0;
+      return false;
+    }
+    float tmin = tmax[0] < tmax[1] ? tmax[0] : tmax[1];
+    tmin = tmin < tmax[2] ? tmin : tmax[2];
+    if (tmin > 1.0f) {
+      budget = 0;
+      return false;
+    }
+    k[0] = key[0];
+    k[1] = key[1];
+    k[2] = key[2];
+    return true;
+  }
+};
+
+/// A ray's end point and whether it is a hit, after the max-range rule: beyond max_range
+/// (> 0) the segment is shortened to max_range along the ray and carries no hit.
+/// Inputs and outputs in voxel units except `max_range_vox` (max range / voxel size).
+PK_HD bool occ_ray_end(const float q0[3], const float qp[3], float max_range_vox, float q1[3]) {
+  const float dx = qp[0] - q0[0], dy = qp[1] - q0[1], dz = qp[2] - q0[2];
+  const float len2 = dx * dx + dy * dy + dz * dz;
+  if (max_range_vox > 0.0f && len2 > max_range_vox * max_range_vox) {
+    const float f = max_range_vox / sqrtf(len2);
+    q1[0] = q0[0] + dx * f;
+    q1[1] = q0[1] + dy * f;
+    q1[2] = q0[2] + dz * f;
+    return false;
+  }
+  q1[0] = qp[0];
+  q1[1] = qp[1];
+  q1[2] = qp[2];
+  return true;
+}
+
+/// World point of pixel (u, v) at depth z (metres): p = R ((u-cx)/fx, (v-cy)/fy, 1) z + t.
+/// R row-major in r[9], t in t[3].
+PK_HD void occ_backproject(float u, float v, float z, float fx, float fy, float cx, float cy,
+                           const float r[9], const float t[3], float p[3]) {
+  const float x = (u - cx) / fx, y = (v - cy) / fy;
+  for (int a = 0; a < 3; ++a) p[a] = (r[3 * a] * x + (r[3 * a + 1] * y + r[3 * a + 2])) * z + t[a];
+}
+
+/// Result of the projective test of one voxel against one depth image.
+enum OccProjective : int { kOccNone = 0, kOccHit = 1, kOccMiss = 2 };
+
+/// Projective test of a voxel centre c (world, metres): transformed into the camera by the
+/// row-major rotation rcw[9] and translation tcw[3] (T_C_W), projected to the nearest pixel, and
+/// compared along the camera z axis with that pixel's depth d: z < d - band is a miss,
+/// |z - d| <= band a hit, farther is untouched. With max_range > 0 a pixel with d > max_range
+/// gives misses for z < max_range and no hit. depth_at(row, col) returns the depth in metres or a
+/// value <= 0 for invalid pixels.
+template <typename DepthAt>
+PK_HD int occ_projective(const float c[3], const float rcw[9], const float tcw[3], float fx,
+                         float fy, float cx, float cy, int rows, int cols, float band,
+                         float max_range, const DepthAt& depth_at) {
+  float pc[3];
+  for (int a = 0; a < 3; ++a)
+    pc[a] = (rcw[3 * a] * c[0] + (rcw[3 * a + 1] * c[1] + rcw[3 * a + 2] * c[2])) + tcw[a];
+  if (!(pc[2] > 0.0f)) return kOccNone;
+  const float u = fx * pc[0] / pc[2] + cx, v = fy * pc[1] / pc[2] + cy;
+  if (!(u > -0.5f && u < static_cast<float>(cols) - 0.5f && v > -0.5f &&
+        v < static_cast<float>(rows) - 0.5f))
+    return kOccNone;
+  const int col = occ_floor(u + 0.5f), row = occ_floor(v + 0.5f);
+  if (col < 0 || col >= cols || row < 0 || row >= rows) return kOccNone;
+  const float d = depth_at(row, col);
+  if (!(d > 0.0f)) return kOccNone;
+  if (max_range > 0.0f && d > max_range) return pc[2] < max_range ? kOccMiss : kOccNone;
+  if (pc[2] < d - band) return kOccMiss;
+  if (pc[2] <= d + band) return kOccHit;
+  return kOccNone;
+}
+
+}  // namespace kernels
+}  // namespace pilekit

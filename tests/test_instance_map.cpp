@@ -1,0 +1,395 @@
+// InstanceMap (per-object occupancy fusion + mask tracking) and surrounding grids on a synthetic
+// pile of boxes rendered with known instance masks from several views; the grids vs the scalar
+// references; bad input (error code + map unchanged).
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstring>
+#include <set>
+
+#include "reference/occupancy_reference.hpp"
+#include "support/data.hpp"
+#include "support/expect_error.hpp"
+
+using namespace pilekit;
+using testdata::ThrowsError;
+
+namespace {
+
+/// A pile of axis-aligned boxes on the table z = 0, seen by one camera: float depth (metres) and
+/// labels (box k -> k + 1, table 0, mask borders within `erode` px of another label ->
+/// uncertain = -1).
+struct LabelledView {
+  int rows = 240, cols = 320;
+  CameraIntrinsics K{290, 290, 159.5, 119.5};
+  Transform T_W_C;
+  std::vector<float> depth;
+  std::vector<std::int32_t> labels;
+};
+
+std::vector<testdata::Box> pile() {
+  return {{-0.12, -0.08, 0.05, 0.04, 0.10},
+          {0.02, -0.10, 0.04, 0.06, 0.06},
+          {0.13, 0.02, 0.05, 0.05, 0.14},
+          {-0.05, 0.10, 0.06, 0.035, 0.08},
+          {0.08, 0.14, 0.035, 0.035, 0.05}};
+}
+
+LabelledView render(const std::vector<testdata::Box>& boxes, const Eigen::Vector3d& eye,
+                    int erode = 2) {
+  LabelledView v;
+  v.T_W_C = testdata::look_at(eye, Eigen::Vector3d(0, 0, 0.04));
+  v.depth.assign(v.rows * v.cols, 0.0f);
+  std::vector<std::int32_t> raw(v.rows * v.cols, 0);
+  const Eigen::Matrix3d R = v.T_W_C.linear();
+  const Eigen::Vector3d o = v.T_W_C.translation();
+  for (int r = 0; r < v.rows; ++r)
+    for (int c = 0; c < v.cols; ++c) {
+      const Eigen::Vector3d dc((c - v.K.cx) / v.K.fx, (r - v.K.cy) / v.K.fy, 1.0);
+      const Eigen::Vector3d d = R * dc;
+      double best = 1e9;
+      int label = -2;
+      if (d.z() < 0) {
+        const double t = -o.z() / d.z();
+        if (t < best) best = t, label = 0;
+      }
+      for (std::size_t k = 0; k < boxes.size(); ++k) {
+        const auto& b = boxes[k];
+        const double lo[3] = {b.cx - b.hx, b.cy - b.hy, 0.0},
+                     hi[3] = {b.cx + b.hx, b.cy + b.hy, b.top};
+        double t0 = 0, t1 = 1e9;
+        bool ok = true;
+        for (int a = 0; a < 3 && ok; ++a) {
+          if (std::abs(d[a]) < 1e-12) {
+            ok = o[a] >= lo[a] && o[a] <= hi[a];
+            continue;
+          }
+          double ta = (lo[a] - o[a]) / d[a], tb = (hi[a] - o[a]) / d[a];
+          if (ta > tb) std::swap(ta, tb);
+          t0 = std::max(t0, ta);
+          t1 = std::min(t1, tb);
+          ok = t0 <= t1;
+        }
+        if (ok && t0 < best) best = t0, label = static_cast<int>(k) + 1;
+      }
+      if (label == -2) continue;
+      v.depth[r * v.cols + c] = static_cast<float>(best);  // dc.z = 1: t is the depth along z
+      raw[r * v.cols + c] = label;
+    }
+  v.labels = raw;
+  for (int r = 0; r < v.rows; ++r)
+    for (int c = 0; c < v.cols; ++c) {
+      const int l = raw[r * v.cols + c];
+      if (l == 0) continue;
+      bool border = false;
+      for (int dr = -erode; dr <= erode && !border; ++dr)
+        for (int dc = -erode; dc <= erode && !border; ++dc) {
+          const int rr = r + dr, cc = c + dc;
+          if (rr < 0 || cc < 0 || rr >= v.rows || cc >= v.cols) continue;
+          border = raw[rr * v.cols + cc] != l;
+        }
+      if (border) v.labels[r * v.cols + c] = -1;
+    }
+  return v;
+}
+
+InstanceMapConfig pile_config() {
+  InstanceMapConfig c;
+  c.background.voxel_size = 0.01;
+  c.background.origin = Eigen::Vector3d(-0.4, -0.4, -0.1);
+  return c;
+}
+
+InstanceFrame frame_of(const LabelledView& v, int n_labels, std::vector<int> classes = {}) {
+  InstanceFrame f;
+  f.depth = DepthImage(image_view(v.depth.data(), v.rows, v.cols));
+  f.labels = image_view(v.labels.data(), v.rows, v.cols);
+  if (classes.empty())
+    for (int l = 0; l < n_labels; ++l) classes.push_back(l % 3);
+  f.class_ids = classes;
+  f.intrinsics = v.K;
+  f.T_W_C = v.T_W_C;
+  return f;
+}
+
+/// A camera sweeping an arc around the pile (azimuth -120 .. +60 degrees in 30 degree steps, as a
+/// hand-held or arm-mounted camera moves between frames), 0.45 m out and 0.5 m up.
+std::vector<Eigen::Vector3d> eyes() {
+  std::vector<Eigen::Vector3d> e;
+  for (int k = 0; k < 7; ++k) {
+    const double az = (-120.0 + 30.0 * k) * M_PI / 180.0;
+    e.emplace_back(0.45 * std::cos(az), 0.45 * std::sin(az), 0.5);
+  }
+  return e;
+}
+
+bool same_voxels(const std::vector<OccupancyVoxel>& a, const std::vector<OccupancyVoxel>& b) {
+  if (a.size() != b.size()) return false;
+  for (std::size_t i = 0; i < a.size(); ++i)
+    if (a[i].key != b[i].key || std::memcmp(&a[i].log_odds, &b[i].log_odds, 4) != 0) return false;
+  return true;
+}
+
+}  // namespace
+
+TEST(InstanceMap, EveryObjectGetsExactlyOneIdAcrossViews) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMap map(pile_config());
+  std::vector<std::set<int>> ids_of_box(n);
+  for (const Eigen::Vector3d& eye : eyes()) {
+    const LabelledView v = render(boxes, eye);
+    const InstanceFusionResult r = map.integrate(frame_of(v, n));
+    ASSERT_EQ(r.instance_of_label.size(), static_cast<std::size_t>(n));
+    for (int k = 0; k < n; ++k) {
+      if (r.instance_of_label[k] >= 0) ids_of_box[k].insert(r.instance_of_label[k]);
+      if (getenv("PK_DEBUG"))
+        printf("box %d -> %d iou %.3f cov %.3f created %d\n", k, r.instance_of_label[k], r.iou[k],
+               r.coverage[k], r.created[k]);
+    }
+  }
+  std::set<int> all;
+  for (int k = 0; k < n; ++k) {
+    EXPECT_EQ(ids_of_box[k].size(), 1u) << "box " << k;
+    if (!ids_of_box[k].empty()) all.insert(*ids_of_box[k].begin());
+  }
+  EXPECT_EQ(all.size(), static_cast<std::size_t>(n)) << "boxes share an instance";
+  EXPECT_EQ(map.instance_count(), n);
+  for (int k = 0; k < n; ++k) EXPECT_EQ(map.class_of(*ids_of_box[k].begin()), k % 3);
+  // Each instance grid's occupied voxels lie on or in its box (1 voxel tolerance).
+  for (int k = 0; k < n; ++k) {
+    const OccupancyMap& g = map.instance(*ids_of_box[k].begin());
+    const auto& b = boxes[k];
+    std::int64_t occ = 0, outside = 0;
+    for (const OccupancyVoxel& v : g.observed_voxels()) {
+      if (g.state_at(v.key) != VoxelState::kOccupied) continue;
+      ++occ;
+      const Eigen::Vector3d c = g.center_of(v.key);
+      const double tol = 0.011;
+      if (std::abs(c.x() - b.cx) > b.hx + tol || std::abs(c.y() - b.cy) > b.hy + tol ||
+          c.z() < -tol || c.z() > b.top + tol)
+        ++outside;
+    }
+    EXPECT_GT(occ, 20) << "box " << k;
+    EXPECT_EQ(outside, 0) << "box " << k;
+  }
+}
+
+TEST(InstanceMap, TrackingMatchesByIouAndCreatesAMovedBoxAnew) {
+  auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMap map(pile_config());
+  const LabelledView v0 = render(boxes, eyes()[0]);
+  const InstanceFusionResult r0 = map.integrate(frame_of(v0, n));
+  for (int k = 0; k < n; ++k) EXPECT_EQ(r0.created[k], 1);
+  // Same view again: every mask matches its instance with a high IoU.
+  const InstanceFusionResult r1 = map.integrate(frame_of(v0, n));
+  for (int k = 0; k < n; ++k) {
+    EXPECT_EQ(r1.instance_of_label[k], r0.instance_of_label[k]);
+    EXPECT_EQ(r1.created[k], 0);
+    EXPECT_GT(r1.iou[k], 0.6) << k;
+  }
+  // Labels permuted in the image: tracking follows the geometry, not the label numbers.
+  LabelledView perm = v0;
+  for (auto& l : perm.labels)
+    if (l > 0) l = n + 1 - l;
+  std::vector<int> classes(n);
+  for (int l = 1; l <= n; ++l) classes[l - 1] = (n - l) % 3;
+  const InstanceFusionResult r2 = map.integrate(frame_of(perm, n, classes));
+  for (int l = 1; l <= n; ++l) EXPECT_EQ(r2.instance_of_label[l - 1], r0.instance_of_label[n - l]);
+  // Box 4 jumps ~30 cm away: its mask no longer overlaps the old render -> a new instance.
+  boxes[4].cx += 0.15;
+  boxes[4].cy -= 0.25;
+  const LabelledView v3 = render(boxes, eyes()[0]);
+  const InstanceFusionResult r3 = map.integrate(frame_of(v3, n));
+  EXPECT_EQ(r3.created[4], 1);
+  EXPECT_EQ(r3.instance_of_label[4], n);
+  for (int k = 0; k < 4; ++k) EXPECT_EQ(r3.instance_of_label[k], r0.instance_of_label[k]);
+}
+
+TEST(InstanceMap, GridsMatchScalarReference) {
+  // One frame into an empty map: background = ray carving with instance end points free,
+  // instance grids = hits of their pixels' end points; all bit-exact vs tests/reference.
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMapConfig cfg = pile_config();
+  cfg.pixel_stride = 2;
+  InstanceMap map(cfg);
+  const LabelledView v = render(boxes, eyes()[3]);
+  const InstanceFusionResult r = map.integrate(frame_of(v, n));
+  reference::RefOccupancy bg(cfg.background);
+  std::vector<reference::RefOccupancy> inst(n, reference::RefOccupancy(cfg.background));
+  for (auto& g : inst) g.dims = {-1, -1, -1};
+  std::vector<float> pts;
+  std::vector<std::uint8_t> end_free;
+  std::vector<std::vector<float>> ipts(n);
+  float rot[9], t[3];
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) rot[3 * a + b] = float(v.T_W_C.linear()(a, b));
+    t[a] = float(v.T_W_C.translation()(a));
+  }
+  for (int row = 0; row < v.rows; row += 2)
+    for (int col = 0; col < v.cols; col += 2) {
+      const int l = v.labels[row * v.cols + col];
+      const float z = v.depth[row * v.cols + col];
+      if (l < 0 || !(z > 0)) continue;
+      const float x = (float(col) - float(v.K.cx)) / float(v.K.fx),
+                  y = (float(row) - float(v.K.cy)) / float(v.K.fy);
+      float p[3];
+      for (int a = 0; a < 3; ++a)
+        p[a] = (rot[3 * a] * x + (rot[3 * a + 1] * y + rot[3 * a + 2])) * z + t[a];
+      pts.insert(pts.end(), p, p + 3);
+      end_free.push_back(l > 0);
+      if (l > 0) ipts[l - 1].insert(ipts[l - 1].end(), p, p + 3);
+    }
+  reference::insert_points_labelled(bg, pts, end_free, t);
+  EXPECT_TRUE(same_voxels(map.background().observed_voxels(), reference::voxels_of(bg)));
+  for (int k = 0; k < n; ++k) {
+    reference::insert_hits(inst[k], ipts[k]);
+    ASSERT_GE(r.instance_of_label[k], 0);
+    EXPECT_TRUE(same_voxels(map.instance(r.instance_of_label[k]).observed_voxels(),
+                            reference::voxels_of(inst[k])))
+        << "instance of box " << k;
+  }
+  // Rendered masks vs a scalar ray march over the whole segment (no box clipping).
+  const LabelledView w = render(boxes, eyes()[4]);
+  for (int k = 0; k < n; ++k) {
+    const int id = r.instance_of_label[k];
+    const std::vector<std::uint8_t> got =
+        map.render_mask(id, DepthImage(image_view(w.depth.data(), w.rows, w.cols)), w.K, w.T_W_C);
+    const std::vector<std::uint8_t> ref =
+        reference::render_mask(inst[k], w.depth, w.rows, w.cols, w.K, w.T_W_C, 2, 1.1f, 1.0f);
+    std::int64_t diff = 0, on = 0;
+    for (std::size_t i = 0; i < got.size(); ++i) {
+      diff += got[i] != ref[i];
+      on += ref[i];
+    }
+    EXPECT_GT(on, 50) << k;
+    EXPECT_LE(diff, on / 200 + 2) << "box " << k;  // box clipping may move a grazing ray
+  }
+}
+
+TEST(InstanceMap, SurroundingGridsMatchScalarReference) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMap map(pile_config());
+  std::vector<int> id(n, -1);
+  for (const Eigen::Vector3d& eye : eyes()) {
+    const InstanceFusionResult r = map.integrate(frame_of(render(boxes, eye), n));
+    for (int k = 0; k < n; ++k)
+      if (r.instance_of_label[k] >= 0) id[k] = r.instance_of_label[k];
+  }
+  const int target = id[2];
+  const auto& b = boxes[2];
+  const Eigen::Vector3d centre(b.cx, b.cy, b.top / 2);
+  const double diag = 2 * std::sqrt(b.hx * b.hx + b.hy * b.hy + b.top * b.top / 4) * 1.6;
+  for (bool ground : {false, true}) {
+    SurroundingGridOptions o;
+    o.ground_no_entry = ground;
+    const SurroundingGrids g = surrounding_grids(map, target, centre, diag, o);
+    ASSERT_EQ(g.self.size(), 32u * 32 * 32);
+    EXPECT_DOUBLE_EQ(g.pitch, diag / 32);
+    // Scalar reference through the public per-voxel queries.
+    std::int64_t bad = 0, self_on = 0, other_on = 0, free_on = 0, unknown_on = 0;
+    for (int ix = 0; ix < 32; ++ix)
+      for (int iy = 0; iy < 32; ++iy)
+        for (int iz = 0; iz < 32; ++iz) {
+          const Eigen::Vector3d c =
+              g.origin + (Eigen::Vector3d(ix, iy, iz) + Eigen::Vector3d::Constant(0.5)) * g.pitch;
+          float s = 0, ot = 0, fr = 0;
+          bool seen = false;
+          const OccupancyMap& bg = map.background();
+          const float lb = bg.log_odds_at(bg.key_of(c));
+          if (!std::isnan(lb)) {
+            seen = true;
+            fr = float(1.0 - 1.0 / (1.0 + std::exp(-double(lb))));
+          }
+          for (int i = 0; i < map.instance_count(); ++i) {
+            const OccupancyMap& gi = map.instance(i);
+            const Eigen::Vector3i k = gi.key_of(c);
+            const float l = gi.log_odds_at(k);
+            if (std::isnan(l)) continue;
+            seen = true;
+            if (i == target && gi.state_at(k) == VoxelState::kOccupied) s = 1;
+            if (i != target && gi.probability_at(k) >= 0.97f - 1e-6f) ot = 1;
+          }
+          float un = seen ? 0.f : 1.f;
+          if (ground && c.z() < 0) fr = 1, un = 0;
+          const std::size_t idx = (std::size_t(ix) * 32 + iy) * 32 + iz;
+          bad +=
+              g.self[idx] != s || g.other[idx] != ot || g.free[idx] != fr || g.unknown[idx] != un;
+          self_on += g.self[idx] > 0;
+          other_on += g.other[idx] > 0;
+          free_on += g.free[idx] > 0.5f;
+          unknown_on += g.unknown[idx] > 0;
+        }
+    EXPECT_EQ(bad, 0);
+    EXPECT_GT(self_on, 50);
+    EXPECT_GT(other_on, 5);  // the neighbouring boxes reach into the grid
+    EXPECT_GT(free_on, 1000);
+    EXPECT_GT(unknown_on, 10);
+  }
+}
+
+TEST(InstanceMapBadInput, ErrorsLeaveTheMapUnchanged) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMap map(pile_config());
+  const LabelledView v = render(boxes, eyes()[0]);
+  map.integrate(frame_of(v, n));
+  const auto bg_before = map.background().observed_voxels();
+  const int count_before = map.instance_count();
+  const auto inst0 = map.instance(0).observed_voxels();
+  auto unchanged = [&] {
+    return same_voxels(bg_before, map.background().observed_voxels()) &&
+           map.instance_count() == count_before &&
+           same_voxels(inst0, map.instance(0).observed_voxels());
+  };
+  // Label image size mismatch.
+  InstanceFrame f = frame_of(v, n);
+  f.labels = image_view(v.labels.data(), v.rows - 1, v.cols);
+  EXPECT_TRUE(ThrowsError([&] { map.integrate(f); }, ErrorCode::kShapeMismatch, "frame.labels"));
+  // A label beyond the declared count.
+  LabelledView w = v;
+  w.labels[100 * w.cols + 100] = n + 1;
+  EXPECT_TRUE(ThrowsError([&] { map.integrate(frame_of(w, n)); }, ErrorCode::kInvalidArgument,
+                          std::vector<std::string>{"frame.labels", "beyond the declared count"}));
+  w.labels[100 * w.cols + 100] = -7;
+  EXPECT_TRUE(ThrowsError([&] { map.integrate(frame_of(w, n)); }, ErrorCode::kInvalidArgument,
+                          "frame.labels"));
+  // Non-finite transform.
+  f = frame_of(v, n);
+  f.T_W_C(1, 3) = INFINITY;
+  EXPECT_TRUE(ThrowsError([&] { map.integrate(f); }, ErrorCode::kInvalidArgument, "frame.T_W_C"));
+  f = frame_of(v, n);
+  f.intrinsics.fy = -1;
+  EXPECT_TRUE(
+      ThrowsError([&] { map.integrate(f); }, ErrorCode::kInvalidArgument, "frame.intrinsics.fy"));
+  // Memory cap of instance grids.
+  InstanceMapConfig small = pile_config();
+  small.instance_memory_cap_bytes = 4000;  // one block
+  InstanceMap tiny(small);
+  EXPECT_TRUE(ThrowsError([&] { tiny.integrate(frame_of(v, n)); }, ErrorCode::kResourceLimit,
+                          "instance_memory_cap_bytes"));
+  EXPECT_EQ(tiny.instance_count(), 0);
+  EXPECT_EQ(tiny.background().observed_voxels().size(), 0u);
+  EXPECT_TRUE(unchanged());
+  // Bad config.
+  InstanceMapConfig c = pile_config();
+  c.background.voxel_size = 0;
+  EXPECT_TRUE(ThrowsError([&] { InstanceMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
+  c = pile_config();
+  c.uncertain_label = 0;
+  EXPECT_TRUE(
+      ThrowsError([&] { InstanceMap m(c); }, ErrorCode::kInvalidArgument, "uncertain_label"));
+  // Surrounding grids arguments.
+  EXPECT_TRUE(ThrowsError([&] { surrounding_grids(map, 99, Eigen::Vector3d::Zero(), 0.2); },
+                          ErrorCode::kInvalidArgument, "target"));
+  EXPECT_TRUE(ThrowsError([&] { surrounding_grids(map, 0, Eigen::Vector3d::Zero(), 0.0); },
+                          ErrorCode::kInvalidArgument, "object_diagonal"));
+  SurroundingGridOptions o;
+  o.grid_size = 0;
+  EXPECT_TRUE(ThrowsError([&] { surrounding_grids(map, 0, Eigen::Vector3d::Zero(), 0.2, o); },
+                          ErrorCode::kInvalidArgument, "grid_size"));
+}

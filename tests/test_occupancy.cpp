@@ -1,0 +1,414 @@
+// OccupancyMap vs the scalar references in tests/reference (bit-exact log-odds on every voxel),
+// dense == block-sparse, thread-count independence, OctoMap's semantics on hand-made rays, and
+// bad input (error code + map unchanged).
+
+#include <gtest/gtest.h>
+#include <tbb/task_arena.h>
+
+#include <cmath>
+#include <cstring>
+#include <random>
+
+#include "kernels/occupancy.hpp"
+#include "reference/occupancy_reference.hpp"
+#include "support/data.hpp"
+#include "support/expect_error.hpp"
+
+using namespace pilekit;
+using testdata::ThrowsError;
+
+namespace {
+
+OccupancyMapConfig scene_config(OccupancyStorage storage, double voxel = 0.02) {
+  OccupancyMapConfig c;
+  c.voxel_size = voxel;
+  c.origin = Eigen::Vector3d(-0.48, -0.48, -0.16);
+  c.storage = storage;
+  const int n = static_cast<int>(std::lround(0.96 / voxel));
+  c.dense_dims = Eigen::Vector3i(n, n, static_cast<int>(std::lround(1.12 / voxel)));
+  return c;
+}
+
+std::vector<float> scene_points(const testdata::SyntheticScene& s, int stride) {
+  std::vector<float> pts;
+  for (int v = 0; v < s.rows; v += stride)
+    for (int u = 0; u < s.cols; u += stride) {
+      const float z = s.depth_m[static_cast<std::size_t>(v) * s.cols + u];
+      if (!(z > 0)) continue;
+      const Eigen::Vector3d pc((u - s.K.cx) / s.K.fx * z, (v - s.K.cy) / s.K.fy * z, z);
+      const Eigen::Vector3d pw = s.T_W_C * pc;
+      for (int a = 0; a < 3; ++a) pts.push_back(static_cast<float>(pw[a]));
+    }
+  return pts;
+}
+
+::testing::AssertionResult same_as_reference(const OccupancyMap& m,
+                                             const reference::RefOccupancy& ref) {
+  const std::vector<OccupancyVoxel> got = m.observed_voxels();
+  if (got.size() != ref.L.size())
+    return ::testing::AssertionFailure()
+           << got.size() << " observed voxels, reference has " << ref.L.size();
+  auto it = ref.L.begin();
+  for (std::size_t i = 0; i < got.size(); ++i, ++it) {
+    const reference::Key k{got[i].key[0], got[i].key[1], got[i].key[2]};
+    if (k != it->first || std::memcmp(&got[i].log_odds, &it->second, sizeof(float)) != 0)
+      return ::testing::AssertionFailure()
+             << "voxel " << i << ": (" << k[0] << "," << k[1] << "," << k[2]
+             << ") = " << got[i].log_odds << ", reference (" << it->first[0] << "," << it->first[1]
+             << "," << it->first[2] << ") = " << it->second;
+  }
+  return ::testing::AssertionSuccess();
+}
+
+bool same_voxels(const std::vector<OccupancyVoxel>& a, const std::vector<OccupancyVoxel>& b) {
+  if (a.size() != b.size()) return false;
+  for (std::size_t i = 0; i < a.size(); ++i)
+    if (a[i].key != b[i].key || std::memcmp(&a[i].log_odds, &b[i].log_odds, 4) != 0) return false;
+  return true;
+}
+
+}  // namespace
+
+TEST(Occupancy, LogOddsConstantsMatchSpec) {
+  OccupancyMap m(OccupancyMapConfig{});
+  EXPECT_NEAR(m.log_odds_hit(), 0.8473f, 1e-4);
+  EXPECT_NEAR(m.log_odds_miss(), -0.4055f, 1e-4);
+  EXPECT_NEAR(m.log_odds_min(), -1.9924f, 1e-4);
+  EXPECT_NEAR(m.log_odds_max(), 3.4761f, 1e-4);
+  EXPECT_EQ(m.log_odds_occupied(), 0.0f);
+  // Five hits saturate at 3.4761 (p = 0.97).
+  const float pt[3] = {0.51f, 0.01f, 0.01f};
+  for (int i = 0; i < 5; ++i)
+    m.insert_points(points_view(pt, 1), Eigen::Vector3d(0.01, 0.01, 0.01));
+  const Eigen::Vector3i k = m.key_of(Eigen::Vector3d(0.51, 0.01, 0.01));
+  EXPECT_FLOAT_EQ(m.log_odds_at(k), m.log_odds_max());
+  EXPECT_NEAR(m.probability_at(k), 0.97f, 1e-5);
+}
+
+TEST(Occupancy, DdaMatchesReferenceAndIsFaceConnected) {
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<float> U(-20.f, 20.f);
+  for (int t = 0; t < 5000; ++t) {
+    float q0[3] = {U(rng), U(rng), U(rng)}, q1[3] = {U(rng), U(rng), U(rng)};
+    if (t % 7 == 0) q1[1] = q0[1];               // axis-parallel components
+    if (t % 11 == 0) q1[0] = std::floor(q1[0]);  // ends on a voxel boundary
+    const std::vector<reference::Key> ref = reference::ray_voxels(q0, q1);
+    kernels::OccDda dda;
+    dda.init(q0, q1);
+    int k[3];
+    std::size_t i = 0;
+    while (dda.next(k)) {
+      ASSERT_LT(i, ref.size());
+      ASSERT_EQ(k[0], ref[i][0]);
+      ASSERT_EQ(k[1], ref[i][1]);
+      ASSERT_EQ(k[2], ref[i][2]);
+      if (i > 0) {
+        const int d = std::abs(ref[i][0] - ref[i - 1][0]) + std::abs(ref[i][1] - ref[i - 1][1]) +
+                      std::abs(ref[i][2] - ref[i - 1][2]);
+        ASSERT_EQ(d, 1) << "not face-connected";
+      }
+      ++i;
+    }
+    ASSERT_EQ(i, ref.size());
+    // The first voxel is the start voxel; the end voxel is never emitted.
+    const int e[3] = {kernels::occ_floor(q1[0]), kernels::occ_floor(q1[1]),
+                      kernels::occ_floor(q1[2])};
+    for (const auto& r : ref) ASSERT_FALSE(r[0] == e[0] && r[1] == e[1] && r[2] == e[2]);
+  }
+}
+
+TEST(Occupancy, SingleRaySemantics) {
+  OccupancyMapConfig c;
+  c.voxel_size = 0.1;
+  OccupancyMap m(c);
+  // Along +x from voxel 0 to voxel 5: voxels 0..4 free, 5 occupied, others unknown.
+  const float pts[6] = {0.55f, 0.05f, 0.05f, 0.25f, 0.05f, 0.05f};
+  const OccupancyUpdateStats st =
+      m.insert_points(points_view(pts, 2), Eigen::Vector3d(0.05, 0.05, 0.05));
+  EXPECT_EQ(st.rays, 2);
+  // Voxel 2 is hit by the second point and passed by the first ray: hit only.
+  EXPECT_FLOAT_EQ(m.log_odds_at({2, 0, 0}), m.log_odds_hit());
+  EXPECT_FLOAT_EQ(m.log_odds_at({5, 0, 0}), m.log_odds_hit());
+  for (int x : {0, 1, 3, 4}) EXPECT_FLOAT_EQ(m.log_odds_at({x, 0, 0}), m.log_odds_miss()) << x;
+  EXPECT_EQ(m.state_at({6, 0, 0}), VoxelState::kUnknown);
+  EXPECT_EQ(m.state_at({-1, 0, 0}), VoxelState::kUnknown);
+  EXPECT_EQ(st.hit_voxels, 2);
+  EXPECT_EQ(st.miss_voxels, 4);
+  // Max range 0.3 m: the ray to x = 0.95 stops at 0.35 and carries no hit.
+  OccupancyMap r(c);
+  OccupancyUpdateOptions o;
+  o.max_range = 0.3;
+  const float far[3] = {0.95f, 0.05f, 0.05f};
+  r.insert_points(points_view(far, 1), Eigen::Vector3d(0.05, 0.05, 0.05), o);
+  EXPECT_EQ(r.count(VoxelState::kOccupied), 0);
+  for (int x : {0, 1, 2}) EXPECT_EQ(r.state_at({x, 0, 0}), VoxelState::kFree) << x;
+  EXPECT_EQ(r.state_at({3, 0, 0}), VoxelState::kUnknown);  // the shortened ray's end voxel
+  EXPECT_EQ(r.state_at({9, 0, 0}), VoxelState::kUnknown);
+}
+
+TEST(Occupancy, RayCarvingMatchesReferenceBitExact) {
+  for (bool discretize : {false, true})
+    for (double max_range : {-1.0, 0.8}) {
+      const auto s = testdata::make_synthetic_scene(4);
+      const std::vector<float> pts = scene_points(s, 3);
+      const Eigen::Vector3d org = s.T_W_C.translation();
+      const float orgf[3] = {float(org[0]), float(org[1]), float(org[2])};
+      for (OccupancyStorage st : {OccupancyStorage::kBlockSparse, OccupancyStorage::kDense}) {
+        const OccupancyMapConfig c = scene_config(st);
+        OccupancyMap m(c);
+        reference::RefOccupancy ref(c);
+        OccupancyUpdateOptions o;
+        o.discretize = discretize;
+        o.max_range = max_range;
+        // Two views so that updates accumulate.
+        for (int view = 0; view < 2; ++view) {
+          m.insert_points(points_view(pts.data(), pts.size() / 3), org, o);
+          reference::insert_points(ref, pts, orgf, static_cast<float>(max_range), discretize);
+        }
+        EXPECT_TRUE(same_as_reference(m, ref))
+            << "discretize " << discretize << " max_range " << max_range << " dense "
+            << (st == OccupancyStorage::kDense);
+        EXPECT_GT(m.count(VoxelState::kOccupied), max_range < 0 ? 500 : 20);
+        EXPECT_GT(m.count(VoxelState::kFree), 5000);
+      }
+    }
+}
+
+TEST(Occupancy, InsertDepthEqualsInsertPointsOfTheSamePixels) {
+  const auto s = testdata::make_synthetic_scene(5);
+  const OccupancyMapConfig c = scene_config(OccupancyStorage::kBlockSparse);
+  OccupancyMap a(c), b(c);
+  OccupancyUpdateOptions o;
+  o.pixel_stride = 2;
+  a.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C, o);
+  // The same back-projection formula as kernels::occ_backproject.
+  std::vector<float> pts;
+  float r[9], t[3];
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) r[3 * i + j] = float(s.T_W_C.linear()(i, j));
+    t[i] = float(s.T_W_C.translation()(i));
+  }
+  for (int v = 0; v < s.rows; v += 2)
+    for (int u = 0; u < s.cols; u += 2) {
+      const float z = s.depth_m[v * s.cols + u];
+      if (!(z > 0)) continue;
+      float p[3];
+      kernels::occ_backproject(float(u), float(v), z, float(s.K.fx), float(s.K.fy), float(s.K.cx),
+                               float(s.K.cy), r, t, p);
+      pts.insert(pts.end(), p, p + 3);
+    }
+  b.insert_points(points_view(pts.data(), pts.size() / 3), s.T_W_C.translation(), o);
+  EXPECT_TRUE(same_voxels(a.observed_voxels(), b.observed_voxels()));
+}
+
+TEST(Occupancy, DenseEqualsSparse) {
+  const auto s = testdata::make_synthetic_scene(6);
+  OccupancyMap d(scene_config(OccupancyStorage::kDense)),
+      sp(scene_config(OccupancyStorage::kBlockSparse));
+  for (int view = 0; view < 3; ++view) {
+    testdata::SyntheticScene v = s;
+    v.T_W_C =
+        testdata::look_at(Eigen::Vector3d(0.1 * view - 0.1, -0.15, 0.7), Eigen::Vector3d(0, 0, 0));
+    testdata::render_scene(v);
+    for (auto mode : {OccupancyUpdateMode::kRayCarving, OccupancyUpdateMode::kProjective}) {
+      OccupancyUpdateOptions o;
+      o.mode = mode;
+      o.pixel_stride = 2;
+      d.insert_depth(DepthImage(v.depth_u16()), v.K, v.T_W_C, o);
+      sp.insert_depth(DepthImage(v.depth_u16()), v.K, v.T_W_C, o);
+    }
+  }
+  // Sparse projective also updates blocks outside the dense box; compare inside it.
+  std::vector<OccupancyVoxel> in;
+  const Eigen::Vector3i dims = scene_config(OccupancyStorage::kDense).dense_dims;
+  for (const OccupancyVoxel& v : sp.observed_voxels())
+    if ((v.key.array() >= 0).all() && (v.key.array() < ((dims.array() + 7) / 8 * 8)).all())
+      in.push_back(v);
+  EXPECT_TRUE(same_voxels(d.observed_voxels(), in));
+  EXPECT_GT(in.size(), 10000u);
+}
+
+TEST(Occupancy, ProjectiveMatchesReferenceBitExact) {
+  const auto s = testdata::make_synthetic_scene(7);
+  const OccupancyMapConfig c = scene_config(OccupancyStorage::kDense);
+  OccupancyMap m(c);
+  reference::RefOccupancy ref(c);
+  const float band = 0.8660254f * 0.02f;
+  for (double max_range : {-1.0, 0.7}) {
+    OccupancyUpdateOptions o;
+    o.mode = OccupancyUpdateMode::kProjective;
+    o.max_range = max_range;
+    m.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C, o);
+    reference::projective_update(ref, s.depth_m, s.rows, s.cols, s.K, s.T_W_C, band,
+                                 static_cast<float>(max_range), {0, 0, 0},
+                                 {c.dense_dims[0] - 1, c.dense_dims[1] - 1, c.dense_dims[2] - 1});
+  }
+  EXPECT_TRUE(same_as_reference(m, ref));
+  EXPECT_GT(m.count(VoxelState::kOccupied), 500);
+}
+
+TEST(Occupancy, ProjectiveAndRayCarvingAgreeOnMostVoxels) {
+  // Not the same semantics (see occupancy.hpp); on a frontal scene they should mostly agree.
+  const auto s = testdata::make_synthetic_scene(8);
+  OccupancyMap ray(scene_config(OccupancyStorage::kDense)),
+      proj(scene_config(OccupancyStorage::kDense));
+  OccupancyUpdateOptions o;
+  ray.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C, o);
+  o.mode = OccupancyUpdateMode::kProjective;
+  proj.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C, o);
+  std::int64_t both = 0, agree = 0;
+  for (const OccupancyVoxel& v : ray.observed_voxels()) {
+    const VoxelState b = proj.state_at(v.key);
+    if (b == VoxelState::kUnknown) continue;
+    ++both;
+    agree += b == ray.state_at(v.key);
+  }
+  ASSERT_GT(both, 10000);
+  EXPECT_GT(double(agree) / both, 0.95);
+}
+
+TEST(Occupancy, ThreadCountDoesNotChangeBits) {
+  const auto s = testdata::make_synthetic_scene(9);
+  std::vector<std::vector<OccupancyVoxel>> results;
+  for (int threads : {1, 2}) {
+    tbb::task_arena arena(threads);
+    arena.execute([&] {
+      OccupancyMap m(scene_config(OccupancyStorage::kBlockSparse, 0.01));
+      m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+      OccupancyUpdateOptions o;
+      o.mode = OccupancyUpdateMode::kProjective;
+      m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o);
+      results.push_back(m.observed_voxels());
+    });
+  }
+  EXPECT_TRUE(same_voxels(results[0], results[1]));
+  EXPECT_GT(results[0].size(), 100000u);
+}
+
+TEST(Occupancy, ClearAndCopy) {
+  const auto s = testdata::make_synthetic_scene(10);
+  OccupancyMap m(scene_config(OccupancyStorage::kBlockSparse));
+  m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  OccupancyMap copy = m;
+  EXPECT_TRUE(same_voxels(copy.observed_voxels(), m.observed_voxels()));
+  m.clear();
+  EXPECT_EQ(m.observed_voxels().size(), 0u);
+  EXPECT_GT(copy.observed_voxels().size(), 1000u);
+}
+
+// ---- bad input: error code and the map unchanged ----------------------------------------------
+
+TEST(OccupancyBadInput, Config) {
+  OccupancyMapConfig c;
+  c.voxel_size = 0;
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
+  c.voxel_size = -0.01;
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
+  c.voxel_size = NAN;
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
+  c = OccupancyMapConfig{};
+  c.model.prob_hit = 1.0;
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "prob_hit"));
+  c = OccupancyMapConfig{};
+  c.model.clamp_min = 0.99;
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "clamp_min"));
+  c = OccupancyMapConfig{};
+  c.storage = OccupancyStorage::kDense;
+  c.dense_dims = Eigen::Vector3i(1024, 1024, 1024);  // 6 GiB
+  c.memory_cap_bytes = std::uint64_t{1} << 30;
+  EXPECT_TRUE(
+      ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  c.dense_dims = Eigen::Vector3i(0, 8, 8);
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "dense_dims"));
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(OccupancyMapConfig{}, Device::cuda(0)); },
+                          built_with_cuda() && Device::cuda(0).is_available()
+                              ? ErrorCode::kUnsupported
+                              : ErrorCode::kDeviceUnavailable,
+                          "cuda"));
+}
+
+TEST(OccupancyBadInput, UpdatesLeaveTheMapUnchanged) {
+  const auto s = testdata::make_synthetic_scene(11);
+  OccupancyMap m(scene_config(OccupancyStorage::kBlockSparse));
+  m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  const std::vector<OccupancyVoxel> before = m.observed_voxels();
+  const std::int64_t blocks = m.block_count();
+
+  Transform bad = s.T_W_C;
+  bad(0, 3) = NAN;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, bad); },
+                          ErrorCode::kInvalidArgument, "T_W_C"));
+  bad = s.T_W_C;
+  bad.linear() *= 2.0;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, bad); },
+                          ErrorCode::kInvalidArgument, "T_W_C"));
+  CameraIntrinsics K = s.K;
+  K.fx = 0;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), K, s.T_W_C); },
+                          ErrorCode::kInvalidArgument, "intrinsics.fx"));
+  OccupancyUpdateOptions o;
+  o.pixel_stride = 0;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o); },
+                          ErrorCode::kInvalidArgument, "pixel_stride"));
+  o = {};
+  o.max_range = INFINITY;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o); },
+                          ErrorCode::kInvalidArgument, "max_range"));
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(), s.K, s.T_W_C); },
+                          ErrorCode::kInvalidArgument, "depth"));
+  const float pts[4] = {0.1f, 0.1f, 0.1f, 0.1f};
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        m.insert_points(PointsView<const float>(pts, {2, 2}, {2, 1}), Eigen::Vector3d::Zero());
+      },
+      ErrorCode::kShapeMismatch, "points_W"));
+  EXPECT_TRUE(ThrowsError(
+      [&] { m.insert_points(points_view<const float>(nullptr, 1), Eigen::Vector3d::Zero()); },
+      ErrorCode::kNullPointer, "points_W"));
+  EXPECT_TRUE(ThrowsError([&] { m.insert_points(points_view(pts, 1), Eigen::Vector3d(NAN, 0, 0)); },
+                          ErrorCode::kInvalidArgument, "sensor_origin_W"));
+  o = {};
+  o.mode = OccupancyUpdateMode::kProjective;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_points(points_view(pts, 1), Eigen::Vector3d::Zero(), o); },
+                          ErrorCode::kInvalidArgument, "kProjective"));
+  EXPECT_TRUE(same_voxels(before, m.observed_voxels()));
+  EXPECT_EQ(blocks, m.block_count());
+}
+
+TEST(OccupancyBadInput, SparseGrowthPastTheCapIsRefusedUnchanged) {
+  const auto s = testdata::make_synthetic_scene(12);
+  OccupancyMapConfig c = scene_config(OccupancyStorage::kBlockSparse);
+  OccupancyMap probe(c);
+  probe.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  // A cap that holds the first view's blocks but not a second, shifted view's.
+  c.memory_cap_bytes = probe.block_count() * (512 * 6 + 48) + 10;
+  OccupancyMap m(c);
+  m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  EXPECT_EQ(m.block_count(), probe.block_count());
+  const std::vector<OccupancyVoxel> before = m.observed_voxels();
+  Transform moved = s.T_W_C;
+  moved.translation() += Eigen::Vector3d(0.5, 0.3, 0.2);
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, moved); },
+                          ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  EXPECT_EQ(m.block_count(), probe.block_count());
+  EXPECT_TRUE(same_voxels(before, m.observed_voxels()));
+  // The map still works after the refusal.
+  m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  EXPECT_EQ(m.block_count(), probe.block_count());
+}
+
+TEST(OccupancyBadInput, OctomapExport) {
+  OccupancyMapConfig c;
+  c.origin = Eigen::Vector3d(0.005, 0, 0);  // not a multiple of 2 cm
+  OccupancyMap m(c);
+  if (!OccupancyMap::octomap_export_available()) {
+    EXPECT_TRUE(ThrowsError([&] { m.save_octomap_bt("/tmp/x.bt"); }, ErrorCode::kUnsupported,
+                            "liboctomap"));
+    return;
+  }
+  EXPECT_TRUE(
+      ThrowsError([&] { m.save_octomap_bt("/tmp/x.bt"); }, ErrorCode::kInvalidArgument, "origin"));
+  OccupancyMap ok{OccupancyMapConfig{}};
+  EXPECT_TRUE(ThrowsError([&] { ok.save_octomap_bt("/nonexistent-dir/x.bt"); }, ErrorCode::kIoError,
+                          "/nonexistent-dir/x.bt"));
+}
