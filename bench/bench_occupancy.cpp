@@ -7,6 +7,7 @@
 //   Occupancy/insert_67k_2cm_steady/*     into a map that already holds the frame (dense box for
 //                                         pilekit), the per-frame cost of a running map
 //   Occupancy/insert_67k_2cm_discretize/* one ray per distinct end voxel (OctoMap's discretize)
+//   .../pilekit_cpu_early_exit            the approximate early-exit carving (see occupancy.hpp)
 //   Occupancy/projective_2cm/pilekit_cpu  the projective mode on the same frame (dense box)
 //   InstanceFusion/10_instances_1cm/*     InstanceMap::integrate of a frame with 10 masks (tracking
 //                                         + fusion) vs a single background occupancy update of
@@ -95,12 +96,13 @@ void counters(benchmark::State& st, const OccupancyUpdateStats& s) {
   st.counters["peak_rss_mb"] = peak_rss_mb();
 }
 
-void BM_insert_pilekit(benchmark::State& st, bool steady, bool discretize) {
+void BM_insert_pilekit(benchmark::State& st, bool steady, bool discretize, bool early_exit) {
   const Kitchen& k = kitchen();
   if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
   const PointsView<const float> pts = points_view(k.points.data(), k.points.size() / 3);
   OccupancyUpdateOptions o;
   o.discretize = discretize;
+  o.early_exit = early_exit;
   OccupancyUpdateStats s;
   if (steady) {
     OccupancyMap m(dense_config());
@@ -224,16 +226,28 @@ void BM_instance_single_update(benchmark::State& st) {
 
 }  // namespace
 
-BENCHMARK_CAPTURE(BM_insert_pilekit, fresh, false, false)
+BENCHMARK_CAPTURE(BM_insert_pilekit, fresh, false, false, false)
     ->Name("Occupancy/insert_67k_2cm/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
-BENCHMARK_CAPTURE(BM_insert_pilekit, steady, true, false)
+BENCHMARK_CAPTURE(BM_insert_pilekit, fresh_ee, false, false, true)
+    ->Name("Occupancy/insert_67k_2cm/pilekit_cpu_early_exit")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_pilekit, steady, true, false, false)
     ->Name("Occupancy/insert_67k_2cm_steady/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
-BENCHMARK_CAPTURE(BM_insert_pilekit, discretize, false, true)
+BENCHMARK_CAPTURE(BM_insert_pilekit, steady_ee, true, false, true)
+    ->Name("Occupancy/insert_67k_2cm_steady/pilekit_cpu_early_exit")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_pilekit, discretize, false, true, false)
     ->Name("Occupancy/insert_67k_2cm_discretize/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_pilekit, discretize_ee, false, true, true)
+    ->Name("Occupancy/insert_67k_2cm_discretize/pilekit_cpu_early_exit")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 #ifdef PILEKIT_HAVE_OCTOMAP

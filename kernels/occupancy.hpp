@@ -64,73 +64,87 @@ PK_HD int occ_voxel_offset(int x, int y, int z) {
 /// emitted; traversal stops on reaching the end voxel or when the next boundary lies beyond the
 /// segment's end (t > 1). Usage: init(), then `while (next(k)) visit(k)`.
 struct OccDda {
-  int key[3];
-  int end[3];
-  int step[3];
-  float tmax[3];
-  float tdelta[3];
-  int budget;    // steps left (guards against float drift)
-  bool pending;  // the start voxel is still to be emitted
+  int kx, ky, kz;    // current voxel
+  int ex, ey, ez;    // end voxel
+  int sx, sy, sz;    // steps (-1, 0, 1)
+  float tx, ty, tz;  // ray parameter of the next boundary per axis
+  float dx, dy, dz;  // parameter step per voxel per axis
+  int budget;        // steps left (guards against float drift)
+  bool pending;      // the start voxel is still to be emitted
+
+  PK_HD static void axis(float a, float b, int k, int& s, float& t, float& d) {
+    const float len = b - a;
+    if (len > 0.0f) {
+      s = 1;
+      t = (static_cast<float>(k + 1) - a) / len;
+      d = 1.0f / len;
+    } else if (len < 0.0f) {
+      s = -1;
+      t = (static_cast<float>(k) - a) / len;
+      d = -1.0f / len;
+    } else {
+      s = 0;
+      t = kOccBig;
+      d = kOccBig;
+    }
+  }
 
   PK_HD void init(const float q0[3], const float q1[3]) {
-    int total = 0;
-    bool same = true;
-    for (int a = 0; a < 3; ++a) {
-      key[a] = occ_floor(q0[a]);
-      end[a] = occ_floor(q1[a]);
-      same = same && key[a] == end[a];
-      const int dk = end[a] - key[a];
-      total += dk < 0 ? -dk : dk;
-      const float d = q1[a] - q0[a];
-      if (d > 0.0f) {
-        step[a] = 1;
-        tmax[a] = (static_cast<float>(key[a] + 1) - q0[a]) / d;
-        tdelta[a] = 1.0f / d;
-      } else if (d < 0.0f) {
-        step[a] = -1;
-        tmax[a] = (static_cast<float>(key[a]) - q0[a]) / d;
-        tdelta[a] = -1.0f / d;
-      } else {
-        step[a] = 0;
-        tmax[a] = kOccBig;
-        tdelta[a] = kOccBig;
-      }
-    }
+    kx = occ_floor(q0[0]);
+    ky = occ_floor(q0[1]);
+    kz = occ_floor(q0[2]);
+    ex = occ_floor(q1[0]);
+    ey = occ_floor(q1[1]);
+    ez = occ_floor(q1[2]);
+    axis(q0[0], q1[0], kx, sx, tx, dx);
+    axis(q0[1], q1[1], ky, sy, ty, dy);
+    axis(q0[2], q1[2], kz, sz, tz, dz);
+    const bool same = kx == ex && ky == ey && kz == ez;
+    const int ax = ex - kx, ay = ey - ky, az = ez - kz;
     pending = !same;
-    budget = same ? 0 : total + 3;
+    budget = same ? 0 : (ax < 0 ? -ax : ax) + (ay < 0 ? -ay : ay) + (az < 0 ? -az : az) + 3;
   }
 
   /// Writes the next passed voxel to k and returns true, or returns false when done.
   PK_HD bool next(int k[3]) {
     if (pending) {
       pending = false;
-      k[0] = key[0];
-      k[1] = key[1];
-      k[2] = key[2];
+      k[0] = kx;
+      k[1] = ky;
+      k[2] = kz;
       return true;
     }
     if (budget <= 0) return false;
     --budget;
-    int dim;
-    if (tmax[0] < tmax[1])
-      dim = tmax[0] < tmax[2] ? 0 : 2;
-    else
-      dim = tmax[1] < tmax[2] ? 1 : 2;
-    key[dim] += step[dim];
-    tmax[dim] += tdelta[dim];
-    if (key[0] == end[0] && key[1] == end[1] && key[2] == end[2]) {
+    // OctoMap's axis choice: x when tx < ty and tx < tz, else z unless ty < tz.
+    if (tx < ty) {
+      if (tx < tz) {
+        kx += sx;
+        tx += dx;
+      } else {
+        kz += sz;
+        tz += dz;
+      }
+    } else if (ty < tz) {
+      ky += sy;
+      ty += dy;
+    } else {
+      kz += sz;
+      tz += dz;
+    }
+    if (kx == ex && ky == ey && kz == ez) {
       budget = 0;
       return false;
     }
-    float tmin = tmax[0] < tmax[1] ? tmax[0] : tmax[1];
-    tmin = tmin < tmax[2] ? tmin : tmax[2];
+    float tmin = tx < ty ? tx : ty;
+    tmin = tmin < tz ? tmin : tz;
     if (tmin > 1.0f) {
       budget = 0;
       return false;
     }
-    k[0] = key[0];
-    k[1] = key[1];
-    k[2] = key[2];
+    k[0] = kx;
+    k[1] = ky;
+    k[2] = kz;
     return true;
   }
 };

@@ -381,7 +381,7 @@ TEST(OccupancyBadInput, SparseGrowthPastTheCapIsRefusedUnchanged) {
   OccupancyMap probe(c);
   probe.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
   // A cap that holds the first view's blocks but not a second, shifted view's.
-  c.memory_cap_bytes = probe.block_count() * (512 * 6 + 48) + 10;
+  c.memory_cap_bytes = probe.block_count() * (512 * 4 + 128 + 48) + 10;  // bytes per block
   OccupancyMap m(c);
   m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
   EXPECT_EQ(m.block_count(), probe.block_count());
@@ -411,4 +411,32 @@ TEST(OccupancyBadInput, OctomapExport) {
   OccupancyMap ok{OccupancyMapConfig{}};
   EXPECT_TRUE(ThrowsError([&] { ok.save_octomap_bt("/nonexistent-dir/x.bt"); }, ErrorCode::kIoError,
                           "/nonexistent-dir/x.bt"));
+}
+
+TEST(Occupancy, EarlyExitIsThreadIndependentAndCloseToExact) {
+  const auto s = testdata::make_synthetic_scene(13);
+  std::vector<std::vector<OccupancyVoxel>> results;
+  OccupancyUpdateOptions o;
+  o.early_exit = true;
+  for (int threads : {1, 2}) {
+    tbb::task_arena arena(threads);
+    arena.execute([&] {
+      OccupancyMap m(scene_config(OccupancyStorage::kBlockSparse, 0.01));
+      m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o);
+      results.push_back(m.observed_voxels());
+    });
+  }
+  EXPECT_TRUE(same_voxels(results[0], results[1]));
+  OccupancyMap exact(scene_config(OccupancyStorage::kBlockSparse, 0.01));
+  exact.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  std::int64_t both = 0, agree = 0;
+  for (const OccupancyVoxel& v : results[0]) {
+    const float l = exact.log_odds_at(v.key);
+    if (std::isnan(l)) continue;
+    ++both;
+    agree += (l > 0) == (v.log_odds > 0);
+  }
+  const std::int64_t n_exact = static_cast<std::int64_t>(exact.observed_voxels().size());
+  EXPECT_EQ(agree, both);  // one update: the same hits, misses only where observed
+  EXPECT_GT(double(both) / double(n_exact), 0.97) << both << " of " << n_exact;
 }

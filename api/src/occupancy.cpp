@@ -53,7 +53,7 @@ std::uint64_t dense_bytes(const Eigen::Vector3i& dims) {
   for (int a = 0; a < 3; ++a)
     n *=
         static_cast<std::uint64_t>((dims[a] + kernels::kOccBlockEdge - 1) / kernels::kOccBlockEdge);
-  return n * kernels::kOccBlockVoxels * kOccBytesPerVoxel;
+  return n * kOccBytesPerBlock;
 }
 
 }  // namespace detail
@@ -68,8 +68,7 @@ void OccupancyMap::Impl::init(const OccupancyMapConfig& c, Device d) {
   s.model = {occupancy_log_odds(c.model.prob_hit), occupancy_log_odds(c.model.prob_miss),
              occupancy_log_odds(c.model.clamp_min), occupancy_log_odds(c.model.clamp_max)};
   s.occupied_log_odds = occupancy_log_odds(c.model.occupied_threshold);
-  const std::uint64_t per_block =
-      kernels::kOccBlockVoxels * kOccBytesPerVoxel + kOccTableBytesPerBlock;
+  const std::uint64_t per_block = kOccBytesPerBlock + kOccTableBytesPerBlock;
   s.cap_blocks = c.memory_cap_bytes / per_block;
   // Storage indices must stay below 2^31 blocks of voxels.
   s.cap_blocks =
@@ -92,7 +91,7 @@ OccupancyMap::OccupancyMap(const OccupancyMapConfig& config, Device device) {
       fail(ErrorCode::kResourceLimit,
            "config.dense_dims " + str(config.dense_dims.transpose()) + " need " + str(bytes) +
                " bytes, more than config.memory_cap_bytes = " + str(config.memory_cap_bytes));
-    if (bytes / kOccBytesPerVoxel > (std::uint64_t{1} << 31))
+    if (bytes / kOccBytesPerBlock * kernels::kOccBlockVoxels > (std::uint64_t{1} << 31))
       fail(ErrorCode::kResourceLimit, "config.dense_dims: more than 2^31 voxels");
   }
   impl_ = std::make_unique<Impl>();
@@ -144,7 +143,7 @@ OccupancyUpdateStats OccupancyMap::Impl::insert_points(const float* pts, std::in
   const float org[3] = {static_cast<float>(origin[0]), static_cast<float>(origin[1]),
                         static_cast<float>(origin[2])};
   return cpu::occupancy_insert_points(store, pts, n, stride, org, static_cast<float>(o.max_range),
-                                      o.discretize);
+                                      o.discretize, nullptr, false, o.early_exit);
 }
 
 OccupancyUpdateStats OccupancyMap::insert_points(PointsView<const float> points_W,
@@ -269,7 +268,7 @@ std::int64_t OccupancyMap::count(VoxelState st) const {
 
 std::uint64_t OccupancyMap::memory_bytes() const {
   const cpu::OccupancyStore& s = impl_->store;
-  return s.log_odds.capacity() * sizeof(float) + s.marks.capacity() * sizeof(std::uint16_t) +
+  return s.log_odds.capacity() * sizeof(float) + s.bits.capacity() * sizeof(std::uint64_t) +
          (s.dense ? 0
                   : s.table.bytes() + s.block_keys.capacity() * 8 + s.block_coords.capacity() * 4);
 }

@@ -10,7 +10,8 @@
 
 namespace pilekit {
 
-constexpr std::uint64_t kOccBytesPerVoxel = sizeof(float) + sizeof(std::uint16_t);  // 6
+// Bytes per 8^3 block: float log-odds and 2 scratch bits per voxel (4.25 bytes per voxel).
+constexpr std::uint64_t kOccBytesPerBlock = kernels::kOccBlockVoxels * sizeof(float) + 128;
 constexpr std::uint64_t kOccTableBytesPerBlock = 48;  // hash slots (2x), key, coordinates
 
 struct OccupancyMap::Impl {

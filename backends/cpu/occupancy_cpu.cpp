@@ -22,17 +22,27 @@ int chunk_count(std::int64_t n) {
   return static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(64, n / 512)));
 }
 
-/// Marks voxel storage index v in update epoch e: returns true when this call changed the mark
-/// to `want` (the first touch in this update), false when the voxel is already a hit or a miss.
-/// Concurrent callers on one voxel: exactly one wins.
-inline bool claim(std::uint16_t* marks, std::int64_t v, std::uint16_t hit, std::uint16_t want) {
-  std::uint16_t cur = __atomic_load_n(marks + v, __ATOMIC_RELAXED);
-  while (true) {
-    if (cur == hit || cur == want) return false;
-    if (__atomic_compare_exchange_n(marks + v, &cur, want, false, __ATOMIC_RELAXED,
-                                    __ATOMIC_RELAXED))
-      return true;
-  }
+// Per-update scratch: two bits per voxel (hit, miss) in OccupancyStore::bits, zero between
+// updates (the bits set by an update are cleared through its hit and miss lists).
+constexpr std::uint64_t kHitBit = 1, kMissBit = 2;
+// Early exit: a ray stops after this many consecutive voxels already passed by its chunk.
+constexpr int kEarlyExitRun = 4;
+
+/// Claims voxel v for a hit (bit) or a miss: true when this call is the first to mark the voxel
+/// in this update (neither bit set before). Concurrent callers on one voxel: exactly one wins.
+inline bool claim(std::uint64_t* bits, std::int64_t v, std::uint64_t bit) {
+  std::uint64_t* w = bits + (v >> 5);
+  const int sh = static_cast<int>(v & 31) * 2;
+  const std::uint64_t both = std::uint64_t{3} << sh;
+  if (__atomic_load_n(w, __ATOMIC_RELAXED) & both) return false;
+  return (__atomic_fetch_or(w, bit << sh, __ATOMIC_RELAXED) & both) == 0;
+}
+
+void clear_bits(std::uint64_t* bits, const std::vector<std::int64_t>& list, std::int64_t limit) {
+  for (std::int64_t v : list)
+    if (v < limit)
+      __atomic_fetch_and(bits + (v >> 5), ~(std::uint64_t{3} << (static_cast<int>(v & 31) * 2)),
+                         __ATOMIC_RELAXED);
 }
 
 /// Caches the last block looked up by one ray.
@@ -53,14 +63,6 @@ struct BlockCursor {
     return base < 0 ? -1 : base + kernels::occ_voxel_offset(k[0], k[1], k[2]);
   }
 };
-
-void next_epoch(OccupancyStore& s) {
-  if (s.epoch >= 32766) {
-    std::fill(s.marks.begin(), s.marks.end(), std::uint16_t{0});
-    s.epoch = 0;
-  }
-  ++s.epoch;
-}
 
 /// Grid coordinates of point i; false when non-finite or out of the key range.
 inline bool grid_point(const OccupancyStore& s, const float* p, float q[3]) {
@@ -84,7 +86,7 @@ void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
                     " blocks); map unchanged");
   std::int64_t b = s.block_count();
   s.log_odds.resize(total * kOccBlockVoxels, kNan);
-  s.marks.resize(total * kOccBlockVoxels, std::uint16_t{0});
+  s.bits.resize(total * kOccBlockWords, std::uint64_t{0});
   for (std::size_t i = 0; i < keys.size(); ++i, ++b) {
     s.table.insert(keys[i], static_cast<std::int32_t>(b));
     s.block_keys.push_back(keys[i]);
@@ -161,11 +163,15 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
   float* L = s.log_odds.data();
   const kernels::OccModel m = s.model;
   const int parts = static_cast<int>(hits.size());
+  std::uint64_t* bits = s.bits.data();
+  const std::int64_t nv = static_cast<std::int64_t>(s.log_odds.size());
   parallel_for(
       parts,
       [&](std::int64_t c) {
         for (std::int64_t v : hits[c]) L[v] = kernels::occ_update(L[v], m.hit, m.lmin, m.lmax);
         for (std::int64_t v : misses[c]) L[v] = kernels::occ_update(L[v], m.miss, m.lmin, m.lmax);
+        clear_bits(bits, hits[c], nv);
+        clear_bits(bits, misses[c], nv);
       },
       1);
   for (int c = 0; c < parts; ++c) {
@@ -196,30 +202,28 @@ void OccupancyStore::reset_dense(int nbx, int nby, int nbz) {
   nb[2] = nbz;
   const std::size_t n = static_cast<std::size_t>(nbx) * nby * nbz * kOccBlockVoxels;
   log_odds.assign(n, kNan);
-  marks.assign(n, 0);
-  epoch = 0;
+  bits.assign(n / 32, 0);
 }
 
 void OccupancyStore::clear() {
   if (dense) {
     std::fill(log_odds.begin(), log_odds.end(), kNan);
-    std::fill(marks.begin(), marks.end(), std::uint16_t{0});
   } else {
     log_odds.clear();
-    marks.clear();
+    bits.clear();
     log_odds.shrink_to_fit();
-    marks.shrink_to_fit();
+    bits.shrink_to_fit();
     table.clear();
     block_keys.clear();
     block_coords.clear();
   }
-  epoch = 0;
 }
 
 OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts, std::int64_t n,
                                              std::int64_t stride, const float origin_W[3],
                                              float max_range, bool discretize,
-                                             const std::uint8_t* end_free, bool hits_only) {
+                                             const std::uint8_t* end_free, bool hits_only,
+                                             bool early_exit) {
   OccupancyUpdateStats stats;
   float o[3];
   if (!grid_point(s, origin_W, o) || n <= 0) return stats;
@@ -272,10 +276,7 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   std::vector<float> q0v(o, o + 3);
   if (!s.dense) allocate_for_rays(s, q0v, q1, hit, m, hits_only);
 
-  next_epoch(s);
-  const std::uint16_t hit_mark = static_cast<std::uint16_t>(2 * s.epoch);
-  const std::uint16_t miss_mark = static_cast<std::uint16_t>(2 * s.epoch + 1);
-  std::uint16_t* marks = s.marks.data();
+  std::uint64_t* bits = s.bits.data();
 
   // 3. Hits first (so that a voxel both hit and passed keeps the hit only), then the rays.
   const int chunks = chunk_count(m);
@@ -288,36 +289,66 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
       const int k[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
                         kernels::occ_floor(q[2])};
       const std::int64_t v = cur.index(k);
-      if (v >= 0 && claim(marks, v, hit_mark, hit_mark)) hits[c].push_back(v);
+      if (v >= 0 && claim(bits, v, kHitBit)) hits[c].push_back(v);
     }
   });
+  if (!hits_only && early_exit) {
+    // The backward traversal never reaches the sensor's voxel: one miss for it (unless it is
+    // hit), as any ray leaving it would give.
+    const int ko[3] = {kernels::occ_floor(o[0]), kernels::occ_floor(o[1]),
+                       kernels::occ_floor(o[2])};
+    bool leaves = false;
+    for (std::int64_t i = 0; i < m && !leaves; ++i)
+      leaves = kernels::occ_floor(q1[3 * i]) != ko[0] ||
+               kernels::occ_floor(q1[3 * i + 1]) != ko[1] ||
+               kernels::occ_floor(q1[3 * i + 2]) != ko[2];
+    const std::int64_t v = s.voxel_index(ko);
+    if (leaves && v >= 0 && claim(bits, v, kMissBit)) misses[0].push_back(v);
+  }
   if (!hits_only)
     parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
       BlockCursor cur{&s};
+      std::vector<std::uint64_t> seen(early_exit ? 4096 : 0, ~std::uint64_t{0});
       std::vector<std::int64_t>& out = misses[c];
+      auto visit = [&](const int k[3]) {
+        const std::int64_t v = cur.index(k);
+        if (v < 0) {
+          if (!s.dense) overflow[c].insert(overflow[c].end(), {k[0], k[1], k[2]});
+          return;
+        }
+        if (claim(bits, v, kMissBit)) out.push_back(v);
+      };
       for (std::int64_t i = b; i < e; ++i) {
         if (hit[i] == 2) {
           const float* q = &q1[3 * i];
           const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
                              kernels::occ_floor(q[2])};
           const std::int64_t v = cur.index(ke);
-          if (v >= 0 && claim(marks, v, hit_mark, miss_mark)) out.push_back(v);
+          if (v >= 0 && claim(bits, v, kMissBit)) out.push_back(v);
         }
         kernels::OccDda dda;
-        dda.init(o, &q1[3 * i]);
         int k[3];
-        while (dda.next(k)) {
-          const std::int64_t v = cur.index(k);
-          if (v < 0) {
-            if (!s.dense) {
-              overflow[c].push_back(k[0]);
-              overflow[c].push_back(k[1]);
-              overflow[c].push_back(k[2]);
+        if (early_exit) {
+          // Backwards from the end point; stop at the first voxel an earlier ray of this chunk
+          // passed (a per-chunk cache over fixed chunks: independent of the threads).
+          dda.init(&q1[3 * i], o);
+          if (!dda.next(k)) continue;  // the ray's own end voxel
+          int run = 0;
+          while (dda.next(k)) {
+            const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
+            const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 52;
+            if (seen[slot] == key) {
+              if (++run >= kEarlyExitRun) break;
+              continue;
             }
-            continue;
+            run = 0;
+            seen[slot] = key;
+            visit(k);
           }
-          if (claim(marks, v, hit_mark, miss_mark)) out.push_back(v);
+          continue;
         }
+        dda.init(o, &q1[3 * i]);
+        while (dda.next(k)) visit(k);
       }
     });
 
@@ -335,9 +366,13 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
     try {
       allocate_blocks(s, keys, coords);
     } catch (const Error&) {
-      // Roll back this update's blocks; marks are scratch and the epoch moves on.
+      // Roll back: clear this update's scratch bits and drop its blocks.
+      for (int c = 0; c < chunks; ++c) {
+        clear_bits(bits, hits[c], blocks_before * kOccBlockVoxels);
+        clear_bits(bits, misses[c], blocks_before * kOccBlockVoxels);
+      }
       s.log_odds.resize(blocks_before * kOccBlockVoxels);
-      s.marks.resize(blocks_before * kOccBlockVoxels);
+      s.bits.resize(blocks_before * kOccBlockWords);
       s.block_keys.resize(blocks_before);
       s.block_coords.resize(3 * blocks_before);
       s.table.clear();
@@ -345,13 +380,13 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
         s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
       throw;
     }
-    marks = s.marks.data();
+    bits = s.bits.data();
     for (auto& ov : overflow)
       for (std::size_t j = 0; j < ov.size(); j += 3) {
         const int k[3] = {static_cast<int>(ov[j]), static_cast<int>(ov[j + 1]),
                           static_cast<int>(ov[j + 2])};
         const std::int64_t v = s.voxel_index(k);
-        if (v >= 0 && claim(marks, v, hit_mark, miss_mark)) misses[0].push_back(v);
+        if (v >= 0 && claim(bits, v, kMissBit)) misses[0].push_back(v);
       }
   }
 

@@ -75,6 +75,8 @@ class BlockTable {
 };
 
 /// Voxel storage shared by both layouts: blocks of 512 voxels, block b's voxel k at b * 512 + k.
+constexpr int kOccBlockWords = kernels::kOccBlockVoxels * 2 / 64;  // 16 scratch words per block
+
 struct OccupancyStore {
   bool dense = false;
   int nb[3] = {0, 0, 0};        // dense: blocks per axis
@@ -82,10 +84,10 @@ struct OccupancyStore {
   float voxel = 0.02f, inv_voxel = 50.0f;
   kernels::OccModel model{};
   float occupied_log_odds = 0.0f;
-  std::vector<float> log_odds;       // NaN = unknown
-  std::vector<std::uint16_t> marks;  // per-update scratch: 2e = hit, 2e + 1 = miss in update e
-  std::uint16_t epoch = 0;
-  BlockTable table;                        // sparse: block key -> block index
+  std::vector<float> log_odds;      // NaN = unknown
+  std::vector<std::uint64_t> bits;  // per-update scratch: 2 bits per voxel (hit, miss), 0 between
+                                    // updates; block b's voxels in words b * 16 .. b * 16 + 15
+  BlockTable table;                 // sparse: block key -> block index
   std::vector<std::uint64_t> block_keys;   // sparse: key of each block
   std::vector<std::int32_t> block_coords;  // sparse: bx, by, bz of each block
   std::uint64_t cap_blocks = 0;            // most blocks the memory cap allows
@@ -118,12 +120,13 @@ struct OccupancyStore {
 /// max_range <= 0: unlimited. Throws kResourceLimit (store unchanged) when block-sparse growth
 /// would pass cap_blocks. end_free (optional, per point, not with discretize): the end voxel of
 /// point i is a miss instead of a hit (a hit from another point still wins). hits_only: no rays,
-/// only the end voxels are updated (instance grids).
+/// only the end voxels are updated (instance grids). early_exit: see
+/// OccupancyUpdateOptions::early_exit.
 OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts, std::int64_t n,
                                              std::int64_t stride, const float origin_W[3],
                                              float max_range, bool discretize,
                                              const std::uint8_t* end_free = nullptr,
-                                             bool hits_only = false);
+                                             bool hits_only = false, bool early_exit = false);
 
 /// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n);

@@ -50,7 +50,8 @@ std::vector<Cloud> kitchen_clouds(int every, int stride) {
 }
 
 struct Agreement {
-  std::int64_t both = 0, agree = 0, only_pilekit = 0, occ_mismatch = 0, free_mismatch = 0;
+  std::int64_t both = 0, agree = 0, identical = 0, only_pilekit = 0, occ_mismatch = 0,
+               free_mismatch = 0;
   double max_abs_logodds_diff_agreeing = 0;
 };
 
@@ -66,6 +67,7 @@ Agreement compare(const OccupancyMap& m, const octomap::OcTree& tree) {
     ++a.both;
     const bool occ_p = m.state_at(v.key) == VoxelState::kOccupied;
     const bool occ_o = tree.isNodeOccupied(n);
+    a.identical += n->getLogOdds() == v.log_odds;
     if (occ_p == occ_o) {
       ++a.agree;
       a.max_abs_logodds_diff_agreeing =
@@ -89,13 +91,15 @@ TEST(OccupancyOctoMap, SevenScenesAgreementAtLeast99Percent) {
   if (testdata::sevenscenes_dir().empty()) GTEST_SKIP() << "7-Scenes data not found (PILEKIT_DATA)";
   const std::vector<Cloud> clouds = kitchen_clouds(4, 2);  // 9 frames, ~67k points each
   ASSERT_GE(clouds.size(), 5u);
-  for (bool discretize : {false, true}) {
+  for (int variant = 0; variant < 3; ++variant) {
+    const bool discretize = variant == 1, early_exit = variant == 2;
     OccupancyMapConfig c;
     c.voxel_size = 0.02;  // origin 0: voxels coincide with OctoMap's cells
     OccupancyMap m(c);
     octomap::OcTree tree(0.02);
     OccupancyUpdateOptions o;
     o.discretize = discretize;
+    o.early_exit = early_exit;
     std::int64_t total_points = 0;
     for (const Cloud& cl : clouds) {
       m.insert_points(points_view(cl.xyz.data(), cl.xyz.size() / 3), cl.origin, o);
@@ -110,14 +114,16 @@ TEST(OccupancyOctoMap, SevenScenesAgreementAtLeast99Percent) {
     const Agreement a = compare(m, tree);
     const double frac = double(a.agree) / double(a.both);
     std::printf(
-        "[ OctoMap ] discretize %d: %lld points, %lld voxels both observed, agreement %.5f "
+        "[ OctoMap ] discretize %d early_exit %d: %lld points, %lld voxels both observed, "
+        "agreement %.5f "
         "(pilekit occupied/OctoMap free %lld, pilekit free/OctoMap occupied %lld), observed "
-        "only by pilekit %lld, OctoMap leaves %zu, max |dL| where states agree %.4f\n",
-        int(discretize), (long long)total_points, (long long)a.both, frac,
+        "only by pilekit %lld, OctoMap leaves %zu, identical log-odds %lld, max |dL| where states "
+        "agree %.4f\n",
+        int(discretize), int(early_exit), (long long)total_points, (long long)a.both, frac,
         (long long)a.occ_mismatch, (long long)a.free_mismatch, (long long)a.only_pilekit,
-        tree.getNumLeafNodes(), a.max_abs_logodds_diff_agreeing);
+        tree.getNumLeafNodes(), (long long)a.identical, a.max_abs_logodds_diff_agreeing);
     EXPECT_GT(a.both, 100000);
-    EXPECT_GE(frac, 0.99) << "discretize " << discretize;
+    EXPECT_GE(frac, 0.99) << "variant " << variant;
   }
 #endif
 }

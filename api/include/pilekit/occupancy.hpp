@@ -88,6 +88,13 @@ struct OccupancyUpdateOptions {
   /// (OctoMap's insertPointCloud(..., discretize = true)): far fewer rays, slightly different free
   /// space. Off by default.
   bool discretize = false;
+  /// Ray carving, approximate and faster: each ray is traversed from its end point back towards
+  /// the sensor and stops at the first voxel that an earlier ray of the same fixed group of
+  /// consecutive points already passed (neighbouring rays converge on the sensor, so the rest of
+  /// the path is nearly shared). Free space can then differ from OctoMap's on voxels that only the
+  /// stopped part of a ray would have reached; results stay independent of the thread count.
+  /// Off by default.
+  bool early_exit = false;
   /// Projective mode: half thickness of the hit band along z [m]; <= 0 means 0.5 * sqrt(3) * s.
   double projective_band = -1.0;
 };
@@ -148,8 +155,8 @@ class OccupancyMap {
   std::vector<OccupancyVoxel> observed_voxels() const;
   /// Number of voxels in each state among the stored ones (unknown counts stored-but-unknown).
   std::int64_t count(VoxelState s) const;
-  /// Bytes of voxel storage held now (log-odds + per-update scratch, 6 bytes per voxel, and the
-  /// block table).
+  /// Bytes of voxel storage held now (float log-odds + 2 scratch bits per voxel, 4.25 bytes per
+  /// voxel, and the block table).
   std::uint64_t memory_bytes() const;
   /// Allocated 8^3 blocks (dense: all blocks of the box).
   std::int64_t block_count() const;
