@@ -97,6 +97,16 @@ TEST(OccupancyOctoMap, SevenScenesAgreementAtLeast99Percent) {
     c.voxel_size = 0.02;  // origin 0: voxels coincide with OctoMap's cells
     OccupancyMap m(c);
     octomap::OcTree tree(0.02);
+    if (variant == 0)
+      std::printf(
+          "[ OctoMap ] liboctomap's built-in model (log-odds): hit %.4f miss %.4f clamp "
+          "[%.4f, %.4f]; set to the probabilities 0.7 / 0.4 / 0.12 / 0.97 for this test\n",
+          tree.getProbHitLog(), tree.getProbMissLog(), tree.getClampingThresMinLog(),
+          tree.getClampingThresMaxLog());
+    tree.setProbHit(c.model.prob_hit);
+    tree.setProbMiss(c.model.prob_miss);
+    tree.setClampingThresMin(c.model.clamp_min);
+    tree.setClampingThresMax(c.model.clamp_max);
     OccupancyUpdateOptions o;
     o.discretize = discretize;
     o.early_exit = early_exit;
