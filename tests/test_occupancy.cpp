@@ -440,3 +440,13 @@ TEST(Occupancy, EarlyExitIsThreadIndependentAndCloseToExact) {
   EXPECT_EQ(agree, both);  // one update: the same hits, misses only where observed
   EXPECT_GT(double(both) / double(n_exact), 0.97) << both << " of " << n_exact;
 }
+
+TEST(Occupancy, SupportsSaysCpuOnly) {
+  for (Op op : {Op::kOccupancyUpdate, Op::kInstanceFusion, Op::kSurroundingGrids}) {
+    EXPECT_TRUE(supports(op, Device::cpu())) << to_string(op);
+    EXPECT_FALSE(supports(op, Device::cuda(0))) << to_string(op);
+  }
+  EXPECT_STREQ(to_string(Op::kOccupancyUpdate), "occupancy_update");
+  EXPECT_STREQ(to_string(Op::kInstanceFusion), "instance_fusion");
+  EXPECT_STREQ(to_string(Op::kSurroundingGrids), "surrounding_grids");
+}
