@@ -249,8 +249,8 @@ std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
     for (int k = 0; k < kernels::kOccBlockVoxels; ++k) {
       const float l = s.log_odds[b * kernels::kOccBlockVoxels + k];
       if (std::isnan(l)) continue;
-      const Eigen::Vector3i key((bc[0] << 3) + (k >> 6), (bc[1] << 3) + ((k >> 3) & 7),
-                                (bc[2] << 3) + (k & 7));
+      const Eigen::Vector3i key((bc[0] * 8) + (k >> 6), (bc[1] * 8) + ((k >> 3) & 7),
+                                (bc[2] * 8) + (k & 7));
       out.push_back({key, l});
     }
   }

@@ -45,8 +45,8 @@ void render_instance_mask(const OccupancyStore& s, const float* depth_m, const F
     int bc[3];
     s.block_of(b, bc);
     for (int k = 0; k < 3; ++k) {
-      lo[k] = std::min(lo[k], bc[k] << kernels::kOccBlockShift);
-      hi[k] = std::max(hi[k], (bc[k] + 1) << kernels::kOccBlockShift);
+      lo[k] = std::min(lo[k], bc[k] * kernels::kOccBlockEdge);
+      hi[k] = std::max(hi[k], (bc[k] + 1) * kernels::kOccBlockEdge);
     }
   }
   const float flo[3] = {float(lo[0]), float(lo[1]), float(lo[2])};

@@ -447,9 +447,9 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
       int bc[3];
       s.block_of(b, bc);
       for (int k = 0; k < kOccBlockVoxels; ++k) {
-        const int ix = (bc[0] << kOccBlockShift) + (k >> (2 * kOccBlockShift));
-        const int iy = (bc[1] << kOccBlockShift) + ((k >> kOccBlockShift) & 7);
-        const int iz = (bc[2] << kOccBlockShift) + (k & 7);
+        const int ix = (bc[0] * kernels::kOccBlockEdge) + (k >> (2 * kOccBlockShift));
+        const int iy = (bc[1] * kernels::kOccBlockEdge) + ((k >> kOccBlockShift) & 7);
+        const int iz = (bc[2] * kernels::kOccBlockEdge) + (k & 7);
         const float c[3] = {s.origin[0] + (static_cast<float>(ix) + 0.5f) * s.voxel,
                             s.origin[1] + (static_cast<float>(iy) + 0.5f) * s.voxel,
                             s.origin[2] + (static_cast<float>(iz) + 0.5f) * s.voxel};
