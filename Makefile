@@ -56,7 +56,7 @@ fuzz-smoke: test-asan
 	  echo "fuzz_$$t: $$(tail -1 build-asan/fuzz_$$t.log)"; \
 	done
 
-TSAN_TESTS = Heightmap*:HeightmapThreads*:Kinematics*:Collision*:-*10k*:*Strict*:*ReportedErrors*:*ClosestToReference*:*LmaSuccess*
+TSAN_TESTS = Heightmap*:HeightmapThreads*:Kinematics*:Collision*:Occupancy.ThreadCount*:Occupancy.EarlyExit*:Occupancy.RayCarving*:InstanceMap.Grids*:-*10k*:*Strict*:*ReportedErrors*:*ClosestToReference*:*LmaSuccess*
 test-tsan: deps
 	cmake -S . -B build-tsan $(SAN_CMAKE) -DPILEKIT_SANITIZE=thread
 	cmake --build build-tsan -j$(JOBS) --target pilekit_tests
