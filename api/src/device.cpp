@@ -64,6 +64,12 @@ const char* to_string(Op op) noexcept {
       return "network_inference";
     case Op::kReorientScorerRows:
       return "reorient_scorer_rows";
+    case Op::kOccupancyUpdate:
+      return "occupancy_update";
+    case Op::kInstanceFusion:
+      return "instance_fusion";
+    case Op::kSurroundingGrids:
+      return "surrounding_grids";
   }
   return "unknown";
 }
@@ -80,6 +86,9 @@ bool supports(Op op, Device device) noexcept {
     case Op::kReorientScorerRows:
       return true;
     case Op::kNetworkInference:  // CPU only in this build (see docs/network.md)
+    case Op::kOccupancyUpdate:  // maps live in host memory (CPU backend only, see occupancy.hpp)
+    case Op::kInstanceFusion:
+    case Op::kSurroundingGrids:
       return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host

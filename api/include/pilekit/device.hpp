@@ -61,6 +61,9 @@ enum class Op {
   kTsdfSaveLoad,     ///< TsdfVolume::save / load
   kNetworkInference,    ///< pilekit::nn layers, QNetwork, heightmap encoder (CPU only)
   kReorientScorerRows,  ///< ReorientScorer's MLP over candidate rows (CPU and CUDA)
+  kOccupancyUpdate,     ///< OccupancyMap updates (ray carving, projective)
+  kInstanceFusion,      ///< InstanceMap integrate / tracking
+  kSurroundingGrids,    ///< surrounding_grids
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".
