@@ -126,7 +126,8 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc DESTINATION ${CMAKE_INSTALL
 if(PILEKIT_BUILD_TESTS OR PILEKIT_BUILD_BENCH OR PILEKIT_BUILD_EXAMPLES)
   find_package(OpenCVLite REQUIRED)
   # Shared helpers for tests, bench and examples: data loading (7-Scenes) and scalar references.
-  add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp)
+  add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp
+    tests/reference/collision_loss_reference.cpp)
   target_include_directories(pilekit_testsupport PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/tests)
   target_link_libraries(pilekit_testsupport PUBLIC pilekit::pilekit OpenCVLite::OpenCVLite)
   target_compile_options(pilekit_testsupport PRIVATE -ffp-contract=off)

@@ -52,6 +52,12 @@ const char* to_string(Op op) noexcept {
       return "forward_kinematics";
     case Op::kInverseKinematics:
       return "inverse_kinematics";
+    case Op::kVoxelizePoints:
+      return "voxelize_points";
+    case Op::kCollisionLoss:
+      return "collision_loss";
+    case Op::kRefinePoses:
+      return "refine_poses";
   }
   return "unknown";
 }
@@ -65,7 +71,11 @@ bool supports(Op op, Device device) noexcept {
     case Op::kHeightmapDifference:
     case Op::kForwardKinematics:
     case Op::kInverseKinematics:
+    case Op::kVoxelizePoints:
       return true;
+    case Op::kCollisionLoss:  // CPU only for now (see backends/cuda/collision_loss_cuda.cu)
+    case Op::kRefinePoses:
+      return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
       return false;

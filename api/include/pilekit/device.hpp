@@ -55,6 +55,9 @@ enum class Op {
   kHeightmapDifference,
   kForwardKinematics,
   kInverseKinematics,
+  kVoxelizePoints,  ///< voxelize_points and its backward pass
+  kCollisionLoss,   ///< collision_loss
+  kRefinePoses,     ///< refine_poses
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

@@ -1,0 +1,201 @@
+#pragma once
+/// @file pose_refinement.hpp
+/// Differentiable occupancy voxelization, the MoreFusion intersection (collision) loss and
+/// joint multi-object pose refinement ("ICC", thesis §3.3.3, KERNEL_SPEC.md section 3), plus the
+/// helpers around it: model points from a mesh, ICP against observed points, and pose metrics
+/// (ADD, ADD-S, AUC).
+///
+/// Frames: every pose is T_W_M (model points x_M to world x_W = R(q/|q|) x_M + t). Grids are in
+/// the world frame: voxel index floor((p - origin)/pitch), centre origin + (i + 0.5) pitch.
+/// Units: metres. Quaternions (x, y, z, w); the loss accepts unnormalised quaternions (it uses
+/// q/|q|) and its gradient is with respect to the unnormalised components.
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "pilekit/device.hpp"
+#include "pilekit/view.hpp"
+
+namespace pilekit {
+
+/// A cubic voxel grid in the world frame: `size`^3 voxels of edge `pitch` (m) whose corner is
+/// `origin` (m). Linear index (ix * size + iy) * size + iz, as grid_view(data, size, size, size).
+struct VoxelGridSpec {
+  Eigen::Vector3d origin = Eigen::Vector3d::Zero();
+  double pitch = 0.01;
+  int size = 32;
+  /// The grid of `size`^3 voxels of `pitch` centred on `center` (MoreFusion: origin =
+  /// center - size/2 * pitch in our corner convention, i.e. its c - 15.5 s voxel-centre origin).
+  static VoxelGridSpec centered(const Eigen::Vector3d& center, double pitch, int size = 32);
+};
+
+/// Windowed (MoreFusion's default): each point reaches the 3x3x3 voxels around its nearest voxel
+/// centre, occupancy 1 - d/2 (d in voxels, truncated at 2). Dense: every point against every
+/// voxel, occupancy min(relu(2 - d), 1).
+enum class VoxelizeVariant { kWindowed, kDense };
+
+/// Normalisation of the loss over objects: the thesis's mean over objects of (L+ - L-), or the
+/// authors' code, which sums numerators and denominators over the batch before dividing.
+enum class LossNormalization { kPerObjectMean, kBatchSum };
+
+/// Options of the voxelization and the loss.
+struct CollisionLossOptions {
+  VoxelizeVariant variant = VoxelizeVariant::kWindowed;
+  LossNormalization normalization = LossNormalization::kPerObjectMean;
+  /// Offset (m) added to the signed distance before the inside/surface weights are formed.
+  double sdf_offset = 0.0;
+};
+
+/// Outputs of voxelize_points: occupancy, occupancy x surface weight, occupancy x inside weight of
+/// the arg-min point (each size^3, contiguous or strided, on the device of the call). `surface`
+/// and `inside` may be left empty.
+struct VoxelizeOutput {
+  GridView<float> grid, surface, inside;
+};
+
+/// Differentiable occupancy voxelization of world points (n x 3) with per-point signed distance
+/// `sdf` (n, m, positive inside; may be empty when surface/inside are not requested) into
+/// `grid`. Voxel value: occupancy of the nearest point (arg-min distance; ties go to the smallest
+/// point index), so the result does not depend on thread scheduling. All views on `device`.
+void voxelize_points(PointsView<const float> points, ArrayView<const float> sdf,
+                     const VoxelGridSpec& grid, const CollisionLossOptions& options,
+                     const VoxelizeOutput& out, Device device = Device::cpu());
+
+/// Backward pass of voxelize_points: given dL/d grid, dL/d surface, dL/d inside (each may be
+/// empty = zero), writes dL/d points (n x 3, m^-1 units of L) into `grad_points` (overwritten).
+/// Only the arg-min point of each voxel receives its gradient.
+void voxelize_points_backward(PointsView<const float> points, ArrayView<const float> sdf,
+                              const VoxelGridSpec& grid, const CollisionLossOptions& options,
+                              GridView<const float> grad_grid, GridView<const float> grad_surface,
+                              GridView<const float> grad_inside, PointsView<float> grad_points,
+                              Device device = Device::cpu());
+
+/// One object of the scene: model points in its model frame, their signed distance (positive
+/// inside), its pose T_W_M (unnormalised quaternion xyzw, translation) and its target grid.
+struct CollisionObject {
+  PointsView<const float> points;  ///< model frame, n x 3, m; n >= 1
+  ArrayView<const float> sdf;      ///< n, m, finite
+  Eigen::Vector4d quaternion_xyzw = Eigen::Vector4d(0, 0, 0, 1);
+  Eigen::Vector3d translation = Eigen::Vector3d::Zero();
+  VoxelGridSpec grid;  ///< the object's own grid (self, other, free and the loss live here)
+};
+
+/// Fused grids of one object, each grid.size^3 in that object's grid: `self` (occupied by this
+/// object), `other` (occupied by other instances) and `free` (free space), values in [0, 1].
+/// Impenetrable = max(other, free). `other` and `free` may be empty (= 0). Host memory.
+struct FusedGrids {
+  GridView<const float> self, other, free;
+  /// Pitch (m) the grids were fused at; when > 0 it must equal the object's grid.pitch (relative
+  /// 1e-6), which catches grids built for another object or resolution. 0 = not checked.
+  double pitch = 0;
+};
+
+/// Loss value and gradients of collision_loss.
+struct CollisionLossResult {
+  double loss = 0;
+  Eigen::VectorXd positive;  ///< per object L+ = sum(inside * noentry) / sum(inside)
+  Eigen::VectorXd negative;  ///< per object L- = sum(surface * self) / sum(self)
+  /// N x 7: d loss / d (qx, qy, qz, qw, tx, ty, tz) of each object's pose.
+  Eigen::MatrixXd gradient;
+};
+
+/// The MoreFusion intersection loss of N objects at once: object m's L+ penalises its inside
+/// points in no-entry space (other objects voxelized in m's grid, max with impenetrable fused
+/// space), L- rewards its surface points on the observed self grid; loss = mean_m (L+ - L-)
+/// (or batch sums, see LossNormalization). Gradients cover every object's pose, including
+/// through the other objects' grids. An object whose sum(inside) or sum(self) is 0 contributes 0
+/// for that term. Deterministic: bit-identical for any thread count.
+CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
+                                   const std::vector<FusedGrids>& grids,
+                                   const CollisionLossOptions& options = {},
+                                   Device device = Device::cpu());
+
+/// Options of refine_poses (defaults = MoreFusion's ICC).
+struct RefineOptions {
+  CollisionLossOptions loss;
+  int max_iterations = 30;
+  double lr_quaternion = 0.01;
+  double lr_translation = 0.001;
+  double adam_beta1 = 0.9, adam_beta2 = 0.999, adam_eps = 1e-8;
+  /// Early stop: when max |delta loss| over the last `early_stop_window` steps is below
+  /// `early_stop_threshold` for `early_stop_patience` consecutive steps. Disabled if patience <= 0.
+  int early_stop_window = 10;
+  double early_stop_threshold = 0.009;
+  int early_stop_patience = 3;
+};
+
+/// Result of refine_poses.
+struct RefineResult {
+  std::vector<Eigen::Vector4d> quaternions_xyzw;  ///< normalised, w >= 0
+  std::vector<Eigen::Vector3d> translations;
+  std::vector<double> loss_history;  ///< loss at the start of each iteration, then the final loss
+  int iterations = 0;                ///< Adam steps taken
+  bool stopped_early = false;
+};
+
+/// Jointly refines the poses of all objects by Adam on collision_loss (grids stay fixed). The
+/// objects' own poses are the initial values; nothing passed in is modified.
+RefineResult refine_poses(const std::vector<CollisionObject>& objects,
+                          const std::vector<FusedGrids>& grids, const RefineOptions& options = {},
+                          Device device = Device::cpu());
+
+/// Model points of a mesh: solid voxel centres at `pitch` (m) in the mesh frame, with signed
+/// distance to the surface (positive inside).
+struct ModelPoints {
+  std::vector<float> points;  ///< n x 3
+  std::vector<float> sdf;     ///< n
+  std::int64_t size() const { return static_cast<std::int64_t>(sdf.size()); }
+};
+
+/// Loads a closed triangle mesh (any format assimp reads; units m) and voxelizes it solid at
+/// `pitch`: voxel centres of a grid aligned to the mesh's bounding box, kept when inside by ray
+/// parity along z (own code, no Embree), with the exact distance to the nearest triangle as SDF.
+/// Throws kIoError / kParseError / kInvalidArgument.
+ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch);
+
+/// Same, from vertices (v x 3) and triangles (f x 3 vertex indices) in memory.
+ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
+                                        const std::vector<std::int32_t>& triangles, double pitch);
+
+/// Options of icp().
+struct IcpOptions {
+  bool point_to_plane = true;    ///< else point-to-point
+  int max_iterations = 30;
+  double max_correspondence_distance = 0.02;  ///< m
+  int normal_neighbours = 10;    ///< k of the PCA normals of the observed points
+  double convergence_translation = 1e-6;  ///< m; stop when an update moves less
+};
+
+/// Result of icp().
+struct IcpResult {
+  Eigen::Vector4d quaternion_xyzw = Eigen::Vector4d(0, 0, 0, 1);
+  Eigen::Vector3d translation = Eigen::Vector3d::Zero();
+  int iterations = 0;
+  double rmse = 0;  ///< of the inlier correspondences at the end, m
+  std::int64_t inliers = 0;
+};
+
+/// Rigid ICP of model points (model frame) onto observed points (world), starting at the pose
+/// (q, t) = T_W_M: nearest observed point per model point (brute force), correspondences beyond
+/// max_correspondence_distance dropped; point-to-plane (normals of the observed points) or
+/// point-to-point (closed form) updates, solved with Eigen.
+IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,
+              const Eigen::Vector4d& quaternion_xyzw, const Eigen::Vector3d& translation,
+              const IcpOptions& options = {});
+
+/// ADD: mean distance between the model points under two poses (m).
+double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
+                const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2);
+/// ADD-S: mean distance from each point under pose 1 to the nearest point under pose 2 (m).
+double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q1,
+                  const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2);
+/// Area under the accuracy-threshold curve for thresholds in [0, max_threshold] (YCB-Video
+/// VOCap style), in [0, 1]. Errors in m.
+double pose_auc(const std::vector<double>& errors, double max_threshold = 0.1);
+/// Fraction of errors below `threshold` (m).
+double pose_accuracy(const std::vector<double>& errors, double threshold = 0.02);
+
+}  // namespace pilekit

@@ -1,0 +1,461 @@
+// Collision loss, voxelization and pose refinement: validate every argument, pack the scene for
+// the kernels, dispatch to the backend.
+
+#include "pilekit/pose_refinement.hpp"
+
+#include <algorithm>
+#include <cmath>
+
+#include "api/src/validate.hpp"
+#include "backends/cpu/collision_loss_cpu.hpp"
+#ifdef PILEKIT_HAS_CUDA
+#include "backends/cuda/collision_loss_cuda.hpp"
+#endif
+
+namespace pilekit {
+
+using detail::fail;
+using detail::str;
+
+VoxelGridSpec VoxelGridSpec::centered(const Eigen::Vector3d& center, double pitch, int size) {
+  VoxelGridSpec g;
+  g.pitch = pitch;
+  g.size = size;
+  g.origin = center - Eigen::Vector3d::Constant(0.5 * size * pitch);
+  return g;
+}
+
+namespace {
+
+constexpr int kMaxGridSize = 256;
+constexpr std::int64_t kMaxPoints = std::int64_t{1} << 28;
+
+void check_grid_spec(const VoxelGridSpec& g, const std::string& name) {
+  for (int a = 0; a < 3; ++a) detail::check_finite(g.origin[a], (name + ".origin").c_str());
+  detail::check_positive(g.pitch, (name + ".pitch").c_str());
+  if (g.size < 1 || g.size > kMaxGridSize)
+    fail(ErrorCode::kInvalidArgument,
+         name + ".size must be in [1, " + str(kMaxGridSize) + "], got " + str(g.size));
+  const double extent = g.origin.cwiseAbs().maxCoeff() + g.size * g.pitch;
+  if (!(extent < 1e6 && g.pitch > 1e-7))
+    fail(ErrorCode::kInvalidArgument, name + " does not fit in float32 index arithmetic");
+}
+
+kernels::VoxGrid to_kernel(const VoxelGridSpec& g) {
+  kernels::VoxGrid k;
+  k.ox = static_cast<float>(g.origin.x());
+  k.oy = static_cast<float>(g.origin.y());
+  k.oz = static_cast<float>(g.origin.z());
+  k.pitch = static_cast<float>(g.pitch);
+  k.n = g.size;
+  return k;
+}
+
+kernels::VoxelizeMode to_kernel(VoxelizeVariant v) {
+  kernels::VoxelizeMode m;
+  m.dense = v == VoxelizeVariant::kDense ? 1 : 0;
+  return m;
+}
+
+void check_options(const CollisionLossOptions& o) {
+  detail::check_finite(o.sdf_offset, "options.sdf_offset");
+  if (o.variant != VoxelizeVariant::kWindowed && o.variant != VoxelizeVariant::kDense)
+    fail(ErrorCode::kInvalidArgument, "options.variant is not a VoxelizeVariant");
+  if (o.normalization != LossNormalization::kPerObjectMean &&
+      o.normalization != LossNormalization::kBatchSum)
+    fail(ErrorCode::kInvalidArgument, "options.normalization is not a LossNormalization");
+}
+
+// Weights of n sdf values (strided view), NaN/inf rejected.
+void form_weights(ArrayView<const float> sdf, double offset, const std::string& name,
+                  float* w_in, float* w_surf) {
+  const std::int64_t n = sdf.shape[0];
+  float max_in = 0;
+  for (std::int64_t i = 0; i < n; ++i) {
+    const float v = sdf.data[i * sdf.strides[0]];
+    if (!std::isfinite(v))
+      fail(ErrorCode::kInvalidArgument,
+           name + "[" + str(i) + "] is not finite (" + str(v) + ")");
+    max_in = std::max(max_in, std::max(v + float(offset), 0.0f));
+  }
+  for (std::int64_t i = 0; i < n; ++i)
+    kernels::sdf_weights(sdf.data[i * sdf.strides[0]], float(offset), max_in, &w_in[i],
+                         &w_surf[i]);
+}
+
+void check_points(PointsView<const float> p, const std::string& name, Device dev) {
+  detail::check_view(p, name);
+  detail::check_device(p, dev, name);
+  if (p.shape[1] != 3)
+    fail(ErrorCode::kShapeMismatch, name + " must be n x 3, got " + str(p.shape[0]) + " x " +
+                                        str(p.shape[1]));
+  if (p.shape[0] > kMaxPoints)
+    fail(ErrorCode::kResourceLimit, name + " has more than 2^28 points");
+}
+
+void check_points_finite(PointsView<const float> p, const std::string& name) {
+  for (std::int64_t i = 0; i < p.shape[0]; ++i)
+    for (int a = 0; a < 3; ++a)
+      if (!std::isfinite(p.data[i * p.strides[0] + a * p.strides[1]]))
+        fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at point " + str(i));
+}
+
+void check_grid_view(GridView<const float> v, int size, const std::string& name, bool required) {
+  if (v.empty()) {
+    if (required) fail(ErrorCode::kNullPointer, name + " is required");
+    return;
+  }
+  detail::check_view(v, name);
+  detail::check_device(v, Device::cpu(), name);
+  if (v.shape[0] != size || v.shape[1] != size || v.shape[2] != size)
+    fail(ErrorCode::kShapeMismatch, name + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) +
+                                        " x " + str(v.shape[2]) + " but the object's grid is " +
+                                        str(size) + "^3");
+  if (!v.is_contiguous())
+    fail(ErrorCode::kBadStride, name + " must be contiguous (z fastest)");
+  for (std::int64_t k = 0; k < v.size(); ++k)
+    if (!std::isfinite(v.data[k]))
+      fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at voxel " + str(k));
+}
+
+void check_pose(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::string& name) {
+  if (!q.allFinite()) fail(ErrorCode::kInvalidArgument, name + ".quaternion_xyzw is not finite");
+  if (!t.allFinite()) fail(ErrorCode::kInvalidArgument, name + ".translation is not finite");
+  const double n = q.norm();
+  if (!(n > 1e-6) || !(n < 1e6))
+    fail(ErrorCode::kInvalidArgument,
+         name + ".quaternion_xyzw has norm " + str(n) + " (must be in (1e-6, 1e6))");
+  if (t.cwiseAbs().maxCoeff() > 1e6)
+    fail(ErrorCode::kInvalidArgument, name + ".translation is larger than 1e6 m");
+}
+
+cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
+                                const std::vector<FusedGrids>& grids,
+                                const CollisionLossOptions& options) {
+  check_options(options);
+  if (objects.empty()) fail(ErrorCode::kInvalidArgument, "objects is empty");
+  if (grids.size() != objects.size())
+    fail(ErrorCode::kShapeMismatch, "grids has " + str(grids.size()) + " entries but objects has " +
+                                        str(objects.size()));
+  if (objects.size() > 4096) fail(ErrorCode::kResourceLimit, "objects has more than 4096 entries");
+  std::int64_t total = 0;
+  for (std::size_t i = 0; i < objects.size(); ++i) {
+    const CollisionObject& o = objects[i];
+    const std::string name = "objects[" + str(i) + "]";
+    if (o.points.data != nullptr && o.points.shape[0] == 0)
+      fail(ErrorCode::kInvalidArgument, name + ".points has no points");
+    check_points(o.points, name + ".points", Device::cpu());
+    check_points_finite(o.points, name + ".points");
+    detail::check_view(o.sdf, name + ".sdf");
+    if (o.sdf.shape[0] != o.points.shape[0])
+      fail(ErrorCode::kShapeMismatch, name + ".sdf has " + str(o.sdf.shape[0]) +
+                                          " values but " + name + ".points has " +
+                                          str(o.points.shape[0]) + " points");
+    check_pose(o.quaternion_xyzw, o.translation, name);
+    check_grid_spec(o.grid, name + ".grid");
+    const std::string gname = "grids[" + str(i) + "]";
+    if (grids[i].pitch != 0 &&
+        !(std::fabs(grids[i].pitch - o.grid.pitch) <= 1e-6 * o.grid.pitch))
+      fail(ErrorCode::kShapeMismatch, gname + ".pitch = " + str(grids[i].pitch) +
+                                          " does not match " + name + ".grid.pitch = " +
+                                          str(o.grid.pitch));
+    check_grid_view(grids[i].self, o.grid.size, gname + ".self", true);
+    check_grid_view(grids[i].other, o.grid.size, gname + ".other", false);
+    check_grid_view(grids[i].free, o.grid.size, gname + ".free", false);
+    total += o.points.shape[0];
+    if (total > kMaxPoints) fail(ErrorCode::kResourceLimit, "objects have more than 2^28 points");
+  }
+  cpu::CollisionScene s;
+  const int N = static_cast<int>(objects.size());
+  s.N = N;
+  s.mode = to_kernel(options.variant);
+  s.batch_sum = options.normalization == LossNormalization::kBatchSum;
+  s.points.resize(3 * total);
+  s.w_in.resize(total);
+  s.w_surf.resize(total);
+  s.point_object.resize(total);
+  s.offsets.assign(N + 1, 0);
+  for (int n = 0; n < N; ++n) {
+    const CollisionObject& o = objects[n];
+    const std::int64_t b = s.offsets[n], k = o.points.shape[0];
+    s.offsets[n + 1] = static_cast<std::int32_t>(b + k);
+    form_weights(o.sdf, options.sdf_offset, "objects[" + str(n) + "].sdf", &s.w_in[b],
+                 &s.w_surf[b]);
+    double r2 = 0;
+    for (std::int64_t i = 0; i < k; ++i) {
+      for (int a = 0; a < 3; ++a) {
+        const float v = o.points.data[i * o.points.strides[0] + a * o.points.strides[1]];
+        s.points[3 * (b + i) + a] = v;
+      }
+      const float* x = &s.points[3 * (b + i)];
+      r2 = std::max(r2, double(x[0]) * x[0] + double(x[1]) * x[1] + double(x[2]) * x[2]);
+      s.point_object[b + i] = n;
+    }
+    s.radius.push_back(static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6));
+    s.grids.push_back(to_kernel(o.grid));
+    s.self.push_back(grids[n].self.data);
+    s.other.push_back(grids[n].other.empty() ? nullptr : grids[n].other.data);
+    s.free.push_back(grids[n].free.empty() ? nullptr : grids[n].free.data);
+    double sum = 0;
+    for (std::int64_t v = 0; v < grids[n].self.size(); ++v) sum += grids[n].self.data[v];
+    s.self_sum.push_back(sum);
+  }
+  return s;
+}
+
+std::vector<double> pack_poses(const std::vector<CollisionObject>& objects) {
+  std::vector<double> p(7 * objects.size());
+  for (std::size_t n = 0; n < objects.size(); ++n) {
+    for (int i = 0; i < 4; ++i) p[7 * n + i] = objects[n].quaternion_xyzw[i];
+    for (int i = 0; i < 3; ++i) p[7 * n + 4 + i] = objects[n].translation[i];
+  }
+  return p;
+}
+
+void check_cpu_device(Device device, const char* what) {
+  if (!device.is_cpu()) {
+    detail::check_device_usable(Op::kCollisionLoss, device, "device");
+    fail(ErrorCode::kUnsupported, std::string(what) + " runs on the CPU only in this build");
+  }
+}
+
+double finite_loss(double loss) {
+  if (!std::isfinite(loss)) fail(ErrorCode::kBackendError, "collision loss is not finite");
+  return loss;
+}
+
+}  // namespace
+
+CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
+                                   const std::vector<FusedGrids>& grids,
+                                   const CollisionLossOptions& options, Device device) {
+  check_cpu_device(device, "collision_loss");
+  const cpu::CollisionScene s = build_scene(objects, grids, options);
+  const std::vector<double> poses = pack_poses(objects);
+  cpu::CollisionWorkspace ws;
+  std::vector<double> grad(7 * s.N);
+  std::vector<kernels::LossSums> sums(s.N);
+  CollisionLossResult r;
+  r.loss = finite_loss(cpu::collision_loss(s, poses.data(), grad.data(), sums.data(), ws));
+  r.positive.resize(s.N);
+  r.negative.resize(s.N);
+  r.gradient.resize(s.N, 7);
+  for (int n = 0; n < s.N; ++n) {
+    r.positive[n] = sums[n].pos_den > 0 ? sums[n].pos_num / sums[n].pos_den : 0.0;
+    r.negative[n] = sums[n].neg_den > 0 ? sums[n].neg_num / sums[n].neg_den : 0.0;
+    for (int i = 0; i < 7; ++i) r.gradient(n, i) = grad[7 * n + i];
+  }
+  return r;
+}
+
+RefineResult refine_poses(const std::vector<CollisionObject>& objects,
+                          const std::vector<FusedGrids>& grids, const RefineOptions& o,
+                          Device device) {
+  check_cpu_device(device, "refine_poses");
+  if (o.max_iterations < 0 || o.max_iterations > 100000)
+    fail(ErrorCode::kInvalidArgument,
+         "options.max_iterations must be in [0, 100000], got " + str(o.max_iterations));
+  detail::check_positive(o.lr_quaternion, "options.lr_quaternion");
+  detail::check_positive(o.lr_translation, "options.lr_translation");
+  detail::check_positive(o.adam_eps, "options.adam_eps");
+  if (!(o.adam_beta1 >= 0 && o.adam_beta1 < 1))
+    fail(ErrorCode::kInvalidArgument, "options.adam_beta1 must be in [0, 1)");
+  if (!(o.adam_beta2 >= 0 && o.adam_beta2 < 1))
+    fail(ErrorCode::kInvalidArgument, "options.adam_beta2 must be in [0, 1)");
+  if (o.early_stop_patience > 0) {
+    if (o.early_stop_window < 1)
+      fail(ErrorCode::kInvalidArgument, "options.early_stop_window must be >= 1");
+    detail::check_finite(o.early_stop_threshold, "options.early_stop_threshold");
+  }
+  const cpu::CollisionScene s = build_scene(objects, grids, o.loss);
+  const int N = s.N;
+  std::vector<double> x = pack_poses(objects), g(7 * N), m1(7 * N, 0.0), m2(7 * N, 0.0);
+  cpu::CollisionWorkspace ws;
+  RefineResult r;
+  int calm = 0;
+  double b1t = 1, b2t = 1;
+  for (int it = 0; it < o.max_iterations; ++it) {
+    const double loss = finite_loss(cpu::collision_loss(s, x.data(), g.data(), nullptr, ws));
+    r.loss_history.push_back(loss);
+    // early stop on the history so far (before stepping again)
+    if (o.early_stop_patience > 0 &&
+        static_cast<int>(r.loss_history.size()) > o.early_stop_window) {
+      double max_delta = 0;
+      const std::size_t L = r.loss_history.size();
+      for (std::size_t j = L - o.early_stop_window; j < L; ++j)
+        max_delta = std::max(max_delta, std::fabs(r.loss_history[j] - r.loss_history[j - 1]));
+      calm = max_delta < o.early_stop_threshold ? calm + 1 : 0;
+      if (calm >= o.early_stop_patience) {
+        r.stopped_early = true;
+        break;
+      }
+    }
+    b1t *= o.adam_beta1;
+    b2t *= o.adam_beta2;
+    for (int i = 0; i < 7 * N; ++i) {
+      const double lr = (i % 7) < 4 ? o.lr_quaternion : o.lr_translation;
+      m1[i] = o.adam_beta1 * m1[i] + (1 - o.adam_beta1) * g[i];
+      m2[i] = o.adam_beta2 * m2[i] + (1 - o.adam_beta2) * g[i] * g[i];
+      const double mh = m1[i] / (1 - b1t), vh = m2[i] / (1 - b2t);
+      x[i] -= lr * mh / (std::sqrt(vh) + o.adam_eps);
+    }
+    for (int n = 0; n < N; ++n) {
+      double qn = 0;
+      for (int i = 0; i < 4; ++i) qn += x[7 * n + i] * x[7 * n + i];
+      if (!(qn > 1e-12)) fail(ErrorCode::kBackendError, "refinement drove a quaternion to zero");
+    }
+    ++r.iterations;
+  }
+  if (!r.stopped_early)
+    r.loss_history.push_back(finite_loss(cpu::collision_loss(s, x.data(), nullptr, nullptr, ws)));
+  for (int n = 0; n < N; ++n) {
+    Eigen::Vector4d q(x[7 * n], x[7 * n + 1], x[7 * n + 2], x[7 * n + 3]);
+    q.normalize();
+    if (q[3] < 0) q = -q;
+    r.quaternions_xyzw.push_back(q);
+    r.translations.emplace_back(x[7 * n + 4], x[7 * n + 5], x[7 * n + 6]);
+  }
+  return r;
+}
+
+namespace {
+
+struct VoxelizeArgs {
+  std::vector<float> w_in, w_surf;
+};
+
+VoxelizeArgs check_voxelize(PointsView<const float> points, ArrayView<const float> sdf,
+                            const VoxelGridSpec& grid, const CollisionLossOptions& options,
+                            bool need_weights, Device device) {
+  check_options(options);
+  check_grid_spec(grid, "grid");
+  check_points(points, "points", device);
+  VoxelizeArgs a;
+  if (need_weights || !sdf.empty()) {
+    detail::check_view(sdf, "sdf");
+    detail::check_device(sdf, device, "sdf");
+    if (sdf.shape[0] != points.shape[0])
+      fail(ErrorCode::kShapeMismatch, "sdf has " + str(sdf.shape[0]) + " values but points has " +
+                                          str(points.shape[0]));
+  }
+  if (device.is_cpu()) {
+    check_points_finite(points, "points");
+    a.w_in.assign(points.shape[0], 0.0f);
+    a.w_surf.assign(points.shape[0], 0.0f);
+    if (!sdf.empty()) form_weights(sdf, options.sdf_offset, "sdf", a.w_in.data(), a.w_surf.data());
+  }
+  return a;
+}
+
+template <typename V>
+void check_out_grid(const V& v, int size, Device device, const std::string& name, bool required) {
+  if (v.empty()) {
+    if (required) fail(ErrorCode::kNullPointer, name + " is required");
+    return;
+  }
+  detail::check_view(v, name);
+  detail::check_device(v, device, name);
+  if (v.shape[0] != size || v.shape[1] != size || v.shape[2] != size)
+    fail(ErrorCode::kShapeMismatch, name + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) +
+                                        " x " + str(v.shape[2]) + " but grid.size is " +
+                                        str(size));
+}
+
+std::vector<float> gather(GridView<const float> v) {
+  if (v.empty()) return {};
+  std::vector<float> c(v.size());
+  std::int64_t i = 0;
+  for (std::int64_t a = 0; a < v.shape[0]; ++a)
+    for (std::int64_t b = 0; b < v.shape[1]; ++b)
+      for (std::int64_t k = 0; k < v.shape[2]; ++k)
+        c[i++] = v.data[a * v.strides[0] + b * v.strides[1] + k * v.strides[2]];
+  return c;
+}
+
+void scatter_to(const std::vector<float>& c, GridView<float> v) {
+  if (v.empty()) return;
+  std::int64_t i = 0;
+  for (std::int64_t a = 0; a < v.shape[0]; ++a)
+    for (std::int64_t b = 0; b < v.shape[1]; ++b)
+      for (std::int64_t k = 0; k < v.shape[2]; ++k)
+        v.data[a * v.strides[0] + b * v.strides[1] + k * v.strides[2]] = c[i++];
+}
+
+std::vector<float> packed_points(PointsView<const float> p) {
+  std::vector<float> c(3 * p.shape[0]);
+  for (std::int64_t i = 0; i < p.shape[0]; ++i)
+    for (int a = 0; a < 3; ++a) c[3 * i + a] = p.data[i * p.strides[0] + a * p.strides[1]];
+  return c;
+}
+
+}  // namespace
+
+void voxelize_points(PointsView<const float> points, ArrayView<const float> sdf,
+                     const VoxelGridSpec& grid, const CollisionLossOptions& options,
+                     const VoxelizeOutput& out, Device device) {
+  const bool weights = !out.surface.empty() || !out.inside.empty();
+  check_out_grid(out.grid, grid.size, device, "out.grid", true);
+  check_out_grid(out.surface, grid.size, device, "out.surface", false);
+  check_out_grid(out.inside, grid.size, device, "out.inside", false);
+  detail::check_device_usable(Op::kVoxelizePoints, device, "device");
+  VoxelizeArgs a = check_voxelize(points, sdf, grid, options, weights, device);
+  const kernels::VoxGrid g = to_kernel(grid);
+  const kernels::VoxelizeMode mode = to_kernel(options.variant);
+#ifdef PILEKIT_HAS_CUDA
+  if (device.is_cuda()) {
+    cuda::voxelize(device.index(), points, sdf, float(options.sdf_offset), g, mode, out);
+    return;
+  }
+#endif
+  const std::vector<float> p = packed_points(points);
+  const std::int64_t nv = out.grid.size();
+  std::vector<float> gr(nv), su(weights ? nv : 0), in(weights ? nv : 0);
+  cpu::voxelize(p.data(), 3, points.shape[0], a.w_in.data(), a.w_surf.data(), g, mode, gr.data(),
+                weights ? su.data() : nullptr, weights ? in.data() : nullptr);
+  scatter_to(gr, out.grid);
+  scatter_to(su, out.surface);
+  scatter_to(in, out.inside);
+}
+
+void voxelize_points_backward(PointsView<const float> points, ArrayView<const float> sdf,
+                              const VoxelGridSpec& grid, const CollisionLossOptions& options,
+                              GridView<const float> grad_grid, GridView<const float> grad_surface,
+                              GridView<const float> grad_inside, PointsView<float> grad_points,
+                              Device device) {
+  const bool weights = !grad_surface.empty() || !grad_inside.empty();
+  check_out_grid(grad_grid, grid.size, device, "grad_grid", false);
+  check_out_grid(grad_surface, grid.size, device, "grad_surface", false);
+  check_out_grid(grad_inside, grid.size, device, "grad_inside", false);
+  check_points(PointsView<const float>(grad_points), "grad_points", device);
+  detail::check_device_usable(Op::kVoxelizePoints, device, "device");
+  VoxelizeArgs a = check_voxelize(points, sdf, grid, options, weights, device);
+  if (grad_points.shape[0] != points.shape[0])
+    fail(ErrorCode::kShapeMismatch, "grad_points has " + str(grad_points.shape[0]) +
+                                        " rows but points has " + str(points.shape[0]));
+  const kernels::VoxGrid g = to_kernel(grid);
+  const kernels::VoxelizeMode mode = to_kernel(options.variant);
+#ifdef PILEKIT_HAS_CUDA
+  if (device.is_cuda()) {
+    cuda::voxelize_backward(device.index(), points, sdf, float(options.sdf_offset), g, mode,
+                            grad_grid, grad_surface, grad_inside, grad_points);
+    return;
+  }
+#endif
+  if (device.is_cpu()) {
+    for (const auto* v : {&grad_grid, &grad_surface, &grad_inside})
+      for (float x : gather(*v))
+        if (!std::isfinite(x)) fail(ErrorCode::kInvalidArgument, "a gradient grid is not finite");
+  }
+  const std::vector<float> p = packed_points(points);
+  const std::vector<float> gg = gather(grad_grid), gs = gather(grad_surface),
+                           gi = gather(grad_inside);
+  std::vector<float> out(3 * points.shape[0]);
+  cpu::voxelize_backward(p.data(), 3, points.shape[0], a.w_in.data(), a.w_surf.data(), g, mode,
+                         gg.empty() ? nullptr : gg.data(), gs.empty() ? nullptr : gs.data(),
+                         gi.empty() ? nullptr : gi.data(), out.data(), 3);
+  for (std::int64_t i = 0; i < points.shape[0]; ++i)
+    for (int c = 0; c < 3; ++c)
+      grad_points.data[i * grad_points.strides[0] + c * grad_points.strides[1]] = out[3 * i + c];
+}
+
+}  // namespace pilekit

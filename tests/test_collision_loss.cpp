@@ -1,0 +1,350 @@
+// Differentiable voxelization and collision loss vs the naive scalar reference
+// (tests/reference/collision_loss_reference.*): values, finite-difference gradients (double),
+// equivalence of the culled union formulation with per-object re-voxelization, determinism
+// across thread counts, refinement, and bad input.
+
+#include <gtest/gtest.h>
+#include <tbb/task_arena.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <random>
+
+#include "pilekit/pose_refinement.hpp"
+#include "reference/collision_loss_reference.hpp"
+#include "support/expect_error.hpp"
+
+using namespace pilekit;
+using pilekit::testdata::ThrowsError;
+
+namespace {
+
+CollisionLossOptions opts(VoxelizeVariant v, LossNormalization n) {
+  CollisionLossOptions o;
+  o.variant = v;
+  o.normalization = n;
+  return o;
+}
+
+const VoxelizeVariant kVariants[] = {VoxelizeVariant::kWindowed, VoxelizeVariant::kDense};
+const LossNormalization kNorms[] = {LossNormalization::kPerObjectMean,
+                                    LossNormalization::kBatchSum};
+
+double max_abs(const std::vector<double>& v) {
+  double m = 0;
+  for (double x : v) m = std::max(m, std::fabs(x));
+  return m;
+}
+
+// Random points around a small grid, sdf in [-0.5, 1.5] pitches.
+struct PointSet {
+  std::vector<float> p, sdf;
+  VoxelGridSpec g;
+};
+PointSet random_points(int n, int G, std::uint32_t seed) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<double> U(0, 1);
+  PointSet s;
+  s.g.origin = Eigen::Vector3d(-0.1, 0.05, 0.2);
+  s.g.pitch = 0.01;
+  s.g.size = G;
+  for (int i = 0; i < n; ++i) {
+    for (int a = 0; a < 3; ++a)
+      s.p.push_back(float(s.g.origin[a] + s.g.pitch * (-2.0 + (G + 4.0) * U(rng))));
+    s.sdf.push_back(float(0.01 * (2.0 * U(rng) - 0.5)));
+  }
+  return s;
+}
+
+}  // namespace
+
+TEST(CollisionVoxelize, MatchesNaiveReference) {
+  for (VoxelizeVariant v : kVariants) {
+    const PointSet s = random_points(150, 10, 7);
+    const int G = s.g.size, n = 150;
+    std::vector<float> grid(G * G * G, -1), surf(G * G * G, -1), ins(G * G * G, -1);
+    voxelize_points(points_view(s.p.data(), n), array_view(s.sdf.data(), n), s.g,
+                    opts(v, LossNormalization::kPerObjectMean),
+                    {grid_view(grid.data(), G, G, G), grid_view(surf.data(), G, G, G),
+                     grid_view(ins.data(), G, G, G)});
+    std::vector<float> ref;
+    std::vector<int> arg;
+    reference::naive_voxelize(s.p, s.g, v == VoxelizeVariant::kDense, ref, arg);
+    float max_in = 0;
+    for (float x : s.sdf) max_in = std::max(max_in, x);
+    int occupied = 0;
+    for (int k = 0; k < G * G * G; ++k) {
+      ASSERT_NEAR(grid[k], ref[k], 1e-5) << "voxel " << k;
+      const float w_in = arg[k] < 0 ? 0 : std::max(s.sdf[arg[k]], 0.0f) / max_in;
+      const float w_s = arg[k] < 0 || s.sdf[arg[k]] < 0 ? 0 : 1 - w_in;
+      ASSERT_NEAR(ins[k], ref[k] * w_in, 1e-5);
+      ASSERT_NEAR(surf[k], ref[k] * w_s, 1e-5);
+      occupied += grid[k] > 0;
+    }
+    EXPECT_GT(occupied, 100);
+  }
+}
+
+TEST(CollisionVoxelize, BackwardMatchesFiniteDifferences) {
+  for (VoxelizeVariant v : kVariants) {
+    const int n = 40, G = 8;
+    const PointSet s = random_points(n, G, 11);
+    std::mt19937 rng(3);
+    std::uniform_real_distribution<float> U(-1, 1);
+    std::vector<float> ug(G * G * G), us(G * G * G), ui(G * G * G);
+    for (auto* u : {&ug, &us, &ui})
+      for (float& x : *u) x = U(rng);
+    std::vector<float> grad(3 * n, 7.0f);
+    voxelize_points_backward(points_view(s.p.data(), n), array_view(s.sdf.data(), n), s.g,
+                             opts(v, LossNormalization::kPerObjectMean),
+                             grid_view(ug.data(), G, G, G), grid_view(us.data(), G, G, G),
+                             grid_view(ui.data(), G, G, G), points_view(grad.data(), n));
+    // f(points) = sum ug*grid + us*surface + ui*inside, surface/inside weights constant
+    double max_in = 0;
+    for (float x : s.sdf) max_in = std::max(max_in, double(x));
+    auto f = [&](const std::vector<double>& p) {
+      std::vector<double> val;
+      std::vector<int> arg;
+      reference::naive_voxelize(p, s.g, v == VoxelizeVariant::kDense, val, arg);
+      double r = 0;
+      for (std::size_t k = 0; k < val.size(); ++k) {
+        if (arg[k] < 0) continue;
+        const double sd = s.sdf[arg[k]];
+        const double w_in = std::max(sd, 0.0) / max_in, w_s = sd >= 0 ? 1 - w_in : 0;
+        r += val[k] * (ug[k] + us[k] * w_s + ui[k] * w_in);
+      }
+      return r;
+    };
+    std::vector<double> p(s.p.begin(), s.p.end()), fd(3 * n), err(3 * n);
+    const double h = 1e-7;
+    for (int i = 0; i < 3 * n; ++i) {
+      std::vector<double> a = p, b = p;
+      a[i] += h;
+      b[i] -= h;
+      fd[i] = (f(a) - f(b)) / (2 * h);
+      err[i] = grad[i] - fd[i];
+    }
+    EXPECT_GT(max_abs(fd), 1.0);
+    EXPECT_LE(max_abs(err) / max_abs(fd), 1e-3) << "variant " << int(v);
+  }
+}
+
+TEST(CollisionLoss, MatchesNaiveReVoxelization) {
+  // The library voxelizes the union of the other objects once per grid, culls objects whose
+  // bounding sphere cannot reach the grid and only visits touched voxels; the reference
+  // re-voxelizes every object into every grid over all voxels and takes the max.
+  for (VoxelizeVariant v : kVariants)
+    for (LossNormalization nm : kNorms)
+      for (std::uint32_t seed : {1u, 2u}) {
+        const reference::Scene s = reference::random_scene(4, 120, 12, seed);
+        const CollisionLossResult r = collision_loss(s.objects(), s.fused(), opts(v, nm));
+        const double ref = reference::naive_collision_loss(s, reference::scene_poses(s), opts(v, nm));
+        EXPECT_NEAR(r.loss, ref, 1e-5) << "variant " << int(v) << " norm " << int(nm);
+        EXPECT_GT(r.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
+      }
+}
+
+TEST(CollisionLoss, GradientMatchesFiniteDifferences) {
+  for (VoxelizeVariant v : kVariants)
+    for (LossNormalization nm : kNorms) {
+      const reference::Scene s = reference::random_scene(3, 80, 12, 5);
+      const CollisionLossOptions o = opts(v, nm);
+      const CollisionLossResult r = collision_loss(s.objects(), s.fused(), o);
+      const std::vector<double> x = reference::scene_poses(s);
+      std::vector<double> fd(x.size()), err(x.size());
+      // The windowed loss is piecewise smooth with small jumps where a point's 3x3x3 window
+      // shifts (a voxel 1.5 voxels away enters or leaves at occupancy 0.25). A difference whose
+      // forward and backward halves disagree straddles such a jump: retry with a smaller step.
+      const double f0 = reference::naive_collision_loss(s, x, o);
+      int straddled = 0;
+      for (std::size_t i = 0; i < x.size(); ++i) {
+        bool ok = false;
+        for (double h : {1e-6, 3e-7, 1e-7, 3e-8}) {
+          std::vector<double> a = x, b = x;
+          a[i] += h;
+          b[i] -= h;
+          const double fa = reference::naive_collision_loss(s, a, o);
+          const double fb = reference::naive_collision_loss(s, b, o);
+          const double fwd = (fa - f0) / h, bwd = (f0 - fb) / h;
+          fd[i] = (fa - fb) / (2 * h);
+          if (std::fabs(fwd - bwd) <= 1e-3 * std::max(1.0, std::fabs(fd[i]))) {
+            ok = true;
+            break;
+          }
+          ++straddled;
+        }
+        EXPECT_TRUE(ok) << "parameter " << i << " has no smooth finite difference";
+        err[i] = r.gradient(i / 7, i % 7) - fd[i];
+      }
+      EXPECT_LE(straddled, static_cast<int>(x.size()) / 2);
+      for (std::size_t i = 0; i < x.size() && std::getenv("PK_DEBUG"); ++i) printf("%zu %g %g\n", i, r.gradient(i / 7, i % 7), fd[i]);
+      EXPECT_GT(max_abs(fd), 1e-2);
+      EXPECT_LE(max_abs(err) / max_abs(fd), 1e-3) << "variant " << int(v) << " norm " << int(nm);
+    }
+}
+
+TEST(CollisionLoss, GradientReachesOtherObjects) {
+  // Object 1's L+ depends on object 0's pose through nontarget_1: moving only that term must
+  // show up in object 0's gradient. Checked by zeroing object 0's own grids' contribution.
+  reference::Scene s = reference::random_scene(2, 150, 12, 9);
+  s.t[1] = s.t[0] + Eigen::Vector3d(0.02, 0, 0);  // deep interpenetration
+  s.grids[1] = VoxelGridSpec::centered(s.t[1], s.grids[1].pitch, s.G);
+  std::fill(s.self[0].begin(), s.self[0].end(), 0.0f);
+  std::fill(s.other[0].begin(), s.other[0].end(), 0.0f);
+  std::fill(s.free[0].begin(), s.free[0].end(), 0.0f);
+  std::vector<float> sdf0 = s.sdf[0];
+  for (float& x : s.sdf[0]) x = -1;  // object 0 has no inside/surface weight in its own grid
+  const CollisionLossResult r = collision_loss(s.objects(), s.fused());
+  EXPECT_EQ(r.positive[0], 0.0);
+  EXPECT_GT(r.positive[1], 0.0);
+  EXPECT_GT(r.gradient.row(0).tail<3>().norm(), 1e-3);
+}
+
+TEST(CollisionLoss, BitIdenticalForOneAndTwoThreads) {
+  const reference::Scene s = reference::random_scene(10, 400, 32, 4);
+  auto run = [&](int threads) {
+    tbb::task_arena arena(threads);
+    CollisionLossResult r;
+    arena.execute([&] { r = collision_loss(s.objects(), s.fused()); });
+    return r;
+  };
+  const CollisionLossResult a = run(1), b = run(2);
+  EXPECT_EQ(std::memcmp(&a.loss, &b.loss, sizeof(double)), 0);
+  EXPECT_TRUE((a.gradient.array() == b.gradient.array()).all());
+  EXPECT_GT(a.gradient.norm(), 0.0);
+  RefineResult ra, rb;
+  {
+    tbb::task_arena arena(1);
+    arena.execute([&] { ra = refine_poses(s.objects(), s.fused()); });
+  }
+  {
+    tbb::task_arena arena(2);
+    arena.execute([&] { rb = refine_poses(s.objects(), s.fused()); });
+  }
+  EXPECT_EQ(ra.loss_history, rb.loss_history);
+}
+
+TEST(RefinePoses, ReducesLossAndIntersection) {
+  const reference::Scene s = reference::random_scene(6, 300, 32, 21);
+  RefineOptions o;
+  o.early_stop_patience = 0;
+  o.max_iterations = 30;
+  const RefineResult r = refine_poses(s.objects(), s.fused(), o);
+  ASSERT_EQ(r.iterations, 30);
+  ASSERT_EQ(r.loss_history.size(), 31u);
+  EXPECT_LT(r.loss_history.back(), r.loss_history.front());
+  reference::Scene after = s;
+  for (int n = 0; n < s.N; ++n) after.q[n] = r.quaternions_xyzw[n], after.t[n] = r.translations[n];
+  const double before_pos = collision_loss(s.objects(), s.fused()).positive.sum();
+  const double after_pos = collision_loss(after.objects(), after.fused()).positive.sum();
+  EXPECT_LT(after_pos, before_pos);
+  for (const auto& q : r.quaternions_xyzw) {
+    EXPECT_NEAR(q.norm(), 1.0, 1e-12);
+    EXPECT_GE(q[3], 0.0);
+  }
+}
+
+TEST(RefinePoses, EarlyStopFollowsTheRule) {
+  const reference::Scene s = reference::random_scene(3, 200, 16, 2);
+  RefineOptions o;
+  o.max_iterations = 500;
+  o.early_stop_threshold = 0.5;  // large: the rule must fire as soon as it can
+  const RefineResult r = refine_poses(s.objects(), s.fused(), o);
+  ASSERT_TRUE(r.stopped_early);
+  // fires after window + patience evaluations when every delta is below the threshold
+  EXPECT_EQ(static_cast<int>(r.loss_history.size()), o.early_stop_window + o.early_stop_patience);
+  o.early_stop_threshold = 0;  // never fires
+  o.max_iterations = 15;
+  const RefineResult r2 = refine_poses(s.objects(), s.fused(), o);
+  EXPECT_FALSE(r2.stopped_early);
+  EXPECT_EQ(r2.iterations, 15);
+}
+
+// ---- bad input: ErrorCode, argument named, nothing modified ----------------------------------
+
+TEST(CollisionLossBadInput, RejectsAndModifiesNothing) {
+  reference::Scene s = reference::random_scene(2, 50, 8, 1);
+  const reference::Scene orig = s;
+  auto loss = [&](std::vector<CollisionObject> o, std::vector<FusedGrids> g) {
+    return [o, g] { collision_loss(o, g); };
+  };
+  auto refine = [&](std::vector<CollisionObject> o, std::vector<FusedGrids> g) {
+    return [o, g] { refine_poses(o, g); };
+  };
+  for (auto make : {+[](std::vector<CollisionObject> o, std::vector<FusedGrids> g) {
+                      return std::function<void()>([o, g] { collision_loss(o, g); });
+                    },
+                    +[](std::vector<CollisionObject> o, std::vector<FusedGrids> g) {
+                      return std::function<void()>([o, g] { refine_poses(o, g); });
+                    }}) {
+    auto o = s.objects();
+    auto g = s.fused();
+    o[1].points = points_view(s.points[1].data(), 0);
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument, "objects[1].points"));
+    o = s.objects();
+    o[0].translation[2] = std::nan("");
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument, "objects[0].translation"));
+    o = s.objects();
+    o[1].quaternion_xyzw[0] = INFINITY;
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument, "objects[1].quaternion"));
+    o = s.objects();
+    o[0].quaternion_xyzw.setZero();
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument, "norm"));
+    o = s.objects();
+    g[1].self = grid_view(s.self[1].data(), 8, 8, 4);
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kShapeMismatch, "grids[1].self"));
+    g = s.fused();
+    o[0].grid.size = 9;
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kShapeMismatch, "grids[0].self"));
+    o = s.objects();
+    g[0].pitch = o[0].grid.pitch * 1.5;
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kShapeMismatch, "pitch"));
+    g = s.fused();
+    o[0].grid.pitch = 0;
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument, "objects[0].grid.pitch"));
+    o = s.objects();
+    s.sdf[1][7] = std::nanf("");
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument, "objects[1].sdf[7]"));
+    s.sdf[1][7] = orig.sdf[1][7];
+    g.pop_back();
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kShapeMismatch, "grids"));
+    EXPECT_TRUE(ThrowsError(make({}, {}), ErrorCode::kInvalidArgument, "objects"));
+  }
+  (void)loss;
+  (void)refine;
+  EXPECT_EQ(s.points, orig.points);
+  EXPECT_EQ(s.sdf, orig.sdf);
+  EXPECT_EQ(s.self, orig.self);
+  EXPECT_EQ(s.other, orig.other);
+}
+
+TEST(CollisionVoxelizeBadInput, RejectsAndLeavesOutputUnchanged) {
+  PointSet s = random_points(20, 6, 1);
+  const int G = 6;
+  std::vector<float> grid(G * G * G, 3.0f), surf(G * G * G, 3.0f);
+  const std::vector<float> before = grid;
+  auto call = [&](VoxelGridSpec g, ArrayView<const float> sdf, int gs) {
+    return [&, g, sdf, gs] {
+      voxelize_points(points_view(s.p.data(), 20), sdf, g, {},
+                      {grid_view(grid.data(), gs, gs, gs), grid_view(surf.data(), gs, gs, gs), {}});
+    };
+  };
+  EXPECT_TRUE(ThrowsError(call(s.g, array_view(s.sdf.data(), 20), 5), ErrorCode::kShapeMismatch,
+                          "out.grid"));
+  VoxelGridSpec bad = s.g;
+  bad.pitch = -1;
+  EXPECT_TRUE(ThrowsError(call(bad, array_view(s.sdf.data(), 20), G), ErrorCode::kInvalidArgument,
+                          "grid.pitch"));
+  EXPECT_TRUE(ThrowsError(call(s.g, {}, G), ErrorCode::kNullPointer, "sdf"));
+  s.sdf[3] = std::nanf("");
+  EXPECT_TRUE(ThrowsError(call(s.g, array_view(s.sdf.data(), 20), G), ErrorCode::kInvalidArgument,
+                          "sdf[3]"));
+  s.sdf[3] = 0;
+  s.p[4] = INFINITY;
+  EXPECT_TRUE(ThrowsError(call(s.g, array_view(s.sdf.data(), 20), G), ErrorCode::kInvalidArgument,
+                          "points"));
+  EXPECT_EQ(grid, before);
+  EXPECT_EQ(surf, before);
+}
