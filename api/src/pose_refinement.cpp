@@ -5,6 +5,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <memory>
+#include <mutex>
 
 #include "api/src/validate.hpp"
 #include "backends/cpu/collision_loss_cpu.hpp"
@@ -219,6 +221,37 @@ void check_cpu_device(Device device, const char* what) {
   }
 }
 
+// Scratch grids are reused across calls (allocating and clearing 4 x N x 32^3 arrays would cost
+// more than the loss): a small pool, so concurrent and nested calls each get their own.
+class WorkspacePool {
+ public:
+  std::unique_ptr<cpu::CollisionWorkspace> take() {
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (free_.empty()) return std::make_unique<cpu::CollisionWorkspace>();
+    auto w = std::move(free_.back());
+    free_.pop_back();
+    return w;
+  }
+  void give(std::unique_ptr<cpu::CollisionWorkspace> w) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (free_.size() < 4) free_.push_back(std::move(w));
+  }
+
+ private:
+  std::mutex mutex_;
+  std::vector<std::unique_ptr<cpu::CollisionWorkspace>> free_;
+};
+
+WorkspacePool& pool() {
+  static WorkspacePool p;
+  return p;
+}
+
+struct PooledWorkspace {
+  std::unique_ptr<cpu::CollisionWorkspace> w = pool().take();
+  ~PooledWorkspace() { pool().give(std::move(w)); }
+};
+
 double finite_loss(double loss) {
   if (!std::isfinite(loss)) fail(ErrorCode::kBackendError, "collision loss is not finite");
   return loss;
@@ -232,7 +265,8 @@ CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
   check_cpu_device(device, "collision_loss");
   const cpu::CollisionScene s = build_scene(objects, grids, options);
   const std::vector<double> poses = pack_poses(objects);
-  cpu::CollisionWorkspace ws;
+  PooledWorkspace pw;
+  cpu::CollisionWorkspace& ws = *pw.w;
   std::vector<double> grad(7 * s.N);
   std::vector<kernels::LossSums> sums(s.N);
   CollisionLossResult r;
@@ -270,7 +304,8 @@ RefineResult refine_poses(const std::vector<CollisionObject>& objects,
   const cpu::CollisionScene s = build_scene(objects, grids, o.loss);
   const int N = s.N;
   std::vector<double> x = pack_poses(objects), g(7 * N), m1(7 * N, 0.0), m2(7 * N, 0.0);
-  cpu::CollisionWorkspace ws;
+  PooledWorkspace pw;
+  cpu::CollisionWorkspace& ws = *pw.w;
   RefineResult r;
   int calm = 0;
   double b1t = 1, b2t = 1;

@@ -29,12 +29,52 @@ constexpr float kFar = kernels::kTruncationVoxels * kernels::kTruncationVoxels;
 
 std::int64_t voxels(const VoxGrid& g) { return std::int64_t{g.n} * g.n * g.n; }
 
-// Scatter points [b, e) (world xyz, ids = their global index) into an arg-min grid.
+// Scatter points [b, e) (world xyz, ids = their global index) into an arg-min grid. When `need`
+// is given (a dilated mask of 4^3-voxel blocks), points whose nearest voxel centre lies in an
+// unmarked block are skipped: their windows (half width <= 2) cannot reach a marked voxel.
 void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, std::int32_t b,
-             std::int32_t e, float* d2, std::int32_t* arg, std::vector<std::int32_t>& touched) {
+             std::int32_t e, float* d2, std::int32_t* arg, std::vector<std::int32_t>& touched,
+             const std::uint8_t* need = nullptr, int nb = 0) {
+  const int h = mode.half_window(), n = g.n;
   for (std::int32_t q = b; q < e; ++q) {
     float l[3];
     kernels::continuous_index(g, world[3 * q], world[3 * q + 1], world[3 * q + 2], l);
+    const int c0 = kernels::round_index(l[0]), c1 = kernels::round_index(l[1]),
+              c2 = kernels::round_index(l[2]);
+    if (c0 < -h || c1 < -h || c2 < -h || c0 >= n + h || c1 >= n + h || c2 >= n + h) continue;
+    if (need) {
+      const int b0 = std::min(std::max(c0, 0), n - 1) >> 2, b1 = std::min(std::max(c1, 0), n - 1) >> 2,
+                b2 = std::min(std::max(c2, 0), n - 1) >> 2;
+      if (!need[(b0 * nb + b1) * nb + b2]) continue;
+    }
+    if (c0 - h >= 0 && c1 - h >= 0 && c2 - h >= 0 && c0 + h < n && c1 + h < n && c2 + h < n) {
+      // whole window inside the grid: no bounds checks
+      float dz2[5];
+      for (int c = -h; c <= h; ++c) {
+        const float dz = l[2] - float(c2 + c);
+        dz2[c + h] = dz * dz;
+      }
+      for (int a = -h; a <= h; ++a) {
+        const float dx = l[0] - float(c0 + a);
+        const float dx2 = dx * dx;
+        for (int bb = -h; bb <= h; ++bb) {
+          const float dy = l[1] - float(c1 + bb);
+          const float dxy = dx2 + dy * dy;
+          if (!(dxy < kFar)) continue;
+          const int row = ((c0 + a) * n + (c1 + bb)) * n + c2;
+          for (int c = -h; c <= h; ++c) {
+            const float dd = dxy + dz2[c + h];
+            const int k = row + c;
+            if (dd < kFar && dd < d2[k]) {
+              if (arg[k] == kNoPoint) touched.push_back(k);
+              d2[k] = dd;
+              arg[k] = q;
+            }
+          }
+        }
+      }
+      continue;
+    }
     kernels::for_each_window_voxel(g, mode, l, [&](int k, float dd) {
       if (dd < kFar && dd < d2[k]) {
         if (arg[k] == kNoPoint) touched.push_back(k);
@@ -43,6 +83,30 @@ void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, s
       }
     });
   }
+}
+
+// Blocks (4^3 voxels) holding a voxel with inside weight > 0, dilated by one block.
+void mark_needed(const VoxGrid& g, const std::vector<std::int32_t>& touched,
+                 const std::int32_t* arg, const float* w_in, std::vector<std::uint8_t>& mark,
+                 std::vector<std::uint8_t>& need, int& nb) {
+  const int n = g.n;
+  nb = (n + 3) / 4;
+  mark.assign(static_cast<std::size_t>(nb) * nb * nb, 0);
+  need.assign(mark.size(), 0);
+  for (std::int32_t k : touched) {
+    if (!(w_in[arg[k]] > 0)) continue;
+    const int a = k / (n * n), b = (k / n) % n, c = k % n;
+    mark[((a >> 2) * nb + (b >> 2)) * nb + (c >> 2)] = 1;
+  }
+  for (int a = 0; a < nb; ++a)
+    for (int b = 0; b < nb; ++b)
+      for (int c = 0; c < nb; ++c) {
+        if (!mark[(a * nb + b) * nb + c]) continue;
+        for (int i = std::max(a - 1, 0); i <= std::min(a + 1, nb - 1); ++i)
+          for (int j = std::max(b - 1, 0); j <= std::min(b + 1, nb - 1); ++j)
+            for (int k = std::max(c - 1, 0); k <= std::min(c + 1, nb - 1); ++k)
+              need[(i * nb + j) * nb + k] = 1;
+      }
 }
 
 // Can object n's points (bounding sphere centre c, radius r) reach grid g's voxels?
@@ -124,12 +188,15 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         G.touched_other.clear();
         scatter(g, mode, ws.world.data(), s.offsets[m], s.offsets[m + 1], G.d2_self.data(),
                 G.arg_self.data(), G.touched_self);
+        int nb = 0;
+        mark_needed(g, G.touched_self, G.arg_self.data(), s.w_in.data(), G.block_mark,
+                    G.block_need, nb);
         for (int n = 0; n < N; ++n) {
           if (n == m) continue;
           const double c[3] = {t[3 * n], t[3 * n + 1], t[3 * n + 2]};
           if (!sphere_reaches_grid(g, c, s.radius[n], mode.half_window())) continue;
           scatter(g, mode, ws.world.data(), s.offsets[n], s.offsets[n + 1], G.d2_other.data(),
-                  G.arg_other.data(), G.touched_other);
+                  G.arg_other.data(), G.touched_other, G.block_need.data(), nb);
         }
         const float* self = s.self[m];
         const float* other = s.other[m];

@@ -33,6 +33,7 @@ class CollisionWorkspace {
     std::vector<float> d2_self, d2_other;
     std::vector<std::int32_t> arg_self, arg_other;
     std::vector<std::int32_t> touched_self, touched_other;
+    std::vector<std::uint8_t> block_mark, block_need;  // see mark_needed()
     std::vector<double> acc;  // N x 12: dL/dt (3), dL/dR (9, row-major) per object
     kernels::LossSums sums;
   };
