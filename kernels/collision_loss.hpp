@@ -127,11 +127,20 @@ PK_HD void sdf_weights(T sdf, T offset, T max_in, T* w_in, T* w_surf) {
   *w_surf = v >= T(0) ? T(1) - win : T(0);
 }
 
+/// False when the point's window cannot reach the grid, and for non-finite indices (checked on
+/// the float before any conversion to int).
+template <typename T>
+PK_HD bool window_reaches_grid(const VoxGrid& g, VoxelizeMode mode, const T l[3]) {
+  const T lo = T(-mode.half_window() - 1), hi = T(g.n + mode.half_window());
+  return l[0] > lo && l[0] < hi && l[1] > lo && l[1] < hi && l[2] > lo && l[2] < hi;
+}
+
 /// One point's squared distances to its window's voxels, visited in a fixed order:
 /// f(linear_voxel_index, d2). Voxels outside the grid are skipped.
 template <typename T, typename F>
 PK_HD void for_each_window_voxel(const VoxGrid& g, VoxelizeMode mode, const T l[3], F&& f) {
   const int h = mode.half_window();
+  if (!window_reaches_grid(g, mode, l)) return;
   const int c0 = round_index(l[0]), c1 = round_index(l[1]), c2 = round_index(l[2]);
   if (c0 < -h || c1 < -h || c2 < -h || c0 >= g.n + h || c1 >= g.n + h || c2 >= g.n + h) return;
   for (int a = c0 - h; a <= c0 + h; ++a) {

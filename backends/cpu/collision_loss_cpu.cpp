@@ -39,6 +39,7 @@ void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, s
   for (std::int32_t q = b; q < e; ++q) {
     float l[3];
     kernels::continuous_index(g, world[3 * q], world[3 * q + 1], world[3 * q + 2], l);
+    if (!kernels::window_reaches_grid(g, mode, l)) continue;
     const int c0 = kernels::round_index(l[0]), c1 = kernels::round_index(l[1]),
               c2 = kernels::round_index(l[2]);
     if (c0 < -h || c1 < -h || c2 < -h || c0 >= n + h || c1 >= n + h || c2 >= n + h) continue;

@@ -1,0 +1,418 @@
+// Model points from meshes (solid voxelization by ray parity + exact signed distance), rigid ICP
+// against observed points, and pose metrics (ADD, ADD-S, AUC). Host code; threads via the CPU
+// backend's parallel_for.
+
+#include <assimp/postprocess.h>
+#include <assimp/scene.h>
+
+#include <Eigen/Dense>
+#include <Eigen/Geometry>
+#include <algorithm>
+#include <assimp/Importer.hpp>
+#include <cmath>
+#include <fstream>
+#include <limits>
+
+#include "api/src/validate.hpp"
+#include "backends/cpu/parallel_for.hpp"
+#include "pilekit/pose_refinement.hpp"
+
+namespace pilekit {
+
+using detail::fail;
+using detail::str;
+
+namespace {
+
+using Vec3 = Eigen::Vector3d;
+
+// Closest point of triangle abc to p (Ericson, Real-Time Collision Detection, 5.1.5), returns the
+// squared distance.
+double point_triangle_d2(const Vec3& p, const Vec3& a, const Vec3& b, const Vec3& c) {
+  const Vec3 ab = b - a, ac = c - a, ap = p - a;
+  const double d1 = ab.dot(ap), d2 = ac.dot(ap);
+  if (d1 <= 0 && d2 <= 0) return ap.squaredNorm();
+  const Vec3 bp = p - b;
+  const double d3 = ab.dot(bp), d4 = ac.dot(bp);
+  if (d3 >= 0 && d4 <= d3) return bp.squaredNorm();
+  const double vc = d1 * d4 - d3 * d2;
+  if (vc <= 0 && d1 >= 0 && d3 <= 0) {
+    const double v = d1 / (d1 - d3);
+    return (p - (a + v * ab)).squaredNorm();
+  }
+  const Vec3 cp = p - c;
+  const double d5 = ab.dot(cp), d6 = ac.dot(cp);
+  if (d6 >= 0 && d5 <= d6) return cp.squaredNorm();
+  const double vb = d5 * d2 - d1 * d6;
+  if (vb <= 0 && d2 >= 0 && d6 <= 0) {
+    const double w = d2 / (d2 - d6);
+    return (p - (a + w * ac)).squaredNorm();
+  }
+  const double va = d3 * d6 - d5 * d4;
+  if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0) {
+    const double w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+    return (p - (b + w * (c - b))).squaredNorm();
+  }
+  const double denom = 1.0 / (va + vb + vc);
+  const double v = vb * denom, w = vc * denom;
+  return (p - (a + ab * v + ac * w)).squaredNorm();
+}
+
+void collect(const aiScene* scene, const aiNode* node, const aiMatrix4x4& parent,
+             std::vector<float>& v, std::vector<std::int32_t>& f) {
+  const aiMatrix4x4 T = parent * node->mTransformation;
+  for (unsigned i = 0; i < node->mNumMeshes; ++i) {
+    const aiMesh* m = scene->mMeshes[node->mMeshes[i]];
+    const std::int32_t base = static_cast<std::int32_t>(v.size() / 3);
+    for (unsigned k = 0; k < m->mNumVertices; ++k) {
+      const aiVector3D p = T * m->mVertices[k];
+      v.insert(v.end(), {p.x, p.y, p.z});
+    }
+    for (unsigned k = 0; k < m->mNumFaces; ++k) {
+      const aiFace& face = m->mFaces[k];
+      if (face.mNumIndices != 3) continue;
+      for (int j = 0; j < 3; ++j) f.push_back(base + static_cast<std::int32_t>(face.mIndices[j]));
+    }
+  }
+  for (unsigned i = 0; i < node->mNumChildren; ++i) collect(scene, node->mChildren[i], T, v, f);
+}
+
+Eigen::Matrix3d rot(const Eigen::Vector4d& q) {
+  return Eigen::Quaterniond(q[3], q[0], q[1], q[2]).normalized().toRotationMatrix();
+}
+
+void check_quat(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::string& name) {
+  if (!q.allFinite() || !(q.norm() > 1e-12))
+    fail(ErrorCode::kInvalidArgument, name + " quaternion must be finite with norm > 0");
+  if (!t.allFinite()) fail(ErrorCode::kInvalidArgument, name + " translation must be finite");
+}
+
+std::vector<Vec3> to_vec3(PointsView<const float> p, const std::string& name) {
+  detail::check_view(p, name);
+  detail::check_device(p, Device::cpu(), name);
+  if (p.shape[1] != 3) fail(ErrorCode::kShapeMismatch, name + " must be n x 3");
+  std::vector<Vec3> out(p.shape[0]);
+  for (std::int64_t i = 0; i < p.shape[0]; ++i) {
+    for (int a = 0; a < 3; ++a) out[i][a] = p.data[i * p.strides[0] + a * p.strides[1]];
+    if (!out[i].allFinite())
+      fail(ErrorCode::kInvalidArgument, name + " has a non-finite point at " + str(i));
+  }
+  return out;
+}
+
+// Index of the nearest point of `cloud` to p (brute force), and its squared distance.
+std::pair<std::int64_t, double> nearest(const std::vector<Vec3>& cloud, const Vec3& p) {
+  std::int64_t best = -1;
+  double bd = std::numeric_limits<double>::infinity();
+  for (std::size_t j = 0; j < cloud.size(); ++j) {
+    const double d = (cloud[j] - p).squaredNorm();
+    if (d < bd) bd = d, best = static_cast<std::int64_t>(j);
+  }
+  return {best, bd};
+}
+
+}  // namespace
+
+ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
+                                        const std::vector<std::int32_t>& triangles,
+                                        double pitch) {
+  detail::check_positive(pitch, "pitch");
+  if (vertices.empty() || vertices.size() % 3 != 0)
+    fail(ErrorCode::kInvalidArgument, "vertices must be a non-empty multiple of 3 floats");
+  if (triangles.empty() || triangles.size() % 3 != 0)
+    fail(ErrorCode::kInvalidArgument, "triangles must be a non-empty multiple of 3 indices");
+  const std::int64_t nvert = static_cast<std::int64_t>(vertices.size() / 3);
+  for (float x : vertices)
+    if (!std::isfinite(x)) fail(ErrorCode::kInvalidArgument, "vertices has a non-finite value");
+  for (std::int32_t i : triangles)
+    if (i < 0 || i >= nvert)
+      fail(ErrorCode::kInvalidArgument, "triangles has index " + str(i) + " out of range");
+  std::vector<Vec3> V(nvert);
+  for (std::int64_t i = 0; i < nvert; ++i)
+    V[i] = Vec3(vertices[3 * i], vertices[3 * i + 1], vertices[3 * i + 2]);
+  Vec3 lo = V[0], hi = V[0];
+  for (const Vec3& v : V) lo = lo.cwiseMin(v), hi = hi.cwiseMax(v);
+  int dims[3];
+  for (int a = 0; a < 3; ++a) {
+    const double cells = std::ceil((hi[a] - lo[a]) / pitch);
+    if (!(cells <= 1024))
+      fail(ErrorCode::kResourceLimit,
+           "pitch " + str(pitch) + " gives more than 1024 voxels along an axis of the mesh");
+    dims[a] = std::max(1, static_cast<int>(cells));
+  }
+  // centre the lattice on the bounding box
+  Vec3 origin;
+  for (int a = 0; a < 3; ++a) origin[a] = 0.5 * (lo[a] + hi[a]) - 0.5 * dims[a] * pitch;
+  // Ray parity along +z per (x, y) column. The ray is shifted by a tiny irrational fraction of
+  // the pitch so it does not pass exactly through mesh vertices or edges of the lattice-aligned
+  // meshes tests build.
+  const double jx = 1.234567e-5 * pitch, jy = 2.345678e-5 * pitch;
+  const int nx = dims[0], ny = dims[1], nz = dims[2];
+  std::vector<std::vector<double>> crossings(static_cast<std::size_t>(nx) * ny);
+  const std::size_t F = triangles.size() / 3;
+  for (std::size_t f = 0; f < F; ++f) {
+    const Vec3& a = V[triangles[3 * f]];
+    const Vec3& b = V[triangles[3 * f + 1]];
+    const Vec3& c = V[triangles[3 * f + 2]];
+    const double minx = std::min({a.x(), b.x(), c.x()}), maxx = std::max({a.x(), b.x(), c.x()});
+    const double miny = std::min({a.y(), b.y(), c.y()}), maxy = std::max({a.y(), b.y(), c.y()});
+    const int i0 = std::max(0, int(std::floor((minx - origin.x() - jx) / pitch - 0.5)));
+    const int i1 = std::min(nx - 1, int(std::ceil((maxx - origin.x() - jx) / pitch - 0.5)));
+    const int j0 = std::max(0, int(std::floor((miny - origin.y() - jy) / pitch - 0.5)));
+    const int j1 = std::min(ny - 1, int(std::ceil((maxy - origin.y() - jy) / pitch - 0.5)));
+    const double det = (b.x() - a.x()) * (c.y() - a.y()) - (c.x() - a.x()) * (b.y() - a.y());
+    if (det == 0) continue;  // parallel to the ray
+    for (int i = i0; i <= i1; ++i)
+      for (int j = j0; j <= j1; ++j) {
+        const double px = origin.x() + (i + 0.5) * pitch + jx;
+        const double py = origin.y() + (j + 0.5) * pitch + jy;
+        const double u = ((b.x() - px) * (c.y() - py) - (c.x() - px) * (b.y() - py)) / det;
+        const double v = ((c.x() - px) * (a.y() - py) - (a.x() - px) * (c.y() - py)) / det;
+        const double w = 1 - u - v;
+        if (u < 0 || v < 0 || w < 0) continue;
+        crossings[static_cast<std::size_t>(i) * ny + j].push_back(u * a.z() + v * b.z() +
+                                                                  w * c.z());
+      }
+  }
+  std::vector<Vec3> inside;
+  for (int i = 0; i < nx; ++i)
+    for (int j = 0; j < ny; ++j) {
+      std::vector<double>& z = crossings[static_cast<std::size_t>(i) * ny + j];
+      std::sort(z.begin(), z.end());
+      for (int k = 0; k < nz; ++k) {
+        const double pz = origin.z() + (k + 0.5) * pitch;
+        const auto above = z.end() - std::upper_bound(z.begin(), z.end(), pz);
+        if (above % 2 == 1)
+          inside.emplace_back(origin.x() + (i + 0.5) * pitch, origin.y() + (j + 0.5) * pitch, pz);
+      }
+    }
+  // Exact distance to the nearest triangle, through a uniform bucket grid of the triangles'
+  // bounding boxes searched in growing rings until no closer triangle can exist.
+  const double cell = std::max(2.0 * pitch, (hi - lo).norm() / 64.0);
+  int bd[3];
+  for (int a = 0; a < 3; ++a) bd[a] = std::max(1, static_cast<int>(std::ceil((hi[a] - lo[a]) / cell)) + 1);
+  std::vector<std::vector<std::int32_t>> buckets(static_cast<std::size_t>(bd[0]) * bd[1] * bd[2]);
+  auto cell_of = [&](double x, int a) {
+    return std::min(bd[a] - 1, std::max(0, static_cast<int>(std::floor((x - lo[a]) / cell))));
+  };
+  for (std::size_t f = 0; f < F; ++f) {
+    Vec3 tlo = V[triangles[3 * f]], thi = tlo;
+    for (int j = 1; j < 3; ++j)
+      tlo = tlo.cwiseMin(V[triangles[3 * f + j]]), thi = thi.cwiseMax(V[triangles[3 * f + j]]);
+    for (int i = cell_of(tlo.x(), 0); i <= cell_of(thi.x(), 0); ++i)
+      for (int j = cell_of(tlo.y(), 1); j <= cell_of(thi.y(), 1); ++j)
+        for (int k = cell_of(tlo.z(), 2); k <= cell_of(thi.z(), 2); ++k)
+          buckets[(static_cast<std::size_t>(i) * bd[1] + j) * bd[2] + k].push_back(
+              static_cast<std::int32_t>(f));
+  }
+  ModelPoints out;
+  out.points.resize(3 * inside.size());
+  out.sdf.resize(inside.size());
+  const int max_ring = std::max({bd[0], bd[1], bd[2]});
+  cpu::parallel_for(
+      static_cast<std::int64_t>(inside.size()),
+      [&](std::int64_t q) {
+        const Vec3& p = inside[q];
+        const int c[3] = {cell_of(p.x(), 0), cell_of(p.y(), 1), cell_of(p.z(), 2)};
+        double best = std::numeric_limits<double>::infinity();
+        for (int r = 0; r <= max_ring; ++r) {
+          for (int i = c[0] - r; i <= c[0] + r; ++i)
+            for (int j = c[1] - r; j <= c[1] + r; ++j)
+              for (int k = c[2] - r; k <= c[2] + r; ++k) {
+                if (std::max({std::abs(i - c[0]), std::abs(j - c[1]), std::abs(k - c[2])}) != r)
+                  continue;  // ring r only
+                if (i < 0 || j < 0 || k < 0 || i >= bd[0] || j >= bd[1] || k >= bd[2]) continue;
+                for (std::int32_t f : buckets[(static_cast<std::size_t>(i) * bd[1] + j) * bd[2] + k])
+                  best = std::min(best, point_triangle_d2(p, V[triangles[3 * f]],
+                                                          V[triangles[3 * f + 1]],
+                                                          V[triangles[3 * f + 2]]));
+              }
+          // any triangle not yet seen lies in ring r + 1 or beyond, at least r * cell away
+          if (best <= (r * cell) * (r * cell)) break;
+        }
+        out.sdf[q] = static_cast<float>(std::sqrt(best));  // inside: positive
+        for (int a = 0; a < 3; ++a) out.points[3 * q + a] = static_cast<float>(p[a]);
+      },
+      16);
+  return out;
+}
+
+ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch) {
+  detail::check_positive(pitch, "pitch");
+  if (!std::ifstream(mesh_path).good())
+    fail(ErrorCode::kIoError, "cannot open mesh '" + mesh_path + "'");
+  Assimp::Importer importer;
+  const aiScene* scene =
+      importer.ReadFile(mesh_path, aiProcess_Triangulate | aiProcess_JoinIdenticalVertices);
+  if (scene == nullptr || scene->mRootNode == nullptr)
+    fail(ErrorCode::kParseError,
+         "cannot load mesh '" + mesh_path + "': " + std::string(importer.GetErrorString()));
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  collect(scene, scene->mRootNode, aiMatrix4x4(), v, f);
+  if (f.empty()) fail(ErrorCode::kParseError, "mesh '" + mesh_path + "' has no triangles");
+  return model_points_from_triangles(v, f, pitch);
+}
+
+IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,
+              const Eigen::Vector4d& quaternion_xyzw, const Eigen::Vector3d& translation,
+              const IcpOptions& o) {
+  check_quat(quaternion_xyzw, translation, "initial pose");
+  if (o.max_iterations < 0 || o.max_iterations > 10000)
+    fail(ErrorCode::kInvalidArgument, "options.max_iterations must be in [0, 10000]");
+  detail::check_positive(o.max_correspondence_distance, "options.max_correspondence_distance");
+  if (o.point_to_plane && (o.normal_neighbours < 3 || o.normal_neighbours > 100))
+    fail(ErrorCode::kInvalidArgument, "options.normal_neighbours must be in [3, 100]");
+  const std::vector<Vec3> X = to_vec3(model_points, "model_points");
+  const std::vector<Vec3> Y = to_vec3(observed, "observed");
+  // normals of the observed points: PCA of the k nearest neighbours (brute force)
+  std::vector<Vec3> normals;
+  if (o.point_to_plane) {
+    normals.resize(Y.size());
+    const int k = std::min<int>(o.normal_neighbours, static_cast<int>(Y.size()));
+    cpu::parallel_for(
+        static_cast<std::int64_t>(Y.size()),
+        [&](std::int64_t i) {
+          std::vector<std::pair<double, std::size_t>> d(Y.size());
+          for (std::size_t j = 0; j < Y.size(); ++j) d[j] = {(Y[j] - Y[i]).squaredNorm(), j};
+          std::partial_sort(d.begin(), d.begin() + k, d.end());
+          Vec3 mean = Vec3::Zero();
+          for (int j = 0; j < k; ++j) mean += Y[d[j].second];
+          mean /= k;
+          Eigen::Matrix3d C = Eigen::Matrix3d::Zero();
+          for (int j = 0; j < k; ++j) {
+            const Vec3 e = Y[d[j].second] - mean;
+            C += e * e.transpose();
+          }
+          Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es(C);
+          normals[i] = es.eigenvectors().col(0);
+        },
+        16);
+  }
+  Eigen::Matrix3d R = rot(quaternion_xyzw);
+  Vec3 t = translation;
+  IcpResult r;
+  const double max_d2 = o.max_correspondence_distance * o.max_correspondence_distance;
+  std::vector<std::int64_t> match(X.size());
+  std::vector<double> dist2(X.size());
+  auto correspond = [&] {
+    cpu::parallel_for(
+        static_cast<std::int64_t>(X.size()),
+        [&](std::int64_t i) {
+          const auto nn = nearest(Y, R * X[i] + t);
+          match[i] = nn.first;
+          dist2[i] = nn.second;
+        },
+        64);
+  };
+  for (int it = 0; it < o.max_iterations; ++it) {
+    correspond();
+    Eigen::Matrix<double, 6, 6> A = Eigen::Matrix<double, 6, 6>::Zero();
+    Eigen::Matrix<double, 6, 1> b = Eigen::Matrix<double, 6, 1>::Zero();
+    std::vector<Vec3> src, dst;
+    for (std::size_t i = 0; i < X.size(); ++i) {
+      if (match[i] < 0 || dist2[i] > max_d2) continue;
+      const Vec3 p = R * X[i] + t, y = Y[match[i]];
+      if (o.point_to_plane) {
+        const Vec3& n = normals[match[i]];
+        Eigen::Matrix<double, 6, 1> J;
+        J << p.cross(n), n;
+        const double res = (p - y).dot(n);
+        A += J * J.transpose();
+        b -= J * res;
+      } else {
+        src.push_back(p);
+        dst.push_back(y);
+      }
+    }
+    const std::size_t m = o.point_to_plane ? 0 : src.size();
+    Eigen::Matrix3d dR = Eigen::Matrix3d::Identity();
+    Vec3 dt = Vec3::Zero();
+    if (o.point_to_plane) {
+      if (A.trace() == 0) break;
+      const Eigen::Matrix<double, 6, 1> x = A.ldlt().solve(b);
+      if (!x.allFinite()) break;
+      const Vec3 w = x.head<3>();
+      if (w.norm() > 0) dR = Eigen::AngleAxisd(w.norm(), w.normalized()).toRotationMatrix();
+      dt = x.tail<3>();
+    } else {
+      if (m < 3) break;
+      Eigen::Matrix<double, 3, Eigen::Dynamic> S(3, m), D(3, m);
+      for (std::size_t i = 0; i < m; ++i) S.col(i) = src[i], D.col(i) = dst[i];
+      const Eigen::Matrix4d T = Eigen::umeyama(S, D, false);
+      dR = T.topLeftCorner<3, 3>();
+      dt = T.topRightCorner<3, 1>();
+    }
+    const Vec3 t_new = dR * t + dt;
+    R = dR * R;
+    const double moved = (t_new - t).norm();
+    t = t_new;
+    ++r.iterations;
+    if (moved < o.convergence_translation && Eigen::AngleAxisd(dR).angle() < 1e-6) break;
+  }
+  correspond();
+  double sum = 0;
+  for (std::size_t i = 0; i < X.size(); ++i)
+    if (match[i] >= 0 && dist2[i] <= max_d2) sum += dist2[i], ++r.inliers;
+  r.rmse = r.inliers ? std::sqrt(sum / r.inliers) : 0.0;
+  Eigen::Quaterniond q(R);
+  q.normalize();
+  if (q.w() < 0) q.coeffs() = -q.coeffs();
+  r.quaternion_xyzw = Eigen::Vector4d(q.x(), q.y(), q.z(), q.w());
+  r.translation = t;
+  return r;
+}
+
+double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
+                const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2) {
+  check_quat(q1, t1, "pose 1");
+  check_quat(q2, t2, "pose 2");
+  const std::vector<Vec3> X = to_vec3(model_points, "model_points");
+  const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
+  double s = 0;
+  for (const Vec3& x : X) s += ((R1 * x + t1) - (R2 * x + t2)).norm();
+  return s / X.size();
+}
+
+double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q1,
+                  const Eigen::Vector3d& t1, const Eigen::Vector4d& q2,
+                  const Eigen::Vector3d& t2) {
+  check_quat(q1, t1, "pose 1");
+  check_quat(q2, t2, "pose 2");
+  const std::vector<Vec3> X = to_vec3(model_points, "model_points");
+  const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
+  std::vector<Vec3> B(X.size());
+  for (std::size_t i = 0; i < X.size(); ++i) B[i] = R2 * X[i] + t2;
+  std::vector<double> d(X.size());
+  cpu::parallel_for(
+      static_cast<std::int64_t>(X.size()),
+      [&](std::int64_t i) { d[i] = std::sqrt(nearest(B, R1 * X[i] + t1).second); }, 64);
+  double s = 0;
+  for (double v : d) s += v;  // fixed order
+  return s / X.size();
+}
+
+double pose_auc(const std::vector<double>& errors, double max_threshold) {
+  detail::check_positive(max_threshold, "max_threshold");
+  if (errors.empty()) fail(ErrorCode::kInvalidArgument, "errors is empty");
+  // exact integral of accuracy(th) = P(error < th) over [0, max]: sum_i max(0, max - e_i)
+  double s = 0;
+  for (double e : errors) {
+    if (std::isnan(e)) fail(ErrorCode::kInvalidArgument, "errors has a NaN");
+    s += std::max(0.0, max_threshold - std::max(e, 0.0));
+  }
+  return s / (errors.size() * max_threshold);
+}
+
+double pose_accuracy(const std::vector<double>& errors, double threshold) {
+  detail::check_positive(threshold, "threshold");
+  if (errors.empty()) fail(ErrorCode::kInvalidArgument, "errors is empty");
+  std::size_t k = 0;
+  for (double e : errors) {
+    if (std::isnan(e)) fail(ErrorCode::kInvalidArgument, "errors has a NaN");
+    k += e < threshold;
+  }
+  return double(k) / errors.size();
+}
+
+}  // namespace pilekit

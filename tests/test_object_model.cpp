@@ -1,0 +1,143 @@
+// Model points from meshes, ICP and pose metrics.
+
+#include <gtest/gtest.h>
+
+#include <Eigen/Geometry>
+#include <cmath>
+#include <fstream>
+#include <random>
+
+#include "pilekit/pose_refinement.hpp"
+#include "support/data.hpp"
+#include "support/expect_error.hpp"
+
+using namespace pilekit;
+using pilekit::testdata::ThrowsError;
+
+namespace {
+
+// Axis-aligned box [0,a]x[0,b]x[0,c] as 12 outward-wound triangles.
+void box_mesh(double a, double b, double c, std::vector<float>& v, std::vector<std::int32_t>& f) {
+  v.clear();
+  for (int i = 0; i < 8; ++i)
+    v.insert(v.end(), {float(i & 1 ? a : 0), float(i & 2 ? b : 0), float(i & 4 ? c : 0)});
+  f = {0, 2, 1, 1, 2, 3, 4, 5, 6, 5, 7, 6, 0, 1, 4, 1, 5, 4,
+       2, 6, 3, 3, 6, 7, 0, 4, 2, 2, 4, 6, 1, 3, 5, 3, 7, 5};
+}
+
+Eigen::Vector4d quat(const Eigen::AngleAxisd& aa) {
+  Eigen::Quaterniond q(aa);
+  return Eigen::Vector4d(q.x(), q.y(), q.z(), q.w());
+}
+
+}  // namespace
+
+TEST(ModelPoints, BoxIsFilledWithExactSignedDistance) {
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  const double a = 0.04, b = 0.06, c = 0.08, pitch = 0.01;
+  box_mesh(a, b, c, v, f);
+  const ModelPoints m = model_points_from_triangles(v, f, pitch);
+  ASSERT_EQ(m.size(), 4 * 6 * 8);
+  for (std::int64_t i = 0; i < m.size(); ++i) {
+    const double x = m.points[3 * i], y = m.points[3 * i + 1], z = m.points[3 * i + 2];
+    const double d = std::min({x, a - x, y, b - y, z, c - z});
+    EXPECT_NEAR(m.sdf[i], d, 1e-6);
+    EXPECT_GT(m.sdf[i], 0);
+  }
+}
+
+TEST(ModelPoints, YcbCrackerBoxVolume) {
+  const std::string path = testdata::data_dir() + "/ycb/003_cracker_box/textured.obj";
+  if (!std::ifstream(path).good()) GTEST_SKIP() << "YCB data not found at " << path;
+  const double pitch = 0.005;
+  const ModelPoints m = model_points_from_mesh(path, pitch);
+  const double volume = m.size() * pitch * pitch * pitch;
+  EXPECT_NEAR(volume, 2.173e-3, 0.1 * 2.173e-3);  // mesh volume from ../shared/data/README.md
+  for (float s : m.sdf) ASSERT_GE(s, 0.0f);
+}
+
+TEST(ModelPoints, BadInput) {
+  EXPECT_TRUE(ThrowsError([] { model_points_from_mesh("/nonexistent/mesh.obj", 0.01); },
+                          ErrorCode::kIoError, "/nonexistent/mesh.obj"));
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  box_mesh(0.1, 0.1, 0.1, v, f);
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_triangles(v, f, 0.0); },
+                          ErrorCode::kInvalidArgument, "pitch"));
+  f[4] = 99;
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_triangles(v, f, 0.01); },
+                          ErrorCode::kInvalidArgument, "triangles"));
+}
+
+TEST(Icp, RecoversAPerturbedPose) {
+  // surface samples of a box (6 x 8 x 10 cm): model at 4 mm spacing, observation at 2 mm
+  auto samples = [](double s) {
+    std::vector<float> pts;
+    const double e[3] = {0.06, 0.08, 0.10};
+    for (int ax = 0; ax < 3; ++ax)
+      for (int side = 0; side < 2; ++side) {
+        const int u = (ax + 1) % 3, w = (ax + 2) % 3;
+        for (double p = 0; p <= e[u] + 1e-9; p += s)
+          for (double q = 0; q <= e[w] + 1e-9; q += s) {
+            double x[3];
+            x[ax] = side ? e[ax] : 0;
+            x[u] = p;
+            x[w] = q;
+            pts.insert(pts.end(), {float(x[0] - 0.03), float(x[1] - 0.04), float(x[2] - 0.05)});
+          }
+      }
+    return pts;
+  };
+  std::vector<float> pts = samples(0.004);
+  const std::vector<float> dense = samples(0.002);
+  const std::int64_t n = static_cast<std::int64_t>(pts.size() / 3);
+  const Eigen::Vector4d q_true = quat(Eigen::AngleAxisd(0.4, Eigen::Vector3d(1, 2, 3).normalized()));
+  const Eigen::Vector3d t_true(0.3, -0.1, 0.5);
+  const Eigen::Matrix3d R = Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]).toRotationMatrix();
+  const std::int64_t nobs = static_cast<std::int64_t>(dense.size() / 3);
+  std::vector<float> obs(dense.size());
+  for (std::int64_t i = 0; i < nobs; ++i) {
+    const Eigen::Vector3d y =
+        R * Eigen::Vector3d(dense[3 * i], dense[3 * i + 1], dense[3 * i + 2]) + t_true;
+    for (int a = 0; a < 3; ++a) obs[3 * i + a] = float(y[a]);
+  }
+  const Eigen::Quaterniond dq(Eigen::AngleAxisd(0.08, Eigen::Vector3d(0, 1, 1).normalized()));
+  const Eigen::Quaterniond q0 = dq * Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]);
+  const Eigen::Vector4d q_init(q0.x(), q0.y(), q0.z(), q0.w());
+  const Eigen::Vector3d t_init = t_true + Eigen::Vector3d(0.008, -0.006, 0.005);
+  for (bool plane : {true, false}) {
+    IcpOptions o;
+    o.point_to_plane = plane;
+    o.max_iterations = plane ? 50 : 300;  // point-to-point slides slowly along faces
+    o.max_correspondence_distance = 0.03;
+    const IcpResult r = icp(points_view(pts.data(), n), points_view(obs.data(), nobs), q_init, t_init, o);
+    const double before = pose_add(points_view(pts.data(), n), q_init, t_init, q_true, t_true);
+    const double after = pose_add(points_view(pts.data(), n), r.quaternion_xyzw, r.translation,
+                                  q_true, t_true);
+    EXPECT_GT(before, 0.01);
+    EXPECT_LT(after, plane ? 1e-3 : 2e-3) << (plane ? "point-to-plane" : "point-to-point");
+    EXPECT_LT(r.rmse, 1.5e-3);
+  }
+  EXPECT_TRUE(ThrowsError(
+      [&] { icp(points_view(pts.data(), n), points_view(obs.data(), nobs), Eigen::Vector4d::Zero(), t_init); },
+      ErrorCode::kInvalidArgument, "quaternion"));
+}
+
+TEST(PoseMetrics, AddAddsAucAccuracy) {
+  std::vector<float> p;
+  std::mt19937 rng(1);
+  std::uniform_real_distribution<float> U(-0.05f, 0.05f);
+  for (int i = 0; i < 300; ++i) p.insert(p.end(), {U(rng), U(rng), U(rng)});
+  const auto P = points_view(p.data(), 300);
+  const Eigen::Vector4d id(0, 0, 0, 1);
+  const Eigen::Vector3d z = Eigen::Vector3d::Zero(), d(0.003, 0.004, 0);
+  EXPECT_NEAR(pose_add(P, id, z, id, z), 0.0, 1e-12);
+  EXPECT_NEAR(pose_add(P, id, z, id, d), 0.005, 1e-9);
+  const Eigen::Vector4d r = quat(Eigen::AngleAxisd(0.3, Eigen::Vector3d::UnitZ()));
+  EXPECT_LE(pose_add_s(P, r, d, id, z), pose_add(P, r, d, id, z) + 1e-12);
+  EXPECT_NEAR(pose_add_s(P, id, z, id, z), 0.0, 1e-12);
+  EXPECT_NEAR(pose_auc({0.0, 0.05, 0.2}), 0.5, 1e-12);
+  EXPECT_NEAR(pose_accuracy({0.0, 0.01, 0.03, 0.019}), 0.75, 1e-12);
+  EXPECT_TRUE(ThrowsError([] { pose_auc({}); }, ErrorCode::kInvalidArgument, "errors"));
+}
