@@ -30,11 +30,12 @@ constexpr float kFar = kernels::kTruncationVoxels * kernels::kTruncationVoxels;
 std::int64_t voxels(const VoxGrid& g) { return std::int64_t{g.n} * g.n * g.n; }
 
 // Scatter points [b, e) (world xyz, ids = their global index) into an arg-min grid. When `need`
-// is given (a dilated mask of 4^3-voxel blocks), points whose nearest voxel centre lies in an
-// unmarked block are skipped: their windows (half width <= 2) cannot reach a marked voxel.
+// is given (see mark_needed), points whose window cannot reach a voxel with inside weight are
+// skipped: only those voxels enter the loss.
 void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, std::int32_t b,
              std::int32_t e, float* d2, std::int32_t* arg, std::vector<std::int32_t>& touched,
-             const std::uint8_t* need = nullptr, int nb = 0) {
+             const std::uint8_t* need = nullptr, const int* box_lo = nullptr,
+             const int* box_hi = nullptr) {
   const int h = mode.half_window(), n = g.n;
   for (std::int32_t q = b; q < e; ++q) {
     float l[3];
@@ -44,9 +45,16 @@ void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, s
               c2 = kernels::round_index(l[2]);
     if (c0 < -h || c1 < -h || c2 < -h || c0 >= n + h || c1 >= n + h || c2 >= n + h) continue;
     if (need) {
-      const int b0 = std::min(std::max(c0, 0), n - 1) >> 2, b1 = std::min(std::max(c1, 0), n - 1) >> 2,
-                b2 = std::min(std::max(c2, 0), n - 1) >> 2;
-      if (!need[(b0 * nb + b1) * nb + b2]) continue;
+      // the window's voxels all lie within h of the centre voxel, so it reaches an inside voxel
+      // iff the (clamped) centre voxel is marked in the h-dilated mask
+      // (a centre outside the grid is clamped: the window's voxels inside the grid stay within
+      // h of the clamped centre)
+      const int k0 = std::min(std::max(c0, 0), n - 1), k1 = std::min(std::max(c1, 0), n - 1),
+                k2 = std::min(std::max(c2, 0), n - 1);
+      if (k0 < box_lo[0] || k1 < box_lo[1] || k2 < box_lo[2] || k0 > box_hi[0] ||
+          k1 > box_hi[1] || k2 > box_hi[2])
+        continue;
+      if (!need[(k0 * n + k1) * n + k2]) continue;
     }
     if (c0 - h >= 0 && c1 - h >= 0 && c2 - h >= 0 && c0 + h < n && c1 + h < n && c2 + h < n) {
       // whole window inside the grid: no bounds checks
@@ -86,28 +94,55 @@ void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, s
   }
 }
 
-// Blocks (4^3 voxels) holding a voxel with inside weight > 0, dilated by one block.
-void mark_needed(const VoxGrid& g, const std::vector<std::int32_t>& touched,
-                 const std::int32_t* arg, const float* w_in, std::vector<std::uint8_t>& mark,
-                 std::vector<std::uint8_t>& need, int& nb) {
+// Voxels whose window (half width h) reaches a voxel with inside weight > 0: the inside voxels
+// dilated by h (separable max filter over the bounding box of the self-touched voxels).
+// Returns false when there is no such voxel. lo/hi: the box of `need` (inclusive).
+bool mark_needed(const VoxGrid& g, int h, const std::vector<std::int32_t>& touched,
+                 const std::int32_t* arg, const float* w_in, std::vector<std::uint8_t>& tmp,
+                 std::vector<std::uint8_t>& need, int lo[3], int hi[3]) {
   const int n = g.n;
-  nb = (n + 3) / 4;
-  mark.assign(static_cast<std::size_t>(nb) * nb * nb, 0);
-  need.assign(mark.size(), 0);
+  const std::size_t nv = static_cast<std::size_t>(n) * n * n;
+  if (need.size() != nv) need.assign(nv, 0), tmp.assign(nv, 0);
+  // clear the previous box
+  for (int a = lo[0]; a <= hi[0]; ++a)
+    for (int b = lo[1]; b <= hi[1]; ++b)
+      std::fill_n(&need[(static_cast<std::size_t>(a) * n + b) * n + lo[2]],
+                  std::max(0, hi[2] - lo[2] + 1), std::uint8_t{0});
+  lo[0] = lo[1] = lo[2] = n;
+  hi[0] = hi[1] = hi[2] = -1;
   for (std::int32_t k : touched) {
     if (!(w_in[arg[k]] > 0)) continue;
-    const int a = k / (n * n), b = (k / n) % n, c = k % n;
-    mark[((a >> 2) * nb + (b >> 2)) * nb + (c >> 2)] = 1;
+    const int c[3] = {k / (n * n), (k / n) % n, k % n};
+    for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], c[a]), hi[a] = std::max(hi[a], c[a]);
+    need[k] = 1;
   }
-  for (int a = 0; a < nb; ++a)
-    for (int b = 0; b < nb; ++b)
-      for (int c = 0; c < nb; ++c) {
-        if (!mark[(a * nb + b) * nb + c]) continue;
-        for (int i = std::max(a - 1, 0); i <= std::min(a + 1, nb - 1); ++i)
-          for (int j = std::max(b - 1, 0); j <= std::min(b + 1, nb - 1); ++j)
-            for (int k = std::max(c - 1, 0); k <= std::min(c + 1, nb - 1); ++k)
-              need[(i * nb + j) * nb + k] = 1;
+  if (hi[0] < 0) {
+    lo[0] = lo[1] = lo[2] = 0;
+    hi[0] = hi[1] = hi[2] = -1;
+    return false;
+  }
+  for (int a = 0; a < 3; ++a) lo[a] = std::max(0, lo[a] - h), hi[a] = std::min(n - 1, hi[a] + h);
+  const std::int64_t stride[3] = {std::int64_t{n} * n, n, 1};
+  for (int axis = 0; axis < 3; ++axis) {
+    // tmp = need dilated along `axis`, then copied back
+    for (int a = lo[0]; a <= hi[0]; ++a)
+      for (int b = lo[1]; b <= hi[1]; ++b)
+        for (int c = lo[2]; c <= hi[2]; ++c) {
+          const int idx[3] = {a, b, c};
+          const std::int64_t k = a * stride[0] + b * stride[1] + c;
+          std::uint8_t v = 0;
+          for (int d = std::max(lo[axis], idx[axis] - h); d <= std::min(hi[axis], idx[axis] + h);
+               ++d)
+            v |= need[k + (d - idx[axis]) * stride[axis]];
+          tmp[k] = v;
+        }
+    for (int a = lo[0]; a <= hi[0]; ++a)
+      for (int b = lo[1]; b <= hi[1]; ++b) {
+        const std::size_t k = (static_cast<std::size_t>(a) * n + b) * n + lo[2];
+        std::copy_n(&tmp[k], hi[2] - lo[2] + 1, &need[k]);
       }
+  }
+  return true;
 }
 
 // Can object n's points (bounding sphere centre c, radius r) reach grid g's voxels?
@@ -189,15 +224,15 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         G.touched_other.clear();
         scatter(g, mode, ws.world.data(), s.offsets[m], s.offsets[m + 1], G.d2_self.data(),
                 G.arg_self.data(), G.touched_self);
-        int nb = 0;
-        mark_needed(g, G.touched_self, G.arg_self.data(), s.w_in.data(), G.block_mark,
-                    G.block_need, nb);
-        for (int n = 0; n < N; ++n) {
+        const bool any_inside =
+            mark_needed(g, mode.half_window(), G.touched_self, G.arg_self.data(), s.w_in.data(),
+                        G.mask_tmp, G.mask_need, G.mask_lo, G.mask_hi);
+        for (int n = 0; n < N && any_inside; ++n) {
           if (n == m) continue;
           const double c[3] = {t[3 * n], t[3 * n + 1], t[3 * n + 2]};
           if (!sphere_reaches_grid(g, c, s.radius[n], mode.half_window())) continue;
           scatter(g, mode, ws.world.data(), s.offsets[n], s.offsets[n + 1], G.d2_other.data(),
-                  G.arg_other.data(), G.touched_other, G.block_need.data(), nb);
+                  G.arg_other.data(), G.touched_other, G.mask_need.data(), G.mask_lo, G.mask_hi);
         }
         const float* self = s.self[m];
         const float* other = s.other[m];

@@ -33,7 +33,8 @@ class CollisionWorkspace {
     std::vector<float> d2_self, d2_other;
     std::vector<std::int32_t> arg_self, arg_other;
     std::vector<std::int32_t> touched_self, touched_other;
-    std::vector<std::uint8_t> block_mark, block_need;  // see mark_needed()
+    std::vector<std::uint8_t> mask_tmp, mask_need;  // see mark_needed()
+    int mask_lo[3] = {0, 0, 0}, mask_hi[3] = {-1, -1, -1};
     std::vector<double> acc;  // N x 12: dL/dt (3), dL/dR (9, row-major) per object
     kernels::LossSums sums;
   };

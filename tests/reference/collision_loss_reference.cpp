@@ -204,6 +204,26 @@ Scene random_scene(int N, int points_per_object, int G, std::uint32_t seed) {
       for (int a = 0; a < 3; ++a) s.points[n].push_back(static_cast<float>(x[a]));
       s.sdf[n].push_back(static_cast<float>(sd));
     }
+    {
+      // order the points like a voxel lattice (x, then y, then z in 5 mm cells), as
+      // model_points_from_mesh returns them: memory locality of the scatter depends on it
+      std::vector<int> idx(points_per_object);
+      for (int i = 0; i < points_per_object; ++i) idx[i] = i;
+      auto key = [&](int i) {
+        long k = 0;
+        for (int a = 0; a < 3; ++a)
+          k = k * 1000 + static_cast<long>(std::floor(s.points[n][3 * i + a] / 0.005 + 500));
+        return k;
+      };
+      std::stable_sort(idx.begin(), idx.end(), [&](int a, int b) { return key(a) < key(b); });
+      std::vector<float> p(3 * points_per_object), d(points_per_object);
+      for (int i = 0; i < points_per_object; ++i) {
+        for (int a = 0; a < 3; ++a) p[3 * i + a] = s.points[n][3 * idx[i] + a];
+        d[i] = s.sdf[n][idx[i]];
+      }
+      s.points[n] = p;
+      s.sdf[n] = d;
+    }
     // poses: a row of boxes closer than their size, so neighbours interpenetrate
     Eigen::Vector4d q(0.3 * U(rng), 0.3 * U(rng), 0.3 * U(rng), 1.0);
     q *= 1.0 + 0.2 * U(rng);  // unnormalised on purpose
