@@ -1,3 +1,17 @@
 add_executable(pilekit_demo heightmap_demo.cpp)
 target_link_libraries(pilekit_demo PRIVATE pilekit_testsupport OpenCVLite::OpenCVLite)
 target_include_directories(pilekit_demo PRIVATE ${PROJECT_SOURCE_DIR})
+
+# ICC evaluation on Bullet-settled YCB piles (needs libbullet-dev).
+find_package(Bullet QUIET)
+if(BULLET_FOUND)
+  add_executable(pilekit_icc_eval icc_eval.cpp)
+  target_link_libraries(pilekit_icc_eval PRIVATE pilekit_testsupport ${BULLET_LIBRARIES})
+  target_include_directories(pilekit_icc_eval SYSTEM PRIVATE ${BULLET_INCLUDE_DIRS})
+  target_include_directories(pilekit_icc_eval PRIVATE ${PROJECT_SOURCE_DIR})
+  if(PILEKIT_BUILD_TESTS)
+    add_test(NAME icc_eval_short COMMAND pilekit_icc_eval --scenes 1)
+  endif()
+else()
+  message(STATUS "pilekit: Bullet not found, pilekit_icc_eval is not built")
+endif()

@@ -9,5 +9,6 @@
 #include "pilekit/error.hpp"
 #include "pilekit/heightmap.hpp"
 #include "pilekit/kinematics.hpp"
+#include "pilekit/pose_refinement.hpp"
 #include "pilekit/version.hpp"
 #include "pilekit/view.hpp"
