@@ -35,16 +35,18 @@ using namespace pilekit;
 
 namespace {
 
-const char* kObjects[] = {"003_cracker_box", "005_tomato_soup_can", "006_mustard_bottle",
-                          "021_bleach_cleanser", "024_bowl", "025_mug", "035_power_drill"};
+const char* kObjects[] = {"003_cracker_box",    "005_tomato_soup_can",
+                          "006_mustard_bottle", "021_bleach_cleanser",
+                          "024_bowl",           "025_mug",
+                          "035_power_drill"};
 constexpr int kNumObjects = 7;
 
 struct Model {
   std::string name;
-  ModelPoints solid;             // at pitch
-  std::vector<float> surface;    // solid points with sdf < pitch, subsampled to <= 600
-  double pitch = 0;              // bbox diagonal / 32
-  Eigen::Vector3d centre_offset; // mean of the solid points (model frame)
+  ModelPoints solid;                          // at pitch
+  std::vector<float> surface;                 // solid points with sdf < pitch, subsampled to <= 600
+  double pitch = 0;                           // bbox diagonal / 32
+  Eigen::Vector3d centre_offset;              // mean of the solid points (model frame)
   std::vector<std::vector<btVector3>> hulls;  // convex parts for Bullet
 };
 
@@ -290,9 +292,12 @@ int main(int argc, char** argv) {
   std::string data = PILEKIT_DEFAULT_DATA "/ycb";
   if (const char* env = std::getenv("PILEKIT_DATA")) data = std::string(env) + "/ycb";
   for (int i = 1; i + 1 < argc; ++i) {
-    if (!std::strcmp(argv[i], "--scenes")) scenes = std::atoi(argv[++i]);
-    else if (!std::strcmp(argv[i], "--data")) data = argv[++i];
-    else if (!std::strcmp(argv[i], "--seed")) seed = unsigned(std::atoi(argv[++i]));
+    if (!std::strcmp(argv[i], "--scenes"))
+      scenes = std::atoi(argv[++i]);
+    else if (!std::strcmp(argv[i], "--data"))
+      data = argv[++i];
+    else if (!std::strcmp(argv[i], "--seed"))
+      seed = unsigned(std::atoi(argv[++i]));
   }
   if (!std::ifstream(data + "/003_cracker_box/textured.obj").good()) {
     std::printf("YCB meshes not found in %s: nothing to evaluate\n", data.c_str());
@@ -322,10 +327,12 @@ int main(int argc, char** argv) {
     // orthographic camera above the pile (within 4 mm of the highest point of their 3 mm cell).
     {
       std::vector<std::vector<float>> all;
-      for (int n = 0; n < n_obj; ++n) all.push_back(transform(s.objs[n]->surface, s.truth[n], 0.001, rng));
+      for (int n = 0; n < n_obj; ++n)
+        all.push_back(transform(s.objs[n]->surface, s.truth[n], 0.001, rng));
       const double cell = 0.003;
       auto key = [&](float x, float y) {
-        return (long long)std::floor(x / cell + 1e4) * 100000 + (long long)std::floor(y / cell + 1e4);
+        return (long long)std::floor(x / cell + 1e4) * 100000 +
+               (long long)std::floor(y / cell + 1e4);
       };
       std::unordered_map<long long, float> top;
       for (const auto& w : all)
@@ -345,7 +352,8 @@ int main(int argc, char** argv) {
     for (int n = 0; n < n_obj; ++n) {
       Eigen::Vector3d c = Eigen::Vector3d::Zero();
       const auto& y = s.observed[n];
-      for (std::size_t i = 0; i < y.size() / 3; ++i) c += Eigen::Vector3d(y[3 * i], y[3 * i + 1], y[3 * i + 2]);
+      for (std::size_t i = 0; i < y.size() / 3; ++i)
+        c += Eigen::Vector3d(y[3 * i], y[3 * i + 1], y[3 * i + 2]);
       c /= double(y.size() / 3);
       s.grids.push_back(VoxelGridSpec::centered(c, s.objs[n]->pitch, 32));
     }

@@ -96,7 +96,7 @@ PK_HD void quaternion_gradient(const T q[4], const T gR[9], T gq[4]) {
   const T n2 = x * x + y * y + z * z + w * w;
   const T s = T(2) / n2;
   // A = R - I expressed as s * P(q) with P quadratic; dR/dq = s dP/dq + P ds/dq, ds/dq = -s q*2/n2.
-  const T P[9] = {-(y * y + z * z), x * y - z * w, x * z + y * w,  //
+  const T P[9] = {-(y * y + z * z), x * y - z * w,    x * z + y * w,  //
                   x * y + z * w,    -(x * x + z * z), y * z - x * w,  //
                   x * z - y * w,    y * z + x * w,    -(x * x + y * y)};
   T gP = 0;  // sum gR .* P

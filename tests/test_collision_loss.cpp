@@ -140,7 +140,8 @@ TEST(CollisionLoss, MatchesNaiveReVoxelization) {
       for (std::uint32_t seed : {1u, 2u}) {
         const reference::Scene s = reference::random_scene(4, 120, 12, seed);
         const CollisionLossResult r = collision_loss(s.objects(), s.fused(), opts(v, nm));
-        const double ref = reference::naive_collision_loss(s, reference::scene_poses(s), opts(v, nm));
+        const double ref =
+            reference::naive_collision_loss(s, reference::scene_poses(s), opts(v, nm));
         EXPECT_NEAR(r.loss, ref, 1e-5) << "variant " << int(v) << " norm " << int(nm);
         EXPECT_GT(r.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
       }
@@ -179,7 +180,8 @@ TEST(CollisionLoss, GradientMatchesFiniteDifferences) {
         err[i] = r.gradient(i / 7, i % 7) - fd[i];
       }
       EXPECT_LE(straddled, static_cast<int>(x.size()) / 2);
-      for (std::size_t i = 0; i < x.size() && std::getenv("PK_DEBUG"); ++i) printf("%zu %g %g\n", i, r.gradient(i / 7, i % 7), fd[i]);
+      for (std::size_t i = 0; i < x.size() && std::getenv("PK_DEBUG"); ++i)
+        printf("%zu %g %g\n", i, r.gradient(i / 7, i % 7), fd[i]);
       EXPECT_GT(max_abs(fd), 1e-2);
       EXPECT_LE(max_abs(err) / max_abs(fd), 1e-3) << "variant " << int(v) << " norm " << int(nm);
     }

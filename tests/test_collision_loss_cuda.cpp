@@ -27,7 +27,8 @@ TEST(CollisionVoxelizeCuda, MatchesCpuBitForBit) {
   g.size = G;
   std::vector<float> p, sdf;
   for (int i = 0; i < n; ++i) {
-    for (int a = 0; a < 3; ++a) p.push_back(float(g.origin[a] + g.pitch * G * (1.2 * U(rng) - 0.1)));
+    for (int a = 0; a < 3; ++a)
+      p.push_back(float(g.origin[a] + g.pitch * G * (1.2 * U(rng) - 0.1)));
     sdf.push_back(0.02f * (U(rng) - 0.3f));
   }
   for (VoxelizeVariant v : {VoxelizeVariant::kWindowed, VoxelizeVariant::kDense}) {

@@ -92,9 +92,11 @@ TEST(Icp, RecoversAPerturbedPose) {
   std::vector<float> pts = samples(0.004);
   const std::vector<float> dense = samples(0.002);
   const std::int64_t n = static_cast<std::int64_t>(pts.size() / 3);
-  const Eigen::Vector4d q_true = quat(Eigen::AngleAxisd(0.4, Eigen::Vector3d(1, 2, 3).normalized()));
+  const Eigen::Vector4d q_true =
+      quat(Eigen::AngleAxisd(0.4, Eigen::Vector3d(1, 2, 3).normalized()));
   const Eigen::Vector3d t_true(0.3, -0.1, 0.5);
-  const Eigen::Matrix3d R = Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]).toRotationMatrix();
+  const Eigen::Matrix3d R =
+      Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]).toRotationMatrix();
   const std::int64_t nobs = static_cast<std::int64_t>(dense.size() / 3);
   std::vector<float> obs(dense.size());
   for (std::int64_t i = 0; i < nobs; ++i) {
@@ -111,16 +113,20 @@ TEST(Icp, RecoversAPerturbedPose) {
     o.point_to_plane = plane;
     o.max_iterations = plane ? 50 : 300;  // point-to-point slides slowly along faces
     o.max_correspondence_distance = 0.03;
-    const IcpResult r = icp(points_view(pts.data(), n), points_view(obs.data(), nobs), q_init, t_init, o);
+    const IcpResult r =
+        icp(points_view(pts.data(), n), points_view(obs.data(), nobs), q_init, t_init, o);
     const double before = pose_add(points_view(pts.data(), n), q_init, t_init, q_true, t_true);
-    const double after = pose_add(points_view(pts.data(), n), r.quaternion_xyzw, r.translation,
-                                  q_true, t_true);
+    const double after =
+        pose_add(points_view(pts.data(), n), r.quaternion_xyzw, r.translation, q_true, t_true);
     EXPECT_GT(before, 0.01);
     EXPECT_LT(after, plane ? 1e-3 : 2e-3) << (plane ? "point-to-plane" : "point-to-point");
     EXPECT_LT(r.rmse, 1.5e-3);
   }
   EXPECT_TRUE(ThrowsError(
-      [&] { icp(points_view(pts.data(), n), points_view(obs.data(), nobs), Eigen::Vector4d::Zero(), t_init); },
+      [&] {
+        icp(points_view(pts.data(), n), points_view(obs.data(), nobs), Eigen::Vector4d::Zero(),
+            t_init);
+      },
       ErrorCode::kInvalidArgument, "quaternion"));
 }
 

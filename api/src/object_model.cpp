@@ -114,8 +114,7 @@ std::pair<std::int64_t, double> nearest(const std::vector<Vec3>& cloud, const Ve
 }  // namespace
 
 ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
-                                        const std::vector<std::int32_t>& triangles,
-                                        double pitch) {
+                                        const std::vector<std::int32_t>& triangles, double pitch) {
   detail::check_positive(pitch, "pitch");
   if (vertices.empty() || vertices.size() % 3 != 0)
     fail(ErrorCode::kInvalidArgument, "vertices must be a non-empty multiple of 3 floats");
@@ -190,7 +189,8 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
   // bounding boxes searched in growing rings until no closer triangle can exist.
   const double cell = std::max(2.0 * pitch, (hi - lo).norm() / 64.0);
   int bd[3];
-  for (int a = 0; a < 3; ++a) bd[a] = std::max(1, static_cast<int>(std::ceil((hi[a] - lo[a]) / cell)) + 1);
+  for (int a = 0; a < 3; ++a)
+    bd[a] = std::max(1, static_cast<int>(std::ceil((hi[a] - lo[a]) / cell)) + 1);
   std::vector<std::vector<std::int32_t>> buckets(static_cast<std::size_t>(bd[0]) * bd[1] * bd[2]);
   auto cell_of = [&](double x, int a) {
     return std::min(bd[a] - 1, std::max(0, static_cast<int>(std::floor((x - lo[a]) / cell))));
@@ -222,10 +222,11 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
                 if (std::max({std::abs(i - c[0]), std::abs(j - c[1]), std::abs(k - c[2])}) != r)
                   continue;  // ring r only
                 if (i < 0 || j < 0 || k < 0 || i >= bd[0] || j >= bd[1] || k >= bd[2]) continue;
-                for (std::int32_t f : buckets[(static_cast<std::size_t>(i) * bd[1] + j) * bd[2] + k])
-                  best = std::min(best, point_triangle_d2(p, V[triangles[3 * f]],
-                                                          V[triangles[3 * f + 1]],
-                                                          V[triangles[3 * f + 2]]));
+                for (std::int32_t f :
+                     buckets[(static_cast<std::size_t>(i) * bd[1] + j) * bd[2] + k])
+                  best = std::min(best,
+                                  point_triangle_d2(p, V[triangles[3 * f]], V[triangles[3 * f + 1]],
+                                                    V[triangles[3 * f + 2]]));
               }
           // any triangle not yet seen lies in ring r + 1 or beyond, at least r * cell away
           if (best <= (r * cell) * (r * cell)) break;
@@ -375,8 +376,7 @@ double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
 }
 
 double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q1,
-                  const Eigen::Vector3d& t1, const Eigen::Vector4d& q2,
-                  const Eigen::Vector3d& t2) {
+                  const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2) {
   check_quat(q1, t1, "pose 1");
   check_quat(q2, t2, "pose 2");
   const std::vector<Vec3> X = to_vec3(model_points, "model_points");

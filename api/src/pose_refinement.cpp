@@ -69,30 +69,27 @@ void check_options(const CollisionLossOptions& o) {
 }
 
 // Weights of n sdf values (strided view), NaN/inf rejected.
-void form_weights(ArrayView<const float> sdf, double offset, const std::string& name,
-                  float* w_in, float* w_surf) {
+void form_weights(ArrayView<const float> sdf, double offset, const std::string& name, float* w_in,
+                  float* w_surf) {
   const std::int64_t n = sdf.shape[0];
   float max_in = 0;
   for (std::int64_t i = 0; i < n; ++i) {
     const float v = sdf.data[i * sdf.strides[0]];
     if (!std::isfinite(v))
-      fail(ErrorCode::kInvalidArgument,
-           name + "[" + str(i) + "] is not finite (" + str(v) + ")");
+      fail(ErrorCode::kInvalidArgument, name + "[" + str(i) + "] is not finite (" + str(v) + ")");
     max_in = std::max(max_in, std::max(v + float(offset), 0.0f));
   }
   for (std::int64_t i = 0; i < n; ++i)
-    kernels::sdf_weights(sdf.data[i * sdf.strides[0]], float(offset), max_in, &w_in[i],
-                         &w_surf[i]);
+    kernels::sdf_weights(sdf.data[i * sdf.strides[0]], float(offset), max_in, &w_in[i], &w_surf[i]);
 }
 
 void check_points(PointsView<const float> p, const std::string& name, Device dev) {
   detail::check_view(p, name);
   detail::check_device(p, dev, name);
   if (p.shape[1] != 3)
-    fail(ErrorCode::kShapeMismatch, name + " must be n x 3, got " + str(p.shape[0]) + " x " +
-                                        str(p.shape[1]));
-  if (p.shape[0] > kMaxPoints)
-    fail(ErrorCode::kResourceLimit, name + " has more than 2^28 points");
+    fail(ErrorCode::kShapeMismatch,
+         name + " must be n x 3, got " + str(p.shape[0]) + " x " + str(p.shape[1]));
+  if (p.shape[0] > kMaxPoints) fail(ErrorCode::kResourceLimit, name + " has more than 2^28 points");
 }
 
 void check_points_finite(PointsView<const float> p, const std::string& name) {
@@ -113,8 +110,7 @@ void check_grid_view(GridView<const float> v, int size, const std::string& name,
     fail(ErrorCode::kShapeMismatch, name + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) +
                                         " x " + str(v.shape[2]) + " but the object's grid is " +
                                         str(size) + "^3");
-  if (!v.is_contiguous())
-    fail(ErrorCode::kBadStride, name + " must be contiguous (z fastest)");
+  if (!v.is_contiguous()) fail(ErrorCode::kBadStride, name + " must be contiguous (z fastest)");
   for (std::int64_t k = 0; k < v.size(); ++k)
     if (!std::isfinite(v.data[k]))
       fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at voxel " + str(k));
@@ -137,8 +133,8 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
   check_options(options);
   if (objects.empty()) fail(ErrorCode::kInvalidArgument, "objects is empty");
   if (grids.size() != objects.size())
-    fail(ErrorCode::kShapeMismatch, "grids has " + str(grids.size()) + " entries but objects has " +
-                                        str(objects.size()));
+    fail(ErrorCode::kShapeMismatch,
+         "grids has " + str(grids.size()) + " entries but objects has " + str(objects.size()));
   if (objects.size() > 4096) fail(ErrorCode::kResourceLimit, "objects has more than 4096 entries");
   std::int64_t total = 0;
   for (std::size_t i = 0; i < objects.size(); ++i) {
@@ -150,17 +146,16 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
     check_points_finite(o.points, name + ".points");
     detail::check_view(o.sdf, name + ".sdf");
     if (o.sdf.shape[0] != o.points.shape[0])
-      fail(ErrorCode::kShapeMismatch, name + ".sdf has " + str(o.sdf.shape[0]) +
-                                          " values but " + name + ".points has " +
-                                          str(o.points.shape[0]) + " points");
+      fail(ErrorCode::kShapeMismatch, name + ".sdf has " + str(o.sdf.shape[0]) + " values but " +
+                                          name + ".points has " + str(o.points.shape[0]) +
+                                          " points");
     check_pose(o.quaternion_xyzw, o.translation, name);
     check_grid_spec(o.grid, name + ".grid");
     const std::string gname = "grids[" + str(i) + "]";
-    if (grids[i].pitch != 0 &&
-        !(std::fabs(grids[i].pitch - o.grid.pitch) <= 1e-6 * o.grid.pitch))
+    if (grids[i].pitch != 0 && !(std::fabs(grids[i].pitch - o.grid.pitch) <= 1e-6 * o.grid.pitch))
       fail(ErrorCode::kShapeMismatch, gname + ".pitch = " + str(grids[i].pitch) +
-                                          " does not match " + name + ".grid.pitch = " +
-                                          str(o.grid.pitch));
+                                          " does not match " + name +
+                                          ".grid.pitch = " + str(o.grid.pitch));
     check_grid_view(grids[i].self, o.grid.size, gname + ".self", true);
     check_grid_view(grids[i].other, o.grid.size, gname + ".other", false);
     check_grid_view(grids[i].free, o.grid.size, gname + ".free", false);
@@ -370,8 +365,8 @@ VoxelizeArgs check_voxelize(PointsView<const float> points, ArrayView<const floa
     detail::check_view(sdf, "sdf");
     detail::check_device(sdf, device, "sdf");
     if (sdf.shape[0] != points.shape[0])
-      fail(ErrorCode::kShapeMismatch, "sdf has " + str(sdf.shape[0]) + " values but points has " +
-                                          str(points.shape[0]));
+      fail(ErrorCode::kShapeMismatch,
+           "sdf has " + str(sdf.shape[0]) + " values but points has " + str(points.shape[0]));
   }
   if (device.is_cpu()) {
     check_points_finite(points, "points");
@@ -392,8 +387,7 @@ void check_out_grid(const V& v, int size, Device device, const std::string& name
   detail::check_device(v, device, name);
   if (v.shape[0] != size || v.shape[1] != size || v.shape[2] != size)
     fail(ErrorCode::kShapeMismatch, name + " is " + str(v.shape[0]) + " x " + str(v.shape[1]) +
-                                        " x " + str(v.shape[2]) + " but grid.size is " +
-                                        str(size));
+                                        " x " + str(v.shape[2]) + " but grid.size is " + str(size));
 }
 
 std::vector<float> gather(GridView<const float> v) {

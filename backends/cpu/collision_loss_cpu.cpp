@@ -51,8 +51,8 @@ void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, s
       // h of the clamped centre)
       const int k0 = std::min(std::max(c0, 0), n - 1), k1 = std::min(std::max(c1, 0), n - 1),
                 k2 = std::min(std::max(c2, 0), n - 1);
-      if (k0 < box_lo[0] || k1 < box_lo[1] || k2 < box_lo[2] || k0 > box_hi[0] ||
-          k1 > box_hi[1] || k2 > box_hi[2])
+      if (k0 < box_lo[0] || k1 < box_lo[1] || k2 < box_lo[2] || k0 > box_hi[0] || k1 > box_hi[1] ||
+          k2 > box_hi[2])
         continue;
       if (!need[(k0 * n + k1) * n + k2]) continue;
     }

@@ -14,8 +14,8 @@ struct CollisionScene {
   int N = 0;
   kernels::VoxelizeMode mode;
   bool batch_sum = false;
-  std::vector<float> points;            // model frame, xyz of all objects, object after object
-  std::vector<std::int32_t> offsets;    // N + 1
+  std::vector<float> points;          // model frame, xyz of all objects, object after object
+  std::vector<std::int32_t> offsets;  // N + 1
   std::vector<std::int32_t> point_object;
   std::vector<float> w_in, w_surf;      // per point
   std::vector<float> radius;            // max |x_M| per object (bounding sphere about the origin)

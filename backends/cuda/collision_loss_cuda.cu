@@ -39,8 +39,8 @@ void upload_weights(ArrayView<const float> sdf, std::int64_t n, float offset, We
   std::vector<float> s(n, 0.0f), wi(n, 0.0f), ws(n, 0.0f);
   if (!sdf.empty()) {
     for (std::int64_t i = 0; i < n; ++i)
-      PK_CUDA_CHECK(cudaMemcpy(&s[i], sdf.data + i * sdf.strides[0], sizeof(float),
-                               cudaMemcpyDeviceToHost));
+      PK_CUDA_CHECK(
+          cudaMemcpy(&s[i], sdf.data + i * sdf.strides[0], sizeof(float), cudaMemcpyDeviceToHost));
     float max_in = 0;
     for (std::int64_t i = 0; i < n; ++i) {
       if (!std::isfinite(s[i]))
@@ -111,8 +111,7 @@ void voxelize(int device, PointsView<const float> points, ArrayView<const float>
   const std::int64_t sg[3] = {out.grid.strides[0], out.grid.strides[1], out.grid.strides[2]};
   const std::int64_t ss[3] = {out.surface.strides[0], out.surface.strides[1],
                               out.surface.strides[2]};
-  const std::int64_t si[3] = {out.inside.strides[0], out.inside.strides[1],
-                              out.inside.strides[2]};
+  const std::int64_t si[3] = {out.inside.strides[0], out.inside.strides[1], out.inside.strides[2]};
   Strides3 st;
   for (int a = 0; a < 3; ++a) st.g[a] = sg[a], st.s[a] = ss[a], st.i[a] = si[a];
   const int gn = g.n;
@@ -123,7 +122,8 @@ void voxelize(int device, PointsView<const float> points, ArrayView<const float>
     const float occ = kernels::occupancy_from_argmin(d2, id, mode);
     grid[offset_of(st.g, gn, static_cast<int>(v))] = occ;
     if (surf)
-      surf[offset_of(st.s, gn, static_cast<int>(v))] = id == kernels::kNoPoint ? 0.0f : occ * ws[id];
+      surf[offset_of(st.s, gn, static_cast<int>(v))] =
+          id == kernels::kNoPoint ? 0.0f : occ * ws[id];
     if (ins)
       ins[offset_of(st.i, gn, static_cast<int>(v))] = id == kernels::kNoPoint ? 0.0f : occ * wi[id];
   });

@@ -57,9 +57,9 @@ inline TorchScene make_torch_scene(const reference::Scene& s, const CollisionLos
       impen = torch::maximum(
           impen, torch::from_blob(const_cast<float*>(s.free[n].data()), {nv}, f32).to(dtype));
     t.impen.push_back(impen);
-    t.origin.push_back(torch::tensor({s.grids[n].origin[0], s.grids[n].origin[1],
-                                      s.grids[n].origin[2]})
-                           .to(dtype));
+    t.origin.push_back(
+        torch::tensor({s.grids[n].origin[0], s.grids[n].origin[1], s.grids[n].origin[2]})
+            .to(dtype));
     t.pitch.push_back(s.grids[n].pitch);
   }
   const int h = t.dense ? 2 : 1;
@@ -85,12 +85,12 @@ inline torch::Tensor rotation(const torch::Tensor& q4) {
 /// Voxelizes world points (P x 3) into grid m: occupancy grid (G^3, differentiable) and each
 /// voxel's arg-min point index (-1 none, no gradient).
 inline std::pair<torch::Tensor, torch::Tensor> voxelize(const TorchScene& t, int m,
-                                                         const torch::Tensor& world) {
+                                                        const torch::Tensor& world) {
   const int G = t.G;
   torch::Tensor l = (world - t.origin[m]) / t.pitch[m] - 0.5;  // (P, 3)
   torch::Tensor centre = torch::floor(l.detach() + 0.5);
   torch::Tensor vox = centre.unsqueeze(1) + t.offsets.unsqueeze(0);  // (P, W, 3)
-  torch::Tensor d = (l.unsqueeze(1) - vox).norm(2, 2);            // (P, W)
+  torch::Tensor d = (l.unsqueeze(1) - vox).norm(2, 2);               // (P, W)
   torch::Tensor inside = (vox >= 0).all(2) & (vox < G).all(2) & (d < 2);
   torch::Tensor occ = t.dense ? torch::clamp(2 - d, 0, 1) : 1 - d / 2;
   torch::Tensor vi = vox.to(torch::kLong);

@@ -236,8 +236,12 @@ Scene random_scene(int N, int points_per_object, int G, std::uint32_t seed) {
   const std::size_t nv = static_cast<std::size_t>(G) * G * G;
   for (int n = 0; n < N; ++n) {
     // self: the object voxelized at a slightly different ("observed") pose
-    std::vector<double> pose = {s.q[n][0], s.q[n][1], s.q[n][2], s.q[n][3],
-                                s.t[n][0] + 0.004 * U(rng), s.t[n][1] + 0.004 * U(rng),
+    std::vector<double> pose = {s.q[n][0],
+                                s.q[n][1],
+                                s.q[n][2],
+                                s.q[n][3],
+                                s.t[n][0] + 0.004 * U(rng),
+                                s.t[n][1] + 0.004 * U(rng),
                                 s.t[n][2] + 0.004 * U(rng)};
     const std::vector<double> wd = transform(s.points[n], pose.data());
     const std::vector<float> w(wd.begin(), wd.end());
@@ -250,8 +254,10 @@ Scene random_scene(int N, int points_per_object, int G, std::uint32_t seed) {
     s.free[n].assign(nv, 0.0f);
     for (std::size_t k = 0; k < nv; ++k) {
       const double r = 0.5 * (U(rng) + 1);
-      if (r < 0.03) s.other[n][k] = 1.0f;
-      else if (r < 0.08) s.free[n][k] = 1.0f;
+      if (r < 0.03)
+        s.other[n][k] = 1.0f;
+      else if (r < 0.08)
+        s.free[n][k] = 1.0f;
     }
   }
   return s;

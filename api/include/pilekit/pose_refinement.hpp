@@ -10,11 +10,10 @@
 /// Units: metres. Quaternions (x, y, z, w); the loss accepts unnormalised quaternions (it uses
 /// q/|q|) and its gradient is with respect to the unnormalised components.
 
+#include <Eigen/Core>
 #include <cstdint>
 #include <string>
 #include <vector>
-
-#include <Eigen/Core>
 
 #include "pilekit/device.hpp"
 #include "pilekit/view.hpp"
@@ -162,11 +161,11 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
 
 /// Options of icp().
 struct IcpOptions {
-  bool point_to_plane = true;    ///< else point-to-point
+  bool point_to_plane = true;  ///< else point-to-point
   int max_iterations = 30;
   double max_correspondence_distance = 0.02;  ///< m
-  int normal_neighbours = 10;    ///< k of the PCA normals of the observed points
-  double convergence_translation = 1e-6;  ///< m; stop when an update moves less
+  int normal_neighbours = 10;                 ///< k of the PCA normals of the observed points
+  double convergence_translation = 1e-6;      ///< m; stop when an update moves less
 };
 
 /// Result of icp().
