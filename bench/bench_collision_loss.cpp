@@ -63,7 +63,11 @@ void BM_refine_pilekit(benchmark::State& st) {
 }
 
 #ifdef PILEKIT_HAVE_TORCH
+// LibTorch gets as many intra-op threads as pilekit's CPU backend has workers.
+void same_threads_as_pilekit() { torch::set_num_threads(cpu_thread_count()); }
+
 void BM_loss_torch(benchmark::State& st) {
+  same_threads_as_pilekit();
   const torch_peer::TorchScene ts = torch_peer::make_torch_scene(scene(), {});
   const torch::Tensor init = torch_peer::poses_tensor(scene(), torch::kFloat32);
   for (auto _ : st) {
@@ -77,6 +81,7 @@ void BM_loss_torch(benchmark::State& st) {
 }
 
 void BM_refine_torch(benchmark::State& st) {
+  same_threads_as_pilekit();
   const torch_peer::TorchScene ts = torch_peer::make_torch_scene(scene(), {});
   const torch::Tensor init = torch_peer::poses_tensor(scene(), torch::kFloat32);
   double first = 0, last = 0;
