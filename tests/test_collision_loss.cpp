@@ -237,10 +237,17 @@ TEST(RefinePoses, ReducesLossAndIntersection) {
   ASSERT_EQ(r.iterations, 30);
   ASSERT_EQ(r.loss_history.size(), 31u);
   EXPECT_LT(r.loss_history.back(), r.loss_history.front());
-  reference::Scene after = s;
-  for (int n = 0; n < s.N; ++n) after.q[n] = r.quaternions_xyzw[n], after.t[n] = r.translations[n];
-  const double before_pos = collision_loss(s.objects(), s.fused()).positive.sum();
+  // With empty self grids the loss is the mean of L+ alone, so refinement must reduce the
+  // intersection itself (with self grids, L- may win over L+ in some scenes).
+  reference::Scene bare = s;
+  for (auto& g : bare.self) std::fill(g.begin(), g.end(), 0.0f);
+  const RefineResult rb = refine_poses(bare.objects(), bare.fused(), o);
+  reference::Scene after = bare;
+  for (int n = 0; n < s.N; ++n)
+    after.q[n] = rb.quaternions_xyzw[n], after.t[n] = rb.translations[n];
+  const double before_pos = collision_loss(bare.objects(), bare.fused()).positive.sum();
   const double after_pos = collision_loss(after.objects(), after.fused()).positive.sum();
+  EXPECT_GT(before_pos, 0.0);
   EXPECT_LT(after_pos, before_pos);
   for (const auto& q : r.quaternions_xyzw) {
     EXPECT_NEAR(q.norm(), 1.0, 1e-12);

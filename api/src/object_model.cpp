@@ -331,6 +331,9 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
     Vec3 dt = Vec3::Zero();
     if (o.point_to_plane) {
       if (A.trace() == 0) break;
+      // Light damping: a partial view (e.g. one planar face) leaves directions unconstrained,
+      // where the undamped normal equations are singular and a step can run away.
+      A.diagonal().array() += 1e-6 * A.trace() / 6;
       const Eigen::Matrix<double, 6, 1> x = A.ldlt().solve(b);
       if (!x.allFinite()) break;
       const Vec3 w = x.head<3>();
