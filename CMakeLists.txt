@@ -141,7 +141,7 @@ if(PILEKIT_BUILD_TESTS OR PILEKIT_BUILD_BENCH OR PILEKIT_BUILD_EXAMPLES)
   # Shared helpers for tests, bench and examples: data loading (7-Scenes) and scalar references.
   add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp
     tests/reference/tsdf_reference.cpp tests/reference/network_reference.cpp
-    tests/reference/occupancy_reference.cpp)
+    tests/reference/occupancy_reference.cpp tests/reference/collision_loss_reference.cpp)
   target_include_directories(pilekit_testsupport PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/tests
     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   target_link_libraries(pilekit_testsupport PUBLIC pilekit::pilekit OpenCVLite::OpenCVLite)

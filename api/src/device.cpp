@@ -70,6 +70,12 @@ const char* to_string(Op op) noexcept {
       return "instance_fusion";
     case Op::kSurroundingGrids:
       return "surrounding_grids";
+    case Op::kVoxelizePoints:
+      return "voxelize_points";
+    case Op::kCollisionLoss:
+      return "collision_loss";
+    case Op::kRefinePoses:
+      return "refine_poses";
   }
   return "unknown";
 }
@@ -84,11 +90,14 @@ bool supports(Op op, Device device) noexcept {
     case Op::kForwardKinematics:
     case Op::kInverseKinematics:
     case Op::kReorientScorerRows:
+    case Op::kVoxelizePoints:
       return true;
     case Op::kNetworkInference:  // CPU only in this build (see docs/network.md)
     case Op::kOccupancyUpdate:  // maps live in host memory (CPU backend only, see occupancy.hpp)
     case Op::kInstanceFusion:
     case Op::kSurroundingGrids:
+    case Op::kCollisionLoss:  // CPU only for now (see backends/cuda/collision_loss_cuda.cu)
+    case Op::kRefinePoses:
       return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host

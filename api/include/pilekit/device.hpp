@@ -64,6 +64,9 @@ enum class Op {
   kOccupancyUpdate,     ///< OccupancyMap updates (ray carving, projective)
   kInstanceFusion,      ///< InstanceMap integrate / tracking
   kSurroundingGrids,    ///< surrounding_grids
+  kVoxelizePoints,  ///< voxelize_points and its backward pass
+  kCollisionLoss,   ///< collision_loss
+  kRefinePoses,     ///< refine_poses
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

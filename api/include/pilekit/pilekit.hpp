@@ -12,6 +12,7 @@
 #include "pilekit/kinematics.hpp"
 #include "pilekit/network.hpp"
 #include "pilekit/occupancy.hpp"
+#include "pilekit/pose_refinement.hpp"
 #include "pilekit/safetensors.hpp"
 #include "pilekit/tsdf.hpp"
 #include "pilekit/version.hpp"
