@@ -108,6 +108,13 @@ else()
   message(STATUS "pilekit: OctoMap not found, OccupancyMap::save_octomap_bt throws kUnsupported")
 endif()
 target_compile_definitions(pilekit PRIVATE "HWY_DISABLED_TARGETS=(HWY_SVE|HWY_SVE2|HWY_SVE_256|HWY_SVE2_128|HWY_RVV)")
+# Sanitizer builds compile Highway code for the baseline target only (one SIMD width instead of
+# five): they check memory and races in the same loops, tails included, at a fraction of the build
+# time; the normal build tests every dispatched target.
+option(PILEKIT_SIMD_STATIC_ONLY "Compile Highway kernels for the baseline target only" OFF)
+if(PILEKIT_SIMD_STATIC_ONLY)
+  target_compile_definitions(pilekit PRIVATE HWY_COMPILE_ONLY_STATIC=1)
+endif()
 set_target_properties(pilekit PROPERTIES
   VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}
   CXX_VISIBILITY_PRESET default)

@@ -1,0 +1,185 @@
+// Reliability of the fusion and network families (issue 8): bit-identical results for 1 and 2
+// threads, concurrent const queries of one object from several threads (and independent objects
+// used from different threads), and refused calls leaving the object's contents unchanged
+// (digest of every voxel before and after).
+#include <gtest/gtest.h>
+#include <tbb/task_arena.h>
+
+#include <cstring>
+#include <thread>
+#include <vector>
+
+#include "pilekit/network.hpp"
+#include "pilekit/occupancy.hpp"
+#include "pilekit/tsdf.hpp"
+#include "reference/network_reference.hpp"
+#include "support/data.hpp"
+#include "support/digest.hpp"
+#include "support/expect_error.hpp"
+
+using namespace pilekit;
+using testdata::Digest;
+
+namespace {
+
+// The synthetic tabletop (six boxes) from two viewpoints, depth in metres.
+const std::vector<testdata::SyntheticScene>& scenes() {
+  static const std::vector<testdata::SyntheticScene> s = {
+      testdata::make_synthetic_scene(3, 240, 320, Eigen::Vector3d(0.05, -0.12, 0.75)),
+      testdata::make_synthetic_scene(3, 240, 320, Eigen::Vector3d(-0.3, 0.1, 0.6))};
+  return s;
+}
+
+TsdfConfig tsdf_config(TsdfStorage storage) {
+  TsdfConfig c;
+  c.storage = storage;
+  c.voxel_size = 0.01;
+  c.truncation = 0.04;
+  c.origin = Eigen::Vector3d(-0.64, -0.64, -0.16);
+  c.dims = {128, 128, 64};
+  return c;
+}
+
+void integrate_all(TsdfVolume& v) {
+  for (const auto& s : scenes()) {
+    TsdfFrame f;
+    f.depth = DepthImage(s.depth_f32());
+    f.intrinsics = s.K;
+    f.T_W_C = s.T_W_C;
+    v.integrate(f);
+  }
+}
+
+// Digest of every voxel of the volume's bounding box (through the public voxel() query).
+std::uint64_t tsdf_digest(const TsdfVolume& v) {
+  Digest d;
+  const auto& c = tsdf_config(TsdfStorage::kDense);
+  for (int x = 0; x < c.dims[0]; ++x)
+    for (int y = 0; y < c.dims[1]; ++y)
+      for (int z = 0; z < c.dims[2]; ++z) {
+        TsdfVoxelValue val;
+        const bool has = v.voxel(Eigen::Vector3i(x, y, z), &val);
+        d.pod(has);
+        if (has) d.pod(val.tsdf).pod(val.weight);
+      }
+  return d.value();
+}
+
+std::uint64_t occupancy_digest(const OccupancyMap& m) {
+  Digest d;
+  for (const OccupancyVoxel& v : m.observed_voxels()) d.pod(v);
+  return d.value();
+}
+
+}  // namespace
+
+TEST(ReliabilityFusion, TsdfIsBitIdenticalForOneAndTwoThreads) {
+  for (TsdfStorage storage : {TsdfStorage::kDense, TsdfStorage::kBlockSparse}) {
+    TsdfVolume one(tsdf_config(storage)), two(tsdf_config(storage));
+    TsdfMesh m1, m2;
+    TsdfRendering r1, r2;
+    const auto& s = scenes()[0];
+    tbb::task_arena(1).execute([&] {
+      integrate_all(one);
+      m1 = one.extract_mesh();
+      r1 = one.raycast(s.K, s.T_W_C, s.rows, s.cols);
+    });
+    tbb::task_arena(2).execute([&] {
+      integrate_all(two);
+      m2 = two.extract_mesh();
+      r2 = two.raycast(s.K, s.T_W_C, s.rows, s.cols);
+    });
+    EXPECT_EQ(tsdf_digest(one), tsdf_digest(two));
+    EXPECT_GT(m1.triangle_count(), 1000u);  // a real surface, not an empty comparison
+    EXPECT_EQ(m1.vertices, m2.vertices);
+    EXPECT_EQ(m1.triangles, m2.triangles);
+    EXPECT_EQ(r1.depth, r2.depth);
+  }
+}
+
+TEST(ReliabilityFusion, ConcurrentTsdfQueriesAndIndependentVolumes) {
+  TsdfVolume shared(tsdf_config(TsdfStorage::kBlockSparse));
+  integrate_all(shared);
+  const auto& s = scenes()[1];
+  const TsdfRendering ref = shared.raycast(s.K, s.T_W_C, s.rows, s.cols);
+  const TsdfMesh ref_mesh = shared.extract_mesh();
+  std::vector<TsdfRendering> renders(2);
+  std::vector<TsdfMesh> meshes(2);
+  std::vector<std::uint64_t> own(2);
+  std::vector<std::thread> threads;
+  for (int t = 0; t < 2; ++t)
+    threads.emplace_back([&, t] {  // const queries on one volume
+      renders[t] = shared.raycast(s.K, s.T_W_C, s.rows, s.cols);
+      meshes[t] = shared.extract_mesh();
+    });
+  for (int t = 0; t < 2; ++t)
+    threads.emplace_back([&, t] {  // independent volumes, one per thread
+      TsdfVolume v(tsdf_config(TsdfStorage::kBlockSparse));
+      integrate_all(v);
+      own[t] = tsdf_digest(v);
+    });
+  for (auto& th : threads) th.join();
+  const std::uint64_t expected = tsdf_digest(shared);
+  for (int t = 0; t < 2; ++t) {
+    EXPECT_EQ(renders[t].depth, ref.depth);
+    EXPECT_EQ(meshes[t].vertices, ref_mesh.vertices);
+    EXPECT_EQ(own[t], expected);
+  }
+}
+
+TEST(ReliabilityFusion, RefusedTsdfAndOccupancyUpdatesLeaveEveryVoxelUnchanged) {
+  TsdfVolume v(tsdf_config(TsdfStorage::kBlockSparse));
+  integrate_all(v);
+  OccupancyMapConfig oc;
+  oc.voxel_size = 0.02;
+  OccupancyMap map(oc);
+  const auto& s = scenes()[0];
+  map.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C);
+  const std::uint64_t tsdf_before = tsdf_digest(v), occ_before = occupancy_digest(map);
+  ASSERT_GT(map.observed_voxels().size(), 1000u);
+  Transform bad = s.T_W_C;
+  bad.translation().x() = NAN;
+  Transform scaled = s.T_W_C;
+  scaled.linear() *= 2.0;
+  std::vector<std::uint16_t> small(10 * 10, 1000);
+  TsdfFrame f_nan{DepthImage(s.depth_f32()), {}, {}, s.K, bad};
+  TsdfFrame f_scaled{DepthImage(s.depth_f32()), {}, {}, s.K, scaled};
+  TsdfFrame f_labels{DepthImage(s.depth_f32()),
+                     {},
+                     image_view<const std::uint16_t>(small.data(), 10, 10),
+                     s.K,
+                     s.T_W_C};
+  EXPECT_TRUE(testdata::ThrowsError([&] { v.integrate(f_nan); }, ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(testdata::ThrowsError([&] { v.integrate(f_scaled); }, ErrorCode::kInvalidArgument));
+  EXPECT_ANY_THROW(v.integrate(f_labels));  // labels given to a volume without labels
+  EXPECT_TRUE(testdata::ThrowsError([&] { v.deintegrate(f_nan); }, ErrorCode::kInvalidArgument));
+  EXPECT_ANY_THROW(v.clear_box(Eigen::Vector3d(0, 0, NAN), Eigen::Vector3d(1, 1, 1)));
+  EXPECT_EQ(tsdf_digest(v), tsdf_before);
+  EXPECT_TRUE(testdata::ThrowsError([&] { map.insert_depth(DepthImage(s.depth_f32()), s.K, bad); },
+                                    ErrorCode::kInvalidArgument));
+  const std::vector<float> pts = {0.1f, 0.1f, 0.1f};
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        map.insert_points(points_view<const float>(pts.data(), 1), Eigen::Vector3d(0, 0, NAN));
+      },
+      ErrorCode::kInvalidArgument));
+  EXPECT_EQ(occupancy_digest(map), occ_before);
+}
+
+TEST(ReliabilityNetwork, ConcurrentScoresOnOneNetworkMatchSequentialResults) {
+  const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 5));
+  QObservation ob;
+  ob.heightmap.assign(2 * 128 * 128, 0.05f);
+  for (int i = 0; i < 3; ++i) {
+    std::vector<float> o(QNetwork::kObjectFeatures, 0.1f * (i + 1));
+    o[i] = 1.0f;
+    ob.objects.insert(ob.objects.end(), o.begin(), o.end());
+  }
+  const Tensor ref = net.score(ob, ActionSet::code486());
+  std::vector<Tensor> out(3);
+  std::vector<std::thread> threads;
+  for (int t = 0; t < 3; ++t)
+    threads.emplace_back([&, t] { out[t] = net.score(ob, ActionSet::code486()); });
+  for (auto& th : threads) th.join();
+  for (const Tensor& q : out) EXPECT_EQ(q.data, ref.data);
+}
