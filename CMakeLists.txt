@@ -112,6 +112,11 @@ target_compile_definitions(pilekit PRIVATE "HWY_DISABLED_TARGETS=(HWY_SVE|HWY_SV
 # five): they check memory and races in the same loops, tails included, at a fraction of the build
 # time; the normal build tests every dispatched target.
 option(PILEKIT_SIMD_STATIC_ONLY "Compile Highway kernels for the baseline target only" OFF)
+# Fuzz builds instrument the library for coverage too, so libFuzzer is guided inside pilekit and
+# not only in the fuzz target's own file.
+if(PILEKIT_BUILD_FUZZ AND CMAKE_CXX_COMPILER_ID MATCHES "Clang")
+  target_compile_options(pilekit PRIVATE -fsanitize=fuzzer-no-link)
+endif()
 if(PILEKIT_SIMD_STATIC_ONLY)
   target_compile_definitions(pilekit PRIVATE HWY_COMPILE_ONLY_STATIC=1)
 endif()
