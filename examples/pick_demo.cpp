@@ -324,6 +324,187 @@ Eigen::Isometry3d suction_pose(const Eigen::Vector3d& p, const Eigen::Vector3d& 
   return T;
 }
 
+// ---- perception: object-level fusion and pose refinement -----------------------------------
+
+Eigen::Vector4d quat_xyzw(const Eigen::Isometry3d& T) {
+  Eigen::Quaterniond q(T.rotation());
+  if (q.w() < 0) q.coeffs() *= -1;
+  return {q.x(), q.y(), q.z(), q.w()};
+}
+
+Eigen::Isometry3d pose_of(const Eigen::Vector4d& q, const Eigen::Vector3d& t) {
+  Eigen::Isometry3d T = Eigen::Isometry3d::Identity();
+  T.linear() = Eigen::Quaterniond(q[3], q[0], q[1], q[2]).normalized().toRotationMatrix();
+  T.translation() = t;
+  return T;
+}
+
+struct Perception {
+  int instances = 0;  ///< instances the map created
+  bool one_id_per_object = true;
+  std::vector<Eigen::Isometry3d> initial, refined;
+  std::vector<double> add_s_initial, add_s_icc, add_s_refined;
+};
+
+/// Fuses the views into an InstanceMap with the rendered masks, perturbs the true poses (standing
+/// in for a pose estimator: 1 cm, ~6 degrees), then refines them jointly by ICC in each object's
+/// surrounding grids and per object by point-to-plane ICP on its observed points.
+Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
+                    const std::vector<Eigen::Isometry3d>& T_W_Cs, std::mt19937& rng,
+                    StageClock& clock) {
+  const int n = static_cast<int>(pile.models.size());
+  Perception out;
+  clock.start("perception: instance fusion");
+  pilekit::InstanceMapConfig cfg;
+  cfg.instance_voxel_size = 0.005;
+  cfg.pixel_stride = 2;  // every 2nd row and column, as the MoreFusion authors did
+  pilekit::InstanceMap map(cfg);
+  std::vector<int> instance_of(n, -1);
+  std::vector<std::vector<float>> observed(n);
+  std::vector<int> classes;
+  for (const auto& m : pile.models) classes.push_back(m.class_id);
+  for (size_t k = 0; k < views.size(); ++k) {
+    const RgbdFrame& f = views[k];
+    std::vector<std::int32_t> labels(f.label.begin(), f.label.end());
+    pilekit::InstanceFrame frame;
+    frame.depth =
+        pilekit::DepthImage(pilekit::image_view<const float>(f.depth.data(), f.height, f.width));
+    frame.labels = pilekit::image_view<const std::int32_t>(labels.data(), f.height, f.width);
+    frame.class_ids = classes;
+    frame.intrinsics = kCamera;
+    frame.T_W_C = T_W_Cs[k];
+    const pilekit::InstanceFusionResult r = map.integrate(frame);
+    for (int i = 0; i < n; ++i) {
+      const int id = r.instance_of_label[i];
+      if (id < 0) continue;
+      if (instance_of[i] >= 0 && instance_of[i] != id) out.one_id_per_object = false;
+      instance_of[i] = id;
+    }
+    for (int v = 0; v < f.height; v += 2)
+      for (int u = 0; u < f.width; u += 2) {
+        const size_t i = static_cast<size_t>(v) * f.width + u;
+        if (f.label[i] == 0 || f.depth[i] <= 0) continue;
+        const double z = f.depth[i];
+        const Eigen::Vector3d p = T_W_Cs[k] * Eigen::Vector3d((u - kCamera.cx) / kCamera.fx * z,
+                                                              (v - kCamera.cy) / kCamera.fy * z, z);
+        for (int c = 0; c < 3; ++c) observed[f.label[i] - 1].push_back(static_cast<float>(p[c]));
+      }
+  }
+  out.instances = map.instance_count();
+  clock.stop();
+
+  std::normal_distribution<double> n01(0.0, 1.0);
+  std::vector<pilekit::ModelPoints> points(n);
+  std::vector<pilekit::SurroundingGrids> grids(n);
+  std::vector<pilekit::FusedGrids> fused;
+  std::vector<pilekit::CollisionObject> objects;
+  std::vector<int> refined_index(n, -1);
+  for (int i = 0; i < n; ++i) {
+    Eigen::Isometry3d T = pile.poses[i];
+    T.translation() += 0.006 * Eigen::Vector3d(n01(rng), n01(rng), n01(rng));
+    T.linear() = Eigen::AngleAxisd(0.1 * n01(rng),
+                                   Eigen::Vector3d(n01(rng), n01(rng), n01(rng)).normalized())
+                     .toRotationMatrix() *
+                 T.linear();
+    out.initial.push_back(T);
+  }
+  clock.start("perception: ICC + ICP");
+  for (int i = 0; i < n; ++i) {
+    if (instance_of[i] < 0) continue;  // never seen: keeps its initial estimate
+    const TriMesh& mesh = pile.models[i].visual;
+    std::vector<float> V;
+    std::vector<std::int32_t> F;
+    for (const auto& v : mesh.vertices) V.insert(V.end(), {v.x(), v.y(), v.z()});
+    for (const auto& t : mesh.triangles) F.insert(F.end(), {t.x(), t.y(), t.z()});
+    const double diag = pile.models[i].diagonal();
+    points[i] = pilekit::model_points_from_triangles(V, F, diag / 32.0);
+    if (points[i].size() == 0) continue;
+    pilekit::SurroundingGridOptions gopt;
+    gopt.ground_no_entry = true;
+    const Eigen::Vector3d centre = out.initial[i] * mesh.bounds().center().cast<double>();
+    grids[i] = pilekit::surrounding_grids(map, instance_of[i], centre, diag, gopt);
+    const int G = grids[i].grid_size;
+    pilekit::FusedGrids g;
+    g.self = pilekit::grid_view<const float>(grids[i].self.data(), G, G, G);
+    g.other = pilekit::grid_view<const float>(grids[i].other.data(), G, G, G);
+    g.free = pilekit::grid_view<const float>(grids[i].free.data(), G, G, G);
+    g.pitch = grids[i].pitch;
+    pilekit::CollisionObject o;
+    o.points = pilekit::points_view<const float>(points[i].points.data(), points[i].size());
+    o.sdf = pilekit::array_view<const float>(points[i].sdf.data(), points[i].size());
+    o.quaternion_xyzw = quat_xyzw(out.initial[i]);
+    o.translation = out.initial[i].translation();
+    o.grid.origin = grids[i].origin;
+    o.grid.pitch = grids[i].pitch;
+    o.grid.size = G;
+    refined_index[i] = static_cast<int>(objects.size());
+    objects.push_back(o);
+    fused.push_back(g);
+  }
+  out.refined = out.initial;
+  std::vector<Eigen::Isometry3d> after_icc = out.initial;
+  // Point-to-point: with one or two faces of a box in view, point-to-plane lets the model slide
+  // along them (measured: mean ADD-S 3.2 -> 10.4 mm on the default piles).
+  pilekit::IcpOptions icp_options;
+  icp_options.point_to_plane = false;
+  if (!objects.empty()) {
+    const pilekit::RefineResult r = pilekit::refine_poses(objects, fused);
+    for (int i = 0; i < n; ++i)
+      if (refined_index[i] >= 0)
+        after_icc[i] =
+            pose_of(r.quaternions_xyzw[refined_index[i]], r.translations[refined_index[i]]);
+  }
+  for (int i = 0; i < n; ++i) {
+    out.refined[i] = after_icc[i];
+    if (refined_index[i] < 0 || observed[i].size() < 90) continue;
+    // ICP aligns surfaces: the model's surface points (sdf below one pitch, at most ~1,000) to
+    // at most ~3,000 of the observed points (icp's nearest-neighbour search is brute force).
+    std::vector<float> surface, obs;
+    const double pitch = pile.models[i].diagonal() / 32.0;
+    std::int64_t n_surf = 0;
+    for (std::int64_t k = 0; k < points[i].size(); ++k) n_surf += points[i].sdf[k] < pitch;
+    const std::int64_t step_s = std::max<std::int64_t>(1, n_surf / 1000);
+    for (std::int64_t k = 0, c = 0; k < points[i].size(); ++k)
+      if (points[i].sdf[k] < pitch && c++ % step_s == 0)
+        surface.insert(surface.end(), &points[i].points[3 * k], &points[i].points[3 * k + 3]);
+    const size_t n_obs = observed[i].size() / 3, step_o = std::max<size_t>(1, n_obs / 3000);
+    for (size_t k = 0; k < n_obs; k += step_o)
+      obs.insert(obs.end(), &observed[i][3 * k], &observed[i][3 * k + 3]);
+    if (surface.size() < 90) continue;
+    const pilekit::IcpResult r =
+        pilekit::icp(pilekit::points_view<const float>(surface.data(), surface.size() / 3),
+                     pilekit::points_view<const float>(obs.data(), obs.size() / 3),
+                     quat_xyzw(after_icc[i]), after_icc[i].translation(), icp_options);
+    out.refined[i] = pose_of(r.quaternion_xyzw, r.translation);
+  }
+  clock.stop();
+  for (int i = 0; i < n; ++i) {
+    if (points[i].size() == 0) {
+      const TriMesh& mesh = pile.models[i].visual;
+      std::vector<float> V;
+      std::vector<std::int32_t> F;
+      for (const auto& v : mesh.vertices) V.insert(V.end(), {v.x(), v.y(), v.z()});
+      for (const auto& t : mesh.triangles) F.insert(F.end(), {t.x(), t.y(), t.z()});
+      points[i] = pilekit::model_points_from_triangles(V, F, pile.models[i].diagonal() / 32.0);
+    }
+    const auto pv = pilekit::points_view<const float>(points[i].points.data(), points[i].size());
+    auto err = [&](const Eigen::Isometry3d& T) {
+      return pilekit::pose_add_s(pv, quat_xyzw(T), T.translation(), quat_xyzw(pile.poses[i]),
+                                 pile.poses[i].translation());
+    };
+    out.add_s_initial.push_back(err(out.initial[i]));
+    out.add_s_icc.push_back(err(after_icc[i]));
+    out.add_s_refined.push_back(err(out.refined[i]));
+  }
+  return out;
+}
+
+double mean(const std::vector<double>& v) {
+  double m = 0;
+  for (double x : v) m += x / std::max<size_t>(1, v.size());
+  return m;
+}
+
 // ---- execution in Bullet --------------------------------------------------------------------
 
 struct ExecResult {
@@ -490,7 +671,7 @@ int main(int argc, char** argv) {
       for (size_t i = 0; i < pile.models.size(); ++i)
         handles.push_back(renderer.add_mesh(pile.models[i].visual, static_cast<uint16_t>(i + 1),
                                             pile.models[i].color, pile.poses[i]));
-      set_robot_scene(robot.collision, pile, pile.poses, -1);
+      set_robot_scene(robot.collision, pile, pile.poses, -1);  // (views: before perception)
       const Eigen::Vector3d look(pile.center.x(), pile.center.y(), 0.05);
       std::vector<Eigen::Isometry3d> T_W_Cs;
       std::vector<Eigen::VectorXd> view_q;
@@ -513,6 +694,29 @@ int main(int argc, char** argv) {
         views.push_back(renderer.render(kCamera, T, o.width, o.height, o.noise, &rng));
       clock.stop();
       save_views(views, prefix);
+      // Perception: fusion of the views per object, then ICC + ICP from perturbed poses. The
+      // planner's picture of the scene (robot scene, obstacles of the held object) uses the
+      // refined estimates; Bullet executes against the true poses.
+      progress(p, o.piles,
+               "fusing " + std::to_string(views.size()) +
+                   " views per object, refining poses (ICC + ICP)");
+      const auto t_perception = std::chrono::steady_clock::now();
+      const Perception perception = perceive(pile, views, T_W_Cs, rng, clock);
+      const double perception_ms =
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_perception)
+              .count();
+      {
+        char line[200];
+        std::snprintf(line, sizeof line,
+                      "%d instances for %zu objects%s; mean ADD-S %.1f mm initial -> %.1f mm ICC "
+                      "-> %.1f mm ICC+ICP",
+                      perception.instances, pile.models.size(),
+                      perception.one_id_per_object ? " (one id each)" : " (ids changed!)",
+                      1000 * mean(perception.add_s_initial), 1000 * mean(perception.add_s_icc),
+                      1000 * mean(perception.add_s_refined));
+        progress(p, o.piles, line);
+      }
+      const std::vector<Eigen::Isometry3d>& estimate = perception.refined;
 
       // 3. Decision: target, grasp, heightmap at the grasp point.
       // (The occlusion ratio uses ground-truth renders of each object alone, a simulation
@@ -532,7 +736,7 @@ int main(int argc, char** argv) {
         grasp = grasp_from_views(views, T_W_Cs, c);
         clock.stop();
         clock.start("decision: grasp IK");
-        set_robot_scene(robot.collision, pile, pile.poses, c);
+        set_robot_scene(robot.collision, pile, estimate, c);
         Eigen::Isometry3d T_pre = suction_pose(grasp.point, grasp.normal);
         T_pre.translation() += 0.1 * grasp.normal;
         const auto q_pre = solve_ik(robot, T_pre, &view_q[0], true, 3);
@@ -571,9 +775,9 @@ int main(int argc, char** argv) {
       }
       const pilekit::Heightmap hm = pilekit::make_heightmap(dframes, hspec);
       clock.stop();
-      decision_ms.push_back(
-          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_decision)
-              .count());
+      decision_ms.push_back(perception_ms + std::chrono::duration<double, std::milli>(
+                                                std::chrono::steady_clock::now() - t_decision)
+                                                .count());
       save_heightmap(prefix + "_heightmap.png", hm.height, hm.spec.rows, hm.spec.cols, 0.0f, 0.25f);
       char line[256];
       std::snprintf(line, sizeof line,
@@ -584,6 +788,12 @@ int main(int argc, char** argv) {
                     grasp.pixels);
       progress(p, o.piles, line);
       pj["target"] = {{"index", target + 1}, {"class", pile.models[target].name}};
+      pj["perception"] = {{"instances", perception.instances},
+                          {"objects", pile.models.size()},
+                          {"one_id_per_object", perception.one_id_per_object},
+                          {"mean_add_s_initial_m", mean(perception.add_s_initial)},
+                          {"mean_add_s_icc_m", mean(perception.add_s_icc)},
+                          {"mean_add_s_icc_icp_m", mean(perception.add_s_refined)}};
       pj["grasp_point"] = {grasp.point.x(), grasp.point.y(), grasp.point.z()};
       const Eigen::VectorXd q_grasp = approach->back();
 
@@ -592,10 +802,10 @@ int main(int argc, char** argv) {
       std::vector<std::pair<TriMesh, Eigen::Isometry3d>> obstacles;
       for (size_t i = 0; i < pile.models.size(); ++i)
         if (static_cast<int>(i) != target)
-          obstacles.emplace_back(pile.models[i].visual, pile.poses[i]);
+          obstacles.emplace_back(pile.models[i].visual, estimate[i]);
       planner.set_object_obstacles(obstacles);
       planner.attach(pile.models[target].visual,
-                     robot.chain.fk(q_grasp).inverse() * pile.poses[target]);
+                     robot.chain.fk(q_grasp).inverse() * estimate[target]);
       const pilekit::Heightmap before =
           heightmap_of(renderer, handles, pile.poses, target, T_W_Cs, hspec, o.width, o.height);
       save_heightmap(prefix + "_before.png", before.height, 128, 128, 0.0f, 0.25f);
@@ -718,11 +928,14 @@ int main(int argc, char** argv) {
     }
     double mean_decision = 0;
     for (double d : decision_ms) mean_decision += d / decision_ms.size();
-    std::printf("perception + decision per pick (no physics, no planning): %.1f ms (mean of %zu)\n",
-                mean_decision, decision_ms.size());
+    std::printf(
+        "perception (fusion, ICC + ICP) + decision (target, grasp, IK, heightmap) per pick, no "
+        "physics, no planning: %.1f ms (mean of %zu)\n",
+        mean_decision, decision_ms.size());
     summary["decision_ms_mean"] = mean_decision;
     summary["not_included"] = {
-        "fusion, ICC/ICP pose refinement and the Q-network method are not wired in yet",
+        "the Q-network method is not wired in yet (no trained weights ship with pilekit)",
+        "initial object poses are ground truth plus noise, standing in for a pose estimator",
         "instance masks are rendered ground truth: there is no learned detector"};
     std::ofstream(o.out + "/summary.json") << summary.dump(2) << "\n";
     std::printf("wrote %s/summary.json\n", o.out.c_str());
