@@ -29,6 +29,12 @@ if(PILEKIT_BUILD_TESTS)
   # finish and write its outputs. A bad data folder must give a clear error and a non-zero exit.
   add_test(NAME pick_demo_smoke COMMAND pilekit_pick_demo --piles 1 --objects 5 --seed 3
            --out ${CMAKE_CURRENT_BINARY_DIR}/pick_smoke)
+  add_test(NAME pick_demo_qnet_random_smoke COMMAND pilekit_pick_demo --piles 1 --objects 4 --seed 5
+           --qnet-random 1 --out ${CMAKE_CURRENT_BINARY_DIR}/pick_qnet_smoke)
+  set_tests_properties(pick_demo_qnet_random_smoke PROPERTIES PASS_REGULAR_EXPRESSION "qnet +[0-9]+/1")
+  add_test(NAME pick_demo_missing_weights COMMAND pilekit_pick_demo --qnet-weights /nonexistent.safetensors
+           --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
+  set_tests_properties(pick_demo_missing_weights PROPERTIES PASS_REGULAR_EXPRESSION "error: Q-network weights .* not found")
   add_test(NAME sim_views_smoke COMMAND pilekit_sim_views --objects 4 --out ${CMAKE_CURRENT_BINARY_DIR}/sim_smoke)
   add_test(NAME pick_demo_bad_data COMMAND pilekit_pick_demo --data /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
   set_tests_properties(pick_demo_bad_data PROPERTIES PASS_REGULAR_EXPRESSION "error: Panda URDF not found")

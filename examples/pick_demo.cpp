@@ -31,6 +31,7 @@
 #include "examples/sim/renderer.hpp"
 #include "examples/sim/world.hpp"
 #include "pilekit/pilekit.hpp"
+#include "reference/network_reference.hpp"
 
 namespace fs = std::filesystem;
 using pilekit_pick::JointPath;
@@ -49,6 +50,8 @@ struct Options {
   unsigned seed = 7;
   std::string ycb;
   std::string target_class;
+  std::string qnet_weights;  ///< FusionNet safetensors: adds the Q-network method
+  int qnet_random = -1;      ///< >= 0: random FusionNet weights with this seed (plumbing only)
   std::string data;
   std::string out = "out/demo";
   double noise = 0.001;
@@ -505,6 +508,91 @@ double mean(const std::vector<double>& v) {
   return m;
 }
 
+// ---- the Q-network method (SafePicking) ------------------------------------------------------
+
+/// SafePicking's extraction: N = 5 steps; at each the FusionNet scores every (residual action,
+/// continue / terminate) pair for the observation (heightmap at the grasp point with the target
+/// channel, object tokens: class one-hot, pose with x, y relative to the grasp point, grasped
+/// flag, end-effector history of 5 poses) and the best pair is taken; each action moves the tool
+/// by its residual (translation in the world, rotation about the tool axes), solved by IK. After
+/// the episode the tool is lifted to 30 cm above the grasp. Returns the joint path.
+std::optional<JointPath> qnet_extraction(const pilekit::QNetwork& net, const Robot& robot,
+                                         const Pile& pile,
+                                         const std::vector<Eigen::Isometry3d>& estimate, int target,
+                                         const Eigen::VectorXd& q_grasp,
+                                         const pilekit::Heightmap& hm, std::string* failure) {
+  const pilekit::ActionSet actions = pilekit::ActionSet::code486();
+  const Eigen::Isometry3d T_grasp = robot.chain.fk(q_grasp);
+  const Eigen::Vector3d g = T_grasp.translation();
+  std::vector<Eigen::Isometry3d> history(5, T_grasp);
+  JointPath path{q_grasp};
+  Eigen::Isometry3d T = T_grasp;
+  const Eigen::Isometry3d T_tool_obj = T_grasp.inverse() * estimate[target];
+  auto pose7 = [&](const Eigen::Isometry3d& P, float* out) {
+    const Eigen::Quaterniond q(P.rotation());
+    const Eigen::Vector3d t = P.translation();
+    const float v[7] = {float(t.x() - g.x()), float(t.y() - g.y()), float(t.z()), float(q.x()),
+                        float(q.y()),         float(q.z()),         float(q.w())};
+    std::copy(v, v + 7, out);
+  };
+  for (int step = 0; step < 5; ++step) {
+    pilekit::QObservation ob;
+    ob.heightmap.resize(2 * 128 * 128);
+    for (int i = 0; i < 128 * 128; ++i) {
+      ob.heightmap[i] = hm.height[i];
+      ob.heightmap[128 * 128 + i] = hm.mask[i];
+    }
+    // The target first, then the nearest others (at most 8 tokens).
+    std::vector<std::pair<double, int>> order;
+    for (size_t i = 0; i < pile.models.size(); ++i)
+      order.emplace_back(
+          static_cast<int>(i) == target ? -1.0 : (estimate[i].translation() - g).head<2>().norm(),
+          static_cast<int>(i));
+    std::sort(order.begin(), order.end());
+    for (size_t k = 0; k < order.size() && k < 8; ++k) {
+      const int i = order[k].second;
+      std::vector<float> f(50, 0.0f);
+      f[pile.models[i].class_id % 7] = 1.0f;
+      pose7(i == target ? T * T_tool_obj : estimate[i], &f[7]);
+      f[14] = i == target ? 1.0f : 0.0f;
+      for (int h = 0; h < 5; ++h) pose7(history[h], &f[15 + 7 * h]);
+      ob.objects.insert(ob.objects.end(), f.begin(), f.end());
+    }
+    const pilekit::QChoice c = pilekit::argmax_q(net.score(ob, actions));
+    if (c.action < 0) {
+      *failure = "Q-network returned no finite value";
+      return std::nullopt;
+    }
+    const float* a = &actions.values[6 * c.action];
+    Eigen::Isometry3d next = T;
+    next.translation() += Eigen::Vector3d(a[0], a[1], a[2]);
+    next.linear() = T.linear() * (Eigen::AngleAxisd(a[3], Eigen::Vector3d::UnitX()) *
+                                  Eigen::AngleAxisd(a[4], Eigen::Vector3d::UnitY()) *
+                                  Eigen::AngleAxisd(a[5], Eigen::Vector3d::UnitZ()))
+                                     .toRotationMatrix();
+    const auto q = solve_ik(robot, next, &path.back(), false);
+    if (!q) {
+      *failure = "no IK for Q-network step " + std::to_string(step + 1);
+      return std::nullopt;
+    }
+    path.push_back(*q);
+    T = robot.chain.fk(*q);
+    history.erase(history.begin());
+    history.push_back(T);
+    if (c.terminate) break;
+  }
+  const double rise = g.z() + 0.3 - T.translation().z();
+  if (rise > 0.005) {
+    const auto up = cartesian_line(robot, path.back(), Eigen::Vector3d(0, 0, rise));
+    if (!up) {
+      *failure = "no IK for the final lift";
+      return std::nullopt;
+    }
+    path.insert(path.end(), up->begin() + 1, up->end());
+  }
+  return path;
+}
+
 // ---- execution in Bullet --------------------------------------------------------------------
 
 struct ExecResult {
@@ -607,9 +695,14 @@ int main(int argc, char** argv) {
         o.out = value();
       else if (a == "--noise" && has_value)
         o.noise = std::stod(value());
+      else if (a == "--qnet-weights" && has_value)
+        o.qnet_weights = value();
+      else if (a == "--qnet-random" && has_value)
+        o.qnet_random = std::stoi(value());
       else {
         std::cerr << "usage: pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR]"
-                     " [--target CLASS] [--data DIR] [--out DIR] [--noise METRES]\n";
+                     " [--target CLASS] [--data DIR] [--out DIR] [--noise METRES]"
+                     " [--qnet-weights FILE.safetensors] [--qnet-random SEED]\n";
         return 2;
       }
     } catch (const std::exception&) {
@@ -635,7 +728,21 @@ int main(int argc, char** argv) {
                           {"noise_m", o.noise},
                           {"cpu_threads", pilekit::cpu_thread_count()},
                           {"simd", pilekit::cpu_simd_target()}};
-    const std::vector<std::string> methods = {"naive", "heuristic", "rrt_connect"};
+    std::vector<std::string> methods = {"naive", "heuristic", "rrt_connect"};
+    std::optional<pilekit::QNetwork> qnet;
+    if (!o.qnet_weights.empty()) {
+      if (!fs::exists(o.qnet_weights))
+        throw std::runtime_error("Q-network weights '" + o.qnet_weights + "' not found");
+      qnet.emplace(pilekit::QNetwork::from_safetensors(o.qnet_weights));
+    } else if (o.qnet_random >= 0) {
+      // Untrained: shows the plumbing and the cost, not a policy.
+      qnet.emplace(pilekit::reference::random_qnetwork(pilekit::QNetworkVariant::kFusion,
+                                                       static_cast<unsigned>(o.qnet_random)));
+    }
+    if (qnet) methods.push_back("qnet");
+    summary["options"]["qnet"] =
+        !qnet ? "none (no weights file given)"
+              : (o.qnet_weights.empty() ? "random weights (untrained)" : o.qnet_weights);
     std::map<std::string, std::vector<ExecResult>> results;
     StageClock clock;
     std::vector<double> decision_ms;
@@ -819,6 +926,8 @@ int main(int argc, char** argv) {
         } else if (method == "heuristic") {
           path = cartesian_line(robot, q_grasp, Eigen::Vector3d(0, 0, 0.3));
           if (!path) plan_failure = "no IK along the straight-up line";
+        } else if (method == "qnet") {
+          path = qnet_extraction(*qnet, robot, pile, estimate, target, q_grasp, hm, &plan_failure);
         } else {
           // RRT-Connect to the heuristic's end pose. It starts from the shortest retreat along
           // the grasp normal (2, 4, ... 10 cm) whose end is collision-free: at the grasp itself
