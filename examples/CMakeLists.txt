@@ -29,7 +29,7 @@ if(PILEKIT_BUILD_TESTS)
   # finish and write its outputs. A bad data folder must give a clear error and a non-zero exit.
   add_test(NAME pick_demo_smoke COMMAND pilekit_pick_demo --piles 1 --objects 5 --seed 3
            --out ${CMAKE_CURRENT_BINARY_DIR}/pick_smoke)
-  add_test(NAME pick_demo_qnet_random_smoke COMMAND pilekit_pick_demo --piles 1 --objects 4 --seed 5
+  add_test(NAME pick_demo_qnet_random_smoke COMMAND pilekit_pick_demo --piles 1 --objects 5 --seed 3
            --qnet-random 1 --out ${CMAKE_CURRENT_BINARY_DIR}/pick_qnet_smoke)
   set_tests_properties(pick_demo_qnet_random_smoke PROPERTIES PASS_REGULAR_EXPRESSION "qnet +[0-9]+/1")
   add_test(NAME pick_demo_missing_weights COMMAND pilekit_pick_demo --qnet-weights /nonexistent.safetensors
