@@ -824,6 +824,36 @@ int main(int argc, char** argv) {
         progress(p, o.piles, line);
       }
       const std::vector<Eigen::Isometry3d>& estimate = perception.refined;
+      // The scene as a TSDF (5 mm, block-sparse) fused from the same views, written as a mesh.
+      {
+        clock.start("perception: TSDF + mesh");
+        pilekit::TsdfConfig tc;
+        tc.voxel_size = 0.005;
+        tc.truncation = 0.02;
+        pilekit::TsdfVolume tsdf(tc);
+        for (size_t k = 0; k < views.size(); ++k) {
+          pilekit::TsdfFrame tf;
+          tf.depth = pilekit::DepthImage(pilekit::image_view<const float>(
+              views[k].depth.data(), views[k].height, views[k].width));
+          tf.intrinsics = kCamera;
+          tf.T_W_C = T_W_Cs[k];
+          tsdf.integrate(tf);
+        }
+        const pilekit::TsdfMesh mesh = tsdf.extract_mesh();
+        clock.stop();
+        std::vector<Eigen::Vector3f> V(mesh.vertex_count()), N(mesh.vertex_count());
+        std::vector<Eigen::Vector3i> F(mesh.triangle_count());
+        for (size_t i = 0; i < V.size(); ++i) {
+          V[i] = Eigen::Vector3f(mesh.vertices[3 * i], mesh.vertices[3 * i + 1],
+                                 mesh.vertices[3 * i + 2]);
+          N[i] = Eigen::Vector3f(mesh.normals[3 * i], mesh.normals[3 * i + 1],
+                                 mesh.normals[3 * i + 2]);
+        }
+        for (size_t i = 0; i < F.size(); ++i)
+          F[i] = Eigen::Vector3i(mesh.triangles[3 * i], mesh.triangles[3 * i + 1],
+                                 mesh.triangles[3 * i + 2]);
+        pilekit_sim::write_ply(prefix + "_fused_tsdf.ply", V, F, {}, N);
+      }
 
       // 3. Decision: target, grasp, heightmap at the grasp point.
       // (The occlusion ratio uses ground-truth renders of each object alone, a simulation
