@@ -3,6 +3,8 @@
 // a lane whose attempt ends (converged or out of iterations) takes the target's next seed or the
 // next target, so no lane idles while work remains. oneTBB spreads blocks of targets over threads.
 
+#include <limits>
+
 #undef HWY_TARGET_INCLUDE
 #define HWY_TARGET_INCLUDE "backends/cpu/kinematics_cpu.cpp"
 // foreach_target.h must come first, then highway.h, then the -inl headers.
@@ -38,8 +40,14 @@ struct VecLanes {
   static HWY_INLINE V max(V a, V b) { return hn::Max(a, b); }
   static HWY_INLINE V atan(V x) { return hn::Atan(D(), x); }
   static HWY_INLINE void sincos(V x, V* s, V* c) {
-    *s = hn::Sin(D(), x);
-    *c = hn::Cos(D(), x);
+    // Highway's range reduction converts x / pi to an integer: NaN, infinite or huge lanes would
+    // make that conversion undefined (UBSan finds it on the emulated target), so such lanes are
+    // evaluated at 0 and come out NaN. |x| <= 1e6 rad covers every real joint value.
+    const M ok = hn::Le(hn::Abs(x), hn::Set(D(), 1e6));
+    const V xs = hn::IfThenElseZero(ok, x);
+    const V nan = hn::Set(D(), std::numeric_limits<double>::quiet_NaN());
+    *s = hn::IfThenElse(ok, hn::Sin(D(), xs), nan);
+    *c = hn::IfThenElse(ok, hn::Cos(D(), xs), nan);
   }
   static HWY_INLINE M lt(V a, V b) { return hn::Lt(a, b); }
   static HWY_INLINE M le(V a, V b) { return hn::Le(a, b); }
