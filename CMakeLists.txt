@@ -107,18 +107,22 @@ if(octomap_FOUND)
 else()
   message(STATUS "pilekit: OctoMap not found, OccupancyMap::save_octomap_bt throws kUnsupported")
 endif()
-target_compile_definitions(pilekit PRIVATE "HWY_DISABLED_TARGETS=(HWY_SVE|HWY_SVE2|HWY_SVE_256|HWY_SVE2_128|HWY_RVV)")
-# Sanitizer builds compile Highway code for the baseline target only (one SIMD width instead of
-# five): they check memory and races in the same loops, tails included, at a fraction of the build
-# time; the normal build tests every dispatched target.
-option(PILEKIT_SIMD_STATIC_ONLY "Compile Highway kernels for the baseline target only" OFF)
+# Sanitizer builds compile Highway code for AVX2 (plus the emulated baseline Highway always
+# builds) instead of every x86 target: they check memory and races in the same loops, tails
+# included, in a fraction of the build time; the normal build tests every dispatched target.
+# (Baseline-only was tried: the emulated target ran the suite several times slower.)
+option(PILEKIT_SIMD_FEW_TARGETS "Compile Highway kernels for AVX2 and the baseline only" OFF)
+if(PILEKIT_SIMD_FEW_TARGETS)
+  target_compile_definitions(pilekit PRIVATE
+    "HWY_DISABLED_TARGETS=(HWY_SVE|HWY_SVE2|HWY_SVE_256|HWY_SVE2_128|HWY_RVV|HWY_AVX3|HWY_AVX3_DL|HWY_SSE4|HWY_SSSE3)")
+else()
+  target_compile_definitions(pilekit PRIVATE
+    "HWY_DISABLED_TARGETS=(HWY_SVE|HWY_SVE2|HWY_SVE_256|HWY_SVE2_128|HWY_RVV)")
+endif()
 # Fuzz builds instrument the library for coverage too, so libFuzzer is guided inside pilekit and
 # not only in the fuzz target's own file.
 if(PILEKIT_BUILD_FUZZ AND CMAKE_CXX_COMPILER_ID MATCHES "Clang")
   target_compile_options(pilekit PRIVATE -fsanitize=fuzzer-no-link)
-endif()
-if(PILEKIT_SIMD_STATIC_ONLY)
-  target_compile_definitions(pilekit PRIVATE HWY_COMPILE_ONLY_STATIC=1)
 endif()
 set_target_properties(pilekit PROPERTIES
   VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}
