@@ -342,6 +342,28 @@ Eigen::Isometry3d pose_of(const Eigen::Vector4d& q, const Eigen::Vector3d& t) {
   return T;
 }
 
+/// Solid model points (pitch = diagonal / 32) with their SDF, computed once per model: piles
+/// repeat models, and the points live in the model frame.
+const pilekit::ModelPoints& model_points_of(const ObjectModel& model) {
+  static std::map<std::string, pilekit::ModelPoints> cache;
+  auto it = cache.find(model.name);
+  if (it != cache.end()) return it->second;
+  std::vector<float> V;
+  std::vector<std::int32_t> F;
+  for (const auto& v : model.visual.vertices) V.insert(V.end(), {v.x(), v.y(), v.z()});
+  for (const auto& t : model.visual.triangles) F.insert(F.end(), {t.x(), t.y(), t.z()});
+  pilekit::ModelPoints all = pilekit::model_points_from_triangles(V, F, model.diagonal() / 32.0);
+  // At most ~2,000 points per object (the size the collision-loss benchmark uses): a solid box
+  // at diagonal / 32 has tens of thousands.
+  const std::int64_t step = std::max<std::int64_t>(1, all.size() / 2000);
+  pilekit::ModelPoints kept;
+  for (std::int64_t k = 0; k < all.size(); k += step) {
+    kept.points.insert(kept.points.end(), &all.points[3 * k], &all.points[3 * k + 3]);
+    kept.sdf.push_back(all.sdf[k]);
+  }
+  return cache.emplace(model.name, std::move(kept)).first->second;
+}
+
 struct Perception {
   int instances = 0;  ///< instances the map created
   bool one_id_per_object = true;
@@ -415,12 +437,8 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   for (int i = 0; i < n; ++i) {
     if (instance_of[i] < 0) continue;  // never seen: keeps its initial estimate
     const TriMesh& mesh = pile.models[i].visual;
-    std::vector<float> V;
-    std::vector<std::int32_t> F;
-    for (const auto& v : mesh.vertices) V.insert(V.end(), {v.x(), v.y(), v.z()});
-    for (const auto& t : mesh.triangles) F.insert(F.end(), {t.x(), t.y(), t.z()});
     const double diag = pile.models[i].diagonal();
-    points[i] = pilekit::model_points_from_triangles(V, F, diag / 32.0);
+    points[i] = model_points_of(pile.models[i]);
     if (points[i].size() == 0) continue;
     pilekit::SurroundingGridOptions gopt;
     gopt.ground_no_entry = true;
@@ -482,14 +500,7 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   }
   clock.stop();
   for (int i = 0; i < n; ++i) {
-    if (points[i].size() == 0) {
-      const TriMesh& mesh = pile.models[i].visual;
-      std::vector<float> V;
-      std::vector<std::int32_t> F;
-      for (const auto& v : mesh.vertices) V.insert(V.end(), {v.x(), v.y(), v.z()});
-      for (const auto& t : mesh.triangles) F.insert(F.end(), {t.x(), t.y(), t.z()});
-      points[i] = pilekit::model_points_from_triangles(V, F, pile.models[i].diagonal() / 32.0);
-    }
+    if (points[i].size() == 0) points[i] = model_points_of(pile.models[i]);
     const auto pv = pilekit::points_view<const float>(points[i].points.data(), points[i].size());
     auto err = [&](const Eigen::Isometry3d& T) {
       return pilekit::pose_add_s(pv, quat_xyzw(T), T.translation(), quat_xyzw(pile.poses[i]),
