@@ -28,6 +28,7 @@
 #include <vector>
 
 #include "examples/pick/planner.hpp"
+#include "examples/sim/frame_io.hpp"
 #include "examples/sim/renderer.hpp"
 #include "examples/sim/world.hpp"
 #include "pilekit/pilekit.hpp"
@@ -88,25 +89,8 @@ void write_png(const std::string& path, const cv::Mat& m) {
 }
 
 void save_views(const std::vector<RgbdFrame>& views, const std::string& prefix) {
-  for (size_t i = 0; i < views.size(); ++i) {
-    const RgbdFrame& f = views[i];
-    cv::Mat rgb(f.height, f.width, CV_8UC3, const_cast<uint8_t*>(f.rgb.data())), bgr;
-    cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
-    cv::Mat depth(f.height, f.width, CV_16UC1), label(f.height, f.width, CV_8UC3);
-    for (int v = 0; v < f.height; ++v)
-      for (int u = 0; u < f.width; ++u) {
-        const size_t k = static_cast<size_t>(v) * f.width + u;
-        depth.at<uint16_t>(v, u) = static_cast<uint16_t>(std::lround(f.depth[k] * 1000.0f));
-        const int l = f.label[k];
-        label.at<cv::Vec3b>(v, u) =
-            l == 0 ? cv::Vec3b(0, 0, 0)
-                   : cv::Vec3b((l * 67) % 256, (l * 151 + 80) % 256, (l * 29 + 160) % 256);
-      }
-    const std::string p = prefix + "_view" + std::to_string(i);
-    write_png(p + "_color.png", bgr);
-    write_png(p + "_depth.png", depth);
-    write_png(p + "_mask.png", label);
-  }
+  for (size_t i = 0; i < views.size(); ++i)
+    pilekit_sim::write_rgbd_pngs(views[i], prefix + "_view" + std::to_string(i));
 }
 
 void save_heightmap(const std::string& path, const std::vector<float>& h, int rows, int cols,

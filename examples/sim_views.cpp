@@ -10,34 +10,13 @@
 #include <opencv2/imgproc.hpp>
 #include <string>
 
+#include "examples/sim/frame_io.hpp"
 #include "examples/sim/renderer.hpp"
 #include "examples/sim/world.hpp"
 
 using namespace pilekit_sim;
 
-namespace {
-
-void write_frame(const RgbdFrame& f, const std::string& prefix) {
-  cv::Mat rgb(f.height, f.width, CV_8UC3, const_cast<uint8_t*>(f.rgb.data()));
-  cv::Mat bgr;
-  cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
-  cv::Mat depth(f.height, f.width, CV_16UC1);
-  cv::Mat label(f.height, f.width, CV_8UC3);
-  for (int v = 0; v < f.height; ++v)
-    for (int u = 0; u < f.width; ++u) {
-      const size_t i = static_cast<size_t>(v) * f.width + u;
-      depth.at<uint16_t>(v, u) = static_cast<uint16_t>(std::lround(f.depth[i] * 1000.0f));
-      const uint16_t l = f.label[i];
-      label.at<cv::Vec3b>(v, u) =
-          l == 0 ? cv::Vec3b(0, 0, 0)
-                 : cv::Vec3b((l * 67) % 256, (l * 151 + 80) % 256, (l * 29 + 160) % 256);
-    }
-  if (!cv::imwrite(prefix + "_color.png", bgr) || !cv::imwrite(prefix + "_depth.png", depth) ||
-      !cv::imwrite(prefix + "_label.png", label))
-    throw std::runtime_error("cannot write images with prefix '" + prefix + "'");
-}
-
-}  // namespace
+namespace {}  // namespace
 
 int main(int argc, char** argv) {
   std::string ycb, out = "out/sim";
@@ -106,7 +85,7 @@ int main(int argc, char** argv) {
       size_t valid = 0;
       for (float d : f.depth) valid += d > 0;
       std::printf("view %d: %zu valid depth pixels, rendered in %.1f ms\n", view, valid, ms);
-      write_frame(f, out + "/view" + std::to_string(view));
+      write_rgbd_pngs(f, out + "/view" + std::to_string(view));
     }
     return 0;
   } catch (const std::exception& e) {
