@@ -6,7 +6,9 @@
 #include <cmath>
 #include <fstream>
 #include <random>
+#include <vector>
 
+#include "api/src/point_grid.hpp"
 #include "pilekit/pose_refinement.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
@@ -146,4 +148,46 @@ TEST(PoseMetrics, AddAddsAucAccuracy) {
   EXPECT_NEAR(pose_auc({0.0, 0.05, 0.2}), 0.5, 1e-12);
   EXPECT_NEAR(pose_accuracy({0.0, 0.01, 0.03, 0.019}), 0.75, 1e-12);
   EXPECT_TRUE(ThrowsError([] { pose_auc({}); }, ErrorCode::kInvalidArgument, "errors"));
+}
+
+// The grid behind icp() and pose_add_s() must give exactly what a brute-force scan gives,
+// ties (equidistant lattice points) and queries far outside the points' box included.
+TEST(PointGrid, EqualsBruteForce) {
+  using pilekit::detail::PointGrid;
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<double> U(-0.1, 0.1);
+  for (int trial = 0; trial < 4; ++trial) {
+    std::vector<Eigen::Vector3d> pts;
+    if (trial == 0) {  // lattice: many exact ties
+      for (int i = 0; i < 12; ++i)
+        for (int j = 0; j < 12; ++j)
+          for (int k = 0; k < 3; ++k) pts.emplace_back(0.01 * i, 0.01 * j, 0.01 * k);
+    } else if (trial == 1) {  // duplicates
+      for (int i = 0; i < 200; ++i) pts.emplace_back(0.001 * (i % 7), 0.0, 0.002 * (i % 3));
+    } else {
+      for (int i = 0; i < 1500 * trial; ++i) pts.emplace_back(U(rng), U(rng), 0.2 * U(rng));
+    }
+    const PointGrid grid(pts, trial == 3 ? 0.05 : 0.0);
+    std::vector<std::pair<double, std::uint32_t>> got;
+    for (int qi = 0; qi < 300; ++qi) {
+      Eigen::Vector3d q(U(rng), U(rng), U(rng));
+      if (qi % 10 == 0) q *= 40.0;  // far outside
+      if (qi % 10 == 1) q = pts[qi % pts.size()] + Eigen::Vector3d(0.005, 0, 0);  // on ties
+      std::vector<std::pair<double, std::uint32_t>> all;
+      for (std::size_t j = 0; j < pts.size(); ++j)
+        all.emplace_back((pts[j] - q).squaredNorm(), static_cast<std::uint32_t>(j));
+      std::sort(all.begin(), all.end());
+      const auto nn = grid.nearest(q);
+      ASSERT_EQ(nn.first, static_cast<std::int64_t>(all[0].second)) << trial << " " << qi;
+      ASSERT_EQ(nn.second, all[0].first);
+      const double r2 = 0.015 * 0.015;
+      const auto within = grid.nearest(q, r2);
+      ASSERT_EQ(within.first, all[0].first <= r2 ? static_cast<std::int64_t>(all[0].second) : -1);
+      for (int k : {1, 10, 37}) {
+        grid.knn(q, k, got);
+        ASSERT_EQ(got.size(), std::min<std::size_t>(k, all.size()));
+        for (std::size_t m = 0; m < got.size(); ++m) ASSERT_EQ(got[m], all[m]) << k << " " << m;
+      }
+    }
+  }
 }

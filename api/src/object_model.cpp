@@ -13,6 +13,7 @@
 #include <fstream>
 #include <limits>
 
+#include "api/src/point_grid.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/pose_refinement.hpp"
@@ -98,17 +99,6 @@ std::vector<Vec3> to_vec3(PointsView<const float> p, const std::string& name) {
       fail(ErrorCode::kInvalidArgument, name + " has a non-finite point at " + str(i));
   }
   return out;
-}
-
-// Index of the nearest point of `cloud` to p (brute force), and its squared distance.
-std::pair<std::int64_t, double> nearest(const std::vector<Vec3>& cloud, const Vec3& p) {
-  std::int64_t best = -1;
-  double bd = std::numeric_limits<double>::infinity();
-  for (std::size_t j = 0; j < cloud.size(); ++j) {
-    const double d = (cloud[j] - p).squaredNorm();
-    if (d < bd) bd = d, best = static_cast<std::int64_t>(j);
-  }
-  return {best, bd};
 }
 
 }  // namespace
@@ -266,7 +256,9 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
     fail(ErrorCode::kInvalidArgument, "options.normal_neighbours must be in [3, 100]");
   const std::vector<Vec3> X = to_vec3(model_points, "model_points");
   const std::vector<Vec3> Y = to_vec3(observed, "observed");
-  // normals of the observed points: PCA of the k nearest neighbours (brute force)
+  // exact nearest neighbours through a uniform grid (same results and ties as a brute-force scan)
+  const detail::PointGrid grid(Y);
+  // normals of the observed points: PCA of the k nearest neighbours
   std::vector<Vec3> normals;
   if (o.point_to_plane) {
     normals.resize(Y.size());
@@ -274,9 +266,8 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
     cpu::parallel_for(
         static_cast<std::int64_t>(Y.size()),
         [&](std::int64_t i) {
-          std::vector<std::pair<double, std::size_t>> d(Y.size());
-          for (std::size_t j = 0; j < Y.size(); ++j) d[j] = {(Y[j] - Y[i]).squaredNorm(), j};
-          std::partial_sort(d.begin(), d.begin() + k, d.end());
+          thread_local std::vector<std::pair<double, std::uint32_t>> d;
+          grid.knn(Y[i], k, d);
           Vec3 mean = Vec3::Zero();
           for (int j = 0; j < k; ++j) mean += Y[d[j].second];
           mean /= k;
@@ -300,7 +291,7 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
     cpu::parallel_for(
         static_cast<std::int64_t>(X.size()),
         [&](std::int64_t i) {
-          const auto nn = nearest(Y, R * X[i] + t);
+          const auto nn = grid.nearest(R * X[i] + t, max_d2);
           match[i] = nn.first;
           dist2[i] = nn.second;
         },
@@ -386,10 +377,11 @@ double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q
   const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
   std::vector<Vec3> B(X.size());
   for (std::size_t i = 0; i < X.size(); ++i) B[i] = R2 * X[i] + t2;
+  const detail::PointGrid grid(B);
   std::vector<double> d(X.size());
   cpu::parallel_for(
       static_cast<std::int64_t>(X.size()),
-      [&](std::int64_t i) { d[i] = std::sqrt(nearest(B, R1 * X[i] + t1).second); }, 64);
+      [&](std::int64_t i) { d[i] = std::sqrt(grid.nearest(R1 * X[i] + t1).second); }, 64);
   double s = 0;
   for (double v : d) s += v;  // fixed order
   return s / X.size();

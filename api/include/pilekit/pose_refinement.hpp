@@ -178,8 +178,8 @@ struct IcpResult {
 };
 
 /// Rigid ICP of model points (model frame) onto observed points (world), starting at the pose
-/// (q, t) = T_W_M: nearest observed point per model point (brute force), correspondences beyond
-/// max_correspondence_distance dropped; point-to-plane (normals of the observed points) or
+/// (q, t) = T_W_M: nearest observed point per model point (exact, through a uniform grid of the
+/// observed points), correspondences beyond max_correspondence_distance dropped; point-to-plane (normals of the observed points) or
 /// point-to-point (closed form) updates, solved with Eigen.
 IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,
               const Eigen::Vector4d& quaternion_xyzw, const Eigen::Vector3d& translation,

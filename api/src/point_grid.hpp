@@ -1,0 +1,147 @@
+// Exact nearest-neighbour queries over a fixed point set through a uniform grid (counting sort of
+// the points into cells, then a search in growing Chebyshev rings of cells that stops once no
+// unseen cell can hold a closer point). Results equal a brute-force scan, ties included: among
+// equally distant points the smallest index wins, and k-nearest lists are ordered by
+// (squared distance, index) like a partial_sort of (d2, index) pairs. Header-only, internal.
+#pragma once
+
+#include <Eigen/Core>
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <utility>
+#include <vector>
+
+namespace pilekit::detail {
+
+class PointGrid {
+ public:
+  using Vec3 = Eigen::Vector3d;
+
+  /// `points` must outlive the grid. `cell` is a hint (m); <= 0 picks one from the density.
+  explicit PointGrid(const std::vector<Vec3>& points, double cell = 0) : pts_(&points) {
+    const std::size_t n = points.size();
+    lo_ = Vec3::Zero();
+    Vec3 hi = Vec3::Zero();
+    if (n > 0) {
+      lo_ = points[0];
+      hi = points[0];
+      for (const Vec3& p : points) lo_ = lo_.cwiseMin(p), hi = hi.cwiseMax(p);
+    }
+    const Vec3 ext = (hi - lo_).cwiseMax(Vec3::Constant(1e-9));
+    if (!(cell > 0)) {
+      // about 4 points per occupied cell for points on a surface: area ~ n * spacing^2
+      const double area = ext.x() * ext.y() + ext.y() * ext.z() + ext.x() * ext.z();
+      cell = std::sqrt(4.0 * area / std::max<std::size_t>(n, 1));
+    }
+    cell = std::max(cell, ext.maxCoeff() / 256.0);  // at most 257 cells per axis
+    cell_ = std::max(cell, 1e-9);
+    for (int a = 0; a < 3; ++a) dim_[a] = static_cast<int>(std::floor(ext[a] / cell_)) + 1;
+    const std::size_t cells = static_cast<std::size_t>(dim_[0]) * dim_[1] * dim_[2];
+    start_.assign(cells + 1, 0);
+    std::vector<std::uint32_t> cell_of(n);
+    for (std::size_t i = 0; i < n; ++i) {
+      int c[3];
+      cell_coords(points[i], c);
+      cell_of[i] = static_cast<std::uint32_t>(flat(c[0], c[1], c[2]));
+      ++start_[cell_of[i] + 1];
+    }
+    for (std::size_t c = 0; c < cells; ++c) start_[c + 1] += start_[c];
+    order_.resize(n);
+    std::vector<std::uint32_t> fill(start_.begin(), start_.end() - 1);
+    for (std::size_t i = 0; i < n; ++i)  // increasing index within each cell
+      order_[fill[cell_of[i]]++] = static_cast<std::uint32_t>(i);
+  }
+
+  /// Nearest point within `max_d2` (squared, m^2; infinity = unbounded): (index, d2), or
+  /// (-1, infinity) when none.
+  std::pair<std::int64_t, double> nearest(
+      const Vec3& q, double max_d2 = std::numeric_limits<double>::infinity()) const {
+    std::int64_t best = -1;
+    double bd = std::numeric_limits<double>::infinity();
+    if (pts_->empty()) return {best, bd};
+    rings(q, [&](std::uint32_t j) {
+      const double d = ((*pts_)[j] - q).squaredNorm();
+      if (d < bd || (d == bd && static_cast<std::int64_t>(j) < best)) bd = d, best = j;
+    }, [&](double bound2) { return bd <= bound2 || bound2 > max_d2; });
+    if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
+    return {best, bd};
+  }
+
+  /// The k nearest points (k clipped to the point count), ordered by (d2, index).
+  void knn(const Vec3& q, int k, std::vector<std::pair<double, std::uint32_t>>& out) const {
+    out.clear();
+    k = static_cast<int>(std::min<std::size_t>(static_cast<std::size_t>(std::max(k, 0)),
+                                               pts_->size()));
+    if (k == 0) return;
+    // max-heap of the best k by (d2, index)
+    rings(q, [&](std::uint32_t j) {
+      const std::pair<double, std::uint32_t> e{((*pts_)[j] - q).squaredNorm(), j};
+      if (static_cast<int>(out.size()) < k) {
+        out.push_back(e);
+        std::push_heap(out.begin(), out.end());
+      } else if (e < out.front()) {
+        std::pop_heap(out.begin(), out.end());
+        out.back() = e;
+        std::push_heap(out.begin(), out.end());
+      }
+    }, [&](double bound2) { return static_cast<int>(out.size()) == k && out.front().first <= bound2; });
+    std::sort_heap(out.begin(), out.end());
+  }
+
+ private:
+  void cell_coords(const Vec3& p, int c[3]) const {
+    for (int a = 0; a < 3; ++a) {
+      const double x = std::floor((p[a] - lo_[a]) / cell_);
+      c[a] = static_cast<int>(std::clamp(x, -1e9, 1e9));
+    }
+  }
+  std::size_t flat(int i, int j, int k) const {
+    return (static_cast<std::size_t>(i) * dim_[1] + j) * dim_[2] + k;
+  }
+
+  // Visits the points of Chebyshev rings r = r0, r0 + 1, ... around q's (unclamped) cell; after
+  // each ring asks done(bound2), bound2 = squared distance below which no point of a later ring
+  // can lie.
+  template <class Visit, class Done>
+  void rings(const Vec3& q, Visit&& visit, Done&& done) const {
+    int c[3];
+    cell_coords(q, c);
+    // rings closer than r0 lie wholly outside the grid
+    int r0 = 0;
+    for (int a = 0; a < 3; ++a)
+      r0 = std::max({r0, -c[a], c[a] - (dim_[a] - 1)});
+    const int r_max = r0 + std::max({dim_[0], dim_[1], dim_[2]});
+    for (int r = r0; r <= r_max; ++r) {
+      const int i0 = std::max(0, c[0] - r), i1 = std::min(dim_[0] - 1, c[0] + r);
+      const int j0 = std::max(0, c[1] - r), j1 = std::min(dim_[1] - 1, c[1] + r);
+      const int k0 = std::max(0, c[2] - r), k1 = std::min(dim_[2] - 1, c[2] + r);
+      for (int i = i0; i <= i1; ++i)
+        for (int j = j0; j <= j1; ++j) {
+          const bool face = std::abs(i - c[0]) == r || std::abs(j - c[1]) == r;
+          for (int k = k0; k <= k1; ++k) {
+            if (!face && std::abs(k - c[2]) != r) {
+              // interior of the ring's box in k: jump to the far face
+              if (k < c[2] + r) k = std::min(k1 + 1, c[2] + r) - 1;
+              continue;
+            }
+            const std::size_t f = flat(i, j, k);
+            for (std::uint32_t s = start_[f]; s < start_[f + 1]; ++s) visit(order_[s]);
+          }
+        }
+      // a point in ring r + 1 or beyond is at least r cells (minus nothing) away from q
+      const double b = r * cell_;
+      if (done(b * b)) return;
+    }
+  }
+
+  const std::vector<Vec3>* pts_;
+  Vec3 lo_;
+  double cell_ = 1;
+  int dim_[3] = {1, 1, 1};
+  std::vector<std::uint32_t> start_;
+  std::vector<std::uint32_t> order_;
+};
+
+}  // namespace pilekit::detail
