@@ -106,6 +106,45 @@ TEST_F(CollisionPanda, LinksWithGeometry) {
   EXPECT_EQ(m.scene_size(), 0);
 }
 
+// link_meshes: every link's mesh, posed by the chain. Turning joint 1 (axis z through the base
+// origin) by theta must rotate every vertex beyond link 0 by Rz(theta) and leave link 0 alone.
+TEST_F(CollisionPanda, LinkMeshesFollowTheChain) {
+  const RobotCollisionModel m = RobotCollisionModel::from_urdf_file(panda_urdf(), chain_);
+  const Eigen::VectorXd q = KinematicChain::panda_home();
+  const auto a = m.link_meshes(q);
+  std::vector<std::string> names;
+  for (const auto& lm : a) {
+    if (names.empty() || names.back() != lm.link) names.push_back(lm.link);
+    EXPECT_GT(lm.triangles.cols(), 10) << lm.link;
+    EXPECT_TRUE(lm.vertices.allFinite()) << lm.link;
+    EXPECT_GE(lm.triangles.minCoeff(), 0);
+    EXPECT_LT(lm.triangles.maxCoeff(), lm.vertices.cols()) << lm.link;
+  }
+  EXPECT_EQ(names, m.links());
+  Eigen::VectorXd q2 = q;
+  const double theta = 0.7;
+  q2[0] += theta;
+  const auto b = m.link_meshes(q2);
+  ASSERT_EQ(a.size(), b.size());
+  const Eigen::Matrix3d Rz = Eigen::AngleAxisd(theta, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+  for (std::size_t i = 0; i < a.size(); ++i) {
+    ASSERT_EQ(a[i].vertices.cols(), b[i].vertices.cols());
+    const Eigen::Matrix3Xd expect = a[i].link == "panda_link0" ? a[i].vertices : Rz * a[i].vertices;
+    EXPECT_LT((expect - b[i].vertices).cwiseAbs().maxCoeff(), 1e-9) << a[i].link;
+  }
+  // the hand sits at the flange: its vertices lie within 15 cm of the tip
+  const Eigen::Vector3d flange = chain_.fk(q).translation();
+  for (const auto& lm : a)
+    if (lm.link == "panda_hand")
+      for (Eigen::Index c = 0; c < lm.vertices.cols(); ++c)
+        EXPECT_LT((lm.vertices.col(c) - flange).norm(), 0.15);
+  Eigen::VectorXd bad = q;
+  bad[2] = NAN;
+  EXPECT_TRUE(ThrowsError([&] { m.link_meshes(bad); }, ErrorCode::kInvalidArgument, "q"));
+  EXPECT_TRUE(
+      ThrowsError([&] { m.link_meshes(Eigen::VectorXd(3)); }, ErrorCode::kShapeMismatch, "q"));
+}
+
 TEST_F(CollisionPanda, CheckedPairsSkipAdjacentAndDefaultDisabled) {
   const RobotCollisionModel m = RobotCollisionModel::from_urdf_file(panda_urdf(), chain_);
   const auto pairs = m.checked_pairs();

@@ -560,6 +560,47 @@ std::vector<std::pair<std::string, std::string>> RobotCollisionModel::colliding_
   return out;
 }
 
+std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
+    const Eigen::VectorXd& q) const {
+  const Impl& m = checked(impl_);
+  m.check_q(q);
+  const std::vector<Transform> P = m.geometry_poses(q);
+  std::vector<LinkMesh> out;
+  for (std::size_t g = 0; g < m.geoms.size(); ++g) {
+    const fcl::CollisionGeometryd* geom = m.geoms[g].geometry.get();
+    std::vector<Eigen::Vector3d> v;
+    std::vector<Eigen::Vector3i> f;
+    if (const auto* bvh = dynamic_cast<const fcl::BVHModel<fcl::OBBRSSd>*>(geom)) {
+      for (int i = 0; i < bvh->num_vertices; ++i) v.push_back(bvh->vertices[i]);
+      for (int i = 0; i < bvh->num_tris; ++i) {
+        const fcl::Triangle& t = bvh->tri_indices[i];
+        f.emplace_back(int(t[0]), int(t[1]), int(t[2]));
+      }
+    } else if (const auto* box = dynamic_cast<const fcl::Boxd*>(geom)) {
+      for (int c = 0; c < 8; ++c)
+        v.emplace_back((c & 1 ? 0.5 : -0.5) * box->side[0], (c & 2 ? 0.5 : -0.5) * box->side[1],
+                       (c & 4 ? 0.5 : -0.5) * box->side[2]);
+      // two triangles per face, wound outwards
+      const int faces[6][4] = {{0, 2, 6, 4}, {1, 5, 7, 3}, {0, 4, 5, 1},
+                               {2, 3, 7, 6}, {0, 1, 3, 2}, {4, 6, 7, 5}};
+      for (const auto& q4 : faces) {
+        f.emplace_back(q4[0], q4[1], q4[2]);
+        f.emplace_back(q4[0], q4[2], q4[3]);
+      }
+    } else {
+      continue;
+    }
+    LinkMesh lm;
+    lm.link = m.link_names[m.geoms[g].link];
+    lm.vertices.resize(3, static_cast<Eigen::Index>(v.size()));
+    for (std::size_t i = 0; i < v.size(); ++i) lm.vertices.col(i) = P[g] * v[i];
+    lm.triangles.resize(3, static_cast<Eigen::Index>(f.size()));
+    for (std::size_t i = 0; i < f.size(); ++i) lm.triangles.col(i) = f[i];
+    out.push_back(std::move(lm));
+  }
+  return out;
+}
+
 std::vector<std::uint8_t> RobotCollisionModel::check(const Eigen::MatrixXd& qs, bool self,
                                                      bool scene) const {
   const Impl& m = checked(impl_);

@@ -53,6 +53,17 @@ class RobotCollisionModel {
   bool scene_collision(const Eigen::VectorXd& q) const;
   /// Names of the colliding (link, link-or-"scene:<index>") pairs at q, for diagnostics.
   std::vector<std::pair<std::string, std::string>> colliding_pairs(const Eigen::VectorXd& q) const;
+
+  /// The collision geometry of one link at a configuration, in the chain's base frame.
+  struct LinkMesh {
+    std::string link;
+    Eigen::Matrix3Xd vertices;   ///< 3 x V
+    Eigen::Matrix3Xi triangles;  ///< 3 x F, indices into vertices, as loaded
+  };
+  /// Every link's collision meshes posed at q (for visualisation and debugging, e.g. writing the
+  /// robot to a PLY). Mesh geometry is returned as loaded; URDF boxes as 12 triangles; spheres
+  /// and cylinders are left out. Throws kShapeMismatch / kInvalidArgument for a bad q.
+  std::vector<LinkMesh> link_meshes(const Eigen::VectorXd& q) const;
   /// For each column of qs (dof x B): 1 when in collision (self and/or scene as selected), over
   /// the CPU threads.
   std::vector<std::uint8_t> check(const Eigen::MatrixXd& qs, bool self = true, bool scene = true) const;
