@@ -348,6 +348,37 @@ const pilekit::ModelPoints& model_points_of(const ObjectModel& model) {
   return cache.emplace(model.name, std::move(kept)).first->second;
 }
 
+/// 2,000 points sampled uniformly (area-weighted, fixed seed) on the visual mesh's surface, in
+/// the model frame, once per model: the targets of ICP. The solid model points are voxel centres
+/// up to a pitch inside the surface, so aligning them to observed surface points is biased.
+const std::vector<float>& surface_samples_of(const ObjectModel& model) {
+  static std::map<std::string, std::vector<float>> cache;
+  auto it = cache.find(model.name);
+  if (it != cache.end()) return it->second;
+  const auto& V = model.visual.vertices;
+  std::vector<double> cumulative;
+  double area = 0;
+  for (const auto& t : model.visual.triangles) {
+    area += 0.5 * (V[t.y()] - V[t.x()]).cross(V[t.z()] - V[t.x()]).norm();
+    cumulative.push_back(area);
+  }
+  std::vector<float> out;
+  std::mt19937 rng(12345);
+  std::uniform_real_distribution<double> U(0.0, 1.0);
+  for (int k = 0; k < 2000 && area > 0; ++k) {
+    const size_t f = std::min<size_t>(
+        cumulative.size() - 1,
+        std::lower_bound(cumulative.begin(), cumulative.end(), U(rng) * area) - cumulative.begin());
+    double a = U(rng), b = U(rng);
+    if (a + b > 1) a = 1 - a, b = 1 - b;
+    const auto& t = model.visual.triangles[f];
+    const Eigen::Vector3f p = V[t.x()] + float(a) * (V[t.y()] - V[t.x()]) +
+                              float(b) * (V[t.z()] - V[t.x()]);
+    out.insert(out.end(), {p.x(), p.y(), p.z()});
+  }
+  return cache.emplace(model.name, std::move(out)).first->second;
+}
+
 struct Perception {
   int instances = 0;  ///< instances the map created
   bool one_id_per_object = true;
@@ -367,6 +398,11 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   pilekit::InstanceMapConfig cfg;
   cfg.instance_voxel_size = 0.005;
   cfg.pixel_stride = 2;  // every 2nd row and column, as the MoreFusion authors did
+  // Tracking renders each instance up to render_depth_factor x the measured depth. The default
+  // (1.1, MoreFusion's) lets an instance show through an occluder up to ~5 cm in front of it at
+  // this camera's 0.4-0.6 m, and pile 3 of the default then got a second instance for a mostly
+  // hidden object (IoU 0.15); 1.03 keeps ~1.5 cm, three 5 mm voxels.
+  cfg.render_depth_factor = 1.03;
   pilekit::InstanceMap map(cfg);
   std::vector<int> instance_of(n, -1);
   std::vector<std::vector<float>> observed(n);
@@ -417,7 +453,7 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
                  T.linear();
     out.initial.push_back(T);
   }
-  clock.start("perception: ICC + ICP");
+  clock.start("perception: surrounding grids");
   for (int i = 0; i < n; ++i) {
     if (instance_of[i] < 0) continue;  // never seen: keeps its initial estimate
     const TriMesh& mesh = pile.models[i].visual;
@@ -452,6 +488,10 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   // along them (measured: mean ADD-S 3.2 -> 10.4 mm on the default piles).
   pilekit::IcpOptions icp_options;
   icp_options.point_to_plane = false;
+  icp_options.max_iterations = 20;
+  icp_options.convergence_translation = 1e-5;
+  clock.stop();
+  clock.start("perception: ICC");
   if (!objects.empty()) {
     const pilekit::RefineResult r = pilekit::refine_poses(objects, fused);
     for (int i = 0; i < n; ++i)
@@ -459,28 +499,27 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
         after_icc[i] =
             pose_of(r.quaternions_xyzw[refined_index[i]], r.translations[refined_index[i]]);
   }
+  clock.stop();
+  clock.start("perception: ICP");
   for (int i = 0; i < n; ++i) {
     out.refined[i] = after_icc[i];
     if (refined_index[i] < 0 || observed[i].size() < 90) continue;
-    // ICP aligns surfaces: the model's surface points (sdf below one pitch, at most ~1,000) to
-    // at most ~3,000 of the observed points (icp's nearest-neighbour search is brute force).
-    std::vector<float> surface, obs;
-    const double pitch = pile.models[i].diagonal() / 32.0;
-    std::int64_t n_surf = 0;
-    for (std::int64_t k = 0; k < points[i].size(); ++k) n_surf += points[i].sdf[k] < pitch;
-    const std::int64_t step_s = std::max<std::int64_t>(1, n_surf / 1000);
-    for (std::int64_t k = 0, c = 0; k < points[i].size(); ++k)
-      if (points[i].sdf[k] < pitch && c++ % step_s == 0)
-        surface.insert(surface.end(), &points[i].points[3 * k], &points[i].points[3 * k + 3]);
-    const size_t n_obs = observed[i].size() / 3, step_o = std::max<size_t>(1, n_obs / 3000);
+    // ICP from the observed points (at most ~1,500) to the model's surface samples: every
+    // observed point has its counterpart on the model, while many model points (the hidden
+    // side) have none in a partial view. So icp() runs with the roles swapped, on the inverse
+    // pose T_M_W, and the result is inverted back.
+    const std::vector<float>& surface = surface_samples_of(pile.models[i]);
+    std::vector<float> obs;
+    const size_t n_obs = observed[i].size() / 3, step_o = std::max<size_t>(1, n_obs / 1500);
     for (size_t k = 0; k < n_obs; k += step_o)
       obs.insert(obs.end(), &observed[i][3 * k], &observed[i][3 * k + 3]);
     if (surface.size() < 90) continue;
+    const Eigen::Isometry3d T_M_W = after_icc[i].inverse();
     const pilekit::IcpResult r =
-        pilekit::icp(pilekit::points_view<const float>(surface.data(), surface.size() / 3),
-                     pilekit::points_view<const float>(obs.data(), obs.size() / 3),
-                     quat_xyzw(after_icc[i]), after_icc[i].translation(), icp_options);
-    out.refined[i] = pose_of(r.quaternion_xyzw, r.translation);
+        pilekit::icp(pilekit::points_view<const float>(obs.data(), obs.size() / 3),
+                     pilekit::points_view<const float>(surface.data(), surface.size() / 3),
+                     quat_xyzw(T_M_W), T_M_W.translation(), icp_options);
+    out.refined[i] = pose_of(r.quaternion_xyzw, r.translation).inverse();
   }
   clock.stop();
   for (int i = 0; i < n; ++i) {
@@ -1008,7 +1047,8 @@ int main(int argc, char** argv) {
           save_heightmap(prefix + "_difference_" + method + ".png", diff, 128, 128, 0.0f, 0.1f);
           pj["methods"][method]["heightmap_changed_percent"] = d.changed_fraction_percent;
           pj["methods"][method]["heightmap_changed_litres"] = d.volume_litres;
-          // Scene at the end of the method: objects as one coloured PLY.
+          // Scene at the end of the method: objects and the robot (grey, its collision meshes
+          // at the path's last configuration; world = robot base frame) as one coloured PLY.
           std::vector<Eigen::Vector3f> V;
           std::vector<Eigen::Vector3i> F;
           std::vector<Eigen::Matrix<unsigned char, 3, 1>> C;
@@ -1020,6 +1060,15 @@ int main(int argc, char** argv) {
             }
             for (const auto& t : pile.models[i].visual.triangles)
               F.push_back(t + Eigen::Vector3i::Constant(base));
+          }
+          for (const auto& lm : robot.collision.link_meshes(path->back())) {
+            const int base = static_cast<int>(V.size());
+            for (Eigen::Index c = 0; c < lm.vertices.cols(); ++c) {
+              V.push_back(lm.vertices.col(c).cast<float>());
+              C.emplace_back(150, 150, 150);
+            }
+            for (Eigen::Index c = 0; c < lm.triangles.cols(); ++c)
+              F.push_back(lm.triangles.col(c) + Eigen::Vector3i::Constant(base));
           }
           pilekit_sim::write_ply(prefix + "_end_" + method + ".ply", V, F, C);
         }
@@ -1068,7 +1117,8 @@ int main(int argc, char** argv) {
         mean_decision, decision_ms.size());
     summary["decision_ms_mean"] = mean_decision;
     summary["not_included"] = {
-        "the Q-network method is not wired in yet (no trained weights ship with pilekit)",
+        "no trained Q-network weights ship with pilekit: the Q-network method runs with "
+        "--qnet-weights FILE, or with --qnet-random SEED as a plumbing check only",
         "initial object poses are ground truth plus noise, standing in for a pose estimator",
         "instance masks are rendered ground truth: there is no learned detector"};
     std::ofstream(o.out + "/summary.json") << summary.dump(2) << "\n";
