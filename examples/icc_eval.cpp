@@ -18,6 +18,7 @@
 #include <btBulletDynamicsCommon.h>
 
 #include <Eigen/Geometry>
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -233,14 +234,14 @@ double intersection(const Scene& s, const std::vector<Pose>& poses) {
   return collision_loss(o, f).positive.sum();
 }
 
-double mean_add_s(const Scene& s, const std::vector<Pose>& poses) {
-  double sum = 0;
+std::vector<double> add_s_per_object(const Scene& s, const std::vector<Pose>& poses) {
+  std::vector<double> out;
   for (std::size_t n = 0; n < s.objs.size(); ++n) {
     const auto& p = s.objs[n]->surface;
-    sum += pose_add_s(points_view(p.data(), std::int64_t(p.size() / 3)), xyzw(poses[n].q),
-                      poses[n].t, xyzw(s.truth[n].q), s.truth[n].t);
+    out.push_back(pose_add_s(points_view(p.data(), std::int64_t(p.size() / 3)), xyzw(poses[n].q),
+                             poses[n].t, xyzw(s.truth[n].q), s.truth[n].t));
   }
-  return sum / s.objs.size();
+  return out;
 }
 
 std::vector<Pose> run_icc(const Scene& s, const std::vector<Pose>& init) {
@@ -267,6 +268,10 @@ std::vector<Pose> run_icc(const Scene& s, const std::vector<Pose>& init) {
   return out;
 }
 
+// ICP from the observed points to the model's surface points: every observed point has its
+// counterpart on the model, while the model's hidden side has none in the observation (matching
+// model -> observation pairs hidden-side points with visible ones within the correspondence
+// distance and biases the result). So icp() runs with the roles swapped, on the inverse pose.
 std::vector<Pose> run_icp(const Scene& s, const std::vector<Pose>& init) {
   std::vector<Pose> out(init.size());
   for (std::size_t n = 0; n < init.size(); ++n) {
@@ -274,14 +279,23 @@ std::vector<Pose> run_icp(const Scene& s, const std::vector<Pose>& init) {
     const auto& y = s.observed[n];
     IcpOptions o;
     o.max_correspondence_distance = 0.05;
+    const Eigen::Quaterniond q_inv = init[n].q.conjugate();
+    const Eigen::Vector3d t_inv = -(q_inv * init[n].t);
     const IcpResult r =
-        icp(points_view(m.data(), std::int64_t(m.size() / 3)),
-            points_view(y.data(), std::int64_t(y.size() / 3)), xyzw(init[n].q), init[n].t, o);
-    out[n] = {Eigen::Quaterniond(r.quaternion_xyzw[3], r.quaternion_xyzw[0], r.quaternion_xyzw[1],
-                                 r.quaternion_xyzw[2]),
-              r.translation};
+        icp(points_view(y.data(), std::int64_t(y.size() / 3)),
+            points_view(m.data(), std::int64_t(m.size() / 3)), xyzw(q_inv), t_inv, o);
+    const Eigen::Quaterniond q(r.quaternion_xyzw[3], r.quaternion_xyzw[0], r.quaternion_xyzw[1],
+                               r.quaternion_xyzw[2]);
+    out[n] = {q.conjugate(), -(q.conjugate() * r.translation)};
   }
   return out;
+}
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  const std::size_t h = v.size() / 2;
+  return v.size() % 2 ? v[h] : 0.5 * (v[h - 1] + v[h]);
 }
 
 }  // namespace
@@ -313,7 +327,8 @@ int main(int argc, char** argv) {
   std::uniform_real_distribution<double> U(-1, 1);
   std::normal_distribution<double> N01(0, 1);
   const char* names[] = {"initial", "ICC", "ICP", "ICC+ICP"};
-  double add_s[4] = {0, 0, 0, 0}, inter[4] = {0, 0, 0, 0};
+  std::vector<double> add_s[4];
+  double inter[4] = {0, 0, 0, 0};
   int objects_total = 0, icc_reduced = 0;
   for (int sc = 0; sc < scenes; ++sc) {
     Scene s;
@@ -383,7 +398,8 @@ int main(int argc, char** argv) {
     const std::vector<Pose>* res[4] = {&init, &icc, &icp_only, &both};
     double it[4];
     for (int k = 0; k < 4; ++k) {
-      add_s[k] += mean_add_s(s, *res[k]) * n_obj;
+      const std::vector<double> e = add_s_per_object(s, *res[k]);
+      add_s[k].insert(add_s[k].end(), e.begin(), e.end());
       it[k] = intersection(s, *res[k]);
       inter[k] += it[k];
     }
@@ -391,9 +407,14 @@ int main(int argc, char** argv) {
     objects_total += n_obj;
   }
   std::printf("\n%d scenes, %d objects (perturbation 1.5 cm / 10 deg)\n", scenes, objects_total);
-  std::printf("%-10s %14s %22s\n", "method", "mean ADD-S (m)", "total intersection");
-  for (int k = 0; k < 4; ++k)
-    std::printf("%-10s %14.5f %22.4f\n", names[k], add_s[k] / objects_total, inter[k]);
+  std::printf("%-10s %12s %12s %10s %10s %20s\n", "method", "ADD-S mean", "ADD-S median",
+              "AUC 0.1m", "acc <2cm", "total intersection");
+  for (int k = 0; k < 4; ++k) {
+    double m = 0;
+    for (double e : add_s[k]) m += e / add_s[k].size();
+    std::printf("%-10s %12.5f %12.5f %10.4f %10.4f %20.4f\n", names[k], m, median(add_s[k]),
+                pose_auc(add_s[k], 0.1), pose_accuracy(add_s[k], 0.02), inter[k]);
+  }
   std::printf("ICC reduced the intersection in %d of %d scenes\n", icc_reduced, scenes);
   return inter[1] < inter[0] ? 0 : 1;
 }
