@@ -1,7 +1,8 @@
 // Reference robot pipeline: an end-to-end simulated pick from a pile.
 //
 //   pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR] [--target CLASS]
-//                     [--data DIR] [--out DIR] [--noise METRES]
+//                     [--data DIR] [--out DIR] [--noise METRES] [--pixel-stride N]
+//                     [--qnet-weights FILE.safetensors] [--qnet-random SEED]
 //
 // Per pile: Bullet settles a pile on a table; a Franka Panda with a suction tool moves a wrist
 // RGB-D camera (rendered with Embree) to viewpoints reached with pilekit IK; pilekit builds
@@ -56,6 +57,7 @@ struct Options {
   std::string data;
   std::string out = "out/demo";
   double noise = 0.001;
+  int pixel_stride = 2;  ///< fusion uses every N-th row and column (MoreFusion: 2)
   int width = 640, height = 480;
 };
 
@@ -372,8 +374,8 @@ const std::vector<float>& surface_samples_of(const ObjectModel& model) {
     double a = U(rng), b = U(rng);
     if (a + b > 1) a = 1 - a, b = 1 - b;
     const auto& t = model.visual.triangles[f];
-    const Eigen::Vector3f p = V[t.x()] + float(a) * (V[t.y()] - V[t.x()]) +
-                              float(b) * (V[t.z()] - V[t.x()]);
+    const Eigen::Vector3f p =
+        V[t.x()] + float(a) * (V[t.y()] - V[t.x()]) + float(b) * (V[t.z()] - V[t.x()]);
     out.insert(out.end(), {p.x(), p.y(), p.z()});
   }
   return cache.emplace(model.name, std::move(out)).first->second;
@@ -390,14 +392,14 @@ struct Perception {
 /// in for a pose estimator: 1 cm, ~6 degrees), then refines them jointly by ICC in each object's
 /// surrounding grids and per object by point-to-plane ICP on its observed points.
 Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
-                    const std::vector<Eigen::Isometry3d>& T_W_Cs, std::mt19937& rng,
-                    StageClock& clock) {
+                    const std::vector<Eigen::Isometry3d>& T_W_Cs, int pixel_stride,
+                    std::mt19937& rng, StageClock& clock) {
   const int n = static_cast<int>(pile.models.size());
   Perception out;
   clock.start("perception: instance fusion");
   pilekit::InstanceMapConfig cfg;
   cfg.instance_voxel_size = 0.005;
-  cfg.pixel_stride = 2;  // every 2nd row and column, as the MoreFusion authors did
+  cfg.pixel_stride = pixel_stride;  // MoreFusion's authors used every 2nd row and column
   // Tracking renders each instance up to render_depth_factor x the measured depth. The default
   // (1.1, MoreFusion's) lets an instance show through an occluder up to ~5 cm in front of it at
   // this camera's 0.4-0.6 m, and pile 3 of the default then got a second instance for a mostly
@@ -425,8 +427,8 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
       if (instance_of[i] >= 0 && instance_of[i] != id) out.one_id_per_object = false;
       instance_of[i] = id;
     }
-    for (int v = 0; v < f.height; v += 2)
-      for (int u = 0; u < f.width; u += 2) {
+    for (int v = 0; v < f.height; v += cfg.pixel_stride)
+      for (int u = 0; u < f.width; u += cfg.pixel_stride) {
         const size_t i = static_cast<size_t>(v) * f.width + u;
         if (f.label[i] == 0 || f.depth[i] <= 0) continue;
         const double z = f.depth[i];
@@ -733,10 +735,12 @@ int main(int argc, char** argv) {
         o.qnet_weights = value();
       else if (a == "--qnet-random" && has_value)
         o.qnet_random = std::stoi(value());
+      else if (a == "--pixel-stride" && has_value)
+        o.pixel_stride = std::stoi(value());
       else {
         std::cerr << "usage: pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR]"
                      " [--target CLASS] [--data DIR] [--out DIR] [--noise METRES]"
-                     " [--qnet-weights FILE.safetensors] [--qnet-random SEED]\n";
+                     " [--qnet-weights FILE.safetensors] [--qnet-random SEED] [--pixel-stride N]\n";
         return 2;
       }
     } catch (const std::exception&) {
@@ -744,8 +748,8 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
-  if (o.piles < 1 || o.objects < 1 || o.objects > 20) {
-    std::cerr << "--piles must be >= 1 and --objects in 1..20\n";
+  if (o.piles < 1 || o.objects < 1 || o.objects > 20 || o.pixel_stride < 1 || o.pixel_stride > 16) {
+    std::cerr << "--piles must be >= 1, --objects in 1..20, --pixel-stride in 1..16\n";
     return 2;
   }
   try {
@@ -842,7 +846,7 @@ int main(int argc, char** argv) {
                "fusing " + std::to_string(views.size()) +
                    " views per object, refining poses (ICC + ICP)");
       const auto t_perception = std::chrono::steady_clock::now();
-      const Perception perception = perceive(pile, views, T_W_Cs, rng, clock);
+      const Perception perception = perceive(pile, views, T_W_Cs, o.pixel_stride, rng, clock);
       const double perception_ms =
           std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_perception)
               .count();

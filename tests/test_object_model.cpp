@@ -171,7 +171,7 @@ TEST(PointGrid, EqualsBruteForce) {
     std::vector<std::pair<double, std::uint32_t>> got;
     for (int qi = 0; qi < 300; ++qi) {
       Eigen::Vector3d q(U(rng), U(rng), U(rng));
-      if (qi % 10 == 0) q *= 40.0;  // far outside
+      if (qi % 10 == 0) q *= 40.0;                                                // far outside
       if (qi % 10 == 1) q = pts[qi % pts.size()] + Eigen::Vector3d(0.005, 0, 0);  // on ties
       std::vector<std::pair<double, std::uint32_t>> all;
       for (std::size_t j = 0; j < pts.size(); ++j)

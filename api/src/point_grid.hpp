@@ -61,10 +61,13 @@ class PointGrid {
     std::int64_t best = -1;
     double bd = std::numeric_limits<double>::infinity();
     if (pts_->empty()) return {best, bd};
-    rings(q, [&](std::uint32_t j) {
-      const double d = ((*pts_)[j] - q).squaredNorm();
-      if (d < bd || (d == bd && static_cast<std::int64_t>(j) < best)) bd = d, best = j;
-    }, [&](double bound2) { return bd <= bound2 || bound2 > max_d2; });
+    rings(
+        q,
+        [&](std::uint32_t j) {
+          const double d = ((*pts_)[j] - q).squaredNorm();
+          if (d < bd || (d == bd && static_cast<std::int64_t>(j) < best)) bd = d, best = j;
+        },
+        [&](double bound2) { return bd <= bound2 || bound2 > max_d2; });
     if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
     return {best, bd};
   }
@@ -72,21 +75,26 @@ class PointGrid {
   /// The k nearest points (k clipped to the point count), ordered by (d2, index).
   void knn(const Vec3& q, int k, std::vector<std::pair<double, std::uint32_t>>& out) const {
     out.clear();
-    k = static_cast<int>(std::min<std::size_t>(static_cast<std::size_t>(std::max(k, 0)),
-                                               pts_->size()));
+    k = static_cast<int>(
+        std::min<std::size_t>(static_cast<std::size_t>(std::max(k, 0)), pts_->size()));
     if (k == 0) return;
     // max-heap of the best k by (d2, index)
-    rings(q, [&](std::uint32_t j) {
-      const std::pair<double, std::uint32_t> e{((*pts_)[j] - q).squaredNorm(), j};
-      if (static_cast<int>(out.size()) < k) {
-        out.push_back(e);
-        std::push_heap(out.begin(), out.end());
-      } else if (e < out.front()) {
-        std::pop_heap(out.begin(), out.end());
-        out.back() = e;
-        std::push_heap(out.begin(), out.end());
-      }
-    }, [&](double bound2) { return static_cast<int>(out.size()) == k && out.front().first <= bound2; });
+    rings(
+        q,
+        [&](std::uint32_t j) {
+          const std::pair<double, std::uint32_t> e{((*pts_)[j] - q).squaredNorm(), j};
+          if (static_cast<int>(out.size()) < k) {
+            out.push_back(e);
+            std::push_heap(out.begin(), out.end());
+          } else if (e < out.front()) {
+            std::pop_heap(out.begin(), out.end());
+            out.back() = e;
+            std::push_heap(out.begin(), out.end());
+          }
+        },
+        [&](double bound2) {
+          return static_cast<int>(out.size()) == k && out.front().first <= bound2;
+        });
     std::sort_heap(out.begin(), out.end());
   }
 
@@ -110,8 +118,7 @@ class PointGrid {
     cell_coords(q, c);
     // rings closer than r0 lie wholly outside the grid
     int r0 = 0;
-    for (int a = 0; a < 3; ++a)
-      r0 = std::max({r0, -c[a], c[a] - (dim_[a] - 1)});
+    for (int a = 0; a < 3; ++a) r0 = std::max({r0, -c[a], c[a] - (dim_[a] - 1)});
     const int r_max = r0 + std::max({dim_[0], dim_[1], dim_[2]});
     for (int r = r0; r <= r_max; ++r) {
       const int i0 = std::max(0, c[0] - r), i1 = std::min(dim_[0] - 1, c[0] + r);

@@ -4,13 +4,12 @@
 /// non-adjacent links and collision of the links with scene obstacles, using the URDF's
 /// collision meshes (loaded with assimp).
 
+#include <Eigen/Core>
 #include <cstdint>
 #include <memory>
 #include <string>
 #include <utility>
 #include <vector>
-
-#include <Eigen/Core>
 
 #include "pilekit/camera.hpp"
 #include "pilekit/kinematics.hpp"
@@ -27,7 +26,8 @@ class RobotCollisionModel {
   /// Loads the collision meshes named in `urdf_path` (paths relative to the URDF's folder, or
   /// package:// paths resolved against it). Throws kIoError / kParseError / kInvalidArgument
   /// (the chain's links are not in this URDF).
-  static RobotCollisionModel from_urdf_file(const std::string& urdf_path, const KinematicChain& chain);
+  static RobotCollisionModel from_urdf_file(const std::string& urdf_path,
+                                            const KinematicChain& chain);
   RobotCollisionModel(RobotCollisionModel&&) noexcept;
   RobotCollisionModel& operator=(RobotCollisionModel&&) noexcept;
   ~RobotCollisionModel();
@@ -66,7 +66,8 @@ class RobotCollisionModel {
   std::vector<LinkMesh> link_meshes(const Eigen::VectorXd& q) const;
   /// For each column of qs (dof x B): 1 when in collision (self and/or scene as selected), over
   /// the CPU threads.
-  std::vector<std::uint8_t> check(const Eigen::MatrixXd& qs, bool self = true, bool scene = true) const;
+  std::vector<std::uint8_t> check(const Eigen::MatrixXd& qs, bool self = true,
+                                  bool scene = true) const;
 
  private:
   struct Impl;
