@@ -292,9 +292,16 @@ SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
   g.unknown.assign(n, 0);
   std::vector<cpu::SurroundingSource> src;
   src.push_back({&map.background().impl().store, 2});
-  for (int i = 0; i < map.instance_count(); ++i)
-    src.push_back({&map.instance(i).impl().store, i == target ? 0 : 1});
   const double org[3] = {g.origin[0], g.origin[1], g.origin[2]};
+  const double end[3] = {org[0] + o.grid_size * g.pitch, org[1] + o.grid_size * g.pitch,
+                         org[2] + o.grid_size * g.pitch};
+  // Other instances whose blocks miss the grid's box contribute nothing: left out (in a pile
+  // most of them), so each cell looks up only the grids near it.
+  for (int i = 0; i < map.instance_count(); ++i) {
+    const auto& store = map.instance(i).impl().store;
+    if (i == target || cpu::store_overlaps_box(store, org, end))
+      src.push_back({&store, i == target ? 0 : 1});
+  }
   cpu::sample_surrounding(src, org, g.pitch, o.grid_size, occupancy_log_odds(o.other_threshold),
                           o.ground_no_entry, o.ground_z, g.self.data(), g.other.data(),
                           g.free.data(), g.unknown.data());

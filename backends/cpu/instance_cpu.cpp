@@ -122,6 +122,22 @@ void render_instance_mask(const OccupancyStore& s, const float* depth_m, const F
       1);
 }
 
+bool store_overlaps_box(const OccupancyStore& s, const double lo[3], const double hi[3]) {
+  const double edge = static_cast<double>(kernels::kOccBlockEdge) * s.voxel;
+  for (std::int64_t b = 0; b < s.block_count(); ++b) {
+    int bc[3];
+    s.block_of(b, bc);
+    bool overlap = true;
+    for (int k = 0; k < 3 && overlap; ++k) {
+      const double b0 = s.origin[k] + bc[k] * edge;
+      // padded by a voxel: the sampler rounds cell centres in float
+      overlap = b0 <= hi[k] + s.voxel && b0 + edge >= lo[k] - s.voxel;
+    }
+    if (overlap) return true;
+  }
+  return false;
+}
+
 void sample_surrounding(const std::vector<SurroundingSource>& sources, const double origin[3],
                         double pitch, int G, float other_log_odds, bool ground, double ground_z,
                         float* self, float* other, float* free_ch, float* unknown) {

@@ -23,6 +23,9 @@ struct FrameCamera {
 void render_instance_mask(const OccupancyStore& s, const float* depth_m, const FrameCamera& cam,
                           int stride, float depth_factor, float invalid_range, std::uint8_t* out);
 
+/// True when some allocated block of `s` overlaps the world box [lo, hi] (m) padded by a voxel.
+bool store_overlaps_box(const OccupancyStore& s, const double lo[3], const double hi[3]);
+
 /// One grid's lookup for the surrounding sampler.
 struct SurroundingSource {
   const OccupancyStore* store;
