@@ -5,11 +5,13 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <memory>
 #include <mutex>
 
 #include "api/src/validate.hpp"
 #include "backends/cpu/collision_loss_cpu.hpp"
+#include "backends/cpu/parallel_for.hpp"
 #ifdef PILEKIT_HAS_CUDA
 #include "backends/cuda/collision_loss_cuda.hpp"
 #endif
@@ -99,7 +101,30 @@ void check_points_finite(PointsView<const float> p, const std::string& name) {
         fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at point " + str(i));
 }
 
-void check_grid_view(GridView<const float> v, int size, const std::string& name, bool required) {
+// True when none of n contiguous floats is inf or NaN (branch-free, so the compiler vectorizes it;
+// the caller looks for the first bad value only when there is one).
+bool all_finite(const float* p, std::int64_t n) {
+  std::uint32_t bad = 0;
+  for (std::int64_t i = 0; i < n; ++i) {
+    std::uint32_t u;
+    std::memcpy(&u, p + i, sizeof(u));
+    bad |= static_cast<std::uint32_t>((u & 0x7f800000u) == 0x7f800000u);
+  }
+  return bad == 0;
+}
+
+// Precomputed "all values finite" of a grid view (-1: not scanned, check_grid_view scans).
+using FiniteFlag = signed char;
+
+// True when v looks like a grid check_grid_view would accept up to its value scan, so the scan
+// can run early (in parallel); anything else is left to check_grid_view's own checks.
+bool scannable(GridView<const float> v, int size) {
+  return !v.empty() && v.data != nullptr && v.device.is_cpu() && v.shape[0] == size &&
+         v.shape[1] == size && v.shape[2] == size && v.is_contiguous();
+}
+
+void check_grid_view(GridView<const float> v, int size, const std::string& name, bool required,
+                     FiniteFlag finite = -1) {
   if (v.empty()) {
     if (required) fail(ErrorCode::kNullPointer, name + " is required");
     return;
@@ -111,9 +136,23 @@ void check_grid_view(GridView<const float> v, int size, const std::string& name,
                                         " x " + str(v.shape[2]) + " but the object's grid is " +
                                         str(size) + "^3");
   if (!v.is_contiguous()) fail(ErrorCode::kBadStride, name + " must be contiguous (z fastest)");
+  if (finite == 1 || (finite < 0 && all_finite(v.data, v.size()))) return;
   for (std::int64_t k = 0; k < v.size(); ++k)
     if (!std::isfinite(v.data[k]))
       fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at voxel " + str(k));
+}
+
+// Sum of n values in double, as 16 interleaved partial sums added in a fixed order (a sequential
+// double sum of a 32^3 grid is bound by the add latency).
+double grid_sum(const float* p, std::int64_t n) {
+  double part[16] = {};
+  std::int64_t i = 0;
+  for (; i + 16 <= n; i += 16)
+    for (int j = 0; j < 16; ++j) part[j] += p[i + j];
+  for (; i < n; ++i) part[0] += p[i];
+  double s = 0;
+  for (double x : part) s += x;
+  return s;
 }
 
 void check_pose(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::string& name) {
@@ -136,6 +175,24 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
     fail(ErrorCode::kShapeMismatch,
          "grids has " + str(grids.size()) + " entries but objects has " + str(objects.size()));
   if (objects.size() > 4096) fail(ErrorCode::kResourceLimit, "objects has more than 4096 entries");
+  // The value scans of the fused grids (3 x N x size^3 floats, the bulk of the validation) and
+  // the sums of the self grids run first, over the CPU threads; errors are still reported in
+  // argument order by the checks below.
+  const std::size_t N0 = objects.size();
+  std::vector<FiniteFlag> finite(3 * N0, -1);
+  std::vector<double> self_sum(N0, 0.0);
+  cpu::parallel_for(
+      static_cast<std::int64_t>(3 * N0),
+      [&](std::int64_t j) {
+        const std::size_t i = static_cast<std::size_t>(j) / 3;
+        const int size = objects[i].grid.size;
+        const GridView<const float>* views[3] = {&grids[i].self, &grids[i].other, &grids[i].free};
+        const GridView<const float>& v = *views[j % 3];
+        if (size < 1 || size > kMaxGridSize || !scannable(v, size)) return;
+        finite[j] = all_finite(v.data, v.size()) ? 1 : 0;
+        if (j % 3 == 0 && finite[j] == 1) self_sum[i] = grid_sum(v.data, v.size());
+      },
+      1);
   std::int64_t total = 0;
   for (std::size_t i = 0; i < objects.size(); ++i) {
     const CollisionObject& o = objects[i];
@@ -156,9 +213,10 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
       fail(ErrorCode::kShapeMismatch, gname + ".pitch = " + str(grids[i].pitch) +
                                           " does not match " + name +
                                           ".grid.pitch = " + str(o.grid.pitch));
-    check_grid_view(grids[i].self, o.grid.size, gname + ".self", true);
-    check_grid_view(grids[i].other, o.grid.size, gname + ".other", false);
-    check_grid_view(grids[i].free, o.grid.size, gname + ".free", false);
+    check_grid_view(grids[i].self, o.grid.size, gname + ".self", true, finite[3 * i]);
+    check_grid_view(grids[i].other, o.grid.size, gname + ".other", false, finite[3 * i + 1]);
+    check_grid_view(grids[i].free, o.grid.size, gname + ".free", false, finite[3 * i + 2]);
+    if (finite[3 * i] != 1) self_sum[i] = grid_sum(grids[i].self.data, grids[i].self.size());
     total += o.points.shape[0];
     if (total > kMaxPoints) fail(ErrorCode::kResourceLimit, "objects have more than 2^28 points");
   }
@@ -168,6 +226,9 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
   s.mode = to_kernel(options.variant);
   s.batch_sum = options.normalization == LossNormalization::kBatchSum;
   s.points.resize(3 * total);
+  s.px.resize(total);
+  s.py.resize(total);
+  s.pz.resize(total);
   s.w_in.resize(total);
   s.w_surf.resize(total);
   s.point_object.resize(total);
@@ -184,6 +245,9 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
         const float v = o.points.data[i * o.points.strides[0] + a * o.points.strides[1]];
         s.points[3 * (b + i) + a] = v;
       }
+      s.px[b + i] = s.points[3 * (b + i)];
+      s.py[b + i] = s.points[3 * (b + i) + 1];
+      s.pz[b + i] = s.points[3 * (b + i) + 2];
       const float* x = &s.points[3 * (b + i)];
       r2 = std::max(r2, double(x[0]) * x[0] + double(x[1]) * x[1] + double(x[2]) * x[2]);
       s.point_object[b + i] = n;
@@ -193,10 +257,9 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
     s.self.push_back(grids[n].self.data);
     s.other.push_back(grids[n].other.empty() ? nullptr : grids[n].other.data);
     s.free.push_back(grids[n].free.empty() ? nullptr : grids[n].free.data);
-    double sum = 0;
-    for (std::int64_t v = 0; v < grids[n].self.size(); ++v) sum += grids[n].self.data[v];
-    s.self_sum.push_back(sum);
+    s.self_sum.push_back(self_sum[n]);
   }
+  cpu::finish_scene(s);
   return s;
 }
 

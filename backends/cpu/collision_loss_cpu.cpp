@@ -2,147 +2,602 @@
 // order, everything that grid needs: the arg-min voxelization of object m itself, the arg-min
 // voxelization of the union of all other objects that can reach the grid (equal to the max over
 // the other objects' separate voxelizations, see kernels/collision_loss.hpp), the loss sums and
-// the backward pass into per-grid pose accumulators. The accumulators are then summed over grids
-// in grid order, so results are bit-identical for any number of threads and no float atomics
-// are needed. Only voxels touched by a point are reset, summed and differentiated.
+// the values its backward pass needs; a second pass per grid differentiates into per-grid pose
+// accumulators. The accumulators are then summed over grids in grid order, so results are
+// bit-identical for any number of threads and no float atomics are needed.
 //
-// The per-voxel arg-min scatter has data-dependent conflicts, so it is left scalar (no Highway):
-// the point transform is the only dense arithmetic and is a small share of the time.
+// Work per grid is proportional to the points that reach it, not to the grid's volume:
+// - the arg-min grids stay "empty" between evaluations; only the rows a point touched are
+//   reset, found from one bit per voxel (centre voxels of the scattered points, dilated by the
+//   window's half width);
+// - points are transformed straight into the grid's index space with Highway vectors, and the
+//   other objects' points are culled there against a bit mask of the voxels whose window reaches
+//   a voxel with inside weight (the only voxels whose no-entry value enters the loss);
+// - each point's scatter is 3 x 3 rows of 3 voxels (5 x 5 of 5 for the dense variant), one short
+//   vector compare-and-blend per row (points are visited in increasing index order, so strict <
+//   keeps the smallest index among equal distances, the documented tie-break);
+// - the loss sums and the backward run as vectors over the list of touched voxels, with float
+//   math per voxel and double accumulators kept as 16 fixed partial sums (the same summation
+//   order on every SIMD target, and independent of the thread count).
+// Per-voxel float math is the same sequence of IEEE operations as kernels/collision_loss.hpp (no
+// FMA contraction), so the arg-min grids equal the scalar definition bit for bit.
 
+#undef HWY_TARGET_INCLUDE
+#define HWY_TARGET_INCLUDE "backends/cpu/collision_loss_cpu.cpp"
 #include "backends/cpu/collision_loss_cpu.hpp"
+
+#include <hwy/foreach_target.h>  // IWYU pragma: keep
+#include <hwy/highway.h>
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <limits>
 
+#ifndef PILEKIT_COLLISION_LOSS_CPU_SHARED
+#define PILEKIT_COLLISION_LOSS_CPU_SHARED
+namespace pilekit {
+namespace cpu {
+namespace collision_detail {
+
+constexpr float kFar = kernels::kTruncationVoxels * kernels::kTruncationVoxels;
+/// Partial sums of every double accumulator (fixed, so the order does not depend on the target).
+constexpr int kPartials = 16;
+/// Slack after every array a vector pass writes or reads past its end.
+constexpr int kSlack = 64;
+/// Key of an empty voxel: distance 4 voxels^2 (the truncation), index 0.
+constexpr std::uint64_t kEmptyKey = std::uint64_t{0x40800000u} << 32;
+
+/// A rigid transform (row-major R, t) from model points to world, then world to grid index
+/// space, exactly as kernels::continuous_index does it.
+struct Frame {
+  float R[9], t[3];
+  kernels::VoxGrid g;
+};
+
+/// Arguments of the culling pass: points whose window reaches a set bit of `need`.
+struct CullArgs {
+  const float *x, *y, *z;  // model frame
+  std::int32_t count, first_id, slot;
+  const std::uint32_t* need;  // (n * n) rows of `words` words
+  int words, h;
+  // outputs (room for count + kSlack)
+  float *lx, *ly, *lz;
+  std::int32_t *id, *slot_out;
+};
+
+struct Pass1Args {
+  std::int32_t count, padded;
+  int dense;
+  const std::int32_t* vk;
+  const float* vd2;                // squared distance of each voxel's own arg-min point
+  const std::uint32_t* key_other;  // the other objects' keys as (index, distance bits) pairs
+  const float *w_in, *w_surf;      // of this object's points (local index)
+  const float *self, *other, *free;
+  const std::int32_t* vq;  // each voxel's own arg-min point (local index)
+  std::int32_t* vqo;
+  float *occ, *win, *wsurf, *noentry, *selfv, *nt, *impen, *inside, *surface;
+};
+
+struct Pass2Args {
+  std::int32_t count, padded;
+  int dense;
+  float pitch, a, b, c;  // loss coefficients dL/dnum+, dL/dden+, dL/dnum-
+  const std::int32_t *vq, *vqo;
+  const float *occ, *win, *wsurf, *noentry, *selfv, *nt, *impen;
+  const float *cx, *cy, *cz;     // voxel coordinates
+  const float *lsx, *lsy, *lsz;  // own points, index space
+  const float *px, *py, *pz;     // own points, model frame
+  const float *lox, *loy, *loz;  // other points kept for this grid, index space
+  float *gx, *gy, *gz, *mx, *my, *mz;
+  float *ogx, *ogy, *ogz;
+  std::int32_t* oq;
+};
+
+}  // namespace collision_detail
+}  // namespace cpu
+}  // namespace pilekit
+#endif
+
+HWY_BEFORE_NAMESPACE();
+namespace pilekit {
+namespace cpu {
+namespace HWY_NAMESPACE {
+namespace hn = hwy::HWY_NAMESPACE;
+using collision_detail::CullArgs;
+using collision_detail::Frame;
+using collision_detail::kFar;
+using collision_detail::kPartials;
+using collision_detail::Pass1Args;
+using collision_detail::Pass2Args;
+
+// Model points -> continuous grid indices (world = R x + t, l = (world - o) / s - 0.5), for
+// `count` points; writes whole vectors (outputs need kSlack room).
+void ToIndexSpace(const float* HWY_RESTRICT x, const float* HWY_RESTRICT y,
+                  const float* HWY_RESTRICT z, std::int32_t count, const Frame& f,
+                  float* HWY_RESTRICT lx, float* HWY_RESTRICT ly, float* HWY_RESTRICT lz) {
+  const hn::ScalableTag<float> d;
+  const std::int32_t L = static_cast<std::int32_t>(hn::Lanes(d));
+  const float inv = 1.0f / f.g.pitch;
+  const float o[3] = {f.g.ox, f.g.oy, f.g.oz};
+  float* out[3] = {lx, ly, lz};
+  std::int32_t i = 0;
+  for (; i + L <= count; i += L) {
+    const auto vx = hn::LoadU(d, x + i), vy = hn::LoadU(d, y + i), vz = hn::LoadU(d, z + i);
+    for (int a = 0; a < 3; ++a) {
+      const auto w = hn::Add(hn::Add(hn::Add(hn::Mul(hn::Set(d, f.R[3 * a]), vx),
+                                             hn::Mul(hn::Set(d, f.R[3 * a + 1]), vy)),
+                                     hn::Mul(hn::Set(d, f.R[3 * a + 2]), vz)),
+                             hn::Set(d, f.t[a]));
+      hn::StoreU(hn::Sub(hn::Mul(hn::Sub(w, hn::Set(d, o[a])), hn::Set(d, inv)), hn::Set(d, 0.5f)),
+                 d, out[a] + i);
+    }
+  }
+  for (; i < count; ++i) {
+    for (int a = 0; a < 3; ++a) {
+      const float w = f.R[3 * a] * x[i] + f.R[3 * a + 1] * y[i] + f.R[3 * a + 2] * z[i] + f.t[a];
+      out[a][i] = (w - o[a]) * inv - 0.5f;
+    }
+  }
+}
+
+// Transforms points into grid index space and keeps (in order) those whose window can reach a
+// voxel marked in `need` (tests as in the scalar kernels: window_reaches_grid, centre voxel in
+// [-h, n + h), clamped centre marked). Returns how many were kept.
+std::int32_t CullPoints(const Frame& f, const CullArgs& c) {
+  const hn::ScalableTag<float> d;
+  const hn::RebindToSigned<decltype(d)> di;
+  const hn::RebindToUnsigned<decltype(d)> du;
+  const std::int32_t L = static_cast<std::int32_t>(hn::Lanes(d));
+  const int n = f.g.n, h = c.h;
+  const float inv = 1.0f / f.g.pitch;
+  const float o[3] = {f.g.ox, f.g.oy, f.g.oz};
+  const auto lo = hn::Set(d, float(-h - 1)), hi = hn::Set(d, float(n + h));
+  const auto cmin = hn::Set(di, -h - 1), cmax = hn::Set(di, n + h);  // exclusive bounds
+  const auto zero = hn::Zero(di), nm1 = hn::Set(di, n - 1), vn = hn::Set(di, n);
+  const auto vwords = hn::Set(di, c.words);
+  std::int32_t kept = 0, i = 0;
+  for (; i < c.count; i += L) {
+    const std::int32_t m = std::min(L, c.count - i);
+    auto valid = hn::FirstN(d, static_cast<std::size_t>(m));
+    hn::Vec<decltype(d)> vx, vy, vz;
+    if (m == L) {
+      vx = hn::LoadU(d, c.x + i), vy = hn::LoadU(d, c.y + i), vz = hn::LoadU(d, c.z + i);
+    } else {
+      alignas(64) float bx[hn::MaxLanes(d)] = {}, by[hn::MaxLanes(d)] = {},
+                        bz[hn::MaxLanes(d)] = {};
+      for (std::int32_t j = 0; j < m; ++j)
+        bx[j] = c.x[i + j], by[j] = c.y[i + j], bz[j] = c.z[i + j];
+      vx = hn::Load(d, bx), vy = hn::Load(d, by), vz = hn::Load(d, bz);
+    }
+    hn::Vec<decltype(d)> l[3];
+    hn::Vec<decltype(di)> k[3];
+    for (int a = 0; a < 3; ++a) {
+      const auto w = hn::Add(hn::Add(hn::Add(hn::Mul(hn::Set(d, f.R[3 * a]), vx),
+                                             hn::Mul(hn::Set(d, f.R[3 * a + 1]), vy)),
+                                     hn::Mul(hn::Set(d, f.R[3 * a + 2]), vz)),
+                             hn::Set(d, f.t[a]));
+      l[a] = hn::Sub(hn::Mul(hn::Sub(w, hn::Set(d, o[a])), hn::Set(d, inv)), hn::Set(d, 0.5f));
+      valid = hn::And(valid, hn::And(hn::Gt(l[a], lo), hn::Lt(l[a], hi)));
+      // garbage lanes (outside the window range) are clamped to keep the conversion in range
+      const auto lc = hn::IfThenElse(valid, l[a], hn::Zero(d));
+      const auto ci = hn::ConvertTo(di, hn::Floor(hn::Add(lc, hn::Set(d, 0.5f))));
+      valid = hn::And(valid, hn::RebindMask(d, hn::And(hn::Gt(ci, cmin), hn::Lt(ci, cmax))));
+      k[a] = hn::Min(hn::Max(ci, zero), nm1);
+    }
+    const auto row = hn::Add(hn::Mul(k[0], vn), k[1]);
+    const auto word = hn::Add(hn::Mul(row, vwords), hn::ShiftRight<5>(k[2]));
+    const auto safe_word = hn::IfThenElse(hn::RebindMask(di, valid), word, zero);
+    const auto bits = hn::BitCast(
+        du, hn::GatherIndex(di, reinterpret_cast<const std::int32_t*>(c.need), safe_word));
+    const auto bit = hn::BitCast(du, hn::And(k[2], hn::Set(di, 31)));
+    const auto set = hn::Ne(hn::And(hn::operator>>(bits, bit), hn::Set(du, 1u)), hn::Zero(du));
+    const auto keep = hn::And(valid, hn::RebindMask(d, set));
+    if (hn::AllFalse(d, keep)) continue;
+    const std::size_t nk = hn::CompressStore(l[0], keep, d, c.lx + kept);
+    hn::CompressStore(l[1], keep, d, c.ly + kept);
+    hn::CompressStore(l[2], keep, d, c.lz + kept);
+    hn::CompressStore(hn::Iota(di, c.first_id + i), hn::RebindMask(di, keep), di, c.id + kept);
+    hn::CompressStore(hn::Set(di, c.slot), hn::RebindMask(di, keep), di, c.slot_out + kept);
+    kept += static_cast<std::int32_t>(nk);
+  }
+  return kept;
+}
+
+// Arg-min scatter of points (grid index space, local indices 0..count-1) into packed keys
+// (squared distance bits << 32 | index, kernels::pack_argmin_key): the smallest key is the
+// smallest distance and, among equal distances, the smallest index, whatever the order of the
+// updates. Empty voxels hold kEmptyKey (distance 4 = the truncation, index 0), which every point
+// closer than the truncation beats and no other point does. Points are visited in kStreams
+// interleaved runs so that consecutive updates rarely touch the same voxels (a load that
+// partly overlaps a recent store waits for it). Sets the (clamped) centre voxel's bit in
+// `centre` for every point that reaches the grid; every voxel a point can update lies within h
+// of that voxel.
+template <int H>
+void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
+                   const float* HWY_RESTRICT lz, std::int32_t count, const kernels::VoxGrid& g,
+                   std::uint64_t* HWY_RESTRICT key, std::uint32_t* HWY_RESTRICT centre, int words,
+                   std::int32_t* HWY_RESTRICT scratch) {
+  const int n = g.n;
+  kernels::VoxelizeMode mode;
+  mode.dense = H == 2 ? 1 : 0;
+  // 1. Per point, as vectors: the tests of the scalar kernels (window_reaches_grid, centre in
+  // [-H, n + H)), whether the whole window is inside the grid, the window's first voxel, the
+  // centre voxel's mask word and bit, and l - centre (exact: |l - c| <= 0.5 <= |l| there).
+  // scratch: 6 arrays of count + kSlack.
+  const std::size_t stride = std::size_t(count) + collision_detail::kSlack;
+  std::int32_t* kind = scratch;  // 0 skip, 1 whole window inside, 2 partial window
+  std::int32_t* base = scratch + stride;
+  std::int32_t* word = scratch + 2 * stride;
+  std::uint32_t* bit = reinterpret_cast<std::uint32_t*>(scratch + 3 * stride);
+  float* frac[3] = {reinterpret_cast<float*>(scratch + 4 * stride),
+                    reinterpret_cast<float*>(scratch + 5 * stride),
+                    reinterpret_cast<float*>(scratch + 6 * stride)};
+  {
+    const hn::ScalableTag<float> d;
+    const hn::RebindToSigned<decltype(d)> di;
+    const hn::RebindToUnsigned<decltype(d)> du;
+    const std::int32_t L = static_cast<std::int32_t>(hn::Lanes(d));
+    const auto lo = hn::Set(d, float(-H - 1)), hi = hn::Set(d, float(n + H));
+    const auto cmin = hn::Set(di, -H - 1), cmax = hn::Set(di, n + H);  // exclusive
+    const auto imin = hn::Set(di, H - 1), imax = hn::Set(di, n - H);   // exclusive
+    const auto zero = hn::Zero(di), nm1 = hn::Set(di, n - 1), vn = hn::Set(di, n);
+    const float* in[3] = {lx, ly, lz};
+    for (std::int32_t i = 0; i < count; i += L) {
+      // lanes past count read the slack (finite garbage) and are never used
+      auto reach = hn::RebindMask(d, hn::Lt(hn::Iota(di, i), hn::Set(di, count)));
+      auto inner = hn::RebindMask(di, reach);
+      hn::Vec<decltype(di)> c[3], k[3];
+      for (int a = 0; a < 3; ++a) {
+        const auto l = hn::LoadU(d, in[a] + i);
+        reach = hn::And(reach, hn::And(hn::Gt(l, lo), hn::Lt(l, hi)));
+        const auto lc = hn::IfThenElseZero(reach, l);
+        c[a] = hn::ConvertTo(di, hn::Floor(hn::Add(lc, hn::Set(d, 0.5f))));
+        reach = hn::And(reach, hn::RebindMask(d, hn::And(hn::Gt(c[a], cmin), hn::Lt(c[a], cmax))));
+        inner = hn::And(inner, hn::And(hn::Gt(c[a], imin), hn::Lt(c[a], imax)));
+        k[a] = hn::Min(hn::Max(c[a], zero), nm1);
+        hn::StoreU(hn::Sub(lc, hn::ConvertTo(d, c[a])), d, frac[a] + i);
+      }
+      inner = hn::And(inner, hn::RebindMask(di, reach));
+      const auto one = hn::Set(di, 1);
+      const auto kd =
+          hn::IfThenElseZero(hn::RebindMask(di, reach), hn::IfThenElse(inner, one, hn::Set(di, 2)));
+      hn::StoreU(kd, di, kind + i);
+      const auto h = hn::Set(di, H);
+      hn::StoreU(hn::Add(hn::Mul(hn::Add(hn::Mul(hn::Sub(c[0], h), vn), hn::Sub(c[1], h)), vn),
+                         hn::Sub(c[2], h)),
+                 di, base + i);
+      hn::StoreU(hn::Add(hn::Mul(hn::Add(hn::Mul(k[0], vn), k[1]), hn::Set(di, words)),
+                         hn::ShiftRight<5>(k[2])),
+                 di, word + i);
+      hn::StoreU(hn::operator<<(hn::Set(du, 1u), hn::BitCast(du, hn::And(k[2], hn::Set(di, 31)))),
+                 du, bit + i);
+    }
+  }
+  // 2. The scatter.
+  constexpr int kRow = H == 1 ? 4 : 8;  // lanes covering one window row of 2H + 1 voxels
+  const hn::CappedTag<std::uint64_t, kRow> d64;
+  const hn::Rebind<float, decltype(d64)> d;
+  const hn::Rebind<std::uint32_t, decltype(d64)> du;
+  constexpr int kL = static_cast<int>(hn::MaxLanes(d64));
+  constexpr int kChunks = kRow / kL > 0 ? kRow / kL : 1;
+  const int L = static_cast<int>(hn::Lanes(d64));
+  const auto inf = hn::Set(d, std::numeric_limits<float>::infinity());
+  // lane j of chunk c covers voxel c2 - H + c * L + j: dz = (l - c2) + (H - c * L - j)
+  hn::Vec<decltype(d)> zoff[kChunks];
+  hn::Mask<decltype(d)> zin[kChunks];
+  for (int j = 0; j < kChunks; ++j) {
+    zoff[j] = hn::Sub(hn::Set(d, float(H - j * L)), hn::Iota(d, 0.0f));
+    zin[j] = hn::Lt(hn::Iota(d, float(j * L)), hn::Set(d, float(2 * H + 1)));
+  }
+  constexpr int kStreams = 4;
+  const std::int32_t run = (count + kStreams - 1) / kStreams;
+  for (std::int32_t i = 0; i < run; ++i) {
+    for (int st = 0; st < kStreams; ++st) {
+      const std::int32_t q = st * run + i;
+      if (q >= count) break;
+      const std::int32_t kd = kind[q];
+      if (kd == 0) continue;
+      centre[word[q]] |= bit[q];
+      if (kd == 1) {
+        // whole window inside the grid: one vector key-min per row (lanes past the window's
+        // 2H + 1 get +inf and never win; the arrays have slack past the last voxel).
+        // l - (c + o) = (l - c) - o, rounded once either way, as kernels:: computes it.
+        hn::Vec<decltype(d)> dz2[kChunks];
+        const auto fz = hn::Set(d, frac[2][q]);
+        for (int j = 0; j < kChunks; ++j) {
+          const auto dz = hn::Add(fz, zoff[j]);
+          dz2[j] = hn::IfThenElse(zin[j], hn::Mul(dz, dz), inf);
+        }
+        const auto vq = hn::Set(d64, static_cast<std::uint64_t>(static_cast<std::uint32_t>(q)));
+        float dx2[2 * H + 1], dy2[2 * H + 1];
+        const float fx = frac[0][q], fy = frac[1][q];
+        for (int a = 0; a <= 2 * H; ++a) {
+          const float dx = fx + float(H - a), dy = fy + float(H - a);
+          dx2[a] = dx * dx;
+          dy2[a] = dy * dy;
+        }
+        std::uint64_t* p0 = key + base[q];
+        for (int a = 0; a <= 2 * H; ++a) {
+          for (int b = 0; b <= 2 * H; ++b) {
+            const auto vxy = hn::Set(d, dx2[a] + dy2[b]);
+            std::uint64_t* p = p0 + (a * n + b) * n;
+            for (int j = 0; j < kChunks; ++j) {
+              const auto dd = hn::BitCast(du, hn::Add(vxy, dz2[j]));
+              const auto k = hn::Or(hn::ShiftLeft<32>(hn::PromoteTo(d64, dd)), vq);
+              hn::StoreU(hn::Min(k, hn::LoadU(d64, p + j * L)), d64, p + j * L);
+            }
+          }
+        }
+        continue;
+      }
+      const float l[3] = {lx[q], ly[q], lz[q]};
+      kernels::for_each_window_voxel(g, mode, l, [&](int k, float dd) {
+        const std::uint64_t v = kernels::pack_argmin_key(dd, q);
+        if (v < key[k]) key[k] = v;
+      });
+    }
+  }
+}
+
+void ScatterWindowed(const float* lx, const float* ly, const float* lz, std::int32_t count,
+                     const kernels::VoxGrid& g, std::uint64_t* key, std::uint32_t* centre,
+                     int words, std::int32_t* scratch) {
+  ScatterPoints<1>(lx, ly, lz, count, g, key, centre, words, scratch);
+}
+void ScatterDense(const float* lx, const float* ly, const float* lz, std::int32_t count,
+                  const kernels::VoxGrid& g, std::uint64_t* key, std::uint32_t* centre, int words,
+                  std::int32_t* scratch) {
+  ScatterPoints<2>(lx, ly, lz, count, g, key, centre, words, scratch);
+}
+
+// Occupancy of a distance in voxels (kernels::occupancy_from_distance, lane-wise).
+template <class D, class V>
+HWY_INLINE V Occupancy(D d, V dist, int dense) {
+  const auto two = hn::Set(d, kernels::kTruncationVoxels);
+  if (dense) return hn::Min(hn::Max(hn::Sub(two, dist), hn::Zero(d)), hn::Set(d, 1.0f));
+  return hn::IfThenZeroElse(hn::Ge(dist, two), hn::Sub(hn::Set(d, 1.0f), hn::Div(dist, two)));
+}
+
+// Slope d occupancy / d distance (kernels::occupancy_slope, lane-wise).
+template <class D, class V>
+HWY_INLINE V Slope(D d, V dist, int dense) {
+  const auto two = hn::Set(d, kernels::kTruncationVoxels);
+  if (dense) {
+    const auto r = hn::Sub(two, dist);
+    return hn::IfThenElseZero(hn::And(hn::Gt(r, hn::Zero(d)), hn::Lt(r, hn::Set(d, 1.0f))),
+                              hn::Set(d, -1.0f));
+  }
+  return hn::IfThenZeroElse(hn::Ge(dist, two), hn::Div(hn::Set(d, -1.0f), two));
+}
+
+// part[j] += double(a[i + j]) (* double(b[i + j]) when b is given) over blocks of kPartials
+// (count a multiple of kPartials).
+void AccumulatePartials(const float* HWY_RESTRICT a, const float* HWY_RESTRICT b,
+                        std::int32_t count, double* HWY_RESTRICT part) {
+  const hn::ScalableTag<double> dd;
+  const hn::Rebind<float, decltype(dd)> df;
+  const int L = static_cast<int>(hn::Lanes(dd));
+  for (int j = 0; j < kPartials; j += L) {
+    auto acc = hn::LoadU(dd, part + j);
+    for (std::int32_t i = 0; i < count; i += kPartials) {
+      const auto va = hn::PromoteTo(dd, hn::LoadU(df, a + i + j));
+      acc = hn::Add(acc, b ? hn::Mul(va, hn::PromoteTo(dd, hn::LoadU(df, b + i + j))) : va);
+    }
+    hn::StoreU(acc, dd, part + j);
+  }
+}
+
+// Pass 1 over the touched voxels (count padded to kPartials; padding lanes produce zeros):
+// gathers the arg-min results and the fused grids, writes the per-voxel values the sums and the
+// backward need.
+
+void VoxelPass1(const Pass1Args& p) {
+  const hn::ScalableTag<float> d;
+  const hn::RebindToSigned<decltype(d)> di;
+  const std::int32_t L = static_cast<std::int32_t>(hn::Lanes(d));
+  for (std::int32_t i = 0; i < p.padded; i += L) {
+    const auto valid = hn::Lt(hn::Iota(di, i), hn::Set(di, p.count));
+    const auto vf = hn::RebindMask(d, valid);
+    const auto k = hn::IfThenElseZero(valid, hn::LoadU(di, p.vk + i));
+    const auto k2 = hn::Add(k, k), k21 = hn::Add(k2, hn::Set(di, 1));
+    const auto* ko = reinterpret_cast<const std::int32_t*>(p.key_other);
+    const auto q = hn::IfThenElseZero(valid, hn::LoadU(di, p.vq + i));
+    const auto d2s = hn::LoadU(d, p.vd2 + i);
+    const auto d2o = hn::BitCast(d, hn::GatherIndex(di, ko, k21));
+    const auto has_other = hn::And(valid, hn::RebindMask(di, hn::Lt(d2o, hn::Set(d, kFar))));
+    const auto qo =
+        hn::IfThenElse(has_other, hn::GatherIndex(di, ko, k2), hn::Set(di, kernels::kNoPoint));
+    const auto occ = hn::IfThenElseZero(vf, Occupancy(d, hn::Sqrt(d2s), p.dense));
+    const auto nt = hn::IfThenElseZero(vf, Occupancy(d, hn::Sqrt(d2o), p.dense));
+    const auto win = hn::IfThenElseZero(vf, hn::GatherIndex(d, p.w_in, q));
+    const auto wsurf = hn::IfThenElseZero(vf, hn::GatherIndex(d, p.w_surf, q));
+    auto impen = p.other ? hn::GatherIndex(d, p.other, k) : hn::Zero(d);
+    if (p.free) impen = hn::Max(impen, hn::GatherIndex(d, p.free, k));
+    impen = hn::IfThenElseZero(vf, impen);
+    const auto selfv = hn::IfThenElseZero(vf, hn::GatherIndex(d, p.self, k));
+    const auto noentry = hn::Max(nt, impen);
+    hn::StoreU(qo, di, p.vqo + i);
+    hn::StoreU(occ, d, p.occ + i);
+    hn::StoreU(win, d, p.win + i);
+    hn::StoreU(wsurf, d, p.wsurf + i);
+    hn::StoreU(noentry, d, p.noentry + i);
+    hn::StoreU(selfv, d, p.selfv + i);
+    hn::StoreU(nt, d, p.nt + i);
+    hn::StoreU(impen, d, p.impen + i);
+    hn::StoreU(hn::Mul(occ, win), d, p.inside + i);
+    hn::StoreU(hn::Mul(occ, wsurf), d, p.surface + i);
+  }
+}
+
+// Pass 2: gradient of the loss with respect to the arg-min points' world positions, per voxel:
+// the object's own point (always; written to gx/gy/gz with its model coordinates to mx/my/mz,
+// zeros where there is no gradient) and the other object's point where the no-entry value came
+// from it (compressed to og*, oq). Returns the number of other entries.
+
+template <class D, class V>
+HWY_INLINE void PointGradient(D d, V lx, V ly, V lz, V cx, V cy, V cz, V up, int dense, float pitch,
+                              V& gx, V& gy, V& gz) {
+  // kernels::occupancy_point_gradient, lane-wise
+  const auto dx = hn::Sub(lx, cx), dy = hn::Sub(ly, cy), dz = hn::Sub(lz, cz);
+  const auto dist = hn::Sqrt(hn::Add(hn::Add(hn::Mul(dx, dx), hn::Mul(dy, dy)), hn::Mul(dz, dz)));
+  const auto slope = Slope(d, dist, dense);
+  const auto ok = hn::And(hn::Gt(dist, hn::Zero(d)), hn::Ne(slope, hn::Zero(d)));
+  const auto safe = hn::IfThenElse(ok, dist, hn::Set(d, 1.0f));
+  const auto f =
+      hn::IfThenElseZero(ok, hn::Div(hn::Mul(up, slope), hn::Mul(safe, hn::Set(d, pitch))));
+  gx = hn::Mul(f, dx);
+  gy = hn::Mul(f, dy);
+  gz = hn::Mul(f, dz);
+}
+
+std::int32_t VoxelPass2(const Pass2Args& p) {
+  const hn::ScalableTag<float> d;
+  const hn::RebindToSigned<decltype(d)> di;
+  const std::int32_t L = static_cast<std::int32_t>(hn::Lanes(d));
+  const auto va = hn::Set(d, p.a), vb = hn::Set(d, p.b), vc = hn::Set(d, p.c);
+  std::int32_t no = 0;
+  for (std::int32_t i = 0; i < p.padded; i += L) {
+    const auto q = hn::LoadU(di, p.vq + i);
+    const auto occ = hn::LoadU(d, p.occ + i), win = hn::LoadU(d, p.win + i);
+    const auto noentry = hn::LoadU(d, p.noentry + i);
+    const auto up =
+        hn::Add(hn::Mul(win, hn::Add(hn::Mul(va, noentry), vb)),
+                hn::Mul(hn::Mul(hn::LoadU(d, p.wsurf + i), vc), hn::LoadU(d, p.selfv + i)));
+    const auto cx = hn::LoadU(d, p.cx + i), cy = hn::LoadU(d, p.cy + i),
+               cz = hn::LoadU(d, p.cz + i);
+    hn::Vec<decltype(d)> gx, gy, gz;
+    PointGradient(d, hn::GatherIndex(d, p.lsx, q), hn::GatherIndex(d, p.lsy, q),
+                  hn::GatherIndex(d, p.lsz, q), cx, cy, cz, up, p.dense, p.pitch, gx, gy, gz);
+    // padding lanes have win = wsurf = 0, so up = 0 and the gradient is 0 there
+    hn::StoreU(gx, d, p.gx + i);
+    hn::StoreU(gy, d, p.gy + i);
+    hn::StoreU(gz, d, p.gz + i);
+    hn::StoreU(hn::GatherIndex(d, p.px, q), d, p.mx + i);
+    hn::StoreU(hn::GatherIndex(d, p.py, q), d, p.my + i);
+    hn::StoreU(hn::GatherIndex(d, p.pz, q), d, p.mz + i);
+    // the no-entry value came from another object's point
+    const auto qo = hn::LoadU(di, p.vqo + i);
+    const auto up_nt = hn::Mul(hn::Mul(va, occ), win);
+    const auto from_other =
+        hn::And(hn::RebindMask(d, hn::Gt(qo, hn::Set(di, -1))),
+                hn::And(hn::Gt(hn::LoadU(d, p.nt + i), hn::LoadU(d, p.impen + i)),
+                        hn::Ne(up_nt, hn::Zero(d))));
+    if (hn::AllFalse(d, from_other)) continue;
+    const auto qs = hn::IfThenElseZero(hn::RebindMask(di, from_other), qo);
+    hn::Vec<decltype(d)> ox, oy, oz;
+    PointGradient(d, hn::GatherIndex(d, p.lox, qs), hn::GatherIndex(d, p.loy, qs),
+                  hn::GatherIndex(d, p.loz, qs), cx, cy, cz, up_nt, p.dense, p.pitch, ox, oy, oz);
+    hn::CompressStore(ox, from_other, d, p.ogx + no);
+    hn::CompressStore(oy, from_other, d, p.ogy + no);
+    hn::CompressStore(oz, from_other, d, p.ogz + no);
+    no += static_cast<std::int32_t>(
+        hn::CompressStore(qs, hn::RebindMask(di, from_other), di, p.oq + no));
+  }
+  return no;
+}
+
+// NOLINTNEXTLINE(google-readability-namespace-comments)
+}  // namespace HWY_NAMESPACE
+}  // namespace cpu
+}  // namespace pilekit
+HWY_AFTER_NAMESPACE();
+
+#if HWY_ONCE
 #include "backends/cpu/parallel_for.hpp"
 
 namespace pilekit {
 namespace cpu {
 
+HWY_EXPORT(ToIndexSpace);
+HWY_EXPORT(CullPoints);
+HWY_EXPORT(ScatterWindowed);
+HWY_EXPORT(ScatterDense);
+HWY_EXPORT(AccumulatePartials);
+HWY_EXPORT(VoxelPass1);
+HWY_EXPORT(VoxelPass2);
+
+using collision_detail::kFar;
+using collision_detail::kPartials;
+using collision_detail::kSlack;
 using kernels::kNoPoint;
 using kernels::VoxGrid;
 
 namespace {
 
-constexpr float kFar = kernels::kTruncationVoxels * kernels::kTruncationVoxels;
-
 std::int64_t voxels(const VoxGrid& g) { return std::int64_t{g.n} * g.n * g.n; }
 
-// Scatter points [b, e) (world xyz, ids = their global index) into an arg-min grid. When `need`
-// is given (see mark_needed), points whose window cannot reach a voxel with inside weight are
-// skipped: only those voxels enter the loss.
-void scatter(const VoxGrid& g, kernels::VoxelizeMode mode, const float* world, std::int32_t b,
-             std::int32_t e, float* d2, std::int32_t* arg, std::vector<std::int32_t>& touched,
-             const std::uint8_t* need = nullptr, const int* box_lo = nullptr,
-             const int* box_hi = nullptr) {
-  const int h = mode.half_window(), n = g.n;
-  for (std::int32_t q = b; q < e; ++q) {
-    float l[3];
-    kernels::continuous_index(g, world[3 * q], world[3 * q + 1], world[3 * q + 2], l);
-    if (!kernels::window_reaches_grid(g, mode, l)) continue;
-    const int c0 = kernels::round_index(l[0]), c1 = kernels::round_index(l[1]),
-              c2 = kernels::round_index(l[2]);
-    if (c0 < -h || c1 < -h || c2 < -h || c0 >= n + h || c1 >= n + h || c2 >= n + h) continue;
-    if (need) {
-      // the window's voxels all lie within h of the centre voxel, so it reaches an inside voxel
-      // iff the (clamped) centre voxel is marked in the h-dilated mask
-      // (a centre outside the grid is clamped: the window's voxels inside the grid stay within
-      // h of the clamped centre)
-      const int k0 = std::min(std::max(c0, 0), n - 1), k1 = std::min(std::max(c1, 0), n - 1),
-                k2 = std::min(std::max(c2, 0), n - 1);
-      if (k0 < box_lo[0] || k1 < box_lo[1] || k2 < box_lo[2] || k0 > box_hi[0] || k1 > box_hi[1] ||
-          k2 > box_hi[2])
-        continue;
-      if (!need[(k0 * n + k1) * n + k2]) continue;
+std::int32_t round_up(std::int32_t v, std::int32_t m) { return (v + m - 1) / m * m; }
+
+template <typename T>
+void ensure(std::vector<T>& v, std::size_t n) {
+  if (v.size() < n) v.resize(n);
+}
+
+// Bit masks: (n * n) rows (x, y) of `words` 32-bit words, bit z % 32 of word z / 32.
+// out = in dilated by h voxels along every axis (Chebyshev); tmp: scratch of the same size.
+// Plain loops over whole rows and row blocks, which the compiler vectorizes.
+void dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int n, int words,
+            int h) {
+  const std::size_t rows = std::size_t(n) * n, W = words, nW = std::size_t(n) * W;
+  const std::uint32_t last = (n % 32) ? ((1u << (n % 32)) - 1u) : ~0u;
+  // along z (within and across the words of a row) into out
+  if (words == 1) {
+    for (std::size_t r = 0; r < rows; ++r) {
+      const std::uint32_t v = in[r];
+      std::uint32_t u = v;
+      for (int s = 1; s <= h; ++s) u |= (v << s) | (v >> s);
+      out[r] = u & last;
     }
-    if (c0 - h >= 0 && c1 - h >= 0 && c2 - h >= 0 && c0 + h < n && c1 + h < n && c2 + h < n) {
-      // whole window inside the grid: no bounds checks
-      float dz2[5];
-      for (int c = -h; c <= h; ++c) {
-        const float dz = l[2] - float(c2 + c);
-        dz2[c + h] = dz * dz;
-      }
-      for (int a = -h; a <= h; ++a) {
-        const float dx = l[0] - float(c0 + a);
-        const float dx2 = dx * dx;
-        for (int bb = -h; bb <= h; ++bb) {
-          const float dy = l[1] - float(c1 + bb);
-          const float dxy = dx2 + dy * dy;
-          if (!(dxy < kFar)) continue;
-          const int row = ((c0 + a) * n + (c1 + bb)) * n + c2;
-          for (int c = -h; c <= h; ++c) {
-            const float dd = dxy + dz2[c + h];
-            const int k = row + c;
-            if (dd < kFar && dd < d2[k]) {
-              if (arg[k] == kNoPoint) touched.push_back(k);
-              d2[k] = dd;
-              arg[k] = q;
-            }
-          }
+  } else {
+    for (std::size_t r = 0; r < rows; ++r) {
+      const std::uint32_t* w = in + r * W;
+      std::uint32_t* o = out + r * W;
+      for (std::size_t i = 0; i < W; ++i) {
+        std::uint32_t v = w[i];
+        for (int s = 1; s <= h; ++s) {
+          v |= (w[i] << s) | (w[i] >> s);
+          if (i > 0) v |= w[i - 1] >> (32 - s);
+          if (i + 1 < W) v |= w[i + 1] << (32 - s);
         }
+        o[i] = i + 1 == W ? (v & last) : v;
       }
-      continue;
     }
-    kernels::for_each_window_voxel(g, mode, l, [&](int k, float dd) {
-      if (dd < kFar && dd < d2[k]) {
-        if (arg[k] == kNoPoint) touched.push_back(k);
-        d2[k] = dd;
-        arg[k] = q;
-      }
-    });
+  }
+  // along y (rows of one x slab) into tmp
+  for (int a = 0; a < n; ++a) {
+    const std::uint32_t* t = out + a * nW;
+    std::uint32_t* o = tmp + a * nW;
+    std::copy_n(t, nW, o);
+    for (int s = 1; s <= h && std::size_t(s) * W < nW; ++s) {
+      const std::size_t sh = s * W;
+      for (std::size_t i = sh; i < nW; ++i) o[i] |= t[i - sh];
+      for (std::size_t i = 0; i + sh < nW; ++i) o[i] |= t[i + sh];
+    }
+  }
+  // along x (whole slabs) into out
+  const std::size_t all = rows * W;
+  std::copy_n(tmp, all, out);
+  for (int s = 1; s <= h && s < n; ++s) {
+    const std::size_t sh = std::size_t(s) * nW;
+    for (std::size_t i = sh; i < all; ++i) out[i] |= tmp[i - sh];
+    for (std::size_t i = 0; i + sh < all; ++i) out[i] |= tmp[i + sh];
   }
 }
 
-// Voxels whose window (half width h) reaches a voxel with inside weight > 0: the inside voxels
-// dilated by h (separable max filter over the bounding box of the self-touched voxels).
-// Returns false when there is no such voxel. lo/hi: the box of `need` (inclusive).
-bool mark_needed(const VoxGrid& g, int h, const std::vector<std::int32_t>& touched,
-                 const std::int32_t* arg, const float* w_in, std::vector<std::uint8_t>& tmp,
-                 std::vector<std::uint8_t>& need, int lo[3], int hi[3]) {
-  const int n = g.n;
-  const std::size_t nv = static_cast<std::size_t>(n) * n * n;
-  if (need.size() != nv) need.assign(nv, 0), tmp.assign(nv, 0);
-  // clear the previous box
-  for (int a = lo[0]; a <= hi[0]; ++a)
-    for (int b = lo[1]; b <= hi[1]; ++b)
-      std::fill_n(&need[(static_cast<std::size_t>(a) * n + b) * n + lo[2]],
-                  std::max(0, hi[2] - lo[2] + 1), std::uint8_t{0});
-  lo[0] = lo[1] = lo[2] = n;
-  hi[0] = hi[1] = hi[2] = -1;
-  for (std::int32_t k : touched) {
-    if (!(w_in[arg[k]] > 0)) continue;
-    const int c[3] = {k / (n * n), (k / n) % n, k % n};
-    for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], c[a]), hi[a] = std::max(hi[a], c[a]);
-    need[k] = 1;
-  }
-  if (hi[0] < 0) {
-    lo[0] = lo[1] = lo[2] = 0;
-    hi[0] = hi[1] = hi[2] = -1;
-    return false;
-  }
-  for (int a = 0; a < 3; ++a) lo[a] = std::max(0, lo[a] - h), hi[a] = std::min(n - 1, hi[a] + h);
-  const std::int64_t stride[3] = {std::int64_t{n} * n, n, 1};
-  for (int axis = 0; axis < 3; ++axis) {
-    // tmp = need dilated along `axis`, then copied back
-    for (int a = lo[0]; a <= hi[0]; ++a)
-      for (int b = lo[1]; b <= hi[1]; ++b)
-        for (int c = lo[2]; c <= hi[2]; ++c) {
-          const int idx[3] = {a, b, c};
-          const std::int64_t k = a * stride[0] + b * stride[1] + c;
-          std::uint8_t v = 0;
-          for (int d = std::max(lo[axis], idx[axis] - h); d <= std::min(hi[axis], idx[axis] + h);
-               ++d)
-            v |= need[k + (d - idx[axis]) * stride[axis]];
-          tmp[k] = v;
-        }
-    for (int a = lo[0]; a <= hi[0]; ++a)
-      for (int b = lo[1]; b <= hi[1]; ++b) {
-        const std::size_t k = (static_cast<std::size_t>(a) * n + b) * n + lo[2];
-        std::copy_n(&tmp[k], hi[2] - lo[2] + 1, &need[k]);
+// Sets the keys to empty over the span of set bits of every row of `mask`.
+void reset_rows(const std::uint32_t* mask, int n, int words, std::uint64_t* key) {
+  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+    const std::uint32_t* w = mask + r * words;
+    int lo = -1, hi = -1;
+    for (int i = 0; i < words; ++i)
+      if (w[i]) {
+        if (lo < 0) lo = 32 * i + __builtin_ctz(w[i]);
+        hi = 32 * i + 31 - __builtin_clz(w[i]);
       }
+    if (lo >= 0) std::fill_n(key + r * n + lo, hi - lo + 1, collision_detail::kEmptyKey);
   }
-  return true;
 }
 
 // Can object n's points (bounding sphere centre c, radius r) reach grid g's voxels?
@@ -163,24 +618,63 @@ void add_point_gradient(double* acc, const float* x_model, const float gp[3]) {
   }
 }
 
+double sum_partials(const double* part) {
+  double s = 0;
+  for (int j = 0; j < kPartials; ++j) s += part[j];
+  return s;
+}
+
 }  // namespace
 
-void CollisionWorkspace::prepare(const CollisionScene& s) {
-  world.resize(s.points.size());
-  grids.resize(s.N);
-  for (int m = 0; m < s.N; ++m) {
-    Grid& G = grids[m];
-    const std::size_t nv = static_cast<std::size_t>(voxels(s.grids[m]));
-    if (G.d2_self.size() != nv) {
-      G.d2_self.assign(nv, kFar);
-      G.d2_other.assign(nv, kFar);
-      G.arg_self.assign(nv, kNoPoint);
-      G.arg_other.assign(nv, kNoPoint);
-      G.touched_self.clear();
-      G.touched_other.clear();
+void finish_scene(CollisionScene& s) {
+  const int B = CollisionScene::kCullBlock;
+  s.block_offsets.assign(s.N + 1, 0);
+  s.block_box.clear();
+  for (int n = 0; n < s.N; ++n) {
+    for (std::int32_t b = s.offsets[n]; b < s.offsets[n + 1]; b += B) {
+      const std::int32_t e = std::min(b + B, s.offsets[n + 1]);
+      float lo[3], hi[3];
+      for (int a = 0; a < 3; ++a) lo[a] = hi[a] = s.points[3 * std::size_t(b) + a];
+      for (std::int32_t q = b; q < e; ++q)
+        for (int a = 0; a < 3; ++a) {
+          lo[a] = std::min(lo[a], s.points[3 * std::size_t(q) + a]);
+          hi[a] = std::max(hi[a], s.points[3 * std::size_t(q) + a]);
+        }
+      s.block_box.insert(s.block_box.end(), {lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]});
     }
-    G.acc.assign(static_cast<std::size_t>(s.N) * 12, 0.0);
+    s.block_offsets[n + 1] = static_cast<std::int32_t>(s.block_box.size() / 6);
   }
+}
+
+void CollisionWorkspace::prepare(const CollisionScene& s) {
+  grids.resize(s.N);
+  // one scratch set per grid at most (allocated when first used)
+  while (scratch.size() < static_cast<std::size_t>(s.N))
+    scratch.push_back(std::make_unique<Scratch>());
+}
+
+CollisionWorkspace::Scratch& CollisionWorkspace::acquire(int n) {
+  for (auto& p : scratch) {
+    bool expected = false;
+    if (!p->busy.compare_exchange_strong(expected, true, std::memory_order_acquire)) continue;
+    Scratch& S = *p;
+    if (S.n != n || S.dirty) {
+      // slack past the last voxel: vector rows of the scatter read and write (unchanged) a few
+      // lanes past the window
+      const std::size_t nv = std::size_t(n) * n * n + kSlack;
+      S.n = n;
+      S.words = (n + 31) / 32;
+      S.key_self.assign(nv, collision_detail::kEmptyKey);
+      S.key_other.assign(nv, collision_detail::kEmptyKey);
+      const std::size_t nb = std::size_t(n) * n * S.words;
+      for (auto* b : {&S.centre_self, &S.centre_other, &S.touch, &S.inside, &S.need, &S.tmp})
+        b->assign(nb, 0);
+      S.dirty = false;
+    }
+    return S;
+  }
+  // unreachable: each of the N grid tasks holds at most one set
+  return *scratch.front();
 }
 
 double collision_loss(const CollisionScene& s, const double* poses, double* grad,
@@ -188,70 +682,236 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
   const int N = s.N;
   ws.prepare(s);
   const kernels::VoxelizeMode mode = s.mode;
-  // 1. Transform every object's points to the world (float, as the kernels).
-  std::vector<float> R(9 * N), t(3 * N);
+  const int h = mode.half_window();
+  // 1. Rotation and translation of every object (float, as the kernels).
+  std::vector<collision_detail::Frame> pose(N);
   for (int n = 0; n < N; ++n) {
     const float q[4] = {float(poses[7 * n]), float(poses[7 * n + 1]), float(poses[7 * n + 2]),
                         float(poses[7 * n + 3])};
-    kernels::rotation_from_quaternion(q, &R[9 * n]);
-    for (int a = 0; a < 3; ++a) t[3 * n + a] = float(poses[7 * n + 4 + a]);
+    kernels::rotation_from_quaternion(q, pose[n].R);
+    for (int a = 0; a < 3; ++a) pose[n].t[a] = float(poses[7 * n + 4 + a]);
   }
-  const std::int32_t P = s.offsets[N];
-  parallel_for(
-      P,
-      [&](std::int64_t q) {
-        const int n = s.point_object[q];
-        const float* Rn = &R[9 * n];
-        const float* x = &s.points[3 * q];
-        for (int a = 0; a < 3; ++a)
-          ws.world[3 * q + a] =
-              Rn[3 * a] * x[0] + Rn[3 * a + 1] * x[1] + Rn[3 * a + 2] * x[2] + t[3 * n + a];
-      },
-      4096);
 
-  // 2. Per grid: voxelize, sum, differentiate.
-  const bool want_grad = grad != nullptr;
+  // 2. Per grid: voxelize this object and the others that matter, loss sums, backward inputs.
   parallel_for(
       N,
       [&](std::int64_t mi) {
         const int m = static_cast<int>(mi);
         CollisionWorkspace::Grid& G = ws.grids[m];
         const VoxGrid& g = s.grids[m];
-        // reset what the previous evaluation touched
-        for (std::int32_t k : G.touched_self) G.d2_self[k] = kFar, G.arg_self[k] = kNoPoint;
-        for (std::int32_t k : G.touched_other) G.d2_other[k] = kFar, G.arg_other[k] = kNoPoint;
-        G.touched_self.clear();
-        G.touched_other.clear();
-        scatter(g, mode, ws.world.data(), s.offsets[m], s.offsets[m + 1], G.d2_self.data(),
-                G.arg_self.data(), G.touched_self);
-        const bool any_inside =
-            mark_needed(g, mode.half_window(), G.touched_self, G.arg_self.data(), s.w_in.data(),
-                        G.mask_tmp, G.mask_need, G.mask_lo, G.mask_hi);
-        for (int n = 0; n < N && any_inside; ++n) {
-          if (n == m) continue;
-          const double c[3] = {t[3 * n], t[3 * n + 1], t[3 * n + 2]};
-          if (!sphere_reaches_grid(g, c, s.radius[n], mode.half_window())) continue;
-          scatter(g, mode, ws.world.data(), s.offsets[n], s.offsets[n + 1], G.d2_other.data(),
-                  G.arg_other.data(), G.touched_other, G.mask_need.data(), G.mask_lo, G.mask_hi);
+        CollisionWorkspace::Scratch& X = ws.acquire(g.n);
+        struct Release {
+          CollisionWorkspace& ws;
+          CollisionWorkspace::Scratch& X;
+          ~Release() { ws.release(X); }
+        } release{ws, X};
+        X.dirty = true;  // until the grids are reset below
+        const int n = g.n, words = X.words;
+        const std::size_t nb = std::size_t(n) * n * words;
+        const std::int32_t b = s.offsets[m], P = s.offsets[m + 1] - b;
+        collision_detail::Frame f = pose[m];
+        f.g = g;
+        // this object
+        for (auto* v : {&G.lsx, &G.lsy, &G.lsz}) ensure(*v, std::size_t(P) + kSlack);
+        HWY_DYNAMIC_DISPATCH(ToIndexSpace)
+        (&s.px[b], &s.py[b], &s.pz[b], P, f, G.lsx.data(), G.lsy.data(), G.lsz.data());
+        auto scatter =
+            mode.dense ? HWY_DYNAMIC_DISPATCH(ScatterDense) : HWY_DYNAMIC_DISPATCH(ScatterWindowed);
+        ensure(X.scatter_tmp, 7 * (std::size_t(P) + kSlack));
+        scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(),
+                X.centre_self.data(), words, X.scatter_tmp.data());
+        // touched voxels: in the centres dilated by h, with an arg-min point; those whose point
+        // has inside weight are marked in `inside`
+        dilate(X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
+        std::size_t bound = 0;
+        for (std::size_t i = 0; i < nb; ++i) bound += __builtin_popcount(X.touch[i]);
+        const std::size_t cap = round_up(static_cast<std::int32_t>(bound), kPartials) + kSlack;
+        for (auto* v : {&G.vk, &G.vq, &G.vqo, &G.tmpi}) ensure(*v, cap);
+        ensure(G.vd2, cap);
+        for (auto& v : G.vc) ensure(v, cap);
+        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.nt, &G.impen})
+          ensure(*v, cap);
+        for (auto& v : G.tmpf) ensure(v, cap);
+        std::fill_n(X.inside.data(), nb, 0u);
+        const float* w_in = &s.w_in[b];
+        std::int32_t count = 0;
+        bool any_inside = false;
+        {
+          std::int32_t* vk = G.vk.data();
+          std::int32_t* vq = G.vq.data();
+          float* vd2 = G.vd2.data();
+          float *cx = G.vc[0].data(), *cy = G.vc[1].data(), *cz = G.vc[2].data();
+          const std::uint64_t* key = X.key_self.data();
+          for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+            for (int i = 0; i < words; ++i) {
+              std::uint32_t bits = X.touch[r * words + i];
+              std::uint32_t in = 0;
+              while (bits) {
+                const int z = 32 * i + __builtin_ctz(bits);
+                bits &= bits - 1;
+                const std::int32_t k = static_cast<std::int32_t>(r * n + z);
+                const std::uint64_t v = key[k];
+                if (v == collision_detail::kEmptyKey) continue;
+                vk[count] = k;
+                vq[count] = static_cast<std::int32_t>(static_cast<std::uint32_t>(v));
+                const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
+                std::memcpy(&vd2[count], &dbits, sizeof(float));
+                cx[count] = float(r / n);
+                cy[count] = float(r % n);
+                cz[count] = float(z);
+                ++count;
+                if (w_in[static_cast<std::uint32_t>(v)] > 0) in |= 1u << (z & 31);
+              }
+              X.inside[r * words + i] = in;
+              any_inside |= in != 0;
+            }
+          }
         }
-        const float* self = s.self[m];
-        const float* other = s.other[m];
-        const float* fr = s.free[m];
+        const std::int32_t padded = round_up(count, kPartials);
+        std::fill(G.vk.begin() + count, G.vk.begin() + padded, 0);
+        std::fill(G.vq.begin() + count, G.vq.begin() + padded, 0);
+        std::fill(G.vd2.begin() + count, G.vd2.begin() + padded, kFar);
+        for (auto& v : G.vc) std::fill(v.begin() + count, v.begin() + padded, 0.0f);
+        G.count = count;
+        // other objects whose windows reach an inside voxel
+        G.reach.clear();
+        std::int32_t kept = 0;
+        if (any_inside) {
+          dilate(X.inside.data(), X.need.data(), X.tmp.data(), n, words, h);
+          // bounding box of `need` (voxel indices, inclusive)
+          int nlo[3] = {n, n, n}, nhi[3] = {-1, -1, -1};
+          for (int r = 0; r < n * n; ++r)
+            for (int i = 0; i < words; ++i) {
+              const std::uint32_t v = X.need[std::size_t(r) * words + i];
+              if (!v) continue;
+              const int c[3] = {r / n, r % n, 32 * i + __builtin_ctz(v)};
+              const int zh = 32 * i + 31 - __builtin_clz(v);
+              for (int a = 0; a < 2; ++a)
+                nlo[a] = std::min(nlo[a], c[a]), nhi[a] = std::max(nhi[a], c[a]);
+              nlo[2] = std::min(nlo[2], c[2]);
+              nhi[2] = std::max(nhi[2], zh);
+            }
+          for (int o = 0; o < N; ++o) {
+            if (o == m) continue;
+            const double c[3] = {pose[o].t[0], pose[o].t[1], pose[o].t[2]};
+            if (!sphere_reaches_grid(g, c, s.radius[o], h)) continue;
+            const std::int32_t ob = s.offsets[o], OP = s.offsets[o + 1] - ob;
+            const std::size_t ocap = std::size_t(kept) + OP + kSlack;
+            for (auto* v : {&G.lox, &G.loy, &G.loz}) ensure(*v, ocap);
+            ensure(G.oid, ocap);
+            ensure(G.oslot, ocap);
+            collision_detail::Frame fo = pose[o];
+            fo.g = g;
+            collision_detail::CullArgs ca;
+            ca.first_id = ob;
+            ca.slot = static_cast<std::int32_t>(G.reach.size()) + 1;
+            ca.need = X.need.data();
+            ca.words = words;
+            ca.h = h;
+            const std::int32_t kept_before = kept;
+            // Runs of blocks whose index-space box can hold a point whose clamped centre voxel
+            // lies in need's box (box from the block's model-frame box in double, widened by a
+            // bound on the float rounding of the points' own transform); the rest are skipped.
+            const double inv = 1.0 / double(g.pitch);
+            const double go[3] = {g.ox, g.oy, g.oz};
+            auto can_reach = [&](const float* box) {
+              for (int a = 0; a < 3; ++a) {
+                double wc = fo.t[a], we = 0, mag = std::fabs(double(fo.t[a]));
+                for (int j = 0; j < 3; ++j) {
+                  const double cj = 0.5 * (double(box[j]) + box[3 + j]);
+                  const double ej = 0.5 * (double(box[3 + j]) - box[j]);
+                  wc += double(fo.R[3 * a + j]) * cj;
+                  we += std::fabs(double(fo.R[3 * a + j])) * ej;
+                  mag += std::fabs(double(fo.R[3 * a + j])) * (std::fabs(cj) + ej);
+                }
+                const double lc = (wc - go[a]) * inv - 0.5, le = we * inv;
+                const double margin = 0.01 + (mag + std::fabs(go[a])) * 1e-6 * inv;
+                // clamped centre round(l) in [nlo, nhi] needs l + 0.5 >= nlo (when nlo > 0)
+                // and l + 0.5 < nhi + 1 (when nhi < n - 1)
+                if (nlo[a] > 0 && lc + le + margin + 0.5 < nlo[a]) return false;
+                if (nhi[a] < n - 1 && lc - le - margin + 0.5 >= nhi[a] + 1) return false;
+              }
+              return true;
+            };
+            auto cull_run = [&](std::int32_t rb, std::int32_t re) {
+              if (re <= rb) return;
+              ca.x = &s.px[rb];
+              ca.y = &s.py[rb];
+              ca.z = &s.pz[rb];
+              ca.count = re - rb;
+              ca.first_id = rb;
+              ca.lx = G.lox.data() + kept;
+              ca.ly = G.loy.data() + kept;
+              ca.lz = G.loz.data() + kept;
+              ca.id = G.oid.data() + kept;
+              ca.slot_out = G.oslot.data() + kept;
+              kept += HWY_DYNAMIC_DISPATCH(CullPoints)(fo, ca);
+            };
+            std::int32_t run_b = ob, run_e = ob;
+            for (std::int32_t bl = s.block_offsets[o]; bl < s.block_offsets[o + 1]; ++bl) {
+              const std::int32_t pb = ob + (bl - s.block_offsets[o]) * CollisionScene::kCullBlock;
+              const std::int32_t pe = std::min(pb + CollisionScene::kCullBlock, ob + OP);
+              if (can_reach(&s.block_box[6 * std::size_t(bl)])) {
+                if (run_e != pb) {
+                  cull_run(run_b, run_e);
+                  run_b = pb;
+                }
+                run_e = pe;
+              }
+            }
+            cull_run(run_b, run_e);
+            if (kept > kept_before) G.reach.push_back(o);
+          }
+          if (kept > 0) {
+            ensure(X.scatter_tmp, 7 * (std::size_t(kept) + kSlack));
+            scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
+                    X.centre_other.data(), words, X.scatter_tmp.data());
+          }
+        }
+        // per-voxel values (list padded to kPartials with zeros)
+        HWY_DYNAMIC_DISPATCH(VoxelPass1)
+        ({count,
+          padded,
+          mode.dense,
+          G.vk.data(),
+          G.vd2.data(),
+          reinterpret_cast<const std::uint32_t*>(X.key_other.data()),
+          w_in,
+          &s.w_surf[b],
+          s.self[m],
+          s.other[m],
+          s.free[m],
+          G.vq.data(),
+          G.vqo.data(),
+          G.occ.data(),
+          G.win.data(),
+          G.wsurf.data(),
+          G.noentry.data(),
+          G.selfv.data(),
+          G.nt.data(),
+          G.impen.data(),
+          G.tmpf[0].data(),
+          G.tmpf[1].data()});
+        double part[3][kPartials] = {};
+        HWY_DYNAMIC_DISPATCH(AccumulatePartials)
+        (G.tmpf[0].data(), G.noentry.data(), padded, part[0]);
+        HWY_DYNAMIC_DISPATCH(AccumulatePartials)(G.tmpf[0].data(), nullptr, padded, part[1]);
+        HWY_DYNAMIC_DISPATCH(AccumulatePartials)(G.tmpf[1].data(), G.selfv.data(), padded, part[2]);
         kernels::LossSums& S = G.sums;
         S = kernels::LossSums{};
+        S.pos_num = sum_partials(part[0]);
+        S.pos_den = sum_partials(part[1]);
+        S.neg_num = sum_partials(part[2]);
         S.neg_den = s.self_sum[m];
-        for (std::int32_t k : G.touched_self) {
-          const std::int32_t q = G.arg_self[k];
-          const float occ = kernels::occupancy_from_argmin(G.d2_self[k], q, mode);
-          const float inside = occ * s.w_in[q], surface = occ * s.w_surf[q];
-          const float nt = kernels::occupancy_from_argmin(G.d2_other[k], G.arg_other[k], mode);
-          float impen = other ? other[k] : 0.0f;
-          if (fr) impen = std::max(impen, fr[k]);
-          const float noentry = std::max(nt, impen);
-          S.pos_num += double(inside) * double(noentry);
-          S.pos_den += inside;
-          S.neg_num += double(surface) * double(self[k]);
+        // back to empty grids: the rows around the scattered points' centres
+        reset_rows(X.touch.data(), n, words, X.key_self.data());
+        if (kept > 0) {
+          dilate(X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
+          reset_rows(X.touch.data(), n, words, X.key_other.data());
         }
+        std::fill_n(X.centre_self.data(), nb, 0u);
+        std::fill_n(X.centre_other.data(), nb, 0u);
+        X.dirty = false;
       },
       1);
 
@@ -294,52 +954,56 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
   }
   if (sums)
     for (int m = 0; m < N; ++m) sums[m] = ws.grids[m].sums;
-  if (!want_grad) return loss;
+  if (!grad) return loss;
 
-  // 4. Backward per grid into its own accumulators.
+  // 4. Backward per grid into its own accumulators (slot 0: this object, then G.reach).
   parallel_for(
       N,
       [&](std::int64_t mi) {
         const int m = static_cast<int>(mi);
         CollisionWorkspace::Grid& G = ws.grids[m];
-        const VoxGrid& g = s.grids[m];
+        const std::int32_t b = s.offsets[m];
+        const std::int32_t count = G.count, padded = round_up(count, kPartials);
+        G.acc.assign((G.reach.size() + 1) * 12, 0.0);
         const kernels::LossCoefficients c = coef[m];
-        const float* self = s.self[m];
-        const float* other = s.other[m];
-        const float* fr = s.free[m];
-        for (std::int32_t k : G.touched_self) {
-          const std::int32_t q = G.arg_self[k];
-          const float occ = kernels::occupancy_from_argmin(G.d2_self[k], q, mode);
-          const std::int32_t qo = G.arg_other[k];
-          const float nt = kernels::occupancy_from_argmin(G.d2_other[k], qo, mode);
-          float impen = other ? other[k] : 0.0f;
-          if (fr) impen = std::max(impen, fr[k]);
-          const float noentry = std::max(nt, impen);
-          const double up_self =
-              s.w_in[q] * (c.a * noentry + c.b) + s.w_surf[q] * c.c * double(self[k]);
-          float l[3], gp[3] = {0, 0, 0};
-          const float* p = &ws.world[3 * q];
-          kernels::continuous_index(g, p[0], p[1], p[2], l);
-          kernels::occupancy_point_gradient(g, mode, l, k, float(up_self), gp);
-          add_point_gradient(&G.acc[12 * m], &s.points[3 * q], gp);
-          if (qo != kNoPoint && nt > impen) {
-            const double up_nt = c.a * double(occ) * s.w_in[q];
-            if (up_nt == 0) continue;
-            float lo[3], go[3] = {0, 0, 0};
-            const float* po = &ws.world[3 * qo];
-            kernels::continuous_index(g, po[0], po[1], po[2], lo);
-            kernels::occupancy_point_gradient(g, mode, lo, k, float(up_nt), go);
-            add_point_gradient(&G.acc[12 * s.point_object[qo]], &s.points[3 * qo], go);
-          }
+        std::vector<float>* t = G.tmpf;
+        const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)(
+            {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
+             float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
+             G.win.data(),   G.wsurf.data(), G.noentry.data(), G.selfv.data(),   G.nt.data(),
+             G.impen.data(), G.vc[0].data(), G.vc[1].data(),   G.vc[2].data(),   G.lsx.data(),
+             G.lsy.data(),   G.lsz.data(),   &s.px[b],         &s.py[b],         &s.pz[b],
+             G.lox.data(),   G.loy.data(),   G.loz.data(),     t[0].data(),      t[1].data(),
+             t[2].data(),    t[3].data(),    t[4].data(),      t[5].data(),      t[6].data(),
+             t[7].data(),    t[8].data(),    G.tmpi.data()});
+        // this object's points: 16 partial sums per accumulator, then summed in order
+        double part[12][kPartials] = {};
+        for (int i = 0; i < 3; ++i) {
+          HWY_DYNAMIC_DISPATCH(AccumulatePartials)(t[i].data(), nullptr, padded, part[i]);
+          for (int j = 0; j < 3; ++j)
+            HWY_DYNAMIC_DISPATCH(AccumulatePartials)
+            (t[i].data(), t[3 + j].data(), padded, part[3 + 3 * i + j]);
+        }
+        for (int i = 0; i < 12; ++i) G.acc[i] = sum_partials(part[i]);
+        // the other objects' points, in voxel order
+        for (std::int32_t e = 0; e < no; ++e) {
+          const std::int32_t qo = G.tmpi[e];
+          const float gp[3] = {t[6][e], t[7][e], t[8][e]};
+          add_point_gradient(&G.acc[12 * G.oslot[qo]], &s.points[3 * std::size_t(G.oid[qo])], gp);
         }
       },
       1);
 
   // 5. Sum accumulators over grids (grid order), chain to quaternion and translation.
+  std::vector<double> total(12 * std::size_t(N), 0.0);
+  for (int m = 0; m < N; ++m) {
+    const CollisionWorkspace::Grid& G = ws.grids[m];
+    for (int i = 0; i < 12; ++i) total[12 * m + i] += G.acc[i];
+    for (std::size_t r = 0; r < G.reach.size(); ++r)
+      for (int i = 0; i < 12; ++i) total[12 * G.reach[r] + i] += G.acc[12 * (r + 1) + i];
+  }
   for (int n = 0; n < N; ++n) {
-    double acc[12] = {0};
-    for (int m = 0; m < N; ++m)
-      for (int i = 0; i < 12; ++i) acc[i] += ws.grids[m].acc[12 * n + i];
+    const double* acc = &total[12 * n];
     const double q[4] = {poses[7 * n], poses[7 * n + 1], poses[7 * n + 2], poses[7 * n + 3]};
     double gq[4] = {0, 0, 0, 0};
     kernels::quaternion_gradient(q, acc + 3, gq);
@@ -402,3 +1066,4 @@ void voxelize_backward(const float* points, std::int64_t ps, std::int64_t n, con
 
 }  // namespace cpu
 }  // namespace pilekit
+#endif  // HWY_ONCE

@@ -1,7 +1,9 @@
 #pragma once
 // CPU backend of the differentiable voxelization and the collision loss.
 
+#include <atomic>
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "kernels/collision_loss.hpp"
@@ -15,6 +17,7 @@ struct CollisionScene {
   kernels::VoxelizeMode mode;
   bool batch_sum = false;
   std::vector<float> points;          // model frame, xyz of all objects, object after object
+  std::vector<float> px, py, pz;      // the same points as separate coordinate arrays (SIMD)
   std::vector<std::int32_t> offsets;  // N + 1
   std::vector<std::int32_t> point_object;
   std::vector<float> w_in, w_surf;      // per point
@@ -22,23 +25,62 @@ struct CollisionScene {
   std::vector<kernels::VoxGrid> grids;  // per object
   std::vector<const float*> self, other, free;  // contiguous n^3 host grids; other/free nullable
   std::vector<double> self_sum;                 // sum(self) per object (den-)
+  // culling blocks: runs of kCullBlock consecutive points of one object, with their model-frame
+  // bounding box (lo xyz, hi xyz); object n's blocks are [block_offsets[n], block_offsets[n+1])
+  static constexpr int kCullBlock = 64;
+  std::vector<std::int32_t> block_offsets;
+  std::vector<float> block_box;
 };
 
+/// Fills the culling blocks of a scene whose points and offsets are set.
+void finish_scene(CollisionScene& s);
+
 /// Scratch memory reused across evaluations (refinement iterations). Not thread-safe.
+/// Per target grid: the continuous indices of the points scattered, the list of touched voxels
+/// with the values the backward pass needs, and the grid's own gradient accumulators. The dense
+/// per-voxel arrays (two arg-min grids and bit masks) are only needed while one grid is
+/// voxelized, so they live in a few scratch sets shared by the grid tasks (one per concurrent
+/// task), which keeps them in cache across grids and calls.
 class CollisionWorkspace {
  public:
   void prepare(const CollisionScene& s);
-  std::vector<float> world;  // transformed points, xyz
+  /// Dense per-voxel arrays of one grid task, kept "empty" between uses (only the rows touched
+  /// are reset).
+  struct Scratch {
+    std::atomic<bool> busy{false};
+    int n = 0;           // grid size the arrays are laid out for
+    bool dirty = false;  // a use stopped half-way: reinitialise
+    // n^3 (+ slack) arg-min keys: squared distance (voxels^2) bits << 32 | local point index
+    std::vector<std::uint64_t> key_self, key_other;
+    // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
+    int words = 0;
+    std::vector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
+    std::vector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
+  };
+  /// A free scratch set laid out for grid size n (never blocks: there are as many sets as grids).
+  Scratch& acquire(int n);
+  void release(Scratch& s) { s.busy.store(false, std::memory_order_release); }
+
   struct Grid {
-    std::vector<float> d2_self, d2_other;
-    std::vector<std::int32_t> arg_self, arg_other;
-    std::vector<std::int32_t> touched_self, touched_other;
-    std::vector<std::uint8_t> mask_tmp, mask_need;  // see mark_needed()
-    int mask_lo[3] = {0, 0, 0}, mask_hi[3] = {-1, -1, -1};
-    std::vector<double> acc;  // N x 12: dL/dt (3), dL/dR (9, row-major) per object
+    std::vector<float> lsx, lsy, lsz;  // this object's points in grid index space
+    std::vector<float> lox, loy, loz;  // other objects' points that can matter
+    std::vector<std::int32_t> oid;     // their global point index
+    std::vector<std::int32_t> oslot;   // their accumulator slot (index into reach + 1)
+    std::vector<std::int32_t> reach;   // other objects whose points were scattered
+    // touched voxels (arg-min point of this object), in increasing voxel order, and per-voxel
+    // values
+    std::int32_t count = 0;
+    std::vector<std::int32_t> vk, vq, vqo;
+    std::vector<float> vd2;    // squared distance of the arg-min point
+    std::vector<float> vc[3];  // voxel coordinates
+    std::vector<float> occ, win, wsurf, noentry, selfv, nt, impen;
+    std::vector<float> tmpf[9];  // scratch of the SIMD passes
+    std::vector<std::int32_t> tmpi;
+    std::vector<double> acc;  // (1 + reach) x 12: dL/dt (3), dL/dR (9, row-major); slot 0 = self
     kernels::LossSums sums;
   };
   std::vector<Grid> grids;
+  std::vector<std::unique_ptr<Scratch>> scratch;
 };
 
 /// Loss at `poses` (N x 7: qx qy qz qw tx ty tz). When `grad` is not null, writes dL/dpose
