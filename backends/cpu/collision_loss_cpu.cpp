@@ -389,6 +389,30 @@ void AccumulatePartials(const float* HWY_RESTRICT a, const float* HWY_RESTRICT b
   }
 }
 
+// The 12 pose accumulators of one object's points: part[i] (t) += g_i, part[3 + 3i + j] (R) +=
+// g_i * m_j, each as kPartials partial sums (count a multiple of kPartials).
+void Accumulate12(const float* const* HWY_RESTRICT g, const float* const* HWY_RESTRICT m,
+                  std::int32_t count, double (*HWY_RESTRICT part)[kPartials]) {
+  const hn::ScalableTag<double> dd;
+  const hn::Rebind<float, decltype(dd)> df;
+  const int L = static_cast<int>(hn::Lanes(dd));
+  for (int j = 0; j < kPartials; j += L) {
+    hn::Vec<decltype(dd)> acc[12];
+    for (int a = 0; a < 12; ++a) acc[a] = hn::LoadU(dd, part[a] + j);
+    for (std::int32_t i = 0; i < count; i += kPartials) {
+      hn::Vec<decltype(dd)> vm[3];
+      for (int b = 0; b < 3; ++b) vm[b] = hn::PromoteTo(dd, hn::LoadU(df, m[b] + i + j));
+      for (int a = 0; a < 3; ++a) {
+        const auto vg = hn::PromoteTo(dd, hn::LoadU(df, g[a] + i + j));
+        acc[a] = hn::Add(acc[a], vg);
+        for (int b = 0; b < 3; ++b)
+          acc[3 + 3 * a + b] = hn::Add(acc[3 + 3 * a + b], hn::Mul(vg, vm[b]));
+      }
+    }
+    for (int a = 0; a < 12; ++a) hn::StoreU(acc[a], dd, part[a] + j);
+  }
+}
+
 // Pass 1 over the touched voxels (count padded to kPartials; padding lanes produce zeros):
 // gathers the arg-min results and the fused grids, writes the per-voxel values the sums and the
 // backward need.
@@ -515,6 +539,7 @@ HWY_EXPORT(CullPoints);
 HWY_EXPORT(ScatterWindowed);
 HWY_EXPORT(ScatterDense);
 HWY_EXPORT(AccumulatePartials);
+HWY_EXPORT(Accumulate12);
 HWY_EXPORT(VoxelPass1);
 HWY_EXPORT(VoxelPass2);
 
@@ -625,6 +650,48 @@ double sum_partials(const double* part) {
 }
 
 }  // namespace
+
+// Backward of grid m into its own accumulators (slot 0: object m, then G.reach), from the
+// per-voxel values of pass 1 and the loss coefficients of grid m.
+static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, int m,
+                          const kernels::LossCoefficients& c) {
+  const std::int32_t b = s.offsets[m];
+  const std::int32_t count = G.count, padded = round_up(count, kPartials);
+  G.acc.assign((G.reach.size() + 1) * 12, 0.0);
+  std::vector<float>* t = G.tmpf;
+  const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)(
+      {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
+       float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
+       G.win.data(),   G.wsurf.data(), G.noentry.data(), G.selfv.data(),   G.nt.data(),
+       G.impen.data(), G.vc[0].data(), G.vc[1].data(),   G.vc[2].data(),   G.lsx.data(),
+       G.lsy.data(),   G.lsz.data(),   &s.px[b],         &s.py[b],         &s.pz[b],
+       G.lox.data(),   G.loy.data(),   G.loz.data(),     t[0].data(),      t[1].data(),
+       t[2].data(),    t[3].data(),    t[4].data(),      t[5].data(),      t[6].data(),
+       t[7].data(),    t[8].data(),    G.tmpi.data()});
+  // this object's points: 16 partial sums per accumulator, then summed in order
+  double part[12][kPartials] = {};
+  const float* gv[3] = {t[0].data(), t[1].data(), t[2].data()};
+  const float* mv[3] = {t[3].data(), t[4].data(), t[5].data()};
+  HWY_DYNAMIC_DISPATCH(Accumulate12)(gv, mv, padded, part);
+  for (int i = 0; i < 12; ++i) G.acc[i] = sum_partials(part[i]);
+  // the other objects' points, in voxel order
+  for (std::int32_t e = 0; e < no; ++e) {
+    const std::int32_t qo = G.tmpi[e];
+    const float gp[3] = {t[6][e], t[7][e], t[8][e]};
+    add_point_gradient(&G.acc[12 * G.oslot[qo]], &s.points[3 * std::size_t(G.oid[qo])], gp);
+  }
+}
+
+// Coefficients of object m's terms for the per-object mean (batch sums: see collision_loss).
+static kernels::LossCoefficients mean_coefficients(const kernels::LossSums& S, int N) {
+  kernels::LossCoefficients c;
+  if (S.pos_den > 0) {
+    c.a = 1.0 / (S.pos_den * N);
+    c.b = -S.pos_num / (S.pos_den * S.pos_den * N);
+  }
+  if (S.neg_den > 0) c.c = -1.0 / (S.neg_den * N);
+  return c;
+}
 
 void finish_scene(CollisionScene& s) {
   const int B = CollisionScene::kCullBlock;
@@ -903,8 +970,9 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         S.pos_den = sum_partials(part[1]);
         S.neg_num = sum_partials(part[2]);
         S.neg_den = s.self_sum[m];
+        if (grad && !s.batch_sum) backward_grid(s, G, m, mean_coefficients(S, N));
         // back to empty grids: the rows around the scattered points' centres
-        reset_rows(X.touch.data(), n, words, X.key_self.data());
+        for (std::int32_t i = 0; i < count; ++i) X.key_self[G.vk[i]] = collision_detail::kEmptyKey;
         if (kept > 0) {
           dilate(X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
           reset_rows(X.touch.data(), n, words, X.key_other.data());
@@ -940,59 +1008,20 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
   } else {
     for (int m = 0; m < N; ++m) {
       const kernels::LossSums& S = ws.grids[m].sums;
-      kernels::LossCoefficients& c = coef[m];
-      if (S.pos_den > 0) {
-        loss += S.pos_num / S.pos_den / N;
-        c.a = 1.0 / (S.pos_den * N);
-        c.b = -S.pos_num / (S.pos_den * S.pos_den * N);
-      }
-      if (S.neg_den > 0) {
-        loss -= S.neg_num / S.neg_den / N;
-        c.c = -1.0 / (S.neg_den * N);
-      }
+      if (S.pos_den > 0) loss += S.pos_num / S.pos_den / N;
+      if (S.neg_den > 0) loss -= S.neg_num / S.neg_den / N;
+      coef[m] = mean_coefficients(S, N);
     }
   }
   if (sums)
     for (int m = 0; m < N; ++m) sums[m] = ws.grids[m].sums;
   if (!grad) return loss;
 
-  // 4. Backward per grid into its own accumulators (slot 0: this object, then G.reach).
-  parallel_for(
-      N,
-      [&](std::int64_t mi) {
-        const int m = static_cast<int>(mi);
-        CollisionWorkspace::Grid& G = ws.grids[m];
-        const std::int32_t b = s.offsets[m];
-        const std::int32_t count = G.count, padded = round_up(count, kPartials);
-        G.acc.assign((G.reach.size() + 1) * 12, 0.0);
-        const kernels::LossCoefficients c = coef[m];
-        std::vector<float>* t = G.tmpf;
-        const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)(
-            {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
-             float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
-             G.win.data(),   G.wsurf.data(), G.noentry.data(), G.selfv.data(),   G.nt.data(),
-             G.impen.data(), G.vc[0].data(), G.vc[1].data(),   G.vc[2].data(),   G.lsx.data(),
-             G.lsy.data(),   G.lsz.data(),   &s.px[b],         &s.py[b],         &s.pz[b],
-             G.lox.data(),   G.loy.data(),   G.loz.data(),     t[0].data(),      t[1].data(),
-             t[2].data(),    t[3].data(),    t[4].data(),      t[5].data(),      t[6].data(),
-             t[7].data(),    t[8].data(),    G.tmpi.data()});
-        // this object's points: 16 partial sums per accumulator, then summed in order
-        double part[12][kPartials] = {};
-        for (int i = 0; i < 3; ++i) {
-          HWY_DYNAMIC_DISPATCH(AccumulatePartials)(t[i].data(), nullptr, padded, part[i]);
-          for (int j = 0; j < 3; ++j)
-            HWY_DYNAMIC_DISPATCH(AccumulatePartials)
-            (t[i].data(), t[3 + j].data(), padded, part[3 + 3 * i + j]);
-        }
-        for (int i = 0; i < 12; ++i) G.acc[i] = sum_partials(part[i]);
-        // the other objects' points, in voxel order
-        for (std::int32_t e = 0; e < no; ++e) {
-          const std::int32_t qo = G.tmpi[e];
-          const float gp[3] = {t[6][e], t[7][e], t[8][e]};
-          add_point_gradient(&G.acc[12 * G.oslot[qo]], &s.points[3 * std::size_t(G.oid[qo])], gp);
-        }
-      },
-      1);
+  // 4. Backward per grid into its own accumulators (done in step 2 for the per-object mean,
+  // whose coefficients depend on the grid's own sums only).
+  if (s.batch_sum)
+    parallel_for(
+        N, [&](std::int64_t m) { backward_grid(s, ws.grids[m], static_cast<int>(m), coef[m]); }, 1);
 
   // 5. Sum accumulators over grids (grid order), chain to quaternion and translation.
   std::vector<double> total(12 * std::size_t(N), 0.0);
