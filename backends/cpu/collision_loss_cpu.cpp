@@ -809,25 +809,38 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           float* vd2 = G.vd2.data();
           float *cx = G.vc[0].data(), *cy = G.vc[1].data(), *cz = G.vc[2].data();
           const std::uint64_t* key = X.key_self.data();
+          const float* fused[3] = {s.self[m], s.other[m], s.free[m]};
           for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+            const float fr0 = float(r / n), fr1 = float(r % n);
             for (int i = 0; i < words; ++i) {
               std::uint32_t bits = X.touch[r * words + i];
+              if (!bits) continue;
+              // pass 1 reads these voxels of the fused grids: fetch them while the other
+              // objects are culled and scattered
+              for (const float* f : fused)
+                if (f) {
+                  const float* row = f + r * n + 32 * i;
+                  __builtin_prefetch(row);
+                  __builtin_prefetch(row + 16);
+                }
               std::uint32_t in = 0;
               while (bits) {
+                // written unconditionally, kept (count advanced) only for touched voxels
                 const int z = 32 * i + __builtin_ctz(bits);
                 bits &= bits - 1;
                 const std::int32_t k = static_cast<std::int32_t>(r * n + z);
                 const std::uint64_t v = key[k];
-                if (v == collision_detail::kEmptyKey) continue;
-                vk[count] = k;
-                vq[count] = static_cast<std::int32_t>(static_cast<std::uint32_t>(v));
+                const bool touched = v != collision_detail::kEmptyKey;
+                const std::uint32_t q = static_cast<std::uint32_t>(v);
                 const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
+                vk[count] = k;
+                vq[count] = static_cast<std::int32_t>(q);
                 std::memcpy(&vd2[count], &dbits, sizeof(float));
-                cx[count] = float(r / n);
-                cy[count] = float(r % n);
+                cx[count] = fr0;
+                cy[count] = fr1;
                 cz[count] = float(z);
-                ++count;
-                if (w_in[static_cast<std::uint32_t>(v)] > 0) in |= 1u << (z & 31);
+                in |= std::uint32_t(touched && w_in[q] > 0) << (z & 31);
+                count += touched;
               }
               X.inside[r * words + i] = in;
               any_inside |= in != 0;
