@@ -275,42 +275,49 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
                  du, bit + i);
     }
   }
-  // 2. The scatter.
-  constexpr int kRow = H == 1 ? 4 : 8;  // lanes covering one window row of 2H + 1 voxels
+  // 2. The scatter, in point order (the key minimum does not depend on the order).
+#if HWY_TARGET != HWY_SCALAR            // (no 64-bit keys as 32-bit lane pairs there: scalar path)
+  constexpr int kRow = H == 1 ? 4 : 8;  // keys covering one window row of 2H + 1 voxels
   const hn::CappedTag<std::uint64_t, kRow> d64;
-  const hn::Rebind<float, decltype(d64)> d;
-  const hn::Rebind<std::uint32_t, decltype(d64)> du;
+  // the same vector as (index, distance) 32-bit lane pairs: little-endian, the low word of key
+  // t is lane 2t, the high word lane 2t + 1
+  const hn::Repartition<float, decltype(d64)> d;
+  const hn::RebindToUnsigned<decltype(d)> du;
   constexpr int kL = static_cast<int>(hn::MaxLanes(d64));
   constexpr int kChunks = kRow / kL > 0 ? kRow / kL : 1;
   const int L = static_cast<int>(hn::Lanes(d64));
   const auto inf = hn::Set(d, std::numeric_limits<float>::infinity());
-  // lane j of chunk c covers voxel c2 - H + c * L + j: dz = (l - c2) + (H - c * L - j)
+  const auto lane = hn::ShiftRight<1>(hn::Iota(du, 0u));  // key index t of each 32-bit lane
+  const auto high =
+      hn::RebindMask(d, hn::Ne(hn::And(hn::Iota(du, 0u), hn::Set(du, 1u)), hn::Zero(du)));
+  // key t of chunk c covers voxel c2 - H + c * L + t: dz = (l - c2) + (H - c * L - t)
   hn::Vec<decltype(d)> zoff[kChunks];
   hn::Mask<decltype(d)> zin[kChunks];
   for (int j = 0; j < kChunks; ++j) {
-    zoff[j] = hn::Sub(hn::Set(d, float(H - j * L)), hn::Iota(d, 0.0f));
-    zin[j] = hn::Lt(hn::Iota(d, float(j * L)), hn::Set(d, float(2 * H + 1)));
+    const auto t = hn::ConvertTo(d, hn::BitCast(hn::RebindToSigned<decltype(d)>(), lane));
+    zoff[j] = hn::Sub(hn::Set(d, float(H - j * L)), t);
+    zin[j] = hn::Lt(hn::Add(t, hn::Set(d, float(j * L))), hn::Set(d, float(2 * H + 1)));
   }
-  constexpr int kStreams = 4;
-  const std::int32_t run = (count + kStreams - 1) / kStreams;
-  for (std::int32_t i = 0; i < run; ++i) {
-    for (int st = 0; st < kStreams; ++st) {
-      const std::int32_t q = st * run + i;
-      if (q >= count) break;
+#endif
+  for (std::int32_t q = 0; q < count; ++q) {
+    {
       const std::int32_t kd = kind[q];
       if (kd == 0) continue;
       centre[word[q]] |= bit[q];
+#if HWY_TARGET != HWY_SCALAR
       if (kd == 1) {
-        // whole window inside the grid: one vector key-min per row (lanes past the window's
-        // 2H + 1 get +inf and never win; the arrays have slack past the last voxel).
-        // l - (c + o) = (l - c) - o, rounded once either way, as kernels:: computes it.
+        // whole window inside the grid: one vector key-min per row. Per key: low word q, high
+        // word dz^2, to which each row adds dx^2 + dy^2 (keys past the window's 2H + 1 get
+        // +inf and never win; the arrays have slack past the last voxel). The low words never
+        // go through arithmetic. l - (c + o) = (l - c) - o, rounded once either way, as
+        // kernels:: computes it.
+        const auto vq = hn::BitCast(d, hn::Set(du, static_cast<std::uint32_t>(q)));
         hn::Vec<decltype(d)> dz2[kChunks];
         const auto fz = hn::Set(d, frac[2][q]);
         for (int j = 0; j < kChunks; ++j) {
           const auto dz = hn::Add(fz, zoff[j]);
-          dz2[j] = hn::IfThenElse(zin[j], hn::Mul(dz, dz), inf);
+          dz2[j] = hn::IfThenElse(high, hn::IfThenElse(zin[j], hn::Mul(dz, dz), inf), vq);
         }
-        const auto vq = hn::Set(d64, static_cast<std::uint64_t>(static_cast<std::uint32_t>(q)));
         float dx2[2 * H + 1], dy2[2 * H + 1];
         const float fx = frac[0][q], fy = frac[1][q];
         for (int a = 0; a <= 2 * H; ++a) {
@@ -324,14 +331,14 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
             const auto vxy = hn::Set(d, dx2[a] + dy2[b]);
             std::uint64_t* p = p0 + (a * n + b) * n;
             for (int j = 0; j < kChunks; ++j) {
-              const auto dd = hn::BitCast(du, hn::Add(vxy, dz2[j]));
-              const auto k = hn::Or(hn::ShiftLeft<32>(hn::PromoteTo(d64, dd)), vq);
+              const auto k = hn::BitCast(d64, hn::IfThenElse(high, hn::Add(vxy, dz2[j]), dz2[j]));
               hn::StoreU(hn::Min(k, hn::LoadU(d64, p + j * L)), d64, p + j * L);
             }
           }
         }
         continue;
       }
+#endif
       const float l[3] = {lx[q], ly[q], lz[q]};
       kernels::for_each_window_voxel(g, mode, l, [&](int k, float dd) {
         const std::uint64_t v = kernels::pack_argmin_key(dd, q);
