@@ -656,6 +656,61 @@ double sum_partials(const double* part) {
   return s;
 }
 
+// The touched voxels of the self keys (those in `touch` that hold a point), in increasing voxel
+// order, into G's list (voxel, point, squared distance, coordinates); marks in X.inside those
+// whose point has inside weight. Returns their number.
+std::int32_t list_touched(CollisionWorkspace::Scratch& X, int n, const float* w_in,
+                          const float* const fused[3], CollisionWorkspace::Grid& G,
+                          bool* any_inside) {
+  const int words = X.words;
+  std::int32_t* vk = G.vk.data();
+  std::int32_t* vq = G.vq.data();
+  float* vd2 = G.vd2.data();
+  float *cx = G.vc[0].data(), *cy = G.vc[1].data(), *cz = G.vc[2].data();
+  const std::uint64_t* key = X.key_self.data();
+  std::int32_t count = 0;
+  bool any = false;
+  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+    for (int i = 0; i < words; ++i) {
+      std::uint32_t bits = X.touch[r * words + i];
+      X.inside[r * words + i] = 0;
+      if (!bits) continue;
+      // pass 1 reads these voxels of the fused grids: fetch them while the other objects are
+      // culled and scattered
+      for (int f = 0; f < 3; ++f)
+        if (fused[f]) {
+          const float* row = fused[f] + r * n + 32 * i;
+          __builtin_prefetch(row);
+          __builtin_prefetch(row + 16);
+        }
+      const float fr0 = float(r / n), fr1 = float(r % n);
+      std::uint32_t in = 0;
+      while (bits) {
+        // written unconditionally, kept (count advanced) only for touched voxels
+        const int z = 32 * i + __builtin_ctz(bits);
+        bits &= bits - 1;
+        const std::int32_t k = static_cast<std::int32_t>(r * n + z);
+        const std::uint64_t v = key[k];
+        const bool touched = v != collision_detail::kEmptyKey;
+        const std::uint32_t q = static_cast<std::uint32_t>(v);
+        const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
+        vk[count] = k;
+        vq[count] = static_cast<std::int32_t>(q);
+        std::memcpy(&vd2[count], &dbits, sizeof(float));
+        cx[count] = fr0;
+        cy[count] = fr1;
+        cz[count] = float(z);
+        in |= std::uint32_t(touched && w_in[q] > 0) << (z & 31);
+        count += touched;
+      }
+      X.inside[r * words + i] = in;
+      any |= in != 0;
+    }
+  }
+  *any_inside = any;
+  return count;
+}
+
 }  // namespace
 
 // Backward of grid m into its own accumulators (slot 0: object m, then G.reach), from the
@@ -797,8 +852,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         // touched voxels: in the centres dilated by h, with an arg-min point; those whose point
         // has inside weight are marked in `inside`
         dilate(X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
-        std::size_t bound = 0;
-        for (std::size_t i = 0; i < nb; ++i) bound += __builtin_popcount(X.touch[i]);
+        std::size_t bound = 0;  // >= touched voxels: 32 per non-empty mask word
+        for (std::size_t i = 0; i < nb; ++i) bound += X.touch[i] ? 32 : 0;
         const std::size_t cap = round_up(static_cast<std::int32_t>(bound), kPartials) + kSlack;
         for (auto* v : {&G.vk, &G.vq, &G.vqo, &G.tmpi}) ensure(*v, cap);
         ensure(G.vd2, cap);
@@ -806,54 +861,10 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.nt, &G.impen})
           ensure(*v, cap);
         for (auto& v : G.tmpf) ensure(v, cap);
-        std::fill_n(X.inside.data(), nb, 0u);
         const float* w_in = &s.w_in[b];
-        std::int32_t count = 0;
         bool any_inside = false;
-        {
-          std::int32_t* vk = G.vk.data();
-          std::int32_t* vq = G.vq.data();
-          float* vd2 = G.vd2.data();
-          float *cx = G.vc[0].data(), *cy = G.vc[1].data(), *cz = G.vc[2].data();
-          const std::uint64_t* key = X.key_self.data();
-          const float* fused[3] = {s.self[m], s.other[m], s.free[m]};
-          for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
-            const float fr0 = float(r / n), fr1 = float(r % n);
-            for (int i = 0; i < words; ++i) {
-              std::uint32_t bits = X.touch[r * words + i];
-              if (!bits) continue;
-              // pass 1 reads these voxels of the fused grids: fetch them while the other
-              // objects are culled and scattered
-              for (const float* f : fused)
-                if (f) {
-                  const float* row = f + r * n + 32 * i;
-                  __builtin_prefetch(row);
-                  __builtin_prefetch(row + 16);
-                }
-              std::uint32_t in = 0;
-              while (bits) {
-                // written unconditionally, kept (count advanced) only for touched voxels
-                const int z = 32 * i + __builtin_ctz(bits);
-                bits &= bits - 1;
-                const std::int32_t k = static_cast<std::int32_t>(r * n + z);
-                const std::uint64_t v = key[k];
-                const bool touched = v != collision_detail::kEmptyKey;
-                const std::uint32_t q = static_cast<std::uint32_t>(v);
-                const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
-                vk[count] = k;
-                vq[count] = static_cast<std::int32_t>(q);
-                std::memcpy(&vd2[count], &dbits, sizeof(float));
-                cx[count] = fr0;
-                cy[count] = fr1;
-                cz[count] = float(z);
-                in |= std::uint32_t(touched && w_in[q] > 0) << (z & 31);
-                count += touched;
-              }
-              X.inside[r * words + i] = in;
-              any_inside |= in != 0;
-            }
-          }
-        }
+        const float* fused[3] = {s.self[m], s.other[m], s.free[m]};
+        const std::int32_t count = list_touched(X, n, w_in, fused, G, &any_inside);
         const std::int32_t padded = round_up(count, kPartials);
         std::fill(G.vk.begin() + count, G.vk.begin() + padded, 0);
         std::fill(G.vq.begin() + count, G.vq.begin() + padded, 0);
