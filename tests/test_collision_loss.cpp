@@ -147,6 +147,21 @@ TEST(CollisionLoss, MatchesNaiveReVoxelization) {
       }
 }
 
+TEST(CollisionLoss, MatchesNaiveReVoxelizationOnGridsWiderThan32) {
+  // The CPU backend keeps one bit per voxel in 32-bit words along z: sizes 33 and 40 need two
+  // words per row (dilation carries across words), 5 a partial word.
+  for (int G : {5, 33, 40})
+    for (VoxelizeVariant v : kVariants) {
+      // (with 300 points per object, dropping the carry across words changes the loss by 2e-4)
+      const reference::Scene s = reference::random_scene(3, 300, G, 3);
+      const CollisionLossOptions o = opts(v, LossNormalization::kPerObjectMean);
+      const CollisionLossResult r = collision_loss(s.objects(), s.fused(), o);
+      const double ref = reference::naive_collision_loss(s, reference::scene_poses(s), o);
+      EXPECT_NEAR(r.loss, ref, 1e-5) << "G " << G << " variant " << int(v);
+      EXPECT_GT(r.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
+    }
+}
+
 TEST(CollisionLoss, GradientMatchesFiniteDifferences) {
   for (VoxelizeVariant v : kVariants)
     for (LossNormalization nm : kNorms) {
