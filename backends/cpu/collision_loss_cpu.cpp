@@ -7,15 +7,19 @@
 // bit-identical for any number of threads and no float atomics are needed.
 //
 // Work per grid is proportional to the points that reach it, not to the grid's volume:
-// - the arg-min grids stay "empty" between evaluations; only the rows a point touched are
-//   reset, found from one bit per voxel (centre voxels of the scattered points, dilated by the
-//   window's half width);
+// - the arg-min grids stay "empty" between evaluations; only the voxels and rows a point touched
+//   are reset, found from one bit per voxel (centre voxels of the scattered points, dilated by
+//   the window's half width);
 // - points are transformed straight into the grid's index space with Highway vectors, and the
 //   other objects' points are culled there against a bit mask of the voxels whose window reaches
 //   a voxel with inside weight (the only voxels whose no-entry value enters the loss);
-// - each point's scatter is 3 x 3 rows of 3 voxels (5 x 5 of 5 for the dense variant), one short
-//   vector compare-and-blend per row (points are visited in increasing index order, so strict <
-//   keeps the smallest index among equal distances, the documented tie-break);
+// - the arg-min grids hold packed keys (squared distance bits << 32 | point index, as
+//   kernels::pack_argmin_key), so the minimum key is the nearest point and, among equal
+//   distances, the smallest index (the documented tie-break) in any update order; each point's
+//   scatter is 3 x 3 rows of 3 voxels (5 x 5 of 5 for the dense variant), one short vector min
+//   per row;
+// - the dense arrays live in per-task scratch sets (one per concurrent grid task), which stay in
+//   cache across grids and calls;
 // - the loss sums and the backward run as vectors over the list of touched voxels, with float
 //   math per voxel and double accumulators kept as 16 fixed partial sums (the same summation
 //   order on every SIMD target, and independent of the thread count).
@@ -209,10 +213,8 @@ std::int32_t CullPoints(const Frame& f, const CullArgs& c) {
 // (squared distance bits << 32 | index, kernels::pack_argmin_key): the smallest key is the
 // smallest distance and, among equal distances, the smallest index, whatever the order of the
 // updates. Empty voxels hold kEmptyKey (distance 4 = the truncation, index 0), which every point
-// closer than the truncation beats and no other point does. Points are visited in kStreams
-// interleaved runs so that consecutive updates rarely touch the same voxels (a load that
-// partly overlaps a recent store waits for it). Sets the (clamped) centre voxel's bit in
-// `centre` for every point that reaches the grid; every voxel a point can update lies within h
+// closer than the truncation beats and no other point does. Sets the (clamped) centre voxel's bit
+// in `centre` for every point that reaches the grid; every voxel a point can update lies within h
 // of that voxel.
 template <int H>
 void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
