@@ -300,6 +300,10 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
     zoff[j] = hn::Sub(hn::Set(d, float(H - j * L)), t);
     zin[j] = hn::Lt(hn::Add(t, hn::Set(d, float(j * L))), hn::Set(d, float(2 * H + 1)));
   }
+  // offsets of the window's rows from its first voxel
+  std::ptrdiff_t row_off[(2 * H + 1) * (2 * H + 1)];
+  for (int a = 0; a <= 2 * H; ++a)
+    for (int b = 0; b <= 2 * H; ++b) row_off[a * (2 * H + 1) + b] = std::ptrdiff_t(a * n + b) * n;
 #endif
   for (std::int32_t q = 0; q < count; ++q) {
     {
@@ -331,7 +335,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
         for (int a = 0; a <= 2 * H; ++a) {
           for (int b = 0; b <= 2 * H; ++b) {
             const auto vxy = hn::Set(d, dx2[a] + dy2[b]);
-            std::uint64_t* p = p0 + (a * n + b) * n;
+            std::uint64_t* p = p0 + row_off[a * (2 * H + 1) + b];
             for (int j = 0; j < kChunks; ++j) {
               const auto k = hn::BitCast(d64, hn::IfThenElse(high, hn::Add(vxy, dz2[j]), dz2[j]));
               hn::StoreU(hn::Min(k, hn::LoadU(d64, p + j * L)), d64, p + j * L);
