@@ -344,6 +344,24 @@ TEST(CollisionLossBadInput, RejectsAndModifiesNothing) {
   EXPECT_EQ(s.other, orig.other);
 }
 
+TEST(CollisionLossBadInput, ReportsTheFirstBadObject) {
+  // sdf weights and fused-grid scans run per object in parallel: the error must still name the
+  // first bad object, whatever the scheduling
+  reference::Scene s = reference::random_scene(6, 50, 8, 2);
+  s.sdf[2][3] = std::nanf("");
+  s.sdf[4][1] = std::nanf("");
+  s.sdf[5][0] = std::nanf("");
+  s.other[3][5] = INFINITY;
+  for (int rep = 0; rep < 20; ++rep) {
+    EXPECT_TRUE(ThrowsError([&] { collision_loss(s.objects(), s.fused()); },
+                            ErrorCode::kInvalidArgument, "grids[3].other"));
+  }
+  s.other[3][5] = 0.0f;
+  for (int rep = 0; rep < 20; ++rep)
+    EXPECT_TRUE(ThrowsError([&] { collision_loss(s.objects(), s.fused()); },
+                            ErrorCode::kInvalidArgument, "objects[2].sdf[3]"));
+}
+
 TEST(CollisionVoxelizeBadInput, RejectsAndLeavesOutputUnchanged) {
   PointSet s = random_points(20, 6, 1);
   const int G = 6;

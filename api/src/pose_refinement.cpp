@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <exception>
 #include <memory>
 #include <mutex>
 
@@ -94,7 +95,10 @@ void check_points(PointsView<const float> p, const std::string& name, Device dev
   if (p.shape[0] > kMaxPoints) fail(ErrorCode::kResourceLimit, name + " has more than 2^28 points");
 }
 
+bool all_finite(const float* p, std::int64_t n);
+
 void check_points_finite(PointsView<const float> p, const std::string& name) {
+  if (p.strides[0] == 3 && p.strides[1] == 1 && all_finite(p.data, 3 * p.shape[0])) return;
   for (std::int64_t i = 0; i < p.shape[0]; ++i)
     for (int a = 0; a < 3; ++a)
       if (!std::isfinite(p.data[i * p.strides[0] + a * p.strides[1]]))
@@ -234,31 +238,48 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
   s.point_object.resize(total);
   s.offsets.assign(N + 1, 0);
   for (int n = 0; n < N; ++n) {
-    const CollisionObject& o = objects[n];
-    const std::int64_t b = s.offsets[n], k = o.points.shape[0];
-    s.offsets[n + 1] = static_cast<std::int32_t>(b + k);
-    form_weights(o.sdf, options.sdf_offset, "objects[" + str(n) + "].sdf", &s.w_in[b],
-                 &s.w_surf[b]);
-    double r2 = 0;
-    for (std::int64_t i = 0; i < k; ++i) {
-      for (int a = 0; a < 3; ++a) {
-        const float v = o.points.data[i * o.points.strides[0] + a * o.points.strides[1]];
-        s.points[3 * (b + i) + a] = v;
-      }
-      s.px[b + i] = s.points[3 * (b + i)];
-      s.py[b + i] = s.points[3 * (b + i) + 1];
-      s.pz[b + i] = s.points[3 * (b + i) + 2];
-      const float* x = &s.points[3 * (b + i)];
-      r2 = std::max(r2, double(x[0]) * x[0] + double(x[1]) * x[1] + double(x[2]) * x[2]);
-      s.point_object[b + i] = n;
-    }
-    s.radius.push_back(static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6));
-    s.grids.push_back(to_kernel(o.grid));
+    s.offsets[n + 1] = static_cast<std::int32_t>(s.offsets[n] + objects[n].points.shape[0]);
+    s.grids.push_back(to_kernel(objects[n].grid));
     s.self.push_back(grids[n].self.data);
     s.other.push_back(grids[n].other.empty() ? nullptr : grids[n].other.data);
     s.free.push_back(grids[n].free.empty() ? nullptr : grids[n].free.data);
     s.self_sum.push_back(self_sum[n]);
   }
+  // weights (which reject NaN sdf values) and packed points, per object over the CPU threads;
+  // the first failing object in order reports its error
+  s.radius.assign(N, 0.0f);
+  std::vector<std::exception_ptr> errors(N);
+  cpu::parallel_for(
+      N,
+      [&](std::int64_t ni) {
+        const int n = static_cast<int>(ni);
+        const CollisionObject& o = objects[n];
+        const std::int64_t b = s.offsets[n], k = o.points.shape[0];
+        try {
+          form_weights(o.sdf, options.sdf_offset, "objects[" + str(n) + "].sdf", &s.w_in[b],
+                       &s.w_surf[b]);
+        } catch (...) {
+          errors[n] = std::current_exception();
+          return;
+        }
+        double r2 = 0;
+        for (std::int64_t i = 0; i < k; ++i) {
+          for (int a = 0; a < 3; ++a) {
+            const float v = o.points.data[i * o.points.strides[0] + a * o.points.strides[1]];
+            s.points[3 * (b + i) + a] = v;
+          }
+          s.px[b + i] = s.points[3 * (b + i)];
+          s.py[b + i] = s.points[3 * (b + i) + 1];
+          s.pz[b + i] = s.points[3 * (b + i) + 2];
+          const float* x = &s.points[3 * (b + i)];
+          r2 = std::max(r2, double(x[0]) * x[0] + double(x[1]) * x[1] + double(x[2]) * x[2]);
+          s.point_object[b + i] = n;
+        }
+        s.radius[n] = static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6);
+      },
+      1);
+  for (const std::exception_ptr& e : errors)
+    if (e) std::rethrow_exception(e);
   cpu::finish_scene(s);
   return s;
 }
