@@ -52,6 +52,8 @@ class PointGrid {
     std::vector<std::uint32_t> fill(start_.begin(), start_.end() - 1);
     for (std::size_t i = 0; i < n; ++i)  // increasing index within each cell
       order_[fill[cell_of[i]]++] = static_cast<std::uint32_t>(i);
+    sorted_.resize(n);  // the points in cell order: a cell's points are adjacent in memory
+    for (std::size_t s = 0; s < n; ++s) sorted_[s] = points[order_[s]];
   }
 
   /// Nearest point within `max_d2` (squared, m^2; infinity = unbounded): (index, d2), or
@@ -64,10 +66,11 @@ class PointGrid {
     rings(
         q,
         [&](std::uint32_t j) {
-          const double d = ((*pts_)[j] - q).squaredNorm();
+          const double d = (sorted_[j] - q).squaredNorm();
+          j = order_[j];
           if (d < bd || (d == bd && static_cast<std::int64_t>(j) < best)) bd = d, best = j;
         },
-        [&](double bound2) { return bd <= bound2 || bound2 > max_d2; });
+        [&](double bound2) { return bd < bound2 || bound2 > max_d2; });
     if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
     return {best, bd};
   }
@@ -82,7 +85,7 @@ class PointGrid {
     rings(
         q,
         [&](std::uint32_t j) {
-          const std::pair<double, std::uint32_t> e{((*pts_)[j] - q).squaredNorm(), j};
+          const std::pair<double, std::uint32_t> e{(sorted_[j] - q).squaredNorm(), order_[j]};
           if (static_cast<int>(out.size()) < k) {
             out.push_back(e);
             std::push_heap(out.begin(), out.end());
@@ -93,7 +96,7 @@ class PointGrid {
           }
         },
         [&](double bound2) {
-          return static_cast<int>(out.size()) == k && out.front().first <= bound2;
+          return static_cast<int>(out.size()) == k && out.front().first < bound2;
         });
     std::sort_heap(out.begin(), out.end());
   }
@@ -109,9 +112,9 @@ class PointGrid {
     return (static_cast<std::size_t>(i) * dim_[1] + j) * dim_[2] + k;
   }
 
-  // Visits the points of Chebyshev rings r = r0, r0 + 1, ... around q's (unclamped) cell; after
-  // each ring asks done(bound2), bound2 = squared distance below which no point of a later ring
-  // can lie.
+  // Visits the cell-ordered slots of Chebyshev rings r = r0, r0 + 1, ... around q's (unclamped)
+  // cell; after each ring asks done(bound2), bound2 = squared distance below which no point of a
+  // later ring can lie (strict tests keep ties exact).
   template <class Visit, class Done>
   void rings(const Vec3& q, Visit&& visit, Done&& done) const {
     int c[3];
@@ -134,11 +137,18 @@ class PointGrid {
               continue;
             }
             const std::size_t f = flat(i, j, k);
-            for (std::uint32_t s = start_[f]; s < start_[f + 1]; ++s) visit(order_[s]);
+            for (std::uint32_t s = start_[f]; s < start_[f + 1]; ++s) visit(s);
           }
         }
-      // a point in ring r + 1 or beyond is at least r cells (minus nothing) away from q
-      const double b = r * cell_;
+      // a point in ring r + 1 or beyond lies outside the box of cells c - r .. c + r: at least
+      // q's distance to that box's nearest wall away (>= r cells)
+      double b = std::numeric_limits<double>::infinity();
+      for (int a = 0; a < 3; ++a) {
+        const double wall_lo = lo_[a] + (static_cast<double>(c[a]) - r) * cell_;
+        const double wall_hi = lo_[a] + (static_cast<double>(c[a]) + r + 1) * cell_;
+        b = std::min({b, q[a] - wall_lo, wall_hi - q[a]});
+      }
+      b = std::max(b, r * cell_);
       if (done(b * b)) return;
     }
   }
@@ -148,7 +158,8 @@ class PointGrid {
   double cell_ = 1;
   int dim_[3] = {1, 1, 1};
   std::vector<std::uint32_t> start_;
-  std::vector<std::uint32_t> order_;
+  std::vector<std::uint32_t> order_;  ///< point index of each cell-ordered slot
+  std::vector<Vec3> sorted_;          ///< the points, cell-ordered
 };
 
 }  // namespace pilekit::detail
