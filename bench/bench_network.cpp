@@ -15,6 +15,7 @@
 #include <string>
 #include <vector>
 
+#include "backends/cpu/bf16_cpu.hpp"
 #include "backends/cpu/network_cpu.hpp"
 #include "pilekit/pilekit.hpp"
 #include "reference/network_reference.hpp"
@@ -160,12 +161,16 @@ void BM_FusionNet_torch(benchmark::State& st, int A, bool naive) {
 }
 #endif
 
-void BM_Scorer_pilekit(benchmark::State& st, bool pickable, int poses, bool blas = false) {
+void BM_Scorer_pilekit(benchmark::State& st, bool pickable, int poses, bool blas = false,
+                       Precision precision = Precision::kFP32) {
   const ReorientScorer& s = pk_scorer(pickable);
   cpu::set_gemm_backend(blas ? cpu::GemmBackend::kBlas : cpu::GemmBackend::kHighway);
   const std::vector<float> p(inputs().poses.begin(), inputs().poses.begin() + 7 * poses);
+  ScorerOptions options;
+  options.precision = precision;
+  if (precision == Precision::kBF16) st.SetLabel(cpu::bf16_isa_name(cpu::bf16_isa()));
   for (auto _ : st)
-    benchmark::DoNotOptimize(s.score(inputs().hm1, inputs().obj, inputs().grasps, p));
+    benchmark::DoNotOptimize(s.score(inputs().hm1, inputs().obj, inputs().grasps, p, options));
   cpu::set_gemm_backend(cpu::GemmBackend::kHighway);
   st.SetItemsProcessed(st.iterations() * poses * kGrasps);
 }
@@ -216,6 +221,17 @@ BENCHMARK_CAPTURE(BM_Scorer_pilekit, p1310720, true, kPosesFull)
     ->Iterations(3);
 BENCHMARK_CAPTURE(BM_Scorer_pilekit, r32000, false, kReorientPoses)
     ->Name("ReorientableScorer/32000/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond);
+// The opt-in BF16 row MLP (Precision::kBF16; label = AMX, AVX512_BF16 or emulated), same inputs.
+BENCHMARK_CAPTURE(BM_Scorer_pilekit, p40960h, true, kPosesSmall, false, Precision::kBF16)
+    ->Name("PickableScorer/40960/pilekit_cpu/bf16")
+    ->Unit(benchmark::kMillisecond);
+BENCHMARK_CAPTURE(BM_Scorer_pilekit, p1310720h, true, kPosesFull, false, Precision::kBF16)
+    ->Name("PickableScorer/1310720/pilekit_cpu/bf16")
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(5);
+BENCHMARK_CAPTURE(BM_Scorer_pilekit, r32000h, false, kReorientPoses, false, Precision::kBF16)
+    ->Name("ReorientableScorer/32000/pilekit_cpu/bf16")
     ->Unit(benchmark::kMillisecond);
 #ifdef PILEKIT_HAVE_TORCH
 BENCHMARK_CAPTURE(BM_Scorer_torch, p40960, true, kPosesSmall)

@@ -6,8 +6,10 @@
 #include <tbb/task_arena.h>
 
 #include <cmath>
+#include <iostream>
 #include <random>
 
+#include "backends/cpu/bf16_cpu.hpp"
 #include "pilekit/pilekit.hpp"
 #include "reference/network_reference.hpp"
 #include "support/expect_error.hpp"
@@ -364,6 +366,135 @@ TEST(NetworkModels, NaNInputsPropagateAsDocumented) {
   std::vector<float> hm(128 * 128, 0.1f), grasps(2 * 6, 0.1f), poses(3 * 7, 0.1f);
   poses[7] = NAN;  // pose 1
   const Tensor out = s.score(hm, ScorerObject{std::vector<float>(14, 0.0f)}, grasps, poses);
+  for (int r = 0; r < 6; ++r) EXPECT_EQ(std::isnan(out.data[r]), r / 2 == 1) << r;
+}
+
+// ---- BF16 row MLP (Precision::kBF16) against FP32 ---------------------------------------------
+namespace bf16 {
+
+struct Diff {
+  double max_abs_prob = 0;  // sigmoid outputs
+  double max_abs_len = 0;   // trajectory length (reorientable only)
+  double max_len = 0;       // max |length| of the FP32 result
+};
+
+Diff compare(const Tensor& f32, const Tensor& b16, int H) {
+  Diff d;
+  for (std::size_t i = 0; i < f32.data.size(); ++i) {
+    const double e = std::fabs(static_cast<double>(f32.data[i]) - b16.data[i]);
+    if (H == 4 && i % 4 == 3) {
+      d.max_abs_len = std::max(d.max_abs_len, e);
+      d.max_len = std::max(d.max_len, std::fabs(static_cast<double>(f32.data[i])));
+    } else {
+      d.max_abs_prob = std::max(d.max_abs_prob, e);
+    }
+  }
+  return d;
+}
+
+// Scene inputs of the bench's kind; `scale` multiplies the hidden layers' weights (1 =
+// PyTorch-default initialisation, whose outputs sit near 0.5; 4 spreads them like a trained net).
+struct Case {
+  ReorientScorer scorer;
+  std::vector<float> hm, grasps, poses;
+  ScorerObject obj{std::vector<float>(14, 0.0f)};
+};
+
+Case make_case(bool pickable, unsigned seed, float scale, int P, int G) {
+  TensorDict sd = ref::random_scorer(pickable, seed);
+  for (const char* n : {"mlp.2.weight", "mlp.4.weight"})
+    for (float& v : sd[n].data) v *= scale;
+  Case c{ReorientScorer(sd, pickable ? ReorientScorer::Kind::kPickable
+                                     : ReorientScorer::Kind::kReorientable),
+         std::vector<float>(128 * 128), std::vector<float>(G * 6), std::vector<float>(P * 7)};
+  std::mt19937 rng(seed + 1);
+  std::uniform_real_distribution<float> u(0.0f, 0.3f), p(-0.5f, 0.5f);
+  for (float& v : c.hm) v = u(rng);
+  for (float& v : c.grasps) v = 2 * p(rng);
+  for (float& v : c.poses) v = 2 * p(rng);
+  c.obj.values[2] = 1.0f;
+  for (int k = 7; k < 14; ++k) c.obj.values[k] = p(rng);
+  return c;
+}
+
+}  // namespace bf16
+
+TEST(NetworkBf16, ScorerAccuracyAgainstFp32) {
+  ScorerOptions bf;
+  bf.precision = Precision::kBF16;
+  std::cout << "[ bf16     ] BF16 products on " << cpu::bf16_isa_name(cpu::bf16_isa()) << "\n";
+  for (bool pickable : {true, false})
+    for (float scale : {1.0f, 4.0f}) {
+      // 333 x 32 = 10,656 rows: not a multiple of the 32-row blocks, so the padded tail runs.
+      const bf16::Case c = bf16::make_case(pickable, pickable ? 100 : 101, scale, 333, 32);
+      const int H = pickable ? 1 : 4;
+      const Tensor f32 = c.scorer.score(c.hm, c.obj, c.grasps, c.poses);
+      const Tensor b16 = c.scorer.score(c.hm, c.obj, c.grasps, c.poses, bf);
+      ASSERT_EQ(b16.shape, f32.shape);
+      const bf16::Diff d = bf16::compare(f32, b16, H);
+      double spread = 0;  // how far the probabilities move across rows (the test must see them)
+      for (std::size_t i = 0; i < f32.data.size(); i += H)
+        spread = std::max(spread, std::fabs(static_cast<double>(f32.data[i]) - f32.data[0]));
+      std::cout << "[ bf16     ] " << (pickable ? "pickable" : "reorientable") << " scale "
+                << scale << ": max |dp| " << d.max_abs_prob << " (prob spread " << spread << ")";
+      if (!pickable)
+        std::cout << ", max |dlen| " << d.max_abs_len << " = " << d.max_abs_len / d.max_len
+                  << " of max |len| " << d.max_len;
+      std::cout << "\n";
+      EXPECT_GT(d.max_abs_prob, 0.0) << "BF16 rounding should change something";
+      EXPECT_LT(d.max_abs_prob, 5e-3);
+      if (!pickable) EXPECT_LT(d.max_abs_len, 2e-2 * d.max_len);
+      if (scale > 1) EXPECT_GT(spread, 0.05);
+    }
+}
+
+TEST(NetworkBf16, InstructionSetsAgreeAndThreadsDoNotMatter) {
+  ScorerOptions bf;
+  bf.precision = Precision::kBF16;
+  const bf16::Case c = bf16::make_case(false, 110, 4.0f, 97, 7);  // 679 rows
+  const cpu::Bf16Isa best = cpu::bf16_isa_supported();
+  cpu::set_bf16_isa_limit(cpu::Bf16Isa::kEmulated);
+  const Tensor emu = c.scorer.score(c.hm, c.obj, c.grasps, c.poses, bf);
+  for (int isa = 0; isa <= static_cast<int>(best); ++isa) {
+    cpu::set_bf16_isa_limit(static_cast<cpu::Bf16Isa>(isa));
+    Tensor one, two;
+    tbb::task_arena(1).execute([&] { one = c.scorer.score(c.hm, c.obj, c.grasps, c.poses, bf); });
+    tbb::task_arena(2).execute([&] { two = c.scorer.score(c.hm, c.obj, c.grasps, c.poses, bf); });
+    EXPECT_EQ(one.data, two.data) << cpu::bf16_isa_name(cpu::bf16_isa());
+    double worst = 0;
+    std::size_t same = 0;
+    for (std::size_t i = 0; i < one.data.size(); ++i) {
+      worst = std::max(worst, std::fabs(static_cast<double>(one.data[i]) - emu.data[i]) /
+                                  std::max(1.0, std::fabs(static_cast<double>(emu.data[i]))));
+      same += one.data[i] == emu.data[i];
+    }
+    std::cout << "[ bf16     ] " << cpu::bf16_isa_name(cpu::bf16_isa()) << " vs emulated: max rel "
+              << worst << ", " << same << " of " << one.data.size() << " outputs identical\n";
+    // Only the FP32 summation order differs (and, rarely, a BF16 rounding of h2 flips).
+    EXPECT_LT(worst, 1e-3) << cpu::bf16_isa_name(cpu::bf16_isa());
+  }
+  cpu::set_bf16_isa_limit(cpu::Bf16Isa::kAmx);
+}
+
+TEST(NetworkBf16, RoundingAndBadOptions) {
+  EXPECT_EQ(cpu::to_bf16(1.0f), 0x3f80);
+  EXPECT_EQ(cpu::round_bf16(1.0f + 1.0f / 256), 1.0f);               // tie -> even
+  EXPECT_EQ(cpu::round_bf16(1.0f + 3.0f / 256), 1.0f + 4.0f / 256);  // tie -> even (up)
+  EXPECT_EQ(cpu::round_bf16(1.0f + 1.5f / 256), 1.0f + 2.0f / 256);
+  EXPECT_TRUE(std::isnan(cpu::round_bf16(NAN)));
+  EXPECT_EQ(cpu::round_bf16(INFINITY), INFINITY);
+  const ReorientScorer s(ref::random_scorer(true, 120), ReorientScorer::Kind::kPickable);
+  std::vector<float> hm(128 * 128, 0.1f), grasps(2 * 6, 0.1f), poses(3 * 7, 0.1f);
+  const ScorerObject obj{std::vector<float>(14, 0.0f)};
+  ScorerOptions bad;
+  bad.precision = static_cast<Precision>(7);
+  EXPECT_TRUE(ThrowsError([&] { s.score(hm, obj, grasps, poses, bad); },
+                          ErrorCode::kInvalidArgument, "precision"));
+  // NaN in one pose makes only its rows NaN, as in FP32.
+  ScorerOptions bf;
+  bf.precision = Precision::kBF16;
+  poses[7] = NAN;
+  const Tensor out = s.score(hm, obj, grasps, poses, bf);
   for (int r = 0; r < 6; ++r) EXPECT_EQ(std::isnan(out.data[r]), r / 2 == 1) << r;
 }
 

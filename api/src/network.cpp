@@ -6,6 +6,7 @@
 #include <set>
 
 #include "api/src/validate.hpp"
+#include "backends/cpu/bf16_cpu.hpp"
 #include "backends/cpu/network_cpu.hpp"
 #include "backends/cpu/parallel_for.hpp"
 #ifdef PILEKIT_HAS_CUDA
@@ -606,6 +607,12 @@ std::vector<std::int64_t> argsort(const std::vector<float>& v, bool descending) 
 }
 
 // ---- ReorientBot scorers -----------------------------------------------------------------
+namespace detail {
+struct ScorerBf16Weights {
+  cpu::Bf16Weight w2, w3;
+};
+}  // namespace detail
+
 ReorientScorer::ReorientScorer(const TensorDict& sd, Kind kind) : kind_(kind) {
   ParamReader r(sd, kind == Kind::kPickable ? "PickableScorer" : "ReorientableScorer");
   encoder_ = HeightmapEncoder(sd, "encoder.", 1);
@@ -637,6 +644,10 @@ ReorientScorer::ReorientScorer(const TensorDict& sd, Kind kind) : kind_(kind) {
     head_b_ = Tensor({4}, {sb.data[0], sb.data[1], sb.data[2], lb.data[0]});
   }
   r.finish();
+  auto bf = std::make_shared<detail::ScorerBf16Weights>();
+  bf->w2 = cpu::Bf16Weight::pack(w2_.data.data(), kHidden, kHidden);
+  bf->w3 = cpu::Bf16Weight::pack(w3_.data.data(), kHidden, kHidden);
+  bf16_ = std::move(bf);
 }
 
 ReorientScorer ReorientScorer::from_safetensors(const std::string& path, Kind kind) {
@@ -674,23 +685,49 @@ void check_scorer_rows(const ScorerObject& object, const std::vector<float>& gra
 Tensor ReorientScorer::score(const std::vector<float>& heightmap, const ScorerObject& object,
                              const std::vector<float>& grasps, const std::vector<float>& poses,
                              Device device) const {
-  if (heightmap.size() != static_cast<std::size_t>(kHeightmapSize) * kHeightmapSize)
-    fail(ErrorCode::kShapeMismatch, "ReorientScorer::score: heightmap has " +
-                                        str(heightmap.size()) + " values, expected 128 x 128");
-  check_scorer_rows(object, grasps, poses, "ReorientScorer::score");
-  detail::check_device_usable(Op::kReorientScorerRows, device, "ReorientScorer::score: device");
-  return score_encoded(encode(heightmap), object, grasps, poses, device);
+  return score(heightmap, object, grasps, poses, ScorerOptions{}, device);
 }
 
 Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerObject& object,
                                      const std::vector<float>& grasps,
                                      const std::vector<float>& poses, Device device) const {
+  return score_encoded(f, object, grasps, poses, ScorerOptions{}, device);
+}
+
+namespace {
+void check_scorer_options(const ScorerOptions& options, Device device, const char* who) {
+  if (options.precision != Precision::kFP32 && options.precision != Precision::kBF16)
+    fail(ErrorCode::kInvalidArgument, std::string(who) + ": options.precision is not a Precision");
+  if (options.precision == Precision::kBF16 && !device.is_cpu())
+    fail(ErrorCode::kUnsupported,
+         std::string(who) + ": options.precision = kBF16 runs on the CPU only, device is " +
+             device.str());
+}
+}  // namespace
+
+Tensor ReorientScorer::score(const std::vector<float>& heightmap, const ScorerObject& object,
+                             const std::vector<float>& grasps, const std::vector<float>& poses,
+                             const ScorerOptions& options, Device device) const {
+  if (heightmap.size() != static_cast<std::size_t>(kHeightmapSize) * kHeightmapSize)
+    fail(ErrorCode::kShapeMismatch, "ReorientScorer::score: heightmap has " +
+                                        str(heightmap.size()) + " values, expected 128 x 128");
+  check_scorer_rows(object, grasps, poses, "ReorientScorer::score");
+  detail::check_device_usable(Op::kReorientScorerRows, device, "ReorientScorer::score: device");
+  check_scorer_options(options, device, "ReorientScorer::score");
+  return score_encoded(encode(heightmap), object, grasps, poses, options, device);
+}
+
+Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerObject& object,
+                                     const std::vector<float>& grasps,
+                                     const std::vector<float>& poses, const ScorerOptions& options,
+                                     Device device) const {
   if (f.size() != static_cast<std::size_t>(kEncoderFeatures))
     fail(ErrorCode::kShapeMismatch, "ReorientScorer::score_encoded: scene_feature has " +
                                         str(f.size()) + " values, expected 64");
   check_scorer_rows(object, grasps, poses, "ReorientScorer::score_encoded");
   detail::check_device_usable(Op::kReorientScorerRows, device,
                               "ReorientScorer::score_encoded: device");
+  check_scorer_options(options, device, "ReorientScorer::score_encoded");
   const int H = kHidden;
   const std::int64_t G = static_cast<std::int64_t>(grasps.size() / 6);
   const std::int64_t P = static_cast<std::int64_t>(poses.size() / 7);
@@ -713,6 +750,12 @@ Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerOb
     return out;
   }
 #endif
+  if (options.precision == Precision::kBF16) {
+    cpu::scorer_mlp_bf16(pt.data(), P, gt.data(), G, H, bf16_->w2, b2_.data.data(), bf16_->w3,
+                         b3_.data.data(), head_w_.data.data(), head_b_.data.data(), outs,
+                         kind_ == Kind::kPickable ? 1 : 3, out.data.data());
+    return out;
+  }
   // Fixed chunks of rows, each on one thread through every layer, in sub-blocks of 1024 rows
   // (two 512 KB activation buffers that stay in L2).
   constexpr std::int64_t kSub = 1024;

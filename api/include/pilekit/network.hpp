@@ -5,8 +5,9 @@
 /// heightmap-only and pose-only variants) and ReorientBot's pickable and reorientable scorers.
 /// Weights are PyTorch state_dicts (parameter names as listed per class) read from safetensors.
 ///
-/// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout, except that
-/// the scorers' row MLP can also run on a CUDA device (Op::kReorientScorerRows). Results agree
+/// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout by default
+/// (the scorers' row MLP has an opt-in BF16 path: Precision::kBF16), except that the scorers' row
+/// MLP can also run on a CUDA device (Op::kReorientScorerRows). Results agree
 /// with LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit
 /// for bit (the GEMM uses FMA and its own summation order). The CPU results are bit-identical
 /// for any thread count and run to run (every output is summed in a fixed order).
@@ -20,6 +21,7 @@
 /// on one object are safe.
 
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <utility>
 #include <vector>
@@ -194,6 +196,33 @@ QChoice argmax_q(const Tensor& q);
 /// Flat indices of `values` sorted by value, descending when `descending` (stable; NaN last).
 std::vector<std::int64_t> argsort(const std::vector<float>& values, bool descending = true);
 
+/// Arithmetic of the candidate-row MLPs (ReorientScorer::score with ScorerOptions).
+enum class Precision {
+  /// float32 throughout (the default): agrees with LibTorch to a relative 1e-4, bit-identical for
+  /// any thread count.
+  kFP32,
+  /// Opt-in, CPU only: the two hidden 128 x 128 layers of the row MLP take BF16 inputs (weights
+  /// rounded to BF16 once when the model is built, activations rounded to nearest even) and sum in
+  /// FP32; the first-layer block terms, biases, ReLU, the last hidden activation and the heads stay
+  /// FP32. Runs on AMX tiles when the CPU and OS allow them (Linux: the process asks once for the
+  /// tile state with arch_prctl), else AVX512-BF16, else an FP32 emulation of the same rounding.
+  /// Results depend on which of the three runs (FP32 sums rounded differently: a few float ulps)
+  /// but not on the thread count. Accuracy against kFP32 (tests/test_network.cpp, NetworkBf16, on
+  /// PyTorch-initialised random weights and the same with the hidden weights x4): sigmoid outputs
+  /// within 5e-3 absolute (measured <= 7.2e-4), the trajectory length within 2% of its largest
+  /// magnitude (measured 0.65%). Trained weights may differ more: check on your model.
+  kBF16,
+};
+
+/// Options of ReorientScorer::score / score_encoded.
+struct ScorerOptions {
+  Precision precision = Precision::kFP32;
+};
+
+namespace detail {
+struct ScorerBf16Weights;  // the BF16-packed hidden layers (backends/cpu/bf16_cpu.hpp)
+}
+
 /// One object of a ReorientBot scorer query: class one-hot 7 then pose 7 (xyz, quat xyzw).
 struct ScorerObject {
   std::vector<float> values;  ///< 14 values
@@ -232,11 +261,20 @@ class ReorientScorer {
   Tensor score(const std::vector<float>& heightmap, const ScorerObject& object,
                const std::vector<float>& grasps, const std::vector<float>& poses,
                Device device = Device::cpu()) const;
+  /// The same with options: `options.precision = Precision::kBF16` runs the row MLP in BF16 on
+  /// the CPU (see Precision; kUnsupported on a CUDA device).
+  Tensor score_encoded(const std::vector<float>& scene_feature, const ScorerObject& object,
+                       const std::vector<float>& grasps, const std::vector<float>& poses,
+                       const ScorerOptions& options, Device device = Device::cpu()) const;
+  Tensor score(const std::vector<float>& heightmap, const ScorerObject& object,
+               const std::vector<float>& grasps, const std::vector<float>& poses,
+               const ScorerOptions& options, Device device = Device::cpu()) const;
 
  private:
   Kind kind_;
   HeightmapEncoder encoder_;
   Tensor w1_scene_, w1_obj_, w1_grasp_, w1_pose_, b1_, w2_, b2_, w3_, b3_, head_w_, head_b_;
+  std::shared_ptr<const detail::ScorerBf16Weights> bf16_;  // packed at construction, shared
 };
 
 }  // namespace pilekit
