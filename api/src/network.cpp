@@ -141,25 +141,14 @@ void encoder_layer_serial(float* x, std::int64_t B, int L, const PackedLayer& p,
   float* hid = att + T * E;
   cpu::gemm_wt_serial(T, 3 * E, E, x, E, p.in_t.data(), w.self_attn.in_proj_bias.data.data(), qkv,
                       3 * E, false);
-  const int d = E / heads;
-  const float scale = 1.0f / std::sqrt(static_cast<float>(d));
-  for (std::int64_t t = 0; t < T; ++t) {
-    const float* base = qkv + (t / L) * L * 3 * E;
-    for (int h = 0; h < heads; ++h)
-      kernels::attention_row(qkv + t * 3 * E + h * d, base + E + h * d, base + 2 * E + h * d, 3 * E,
-                             d, L, nullptr, scale, att + t * E + h * d);
-  }
+  cpu::attention_serial(qkv, B, L, E, heads, att);
   cpu::gemm_wt_serial(T, E, E, att, E, p.out_t.data(), w.self_attn.out_proj_bias.data.data(), x, E,
                       false, true);
-  for (std::int64_t t = 0; t < T; ++t)
-    kernels::layer_norm_row(x + t * E, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(),
-                            w.eps);
+  cpu::layer_norm_rows_serial(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
   cpu::gemm_wt_serial(T, F, E, x, E, p.l1_t.data(), w.linear1_bias.data.data(), hid, F, true);
   cpu::gemm_wt_serial(T, E, F, hid, F, p.l2_t.data(), w.linear2_bias.data.data(), x, E, false,
                       true);
-  for (std::int64_t t = 0; t < T; ++t)
-    kernels::layer_norm_row(x + t * E, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(),
-                            w.eps);
+  cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
 }
 
 void check_positive_dims(const Tensor& t, std::size_t rank, const std::string& who) {

@@ -57,9 +57,25 @@ void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* 
     parallel_for(
         K,
         [&](std::int64_t k) {
+          // Row k = (ci, dy, dx) of the im2col matrix (the values of kernels::im2col_value), one
+          // output row at a time: no index arithmetic per element.
           float* c = col.data() + k * P;
-          for (std::int64_t p = 0; p < P; ++p)
-            c[p] = kernels::im2col_value(img, s, static_cast<int>(k), static_cast<int>(p));
+          const int ci = static_cast<int>(k) / (s.kh * s.kw), r = static_cast<int>(k) % (s.kh * s.kw);
+          const int dy = r / s.kw, dx = r % s.kw;
+          const float* chan = img + static_cast<std::int64_t>(ci) * s.h * s.w;
+          for (int oy = 0; oy < s.oh; ++oy) {
+            float* cr = c + static_cast<std::int64_t>(oy) * s.ow;
+            const int y = oy * s.stride - s.pad + dy;
+            if (y < 0 || y >= s.h) {
+              std::fill(cr, cr + s.ow, 0.0f);
+              continue;
+            }
+            const float* src = chan + static_cast<std::int64_t>(y) * s.w;
+            for (int ox = 0; ox < s.ow; ++ox) {
+              const int x = ox * s.stride - s.pad + dx;
+              cr[ox] = (x >= 0 && x < s.w) ? src[x] : 0.0f;
+            }
+          }
         },
         1);
     if (g_backend == GemmBackend::kHighway)
@@ -91,6 +107,27 @@ void pool2d(const float* in, int n, const kernels::Conv2dShape& s, bool max, flo
         const int c = static_cast<int>(bc % s.c_in);
         const float* img = in + b * in_size;
         float* o = out + b * out_size + static_cast<std::int64_t>(c) * s.oh * s.ow;
+        if (max && s.pad == 0) {  // every window inside the image: the same max, no bound checks
+          const float* ch = img + static_cast<std::int64_t>(c) * s.h * s.w;
+          // Branch-free (random data makes the comparisons unpredictable): a running max plus a
+          // NaN flag; a window holding a NaN gives NaN, as kernels::max_pool_at.
+          for (int oy = 0; oy < s.oh; ++oy)
+            for (int ox = 0; ox < s.ow; ++ox) {
+              float m = -INFINITY;
+              bool nan = false;
+              for (int dy = 0; dy < s.kh; ++dy) {
+                const float* r = ch + static_cast<std::int64_t>(oy * s.stride + dy) * s.w +
+                                 ox * s.stride;
+                for (int dx = 0; dx < s.kw; ++dx) {
+                  const float v = r[dx];
+                  nan |= v != v;
+                  m = v > m ? v : m;
+                }
+              }
+              o[oy * s.ow + ox] = nan ? NAN : m;
+            }
+          return;
+        }
         for (int oy = 0; oy < s.oh; ++oy)
           for (int ox = 0; ox < s.ow; ++ox)
             o[oy * s.ow + ox] = max ? kernels::max_pool_at(img, s, c, oy, ox)

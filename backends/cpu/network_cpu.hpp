@@ -42,6 +42,12 @@ void layer_norm_rows(float* x, std::int64_t rows, int width, const float* gamma,
 /// mask is B x L (non-zero = padded key) or null.
 void attention(const float* qkv, std::int64_t B, int L, int E, int heads, const std::uint8_t* mask,
                float* out);
+/// attention() without a mask on the calling thread (attention_cpu.cpp): vectorised over the keys
+/// (vector exp) for L <= 8 tokens per sequence, the scalar kernel otherwise.
+void attention_serial(const float* qkv, std::int64_t B, int L, int E, int heads, float* out);
+/// layer_norm_rows on the calling thread, vectorised; gamma and beta must not be null.
+void layer_norm_rows_serial(float* x, std::int64_t rows, int width, const float* gamma,
+                            const float* beta, float eps);
 /// y[i] = relu(y[i] + x[i]) or y[i] += x[i], over n floats.
 void add_inplace(float* y, const float* x, std::int64_t n, bool relu);
 /// sigmoid in place over n floats.
