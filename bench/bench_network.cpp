@@ -139,11 +139,15 @@ ActionSet actions(int A) { return A == 486 ? ActionSet::code486() : ActionSet::t
 
 // blas = true: the same pilekit code with its dense products on OpenBLAS instead of pilekit's
 // Highway GEMM (the comparison behind third_party_notes/openblas.md).
-void BM_FusionNet_pilekit(benchmark::State& st, int A, bool blas = false) {
+void BM_FusionNet_pilekit(benchmark::State& st, int A, bool blas = false,
+                          Precision precision = Precision::kFP32) {
   const QNetwork& net = pk_qnet();
   cpu::set_gemm_backend(blas ? cpu::GemmBackend::kBlas : cpu::GemmBackend::kHighway);
   const ActionSet a = actions(A);
-  for (auto _ : st) benchmark::DoNotOptimize(net.score(inputs().ob, a));
+  QNetworkOptions options;
+  options.precision = precision;
+  if (precision == Precision::kBF16) st.SetLabel(cpu::bf16_isa_name(cpu::bf16_isa()));
+  for (auto _ : st) benchmark::DoNotOptimize(net.score(inputs().ob, a, options));
   cpu::set_gemm_backend(cpu::GemmBackend::kHighway);
   st.SetItemsProcessed(st.iterations() * A);
 }
@@ -195,6 +199,13 @@ BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 486, 486)
     ->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 729, 729)
     ->Name("FusionNet/729/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond);
+// The opt-in BF16 transformer products (QNetworkOptions::precision = kBF16), same inputs.
+BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 486h, 486, false, Precision::kBF16)
+    ->Name("FusionNet/486/pilekit_cpu/bf16")
+    ->Unit(benchmark::kMillisecond);
+BENCHMARK_CAPTURE(BM_FusionNet_pilekit, 729h, 729, false, Precision::kBF16)
+    ->Name("FusionNet/729/pilekit_cpu/bf16")
     ->Unit(benchmark::kMillisecond);
 #ifdef PILEKIT_HAVE_TORCH
 BENCHMARK_CAPTURE(BM_FusionNet_torch, 486, 486, false)

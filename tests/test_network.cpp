@@ -476,6 +476,46 @@ TEST(NetworkBf16, InstructionSetsAgreeAndThreadsDoNotMatter) {
   cpu::set_bf16_isa_limit(cpu::Bf16Isa::kAmx);
 }
 
+TEST(NetworkBf16, QNetworkAccuracyAgainstFp32) {
+  QNetworkOptions bf;
+  bf.precision = Precision::kBF16;
+  const ActionSet actions = ActionSet::code486();
+  for (QNetworkVariant v :
+       {QNetworkVariant::kFusion, QNetworkVariant::kHeightmapOnly, QNetworkVariant::kPoseOnly}) {
+    const QNetwork net(ref::random_qnetwork(v, 130 + static_cast<int>(v)), v);
+    double max_abs = 0, max_range = 0;
+    int argmax_changed = 0, trials = 0;
+    double worst_loss = 0;  // FP32 Q of the FP32 best minus FP32 Q of the BF16 choice
+    for (unsigned seed = 0; seed < 12; ++seed) {
+      const QObservation ob = random_observation(1 + seed % 8, 140 + seed);
+      const Tensor f32 = net.score(ob, actions);
+      const Tensor b16 = net.score(ob, actions, bf);
+      ASSERT_EQ(b16.shape, f32.shape);
+      float lo = f32.data[0], hi = f32.data[0];
+      for (std::size_t i = 0; i < f32.data.size(); ++i) {
+        max_abs = std::max(max_abs, std::fabs(static_cast<double>(f32.data[i]) - b16.data[i]));
+        lo = std::min(lo, f32.data[i]);
+        hi = std::max(hi, f32.data[i]);
+      }
+      max_range = std::max(max_range, static_cast<double>(hi - lo));
+      const QChoice c32 = argmax_q(f32), c16 = argmax_q(b16);
+      ++trials;
+      if (c32.action != c16.action || c32.terminate != c16.terminate) {
+        ++argmax_changed;
+        worst_loss = std::max(
+            worst_loss, static_cast<double>(c32.value) - f32.data[2 * c16.action + c16.terminate]);
+      }
+    }
+    std::cout << "[ bf16     ] QNetwork variant " << static_cast<int>(v) << ": max |dQ| " << max_abs
+              << " (Q range across actions up to " << max_range << "), argmax changed in "
+              << argmax_changed << " of " << trials << " observations (FP32 Q lost at most "
+              << worst_loss << ")\n";
+    EXPECT_GT(max_abs, 0.0);
+    EXPECT_LT(max_abs, 2e-2);
+    EXPECT_LE(worst_loss, 2 * max_abs);  // a changed choice is a near tie
+  }
+}
+
 TEST(NetworkBf16, RoundingAndBadOptions) {
   EXPECT_EQ(cpu::to_bf16(1.0f), 0x3f80);
   EXPECT_EQ(cpu::round_bf16(1.0f + 1.0f / 256), 1.0f);               // tie -> even
@@ -489,6 +529,11 @@ TEST(NetworkBf16, RoundingAndBadOptions) {
   ScorerOptions bad;
   bad.precision = static_cast<Precision>(7);
   EXPECT_TRUE(ThrowsError([&] { s.score(hm, obj, grasps, poses, bad); },
+                          ErrorCode::kInvalidArgument, "precision"));
+  const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 121));
+  QNetworkOptions qbad;
+  qbad.precision = static_cast<Precision>(9);
+  EXPECT_TRUE(ThrowsError([&] { net.score(random_observation(2, 122), ActionSet::code486(), qbad); },
                           ErrorCode::kInvalidArgument, "precision"));
   // NaN in one pose makes only its rows NaN, as in FP32.
   ScorerOptions bf;

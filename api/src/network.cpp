@@ -151,6 +151,51 @@ void encoder_layer_serial(float* x, std::int64_t B, int L, const PackedLayer& p,
   cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
 }
 
+// An encoder layer's four products packed in BF16 (QNetworkOptions::precision = kBF16).
+struct Bf16Layer {
+  cpu::Bf16Weight in, out, l1, l2;
+};
+
+std::int64_t round_up32(std::int64_t n) { return (n + 31) / 32 * 32; }
+
+// y[t] (+)= c[t] + bias over T rows of n floats.
+void add_bias_rows(std::int64_t T, int n, const float* __restrict c, const float* __restrict bias,
+                   float* __restrict y, bool accumulate) {
+  if (accumulate)
+    for (std::int64_t t = 0; t < T; ++t)
+      for (int j = 0; j < n; ++j) y[t * n + j] += c[t * n + j] + bias[j];
+  else
+    for (std::int64_t t = 0; t < T; ++t)
+      for (int j = 0; j < n; ++j) y[t * n + j] = c[t * n + j] + bias[j];
+}
+
+// encoder_layer_serial with BF16 products. scratch: round_up32(T) * (3E + E) floats; a:
+// round_up32(T) * max(E, F) BF16 values (zeroed once: rows past T only feed unused outputs);
+// c: round_up32(T) * max(3E, F) floats.
+void encoder_layer_serial_bf16(float* x, std::int64_t B, int L, const nn::EncoderLayerWeights& w,
+                               const Bf16Layer& p, int heads, float* scratch, std::uint16_t* a,
+                               float* c) {
+  const int E = static_cast<int>(w.norm1_weight.shape[0]);
+  const int F = static_cast<int>(w.linear1_weight.shape[0]);
+  const std::int64_t T = B * L, Tp = round_up32(T);
+  float* qkv = scratch;
+  float* att = qkv + Tp * 3 * E;
+  cpu::bf16_round_rows(T, E, x, E, nullptr, false, a, E);
+  cpu::bf16_gemm_serial(Tp, a, p.in, c, 3 * E);
+  add_bias_rows(T, 3 * E, c, w.self_attn.in_proj_bias.data.data(), qkv, false);
+  cpu::attention_serial(qkv, B, L, E, heads, att);
+  cpu::bf16_round_rows(T, E, att, E, nullptr, false, a, E);
+  cpu::bf16_gemm_serial(Tp, a, p.out, c, E);
+  add_bias_rows(T, E, c, w.self_attn.out_proj_bias.data.data(), x, true);
+  cpu::layer_norm_rows_serial(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
+  cpu::bf16_round_rows(T, E, x, E, nullptr, false, a, E);
+  cpu::bf16_gemm_serial(Tp, a, p.l1, c, F);
+  cpu::bf16_round_rows(T, F, c, F, w.linear1_bias.data.data(), true, a, F);
+  cpu::bf16_gemm_serial(Tp, a, p.l2, c, E);
+  add_bias_rows(T, E, c, w.linear2_bias.data.data(), x, true);
+  cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
+}
+
 void check_positive_dims(const Tensor& t, std::size_t rank, const std::string& who) {
   if (t.shape.size() != rank)
     fail(ErrorCode::kShapeMismatch,
@@ -422,6 +467,12 @@ static ActionSet make_actions(bool z_down) {
 ActionSet ActionSet::thesis729() { return make_actions(true); }
 ActionSet ActionSet::code486() { return make_actions(false); }
 
+namespace detail {
+struct QNetworkBf16Weights {
+  std::vector<Bf16Layer> layers;
+};
+}  // namespace detail
+
 QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(variant) {
   ParamReader r(sd, "QNetwork");
   const int E = kModel;
@@ -461,6 +512,16 @@ QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(var
   q_w_ = r.get("fc_q.weight", {2, E});
   q_b_ = r.get("fc_q.bias", {2});
   r.finish();
+  auto bf = std::make_shared<detail::QNetworkBf16Weights>();
+  for (const auto& l : layers_) {
+    Bf16Layer b;
+    b.in = cpu::Bf16Weight::pack(l.self_attn.in_proj_weight.data.data(), 3 * E, E);
+    b.out = cpu::Bf16Weight::pack(l.self_attn.out_proj_weight.data.data(), E, E);
+    b.l1 = cpu::Bf16Weight::pack(l.linear1_weight.data.data(), kFeedForward, E);
+    b.l2 = cpu::Bf16Weight::pack(l.linear2_weight.data.data(), E, kFeedForward);
+    bf->layers.push_back(std::move(b));
+  }
+  bf16_ = std::move(bf);
 }
 
 QNetwork QNetwork::from_safetensors(const std::string& path, QNetworkVariant variant) {
@@ -468,6 +529,14 @@ QNetwork QNetwork::from_safetensors(const std::string& path, QNetworkVariant var
 }
 
 Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions) const {
+  return score(ob, actions, QNetworkOptions{});
+}
+
+Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
+                       const QNetworkOptions& options) const {
+  if (options.precision != Precision::kFP32 && options.precision != Precision::kBF16)
+    fail(ErrorCode::kInvalidArgument, "QNetwork::score: options.precision is not a Precision");
+  const bool bf16 = options.precision == Precision::kBF16;
   const int E = kModel;
   const bool hm = variant_ != QNetworkVariant::kPoseOnly;
   const bool obj = variant_ != QNetworkVariant::kHeightmapOnly;
@@ -545,14 +614,26 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions) const {
   const std::int64_t per_sub = std::max<std::int64_t>(1, 256 / n);  // ~256 tokens per step
   const int chunks = static_cast<int>(
       std::min<std::int64_t>((A + per_sub - 1) / per_sub, 4 * cpu::thread_count()));
+  const std::int64_t Tp = round_up32(per_sub * n);
   cpu::parallel_chunks(A, chunks, [&](int, std::int64_t b, std::int64_t e) {
-    std::vector<float> scratch(static_cast<std::size_t>(per_sub * n) * (4 * E + kFeedForward));
+    std::vector<float> scratch(static_cast<std::size_t>(Tp) * (4 * E + kFeedForward));
     std::vector<float> mean(static_cast<std::size_t>(per_sub) * E);
+    std::vector<std::uint16_t> abuf;
+    std::vector<float> cbuf;
+    if (bf16) {
+      abuf.assign(static_cast<std::size_t>(Tp) * std::max(E, kFeedForward), 0);
+      cbuf.resize(static_cast<std::size_t>(Tp) * std::max(3 * E, kFeedForward));
+    }
     for (std::int64_t a0 = b; a0 < e; a0 += per_sub) {
       const std::int64_t m = std::min(per_sub, e - a0);
       float* xs = x.data() + a0 * n * E;
-      for (const PackedLayer& p : packed)
-        encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.data());
+      if (bf16)
+        for (std::size_t l = 0; l < layers_.size(); ++l)
+          encoder_layer_serial_bf16(xs, m, static_cast<int>(n), layers_[l], bf16_->layers[l],
+                                    kHeads, scratch.data(), abuf.data(), cbuf.data());
+      else
+        for (const PackedLayer& p : packed)
+          encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.data());
       for (std::int64_t a = 0; a < m; ++a)
         for (int c = 0; c < E; ++c) {
           float acc = 0.0f;

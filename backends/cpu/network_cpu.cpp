@@ -71,6 +71,14 @@ void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* 
               continue;
             }
             const float* src = chan + static_cast<std::int64_t>(y) * s.w;
+            if (s.stride == 1) {  // a shifted copy of the input row, zeros where x is outside
+              const int lo = std::min(s.ow, std::max(0, s.pad - dx));
+              const int hi = std::max(lo, std::min(s.ow, s.w + s.pad - dx));
+              std::fill(cr, cr + lo, 0.0f);
+              std::copy(src + lo - s.pad + dx, src + hi - s.pad + dx, cr + lo);
+              std::fill(cr + hi, cr + s.ow, 0.0f);
+              continue;
+            }
             for (int ox = 0; ox < s.ow; ++ox) {
               const int x = ox * s.stride - s.pad + dx;
               cr[ox] = (x >= 0 && x < s.w) ? src[x] : 0.0f;
@@ -88,10 +96,13 @@ void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* 
         [&](std::int64_t co) {
           float* y = o + co * P;
           const float bv = bias ? bias[co] : 0.0f;
-          for (std::int64_t p = 0; p < P; ++p) {
-            const float v = y[p] + bv;
-            y[p] = relu ? kernels::relu(v) : v;
-          }
+          if (relu)
+            for (std::int64_t p = 0; p < P; ++p) {
+              const float v = y[p] + bv;
+              y[p] = v < 0.0f ? 0.0f : v;  // kernels::relu: NaN stays NaN
+            }
+          else
+            for (std::int64_t p = 0; p < P; ++p) y[p] += bv;
         },
         1);
   }

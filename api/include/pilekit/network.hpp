@@ -107,6 +107,45 @@ class HeightmapEncoder {
   std::vector<Tensor> w_, b_;
 };
 
+/// Arithmetic of the scorers' candidate-row MLPs (ScorerOptions) and of the Q-network's
+/// transformer (QNetworkOptions).
+enum class Precision {
+  /// float32 throughout (the default): agrees with LibTorch to a relative 1e-4, bit-identical for
+  /// any thread count.
+  kFP32,
+  /// Opt-in, CPU only: the two hidden 128 x 128 layers of the row MLP take BF16 inputs (weights
+  /// rounded to BF16 once when the model is built, activations rounded to nearest even) and sum in
+  /// FP32; the first-layer block terms, biases, ReLU, the last hidden activation and the heads stay
+  /// FP32. Runs on AMX tiles when the CPU and OS allow them (Linux: the process asks once for the
+  /// tile state with arch_prctl), else AVX512-BF16, else an FP32 emulation of the same rounding.
+  /// Results depend on which of the three runs (FP32 sums rounded differently: a few float ulps)
+  /// but not on the thread count. Accuracy against kFP32 (tests/test_network.cpp, NetworkBf16, on
+  /// PyTorch-initialised random weights and the same with the hidden weights x4): sigmoid outputs
+  /// within 5e-3 absolute (measured <= 7.2e-4), the trajectory length within 2% of its largest
+  /// magnitude (measured 0.65%). Trained weights may differ more: check on your model.
+  kBF16,
+};
+
+/// Options of ReorientScorer::score / score_encoded.
+struct ScorerOptions {
+  Precision precision = Precision::kFP32;
+};
+
+/// Options of QNetwork::score. precision = kBF16 (CPU, opt-in): the transformer layers'
+/// four products per layer (in_proj, out_proj, linear1, linear2) take BF16 inputs (weights rounded
+/// once when the network is built, activations rounded to nearest even) and sum in FP32; the
+/// encoder, token layers, attention softmax, residual sums, LayerNorms and fc_q stay FP32.
+/// Accuracy against kFP32 (tests/test_network.cpp, NetworkBf16.QNetwork...): see there and
+/// bench/RESULTS.md; the best action can change where two Q values are close.
+struct QNetworkOptions {
+  Precision precision = Precision::kFP32;
+};
+
+namespace detail {
+struct ScorerBf16Weights;    // the BF16-packed hidden layers (backends/cpu/bf16_cpu.hpp)
+struct QNetworkBf16Weights;  // the BF16-packed transformer products
+}
+
 /// SafePicking Q-network variants.
 enum class QNetworkVariant {
   kFusion,         ///< heightmap + object tokens (the thesis' FusionNet)
@@ -176,6 +215,9 @@ class QNetwork {
   /// heightmap or object array of the wrong size, kResourceLimit for more than 8 objects,
   /// kInvalidArgument for zero objects or an empty action set.
   Tensor score(const QObservation& observation, const ActionSet& actions) const;
+  /// The same with options (options.precision = Precision::kBF16: see QNetworkOptions).
+  Tensor score(const QObservation& observation, const ActionSet& actions,
+               const QNetworkOptions& options) const;
 
  private:
   QNetworkVariant variant_;
@@ -183,6 +225,7 @@ class QNetwork {
   Tensor raw_w_, raw_b_, obj_w_obj_, obj_w_act_, obj_b_, act_w_, act_b_;
   Tensor fuse_w_tok_, fuse_w_raw_, fuse_b_, q_w_, q_b_;
   std::vector<nn::EncoderLayerWeights> layers_;
+  std::shared_ptr<const detail::QNetworkBf16Weights> bf16_;  // packed at construction, shared
 };
 
 /// The best entry of a Q table (A x 2): its action row, whether it is the terminate column.
@@ -195,33 +238,6 @@ struct QChoice {
 QChoice argmax_q(const Tensor& q);
 /// Flat indices of `values` sorted by value, descending when `descending` (stable; NaN last).
 std::vector<std::int64_t> argsort(const std::vector<float>& values, bool descending = true);
-
-/// Arithmetic of the candidate-row MLPs (ReorientScorer::score with ScorerOptions).
-enum class Precision {
-  /// float32 throughout (the default): agrees with LibTorch to a relative 1e-4, bit-identical for
-  /// any thread count.
-  kFP32,
-  /// Opt-in, CPU only: the two hidden 128 x 128 layers of the row MLP take BF16 inputs (weights
-  /// rounded to BF16 once when the model is built, activations rounded to nearest even) and sum in
-  /// FP32; the first-layer block terms, biases, ReLU, the last hidden activation and the heads stay
-  /// FP32. Runs on AMX tiles when the CPU and OS allow them (Linux: the process asks once for the
-  /// tile state with arch_prctl), else AVX512-BF16, else an FP32 emulation of the same rounding.
-  /// Results depend on which of the three runs (FP32 sums rounded differently: a few float ulps)
-  /// but not on the thread count. Accuracy against kFP32 (tests/test_network.cpp, NetworkBf16, on
-  /// PyTorch-initialised random weights and the same with the hidden weights x4): sigmoid outputs
-  /// within 5e-3 absolute (measured <= 7.2e-4), the trajectory length within 2% of its largest
-  /// magnitude (measured 0.65%). Trained weights may differ more: check on your model.
-  kBF16,
-};
-
-/// Options of ReorientScorer::score / score_encoded.
-struct ScorerOptions {
-  Precision precision = Precision::kFP32;
-};
-
-namespace detail {
-struct ScorerBf16Weights;  // the BF16-packed hidden layers (backends/cpu/bf16_cpu.hpp)
-}
 
 /// One object of a ReorientBot scorer query: class one-hot 7 then pose 7 (xyz, quat xyzw).
 struct ScorerObject {
