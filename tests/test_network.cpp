@@ -473,6 +473,23 @@ TEST(NetworkBf16, InstructionSetsAgreeAndThreadsDoNotMatter) {
     // Only the FP32 summation order differs (and, rarely, a BF16 rounding of h2 flips).
     EXPECT_LT(worst, 1e-3) << cpu::bf16_isa_name(cpu::bf16_isa());
   }
+  // The Q-network's BF16 products on every instruction set, against the emulation.
+  const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 111));
+  const QObservation ob = random_observation(5, 112);
+  QNetworkOptions qbf;
+  qbf.precision = Precision::kBF16;
+  cpu::set_bf16_isa_limit(cpu::Bf16Isa::kEmulated);
+  const Tensor qemu = net.score(ob, ActionSet::code486(), qbf);
+  for (int isa = 1; isa <= static_cast<int>(best); ++isa) {
+    cpu::set_bf16_isa_limit(static_cast<cpu::Bf16Isa>(isa));
+    const Tensor q = net.score(ob, ActionSet::code486(), qbf);
+    double worst = 0;
+    for (std::size_t i = 0; i < q.data.size(); ++i)
+      worst = std::max(worst, std::fabs(static_cast<double>(q.data[i]) - qemu.data[i]));
+    std::cout << "[ bf16     ] QNetwork " << cpu::bf16_isa_name(cpu::bf16_isa())
+              << " vs emulated: max |dQ| " << worst << "\n";
+    EXPECT_LT(worst, 1e-3);
+  }
   cpu::set_bf16_isa_limit(cpu::Bf16Isa::kAmx);
 }
 

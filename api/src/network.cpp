@@ -180,19 +180,31 @@ void encoder_layer_serial_bf16(float* x, std::int64_t B, int L, const nn::Encode
   const std::int64_t T = B * L, Tp = round_up32(T);
   float* qkv = scratch;
   float* att = qkv + Tp * 3 * E;
+  // Products that add into x: straight into x when T fills whole 32-row blocks (the GEMM writes
+  // every row it computes), else through c.
+  const bool direct = T == Tp;
+  auto add_into_x = [&](const cpu::Bf16Weight& wt, const float* bias) {
+    if (direct) {
+      for (std::int64_t t = 0; t < T; ++t)
+        for (int j = 0; j < E; ++j) x[t * E + j] += bias[j];
+      cpu::bf16_gemm_serial(Tp, a, wt, x, E, true);
+    } else {
+      cpu::bf16_gemm_serial(Tp, a, wt, c, E);
+      add_bias_rows(T, E, c, bias, x, true);
+    }
+  };
   cpu::bf16_round_rows(T, E, x, E, nullptr, false, a, E);
-  cpu::bf16_gemm_serial(Tp, a, p.in, c, 3 * E);
-  add_bias_rows(T, 3 * E, c, w.self_attn.in_proj_bias.data.data(), qkv, false);
+  const float* in_b = w.self_attn.in_proj_bias.data.data();
+  for (std::int64_t t = 0; t < Tp; ++t) std::copy(in_b, in_b + 3 * E, qkv + t * 3 * E);
+  cpu::bf16_gemm_serial(Tp, a, p.in, qkv, 3 * E, true);
   cpu::attention_serial(qkv, B, L, E, heads, att);
   cpu::bf16_round_rows(T, E, att, E, nullptr, false, a, E);
-  cpu::bf16_gemm_serial(Tp, a, p.out, c, E);
-  add_bias_rows(T, E, c, w.self_attn.out_proj_bias.data.data(), x, true);
+  add_into_x(p.out, w.self_attn.out_proj_bias.data.data());
   cpu::layer_norm_rows_serial(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
   cpu::bf16_round_rows(T, E, x, E, nullptr, false, a, E);
   cpu::bf16_gemm_serial(Tp, a, p.l1, c, F);
   cpu::bf16_round_rows(T, F, c, F, w.linear1_bias.data.data(), true, a, F);
-  cpu::bf16_gemm_serial(Tp, a, p.l2, c, E);
-  add_bias_rows(T, E, c, w.linear2_bias.data.data(), x, true);
+  add_into_x(p.l2, w.linear2_bias.data.data());
   cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
 }
 
@@ -616,7 +628,8 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
       std::min<std::int64_t>((A + per_sub - 1) / per_sub, 4 * cpu::thread_count()));
   const std::int64_t Tp = round_up32(per_sub * n);
   cpu::parallel_chunks(A, chunks, [&](int, std::int64_t b, std::int64_t e) {
-    std::vector<float> scratch(static_cast<std::size_t>(Tp) * (4 * E + kFeedForward));
+    // Written before read: no need to zero (a measurable memset per chunk otherwise).
+    std::unique_ptr<float[]> scratch(new float[static_cast<std::size_t>(Tp) * (4 * E + kFeedForward)]);
     std::vector<float> mean(static_cast<std::size_t>(per_sub) * E);
     std::vector<std::uint16_t> abuf;
     std::vector<float> cbuf;
@@ -630,10 +643,10 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
       if (bf16)
         for (std::size_t l = 0; l < layers_.size(); ++l)
           encoder_layer_serial_bf16(xs, m, static_cast<int>(n), layers_[l], bf16_->layers[l],
-                                    kHeads, scratch.data(), abuf.data(), cbuf.data());
+                                    kHeads, scratch.get(), abuf.data(), cbuf.data());
       else
         for (const PackedLayer& p : packed)
-          encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.data());
+          encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.get());
       for (std::int64_t a = 0; a < m; ++a)
         for (int c = 0; c < E; ++c) {
           float acc = 0.0f;

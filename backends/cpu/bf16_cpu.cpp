@@ -73,11 +73,12 @@ std::atomic<int> g_limit{static_cast<int>(Bf16Isa::kAmx)};
 
 // ---- emulated path (any CPU) -----------------------------------------------------------------
 void gemm_emulated(std::int64_t M, const std::uint16_t* A, const Bf16Weight& w, float* Y,
-                   std::int64_t ldy) {
+                   std::int64_t ldy, bool accumulate) {
   thread_local std::vector<float> af;
   af.resize(static_cast<std::size_t>(M) * w.kp);
   for (std::size_t i = 0; i < af.size(); ++i) af[i] = from_bf16(A[i]);
-  gemm_wt_serial(M, w.np, w.kp, af.data(), w.kp, w.rounded_t.data(), nullptr, Y, ldy, false);
+  gemm_wt_serial(M, w.np, w.kp, af.data(), w.kp, w.rounded_t.data(), nullptr, Y, ldy, false,
+                 accumulate);
 }
 
 void round_rows_scalar(std::int64_t rows, int n, const float* src, std::int64_t lds,
@@ -193,10 +194,11 @@ PK_TARGET_AVX512BF16 void head_avx512(std::int64_t m, const float* c, int H, con
 template <int V>
 PK_TARGET_AVX512BF16 inline void dp_block(const std::uint16_t* A, int kp,
                                           const std::uint16_t* B, int half, float* Y,
-                                          std::int64_t ldy) {
+                                          std::int64_t ldy, bool accumulate) {
   __m512 acc[4][V];
   for (int r = 0; r < 4; ++r)
-    for (int v = 0; v < V; ++v) acc[r][v] = _mm512_setzero_ps();
+    for (int v = 0; v < V; ++v)
+      acc[r][v] = accumulate ? _mm512_loadu_ps(Y + r * ldy + v * 16) : _mm512_setzero_ps();
   for (int q = 0; q < half; ++q) {
     __m512bh w[V];
     for (int v = 0; v < V; ++v)
@@ -214,16 +216,17 @@ PK_TARGET_AVX512BF16 inline void dp_block(const std::uint16_t* A, int kp,
 }
 
 PK_TARGET_AVX512BF16 void gemm_avx512bf16(std::int64_t M, const std::uint16_t* A,
-                                          const Bf16Weight& w, float* Y, std::int64_t ldy) {
+                                          const Bf16Weight& w, float* Y, std::int64_t ldy,
+                                          bool accumulate) {
   const int half = w.kp / 2, blocks = w.np / 16;  // blocks is even (np is a multiple of 32)
   for (std::int64_t m0 = 0; m0 < M; m0 += 4) {
     int nb = 0;
     for (; nb + 4 <= blocks; nb += 4)
       dp_block<4>(A + m0 * w.kp, w.kp, w.packed.data() + static_cast<std::int64_t>(nb) * half * 32,
-                  half, Y + m0 * ldy + nb * 16, ldy);
+                  half, Y + m0 * ldy + nb * 16, ldy, accumulate);
     for (; nb < blocks; nb += 2)
       dp_block<2>(A + m0 * w.kp, w.kp, w.packed.data() + static_cast<std::int64_t>(nb) * half * 32,
-                  half, Y + m0 * ldy + nb * 16, ldy);
+                  half, Y + m0 * ldy + nb * 16, ldy, accumulate);
   }
 }
 
@@ -239,7 +242,7 @@ struct alignas(64) TileConfig {
 // Blocks of 32 rows x 32 columns: tiles 0-3 accumulate (2 x 2 of 16 x 16 FP32), 4-5 hold two
 // 16-row slices of A (32 BF16 of k each), 6-7 two 16-column slices of W (16 k pairs each).
 PK_TARGET_AMX void gemm_amx(std::int64_t M, const std::uint16_t* A, const Bf16Weight& w, float* Y,
-                            std::int64_t ldy) {
+                            std::int64_t ldy, bool accumulate) {
   TileConfig cfg;
   std::memset(&cfg, 0, sizeof cfg);
   cfg.palette_id = 1;
@@ -256,10 +259,18 @@ PK_TARGET_AMX void gemm_amx(std::int64_t M, const std::uint16_t* A, const Bf16We
     for (int n0 = 0; n0 < w.np; n0 += 32) {
       const std::uint16_t* b0 = w.packed.data() + static_cast<std::int64_t>(n0 / 16) * half * 32;
       const std::uint16_t* b1 = b0 + static_cast<std::int64_t>(half) * 32;
-      _tile_zero(0);
-      _tile_zero(1);
-      _tile_zero(2);
-      _tile_zero(3);
+      float* y = Y + m0 * ldy + n0;
+      if (accumulate) {
+        _tile_loadd(0, y, ldc);
+        _tile_loadd(1, y + 16, ldc);
+        _tile_loadd(2, y + 16 * ldy, ldc);
+        _tile_loadd(3, y + 16 * ldy + 16, ldc);
+      } else {
+        _tile_zero(0);
+        _tile_zero(1);
+        _tile_zero(2);
+        _tile_zero(3);
+      }
       for (int k0 = 0; k0 < kp; k0 += 32) {
         _tile_loadd(4, a0 + k0, lda);
         _tile_loadd(5, a1 + k0, lda);
@@ -270,7 +281,6 @@ PK_TARGET_AMX void gemm_amx(std::int64_t M, const std::uint16_t* A, const Bf16We
         _tile_dpbf16ps(2, 5, 6);
         _tile_dpbf16ps(3, 5, 7);
       }
-      float* y = Y + m0 * ldy + n0;
       _tile_stored(0, y, ldc);
       _tile_stored(1, y + 16, ldc);
       _tile_stored(2, y + 16 * ldy, ldc);
@@ -324,19 +334,19 @@ Bf16Weight Bf16Weight::pack(const float* w, int n, int k) {
 }
 
 void bf16_gemm_serial(std::int64_t M, const std::uint16_t* A, const Bf16Weight& w, float* Y,
-                      std::int64_t ldy) {
+                      std::int64_t ldy, bool accumulate) {
   if (M <= 0) return;
 #ifdef PILEKIT_BF16_X86
   switch (bf16_isa()) {
     case Bf16Isa::kAmx:
-      return gemm_amx(M, A, w, Y, ldy);
+      return gemm_amx(M, A, w, Y, ldy, accumulate);
     case Bf16Isa::kAvx512Bf16:
-      return gemm_avx512bf16(M, A, w, Y, ldy);
+      return gemm_avx512bf16(M, A, w, Y, ldy, accumulate);
     default:
       break;
   }
 #endif
-  gemm_emulated(M, A, w, Y, ldy);
+  gemm_emulated(M, A, w, Y, ldy, accumulate);
 }
 
 void bf16_round_rows(std::int64_t rows, int n, const float* src, std::int64_t lds,

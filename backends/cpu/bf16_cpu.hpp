@@ -61,10 +61,11 @@ struct Bf16Weight {
   static Bf16Weight pack(const float* w, int n, int k);
 };
 
-/// Y (M x w.np floats, row stride ldy) = A W^T on the calling thread. A is M x w.kp BF16,
-/// row-major (values already rounded; columns past w.k zero); M must be a multiple of 32.
+/// Y (M x w.np floats, row stride ldy) = A W^T (Y += A W^T when `accumulate`) on the calling
+/// thread. A is M x w.kp BF16, row-major (values already rounded; columns past w.k zero); M must
+/// be a multiple of 32 (all M rows of Y are written).
 void bf16_gemm_serial(std::int64_t M, const std::uint16_t* A, const Bf16Weight& w, float* Y,
-                      std::int64_t ldy);
+                      std::int64_t ldy, bool accumulate = false);
 
 /// Rounds `n` floats of each of `rows` rows to BF16 after y = relu(x + bias) (bias may be null;
 /// relu optional): src row stride lds floats, dst row stride ldd values.

@@ -113,30 +113,34 @@ enum class Precision {
   /// float32 throughout (the default): agrees with LibTorch to a relative 1e-4, bit-identical for
   /// any thread count.
   kFP32,
-  /// Opt-in, CPU only: the two hidden 128 x 128 layers of the row MLP take BF16 inputs (weights
-  /// rounded to BF16 once when the model is built, activations rounded to nearest even) and sum in
-  /// FP32; the first-layer block terms, biases, ReLU, the last hidden activation and the heads stay
-  /// FP32. Runs on AMX tiles when the CPU and OS allow them (Linux: the process asks once for the
-  /// tile state with arch_prctl), else AVX512-BF16, else an FP32 emulation of the same rounding.
-  /// Results depend on which of the three runs (FP32 sums rounded differently: a few float ulps)
-  /// but not on the thread count. Accuracy against kFP32 (tests/test_network.cpp, NetworkBf16, on
-  /// PyTorch-initialised random weights and the same with the hidden weights x4): sigmoid outputs
-  /// within 5e-3 absolute (measured <= 7.2e-4), the trajectory length within 2% of its largest
-  /// magnitude (measured 0.65%). Trained weights may differ more: check on your model.
+  /// Opt-in, CPU only: the large dense products (listed per options struct) take BF16 inputs
+  /// (weights rounded to BF16 once when the model is built, activations rounded to nearest even)
+  /// and sum in FP32; everything else stays FP32. Runs on AMX tiles when the CPU and OS allow
+  /// them (Linux: the process asks once for the tile state with arch_prctl), else AVX512-BF16,
+  /// else an FP32 emulation of the same rounding on any CPU. Results depend on which of the
+  /// three runs (FP32 sums rounded differently, which now and then flips the BF16 rounding of a
+  /// later activation: measured <= 3e-5 relative on scorer outputs, <= 2e-4 on Q values), not on
+  /// the thread count.
   kBF16,
 };
 
-/// Options of ReorientScorer::score / score_encoded.
+/// Options of ReorientScorer::score / score_encoded. precision = kBF16: the two hidden
+/// 128 x 128 layers of the row MLP run in BF16; the first-layer block terms, biases, ReLU, the
+/// last hidden activation and the heads stay FP32. Accuracy against kFP32 (tests/test_network.cpp,
+/// NetworkBf16, PyTorch-initialised random weights and the same with the hidden weights x4):
+/// sigmoid outputs within 5e-3 absolute (measured <= 7.2e-4), the trajectory length within 2% of
+/// its largest magnitude (measured 0.65%). Trained weights may differ more: check on your model.
 struct ScorerOptions {
   Precision precision = Precision::kFP32;
 };
 
-/// Options of QNetwork::score. precision = kBF16 (CPU, opt-in): the transformer layers'
-/// four products per layer (in_proj, out_proj, linear1, linear2) take BF16 inputs (weights rounded
-/// once when the network is built, activations rounded to nearest even) and sum in FP32; the
-/// encoder, token layers, attention softmax, residual sums, LayerNorms and fc_q stay FP32.
-/// Accuracy against kFP32 (tests/test_network.cpp, NetworkBf16.QNetwork...): see there and
-/// bench/RESULTS.md; the best action can change where two Q values are close.
+/// Options of QNetwork::score. precision = kBF16: the four products of each transformer layer
+/// (in_proj, out_proj, linear1, linear2) run in BF16; the encoder, the token layers, the attention
+/// softmax, residual sums, LayerNorms and fc_q stay FP32. Accuracy against kFP32
+/// (tests/test_network.cpp, NetworkBf16.QNetworkAccuracyAgainstFp32, random weights, 12
+/// observations x 486 actions per variant): |dQ| <= 2e-2 asserted (measured <= 5.2e-3, against Q
+/// ranges of 0.5-0.75 across actions); argmax changed in 6 of 36 observations, always between near
+/// ties (FP32 Q given up <= 6e-4).
 struct QNetworkOptions {
   Precision precision = Precision::kFP32;
 };
