@@ -404,8 +404,8 @@ Case make_case(bool pickable, unsigned seed, float scale, int P, int G) {
   TensorDict sd = ref::random_scorer(pickable, seed);
   for (const char* n : {"mlp.2.weight", "mlp.4.weight"})
     for (float& v : sd[n].data) v *= scale;
-  Case c{ReorientScorer(sd, pickable ? ReorientScorer::Kind::kPickable
-                                     : ReorientScorer::Kind::kReorientable),
+  Case c{ReorientScorer(
+             sd, pickable ? ReorientScorer::Kind::kPickable : ReorientScorer::Kind::kReorientable),
          std::vector<float>(128 * 128), std::vector<float>(G * 6), std::vector<float>(P * 7)};
   std::mt19937 rng(seed + 1);
   std::uniform_real_distribution<float> u(0.0f, 0.3f), p(-0.5f, 0.5f);
@@ -435,8 +435,8 @@ TEST(NetworkBf16, ScorerAccuracyAgainstFp32) {
       double spread = 0;  // how far the probabilities move across rows (the test must see them)
       for (std::size_t i = 0; i < f32.data.size(); i += H)
         spread = std::max(spread, std::fabs(static_cast<double>(f32.data[i]) - f32.data[0]));
-      std::cout << "[ bf16     ] " << (pickable ? "pickable" : "reorientable") << " scale "
-                << scale << ": max |dp| " << d.max_abs_prob << " (prob spread " << spread << ")";
+      std::cout << "[ bf16     ] " << (pickable ? "pickable" : "reorientable") << " scale " << scale
+                << ": max |dp| " << d.max_abs_prob << " (prob spread " << spread << ")";
       if (!pickable)
         std::cout << ", max |dlen| " << d.max_abs_len << " = " << d.max_abs_len / d.max_len
                   << " of max |len| " << d.max_len;
@@ -550,8 +550,9 @@ TEST(NetworkBf16, RoundingAndBadOptions) {
   const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 121));
   QNetworkOptions qbad;
   qbad.precision = static_cast<Precision>(9);
-  EXPECT_TRUE(ThrowsError([&] { net.score(random_observation(2, 122), ActionSet::code486(), qbad); },
-                          ErrorCode::kInvalidArgument, "precision"));
+  EXPECT_TRUE(
+      ThrowsError([&] { net.score(random_observation(2, 122), ActionSet::code486(), qbad); },
+                  ErrorCode::kInvalidArgument, "precision"));
   // NaN in one pose makes only its rows NaN, as in FP32.
   ScorerOptions bf;
   bf.precision = Precision::kBF16;

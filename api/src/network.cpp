@@ -629,7 +629,8 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
   const std::int64_t Tp = round_up32(per_sub * n);
   cpu::parallel_chunks(A, chunks, [&](int, std::int64_t b, std::int64_t e) {
     // Written before read: no need to zero (a measurable memset per chunk otherwise).
-    std::unique_ptr<float[]> scratch(new float[static_cast<std::size_t>(Tp) * (4 * E + kFeedForward)]);
+    std::unique_ptr<float[]> scratch(
+        new float[static_cast<std::size_t>(Tp) * (4 * E + kFeedForward)]);
     std::vector<float> mean(static_cast<std::size_t>(per_sub) * E);
     std::vector<std::uint16_t> abuf;
     std::vector<float> cbuf;

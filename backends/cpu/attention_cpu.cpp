@@ -109,8 +109,7 @@ bool AttentionSeqLanes(const float* HWY_RESTRICT qkv, std::int64_t B, int L, int
     const auto lane = hn::Min(hn::Iota(di, 0), hn::Set(di, nb - 1));
     const auto idx = hn::Mul(lane, hn::Set(di, L * row));
     const float* base = qkv + b0 * L * row;
-    for (int f = 0; f < L * row; ++f)
-      hn::Store(hn::GatherIndex(d, base + f, idx), d, t + f * NL);
+    for (int f = 0; f < L * row; ++f) hn::Store(hn::GatherIndex(d, base + f, idx), d, t + f * NL);
     for (int i = 0; i < L; ++i)
       for (int h = 0; h < heads; ++h) {
         const float* q = t + (i * row + h * hd) * NL;

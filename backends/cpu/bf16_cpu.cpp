@@ -158,8 +158,8 @@ PK_TARGET_AVX512BF16 void form_rows_avx512(std::int64_t r0, std::int64_t m, cons
     const float* gb = gt + g * H;
     std::uint16_t* o = a + i * H;
     for (int j = 0; j < H; j += 32) {  // H is a multiple of 32
-      const __m512 lo = _mm512_max_ps(
-          zero, _mm512_add_ps(_mm512_loadu_ps(pa + j), _mm512_loadu_ps(gb + j)));
+      const __m512 lo =
+          _mm512_max_ps(zero, _mm512_add_ps(_mm512_loadu_ps(pa + j), _mm512_loadu_ps(gb + j)));
       const __m512 hi = _mm512_max_ps(
           zero, _mm512_add_ps(_mm512_loadu_ps(pa + j + 16), _mm512_loadu_ps(gb + j + 16)));
       _mm512_storeu_si512(o + j, round_pair(lo, hi));
@@ -178,8 +178,8 @@ PK_TARGET_AVX512BF16 void head_avx512(std::int64_t m, const float* c, int H, con
   for (std::int64_t i = 0; i < m; ++i) {
     __m512 acc[4] = {zero, zero, zero, zero};
     for (int j = 0; j < H; j += 16) {
-      const __m512 h =
-          _mm512_max_ps(zero, _mm512_add_ps(_mm512_loadu_ps(c + i * H + j), _mm512_loadu_ps(b3 + j)));
+      const __m512 h = _mm512_max_ps(
+          zero, _mm512_add_ps(_mm512_loadu_ps(c + i * H + j), _mm512_loadu_ps(b3 + j)));
       for (int k = 0; k < outs; ++k)
         acc[k] = _mm512_fmadd_ps(h, _mm512_loadu_ps(hw + k * H + j), acc[k]);
     }
@@ -192,9 +192,8 @@ PK_TARGET_AVX512BF16 void head_avx512(std::int64_t m, const float* c, int H, con
 
 // Register blocks of 4 rows x V vectors of 16 columns; one VDPBF16PS per (row, vector, k pair).
 template <int V>
-PK_TARGET_AVX512BF16 inline void dp_block(const std::uint16_t* A, int kp,
-                                          const std::uint16_t* B, int half, float* Y,
-                                          std::int64_t ldy, bool accumulate) {
+PK_TARGET_AVX512BF16 inline void dp_block(const std::uint16_t* A, int kp, const std::uint16_t* B,
+                                          int half, float* Y, std::int64_t ldy, bool accumulate) {
   __m512 acc[4][V];
   for (int r = 0; r < 4; ++r)
     for (int v = 0; v < V; ++v)

@@ -60,7 +60,8 @@ void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* 
           // Row k = (ci, dy, dx) of the im2col matrix (the values of kernels::im2col_value), one
           // output row at a time: no index arithmetic per element.
           float* c = col.data() + k * P;
-          const int ci = static_cast<int>(k) / (s.kh * s.kw), r = static_cast<int>(k) % (s.kh * s.kw);
+          const int ci = static_cast<int>(k) / (s.kh * s.kw),
+                    r = static_cast<int>(k) % (s.kh * s.kw);
           const int dy = r / s.kw, dx = r % s.kw;
           const float* chan = img + static_cast<std::int64_t>(ci) * s.h * s.w;
           for (int oy = 0; oy < s.oh; ++oy) {
@@ -127,8 +128,8 @@ void pool2d(const float* in, int n, const kernels::Conv2dShape& s, bool max, flo
               float m = -INFINITY;
               bool nan = false;
               for (int dy = 0; dy < s.kh; ++dy) {
-                const float* r = ch + static_cast<std::int64_t>(oy * s.stride + dy) * s.w +
-                                 ox * s.stride;
+                const float* r =
+                    ch + static_cast<std::int64_t>(oy * s.stride + dy) * s.w + ox * s.stride;
                 for (int dx = 0; dx < s.kw; ++dx) {
                   const float v = r[dx];
                   nan |= v != v;

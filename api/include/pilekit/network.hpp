@@ -148,7 +148,7 @@ struct QNetworkOptions {
 namespace detail {
 struct ScorerBf16Weights;    // the BF16-packed hidden layers (backends/cpu/bf16_cpu.hpp)
 struct QNetworkBf16Weights;  // the BF16-packed transformer products
-}
+}  // namespace detail
 
 /// SafePicking Q-network variants.
 enum class QNetworkVariant {
