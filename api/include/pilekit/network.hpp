@@ -6,8 +6,9 @@
 /// Weights are PyTorch state_dicts (parameter names as listed per class) read from safetensors.
 ///
 /// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout by default
-/// (the scorers' row MLP has an opt-in BF16 path: Precision::kBF16), except that the scorers' row
-/// MLP can also run on a CUDA device (Op::kReorientScorerRows). Results agree
+/// (the scorers' row MLP and the Q-network's transformer products have an opt-in BF16 path:
+/// Precision::kBF16), except that the scorers' row MLP can also run on a CUDA device
+/// (Op::kReorientScorerRows). Results agree
 /// with LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit
 /// for bit (the GEMM uses FMA and its own summation order). The CPU results are bit-identical
 /// for any thread count and run to run (every output is summed in a fixed order).
