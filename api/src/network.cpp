@@ -6,6 +6,7 @@
 #include <set>
 
 #include "api/src/validate.hpp"
+#include "backends/cpu/bf16_cpu.hpp"
 #include "backends/cpu/network_cpu.hpp"
 #include "backends/cpu/parallel_for.hpp"
 #ifdef PILEKIT_HAS_CUDA
@@ -140,25 +141,71 @@ void encoder_layer_serial(float* x, std::int64_t B, int L, const PackedLayer& p,
   float* hid = att + T * E;
   cpu::gemm_wt_serial(T, 3 * E, E, x, E, p.in_t.data(), w.self_attn.in_proj_bias.data.data(), qkv,
                       3 * E, false);
-  const int d = E / heads;
-  const float scale = 1.0f / std::sqrt(static_cast<float>(d));
-  for (std::int64_t t = 0; t < T; ++t) {
-    const float* base = qkv + (t / L) * L * 3 * E;
-    for (int h = 0; h < heads; ++h)
-      kernels::attention_row(qkv + t * 3 * E + h * d, base + E + h * d, base + 2 * E + h * d, 3 * E,
-                             d, L, nullptr, scale, att + t * E + h * d);
-  }
+  cpu::attention_serial(qkv, B, L, E, heads, att);
   cpu::gemm_wt_serial(T, E, E, att, E, p.out_t.data(), w.self_attn.out_proj_bias.data.data(), x, E,
                       false, true);
-  for (std::int64_t t = 0; t < T; ++t)
-    kernels::layer_norm_row(x + t * E, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(),
-                            w.eps);
+  cpu::layer_norm_rows_serial(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
   cpu::gemm_wt_serial(T, F, E, x, E, p.l1_t.data(), w.linear1_bias.data.data(), hid, F, true);
   cpu::gemm_wt_serial(T, E, F, hid, F, p.l2_t.data(), w.linear2_bias.data.data(), x, E, false,
                       true);
-  for (std::int64_t t = 0; t < T; ++t)
-    kernels::layer_norm_row(x + t * E, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(),
-                            w.eps);
+  cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
+}
+
+// An encoder layer's four products packed in BF16 (QNetworkOptions::precision = kBF16).
+struct Bf16Layer {
+  cpu::Bf16Weight in, out, l1, l2;
+};
+
+std::int64_t round_up32(std::int64_t n) { return (n + 31) / 32 * 32; }
+
+// y[t] (+)= c[t] + bias over T rows of n floats.
+void add_bias_rows(std::int64_t T, int n, const float* __restrict c, const float* __restrict bias,
+                   float* __restrict y, bool accumulate) {
+  if (accumulate)
+    for (std::int64_t t = 0; t < T; ++t)
+      for (int j = 0; j < n; ++j) y[t * n + j] += c[t * n + j] + bias[j];
+  else
+    for (std::int64_t t = 0; t < T; ++t)
+      for (int j = 0; j < n; ++j) y[t * n + j] = c[t * n + j] + bias[j];
+}
+
+// encoder_layer_serial with BF16 products. scratch: round_up32(T) * (3E + E) floats; a:
+// round_up32(T) * max(E, F) BF16 values (zeroed once: rows past T only feed unused outputs);
+// c: round_up32(T) * max(3E, F) floats.
+void encoder_layer_serial_bf16(float* x, std::int64_t B, int L, const nn::EncoderLayerWeights& w,
+                               const Bf16Layer& p, int heads, float* scratch, std::uint16_t* a,
+                               float* c) {
+  const int E = static_cast<int>(w.norm1_weight.shape[0]);
+  const int F = static_cast<int>(w.linear1_weight.shape[0]);
+  const std::int64_t T = B * L, Tp = round_up32(T);
+  float* qkv = scratch;
+  float* att = qkv + Tp * 3 * E;
+  // Products that add into x: straight into x when T fills whole 32-row blocks (the GEMM writes
+  // every row it computes), else through c.
+  const bool direct = T == Tp;
+  auto add_into_x = [&](const cpu::Bf16Weight& wt, const float* bias) {
+    if (direct) {
+      for (std::int64_t t = 0; t < T; ++t)
+        for (int j = 0; j < E; ++j) x[t * E + j] += bias[j];
+      cpu::bf16_gemm_serial(Tp, a, wt, x, E, true);
+    } else {
+      cpu::bf16_gemm_serial(Tp, a, wt, c, E);
+      add_bias_rows(T, E, c, bias, x, true);
+    }
+  };
+  cpu::bf16_round_rows(T, E, x, E, nullptr, false, a, E);
+  const float* in_b = w.self_attn.in_proj_bias.data.data();
+  for (std::int64_t t = 0; t < Tp; ++t) std::copy(in_b, in_b + 3 * E, qkv + t * 3 * E);
+  cpu::bf16_gemm_serial(Tp, a, p.in, qkv, 3 * E, true);
+  cpu::attention_serial(qkv, B, L, E, heads, att);
+  cpu::bf16_round_rows(T, E, att, E, nullptr, false, a, E);
+  add_into_x(p.out, w.self_attn.out_proj_bias.data.data());
+  cpu::layer_norm_rows_serial(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
+  cpu::bf16_round_rows(T, E, x, E, nullptr, false, a, E);
+  cpu::bf16_gemm_serial(Tp, a, p.l1, c, F);
+  cpu::bf16_round_rows(T, F, c, F, w.linear1_bias.data.data(), true, a, F);
+  add_into_x(p.l2, w.linear2_bias.data.data());
+  cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
 }
 
 void check_positive_dims(const Tensor& t, std::size_t rank, const std::string& who) {
@@ -432,6 +479,12 @@ static ActionSet make_actions(bool z_down) {
 ActionSet ActionSet::thesis729() { return make_actions(true); }
 ActionSet ActionSet::code486() { return make_actions(false); }
 
+namespace detail {
+struct QNetworkBf16Weights {
+  std::vector<Bf16Layer> layers;
+};
+}  // namespace detail
+
 QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(variant) {
   ParamReader r(sd, "QNetwork");
   const int E = kModel;
@@ -471,6 +524,16 @@ QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(var
   q_w_ = r.get("fc_q.weight", {2, E});
   q_b_ = r.get("fc_q.bias", {2});
   r.finish();
+  auto bf = std::make_shared<detail::QNetworkBf16Weights>();
+  for (const auto& l : layers_) {
+    Bf16Layer b;
+    b.in = cpu::Bf16Weight::pack(l.self_attn.in_proj_weight.data.data(), 3 * E, E);
+    b.out = cpu::Bf16Weight::pack(l.self_attn.out_proj_weight.data.data(), E, E);
+    b.l1 = cpu::Bf16Weight::pack(l.linear1_weight.data.data(), kFeedForward, E);
+    b.l2 = cpu::Bf16Weight::pack(l.linear2_weight.data.data(), E, kFeedForward);
+    bf->layers.push_back(std::move(b));
+  }
+  bf16_ = std::move(bf);
 }
 
 QNetwork QNetwork::from_safetensors(const std::string& path, QNetworkVariant variant) {
@@ -478,6 +541,14 @@ QNetwork QNetwork::from_safetensors(const std::string& path, QNetworkVariant var
 }
 
 Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions) const {
+  return score(ob, actions, QNetworkOptions{});
+}
+
+Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
+                       const QNetworkOptions& options) const {
+  if (options.precision != Precision::kFP32 && options.precision != Precision::kBF16)
+    fail(ErrorCode::kInvalidArgument, "QNetwork::score: options.precision is not a Precision");
+  const bool bf16 = options.precision == Precision::kBF16;
   const int E = kModel;
   const bool hm = variant_ != QNetworkVariant::kPoseOnly;
   const bool obj = variant_ != QNetworkVariant::kHeightmapOnly;
@@ -555,14 +626,28 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions) const {
   const std::int64_t per_sub = std::max<std::int64_t>(1, 256 / n);  // ~256 tokens per step
   const int chunks = static_cast<int>(
       std::min<std::int64_t>((A + per_sub - 1) / per_sub, 4 * cpu::thread_count()));
+  const std::int64_t Tp = round_up32(per_sub * n);
   cpu::parallel_chunks(A, chunks, [&](int, std::int64_t b, std::int64_t e) {
-    std::vector<float> scratch(static_cast<std::size_t>(per_sub * n) * (4 * E + kFeedForward));
+    // Written before read: no need to zero (a measurable memset per chunk otherwise).
+    std::unique_ptr<float[]> scratch(
+        new float[static_cast<std::size_t>(Tp) * (4 * E + kFeedForward)]);
     std::vector<float> mean(static_cast<std::size_t>(per_sub) * E);
+    std::vector<std::uint16_t> abuf;
+    std::vector<float> cbuf;
+    if (bf16) {
+      abuf.assign(static_cast<std::size_t>(Tp) * std::max(E, kFeedForward), 0);
+      cbuf.resize(static_cast<std::size_t>(Tp) * std::max(3 * E, kFeedForward));
+    }
     for (std::int64_t a0 = b; a0 < e; a0 += per_sub) {
       const std::int64_t m = std::min(per_sub, e - a0);
       float* xs = x.data() + a0 * n * E;
-      for (const PackedLayer& p : packed)
-        encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.data());
+      if (bf16)
+        for (std::size_t l = 0; l < layers_.size(); ++l)
+          encoder_layer_serial_bf16(xs, m, static_cast<int>(n), layers_[l], bf16_->layers[l],
+                                    kHeads, scratch.get(), abuf.data(), cbuf.data());
+      else
+        for (const PackedLayer& p : packed)
+          encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.get());
       for (std::int64_t a = 0; a < m; ++a)
         for (int c = 0; c < E; ++c) {
           float acc = 0.0f;
@@ -606,6 +691,12 @@ std::vector<std::int64_t> argsort(const std::vector<float>& v, bool descending) 
 }
 
 // ---- ReorientBot scorers -----------------------------------------------------------------
+namespace detail {
+struct ScorerBf16Weights {
+  cpu::Bf16Weight w2, w3;
+};
+}  // namespace detail
+
 ReorientScorer::ReorientScorer(const TensorDict& sd, Kind kind) : kind_(kind) {
   ParamReader r(sd, kind == Kind::kPickable ? "PickableScorer" : "ReorientableScorer");
   encoder_ = HeightmapEncoder(sd, "encoder.", 1);
@@ -637,6 +728,10 @@ ReorientScorer::ReorientScorer(const TensorDict& sd, Kind kind) : kind_(kind) {
     head_b_ = Tensor({4}, {sb.data[0], sb.data[1], sb.data[2], lb.data[0]});
   }
   r.finish();
+  auto bf = std::make_shared<detail::ScorerBf16Weights>();
+  bf->w2 = cpu::Bf16Weight::pack(w2_.data.data(), kHidden, kHidden);
+  bf->w3 = cpu::Bf16Weight::pack(w3_.data.data(), kHidden, kHidden);
+  bf16_ = std::move(bf);
 }
 
 ReorientScorer ReorientScorer::from_safetensors(const std::string& path, Kind kind) {
@@ -674,23 +769,49 @@ void check_scorer_rows(const ScorerObject& object, const std::vector<float>& gra
 Tensor ReorientScorer::score(const std::vector<float>& heightmap, const ScorerObject& object,
                              const std::vector<float>& grasps, const std::vector<float>& poses,
                              Device device) const {
-  if (heightmap.size() != static_cast<std::size_t>(kHeightmapSize) * kHeightmapSize)
-    fail(ErrorCode::kShapeMismatch, "ReorientScorer::score: heightmap has " +
-                                        str(heightmap.size()) + " values, expected 128 x 128");
-  check_scorer_rows(object, grasps, poses, "ReorientScorer::score");
-  detail::check_device_usable(Op::kReorientScorerRows, device, "ReorientScorer::score: device");
-  return score_encoded(encode(heightmap), object, grasps, poses, device);
+  return score(heightmap, object, grasps, poses, ScorerOptions{}, device);
 }
 
 Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerObject& object,
                                      const std::vector<float>& grasps,
                                      const std::vector<float>& poses, Device device) const {
+  return score_encoded(f, object, grasps, poses, ScorerOptions{}, device);
+}
+
+namespace {
+void check_scorer_options(const ScorerOptions& options, Device device, const char* who) {
+  if (options.precision != Precision::kFP32 && options.precision != Precision::kBF16)
+    fail(ErrorCode::kInvalidArgument, std::string(who) + ": options.precision is not a Precision");
+  if (options.precision == Precision::kBF16 && !device.is_cpu())
+    fail(ErrorCode::kUnsupported,
+         std::string(who) + ": options.precision = kBF16 runs on the CPU only, device is " +
+             device.str());
+}
+}  // namespace
+
+Tensor ReorientScorer::score(const std::vector<float>& heightmap, const ScorerObject& object,
+                             const std::vector<float>& grasps, const std::vector<float>& poses,
+                             const ScorerOptions& options, Device device) const {
+  if (heightmap.size() != static_cast<std::size_t>(kHeightmapSize) * kHeightmapSize)
+    fail(ErrorCode::kShapeMismatch, "ReorientScorer::score: heightmap has " +
+                                        str(heightmap.size()) + " values, expected 128 x 128");
+  check_scorer_rows(object, grasps, poses, "ReorientScorer::score");
+  detail::check_device_usable(Op::kReorientScorerRows, device, "ReorientScorer::score: device");
+  check_scorer_options(options, device, "ReorientScorer::score");
+  return score_encoded(encode(heightmap), object, grasps, poses, options, device);
+}
+
+Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerObject& object,
+                                     const std::vector<float>& grasps,
+                                     const std::vector<float>& poses, const ScorerOptions& options,
+                                     Device device) const {
   if (f.size() != static_cast<std::size_t>(kEncoderFeatures))
     fail(ErrorCode::kShapeMismatch, "ReorientScorer::score_encoded: scene_feature has " +
                                         str(f.size()) + " values, expected 64");
   check_scorer_rows(object, grasps, poses, "ReorientScorer::score_encoded");
   detail::check_device_usable(Op::kReorientScorerRows, device,
                               "ReorientScorer::score_encoded: device");
+  check_scorer_options(options, device, "ReorientScorer::score_encoded");
   const int H = kHidden;
   const std::int64_t G = static_cast<std::int64_t>(grasps.size() / 6);
   const std::int64_t P = static_cast<std::int64_t>(poses.size() / 7);
@@ -713,6 +834,12 @@ Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerOb
     return out;
   }
 #endif
+  if (options.precision == Precision::kBF16) {
+    cpu::scorer_mlp_bf16(pt.data(), P, gt.data(), G, H, bf16_->w2, b2_.data.data(), bf16_->w3,
+                         b3_.data.data(), head_w_.data.data(), head_b_.data.data(), outs,
+                         kind_ == Kind::kPickable ? 1 : 3, out.data.data());
+    return out;
+  }
   // Fixed chunks of rows, each on one thread through every layer, in sub-blocks of 1024 rows
   // (two 512 KB activation buffers that stay in L2).
   constexpr std::int64_t kSub = 1024;

@@ -5,8 +5,10 @@
 /// heightmap-only and pose-only variants) and ReorientBot's pickable and reorientable scorers.
 /// Weights are PyTorch state_dicts (parameter names as listed per class) read from safetensors.
 ///
-/// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout, except that
-/// the scorers' row MLP can also run on a CUDA device (Op::kReorientScorerRows). Results agree
+/// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout by default
+/// (the scorers' row MLP and the Q-network's transformer products have an opt-in BF16 path:
+/// Precision::kBF16), except that the scorers' row MLP can also run on a CUDA device
+/// (Op::kReorientScorerRows). Results agree
 /// with LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit
 /// for bit (the GEMM uses FMA and its own summation order). The CPU results are bit-identical
 /// for any thread count and run to run (every output is summed in a fixed order).
@@ -20,6 +22,7 @@
 /// on one object are safe.
 
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <utility>
 #include <vector>
@@ -105,6 +108,49 @@ class HeightmapEncoder {
   std::vector<Tensor> w_, b_;
 };
 
+/// Arithmetic of the scorers' candidate-row MLPs (ScorerOptions) and of the Q-network's
+/// transformer (QNetworkOptions).
+enum class Precision {
+  /// float32 throughout (the default): agrees with LibTorch to a relative 1e-4, bit-identical for
+  /// any thread count.
+  kFP32,
+  /// Opt-in, CPU only: the large dense products (listed per options struct) take BF16 inputs
+  /// (weights rounded to BF16 once when the model is built, activations rounded to nearest even)
+  /// and sum in FP32; everything else stays FP32. Runs on AMX tiles when the CPU and OS allow
+  /// them (Linux: the process asks once for the tile state with arch_prctl), else AVX512-BF16,
+  /// else an FP32 emulation of the same rounding on any CPU. Results depend on which of the
+  /// three runs (FP32 sums rounded differently, which now and then flips the BF16 rounding of a
+  /// later activation: measured <= 3e-5 relative on scorer outputs, <= 2e-4 on Q values), not on
+  /// the thread count.
+  kBF16,
+};
+
+/// Options of ReorientScorer::score / score_encoded. precision = kBF16: the two hidden
+/// 128 x 128 layers of the row MLP run in BF16; the first-layer block terms, biases, ReLU, the
+/// last hidden activation and the heads stay FP32. Accuracy against kFP32 (tests/test_network.cpp,
+/// NetworkBf16, PyTorch-initialised random weights and the same with the hidden weights x4):
+/// sigmoid outputs within 5e-3 absolute (measured <= 7.2e-4), the trajectory length within 2% of
+/// its largest magnitude (measured 0.65%). Trained weights may differ more: check on your model.
+struct ScorerOptions {
+  Precision precision = Precision::kFP32;
+};
+
+/// Options of QNetwork::score. precision = kBF16: the four products of each transformer layer
+/// (in_proj, out_proj, linear1, linear2) run in BF16; the encoder, the token layers, the attention
+/// softmax, residual sums, LayerNorms and fc_q stay FP32. Accuracy against kFP32
+/// (tests/test_network.cpp, NetworkBf16.QNetworkAccuracyAgainstFp32, random weights, 12
+/// observations x 486 actions per variant): |dQ| <= 2e-2 asserted (measured <= 5.2e-3, against Q
+/// ranges of 0.5-0.75 across actions); argmax changed in 6 of 36 observations, always between near
+/// ties (FP32 Q given up <= 6e-4).
+struct QNetworkOptions {
+  Precision precision = Precision::kFP32;
+};
+
+namespace detail {
+struct ScorerBf16Weights;    // the BF16-packed hidden layers (backends/cpu/bf16_cpu.hpp)
+struct QNetworkBf16Weights;  // the BF16-packed transformer products
+}  // namespace detail
+
 /// SafePicking Q-network variants.
 enum class QNetworkVariant {
   kFusion,         ///< heightmap + object tokens (the thesis' FusionNet)
@@ -174,6 +220,9 @@ class QNetwork {
   /// heightmap or object array of the wrong size, kResourceLimit for more than 8 objects,
   /// kInvalidArgument for zero objects or an empty action set.
   Tensor score(const QObservation& observation, const ActionSet& actions) const;
+  /// The same with options (options.precision = Precision::kBF16: see QNetworkOptions).
+  Tensor score(const QObservation& observation, const ActionSet& actions,
+               const QNetworkOptions& options) const;
 
  private:
   QNetworkVariant variant_;
@@ -181,6 +230,7 @@ class QNetwork {
   Tensor raw_w_, raw_b_, obj_w_obj_, obj_w_act_, obj_b_, act_w_, act_b_;
   Tensor fuse_w_tok_, fuse_w_raw_, fuse_b_, q_w_, q_b_;
   std::vector<nn::EncoderLayerWeights> layers_;
+  std::shared_ptr<const detail::QNetworkBf16Weights> bf16_;  // packed at construction, shared
 };
 
 /// The best entry of a Q table (A x 2): its action row, whether it is the terminate column.
@@ -232,11 +282,20 @@ class ReorientScorer {
   Tensor score(const std::vector<float>& heightmap, const ScorerObject& object,
                const std::vector<float>& grasps, const std::vector<float>& poses,
                Device device = Device::cpu()) const;
+  /// The same with options: `options.precision = Precision::kBF16` runs the row MLP in BF16 on
+  /// the CPU (see Precision; kUnsupported on a CUDA device).
+  Tensor score_encoded(const std::vector<float>& scene_feature, const ScorerObject& object,
+                       const std::vector<float>& grasps, const std::vector<float>& poses,
+                       const ScorerOptions& options, Device device = Device::cpu()) const;
+  Tensor score(const std::vector<float>& heightmap, const ScorerObject& object,
+               const std::vector<float>& grasps, const std::vector<float>& poses,
+               const ScorerOptions& options, Device device = Device::cpu()) const;
 
  private:
   Kind kind_;
   HeightmapEncoder encoder_;
   Tensor w1_scene_, w1_obj_, w1_grasp_, w1_pose_, b1_, w2_, b2_, w3_, b3_, head_w_, head_b_;
+  std::shared_ptr<const detail::ScorerBf16Weights> bf16_;  // packed at construction, shared
 };
 
 }  // namespace pilekit
