@@ -145,6 +145,7 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
     check_points(o.points, name + ".points", Device::cpu());
     check_points_finite(o.points, name + ".points");
     detail::check_view(o.sdf, name + ".sdf");
+    detail::check_device(o.sdf, Device::cpu(), name + ".sdf");
     if (o.sdf.shape[0] != o.points.shape[0])
       fail(ErrorCode::kShapeMismatch, name + ".sdf has " + str(o.sdf.shape[0]) + " values but " +
                                           name + ".points has " + str(o.points.shape[0]) +
@@ -423,6 +424,7 @@ void voxelize_points(PointsView<const float> points, ArrayView<const float> sdf,
                      const VoxelGridSpec& grid, const CollisionLossOptions& options,
                      const VoxelizeOutput& out, Device device) {
   const bool weights = !out.surface.empty() || !out.inside.empty();
+  check_grid_spec(grid, "grid");  // first: the output shapes are checked against grid.size
   check_out_grid(out.grid, grid.size, device, "out.grid", true);
   check_out_grid(out.surface, grid.size, device, "out.surface", false);
   check_out_grid(out.inside, grid.size, device, "out.inside", false);
@@ -452,6 +454,7 @@ void voxelize_points_backward(PointsView<const float> points, ArrayView<const fl
                               GridView<const float> grad_inside, PointsView<float> grad_points,
                               Device device) {
   const bool weights = !grad_surface.empty() || !grad_inside.empty();
+  check_grid_spec(grid, "grid");
   check_out_grid(grad_grid, grid.size, device, "grad_grid", false);
   check_out_grid(grad_surface, grid.size, device, "grad_surface", false);
   check_out_grid(grad_inside, grid.size, device, "grad_inside", false);
