@@ -17,6 +17,13 @@ using detail::fail;
 using detail::str;
 
 Tensor::Tensor(std::vector<std::int64_t> s) : shape(std::move(s)) {
+  for (std::size_t i = 0; i < shape.size(); ++i)
+    if (shape[i] < 0)
+      fail(ErrorCode::kInvalidArgument,
+           "Tensor: shape " + shape_str() + " has a negative size at dimension " + str(i));
+  if (numel() > detail::kMaxViewElements)
+    fail(ErrorCode::kResourceLimit,
+         "Tensor: shape " + shape_str() + " has more than 2^31-1 elements");
   data.assign(static_cast<std::size_t>(numel()), 0.0f);
 }
 
@@ -28,8 +35,11 @@ Tensor::Tensor(std::vector<std::int64_t> s, std::vector<float> values)
 }
 
 std::int64_t Tensor::numel() const {
+  // Saturates instead of overflowing, so that any shape a caller sets compares unequal to the
+  // data size rather than invoking undefined behaviour.
   std::int64_t n = 1;
-  for (std::int64_t s : shape) n *= s;
+  for (std::int64_t s : shape)
+    if (__builtin_mul_overflow(n, s, &n)) return std::numeric_limits<std::int64_t>::max();
   return n;
 }
 
