@@ -380,6 +380,13 @@ HeightmapEncoder::HeightmapEncoder(const TensorDict& dict, const std::string& pr
 
 Tensor HeightmapEncoder::encode(const float* images, int n) const {
   if (w_.empty()) fail(ErrorCode::kInvalidArgument, "HeightmapEncoder: not loaded");
+  if (images == nullptr) fail(ErrorCode::kNullPointer, "HeightmapEncoder::encode: images is null");
+  if (n < 1) fail(ErrorCode::kInvalidArgument, "HeightmapEncoder::encode: n = " + str(n) + " < 1");
+  // The first convolution's output (n x 4 x 128 x 128) is the largest intermediate.
+  if (static_cast<std::int64_t>(n) * kEncoderChannels[0] * kHeightmapSize * kHeightmapSize >
+      detail::kMaxViewElements)
+    fail(ErrorCode::kResourceLimit, "HeightmapEncoder::encode: n = " + str(n) +
+                                        " images exceed the limit of 2^31-1 activations");
   int c = channels_, size = kHeightmapSize;
   std::vector<float> cur(images, images + static_cast<std::size_t>(n) * c * size * size), conv;
   for (int l = 0; l < 6; ++l) {

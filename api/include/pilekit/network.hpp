@@ -95,7 +95,9 @@ class HeightmapEncoder {
   HeightmapEncoder(const TensorDict& dict, const std::string& prefix, int channels);
   /// Input channels C.
   int channels() const { return channels_; }
-  /// Encodes n images (n x C x 128 x 128 floats, contiguous) into n x 64 features.
+  /// Encodes n images (n x C x 128 x 128 floats, contiguous) into n x 64 features. Throws
+  /// kNullPointer (images null), kInvalidArgument (n < 1), kResourceLimit (n x 4 x 128 x 128
+  /// activations beyond 2^31-1).
   Tensor encode(const float* images, int n) const;
   /// Encodes one C x 128 x 128 (or 1 x C x 128 x 128) tensor into a 64-vector.
   std::vector<float> encode(const Tensor& image) const;
@@ -224,7 +226,7 @@ class ReorientScorer {
   /// P x G x H with H = 1 (pickable probability) or
   /// H = 4 (graspable, placeable, reorientable probabilities, trajectory length [rad]).
   /// grasps G x 6, poses P x 7 (row-major). Throws kShapeMismatch / kInvalidArgument for wrong
-  /// sizes or empty sets, kResourceLimit beyond 2^31 rows.
+  /// sizes or empty sets, kResourceLimit beyond 2^29 rows (P x G).
   Tensor score_encoded(const std::vector<float>& scene_feature, const ScorerObject& object,
                        const std::vector<float>& grasps, const std::vector<float>& poses,
                        Device device = Device::cpu()) const;
