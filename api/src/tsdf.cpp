@@ -49,7 +49,7 @@ TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
     }
     const double bytes = vox * static_cast<double>(TsdfVolume::bytes_per_voxel(c));
     if (bytes > static_cast<double>(c.memory_cap_bytes))
-      fail(code == ErrorCode::kInvalidArgument ? ErrorCode::kResourceLimit : code,
+      fail(ErrorCode::kResourceLimit,  // also for a loaded file: valid, but above the caller's cap
            "config.dims " + str(c.dims[0]) + " x " + str(c.dims[1]) + " x " + str(c.dims[2]) +
                " need " + str(bytes) +
                " bytes, more than config.memory_cap_bytes = " + str(c.memory_cap_bytes));
@@ -348,12 +348,18 @@ TsdfMesh TsdfVolume::extract_mesh() const {
   return cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config));
 }
 
+// 2^26 pixels (e.g. 8192 x 8192): about 1.3 GB of output images, refused beyond.
+constexpr std::int64_t kMaxRaycastPixels = std::int64_t{1} << 26;
+
 TsdfRendering TsdfVolume::raycast(const CameraIntrinsics& K, const Transform& T_W_C, int rows,
                                   int cols, double min_depth, double max_depth) const {
   detail::check_intrinsics(K, "intrinsics");
   check_camera_pose(T_W_C, "T_W_C");
   if (rows < 1 || cols < 1 || rows > 65535 || cols > 65535)
     fail(ErrorCode::kInvalidArgument, "rows and cols must be in [1, 65535]");
+  if (static_cast<std::int64_t>(rows) * cols > kMaxRaycastPixels)
+    fail(ErrorCode::kResourceLimit, "rows x cols = " + str(rows) + " x " + str(cols) +
+                                        " exceeds the ray-cast limit of 2^26 pixels");
   if (!(std::isfinite(min_depth) && min_depth >= 0 && std::isfinite(max_depth) &&
         max_depth > min_depth && max_depth <= 1e4))
     fail(ErrorCode::kInvalidArgument, "need 0 <= min_depth < max_depth <= 1e4");

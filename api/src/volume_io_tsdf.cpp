@@ -200,6 +200,7 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
   try {
     checked = detail::check_tsdf_config(c, ErrorCode::kParseError);
   } catch (const Error& e) {
+    if (e.code() == ErrorCode::kResourceLimit) throw;  // a dense volume above memory_cap_bytes
     parse_fail(std::string("inconsistent header: ") + e.what());
   }
   if (c.storage == TsdfStorage::kDense &&

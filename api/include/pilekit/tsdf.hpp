@@ -168,7 +168,8 @@ class TsdfVolume {
 
   /// Renders the surface (first + to - crossing of the trilinearly interpolated tsdf) seen by a
   /// camera of `rows` x `cols` pixels with `intrinsics` at T_W_C, between depths min_depth and
-  /// max_depth [m] along each pixel's ray.
+  /// max_depth [m] along each pixel's ray. rows x cols is limited to 2^26 pixels (kResourceLimit
+  /// beyond, refused before allocating the images).
   TsdfRendering raycast(const CameraIntrinsics& intrinsics, const Transform& T_W_C, int rows,
                         int cols, double min_depth = 0.1, double max_depth = 5.0) const;
 
