@@ -206,9 +206,14 @@ OccupancyUpdateStats OccupancyMap::insert_depth(const DepthImage& depth,
 Eigen::Vector3i OccupancyMap::key_of(const Eigen::Vector3d& p) const {
   const cpu::OccupancyStore& s = impl_->store;
   Eigen::Vector3i k;
-  for (int a = 0; a < 3; ++a)
-    k[a] = kernels::occ_floor(
-        kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel));
+  for (int a = 0; a < 3; ++a) {
+    const float q = kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel);
+    if (!kernels::occ_in_key_range(q))  // also NaN: the float -> int conversion would be UB
+      fail(ErrorCode::kInvalidArgument, "key_of: p_W[" + str(a) + "] = " + str(p[a]) +
+                                            " is not finite or outside the key range |i| < " +
+                                            str(kernels::kOccMaxKey));
+    k[a] = kernels::occ_floor(q);
+  }
   return k;
 }
 

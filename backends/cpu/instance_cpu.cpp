@@ -138,9 +138,15 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
         for (const SurroundingSource& src : sources) {
           const OccupancyStore& s = *src.store;
           int k[3];
-          for (int a = 0; a < 3; ++a)
-            k[a] = kernels::occ_floor(
-                kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel));
+          bool in_range = true;
+          for (int a = 0; a < 3; ++a) {
+            const float q =
+                kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel);
+            // Cells beyond the key range (far centres, huge pitches) hold no voxel of this grid.
+            in_range = in_range && kernels::occ_in_key_range(q);
+            k[a] = in_range ? kernels::occ_floor(q) : 0;
+          }
+          if (!in_range) continue;
           const std::int64_t i = s.voxel_index(k);
           const float l = i < 0 ? NAN : s.log_odds[i];
           if (std::isnan(l)) continue;

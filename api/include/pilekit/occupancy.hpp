@@ -141,7 +141,8 @@ class OccupancyMap {
                                     const Transform& T_W_C,
                                     const OccupancyUpdateOptions& options = {});
 
-  /// Voxel key of a world point, floor((p - o) / s) in float32 as in the kernels.
+  /// Voxel key of a world point, floor((p - o) / s) in float32 as in the kernels. Throws
+  /// kInvalidArgument for a non-finite point or one outside the key range (|i| < 2^20).
   Eigen::Vector3i key_of(const Eigen::Vector3d& p_W) const;
   /// Centre of voxel `key` [m, world].
   Eigen::Vector3d center_of(const Eigen::Vector3i& key) const;
