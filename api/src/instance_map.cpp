@@ -1,5 +1,6 @@
 #include "pilekit/instance_map.hpp"
 
+#include <algorithm>
 #include <cmath>
 
 #include "api/src/occupancy_impl.hpp"
@@ -28,6 +29,9 @@ struct InstanceMap::Impl {
 };
 
 namespace {
+
+constexpr int kMaxLabels = 65535;
+constexpr std::int64_t kMaxLabelInstancePairs = std::int64_t{1} << 26;
 
 void check_instance_config(const InstanceMapConfig& c) {
   detail::check_occupancy_config(c.background);
@@ -117,7 +121,16 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
   detail::check_shape(f.labels, f.depth.rows(), f.depth.cols(), "frame.labels");
   detail::check_intrinsics(f.intrinsics, "frame.intrinsics");
   detail::check_rigid(f.T_W_C, "frame.T_W_C");
+  if (f.class_ids.size() > static_cast<std::size_t>(kMaxLabels))
+    fail(ErrorCode::kResourceLimit, "frame.class_ids has " + str(f.class_ids.size()) +
+                                        " labels, more than the limit of " + str(kMaxLabels));
   const int n_labels = static_cast<int>(f.class_ids.size());
+  // Tracking keeps one intersection count per (label, instance) pair.
+  if ((static_cast<std::int64_t>(n_labels) + 1) * std::max<std::int64_t>(instance_count(), 1) >
+      kMaxLabelInstancePairs)
+    fail(ErrorCode::kResourceLimit, "frame.class_ids has " + str(n_labels) + " labels for " +
+                                        str(instance_count()) +
+                                        " instances: more than 2^26 label-instance pairs to track");
   if (cfg.uncertain_label >= 0 && cfg.uncertain_label <= n_labels)
     fail(ErrorCode::kInvalidArgument,
          "config.uncertain_label = " + str(cfg.uncertain_label) +

@@ -24,7 +24,8 @@
 ///
 /// Validation (before anything changes): label image size, labels outside [0, class_ids.size()]
 /// other than the uncertain label, finite rigid T_W_C, intrinsics, depth views; growth past a
-/// memory cap is refused with the whole map unchanged (kResourceLimit).
+/// memory cap, more than 65535 labels in a frame, or more than 2^26 (label, instance) pairs to
+/// track are refused with the whole map unchanged (kResourceLimit).
 #include <cstdint>
 #include <memory>
 #include <vector>
