@@ -26,8 +26,25 @@ const ErrorCode kAllCodes[] = {
     ErrorCode::kUnsupported,     ErrorCode::kResourceLimit,     ErrorCode::kOutOfMemory,
     ErrorCode::kBackendError,    ErrorCode::kIoError,           ErrorCode::kParseError,
 };
-const Op kAllOps[] = {Op::kHeightmapFromDepth, Op::kHeightmapFromPoints, Op::kHeightmapFillHoles,
-                      Op::kHeightmapDifference};
+// Every public Op (api/include/pilekit/device.hpp) and whether this build's CUDA backend
+// implements it (supports() in api/src/device.cpp). CoreSupports.TableListsEveryOp fails when an
+// Op is added to the enum (with a name) but not here.
+struct OpCase {
+  Op op;
+  bool cuda;
+};
+const OpCase kAllOps[] = {
+    {Op::kHeightmapFromDepth, true},  {Op::kHeightmapFromPoints, true},
+    {Op::kHeightmapFillHoles, false}, {Op::kHeightmapDifference, true},
+    {Op::kForwardKinematics, true},   {Op::kInverseKinematics, true},
+    {Op::kTsdfIntegrate, true},       {Op::kTsdfExtractMesh, false},
+    {Op::kTsdfRaycast, true},         {Op::kTsdfSaveLoad, false},
+    {Op::kNetworkInference, false},   {Op::kReorientScorerRows, true},
+    {Op::kOccupancyUpdate, false},    {Op::kInstanceFusion, false},
+    {Op::kSurroundingGrids, false},   {Op::kVoxelizePoints, true},
+    {Op::kCollisionLoss, false},      {Op::kRefinePoses, false},
+};
+constexpr int kOpCount = sizeof(kAllOps) / sizeof(kAllOps[0]);
 
 std::string no_gpu_reason() {
   if (!built_with_cuda()) return "pilekit was built without the CUDA backend";
@@ -88,15 +105,31 @@ TEST(CoreDevice, CudaAvailabilityMatchesDeviceCount) {
 
 // ---- capability queries -------------------------------------------------------------------------
 
-TEST(CoreSupports, EveryOpOnCpu) {
-  for (Op op : kAllOps) EXPECT_TRUE(supports(op, Device::cpu())) << to_string(op);
+TEST(CoreSupports, TableListsEveryOp) {
+  // The enum is contiguous from 0: values 0 .. kOpCount - 1 are named, kOpCount is not (a new Op
+  // with a name makes this fail until it is added to kAllOps).
+  std::set<int> listed;
+  for (const OpCase& c : kAllOps) listed.insert(static_cast<int>(c.op));
+  EXPECT_EQ(static_cast<int>(listed.size()), kOpCount) << "an Op is listed twice";
+  for (int i = 0; i < kOpCount; ++i) {
+    EXPECT_STRNE(to_string(static_cast<Op>(i)), "unknown") << i;
+    EXPECT_EQ(listed.count(i), 1u)
+        << "Op " << i << " (" << to_string(static_cast<Op>(i)) << ") is missing from kAllOps";
+  }
+  EXPECT_STREQ(to_string(static_cast<Op>(kOpCount)), "unknown")
+      << "Op " << kOpCount << " (" << to_string(static_cast<Op>(kOpCount))
+      << ") exists but is not in kAllOps";
 }
 
-TEST(CoreSupports, CudaFollowsTheBuildExceptFillHoles) {
+TEST(CoreSupports, EveryOpOnCpu) {
+  for (const OpCase& c : kAllOps) EXPECT_TRUE(supports(c.op, Device::cpu())) << to_string(c.op);
+}
+
+TEST(CoreSupports, CudaFollowsTheBuildAndTheBackendTable) {
   for (Device d : {Device::cuda(0), Device::cuda(1)}) {
-    for (Op op : kAllOps) {
-      const bool expect = op == Op::kHeightmapFillHoles ? false : built_with_cuda();
-      EXPECT_EQ(supports(op, d), expect) << to_string(op) << " on " << d.str();
+    for (const OpCase& c : kAllOps) {
+      const bool expect = c.cuda && built_with_cuda();
+      EXPECT_EQ(supports(c.op, d), expect) << to_string(c.op) << " on " << d.str();
     }
   }
 }
@@ -121,13 +154,13 @@ TEST(CoreError, EveryErrorCodeHasADistinctName) {
 
 TEST(CoreError, EveryOpHasADistinctName) {
   std::set<std::string> names;
-  for (Op op : kAllOps) {
-    const std::string n = to_string(op);
-    EXPECT_NE(n, "unknown") << static_cast<int>(op);
-    EXPECT_FALSE(n.empty()) << static_cast<int>(op);
+  for (const OpCase& c : kAllOps) {
+    const std::string n = to_string(c.op);
+    EXPECT_NE(n, "unknown") << static_cast<int>(c.op);
+    EXPECT_FALSE(n.empty()) << static_cast<int>(c.op);
     names.insert(n);
   }
-  EXPECT_EQ(names.size(), sizeof(kAllOps) / sizeof(kAllOps[0]));
+  EXPECT_EQ(static_cast<int>(names.size()), kOpCount);
   EXPECT_STREQ(to_string(Op::kHeightmapFromDepth), "heightmap_from_depth");
   EXPECT_STREQ(to_string(Op::kHeightmapFromPoints), "heightmap_from_points");
   EXPECT_STREQ(to_string(Op::kHeightmapFillHoles), "heightmap_fill_holes");
