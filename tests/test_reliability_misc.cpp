@@ -161,9 +161,10 @@ InstanceInputs instance_inputs() {
   return in;
 }
 
+// 2 cm voxels: coarse, so that the digests taken after every matrix row stay cheap under ASan.
 InstanceMapConfig instance_config() {
   InstanceMapConfig c;
-  c.background.voxel_size = 0.01;
+  c.background.voxel_size = 0.02;
   return c;
 }
 
@@ -373,13 +374,14 @@ TEST(ReliabilityTsdf, BadInputMatrixLeavesEveryVoxelAndFileUnchanged) {
 TEST(ReliabilityOccupancy, BadInputMatrixLeavesEveryVoxelUnchanged) {
   const auto& s = scene();
   OccupancyMapConfig cfg;
-  cfg.voxel_size = 0.02;
+  cfg.voxel_size = 0.04;
   OccupancyMap map(cfg);
   map.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C);
   OccupancyMapConfig dcfg = cfg;
   dcfg.storage = OccupancyStorage::kDense;
+  dcfg.voxel_size = 0.04;
   dcfg.origin = Eigen::Vector3d(-0.64, -0.64, -0.16);
-  dcfg.dense_dims = Eigen::Vector3i(64, 64, 32);
+  dcfg.dense_dims = Eigen::Vector3i(32, 32, 16);
   OccupancyMap dense(dcfg);
   OccupancyUpdateOptions proj;
   proj.mode = OccupancyUpdateMode::kProjective;
