@@ -73,16 +73,18 @@ TsdfConfig small_tsdf(TsdfStorage storage) {
   return c;
 }
 
-// Every observed voxel (weight > 0) of the small box, all fields, through the public voxel()
-// query (save() keeps the blocks with an observed voxel only, so a loaded copy may hold fewer
-// blocks of unobserved voxels).
-std::uint64_t tsdf_digest(const TsdfVolume& v) {
+// Every voxel of the small box, all fields, through the public voxel() query; with
+// `observed_only`, voxels of weight 0 count as absent (save() keeps only the blocks with an
+// observed voxel, so a loaded copy may hold fewer blocks of unobserved voxels).
+std::uint64_t tsdf_digest(const TsdfVolume& v, bool observed_only = true) {
   Digest d;
+  d.pod(observed_only ? std::int64_t{0} : v.block_count());
   for (int x = 0; x < 32; ++x)
     for (int y = 0; y < 32; ++y)
       for (int z = 0; z < 16; ++z) {
         TsdfVoxelValue val;
-        const bool has = v.voxel(Eigen::Vector3i(x, y, z), &val) && val.weight > 0;
+        const bool has =
+            v.voxel(Eigen::Vector3i(x, y, z), &val) && (!observed_only || val.weight > 0);
         d.pod(has);
         if (has)
           d.pod(val.tsdf)
@@ -204,7 +206,7 @@ TEST(ReliabilityTsdf, BadInputMatrixLeavesEveryVoxelAndFileUnchanged) {
   cfg.num_labels = 3;
   TsdfVolume v(cfg);
   v.integrate(in.frame());
-  TsdfVolume plain(small_tsdf(TsdfStorage::kBlockSparse));  // no colour, no labels
+  TsdfVolume plain(small_tsdf(TsdfStorage::kDense));  // no colour, no labels
   TsdfFrame pf = in.frame();
   pf.color = {};
   pf.labels = {};
@@ -357,17 +359,20 @@ TEST(ReliabilityTsdf, BadInputMatrixLeavesEveryVoxelAndFileUnchanged) {
     rows.push_back(config_row("on an absent GPU", ErrorCode::kDeviceUnavailable, "config.device",
                               [](TsdfConfig& c) { c.device = Device::cuda(0); }));
   auto state = [&] {
+    // Both volumes are dense boxes: the digest of every voxel covers all their state.
     return Digest()
-        .pod(v.block_count())
         .pod(v.memory_bytes())
-        .pod(plain.block_count())
         .pod(plain.memory_bytes())
-        .vec(saved_bytes(v, "state_v.pktsdf"))
-        .vec(saved_bytes(plain, "state_plain.pktsdf"))
+        .pod(tsdf_digest(v, false))
+        .pod(tsdf_digest(plain, false))
         .vec(read_bytes(path))
         .value();
   };
   EXPECT_GE(expect_bad_input_matrix(rows, state), 44);
+  EXPECT_EQ(saved_bytes(v, "after.pktsdf"), file);  // what save() writes is unchanged too
+  const std::uint64_t before = state();
+  v.integrate(in.frame());  // control: an accepted call changes the digest
+  EXPECT_NE(state(), before);
   std::remove(path.c_str());
 }
 
@@ -497,6 +502,9 @@ TEST(ReliabilityOccupancy, BadInputMatrixLeavesEveryVoxelUnchanged) {
         .value();
   };
   EXPECT_GE(expect_bad_input_matrix(rows, state), 26);
+  const std::uint64_t before = state();
+  dense.insert_points(points_view(pts.data(), 3), Eigen::Vector3d(0, 0, 0.5));  // control
+  EXPECT_NE(state(), before);
 }
 
 TEST(ReliabilityInstanceMap, BadInputMatrixLeavesEveryGridUnchanged) {
@@ -592,6 +600,13 @@ TEST(ReliabilityInstanceMap, BadInputMatrixLeavesEveryGridUnchanged) {
     return Digest().pod(instance_digest(map)).pod(instance_digest(collide)).value();
   };
   EXPECT_EQ(expect_bad_input_matrix(rows, state), 27);
+  {
+    const std::uint64_t before = state();
+    InstanceFrame f = in.frame();
+    f.T_W_C.translation().x() += 0.05;  // control: an accepted frame changes the digest
+    map.integrate(f);
+    EXPECT_NE(state(), before);
+  }
   // Absurd but finite centres and diagonals are not refused: their cells lie outside every grid
   // and come back unknown (the key computation used to overflow an int there).
   const std::vector<std::pair<Eigen::Vector3d, double>> absurd = {
