@@ -24,7 +24,8 @@
 ///
 /// Validation (before anything changes): label image size, labels outside [0, class_ids.size()]
 /// other than the uncertain label, finite rigid T_W_C, intrinsics, depth views; growth past a
-/// memory cap is refused with the whole map unchanged (kResourceLimit).
+/// memory cap, more than 65535 labels in a frame, or more than 2^26 (label, instance) pairs to
+/// track are refused with the whole map unchanged (kResourceLimit).
 #include <cstdint>
 #include <memory>
 #include <vector>
@@ -145,7 +146,8 @@ struct SurroundingGrids {
 
 /// Surrounding grids of instance `target` (MoreFusion fig. 3.3): G^3 cells centred at `center_W`
 /// with pitch = object_diagonal / G. Throws kInvalidArgument for a bad id, diagonal <= 0,
-/// non-finite centre or G out of range.
+/// non-finite centre or G out of range. Cells whose centre lies outside a grid's key range
+/// (|i| >= 2^20 voxels: a far centre or a huge diagonal) hold nothing of that grid.
 SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
                                    const Eigen::Vector3d& center_W, double object_diagonal,
                                    const SurroundingGridOptions& options = {});
