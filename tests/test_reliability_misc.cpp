@@ -778,6 +778,12 @@ TEST(ReliabilityObjectModel, BadInputMatrixLeavesInputsUnchanged) {
          icp(PointsView<const float>(mp.points.data(), {mp.size(), 2}, {3, 1}), observed, q, t);
        }},
       {"icp observed missing", ErrorCode::kNullPointer, "observed", [&] { icp(model, {}, q, t); }},
+      {"icp observed 2^26 + 1 points", ErrorCode::kResourceLimit, "observed",
+       [&] {  // row stride 0: one point repeated, no big buffer
+         icp(model,
+             PointsView<const float>(mp.points.data(), {(std::int64_t(1) << 26) + 1, 3}, {0, 1}),
+             q, t);
+       }},
       {"icp observed NaN", ErrorCode::kInvalidArgument, "observed",
        [&] { icp(model, points_view(obs_nan.data(), mp.size()), q, t); }},
       {"icp model on another device", ErrorCode::kDeviceMismatch, "model_points",
@@ -807,7 +813,7 @@ TEST(ReliabilityObjectModel, BadInputMatrixLeavesInputsUnchanged) {
   auto state = [&] {
     return Digest().vec(v).vec(f).vec(mp.points).vec(mp.sdf).vec(obs).vec(obs_nan).value();
   };
-  EXPECT_EQ(expect_bad_input_matrix(rows, state), 26);
+  EXPECT_EQ(expect_bad_input_matrix(rows, state), 27);
   std::remove(garbage.c_str());
 }
 
