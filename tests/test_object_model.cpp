@@ -3,9 +3,12 @@
 #include <gtest/gtest.h>
 
 #include <Eigen/Geometry>
+#include <algorithm>
 #include <cmath>
 #include <fstream>
 #include <random>
+#include <string>
+#include <utility>
 
 #include "pilekit/pose_refinement.hpp"
 #include "support/data.hpp"
@@ -68,6 +71,130 @@ TEST(ModelPoints, BadInput) {
   f[4] = 99;
   EXPECT_TRUE(ThrowsError([&] { model_points_from_triangles(v, f, 0.01); },
                           ErrorCode::kInvalidArgument, "triangles"));
+}
+
+// Mesh files the fuzzer (tests/fuzz/fuzz_mesh_load) found to take the whole process down inside
+// assimp 5.2.5 before the import was hardened (api/src/mesh_import.cpp): an ai_assert abort()
+// in the triangulation step, and a SEGV in the scene preprocessor. Each must now give a result
+// or a pilekit::Error (all three have no usable triangles: kParseError), through both the memory
+// and the file entry points.
+TEST(ModelPoints, MalformedMeshFilesRaiseErrors) {
+  // OFF whose last vertex line swallows the face list: polygons claimed, none present (abort)
+  const std::string off_truncated =
+      "OFF\n"
+      "8 6 0\n"
+      "0 0 0\n"
+      "0 0 0.2\n"
+      "0 0.2 0\n"
+      "0 0.2 0.2\n"
+      "0.2 0 0\n"
+      "0.2 0 0.2\n"
+      "0.2 0.2 0\n"
+      "0.2 0.2 0. 5 7 3\n"
+      "";
+  // OFF whose first face line runs into the vertex lines: faces without an index array (SEGV)
+  const std::string off_faces_without_indices =
+      "OFF\n"
+      "8 6 0\n"
+      "0 0 2\n"
+      "0 0.2 0\n"
+      "0 0.2 0.2\n"
+      "0.2 0 0\n"
+      "0.2 0 0.2\n"
+      "0.2 0.2 0\n"
+      "0.2 0.2 0.2\n"
+      "4 0 1 3 20\n"
+      "0 0 0.2\n"
+      "0 0.2 0\n"
+      "0 0.2 0.2\n"
+      "0.2 0 0\n"
+      "0.2 0 0.2\n"
+      "0.2 0.2 0\n"
+      "0.2 0.2 0.2\n"
+      "4 0 1 3 2\n"
+      "4 4 6 7 5\n"
+      "4 0 4 5 1\n"
+      "4 2 3 7 6\n"
+      "4 0 2 6 '4\n"
+      "4 1 5 7 3\n"
+      "";
+  // binary PLY whose six faces have 0 indices each (abort in the triangulation step)
+  std::string ply =
+      "ply\nformat binary_little_endian 1.0\nelement vertex 8\nproperty float x\nproperty float "
+      "y\nproperty float z\nelement face 6\nproperty list uchar int vertex_indices\nend_header\n";
+  for (int i = 0; i < 8; ++i)
+    for (int a = 0; a < 3; ++a) {
+      const float x = (i >> (2 - a) & 1) ? 0.2f : 0.0f;
+      ply.append(reinterpret_cast<const char*>(&x), sizeof x);
+    }
+  ply.append(6, '\0');
+  const std::pair<std::string, std::string> cases[] = {
+      {off_truncated, "off"}, {off_faces_without_indices, "off"}, {ply, "ply"}};
+  for (const auto& c : cases) {
+    EXPECT_TRUE(ThrowsError(
+        [&] { model_points_from_mesh_memory(c.first.data(), c.first.size(), c.second, 0.05); },
+        ErrorCode::kParseError, "mesh in memory"))
+        << c.second;
+    const std::string path = ::testing::TempDir() + "/pilekit_malformed." + c.second;
+    std::ofstream(path, std::ios::binary).write(c.first.data(), c.first.size());
+    EXPECT_TRUE(
+        ThrowsError([&] { model_points_from_mesh(path, 0.05); }, ErrorCode::kParseError, path))
+        << c.second;
+  }
+}
+
+TEST(ModelPoints, FromMemoryMatchesTriangles) {
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  box_mesh(0.04, 0.06, 0.08, v, f);
+  std::string obj;
+  for (std::size_t i = 0; i < v.size(); i += 3)
+    obj += "v " + std::to_string(v[i]) + " " + std::to_string(v[i + 1]) + " " +
+           std::to_string(v[i + 2]) + "\n";
+  for (std::size_t i = 0; i < f.size(); i += 3)
+    obj += "f " + std::to_string(f[i] + 1) + " " + std::to_string(f[i + 1] + 1) + " " +
+           std::to_string(f[i + 2] + 1) + "\n";
+  const ModelPoints expect = model_points_from_triangles(v, f, 0.01);
+  for (const char* hint : {"obj", ""}) {
+    const ModelPoints m = model_points_from_mesh_memory(obj.data(), obj.size(), hint, 0.01);
+    ASSERT_EQ(m.size(), expect.size()) << hint;
+    for (std::int64_t i = 0; i < m.size(); ++i) {
+      EXPECT_NEAR(m.sdf[i], expect.sdf[i], 1e-6);
+      for (int a = 0; a < 3; ++a) EXPECT_NEAR(m.points[3 * i + a], expect.points[3 * i + a], 1e-6);
+    }
+  }
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_mesh_memory(nullptr, 10, "obj", 0.01); },
+                          ErrorCode::kInvalidArgument, "data"));
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_mesh_memory(obj.data(), 0, "obj", 0.01); },
+                          ErrorCode::kInvalidArgument, "data"));
+  EXPECT_TRUE(
+      ThrowsError([&] { model_points_from_mesh_memory(obj.data(), obj.size(), "../obj", 0.01); },
+                  ErrorCode::kInvalidArgument, "format_hint"));
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_mesh_memory(obj.data(), obj.size(), "obj", -1); },
+                          ErrorCode::kInvalidArgument, "pitch"));
+  const std::string junk = "not a mesh at all";
+  EXPECT_TRUE(
+      ThrowsError([&] { model_points_from_mesh_memory(junk.data(), junk.size(), "obj", 0.01); },
+                  ErrorCode::kParseError, "mesh in memory"));
+}
+
+// The SDF's ring search over the triangle buckets visits only each ring's shell; distances up to
+// several rings away must still be exact (box faces are the nearest triangles).
+TEST(ModelPoints, BoxSdfExactAcrossManyRings) {
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  const double a = 0.375, b = 0.5, c = 0.625, pitch = 0.03125;  // exact in float
+  box_mesh(a, b, c, v, f);
+  const ModelPoints m = model_points_from_triangles(v, f, pitch);
+  ASSERT_EQ(m.size(), 12 * 16 * 20);
+  double deepest = 0;
+  for (std::int64_t i = 0; i < m.size(); ++i) {
+    const double x = m.points[3 * i], y = m.points[3 * i + 1], z = m.points[3 * i + 2];
+    const double d = std::min({x, a - x, y, b - y, z, c - z});
+    ASSERT_NEAR(m.sdf[i], d, 1e-6) << i;
+    deepest = std::max(deepest, d);
+  }
+  EXPECT_GT(deepest, 0.15);  // beyond 2 bucket cells (2 pitch = 6.25 cm each) from every face
 }
 
 TEST(Icp, RecoversAPerturbedPose) {

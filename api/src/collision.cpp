@@ -24,6 +24,7 @@
 #include <utility>
 #include <vector>
 
+#include "api/src/mesh_import.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/parallel_for.hpp"
 
@@ -146,8 +147,7 @@ GeometryPtr make_bvh(const std::vector<fcl::Vector3d>& vertices,
 GeometryPtr load_mesh(const std::string& path, const Eigen::Vector3d& scale) {
   if (!file_exists(path)) fail(ErrorCode::kIoError, "cannot open collision mesh '" + path + "'");
   Assimp::Importer importer;
-  const aiScene* scene =
-      importer.ReadFile(path, aiProcess_Triangulate | aiProcess_JoinIdenticalVertices);
+  const aiScene* scene = detail::import_mesh_file(importer, path);
   if (scene == nullptr || scene->mRootNode == nullptr)
     fail(ErrorCode::kIoError,
          "cannot load collision mesh '" + path + "': " + std::string(importer.GetErrorString()));

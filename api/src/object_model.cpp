@@ -9,10 +9,12 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <assimp/Importer.hpp>
+#include <cctype>
 #include <cmath>
 #include <fstream>
 #include <limits>
 
+#include "api/src/mesh_import.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/pose_refinement.hpp"
@@ -216,20 +218,28 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
         const int c[3] = {cell_of(p.x(), 0), cell_of(p.y(), 1), cell_of(p.z(), 2)};
         double best = std::numeric_limits<double>::infinity();
         for (int r = 0; r <= max_ring; ++r) {
-          for (int i = c[0] - r; i <= c[0] + r; ++i)
-            for (int j = c[1] - r; j <= c[1] + r; ++j)
-              for (int k = c[2] - r; k <= c[2] + r; ++k) {
-                if (std::max({std::abs(i - c[0]), std::abs(j - c[1]), std::abs(k - c[2])}) != r)
-                  continue;  // ring r only
-                if (i < 0 || j < 0 || k < 0 || i >= bd[0] || j >= bd[1] || k >= bd[2]) continue;
+          // ring r only (the surface of the (2r+1)^3 cube), clipped to the bucket grid: rows
+          // i, j inside the cube's sides visit only its two k faces, so a ring costs O(r^2)
+          const int i0 = std::max(0, c[0] - r), i1 = std::min(bd[0] - 1, c[0] + r);
+          const int j0 = std::max(0, c[1] - r), j1 = std::min(bd[1] - 1, c[1] + r);
+          for (int i = i0; i <= i1; ++i)
+            for (int j = j0; j <= j1; ++j) {
+              const bool side = std::abs(i - c[0]) == r || std::abs(j - c[1]) == r;
+              const int step = side || r == 0 ? 1 : 2 * r;
+              for (int k = c[2] - r; k <= c[2] + r; k += step) {
+                if (k < 0 || k >= bd[2]) continue;
                 for (std::int32_t f :
                      buckets[(static_cast<std::size_t>(i) * bd[1] + j) * bd[2] + k])
                   best = std::min(best,
                                   point_triangle_d2(p, V[triangles[3 * f]], V[triangles[3 * f + 1]],
                                                     V[triangles[3 * f + 2]]));
               }
+            }
           // any triangle not yet seen lies in ring r + 1 or beyond, at least r * cell away
           if (best <= (r * cell) * (r * cell)) break;
+          if (i0 == 0 && j0 == 0 && c[2] - r <= 0 && i1 == bd[0] - 1 && j1 == bd[1] - 1 &&
+              c[2] + r >= bd[2] - 1)
+            break;  // the whole bucket grid has been searched
         }
         out.sdf[q] = static_cast<float>(std::sqrt(best));  // inside: positive
         for (int a = 0; a < 3; ++a) out.points[3 * q + a] = static_cast<float>(p[a]);
@@ -238,21 +248,48 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
   return out;
 }
 
+namespace {
+
+/// Triangles of an imported scene (every mesh, node transforms applied) voxelized at `pitch`;
+/// `what` names the source in errors.
+ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiScene* scene,
+                                    const std::string& what, double pitch) {
+  if (scene == nullptr || scene->mRootNode == nullptr)
+    fail(ErrorCode::kParseError,
+         "cannot load " + what + ": " + std::string(importer.GetErrorString()));
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  collect(scene, scene->mRootNode, aiMatrix4x4(), v, f);
+  if (f.empty()) fail(ErrorCode::kParseError, what + " has no triangles");
+  return model_points_from_triangles(v, f, pitch);
+}
+
+}  // namespace
+
 ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch) {
   detail::check_positive(pitch, "pitch");
   if (!std::ifstream(mesh_path).good())
     fail(ErrorCode::kIoError, "cannot open mesh '" + mesh_path + "'");
   Assimp::Importer importer;
-  const aiScene* scene =
-      importer.ReadFile(mesh_path, aiProcess_Triangulate | aiProcess_JoinIdenticalVertices);
-  if (scene == nullptr || scene->mRootNode == nullptr)
-    fail(ErrorCode::kParseError,
-         "cannot load mesh '" + mesh_path + "': " + std::string(importer.GetErrorString()));
-  std::vector<float> v;
-  std::vector<std::int32_t> f;
-  collect(scene, scene->mRootNode, aiMatrix4x4(), v, f);
-  if (f.empty()) fail(ErrorCode::kParseError, "mesh '" + mesh_path + "' has no triangles");
-  return model_points_from_triangles(v, f, pitch);
+  const aiScene* scene = detail::import_mesh_file(importer, mesh_path);
+  return model_points_from_scene(importer, scene, "mesh '" + mesh_path + "'", pitch);
+}
+
+ModelPoints model_points_from_mesh_memory(const void* data, std::size_t size,
+                                          const std::string& format_hint, double pitch) {
+  detail::check_positive(pitch, "pitch");
+  if (data == nullptr || size == 0)
+    fail(ErrorCode::kInvalidArgument, "data must be a non-empty buffer (size " + str(size) + ")");
+  if (format_hint.size() > 16 || !std::all_of(format_hint.begin(), format_hint.end(), [](char c) {
+        return std::isalnum(static_cast<unsigned char>(c)) != 0;
+      }))
+    fail(ErrorCode::kInvalidArgument,
+         "format_hint must be a file extension of at most 16 letters or digits, got '" +
+             format_hint + "'");
+  Assimp::Importer importer;
+  const aiScene* scene = detail::import_mesh_memory(importer, data, size, format_hint);
+  return model_points_from_scene(importer, scene,
+                                 "mesh in memory (format hint '" + format_hint + "')", pitch);
 }
 
 IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,

@@ -11,6 +11,7 @@
 /// q/|q|) and its gradient is with respect to the unnormalised components.
 
 #include <Eigen/Core>
+#include <cstddef>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -154,6 +155,13 @@ struct ModelPoints {
 /// parity along z (own code, no Embree), with the exact distance to the nearest triangle as SDF.
 /// Throws kIoError / kParseError / kInvalidArgument.
 ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch);
+
+/// Same, from the bytes of a mesh file in memory (`size` bytes at `data`, not kept). `format_hint`
+/// is the file extension that picks assimp's importer ("obj", "ply", "stl", "dae", ...; up to 16
+/// letters or digits, empty = guess from the content). Throws kInvalidArgument (empty buffer, bad
+/// hint, pitch), kParseError (assimp cannot read it, no triangles), kResourceLimit (see above).
+ModelPoints model_points_from_mesh_memory(const void* data, std::size_t size,
+                                          const std::string& format_hint, double pitch);
 
 /// Same, from vertices (v x 3) and triangles (f x 3 vertex indices) in memory.
 ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
