@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstring>
 #include <fstream>
+#include <limits>
 #include <random>
 #include <string>
 
@@ -185,4 +186,28 @@ TEST(SafetensorsBadInput, FailedWriteLeavesTheOldFile) {
 }
 
 }  // namespace
+}  // namespace pilekit
+
+namespace pilekit {
+
+// Found while writing tests/fuzz/fuzz_network_args: Tensor(shape) with a negative dimension
+// threw std::length_error (a vector of 2^64 - 1 floats), and a shape whose product overflows
+// ([2^32, 2^32] wraps to 0 elements) passed the layers' checks with empty data.
+TEST(TensorBadInput, NegativeAndOverflowingShapes) {
+  using pilekit::testdata::ThrowsError;
+  EXPECT_TRUE(ThrowsError([] { Tensor t({-1}); }, ErrorCode::kInvalidArgument, "negative"));
+  EXPECT_TRUE(ThrowsError([] { Tensor t({2, -3}, {}); }, ErrorCode::kInvalidArgument, "[2, -3]"));
+  EXPECT_TRUE(ThrowsError([] { Tensor t({65536, 65536}); }, ErrorCode::kResourceLimit, "2^31"));
+  const std::int64_t big = std::int64_t{1} << 32;
+  EXPECT_TRUE(ThrowsError([&] { Tensor t({big, big}, {}); }, ErrorCode::kResourceLimit, "2^31"));
+  EXPECT_EQ(Tensor({0, big}).numel(), 0);  // empty: nothing to allocate
+  Tensor wrapped;
+  wrapped.shape = {big, big};  // the public fields, set by hand
+  EXPECT_EQ(wrapped.numel(), std::numeric_limits<std::int64_t>::max());
+  // both wrapped to "0 elements" and matched their empty data, so linear went on to a
+  // 2^32 x 2^32 product; now the size check refuses x
+  EXPECT_TRUE(ThrowsError([&] { nn::linear(wrapped, wrapped, Tensor()); },
+                          ErrorCode::kShapeMismatch, "linear: x"));
+}
+
 }  // namespace pilekit

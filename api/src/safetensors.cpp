@@ -16,28 +16,57 @@ namespace pilekit {
 using detail::fail;
 using detail::str;
 
+namespace {
+
+std::string shape_text(const std::vector<std::int64_t>& shape) {
+  std::string s = "[";
+  for (std::size_t i = 0; i < shape.size(); ++i) s += (i ? ", " : "") + str(shape[i]);
+  return s + "]";
+}
+
+/// Refuses a negative dimension (kInvalidArgument) or more than 2^31 - 1 elements
+/// (kResourceLimit), before anything is allocated.
+void check_tensor_shape(const std::vector<std::int64_t>& shape) {
+  std::int64_t n = 1;
+  for (std::int64_t d : shape) {
+    if (d < 0)
+      fail(ErrorCode::kInvalidArgument,
+           "Tensor: shape " + shape_text(shape) + " has a negative dimension");
+    if (d != 0 && n > detail::kMaxViewElements / d)
+      n = detail::kMaxViewElements + 1;
+    else
+      n *= d;
+  }
+  if (n > detail::kMaxViewElements)
+    fail(ErrorCode::kResourceLimit,
+         "Tensor: shape " + shape_text(shape) + " has more than 2^31 - 1 elements");
+}
+
+}  // namespace
+
 Tensor::Tensor(std::vector<std::int64_t> s) : shape(std::move(s)) {
+  check_tensor_shape(shape);
   data.assign(static_cast<std::size_t>(numel()), 0.0f);
 }
 
 Tensor::Tensor(std::vector<std::int64_t> s, std::vector<float> values)
     : shape(std::move(s)), data(std::move(values)) {
+  check_tensor_shape(shape);
   if (static_cast<std::int64_t>(data.size()) != numel())
     fail(ErrorCode::kShapeMismatch, "Tensor: " + str(data.size()) + " values for shape " +
                                         shape_str() + " (" + str(numel()) + " elements)");
 }
 
 std::int64_t Tensor::numel() const {
+  // Saturates instead of wrapping: a shape whose product overflows (say [2^32, 2^32], which
+  // would wrap to 0 and match an empty data vector) then matches no data size.
   std::int64_t n = 1;
-  for (std::int64_t s : shape) n *= s;
+  for (std::int64_t s : shape)
+    if (__builtin_mul_overflow(n, s, &n)) return std::numeric_limits<std::int64_t>::max();
   return n;
 }
 
-std::string Tensor::shape_str() const {
-  std::string s = "[";
-  for (std::size_t i = 0; i < shape.size(); ++i) s += (i ? ", " : "") + str(shape[i]);
-  return s + "]";
-}
+std::string Tensor::shape_str() const { return shape_text(shape); }
 
 std::uint16_t float_to_bf16(float v) noexcept {
   std::uint32_t u;

@@ -20,11 +20,12 @@ struct Tensor {
   std::vector<float> data;          ///< product(shape) values, row-major
 
   Tensor() = default;
-  /// A zero-filled tensor of the given shape.
+  /// A zero-filled tensor of the given shape. Both constructors throw kInvalidArgument for a
+  /// negative dimension and kResourceLimit for more than 2^31 - 1 elements (before allocating).
   explicit Tensor(std::vector<std::int64_t> s);
   /// A tensor of the given shape holding `values` (size must match; throws kShapeMismatch).
   Tensor(std::vector<std::int64_t> s, std::vector<float> values);
-  /// Number of elements (product of the shape).
+  /// Number of elements (product of the shape; INT64_MAX when the product overflows).
   std::int64_t numel() const;
   /// "[a, b, c]".
   std::string shape_str() const;
