@@ -43,16 +43,19 @@ test-asan: deps
 # libFuzzer targets (ASan + UBSan build) over the corpus kept in tests/fuzz/corpus: `make fuzz`
 # runs each for FUZZ_SECONDS and grows the corpus; the smoke in `make test` runs each briefly.
 FUZZ_SECONDS ?= 60
-FUZZ_TARGETS = urdf_chain heightmap_args volume_load safetensors
+FUZZ_TARGETS = urdf_chain heightmap_args volume_load safetensors mesh_load kinematics_args fusion_args \
+  collision_args network_args
+# LeakSanitizer skips assimp's own leaks (tests/fuzz/lsan.supp).
+FUZZ_ENV = LSAN_OPTIONS=suppressions=$(CURDIR)/tests/fuzz/lsan.supp
 fuzz: test-asan
 	@for t in $(FUZZ_TARGETS); do \
-	  ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=$(FUZZ_SECONDS) -max_len=8192 tests/fuzz/corpus/$$t || exit 1; \
+	  $(FUZZ_ENV) ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=$(FUZZ_SECONDS) -max_len=8192 tests/fuzz/corpus/$$t || exit 1; \
 	done
 
 fuzz-smoke: test-asan
 	@for t in $(FUZZ_TARGETS); do \
 	  mkdir -p build-asan/fuzz-new/$$t; \
-	  ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=10 -max_len=8192 build-asan/fuzz-new/$$t \
+	  $(FUZZ_ENV) ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=10 -max_len=8192 build-asan/fuzz-new/$$t \
 	    tests/fuzz/corpus/$$t > build-asan/fuzz_$$t.log 2>&1 || { tail -40 build-asan/fuzz_$$t.log; exit 1; }; \
 	  echo "fuzz_$$t: $$(tail -1 build-asan/fuzz_$$t.log)"; \
 	done
