@@ -779,9 +779,9 @@ TEST(ReliabilityObjectModel, BadInputMatrixLeavesInputsUnchanged) {
        }},
       {"icp observed missing", ErrorCode::kNullPointer, "observed", [&] { icp(model, {}, q, t); }},
       {"icp observed 2^26 + 1 points", ErrorCode::kResourceLimit, "observed",
-       [&] {  // row stride 0: one point repeated, no big buffer
+       [&] {  // refused before the view is read: no big buffer needed
          icp(model,
-             PointsView<const float>(mp.points.data(), {(std::int64_t(1) << 26) + 1, 3}, {0, 1}),
+             PointsView<const float>(mp.points.data(), {(std::int64_t(1) << 26) + 1, 3}, {3, 1}),
              q, t);
        }},
       {"icp observed NaN", ErrorCode::kInvalidArgument, "observed",

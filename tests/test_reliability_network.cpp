@@ -400,13 +400,13 @@ TEST(ReliabilityLimits, NetworkFamilyRefusesOversizedRequestsBeforeAllocating) {
       [&] {
         Tensor t({1 << 20, 1 << 20});
       },
-      ErrorCode::kResourceLimit, "2^31-1"));
+      ErrorCode::kResourceLimit, "2^31 - 1"));
   // A shape whose product overflows int64 is refused too (numel saturates).
   EXPECT_TRUE(testdata::ThrowsError(
       [&] {
         Tensor t({std::int64_t{1} << 40, std::int64_t{1} << 40});
       },
-      ErrorCode::kResourceLimit, "2^31-1"));
+      ErrorCode::kResourceLimit, "2^31 - 1"));
   // 2^20 heightmaps claimed over one: refused on the count, nothing is read.
   EXPECT_TRUE(testdata::ThrowsError([&] { encoder.encode(hm.data(), 1 << 20); },
                                     ErrorCode::kResourceLimit, "n = 1048576"));

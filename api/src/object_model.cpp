@@ -91,12 +91,12 @@ void check_quat(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::s
 }
 
 std::vector<Vec3> to_vec3(PointsView<const float> p, const std::string& name) {
-  detail::check_view(p, name);
-  detail::check_device(p, Device::cpu(), name);
-  if (p.shape[1] != 3) fail(ErrorCode::kShapeMismatch, name + " must be n x 3");
   // the nearest-neighbour grid indexes points with 32 bits; 2^26 points is 1.5 GiB as doubles
   if (p.shape[0] > (std::int64_t(1) << 26))
     fail(ErrorCode::kResourceLimit, name + " has " + str(p.shape[0]) + " points (limit 2^26)");
+  detail::check_view(p, name);
+  detail::check_device(p, Device::cpu(), name);
+  if (p.shape[1] != 3) fail(ErrorCode::kShapeMismatch, name + " must be n x 3");
   std::vector<Vec3> out(p.shape[0]);
   for (std::int64_t i = 0; i < p.shape[0]; ++i) {
     for (int a = 0; a < 3; ++a) out[i][a] = p.data[i * p.strides[0] + a * p.strides[1]];
