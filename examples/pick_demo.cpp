@@ -386,6 +386,8 @@ struct Perception {
   bool one_id_per_object = true;
   std::vector<Eigen::Isometry3d> initial, refined;
   std::vector<double> add_s_initial, add_s_icc, add_s_refined;
+  /// Wall time of fusion, grids, ICC and ICP (the ADD-S evaluation against the truth excluded).
+  double pipeline_ms = 0;
 };
 
 /// Fuses the views into an InstanceMap with the rendered masks, perturbs the true poses (standing
@@ -396,6 +398,7 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
                     std::mt19937& rng, StageClock& clock) {
   const int n = static_cast<int>(pile.models.size());
   Perception out;
+  const auto t_start = std::chrono::steady_clock::now();
   clock.start("perception: instance fusion");
   pilekit::InstanceMapConfig cfg;
   cfg.instance_voxel_size = 0.005;
@@ -490,7 +493,7 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   // along them (measured: mean ADD-S 3.2 -> 10.4 mm on the default piles).
   pilekit::IcpOptions icp_options;
   icp_options.point_to_plane = false;
-  icp_options.max_iterations = 20;
+  icp_options.max_iterations = 15;
   icp_options.convergence_translation = 1e-5;
   clock.stop();
   clock.start("perception: ICC");
@@ -506,13 +509,13 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   for (int i = 0; i < n; ++i) {
     out.refined[i] = after_icc[i];
     if (refined_index[i] < 0 || observed[i].size() < 90) continue;
-    // ICP from the observed points (at most ~1,500) to the model's surface samples: every
+    // ICP from the observed points (at most ~1,000) to the model's surface samples: every
     // observed point has its counterpart on the model, while many model points (the hidden
     // side) have none in a partial view. So icp() runs with the roles swapped, on the inverse
     // pose T_M_W, and the result is inverted back.
     const std::vector<float>& surface = surface_samples_of(pile.models[i]);
     std::vector<float> obs;
-    const size_t n_obs = observed[i].size() / 3, step_o = std::max<size_t>(1, n_obs / 1500);
+    const size_t n_obs = observed[i].size() / 3, step_o = std::max<size_t>(1, n_obs / 1000);
     for (size_t k = 0; k < n_obs; k += step_o)
       obs.insert(obs.end(), &observed[i][3 * k], &observed[i][3 * k + 3]);
     if (surface.size() < 90) continue;
@@ -524,6 +527,9 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
     out.refined[i] = pose_of(r.quaternion_xyzw, r.translation).inverse();
   }
   clock.stop();
+  out.pipeline_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_start).count();
+  // Evaluation against the true poses (not part of the timed pipeline).
   for (int i = 0; i < n; ++i) {
     if (points[i].size() == 0) points[i] = model_points_of(pile.models[i]);
     const auto pv = pilekit::points_view<const float>(points[i].points.data(), points[i].size());
@@ -845,11 +851,8 @@ int main(int argc, char** argv) {
       progress(p, o.piles,
                "fusing " + std::to_string(views.size()) +
                    " views per object, refining poses (ICC + ICP)");
-      const auto t_perception = std::chrono::steady_clock::now();
       const Perception perception = perceive(pile, views, T_W_Cs, o.pixel_stride, rng, clock);
-      const double perception_ms =
-          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_perception)
-              .count();
+      const double perception_ms = perception.pipeline_ms;
       {
         char line[200];
         std::snprintf(line, sizeof line,
