@@ -258,20 +258,29 @@ void instances(fuzz::Input& in) {
   const int ops = in.small(1, 3);
   for (int op = 0; op < ops; ++op) {
     const std::uint64_t before = instance_digest(m);
+    Images im;
+    pilekit::InstanceFrame f;
+    f.depth = im.depth(in);
+    f.class_ids.resize(in.small(0, 3));
+    for (int& k : f.class_ids) k = in.small(-1, 3);
+    f.labels = im.labels_i32(in, static_cast<int>(f.class_ids.size()));
+    f.intrinsics = intrinsics(in);
+    f.T_W_C = camera_pose(in);
     try {
-      Images im;
-      pilekit::InstanceFrame f;
-      f.depth = im.depth(in);
-      f.class_ids.resize(in.small(0, 3));
-      for (int& k : f.class_ids) k = in.small(-1, 3);
-      f.labels = im.labels_i32(in, static_cast<int>(f.class_ids.size()));
-      f.intrinsics = intrinsics(in);
-      f.T_W_C = camera_pose(in);
       const auto r = m.integrate(f);
       if (r.instance_of_label.size() != f.class_ids.size()) std::abort();
-      if (in.bit()) m.render_mask(in.small(-1, m.instance_count()), f.depth, f.intrinsics, f.T_W_C);
     } catch (const pilekit::Error&) {
-      if (instance_digest(m) != before) std::abort();
+      if (instance_digest(m) != before) std::abort();  // a refused frame changes nothing
+    }
+    if (in.bit()) {
+      // render_mask is const: the map is the same afterwards whether it throws or not (the
+      // digest is compared to the state after integrate, not before it)
+      const std::uint64_t after = instance_digest(m);
+      try {
+        m.render_mask(in.small(-1, m.instance_count()), f.depth, f.intrinsics, f.T_W_C);
+      } catch (const pilekit::Error&) {
+      }
+      if (instance_digest(m) != after) std::abort();
     }
   }
   pilekit::SurroundingGridOptions o;
