@@ -57,7 +57,7 @@ fuzz-smoke: test-asan
 	  mkdir -p build-asan/fuzz-new/$$t; \
 	  $(FUZZ_ENV) ./build-asan/tests/fuzz/fuzz_$$t -max_total_time=10 -max_len=8192 build-asan/fuzz-new/$$t \
 	    tests/fuzz/corpus/$$t > build-asan/fuzz_$$t.log 2>&1 || { tail -40 build-asan/fuzz_$$t.log; exit 1; }; \
-	  echo "fuzz_$$t: $$(tail -1 build-asan/fuzz_$$t.log)"; \
+	  echo "fuzz_$$t: $$(grep -E '^Done ' build-asan/fuzz_$$t.log | tail -1)"; \
 	done
 
 TSAN_TESTS = Heightmap*:HeightmapThreads*:Kinematics*:Collision*:Reliability*:Occupancy.ThreadCount*:Occupancy.EarlyExit*:Occupancy.RayCarving*:InstanceMap.Grids*:-*10k*:*Strict*:*ReportedErrors*:*ClosestToReference*:*LmaSuccess*

@@ -36,6 +36,9 @@ if(PILEKIT_BUILD_TESTS)
   add_test(NAME pick_demo_missing_weights COMMAND pilekit_pick_demo --qnet-weights /nonexistent.safetensors
            --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
   set_tests_properties(pick_demo_missing_weights PROPERTIES PASS_REGULAR_EXPRESSION "error: Q-network weights .* not found")
+  # Without the data folder (Panda URDF) the demo exits 77: these three are then skipped.
+  set_tests_properties(pick_demo_smoke pick_demo_qnet_random_smoke pick_demo_missing_weights
+                       PROPERTIES SKIP_RETURN_CODE 77)
   add_test(NAME sim_views_smoke COMMAND pilekit_sim_views --objects 4 --out ${CMAKE_CURRENT_BINARY_DIR}/sim_smoke)
   add_test(NAME pick_demo_bad_data COMMAND pilekit_pick_demo --data /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
   set_tests_properties(pick_demo_bad_data PROPERTIES PASS_REGULAR_EXPRESSION "error: Panda URDF not found")

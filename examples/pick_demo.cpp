@@ -3,6 +3,7 @@
 //   pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR] [--target CLASS]
 //                     [--data DIR] [--out DIR] [--noise METRES] [--pixel-stride N]
 //                     [--qnet-weights FILE.safetensors] [--qnet-random SEED]
+// Exit codes: 0 done, 1 error, 2 bad arguments, 77 data folder (Panda URDF) not found.
 //
 // Per pile: Bullet settles a pile on a table; a Franka Panda with a suction tool moves a wrist
 // RGB-D camera (rendered with Embree) to viewpoints reached with pilekit IK; pilekit builds
@@ -25,6 +26,7 @@
 #include <opencv2/imgproc.hpp>
 #include <optional>
 #include <random>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -133,11 +135,18 @@ struct Robot {
   Eigen::VectorXd home;
 };
 
+/// The data folder (Panda URDF) is missing: exit code 77, which the smoke tests treat as "skipped"
+/// (ctest SKIP_RETURN_CODE) so a checkout without ../shared/data still passes its tests.
+struct MissingData : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
+constexpr int kExitMissingData = 77;
+
 Robot make_robot(const std::string& data) {
   const std::string urdf = data + "/panda/panda.urdf";
   if (!fs::exists(urdf))
-    throw std::runtime_error("Panda URDF not found at '" + urdf +
-                             "' (set --data or PILEKIT_DATA to the shared data folder)");
+    throw MissingData("Panda URDF not found at '" + urdf +
+                      "' (set --data or PILEKIT_DATA to the shared data folder)");
   pilekit::KinematicChain chain =
       pilekit::KinematicChain::panda(pilekit::KinematicChain::panda_suction_tool());
   auto collision = pilekit::RobotCollisionModel::from_urdf_file(urdf, chain);
@@ -1131,6 +1140,9 @@ int main(int argc, char** argv) {
     std::ofstream(o.out + "/summary.json") << summary.dump(2) << "\n";
     std::printf("wrote %s/summary.json\n", o.out.c_str());
     return 0;
+  } catch (const MissingData& e) {
+    std::cerr << "error: " << e.what() << "\n";
+    return kExitMissingData;
   } catch (const std::exception& e) {
     std::cerr << "error: " << e.what() << "\n";
     return 1;
