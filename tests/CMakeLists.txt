@@ -3,7 +3,7 @@ include(GoogleTest)
 
 file(GLOB PILEKIT_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
 add_executable(pilekit_tests ${PILEKIT_TEST_SOURCES})
-target_link_libraries(pilekit_tests PRIVATE pilekit_testsupport pilekit_kdl_peer GTest::gtest GTest::gtest_main TBB::tbb)
+target_link_libraries(pilekit_tests PRIVATE pilekit_testsupport pilekit_kdl_peer GTest::gtest GTest::gtest_main TBB::tbb hwy::hwy)
 target_include_directories(pilekit_tests PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_options(pilekit_tests PRIVATE -ffp-contract=off)
 gtest_discover_tests(pilekit_tests DISCOVERY_TIMEOUT 60

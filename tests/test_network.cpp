@@ -3,6 +3,7 @@
 // Tolerance: |got - ref| <= 1e-4 * max(|ref|, 1) per element.
 
 #include <gtest/gtest.h>
+#include <hwy/targets.h>
 #include <tbb/task_arena.h>
 
 #include <cmath>
@@ -10,6 +11,7 @@
 #include <random>
 
 #include "backends/cpu/bf16_cpu.hpp"
+#include "backends/cpu/network_cpu.hpp"
 #include "pilekit/pilekit.hpp"
 #include "reference/network_reference.hpp"
 #include "support/expect_error.hpp"
@@ -167,6 +169,114 @@ TEST(NetworkModels, QNetworkVariantsMatchTheUnsplitReference) {
       }
     }
   }
+}
+
+// The x86 SIMD targets this CPU runs, widest first (the kernels' vector width: 16, 8, 4 lanes).
+std::vector<std::int64_t> x86_targets() {
+  std::vector<std::int64_t> out;
+  for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}})
+    if (hwy::SupportedTargets() & t) out.push_back(t);
+  return out;
+}
+
+// Runs f once per SIMD target (Highway's dispatch forced to it), then restores the default.
+template <typename F>
+void for_each_target(F&& f) {
+  for (std::int64_t t : x86_targets()) {
+    hwy::SetSupportedTargetsForTest(t);
+    SCOPED_TRACE(std::string("SIMD target ") + hwy::TargetName(t));
+    f();
+  }
+  hwy::SetSupportedTargetsForTest(0);
+}
+
+// The per-action path keeps whole blocks of SIMD-width actions: every token count (1..8, each
+// its own compiled attention), action counts around the block width, and each SIMD target.
+TEST(NetworkModels, QNetworkAnyTokenAndActionCountOnEveryTarget) {
+  std::mt19937 rng(90);
+  std::uniform_real_distribution<float> u(-0.1f, 0.1f);
+  constexpr int kA = 20;  // prefixes of 1, 3, 16, 17 and 20 actions
+  std::vector<float> vals(6 * kA);
+  for (float& v : vals) v = u(rng);
+  for (QNetworkVariant v :
+       {QNetworkVariant::kFusion, QNetworkVariant::kHeightmapOnly, QNetworkVariant::kPoseOnly}) {
+    const TensorDict sd = ref::random_qnetwork(v, 91 + static_cast<int>(v));
+    const QNetwork net(sd, v);
+    for (int n = 1; n <= 8; ++n) {
+      if (v == QNetworkVariant::kHeightmapOnly && n > 1) break;  // no object tokens
+      const QObservation ob = random_observation(n, 100 + n);
+      std::vector<ref::Vec> want;
+      for (int a = 0; a < kA; ++a) want.push_back(ref::qnetwork(sd, v, ob, vals.data() + 6 * a));
+      for (int A : {1, 3, 16, 17, kA}) {
+        const ActionSet actions =
+            ActionSet::from_values(std::vector<float>(vals.begin(), vals.begin() + 6 * A));
+        for_each_target([&] {
+          const Tensor q = net.score(ob, actions);
+          ASSERT_EQ(q.shape, (std::vector<std::int64_t>{A, 2}));
+          for (int a = 0; a < A; ++a)
+            ASSERT_TRUE(Close({q.data[2 * a], q.data[2 * a + 1]}, want[a]))
+                << "variant " << static_cast<int>(v) << " n " << n << " A " << A << " a " << a;
+        });
+      }
+    }
+  }
+}
+
+// Each action's Q values are independent of the other actions in the call: a reversed action set
+// gives the reversed rows, bit for bit, and a prefix gives the prefix.
+TEST(NetworkModels, QNetworkRowsDoNotDependOnTheOtherActions) {
+  const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 95));
+  const QObservation ob = random_observation(7, 96);
+  const ActionSet all = ActionSet::thesis729();
+  std::vector<float> rev;
+  for (std::int64_t a = all.size() - 1; a >= 0; --a)
+    rev.insert(rev.end(), all.values.begin() + 6 * a, all.values.begin() + 6 * a + 6);
+  const Tensor q = net.score(ob, all);
+  const Tensor qr = net.score(ob, ActionSet::from_values(rev));
+  const Tensor qp = net.score(
+      ob, ActionSet::from_values(std::vector<float>(all.values.begin(), all.values.begin() + 6 * 21)));
+  for (std::int64_t a = 0; a < all.size(); ++a)
+    for (int c = 0; c < 2; ++c) {
+      ASSERT_EQ(q.data[2 * a + c], qr.data[2 * (all.size() - 1 - a) + c]) << a;
+      if (a < 21) ASSERT_EQ(q.data[2 * a + c], qp.data[2 * a + c]) << a;
+    }
+}
+
+// The encoder's fused Conv3x3 + ReLU + MaxPool2 block against the scalar reference at every
+// block size and a channel count that is not a multiple of 4 (the 1-channel tail), on each SIMD
+// target; a NaN input pixel gives NaN exactly in the pooled outputs whose windows see it.
+TEST(NetworkLayers, FusedEncoderBlockMatchesTheReference) {
+  for (int S : {8, 16, 32, 64, 128})
+    for (auto [C, Co] : {std::pair<int, int>{2, 4}, {3, 7}, {8, 16}}) {
+      const Tensor w = random_tensor({Co, C, 3, 3}, 110 + S + C, 0.4f);
+      const Tensor b = random_tensor({Co}, 111 + S, 0.2f);
+      Tensor x = random_tensor({C, S, S}, 112 + S + Co);
+      int oh = 0, ow = 0;
+      const ref::Vec conv = ref::relu(ref::conv2d(as_vec(x), C, S, S, w, b, 1, 1, &oh, &ow));
+      const ref::Vec want = ref::pool2d(conv, Co, S, S, 2, 2, 0, true, &oh, &ow);
+      for_each_target([&] {
+        std::vector<float> got(static_cast<std::size_t>(Co) * (S / 2) * (S / 2));
+        ASSERT_TRUE(cpu::conv3x3_relu_maxpool2(x.data.data(), C, S, w.data.data(), b.data.data(),
+                                               Co, got.data()));
+        ASSERT_TRUE(Close(got, want)) << "S " << S << " C " << C << " -> " << Co;
+      });
+      // NaN at (channel 0, 5, 6): conv outputs (4..6, 5..7) of every channel are NaN, so pooled
+      // rows 2..3 and columns 2..3 are NaN, nothing else.
+      x.data[5 * S + 6] = NAN;
+      std::vector<float> got(static_cast<std::size_t>(Co) * (S / 2) * (S / 2));
+      ASSERT_TRUE(cpu::conv3x3_relu_maxpool2(x.data.data(), C, S, w.data.data(), b.data.data(), Co,
+                                             got.data()));
+      for (int co = 0; co < Co; ++co)
+        for (int y = 0; y < S / 2; ++y)
+          for (int xx = 0; xx < S / 2; ++xx)
+            EXPECT_EQ(std::isnan(got[(co * (S / 2) + y) * (S / 2) + xx]),
+                      y >= 2 && y <= 3 && xx >= 2 && xx <= 3)
+                << S << " " << co << " " << y << " " << xx;
+    }
+  std::vector<float> out(4);
+  const Tensor w = random_tensor({1, 1, 3, 3}, 120);
+  EXPECT_FALSE(cpu::conv3x3_relu_maxpool2(w.data.data(), 1, 4, w.data.data(), w.data.data(), 1,
+                                          out.data()));  // size 4: not a multiple of 8
 }
 
 TEST(NetworkModels, ActionPresetsAndArgHelpers) {

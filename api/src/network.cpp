@@ -1,6 +1,7 @@
 #include "pilekit/network.hpp"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <numeric>
 #include <set>
@@ -434,20 +435,58 @@ Tensor HeightmapEncoder::encode(const float* images, int n) const {
       detail::kMaxViewElements)
     fail(ErrorCode::kResourceLimit, "HeightmapEncoder::encode: n = " + str(n) +
                                         " images exceed the limit of 2^31-1 activations");
-  int c = channels_, size = kHeightmapSize;
-  std::vector<float> cur(images, images + static_cast<std::size_t>(n) * c * size * size), conv;
-  for (int l = 0; l < 6; ++l) {
-    kernels::Conv2dShape s{c, size, size, kEncoderChannels[l], 3, 3, 1, 1, size, size};
-    conv.resize(static_cast<std::size_t>(n) * s.c_out * size * size);
-    cpu::conv2d(cur.data(), n, s, w_[l].data.data(), b_[l].data.data(), conv.data(), true);
-    const int k = l < 5 ? 2 : 4;
-    kernels::Conv2dShape p{s.c_out, size, size, 0, k, k, k, 0, size / k, size / k};
-    cur.resize(static_cast<std::size_t>(n) * s.c_out * p.oh * p.ow);
-    cpu::pool2d(conv.data(), n, p, l < 5, cur.data());
-    c = s.c_out;
-    size /= k;
-  }
-  return Tensor({n, kEncoderFeatures}, std::move(cur));
+  // One image per task, each on one thread: the five fused Conv3x3 + ReLU + MaxPool2 blocks
+  // (cpu::conv3x3_relu_maxpool2), then Conv3x3 32->64 + ReLU (im2col, 16 x 288, and the GEMM)
+  // and AvgPool4. No intermediate is larger than the first block's pooled output.
+  const std::int64_t in_size = static_cast<std::int64_t>(channels_) * kHeightmapSize *
+                               kHeightmapSize;
+  Tensor out({n, kEncoderFeatures});
+  cpu::parallel_for(
+      n,
+      [&](std::int64_t b) {
+        int c = channels_, size = kHeightmapSize;
+        std::vector<float> cur(images + b * in_size, images + (b + 1) * in_size), next;
+        for (int l = 0; l < 5; ++l) {
+          next.resize(static_cast<std::size_t>(kEncoderChannels[l]) * (size / 2) * (size / 2));
+          if (!cpu::conv3x3_relu_maxpool2(cur.data(), c, size, w_[l].data.data(),
+                                          b_[l].data.data(), kEncoderChannels[l], next.data())) {
+            // No SIMD target with lane shuffles: the scalar kernels, same formulas.
+            const int co_n = kEncoderChannels[l];
+            kernels::Conv2dShape s{c, size, size, co_n, 3, 3, 1, 1, size, size};
+            std::vector<float> conv(static_cast<std::size_t>(co_n) * size * size);
+            for (int co = 0; co < co_n; ++co)
+              for (int y = 0; y < size; ++y)
+                for (int x = 0; x < size; ++x)
+                  conv[(co * size + y) * size + x] = kernels::relu(
+                      kernels::conv2d_at(cur.data(), w_[l].data.data(), b_[l].data.data(), s, co,
+                                         y, x));
+            kernels::Conv2dShape p{co_n, size, size, 0, 2, 2, 2, 0, size / 2, size / 2};
+            for (int co = 0; co < co_n; ++co)
+              for (int y = 0; y < size / 2; ++y)
+                for (int x = 0; x < size / 2; ++x)
+                  next[(co * (size / 2) + y) * (size / 2) + x] =
+                      kernels::max_pool_at(conv.data(), p, co, y, x);
+          }
+          cur.swap(next);
+          c = kEncoderChannels[l];
+          size /= 2;
+        }
+        // Last block: size 4, c = 32 -> 64 channels, then the mean of the 16 positions.
+        kernels::Conv2dShape s{c, size, size, kEncoderFeatures, 3, 3, 1, 1, size, size};
+        const int K = c * 9, P = size * size;
+        std::vector<float> col(static_cast<std::size_t>(K) * P), y(kEncoderFeatures * P);
+        for (int k = 0; k < K; ++k)
+          for (int p = 0; p < P; ++p) col[k * P + p] = kernels::im2col_value(cur.data(), s, k, p);
+        cpu::gemm_wt_serial(kEncoderFeatures, P, K, w_[5].data.data(), K, col.data(), nullptr,
+                            y.data(), P, false);
+        for (int co = 0; co < kEncoderFeatures; ++co) {
+          float acc = 0.0f;
+          for (int p = 0; p < P; ++p) acc += kernels::relu(y[co * P + p] + b_[5].data[co]);
+          out.data[b * kEncoderFeatures + co] = acc / static_cast<float>(P);
+        }
+      },
+      1);
+  return out;
 }
 
 std::vector<float> HeightmapEncoder::encode(const Tensor& image) const {
@@ -489,6 +528,9 @@ ActionSet ActionSet::code486() { return make_actions(false); }
 namespace detail {
 struct QNetworkBf16Weights {
   std::vector<Bf16Layer> layers;
+  // FP32 products transposed (K x N) for the lanes-over-actions path, packed once.
+  std::vector<std::vector<float>> in_t, out_t, l1_t, l2_t;
+  std::vector<float> fuse_t;
 };
 }  // namespace detail
 
@@ -540,6 +582,13 @@ QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(var
     b.l2 = cpu::Bf16Weight::pack(l.linear2_weight.data.data(), E, kFeedForward);
     bf->layers.push_back(std::move(b));
   }
+  for (const auto& l : layers_) {
+    bf->in_t.push_back(transposed(l.self_attn.in_proj_weight));
+    bf->out_t.push_back(transposed(l.self_attn.out_proj_weight));
+    bf->l1_t.push_back(transposed(l.linear1_weight));
+    bf->l2_t.push_back(transposed(l.linear2_weight));
+  }
+  if (hm) bf->fuse_t = transposed(fuse_w_tok_);
   bf16_ = std::move(bf);
 }
 
@@ -593,14 +642,57 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
     matvec(fuse_w_raw_, raw, raw_term, false);
     for (int i = 0; i < E; ++i) raw_term[i] += fuse_b_.data[i];
   }
-  const std::int64_t T = A * n;
-  std::vector<float> x(static_cast<std::size_t>(T) * E), act(static_cast<std::size_t>(A) * E);
+  std::vector<float> obj_term;
   if (obj) {
-    std::vector<float> obj_term(static_cast<std::size_t>(n) * E);
+    obj_term.resize(static_cast<std::size_t>(n) * E);
     for (std::int64_t i = 0; i < n; ++i) {
       matvec(obj_w_obj_, ob.objects.data() + i * kObjectFeatures, obj_term.data() + i * E, false);
       for (int c = 0; c < E; ++c) obj_term[i * E + c] += obj_b_.data[c];
     }
+  }
+  if (!bf16) {
+    // ---- FP32: everything per action in blocks of SIMD-width actions, lanes = actions, each
+    // block through every layer on one thread (cpu::qnet_lanes).
+    std::vector<cpu::QLanesLayer> lw;
+    for (std::size_t l = 0; l < layers_.size(); ++l) {
+      const nn::EncoderLayerWeights& w = layers_[l];
+      lw.push_back({bf16_->in_t[l].data(), w.self_attn.in_proj_bias.data.data(),
+                    bf16_->out_t[l].data(), w.self_attn.out_proj_bias.data.data(),
+                    w.norm1_weight.data.data(), w.norm1_bias.data.data(), bf16_->l1_t[l].data(),
+                    w.linear1_bias.data.data(), bf16_->l2_t[l].data(), w.linear2_bias.data.data(),
+                    w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps});
+    }
+    cpu::QLanesModel m{};
+    m.tokens = static_cast<int>(n);
+    m.E = E;
+    m.F = kFeedForward;
+    m.heads = kHeads;
+    m.obj_term = obj ? obj_term.data() : nullptr;
+    m.act_w = obj ? obj_w_act_.data.data() : act_w_.data.data();
+    m.act_b = obj ? nullptr : act_b_.data.data();
+    m.act_relu = !obj;
+    m.fuse_t = hm ? bf16_->fuse_t.data() : nullptr;
+    m.raw_term = raw_term;
+    m.layers = lw.data();
+    m.num_layers = static_cast<int>(lw.size());
+    m.q_w = q_w_.data.data();
+    m.q_b = q_b_.data.data();
+    Tensor q({A, 2});
+    // Fixed parts, whole 16-action blocks: each action's arithmetic is independent of the split.
+    const std::int64_t blocks = (A + 15) / 16;
+    const int chunks =
+        static_cast<int>(std::min<std::int64_t>(blocks, std::max(1, cpu::thread_count())));
+    std::atomic<bool> ok{true};
+    cpu::parallel_chunks(blocks, chunks, [&](int, std::int64_t b, std::int64_t e) {
+      if (!cpu::qnet_lanes(m, actions.values.data(), b * 16, std::min(A, e * 16), q.data.data()))
+        ok = false;
+    });
+    if (ok) return q;
+    // else: a SIMD target without the lanes kernel, the row path below.
+  }
+  const std::int64_t T = A * n;
+  std::vector<float> x(static_cast<std::size_t>(T) * E), act(static_cast<std::size_t>(A) * E);
+  if (obj) {
     // ---- per action: the action half of fc_obj, then the tokens
     cpu::gemm_bt(A, E, 6, actions.values.data(), 6, obj_w_act_.data.data(), nullptr, act.data(), E,
                  false);

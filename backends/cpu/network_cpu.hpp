@@ -33,6 +33,12 @@ GemmBackend gemm_backend();
 /// Convolution of n images (NCHW), PyTorch semantics, optional fused ReLU.
 void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* weight,
             const float* bias, float* out, bool relu);
+/// One heightmap-encoder block on the calling thread (encoder_cpu.cpp): Conv3x3 stride 1
+/// padding 1 (weight C_out x C x 3 x 3, bias C_out) on one C x S x S image, ReLU, MaxPool2 ->
+/// out C_out x S/2 x S/2, fused and vectorised. Returns false (nothing written) unless S is a
+/// multiple of 8.
+bool conv3x3_relu_maxpool2(const float* in, int C, int S, const float* weight, const float* bias,
+                           int C_out, float* out);
 /// Max or average pooling of n images (s.c_out is ignored; channels = s.c_in).
 void pool2d(const float* in, int n, const kernels::Conv2dShape& s, bool max, float* out);
 /// LayerNorm over the last `width` floats of each of `rows` rows, in place.
@@ -48,6 +54,36 @@ void attention_serial(const float* qkv, std::int64_t B, int L, int E, int heads,
 /// layer_norm_rows on the calling thread, vectorised; gamma and beta must not be null.
 void layer_norm_rows_serial(float* x, std::int64_t rows, int width, const float* gamma,
                             const float* beta, float eps);
+/// One encoder layer's parameters for qnet_lanes: products as K x N (transposed) weights.
+struct QLanesLayer {
+  const float *in_t, *in_b, *out_t, *out_b, *n1_g, *n1_b, *l1_t, *l1_b, *l2_t, *l2_b, *n2_g,
+      *n2_b;
+  float eps;
+};
+/// The per-action part of the Q-network (qnet_lanes_cpu.cpp): per action a,
+///   act = W_act a (+ act_b) (then ReLU when act_relu)          (act_w E x 6, PyTorch layout)
+///   token i = relu(obj_term_i + act) when obj_term, else act     (obj_term tokens x E)
+///   x_i = relu(fuse_t^T token_i + raw_term) when fuse_t, else token_i   (fuse_t E x E, K x N)
+/// then num_layers post-norm encoder layers over the tokens (no mask), the mean over the tokens
+/// and Q = q_w mean + q_b (q_w 2 x E).
+struct QLanesModel {
+  int tokens, E, F, heads;
+  const float* obj_term;
+  const float* act_w;
+  const float* act_b;
+  bool act_relu;
+  const float* fuse_t;
+  const float* raw_term;
+  const QLanesLayer* layers;
+  int num_layers;
+  const float* q_w;
+  const float* q_b;
+};
+/// Q (rows a0 .. a1-1 of A x 2) for actions a0 .. a1-1 (actions A x 6), on the calling thread,
+/// vectorised with lanes = actions. Returns false (nothing written) when the SIMD target or the
+/// shapes do not fit (tokens <= 8, E <= 32 and F <= 64, both multiples of 8): use the row path.
+bool qnet_lanes(const QLanesModel& m, const float* actions, std::int64_t a0, std::int64_t a1,
+                float* q);
 /// y[i] = relu(y[i] + x[i]) or y[i] += x[i], over n floats.
 void add_inplace(float* y, const float* x, std::int64_t n, bool relu);
 /// sigmoid in place over n floats.

@@ -5,7 +5,7 @@
 /// heightmap-only and pose-only variants) and ReorientBot's pickable and reorientable scorers.
 /// Weights are PyTorch state_dicts (parameter names as listed per class) read from safetensors.
 ///
-/// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout by default
+/// Everything runs on the CPU (oneTBB + pilekit's Highway kernels), float32 throughout by default
 /// (the scorers' row MLP and the Q-network's transformer products have an opt-in BF16 path:
 /// Precision::kBF16), except that the scorers' row MLP can also run on a CUDA device
 /// (Op::kReorientScorerRows). Results agree
@@ -144,6 +144,10 @@ struct ScorerOptions {
 /// observations x 486 actions per variant): |dQ| <= 2e-2 asserted (measured <= 5.2e-3, against Q
 /// ranges of 0.5-0.75 across actions); argmax changed in 6 of 36 observations, always between near
 /// ties (FP32 Q given up <= 6e-4).
+/// Speed: the FP32 default runs the per-action work with SIMD lanes = actions (every product,
+/// the attention and the LayerNorms vectorised across 16 actions on AVX-512, no transposes) and
+/// is faster than kBF16, which keeps the row layout for its AMX/BF16 products
+/// (bench/RESULTS.md); kBF16 is kept for users who study its accuracy or run CPUs where it wins.
 struct QNetworkOptions {
   Precision precision = Precision::kFP32;
 };
