@@ -650,7 +650,8 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
       for (int c = 0; c < E; ++c) obj_term[i * E + c] += obj_b_.data[c];
     }
   }
-  if (!bf16) {
+  // (GemmBackend::kBlas, the benchmarks' OpenBLAS comparison, keeps the row path below.)
+  if (!bf16 && cpu::gemm_backend() == cpu::GemmBackend::kHighway) {
     // ---- FP32: everything per action in blocks of SIMD-width actions, lanes = actions, each
     // block through every layer on one thread (cpu::qnet_lanes).
     std::vector<cpu::QLanesLayer> lw;
