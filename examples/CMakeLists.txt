@@ -23,7 +23,7 @@ target_link_libraries(pilekit_pick PUBLIC pilekit_sim ${OMPL_LIBRARIES} fcl)
 
 find_package(nlohmann_json 3 REQUIRED)
 add_executable(pilekit_pick_demo pick_demo.cpp)
-target_link_libraries(pilekit_pick_demo PRIVATE pilekit_pick pilekit_testsupport OpenCVLite::OpenCVLite nlohmann_json::nlohmann_json)
+target_link_libraries(pilekit_pick_demo PRIVATE pilekit_pick pilekit_testsupport OpenCVLite::OpenCVLite nlohmann_json::nlohmann_json TBB::tbb)
 
 if(PILEKIT_BUILD_TESTS)
   # Smoke runs: one small pile through the whole pipeline, and the sensing front end; each must
