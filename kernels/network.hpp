@@ -82,6 +82,15 @@ PK_HD float dot(const float* a, const float* b, int n) {
   return acc;
 }
 
+/// Dot product of a row x (n values) with column `col` of a row-major matrix wt (n x stride):
+/// sum_k x[k] * wt[k * stride + col], summed in order k = 0 .. n-1. One output of x W^T when wt
+/// is W transposed (the CUDA Q-network: lane `col` reads consecutive addresses across a warp).
+PK_HD float dot_column(const float* x, const float* wt, int n, int stride, int col) {
+  float acc = 0.0f;
+  for (int k = 0; k < n; ++k) acc += x[k] * wt[static_cast<std::int64_t>(k) * stride + col];
+  return acc;
+}
+
 /// LayerNorm of one row of n values, in place: (x - mean) / sqrt(var + eps) * gamma + beta with
 /// the biased variance (PyTorch). `gamma`/`beta` may be null (identity).
 PK_HD void layer_norm_row(float* x, int n, const float* gamma, const float* beta, float eps) {

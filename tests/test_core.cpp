@@ -43,6 +43,7 @@ const OpCase kAllOps[] = {
     {Op::kOccupancyUpdate, false},    {Op::kInstanceFusion, false},
     {Op::kSurroundingGrids, false},   {Op::kVoxelizePoints, true},
     {Op::kCollisionLoss, false},      {Op::kRefinePoses, false},
+    {Op::kQNetworkScore, true},
 };
 constexpr int kOpCount = sizeof(kAllOps) / sizeof(kAllOps[0]);
 

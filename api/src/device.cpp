@@ -76,6 +76,8 @@ const char* to_string(Op op) noexcept {
       return "collision_loss";
     case Op::kRefinePoses:
       return "refine_poses";
+    case Op::kQNetworkScore:
+      return "qnetwork_score";
   }
   return "unknown";
 }
@@ -90,9 +92,10 @@ bool supports(Op op, Device device) noexcept {
     case Op::kForwardKinematics:
     case Op::kInverseKinematics:
     case Op::kReorientScorerRows:
+    case Op::kQNetworkScore:  // per-action work on the GPU, the encoder on the host
     case Op::kVoxelizePoints:
       return true;
-    case Op::kNetworkInference:  // CPU only in this build (see docs/network.md)
+    case Op::kNetworkInference:  // layers and encoder: CPU only (see docs/network.md)
     case Op::kOccupancyUpdate:  // maps live in host memory (CPU backend only, see occupancy.hpp)
     case Op::kInstanceFusion:
     case Op::kSurroundingGrids:

@@ -5,6 +5,7 @@
 #include <numeric>
 #include <set>
 
+#include "api/src/network_qnet_cuda.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/bf16_cpu.hpp"
 #include "backends/cpu/network_cpu.hpp"
@@ -551,15 +552,15 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions) const {
   return score(ob, actions, QNetworkOptions{});
 }
 
-Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
-                       const QNetworkOptions& options) const {
+namespace {
+// Every check of QNetwork::score, the same for every device and before any work. Returns the
+// tokens per action: the present objects, or 1 for kHeightmapOnly.
+std::int64_t check_score_args(QNetworkVariant variant, const QObservation& ob,
+                              const ActionSet& actions, const QNetworkOptions& options) {
   if (options.precision != Precision::kFP32 && options.precision != Precision::kBF16)
     fail(ErrorCode::kInvalidArgument, "QNetwork::score: options.precision is not a Precision");
-  const bool bf16 = options.precision == Precision::kBF16;
-  const int E = kModel;
-  const bool hm = variant_ != QNetworkVariant::kPoseOnly;
-  const bool obj = variant_ != QNetworkVariant::kHeightmapOnly;
-  // ---- validate everything first
+  const bool hm = variant != QNetworkVariant::kPoseOnly;
+  const bool obj = variant != QNetworkVariant::kHeightmapOnly;
   const std::int64_t A = actions.size();
   if (actions.values.size() % 6 != 0)
     fail(ErrorCode::kShapeMismatch,
@@ -574,15 +575,40 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
                                         " values, expected 2 x 128 x 128 = " + str(hm_size));
   std::int64_t n = 1;
   if (obj) {
-    if (ob.objects.size() % kObjectFeatures != 0)
+    if (ob.objects.size() % QNetwork::kObjectFeatures != 0)
       fail(ErrorCode::kShapeMismatch, "QNetwork::score: observation.objects has " +
                                           str(ob.objects.size()) + " values, not n x 50");
     n = ob.num_objects();
     if (n == 0) fail(ErrorCode::kInvalidArgument, "QNetwork::score: observation has no objects");
-    if (n > kMaxObjects)
+    if (n > QNetwork::kMaxObjects)
       fail(ErrorCode::kResourceLimit, "QNetwork::score: observation has " + str(n) +
-                                          " objects, the model allows at most " + str(kMaxObjects));
+                                          " objects, the model allows at most " +
+                                          str(QNetwork::kMaxObjects));
   }
+  return n;
+}
+}  // namespace
+
+Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
+                       const QNetworkOptions& options, Device device) const {
+  const std::int64_t n = check_score_args(variant_, ob, actions, options);
+  detail::check_device_usable(Op::kQNetworkScore, device, "QNetwork::score: device");
+  if (options.precision == Precision::kBF16 && !device.is_cpu())
+    fail(ErrorCode::kUnsupported,
+         "QNetwork::score: options.precision = kBF16 runs on the CPU only, device is " +
+             device.str());
+  if (device.is_cuda()) return detail::QNetworkCuda::score(*this, ob, actions, n, device);
+  return score(ob, actions, options);
+}
+
+Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
+                       const QNetworkOptions& options) const {
+  const std::int64_t n = check_score_args(variant_, ob, actions, options);
+  const bool bf16 = options.precision == Precision::kBF16;
+  const int E = kModel;
+  const bool hm = variant_ != QNetworkVariant::kPoseOnly;
+  const bool obj = variant_ != QNetworkVariant::kHeightmapOnly;
+  const std::int64_t A = actions.size();
   // ---- action-independent work, once per observation
   float raw_term[kModel] = {};
   if (hm) {

@@ -59,7 +59,8 @@ enum class Op {
   kTsdfExtractMesh,  ///< TsdfVolume::extract_mesh
   kTsdfRaycast,      ///< TsdfVolume::raycast
   kTsdfSaveLoad,     ///< TsdfVolume::save / load
-  kNetworkInference,    ///< pilekit::nn layers, QNetwork, heightmap encoder (CPU only)
+  kNetworkInference,    ///< pilekit::nn layers and HeightmapEncoder (CPU only); QNetwork::score
+                        ///< is kQNetworkScore, ReorientScorer's rows kReorientScorerRows
   kReorientScorerRows,  ///< ReorientScorer's MLP over candidate rows (CPU and CUDA)
   kOccupancyUpdate,     ///< OccupancyMap updates (ray carving, projective)
   kInstanceFusion,      ///< InstanceMap integrate / tracking
@@ -67,6 +68,7 @@ enum class Op {
   kVoxelizePoints,  ///< voxelize_points and its backward pass
   kCollisionLoss,   ///< collision_loss
   kRefinePoses,     ///< refine_poses
+  kQNetworkScore,   ///< QNetwork::score (CPU; CUDA for the per-action work, FP32 only)
 };
 
 /// Name of an operation, e.g. "heightmap_from_depth".

@@ -7,8 +7,10 @@
 ///
 /// Everything runs on the CPU (oneTBB + pilekit's Highway GEMM), float32 throughout by default
 /// (the scorers' row MLP and the Q-network's transformer products have an opt-in BF16 path:
-/// Precision::kBF16), except that the scorers' row MLP can also run on a CUDA device
-/// (Op::kReorientScorerRows). Results agree
+/// Precision::kBF16), except two paths that can also run on a CUDA device, FP32 only: the
+/// scorers' row MLP (Op::kReorientScorerRows) and QNetwork::score's per-action work
+/// (Op::kQNetworkScore). The layers (pilekit::nn) and the heightmap encoder are CPU only
+/// (Op::kNetworkInference). Results agree
 /// with LibTorch to a relative difference <= 1e-4 (tests/peers/test_network_torch.cpp), not bit
 /// for bit (the GEMM uses FMA and its own summation order). The CPU results are bit-identical
 /// for any thread count and run to run (every output is summed in a fixed order).
@@ -151,6 +153,7 @@ struct QNetworkOptions {
 namespace detail {
 struct ScorerBf16Weights;    // the BF16-packed hidden layers (backends/cpu/bf16_cpu.hpp)
 struct QNetworkBf16Weights;  // the BF16-packed transformer products
+struct QNetworkCuda;         // QNetwork::score's host side on a CUDA device
 }  // namespace detail
 
 /// SafePicking Q-network variants.
@@ -225,6 +228,16 @@ class QNetwork {
   /// The same with options (options.precision = Precision::kBF16: see QNetworkOptions).
   Tensor score(const QObservation& observation, const ActionSet& actions,
                const QNetworkOptions& options) const;
+  /// The same on `device` (host inputs and output in every case; the overloads without a device
+  /// run on the CPU). On Device::cuda(i) (Op::kQNetworkScore) the encoder, fc_raw, the raw half
+  /// of fc_fuse and the object half of fc_obj run once on the host, and GPU i does the per-action
+  /// work (tokens, fc_fuse's token half, the four encoder layers, the mean, fc_q), FP32 without
+  /// FMA contraction; it agrees with the CPU to a relative 1e-4, not bit for bit. The arguments
+  /// are checked as on the CPU (same codes) before any work, then the device:
+  /// kDeviceUnavailable when it is not available (no GPU, or a build without CUDA; the message
+  /// names the device), then kUnsupported for options.precision = kBF16 on a CUDA device.
+  Tensor score(const QObservation& observation, const ActionSet& actions,
+               const QNetworkOptions& options, Device device) const;
 
  private:
   QNetworkVariant variant_;
@@ -233,6 +246,7 @@ class QNetwork {
   Tensor fuse_w_tok_, fuse_w_raw_, fuse_b_, q_w_, q_b_;
   std::vector<nn::EncoderLayerWeights> layers_;
   std::shared_ptr<const detail::QNetworkBf16Weights> bf16_;  // packed at construction, shared
+  friend struct detail::QNetworkCuda;  // the CUDA path of score (api/src/network_qnet_cuda.cpp)
 };
 
 /// The best entry of a Q table (A x 2): its action row, whether it is the terminate column.
