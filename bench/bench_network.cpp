@@ -1,6 +1,9 @@
 // Network inference benchmarks (issue 6): SafePicking's Q-network over the code's 486 and the
 // thesis' 729 actions, and ReorientBot's scorers over 40,960 / 1,310,720 pickable rows and 32,000
-// reorientable rows. Names <Kernel>/<case>/<impl>, impl = pilekit_cpu | torch | torch_naive:
+// reorientable rows. Names <Kernel>/<case>/<impl>, impl = pilekit_cpu | pilekit_cuda | torch |
+// torch_naive (pilekit_cuda: registered only when a CUDA device is available, as in the other
+// bench files; QNetwork::score returns host Q values, so each iteration includes the encoder on
+// the host, the uploads, the kernel and the copy back):
 //  - torch_naive: LibTorch runs the whole network per action (encoder included), batched over
 //    the actions, as a straightforward port of the Python would;
 //  - torch: LibTorch with the encoder run once per observation (the issue's "25 ms" baseline);
@@ -11,6 +14,7 @@
 
 #include <benchmark/benchmark.h>
 
+#include <cstdio>
 #include <random>
 #include <string>
 #include <vector>
@@ -151,6 +155,30 @@ void BM_FusionNet_pilekit(benchmark::State& st, int A, bool blas = false,
   cpu::set_gemm_backend(cpu::GemmBackend::kHighway);
   st.SetItemsProcessed(st.iterations() * A);
 }
+
+// The same observation and weights with the per-action work on GPU 0.
+void BM_FusionNet_cuda(benchmark::State& st, int A) {
+  const QNetwork& net = pk_qnet();
+  const ActionSet a = actions(A);
+  const Device gpu = Device::cuda(0);
+  for (auto _ : st)
+    benchmark::DoNotOptimize(net.score(inputs().ob, a, QNetworkOptions{}, gpu));  // synchronous
+  st.SetItemsProcessed(st.iterations() * A);
+}
+
+const int kCudaRegistered = [] {
+  if (!Device::cuda(0).is_available()) {
+    std::fprintf(stderr,
+                 "pilekit_bench: no CUDA device, FusionNet pilekit_cuda benchmarks skipped\n");
+    return 0;
+  }
+  for (int A : {486, 729})
+    benchmark::RegisterBenchmark(("FusionNet/" + std::to_string(A) + "/pilekit_cuda").c_str(),
+                                 BM_FusionNet_cuda, A)
+        ->Unit(benchmark::kMillisecond)
+        ->UseRealTime();
+  return 0;
+}();
 
 #ifdef PILEKIT_HAVE_TORCH
 void BM_FusionNet_torch(benchmark::State& st, int A, bool naive) {

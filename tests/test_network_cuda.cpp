@@ -12,7 +12,6 @@
 
 #include "api/src/network_qnet_cuda.hpp"
 #include "kernels/network.hpp"
-
 #include "pilekit/pilekit.hpp"
 #include "reference/network_reference.hpp"
 #include "support/expect_error.hpp"
@@ -97,15 +96,16 @@ ActionSet random_actions(std::int64_t A, unsigned seed) {
 }
 
 std::string variant_name(QNetworkVariant v) {
-  return v == QNetworkVariant::kFusion ? "fusion"
-                                       : v == QNetworkVariant::kPoseOnly ? "pose-only"
-                                                                         : "heightmap-only";
+  return v == QNetworkVariant::kFusion     ? "fusion"
+         : v == QNetworkVariant::kPoseOnly ? "pose-only"
+                                           : "heightmap-only";
 }
 
 // Every Q within a relative 1e-4 (of max(1, |cpu|): Q values are O(1) and may cross zero).
 ::testing::AssertionResult QClose(const Tensor& got, const Tensor& cpu) {
   if (got.shape != cpu.shape)
-    return ::testing::AssertionFailure() << "shape " << got.shape_str() << " vs " << cpu.shape_str();
+    return ::testing::AssertionFailure()
+           << "shape " << got.shape_str() << " vs " << cpu.shape_str();
   double worst = 0.0;
   std::size_t at = 0;
   for (std::size_t i = 0; i < cpu.data.size(); ++i) {
@@ -225,7 +225,7 @@ TEST(NetworkCuda, QNetworkBadInputGivesTheCpuCodesOnCuda) {
   QNetworkOptions bf16;
   bf16.precision = Precision::kBF16;
   EXPECT_TRUE(ThrowsError([&] { net.score(good, actions, bf16, gpu); }, ErrorCode::kUnsupported,
-                          {"kBF16", "cuda:0"}));
+                          std::vector<std::string>{"kBF16", "cuda:0"}));
   std::vector<QObservation> bad(5, good);
   bad[0].heightmap.pop_back();
   bad[1].objects.push_back(1.0f);
@@ -261,10 +261,12 @@ TEST(NetworkCuda, QNetworkOnAnUnavailableDeviceIsRejected) {
   const QObservation copy = good;
   const ActionSet actions = ActionSet::code486();
   EXPECT_TRUE(ThrowsError([&] { net.score(good, actions, QNetworkOptions{}, Device::cuda(99)); },
-                          ErrorCode::kDeviceUnavailable, {"cuda:99", "not available"}));
+                          ErrorCode::kDeviceUnavailable,
+                          std::vector<std::string>{"cuda:99", "not available"}));
   if (!Device::cuda(0).is_available()) {
     EXPECT_TRUE(ThrowsError([&] { net.score(good, actions, QNetworkOptions{}, Device::cuda()); },
-                            ErrorCode::kDeviceUnavailable, {"device", "cuda:0", "not available"}));
+                            ErrorCode::kDeviceUnavailable,
+                            std::vector<std::string>{"device", "cuda:0", "not available"}));
     QNetworkOptions bf16;
     bf16.precision = Precision::kBF16;
     EXPECT_TRUE(ThrowsError([&] { net.score(good, actions, bf16, Device::cuda()); },
@@ -273,8 +275,9 @@ TEST(NetworkCuda, QNetworkOnAnUnavailableDeviceIsRejected) {
     bad.objects.push_back(0.5f);
     EXPECT_TRUE(ThrowsError([&] { net.score(bad, actions, QNetworkOptions{}, Device::cuda()); },
                             ErrorCode::kShapeMismatch, "objects"));
-    EXPECT_TRUE(ThrowsError([&] { net.score(good, ActionSet{}, QNetworkOptions{}, Device::cuda()); },
-                            ErrorCode::kInvalidArgument, "empty"));
+    EXPECT_TRUE(
+        ThrowsError([&] { net.score(good, ActionSet{}, QNetworkOptions{}, Device::cuda()); },
+                    ErrorCode::kInvalidArgument, "empty"));
   }
   EXPECT_EQ(good.objects, copy.objects);
   EXPECT_EQ(good.heightmap, copy.heightmap);

@@ -62,14 +62,19 @@ void QNetworkCuda::prepare(const QNetwork& net, const QObservation& ob, std::int
   a.token_terms = p.token_terms.data();
   for (int l = 0; l < QNetwork::kLayers; ++l) {
     const nn::EncoderLayerWeights& w = net.layers_[l];
-    a.layers[l] = cuda::QNetLayerHost{
-        w.self_attn.in_proj_weight.data.data(),  w.self_attn.in_proj_bias.data.data(),
-        w.self_attn.out_proj_weight.data.data(), w.self_attn.out_proj_bias.data.data(),
-        w.linear1_weight.data.data(),            w.linear1_bias.data.data(),
-        w.linear2_weight.data.data(),            w.linear2_bias.data.data(),
-        w.norm1_weight.data.data(),              w.norm1_bias.data.data(),
-        w.norm2_weight.data.data(),              w.norm2_bias.data.data(),
-        w.eps};
+    a.layers[l] = cuda::QNetLayerHost{w.self_attn.in_proj_weight.data.data(),
+                                      w.self_attn.in_proj_bias.data.data(),
+                                      w.self_attn.out_proj_weight.data.data(),
+                                      w.self_attn.out_proj_bias.data.data(),
+                                      w.linear1_weight.data.data(),
+                                      w.linear1_bias.data.data(),
+                                      w.linear2_weight.data.data(),
+                                      w.linear2_bias.data.data(),
+                                      w.norm1_weight.data.data(),
+                                      w.norm1_bias.data.data(),
+                                      w.norm2_weight.data.data(),
+                                      w.norm2_bias.data.data(),
+                                      w.eps};
   }
   a.q_w = net.q_w_.data.data();
   a.q_b = net.q_b_.data.data();
@@ -85,8 +90,8 @@ Tensor QNetworkCuda::score(const QNetwork& net, const QObservation& ob, const Ac
   return q;
 }
 
-Tensor QNetworkCuda::emulate(const QNetwork& net, const QObservation& ob,
-                             const ActionSet& actions, bool reverse_lanes) {
+Tensor QNetworkCuda::emulate(const QNetwork& net, const QObservation& ob, const ActionSet& actions,
+                             bool reverse_lanes) {
   const std::int64_t n = net.variant_ == QNetworkVariant::kHeightmapOnly ? 1 : ob.num_objects();
   Prepared p;
   prepare(net, ob, n, p);

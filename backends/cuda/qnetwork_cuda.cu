@@ -26,26 +26,26 @@ constexpr std::int64_t kChunkActions = std::int64_t{1} << 20;  // 24 MB of actio
 constexpr int kMaxBlocks = 1 << 14;                            // grid-stride beyond that
 
 // Offsets (floats) of one layer's packed weights.
-constexpr int kInT = 0;                      // 32 x 96: in_t[k * 96 + j] = in_proj_w[j][k]
-constexpr int kInB = kInT + kE * 3 * kE;     // 96
-constexpr int kOutT = kInB + 3 * kE;         // 32 x 32
-constexpr int kOutB = kOutT + kE * kE;       // 32
-constexpr int kL1T = kOutB + kE;             // 32 x 64
-constexpr int kL1B = kL1T + kE * kF;         // 64
-constexpr int kL2T = kL1B + kF;              // 64 x 32
-constexpr int kL2B = kL2T + kF * kE;         // 32
-constexpr int kN1G = kL2B + kE;              // 32 each
+constexpr int kInT = 0;                   // 32 x 96: in_t[k * 96 + j] = in_proj_w[j][k]
+constexpr int kInB = kInT + kE * 3 * kE;  // 96
+constexpr int kOutT = kInB + 3 * kE;      // 32 x 32
+constexpr int kOutB = kOutT + kE * kE;    // 32
+constexpr int kL1T = kOutB + kE;          // 32 x 64
+constexpr int kL1B = kL1T + kE * kF;      // 64
+constexpr int kL2T = kL1B + kF;           // 64 x 32
+constexpr int kL2B = kL2T + kF * kE;      // 32
+constexpr int kN1G = kL2B + kE;           // 32 each
 constexpr int kN1B = kN1G + kE;
 constexpr int kN2G = kN1B + kE;
 constexpr int kN2B = kN2G + kE;
 constexpr int kLayerFloats = kN2B + kE;
 // Offsets of the per-network weights, after the layers.
-constexpr int kActW = kLayers * kLayerFloats;     // 32 x 6, PyTorch layout (row per lane)
-constexpr int kFuseT = kActW + kE * 6;            // 32 x 32 transposed (zeros without fuse)
-constexpr int kFuseTerm = kFuseT + kE * kE;       // 32
-constexpr int kTokenTerms = kFuseTerm + kE;       // 8 x 32 (n rows used)
+constexpr int kActW = kLayers * kLayerFloats;       // 32 x 6, PyTorch layout (row per lane)
+constexpr int kFuseT = kActW + kE * 6;              // 32 x 32 transposed (zeros without fuse)
+constexpr int kFuseTerm = kFuseT + kE * kE;         // 32
+constexpr int kTokenTerms = kFuseTerm + kE;         // 8 x 32 (n rows used)
 constexpr int kQW = kTokenTerms + kMaxTokens * kE;  // 2 x 32, PyTorch layout
-constexpr int kQB = kQW + 2 * kE;                 // 2
+constexpr int kQB = kQW + 2 * kE;                   // 2
 constexpr int kPackedFloats = kQB + 2;
 
 struct LayerEps {
@@ -145,8 +145,7 @@ PK_HD void encoder_layer(const Exec& exec, const float* __restrict__ w, float ep
   });
   exec([&](int lane) {
     for (int i = 0; i < n; ++i)
-      x[i * kE + lane] +=
-          w[kL2B + lane] + kernels::dot_column(h + i * kF, w + kL2T, kF, kE, lane);
+      x[i * kE + lane] += w[kL2B + lane] + kernels::dot_column(h + i * kF, w + kL2T, kF, kE, lane);
   });
   exec([&](int lane) {
     if (lane < n) kernels::layer_norm_row(x + lane * kE, kE, w + kN2G, w + kN2B, eps);
@@ -160,7 +159,7 @@ PK_HD void score_action(const Exec& exec, const float* __restrict__ w, int n, in
                         const WarpScratch& s) {
   float* x = s.x;
   float* h = s.h;
-  // Tokens: relu(token term + action term), then (fuse) the token half of fc_fuse.
+  // Tokens: relu(token term + action term), then (fuse) relu(fc_fuse) over [token, raw].
   exec([&](int lane) {
     const float act = kernels::dot(action, w + kActW + lane * 6, 6);
     float* tok = fuse ? h : x;
@@ -170,8 +169,8 @@ PK_HD void score_action(const Exec& exec, const float* __restrict__ w, int n, in
   if (fuse)
     exec([&](int lane) {
       for (int i = 0; i < n; ++i)
-        x[i * kE + lane] =
-            w[kFuseTerm + lane] + kernels::dot_column(h + i * kE, w + kFuseT, kE, kE, lane);
+        x[i * kE + lane] = kernels::relu(w[kFuseTerm + lane] +
+                                         kernels::dot_column(h + i * kE, w + kFuseT, kE, kE, lane));
     });
   for (int l = 0; l < kLayers; ++l) encoder_layer(exec, w + l * kLayerFloats, eps.v[l], n, s);
   // Mean over the n present tokens into h[0..31], then fc_q by lanes 0 and 1.
@@ -264,7 +263,8 @@ void qnetwork_score(int device, const QNetCudaArgs& args, const float* actions, 
   DeviceFloats d_a(static_cast<std::size_t>(chunk) * 6), d_q(static_cast<std::size_t>(chunk) * 2);
   for (std::int64_t a0 = 0; a0 < A; a0 += chunk) {
     const std::int64_t m = std::min(chunk, A - a0);
-    PK_CUDA_CHECK(cudaMemcpy(d_a.ptr, actions + a0 * 6, static_cast<std::size_t>(m) * 6 * sizeof(float),
+    PK_CUDA_CHECK(cudaMemcpy(d_a.ptr, actions + a0 * 6,
+                             static_cast<std::size_t>(m) * 6 * sizeof(float),
                              cudaMemcpyHostToDevice));
     const int blocks = static_cast<int>(
         std::min<std::int64_t>((m + kWarpsPerBlock - 1) / kWarpsPerBlock, kMaxBlocks));

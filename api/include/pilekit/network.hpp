@@ -231,7 +231,7 @@ class QNetwork {
   /// The same on `device` (host inputs and output in every case; the overloads without a device
   /// run on the CPU). On Device::cuda(i) (Op::kQNetworkScore) the encoder, fc_raw, the raw half
   /// of fc_fuse and the object half of fc_obj run once on the host, and GPU i does the per-action
-  /// work (tokens, fc_fuse's token half, the four encoder layers, the mean, fc_q), FP32 without
+  /// work (tokens, relu(fc_fuse)'s token half, the 4 encoder layers, the mean, fc_q), FP32 without
   /// FMA contraction; it agrees with the CPU to a relative 1e-4, not bit for bit. The arguments
   /// are checked as on the CPU (same codes) before any work, then the device:
   /// kDeviceUnavailable when it is not available (no GPU, or a build without CUDA; the message
