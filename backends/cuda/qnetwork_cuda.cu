@@ -186,8 +186,8 @@ PK_HD void score_action(const Exec& exec, const float* __restrict__ w, int n, in
 
 // Device: the calling lane does its part of the phase, then the warp synchronises (every lane
 // of the warp reaches each __syncwarp: phases are called warp-uniformly). Both executors are
-// __host__ __device__ only so that the __host__ __device__ phase templates may call them; each
-// is used in one space.
+// declared __host__ __device__ so that the __host__ __device__ phase templates may call them;
+// WarpExec runs only on the device, HostExec only on the host.
 struct WarpExec {
   int lane;
   template <class F>
