@@ -11,6 +11,7 @@
 #include <random>
 
 #include "backends/cpu/bf16_cpu.hpp"
+#include "backends/cpu/cpu_info.hpp"
 #include "backends/cpu/network_cpu.hpp"
 #include "pilekit/pilekit.hpp"
 #include "reference/network_reference.hpp"
@@ -171,17 +172,19 @@ TEST(NetworkModels, QNetworkVariantsMatchTheUnsplitReference) {
   }
 }
 
-// The x86 SIMD targets this CPU runs, widest first (the kernels' vector width: 16, 8, 4 lanes).
+// The x86 SIMD targets this CPU runs and this build compiled, widest first (the kernels' vector
+// width: 16, 8, 4 lanes). The sanitizer builds compile AVX2 only.
 std::vector<std::int64_t> x86_targets() {
   std::vector<std::int64_t> out;
   for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}})
-    if (hwy::SupportedTargets() & t) out.push_back(t);
+    if (hwy::SupportedTargets() & cpu::compiled_simd_targets() & t) out.push_back(t);
   return out;
 }
 
 // Runs f once per SIMD target (Highway's dispatch forced to it), then restores the default.
 template <typename F>
 void for_each_target(F&& f) {
+  if (x86_targets().empty()) f();  // not x86: the default dispatch only
   for (std::int64_t t : x86_targets()) {
     hwy::SetSupportedTargetsForTest(t);
     SCOPED_TRACE(std::string("SIMD target ") + hwy::TargetName(t));

@@ -13,5 +13,7 @@ std::string simd_target_name() {
   return best ? hwy::TargetName(best) : "scalar";
 }
 
+std::int64_t compiled_simd_targets() { return HWY_TARGETS; }
+
 }  // namespace cpu
 }  // namespace pilekit
