@@ -250,7 +250,8 @@ TEST(NetworkModels, QNetworkRowsDoNotDependOnTheOtherActions) {
 // target; a NaN input pixel gives NaN exactly in the pooled outputs whose windows see it.
 TEST(NetworkLayers, FusedEncoderBlockMatchesTheReference) {
   for (int S : {8, 16, 32, 64, 128})
-    for (auto [C, Co] : {std::pair<int, int>{2, 4}, {3, 7}, {8, 16}}) {
+    for (const std::pair<int, int>& cc : {std::pair<int, int>{2, 4}, {3, 7}, {8, 16}}) {
+      const int C = cc.first, Co = cc.second;  // (clang 14 lambdas cannot capture bindings)
       const Tensor w = random_tensor({Co, C, 3, 3}, 110 + S + C, 0.4f);
       const Tensor b = random_tensor({Co}, 111 + S, 0.2f);
       Tensor x = random_tensor({C, S, S}, 112 + S + Co);
