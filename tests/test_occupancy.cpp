@@ -441,6 +441,87 @@ TEST(Occupancy, EarlyExitIsThreadIndependentAndCloseToExact) {
   EXPECT_GT(double(both) / double(n_exact), 0.97) << both << " of " << n_exact;
 }
 
+// Rays that stress the block-by-block traversal of the carving pass: sensors and end points exactly
+// on block faces, edges and corners (voxel 1/8 m, so every coordinate below is exact), rays along
+// one axis or a block diagonal, negative keys, and rays crossing tens of 8^3 blocks; dense boxes
+// that the rays leave and re-enter; against the scalar reference, with 1 and 2 threads.
+TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
+  std::mt19937 rng(17);
+  std::uniform_int_distribution<int> face(-20, 20);  // block faces, x8 voxels
+  std::uniform_real_distribution<float> U(-300.f, 300.f);
+  // Sensor origins in voxel units: a block corner, a negative corner, a face, a block centre, a
+  // voxel centre next to a face.
+  const float origins[][3] = {{0, 0, 0}, {-8, -16, 8}, {16, 3.5f, -0.25f}, {4, 4, 4},
+                              {7.5f, -8.5f, 0.5f}};
+  std::vector<std::vector<float>> clouds;  // per origin, voxel units
+  for (const auto& o : origins) {
+    std::vector<float> c;
+    auto add = [&](float x, float y, float z) { c.insert(c.end(), {x, y, z}); };
+    for (float L : {1.f, 7.f, 8.f, 8.5f, 16.f, 64.f, 200.f, 255.5f})  // along each axis, both ways
+      for (int a = 0; a < 3; ++a)
+        for (float sgn : {1.f, -1.f}) {
+          float p[3] = {o[0], o[1], o[2]};
+          p[a] += sgn * L;
+          add(p[0], p[1], p[2]);
+        }
+    for (float t : {8.f, 24.f, 64.f, 120.f}) {  // diagonals through block corners and edges
+      add(o[0] + t, o[1] + t, o[2] + t);
+      add(o[0] - t, o[1] + t, o[2] - t);
+      add(o[0] + t, o[1] - t, o[2]);
+      add(o[0], o[1] - t, o[2] - t);
+    }
+    for (int i = 0; i < 300; ++i) {  // ends on block faces, edges and corners
+      float p[3] = {U(rng), U(rng), U(rng)};
+      for (int a = 0; a < 3; ++a)
+        if ((i >> a) & 1) p[a] = 8.0f * face(rng);
+      add(p[0], p[1], p[2]);
+    }
+    for (int i = 0; i < 300; ++i) add(U(rng), U(rng), U(rng));  // long rays, many blocks
+    clouds.push_back(c);
+  }
+  const float voxel = 0.125f;
+  for (OccupancyStorage st : {OccupancyStorage::kBlockSparse, OccupancyStorage::kDense})
+    for (bool discretize : {false, true})
+      for (double max_range : {-1.0, 12.0}) {
+        OccupancyMapConfig c;
+        c.voxel_size = voxel;
+        c.storage = st;
+        if (st == OccupancyStorage::kDense) {
+          // Keys shifted by 4 blocks; the rays leave the 12-block box and come back in.
+          c.origin = Eigen::Vector3d(-4, -4, -4);
+          c.dense_dims = Eigen::Vector3i(96, 96, 96);
+        }
+        std::vector<std::vector<OccupancyVoxel>> got;
+        reference::RefOccupancy ref(c);
+        for (int threads : {1, 2}) {
+          tbb::task_arena arena(threads);
+          arena.execute([&] {
+            OccupancyMap m(c);
+            OccupancyUpdateOptions o;
+            o.discretize = discretize;
+            o.max_range = max_range;
+            for (std::size_t k = 0; k < clouds.size(); ++k) {
+              std::vector<float> pts(clouds[k]);
+              for (float& v : pts) v *= voxel;
+              const float org[3] = {origins[k][0] * voxel, origins[k][1] * voxel,
+                                    origins[k][2] * voxel};
+              m.insert_points(points_view(pts.data(), pts.size() / 3),
+                              Eigen::Vector3d(org[0], org[1], org[2]), o);
+              if (threads == 1)
+                reference::insert_points(ref, pts, org, static_cast<float>(max_range), discretize);
+            }
+            if (threads == 1)
+              EXPECT_TRUE(same_as_reference(m, ref))
+                  << "dense " << (st == OccupancyStorage::kDense) << " discretize " << discretize
+                  << " max_range " << max_range;
+            got.push_back(m.observed_voxels());
+          });
+        }
+        EXPECT_TRUE(same_voxels(got[0], got[1]));
+        EXPECT_GT(got[0].size(), 1000u);
+      }
+}
+
 TEST(Occupancy, SupportsSaysCpuOnly) {
   for (Op op : {Op::kOccupancyUpdate, Op::kInstanceFusion, Op::kSurroundingGrids}) {
     EXPECT_TRUE(supports(op, Device::cpu())) << to_string(op);
