@@ -451,8 +451,8 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
   std::uniform_real_distribution<float> U(-300.f, 300.f);
   // Sensor origins in voxel units: a block corner, a negative corner, a face, a block centre, a
   // voxel centre next to a face.
-  const float origins[][3] = {{0, 0, 0}, {-8, -16, 8}, {16, 3.5f, -0.25f}, {4, 4, 4},
-                              {7.5f, -8.5f, 0.5f}};
+  const float origins[][3] = {
+      {0, 0, 0}, {-8, -16, 8}, {16, 3.5f, -0.25f}, {4, 4, 4}, {7.5f, -8.5f, 0.5f}};
   std::vector<std::vector<float>> clouds;  // per origin, voxel units
   for (const auto& o : origins) {
     std::vector<float> c;
@@ -520,6 +520,22 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
         EXPECT_TRUE(same_voxels(got[0], got[1]));
         EXPECT_GT(got[0].size(), 1000u);
       }
+  // A few long rays in a sparse map: their bounding box is too large for the carving pass's block
+  // table, so every block is looked up one by one.
+  OccupancyMapConfig c;
+  c.voxel_size = voxel;
+  OccupancyMap m(c);
+  reference::RefOccupancy ref(c);
+  const float org[3] = {0.5f * voxel, -8 * voxel, 16 * voxel};
+  std::vector<float> pts;
+  for (const float* p : {origins[0], origins[1]})
+    for (float sgn : {1.f, -1.f})
+      for (float L : {400.f, 520.f})
+        for (float v : {p[0] + sgn * L, p[1] + L, p[2] - sgn * 0.75f * L}) pts.push_back(v * voxel);
+  m.insert_points(points_view(pts.data(), pts.size() / 3), Eigen::Vector3d(org[0], org[1], org[2]));
+  reference::insert_points(ref, pts, org, -1.0f, false);
+  EXPECT_TRUE(same_as_reference(m, ref)) << "sparse, no block table";
+  EXPECT_GT(ref.L.size(), 2000u);
 }
 
 TEST(Occupancy, SupportsSaysCpuOnly) {

@@ -64,143 +64,6 @@ struct BlockCursor {
   }
 };
 
-/// Per-chunk state of the exact carving pass: the block the last ray ended in and the chunk's
-/// output lists (written through raw pointers, room made before each ray, so that the voxel loop
-/// calls nothing and keeps its state in registers).
-struct Carver {
-  const OccupancyStore* s;
-  std::uint64_t* bits;
-  std::vector<std::int64_t>* out;
-  std::vector<std::int64_t>* overflow;
-  std::size_t n_out = 0, n_overflow = 0;
-  int bx = 1 << 30, by = 0, bz = 0;
-  std::int64_t base = -1;          // storage index of the block's voxel 0, or -1 (no block)
-  std::uint64_t* words = nullptr;  // the block's 16 claim-bit words
-
-  static void room(std::vector<std::int64_t>& v, std::size_t used, std::size_t need) {
-    if (used + need > v.size()) v.resize(std::max(2 * v.size(), used + need));
-  }
-  /// Trims the lists to what was written.
-  void finish() {
-    out->resize(n_out);
-    overflow->resize(n_overflow);
-  }
-
-  /// Claims voxel k for a miss (an instance end point in the background); nothing when its
-  /// block is missing.
-  void end_voxel(const int k[3]) {
-    const std::int64_t v = s->voxel_index(k);
-    if (v < 0 || !claim(bits, v, kMissBit)) return;
-    room(*out, n_out, 1);
-    (*out)[n_out++] = v;
-  }
-
-  /// Every voxel OccDda(q0, q1) emits, claimed as a miss. OccDda's init and the same float
-  /// operations per step (so the same voxels), walked block by block: one block lookup when the
-  /// ray enters a block; inside it a step is +-64, +-8 or +-1 on the voxel's offset, and the
-  /// block changes only when the stepped axis's local coordinate is at the block's face. The
-  /// claim bit is read with a plain load first (most voxels of a frame are passed by many rays
-  /// and already claimed), the atomic only for a voxel still unclaimed.
-  void ray(const float q0[3], const float q1[3]) {
-    constexpr int S = kOccBlockShift, E = kernels::kOccBlockEdge - 1;
-    constexpr int MX = E << (2 * S), MY = E << S, MZ = E;
-    kernels::OccDda d;
-    d.init(q0, q1);
-    if (!d.pending) return;
-    const bool sparse = !s->dense;
-    room(*out, n_out, static_cast<std::size_t>(d.budget) + 1);
-    if (sparse) room(*overflow, n_overflow, 3 * (static_cast<std::size_t>(d.budget) + 1));
-    std::int64_t* o = out->data() + n_out;
-    std::int64_t* ov = overflow->data() + n_overflow;
-    const int sx = d.sx, sy = d.sy, sz = d.sz;
-    const float dx = d.dx, dy = d.dy, dz = d.dz;
-    float tx = d.tx, ty = d.ty, tz = d.tz;
-    const int ebx = d.ex >> S, eby = d.ey >> S, ebz = d.ez >> S;
-    const int end_off = kernels::occ_voxel_offset(d.ex, d.ey, d.ez);
-    // Local offset bits of the face a step leaves the block through, per axis.
-    const int fx = sx > 0 ? MX : 0, fy = sy > 0 ? MY : 0, fz = sz > 0 ? MZ : 0;
-    const int ox = sx * (1 << (2 * S)), oy = sy * (1 << S), oz = sz;
-    int x = d.kx >> S, y = d.ky >> S, z = d.kz >> S;
-    int off = kernels::occ_voxel_offset(d.kx, d.ky, d.kz);
-    int cx = bx, cy = by, cz = bz;
-    std::int64_t cbase = base;
-    std::uint64_t* cw = words;
-    int eoff = -1;
-    auto enter = [&] {
-      if ((x != cx) | (y != cy) | (z != cz)) {
-        cx = x;
-        cy = y;
-        cz = z;
-        const std::int64_t b = s->block_index(x, y, z);
-        cbase = b < 0 ? -1 : b * kOccBlockVoxels;
-        cw = b < 0 ? nullptr : bits + b * kOccBlockWords;
-      }
-      eoff = (x == ebx && y == eby && z == ebz) ? end_off : -1;
-    };
-    auto visit = [&] {
-      if (__builtin_expect(cw == nullptr, 0)) {
-        if (sparse) {
-          ov[0] = x * (E + 1) + (off >> (2 * S));
-          ov[1] = y * (E + 1) + ((off >> S) & E);
-          ov[2] = z * (E + 1) + (off & E);
-          ov += 3;
-        }
-        return;
-      }
-      std::uint64_t* w = cw + (off >> 5);
-      const int sh = (off & 31) * 2;
-      if (__builtin_expect(((__atomic_load_n(w, __ATOMIC_RELAXED) >> sh) & 3) == 0, 0))
-        if (((__atomic_fetch_or(w, kMissBit << sh, __ATOMIC_RELAXED) >> sh) & 3) == 0)
-          *o++ = cbase + off;
-    };
-    enter();
-    visit();
-    for (int budget = d.budget; budget > 0; --budget) {
-      bool crossed;
-      // OccDda::step: x when tx < ty and tx < tz, else z unless ty < tz.
-      if (tx < ty && tx < tz) {
-        tx += dx;
-        crossed = (off & MX) == fx;
-        if (crossed) {
-          x += sx;
-          off ^= MX;
-        } else {
-          off += ox;
-        }
-      } else if (!(tx < ty) && ty < tz) {
-        ty += dy;
-        crossed = (off & MY) == fy;
-        if (crossed) {
-          y += sy;
-          off ^= MY;
-        } else {
-          off += oy;
-        }
-      } else {
-        tz += dz;
-        crossed = (off & MZ) == fz;
-        if (crossed) {
-          z += sz;
-          off ^= MZ;
-        } else {
-          off += oz;
-        }
-      }
-      if (tx > 1.0f && ty > 1.0f && tz > 1.0f) break;  // min(tx, ty, tz) > 1
-      if (crossed) enter();
-      if (off == eoff) break;
-      visit();
-    }
-    n_out = static_cast<std::size_t>(o - out->data());
-    n_overflow = static_cast<std::size_t>(ov - overflow->data());
-    bx = cx;
-    by = cy;
-    bz = cz;
-    base = cbase;
-    words = cw;
-  }
-};
-
 /// Grid coordinates of point i; false when non-finite or out of the key range.
 inline bool grid_point(const OccupancyStore& s, const float* p, float q[3]) {
   for (int a = 0; a < 3; ++a) {
@@ -292,6 +155,57 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
   std::vector<std::int32_t> coords;
   merge_new_blocks(s, parts, keys, coords);
   allocate_blocks(s, keys, coords);
+}
+
+/// The block window of the SIMD carving pass: for a dense store the box itself; for a sparse one
+/// a table of block indices over the blocks of the rays' bounding box (plus one block of margin
+/// for float drift; the pass looks anything outside up in the hash table), built when it costs at
+/// most 64 cells per allocated block or 2^18 cells, else empty. False when the pass's 32-bit
+/// indices could overflow (then the per-voxel loop runs).
+bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
+                  BlockWindow& win, std::vector<std::int32_t>& table) {
+  constexpr std::int64_t kLimit = std::int64_t{1} << 26;
+  if (s.block_count() >= kLimit) return false;
+  if (s.dense) {
+    for (int a = 0; a < 3; ++a) win.n[a] = s.nb[a];
+    win.table = nullptr;
+    return true;
+  }
+  int lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) lo[a] = hi[a] = kernels::occ_floor(o[a]) >> kOccBlockShift;
+  for (std::size_t i = 0; i < q1.size(); i += 3)
+    for (int a = 0; a < 3; ++a) {
+      const int b = kernels::occ_floor(q1[i + a]) >> kOccBlockShift;
+      lo[a] = std::min(lo[a], b);
+      hi[a] = std::max(hi[a], b);
+    }
+  std::int64_t cells = 1;
+  for (int a = 0; a < 3; ++a) {
+    win.lo[a] = lo[a] - 1;
+    win.n[a] = hi[a] - lo[a] + 3;
+    cells *= win.n[a];
+  }
+  if (cells >= kLimit ||
+      cells > std::max<std::int64_t>(std::int64_t{1} << 18, 64 * s.block_count())) {
+    static const std::int32_t kNoBlock = -1;
+    win.n[0] = win.n[1] = win.n[2] = 0;  // an empty table: the pass looks every block up
+    win.table = &kNoBlock;
+    return true;
+  }
+  table.assign(static_cast<std::size_t>(cells), -1);
+  for (std::int64_t b = 0; b < s.block_count(); ++b) {
+    int r[3];
+    bool in = true;
+    for (int a = 0; a < 3; ++a) {
+      r[a] = s.block_coords[3 * b + a] - win.lo[a];
+      in = in && r[a] >= 0 && r[a] < win.n[a];
+    }
+    if (in)
+      table[(static_cast<std::int64_t>(r[0]) * win.n[1] + r[1]) * win.n[2] + r[2]] =
+          static_cast<std::int32_t>(b);
+  }
+  win.table = table.data();
+  return true;
 }
 
 OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std::int64_t>>& hits,
@@ -442,25 +356,17 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
     const std::int64_t v = s.voxel_index(ko);
     if (leaves && v >= 0 && claim(bits, v, kMissBit)) misses[0].push_back(v);
   }
+  BlockWindow win;
+  std::vector<std::int32_t> win_table;
+  const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
   if (!hits_only)
     parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
-      if (!early_exit) {
-        Carver carver{&s, bits, &misses[c], &overflow[c]};
-        carver.n_out = misses[c].size();  // chunk 0 may hold the sensor's voxel
-        for (std::int64_t i = b; i < e; ++i) {
-          const float* q = &q1[3 * i];
-          if (hit[i] == 2) {
-            const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
-                               kernels::occ_floor(q[2])};
-            carver.end_voxel(ke);
-          }
-          carver.ray(o, q);
-        }
-        carver.finish();
+      if (simd) {
+        carve_rays(s, win, bits, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
         return;
       }
       BlockCursor cur{&s};
-      std::vector<std::uint64_t> seen(4096, ~std::uint64_t{0});
+      std::vector<std::uint64_t> seen(early_exit ? 4096 : 0, ~std::uint64_t{0});
       std::vector<std::int64_t>& out = misses[c];
       auto visit = [&](const int k[3]) {
         const std::int64_t v = cur.index(k);
@@ -478,10 +384,15 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
           const std::int64_t v = cur.index(ke);
           if (v >= 0 && claim(bits, v, kMissBit)) out.push_back(v);
         }
-        // Backwards from the end point; stop at the first voxel an earlier ray of this chunk
-        // passed (a per-chunk cache over fixed chunks: independent of the threads).
         kernels::OccDda dda;
         int k[3];
+        if (!early_exit) {  // stores past the SIMD pass's 32-bit indices
+          dda.init(o, &q1[3 * i]);
+          while (dda.next(k)) visit(k);
+          continue;
+        }
+        // Backwards from the end point; stop at the first voxel an earlier ray of this chunk
+        // passed (a per-chunk cache over fixed chunks: independent of the threads).
         dda.init(&q1[3 * i], o);
         if (!dda.next(k)) continue;  // the ray's own end voxel
         int run = 0;

@@ -128,6 +128,23 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
                                              const std::uint8_t* end_free = nullptr,
                                              bool hits_only = false, bool early_exit = false);
 
+/// Block indices over a box of block coordinates [lo, lo + n): table[(x * n1 + y) * n2 + z]
+/// (-1: no block), or, with table == nullptr, the dense store's own arithmetic (lo = 0, n = nb).
+struct BlockWindow {
+  int lo[3] = {0, 0, 0}, n[3] = {0, 0, 0};
+  const std::int32_t* table = nullptr;
+};
+
+/// The exact carving pass over rays [begin, end) from o to q1 (voxel units, 3 per ray), SIMD lanes
+/// = rays: every voxel OccDda emits is claimed as a miss in `bits` (first claims appended to out
+/// as storage indices); hit[i] == 2 also claims ray i's end voxel; sparse voxels without a block
+/// go to overflow (x, y, z). Blocks outside `win` are looked up one by one. Needs block indices
+/// and window cells below 2^26 (32-bit word indices).
+void carve_rays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
+                const float o[3], const float* q1, const std::uint8_t* hit, std::int64_t begin,
+                std::int64_t end, std::vector<std::int64_t>& out,
+                std::vector<std::int64_t>& overflow);
+
 /// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n);
 

@@ -1,0 +1,238 @@
+// Exact ray carving with SIMD lanes = rays (Highway, runtime dispatch). Each lane runs OccDda's
+// stepping (same float operations, same axis choice, same stopping rule) on its own ray and takes
+// the chunk's next ray when its ray ends; the claim bits of all lanes' voxels are read with one
+// gather, and only lanes whose voxel is still unclaimed go to the scalar atomic claim. Block
+// indices: vector arithmetic for dense boxes; for block-sparse maps a gather from a table over the
+// rays' bounding box (BlockWindow), a hash lookup per lane outside it. The set of claimed voxels
+// is the one OccDda's scalar loop claims, so the update is the same; only the order of a chunk's
+// miss list differs, and each voxel is in one list once.
+
+// clang-format off
+#undef HWY_TARGET_INCLUDE
+#define HWY_TARGET_INCLUDE "backends/cpu/occupancy_carve_cpu.cpp"
+#include <hwy/foreach_target.h>  // IWYU pragma: keep
+#include <hwy/highway.h>
+// clang-format on
+
+#include <algorithm>
+#include <cstdint>
+#include <vector>
+
+#include "backends/cpu/occupancy_cpu.hpp"
+#include "kernels/occupancy.hpp"
+
+HWY_BEFORE_NAMESPACE();
+namespace pilekit {
+namespace cpu {
+namespace HWY_NAMESPACE {
+namespace hn = hwy::HWY_NAMESPACE;
+
+namespace {
+
+constexpr std::uint64_t kMiss = 2;
+constexpr int kMaxLanes = 16;
+
+/// Claims storage voxel v (block b, offset off) for a miss; appends it to out when first.
+inline void claim_miss(std::uint64_t* bits, std::int64_t b, int off,
+                       std::vector<std::int64_t>& out) {
+  std::uint64_t* w = bits + b * kOccBlockWords + (off >> 5);
+  const int sh = (off & 31) * 2;
+  if ((__atomic_load_n(w, __ATOMIC_RELAXED) >> sh) & 3) return;
+  if (((__atomic_fetch_or(w, kMiss << sh, __ATOMIC_RELAXED) >> sh) & 3) == 0)
+    out.push_back(b * kernels::kOccBlockVoxels + off);
+}
+
+/// Claims voxel key k (start and end voxels); sparse voxels without a block go to overflow.
+inline void claim_key(const OccupancyStore& s, std::uint64_t* bits, const int k[3],
+                      bool overflow_ok, std::vector<std::int64_t>& out,
+                      std::vector<std::int64_t>& overflow) {
+  constexpr int S = kernels::kOccBlockShift;
+  const std::int64_t b = s.block_index(k[0] >> S, k[1] >> S, k[2] >> S);
+  if (b < 0) {
+    if (overflow_ok && !s.dense) overflow.insert(overflow.end(), {k[0], k[1], k[2]});
+    return;
+  }
+  claim_miss(bits, b, kernels::occ_voxel_offset(k[0], k[1], k[2]), out);
+}
+
+}  // namespace
+
+void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits, const float* o,
+               const float* q1, const std::uint8_t* hit, std::int64_t begin, std::int64_t end,
+               std::vector<std::int64_t>& out, std::vector<std::int64_t>& overflow) {
+  constexpr int S = kernels::kOccBlockShift, E = kernels::kOccBlockEdge - 1;
+  const hn::CappedTag<float, kMaxLanes> df;
+  const hn::RebindToSigned<decltype(df)> di;
+  const hn::RebindToUnsigned<decltype(df)> du;
+  using VF = hn::Vec<decltype(df)>;
+  using VI = hn::Vec<decltype(di)>;
+  using MI = hn::Mask<decltype(di)>;
+  const int N = static_cast<int>(hn::Lanes(df));
+  const std::uint32_t* bits32 = reinterpret_cast<const std::uint32_t*>(bits);
+
+  // Lane state (SoA). budget <= 0: the lane has no ray.
+  alignas(64) float tx[kMaxLanes], ty[kMaxLanes], tz[kMaxLanes], dx[kMaxLanes], dy[kMaxLanes],
+      dz[kMaxLanes];
+  alignas(64) std::int32_t kx[kMaxLanes], ky[kMaxLanes], kz[kMaxLanes], ex[kMaxLanes],
+      ey[kMaxLanes], ez[kMaxLanes], sx[kMaxLanes], sy[kMaxLanes], sz[kMaxLanes], budget[kMaxLanes],
+      cblk[kMaxLanes];
+  // Scratch for the scalar parts: block coordinates, block indices, offsets, lane flags.
+  alignas(64) std::int32_t cbx[kMaxLanes], cby[kMaxLanes], cbz[kMaxLanes];
+  alignas(64) std::int32_t t_blk[kMaxLanes], t_off[kMaxLanes], t_a[kMaxLanes], t_b[kMaxLanes];
+  for (int l = 0; l < N; ++l) {
+    budget[l] = 0;
+    cblk[l] = -1;
+  }
+  std::int64_t next = begin;
+  // Gives lane l the next ray that has a voxel to step to (claiming its start voxel and, for an
+  // instance end point in the background, its end voxel); false when the chunk has none left.
+  auto refill = [&](int l) {
+    while (next < end) {
+      const std::int64_t i = next++;
+      const float* q = q1 + 3 * i;
+      if (hit[i] == 2) {
+        const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                           kernels::occ_floor(q[2])};
+        claim_key(s, bits, ke, false, out, overflow);
+      }
+      kernels::OccDda d;
+      d.init(o, q);
+      if (!d.pending) continue;
+      const int k0[3] = {d.kx, d.ky, d.kz};
+      claim_key(s, bits, k0, true, out, overflow);
+      if (d.budget <= 0) continue;
+      kx[l] = d.kx, ky[l] = d.ky, kz[l] = d.kz;
+      ex[l] = d.ex, ey[l] = d.ey, ez[l] = d.ez;
+      sx[l] = d.sx, sy[l] = d.sy, sz[l] = d.sz;
+      tx[l] = d.tx, ty[l] = d.ty, tz[l] = d.tz;
+      dx[l] = d.dx, dy[l] = d.dy, dz[l] = d.dz;
+      budget[l] = d.budget;
+      return true;
+    }
+    return false;
+  };
+  for (int l = 0; l < N; ++l) refill(l);
+
+  const VI zero = hn::Zero(di), one = hn::Set(di, 1), m1 = hn::Set(di, -1), e7 = hn::Set(di, E);
+  const VF f1 = hn::Set(df, 1.0f);
+  const VI wx0 = hn::Set(di, win.lo[0]), wy0 = hn::Set(di, win.lo[1]), wz0 = hn::Set(di, win.lo[2]);
+  const VI wnx = hn::Set(di, win.n[0]), wny = hn::Set(di, win.n[1]), wnz = hn::Set(di, win.n[2]);
+  VF vtx = hn::Load(df, tx), vty = hn::Load(df, ty), vtz = hn::Load(df, tz);
+  VF vdx = hn::Load(df, dx), vdy = hn::Load(df, dy), vdz = hn::Load(df, dz);
+  VI vkx = hn::Load(di, kx), vky = hn::Load(di, ky), vkz = hn::Load(di, kz);
+  VI vex = hn::Load(di, ex), vey = hn::Load(di, ey), vez = hn::Load(di, ez);
+  VI vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
+  VI vb = hn::Load(di, budget);
+  VI vblk = hn::Load(di, cblk);
+  for (;;) {
+    MI active = hn::Gt(vb, zero);
+    if (!hn::AllTrue(di, active)) {
+      // Some lanes are done: give them the chunk's next rays.
+      hn::Store(vtx, df, tx), hn::Store(vty, df, ty), hn::Store(vtz, df, tz);
+      hn::Store(vdx, df, dx), hn::Store(vdy, df, dy), hn::Store(vdz, df, dz);
+      hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
+      hn::Store(vex, di, ex), hn::Store(vey, di, ey), hn::Store(vez, di, ez);
+      hn::Store(vsx, di, sx), hn::Store(vsy, di, sy), hn::Store(vsz, di, sz);
+      hn::Store(vb, di, budget);
+      bool any = false;
+      for (int l = 0; l < N; ++l) {
+        if (budget[l] <= 0 && next < end) refill(l);
+        any |= budget[l] > 0;
+      }
+      if (!any) break;
+      vtx = hn::Load(df, tx), vty = hn::Load(df, ty), vtz = hn::Load(df, tz);
+      vdx = hn::Load(df, dx), vdy = hn::Load(df, dy), vdz = hn::Load(df, dz);
+      vkx = hn::Load(di, kx), vky = hn::Load(di, ky), vkz = hn::Load(di, kz);
+      vex = hn::Load(di, ex), vey = hn::Load(di, ey), vez = hn::Load(di, ez);
+      vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
+      vb = hn::Load(di, budget);
+      active = hn::Gt(vb, zero);
+    }
+    vb = hn::Sub(vb, one);
+    // OccDda::step per lane: x when tx < ty and tx < tz, else z unless ty < tz.
+    const auto xy = hn::Lt(vtx, vty), xz = hn::Lt(vtx, vtz), yz = hn::Lt(vty, vtz);
+    const auto ax = hn::And(xy, xz), ay = hn::AndNot(xy, yz), az = hn::Not(hn::Or(ax, ay));
+    const MI iax = hn::RebindMask(di, ax), iay = hn::RebindMask(di, ay),
+             iaz = hn::RebindMask(di, az);
+    vkx = hn::IfThenElse(iax, hn::Add(vkx, vsx), vkx);
+    vky = hn::IfThenElse(iay, hn::Add(vky, vsy), vky);
+    vkz = hn::IfThenElse(iaz, hn::Add(vkz, vsz), vkz);
+    vtx = hn::IfThenElse(ax, hn::Add(vtx, vdx), vtx);
+    vty = hn::IfThenElse(ay, hn::Add(vty, vdy), vty);
+    vtz = hn::IfThenElse(az, hn::Add(vtz, vdz), vtz);
+    const MI at_end = hn::And(hn::And(hn::Eq(vkx, vex), hn::Eq(vky, vey)), hn::Eq(vkz, vez));
+    const MI past = hn::RebindMask(di, hn::Gt(hn::Min(hn::Min(vtx, vty), vtz), f1));
+    const MI stop = hn::Or(at_end, past);
+    vb = hn::IfThenElse(stop, zero, vb);
+    const MI emit = hn::AndNot(stop, active);
+    if (hn::AllFalse(di, emit)) continue;
+    const VI bx = hn::ShiftRight<S>(vkx), by = hn::ShiftRight<S>(vky), bz = hn::ShiftRight<S>(vkz);
+    // Block index per lane: in the window by arithmetic (dense box) or a gather from the window's
+    // table (sparse); outside it a scalar lookup (dense: no block).
+    const VI rx = hn::Sub(bx, wx0), ry = hn::Sub(by, wy0), rz = hn::Sub(bz, wz0);
+    const MI in = hn::And(
+        hn::And(hn::And(hn::Gt(rx, m1), hn::Lt(rx, wnx)), hn::And(hn::Gt(ry, m1), hn::Lt(ry, wny))),
+        hn::And(hn::Gt(rz, m1), hn::Lt(rz, wnz)));
+    const VI cell = hn::Add((hn::Add(rx * wny, ry)) * wnz, rz);
+    if (win.table == nullptr) {
+      vblk = hn::IfThenElse(in, cell, m1);
+    } else {
+      vblk = hn::GatherIndex(di, win.table, hn::IfThenElseZero(in, cell));
+      const MI outside = hn::AndNot(in, emit);
+      if (!hn::AllFalse(di, outside)) {
+        hn::Store(bx, di, cbx), hn::Store(by, di, cby), hn::Store(bz, di, cbz);
+        hn::Store(hn::VecFromMask(di, outside), di, t_a);
+        hn::Store(vblk, di, cblk);
+        for (int l = 0; l < N; ++l)
+          if (t_a[l]) cblk[l] = static_cast<std::int32_t>(s.block_index(cbx[l], cby[l], cbz[l]));
+        vblk = hn::Load(di, cblk);
+      }
+    }
+    const VI off =
+        hn::Or(hn::Or(hn::ShiftLeft<2 * S>(hn::And(vkx, e7)), hn::ShiftLeft<S>(hn::And(vky, e7))),
+               hn::And(vkz, e7));
+    const MI has = hn::Gt(vblk, m1);
+    const MI valid = hn::And(emit, has);
+    const VI widx =
+        hn::IfThenElseZero(valid, hn::Add(hn::ShiftLeft<5>(vblk), hn::ShiftRight<4>(off)));
+    const auto w = hn::GatherIndex(du, bits32, widx);
+    const auto sh = hn::BitCast(du, hn::ShiftLeft<1>(hn::And(off, hn::Set(di, 15))));
+    const auto mark = hn::And(w >> sh, hn::Set(du, 3));
+    const MI fresh = hn::And(valid, hn::RebindMask(di, hn::Eq(mark, hn::Zero(du))));
+    const MI lost = s.dense ? hn::FirstN(di, 0) : hn::AndNot(has, emit);
+    if (hn::AllFalse(di, hn::Or(fresh, lost))) continue;
+    hn::Store(vblk, di, t_blk);
+    hn::Store(off, di, t_off);
+    hn::Store(hn::VecFromMask(di, fresh), di, t_a);
+    hn::Store(hn::VecFromMask(di, lost), di, t_b);
+    for (int l = 0; l < N; ++l) {
+      if (t_a[l]) claim_miss(bits, t_blk[l], t_off[l], out);
+      if (t_b[l]) {
+        hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
+        overflow.insert(overflow.end(), {kx[l], ky[l], kz[l]});
+      }
+    }
+  }
+}
+
+}  // namespace HWY_NAMESPACE
+}  // namespace cpu
+}  // namespace pilekit
+HWY_AFTER_NAMESPACE();
+
+#if HWY_ONCE
+namespace pilekit {
+namespace cpu {
+
+HWY_EXPORT(CarveRays);
+
+void carve_rays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
+                const float o[3], const float* q1, const std::uint8_t* hit, std::int64_t begin,
+                std::int64_t end, std::vector<std::int64_t>& out,
+                std::vector<std::int64_t>& overflow) {
+  HWY_DYNAMIC_DISPATCH(CarveRays)(s, win, bits, o, q1, hit, begin, end, out, overflow);
+}
+
+}  // namespace cpu
+}  // namespace pilekit
+#endif
