@@ -78,11 +78,17 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       cblk[kMaxLanes];
   // Scratch for the scalar parts: block coordinates, block indices, offsets, lane flags.
   alignas(64) std::int32_t cbx[kMaxLanes], cby[kMaxLanes], cbz[kMaxLanes];
-  alignas(64) std::int32_t t_blk[kMaxLanes], t_off[kMaxLanes], t_a[kMaxLanes], t_b[kMaxLanes];
+  alignas(64) std::int32_t t_blk[kMaxLanes], t_off[kMaxLanes];
   for (int l = 0; l < N; ++l) {
     budget[l] = 0;
     cblk[l] = -1;
   }
+  // Bit l set when lane l of m is true.
+  auto lanes_of = [&](MI m) {
+    std::uint8_t b[8] = {0};
+    hn::StoreMaskBits(di, m, b);
+    return static_cast<std::uint32_t>(b[0]) | (static_cast<std::uint32_t>(b[1]) << 8);
+  };
   std::int64_t next = begin;
   // Gives lane l the next ray that has a voxel to step to (claiming its start voxel and, for an
   // instance end point in the background, its end voxel); false when the chunk has none left.
@@ -134,12 +140,8 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       hn::Store(vex, di, ex), hn::Store(vey, di, ey), hn::Store(vez, di, ez);
       hn::Store(vsx, di, sx), hn::Store(vsy, di, sy), hn::Store(vsz, di, sz);
       hn::Store(vb, di, budget);
-      bool any = false;
-      for (int l = 0; l < N; ++l) {
-        if (budget[l] <= 0 && next < end) refill(l);
-        any |= budget[l] > 0;
-      }
-      if (!any) break;
+      for (std::uint32_t f = lanes_of(hn::Not(active)); f != 0 && next < end; f &= f - 1)
+        refill(__builtin_ctz(f));
       vtx = hn::Load(df, tx), vty = hn::Load(df, ty), vtz = hn::Load(df, tz);
       vdx = hn::Load(df, dx), vdy = hn::Load(df, dy), vdz = hn::Load(df, dz);
       vkx = hn::Load(di, kx), vky = hn::Load(di, ky), vkz = hn::Load(di, kz);
@@ -147,6 +149,7 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
       vb = hn::Load(di, budget);
       active = hn::Gt(vb, zero);
+      if (hn::AllFalse(di, active)) break;
     }
     vb = hn::Sub(vb, one);
     // OccDda::step per lane: x when tx < ty and tx < tz, else z unless ty < tz.
@@ -181,10 +184,11 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       const MI outside = hn::AndNot(in, emit);
       if (!hn::AllFalse(di, outside)) {
         hn::Store(bx, di, cbx), hn::Store(by, di, cby), hn::Store(bz, di, cbz);
-        hn::Store(hn::VecFromMask(di, outside), di, t_a);
         hn::Store(vblk, di, cblk);
-        for (int l = 0; l < N; ++l)
-          if (t_a[l]) cblk[l] = static_cast<std::int32_t>(s.block_index(cbx[l], cby[l], cbz[l]));
+        for (std::uint32_t f = lanes_of(outside); f != 0; f &= f - 1) {
+          const int l = __builtin_ctz(f);
+          cblk[l] = static_cast<std::int32_t>(s.block_index(cbx[l], cby[l], cbz[l]));
+        }
         vblk = hn::Load(di, cblk);
       }
     }
@@ -203,12 +207,14 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     if (hn::AllFalse(di, hn::Or(fresh, lost))) continue;
     hn::Store(vblk, di, t_blk);
     hn::Store(off, di, t_off);
-    hn::Store(hn::VecFromMask(di, fresh), di, t_a);
-    hn::Store(hn::VecFromMask(di, lost), di, t_b);
-    for (int l = 0; l < N; ++l) {
-      if (t_a[l]) claim_miss(bits, t_blk[l], t_off[l], out);
-      if (t_b[l]) {
-        hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
+    for (std::uint32_t f = lanes_of(fresh); f != 0; f &= f - 1) {
+      const int l = __builtin_ctz(f);
+      claim_miss(bits, t_blk[l], t_off[l], out);
+    }
+    if (std::uint32_t f = lanes_of(lost)) {
+      hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
+      for (; f != 0; f &= f - 1) {
+        const int l = __builtin_ctz(f);
         overflow.insert(overflow.end(), {kx[l], ky[l], kz[l]});
       }
     }
