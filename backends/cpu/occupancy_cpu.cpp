@@ -165,7 +165,7 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
 bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
                   BlockWindow& win, std::vector<std::int32_t>& table) {
   constexpr std::int64_t kLimit = std::int64_t{1} << 26;
-  if (s.block_count() >= kLimit) return false;
+  if (s.block_count() == 0 || s.block_count() >= kLimit) return false;  // gathers read word 0
   if (s.dense) {
     for (int a = 0; a < 3; ++a) win.n[a] = s.nb[a];
     win.table = nullptr;
