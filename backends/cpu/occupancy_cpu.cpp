@@ -38,11 +38,12 @@ inline bool claim(std::uint64_t* bits, std::int64_t v, std::uint64_t bit) {
   return (__atomic_fetch_or(w, bit << sh, __ATOMIC_RELAXED) & both) == 0;
 }
 
+/// Zeroes the scratch words of the listed voxels. Called once no claim of the update is left to
+/// run: every bit set in such a word then belongs to some list, so the word's final value is 0
+/// whichever list clears it, and a plain (relaxed atomic) store does without the locked and.
 void clear_bits(std::uint64_t* bits, const std::vector<std::int64_t>& list, std::int64_t limit) {
   for (std::int64_t v : list)
-    if (v < limit)
-      __atomic_fetch_and(bits + (v >> 5), ~(std::uint64_t{3} << (static_cast<int>(v & 31) * 2)),
-                         __ATOMIC_RELAXED);
+    if (v < limit) __atomic_store_n(bits + (v >> 5), std::uint64_t{0}, __ATOMIC_RELAXED);
 }
 
 /// Caches the last block looked up by one ray.
