@@ -3,6 +3,7 @@
 // bad input (error code + map unchanged).
 
 #include <gtest/gtest.h>
+#include <hwy/targets.h>
 #include <tbb/task_arena.h>
 
 #include <cmath>
@@ -519,6 +520,22 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
         }
         EXPECT_TRUE(same_voxels(got[0], got[1]));
         EXPECT_GT(got[0].size(), 1000u);
+        if (discretize || max_range > 0) continue;
+        // The carving pass's SIMD width (16, 8, 4 lanes) does not change the result.
+        for (std::int64_t t :
+             {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}}) {
+          if (!(hwy::SupportedTargets() & t)) continue;
+          hwy::SetSupportedTargetsForTest(t);
+          OccupancyMap m(c);
+          for (std::size_t k = 0; k < clouds.size(); ++k) {
+            std::vector<float> pts(clouds[k]);
+            for (float& v : pts) v *= voxel;
+            m.insert_points(points_view(pts.data(), pts.size() / 3),
+                            Eigen::Vector3d(origins[k][0], origins[k][1], origins[k][2]) * voxel);
+          }
+          hwy::SetSupportedTargetsForTest(0);
+          EXPECT_TRUE(same_voxels(got[0], m.observed_voxels())) << hwy::TargetName(t);
+        }
       }
   // A few long rays in a sparse map: their bounding box is too large for the carving pass's block
   // table, so every block is looked up one by one.
