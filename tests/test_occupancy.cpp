@@ -10,6 +10,7 @@
 #include <cstring>
 #include <random>
 
+#include "backends/cpu/cpu_info.hpp"
 #include "kernels/occupancy.hpp"
 #include "reference/occupancy_reference.hpp"
 #include "support/data.hpp"
@@ -524,7 +525,7 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
         // The carving pass's SIMD width (16, 8, 4 lanes) does not change the result.
         for (std::int64_t t :
              {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}}) {
-          if (!(hwy::SupportedTargets() & t)) continue;
+          if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & t)) continue;
           hwy::SetSupportedTargetsForTest(t);
           OccupancyMap m(c);
           for (std::size_t k = 0; k < clouds.size(); ++k) {
