@@ -310,6 +310,19 @@ TEST(PointGrid, EqualsBruteForce) {
       const double r2 = 0.015 * 0.015;
       const auto within = grid.nearest(q, r2);
       ASSERT_EQ(within.first, all[0].first <= r2 ? static_cast<std::int64_t>(all[0].second) : -1);
+      // With a search hint (ICP passes the previous match): the same answer for any hint, the
+      // nearest point itself, a point tied with it, a far one, none, and with the radius cap.
+      for (std::int64_t hint :
+           {std::int64_t{-1}, static_cast<std::int64_t>(all[0].second),
+            static_cast<std::int64_t>(all[std::min<std::size_t>(1, all.size() - 1)].second),
+            static_cast<std::int64_t>(all[all.size() / 2].second),
+            static_cast<std::int64_t>(all.back().second)}) {
+        const auto h = grid.nearest(q, hint);
+        ASSERT_EQ(h.first, nn.first) << trial << " " << qi << " hint " << hint;
+        ASSERT_EQ(h.second, nn.second);
+        const auto hw = grid.nearest(q, hint, r2);
+        ASSERT_EQ(hw.first, within.first) << trial << " " << qi << " hint " << hint;
+      }
       for (int k : {1, 10, 37}) {
         grid.knn(q, k, got);
         ASSERT_EQ(got.size(), std::min<std::size_t>(k, all.size()));

@@ -325,13 +325,15 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
   Vec3 t = translation;
   IcpResult r;
   const double max_d2 = o.max_correspondence_distance * o.max_correspondence_distance;
-  std::vector<std::int64_t> match(X.size());
+  // Exact nearest neighbours each iteration; the previous iteration's match is the search hint
+  // (same result, ties included, but only the few cells around the hint's distance are read).
+  std::vector<std::int64_t> match(X.size(), -1);
   std::vector<double> dist2(X.size());
   auto correspond = [&] {
     cpu::parallel_for(
         static_cast<std::int64_t>(X.size()),
         [&](std::int64_t i) {
-          const auto nn = grid.nearest(R * X[i] + t, max_d2);
+          const auto nn = grid.nearest(R * X[i] + t, match[i], max_d2);
           match[i] = nn.first;
           dist2[i] = nn.second;
         },

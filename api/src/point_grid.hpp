@@ -75,6 +75,47 @@ class PointGrid {
     return {best, bd};
   }
 
+  /// nearest() with a candidate `hint` (a point index, e.g. the previous ICP iteration's match):
+  /// the same result, ties included. The hint's distance bounds the search to the cells that meet
+  /// the box of that radius around q (a few cells when the hint is close); far hints and
+  /// hint < 0 fall back to the ring search.
+  std::pair<std::int64_t, double> nearest(
+      const Vec3& q, std::int64_t hint,
+      double max_d2 = std::numeric_limits<double>::infinity()) const {
+    if (hint < 0 || hint >= static_cast<std::int64_t>(pts_->size())) return nearest(q, max_d2);
+    std::int64_t best = hint;
+    double bd = ((*pts_)[hint] - q).squaredNorm();
+    // Every point with d2 <= min(bd, max_d2) lies in the box of that radius (slightly widened,
+    // so that rounding in the cell coordinates cannot drop a point at exactly that distance).
+    const double r2 = std::min(bd, max_d2);
+    if (!(r2 < std::numeric_limits<double>::infinity())) return nearest(q, max_d2);
+    const double r = std::sqrt(r2) * (1 + 1e-9) + 1e-12;
+    int c0[3], c1[3];
+    for (int a = 0; a < 3; ++a) {
+      const double x0 = std::floor((q[a] - r - lo_[a]) / cell_);
+      const double x1 = std::floor((q[a] + r - lo_[a]) / cell_);
+      c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
+      c1[a] = static_cast<int>(std::clamp(x1, 0.0, static_cast<double>(dim_[a] - 1)));
+      if (x1 < 0 || x0 > dim_[a] - 1) c1[a] = c0[a] - 1;  // the box misses the grid on this axis
+    }
+    if (static_cast<std::int64_t>(c1[0] - c0[0] + 1) * (c1[1] - c0[1] + 1) * (c1[2] - c0[2] + 1) >
+        27)
+      return nearest(q, max_d2);  // a wide box: the rings visit fewer cells
+    if (bd > max_d2) best = -1, bd = std::numeric_limits<double>::infinity();
+    for (int i = c0[0]; i <= c1[0]; ++i)
+      for (int j = c0[1]; j <= c1[1]; ++j)
+        for (int k = c0[2]; k <= c1[2]; ++k) {
+          const std::size_t f = flat(i, j, k);
+          for (std::uint32_t s = start_[f]; s < start_[f + 1]; ++s) {
+            const double d = (sorted_[s] - q).squaredNorm();
+            const std::uint32_t idx = order_[s];
+            if (d < bd || (d == bd && static_cast<std::int64_t>(idx) < best)) bd = d, best = idx;
+          }
+        }
+    if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
+    return {best, bd};
+  }
+
   /// The k nearest points (k clipped to the point count), ordered by (d2, index).
   void knn(const Vec3& q, int k, std::vector<std::pair<double, std::uint32_t>>& out) const {
     out.clear();
