@@ -133,26 +133,6 @@ TEST(NetworkLayers, FullyMaskedSequenceGivesNaNAsInPyTorch) {
   for (float v : y.data) EXPECT_TRUE(std::isnan(v));
 }
 
-QObservation random_observation(int n, unsigned seed) {
-  std::mt19937 rng(seed);
-  std::uniform_real_distribution<float> u(0.0f, 0.3f), p(-0.3f, 0.3f);
-  QObservation ob;
-  ob.heightmap.resize(2 * 128 * 128);
-  for (int i = 0; i < 128 * 128; ++i) {
-    ob.heightmap[i] = u(rng);
-    ob.heightmap[128 * 128 + i] = (rng() % 7 == 0) ? 1.0f : 0.0f;
-  }
-  for (int i = 0; i < n; ++i) {
-    std::vector<float> o(50, 0.0f);
-    o[rng() % 7] = 1.0f;
-    for (int k = 7; k < 14; ++k) o[k] = p(rng);
-    o[14] = i == 0 ? 1.0f : 0.0f;
-    for (int k = 15; k < 50; ++k) o[k] = p(rng);
-    ob.objects.insert(ob.objects.end(), o.begin(), o.end());
-  }
-  return ob;
-}
-
 TEST(NetworkModels, QNetworkVariantsMatchTheUnsplitReference) {
   const ActionSet actions = ActionSet::code486();
   for (QNetworkVariant v :
@@ -160,7 +140,7 @@ TEST(NetworkModels, QNetworkVariantsMatchTheUnsplitReference) {
     const TensorDict sd = ref::random_qnetwork(v, 20 + static_cast<int>(v));
     const QNetwork net(sd, v);
     for (int n : {1, 5, 8}) {
-      const QObservation ob = random_observation(n, 30 + n);
+      const QObservation ob = ref::random_observation(n, 30 + n);
       const Tensor q = net.score(ob, actions);
       ASSERT_EQ(q.shape, (std::vector<std::int64_t>{486, 2}));
       for (int a : {0, 1, 200, 485}) {
@@ -207,7 +187,7 @@ TEST(NetworkModels, QNetworkAnyTokenAndActionCountOnEveryTarget) {
     const QNetwork net(sd, v);
     for (int n = 1; n <= 8; ++n) {
       if (v == QNetworkVariant::kHeightmapOnly && n > 1) break;  // no object tokens
-      const QObservation ob = random_observation(n, 100 + n);
+      const QObservation ob = ref::random_observation(n, 100 + n);
       std::vector<ref::Vec> want;
       for (int a = 0; a < kA; ++a) want.push_back(ref::qnetwork(sd, v, ob, vals.data() + 6 * a));
       for (int A : {1, 3, 16, 17, kA}) {
@@ -229,7 +209,7 @@ TEST(NetworkModels, QNetworkAnyTokenAndActionCountOnEveryTarget) {
 // gives the reversed rows, bit for bit, and a prefix gives the prefix.
 TEST(NetworkModels, QNetworkRowsDoNotDependOnTheOtherActions) {
   const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 95));
-  const QObservation ob = random_observation(7, 96);
+  const QObservation ob = ref::random_observation(7, 96);
   const ActionSet all = ActionSet::thesis729();
   std::vector<float> rev;
   for (std::int64_t a = all.size() - 1; a >= 0; --a)
@@ -331,7 +311,7 @@ TEST(NetworkModels, ScorersMatchTheUnsplitReference) {
 
 TEST(NetworkModels, LoadsFromSafetensorsInEveryStorageType) {
   const TensorDict sd = ref::random_qnetwork(QNetworkVariant::kFusion, 50);
-  const QObservation ob = random_observation(4, 51);
+  const QObservation ob = ref::random_observation(4, 51);
   const ActionSet all = ActionSet::thesis729();
   const ActionSet a =
       ActionSet::from_values(std::vector<float>(all.values.begin(), all.values.begin() + 60));
@@ -359,7 +339,7 @@ TEST(NetworkModels, RepeatableResults) {
 
 TEST(NetworkModels, BitIdenticalForOneAndTwoThreads) {
   const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 61));
-  const QObservation ob = random_observation(6, 62);
+  const QObservation ob = ref::random_observation(6, 62);
   const ReorientScorer s(ref::random_scorer(false, 63), ReorientScorer::Kind::kReorientable);
   std::vector<float> hm(128 * 128), grasps(32 * 6), poses(500 * 7);
   std::mt19937 rng(64);
@@ -412,7 +392,7 @@ TEST(NetworkBadInput, StateDictProblemsNameTheTensor) {
 
 TEST(NetworkBadInput, WrongObservationsAreRejectedAndNothingChanges) {
   const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 80));
-  const QObservation good = random_observation(3, 81);
+  const QObservation good = ref::random_observation(3, 81);
   const ActionSet actions = ActionSet::code486();
   const Tensor before = net.score(good, actions);
   QObservation ob = good;
@@ -421,9 +401,9 @@ TEST(NetworkBadInput, WrongObservationsAreRejectedAndNothingChanges) {
   ob = good;
   ob.objects.push_back(1.0f);
   EXPECT_TRUE(ThrowsError([&] { net.score(ob, actions); }, ErrorCode::kShapeMismatch, "objects"));
-  ob = random_observation(9, 82);
+  ob = ref::random_observation(9, 82);
   EXPECT_TRUE(ThrowsError([&] { net.score(ob, actions); }, ErrorCode::kResourceLimit, "at most 8"));
-  ob = random_observation(0, 83);
+  ob = ref::random_observation(0, 83);
   EXPECT_TRUE(
       ThrowsError([&] { net.score(ob, actions); }, ErrorCode::kInvalidArgument, "no objects"));
   EXPECT_TRUE(
@@ -473,7 +453,7 @@ TEST(NetworkBadInput, WrongObservationsAreRejectedAndNothingChanges) {
 
 TEST(NetworkModels, NaNInputsPropagateAsDocumented) {
   const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 90));
-  QObservation ob = random_observation(3, 91);
+  QObservation ob = ref::random_observation(3, 91);
   ob.heightmap[1000] = NAN;
   for (float v : net.score(ob, ActionSet::code486()).data) EXPECT_TRUE(std::isnan(v));
   const ReorientScorer s(ref::random_scorer(true, 92), ReorientScorer::Kind::kPickable);
@@ -589,7 +569,7 @@ TEST(NetworkBf16, InstructionSetsAgreeAndThreadsDoNotMatter) {
   }
   // The Q-network's BF16 products on every instruction set, against the emulation.
   const QNetwork net(ref::random_qnetwork(QNetworkVariant::kFusion, 111));
-  const QObservation ob = random_observation(5, 112);
+  const QObservation ob = ref::random_observation(5, 112);
   QNetworkOptions qbf;
   qbf.precision = Precision::kBF16;
   cpu::set_bf16_isa_limit(cpu::Bf16Isa::kEmulated);
@@ -618,7 +598,7 @@ TEST(NetworkBf16, QNetworkAccuracyAgainstFp32) {
     int argmax_changed = 0, trials = 0;
     double worst_loss = 0;  // FP32 Q of the FP32 best minus FP32 Q of the BF16 choice
     for (unsigned seed = 0; seed < 12; ++seed) {
-      const QObservation ob = random_observation(1 + seed % 8, 140 + seed);
+      const QObservation ob = ref::random_observation(1 + seed % 8, 140 + seed);
       const Tensor f32 = net.score(ob, actions);
       const Tensor b16 = net.score(ob, actions, bf);
       ASSERT_EQ(b16.shape, f32.shape);
@@ -665,7 +645,7 @@ TEST(NetworkBf16, RoundingAndBadOptions) {
   QNetworkOptions qbad;
   qbad.precision = static_cast<Precision>(9);
   EXPECT_TRUE(
-      ThrowsError([&] { net.score(random_observation(2, 122), ActionSet::code486(), qbad); },
+      ThrowsError([&] { net.score(ref::random_observation(2, 122), ActionSet::code486(), qbad); },
                   ErrorCode::kInvalidArgument, "precision"));
   // NaN in one pose makes only its rows NaN, as in FP32.
   ScorerOptions bf;

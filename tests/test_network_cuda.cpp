@@ -65,26 +65,6 @@ TEST(NetworkCuda, UnavailableOrUnsupportedDevicesAreRejected) {
 constexpr QNetworkVariant kVariants[] = {QNetworkVariant::kFusion, QNetworkVariant::kHeightmapOnly,
                                          QNetworkVariant::kPoseOnly};
 
-QObservation q_observation(int n, unsigned seed) {
-  std::mt19937 rng(seed);
-  std::uniform_real_distribution<float> u(0.0f, 0.3f), p(-0.3f, 0.3f);
-  QObservation ob;
-  ob.heightmap.resize(2 * 128 * 128);
-  for (int i = 0; i < 128 * 128; ++i) {
-    ob.heightmap[i] = u(rng);
-    ob.heightmap[128 * 128 + i] = (rng() % 7 == 0) ? 1.0f : 0.0f;
-  }
-  for (int i = 0; i < n; ++i) {
-    std::vector<float> o(50, 0.0f);
-    o[rng() % 7] = 1.0f;
-    for (int k = 7; k < 14; ++k) o[k] = p(rng);
-    o[14] = i == 0 ? 1.0f : 0.0f;
-    for (int k = 15; k < 50; ++k) o[k] = p(rng);
-    ob.objects.insert(ob.objects.end(), o.begin(), o.end());
-  }
-  return ob;
-}
-
 // A arbitrary actions: translations within +-0.08 m, rotations within +-0.6 rad.
 ActionSet random_actions(std::int64_t A, unsigned seed) {
   std::mt19937 rng(seed);
@@ -142,7 +122,7 @@ TEST(NetworkCuda, QNetworkKernelEmulatedOnTheHostMatchesTheCpu) {
   for (QNetworkVariant v : kVariants) {
     const QNetwork net(reference::random_qnetwork(v, 40 + static_cast<int>(v)), v);
     for (int n : {1, 3, 8}) {
-      const QObservation ob = q_observation(n, 50 + n);
+      const QObservation ob = reference::random_observation(n, 50 + n);
       for (const ActionSet& a : {ActionSet::code486(), random_actions(97, 60 + n)}) {
         const Tensor cpu = net.score(ob, a);
         const Tensor emu = detail::QNetworkCuda::emulate(net, ob, a, false);
@@ -155,7 +135,7 @@ TEST(NetworkCuda, QNetworkKernelEmulatedOnTheHostMatchesTheCpu) {
     }
   }
   const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 45));
-  const QObservation ob = q_observation(8, 58);
+  const QObservation ob = reference::random_observation(8, 58);
   const ActionSet a = ActionSet::thesis729();
   EXPECT_TRUE(QClose(detail::QNetworkCuda::emulate(net, ob, a, false), net.score(ob, a)));
 }
@@ -166,7 +146,7 @@ TEST(NetworkCuda, QNetworkMatchesTheCpu) {
   for (QNetworkVariant v : kVariants) {
     const QNetwork net(reference::random_qnetwork(v, 70 + static_cast<int>(v)), v);
     for (int n : {1, 8}) {
-      const QObservation ob = q_observation(n, 80 + n);
+      const QObservation ob = reference::random_observation(n, 80 + n);
       for (const ActionSet& a :
            {ActionSet::code486(), ActionSet::thesis729(), random_actions(1000, 90 + n)}) {
         const Tensor cpu = net.score(ob, a);
@@ -183,7 +163,7 @@ TEST(NetworkCuda, QNetworkChunksLargeActionSets) {
   if (!Device::cuda(0).is_available())
     GTEST_SKIP() << "no CUDA device (built with CUDA: " << built_with_cuda() << ")";
   const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 75));
-  const QObservation ob = q_observation(5, 76);
+  const QObservation ob = reference::random_observation(5, 76);
   const std::int64_t A = (std::int64_t{1} << 20) + 37;
   const ActionSet all = random_actions(A, 77);
   const Tensor gpu = net.score(ob, all, QNetworkOptions{}, Device::cuda(0));
@@ -219,7 +199,7 @@ TEST(NetworkCuda, QNetworkBadInputGivesTheCpuCodesOnCuda) {
     GTEST_SKIP() << "no CUDA device (built with CUDA: " << built_with_cuda() << ")";
   const Device gpu = Device::cuda(0);
   const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 78));
-  const QObservation good = q_observation(3, 79);
+  const QObservation good = reference::random_observation(3, 79);
   const ActionSet actions = ActionSet::code486();
   const Tensor before = net.score(good, actions, QNetworkOptions{}, gpu);
   QNetworkOptions bf16;
@@ -229,8 +209,8 @@ TEST(NetworkCuda, QNetworkBadInputGivesTheCpuCodesOnCuda) {
   std::vector<QObservation> bad(5, good);
   bad[0].heightmap.pop_back();
   bad[1].objects.push_back(1.0f);
-  bad[2] = q_observation(9, 82);
-  bad[3] = q_observation(0, 83);
+  bad[2] = reference::random_observation(9, 82);
+  bad[3] = reference::random_observation(0, 83);
   bad[4].heightmap.clear();
   for (std::size_t k = 0; k < bad.size(); ++k) {
     const QObservation copy = bad[k];
@@ -257,7 +237,7 @@ TEST(NetworkCuda, QNetworkBadInputGivesTheCpuCodesOnCuda) {
 // checks before the device check, and the CPU device meaning the overloads without one.
 TEST(NetworkCuda, QNetworkOnAnUnavailableDeviceIsRejected) {
   const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 85));
-  const QObservation good = q_observation(2, 86);
+  const QObservation good = reference::random_observation(2, 86);
   const QObservation copy = good;
   const ActionSet actions = ActionSet::code486();
   EXPECT_TRUE(ThrowsError([&] { net.score(good, actions, QNetworkOptions{}, Device::cuda(99)); },

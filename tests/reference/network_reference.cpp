@@ -289,5 +289,25 @@ TensorDict random_scorer(bool pickable, unsigned seed) {
   return sd;
 }
 
+QObservation random_observation(int n, unsigned seed) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> u(0.0f, 0.3f), p(-0.3f, 0.3f);
+  QObservation ob;
+  ob.heightmap.resize(2 * 128 * 128);
+  for (int i = 0; i < 128 * 128; ++i) {
+    ob.heightmap[i] = u(rng);
+    ob.heightmap[128 * 128 + i] = (rng() % 7 == 0) ? 1.0f : 0.0f;
+  }
+  for (int i = 0; i < n; ++i) {
+    std::vector<float> o(50, 0.0f);
+    o[rng() % 7] = 1.0f;
+    for (int k = 7; k < 14; ++k) o[k] = p(rng);
+    o[14] = i == 0 ? 1.0f : 0.0f;
+    for (int k = 15; k < 50; ++k) o[k] = p(rng);
+    ob.objects.insert(ob.objects.end(), o.begin(), o.end());
+  }
+  return ob;
+}
+
 }  // namespace reference
 }  // namespace pilekit

@@ -44,6 +44,9 @@ Vec scorer_row(const TensorDict& sd, bool pickable, const Vec& feature, const Sc
 /// +-1/sqrt(fan_in), as PyTorch initialises Linear/Conv; LayerNorm weights near 1).
 TensorDict random_qnetwork(QNetworkVariant variant, unsigned seed);
 TensorDict random_scorer(bool pickable, unsigned seed);
+/// A random Q-network observation with n objects: heightmap in [0, 0.3] with a sparse target
+/// mask, objects with a class one-hot, poses in +-0.3 and the first object grasped.
+QObservation random_observation(int n, unsigned seed);
 
 }  // namespace reference
 }  // namespace pilekit
