@@ -4,6 +4,7 @@
 
 #include <cuda_runtime.h>
 
+#include <cstddef>
 #include <string>
 
 #include "pilekit/error.hpp"
@@ -41,6 +42,18 @@ class DeviceGuard {
 
  private:
   int previous_ = 0;
+};
+
+/// A device array of n floats (plus 4 bytes of slack), freed at scope exit.
+struct DeviceFloats {
+  float* ptr = nullptr;
+  explicit DeviceFloats(std::size_t n) { PK_CUDA_CHECK(cudaMalloc(&ptr, n * sizeof(float) + 4)); }
+  ~DeviceFloats() { cudaFree(ptr); }
+  DeviceFloats(const DeviceFloats&) = delete;
+  DeviceFloats& operator=(const DeviceFloats&) = delete;
+  void upload(const float* src, std::size_t n) {
+    PK_CUDA_CHECK(cudaMemcpy(ptr, src, n * sizeof(float), cudaMemcpyHostToDevice));
+  }
 };
 
 }  // namespace cuda

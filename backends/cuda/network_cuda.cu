@@ -27,17 +27,6 @@ void check_cublas(cublasStatus_t s, const char* what) {
 }
 #define PK_CUBLAS_CHECK(expr) check_cublas((expr), #expr)
 
-struct DeviceFloats {
-  float* ptr = nullptr;
-  explicit DeviceFloats(std::size_t n) { PK_CUDA_CHECK(cudaMalloc(&ptr, n * sizeof(float) + 4)); }
-  ~DeviceFloats() { cudaFree(ptr); }
-  DeviceFloats(const DeviceFloats&) = delete;
-  DeviceFloats& operator=(const DeviceFloats&) = delete;
-  void upload(const float* src, std::size_t n) {
-    PK_CUDA_CHECK(cudaMemcpy(ptr, src, n * sizeof(float), cudaMemcpyHostToDevice));
-  }
-};
-
 struct Cublas {
   cublasHandle_t h = nullptr;
   Cublas() {

@@ -239,14 +239,6 @@ LayerEps layer_eps(const QNetCudaArgs& args) {
   return eps;
 }
 
-struct DeviceFloats {
-  float* ptr = nullptr;
-  explicit DeviceFloats(std::size_t n) { PK_CUDA_CHECK(cudaMalloc(&ptr, n * sizeof(float) + 4)); }
-  ~DeviceFloats() { cudaFree(ptr); }
-  DeviceFloats(const DeviceFloats&) = delete;
-  DeviceFloats& operator=(const DeviceFloats&) = delete;
-};
-
 }  // namespace
 
 void qnetwork_score(int device, const QNetCudaArgs& args, const float* actions, std::int64_t A,
