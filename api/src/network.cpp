@@ -118,16 +118,11 @@ std::vector<float> transposed(const Tensor& W) {  // N x K -> K x N
   return t;
 }
 
-// An encoder layer's weights transposed for gemm_wt, built once per call and shared read-only.
+// An encoder layer's weights transposed for gemm_wt (K x N), views of the transposes the model
+// packs once at construction.
 struct PackedLayer {
   const nn::EncoderLayerWeights* w;
-  std::vector<float> in_t, out_t, l1_t, l2_t;
-  explicit PackedLayer(const nn::EncoderLayerWeights& l)
-      : w(&l),
-        in_t(transposed(l.self_attn.in_proj_weight)),
-        out_t(transposed(l.self_attn.out_proj_weight)),
-        l1_t(transposed(l.linear1_weight)),
-        l2_t(transposed(l.linear2_weight)) {}
+  const float *in_t, *out_t, *l1_t, *l2_t;
 };
 
 // The same layer as encoder_layer_inplace on one thread (the caller parallelises over
@@ -141,14 +136,14 @@ void encoder_layer_serial(float* x, std::int64_t B, int L, const PackedLayer& p,
   float* qkv = scratch;
   float* att = qkv + T * 3 * E;
   float* hid = att + T * E;
-  cpu::gemm_wt_serial(T, 3 * E, E, x, E, p.in_t.data(), w.self_attn.in_proj_bias.data.data(), qkv,
+  cpu::gemm_wt_serial(T, 3 * E, E, x, E, p.in_t, w.self_attn.in_proj_bias.data.data(), qkv,
                       3 * E, false);
   cpu::attention_serial(qkv, B, L, E, heads, att);
-  cpu::gemm_wt_serial(T, E, E, att, E, p.out_t.data(), w.self_attn.out_proj_bias.data.data(), x, E,
+  cpu::gemm_wt_serial(T, E, E, att, E, p.out_t, w.self_attn.out_proj_bias.data.data(), x, E,
                       false, true);
   cpu::layer_norm_rows_serial(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
-  cpu::gemm_wt_serial(T, F, E, x, E, p.l1_t.data(), w.linear1_bias.data.data(), hid, F, true);
-  cpu::gemm_wt_serial(T, E, F, hid, F, p.l2_t.data(), w.linear2_bias.data.data(), x, E, false,
+  cpu::gemm_wt_serial(T, F, E, x, E, p.l1_t, w.linear1_bias.data.data(), hid, F, true);
+  cpu::gemm_wt_serial(T, E, F, hid, F, p.l2_t, w.linear2_bias.data.data(), x, E, false,
                       true);
   cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
 }
@@ -450,24 +445,9 @@ Tensor HeightmapEncoder::encode(const float* images, int n) const {
         for (int l = 0; l < 5; ++l) {
           next.resize(static_cast<std::size_t>(kEncoderChannels[l]) * (size / 2) * (size / 2));
           if (!cpu::conv3x3_relu_maxpool2(cur.data(), c, size, w_[l].data.data(),
-                                          b_[l].data.data(), kEncoderChannels[l], next.data())) {
-            // No SIMD target with lane shuffles: the scalar kernels, same formulas.
-            const int co_n = kEncoderChannels[l];
-            kernels::Conv2dShape s{c, size, size, co_n, 3, 3, 1, 1, size, size};
-            std::vector<float> conv(static_cast<std::size_t>(co_n) * size * size);
-            for (int co = 0; co < co_n; ++co)
-              for (int y = 0; y < size; ++y)
-                for (int x = 0; x < size; ++x)
-                  conv[(co * size + y) * size + x] = kernels::relu(
-                      kernels::conv2d_at(cur.data(), w_[l].data.data(), b_[l].data.data(), s, co,
-                                         y, x));
-            kernels::Conv2dShape p{co_n, size, size, 0, 2, 2, 2, 0, size / 2, size / 2};
-            for (int co = 0; co < co_n; ++co)
-              for (int y = 0; y < size / 2; ++y)
-                for (int x = 0; x < size / 2; ++x)
-                  next[(co * (size / 2) + y) * (size / 2) + x] =
-                      kernels::max_pool_at(conv.data(), p, co, y, x);
-          }
+                                          b_[l].data.data(), kEncoderChannels[l], next.data()))
+            fail(ErrorCode::kBackendError,  // sizes 128 .. 8: cannot happen
+                 "HeightmapEncoder::encode: no encoder block for size " + str(size));
           cur.swap(next);
           c = kEncoderChannels[l];
           size /= 2;
@@ -527,9 +507,10 @@ ActionSet ActionSet::thesis729() { return make_actions(true); }
 ActionSet ActionSet::code486() { return make_actions(false); }
 
 namespace detail {
-struct QNetworkBf16Weights {
+// The Q-network's products packed once at construction: BF16 tiles (kBF16) and FP32 transposes
+// (K x N, for the lanes path and the FP32 row path).
+struct QNetworkPackedWeights {
   std::vector<Bf16Layer> layers;
-  // FP32 products transposed (K x N) for the lanes-over-actions path, packed once.
   std::vector<std::vector<float>> in_t, out_t, l1_t, l2_t;
   std::vector<float> fuse_t;
 };
@@ -574,7 +555,7 @@ QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(var
   q_w_ = r.get("fc_q.weight", {2, E});
   q_b_ = r.get("fc_q.bias", {2});
   r.finish();
-  auto bf = std::make_shared<detail::QNetworkBf16Weights>();
+  auto bf = std::make_shared<detail::QNetworkPackedWeights>();
   for (const auto& l : layers_) {
     Bf16Layer b;
     b.in = cpu::Bf16Weight::pack(l.self_attn.in_proj_weight.data.data(), 3 * E, E);
@@ -590,7 +571,7 @@ QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(var
     bf->l2_t.push_back(transposed(l.linear2_weight));
   }
   if (hm) bf->fuse_t = transposed(fuse_w_tok_);
-  bf16_ = std::move(bf);
+  packed_ = std::move(bf);
 }
 
 QNetwork QNetwork::from_safetensors(const std::string& path, QNetworkVariant variant) {
@@ -683,10 +664,10 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
     std::vector<cpu::QLanesLayer> lw;
     for (std::size_t l = 0; l < layers_.size(); ++l) {
       const nn::EncoderLayerWeights& w = layers_[l];
-      lw.push_back({bf16_->in_t[l].data(), w.self_attn.in_proj_bias.data.data(),
-                    bf16_->out_t[l].data(), w.self_attn.out_proj_bias.data.data(),
-                    w.norm1_weight.data.data(), w.norm1_bias.data.data(), bf16_->l1_t[l].data(),
-                    w.linear1_bias.data.data(), bf16_->l2_t[l].data(), w.linear2_bias.data.data(),
+      lw.push_back({packed_->in_t[l].data(), w.self_attn.in_proj_bias.data.data(),
+                    packed_->out_t[l].data(), w.self_attn.out_proj_bias.data.data(),
+                    w.norm1_weight.data.data(), w.norm1_bias.data.data(), packed_->l1_t[l].data(),
+                    w.linear1_bias.data.data(), packed_->l2_t[l].data(), w.linear2_bias.data.data(),
                     w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps});
     }
     cpu::QLanesModel m{};
@@ -698,7 +679,7 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
     m.act_w = obj ? obj_w_act_.data.data() : act_w_.data.data();
     m.act_b = obj ? nullptr : act_b_.data.data();
     m.act_relu = !obj;
-    m.fuse_t = hm ? bf16_->fuse_t.data() : nullptr;
+    m.fuse_t = hm ? packed_->fuse_t.data() : nullptr;
     m.raw_term = raw_term;
     m.layers = lw.data();
     m.num_layers = static_cast<int>(lw.size());
@@ -746,7 +727,9 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
   // ---- the transformer, mean and head: fixed chunks of actions, each on one thread through
   // every layer (cache-resident, no synchronisation between layers).
   std::vector<PackedLayer> packed;
-  for (const auto& layer : layers_) packed.emplace_back(layer);
+  for (std::size_t l = 0; l < layers_.size(); ++l)
+    packed.push_back({&layers_[l], packed_->in_t[l].data(), packed_->out_t[l].data(),
+                      packed_->l1_t[l].data(), packed_->l2_t[l].data()});
   const std::vector<float> q_t = transposed(q_w_);
   Tensor q({A, 2});
   const std::int64_t per_sub = std::max<std::int64_t>(1, 256 / n);  // ~256 tokens per step
@@ -769,7 +752,7 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
       float* xs = x.data() + a0 * n * E;
       if (bf16)
         for (std::size_t l = 0; l < layers_.size(); ++l)
-          encoder_layer_serial_bf16(xs, m, static_cast<int>(n), layers_[l], bf16_->layers[l],
+          encoder_layer_serial_bf16(xs, m, static_cast<int>(n), layers_[l], packed_->layers[l],
                                     kHeads, scratch.get(), abuf.data(), cbuf.data());
       else
         for (const PackedLayer& p : packed)

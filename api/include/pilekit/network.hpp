@@ -156,7 +156,7 @@ struct QNetworkOptions {
 
 namespace detail {
 struct ScorerBf16Weights;    // the BF16-packed hidden layers (backends/cpu/bf16_cpu.hpp)
-struct QNetworkBf16Weights;  // the BF16-packed transformer products
+struct QNetworkPackedWeights;  // the transformer products packed (BF16 tiles, FP32 transposes)
 struct QNetworkCuda;         // QNetwork::score's host side on a CUDA device
 }  // namespace detail
 
@@ -249,7 +249,7 @@ class QNetwork {
   Tensor raw_w_, raw_b_, obj_w_obj_, obj_w_act_, obj_b_, act_w_, act_b_;
   Tensor fuse_w_tok_, fuse_w_raw_, fuse_b_, q_w_, q_b_;
   std::vector<nn::EncoderLayerWeights> layers_;
-  std::shared_ptr<const detail::QNetworkBf16Weights> bf16_;  // packed at construction, shared
+  std::shared_ptr<const detail::QNetworkPackedWeights> packed_;  // built at construction, shared
   friend struct detail::QNetworkCuda;  // the CUDA path of score (api/src/network_qnet_cuda.cpp)
 };
 
