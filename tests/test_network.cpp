@@ -152,11 +152,14 @@ TEST(NetworkModels, QNetworkVariantsMatchTheUnsplitReference) {
   }
 }
 
-// The x86 SIMD targets this CPU runs and this build compiled, widest first (the kernels' vector
-// width: 16, 8, 4 lanes). The sanitizer builds compile AVX2 only.
+// The SIMD targets this CPU runs and this build compiled, widest first (the kernels' vector
+// width: 16, 8, 4 lanes, then scalar, where the lanes kernels hand over to their fallbacks: the
+// Q-network's row path, the encoder's per-element formulas). The sanitizer builds compile AVX2
+// and the baseline only.
 std::vector<std::int64_t> x86_targets() {
   std::vector<std::int64_t> out;
-  for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}})
+  for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4},
+                         std::int64_t{HWY_SCALAR}})
     if (hwy::SupportedTargets() & cpu::compiled_simd_targets() & t) out.push_back(t);
   return out;
 }

@@ -154,7 +154,24 @@ bool conv3x3_relu_maxpool2(const float* in, int C, int S, const float* weight, c
       std::copy(in + (static_cast<std::int64_t>(c) * S + y) * S,
                 in + (static_cast<std::int64_t>(c) * S + y + 1) * S,
                 pad.data() + (static_cast<std::int64_t>(c) * P + y + 1) * P + 1);
-  return HWY_DYNAMIC_DISPATCH(ConvReluMaxPool2)(pad.data(), C, S, weight, bias, C_out, out);
+  if (HWY_DYNAMIC_DISPATCH(ConvReluMaxPool2)(pad.data(), C, S, weight, bias, C_out, out))
+    return true;
+  // A target without lane shuffles (scalar): the kernels/network.hpp formulas per element.
+  const kernels::Conv2dShape cs{C, S, S, C_out, 3, 3, 1, 1, S, S};
+  std::vector<float> conv(static_cast<std::size_t>(C_out) * S * S);
+  for (int co = 0; co < C_out; ++co)
+    for (int y = 0; y < S; ++y)
+      for (int x = 0; x < S; ++x)
+        conv[(static_cast<std::size_t>(co) * S + y) * S + x] =
+            kernels::relu(kernels::conv2d_at(in, weight, bias, cs, co, y, x));
+  const int h = S / 2;
+  const kernels::Conv2dShape ps{C_out, S, S, 0, 2, 2, 2, 0, h, h};
+  for (int co = 0; co < C_out; ++co)
+    for (int y = 0; y < h; ++y)
+      for (int x = 0; x < h; ++x)
+        out[(static_cast<std::size_t>(co) * h + y) * h + x] =
+            kernels::max_pool_at(conv.data(), ps, co, y, x);
+  return true;
 }
 
 }  // namespace cpu

@@ -35,8 +35,9 @@ void conv2d(const float* in, int n, const kernels::Conv2dShape& s, const float* 
             const float* bias, float* out, bool relu);
 /// One heightmap-encoder block on the calling thread (encoder_cpu.cpp): Conv3x3 stride 1
 /// padding 1 (weight C_out x C x 3 x 3, bias C_out) on one C x S x S image, ReLU, MaxPool2 ->
-/// out C_out x S/2 x S/2, fused and vectorised. Returns false (nothing written) unless S is a
-/// multiple of 8.
+/// out C_out x S/2 x S/2, fused and vectorised (on a SIMD target without lane shuffles, the
+/// scalar kernels/network.hpp formulas). Returns false (nothing written) unless S is a multiple
+/// of 8.
 bool conv3x3_relu_maxpool2(const float* in, int C, int S, const float* weight, const float* bias,
                            int C_out, float* out);
 /// Max or average pooling of n images (s.c_out is ignored; channels = s.c_in).
