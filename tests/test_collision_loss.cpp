@@ -4,6 +4,7 @@
 // across thread counts, refinement, and bad input.
 
 #include <gtest/gtest.h>
+#include <hwy/targets.h>
 #include <tbb/task_arena.h>
 
 #include <cmath>
@@ -12,6 +13,7 @@
 #include <cstring>
 #include <random>
 
+#include "backends/cpu/cpu_info.hpp"
 #include "pilekit/pose_refinement.hpp"
 #include "reference/collision_loss_reference.hpp"
 #include "support/expect_error.hpp"
@@ -241,6 +243,35 @@ TEST(CollisionLoss, BitIdenticalForOneAndTwoThreads) {
     arena.execute([&] { rb = refine_poses(s.objects(), s.fused()); });
   }
   EXPECT_EQ(ra.loss_history, rb.loss_history);
+}
+
+TEST(CollisionLoss, BitIdenticalOnEverySimdTarget) {
+  // The CPU backend's vector passes (scatter, touched-voxel listing, per-voxel passes, partial
+  // sums) are written for any lane count, with a scalar path on Highway's scalar target: the
+  // loss and the gradient must not depend on which one runs. Grid sizes 32 (one mask word per
+  // row) and 40 (two words, partial chunks), both variants.
+  for (int G : {32, 40})
+    for (VoxelizeVariant v : kVariants) {
+      const reference::Scene s = reference::random_scene(6, 500, G, 11);
+      const CollisionLossOptions o = opts(v, LossNormalization::kPerObjectMean);
+      const CollisionLossResult want = collision_loss(s.objects(), s.fused(), o);
+      ASSERT_GT(want.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
+      int ran = 0;
+      for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2},
+                             std::int64_t{HWY_SSE4}, std::int64_t{HWY_SCALAR}}) {
+        if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & t)) continue;
+        hwy::SetSupportedTargetsForTest(t);
+        const CollisionLossResult got = collision_loss(s.objects(), s.fused(), o);
+        hwy::SetSupportedTargetsForTest(0);
+        ++ran;
+        EXPECT_EQ(std::memcmp(&got.loss, &want.loss, sizeof(double)), 0)
+            << hwy::TargetName(t) << " G " << G << " variant " << int(v) << ": " << got.loss
+            << " vs " << want.loss;
+        EXPECT_TRUE((got.gradient.array() == want.gradient.array()).all())
+            << hwy::TargetName(t) << " G " << G << " variant " << int(v);
+      }
+      EXPECT_GE(ran, 2) << "fewer than two SIMD targets compiled and supported";
+    }
 }
 
 TEST(RefinePoses, ReducesLossAndIntersection) {

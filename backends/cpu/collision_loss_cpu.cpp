@@ -71,6 +71,19 @@ struct CullArgs {
   std::int32_t *id, *slot_out;
 };
 
+/// Arguments of the touched-voxel listing (see list_touched).
+struct ListArgs {
+  int n, words;
+  const std::uint32_t* touch;
+  const std::uint64_t* key;  // the self keys
+  const float* w_in;         // of this object's points (local index)
+  const float* fused[3];     // self, other, free (nullable): prefetched row by row
+  // outputs: the list (room for the touched bits + kSlack) and the inside mask
+  std::int32_t *vk, *vq;
+  float *vd2, *cx, *cy, *cz;
+  std::uint32_t* inside;
+};
+
 struct Pass1Args {
   std::int32_t count, padded;
   int dense;
@@ -113,6 +126,7 @@ using collision_detail::CullArgs;
 using collision_detail::Frame;
 using collision_detail::kFar;
 using collision_detail::kPartials;
+using collision_detail::ListArgs;
 using collision_detail::Pass1Args;
 using collision_detail::Pass2Args;
 
@@ -365,6 +379,112 @@ void ScatterDense(const float* lx, const float* ly, const float* lz, std::int32_
   ScatterPoints<2>(lx, ly, lz, count, g, key, centre, words, scratch);
 }
 
+// The touched voxels of the self keys (those whose bit is set in `touch` and that hold a point),
+// in increasing voxel order, as a list (voxel, point, squared distance, coordinates); sets the
+// `inside` bit of those whose point has inside weight. Returns their number. Vectors of 32-bit
+// lanes over z: the keys of a chunk are split into index (low) and distance (high) words, and
+// the touched lanes are compressed into the list.
+std::int32_t ListTouched(const ListArgs& a) {
+  const int n = a.n, words = a.words;
+  std::int32_t count = 0;
+  const auto prefetch = [&](std::size_t r, int i) {
+    // pass 1 reads these voxels of the fused grids: fetch them while the other objects are
+    // culled and scattered
+    for (int f = 0; f < 3; ++f)
+      if (a.fused[f]) {
+        const float* row = a.fused[f] + r * n + 32 * i;
+        __builtin_prefetch(row);
+        __builtin_prefetch(row + 16);
+      }
+  };
+#if HWY_TARGET == HWY_SCALAR
+  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+    for (int i = 0; i < words; ++i) {
+      std::uint32_t bits = a.touch[r * words + i];
+      a.inside[r * words + i] = 0;
+      if (!bits) continue;
+      prefetch(r, i);
+      std::uint32_t in = 0;
+      while (bits) {
+        const int z = 32 * i + __builtin_ctz(bits);
+        bits &= bits - 1;
+        const std::int32_t k = static_cast<std::int32_t>(r * n + z);
+        const std::uint64_t v = a.key[k];
+        if (v == collision_detail::kEmptyKey) continue;
+        const std::uint32_t q = static_cast<std::uint32_t>(v);
+        const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
+        a.vk[count] = k;
+        a.vq[count] = static_cast<std::int32_t>(q);
+        std::memcpy(&a.vd2[count], &dbits, sizeof(float));
+        a.cx[count] = float(r / n);
+        a.cy[count] = float(r % n);
+        a.cz[count] = float(z);
+        in |= std::uint32_t(a.w_in[q] > 0) << (z & 31);
+        ++count;
+      }
+      a.inside[r * words + i] = in;
+    }
+  }
+#else
+  const hn::CappedTag<std::uint32_t, 32> du;
+  const hn::RebindToSigned<decltype(du)> di;
+  const hn::RebindToFloat<decltype(du)> df;
+  const hn::Repartition<std::uint64_t, decltype(du)> d64;
+  const int L = static_cast<int>(hn::Lanes(du));  // divides 32
+  const int L64 = static_cast<int>(hn::Lanes(d64));
+  const auto lane = hn::Iota(du, 0u);
+  const auto one = hn::Set(du, 1u), zero = hn::Zero(du);
+  const auto empty_hi = hn::Set(du, static_cast<std::uint32_t>(collision_detail::kEmptyKey >> 32));
+  const auto empty_lo = hn::Set(du, static_cast<std::uint32_t>(collision_detail::kEmptyKey));
+  const auto fzero = hn::Zero(df);
+  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+    const auto fr0 = hn::Set(df, float(r / n)), fr1 = hn::Set(df, float(r % n));
+    for (int i = 0; i < words; ++i) {
+      const std::uint32_t bits = a.touch[r * words + i];
+      a.inside[r * words + i] = 0;
+      if (!bits) continue;
+      prefetch(r, i);
+      std::uint32_t in = 0;
+      for (int c = 0; c < 32; c += L) {
+        const std::uint32_t cb = L == 32 ? bits : (bits >> c) & ((1u << L) - 1u);
+        if (!cb) continue;
+        const int z0 = 32 * i + c;
+        const std::size_t k0 = r * n + z0;
+        const auto t = hn::Ne(hn::And(hn::Set(du, cb), hn::Shl(one, lane)), zero);
+        // keys k0 .. k0 + L - 1 as two halves of 64-bit lanes (the arrays have slack)
+        const auto lo = hn::BitCast(du, hn::LoadU(d64, a.key + k0));
+        const auto hi = hn::BitCast(du, hn::LoadU(d64, a.key + k0 + L64));
+        const auto q = hn::ConcatEven(du, hi, lo);
+        const auto dbits = hn::ConcatOdd(du, hi, lo);
+        const auto m = hn::And(t, hn::Or(hn::Ne(dbits, empty_hi), hn::Ne(q, empty_lo)));
+        if (hn::AllFalse(du, m)) continue;
+        const auto qs = hn::IfThenElseZero(m, q);
+        const auto win = hn::GatherIndex(df, a.w_in, hn::BitCast(di, qs));
+        const auto mi = hn::And(m, hn::RebindMask(du, hn::Gt(win, fzero)));
+        std::uint8_t mb[8] = {0};
+        hn::StoreMaskBits(du, mi, mb);
+        std::uint32_t ib;
+        std::memcpy(&ib, mb, sizeof(ib));
+        in |= (L == 32 ? ib : (ib & ((1u << L) - 1u))) << c;
+        const auto vk = hn::BitCast(di, hn::Add(hn::Set(du, static_cast<std::uint32_t>(k0)), lane));
+        const auto mdi = hn::RebindMask(di, m);
+        const auto mdf = hn::RebindMask(df, m);
+        hn::CompressStore(vk, mdi, di, a.vk + count);
+        hn::CompressStore(hn::BitCast(di, q), mdi, di, a.vq + count);
+        hn::CompressStore(hn::BitCast(df, dbits), mdf, df, a.vd2 + count);
+        hn::CompressStore(fr0, mdf, df, a.cx + count);
+        hn::CompressStore(fr1, mdf, df, a.cy + count);
+        count += static_cast<std::int32_t>(hn::CompressStore(
+            hn::ConvertTo(df, hn::BitCast(di, hn::Add(hn::Set(du, std::uint32_t(z0)), lane))), mdf,
+            df, a.cz + count));
+      }
+      a.inside[r * words + i] = in;
+    }
+  }
+#endif
+  return count;
+}
+
 // Occupancy of a distance in voxels (kernels::occupancy_from_distance, lane-wise).
 template <class D, class V>
 HWY_INLINE V Occupancy(D d, V dist, int dense) {
@@ -553,6 +673,7 @@ HWY_EXPORT(ScatterWindowed);
 HWY_EXPORT(ScatterDense);
 HWY_EXPORT(AccumulatePartials);
 HWY_EXPORT(Accumulate12);
+HWY_EXPORT(ListTouched);
 HWY_EXPORT(VoxelPass1);
 HWY_EXPORT(VoxelPass2);
 
@@ -662,58 +783,30 @@ double sum_partials(const double* part) {
   return s;
 }
 
-// The touched voxels of the self keys (those in `touch` that hold a point), in increasing voxel
-// order, into G's list (voxel, point, squared distance, coordinates); marks in X.inside those
-// whose point has inside weight. Returns their number.
+// The touched voxels of the self keys into G's list; marks in X.inside those whose point has
+// inside weight (ListTouched). Returns their number.
 std::int32_t list_touched(CollisionWorkspace::Scratch& X, int n, const float* w_in,
                           const float* const fused[3], CollisionWorkspace::Grid& G,
                           bool* any_inside) {
-  const int words = X.words;
-  std::int32_t* vk = G.vk.data();
-  std::int32_t* vq = G.vq.data();
-  float* vd2 = G.vd2.data();
-  float *cx = G.vc[0].data(), *cy = G.vc[1].data(), *cz = G.vc[2].data();
-  const std::uint64_t* key = X.key_self.data();
-  std::int32_t count = 0;
-  bool any = false;
-  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
-    for (int i = 0; i < words; ++i) {
-      std::uint32_t bits = X.touch[r * words + i];
-      X.inside[r * words + i] = 0;
-      if (!bits) continue;
-      // pass 1 reads these voxels of the fused grids: fetch them while the other objects are
-      // culled and scattered
-      for (int f = 0; f < 3; ++f)
-        if (fused[f]) {
-          const float* row = fused[f] + r * n + 32 * i;
-          __builtin_prefetch(row);
-          __builtin_prefetch(row + 16);
-        }
-      const float fr0 = float(r / n), fr1 = float(r % n);
-      std::uint32_t in = 0;
-      while (bits) {
-        // written unconditionally, kept (count advanced) only for touched voxels
-        const int z = 32 * i + __builtin_ctz(bits);
-        bits &= bits - 1;
-        const std::int32_t k = static_cast<std::int32_t>(r * n + z);
-        const std::uint64_t v = key[k];
-        const bool touched = v != collision_detail::kEmptyKey;
-        const std::uint32_t q = static_cast<std::uint32_t>(v);
-        const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
-        vk[count] = k;
-        vq[count] = static_cast<std::int32_t>(q);
-        std::memcpy(&vd2[count], &dbits, sizeof(float));
-        cx[count] = fr0;
-        cy[count] = fr1;
-        cz[count] = float(z);
-        in |= std::uint32_t(touched && w_in[q] > 0) << (z & 31);
-        count += touched;
-      }
-      X.inside[r * words + i] = in;
-      any |= in != 0;
-    }
-  }
-  *any_inside = any;
+  collision_detail::ListArgs a;
+  a.n = n;
+  a.words = X.words;
+  a.touch = X.touch.data();
+  a.key = X.key_self.data();
+  a.w_in = w_in;
+  for (int f = 0; f < 3; ++f) a.fused[f] = fused[f];
+  a.vk = G.vk.data();
+  a.vq = G.vq.data();
+  a.vd2 = G.vd2.data();
+  a.cx = G.vc[0].data();
+  a.cy = G.vc[1].data();
+  a.cz = G.vc[2].data();
+  a.inside = X.inside.data();
+  const std::int32_t count = HWY_DYNAMIC_DISPATCH(ListTouched)(a);
+  const std::size_t nb = std::size_t(n) * n * X.words;
+  std::uint32_t any = 0;
+  for (std::size_t i = 0; i < nb; ++i) any |= X.inside[i];
+  *any_inside = any != 0;
   return count;
 }
 
