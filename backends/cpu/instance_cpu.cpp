@@ -141,51 +141,80 @@ bool store_overlaps_box(const OccupancyStore& s, const double lo[3], const doubl
 void sample_surrounding(const std::vector<SurroundingSource>& sources, const double origin[3],
                         double pitch, int G, float other_log_odds, bool ground, double ground_z,
                         float* self, float* other, float* free_ch, float* unknown) {
-  const std::int64_t n = static_cast<std::int64_t>(G) * G * G;
+  const std::int64_t rows = static_cast<std::int64_t>(G) * G;
+  const std::size_t S = sources.size();
+  // One task per few rows along z. Per source, the block of the previous voxel is remembered
+  // (consecutive voxels of a row mostly share a block, which saves the block table lookup), and
+  // the free channel's logistic is recomputed only when the background's log-odds changes (free
+  // space holds few distinct values). Both are exact: the values are those of the per-voxel
+  // formulas.
   parallel_for(
-      n,
-      [&](std::int64_t c) {
-        const int ix = static_cast<int>(c / (std::int64_t(G) * G)),
-                  iy = static_cast<int>((c / G) % G), iz = static_cast<int>(c % G);
-        const double p[3] = {origin[0] + (ix + 0.5) * pitch, origin[1] + (iy + 0.5) * pitch,
-                             origin[2] + (iz + 0.5) * pitch};
-        float vs = 0, vo = 0, vf = 0;
-        bool seen = false;
-        for (const SurroundingSource& src : sources) {
-          const OccupancyStore& s = *src.store;
-          int k[3];
-          bool in_range = true;
-          for (int a = 0; a < 3; ++a) {
-            const float q =
-                kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel);
-            // Cells beyond the key range (far centres, huge pitches) hold no voxel of this grid.
-            in_range = in_range && kernels::occ_in_key_range(q);
-            k[a] = in_range ? kernels::occ_floor(q) : 0;
+      rows,
+      [&](std::int64_t r) {
+        const int ix = static_cast<int>(r / G), iy = static_cast<int>(r % G);
+        std::vector<int> last_block(3 * S, 0);
+        std::vector<std::int64_t> last_index(S, -2);  // -2: nothing looked up yet
+        float last_l = NAN, last_vf = 0.0f;
+        for (int iz = 0; iz < G; ++iz) {
+          const std::int64_t c = r * G + iz;
+          const double p[3] = {origin[0] + (ix + 0.5) * pitch, origin[1] + (iy + 0.5) * pitch,
+                               origin[2] + (iz + 0.5) * pitch};
+          float vs = 0, vo = 0, vf = 0;
+          bool seen = false;
+          for (std::size_t si = 0; si < S; ++si) {
+            const SurroundingSource& src = sources[si];
+            const OccupancyStore& s = *src.store;
+            int k[3];
+            bool in_range = true;
+            for (int a = 0; a < 3; ++a) {
+              const float q =
+                  kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel);
+              // Cells beyond the key range (far centres, huge pitches) hold no voxel of this
+              // grid.
+              in_range = in_range && kernels::occ_in_key_range(q);
+              k[a] = in_range ? kernels::occ_floor(q) : 0;
+            }
+            if (!in_range) continue;
+            const int bk[3] = {k[0] >> kernels::kOccBlockShift, k[1] >> kernels::kOccBlockShift,
+                               k[2] >> kernels::kOccBlockShift};
+            int* lb = &last_block[3 * si];
+            if (last_index[si] == -2 || bk[0] != lb[0] || bk[1] != lb[1] || bk[2] != lb[2]) {
+              last_index[si] = s.block_index(bk[0], bk[1], bk[2]);
+              lb[0] = bk[0];
+              lb[1] = bk[1];
+              lb[2] = bk[2];
+            }
+            const std::int64_t b = last_index[si];
+            const float l =
+                b < 0 ? NAN
+                      : s.log_odds[b * kernels::kOccBlockVoxels +
+                                   kernels::occ_voxel_offset(k[0], k[1], k[2])];
+            if (std::isnan(l)) continue;
+            seen = true;
+            if (src.role == 0) {
+              if (l > s.occupied_log_odds) vs = 1.0f;
+            } else if (src.role == 1) {
+              if (l >= other_log_odds) vo = 1.0f;
+            } else {
+              if (!(l == last_l)) {
+                last_l = l;
+                last_vf = static_cast<float>(1.0 - 1.0 / (1.0 + std::exp(-static_cast<double>(l))));
+              }
+              vf = last_vf;
+            }
           }
-          if (!in_range) continue;
-          const std::int64_t i = s.voxel_index(k);
-          const float l = i < 0 ? NAN : s.log_odds[i];
-          if (std::isnan(l)) continue;
-          seen = true;
-          if (src.role == 0) {
-            if (l > s.occupied_log_odds) vs = 1.0f;
-          } else if (src.role == 1) {
-            if (l >= other_log_odds) vo = 1.0f;
-          } else {
-            vf = static_cast<float>(1.0 - 1.0 / (1.0 + std::exp(-static_cast<double>(l))));
+          float vu = seen ? 0.0f : 1.0f;
+          if (ground && p[2] < ground_z) {
+            vf = 1.0f;
+            vu = 0.0f;
           }
+          self[c] = vs;
+          other[c] = vo;
+          free_ch[c] = vf;
+          unknown[c] = vu;
         }
-        float vu = seen ? 0.0f : 1.0f;
-        if (ground && p[2] < ground_z) {
-          vf = 1.0f;
-          vu = 0.0f;
-        }
-        self[c] = vs;
-        other[c] = vo;
-        free_ch[c] = vf;
-        unknown[c] = vu;
       },
-      256);
+      4);
 }
 
 }  // namespace cpu
