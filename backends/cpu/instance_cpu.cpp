@@ -106,9 +106,23 @@ void render_instance_mask(const OccupancyStore& s, const float* depth_m, const F
           dda.init(a, b);
           int key[3];
           bool found = false;
+          // the block of the previous step is remembered: a ray crosses a block in several steps,
+          // so most steps need no block table lookup
+          int last[3] = {0, 0, 0};
+          std::int64_t block = -2;  // -2: none looked up yet
           while (!found && dda.next(key)) {
-            const std::int64_t i = s.voxel_index(key);
-            found = i >= 0 && s.log_odds[i] > occ;  // NaN compares false
+            const int bk[3] = {key[0] >> kernels::kOccBlockShift, key[1] >> kernels::kOccBlockShift,
+                               key[2] >> kernels::kOccBlockShift};
+            if (block == -2 || bk[0] != last[0] || bk[1] != last[1] || bk[2] != last[2]) {
+              block = s.block_index(bk[0], bk[1], bk[2]);
+              last[0] = bk[0];
+              last[1] = bk[1];
+              last[2] = bk[2];
+            }
+            found = block >= 0 &&
+                    s.log_odds[block * kernels::kOccBlockVoxels +
+                               kernels::occ_voxel_offset(key[0], key[1], key[2])] >
+                        occ;  // NaN compares false
           }
           if (!found) {
             const int e[3] = {kernels::occ_floor(b[0]), kernels::occ_floor(b[1]),
