@@ -71,29 +71,17 @@ struct CullArgs {
   std::int32_t *id, *slot_out;
 };
 
-/// Arguments of the touched-voxel listing (see list_touched).
-struct ListArgs {
-  int n, words;
+/// Arguments of the fused listing + pass 1 (ListPass1).
+struct ListPass1Args {
+  int n, words, dense;
   const std::uint32_t* touch;
-  const std::uint64_t* key;  // the self keys
-  const float* w_in;         // of this object's points (local index)
-  const float* fused[3];     // self, other, free (nullable): prefetched row by row
-  // outputs: the list (room for the touched bits + kSlack) and the inside mask
-  std::int32_t *vk, *vq;
-  float *vd2, *cx, *cy, *cz;
-  std::uint32_t* inside;
-};
-
-struct Pass1Args {
-  std::int32_t count, padded;
-  int dense;
-  const std::int32_t* vk;
-  const float* vd2;                // squared distance of each voxel's own arg-min point
-  const std::uint32_t* key_other;  // the other objects' keys as (index, distance bits) pairs
+  std::uint64_t* key_self;         // reset to empty where read
+  const std::uint64_t* key_other;  // the other objects' keys
   const float *w_in, *w_surf;      // of this object's points (local index)
-  const float *self, *other, *free;
-  const std::int32_t* vq;  // each voxel's own arg-min point (local index)
-  std::int32_t* vqo;
+  const float *self, *other, *free;  // contiguous n^3 grids; other and free nullable
+  // outputs: the list (room for the touched bits + kSlack)
+  std::int32_t *vk, *vq, *vqo;
+  float *cx, *cy, *cz;
   float *occ, *win, *wsurf, *noentry, *selfv, *nt, *impen, *inside, *surface;
 };
 
@@ -126,8 +114,7 @@ using collision_detail::CullArgs;
 using collision_detail::Frame;
 using collision_detail::kFar;
 using collision_detail::kPartials;
-using collision_detail::ListArgs;
-using collision_detail::Pass1Args;
+using collision_detail::ListPass1Args;
 using collision_detail::Pass2Args;
 
 // Model points -> continuous grid indices (world = R x + t, l = (world - o) / s - 0.5), for
@@ -234,7 +221,8 @@ template <int H>
 void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
                    const float* HWY_RESTRICT lz, std::int32_t count, const kernels::VoxGrid& g,
                    std::uint64_t* HWY_RESTRICT key, std::uint32_t* HWY_RESTRICT centre, int words,
-                   std::int32_t* HWY_RESTRICT scratch) {
+                   std::int32_t* HWY_RESTRICT scratch, const float* HWY_RESTRICT w_in,
+                   std::uint32_t* HWY_RESTRICT centre_in) {
   const int n = g.n;
   kernels::VoxelizeMode mode;
   mode.dense = H == 2 ? 1 : 0;
@@ -324,6 +312,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
       const std::int32_t kd = kind[q];
       if (kd == 0) continue;
       centre[word[q]] |= bit[q];
+      if (centre_in != nullptr && w_in[q] > 0) centre_in[word[q]] |= bit[q];
 #if HWY_TARGET != HWY_SCALAR
       if (kd == 1) {
         // whole window inside the grid: one vector key-min per row. Per key: low word q, high
@@ -370,119 +359,14 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
 
 void ScatterWindowed(const float* lx, const float* ly, const float* lz, std::int32_t count,
                      const kernels::VoxGrid& g, std::uint64_t* key, std::uint32_t* centre,
-                     int words, std::int32_t* scratch) {
-  ScatterPoints<1>(lx, ly, lz, count, g, key, centre, words, scratch);
+                     int words, std::int32_t* scratch, const float* w_in,
+                     std::uint32_t* centre_in) {
+  ScatterPoints<1>(lx, ly, lz, count, g, key, centre, words, scratch, w_in, centre_in);
 }
 void ScatterDense(const float* lx, const float* ly, const float* lz, std::int32_t count,
                   const kernels::VoxGrid& g, std::uint64_t* key, std::uint32_t* centre, int words,
-                  std::int32_t* scratch) {
-  ScatterPoints<2>(lx, ly, lz, count, g, key, centre, words, scratch);
-}
-
-// The touched voxels of the self keys (those whose bit is set in `touch` and that hold a point),
-// in increasing voxel order, as a list (voxel, point, squared distance, coordinates); sets the
-// `inside` bit of those whose point has inside weight. Returns their number. Vectors of 32-bit
-// lanes over z: the keys of a chunk are split into index (low) and distance (high) words, and
-// the touched lanes are compressed into the list.
-std::int32_t ListTouched(const ListArgs& a) {
-  const int n = a.n, words = a.words;
-  std::int32_t count = 0;
-  const auto prefetch = [&](std::size_t r, int i) {
-    // pass 1 reads these voxels of the fused grids: fetch them while the other objects are
-    // culled and scattered
-    for (int f = 0; f < 3; ++f)
-      if (a.fused[f]) {
-        const float* row = a.fused[f] + r * n + 32 * i;
-        __builtin_prefetch(row);
-        __builtin_prefetch(row + 16);
-      }
-  };
-#if HWY_TARGET == HWY_SCALAR
-  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
-    for (int i = 0; i < words; ++i) {
-      std::uint32_t bits = a.touch[r * words + i];
-      a.inside[r * words + i] = 0;
-      if (!bits) continue;
-      prefetch(r, i);
-      std::uint32_t in = 0;
-      while (bits) {
-        const int z = 32 * i + __builtin_ctz(bits);
-        bits &= bits - 1;
-        const std::int32_t k = static_cast<std::int32_t>(r * n + z);
-        const std::uint64_t v = a.key[k];
-        if (v == collision_detail::kEmptyKey) continue;
-        const std::uint32_t q = static_cast<std::uint32_t>(v);
-        const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
-        a.vk[count] = k;
-        a.vq[count] = static_cast<std::int32_t>(q);
-        std::memcpy(&a.vd2[count], &dbits, sizeof(float));
-        a.cx[count] = float(r / n);
-        a.cy[count] = float(r % n);
-        a.cz[count] = float(z);
-        in |= std::uint32_t(a.w_in[q] > 0) << (z & 31);
-        ++count;
-      }
-      a.inside[r * words + i] = in;
-    }
-  }
-#else
-  const hn::CappedTag<std::uint32_t, 32> du;
-  const hn::RebindToSigned<decltype(du)> di;
-  const hn::RebindToFloat<decltype(du)> df;
-  const hn::Repartition<std::uint64_t, decltype(du)> d64;
-  const int L = static_cast<int>(hn::Lanes(du));  // divides 32
-  const int L64 = static_cast<int>(hn::Lanes(d64));
-  const auto lane = hn::Iota(du, 0u);
-  const auto one = hn::Set(du, 1u), zero = hn::Zero(du);
-  const auto empty_hi = hn::Set(du, static_cast<std::uint32_t>(collision_detail::kEmptyKey >> 32));
-  const auto empty_lo = hn::Set(du, static_cast<std::uint32_t>(collision_detail::kEmptyKey));
-  const auto fzero = hn::Zero(df);
-  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
-    const auto fr0 = hn::Set(df, float(r / n)), fr1 = hn::Set(df, float(r % n));
-    for (int i = 0; i < words; ++i) {
-      const std::uint32_t bits = a.touch[r * words + i];
-      a.inside[r * words + i] = 0;
-      if (!bits) continue;
-      prefetch(r, i);
-      std::uint32_t in = 0;
-      for (int c = 0; c < 32; c += L) {
-        const std::uint32_t cb = L == 32 ? bits : (bits >> c) & ((1u << L) - 1u);
-        if (!cb) continue;
-        const int z0 = 32 * i + c;
-        const std::size_t k0 = r * n + z0;
-        const auto t = hn::Ne(hn::And(hn::Set(du, cb), hn::Shl(one, lane)), zero);
-        // keys k0 .. k0 + L - 1 as two halves of 64-bit lanes (the arrays have slack)
-        const auto lo = hn::BitCast(du, hn::LoadU(d64, a.key + k0));
-        const auto hi = hn::BitCast(du, hn::LoadU(d64, a.key + k0 + L64));
-        const auto q = hn::ConcatEven(du, hi, lo);
-        const auto dbits = hn::ConcatOdd(du, hi, lo);
-        const auto m = hn::And(t, hn::Or(hn::Ne(dbits, empty_hi), hn::Ne(q, empty_lo)));
-        if (hn::AllFalse(du, m)) continue;
-        const auto qs = hn::IfThenElseZero(m, q);
-        const auto win = hn::GatherIndex(df, a.w_in, hn::BitCast(di, qs));
-        const auto mi = hn::And(m, hn::RebindMask(du, hn::Gt(win, fzero)));
-        std::uint8_t mb[8] = {0};
-        hn::StoreMaskBits(du, mi, mb);
-        std::uint32_t ib;
-        std::memcpy(&ib, mb, sizeof(ib));
-        in |= (L == 32 ? ib : (ib & ((1u << L) - 1u))) << c;
-        const auto vk = hn::BitCast(di, hn::Add(hn::Set(du, static_cast<std::uint32_t>(k0)), lane));
-        const auto mdi = hn::RebindMask(di, m);
-        const auto mdf = hn::RebindMask(df, m);
-        hn::CompressStore(vk, mdi, di, a.vk + count);
-        hn::CompressStore(hn::BitCast(di, q), mdi, di, a.vq + count);
-        hn::CompressStore(hn::BitCast(df, dbits), mdf, df, a.vd2 + count);
-        hn::CompressStore(fr0, mdf, df, a.cx + count);
-        hn::CompressStore(fr1, mdf, df, a.cy + count);
-        count += static_cast<std::int32_t>(hn::CompressStore(
-            hn::ConvertTo(df, hn::BitCast(di, hn::Add(hn::Set(du, std::uint32_t(z0)), lane))), mdf,
-            df, a.cz + count));
-      }
-      a.inside[r * words + i] = in;
-    }
-  }
-#endif
-  return count;
+                  std::int32_t* scratch, const float* w_in, std::uint32_t* centre_in) {
+  ScatterPoints<2>(lx, ly, lz, count, g, key, centre, words, scratch, w_in, centre_in);
 }
 
 // Occupancy of a distance in voxels (kernels::occupancy_from_distance, lane-wise).
@@ -503,6 +387,167 @@ HWY_INLINE V Slope(D d, V dist, int dense) {
                               hn::Set(d, -1.0f));
   }
   return hn::IfThenZeroElse(hn::Ge(dist, two), hn::Div(hn::Set(d, -1.0f), two));
+}
+
+// The touched voxels (bit set in `touch`, self key not empty), in increasing voxel order, with
+// the per-voxel values the sums and the backward need: one pass over the rows of the grid,
+// vectors of 32-bit lanes along z. The keys of a chunk
+// are split into index (low) and distance (high) words; the fused grids and the other objects'
+// keys are read as contiguous rows; the touched lanes are compressed into the lists. The self
+// keys read are reset to empty. Returns the list's length.
+// Compressed (mask-true lanes first) then stored as a whole vector: the arrays have slack, and
+// a compress in registers plus a plain store is cheaper than the masked compress-store.
+template <class D, class V, class M>
+HWY_INLINE void CompressTo(V v, M m, D d, hwy::HWY_NAMESPACE::TFromD<D>* p) {
+  hn::StoreU(hn::Compress(v, m), d, p);
+}
+
+std::int32_t ListPass1(const ListPass1Args& a) {
+  const int n = a.n, words = a.words;
+  std::int32_t count = 0;
+#if HWY_TARGET == HWY_SCALAR
+  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+    for (int i = 0; i < words; ++i) {
+      std::uint32_t bits = a.touch[r * words + i];
+      while (bits) {
+        const int z = 32 * i + __builtin_ctz(bits);
+        bits &= bits - 1;
+        const std::int32_t k = static_cast<std::int32_t>(r * n + z);
+        const std::uint64_t v = a.key_self[k];
+        if (v == collision_detail::kEmptyKey) continue;
+        a.key_self[k] = collision_detail::kEmptyKey;
+        const std::uint32_t q = static_cast<std::uint32_t>(v);
+        const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
+        float d2s, d2o;
+        std::memcpy(&d2s, &dbits, sizeof(float));
+        const std::uint64_t vo = a.key_other[k];
+        const std::uint32_t dob = static_cast<std::uint32_t>(vo >> 32);
+        std::memcpy(&d2o, &dob, sizeof(float));
+        const bool has_other = d2o < kFar;
+        const hn::ScalableTag<float> d;  // one lane: the vector helpers, so the math is theirs
+        const float occ =
+            hn::GetLane(Occupancy(d, hn::Sqrt(hn::Set(d, d2s)), a.dense));
+        const float nt = hn::GetLane(Occupancy(d, hn::Sqrt(hn::Set(d, d2o)), a.dense));
+        const float win = a.w_in[q], wsurf = a.w_surf[q];
+        float impen = a.other ? a.other[k] : 0.0f;
+        if (a.free) impen = std::max(impen, a.free[k]);
+        const float selfv = a.self[k];
+        a.vk[count] = k;
+        a.vq[count] = static_cast<std::int32_t>(q);
+        a.vqo[count] = has_other ? static_cast<std::int32_t>(static_cast<std::uint32_t>(vo))
+                                 : kernels::kNoPoint;
+        a.cx[count] = float(r / n);
+        a.cy[count] = float(r % n);
+        a.cz[count] = float(z);
+        a.occ[count] = occ;
+        a.win[count] = win;
+        a.wsurf[count] = wsurf;
+        a.noentry[count] = std::max(nt, impen);
+        a.selfv[count] = selfv;
+        a.nt[count] = nt;
+        a.impen[count] = impen;
+        a.inside[count] = occ * win;
+        a.surface[count] = occ * wsurf;
+        ++count;
+      }
+    }
+  }
+#else
+  const hn::CappedTag<std::uint32_t, 32> du;
+  const hn::RebindToSigned<decltype(du)> di;
+  const hn::RebindToFloat<decltype(du)> df;
+  const hn::Repartition<std::uint64_t, decltype(du)> d64;
+  const int L = static_cast<int>(hn::Lanes(du));  // divides 32
+  const int L64 = static_cast<int>(hn::Lanes(d64));
+  const auto lane = hn::Iota(du, 0u);
+  const auto one = hn::Set(du, 1u), zero = hn::Zero(du);
+  const auto empty_hi = hn::Set(du, static_cast<std::uint32_t>(collision_detail::kEmptyKey >> 32));
+  const auto empty_lo = hn::Set(du, static_cast<std::uint32_t>(collision_detail::kEmptyKey));
+  const auto empty64 = hn::Set(d64, collision_detail::kEmptyKey);
+  const auto far = hn::Set(df, kFar);
+  const auto nopoint = hn::Set(di, kernels::kNoPoint);
+  float tail[3][32];  // a partial chunk's fused values (the grids have no slack)
+  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+    const auto fr0 = hn::Set(df, float(r / n)), fr1 = hn::Set(df, float(r % n));
+    for (int i = 0; i < words; ++i) {
+      const std::uint32_t bits = a.touch[r * words + i];
+      if (!bits) continue;
+      for (int c = 0; c < 32; c += L) {
+        const std::uint32_t cb = L == 32 ? bits : (bits >> c) & ((1u << L) - 1u);
+        if (!cb) continue;
+        const int z0 = 32 * i + c;
+        const std::size_t k0 = r * n + z0;
+        const bool whole = z0 + L <= n;
+        const auto t = hn::Ne(hn::And(hn::Set(du, cb), hn::Shl(one, lane)), zero);
+        // keys k0 .. k0 + L - 1 as two halves of 64-bit lanes (the key arrays have slack)
+        const auto lo = hn::BitCast(du, hn::LoadU(d64, a.key_self + k0));
+        const auto hi = hn::BitCast(du, hn::LoadU(d64, a.key_self + k0 + L64));
+        const auto q = hn::ConcatEven(du, hi, lo);
+        const auto dbits = hn::ConcatOdd(du, hi, lo);
+        const auto m = hn::And(t, hn::Or(hn::Ne(dbits, empty_hi), hn::Ne(q, empty_lo)));
+        if (hn::AllFalse(du, m)) continue;
+        if (whole) {
+          hn::StoreU(empty64, d64, a.key_self + k0);
+          hn::StoreU(empty64, d64, a.key_self + k0 + L64);
+        } else {
+          for (int z = z0; z < n; ++z) a.key_self[r * n + z] = collision_detail::kEmptyKey;
+        }
+        const auto olo = hn::BitCast(du, hn::LoadU(d64, a.key_other + k0));
+        const auto ohi = hn::BitCast(du, hn::LoadU(d64, a.key_other + k0 + L64));
+        const auto qo = hn::BitCast(di, hn::ConcatEven(du, ohi, olo));
+        const auto d2o = hn::BitCast(df, hn::ConcatOdd(du, ohi, olo));
+        const auto mf = hn::RebindMask(df, m);
+        const auto mi = hn::RebindMask(di, m);
+        const auto d2s = hn::BitCast(df, dbits);
+        const auto has_other = hn::And(mi, hn::RebindMask(di, hn::Lt(d2o, far)));
+        const auto vqo = hn::IfThenElse(has_other, qo, nopoint);
+        const auto qs = hn::BitCast(di, hn::IfThenElseZero(m, q));
+        const auto occ = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2s), a.dense));
+        const auto nt = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2o), a.dense));
+        const auto win = hn::IfThenElseZero(mf, hn::GatherIndex(df, a.w_in, qs));
+        const auto wsurf = hn::IfThenElseZero(mf, hn::GatherIndex(df, a.w_surf, qs));
+        const float* fs = a.self + k0;
+        const float* fo = a.other ? a.other + k0 : nullptr;
+        const float* ff = a.free ? a.free + k0 : nullptr;
+        if (!whole) {
+          const int valid = n - z0;
+          const float* src[3] = {fs, fo, ff};
+          for (int g = 0; g < 3; ++g) {
+            if (!src[g]) continue;
+            for (int j = 0; j < L; ++j) tail[g][j] = j < valid ? src[g][j] : 0.0f;
+          }
+          fs = tail[0];
+          fo = fo ? tail[1] : nullptr;
+          ff = ff ? tail[2] : nullptr;
+        }
+        auto impen = fo ? hn::LoadU(df, fo) : hn::Zero(df);
+        if (ff) impen = hn::Max(impen, hn::LoadU(df, ff));
+        impen = hn::IfThenElseZero(mf, impen);
+        const auto selfv = hn::IfThenElseZero(mf, hn::LoadU(df, fs));
+        const auto noentry = hn::Max(nt, impen);
+        const auto vk = hn::BitCast(di, hn::Add(hn::Set(du, static_cast<std::uint32_t>(k0)), lane));
+        const auto cz = hn::ConvertTo(df, hn::BitCast(di, hn::Add(hn::Set(du, std::uint32_t(z0)), lane)));
+        CompressTo(vk, mi, di, a.vk + count);
+        CompressTo(qs, mi, di, a.vq + count);
+        CompressTo(vqo, mi, di, a.vqo + count);
+        CompressTo(fr0, mf, df, a.cx + count);
+        CompressTo(fr1, mf, df, a.cy + count);
+        CompressTo(cz, mf, df, a.cz + count);
+        CompressTo(occ, mf, df, a.occ + count);
+        CompressTo(win, mf, df, a.win + count);
+        CompressTo(wsurf, mf, df, a.wsurf + count);
+        CompressTo(noentry, mf, df, a.noentry + count);
+        CompressTo(selfv, mf, df, a.selfv + count);
+        CompressTo(nt, mf, df, a.nt + count);
+        CompressTo(impen, mf, df, a.impen + count);
+        CompressTo(hn::Mul(occ, win), mf, df, a.inside + count);
+        CompressTo(hn::Mul(occ, wsurf), mf, df, a.surface + count);
+        count += static_cast<std::int32_t>(hn::CountTrue(df, mf));
+      }
+    }
+  }
+#endif
+  return count;
 }
 
 // part[j] += double(a[i + j]) (* double(b[i + j]) when b is given) over blocks of kPartials
@@ -543,48 +588,6 @@ void Accumulate12(const float* const* HWY_RESTRICT g, const float* const* HWY_RE
       }
     }
     for (int a = 0; a < 12; ++a) hn::StoreU(acc[a], dd, part[a] + j);
-  }
-}
-
-// Pass 1 over the touched voxels (count padded to kPartials; padding lanes produce zeros):
-// gathers the arg-min results and the fused grids, writes the per-voxel values the sums and the
-// backward need.
-
-void VoxelPass1(const Pass1Args& p) {
-  const hn::ScalableTag<float> d;
-  const hn::RebindToSigned<decltype(d)> di;
-  const std::int32_t L = static_cast<std::int32_t>(hn::Lanes(d));
-  for (std::int32_t i = 0; i < p.padded; i += L) {
-    const auto valid = hn::Lt(hn::Iota(di, i), hn::Set(di, p.count));
-    const auto vf = hn::RebindMask(d, valid);
-    const auto k = hn::IfThenElseZero(valid, hn::LoadU(di, p.vk + i));
-    const auto k2 = hn::Add(k, k), k21 = hn::Add(k2, hn::Set(di, 1));
-    const auto* ko = reinterpret_cast<const std::int32_t*>(p.key_other);
-    const auto q = hn::IfThenElseZero(valid, hn::LoadU(di, p.vq + i));
-    const auto d2s = hn::LoadU(d, p.vd2 + i);
-    const auto d2o = hn::BitCast(d, hn::GatherIndex(di, ko, k21));
-    const auto has_other = hn::And(valid, hn::RebindMask(di, hn::Lt(d2o, hn::Set(d, kFar))));
-    const auto qo =
-        hn::IfThenElse(has_other, hn::GatherIndex(di, ko, k2), hn::Set(di, kernels::kNoPoint));
-    const auto occ = hn::IfThenElseZero(vf, Occupancy(d, hn::Sqrt(d2s), p.dense));
-    const auto nt = hn::IfThenElseZero(vf, Occupancy(d, hn::Sqrt(d2o), p.dense));
-    const auto win = hn::IfThenElseZero(vf, hn::GatherIndex(d, p.w_in, q));
-    const auto wsurf = hn::IfThenElseZero(vf, hn::GatherIndex(d, p.w_surf, q));
-    auto impen = p.other ? hn::GatherIndex(d, p.other, k) : hn::Zero(d);
-    if (p.free) impen = hn::Max(impen, hn::GatherIndex(d, p.free, k));
-    impen = hn::IfThenElseZero(vf, impen);
-    const auto selfv = hn::IfThenElseZero(vf, hn::GatherIndex(d, p.self, k));
-    const auto noentry = hn::Max(nt, impen);
-    hn::StoreU(qo, di, p.vqo + i);
-    hn::StoreU(occ, d, p.occ + i);
-    hn::StoreU(win, d, p.win + i);
-    hn::StoreU(wsurf, d, p.wsurf + i);
-    hn::StoreU(noentry, d, p.noentry + i);
-    hn::StoreU(selfv, d, p.selfv + i);
-    hn::StoreU(nt, d, p.nt + i);
-    hn::StoreU(impen, d, p.impen + i);
-    hn::StoreU(hn::Mul(occ, win), d, p.inside + i);
-    hn::StoreU(hn::Mul(occ, wsurf), d, p.surface + i);
   }
 }
 
@@ -673,8 +676,7 @@ HWY_EXPORT(ScatterWindowed);
 HWY_EXPORT(ScatterDense);
 HWY_EXPORT(AccumulatePartials);
 HWY_EXPORT(Accumulate12);
-HWY_EXPORT(ListTouched);
-HWY_EXPORT(VoxelPass1);
+HWY_EXPORT(ListPass1);
 HWY_EXPORT(VoxelPass2);
 
 using collision_detail::kFar;
@@ -783,33 +785,6 @@ double sum_partials(const double* part) {
   return s;
 }
 
-// The touched voxels of the self keys into G's list; marks in X.inside those whose point has
-// inside weight (ListTouched). Returns their number.
-std::int32_t list_touched(CollisionWorkspace::Scratch& X, int n, const float* w_in,
-                          const float* const fused[3], CollisionWorkspace::Grid& G,
-                          bool* any_inside) {
-  collision_detail::ListArgs a;
-  a.n = n;
-  a.words = X.words;
-  a.touch = X.touch.data();
-  a.key = X.key_self.data();
-  a.w_in = w_in;
-  for (int f = 0; f < 3; ++f) a.fused[f] = fused[f];
-  a.vk = G.vk.data();
-  a.vq = G.vq.data();
-  a.vd2 = G.vd2.data();
-  a.cx = G.vc[0].data();
-  a.cy = G.vc[1].data();
-  a.cz = G.vc[2].data();
-  a.inside = X.inside.data();
-  const std::int32_t count = HWY_DYNAMIC_DISPATCH(ListTouched)(a);
-  const std::size_t nb = std::size_t(n) * n * X.words;
-  std::uint32_t any = 0;
-  for (std::size_t i = 0; i < nb; ++i) any |= X.inside[i];
-  *any_inside = any != 0;
-  return count;
-}
-
 }  // namespace
 
 // Backward of grid m into its own accumulators (slot 0: object m, then G.reach), from the
@@ -895,7 +870,8 @@ CollisionWorkspace::Scratch& CollisionWorkspace::acquire(int n) {
       S.key_self.assign(nv, collision_detail::kEmptyKey);
       S.key_other.assign(nv, collision_detail::kEmptyKey);
       const std::size_t nb = std::size_t(n) * n * S.words;
-      for (auto* b : {&S.centre_self, &S.centre_other, &S.touch, &S.inside, &S.need, &S.tmp})
+      for (auto* b : {&S.centre_self, &S.centre_other, &S.touch, &S.inside, &S.need, &S.need_tmp,
+                       &S.tmp})
         b->assign(nb, 0);
       S.dirty = false;
     }
@@ -946,35 +922,34 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         auto scatter =
             mode.dense ? HWY_DYNAMIC_DISPATCH(ScatterDense) : HWY_DYNAMIC_DISPATCH(ScatterWindowed);
         ensure(X.scatter_tmp, 7 * (std::size_t(P) + kSlack));
+        const float* w_in = &s.w_in[b];
+        // centres of all points, and of those with inside weight (X.inside)
         scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(),
-                X.centre_self.data(), words, X.scatter_tmp.data());
-        // touched voxels: in the centres dilated by h, with an arg-min point; those whose point
-        // has inside weight are marked in `inside`
+                X.centre_self.data(), words, X.scatter_tmp.data(), w_in, X.inside.data());
+        // touched voxels: in the centres dilated by h, with an arg-min point
         dilate(X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
         std::size_t bound = 0;  // >= touched voxels: 32 per non-empty mask word
         for (std::size_t i = 0; i < nb; ++i) bound += X.touch[i] ? 32 : 0;
         const std::size_t cap = round_up(static_cast<std::int32_t>(bound), kPartials) + kSlack;
         for (auto* v : {&G.vk, &G.vq, &G.vqo, &G.tmpi}) ensure(*v, cap);
-        ensure(G.vd2, cap);
         for (auto& v : G.vc) ensure(v, cap);
         for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.nt, &G.impen})
           ensure(*v, cap);
         for (auto& v : G.tmpf) ensure(v, cap);
-        const float* w_in = &s.w_in[b];
-        bool any_inside = false;
-        const float* fused[3] = {s.self[m], s.other[m], s.free[m]};
-        const std::int32_t count = list_touched(X, n, w_in, fused, G, &any_inside);
-        const std::int32_t padded = round_up(count, kPartials);
-        std::fill(G.vk.begin() + count, G.vk.begin() + padded, 0);
-        std::fill(G.vq.begin() + count, G.vq.begin() + padded, 0);
-        std::fill(G.vd2.begin() + count, G.vd2.begin() + padded, kFar);
-        for (auto& v : G.vc) std::fill(v.begin() + count, v.begin() + padded, 0.0f);
-        G.count = count;
+        // Voxels whose no-entry value can enter the loss: those with inside weight. Their arg-min
+        // point has inside weight and its clamped centre lies within h, so every other point
+        // that can reach one has its clamped centre within 2h of an inside point's centre: the
+        // mask of those (in X.need, via X.inside) keeps every point that matters. (It may keep a
+        // few more, which only reach voxels without inside weight, where they change nothing.)
+        std::uint32_t any_in = 0;
+        for (std::size_t i = 0; i < nb; ++i) any_in |= X.inside[i];
+        const bool any_inside = any_in != 0;
         // other objects whose windows reach an inside voxel
         G.reach.clear();
         std::int32_t kept = 0;
         if (any_inside) {
-          dilate(X.inside.data(), X.need.data(), X.tmp.data(), n, words, h);
+          dilate(X.inside.data(), X.need_tmp.data(), X.tmp.data(), n, words, h);
+          dilate(X.need_tmp.data(), X.need.data(), X.tmp.data(), n, words, h);
           // bounding box of `need` (voxel indices, inclusive)
           int nlo[3] = {n, n, n}, nhi[3] = {-1, -1, -1};
           for (int r = 0; r < n * n; ++r)
@@ -1062,33 +1037,48 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           if (kept > 0) {
             ensure(X.scatter_tmp, 7 * (std::size_t(kept) + kSlack));
             scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
-                    X.centre_other.data(), words, X.scatter_tmp.data());
+                    X.centre_other.data(), words, X.scatter_tmp.data(), nullptr, nullptr);
           }
         }
-        // per-voxel values (list padded to kPartials with zeros)
-        HWY_DYNAMIC_DISPATCH(VoxelPass1)
-        ({count,
-          padded,
-          mode.dense,
-          G.vk.data(),
-          G.vd2.data(),
-          reinterpret_cast<const std::uint32_t*>(X.key_other.data()),
-          w_in,
-          &s.w_surf[b],
-          s.self[m],
-          s.other[m],
-          s.free[m],
-          G.vq.data(),
-          G.vqo.data(),
-          G.occ.data(),
-          G.win.data(),
-          G.wsurf.data(),
-          G.noentry.data(),
-          G.selfv.data(),
-          G.nt.data(),
-          G.impen.data(),
-          G.tmpf[0].data(),
-          G.tmpf[1].data()});
+        // the touched voxels and their per-voxel values (list padded to kPartials with zeros);
+        // the self keys go back to empty
+        collision_detail::ListPass1Args la;
+        la.n = n;
+        la.words = words;
+        la.dense = mode.dense;
+        la.touch = X.touch.data();
+        la.key_self = X.key_self.data();
+        la.key_other = X.key_other.data();
+        la.w_in = w_in;
+        la.w_surf = &s.w_surf[b];
+        la.self = s.self[m];
+        la.other = s.other[m];
+        la.free = s.free[m];
+        la.vk = G.vk.data();
+        la.vq = G.vq.data();
+        la.vqo = G.vqo.data();
+        la.cx = G.vc[0].data();
+        la.cy = G.vc[1].data();
+        la.cz = G.vc[2].data();
+        la.occ = G.occ.data();
+        la.win = G.win.data();
+        la.wsurf = G.wsurf.data();
+        la.noentry = G.noentry.data();
+        la.selfv = G.selfv.data();
+        la.nt = G.nt.data();
+        la.impen = G.impen.data();
+        la.inside = G.tmpf[0].data();
+        la.surface = G.tmpf[1].data();
+        const std::int32_t count = HWY_DYNAMIC_DISPATCH(ListPass1)(la);
+        const std::int32_t padded = round_up(count, kPartials);
+        std::fill(G.vk.begin() + count, G.vk.begin() + padded, 0);
+        std::fill(G.vq.begin() + count, G.vq.begin() + padded, 0);
+        std::fill(G.vqo.begin() + count, G.vqo.begin() + padded, kernels::kNoPoint);
+        for (auto& v : G.vc) std::fill(v.begin() + count, v.begin() + padded, 0.0f);
+        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.nt, &G.impen,
+                        &G.tmpf[0], &G.tmpf[1]})
+          std::fill(v->begin() + count, v->begin() + padded, 0.0f);
+        G.count = count;
         double part[3][kPartials] = {};
         HWY_DYNAMIC_DISPATCH(AccumulatePartials)
         (G.tmpf[0].data(), G.noentry.data(), padded, part[0]);
@@ -1102,13 +1092,13 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         S.neg_den = s.self_sum[m];
         if (grad && !s.batch_sum) backward_grid(s, G, m, mean_coefficients(S, N));
         // back to empty grids: the rows around the scattered points' centres
-        for (std::int32_t i = 0; i < count; ++i) X.key_self[G.vk[i]] = collision_detail::kEmptyKey;
         if (kept > 0) {
           dilate(X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
           reset_rows(X.touch.data(), n, words, X.key_other.data());
         }
         std::fill_n(X.centre_self.data(), nb, 0u);
         std::fill_n(X.centre_other.data(), nb, 0u);
+        std::fill_n(X.inside.data(), nb, 0u);
         X.dirty = false;
       },
       1);

@@ -54,7 +54,7 @@ class CollisionWorkspace {
     std::vector<std::uint64_t> key_self, key_other;
     // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
     int words = 0;
-    std::vector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
+    std::vector<std::uint32_t> centre_self, centre_other, touch, inside, need, need_tmp, tmp;
     std::vector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
   };
   /// A free scratch set laid out for grid size n (never blocks: there are as many sets as grids).
@@ -71,7 +71,6 @@ class CollisionWorkspace {
     // values
     std::int32_t count = 0;
     std::vector<std::int32_t> vk, vq, vqo;
-    std::vector<float> vd2;    // squared distance of the arg-min point
     std::vector<float> vc[3];  // voxel coordinates
     std::vector<float> occ, win, wsurf, noentry, selfv, nt, impen;
     std::vector<float> tmpf[9];  // scratch of the SIMD passes
