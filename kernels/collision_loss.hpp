@@ -203,6 +203,52 @@ PK_HD T occupancy_from_argmin(T d2, std::int32_t arg, VoxelizeMode mode) {
   return arg == kNoPoint ? T(0) : occupancy_from_distance(std::sqrt(d2), mode);
 }
 
+/// A model point (x, y, z) of an object at pose (R row-major, t) into grid g's continuous index
+/// space: world = ((R0 x + R1 y) + R2 z) + t per row, then continuous_index (the same float
+/// operations, in the same order, as the CPU backend's transform).
+template <typename T>
+PK_HD void model_to_index(const VoxGrid& g, const T R[9], const T t[3], T x, T y, T z, T l[3]) {
+  const T w0 = R[0] * x + R[1] * y + R[2] * z + t[0];
+  const T w1 = R[3] * x + R[4] * y + R[5] * z + t[1];
+  const T w2 = R[6] * x + R[7] * y + R[8] * z + t[2];
+  continuous_index(g, w0, w1, w2, l);
+}
+
+/// What the loss needs of one voxel of target grid m that object m's own points reach:
+/// occupancy of the own arg-min point, its weights, the other objects' occupancy there, the
+/// fused grids, and noentry = max(nontarget, impenetrable).
+struct VoxelTerms {
+  float occ, win, wsurf, nt, impen, selfv, noentry;
+};
+
+/// The terms of one voxel: own arg-min squared distance and point weights, the other objects'
+/// arg-min squared distance (`has_other` false: none reached), impenetrable and self values.
+PK_HD VoxelTerms voxel_terms(float d2_self, float w_in, float w_surf, bool has_other,
+                             float d2_other, float impen, float selfv, VoxelizeMode mode) {
+  VoxelTerms v;
+  v.occ = occupancy_from_distance(std::sqrt(d2_self), mode);
+  v.win = w_in;
+  v.wsurf = w_surf;
+  v.nt = has_other ? occupancy_from_distance(std::sqrt(d2_other), mode) : 0.0f;
+  v.impen = impen;
+  v.selfv = selfv;
+  v.noentry = v.nt > impen ? v.nt : impen;
+  return v;
+}
+
+/// dL / d occupancy of the voxel's own arg-min point, for coefficients a = dL/dnum+,
+/// b = dL/dden+, c = dL/dnum- (as float): inside = occ win enters num+ (times noentry) and den+,
+/// surface = occ wsurf enters num- (times self).
+PK_HD float own_upstream(const VoxelTerms& v, float a, float b, float c) {
+  return v.win * (a * v.noentry + b) + v.wsurf * c * v.selfv;
+}
+
+/// dL / d nontarget at the voxel when the noentry value came from another object's point (its
+/// occupancy beats impenetrable strictly), else 0.
+PK_HD float other_upstream(const VoxelTerms& v, float a) {
+  return v.nt > v.impen ? a * v.occ * v.win : 0.0f;
+}
+
 /// Upstream coefficients of one object's loss terms: dL/dnum+ (a), dL/dden+ (b), dL/dnum- (c).
 struct LossCoefficients {
   double a = 0, b = 0, c = 0;
