@@ -94,13 +94,13 @@ bool supports(Op op, Device device) noexcept {
     case Op::kReorientScorerRows:
     case Op::kQNetworkScore:  // per-action work on the GPU, the encoder on the host
     case Op::kVoxelizePoints:
+    case Op::kCollisionLoss:  // host inputs, uploaded per call (backends/cuda/collision_loss_cuda.cu)
+    case Op::kRefinePoses:    // every iteration's loss and gradient on the GPU, Adam on the host
       return true;
     case Op::kNetworkInference:  // layers and encoder: CPU only (see docs/network.md)
     case Op::kOccupancyUpdate:  // maps live in host memory (CPU backend only, see occupancy.hpp)
     case Op::kInstanceFusion:
     case Op::kSurroundingGrids:
-    case Op::kCollisionLoss:  // CPU only for now (see backends/cuda/collision_loss_cuda.cu)
-    case Op::kRefinePoses:
       return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host

@@ -7,9 +7,11 @@
 #include <cmath>
 #include <cstring>
 #include <exception>
+#include <functional>
 #include <memory>
 #include <mutex>
 
+#include "api/src/pose_refinement_cuda.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/collision_loss_cpu.hpp"
 #include "backends/cpu/parallel_for.hpp"
@@ -294,11 +296,13 @@ std::vector<double> pack_poses(const std::vector<CollisionObject>& objects) {
   return p;
 }
 
-void check_cpu_device(Device device, const char* what) {
-  if (!device.is_cpu()) {
-    detail::check_device_usable(Op::kCollisionLoss, device, "device");
-    fail(ErrorCode::kUnsupported, std::string(what) + " runs on the CPU only in this build");
-  }
+// A CUDA device must be present and have the backend (checked before any argument, as before).
+void check_loss_device(Op op, Device device) {
+  if (device.is_cpu()) return;
+  detail::check_device_usable(op, device, "device");
+#ifndef PILEKIT_HAS_CUDA
+  fail(ErrorCode::kUnsupported, std::string(to_string(op)) + " runs on the CPU only in this build");
+#endif
 }
 
 // Scratch grids are reused across calls (allocating and clearing 4 x N x 32^3 arrays would cost
@@ -337,20 +341,64 @@ double finite_loss(double loss) {
   return loss;
 }
 
-}  // namespace
+// One loss evaluation at poses x (N x 7): gradient into g and sums into `sums` when not null.
+using LossFunction = std::function<double(const double* x, double* g, kernels::LossSums* sums)>;
 
-CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
-                                   const std::vector<FusedGrids>& grids,
-                                   const CollisionLossOptions& options, Device device) {
-  check_cpu_device(device, "collision_loss");
-  const cpu::CollisionScene s = build_scene(objects, grids, options);
-  const std::vector<double> poses = pack_poses(objects);
+#ifdef PILEKIT_HAS_CUDA
+cuda::CollisionSceneView scene_view(const cpu::CollisionScene& s) {
+  cuda::CollisionSceneView v;
+  v.N = s.N;
+  v.mode = s.mode;
+  v.batch_sum = s.batch_sum;
+  v.points = s.points.data();
+  v.offsets = s.offsets.data();
+  v.w_in = s.w_in.data();
+  v.w_surf = s.w_surf.data();
+  v.radius = s.radius.data();
+  v.grids = s.grids.data();
+  v.self = s.self.data();
+  v.other = s.other.data();
+  v.free = s.free.data();
+  v.self_sum = s.self_sum.data();
+  return v;
+}
+#endif
+
+// Runs f with the loss of scene s on `device` (CPU or CUDA), or on the CUDA backend's host
+// emulation (`emulate` 1: ascending order, 2: descending).
+void with_loss_function(const cpu::CollisionScene& s, Device device, int emulate,
+                        const std::function<void(const LossFunction&)>& f) {
+#ifdef PILEKIT_HAS_CUDA
+  if (device.is_cuda() || emulate) {
+    cuda::CollisionLossCuda backend(scene_view(s), device.index(), emulate != 0, emulate == 2);
+    f([&](const double* x, double* g, kernels::LossSums* sums) {
+      return backend.evaluate(x, g, sums);
+    });
+    return;
+  }
+#else
+  if (emulate) fail(ErrorCode::kUnsupported, "pilekit was built without the CUDA backend");
+#endif
+  (void)device;
   PooledWorkspace pw;
   cpu::CollisionWorkspace& ws = *pw.w;
+  f([&](const double* x, double* g, kernels::LossSums* sums) {
+    return cpu::collision_loss(s, x, g, sums, ws);
+  });
+}
+
+CollisionLossResult loss_on(const std::vector<CollisionObject>& objects,
+                            const std::vector<FusedGrids>& grids,
+                            const CollisionLossOptions& options, Device device, int emulate) {
+  check_loss_device(Op::kCollisionLoss, device);
+  const cpu::CollisionScene s = build_scene(objects, grids, options);
+  const std::vector<double> poses = pack_poses(objects);
   std::vector<double> grad(7 * s.N);
   std::vector<kernels::LossSums> sums(s.N);
   CollisionLossResult r;
-  r.loss = finite_loss(cpu::collision_loss(s, poses.data(), grad.data(), sums.data(), ws));
+  with_loss_function(s, device, emulate, [&](const LossFunction& loss) {
+    r.loss = finite_loss(loss(poses.data(), grad.data(), sums.data()));
+  });
   r.positive.resize(s.N);
   r.negative.resize(s.N);
   r.gradient.resize(s.N, 7);
@@ -362,10 +410,10 @@ CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
   return r;
 }
 
-RefineResult refine_poses(const std::vector<CollisionObject>& objects,
-                          const std::vector<FusedGrids>& grids, const RefineOptions& o,
-                          Device device) {
-  check_cpu_device(device, "refine_poses");
+RefineResult refine_on(const std::vector<CollisionObject>& objects,
+                       const std::vector<FusedGrids>& grids, const RefineOptions& o, Device device,
+                       int emulate) {
+  check_loss_device(Op::kRefinePoses, device);
   if (o.max_iterations < 0 || o.max_iterations > 100000)
     fail(ErrorCode::kInvalidArgument,
          "options.max_iterations must be in [0, 100000], got " + str(o.max_iterations));
@@ -384,45 +432,45 @@ RefineResult refine_poses(const std::vector<CollisionObject>& objects,
   const cpu::CollisionScene s = build_scene(objects, grids, o.loss);
   const int N = s.N;
   std::vector<double> x = pack_poses(objects), g(7 * N), m1(7 * N, 0.0), m2(7 * N, 0.0);
-  PooledWorkspace pw;
-  cpu::CollisionWorkspace& ws = *pw.w;
   RefineResult r;
-  int calm = 0;
-  double b1t = 1, b2t = 1;
-  for (int it = 0; it < o.max_iterations; ++it) {
-    const double loss = finite_loss(cpu::collision_loss(s, x.data(), g.data(), nullptr, ws));
-    r.loss_history.push_back(loss);
-    // early stop on the history so far (before stepping again)
-    if (o.early_stop_patience > 0 &&
-        static_cast<int>(r.loss_history.size()) > o.early_stop_window) {
-      double max_delta = 0;
-      const std::size_t L = r.loss_history.size();
-      for (std::size_t j = L - o.early_stop_window; j < L; ++j)
-        max_delta = std::max(max_delta, std::fabs(r.loss_history[j] - r.loss_history[j - 1]));
-      calm = max_delta < o.early_stop_threshold ? calm + 1 : 0;
-      if (calm >= o.early_stop_patience) {
-        r.stopped_early = true;
-        break;
+  with_loss_function(s, device, emulate, [&](const LossFunction& loss_at) {
+    int calm = 0;
+    double b1t = 1, b2t = 1;
+    for (int it = 0; it < o.max_iterations; ++it) {
+      const double loss = finite_loss(loss_at(x.data(), g.data(), nullptr));
+      r.loss_history.push_back(loss);
+      // early stop on the history so far (before stepping again)
+      if (o.early_stop_patience > 0 &&
+          static_cast<int>(r.loss_history.size()) > o.early_stop_window) {
+        double max_delta = 0;
+        const std::size_t L = r.loss_history.size();
+        for (std::size_t j = L - o.early_stop_window; j < L; ++j)
+          max_delta = std::max(max_delta, std::fabs(r.loss_history[j] - r.loss_history[j - 1]));
+        calm = max_delta < o.early_stop_threshold ? calm + 1 : 0;
+        if (calm >= o.early_stop_patience) {
+          r.stopped_early = true;
+          break;
+        }
       }
+      b1t *= o.adam_beta1;
+      b2t *= o.adam_beta2;
+      for (int i = 0; i < 7 * N; ++i) {
+        const double lr = (i % 7) < 4 ? o.lr_quaternion : o.lr_translation;
+        m1[i] = o.adam_beta1 * m1[i] + (1 - o.adam_beta1) * g[i];
+        m2[i] = o.adam_beta2 * m2[i] + (1 - o.adam_beta2) * g[i] * g[i];
+        const double mh = m1[i] / (1 - b1t), vh = m2[i] / (1 - b2t);
+        x[i] -= lr * mh / (std::sqrt(vh) + o.adam_eps);
+      }
+      for (int n = 0; n < N; ++n) {
+        double qn = 0;
+        for (int i = 0; i < 4; ++i) qn += x[7 * n + i] * x[7 * n + i];
+        if (!(qn > 1e-12)) fail(ErrorCode::kBackendError, "refinement drove a quaternion to zero");
+      }
+      ++r.iterations;
     }
-    b1t *= o.adam_beta1;
-    b2t *= o.adam_beta2;
-    for (int i = 0; i < 7 * N; ++i) {
-      const double lr = (i % 7) < 4 ? o.lr_quaternion : o.lr_translation;
-      m1[i] = o.adam_beta1 * m1[i] + (1 - o.adam_beta1) * g[i];
-      m2[i] = o.adam_beta2 * m2[i] + (1 - o.adam_beta2) * g[i] * g[i];
-      const double mh = m1[i] / (1 - b1t), vh = m2[i] / (1 - b2t);
-      x[i] -= lr * mh / (std::sqrt(vh) + o.adam_eps);
-    }
-    for (int n = 0; n < N; ++n) {
-      double qn = 0;
-      for (int i = 0; i < 4; ++i) qn += x[7 * n + i] * x[7 * n + i];
-      if (!(qn > 1e-12)) fail(ErrorCode::kBackendError, "refinement drove a quaternion to zero");
-    }
-    ++r.iterations;
-  }
-  if (!r.stopped_early)
-    r.loss_history.push_back(finite_loss(cpu::collision_loss(s, x.data(), nullptr, nullptr, ws)));
+    if (!r.stopped_early)
+      r.loss_history.push_back(finite_loss(loss_at(x.data(), nullptr, nullptr)));
+  });
   for (int n = 0; n < N; ++n) {
     Eigen::Vector4d q(x[7 * n], x[7 * n + 1], x[7 * n + 2], x[7 * n + 3]);
     q.normalize();
@@ -432,6 +480,37 @@ RefineResult refine_poses(const std::vector<CollisionObject>& objects,
   }
   return r;
 }
+
+}  // namespace
+
+CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
+                                   const std::vector<FusedGrids>& grids,
+                                   const CollisionLossOptions& options, Device device) {
+  return loss_on(objects, grids, options, device, 0);
+}
+
+RefineResult refine_poses(const std::vector<CollisionObject>& objects,
+                          const std::vector<FusedGrids>& grids, const RefineOptions& o,
+                          Device device) {
+  return refine_on(objects, grids, o, device, 0);
+}
+
+namespace detail {
+
+CollisionLossResult collision_loss_cuda_emulated(const std::vector<CollisionObject>& objects,
+                                                 const std::vector<FusedGrids>& grids,
+                                                 const CollisionLossOptions& options,
+                                                 bool reverse) {
+  return loss_on(objects, grids, options, Device::cpu(), reverse ? 2 : 1);
+}
+
+RefineResult refine_poses_cuda_emulated(const std::vector<CollisionObject>& objects,
+                                        const std::vector<FusedGrids>& grids,
+                                        const RefineOptions& options, bool reverse) {
+  return refine_on(objects, grids, options, Device::cpu(), reverse ? 2 : 1);
+}
+
+}  // namespace detail
 
 namespace {
 

@@ -108,6 +108,12 @@ struct CollisionLossResult {
 /// (or batch sums, see LossNormalization). Gradients cover every object's pose, including
 /// through the other objects' grids. An object whose sum(inside) or sum(self) is 0 contributes 0
 /// for that term. Deterministic: bit-identical for any thread count.
+///
+/// Inputs (points, sdf, fused grids) are host memory on every device; `device` says where the
+/// work runs. On Device::cuda(i) (supports(Op::kCollisionLoss, cuda)) the validated scene is
+/// uploaded once and the forward and backward passes run on that GPU with the CPU backend's
+/// per-voxel float math and fixed-order double reductions: bit-identical run to run, equal to
+/// the CPU result up to the rounding of the double sums (summed in another order).
 CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
                                    const std::vector<FusedGrids>& grids,
                                    const CollisionLossOptions& options = {},
@@ -137,7 +143,10 @@ struct RefineResult {
 };
 
 /// Jointly refines the poses of all objects by Adam on collision_loss (grids stay fixed). The
-/// objects' own poses are the initial values; nothing passed in is modified.
+/// objects' own poses are the initial values; nothing passed in is modified. On
+/// Device::cuda(i) the scene is uploaded once and every iteration's loss and gradient run on the
+/// GPU (see collision_loss); Adam, the loss history and the early stop run on the host on the
+/// N x 7 gradient, exactly as on the CPU.
 RefineResult refine_poses(const std::vector<CollisionObject>& objects,
                           const std::vector<FusedGrids>& grids, const RefineOptions& options = {},
                           Device device = Device::cpu());

@@ -1,0 +1,28 @@
+#pragma once
+// collision_loss / refine_poses with the CUDA backend's kernels run on the host (the phase
+// functions of backends/cuda/collision_loss_cuda.cu, one element after the other), for tests on
+// machines without a GPU. Same validation and scene packing as the public functions; the CPU
+// threads are not used for the loss. Not part of the public API.
+
+#include <vector>
+
+#include "pilekit/pose_refinement.hpp"
+
+namespace pilekit {
+namespace detail {
+
+/// collision_loss through the emulated CUDA kernels; `reverse` runs every phase's elements and
+/// blocks in descending order (results must be bit-identical to ascending). kUnsupported in a
+/// build without CUDA.
+CollisionLossResult collision_loss_cuda_emulated(const std::vector<CollisionObject>& objects,
+                                                 const std::vector<FusedGrids>& grids,
+                                                 const CollisionLossOptions& options,
+                                                 bool reverse = false);
+
+/// refine_poses through the emulated CUDA kernels (Adam on the host, as on a GPU).
+RefineResult refine_poses_cuda_emulated(const std::vector<CollisionObject>& objects,
+                                        const std::vector<FusedGrids>& grids,
+                                        const RefineOptions& options, bool reverse = false);
+
+}  // namespace detail
+}  // namespace pilekit
