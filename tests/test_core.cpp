@@ -42,7 +42,7 @@ const OpCase kAllOps[] = {
     {Op::kNetworkInference, false},   {Op::kReorientScorerRows, true},
     {Op::kOccupancyUpdate, false},    {Op::kInstanceFusion, false},
     {Op::kSurroundingGrids, false},   {Op::kVoxelizePoints, true},
-    {Op::kCollisionLoss, false},      {Op::kRefinePoses, false},
+    {Op::kCollisionLoss, true},       {Op::kRefinePoses, true},
     {Op::kQNetworkScore, true},
 };
 constexpr int kOpCount = sizeof(kAllOps) / sizeof(kAllOps[0]);

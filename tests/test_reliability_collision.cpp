@@ -35,12 +35,6 @@ std::uint64_t scene_digest(const reference::Scene& s) {
   return d.value();
 }
 
-// The code an unavailable or loss-less CUDA device gives: no GPU -> kDeviceUnavailable, a GPU
-// whose backend lacks the operation -> kUnsupported.
-ErrorCode cuda_refusal() {
-  return cuda_device_count() == 0 ? ErrorCode::kDeviceUnavailable : ErrorCode::kUnsupported;
-}
-
 // Points around a small grid with sdf values (the voxelization's inputs).
 struct Cloud {
   std::vector<float> p, sdf;
@@ -180,8 +174,14 @@ TEST(ReliabilityCollisionLoss, BadInputMatrixLeavesEverySceneArrayUnchanged) {
   lo.normalization = static_cast<LossNormalization>(-1);
   rows.push_back({"normalization out of range", ErrorCode::kInvalidArgument,
                   "options.normalization", loss_with(lo)});
-  rows.push_back({"loss on CUDA", cuda_refusal(), "cuda:0", loss_with({}, kCuda)});
-  rows.push_back({"refine on CUDA", cuda_refusal(), "cuda:0", refine_with({}, kCuda)});
+  if (cuda_device_count() == 0) {  // with a GPU (and the CUDA backend) both run
+    rows.push_back(
+        {"loss on an absent GPU", ErrorCode::kDeviceUnavailable, "cuda:0", loss_with({}, kCuda)});
+    rows.push_back({"refine on an absent GPU", ErrorCode::kDeviceUnavailable, "cuda:0",
+                    refine_with({}, kCuda)});
+  }
+  rows.push_back({"loss on cuda:99", ErrorCode::kDeviceUnavailable, "cuda:99",
+                  loss_with({}, Device::cuda(99))});
   RefineOptions ro;
   ro.max_iterations = -1;
   rows.push_back({"max_iterations -1", ErrorCode::kInvalidArgument, "options.max_iterations",
