@@ -1,12 +1,17 @@
 // Collision loss (MoreFusion ICC) benchmarks. Names <Kernel>/<case>/<impl>, impl = pilekit_cpu |
+// pilekit_cuda (registered only when a CUDA device is available, as in the other benchmarks) |
 // torch (the same loss in LibTorch autograd, tests/peers/collision_loss_torch.hpp, float32, CPU,
 // same inputs, same process).
 //   CollisionLoss/10obj_2000pts_32/...   one forward + backward (loss and all pose gradients)
 //   RefinePoses/10obj_2000pts_32_30it/... 30 Adam iterations (early stop off), i.e. 30 forward +
 //                                         backward passes plus the final loss
-// pilekit_cpu timings include argument validation and packing of the scene on every call.
+// pilekit_cpu timings include argument validation and packing of the scene on every call;
+// pilekit_cuda timings also include the scene's upload (host inputs, once per call) and the
+// results' download (each call returns only after them, so no extra device sync is needed).
 
 #include <benchmark/benchmark.h>
+
+#include <cstdio>
 
 #include "pilekit/pose_refinement.hpp"
 #include "reference/collision_loss_reference.hpp"
@@ -35,24 +40,26 @@ void counters(benchmark::State& st) {
   st.counters["points"] = kObjects * kPoints;
 }
 
-void BM_loss_pilekit(benchmark::State& st) {
+void BM_loss_pilekit(benchmark::State& st, Device device) {
   const auto objects = scene().objects();
   const auto grids = scene().fused();
+  if (device.is_cuda()) collision_loss(objects, grids, {}, device);  // warm-up: CUDA context
   for (auto _ : st) {
-    CollisionLossResult r = collision_loss(objects, grids);
+    CollisionLossResult r = collision_loss(objects, grids, {}, device);
     benchmark::DoNotOptimize(r.loss);
   }
   counters(st);
 }
 
-void BM_refine_pilekit(benchmark::State& st) {
+void BM_refine_pilekit(benchmark::State& st, Device device) {
   const auto objects = scene().objects();
   const auto grids = scene().fused();
   RefineOptions o;
   o.early_stop_patience = 0;
   double first = 0, last = 0;
+  if (device.is_cuda()) collision_loss(objects, grids, {}, device);  // warm-up: CUDA context
   for (auto _ : st) {
-    RefineResult r = refine_poses(objects, grids, o);
+    RefineResult r = refine_poses(objects, grids, o, device);
     first = r.loss_history.front();
     last = r.loss_history.back();
     benchmark::DoNotOptimize(r.translations.data());
@@ -112,10 +119,24 @@ void BM_refine_torch(benchmark::State& st) {
 #endif
 
 const int kRegistered = [] {
-  benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/pilekit_cpu", BM_loss_pilekit)
+  benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/pilekit_cpu", BM_loss_pilekit,
+                               Device::cpu())
       ->Unit(benchmark::kMillisecond);
-  benchmark::RegisterBenchmark("RefinePoses/10obj_2000pts_32_30it/pilekit_cpu", BM_refine_pilekit)
+  benchmark::RegisterBenchmark("RefinePoses/10obj_2000pts_32_30it/pilekit_cpu", BM_refine_pilekit,
+                               Device::cpu())
       ->Unit(benchmark::kMillisecond);
+  if (Device::cuda(0).is_available()) {
+    benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/pilekit_cuda", BM_loss_pilekit,
+                                 Device::cuda(0))
+        ->Unit(benchmark::kMillisecond);
+    benchmark::RegisterBenchmark("RefinePoses/10obj_2000pts_32_30it/pilekit_cuda",
+                                 BM_refine_pilekit, Device::cuda(0))
+        ->Unit(benchmark::kMillisecond);
+  } else {
+    std::fprintf(stderr,
+                 "pilekit_bench: no CUDA device, CollisionLoss/RefinePoses pilekit_cuda benchmarks "
+                 "skipped\n");
+  }
 #ifdef PILEKIT_HAVE_TORCH
   benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/torch", BM_loss_torch)
       ->Unit(benchmark::kMillisecond);
