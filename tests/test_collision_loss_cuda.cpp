@@ -101,10 +101,9 @@ bool BitEqual(const CollisionLossResult& a, const CollisionLossResult& b) {
 ::testing::AssertionResult RefineClose(const RefineResult& got, const RefineResult& cpu) {
   if (got.iterations != cpu.iterations || got.stopped_early != cpu.stopped_early ||
       got.loss_history.size() != cpu.loss_history.size())
-    return ::testing::AssertionFailure() << "iterations " << got.iterations << " vs "
-                                         << cpu.iterations << ", history "
-                                         << got.loss_history.size() << " vs "
-                                         << cpu.loss_history.size();
+    return ::testing::AssertionFailure()
+           << "iterations " << got.iterations << " vs " << cpu.iterations << ", history "
+           << got.loss_history.size() << " vs " << cpu.loss_history.size();
   for (std::size_t i = 0; i < cpu.loss_history.size(); ++i)
     if (!(std::fabs(got.loss_history[i] - cpu.loss_history[i]) <= 1e-12))
       return ::testing::AssertionFailure() << "loss_history[" << i << "] " << got.loss_history[i]

@@ -94,7 +94,7 @@ bool supports(Op op, Device device) noexcept {
     case Op::kReorientScorerRows:
     case Op::kQNetworkScore:  // per-action work on the GPU, the encoder on the host
     case Op::kVoxelizePoints:
-    case Op::kCollisionLoss:  // host inputs, uploaded per call (backends/cuda/collision_loss_cuda.cu)
+    case Op::kCollisionLoss:  // host inputs, uploaded per call (collision_loss_cuda.cu)
     case Op::kRefinePoses:    // every iteration's loss and gradient on the GPU, Adam on the host
       return true;
     case Op::kNetworkInference:  // layers and encoder: CPU only (see docs/network.md)

@@ -313,9 +313,8 @@ PK_HD void gradient_element(const PhaseArgs& a, std::int64_t e, double out[12]) 
     if (!unpack(a.key_self[base + k], &d2s, &qs)) return;  // no own point: not in the loss
     const bool has_other = unpack(a.key_other[base + k], &d2o, &qo);
     if (own ? qs != x.q : qo != x.q) return;
-    const kernels::VoxelTerms t =
-        kernels::voxel_terms(d2s, a.w_in[qs], a.w_surf[qs], has_other, d2o, a.impen[base + k],
-                             a.self[base + k], a.mode);
+    const kernels::VoxelTerms t = kernels::voxel_terms(
+        d2s, a.w_in[qs], a.w_surf[qs], has_other, d2o, a.impen[base + k], a.self[base + k], a.mode);
     const float up = own ? kernels::own_upstream(t, ca, cb, cc) : kernels::other_upstream(t, ca);
     if (up == 0.0f) return;
     float gp[3] = {0.0f, 0.0f, 0.0f};
@@ -711,9 +710,8 @@ struct CollisionLossCuda::Impl {
     const std::int32_t* fp = first.ptr;
     const double* pp = d.partial.ptr;
     double* out = d.seg_out.ptr;
-    parallel_for(N, [=] __device__(std::int64_t s) {
-      final_sum<K>(fp, pp, static_cast<int>(s), out);
-    });
+    parallel_for(
+        N, [=] __device__(std::int64_t s) { final_sum<K>(fp, pp, static_cast<int>(s), out); });
     d.seg_out.download(seg_out, K * std::size_t(N));
   }
 };

@@ -33,16 +33,16 @@ struct CollisionSceneView {
   int N = 0;
   kernels::VoxelizeMode mode;
   bool batch_sum = false;
-  const float* points = nullptr;         ///< model frame, xyz of all objects, object after object
+  const float* points = nullptr;          ///< model frame, xyz of all objects, object after object
   const std::int32_t* offsets = nullptr;  ///< N + 1 point offsets
   const float* w_in = nullptr;            ///< per point
   const float* w_surf = nullptr;          ///< per point
   const float* radius = nullptr;          ///< per object: bounding sphere about its origin (m)
   const kernels::VoxGrid* grids = nullptr;  ///< per object
-  const float* const* self = nullptr;   ///< per object, contiguous n^3
-  const float* const* other = nullptr;  ///< per object, contiguous n^3 or null (= 0)
-  const float* const* free = nullptr;   ///< per object, contiguous n^3 or null (= 0)
-  const double* self_sum = nullptr;     ///< per object, sum(self) (den-)
+  const float* const* self = nullptr;       ///< per object, contiguous n^3
+  const float* const* other = nullptr;      ///< per object, contiguous n^3 or null (= 0)
+  const float* const* free = nullptr;       ///< per object, contiguous n^3 or null (= 0)
+  const double* self_sum = nullptr;         ///< per object, sum(self) (den-)
 };
 
 /// The collision loss of one scene on a CUDA device (or emulated on the host), evaluated at many
