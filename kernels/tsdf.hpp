@@ -208,6 +208,31 @@ struct TsdfBlockRef {
   int b[3];
 };
 
+/// The colour and label part of integrating (sign > 0) or de-integrating (sign < 0) voxel
+/// `local` of block `blk`, observed at pixel (u, v), whose weight was `w_before` before its tsdf
+/// was fused (tsdf_update_voxel; the CPU's vector integration calls it per observed voxel).
+template <typename DepthT>
+PK_HD void tsdf_fuse_extras(const TsdfFrameParams& p, const TsdfFrameData<DepthT>& f,
+                            const TsdfBlockRef& blk, int local, int sign, float w_before, int u,
+                            int v) {
+  if (blk.color != nullptr && f.color != nullptr) {
+    const std::uint8_t* c = f.color + v * f.color_stride_row + u * f.color_stride_col;
+    const float r = c[0], g = c[f.color_stride_ch], b = c[2 * f.color_stride_ch];
+    if (sign > 0)
+      tsdf_fuse_color(blk.color[local], w_before, r, g, b);
+    else
+      tsdf_unfuse_color(blk.color[local], w_before, r, g, b);
+  }
+  if (blk.label != nullptr && f.labels != nullptr) {
+    const std::uint16_t l = f.labels[static_cast<std::int64_t>(v) * f.labels_stride + u];
+    const std::uint16_t cap = static_cast<std::uint16_t>(fminf(p.max_weight, 65535.0f));
+    if (sign > 0)
+      tsdf_fuse_label(blk.label[local], l, cap);
+    else
+      tsdf_unfuse_label(blk.label[local], l, cap);
+  }
+}
+
 /// Integrates (sign > 0) or de-integrates (sign < 0) voxel `local` (0..511, x slowest, z fastest)
 /// of block `blk`.
 template <typename DepthT>
@@ -227,22 +252,7 @@ PK_HD void tsdf_update_voxel(const TsdfFrameParams& p, const TsdfFrameData<Depth
     if (!(w_before > 0.0f)) return;
     tsdf_unfuse(vox, t);
   }
-  if (blk.color != nullptr && f.color != nullptr) {
-    const std::uint8_t* c = f.color + v * f.color_stride_row + u * f.color_stride_col;
-    const float r = c[0], g = c[f.color_stride_ch], b = c[2 * f.color_stride_ch];
-    if (sign > 0)
-      tsdf_fuse_color(blk.color[local], w_before, r, g, b);
-    else
-      tsdf_unfuse_color(blk.color[local], w_before, r, g, b);
-  }
-  if (blk.label != nullptr && f.labels != nullptr) {
-    const std::uint16_t l = f.labels[static_cast<std::int64_t>(v) * f.labels_stride + u];
-    const std::uint16_t cap = static_cast<std::uint16_t>(fminf(p.max_weight, 65535.0f));
-    if (sign > 0)
-      tsdf_fuse_label(blk.label[local], l, cap);
-    else
-      tsdf_unfuse_label(blk.label[local], l, cap);
-  }
+  tsdf_fuse_extras(p, f, blk, local, sign, w_before, u, v);
 }
 
 // ---- reading the volume: trilinear samples, ray casting ------------------------------------

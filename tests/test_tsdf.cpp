@@ -1,6 +1,7 @@
 // TsdfVolume: analytic scenes (plane, sphere), the scalar reference, dense == sparse,
 // de-integration, clearing, meshing, ray casting, save/load, crash safety, bad input.
 #include <gtest/gtest.h>
+#include <hwy/targets.h>
 #include <signal.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -12,6 +13,7 @@
 #include <map>
 #include <random>
 
+#include "backends/cpu/cpu_info.hpp"
 #include "pilekit/pilekit.hpp"
 #include "reference/tsdf_reference.hpp"
 #include "support/data.hpp"
@@ -172,6 +174,104 @@ TEST(Tsdf, MatchesScalarReference) {
   EXPECT_GT(both, 20000);
   // float32 vs double may pick a neighbouring pixel where a voxel projects onto a pixel border
   EXPECT_LE(off, both / 1000) << off << " of " << both;
+}
+
+// every voxel of a dense 54^3 volume with weight > 0: index -> value
+std::map<std::tuple<int, int, int>, TsdfVoxelValue> box_voxels(const TsdfVolume& vol) {
+  std::map<std::tuple<int, int, int>, TsdfVoxelValue> m;
+  TsdfVoxelValue v;
+  for (int x = 0; x < 54; ++x)
+    for (int y = 0; y < 54; ++y)
+      for (int z = 0; z < 54; ++z)
+        if (vol.voxel(Eigen::Vector3i(x, y, z), &v) && v.weight > 0) m[{x, y, z}] = v;
+  return m;
+}
+
+TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
+  // The CPU backend integrates a block with SIMD lanes = voxels; Highway's scalar target runs the
+  // per-voxel kernels::tsdf_update_voxel. Every voxel (tsdf, weight, colour, label) must be
+  // bit-identical on every compiled target, for both sdf modes and both depth types, with the
+  // weight cap hit, then after a de-integration (the scalar path) of one frame.
+  // (dense storage, so that every voxel can be compared quickly; the integration loop is the
+  // same for both storages)
+  for (SdfMode mode : {SdfMode::kAlongRay, SdfMode::kAlongZ}) {
+    const bool u16 = mode == SdfMode::kAlongRay;
+    {
+      TsdfConfig c = small_config(TsdfStorage::kDense);
+      c.voxel_size = 0.015;
+      c.dims = {54, 54, 54};
+      c.sdf_mode = mode;
+      c.max_weight = 3;
+      c.with_color = true;
+      c.with_labels = true;
+      c.num_labels = 4;
+      const Eigen::Vector3d centre(0, 0, 0.6);
+      std::vector<std::vector<float>> depth;
+      std::vector<std::vector<std::uint16_t>> mm, labels;
+      std::vector<std::vector<std::uint8_t>> rgb;
+      const std::vector<Transform> views = ring_views(centre, 5, 0.5);
+      for (std::size_t k = 0; k < views.size(); ++k) {
+        depth.push_back(render_sphere(views[k], centre, 0.15, 0.85));
+        std::vector<std::uint16_t> m(depth.back().size()), l(m.size());
+        std::vector<std::uint8_t> col(3 * m.size());
+        for (std::size_t i = 0; i < m.size(); ++i) {
+          m[i] = static_cast<std::uint16_t>(std::lround(depth.back()[i] * 1000.0));
+          l[i] = static_cast<std::uint16_t>((i / 37 + k) % 4);
+          for (int ch = 0; ch < 3; ++ch) col[3 * i + ch] = static_cast<std::uint8_t>((i * (ch + 3) + k) % 251);
+        }
+        mm.push_back(m);
+        labels.push_back(l);
+        rgb.push_back(col);
+      }
+      auto frame = [&](std::size_t k) {
+        TsdfFrame f = frame_of(depth[k], views[k]);
+        if (u16)
+          f.depth = DepthImage(image_view<const std::uint16_t>(mm[k].data(), kRows, kCols), 0.001);
+        f.color = TensorView<const std::uint8_t, 3>(rgb[k].data(), {kRows, kCols, 3},
+                                                 {kCols * 3, 3, 1});
+        f.labels = image_view<const std::uint16_t>(labels[k].data(), kRows, kCols);
+        return f;
+      };
+      auto run = [&](std::int64_t target) {
+        hwy::SetSupportedTargetsForTest(target);
+        TsdfVolume vol(c);
+        for (std::size_t k = 0; k < views.size(); ++k) vol.integrate(frame(k));
+        const auto before = box_voxels(vol);
+        vol.deintegrate(frame(1));
+        hwy::SetSupportedTargetsForTest(0);
+        return std::make_pair(before, box_voxels(vol));
+      };
+      const auto want = run(HWY_SCALAR);
+      ASSERT_GT(want.first.size(), 5000u);
+      int ran = 0;
+      for (std::int64_t t :
+           {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}}) {
+        if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & t)) continue;
+        ++ran;
+        const auto got = run(t);
+        for (int phase = 0; phase < 2; ++phase) {
+          const auto& a = phase ? want.second : want.first;
+          const auto& b = phase ? got.second : got.first;
+          ASSERT_EQ(a.size(), b.size()) << hwy::TargetName(t);
+          std::int64_t bad = 0;
+          for (const auto& kv : a) {
+            auto it = b.find(kv.first);
+            if (it == b.end()) {
+              ++bad;
+              continue;
+            }
+            const TsdfVoxelValue& x = kv.second;
+            const TsdfVoxelValue& y = it->second;
+            bad += std::memcmp(&x.tsdf, &y.tsdf, 4) != 0 || x.weight != y.weight || x.r != y.r ||
+                   x.g != y.g || x.b != y.b || x.label != y.label || x.confidence != y.confidence;
+          }
+          EXPECT_EQ(bad, 0) << hwy::TargetName(t) << " mode " << int(mode) << " u16 " << u16
+                            << " phase " << phase;
+        }
+      }
+      EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
+    }
+  }
 }
 
 TEST(Tsdf, DenseEqualsSparse) {

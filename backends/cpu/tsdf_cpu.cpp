@@ -153,6 +153,10 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
       static_cast<std::int64_t>(refs.size()),
       [&](std::int64_t i) {
         const TsdfBlockRef& r = refs[static_cast<std::size_t>(i)];
+        if (sign > 0) {
+          tsdf_integrate_block(p, fd, r);  // vectors over the block's voxels
+          return;
+        }
         for (int l = 0; l < kTsdfBlockVoxels; ++l) kernels::tsdf_update_voxel(p, fd, r, l, sign);
       },
       4);

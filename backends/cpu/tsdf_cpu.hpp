@@ -47,6 +47,13 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys);
 /// Integrates (sign 1) or de-integrates (sign -1) the frame into the allocated blocks of `keys`.
 void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,
                  const std::vector<std::uint64_t>& keys, int sign);
+/// Integrates (sign 1) a frame into one block with SIMD lanes = voxels (tsdf_integrate_cpu.cpp);
+/// bit-identical to kernels::tsdf_update_voxel over the block's voxels.
+void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
+                          const kernels::TsdfFrameData<std::uint16_t>& f,
+                          const kernels::TsdfBlockRef& blk);
+void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
+                          const kernels::TsdfFrameData<float>& f, const kernels::TsdfBlockRef& blk);
 /// Resets every voxel whose centre lies in [lo, hi].
 void tsdf_clear_box(TsdfStore& store, const kernels::TsdfGridParams& g, const float lo[3],
                     const float hi[3]);
