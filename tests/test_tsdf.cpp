@@ -243,11 +243,27 @@ TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
       };
       const auto want = run(HWY_SCALAR);
       ASSERT_GT(want.first.size(), 5000u);
+      // block-sparse: the set of blocks the frames' truncation bands mark (also vectors over
+      // pixels) and the mesh must not depend on the target either
+      auto sparse = [&](std::int64_t target) {
+        hwy::SetSupportedTargetsForTest(target);
+        TsdfConfig cs = c;
+        cs.storage = TsdfStorage::kBlockSparse;
+        TsdfVolume vol(cs);
+        for (std::size_t k = 0; k < views.size(); ++k) vol.integrate(frame(k));
+        hwy::SetSupportedTargetsForTest(0);
+        return std::make_pair(vol.memory_bytes(), vol.extract_mesh().vertices);
+      };
+      const auto want_sparse = sparse(HWY_SCALAR);
+      ASSERT_GT(want_sparse.second.size(), 1000u);
       int ran = 0;
       for (std::int64_t t :
            {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}}) {
         if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & t)) continue;
         ++ran;
+        const auto got_sparse = sparse(t);
+        EXPECT_EQ(got_sparse.first, want_sparse.first) << hwy::TargetName(t) << ": block count";
+        EXPECT_TRUE(got_sparse.second == want_sparse.second) << hwy::TargetName(t) << ": mesh";
         const auto got = run(t);
         for (int phase = 0; phase < 2; ++phase) {
           const auto& a = phase ? want.second : want.first;

@@ -91,22 +91,8 @@ std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels:
     std::vector<std::uint64_t>& out = parts[c];
     for (std::int64_t v = r0; v < r1; ++v) {
       const DepthT* row = depth.data + v * depth.strides[0];
-      for (std::int64_t u = 0; u < cols; ++u) {
-        const float d = kernels::tsdf_depth_value(row[u], p.depth_scale);
-        if (d == 0.0f || !(d >= p.min_depth && d <= p.max_depth)) continue;
-        kernels::tsdf_pixel_blocks(
-            p, static_cast<int>(u), static_cast<int>(v), d, [&](int bx, int by, int bz) {
-              if (store.dense && (bx < 0 || by < 0 || bz < 0 || bx >= store.nb[0] ||
-                                  by >= store.nb[1] || bz >= store.nb[2]))
-                return;
-              const std::uint64_t k = kernels::tsdf_block_key(bx, by, bz);
-              const std::size_t slot =
-                  static_cast<std::size_t>((k * 0x9E3779B97F4A7C15ull) >> 54) & (kCache - 1);
-              if (cache[slot] == k) return;
-              cache[slot] = k;
-              out.push_back(k);
-            });
-      }
+      tsdf_row_blocks(p, row, static_cast<int>(v), static_cast<int>(cols),
+                      store.dense ? store.nb : nullptr, cache, kCache - 1, out);
     }
   });
   std::size_t total = 0;

@@ -54,6 +54,15 @@ void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfBlockRef& blk);
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfFrameData<float>& f, const kernels::TsdfBlockRef& blk);
+/// Appends the blocks the truncation bands of image row v pass through (kernels::
+/// tsdf_pixel_blocks of every valid pixel, SIMD lanes = pixels); dense_nb: the dense box in
+/// blocks, or null. `cache` (cache_mask + 1 entries) skips keys seen recently; keys may repeat.
+void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
+                     const int* dense_nb, std::uint64_t* cache, int cache_mask,
+                     std::vector<std::uint64_t>& out);
+void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v, int cols,
+                     const int* dense_nb, std::uint64_t* cache, int cache_mask,
+                     std::vector<std::uint64_t>& out);
 /// Resets every voxel whose centre lies in [lo, hi].
 void tsdf_clear_box(TsdfStore& store, const kernels::TsdfGridParams& g, const float lo[3],
                     const float hi[3]);

@@ -14,6 +14,7 @@
 // clang-format on
 
 #include <cstdint>
+#include <vector>
 
 #include "backends/cpu/tsdf_cpu.hpp"
 #include "kernels/tsdf.hpp"
@@ -113,6 +114,112 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
 #endif
 }
 
+// The blocks the truncation bands of one image row pass through (kernels::tsdf_pixel_blocks for
+// every valid pixel), with SIMD lanes = pixels: the samples' block coordinates as vectors (the
+// same float operations in the same order), then per lane a skip when the previous pixel's
+// sample gave the same block, else the caller's direct-mapped cache and `out`.
+template <typename DepthT>
+void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int cols,
+                const int* dense_nb, std::uint64_t* cache, int cache_mask,
+                std::vector<std::uint64_t>& out) {
+  const auto emit = [&](int bx, int by, int bz) {
+    if (dense_nb && (bx < 0 || by < 0 || bz < 0 || bx >= dense_nb[0] || by >= dense_nb[1] ||
+                     bz >= dense_nb[2]))
+      return;
+    const std::uint64_t k = kernels::tsdf_block_key(bx, by, bz);
+    const std::size_t slot =
+        static_cast<std::size_t>((k * 0x9E3779B97F4A7C15ull) >> 54) & std::size_t(cache_mask);
+    if (cache[slot] == k) return;
+    cache[slot] = k;
+    out.push_back(k);
+  };
+#if HWY_TARGET == HWY_SCALAR
+  for (int u = 0; u < cols; ++u) {
+    const float d = kernels::tsdf_depth_value(row[u], p.depth_scale);
+    if (d == 0.0f || !(d >= p.min_depth && d <= p.max_depth)) continue;
+    kernels::tsdf_pixel_blocks(p, u, v, d, emit);
+  }
+#else
+  constexpr int kMax = 16;
+  const hn::CappedTag<float, kMax> df;
+  const hn::RebindToSigned<decltype(df)> di;
+  const int L = static_cast<int>(hn::Lanes(df));
+  alignas(64) float dep[kMax];
+  alignas(64) std::int32_t bk[3][kMax], act[kMax];
+  const float lim = static_cast<float>(kernels::kTsdfBlockLimit - 1);
+  const float step = 0.5f * p.voxel_size * kernels::kTsdfBlockSide;
+  const auto vstep = hn::Set(df, step);
+  const auto vlim = hn::Set(df, lim), nlim = hn::Set(df, -lim);
+  const auto ry = hn::Div(hn::Sub(hn::Set(df, static_cast<float>(v)), hn::Set(df, p.cy)),
+                          hn::Set(df, p.fy));
+  const auto cx = hn::Set(df, p.cx), fx = hn::Set(df, p.fx);
+  const auto trunc = hn::Set(df, p.truncation), zfloor = hn::Set(df, 1e-4f);
+  const auto one = hn::Set(df, 1.0f), zero = hn::Zero(df);
+  const auto dmin = hn::Set(df, p.min_depth), dmax = hn::Set(df, p.max_depth);
+  hn::Vec<decltype(df)> R[9], T[3], O[3];
+  for (int i = 0; i < 9; ++i) R[i] = hn::Set(df, p.r_wc[i]);
+  for (int i = 0; i < 3; ++i) T[i] = hn::Set(df, p.t_wc[i]), O[i] = hn::Set(df, p.origin[i]);
+  const auto inv_block = hn::Set(df, p.inv_block);
+  for (int u0 = 0; u0 < cols; u0 += L) {
+    for (int j = 0; j < L; ++j)
+      dep[j] = u0 + j < cols ? kernels::tsdf_depth_value(row[u0 + j], p.depth_scale) : 0.0f;
+    const auto d = hn::Load(df, dep);
+    const auto valid =
+        hn::And(hn::Ne(d, zero), hn::And(hn::Ge(d, dmin), hn::Le(d, dmax)));
+    if (hn::AllFalse(df, valid)) continue;
+    const auto rx = hn::Div(hn::Sub(hn::ConvertTo(df, hn::Iota(di, u0)), cx), fx);
+    const auto z0 = hn::Max(hn::Sub(d, trunc), zfloor), z1 = hn::Add(d, trunc);
+    // samples per pixel: ceil((z1 - z0) / step) + 1 (as float, exact for these small counts)
+    const auto nf = hn::IfThenElseZero(valid, hn::Add(hn::Ceil(hn::Div(hn::Sub(z1, z0), vstep)), one));
+    const int nmax = static_cast<int>(hn::GetLane(hn::MaxOfLanes(df, nf)));
+    int prev[3] = {0, 0, 0};
+    for (int k = 0; k < nmax; ++k) {
+      const auto fk = hn::Set(df, static_cast<float>(k));
+      const auto live = hn::Lt(fk, nf);
+      const auto last = hn::Eq(fk, hn::Sub(nf, one));
+      const auto z = hn::IfThenElse(last, z1, hn::Add(z0, hn::Mul(vstep, fk)));
+      const auto xc = hn::Mul(rx, z), yc = hn::Mul(ry, z);
+      hn::Vec<decltype(df)> b[3];
+      bool any = true;
+      auto ok = live;
+      for (int a = 0; a < 3; ++a) {
+        const auto w = hn::Add(
+            hn::Add(hn::Add(hn::Mul(R[3 * a], xc), hn::Mul(R[3 * a + 1], yc)), hn::Mul(R[3 * a + 2], z)),
+            T[a]);
+        b[a] = hn::Floor(hn::Mul(hn::Sub(w, O[a]), inv_block));
+        ok = hn::And(ok, hn::And(hn::Ge(b[a], nlim), hn::Lt(b[a], vlim)));
+      }
+      any = !hn::AllFalse(df, ok);
+      if (!any) continue;
+      for (int a = 0; a < 3; ++a) hn::Store(hn::ConvertTo(di, hn::IfThenElseZero(ok, b[a])), di, bk[a]);
+      hn::Store(hn::VecFromMask(di, hn::RebindMask(di, ok)), di, act);
+      bool have_prev = false;
+      for (int j = 0; j < L; ++j) {
+        if (!act[j]) continue;
+        if (have_prev && bk[0][j] == prev[0] && bk[1][j] == prev[1] && bk[2][j] == prev[2])
+          continue;  // the previous pixel's sample k: the same block, already emitted
+        prev[0] = bk[0][j];
+        prev[1] = bk[1][j];
+        prev[2] = bk[2][j];
+        have_prev = true;
+        emit(prev[0], prev[1], prev[2]);
+      }
+    }
+  }
+#endif
+}
+
+void RowBlocksU16(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
+                  const int* dense_nb, std::uint64_t* cache, int cache_mask,
+                  std::vector<std::uint64_t>& out) {
+  RowBlocksT(p, row, v, cols, dense_nb, cache, cache_mask, out);
+}
+void RowBlocksF32(const kernels::TsdfFrameParams& p, const float* row, int v, int cols,
+                  const int* dense_nb, std::uint64_t* cache, int cache_mask,
+                  std::vector<std::uint64_t>& out) {
+  RowBlocksT(p, row, v, cols, dense_nb, cache, cache_mask, out);
+}
+
 void IntegrateBlockU16(const kernels::TsdfFrameParams& p,
                        const kernels::TsdfFrameData<std::uint16_t>& f,
                        const kernels::TsdfBlockRef& blk) {
@@ -135,6 +242,19 @@ namespace cpu {
 
 HWY_EXPORT(IntegrateBlockU16);
 HWY_EXPORT(IntegrateBlockF32);
+HWY_EXPORT(RowBlocksU16);
+HWY_EXPORT(RowBlocksF32);
+
+void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
+                     const int* dense_nb, std::uint64_t* cache, int cache_mask,
+                     std::vector<std::uint64_t>& out) {
+  HWY_DYNAMIC_DISPATCH(RowBlocksU16)(p, row, v, cols, dense_nb, cache, cache_mask, out);
+}
+void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v, int cols,
+                     const int* dense_nb, std::uint64_t* cache, int cache_mask,
+                     std::vector<std::uint64_t>& out) {
+  HWY_DYNAMIC_DISPATCH(RowBlocksF32)(p, row, v, cols, dense_nb, cache, cache_mask, out);
+}
 
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfFrameData<std::uint16_t>& f,
