@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <type_traits>
 
 #include "backends/cpu/parallel_for.hpp"
 #include "kernels/marching_cubes.hpp"
@@ -135,12 +136,40 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
     if (id >= 0) refs.push_back(store.ref(id));
   }
   const kernels::TsdfFrameData<DepthT> fd = frame_data(f, depth);
+  // 16-bit depth integrates from metres converted once per frame (kernels::tsdf_depth_value, so
+  // the same values; the float path below reads them with one gather per vector of voxels)
+  kernels::TsdfFrameData<float> fm{};
+  std::vector<float> metres;
+  if (std::is_same<DepthT, std::uint16_t>::value && sign > 0) {
+    const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
+    metres.resize(static_cast<std::size_t>(rows * cols));
+    parallel_for(
+        rows,
+        [&](std::int64_t v) {
+          const DepthT* row = depth.data + v * depth.strides[0];
+          float* out = &metres[static_cast<std::size_t>(v * cols)];
+          for (std::int64_t u = 0; u < cols; ++u)
+            out[u] = kernels::tsdf_depth_value(row[u], p.depth_scale);
+        },
+        16);
+    fm.depth = metres.data();
+    fm.depth_stride = cols;
+    fm.color = fd.color;
+    fm.color_stride_row = fd.color_stride_row;
+    fm.color_stride_col = fd.color_stride_col;
+    fm.color_stride_ch = fd.color_stride_ch;
+    fm.labels = fd.labels;
+    fm.labels_stride = fd.labels_stride;
+  }
   parallel_for(
       static_cast<std::int64_t>(refs.size()),
       [&](std::int64_t i) {
         const TsdfBlockRef& r = refs[static_cast<std::size_t>(i)];
-        if (sign > 0) {
-          tsdf_integrate_block(p, fd, r);  // vectors over the block's voxels
+        if (sign > 0) {  // vectors over the block's voxels
+          if (fm.depth != nullptr)
+            tsdf_integrate_block(p, fm, r);
+          else
+            tsdf_integrate_block(p, fd, r);
           return;
         }
         for (int l = 0; l < kTsdfBlockVoxels; ++l) kernels::tsdf_update_voxel(p, fd, r, l, sign);

@@ -14,6 +14,7 @@
 // clang-format on
 
 #include <cstdint>
+#include <type_traits>
 #include <vector>
 
 #include "backends/cpu/tsdf_cpu.hpp"
@@ -58,6 +59,8 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
              dmax = hn::Set(d, p.max_depth);
   const auto ntrunc = hn::Set(d, -p.truncation), inv_trunc = hn::Set(d, p.inv_truncation);
   const auto wmax = hn::Set(d, p.max_weight);
+  // 32-bit gather indices v * stride + u must not overflow
+  const bool gather_ok = static_cast<std::int64_t>(p.rows) * f.depth_stride < (std::int64_t{1} << 31);
   for (int l0 = 0; l0 < kernels::kTsdfBlockVoxels; l0 += L) {
     const auto local = hn::Iota(di, l0);
     const hn::Vec<decltype(di)> li[3] = {hn::ShiftRight<6>(local),
@@ -80,15 +83,27 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
     valid = hn::And(valid, hn::And(hn::And(hn::Ge(uf, zero), hn::Ge(vf, zero)),
                                    hn::And(hn::Lt(uf, cols), hn::Lt(vf, rows))));
     if (hn::AllFalse(d, valid)) continue;
-    hn::Store(hn::ConvertTo(di, hn::IfThenElseZero(valid, uf)), di, uu);
-    hn::Store(hn::ConvertTo(di, hn::IfThenElseZero(valid, vf)), di, vv);
-    hn::Store(hn::VecFromMask(di, hn::RebindMask(di, valid)), di, ok);
-    for (int j = 0; j < L; ++j)
-      dep[j] = ok[j] ? kernels::tsdf_depth_value(
-                           f.depth[static_cast<std::int64_t>(vv[j]) * f.depth_stride + uu[j]],
-                           p.depth_scale)
-                     : 0.0f;
-    const auto dv = hn::Load(d, dep);
+    const auto ui = hn::ConvertTo(di, hn::IfThenElseZero(valid, uf));
+    const auto vi = hn::ConvertTo(di, hn::IfThenElseZero(valid, vf));
+    hn::Vec<decltype(d)> dv;
+    if (std::is_same<DepthT, float>::value && gather_ok) {
+      // float depth: one gather (the indices of the masked-off lanes are pixel 0)
+      const auto raw = hn::GatherIndex(
+          d, reinterpret_cast<const float*>(f.depth),
+          hn::Add(hn::Mul(vi, hn::Set(di, static_cast<std::int32_t>(f.depth_stride))), ui));
+      // kernels::tsdf_depth_value(float): (raw > 0 && raw < 3e38) ? raw : 0
+      dv = hn::IfThenElseZero(hn::And(hn::Gt(raw, zero), hn::Lt(raw, hn::Set(d, 3.0e38f))), raw);
+    } else {
+      hn::Store(ui, di, uu);
+      hn::Store(vi, di, vv);
+      hn::Store(hn::VecFromMask(di, hn::RebindMask(di, valid)), di, ok);
+      for (int j = 0; j < L; ++j)
+        dep[j] = ok[j] ? kernels::tsdf_depth_value(
+                             f.depth[static_cast<std::int64_t>(vv[j]) * f.depth_stride + uu[j]],
+                             p.depth_scale)
+                       : 0.0f;
+      dv = hn::Load(d, dep);
+    }
     valid = hn::And(valid, hn::And(hn::And(hn::Ge(dv, dmin), hn::Le(dv, dmax)), hn::Ne(dv, zero)));
     auto sdf = hn::Sub(dv, c[2]);
     if (p.along_ray)
@@ -105,6 +120,8 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
     const auto nw = hn::Min(hn::Add(ws, one), wmax);
     hn::StoreInterleaved2(hn::IfThenElse(valid, nt, ts), hn::IfThenElse(valid, nw, ws), d, pv);
     if (extras) {
+      hn::Store(ui, di, uu);
+      hn::Store(vi, di, vv);
       hn::Store(ws, d, wb);
       hn::Store(hn::VecFromMask(di, hn::RebindMask(di, valid)), di, ok);
       for (int j = 0; j < L; ++j)
