@@ -308,26 +308,51 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
     if (out_local) *out_local = l;
     return store.tsdf.block(static_cast<std::size_t>(nid)) + l;
   };
-  auto cube_index = [&](std::int64_t id, int lx, int ly, int lz) -> int {
-    int c = 0;
+  // Marching-cubes index of every cell of block `id` (0 where a corner is missing or unobserved,
+  // which the passes skip like an empty cell): the 9^3 corners (this block and its +x, +y, +z
+  // neighbours) are read once into a padded table of (observed, inside) bits.
+  auto block_cubes = [&](std::int64_t id, std::uint8_t* cubes) {
+    const TsdfVoxel* blk[8];
     for (int k = 0; k < 8; ++k) {
-      const TsdfVoxel* v =
-          corner(id, lx + (k & 1), ly + ((k >> 1) & 1), lz + ((k >> 2) & 1), nullptr, nullptr);
-      if (v == nullptr || !(v->weight > 0.0f)) return -1;
-      if (v->tsdf < 0.0f) c |= 1 << k;
+      const std::int64_t nid = k == 0 ? id : nbr[static_cast<std::size_t>(id * 8 + k)];
+      blk[k] = nid < 0 ? nullptr : store.tsdf.block(static_cast<std::size_t>(nid));
     }
-    return c;
+    std::uint8_t bits[9 * 9 * 9];  // bit 0: weight > 0, bit 1: tsdf < 0
+    for (int x = 0; x < 9; ++x)
+      for (int y = 0; y < 9; ++y)
+        for (int z = 0; z < 9; ++z) {
+          const TsdfVoxel* b = blk[(x >> 3) | ((y >> 3) << 1) | ((z >> 3) << 2)];
+          std::uint8_t v = 0;
+          if (b != nullptr) {
+            const TsdfVoxel& t = b[local_index(x & 7, y & 7, z & 7)];
+            v = static_cast<std::uint8_t>((t.weight > 0.0f ? 1 : 0) | (t.tsdf < 0.0f ? 2 : 0));
+          }
+          bits[(x * 9 + y) * 9 + z] = v;
+        }
+    for (int l = 0; l < kTsdfBlockVoxels; ++l) {
+      const int lx = l >> 6, ly = (l >> 3) & 7, lz = l & 7;
+      int c = 0, all = 1;
+      for (int k = 0; k < 8; ++k) {
+        const std::uint8_t v = bits[((lx + (k & 1)) * 9 + ly + ((k >> 1) & 1)) * 9 + lz + ((k >> 2) & 1)];
+        all &= v;
+        c |= ((v >> 1) & 1) << k;
+      }
+      cubes[l] = all ? static_cast<std::uint8_t>(c) : 0;
+    }
   };
+  std::vector<std::uint8_t> cubes(nvox);
 
   // pass 1: triangles per block, mark the cell edges that carry a vertex (owner = lower corner)
   parallel_for(
       nblocks,
       [&](std::int64_t id) {
         std::int64_t tris = 0;
+        std::uint8_t* cb = cubes.data() + static_cast<std::size_t>(id) * kTsdfBlockVoxels;
+        block_cubes(id, cb);
         for (int l = 0; l < kTsdfBlockVoxels; ++l) {
           const int lx = l >> 6, ly = (l >> 3) & 7, lz = l & 7;
-          const int c = cube_index(id, lx, ly, lz);
-          if (c <= 0 || c == 255) continue;
+          const int c = cb[l];
+          if (c == 0 || c == 255) continue;
           for (int j = 0; table.tri[c][j] >= 0; ++j) {
             const int e = table.tri[c][j];
             const int a = kernels::mc_edge_corner(e, 0);
@@ -418,10 +443,11 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
       nblocks,
       [&](std::int64_t id) {
         std::int64_t t = tstart[static_cast<std::size_t>(id)] * 3;
+        const std::uint8_t* cb = cubes.data() + static_cast<std::size_t>(id) * kTsdfBlockVoxels;
         for (int l = 0; l < kTsdfBlockVoxels; ++l) {
           const int lx = l >> 6, ly = (l >> 3) & 7, lz = l & 7;
-          const int c = cube_index(id, lx, ly, lz);
-          if (c <= 0 || c == 255) continue;
+          const int c = cb[l];
+          if (c == 0 || c == 255) continue;
           for (int j = 0; table.tri[c][j] >= 0; ++j) {
             const int e = table.tri[c][j];
             const int a = kernels::mc_edge_corner(e, 0), axis = e >> 2;
