@@ -207,6 +207,13 @@ const kernels::McTable& mc_table() {
 
 int local_index(int lx, int ly, int lz) { return (lx << 6) | (ly << 3) | lz; }
 
+// Set bits of a byte (inline: without -mpopcnt, __builtin_popcount is a libgcc call).
+inline int pop8(std::uint8_t v) {
+  v = static_cast<std::uint8_t>(v - ((v >> 1) & 0x55));
+  v = static_cast<std::uint8_t>((v & 0x33) + ((v >> 2) & 0x33));
+  return (v + (v >> 4)) & 0x0f;
+}
+
 }  // namespace
 
 std::vector<std::uint64_t> tsdf_touched_blocks(const TsdfStore& store,
@@ -317,28 +324,41 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
       const std::int64_t nid = k == 0 ? id : nbr[static_cast<std::size_t>(id * 8 + k)];
       blk[k] = nid < 0 ? nullptr : store.tsdf.block(static_cast<std::size_t>(nid));
     }
-    std::uint8_t bits[9 * 9 * 9];  // bit 0: weight > 0, bit 1: tsdf < 0
+    // per corner column (x, y), 9 bits along z: observed (weight > 0) and inside (tsdf < 0)
+    std::uint16_t obs[9][9], neg[9][9];
     for (int x = 0; x < 9; ++x)
-      for (int y = 0; y < 9; ++y)
+      for (int y = 0; y < 9; ++y) {
+        std::uint16_t o = 0, n = 0;
         for (int z = 0; z < 9; ++z) {
           const TsdfVoxel* b = blk[(x >> 3) | ((y >> 3) << 1) | ((z >> 3) << 2)];
-          std::uint8_t v = 0;
-          if (b != nullptr) {
-            const TsdfVoxel& t = b[local_index(x & 7, y & 7, z & 7)];
-            v = static_cast<std::uint8_t>((t.weight > 0.0f ? 1 : 0) | (t.tsdf < 0.0f ? 2 : 0));
-          }
-          bits[(x * 9 + y) * 9 + z] = v;
+          if (b == nullptr) continue;
+          const TsdfVoxel& t = b[local_index(x & 7, y & 7, z & 7)];
+          o = static_cast<std::uint16_t>(o | ((t.weight > 0.0f ? 1u : 0u) << z));
+          n = static_cast<std::uint16_t>(n | ((t.tsdf < 0.0f ? 1u : 0u) << z));
         }
-    for (int l = 0; l < kTsdfBlockVoxels; ++l) {
-      const int lx = l >> 6, ly = (l >> 3) & 7, lz = l & 7;
-      int c = 0, all = 1;
-      for (int k = 0; k < 8; ++k) {
-        const std::uint8_t v = bits[((lx + (k & 1)) * 9 + ly + ((k >> 1) & 1)) * 9 + lz + ((k >> 2) & 1)];
-        all &= v;
-        c |= ((v >> 1) & 1) << k;
+        obs[x][y] = o;
+        neg[x][y] = n;
       }
-      cubes[l] = all ? static_cast<std::uint8_t>(c) : 0;
-    }
+    std::fill(cubes, cubes + kTsdfBlockVoxels, std::uint8_t{0});
+    for (int lx = 0; lx < 8; ++lx)
+      for (int ly = 0; ly < 8; ++ly) {
+        // the cell at z has corners z and z + 1 of the four columns (lx + dx, ly + dy)
+        const unsigned o = obs[lx][ly] & obs[lx + 1][ly] & obs[lx][ly + 1] & obs[lx + 1][ly + 1];
+        const unsigned n0 = neg[lx][ly], n1 = neg[lx + 1][ly], n2 = neg[lx][ly + 1],
+                       n3 = neg[lx + 1][ly + 1];
+        const unsigned all = n0 & n1 & n2 & n3, any = n0 | n1 | n2 | n3;
+        // cells with every corner observed and a sign change (index not 0 or 255)
+        unsigned live = (o & (o >> 1)) & (any | (any >> 1)) & ~(all & (all >> 1)) & 0xffu;
+        while (live) {
+          const int z = __builtin_ctz(live);
+          live &= live - 1;
+          const unsigned c = ((n0 >> z) & 1) | (((n1 >> z) & 1) << 1) | (((n2 >> z) & 1) << 2) |
+                             (((n3 >> z) & 1) << 3) | (((n0 >> (z + 1)) & 1) << 4) |
+                             (((n1 >> (z + 1)) & 1) << 5) | (((n2 >> (z + 1)) & 1) << 6) |
+                             (((n3 >> (z + 1)) & 1) << 7);
+          cubes[local_index(lx, ly, z)] = static_cast<std::uint8_t>(c);
+        }
+      }
   };
   std::vector<std::uint8_t> cubes(nvox);
 
@@ -372,7 +392,7 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
       [&](std::int64_t id) {
         std::int64_t n = 0;
         const std::uint8_t* u = used.data() + static_cast<std::size_t>(id) * kTsdfBlockVoxels;
-        for (int l = 0; l < kTsdfBlockVoxels; ++l) n += __builtin_popcount(u[l]);
+        for (int l = 0; l < kTsdfBlockVoxels; ++l) n += pop8(u[l]);
         vert_count[static_cast<std::size_t>(id)] = n;
       },
       16);
@@ -456,7 +476,7 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
             corner(id, lx + (a & 1), ly + ((a >> 1) & 1), lz + ((a >> 2) & 1), &oid, &ol);
             const std::size_t o = static_cast<std::size_t>(oid) * kTsdfBlockVoxels + ol;
             mesh.triangles[static_cast<std::size_t>(t++)] =
-                vbase[o] + __builtin_popcount(used[o] & ((1u << axis) - 1));
+                vbase[o] + pop8(static_cast<std::uint8_t>(used[o] & ((1u << axis) - 1)));
           }
         }
       },
