@@ -315,26 +315,36 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
     if (out_local) *out_local = l;
     return store.tsdf.block(static_cast<std::size_t>(nid)) + l;
   };
+  // corner tests of every block, per column along z (one bit per voxel)
+  std::vector<std::uint8_t> col_obs(static_cast<std::size_t>(nblocks) * 64),
+      col_neg(static_cast<std::size_t>(nblocks) * 64);
+  parallel_for(
+      nblocks,
+      [&](std::int64_t id) {
+        tsdf_column_masks(store.tsdf.block(static_cast<std::size_t>(id)),
+                          &col_obs[static_cast<std::size_t>(id) * 64],
+                          &col_neg[static_cast<std::size_t>(id) * 64]);
+      },
+      16);
   // Marching-cubes index of every cell of block `id` (0 where a corner is missing or unobserved,
-  // which the passes skip like an empty cell): the 9^3 corners (this block and its +x, +y, +z
-  // neighbours) are read once into a padded table of (observed, inside) bits.
+  // and for cells without a sign change, which the passes skip): the 9 x 9 corner columns of
+  // 9 bits (this block and its +x, +y, +z neighbours) from the column masks.
   auto block_cubes = [&](std::int64_t id, std::uint8_t* cubes) {
-    const TsdfVoxel* blk[8];
-    for (int k = 0; k < 8; ++k) {
-      const std::int64_t nid = k == 0 ? id : nbr[static_cast<std::size_t>(id * 8 + k)];
-      blk[k] = nid < 0 ? nullptr : store.tsdf.block(static_cast<std::size_t>(nid));
-    }
-    // per corner column (x, y), 9 bits along z: observed (weight > 0) and inside (tsdf < 0)
+    std::int64_t nid[8];
+    for (int k = 0; k < 8; ++k) nid[k] = k == 0 ? id : nbr[static_cast<std::size_t>(id * 8 + k)];
     std::uint16_t obs[9][9], neg[9][9];
     for (int x = 0; x < 9; ++x)
       for (int y = 0; y < 9; ++y) {
+        const int kxy = (x >> 3) | ((y >> 3) << 1);
+        const std::size_t c = static_cast<std::size_t>(((x & 7) << 3) | (y & 7));
         std::uint16_t o = 0, n = 0;
-        for (int z = 0; z < 9; ++z) {
-          const TsdfVoxel* b = blk[(x >> 3) | ((y >> 3) << 1) | ((z >> 3) << 2)];
-          if (b == nullptr) continue;
-          const TsdfVoxel& t = b[local_index(x & 7, y & 7, z & 7)];
-          o = static_cast<std::uint16_t>(o | ((t.weight > 0.0f ? 1u : 0u) << z));
-          n = static_cast<std::uint16_t>(n | ((t.tsdf < 0.0f ? 1u : 0u) << z));
+        if (nid[kxy] >= 0) {
+          o = col_obs[static_cast<std::size_t>(nid[kxy]) * 64 + c];
+          n = col_neg[static_cast<std::size_t>(nid[kxy]) * 64 + c];
+        }
+        if (nid[kxy | 4] >= 0) {  // z = 8: voxel 0 of the +z neighbour's column
+          o = static_cast<std::uint16_t>(o | ((col_obs[static_cast<std::size_t>(nid[kxy | 4]) * 64 + c] & 1u) << 8));
+          n = static_cast<std::uint16_t>(n | ((col_neg[static_cast<std::size_t>(nid[kxy | 4]) * 64 + c] & 1u) << 8));
         }
         obs[x][y] = o;
         neg[x][y] = n;

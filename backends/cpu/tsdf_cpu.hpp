@@ -63,6 +63,9 @@ void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
                      std::vector<std::uint64_t>& out);
+/// Marching cubes' corner tests of a block's 64 columns (x << 3 | y): bit z of obs[c] is
+/// weight > 0, of neg[c] tsdf < 0.
+void tsdf_column_masks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t* neg);
 /// Resets every voxel whose centre lies in [lo, hi].
 void tsdf_clear_box(TsdfStore& store, const kernels::TsdfGridParams& g, const float lo[3],
                     const float hi[3]);

@@ -237,6 +237,41 @@ void RowBlocksF32(const kernels::TsdfFrameParams& p, const float* row, int v, in
   RowBlocksT(p, row, v, cols, dense_nb, cache, cache_mask, out);
 }
 
+// Per column (x, y) of a block (64 columns, local index (x << 3 | y) * 8 + z): bit z of obs is
+// weight > 0, of neg tsdf < 0 (marching cubes' corner tests).
+void ColumnMasks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t* neg) {
+#if HWY_TARGET == HWY_SCALAR
+  for (int c = 0; c < 64; ++c) {
+    unsigned o = 0, n = 0;
+    for (int z = 0; z < 8; ++z) {
+      o |= (blk[c * 8 + z].weight > 0.0f ? 1u : 0u) << z;
+      n |= (blk[c * 8 + z].tsdf < 0.0f ? 1u : 0u) << z;
+    }
+    obs[c] = static_cast<std::uint8_t>(o);
+    neg[c] = static_cast<std::uint8_t>(n);
+  }
+#else
+  const hn::CappedTag<float, 8> d;
+  const int L = static_cast<int>(hn::Lanes(d));  // 8 or 4
+  const auto zero = hn::Zero(d);
+  const float* f = reinterpret_cast<const float*>(blk);
+  for (int c = 0; c < 64; ++c) {
+    unsigned o = 0, n = 0;
+    for (int z = 0; z < 8; z += L) {
+      hn::Vec<decltype(d)> t, w;
+      hn::LoadInterleaved2(d, f + 2 * (c * 8 + z), t, w);
+      std::uint8_t bo[8] = {0}, bn[8] = {0};
+      hn::StoreMaskBits(d, hn::Gt(w, zero), bo);
+      hn::StoreMaskBits(d, hn::Lt(t, zero), bn);
+      o |= static_cast<unsigned>(bo[0] & ((1u << L) - 1u)) << z;
+      n |= static_cast<unsigned>(bn[0] & ((1u << L) - 1u)) << z;
+    }
+    obs[c] = static_cast<std::uint8_t>(o);
+    neg[c] = static_cast<std::uint8_t>(n);
+  }
+#endif
+}
+
 void IntegrateBlockU16(const kernels::TsdfFrameParams& p,
                        const kernels::TsdfFrameData<std::uint16_t>& f,
                        const kernels::TsdfBlockRef& blk) {
@@ -260,8 +295,12 @@ namespace cpu {
 HWY_EXPORT(IntegrateBlockU16);
 HWY_EXPORT(IntegrateBlockF32);
 HWY_EXPORT(RowBlocksU16);
+HWY_EXPORT(ColumnMasks);
 HWY_EXPORT(RowBlocksF32);
 
+void tsdf_column_masks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t* neg) {
+  HWY_DYNAMIC_DISPATCH(ColumnMasks)(blk, obs, neg);
+}
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
                      std::vector<std::uint64_t>& out) {
