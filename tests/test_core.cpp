@@ -40,7 +40,7 @@ const OpCase kAllOps[] = {
     {Op::kTsdfIntegrate, true},       {Op::kTsdfExtractMesh, false},
     {Op::kTsdfRaycast, true},         {Op::kTsdfSaveLoad, false},
     {Op::kNetworkInference, false},   {Op::kReorientScorerRows, true},
-    {Op::kOccupancyUpdate, false},    {Op::kInstanceFusion, false},
+    {Op::kOccupancyUpdate, true},     {Op::kInstanceFusion, false},
     {Op::kSurroundingGrids, false},   {Op::kVoxelizePoints, true},
     {Op::kCollisionLoss, true},       {Op::kRefinePoses, true},
     {Op::kQNetworkScore, true},

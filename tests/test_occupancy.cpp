@@ -322,11 +322,16 @@ TEST(OccupancyBadInput, Config) {
       ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kResourceLimit, "memory_cap_bytes"));
   c.dense_dims = Eigen::Vector3i(0, 8, 8);
   EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "dense_dims"));
-  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(OccupancyMapConfig{}, Device::cuda(0)); },
-                          built_with_cuda() && Device::cuda(0).is_available()
-                              ? ErrorCode::kUnsupported
-                              : ErrorCode::kDeviceUnavailable,
-                          "cuda"));
+  // The default (block-sparse) map has no CUDA backend: refused whether or not a GPU is there.
+  EXPECT_TRUE(ThrowsError(
+      [&] { OccupancyMap m(OccupancyMapConfig{}, Device::cuda(0)); },
+      built_with_cuda() ? ErrorCode::kUnsupported : ErrorCode::kDeviceUnavailable, "cuda"));
+  c = OccupancyMapConfig{};
+  c.storage = OccupancyStorage::kDense;
+  c.dense_dims = Eigen::Vector3i(8, 8, 8);
+  if (!Device::cuda(0).is_available())
+    EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c, Device::cuda(0)); },
+                            ErrorCode::kDeviceUnavailable, "cuda"));
 }
 
 TEST(OccupancyBadInput, UpdatesLeaveTheMapUnchanged) {
@@ -556,11 +561,13 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
   EXPECT_GT(ref.L.size(), 2000u);
 }
 
-TEST(Occupancy, SupportsSaysCpuOnly) {
-  for (Op op : {Op::kOccupancyUpdate, Op::kInstanceFusion, Op::kSurroundingGrids}) {
+TEST(Occupancy, SupportsCpuAndDenseCuda) {
+  for (Op op : {Op::kOccupancyUpdate, Op::kInstanceFusion, Op::kSurroundingGrids})
     EXPECT_TRUE(supports(op, Device::cpu())) << to_string(op);
-    EXPECT_FALSE(supports(op, Device::cuda(0))) << to_string(op);
-  }
+  // Dense maps have a CUDA backend (tests/test_occupancy_cuda.cpp); instance maps do not.
+  EXPECT_EQ(supports(Op::kOccupancyUpdate, Device::cuda(0)), built_with_cuda());
+  EXPECT_FALSE(supports(Op::kInstanceFusion, Device::cuda(0)));
+  EXPECT_FALSE(supports(Op::kSurroundingGrids, Device::cuda(0)));
   EXPECT_STREQ(to_string(Op::kOccupancyUpdate), "occupancy_update");
   EXPECT_STREQ(to_string(Op::kInstanceFusion), "instance_fusion");
   EXPECT_STREQ(to_string(Op::kSurroundingGrids), "surrounding_grids");

@@ -98,13 +98,15 @@ bool supports(Op op, Device device) noexcept {
     case Op::kRefinePoses:    // every iteration's loss and gradient on the GPU, Adam on the host
       return true;
     case Op::kNetworkInference:  // layers and encoder: CPU only (see docs/network.md)
-    case Op::kOccupancyUpdate:  // maps live in host memory (CPU backend only, see occupancy.hpp)
     case Op::kInstanceFusion:
     case Op::kSurroundingGrids:
       return false;
     case Op::kHeightmapFillHoles:  // a host sparse solve; heightmap_from_* round-trips through the
                                    // host
       return false;
+    case Op::kOccupancyUpdate:  // dense maps only: block-sparse on CUDA is refused with
+                                // kUnsupported at construction (occupancy_cuda.hpp)
+      return true;
     case Op::kTsdfIntegrate:  // dense volumes only: a block-sparse volume on CUDA is refused
     case Op::kTsdfRaycast:    // with kUnsupported at construction (no GPU hash map)
       return true;

@@ -4,8 +4,13 @@
 #include <cstdio>
 #include <limits>
 
+#include "api/src/occupancy_cuda_emulated.hpp"
 #include "api/src/occupancy_impl.hpp"
 #include "api/src/validate.hpp"
+
+#ifdef PILEKIT_HAS_CUDA
+#include "backends/cuda/occupancy_cuda.hpp"
+#endif
 
 #ifdef PILEKIT_WITH_OCTOMAP
 #include <octomap/OcTree.h>
@@ -17,6 +22,14 @@ using detail::fail;
 using detail::str;
 
 float occupancy_log_odds(double p) { return static_cast<float>(std::log(p / (1.0 - p))); }
+
+void OccupancyCudaDeleter::operator()(cuda::OccupancyCuda* p) const noexcept {
+#ifdef PILEKIT_HAS_CUDA
+  delete p;
+#else
+  (void)p;  // never created without CUDA
+#endif
+}
 
 namespace detail {
 
@@ -82,8 +95,44 @@ void OccupancyMap::Impl::init(const OccupancyMapConfig& c, Device d) {
   }
 }
 
+namespace {
+
+#ifdef PILEKIT_HAS_CUDA
+cuda::OccCudaGrid cuda_grid(const cpu::OccupancyStore& s) {
+  cuda::OccCudaGrid g;
+  for (int a = 0; a < 3; ++a) {
+    g.nb[a] = s.nb[a];
+    g.origin[a] = s.origin[a];
+  }
+  g.voxel = s.voxel;
+  g.inv_voxel = s.inv_voxel;
+  g.model = s.model;
+  return g;
+}
+
+OccupancyUpdateStats from_cuda(const cuda::OccCudaStats& c) {
+  OccupancyUpdateStats s;
+  s.rays = c.rays;
+  s.hit_voxels = c.hit_voxels;
+  s.miss_voxels = c.miss_voxels;
+  return s;
+}
+#endif
+
+void check_cuda_storage(const OccupancyMapConfig& config, Device device) {
+  // Before the availability check, so that the refusal does not depend on the machine.
+  if (device.is_cuda() && built_with_cuda() && config.storage != OccupancyStorage::kDense)
+    fail(ErrorCode::kUnsupported,
+         "config.storage: block-sparse occupancy maps have no CUDA backend; use "
+         "OccupancyStorage::kDense on device = " +
+             device.str());
+}
+
+}  // namespace
+
 OccupancyMap::OccupancyMap(const OccupancyMapConfig& config, Device device) {
   detail::check_occupancy_config(config);
+  check_cuda_storage(config, device);
   detail::check_device_usable(Op::kOccupancyUpdate, device, "device");
   if (config.storage == OccupancyStorage::kDense) {
     const std::uint64_t bytes = detail::dense_bytes(config.dense_dims);
@@ -94,9 +143,55 @@ OccupancyMap::OccupancyMap(const OccupancyMapConfig& config, Device device) {
     if (bytes / kOccBytesPerBlock * kernels::kOccBlockVoxels > (std::uint64_t{1} << 31))
       fail(ErrorCode::kResourceLimit, "config.dense_dims: more than 2^31 voxels");
   }
-  impl_ = std::make_unique<Impl>();
-  impl_->init(config, device);
+  auto impl = std::make_unique<Impl>();
+  impl->init(config, device);
+#ifdef PILEKIT_HAS_CUDA
+  if (device.is_cuda())
+    impl->gpu.reset(new cuda::OccupancyCuda(cuda_grid(impl->store), device.index()));
+#endif
+  impl_ = std::move(impl);
 }
+
+OccupancyMap::Impl::Impl(const Impl& o) : cfg(o.cfg), device(o.device) {
+  // Under the source's mirror lock: a concurrent const query of `o` may be refreshing its mirror.
+  const std::lock_guard<std::mutex> lock(o.mirror_mutex);
+  store = o.store;
+#ifdef PILEKIT_HAS_CUDA
+  if (o.gpu) gpu.reset(o.gpu->clone().release());
+#endif
+  mirror_stale.store(o.mirror_stale.load());
+}
+
+const cpu::OccupancyStore& OccupancyMap::Impl::host() const {
+#ifdef PILEKIT_HAS_CUDA
+  if (gpu && mirror_stale.load(std::memory_order_acquire)) {
+    const std::lock_guard<std::mutex> lock(mirror_mutex);
+    if (mirror_stale.load(std::memory_order_relaxed)) {
+      gpu->download(store.log_odds.data());
+      mirror_stale.store(false, std::memory_order_release);
+    }
+  }
+#endif
+  return store;
+}
+
+namespace detail {
+
+OccupancyMap occupancy_map_cuda_emulated(const OccupancyMapConfig& config, bool reverse) {
+#ifndef PILEKIT_HAS_CUDA
+  (void)config;
+  (void)reverse;
+  fail(ErrorCode::kUnsupported, "occupancy_map_cuda_emulated: pilekit was built without CUDA");
+#else
+  check_cuda_storage(config, Device::cuda(0));
+  OccupancyMap m(config);
+  m.impl().gpu.reset(
+      new cuda::OccupancyCuda(cuda_grid(m.impl().store), 0, /*emulate=*/true, reverse));
+  return m;
+#endif
+}
+
+}  // namespace detail
 
 OccupancyMap::~OccupancyMap() = default;
 OccupancyMap::OccupancyMap(OccupancyMap&&) noexcept = default;
@@ -118,6 +213,13 @@ void check_update_options(const OccupancyUpdateOptions& o, const char* name) {
          n + ".pixel_stride = " + str(o.pixel_stride) + " (must be >= 1)");
   if (!std::isfinite(o.projective_band))
     fail(ErrorCode::kInvalidArgument, n + ".projective_band must be finite");
+}
+
+void check_cuda_options(const OccupancyUpdateOptions& o) {
+  if (o.early_exit)
+    fail(ErrorCode::kUnsupported,
+         "options.early_exit (approximate carving) has no CUDA backend; CUDA maps carve exactly "
+         "(set options.early_exit = false)");
 }
 
 void check_depth_image(const DepthImage& depth, Device device, const std::string& name) {
@@ -159,6 +261,18 @@ OccupancyUpdateStats OccupancyMap::insert_points(PointsView<const float> points_
   if (options.mode == OccupancyUpdateMode::kProjective)
     fail(ErrorCode::kInvalidArgument,
          "options.mode = kProjective needs a depth image: use insert_depth");
+  if (impl_->gpu) {
+    detail::check_cuda_options(options);
+#ifdef PILEKIT_HAS_CUDA
+    const float org[3] = {static_cast<float>(sensor_origin_W[0]),
+                          static_cast<float>(sensor_origin_W[1]),
+                          static_cast<float>(sensor_origin_W[2])};
+    impl_->mirror_stale.store(true);
+    return from_cuda(impl_->gpu->insert_points(
+        points_W.data, points_W.shape[0], points_W.strides[0], points_W.strides[1], org,
+        static_cast<float>(options.max_range), options.discretize));
+#endif
+  }
   if (points_W.strides[1] == 1)
     return impl_->insert_points(points_W.data, points_W.shape[0], points_W.strides[0],
                                 sensor_origin_W, options);
@@ -173,6 +287,38 @@ OccupancyUpdateStats OccupancyMap::Impl::insert_depth(const DepthImage& depth,
                                                       const CameraIntrinsics& K,
                                                       const Transform& T_W_C,
                                                       const OccupancyUpdateOptions& o) {
+#ifdef PILEKIT_HAS_CUDA
+  if (gpu) {
+    float r[9], t[3];
+    for (int a = 0; a < 3; ++a) {
+      for (int b = 0; b < 3; ++b) r[3 * a + b] = static_cast<float>(T_W_C.linear()(a, b));
+      t[a] = static_cast<float>(T_W_C.translation()(a));
+    }
+    const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
+                cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
+    cuda::OccCudaDepth d;
+    d.rows = depth.rows();
+    d.cols = depth.cols();
+    if (!depth.u16.empty()) {
+      d.u16 = depth.u16.data;
+      d.s0 = depth.u16.strides[0];
+      d.s1 = depth.u16.strides[1];
+      d.scale = static_cast<float>(depth.depth_scale);
+    } else {
+      d.f32 = depth.f32.data;
+      d.s0 = depth.f32.strides[0];
+      d.s1 = depth.f32.strides[1];
+    }
+    mirror_stale.store(true);
+    if (o.mode == OccupancyUpdateMode::kRayCarving)
+      return from_cuda(gpu->insert_depth(d, fx, fy, cx, cy, r, t, o.pixel_stride,
+                                         static_cast<float>(o.max_range), o.discretize));
+    const float band =
+        o.projective_band > 0 ? static_cast<float>(o.projective_band) : 0.8660254f * store.voxel;
+    return from_cuda(
+        gpu->projective(d, fx, fy, cx, cy, r, t, band, static_cast<float>(o.max_range)));
+  }
+#endif
   if (o.mode == OccupancyUpdateMode::kRayCarving) {
     const std::vector<float> pts = cpu::depth_to_points(depth, K, T_W_C, o.pixel_stride);
     return insert_points(pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3,
@@ -200,6 +346,8 @@ OccupancyUpdateStats OccupancyMap::insert_depth(const DepthImage& depth,
   detail::check_intrinsics(intrinsics, "intrinsics");
   detail::check_rigid(T_W_C, "T_W_C");
   detail::check_update_options(options, "options");
+  if (impl_->gpu && options.mode == OccupancyUpdateMode::kRayCarving)
+    detail::check_cuda_options(options);
   return impl_->insert_depth(depth, intrinsics, T_W_C, options);
 }
 
@@ -227,8 +375,9 @@ float OccupancyMap::Impl::log_odds_at(const Eigen::Vector3i& key) const {
     if (key[a] <= -kernels::kOccMaxKey || key[a] >= kernels::kOccMaxKey)
       return std::numeric_limits<float>::quiet_NaN();
   const int k[3] = {key[0], key[1], key[2]};
-  const std::int64_t v = store.voxel_index(k);
-  return v < 0 ? std::numeric_limits<float>::quiet_NaN() : store.log_odds[v];
+  const cpu::OccupancyStore& s = host();
+  const std::int64_t v = s.voxel_index(k);
+  return v < 0 ? std::numeric_limits<float>::quiet_NaN() : s.log_odds[v];
 }
 
 float OccupancyMap::log_odds_at(const Eigen::Vector3i& key) const {
@@ -245,7 +394,7 @@ VoxelState OccupancyMap::state_at(const Eigen::Vector3i& key) const {
 }
 
 std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
-  const cpu::OccupancyStore& s = impl_->store;
+  const cpu::OccupancyStore& s = impl_->host();
   std::vector<OccupancyVoxel> out;
   const std::int64_t nb = s.block_count();
   for (std::int64_t b = 0; b < nb; ++b) {
@@ -267,7 +416,7 @@ std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
 
 std::int64_t OccupancyMap::count(VoxelState st) const {
   std::int64_t n = 0;
-  for (float l : impl_->store.log_odds) n += impl_->state_of(l) == st;
+  for (float l : impl_->host().log_odds) n += impl_->state_of(l) == st;
   return n;
 }
 
@@ -279,7 +428,15 @@ std::uint64_t OccupancyMap::memory_bytes() const {
 }
 
 std::int64_t OccupancyMap::block_count() const { return impl_->store.block_count(); }
-void OccupancyMap::clear() { impl_->store.clear(); }
+void OccupancyMap::clear() {
+#ifdef PILEKIT_HAS_CUDA
+  if (impl_->gpu) {
+    impl_->gpu->clear();
+    impl_->mirror_stale.store(false);
+  }
+#endif
+  impl_->store.clear();
+}
 const OccupancyMapConfig& OccupancyMap::config() const { return impl_->cfg; }
 Device OccupancyMap::device() const { return impl_->device; }
 float OccupancyMap::log_odds_hit() const { return impl_->store.model.hit; }

@@ -2,13 +2,25 @@
 // OccupancyMap's private state, shared by api/src/occupancy.cpp and api/src/instance_map.cpp.
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <memory>
+#include <mutex>
 #include <tuple>
 
 #include "backends/cpu/occupancy_cpu.hpp"
 #include "pilekit/occupancy.hpp"
 
 namespace pilekit {
+
+namespace cuda {
+class OccupancyCuda;  // backends/cuda/occupancy_cuda.hpp (only in builds with CUDA)
+}
+/// Deletes a CUDA store (defined in occupancy.cpp, so that Impl's layout is the same with and
+/// without PILEKIT_HAS_CUDA).
+struct OccupancyCudaDeleter {
+  void operator()(cuda::OccupancyCuda* p) const noexcept;
+};
 
 // Bytes per 8^3 block: float log-odds and 2 scratch bits per voxel (4.25 bytes per voxel).
 constexpr std::uint64_t kOccBytesPerBlock = kernels::kOccBlockVoxels * sizeof(float) + 128;
@@ -17,9 +29,24 @@ constexpr std::uint64_t kOccTableBytesPerBlock = 48;  // hash slots (2x), key, c
 struct OccupancyMap::Impl {
   OccupancyMapConfig cfg;
   Device device;
-  cpu::OccupancyStore store;
+  // CPU maps: the storage. CUDA maps (dense only): the voxels live in `gpu` and `store` is a host
+  // mirror of the same geometry, refreshed by host() on the first query after an update.
+  // Why a lazy mirror: updates then cost no transfer at all (a stream of scans stays on the GPU),
+  // and the first query after them pays one download of the log-odds (4 bytes per voxel, e.g.
+  // 64 MB for a 256^3 box); queries read host memory, so the const queries (log_odds_at,
+  // observed_voxels, count, export) keep the CPU code and stay safe to run concurrently.
+  mutable cpu::OccupancyStore store;
+  std::unique_ptr<cuda::OccupancyCuda, OccupancyCudaDeleter> gpu;
+  mutable std::mutex mirror_mutex;
+  mutable std::atomic<bool> mirror_stale{false};
+
+  Impl() = default;
+  Impl(const Impl& o);  // deep copy (device to device for a CUDA map)
+  Impl& operator=(const Impl&) = delete;
 
   void init(const OccupancyMapConfig& c, Device d);
+  /// The voxels in host memory (a CUDA map's mirror is downloaded first when stale).
+  const cpu::OccupancyStore& host() const;
   VoxelState state_of(float l) const {
     if (std::isnan(l)) return VoxelState::kUnknown;
     return l > store.occupied_log_odds ? VoxelState::kOccupied : VoxelState::kFree;
@@ -35,6 +62,8 @@ struct OccupancyMap::Impl {
 namespace detail {
 void check_occupancy_config(const OccupancyMapConfig& c);
 void check_update_options(const OccupancyUpdateOptions& o, const char* name);
+/// Options a CUDA map refuses (kUnsupported): early_exit.
+void check_cuda_options(const OccupancyUpdateOptions& o);
 void check_depth_image(const DepthImage& depth, Device device, const std::string& name);
 }  // namespace detail
 

@@ -115,13 +115,21 @@ struct OccupancyVoxel {
   float log_odds;
 };
 
-/// A log-odds occupancy map on one device (the CPU backend today; see supports()).
+/// A log-odds occupancy map on one device (see supports()).
+/// CUDA (Device::cuda(i)): dense storage only (block-sparse is refused with kUnsupported naming
+/// config.storage); inputs are views on that device; ray carving (exact, not early_exit: that is
+/// refused with kUnsupported) and the projective mode run on the GPU and give the CPU's values bit
+/// for bit. Queries read a host mirror that the first query after an update downloads (4 bytes
+/// per voxel, once); updates themselves transfer nothing. memory_bytes() counts the voxel storage,
+/// which a CUDA map holds on the device and once more as the host mirror; device workspace
+/// (about 25 bytes per ray plus 4 per claimed voxel, kept between updates) is extra.
 /// Not synchronised: one writer at a time; const queries may run concurrently with each other.
 class OccupancyMap {
  public:
   /// Validates `config` (voxel size, model probabilities, dense box within the memory cap) and
   /// allocates a dense box. Throws pilekit::Error (kInvalidArgument, kResourceLimit,
-  /// kUnsupported for a device without this operation).
+  /// kUnsupported for a device without this operation or block-sparse storage on CUDA,
+  /// kDeviceUnavailable, kOutOfMemory for device memory).
   explicit OccupancyMap(const OccupancyMapConfig& config, Device device = Device::cpu());
   ~OccupancyMap();
   OccupancyMap(OccupancyMap&&) noexcept;
