@@ -9,6 +9,11 @@
 //   Occupancy/insert_67k_2cm_discretize/* one ray per distinct end voxel (OctoMap's discretize)
 //   .../pilekit_cpu_early_exit            the approximate early-exit carving (see occupancy.hpp)
 //   Occupancy/projective_2cm/pilekit_cpu  the projective mode on the same frame (dense box)
+//   .../pilekit_cuda                      dense box on Device::cuda(0) (steady and projective;
+//                                         registered only with a CUDA device): inputs uploaded
+//                                         once outside the timed loop; each insert ends with a
+//                                         device sync and transfers only counters (the host
+//                                         mirror that queries read is not refreshed here)
 //   InstanceFusion/10_instances_1cm/*     InstanceMap::integrate of a frame with 10 masks (tracking
 //                                         + fusion) vs a single background occupancy update of
 //                                         the same pixels (impl single_occupancy_update)
@@ -145,6 +150,51 @@ void BM_insert_octomap(benchmark::State& st, bool steady, bool discretize) {
   st.counters["peak_rss_mb"] = peak_rss_mb();
 }
 #endif
+
+void BM_insert_cuda(benchmark::State& st) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  const Device gpu = Device::cuda(0);
+  const auto buf = DeviceBuffer<float>::from_host(k.points, gpu);
+  const PointsView<const float> pts(buf.data(), {static_cast<std::int64_t>(k.points.size() / 3), 3},
+                                    {3, 1}, gpu);
+  OccupancyMap m(dense_config(), gpu);
+  OccupancyUpdateStats s = m.insert_points(pts, k.origin, {});  // warm-up: context, workspace
+  for (auto _ : st) s = m.insert_points(pts, k.origin, {});
+  st.counters["map_mb"] = m.memory_bytes() / 1048576.0;
+  counters(st, s);
+}
+
+void BM_projective_cuda(benchmark::State& st) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  const Device gpu = Device::cuda(0);
+  const auto& f = k.frames[0];
+  const auto buf = DeviceBuffer<std::uint16_t>::from_host(f.depth, gpu);
+  const DepthImage depth(
+      ImageView<const std::uint16_t>(buf.data(), {f.rows, f.cols}, {f.cols, 1}, gpu));
+  OccupancyMap m(dense_config(), gpu);
+  OccupancyUpdateOptions o;
+  o.mode = OccupancyUpdateMode::kProjective;
+  OccupancyUpdateStats s = m.insert_depth(depth, k.K, f.T_W_C, o);  // warm-up
+  for (auto _ : st) s = m.insert_depth(depth, k.K, f.T_W_C, o);
+  counters(st, s);
+}
+
+const int kCudaRegistered = [] {
+  if (!Device::cuda(0).is_available()) {
+    std::fprintf(stderr,
+                 "pilekit_bench: no CUDA device, Occupancy pilekit_cuda benchmarks skipped\n");
+    return 0;
+  }
+  benchmark::RegisterBenchmark("Occupancy/insert_67k_2cm_steady/pilekit_cuda", BM_insert_cuda)
+      ->Unit(benchmark::kMillisecond)
+      ->UseRealTime();
+  benchmark::RegisterBenchmark("Occupancy/projective_2cm/pilekit_cuda", BM_projective_cuda)
+      ->Unit(benchmark::kMillisecond)
+      ->UseRealTime();
+  return 1;
+}();
 
 void BM_projective(benchmark::State& st) {
   const Kitchen& k = kitchen();
