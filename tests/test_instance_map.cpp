@@ -3,11 +3,13 @@
 // references; bad input (error code + map unchanged).
 
 #include <gtest/gtest.h>
+#include <hwy/targets.h>
 
 #include <cmath>
 #include <cstring>
 #include <set>
 
+#include "backends/cpu/cpu_info.hpp"
 #include "reference/occupancy_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
@@ -268,6 +270,76 @@ TEST(InstanceMap, GridsMatchScalarReference) {
     EXPECT_GT(on, 50) << k;
     EXPECT_LE(diff, on / 200 + 2) << "box " << k;  // box clipping may move a grazing ray
   }
+}
+
+TEST(InstanceMap, RenderMaskSimdWalkEqualsScalarWalkOnEveryTarget) {
+  // The mask render's SIMD walk (lanes = pixels: 16, 8, 4 wide) against its scalar walk (the
+  // HWY_SCALAR target's path), bit for bit, on: strides 1 to 3; grids at 1 cm and 4 mm (walks of
+  // up to ~60 voxels through the box of an instance's blocks); the default ray ends (1.1 x depth,
+  // 1 m for invalid pixels) and long ones (4 x depth, 3 m) that leave the box at its far side;
+  // a sixth of the pixels invalid; views from outside the pile and from cameras inside an
+  // instance's box (rays starting in the box, in every direction).
+  if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & HWY_SCALAR))
+    GTEST_SKIP() << "no HWY_SCALAR target compiled";
+  std::vector<std::int64_t> targets;
+  for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}})
+    if (hwy::SupportedTargets() & cpu::compiled_simd_targets() & t) targets.push_back(t);
+  if (targets.empty()) GTEST_SKIP() << "no x86 SIMD target compiled and supported";
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  struct Case {
+    int stride;
+    double voxel, factor, invalid;
+  };
+  std::int64_t pixels_on = 0, inside_on = 0, checked = 0;
+  for (const Case& cs : {Case{1, 0.01, 1.1, 1.0}, Case{2, 0.004, 1.1, 1.0}, Case{3, 0.01, 4.0, 3.0},
+                         Case{2, 0.004, 4.0, 3.0}}) {
+    InstanceMapConfig cfg = pile_config();
+    cfg.pixel_stride = cs.stride;
+    cfg.instance_voxel_size = cs.voxel;
+    cfg.render_depth_factor = cs.factor;
+    cfg.render_invalid_range = cs.invalid;
+    InstanceMap map(cfg);
+    for (int k = 0; k < 4; ++k) map.integrate(frame_of(render(boxes, eyes()[k]), n));
+    ASSERT_GE(map.instance_count(), n);
+    // Views: two of the arc, and one from inside each box (its centre, half-way up) towards a
+    // point beside the pile.
+    std::vector<LabelledView> views = {render(boxes, eyes()[5]), render(boxes, eyes()[6])};
+    const std::size_t outside_views = views.size();
+    for (const auto& b : boxes) {
+      LabelledView w = render(boxes, eyes()[1]);
+      w.T_W_C = testdata::look_at(Eigen::Vector3d(b.cx, b.cy, 0.5 * b.top),
+                                  Eigen::Vector3d(b.cx + 0.3, b.cy - 0.2, 0.02));
+      for (int i = 0; i < w.rows * w.cols; ++i) w.depth[i] = 0.02f + 0.005f * float(i % 61);
+      views.push_back(w);
+    }
+    for (std::size_t vi = 0; vi < views.size(); ++vi) {
+      LabelledView& w = views[vi];
+      for (int i = 0; i < w.rows * w.cols; i += 6) w.depth[i] = 0.0f;  // invalid pixels
+      const DepthImage depth(image_view(w.depth.data(), w.rows, w.cols));
+      for (int id = 0; id < map.instance_count(); ++id) {
+        hwy::SetSupportedTargetsForTest(HWY_SCALAR);
+        const std::vector<std::uint8_t> want = map.render_mask(id, depth, w.K, w.T_W_C);
+        for (std::int64_t t : targets) {
+          hwy::SetSupportedTargetsForTest(t);
+          const std::vector<std::uint8_t> got = map.render_mask(id, depth, w.K, w.T_W_C);
+          hwy::SetSupportedTargetsForTest(0);
+          ASSERT_EQ(got.size(), want.size());
+          std::int64_t diff = 0;
+          for (std::size_t i = 0; i < got.size(); ++i) diff += got[i] != want[i];
+          EXPECT_EQ(diff, 0) << hwy::TargetName(t) << " stride " << cs.stride << " voxel "
+                             << cs.voxel << " factor " << cs.factor << " view " << vi
+                             << " instance " << id;
+          ++checked;
+        }
+        hwy::SetSupportedTargetsForTest(0);
+        for (std::uint8_t m : want) (vi < outside_views ? pixels_on : inside_on) += m;
+      }
+    }
+  }
+  EXPECT_GT(checked, 0);
+  EXPECT_GT(pixels_on, 5000);  // the masks are not empty: walks find voxels ...
+  EXPECT_GT(inside_on, 5000);  // ... also from cameras inside an instance's box
 }
 
 TEST(InstanceMap, SurroundingGridsMatchScalarReference) {

@@ -8,33 +8,6 @@
 namespace pilekit {
 namespace cpu {
 
-namespace {
-
-/// Clips the segment a -> b (voxel units) to the box [lo, hi]; false when it misses the box.
-bool clip_segment(const float a[3], const float b[3], const float lo[3], const float hi[3],
-                  float ca[3], float cb[3]) {
-  float t0 = 0.0f, t1 = 1.0f;
-  for (int k = 0; k < 3; ++k) {
-    const float d = b[k] - a[k];
-    if (d == 0.0f) {
-      if (a[k] < lo[k] || a[k] > hi[k]) return false;
-      continue;
-    }
-    float ta = (lo[k] - a[k]) / d, tb = (hi[k] - a[k]) / d;
-    if (ta > tb) std::swap(ta, tb);
-    t0 = std::max(t0, ta);
-    t1 = std::min(t1, tb);
-    if (t0 > t1) return false;
-  }
-  for (int k = 0; k < 3; ++k) {
-    ca[k] = a[k] + (b[k] - a[k]) * t0;
-    cb[k] = a[k] + (b[k] - a[k]) * t1;
-  }
-  return true;
-}
-
-}  // namespace
-
 void render_instance_mask(const OccupancyStore& s, const float* depth_m, const FrameCamera& cam,
                           int stride, float depth_factor, float invalid_range, std::uint8_t* out) {
   const std::int64_t nb = s.block_count();
@@ -84,56 +57,100 @@ void render_instance_mask(const OccupancyStore& s, const float* depth_m, const F
   v0 = (v0 + stride - 1) / stride * stride;
   u0 = (u0 + stride - 1) / stride * stride;
   if (v0 > v1 || u0 > u1) return;
-  float q0[3];
-  for (int k = 0; k < 3; ++k) q0[k] = kernels::occ_to_grid(cam.t_wc[k], s.origin[k], s.inv_voxel);
-  const float occ = s.occupied_log_odds;
+  MaskRender r;
+  r.s = &s;
+  r.depth_m = depth_m;
+  r.cam = cam;
+  r.depth_factor = depth_factor;
+  r.invalid_range = invalid_range;
+  for (int k = 0; k < 3; ++k) {
+    r.q0[k] = kernels::occ_to_grid(cam.t_wc[k], s.origin[k], s.inv_voxel);
+    r.lo[k] = flo[k];
+    r.hi[k] = fhi[k];
+  }
+  r.stride = stride;
+  r.u0 = u0;
+  r.u1 = u1;
+  r.v0 = v0;
+  r.out = out;
+  // The SIMD walk's block indices: a table over the box of the grid's blocks (every block lies in
+  // it, so a block outside has none). Past 64 cells per block (and 2^18 cells), with storage
+  // indices beyond 32 bits, or for a dense store (instance grids are block-sparse), the scalar
+  // walk runs.
+  BlockWindow win;
+  std::vector<std::int32_t> table;
+  bool simd = !s.dense && nb < (std::int64_t{1} << 22);
+  if (simd) {
+    std::int64_t cells = 1;
+    for (int k = 0; k < 3; ++k) {
+      win.lo[k] = lo[k] >> kernels::kOccBlockShift;
+      win.n[k] = (hi[k] - lo[k]) >> kernels::kOccBlockShift;
+      cells *= win.n[k];
+    }
+    simd = cells <= std::max<std::int64_t>(64 * nb, std::int64_t{1} << 18);
+    if (simd) {
+      table.assign(static_cast<std::size_t>(cells), -1);
+      for (std::int64_t b = 0; b < nb; ++b) {
+        int bc[3];
+        s.block_of(b, bc);
+        const int rx = bc[0] - win.lo[0], ry = bc[1] - win.lo[1], rz = bc[2] - win.lo[2];
+        table[(static_cast<std::int64_t>(rx) * win.n[1] + ry) * win.n[2] + rz] =
+            static_cast<std::int32_t>(b);
+      }
+      win.table = table.data();
+    }
+  }
+  // Fixed row chunks (the mask does not depend on them), a few per thread for balance.
   const std::int64_t nrows = (v1 - v0) / stride + 1;
-  parallel_for(
-      nrows,
-      [&](std::int64_t ri) {
-        const int v = v0 + static_cast<int>(ri) * stride;
-        for (int u = u0; u <= u1; u += stride) {
-          const float d = depth_m[static_cast<std::int64_t>(v) * cam.cols + u];
-          const float z = d > 0.0f ? d * depth_factor : invalid_range;
-          float p[3];
-          kernels::occ_backproject(float(u), float(v), z, cam.fx, cam.fy, cam.cx, cam.cy, cam.r_wc,
-                                   cam.t_wc, p);
-          float q1[3];
-          for (int k = 0; k < 3; ++k) q1[k] = kernels::occ_to_grid(p[k], s.origin[k], s.inv_voxel);
-          float a[3], b[3];
-          if (!clip_segment(q0, q1, flo, fhi, a, b)) continue;
-          kernels::OccDda dda;
-          dda.init(a, b);
-          int key[3];
-          bool found = false;
-          // the block of the previous step is remembered: a ray crosses a block in several steps,
-          // so most steps need no block table lookup
-          int last[3] = {0, 0, 0};
-          std::int64_t block = -2;  // -2: none looked up yet
-          while (!found && dda.next(key)) {
-            const int bk[3] = {key[0] >> kernels::kOccBlockShift, key[1] >> kernels::kOccBlockShift,
-                               key[2] >> kernels::kOccBlockShift};
-            if (block == -2 || bk[0] != last[0] || bk[1] != last[1] || bk[2] != last[2]) {
-              block = s.block_index(bk[0], bk[1], bk[2]);
-              last[0] = bk[0];
-              last[1] = bk[1];
-              last[2] = bk[2];
-            }
-            found = block >= 0 &&
-                    s.log_odds[block * kernels::kOccBlockVoxels +
-                               kernels::occ_voxel_offset(key[0], key[1], key[2])] >
-                        occ;  // NaN compares false
-          }
-          if (!found) {
-            const int e[3] = {kernels::occ_floor(b[0]), kernels::occ_floor(b[1]),
-                              kernels::occ_floor(b[2])};
-            const std::int64_t i = s.voxel_index(e);
-            found = i >= 0 && s.log_odds[i] > occ;
-          }
-          if (found) out[static_cast<std::int64_t>(v) * cam.cols + u] = 1;
+  const int chunks =
+      static_cast<int>(std::min<std::int64_t>(nrows, 4 * std::max(1, thread_count())));
+  parallel_chunks(nrows, chunks, [&](int, std::int64_t b, std::int64_t e) {
+    if (simd)
+      render_mask_rows(r, win, b, e);
+    else
+      render_mask_rows_scalar(r, b, e);
+  });
+}
+
+void render_mask_rows_scalar(const MaskRender& r, std::int64_t row_begin, std::int64_t row_end) {
+  const OccupancyStore& s = *r.s;
+  const float occ = s.occupied_log_odds;
+  for (std::int64_t ri = row_begin; ri < row_end; ++ri) {
+    const int v = r.v0 + static_cast<int>(ri) * r.stride;
+    for (int u = r.u0; u <= r.u1; u += r.stride) {
+      float a[3], b[3];
+      if (!mask_ray(r, u, v, a, b)) continue;
+      kernels::OccDda dda;
+      dda.init(a, b);
+      int key[3];
+      bool found = false;
+      // the block of the previous step is remembered: a ray crosses a block in several steps,
+      // so most steps need no block table lookup
+      int last[3] = {0, 0, 0};
+      std::int64_t block = -2;  // -2: none looked up yet
+      while (!found && dda.next(key)) {
+        const int bk[3] = {key[0] >> kernels::kOccBlockShift, key[1] >> kernels::kOccBlockShift,
+                           key[2] >> kernels::kOccBlockShift};
+        if (block == -2 || bk[0] != last[0] || bk[1] != last[1] || bk[2] != last[2]) {
+          block = s.block_index(bk[0], bk[1], bk[2]);
+          last[0] = bk[0];
+          last[1] = bk[1];
+          last[2] = bk[2];
         }
-      },
-      1);
+        found = block >= 0 &&
+                s.log_odds[block * kernels::kOccBlockVoxels +
+                           kernels::occ_voxel_offset(key[0], key[1], key[2])] >
+                    occ;  // NaN compares false
+      }
+      if (!found) {
+        const int e[3] = {kernels::occ_floor(b[0]), kernels::occ_floor(b[1]),
+                          kernels::occ_floor(b[2])};
+        const std::int64_t i = s.voxel_index(e);
+        found = i >= 0 && s.log_odds[i] > occ;
+      }
+      if (found) r.out[static_cast<std::int64_t>(v) * r.cam.cols + u] = 1;
+    }
+  }
 }
 
 bool store_overlaps_box(const OccupancyStore& s, const double lo[3], const double hi[3]) {
