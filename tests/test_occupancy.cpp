@@ -6,10 +6,13 @@
 #include <hwy/targets.h>
 #include <tbb/task_arena.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <random>
+#include <set>
 
+#include "api/src/occupancy_impl.hpp"
 #include "backends/cpu/cpu_info.hpp"
 #include "kernels/occupancy.hpp"
 #include "reference/occupancy_reference.hpp"
@@ -554,6 +557,142 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
   reference::insert_points(ref, pts, org, -1.0f, false);
   EXPECT_TRUE(same_as_reference(m, ref)) << "sparse, no block table";
   EXPECT_GT(ref.L.size(), 2000u);
+}
+
+// The sparse allocation pass's block walks (SIMD lanes = rays, skipping blocks the store has)
+// give the block collector each new block first where the scalar loop does, so the merged new
+// blocks are the same, in the same order, on every target: against an empty store and one that
+// holds some of the blocks, on rays through block faces, edges and corners, along axes and
+// diagonals, long ones (up to ~100 blocks), short ones inside the start block, from a first ray
+// off the batch grid; and a sparse map's block order after an update of such rays is the same.
+TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
+  if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & HWY_SCALAR))
+    GTEST_SKIP() << "no HWY_SCALAR target compiled";
+  std::vector<std::int64_t> targets;
+  for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}})
+    if (hwy::SupportedTargets() & cpu::compiled_simd_targets() & t) targets.push_back(t);
+  if (targets.empty()) GTEST_SKIP() << "no x86 SIMD target compiled and supported";
+  std::mt19937 rng(5);
+  std::uniform_int_distribution<int> face(-40, 40);
+  std::uniform_real_distribution<float> U(-400.f, 400.f), u(-3.f, 3.f);
+  const float origins[][3] = {
+      {0, 0, 0}, {-8, -16, 8}, {16, 3.5f, -0.25f}, {4, 4, 4}, {7.5f, -8.5f, 0.5f}};
+  const float inv_edge = 1.0f / 8.0f;
+  std::int64_t total = 0;
+  for (const auto& o : origins) {
+    std::vector<float> q;  // end points, voxel units
+    auto add = [&](float x, float y, float z) { q.insert(q.end(), {x, y, z}); };
+    for (float L : {1.f, 7.f, 8.f, 8.5f, 16.f, 64.f, 200.f, 255.5f, 800.f})
+      for (int a = 0; a < 3; ++a)
+        for (float sgn : {1.f, -1.f}) {
+          float p[3] = {o[0], o[1], o[2]};
+          p[a] += sgn * L;
+          add(p[0], p[1], p[2]);
+        }
+    for (float t : {8.f, 24.f, 64.f, 120.f, 400.f}) {
+      add(o[0] + t, o[1] + t, o[2] + t);
+      add(o[0] - t, o[1] + t, o[2] - t);
+      add(o[0] + t, o[1] - t, o[2]);
+      add(o[0], o[1] - t, o[2] - t);
+    }
+    for (int i = 0; i < 1500; ++i) {
+      float p[3] = {U(rng), U(rng), U(rng)};
+      for (int a = 0; a < 3; ++a)
+        if ((i >> a) & 1) p[a] = 8.0f * face(rng);
+      if (i % 7 == 0)
+        for (int a = 0; a < 3; ++a) p[a] = o[a] + u(rng);  // short, often in the start block
+      add(p[0], p[1], p[2]);
+    }
+    const std::int64_t n = static_cast<std::int64_t>(q.size() / 3);
+    const float c0[3] = {o[0] * inv_edge, o[1] * inv_edge, o[2] * inv_edge};
+    // Rays up to 260 voxels long, for the maps (to keep them small).
+    std::vector<float> near;
+    for (std::size_t j = 0; j < q.size(); j += 3)
+      if (std::abs(q[j] - o[0]) < 260 && std::abs(q[j + 1] - o[1]) < 260 &&
+          std::abs(q[j + 2] - o[2]) < 260)
+        near.insert(near.end(), q.begin() + j, q.begin() + j + 3);
+    const double voxel = 0.125;
+    OccupancyMapConfig c;
+    c.voxel_size = voxel;
+    const Eigen::Vector3d org(o[0] * voxel, o[1] * voxel, o[2] * voxel);
+    auto world = [&](const std::vector<float>& v, std::size_t count) {
+      std::vector<float> w(v.begin(), v.begin() + 3 * count);
+      for (float& x : w) x *= static_cast<float>(voxel);
+      return w;
+    };
+    // The new blocks of a chunk's walks after merge_new_blocks (first-added order, duplicates
+    // dropped), against a store, on target t.
+    auto new_blocks = [&](const cpu::OccupancyStore& st, const std::vector<float>& rays,
+                          std::int64_t begin, std::int64_t t) {
+      static const std::int32_t kNoBlock = -1;
+      hwy::SetSupportedTargetsForTest(t);
+      cpu::BlockWindow win;
+      std::vector<std::int32_t> table;
+      if (!cpu::block_window(st, o, rays, win, table)) {
+        win = cpu::BlockWindow{};
+        win.table = &kNoBlock;
+      }
+      cpu::BlockCollector col;
+      cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, begin,
+                              static_cast<std::int64_t>(rays.size() / 3), col);
+      hwy::SetSupportedTargetsForTest(0);
+      std::vector<std::uint64_t> out;
+      std::set<std::uint64_t> seen;
+      for (std::uint64_t k : col.keys)
+        if (seen.insert(k).second) out.push_back(k);
+      return out;
+    };
+    // Stores: empty, and one holding the blocks of a third of the short rays (which the walks
+    // skip).
+    const std::vector<float> third = world(near, near.size() / 9);
+    OccupancyMap part(c);
+    part.insert_points(points_view(third.data(), third.size() / 3), org);
+    const cpu::OccupancyStore empty;
+    std::size_t fresh = 0, rest = 0;
+    const cpu::OccupancyStore* part_store = &part.impl().store;
+    for (const cpu::OccupancyStore* st : {&empty, part_store})
+      for (std::int64_t begin : {std::int64_t{0}, std::int64_t{37}}) {
+        const std::vector<std::uint64_t> want = new_blocks(*st, q, begin, HWY_SCALAR);
+        for (std::int64_t t : targets)
+          EXPECT_TRUE(new_blocks(*st, q, begin, t) == want)
+              << hwy::TargetName(t) << " origin " << o[0] << " " << o[1] << " " << o[2]
+              << " store of " << st->block_count() << " blocks, first ray " << begin;
+        (st == &empty ? fresh : rest) += want.size();
+        total += static_cast<std::int64_t>(want.size());
+      }
+    EXPECT_LT(rest, fresh);  // the walks skipped blocks of the store
+    EXPECT_GT(rest, 0u);
+    // The map: the same blocks in the same order, the same voxels.
+    std::set<std::uint64_t> alloc = {kernels::occ_pack_block(
+        kernels::occ_floor(c0[0]), kernels::occ_floor(c0[1]), kernels::occ_floor(c0[2]))};
+    for (std::uint64_t k : new_blocks(empty, near, 0, HWY_SCALAR)) alloc.insert(k);
+    const std::size_t n_alloc = alloc.size();
+    const std::vector<float> pts = world(near, near.size() / 3);
+    hwy::SetSupportedTargetsForTest(HWY_SCALAR);
+    OccupancyMap ref(c);
+    ref.insert_points(points_view(pts.data(), pts.size() / 3), org);
+    for (std::int64_t t : targets) {
+      hwy::SetSupportedTargetsForTest(t);
+      OccupancyMap m(c);
+      m.insert_points(points_view(pts.data(), pts.size() / 3), org);
+      hwy::SetSupportedTargetsForTest(0);
+      // The blocks of the allocation pass come first, in its order; after them those the carving
+      // pass adds for voxels the coarse walks missed (its overflow list, whose order already
+      // differs between targets: compared as a set).
+      const auto& A = m.impl().store.block_keys;
+      const auto& B = ref.impl().store.block_keys;
+      ASSERT_EQ(A.size(), B.size()) << hwy::TargetName(t);
+      ASSERT_LE(n_alloc, A.size());
+      EXPECT_TRUE(std::equal(A.begin(), A.begin() + n_alloc, B.begin())) << hwy::TargetName(t);
+      std::vector<std::uint64_t> ta(A.begin() + n_alloc, A.end()), tb(B.begin() + n_alloc, B.end());
+      std::sort(ta.begin(), ta.end());
+      std::sort(tb.begin(), tb.end());
+      EXPECT_TRUE(ta == tb) << hwy::TargetName(t);
+      EXPECT_TRUE(same_voxels(m.observed_voxels(), ref.observed_voxels())) << hwy::TargetName(t);
+    }
+    hwy::SetSupportedTargetsForTest(0);
+  }
+  EXPECT_GT(total, 100000);
 }
 
 TEST(Occupancy, SupportsSaysCpuOnly) {

@@ -95,25 +95,6 @@ void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
   }
 }
 
-/// Per-chunk block collection with a small direct-mapped cache against repeats.
-struct BlockCollector {
-  std::vector<std::uint64_t> keys;
-  std::vector<std::int32_t> coords;
-  std::uint64_t cache[256];
-  BlockCollector() { std::fill(cache, cache + 256, ~std::uint64_t{0}); }
-  void add(const OccupancyStore& s, int bx, int by, int bz) {
-    const std::uint64_t key = kernels::occ_pack_block(bx, by, bz);
-    const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 56;
-    if (cache[slot] == key) return;
-    cache[slot] = key;
-    if (s.table.find(key) >= 0) return;
-    keys.push_back(key);
-    coords.push_back(bx);
-    coords.push_back(by);
-    coords.push_back(bz);
-  }
-};
-
 /// Merges chunk collections into unique new keys (first-seen order over chunks).
 void merge_new_blocks(const OccupancyStore& s, std::vector<BlockCollector>& parts,
                       std::vector<std::uint64_t>& keys, std::vector<std::int32_t>& coords) {
@@ -134,6 +115,14 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
                        std::int64_t n, bool hits_only = false) {
   const int chunks = chunk_count(n);
   std::vector<BlockCollector> parts(chunks);
+  // The blocks the store holds before the pass, for the walks to skip.
+  BlockWindow win;
+  std::vector<std::int32_t> table;
+  static const std::int32_t kNoBlock = -1;
+  if (hits_only || !block_window(s, q0.data(), q1, win, table)) {
+    win = BlockWindow{};
+    win.table = &kNoBlock;
+  }
   const float inv_edge = 1.0f / static_cast<float>(kernels::kOccBlockEdge);
   const float* o = q0.data();
   parallel_chunks(n, chunks, [&](int c, std::int64_t b, std::int64_t e) {
@@ -141,22 +130,48 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
     const float c0[3] = {o[0] * inv_edge, o[1] * inv_edge, o[2] * inv_edge};
     if (!hits_only)
       col.add(s, kernels::occ_floor(c0[0]), kernels::occ_floor(c0[1]), kernels::occ_floor(c0[2]));
-    for (std::int64_t i = b; i < e; ++i) {
-      const float* p = &q1[3 * i];
-      const float c1[3] = {p[0] * inv_edge, p[1] * inv_edge, p[2] * inv_edge};
-      col.add(s, kernels::occ_floor(c1[0]), kernels::occ_floor(c1[1]), kernels::occ_floor(c1[2]));
-      if (hits_only) continue;
-      kernels::OccDda dda;
-      dda.init(c0, c1);
-      int k[3];
-      while (dda.next(k)) col.add(s, k[0], k[1], k[2]);
+    if (hits_only) {
+      for (std::int64_t i = b; i < e; ++i) {
+        const float* p = &q1[3 * i];
+        const float c1[3] = {p[0] * inv_edge, p[1] * inv_edge, p[2] * inv_edge};
+        col.add(s, kernels::occ_floor(c1[0]), kernels::occ_floor(c1[1]),
+                kernels::occ_floor(c1[2]));
+      }
+      return;
     }
+    collect_ray_blocks(s, win, c0, q1.data(), inv_edge, b, e, col);
   });
   std::vector<std::uint64_t> keys;
   std::vector<std::int32_t> coords;
   merge_new_blocks(s, parts, keys, coords);
   allocate_blocks(s, keys, coords);
 }
+
+OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std::int64_t>>& hits,
+                                 std::vector<std::vector<std::int64_t>>& misses) {
+  OccupancyUpdateStats st;
+  float* L = s.log_odds.data();
+  const kernels::OccModel m = s.model;
+  const int parts = static_cast<int>(hits.size());
+  std::uint64_t* bits = s.bits.data();
+  const std::int64_t nv = static_cast<std::int64_t>(s.log_odds.size());
+  parallel_for(
+      parts,
+      [&](std::int64_t c) {
+        for (std::int64_t v : hits[c]) L[v] = kernels::occ_update(L[v], m.hit, m.lmin, m.lmax);
+        for (std::int64_t v : misses[c]) L[v] = kernels::occ_update(L[v], m.miss, m.lmin, m.lmax);
+        clear_bits(bits, hits[c], nv);
+        clear_bits(bits, misses[c], nv);
+      },
+      1);
+  for (int c = 0; c < parts; ++c) {
+    st.hit_voxels += static_cast<std::int64_t>(hits[c].size());
+    st.miss_voxels += static_cast<std::int64_t>(misses[c].size());
+  }
+  return st;
+}
+
+}  // namespace
 
 /// The block window of the SIMD carving pass: for a dense store the box itself; for a sparse one
 /// a table of block indices over the blocks of the rays' bounding box (plus one block of margin
@@ -208,32 +223,6 @@ bool block_window(const OccupancyStore& s, const float o[3], const std::vector<f
   win.table = table.data();
   return true;
 }
-
-OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std::int64_t>>& hits,
-                                 std::vector<std::vector<std::int64_t>>& misses) {
-  OccupancyUpdateStats st;
-  float* L = s.log_odds.data();
-  const kernels::OccModel m = s.model;
-  const int parts = static_cast<int>(hits.size());
-  std::uint64_t* bits = s.bits.data();
-  const std::int64_t nv = static_cast<std::int64_t>(s.log_odds.size());
-  parallel_for(
-      parts,
-      [&](std::int64_t c) {
-        for (std::int64_t v : hits[c]) L[v] = kernels::occ_update(L[v], m.hit, m.lmin, m.lmax);
-        for (std::int64_t v : misses[c]) L[v] = kernels::occ_update(L[v], m.miss, m.lmin, m.lmax);
-        clear_bits(bits, hits[c], nv);
-        clear_bits(bits, misses[c], nv);
-      },
-      1);
-  for (int c = 0; c < parts; ++c) {
-    st.hit_voxels += static_cast<std::int64_t>(hits[c].size());
-    st.miss_voxels += static_cast<std::int64_t>(misses[c].size());
-  }
-  return st;
-}
-
-}  // namespace
 
 void OccupancyStore::block_of(std::int64_t b, int out[3]) const {
   if (dense) {

@@ -145,6 +145,43 @@ void carve_rays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* 
                 std::int64_t end, std::vector<std::int64_t>& out,
                 std::vector<std::int64_t>& overflow);
 
+/// Per-chunk block collection of the sparse allocation pass, with a small direct-mapped cache
+/// against repeats: keys (and coords) of blocks not in the store, in the order first added, a
+/// block again after its cache slot was taken by another (merged away later: what counts is the
+/// order in which each new block is first added).
+struct BlockCollector {
+  std::vector<std::uint64_t> keys;
+  std::vector<std::int32_t> coords;
+  std::uint64_t cache[256];
+  BlockCollector() { std::fill(cache, cache + 256, ~std::uint64_t{0}); }
+  void add(const OccupancyStore& s, int bx, int by, int bz) {
+    const std::uint64_t key = kernels::occ_pack_block(bx, by, bz);
+    const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 56;
+    if (cache[slot] == key) return;
+    cache[slot] = key;
+    if (s.table.find(key) >= 0) return;
+    keys.push_back(key);
+    coords.push_back(bx);
+    coords.push_back(by);
+    coords.push_back(bz);
+  }
+};
+
+/// The sparse allocation pass's walks of rays [begin, end) from c0 (block units) to
+/// q1[i] * inv_edge: adds to col, per ray in order, its end block, then the blocks kernels::OccDda
+/// emits over blocks. SIMD lanes = rays (the HWY_SCALAR path is the plain loop): the walks skip
+/// the blocks `win` shows to be in the store already (add would drop them) and hand the others
+/// over in ray order, so every new block is first added where the plain loop first adds it, and
+/// the merged new blocks are the same, in the same order, on every target.
+void collect_ray_blocks(const OccupancyStore& s, const BlockWindow& win, const float c0[3],
+                        const float* q1, float inv_edge, std::int64_t begin, std::int64_t end,
+                        BlockCollector& col);
+
+/// The block window of the carving pass (see occupancy_cpu.cpp); false when none can be built
+/// (empty store, or 32-bit indices could overflow).
+bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
+                  BlockWindow& win, std::vector<std::int32_t>& table);
+
 /// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n);
 
