@@ -58,12 +58,14 @@ void RenderMaskRows(const MaskRender& r, const BlockWindow& win, std::int64_t ro
     return b >= 0 && L[b * kernels::kOccBlockVoxels + kernels::occ_voxel_offset(x, y, z)] > occ;
   };
 
-  // Lane state (SoA). budget <= 0: the lane's walk is over (or it has no pixel, pix < 0).
-  alignas(64) float tx[kMaxLanes], ty[kMaxLanes], tz[kMaxLanes], dx[kMaxLanes], dy[kMaxLanes],
-      dz[kMaxLanes];
-  alignas(64) std::int32_t kx[kMaxLanes], ky[kMaxLanes], kz[kMaxLanes], ex[kMaxLanes],
-      ey[kMaxLanes], ez[kMaxLanes], sx[kMaxLanes], sy[kMaxLanes], sz[kMaxLanes], budget[kMaxLanes],
-      found[kMaxLanes], spent[kMaxLanes];
+  // Lane state (SoA), zeroed: idle lanes step on defined values. budget <= 0: the lane's walk is
+  // over (or it has no pixel, pix < 0).
+  alignas(64) float tx[kMaxLanes] = {}, ty[kMaxLanes] = {}, tz[kMaxLanes] = {}, dx[kMaxLanes] = {},
+                    dy[kMaxLanes] = {}, dz[kMaxLanes] = {};
+  alignas(64) std::int32_t kx[kMaxLanes] = {}, ky[kMaxLanes] = {}, kz[kMaxLanes] = {},
+                           ex[kMaxLanes] = {}, ey[kMaxLanes] = {}, ez[kMaxLanes] = {},
+                           sx[kMaxLanes] = {}, sy[kMaxLanes] = {}, sz[kMaxLanes] = {},
+                           budget[kMaxLanes] = {}, found[kMaxLanes] = {}, spent[kMaxLanes] = {};
   std::int64_t pix[kMaxLanes];
   for (int l = 0; l < N; ++l) {
     budget[l] = 0;

@@ -57,11 +57,12 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
   std::vector<kernels::OccDda> ray(kBatch);
   std::vector<std::int32_t> first(kBatch), stop_at(kBatch);
   std::vector<std::int32_t> slots;
-  alignas(64) float tx[kMaxLanes], ty[kMaxLanes], tz[kMaxLanes], dx[kMaxLanes], dy[kMaxLanes],
-      dz[kMaxLanes];
-  alignas(64) std::int32_t kx[kMaxLanes], ky[kMaxLanes], kz[kMaxLanes], ex[kMaxLanes],
-      ey[kMaxLanes], ez[kMaxLanes], sx[kMaxLanes], sy[kMaxLanes], sz[kMaxLanes], budget[kMaxLanes],
-      pos[kMaxLanes], lane_ray[kMaxLanes];
+  alignas(64) float tx[kMaxLanes] = {}, ty[kMaxLanes] = {}, tz[kMaxLanes] = {}, dx[kMaxLanes] = {},
+                    dy[kMaxLanes] = {}, dz[kMaxLanes] = {};
+  alignas(64) std::int32_t kx[kMaxLanes] = {}, ky[kMaxLanes] = {}, kz[kMaxLanes] = {},
+                           ex[kMaxLanes] = {}, ey[kMaxLanes] = {}, ez[kMaxLanes] = {},
+                           sx[kMaxLanes] = {}, sy[kMaxLanes] = {}, sz[kMaxLanes] = {},
+                           budget[kMaxLanes] = {}, pos[kMaxLanes] = {}, lane_ray[kMaxLanes] = {};
   // Whether block (x, y, z) is in the store, by the window (false outside it: then add decides).
   auto known = [&](int x, int y, int z) {
     const int rx = x - win.lo[0], ry = y - win.lo[1], rz = z - win.lo[2];
