@@ -256,10 +256,14 @@ TEST(CollisionLoss, BitIdenticalOnEverySimdTarget) {
       const CollisionLossOptions o = opts(v, LossNormalization::kPerObjectMean);
       const CollisionLossResult want = collision_loss(s.objects(), s.fused(), o);
       ASSERT_GT(want.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
+      // every target this build compiled and this CPU runs (sanitizer builds: AVX2 + baseline)
+      std::vector<std::int64_t> targets;
+      const std::int64_t usable = hwy::SupportedTargets() & cpu::compiled_simd_targets();
+      for (int b = 0; b < 63; ++b)
+        if (usable & (std::int64_t{1} << b)) targets.push_back(std::int64_t{1} << b);
+      if (targets.size() < 2) GTEST_SKIP() << "fewer than two SIMD targets compiled and supported";
       int ran = 0;
-      for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2},
-                             std::int64_t{HWY_SSE4}, std::int64_t{HWY_SCALAR}}) {
-        if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & t)) continue;
+      for (std::int64_t t : targets) {
         hwy::SetSupportedTargetsForTest(t);
         const CollisionLossResult got = collision_loss(s.objects(), s.fused(), o);
         hwy::SetSupportedTargetsForTest(0);
@@ -270,7 +274,7 @@ TEST(CollisionLoss, BitIdenticalOnEverySimdTarget) {
         EXPECT_TRUE((got.gradient.array() == want.gradient.array()).all())
             << hwy::TargetName(t) << " G " << G << " variant " << int(v);
       }
-      EXPECT_GE(ran, 2) << "fewer than two SIMD targets compiled and supported";
+      EXPECT_EQ(ran, static_cast<int>(targets.size()));
     }
 }
 

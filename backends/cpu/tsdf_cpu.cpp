@@ -140,7 +140,7 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
   // the same values; the float path below reads them with one gather per vector of voxels)
   kernels::TsdfFrameData<float> fm{};
   std::vector<float> metres;
-  if (std::is_same<DepthT, std::uint16_t>::value && sign > 0) {
+  if (std::is_same<DepthT, std::uint16_t>::value && sign > 0 && !refs.empty()) {
     const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
     metres.resize(static_cast<std::size_t>(rows * cols));
     parallel_for(

@@ -2,9 +2,10 @@
 // projection, the depth test, the sdf and the running average of kernels/tsdf.hpp
 // (tsdf_observe, tsdf_fuse) as vectors over 16 (8, 4) consecutive voxels of the block, the same
 // float operations in the same order (the library is built without FMA contraction), so the
-// result is bit-identical to the scalar tsdf_update_voxel. The depth samples are read per lane
-// (a 16-bit image has no 32-bit gather that stays inside the buffer); colour and labels, when
-// present, are fused per observed voxel by kernels::tsdf_fuse_extras.
+// result is bit-identical to the scalar tsdf_update_voxel. Depth in metres (float images, and
+// 16-bit images converted once per frame by tsdf_cpu.cpp) is read with one gather per vector;
+// other depth types, and images too large for 32-bit gather indices, are read per lane. Colour
+// and labels, when present, are fused per observed voxel by kernels::tsdf_fuse_extras.
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE
@@ -112,7 +113,8 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
                                  inv_z));
     valid = hn::AndNot(hn::Lt(sdf, ntrunc), valid);
     if (hn::AllFalse(d, valid)) continue;
-    const auto t = hn::Min(one, hn::Mul(sdf, inv_trunc));
+    // (x86 min returns its second operand for NaN, as fminf(1, NaN) returns 1)
+    const auto t = hn::Min(hn::Mul(sdf, inv_trunc), one);
     float* pv = reinterpret_cast<float*>(blk.tsdf + l0);
     hn::Vec<decltype(d)> ts, ws;
     hn::LoadInterleaved2(d, pv, ts, ws);
