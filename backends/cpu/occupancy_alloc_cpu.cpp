@@ -26,6 +26,7 @@ namespace pilekit {
 namespace cpu {
 namespace HWY_NAMESPACE {
 namespace hn = hwy::HWY_NAMESPACE;
+#include "backends/cpu/occ_dda_lanes.inc"
 
 namespace {
 constexpr int kMaxLanes = 16;
@@ -158,20 +159,8 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
       }
       if (hn::AllFalse(di, active)) break;
       vb = hn::Sub(vb, one);
-      // OccDda::next per lane: x when tx < ty and tx < tz, else z unless ty < tz.
-      const auto xy = hn::Lt(vtx, vty), xz = hn::Lt(vtx, vtz), yz = hn::Lt(vty, vtz);
-      const auto ax = hn::And(xy, xz), ay = hn::AndNot(xy, yz), az = hn::Not(hn::Or(ax, ay));
-      const MI iax = hn::RebindMask(di, ax), iay = hn::RebindMask(di, ay),
-               iaz = hn::RebindMask(di, az);
-      vkx = hn::IfThenElse(iax, hn::Add(vkx, vsx), vkx);
-      vky = hn::IfThenElse(iay, hn::Add(vky, vsy), vky);
-      vkz = hn::IfThenElse(iaz, hn::Add(vkz, vsz), vkz);
-      vtx = hn::IfThenElse(ax, hn::Add(vtx, vdx), vtx);
-      vty = hn::IfThenElse(ay, hn::Add(vty, vdy), vty);
-      vtz = hn::IfThenElse(az, hn::Add(vtz, vdz), vtz);
-      const MI at_end = hn::And(hn::And(hn::Eq(vkx, vex), hn::Eq(vky, vey)), hn::Eq(vkz, vez));
-      const MI past = hn::RebindMask(di, hn::Gt(hn::Min(hn::Min(vtx, vty), vtz), f1));
-      const MI stop = hn::Or(at_end, past);
+      const MI stop = OccDdaStepLanes(di, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vsx, vsy,
+                                       vsz, vex, vey, vez, f1);  // occ_dda_lanes.inc
       vb = hn::IfThenElse(stop, zero, vb);
       // The step's block goes to the ray's list unless the store has it.
       const VI rx = hn::Sub(vkx, wx0), ry = hn::Sub(vky, wy0), rz = hn::Sub(vkz, wz0);

@@ -1,0 +1,27 @@
+// One exact kernels::OccDda step in every lane of a SIMD ray walk. Deliberately no include guard
+// and no namespace: the lane walks (occupancy_carve_cpu.cpp, instance_render_cpu.cpp,
+// occupancy_alloc_cpu.cpp) include it inside each Highway target namespace, after
+// `namespace hn = hwy::HWY_NAMESPACE;`, so it is compiled for that target's instruction set.
+//
+// Per lane, as OccDda::next: the axis is x when tx < ty and tx < tz, else z unless ty < tz; that
+// axis's key advances by its step and its boundary parameter by its delta. Returns the lanes whose
+// walk stops at this step: the key reached the end voxel, or every next boundary lies past the
+// segment's end (t > 1).
+template <class DI, class VF, class VI>
+HWY_INLINE hn::Mask<DI> OccDdaStepLanes(DI di, VF& vtx, VF& vty, VF& vtz, VF vdx, VF vdy, VF vdz,
+                                        VI& vkx, VI& vky, VI& vkz, VI vsx, VI vsy, VI vsz, VI vex,
+                                        VI vey, VI vez, VF f1) {
+  using MI = hn::Mask<DI>;
+  const auto xy = hn::Lt(vtx, vty), xz = hn::Lt(vtx, vtz), yz = hn::Lt(vty, vtz);
+  const auto ax = hn::And(xy, xz), ay = hn::AndNot(xy, yz), az = hn::Not(hn::Or(ax, ay));
+  const MI iax = hn::RebindMask(di, ax), iay = hn::RebindMask(di, ay), iaz = hn::RebindMask(di, az);
+  vkx = hn::IfThenElse(iax, hn::Add(vkx, vsx), vkx);
+  vky = hn::IfThenElse(iay, hn::Add(vky, vsy), vky);
+  vkz = hn::IfThenElse(iaz, hn::Add(vkz, vsz), vkz);
+  vtx = hn::IfThenElse(ax, hn::Add(vtx, vdx), vtx);
+  vty = hn::IfThenElse(ay, hn::Add(vty, vdy), vty);
+  vtz = hn::IfThenElse(az, hn::Add(vtz, vdz), vtz);
+  const MI at_end = hn::And(hn::And(hn::Eq(vkx, vex), hn::Eq(vky, vey)), hn::Eq(vkz, vez));
+  const MI past = hn::RebindMask(di, hn::Gt(hn::Min(hn::Min(vtx, vty), vtz), f1));
+  return hn::Or(at_end, past);
+}
