@@ -74,6 +74,18 @@ inline bool grid_point(const OccupancyStore& s, const float* p, float q[3]) {
   return true;
 }
 
+/// Shrinks v back to `size` elements and exactly `cap` capacity (a failed update's rollback: the
+/// memory the map reports must not change either).
+template <typename T>
+void restore_vector(std::vector<T>& v, std::size_t size, std::size_t cap) {
+  v.resize(size);
+  if (v.capacity() == cap) return;
+  std::vector<T> w;
+  w.reserve(cap);
+  w.assign(v.begin(), v.end());
+  v.swap(w);
+}
+
 /// Allocates the given (unique, new) block keys in a sparse store, or throws kResourceLimit and
 /// leaves the store as it was.
 void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
@@ -314,6 +326,10 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
 
   // 2. Sparse: allocate the blocks the segments reach (refused as a whole past the cap).
   const std::int64_t blocks_before = s.block_count();
+  // what a failed update must restore besides the contents (memory_bytes reports capacities)
+  const std::size_t caps[4] = {s.log_odds.capacity(), s.bits.capacity(), s.block_keys.capacity(),
+                               s.block_coords.capacity()};
+  const std::size_t table_slots = s.table.slots();
   std::vector<float> q0v(o, o + 3);
   if (!s.dense) allocate_for_rays(s, q0v, q1, hit, m, hits_only);
 
@@ -419,11 +435,11 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
         clear_bits(bits, hits[c], blocks_before * kOccBlockVoxels);
         clear_bits(bits, misses[c], blocks_before * kOccBlockVoxels);
       }
-      s.log_odds.resize(blocks_before * kOccBlockVoxels);
-      s.bits.resize(blocks_before * kOccBlockWords);
-      s.block_keys.resize(blocks_before);
-      s.block_coords.resize(3 * blocks_before);
-      s.table.clear();
+      restore_vector(s.log_odds, blocks_before * kOccBlockVoxels, caps[0]);
+      restore_vector(s.bits, blocks_before * kOccBlockWords, caps[1]);
+      restore_vector(s.block_keys, blocks_before, caps[2]);
+      restore_vector(s.block_coords, 3 * blocks_before, caps[3]);
+      s.table.reset(table_slots);
       for (std::int64_t b = 0; b < blocks_before; ++b)
         s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
       throw;

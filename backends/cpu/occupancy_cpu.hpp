@@ -46,6 +46,14 @@ class BlockTable {
     size_ = 0;
   }
   std::size_t size() const { return size_; }
+  /// Slots (a power of two); reset(slots) empties the table at that size (undoing a growth).
+  std::size_t slots() const { return keys_.size(); }
+  void reset(std::size_t slots) {
+    keys_.assign(slots, kEmpty);
+    vals_.assign(slots, -1);
+    mask_ = slots - 1;
+    size_ = 0;
+  }
   std::uint64_t bytes() const {
     return keys_.size() * (sizeof(std::uint64_t) + sizeof(std::int32_t));
   }
