@@ -634,6 +634,10 @@ TEST(ReliabilityKinematics, ChainAndSolverConstructionMatrixLeavesTheChainUnchan
       R"(<robot name="r"><link name="a"/><link name="b"/><joint name="j" type="revolute">)"
       R"(<parent link="a"/><child link="b"/><axis xyz="0 0 1"/>)"
       R"(<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>)";
+  const std::string loop_urdf =
+      R"(<robot name="r"><link name="a"/><link name="b"/><joint name="j" type="revolute">)"
+      R"(<parent link="b"/><child link="b"/><axis xyz="0 0 1"/>)"
+      R"(<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>)";
   auto solver_row = [&](std::string what, ErrorCode code, std::string needle,
                         std::function<void(IkOptions&)> edit) {
     IkOptions o;
@@ -650,6 +654,11 @@ TEST(ReliabilityKinematics, ChainAndSolverConstructionMatrixLeavesTheChainUnchan
        [&] { KinematicChain::from_urdf_string(urdf, "a", "y"); }},
       {"tip above base", ErrorCode::kInvalidArgument, "serial path",
        [&] { KinematicChain::from_urdf_string(urdf, "b", "a"); }},
+      // Link b is its own parent: urdfdom accepts it (a is the one root), so the parent walk
+      // must stop, and the parsed model (a shared_ptr loop) must still be freed: the ASan build
+      // runs this with leak detection.
+      {"joint loop", ErrorCode::kInvalidArgument, "loop",
+       [&] { KinematicChain::from_urdf_string(loop_urdf, "a", "b"); }},
       {"sheared tool", ErrorCode::kInvalidArgument, "tool",
        [&] { KinematicChain::from_urdf_string(urdf, "a", "b", sheared); }},
       {"URDF file missing", ErrorCode::kIoError, "no_such.urdf",
@@ -716,7 +725,7 @@ TEST(ReliabilityKinematics, ChainAndSolverConstructionMatrixLeavesTheChainUnchan
                    o.reference = Eigen::VectorXd::Constant(7, NAN);
                  }),
   };
-  EXPECT_EQ(expect_bad_input_matrix(rows, [&] { return chain_digest(chain).value(); }), 30);
+  EXPECT_EQ(expect_bad_input_matrix(rows, [&] { return chain_digest(chain).value(); }), 31);
   EXPECT_EQ(chain_digest(chain).value(), before);
 }
 

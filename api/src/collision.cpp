@@ -25,6 +25,7 @@
 #include <vector>
 
 #include "api/src/mesh_import.hpp"
+#include "api/src/urdf_model.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/parallel_for.hpp"
 
@@ -301,12 +302,13 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
                                                         const KinematicChain& chain) {
   if (!file_exists(urdf_path))
     fail(ErrorCode::kIoError, "cannot open URDF file '" + urdf_path + "'");
-  urdf::ModelInterfaceSharedPtr model;
+  urdf::ModelInterfaceSharedPtr parsed;
   try {
-    model = urdf::parseURDFFile(urdf_path);
+    parsed = urdf::parseURDFFile(urdf_path);
   } catch (const std::exception& e) {
     fail(ErrorCode::kParseError, "URDF '" + urdf_path + "' does not parse: " + e.what());
   }
+  const detail::UrdfModel model(std::move(parsed));  // frees a model with a link loop too
   if (!model) fail(ErrorCode::kParseError, "URDF '" + urdf_path + "' does not parse");
   const std::string robot =
       "' is not a link of robot '" + model->getName() + "' (" + urdf_path + ")";

@@ -8,6 +8,7 @@
 #include <fstream>
 #include <sstream>
 
+#include "api/src/urdf_model.hpp"
 #include "api/src/validate.hpp"
 #include "pilekit/kinematics.hpp"
 
@@ -61,7 +62,14 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
                                             "' to tip_link '" + tip + "': '" + base +
                                             "' is not an ancestor of '" + tip + "'");
     path.push_back(j);
+    if (path.size() > model->links_.size())
+      fail(ErrorCode::kInvalidArgument, "the URDF's joints from tip_link '" + tip +
+                                            "' up towards base_link '" + base +
+                                            "' form a loop (joint '" + j->name + "')");
     l = model->getLink(j->parent_link_name);
+    if (!l)
+      fail(ErrorCode::kParseError, "joint '" + j->name + "' names a parent link '" +
+                                       j->parent_link_name + "' that the URDF lacks");
   }
   std::vector<ChainJoint> joints;
   std::vector<double> lo, hi;
@@ -142,15 +150,16 @@ KinematicChain KinematicChain::from_urdf_file(const std::string& path, const std
 
 KinematicChain KinematicChain::from_urdf_string(const std::string& xml, const std::string& base,
                                                 const std::string& tip, const Transform& tool) {
-  urdf::ModelInterfaceSharedPtr model;
+  urdf::ModelInterfaceSharedPtr parsed;
   try {
     // urdfdom logs parse problems through console_bridge; the Error below is what callers see.
-    model = urdf::parseURDF(xml);
+    parsed = urdf::parseURDF(xml);
   } catch (const std::exception& e) {
     fail(ErrorCode::kParseError, std::string("URDF does not parse: ") + e.what());
   }
+  const detail::UrdfModel model(std::move(parsed));  // frees a model with a link loop too
   if (!model) fail(ErrorCode::kParseError, "URDF does not parse");
-  return chain_from_model(model, base, tip, tool);
+  return chain_from_model(model.get(), base, tip, tool);
 }
 
 KinematicChain KinematicChain::panda(const Transform& tool) {
