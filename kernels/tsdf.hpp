@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdint>
 
+#include "kernels/lanes.hpp"
 #include "kernels/pk_hd.hpp"
 
 namespace pilekit {
@@ -16,6 +17,10 @@ constexpr int kTsdfBlockVoxels = 512;
 /// Block coordinates must lie in [-kTsdfBlockLimit, kTsdfBlockLimit) so that a key packs 21 bits
 /// per axis.
 constexpr int kTsdfBlockLimit = 1 << 20;
+/// Camera points at z <= this [m] are behind the camera; band samples start no nearer.
+constexpr float kTsdfMinCameraZ = 1e-4f;
+/// Float depth samples at or above this are not depths (infinity; NaN fails every test).
+constexpr float kTsdfFloatDepthMax = 3.0e38f;
 
 struct TsdfVoxel {
   float tsdf;    ///< truncated signed distance / truncation, in [-1, 1]; positive in front
@@ -61,9 +66,13 @@ PK_HD void tsdf_key_to_block(std::uint64_t key, int* b) {
   b[1] = static_cast<int>((key >> 21) & m) - kTsdfBlockLimit;
   b[2] = static_cast<int>(key & m) - kTsdfBlockLimit;
 }
+
+#include "kernels/tsdf_lanes.inc"
+
 PK_HD bool tsdf_block_in_range(float bx, float by, float bz) {
   const float lim = static_cast<float>(kTsdfBlockLimit - 1);
-  return bx >= -lim && bx < lim && by >= -lim && by < lim && bz >= -lim && bz < lim;
+  return tsdf_block_axis_in_range(bx, -lim, lim) && tsdf_block_axis_in_range(by, -lim, lim) &&
+         tsdf_block_axis_in_range(bz, -lim, lim);
 }
 
 /// Metres of a raw uint16 depth value, 0 when invalid (0 and 65535).
@@ -72,28 +81,33 @@ PK_HD float tsdf_depth_value(std::uint16_t raw, float scale) {
 }
 /// Metres of a float32 depth value, 0 when invalid (<= 0, NaN, infinite).
 PK_HD float tsdf_depth_value(float raw, float) {
-  return (raw > 0.0f && raw < 3.0e38f) ? raw : 0.0f;
+  return tsdf_float_depth_valid(raw, 0.0f, kTsdfFloatDepthMax) ? raw : 0.0f;
 }
+
+/// Spacing of the band samples: half a block, so that no block the band passes is skipped.
+PK_HD float tsdf_band_step(float voxel_size) { return 0.5f * voxel_size * kTsdfBlockSide; }
 
 /// Calls emit(bx, by, bz) for every block the truncation band of pixel (u, v) with measured depth
 /// d passes through: the ray is sampled every half block between depths d - trunc and d + trunc.
 /// Emitted blocks may repeat.
 template <typename Emit>
 PK_HD void tsdf_pixel_blocks(const TsdfFrameParams& p, int u, int v, float d, Emit&& emit) {
-  const float rx = (static_cast<float>(u) - p.cx) / p.fx;
-  const float ry = (static_cast<float>(v) - p.cy) / p.fy;
-  const float z0 = fmaxf(d - p.truncation, 1e-4f), z1 = d + p.truncation;
-  const float step = 0.5f * p.voxel_size * kTsdfBlockSide;
-  const int n = static_cast<int>(ceilf((z1 - z0) / step)) + 1;
+  const float rx = tsdf_ray_coord(static_cast<float>(u), p.cx, p.fx);
+  const float ry = tsdf_ray_coord(static_cast<float>(v), p.cy, p.fy);
+  const float z0 = tsdf_band_near(d, p.truncation, kTsdfMinCameraZ);
+  const float z1 = tsdf_band_far(d, p.truncation);
+  const float step = tsdf_band_step(p.voxel_size);
+  const int n = static_cast<int>(tsdf_band_samples(z0, z1, step, 1.0f));
   for (int k = 0; k < n; ++k) {
-    const float z = k == n - 1 ? z1 : z0 + step * static_cast<float>(k);
+    const float z = k == n - 1 ? z1 : tsdf_band_depth(z0, step, static_cast<float>(k));
     const float xc = rx * z, yc = ry * z;
-    const float xw = p.r_wc[0] * xc + p.r_wc[1] * yc + p.r_wc[2] * z + p.t_wc[0];
-    const float yw = p.r_wc[3] * xc + p.r_wc[4] * yc + p.r_wc[5] * z + p.t_wc[1];
-    const float zw = p.r_wc[6] * xc + p.r_wc[7] * yc + p.r_wc[8] * z + p.t_wc[2];
-    const float bx = floorf((xw - p.origin[0]) * p.inv_block);
-    const float by = floorf((yw - p.origin[1]) * p.inv_block);
-    const float bz = floorf((zw - p.origin[2]) * p.inv_block);
+    const float* R = p.r_wc;
+    const float xw = tsdf_transform_row(R[0], R[1], R[2], p.t_wc[0], xc, yc, z);
+    const float yw = tsdf_transform_row(R[3], R[4], R[5], p.t_wc[1], xc, yc, z);
+    const float zw = tsdf_transform_row(R[6], R[7], R[8], p.t_wc[2], xc, yc, z);
+    const float bx = tsdf_block_coord(xw, p.origin[0], p.inv_block);
+    const float by = tsdf_block_coord(yw, p.origin[1], p.inv_block);
+    const float bz = tsdf_block_coord(zw, p.origin[2], p.inv_block);
     if (!tsdf_block_in_range(bx, by, bz)) continue;
     emit(static_cast<int>(bx), static_cast<int>(by), static_cast<int>(bz));
   }
@@ -106,27 +120,27 @@ PK_HD void tsdf_pixel_blocks(const TsdfFrameParams& p, int u, int v, float d, Em
 template <typename DepthT>
 PK_HD bool tsdf_observe(const TsdfFrameParams& p, const DepthT* depth, std::int64_t depth_stride,
                         int ix, int iy, int iz, float* tsdf, int* pu, int* pv) {
-  const float xw = p.origin[0] + (static_cast<float>(ix) + 0.5f) * p.voxel_size;
-  const float yw = p.origin[1] + (static_cast<float>(iy) + 0.5f) * p.voxel_size;
-  const float zw = p.origin[2] + (static_cast<float>(iz) + 0.5f) * p.voxel_size;
-  const float xc = p.r_cw[0] * xw + p.r_cw[1] * yw + p.r_cw[2] * zw + p.t_cw[0];
-  const float yc = p.r_cw[3] * xw + p.r_cw[4] * yw + p.r_cw[5] * zw + p.t_cw[1];
-  const float zc = p.r_cw[6] * xw + p.r_cw[7] * yw + p.r_cw[8] * zw + p.t_cw[2];
-  if (!(zc > 1e-4f)) return false;
+  const float xw = tsdf_voxel_centre(static_cast<float>(ix), p.origin[0], p.voxel_size, 0.5f);
+  const float yw = tsdf_voxel_centre(static_cast<float>(iy), p.origin[1], p.voxel_size, 0.5f);
+  const float zw = tsdf_voxel_centre(static_cast<float>(iz), p.origin[2], p.voxel_size, 0.5f);
+  const float* R = p.r_cw;
+  const float xc = tsdf_transform_row(R[0], R[1], R[2], p.t_cw[0], xw, yw, zw);
+  const float yc = tsdf_transform_row(R[3], R[4], R[5], p.t_cw[1], xw, yw, zw);
+  const float zc = tsdf_transform_row(R[6], R[7], R[8], p.t_cw[2], xw, yw, zw);
+  if (!tsdf_in_front(zc, kTsdfMinCameraZ)) return false;
   const float inv_z = 1.0f / zc;  // one division per voxel instead of three
-  const float uf = floorf(p.fx * xc * inv_z + p.cx + 0.5f);
-  const float vf = floorf(p.fy * yc * inv_z + p.cy + 0.5f);
-  if (!(uf >= 0.0f && vf >= 0.0f && uf < static_cast<float>(p.cols) &&
-        vf < static_cast<float>(p.rows)))
+  const float uf = lane_floor(tsdf_pixel_coord(p.fx, xc, inv_z, p.cx, 0.5f));
+  const float vf = lane_floor(tsdf_pixel_coord(p.fy, yc, inv_z, p.cy, 0.5f));
+  if (!tsdf_in_image(uf, vf, 0.0f, static_cast<float>(p.cols), static_cast<float>(p.rows)))
     return false;
   const int u = static_cast<int>(uf), v = static_cast<int>(vf);
   const float d =
       tsdf_depth_value(depth[static_cast<std::int64_t>(v) * depth_stride + u], p.depth_scale);
-  if (!(d >= p.min_depth && d <= p.max_depth) || d == 0.0f) return false;
-  float sdf = d - zc;
-  if (p.along_ray) sdf = sdf * (sqrtf(xc * xc + yc * yc + zc * zc) * inv_z);
-  if (sdf < -p.truncation) return false;
-  *tsdf = fminf(1.0f, sdf * p.inv_truncation);
+  if (!tsdf_depth_usable(d, p.min_depth, p.max_depth, 0.0f)) return false;
+  float sdf = tsdf_sdf_along_z(d, zc);
+  if (p.along_ray) sdf = tsdf_sdf_along_ray(sdf, xc, yc, zc, inv_z);
+  if (tsdf_behind_band(sdf, -p.truncation)) return false;
+  *tsdf = tsdf_normalised(sdf, p.inv_truncation, 1.0f);
   *pu = u;
   *pv = v;
   return true;
@@ -135,8 +149,8 @@ PK_HD bool tsdf_observe(const TsdfFrameParams& p, const DepthT* depth, std::int6
 /// Running weighted average with one unit of weight per observation, capped at max_weight.
 PK_HD void tsdf_fuse(TsdfVoxel& v, float tsdf, float max_weight) {
   const float w = v.weight;
-  v.tsdf = (v.tsdf * w + tsdf) / (w + 1.0f);
-  v.weight = fminf(w + 1.0f, max_weight);
+  v.tsdf = tsdf_average_in(v.tsdf, w, tsdf, 1.0f);
+  v.weight = tsdf_weight_in(w, 1.0f, max_weight);
 }
 /// Inverse of tsdf_fuse while the cap was not hit: removes one unit of weight; a voxel whose
 /// weight reaches 0 returns to exactly (0, 0).
@@ -147,23 +161,23 @@ PK_HD bool tsdf_unfuse(TsdfVoxel& v, float tsdf) {
     v.weight = 0.0f;
     return false;
   }
-  v.tsdf = (v.tsdf * w - tsdf) / (w - 1.0f);
+  v.tsdf = tsdf_average_out(v.tsdf, w, tsdf, 1.0f);
   v.weight = w - 1.0f;
   return true;
 }
 PK_HD void tsdf_fuse_color(TsdfColor& c, float w_before, float r, float g, float b) {
-  c.r = (c.r * w_before + r) / (w_before + 1.0f);
-  c.g = (c.g * w_before + g) / (w_before + 1.0f);
-  c.b = (c.b * w_before + b) / (w_before + 1.0f);
+  c.r = tsdf_average_in(c.r, w_before, r, 1.0f);
+  c.g = tsdf_average_in(c.g, w_before, g, 1.0f);
+  c.b = tsdf_average_in(c.b, w_before, b, 1.0f);
 }
 PK_HD void tsdf_unfuse_color(TsdfColor& c, float w_before, float r, float g, float b) {
   if (!(w_before > 1.0f)) {
     c.r = c.g = c.b = 0.0f;
     return;
   }
-  c.r = (c.r * w_before - r) / (w_before - 1.0f);
-  c.g = (c.g * w_before - g) / (w_before - 1.0f);
-  c.b = (c.b * w_before - b) / (w_before - 1.0f);
+  c.r = tsdf_average_out(c.r, w_before, r, 1.0f);
+  c.g = tsdf_average_out(c.g, w_before, g, 1.0f);
+  c.b = tsdf_average_out(c.b, w_before, b, 1.0f);
 }
 /// Label vote: the same label gains confidence (up to cap), another label takes one away and
 /// replaces the stored label when the confidence would drop to 0.

@@ -1,8 +1,8 @@
 // TSDF integration of one block with SIMD lanes = voxels (Highway, runtime dispatch): the
-// projection, the depth test, the sdf and the running average of kernels/tsdf.hpp
-// (tsdf_observe, tsdf_fuse) as vectors over 16 (8, 4) consecutive voxels of the block, the same
-// float operations in the same order (the library is built without FMA contraction), so the
-// result is bit-identical to the scalar tsdf_update_voxel. Depth in metres (float images, and
+// projection, the depth test, the sdf and the running average as vectors over 16 (8, 4)
+// consecutive voxels of the block, written with the lane-generic functions of
+// kernels/tsdf_lanes.inc that the scalar tsdf_observe / tsdf_fuse are built from (the library is
+// built without FMA contraction), so the result is bit-identical to tsdf_update_voxel. Depth in metres (float images, and
 // 16-bit images converted once per frame by tsdf_cpu.cpp) is read with one gather per vector;
 // other depth types, and images too large for 32-bit gather indices, are read per lane. Colour
 // and labels, when present, are fused per observed voxel by kernels::tsdf_fuse_extras.
@@ -26,6 +26,10 @@ namespace pilekit {
 namespace cpu {
 namespace HWY_NAMESPACE {
 namespace hn = hwy::HWY_NAMESPACE;
+
+// The shared lane-generic math, compiled for this target (see the .inc files' headers).
+#include "backends/cpu/hwy_lanes.inc"
+#include "kernels/tsdf_lanes.inc"
 
 template <typename DepthT>
 void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<DepthT>& f,
@@ -56,7 +60,7 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
              cy = hn::Set(d, p.cy);
   const auto cols = hn::Set(d, static_cast<float>(p.cols)),
              rows = hn::Set(d, static_cast<float>(p.rows));
-  const auto zmin = hn::Set(d, 1e-4f), dmin = hn::Set(d, p.min_depth),
+  const auto zmin = hn::Set(d, kernels::kTsdfMinCameraZ), dmin = hn::Set(d, p.min_depth),
              dmax = hn::Set(d, p.max_depth);
   const auto ntrunc = hn::Set(d, -p.truncation), inv_trunc = hn::Set(d, p.inv_truncation);
   const auto wmax = hn::Set(d, p.max_weight);
@@ -69,20 +73,16 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
                                          hn::And(local, seven)};
     hn::Vec<decltype(d)> w[3];
     for (int a = 0; a < 3; ++a)
-      w[a] = hn::Add(org[a],
-                     hn::Mul(hn::Add(hn::ConvertTo(d, hn::Add(base[a], li[a])), half), vs));
+      w[a] = tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[a], li[a])), org[a], vs, half);
     hn::Vec<decltype(d)> c[3];
     for (int a = 0; a < 3; ++a)
-      c[a] = hn::Add(hn::Add(hn::Add(hn::Mul(R[3 * a], w[0]), hn::Mul(R[3 * a + 1], w[1])),
-                             hn::Mul(R[3 * a + 2], w[2])),
-                     T[a]);
-    auto valid = hn::Gt(c[2], zmin);
+      c[a] = tsdf_transform_row(R[3 * a], R[3 * a + 1], R[3 * a + 2], T[a], w[0], w[1], w[2]);
+    auto valid = tsdf_in_front(c[2], zmin);
     if (hn::AllFalse(d, valid)) continue;
     const auto inv_z = hn::Div(one, c[2]);
-    const auto uf = hn::Floor(hn::Add(hn::Add(hn::Mul(hn::Mul(fx, c[0]), inv_z), cx), half));
-    const auto vf = hn::Floor(hn::Add(hn::Add(hn::Mul(hn::Mul(fy, c[1]), inv_z), cy), half));
-    valid = hn::And(valid, hn::And(hn::And(hn::Ge(uf, zero), hn::Ge(vf, zero)),
-                                   hn::And(hn::Lt(uf, cols), hn::Lt(vf, rows))));
+    const auto uf = lane_floor(tsdf_pixel_coord(fx, c[0], inv_z, cx, half));
+    const auto vf = lane_floor(tsdf_pixel_coord(fy, c[1], inv_z, cy, half));
+    valid = hn::And(valid, tsdf_in_image(uf, vf, zero, cols, rows));
     if (hn::AllFalse(d, valid)) continue;
     const auto ui = hn::ConvertTo(di, hn::IfThenElseZero(valid, uf));
     const auto vi = hn::ConvertTo(di, hn::IfThenElseZero(valid, vf));
@@ -92,8 +92,9 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
       const auto raw = hn::GatherIndex(
           d, reinterpret_cast<const float*>(f.depth),
           hn::Add(hn::Mul(vi, hn::Set(di, static_cast<std::int32_t>(f.depth_stride))), ui));
-      // kernels::tsdf_depth_value(float): (raw > 0 && raw < 3e38) ? raw : 0
-      dv = hn::IfThenElseZero(hn::And(hn::Gt(raw, zero), hn::Lt(raw, hn::Set(d, 3.0e38f))), raw);
+      // kernels::tsdf_depth_value(float): the raw value where it is a depth, else 0
+      dv = hn::IfThenElseZero(
+          tsdf_float_depth_valid(raw, zero, hn::Set(d, kernels::kTsdfFloatDepthMax)), raw);
     } else {
       hn::Store(ui, di, uu);
       hn::Store(vi, di, vv);
@@ -105,21 +106,17 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
                        : 0.0f;
       dv = hn::Load(d, dep);
     }
-    valid = hn::And(valid, hn::And(hn::And(hn::Ge(dv, dmin), hn::Le(dv, dmax)), hn::Ne(dv, zero)));
-    auto sdf = hn::Sub(dv, c[2]);
-    if (p.along_ray)
-      sdf = hn::Mul(sdf, hn::Mul(hn::Sqrt(hn::Add(hn::Add(hn::Mul(c[0], c[0]), hn::Mul(c[1], c[1])),
-                                                  hn::Mul(c[2], c[2]))),
-                                 inv_z));
-    valid = hn::AndNot(hn::Lt(sdf, ntrunc), valid);
+    valid = hn::And(valid, tsdf_depth_usable(dv, dmin, dmax, zero));
+    auto sdf = tsdf_sdf_along_z(dv, c[2]);
+    if (p.along_ray) sdf = tsdf_sdf_along_ray(sdf, c[0], c[1], c[2], inv_z);
+    valid = hn::AndNot(tsdf_behind_band(sdf, ntrunc), valid);
     if (hn::AllFalse(d, valid)) continue;
-    // (x86 min returns its second operand for NaN, as fminf(1, NaN) returns 1)
-    const auto t = hn::Min(hn::Mul(sdf, inv_trunc), one);
+    const auto t = tsdf_normalised(sdf, inv_trunc, one);
     float* pv = reinterpret_cast<float*>(blk.tsdf + l0);
     hn::Vec<decltype(d)> ts, ws;
     hn::LoadInterleaved2(d, pv, ts, ws);
-    const auto nt = hn::Div(hn::Add(hn::Mul(ts, ws), t), hn::Add(ws, one));
-    const auto nw = hn::Min(hn::Add(ws, one), wmax);
+    const auto nt = tsdf_average_in(ts, ws, t, one);
+    const auto nw = tsdf_weight_in(ws, one, wmax);
     hn::StoreInterleaved2(hn::IfThenElse(valid, nt, ts), hn::IfThenElse(valid, nw, ws), d, pv);
     if (extras) {
       hn::Store(ui, di, uu);
@@ -164,15 +161,15 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   const hn::RebindToSigned<decltype(df)> di;
   const int L = static_cast<int>(hn::Lanes(df));
   alignas(64) float dep[kMax];
-  alignas(64) std::int32_t bk[3][kMax], act[kMax];
+  // block coordinates and activity of the lanes, one slot to the left for the previous lane
+  alignas(64) std::int32_t bk[3][kMax + 1] = {}, act[kMax + 1] = {};
   const float lim = static_cast<float>(kernels::kTsdfBlockLimit - 1);
-  const float step = 0.5f * p.voxel_size * kernels::kTsdfBlockSide;
-  const auto vstep = hn::Set(df, step);
+  const auto vstep = hn::Set(df, kernels::tsdf_band_step(p.voxel_size));
   const auto vlim = hn::Set(df, lim), nlim = hn::Set(df, -lim);
-  const auto ry = hn::Div(hn::Sub(hn::Set(df, static_cast<float>(v)), hn::Set(df, p.cy)),
-                          hn::Set(df, p.fy));
+  const auto ry = tsdf_ray_coord(hn::Set(df, static_cast<float>(v)), hn::Set(df, p.cy),
+                                 hn::Set(df, p.fy));
   const auto cx = hn::Set(df, p.cx), fx = hn::Set(df, p.fx);
-  const auto trunc = hn::Set(df, p.truncation), zfloor = hn::Set(df, 1e-4f);
+  const auto trunc = hn::Set(df, p.truncation), zfloor = hn::Set(df, kernels::kTsdfMinCameraZ);
   const auto one = hn::Set(df, 1.0f), zero = hn::Zero(df);
   const auto dmin = hn::Set(df, p.min_depth), dmax = hn::Set(df, p.max_depth);
   hn::Vec<decltype(df)> R[9], T[3], O[3];
@@ -183,46 +180,51 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     for (int j = 0; j < L; ++j)
       dep[j] = u0 + j < cols ? kernels::tsdf_depth_value(row[u0 + j], p.depth_scale) : 0.0f;
     const auto d = hn::Load(df, dep);
-    const auto valid =
-        hn::And(hn::Ne(d, zero), hn::And(hn::Ge(d, dmin), hn::Le(d, dmax)));
+    const auto valid = tsdf_depth_usable(d, dmin, dmax, zero);
     if (hn::AllFalse(df, valid)) continue;
-    const auto rx = hn::Div(hn::Sub(hn::ConvertTo(df, hn::Iota(di, u0)), cx), fx);
-    const auto z0 = hn::Max(hn::Sub(d, trunc), zfloor), z1 = hn::Add(d, trunc);
-    // samples per pixel: ceil((z1 - z0) / step) + 1 (as float, exact for these small counts)
-    const auto nf = hn::IfThenElseZero(valid, hn::Add(hn::Ceil(hn::Div(hn::Sub(z1, z0), vstep)), one));
+    const auto rx = tsdf_ray_coord(hn::ConvertTo(df, hn::Iota(di, u0)), cx, fx);
+    const auto z0 = tsdf_band_near(d, trunc, zfloor), z1 = tsdf_band_far(d, trunc);
+    // samples per pixel (as float, exact for these small counts); 0 for invalid pixels
+    const auto nf = hn::IfThenElseZero(valid, tsdf_band_samples(z0, z1, vstep, one));
     const int nmax = static_cast<int>(hn::GetLane(hn::MaxOfLanes(df, nf)));
-    int prev[3] = {0, 0, 0};
+    act[0] = 0;
     for (int k = 0; k < nmax; ++k) {
       const auto fk = hn::Set(df, static_cast<float>(k));
       const auto live = hn::Lt(fk, nf);
       const auto last = hn::Eq(fk, hn::Sub(nf, one));
-      const auto z = hn::IfThenElse(last, z1, hn::Add(z0, hn::Mul(vstep, fk)));
+      const auto z = hn::IfThenElse(last, z1, tsdf_band_depth(z0, vstep, fk));
       const auto xc = hn::Mul(rx, z), yc = hn::Mul(ry, z);
-      hn::Vec<decltype(df)> b[3];
-      bool any = true;
+      hn::Vec<decltype(di)> b[3];
       auto ok = live;
       for (int a = 0; a < 3; ++a) {
-        const auto w = hn::Add(
-            hn::Add(hn::Add(hn::Mul(R[3 * a], xc), hn::Mul(R[3 * a + 1], yc)), hn::Mul(R[3 * a + 2], z)),
-            T[a]);
-        b[a] = hn::Floor(hn::Mul(hn::Sub(w, O[a]), inv_block));
-        ok = hn::And(ok, hn::And(hn::Ge(b[a], nlim), hn::Lt(b[a], vlim)));
+        const auto w = tsdf_transform_row(R[3 * a], R[3 * a + 1], R[3 * a + 2], T[a], xc, yc, z);
+        const auto bf = tsdf_block_coord(w, O[a], inv_block);
+        ok = hn::And(ok, tsdf_block_axis_in_range(bf, nlim, vlim));
+        b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf));
       }
-      any = !hn::AllFalse(df, ok);
-      if (!any) continue;
-      for (int a = 0; a < 3; ++a) hn::Store(hn::ConvertTo(di, hn::IfThenElseZero(ok, b[a])), di, bk[a]);
-      hn::Store(hn::VecFromMask(di, hn::RebindMask(di, ok)), di, act);
-      bool have_prev = false;
-      for (int j = 0; j < L; ++j) {
-        if (!act[j]) continue;
-        if (have_prev && bk[0][j] == prev[0] && bk[1][j] == prev[1] && bk[2][j] == prev[2])
-          continue;  // the previous pixel's sample k: the same block, already emitted
-        prev[0] = bk[0][j];
-        prev[1] = bk[1][j];
-        prev[2] = bk[2][j];
-        have_prev = true;
-        emit(prev[0], prev[1], prev[2]);
+      if (hn::AllFalse(df, ok)) continue;
+      // A lane whose left neighbour (lane 0: the last lane of the previous sample) was active
+      // with the same block adds nothing: only the other lanes go on to the cache. Which
+      // duplicates are dropped here does not matter: the caller sorts and deduplicates.
+      const auto oki = hn::VecFromMask(di, hn::RebindMask(di, ok));
+      auto same = hn::RebindMask(di, hn::Ne(hn::LoadU(di, act), hn::Zero(di)));
+      for (int a = 0; a < 3; ++a) {
+        same = hn::And(same, hn::Eq(b[a], hn::LoadU(di, bk[a])));
+        hn::StoreU(b[a], di, bk[a] + 1);
       }
+      hn::StoreU(oki, di, act + 1);
+      const auto fresh = hn::AndNot(same, hn::RebindMask(di, ok));
+      std::uint8_t bits[8] = {0};
+      hn::StoreMaskBits(di, fresh, bits);
+      std::uint32_t m = static_cast<std::uint32_t>(bits[0]) | (static_cast<std::uint32_t>(bits[1]) << 8);
+      while (m != 0) {
+        const int j = __builtin_ctz(m) + 1;
+        m &= m - 1;
+        emit(bk[0][j], bk[1][j], bk[2][j]);
+      }
+      // the last lane moves to slot 0: the left neighbour of the next sample's lane 0
+      act[0] = act[L];
+      for (int a = 0; a < 3; ++a) bk[a][0] = bk[a][L];
     }
   }
 #endif

@@ -1,0 +1,24 @@
+#pragma once
+// The scalar lane primitives of the lane-generic kernels (kernels/*_lanes.inc): a lane is a float
+// and a lane mask a bool. The CPU backend defines the same names over Highway vectors and masks
+// (backends/cpu/hwy_lanes.inc) inside each Highway target namespace before it includes an .inc,
+// so one text of the math compiles to scalar code (CUDA, the scalar reference) and to vectors.
+// NaN: lane_min / lane_max return the first operand's partner when the FIRST operand is NaN
+// (fminf semantics, and x86 min/max return their second operand); callers keep the second
+// operand finite.
+#include <cmath>
+
+#include "kernels/pk_hd.hpp"
+
+namespace pilekit {
+namespace kernels {
+
+PK_HD float lane_min(float a, float b) { return fminf(a, b); }
+PK_HD float lane_max(float a, float b) { return fmaxf(a, b); }
+PK_HD float lane_floor(float a) { return floorf(a); }
+PK_HD float lane_ceil(float a) { return ceilf(a); }
+PK_HD float lane_sqrt(float a) { return sqrtf(a); }
+PK_HD bool lane_and(bool a, bool b) { return a && b; }
+
+}  // namespace kernels
+}  // namespace pilekit
