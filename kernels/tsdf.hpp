@@ -314,6 +314,33 @@ struct TsdfHit {
   int voxel[3];   ///< nearest voxel to the hit
 };
 
+/// Clips the ray o + t d to the box [lo, hi] (world metres): narrows [*t0, *t1] to the part
+/// inside and returns false when nothing is left. The casters clip to the box of the allocated
+/// blocks, outside which every step is an empty one.
+PK_HD bool tsdf_clip_ray(const float* o, const float* d, const float* lo, const float* hi,
+                         float* t0, float* t1) {
+  float a0 = *t0, a1 = *t1;
+  for (int a = 0; a < 3; ++a) {
+    if (d[a] == 0.0f) {
+      if (!(o[a] >= lo[a] && o[a] <= hi[a])) return false;
+      continue;
+    }
+    const float inv = 1.0f / d[a];
+    float ta = (lo[a] - o[a]) * inv, tb = (hi[a] - o[a]) * inv;
+    if (ta > tb) {
+      const float x = ta;
+      ta = tb;
+      tb = x;
+    }
+    a0 = fmaxf(a0, ta);
+    a1 = fminf(a1, tb);
+  }
+  if (!(a0 <= a1)) return false;
+  *t0 = a0;
+  *t1 = a1;
+  return true;
+}
+
 /// Marches the unit ray o + t d for t in [t_min, t_max] and returns the first + to - zero
 /// crossing of the trilinear tsdf, refined by two false-position steps. Step: max(voxel, 0.5 tsdf
 /// * truncation) where the tsdf is
@@ -336,7 +363,9 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
       const bool empty =
           !tsdf_block_in_range(ix * 0.125f, iy * 0.125f, iz * 0.125f) ||
           acc.voxel(static_cast<int>(ix), static_cast<int>(iy), static_cast<int>(iz)) == nullptr;
-      t += empty ? 0.5f * kTsdfBlockSide * min_step : min_step;
+      const float next = t + (empty ? 0.5f * kTsdfBlockSide * min_step : min_step);
+      if (!(next > t)) return false;  // far out, a step no longer moves t: give up
+      t = next;
       continue;
     }
     if (have_prev && prev_f > 0.0f && f <= 0.0f) {
@@ -392,7 +421,9 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
     have_prev = true;
     prev_t = t;
     prev_f = f;
-    t += fmaxf(min_step, 0.5f * f * g.truncation);
+    const float next = t + fmaxf(min_step, 0.5f * f * g.truncation);
+    if (!(next > t)) return false;
+    t = next;
   }
   return false;
 }

@@ -561,6 +561,37 @@ TEST(Tsdf, RaycastMatchesScalarMarch) {
   EXPECT_GE(agree, both * 90 / 100) << agree << " of " << both;
 }
 
+// Rays are clipped to the box of the allocated blocks. A far range then changes nothing, and a
+// cast whose steps no longer move t (tiny voxels, kilometres of range) ends: before the clip,
+// the second raycast below never returned (found by the fusion fuzz target).
+TEST(Tsdf, RaycastFarRangesEndAndChangeNothing) {
+  for (const TsdfStorage storage : {TsdfStorage::kDense, TsdfStorage::kBlockSparse}) {
+    TsdfConfig c = small_config(storage);
+    TsdfVolume vol(c);
+    const Eigen::Vector3d centre(0.0, 0, 0.6);
+    for (const Transform& T : ring_views(centre, 4, 0.5))
+      vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+    const Transform T = testdata::look_at(centre + Eigen::Vector3d(0.05, -0.1, -0.45), centre);
+    const TsdfRendering near = vol.raycast(kK, T, kRows, kCols, 0.1, 2.0);
+    const TsdfRendering far = vol.raycast(kK, T, kRows, kCols, 0.1, 1e4);
+    int hits = 0;
+    for (float d : near.depth) hits += d > 0.0f;
+    EXPECT_GT(hits, kRows * kCols / 10);
+    EXPECT_EQ(near.depth, far.depth);
+    EXPECT_EQ(near.normals, far.normals);
+  }
+  TsdfConfig tiny;
+  tiny.storage = TsdfStorage::kDense;
+  tiny.voxel_size = 1e-5;
+  tiny.truncation = 4e-5;
+  tiny.origin = Eigen::Vector3d::Zero();
+  tiny.dims = {8, 8, 8};
+  const TsdfVolume vol(tiny);
+  const Transform T = testdata::look_at(Eigen::Vector3d(0, 0, -1), Eigen::Vector3d(0, 0, 1));
+  const TsdfRendering r = vol.raycast(kK, T, 8, 8, 0.0, 1e4);
+  for (float d : r.depth) EXPECT_EQ(d, 0.0f);
+}
+
 TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
   TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
   c.with_labels = true;

@@ -526,6 +526,25 @@ TsdfRendering tsdf_raycast(const TsdfStore& store, const kernels::TsdfGridParams
   if (store.with_labels) out.labels.assign(n, 0);
   const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
               cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
+  // the box of the allocated blocks: rays are cast only where it is
+  if (store.block_count() == 0) return out;
+  int bmin[3], bmax[3];
+  if (store.dense) {
+    for (int a = 0; a < 3; ++a) bmin[a] = 0, bmax[a] = store.nb[a];
+  } else {
+    for (int a = 0; a < 3; ++a) bmin[a] = kernels::kTsdfBlockLimit, bmax[a] = -kernels::kTsdfBlockLimit;
+    for (const std::uint64_t key : store.keys) {
+      int b[3];
+      kernels::tsdf_key_to_block(key, b);
+      for (int a = 0; a < 3; ++a) bmin[a] = std::min(bmin[a], b[a]), bmax[a] = std::max(bmax[a], b[a] + 1);
+    }
+  }
+  float lo[3], hi[3];
+  const float block_m = g.voxel_size * kernels::kTsdfBlockSide;
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = g.origin[a] + static_cast<float>(bmin[a]) * block_m;
+    hi[a] = g.origin[a] + static_cast<float>(bmax[a]) * block_m;
+  }
   parallel_for(
       rows,
       [&](std::int64_t v) {
@@ -538,7 +557,9 @@ TsdfRendering tsdf_raycast(const TsdfStore& store, const kernels::TsdfGridParams
           for (int a = 0; a < 3; ++a)
             d[a] = (r_wc[3 * a] * rc[0] + r_wc[3 * a + 1] * rc[1] + r_wc[3 * a + 2]) / len;
           kernels::TsdfHit hit;
-          if (!kernels::tsdf_cast_ray(g, acc, t_wc, d, min_depth * len, max_depth * len, &hit))
+          float t0 = min_depth * len, t1 = max_depth * len;
+          if (!kernels::tsdf_clip_ray(t_wc, d, lo, hi, &t0, &t1) ||
+              !kernels::tsdf_cast_ray(g, acc, t_wc, d, t0, t1, &hit))
             continue;
           const std::size_t i = static_cast<std::size_t>(v) * cols + u;
           out.depth[i] = hit.t / len;

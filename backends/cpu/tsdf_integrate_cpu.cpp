@@ -188,6 +188,9 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     const auto nf = hn::IfThenElseZero(valid, tsdf_band_samples(z0, z1, vstep, one));
     const int nmax = static_cast<int>(hn::GetLane(hn::MaxOfLanes(df, nf)));
     act[0] = 0;
+    // the same lane's block at the previous sample (half a block nearer: often the same block)
+    hn::Vec<decltype(di)> pb[3] = {hn::Zero(di), hn::Zero(di), hn::Zero(di)};
+    auto pok = hn::RebindMask(di, hn::Lt(one, zero));  // all false
     for (int k = 0; k < nmax; ++k) {
       const auto fk = hn::Set(df, static_cast<float>(k));
       const auto live = hn::Lt(fk, nf);
@@ -203,17 +206,22 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
         b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf));
       }
       if (hn::AllFalse(df, ok)) continue;
-      // A lane whose left neighbour (lane 0: the last lane of the previous sample) was active
-      // with the same block adds nothing: only the other lanes go on to the cache. Which
-      // duplicates are dropped here does not matter: the caller sorts and deduplicates.
+      // A lane adds nothing when its left neighbour (lane 0: the last lane of the previous
+      // sample) or its own previous sample was active with the same block: that block is in
+      // `out` already. Only the other lanes go on to the cache. Which duplicates are dropped
+      // here does not matter: the caller sorts and deduplicates.
       const auto oki = hn::VecFromMask(di, hn::RebindMask(di, ok));
       auto same = hn::RebindMask(di, hn::Ne(hn::LoadU(di, act), hn::Zero(di)));
+      auto same_prev = pok;
       for (int a = 0; a < 3; ++a) {
         same = hn::And(same, hn::Eq(b[a], hn::LoadU(di, bk[a])));
+        same_prev = hn::And(same_prev, hn::Eq(b[a], pb[a]));
         hn::StoreU(b[a], di, bk[a] + 1);
+        pb[a] = b[a];
       }
       hn::StoreU(oki, di, act + 1);
-      const auto fresh = hn::AndNot(same, hn::RebindMask(di, ok));
+      pok = hn::RebindMask(di, ok);
+      const auto fresh = hn::AndNot(hn::Or(same, same_prev), pok);
       std::uint8_t bits[8] = {0};
       hn::StoreMaskBits(di, fresh, bits);
       std::uint32_t m = static_cast<std::uint32_t>(bits[0]) | (static_cast<std::uint32_t>(bits[1]) << 8);

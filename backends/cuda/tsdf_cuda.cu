@@ -47,6 +47,7 @@ namespace {
 // camera pose passed by value into the ray-casting lambda
 struct RayPose {
   float r[9], t[3];
+  float lo[3], hi[3];  // the box the rays are clipped to
 };
 
 template <typename DepthT>
@@ -175,6 +176,12 @@ TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams
   const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
               cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
   RayPose pose;
+  // the dense box: rays are cast only where it is (as the CPU backend does)
+  const float block_m = g.voxel_size * kernels::kTsdfBlockSide;
+  for (int a = 0; a < 3; ++a) {
+    pose.lo[a] = g.origin[a];
+    pose.hi[a] = g.origin[a] + static_cast<float>(s.nb[a]) * block_m;
+  }
   for (int i = 0; i < 9; ++i) pose.r[i] = r_wc[i];
   for (int i = 0; i < 3; ++i) pose.t[i] = t_wc[i];
   parallel_for(static_cast<std::int64_t>(n), [=] __device__(std::int64_t i) {
@@ -190,7 +197,10 @@ TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams
     for (int a = 0; a < 3; ++a)
       d[a] = (pose.r[3 * a] * rc[0] + pose.r[3 * a + 1] * rc[1] + pose.r[3 * a + 2]) / len;
     kernels::TsdfHit hit;
-    if (!kernels::tsdf_cast_ray(g, acc, pose.t, d, min_depth * len, max_depth * len, &hit)) return;
+    float t0 = min_depth * len, t1 = max_depth * len;
+    if (!kernels::tsdf_clip_ray(pose.t, d, pose.lo, pose.hi, &t0, &t1) ||
+        !kernels::tsdf_cast_ray(g, acc, pose.t, d, t0, t1, &hit))
+      return;
     dp[i] = hit.t / len;
     for (int a = 0; a < 3; ++a) np[3 * i + a] = hit.n[a];
     const std::int64_t vi = acc.index(hit.voxel[0], hit.voxel[1], hit.voxel[2]);
