@@ -17,6 +17,7 @@
 #include "pilekit/pose_refinement.hpp"
 #include "reference/collision_loss_reference.hpp"
 #include "support/expect_error.hpp"
+#include "support/simd_targets.hpp"
 
 using namespace pilekit;
 using pilekit::testdata::ThrowsError;
@@ -257,16 +258,15 @@ TEST(CollisionLoss, BitIdenticalOnEverySimdTarget) {
       const CollisionLossResult want = collision_loss(s.objects(), s.fused(), o);
       ASSERT_GT(want.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
       // every target this build compiled and this CPU runs (sanitizer builds: AVX2 + baseline)
-      std::vector<std::int64_t> targets;
-      const std::int64_t usable = hwy::SupportedTargets() & cpu::compiled_simd_targets();
-      for (int b = 0; b < 63; ++b)
-        if (usable & (std::int64_t{1} << b)) targets.push_back(std::int64_t{1} << b);
+      const std::vector<std::int64_t> targets = testdata::usable_simd_targets();
       if (targets.size() < 2) GTEST_SKIP() << "fewer than two SIMD targets compiled and supported";
       int ran = 0;
       for (std::int64_t t : targets) {
-        hwy::SetSupportedTargetsForTest(t);
-        const CollisionLossResult got = collision_loss(s.objects(), s.fused(), o);
-        hwy::SetSupportedTargetsForTest(0);
+        CollisionLossResult got;
+        {
+          const testdata::ForceSimdTarget force(t);
+          got = collision_loss(s.objects(), s.fused(), o);
+        }
         ++ran;
         EXPECT_EQ(std::memcmp(&got.loss, &want.loss, sizeof(double)), 0)
             << hwy::TargetName(t) << " G " << G << " variant " << int(v) << ": " << got.loss

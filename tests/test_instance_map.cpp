@@ -13,6 +13,7 @@
 #include "reference/occupancy_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/simd_targets.hpp"
 
 using namespace pilekit;
 using testdata::ThrowsError;
@@ -279,11 +280,8 @@ TEST(InstanceMap, RenderMaskSimdWalkEqualsScalarWalkOnEveryTarget) {
   // 1 m for invalid pixels) and long ones (4 x depth, 3 m) that leave the box at its far side;
   // a sixth of the pixels invalid; views from outside the pile and from cameras inside an
   // instance's box (rays starting in the box, in every direction).
-  if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & HWY_SCALAR))
-    GTEST_SKIP() << "no HWY_SCALAR target compiled";
-  std::vector<std::int64_t> targets;
-  for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}})
-    if (hwy::SupportedTargets() & cpu::compiled_simd_targets() & t) targets.push_back(t);
+  if (!testdata::scalar_target_usable()) GTEST_SKIP() << "no HWY_SCALAR target compiled";
+  const std::vector<std::int64_t> targets = testdata::usable_x86_vector_targets();
   if (targets.empty()) GTEST_SKIP() << "no x86 SIMD target compiled and supported";
   const auto boxes = pile();
   const int n = static_cast<int>(boxes.size());
@@ -318,12 +316,17 @@ TEST(InstanceMap, RenderMaskSimdWalkEqualsScalarWalkOnEveryTarget) {
       for (int i = 0; i < w.rows * w.cols; i += 6) w.depth[i] = 0.0f;  // invalid pixels
       const DepthImage depth(image_view(w.depth.data(), w.rows, w.cols));
       for (int id = 0; id < map.instance_count(); ++id) {
-        hwy::SetSupportedTargetsForTest(HWY_SCALAR);
-        const std::vector<std::uint8_t> want = map.render_mask(id, depth, w.K, w.T_W_C);
+        std::vector<std::uint8_t> want;
+        {
+          const testdata::ForceSimdTarget force(HWY_SCALAR);
+          want = map.render_mask(id, depth, w.K, w.T_W_C);
+        }
         for (std::int64_t t : targets) {
-          hwy::SetSupportedTargetsForTest(t);
-          const std::vector<std::uint8_t> got = map.render_mask(id, depth, w.K, w.T_W_C);
-          hwy::SetSupportedTargetsForTest(0);
+          std::vector<std::uint8_t> got;
+          {
+            const testdata::ForceSimdTarget force(t);
+            got = map.render_mask(id, depth, w.K, w.T_W_C);
+          }
           ASSERT_EQ(got.size(), want.size());
           std::int64_t diff = 0;
           for (std::size_t i = 0; i < got.size(); ++i) diff += got[i] != want[i];
@@ -332,7 +335,6 @@ TEST(InstanceMap, RenderMaskSimdWalkEqualsScalarWalkOnEveryTarget) {
                              << " instance " << id;
           ++checked;
         }
-        hwy::SetSupportedTargetsForTest(0);
         for (std::uint8_t m : want) (vi < outside_views ? pixels_on : inside_on) += m;
       }
     }

@@ -18,6 +18,7 @@
 #include "reference/occupancy_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/simd_targets.hpp"
 
 using namespace pilekit;
 using testdata::ThrowsError;
@@ -531,10 +532,8 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
         EXPECT_GT(got[0].size(), 1000u);
         if (discretize || max_range > 0) continue;
         // The carving pass's SIMD width (16, 8, 4 lanes) does not change the result.
-        for (std::int64_t t :
-             {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}}) {
-          if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & t)) continue;
-          hwy::SetSupportedTargetsForTest(t);
+        for (std::int64_t t : testdata::usable_x86_vector_targets()) {
+          const testdata::ForceSimdTarget force(t);
           OccupancyMap m(c);
           for (std::size_t k = 0; k < clouds.size(); ++k) {
             std::vector<float> pts(clouds[k]);
@@ -542,7 +541,6 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
             m.insert_points(points_view(pts.data(), pts.size() / 3),
                             Eigen::Vector3d(origins[k][0], origins[k][1], origins[k][2]) * voxel);
           }
-          hwy::SetSupportedTargetsForTest(0);
           EXPECT_TRUE(same_voxels(got[0], m.observed_voxels())) << hwy::TargetName(t);
         }
       }
@@ -571,11 +569,8 @@ TEST(Occupancy, BlockBoundaryRaysMatchReferenceBitExact) {
 // diagonals, long ones (up to ~100 blocks), short ones inside the start block, from a first ray
 // off the batch grid; and a sparse map's block order after an update of such rays is the same.
 TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
-  if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & HWY_SCALAR))
-    GTEST_SKIP() << "no HWY_SCALAR target compiled";
-  std::vector<std::int64_t> targets;
-  for (std::int64_t t : {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}})
-    if (hwy::SupportedTargets() & cpu::compiled_simd_targets() & t) targets.push_back(t);
+  if (!testdata::scalar_target_usable()) GTEST_SKIP() << "no HWY_SCALAR target compiled";
+  const std::vector<std::int64_t> targets = testdata::usable_x86_vector_targets();
   if (targets.empty()) GTEST_SKIP() << "no x86 SIMD target compiled and supported";
   std::mt19937 rng(5);
   std::uniform_int_distribution<int> face(-40, 40);
@@ -630,7 +625,7 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
     auto new_blocks = [&](const cpu::OccupancyStore& st, const std::vector<float>& rays,
                           std::int64_t begin, std::int64_t t) {
       static const std::int32_t kNoBlock = -1;
-      hwy::SetSupportedTargetsForTest(t);
+      const testdata::ForceSimdTarget force(t);
       cpu::BlockWindow win;
       std::vector<std::int32_t> table;
       if (!cpu::block_window(st, o, rays, win, table)) {
@@ -640,7 +635,6 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
       cpu::BlockCollector col;
       cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, begin,
                               static_cast<std::int64_t>(rays.size() / 3), col);
-      hwy::SetSupportedTargetsForTest(0);
       std::vector<std::uint64_t> out;
       std::set<std::uint64_t> seen;
       for (std::uint64_t k : col.keys)
@@ -673,14 +667,17 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
     for (std::uint64_t k : new_blocks(empty, near, 0, HWY_SCALAR)) alloc.insert(k);
     const std::size_t n_alloc = alloc.size();
     const std::vector<float> pts = world(near, near.size() / 3);
-    hwy::SetSupportedTargetsForTest(HWY_SCALAR);
     OccupancyMap ref(c);
-    ref.insert_points(points_view(pts.data(), pts.size() / 3), org);
+    {
+      const testdata::ForceSimdTarget force(HWY_SCALAR);
+      ref.insert_points(points_view(pts.data(), pts.size() / 3), org);
+    }
     for (std::int64_t t : targets) {
-      hwy::SetSupportedTargetsForTest(t);
       OccupancyMap m(c);
-      m.insert_points(points_view(pts.data(), pts.size() / 3), org);
-      hwy::SetSupportedTargetsForTest(0);
+      {
+        const testdata::ForceSimdTarget force(t);
+        m.insert_points(points_view(pts.data(), pts.size() / 3), org);
+      }
       // The blocks of the allocation pass come first, in its order; after them those the carving
       // pass adds for voxels the coarse walks missed (its overflow list, whose order already
       // differs between targets: compared as a set).
@@ -695,7 +692,6 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
       EXPECT_TRUE(ta == tb) << hwy::TargetName(t);
       EXPECT_TRUE(same_voxels(m.observed_voxels(), ref.observed_voxels())) << hwy::TargetName(t);
     }
-    hwy::SetSupportedTargetsForTest(0);
   }
   EXPECT_GT(total, 100000);
 }

@@ -18,6 +18,7 @@
 #include "reference/tsdf_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/simd_targets.hpp"
 
 namespace pilekit {
 namespace {
@@ -233,12 +234,11 @@ TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
         return f;
       };
       auto run = [&](std::int64_t target) {
-        hwy::SetSupportedTargetsForTest(target);
+        const testdata::ForceSimdTarget force(target);
         TsdfVolume vol(c);
         for (std::size_t k = 0; k < views.size(); ++k) vol.integrate(frame(k));
         const auto before = box_voxels(vol);
         vol.deintegrate(frame(1));
-        hwy::SetSupportedTargetsForTest(0);
         return std::make_pair(before, box_voxels(vol));
       };
       const auto want = run(HWY_SCALAR);
@@ -246,20 +246,17 @@ TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
       // block-sparse: the set of blocks the frames' truncation bands mark (also vectors over
       // pixels) and the mesh must not depend on the target either
       auto sparse = [&](std::int64_t target) {
-        hwy::SetSupportedTargetsForTest(target);
+        const testdata::ForceSimdTarget force(target);
         TsdfConfig cs = c;
         cs.storage = TsdfStorage::kBlockSparse;
         TsdfVolume vol(cs);
         for (std::size_t k = 0; k < views.size(); ++k) vol.integrate(frame(k));
-        hwy::SetSupportedTargetsForTest(0);
         return std::make_pair(vol.memory_bytes(), vol.extract_mesh().vertices);
       };
       const auto want_sparse = sparse(HWY_SCALAR);
       ASSERT_GT(want_sparse.second.size(), 1000u);
       int ran = 0;
-      for (std::int64_t t :
-           {std::int64_t{HWY_AVX3}, std::int64_t{HWY_AVX2}, std::int64_t{HWY_SSE4}}) {
-        if (!(hwy::SupportedTargets() & cpu::compiled_simd_targets() & t)) continue;
+      for (std::int64_t t : testdata::usable_x86_vector_targets()) {
         ++ran;
         const auto got_sparse = sparse(t);
         EXPECT_EQ(got_sparse.first, want_sparse.first) << hwy::TargetName(t) << ": block count";
