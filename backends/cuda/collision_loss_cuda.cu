@@ -542,8 +542,10 @@ struct CollisionLossCuda::Impl {
 
   void upload() {
     DeviceGuard guard(device);
-    dev = std::make_unique<DeviceMemory>();
-    DeviceMemory& d = *dev;
+    // filled in a local first: when an upload throws, what was allocated is freed here, on the
+    // scene's device, before the guard restores the caller's
+    auto mem = std::make_unique<DeviceMemory>();
+    DeviceMemory& d = *mem;
     d.px.upload(px);
     d.py.upload(py);
     d.pz.upload(pz);
@@ -560,6 +562,7 @@ struct CollisionLossCuda::Impl {
     d.sum_end.upload(sum_blocks.end);
     d.key_self.reserve(voxels());
     d.key_other.reserve(voxels());
+    dev = std::move(mem);
     // the host copies are not needed any more
     for (auto* v : {&px, &py, &pz, &w_in, &w_surf, &self, &impen}) std::vector<float>().swap(*v);
   }
