@@ -201,6 +201,12 @@ TEST(TensorBadInput, NegativeAndOverflowingShapes) {
   const std::int64_t big = std::int64_t{1} << 32;
   EXPECT_TRUE(ThrowsError([&] { Tensor t({big, big}, {}); }, ErrorCode::kResourceLimit, "2^31"));
   EXPECT_EQ(Tensor({0, big}).numel(), 0);  // empty: nothing to allocate
+  // a zero after an overflowing product: empty too (numel saturated here and the constructor
+  // asked for 2^63 floats: std::length_error, found by fuzz_network_args)
+  const Tensor late_zero({big, big, 0});
+  EXPECT_EQ(late_zero.numel(), 0);
+  EXPECT_TRUE(late_zero.data.empty());
+  EXPECT_EQ(Tensor({big, big, 0}, {}).numel(), 0);
   Tensor wrapped;
   wrapped.shape = {big, big};  // the public fields, set by hand
   EXPECT_EQ(wrapped.numel(), std::numeric_limits<std::int64_t>::max());

@@ -59,7 +59,11 @@ Tensor::Tensor(std::vector<std::int64_t> s, std::vector<float> values)
 
 std::int64_t Tensor::numel() const {
   // Saturates instead of wrapping: a shape whose product overflows (say [2^32, 2^32], which
-  // would wrap to 0 and match an empty data vector) then matches no data size.
+  // would wrap to 0 and match an empty data vector) then matches no data size. A zero dimension
+  // makes the product 0 wherever it stands ([2^40, 2^40, 0] is empty, as check_tensor_shape
+  // counts it).
+  for (std::int64_t s : shape)
+    if (s == 0) return 0;
   std::int64_t n = 1;
   for (std::int64_t s : shape)
     if (__builtin_mul_overflow(n, s, &n)) return std::numeric_limits<std::int64_t>::max();
