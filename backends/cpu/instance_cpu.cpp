@@ -183,8 +183,11 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
       rows,
       [&](std::int64_t r) {
         const int ix = static_cast<int>(r / G), iy = static_cast<int>(r % G);
-        std::vector<int> last_block(3 * S, 0);
-        std::vector<std::int64_t> last_index(S, -2);  // -2: nothing looked up yet
+        // per-thread scratch, reset per row (allocated once per thread, not per row)
+        static thread_local std::vector<int> last_block;
+        static thread_local std::vector<std::int64_t> last_index;
+        last_block.assign(3 * S, 0);
+        last_index.assign(S, -2);  // -2: nothing looked up yet
         float last_l = NAN, last_vf = 0.0f;
         for (int iz = 0; iz < G; ++iz) {
           const std::int64_t c = r * G + iz;
