@@ -11,6 +11,7 @@
 #include <cstdint>
 #include <cstring>
 
+#include "kernels/lanes.hpp"
 #include "kernels/pk_hd.hpp"
 
 namespace pilekit {
@@ -37,23 +38,20 @@ struct VoxelizeMode {
 /// Sentinel "no point" in arg-min arrays.
 constexpr std::int32_t kNoPoint = -1;
 
+#include "kernels/collision_lanes.inc"
+
 template <typename T>
 PK_HD T occupancy_from_distance(T d, VoxelizeMode mode) {
-  if (mode.dense) {
-    const T r = T(kTruncationVoxels) - d;
-    return r <= T(0) ? T(0) : (r >= T(1) ? T(1) : r);
-  }
-  return d >= T(kTruncationVoxels) ? T(0) : T(1) - d / T(kTruncationVoxels);
+  const T trunc = T(kTruncationVoxels);
+  return mode.dense ? occ_dense(d, T(0), T(1), trunc) : occ_windowed(d, T(0), T(1), trunc);
 }
 
 /// d occupancy / d distance (distance in voxels); 0 on the flat parts.
 template <typename T>
 PK_HD T occupancy_slope(T d, VoxelizeMode mode) {
-  if (mode.dense) {
-    const T r = T(kTruncationVoxels) - d;
-    return (r > T(0) && r < T(1)) ? T(-1) : T(0);
-  }
-  return d >= T(kTruncationVoxels) ? T(0) : T(-1) / T(kTruncationVoxels);
+  const T trunc = T(kTruncationVoxels);
+  return mode.dense ? occ_slope_dense(d, T(0), T(1), T(-1), trunc)
+                    : occ_slope_windowed(d, T(0), T(-1), trunc);
 }
 
 /// Rounds half up: floor(x + 0.5). Ties are a measure-zero set; this fixes one choice.
@@ -187,11 +185,11 @@ PK_HD void occupancy_point_gradient(const VoxGrid& g, VoxelizeMode mode, const T
   const int n = g.n;
   const int a = k / (n * n), b = (k / n) % n, c = k % n;
   const T dx = l[0] - T(a), dy = l[1] - T(b), dz = l[2] - T(c);
-  const T d = std::sqrt(dx * dx + dy * dy + dz * dz);
+  const T d = occ_window_distance(dx, dy, dz);
   if (!(d > T(0))) return;
   const T slope = occupancy_slope(d, mode);
   if (slope == T(0)) return;
-  const T f = upstream * slope / (d * T(g.pitch));
+  const T f = occ_gradient_factor(upstream, slope, d, T(g.pitch));
   out[0] += f * dx;
   out[1] += f * dy;
   out[2] += f * dz;
@@ -232,7 +230,7 @@ PK_HD VoxelTerms voxel_terms(float d2_self, float w_in, float w_surf, bool has_o
   v.nt = has_other ? occupancy_from_distance(std::sqrt(d2_other), mode) : 0.0f;
   v.impen = impen;
   v.selfv = selfv;
-  v.noentry = v.nt > impen ? v.nt : impen;
+  v.noentry = occ_noentry(v.nt, impen);
   return v;
 }
 
@@ -240,13 +238,13 @@ PK_HD VoxelTerms voxel_terms(float d2_self, float w_in, float w_surf, bool has_o
 /// b = dL/dden+, c = dL/dnum- (as float): inside = occ win enters num+ (times noentry) and den+,
 /// surface = occ wsurf enters num- (times self).
 PK_HD float own_upstream(const VoxelTerms& v, float a, float b, float c) {
-  return v.win * (a * v.noentry + b) + v.wsurf * c * v.selfv;
+  return occ_own_upstream(v.win, v.noentry, v.wsurf, v.selfv, a, b, c);
 }
 
 /// dL / d nontarget at the voxel when the noentry value came from another object's point (its
 /// occupancy beats impenetrable strictly), else 0.
 PK_HD float other_upstream(const VoxelTerms& v, float a) {
-  return v.nt > v.impen ? a * v.occ * v.win : 0.0f;
+  return v.nt > v.impen ? occ_other_upstream(v.occ, v.win, a) : 0.0f;
 }
 
 /// Upstream coefficients of one object's loss terms: dL/dnum+ (a), dL/dden+ (b), dL/dnum- (c).

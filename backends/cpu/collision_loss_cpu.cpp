@@ -110,6 +110,10 @@ namespace pilekit {
 namespace cpu {
 namespace HWY_NAMESPACE {
 namespace hn = hwy::HWY_NAMESPACE;
+
+// The shared lane-generic math, compiled for this target (see the .inc files' headers).
+#include "backends/cpu/hwy_lanes.inc"
+#include "kernels/collision_lanes.inc"
 using collision_detail::CullArgs;
 using collision_detail::Frame;
 using collision_detail::kFar;
@@ -369,24 +373,20 @@ void ScatterDense(const float* lx, const float* ly, const float* lz, std::int32_
   ScatterPoints<2>(lx, ly, lz, count, g, key, centre, words, scratch, w_in, centre_in);
 }
 
-// Occupancy of a distance in voxels (kernels::occupancy_from_distance, lane-wise).
+// Occupancy of a distance in voxels (kernels::occupancy_from_distance: the same .inc text).
 template <class D, class V>
 HWY_INLINE V Occupancy(D d, V dist, int dense) {
-  const auto two = hn::Set(d, kernels::kTruncationVoxels);
-  if (dense) return hn::Min(hn::Max(hn::Sub(two, dist), hn::Zero(d)), hn::Set(d, 1.0f));
-  return hn::IfThenZeroElse(hn::Ge(dist, two), hn::Sub(hn::Set(d, 1.0f), hn::Div(dist, two)));
+  const auto two = hn::Set(d, kernels::kTruncationVoxels), one = hn::Set(d, 1.0f);
+  return dense ? occ_dense(dist, hn::Zero(d), one, two) : occ_windowed(dist, hn::Zero(d), one, two);
 }
 
-// Slope d occupancy / d distance (kernels::occupancy_slope, lane-wise).
+// Slope d occupancy / d distance (kernels::occupancy_slope: the same .inc text).
 template <class D, class V>
 HWY_INLINE V Slope(D d, V dist, int dense) {
-  const auto two = hn::Set(d, kernels::kTruncationVoxels);
-  if (dense) {
-    const auto r = hn::Sub(two, dist);
-    return hn::IfThenElseZero(hn::And(hn::Gt(r, hn::Zero(d)), hn::Lt(r, hn::Set(d, 1.0f))),
-                              hn::Set(d, -1.0f));
-  }
-  return hn::IfThenZeroElse(hn::Ge(dist, two), hn::Div(hn::Set(d, -1.0f), two));
+  const auto two = hn::Set(d, kernels::kTruncationVoxels), one = hn::Set(d, 1.0f);
+  const auto minus_one = hn::Set(d, -1.0f);
+  return dense ? occ_slope_dense(dist, hn::Zero(d), one, minus_one, two)
+               : occ_slope_windowed(dist, hn::Zero(d), minus_one, two);
 }
 
 // The touched voxels (bit set in `touch`, self key not empty), in increasing voxel order, with
@@ -424,10 +424,9 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         const std::uint32_t dob = static_cast<std::uint32_t>(vo >> 32);
         std::memcpy(&d2o, &dob, sizeof(float));
         const bool has_other = d2o < kFar;
-        const hn::ScalableTag<float> d;  // one lane: the vector helpers, so the math is theirs
-        const float occ =
-            hn::GetLane(Occupancy(d, hn::Sqrt(hn::Set(d, d2s)), a.dense));
-        const float nt = hn::GetLane(Occupancy(d, hn::Sqrt(hn::Set(d, d2o)), a.dense));
+        const kernels::VoxelizeMode mode{a.dense};
+        const float occ = kernels::occupancy_from_distance(std::sqrt(d2s), mode);
+        const float nt = kernels::occupancy_from_distance(std::sqrt(d2o), mode);
         const float win = a.w_in[q], wsurf = a.w_surf[q];
         float impen = a.other ? a.other[k] : 0.0f;
         if (a.free) impen = std::max(impen, a.free[k]);
@@ -442,7 +441,7 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         a.occ[count] = occ;
         a.win[count] = win;
         a.wsurf[count] = wsurf;
-        a.noentry[count] = std::max(nt, impen);
+        a.noentry[count] = kernels::occ_noentry(nt, impen);
         a.selfv[count] = selfv;
         a.nt[count] = nt;
         a.impen[count] = impen;
@@ -524,7 +523,7 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         if (ff) impen = hn::Max(impen, hn::LoadU(df, ff));
         impen = hn::IfThenElseZero(mf, impen);
         const auto selfv = hn::IfThenElseZero(mf, hn::LoadU(df, fs));
-        const auto noentry = hn::Max(nt, impen);
+        const auto noentry = occ_noentry(nt, impen);
         const auto vk = hn::BitCast(di, hn::Add(hn::Set(du, static_cast<std::uint32_t>(k0)), lane));
         const auto cz = hn::ConvertTo(df, hn::BitCast(di, hn::Add(hn::Set(du, std::uint32_t(z0)), lane)));
         CompressTo(vk, mi, di, a.vk + count);
@@ -599,14 +598,14 @@ void Accumulate12(const float* const* HWY_RESTRICT g, const float* const* HWY_RE
 template <class D, class V>
 HWY_INLINE void PointGradient(D d, V lx, V ly, V lz, V cx, V cy, V cz, V up, int dense, float pitch,
                               V& gx, V& gy, V& gz) {
-  // kernels::occupancy_point_gradient, lane-wise
+  // kernels::occupancy_point_gradient, lane-wise (the same .inc text; the early returns there
+  // are the `ok` mask here)
   const auto dx = hn::Sub(lx, cx), dy = hn::Sub(ly, cy), dz = hn::Sub(lz, cz);
-  const auto dist = hn::Sqrt(hn::Add(hn::Add(hn::Mul(dx, dx), hn::Mul(dy, dy)), hn::Mul(dz, dz)));
+  const auto dist = occ_window_distance(dx, dy, dz);
   const auto slope = Slope(d, dist, dense);
   const auto ok = hn::And(hn::Gt(dist, hn::Zero(d)), hn::Ne(slope, hn::Zero(d)));
   const auto safe = hn::IfThenElse(ok, dist, hn::Set(d, 1.0f));
-  const auto f =
-      hn::IfThenElseZero(ok, hn::Div(hn::Mul(up, slope), hn::Mul(safe, hn::Set(d, pitch))));
+  const auto f = hn::IfThenElseZero(ok, occ_gradient_factor(up, slope, safe, hn::Set(d, pitch)));
   gx = hn::Mul(f, dx);
   gy = hn::Mul(f, dy);
   gz = hn::Mul(f, dz);
@@ -622,9 +621,8 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
     const auto q = hn::LoadU(di, p.vq + i);
     const auto occ = hn::LoadU(d, p.occ + i), win = hn::LoadU(d, p.win + i);
     const auto noentry = hn::LoadU(d, p.noentry + i);
-    const auto up =
-        hn::Add(hn::Mul(win, hn::Add(hn::Mul(va, noentry), vb)),
-                hn::Mul(hn::Mul(hn::LoadU(d, p.wsurf + i), vc), hn::LoadU(d, p.selfv + i)));
+    const auto up = occ_own_upstream(win, noentry, hn::LoadU(d, p.wsurf + i),
+                                     hn::LoadU(d, p.selfv + i), va, vb, vc);
     const auto cx = hn::LoadU(d, p.cx + i), cy = hn::LoadU(d, p.cy + i),
                cz = hn::LoadU(d, p.cz + i);
     hn::Vec<decltype(d)> gx, gy, gz;
@@ -639,7 +637,7 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
     hn::StoreU(hn::GatherIndex(d, p.pz, q), d, p.mz + i);
     // the no-entry value came from another object's point
     const auto qo = hn::LoadU(di, p.vqo + i);
-    const auto up_nt = hn::Mul(hn::Mul(va, occ), win);
+    const auto up_nt = occ_other_upstream(occ, win, va);
     const auto from_other =
         hn::And(hn::RebindMask(d, hn::Gt(qo, hn::Set(di, -1))),
                 hn::And(hn::Gt(hn::LoadU(d, p.nt + i), hn::LoadU(d, p.impen + i)),

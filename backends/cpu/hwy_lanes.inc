@@ -25,3 +25,7 @@ template <class M>
 HWY_INLINE M lane_and(M a, M b) {
   return hn::And(a, b);
 }
+template <class M, class V>
+HWY_INLINE V lane_select(M m, V a, V b) {
+  return hn::IfThenElse(m, a, b);
+}
