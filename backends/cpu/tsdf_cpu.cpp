@@ -389,8 +389,12 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
             std::int64_t oid = 0;
             int ol = 0;
             corner(id, lx + (a & 1), ly + ((a >> 1) & 1), lz + ((a >> 2) & 1), &oid, &ol);
-            __atomic_fetch_or(&used[static_cast<std::size_t>(oid) * kTsdfBlockVoxels + ol],
-                              static_cast<std::uint8_t>(1u << (e >> 2)), __ATOMIC_RELAXED);
+            // An edge is marked by every triangle of up to four cells that uses it: a relaxed
+            // load first skips the locked OR (the costly part of this pass) when it is set.
+            std::uint8_t* u = &used[static_cast<std::size_t>(oid) * kTsdfBlockVoxels + ol];
+            const auto bit = static_cast<std::uint8_t>(1u << (e >> 2));
+            if (!(__atomic_load_n(u, __ATOMIC_RELAXED) & bit))
+              __atomic_fetch_or(u, bit, __ATOMIC_RELAXED);
             if (j % 3 == 0) ++tris;
           }
         }
