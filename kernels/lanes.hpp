@@ -19,6 +19,8 @@ PK_HD float lane_floor(float a) { return floorf(a); }
 PK_HD float lane_ceil(float a) { return ceilf(a); }
 PK_HD float lane_sqrt(float a) { return sqrtf(a); }
 PK_HD bool lane_and(bool a, bool b) { return a && b; }
+/// !a && b (Highway's AndNot order).
+PK_HD bool lane_andnot(bool a, bool b) { return !a && b; }
 PK_HD float lane_select(bool m, float a, float b) { return m ? a : b; }
 PK_HD double lane_min(double a, double b) { return fmin(a, b); }
 PK_HD double lane_max(double a, double b) { return fmax(a, b); }

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdint>
 
+#include "kernels/lanes.hpp"
 #include "kernels/pk_hd.hpp"
 
 namespace pilekit {
@@ -58,6 +59,8 @@ PK_HD int occ_voxel_offset(int x, int y, int z) {
   const int m = kOccBlockEdge - 1;
   return ((x & m) << (2 * kOccBlockShift)) | ((y & m) << kOccBlockShift) | (z & m);
 }
+
+#include "kernels/occ_dda_lanes.inc"
 
 /// Traversal of the voxels a segment q0 -> q1 (voxel units) passes, OctoMap's computeRayKeys
 /// semantics: the start voxel is emitted unless it is the end voxel; the end voxel is never
@@ -116,16 +119,12 @@ struct OccDda {
     }
     if (budget <= 0) return false;
     --budget;
-    // OctoMap's axis choice: x when tx < ty and tx < tz, else z unless ty < tz.
-    if (tx < ty) {
-      if (tx < tz) {
-        kx += sx;
-        tx += dx;
-      } else {
-        kz += sz;
-        tz += dz;
-      }
-    } else if (ty < tz) {
+    // OctoMap's axis choice: x when tx < ty and tx < tz, else z unless ty < tz
+    // (kernels/occ_dda_lanes.inc, shared with the CPU's lane walks).
+    if (occ_dda_steps_x(tx, ty, tz)) {
+      kx += sx;
+      tx += dx;
+    } else if (occ_dda_steps_y(tx, ty, tz)) {
       ky += sy;
       ty += dy;
     } else {
@@ -136,9 +135,7 @@ struct OccDda {
       budget = 0;
       return false;
     }
-    float tmin = tx < ty ? tx : ty;
-    tmin = tmin < tz ? tmin : tz;
-    if (tmin > 1.0f) {
+    if (occ_dda_past_end(tx, ty, tz, 1.0f)) {
       budget = 0;
       return false;
     }

@@ -314,6 +314,16 @@ struct TsdfHit {
   int voxel[3];   ///< nearest voxel to the hit
 };
 
+/// World box [lo, hi] of the blocks [bmin, bmax) (block coordinates, upper bound exclusive).
+PK_HD void tsdf_block_box(const TsdfGridParams& g, const int* bmin, const int* bmax, float* lo,
+                          float* hi) {
+  const float block_m = g.voxel_size * kTsdfBlockSide;
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = g.origin[a] + static_cast<float>(bmin[a]) * block_m;
+    hi[a] = g.origin[a] + static_cast<float>(bmax[a]) * block_m;
+  }
+}
+
 /// Clips the ray o + t d to the box [lo, hi] (world metres): narrows [*t0, *t1] to the part
 /// inside and returns false when nothing is left. The casters clip to the box of the allocated
 /// blocks, outside which every step is an empty one.

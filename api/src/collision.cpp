@@ -9,7 +9,6 @@
 #include <assimp/scene.h>
 #include <fcl/fcl.h>
 #include <sys/stat.h>
-#include <urdf_parser/urdf_parser.h>
 
 #include <Eigen/SVD>
 #include <algorithm>
@@ -302,14 +301,9 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
                                                         const KinematicChain& chain) {
   if (!file_exists(urdf_path))
     fail(ErrorCode::kIoError, "cannot open URDF file '" + urdf_path + "'");
-  urdf::ModelInterfaceSharedPtr parsed;
-  try {
-    parsed = urdf::parseURDFFile(urdf_path);
-  } catch (const std::exception& e) {
-    fail(ErrorCode::kParseError, "URDF '" + urdf_path + "' does not parse: " + e.what());
-  }
-  const detail::UrdfModel model(std::move(parsed));  // frees a model with a link loop too
-  if (!model) fail(ErrorCode::kParseError, "URDF '" + urdf_path + "' does not parse");
+  // owned so that a model with a link loop is freed too
+  const detail::UrdfModel model =
+      detail::UrdfModel::parse(urdf_path, true, "URDF '" + urdf_path + "'");
   const std::string robot =
       "' is not a link of robot '" + model->getName() + "' (" + urdf_path + ")";
   if (!model->getLink(chain.base_link()))

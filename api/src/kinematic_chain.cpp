@@ -1,7 +1,6 @@
 // Kinematic chains: URDF parsing (urdfdom), the Panda preset, and double-precision scalar FK and
 // Jacobian on the host (the reference the batched kernels are tested against).
 
-#include <urdf_parser/urdf_parser.h>
 
 #include <cmath>
 #include <filesystem>
@@ -150,15 +149,8 @@ KinematicChain KinematicChain::from_urdf_file(const std::string& path, const std
 
 KinematicChain KinematicChain::from_urdf_string(const std::string& xml, const std::string& base,
                                                 const std::string& tip, const Transform& tool) {
-  urdf::ModelInterfaceSharedPtr parsed;
-  try {
-    // urdfdom logs parse problems through console_bridge; the Error below is what callers see.
-    parsed = urdf::parseURDF(xml);
-  } catch (const std::exception& e) {
-    fail(ErrorCode::kParseError, std::string("URDF does not parse: ") + e.what());
-  }
-  const detail::UrdfModel model(std::move(parsed));  // frees a model with a link loop too
-  if (!model) fail(ErrorCode::kParseError, "URDF does not parse");
+  // owned so that a model with a link loop is freed too
+  const detail::UrdfModel model = detail::UrdfModel::parse(xml, false, "URDF");
   return chain_from_model(model.get(), base, tip, tool);
 }
 

@@ -8,8 +8,13 @@
 #pragma once
 
 #include <urdf_model/model.h>
+#include <urdf_parser/urdf_parser.h>
 
+#include <exception>
+#include <string>
 #include <utility>
+
+#include "api/src/validate.hpp"
 
 namespace pilekit::detail {
 
@@ -30,6 +35,20 @@ class UrdfModel {
   const urdf::ModelInterfaceSharedPtr& get() const { return model_; }
   const urdf::ModelInterface* operator->() const { return model_.get(); }
   explicit operator bool() const { return static_cast<bool>(model_); }
+
+  /// Parses URDF text (`from_file`: the text is a path) or throws kParseError "<label> does not
+  /// parse[: why]". urdfdom logs parse problems through console_bridge; the Error is what
+  /// callers see.
+  static UrdfModel parse(const std::string& text, bool from_file, const std::string& label) {
+    urdf::ModelInterfaceSharedPtr parsed;
+    try {
+      parsed = from_file ? urdf::parseURDFFile(text) : urdf::parseURDF(text);
+    } catch (const std::exception& e) {
+      fail(ErrorCode::kParseError, label + " does not parse: " + e.what());
+    }
+    if (!parsed) fail(ErrorCode::kParseError, label + " does not parse");
+    return UrdfModel(std::move(parsed));
+  }
 
  private:
   urdf::ModelInterfaceSharedPtr model_;

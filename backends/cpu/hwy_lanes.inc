@@ -1,6 +1,13 @@
 // The lane primitives of kernels/lanes.hpp over Highway vectors and masks, for the lane-generic
-// kernels (kernels/*_lanes.inc). Deliberately no include guard: include it inside each Highway
-// target namespace (after `namespace hn = hwy::HWY_NAMESPACE;`), before the .inc files.
+// kernels (kernels/*_lanes.inc). Include it inside each Highway target namespace (after
+// `namespace hn = hwy::HWY_NAMESPACE;`), before the .inc files. Highway's per-target include
+// guard: once per target, however many .inc files include it.
+#if defined(PILEKIT_CPU_HWY_LANES_INC) == defined(HWY_TARGET_TOGGLE)
+#ifdef PILEKIT_CPU_HWY_LANES_INC
+#undef PILEKIT_CPU_HWY_LANES_INC
+#else
+#define PILEKIT_CPU_HWY_LANES_INC
+#endif
 template <class V>
 HWY_INLINE V lane_min(V a, V b) {
   return hn::Min(a, b);
@@ -29,3 +36,8 @@ template <class M, class V>
 HWY_INLINE V lane_select(M m, V a, V b) {
   return hn::IfThenElse(m, a, b);
 }
+template <class M>
+HWY_INLINE M lane_andnot(M a, M b) {
+  return hn::AndNot(a, b);
+}
+#endif  // PILEKIT_CPU_HWY_LANES_INC

@@ -3,17 +3,20 @@
 // occupancy_alloc_cpu.cpp) include it inside each Highway target namespace, after
 // `namespace hn = hwy::HWY_NAMESPACE;`, so it is compiled for that target's instruction set.
 //
-// Per lane, as OccDda::next: the axis is x when tx < ty and tx < tz, else z unless ty < tz; that
-// axis's key advances by its step and its boundary parameter by its delta. Returns the lanes whose
-// walk stops at this step: the key reached the end voxel, or every next boundary lies past the
-// segment's end (t > 1).
+// The axis choice and the end test are kernels/occ_dda_lanes.inc, the text OccDda::next is built
+// from; here, per lane, that axis's key advances by its step and its boundary parameter by its
+// delta. Returns the lanes whose walk stops at this step: the key reached the end voxel, or every
+// next boundary lies past the segment's end (t > 1).
+#include "backends/cpu/hwy_lanes.inc"
+#include "kernels/occ_dda_lanes.inc"
+
 template <class DI, class VF, class VI>
 HWY_INLINE hn::Mask<DI> OccDdaStepLanes(DI di, VF& vtx, VF& vty, VF& vtz, VF vdx, VF vdy, VF vdz,
                                         VI& vkx, VI& vky, VI& vkz, VI vsx, VI vsy, VI vsz, VI vex,
                                         VI vey, VI vez, VF f1) {
   using MI = hn::Mask<DI>;
-  const auto xy = hn::Lt(vtx, vty), xz = hn::Lt(vtx, vtz), yz = hn::Lt(vty, vtz);
-  const auto ax = hn::And(xy, xz), ay = hn::AndNot(xy, yz), az = hn::Not(hn::Or(ax, ay));
+  const auto ax = occ_dda_steps_x(vtx, vty, vtz), ay = occ_dda_steps_y(vtx, vty, vtz);
+  const auto az = hn::Not(hn::Or(ax, ay));
   const MI iax = hn::RebindMask(di, ax), iay = hn::RebindMask(di, ay), iaz = hn::RebindMask(di, az);
   vkx = hn::IfThenElse(iax, hn::Add(vkx, vsx), vkx);
   vky = hn::IfThenElse(iay, hn::Add(vky, vsy), vky);
@@ -22,6 +25,6 @@ HWY_INLINE hn::Mask<DI> OccDdaStepLanes(DI di, VF& vtx, VF& vty, VF& vtz, VF vdx
   vty = hn::IfThenElse(ay, hn::Add(vty, vdy), vty);
   vtz = hn::IfThenElse(az, hn::Add(vtz, vdz), vtz);
   const MI at_end = hn::And(hn::And(hn::Eq(vkx, vex), hn::Eq(vky, vey)), hn::Eq(vkz, vez));
-  const MI past = hn::RebindMask(di, hn::Gt(hn::Min(hn::Min(vtx, vty), vtz), f1));
+  const MI past = hn::RebindMask(di, occ_dda_past_end(vtx, vty, vtz, f1));
   return hn::Or(at_end, past);
 }

@@ -536,19 +536,17 @@ TsdfRendering tsdf_raycast(const TsdfStore& store, const kernels::TsdfGridParams
   if (store.dense) {
     for (int a = 0; a < 3; ++a) bmin[a] = 0, bmax[a] = store.nb[a];
   } else {
-    for (int a = 0; a < 3; ++a) bmin[a] = kernels::kTsdfBlockLimit, bmax[a] = -kernels::kTsdfBlockLimit;
+    for (int a = 0; a < 3; ++a)
+      bmin[a] = kernels::kTsdfBlockLimit, bmax[a] = -kernels::kTsdfBlockLimit;
     for (const std::uint64_t key : store.keys) {
       int b[3];
       kernels::tsdf_key_to_block(key, b);
-      for (int a = 0; a < 3; ++a) bmin[a] = std::min(bmin[a], b[a]), bmax[a] = std::max(bmax[a], b[a] + 1);
+      for (int a = 0; a < 3; ++a)
+        bmin[a] = std::min(bmin[a], b[a]), bmax[a] = std::max(bmax[a], b[a] + 1);
     }
   }
   float lo[3], hi[3];
-  const float block_m = g.voxel_size * kernels::kTsdfBlockSide;
-  for (int a = 0; a < 3; ++a) {
-    lo[a] = g.origin[a] + static_cast<float>(bmin[a]) * block_m;
-    hi[a] = g.origin[a] + static_cast<float>(bmax[a]) * block_m;
-  }
+  kernels::tsdf_block_box(g, bmin, bmax, lo, hi);
   parallel_for(
       rows,
       [&](std::int64_t v) {

@@ -132,8 +132,9 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
 
 // The blocks the truncation bands of one image row pass through (kernels::tsdf_pixel_blocks for
 // every valid pixel), with SIMD lanes = pixels: the samples' block coordinates as vectors (the
-// same float operations in the same order), then per lane a skip when the previous pixel's
-// sample gave the same block, else the caller's direct-mapped cache and `out`.
+// kernels/tsdf_lanes.inc functions tsdf_pixel_blocks is built from), then vector compares drop
+// the lanes whose left neighbour or own previous sample had the same block; the others meet the
+// caller's direct-mapped cache and `out`.
 template <typename DepthT>
 void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int cols,
                 const int* dense_nb, std::uint64_t* cache, int cache_mask,
@@ -152,7 +153,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
 #if HWY_TARGET == HWY_SCALAR
   for (int u = 0; u < cols; ++u) {
     const float d = kernels::tsdf_depth_value(row[u], p.depth_scale);
-    if (d == 0.0f || !(d >= p.min_depth && d <= p.max_depth)) continue;
+    if (!kernels::tsdf_depth_usable(d, p.min_depth, p.max_depth, 0.0f)) continue;
     kernels::tsdf_pixel_blocks(p, u, v, d, emit);
   }
 #else
@@ -190,7 +191,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     act[0] = 0;
     // the same lane's block at the previous sample (half a block nearer: often the same block)
     hn::Vec<decltype(di)> pb[3] = {hn::Zero(di), hn::Zero(di), hn::Zero(di)};
-    auto pok = hn::RebindMask(di, hn::Lt(one, zero));  // all false
+    auto pok = hn::FirstN(di, 0);  // no lane yet
     for (int k = 0; k < nmax; ++k) {
       const auto fk = hn::Set(df, static_cast<float>(k));
       const auto live = hn::Lt(fk, nf);

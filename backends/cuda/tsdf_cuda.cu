@@ -61,7 +61,7 @@ void update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame
   parallel_for(depth.shape[0] * cols, [=] __device__(std::int64_t i) {
     const int v = static_cast<int>(i / cols), u = static_cast<int>(i % cols);
     const float z = kernels::tsdf_depth_value(d[v * st + u], p.depth_scale);
-    if (z == 0.0f || !(z >= p.min_depth && z <= p.max_depth)) return;
+    if (!kernels::tsdf_depth_usable(z, p.min_depth, p.max_depth, 0.0f)) return;
     kernels::tsdf_pixel_blocks(p, u, v, z, [&](int bx, int by, int bz) {
       if (bx < 0 || by < 0 || bz < 0 || bx >= nb0 || by >= nb1 || bz >= nb2) return;
       flags[(static_cast<std::int64_t>(bx) * nb1 + by) * nb2 + bz] = 1;
@@ -177,11 +177,8 @@ TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams
               cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
   RayPose pose;
   // the dense box: rays are cast only where it is (as the CPU backend does)
-  const float block_m = g.voxel_size * kernels::kTsdfBlockSide;
-  for (int a = 0; a < 3; ++a) {
-    pose.lo[a] = g.origin[a];
-    pose.hi[a] = g.origin[a] + static_cast<float>(s.nb[a]) * block_m;
-  }
+  const int bmin[3] = {0, 0, 0};
+  kernels::tsdf_block_box(g, bmin, s.nb, pose.lo, pose.hi);
   for (int i = 0; i < 9; ++i) pose.r[i] = r_wc[i];
   for (int i = 0; i < 3; ++i) pose.t[i] = t_wc[i];
   parallel_for(static_cast<std::int64_t>(n), [=] __device__(std::int64_t i) {
