@@ -344,10 +344,10 @@ TEST(InstanceMap, RenderMaskSimdWalkEqualsScalarWalkOnEveryTarget) {
   EXPECT_GT(inside_on, 5000);  // ... also from cameras inside an instance's box
 }
 
-TEST(InstanceMap, SurroundingGridsMatchScalarReference) {
+static void check_surrounding_grids(const InstanceMapConfig& cfg) {
   const auto boxes = pile();
   const int n = static_cast<int>(boxes.size());
-  InstanceMap map(pile_config());
+  InstanceMap map(cfg);
   std::vector<int> id(n, -1);
   for (const Eigen::Vector3d& eye : eyes()) {
     const InstanceFusionResult r = map.integrate(frame_of(render(boxes, eye), n));
@@ -404,6 +404,17 @@ TEST(InstanceMap, SurroundingGridsMatchScalarReference) {
     EXPECT_GT(free_on, 1000);
     EXPECT_GT(unknown_on, 10);
   }
+}
+
+TEST(InstanceMap, SurroundingGridsMatchScalarReference) { check_surrounding_grids(pile_config()); }
+
+// A dense background box over the pile (the pick demo's choice): the same channels as the
+// reference, also where the grid reaches past the box (those cells see no background voxel).
+TEST(InstanceMap, SurroundingGridsMatchScalarReferenceWithDenseBackground) {
+  InstanceMapConfig cfg = pile_config();
+  cfg.background.storage = OccupancyStorage::kDense;
+  cfg.background.dense_dims = Eigen::Vector3i(80, 80, 40);
+  check_surrounding_grids(cfg);
 }
 
 TEST(InstanceMapBadInput, ErrorsLeaveTheMapUnchanged) {

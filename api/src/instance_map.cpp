@@ -155,6 +155,7 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
   const cpu::FrameCamera cam = frame_camera(f.intrinsics, f.T_W_C, rows, cols);
   const int n_inst = static_cast<int>(m.instances.size());
   std::vector<std::vector<std::uint8_t>> rendered(n_inst);
+  std::vector<cpu::PixelBox> boxes(n_inst);
   for (int i = 0; i < n_inst; ++i) {
     if (cfg.match_class) {
       bool wanted = false;
@@ -162,25 +163,32 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
       if (!wanted) continue;
     }
     rendered[i].assign(static_cast<std::size_t>(rows) * cols, 0);
-    cpu::render_instance_mask(m.instances[i].impl().store, depth.data(), cam, stride,
-                              static_cast<float>(cfg.render_depth_factor),
-                              static_cast<float>(cfg.render_invalid_range), rendered[i].data());
+    boxes[i] = cpu::render_instance_mask(m.instances[i].impl().store, depth.data(), cam, stride,
+                                         static_cast<float>(cfg.render_depth_factor),
+                                         static_cast<float>(cfg.render_invalid_range),
+                                         rendered[i].data());
   }
   std::vector<std::int64_t> mask_area(n_labels + 1, 0), rend_area(n_inst, 0);
   std::vector<std::int64_t> inter(static_cast<std::size_t>(n_labels + 1) * std::max(n_inst, 1), 0);
   for (int v = 0; v < rows; v += stride)
     for (int u = 0; u < cols; u += stride) {
       const std::int32_t l = label_at(v, u);
-      if (l == cfg.uncertain_label) continue;  // don't-care pixels: in neither mask
-      const bool labelled = l > 0 && l <= n_labels;
-      if (labelled) ++mask_area[l];
-      const std::size_t px = static_cast<std::size_t>(v) * cols + u;
-      for (int i = 0; i < n_inst; ++i)
-        if (!rendered[i].empty() && rendered[i][px]) {
-          ++rend_area[i];
-          if (labelled) ++inter[static_cast<std::size_t>(l) * n_inst + i];
-        }
+      if (l > 0 && l <= n_labels) ++mask_area[l];
     }
+  // Each rendered mask is 0 outside its pixel box (whose corner lies on the stride lattice):
+  // only the box is counted. Uncertain pixels are in neither mask.
+  for (int i = 0; i < n_inst; ++i) {
+    const cpu::PixelBox& b = boxes[i];
+    if (rendered[i].empty() || b.empty()) continue;
+    for (int v = b.v0; v <= b.v1; v += stride)
+      for (int u = b.u0; u <= b.u1; u += stride) {
+        if (!rendered[i][static_cast<std::size_t>(v) * cols + u]) continue;
+        const std::int32_t l = label_at(v, u);
+        if (l == cfg.uncertain_label) continue;
+        ++rend_area[i];
+        if (l > 0 && l <= n_labels) ++inter[static_cast<std::size_t>(l) * n_inst + i];
+      }
+  }
   InstanceFusionResult res;
   res.instance_of_label.assign(n_labels, -1);
   res.iou.assign(n_labels, 0.0);

@@ -8,10 +8,11 @@
 namespace pilekit {
 namespace cpu {
 
-void render_instance_mask(const OccupancyStore& s, const float* depth_m, const FrameCamera& cam,
-                          int stride, float depth_factor, float invalid_range, std::uint8_t* out) {
+PixelBox render_instance_mask(const OccupancyStore& s, const float* depth_m,
+                              const FrameCamera& cam, int stride, float depth_factor,
+                              float invalid_range, std::uint8_t* out) {
   const std::int64_t nb = s.block_count();
-  if (nb == 0) return;
+  if (nb == 0) return {};
   // Box of the allocated blocks (voxel units), a conservative bound of the occupied voxels.
   int lo[3] = {1 << 30, 1 << 30, 1 << 30}, hi[3] = {-(1 << 30), -(1 << 30), -(1 << 30)};
   for (std::int64_t b = 0; b < nb; ++b) {
@@ -47,7 +48,8 @@ void render_instance_mask(const OccupancyStore& s, const float* depth_m, const F
       vmax = std::max(vmax, v);
     }
     if (!behind) {
-      if (umax < -1.0f || vmax < -1.0f || umin > float(cam.cols) || vmin > float(cam.rows)) return;
+      if (umax < -1.0f || vmax < -1.0f || umin > float(cam.cols) || vmin > float(cam.rows))
+        return {};
       u0 = std::max(0, int(std::floor(umin)) - 1);
       u1 = std::min(cam.cols - 1, int(std::ceil(umax)) + 1);
       v0 = std::max(0, int(std::floor(vmin)) - 1);
@@ -56,7 +58,7 @@ void render_instance_mask(const OccupancyStore& s, const float* depth_m, const F
   }
   v0 = (v0 + stride - 1) / stride * stride;
   u0 = (u0 + stride - 1) / stride * stride;
-  if (v0 > v1 || u0 > u1) return;
+  if (v0 > v1 || u0 > u1) return {};
   MaskRender r;
   r.s = &s;
   r.depth_m = depth_m;
@@ -110,6 +112,9 @@ void render_instance_mask(const OccupancyStore& s, const float* depth_m, const F
     else
       render_mask_rows_scalar(r, b, e);
   });
+  PixelBox box;
+  box.u0 = u0, box.u1 = u1, box.v0 = v0, box.v1 = v1;
+  return box;
 }
 
 void render_mask_rows_scalar(const MaskRender& r, std::int64_t row_begin, std::int64_t row_end) {
@@ -174,6 +179,33 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
                         float* self, float* other, float* free_ch, float* unknown) {
   const std::int64_t rows = static_cast<std::int64_t>(G) * G;
   const std::size_t S = sources.size();
+  // Per source and axis, the cells whose centres may fall in one of its blocks: outside the box
+  // of its blocks (padded by a voxel and a cell for the float rounding of the centres) every
+  // lookup finds no block, so those cells skip the source (the same values, fewer lookups).
+  std::vector<int> cell_lo(3 * S, 0), cell_hi(3 * S, -1);
+  for (std::size_t si = 0; si < S; ++si) {
+    const OccupancyStore& s = *sources[si].store;
+    const std::int64_t nb = s.block_count();
+    if (nb == 0) continue;
+    int lo[3] = {1 << 30, 1 << 30, 1 << 30}, hi[3] = {-(1 << 30), -(1 << 30), -(1 << 30)};
+    for (std::int64_t b = 0; b < nb; ++b) {
+      int bc[3];
+      s.block_of(b, bc);
+      for (int a = 0; a < 3; ++a) {
+        lo[a] = std::min(lo[a], bc[a]);
+        hi[a] = std::max(hi[a], bc[a] + 1);
+      }
+    }
+    const double edge = static_cast<double>(kernels::kOccBlockEdge) * s.voxel;
+    for (int a = 0; a < 3; ++a) {
+      const double w0 = s.origin[a] + lo[a] * edge - s.voxel;
+      const double w1 = s.origin[a] + hi[a] * edge + s.voxel;
+      const double c0 = std::floor((w0 - origin[a]) / pitch - 0.5) - 1.0;
+      const double c1 = std::ceil((w1 - origin[a]) / pitch - 0.5) + 1.0;
+      cell_lo[3 * si + a] = static_cast<int>(std::max(0.0, std::min(c0, double(G))));
+      cell_hi[3 * si + a] = static_cast<int>(std::max(-1.0, std::min(c1, double(G - 1))));
+    }
+  }
   // One task per few rows along z. Per source, the block of the previous voxel is remembered
   // (consecutive voxels of a row mostly share a block, which saves the block table lookup), and
   // the free channel's logistic is recomputed only when the background's log-odds changes (free
@@ -196,6 +228,11 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
           float vs = 0, vo = 0, vf = 0;
           bool seen = false;
           for (std::size_t si = 0; si < S; ++si) {
+            const int* clo = &cell_lo[3 * si];
+            const int* chi = &cell_hi[3 * si];
+            if (ix < clo[0] || ix > chi[0] || iy < clo[1] || iy > chi[1] || iz < clo[2] ||
+                iz > chi[2])
+              continue;
             const SurroundingSource& src = sources[si];
             const OccupancyStore& s = *src.store;
             int k[3];

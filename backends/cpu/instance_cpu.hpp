@@ -82,7 +82,14 @@ void render_mask_rows(const MaskRender& r, const BlockWindow& win, std::int64_t 
 /// Renders the mask of one instance grid (1 where the pixel's ray meets an occupied voxel before
 /// depth_factor x its depth, or before invalid_range along z for invalid pixels) on every
 /// stride-th row and column; out is rows x cols (other pixels are left 0).
-void render_instance_mask(const OccupancyStore& s, const float* depth_m, const FrameCamera& cam,
+/// Pixel box [u0, u1] x [v0, v1] (inclusive) outside which a rendered mask is 0; empty when
+/// u0 > u1 or v0 > v1.
+struct PixelBox {
+  int u0 = 0, u1 = -1, v0 = 0, v1 = -1;
+  bool empty() const { return u0 > u1 || v0 > v1; }
+};
+
+PixelBox render_instance_mask(const OccupancyStore& s, const float* depth_m, const FrameCamera& cam,
                           int stride, float depth_factor, float invalid_range, std::uint8_t* out);
 
 /// True when some allocated block of `s` overlaps the world box [lo, hi] (m) padded by a voxel.
