@@ -421,6 +421,11 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   const auto t_start = std::chrono::steady_clock::now();
   clock.start("perception: instance fusion");
   pilekit::InstanceMapConfig cfg;
+  // The background: a dense 1 cm box over the table and the camera positions (the workspace is
+  // known, so no block allocation walk per frame; voxels outside the box are not mapped).
+  cfg.background.storage = pilekit::OccupancyStorage::kDense;
+  cfg.background.origin = Eigen::Vector3d(pile.center.x() - 0.48, pile.center.y() - 0.48, -0.08);
+  cfg.background.dense_dims = Eigen::Vector3i(96, 96, 72);
   cfg.instance_voxel_size = 0.005;
   cfg.pixel_stride = pixel_stride;  // MoreFusion's authors used every 2nd row and column
   // Tracking renders each instance up to render_depth_factor x the measured depth. The default
