@@ -545,7 +545,7 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
     // pose T_M_W, and the result is inverted back.
     const std::vector<float>& surface = surface_samples_of(pile.models[i]);
     std::vector<float> obs;
-    const size_t n_obs = observed[i].size() / 3, step_o = std::max<size_t>(1, n_obs / 1000);
+    const size_t n_obs = observed[i].size() / 3, step_o = (n_obs + 999) / 1000;
     for (size_t k = 0; k < n_obs; k += step_o)
       obs.insert(obs.end(), &observed[i][3 * k], &observed[i][3 * k + 3]);
     if (surface.size() < 90) return;
