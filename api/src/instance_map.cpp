@@ -6,6 +6,7 @@
 #include "api/src/occupancy_impl.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/instance_cpu.hpp"
+#include "backends/cpu/parallel_for.hpp"
 
 namespace pilekit {
 
@@ -230,31 +231,53 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
     t[a] = cam.t_wc[a];
   }
   const int n_total = n_inst + static_cast<int>(new_classes.size());
+  // Back-projection of the used pixels in parallel (code per pixel: -1 skipped, 0 background
+  // only, l > 0 mask l), then a serial pass that keeps image order in every list.
+  const int prow = (rows + stride - 1) / stride, pcol = (cols + stride - 1) / stride;
+  const std::size_t n_px = static_cast<std::size_t>(prow) * pcol;
+  std::vector<float> px_p(3 * n_px);
+  std::vector<std::int32_t> px_code(n_px);
+  const float mr2 = static_cast<float>(cfg.max_range) * static_cast<float>(cfg.max_range);
+  cpu::parallel_for(
+      prow,
+      [&](std::int64_t pv) {
+        const int v = static_cast<int>(pv) * stride;
+        for (int pu = 0; pu < pcol; ++pu) {
+          const int u = pu * stride;
+          const std::size_t k = static_cast<std::size_t>(pv) * pcol + pu;
+          const std::int32_t l = label_at(v, u);
+          const float z = depth[static_cast<std::size_t>(v) * cols + u];
+          if (l == cfg.uncertain_label || !(z > 0.0f)) {
+            px_code[k] = -1;
+            continue;
+          }
+          kernels::occ_backproject(float(u), float(v), z, cam.fx, cam.fy, cam.cx, cam.cy, r, t,
+                                   &px_p[3 * k]);
+          px_code[k] = l > 0 ? l : 0;
+        }
+      },
+      8);
   std::vector<float> pts;
   std::vector<std::uint8_t> end_free;
   std::vector<std::vector<float>> inst_pts(n_total);
-  pts.reserve(3 * static_cast<std::size_t>(rows / stride + 1) * (cols / stride + 1));
-  for (int v = 0; v < rows; v += stride)
-    for (int u = 0; u < cols; u += stride) {
-      const std::int32_t l = label_at(v, u);
-      if (l == cfg.uncertain_label) continue;
-      const float z = depth[static_cast<std::size_t>(v) * cols + u];
-      if (!(z > 0.0f)) continue;
-      float p[3];
-      kernels::occ_backproject(float(u), float(v), z, cam.fx, cam.fy, cam.cx, cam.cy, r, t, p);
-      pts.insert(pts.end(), p, p + 3);
-      end_free.push_back(l > 0 ? 1 : 0);
-      if (l > 0) {
-        // Beyond max range an end point is no hit in the background; nor in its instance.
-        if (cfg.max_range > 0) {
-          const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
-          const float mr = static_cast<float>(cfg.max_range);
-          if (dx * dx + dy * dy + dz * dz > mr * mr) continue;
-        }
-        std::vector<float>& ip = inst_pts[res.instance_of_label[l - 1]];
-        ip.insert(ip.end(), p, p + 3);
+  pts.reserve(3 * n_px);
+  end_free.reserve(n_px);
+  for (std::size_t k = 0; k < n_px; ++k) {
+    const std::int32_t l = px_code[k];
+    if (l < 0) continue;
+    const float* p = &px_p[3 * k];
+    pts.insert(pts.end(), p, p + 3);
+    end_free.push_back(l > 0 ? 1 : 0);
+    if (l > 0) {
+      // Beyond max range an end point is no hit in the background; nor in its instance.
+      if (cfg.max_range > 0) {
+        const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
+        if (dx * dx + dy * dy + dz * dz > mr2) continue;
       }
+      std::vector<float>& ip = inst_pts[res.instance_of_label[l - 1]];
+      ip.insert(ip.end(), p, p + 3);
     }
+  }
   // Memory caps of the instance grids, checked before anything changes.
   std::vector<OccupancyMap> fresh;
   for (std::size_t k = 0; k < new_classes.size(); ++k) fresh.emplace_back(m.instance_cfg, m.device);
