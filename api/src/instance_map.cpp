@@ -257,25 +257,36 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
         }
       },
       8);
-  std::vector<float> pts;
-  std::vector<std::uint8_t> end_free;
+  // Beyond max range an end point is no hit in the background; nor in its instance.
+  auto in_range = [&](const float* p) {
+    if (!(cfg.max_range > 0)) return true;
+    const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
+    return dx * dx + dy * dy + dz * dz <= mr2;
+  };
+  std::size_t n_pts = 0;
+  std::vector<std::size_t> n_inst_pts(n_total, 0);
+  for (std::size_t k = 0; k < n_px; ++k) {
+    const std::int32_t l = px_code[k];
+    if (l < 0) continue;
+    ++n_pts;
+    if (l > 0 && in_range(&px_p[3 * k])) ++n_inst_pts[res.instance_of_label[l - 1]];
+  }
+  std::vector<float> pts(3 * n_pts);
+  std::vector<std::uint8_t> end_free(n_pts);
   std::vector<std::vector<float>> inst_pts(n_total);
-  pts.reserve(3 * n_px);
-  end_free.reserve(n_px);
+  for (int i = 0; i < n_total; ++i) inst_pts[i].resize(3 * n_inst_pts[i]);
+  std::fill(n_inst_pts.begin(), n_inst_pts.end(), 0);
+  std::size_t j = 0;
   for (std::size_t k = 0; k < n_px; ++k) {
     const std::int32_t l = px_code[k];
     if (l < 0) continue;
     const float* p = &px_p[3 * k];
-    pts.insert(pts.end(), p, p + 3);
-    end_free.push_back(l > 0 ? 1 : 0);
-    if (l > 0) {
-      // Beyond max range an end point is no hit in the background; nor in its instance.
-      if (cfg.max_range > 0) {
-        const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
-        if (dx * dx + dy * dy + dz * dz > mr2) continue;
-      }
-      std::vector<float>& ip = inst_pts[res.instance_of_label[l - 1]];
-      ip.insert(ip.end(), p, p + 3);
+    for (int a = 0; a < 3; ++a) pts[3 * j + a] = p[a];
+    end_free[j++] = l > 0 ? 1 : 0;
+    if (l > 0 && in_range(p)) {
+      const int i = res.instance_of_label[l - 1];
+      float* q = &inst_pts[i][3 * n_inst_pts[i]++];
+      for (int a = 0; a < 3; ++a) q[a] = p[a];
     }
   }
   // Memory caps of the instance grids, checked before anything changes.
