@@ -32,6 +32,7 @@ namespace {
 
 constexpr std::uint64_t kMiss = 2;
 constexpr int kMaxLanes = 16;
+constexpr std::size_t kPending = 512;
 
 /// Claims storage voxel v (block b, offset off) for a miss; appends it to out when first.
 inline void claim_miss(std::uint64_t* bits, std::int64_t b, int off,
@@ -79,7 +80,6 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       cblk[kMaxLanes];
   // Scratch for the scalar parts: block coordinates, block indices, offsets, lane flags.
   alignas(64) std::int32_t cbx[kMaxLanes], cby[kMaxLanes], cbz[kMaxLanes];
-  alignas(64) std::int32_t t_blk[kMaxLanes], t_off[kMaxLanes];
   for (int l = 0; l < N; ++l) {
     budget[l] = 0;
     cblk[l] = -1;
@@ -119,6 +119,15 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     return false;
   };
   for (int l = 0; l < N; ++l) refill(l);
+  // Queue of storage voxel indices (block * 512 + offset) still to claim; kMaxLanes of slack for
+  // CompressStore, which may write a whole vector.
+  alignas(64) std::int32_t pend[kPending + kMaxLanes];
+  std::size_t pend_n = 0;
+  auto flush = [&] {
+    for (std::size_t j = 0; j < pend_n; ++j)
+      claim_miss(bits, pend[j] >> (3 * S), pend[j] & (kernels::kOccBlockVoxels - 1), out);
+    pend_n = 0;
+  };
 
   const VI zero = hn::Zero(di), one = hn::Set(di, 1), m1 = hn::Set(di, -1), e7 = hn::Set(di, E);
   const VF f1 = hn::Set(df, 1.0f);
@@ -150,7 +159,10 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
       vb = hn::Load(di, budget);
       active = hn::Gt(vb, zero);
-      if (hn::AllFalse(di, active)) break;
+      if (hn::AllFalse(di, active)) {
+        flush();
+        break;
+      }
     }
     vb = hn::Sub(vb, one);
     const MI stop = OccDdaStepLanes(di, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vsx, vsy,
@@ -192,14 +204,13 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     const auto sh = hn::BitCast(du, hn::ShiftLeft<1>(hn::And(off, hn::Set(di, 15))));
     const auto mark = hn::And(w >> sh, hn::Set(du, 3));
     const MI fresh = hn::And(valid, hn::RebindMask(di, hn::Eq(mark, hn::Zero(du))));
-    const MI lost = s.dense ? hn::FirstN(di, 0) : hn::AndNot(has, emit);
-    if (hn::AllFalse(di, hn::Or(fresh, lost))) continue;
-    hn::Store(vblk, di, t_blk);
-    hn::Store(off, di, t_off);
-    for (std::uint32_t f = lanes_of(fresh); f != 0; f &= f - 1) {
-      const int l = __builtin_ctz(f);
-      claim_miss(bits, t_blk[l], t_off[l], out);
-    }
+    // Unclaimed voxels are queued (no branch on the gather's result, so the walk's steps keep
+    // overlapping) and claimed in batches; a voxel queued twice is claimed once.
+    pend_n += hn::CompressStore(hn::Add(hn::ShiftLeft<3 * S>(vblk), off), fresh, di,
+                                pend + pend_n);
+    if (pend_n > kPending - N) flush();
+    if (s.dense) continue;
+    const MI lost = hn::AndNot(has, emit);
     if (std::uint32_t f = lanes_of(lost)) {
       hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
       for (; f != 0; f &= f - 1) {
