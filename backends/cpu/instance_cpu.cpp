@@ -179,10 +179,13 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
                         float* self, float* other, float* free_ch, float* unknown) {
   const std::int64_t rows = static_cast<std::int64_t>(G) * G;
   const std::size_t S = sources.size();
-  // Per source and axis, the cells whose centres may fall in one of its blocks: outside the box
-  // of its blocks (padded by a voxel and a cell for the float rounding of the centres) every
-  // lookup finds no block, so those cells skip the source (the same values, fewer lookups).
-  std::vector<int> cell_lo(3 * S, 0), cell_hi(3 * S, -1);
+  // A cell centre's coordinate along an axis depends on that axis's cell index only, so per
+  // source and axis the voxel key of every index is computed once (the same float operations as
+  // a per-cell lookup). Indices whose key is out of the key range or outside the box of the
+  // source's blocks (no block there) are marked: those cells skip the source.
+  const std::size_t GA = static_cast<std::size_t>(G);
+  std::vector<int> key(3 * S * GA, 0);
+  std::vector<std::uint8_t> has(3 * S * GA, 0);
   for (std::size_t si = 0; si < S; ++si) {
     const OccupancyStore& s = *sources[si].store;
     const std::int64_t nb = s.block_count();
@@ -196,93 +199,80 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
         hi[a] = std::max(hi[a], bc[a] + 1);
       }
     }
-    const double edge = static_cast<double>(kernels::kOccBlockEdge) * s.voxel;
-    for (int a = 0; a < 3; ++a) {
-      const double w0 = s.origin[a] + lo[a] * edge - s.voxel;
-      const double w1 = s.origin[a] + hi[a] * edge + s.voxel;
-      const double c0 = std::floor((w0 - origin[a]) / pitch - 0.5) - 1.0;
-      const double c1 = std::ceil((w1 - origin[a]) / pitch - 0.5) + 1.0;
-      cell_lo[3 * si + a] = static_cast<int>(std::max(0.0, std::min(c0, double(G))));
-      cell_hi[3 * si + a] = static_cast<int>(std::max(-1.0, std::min(c1, double(G - 1))));
-    }
+    for (int a = 0; a < 3; ++a)
+      for (int i = 0; i < G; ++i) {
+        const double p = origin[a] + (i + 0.5) * pitch;
+        const float q = kernels::occ_to_grid(static_cast<float>(p), s.origin[a], s.inv_voxel);
+        if (!kernels::occ_in_key_range(q)) continue;
+        const int k = kernels::occ_floor(q);
+        const int bk = k >> kernels::kOccBlockShift;
+        const std::size_t j = (si * 3 + a) * GA + i;
+        key[j] = k;
+        has[j] = bk >= lo[a] && bk < hi[a];
+      }
   }
-  // One task per few rows along z. Per source, the block of the previous voxel is remembered
-  // (consecutive voxels of a row mostly share a block, which saves the block table lookup), and
-  // the free channel's logistic is recomputed only when the background's log-odds changes (free
-  // space holds few distinct values). Both are exact: the values are those of the per-voxel
-  // formulas.
+  // One task per few rows along z; per row, source by source, with the block of the previous
+  // cell remembered (consecutive cells of a row mostly share a block) and the free channel's
+  // logistic recomputed only when the background's log-odds changes (free space holds few
+  // distinct values). Both are exact: the values are those of the per-voxel formulas.
   parallel_for(
       rows,
       [&](std::int64_t r) {
         const int ix = static_cast<int>(r / G), iy = static_cast<int>(r % G);
-        // per-thread scratch, reset per row (allocated once per thread, not per row)
-        static thread_local std::vector<int> last_block;
-        static thread_local std::vector<std::int64_t> last_index;
-        last_block.assign(3 * S, 0);
-        last_index.assign(S, -2);  // -2: nothing looked up yet
+        // per-thread scratch (allocated once per thread, not per row)
+        static thread_local std::vector<float> vs, vo, vf;
+        static thread_local std::vector<std::uint8_t> seen;
+        vs.assign(GA, 0.0f);
+        vo.assign(GA, 0.0f);
+        vf.assign(GA, 0.0f);
+        seen.assign(GA, 0);
         float last_l = NAN, last_vf = 0.0f;
-        for (int iz = 0; iz < G; ++iz) {
-          const std::int64_t c = r * G + iz;
-          const double p[3] = {origin[0] + (ix + 0.5) * pitch, origin[1] + (iy + 0.5) * pitch,
-                               origin[2] + (iz + 0.5) * pitch};
-          float vs = 0, vo = 0, vf = 0;
-          bool seen = false;
-          for (std::size_t si = 0; si < S; ++si) {
-            const int* clo = &cell_lo[3 * si];
-            const int* chi = &cell_hi[3 * si];
-            if (ix < clo[0] || ix > chi[0] || iy < clo[1] || iy > chi[1] || iz < clo[2] ||
-                iz > chi[2])
-              continue;
-            const SurroundingSource& src = sources[si];
-            const OccupancyStore& s = *src.store;
-            int k[3];
-            bool in_range = true;
-            for (int a = 0; a < 3; ++a) {
-              const float q =
-                  kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel);
-              // Cells beyond the key range (far centres, huge pitches) hold no voxel of this
-              // grid.
-              in_range = in_range && kernels::occ_in_key_range(q);
-              k[a] = in_range ? kernels::occ_floor(q) : 0;
+        for (std::size_t si = 0; si < S; ++si) {
+          const std::size_t jx = (si * 3 + 0) * GA + ix, jy = (si * 3 + 1) * GA + iy;
+          if (!has[jx] || !has[jy]) continue;
+          const SurroundingSource& src = sources[si];
+          const OccupancyStore& s = *src.store;
+          const int kx = key[jx], ky = key[jy];
+          const int* kz = &key[(si * 3 + 2) * GA];
+          const std::uint8_t* hz = &has[(si * 3 + 2) * GA];
+          int last_bz = 0;
+          std::int64_t b = -2;  // -2: nothing looked up yet
+          for (int iz = 0; iz < G; ++iz) {
+            if (!hz[iz]) continue;
+            const int bz = kz[iz] >> kernels::kOccBlockShift;
+            if (b == -2 || bz != last_bz) {
+              b = s.block_index(kx >> kernels::kOccBlockShift, ky >> kernels::kOccBlockShift, bz);
+              last_bz = bz;
             }
-            if (!in_range) continue;
-            const int bk[3] = {k[0] >> kernels::kOccBlockShift, k[1] >> kernels::kOccBlockShift,
-                               k[2] >> kernels::kOccBlockShift};
-            int* lb = &last_block[3 * si];
-            if (last_index[si] == -2 || bk[0] != lb[0] || bk[1] != lb[1] || bk[2] != lb[2]) {
-              last_index[si] = s.block_index(bk[0], bk[1], bk[2]);
-              lb[0] = bk[0];
-              lb[1] = bk[1];
-              lb[2] = bk[2];
-            }
-            const std::int64_t b = last_index[si];
-            const float l =
-                b < 0 ? NAN
-                      : s.log_odds[b * kernels::kOccBlockVoxels +
-                                   kernels::occ_voxel_offset(k[0], k[1], k[2])];
+            if (b < 0) continue;
+            const int off = kernels::occ_voxel_offset(kx, ky, kz[iz]);
+            const float l = s.log_odds[b * kernels::kOccBlockVoxels + off];
             if (std::isnan(l)) continue;
-            seen = true;
+            seen[iz] = 1;
             if (src.role == 0) {
-              if (l > s.occupied_log_odds) vs = 1.0f;
+              if (l > s.occupied_log_odds) vs[iz] = 1.0f;
             } else if (src.role == 1) {
-              if (l >= other_log_odds) vo = 1.0f;
+              if (l >= other_log_odds) vo[iz] = 1.0f;
             } else {
               if (!(l == last_l)) {
                 last_l = l;
                 last_vf = static_cast<float>(1.0 - 1.0 / (1.0 + std::exp(-static_cast<double>(l))));
               }
-              vf = last_vf;
+              vf[iz] = last_vf;
             }
           }
-          float vu = seen ? 0.0f : 1.0f;
-          if (ground && p[2] < ground_z) {
-            vf = 1.0f;
-            vu = 0.0f;
+        }
+        for (int iz = 0; iz < G; ++iz) {
+          const std::int64_t c = r * G + iz;
+          float f = vf[iz], u = seen[iz] ? 0.0f : 1.0f;
+          if (ground && origin[2] + (iz + 0.5) * pitch < ground_z) {
+            f = 1.0f;
+            u = 0.0f;
           }
-          self[c] = vs;
-          other[c] = vo;
-          free_ch[c] = vf;
-          unknown[c] = vu;
+          self[c] = vs[iz];
+          other[c] = vo[iz];
+          free_ch[c] = f;
+          unknown[c] = u;
         }
       },
       4);
