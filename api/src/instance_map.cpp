@@ -137,15 +137,32 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
          "config.uncertain_label = " + str(cfg.uncertain_label) +
              " collides with a label in [0, frame.class_ids.size() = " + str(n_labels) + "]");
   const int rows = static_cast<int>(f.depth.rows()), cols = static_cast<int>(f.depth.cols());
-  for (int v = 0; v < rows; ++v)
-    for (int u = 0; u < cols; ++u) {
+  {
+    // Rows in parallel (the first bad column of each), then the first bad pixel is reported.
+    std::vector<int> bad_u(rows, -1);
+    cpu::parallel_for(
+        rows,
+        [&](std::int64_t v) {
+          for (int u = 0; u < cols; ++u) {
+            const std::int32_t l =
+                f.labels.data[v * f.labels.strides[0] + u * f.labels.strides[1]];
+            if ((l < 0 || l > n_labels) && l != cfg.uncertain_label) {
+              bad_u[v] = u;
+              return;
+            }
+          }
+        },
+        16);
+    for (int v = 0; v < rows; ++v) {
+      if (bad_u[v] < 0) continue;
+      const int u = bad_u[v];
       const std::int32_t l = f.labels.data[v * f.labels.strides[0] + u * f.labels.strides[1]];
-      if ((l < 0 || l > n_labels) && l != cfg.uncertain_label)
-        fail(ErrorCode::kInvalidArgument,
-             "frame.labels: pixel (" + str(v) + ", " + str(u) + ") has label " + str(l) +
-                 ", beyond the declared count (frame.class_ids.size() = " + str(n_labels) +
-                 ") and not config.uncertain_label");
+      fail(ErrorCode::kInvalidArgument,
+           "frame.labels: pixel (" + str(v) + ", " + str(u) + ") has label " + str(l) +
+               ", beyond the declared count (frame.class_ids.size() = " + str(n_labels) +
+               ") and not config.uncertain_label");
     }
+  }
   auto label_at = [&](int v, int u) {
     return f.labels.data[v * f.labels.strides[0] + u * f.labels.strides[1]];
   };
