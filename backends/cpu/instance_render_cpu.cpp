@@ -134,7 +134,8 @@ void RenderMaskRows(const MaskRender& r, const BlockWindow& win, std::int64_t ro
   VI vex = hn::Load(di, ex), vey = hn::Load(di, ey), vez = hn::Load(di, ez);
   VI vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
   VI vb = hn::Load(di, budget), vfound = hn::Load(di, found), vspent = hn::Load(di, spent);
-  bool ended = true;  // some lane's walk ended in the last step (or none has started)
+  bool ended = true;  // some lane's walk has ended (or none has started)
+  std::uint32_t step = 0;
   for (;;) {
     MI active = hn::Gt(vb, zero);
     if (ended) {
@@ -187,8 +188,10 @@ void RenderMaskRows(const MaskRender& r, const BlockWindow& win, std::int64_t ro
     vspent = hn::IfThenElse(out_of_budget, m1, vspent);
     vb = hn::IfThenElse(hn::Or(stop, hit), zero, vb);
     // Lanes stop only here: after a refill every lane has a walk unless the chunk has no pixel
-    // left, so the lanes need service only when one of them has just ended.
-    ended = !hn::AllFalse(di, hn::AndNot(hn::Gt(vb, zero), active));
+    // left, so the lanes need service only when one of them has ended. Checked every fourth
+    // step: a branch on every step's gather result stalls the walk, and an ended lane only
+    // idles (its budget is 0, so it changes nothing) until the check.
+    if ((++step & 3) == 0) ended = !hn::AllTrue(di, hn::Gt(vb, zero));
   }
 #endif
 }
