@@ -211,6 +211,59 @@ TEST(InstanceMap, TrackingMatchesByIouAndCreatesAMovedBoxAnew) {
   for (int k = 0; k < 4; ++k) EXPECT_EQ(r3.instance_of_label[k], r0.instance_of_label[k]);
 }
 
+// The IoU and coverage tracking reports equal counts over the public rendered masks (every
+// stride-th pixel, uncertain pixels in neither mask), best IoU over the instances of the mask's
+// class: the counting limited to each mask's pixel box misses nothing.
+TEST(InstanceMap, TrackingIouAndCoverageEqualCountsOverRenderedMasks) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMapConfig cfg = pile_config();
+  cfg.pixel_stride = 2;
+  InstanceMap map(cfg);
+  const auto e = eyes();
+  for (int k = 0; k < 3; ++k) map.integrate(frame_of(render(boxes, e[k]), n));
+  int compared = 0;
+  for (int k = 3; k < 6; ++k) {
+    const LabelledView v = render(boxes, e[k]);
+    const InstanceFrame f = frame_of(v, n);
+    const int n_inst = map.instance_count();
+    std::vector<std::vector<std::uint8_t>> masks(n_inst);
+    for (int i = 0; i < n_inst; ++i) masks[i] = map.render_mask(i, f.depth, v.K, v.T_W_C);
+    std::vector<double> want_iou(n, 0.0), want_cov(n, 0.0);
+    for (int l = 1; l <= n; ++l) {
+      double best = -1;
+      for (int i = 0; i < n_inst; ++i) {
+        if (map.class_of(i) != f.class_ids[l - 1]) continue;
+        std::int64_t area = 0, rend = 0, inter = 0;
+        for (int r = 0; r < v.rows; r += 2)
+          for (int c = 0; c < v.cols; c += 2) {
+            const std::int32_t lab = v.labels[r * v.cols + c];
+            if (lab == -1) continue;  // uncertain
+            const bool in_mask = lab == l, in_rend = masks[i][r * v.cols + c] != 0;
+            area += in_mask;
+            rend += in_rend;
+            inter += in_mask && in_rend;
+          }
+        const double uni = double(area + rend) - double(inter);
+        const double iou = uni > 0 ? double(inter) / uni : 0.0;
+        if (iou > best) {
+          best = iou;
+          want_iou[l - 1] = iou;
+          want_cov[l - 1] = rend > 0 ? double(inter) / double(rend) : 0.0;
+        }
+      }
+    }
+    const InstanceFusionResult r = map.integrate(f);
+    for (int l = 0; l < n; ++l) {
+      if (r.instance_of_label[l] < 0) continue;  // mask not in view
+      EXPECT_EQ(r.iou[l], want_iou[l]) << "view " << k << " mask " << l + 1;
+      EXPECT_EQ(r.coverage[l], want_cov[l]) << "view " << k << " mask " << l + 1;
+      compared += want_iou[l] > 0;
+    }
+  }
+  EXPECT_GT(compared, 6);
+}
+
 TEST(InstanceMap, GridsMatchScalarReference) {
   // One frame into an empty map: background = ray carving with instance end points free,
   // instance grids = hits of their pixels' end points; all bit-exact vs tests/reference.
