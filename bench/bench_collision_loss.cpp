@@ -5,6 +5,9 @@
 //   CollisionLoss/10obj_2000pts_32/...   one forward + backward (loss and all pose gradients)
 //   RefinePoses/10obj_2000pts_32_30it/... 30 Adam iterations (early stop off), i.e. 30 forward +
 //                                         backward passes plus the final loss
+//   CollisionLoss/10obj_2000pts_32/<impl>_prepared  the same through a CollisionProblem built once
+//                                         (validation, packing, CUDA upload outside the loop; the
+//                                         torch peer likewise builds its tensors once)
 // pilekit_cpu timings include argument validation and packing of the scene on every call;
 // pilekit_cuda timings also include the scene's upload (host inputs, once per call) and the
 // results' download (each call returns only after them, so no extra device sync is needed).
@@ -46,6 +49,17 @@ void BM_loss_pilekit(benchmark::State& st, Device device) {
   if (device.is_cuda()) collision_loss(objects, grids, {}, device);  // warm-up: CUDA context
   for (auto _ : st) {
     CollisionLossResult r = collision_loss(objects, grids, {}, device);
+    benchmark::DoNotOptimize(r.loss);
+  }
+  counters(st);
+}
+
+void BM_loss_pilekit_prepared(benchmark::State& st, Device device) {
+  const CollisionProblem problem(scene().objects(), scene().fused(), {}, device);
+  const Eigen::MatrixXd poses = problem.initial_poses();
+  problem.evaluate(poses);  // warm-up (scratch, CUDA context)
+  for (auto _ : st) {
+    CollisionLossResult r = problem.evaluate(poses);
     benchmark::DoNotOptimize(r.loss);
   }
   counters(st);
@@ -122,12 +136,18 @@ const int kRegistered = [] {
   benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/pilekit_cpu", BM_loss_pilekit,
                                Device::cpu())
       ->Unit(benchmark::kMillisecond);
+  benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/pilekit_cpu_prepared",
+                               BM_loss_pilekit_prepared, Device::cpu())
+      ->Unit(benchmark::kMillisecond);
   benchmark::RegisterBenchmark("RefinePoses/10obj_2000pts_32_30it/pilekit_cpu", BM_refine_pilekit,
                                Device::cpu())
       ->Unit(benchmark::kMillisecond);
   if (Device::cuda(0).is_available()) {
     benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/pilekit_cuda", BM_loss_pilekit,
                                  Device::cuda(0))
+        ->Unit(benchmark::kMillisecond);
+    benchmark::RegisterBenchmark("CollisionLoss/10obj_2000pts_32/pilekit_cuda_prepared",
+                                 BM_loss_pilekit_prepared, Device::cuda(0))
         ->Unit(benchmark::kMillisecond);
     benchmark::RegisterBenchmark("RefinePoses/10obj_2000pts_32_30it/pilekit_cuda",
                                  BM_refine_pilekit, Device::cuda(0))

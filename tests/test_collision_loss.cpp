@@ -11,6 +11,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <memory>
 #include <random>
 
 #include "backends/cpu/cpu_info.hpp"
@@ -424,4 +425,77 @@ TEST(CollisionVoxelizeBadInput, RejectsAndLeavesOutputUnchanged) {
                           "points"));
   EXPECT_EQ(grid, before);
   EXPECT_EQ(surf, before);
+}
+
+// A prepared CollisionProblem gives exactly collision_loss's values at any poses, for every
+// variant and normalisation, and keeps its own copy of the fused grids.
+TEST(CollisionProblem, EvaluateEqualsCollisionLossAtEveryPose) {
+  std::mt19937 rng(5);
+  std::normal_distribution<double> n01(0.0, 1.0);
+  for (VoxelizeVariant v : kVariants)
+    for (LossNormalization nm : kNorms) {
+      auto scene = std::make_unique<reference::Scene>(reference::random_scene(6, 300, 32, 7));
+      const CollisionLossOptions o = opts(v, nm);
+      const CollisionProblem problem(scene->objects(), scene->fused(), o);
+      ASSERT_EQ(problem.object_count(), 6);
+      const Eigen::MatrixXd P0 = problem.initial_poses();
+      for (int n = 0; n < 6; ++n) {
+        for (int i = 0; i < 4; ++i) EXPECT_EQ(P0(n, i), scene->q[n][i]);
+        for (int i = 0; i < 3; ++i) EXPECT_EQ(P0(n, 4 + i), scene->t[n][i]);
+      }
+      std::vector<Eigen::MatrixXd> poses = {P0};
+      for (int k = 0; k < 3; ++k) {
+        Eigen::MatrixXd P = P0;
+        for (int n = 0; n < 6; ++n)
+          for (int i = 0; i < 7; ++i) P(n, i) += (i < 4 ? 0.05 : 0.005) * n01(rng);
+        poses.push_back(P);
+      }
+      std::vector<CollisionLossResult> want;
+      for (const Eigen::MatrixXd& P : poses) {
+        std::vector<CollisionObject> objects = scene->objects();
+        for (int n = 0; n < 6; ++n) {
+          objects[n].quaternion_xyzw = P.row(n).head<4>().transpose();
+          objects[n].translation = P.row(n).tail<3>().transpose();
+        }
+        want.push_back(collision_loss(objects, scene->fused(), o));
+      }
+      scene.reset();  // the caller's grids and points are gone: the problem holds copies
+      for (std::size_t k = 0; k < poses.size(); ++k) {
+        const CollisionLossResult got = problem.evaluate(poses[k]);
+        EXPECT_EQ(std::memcmp(&got.loss, &want[k].loss, sizeof(double)), 0) << k;
+        EXPECT_TRUE((got.gradient.array() == want[k].gradient.array()).all()) << k;
+        EXPECT_TRUE((got.positive.array() == want[k].positive.array()).all()) << k;
+        EXPECT_TRUE((got.negative.array() == want[k].negative.array()).all()) << k;
+        EXPECT_GT(got.gradient.norm(), 0.0);
+      }
+    }
+}
+
+TEST(CollisionProblemBadInput, RejectsBadPosesAndStaysUsable) {
+  const reference::Scene s = reference::random_scene(4, 200, 32, 3);
+  const CollisionProblem problem(s.objects(), s.fused());
+  const Eigen::MatrixXd P = problem.initial_poses();
+  const CollisionLossResult before = problem.evaluate(P);
+  EXPECT_TRUE(ThrowsError([&] { problem.evaluate(Eigen::MatrixXd(3, 7)); },
+                          ErrorCode::kShapeMismatch, "poses is 3 x 7, expected 4 x 7"));
+  EXPECT_TRUE(ThrowsError([&] { problem.evaluate(Eigen::MatrixXd(4, 6)); },
+                          ErrorCode::kShapeMismatch, "poses is 4 x 6"));
+  Eigen::MatrixXd bad = P;
+  bad(2, 5) = NAN;
+  EXPECT_TRUE(ThrowsError([&] { problem.evaluate(bad); }, ErrorCode::kInvalidArgument,
+                          "poses row 2.translation is not finite"));
+  bad = P;
+  bad.row(1).head<4>().setZero();
+  EXPECT_TRUE(ThrowsError([&] { problem.evaluate(bad); }, ErrorCode::kInvalidArgument,
+                          "poses row 1.quaternion_xyzw has norm 0"));
+  const CollisionLossResult after = problem.evaluate(P);
+  EXPECT_EQ(std::memcmp(&before.loss, &after.loss, sizeof(double)), 0);
+  EXPECT_TRUE((before.gradient.array() == after.gradient.array()).all());
+  // The constructor checks the scene as collision_loss does.
+  std::vector<FusedGrids> short_grids = s.fused();
+  short_grids.pop_back();
+  EXPECT_TRUE(ThrowsError([&] { CollisionProblem p(s.objects(), short_grids); },
+                          ErrorCode::kShapeMismatch, "grids has 3 entries but objects has 4"));
+  EXPECT_TRUE(ThrowsError([&] { CollisionProblem p({}, {}); }, ErrorCode::kInvalidArgument,
+                          "objects is empty"));
 }

@@ -387,6 +387,23 @@ void with_loss_function(const cpu::CollisionScene& s, Device device, int emulate
   });
 }
 
+// The public result of one evaluation (loss, per-object terms from the sums, N x 7 gradient).
+CollisionLossResult loss_result(double loss, const std::vector<double>& grad,
+                                const std::vector<kernels::LossSums>& sums) {
+  const int N = static_cast<int>(sums.size());
+  CollisionLossResult r;
+  r.loss = finite_loss(loss);
+  r.positive.resize(N);
+  r.negative.resize(N);
+  r.gradient.resize(N, 7);
+  for (int n = 0; n < N; ++n) {
+    r.positive[n] = sums[n].pos_den > 0 ? sums[n].pos_num / sums[n].pos_den : 0.0;
+    r.negative[n] = sums[n].neg_den > 0 ? sums[n].neg_num / sums[n].neg_den : 0.0;
+    for (int i = 0; i < 7; ++i) r.gradient(n, i) = grad[7 * n + i];
+  }
+  return r;
+}
+
 CollisionLossResult loss_on(const std::vector<CollisionObject>& objects,
                             const std::vector<FusedGrids>& grids,
                             const CollisionLossOptions& options, Device device, int emulate) {
@@ -395,19 +412,11 @@ CollisionLossResult loss_on(const std::vector<CollisionObject>& objects,
   const std::vector<double> poses = pack_poses(objects);
   std::vector<double> grad(7 * s.N);
   std::vector<kernels::LossSums> sums(s.N);
-  CollisionLossResult r;
-  with_loss_function(s, device, emulate, [&](const LossFunction& loss) {
-    r.loss = finite_loss(loss(poses.data(), grad.data(), sums.data()));
+  double loss = 0;
+  with_loss_function(s, device, emulate, [&](const LossFunction& f) {
+    loss = f(poses.data(), grad.data(), sums.data());
   });
-  r.positive.resize(s.N);
-  r.negative.resize(s.N);
-  r.gradient.resize(s.N, 7);
-  for (int n = 0; n < s.N; ++n) {
-    r.positive[n] = sums[n].pos_den > 0 ? sums[n].pos_num / sums[n].pos_den : 0.0;
-    r.negative[n] = sums[n].neg_den > 0 ? sums[n].neg_num / sums[n].neg_den : 0.0;
-    for (int i = 0; i < 7; ++i) r.gradient(n, i) = grad[7 * n + i];
-  }
-  return r;
+  return loss_result(loss, grad, sums);
 }
 
 RefineResult refine_on(const std::vector<CollisionObject>& objects,
@@ -493,6 +502,91 @@ RefineResult refine_poses(const std::vector<CollisionObject>& objects,
                           const std::vector<FusedGrids>& grids, const RefineOptions& o,
                           Device device) {
   return refine_on(objects, grids, o, device, 0);
+}
+
+struct CollisionProblem::Impl {
+  cpu::CollisionScene s;
+  std::vector<double> initial;                        // N x 7
+  std::vector<std::vector<float>> self, other, free;  // the scene's own copies of the grids
+  Device device = Device::cpu();
+#ifdef PILEKIT_HAS_CUDA
+  std::unique_ptr<cuda::CollisionLossCuda> cuda;  // the uploaded scene (Device::cuda only)
+  std::mutex cuda_mutex;
+#endif
+};
+
+CollisionProblem::CollisionProblem(const std::vector<CollisionObject>& objects,
+                                   const std::vector<FusedGrids>& grids,
+                                   const CollisionLossOptions& options, Device device) {
+  check_loss_device(Op::kCollisionLoss, device);
+  auto m = std::make_unique<Impl>();
+  m->s = build_scene(objects, grids, options);
+  m->initial = pack_poses(objects);
+  m->device = device;
+  const int N = m->s.N;
+  m->self.resize(N);
+  m->other.resize(N);
+  m->free.resize(N);
+  for (int n = 0; n < N; ++n) {
+    const std::size_t size = static_cast<std::size_t>(m->s.grids[n].n);
+    const std::size_t count = size * size * size;
+    auto own = [&](const float*& p, std::vector<float>& copy) {
+      if (p == nullptr) return;
+      copy.assign(p, p + count);
+      p = copy.data();
+    };
+    own(m->s.self[n], m->self[n]);
+    own(m->s.other[n], m->other[n]);
+    own(m->s.free[n], m->free[n]);
+  }
+#ifdef PILEKIT_HAS_CUDA
+  if (device.is_cuda())
+    m->cuda = std::make_unique<cuda::CollisionLossCuda>(scene_view(m->s), device.index());
+#endif
+  impl_ = std::move(m);
+}
+
+CollisionProblem::~CollisionProblem() = default;
+CollisionProblem::CollisionProblem(CollisionProblem&&) noexcept = default;
+CollisionProblem& CollisionProblem::operator=(CollisionProblem&&) noexcept = default;
+
+int CollisionProblem::object_count() const { return impl_->s.N; }
+
+Eigen::MatrixXd CollisionProblem::initial_poses() const {
+  const int N = impl_->s.N;
+  Eigen::MatrixXd p(N, 7);
+  for (int n = 0; n < N; ++n)
+    for (int i = 0; i < 7; ++i) p(n, i) = impl_->initial[7 * n + i];
+  return p;
+}
+
+CollisionLossResult CollisionProblem::evaluate(const Eigen::MatrixXd& poses) const {
+  Impl& m = *impl_;
+  const int N = m.s.N;
+  if (poses.rows() != N || poses.cols() != 7)
+    fail(ErrorCode::kShapeMismatch, "poses is " + str(poses.rows()) + " x " + str(poses.cols()) +
+                                        ", expected " + str(N) +
+                                        " x 7 (qx, qy, qz, qw, tx, ty, tz per object)");
+  std::vector<double> x(7 * N);
+  for (int n = 0; n < N; ++n) {
+    const Eigen::Vector4d q = poses.row(n).head<4>().transpose();
+    const Eigen::Vector3d t = poses.row(n).tail<3>().transpose();
+    check_pose(q, t, "poses row " + str(n));
+    for (int i = 0; i < 7; ++i) x[7 * n + i] = poses(n, i);
+  }
+  std::vector<double> grad(7 * N);
+  std::vector<kernels::LossSums> sums(N);
+  double loss = 0;
+#ifdef PILEKIT_HAS_CUDA
+  if (m.cuda) {
+    std::lock_guard<std::mutex> lock(m.cuda_mutex);
+    loss = m.cuda->evaluate(x.data(), grad.data(), sums.data());
+    return loss_result(loss, grad, sums);
+  }
+#endif
+  PooledWorkspace pw;
+  loss = cpu::collision_loss(m.s, x.data(), grad.data(), sums.data(), *pw.w);
+  return loss_result(loss, grad, sums);
 }
 
 namespace detail {

@@ -13,6 +13,7 @@
 #include <Eigen/Core>
 #include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -118,6 +119,37 @@ CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
                                    const std::vector<FusedGrids>& grids,
                                    const CollisionLossOptions& options = {},
                                    Device device = Device::cpu());
+
+/// collision_loss of one scene, prepared once and evaluated at many poses: the objects' points
+/// and SDF weights, the fused grids (copied: the caller's memory may go) and the options are
+/// checked and packed by the constructor (errors as collision_loss's), and on Device::cuda(i)
+/// uploaded once. evaluate() then costs only the forward and backward passes, as each step of
+/// refine_poses does: for callers that drive their own optimiser or combine the loss with other
+/// terms (ICP, priors). evaluate() may run concurrently from several threads (CUDA: one at a
+/// time).
+class CollisionProblem {
+ public:
+  CollisionProblem(const std::vector<CollisionObject>& objects,
+                   const std::vector<FusedGrids>& grids, const CollisionLossOptions& options = {},
+                   Device device = Device::cpu());
+  ~CollisionProblem();
+  CollisionProblem(CollisionProblem&&) noexcept;
+  CollisionProblem& operator=(CollisionProblem&&) noexcept;
+
+  /// Number of objects N.
+  int object_count() const;
+  /// The objects' poses as given to the constructor: N x 7 rows (qx, qy, qz, qw, tx, ty, tz).
+  Eigen::MatrixXd initial_poses() const;
+  /// Loss and gradients at `poses` (N x 7 rows qx, qy, qz, qw, tx, ty, tz; unnormalised
+  /// quaternions, the objects' order): the values collision_loss gives for the objects with
+  /// these poses. kShapeMismatch for another shape, kInvalidArgument for a non-finite row or a
+  /// quaternion of norm outside (1e-6, 1e6).
+  CollisionLossResult evaluate(const Eigen::MatrixXd& poses) const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
 
 /// Options of refine_poses (defaults = MoreFusion's ICC).
 struct RefineOptions {
