@@ -8,20 +8,34 @@
 namespace pilekit {
 namespace cpu {
 
+namespace {
+
+/// Box [lo, hi) of a store's allocated blocks, in block coordinates (store with blocks).
+void block_box(const OccupancyStore& s, int lo[3], int hi[3]) {
+  for (int a = 0; a < 3; ++a) lo[a] = 1 << 30, hi[a] = -(1 << 30);
+  for (std::int64_t b = 0; b < s.block_count(); ++b) {
+    int bc[3];
+    s.block_of(b, bc);
+    for (int a = 0; a < 3; ++a) {
+      lo[a] = std::min(lo[a], bc[a]);
+      hi[a] = std::max(hi[a], bc[a] + 1);
+    }
+  }
+}
+
+}  // namespace
+
 PixelBox render_instance_mask(const OccupancyStore& s, const float* depth_m,
                               const FrameCamera& cam, int stride, float depth_factor,
                               float invalid_range, std::uint8_t* out) {
   const std::int64_t nb = s.block_count();
   if (nb == 0) return {};
   // Box of the allocated blocks (voxel units), a conservative bound of the occupied voxels.
-  int lo[3] = {1 << 30, 1 << 30, 1 << 30}, hi[3] = {-(1 << 30), -(1 << 30), -(1 << 30)};
-  for (std::int64_t b = 0; b < nb; ++b) {
-    int bc[3];
-    s.block_of(b, bc);
-    for (int k = 0; k < 3; ++k) {
-      lo[k] = std::min(lo[k], bc[k] * kernels::kOccBlockEdge);
-      hi[k] = std::max(hi[k], (bc[k] + 1) * kernels::kOccBlockEdge);
-    }
+  int lo[3], hi[3];
+  block_box(s, lo, hi);
+  for (int k = 0; k < 3; ++k) {
+    lo[k] *= kernels::kOccBlockEdge;
+    hi[k] *= kernels::kOccBlockEdge;
   }
   const float flo[3] = {float(lo[0]), float(lo[1]), float(lo[2])};
   const float fhi[3] = {float(hi[0]), float(hi[1]), float(hi[2])};
@@ -190,15 +204,8 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
     const OccupancyStore& s = *sources[si].store;
     const std::int64_t nb = s.block_count();
     if (nb == 0) continue;
-    int lo[3] = {1 << 30, 1 << 30, 1 << 30}, hi[3] = {-(1 << 30), -(1 << 30), -(1 << 30)};
-    for (std::int64_t b = 0; b < nb; ++b) {
-      int bc[3];
-      s.block_of(b, bc);
-      for (int a = 0; a < 3; ++a) {
-        lo[a] = std::min(lo[a], bc[a]);
-        hi[a] = std::max(hi[a], bc[a] + 1);
-      }
-    }
+    int lo[3], hi[3];
+    block_box(s, lo, hi);
     for (int a = 0; a < 3; ++a)
       for (int i = 0; i < G; ++i) {
         const double p = origin[a] + (i + 0.5) * pitch;
