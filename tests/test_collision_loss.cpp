@@ -380,6 +380,26 @@ TEST(CollisionLossBadInput, RejectsAndModifiesNothing) {
   EXPECT_EQ(s.other, orig.other);
 }
 
+// An sdf offset past float's range made the weights inf / inf: a finite loss (0) with NaN
+// gradients (found by fuzz_collision_args). Such offsets are refused; a large legal one gives
+// finite values.
+TEST(CollisionLossBadInput, SdfOffsetBeyondRangeIsRefused) {
+  const reference::Scene s = reference::random_scene(2, 50, 8, 1);
+  CollisionLossOptions o;
+  o.sdf_offset = 2.5e161;
+  EXPECT_TRUE(ThrowsError([&] { collision_loss(s.objects(), s.fused(), o); },
+                          ErrorCode::kInvalidArgument, "options.sdf_offset"));
+  EXPECT_TRUE(ThrowsError([&] { CollisionProblem p(s.objects(), s.fused(), o); },
+                          ErrorCode::kInvalidArgument, "options.sdf_offset"));
+  o.sdf_offset = -1e4;
+  EXPECT_TRUE(ThrowsError([&] { collision_loss(s.objects(), s.fused(), o); },
+                          ErrorCode::kInvalidArgument, "beyond +-1e3 m"));
+  o.sdf_offset = 1e3;
+  const CollisionLossResult r = collision_loss(s.objects(), s.fused(), o);
+  EXPECT_TRUE(std::isfinite(r.loss));
+  EXPECT_TRUE(r.gradient.allFinite());
+}
+
 TEST(CollisionLossBadInput, ReportsTheFirstBadObject) {
   // sdf weights and fused-grid scans run per object in parallel: the error must still name the
   // first bad object, whatever the scheduling

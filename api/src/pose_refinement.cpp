@@ -66,6 +66,11 @@ kernels::VoxelizeMode to_kernel(VoxelizeVariant v) {
 
 void check_options(const CollisionLossOptions& o) {
   detail::check_finite(o.sdf_offset, "options.sdf_offset");
+  // The weights are formed in float (kernels::sdf_weights): an offset past float's range would
+  // make them inf / inf. No object needs one beyond a kilometre.
+  if (!(std::fabs(o.sdf_offset) <= 1e3))
+    fail(ErrorCode::kInvalidArgument,
+         "options.sdf_offset = " + str(o.sdf_offset) + " m is beyond +-1e3 m");
   if (o.variant != VoxelizeVariant::kWindowed && o.variant != VoxelizeVariant::kDense)
     fail(ErrorCode::kInvalidArgument, "options.variant is not a VoxelizeVariant");
   if (o.normalization != LossNormalization::kPerObjectMean &&

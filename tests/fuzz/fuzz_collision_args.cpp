@@ -8,8 +8,11 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
+#include <memory>
 #include <cstdint>
 #include <cstdlib>
+#include <string>
 #include <vector>
 
 #include "fuzz/fuzz_input.hpp"
@@ -153,11 +156,45 @@ void loss(fuzz::Input& in) {
   Scene s;
   s.make(in);
   const pilekit::CollisionLossOptions o = loss_options(in);
-  const pilekit::CollisionLossResult r = pilekit::collision_loss(s.objects, s.grids, o);
+  // CollisionProblem must refuse exactly what collision_loss refuses (the scene in its
+  // constructor, a failing evaluation in evaluate()), with the same message, and give its values.
+  std::string problem_error, loss_error;
+  std::unique_ptr<pilekit::CollisionProblem> problem;
+  try {
+    problem = std::make_unique<pilekit::CollisionProblem>(s.objects, s.grids, o);
+  } catch (const pilekit::Error& e) {
+    problem_error = e.what();
+  }
+  pilekit::CollisionLossResult r;
+  try {
+    r = pilekit::collision_loss(s.objects, s.grids, o);
+  } catch (const pilekit::Error& e) {
+    loss_error = e.what();
+  }
+  if (problem && !loss_error.empty()) {
+    try {
+      problem->evaluate(problem->initial_poses());
+    } catch (const pilekit::Error& e) {
+      problem_error = e.what();
+    }
+  }
+  if (problem_error != loss_error) std::abort();
+  if (!loss_error.empty()) return;
   const auto n = static_cast<Eigen::Index>(s.objects.size());
   if (r.positive.size() != n || r.negative.size() != n || r.gradient.rows() != n ||
-      r.gradient.cols() != 7 || !std::isfinite(r.loss))
+      r.gradient.cols() != 7 || !std::isfinite(r.loss) || !r.gradient.allFinite())
     std::abort();
+  const pilekit::CollisionLossResult e = problem->evaluate(problem->initial_poses());
+  if (std::memcmp(&e.loss, &r.loss, sizeof(double)) != 0 ||
+      !(e.gradient.array() == r.gradient.array()).all())
+    std::abort();
+  // Fuzzed poses (also of the wrong shape): a clear error or a finite result.
+  Eigen::MatrixXd P = problem->initial_poses();
+  if (in.bit()) P.conservativeResize(in.small(0, 5), in.small(5, 8));
+  for (Eigen::Index i = 0; i < P.size(); ++i)
+    if (in.bit()) P.data()[i] += in.real();
+  const pilekit::CollisionLossResult f = problem->evaluate(P);
+  if (!std::isfinite(f.loss) || !f.gradient.allFinite()) std::abort();
 }
 
 void refine(fuzz::Input& in) {
