@@ -46,7 +46,8 @@ enum class LossNormalization { kPerObjectMean, kBatchSum };
 struct CollisionLossOptions {
   VoxelizeVariant variant = VoxelizeVariant::kWindowed;
   LossNormalization normalization = LossNormalization::kPerObjectMean;
-  /// Offset (m) added to the signed distance before the inside/surface weights are formed.
+  /// Offset (m) added to the signed distance before the inside/surface weights are formed;
+  /// within +-1e3 m (the weights are formed in float).
   double sdf_offset = 0.0;
 };
 
