@@ -511,6 +511,13 @@ TEST(CollisionProblemBadInput, RejectsBadPosesAndStaysUsable) {
   const CollisionLossResult after = problem.evaluate(P);
   EXPECT_EQ(std::memcmp(&before.loss, &after.loss, sizeof(double)), 0);
   EXPECT_TRUE((before.gradient.array() == after.gradient.array()).all());
+  // Moved: the new owner evaluates as before, the moved-from object refuses.
+  CollisionProblem a(s.objects(), s.fused());
+  CollisionProblem b(std::move(a));
+  const CollisionLossResult moved = b.evaluate(P);
+  EXPECT_EQ(std::memcmp(&before.loss, &moved.loss, sizeof(double)), 0);
+  EXPECT_TRUE(ThrowsError([&] { a.evaluate(P); }, ErrorCode::kInvalidArgument, "moved from"));
+  EXPECT_TRUE(ThrowsError([&] { a.object_count(); }, ErrorCode::kInvalidArgument, "moved from"));
   // The constructor checks the scene as collision_loss does.
   std::vector<FusedGrids> short_grids = s.fused();
   short_grids.pop_back();

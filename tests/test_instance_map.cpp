@@ -397,7 +397,9 @@ TEST(InstanceMap, RenderMaskSimdWalkEqualsScalarWalkOnEveryTarget) {
   EXPECT_GT(inside_on, 5000);  // ... also from cameras inside an instance's box
 }
 
-static void check_surrounding_grids(const InstanceMapConfig& cfg) {
+// dense_top_z: the top of a dense background box the grid reaches past (NaN: none); cells above
+// it must see no background voxel, and there must be some.
+static void check_surrounding_grids(const InstanceMapConfig& cfg, double dense_top_z = NAN) {
   const auto boxes = pile();
   const int n = static_cast<int>(boxes.size());
   InstanceMap map(cfg);
@@ -418,7 +420,7 @@ static void check_surrounding_grids(const InstanceMapConfig& cfg) {
     ASSERT_EQ(g.self.size(), 32u * 32 * 32);
     EXPECT_DOUBLE_EQ(g.pitch, diag / 32);
     // Scalar reference through the public per-voxel queries.
-    std::int64_t bad = 0, self_on = 0, other_on = 0, free_on = 0, unknown_on = 0;
+    std::int64_t bad = 0, self_on = 0, other_on = 0, free_on = 0, unknown_on = 0, past_box = 0;
     for (int ix = 0; ix < 32; ++ix)
       for (int iy = 0; iy < 32; ++iy)
         for (int iz = 0; iz < 32; ++iz) {
@@ -428,6 +430,10 @@ static void check_surrounding_grids(const InstanceMapConfig& cfg) {
           bool seen = false;
           const OccupancyMap& bg = map.background();
           const float lb = bg.log_odds_at(bg.key_of(c));
+          if (c.z() > dense_top_z + 1e-9) {
+            ++past_box;
+            EXPECT_TRUE(std::isnan(lb));
+          }
           if (!std::isnan(lb)) {
             seen = true;
             fr = float(1.0 - 1.0 / (1.0 + std::exp(-double(lb))));
@@ -456,18 +462,20 @@ static void check_surrounding_grids(const InstanceMapConfig& cfg) {
     EXPECT_GT(other_on, 5);  // the neighbouring boxes reach into the grid
     EXPECT_GT(free_on, 1000);
     EXPECT_GT(unknown_on, 10);
+    if (!std::isnan(dense_top_z)) EXPECT_GT(past_box, 100);
   }
 }
 
 TEST(InstanceMap, SurroundingGridsMatchScalarReference) { check_surrounding_grids(pile_config()); }
 
 // A dense background box over the pile (the pick demo's choice): the same channels as the
-// reference, also where the grid reaches past the box (those cells see no background voxel).
+// reference, also where the grid reaches past the box's top at z = 0.14 m (those cells see no
+// background voxel).
 TEST(InstanceMap, SurroundingGridsMatchScalarReferenceWithDenseBackground) {
   InstanceMapConfig cfg = pile_config();
   cfg.background.storage = OccupancyStorage::kDense;
-  cfg.background.dense_dims = Eigen::Vector3i(80, 80, 40);
-  check_surrounding_grids(cfg);
+  cfg.background.dense_dims = Eigen::Vector3i(80, 80, 24);
+  check_surrounding_grids(cfg, -0.1 + 24 * 0.01);
 }
 
 TEST(InstanceMapBadInput, ErrorsLeaveTheMapUnchanged) {

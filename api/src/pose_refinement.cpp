@@ -555,9 +555,20 @@ CollisionProblem::~CollisionProblem() = default;
 CollisionProblem::CollisionProblem(CollisionProblem&&) noexcept = default;
 CollisionProblem& CollisionProblem::operator=(CollisionProblem&&) noexcept = default;
 
-int CollisionProblem::object_count() const { return impl_->s.N; }
+namespace {
+void check_not_moved_from(const void* impl) {
+  if (impl == nullptr)
+    fail(ErrorCode::kInvalidArgument, "CollisionProblem: this object was moved from");
+}
+}  // namespace
+
+int CollisionProblem::object_count() const {
+  check_not_moved_from(impl_.get());
+  return impl_->s.N;
+}
 
 Eigen::MatrixXd CollisionProblem::initial_poses() const {
+  check_not_moved_from(impl_.get());
   const int N = impl_->s.N;
   Eigen::MatrixXd p(N, 7);
   for (int n = 0; n < N; ++n)
@@ -566,6 +577,7 @@ Eigen::MatrixXd CollisionProblem::initial_poses() const {
 }
 
 CollisionLossResult CollisionProblem::evaluate(const Eigen::MatrixXd& poses) const {
+  check_not_moved_from(impl_.get());
   Impl& m = *impl_;
   const int N = m.s.N;
   if (poses.rows() != N || poses.cols() != 7)

@@ -136,6 +136,7 @@ void RenderMaskRows(const MaskRender& r, const BlockWindow& win, std::int64_t ro
   VI vb = hn::Load(di, budget), vfound = hn::Load(di, found), vspent = hn::Load(di, spent);
   bool ended = true;  // some lane's walk has ended (or none has started)
   std::uint32_t step = 0;
+  MI live = hn::FirstN(di, 0);  // the lanes that had a walk after the last service
   for (;;) {
     MI active = hn::Gt(vb, zero);
     if (ended) {
@@ -159,6 +160,8 @@ void RenderMaskRows(const MaskRender& r, const BlockWindow& win, std::int64_t ro
       vb = hn::Load(di, budget), vfound = hn::Load(di, found), vspent = hn::Load(di, spent);
       active = hn::Gt(vb, zero);
       if (hn::AllFalse(di, active)) break;
+      live = active;
+      ended = false;
     }
     vb = hn::Sub(vb, one);
     const MI stop = OccDdaStepLanes(di, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vsx, vsy,
@@ -188,10 +191,10 @@ void RenderMaskRows(const MaskRender& r, const BlockWindow& win, std::int64_t ro
     vspent = hn::IfThenElse(out_of_budget, m1, vspent);
     vb = hn::IfThenElse(hn::Or(stop, hit), zero, vb);
     // Lanes stop only here: after a refill every lane has a walk unless the chunk has no pixel
-    // left, so the lanes need service only when one of them has ended. Checked every fourth
-    // step: a branch on every step's gather result stalls the walk, and an ended lane only
-    // idles (its budget is 0, so it changes nothing) until the check.
-    if ((++step & 3) == 0) ended = !hn::AllTrue(di, hn::Gt(vb, zero));
+    // left, so the lanes need service only when one of those live after the last service has
+    // ended. Checked every fourth step: a branch on every step's gather result stalls the walk,
+    // and an ended lane only idles (its budget is <= 0, so it changes nothing) until the check.
+    if ((++step & 3) == 0) ended = !hn::AllFalse(di, hn::AndNot(hn::Gt(vb, zero), live));
   }
 #endif
 }

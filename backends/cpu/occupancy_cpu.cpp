@@ -189,10 +189,11 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
 /// a table of block indices over the blocks of the rays' bounding box (plus one block of margin
 /// for float drift; the pass looks anything outside up in the hash table), built when it costs at
 /// most 64 cells per allocated block or 2^18 cells, else empty. False when the pass's 32-bit
-/// indices could overflow (then the per-voxel loop runs).
+/// indices could overflow: its queued voxel indices are block * 512 + offset, so below 2^22
+/// blocks (then the per-voxel loop runs).
 bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
                   BlockWindow& win, std::vector<std::int32_t>& table) {
-  constexpr std::int64_t kLimit = std::int64_t{1} << 26;
+  constexpr std::int64_t kLimit = std::int64_t{1} << 22;
   if (s.block_count() == 0 || s.block_count() >= kLimit) return false;  // gathers read word 0
   if (s.dense) {
     for (int a = 0; a < 3; ++a) win.n[a] = s.nb[a];

@@ -147,7 +147,7 @@ struct BlockWindow {
 /// = rays: every voxel OccDda emits is claimed as a miss in `bits` (first claims appended to out
 /// as storage indices); hit[i] == 2 also claims ray i's end voxel; sparse voxels without a block
 /// go to overflow (x, y, z). Blocks outside `win` are looked up one by one. Needs block indices
-/// and window cells below 2^26 (32-bit word indices).
+/// below 2^22 (32-bit queued voxel indices) and window cells below 2^26.
 void carve_rays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
                 const float o[3], const float* q1, const std::uint8_t* hit, std::int64_t begin,
                 std::int64_t end, std::vector<std::int64_t>& out,

@@ -143,8 +143,9 @@ class CollisionProblem {
   Eigen::MatrixXd initial_poses() const;
   /// Loss and gradients at `poses` (N x 7 rows qx, qy, qz, qw, tx, ty, tz; unnormalised
   /// quaternions, the objects' order): the values collision_loss gives for the objects with
-  /// these poses. kShapeMismatch for another shape, kInvalidArgument for a non-finite row or a
-  /// quaternion of norm outside (1e-6, 1e6).
+  /// these poses. kShapeMismatch for another shape, kInvalidArgument for a non-finite row, a
+  /// quaternion of norm outside (1e-6, 1e6) or a translation beyond 1e6 m. A moved-from problem
+  /// refuses every call (kInvalidArgument).
   CollisionLossResult evaluate(const Eigen::MatrixXd& poses) const;
 
  private:
