@@ -64,10 +64,12 @@ PixelBox render_instance_mask(const OccupancyStore& s, const float* depth_m,
     if (!behind) {
       if (umax < -1.0f || vmax < -1.0f || umin > float(cam.cols) || vmin > float(cam.rows))
         return {};
-      u0 = std::max(0, int(std::floor(umin)) - 1);
-      u1 = std::min(cam.cols - 1, int(std::ceil(umax)) + 1);
-      v0 = std::max(0, int(std::floor(vmin)) - 1);
-      v1 = std::min(cam.rows - 1, int(std::ceil(vmax)) + 1);
+      // Clamped to the image before the conversion to int (a corner just in front of the
+      // camera plane projects far out); the same box, without overflow.
+      u0 = std::max(0, int(std::floor(std::max(umin, -1.0f))) - 1);
+      u1 = std::min(cam.cols - 1, int(std::ceil(std::min(umax, float(cam.cols)))) + 1);
+      v0 = std::max(0, int(std::floor(std::max(vmin, -1.0f))) - 1);
+      v1 = std::min(cam.rows - 1, int(std::ceil(std::min(vmax, float(cam.rows)))) + 1);
     }
   }
   v0 = (v0 + stride - 1) / stride * stride;
