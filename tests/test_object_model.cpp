@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <fstream>
+#include <limits>
 #include <random>
 #include <string>
 #include <utility>
@@ -259,6 +260,68 @@ TEST(Icp, RecoversAPerturbedPose) {
       ErrorCode::kInvalidArgument, "quaternion"));
 }
 
+// One point-to-point step is the least-squares rigid motion of the brute-force correspondences
+// (within the distance cap): Eigen::umeyama without scale, independently of icp()'s
+// chunked sums and its own SVD.
+TEST(Icp, PointToPointStepEqualsUmeyamaOfBruteForceMatches) {
+  std::mt19937 rng(11);
+  std::uniform_real_distribution<double> U(-0.05, 0.05);
+  std::normal_distribution<double> N(0.0, 0.003);
+  for (int trial = 0; trial < 3; ++trial) {
+    std::vector<float> model, obs;
+    std::vector<Eigen::Vector3d> Y;
+    for (int i = 0; i < 1500; ++i) {  // a curved surface patch (trial 2: a plane)
+      const double x = U(rng), y = U(rng), z = trial == 2 ? 0.0 : 8.0 * (x * x - 0.5 * y * y);
+      Y.emplace_back(x + 0.02, y - 0.01, z);
+      obs.insert(obs.end(), {float(Y.back().x()), float(Y.back().y()), float(Y.back().z())});
+    }
+    for (int i = 0; i < 700; ++i) {
+      const Eigen::Vector3d& y = Y[(i * 13) % Y.size()];
+      model.insert(model.end(),
+                   {float(y.x() + N(rng)), float(y.y() + N(rng)), float(y.z() + N(rng))});
+    }
+    const Eigen::Quaterniond q0(
+        Eigen::AngleAxisd(0.02 * (trial + 1), Eigen::Vector3d(1, -2, 0.5).normalized()));
+    const Eigen::Vector3d t0(0.004, -0.003, 0.002 * trial);
+    IcpOptions o;
+    o.point_to_plane = false;
+    o.max_iterations = 1;
+    o.max_correspondence_distance = 0.01;
+    const IcpResult r = icp(points_view(model.data(), 700), points_view(obs.data(), 1500),
+                            Eigen::Vector4d(q0.x(), q0.y(), q0.z(), q0.w()), t0, o);
+    ASSERT_EQ(r.iterations, 1);
+    // the expected step
+    const Eigen::Matrix3d R0 = q0.toRotationMatrix();
+    std::vector<Eigen::Vector3d> src, dst;
+    for (int i = 0; i < 700; ++i) {
+      const Eigen::Vector3d p =
+          R0 * Eigen::Vector3d(model[3 * i], model[3 * i + 1], model[3 * i + 2]) + t0;
+      double best = std::numeric_limits<double>::infinity();
+      int arg = -1;
+      for (std::size_t j = 0; j < Y.size(); ++j) {
+        const Eigen::Vector3d y(obs[3 * j], obs[3 * j + 1], obs[3 * j + 2]);
+        const double d = (y - p).squaredNorm();
+        if (d < best) best = d, arg = static_cast<int>(j);
+      }
+      if (best > 0.01 * 0.01) continue;
+      src.push_back(p);
+      dst.emplace_back(obs[3 * arg], obs[3 * arg + 1], obs[3 * arg + 2]);
+    }
+    ASSERT_GT(src.size(), 100u);
+    ASSERT_LT(src.size(), 700u);  // the cap matters
+    Eigen::Matrix<double, 3, Eigen::Dynamic> S(3, src.size()), D(3, src.size());
+    for (std::size_t i = 0; i < src.size(); ++i) S.col(i) = src[i], D.col(i) = dst[i];
+    const Eigen::Matrix4d T = Eigen::umeyama(S, D, false);
+    const Eigen::Matrix3d R1 = T.topLeftCorner<3, 3>() * R0;
+    const Eigen::Vector3d t1 = T.topLeftCorner<3, 3>() * t0 + T.topRightCorner<3, 1>();
+    const Eigen::Quaterniond qr(r.quaternion_xyzw[3], r.quaternion_xyzw[0], r.quaternion_xyzw[1],
+                                r.quaternion_xyzw[2]);
+    EXPECT_LT((qr.toRotationMatrix() - R1).norm(), 1e-9) << trial;
+    EXPECT_LT((r.translation - t1).norm(), 1e-9) << trial;
+    EXPECT_GT(Eigen::AngleAxisd(T.topLeftCorner<3, 3>()).angle(), 1e-3);  // a real step
+  }
+}
+
 TEST(PoseMetrics, AddAddsAucAccuracy) {
   std::vector<float> p;
   std::mt19937 rng(1);
@@ -300,6 +363,9 @@ TEST(PointGrid, EqualsBruteForce) {
       Eigen::Vector3d q(U(rng), U(rng), U(rng));
       if (qi % 10 == 0) q *= 40.0;                                                // far outside
       if (qi % 10 == 1) q = pts[qi % pts.size()] + Eigen::Vector3d(0.005, 0, 0);  // on ties
+      if (qi % 10 >= 2 && qi % 10 <= 5)  // near a point, as ICP's queries (a cell or less away)
+        q = pts[(qi * 7919) % pts.size()] +
+            0.02 * (qi % 10 - 1) * Eigen::Vector3d(U(rng), U(rng), U(rng));
       std::vector<std::pair<double, std::uint32_t>> all;
       for (std::size_t j = 0; j < pts.size(); ++j)
         all.emplace_back((pts[j] - q).squaredNorm(), static_cast<std::uint32_t>(j));
@@ -316,7 +382,9 @@ TEST(PointGrid, EqualsBruteForce) {
            {std::int64_t{-1}, static_cast<std::int64_t>(all[0].second),
             static_cast<std::int64_t>(all[std::min<std::size_t>(1, all.size() - 1)].second),
             static_cast<std::int64_t>(all[all.size() / 2].second),
-            static_cast<std::int64_t>(all.back().second)}) {
+            static_cast<std::int64_t>(all.back().second),
+            // the match of a query 1 mm away (ICP's previous iteration)
+            grid.nearest(q + Eigen::Vector3d(0.001, -0.0005, 0.0002)).first}) {
         const auto h = grid.nearest(q, hint);
         ASSERT_EQ(h.first, nn.first) << trial << " " << qi << " hint " << hint;
         ASSERT_EQ(h.second, nn.second);

@@ -327,58 +327,96 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
   const double max_d2 = o.max_correspondence_distance * o.max_correspondence_distance;
   // Exact nearest neighbours each iteration; the previous iteration's match is the search hint
   // (same result, ties included, but only the few cells around the hint's distance are read).
+  // The sums of the update (point-to-plane normal equations, or the point-to-point centroids and
+  // cross-covariance) are formed in the same parallel pass, per fixed chunk of points in point
+  // order, then added in chunk order: the same result for any number of threads.
   std::vector<std::int64_t> match(X.size(), -1);
   std::vector<double> dist2(X.size());
-  auto correspond = [&] {
-    cpu::parallel_for(
-        static_cast<std::int64_t>(X.size()),
-        [&](std::int64_t i) {
-          const auto nn = grid.nearest(R * X[i] + t, match[i], max_d2);
-          match[i] = nn.first;
-          dist2[i] = nn.second;
-        },
-        64);
-  };
-  for (int it = 0; it < o.max_iterations; ++it) {
-    correspond();
+  constexpr std::int64_t kChunk = 128;
+  const std::int64_t n_x = static_cast<std::int64_t>(X.size());
+  const std::int64_t chunks = (n_x + kChunk - 1) / kChunk;
+  struct Partial {
+    std::int64_t m = 0;
+    Vec3 sp = Vec3::Zero(), sy = Vec3::Zero();    // sums of p - c and y - c
+    Eigen::Matrix3d H = Eigen::Matrix3d::Zero();  // sum of (y - c)(p - c)^T
     Eigen::Matrix<double, 6, 6> A = Eigen::Matrix<double, 6, 6>::Zero();
     Eigen::Matrix<double, 6, 1> b = Eigen::Matrix<double, 6, 1>::Zero();
-    std::vector<Vec3> src, dst;
-    for (std::size_t i = 0; i < X.size(); ++i) {
-      if (match[i] < 0 || dist2[i] > max_d2) continue;
-      const Vec3 p = R * X[i] + t, y = Y[match[i]];
-      if (o.point_to_plane) {
-        const Vec3& n = normals[match[i]];
-        Eigen::Matrix<double, 6, 1> J;
-        J << p.cross(n), n;
-        const double res = (p - y).dot(n);
-        A += J * J.transpose();
-        b -= J * res;
-      } else {
-        src.push_back(p);
-        dst.push_back(y);
-      }
+  };
+  std::vector<Partial> part(static_cast<std::size_t>(chunks));
+  // Point-to-point sums are taken about c, the observed points' centroid (fixed), so that the
+  // cross-covariance does not cancel digits at world coordinates far from the object.
+  Vec3 c = Vec3::Zero();
+  for (const Vec3& y : Y) c += y;
+  c /= static_cast<double>(Y.size());
+  auto correspond = [&](bool accumulate) {
+    cpu::parallel_for(
+        chunks,
+        [&](std::int64_t k) {
+          Partial P;
+          const std::int64_t e = std::min(n_x, (k + 1) * kChunk);
+          for (std::int64_t i = k * kChunk; i < e; ++i) {
+            const Vec3 p = R * X[i] + t;
+            const auto nn = grid.nearest(p, match[i], max_d2);
+            match[i] = nn.first;
+            dist2[i] = nn.second;
+            if (!accumulate || nn.first < 0 || nn.second > max_d2) continue;
+            const Vec3& y = Y[nn.first];
+            if (o.point_to_plane) {
+              const Vec3& n = normals[nn.first];
+              Eigen::Matrix<double, 6, 1> J;
+              J << p.cross(n), n;
+              const double res = (p - y).dot(n);
+              P.A += J * J.transpose();
+              P.b -= J * res;
+            } else {
+              const Vec3 dp = p - c, dy = y - c;
+              ++P.m;
+              P.sp += dp;
+              P.sy += dy;
+              P.H += dy * dp.transpose();
+            }
+          }
+          part[k] = P;
+        },
+        1);
+  };
+  for (int it = 0; it < o.max_iterations; ++it) {
+    correspond(true);
+    Partial S;
+    for (const Partial& P : part) {
+      S.m += P.m;
+      S.sp += P.sp;
+      S.sy += P.sy;
+      S.H += P.H;
+      S.A += P.A;
+      S.b += P.b;
     }
-    const std::size_t m = o.point_to_plane ? 0 : src.size();
     Eigen::Matrix3d dR = Eigen::Matrix3d::Identity();
     Vec3 dt = Vec3::Zero();
     if (o.point_to_plane) {
+      Eigen::Matrix<double, 6, 6>& A = S.A;
       if (A.trace() == 0) break;
       // Light damping: a partial view (e.g. one planar face) leaves directions unconstrained,
       // where the undamped normal equations are singular and a step can run away.
       A.diagonal().array() += 1e-6 * A.trace() / 6;
-      const Eigen::Matrix<double, 6, 1> x = A.ldlt().solve(b);
+      const Eigen::Matrix<double, 6, 1> x = A.ldlt().solve(S.b);
       if (!x.allFinite()) break;
       const Vec3 w = x.head<3>();
       if (w.norm() > 0) dR = Eigen::AngleAxisd(w.norm(), w.normalized()).toRotationMatrix();
       dt = x.tail<3>();
     } else {
-      if (m < 3) break;
-      Eigen::Matrix<double, 3, Eigen::Dynamic> S(3, m), D(3, m);
-      for (std::size_t i = 0; i < m; ++i) S.col(i) = src[i], D.col(i) = dst[i];
-      const Eigen::Matrix4d T = Eigen::umeyama(S, D, false);
-      dR = T.topLeftCorner<3, 3>();
-      dt = T.topRightCorner<3, 1>();
+      if (S.m < 3) break;
+      // Least-squares rigid motion (Kabsch / Umeyama without scale): the SVD of the
+      // cross-covariance, with the reflection case flipped to a rotation.
+      const double m = static_cast<double>(S.m);
+      const Vec3 mp = S.sp / m, my = S.sy / m;  // centroids, about c
+      const Eigen::Matrix3d sigma = S.H / m - my * mp.transpose();
+      const Eigen::JacobiSVD<Eigen::Matrix3d> svd(sigma, Eigen::ComputeFullU | Eigen::ComputeFullV);
+      Eigen::Vector3d d = Eigen::Vector3d::Ones();
+      if (svd.matrixU().determinant() * svd.matrixV().determinant() < 0) d[2] = -1;
+      dR = svd.matrixU() * d.asDiagonal() * svd.matrixV().transpose();
+      dt = (my + c) - dR * (mp + c);
+      if (!dR.allFinite() || !dt.allFinite()) break;
     }
     const Vec3 t_new = dR * t + dt;
     R = dR * R;
@@ -387,7 +425,7 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
     ++r.iterations;
     if (moved < o.convergence_translation && Eigen::AngleAxisd(dR).angle() < 1e-6) break;
   }
-  correspond();
+  correspond(false);
   double sum = 0;
   for (std::size_t i = 0; i < X.size(); ++i)
     if (match[i] >= 0 && dist2[i] <= max_d2) sum += dist2[i], ++r.inliers;

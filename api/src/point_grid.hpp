@@ -37,6 +37,7 @@ class PointGrid {
     }
     cell = std::max(cell, ext.maxCoeff() / 256.0);  // at most 257 cells per axis
     cell_ = std::max(cell, 1e-9);
+    inv_cell_ = 1.0 / cell_;
     for (int a = 0; a < 3; ++a) dim_[a] = static_cast<int>(std::floor(ext[a] / cell_)) + 1;
     const std::size_t cells = static_cast<std::size_t>(dim_[0]) * dim_[1] * dim_[2];
     start_.assign(cells + 1, 0);
@@ -57,61 +58,71 @@ class PointGrid {
   }
 
   /// Nearest point within `max_d2` (squared, m^2; infinity = unbounded): (index, d2), or
-  /// (-1, infinity) when none.
+  /// (-1, infinity) when none. A query whose cell holds a point starts from that point (the
+  /// box search of the hinted overload); others search rings of cells.
   std::pair<std::int64_t, double> nearest(
       const Vec3& q, double max_d2 = std::numeric_limits<double>::infinity()) const {
-    std::int64_t best = -1;
-    double bd = std::numeric_limits<double>::infinity();
-    if (pts_->empty()) return {best, bd};
-    rings(
-        q,
-        [&](std::uint32_t j) {
-          const double d = (sorted_[j] - q).squaredNorm();
-          j = order_[j];
-          if (d < bd || (d == bd && static_cast<std::int64_t>(j) < best)) bd = d, best = j;
-        },
-        [&](double bound2) { return bd < bound2 || bound2 > max_d2; });
-    if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
-    return {best, bd};
+    if (pts_->empty()) return {-1, std::numeric_limits<double>::infinity()};
+    int c[3];
+    cell_coords(q, c);
+    if (c[0] >= 0 && c[1] >= 0 && c[2] >= 0 && c[0] < dim_[0] && c[1] < dim_[1] && c[2] < dim_[2]) {
+      // the closest point of q's own cell bounds the search
+      const std::size_t f = flat(c[0], c[1], c[2]);
+      std::int64_t hint = -1;
+      double hd = std::numeric_limits<double>::infinity();
+      for (std::uint32_t s = start_[f]; s < start_[f + 1]; ++s) {
+        const double d = (sorted_[s] - q).squaredNorm();
+        if (d < hd) hd = d, hint = order_[s];
+      }
+      if (hint >= 0) return nearest(q, hint, max_d2);
+    }
+    return ring_nearest(q, max_d2);
   }
 
   /// nearest() with a candidate `hint` (a point index, e.g. the previous ICP iteration's match):
   /// the same result, ties included. The hint's distance bounds the search to the cells that meet
   /// the box of that radius around q (a few cells when the hint is close); far hints and
-  /// hint < 0 fall back to the ring search.
+  /// hint < 0 fall back to nearest().
   std::pair<std::int64_t, double> nearest(
       const Vec3& q, std::int64_t hint,
       double max_d2 = std::numeric_limits<double>::infinity()) const {
     if (hint < 0 || hint >= static_cast<std::int64_t>(pts_->size())) return nearest(q, max_d2);
     std::int64_t best = hint;
     double bd = ((*pts_)[hint] - q).squaredNorm();
-    // Every point with d2 <= min(bd, max_d2) lies in the box of that radius (slightly widened,
-    // so that rounding in the cell coordinates cannot drop a point at exactly that distance).
+    // Every point with d2 <= min(bd, max_d2) lies in the box of that radius (widened, so that
+    // rounding in the cell coordinates cannot drop a point at exactly that distance: the cell
+    // bounds below use a multiplication by 1 / cell where the points' cells used a division).
     const double r2 = std::min(bd, max_d2);
-    if (!(r2 < std::numeric_limits<double>::infinity())) return nearest(q, max_d2);
-    const double r = std::sqrt(r2) * (1 + 1e-9) + 1e-12;
+    if (!(r2 < std::numeric_limits<double>::infinity())) return ring_nearest(q, max_d2);
+    const double r = std::sqrt(r2) * (1 + 1e-9) + 1e-6 * cell_ +
+                     1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
     int c0[3], c1[3];
+    std::int64_t cells = 1;
     for (int a = 0; a < 3; ++a) {
-      const double x0 = std::floor((q[a] - r - lo_[a]) / cell_);
-      const double x1 = std::floor((q[a] + r - lo_[a]) / cell_);
-      c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
-      c1[a] = static_cast<int>(std::clamp(x1, 0.0, static_cast<double>(dim_[a] - 1)));
-      if (x1 < 0 || x0 > dim_[a] - 1) c1[a] = c0[a] - 1;  // the box misses the grid on this axis
+      const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
+      const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
+      if (x1 < 0 || x0 > dim_[a] - 1) {  // the box misses the grid: only the hint is in range
+        if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
+        return {best, bd};
+      }
+      c0[a] = static_cast<int>(std::max(x0, 0.0));
+      c1[a] = static_cast<int>(std::min(x1, static_cast<double>(dim_[a] - 1)));
+      cells *= c1[a] - c0[a] + 1;
     }
-    if (static_cast<std::int64_t>(c1[0] - c0[0] + 1) * (c1[1] - c0[1] + 1) * (c1[2] - c0[2] + 1) >
-        27)
-      return nearest(q, max_d2);  // a wide box: the rings visit fewer cells
+    if (cells > 64) return ring_nearest(q, max_d2);  // a wide box: the rings visit fewer cells
     if (bd > max_d2) best = -1, bd = std::numeric_limits<double>::infinity();
+    // The cells of one (i, j) row are adjacent in the cell order: one run of slots per row.
     for (int i = c0[0]; i <= c1[0]; ++i)
-      for (int j = c0[1]; j <= c1[1]; ++j)
-        for (int k = c0[2]; k <= c1[2]; ++k) {
-          const std::size_t f = flat(i, j, k);
-          for (std::uint32_t s = start_[f]; s < start_[f + 1]; ++s) {
-            const double d = (sorted_[s] - q).squaredNorm();
-            const std::uint32_t idx = order_[s];
-            if (d < bd || (d == bd && static_cast<std::int64_t>(idx) < best)) bd = d, best = idx;
-          }
+      for (int j = c0[1]; j <= c1[1]; ++j) {
+        const std::size_t f = flat(i, j, c0[2]);
+        const std::uint32_t s1 = start_[f + (c1[2] - c0[2]) + 1];
+        for (std::uint32_t s = start_[f]; s < s1; ++s) {
+          const double d = (sorted_[s] - q).squaredNorm();
+          if (d > bd) continue;
+          const std::uint32_t idx = order_[s];
+          if (d < bd || static_cast<std::int64_t>(idx) < best) bd = d, best = idx;
         }
+      }
     if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
     return {best, bd};
   }
@@ -143,6 +154,29 @@ class PointGrid {
   }
 
  private:
+  /// floor(x) for |x| < 2^52 without a libm call (baseline x86-64 has no rounding instruction);
+  /// larger or non-finite x go through std::floor.
+  static double fast_floor(double x) {
+    if (!(std::fabs(x) < 4.5e15)) return std::floor(x);
+    const double t = static_cast<double>(static_cast<std::int64_t>(x));
+    return t > x ? t - 1.0 : t;
+  }
+
+  std::pair<std::int64_t, double> ring_nearest(const Vec3& q, double max_d2) const {
+    std::int64_t best = -1;
+    double bd = std::numeric_limits<double>::infinity();
+    rings(
+        q,
+        [&](std::uint32_t j) {
+          const double d = (sorted_[j] - q).squaredNorm();
+          j = order_[j];
+          if (d < bd || (d == bd && static_cast<std::int64_t>(j) < best)) bd = d, best = j;
+        },
+        [&](double bound2) { return bd < bound2 || bound2 > max_d2; });
+    if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
+    return {best, bd};
+  }
+
   void cell_coords(const Vec3& p, int c[3]) const {
     for (int a = 0; a < 3; ++a) {
       const double x = std::floor((p[a] - lo_[a]) / cell_);
@@ -196,7 +230,7 @@ class PointGrid {
 
   const std::vector<Vec3>* pts_;
   Vec3 lo_;
-  double cell_ = 1;
+  double cell_ = 1, inv_cell_ = 1;
   int dim_[3] = {1, 1, 1};
   std::vector<std::uint32_t> start_;
   std::vector<std::uint32_t> order_;  ///< point index of each cell-ordered slot
