@@ -125,6 +125,22 @@ void BM_insert_pilekit(benchmark::State& st, bool steady, bool discretize, bool 
   counters(st, s);
 }
 
+// Listing every observed voxel in key order (export, comparison with a peer) after one frame:
+// the block-sparse 2 cm map of the kitchen frame.
+void BM_observed_voxels(benchmark::State& st) {
+  const Kitchen& k = kitchen();
+  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  OccupancyMap m(sparse_config());
+  m.insert_points(points_view(k.points.data(), k.points.size() / 3), k.origin);
+  std::size_t n = 0;
+  for (auto _ : st) {
+    const std::vector<OccupancyVoxel> v = m.observed_voxels();
+    n = v.size();
+    benchmark::DoNotOptimize(v.data());
+  }
+  st.counters["voxels"] = static_cast<double>(n);
+}
+
 #ifdef PILEKIT_HAVE_OCTOMAP
 void BM_insert_octomap(benchmark::State& st, bool steady, bool discretize) {
   const Kitchen& k = kitchen();
@@ -314,6 +330,10 @@ BENCHMARK_CAPTURE(BM_insert_octomap, discretize, false, true)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 #endif
+BENCHMARK(BM_observed_voxels)
+    ->Name("Occupancy/observed_voxels_2cm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 BENCHMARK(BM_projective)
     ->Name("Occupancy/projective_2cm/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)

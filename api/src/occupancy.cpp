@@ -1,5 +1,7 @@
 #include "pilekit/occupancy.hpp"
 
+#include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <limits>
@@ -395,22 +397,43 @@ VoxelState OccupancyMap::state_at(const Eigen::Vector3i& key) const {
 
 std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
   const cpu::OccupancyStore& s = impl_->host();
-  std::vector<OccupancyVoxel> out;
   const std::int64_t nb = s.block_count();
+  // Emitted in key order without sorting the voxels: the blocks are sorted by their coordinates,
+  // then within one slab of blocks with the same bx the keys run x, then the rows of blocks with
+  // the same by, then y, then the row's blocks in bz order, then z.
+  std::vector<std::array<int, 3>> bc(static_cast<std::size_t>(nb));
+  std::vector<std::int64_t> order(static_cast<std::size_t>(nb));
   for (std::int64_t b = 0; b < nb; ++b) {
-    int bc[3];
-    s.block_of(b, bc);
-    for (int k = 0; k < kernels::kOccBlockVoxels; ++k) {
-      const float l = s.log_odds[b * kernels::kOccBlockVoxels + k];
-      if (std::isnan(l)) continue;
-      const Eigen::Vector3i key((bc[0] * 8) + (k >> 6), (bc[1] * 8) + ((k >> 3) & 7),
-                                (bc[2] * 8) + (k & 7));
-      out.push_back({key, l});
-    }
+    s.block_of(b, bc[b].data());
+    order[b] = b;
   }
-  std::sort(out.begin(), out.end(), [](const OccupancyVoxel& a, const OccupancyVoxel& b) {
-    return std::tie(a.key[0], a.key[1], a.key[2]) < std::tie(b.key[0], b.key[1], b.key[2]);
-  });
+  std::sort(order.begin(), order.end(),
+            [&](std::int64_t a, std::int64_t b) { return bc[a] < bc[b]; });
+  constexpr int E = kernels::kOccBlockEdge, S = kernels::kOccBlockShift;
+  std::vector<OccupancyVoxel> out;
+  const std::size_t n = order.size();
+  for (std::size_t i = 0; i < n;) {
+    std::size_t j = i;  // slab [i, j): the same bx
+    while (j < n && bc[order[j]][0] == bc[order[i]][0]) ++j;
+    for (int x = 0; x < E; ++x)
+      for (std::size_t r = i; r < j;) {
+        std::size_t e = r;  // row [r, e): the same by
+        while (e < j && bc[order[e]][1] == bc[order[r]][1]) ++e;
+        for (int y = 0; y < E; ++y)
+          for (std::size_t t = r; t < e; ++t) {
+            const std::int64_t b = order[t];
+            const float* l =
+                &s.log_odds[b * kernels::kOccBlockVoxels + ((x << (2 * S)) | (y << S))];
+            for (int z = 0; z < E; ++z) {
+              if (std::isnan(l[z])) continue;
+              out.push_back(
+                  {Eigen::Vector3i(bc[b][0] * E + x, bc[b][1] * E + y, bc[b][2] * E + z), l[z]});
+            }
+          }
+        r = e;
+      }
+    i = j;
+  }
   return out;
 }
 
