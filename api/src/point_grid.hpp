@@ -133,24 +133,70 @@ class PointGrid {
     k = static_cast<int>(
         std::min<std::size_t>(static_cast<std::size_t>(std::max(k, 0)), pts_->size()));
     if (k == 0) return;
-    // max-heap of the best k by (d2, index)
-    rings(
-        q,
-        [&](std::uint32_t j) {
-          const std::pair<double, std::uint32_t> e{(sorted_[j] - q).squaredNorm(), order_[j]};
-          if (static_cast<int>(out.size()) < k) {
-            out.push_back(e);
-            std::push_heap(out.begin(), out.end());
-          } else if (e < out.front()) {
-            std::pop_heap(out.begin(), out.end());
-            out.back() = e;
-            std::push_heap(out.begin(), out.end());
+    if (!q.allFinite()) {  // no box: every point, in (d2, index) order
+      for (std::uint32_t sl = 0; sl < sorted_.size(); ++sl)
+        out.emplace_back((sorted_[sl] - q).squaredNorm(), order_[sl]);
+      std::sort(out.begin(), out.end());
+      out.resize(k);
+      return;
+    }
+    // Every point within w of q lies in the cells that meet the (widened) box of radius w around
+    // q: when k of them are within w, no point outside can be closer or tied. w starts near the
+    // k-th neighbour's distance at the grid's design density (about 4 points per occupied cell
+    // of a surface) and doubles until that holds or the box covers the grid. The candidates are
+    // ordered by (d2, index), as a partial_sort of every point would order them.
+    const double slack = 1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
+    for (double w = cell_ * std::max(1.0, 0.6 * std::sqrt(static_cast<double>(k)));; w *= 2) {
+      out.clear();
+      const double r = w * (1 + 1e-9) + 1e-6 * cell_ + slack;
+      int c0[3], c1[3];
+      bool miss = false, all = true;
+      for (int a = 0; a < 3; ++a) {
+        const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
+        const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
+        if (x1 < 0 || x0 > dim_[a] - 1) miss = true;
+        all = all && x0 <= 0 && x1 >= dim_[a] - 1;
+        c0[a] = static_cast<int>(std::max(x0, 0.0));
+        c1[a] = static_cast<int>(std::min(x1, static_cast<double>(dim_[a] - 1)));
+      }
+      const double w2 = w * w;
+      if (!miss) {
+        // slots of the box (one run per row), then a branch-free filter of them
+        std::size_t slots = 0;
+        for (int i = c0[0]; i <= c1[0]; ++i)
+          for (int j = c0[1]; j <= c1[1]; ++j) {
+            const std::size_t f = flat(i, j, c0[2]);
+            slots += start_[f + (c1[2] - c0[2]) + 1] - start_[f];
           }
-        },
-        [&](double bound2) {
-          return static_cast<int>(out.size()) == k && out.front().first < bound2;
-        });
-    std::sort_heap(out.begin(), out.end());
+        out.resize(slots);
+        std::size_t n = 0;
+        for (int i = c0[0]; i <= c1[0]; ++i)
+          for (int j = c0[1]; j <= c1[1]; ++j) {
+            const std::size_t f = flat(i, j, c0[2]);
+            const std::uint32_t s1 = start_[f + (c1[2] - c0[2]) + 1];
+            for (std::uint32_t sl = start_[f]; sl < s1; ++sl) {
+              const double d = (sorted_[sl] - q).squaredNorm();
+              out[n] = {d, order_[sl]};
+              n += d <= w2;  // the k nearest are within w
+            }
+          }
+        out.resize(n);
+      }
+      const bool done = out.size() >= static_cast<std::size_t>(k);
+      if (!done && (all || !(w < std::numeric_limits<double>::max() / 4))) {
+        // the box holds every point (or cannot be formed): take them all
+        out.clear();
+        for (std::uint32_t sl = 0; sl < sorted_.size(); ++sl)
+          out.emplace_back((sorted_[sl] - q).squaredNorm(), order_[sl]);
+      } else if (!done) {
+        continue;
+      }
+      // the k smallest (pairs are distinct: indices differ), then in order
+      std::nth_element(out.begin(), out.begin() + (k - 1), out.end());
+      out.resize(k);
+      std::sort(out.begin(), out.end());
+      return;
+    }
   }
 
  private:
