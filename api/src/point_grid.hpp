@@ -1,6 +1,7 @@
 // Exact nearest-neighbour queries over a fixed point set through a uniform grid (counting sort of
-// the points into cells, then a search in growing Chebyshev rings of cells that stops once no
-// unseen cell can hold a closer point). Results equal a brute-force scan, ties included: among
+// the points into cells, then a search of the cells that meet a box around the query, the box
+// bounded by a known candidate's distance or grown until no unseen cell can hold a closer point).
+// Results equal a brute-force scan, ties included: among
 // equally distant points the smallest index wins, and k-nearest lists are ordered by
 // (squared distance, index) like a partial_sort of (d2, index) pairs. Header-only, internal.
 #pragma once
@@ -59,7 +60,7 @@ class PointGrid {
 
   /// Nearest point within `max_d2` (squared, m^2; infinity = unbounded): (index, d2), or
   /// (-1, infinity) when none. A query whose cell holds a point starts from that point (the
-  /// box search of the hinted overload); others search rings of cells.
+  /// box search of the hinted overload); others grow a box from one cell.
   std::pair<std::int64_t, double> nearest(
       const Vec3& q, double max_d2 = std::numeric_limits<double>::infinity()) const {
     if (pts_->empty()) return {-1, std::numeric_limits<double>::infinity()};
@@ -76,7 +77,7 @@ class PointGrid {
       }
       if (hint >= 0) return nearest(q, hint, max_d2);
     }
-    return ring_nearest(q, max_d2);
+    return box_nearest(q, max_d2);
   }
 
   /// nearest() with a candidate `hint` (a point index, e.g. the previous ICP iteration's match):
@@ -93,7 +94,7 @@ class PointGrid {
     // rounding in the cell coordinates cannot drop a point at exactly that distance: the cell
     // bounds below use a multiplication by 1 / cell where the points' cells used a division).
     const double r2 = std::min(bd, max_d2);
-    if (!(r2 < std::numeric_limits<double>::infinity())) return ring_nearest(q, max_d2);
+    if (!(r2 < std::numeric_limits<double>::infinity())) return box_nearest(q, max_d2);
     const double r = std::sqrt(r2) * (1 + 1e-9) + 1e-6 * cell_ +
                      1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
     int c0[3], c1[3];
@@ -109,7 +110,7 @@ class PointGrid {
       c1[a] = static_cast<int>(std::min(x1, static_cast<double>(dim_[a] - 1)));
       cells *= c1[a] - c0[a] + 1;
     }
-    if (cells > 64) return ring_nearest(q, max_d2);  // a wide box: the rings visit fewer cells
+    if (cells > 64) return box_nearest(q, max_d2);  // a wide box: grow from one cell instead
     if (bd > max_d2) best = -1, bd = std::numeric_limits<double>::infinity();
     // The cells of one (i, j) row are adjacent in the cell order: one run of slots per row.
     for (int i = c0[0]; i <= c1[0]; ++i)
@@ -208,17 +209,57 @@ class PointGrid {
     return t > x ? t - 1.0 : t;
   }
 
-  std::pair<std::int64_t, double> ring_nearest(const Vec3& q, double max_d2) const {
+  /// Nearest point within max_d2 by growing boxes: every point within w of q lies in the cells
+  /// that meet the (widened) box of radius w, so once the best point found is within w (or w
+  /// reaches the cap, or the box holds every point) it is the answer; w starts at one cell.
+  std::pair<std::int64_t, double> box_nearest(const Vec3& q, double max_d2) const {
     std::int64_t best = -1;
     double bd = std::numeric_limits<double>::infinity();
-    rings(
-        q,
-        [&](std::uint32_t j) {
-          const double d = (sorted_[j] - q).squaredNorm();
-          j = order_[j];
-          if (d < bd || (d == bd && static_cast<std::int64_t>(j) < best)) bd = d, best = j;
-        },
-        [&](double bound2) { return bd < bound2 || bound2 > max_d2; });
+    auto scan_all = [&] {
+      for (std::uint32_t sl = 0; sl < sorted_.size(); ++sl) {
+        const double d = (sorted_[sl] - q).squaredNorm();
+        const std::int64_t idx = order_[sl];
+        if (d < bd || (d == bd && idx < best)) bd = d, best = idx;
+      }
+    };
+    if (!q.allFinite()) {
+      scan_all();
+    } else {
+      const double slack = 1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
+      for (double w = cell_;; w *= 2) {
+        const double r = w * (1 + 1e-9) + 1e-6 * cell_ + slack;
+        int c0[3], c1[3];
+        bool miss = false, all = true;
+        for (int a = 0; a < 3; ++a) {
+          const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
+          const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
+          if (x1 < 0 || x0 > dim_[a] - 1) miss = true;
+          all = all && x0 <= 0 && x1 >= dim_[a] - 1;
+          c0[a] = static_cast<int>(std::max(x0, 0.0));
+          c1[a] = static_cast<int>(std::min(x1, static_cast<double>(dim_[a] - 1)));
+        }
+        if (!miss) {
+          bd = std::numeric_limits<double>::infinity(), best = -1;
+          for (int i = c0[0]; i <= c1[0]; ++i)
+            for (int j = c0[1]; j <= c1[1]; ++j) {
+              const std::size_t f = flat(i, j, c0[2]);
+              const std::uint32_t s1 = start_[f + (c1[2] - c0[2]) + 1];
+              for (std::uint32_t sl = start_[f]; sl < s1; ++sl) {
+                const double d = (sorted_[sl] - q).squaredNorm();
+                if (d > bd) continue;
+                const std::int64_t idx = order_[sl];
+                if (d < bd || idx < best) bd = d, best = idx;
+              }
+            }
+        }
+        const double w2 = w * w;
+        if (all || bd <= w2 || w2 > max_d2) break;
+        if (!(w < std::numeric_limits<double>::max() / 4)) {
+          scan_all();
+          break;
+        }
+      }
+    }
     if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
     return {best, bd};
   }
@@ -231,47 +272,6 @@ class PointGrid {
   }
   std::size_t flat(int i, int j, int k) const {
     return (static_cast<std::size_t>(i) * dim_[1] + j) * dim_[2] + k;
-  }
-
-  // Visits the cell-ordered slots of Chebyshev rings r = r0, r0 + 1, ... around q's (unclamped)
-  // cell; after each ring asks done(bound2), bound2 = squared distance below which no point of a
-  // later ring can lie (strict tests keep ties exact).
-  template <class Visit, class Done>
-  void rings(const Vec3& q, Visit&& visit, Done&& done) const {
-    int c[3];
-    cell_coords(q, c);
-    // rings closer than r0 lie wholly outside the grid
-    int r0 = 0;
-    for (int a = 0; a < 3; ++a) r0 = std::max({r0, -c[a], c[a] - (dim_[a] - 1)});
-    const int r_max = r0 + std::max({dim_[0], dim_[1], dim_[2]});
-    for (int r = r0; r <= r_max; ++r) {
-      const int i0 = std::max(0, c[0] - r), i1 = std::min(dim_[0] - 1, c[0] + r);
-      const int j0 = std::max(0, c[1] - r), j1 = std::min(dim_[1] - 1, c[1] + r);
-      const int k0 = std::max(0, c[2] - r), k1 = std::min(dim_[2] - 1, c[2] + r);
-      for (int i = i0; i <= i1; ++i)
-        for (int j = j0; j <= j1; ++j) {
-          const bool face = std::abs(i - c[0]) == r || std::abs(j - c[1]) == r;
-          for (int k = k0; k <= k1; ++k) {
-            if (!face && std::abs(k - c[2]) != r) {
-              // interior of the ring's box in k: jump to the far face
-              if (k < c[2] + r) k = std::min(k1 + 1, c[2] + r) - 1;
-              continue;
-            }
-            const std::size_t f = flat(i, j, k);
-            for (std::uint32_t s = start_[f]; s < start_[f + 1]; ++s) visit(s);
-          }
-        }
-      // a point in ring r + 1 or beyond lies outside the box of cells c - r .. c + r: at least
-      // q's distance to that box's nearest wall away (>= r cells)
-      double b = std::numeric_limits<double>::infinity();
-      for (int a = 0; a < 3; ++a) {
-        const double wall_lo = lo_[a] + (static_cast<double>(c[a]) - r) * cell_;
-        const double wall_hi = lo_[a] + (static_cast<double>(c[a]) + r + 1) * cell_;
-        b = std::min({b, q[a] - wall_lo, wall_hi - q[a]});
-      }
-      b = std::max(b, r * cell_);
-      if (done(b * b)) return;
-    }
   }
 
   const std::vector<Vec3>* pts_;
