@@ -322,6 +322,51 @@ TEST(Icp, PointToPointStepEqualsUmeyamaOfBruteForceMatches) {
   }
 }
 
+// The reflection case of the point-to-point step: observed points that are the model's mirror
+// image (a thin slab mirrored across its own plane) make the best orthogonal map a reflection;
+// the step must be the best proper rotation, as Eigen::umeyama's, with det +1.
+TEST(Icp, PointToPointStepTurnsAReflectionIntoARotation) {
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> U(-0.05, 0.05), T(0.0005, 0.0015);
+  std::vector<float> model, obs;
+  for (int i = 0; i < 400; ++i) {
+    const double x = T(rng), y = U(rng), z = U(rng);
+    model.insert(model.end(), {float(x), float(y), float(z)});
+    obs.insert(obs.end(), {float(-x), float(y), float(z)});  // mirrored across x = 0
+  }
+  IcpOptions o;
+  o.point_to_plane = false;
+  o.max_iterations = 1;
+  o.max_correspondence_distance = 0.05;
+  const IcpResult r = icp(points_view(model.data(), 400), points_view(obs.data(), 400),
+                          Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero(), o);
+  ASSERT_EQ(r.iterations, 1);
+  // brute-force matches and their cross-covariance: its determinant is negative here
+  Eigen::Matrix<double, 3, Eigen::Dynamic> S(3, 400), D(3, 400);
+  for (int i = 0; i < 400; ++i) {
+    const Eigen::Vector3d p(model[3 * i], model[3 * i + 1], model[3 * i + 2]);
+    double best = std::numeric_limits<double>::infinity();
+    int arg = -1;
+    for (int j = 0; j < 400; ++j) {
+      const double d =
+          (Eigen::Vector3d(obs[3 * j], obs[3 * j + 1], obs[3 * j + 2]) - p).squaredNorm();
+      if (d < best) best = d, arg = j;
+    }
+    S.col(i) = p;
+    D.col(i) = Eigen::Vector3d(obs[3 * arg], obs[3 * arg + 1], obs[3 * arg + 2]);
+  }
+  const Eigen::Matrix3d sigma =
+      (D.colwise() - D.rowwise().mean()) * (S.colwise() - S.rowwise().mean()).transpose();
+  ASSERT_LT(sigma.determinant(), 0.0);  // the case under test
+  const Eigen::Matrix4d Tu = Eigen::umeyama(S, D, false);
+  const Eigen::Quaterniond q(r.quaternion_xyzw[3], r.quaternion_xyzw[0], r.quaternion_xyzw[1],
+                             r.quaternion_xyzw[2]);
+  const Eigen::Matrix3d Ru = Tu.topLeftCorner<3, 3>();
+  EXPECT_NEAR(Ru.determinant(), 1.0, 1e-12);
+  EXPECT_LT((q.toRotationMatrix() - Ru).norm(), 1e-9);
+  EXPECT_LT((r.translation - Tu.topRightCorner<3, 1>()).norm(), 1e-9);
+}
+
 TEST(PoseMetrics, AddAddsAucAccuracy) {
   std::vector<float> p;
   std::mt19937 rng(1);
@@ -346,9 +391,11 @@ TEST(PointGrid, EqualsBruteForce) {
   using pilekit::detail::PointGrid;
   std::mt19937 rng(3);
   std::uniform_real_distribution<double> U(-0.1, 0.1);
-  for (int trial = 0; trial < 4; ++trial) {
+  for (int trial = 0; trial < 5; ++trial) {
     std::vector<Eigen::Vector3d> pts;
-    if (trial == 0) {  // lattice: many exact ties
+    if (trial == 4) {  // one point, three times: a zero extent (cells of 1e-9 m)
+      pts.assign(3, Eigen::Vector3d(0.01, 0.02, 0.03));
+    } else if (trial == 0) {  // lattice: many exact ties
       for (int i = 0; i < 12; ++i)
         for (int j = 0; j < 12; ++j)
           for (int k = 0; k < 3; ++k) pts.emplace_back(0.01 * i, 0.01 * j, 0.01 * k);
@@ -361,7 +408,7 @@ TEST(PointGrid, EqualsBruteForce) {
     std::vector<std::pair<double, std::uint32_t>> got;
     for (int qi = 0; qi < 300; ++qi) {
       Eigen::Vector3d q(U(rng), U(rng), U(rng));
-      if (qi % 10 == 0) q *= 40.0;                                                // far outside
+      if (qi % 10 == 0) q *= 100.0;  // far outside (cells beyond the int range for trial 4)
       if (qi % 10 == 1) q = pts[qi % pts.size()] + Eigen::Vector3d(0.005, 0, 0);  // on ties
       if (qi % 10 >= 2 && qi % 10 <= 5)  // near a point, as ICP's queries (a cell or less away)
         q = pts[(qi * 7919) % pts.size()] +

@@ -343,11 +343,13 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
     Eigen::Matrix<double, 6, 1> b = Eigen::Matrix<double, 6, 1>::Zero();
   };
   std::vector<Partial> part(static_cast<std::size_t>(chunks));
-  // Point-to-point sums are taken about c, the observed points' centroid (fixed), so that the
-  // cross-covariance does not cancel digits at world coordinates far from the object.
+  // Point-to-point sums are taken about c, the moved points' centroid at the iteration's start
+  // (matches lie within the correspondence distance of them), so that the one-pass
+  // cross-covariance does not cancel digits when the object sits far from the origin.
+  Vec3 x_mean = Vec3::Zero();
+  for (const Vec3& x : X) x_mean += x;
+  if (!X.empty()) x_mean /= static_cast<double>(X.size());
   Vec3 c = Vec3::Zero();
-  for (const Vec3& y : Y) c += y;
-  c /= static_cast<double>(Y.size());
   auto correspond = [&](bool accumulate) {
     cpu::parallel_for(
         chunks,
@@ -381,6 +383,7 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
         1);
   };
   for (int it = 0; it < o.max_iterations; ++it) {
+    c = R * x_mean + t;
     correspond(true);
     Partial S;
     for (const Partial& P : part) {

@@ -64,6 +64,7 @@ class PointGrid {
   std::pair<std::int64_t, double> nearest(
       const Vec3& q, double max_d2 = std::numeric_limits<double>::infinity()) const {
     if (pts_->empty()) return {-1, std::numeric_limits<double>::infinity()};
+    if (!q.allFinite()) return box_nearest(q, max_d2);  // (which scans every point)
     int c[3];
     cell_coords(q, c);
     if (c[0] >= 0 && c[1] >= 0 && c[2] >= 0 && c[0] < dim_[0] && c[1] < dim_[1] && c[2] < dim_[2]) {
@@ -157,8 +158,9 @@ class PointGrid {
         const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
         if (x1 < 0 || x0 > dim_[a] - 1) miss = true;
         all = all && x0 <= 0 && x1 >= dim_[a] - 1;
-        c0[a] = static_cast<int>(std::max(x0, 0.0));
-        c1[a] = static_cast<int>(std::min(x1, static_cast<double>(dim_[a] - 1)));
+        // clamped before the conversion (a missed box can lie far beyond the int range)
+        c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
+        c1[a] = static_cast<int>(std::clamp(x1, 0.0, static_cast<double>(dim_[a] - 1)));
       }
       const double w2 = w * w;
       if (!miss) {
@@ -235,8 +237,8 @@ class PointGrid {
           const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
           if (x1 < 0 || x0 > dim_[a] - 1) miss = true;
           all = all && x0 <= 0 && x1 >= dim_[a] - 1;
-          c0[a] = static_cast<int>(std::max(x0, 0.0));
-          c1[a] = static_cast<int>(std::min(x1, static_cast<double>(dim_[a] - 1)));
+          c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
+          c1[a] = static_cast<int>(std::clamp(x1, 0.0, static_cast<double>(dim_[a] - 1)));
         }
         if (!miss) {
           bd = std::numeric_limits<double>::infinity(), best = -1;
