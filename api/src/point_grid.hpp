@@ -91,40 +91,25 @@ class PointGrid {
     if (hint < 0 || hint >= static_cast<std::int64_t>(pts_->size())) return nearest(q, max_d2);
     std::int64_t best = hint;
     double bd = ((*pts_)[hint] - q).squaredNorm();
-    // Every point with d2 <= min(bd, max_d2) lies in the box of that radius (widened, so that
-    // rounding in the cell coordinates cannot drop a point at exactly that distance: the cell
-    // bounds below use a multiplication by 1 / cell where the points' cells used a division).
+    // Every point with d2 <= min(bd, max_d2) lies in the box of that radius (box_cells).
     const double r2 = std::min(bd, max_d2);
     if (!(r2 < std::numeric_limits<double>::infinity())) return box_nearest(q, max_d2);
-    const double r = std::sqrt(r2) * (1 + 1e-9) + 1e-6 * cell_ +
-                     1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
     int c0[3], c1[3];
-    std::int64_t cells = 1;
-    for (int a = 0; a < 3; ++a) {
-      const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
-      const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
-      if (x1 < 0 || x0 > dim_[a] - 1) {  // the box misses the grid: only the hint is in range
-        if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
-        return {best, bd};
-      }
-      c0[a] = static_cast<int>(std::max(x0, 0.0));
-      c1[a] = static_cast<int>(std::min(x1, static_cast<double>(dim_[a] - 1)));
-      cells *= c1[a] - c0[a] + 1;
+    if (!box_cells(q, std::sqrt(r2), c0, c1, nullptr)) {
+      // the box misses the grid: only the hint can be in range
+      if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
+      return {best, bd};
     }
+    const std::int64_t cells =
+        std::int64_t{c1[0] - c0[0] + 1} * (c1[1] - c0[1] + 1) * (c1[2] - c0[2] + 1);
     if (cells > 64) return box_nearest(q, max_d2);  // a wide box: grow from one cell instead
     if (bd > max_d2) best = -1, bd = std::numeric_limits<double>::infinity();
-    // The cells of one (i, j) row are adjacent in the cell order: one run of slots per row.
-    for (int i = c0[0]; i <= c1[0]; ++i)
-      for (int j = c0[1]; j <= c1[1]; ++j) {
-        const std::size_t f = flat(i, j, c0[2]);
-        const std::uint32_t s1 = start_[f + (c1[2] - c0[2]) + 1];
-        for (std::uint32_t s = start_[f]; s < s1; ++s) {
-          const double d = (sorted_[s] - q).squaredNorm();
-          if (d > bd) continue;
-          const std::uint32_t idx = order_[s];
-          if (d < bd || static_cast<std::int64_t>(idx) < best) bd = d, best = idx;
-        }
-      }
+    for_each_slot(c0, c1, [&](std::uint32_t s) {
+      const double d = (sorted_[s] - q).squaredNorm();
+      if (d > bd) return;
+      const std::uint32_t idx = order_[s];
+      if (d < bd || static_cast<std::int64_t>(idx) < best) bd = d, best = idx;
+    });
     if (bd > max_d2) return {-1, std::numeric_limits<double>::infinity()};
     return {best, bd};
   }
@@ -147,24 +132,13 @@ class PointGrid {
     // k-th neighbour's distance at the grid's design density (about 4 points per occupied cell
     // of a surface) and doubles until that holds or the box covers the grid. The candidates are
     // ordered by (d2, index), as a partial_sort of every point would order them.
-    const double slack = 1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
     for (double w = cell_ * std::max(1.0, 0.6 * std::sqrt(static_cast<double>(k)));; w *= 2) {
       out.clear();
-      const double r = w * (1 + 1e-9) + 1e-6 * cell_ + slack;
       int c0[3], c1[3];
-      bool miss = false, all = true;
-      for (int a = 0; a < 3; ++a) {
-        const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
-        const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
-        if (x1 < 0 || x0 > dim_[a] - 1) miss = true;
-        all = all && x0 <= 0 && x1 >= dim_[a] - 1;
-        // clamped before the conversion (a missed box can lie far beyond the int range)
-        c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
-        c1[a] = static_cast<int>(std::clamp(x1, 0.0, static_cast<double>(dim_[a] - 1)));
-      }
+      bool all = false;
       const double w2 = w * w;
-      if (!miss) {
-        // slots of the box (one run per row), then a branch-free filter of them
+      if (box_cells(q, w, c0, c1, &all)) {
+        // slots of the box, then a branch-free filter of them
         std::size_t slots = 0;
         for (int i = c0[0]; i <= c1[0]; ++i)
           for (int j = c0[1]; j <= c1[1]; ++j) {
@@ -173,16 +147,11 @@ class PointGrid {
           }
         out.resize(slots);
         std::size_t n = 0;
-        for (int i = c0[0]; i <= c1[0]; ++i)
-          for (int j = c0[1]; j <= c1[1]; ++j) {
-            const std::size_t f = flat(i, j, c0[2]);
-            const std::uint32_t s1 = start_[f + (c1[2] - c0[2]) + 1];
-            for (std::uint32_t sl = start_[f]; sl < s1; ++sl) {
-              const double d = (sorted_[sl] - q).squaredNorm();
-              out[n] = {d, order_[sl]};
-              n += d <= w2;  // the k nearest are within w
-            }
-          }
+        for_each_slot(c0, c1, [&](std::uint32_t sl) {
+          const double d = (sorted_[sl] - q).squaredNorm();
+          out[n] = {d, order_[sl]};
+          n += d <= w2;  // the k nearest are within w
+        });
         out.resize(n);
       }
       const bool done = out.size() >= static_cast<std::size_t>(k);
@@ -211,6 +180,42 @@ class PointGrid {
     return t > x ? t - 1.0 : t;
   }
 
+  /// The cells that meet the box of radius w around q, clipped to the grid, in c0..c1; false
+  /// when the box misses the grid (or q is not finite). The radius is widened so that rounding
+  /// cannot drop a point at exactly distance w: these bounds multiply by 1 / cell where the points'
+  /// cells were found by a division. Bounds are clamped before the conversion to int (a box that
+  /// misses a grid of tiny cells can lie far beyond the int range). *all (optional): the box covers
+  /// every cell.
+  bool box_cells(const Vec3& q, double w, int c0[3], int c1[3], bool* all) const {
+    if (all) *all = false;
+    if (!q.allFinite()) return false;  // no finite point is near
+    const double r = w * (1 + 1e-9) + 1e-6 * cell_ +
+                     1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
+    bool hit = true, every = true;
+    for (int a = 0; a < 3; ++a) {
+      const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
+      const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
+      if (x1 < 0 || x0 > dim_[a] - 1) hit = false;
+      every = every && x0 <= 0 && x1 >= dim_[a] - 1;
+      c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
+      c1[a] = static_cast<int>(std::clamp(x1, 0.0, static_cast<double>(dim_[a] - 1)));
+    }
+    if (all) *all = every;
+    return hit;
+  }
+
+  /// Calls f(slot) for the slots of the cells c0..c1: the cells of one (i, j) row are adjacent
+  /// in the cell order, so each row is one run of slots.
+  template <class F>
+  void for_each_slot(const int c0[3], const int c1[3], F&& f) const {
+    for (int i = c0[0]; i <= c1[0]; ++i)
+      for (int j = c0[1]; j <= c1[1]; ++j) {
+        const std::size_t b = flat(i, j, c0[2]);
+        const std::uint32_t e = start_[b + (c1[2] - c0[2]) + 1];
+        for (std::uint32_t sl = start_[b]; sl < e; ++sl) f(sl);
+      }
+  }
+
   /// Nearest point within max_d2 by growing boxes: every point within w of q lies in the cells
   /// that meet the (widened) box of radius w, so once the best point found is within w (or w
   /// reaches the cap, or the box holds every point) it is the answer; w starts at one cell.
@@ -227,32 +232,17 @@ class PointGrid {
     if (!q.allFinite()) {
       scan_all();
     } else {
-      const double slack = 1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
       for (double w = cell_;; w *= 2) {
-        const double r = w * (1 + 1e-9) + 1e-6 * cell_ + slack;
         int c0[3], c1[3];
-        bool miss = false, all = true;
-        for (int a = 0; a < 3; ++a) {
-          const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
-          const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
-          if (x1 < 0 || x0 > dim_[a] - 1) miss = true;
-          all = all && x0 <= 0 && x1 >= dim_[a] - 1;
-          c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
-          c1[a] = static_cast<int>(std::clamp(x1, 0.0, static_cast<double>(dim_[a] - 1)));
-        }
-        if (!miss) {
+        bool all = false;
+        if (box_cells(q, w, c0, c1, &all)) {
           bd = std::numeric_limits<double>::infinity(), best = -1;
-          for (int i = c0[0]; i <= c1[0]; ++i)
-            for (int j = c0[1]; j <= c1[1]; ++j) {
-              const std::size_t f = flat(i, j, c0[2]);
-              const std::uint32_t s1 = start_[f + (c1[2] - c0[2]) + 1];
-              for (std::uint32_t sl = start_[f]; sl < s1; ++sl) {
-                const double d = (sorted_[sl] - q).squaredNorm();
-                if (d > bd) continue;
-                const std::int64_t idx = order_[sl];
-                if (d < bd || idx < best) bd = d, best = idx;
-              }
-            }
+          for_each_slot(c0, c1, [&](std::uint32_t sl) {
+            const double d = (sorted_[sl] - q).squaredNorm();
+            if (d > bd) return;
+            const std::int64_t idx = order_[sl];
+            if (d < bd || idx < best) bd = d, best = idx;
+          });
         }
         const double w2 = w * w;
         if (all || bd <= w2 || w2 > max_d2) break;
