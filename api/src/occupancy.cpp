@@ -409,7 +409,7 @@ std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
   }
   std::sort(order.begin(), order.end(),
             [&](std::int64_t a, std::int64_t b) { return bc[a] < bc[b]; });
-  constexpr int E = kernels::kOccBlockEdge, S = kernels::kOccBlockShift;
+  constexpr int E = kernels::kOccBlockEdge;
   std::vector<OccupancyVoxel> out;
   const std::size_t n = order.size();
   for (std::size_t i = 0; i < n;) {
@@ -423,7 +423,7 @@ std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
           for (std::size_t t = r; t < e; ++t) {
             const std::int64_t b = order[t];
             const float* l =
-                &s.log_odds[b * kernels::kOccBlockVoxels + ((x << (2 * S)) | (y << S))];
+                &s.log_odds[b * kernels::kOccBlockVoxels + kernels::occ_voxel_offset(x, y, 0)];
             for (int z = 0; z < E; ++z) {
               if (std::isnan(l[z])) continue;
               out.push_back(

@@ -1,9 +1,9 @@
 // Exact nearest-neighbour queries over a fixed point set through a uniform grid (counting sort of
 // the points into cells, then a search of the cells that meet a box around the query, the box
 // bounded by a known candidate's distance or grown until no unseen cell can hold a closer point).
-// Results equal a brute-force scan, ties included: among
-// equally distant points the smallest index wins, and k-nearest lists are ordered by
-// (squared distance, index) like a partial_sort of (d2, index) pairs. Header-only, internal.
+// Results equal a brute-force scan, ties included: among equally distant points the smallest
+// index wins, and k-nearest lists are ordered by (squared distance, index) like a partial_sort of
+// (d2, index) pairs. Header-only, internal.
 #pragma once
 
 #include <Eigen/Core>
@@ -120,11 +120,20 @@ class PointGrid {
     k = static_cast<int>(
         std::min<std::size_t>(static_cast<std::size_t>(std::max(k, 0)), pts_->size()));
     if (k == 0) return;
-    if (!q.allFinite()) {  // no box: every point, in (d2, index) order
+    auto every_point = [&] {
+      out.clear();
       for (std::uint32_t sl = 0; sl < sorted_.size(); ++sl)
         out.emplace_back((sorted_[sl] - q).squaredNorm(), order_[sl]);
-      std::sort(out.begin(), out.end());
+    };
+    auto keep_k = [&] {  // the k smallest (pairs are distinct: indices differ), in order
+      std::nth_element(out.begin(), out.begin() + (k - 1), out.end());
       out.resize(k);
+      std::sort(out.begin(), out.end());
+    };
+    if (!q.allFinite()) {
+      // no box; every distance is inf (or NaN), so (d2, index) order is index order
+      for (std::uint32_t i = 0; i < static_cast<std::uint32_t>(k); ++i)
+        out.emplace_back(((*pts_)[i] - q).squaredNorm(), i);
       return;
     }
     // Every point within w of q lies in the cells that meet the (widened) box of radius w around
@@ -155,31 +164,14 @@ class PointGrid {
         out.resize(n);
       }
       const bool done = out.size() >= static_cast<std::size_t>(k);
-      if (!done && (all || !(w < std::numeric_limits<double>::max() / 4))) {
-        // the box holds every point (or cannot be formed): take them all
-        out.clear();
-        for (std::uint32_t sl = 0; sl < sorted_.size(); ++sl)
-          out.emplace_back((sorted_[sl] - q).squaredNorm(), order_[sl]);
-      } else if (!done) {
-        continue;
-      }
-      // the k smallest (pairs are distinct: indices differ), then in order
-      std::nth_element(out.begin(), out.begin() + (k - 1), out.end());
-      out.resize(k);
-      std::sort(out.begin(), out.end());
+      if (!done && !all && w < std::numeric_limits<double>::max() / 4) continue;
+      if (!done) every_point();  // the box holds every point (or cannot grow): take them all
+      keep_k();
       return;
     }
   }
 
  private:
-  /// floor(x) for |x| < 2^52 without a libm call (baseline x86-64 has no rounding instruction);
-  /// larger or non-finite x go through std::floor.
-  static double fast_floor(double x) {
-    if (!(std::fabs(x) < 4.5e15)) return std::floor(x);
-    const double t = static_cast<double>(static_cast<std::int64_t>(x));
-    return t > x ? t - 1.0 : t;
-  }
-
   /// The cells that meet the box of radius w around q, clipped to the grid, in c0..c1; false
   /// when the box misses the grid (or q is not finite). The radius is widened so that rounding
   /// cannot drop a point at exactly distance w: these bounds multiply by 1 / cell where the points'
@@ -193,8 +185,8 @@ class PointGrid {
                      1e-12 * (q.cwiseAbs().maxCoeff() + lo_.cwiseAbs().maxCoeff());
     bool hit = true, every = true;
     for (int a = 0; a < 3; ++a) {
-      const double x0 = fast_floor((q[a] - r - lo_[a]) * inv_cell_);
-      const double x1 = fast_floor((q[a] + r - lo_[a]) * inv_cell_);
+      const double x0 = std::floor((q[a] - r - lo_[a]) * inv_cell_);
+      const double x1 = std::floor((q[a] + r - lo_[a]) * inv_cell_);
       if (x1 < 0 || x0 > dim_[a] - 1) hit = false;
       every = every && x0 <= 0 && x1 >= dim_[a] - 1;
       c0[a] = static_cast<int>(std::clamp(x0, 0.0, static_cast<double>(dim_[a] - 1)));
