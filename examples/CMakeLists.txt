@@ -39,9 +39,17 @@ if(PILEKIT_BUILD_TESTS)
   # Without the data folder (Panda URDF) the demo exits 77: these three are then skipped.
   set_tests_properties(pick_demo_smoke pick_demo_qnet_random_smoke pick_demo_missing_weights
                        PROPERTIES SKIP_RETURN_CODE 77)
+  # The simulated world itself: ray hits, kinematic bodies pushing objects, suction.
+  find_package(GTest REQUIRED)
+  include(GoogleTest)
+  add_executable(pilekit_sim_tests sim/test_world.cpp)
+  target_link_libraries(pilekit_sim_tests PRIVATE pilekit_sim GTest::gtest GTest::gtest_main)
+  gtest_discover_tests(pilekit_sim_tests DISCOVERY_TIMEOUT 60)
   add_test(NAME sim_views_smoke COMMAND pilekit_sim_views --objects 4 --out ${CMAKE_CURRENT_BINARY_DIR}/sim_smoke)
   add_test(NAME pick_demo_bad_data COMMAND pilekit_pick_demo --data /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
   set_tests_properties(pick_demo_bad_data PROPERTIES PASS_REGULAR_EXPRESSION "error: Panda URDF not found")
+  add_test(NAME pick_demo_unknown_target COMMAND pilekit_pick_demo --target no_such_class --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
+  set_tests_properties(pick_demo_unknown_target PROPERTIES PASS_REGULAR_EXPRESSION "is not a class of the object set; classes: ")
   add_test(NAME pick_demo_bad_ycb COMMAND pilekit_pick_demo --ycb /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
   set_tests_properties(pick_demo_bad_ycb PROPERTIES PASS_REGULAR_EXPRESSION "error: YCB folder .* does not exist")
 endif()

@@ -8,10 +8,11 @@
 // Per pile: Bullet settles a pile on a table; a Franka Panda with a suction tool moves a wrist
 // RGB-D camera (rendered with Embree) to viewpoints reached with pilekit IK; pilekit builds
 // heightmaps from the views; a target is chosen (named class or the most occluded object); the
-// suction grasp is the visible-surface centroid with the normal-aligned orientation (thesis eq.
-// 4.1-4.2); then every extraction method (naive joint interpolation, heuristic straight-up,
-// OMPL RRT-Connect with FCL checks) runs on the same pile in Bullet and is scored by the
-// SafePicking safety metrics. Writes PNGs, PLY and summary.json to --out and a table to stdout.
+// suction grasp is the visible target surface point nearest the centroid of that surface, with
+// the normal-aligned orientation (thesis eq. 4.1-4.2); then every extraction method (naive joint
+// interpolation, heuristic straight-up, OMPL RRT-Connect with FCL checks) runs on the same pile
+// in Bullet, the arm's collision meshes as kinematic bodies and the suction cup sealed only on
+// the target's surface, and is scored by the SafePicking safety metrics. Writes PNGs, PLY and summary.json to --out and a table to stdout.
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <chrono>
@@ -677,28 +678,54 @@ struct ExecResult {
   std::vector<Eigen::Isometry3d> final_poses;
 };
 
-/// Rebuilds the pile, holds the target at the grasp (suction = fixed constraint between the
-/// kinematic tool body and the object), drives the tool along the joint path at <= 1 rad/s and
+/// Rebuilds the pile, puts the arm at the grasp configuration, seals the suction cup on the
+/// target when the target's surface is at the cup (suction = fixed constraint between the
+/// kinematic tool body and the object), drives the arm along the joint path at <= 1 rad/s and
 /// measures the non-target objects.
 ExecResult execute(const Robot& robot, const Pile& pile, int target, const JointPath& path) {
   ExecResult r;
   pilekit_sim::World world;
   world.add_table(pile.center, pile.table_half);
   for (size_t i = 0; i < pile.models.size(); ++i) world.add_object(pile.models[i], pile.poses[i]);
-  // The suction cup and hand as one kinematic convex body in the TCP frame (a 3 cm cylinder
-  // behind the contact, then the hand box); the arm links are checked by FCL while planning.
+  // The suction cup as a kinematic convex body in the TCP frame (a 5 cm cylinder behind the
+  // contact point), and every collision mesh of the URDF (links, hand, fingers) as a kinematic
+  // convex body moved with its link: the arm pushes the objects it touches.
   TriMesh cup = pilekit_sim::make_cylinder(0.015f, 0.05f, 16);
   for (auto& v : cup.vertices) v.z() -= 0.026f;
-  TriMesh hand = pilekit_sim::make_box({0.03f, 0.1f, 0.03f});
-  for (auto& v : hand.vertices) v.z() -= 0.09f;
   const JointPath dense = pilekit_pick::interpolate(path, 0.01);
-  const int tool = world.add_kinematic({cup, hand}, robot.chain.fk(dense.front()));
-  world.attach(target, tool);
+  const int tool = world.add_kinematic({cup}, robot.chain.fk(dense.front()));
+  std::vector<int> links;
+  for (const auto& lm : robot.collision.link_meshes(dense.front())) {
+    TriMesh part;
+    const Eigen::Matrix3Xd local = lm.pose.inverse() * lm.vertices;
+    for (Eigen::Index c = 0; c < local.cols(); ++c) part.vertices.push_back(local.col(c).cast<float>());
+    if (part.vertices.size() < 4) continue;
+    links.push_back(world.add_kinematic({part}, lm.pose));
+  }
+  // The seal: the first object on the tool axis within 1 cm of the contact point must be the
+  // target (the cup is placed from the refined pose estimate; the truth may differ).
+  {
+    const Eigen::Isometry3d T = robot.chain.fk(dense.front());
+    const Eigen::Vector3d z = T.linear().col(2);  // into the surface
+    double d = -1;
+    const int hit = world.first_object_hit(T.translation() - 0.02 * z, T.translation() + 0.02 * z, &d);
+    if (hit != target || std::abs(d - 0.02) > 0.01) {
+      r.failure = hit < 0 ? "no surface within 1 cm of the suction cup"
+                          : (hit != target ? "the suction cup is on another object"
+                                           : "the target's surface is " +
+                                                 std::to_string(std::abs(d - 0.02)) +
+                                                 " m from the suction cup");
+    }
+  }
+  if (r.failure.empty()) world.attach(target, tool);
   std::vector<double> vmax(pile.models.size(), 0.0);
   const double z0 = world.object_pose(target).translation().z();
   for (size_t k = 1; k < dense.size(); ++k) {
     const double dq = (dense[k] - dense[k - 1]).cwiseAbs().maxCoeff();
     world.set_kinematic_pose(tool, robot.chain.fk(dense[k]));
+    const auto meshes = robot.collision.link_meshes(dense[k]);
+    for (size_t j = 0, l = 0; j < meshes.size() && l < links.size(); ++j)
+      if (meshes[j].vertices.cols() >= 4) world.set_kinematic_pose(links[l++], meshes[j].pose);
     world.step(std::max(dq / 1.0, 1.0 / 240.0));
     for (int i = 0; i < world.num_objects(); ++i)
       vmax[i] = std::max(vmax[i], world.object_linear_velocity(i).norm());
@@ -712,8 +739,9 @@ ExecResult execute(const Robot& robot, const Pile& pile, int target, const Joint
   }
   r.lift = world.object_pose(target).translation().z() - z0;
   r.path_length = pilekit_pick::trajectory_length(path);
-  r.success = r.lift > 0.1;
-  if (!r.success) r.failure = "target lifted only " + std::to_string(r.lift) + " m";
+  r.success = r.failure.empty() && r.lift > 0.1;
+  if (!r.success && r.failure.empty())
+    r.failure = "target lifted only " + std::to_string(r.lift) + " m";
   return r;
 }
 
@@ -792,6 +820,21 @@ int main(int argc, char** argv) {
     fs::create_directories(o.out);
     const std::vector<ObjectModel> models =
         o.ycb.empty() ? pilekit_sim::procedural_models() : pilekit_sim::ycb_models(o.ycb);
+    if (!o.target_class.empty()) {
+      // A class no model has would skip every pile as "no reachable target": refused up front.
+      std::string known;
+      bool found = false;
+      for (const auto& m : models) {
+        found = found || m.name == o.target_class;
+        if (known.find(" " + m.name + ",") == std::string::npos) known += " " + m.name + ",";
+      }
+      if (!found) {
+        if (!known.empty()) known.pop_back();
+        std::cerr << "--target '" << o.target_class << "' is not a class of the object set;"
+                  << " classes:" << known << "\n";
+        return 2;
+      }
+    }
     Robot robot = make_robot(o.data);
     std::mt19937 rng(o.seed);
     nlohmann::json summary;
@@ -1153,6 +1196,20 @@ int main(int argc, char** argv) {
         "physics, no planning: %.1f ms (mean of %zu)\n",
         mean_decision, decision_ms.size());
     summary["decision_ms_mean"] = mean_decision;
+    // The scope is everything but physics: with the plan of the method that is executed
+    // (simulated sensing, i.e. the Embree renders, and the output-only TSDF mesh stay out).
+    if (!decision_ms.empty()) {
+      std::printf("  with the extraction plan of one method, per pick:");
+      const auto& totals = clock.totals();
+      for (const std::string& method : methods) {
+        const auto it = totals.find("planning: " + method);
+        if (it == totals.end()) continue;
+        const double ms = mean_decision + it->second / decision_ms.size();
+        std::printf(" %s %.1f ms", method.c_str(), ms);
+        summary["decision_and_plan_ms_mean"][method] = ms;
+      }
+      std::printf("\n");
+    }
     summary["not_included"] = {
         "no trained Q-network weights ship with pilekit: the Q-network method runs with "
         "--qnet-weights FILE, or with --qnet-random SEED as a plumbing check only",

@@ -131,6 +131,22 @@ TEST_F(CollisionPanda, LinkMeshesFollowTheChain) {
     ASSERT_EQ(a[i].vertices.cols(), b[i].vertices.cols());
     const Eigen::Matrix3Xd expect = a[i].link == "panda_link0" ? a[i].vertices : Rz * a[i].vertices;
     EXPECT_LT((expect - b[i].vertices).cwiseAbs().maxCoeff(), 1e-9) << a[i].link;
+    // pose: the mesh in its own frame (pose^-1 * vertices) is the same at both configurations,
+    // and the pose turns with the chain like the vertices
+    const Eigen::Matrix3Xd la = a[i].pose.inverse() * a[i].vertices;
+    const Eigen::Matrix3Xd lb = b[i].pose.inverse() * b[i].vertices;
+    EXPECT_LT((la - lb).cwiseAbs().maxCoeff(), 1e-9) << a[i].link;
+    const Eigen::Matrix3d expect_R =
+        a[i].link == "panda_link0" ? a[i].pose.linear() : Rz * a[i].pose.linear();
+    EXPECT_LT((expect_R - b[i].pose.linear()).cwiseAbs().maxCoeff(), 1e-9) << a[i].link;
+  }
+  // the link frames are the chain's: panda_link7's geometry pose is link_poses' joint-7 frame
+  // (the Panda URDF's collision origins are identity)
+  {
+    const std::vector<Transform> frames = chain_.link_poses(q);
+    for (const auto& lm : a)
+      if (lm.link == "panda_link7")
+        EXPECT_LT((lm.pose.matrix() - frames[6].matrix()).cwiseAbs().maxCoeff(), 1e-9);
   }
   // the hand sits at the flange: its vertices lie within 15 cm of the tip
   const Eigen::Vector3d flange = chain_.fk(q).translation();

@@ -588,6 +588,7 @@ std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
     }
     LinkMesh lm;
     lm.link = m.link_names[m.geoms[g].link];
+    lm.pose = P[g];
     lm.vertices.resize(3, static_cast<Eigen::Index>(v.size()));
     for (std::size_t i = 0; i < v.size(); ++i) lm.vertices.col(i) = P[g] * v[i];
     lm.triangles.resize(3, static_cast<Eigen::Index>(f.size()));

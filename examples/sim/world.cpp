@@ -191,6 +191,24 @@ Eigen::Vector3d World::object_linear_velocity(int i) const {
 
 const ObjectModel& World::object_model(int i) const { return impl_->models.at(i); }
 
+int World::first_object_hit(const Eigen::Vector3d& from, const Eigen::Vector3d& to,
+                            double* distance) const {
+  const btVector3 a(from.x(), from.y(), from.z()), b(to.x(), to.y(), to.z());
+  btCollisionWorld::AllHitsRayResultCallback hits(a, b);
+  impl_->world.rayTest(a, b, hits);
+  int best = -1;
+  btScalar best_fraction = 2;
+  for (int h = 0; h < hits.m_collisionObjects.size(); ++h)
+    for (std::size_t i = 0; i < impl_->objects.size(); ++i)
+      if (hits.m_collisionObjects[h] == impl_->objects[i] &&
+          hits.m_hitFractions[h] < best_fraction) {
+        best_fraction = hits.m_hitFractions[h];
+        best = static_cast<int>(i);
+      }
+  if (distance) *distance = best >= 0 ? double(best_fraction) * (to - from).norm() : -1.0;
+  return best;
+}
+
 void World::attach(int i, int k) {
   detach();
   btRigidBody* obj = impl_->objects.at(i);
@@ -201,6 +219,9 @@ void World::attach(int i, int k) {
   const btTransform frame_in_obj = obj->getWorldTransform().inverse() * tool->getWorldTransform();
   impl_->suction.reset(new btFixedConstraint(*tool, *obj, frame_in_tool, frame_in_obj));
   impl_->world.addConstraint(impl_->suction.get(), true);
+  // The robot holding the object does not push it (e.g. fingers just behind the cup on a
+  // curved surface): no contacts between the held object and any kinematic body.
+  for (btRigidBody* k : impl_->kinematic) obj->setIgnoreCollisionCheck(k, true);
   impl_->held = i;
 }
 
@@ -209,6 +230,9 @@ void World::detach() {
     impl_->world.removeConstraint(impl_->suction.get());
     impl_->suction.reset();
   }
+  if (impl_->held >= 0)
+    for (btRigidBody* k : impl_->kinematic)
+      impl_->objects.at(impl_->held)->setIgnoreCollisionCheck(k, false);
   impl_->held = -1;
 }
 

@@ -75,7 +75,13 @@ class World {
   Eigen::Vector3d object_linear_velocity(int i) const;
   const ObjectModel& object_model(int i) const;
 
-  /// Suction: holds object `i` rigidly to kinematic body `k` in their current relative pose.
+  /// The first object (not the table, not a kinematic body) on the segment from `from` to `to`:
+  /// its index, with the distance of the hit from `from` in `distance`; -1 when none.
+  int first_object_hit(const Eigen::Vector3d& from, const Eigen::Vector3d& to,
+                       double* distance) const;
+
+  /// Suction: holds object `i` rigidly to kinematic body `k` in their current relative pose; the
+  /// held object then has no contacts with any kinematic body (the robot holding it).
   void attach(int i, int k);
   void detach();
   int attached_object() const;  ///< -1 when nothing is held

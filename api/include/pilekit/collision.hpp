@@ -59,6 +59,10 @@ class RobotCollisionModel {
     std::string link;
     Eigen::Matrix3Xd vertices;   ///< 3 x V
     Eigen::Matrix3Xi triangles;  ///< 3 x F, indices into vertices, as loaded
+    /// Pose of the geometry at q (base frame): vertices = pose * (the geometry as loaded), so
+    /// pose.inverse() * vertices gives the mesh in its own frame, e.g. to build a rigid body once
+    /// and move it with this pose.
+    Transform pose = Transform::Identity();
   };
   /// Every link's collision meshes posed at q (for visualisation and debugging, e.g. writing the
   /// robot to a PLY). Mesh geometry is returned as loaded; URDF boxes as 12 triangles; spheres
