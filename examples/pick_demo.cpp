@@ -837,6 +837,7 @@ int main(int argc, char** argv) {
     }
     Robot robot = make_robot(o.data);
     std::mt19937 rng(o.seed);
+    pilekit_pick::JointPlanner::seed(o.seed);  // RRT-Connect's plans repeat from run to run
     nlohmann::json summary;
     summary["options"] = {{"piles", o.piles},
                           {"objects", o.objects},

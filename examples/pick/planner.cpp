@@ -1,13 +1,20 @@
 #include "examples/pick/planner.hpp"
 
 #include <fcl/fcl.h>
+#include <ompl/base/MotionValidator.h>
 #include <ompl/base/spaces/RealVectorStateSpace.h>
 #include <ompl/geometric/SimpleSetup.h>
 #include <ompl/geometric/planners/rrt/RRTConnect.h>
 #include <ompl/util/Console.h>
+#include <ompl/util/RandomNumbers.h>
+
+#include <tbb/parallel_for.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <deque>
+#include <functional>
 
 namespace pilekit_pick {
 
@@ -77,12 +84,96 @@ struct JointPlanner::Impl {
   }
 };
 
+namespace {
+
+/// OMPL motion validation with the states of a motion checked in parallel (the robot model's
+/// const queries and the FCL checks of the held object are thread-safe): the states at
+/// j / n of the segment, j = 1 .. n, n = OMPL's validSegmentCount (the spacing of OMPL's
+/// DiscreteMotionValidator), visited in bisection order so that a collision in the middle is found
+/// early; once one is found, the states after it in the segment are no longer checked. The answer
+/// is the same as checking them one by one.
+class ParallelMotionValidator : public ompl::base::MotionValidator {
+ public:
+  using Valid = std::function<bool(const Eigen::VectorXd&)>;
+  ParallelMotionValidator(const ompl::base::SpaceInformationPtr& si, Valid valid, int dof)
+      : ompl::base::MotionValidator(si), valid_fn_(std::move(valid)), dof_(dof) {}
+
+  bool checkMotion(const ompl::base::State* s1, const ompl::base::State* s2) const override {
+    return first_invalid(s1, s2, nullptr) < 0;
+  }
+
+  bool checkMotion(const ompl::base::State* s1, const ompl::base::State* s2,
+                   std::pair<ompl::base::State*, double>& last_valid) const override {
+    int n = 0;
+    const int k = first_invalid(s1, s2, &n);
+    if (k < 0) return true;
+    const double t = static_cast<double>(k - 1) / n;  // the state before the first invalid one
+    if (last_valid.first) si_->getStateSpace()->interpolate(s1, s2, t, last_valid.first);
+    last_valid.second = t;
+    return false;
+  }
+
+ private:
+  /// Index j in 1 .. n of the first invalid state along the segment, or -1.
+  int first_invalid(const ompl::base::State* s1, const ompl::base::State* s2, int* n_out) const {
+    using RV = ompl::base::RealVectorStateSpace::StateType;
+    const auto* a = s1->as<RV>();
+    const auto* b = s2->as<RV>();
+    const int n = std::max(1u, si_->getStateSpace()->validSegmentCount(s1, s2));
+    if (n_out) *n_out = n;
+    // bisection order: n, then the middle of 1 .. n - 1, then the middles of its halves, ...
+    // (every j in 1 .. n once)
+    std::vector<int> order;
+    order.reserve(n);
+    order.push_back(n);
+    std::deque<std::pair<int, int>> spans{{1, n - 1}};
+    while (!spans.empty()) {
+      const auto [lo, hi] = spans.front();
+      spans.pop_front();
+      if (lo > hi) continue;
+      const int mid = (lo + hi) / 2;
+      order.push_back(mid);
+      spans.emplace_back(lo, mid - 1);
+      spans.emplace_back(mid + 1, hi);
+    }
+    std::atomic<int> first{n + 1};
+    tbb::parallel_for(tbb::blocked_range<int>(0, n, 4), [&](const tbb::blocked_range<int>& r) {
+      Eigen::VectorXd q(dof_);
+      for (int i = r.begin(); i != r.end(); ++i) {
+        const int j = order[i];
+        if (j >= first.load(std::memory_order_relaxed)) continue;
+        const double t = static_cast<double>(j) / n;
+        for (int d = 0; d < dof_; ++d) q[d] = a->values[d] + t * (b->values[d] - a->values[d]);
+        if (!valid_fn_(q)) {
+          int f = first.load(std::memory_order_relaxed);
+          while (j < f && !first.compare_exchange_weak(f, j, std::memory_order_relaxed)) {
+          }
+        }
+      }
+    });
+    const int k = first.load();
+    if (k <= n) {
+      ++invalid_;
+      return k;
+    }
+    ++valid_;
+    return -1;
+  }
+
+  Valid valid_fn_;
+  int dof_;
+};
+
+}  // namespace
+
 JointPlanner::JointPlanner(const pilekit::KinematicChain& chain,
                            const pilekit::RobotCollisionModel& robot)
     : impl_(new Impl(chain, robot)) {
   ompl::msg::setLogLevel(ompl::msg::LOG_WARN);
 }
 JointPlanner::~JointPlanner() = default;
+
+void JointPlanner::seed(unsigned seed) { ompl::RNG::setSeed(seed == 0 ? 1 : seed); }
 
 void JointPlanner::set_object_obstacles(
     const std::vector<std::pair<pilekit_sim::TriMesh, Eigen::Isometry3d>>& obstacles) {
@@ -138,6 +229,8 @@ std::optional<JointPath> JointPlanner::plan(const Eigen::VectorXd& start,
   });
   // Resolution as a fraction of the space's extent: ~0.01 rad steps over the Panda's limits.
   ss.getSpaceInformation()->setStateValidityCheckingResolution(0.002);
+  ss.getSpaceInformation()->setMotionValidator(std::make_shared<ParallelMotionValidator>(
+      ss.getSpaceInformation(), [im](const Eigen::VectorXd& q) { return im->valid(q); }, dof));
   ss.setPlanner(std::make_shared<og::RRTConnect>(ss.getSpaceInformation()));
   ob::ScopedState<> s(space), g(space);
   for (int j = 0; j < dof; ++j) {
@@ -147,7 +240,8 @@ std::optional<JointPath> JointPlanner::plan(const Eigen::VectorXd& start,
   ss.setStartAndGoalStates(s, g);
   const ob::PlannerStatus status = ss.solve(time_limit);
   if (status != ob::PlannerStatus::EXACT_SOLUTION) return std::nullopt;
-  ss.simplifySolution(0.2);
+  // A straight start-goal segment is already the shortest path: nothing to simplify.
+  if (ss.getSolutionPath().getStateCount() > 2) ss.simplifySolution(0.2);
   JointPath path;
   for (const ob::State* st : ss.getSolutionPath().getStates()) {
     const auto* v = st->as<ob::RealVectorStateSpace::StateType>();

@@ -42,8 +42,13 @@ class JointPlanner {
   /// True when every configuration along the straight segment a -> b (steps of 0.02 rad) is valid.
   bool segment_valid(const Eigen::VectorXd& a, const Eigen::VectorXd& b) const;
 
+  /// Seeds OMPL's random numbers (all planners of the process) so that plans repeat from run to
+  /// run; call once, before the first plan().
+  static void seed(unsigned seed);
+
   /// RRT-Connect from `start` to `goal` within `time_limit` seconds, then simplified. Empty when
-  /// either end is invalid or no path was found in time.
+  /// either end is invalid or no path was found in time. The states of each motion are checked
+  /// on the CPU threads in parallel.
   std::optional<JointPath> plan(const Eigen::VectorXd& start, const Eigen::VectorXd& goal,
                                 double time_limit = 1.0) const;
 
