@@ -939,17 +939,26 @@ int main(int argc, char** argv) {
         progress(p, o.piles, line);
       }
       const std::vector<Eigen::Isometry3d>& estimate = perception.refined;
-      // The scene as a TSDF (5 mm, block-sparse) fused from the same views, written as a mesh.
+      // The scene as a TSDF (5 mm, block-sparse) fused from the same views with their colours
+      // and instance labels, written as one coloured mesh and as one mesh per object (the
+      // triangles whose vertices all carry the object's label).
       {
         clock.start("perception: TSDF + mesh");
         pilekit::TsdfConfig tc;
         tc.voxel_size = 0.005;
         tc.truncation = 0.02;
+        tc.with_color = true;
+        tc.with_labels = true;
+        tc.num_labels = static_cast<int>(pile.models.size()) + 1;  // 0 = table
         pilekit::TsdfVolume tsdf(tc);
         for (size_t k = 0; k < views.size(); ++k) {
           pilekit::TsdfFrame tf;
-          tf.depth = pilekit::DepthImage(pilekit::image_view<const float>(
-              views[k].depth.data(), views[k].height, views[k].width));
+          const RgbdFrame& f = views[k];
+          tf.depth = pilekit::DepthImage(
+              pilekit::image_view<const float>(f.depth.data(), f.height, f.width));
+          tf.color = pilekit::TensorView<const std::uint8_t, 3>(
+              f.rgb.data(), {f.height, f.width, 3}, {static_cast<std::int64_t>(f.width) * 3, 3, 1});
+          tf.labels = pilekit::image_view<const std::uint16_t>(f.label.data(), f.height, f.width);
           tf.intrinsics = kCamera;
           tf.T_W_C = T_W_Cs[k];
           tsdf.integrate(tf);
@@ -957,17 +966,45 @@ int main(int argc, char** argv) {
         const pilekit::TsdfMesh mesh = tsdf.extract_mesh();
         clock.stop();
         std::vector<Eigen::Vector3f> V(mesh.vertex_count()), N(mesh.vertex_count());
+        std::vector<Eigen::Matrix<unsigned char, 3, 1>> C(mesh.vertex_count());
         std::vector<Eigen::Vector3i> F(mesh.triangle_count());
         for (size_t i = 0; i < V.size(); ++i) {
           V[i] = Eigen::Vector3f(mesh.vertices[3 * i], mesh.vertices[3 * i + 1],
                                  mesh.vertices[3 * i + 2]);
           N[i] = Eigen::Vector3f(mesh.normals[3 * i], mesh.normals[3 * i + 1],
                                  mesh.normals[3 * i + 2]);
+          C[i] << mesh.colors[3 * i], mesh.colors[3 * i + 1], mesh.colors[3 * i + 2];
         }
         for (size_t i = 0; i < F.size(); ++i)
           F[i] = Eigen::Vector3i(mesh.triangles[3 * i], mesh.triangles[3 * i + 1],
                                  mesh.triangles[3 * i + 2]);
-        pilekit_sim::write_ply(prefix + "_fused_tsdf.ply", V, F, {}, N);
+        pilekit_sim::write_ply(prefix + "_fused_tsdf.ply", V, F, C, N);
+        for (size_t obj = 0; obj < pile.models.size(); ++obj) {
+          const std::uint16_t l = static_cast<std::uint16_t>(obj + 1);
+          std::vector<int> remap(V.size(), -1);
+          std::vector<Eigen::Vector3f> Vo, No;
+          std::vector<Eigen::Matrix<unsigned char, 3, 1>> Co;
+          std::vector<Eigen::Vector3i> Fo;
+          for (const auto& t : F) {
+            if (mesh.labels[t[0]] != l || mesh.labels[t[1]] != l || mesh.labels[t[2]] != l)
+              continue;
+            Eigen::Vector3i u;
+            for (int c = 0; c < 3; ++c) {
+              if (remap[t[c]] < 0) {
+                remap[t[c]] = static_cast<int>(Vo.size());
+                Vo.push_back(V[t[c]]);
+                No.push_back(N[t[c]]);
+                Co.push_back(C[t[c]]);
+              }
+              u[c] = remap[t[c]];
+            }
+            Fo.push_back(u);
+          }
+          if (Fo.empty()) continue;  // never seen
+          pilekit_sim::write_ply(prefix + "_fused_object" + std::to_string(obj + 1) + "_" +
+                                     pile.models[obj].name + ".ply",
+                                 Vo, Fo, Co, No);
+        }
       }
 
       // 3. Decision: target, grasp, heightmap at the grasp point.
