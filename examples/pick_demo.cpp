@@ -158,6 +158,21 @@ Robot make_robot(const std::string& data) {
 
 // Robot scene obstacles: the table top and every object except `skip` (the target while it is
 // being approached or carried).
+/// The meshes collision checks use for an object: its convex parts when they are triangle meshes
+/// (the YCB models' V-HACD parts, a few thousand triangles instead of the visual mesh's ~10^5,
+/// whose FCL trees took seconds to build per pile), else its visual mesh (the procedural shapes;
+/// their parts are hull point sets).
+std::vector<const TriMesh*> collision_meshes(const ObjectModel& m) {
+  std::vector<const TriMesh*> out;
+  bool parts = m.shape == ObjectModel::Shape::kConvexParts && !m.convex_parts.empty();
+  for (const auto& p : m.convex_parts) parts = parts && !p.triangles.empty();
+  if (parts)
+    for (const auto& p : m.convex_parts) out.push_back(&p);
+  else
+    out.push_back(&m.visual);
+  return out;
+}
+
 void set_robot_scene(pilekit::RobotCollisionModel& robot, const Pile& pile,
                      const std::vector<Eigen::Isometry3d>& poses, int skip) {
   robot.clear_scene();
@@ -166,12 +181,14 @@ void set_robot_scene(pilekit::RobotCollisionModel& robot, const Pile& pile,
   robot.add_box(table, Eigen::Vector3d(2 * pile.table_half, 2 * pile.table_half, 0.04));
   for (size_t i = 0; i < pile.models.size(); ++i) {
     if (static_cast<int>(i) == skip) continue;
-    const TriMesh& m = pile.models[i].visual;
-    Eigen::Matrix3Xd V(3, m.vertices.size());
-    Eigen::Matrix3Xi F(3, m.triangles.size());
-    for (size_t k = 0; k < m.vertices.size(); ++k) V.col(k) = m.vertices[k].cast<double>();
-    for (size_t k = 0; k < m.triangles.size(); ++k) F.col(k) = m.triangles[k];
-    robot.add_mesh(V, F, poses[i]);
+    for (const TriMesh* part : collision_meshes(pile.models[i])) {
+      const TriMesh& m = *part;
+      Eigen::Matrix3Xd V(3, m.vertices.size());
+      Eigen::Matrix3Xi F(3, m.triangles.size());
+      for (size_t k = 0; k < m.vertices.size(); ++k) V.col(k) = m.vertices[k].cast<double>();
+      for (size_t k = 0; k < m.triangles.size(); ++k) F.col(k) = m.triangles[k];
+      robot.add_mesh(V, F, poses[i]);
+    }
   }
 }
 
@@ -1091,7 +1108,8 @@ int main(int argc, char** argv) {
       std::vector<std::pair<TriMesh, Eigen::Isometry3d>> obstacles;
       for (size_t i = 0; i < pile.models.size(); ++i)
         if (static_cast<int>(i) != target)
-          obstacles.emplace_back(pile.models[i].visual, estimate[i]);
+          for (const TriMesh* part : collision_meshes(pile.models[i]))
+            obstacles.emplace_back(*part, estimate[i]);
       planner.set_object_obstacles(obstacles);
       planner.attach(pile.models[target].visual,
                      robot.chain.fk(q_grasp).inverse() * estimate[target]);
