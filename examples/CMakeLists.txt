@@ -36,9 +36,14 @@ if(PILEKIT_BUILD_TESTS)
   add_test(NAME pick_demo_missing_weights COMMAND pilekit_pick_demo --qnet-weights /nonexistent.safetensors
            --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
   set_tests_properties(pick_demo_missing_weights PROPERTIES PASS_REGULAR_EXPRESSION "error: Q-network weights .* not found")
-  # Without the data folder (Panda URDF) the demo exits 77: these three are then skipped.
+  file(WRITE ${CMAKE_CURRENT_BINARY_DIR}/corrupt.safetensors "not a safetensors file\n")
+  add_test(NAME pick_demo_corrupt_weights COMMAND pilekit_pick_demo
+           --qnet-weights ${CMAKE_CURRENT_BINARY_DIR}/corrupt.safetensors --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
+  set_tests_properties(pick_demo_corrupt_weights PROPERTIES
+                       PASS_REGULAR_EXPRESSION "^error: pilekit: [A-Za-z]+: safetensors: [^\n]*corrupt.safetensors")
+  # Without the data folder (Panda URDF) the demo exits 77: these four are then skipped.
   set_tests_properties(pick_demo_smoke pick_demo_qnet_random_smoke pick_demo_missing_weights
-                       PROPERTIES SKIP_RETURN_CODE 77)
+                       pick_demo_corrupt_weights PROPERTIES SKIP_RETURN_CODE 77)
   # The simulated world itself: ray hits, kinematic bodies pushing objects, suction.
   find_package(GTest REQUIRED)
   include(GoogleTest)

@@ -136,8 +136,9 @@ TEST_F(CollisionPanda, LinkMeshesFollowTheChain) {
     const Eigen::Matrix3Xd la = a[i].pose.inverse() * a[i].vertices;
     const Eigen::Matrix3Xd lb = b[i].pose.inverse() * b[i].vertices;
     EXPECT_LT((la - lb).cwiseAbs().maxCoeff(), 1e-9) << a[i].link;
-    const Eigen::Matrix3d expect_R =
-        a[i].link == "panda_link0" ? a[i].pose.linear() : Rz * a[i].pose.linear();
+    const Eigen::Matrix3d expect_R = a[i].link == "panda_link0"
+                                         ? Eigen::Matrix3d(a[i].pose.linear())
+                                         : Eigen::Matrix3d(Rz * a[i].pose.linear());
     EXPECT_LT((expect_R - b[i].pose.linear()).cwiseAbs().maxCoeff(), 1e-9) << a[i].link;
   }
   // the link frames are the chain's: panda_link7's geometry pose is link_poses' joint-7 frame

@@ -4,6 +4,8 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <random>
+#include <vector>
 
 #include "examples/sim/mesh.hpp"
 #include "examples/sim/world.hpp"
@@ -98,6 +100,44 @@ TEST_F(TwoCubes, SuctionCarriesTheHeldObjectAndTheHolderDoesNotPushIt) {
   EXPECT_EQ(world.attached_object(), -1);
   world.step(1.0);
   EXPECT_LT(world.object_pose(0).translation().z(), 0.05);  // dropped back onto the table
+}
+
+}  // namespace
+
+namespace {
+
+// Piles (KERNEL_SPEC section 7: random spawn poses, simulated until at rest): a pile of the
+// procedural shapes settles with every object on the table; one that cannot settle within its
+// time budget is regenerated and, when no attempt settles, reported as failed with the world
+// left empty.
+TEST(Pile, SettlesOnTheTableOrIsReportedAsFailed) {
+  const std::vector<pilekit_sim::ObjectModel> models = pilekit_sim::procedural_models();
+  pilekit_sim::PileOptions o;
+  o.num_objects = 6;
+  {
+    std::mt19937 rng(5);
+    pilekit_sim::World world;
+    const int attempts = pilekit_sim::build_pile(world, models, o, rng);
+    ASSERT_GE(attempts, 1);
+    ASSERT_EQ(world.num_objects(), 6);
+    for (int i = 0; i < world.num_objects(); ++i) {
+      const Eigen::Vector3d p = world.object_pose(i).translation();
+      EXPECT_LT(std::abs(p.x() - o.center.x()), o.table_half_size);
+      EXPECT_LT(std::abs(p.y() - o.center.y()), o.table_half_size);
+      EXPECT_GT(p.z(), 0.0);
+      // at rest: a further second of simulation barely moves it
+      world.step(1.0);
+      EXPECT_LT((world.object_pose(i).translation() - p).norm(), 0.01) << i;
+    }
+  }
+  {
+    // 1/240 s is far too short for dropped objects to come to rest: every attempt fails
+    o.max_settle_seconds = 1.0 / 240.0;
+    std::mt19937 rng(5);
+    pilekit_sim::World world;
+    EXPECT_EQ(pilekit_sim::build_pile(world, models, o, rng, 2), 0);
+    EXPECT_EQ(world.num_objects(), 0);
+  }
 }
 
 }  // namespace
