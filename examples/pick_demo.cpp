@@ -692,6 +692,8 @@ struct ExecResult {
   double max_velocity_sum = 0;  ///< m/s, non-target objects, max over the execution
   double lift = 0;              ///< m, target z gain
   double path_length = 0;       ///< rad
+  double heightmap_changed_percent = 0;  ///< cells of the heightmap that changed (before/after)
+  double heightmap_changed_litres = 0;   ///< volume of the change
   std::vector<Eigen::Isometry3d> final_poses;
 };
 
@@ -1182,6 +1184,8 @@ int main(int argc, char** argv) {
             diff[i] = std::abs(after.height[i] - before.height[i]) * (changed[i] ? 1.0f : 0.0f);
           save_heightmap(prefix + "_difference_" + method + ".png", diff, 128, 128, 0.0f, 0.1f);
           pj["methods"][method]["heightmap_changed_percent"] = d.changed_fraction_percent;
+          r.heightmap_changed_percent = d.changed_fraction_percent;
+          r.heightmap_changed_litres = d.volume_litres;
           pj["methods"][method]["heightmap_changed_litres"] = d.volume_litres;
           // Scene at the end of the method: objects and the robot (grey, its collision meshes
           // at the path's last configuration; world = robot base frame) as one coloured PLY.
@@ -1219,26 +1223,30 @@ int main(int argc, char** argv) {
     }
 
     // Table and summary.
-    std::printf("\n%-12s %8s %14s %16s %12s\n", "method", "success", "translation[m]",
-                "max velocity[m/s]", "path [rad]");
+    std::printf("\n%-12s %8s %14s %16s %12s %12s %10s\n", "method", "success", "translation[m]",
+                "max velocity[m/s]", "path [rad]", "hm changed%", "hm litres");
     for (const std::string& m : methods) {
       const auto& rs = results[m];
       int ok = 0;
-      double tr = 0, vel = 0, len = 0;
+      double tr = 0, vel = 0, len = 0, hmc = 0, hml = 0;
       for (const auto& r : rs) {
         ok += r.success;
         tr += r.translation_sum;
         vel += r.max_velocity_sum;
         len += r.path_length;
+        hmc += r.heightmap_changed_percent;
+        hml += r.heightmap_changed_litres;
       }
       const double n = std::max<size_t>(1, rs.size());
-      std::printf("%-12s %5d/%-2zu %14.4f %16.4f %12.3f\n", m.c_str(), ok, rs.size(), tr / n,
-                  vel / n, len / n);
+      std::printf("%-12s %5d/%-2zu %14.4f %16.4f %12.3f %12.2f %10.3f\n", m.c_str(), ok,
+                  rs.size(), tr / n, vel / n, len / n, hmc / n, hml / n);
       summary["methods"][m] = {{"success", ok},
                                {"runs", rs.size()},
                                {"mean_translation_sum_m", tr / n},
                                {"mean_max_velocity_sum_mps", vel / n},
-                               {"mean_path_length_rad", len / n}};
+                               {"mean_path_length_rad", len / n},
+                               {"mean_heightmap_changed_percent", hmc / n},
+                               {"mean_heightmap_changed_litres", hml / n}};
     }
     std::printf("\nwall time per stage (all piles):\n");
     for (const auto& [name, ms] : clock.totals()) {
