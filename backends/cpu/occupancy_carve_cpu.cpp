@@ -1,11 +1,13 @@
 // Exact ray carving with SIMD lanes = rays (Highway, runtime dispatch). Each lane runs OccDda's
 // stepping (same float operations, same axis choice, same stopping rule) on its own ray and takes
-// the chunk's next ray when its ray ends; the claim bits of all lanes' voxels are read with one
-// gather, and only lanes whose voxel is still unclaimed go to the scalar atomic claim. Block
+// the chunk's next ray when its ray ends. The voxels the lanes step into are recorded in the
+// task's own bit set (CarveLocal, one bit per voxel): one gather reads all lanes' bits, the lanes
+// whose voxel is not yet set are queued and set in batches with plain stores (no atomic
+// read-modify-write, the set is the task's alone). occupancy_insert_points merges the tasks' sets
+// afterwards into the shared claim bits, so each voxel is claimed once, after the hits. Block
 // indices: vector arithmetic for dense boxes; for block-sparse maps a gather from a table over the
-// rays' bounding box (BlockWindow), a hash lookup per lane outside it. The set of claimed voxels
-// is the one OccDda's scalar loop claims, so the update is the same; only the order of a chunk's
-// miss list differs, and each voxel is in one list once.
+// rays' bounding box (BlockWindow), a hash lookup per lane outside it. The set of voxels is the one
+// OccDda's scalar loop emits, so the update is the same.
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE
@@ -59,9 +61,10 @@ inline void claim_key(const OccupancyStore& s, std::uint64_t* bits, const int k[
 
 }  // namespace
 
-void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits, const float* o,
-               const float* q1, const std::uint8_t* hit, std::int64_t begin, std::int64_t end,
-               std::vector<std::int64_t>& out, std::vector<std::int64_t>& overflow) {
+void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
+               CarveLocal& local, const float* o, const float* q1, const std::uint8_t* hit,
+               std::int64_t begin, std::int64_t end, std::vector<std::int64_t>& out,
+               std::vector<std::int64_t>& overflow) {
   constexpr int S = kernels::kOccBlockShift, E = kernels::kOccBlockEdge - 1;
   const hn::CappedTag<float, kMaxLanes> df;
   const hn::RebindToSigned<decltype(df)> di;
@@ -70,7 +73,8 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
   using VI = hn::Vec<decltype(di)>;
   using MI = hn::Mask<decltype(di)>;
   const int N = static_cast<int>(hn::Lanes(df));
-  const std::uint32_t* bits32 = reinterpret_cast<const std::uint32_t*>(bits);
+  std::uint32_t* lw = local.words.data();
+  std::uint8_t* touched = local.touched.data();
 
   // Lane state (SoA). budget <= 0: the lane has no ray.
   alignas(64) float tx[kMaxLanes], ty[kMaxLanes], tz[kMaxLanes], dx[kMaxLanes], dy[kMaxLanes],
@@ -124,8 +128,14 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
   alignas(64) std::int32_t pend[kPending + kMaxLanes];
   std::size_t pend_n = 0;
   auto flush = [&] {
-    for (std::size_t j = 0; j < pend_n; ++j)
-      claim_miss(bits, pend[j] >> (3 * S), pend[j] & (kernels::kOccBlockVoxels - 1), out);
+    for (std::size_t j = 0; j < pend_n; ++j) {
+      const std::int32_t b = pend[j] >> (3 * S), off = pend[j] & (kernels::kOccBlockVoxels - 1);
+      lw[(b << 4) + (off >> 5)] |= std::uint32_t{1} << (off & 31);
+      if (!touched[b]) {
+        touched[b] = 1;
+        local.list.push_back(b);
+      }
+    }
     pend_n = 0;
   };
 
@@ -199,13 +209,13 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     const MI has = hn::Gt(vblk, m1);
     const MI valid = hn::And(emit, has);
     const VI widx =
-        hn::IfThenElseZero(valid, hn::Add(hn::ShiftLeft<5>(vblk), hn::ShiftRight<4>(off)));
-    const auto w = hn::GatherIndex(du, bits32, widx);
-    const auto sh = hn::BitCast(du, hn::ShiftLeft<1>(hn::And(off, hn::Set(di, 15))));
-    const auto mark = hn::And(w >> sh, hn::Set(du, 3));
+        hn::IfThenElseZero(valid, hn::Add(hn::ShiftLeft<4>(vblk), hn::ShiftRight<5>(off)));
+    const auto w = hn::GatherIndex(du, lw, widx);
+    const auto sh = hn::BitCast(du, hn::And(off, hn::Set(di, 31)));
+    const auto mark = hn::And(w >> sh, hn::Set(du, 1));
     const MI fresh = hn::And(valid, hn::RebindMask(di, hn::Eq(mark, hn::Zero(du))));
-    // Unclaimed voxels are queued (no branch on the gather's result, so the walk's steps keep
-    // overlapping) and claimed in batches; a voxel queued twice is claimed once.
+    // Voxels not yet in the task's set are queued (no branch on the gather's result, so the
+    // walk's steps keep overlapping) and set in batches; a voxel queued twice is set once.
     pend_n += hn::CompressStore(hn::Add(hn::ShiftLeft<3 * S>(vblk), off), fresh, di,
                                 pend + pend_n);
     if (pend_n > kPending - N) flush();
@@ -233,10 +243,10 @@ namespace cpu {
 HWY_EXPORT(CarveRays);
 
 void carve_rays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
-                const float o[3], const float* q1, const std::uint8_t* hit, std::int64_t begin,
-                std::int64_t end, std::vector<std::int64_t>& out,
+                CarveLocal& local, const float o[3], const float* q1, const std::uint8_t* hit,
+                std::int64_t begin, std::int64_t end, std::vector<std::int64_t>& out,
                 std::vector<std::int64_t>& overflow) {
-  HWY_DYNAMIC_DISPATCH(CarveRays)(s, win, bits, o, q1, hit, begin, end, out, overflow);
+  HWY_DYNAMIC_DISPATCH(CarveRays)(s, win, bits, local, o, q1, hit, begin, end, out, overflow);
 }
 
 }  // namespace cpu

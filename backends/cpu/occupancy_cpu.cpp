@@ -46,6 +46,81 @@ void clear_bits(std::uint64_t* bits, const std::vector<std::int64_t>& list, std:
     if (v < limit) __atomic_store_n(bits + (v >> 5), std::uint64_t{0}, __ATOMIC_RELAXED);
 }
 
+/// Bit i of m at bit 2 i (the low bit of voxel i's pair in a 64-bit claim word).
+inline std::uint64_t spread_pairs(std::uint32_t m) {
+  std::uint64_t x = m;
+  x = (x | (x << 16)) & 0x0000FFFF0000FFFFull;
+  x = (x | (x << 8)) & 0x00FF00FF00FF00FFull;
+  x = (x | (x << 4)) & 0x0F0F0F0F0F0F0F0Full;
+  x = (x | (x << 2)) & 0x3333333333333333ull;
+  x = (x | (x << 1)) & 0x5555555555555555ull;
+  return x;
+}
+
+/// Sizes `slots` scratch sets of the carving pass to the store's blocks (new words zero).
+void size_carve_pool(OccupancyStore& s, int slots) {
+  auto& pool = s.carve.slots;
+  while (static_cast<int>(pool.size()) < slots) pool.push_back(std::make_unique<CarveLocal>());
+  const std::size_t nb = static_cast<std::size_t>(s.block_count());
+  for (auto& l : pool) {
+    if (l->words.size() < nb * 16) l->words.resize(nb * 16, 0);
+    if (l->touched.size() < nb) l->touched.resize(nb, 0);
+  }
+}
+
+/// A free scratch set of the pool (one exists: the pool has a set per concurrent task).
+CarveLocal& acquire_carve(OccupancyStore& s) {
+  for (;;)
+    for (auto& l : s.carve.slots) {
+      bool expected = false;
+      if (!l->busy.load(std::memory_order_relaxed) &&
+          l->busy.compare_exchange_strong(expected, true, std::memory_order_acquire))
+        return *l;
+    }
+}
+
+/// The carving tasks' voxel sets into the shared claim bits: every voxel some task's rays passed
+/// that no claim of this update holds yet (a hit, a ray's start voxel, an instance end voxel) is
+/// claimed as a miss and listed, once; the scratch is zero again afterwards. Blocks in parallel
+/// (each block's claim words are this pass's alone: plain stores).
+void merge_carve(OccupancyStore& s, std::uint64_t* bits,
+                 std::vector<std::vector<std::int64_t>>& misses) {
+  auto& pool = s.carve.slots;
+  std::vector<std::int32_t> blocks;
+  for (auto& l : pool) {
+    for (std::int32_t b : l->list) {
+      l->touched[b] = 0;
+      blocks.push_back(b);
+    }
+    l->list.clear();
+  }
+  std::sort(blocks.begin(), blocks.end());
+  blocks.erase(std::unique(blocks.begin(), blocks.end()), blocks.end());
+  parallel_chunks(static_cast<std::int64_t>(blocks.size()), static_cast<int>(misses.size()),
+                  [&](int c, std::int64_t b0, std::int64_t e0) {
+                    for (std::int64_t i = b0; i < e0; ++i) {
+                      const std::int64_t b = blocks[i];
+                      for (int j = 0; j < 16; ++j) {
+                        std::uint32_t m = 0;
+                        for (auto& l : pool) {
+                          std::uint32_t& w = l->words[b * 16 + j];
+                          m |= w;
+                          w = 0;
+                        }
+                        if (m == 0) continue;
+                        std::uint64_t& w = bits[b * kOccBlockWords + j];
+                        const std::uint64_t held = (w | (w >> 1)) & 0x5555555555555555ull;
+                        const std::uint64_t fresh = spread_pairs(m) & ~held;
+                        if (fresh == 0) continue;
+                        w |= fresh * kMissBit;
+                        for (std::uint64_t f = fresh; f != 0; f &= f - 1)
+                          misses[c].push_back(b * kOccBlockVoxels + j * 32 +
+                                              (__builtin_ctzll(f) >> 1));
+                      }
+                    }
+                  });
+}
+
 /// Caches the last block looked up by one ray.
 struct BlockCursor {
   const OccupancyStore* s;
@@ -270,6 +345,7 @@ void OccupancyStore::clear() {
     table.clear();
     block_keys.clear();
     block_coords.clear();
+    carve.slots.clear();
   }
 }
 
@@ -366,10 +442,14 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   BlockWindow win;
   std::vector<std::int32_t> win_table;
   const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
+  // a scratch set per task that can run at once
+  if (simd) size_carve_pool(s, std::min(chunks, max_concurrent_tasks(chunks)));
   if (!hits_only)
     parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
       if (simd) {
-        carve_rays(s, win, bits, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
+        CarveLocal& local = acquire_carve(s);
+        carve_rays(s, win, bits, local, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
+        local.busy.store(false, std::memory_order_release);
         return;
       }
       BlockCursor cur{&s};
@@ -416,6 +496,8 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
         }
       }
     });
+
+  if (simd) merge_carve(s, bits, misses);
 
   // 4. Sparse overflow (voxels of blocks the coarse pass did not reach): serial.
   if (!s.dense) {

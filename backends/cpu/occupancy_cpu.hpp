@@ -3,8 +3,10 @@
 // update loops. Arguments are validated by api/src before these run.
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <limits>
+#include <memory>
 #include <vector>
 
 #include "kernels/occupancy.hpp"
@@ -85,6 +87,31 @@ class BlockTable {
 /// Voxel storage shared by both layouts: blocks of 512 voxels, block b's voxel k at b * 512 + k.
 constexpr int kOccBlockWords = kernels::kOccBlockVoxels * 2 / 64;  // 16 scratch words per block
 
+/// Scratch of one task of the SIMD carving pass: one bit per voxel for the voxels its rays passed
+/// (block b's voxels in words b * 16 .. b * 16 + 15, bit k % 32 of word k / 32) and the blocks it
+/// touched; all zero between updates. Tasks take a free one from the store's pool, so no voxel
+/// claim of the pass needs an atomic read-modify-write; the sets are merged after the pass.
+struct CarveLocal {
+  std::vector<std::uint32_t> words;
+  std::vector<std::uint8_t> touched;  // per block
+  std::vector<std::int32_t> list;     // the blocks with touched set
+  std::atomic<bool> busy{false};
+};
+
+/// The pool of CarveLocal scratch a map keeps between updates (workspace, 65 bytes per block
+/// and concurrent task; not counted in the memory cap). A copy of a store starts with none.
+struct CarvePool {
+  std::vector<std::unique_ptr<CarveLocal>> slots;
+  CarvePool() = default;
+  CarvePool(const CarvePool&) {}
+  CarvePool& operator=(const CarvePool&) {
+    slots.clear();
+    return *this;
+  }
+  CarvePool(CarvePool&&) noexcept = default;
+  CarvePool& operator=(CarvePool&&) noexcept = default;
+};
+
 struct OccupancyStore {
   bool dense = false;
   int nb[3] = {0, 0, 0};        // dense: blocks per axis
@@ -99,6 +126,7 @@ struct OccupancyStore {
   std::vector<std::uint64_t> block_keys;   // sparse: key of each block
   std::vector<std::int32_t> block_coords;  // sparse: bx, by, bz of each block
   std::uint64_t cap_blocks = 0;            // most blocks the memory cap allows
+  CarvePool carve;                         // SIMD carving scratch (see CarvePool)
 
   std::int64_t block_count() const {
     return static_cast<std::int64_t>(log_odds.size() / kernels::kOccBlockVoxels);
@@ -144,13 +172,15 @@ struct BlockWindow {
 };
 
 /// The exact carving pass over rays [begin, end) from o to q1 (voxel units, 3 per ray), SIMD lanes
-/// = rays: every voxel OccDda emits is claimed as a miss in `bits` (first claims appended to out
-/// as storage indices); hit[i] == 2 also claims ray i's end voxel; sparse voxels without a block
-/// go to overflow (x, y, z). Blocks outside `win` are looked up one by one. Needs block indices
-/// below 2^22 (32-bit queued voxel indices) and window cells below 2^26.
+/// = rays: every voxel OccDda emits after a ray's start voxel is set in `local` (its words and
+/// touched blocks sized to the store's blocks); each ray's start voxel, and for hit[i] == 2 its
+/// end voxel, is claimed as a miss in `bits` (first claims appended to out as storage indices);
+/// sparse voxels without a block go to overflow (x, y, z). Blocks outside `win` are looked up
+/// one by one. Needs block indices below 2^22 (32-bit queued voxel indices) and window cells
+/// below 2^26.
 void carve_rays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
-                const float o[3], const float* q1, const std::uint8_t* hit, std::int64_t begin,
-                std::int64_t end, std::vector<std::int64_t>& out,
+                CarveLocal& local, const float o[3], const float* q1, const std::uint8_t* hit,
+                std::int64_t begin, std::int64_t end, std::vector<std::int64_t>& out,
                 std::vector<std::int64_t>& overflow);
 
 /// Per-chunk block collection of the sparse allocation pass, with a small direct-mapped cache

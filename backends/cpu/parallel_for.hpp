@@ -31,6 +31,9 @@ void parallel_chunks(std::int64_t n, int chunks, F&& f) {
   for (auto& w : workers) w.join();
 }
 
+/// Most calls of one parallel_chunks(n, chunks, f) that can run at the same time.
+inline int max_concurrent_tasks(int chunks) { return std::max(1, chunks); }
+
 template <typename F>
 void parallel_for(std::int64_t n, F&& f, std::int64_t grain = 1024) {
   const int chunks = static_cast<int>(std::max<std::int64_t>(
@@ -64,6 +67,11 @@ void parallel_chunks(std::int64_t n, int chunks, F&& f) {
 
 /// Worker threads available to this call (oneTBB's arena concurrency).
 inline int thread_count() { return tbb::this_task_arena::max_concurrency(); }
+
+/// Most calls of one parallel_chunks(n, chunks, f) that can run at the same time.
+inline int max_concurrent_tasks(int chunks) {
+  return std::max(1, std::min(chunks, thread_count()));
+}
 #endif
 
 }  // namespace cpu
