@@ -444,58 +444,69 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
   // a scratch set per task that can run at once
   if (simd) size_carve_pool(s, std::min(chunks, max_concurrent_tasks(chunks)));
-  if (!hits_only)
-    parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
-      if (simd) {
-        CarveLocal& local = acquire_carve(s);
-        carve_rays(s, win, bits, local, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
-        local.busy.store(false, std::memory_order_release);
-        return;
-      }
-      BlockCursor cur{&s};
-      std::vector<std::uint64_t> seen(early_exit ? 4096 : 0, ~std::uint64_t{0});
-      std::vector<std::int64_t>& out = misses[c];
-      auto visit = [&](const int k[3]) {
-        const std::int64_t v = cur.index(k);
-        if (v < 0) {
-          if (!s.dense) overflow[c].insert(overflow[c].end(), {k[0], k[1], k[2]});
+  struct Release {  // a task's scratch set back to the pool, also when the task throws
+    CarveLocal* l = nullptr;
+    ~Release() {
+      if (l) l->busy.store(false, std::memory_order_release);
+    }
+  };
+  if (!hits_only) {
+    try {
+      parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
+        if (simd) {
+          Release r{&acquire_carve(s)};
+          carve_rays(s, win, bits, *r.l, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
           return;
         }
-        if (claim(bits, v, kMissBit)) out.push_back(v);
-      };
-      for (std::int64_t i = b; i < e; ++i) {
-        if (hit[i] == 2) {
-          const float* q = &q1[3 * i];
-          const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
-                             kernels::occ_floor(q[2])};
-          const std::int64_t v = cur.index(ke);
-          if (v >= 0 && claim(bits, v, kMissBit)) out.push_back(v);
-        }
-        kernels::OccDda dda;
-        int k[3];
-        if (!early_exit) {  // stores past the SIMD pass's 32-bit indices
-          dda.init(o, &q1[3 * i]);
-          while (dda.next(k)) visit(k);
-          continue;
-        }
-        // Backwards from the end point; stop at the first voxel an earlier ray of this chunk
-        // passed (a per-chunk cache over fixed chunks: independent of the threads).
-        dda.init(&q1[3 * i], o);
-        if (!dda.next(k)) continue;  // the ray's own end voxel
-        int run = 0;
-        while (dda.next(k)) {
-          const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
-          const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 52;
-          if (seen[slot] == key) {
-            if (++run >= kEarlyExitRun) break;
+        BlockCursor cur{&s};
+        std::vector<std::uint64_t> seen(early_exit ? 4096 : 0, ~std::uint64_t{0});
+        std::vector<std::int64_t>& out = misses[c];
+        auto visit = [&](const int k[3]) {
+          const std::int64_t v = cur.index(k);
+          if (v < 0) {
+            if (!s.dense) overflow[c].insert(overflow[c].end(), {k[0], k[1], k[2]});
+            return;
+          }
+          if (claim(bits, v, kMissBit)) out.push_back(v);
+        };
+        for (std::int64_t i = b; i < e; ++i) {
+          if (hit[i] == 2) {
+            const float* q = &q1[3 * i];
+            const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                               kernels::occ_floor(q[2])};
+            const std::int64_t v = cur.index(ke);
+            if (v >= 0 && claim(bits, v, kMissBit)) out.push_back(v);
+          }
+          kernels::OccDda dda;
+          int k[3];
+          if (!early_exit) {  // stores past the SIMD pass's 32-bit indices
+            dda.init(o, &q1[3 * i]);
+            while (dda.next(k)) visit(k);
             continue;
           }
-          run = 0;
-          seen[slot] = key;
-          visit(k);
+          // Backwards from the end point; stop at the first voxel an earlier ray of this chunk
+          // passed (a per-chunk cache over fixed chunks: independent of the threads).
+          dda.init(&q1[3 * i], o);
+          if (!dda.next(k)) continue;  // the ray's own end voxel
+          int run = 0;
+          while (dda.next(k)) {
+            const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
+            const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 52;
+            if (seen[slot] == key) {
+              if (++run >= kEarlyExitRun) break;
+              continue;
+            }
+            run = 0;
+            seen[slot] = key;
+            visit(k);
+          }
         }
-      }
-    });
+      });
+    } catch (...) {
+      s.carve.slots.clear();  // (half-filled sets: the pool starts again from zero)
+      throw;
+    }
+  }
 
   if (simd) merge_carve(s, bits, misses);
 
