@@ -123,7 +123,7 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     return false;
   };
   for (int l = 0; l < N; ++l) refill(l);
-  // Queue of storage voxel indices (block * 512 + offset) still to claim; kMaxLanes of slack for
+  // Queue of storage voxel indices (block * 512 + offset) still to set in `local`; kMaxLanes of slack for
   // CompressStore, which may write a whole vector.
   alignas(64) std::int32_t pend[kPending + kMaxLanes];
   std::size_t pend_n = 0;

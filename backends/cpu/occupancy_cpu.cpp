@@ -57,9 +57,11 @@ inline std::uint64_t spread_pairs(std::uint32_t m) {
   return x;
 }
 
-/// Sizes `slots` scratch sets of the carving pass to the store's blocks (new words zero).
+/// Exactly `slots` scratch sets for the carving pass, sized to the store's blocks (new words
+/// zero).
 void size_carve_pool(OccupancyStore& s, int slots) {
   auto& pool = s.carve.slots;
+  if (static_cast<int>(pool.size()) > slots) pool.resize(slots);
   while (static_cast<int>(pool.size()) < slots) pool.push_back(std::make_unique<CarveLocal>());
   const std::size_t nb = static_cast<std::size_t>(s.block_count());
   for (auto& l : pool) {
@@ -68,7 +70,9 @@ void size_carve_pool(OccupancyStore& s, int slots) {
   }
 }
 
-/// A free scratch set of the pool (one exists: the pool has a set per concurrent task).
+/// A free scratch set of the pool. One exists: the pool has a set per task that can run at once
+/// (oneTBB runs at most the arena's concurrency of one loop's tasks at a time, and a carving task
+/// never waits, so no thread takes a second task while it holds a set).
 CarveLocal& acquire_carve(OccupancyStore& s) {
   for (;;)
     for (auto& l : s.carve.slots) {
@@ -443,7 +447,7 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   std::vector<std::int32_t> win_table;
   const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
   // a scratch set per task that can run at once
-  if (simd) size_carve_pool(s, std::min(chunks, max_concurrent_tasks(chunks)));
+  if (simd) size_carve_pool(s, max_concurrent_tasks(chunks));
   struct Release {  // a task's scratch set back to the pool, also when the task throws
     CarveLocal* l = nullptr;
     ~Release() {
@@ -502,13 +506,12 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
           }
         }
       });
+      if (simd) merge_carve(s, bits, misses);
     } catch (...) {
-      s.carve.slots.clear();  // (half-filled sets: the pool starts again from zero)
+      s.carve.slots.clear();  // (half-filled or half-merged sets: the pool starts from zero)
       throw;
     }
   }
-
-  if (simd) merge_carve(s, bits, misses);
 
   // 4. Sparse overflow (voxels of blocks the coarse pass did not reach): serial.
   if (!s.dense) {

@@ -98,8 +98,10 @@ struct CarveLocal {
   std::atomic<bool> busy{false};
 };
 
-/// The pool of CarveLocal scratch a map keeps between updates (workspace, 65 bytes per block
-/// and concurrent task; not counted in the memory cap). A copy of a store starts with none.
+/// The pool of CarveLocal scratch a map keeps between updates: one set per task that can run at
+/// once (the worker threads; one per chunk, up to 64, in ThreadSanitizer builds), each 65 bytes
+/// per block plus the vectors' spare capacity. Workspace: not counted in memory_cap_bytes or
+/// memory_bytes(). A copy of a store starts with none.
 struct CarvePool {
   std::vector<std::unique_ptr<CarveLocal>> slots;
   CarvePool() = default;

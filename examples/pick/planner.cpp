@@ -238,6 +238,10 @@ std::optional<JointPath> JointPlanner::plan(const Eigen::VectorXd& start,
     g[j] = goal[j];
   }
   ss.setStartAndGoalStates(s, g);
+  ss.setup();
+  // A valid straight segment in joint space is the answer as it is (RRT-Connect's path would be
+  // simplified to it): no tree is grown.
+  if (ss.getSpaceInformation()->checkMotion(s.get(), g.get())) return JointPath{start, goal};
   const ob::PlannerStatus status = ss.solve(time_limit);
   if (status != ob::PlannerStatus::EXACT_SOLUTION) return std::nullopt;
   // A straight start-goal segment is already the shortest path: nothing to simplify.

@@ -47,8 +47,9 @@ class JointPlanner {
   static void seed(unsigned seed);
 
   /// RRT-Connect from `start` to `goal` within `time_limit` seconds, then simplified. Empty when
-  /// either end is invalid or no path was found in time. The states of each motion are checked
-  /// on the CPU threads in parallel.
+  /// either end is invalid or no path was found in time. A valid straight start-goal segment is
+  /// returned as it is, without a tree. The states of each motion are checked on the CPU threads
+  /// in parallel.
   std::optional<JointPath> plan(const Eigen::VectorXd& start, const Eigen::VectorXd& goal,
                                 double time_limit = 1.0) const;
 
