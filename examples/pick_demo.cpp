@@ -12,7 +12,8 @@
 // the normal-aligned orientation (thesis eq. 4.1-4.2); then every extraction method (naive joint
 // interpolation, heuristic straight-up, OMPL RRT-Connect with FCL checks) runs on the same pile
 // in Bullet, the arm's collision meshes as kinematic bodies and the suction cup sealed only on
-// the target's surface, and is scored by the SafePicking safety metrics. Writes PNGs, PLY and summary.json to --out and a table to stdout.
+// the target's surface, and is scored by the SafePicking safety metrics. Writes PNGs, PLY and
+// summary.json to --out and a table to stdout.
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <chrono>
@@ -717,7 +718,8 @@ ExecResult execute(const Robot& robot, const Pile& pile, int target, const Joint
   for (const auto& lm : robot.collision.link_meshes(dense.front())) {
     TriMesh part;
     const Eigen::Matrix3Xd local = lm.pose.inverse() * lm.vertices;
-    for (Eigen::Index c = 0; c < local.cols(); ++c) part.vertices.push_back(local.col(c).cast<float>());
+    for (Eigen::Index c = 0; c < local.cols(); ++c)
+      part.vertices.push_back(local.col(c).cast<float>());
     if (part.vertices.size() < 4) continue;
     links.push_back(world.add_kinematic({part}, lm.pose));
   }
@@ -727,13 +729,14 @@ ExecResult execute(const Robot& robot, const Pile& pile, int target, const Joint
     const Eigen::Isometry3d T = robot.chain.fk(dense.front());
     const Eigen::Vector3d z = T.linear().col(2);  // into the surface
     double d = -1;
-    const int hit = world.first_object_hit(T.translation() - 0.02 * z, T.translation() + 0.02 * z, &d);
+    const int hit =
+        world.first_object_hit(T.translation() - 0.02 * z, T.translation() + 0.02 * z, &d);
     if (hit != target || std::abs(d - 0.02) > 0.01) {
       r.failure = hit < 0 ? "no surface within 1 cm of the suction cup"
-                          : (hit != target ? "the suction cup is on another object"
-                                           : "the target's surface is " +
-                                                 std::to_string(std::abs(d - 0.02)) +
-                                                 " m from the suction cup");
+                          : (hit != target
+                                 ? "the suction cup is on another object"
+                                 : "the target's surface is " + std::to_string(std::abs(d - 0.02)) +
+                                       " m from the suction cup");
     }
   }
   if (r.failure.empty()) world.attach(target, tool);
@@ -1238,8 +1241,8 @@ int main(int argc, char** argv) {
         hml += r.heightmap_changed_litres;
       }
       const double n = std::max<size_t>(1, rs.size());
-      std::printf("%-12s %5d/%-2zu %14.4f %16.4f %12.3f %12.2f %10.3f\n", m.c_str(), ok,
-                  rs.size(), tr / n, vel / n, len / n, hmc / n, hml / n);
+      std::printf("%-12s %5d/%-2zu %14.4f %16.4f %12.3f %12.2f %10.3f\n", m.c_str(), ok, rs.size(),
+                  tr / n, vel / n, len / n, hmc / n, hml / n);
       summary["methods"][m] = {{"success", ok},
                                {"runs", rs.size()},
                                {"mean_translation_sum_m", tr / n},

@@ -7,7 +7,6 @@
 #include <ompl/geometric/planners/rrt/RRTConnect.h>
 #include <ompl/util/Console.h>
 #include <ompl/util/RandomNumbers.h>
-
 #include <tbb/parallel_for.h>
 
 #include <algorithm>

@@ -55,7 +55,8 @@ TEST_F(TwoCubes, FirstObjectHitNamesTheObjectAndTheDistance) {
   EXPECT_EQ(world.first_object_hit({0.3, 0.0, 0.02}, {0.8, 0.0, 0.02}, &d), 0);
   EXPECT_NEAR(d, 0.18, 5e-3);  // within the shapes' collision margins
   // a kinematic body in the way is not an object: the cube behind it is reported
-  const int k = world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.01f})}, at(0.5, 0, 0.1));
+  const int k =
+      world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.01f})}, at(0.5, 0, 0.1));
   (void)k;
   EXPECT_EQ(world.first_object_hit({0.5, 0.0, 0.3}, {0.5, 0.0, -0.1}, &d), 0);
   EXPECT_NEAR(d, 0.26, 5e-3);  // within the shapes' collision margins
@@ -63,7 +64,8 @@ TEST_F(TwoCubes, FirstObjectHitNamesTheObjectAndTheDistance) {
 
 TEST_F(TwoCubes, KinematicBodySweptThroughAnObjectPushesIt) {
   const Eigen::Vector3d before = world.object_pose(0).translation();
-  const int k = world.add_kinematic({pilekit_sim::make_box({0.01f, 0.03f, 0.01f})}, at(0.4, 0, 0.02));
+  const int k =
+      world.add_kinematic({pilekit_sim::make_box({0.01f, 0.03f, 0.01f})}, at(0.4, 0, 0.02));
   for (int s = 1; s <= 60; ++s) {  // 10 cm in +x over 0.25 s, into cube 0
     world.set_kinematic_pose(k, at(0.4 + 0.1 * s / 60.0, 0, 0.02));
     world.step(1.0 / 240.0);
@@ -76,10 +78,10 @@ TEST_F(TwoCubes, SuctionCarriesTheHeldObjectAndTheHolderDoesNotPushIt) {
   // a tool on top of cube 0 and a second kinematic body of the same robot (a "finger") that
   // overlaps the cube's side, as fingers behind a suction cup may on a curved surface: once the
   // cube is attached to the tool, the finger must not push it out of the grip
-  const int tool = world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.01f})},
-                                       at(0.5, 0.0, 0.05));
-  const int finger = world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.02f})},
-                                         at(0.475, 0.0, 0.04));
+  const int tool =
+      world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.01f})}, at(0.5, 0.0, 0.05));
+  const int finger =
+      world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.02f})}, at(0.475, 0.0, 0.04));
   world.attach(0, tool);
   EXPECT_EQ(world.attached_object(), 0);
   const Eigen::Vector3d offset =
