@@ -963,9 +963,10 @@ int main(int argc, char** argv) {
       const std::vector<Eigen::Isometry3d>& estimate = perception.refined;
       // The scene as a TSDF (5 mm, block-sparse) fused from the same views with their colours
       // and instance labels, written as one coloured mesh and as one mesh per object (the
-      // triangles whose vertices all carry the object's label).
+      // triangles whose vertices all carry the object's label). Output only: nothing downstream
+      // uses it, so it is timed as its own stage, outside the per-pick figure.
       {
-        clock.start("perception: TSDF + mesh");
+        clock.start("output: scene TSDF + meshes (PLY only)");
         pilekit::TsdfConfig tc;
         tc.voxel_size = 0.005;
         tc.truncation = 0.02;
