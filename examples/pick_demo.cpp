@@ -723,8 +723,10 @@ ExecResult execute(const Robot& robot, const Pile& pile, int target, const Joint
     if (part.vertices.size() < 4) continue;
     links.push_back(world.add_kinematic({part}, lm.pose));
   }
-  // The seal: the first object on the tool axis within 1 cm of the contact point must be the
-  // target (the cup is placed from the refined pose estimate; the truth may differ).
+  // The seal: the first object on the tool axis, probed from 2 cm behind to 2 cm beyond the
+  // contact point, must be the target, with its surface within 1 cm of the contact point (the
+  // grasp point is a depth sample of the true surface, so this catches depth noise, IK error
+  // and a neighbour in the way).
   {
     const Eigen::Isometry3d T = robot.chain.fk(dense.front());
     const Eigen::Vector3d z = T.linear().col(2);  // into the surface
@@ -732,9 +734,9 @@ ExecResult execute(const Robot& robot, const Pile& pile, int target, const Joint
     const int hit =
         world.first_object_hit(T.translation() - 0.02 * z, T.translation() + 0.02 * z, &d);
     if (hit != target || std::abs(d - 0.02) > 0.01) {
-      r.failure = hit < 0 ? "no surface within 1 cm of the suction cup"
+      r.failure = hit < 0 ? "no surface within 2 cm of the suction cup on its axis"
                           : (hit != target
-                                 ? "the suction cup is on another object"
+                                 ? "another object is first on the suction cup's axis"
                                  : "the target's surface is " + std::to_string(std::abs(d - 0.02)) +
                                        " m from the suction cup");
     }

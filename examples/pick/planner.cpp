@@ -65,12 +65,18 @@ struct JointPlanner::Impl {
 
   bool held_collides(const Eigen::VectorXd& q) const {
     if (!held) return false;
+    // Geometry-level collide: no CollisionObject per call (its constructor writes the shared
+    // mesh's local bounding box, a race when motions are checked on several threads).
     const Eigen::Isometry3d T = chain.fk(q) * T_tcp_obj;
-    fcl::CollisionObjectd obj(held, T.rotation(), T.translation());
+    fcl::Transform3d tf = fcl::Transform3d::Identity();
+    tf.linear() = T.rotation();
+    tf.translation() = T.translation();
     for (const auto& o : obstacles) {
       fcl::CollisionRequestd req;
       fcl::CollisionResultd res;
-      if (fcl::collide(&obj, o.get(), req, res) > 0) return true;
+      if (fcl::collide(held.get(), tf, o->collisionGeometry().get(), o->getTransform(), req,
+                       res) > 0)
+        return true;
     }
     return false;
   }

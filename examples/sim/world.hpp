@@ -81,7 +81,8 @@ class World {
                        double* distance) const;
 
   /// Suction: holds object `i` rigidly to kinematic body `k` in their current relative pose; the
-  /// held object then has no contacts with any kinematic body (the robot holding it).
+  /// held object then has no contacts with the kinematic bodies that exist at this call (the
+  /// robot holding it).
   void attach(int i, int k);
   void detach();
   int attached_object() const;  ///< -1 when nothing is held
