@@ -123,14 +123,14 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     return false;
   };
   for (int l = 0; l < N; ++l) refill(l);
-  // Queue of storage voxel indices (block * 512 + offset) still to set in `local`; kMaxLanes of slack for
-  // CompressStore, which may write a whole vector.
+  // Queue of storage voxel indices (block * 512 + offset) still to set in `local`; kMaxLanes of
+  // slack for CompressStore, which may write a whole vector.
   alignas(64) std::int32_t pend[kPending + kMaxLanes];
   std::size_t pend_n = 0;
   auto flush = [&] {
     for (std::size_t j = 0; j < pend_n; ++j) {
       const std::int32_t b = pend[j] >> (3 * S), off = pend[j] & (kernels::kOccBlockVoxels - 1);
-      lw[(b << 4) + (off >> 5)] |= std::uint32_t{1} << (off & 31);
+      lw[(b << CarveLocal::kWordShift) + (off >> 5)] |= std::uint32_t{1} << (off & 31);
       if (!touched[b]) {
         touched[b] = 1;
         local.list.push_back(b);
@@ -208,8 +208,8 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
                hn::And(vkz, e7));
     const MI has = hn::Gt(vblk, m1);
     const MI valid = hn::And(emit, has);
-    const VI widx =
-        hn::IfThenElseZero(valid, hn::Add(hn::ShiftLeft<4>(vblk), hn::ShiftRight<5>(off)));
+    const VI widx = hn::IfThenElseZero(
+        valid, hn::Add(hn::ShiftLeft<CarveLocal::kWordShift>(vblk), hn::ShiftRight<5>(off)));
     const auto w = hn::GatherIndex(du, lw, widx);
     const auto sh = hn::BitCast(du, hn::And(off, hn::Set(di, 31)));
     const auto mark = hn::And(w >> sh, hn::Set(du, 1));

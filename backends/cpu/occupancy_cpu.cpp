@@ -65,7 +65,7 @@ void size_carve_pool(OccupancyStore& s, int slots) {
   while (static_cast<int>(pool.size()) < slots) pool.push_back(std::make_unique<CarveLocal>());
   const std::size_t nb = static_cast<std::size_t>(s.block_count());
   for (auto& l : pool) {
-    if (l->words.size() < nb * 16) l->words.resize(nb * 16, 0);
+    if (l->words.size() < nb * CarveLocal::kWords) l->words.resize(nb * CarveLocal::kWords, 0);
     if (l->touched.size() < nb) l->touched.resize(nb, 0);
   }
 }
@@ -89,6 +89,8 @@ CarveLocal& acquire_carve(OccupancyStore& s) {
 /// (each block's claim words are this pass's alone: plain stores).
 void merge_carve(OccupancyStore& s, std::uint64_t* bits,
                  std::vector<std::vector<std::int64_t>>& misses) {
+  // local word j and claim word j of a block hold the same 32 voxels
+  static_assert(CarveLocal::kWords == kOccBlockWords, "one local word per claim word");
   auto& pool = s.carve.slots;
   std::vector<std::int32_t> blocks;
   for (auto& l : pool) {
@@ -104,10 +106,10 @@ void merge_carve(OccupancyStore& s, std::uint64_t* bits,
                   [&](int c, std::int64_t b0, std::int64_t e0) {
                     for (std::int64_t i = b0; i < e0; ++i) {
                       const std::int64_t b = blocks[i];
-                      for (int j = 0; j < 16; ++j) {
+                      for (int j = 0; j < CarveLocal::kWords; ++j) {
                         std::uint32_t m = 0;
                         for (auto& l : pool) {
-                          std::uint32_t& w = l->words[b * 16 + j];
+                          std::uint32_t& w = l->words[b * CarveLocal::kWords + j];
                           m |= w;
                           w = 0;
                         }

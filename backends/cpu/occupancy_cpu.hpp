@@ -88,10 +88,14 @@ class BlockTable {
 constexpr int kOccBlockWords = kernels::kOccBlockVoxels * 2 / 64;  // 16 scratch words per block
 
 /// Scratch of one task of the SIMD carving pass: one bit per voxel for the voxels its rays passed
-/// (block b's voxels in words b * 16 .. b * 16 + 15, bit k % 32 of word k / 32) and the blocks it
-/// touched; all zero between updates. Tasks take a free one from the store's pool, so no voxel
-/// claim of the pass needs an atomic read-modify-write; the sets are merged after the pass.
+/// (block b's voxels in words b * kWords .. b * kWords + kWords - 1, bit k % 32 of word k / 32) and
+/// the blocks it touched; all zero between updates. Tasks take a free one from the store's pool, so
+/// no voxel claim of the pass needs an atomic read-modify-write; the sets are merged after the
+/// pass.
 struct CarveLocal {
+  static constexpr int kWords = kernels::kOccBlockVoxels / 32;  // 32-bit words per block
+  static constexpr int kWordShift = 4;                          // log2(kWords)
+  static_assert(kWords == 1 << kWordShift, "one bit per voxel of a block");
   std::vector<std::uint32_t> words;
   std::vector<std::uint8_t> touched;  // per block
   std::vector<std::int32_t> list;     // the blocks with touched set
