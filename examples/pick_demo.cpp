@@ -714,14 +714,13 @@ ExecResult execute(const Robot& robot, const Pile& pile, int target, const Joint
   for (auto& v : cup.vertices) v.z() -= 0.026f;
   const JointPath dense = pilekit_pick::interpolate(path, 0.01);
   const int tool = world.add_kinematic({cup}, robot.chain.fk(dense.front()));
-  std::vector<int> links;
+  std::vector<int> links;  // per link mesh: its kinematic body, -1 for a degenerate one
   for (const auto& lm : robot.collision.link_meshes(dense.front())) {
     TriMesh part;
     const Eigen::Matrix3Xd local = lm.pose.inverse() * lm.vertices;
     for (Eigen::Index c = 0; c < local.cols(); ++c)
       part.vertices.push_back(local.col(c).cast<float>());
-    if (part.vertices.size() < 4) continue;
-    links.push_back(world.add_kinematic({part}, lm.pose));
+    links.push_back(part.vertices.size() < 4 ? -1 : world.add_kinematic({part}, lm.pose));
   }
   // The seal: the first object on the tool axis, probed from 2 cm behind to 2 cm beyond the
   // contact point, must be the target, with its surface within 1 cm of the contact point (the
@@ -747,9 +746,9 @@ ExecResult execute(const Robot& robot, const Pile& pile, int target, const Joint
   for (size_t k = 1; k < dense.size(); ++k) {
     const double dq = (dense[k] - dense[k - 1]).cwiseAbs().maxCoeff();
     world.set_kinematic_pose(tool, robot.chain.fk(dense[k]));
-    const auto meshes = robot.collision.link_meshes(dense[k]);
-    for (size_t j = 0, l = 0; j < meshes.size() && l < links.size(); ++j)
-      if (meshes[j].vertices.cols() >= 4) world.set_kinematic_pose(links[l++], meshes[j].pose);
+    const auto poses = robot.collision.link_mesh_poses(dense[k]);
+    for (size_t j = 0; j < poses.size(); ++j)
+      if (links[j] >= 0) world.set_kinematic_pose(links[j], poses[j]);
     world.step(std::max(dq / 1.0, 1.0 / 240.0));
     for (int i = 0; i < world.num_objects(); ++i)
       vmax[i] = std::max(vmax[i], world.object_linear_velocity(i).norm());
@@ -1004,31 +1003,37 @@ int main(int argc, char** argv) {
           F[i] = Eigen::Vector3i(mesh.triangles[3 * i], mesh.triangles[3 * i + 1],
                                  mesh.triangles[3 * i + 2]);
         pilekit_sim::write_ply(prefix + "_fused_tsdf.ply", V, F, C, N);
-        for (size_t obj = 0; obj < pile.models.size(); ++obj) {
-          const std::uint16_t l = static_cast<std::uint16_t>(obj + 1);
-          std::vector<int> remap(V.size(), -1);
-          std::vector<Eigen::Vector3f> Vo, No;
-          std::vector<Eigen::Matrix<unsigned char, 3, 1>> Co;
-          std::vector<Eigen::Vector3i> Fo;
-          for (const auto& t : F) {
-            if (mesh.labels[t[0]] != l || mesh.labels[t[1]] != l || mesh.labels[t[2]] != l)
-              continue;
-            Eigen::Vector3i u;
-            for (int c = 0; c < 3; ++c) {
-              if (remap[t[c]] < 0) {
-                remap[t[c]] = static_cast<int>(Vo.size());
-                Vo.push_back(V[t[c]]);
-                No.push_back(N[t[c]]);
-                Co.push_back(C[t[c]]);
-              }
-              u[c] = remap[t[c]];
+        // One pass over the triangles: each one whose vertices carry the same object label goes
+        // to that object's mesh (a vertex has one label, so one index map serves every object).
+        struct Part {
+          std::vector<Eigen::Vector3f> V, N;
+          std::vector<Eigen::Matrix<unsigned char, 3, 1>> C;
+          std::vector<Eigen::Vector3i> F;
+        };
+        std::vector<Part> parts(pile.models.size());
+        std::vector<int> remap(V.size(), -1);
+        for (const auto& t : F) {
+          const std::uint16_t l = mesh.labels[t[0]];
+          if (l == 0 || l > parts.size() || mesh.labels[t[1]] != l || mesh.labels[t[2]] != l)
+            continue;
+          Part& o = parts[l - 1];
+          Eigen::Vector3i u;
+          for (int c = 0; c < 3; ++c) {
+            if (remap[t[c]] < 0) {
+              remap[t[c]] = static_cast<int>(o.V.size());
+              o.V.push_back(V[t[c]]);
+              o.N.push_back(N[t[c]]);
+              o.C.push_back(C[t[c]]);
             }
-            Fo.push_back(u);
+            u[c] = remap[t[c]];
           }
-          if (Fo.empty()) continue;  // never seen
+          o.F.push_back(u);
+        }
+        for (size_t obj = 0; obj < parts.size(); ++obj) {
+          if (parts[obj].F.empty()) continue;  // never seen
           pilekit_sim::write_ply(prefix + "_fused_object" + std::to_string(obj + 1) + "_" +
                                      pile.models[obj].name + ".ply",
-                                 Vo, Fo, Co, No);
+                                 parts[obj].V, parts[obj].F, parts[obj].C, parts[obj].N);
         }
       }
 
@@ -1189,10 +1194,8 @@ int main(int argc, char** argv) {
           for (size_t i = 0; i < diff.size(); ++i)
             diff[i] = std::abs(after.height[i] - before.height[i]) * (changed[i] ? 1.0f : 0.0f);
           save_heightmap(prefix + "_difference_" + method + ".png", diff, 128, 128, 0.0f, 0.1f);
-          pj["methods"][method]["heightmap_changed_percent"] = d.changed_fraction_percent;
           r.heightmap_changed_percent = d.changed_fraction_percent;
           r.heightmap_changed_litres = d.volume_litres;
-          pj["methods"][method]["heightmap_changed_litres"] = d.volume_litres;
           // Scene at the end of the method: objects and the robot (grey, its collision meshes
           // at the path's last configuration; world = robot base frame) as one coloured PLY.
           std::vector<Eigen::Vector3f> V;
@@ -1223,6 +1226,10 @@ int main(int argc, char** argv) {
         pj["methods"][method]["translation_sum_m"] = r.translation_sum;
         pj["methods"][method]["max_velocity_sum_mps"] = r.max_velocity_sum;
         pj["methods"][method]["path_length_rad"] = r.path_length;
+        if (path) {
+          pj["methods"][method]["heightmap_changed_percent"] = r.heightmap_changed_percent;
+          pj["methods"][method]["heightmap_changed_litres"] = r.heightmap_changed_litres;
+        }
         results[method].push_back(r);
       }
       summary["piles"].push_back(pj);

@@ -141,6 +141,18 @@ TEST_F(CollisionPanda, LinkMeshesFollowTheChain) {
                                          : Eigen::Matrix3d(Rz * a[i].pose.linear());
     EXPECT_LT((expect_R - b[i].pose.linear()).cwiseAbs().maxCoeff(), 1e-9) << a[i].link;
   }
+  // link_mesh_poses: the same poses, in the same order, without the vertices
+  {
+    const std::vector<Transform> pa = m.link_mesh_poses(q), pb = m.link_mesh_poses(q2);
+    ASSERT_EQ(pa.size(), a.size());
+    ASSERT_EQ(pb.size(), b.size());
+    for (std::size_t i = 0; i < a.size(); ++i) {
+      EXPECT_EQ(pa[i].matrix(), a[i].pose.matrix()) << a[i].link;
+      EXPECT_EQ(pb[i].matrix(), b[i].pose.matrix()) << b[i].link;
+    }
+    EXPECT_TRUE(ThrowsError([&] { m.link_mesh_poses(Eigen::VectorXd(3)); },
+                            ErrorCode::kShapeMismatch, "q"));
+  }
   // the link frames are the chain's: panda_link7's geometry pose is link_poses' joint-7 frame
   // (the Panda URDF's collision origins are identity)
   {

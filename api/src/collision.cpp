@@ -556,6 +556,24 @@ std::vector<std::pair<std::string, std::string>> RobotCollisionModel::colliding_
   return out;
 }
 
+namespace {
+/// Geometries link_meshes returns as meshes (FCL meshes and boxes; spheres and cylinders not).
+bool has_link_mesh(const fcl::CollisionGeometryd* geom) {
+  return dynamic_cast<const fcl::BVHModel<fcl::OBBRSSd>*>(geom) != nullptr ||
+         dynamic_cast<const fcl::Boxd*>(geom) != nullptr;
+}
+}  // namespace
+
+std::vector<Transform> RobotCollisionModel::link_mesh_poses(const Eigen::VectorXd& q) const {
+  const Impl& m = checked(impl_);
+  m.check_q(q);
+  const std::vector<Transform> P = m.geometry_poses(q);
+  std::vector<Transform> out;
+  for (std::size_t g = 0; g < m.geoms.size(); ++g)
+    if (has_link_mesh(m.geoms[g].geometry.get())) out.push_back(P[g]);
+  return out;
+}
+
 std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
     const Eigen::VectorXd& q) const {
   const Impl& m = checked(impl_);

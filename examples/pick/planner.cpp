@@ -249,8 +249,7 @@ std::optional<JointPath> JointPlanner::plan(const Eigen::VectorXd& start,
   if (ss.getSpaceInformation()->checkMotion(s.get(), g.get())) return JointPath{start, goal};
   const ob::PlannerStatus status = ss.solve(time_limit);
   if (status != ob::PlannerStatus::EXACT_SOLUTION) return std::nullopt;
-  // A straight start-goal segment is already the shortest path: nothing to simplify.
-  if (ss.getSolutionPath().getStateCount() > 2) ss.simplifySolution(0.2);
+  ss.simplifySolution(0.2);
   JointPath path;
   for (const ob::State* st : ss.getSolutionPath().getStates()) {
     const auto* v = st->as<ob::RealVectorStateSpace::StateType>();

@@ -68,6 +68,9 @@ class RobotCollisionModel {
   /// robot to a PLY). Mesh geometry is returned as loaded; URDF boxes as 12 triangles; spheres
   /// and cylinders are left out. Throws kShapeMismatch / kInvalidArgument for a bad q.
   std::vector<LinkMesh> link_meshes(const Eigen::VectorXd& q) const;
+  /// The `pose` of each of link_meshes(q)'s entries, in the same order, without the vertices
+  /// (e.g. to move rigid bodies built once from link_meshes along a path).
+  std::vector<Transform> link_mesh_poses(const Eigen::VectorXd& q) const;
   /// For each column of qs (dof x B): 1 when in collision (self and/or scene as selected), over
   /// the CPU threads.
   std::vector<std::uint8_t> check(const Eigen::MatrixXd& qs, bool self = true,
