@@ -80,9 +80,11 @@ struct ListPass1Args {
   const float *w_in, *w_surf;      // of this object's points (local index)
   const float *self, *other, *free;  // contiguous n^3 grids; other and free nullable
   // outputs: the list (room for the touched bits + kSlack)
-  std::int32_t *vk, *vq, *vqo;
+  // vqo: the other objects' arg-min point where its occupancy sets the no-entry value (beats
+  // the fused value strictly), else kNoPoint
+  std::int32_t *vq, *vqo;
   float *cx, *cy, *cz;
-  float *occ, *win, *wsurf, *noentry, *selfv, *nt, *impen, *inside, *surface;
+  float *occ, *win, *wsurf, *noentry, *selfv;
 };
 
 struct Pass2Args {
@@ -90,7 +92,7 @@ struct Pass2Args {
   int dense;
   float pitch, a, b, c;  // loss coefficients dL/dnum+, dL/dden+, dL/dnum-
   const std::int32_t *vq, *vqo;
-  const float *occ, *win, *wsurf, *noentry, *selfv, *nt, *impen;
+  const float *occ, *win, *wsurf, *noentry, *selfv;
   const float *cx, *cy, *cz;     // voxel coordinates
   const float *lsx, *lsy, *lsz;  // own points, index space
   const float *px, *py, *pz;     // own points, model frame
@@ -311,7 +313,11 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   for (int a = 0; a <= 2 * H; ++a)
     for (int b = 0; b <= 2 * H; ++b) row_off[a * (2 * H + 1) + b] = std::ptrdiff_t(a * n + b) * n;
 #endif
-  for (std::int32_t q = 0; q < count; ++q) {
+  constexpr std::int32_t kStreams = 4;
+  const std::int32_t chunk = (count + kStreams - 1) / kStreams;
+  for (std::int32_t it = 0; it < kStreams * chunk; ++it) {
+    const std::int32_t q = (it % kStreams) * chunk + it / kStreams;
+    if (q >= count) continue;
     {
       const std::int32_t kd = kind[q];
       if (kd == 0) continue;
@@ -431,10 +437,10 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         float impen = a.other ? a.other[k] : 0.0f;
         if (a.free) impen = std::max(impen, a.free[k]);
         const float selfv = a.self[k];
-        a.vk[count] = k;
         a.vq[count] = static_cast<std::int32_t>(q);
-        a.vqo[count] = has_other ? static_cast<std::int32_t>(static_cast<std::uint32_t>(vo))
-                                 : kernels::kNoPoint;
+        a.vqo[count] = has_other && nt > impen
+                           ? static_cast<std::int32_t>(static_cast<std::uint32_t>(vo))
+                           : kernels::kNoPoint;
         a.cx[count] = float(r / n);
         a.cy[count] = float(r % n);
         a.cz[count] = float(z);
@@ -443,10 +449,6 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         a.wsurf[count] = wsurf;
         a.noentry[count] = kernels::occ_noentry(nt, impen);
         a.selfv[count] = selfv;
-        a.nt[count] = nt;
-        a.impen[count] = impen;
-        a.inside[count] = occ * win;
-        a.surface[count] = occ * wsurf;
         ++count;
       }
     }
@@ -499,7 +501,6 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         const auto mi = hn::RebindMask(di, m);
         const auto d2s = hn::BitCast(df, dbits);
         const auto has_other = hn::And(mi, hn::RebindMask(di, hn::Lt(d2o, far)));
-        const auto vqo = hn::IfThenElse(has_other, qo, nopoint);
         const auto qs = hn::BitCast(di, hn::IfThenElseZero(m, q));
         const auto occ = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2s), a.dense));
         const auto nt = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2o), a.dense));
@@ -524,23 +525,20 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         impen = hn::IfThenElseZero(mf, impen);
         const auto selfv = hn::IfThenElseZero(mf, hn::LoadU(df, fs));
         const auto noentry = occ_noentry(nt, impen);
-        const auto vk = hn::BitCast(di, hn::Add(hn::Set(du, static_cast<std::uint32_t>(k0)), lane));
-        const auto cz = hn::ConvertTo(df, hn::BitCast(di, hn::Add(hn::Set(du, std::uint32_t(z0)), lane)));
-        CompressTo(vk, mi, di, a.vk + count);
+        const auto vqo = hn::IfThenElse(
+            hn::And(has_other, hn::RebindMask(di, hn::Gt(nt, impen))), qo, nopoint);
+        const auto cz =
+            hn::ConvertTo(df, hn::BitCast(di, hn::Add(hn::Set(du, std::uint32_t(z0)), lane)));
         CompressTo(qs, mi, di, a.vq + count);
         CompressTo(vqo, mi, di, a.vqo + count);
-        CompressTo(fr0, mf, df, a.cx + count);
-        CompressTo(fr1, mf, df, a.cy + count);
+        hn::StoreU(fr0, df, a.cx + count);  // the same in every lane: no compress needed
+        hn::StoreU(fr1, df, a.cy + count);
         CompressTo(cz, mf, df, a.cz + count);
         CompressTo(occ, mf, df, a.occ + count);
         CompressTo(win, mf, df, a.win + count);
         CompressTo(wsurf, mf, df, a.wsurf + count);
         CompressTo(noentry, mf, df, a.noentry + count);
         CompressTo(selfv, mf, df, a.selfv + count);
-        CompressTo(nt, mf, df, a.nt + count);
-        CompressTo(impen, mf, df, a.impen + count);
-        CompressTo(hn::Mul(occ, win), mf, df, a.inside + count);
-        CompressTo(hn::Mul(occ, wsurf), mf, df, a.surface + count);
         count += static_cast<std::int32_t>(hn::CountTrue(df, mf));
       }
     }
@@ -549,18 +547,20 @@ std::int32_t ListPass1(const ListPass1Args& a) {
   return count;
 }
 
-// part[j] += double(a[i + j]) (* double(b[i + j]) when b is given) over blocks of kPartials
-// (count a multiple of kPartials).
+// part[j] += double(a[i + j] * b[i + j]) (* double(c[i + j]) when c is given; the product of a
+// and b in float) over blocks of kPartials (count a multiple of kPartials).
 void AccumulatePartials(const float* HWY_RESTRICT a, const float* HWY_RESTRICT b,
-                        std::int32_t count, double* HWY_RESTRICT part) {
+                        const float* HWY_RESTRICT c, std::int32_t count,
+                        double* HWY_RESTRICT part) {
   const hn::ScalableTag<double> dd;
   const hn::Rebind<float, decltype(dd)> df;
   const int L = static_cast<int>(hn::Lanes(dd));
   for (int j = 0; j < kPartials; j += L) {
     auto acc = hn::LoadU(dd, part + j);
     for (std::int32_t i = 0; i < count; i += kPartials) {
-      const auto va = hn::PromoteTo(dd, hn::LoadU(df, a + i + j));
-      acc = hn::Add(acc, b ? hn::Mul(va, hn::PromoteTo(dd, hn::LoadU(df, b + i + j))) : va);
+      const auto va =
+          hn::PromoteTo(dd, hn::Mul(hn::LoadU(df, a + i + j), hn::LoadU(df, b + i + j)));
+      acc = hn::Add(acc, c ? hn::Mul(va, hn::PromoteTo(dd, hn::LoadU(df, c + i + j))) : va);
     }
     hn::StoreU(acc, dd, part + j);
   }
@@ -638,10 +638,8 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
     // the no-entry value came from another object's point
     const auto qo = hn::LoadU(di, p.vqo + i);
     const auto up_nt = occ_other_upstream(occ, win, va);
-    const auto from_other =
-        hn::And(hn::RebindMask(d, hn::Gt(qo, hn::Set(di, -1))),
-                hn::And(hn::Gt(hn::LoadU(d, p.nt + i), hn::LoadU(d, p.impen + i)),
-                        hn::Ne(up_nt, hn::Zero(d))));
+    const auto from_other = hn::And(hn::RebindMask(d, hn::Gt(qo, hn::Set(di, -1))),
+                                    hn::Ne(up_nt, hn::Zero(d)));
     if (hn::AllFalse(d, from_other)) continue;
     const auto qs = hn::IfThenElseZero(hn::RebindMask(di, from_other), qo);
     hn::Vec<decltype(d)> ox, oy, oz;
@@ -796,8 +794,8 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
   const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)(
       {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
        float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
-       G.win.data(),   G.wsurf.data(), G.noentry.data(), G.selfv.data(),   G.nt.data(),
-       G.impen.data(), G.vc[0].data(), G.vc[1].data(),   G.vc[2].data(),   G.lsx.data(),
+       G.win.data(),   G.wsurf.data(), G.noentry.data(), G.selfv.data(),   G.vc[0].data(),
+       G.vc[1].data(), G.vc[2].data(), G.lsx.data(),
        G.lsy.data(),   G.lsz.data(),   &s.px[b],         &s.py[b],         &s.pz[b],
        G.lox.data(),   G.loy.data(),   G.loz.data(),     t[0].data(),      t[1].data(),
        t[2].data(),    t[3].data(),    t[4].data(),      t[5].data(),      t[6].data(),
@@ -929,10 +927,9 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         std::size_t bound = 0;  // >= touched voxels: 32 per non-empty mask word
         for (std::size_t i = 0; i < nb; ++i) bound += X.touch[i] ? 32 : 0;
         const std::size_t cap = round_up(static_cast<std::int32_t>(bound), kPartials) + kSlack;
-        for (auto* v : {&G.vk, &G.vq, &G.vqo, &G.tmpi}) ensure(*v, cap);
+        for (auto* v : {&G.vq, &G.vqo, &G.tmpi}) ensure(*v, cap);
         for (auto& v : G.vc) ensure(v, cap);
-        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.nt, &G.impen})
-          ensure(*v, cap);
+        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv}) ensure(*v, cap);
         for (auto& v : G.tmpf) ensure(v, cap);
         // Voxels whose no-entry value can enter the loss: those with inside weight. Their arg-min
         // point has inside weight and its clamped centre lies within h, so every other point
@@ -1052,7 +1049,6 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         la.self = s.self[m];
         la.other = s.other[m];
         la.free = s.free[m];
-        la.vk = G.vk.data();
         la.vq = G.vq.data();
         la.vqo = G.vqo.data();
         la.cx = G.vc[0].data();
@@ -1063,25 +1059,22 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         la.wsurf = G.wsurf.data();
         la.noentry = G.noentry.data();
         la.selfv = G.selfv.data();
-        la.nt = G.nt.data();
-        la.impen = G.impen.data();
-        la.inside = G.tmpf[0].data();
-        la.surface = G.tmpf[1].data();
         const std::int32_t count = HWY_DYNAMIC_DISPATCH(ListPass1)(la);
         const std::int32_t padded = round_up(count, kPartials);
-        std::fill(G.vk.begin() + count, G.vk.begin() + padded, 0);
         std::fill(G.vq.begin() + count, G.vq.begin() + padded, 0);
         std::fill(G.vqo.begin() + count, G.vqo.begin() + padded, kernels::kNoPoint);
         for (auto& v : G.vc) std::fill(v.begin() + count, v.begin() + padded, 0.0f);
-        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.nt, &G.impen,
-                        &G.tmpf[0], &G.tmpf[1]})
+        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv})
           std::fill(v->begin() + count, v->begin() + padded, 0.0f);
         G.count = count;
         double part[3][kPartials] = {};
+        // num+ = sum (occ win) noentry, den+ = sum occ win, num- = sum (occ wsurf) self
+        const float* occ = G.occ.data();
         HWY_DYNAMIC_DISPATCH(AccumulatePartials)
-        (G.tmpf[0].data(), G.noentry.data(), padded, part[0]);
-        HWY_DYNAMIC_DISPATCH(AccumulatePartials)(G.tmpf[0].data(), nullptr, padded, part[1]);
-        HWY_DYNAMIC_DISPATCH(AccumulatePartials)(G.tmpf[1].data(), G.selfv.data(), padded, part[2]);
+        (occ, G.win.data(), G.noentry.data(), padded, part[0]);
+        HWY_DYNAMIC_DISPATCH(AccumulatePartials)(occ, G.win.data(), nullptr, padded, part[1]);
+        HWY_DYNAMIC_DISPATCH(AccumulatePartials)
+        (occ, G.wsurf.data(), G.selfv.data(), padded, part[2]);
         kernels::LossSums& S = G.sums;
         S = kernels::LossSums{};
         S.pos_num = sum_partials(part[0]);

@@ -70,9 +70,9 @@ class CollisionWorkspace {
     // touched voxels (arg-min point of this object), in increasing voxel order, and per-voxel
     // values
     std::int32_t count = 0;
-    std::vector<std::int32_t> vk, vq, vqo;
+    std::vector<std::int32_t> vq, vqo;
     std::vector<float> vc[3];  // voxel coordinates
-    std::vector<float> occ, win, wsurf, noentry, selfv, nt, impen;
+    std::vector<float> occ, win, wsurf, noentry, selfv;
     std::vector<float> tmpf[9];  // scratch of the SIMD passes
     std::vector<std::int32_t> tmpi;
     std::vector<double> acc;  // (1 + reach) x 12: dL/dt (3), dL/dR (9, row-major); slot 0 = self
