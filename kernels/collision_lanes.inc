@@ -9,9 +9,11 @@
 // (library build flag): scalar and vector results are equal bit for bit.
 
 /// Windowed occupancy of a distance d in voxels: 1 - d / 2 below the truncation (2), else 0.
+/// inv_trunc = 1 / trunc: the truncation is a power of two (kernels::kTruncationVoxels asserts
+/// it), so d * inv_trunc is d / trunc exactly, without a division.
 template <typename V>
-PK_HD V occ_windowed(V d, V zero, V one, V trunc) {
-  return lane_select(d >= trunc, zero, one - d / trunc);
+PK_HD V occ_windowed(V d, V zero, V one, V trunc, V inv_trunc) {
+  return lane_select(d >= trunc, zero, one - d * inv_trunc);
 }
 /// Dense occupancy: min(relu(2 - d), 1).
 template <typename V>
@@ -20,8 +22,8 @@ PK_HD V occ_dense(V d, V zero, V one, V trunc) {
 }
 /// d occupancy / d distance of the windowed form: -1 / 2 below the truncation, else 0.
 template <typename V>
-PK_HD V occ_slope_windowed(V d, V zero, V minus_one, V trunc) {
-  return lane_select(d >= trunc, zero, minus_one / trunc);
+PK_HD V occ_slope_windowed(V d, V zero, V minus_one, V trunc, V inv_trunc) {
+  return lane_select(d >= trunc, zero, minus_one * inv_trunc);
 }
 /// d occupancy / d distance of the dense form: -1 on the ramp 0 < 2 - d < 1, else 0.
 template <typename V>

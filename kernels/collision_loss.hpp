@@ -26,6 +26,11 @@ struct VoxGrid {
 
 /// Truncation distance in voxels (delta_t, section 3).
 constexpr float kTruncationVoxels = 2.0f;
+/// Its inverse. A power of two, so x * kInvTruncationVoxels equals x / kTruncationVoxels bit for
+/// bit (the lane functions multiply instead of dividing).
+constexpr float kInvTruncationVoxels = 1.0f / kTruncationVoxels;
+static_assert(kTruncationVoxels == 2.0f,
+              "a truncation that is not a power of two needs divisions in collision_lanes.inc");
 
 /// Windowed (default): 3x3x3 window around round(l), grid = 1 - d/2 for d < 2.
 /// Dense: every voxel against every point, grid = min(relu(2 - d), 1). Points farther than 2
@@ -43,7 +48,8 @@ constexpr std::int32_t kNoPoint = -1;
 template <typename T>
 PK_HD T occupancy_from_distance(T d, VoxelizeMode mode) {
   const T trunc = T(kTruncationVoxels);
-  return mode.dense ? occ_dense(d, T(0), T(1), trunc) : occ_windowed(d, T(0), T(1), trunc);
+  return mode.dense ? occ_dense(d, T(0), T(1), trunc)
+                    : occ_windowed(d, T(0), T(1), trunc, T(kInvTruncationVoxels));
 }
 
 /// d occupancy / d distance (distance in voxels); 0 on the flat parts.
@@ -51,7 +57,7 @@ template <typename T>
 PK_HD T occupancy_slope(T d, VoxelizeMode mode) {
   const T trunc = T(kTruncationVoxels);
   return mode.dense ? occ_slope_dense(d, T(0), T(1), T(-1), trunc)
-                    : occ_slope_windowed(d, T(0), T(-1), trunc);
+                    : occ_slope_windowed(d, T(0), T(-1), trunc, T(kInvTruncationVoxels));
 }
 
 /// Rounds half up: floor(x + 0.5). Ties are a measure-zero set; this fixes one choice.

@@ -313,11 +313,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   for (int a = 0; a <= 2 * H; ++a)
     for (int b = 0; b <= 2 * H; ++b) row_off[a * (2 * H + 1) + b] = std::ptrdiff_t(a * n + b) * n;
 #endif
-  constexpr std::int32_t kStreams = 4;
-  const std::int32_t chunk = (count + kStreams - 1) / kStreams;
-  for (std::int32_t it = 0; it < kStreams * chunk; ++it) {
-    const std::int32_t q = (it % kStreams) * chunk + it / kStreams;
-    if (q >= count) continue;
+  for (std::int32_t q = 0; q < count; ++q) {
     {
       const std::int32_t kd = kind[q];
       if (kd == 0) continue;
@@ -383,7 +379,9 @@ void ScatterDense(const float* lx, const float* ly, const float* lz, std::int32_
 template <class D, class V>
 HWY_INLINE V Occupancy(D d, V dist, int dense) {
   const auto two = hn::Set(d, kernels::kTruncationVoxels), one = hn::Set(d, 1.0f);
-  return dense ? occ_dense(dist, hn::Zero(d), one, two) : occ_windowed(dist, hn::Zero(d), one, two);
+  const auto half = hn::Set(d, kernels::kInvTruncationVoxels);
+  return dense ? occ_dense(dist, hn::Zero(d), one, two)
+               : occ_windowed(dist, hn::Zero(d), one, two, half);
 }
 
 // Slope d occupancy / d distance (kernels::occupancy_slope: the same .inc text).
@@ -392,7 +390,8 @@ HWY_INLINE V Slope(D d, V dist, int dense) {
   const auto two = hn::Set(d, kernels::kTruncationVoxels), one = hn::Set(d, 1.0f);
   const auto minus_one = hn::Set(d, -1.0f);
   return dense ? occ_slope_dense(dist, hn::Zero(d), one, minus_one, two)
-               : occ_slope_windowed(dist, hn::Zero(d), minus_one, two);
+               : occ_slope_windowed(dist, hn::Zero(d), minus_one, two,
+                                    hn::Set(d, kernels::kInvTruncationVoxels));
 }
 
 // The touched voxels (bit set in `touch`, self key not empty), in increasing voxel order, with
