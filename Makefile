@@ -60,7 +60,7 @@ fuzz-smoke: test-asan
 	  echo "fuzz_$$t: $$(grep -E '^Done ' build-asan/fuzz_$$t.log | tail -1)"; \
 	done
 
-TSAN_TESTS = Heightmap*:HeightmapThreads*:Kinematics*:Collision*:Reliability*:Occupancy.ThreadCount*:Occupancy.EarlyExit*:Occupancy.RayCarving*:InstanceMap.Grids*:-*10k*:*Strict*:*ReportedErrors*:*ClosestToReference*:*LmaSuccess*
+TSAN_TESTS = ParallelFor*:Heightmap*:HeightmapThreads*:Kinematics*:Collision*:Reliability*:Occupancy.ThreadCount*:Occupancy.EarlyExit*:Occupancy.RayCarving*:InstanceMap.Grids*:-*10k*:*Strict*:*ReportedErrors*:*ClosestToReference*:*LmaSuccess*
 test-tsan: deps
 	cmake -S . -B build-tsan $(SAN_CMAKE) -DPILEKIT_SANITIZE=thread
 	cmake --build build-tsan -j$(JOBS) --target pilekit_tests

@@ -3,16 +3,19 @@
 
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <limits>
 #include <set>
+#include <stdexcept>
 #include <string>
 #include <type_traits>
 #include <utility>
 #include <vector>
 
+#include "backends/cpu/parallel_for.hpp"
 #include "pilekit/pilekit.hpp"
 #include "support/expect_error.hpp"
 
@@ -552,4 +555,28 @@ TEST(CoreCuda, DeviceBufferRoundTripThroughTheGpu) {
   EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.copy_from_host(big.data(), big.size()); },
                                              ErrorCode::kInvalidArgument));
   EXPECT_EQ(b.to_host(), std::vector<float>(host.size(), 0.0f));
+}
+
+// The CPU backend's loops hand an exception thrown in a chunk back to the caller (oneTBB does;
+// the std::thread loops of ThreadSanitizer builds catch it per thread and rethrow after the
+// joins), and the loops work normally afterwards.
+TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
+  std::atomic<int> chunks_run{0};
+  EXPECT_THROW(cpu::parallel_chunks(64, 4,
+                                    [&](int c, std::int64_t, std::int64_t) {
+                                      ++chunks_run;
+                                      if (c == 2) throw std::runtime_error("chunk 2");
+                                    }),
+               std::runtime_error);
+  EXPECT_GE(chunks_run.load(), 1);
+  EXPECT_THROW(cpu::parallel_for(
+                   10000,
+                   [](std::int64_t i) {
+                     if (i == 9999) throw std::range_error("last element");
+                   },
+                   16),
+               std::range_error);
+  std::atomic<std::int64_t> sum{0};
+  cpu::parallel_for(1000, [&](std::int64_t i) { sum += i; }, 1);
+  EXPECT_EQ(sum.load(), 499500);
 }

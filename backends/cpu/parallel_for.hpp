@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <exception>
 #include <thread>
 #include <vector>
 
@@ -21,14 +22,26 @@ inline int thread_count() {
   return static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
 }
 
+// A chunk's exception is caught on its thread and rethrown here after every thread has joined
+// (the lowest chunk's first), as oneTBB rethrows a task's exception in the caller: an exception
+// leaving a std::thread's function would call std::terminate.
 template <typename F>
 void parallel_chunks(std::int64_t n, int chunks, F&& f) {
   if (n <= 0 || chunks <= 0) return;
+  std::vector<std::exception_ptr> errors(static_cast<std::size_t>(chunks));
+  auto run = [&](int c) {
+    try {
+      f(c, n * c / chunks, n * (c + 1) / chunks);
+    } catch (...) {
+      errors[static_cast<std::size_t>(c)] = std::current_exception();
+    }
+  };
   std::vector<std::thread> workers;
-  for (int c = 1; c < chunks; ++c)
-    workers.emplace_back([&, c] { f(c, n * c / chunks, n * (c + 1) / chunks); });
-  f(0, 0, n / chunks);
+  for (int c = 1; c < chunks; ++c) workers.emplace_back(run, c);
+  run(0);
   for (auto& w : workers) w.join();
+  for (const std::exception_ptr& e : errors)
+    if (e) std::rethrow_exception(e);
 }
 
 /// Most calls of one parallel_chunks(n, chunks, f) that can run at the same time.
