@@ -162,8 +162,18 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   const hn::RebindToSigned<decltype(df)> di;
   const int L = static_cast<int>(hn::Lanes(df));
   alignas(64) float dep[kMax];
-  // block coordinates and activity of the lanes, one slot to the left for the previous lane
-  alignas(64) std::int32_t bk[3][kMax + 1] = {}, act[kMax + 1] = {};
+  // block coordinates of the lanes (read back for the lanes that go on to the cache)
+  alignas(64) std::int32_t bk[3][kMax] = {};
+  // In registers, each lane's left neighbour: the vector moved up one lane, and lane 0 from
+  // the last lane of the previous sample's vector (a store and an unaligned reload one lane
+  // over would stall on store forwarding).
+  alignas(64) std::int32_t up_idx[kMax], last_idx[kMax];
+  for (int j = 0; j < kMax; ++j) {
+    up_idx[j] = j == 0 ? 0 : j - 1;
+    last_idx[j] = L - 1;
+  }
+  const auto tup = hn::SetTableIndices(di, up_idx), tlast = hn::SetTableIndices(di, last_idx);
+  const auto lane0 = hn::FirstN(di, 1);
   const float lim = static_cast<float>(kernels::kTsdfBlockLimit - 1);
   const auto vstep = hn::Set(df, kernels::tsdf_band_step(p.voxel_size));
   const auto vlim = hn::Set(df, lim), nlim = hn::Set(df, -lim);
@@ -188,7 +198,6 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     // samples per pixel (as float, exact for these small counts); 0 for invalid pixels
     const auto nf = hn::IfThenElseZero(valid, tsdf_band_samples(z0, z1, vstep, one));
     const int nmax = static_cast<int>(hn::GetLane(hn::MaxOfLanes(df, nf)));
-    act[0] = 0;
     // the same lane's block at the previous sample (half a block nearer: often the same block)
     hn::Vec<decltype(di)> pb[3] = {hn::Zero(di), hn::Zero(di), hn::Zero(di)};
     auto pok = hn::FirstN(di, 0);  // no lane yet
@@ -212,28 +221,28 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       // `out` already. Only the other lanes go on to the cache. Which duplicates are dropped
       // here does not matter: the caller sorts and deduplicates.
       const auto oki = hn::VecFromMask(di, hn::RebindMask(di, ok));
-      auto same = hn::RebindMask(di, hn::Ne(hn::LoadU(di, act), hn::Zero(di)));
+      const auto left_act = hn::IfThenElse(lane0, hn::TableLookupLanes(hn::VecFromMask(di, pok), tlast),
+                                           hn::TableLookupLanes(oki, tup));
+      auto same = hn::Ne(left_act, hn::Zero(di));
       auto same_prev = pok;
       for (int a = 0; a < 3; ++a) {
-        same = hn::And(same, hn::Eq(b[a], hn::LoadU(di, bk[a])));
+        const auto left = hn::IfThenElse(lane0, hn::TableLookupLanes(pb[a], tlast),
+                                         hn::TableLookupLanes(b[a], tup));
+        same = hn::And(same, hn::Eq(b[a], left));
         same_prev = hn::And(same_prev, hn::Eq(b[a], pb[a]));
-        hn::StoreU(b[a], di, bk[a] + 1);
+        hn::Store(b[a], di, bk[a]);
         pb[a] = b[a];
       }
-      hn::StoreU(oki, di, act + 1);
       pok = hn::RebindMask(di, ok);
       const auto fresh = hn::AndNot(hn::Or(same, same_prev), pok);
       std::uint8_t bits[8] = {0};
       hn::StoreMaskBits(di, fresh, bits);
       std::uint32_t m = static_cast<std::uint32_t>(bits[0]) | (static_cast<std::uint32_t>(bits[1]) << 8);
       while (m != 0) {
-        const int j = __builtin_ctz(m) + 1;
+        const int j = __builtin_ctz(m);
         m &= m - 1;
         emit(bk[0][j], bk[1][j], bk[2][j]);
       }
-      // the last lane moves to slot 0: the left neighbour of the next sample's lane 0
-      act[0] = act[L];
-      for (int a = 0; a < 3; ++a) bk[a][0] = bk[a][L];
     }
   }
 #endif
