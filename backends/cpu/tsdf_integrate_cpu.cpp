@@ -188,9 +188,25 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   for (int i = 0; i < 3; ++i) T[i] = hn::Set(df, p.t_wc[i]), O[i] = hn::Set(df, p.origin[i]);
   const auto inv_block = hn::Set(df, p.inv_block);
   for (int u0 = 0; u0 < cols; u0 += L) {
-    for (int j = 0; j < L; ++j)
-      dep[j] = u0 + j < cols ? kernels::tsdf_depth_value(row[u0 + j], p.depth_scale) : 0.0f;
-    const auto d = hn::Load(df, dep);
+    hn::Vec<decltype(df)> d;
+    if (u0 + L <= cols) {
+      // kernels::tsdf_depth_value as vectors
+      if constexpr (std::is_same<DepthT, std::uint16_t>::value) {
+        const hn::Rebind<std::uint16_t, decltype(df)> d16;
+        const auto raw = hn::PromoteTo(di, hn::LoadU(d16, row + u0));
+        const auto bad = hn::Or(hn::Eq(raw, hn::Zero(di)), hn::Eq(raw, hn::Set(di, 65535)));
+        d = hn::IfThenZeroElse(hn::RebindMask(df, bad),
+                               hn::Mul(hn::ConvertTo(df, raw), hn::Set(df, p.depth_scale)));
+      } else {
+        const auto raw = hn::LoadU(df, row + u0);
+        d = hn::IfThenElseZero(
+            tsdf_float_depth_valid(raw, zero, hn::Set(df, kernels::kTsdfFloatDepthMax)), raw);
+      }
+    } else {
+      for (int j = 0; j < L; ++j)
+        dep[j] = u0 + j < cols ? kernels::tsdf_depth_value(row[u0 + j], p.depth_scale) : 0.0f;
+      d = hn::Load(df, dep);
+    }
     const auto valid = tsdf_depth_usable(d, dmin, dmax, zero);
     if (hn::AllFalse(df, valid)) continue;
     const auto rx = tsdf_ray_coord(hn::ConvertTo(df, hn::Iota(di, u0)), cx, fx);
