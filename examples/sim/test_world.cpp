@@ -112,6 +112,22 @@ namespace {
 // procedural shapes settles with every object on the table; one that cannot settle within its
 // time budget is regenerated and, when no attempt settles, reported as failed with the world
 // left empty.
+TEST_F(TwoCubes, ClearEmptiesTheWorld) {
+  world.attach(0, world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.01f})},
+                                      at(0.5, 0, 0.05)));
+  ASSERT_EQ(world.num_objects(), 2);
+  world.clear();
+  EXPECT_EQ(world.num_objects(), 0);
+  EXPECT_EQ(world.attached_object(), -1);
+  EXPECT_EQ(world.top_z(), 0.0);
+  double d = 0;
+  EXPECT_EQ(world.first_object_hit({0.6, 0.0, 0.3}, {0.6, 0.0, -0.1}, &d), -1);
+  // and it is usable again
+  world.add_table(Eigen::Vector2d(0.5, 0.0), 0.4);
+  EXPECT_EQ(world.add_object(cube(0.02f), at(0.5, 0.0, 0.02)), 0);
+  EXPECT_TRUE(world.settle(2.0));
+}
+
 TEST(Pile, SettlesOnTheTableOrIsReportedAsFailed) {
   const std::vector<pilekit_sim::ObjectModel> models = pilekit_sim::procedural_models();
   pilekit_sim::PileOptions o;

@@ -87,6 +87,7 @@ struct World::Impl {
 
 World::World() : impl_(new Impl) {}
 World::~World() = default;
+void World::clear() { impl_ = std::make_unique<Impl>(); }
 
 void World::add_table(const Eigen::Vector2d& center, double half_size) {
   btCollisionShape* shape = impl_->own(new btBoxShape(btVector3(half_size, half_size, 0.25)));
@@ -374,8 +375,10 @@ int build_pile(World& world, const std::vector<ObjectModel>& models, const PileO
     world.add_table(opt.center, opt.table_half_size);
     for (int i = 0; i < trial.num_objects(); ++i)
       world.add_object(trial.object_model(i), trial.object_pose(i));
-    world.settle(1.0);
-    return attempt;
+    if (world.settle(1.0)) return attempt;
+    if (std::getenv("PILEKIT_SIM_DEBUG"))
+      std::fprintf(stderr, "pile attempt %d: not at rest after the rebuild\n", attempt);
+    world.clear();
   }
   return 0;
 }

@@ -53,6 +53,8 @@ class World {
   World(const World&) = delete;
   World& operator=(const World&) = delete;
 
+  /// Removes every body (table, objects, kinematic bodies) and the suction: an empty world.
+  void clear();
   /// Table top at z = 0, centred at `center` (x, y), of the given half size.
   void add_table(const Eigen::Vector2d& center, double half_size);
   /// A dynamic object; returns its index.
