@@ -6,10 +6,13 @@
 #include <cmath>
 #include <cstdint>
 
+#include "kernels/lanes.hpp"
 #include "kernels/pk_hd.hpp"
 
 namespace pilekit {
 namespace kernels {
+
+#include "kernels/network_lanes.inc"
 
 /// ReLU with PyTorch's NaN behaviour (NaN stays NaN).
 PK_HD float relu(float x) { return x < 0.0f ? 0.0f : x; }
@@ -93,18 +96,17 @@ PK_HD float dot_column(const float* x, const float* wt, int n, int stride, int c
 
 /// LayerNorm of one row of n values, in place: (x - mean) / sqrt(var + eps) * gamma + beta with
 /// the biased variance (PyTorch). `gamma`/`beta` may be null (identity).
+/// (The steps are kernels/network_lanes.inc's, which the CPU's lanes Q-network also runs.)
 PK_HD void layer_norm_row(float* x, int n, const float* gamma, const float* beta, float eps) {
-  float mean = 0.0f;
-  for (int i = 0; i < n; ++i) mean += x[i];
-  mean /= static_cast<float>(n);
-  float var = 0.0f;
-  for (int i = 0; i < n; ++i) var += (x[i] - mean) * (x[i] - mean);
-  var /= static_cast<float>(n);
-  const float inv = 1.0f / sqrtf(var + eps);
-  for (int i = 0; i < n; ++i) {
-    const float y = (x[i] - mean) * inv;
-    x[i] = (gamma ? y * gamma[i] : y) + (beta ? beta[i] : 0.0f);
-  }
+  const float fn = static_cast<float>(n);
+  float sum = 0.0f;
+  for (int i = 0; i < n; ++i) sum += x[i];
+  const float mean = ln_mean(sum, fn);
+  float ssd = 0.0f;
+  for (int i = 0; i < n; ++i) ssd = ln_add_sq_dev(ssd, x[i], mean);
+  const float inv = ln_inv_std(ssd, fn, eps, 1.0f);
+  for (int i = 0; i < n; ++i)
+    x[i] = ln_apply(x[i], mean, inv, gamma ? gamma[i] : 1.0f, beta ? beta[i] : 0.0f);
 }
 
 /// Scaled dot-product attention of one query row of one head. q, k, v point at the head's first

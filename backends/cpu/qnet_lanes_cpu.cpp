@@ -32,6 +32,10 @@ namespace cpu {
 namespace HWY_NAMESPACE {
 namespace hn = hwy::HWY_NAMESPACE;
 
+// The shared lane-generic LayerNorm steps, compiled for this target.
+#include "backends/cpu/hwy_lanes.inc"
+#include "kernels/network_lanes.inc"
+
 constexpr int kMaxTok = 8, kMaxE = 32, kMaxF = 64, kMaxLanes = 16;
 
 // y[t][j] (+)= sum_k x[t][k] wt[k][j] (+ bias[j]) (then ReLU) for tokens t < T, outputs j < N
@@ -87,31 +91,28 @@ HWY_INLINE void LanesGemm(D d, int T, int N, int K, const float* HWY_RESTRICT x,
   }
 }
 
-// LayerNorm of each of T tokens over E features (biased variance, PyTorch), in place.
+// LayerNorm of each of T tokens over E features (biased variance, PyTorch), in place: the steps
+// of kernels::layer_norm_row (kernels/network_lanes.inc), one action per lane.
 template <class D>
 HWY_INLINE void LanesLayerNorm(D d, int T, int E, float* HWY_RESTRICT x,
                                const float* HWY_RESTRICT g, const float* HWY_RESTRICT b,
                                float eps) {
   using V = hn::Vec<D>;
   const size_t NL = hn::Lanes(d);
-  const V inv_e = hn::Set(d, 1.0f / static_cast<float>(E));
+  const V ve = hn::Set(d, static_cast<float>(E));
   const V veps = hn::Set(d, eps);
   const V one = hn::Set(d, 1.0f);
   for (int t = 0; t < T; ++t) {
     float* r = x + static_cast<size_t>(t) * E * NL;
     V s = hn::Zero(d);
     for (int f = 0; f < E; ++f) s = hn::Add(s, hn::Load(d, r + f * NL));
-    const V mean = hn::Mul(s, inv_e);
+    const V mean = ln_mean(s, ve);
     V s2 = hn::Zero(d);
-    for (int f = 0; f < E; ++f) {
-      const V c = hn::Sub(hn::Load(d, r + f * NL), mean);
-      s2 = hn::MulAdd(c, c, s2);
-    }
-    const V inv = hn::Div(one, hn::Sqrt(hn::Add(hn::Mul(s2, inv_e), veps)));
-    for (int f = 0; f < E; ++f) {
-      const V c = hn::Mul(hn::Sub(hn::Load(d, r + f * NL), mean), inv);
-      hn::Store(hn::MulAdd(c, hn::Set(d, g[f]), hn::Set(d, b[f])), d, r + f * NL);
-    }
+    for (int f = 0; f < E; ++f) s2 = ln_add_sq_dev(s2, hn::Load(d, r + f * NL), mean);
+    const V inv = ln_inv_std(s2, ve, veps, one);
+    for (int f = 0; f < E; ++f)
+      hn::Store(ln_apply(hn::Load(d, r + f * NL), mean, inv, hn::Set(d, g[f]), hn::Set(d, b[f])),
+                d, r + f * NL);
   }
 }
 
