@@ -104,14 +104,6 @@ TEST_F(TwoCubes, SuctionCarriesTheHeldObjectAndTheHolderDoesNotPushIt) {
   EXPECT_LT(world.object_pose(0).translation().z(), 0.05);  // dropped back onto the table
 }
 
-}  // namespace
-
-namespace {
-
-// Piles (KERNEL_SPEC section 7: random spawn poses, simulated until at rest): a pile of the
-// procedural shapes settles with every object on the table; one that cannot settle within its
-// time budget is regenerated and, when no attempt settles, reported as failed with the world
-// left empty.
 TEST_F(TwoCubes, ClearEmptiesTheWorld) {
   world.attach(0, world.add_kinematic({pilekit_sim::make_box({0.01f, 0.01f, 0.01f})},
                                       at(0.5, 0, 0.05)));
@@ -128,6 +120,14 @@ TEST_F(TwoCubes, ClearEmptiesTheWorld) {
   EXPECT_TRUE(world.settle(2.0));
 }
 
+}  // namespace
+
+namespace {
+
+// Piles (KERNEL_SPEC section 7: random spawn poses, simulated until at rest): a pile of the
+// procedural shapes settles with every object on the table; one that cannot settle within its
+// time budget is regenerated and, when no attempt settles, reported as failed with the world
+// left empty.
 TEST(Pile, SettlesOnTheTableOrIsReportedAsFailed) {
   const std::vector<pilekit_sim::ObjectModel> models = pilekit_sim::procedural_models();
   pilekit_sim::PileOptions o;

@@ -54,6 +54,7 @@ class World {
   World& operator=(const World&) = delete;
 
   /// Removes every body (table, objects, kinematic bodies) and the suction: an empty world.
+  /// Indices and references obtained before (object_model, ...) are invalid afterwards.
   void clear();
   /// Table top at z = 0, centred at `center` (x, y), of the given half size.
   void add_table(const Eigen::Vector2d& center, double half_size);
