@@ -176,6 +176,9 @@ TEST(CoreError, CarriesCodeAndMessage) {
   const Error e(ErrorCode::kBadStride, "view.strides[0] = -3");
   EXPECT_EQ(e.code(), ErrorCode::kBadStride);
   EXPECT_NE(std::string(e.what()).find("view.strides[0] = -3"), std::string::npos) << e.what();
+  // what() = "pilekit: <code>: " + message(); message() is for wrapping with more context
+  EXPECT_EQ(e.message(), "view.strides[0] = -3");
+  EXPECT_EQ(std::string(e.what()), "pilekit: BadStride: view.strides[0] = -3");
   try {
     throw Error(ErrorCode::kIoError, "cannot open pose.txt");
   } catch (const std::runtime_error& re) {  // catchable as a standard exception

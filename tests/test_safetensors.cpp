@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdio>
 #include <cstring>
 #include <fstream>
 #include <limits>
@@ -132,6 +133,25 @@ TEST(SafetensorsBadInput, TruncatedAndOversizedHeaders) {
                           ErrorCode::kParseError, "truncated"));
   EXPECT_TRUE(ThrowsError([&] { read_safetensors("/nonexistent/x.safetensors"); },
                           ErrorCode::kIoError, "cannot open"));
+  // a corrupt file: the parse error names the file, with the "pilekit: <code>: " prefix once
+  {
+    const std::string path = testing::TempDir() + "/pilekit_corrupt.safetensors";
+    {
+      std::ofstream f(path, std::ios::binary);
+      f.write(reinterpret_cast<const char*>(good.data()), static_cast<std::streamsize>(good.size() - 1));
+    }
+    try {
+      read_safetensors(path);
+      ADD_FAILURE() << "a truncated file was accepted";
+    } catch (const Error& e) {
+      const std::string w = e.what();
+      EXPECT_EQ(e.code(), ErrorCode::kParseError);
+      EXPECT_EQ(w.rfind("pilekit: ParseError: ", 0), 0u) << w;
+      EXPECT_EQ(w.find("pilekit:", 1), std::string::npos) << w;
+      EXPECT_NE(w.find(path), std::string::npos) << w;
+    }
+    std::remove(path.c_str());
+  }
 }
 
 TEST(SafetensorsBadInput, MalformedEntriesNameTheTensor) {

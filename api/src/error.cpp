@@ -34,6 +34,7 @@ const char* to_string(ErrorCode code) noexcept {
 
 Error::Error(ErrorCode code, const std::string& message)
     : std::runtime_error(std::string("pilekit: ") + to_string(code) + ": " + message),
-      code_(code) {}
+      code_(code),
+      message_(message) {}
 
 }  // namespace pilekit

@@ -294,11 +294,7 @@ TensorDict read_safetensors(const std::string& path) {
   try {
     return parse_safetensors(buf.data(), buf.size());
   } catch (const Error& e) {
-    // the message without the "pilekit: <code>: " prefix the new Error puts back
-    std::string msg = e.what();
-    const std::string prefix = std::string("pilekit: ") + to_string(e.code()) + ": ";
-    if (msg.compare(0, prefix.size(), prefix) == 0) msg.erase(0, prefix.size());
-    throw Error(e.code(), msg + " (file '" + path + "')");
+    throw Error(e.code(), e.message() + " (file '" + path + "')");
   }
 }
 

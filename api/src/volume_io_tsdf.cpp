@@ -201,7 +201,7 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
     checked = detail::check_tsdf_config(c, ErrorCode::kParseError);
   } catch (const Error& e) {
     if (e.code() == ErrorCode::kResourceLimit) throw;  // a dense volume above memory_cap_bytes
-    parse_fail(std::string("inconsistent header: ") + e.what());
+    parse_fail("inconsistent header: " + e.message());
   }
   if (c.storage == TsdfStorage::kDense &&
       (checked.dims[0] != c.dims[0] || checked.dims[1] != c.dims[1] ||

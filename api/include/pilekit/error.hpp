@@ -33,9 +33,13 @@ class Error : public std::runtime_error {
   Error(ErrorCode code, const std::string& message);
   /// The kind of failure.
   ErrorCode code() const noexcept { return code_; }
+  /// The message without the "pilekit: <code>: " prefix what() carries (to wrap an error in
+  /// another with more context without repeating the prefix).
+  const std::string& message() const noexcept { return message_; }
 
  private:
   ErrorCode code_;
+  std::string message_;
 };
 
 }  // namespace pilekit
