@@ -77,11 +77,11 @@ PK_HD bool tsdf_block_in_range(float bx, float by, float bz) {
 
 /// Metres of a raw uint16 depth value, 0 when invalid (0 and 65535).
 PK_HD float tsdf_depth_value(std::uint16_t raw, float scale) {
-  return (raw == 0 || raw == 65535) ? 0.0f : static_cast<float>(raw) * scale;
+  return tsdf_u16_depth_metres(static_cast<float>(raw), 0.0f, 65535.0f, scale);
 }
 /// Metres of a float32 depth value, 0 when invalid (<= 0, NaN, infinite).
 PK_HD float tsdf_depth_value(float raw, float) {
-  return tsdf_float_depth_valid(raw, 0.0f, kTsdfFloatDepthMax) ? raw : 0.0f;
+  return tsdf_float_depth_metres(raw, 0.0f, kTsdfFloatDepthMax);
 }
 
 /// Spacing of the band samples: half a block, so that no block the band passes is skipped.

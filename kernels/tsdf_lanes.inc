@@ -43,6 +43,17 @@ template <typename V>
 PK_HD auto tsdf_float_depth_valid(V raw, V zero, V huge) {
   return lane_and(raw > zero, raw < huge);
 }
+/// Metres of a uint16 depth sample (as a lane value, exact in float), 0 where it is invalid: 0
+/// and `invalid_max` (65535).
+template <typename V>
+PK_HD V tsdf_u16_depth_metres(V raw, V zero, V invalid_max, V scale) {
+  return lane_select(lane_and(raw > zero, raw < invalid_max), raw * scale, zero);
+}
+/// Metres of a float32 depth sample, 0 where it is not a depth (tsdf_float_depth_valid).
+template <typename V>
+PK_HD V tsdf_float_depth_metres(V raw, V zero, V huge) {
+  return lane_select(tsdf_float_depth_valid(raw, zero, huge), raw, zero);
+}
 /// True where a measured depth in metres (0 = invalid) is usable.
 template <typename V>
 PK_HD auto tsdf_depth_usable(V d, V dmin, V dmax, V zero) {

@@ -93,8 +93,7 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
           d, reinterpret_cast<const float*>(f.depth),
           hn::Add(hn::Mul(vi, hn::Set(di, static_cast<std::int32_t>(f.depth_stride))), ui));
       // kernels::tsdf_depth_value(float): the raw value where it is a depth, else 0
-      dv = hn::IfThenElseZero(
-          tsdf_float_depth_valid(raw, zero, hn::Set(d, kernels::kTsdfFloatDepthMax)), raw);
+      dv = tsdf_float_depth_metres(raw, zero, hn::Set(d, kernels::kTsdfFloatDepthMax));
     } else {
       hn::Store(ui, di, uu);
       hn::Store(vi, di, vv);
@@ -190,17 +189,14 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   for (int u0 = 0; u0 < cols; u0 += L) {
     hn::Vec<decltype(df)> d;
     if (u0 + L <= cols) {
-      // kernels::tsdf_depth_value as vectors
+      // kernels::tsdf_depth_value as vectors (the same kernels/tsdf_lanes.inc functions)
       if constexpr (std::is_same<DepthT, std::uint16_t>::value) {
         const hn::Rebind<std::uint16_t, decltype(df)> d16;
-        const auto raw = hn::PromoteTo(di, hn::LoadU(d16, row + u0));
-        const auto bad = hn::Or(hn::Eq(raw, hn::Zero(di)), hn::Eq(raw, hn::Set(di, 65535)));
-        d = hn::IfThenZeroElse(hn::RebindMask(df, bad),
-                               hn::Mul(hn::ConvertTo(df, raw), hn::Set(df, p.depth_scale)));
+        const auto raw = hn::ConvertTo(df, hn::PromoteTo(di, hn::LoadU(d16, row + u0)));
+        d = tsdf_u16_depth_metres(raw, zero, hn::Set(df, 65535.0f), hn::Set(df, p.depth_scale));
       } else {
-        const auto raw = hn::LoadU(df, row + u0);
-        d = hn::IfThenElseZero(
-            tsdf_float_depth_valid(raw, zero, hn::Set(df, kernels::kTsdfFloatDepthMax)), raw);
+        d = tsdf_float_depth_metres(hn::LoadU(df, row + u0), zero,
+                                    hn::Set(df, kernels::kTsdfFloatDepthMax));
       }
     } else {
       for (int j = 0; j < L; ++j)
