@@ -157,8 +157,6 @@ Robot make_robot(const std::string& data) {
   return Robot{chain, std::move(collision), pilekit::KinematicChain::panda_home()};
 }
 
-// Robot scene obstacles: the table top and every object except `skip` (the target while it is
-// being approached or carried).
 /// The meshes collision checks use for an object: its convex parts when they are triangle meshes
 /// (the YCB models' V-HACD parts, a few thousand triangles instead of the visual mesh's ~10^5,
 /// whose FCL trees took seconds to build per pile), else its visual mesh (the procedural shapes;
@@ -174,6 +172,8 @@ std::vector<const TriMesh*> collision_meshes(const ObjectModel& m) {
   return out;
 }
 
+// Robot scene obstacles: the table top and every object except `skip` (the target while it is
+// being approached or carried).
 void set_robot_scene(pilekit::RobotCollisionModel& robot, const Pile& pile,
                      const std::vector<Eigen::Isometry3d>& poses, int skip) {
   robot.clear_scene();
