@@ -232,13 +232,17 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   const int n = g.n;
   kernels::VoxelizeMode mode;
   mode.dense = H == 2 ? 1 : 0;
+  // keys per window row vector: 4 for the 3-voxel rows, 8 for the 5-voxel rows
+  constexpr int kSpan = H == 1 ? 4 : 8;
+  static_assert(2 * H + 1 <= kSpan / 2 + 1, "a window row fits a span from a multiple of kSpan/2");
   // 1. Per point, as vectors: the tests of the scalar kernels (window_reaches_grid, centre in
-  // [-H, n + H)), whether the whole window is inside the grid, the window's first voxel, the
+  // [-H, n + H)), whether the whole window is inside the grid, its first row's span (below), the
   // centre voxel's mask word and bit, and l - centre (exact: |l - c| <= 0.5 <= |l| there).
-  // scratch: 6 arrays of count + kSlack.
+  // scratch: 8 arrays of count + kSlack.
   const std::size_t stride = std::size_t(count) + collision_detail::kSlack;
-  std::int32_t* kind = scratch;  // 0 skip, 1 whole window inside, 2 partial window
-  std::int32_t* base = scratch + stride;
+  std::int32_t* kind = scratch;                // 0 skip, 1 whole window inside, 2 partial window
+  std::int32_t* base = scratch + stride;       // first key of the window's first row's span
+  std::int32_t* zspan = scratch + 7 * stride;  // centre z - the span's first z
   std::int32_t* word = scratch + 2 * stride;
   std::uint32_t* bit = reinterpret_cast<std::uint32_t*>(scratch + 3 * stride);
   float* frac[3] = {reinterpret_cast<float*>(scratch + 4 * stride),
@@ -275,9 +279,18 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
           hn::IfThenElseZero(hn::RebindMask(di, reach), hn::IfThenElse(inner, one, hn::Set(di, 2)));
       hn::StoreU(kd, di, kind + i);
       const auto h = hn::Set(di, H);
-      hn::StoreU(hn::Add(hn::Mul(hn::Add(hn::Mul(hn::Sub(c[0], h), vn), hn::Sub(c[1], h)), vn),
-                         hn::Sub(c[2], h)),
+      // each window row is read and written as the kSpan keys from s, the multiple of kSpan / 2
+      // whose span holds the row (not from the row's first voxel: aligned spans split cache
+      // lines less often, and two points' spans are more often the same keys or disjoint, which
+      // store-to-load forwarding handles; 2-4 % faster loss than unaligned spans on machine A)
+      const auto z0 = hn::Sub(c[2], h);
+      const auto zl = hn::And(z0, hn::Set(di, kSpan - 1));
+      const auto zs = hn::Add(
+          hn::Sub(z0, zl),
+          hn::IfThenElseZero(hn::Gt(zl, hn::Set(di, kSpan - 2 * H - 1)), hn::Set(di, kSpan / 2)));
+      hn::StoreU(hn::Add(hn::Mul(hn::Add(hn::Mul(hn::Sub(c[0], h), vn), hn::Sub(c[1], h)), vn), zs),
                  di, base + i);
+      hn::StoreU(hn::Sub(c[2], zs), di, zspan + i);
       hn::StoreU(hn::Add(hn::Mul(hn::Add(hn::Mul(k[0], vn), k[1]), hn::Set(di, words)),
                          hn::ShiftRight<5>(k[2])),
                  di, word + i);
@@ -286,8 +299,8 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
     }
   }
   // 2. The scatter, in point order (the key minimum does not depend on the order).
-#if HWY_TARGET != HWY_SCALAR            // (no 64-bit keys as 32-bit lane pairs there: scalar path)
-  constexpr int kRow = H == 1 ? 4 : 8;  // keys covering one window row of 2H + 1 voxels
+#if HWY_TARGET != HWY_SCALAR   // (no 64-bit keys as 32-bit lane pairs there: scalar path)
+  constexpr int kRow = kSpan;  // keys covering one window row of 2H + 1 voxels
   const hn::CappedTag<std::uint64_t, kRow> d64;
   // the same vector as (index, distance) 32-bit lane pairs: little-endian, the low word of key
   // t is lane 2t, the high word lane 2t + 1
@@ -300,14 +313,9 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   const auto lane = hn::ShiftRight<1>(hn::Iota(du, 0u));  // key index t of each 32-bit lane
   const auto high =
       hn::RebindMask(d, hn::Ne(hn::And(hn::Iota(du, 0u), hn::Set(du, 1u)), hn::Zero(du)));
-  // key t of chunk c covers voxel c2 - H + c * L + t: dz = (l - c2) + (H - c * L - t)
-  hn::Vec<decltype(d)> zoff[kChunks];
-  hn::Mask<decltype(d)> zin[kChunks];
-  for (int j = 0; j < kChunks; ++j) {
-    const auto t = hn::ConvertTo(d, hn::BitCast(hn::RebindToSigned<decltype(d)>(), lane));
-    zoff[j] = hn::Sub(hn::Set(d, float(H - j * L)), t);
-    zin[j] = hn::Lt(hn::Add(t, hn::Set(d, float(j * L))), hn::Set(d, float(2 * H + 1)));
-  }
+  // key t of chunk j covers voxel s + j * L + t: dz = (l - c2) + (c2 - s - j * L - t)
+  const auto tlane = hn::ConvertTo(d, hn::BitCast(hn::RebindToSigned<decltype(d)>(), lane));
+  const auto hwin = hn::Set(d, float(H));
   // offsets of the window's rows from its first voxel
   std::ptrdiff_t row_off[(2 * H + 1) * (2 * H + 1)];
   for (int a = 0; a <= 2 * H; ++a)
@@ -322,16 +330,18 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
 #if HWY_TARGET != HWY_SCALAR
       if (kd == 1) {
         // whole window inside the grid: one vector key-min per row. Per key: low word q, high
-        // word dz^2, to which each row adds dx^2 + dy^2 (keys past the window's 2H + 1 get
-        // +inf and never win; the arrays have slack past the last voxel). The low words never
-        // go through arithmetic. l - (c + o) = (l - c) - o, rounded once either way, as
+        // word dz^2, to which each row adds dx^2 + dy^2 (keys of the span outside the window's
+        // 2H + 1 get +inf and never win; the arrays have slack past the last voxel). The low words
+        // never go through arithmetic. l - (c + o) = (l - c) - o, rounded once either way, as
         // kernels:: computes it.
         const auto vq = hn::BitCast(d, hn::Set(du, static_cast<std::uint32_t>(q)));
         hn::Vec<decltype(d)> dz2[kChunks];
         const auto fz = hn::Set(d, frac[2][q]);
         for (int j = 0; j < kChunks; ++j) {
-          const auto dz = hn::Add(fz, zoff[j]);
-          dz2[j] = hn::IfThenElse(high, hn::IfThenElse(zin[j], hn::Mul(dz, dz), inf), vq);
+          const auto off = hn::Sub(hn::Set(d, float(zspan[q] - j * L)), tlane);  // c2 - z
+          const auto dz = hn::Add(fz, off);
+          dz2[j] = hn::IfThenElse(
+              high, hn::IfThenElse(hn::Le(hn::Abs(off), hwin), hn::Mul(dz, dz), inf), vq);
         }
         float dx2[2 * H + 1], dy2[2 * H + 1];
         const float fx = frac[0][q], fy = frac[1][q];
@@ -862,11 +872,16 @@ CollisionWorkspace::Scratch& CollisionWorkspace::acquire(int n) {
       const std::size_t nv = std::size_t(n) * n * n + kSlack;
       S.n = n;
       S.words = (n + 31) / 32;
-      S.key_self.assign(nv, collision_detail::kEmptyKey);
-      S.key_other.assign(nv, collision_detail::kEmptyKey);
+      S.key_self.assign(nv + 8, collision_detail::kEmptyKey);
+      S.key_other.assign(nv + 8, collision_detail::kEmptyKey);
+      auto align64 = [](std::uint64_t* p) {
+        const std::uintptr_t a = reinterpret_cast<std::uintptr_t>(p);
+        return p + ((64 - a % 64) % 64) / sizeof(std::uint64_t);
+      };
+      S.kself = align64(S.key_self.data());
+      S.kother = align64(S.key_other.data());
       const std::size_t nb = std::size_t(n) * n * S.words;
-      for (auto* b : {&S.centre_self, &S.centre_other, &S.touch, &S.inside, &S.need, &S.need_tmp,
-                       &S.tmp})
+      for (auto* b : {&S.centre_self, &S.centre_other, &S.touch, &S.inside, &S.need, &S.tmp})
         b->assign(nb, 0);
       S.dirty = false;
     }
@@ -916,11 +931,11 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         (&s.px[b], &s.py[b], &s.pz[b], P, f, G.lsx.data(), G.lsy.data(), G.lsz.data());
         auto scatter =
             mode.dense ? HWY_DYNAMIC_DISPATCH(ScatterDense) : HWY_DYNAMIC_DISPATCH(ScatterWindowed);
-        ensure(X.scatter_tmp, 7 * (std::size_t(P) + kSlack));
+        ensure(X.scatter_tmp, 8 * (std::size_t(P) + kSlack));
         const float* w_in = &s.w_in[b];
         // centres of all points, and of those with inside weight (X.inside)
-        scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(),
-                X.centre_self.data(), words, X.scatter_tmp.data(), w_in, X.inside.data());
+        scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.kself, X.centre_self.data(),
+                words, X.scatter_tmp.data(), w_in, X.inside.data());
         // touched voxels: in the centres dilated by h, with an arg-min point
         dilate(X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
         std::size_t bound = 0;  // >= touched voxels: 32 per non-empty mask word
@@ -942,21 +957,21 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         G.reach.clear();
         std::int32_t kept = 0;
         if (any_inside) {
-          dilate(X.inside.data(), X.need_tmp.data(), X.tmp.data(), n, words, h);
-          dilate(X.need_tmp.data(), X.need.data(), X.tmp.data(), n, words, h);
+          // dilating by h twice = dilating by 2h once (a Chebyshev box; clipping to the grid
+          // drops nothing, as the grid is convex)
+          dilate(X.inside.data(), X.need.data(), X.tmp.data(), n, words, 2 * h);
           // bounding box of `need` (voxel indices, inclusive)
           int nlo[3] = {n, n, n}, nhi[3] = {-1, -1, -1};
-          for (int r = 0; r < n * n; ++r)
-            for (int i = 0; i < words; ++i) {
-              const std::uint32_t v = X.need[std::size_t(r) * words + i];
-              if (!v) continue;
-              const int c[3] = {r / n, r % n, 32 * i + __builtin_ctz(v)};
-              const int zh = 32 * i + 31 - __builtin_clz(v);
-              for (int a = 0; a < 2; ++a)
-                nlo[a] = std::min(nlo[a], c[a]), nhi[a] = std::max(nhi[a], c[a]);
-              nlo[2] = std::min(nlo[2], c[2]);
-              nhi[2] = std::max(nhi[2], zh);
-            }
+          for (int x = 0; x < n; ++x)
+            for (int y = 0; y < n; ++y)
+              for (int i = 0; i < words; ++i) {
+                const std::uint32_t v = X.need[(std::size_t(x) * n + y) * words + i];
+                if (!v) continue;
+                nlo[0] = std::min(nlo[0], x), nhi[0] = std::max(nhi[0], x);
+                nlo[1] = std::min(nlo[1], y), nhi[1] = std::max(nhi[1], y);
+                nlo[2] = std::min(nlo[2], 32 * i + __builtin_ctz(v));
+                nhi[2] = std::max(nhi[2], 32 * i + 31 - __builtin_clz(v));
+              }
           for (int o = 0; o < N; ++o) {
             if (o == m) continue;
             const double c[3] = {pose[o].t[0], pose[o].t[1], pose[o].t[2]};
@@ -1029,8 +1044,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
             if (kept > kept_before) G.reach.push_back(o);
           }
           if (kept > 0) {
-            ensure(X.scatter_tmp, 7 * (std::size_t(kept) + kSlack));
-            scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
+            ensure(X.scatter_tmp, 8 * (std::size_t(kept) + kSlack));
+            scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.kother,
                     X.centre_other.data(), words, X.scatter_tmp.data(), nullptr, nullptr);
           }
         }
@@ -1041,8 +1056,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         la.words = words;
         la.dense = mode.dense;
         la.touch = X.touch.data();
-        la.key_self = X.key_self.data();
-        la.key_other = X.key_other.data();
+        la.key_self = X.kself;
+        la.key_other = X.kother;
         la.w_in = w_in;
         la.w_surf = &s.w_surf[b];
         la.self = s.self[m];
@@ -1084,7 +1099,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         // back to empty grids: the rows around the scattered points' centres
         if (kept > 0) {
           dilate(X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
-          reset_rows(X.touch.data(), n, words, X.key_other.data());
+          reset_rows(X.touch.data(), n, words, X.kother);
         }
         std::fill_n(X.centre_self.data(), nb, 0u);
         std::fill_n(X.centre_other.data(), nb, 0u);

@@ -52,9 +52,12 @@ class CollisionWorkspace {
     bool dirty = false;  // a use stopped half-way: reinitialise
     // n^3 (+ slack) arg-min keys: squared distance (voxels^2) bits << 32 | local point index
     std::vector<std::uint64_t> key_self, key_other;
+    // the same keys from their first 64-byte boundary (window rows are read and written as
+    // aligned 32- or 64-byte vectors, see ScatterPoints)
+    std::uint64_t *kself = nullptr, *kother = nullptr;
     // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
     int words = 0;
-    std::vector<std::uint32_t> centre_self, centre_other, touch, inside, need, need_tmp, tmp;
+    std::vector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
     std::vector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
   };
   /// A free scratch set laid out for grid size n (never blocks: there are as many sets as grids).
