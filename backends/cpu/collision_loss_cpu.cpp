@@ -696,8 +696,8 @@ std::int64_t voxels(const VoxGrid& g) { return std::int64_t{g.n} * g.n * g.n; }
 
 std::int32_t round_up(std::int32_t v, std::int32_t m) { return (v + m - 1) / m * m; }
 
-template <typename T>
-void ensure(std::vector<T>& v, std::size_t n) {
+template <class T, class A>
+void ensure(std::vector<T, A>& v, std::size_t n) {
   if (v.size() < n) v.resize(n);
 }
 
@@ -799,7 +799,7 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
   const std::int32_t b = s.offsets[m];
   const std::int32_t count = G.count, padded = round_up(count, kPartials);
   G.acc.assign((G.reach.size() + 1) * 12, 0.0);
-  std::vector<float>* t = G.tmpf;
+  LineVector<float>* t = G.tmpf;
   const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)(
       {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
        float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
@@ -872,14 +872,8 @@ CollisionWorkspace::Scratch& CollisionWorkspace::acquire(int n) {
       const std::size_t nv = std::size_t(n) * n * n + kSlack;
       S.n = n;
       S.words = (n + 31) / 32;
-      S.key_self.assign(nv + 8, collision_detail::kEmptyKey);
-      S.key_other.assign(nv + 8, collision_detail::kEmptyKey);
-      auto align64 = [](std::uint64_t* p) {
-        const std::uintptr_t a = reinterpret_cast<std::uintptr_t>(p);
-        return p + ((64 - a % 64) % 64) / sizeof(std::uint64_t);
-      };
-      S.kself = align64(S.key_self.data());
-      S.kother = align64(S.key_other.data());
+      S.key_self.assign(nv, collision_detail::kEmptyKey);
+      S.key_other.assign(nv, collision_detail::kEmptyKey);
       const std::size_t nb = std::size_t(n) * n * S.words;
       for (auto* b : {&S.centre_self, &S.centre_other, &S.touch, &S.inside, &S.need, &S.tmp})
         b->assign(nb, 0);
@@ -934,7 +928,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         ensure(X.scatter_tmp, 8 * (std::size_t(P) + kSlack));
         const float* w_in = &s.w_in[b];
         // centres of all points, and of those with inside weight (X.inside)
-        scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.kself, X.centre_self.data(),
+        scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(), X.centre_self.data(),
                 words, X.scatter_tmp.data(), w_in, X.inside.data());
         // touched voxels: in the centres dilated by h, with an arg-min point
         dilate(X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
@@ -1045,7 +1039,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           }
           if (kept > 0) {
             ensure(X.scatter_tmp, 8 * (std::size_t(kept) + kSlack));
-            scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.kother,
+            scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
                     X.centre_other.data(), words, X.scatter_tmp.data(), nullptr, nullptr);
           }
         }
@@ -1056,8 +1050,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         la.words = words;
         la.dense = mode.dense;
         la.touch = X.touch.data();
-        la.key_self = X.kself;
-        la.key_other = X.kother;
+        la.key_self = X.key_self.data();
+        la.key_other = X.key_other.data();
         la.w_in = w_in;
         la.w_surf = &s.w_surf[b];
         la.self = s.self[m];
@@ -1099,7 +1093,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         // back to empty grids: the rows around the scattered points' centres
         if (kept > 0) {
           dilate(X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
-          reset_rows(X.touch.data(), n, words, X.kother);
+          reset_rows(X.touch.data(), n, words, X.key_other.data());
         }
         std::fill_n(X.centre_self.data(), nb, 0u);
         std::fill_n(X.centre_other.data(), nb, 0u);

@@ -2,8 +2,10 @@
 // CPU backend of the differentiable voxelization and the collision loss.
 
 #include <atomic>
+#include <cstddef>
 #include <cstdint>
 #include <memory>
+#include <new>
 #include <vector>
 
 #include "kernels/collision_loss.hpp"
@@ -35,6 +37,30 @@ struct CollisionScene {
 /// Fills the culling blocks of a scene whose points and offsets are set.
 void finish_scene(CollisionScene& s);
 
+/// Allocator of cache-line (64-byte) aligned arrays: the workspace's vector passes read and
+/// write whole 64-byte vectors from the start of each array, which then never split a line.
+template <class T>
+struct LineAllocator {
+  using value_type = T;
+  LineAllocator() = default;
+  template <class U>
+  LineAllocator(const LineAllocator<U>&) noexcept {}
+  T* allocate(std::size_t n) {
+    return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64)));
+  }
+  void deallocate(T* p, std::size_t) noexcept { ::operator delete(p, std::align_val_t(64)); }
+  template <class U>
+  bool operator==(const LineAllocator<U>&) const noexcept {
+    return true;
+  }
+  template <class U>
+  bool operator!=(const LineAllocator<U>&) const noexcept {
+    return false;
+  }
+};
+template <class T>
+using LineVector = std::vector<T, LineAllocator<T>>;
+
 /// Scratch memory reused across evaluations (refinement iterations). Not thread-safe.
 /// Per target grid: the continuous indices of the points scattered, the list of touched voxels
 /// with the values the backward pass needs, and the grid's own gradient accumulators. The dense
@@ -51,33 +77,32 @@ class CollisionWorkspace {
     int n = 0;           // grid size the arrays are laid out for
     bool dirty = false;  // a use stopped half-way: reinitialise
     // n^3 (+ slack) arg-min keys: squared distance (voxels^2) bits << 32 | local point index
-    std::vector<std::uint64_t> key_self, key_other;
-    // the same keys from their first 64-byte boundary (window rows are read and written as
-    // aligned 32- or 64-byte vectors, see ScatterPoints)
-    std::uint64_t *kself = nullptr, *kother = nullptr;
+    // (aligned: window rows are read and written as aligned 32- or 64-byte vectors, see
+    // ScatterPoints)
+    LineVector<std::uint64_t> key_self, key_other;
     // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
     int words = 0;
-    std::vector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
-    std::vector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
+    LineVector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
+    LineVector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
   };
   /// A free scratch set laid out for grid size n (never blocks: there are as many sets as grids).
   Scratch& acquire(int n);
   void release(Scratch& s) { s.busy.store(false, std::memory_order_release); }
 
   struct Grid {
-    std::vector<float> lsx, lsy, lsz;  // this object's points in grid index space
-    std::vector<float> lox, loy, loz;  // other objects' points that can matter
-    std::vector<std::int32_t> oid;     // their global point index
-    std::vector<std::int32_t> oslot;   // their accumulator slot (index into reach + 1)
-    std::vector<std::int32_t> reach;   // other objects whose points were scattered
+    LineVector<float> lsx, lsy, lsz;  // this object's points in grid index space
+    LineVector<float> lox, loy, loz;  // other objects' points that can matter
+    LineVector<std::int32_t> oid;     // their global point index
+    LineVector<std::int32_t> oslot;   // their accumulator slot (index into reach + 1)
+    LineVector<std::int32_t> reach;   // other objects whose points were scattered
     // touched voxels (arg-min point of this object), in increasing voxel order, and per-voxel
     // values
     std::int32_t count = 0;
-    std::vector<std::int32_t> vq, vqo;
-    std::vector<float> vc[3];  // voxel coordinates
-    std::vector<float> occ, win, wsurf, noentry, selfv;
-    std::vector<float> tmpf[9];  // scratch of the SIMD passes
-    std::vector<std::int32_t> tmpi;
+    LineVector<std::int32_t> vq, vqo;
+    LineVector<float> vc[3];  // voxel coordinates
+    LineVector<float> occ, win, wsurf, noentry, selfv;
+    LineVector<float> tmpf[9];  // scratch of the SIMD passes
+    LineVector<std::int32_t> tmpi;
     std::vector<double> acc;  // (1 + reach) x 12: dL/dt (3), dL/dR (9, row-major); slot 0 = self
     kernels::LossSums sums;
   };
