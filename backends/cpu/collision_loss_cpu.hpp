@@ -13,30 +13,6 @@
 namespace pilekit {
 namespace cpu {
 
-/// A scene prepared (validated, weights formed, points packed) by api/src/pose_refinement.cpp.
-struct CollisionScene {
-  int N = 0;
-  kernels::VoxelizeMode mode;
-  bool batch_sum = false;
-  std::vector<float> points;          // model frame, xyz of all objects, object after object
-  std::vector<float> px, py, pz;      // the same points as separate coordinate arrays (SIMD)
-  std::vector<std::int32_t> offsets;  // N + 1
-  std::vector<std::int32_t> point_object;
-  std::vector<float> w_in, w_surf;      // per point
-  std::vector<float> radius;            // max |x_M| per object (bounding sphere about the origin)
-  std::vector<kernels::VoxGrid> grids;  // per object
-  std::vector<const float*> self, other, free;  // contiguous n^3 host grids; other/free nullable
-  std::vector<double> self_sum;                 // sum(self) per object (den-)
-  // culling blocks: runs of kCullBlock consecutive points of one object, with their model-frame
-  // bounding box (lo xyz, hi xyz); object n's blocks are [block_offsets[n], block_offsets[n+1])
-  static constexpr int kCullBlock = 64;
-  std::vector<std::int32_t> block_offsets;
-  std::vector<float> block_box;
-};
-
-/// Fills the culling blocks of a scene whose points and offsets are set.
-void finish_scene(CollisionScene& s);
-
 /// Allocator of cache-line (64-byte) aligned arrays: the workspace's vector passes read and
 /// write whole 64-byte vectors from the start of each array, which then never split a line.
 template <class T>
@@ -60,6 +36,30 @@ struct LineAllocator {
 };
 template <class T>
 using LineVector = std::vector<T, LineAllocator<T>>;
+
+/// A scene prepared (validated, weights formed, points packed) by api/src/pose_refinement.cpp.
+struct CollisionScene {
+  int N = 0;
+  kernels::VoxelizeMode mode;
+  bool batch_sum = false;
+  std::vector<float> points;          // model frame, xyz of all objects, object after object
+  LineVector<float> px, py, pz;       // the same points as separate coordinate arrays (SIMD)
+  std::vector<std::int32_t> offsets;  // N + 1
+  std::vector<std::int32_t> point_object;
+  LineVector<float> w_in, w_surf;       // per point
+  std::vector<float> radius;            // max |x_M| per object (bounding sphere about the origin)
+  std::vector<kernels::VoxGrid> grids;  // per object
+  std::vector<const float*> self, other, free;  // contiguous n^3 host grids; other/free nullable
+  std::vector<double> self_sum;                 // sum(self) per object (den-)
+  // culling blocks: runs of kCullBlock consecutive points of one object, with their model-frame
+  // bounding box (lo xyz, hi xyz); object n's blocks are [block_offsets[n], block_offsets[n+1])
+  static constexpr int kCullBlock = 64;
+  std::vector<std::int32_t> block_offsets;
+  std::vector<float> block_box;
+};
+
+/// Fills the culling blocks of a scene whose points and offsets are set.
+void finish_scene(CollisionScene& s);
 
 /// Scratch memory reused across evaluations (refinement iterations). Not thread-safe.
 /// Per target grid: the continuous indices of the points scattered, the list of touched voxels
