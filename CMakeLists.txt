@@ -66,8 +66,12 @@ include(CMakePackageConfigHelpers)
 
 # Bit-exact agreement between the SIMD, threaded, scalar-reference and CUDA paths needs every
 # float operation rounded separately: no FMA contraction, no fast-math, anywhere we build.
+# --expt-relaxed-constexpr: the public headers the .cu files include bring in Eigen, whose
+# host-device helpers call constexpr host functions (nvcc warning #20015-D without the flag;
+# Eigen's CUDA support expects it).
 set(PILEKIT_FP_FLAGS $<$<COMPILE_LANGUAGE:CXX>:-ffp-contract=off>
-  $<$<COMPILE_LANGUAGE:CUDA>:--fmad=false --extended-lambda -Xcompiler=-ffp-contract=off>)
+  $<$<COMPILE_LANGUAGE:CUDA>:--fmad=false --extended-lambda --expt-relaxed-constexpr
+  -Xcompiler=-ffp-contract=off>)
 
 # ---- the library ----------------------------------------------------------------------------
 file(GLOB PILEKIT_API_SOURCES CONFIGURE_DEPENDS api/src/*.cpp)
