@@ -200,8 +200,15 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
         const GridView<const float>* views[3] = {&grids[i].self, &grids[i].other, &grids[i].free};
         const GridView<const float>& v = *views[j % 3];
         if (size < 1 || size > kMaxGridSize || !scannable(v, size)) return;
-        finite[j] = all_finite(v.data, v.size()) ? 1 : 0;
-        if (j % 3 == 0 && finite[j] == 1) self_sum[i] = grid_sum(v.data, v.size());
+        if (j % 3 == 0) {
+          // one pass over the self grid: a finite sum means every value is finite (an inf or
+          // NaN would make it inf or NaN); only a non-finite sum needs the value scan
+          const double sum = grid_sum(v.data, v.size());
+          finite[j] = std::isfinite(sum) || all_finite(v.data, v.size()) ? 1 : 0;
+          if (finite[j] == 1) self_sum[i] = sum;
+        } else {
+          finite[j] = all_finite(v.data, v.size()) ? 1 : 0;
+        }
       },
       1);
   std::int64_t total = 0;
