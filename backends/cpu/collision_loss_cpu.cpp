@@ -905,7 +905,6 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
       N,
       [&](std::int64_t mi) {
         const int m = static_cast<int>(mi);
-        CollisionWorkspace::Grid& G = ws.grids[m];
         const VoxGrid& g = s.grids[m];
         CollisionWorkspace::Scratch& X = ws.acquire(g.n);
         struct Release {
@@ -913,6 +912,10 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           CollisionWorkspace::Scratch& X;
           ~Release() { ws.release(X); }
         } release{ws, X};
+        // The per-object mean differentiates the grid within this task: its lists and points
+        // then live in the scratch set (a few sets, which stay in cache, instead of one per
+        // grid); the batch sums keep them in the grid's own set for step 4.
+        CollisionWorkspace::Grid& G = s.batch_sum ? ws.grids[m] : X.work;
         X.dirty = true;  // until the grids are reset below
         const int n = g.n, words = X.words;
         const std::size_t nb = std::size_t(n) * n * words;
@@ -1090,6 +1093,14 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         S.neg_num = sum_partials(part[2]);
         S.neg_den = s.self_sum[m];
         if (grad && !s.batch_sum) backward_grid(s, G, m, mean_coefficients(S, N));
+        if (&G != &ws.grids[m]) {
+          // what steps 3 and 5 read
+          CollisionWorkspace::Grid& T = ws.grids[m];
+          T.sums = G.sums;
+          T.count = G.count;
+          std::swap(T.acc, G.acc);
+          std::swap(T.reach, G.reach);
+        }
         // back to empty grids: the rows around the scattered points' centres
         if (kept > 0) {
           dilate(X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);

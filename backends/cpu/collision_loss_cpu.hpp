@@ -70,25 +70,6 @@ void finish_scene(CollisionScene& s);
 class CollisionWorkspace {
  public:
   void prepare(const CollisionScene& s);
-  /// Dense per-voxel arrays of one grid task, kept "empty" between uses (only the rows touched
-  /// are reset).
-  struct Scratch {
-    std::atomic<bool> busy{false};
-    int n = 0;           // grid size the arrays are laid out for
-    bool dirty = false;  // a use stopped half-way: reinitialise
-    // n^3 (+ slack) arg-min keys: squared distance (voxels^2) bits << 32 | local point index
-    // (aligned: window rows are read and written as aligned 32- or 64-byte vectors, see
-    // ScatterPoints)
-    LineVector<std::uint64_t> key_self, key_other;
-    // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
-    int words = 0;
-    LineVector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
-    LineVector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
-  };
-  /// A free scratch set laid out for grid size n (never blocks: there are as many sets as grids).
-  Scratch& acquire(int n);
-  void release(Scratch& s) { s.busy.store(false, std::memory_order_release); }
-
   struct Grid {
     LineVector<float> lsx, lsy, lsz;  // this object's points in grid index space
     LineVector<float> lox, loy, loz;  // other objects' points that can matter
@@ -106,6 +87,26 @@ class CollisionWorkspace {
     std::vector<double> acc;  // (1 + reach) x 12: dL/dt (3), dL/dR (9, row-major); slot 0 = self
     kernels::LossSums sums;
   };
+  /// Dense per-voxel arrays of one grid task, kept "empty" between uses (only the rows touched
+  /// are reset).
+  struct Scratch {
+    std::atomic<bool> busy{false};
+    int n = 0;           // grid size the arrays are laid out for
+    bool dirty = false;  // a use stopped half-way: reinitialise
+    // n^3 (+ slack) arg-min keys: squared distance (voxels^2) bits << 32 | local point index
+    // (aligned: window rows are read and written as aligned 32- or 64-byte vectors, see
+    // ScatterPoints)
+    LineVector<std::uint64_t> key_self, key_other;
+    // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
+    int words = 0;
+    LineVector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
+    LineVector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
+    Grid work;  // a grid task's lists and points, when they are not kept (per-object mean)
+  };
+  /// A free scratch set laid out for grid size n (never blocks: there are as many sets as grids).
+  Scratch& acquire(int n);
+  void release(Scratch& s) { s.busy.store(false, std::memory_order_release); }
+
   std::vector<Grid> grids;
   std::vector<std::unique_ptr<Scratch>> scratch;
 };
