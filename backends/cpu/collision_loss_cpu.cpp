@@ -209,7 +209,7 @@ std::int32_t CullPoints(const Frame& f, const CullArgs& c) {
     const std::size_t nk = hn::CompressStore(l[0], keep, d, c.lx + kept);
     hn::CompressStore(l[1], keep, d, c.ly + kept);
     hn::CompressStore(l[2], keep, d, c.lz + kept);
-    hn::CompressStore(hn::Iota(di, c.first_id + i), hn::RebindMask(di, keep), di, c.id + kept);
+    hn::CompressStore(IotaFrom(di, c.first_id + i), hn::RebindMask(di, keep), di, c.id + kept);
     hn::CompressStore(hn::Set(di, c.slot), hn::RebindMask(di, keep), di, c.slot_out + kept);
     kept += static_cast<std::int32_t>(nk);
   }
@@ -260,7 +260,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
     const float* in[3] = {lx, ly, lz};
     for (std::int32_t i = 0; i < count; i += L) {
       // lanes past count read the slack (finite garbage) and are never used
-      auto reach = hn::RebindMask(d, hn::Lt(hn::Iota(di, i), hn::Set(di, count)));
+      auto reach = hn::RebindMask(d, hn::Lt(IotaFrom(di, i), hn::Set(di, count)));
       auto inner = hn::RebindMask(di, reach);
       hn::Vec<decltype(di)> c[3], k[3];
       for (int a = 0; a < 3; ++a) {

@@ -8,6 +8,13 @@
 #else
 #define PILEKIT_CPU_HWY_LANES_INC
 #endif
+/// hn::Iota with a first lane known only at run time: Highway 1.0's Iota writes the lanes to an
+/// array on the stack and loads them as one vector, which in a loop costs a failed
+/// store-to-load forward per call; Iota(d, 0) folds to a constant.
+template <class D, typename T>
+HWY_INLINE hn::Vec<D> IotaFrom(D d, T first) {
+  return hn::Add(hn::Iota(d, 0), hn::Set(d, static_cast<hn::TFromD<D>>(first)));
+}
 template <class V>
 HWY_INLINE V lane_min(V a, V b) {
   return hn::Min(a, b);

@@ -67,7 +67,7 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   // 32-bit gather indices v * stride + u must not overflow
   const bool gather_ok = static_cast<std::int64_t>(p.rows) * f.depth_stride < (std::int64_t{1} << 31);
   for (int l0 = 0; l0 < kernels::kTsdfBlockVoxels; l0 += L) {
-    const auto local = hn::Iota(di, l0);
+    const auto local = IotaFrom(di, l0);
     const hn::Vec<decltype(di)> li[3] = {hn::ShiftRight<6>(local),
                                          hn::And(hn::ShiftRight<3>(local), seven),
                                          hn::And(local, seven)};
@@ -205,7 +205,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     }
     const auto valid = tsdf_depth_usable(d, dmin, dmax, zero);
     if (hn::AllFalse(df, valid)) continue;
-    const auto rx = tsdf_ray_coord(hn::ConvertTo(df, hn::Iota(di, u0)), cx, fx);
+    const auto rx = tsdf_ray_coord(hn::ConvertTo(df, IotaFrom(di, u0)), cx, fx);
     const auto z0 = tsdf_band_near(d, trunc, zfloor), z1 = tsdf_band_far(d, trunc);
     // samples per pixel (as float, exact for these small counts); 0 for invalid pixels
     const auto nf = hn::IfThenElseZero(valid, tsdf_band_samples(z0, z1, vstep, one));
