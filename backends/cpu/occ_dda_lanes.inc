@@ -28,3 +28,31 @@ HWY_INLINE hn::Mask<DI> OccDdaStepLanes(DI di, VF& vtx, VF& vty, VF& vtz, VF vdx
   const MI past = hn::RebindMask(di, occ_dda_past_end(vtx, vty, vtz, f1));
   return hn::Or(at_end, past);
 }
+
+// Puts walk d into the lanes of m (a one-lane mask) of a lane walk's state, in registers. (The
+// walks used to store the state vectors, write the lane with scalar stores and load the vectors
+// again: each load then waited for the scalar stores to reach the cache, a failed
+// store-to-load forward, at every refill.)
+template <class DI, class VF, class VI>
+HWY_INLINE void OccDdaSetLane(DI di, hn::Mask<DI> m, const kernels::OccDda& d, VF& vtx, VF& vty,
+                              VF& vtz, VF& vdx, VF& vdy, VF& vdz, VI& vkx, VI& vky, VI& vkz,
+                              VI& vex, VI& vey, VI& vez, VI& vsx, VI& vsy, VI& vsz, VI& vb) {
+  const hn::Rebind<float, DI> df;
+  const auto mf = hn::RebindMask(df, m);
+  vtx = hn::IfThenElse(mf, hn::Set(df, d.tx), vtx);
+  vty = hn::IfThenElse(mf, hn::Set(df, d.ty), vty);
+  vtz = hn::IfThenElse(mf, hn::Set(df, d.tz), vtz);
+  vdx = hn::IfThenElse(mf, hn::Set(df, d.dx), vdx);
+  vdy = hn::IfThenElse(mf, hn::Set(df, d.dy), vdy);
+  vdz = hn::IfThenElse(mf, hn::Set(df, d.dz), vdz);
+  vkx = hn::IfThenElse(m, hn::Set(di, d.kx), vkx);
+  vky = hn::IfThenElse(m, hn::Set(di, d.ky), vky);
+  vkz = hn::IfThenElse(m, hn::Set(di, d.kz), vkz);
+  vex = hn::IfThenElse(m, hn::Set(di, d.ex), vex);
+  vey = hn::IfThenElse(m, hn::Set(di, d.ey), vey);
+  vez = hn::IfThenElse(m, hn::Set(di, d.ez), vez);
+  vsx = hn::IfThenElse(m, hn::Set(di, d.sx), vsx);
+  vsy = hn::IfThenElse(m, hn::Set(di, d.sy), vsy);
+  vsz = hn::IfThenElse(m, hn::Set(di, d.sz), vsz);
+  vb = hn::IfThenElse(m, hn::Set(di, d.budget), vb);
+}

@@ -76,18 +76,9 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
   std::uint32_t* lw = local.words.data();
   std::uint8_t* touched = local.touched.data();
 
-  // Lane state (SoA). budget <= 0: the lane has no ray.
-  alignas(64) float tx[kMaxLanes], ty[kMaxLanes], tz[kMaxLanes], dx[kMaxLanes], dy[kMaxLanes],
-      dz[kMaxLanes];
-  alignas(64) std::int32_t kx[kMaxLanes], ky[kMaxLanes], kz[kMaxLanes], ex[kMaxLanes],
-      ey[kMaxLanes], ez[kMaxLanes], sx[kMaxLanes], sy[kMaxLanes], sz[kMaxLanes], budget[kMaxLanes],
-      cblk[kMaxLanes];
-  // Scratch for the scalar parts: block coordinates, block indices, offsets, lane flags.
+  // Scratch for the scalar parts: voxel keys and block coordinates of some lanes.
+  alignas(64) std::int32_t kx[kMaxLanes], ky[kMaxLanes], kz[kMaxLanes];
   alignas(64) std::int32_t cbx[kMaxLanes], cby[kMaxLanes], cbz[kMaxLanes];
-  for (int l = 0; l < N; ++l) {
-    budget[l] = 0;
-    cblk[l] = -1;
-  }
   // Bit l set when lane l of m is true.
   auto lanes_of = [&](MI m) {
     std::uint8_t b[8] = {0};
@@ -95,9 +86,9 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     return static_cast<std::uint32_t>(b[0]) | (static_cast<std::uint32_t>(b[1]) << 8);
   };
   std::int64_t next = begin;
-  // Gives lane l the next ray that has a voxel to step to (claiming its start voxel and, for an
-  // instance end point in the background, its end voxel); false when the chunk has none left.
-  auto refill = [&](int l) {
+  // The chunk's next ray that has a voxel to step to, in d (claiming its start voxel and, for
+  // an instance end point in the background, its end voxel); false when the chunk has none left.
+  auto refill = [&](kernels::OccDda& d) {
     while (next < end) {
       const std::int64_t i = next++;
       const float* q = q1 + 3 * i;
@@ -106,23 +97,15 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
                            kernels::occ_floor(q[2])};
         claim_key(s, bits, ke, false, out, overflow);
       }
-      kernels::OccDda d;
       d.init(o, q);
       if (!d.pending) continue;
       const int k0[3] = {d.kx, d.ky, d.kz};
       claim_key(s, bits, k0, true, out, overflow);
       if (d.budget <= 0) continue;
-      kx[l] = d.kx, ky[l] = d.ky, kz[l] = d.kz;
-      ex[l] = d.ex, ey[l] = d.ey, ez[l] = d.ez;
-      sx[l] = d.sx, sy[l] = d.sy, sz[l] = d.sz;
-      tx[l] = d.tx, ty[l] = d.ty, tz[l] = d.tz;
-      dx[l] = d.dx, dy[l] = d.dy, dz[l] = d.dz;
-      budget[l] = d.budget;
       return true;
     }
     return false;
   };
-  for (int l = 0; l < N; ++l) refill(l);
   // Queue of storage voxel indices (block * 512 + offset) still to set in `local`; kMaxLanes of
   // slack for CompressStore, which may write a whole vector.
   alignas(64) std::int32_t pend[kPending + kMaxLanes];
@@ -143,31 +126,23 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
   const VF f1 = hn::Set(df, 1.0f);
   const VI wx0 = hn::Set(di, win.lo[0]), wy0 = hn::Set(di, win.lo[1]), wz0 = hn::Set(di, win.lo[2]);
   const VI wnx = hn::Set(di, win.n[0]), wny = hn::Set(di, win.n[1]), wnz = hn::Set(di, win.n[2]);
-  VF vtx = hn::Load(df, tx), vty = hn::Load(df, ty), vtz = hn::Load(df, tz);
-  VF vdx = hn::Load(df, dx), vdy = hn::Load(df, dy), vdz = hn::Load(df, dz);
-  VI vkx = hn::Load(di, kx), vky = hn::Load(di, ky), vkz = hn::Load(di, kz);
-  VI vex = hn::Load(di, ex), vey = hn::Load(di, ey), vez = hn::Load(di, ez);
-  VI vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
-  VI vb = hn::Load(di, budget);
-  VI vblk = hn::Load(di, cblk);
+  // Lane state (budget <= 0: the lane has no ray), filled lane by lane in registers.
+  VF vtx = hn::Zero(df), vty = vtx, vtz = vtx, vdx = vtx, vdy = vtx, vdz = vtx;
+  VI vkx = zero, vky = zero, vkz = zero, vex = zero, vey = zero, vez = zero;
+  VI vsx = zero, vsy = zero, vsz = zero, vb = zero;
+  VI vblk = m1;
+  const VI lane = hn::Iota(di, 0);
+  kernels::OccDda d;
+  for (int l = 0; l < N && refill(d); ++l)
+    OccDdaSetLane(di, hn::Eq(lane, hn::Set(di, l)), d, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky,
+                  vkz, vex, vey, vez, vsx, vsy, vsz, vb);
   for (;;) {
     MI active = hn::Gt(vb, zero);
     if (!hn::AllTrue(di, active)) {
       // Some lanes are done: give them the chunk's next rays.
-      hn::Store(vtx, df, tx), hn::Store(vty, df, ty), hn::Store(vtz, df, tz);
-      hn::Store(vdx, df, dx), hn::Store(vdy, df, dy), hn::Store(vdz, df, dz);
-      hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
-      hn::Store(vex, di, ex), hn::Store(vey, di, ey), hn::Store(vez, di, ez);
-      hn::Store(vsx, di, sx), hn::Store(vsy, di, sy), hn::Store(vsz, di, sz);
-      hn::Store(vb, di, budget);
-      for (std::uint32_t f = lanes_of(hn::Not(active)); f != 0 && next < end; f &= f - 1)
-        refill(__builtin_ctz(f));
-      vtx = hn::Load(df, tx), vty = hn::Load(df, ty), vtz = hn::Load(df, tz);
-      vdx = hn::Load(df, dx), vdy = hn::Load(df, dy), vdz = hn::Load(df, dz);
-      vkx = hn::Load(di, kx), vky = hn::Load(di, ky), vkz = hn::Load(di, kz);
-      vex = hn::Load(di, ex), vey = hn::Load(di, ey), vez = hn::Load(di, ez);
-      vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
-      vb = hn::Load(di, budget);
+      for (std::uint32_t f = lanes_of(hn::Not(active)); f != 0 && refill(d); f &= f - 1)
+        OccDdaSetLane(di, hn::Eq(lane, hn::Set(di, static_cast<int>(__builtin_ctz(f)))), d, vtx,
+                      vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vex, vey, vez, vsx, vsy, vsz, vb);
       active = hn::Gt(vb, zero);
       if (hn::AllFalse(di, active)) {
         flush();
@@ -195,12 +170,11 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       const MI outside = hn::AndNot(in, emit);
       if (!hn::AllFalse(di, outside)) {
         hn::Store(bx, di, cbx), hn::Store(by, di, cby), hn::Store(bz, di, cbz);
-        hn::Store(vblk, di, cblk);
         for (std::uint32_t f = lanes_of(outside); f != 0; f &= f - 1) {
           const int l = __builtin_ctz(f);
-          cblk[l] = static_cast<std::int32_t>(s.block_index(cbx[l], cby[l], cbz[l]));
+          const auto b = static_cast<std::int32_t>(s.block_index(cbx[l], cby[l], cbz[l]));
+          vblk = hn::IfThenElse(hn::Eq(lane, hn::Set(di, l)), hn::Set(di, b), vblk);
         }
-        vblk = hn::Load(di, cblk);
       }
     }
     const VI off =
