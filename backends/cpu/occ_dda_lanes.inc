@@ -29,10 +29,11 @@ HWY_INLINE hn::Mask<DI> OccDdaStepLanes(DI di, VF& vtx, VF& vty, VF& vtz, VF vdx
   return hn::Or(at_end, past);
 }
 
-// Puts walk d into the lanes of m (a one-lane mask) of a lane walk's state, in registers. (The
-// walks used to store the state vectors, write the lane with scalar stores and load the vectors
-// again: each load then waited for the scalar stores to reach the cache, a failed
-// store-to-load forward, at every refill.)
+// Puts walk d into the lanes of m (a one-lane mask) of a lane walk's state, in registers. Used
+// by the carving walk, which refills single lanes every few steps: storing the state vectors,
+// writing the lane with scalar stores and loading the vectors again made each load wait for the
+// scalar stores (a failed store-to-load forward). The allocation and render walks still refill
+// through arrays: there the blends measured 1-2 % slower.
 template <class DI, class VF, class VI>
 HWY_INLINE void OccDdaSetLane(DI di, hn::Mask<DI> m, const kernels::OccDda& d, VF& vtx, VF& vty,
                               VF& vtz, VF& vdx, VF& vdy, VF& vdz, VI& vkx, VI& vky, VI& vkz,

@@ -134,8 +134,8 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
   const VI lane = hn::Iota(di, 0);
   kernels::OccDda d;
   for (int l = 0; l < N && refill(d); ++l)
-    OccDdaSetLane(di, hn::Eq(lane, hn::Set(di, l)), d, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky,
-                  vkz, vex, vey, vez, vsx, vsy, vsz, vb);
+    OccDdaSetLane(di, hn::Eq(lane, hn::Set(di, l)), d, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz,
+                  vex, vey, vez, vsx, vsy, vsz, vb);
   for (;;) {
     MI active = hn::Gt(vb, zero);
     if (!hn::AllTrue(di, active)) {
@@ -150,8 +150,8 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
       }
     }
     vb = hn::Sub(vb, one);
-    const MI stop = OccDdaStepLanes(di, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vsx, vsy,
-                                     vsz, vex, vey, vez, f1);  // occ_dda_lanes.inc
+    const MI stop = OccDdaStepLanes(di, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vsx, vsy, vsz,
+                                    vex, vey, vez, f1);  // occ_dda_lanes.inc
     vb = hn::IfThenElse(stop, zero, vb);
     const MI emit = hn::AndNot(stop, active);
     if (hn::AllFalse(di, emit)) continue;
@@ -190,8 +190,7 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     const MI fresh = hn::And(valid, hn::RebindMask(di, hn::Eq(mark, hn::Zero(du))));
     // Voxels not yet in the task's set are queued (no branch on the gather's result, so the
     // walk's steps keep overlapping) and set in batches; a voxel queued twice is set once.
-    pend_n += hn::CompressStore(hn::Add(hn::ShiftLeft<3 * S>(vblk), off), fresh, di,
-                                pend + pend_n);
+    pend_n += hn::CompressStore(hn::Add(hn::ShiftLeft<3 * S>(vblk), off), fresh, di, pend + pend_n);
     if (pend_n > kPending - N) flush();
     if (s.dense) continue;
     const MI lost = hn::AndNot(has, emit);
