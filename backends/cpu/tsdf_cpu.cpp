@@ -79,6 +79,33 @@ TsdfBlockRef TsdfStore::ref(std::int64_t id) {
 
 namespace {
 
+// Sorts keys ascending (the order std::sort gives): least significant digit first, 8-bit digits,
+// skipping the digits every key shares (a frame's block keys differ in a few low bits of each
+// coordinate). About 35k keys a frame at 5 mm, where std::sort took ~5 % of the integration.
+void radix_sort(std::vector<std::uint64_t>& keys) {
+  const std::size_t n = keys.size();
+  if (n < 2) return;
+  std::vector<std::uint32_t> count(8 * 256, 0);
+  for (const std::uint64_t k : keys)
+    for (int d = 0; d < 8; ++d) ++count[256 * d + ((k >> (8 * d)) & 255)];
+  std::vector<std::uint64_t> tmp(n);
+  std::uint64_t* src = keys.data();
+  std::uint64_t* dst = tmp.data();
+  for (int d = 0; d < 8; ++d) {
+    std::uint32_t* c = &count[256 * d];
+    if (c[(src[0] >> (8 * d)) & 255] == n) continue;  // every key has this digit
+    std::uint32_t sum = 0;
+    for (int b = 0; b < 256; ++b) {
+      const std::uint32_t v = c[b];
+      c[b] = sum;
+      sum += v;
+    }
+    for (std::size_t i = 0; i < n; ++i) dst[c[(src[i] >> (8 * d)) & 255]++] = src[i];
+    std::swap(src, dst);
+  }
+  if (src != keys.data()) std::copy(src, src + n, keys.data());
+}
+
 template <typename DepthT>
 std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels::TsdfFrameParams& p,
                                           ImageView<const DepthT> depth) {
@@ -101,7 +128,7 @@ std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels:
   std::vector<std::uint64_t> keys;
   keys.reserve(total);
   for (const auto& v : parts) keys.insert(keys.end(), v.begin(), v.end());
-  std::sort(keys.begin(), keys.end());
+  radix_sort(keys);
   keys.erase(std::unique(keys.begin(), keys.end()), keys.end());
   return keys;
 }
