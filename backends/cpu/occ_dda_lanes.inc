@@ -30,10 +30,11 @@ HWY_INLINE hn::Mask<DI> OccDdaStepLanes(DI di, VF& vtx, VF& vty, VF& vtz, VF vdx
 }
 
 // Puts walk d into the lanes of m (a one-lane mask) of a lane walk's state, in registers. Used
-// by the carving walk, which refills single lanes every few steps: storing the state vectors,
-// writing the lane with scalar stores and loading the vectors again made each load wait for the
-// scalar stores (a failed store-to-load forward). The allocation and render walks still refill
-// through arrays: there the blends measured 1-2 % slower.
+// by the carving and the block allocation walks, which refill single lanes every few steps:
+// storing the state vectors, writing the lane with scalar stores and loading the vectors again
+// made each load wait for the scalar stores (a failed store-to-load forward). The render walk
+// still refills through arrays (it serves its lanes every fourth step, several at a time, and
+// the blends measured no faster there).
 template <class DI, class VF, class VI>
 HWY_INLINE void OccDdaSetLane(DI di, hn::Mask<DI> m, const kernels::OccDda& d, VF& vtx, VF& vty,
                               VF& vtz, VF& vdx, VF& vdy, VF& vdz, VI& vkx, VI& vky, VI& vkz,

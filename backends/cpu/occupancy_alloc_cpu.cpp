@@ -58,12 +58,13 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
   std::vector<kernels::OccDda> ray(kBatch);
   std::vector<std::int32_t> first(kBatch), stop_at(kBatch);
   std::vector<std::int32_t> slots;
-  alignas(64) float tx[kMaxLanes] = {}, ty[kMaxLanes] = {}, tz[kMaxLanes] = {}, dx[kMaxLanes] = {},
-                    dy[kMaxLanes] = {}, dz[kMaxLanes] = {};
-  alignas(64) std::int32_t kx[kMaxLanes] = {}, ky[kMaxLanes] = {}, kz[kMaxLanes] = {},
-                           ex[kMaxLanes] = {}, ey[kMaxLanes] = {}, ez[kMaxLanes] = {},
-                           sx[kMaxLanes] = {}, sy[kMaxLanes] = {}, sz[kMaxLanes] = {},
-                           budget[kMaxLanes] = {}, pos[kMaxLanes] = {}, lane_ray[kMaxLanes] = {};
+  // Lane state in registers (OccDdaSetLane fills a lane); each lane's ray and list position.
+  alignas(64) std::int32_t pos[kMaxLanes] = {}, lane_ray[kMaxLanes] = {};
+  const VI zero = hn::Zero(di), one = hn::Set(di, 1), three = hn::Set(di, 3);
+  const VI lane = hn::Iota(di, 0);
+  VF vtx = hn::Zero(df), vty = vtx, vtz = vtx, vdx = vtx, vdy = vtx, vdz = vtx;
+  VI vkx = zero, vky = zero, vkz = zero, vex = zero, vey = zero, vez = zero;
+  VI vsx = zero, vsy = zero, vsz = zero, vb = zero, vpos = zero;
   // Whether block (x, y, z) is in the store, by the window (false outside it: then add decides).
   auto known = [&](int x, int y, int z) {
     const int rx = x - win.lo[0], ry = y - win.lo[1], rz = z - win.lo[2];
@@ -100,67 +101,46 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
     // Lanes: the rays' walks.
     int next = 0;
     auto refill = [&](int l) {
+      const MI ml = hn::Eq(lane, hn::Set(di, l));
       while (next < nr) {
         const int j = next++;
         const kernels::OccDda& d = ray[j];
         if (!d.pending || d.budget <= 0) continue;
-        kx[l] = d.kx, ky[l] = d.ky, kz[l] = d.kz;
-        ex[l] = d.ex, ey[l] = d.ey, ez[l] = d.ez;
-        sx[l] = d.sx, sy[l] = d.sy, sz[l] = d.sz;
-        tx[l] = d.tx, ty[l] = d.ty, tz[l] = d.tz;
-        dx[l] = d.dx, dy[l] = d.dy, dz[l] = d.dz;
-        budget[l] = d.budget;
-        pos[l] = stop_at[j];
+        OccDdaSetLane(di, ml, d, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vex, vey, vez, vsx,
+                      vsy, vsz, vb);
+        vpos = hn::IfThenElse(ml, hn::Set(di, stop_at[j]), vpos);
         lane_ray[l] = j;
         return true;
       }
-      budget[l] = 0;
+      vb = hn::IfThenElse(ml, zero, vb);
       lane_ray[l] = -1;
       return false;
     };
     for (int l = 0; l < N; ++l) refill(l);
-    const VI zero = hn::Zero(di), one = hn::Set(di, 1), three = hn::Set(di, 3);
     const VI idle = hn::Set(di, 3 * total);
     const VF f1 = hn::Set(df, 1.0f);
     const VI m1 = hn::Set(di, -1);
     const VI wx0 = hn::Set(di, win.lo[0]), wy0 = hn::Set(di, win.lo[1]),
              wz0 = hn::Set(di, win.lo[2]);
     const VI wnx = hn::Set(di, win.n[0]), wny = hn::Set(di, win.n[1]), wnz = hn::Set(di, win.n[2]);
-    VF vtx = hn::Load(df, tx), vty = hn::Load(df, ty), vtz = hn::Load(df, tz);
-    VF vdx = hn::Load(df, dx), vdy = hn::Load(df, dy), vdz = hn::Load(df, dz);
-    VI vkx = hn::Load(di, kx), vky = hn::Load(di, ky), vkz = hn::Load(di, kz);
-    VI vex = hn::Load(di, ex), vey = hn::Load(di, ey), vez = hn::Load(di, ez);
-    VI vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
-    VI vb = hn::Load(di, budget), vpos = hn::Load(di, pos);
     bool ended = false;
     for (;;) {
       MI active = hn::Gt(vb, zero);
       if (ended) {
         // Some walks are over: note where their lists end, give the lanes the next rays.
-        hn::Store(vtx, df, tx), hn::Store(vty, df, ty), hn::Store(vtz, df, tz);
-        hn::Store(vdx, df, dx), hn::Store(vdy, df, dy), hn::Store(vdz, df, dz);
-        hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
-        hn::Store(vex, di, ex), hn::Store(vey, di, ey), hn::Store(vez, di, ez);
-        hn::Store(vsx, di, sx), hn::Store(vsy, di, sy), hn::Store(vsz, di, sz);
-        hn::Store(vb, di, budget), hn::Store(vpos, di, pos);
+        hn::Store(vpos, di, pos);  // (lane reads below; a vector store forwards to them)
         for (std::uint32_t f = lanes_of(hn::Not(active)); f != 0; f &= f - 1) {
           const int l = __builtin_ctz(f);
           if (lane_ray[l] >= 0) stop_at[lane_ray[l]] = pos[l];
           lane_ray[l] = -1;
           if (next < nr) refill(l);
         }
-        vtx = hn::Load(df, tx), vty = hn::Load(df, ty), vtz = hn::Load(df, tz);
-        vdx = hn::Load(df, dx), vdy = hn::Load(df, dy), vdz = hn::Load(df, dz);
-        vkx = hn::Load(di, kx), vky = hn::Load(di, ky), vkz = hn::Load(di, kz);
-        vex = hn::Load(di, ex), vey = hn::Load(di, ey), vez = hn::Load(di, ez);
-        vsx = hn::Load(di, sx), vsy = hn::Load(di, sy), vsz = hn::Load(di, sz);
-        vb = hn::Load(di, budget), vpos = hn::Load(di, pos);
         active = hn::Gt(vb, zero);
       }
       if (hn::AllFalse(di, active)) break;
       vb = hn::Sub(vb, one);
       const MI stop = OccDdaStepLanes(di, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vsx, vsy,
-                                       vsz, vex, vey, vez, f1);  // occ_dda_lanes.inc
+                                      vsz, vex, vey, vez, f1);  // occ_dda_lanes.inc
       vb = hn::IfThenElse(stop, zero, vb);
       // The step's block goes to the ray's list unless the store has it.
       const VI rx = hn::Sub(vkx, wx0), ry = hn::Sub(vky, wy0), rz = hn::Sub(vkz, wz0);
