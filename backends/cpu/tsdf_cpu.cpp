@@ -117,10 +117,12 @@ std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels:
     std::uint64_t cache[kCache];
     std::fill(cache, cache + kCache, BlockHash::kEmpty);
     std::vector<std::uint64_t>& out = parts[c];
+    thread_local TsdfRowMemo memo;  // reused: no allocation per frame
+    memo.v = -2;
     for (std::int64_t v = r0; v < r1; ++v) {
       const DepthT* row = depth.data + v * depth.strides[0];
       tsdf_row_blocks(p, row, static_cast<int>(v), static_cast<int>(cols),
-                      store.dense ? store.nb : nullptr, cache, kCache - 1, out);
+                      store.dense ? store.nb : nullptr, cache, kCache - 1, out, &memo);
     }
   });
   std::size_t total = 0;

@@ -54,15 +54,25 @@ void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfBlockRef& blk);
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfFrameData<float>& f, const kernels::TsdfBlockRef& blk);
+/// The block coordinates of one image row's band samples, kept by tsdf_row_blocks for the next
+/// row, which drops a sample whose block is the same sample's of the pixel above (that block is
+/// in `out` already). Reuse one per sequence of rows; `v` = -2 forgets the row.
+struct TsdfRowMemo {
+  int v = -2;          // the image row held
+  int cols = 0, stride = 0, samples = 0;
+  std::vector<std::int32_t> b;  // [sample][x, y, z, ok][stride]
+  std::vector<std::int32_t> n;  // per group of SIMD lanes: the samples held
+};
 /// Appends the blocks the truncation bands of image row v pass through (kernels::
 /// tsdf_pixel_blocks of every valid pixel, SIMD lanes = pixels); dense_nb: the dense box in
 /// blocks, or null. `cache` (cache_mask + 1 entries) skips keys seen recently; keys may repeat.
+/// memo (nullable): the previous row's samples, when it was row v - 1 of the same `out`.
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
-                     std::vector<std::uint64_t>& out);
+                     std::vector<std::uint64_t>& out, TsdfRowMemo* memo);
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
-                     std::vector<std::uint64_t>& out);
+                     std::vector<std::uint64_t>& out, TsdfRowMemo* memo);
 /// Marching cubes' corner tests of a block's 64 columns (x << 3 | y): bit z of obs[c] is
 /// weight > 0, of neg[c] tsdf < 0.
 void tsdf_column_masks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t* neg);

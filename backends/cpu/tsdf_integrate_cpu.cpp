@@ -137,7 +137,7 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
 template <typename DepthT>
 void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int cols,
                 const int* dense_nb, std::uint64_t* cache, int cache_mask,
-                std::vector<std::uint64_t>& out) {
+                std::vector<std::uint64_t>& out, TsdfRowMemo* memo) {
   const auto emit = [&](int bx, int by, int bz) {
     if (dense_nb && (bx < 0 || by < 0 || bz < 0 || bx >= dense_nb[0] || by >= dense_nb[1] ||
                      bz >= dense_nb[2]))
@@ -150,6 +150,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     out.push_back(k);
   };
 #if HWY_TARGET == HWY_SCALAR
+  (void)memo;
   for (int u = 0; u < cols; ++u) {
     const float d = kernels::tsdf_depth_value(row[u], p.depth_scale);
     if (!kernels::tsdf_depth_usable(d, p.min_depth, p.max_depth, 0.0f)) continue;
@@ -186,7 +187,36 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   for (int i = 0; i < 9; ++i) R[i] = hn::Set(df, p.r_wc[i]);
   for (int i = 0; i < 3; ++i) T[i] = hn::Set(df, p.t_wc[i]), O[i] = hn::Set(df, p.origin[i]);
   const auto inv_block = hn::Set(df, p.inv_block);
+  // The row above's samples (memo): usable when it was row v - 1 with the same layout.
+  const int groups = (cols + L - 1) / L;
+  bool above = false;
+  std::int32_t* mb = nullptr;
+  std::int32_t* mn = nullptr;
+  int ms = 0, mstride = 0;
+  if (memo) {
+    const int samples = std::min(
+        16, static_cast<int>(std::ceil(2.0f * p.truncation / kernels::tsdf_band_step(p.voxel_size))) + 2);
+    const int stride = groups * L;
+    above = memo->v == v - 1 && memo->cols == cols && memo->stride == stride &&
+            memo->samples == samples;
+    if (!above) {
+      memo->cols = cols;
+      memo->stride = stride;
+      memo->samples = samples;
+      if (memo->b.size() < std::size_t(samples) * 4 * stride)
+        memo->b.resize(std::size_t(samples) * 4 * stride);
+      memo->n.assign(groups, 0);
+    }
+    memo->v = v;
+    mb = memo->b.data();
+    mn = memo->n.data();
+    ms = samples;
+    mstride = stride;
+  }
   for (int u0 = 0; u0 < cols; u0 += L) {
+    const int g = u0 / L;
+    const int held = above ? mn[g] : 0;  // samples of the row above held for these lanes
+    if (mn) mn[g] = 0;
     hn::Vec<decltype(df)> d;
     if (u0 + L <= cols) {
       // kernels::tsdf_depth_value as vectors (the same kernels/tsdf_lanes.inc functions)
@@ -210,6 +240,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     // samples per pixel (as float, exact for these small counts); 0 for invalid pixels
     const auto nf = hn::IfThenElseZero(valid, tsdf_band_samples(z0, z1, vstep, one));
     const int nmax = static_cast<int>(hn::GetLane(hn::MaxOfLanes(df, nf)));
+    if (mn) mn[g] = std::min(nmax, ms);
     // the same lane's block at the previous sample (half a block nearer: often the same block)
     hn::Vec<decltype(di)> pb[3] = {hn::Zero(di), hn::Zero(di), hn::Zero(di)};
     auto pok = hn::FirstN(di, 0);  // no lane yet
@@ -226,6 +257,18 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
         const auto bf = tsdf_block_coord(w, O[a], inv_block);
         ok = hn::And(ok, tsdf_block_axis_in_range(bf, nlim, vlim));
         b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf));
+      }
+      // the same sample of the pixel above, then this one in its place
+      auto same_up = hn::FirstN(di, 0);
+      if (mb && k < ms) {
+        std::int32_t* slot = mb + std::size_t(k) * 4 * mstride + u0;
+        if (k < held) {
+          same_up = hn::Ne(hn::LoadU(di, slot + 3 * mstride), hn::Zero(di));
+          for (int a = 0; a < 3; ++a)
+            same_up = hn::And(same_up, hn::Eq(b[a], hn::LoadU(di, slot + a * mstride)));
+        }
+        for (int a = 0; a < 3; ++a) hn::StoreU(b[a], di, slot + a * mstride);
+        hn::StoreU(hn::VecFromMask(di, hn::RebindMask(di, ok)), di, slot + 3 * mstride);
       }
       if (hn::AllFalse(df, ok)) continue;
       // A lane adds nothing when its left neighbour (lane 0: the last lane of the previous
@@ -246,7 +289,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
         pb[a] = b[a];
       }
       pok = hn::RebindMask(di, ok);
-      const auto fresh = hn::AndNot(hn::Or(same, same_prev), pok);
+      const auto fresh = hn::AndNot(hn::Or(hn::Or(same, same_prev), same_up), pok);
       std::uint8_t bits[8] = {0};
       hn::StoreMaskBits(di, fresh, bits);
       std::uint32_t m = static_cast<std::uint32_t>(bits[0]) | (static_cast<std::uint32_t>(bits[1]) << 8);
@@ -262,13 +305,13 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
 
 void RowBlocksU16(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
                   const int* dense_nb, std::uint64_t* cache, int cache_mask,
-                  std::vector<std::uint64_t>& out) {
-  RowBlocksT(p, row, v, cols, dense_nb, cache, cache_mask, out);
+                  std::vector<std::uint64_t>& out, TsdfRowMemo* memo) {
+  RowBlocksT(p, row, v, cols, dense_nb, cache, cache_mask, out, memo);
 }
 void RowBlocksF32(const kernels::TsdfFrameParams& p, const float* row, int v, int cols,
                   const int* dense_nb, std::uint64_t* cache, int cache_mask,
-                  std::vector<std::uint64_t>& out) {
-  RowBlocksT(p, row, v, cols, dense_nb, cache, cache_mask, out);
+                  std::vector<std::uint64_t>& out, TsdfRowMemo* memo) {
+  RowBlocksT(p, row, v, cols, dense_nb, cache, cache_mask, out, memo);
 }
 
 // Per column (x, y) of a block (64 columns, local index (x << 3 | y) * 8 + z): bit z of obs is
@@ -337,13 +380,13 @@ void tsdf_column_masks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::ui
 }
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
-                     std::vector<std::uint64_t>& out) {
-  HWY_DYNAMIC_DISPATCH(RowBlocksU16)(p, row, v, cols, dense_nb, cache, cache_mask, out);
+                     std::vector<std::uint64_t>& out, TsdfRowMemo* memo) {
+  HWY_DYNAMIC_DISPATCH(RowBlocksU16)(p, row, v, cols, dense_nb, cache, cache_mask, out, memo);
 }
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
-                     std::vector<std::uint64_t>& out) {
-  HWY_DYNAMIC_DISPATCH(RowBlocksF32)(p, row, v, cols, dense_nb, cache, cache_mask, out);
+                     std::vector<std::uint64_t>& out, TsdfRowMemo* memo) {
+  HWY_DYNAMIC_DISPATCH(RowBlocksF32)(p, row, v, cols, dense_nb, cache, cache_mask, out, memo);
 }
 
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
