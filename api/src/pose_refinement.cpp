@@ -201,10 +201,11 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
         const GridView<const float>& v = *views[j % 3];
         if (size < 1 || size > kMaxGridSize || !scannable(v, size)) return;
         if (j % 3 == 0) {
-          // one pass over the self grid: a finite sum means every value is finite (an inf or
-          // NaN would make it inf or NaN); only a non-finite sum needs the value scan
+          // one pass over the self grid: the sum is finite exactly when every value is (an inf or
+          // NaN makes it inf or NaN; finite floats cannot overflow a double sum of at most 256^3
+          // values); check_grid_view finds the bad voxel for the message
           const double sum = grid_sum(v.data, v.size());
-          finite[j] = std::isfinite(sum) || all_finite(v.data, v.size()) ? 1 : 0;
+          finite[j] = std::isfinite(sum) ? 1 : 0;
           if (finite[j] == 1) self_sum[i] = sum;
         } else {
           finite[j] = all_finite(v.data, v.size()) ? 1 : 0;

@@ -931,8 +931,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         ensure(X.scatter_tmp, 8 * (std::size_t(P) + kSlack));
         const float* w_in = &s.w_in[b];
         // centres of all points, and of those with inside weight (X.inside)
-        scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(), X.centre_self.data(),
-                words, X.scatter_tmp.data(), w_in, X.inside.data());
+        scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(),
+                X.centre_self.data(), words, X.scatter_tmp.data(), w_in, X.inside.data());
         // touched voxels: in the centres dilated by h, with an arg-min point
         dilate(X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
         std::size_t bound = 0;  // >= touched voxels: 32 per non-empty mask word

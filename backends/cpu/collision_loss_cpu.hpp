@@ -14,7 +14,9 @@ namespace pilekit {
 namespace cpu {
 
 /// Allocator of cache-line (64-byte) aligned arrays: the workspace's vector passes read and
-/// write whole 64-byte vectors from the start of each array, which then never split a line.
+/// write whole vectors from the start of each array (or of an object's points), which then split
+/// no line when the start is a multiple of the vector width (always for the workspace's lists;
+/// for the scene's points when an object starts on a line).
 template <class T>
 struct LineAllocator {
   using value_type = T;
@@ -94,8 +96,9 @@ class CollisionWorkspace {
     int n = 0;           // grid size the arrays are laid out for
     bool dirty = false;  // a use stopped half-way: reinitialise
     // n^3 (+ slack) arg-min keys: squared distance (voxels^2) bits << 32 | local point index
-    // (aligned: window rows are read and written as aligned 32- or 64-byte vectors, see
-    // ScatterPoints)
+    // (64-byte aligned: a window row's span starts at a multiple of 2 keys, 4 for the dense
+    // variant, from its row's start, so for n a multiple of 8 the spans split cache lines less
+    // often; see ScatterPoints)
     LineVector<std::uint64_t> key_self, key_other;
     // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
     int words = 0;

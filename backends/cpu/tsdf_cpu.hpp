@@ -66,7 +66,8 @@ struct TsdfRowMemo {
 /// Appends the blocks the truncation bands of image row v pass through (kernels::
 /// tsdf_pixel_blocks of every valid pixel, SIMD lanes = pixels); dense_nb: the dense box in
 /// blocks, or null. `cache` (cache_mask + 1 entries) skips keys seen recently; keys may repeat.
-/// memo (nullable): the previous row's samples, when it was row v - 1 of the same `out`.
+/// memo (nullable): the previous row's samples. It is used when it holds row v - 1; the caller
+/// must reset it (v = -2) whenever the frame, the parameters or `out` change.
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
                      std::vector<std::uint64_t>& out, TsdfRowMemo* memo);

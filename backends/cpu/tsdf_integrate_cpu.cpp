@@ -14,6 +14,8 @@
 #include <hwy/highway.h>
 // clang-format on
 
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <type_traits>
 #include <vector>
@@ -132,8 +134,8 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
 // The blocks the truncation bands of one image row pass through (kernels::tsdf_pixel_blocks for
 // every valid pixel), with SIMD lanes = pixels: the samples' block coordinates as vectors (the
 // kernels/tsdf_lanes.inc functions tsdf_pixel_blocks is built from), then vector compares drop
-// the lanes whose left neighbour or own previous sample had the same block; the others meet the
-// caller's direct-mapped cache and `out`.
+// the lanes whose left neighbour, own previous sample or (with memo) the same sample of the pixel
+// above had the same block; the others meet the caller's direct-mapped cache and `out`.
 template <typename DepthT>
 void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int cols,
                 const int* dense_nb, std::uint64_t* cache, int cache_mask,
@@ -195,7 +197,9 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   int ms = 0, mstride = 0;
   if (memo) {
     const int samples = std::min(
-        16, static_cast<int>(std::ceil(2.0f * p.truncation / kernels::tsdf_band_step(p.voxel_size))) + 2);
+        16,
+        static_cast<int>(std::ceil(2.0f * p.truncation / kernels::tsdf_band_step(p.voxel_size))) +
+            2);
     const int stride = groups * L;
     above = memo->v == v - 1 && memo->cols == cols && memo->stride == stride &&
             memo->samples == samples;
