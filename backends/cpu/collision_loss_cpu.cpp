@@ -75,9 +75,9 @@ struct CullArgs {
 struct ListPass1Args {
   int n, words, dense;
   const std::uint32_t* touch;
-  std::uint64_t* key_self;         // reset to empty where read
-  const std::uint64_t* key_other;  // the other objects' keys
-  const float *w_in, *w_surf;      // of this object's points (local index)
+  std::uint64_t* key_self;           // reset to empty where read
+  const std::uint64_t* key_other;    // the other objects' keys
+  const float *w_in, *w_surf;        // of this object's points (local index)
   const float *self, *other, *free;  // contiguous n^3 grids; other and free nullable
   // outputs: the list (room for the touched bits + kSlack)
   // vqo: the other objects' arg-min point where its occupancy sets the no-entry value (beats
@@ -534,8 +534,8 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         impen = hn::IfThenElseZero(mf, impen);
         const auto selfv = hn::IfThenElseZero(mf, hn::LoadU(df, fs));
         const auto noentry = occ_noentry(nt, impen);
-        const auto vqo = hn::IfThenElse(
-            hn::And(has_other, hn::RebindMask(di, hn::Gt(nt, impen))), qo, nopoint);
+        const auto vqo =
+            hn::IfThenElse(hn::And(has_other, hn::RebindMask(di, hn::Gt(nt, impen))), qo, nopoint);
         const auto cz =
             hn::ConvertTo(df, hn::BitCast(di, hn::Add(hn::Set(du, std::uint32_t(z0)), lane)));
         CompressTo(qs, mi, di, a.vq + count);
@@ -647,8 +647,8 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
     // the no-entry value came from another object's point
     const auto qo = hn::LoadU(di, p.vqo + i);
     const auto up_nt = occ_other_upstream(occ, win, va);
-    const auto from_other = hn::And(hn::RebindMask(d, hn::Gt(qo, hn::Set(di, -1))),
-                                    hn::Ne(up_nt, hn::Zero(d)));
+    const auto from_other =
+        hn::And(hn::RebindMask(d, hn::Gt(qo, hn::Set(di, -1))), hn::Ne(up_nt, hn::Zero(d)));
     if (hn::AllFalse(d, from_other)) continue;
     const auto qs = hn::IfThenElseZero(hn::RebindMask(di, from_other), qo);
     hn::Vec<decltype(d)> ox, oy, oz;
@@ -663,48 +663,11 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
   return no;
 }
 
-// NOLINTNEXTLINE(google-readability-namespace-comments)
-}  // namespace HWY_NAMESPACE
-}  // namespace cpu
-}  // namespace pilekit
-HWY_AFTER_NAMESPACE();
-
-#if HWY_ONCE
-#include "backends/cpu/parallel_for.hpp"
-
-namespace pilekit {
-namespace cpu {
-
-HWY_EXPORT(ToIndexSpace);
-HWY_EXPORT(CullPoints);
-HWY_EXPORT(ScatterWindowed);
-HWY_EXPORT(ScatterDense);
-HWY_EXPORT(AccumulatePartials);
-HWY_EXPORT(Accumulate12);
-HWY_EXPORT(ListPass1);
-HWY_EXPORT(VoxelPass2);
-
-using collision_detail::kFar;
-using collision_detail::kPartials;
-using collision_detail::kSlack;
-using kernels::kNoPoint;
-using kernels::VoxGrid;
-
-namespace {
-
-std::int64_t voxels(const VoxGrid& g) { return std::int64_t{g.n} * g.n * g.n; }
-
-std::int32_t round_up(std::int32_t v, std::int32_t m) { return (v + m - 1) / m * m; }
-
-template <class T, class A>
-void ensure(std::vector<T, A>& v, std::size_t n) {
-  if (v.size() < n) v.resize(n);
-}
-
 // Bit masks: (n * n) rows (x, y) of `words` 32-bit words, bit z % 32 of word z / 32.
 // out = in dilated by h voxels along every axis (Chebyshev); tmp: scratch of the same size.
-// Plain loops over whole rows and row blocks, which the compiler vectorizes.
-void dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int n, int words,
+// Plain loops over whole rows and row blocks, which the compiler vectorizes, for each Highway
+// target (its instruction set: this file's baseline build would use 16-byte vectors only).
+void Dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int n, int words,
             int h) {
   const std::size_t rows = std::size_t(n) * n, W = words, nW = std::size_t(n) * W;
   const std::uint32_t last = (n % 32) ? ((1u << (n % 32)) - 1u) : ~0u;
@@ -752,6 +715,67 @@ void dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int
   }
 }
 
+// The other objects' points' gradients into their slots' accumulators (12 per slot: dL/dt,
+// then dL/dR row-major), entry after entry in list order.
+// (Compiled per target like Dilate: the 12 sums of an entry are independent, so the compiler
+// can use the target's vectors without changing any sum's order.)
+void AccumulateOthers(const float* HWY_RESTRICT gx, const float* HWY_RESTRICT gy,
+                      const float* HWY_RESTRICT gz, const std::int32_t* HWY_RESTRICT oq,
+                      const std::int32_t* HWY_RESTRICT oslot, const std::int32_t* HWY_RESTRICT oid,
+                      const float* HWY_RESTRICT points, std::int32_t no,
+                      double* HWY_RESTRICT acc) {
+  for (std::int32_t e = 0; e < no; ++e) {
+    const std::int32_t qo = oq[e];
+    double* a = acc + 12 * std::size_t(oslot[qo]);
+    const float* x = points + 3 * std::size_t(oid[qo]);
+    const float gp[3] = {gx[e], gy[e], gz[e]};
+    for (int i = 0; i < 3; ++i) {
+      a[i] += gp[i];
+      for (int j = 0; j < 3; ++j) a[3 + 3 * i + j] += double(gp[i]) * double(x[j]);
+    }
+  }
+}
+
+// NOLINTNEXTLINE(google-readability-namespace-comments)
+}  // namespace HWY_NAMESPACE
+}  // namespace cpu
+}  // namespace pilekit
+HWY_AFTER_NAMESPACE();
+
+#if HWY_ONCE
+#include "backends/cpu/parallel_for.hpp"
+
+namespace pilekit {
+namespace cpu {
+
+HWY_EXPORT(ToIndexSpace);
+HWY_EXPORT(CullPoints);
+HWY_EXPORT(ScatterWindowed);
+HWY_EXPORT(ScatterDense);
+HWY_EXPORT(AccumulatePartials);
+HWY_EXPORT(Accumulate12);
+HWY_EXPORT(ListPass1);
+HWY_EXPORT(VoxelPass2);
+HWY_EXPORT(Dilate);
+HWY_EXPORT(AccumulateOthers);
+
+using collision_detail::kFar;
+using collision_detail::kPartials;
+using collision_detail::kSlack;
+using kernels::kNoPoint;
+using kernels::VoxGrid;
+
+namespace {
+
+std::int64_t voxels(const VoxGrid& g) { return std::int64_t{g.n} * g.n * g.n; }
+
+std::int32_t round_up(std::int32_t v, std::int32_t m) { return (v + m - 1) / m * m; }
+
+template <class T, class A>
+void ensure(std::vector<T, A>& v, std::size_t n) {
+  if (v.size() < n) v.resize(n);
+}
+
 // Sets the keys to empty over the span of set bits of every row of `mask`.
 void reset_rows(const std::uint32_t* mask, int n, int words, std::uint64_t* key) {
   for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
@@ -777,13 +801,6 @@ bool sphere_reaches_grid(const VoxGrid& g, const double c[3], double r, int half
   return true;
 }
 
-void add_point_gradient(double* acc, const float* x_model, const float gp[3]) {
-  for (int i = 0; i < 3; ++i) {
-    acc[i] += gp[i];
-    for (int j = 0; j < 3; ++j) acc[3 + 3 * i + j] += double(gp[i]) * double(x_model[j]);
-  }
-}
-
 double sum_partials(const double* part) {
   double s = 0;
   for (int j = 0; j < kPartials; ++j) s += part[j];
@@ -804,11 +821,11 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
       {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
        float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
        G.win.data(),   G.wsurf.data(), G.noentry.data(), G.selfv.data(),   G.vc[0].data(),
-       G.vc[1].data(), G.vc[2].data(), G.lsx.data(),
-       G.lsy.data(),   G.lsz.data(),   &s.px[b],         &s.py[b],         &s.pz[b],
-       G.lox.data(),   G.loy.data(),   G.loz.data(),     t[0].data(),      t[1].data(),
-       t[2].data(),    t[3].data(),    t[4].data(),      t[5].data(),      t[6].data(),
-       t[7].data(),    t[8].data(),    G.tmpi.data()});
+       G.vc[1].data(), G.vc[2].data(), G.lsx.data(),     G.lsy.data(),     G.lsz.data(),
+       &s.px[b],       &s.py[b],       &s.pz[b],         G.lox.data(),     G.loy.data(),
+       G.loz.data(),   t[0].data(),    t[1].data(),      t[2].data(),      t[3].data(),
+       t[4].data(),    t[5].data(),    t[6].data(),      t[7].data(),      t[8].data(),
+       G.tmpi.data()});
   // this object's points: 16 partial sums per accumulator, then summed in order
   double part[12][kPartials] = {};
   const float* gv[3] = {t[0].data(), t[1].data(), t[2].data()};
@@ -816,11 +833,9 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
   HWY_DYNAMIC_DISPATCH(Accumulate12)(gv, mv, padded, part);
   for (int i = 0; i < 12; ++i) G.acc[i] = sum_partials(part[i]);
   // the other objects' points, in voxel order
-  for (std::int32_t e = 0; e < no; ++e) {
-    const std::int32_t qo = G.tmpi[e];
-    const float gp[3] = {t[6][e], t[7][e], t[8][e]};
-    add_point_gradient(&G.acc[12 * G.oslot[qo]], &s.points[3 * std::size_t(G.oid[qo])], gp);
-  }
+  HWY_DYNAMIC_DISPATCH(AccumulateOthers)
+  (t[6].data(), t[7].data(), t[8].data(), G.tmpi.data(), G.oslot.data(), G.oid.data(),
+   s.points.data(), no, G.acc.data());
 }
 
 // Coefficients of object m's terms for the per-object mean (batch sums: see collision_loss).
@@ -934,7 +949,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(),
                 X.centre_self.data(), words, X.scatter_tmp.data(), w_in, X.inside.data());
         // touched voxels: in the centres dilated by h, with an arg-min point
-        dilate(X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
+        HWY_DYNAMIC_DISPATCH(Dilate)
+        (X.centre_self.data(), X.touch.data(), X.tmp.data(), n, words, h);
         std::size_t bound = 0;  // >= touched voxels: 32 per non-empty mask word
         for (std::size_t i = 0; i < nb; ++i) bound += X.touch[i] ? 32 : 0;
         const std::size_t cap = round_up(static_cast<std::int32_t>(bound), kPartials) + kSlack;
@@ -956,7 +972,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         if (any_inside) {
           // dilating by h twice = dilating by 2h once (a Chebyshev box; clipping to the grid
           // drops nothing, as the grid is convex)
-          dilate(X.inside.data(), X.need.data(), X.tmp.data(), n, words, 2 * h);
+          HWY_DYNAMIC_DISPATCH(Dilate)
+          (X.inside.data(), X.need.data(), X.tmp.data(), n, words, 2 * h);
           // bounding box of `need` (voxel indices, inclusive)
           int nlo[3] = {n, n, n}, nhi[3] = {-1, -1, -1};
           for (int x = 0; x < n; ++x)
@@ -1103,7 +1120,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         }
         // back to empty grids: the rows around the scattered points' centres
         if (kept > 0) {
-          dilate(X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
+          HWY_DYNAMIC_DISPATCH(Dilate)
+          (X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
           reset_rows(X.touch.data(), n, words, X.key_other.data());
         }
         std::fill_n(X.centre_self.data(), nb, 0u);
