@@ -19,10 +19,12 @@
 //   scatter is 3 x 3 rows of 3 voxels (5 x 5 of 5 for the dense variant), one short vector min
 //   per row;
 // - the dense arrays live in per-task scratch sets (one per concurrent grid task), which stay in
-//   cache across grids and calls;
+//   cache across grids and calls; so do a grid task's lists with the per-object mean, whose
+//   backward runs in the task;
 // - the loss sums and the backward run as vectors over the list of touched voxels, with float
-//   math per voxel and double accumulators kept as 16 fixed partial sums (the same summation
-//   order on every SIMD target, and independent of the thread count).
+//   math per voxel and double accumulators kept as 16 fixed partial sums for this object's
+//   points, and one sum in list order per other object (the same summation order on every SIMD
+//   target, and independent of the thread count).
 // Per-voxel float math is the same sequence of IEEE operations as kernels/collision_loss.hpp (no
 // FMA contraction), so the arg-min grids equal the scalar definition bit for bit.
 
