@@ -58,9 +58,10 @@ void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
 /// row, which drops a sample whose block is the same sample's of the pixel above (that block is
 /// in `out` already). Reuse one per sequence of rows; `v` = -2 forgets the row.
 struct TsdfRowMemo {
-  int v = -2;          // the image row held
-  int cols = 0, stride = 0, samples = 0;
-  std::vector<std::int32_t> b;  // [sample][x, y, z, ok][stride]
+  static constexpr int kSamples = 16;  // samples per pixel held (later ones are not compared)
+  int v = -2;                          // the image row held
+  int cols = 0, stride = 0;
+  std::vector<std::int32_t> b;  // [sample < kSamples][x, y, z, ok][stride]
   std::vector<std::int32_t> n;  // per group of SIMD lanes: the samples held
 };
 /// Appends the blocks the truncation bands of image row v pass through (kernels::

@@ -15,7 +15,6 @@
 // clang-format on
 
 #include <algorithm>
-#include <cmath>
 #include <cstdint>
 #include <type_traits>
 #include <vector>
@@ -196,25 +195,19 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   std::int32_t* mn = nullptr;
   int ms = 0, mstride = 0;
   if (memo) {
-    const int samples = std::min(
-        16,
-        static_cast<int>(std::ceil(2.0f * p.truncation / kernels::tsdf_band_step(p.voxel_size))) +
-            2);
     const int stride = groups * L;
-    above = memo->v == v - 1 && memo->cols == cols && memo->stride == stride &&
-            memo->samples == samples;
+    above = memo->v == v - 1 && memo->cols == cols && memo->stride == stride;
     if (!above) {
       memo->cols = cols;
       memo->stride = stride;
-      memo->samples = samples;
-      if (memo->b.size() < std::size_t(samples) * 4 * stride)
-        memo->b.resize(std::size_t(samples) * 4 * stride);
+      const std::size_t size = std::size_t(TsdfRowMemo::kSamples) * 4 * stride;
+      if (memo->b.size() < size) memo->b.resize(size);
       memo->n.assign(groups, 0);
     }
     memo->v = v;
     mb = memo->b.data();
     mn = memo->n.data();
-    ms = samples;
+    ms = TsdfRowMemo::kSamples;
     mstride = stride;
   }
   for (int u0 = 0; u0 < cols; u0 += L) {
