@@ -558,6 +558,79 @@ std::int32_t ListPass1(const ListPass1Args& a) {
   return count;
 }
 
+// Bit masks: (n * n) rows (x, y) of `words` 32-bit words, bit z % 32 of word z / 32.
+// out = in dilated by h voxels along every axis (Chebyshev); tmp: scratch of the same size.
+// Plain loops over whole rows and row blocks, which the compiler vectorizes, for each Highway
+// target (its instruction set: this file's baseline build would use 16-byte vectors only).
+void Dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int n, int words,
+            int h) {
+  const std::size_t rows = std::size_t(n) * n, W = words, nW = std::size_t(n) * W;
+  const std::uint32_t last = (n % 32) ? ((1u << (n % 32)) - 1u) : ~0u;
+  // along z (within and across the words of a row) into out
+  if (words == 1) {
+    for (std::size_t r = 0; r < rows; ++r) {
+      const std::uint32_t v = in[r];
+      std::uint32_t u = v;
+      for (int s = 1; s <= h; ++s) u |= (v << s) | (v >> s);
+      out[r] = u & last;
+    }
+  } else {
+    for (std::size_t r = 0; r < rows; ++r) {
+      const std::uint32_t* w = in + r * W;
+      std::uint32_t* o = out + r * W;
+      for (std::size_t i = 0; i < W; ++i) {
+        std::uint32_t v = w[i];
+        for (int s = 1; s <= h; ++s) {
+          v |= (w[i] << s) | (w[i] >> s);
+          if (i > 0) v |= w[i - 1] >> (32 - s);
+          if (i + 1 < W) v |= w[i + 1] << (32 - s);
+        }
+        o[i] = i + 1 == W ? (v & last) : v;
+      }
+    }
+  }
+  // along y (rows of one x slab) into tmp
+  for (int a = 0; a < n; ++a) {
+    const std::uint32_t* t = out + a * nW;
+    std::uint32_t* o = tmp + a * nW;
+    std::copy_n(t, nW, o);
+    for (int s = 1; s <= h && std::size_t(s) * W < nW; ++s) {
+      const std::size_t sh = s * W;
+      for (std::size_t i = sh; i < nW; ++i) o[i] |= t[i - sh];
+      for (std::size_t i = 0; i + sh < nW; ++i) o[i] |= t[i + sh];
+    }
+  }
+  // along x (whole slabs) into out
+  const std::size_t all = rows * W;
+  std::copy_n(tmp, all, out);
+  for (int s = 1; s <= h && s < n; ++s) {
+    const std::size_t sh = std::size_t(s) * nW;
+    for (std::size_t i = sh; i < all; ++i) out[i] |= tmp[i - sh];
+    for (std::size_t i = 0; i + sh < all; ++i) out[i] |= tmp[i + sh];
+  }
+}
+
+// The other objects' points' gradients into their slots' accumulators (12 per slot: dL/dt,
+// then dL/dR row-major), entry after entry in list order.
+// (Compiled per target like Dilate: the 12 sums of an entry are independent, so the compiler
+// can use the target's vectors without changing any sum's order.)
+void AccumulateOthers(const float* HWY_RESTRICT gx, const float* HWY_RESTRICT gy,
+                      const float* HWY_RESTRICT gz, const std::int32_t* HWY_RESTRICT oq,
+                      const std::int32_t* HWY_RESTRICT oslot, const std::int32_t* HWY_RESTRICT oid,
+                      const float* HWY_RESTRICT points, std::int32_t no,
+                      double* HWY_RESTRICT acc) {
+  for (std::int32_t e = 0; e < no; ++e) {
+    const std::int32_t qo = oq[e];
+    double* a = acc + 12 * std::size_t(oslot[qo]);
+    const float* x = points + 3 * std::size_t(oid[qo]);
+    const float gp[3] = {gx[e], gy[e], gz[e]};
+    for (int i = 0; i < 3; ++i) {
+      a[i] += gp[i];
+      for (int j = 0; j < 3; ++j) a[3 + 3 * i + j] += double(gp[i]) * double(x[j]);
+    }
+  }
+}
+
 // part[j] += double(a[i + j] * b[i + j]) (* double(c[i + j]) when c is given; the product of a
 // and b in float) over blocks of kPartials (count a multiple of kPartials).
 void AccumulatePartials(const float* HWY_RESTRICT a, const float* HWY_RESTRICT b,
@@ -663,79 +736,6 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
         hn::CompressStore(qs, hn::RebindMask(di, from_other), di, p.oq + no));
   }
   return no;
-}
-
-// Bit masks: (n * n) rows (x, y) of `words` 32-bit words, bit z % 32 of word z / 32.
-// out = in dilated by h voxels along every axis (Chebyshev); tmp: scratch of the same size.
-// Plain loops over whole rows and row blocks, which the compiler vectorizes, for each Highway
-// target (its instruction set: this file's baseline build would use 16-byte vectors only).
-void Dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int n, int words,
-            int h) {
-  const std::size_t rows = std::size_t(n) * n, W = words, nW = std::size_t(n) * W;
-  const std::uint32_t last = (n % 32) ? ((1u << (n % 32)) - 1u) : ~0u;
-  // along z (within and across the words of a row) into out
-  if (words == 1) {
-    for (std::size_t r = 0; r < rows; ++r) {
-      const std::uint32_t v = in[r];
-      std::uint32_t u = v;
-      for (int s = 1; s <= h; ++s) u |= (v << s) | (v >> s);
-      out[r] = u & last;
-    }
-  } else {
-    for (std::size_t r = 0; r < rows; ++r) {
-      const std::uint32_t* w = in + r * W;
-      std::uint32_t* o = out + r * W;
-      for (std::size_t i = 0; i < W; ++i) {
-        std::uint32_t v = w[i];
-        for (int s = 1; s <= h; ++s) {
-          v |= (w[i] << s) | (w[i] >> s);
-          if (i > 0) v |= w[i - 1] >> (32 - s);
-          if (i + 1 < W) v |= w[i + 1] << (32 - s);
-        }
-        o[i] = i + 1 == W ? (v & last) : v;
-      }
-    }
-  }
-  // along y (rows of one x slab) into tmp
-  for (int a = 0; a < n; ++a) {
-    const std::uint32_t* t = out + a * nW;
-    std::uint32_t* o = tmp + a * nW;
-    std::copy_n(t, nW, o);
-    for (int s = 1; s <= h && std::size_t(s) * W < nW; ++s) {
-      const std::size_t sh = s * W;
-      for (std::size_t i = sh; i < nW; ++i) o[i] |= t[i - sh];
-      for (std::size_t i = 0; i + sh < nW; ++i) o[i] |= t[i + sh];
-    }
-  }
-  // along x (whole slabs) into out
-  const std::size_t all = rows * W;
-  std::copy_n(tmp, all, out);
-  for (int s = 1; s <= h && s < n; ++s) {
-    const std::size_t sh = std::size_t(s) * nW;
-    for (std::size_t i = sh; i < all; ++i) out[i] |= tmp[i - sh];
-    for (std::size_t i = 0; i + sh < all; ++i) out[i] |= tmp[i + sh];
-  }
-}
-
-// The other objects' points' gradients into their slots' accumulators (12 per slot: dL/dt,
-// then dL/dR row-major), entry after entry in list order.
-// (Compiled per target like Dilate: the 12 sums of an entry are independent, so the compiler
-// can use the target's vectors without changing any sum's order.)
-void AccumulateOthers(const float* HWY_RESTRICT gx, const float* HWY_RESTRICT gy,
-                      const float* HWY_RESTRICT gz, const std::int32_t* HWY_RESTRICT oq,
-                      const std::int32_t* HWY_RESTRICT oslot, const std::int32_t* HWY_RESTRICT oid,
-                      const float* HWY_RESTRICT points, std::int32_t no,
-                      double* HWY_RESTRICT acc) {
-  for (std::int32_t e = 0; e < no; ++e) {
-    const std::int32_t qo = oq[e];
-    double* a = acc + 12 * std::size_t(oslot[qo]);
-    const float* x = points + 3 * std::size_t(oid[qo]);
-    const float gp[3] = {gx[e], gy[e], gz[e]};
-    for (int i = 0; i < 3; ++i) {
-      a[i] += gp[i];
-      for (int j = 0; j < 3; ++j) a[3 + 3 * i + j] += double(gp[i]) * double(x[j]);
-    }
-  }
 }
 
 // NOLINTNEXTLINE(google-readability-namespace-comments)
