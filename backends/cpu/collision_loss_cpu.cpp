@@ -568,12 +568,11 @@ void Dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int
   const std::uint32_t last = (n % 32) ? ((1u << (n % 32)) - 1u) : ~0u;
   // along z (within and across the words of a row) into out
   if (words == 1) {
-    for (std::size_t r = 0; r < rows; ++r) {
-      const std::uint32_t v = in[r];
-      std::uint32_t u = v;
-      for (int s = 1; s <= h; ++s) u |= (v << s) | (v >> s);
-      out[r] = u & last;
-    }
+    // shift by shift over all rows (the shift count outside: the row loop vectorizes)
+    for (std::size_t r = 0; r < rows; ++r) out[r] = in[r];
+    for (int s = 1; s <= h; ++s)
+      for (std::size_t r = 0; r < rows; ++r) out[r] |= (in[r] << s) | (in[r] >> s);
+    for (std::size_t r = 0; r < rows; ++r) out[r] &= last;
   } else {
     for (std::size_t r = 0; r < rows; ++r) {
       const std::uint32_t* w = in + r * W;
