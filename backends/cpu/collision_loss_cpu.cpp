@@ -976,17 +976,38 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           HWY_DYNAMIC_DISPATCH(Dilate)
           (X.inside.data(), X.need.data(), X.tmp.data(), n, words, 2 * h);
           // bounding box of `need` (voxel indices, inclusive)
+          // (from the ORs of the words of every x slab, every y row and every z word: branch-free
+          // loops over the mask, then short scans)
           int nlo[3] = {n, n, n}, nhi[3] = {-1, -1, -1};
-          for (int x = 0; x < n; ++x)
-            for (int y = 0; y < n; ++y)
-              for (int i = 0; i < words; ++i) {
-                const std::uint32_t v = X.need[(std::size_t(x) * n + y) * words + i];
-                if (!v) continue;
-                nlo[0] = std::min(nlo[0], x), nhi[0] = std::max(nhi[0], x);
-                nlo[1] = std::min(nlo[1], y), nhi[1] = std::max(nhi[1], y);
-                nlo[2] = std::min(nlo[2], 32 * i + __builtin_ctz(v));
-                nhi[2] = std::max(nhi[2], 32 * i + 31 - __builtin_clz(v));
+          {
+            ensure(X.tmp, 2 * std::size_t(n) + words);  // free until the next dilation
+            std::uint32_t* any_x = X.tmp.data();
+            std::uint32_t* any_y = any_x + n;
+            std::uint32_t* any_z = any_y + n;
+            std::fill_n(any_x, 2 * n + words, 0u);
+            for (int x = 0; x < n; ++x) {
+              const std::uint32_t* slab = X.need.data() + std::size_t(x) * n * words;
+              std::uint32_t sx = 0;
+              for (int y = 0; y < n; ++y) {
+                std::uint32_t sy = 0;
+                for (int i = 0; i < words; ++i) {
+                  sy |= slab[y * words + i];
+                  any_z[i] |= slab[y * words + i];
+                }
+                any_y[y] |= sy;
+                sx |= sy;
               }
+              any_x[x] = sx;
+            }
+            for (int a = 0; a < 2; ++a)
+              for (int x = 0; x < n; ++x)
+                if ((a ? any_y : any_x)[x]) nlo[a] = std::min(nlo[a], x), nhi[a] = x;
+            for (int i = 0; i < words; ++i)
+              if (any_z[i]) {
+                nlo[2] = std::min(nlo[2], 32 * i + __builtin_ctz(any_z[i]));
+                nhi[2] = 32 * i + 31 - __builtin_clz(any_z[i]);
+              }
+          }
           for (int o = 0; o < N; ++o) {
             if (o == m) continue;
             const double c[3] = {pose[o].t[0], pose[o].t[1], pose[o].t[2]};
