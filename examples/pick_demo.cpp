@@ -255,13 +255,22 @@ std::vector<int> visible_pixels(const std::vector<RgbdFrame>& views, int n) {
 }
 
 /// Target candidates, best first: the named class when given (most visible instance first), else
-/// the most occluded objects (smallest visible / unoccluded pixel ratio in the first view) that
-/// show >= 400 pixels.
-std::vector<int> rank_targets(const Pile& pile, const std::vector<RgbdFrame>& views,
-                              pilekit_sim::Renderer& renderer, const std::vector<int>& handles,
-                              const Eigen::Isometry3d& T_W_C0, const std::string& target_class) {
+/// the most occluded objects that show >= 400 pixels in the first view. Occlusion = the pixels
+/// the first view's mask shows of an object over the pixels its model covers when rendered alone
+/// at its refined estimate (quarter resolution, counts scaled by 16): the choice uses what
+/// perception knows, not the true poses. The renderer's objects are back at the true poses after.
+std::vector<int> rank_targets(const Pile& pile, const std::vector<Eigen::Isometry3d>& estimate,
+                              const std::vector<RgbdFrame>& views, pilekit_sim::Renderer& renderer,
+                              const std::vector<int>& handles, const Eigen::Isometry3d& T_W_C0,
+                              const std::string& target_class) {
   const int n = static_cast<int>(pile.models.size());
   const std::vector<int> visible = visible_pixels({views[0]}, n);
+  constexpr int kScale = 4;
+  const int w = views[0].width / kScale, h = views[0].height / kScale;
+  // pixel (u, v) of the small image covers pixels kScale u .. kScale u + kScale - 1
+  const pilekit::CameraIntrinsics K{kCamera.fx / kScale, kCamera.fy / kScale,
+                                    (kCamera.cx + 0.5) / kScale - 0.5,
+                                    (kCamera.cy + 0.5) / kScale - 0.5};
   std::vector<std::pair<double, int>> ranked;
   for (int i = 0; i < n; ++i) {
     if (visible[i] < 400) continue;
@@ -272,10 +281,12 @@ std::vector<int> rank_targets(const Pile& pile, const std::vector<RgbdFrame>& vi
     } else {
       for (int j = 0; j < static_cast<int>(handles.size()); ++j)
         renderer.set_visible(handles[j], j == i + 1);  // handle 0 is the table
-      const RgbdFrame alone = renderer.render(kCamera, T_W_C0, views[0].width, views[0].height);
+      renderer.set_pose(handles[i + 1], estimate[i]);
+      const RgbdFrame alone = renderer.render(K, T_W_C0, w, h);
+      renderer.set_pose(handles[i + 1], pile.poses[i]);
       int unoccluded = 0;
       for (uint16_t l : alone.label) unoccluded += l == i + 1;
-      score = static_cast<double>(visible[i]) / std::max(1, unoccluded);
+      score = static_cast<double>(visible[i]) / std::max(1, kScale * kScale * unoccluded);
     }
     ranked.emplace_back(score, i);
   }
@@ -1038,13 +1049,11 @@ int main(int argc, char** argv) {
       }
 
       // 3. Decision: target, grasp, heightmap at the grasp point.
-      // (The occlusion ratio uses ground-truth renders of each object alone, a simulation
-      // shortcut, so it is timed as sensing, not as decision.)
-      clock.start("sensing: occlusion renders");
-      const std::vector<int> candidates =
-          rank_targets(pile, views, renderer, handles, T_W_Cs[0], o.target_class);
-      clock.stop();
       const auto t_decision = std::chrono::steady_clock::now();
+      clock.start("decision: target (occlusion at the estimates)");
+      const std::vector<int> candidates =
+          rank_targets(pile, estimate, views, renderer, handles, T_W_Cs[0], o.target_class);
+      clock.stop();
       // The first candidate whose grasp, pre-grasp (10 cm back along the normal) and straight
       // approach are reachable without touching anything but the target.
       int target = -1;
