@@ -126,21 +126,7 @@ class ParallelMotionValidator : public ompl::base::MotionValidator {
     const auto* b = s2->as<RV>();
     const int n = std::max(1u, si_->getStateSpace()->validSegmentCount(s1, s2));
     if (n_out) *n_out = n;
-    // bisection order: n, then the middle of 1 .. n - 1, then the middles of its halves, ...
-    // (every j in 1 .. n once)
-    std::vector<int> order;
-    order.reserve(n);
-    order.push_back(n);
-    std::deque<std::pair<int, int>> spans{{1, n - 1}};
-    while (!spans.empty()) {
-      const auto [lo, hi] = spans.front();
-      spans.pop_front();
-      if (lo > hi) continue;
-      const int mid = (lo + hi) / 2;
-      order.push_back(mid);
-      spans.emplace_back(lo, mid - 1);
-      spans.emplace_back(mid + 1, hi);
-    }
+    const std::vector<int>& order = bisection_order(n);
     std::atomic<int> first{n + 1};
     tbb::parallel_for(tbb::blocked_range<int>(0, n, 4), [&](const tbb::blocked_range<int>& r) {
       Eigen::VectorXd q(dof_);
@@ -163,6 +149,28 @@ class ParallelMotionValidator : public ompl::base::MotionValidator {
     }
     ++valid_;
     return -1;
+  }
+
+  /// 1 .. n in bisection order: n, then the middle of 1 .. n - 1, then the middles of its
+  /// halves, ... (every j once). Built once per n and thread (it depends on n only).
+  static const std::vector<int>& bisection_order(int n) {
+    thread_local std::vector<std::vector<int>> cache;
+    if (cache.size() <= static_cast<std::size_t>(n)) cache.resize(n + 1);
+    std::vector<int>& order = cache[n];
+    if (!order.empty()) return order;
+    order.reserve(n);
+    order.push_back(n);
+    std::deque<std::pair<int, int>> spans{{1, n - 1}};
+    while (!spans.empty()) {
+      const auto [lo, hi] = spans.front();
+      spans.pop_front();
+      if (lo > hi) continue;
+      const int mid = (lo + hi) / 2;
+      order.push_back(mid);
+      spans.emplace_back(lo, mid - 1);
+      spans.emplace_back(mid + 1, hi);
+    }
+    return order;
   }
 
   Valid valid_fn_;
