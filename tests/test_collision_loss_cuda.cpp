@@ -188,6 +188,43 @@ TEST(CollisionLossCuda, KernelsEmulatedOnTheHostMatchTheCpu) {
   }
 }
 
+// CollisionProblem's CUDA branch (scene uploaded once by the constructor, reused by every
+// evaluate) with the kernels emulated on the host: at several poses, the values of the emulated
+// collision_loss for the objects at those poses, bit for bit, in either element order.
+TEST(CollisionLossCuda, ProblemEmulatedOnTheHostEqualsTheEmulatedLossAtEveryPose) {
+  if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
+  std::mt19937 rng(9);
+  std::normal_distribution<double> n01(0.0, 1.0);
+  const reference::Scene scene = reference::random_scene(5, 250, 32, 13);
+  for (const LossNormalization nm : {LossNormalization::kPerObjectMean,
+                                     LossNormalization::kBatchSum}) {
+    const CollisionLossOptions o = opts(VoxelizeVariant::kWindowed, nm);
+    for (const bool reverse : {false, true}) {
+      const CollisionProblem problem =
+          detail::collision_problem_cuda_emulated(scene.objects(), scene.fused(), o, reverse);
+      ASSERT_EQ(problem.object_count(), 5);
+      const Eigen::MatrixXd P0 = problem.initial_poses();
+      for (int k = 0; k < 3; ++k) {
+        Eigen::MatrixXd P = P0;
+        if (k > 0)
+          for (int n = 0; n < 5; ++n)
+            for (int i = 0; i < 7; ++i) P(n, i) += (i < 4 ? 0.05 : 0.005) * n01(rng);
+        std::vector<CollisionObject> objects = scene.objects();
+        for (int n = 0; n < 5; ++n) {
+          objects[n].quaternion_xyzw = P.row(n).head<4>().transpose();
+          objects[n].translation = P.row(n).tail<3>().transpose();
+        }
+        const CollisionLossResult want =
+            detail::collision_loss_cuda_emulated(objects, scene.fused(), o);
+        const CollisionLossResult got = problem.evaluate(P);
+        EXPECT_TRUE(BitEqual(got, want)) << k << (reverse ? " reverse" : "");
+        EXPECT_TRUE(LossClose(got, collision_loss(objects, scene.fused(), o))) << k;
+        EXPECT_GT(got.gradient.norm(), 0.0);
+      }
+    }
+  }
+}
+
 TEST(CollisionLossCuda, RefinementEmulatedOnTheHostMatchesTheCpu) {
   if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
   const reference::Scene s = reference::random_scene(6, 300, 32, 21);

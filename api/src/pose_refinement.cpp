@@ -629,6 +629,30 @@ RefineResult refine_poses_cuda_emulated(const std::vector<CollisionObject>& obje
   return refine_on(objects, grids, options, Device::cpu(), reverse ? 2 : 1);
 }
 
+struct CollisionProblemAccess {
+  static CollisionProblem emulated(const std::vector<CollisionObject>& objects,
+                                   const std::vector<FusedGrids>& grids,
+                                   const CollisionLossOptions& options, bool reverse) {
+#ifdef PILEKIT_HAS_CUDA
+    CollisionProblem p(objects, grids, options, Device::cpu());
+    CollisionProblem::Impl& m = *p.impl_;
+    m.cuda = std::make_unique<cuda::CollisionLossCuda>(scene_view(m.s), Device::cpu().index(),
+                                                         true, reverse);
+    return p;
+#else
+    (void)objects, (void)grids, (void)options, (void)reverse;
+    fail(ErrorCode::kUnsupported, "pilekit was built without the CUDA backend");
+#endif
+  }
+};
+
+CollisionProblem collision_problem_cuda_emulated(const std::vector<CollisionObject>& objects,
+                                                 const std::vector<FusedGrids>& grids,
+                                                 const CollisionLossOptions& options,
+                                                 bool reverse) {
+  return CollisionProblemAccess::emulated(objects, grids, options, reverse);
+}
+
 }  // namespace detail
 
 namespace {

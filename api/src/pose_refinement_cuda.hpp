@@ -24,5 +24,13 @@ RefineResult refine_poses_cuda_emulated(const std::vector<CollisionObject>& obje
                                         const std::vector<FusedGrids>& grids,
                                         const RefineOptions& options, bool reverse = false);
 
+/// A CollisionProblem whose evaluate() takes the CUDA branch, with the CUDA backend's kernels
+/// emulated on the host: the scene is packed and "uploaded" once by the constructor and reused by
+/// every evaluate(), as on a GPU. kUnsupported in a build without CUDA.
+CollisionProblem collision_problem_cuda_emulated(const std::vector<CollisionObject>& objects,
+                                                 const std::vector<FusedGrids>& grids,
+                                                 const CollisionLossOptions& options,
+                                                 bool reverse = false);
+
 }  // namespace detail
 }  // namespace pilekit

@@ -128,6 +128,10 @@ CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
 /// refine_poses does: for callers that drive their own optimiser or combine the loss with other
 /// terms (ICP, priors). evaluate() may run concurrently from several threads (CUDA: one at a
 /// time).
+namespace detail {
+struct CollisionProblemAccess;  // tests' access (api/src/pose_refinement_cuda.hpp)
+}  // namespace detail
+
 class CollisionProblem {
  public:
   CollisionProblem(const std::vector<CollisionObject>& objects,
@@ -149,6 +153,7 @@ class CollisionProblem {
   CollisionLossResult evaluate(const Eigen::MatrixXd& poses) const;
 
  private:
+  friend struct detail::CollisionProblemAccess;
   struct Impl;
   std::unique_ptr<Impl> impl_;
 };
