@@ -67,17 +67,36 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   const auto wmax = hn::Set(d, p.max_weight);
   // 32-bit gather indices v * stride + u must not overflow
   const bool gather_ok = static_cast<std::int64_t>(p.rows) * f.depth_stride < (std::int64_t{1} << 31);
+  // The camera point r0 w0 + r1 w1 + r2 w2 + t (kernels' tsdf_transform_row, evaluated left to
+  // right) from products computed once per block: a vector's lanes are consecutive local indices
+  // (x << 6 | y << 3 | z), so the vectors of one x slab (64 voxels) hold the same w1 and w2
+  // patterns in every slab, and w0 changes from slab to slab only. The same operations on the
+  // same values as per voxel, so the same bits.
+  constexpr int kSlab = 64;  // voxels of one x slab
+  const int per_slab = kSlab / L;
+  hn::Vec<decltype(d)> py[3][kSlab / 4], pz[3][kSlab / 4], px[3];
+  for (int k = 0; k < per_slab; ++k) {
+    const auto local = IotaFrom(di, k * L);
+    const auto w1 = tsdf_voxel_centre(
+        hn::ConvertTo(d, hn::Add(base[1], hn::And(hn::ShiftRight<3>(local), seven))), org[1], vs,
+        half);
+    const auto w2 =
+        tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[2], hn::And(local, seven))), org[2], vs, half);
+    for (int a = 0; a < 3; ++a) {
+      py[a][k] = hn::Mul(R[3 * a + 1], w1);
+      pz[a][k] = hn::Mul(R[3 * a + 2], w2);
+    }
+  }
   for (int l0 = 0; l0 < kernels::kTsdfBlockVoxels; l0 += L) {
-    const auto local = IotaFrom(di, l0);
-    const hn::Vec<decltype(di)> li[3] = {hn::ShiftRight<6>(local),
-                                         hn::And(hn::ShiftRight<3>(local), seven),
-                                         hn::And(local, seven)};
-    hn::Vec<decltype(d)> w[3];
-    for (int a = 0; a < 3; ++a)
-      w[a] = tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[a], li[a])), org[a], vs, half);
+    const int k = (l0 % kSlab) / L;
+    if (k == 0) {
+      const auto w0 =
+          tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[0], hn::Set(di, l0 / kSlab))), org[0], vs, half);
+      for (int a = 0; a < 3; ++a) px[a] = hn::Mul(R[3 * a], w0);
+    }
     hn::Vec<decltype(d)> c[3];
     for (int a = 0; a < 3; ++a)
-      c[a] = tsdf_transform_row(R[3 * a], R[3 * a + 1], R[3 * a + 2], T[a], w[0], w[1], w[2]);
+      c[a] = hn::Add(hn::Add(hn::Add(px[a], py[a][k]), pz[a][k]), T[a]);
     auto valid = tsdf_in_front(c[2], zmin);
     if (hn::AllFalse(d, valid)) continue;
     const auto inv_z = hn::Div(one, c[2]);
