@@ -7,9 +7,10 @@
 // bit-identical for any number of threads and no float atomics are needed.
 //
 // Work per grid is proportional to the points that reach it, not to the grid's volume:
-// - the arg-min grids stay "empty" between evaluations; only the voxels and rows a point touched
-//   are reset, found from one bit per voxel (centre voxels of the scattered points, dilated by
-//   the window's half width);
+// - the arg-min grids stay "empty" between evaluations; only the voxels a point touched are
+//   reset (the self keys as the listing reads them: the centre voxels of the scattered points,
+//   one bit per voxel, dilated by the window's half width; the other objects' keys by writing
+//   empty keys over the rows their scatter wrote);
 // - points are transformed straight into the grid's index space with Highway vectors, and the
 //   other objects' points are culled there against a bit mask of the voxels whose window reaches
 //   a voxel with inside weight (the only voxels whose no-entry value enters the loss);
@@ -52,6 +53,15 @@ constexpr float kFar = kernels::kTruncationVoxels * kernels::kTruncationVoxels;
 constexpr int kPartials = 16;
 /// Slack after every array a vector pass writes or reads past its end.
 constexpr int kSlack = 64;
+/// Keys per window row span of the scatter: 4 for the 3-voxel rows, 8 for the 5-voxel rows.
+template <int H>
+constexpr int kSpanKeys = H == 1 ? 4 : 8;
+/// Offsets of a window's (2H + 1)^2 rows from its first voxel in an n^3 grid.
+template <int H>
+void window_row_offsets(int n, std::ptrdiff_t* off) {
+  for (int a = 0; a <= 2 * H; ++a)
+    for (int b = 0; b <= 2 * H; ++b) off[a * (2 * H + 1) + b] = std::ptrdiff_t(a * n + b) * n;
+}
 /// Key of an empty voxel: distance 4 voxels^2 (the truncation), index 0.
 constexpr std::uint64_t kEmptyKey = std::uint64_t{0x40800000u} << 32;
 
@@ -234,8 +244,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   const int n = g.n;
   kernels::VoxelizeMode mode;
   mode.dense = H == 2 ? 1 : 0;
-  // keys per window row vector: 4 for the 3-voxel rows, 8 for the 5-voxel rows
-  constexpr int kSpan = H == 1 ? 4 : 8;
+  constexpr int kSpan = collision_detail::kSpanKeys<H>;
   static_assert(2 * H + 1 <= kSpan / 2 + 1, "a window row fits a span from a multiple of kSpan/2");
   // 1. Per point, as vectors: the tests of the scalar kernels (window_reaches_grid, centre in
   // [-H, n + H)), whether the whole window is inside the grid, its first row's span (below), the
@@ -318,16 +327,14 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   // key t of chunk j covers voxel s + j * L + t: dz = (l - c2) + (c2 - s - j * L - t)
   const auto tlane = hn::ConvertTo(d, hn::BitCast(hn::RebindToSigned<decltype(d)>(), lane));
   const auto hwin = hn::Set(d, float(H));
-  // offsets of the window's rows from its first voxel
   std::ptrdiff_t row_off[(2 * H + 1) * (2 * H + 1)];
-  for (int a = 0; a <= 2 * H; ++a)
-    for (int b = 0; b <= 2 * H; ++b) row_off[a * (2 * H + 1) + b] = std::ptrdiff_t(a * n + b) * n;
+  collision_detail::window_row_offsets<H>(n, row_off);
 #endif
   for (std::int32_t q = 0; q < count; ++q) {
     {
       const std::int32_t kd = kind[q];
       if (kd == 0) continue;
-      centre[word[q]] |= bit[q];
+      if (centre != nullptr) centre[word[q]] |= bit[q];
       if (centre_in != nullptr && w_in[q] > 0) centre_in[word[q]] |= bit[q];
 #if HWY_TARGET != HWY_SCALAR
       if (kd == 1) {
@@ -385,6 +392,54 @@ void ScatterDense(const float* lx, const float* ly, const float* lz, std::int32_
                   const kernels::VoxGrid& g, std::uint64_t* key, std::uint32_t* centre, int words,
                   std::int32_t* scratch, const float* w_in, std::uint32_t* centre_in) {
   ScatterPoints<2>(lx, ly, lz, count, g, key, centre, words, scratch, w_in, centre_in);
+}
+
+// Back to empty keys after a scatter: every key the scatter of these points wrote (the same
+// window rows and spans, from ScatterPoints' per-point arrays in `scratch`, as it left them).
+// The grids are "empty" between uses, so emptying each point's keys empties the grid.
+template <int H>
+void UnscatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
+                     const float* HWY_RESTRICT lz, std::int32_t count, const kernels::VoxGrid& g,
+                     std::uint64_t* HWY_RESTRICT key, const std::int32_t* HWY_RESTRICT scratch) {
+  kernels::VoxelizeMode mode;
+  mode.dense = H == 2 ? 1 : 0;
+  const std::int32_t* kind = scratch;
+#if HWY_TARGET != HWY_SCALAR
+  const int n = g.n;
+  const std::int32_t* base = scratch + std::size_t(count) + collision_detail::kSlack;
+  constexpr int kRow = collision_detail::kSpanKeys<H>;
+  const hn::CappedTag<std::uint64_t, kRow> d64;
+  constexpr int kL = static_cast<int>(hn::MaxLanes(d64));
+  constexpr int kChunks = kRow / kL > 0 ? kRow / kL : 1;
+  const int L = static_cast<int>(hn::Lanes(d64));
+  const auto empty = hn::Set(d64, collision_detail::kEmptyKey);
+  std::ptrdiff_t row_off[(2 * H + 1) * (2 * H + 1)];
+  collision_detail::window_row_offsets<H>(n, row_off);
+#endif
+  for (std::int32_t q = 0; q < count; ++q) {
+    const std::int32_t kd = kind[q];
+    if (kd == 0) continue;
+#if HWY_TARGET != HWY_SCALAR
+    if (kd == 1) {
+      std::uint64_t* p0 = key + base[q];
+      for (int r = 0; r < (2 * H + 1) * (2 * H + 1); ++r)
+        for (int j = 0; j < kChunks; ++j) hn::StoreU(empty, d64, p0 + row_off[r] + j * L);
+      continue;
+    }
+#endif
+    const float l[3] = {lx[q], ly[q], lz[q]};
+    kernels::for_each_window_voxel(g, mode, l,
+                                   [&](int k, float) { key[k] = collision_detail::kEmptyKey; });
+  }
+}
+
+void UnscatterWindowed(const float* lx, const float* ly, const float* lz, std::int32_t count,
+                       const kernels::VoxGrid& g, std::uint64_t* key, const std::int32_t* scratch) {
+  UnscatterPoints<1>(lx, ly, lz, count, g, key, scratch);
+}
+void UnscatterDense(const float* lx, const float* ly, const float* lz, std::int32_t count,
+                    const kernels::VoxGrid& g, std::uint64_t* key, const std::int32_t* scratch) {
+  UnscatterPoints<2>(lx, ly, lz, count, g, key, scratch);
 }
 
 // Occupancy of a distance in voxels (kernels::occupancy_from_distance: the same .inc text).
@@ -753,6 +808,8 @@ HWY_EXPORT(ToIndexSpace);
 HWY_EXPORT(CullPoints);
 HWY_EXPORT(ScatterWindowed);
 HWY_EXPORT(ScatterDense);
+HWY_EXPORT(UnscatterWindowed);
+HWY_EXPORT(UnscatterDense);
 HWY_EXPORT(AccumulatePartials);
 HWY_EXPORT(Accumulate12);
 HWY_EXPORT(ListPass1);
@@ -775,20 +832,6 @@ std::int32_t round_up(std::int32_t v, std::int32_t m) { return (v + m - 1) / m *
 template <class T, class A>
 void ensure(std::vector<T, A>& v, std::size_t n) {
   if (v.size() < n) v.resize(n);
-}
-
-// Sets the keys to empty over the span of set bits of every row of `mask`.
-void reset_rows(const std::uint32_t* mask, int n, int words, std::uint64_t* key) {
-  for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
-    const std::uint32_t* w = mask + r * words;
-    int lo = -1, hi = -1;
-    for (int i = 0; i < words; ++i)
-      if (w[i]) {
-        if (lo < 0) lo = 32 * i + __builtin_ctz(w[i]);
-        hi = 32 * i + 31 - __builtin_clz(w[i]);
-      }
-    if (lo >= 0) std::fill_n(key + r * n + lo, hi - lo + 1, collision_detail::kEmptyKey);
-  }
 }
 
 // Can object n's points (bounding sphere centre c, radius r) reach grid g's voxels?
@@ -891,7 +934,7 @@ CollisionWorkspace::Scratch& CollisionWorkspace::acquire(int n) {
       S.key_self.assign(nv, collision_detail::kEmptyKey);
       S.key_other.assign(nv, collision_detail::kEmptyKey);
       const std::size_t nb = std::size_t(n) * n * S.words;
-      for (auto* b : {&S.centre_self, &S.centre_other, &S.touch, &S.inside, &S.need, &S.tmp})
+      for (auto* b : {&S.centre_self, &S.touch, &S.inside, &S.need, &S.tmp})
         b->assign(nb, 0);
       S.dirty = false;
     }
@@ -1082,7 +1125,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           if (kept > 0) {
             ensure(X.scatter_tmp, 8 * (std::size_t(kept) + kSlack));
             scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
-                    X.centre_other.data(), words, X.scatter_tmp.data(), nullptr, nullptr);
+                    nullptr, words, X.scatter_tmp.data(), nullptr, nullptr);
           }
         }
         // the touched voxels and their per-voxel values (list padded to kPartials with zeros);
@@ -1140,14 +1183,14 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           std::swap(T.acc, G.acc);
           std::swap(T.reach, G.reach);
         }
-        // back to empty grids: the rows around the scattered points' centres
-        if (kept > 0) {
-          HWY_DYNAMIC_DISPATCH(Dilate)
-          (X.centre_other.data(), X.touch.data(), X.tmp.data(), n, words, h);
-          reset_rows(X.touch.data(), n, words, X.key_other.data());
-        }
+        // back to empty grids: the self keys were emptied by the listing; the other objects'
+        // keys are emptied over the rows their scatter wrote (its per-point arrays are still in
+        // X.scatter_tmp)
+        if (kept > 0)
+          (mode.dense ? HWY_DYNAMIC_DISPATCH(UnscatterDense) : HWY_DYNAMIC_DISPATCH(UnscatterWindowed))(
+              G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
+              X.scatter_tmp.data());
         std::fill_n(X.centre_self.data(), nb, 0u);
-        std::fill_n(X.centre_other.data(), nb, 0u);
         std::fill_n(X.inside.data(), nb, 0u);
         X.dirty = false;
       },

@@ -102,7 +102,7 @@ class CollisionWorkspace {
     LineVector<std::uint64_t> key_self, key_other;
     // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
     int words = 0;
-    LineVector<std::uint32_t> centre_self, centre_other, touch, inside, need, tmp;
+    LineVector<std::uint32_t> centre_self, touch, inside, need, tmp;
     LineVector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
     Grid work;  // a grid task's lists and points, when they are not kept (per-object mean)
   };
