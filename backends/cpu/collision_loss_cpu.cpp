@@ -415,12 +415,15 @@ void UnscatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   const auto empty = hn::Set(d64, collision_detail::kEmptyKey);
   std::ptrdiff_t row_off[(2 * H + 1) * (2 * H + 1)];
   collision_detail::window_row_offsets<H>(n, row_off);
+  std::int32_t last = -1;  // the previous whole window's first span (the same rows: done)
 #endif
   for (std::int32_t q = 0; q < count; ++q) {
     const std::int32_t kd = kind[q];
     if (kd == 0) continue;
 #if HWY_TARGET != HWY_SCALAR
     if (kd == 1) {
+      if (base[q] == last) continue;
+      last = base[q];
       std::uint64_t* p0 = key + base[q];
       for (int r = 0; r < (2 * H + 1) * (2 * H + 1); ++r)
         for (int j = 0; j < kChunks; ++j) hn::StoreU(empty, d64, p0 + row_off[r] + j * L);
