@@ -190,15 +190,17 @@ TEST(CollisionLossCuda, KernelsEmulatedOnTheHostMatchTheCpu) {
 
 // CollisionProblem's CUDA branch (scene uploaded once by the constructor, reused by every
 // evaluate) with the kernels emulated on the host: at several poses, the values of the emulated
-// collision_loss for the objects at those poses, bit for bit, in either element order.
+// collision_loss for the objects at those poses, bit for bit, in either element order, for both
+// variants and normalisations.
 TEST(CollisionLossCuda, ProblemEmulatedOnTheHostEqualsTheEmulatedLossAtEveryPose) {
   if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
   std::mt19937 rng(9);
   std::normal_distribution<double> n01(0.0, 1.0);
   const reference::Scene scene = reference::random_scene(5, 250, 32, 13);
+  for (const VoxelizeVariant v : {VoxelizeVariant::kWindowed, VoxelizeVariant::kDense})
   for (const LossNormalization nm : {LossNormalization::kPerObjectMean,
                                      LossNormalization::kBatchSum}) {
-    const CollisionLossOptions o = opts(VoxelizeVariant::kWindowed, nm);
+    const CollisionLossOptions o = opts(v, nm);
     for (const bool reverse : {false, true}) {
       const CollisionProblem problem =
           detail::collision_problem_cuda_emulated(scene.objects(), scene.fused(), o, reverse);

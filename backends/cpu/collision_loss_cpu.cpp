@@ -233,8 +233,9 @@ std::int32_t CullPoints(const Frame& f, const CullArgs& c) {
 // smallest distance and, among equal distances, the smallest index, whatever the order of the
 // updates. Empty voxels hold kEmptyKey (distance 4 = the truncation, index 0), which every point
 // closer than the truncation beats and no other point does. Sets the (clamped) centre voxel's bit
-// in `centre` for every point that reaches the grid; every voxel a point can update lies within h
-// of that voxel.
+// in `centre` (when not null) for every point that reaches the grid; every voxel a point can
+// update lies within h of that voxel. UnscatterPoints reads the kind and base arrays this leaves
+// in `scratch` (its layout below).
 template <int H>
 void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
                    const float* HWY_RESTRICT lz, std::int32_t count, const kernels::VoxGrid& g,
@@ -249,7 +250,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   // 1. Per point, as vectors: the tests of the scalar kernels (window_reaches_grid, centre in
   // [-H, n + H)), whether the whole window is inside the grid, its first row's span (below), the
   // centre voxel's mask word and bit, and l - centre (exact: |l - c| <= 0.5 <= |l| there).
-  // scratch: 8 arrays of count + kSlack.
+  // scratch: 8 arrays of count + kSlack (kind and base first: UnscatterPoints reads them).
   const std::size_t stride = std::size_t(count) + collision_detail::kSlack;
   std::int32_t* kind = scratch;                // 0 skip, 1 whole window inside, 2 partial window
   std::int32_t* base = scratch + stride;       // first key of the window's first row's span
@@ -1190,7 +1191,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         // keys are emptied over the rows their scatter wrote (its per-point arrays are still in
         // X.scatter_tmp)
         if (kept > 0)
-          (mode.dense ? HWY_DYNAMIC_DISPATCH(UnscatterDense) : HWY_DYNAMIC_DISPATCH(UnscatterWindowed))(
+          (mode.dense ? HWY_DYNAMIC_DISPATCH(UnscatterDense)
+                      : HWY_DYNAMIC_DISPATCH(UnscatterWindowed))(
               G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
               X.scatter_tmp.data());
         std::fill_n(X.centre_self.data(), nb, 0u);

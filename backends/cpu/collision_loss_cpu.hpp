@@ -103,7 +103,9 @@ class CollisionWorkspace {
     // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
     int words = 0;
     LineVector<std::uint32_t> centre_self, touch, inside, need, tmp;
-    LineVector<std::int32_t> scatter_tmp;  // per-point scratch of the scatter
+    // per-point scratch of the scatter (the other objects' scatter's arrays stay there until
+    // their keys are emptied: UnscatterPoints)
+    LineVector<std::int32_t> scatter_tmp;
     Grid work;  // a grid task's lists and points, when they are not kept (per-object mean)
   };
   /// A free scratch set laid out for grid size n (never blocks: there are as many sets as grids).

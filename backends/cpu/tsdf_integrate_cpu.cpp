@@ -74,14 +74,16 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   // same values as per voxel, so the same bits.
   constexpr int kSlab = 64;  // voxels of one x slab
   const int per_slab = kSlab / L;
-  hn::Vec<decltype(d)> py[3][kSlab / 4], pz[3][kSlab / 4], px[3];
+  static_assert(kSlab % kMax == 0, "the vectors of a block never straddle two x slabs");
+  hn::Vec<decltype(d)> py[3][kSlab / 4], pz[3][kSlab / 4];  // L >= 4 on the vector targets
+  hn::Vec<decltype(d)> px[3] = {hn::Zero(d), hn::Zero(d), hn::Zero(d)};  // set at k == 0
   for (int k = 0; k < per_slab; ++k) {
     const auto local = IotaFrom(di, k * L);
     const auto w1 = tsdf_voxel_centre(
         hn::ConvertTo(d, hn::Add(base[1], hn::And(hn::ShiftRight<3>(local), seven))), org[1], vs,
         half);
-    const auto w2 =
-        tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[2], hn::And(local, seven))), org[2], vs, half);
+    const auto w2 = tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[2], hn::And(local, seven))),
+                                      org[2], vs, half);
     for (int a = 0; a < 3; ++a) {
       py[a][k] = hn::Mul(R[3 * a + 1], w1);
       pz[a][k] = hn::Mul(R[3 * a + 2], w2);
@@ -90,8 +92,8 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   for (int l0 = 0; l0 < kernels::kTsdfBlockVoxels; l0 += L) {
     const int k = (l0 % kSlab) / L;
     if (k == 0) {
-      const auto w0 =
-          tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[0], hn::Set(di, l0 / kSlab))), org[0], vs, half);
+      const auto w0 = tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[0], hn::Set(di, l0 / kSlab))),
+                                        org[0], vs, half);
       for (int a = 0; a < 3; ++a) px[a] = hn::Mul(R[3 * a], w0);
     }
     hn::Vec<decltype(d)> c[3];

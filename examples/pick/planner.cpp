@@ -154,7 +154,8 @@ class ParallelMotionValidator : public ompl::base::MotionValidator {
   /// 1 .. n in bisection order: n, then the middle of 1 .. n - 1, then the middles of its
   /// halves, ... (every j once). Built once per n and thread (it depends on n only).
   static const std::vector<int>& bisection_order(int n) {
-    thread_local std::vector<std::vector<int>> cache;
+    // (a deque: growing it keeps the references a running check holds valid)
+    thread_local std::deque<std::vector<int>> cache;
     if (cache.size() <= static_cast<std::size_t>(n)) cache.resize(n + 1);
     std::vector<int>& order = cache[n];
     if (!order.empty()) return order;

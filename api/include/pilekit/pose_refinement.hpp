@@ -121,6 +121,10 @@ CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
                                    const CollisionLossOptions& options = {},
                                    Device device = Device::cpu());
 
+namespace detail {
+struct CollisionProblemAccess;  // tests' access (api/src/pose_refinement_cuda.hpp)
+}  // namespace detail
+
 /// collision_loss of one scene, prepared once and evaluated at many poses: the objects' points
 /// and SDF weights, the fused grids (copied: the caller's memory may go) and the options are
 /// checked and packed by the constructor (errors as collision_loss's), and on Device::cuda(i)
@@ -128,10 +132,6 @@ CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
 /// refine_poses does: for callers that drive their own optimiser or combine the loss with other
 /// terms (ICP, priors). evaluate() may run concurrently from several threads (CUDA: one at a
 /// time).
-namespace detail {
-struct CollisionProblemAccess;  // tests' access (api/src/pose_refinement_cuda.hpp)
-}  // namespace detail
-
 class CollisionProblem {
  public:
   CollisionProblem(const std::vector<CollisionObject>& objects,
