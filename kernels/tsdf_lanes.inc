@@ -16,10 +16,16 @@ template <typename V>
 PK_HD V tsdf_voxel_centre(V i, V origin, V voxel_size, V half) {
   return origin + (i + half) * voxel_size;
 }
+/// The sum of tsdf_transform_row from its three products p_i = r_i * x_i, in its order (a caller
+/// that reuses products across voxels gets the same bits).
+template <typename V>
+PK_HD V tsdf_transform_sum(V p0, V p1, V p2, V t) {
+  return p0 + p1 + p2 + t;
+}
 /// One coordinate of a rigid transform: row (r0, r1, r2) of the rotation times (x, y, z), plus t.
 template <typename V>
 PK_HD V tsdf_transform_row(V r0, V r1, V r2, V t, V x, V y, V z) {
-  return r0 * x + r1 * y + r2 * z + t;
+  return tsdf_transform_sum(r0 * x, r1 * y, r2 * z, t);
 }
 /// True where the camera point is in front of the camera (z > kTsdfMinCameraZ, passed as zmin).
 template <typename V>

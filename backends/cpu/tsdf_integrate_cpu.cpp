@@ -67,8 +67,8 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   const auto wmax = hn::Set(d, p.max_weight);
   // 32-bit gather indices v * stride + u must not overflow
   const bool gather_ok = static_cast<std::int64_t>(p.rows) * f.depth_stride < (std::int64_t{1} << 31);
-  // The camera point r0 w0 + r1 w1 + r2 w2 + t (kernels' tsdf_transform_row, evaluated left to
-  // right) from products computed once per block: a vector's lanes are consecutive local indices
+  // The camera point r0 w0 + r1 w1 + r2 w2 + t (kernels' tsdf_transform_row) as
+  // tsdf_transform_sum of products computed once per block: a vector's lanes are consecutive local indices
   // (x << 6 | y << 3 | z), so the vectors of one x slab (64 voxels) hold the same w1 and w2
   // patterns in every slab, and w0 changes from slab to slab only. The same operations on the
   // same values as per voxel, so the same bits.
@@ -98,7 +98,7 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
     }
     hn::Vec<decltype(d)> c[3];
     for (int a = 0; a < 3; ++a)
-      c[a] = hn::Add(hn::Add(hn::Add(px[a], py[a][k]), pz[a][k]), T[a]);
+      c[a] = tsdf_transform_sum(px[a], py[a][k], pz[a][k], T[a]);
     auto valid = tsdf_in_front(c[2], zmin);
     if (hn::AllFalse(d, valid)) continue;
     const auto inv_z = hn::Div(one, c[2]);
