@@ -56,6 +56,10 @@ constexpr int kSlack = 64;
 /// Keys per window row span of the scatter: 4 for the 3-voxel rows, 8 for the 5-voxel rows.
 template <int H>
 constexpr int kSpanKeys = H == 1 ? 4 : 8;
+/// ScatterPoints' per-point arrays in its scratch: kScatterArrays arrays, array i at
+/// i * scatter_stride(count) (kind first, then base: UnscatterPoints reads those two).
+constexpr int kScatterArrays = 8;
+inline std::size_t scatter_stride(std::int32_t count) { return std::size_t(count) + kSlack; }
 /// Offsets of a window's (2H + 1)^2 rows from its first voxel in an n^3 grid.
 template <int H>
 void window_row_offsets(int n, std::ptrdiff_t* off) {
@@ -250,7 +254,9 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   // 1. Per point, as vectors: the tests of the scalar kernels (window_reaches_grid, centre in
   // [-H, n + H)), whether the whole window is inside the grid, its first row's span (below), the
   // centre voxel's mask word and bit, and l - centre (exact: |l - c| <= 0.5 <= |l| there).
-  // scratch: 8 arrays of count + kSlack (kind and base first: UnscatterPoints reads them).
+  // scratch: collision_detail::kScatterArrays arrays of scatter_stride(count), written out here
+  // (with the call and a shared span helper, GCC laid out this function's loop differently and
+  // the loss measured 3-6 % slower single-threaded).
   const std::size_t stride = std::size_t(count) + collision_detail::kSlack;
   std::int32_t* kind = scratch;                // 0 skip, 1 whole window inside, 2 partial window
   std::int32_t* base = scratch + stride;       // first key of the window's first row's span
@@ -407,7 +413,8 @@ void UnscatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   const std::int32_t* kind = scratch;
 #if HWY_TARGET != HWY_SCALAR
   const int n = g.n;
-  const std::int32_t* base = scratch + std::size_t(count) + collision_detail::kSlack;
+  const std::int32_t* base = scratch + collision_detail::scatter_stride(count);
+  // ScatterPoints' span vectors
   constexpr int kRow = collision_detail::kSpanKeys<H>;
   const hn::CappedTag<std::uint64_t, kRow> d64;
   constexpr int kL = static_cast<int>(hn::MaxLanes(d64));
@@ -991,7 +998,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         (&s.px[b], &s.py[b], &s.pz[b], P, f, G.lsx.data(), G.lsy.data(), G.lsz.data());
         auto scatter =
             mode.dense ? HWY_DYNAMIC_DISPATCH(ScatterDense) : HWY_DYNAMIC_DISPATCH(ScatterWindowed);
-        ensure(X.scatter_tmp, 8 * (std::size_t(P) + kSlack));
+        ensure(X.scatter_tmp, collision_detail::kScatterArrays * collision_detail::scatter_stride(P));
         const float* w_in = &s.w_in[b];
         // centres of all points, and of those with inside weight (X.inside)
         scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(),
@@ -1127,7 +1134,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
             if (kept > kept_before) G.reach.push_back(o);
           }
           if (kept > 0) {
-            ensure(X.scatter_tmp, 8 * (std::size_t(kept) + kSlack));
+            ensure(X.scatter_tmp,
+                   collision_detail::kScatterArrays * collision_detail::scatter_stride(kept));
             scatter(G.lox.data(), G.loy.data(), G.loz.data(), kept, g, X.key_other.data(),
                     nullptr, words, X.scatter_tmp.data(), nullptr, nullptr);
           }
