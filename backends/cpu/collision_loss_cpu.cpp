@@ -676,22 +676,51 @@ void Dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int
 }
 
 // The other objects' points' gradients into their slots' accumulators (12 per slot: dL/dt,
-// then dL/dR row-major), entry after entry in list order.
-// (Compiled per target like Dilate: the 12 sums of an entry are independent, so the compiler
-// can use the target's vectors without changing any sum's order.)
+// then dL/dR row-major), entry after entry in list order. Row i of a slot, (t_i, R_i0, R_i1,
+// R_i2), gets g_i * (1, x0, x1, x2) from the point's homogeneous coordinates (`hom`, 4 floats
+// per point): g_i * 1 is g_i exactly, so every accumulator sees the same additions in the same
+// order as the scalar a[i] += g_i, a[3 + 3i + j] += g_i x_j. A run of entries of one slot keeps
+// its rows in registers (the slot changes a few dozen times per list, the entries number in the
+// thousands).
 void AccumulateOthers(const float* HWY_RESTRICT gx, const float* HWY_RESTRICT gy,
                       const float* HWY_RESTRICT gz, const std::int32_t* HWY_RESTRICT oq,
                       const std::int32_t* HWY_RESTRICT oslot, const std::int32_t* HWY_RESTRICT oid,
-                      const float* HWY_RESTRICT points, std::int32_t no,
-                      double* HWY_RESTRICT acc) {
-  for (std::int32_t e = 0; e < no; ++e) {
-    const std::int32_t qo = oq[e];
-    double* a = acc + 12 * std::size_t(oslot[qo]);
-    const float* x = points + 3 * std::size_t(oid[qo]);
-    const float gp[3] = {gx[e], gy[e], gz[e]};
+                      const float* HWY_RESTRICT hom, std::int32_t no, double* HWY_RESTRICT acc) {
+  const hn::CappedTag<double, 4> dd;
+  const hn::Rebind<float, decltype(dd)> df;
+  constexpr int kL = static_cast<int>(hn::MaxLanes(dd));
+  constexpr int kChunks = 4 / kL > 0 ? 4 / kL : 1;
+  const int L = static_cast<int>(hn::Lanes(dd));
+  const float* g[3] = {gx, gy, gz};
+  std::int32_t e = 0;
+  while (e < no) {
+    const std::int32_t slot = oslot[oq[e]];
+    double* a = acc + 12 * std::size_t(slot);
+    // the slot's rows as (t_i, R_i0, R_i1, R_i2)
+    alignas(32) double rows[3][4];
     for (int i = 0; i < 3; ++i) {
-      a[i] += gp[i];
-      for (int j = 0; j < 3; ++j) a[3 + 3 * i + j] += double(gp[i]) * double(x[j]);
+      rows[i][0] = a[i];
+      for (int j = 0; j < 3; ++j) rows[i][1 + j] = a[3 + 3 * i + j];
+    }
+    hn::Vec<decltype(dd)> r[3][kChunks];
+    for (int i = 0; i < 3; ++i)
+      for (int c = 0; c < kChunks; ++c) r[i][c] = hn::Load(dd, rows[i] + c * L);
+    for (; e < no; ++e) {
+      const std::int32_t qo = oq[e];
+      if (oslot[qo] != slot) break;
+      const float* x = hom + 4 * std::size_t(oid[qo]);
+      hn::Vec<decltype(dd)> vx[kChunks];
+      for (int c = 0; c < kChunks; ++c) vx[c] = hn::PromoteTo(dd, hn::LoadU(df, x + c * L));
+      for (int i = 0; i < 3; ++i) {
+        const auto vg = hn::Set(dd, double(g[i][e]));
+        for (int c = 0; c < kChunks; ++c) r[i][c] = hn::Add(r[i][c], hn::Mul(vg, vx[c]));
+      }
+    }
+    for (int i = 0; i < 3; ++i)
+      for (int c = 0; c < kChunks; ++c) hn::Store(r[i][c], dd, rows[i] + c * L);
+    for (int i = 0; i < 3; ++i) {
+      a[i] = rows[i][0];
+      for (int j = 0; j < 3; ++j) a[3 + 3 * i + j] = rows[i][1 + j];
     }
   }
 }
@@ -856,6 +885,48 @@ bool sphere_reaches_grid(const VoxGrid& g, const double c[3], double r, int half
   return true;
 }
 
+// Bounding box (voxel indices, inclusive; lo > hi where empty) of the set bits of a mask of
+// (n * n) rows of `words` words, from the ORs of the words of every x slab, every y row and every
+// z word (branch-free loops over the mask, then short scans). any: room for 2n + words words.
+void mask_box(const std::uint32_t* __restrict mask, int n, int words, std::uint32_t* __restrict any,
+              int lo[3], int hi[3]) {
+  std::uint32_t* __restrict any_x = any;
+  std::uint32_t* __restrict any_y = any + n;
+  std::uint32_t* __restrict any_z = any + 2 * n;
+  std::fill_n(any, 2 * n + words, 0u);
+  for (int x = 0; x < n; ++x) {
+    const std::uint32_t* slab = mask + std::size_t(x) * n * words;
+    std::uint32_t sx = 0;
+    if (words == 1) {
+      for (int y = 0; y < n; ++y) {
+        sx |= slab[y];
+        any_y[y] |= slab[y];
+      }
+      any_z[0] |= sx;
+    } else {
+      for (int y = 0; y < n; ++y) {
+        std::uint32_t sy = 0;
+        for (int i = 0; i < words; ++i) {
+          sy |= slab[y * words + i];
+          any_z[i] |= slab[y * words + i];
+        }
+        any_y[y] |= sy;
+        sx |= sy;
+      }
+    }
+    any_x[x] = sx;
+  }
+  for (int a = 0; a < 3; ++a) lo[a] = n, hi[a] = -1;
+  for (int a = 0; a < 2; ++a)
+    for (int x = 0; x < n; ++x)
+      if ((a ? any_y : any_x)[x]) lo[a] = std::min(lo[a], x), hi[a] = x;
+  for (int i = 0; i < words; ++i)
+    if (any_z[i]) {
+      lo[2] = std::min(lo[2], 32 * i + __builtin_ctz(any_z[i]));
+      hi[2] = 32 * i + 31 - __builtin_clz(any_z[i]);
+    }
+}
+
 double sum_partials(const double* part) {
   double s = 0;
   for (int j = 0; j < kPartials; ++j) s += part[j];
@@ -889,8 +960,8 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
   for (int i = 0; i < 12; ++i) G.acc[i] = sum_partials(part[i]);
   // the other objects' points, in voxel order
   HWY_DYNAMIC_DISPATCH(AccumulateOthers)
-  (t[6].data(), t[7].data(), t[8].data(), G.tmpi.data(), G.oslot.data(), G.oid.data(),
-   s.points.data(), no, G.acc.data());
+  (t[6].data(), t[7].data(), t[8].data(), G.tmpi.data(), G.oslot.data(), G.oid.data(), s.hom.data(),
+   no, G.acc.data());
 }
 
 // Coefficients of object m's terms for the per-object mean (batch sums: see collision_loss).
@@ -905,6 +976,12 @@ static kernels::LossCoefficients mean_coefficients(const kernels::LossSums& S, i
 }
 
 void finish_scene(CollisionScene& s) {
+  const std::size_t P = s.points.size() / 3;
+  s.hom.resize(4 * P);
+  for (std::size_t q = 0; q < P; ++q) {
+    s.hom[4 * q] = 1.0f;
+    for (int a = 0; a < 3; ++a) s.hom[4 * q + 1 + a] = s.points[3 * q + a];
+  }
   const int B = CollisionScene::kCullBlock;
   s.block_offsets.assign(s.N + 1, 0);
   s.block_box.clear();
@@ -1030,38 +1107,9 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           HWY_DYNAMIC_DISPATCH(Dilate)
           (X.inside.data(), X.need.data(), X.tmp.data(), n, words, 2 * h);
           // bounding box of `need` (voxel indices, inclusive)
-          // (from the ORs of the words of every x slab, every y row and every z word: branch-free
-          // loops over the mask, then short scans)
-          int nlo[3] = {n, n, n}, nhi[3] = {-1, -1, -1};
-          {
-            ensure(X.tmp, 2 * std::size_t(n) + words);  // free until the next dilation
-            std::uint32_t* any_x = X.tmp.data();
-            std::uint32_t* any_y = any_x + n;
-            std::uint32_t* any_z = any_y + n;
-            std::fill_n(any_x, 2 * n + words, 0u);
-            for (int x = 0; x < n; ++x) {
-              const std::uint32_t* slab = X.need.data() + std::size_t(x) * n * words;
-              std::uint32_t sx = 0;
-              for (int y = 0; y < n; ++y) {
-                std::uint32_t sy = 0;
-                for (int i = 0; i < words; ++i) {
-                  sy |= slab[y * words + i];
-                  any_z[i] |= slab[y * words + i];
-                }
-                any_y[y] |= sy;
-                sx |= sy;
-              }
-              any_x[x] = sx;
-            }
-            for (int a = 0; a < 2; ++a)
-              for (int x = 0; x < n; ++x)
-                if ((a ? any_y : any_x)[x]) nlo[a] = std::min(nlo[a], x), nhi[a] = x;
-            for (int i = 0; i < words; ++i)
-              if (any_z[i]) {
-                nlo[2] = std::min(nlo[2], 32 * i + __builtin_ctz(any_z[i]));
-                nhi[2] = 32 * i + 31 - __builtin_clz(any_z[i]);
-              }
-          }
+          int nlo[3], nhi[3];
+          ensure(X.tmp, 2 * std::size_t(n) + words);  // free until the next dilation
+          mask_box(X.need.data(), n, words, X.tmp.data(), nlo, nhi);
           for (int o = 0; o < N; ++o) {
             if (o == m) continue;
             const double c[3] = {pose[o].t[0], pose[o].t[1], pose[o].t[2]};

@@ -46,6 +46,7 @@ struct CollisionScene {
   bool batch_sum = false;
   std::vector<float> points;          // model frame, xyz of all objects, object after object
   LineVector<float> px, py, pz;       // the same points as separate coordinate arrays (SIMD)
+  LineVector<float> hom;              // the same points as (1, x, y, z), 4 floats per point
   std::vector<std::int32_t> offsets;  // N + 1
   std::vector<std::int32_t> point_object;
   LineVector<float> w_in, w_surf;       // per point
@@ -60,7 +61,7 @@ struct CollisionScene {
   std::vector<float> block_box;
 };
 
-/// Fills the culling blocks of a scene whose points and offsets are set.
+/// Fills the culling blocks and `hom` of a scene whose points and offsets are set.
 void finish_scene(CollisionScene& s);
 
 /// Scratch memory reused across evaluations (refinement iterations). Not thread-safe.
