@@ -37,6 +37,8 @@
 #include <hwy/highway.h>
 
 #include <algorithm>
+#include <atomic>
+#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -1048,10 +1050,31 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
   }
 
   // 2. Per grid: voxelize this object and the others that matter, loss sums, backward inputs.
-  parallel_for(
-      N,
-      [&](std::int64_t mi) {
-        const int m = static_cast<int>(mi);
+  // The grid tasks are taken from one queue, longest first by their times in the previous call
+  // (poses change little between calls): the last task to finish is then a short one, where a
+  // fixed split left one thread idle for up to a long task's time. The order changes which
+  // thread and scratch set run a grid, never a result.
+  std::vector<int>& order = ws.order;
+  if (order.size() != static_cast<std::size_t>(N)) {
+    order.resize(N);
+    for (int m = 0; m < N; ++m) order[m] = m;
+    ws.task_seconds.assign(N, 0.0);
+  } else {
+    std::stable_sort(order.begin(), order.end(),
+                     [&](int a, int b) { return ws.task_seconds[a] > ws.task_seconds[b]; });
+  }
+  std::atomic<int> next_task{0};
+  const auto grid_task =
+      [&](const int m) {
+        const auto started = std::chrono::steady_clock::now();
+        struct Timer {
+          double& seconds;
+          std::chrono::steady_clock::time_point start;
+          ~Timer() {
+            seconds =
+                std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+          }
+        } timer{ws.task_seconds[m], started};
         const VoxGrid& g = s.grids[m];
         CollisionWorkspace::Scratch& X = ws.acquire(g.n);
         struct Release {
@@ -1254,6 +1277,12 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         std::fill_n(X.centre_self.data(), nb, 0u);
         std::fill_n(X.inside.data(), nb, 0u);
         X.dirty = false;
+      };
+  parallel_for(
+      std::min<std::int64_t>(N, thread_count()),
+      [&](std::int64_t) {
+        for (int i; (i = next_task.fetch_add(1, std::memory_order_relaxed)) < N;)
+          grid_task(order[i]);
       },
       1);
 

@@ -115,6 +115,9 @@ class CollisionWorkspace {
 
   std::vector<Grid> grids;
   std::vector<std::unique_ptr<Scratch>> scratch;
+  // the grid tasks' order (longest first) and each grid task's time in the last call
+  std::vector<int> order;
+  std::vector<double> task_seconds;
 };
 
 /// Loss at `poses` (N x 7: qx qy qz qw tx ty tz). When `grad` is not null, writes dL/dpose
