@@ -105,6 +105,15 @@ struct ListPass1Args {
   float *occ, *win, *wsurf, *noentry, *selfv;
 };
 
+/// Arguments of the block test (BlocksReach): an object's culling blocks (model-frame box
+/// centre c, half extent e, and |c| + e per axis) against need's box [lo, hi] (voxel indices).
+struct BlockArgs {
+  const double *c[3], *e[3], *m[3];
+  std::int32_t count;
+  int lo[3], hi[3];
+  std::uint64_t* pass;  // out: bit b set where block b can hold a point that matters
+};
+
 struct Pass2Args {
   std::int32_t count, padded;
   int dense;
@@ -232,6 +241,54 @@ std::int32_t CullPoints(const Frame& f, const CullArgs& c) {
     kept += static_cast<std::int32_t>(nk);
   }
   return kept;
+}
+
+// Which culling blocks can hold a point whose clamped centre voxel lies in need's box, with
+// lanes = blocks: each block's index-space box (from its model-frame box, in double) widened by a
+// bound on the float rounding of the points' own transform in CullPoints.
+void BlocksReach(const Frame& f, const collision_detail::BlockArgs& b) {
+  const hn::ScalableTag<double> d;
+  const int L = static_cast<int>(hn::Lanes(d));  // divides 64
+  const int n = f.g.n;
+  const double inv = 1.0 / double(f.g.pitch);
+  const double go[3] = {f.g.ox, f.g.oy, f.g.oz};
+  const auto half = hn::Set(d, 0.5), vinv = hn::Set(d, inv);
+  for (std::int32_t i = 0; i < b.count; i += L) {
+    auto ok = hn::FirstN(d, static_cast<std::size_t>(std::min(L, b.count - i)));
+    for (int a = 0; a < 3; ++a) {
+      auto wc = hn::Set(d, double(f.t[a]));
+      auto we = hn::Zero(d);
+      auto mag = hn::Set(d, std::fabs(double(f.t[a])));
+      for (int j = 0; j < 3; ++j) {
+        const auto r = hn::Set(d, double(f.R[3 * a + j]));
+        const auto ra = hn::Set(d, std::fabs(double(f.R[3 * a + j])));
+        wc = hn::Add(wc, hn::Mul(r, hn::LoadU(d, b.c[j] + i)));
+        we = hn::Add(we, hn::Mul(ra, hn::LoadU(d, b.e[j] + i)));
+        mag = hn::Add(mag, hn::Mul(ra, hn::LoadU(d, b.m[j] + i)));
+      }
+      const auto lc = hn::Sub(hn::Mul(hn::Sub(wc, hn::Set(d, go[a])), vinv), half);
+      const auto le = hn::Mul(we, vinv);
+      const auto margin =
+          hn::Add(hn::Set(d, 0.01),
+                  hn::Mul(hn::Add(mag, hn::Set(d, std::fabs(go[a]))), hn::Set(d, 1e-6 * inv)));
+      // clamped centre round(l) in [lo, hi] needs l + 0.5 >= lo (when lo > 0) and
+      // l + 0.5 < hi + 1 (when hi < n - 1)
+      if (b.lo[a] > 0)
+        ok = hn::And(ok, hn::Ge(hn::Add(hn::Add(hn::Add(lc, le), margin), half),
+                                hn::Set(d, double(b.lo[a]))));
+      if (b.hi[a] < n - 1)
+        ok = hn::And(ok, hn::Lt(hn::Add(hn::Sub(hn::Sub(lc, le), margin), half),
+                                hn::Set(d, double(b.hi[a] + 1))));
+    }
+    std::uint8_t bits[8] = {};
+    hn::StoreMaskBits(d, ok, bits);
+    std::uint64_t v = 0;
+    for (int k = 0; k < (L + 7) / 8; ++k) v |= std::uint64_t{bits[k]} << (8 * k);
+    if (L < 64) v &= (std::uint64_t{1} << L) - 1;
+    std::uint64_t& w = b.pass[i / 64];
+    if (i % 64 == 0) w = 0;
+    w |= v << (i % 64);
+  }
 }
 
 // Arg-min scatter of points (grid index space, local indices 0..count-1) into packed keys
@@ -848,6 +905,7 @@ namespace cpu {
 
 HWY_EXPORT(ToIndexSpace);
 HWY_EXPORT(CullPoints);
+HWY_EXPORT(BlocksReach);
 HWY_EXPORT(ScatterWindowed);
 HWY_EXPORT(ScatterDense);
 HWY_EXPORT(UnscatterWindowed);
@@ -986,7 +1044,7 @@ void finish_scene(CollisionScene& s) {
   }
   const int B = CollisionScene::kCullBlock;
   s.block_offsets.assign(s.N + 1, 0);
-  s.block_box.clear();
+  for (int a = 0; a < 3; ++a) s.block_c[a].clear(), s.block_e[a].clear(), s.block_m[a].clear();
   for (int n = 0; n < s.N; ++n) {
     for (std::int32_t b = s.offsets[n]; b < s.offsets[n + 1]; b += B) {
       const std::int32_t e = std::min(b + B, s.offsets[n + 1]);
@@ -997,10 +1055,18 @@ void finish_scene(CollisionScene& s) {
           lo[a] = std::min(lo[a], s.points[3 * std::size_t(q) + a]);
           hi[a] = std::max(hi[a], s.points[3 * std::size_t(q) + a]);
         }
-      s.block_box.insert(s.block_box.end(), {lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]});
+      for (int a = 0; a < 3; ++a) {
+        const double c = 0.5 * (double(lo[a]) + hi[a]), ext = 0.5 * (double(hi[a]) - lo[a]);
+        s.block_c[a].push_back(c);
+        s.block_e[a].push_back(ext);
+        s.block_m[a].push_back(std::fabs(c) + ext);
+      }
     }
-    s.block_offsets[n + 1] = static_cast<std::int32_t>(s.block_box.size() / 6);
+    s.block_offsets[n + 1] = static_cast<std::int32_t>(s.block_c[0].size());
   }
+  // slack: the vector pass over an object's blocks reads whole vectors
+  for (int a = 0; a < 3; ++a)
+    for (auto* v : {&s.block_c[a], &s.block_e[a], &s.block_m[a]}) v->resize(v->size() + 16, 0.0);
 }
 
 void CollisionWorkspace::prepare(const CollisionScene& s) {
@@ -1152,29 +1218,24 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
             ca.h = h;
             const std::int32_t kept_before = kept;
             // Runs of blocks whose index-space box can hold a point whose clamped centre voxel
-            // lies in need's box (box from the block's model-frame box in double, widened by a
-            // bound on the float rounding of the points' own transform); the rest are skipped.
-            const double inv = 1.0 / double(g.pitch);
-            const double go[3] = {g.ox, g.oy, g.oz};
-            auto can_reach = [&](const float* box) {
+            // lies in need's box (BlocksReach); the rest are skipped.
+            const std::int32_t nbl = s.block_offsets[o + 1] - s.block_offsets[o];
+            ensure(X.block_pass, std::size_t(nbl) / 64 + 2);
+            {
+              collision_detail::BlockArgs ba;
               for (int a = 0; a < 3; ++a) {
-                double wc = fo.t[a], we = 0, mag = std::fabs(double(fo.t[a]));
-                for (int j = 0; j < 3; ++j) {
-                  const double cj = 0.5 * (double(box[j]) + box[3 + j]);
-                  const double ej = 0.5 * (double(box[3 + j]) - box[j]);
-                  wc += double(fo.R[3 * a + j]) * cj;
-                  we += std::fabs(double(fo.R[3 * a + j])) * ej;
-                  mag += std::fabs(double(fo.R[3 * a + j])) * (std::fabs(cj) + ej);
-                }
-                const double lc = (wc - go[a]) * inv - 0.5, le = we * inv;
-                const double margin = 0.01 + (mag + std::fabs(go[a])) * 1e-6 * inv;
-                // clamped centre round(l) in [nlo, nhi] needs l + 0.5 >= nlo (when nlo > 0)
-                // and l + 0.5 < nhi + 1 (when nhi < n - 1)
-                if (nlo[a] > 0 && lc + le + margin + 0.5 < nlo[a]) return false;
-                if (nhi[a] < n - 1 && lc - le - margin + 0.5 >= nhi[a] + 1) return false;
+                const std::size_t b0 = s.block_offsets[o];
+                ba.c[a] = s.block_c[a].data() + b0;
+                ba.e[a] = s.block_e[a].data() + b0;
+                ba.m[a] = s.block_m[a].data() + b0;
+                ba.lo[a] = nlo[a];
+                ba.hi[a] = nhi[a];
               }
-              return true;
-            };
+              ba.count = nbl;
+              ba.pass = X.block_pass.data();
+              HWY_DYNAMIC_DISPATCH(BlocksReach)(fo, ba);
+            }
+            const std::uint64_t* pass = X.block_pass.data();
             auto cull_run = [&](std::int32_t rb, std::int32_t re) {
               if (re <= rb) return;
               ca.x = &s.px[rb];
@@ -1190,10 +1251,10 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
               kept += HWY_DYNAMIC_DISPATCH(CullPoints)(fo, ca);
             };
             std::int32_t run_b = ob, run_e = ob;
-            for (std::int32_t bl = s.block_offsets[o]; bl < s.block_offsets[o + 1]; ++bl) {
-              const std::int32_t pb = ob + (bl - s.block_offsets[o]) * CollisionScene::kCullBlock;
+            for (std::int32_t bl = 0; bl < nbl; ++bl) {
+              const std::int32_t pb = ob + bl * CollisionScene::kCullBlock;
               const std::int32_t pe = std::min(pb + CollisionScene::kCullBlock, ob + OP);
-              if (can_reach(&s.block_box[6 * std::size_t(bl)])) {
+              if ((pass[bl / 64] >> (bl % 64)) & 1u) {
                 if (run_e != pb) {
                   cull_run(run_b, run_e);
                   run_b = pb;

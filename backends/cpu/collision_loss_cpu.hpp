@@ -55,10 +55,11 @@ struct CollisionScene {
   std::vector<const float*> self, other, free;  // contiguous n^3 host grids; other/free nullable
   std::vector<double> self_sum;                 // sum(self) per object (den-)
   // culling blocks: runs of kCullBlock consecutive points of one object, with their model-frame
-  // bounding box (lo xyz, hi xyz); object n's blocks are [block_offsets[n], block_offsets[n+1])
-  static constexpr int kCullBlock = 64;
+  // bounding box as centre c, half extent e and |c| + e per axis (double; arrays with slack);
+  // object n's blocks are [block_offsets[n], block_offsets[n+1])
+  static constexpr int kCullBlock = 32;
   std::vector<std::int32_t> block_offsets;
-  std::vector<float> block_box;
+  LineVector<double> block_c[3], block_e[3], block_m[3];
 };
 
 /// Fills the culling blocks and `hom` of a scene whose points and offsets are set.
@@ -104,6 +105,7 @@ class CollisionWorkspace {
     // bit masks, one bit per voxel, (n * n) rows of `words` 32-bit words (z fastest)
     int words = 0;
     LineVector<std::uint32_t> centre_self, touch, inside, need, tmp;
+    std::vector<std::uint64_t> block_pass;  // BlocksReach's bits for one other object
     // per-point scratch of the scatter (the other objects' scatter's arrays stay there until
     // their keys are emptied: UnscatterPoints)
     LineVector<std::int32_t> scatter_tmp;
