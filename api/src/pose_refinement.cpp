@@ -261,9 +261,10 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
     s.free.push_back(grids[n].free.empty() ? nullptr : grids[n].free.data);
     s.self_sum.push_back(self_sum[n]);
   }
-  // weights (which reject NaN sdf values) and packed points, per object over the CPU threads;
-  // the first failing object in order reports its error
+  // weights (which reject NaN sdf values), packed points and culling blocks, per object over the
+  // CPU threads; the first failing object in order reports its error
   s.radius.assign(N, 0.0f);
+  cpu::layout_scene(s);
   std::vector<std::exception_ptr> errors(N);
   cpu::parallel_for(
       N,
@@ -292,11 +293,11 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
           s.point_object[b + i] = n;
         }
         s.radius[n] = static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6);
+        cpu::finish_object(s, n);
       },
       1);
   for (const std::exception_ptr& e : errors)
     if (e) std::rethrow_exception(e);
-  cpu::finish_scene(s);
   return s;
 }
 

@@ -1035,38 +1035,43 @@ static kernels::LossCoefficients mean_coefficients(const kernels::LossSums& S, i
   return c;
 }
 
-void finish_scene(CollisionScene& s) {
+void layout_scene(CollisionScene& s) {
   const std::size_t P = s.points.size() / 3;
   s.hom.resize(4 * P);
-  for (std::size_t q = 0; q < P; ++q) {
-    s.hom[4 * q] = 1.0f;
-    for (int a = 0; a < 3; ++a) s.hom[4 * q + 1 + a] = s.points[3 * q + a];
-  }
   const int B = CollisionScene::kCullBlock;
   s.block_offsets.assign(s.N + 1, 0);
-  for (int a = 0; a < 3; ++a) s.block_c[a].clear(), s.block_e[a].clear(), s.block_m[a].clear();
-  for (int n = 0; n < s.N; ++n) {
-    for (std::int32_t b = s.offsets[n]; b < s.offsets[n + 1]; b += B) {
-      const std::int32_t e = std::min(b + B, s.offsets[n + 1]);
-      float lo[3], hi[3];
-      for (int a = 0; a < 3; ++a) lo[a] = hi[a] = s.points[3 * std::size_t(b) + a];
-      for (std::int32_t q = b; q < e; ++q)
-        for (int a = 0; a < 3; ++a) {
-          lo[a] = std::min(lo[a], s.points[3 * std::size_t(q) + a]);
-          hi[a] = std::max(hi[a], s.points[3 * std::size_t(q) + a]);
-        }
-      for (int a = 0; a < 3; ++a) {
-        const double c = 0.5 * (double(lo[a]) + hi[a]), ext = 0.5 * (double(hi[a]) - lo[a]);
-        s.block_c[a].push_back(c);
-        s.block_e[a].push_back(ext);
-        s.block_m[a].push_back(std::fabs(c) + ext);
-      }
-    }
-    s.block_offsets[n + 1] = static_cast<std::int32_t>(s.block_c[0].size());
-  }
+  for (int n = 0; n < s.N; ++n)
+    s.block_offsets[n + 1] = s.block_offsets[n] + (s.offsets[n + 1] - s.offsets[n] + B - 1) / B;
   // slack: the vector pass over an object's blocks reads whole vectors
+  const std::size_t nb = std::size_t(s.block_offsets[s.N]) + 16;
   for (int a = 0; a < 3; ++a)
-    for (auto* v : {&s.block_c[a], &s.block_e[a], &s.block_m[a]}) v->resize(v->size() + 16, 0.0);
+    for (auto* v : {&s.block_c[a], &s.block_e[a], &s.block_m[a]}) v->assign(nb, 0.0);
+}
+
+void finish_object(CollisionScene& s, int n) {
+  for (std::int32_t q = s.offsets[n]; q < s.offsets[n + 1]; ++q) {
+    s.hom[4 * std::size_t(q)] = 1.0f;
+    for (int a = 0; a < 3; ++a)
+      s.hom[4 * std::size_t(q) + 1 + a] = s.points[3 * std::size_t(q) + a];
+  }
+  const int B = CollisionScene::kCullBlock;
+  std::int32_t bl = s.block_offsets[n];
+  for (std::int32_t b = s.offsets[n]; b < s.offsets[n + 1]; b += B, ++bl) {
+    const std::int32_t e = std::min(b + B, s.offsets[n + 1]);
+    float lo[3], hi[3];
+    for (int a = 0; a < 3; ++a) lo[a] = hi[a] = s.points[3 * std::size_t(b) + a];
+    for (std::int32_t q = b; q < e; ++q)
+      for (int a = 0; a < 3; ++a) {
+        lo[a] = std::min(lo[a], s.points[3 * std::size_t(q) + a]);
+        hi[a] = std::max(hi[a], s.points[3 * std::size_t(q) + a]);
+      }
+    for (int a = 0; a < 3; ++a) {
+      const double c = 0.5 * (double(lo[a]) + hi[a]), ext = 0.5 * (double(hi[a]) - lo[a]);
+      s.block_c[a][bl] = c;
+      s.block_e[a][bl] = ext;
+      s.block_m[a][bl] = std::fabs(c) + ext;
+    }
+  }
 }
 
 void CollisionWorkspace::prepare(const CollisionScene& s) {

@@ -62,8 +62,11 @@ struct CollisionScene {
   LineVector<double> block_c[3], block_e[3], block_m[3];
 };
 
-/// Fills the culling blocks and `hom` of a scene whose points and offsets are set.
-void finish_scene(CollisionScene& s);
+/// Sizes `hom` and the culling blocks of a scene whose offsets and point count are set.
+void layout_scene(CollisionScene& s);
+/// Fills object n's `hom` and culling blocks (after layout_scene and once its points are set;
+/// objects may be finished in parallel).
+void finish_object(CollisionScene& s, int n);
 
 /// Scratch memory reused across evaluations (refinement iterations). Not thread-safe.
 /// Per target grid: the continuous indices of the points scattered, the list of touched voxels
