@@ -739,8 +739,8 @@ void Dilate(const std::uint32_t* in, std::uint32_t* out, std::uint32_t* tmp, int
 // R_i2), gets g_i * (1, x0, x1, x2) from the point's homogeneous coordinates (`hom`, 4 floats
 // per point): g_i * 1 is g_i exactly, so every accumulator sees the same additions in the same
 // order as the scalar a[i] += g_i, a[3 + 3i + j] += g_i x_j. A run of entries of one slot keeps
-// its rows in registers (the slot changes a few dozen times per list, the entries number in the
-// thousands).
+// its rows in registers (on the benchmark scene the slot changes about 56 times in a list of about
+// 1,300 entries; short runs only cost the loads and stores of the rows).
 void AccumulateOthers(const float* HWY_RESTRICT gx, const float* HWY_RESTRICT gy,
                       const float* HWY_RESTRICT gz, const std::int32_t* HWY_RESTRICT oq,
                       const std::int32_t* HWY_RESTRICT oslot, const std::int32_t* HWY_RESTRICT oid,
@@ -1042,8 +1042,11 @@ void layout_scene(CollisionScene& s) {
   s.block_offsets.assign(s.N + 1, 0);
   for (int n = 0; n < s.N; ++n)
     s.block_offsets[n + 1] = s.block_offsets[n] + (s.offsets[n + 1] - s.offsets[n] + B - 1) / B;
-  // slack: the vector pass over an object's blocks reads whole vectors
-  const std::size_t nb = std::size_t(s.block_offsets[s.N]) + 16;
+  // slack: the vector pass over an object's blocks reads whole vectors (up to lanes - 1 past
+  // its last block)
+  constexpr std::size_t kBlockSlack = 16;
+  static_assert(HWY_MAX_BYTES / sizeof(double) <= kBlockSlack, "block slack < a double vector");
+  const std::size_t nb = std::size_t(s.block_offsets[s.N]) + kBlockSlack;
   for (int a = 0; a < 3; ++a)
     for (auto* v : {&s.block_c[a], &s.block_e[a], &s.block_m[a]}) v->assign(nb, 0.0);
 }
@@ -1122,9 +1125,10 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
 
   // 2. Per grid: voxelize this object and the others that matter, loss sums, backward inputs.
   // The grid tasks are taken from one queue, longest first by their times in the previous call
-  // (poses change little between calls): the last task to finish is then a short one, where a
-  // fixed split left one thread idle for up to a long task's time. The order changes which
-  // thread and scratch set run a grid, never a result.
+  // (in a refinement, poses change little between iterations): the last task to finish is then a
+  // short one, where a fixed split left one thread idle for up to a long task's time. The order
+  // changes which thread and scratch set run a grid, never a result (a workspace handed to
+  // another scene of as many objects just starts from that scene's order).
   std::vector<int>& order = ws.order;
   if (order.size() != static_cast<std::size_t>(N)) {
     order.resize(N);
