@@ -1173,7 +1173,8 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         (&s.px[b], &s.py[b], &s.pz[b], P, f, G.lsx.data(), G.lsy.data(), G.lsz.data());
         auto scatter =
             mode.dense ? HWY_DYNAMIC_DISPATCH(ScatterDense) : HWY_DYNAMIC_DISPATCH(ScatterWindowed);
-        ensure(X.scatter_tmp, collision_detail::kScatterArrays * collision_detail::scatter_stride(P));
+        ensure(X.scatter_tmp,
+               collision_detail::kScatterArrays * collision_detail::scatter_stride(P));
         const float* w_in = &s.w_in[b];
         // centres of all points, and of those with inside weight (X.inside)
         scatter(G.lsx.data(), G.lsy.data(), G.lsz.data(), P, g, X.key_self.data(),

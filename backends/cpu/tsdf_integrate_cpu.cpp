@@ -68,10 +68,10 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   // 32-bit gather indices v * stride + u must not overflow
   const bool gather_ok = static_cast<std::int64_t>(p.rows) * f.depth_stride < (std::int64_t{1} << 31);
   // The camera point r0 w0 + r1 w1 + r2 w2 + t (kernels' tsdf_transform_row) as
-  // tsdf_transform_sum of products computed once per block: a vector's lanes are consecutive local indices
-  // (x << 6 | y << 3 | z), so the vectors of one x slab (64 voxels) hold the same w1 and w2
-  // patterns in every slab, and w0 changes from slab to slab only. The same operations on the
-  // same values as per voxel, so the same bits.
+  // tsdf_transform_sum of products computed once per block: a vector's lanes are consecutive
+  // local indices (x << 6 | y << 3 | z), so the vectors of one x slab (64 voxels) hold the same w1
+  // and w2 patterns in every slab, and w0 changes from slab to slab only. The same operations on
+  // the same values as per voxel, so the same bits.
   constexpr int kSlab = 64;  // voxels of one x slab
   const int per_slab = kSlab / L;
   static_assert(kSlab % kMax == 0, "the vectors of a block never straddle two x slabs");
