@@ -139,6 +139,19 @@ PK_HD bool window_reaches_grid(const VoxGrid& g, VoxelizeMode mode, const T l[3]
   return l[0] > lo && l[0] < hi && l[1] > lo && l[1] < hi && l[2] > lo && l[2] < hi;
 }
 
+/// Conservative cull of a whole object against a grid: false when no point within `r` of `c`
+/// (world frame, e.g. a bounding sphere) can have a window voxel in grid g, true otherwise. Both
+/// backends skip an object's points for a grid on false; true decides nothing.
+PK_HD bool sphere_reaches_grid(const VoxGrid& g, const double c[3], double r, int half_window) {
+  const double margin = (half_window + 1.0) * g.pitch + r;
+  const double lo[3] = {g.ox, g.oy, g.oz};
+  for (int a = 0; a < 3; ++a) {
+    const double hi = lo[a] + double(g.n) * g.pitch;
+    if (c[a] < lo[a] - margin || c[a] > hi + margin) return false;
+  }
+  return true;
+}
+
 /// One point's squared distances to its window's voxels, visited in a fixed order:
 /// f(linear_voxel_index, d2). Voxels outside the grid are skipped.
 template <typename T, typename F>

@@ -934,17 +934,6 @@ void ensure(std::vector<T, A>& v, std::size_t n) {
   if (v.size() < n) v.resize(n);
 }
 
-// Can object n's points (bounding sphere centre c, radius r) reach grid g's voxels?
-bool sphere_reaches_grid(const VoxGrid& g, const double c[3], double r, int half_window) {
-  const double margin = (half_window + 1.0) * g.pitch + r;
-  const double lo[3] = {g.ox, g.oy, g.oz};
-  for (int a = 0; a < 3; ++a) {
-    const double hi = lo[a] + double(g.n) * g.pitch;
-    if (c[a] < lo[a] - margin || c[a] > hi + margin) return false;
-  }
-  return true;
-}
-
 // Bounding box (voxel indices, inclusive; lo > hi where empty) of the set bits of a mask of
 // (n * n) rows of `words` words, from the ORs of the words of every x slab, every y row and every
 // z word (branch-free loops over the mask, then short scans). any: room for 2n + words words.
@@ -1212,7 +1201,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
           for (int o = 0; o < N; ++o) {
             if (o == m) continue;
             const double c[3] = {pose[o].t[0], pose[o].t[1], pose[o].t[2]};
-            if (!sphere_reaches_grid(g, c, s.radius[o], h)) continue;
+            if (!kernels::sphere_reaches_grid(g, c, s.radius[o], h)) continue;
             const std::int32_t ob = s.offsets[o], OP = s.offsets[o + 1] - ob;
             const std::size_t ocap = std::size_t(kept) + OP + kSlack;
             for (auto* v : {&G.lox, &G.loy, &G.loz}) ensure(*v, ocap);

@@ -400,18 +400,6 @@ void emulate_block_sums(const BlockTable& t, const F& f, double* partial, bool r
   }
 }
 
-// Can an object whose points lie within `r` of `c` reach grid g (window included)? The CPU
-// backend's conservative cull.
-bool sphere_reaches_grid(const kernels::VoxGrid& g, const double c[3], double r, int half_window) {
-  const double margin = (half_window + 1.0) * g.pitch + r;
-  const double lo[3] = {g.ox, g.oy, g.oz};
-  for (int a = 0; a < 3; ++a) {
-    const double hi = lo[a] + double(g.n) * g.pitch;
-    if (c[a] < lo[a] - margin || c[a] > hi + margin) return false;
-  }
-  return true;
-}
-
 // Host block table of segments [seg_begin[s], seg_begin[s + 1]).
 struct HostBlocks {
   std::vector<std::int32_t> seg, first;
@@ -583,7 +571,8 @@ struct CollisionLossCuda::Impl {
     for (int o = 0; o < N; ++o) {
       const double c[3] = {frames[12 * o + 9], frames[12 * o + 10], frames[12 * o + 11]};
       for (int m = 0; m < N; ++m) {
-        if (m != o && !sphere_reaches_grid(grids[m], c, radius[o], mode.half_window())) continue;
+        if (m != o && !kernels::sphere_reaches_grid(grids[m], c, radius[o], mode.half_window()))
+          continue;
         pair_obj.push_back(o);
         pair_grid.push_back(m);
         pair_elem.push_back(pair_elem.back() + (offsets[o + 1] - offsets[o]));
