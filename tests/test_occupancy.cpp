@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <random>
 #include <set>
 
@@ -620,10 +621,12 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
       for (float& x : w) x *= static_cast<float>(voxel);
       return w;
     };
-    // The new blocks of a chunk's walks after merge_new_blocks (first-added order, duplicates
-    // dropped), against a store, on target t.
+    // The new blocks of the walks of rays [begin, end) after merge_new_blocks (first-added
+    // order, duplicates dropped), against a store, on target t. With `listed`, the walks share a
+    // first-listed table (as allocate_for_rays builds it; an empty store gets the rays' box) in
+    // two chunks, the later chunk walked first, merged in chunk order.
     auto new_blocks = [&](const cpu::OccupancyStore& st, const std::vector<float>& rays,
-                          std::int64_t begin, std::int64_t t) {
+                          std::int64_t begin, std::int64_t t, bool listed = false) {
       static const std::int32_t kNoBlock = -1;
       const testdata::ForceSimdTarget force(t);
       cpu::BlockWindow win;
@@ -631,14 +634,29 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
       if (!cpu::block_window(st, o, rays, win, table)) {
         win = cpu::BlockWindow{};
         win.table = &kNoBlock;
+        if (listed) {
+          table.assign(static_cast<std::size_t>(cpu::ray_block_box(o, rays, win)), -1);
+          win.table = table.data();
+        }
       }
-      cpu::BlockCollector col;
-      cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, begin,
-                              static_cast<std::int64_t>(rays.size() / 3), col);
+      const std::int64_t end = static_cast<std::int64_t>(rays.size() / 3);
+      const std::int64_t mid = begin + (end - begin) / 3;
+      cpu::BlockCollector col[2];
+      if (listed) {
+        std::vector<std::int32_t> first(table.size() + 1, std::numeric_limits<std::int32_t>::max());
+        for (std::size_t i = 0; i < table.size(); ++i)
+          if (table[i] >= 0) first[i] = -1;
+        cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, mid, end, col[1], first.data());
+        cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, begin, mid, col[0],
+                                first.data());
+      } else {
+        cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, begin, end, col[0], nullptr);
+      }
       std::vector<std::uint64_t> out;
       std::set<std::uint64_t> seen;
-      for (std::uint64_t k : col.keys)
-        if (seen.insert(k).second) out.push_back(k);
+      for (const cpu::BlockCollector& cc : col)
+        for (std::uint64_t k : cc.keys)
+          if (seen.insert(k).second) out.push_back(k);
       return out;
     };
     // Stores: empty, and one holding the blocks of a third of the short rays (which the walks
@@ -653,9 +671,11 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
       for (std::int64_t begin : {std::int64_t{0}, std::int64_t{37}}) {
         const std::vector<std::uint64_t> want = new_blocks(*st, q, begin, HWY_SCALAR);
         for (std::int64_t t : targets)
-          EXPECT_TRUE(new_blocks(*st, q, begin, t) == want)
-              << hwy::TargetName(t) << " origin " << o[0] << " " << o[1] << " " << o[2]
-              << " store of " << st->block_count() << " blocks, first ray " << begin;
+          for (bool listed : {false, true})
+            EXPECT_TRUE(new_blocks(*st, q, begin, t, listed) == want)
+                << hwy::TargetName(t) << " origin " << o[0] << " " << o[1] << " " << o[2]
+                << " store of " << st->block_count() << " blocks, first ray " << begin
+                << (listed ? ", first-listed table" : "");
         (st == &empty ? fresh : rest) += want.size();
         total += static_cast<std::int64_t>(want.size());
       }

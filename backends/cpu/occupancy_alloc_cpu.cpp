@@ -35,9 +35,10 @@ constexpr std::int64_t kBatch = 256;  // rays whose lists are held at once
 
 void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const float c0[3],
                       const float* q1, float inv_edge, std::int64_t begin, std::int64_t end,
-                      BlockCollector& col) {
+                      BlockCollector& col, std::int32_t* first) {
 #if HWY_TARGET == HWY_SCALAR
   (void)win;
+  (void)first;
   for (std::int64_t i = begin; i < end; ++i) {
     const float* p = q1 + 3 * i;
     const float c1[3] = {p[0] * inv_edge, p[1] * inv_edge, p[2] * inv_edge};
@@ -56,7 +57,7 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
   const int N = static_cast<int>(hn::Lanes(df));
   // Per ray of a batch: its walk's state after init, its first slot and its end.
   std::vector<kernels::OccDda> ray(kBatch);
-  std::vector<std::int32_t> first(kBatch), stop_at(kBatch);
+  std::vector<std::int32_t> start(kBatch), stop_at(kBatch);
   std::vector<std::int32_t> slots;
   // Lane state in registers (OccDdaSetLane fills a lane); each lane's ray and list position.
   alignas(64) std::int32_t pos[kMaxLanes] = {}, lane_ray[kMaxLanes] = {};
@@ -65,6 +66,7 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
   VF vtx = hn::Zero(df), vty = vtx, vtz = vtx, vdx = vtx, vdy = vtx, vdz = vtx;
   VI vkx = zero, vky = zero, vkz = zero, vex = zero, vey = zero, vez = zero;
   VI vsx = zero, vsy = zero, vsz = zero, vb = zero, vpos = zero;
+  VI vray = zero;  // each lane's ray (its index in q1)
   // Whether block (x, y, z) is in the store, by the window (false outside it: then add decides).
   auto known = [&](int x, int y, int z) {
     const int rx = x - win.lo[0], ry = y - win.lo[1], rz = z - win.lo[2];
@@ -86,14 +88,14 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
       const float c1[3] = {p[0] * inv_edge, p[1] * inv_edge, p[2] * inv_edge};
       kernels::OccDda& d = ray[j];
       d.init(c0, c1);
-      first[j] = total;
+      start[j] = total;
       total += 2 + (d.pending ? d.budget : 0);
     }
     slots.resize(3 * (static_cast<std::size_t>(total) + 1));  // + 1: where idle lanes write
     std::int32_t* out = slots.data();
     for (int j = 0; j < nr; ++j) {
       const kernels::OccDda& d = ray[j];
-      std::int32_t* o = out + 3 * first[j];
+      std::int32_t* o = out + 3 * start[j];
       if (!known(d.ex, d.ey, d.ez)) o[0] = d.ex, o[1] = d.ey, o[2] = d.ez, o += 3;
       if (d.pending && !known(d.kx, d.ky, d.kz)) o[0] = d.kx, o[1] = d.ky, o[2] = d.kz, o += 3;
       stop_at[j] = static_cast<std::int32_t>((o - out) / 3);
@@ -109,6 +111,7 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
         OccDdaSetLane(di, ml, d, vtx, vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vex, vey, vez, vsx,
                       vsy, vsz, vb);
         vpos = hn::IfThenElse(ml, hn::Set(di, stop_at[j]), vpos);
+        vray = hn::IfThenElse(ml, hn::Set(di, static_cast<std::int32_t>(b0 + j)), vray);
         lane_ray[l] = j;
         return true;
       }
@@ -123,6 +126,7 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
     const VI wx0 = hn::Set(di, win.lo[0]), wy0 = hn::Set(di, win.lo[1]),
              wz0 = hn::Set(di, win.lo[2]);
     const VI wnx = hn::Set(di, win.n[0]), wny = hn::Set(di, win.n[1]), wnz = hn::Set(di, win.n[2]);
+    const VI vcells = hn::Set(di, win.n[0] * win.n[1] * win.n[2]);  // first's spare entry
     bool ended = false;
     for (;;) {
       MI active = hn::Gt(vb, zero);
@@ -148,8 +152,20 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
                                     hn::And(hn::Gt(ry, m1), hn::Lt(ry, wny))),
                             hn::And(hn::Gt(rz, m1), hn::Lt(rz, wnz)));
       const VI cell = hn::Add((hn::Add(rx * wny, ry)) * wnz, rz);
-      const VI blk = hn::GatherIndex(di, win.table, hn::IfThenElseZero(in, cell));
-      const MI keep = hn::AndNot(hn::And(in, hn::Gt(blk, m1)), hn::AndNot(stop, active));
+      const VI at_cell = hn::IfThenElseZero(in, cell);
+      MI keep;
+      if (first) {
+        // Dropped when the store has the block (-1) or an earlier ray of this task's chunks
+        // listed it; the others list it and mark it as listed by their ray.
+        const VI f = hn::GatherIndex(di, first, at_cell);
+        keep = hn::AndNot(hn::AndNot(hn::Gt(f, vray), in), hn::AndNot(stop, active));
+        const MI mark = hn::And(keep, in);
+        if (!hn::AllFalse(di, mark))
+          hn::ScatterIndex(vray, di, first, hn::IfThenElse(mark, cell, vcells));
+      } else {
+        const VI blk = hn::GatherIndex(di, win.table, at_cell);
+        keep = hn::AndNot(hn::And(in, hn::Gt(blk, m1)), hn::AndNot(stop, active));
+      }
       if (!hn::AllFalse(di, keep)) {
         const VI at = hn::IfThenElse(keep, hn::Mul(vpos, three), idle);
         hn::ScatterIndex(vkx, di, out, at);
@@ -160,7 +176,7 @@ void CollectRayBlocks(const OccupancyStore& s, const BlockWindow& win, const flo
       ended = !hn::AllFalse(di, hn::AndNot(hn::Gt(vb, zero), active));
     }
     for (int j = 0; j < nr; ++j)
-      for (const std::int32_t* b = out + 3 * first[j]; b < out + 3 * stop_at[j]; b += 3)
+      for (const std::int32_t* b = out + 3 * start[j]; b < out + 3 * stop_at[j]; b += 3)
         col.add(s, b[0], b[1], b[2]);
   }
 #endif
@@ -179,8 +195,8 @@ HWY_EXPORT(CollectRayBlocks);
 
 void collect_ray_blocks(const OccupancyStore& s, const BlockWindow& win, const float c0[3],
                         const float* q1, float inv_edge, std::int64_t begin, std::int64_t end,
-                        BlockCollector& col) {
-  HWY_DYNAMIC_DISPATCH(CollectRayBlocks)(s, win, c0, q1, inv_edge, begin, end, col);
+                        BlockCollector& col, std::int32_t* first) {
+  HWY_DYNAMIC_DISPATCH(CollectRayBlocks)(s, win, c0, q1, inv_edge, begin, end, col, first);
 }
 
 }  // namespace cpu

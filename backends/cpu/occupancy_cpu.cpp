@@ -1,8 +1,10 @@
 #include "backends/cpu/occupancy_cpu.hpp"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
+#include <limits>
 
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/error.hpp"
@@ -16,6 +18,8 @@ using kernels::kOccBlockShift;
 using kernels::kOccBlockVoxels;
 
 constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
+// Most window cells of the allocation walks' first-listed tables (4 bytes a cell per task).
+constexpr std::int64_t kFirstListedCells = std::int64_t{1} << 18;
 
 int chunk_count(std::int64_t n) {
   // Fixed chunking: per-chunk lists are independent of the thread count.
@@ -208,18 +212,65 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
                        std::int64_t n, bool hits_only = false) {
   const int chunks = chunk_count(n);
   std::vector<BlockCollector> parts(chunks);
-  // The blocks the store holds before the pass, for the walks to skip.
+  // The blocks the store holds before the pass, for the walks to skip; for an empty store the
+  // rays' box with no blocks.
   BlockWindow win;
   std::vector<std::int32_t> table;
   static const std::int32_t kNoBlock = -1;
-  if (hits_only || !block_window(s, q0.data(), q1, win, table)) {
+  bool have = !hits_only && block_window(s, q0.data(), q1, win, table);
+  if (!have && !hits_only && !s.dense && s.block_count() == 0) {
+    const std::int64_t cells = ray_block_box(q0.data(), q1, win);
+    if (cells <= kFirstListedCells) {
+      table.assign(static_cast<std::size_t>(cells), -1);
+      win.table = table.data();
+      have = true;
+    }
+  }
+  if (!have) {
     win = BlockWindow{};
     win.table = &kNoBlock;
   }
+  // Per task that can run at once, the first-listed table of collect_ray_blocks over the window
+  // (filled at the task's first chunk): the walks of later rays drop the blocks earlier rays
+  // listed, which near the sensor are most of them.
+  const std::int64_t cells = std::int64_t{win.n[0]} * win.n[1] * win.n[2];
+  const bool filter = have && win.table != nullptr && cells > 0 && cells <= kFirstListedCells &&
+                      n < std::numeric_limits<std::int32_t>::max();
+  struct FirstListed {
+    std::vector<std::int32_t> v;
+    std::atomic<bool> busy{false};
+  };
+  std::vector<FirstListed> firsts(filter ? max_concurrent_tasks(chunks) : 0);
+  struct Release {  // a task's table back to the pool, also when the task throws
+    FirstListed* f = nullptr;
+    ~Release() {
+      if (f) f->busy.store(false, std::memory_order_release);
+    }
+  };
+  auto acquire = [&]() -> FirstListed& {
+    for (;;)
+      for (FirstListed& f : firsts) {
+        bool expected = false;
+        if (!f.busy.load(std::memory_order_relaxed) &&
+            f.busy.compare_exchange_strong(expected, true, std::memory_order_acquire))
+          return f;
+      }
+  };
   const float inv_edge = 1.0f / static_cast<float>(kernels::kOccBlockEdge);
   const float* o = q0.data();
   parallel_chunks(n, chunks, [&](int c, std::int64_t b, std::int64_t e) {
     BlockCollector& col = parts[c];
+    Release r;
+    if (filter) {
+      r.f = &acquire();
+      std::vector<std::int32_t>& v = r.f->v;
+      if (v.empty()) {
+        v.resize(static_cast<std::size_t>(cells) + 1);
+        for (std::int64_t i = 0; i < cells; ++i)
+          v[i] = win.table[i] >= 0 ? -1 : std::numeric_limits<std::int32_t>::max();
+        v[cells] = std::numeric_limits<std::int32_t>::max();
+      }
+    }
     const float c0[3] = {o[0] * inv_edge, o[1] * inv_edge, o[2] * inv_edge};
     if (!hits_only)
       col.add(s, kernels::occ_floor(c0[0]), kernels::occ_floor(c0[1]), kernels::occ_floor(c0[2]));
@@ -232,7 +283,7 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
       }
       return;
     }
-    collect_ray_blocks(s, win, c0, q1.data(), inv_edge, b, e, col);
+    collect_ray_blocks(s, win, c0, q1.data(), inv_edge, b, e, col, r.f ? r.f->v.data() : nullptr);
   });
   std::vector<std::uint64_t> keys;
   std::vector<std::int32_t> coords;
@@ -272,15 +323,7 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
 /// most 64 cells per allocated block or 2^18 cells, else empty. False when the pass's 32-bit
 /// indices could overflow: its queued voxel indices are block * 512 + offset, so below 2^22
 /// blocks (then the per-voxel loop runs).
-bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
-                  BlockWindow& win, std::vector<std::int32_t>& table) {
-  constexpr std::int64_t kLimit = std::int64_t{1} << 22;
-  if (s.block_count() == 0 || s.block_count() >= kLimit) return false;  // gathers read word 0
-  if (s.dense) {
-    for (int a = 0; a < 3; ++a) win.n[a] = s.nb[a];
-    win.table = nullptr;
-    return true;
-  }
+std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, BlockWindow& win) {
   int lo[3], hi[3];
   for (int a = 0; a < 3; ++a) lo[a] = hi[a] = kernels::occ_floor(o[a]) >> kOccBlockShift;
   for (std::size_t i = 0; i < q1.size(); i += 3)
@@ -295,6 +338,19 @@ bool block_window(const OccupancyStore& s, const float o[3], const std::vector<f
     win.n[a] = hi[a] - lo[a] + 3;
     cells *= win.n[a];
   }
+  return cells;
+}
+
+bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
+                  BlockWindow& win, std::vector<std::int32_t>& table) {
+  constexpr std::int64_t kLimit = std::int64_t{1} << 22;
+  if (s.block_count() == 0 || s.block_count() >= kLimit) return false;  // gathers read word 0
+  if (s.dense) {
+    for (int a = 0; a < 3; ++a) win.n[a] = s.nb[a];
+    win.table = nullptr;
+    return true;
+  }
+  const std::int64_t cells = ray_block_box(o, q1, win);
   if (cells >= kLimit ||
       cells > std::max<std::int64_t>(std::int64_t{1} << 18, 64 * s.block_count())) {
     static const std::int32_t kNoBlock = -1;

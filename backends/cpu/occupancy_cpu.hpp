@@ -217,9 +217,18 @@ struct BlockCollector {
 /// the blocks `win` shows to be in the store already (add would drop them) and hand the others
 /// over in ray order, so every new block is first added where the plain loop first adds it, and
 /// the merged new blocks are the same, in the same order, on every target.
+/// first (nullable): per cell of win (plus one spare entry at the end), -1 where the store has
+/// the block, else the index in q1 of a ray whose walk listed it (INT32_MAX: none yet). A walk
+/// drops a block whose entry is below its ray's index: an earlier ray, of this chunk or of an
+/// earlier one, listed it, so it is first added there all the same. One array per task that can
+/// run at once, shared by the chunks it runs one after another; ray indices below 2^31.
 void collect_ray_blocks(const OccupancyStore& s, const BlockWindow& win, const float c0[3],
                         const float* q1, float inv_edge, std::int64_t begin, std::int64_t end,
-                        BlockCollector& col);
+                        BlockCollector& col, std::int32_t* first);
+
+/// The rays' box of blocks (o's and the end points' blocks, one block of margin for float drift)
+/// into win.lo and win.n; returns its cells.
+std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, BlockWindow& win);
 
 /// The block window of the carving pass (see occupancy_cpu.cpp); false when none can be built
 /// (empty store, or 32-bit indices could overflow).
