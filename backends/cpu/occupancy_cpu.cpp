@@ -324,14 +324,19 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
 /// indices could overflow: its queued voxel indices are block * 512 + offset, so below 2^22
 /// blocks (then the per-voxel loop runs).
 std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, BlockWindow& win) {
-  int lo[3], hi[3];
-  for (int a = 0; a < 3; ++a) lo[a] = hi[a] = kernels::occ_floor(o[a]) >> kOccBlockShift;
+  // floor and the shift are monotonic: the extreme blocks are those of the extreme coordinates
+  float flo[3] = {o[0], o[1], o[2]}, fhi[3] = {o[0], o[1], o[2]};
   for (std::size_t i = 0; i < q1.size(); i += 3)
     for (int a = 0; a < 3; ++a) {
-      const int b = kernels::occ_floor(q1[i + a]) >> kOccBlockShift;
-      lo[a] = std::min(lo[a], b);
-      hi[a] = std::max(hi[a], b);
+      const float x = q1[i + a];
+      flo[a] = x < flo[a] ? x : flo[a];
+      fhi[a] = x > fhi[a] ? x : fhi[a];
     }
+  int lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = kernels::occ_floor(flo[a]) >> kOccBlockShift;
+    hi[a] = kernels::occ_floor(fhi[a]) >> kOccBlockShift;
+  }
   std::int64_t cells = 1;
   for (int a = 0; a < 3; ++a) {
     win.lo[a] = lo[a] - 1;
