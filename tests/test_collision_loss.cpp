@@ -7,13 +7,16 @@
 #include <hwy/targets.h>
 #include <tbb/task_arena.h>
 
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <memory>
 #include <random>
+#include <string>
 
+#include "api/src/pose_refinement_cuda.hpp"
 #include "backends/cpu/cpu_info.hpp"
 #include "pilekit/pose_refinement.hpp"
 #include "reference/collision_loss_reference.hpp"
@@ -149,6 +152,51 @@ TEST(CollisionLoss, MatchesNaiveReVoxelization) {
         EXPECT_NEAR(r.loss, ref, 1e-5) << "variant " << int(v) << " norm " << int(nm);
         EXPECT_GT(r.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
       }
+}
+
+TEST(CollisionLoss, BlockCullingSkipsOnlyPointsThePointCullDrops) {
+  // The other objects' points are culled per grid in blocks of consecutive points (a block's
+  // index-space box against the box of the voxels that matter) before the per-point cull. With
+  // the block test off every point meets the per-point cull, so the points kept, and the loss and
+  // gradient bits, must be the same. The scenes without fused other or free grids are the ones
+  // where the voxels that matter leave room to cull: shrinking the block test's box by one voxel
+  // changes their losses by about 1e-4 (the naive re-voxelization tests do not see that).
+  auto same_bits = [](double a, double b) { return std::memcmp(&a, &b, sizeof a) == 0; };
+  struct Shape {
+    int N, P, G;
+    std::uint32_t seed;
+    bool other, free;
+  };
+  const Shape shapes[] = {{5, 200, 16, 11, false, true},
+                          {5, 200, 16, 11, true, false},
+                          {10, 400, 32, 4, false, false},
+                          {10, 400, 32, 4, true, true},
+                          {3, 300, 40, 3, false, true}};
+  int cases = 0;
+  for (VoxelizeVariant v : kVariants)
+    for (LossNormalization nm : kNorms)
+      for (const Shape& sh : shapes) {
+        reference::Scene s = reference::random_scene(sh.N, sh.P, sh.G, sh.seed);
+        s.use_other = sh.other;
+        s.use_free = sh.free;
+        const CollisionLossOptions o = opts(v, nm);
+        const CollisionLossResult r = collision_loss(s.objects(), s.fused(), o);
+        const CollisionLossResult all =
+            detail::collision_loss_without_block_culling(s.objects(), s.fused(), o);
+        const std::string name = std::to_string(sh.N) + "x" + std::to_string(sh.P) + "x" +
+                                 std::to_string(sh.G) + (sh.other ? "" : " no other") +
+                                 (sh.free ? "" : " no free") + " variant " +
+                                 std::to_string(int(v)) + " norm " + std::to_string(int(nm));
+        EXPECT_TRUE(same_bits(r.loss, all.loss)) << name << ": " << r.loss << " vs " << all.loss;
+        ASSERT_EQ(r.gradient.rows(), all.gradient.rows());
+        for (Eigen::Index n = 0; n < r.gradient.rows(); ++n)
+          for (int i = 0; i < 7; ++i)
+            EXPECT_TRUE(same_bits(r.gradient(n, i), all.gradient(n, i)))
+                << name << " gradient(" << n << ", " << i << ")";
+        EXPECT_GT(r.positive.maxCoeff(), 0.0) << name << ": no intersection, the test is vacuous";
+        ++cases;
+      }
+  EXPECT_EQ(cases, 20);
 }
 
 TEST(CollisionLoss, MatchesNaiveReVoxelizationOnGridsWiderThan32) {

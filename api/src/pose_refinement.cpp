@@ -624,6 +624,19 @@ CollisionLossResult collision_loss_cuda_emulated(const std::vector<CollisionObje
   return loss_on(objects, grids, options, Device::cpu(), reverse ? 2 : 1);
 }
 
+CollisionLossResult collision_loss_without_block_culling(
+    const std::vector<CollisionObject>& objects, const std::vector<FusedGrids>& grids,
+    const CollisionLossOptions& options) {
+  const cpu::CollisionScene s = build_scene(objects, grids, options);
+  const std::vector<double> poses = pack_poses(objects);
+  std::vector<double> grad(7 * s.N);
+  std::vector<kernels::LossSums> sums(s.N);
+  cpu::CollisionWorkspace ws;
+  ws.block_culling = false;
+  const double loss = cpu::collision_loss(s, poses.data(), grad.data(), sums.data(), ws);
+  return loss_result(loss, grad, sums);
+}
+
 RefineResult refine_poses_cuda_emulated(const std::vector<CollisionObject>& objects,
                                         const std::vector<FusedGrids>& grids,
                                         const RefineOptions& options, bool reverse) {

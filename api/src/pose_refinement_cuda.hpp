@@ -32,5 +32,12 @@ CollisionProblem collision_problem_cuda_emulated(const std::vector<CollisionObje
                                                  const CollisionLossOptions& options,
                                                  bool reverse = false);
 
+/// collision_loss on the CPU with the block test of the other objects' points switched off
+/// (every block's points go to the per-point cull), for tests: the block test may only skip
+/// points the per-point cull drops, so the result must be bit-identical to collision_loss's.
+CollisionLossResult collision_loss_without_block_culling(
+    const std::vector<CollisionObject>& objects, const std::vector<FusedGrids>& grids,
+    const CollisionLossOptions& options);
+
 }  // namespace detail
 }  // namespace pilekit

@@ -1232,7 +1232,10 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
               }
               ba.count = nbl;
               ba.pass = X.block_pass.data();
-              HWY_DYNAMIC_DISPATCH(BlocksReach)(fo, ba);
+              if (ws.block_culling)
+                HWY_DYNAMIC_DISPATCH(BlocksReach)(fo, ba);
+              else
+                std::fill(X.block_pass.begin(), X.block_pass.end(), ~std::uint64_t{0});
             }
             const std::uint64_t* pass = X.block_pass.data();
             auto cull_run = [&](std::int32_t rb, std::int32_t re) {

@@ -123,6 +123,9 @@ class CollisionWorkspace {
   // the grid tasks' order (longest first) and each grid task's time in the last call
   std::vector<int> order;
   std::vector<double> task_seconds;
+  // false (tests only): every culling block passes the block test, so the other objects' points
+  // are culled point by point only; the points kept, and so the results, must be the same
+  bool block_culling = true;
 };
 
 /// Loss at `poses` (N x 7: qx qy qz qw tx ty tz). When `grad` is not null, writes dL/dpose
