@@ -2,7 +2,8 @@
 // collision_loss / refine_poses with the CUDA backend's kernels run on the host (the phase
 // functions of backends/cuda/collision_loss_cuda.cu, one element after the other), for tests on
 // machines without a GPU. Same validation and scene packing as the public functions; the CPU
-// threads are not used for the loss. Not part of the public API.
+// threads are not used for the loss. Also the CPU loss with its block culling off, for a test of
+// that culling. Not part of the public API.
 
 #include <vector>
 
