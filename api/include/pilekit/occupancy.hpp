@@ -91,12 +91,13 @@ struct OccupancyUpdateOptions {
   /// (OctoMap's insertPointCloud(..., discretize = true)): far fewer rays, slightly different free
   /// space. Off by default.
   bool discretize = false;
-  /// Ray carving, approximate and faster: each ray is traversed from its end point back towards
-  /// the sensor and stops at the first voxel that an earlier ray of the same fixed group of
-  /// consecutive points already passed (neighbouring rays converge on the sensor, so the rest of
-  /// the path is nearly shared). Free space can then differ from OctoMap's on voxels that only the
-  /// stopped part of a ray would have reached; results stay independent of the thread count.
-  /// Off by default.
+  /// Ray carving, approximate: each ray is traversed from its end point back towards the sensor
+  /// and stops once it meets voxels that earlier rays of the same fixed group of consecutive
+  /// points already passed (neighbouring rays converge on the sensor, so the rest of the path is
+  /// nearly shared). Free space can then differ from OctoMap's on voxels that only the stopped
+  /// part of a ray would have reached; results stay independent of the thread count. Not faster
+  /// on the CPU: it runs a scalar walk, and the exact carving's SIMD walk measured 1.7-2.2x
+  /// faster on the 7-Scenes benchmark frame (bench/RESULTS.md). Off by default.
   bool early_exit = false;
   /// Projective mode: half thickness of the hit band along z [m]; <= 0 means 0.5 * sqrt(3) * s.
   double projective_band = -1.0;
