@@ -1,17 +1,13 @@
 // Exact ray carving with SIMD lanes = rays (Highway, runtime dispatch). Each lane runs OccDda's
-// stepping (same float operations, same axis choice, same stopping rule) on its own ray; the
-// lanes take the chunk's next rays together, once all their rays have ended. Consecutive rays
-// are usually neighbours (a depth image's row), so lanes in step touch the same few blocks and
-// words: that measured 10 % faster than refilling each lane as soon as its ray ends, though
-// lanes wait for the longest ray of their group (4 % more steps on the 7-Scenes frame). The voxels
-// the lanes step into are recorded in the task's own bit set (CarveLocal, one bit per voxel): one
-// gather reads all lanes' bits, the lanes whose voxel is not yet set are queued and set in batches
-// with plain stores (no atomic read-modify-write, the set is the task's alone).
-// occupancy_insert_points merges the tasks' sets afterwards into the shared claim bits, so each
-// voxel is claimed once, after the hits. Block indices: vector arithmetic for dense boxes; for
-// block-sparse maps a gather from a table over the rays' bounding box (BlockWindow), a hash lookup
-// per lane outside it. The set of voxels is the one OccDda's scalar loop emits, so the update is
-// the same.
+// stepping (same float operations, same axis choice, same stopping rule) on its own ray and takes
+// the chunk's next ray when its ray ends. The voxels the lanes step into are recorded in the
+// task's own bit set (CarveLocal, one bit per voxel): one gather reads all lanes' bits, the lanes
+// whose voxel is not yet set are queued and set in batches with plain stores (no atomic
+// read-modify-write, the set is the task's alone). occupancy_insert_points merges the tasks' sets
+// afterwards into the shared claim bits, so each voxel is claimed once, after the hits. Block
+// indices: vector arithmetic for dense boxes; for block-sparse maps a gather from a table over the
+// rays' bounding box (BlockWindow), a hash lookup per lane outside it. The set of voxels is the one
+// OccDda's scalar loop emits, so the update is the same.
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE
@@ -142,8 +138,8 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
                   vex, vey, vez, vsx, vsy, vsz, vb);
   for (;;) {
     MI active = hn::Gt(vb, zero);
-    if (hn::AllFalse(di, active)) {
-      // All lanes are done: give them the chunk's next rays.
+    if (!hn::AllTrue(di, active)) {
+      // Some lanes are done: give them the chunk's next rays.
       for (std::uint32_t f = lanes_of(hn::Not(active)); f != 0 && refill(d); f &= f - 1)
         OccDdaSetLane(di, hn::Eq(lane, hn::Set(di, static_cast<int>(__builtin_ctz(f)))), d, vtx,
                       vty, vtz, vdx, vdy, vdz, vkx, vky, vkz, vex, vey, vez, vsx, vsy, vsz, vb);
