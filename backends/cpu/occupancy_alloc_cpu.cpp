@@ -2,10 +2,12 @@
 // (Highway, runtime dispatch). Each lane runs kernels::OccDda's stepping over blocks (same float
 // operations, same axis choice, same stopping rule, as CarveRays does over voxels), drops the
 // blocks the store already has (a gather from the window table over the rays' blocks: the
-// collector would drop them too), and scatters the others into its ray's own slots; the rays'
-// lists then go to the block collector in ray order. Each new block is thus first added at the
-// place in the sequence where the scalar loop (the HWY_SCALAR path here) first adds it, so the
-// merged new blocks (first-added order, merge_new_blocks) are the same set in the same order.
+// collector would drop them too) and, with a first-listed table, the blocks an earlier ray
+// already listed, and scatters the others into its ray's own slots; the rays' lists then go to
+// the block collector in ray order. Over the chunks merged in order, each new block is thus
+// first added at the place in the sequence where the scalar loop (the HWY_SCALAR path here)
+// first adds it, so the merged new blocks (first-added order, merge_new_blocks) are the same set
+// in the same order.
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE

@@ -317,12 +317,6 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
 
 }  // namespace
 
-/// The block window of the SIMD carving pass: for a dense store the box itself; for a sparse one
-/// a table of block indices over the blocks of the rays' bounding box (plus one block of margin
-/// for float drift; the pass looks anything outside up in the hash table), built when it costs at
-/// most 64 cells per allocated block or 2^18 cells, else empty. False when the pass's 32-bit
-/// indices could overflow: its queued voxel indices are block * 512 + offset, so below 2^22
-/// blocks (then the per-voxel loop runs).
 std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, BlockWindow& win) {
   // floor and the shift are monotonic: the extreme blocks are those of the extreme coordinates
   float flo[3] = {o[0], o[1], o[2]}, fhi[3] = {o[0], o[1], o[2]};
@@ -346,6 +340,12 @@ std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, Block
   return cells;
 }
 
+/// The block window of the SIMD carving pass: for a dense store the box itself; for a sparse one
+/// a table of block indices over the blocks of the rays' bounding box (plus one block of margin
+/// for float drift; the pass looks anything outside up in the hash table), built when it costs at
+/// most 64 cells per allocated block or 2^18 cells, else empty. False when the pass's 32-bit
+/// indices could overflow: its queued voxel indices are block * 512 + offset, so below 2^22
+/// blocks (then the per-voxel loop runs).
 bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
                   BlockWindow& win, std::vector<std::int32_t>& table) {
   constexpr std::int64_t kLimit = std::int64_t{1} << 22;

@@ -219,9 +219,10 @@ struct BlockCollector {
 /// the merged new blocks are the same, in the same order, on every target.
 /// first (nullable): per cell of win (plus one spare entry at the end), -1 where the store has
 /// the block, else the index in q1 of a ray whose walk listed it (INT32_MAX: none yet). A walk
-/// drops a block whose entry is below its ray's index: an earlier ray, of this chunk or of an
-/// earlier one, listed it, so it is first added there all the same. One array per task that can
-/// run at once, shared by the chunks it runs one after another; ray indices below 2^31.
+/// drops a block whose entry is at most its ray's index: an earlier ray (of this chunk or of an
+/// earlier one) or the same one listed it, so merged in ray order it is first added where it was
+/// before. One array per task that can run at once, shared by the chunks it runs one after
+/// another, in any order; ray indices below INT32_MAX (the "none" entry).
 void collect_ray_blocks(const OccupancyStore& s, const BlockWindow& win, const float c0[3],
                         const float* q1, float inv_edge, std::int64_t begin, std::int64_t end,
                         BlockCollector& col, std::int32_t* first);
