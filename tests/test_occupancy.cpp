@@ -646,9 +646,9 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
         std::vector<std::int32_t> first(table.size() + 1, std::numeric_limits<std::int32_t>::max());
         for (std::size_t i = 0; i < table.size(); ++i)
           if (table[i] >= 0) first[i] = -1;
-        cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, mid, end, col[1], first.data());
-        cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, begin, mid, col[0],
-                                first.data());
+        for (int k : {listed == 1 ? 1 : 0, listed == 1 ? 0 : 1})
+          cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, k ? mid : begin,
+                                  k ? end : mid, col[k], first.data());
       } else {
         cpu::collect_ray_blocks(st, win, c0, rays.data(), inv_edge, begin, end, col[0], nullptr);
       }
@@ -671,11 +671,11 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
       for (std::int64_t begin : {std::int64_t{0}, std::int64_t{37}}) {
         const std::vector<std::uint64_t> want = new_blocks(*st, q, begin, HWY_SCALAR);
         for (std::int64_t t : targets)
-          for (bool listed : {false, true})
+          for (int listed : {0, 1, 2})
             EXPECT_TRUE(new_blocks(*st, q, begin, t, listed) == want)
                 << hwy::TargetName(t) << " origin " << o[0] << " " << o[1] << " " << o[2]
                 << " store of " << st->block_count() << " blocks, first ray " << begin
-                << (listed ? ", first-listed table" : "");
+                << (listed ? ", first-listed table" : "") << (listed == 1 ? ", reversed" : "");
         (st == &empty ? fresh : rest) += want.size();
         total += static_cast<std::int64_t>(want.size());
       }
@@ -714,6 +714,100 @@ TEST(Occupancy, AllocationBlockWalksSameOnEveryTarget) {
     }
   }
   EXPECT_GT(total, 100000);
+}
+
+// allocate_for_rays's first-listed tables in a whole update: rays short enough for the tables
+// (the rays' block box under 2^18 cells) and enough of them for several chunks, into a fresh map
+// and then, from another origin, into the same map (the tables start from its block table). The
+// allocation pass's new blocks must come in the scalar loop's order on every target, the
+// carving's overflow blocks after them as the same set, and the voxels must be the same. (This
+// guards the tables' set-up in allocate_for_rays: marking every other cell as held fails it. The
+// drop rule itself is AllocationBlockWalksSameOnEveryTarget's: a coherent fan's rays reach their
+// shared blocks in ray order, so a rule that also drops blocks of later rays passes here.)
+TEST(Occupancy, AllocationFirstListedTablesKeepTheBlockOrder) {
+  if (!testdata::scalar_target_usable()) GTEST_SKIP() << "no HWY_SCALAR target compiled";
+  const std::vector<std::int64_t> targets = testdata::usable_x86_vector_targets();
+  if (targets.empty()) GTEST_SKIP() << "no x86 SIMD target compiled and supported";
+  const float voxel = 0.125f;
+  const float inv_edge = 1.0f / static_cast<float>(kernels::kOccBlockEdge);
+  std::mt19937 rng(17);
+  std::uniform_real_distribution<float> jitter(-0.5f, 0.5f);
+  const float origins[2][3] = {{3.3f, -2.7f, 1.1f}, {-20.f, 16.f, 8.f}};
+  // rays (voxel units) of update k: a sensor's fan in row order (neighbouring rays share most of
+  // their blocks, as a depth image's do) onto a wavy surface 60-110 voxels away, every 7th end
+  // point moved onto a block face
+  std::vector<float> rays[2];
+  for (int k = 0; k < 2; ++k)
+    for (int v = 0; v < 50; ++v)
+      for (int u = 0; u < 60; ++u) {
+        const float dx = (u - 30) / 40.0f, dy = (v - 25) / 40.0f;
+        const float r = 85.0f + 25.0f * std::sin(0.2f * u + k) * std::cos(0.15f * v) + jitter(rng);
+        float p[3] = {origins[k][0] + r * dx, origins[k][1] + r * dy, origins[k][2] + r};
+        if ((u + v) % 7 == 0) p[(u + v) % 3] = 8.0f * std::round(p[(u + v) % 3] / 8.0f);
+        rays[k].insert(rays[k].end(), p, p + 3);
+      }
+  // The allocation pass's new blocks by the scalar loop against store st (the sensor's block
+  // first, then the rays' walks, duplicates and the store's blocks dropped).
+  auto scalar_alloc = [&](const cpu::OccupancyStore& st, int k) {
+    const testdata::ForceSimdTarget force(HWY_SCALAR);
+    const float* o = origins[k];
+    const float c0[3] = {o[0] * inv_edge, o[1] * inv_edge, o[2] * inv_edge};
+    cpu::BlockCollector col;
+    col.add(st, kernels::occ_floor(c0[0]), kernels::occ_floor(c0[1]), kernels::occ_floor(c0[2]));
+    static const std::int32_t kNoBlock = -1;
+    cpu::BlockWindow win;
+    win.table = &kNoBlock;
+    cpu::collect_ray_blocks(st, win, c0, rays[k].data(), inv_edge, 0,
+                            static_cast<std::int64_t>(rays[k].size() / 3), col, nullptr);
+    std::vector<std::uint64_t> out;
+    std::set<std::uint64_t> seen;
+    for (std::uint64_t key : col.keys)
+      if (seen.insert(key).second) out.push_back(key);
+    return out;
+  };
+  {  // the premise: tables in use (box under 2^18 cells), several chunks
+    cpu::BlockWindow win;
+    EXPECT_LE(cpu::ray_block_box(origins[0], rays[0], win), std::int64_t{1} << 18);
+    EXPECT_GE(rays[0].size() / 3, 2048u);
+  }
+  OccupancyMapConfig c;
+  c.voxel_size = voxel;
+  auto insert = [&](OccupancyMap& m, int k, std::int64_t t) {
+    std::vector<float> w(rays[k]);
+    for (float& x : w) x *= voxel;
+    const testdata::ForceSimdTarget force(t);
+    m.insert_points(
+        points_view(w.data(), w.size() / 3),
+        Eigen::Vector3d(origins[k][0] * voxel, origins[k][1] * voxel, origins[k][2] * voxel));
+  };
+  OccupancyMap ref(c);
+  std::vector<std::uint64_t> want[2];
+  std::size_t before[3] = {0, 0, 0};  // blocks before update k (and after the last)
+  for (int k = 0; k < 2; ++k) {
+    want[k] = scalar_alloc(ref.impl().store, k);
+    insert(ref, k, HWY_SCALAR);
+    before[k + 1] = ref.impl().store.block_keys.size();
+    ASSERT_LE(before[k] + want[k].size(), before[k + 1]);
+  }
+  EXPECT_GT(want[0].size(), 300u);
+  EXPECT_GT(want[1].size(), 50u);  // the second update adds blocks to a map that has some
+  for (std::int64_t t : targets) {
+    OccupancyMap m(c);
+    for (int k = 0; k < 2; ++k) {
+      insert(m, k, t);
+      const auto& A = m.impl().store.block_keys;
+      ASSERT_EQ(A.size(), before[k + 1]) << hwy::TargetName(t) << " update " << k;
+      EXPECT_TRUE(std::equal(want[k].begin(), want[k].end(), A.begin() + before[k]))
+          << hwy::TargetName(t) << " update " << k;
+      std::vector<std::uint64_t> ta(A.begin() + before[k] + want[k].size(), A.end()),
+          tb(ref.impl().store.block_keys.begin() + before[k] + want[k].size(),
+             ref.impl().store.block_keys.begin() + before[k + 1]);
+      std::sort(ta.begin(), ta.end());
+      std::sort(tb.begin(), tb.end());
+      EXPECT_TRUE(ta == tb) << hwy::TargetName(t) << " update " << k;
+    }
+    EXPECT_TRUE(same_voxels(m.observed_voxels(), ref.observed_voxels())) << hwy::TargetName(t);
+  }
 }
 
 TEST(Occupancy, SupportsCpuAndDenseCuda) {
