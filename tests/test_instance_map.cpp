@@ -420,7 +420,8 @@ static void check_surrounding_grids(const InstanceMapConfig& cfg, double dense_t
     ASSERT_EQ(g.self.size(), 32u * 32 * 32);
     EXPECT_DOUBLE_EQ(g.pitch, diag / 32);
     // Scalar reference through the public per-voxel queries.
-    std::int64_t bad = 0, self_on = 0, other_on = 0, free_on = 0, unknown_on = 0, past_box = 0;
+    std::int64_t bad = 0, self_on = 0, other_on = 0, free_on = 0, unknown_on = 0, past_box = 0,
+                 overlap = 0, other_bg = 0, one_state = 0;
     for (int ix = 0; ix < 32; ++ix)
       for (int iy = 0; iy < 32; ++iy)
         for (int iz = 0; iz < 32; ++iz) {
@@ -429,14 +430,21 @@ static void check_surrounding_grids(const InstanceMapConfig& cfg, double dense_t
           float s = 0, ot = 0, fr = 0;
           bool seen = false;
           const OccupancyMap& bg = map.background();
-          const float lb = bg.log_odds_at(bg.key_of(c));
+          const Eigen::Vector3i kb = bg.key_of(c);
+          const float lb = bg.log_odds_at(kb);
           if (c.z() > dense_top_z + 1e-9) {
             ++past_box;
             EXPECT_TRUE(std::isnan(lb));
           }
+          bool bg_occupied = false;
           if (!std::isnan(lb)) {
             seen = true;
-            fr = float(1.0 - 1.0 / (1.0 + std::exp(-double(lb))));
+            if (bg.probability_at(kb) >= 0.97f - 1e-6f) {
+              ot = 1;
+              bg_occupied = true;
+            } else if (bg.state_at(kb) == VoxelState::kFree) {
+              fr = float(1.0 - 1.0 / (1.0 + std::exp(-double(lb))));
+            }
           }
           for (int i = 0; i < map.instance_count(); ++i) {
             const OccupancyMap& gi = map.instance(i);
@@ -448,16 +456,35 @@ static void check_surrounding_grids(const InstanceMapConfig& cfg, double dense_t
             if (i != target && gi.probability_at(k) >= 0.97f - 1e-6f) ot = 1;
           }
           float un = seen ? 0.f : 1.f;
-          if (ground && c.z() < 0) fr = 1, un = 0;
+          // cells where the channels would overlap without the one-state rule
+          overlap += (s > 0) + (ot > 0) + (fr > 0) > 1;
+          other_bg += bg_occupied && s == 0;
+          if (ground && c.z() < 0) {
+            s = ot = un = 0;
+            fr = 1;
+          } else if (s > 0) {
+            ot = fr = 0;
+          } else if (ot > 0) {
+            fr = 0;
+          }
           const std::size_t idx = (std::size_t(ix) * 32 + iy) * 32 + iz;
           bad +=
               g.self[idx] != s || g.other[idx] != ot || g.free[idx] != fr || g.unknown[idx] != un;
+          // one state per cell
+          one_state +=
+              (g.self[idx] > 0) + (g.other[idx] > 0) + (g.free[idx] > 0) + (g.unknown[idx] > 0) <=
+              1;
           self_on += g.self[idx] > 0;
           other_on += g.other[idx] > 0;
           free_on += g.free[idx] > 0.5f;
           unknown_on += g.unknown[idx] > 0;
         }
     EXPECT_EQ(bad, 0);
+    EXPECT_EQ(one_state, 32 * 32 * 32);
+    // the rule decides cells here: the target's observed voxels are free in the background
+    // (its end points are misses there), and the ground's occupied background is "other"
+    EXPECT_GT(overlap, 20);
+    EXPECT_GT(other_bg, 20);
     EXPECT_GT(self_on, 50);
     EXPECT_GT(other_on, 5);  // the neighbouring boxes reach into the grid
     EXPECT_GT(free_on, 1000);

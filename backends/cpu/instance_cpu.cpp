@@ -262,24 +262,32 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
               if (l > s.occupied_log_odds) vs[iz] = 1.0f;
             } else if (src.role == 1) {
               if (l >= other_log_odds) vo[iz] = 1.0f;
-            } else {
+            } else if (l >= other_log_odds) {
+              vo[iz] = 1.0f;  // occupied background (table, walls, unsegmented objects)
+            } else if (!(l > s.occupied_log_odds)) {
               if (!(l == last_l)) {
                 last_l = l;
                 last_vf = static_cast<float>(1.0 - 1.0 / (1.0 + std::exp(-static_cast<double>(l))));
               }
-              vf[iz] = last_vf;
+              vf[iz] = last_vf;  // free background: 1 - p
             }
           }
         }
+        // One state per cell (thesis §3.3.2): ground (no entry) before self, self before other,
+        // other before free, unknown where no grid observed the cell.
         for (int iz = 0; iz < G; ++iz) {
           const std::int64_t c = r * G + iz;
-          float f = vf[iz], u = seen[iz] ? 0.0f : 1.0f;
+          float sv = vs[iz], ov = vo[iz], f = vf[iz], u = seen[iz] ? 0.0f : 1.0f;
           if (ground && origin[2] + (iz + 0.5) * pitch < ground_z) {
+            sv = ov = u = 0.0f;
             f = 1.0f;
-            u = 0.0f;
+          } else if (sv > 0.0f) {
+            ov = f = 0.0f;
+          } else if (ov > 0.0f) {
+            f = 0.0f;
           }
-          self[c] = vs[iz];
-          other[c] = vo[iz];
+          self[c] = sv;
+          other[c] = ov;
           free_ch[c] = f;
           unknown[c] = u;
         }

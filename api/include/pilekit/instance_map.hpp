@@ -124,11 +124,12 @@ class InstanceMap {
 /// Options of surrounding_grids.
 struct SurroundingGridOptions {
   int grid_size = 32;  ///< G: cells per axis (G^3 cells), 1 .. 256
-  /// Cells whose centre has z < ground_z are marked no-entry (free channel 1, unknown 0) when
+  /// Cells whose centre has z < ground_z are marked no-entry (free channel 1, the others 0) when
   /// ground_no_entry is set (the table surface under a pile).
   bool ground_no_entry = false;
   double ground_z = 0.0;
-  double other_threshold = 0.97;  ///< "other" when another instance's p >= this
+  /// "other" where another instance's or the background's p >= this
+  double other_threshold = 0.97;
 };
 
 /// Channels around one target instance: G^3 floats each, index (ix * G + iy) * G + iz (z
@@ -139,9 +140,13 @@ struct SurroundingGrids {
   double pitch = 0;            ///< object diagonal / G [m]
   Eigen::Vector3d origin;      ///< corner of cell (0, 0, 0): center - G / 2 * pitch
   std::vector<float> self;     ///< 1 where the target's grid is occupied (p > threshold), else 0
-  std::vector<float> other;    ///< 1 where another instance has p >= other_threshold, else 0
-  std::vector<float> free;     ///< 1 - p of the background where observed, 0 where unknown
+  /// 1 where another instance or the background has p >= other_threshold (thesis §3.3.3:
+  /// "occupied space including background objects"), else 0
+  std::vector<float> other;
+  std::vector<float> free;     ///< 1 - p where the background is free (p <= 0.5), else 0
   std::vector<float> unknown;  ///< 1 where neither the background nor any instance observed
+  // A cell is in one state (thesis §3.3.2): at most one channel is non-zero; self wins over
+  // other, other over free (with ground_no_entry, ground cells are free = 1 only).
 };
 
 /// Surrounding grids of instance `target` (MoreFusion fig. 3.3): G^3 cells centred at `center_W`
