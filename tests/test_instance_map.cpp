@@ -179,6 +179,29 @@ TEST(InstanceMap, EveryObjectGetsExactlyOneIdAcrossViews) {
   }
 }
 
+// A mask none of whose pixels has a depth fuses nothing: -1, no instance created (the others as
+// usual); with its depth back it gets an instance.
+TEST(InstanceMap, MaskWithoutDepthGetsNoInstance) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMap map(pile_config());
+  LabelledView v = render(boxes, eyes()[0]);
+  std::int64_t blanked = 0;
+  for (std::size_t k = 0; k < v.labels.size(); ++k)
+    if (v.labels[k] == 2) v.depth[k] = 0.0f, ++blanked;
+  ASSERT_GT(blanked, 100);
+  const InstanceFusionResult r = map.integrate(frame_of(v, n));
+  EXPECT_EQ(r.instance_of_label[1], -1);
+  EXPECT_EQ(r.created[1], 0);
+  for (int k = 0; k < n; ++k)
+    if (k != 1) EXPECT_GE(r.instance_of_label[k], 0) << k;
+  EXPECT_EQ(map.instance_count(), n - 1);
+  const InstanceFusionResult r2 = map.integrate(frame_of(render(boxes, eyes()[0]), n));
+  EXPECT_GE(r2.instance_of_label[1], 0);
+  EXPECT_EQ(r2.created[1], 1);
+  EXPECT_EQ(map.instance_count(), n);
+}
+
 TEST(InstanceMap, TrackingMatchesByIouAndCreatesAMovedBoxAnew) {
   auto boxes = pile();
   const int n = static_cast<int>(boxes.size());

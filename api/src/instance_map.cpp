@@ -187,11 +187,16 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
                                          rendered[i].data());
   }
   std::vector<std::int64_t> mask_area(n_labels + 1, 0), rend_area(n_inst, 0);
+  // pixels of each mask with a depth (> 0): a mask without any has nothing to fuse (-1)
+  std::vector<std::int64_t> with_depth(n_labels + 1, 0);
   std::vector<std::int64_t> inter(static_cast<std::size_t>(n_labels + 1) * std::max(n_inst, 1), 0);
   for (int v = 0; v < rows; v += stride)
     for (int u = 0; u < cols; u += stride) {
       const std::int32_t l = label_at(v, u);
-      if (l > 0 && l <= n_labels) ++mask_area[l];
+      if (l > 0 && l <= n_labels) {
+        ++mask_area[l];
+        with_depth[l] += depth[static_cast<std::size_t>(v) * cols + u] > 0.0f;
+      }
     }
   // Each rendered mask is 0 outside its pixel box (whose corner lies on the stride lattice):
   // only the box is counted. Uncertain pixels are in neither mask.
@@ -214,7 +219,7 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
   res.created.assign(n_labels, 0);
   std::vector<int> new_classes;
   for (int l = 1; l <= n_labels; ++l) {
-    if (mask_area[l] == 0) continue;
+    if (mask_area[l] == 0 || with_depth[l] == 0) continue;
     int best = -1;
     double best_iou = -1, best_cov = 0;
     for (int i = 0; i < n_inst; ++i) {

@@ -52,7 +52,9 @@ struct InstanceMapConfig {
   std::int32_t uncertain_label = -1;
   double iou_threshold = 0.4;       ///< new instance when IoU < this ...
   double coverage_threshold = 0.9;  ///< ... and coverage < this
-  /// Only instances of the mask's class are candidates for matching.
+  /// Only instances of the mask's class are candidates for matching (ours: MoreFusion's tracking,
+  /// eq. 3.2, matches on IoU alone; set false for that, e.g. with a detector that confuses
+  /// classes, where a misclassified mask would otherwise start a duplicate instance).
   bool match_class = true;
   /// Use every pixel_stride-th row and column (MoreFusion: 2), >= 1. Tracking uses the same pixels.
   int pixel_stride = 1;

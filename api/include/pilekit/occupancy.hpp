@@ -25,7 +25,7 @@
 ///
 /// Storage (OccupancyStorage): kDense, a bounded box allocated at construction (voxels outside it
 /// are ignored; the box is rounded up to whole 8^3 blocks), or kBlockSparse, hashed 8^3 blocks
-/// allocated on demand (unbounded within |i| < 2^22). Both give identical values for voxels inside
+/// allocated on demand (unbounded within |i| < 2^20). Both give identical values for voxels inside
 /// a dense box. Memory is capped (memory_cap_bytes): a dense box beyond the cap is refused at
 /// construction and a sparse update that would grow past it is refused, map unchanged, before
 /// any voxel changes (ErrorCode::kResourceLimit). The CPU's ray carving also keeps a workspace
