@@ -74,17 +74,34 @@ void size_carve_pool(OccupancyStore& s, int slots) {
   }
 }
 
-/// A free scratch set of the pool. One exists: the pool has a set per task that can run at once
-/// (oneTBB runs at most the arena's concurrency of one loop's tasks at a time, and a carving task
-/// never waits, so no thread takes a second task while it holds a set).
-CarveLocal& acquire_carve(OccupancyStore& s) {
+/// Claims a free slot (get(x).busy false -> true) of a pool with a slot per task that can run at
+/// once, so one is free: oneTBB runs at most the arena's concurrency of one loop's tasks at a
+/// time, and the tasks holding slots never wait, so no thread takes a second task meanwhile.
+template <class Pool, class Get>
+auto& claim_free_slot(Pool& slots, Get get) {
   for (;;)
-    for (auto& l : s.carve.slots) {
+    for (auto& x : slots) {
+      auto& t = get(x);
       bool expected = false;
-      if (!l->busy.load(std::memory_order_relaxed) &&
-          l->busy.compare_exchange_strong(expected, true, std::memory_order_acquire))
-        return *l;
+      if (!t.busy.load(std::memory_order_relaxed) &&
+          t.busy.compare_exchange_strong(expected, true, std::memory_order_acquire))
+        return t;
     }
+}
+
+/// Gives a claimed slot back when it goes out of scope, also when its task throws.
+template <class T>
+struct SlotRelease {
+  T* p = nullptr;
+  ~SlotRelease() {
+    if (p) p->busy.store(false, std::memory_order_release);
+  }
+};
+
+/// A free scratch set of the carving pool.
+CarveLocal& acquire_carve(OccupancyStore& s) {
+  return claim_free_slot(s.carve.slots,
+                         [](std::unique_ptr<CarveLocal>& l) -> CarveLocal& { return *l; });
 }
 
 /// The carving tasks' voxel sets into the shared claim bits: every voxel some task's rays passed
@@ -241,29 +258,14 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
     std::atomic<bool> busy{false};
   };
   std::vector<FirstListed> firsts(filter ? max_concurrent_tasks(chunks) : 0);
-  struct Release {  // a task's table back to the pool, also when the task throws
-    FirstListed* f = nullptr;
-    ~Release() {
-      if (f) f->busy.store(false, std::memory_order_release);
-    }
-  };
-  auto acquire = [&]() -> FirstListed& {
-    for (;;)
-      for (FirstListed& f : firsts) {
-        bool expected = false;
-        if (!f.busy.load(std::memory_order_relaxed) &&
-            f.busy.compare_exchange_strong(expected, true, std::memory_order_acquire))
-          return f;
-      }
-  };
   const float inv_edge = 1.0f / static_cast<float>(kernels::kOccBlockEdge);
   const float* o = q0.data();
   parallel_chunks(n, chunks, [&](int c, std::int64_t b, std::int64_t e) {
     BlockCollector& col = parts[c];
-    Release r;
+    SlotRelease<FirstListed> r;
     if (filter) {
-      r.f = &acquire();
-      std::vector<std::int32_t>& v = r.f->v;
+      r.p = &claim_free_slot(firsts, [](FirstListed& f) -> FirstListed& { return f; });
+      std::vector<std::int32_t>& v = r.p->v;
       if (v.empty()) {
         v.resize(static_cast<std::size_t>(cells) + 1);
         for (std::int64_t i = 0; i < cells; ++i)
@@ -283,7 +285,7 @@ void allocate_for_rays(OccupancyStore& s, const std::vector<float>& q0,
       }
       return;
     }
-    collect_ray_blocks(s, win, c0, q1.data(), inv_edge, b, e, col, r.f ? r.f->v.data() : nullptr);
+    collect_ray_blocks(s, win, c0, q1.data(), inv_edge, b, e, col, r.p ? r.p->v.data() : nullptr);
   });
   std::vector<std::uint64_t> keys;
   std::vector<std::int32_t> coords;
@@ -511,18 +513,12 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
   // a scratch set per task that can run at once
   if (simd) size_carve_pool(s, max_concurrent_tasks(chunks));
-  struct Release {  // a task's scratch set back to the pool, also when the task throws
-    CarveLocal* l = nullptr;
-    ~Release() {
-      if (l) l->busy.store(false, std::memory_order_release);
-    }
-  };
   if (!hits_only) {
     try {
       parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
         if (simd) {
-          Release r{&acquire_carve(s)};
-          carve_rays(s, win, bits, *r.l, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
+          SlotRelease<CarveLocal> r{&acquire_carve(s)};
+          carve_rays(s, win, bits, *r.p, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
           return;
         }
         BlockCursor cur{&s};
