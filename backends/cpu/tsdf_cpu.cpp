@@ -195,10 +195,13 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
       [&](std::int64_t i) {
         const TsdfBlockRef& r = refs[static_cast<std::size_t>(i)];
         if (sign > 0) {  // vectors over the block's voxels
+          // a task runs consecutive indices: the next block is most often i + 1's
+          const std::size_t n = static_cast<std::size_t>(i) + 1;
+          const TsdfVoxel* next = n < refs.size() ? refs[n].tsdf : nullptr;
           if (fm.depth != nullptr)
-            tsdf_integrate_block(p, fm, r);
+            tsdf_integrate_block(p, fm, r, next);
           else
-            tsdf_integrate_block(p, fd, r);
+            tsdf_integrate_block(p, fd, r, next);
           return;
         }
         for (int l = 0; l < kTsdfBlockVoxels; ++l) kernels::tsdf_update_voxel(p, fd, r, l, sign);

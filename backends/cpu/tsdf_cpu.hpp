@@ -48,12 +48,14 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys);
 void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,
                  const std::vector<std::uint64_t>& keys, int sign);
 /// Integrates (sign 1) a frame into one block with SIMD lanes = voxels (tsdf_integrate_cpu.cpp);
-/// bit-identical to kernels::tsdf_update_voxel over the block's voxels.
+/// bit-identical to kernels::tsdf_update_voxel over the block's voxels. `next` (may be null): the
+/// voxels of the block the caller integrates next, prefetched while this one runs (a block's 4 KiB
+/// are otherwise read at the latency of the last-level cache: the volume does not fit in L2).
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfFrameData<std::uint16_t>& f,
-                          const kernels::TsdfBlockRef& blk);
-void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
-                          const kernels::TsdfFrameData<float>& f, const kernels::TsdfBlockRef& blk);
+                          const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next);
+void tsdf_integrate_block(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
+                          const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next);
 /// The block coordinates of one image row's band samples, kept by tsdf_row_blocks for the next
 /// row, which drops a sample whose block is the same sample's of the pixel above (that block is
 /// in `out` already). Reuse one per sequence of rows; `v` = -2 forgets the row.

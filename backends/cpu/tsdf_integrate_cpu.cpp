@@ -34,8 +34,9 @@ namespace hn = hwy::HWY_NAMESPACE;
 
 template <typename DepthT>
 void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<DepthT>& f,
-                     const kernels::TsdfBlockRef& blk) {
+                     const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
 #if HWY_TARGET == HWY_SCALAR
+  (void)next;
   for (int l = 0; l < kernels::kTsdfBlockVoxels; ++l) kernels::tsdf_update_voxel(p, f, blk, l, 1);
 #else
   constexpr int kMax = 16;
@@ -90,6 +91,11 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
     }
   }
   for (int l0 = 0; l0 < kernels::kTsdfBlockVoxels; l0 += L) {
+    if (next != nullptr) {  // the next block's voxels at this offset, before any early exit
+      const char* q = reinterpret_cast<const char*>(next + l0);
+      for (int b = 0; b < L * static_cast<int>(sizeof(kernels::TsdfVoxel)); b += 64)
+        __builtin_prefetch(q + b);
+    }
     const int k = (l0 % kSlab) / L;
     if (k == 0) {
       const auto w0 = tsdf_voxel_centre(hn::ConvertTo(d, hn::Add(base[0], hn::Set(di, l0 / kSlab))),
@@ -369,12 +375,12 @@ void ColumnMasks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t*
 
 void IntegrateBlockU16(const kernels::TsdfFrameParams& p,
                        const kernels::TsdfFrameData<std::uint16_t>& f,
-                       const kernels::TsdfBlockRef& blk) {
-  IntegrateBlockT(p, f, blk);
+                       const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
+  IntegrateBlockT(p, f, blk, next);
 }
 void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
-                       const kernels::TsdfBlockRef& blk) {
-  IntegrateBlockT(p, f, blk);
+                       const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
+  IntegrateBlockT(p, f, blk, next);
 }
 
 // NOLINTNEXTLINE(google-readability-namespace-comments)
@@ -409,13 +415,12 @@ void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v,
 
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfFrameData<std::uint16_t>& f,
-                          const kernels::TsdfBlockRef& blk) {
-  HWY_DYNAMIC_DISPATCH(IntegrateBlockU16)(p, f, blk);
+                          const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
+  HWY_DYNAMIC_DISPATCH(IntegrateBlockU16)(p, f, blk, next);
 }
-void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
-                          const kernels::TsdfFrameData<float>& f,
-                          const kernels::TsdfBlockRef& blk) {
-  HWY_DYNAMIC_DISPATCH(IntegrateBlockF32)(p, f, blk);
+void tsdf_integrate_block(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
+                          const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
+  HWY_DYNAMIC_DISPATCH(IntegrateBlockF32)(p, f, blk, next);
 }
 
 }  // namespace cpu
