@@ -53,8 +53,8 @@ enum class TsdfStorage {
 
 /// Which distance the projective SDF measures.
 enum class SdfMode {
-  kAlongRay,  ///< along the viewing ray through the voxel (Open3D t::VoxelBlockGrid-like)
-  kAlongZ,    ///< along the camera z axis (KinectFusion, Open3D legacy pipelines)
+  kAlongRay,  ///< along the viewing ray through the voxel (as Open3D's legacy TSDF volumes)
+  kAlongZ,    ///< along the camera z axis (KinectFusion, Open3D's t::geometry::VoxelBlockGrid)
 };
 
 /// Configuration of a TsdfVolume. Lengths in metres, world frame.
