@@ -98,13 +98,15 @@ PK_HD void tsdf_pixel_blocks(const TsdfFrameParams& p, int u, int v, float d, Em
   const float z1 = tsdf_band_far(d, p.truncation);
   const float step = tsdf_band_step(p.voxel_size);
   const int n = static_cast<int>(tsdf_band_samples(z0, z1, step, 1.0f));
+  const float* R = p.r_wc;
+  const float dx = tsdf_ray_dir(R[0], R[1], R[2], rx, ry);
+  const float dy = tsdf_ray_dir(R[3], R[4], R[5], rx, ry);
+  const float dz = tsdf_ray_dir(R[6], R[7], R[8], rx, ry);
   for (int k = 0; k < n; ++k) {
     const float z = k == n - 1 ? z1 : tsdf_band_depth(z0, step, static_cast<float>(k));
-    const float xc = rx * z, yc = ry * z;
-    const float* R = p.r_wc;
-    const float xw = tsdf_transform_row(R[0], R[1], R[2], p.t_wc[0], xc, yc, z);
-    const float yw = tsdf_transform_row(R[3], R[4], R[5], p.t_wc[1], xc, yc, z);
-    const float zw = tsdf_transform_row(R[6], R[7], R[8], p.t_wc[2], xc, yc, z);
+    const float xw = tsdf_ray_point(dx, z, p.t_wc[0]);
+    const float yw = tsdf_ray_point(dy, z, p.t_wc[1]);
+    const float zw = tsdf_ray_point(dz, z, p.t_wc[2]);
     const float bx = tsdf_block_coord(xw, p.origin[0], p.inv_block);
     const float by = tsdf_block_coord(yw, p.origin[1], p.inv_block);
     const float bz = tsdf_block_coord(zw, p.origin[2], p.inv_block);

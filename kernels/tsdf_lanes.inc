@@ -128,6 +128,17 @@ template <typename V>
 PK_HD V tsdf_band_depth(V near_z, V step, V k) {
   return near_z + step * k;
 }
+/// One world coordinate of a pixel's viewing ray direction (rx, ry, 1): row (r0, r1, r2) of the
+/// camera-to-world rotation times it; a band sample at depth z lies at dir z + t.
+template <typename V>
+PK_HD V tsdf_ray_dir(V r0, V r1, V r2, V rx, V ry) {
+  return r0 * rx + r1 * ry + r2;
+}
+/// One world coordinate of a band sample at depth z on the ray with direction coordinate dir.
+template <typename V>
+PK_HD V tsdf_ray_point(V dir, V z, V t) {
+  return dir * z + t;
+}
 /// Block coordinate (floored, as a float) of a world coordinate.
 template <typename V>
 PK_HD V tsdf_block_coord(V w, V origin, V inv_block) {

@@ -261,6 +261,8 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     if (hn::AllFalse(df, valid)) continue;
     const auto rx = tsdf_ray_coord(hn::ConvertTo(df, IotaFrom(di, u0)), cx, fx);
     const auto z0 = tsdf_band_near(d, trunc, zfloor), z1 = tsdf_band_far(d, trunc);
+    hn::Vec<decltype(df)> dir[3];
+    for (int a = 0; a < 3; ++a) dir[a] = tsdf_ray_dir(R[3 * a], R[3 * a + 1], R[3 * a + 2], rx, ry);
     // samples per pixel (as float, exact for these small counts); 0 for invalid pixels
     const auto nf = hn::IfThenElseZero(valid, tsdf_band_samples(z0, z1, vstep, one));
     const int nmax = static_cast<int>(hn::GetLane(hn::MaxOfLanes(df, nf)));
@@ -273,11 +275,10 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       const auto live = hn::Lt(fk, nf);
       const auto last = hn::Eq(fk, hn::Sub(nf, one));
       const auto z = hn::IfThenElse(last, z1, tsdf_band_depth(z0, vstep, fk));
-      const auto xc = hn::Mul(rx, z), yc = hn::Mul(ry, z);
       hn::Vec<decltype(di)> b[3];
       auto ok = live;
       for (int a = 0; a < 3; ++a) {
-        const auto w = tsdf_transform_row(R[3 * a], R[3 * a + 1], R[3 * a + 2], T[a], xc, yc, z);
+        const auto w = tsdf_ray_point(dir[a], z, T[a]);
         const auto bf = tsdf_block_coord(w, O[a], inv_block);
         ok = hn::And(ok, tsdf_block_axis_in_range(bf, nlim, vlim));
         b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf));
