@@ -1408,12 +1408,15 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
   return loss;
 }
 
-void voxelize(const float* points, std::int64_t ps, std::int64_t n, const float* w_in,
-              const float* w_surf, const VoxGrid& g, kernels::VoxelizeMode mode, float* grid,
-              float* surface, float* inside) {
+namespace {
+// The scalar arg-min voxelization of the standalone voxelize / voxelize_backward: per voxel the
+// smallest squared distance (kFar where no point reaches) and its point (kNoPoint).
+void argmin_grid(const float* points, std::int64_t ps, std::int64_t n, const VoxGrid& g,
+                 kernels::VoxelizeMode mode, std::vector<float>& d2,
+                 std::vector<std::int32_t>& arg) {
   const std::int64_t nv = voxels(g);
-  std::vector<float> d2(nv, kFar);
-  std::vector<std::int32_t> arg(nv, kNoPoint);
+  d2.assign(static_cast<std::size_t>(nv), kFar);
+  arg.assign(static_cast<std::size_t>(nv), kNoPoint);
   for (std::int64_t q = 0; q < n; ++q) {
     float l[3];
     kernels::continuous_index(g, points[q * ps], points[q * ps + 1], points[q * ps + 2], l);
@@ -1421,6 +1424,16 @@ void voxelize(const float* points, std::int64_t ps, std::int64_t n, const float*
       kernels::argmin_update(d2.data(), arg.data(), k, dd, static_cast<std::int32_t>(q));
     });
   }
+}
+}  // namespace
+
+void voxelize(const float* points, std::int64_t ps, std::int64_t n, const float* w_in,
+              const float* w_surf, const VoxGrid& g, kernels::VoxelizeMode mode, float* grid,
+              float* surface, float* inside) {
+  const std::int64_t nv = voxels(g);
+  std::vector<float> d2;
+  std::vector<std::int32_t> arg;
+  argmin_grid(points, ps, n, g, mode, d2, arg);
   parallel_for(nv, [&](std::int64_t k) {
     const std::int32_t q = arg[k];
     const float occ = kernels::occupancy_from_argmin(d2[k], q, mode);
@@ -1434,16 +1447,9 @@ void voxelize_backward(const float* points, std::int64_t ps, std::int64_t n, con
                        const float* w_surf, const VoxGrid& g, kernels::VoxelizeMode mode,
                        const float* g_grid, const float* g_surface, const float* g_inside,
                        float* grad, std::int64_t gs) {
-  const std::int64_t nv = voxels(g);
-  std::vector<float> d2(nv, kFar);
-  std::vector<std::int32_t> arg(nv, kNoPoint);
-  for (std::int64_t q = 0; q < n; ++q) {
-    float l[3];
-    kernels::continuous_index(g, points[q * ps], points[q * ps + 1], points[q * ps + 2], l);
-    kernels::for_each_window_voxel(g, mode, l, [&](int k, float dd) {
-      kernels::argmin_update(d2.data(), arg.data(), k, dd, static_cast<std::int32_t>(q));
-    });
-  }
+  std::vector<float> d2;
+  std::vector<std::int32_t> arg;
+  argmin_grid(points, ps, n, g, mode, d2, arg);
   // Gather: each point sums over its own window the voxels whose arg-min it is (no atomics).
   parallel_for(n, [&](std::int64_t q) {
     float l[3], gp[3] = {0, 0, 0};
