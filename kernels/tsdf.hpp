@@ -216,6 +216,27 @@ struct TsdfFrameData {
   std::int64_t labels_stride;
 };
 
+/// A frame's TsdfFrameData from its depth image and the optional colour (rows x cols x 3) and
+/// label (rows x cols) views (anything with empty(), data and strides[]; empty: not fused).
+template <typename DepthT, typename DepthView, typename ColorView, typename LabelView>
+TsdfFrameData<DepthT> tsdf_frame_data(const DepthView& depth, const ColorView& color,
+                                      const LabelView& labels) {
+  TsdfFrameData<DepthT> d{};
+  d.depth = depth.data;
+  d.depth_stride = depth.strides[0];
+  if (!color.empty()) {
+    d.color = color.data;
+    d.color_stride_row = color.strides[0];
+    d.color_stride_col = color.strides[1];
+    d.color_stride_ch = color.strides[2];
+  }
+  if (!labels.empty()) {
+    d.labels = labels.data;
+    d.labels_stride = labels.strides[0];
+  }
+  return d;
+}
+
 /// One block's voxels (any pointer but `tsdf` may be null) and its block coordinates.
 struct TsdfBlockRef {
   TsdfVoxel* tsdf;

@@ -136,24 +136,6 @@ std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels:
 }
 
 template <typename DepthT>
-kernels::TsdfFrameData<DepthT> frame_data(const TsdfFrame& f, ImageView<const DepthT> depth) {
-  kernels::TsdfFrameData<DepthT> d{};
-  d.depth = depth.data;
-  d.depth_stride = depth.strides[0];
-  if (!f.color.empty()) {
-    d.color = f.color.data;
-    d.color_stride_row = f.color.strides[0];
-    d.color_stride_col = f.color.strides[1];
-    d.color_stride_ch = f.color.strides[2];
-  }
-  if (!f.labels.empty()) {
-    d.labels = f.labels.data;
-    d.labels_stride = f.labels.strides[0];
-  }
-  return d;
-}
-
-template <typename DepthT>
 void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
             ImageView<const DepthT> depth, const std::vector<std::uint64_t>& keys, int sign) {
   std::vector<TsdfBlockRef> refs;
@@ -164,7 +146,7 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
     const std::int64_t id = store.find(b[0], b[1], b[2]);
     if (id >= 0) refs.push_back(store.ref(id));
   }
-  const kernels::TsdfFrameData<DepthT> fd = frame_data(f, depth);
+  const auto fd = kernels::tsdf_frame_data<DepthT>(depth, f.color, f.labels);
   // 16-bit depth integrates from metres converted once per frame (kernels::tsdf_depth_value, so
   // the same values; the float path below reads them with one gather per vector of voxels)
   kernels::TsdfFrameData<float> fm{};

@@ -67,19 +67,7 @@ void update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame
       flags[(static_cast<std::int64_t>(bx) * nb1 + by) * nb2 + bz] = 1;
     });
   });
-  kernels::TsdfFrameData<DepthT> fd{};
-  fd.depth = depth.data;
-  fd.depth_stride = depth.strides[0];
-  if (!f.color.empty()) {
-    fd.color = f.color.data;
-    fd.color_stride_row = f.color.strides[0];
-    fd.color_stride_col = f.color.strides[1];
-    fd.color_stride_ch = f.color.strides[2];
-  }
-  if (!f.labels.empty()) {
-    fd.labels = f.labels.data;
-    fd.labels_stride = f.labels.strides[0];
-  }
+  const auto fd = kernels::tsdf_frame_data<DepthT>(depth, f.color, f.labels);
   kernels::TsdfVoxel* tsdf = s.tsdf.data();
   kernels::TsdfColor* color = s.with_color ? s.color.data() : nullptr;
   kernels::TsdfLabel* label = s.with_labels ? s.label.data() : nullptr;
