@@ -256,8 +256,9 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
   }
 #endif
   const std::vector<std::uint64_t> keys = cpu::tsdf_touched_blocks(v.store, p, frame);
+  std::vector<std::int64_t> ids;
+  const std::int64_t missing = cpu::tsdf_find_blocks(v.store, keys, ids);
   if (sign > 0 && !v.store.dense) {
-    const std::int64_t missing = cpu::tsdf_count_missing(v.store, keys);
     if (missing > 0) {
       const std::size_t total = static_cast<std::size_t>(v.store.block_count() + missing);
       const std::size_t need = sparse_bytes_for(v, total);
@@ -267,13 +268,13 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
                  " bytes), more than config.memory_cap_bytes = " + str(v.config.memory_cap_bytes) +
                  "; the volume is unchanged");
       try {
-        cpu::tsdf_allocate(v.store, keys);
+        cpu::tsdf_allocate(v.store, keys, ids);
       } catch (const std::bad_alloc&) {
         fail(ErrorCode::kOutOfMemory, "allocating TSDF blocks failed");
       }
     }
   }
-  cpu::tsdf_update(v.store, p, frame, keys, sign);
+  cpu::tsdf_update(v.store, p, frame, ids, sign);
 }
 }  // namespace
 

@@ -3,6 +3,7 @@
 #include "backends/cpu/tsdf_cpu.hpp"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <type_traits>
@@ -137,15 +138,11 @@ std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels:
 
 template <typename DepthT>
 void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
-            ImageView<const DepthT> depth, const std::vector<std::uint64_t>& keys, int sign) {
+            ImageView<const DepthT> depth, const std::vector<std::int64_t>& ids, int sign) {
   std::vector<TsdfBlockRef> refs;
-  refs.reserve(keys.size());
-  for (std::uint64_t k : keys) {
-    int b[3];
-    kernels::tsdf_key_to_block(k, b);
-    const std::int64_t id = store.find(b[0], b[1], b[2]);
+  refs.reserve(ids.size());
+  for (const std::int64_t id : ids)
     if (id >= 0) refs.push_back(store.ref(id));
-  }
   const auto fd = kernels::tsdf_frame_data<DepthT>(depth, f.color, f.labels);
   // 16-bit depth integrates from metres converted once per frame (kernels::tsdf_depth_value, so
   // the same values; the float path below reads them with one gather per vector of voxels)
@@ -237,39 +234,60 @@ std::vector<std::uint64_t> tsdf_touched_blocks(const TsdfStore& store,
   return touched_blocks(store, p, frame.depth.f32);
 }
 
-std::int64_t tsdf_count_missing(const TsdfStore& store, const std::vector<std::uint64_t>& keys) {
-  if (store.dense) return 0;
-  std::int64_t n = 0;
-  for (std::uint64_t k : keys) n += store.hash.find(k) < 0;
-  return n;
+std::int64_t tsdf_find_blocks(const TsdfStore& store, const std::vector<std::uint64_t>& keys,
+                              std::vector<std::int64_t>& ids) {
+  ids.resize(keys.size());
+  std::atomic<std::int64_t> missing{0};
+  parallel_chunks(static_cast<std::int64_t>(keys.size()),
+                  chunk_count(static_cast<std::int64_t>(keys.size()) / 256),
+                  [&](int, std::int64_t i0, std::int64_t i1) {
+                    std::int64_t m = 0;
+                    for (std::int64_t i = i0; i < i1; ++i) {
+                      int b[3];
+                      kernels::tsdf_key_to_block(keys[static_cast<std::size_t>(i)], b);
+                      const std::int64_t id = store.find(b[0], b[1], b[2]);
+                      ids[static_cast<std::size_t>(i)] = id;
+                      m += id < 0;
+                    }
+                    missing.fetch_add(m, std::memory_order_relaxed);
+                  });
+  return missing.load();
 }
 
-void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys) {
+void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
+                   std::vector<std::int64_t>& ids) {
   if (store.dense) return;
-  std::size_t n = store.keys.size();
-  std::vector<std::uint64_t> fresh;
-  for (std::uint64_t k : keys)
-    if (store.hash.find(k) < 0) fresh.push_back(k);
-  if (fresh.empty()) return;
-  const std::size_t total = n + fresh.size();
+  std::size_t n = store.keys.size(), fresh = 0;
+  for (const std::int64_t id : ids) fresh += id < 0;
+  if (fresh == 0) return;
+  const std::size_t total = n + fresh;
   // allocate everything first so that a failed allocation leaves the index unchanged
   store.keys.reserve(total);
   store.hash.reserve(total);
   store.tsdf.resize(total);
   if (store.with_color) store.color.resize(total);
   if (store.with_labels) store.label.resize(total);
-  for (std::uint64_t k : fresh) {
-    store.hash.insert(k, static_cast<std::int32_t>(n++));
-    store.keys.push_back(k);
+  for (std::size_t i = 0; i < keys.size(); ++i) {
+    if (ids[i] >= 0) continue;
+    store.hash.insert(keys[i], static_cast<std::int32_t>(n));
+    store.keys.push_back(keys[i]);
+    ids[i] = static_cast<std::int64_t>(n++);
   }
 }
 
+void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys) {
+  if (store.dense) return;
+  std::vector<std::int64_t> ids;
+  tsdf_find_blocks(store, keys, ids);
+  tsdf_allocate(store, keys, ids);
+}
+
 void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,
-                 const std::vector<std::uint64_t>& keys, int sign) {
+                 const std::vector<std::int64_t>& ids, int sign) {
   if (!frame.depth.u16.empty())
-    update(store, p, frame, frame.depth.u16, keys, sign);
+    update(store, p, frame, frame.depth.u16, ids, sign);
   else
-    update(store, p, frame, frame.depth.f32, keys, sign);
+    update(store, p, frame, frame.depth.f32, ids, sign);
 }
 
 void tsdf_clear_box(TsdfStore& store, const kernels::TsdfGridParams& g, const float lo[3],

@@ -40,13 +40,20 @@ struct TsdfStore {
 std::vector<std::uint64_t> tsdf_touched_blocks(const TsdfStore& store,
                                                const kernels::TsdfFrameParams& p,
                                                const TsdfFrame& frame);
-/// Of `keys`, how many are not allocated yet.
-std::int64_t tsdf_count_missing(const TsdfStore& store, const std::vector<std::uint64_t>& keys);
+/// The id of each of `keys` (-1: not allocated; dense: outside the box), looked up in parallel;
+/// the return value is the number of -1 ids.
+std::int64_t tsdf_find_blocks(const TsdfStore& store, const std::vector<std::uint64_t>& keys,
+                              std::vector<std::int64_t>& ids);
+/// Allocates the blocks of `keys` whose id is -1 (sparse only) and writes their new ids. Either
+/// every block is allocated or (an allocation threw) the store and `ids` are unchanged.
+void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
+                   std::vector<std::int64_t>& ids);
 /// Allocates the missing blocks among `keys` (sparse only).
 void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys);
-/// Integrates (sign 1) or de-integrates (sign -1) the frame into the allocated blocks of `keys`.
+/// Integrates (sign 1) or de-integrates (sign -1) the frame into the blocks `ids` (of
+/// tsdf_find_blocks / tsdf_allocate; -1 ids are skipped).
 void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,
-                 const std::vector<std::uint64_t>& keys, int sign);
+                 const std::vector<std::int64_t>& ids, int sign);
 /// Integrates (sign 1) a frame into one block with SIMD lanes = voxels (tsdf_integrate_cpu.cpp);
 /// bit-identical to kernels::tsdf_update_voxel over the block's voxels. `next` (may be null): the
 /// voxels of the block the caller integrates next, prefetched while this one runs (a block's 4 KiB
