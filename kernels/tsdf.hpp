@@ -84,7 +84,9 @@ PK_HD float tsdf_depth_value(float raw, float) {
   return tsdf_float_depth_metres(raw, 0.0f, kTsdfFloatDepthMax);
 }
 
-/// Spacing of the band samples: half a block, so that no block the band passes is skipped.
+/// Spacing of the band samples in depth: half a block. A block holds a sample wherever the band
+/// runs through it for at least one step along the ray (0.5-0.65 block); a corner the band clips
+/// for less can be left out (kernels define the block set as the samples' blocks).
 PK_HD float tsdf_band_step(float voxel_size) { return 0.5f * voxel_size * kTsdfBlockSide; }
 
 /// Calls emit(bx, by, bz) for every block the truncation band of pixel (u, v) with measured depth

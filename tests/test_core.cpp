@@ -15,8 +15,11 @@
 #include <utility>
 #include <vector>
 
+#include "backends/cpu/block_hash.hpp"
+#include "backends/cpu/occupancy_cpu.hpp"
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/pilekit.hpp"
+#include "support/bad_input_matrix.hpp"
 #include "support/expect_error.hpp"
 
 using namespace pilekit;
@@ -583,3 +586,49 @@ TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
   cpu::parallel_for(1000, [&](std::int64_t i) { sum += i; }, 1);
   EXPECT_EQ(sum.load(), 499500);
 }
+
+// ---- block indexes: a failed allocation leaves them as they were -------------------------------
+
+namespace pilekit {
+namespace {
+
+// A table of 600 keys, then a growth request far past an address-space cap (2^27 keys: 2 GiB
+// of slots): the allocation fails and every key must still be found with its id. With the
+// old growth order (slots swapped out before the new ones were allocated) every find failed.
+TEST(BlockIndex, FailedGrowthLeavesTheTablesAsTheyWere) {
+  cpu::BlockHash hash;
+  cpu::BlockTable table;
+  cpu::BlockPool<float> pool(512, 4);
+  for (int i = 0; i < 600; ++i) {
+    hash.insert(1000u + 7u * i, i);
+    table.insert(1000u + 7u * i, i);
+  }
+  pool.resize(10);
+  pool.block(9)[511] = 42.0f;
+  const std::size_t hash_bytes = hash.bytes(), table_slots = table.slots();
+  {
+    testdata::AddressSpaceCap cap(std::uint64_t{64} << 20);
+    if (!cap.active()) GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
+    EXPECT_THROW(hash.reserve(std::size_t{1} << 27), std::bad_alloc);
+    EXPECT_THROW(table.reserve(std::size_t{1} << 27), std::bad_alloc);
+    // 4-block chunks of 8 KiB: fails after some chunks were added; they must be given back
+    EXPECT_THROW(pool.resize(std::size_t{1} << 20), std::bad_alloc);
+  }
+  for (int i = 0; i < 600; ++i) {
+    ASSERT_EQ(hash.find(1000u + 7u * i), i);
+    ASSERT_EQ(table.find(1000u + 7u * i), i);
+  }
+  EXPECT_EQ(hash.find(3), -1);
+  EXPECT_EQ(table.find(3), -1);
+  EXPECT_EQ(hash.size(), 600u);
+  EXPECT_EQ(table.size(), 600u);
+  EXPECT_LE(hash.bytes(), std::size_t{1} << 27);  // no 2 GiB table
+  EXPECT_GE(hash.bytes(), hash_bytes);
+  EXPECT_GE(table.slots(), table_slots);
+  EXPECT_EQ(pool.size(), 10u);
+  EXPECT_EQ(pool.capacity(), 12u);
+  EXPECT_EQ(pool.block(9)[511], 42.0f);
+}
+
+}  // namespace
+}  // namespace pilekit

@@ -255,9 +255,16 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
     return;
   }
 #endif
-  const std::vector<std::uint64_t> keys = cpu::tsdf_touched_blocks(v.store, p, frame);
+  std::vector<std::uint64_t> keys;
   std::vector<std::int64_t> ids;
-  const std::int64_t missing = cpu::tsdf_find_blocks(v.store, keys, ids);
+  std::int64_t missing = 0;
+  try {  // nothing has changed yet
+    keys = cpu::tsdf_touched_blocks(v.store, p, frame);
+    missing = cpu::tsdf_find_blocks(v.store, keys, ids);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory,
+         "listing the frame's TSDF blocks ran out of memory; the volume is unchanged");
+  }
   if (sign > 0 && !v.store.dense) {
     if (missing > 0) {
       const std::size_t total = static_cast<std::size_t>(v.store.block_count() + missing);
@@ -274,7 +281,12 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
       }
     }
   }
-  cpu::tsdf_update(v.store, p, frame, ids, sign);
+  try {
+    cpu::tsdf_update(v.store, p, frame, ids, sign);
+  } catch (const std::bad_alloc&) {  // before any voxel is written (its lists and images)
+    fail(ErrorCode::kOutOfMemory,
+         "integrate ran out of memory; no voxel changed (blocks allocated for the frame stay)");
+  }
 }
 }  // namespace
 

@@ -49,24 +49,28 @@ class BlockHash {
     std::uint64_t key;
     std::int32_t id;
   };
-  std::size_t slot(std::uint64_t key) const {
+  static std::size_t slot(std::uint64_t key, std::size_t mask) {
     std::uint64_t h = key * 0x9E3779B97F4A7C15ull;
     h ^= h >> 29;
-    return static_cast<std::size_t>(h) & mask_;
+    return static_cast<std::size_t>(h) & mask;
   }
-  void place(std::uint64_t key, std::int32_t id) {
-    std::size_t i = slot(key);
-    while (slots_[i].key != kEmpty) i = (i + 1) & mask_;
-    slots_[i] = Slot{key, id};
+  std::size_t slot(std::uint64_t key) const { return slot(key, mask_); }
+  static void place(std::vector<Slot>& slots, std::size_t mask, std::uint64_t key,
+                    std::int32_t id) {
+    std::size_t i = slot(key, mask);
+    while (slots[i].key != kEmpty) i = (i + 1) & mask;
+    slots[i] = Slot{key, id};
   }
+  void place(std::uint64_t key, std::int32_t id) { place(slots_, mask_, key, id); }
+  // The doubled table is built aside and swapped in: a failed allocation leaves this one as it
+  // was (strong guarantee).
   void grow() {
-    std::vector<Slot> old;
-    old.swap(slots_);
-    const std::size_t n = old.empty() ? 1024 : old.size() * 2;
-    slots_.assign(n, Slot{kEmpty, -1});
+    const std::size_t n = slots_.empty() ? 1024 : slots_.size() * 2;
+    std::vector<Slot> fresh(n, Slot{kEmpty, -1});
+    for (const Slot& s : slots_)
+      if (s.key != kEmpty) place(fresh, n - 1, s.key, s.id);
+    slots_.swap(fresh);
     mask_ = n - 1;
-    for (const Slot& s : old)
-      if (s.key != kEmpty) place(s.key, s.id);
   }
   std::vector<Slot> slots_;
   std::size_t mask_ = 0;
@@ -81,12 +85,28 @@ class BlockPool {
   BlockPool() = default;
   BlockPool(std::size_t block_elems, std::size_t chunk_blocks)
       : block_elems_(block_elems), chunk_blocks_(chunk_blocks) {}
-  /// Grows to `n` blocks (new ones zero).
+  /// Grows to `n` blocks (new ones zero). A failed allocation frees the chunks this call added
+  /// and leaves the pool as it was (strong guarantee).
   void resize(std::size_t n) {
-    while (chunks_.size() * chunk_blocks_ < n)
-      chunks_.emplace_back(new T[block_elems_ * chunk_blocks_]());
+    const std::size_t before = chunks_.size();
+    try {
+      while (chunks_.size() * chunk_blocks_ < n) {
+        std::unique_ptr<T[]> c(new T[block_elems_ * chunk_blocks_]());
+        chunks_.push_back(std::move(c));  // on failure c still owns the chunk
+      }
+    } catch (...) {
+      chunks_.resize(before);
+      throw;
+    }
     blocks_ = n;
   }
+  /// Back to `n` blocks held in `chunks` chunks (a previous size and chunk count of this pool:
+  /// undoes resize calls made since).
+  void shrink_to(std::size_t n, std::size_t chunks) {
+    if (chunks < chunks_.size()) chunks_.resize(chunks);
+    blocks_ = n;
+  }
+  std::size_t chunk_count() const { return chunks_.size(); }
   T* block(std::size_t i) {
     return chunks_[i / chunk_blocks_].get() + (i % chunk_blocks_) * block_elems_;
   }

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <new>
 
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/error.hpp"
@@ -200,8 +201,22 @@ void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
                     " blocks, more than memory_cap_bytes allows (" + std::to_string(s.cap_blocks) +
                     " blocks); map unchanged");
   std::int64_t b = s.block_count();
-  s.log_odds.resize(total * kOccBlockVoxels, kNan);
-  s.bits.resize(total * kOccBlockWords, std::uint64_t{0});
+  // Allocate everything first: a failed allocation gives the voxels back and leaves the store as
+  // it was (the table and the key lists only reserve), reported as kOutOfMemory.
+  const std::size_t voxels = s.log_odds.size(), words = s.bits.size();
+  try {
+    s.table.reserve(static_cast<std::size_t>(total));
+    s.block_keys.reserve(static_cast<std::size_t>(total));
+    s.block_coords.reserve(3 * static_cast<std::size_t>(total));
+    s.log_odds.resize(total * kOccBlockVoxels, kNan);
+    s.bits.resize(total * kOccBlockWords, std::uint64_t{0});
+  } catch (const std::bad_alloc&) {
+    s.log_odds.resize(voxels);
+    s.bits.resize(words);
+    throw Error(ErrorCode::kOutOfMemory, "occupancy map: allocating " +
+                                             std::to_string(keys.size()) +
+                                             " blocks failed; map unchanged");
+  }
   for (std::size_t i = 0; i < keys.size(); ++i, ++b) {
     s.table.insert(keys[i], static_cast<std::int32_t>(b));
     s.block_keys.push_back(keys[i]);

@@ -48,6 +48,12 @@ class BlockTable {
     size_ = 0;
   }
   std::size_t size() const { return size_; }
+  /// Makes room for `n` keys in total without further rehashing (strong guarantee).
+  void reserve(std::size_t n) {
+    std::size_t cap = keys_.size();
+    while (n * 2 > cap) cap *= 2;
+    if (cap != keys_.size()) rehash(cap);
+  }
   /// Slots (a power of two); reset(slots) empties the table at that size (undoing a growth).
   std::size_t slots() const { return keys_.size(); }
   void reset(std::size_t slots) {
@@ -66,17 +72,22 @@ class BlockTable {
     k *= 0x9E3779B97F4A7C15ull;
     return k ^ (k >> 29);
   }
+  // The larger table is built aside and swapped in: a failed allocation leaves this one as it was
+  // (strong guarantee).
   void rehash(std::size_t cap) {
-    std::vector<std::uint64_t> ok;
-    std::vector<std::int32_t> ov;
-    ok.swap(keys_);
-    ov.swap(vals_);
-    keys_.assign(cap, kEmpty);
-    vals_.assign(cap, -1);
-    mask_ = cap - 1;
-    size_ = 0;
-    for (std::size_t i = 0; i < ok.size(); ++i)
-      if (ok[i] != kEmpty) insert(ok[i], ov[i]);
+    std::vector<std::uint64_t> nk(cap, kEmpty);
+    std::vector<std::int32_t> nv(cap, -1);
+    const std::uint64_t m = cap - 1;
+    for (std::size_t i = 0; i < keys_.size(); ++i) {
+      if (keys_[i] == kEmpty) continue;
+      std::uint64_t h = hash(keys_[i]) & m;
+      while (nk[h] != kEmpty) h = (h + 1) & m;
+      nk[h] = keys_[i];
+      nv[h] = vals_[i];
+    }
+    keys_.swap(nk);
+    vals_.swap(nv);
+    mask_ = m;
   }
   std::vector<std::uint64_t> keys_;
   std::vector<std::int32_t> vals_;

@@ -261,12 +261,23 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
   for (const std::int64_t id : ids) fresh += id < 0;
   if (fresh == 0) return;
   const std::size_t total = n + fresh;
-  // allocate everything first so that a failed allocation leaves the index unchanged
-  store.keys.reserve(total);
-  store.hash.reserve(total);
-  store.tsdf.resize(total);
-  if (store.with_color) store.color.resize(total);
-  if (store.with_labels) store.label.resize(total);
+  // Allocate everything first: a failed allocation gives back what this call added to the pools
+  // (the hash and the key list only reserve, which leaves their contents as they were).
+  const std::size_t chunks[3] = {store.tsdf.chunk_count(), store.color.chunk_count(),
+                                 store.label.chunk_count()};
+  const std::size_t blocks[3] = {store.tsdf.size(), store.color.size(), store.label.size()};
+  try {
+    store.keys.reserve(total);
+    store.hash.reserve(total);
+    store.tsdf.resize(total);
+    if (store.with_color) store.color.resize(total);
+    if (store.with_labels) store.label.resize(total);
+  } catch (...) {
+    store.tsdf.shrink_to(blocks[0], chunks[0]);
+    store.color.shrink_to(blocks[1], chunks[1]);
+    store.label.shrink_to(blocks[2], chunks[2]);
+    throw;
+  }
   for (std::size_t i = 0; i < keys.size(); ++i) {
     if (ids[i] >= 0) continue;
     store.hash.insert(keys[i], static_cast<std::int32_t>(n));
