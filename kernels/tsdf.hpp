@@ -84,6 +84,10 @@ PK_HD float tsdf_depth_value(float raw, float) {
   return tsdf_float_depth_metres(raw, 0.0f, kTsdfFloatDepthMax);
 }
 
+/// Largest truncation, in voxel sizes, a volume accepts (a band sample every 4 voxels: at most
+/// 512 samples per pixel).
+constexpr int kTsdfMaxTruncationVoxels = 1024;
+
 /// Spacing of the band samples in depth: half a block. A block holds a sample wherever the band
 /// runs through it for at least one step along the ray (0.5-0.65 block); a corner the band clips
 /// for less can be left out (kernels define the block set as the samples' blocks).

@@ -22,6 +22,12 @@ TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
     bad("voxel_size must be in [1e-5, 100] m, got " + str(c.voxel_size));
   if (!(std::isfinite(c.truncation) && c.truncation > 0 && c.truncation <= 1e4))
     bad("truncation must be finite and > 0, got " + str(c.truncation));
+  // Each pixel's band is sampled every half block (4 voxels): a band of more than
+  // kTsdfMaxTruncationVoxels voxels a side would cost minutes a frame for no use.
+  if (c.truncation > kernels::kTsdfMaxTruncationVoxels * c.voxel_size)
+    bad("truncation must be at most " + str(kernels::kTsdfMaxTruncationVoxels) +
+        " voxel sizes (" + str(kernels::kTsdfMaxTruncationVoxels * c.voxel_size) + " m), got " +
+        str(c.truncation));
   if (!(std::isfinite(c.max_weight) && c.max_weight >= 1 && c.max_weight <= 65535))
     bad("max_weight must be in [1, 65535], got " + str(c.max_weight));
   for (int a = 0; a < 3; ++a)

@@ -61,7 +61,7 @@ enum class SdfMode {
 struct TsdfConfig {
   TsdfStorage storage = TsdfStorage::kBlockSparse;
   double voxel_size = 0.005;  ///< voxel edge s [m], in [1e-5, 100]
-  double truncation = 0.04;   ///< truncation distance [m], > 0 (ReorientBot: 0.04 at 5 mm)
+  double truncation = 0.04;   ///< truncation [m], in (0, 1024 voxel_size] (ReorientBot: 0.04 at 5 mm)
   double max_weight = 255.0;  ///< weight cap, in [1, 65535]
   SdfMode sdf_mode = SdfMode::kAlongRay;
   Eigen::Vector3d origin = Eigen::Vector3d::Zero();  ///< grid origin o (dense: min corner)
