@@ -592,39 +592,40 @@ TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
 namespace pilekit {
 namespace {
 
-// A table of 600 keys, then a growth request far past an address-space cap (2^27 keys: 2 GiB
+// A table of 600 keys, then a growth request far past an address-space cap (2^27 keys: 1.5 GiB
 // of slots): the allocation fails and every key must still be found with its id. With the
 // old growth order (slots swapped out before the new ones were allocated) every find failed.
+// The same for a growth by insertion: a table at half of 2^21 slots (24 MiB) whose next
+// insertion needs 48 MiB more; and a pool that fails part way must give its new chunks back.
 TEST(BlockIndex, FailedGrowthLeavesTheTablesAsTheyWere) {
-  cpu::BlockHash hash;
-  cpu::BlockTable table;
+  cpu::BlockHash hash, table;
   cpu::BlockPool<float> pool(512, 4);
-  for (int i = 0; i < 600; ++i) {
-    hash.insert(1000u + 7u * i, i);
-    table.insert(1000u + 7u * i, i);
-  }
+  for (int i = 0; i < 600; ++i) EXPECT_TRUE(hash.insert(1000u + 7u * i, i));
+  EXPECT_FALSE(hash.insert(1000u, 5));  // present: kept as it was
+  EXPECT_EQ(hash.find(1000u), 0);
+  constexpr int kFull = 1 << 20;
+  table.reserve(kFull);
+  for (int i = 0; i < kFull; ++i) table.insert(1000u + 7u * i, i);
+  ASSERT_EQ(table.slots(), std::size_t{1} << 21);
   pool.resize(10);
   pool.block(9)[511] = 42.0f;
-  const std::size_t hash_bytes = hash.bytes(), table_slots = table.slots();
+  const std::size_t hash_bytes = hash.bytes();
   {
-    testdata::AddressSpaceCap cap(std::uint64_t{64} << 20);
+    testdata::AddressSpaceCap cap(std::uint64_t{32} << 20);
     if (!cap.active()) GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
     EXPECT_THROW(hash.reserve(std::size_t{1} << 27), std::bad_alloc);
-    EXPECT_THROW(table.reserve(std::size_t{1} << 27), std::bad_alloc);
+    EXPECT_THROW(table.insert(5, 5), std::bad_alloc);
     // 4-block chunks of 8 KiB: fails after some chunks were added; they must be given back
     EXPECT_THROW(pool.resize(std::size_t{1} << 20), std::bad_alloc);
   }
-  for (int i = 0; i < 600; ++i) {
-    ASSERT_EQ(hash.find(1000u + 7u * i), i);
-    ASSERT_EQ(table.find(1000u + 7u * i), i);
-  }
+  for (int i = 0; i < 600; ++i) ASSERT_EQ(hash.find(1000u + 7u * i), i);
+  for (int i = 0; i < kFull; ++i) ASSERT_EQ(table.find(1000u + 7u * i), i);
   EXPECT_EQ(hash.find(3), -1);
-  EXPECT_EQ(table.find(3), -1);
+  EXPECT_EQ(table.find(5), -1);
   EXPECT_EQ(hash.size(), 600u);
-  EXPECT_EQ(table.size(), 600u);
-  EXPECT_LE(hash.bytes(), std::size_t{1} << 27);  // no 2 GiB table
-  EXPECT_GE(hash.bytes(), hash_bytes);
-  EXPECT_GE(table.slots(), table_slots);
+  EXPECT_EQ(hash.bytes(), hash_bytes);
+  EXPECT_EQ(table.size(), std::size_t{kFull});
+  EXPECT_EQ(table.slots(), std::size_t{1} << 21);
   EXPECT_EQ(pool.size(), 10u);
   EXPECT_EQ(pool.capacity(), 12u);
   EXPECT_EQ(pool.block(9)[511], 42.0f);

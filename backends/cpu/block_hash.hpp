@@ -10,69 +10,89 @@
 namespace pilekit {
 namespace cpu {
 
-/// Hash from a non-zero-sentinel 64-bit key to an int32 id. Keys equal to kEmpty are not allowed
-/// (packed block keys never are: see kernels::tsdf_block_key).
+/// Hash from a 64-bit key to an int32 id (open addressing, linear probing, power-of-two slot
+/// count, at most half full), used by the TSDF and occupancy stores and as a "seen" set. Keys
+/// equal to kEmpty are not allowed (packed block keys never are: see kernels::tsdf_block_key
+/// and kernels::occ_pack_block). Keys and ids are kept in separate arrays (12 bytes a slot).
 class BlockHash {
  public:
   static constexpr std::uint64_t kEmpty = ~std::uint64_t{0};
 
   /// Id of `key`, or -1.
   std::int32_t find(std::uint64_t key) const {
-    if (slots_.empty()) return -1;
-    for (std::size_t i = slot(key);; i = (i + 1) & mask_) {
-      const Slot& s = slots_[i];
-      if (s.key == key) return s.id;
-      if (s.key == kEmpty) return -1;
+    if (keys_.empty()) return -1;
+    for (std::size_t i = slot(key, mask_);; i = (i + 1) & mask_) {
+      const std::uint64_t k = keys_[i];
+      if (k == key) return ids_[i];
+      if (k == kEmpty) return -1;
     }
   }
-  /// Inserts `key` with `id` (key must be absent).
-  void insert(std::uint64_t key, std::int32_t id) {
-    if ((size_ + 1) * 2 > slots_.size()) grow();
-    place(key, id);
+  /// Inserts key -> id when `key` is absent; returns whether it was inserted.
+  bool insert(std::uint64_t key, std::int32_t id) {
+    if ((size_ + 1) * 2 > keys_.size()) grow(keys_.empty() ? 1024 : keys_.size() * 2);
+    std::size_t i = slot(key, mask_);
+    while (keys_[i] != kEmpty) {
+      if (keys_[i] == key) return false;
+      i = (i + 1) & mask_;
+    }
+    keys_[i] = key;
+    ids_[i] = id;
     ++size_;
+    return true;
   }
   std::size_t size() const { return size_; }
   /// Bytes the table holds.
-  std::size_t bytes() const { return slots_.size() * sizeof(Slot); }
+  std::size_t bytes() const {
+    return keys_.size() * (sizeof(std::uint64_t) + sizeof(std::int32_t));
+  }
+  /// Slot count (a power of two, or 0); reset(slots()) empties the table at that size.
+  std::size_t slots() const { return keys_.size(); }
+  void reset(std::size_t slots) {
+    if (slots == 0) return clear();
+    keys_.assign(slots, kEmpty);
+    ids_.assign(slots, -1);
+    mask_ = slots - 1;
+    size_ = 0;
+  }
   void clear() {
-    slots_.clear();
+    keys_ = {};
+    ids_ = {};
     mask_ = 0;
     size_ = 0;
   }
-  /// Makes room for `n` keys in total without further rehashing.
+  /// Makes room for `n` keys in total without further growth (strong guarantee).
   void reserve(std::size_t n) {
-    while (n * 2 > slots_.size()) grow();
+    std::size_t cap = keys_.empty() ? 1024 : keys_.size();
+    while (n * 2 > cap) cap *= 2;
+    if (cap != keys_.size()) grow(cap);
   }
 
  private:
-  struct Slot {
-    std::uint64_t key;
-    std::int32_t id;
-  };
   static std::size_t slot(std::uint64_t key, std::size_t mask) {
-    std::uint64_t h = key * 0x9E3779B97F4A7C15ull;
+    std::uint64_t h = key ^ (key >> 31);
+    h *= 0x9E3779B97F4A7C15ull;
     h ^= h >> 29;
     return static_cast<std::size_t>(h) & mask;
   }
-  std::size_t slot(std::uint64_t key) const { return slot(key, mask_); }
-  static void place(std::vector<Slot>& slots, std::size_t mask, std::uint64_t key,
-                    std::int32_t id) {
-    std::size_t i = slot(key, mask);
-    while (slots[i].key != kEmpty) i = (i + 1) & mask;
-    slots[i] = Slot{key, id};
-  }
-  void place(std::uint64_t key, std::int32_t id) { place(slots_, mask_, key, id); }
-  // The doubled table is built aside and swapped in: a failed allocation leaves this one as it
+  // The larger table is built aside and swapped in: a failed allocation leaves this one as it
   // was (strong guarantee).
-  void grow() {
-    const std::size_t n = slots_.empty() ? 1024 : slots_.size() * 2;
-    std::vector<Slot> fresh(n, Slot{kEmpty, -1});
-    for (const Slot& s : slots_)
-      if (s.key != kEmpty) place(fresh, n - 1, s.key, s.id);
-    slots_.swap(fresh);
-    mask_ = n - 1;
+  void grow(std::size_t cap) {
+    std::vector<std::uint64_t> nk(cap, kEmpty);
+    std::vector<std::int32_t> ni(cap, -1);
+    const std::size_t m = cap - 1;
+    for (std::size_t i = 0; i < keys_.size(); ++i) {
+      if (keys_[i] == kEmpty) continue;
+      std::size_t h = slot(keys_[i], m);
+      while (nk[h] != kEmpty) h = (h + 1) & m;
+      nk[h] = keys_[i];
+      ni[h] = ids_[i];
+    }
+    keys_.swap(nk);
+    ids_.swap(ni);
+    mask_ = m;
   }
-  std::vector<Slot> slots_;
+  std::vector<std::uint64_t> keys_;
+  std::vector<std::int32_t> ids_;
   std::size_t mask_ = 0;
   std::size_t size_ = 0;
 };

@@ -227,7 +227,7 @@ void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
 /// Merges chunk collections into unique new keys (first-seen order over chunks).
 void merge_new_blocks(const OccupancyStore& s, std::vector<BlockCollector>& parts,
                       std::vector<std::uint64_t>& keys, std::vector<std::int32_t>& coords) {
-  BlockTable seen;
+  BlockHash seen;
   for (BlockCollector& p : parts)
     for (std::size_t i = 0; i < p.keys.size(); ++i)
       if (seen.insert(p.keys[i], 0)) {
@@ -449,7 +449,7 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   std::int64_t m = 0;
   if (discretize) {
     // OctoMap's discretize: one ray per distinct end voxel, to that voxel's centre.
-    BlockTable seen;
+    BlockHash seen;
     qp.reserve(3 * 4096);
     for (std::int64_t i = 0; i < n; ++i) {
       float q[3];
@@ -711,7 +711,7 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
 
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n) {
   if (s.dense) return 0;
-  BlockTable seen;
+  BlockHash seen;
   std::int64_t count = 0;
   for (std::int64_t i = 0; i < n; ++i) {
     float q[3];

@@ -9,91 +9,12 @@
 #include <memory>
 #include <vector>
 
+#include "backends/cpu/block_hash.hpp"
 #include "kernels/occupancy.hpp"
 #include "pilekit/occupancy.hpp"
 
 namespace pilekit {
 namespace cpu {
-
-/// Open-addressing hash table block key -> block index (linear probing, power-of-two capacity).
-/// Inserted serially; looked up concurrently.
-class BlockTable {
- public:
-  static constexpr std::uint64_t kEmpty = ~std::uint64_t{0};
-  BlockTable() { rehash(1024); }
-  std::int64_t find(std::uint64_t key) const {
-    std::uint64_t h = hash(key) & mask_;
-    while (true) {
-      const std::uint64_t k = keys_[h];
-      if (k == key) return vals_[h];
-      if (k == kEmpty) return -1;
-      h = (h + 1) & mask_;
-    }
-  }
-  /// Inserts key -> val when absent; returns true when inserted.
-  bool insert(std::uint64_t key, std::int32_t val) {
-    if ((size_ + 1) * 2 > keys_.size()) rehash(keys_.size() * 2);
-    std::uint64_t h = hash(key) & mask_;
-    while (keys_[h] != kEmpty) {
-      if (keys_[h] == key) return false;
-      h = (h + 1) & mask_;
-    }
-    keys_[h] = key;
-    vals_[h] = val;
-    ++size_;
-    return true;
-  }
-  void clear() {
-    std::fill(keys_.begin(), keys_.end(), kEmpty);
-    size_ = 0;
-  }
-  std::size_t size() const { return size_; }
-  /// Makes room for `n` keys in total without further rehashing (strong guarantee).
-  void reserve(std::size_t n) {
-    std::size_t cap = keys_.size();
-    while (n * 2 > cap) cap *= 2;
-    if (cap != keys_.size()) rehash(cap);
-  }
-  /// Slots (a power of two); reset(slots) empties the table at that size (undoing a growth).
-  std::size_t slots() const { return keys_.size(); }
-  void reset(std::size_t slots) {
-    keys_.assign(slots, kEmpty);
-    vals_.assign(slots, -1);
-    mask_ = slots - 1;
-    size_ = 0;
-  }
-  std::uint64_t bytes() const {
-    return keys_.size() * (sizeof(std::uint64_t) + sizeof(std::int32_t));
-  }
-
- private:
-  static std::uint64_t hash(std::uint64_t k) {
-    k ^= k >> 31;
-    k *= 0x9E3779B97F4A7C15ull;
-    return k ^ (k >> 29);
-  }
-  // The larger table is built aside and swapped in: a failed allocation leaves this one as it was
-  // (strong guarantee).
-  void rehash(std::size_t cap) {
-    std::vector<std::uint64_t> nk(cap, kEmpty);
-    std::vector<std::int32_t> nv(cap, -1);
-    const std::uint64_t m = cap - 1;
-    for (std::size_t i = 0; i < keys_.size(); ++i) {
-      if (keys_[i] == kEmpty) continue;
-      std::uint64_t h = hash(keys_[i]) & m;
-      while (nk[h] != kEmpty) h = (h + 1) & m;
-      nk[h] = keys_[i];
-      nv[h] = vals_[i];
-    }
-    keys_.swap(nk);
-    vals_.swap(nv);
-    mask_ = m;
-  }
-  std::vector<std::uint64_t> keys_;
-  std::vector<std::int32_t> vals_;
-  std::uint64_t mask_ = 0;
-  std::size_t size_ = 0;
-};
 
 /// Voxel storage shared by both layouts: blocks of 512 voxels, block b's voxel k at b * 512 + k.
 constexpr int kOccBlockWords = kernels::kOccBlockVoxels * 2 / 64;  // 16 scratch words per block
@@ -139,7 +60,7 @@ struct OccupancyStore {
   std::vector<float> log_odds;      // NaN = unknown
   std::vector<std::uint64_t> bits;  // per-update scratch: 2 bits per voxel (hit, miss), 0 between
                                     // updates; block b's voxels in words b * 16 .. b * 16 + 15
-  BlockTable table;                 // sparse: block key -> block index
+  BlockHash table;                  // sparse: block key -> block index
   std::vector<std::uint64_t> block_keys;   // sparse: key of each block
   std::vector<std::int32_t> block_coords;  // sparse: bx, by, bz of each block
   std::uint64_t cap_blocks = 0;            // most blocks the memory cap allows
