@@ -85,7 +85,7 @@ PK_HD float tsdf_depth_value(float raw, float) {
 }
 
 /// Largest truncation, in voxel sizes, a volume accepts (a band sample every 4 voxels: at most
-/// 512 samples per pixel).
+/// 513 samples per pixel).
 constexpr int kTsdfMaxTruncationVoxels = 1024;
 
 /// Spacing of the band samples in depth: half a block. A block holds a sample wherever the band

@@ -16,7 +16,6 @@
 #include <vector>
 
 #include "backends/cpu/block_hash.hpp"
-#include "backends/cpu/occupancy_cpu.hpp"
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/pilekit.hpp"
 #include "support/bad_input_matrix.hpp"
@@ -592,8 +591,8 @@ TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
 namespace pilekit {
 namespace {
 
-// A table of 600 keys, then a growth request far past an address-space cap (2^27 keys: 1.5 GiB
-// of slots): the allocation fails and every key must still be found with its id. With the
+// A table of 600 keys, then a growth request far past an address-space cap (2^27 keys: 2^28
+// slots, 3 GiB): the allocation fails and every key must still be found with its id. With the
 // old growth order (slots swapped out before the new ones were allocated) every find failed.
 // The same for a growth by insertion: a table at half of 2^21 slots (24 MiB) whose next
 // insertion needs 48 MiB more; and a pool that fails part way must give its new chunks back.

@@ -5,7 +5,10 @@
 #include <gtest/gtest.h>
 #include <tbb/task_arena.h>
 
+#include <cstdio>
+#include <cstdlib>
 #include <cstring>
+#include <string>
 #include <thread>
 #include <vector>
 
@@ -13,6 +16,7 @@
 #include "pilekit/occupancy.hpp"
 #include "pilekit/tsdf.hpp"
 #include "reference/network_reference.hpp"
+#include "support/bad_input_matrix.hpp"
 #include "support/data.hpp"
 #include "support/digest.hpp"
 #include "support/expect_error.hpp"
@@ -164,6 +168,118 @@ TEST(ReliabilityFusion, RefusedTsdfAndOccupancyUpdatesLeaveEveryVoxelUnchanged) 
       },
       ErrorCode::kInvalidArgument));
   EXPECT_EQ(occupancy_digest(map), occ_before);
+}
+
+namespace {
+
+// The scenario of OutOfMemoryUpdatesLeaveBlocksAndVoxelsUnchanged; returns what failed ("" if
+// nothing). Runs in a freshly started copy of the test binary (see the test), where no earlier
+// test has left freed heap behind that would let the updates below fit under the cap.
+std::string out_of_memory_scenario() {
+  std::string failed;
+  const auto check = [&](bool ok, const char* what) {
+    if (!ok) failed += std::string(what) + "; ";
+  };
+  const auto& s = scenes()[0];
+  OccupancyMapConfig oc;
+  oc.voxel_size = 0.02;
+  oc.memory_cap_bytes = std::uint64_t{64} << 30;
+  OccupancyMap map(oc), twin(oc);
+  map.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C);
+  twin.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C);
+  // 4,000 rays fanned over a hemisphere out to 60 m: ~1e6 new blocks (~2 GiB of voxels)
+  std::vector<float> far;
+  for (int i = 0; i < 4000; ++i) {
+    const double a = 0.0031 * i, b = 0.37 * i;
+    far.push_back(static_cast<float>(60 * std::cos(b) * std::sin(a)));
+    far.push_back(static_cast<float>(60 * std::sin(b) * std::sin(a)));
+    far.push_back(static_cast<float>(60 * std::cos(a)));
+  }
+  // A dense box allocates no block: what runs out there is the update's voxel lists (millions
+  // of distinct voxels), after the carving has claimed scratch bits.
+  OccupancyMapConfig dc;
+  dc.storage = OccupancyStorage::kDense;
+  dc.voxel_size = 0.02;
+  dc.origin = Eigen::Vector3d(-2.56, -2.56, -2.56);
+  dc.dense_dims = Eigen::Vector3i(256, 256, 256);
+  OccupancyMap dense(dc), dense_twin(dc);
+  std::vector<float> ball;
+  for (int i = 0; i < 200000; ++i) {
+    const double z = 1.0 - 2.0 * (i + 0.5) / 200000, r = std::sqrt(1 - z * z), b = 2.39996 * i;
+    ball.push_back(static_cast<float>(2.4 * r * std::cos(b)));
+    ball.push_back(static_cast<float>(2.4 * r * std::sin(b)));
+    ball.push_back(static_cast<float>(2.4 * z));
+  }
+  const auto ball_view = points_view<const float>(ball.data(), 200000);
+  TsdfConfig tc = tsdf_config(TsdfStorage::kBlockSparse);
+  tc.voxel_size = 0.005;
+  tc.truncation = 0.5;  // a 1 m band: ~1e5 blocks (~400 MiB) for the frame below
+  tc.memory_cap_bytes = std::size_t{64} << 30;
+  TsdfVolume vol(tc);
+  std::vector<float> wall(240 * 320, 3.0f);
+  TsdfFrame f;
+  f.depth = DepthImage(image_view<const float>(wall.data(), 240, 320));
+  f.intrinsics = s.K;
+  f.T_W_C = s.T_W_C;
+  const std::uint64_t occ_before = occupancy_digest(map), dense_before = occupancy_digest(dense);
+  const std::uint64_t bytes_before = map.memory_bytes();
+  {
+    testdata::AddressSpaceCap cap(std::uint64_t{16} << 20);
+    if (!cap.active()) return "address-space cap unavailable";
+    check(testdata::ThrowsError(
+              [&] {
+                map.insert_points(points_view<const float>(far.data(), 4000),
+                                  Eigen::Vector3d::Zero());
+              },
+              ErrorCode::kOutOfMemory),
+          "sparse occupancy update: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { dense.insert_points(ball_view, Eigen::Vector3d::Zero()); },
+                                ErrorCode::kOutOfMemory),
+          "dense occupancy update: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { vol.integrate(f); }, ErrorCode::kOutOfMemory),
+          "TSDF integrate: not kOutOfMemory");
+  }
+  check(occupancy_digest(map) == occ_before, "sparse map changed");
+  check(map.memory_bytes() >= bytes_before, "sparse map memory shrank");
+  check(occupancy_digest(dense) == dense_before, "dense map changed");
+  check(vol.block_count() == 0, "TSDF volume kept blocks");
+  // no scratch bit left set: the next updates give what they give on twins that never failed
+  const auto& s2 = scenes()[1];
+  map.insert_depth(DepthImage(s2.depth_f32()), s2.K, s2.T_W_C);
+  twin.insert_depth(DepthImage(s2.depth_f32()), s2.K, s2.T_W_C);
+  check(occupancy_digest(map) == occupancy_digest(twin), "sparse map differs from its twin");
+  dense.insert_points(ball_view, Eigen::Vector3d::Zero());
+  dense_twin.insert_points(ball_view, Eigen::Vector3d::Zero());
+  check(dense.observed_voxels().size() > 1000000u, "dense update observed too little");
+  check(occupancy_digest(dense) == occupancy_digest(dense_twin), "dense map differs from its twin");
+  TsdfFrame scene;  // the volume still integrates
+  scene.depth = DepthImage(s.depth_f32());
+  scene.intrinsics = s.K;
+  scene.T_W_C = s.T_W_C;
+  vol.integrate(scene);
+  check(vol.block_count() > 100, "TSDF volume integrates nothing after the failure");
+  return failed;
+}
+
+}  // namespace
+
+// Updates that need far more memory than the process may take (an address-space cap 16 MiB
+// above its current size; memory caps high enough that kResourceLimit does not refuse them
+// first): kOutOfMemory, not std::bad_alloc, with every block and voxel as before; and the next
+// update gives what it gives on a twin that never failed (no scratch bit left set). A death
+// test in the "threadsafe" style, which starts the test binary afresh for the scenario.
+TEST(ReliabilityFusion, OutOfMemoryUpdatesLeaveBlocksAndVoxelsUnchanged) {
+  if (!testdata::AddressSpaceCap(std::uint64_t{1} << 30).active())
+    GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  EXPECT_EXIT(
+      {
+        const std::string failed = out_of_memory_scenario();
+        std::fprintf(stderr, "scenario: %s\n", failed.empty() ? "ok" : failed.c_str());
+        std::fflush(stderr);
+        std::_Exit(failed.empty() ? 0 : 1);
+      },
+      ::testing::ExitedWithCode(0), "scenario: ok");
 }
 
 TEST(ReliabilityNetwork, ConcurrentScoresOnOneNetworkMatchSequentialResults) {

@@ -45,7 +45,8 @@ class BlockHash {
   std::size_t bytes() const {
     return keys_.size() * (sizeof(std::uint64_t) + sizeof(std::int32_t));
   }
-  /// Slot count (a power of two, or 0); reset(slots()) empties the table at that size.
+  /// Slot count (a power of two, or 0); reset(n) empties the table at n slots: n a power of two
+  /// no larger than slots() (it then reuses the arrays: no allocation), or 0.
   std::size_t slots() const { return keys_.size(); }
   void reset(std::size_t slots) {
     if (slots == 0) return clear();

@@ -201,8 +201,9 @@ void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
                     " blocks, more than memory_cap_bytes allows (" + std::to_string(s.cap_blocks) +
                     " blocks); map unchanged");
   std::int64_t b = s.block_count();
-  // Allocate everything first: a failed allocation gives the voxels back and leaves the store as
-  // it was (the table and the key lists only reserve), reported as kOutOfMemory.
+  // Allocate everything first: a failed allocation gives the voxels back and leaves every block
+  // and voxel as it was (the table and the key lists only reserved; capacity they gained stays,
+  // which memory_bytes() reports), reported as kOutOfMemory.
   const std::size_t voxels = s.log_odds.size(), words = s.bits.size();
   try {
     s.table.reserve(static_cast<std::size_t>(total));
@@ -215,7 +216,7 @@ void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
     s.bits.resize(words);
     throw Error(ErrorCode::kOutOfMemory, "occupancy map: allocating " +
                                              std::to_string(keys.size()) +
-                                             " blocks failed; map unchanged");
+                                             " blocks failed; no block or voxel changed");
   }
   for (std::size_t i = 0; i < keys.size(); ++i, ++b) {
     s.table.insert(keys[i], static_cast<std::int32_t>(b));
@@ -491,138 +492,163 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   const std::size_t caps[4] = {s.log_odds.capacity(), s.bits.capacity(), s.block_keys.capacity(),
                                s.block_coords.capacity()};
   const std::size_t table_slots = s.table.slots();
-  std::vector<float> q0v(o, o + 3);
-  if (!s.dense) allocate_for_rays(s, q0v, q1, hit, m, hits_only);
-
-  std::uint64_t* bits = s.bits.data();
-
-  // 3. Hits first (so that a voxel both hit and passed keeps the hit only), then the rays.
-  const int chunks = chunk_count(m);
-  std::vector<std::vector<std::int64_t>> hits(chunks), misses(chunks), overflow(chunks);
-  parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
-    BlockCursor cur{&s};
-    for (std::int64_t i = b; i < e; ++i) {
-      if (hit[i] != 1) continue;
-      const float* q = &q1[3 * i];
-      const int k[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
-                        kernels::occ_floor(q[2])};
-      const std::int64_t v = cur.index(k);
-      if (v >= 0 && claim(bits, v, kHitBit)) hits[c].push_back(v);
-    }
-  });
-  if (!hits_only && early_exit) {
-    // The backward traversal never reaches the sensor's voxel: one miss for it (unless it is
-    // hit), as any ray leaving it would give.
-    const int ko[3] = {kernels::occ_floor(o[0]), kernels::occ_floor(o[1]),
-                       kernels::occ_floor(o[2])};
-    bool leaves = false;
-    for (std::int64_t i = 0; i < m && !leaves; ++i)
-      leaves = kernels::occ_floor(q1[3 * i]) != ko[0] ||
-               kernels::occ_floor(q1[3 * i + 1]) != ko[1] ||
-               kernels::occ_floor(q1[3 * i + 2]) != ko[2];
-    const std::int64_t v = s.voxel_index(ko);
-    if (leaves && v >= 0 && claim(bits, v, kMissBit)) misses[0].push_back(v);
-  }
-  BlockWindow win;
-  std::vector<std::int32_t> win_table;
-  const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
-  // a scratch set per task that can run at once
-  if (simd) size_carve_pool(s, max_concurrent_tasks(chunks));
-  if (!hits_only) {
-    try {
-      parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
-        if (simd) {
-          SlotRelease<CarveLocal> r{&acquire_carve(s)};
-          carve_rays(s, win, bits, *r.p, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
-          return;
-        }
-        BlockCursor cur{&s};
-        std::vector<std::uint64_t> seen(early_exit ? 4096 : 0, ~std::uint64_t{0});
-        std::vector<std::int64_t>& out = misses[c];
-        auto visit = [&](const int k[3]) {
-          const std::int64_t v = cur.index(k);
-          if (v < 0) {
-            if (!s.dense) overflow[c].insert(overflow[c].end(), {k[0], k[1], k[2]});
-            return;
-          }
-          if (claim(bits, v, kMissBit)) out.push_back(v);
-        };
-        for (std::int64_t i = b; i < e; ++i) {
-          if (hit[i] == 2) {
-            const float* q = &q1[3 * i];
-            const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
-                               kernels::occ_floor(q[2])};
-            const std::int64_t v = cur.index(ke);
-            if (v >= 0 && claim(bits, v, kMissBit)) out.push_back(v);
-          }
-          kernels::OccDda dda;
-          int k[3];
-          if (!early_exit) {  // stores past the SIMD pass's 32-bit indices
-            dda.init(o, &q1[3 * i]);
-            while (dda.next(k)) visit(k);
-            continue;
-          }
-          // Backwards from the end point; stop at the first voxel an earlier ray of this chunk
-          // passed (a per-chunk cache over fixed chunks: independent of the threads).
-          dda.init(&q1[3 * i], o);
-          if (!dda.next(k)) continue;  // the ray's own end voxel
-          int run = 0;
-          while (dda.next(k)) {
-            const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
-            const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 52;
-            if (seen[slot] == key) {
-              if (++run >= kEarlyExitRun) break;
-              continue;
-            }
-            run = 0;
-            seen[slot] = key;
-            visit(k);
-          }
-        }
-      });
-      if (simd) merge_carve(s, bits, misses);
-    } catch (...) {
-      s.carve.slots.clear();  // (half-filled or half-merged sets: the pool starts from zero)
-      throw;
-    }
-  }
-
-  // 4. Sparse overflow (voxels of blocks the coarse pass did not reach): serial.
-  if (!s.dense) {
-    std::vector<BlockCollector> col(1);
-    for (auto& ov : overflow)
-      for (std::size_t j = 0; j < ov.size(); j += 3)
-        col[0].add(s, static_cast<int>(ov[j]) >> kOccBlockShift,
-                   static_cast<int>(ov[j + 1]) >> kOccBlockShift,
-                   static_cast<int>(ov[j + 2]) >> kOccBlockShift);
-    std::vector<std::uint64_t> keys;
-    std::vector<std::int32_t> coords;
-    merge_new_blocks(s, col, keys, coords);
-    try {
-      allocate_blocks(s, keys, coords);
-    } catch (const Error&) {
-      // Roll back: clear this update's scratch bits and drop its blocks.
-      for (int c = 0; c < chunks; ++c) {
-        clear_bits(bits, hits[c], blocks_before * kOccBlockVoxels);
-        clear_bits(bits, misses[c], blocks_before * kOccBlockVoxels);
-      }
-      restore_vector(s.log_odds, blocks_before * kOccBlockVoxels, caps[0]);
-      restore_vector(s.bits, blocks_before * kOccBlockWords, caps[1]);
-      restore_vector(s.block_keys, blocks_before, caps[2]);
-      restore_vector(s.block_coords, 3 * blocks_before, caps[3]);
-      s.table.reset(table_slots);
+  // Out of memory anywhere in steps 2-4 (lists, scratch, blocks): back to the blocks the map had
+  // and all-zero scratch bits (claimed bits may not be listed yet), without allocating; capacity
+  // gained stays. Then kOutOfMemory: no block or voxel changed.
+  const auto out_of_memory = [&]() {
+    std::fill(s.bits.begin(), s.bits.end(), std::uint64_t{0});
+    s.carve.slots.clear();
+    if (!s.dense && s.block_count() != blocks_before) {
+      s.log_odds.resize(static_cast<std::size_t>(blocks_before) * kOccBlockVoxels);
+      s.bits.resize(static_cast<std::size_t>(blocks_before) * kOccBlockWords);
+      s.block_keys.resize(static_cast<std::size_t>(blocks_before));
+      s.block_coords.resize(3 * static_cast<std::size_t>(blocks_before));
+      s.table.reset(table_slots);  // no larger than now: reuses the arrays
       for (std::int64_t b = 0; b < blocks_before; ++b)
         s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
-      throw;
     }
-    bits = s.bits.data();
-    for (auto& ov : overflow)
-      for (std::size_t j = 0; j < ov.size(); j += 3) {
-        const int k[3] = {static_cast<int>(ov[j]), static_cast<int>(ov[j + 1]),
-                          static_cast<int>(ov[j + 2])};
-        const std::int64_t v = s.voxel_index(k);
-        if (v >= 0 && claim(bits, v, kMissBit)) misses[0].push_back(v);
+    return Error(ErrorCode::kOutOfMemory,
+                 "occupancy update ran out of memory; no block or voxel changed");
+  };
+  std::vector<std::vector<std::int64_t>> hits, misses, overflow;
+  try {
+    std::vector<float> q0v(o, o + 3);
+    if (!s.dense) allocate_for_rays(s, q0v, q1, hit, m, hits_only);
+
+    std::uint64_t* bits = s.bits.data();
+
+    // 3. Hits first (so that a voxel both hit and passed keeps the hit only), then the rays.
+    const int chunks = chunk_count(m);
+    hits.resize(chunks);
+    misses.resize(chunks);
+    overflow.resize(chunks);
+    parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
+      BlockCursor cur{&s};
+      for (std::int64_t i = b; i < e; ++i) {
+        if (hit[i] != 1) continue;
+        const float* q = &q1[3 * i];
+        const int k[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                          kernels::occ_floor(q[2])};
+        const std::int64_t v = cur.index(k);
+        if (v >= 0 && claim(bits, v, kHitBit)) hits[c].push_back(v);
       }
+    });
+    if (!hits_only && early_exit) {
+      // The backward traversal never reaches the sensor's voxel: one miss for it (unless it is
+      // hit), as any ray leaving it would give.
+      const int ko[3] = {kernels::occ_floor(o[0]), kernels::occ_floor(o[1]),
+                         kernels::occ_floor(o[2])};
+      bool leaves = false;
+      for (std::int64_t i = 0; i < m && !leaves; ++i)
+        leaves = kernels::occ_floor(q1[3 * i]) != ko[0] ||
+                 kernels::occ_floor(q1[3 * i + 1]) != ko[1] ||
+                 kernels::occ_floor(q1[3 * i + 2]) != ko[2];
+      const std::int64_t v = s.voxel_index(ko);
+      if (leaves && v >= 0 && claim(bits, v, kMissBit)) misses[0].push_back(v);
+    }
+    BlockWindow win;
+    std::vector<std::int32_t> win_table;
+    const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
+    // a scratch set per task that can run at once
+    if (simd) size_carve_pool(s, max_concurrent_tasks(chunks));
+    if (!hits_only) {
+      try {
+        parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
+          if (simd) {
+            SlotRelease<CarveLocal> r{&acquire_carve(s)};
+            carve_rays(s, win, bits, *r.p, o, q1.data(), hit.data(), b, e, misses[c], overflow[c]);
+            return;
+          }
+          BlockCursor cur{&s};
+          std::vector<std::uint64_t> seen(early_exit ? 4096 : 0, ~std::uint64_t{0});
+          std::vector<std::int64_t>& out = misses[c];
+          auto visit = [&](const int k[3]) {
+            const std::int64_t v = cur.index(k);
+            if (v < 0) {
+              if (!s.dense) overflow[c].insert(overflow[c].end(), {k[0], k[1], k[2]});
+              return;
+            }
+            if (claim(bits, v, kMissBit)) out.push_back(v);
+          };
+          for (std::int64_t i = b; i < e; ++i) {
+            if (hit[i] == 2) {
+              const float* q = &q1[3 * i];
+              const int ke[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                                 kernels::occ_floor(q[2])};
+              const std::int64_t v = cur.index(ke);
+              if (v >= 0 && claim(bits, v, kMissBit)) out.push_back(v);
+            }
+            kernels::OccDda dda;
+            int k[3];
+            if (!early_exit) {  // stores past the SIMD pass's 32-bit indices
+              dda.init(o, &q1[3 * i]);
+              while (dda.next(k)) visit(k);
+              continue;
+            }
+            // Backwards from the end point; stop at the first voxel an earlier ray of this chunk
+            // passed (a per-chunk cache over fixed chunks: independent of the threads).
+            dda.init(&q1[3 * i], o);
+            if (!dda.next(k)) continue;  // the ray's own end voxel
+            int run = 0;
+            while (dda.next(k)) {
+              const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
+              const std::size_t slot = (key * 0x9E3779B97F4A7C15ull) >> 52;
+              if (seen[slot] == key) {
+                if (++run >= kEarlyExitRun) break;
+                continue;
+              }
+              run = 0;
+              seen[slot] = key;
+              visit(k);
+            }
+          }
+        });
+        if (simd) merge_carve(s, bits, misses);
+      } catch (...) {
+        s.carve.slots.clear();  // (half-filled or half-merged sets: the pool starts from zero)
+        throw;
+      }
+    }
+
+    // 4. Sparse overflow (voxels of blocks the coarse pass did not reach): serial.
+    if (!s.dense) {
+      std::vector<BlockCollector> col(1);
+      for (auto& ov : overflow)
+        for (std::size_t j = 0; j < ov.size(); j += 3)
+          col[0].add(s, static_cast<int>(ov[j]) >> kOccBlockShift,
+                     static_cast<int>(ov[j + 1]) >> kOccBlockShift,
+                     static_cast<int>(ov[j + 2]) >> kOccBlockShift);
+      std::vector<std::uint64_t> keys;
+      std::vector<std::int32_t> coords;
+      merge_new_blocks(s, col, keys, coords);
+      try {
+        allocate_blocks(s, keys, coords);
+      } catch (const Error&) {
+        // Roll back: clear this update's scratch bits and drop its blocks.
+        for (int c = 0; c < chunks; ++c) {
+          clear_bits(bits, hits[c], blocks_before * kOccBlockVoxels);
+          clear_bits(bits, misses[c], blocks_before * kOccBlockVoxels);
+        }
+        restore_vector(s.log_odds, blocks_before * kOccBlockVoxels, caps[0]);
+        restore_vector(s.bits, blocks_before * kOccBlockWords, caps[1]);
+        restore_vector(s.block_keys, blocks_before, caps[2]);
+        restore_vector(s.block_coords, 3 * blocks_before, caps[3]);
+        s.table.reset(table_slots);
+        for (std::int64_t b = 0; b < blocks_before; ++b)
+          s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+        throw;
+      }
+      bits = s.bits.data();
+      for (auto& ov : overflow)
+        for (std::size_t j = 0; j < ov.size(); j += 3) {
+          const int k[3] = {static_cast<int>(ov[j]), static_cast<int>(ov[j + 1]),
+                            static_cast<int>(ov[j + 2])};
+          const std::int64_t v = s.voxel_index(k);
+          if (v >= 0 && claim(bits, v, kMissBit)) misses[0].push_back(v);
+        }
+    }
+  } catch (const std::bad_alloc&) {
+    throw out_of_memory();
   }
 
   // 5. One update per distinct voxel.

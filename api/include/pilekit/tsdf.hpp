@@ -61,7 +61,8 @@ enum class SdfMode {
 struct TsdfConfig {
   TsdfStorage storage = TsdfStorage::kBlockSparse;
   double voxel_size = 0.005;  ///< voxel edge s [m], in [1e-5, 100]
-  double truncation = 0.04;   ///< truncation [m], in (0, 1024 voxel_size] (ReorientBot: 0.04 at 5 mm)
+  double truncation =
+      0.04;  ///< truncation [m], > 0, <= 1e4 and <= 1024 voxel_size (ReorientBot: 0.04 at 5 mm)
   double max_weight = 255.0;  ///< weight cap, in [1, 65535]
   SdfMode sdf_mode = SdfMode::kAlongRay;
   Eigen::Vector3d origin = Eigen::Vector3d::Zero();  ///< grid origin o (dense: min corner)
@@ -116,7 +117,9 @@ struct TsdfRendering {
 };
 
 /// A TSDF volume on one device. Move-only. Every operation validates all arguments first and
-/// throws pilekit::Error leaving the volume unchanged.
+/// throws pilekit::Error leaving the volume unchanged. Running out of host memory in integrate is
+/// kOutOfMemory with no voxel changed (blocks allocated for the frame before the failure may
+/// stay, unobserved).
 ///
 /// Devices: every operation runs on the CPU. On a CUDA device only dense volumes exist (a
 /// block-sparse config is refused with kUnsupported); integrate, deintegrate, reset, clear_box and
@@ -147,7 +150,8 @@ class TsdfVolume {
   /// Fuses one frame (see the file comment for the exact update). Throws, leaving the volume
   /// unchanged, for: bad views or sizes (colour/labels not matching the depth), labels >=
   /// num_labels, non-finite or non-rigid T_W_C, bad intrinsics, colour/labels given to a volume
-  /// without them (kInvalidArgument), sparse growth past the memory cap (kResourceLimit).
+  /// without them (kInvalidArgument), sparse growth past the memory cap (kResourceLimit); out of
+  /// host memory: kOutOfMemory (see the class comment).
   void integrate(const TsdfFrame& frame);
   /// Removes a frame integrated before, with the same inputs (see the file comment).
   void deintegrate(const TsdfFrame& frame);
