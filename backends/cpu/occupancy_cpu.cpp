@@ -492,21 +492,33 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   const std::size_t caps[4] = {s.log_odds.capacity(), s.bits.capacity(), s.block_keys.capacity(),
                                s.block_coords.capacity()};
   const std::size_t table_slots = s.table.slots();
-  // Out of memory anywhere in steps 2-4 (lists, scratch, blocks): back to the blocks the map had
-  // and all-zero scratch bits (claimed bits may not be listed yet), without allocating; capacity
-  // gained stays. Then kOutOfMemory: no block or voxel changed.
+  // Back to the blocks the map had before this update (the table rebuilt at its old size, which
+  // reuses its arrays). With `exact`, the arrays' capacities too (memory_bytes() reports them);
+  // that allocates, so not after running out of memory.
+  const auto give_back_blocks = [&](bool exact) {
+    const std::size_t n = static_cast<std::size_t>(blocks_before);
+    if (exact) {
+      restore_vector(s.log_odds, n * kOccBlockVoxels, caps[0]);
+      restore_vector(s.bits, n * kOccBlockWords, caps[1]);
+      restore_vector(s.block_keys, n, caps[2]);
+      restore_vector(s.block_coords, 3 * n, caps[3]);
+    } else {
+      s.log_odds.resize(n * kOccBlockVoxels);
+      s.bits.resize(n * kOccBlockWords);
+      s.block_keys.resize(n);
+      s.block_coords.resize(3 * n);
+    }
+    s.table.reset(table_slots);
+    for (std::int64_t b = 0; b < blocks_before; ++b)
+      s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+  };
+  // Out of memory anywhere in steps 2-4 (lists, scratch, blocks): all-zero scratch bits (claimed
+  // bits may not be listed yet) and the old blocks, without allocating; capacity gained stays.
+  // Then kOutOfMemory: no block or voxel changed.
   const auto out_of_memory = [&]() {
     std::fill(s.bits.begin(), s.bits.end(), std::uint64_t{0});
     s.carve.slots.clear();
-    if (!s.dense && s.block_count() != blocks_before) {
-      s.log_odds.resize(static_cast<std::size_t>(blocks_before) * kOccBlockVoxels);
-      s.bits.resize(static_cast<std::size_t>(blocks_before) * kOccBlockWords);
-      s.block_keys.resize(static_cast<std::size_t>(blocks_before));
-      s.block_coords.resize(3 * static_cast<std::size_t>(blocks_before));
-      s.table.reset(table_slots);  // no larger than now: reuses the arrays
-      for (std::int64_t b = 0; b < blocks_before; ++b)
-        s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
-    }
+    if (!s.dense && s.block_count() != blocks_before) give_back_blocks(false);
     return Error(ErrorCode::kOutOfMemory,
                  "occupancy update ran out of memory; no block or voxel changed");
   };
@@ -629,13 +641,7 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
           clear_bits(bits, hits[c], blocks_before * kOccBlockVoxels);
           clear_bits(bits, misses[c], blocks_before * kOccBlockVoxels);
         }
-        restore_vector(s.log_odds, blocks_before * kOccBlockVoxels, caps[0]);
-        restore_vector(s.bits, blocks_before * kOccBlockWords, caps[1]);
-        restore_vector(s.block_keys, blocks_before, caps[2]);
-        restore_vector(s.block_coords, 3 * blocks_before, caps[3]);
-        s.table.reset(table_slots);
-        for (std::int64_t b = 0; b < blocks_before; ++b)
-          s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+        give_back_blocks(true);
         throw;
       }
       bits = s.bits.data();
