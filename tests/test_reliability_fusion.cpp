@@ -12,6 +12,8 @@
 #include <thread>
 #include <vector>
 
+#include "api/src/occupancy_impl.hpp"
+#include "pilekit/instance_map.hpp"
 #include "pilekit/network.hpp"
 #include "pilekit/occupancy.hpp"
 #include "pilekit/tsdf.hpp"
@@ -73,6 +75,32 @@ std::uint64_t occupancy_digest(const OccupancyMap& m) {
   Digest d;
   for (const OccupancyVoxel& v : m.observed_voxels()) d.pod(v);
   return d.value();
+}
+
+// Every grid of an instance map: voxels and block counts of the background and each instance.
+std::uint64_t instance_digest(const InstanceMap& m) {
+  Digest d;
+  d.pod(occupancy_digest(m.background())).pod(m.background().block_count());
+  d.pod(m.instance_count());
+  for (int i = 0; i < m.instance_count(); ++i)
+    d.pod(m.class_of(i)).pod(occupancy_digest(m.instance(i))).pod(m.instance(i).block_count());
+  return d.value();
+}
+
+// A frame of scene s for an instance map: `labels` (same size as the depth) with one class.
+InstanceFrame instance_frame(const testdata::SyntheticScene& s,
+                             const std::vector<std::int32_t>& labels) {
+  InstanceFrame f;
+  f.depth = DepthImage(s.depth_f32());
+  f.labels = image_view(labels.data(), s.rows, s.cols);
+  f.class_ids = {3};
+  f.intrinsics = s.K;
+  f.T_W_C = s.T_W_C;
+  return f;
+}
+
+std::vector<std::int32_t> mask_labels(const testdata::SyntheticScene& s) {
+  return std::vector<std::int32_t>(s.mask.begin(), s.mask.end());
 }
 
 }  // namespace
@@ -170,6 +198,43 @@ TEST(ReliabilityFusion, RefusedTsdfAndOccupancyUpdatesLeaveEveryVoxelUnchanged) 
   EXPECT_EQ(occupancy_digest(map), occ_before);
 }
 
+// An instance map's frame is all or nothing: its instance grids are updated before its
+// background, and when the background then refuses the frame (its memory cap), the instance grids
+// updated before go back to what they were. The cap here is exactly the first view's background
+// blocks; the second view needs more.
+TEST(ReliabilityFusion, InstanceMapRefusedBackgroundLeavesTheInstanceGridsUnchanged) {
+  const auto& a = scenes()[0];
+  const auto& b = scenes()[1];
+  const std::vector<std::int32_t> la = mask_labels(a), lb = mask_labels(b);
+  InstanceMapConfig c;
+  c.background.voxel_size = 0.02;
+  InstanceMap twin(c);  // no cap: what the second view does
+  twin.integrate(instance_frame(a, la));
+  const std::int64_t first = twin.background().block_count();
+  ASSERT_EQ(twin.instance_count(), 1);
+  const std::uint64_t twin_instance = occupancy_digest(twin.instance(0));
+  const InstanceFusionResult rb = twin.integrate(instance_frame(b, lb));
+  ASSERT_EQ(rb.instance_of_label, std::vector<int>{0});  // the second view's mask is instance 0
+  ASSERT_NE(occupancy_digest(twin.instance(0)), twin_instance);
+  ASSERT_GT(twin.background().block_count(), first);
+
+  c.background.memory_cap_bytes =
+      static_cast<std::uint64_t>(first) * (kOccBytesPerBlock + kOccTableBytesPerBlock);
+  InstanceMap map(c);
+  map.integrate(instance_frame(a, la));
+  ASSERT_EQ(map.background().block_count(), first);
+  const std::uint64_t before = instance_digest(map);
+  EXPECT_TRUE(testdata::ThrowsError([&] { map.integrate(instance_frame(b, lb)); },
+                                    ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  EXPECT_EQ(instance_digest(map), before);
+  // and the map goes on: the first view again is what the uncapped map makes of it
+  InstanceMap again(c);
+  again.integrate(instance_frame(a, la));
+  again.integrate(instance_frame(a, la));
+  map.integrate(instance_frame(a, la));
+  EXPECT_EQ(instance_digest(map), instance_digest(again));
+}
+
 namespace {
 
 // The scenario of OutOfMemoryUpdatesLeaveBlocksAndVoxelsUnchanged; returns what failed ("" if
@@ -221,6 +286,27 @@ std::string out_of_memory_scenario() {
   f.depth = DepthImage(image_view<const float>(wall.data(), 240, 320));
   f.intrinsics = s.K;
   f.T_W_C = s.T_W_C;
+  // An instance map whose background already holds the frame's blocks (a first frame without
+  // instances) and whose instance grid would need ~3e4 blocks at 0.5 mm (~70 MiB): the instance
+  // update runs out of memory, and the background, updated after it, is not touched either.
+  InstanceMapConfig ic;
+  ic.background.voxel_size = 0.02;
+  ic.instance_voxel_size = 0.0005;
+  InstanceMap imap(ic), imap_twin(ic);
+  const std::vector<std::int32_t> none(s.depth_m.size(), 0);
+  std::vector<std::int32_t> all(s.depth_m.size(), 1);
+  imap.integrate(instance_frame(s, none));
+  imap_twin.integrate(instance_frame(s, none));
+  // A projective update of a wall 60 m away: ~1e7 blocks in the frustum.
+  OccupancyMap proj(oc);
+  OccupancyUpdateOptions po;
+  po.mode = OccupancyUpdateMode::kProjective;
+  proj.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C, po);
+  std::vector<float> far_wall(s.depth_m.size(), 60.0f);
+  const DepthImage far_depth(image_view<const float>(far_wall.data(), s.rows, s.cols));
+  const std::uint64_t proj_before = occupancy_digest(proj);
+  const std::int64_t proj_blocks = proj.block_count();
+  const std::uint64_t inst_before = instance_digest(imap);
   const std::uint64_t occ_before = occupancy_digest(map), dense_before = occupancy_digest(dense);
   const std::uint64_t bytes_before = map.memory_bytes();
   {
@@ -238,7 +324,21 @@ std::string out_of_memory_scenario() {
           "dense occupancy update: not kOutOfMemory");
     check(testdata::ThrowsError([&] { vol.integrate(f); }, ErrorCode::kOutOfMemory),
           "TSDF integrate: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { proj.insert_depth(far_depth, s.K, s.T_W_C, po); },
+                                ErrorCode::kOutOfMemory),
+          "projective occupancy update: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { imap.integrate(instance_frame(s, all)); },
+                                ErrorCode::kOutOfMemory),
+          "instance map integrate: not kOutOfMemory");
   }
+  check(occupancy_digest(proj) == proj_before && proj.block_count() == proj_blocks,
+        "projective map changed");
+  check(instance_digest(imap) == inst_before, "instance map changed");
+  imap.integrate(instance_frame(s, all));
+  imap_twin.integrate(instance_frame(s, all));
+  check(imap.instance_count() == 1 && imap.instance(0).block_count() > 10000,
+        "instance map: the frame makes no large instance grid without the cap");
+  check(instance_digest(imap) == instance_digest(imap_twin), "instance map differs from its twin");
   check(occupancy_digest(map) == occ_before, "sparse map changed");
   check(map.memory_bytes() >= bytes_before, "sparse map memory shrank");
   check(occupancy_digest(dense) == dense_before, "dense map changed");

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <new>
 
 #include "api/src/occupancy_impl.hpp"
 #include "api/src/validate.hpp"
@@ -325,16 +326,40 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
                                           " blocks, more than config.instance_memory_cap_bytes "
                                           "allows; map unchanged");
   }
-  // The background may refuse (cap) with itself unchanged; nothing else has changed yet.
-  res.background = cpu::occupancy_insert_points(
-      m.background.impl().store, pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3, t,
-      static_cast<float>(cfg.max_range), false, end_free.data(), false);
-  for (int i = 0; i < n_total; ++i) {
-    OccupancyMap& g = i < n_inst ? m.instances[i] : fresh[i - n_inst];
-    if (inst_pts[i].empty()) continue;
-    cpu::occupancy_insert_points(g.impl().store, inst_pts[i].data(),
-                                 static_cast<std::int64_t>(inst_pts[i].size() / 3), 3, t, -1.0f,
-                                 false, nullptr, true);
+  // All or nothing: the instance grids first, the background last. Each update leaves its own
+  // grid unchanged when it fails (the background's cap, or running out of memory); the mapped
+  // instances it updated before are then put back from snapshots of their voxels taken here, and
+  // new instances are dropped. The lists that take the new instances are grown here, so that
+  // adding them cannot fail.
+  std::vector<cpu::OccupancySnapshot> snaps;
+  try {
+    m.instances.reserve(m.instances.size() + new_classes.size());
+    m.classes.reserve(m.classes.size() + new_classes.size());
+    snaps.resize(n_inst);
+    for (int i = 0; i < n_inst; ++i)
+      if (!inst_pts[i].empty()) snaps[i] = cpu::occupancy_snapshot(m.instances[i].impl().store);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory,
+         "instance map: no memory for the instance grids' snapshots; map unchanged");
+  }
+  int updated = 0;  // mapped instances [0, updated) may have changed
+  try {
+    for (int i = 0; i < n_total; ++i) {
+      OccupancyMap& g = i < n_inst ? m.instances[i] : fresh[i - n_inst];
+      if (i < n_inst) updated = i + 1;
+      if (inst_pts[i].empty()) continue;
+      cpu::occupancy_insert_points(g.impl().store, inst_pts[i].data(),
+                                   static_cast<std::int64_t>(inst_pts[i].size() / 3), 3, t, -1.0f,
+                                   false, nullptr, true);
+    }
+    res.background = cpu::occupancy_insert_points(
+        m.background.impl().store, pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3, t,
+        static_cast<float>(cfg.max_range), false, end_free.data(), false);
+  } catch (...) {
+    // the grid that failed is unchanged; the ones before it go back (allocating nothing)
+    for (int i = 0; i < updated; ++i)
+      if (!inst_pts[i].empty()) cpu::occupancy_restore(m.instances[i].impl().store, snaps[i]);
+    throw;
   }
   for (std::size_t k = 0; k < new_classes.size(); ++k) {
     m.instances.push_back(std::move(fresh[k]));

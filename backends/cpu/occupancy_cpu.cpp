@@ -502,15 +502,8 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
       restore_vector(s.bits, n * kOccBlockWords, caps[1]);
       restore_vector(s.block_keys, n, caps[2]);
       restore_vector(s.block_coords, 3 * n, caps[3]);
-    } else {
-      s.log_odds.resize(n * kOccBlockVoxels);
-      s.bits.resize(n * kOccBlockWords);
-      s.block_keys.resize(n);
-      s.block_coords.resize(3 * n);
     }
-    s.table.reset(table_slots);
-    for (std::int64_t b = 0; b < blocks_before; ++b)
-      s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+    truncate_blocks(s, blocks_before, table_slots);
   };
   // Out of memory anywhere in steps 2-4 (lists, scratch, blocks): all-zero scratch bits (claimed
   // bits may not be listed yet) and the old blocks, without allocating; capacity gained stays.
@@ -671,31 +664,46 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
                                           float max_range, int pixel_stride) {
   OccupancyUpdateStats stats;
   const std::int64_t blocks_before = s.block_count();
-  if (!s.dense) {
-    // The blocks the rays of the (strided) pixels reach, up to the measured depth + band.
-    std::vector<float> pts;
-    for (int v = 0; v < rows; v += pixel_stride)
-      for (int u = 0; u < cols; u += pixel_stride) {
-        float d = depth_m[static_cast<std::int64_t>(v) * cols + u];
-        if (!(d > 0.0f)) continue;
-        if (max_range > 0.0f && d > max_range) d = max_range;
-        d += band;
-        float p[3];
-        kernels::occ_backproject(static_cast<float>(u), static_cast<float>(v), d, fx, fy, cx, cy,
-                                 r_wc, t_wc, p);
-        pts.insert(pts.end(), p, p + 3);
-      }
-    const std::int64_t n = static_cast<std::int64_t>(pts.size() / 3);
-    std::vector<float> q1(pts.size());
-    std::vector<std::uint8_t> hit(n, 1);
-    float o[3];
-    if (!grid_point(s, t_wc, o)) return stats;
-    std::int64_t m = 0;
-    for (std::int64_t i = 0; i < n; ++i)
-      if (grid_point(s, &pts[3 * i], &q1[3 * m])) ++m;
-    q1.resize(3 * m);
-    std::vector<float> q0v(o, o + 3);
-    allocate_for_rays(s, q0v, q1, hit, m);
+  const std::size_t table_slots = s.table.slots();
+  // Everything this update allocates comes before its first voxel changes: running out of memory
+  // gives back the blocks it added (unobserved so far), allocating nothing, then kOutOfMemory.
+  // (allocate_blocks reports its own failures with the store unchanged.)
+  constexpr int kMaxChunks = 256;
+  std::vector<std::int64_t> nh, nm;
+  try {
+    nh.assign(kMaxChunks, 0);
+    nm.assign(kMaxChunks, 0);
+    if (!s.dense) {
+      // The blocks the rays of the (strided) pixels reach, up to the measured depth + band.
+      std::vector<float> pts;
+      for (int v = 0; v < rows; v += pixel_stride)
+        for (int u = 0; u < cols; u += pixel_stride) {
+          float d = depth_m[static_cast<std::int64_t>(v) * cols + u];
+          if (!(d > 0.0f)) continue;
+          if (max_range > 0.0f && d > max_range) d = max_range;
+          d += band;
+          float p[3];
+          kernels::occ_backproject(static_cast<float>(u), static_cast<float>(v), d, fx, fy, cx, cy,
+                                   r_wc, t_wc, p);
+          pts.insert(pts.end(), p, p + 3);
+        }
+      const std::int64_t n = static_cast<std::int64_t>(pts.size() / 3);
+      std::vector<float> q1(pts.size());
+      std::vector<std::uint8_t> hit(n, 1);
+      float o[3];
+      if (!grid_point(s, t_wc, o)) return stats;
+      std::int64_t m = 0;
+      for (std::int64_t i = 0; i < n; ++i)
+        if (grid_point(s, &pts[3 * i], &q1[3 * m])) ++m;
+      q1.resize(3 * m);
+      std::vector<float> q0v(o, o + 3);
+      allocate_for_rays(s, q0v, q1, hit, m);
+    }
+  } catch (const std::bad_alloc&) {
+    if (!s.dense && s.block_count() != blocks_before)
+      truncate_blocks(s, blocks_before, table_slots);
+    throw Error(ErrorCode::kOutOfMemory,
+                "occupancy update ran out of memory; no block or voxel changed");
   }
   // T_C_W from T_W_C.
   float rcw[9], tcw[3];
@@ -707,8 +715,8 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   float* L = s.log_odds.data();
   const kernels::OccModel m = s.model;
   auto depth_at = [&](int r, int c) { return depth_m[static_cast<std::int64_t>(r) * cols + c]; };
-  const int chunks = static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(256, nb)));
-  std::vector<std::int64_t> nh(chunks, 0), nm(chunks, 0);
+  const int chunks =
+      static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(kMaxChunks, nb)));
   parallel_chunks(nb, chunks, [&](int ch, std::int64_t b0, std::int64_t b1) {
     for (std::int64_t b = b0; b < b1; ++b) {
       int bc[3];
@@ -739,6 +747,31 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   }
   stats.new_blocks = s.block_count() - blocks_before;
   return stats;
+}
+
+void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots) {
+  const std::size_t n = static_cast<std::size_t>(blocks);
+  s.log_odds.resize(n * kOccBlockVoxels);
+  s.bits.resize(n * kOccBlockWords);
+  if (s.dense) return;
+  s.block_keys.resize(n);
+  s.block_coords.resize(3 * n);
+  s.table.reset(slots);
+  for (std::int64_t b = 0; b < blocks; ++b)
+    s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+}
+
+OccupancySnapshot occupancy_snapshot(const OccupancyStore& s) {
+  OccupancySnapshot snap;
+  snap.log_odds = s.log_odds;
+  snap.blocks = s.block_count();
+  snap.slots = s.table.slots();
+  return snap;
+}
+
+void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap) {
+  truncate_blocks(s, snap.blocks, snap.slots);
+  std::copy(snap.log_odds.begin(), snap.log_odds.end(), s.log_odds.begin());
 }
 
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n) {

@@ -168,6 +168,23 @@ std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, Block
 bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
                   BlockWindow& win, std::vector<std::int32_t>& table);
 
+/// Back to the first `blocks` blocks: the arrays shrink to them and a sparse store's table is
+/// rebuilt with `slots` slots (its size when it held them, no more than now: the table's arrays
+/// are reused). Allocates nothing; capacity stays. Scratch bits must be zero.
+void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots);
+
+/// What an update can change in a store: its voxel values and how many blocks it has. For undoing
+/// an update that succeeded, when an update of another store it goes with fails (InstanceMap).
+struct OccupancySnapshot {
+  std::vector<float> log_odds;
+  std::int64_t blocks = 0;
+  std::size_t slots = 0;
+};
+OccupancySnapshot occupancy_snapshot(const OccupancyStore& s);
+/// Back to the snapshot's blocks and voxel values, between updates (scratch bits zero), without
+/// allocating: capacity the update gained stays.
+void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap);
+
 /// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n);
 

@@ -25,7 +25,12 @@
 /// Validation (before anything changes): label image size, labels outside [0, class_ids.size()]
 /// other than the uncertain label, finite rigid T_W_C, intrinsics, depth views; growth past a
 /// memory cap, more than 65535 labels in a frame, or more than 2^26 (label, instance) pairs to
-/// track are refused with the whole map unchanged (kResourceLimit).
+/// track are refused with the whole map unchanged (kResourceLimit). A frame is all or nothing:
+/// the instance grids are updated first and the background last; when a grid's update fails
+/// (the background's memory cap, or kOutOfMemory when host memory runs out), the instance grids
+/// updated before it are put back. Each frame copies the voxels of the mapped instances it
+/// updates for that (instance grids are object-sized: on the 10-instance benchmark this was not
+/// measurable).
 #include <cstdint>
 #include <memory>
 #include <vector>

@@ -126,9 +126,8 @@ struct OccupancyVoxel {
 /// which a CUDA map holds on the device and once more as the host mirror; device workspace
 /// (about 25 bytes per ray plus 4 per claimed voxel, kept between updates) is extra.
 /// Not synchronised: one writer at a time; const queries may run concurrently with each other.
-/// A CPU ray-carving update (insert_points, insert_depth's carving mode) that runs out of host
-/// memory throws kOutOfMemory with every block and voxel as before (capacity reserved by then
-/// may stay, which memory_bytes() counts).
+/// A CPU update (either mode) that runs out of host memory throws kOutOfMemory with every block
+/// and voxel as before (capacity reserved by then may stay, which memory_bytes() counts).
 class OccupancyMap {
  public:
   /// Validates `config` (voxel size, model probabilities, dense box within the memory cap) and
