@@ -281,7 +281,7 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
                  " bytes), more than config.memory_cap_bytes = " + str(v.config.memory_cap_bytes) +
                  "; the volume is unchanged");
       try {
-        cpu::tsdf_allocate(v.store, keys, ids);
+        cpu::tsdf_allocate(v.store, keys, ids, missing);
       } catch (const std::bad_alloc&) {
         fail(ErrorCode::kOutOfMemory, "allocating TSDF blocks failed");
       }

@@ -116,7 +116,7 @@ class BlockPool {
         chunks_.push_back(std::move(c));  // on failure c still owns the chunk
       }
     } catch (...) {
-      chunks_.resize(before);
+      shrink_to(blocks_, before);
       throw;
     }
     blocks_ = n;

@@ -243,9 +243,15 @@ std::int64_t tsdf_find_blocks(const TsdfStore& store, const std::vector<std::uin
                   [&](int, std::int64_t i0, std::int64_t i1) {
                     std::int64_t m = 0;
                     for (std::int64_t i = i0; i < i1; ++i) {
-                      int b[3];
-                      kernels::tsdf_key_to_block(keys[static_cast<std::size_t>(i)], b);
-                      const std::int64_t id = store.find(b[0], b[1], b[2]);
+                      const std::uint64_t k = keys[static_cast<std::size_t>(i)];
+                      std::int64_t id;
+                      if (store.dense) {
+                        int b[3];
+                        kernels::tsdf_key_to_block(k, b);
+                        id = store.find(b[0], b[1], b[2]);
+                      } else {
+                        id = store.hash.find(k);  // (a key out of range is in no table)
+                      }
                       ids[static_cast<std::size_t>(i)] = id;
                       m += id < 0;
                     }
@@ -255,11 +261,10 @@ std::int64_t tsdf_find_blocks(const TsdfStore& store, const std::vector<std::uin
 }
 
 void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
-                   std::vector<std::int64_t>& ids) {
-  if (store.dense) return;
-  std::size_t n = store.keys.size(), fresh = 0;
-  for (const std::int64_t id : ids) fresh += id < 0;
-  if (fresh == 0) return;
+                   std::vector<std::int64_t>& ids, std::int64_t missing) {
+  if (store.dense || missing <= 0) return;
+  std::size_t n = store.keys.size();
+  const std::size_t fresh = static_cast<std::size_t>(missing);
   const std::size_t total = n + fresh;
   // Allocate everything first: a failed allocation gives back what this call added to the pools
   // (the hash and the key list only reserve, which leaves their contents as they were).
@@ -289,8 +294,8 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
 void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys) {
   if (store.dense) return;
   std::vector<std::int64_t> ids;
-  tsdf_find_blocks(store, keys, ids);
-  tsdf_allocate(store, keys, ids);
+  const std::int64_t missing = tsdf_find_blocks(store, keys, ids);
+  tsdf_allocate(store, keys, ids, missing);
 }
 
 void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,

@@ -44,10 +44,11 @@ std::vector<std::uint64_t> tsdf_touched_blocks(const TsdfStore& store,
 /// the return value is the number of -1 ids.
 std::int64_t tsdf_find_blocks(const TsdfStore& store, const std::vector<std::uint64_t>& keys,
                               std::vector<std::int64_t>& ids);
-/// Allocates the blocks of `keys` whose id is -1 (sparse only) and writes their new ids. Either
-/// every block is allocated or (an allocation threw) the store and `ids` are unchanged.
+/// Allocates the blocks of `keys` whose id is -1 (sparse only; `missing` of them, as
+/// tsdf_find_blocks returned) and writes their new ids. Either every block is allocated or (an
+/// allocation threw) the store and `ids` are unchanged.
 void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
-                   std::vector<std::int64_t>& ids);
+                   std::vector<std::int64_t>& ids, std::int64_t missing);
 /// Allocates the missing blocks among `keys` (sparse only).
 void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys);
 /// Integrates (sign 1) or de-integrates (sign -1) the frame into the blocks `ids` (of
