@@ -245,13 +245,11 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
   s.N = N;
   s.mode = to_kernel(options.variant);
   s.batch_sum = options.normalization == LossNormalization::kBatchSum;
-  s.points.resize(3 * total);
   s.px.resize(total);
   s.py.resize(total);
   s.pz.resize(total);
   s.w_in.resize(total);
   s.w_surf.resize(total);
-  s.point_object.resize(total);
   s.offsets.assign(N + 1, 0);
   for (int n = 0; n < N; ++n) {
     s.offsets[n + 1] = static_cast<std::int32_t>(s.offsets[n] + objects[n].points.shape[0]);
@@ -280,17 +278,14 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
           return;
         }
         double r2 = 0;
+        float* dst[3] = {&s.px[b], &s.py[b], &s.pz[b]};
         for (std::int64_t i = 0; i < k; ++i) {
+          float x[3];
           for (int a = 0; a < 3; ++a) {
-            const float v = o.points.data[i * o.points.strides[0] + a * o.points.strides[1]];
-            s.points[3 * (b + i) + a] = v;
+            x[a] = o.points.data[i * o.points.strides[0] + a * o.points.strides[1]];
+            dst[a][i] = x[a];
           }
-          s.px[b + i] = s.points[3 * (b + i)];
-          s.py[b + i] = s.points[3 * (b + i) + 1];
-          s.pz[b + i] = s.points[3 * (b + i) + 2];
-          const float* x = &s.points[3 * (b + i)];
           r2 = std::max(r2, double(x[0]) * x[0] + double(x[1]) * x[1] + double(x[2]) * x[2]);
-          s.point_object[b + i] = n;
         }
         s.radius[n] = static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6);
         cpu::finish_object(s, n);
@@ -364,7 +359,9 @@ cuda::CollisionSceneView scene_view(const cpu::CollisionScene& s) {
   v.N = s.N;
   v.mode = s.mode;
   v.batch_sum = s.batch_sum;
-  v.points = s.points.data();
+  v.px = s.px.data();
+  v.py = s.py.data();
+  v.pz = s.pz.data();
   v.offsets = s.offsets.data();
   v.w_in = s.w_in.data();
   v.w_surf = s.w_surf.data();

@@ -1025,7 +1025,7 @@ static kernels::LossCoefficients mean_coefficients(const kernels::LossSums& S, i
 }
 
 void layout_scene(CollisionScene& s) {
-  const std::size_t P = s.points.size() / 3;
+  const std::size_t P = s.px.size();
   s.hom.resize(4 * P);
   const int B = CollisionScene::kCullBlock;
   s.block_offsets.assign(s.N + 1, 0);
@@ -1041,21 +1041,21 @@ void layout_scene(CollisionScene& s) {
 }
 
 void finish_object(CollisionScene& s, int n) {
+  const float* p[3] = {s.px.data(), s.py.data(), s.pz.data()};
   for (std::int32_t q = s.offsets[n]; q < s.offsets[n + 1]; ++q) {
     s.hom[4 * std::size_t(q)] = 1.0f;
-    for (int a = 0; a < 3; ++a)
-      s.hom[4 * std::size_t(q) + 1 + a] = s.points[3 * std::size_t(q) + a];
+    for (int a = 0; a < 3; ++a) s.hom[4 * std::size_t(q) + 1 + a] = p[a][q];
   }
   const int B = CollisionScene::kCullBlock;
   std::int32_t bl = s.block_offsets[n];
   for (std::int32_t b = s.offsets[n]; b < s.offsets[n + 1]; b += B, ++bl) {
     const std::int32_t e = std::min(b + B, s.offsets[n + 1]);
     float lo[3], hi[3];
-    for (int a = 0; a < 3; ++a) lo[a] = hi[a] = s.points[3 * std::size_t(b) + a];
+    for (int a = 0; a < 3; ++a) lo[a] = hi[a] = p[a][b];
     for (std::int32_t q = b; q < e; ++q)
       for (int a = 0; a < 3; ++a) {
-        lo[a] = std::min(lo[a], s.points[3 * std::size_t(q) + a]);
-        hi[a] = std::max(hi[a], s.points[3 * std::size_t(q) + a]);
+        lo[a] = std::min(lo[a], p[a][q]);
+        hi[a] = std::max(hi[a], p[a][q]);
       }
     for (int a = 0; a < 3; ++a) {
       const double c = 0.5 * (double(lo[a]) + hi[a]), ext = 0.5 * (double(hi[a]) - lo[a]);

@@ -44,11 +44,10 @@ struct CollisionScene {
   int N = 0;
   kernels::VoxelizeMode mode;
   bool batch_sum = false;
-  std::vector<float> points;          // model frame, xyz of all objects, object after object
-  LineVector<float> px, py, pz;       // the same points as separate coordinate arrays (SIMD)
+  // model frame: x, y and z of all objects' points, object after object
+  LineVector<float> px, py, pz;
   LineVector<float> hom;              // the same points as (1, x, y, z), 4 floats per point
   std::vector<std::int32_t> offsets;  // N + 1
-  std::vector<std::int32_t> point_object;
   LineVector<float> w_in, w_surf;       // per point
   std::vector<float> radius;            // max |x_M| per object (bounding sphere about the origin)
   std::vector<kernels::VoxGrid> grids;  // per object
@@ -62,7 +61,7 @@ struct CollisionScene {
   LineVector<double> block_c[3], block_e[3], block_m[3];
 };
 
-/// Sizes `hom` and the culling blocks of a scene whose offsets and point count are set.
+/// Sizes `hom` and the culling blocks of a scene whose offsets and points are sized.
 void layout_scene(CollisionScene& s);
 /// Fills object n's `hom` and culling blocks (after layout_scene and once its points are set;
 /// objects may be finished in parallel).

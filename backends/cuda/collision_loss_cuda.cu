@@ -500,14 +500,9 @@ struct CollisionLossCuda::Impl {
     grids.assign(s.grids, s.grids + N);
     self_sum.assign(s.self_sum, s.self_sum + N);
     const std::int64_t P = offsets[N];
-    px.resize(P);
-    py.resize(P);
-    pz.resize(P);
-    for (std::int64_t q = 0; q < P; ++q) {
-      px[q] = s.points[3 * q];
-      py[q] = s.points[3 * q + 1];
-      pz[q] = s.points[3 * q + 2];
-    }
+    px.assign(s.px, s.px + P);
+    py.assign(s.py, s.py + P);
+    pz.assign(s.pz, s.pz + P);
     w_in.assign(s.w_in, s.w_in + P);
     w_surf.assign(s.w_surf, s.w_surf + P);
     vox_off.assign(1, 0);

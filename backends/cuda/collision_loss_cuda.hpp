@@ -33,7 +33,8 @@ struct CollisionSceneView {
   int N = 0;
   kernels::VoxelizeMode mode;
   bool batch_sum = false;
-  const float* points = nullptr;          ///< model frame, xyz of all objects, object after object
+  /// model frame: x, y and z of all objects' points, object after object
+  const float *px = nullptr, *py = nullptr, *pz = nullptr;
   const std::int32_t* offsets = nullptr;  ///< N + 1 point offsets
   const float* w_in = nullptr;            ///< per point
   const float* w_surf = nullptr;          ///< per point
