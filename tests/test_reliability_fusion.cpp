@@ -208,14 +208,17 @@ TEST(ReliabilityFusion, InstanceMapRefusedBackgroundLeavesTheInstanceGridsUnchan
   const std::vector<std::int32_t> la = mask_labels(a), lb = mask_labels(b);
   InstanceMapConfig c;
   c.background.voxel_size = 0.02;
+  c.instance_voxel_size = 0.002;  // (fine enough that the second view adds instance blocks)
   InstanceMap twin(c);  // no cap: what the second view does
   twin.integrate(instance_frame(a, la));
   const std::int64_t first = twin.background().block_count();
   ASSERT_EQ(twin.instance_count(), 1);
   const std::uint64_t twin_instance = occupancy_digest(twin.instance(0));
+  const std::uint64_t twin_bytes = twin.instance(0).memory_bytes();
   const InstanceFusionResult rb = twin.integrate(instance_frame(b, lb));
   ASSERT_EQ(rb.instance_of_label, std::vector<int>{0});  // the second view's mask is instance 0
   ASSERT_NE(occupancy_digest(twin.instance(0)), twin_instance);
+  ASSERT_GT(twin.instance(0).memory_bytes(), twin_bytes);  // its grid grows
   ASSERT_GT(twin.background().block_count(), first);
 
   c.background.memory_cap_bytes =
@@ -224,10 +227,15 @@ TEST(ReliabilityFusion, InstanceMapRefusedBackgroundLeavesTheInstanceGridsUnchan
   map.integrate(instance_frame(a, la));
   ASSERT_EQ(map.background().block_count(), first);
   const std::uint64_t before = instance_digest(map);
+  const std::uint64_t bytes[2] = {map.background().memory_bytes(), map.instance(0).memory_bytes()};
+  // (the background's refusal: "this update needs"; the instance cap's says "instance 0")
   EXPECT_TRUE(testdata::ThrowsError([&] { map.integrate(instance_frame(b, lb)); },
-                                    ErrorCode::kResourceLimit, "memory_cap_bytes"));
+                                    ErrorCode::kResourceLimit, "this update needs"));
   EXPECT_EQ(instance_digest(map), before);
-  // and the map goes on: the first view again is what the uncapped map makes of it
+  // "map unchanged" includes the memory it holds: the instance grid's grown arrays are given back
+  EXPECT_EQ(map.background().memory_bytes(), bytes[0]);
+  EXPECT_EQ(map.instance(0).memory_bytes(), bytes[1]);
+  // and the map goes on: the first view again gives what a map that never failed makes of it
   InstanceMap again(c);
   again.integrate(instance_frame(a, la));
   again.integrate(instance_frame(a, la));
@@ -297,6 +305,26 @@ std::string out_of_memory_scenario() {
   std::vector<std::int32_t> all(s.depth_m.size(), 1);
   imap.integrate(instance_frame(s, none));
   imap_twin.integrate(instance_frame(s, none));
+  // Another with a small mapped instance (a strip of 400 pixels of the target box, class 3): the
+  // next frame updates it (the same strip, label 1), then a new instance of class 4 (every other
+  // pixel, label 2) runs out of memory; the mapped instance goes back from its snapshot.
+  InstanceMap imap2(ic);
+  std::vector<std::int32_t> strip(s.depth_m.size(), 0), strip_rest(s.depth_m.size(), 0);
+  for (std::size_t k = 0, taken = 0; k < s.mask.size(); ++k) {
+    if (s.depth_m[k] > 0) strip_rest[k] = 2;
+    if (s.mask[k] && s.depth_m[k] > 0 && taken < 400) {
+      strip[k] = strip_rest[k] = 1;
+      ++taken;
+    }
+  }
+  InstanceFrame strip_frame = instance_frame(s, strip), rest_frame = instance_frame(s, strip_rest);
+  rest_frame.class_ids = {3, 4};
+  imap2.integrate(strip_frame);
+  imap2.integrate(rest_frame);  // (not yet under the cap: must fit, and must reuse instance 0)
+  check(imap2.instance_count() == 2, "instance map 2: the frames do not make two instances");
+  InstanceMap imap3(ic);
+  imap3.integrate(strip_frame);
+  const std::uint64_t inst3_before = instance_digest(imap3);
   // A projective update of a wall 60 m away: ~1e7 blocks in the frustum.
   OccupancyMap proj(oc);
   OccupancyUpdateOptions po;
@@ -330,10 +358,13 @@ std::string out_of_memory_scenario() {
     check(testdata::ThrowsError([&] { imap.integrate(instance_frame(s, all)); },
                                 ErrorCode::kOutOfMemory),
           "instance map integrate: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { imap3.integrate(rest_frame); }, ErrorCode::kOutOfMemory),
+          "instance map 3 integrate: not kOutOfMemory");
   }
   check(occupancy_digest(proj) == proj_before && proj.block_count() == proj_blocks,
         "projective map changed");
   check(instance_digest(imap) == inst_before, "instance map changed");
+  check(instance_digest(imap3) == inst3_before, "instance map 3 changed (the mapped instance)");
   imap.integrate(instance_frame(s, all));
   imap_twin.integrate(instance_frame(s, all));
   check(imap.instance_count() == 1 && imap.instance(0).block_count() > 10000,

@@ -114,6 +114,15 @@ std::vector<std::uint8_t> InstanceMap::render_mask(int id, const DepthImage& dep
 }
 
 InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
+  // Out of host memory anywhere (the map is unchanged then: below) is kOutOfMemory.
+  try {
+    return integrate_frame(f);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "InstanceMap::integrate ran out of memory; map unchanged");
+  }
+}
+
+InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   Impl& m = *impl_;
   const InstanceMapConfig& cfg = m.cfg;
   // ---- validation: everything before any change -----------------------------------------------
@@ -356,9 +365,19 @@ InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
         m.background.impl().store, pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3, t,
         static_cast<float>(cfg.max_range), false, end_free.data(), false);
   } catch (...) {
-    // the grid that failed is unchanged; the ones before it go back (allocating nothing)
+    // The grid that failed is unchanged; the ones before it go back. After a refusal (the
+    // background's cap: "map unchanged") their arrays' capacities too; out of memory, without
+    // allocating (capacity gained may stay, as for a single map).
+    bool refused = false;
+    try {
+      throw;
+    } catch (const Error& e) {
+      refused = e.code() != ErrorCode::kOutOfMemory;
+    } catch (...) {
+    }
     for (int i = 0; i < updated; ++i)
-      if (!inst_pts[i].empty()) cpu::occupancy_restore(m.instances[i].impl().store, snaps[i]);
+      if (!inst_pts[i].empty())
+        cpu::occupancy_restore(m.instances[i].impl().store, snaps[i], refused);
     throw;
   }
   for (std::size_t k = 0; k < new_classes.size(); ++k) {

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstdio>
 #include <limits>
+#include <new>
 
 #include "api/src/occupancy_cuda_emulated.hpp"
 #include "api/src/occupancy_impl.hpp"
@@ -321,12 +322,22 @@ OccupancyUpdateStats OccupancyMap::Impl::insert_depth(const DepthImage& depth,
         gpu->projective(d, fx, fy, cx, cy, r, t, band, static_cast<float>(o.max_range)));
   }
 #endif
+  // the image's points or metres: out of memory there is kOutOfMemory, the map unchanged
+  const auto converted = [](auto&& convert) {
+    try {
+      return convert();
+    } catch (const std::bad_alloc&) {
+      fail(ErrorCode::kOutOfMemory,
+           "occupancy update ran out of memory converting the depth image; map unchanged");
+    }
+  };
   if (o.mode == OccupancyUpdateMode::kRayCarving) {
-    const std::vector<float> pts = cpu::depth_to_points(depth, K, T_W_C, o.pixel_stride);
+    const std::vector<float> pts =
+        converted([&] { return cpu::depth_to_points(depth, K, T_W_C, o.pixel_stride); });
     return insert_points(pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3,
                          T_W_C.translation(), o);
   }
-  const std::vector<float> d = cpu::depth_to_metres(depth);
+  const std::vector<float> d = converted([&] { return cpu::depth_to_metres(depth); });
   float r[9], t[3];
   for (int a = 0; a < 3; ++a) {
     for (int b = 0; b < 3; ++b) r[3 * a + b] = static_cast<float>(T_W_C.linear()(a, b));

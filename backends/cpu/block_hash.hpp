@@ -41,9 +41,13 @@ class BlockHash {
     return true;
   }
   std::size_t size() const { return size_; }
-  /// Bytes the table holds.
+  /// Bytes a table of n slots holds when its arrays are exactly that size.
+  static std::size_t bytes_for(std::size_t n) {
+    return n * (sizeof(std::uint64_t) + sizeof(std::int32_t));
+  }
+  /// Bytes the table holds (its arrays' capacity: reset() to fewer slots keeps the memory).
   std::size_t bytes() const {
-    return keys_.size() * (sizeof(std::uint64_t) + sizeof(std::int32_t));
+    return keys_.capacity() * sizeof(std::uint64_t) + ids_.capacity() * sizeof(std::int32_t);
   }
   /// Slot count (a power of two, or 0); reset(n) empties the table at n slots: n a power of two
   /// no larger than slots() (it then reuses the arrays: no allocation), or 0.

@@ -448,43 +448,50 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   std::vector<float> qp;
   std::vector<std::uint8_t> efree;
   std::int64_t m = 0;
-  if (discretize) {
-    // OctoMap's discretize: one ray per distinct end voxel, to that voxel's centre.
-    BlockHash seen;
-    qp.reserve(3 * 4096);
-    for (std::int64_t i = 0; i < n; ++i) {
-      float q[3];
-      if (!grid_point(s, pts + i * stride, q)) continue;
-      const int k[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
-                        kernels::occ_floor(q[2])};
-      const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
-      if (!seen.insert(key, 0)) continue;
-      for (int a = 0; a < 3; ++a) qp.push_back(static_cast<float>(k[a]) + 0.5f);
-      ++m;
-    }
-  } else {
-    qp.resize(3 * n);
-    std::vector<std::uint8_t> ok(n);
-    parallel_for(n, [&](std::int64_t i) { ok[i] = grid_point(s, pts + i * stride, &qp[3 * i]); });
-    if (end_free) efree.resize(n);
-    for (std::int64_t i = 0; i < n; ++i)
-      if (ok[i]) {
-        if (m != i) std::memcpy(&qp[3 * m], &qp[3 * i], 3 * sizeof(float));
-        if (end_free) efree[m] = end_free[i];
+  std::vector<float> q1;
+  std::vector<std::uint8_t> hit;
+  try {  // (nothing changes in this step: out of memory here is kOutOfMemory, map unchanged)
+    if (discretize) {
+      // OctoMap's discretize: one ray per distinct end voxel, to that voxel's centre.
+      BlockHash seen;
+      qp.reserve(3 * 4096);
+      for (std::int64_t i = 0; i < n; ++i) {
+        float q[3];
+        if (!grid_point(s, pts + i * stride, q)) continue;
+        const int k[3] = {kernels::occ_floor(q[0]), kernels::occ_floor(q[1]),
+                          kernels::occ_floor(q[2])};
+        const std::uint64_t key = kernels::occ_pack_block(k[0], k[1], k[2]);
+        if (!seen.insert(key, 0)) continue;
+        for (int a = 0; a < 3; ++a) qp.push_back(static_cast<float>(k[a]) + 0.5f);
         ++m;
       }
-    qp.resize(3 * m);
+    } else {
+      qp.resize(3 * n);
+      std::vector<std::uint8_t> ok(n);
+      parallel_for(n, [&](std::int64_t i) { ok[i] = grid_point(s, pts + i * stride, &qp[3 * i]); });
+      if (end_free) efree.resize(n);
+      for (std::int64_t i = 0; i < n; ++i)
+        if (ok[i]) {
+          if (m != i) std::memcpy(&qp[3 * m], &qp[3 * i], 3 * sizeof(float));
+          if (end_free) efree[m] = end_free[i];
+          ++m;
+        }
+      qp.resize(3 * m);
+    }
+    stats.rays = m;
+    if (m == 0) return stats;
+    q1.resize(3 * m);
+    hit.resize(m);
+    // hit[i]: 1 = end voxel is a hit, 2 = end voxel is a miss (instance end point in the
+    // background), 0 = no end voxel (beyond max range).
+    parallel_for(m, [&](std::int64_t i) {
+      const bool in_range = kernels::occ_ray_end(o, &qp[3 * i], max_vox, &q1[3 * i]);
+      hit[i] = !in_range ? 0 : (!efree.empty() && efree[i] ? 2 : 1);
+    });
+  } catch (const std::bad_alloc&) {
+    throw Error(ErrorCode::kOutOfMemory,
+                "occupancy update ran out of memory; no block or voxel changed");
   }
-  stats.rays = m;
-  if (m == 0) return stats;
-  std::vector<float> q1(3 * m);
-  std::vector<std::uint8_t> hit(m);
-  // hit[i]: 1 = end voxel is a hit, 2 = end voxel is a miss (instance end point in the
-  // background), 0 = no end voxel (beyond max range).
-  parallel_for(m, [&](std::int64_t i) {
-    const bool in_range = kernels::occ_ray_end(o, &qp[3 * i], max_vox, &q1[3 * i]);
-    hit[i] = !in_range ? 0 : (!efree.empty() && efree[i] ? 2 : 1);
-  });
 
   // 2. Sparse: allocate the blocks the segments reach (refused as a whole past the cap).
   const std::int64_t blocks_before = s.block_count();
@@ -766,12 +773,31 @@ OccupancySnapshot occupancy_snapshot(const OccupancyStore& s) {
   snap.log_odds = s.log_odds;
   snap.blocks = s.block_count();
   snap.slots = s.table.slots();
+  snap.caps[0] = s.log_odds.capacity();
+  snap.caps[1] = s.bits.capacity();
+  snap.caps[2] = s.block_keys.capacity();
+  snap.caps[3] = s.block_coords.capacity();
   return snap;
 }
 
-void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap) {
+void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap, bool exact) {
   truncate_blocks(s, snap.blocks, snap.slots);
   std::copy(snap.log_odds.begin(), snap.log_odds.end(), s.log_odds.begin());
+  if (!exact) return;
+  try {  // each step leaves the store valid when it throws; what is done stays done
+    restore_vector(s.log_odds, s.log_odds.size(), snap.caps[0]);
+    restore_vector(s.bits, s.bits.size(), snap.caps[1]);
+    restore_vector(s.block_keys, s.block_keys.size(), snap.caps[2]);
+    restore_vector(s.block_coords, s.block_coords.size(), snap.caps[3]);
+    if (!s.dense && s.table.bytes() != BlockHash::bytes_for(snap.slots)) {
+      BlockHash t;
+      t.reset(snap.slots);
+      for (std::int64_t b = 0; b < snap.blocks; ++b)
+        t.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+      s.table = std::move(t);
+    }
+  } catch (const std::bad_alloc&) {
+  }
 }
 
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n) {

@@ -173,17 +173,20 @@ bool block_window(const OccupancyStore& s, const float o[3], const std::vector<f
 /// are reused). Allocates nothing; capacity stays. Scratch bits must be zero.
 void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots);
 
-/// What an update can change in a store: its voxel values and how many blocks it has. For undoing
-/// an update that succeeded, when an update of another store it goes with fails (InstanceMap).
+/// What an update can change in a store: its voxel values, how many blocks it has, and the
+/// capacity of its arrays (which memory_bytes() reports). For undoing an update that succeeded,
+/// when an update of another store it goes with fails (InstanceMap).
 struct OccupancySnapshot {
   std::vector<float> log_odds;
   std::int64_t blocks = 0;
   std::size_t slots = 0;
+  std::size_t caps[4] = {0, 0, 0, 0};  // log_odds, bits, block_keys, block_coords
 };
 OccupancySnapshot occupancy_snapshot(const OccupancyStore& s);
-/// Back to the snapshot's blocks and voxel values, between updates (scratch bits zero), without
-/// allocating: capacity the update gained stays.
-void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap);
+/// Back to the snapshot's blocks and voxel values, between updates (scratch bits zero). Without
+/// `exact`, allocates nothing and capacity the update gained stays; with it, the capacities go
+/// back too where the memory for that can be had (it allocates smaller arrays).
+void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap, bool exact);
 
 /// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n);

@@ -28,8 +28,9 @@
 /// track are refused with the whole map unchanged (kResourceLimit). A frame is all or nothing:
 /// the instance grids are updated first and the background last; when a grid's update fails
 /// (the background's memory cap, or kOutOfMemory when host memory runs out), the instance grids
-/// updated before it are put back. Each frame copies the voxels of the mapped instances it
-/// updates for that (instance grids are object-sized: on the 10-instance benchmark this was not
+/// updated before it are put back (after the cap's refusal with their memory_bytes() too; out
+/// of memory, capacity they gained may stay). Each frame copies the voxels of the mapped instances
+/// it updates for that (instance grids are object-sized: on the 10-instance benchmark this was not
 /// measurable).
 #include <cstdint>
 #include <memory>
@@ -125,6 +126,7 @@ class InstanceMap {
   const Impl& impl() const { return *impl_; }
 
  private:
+  InstanceFusionResult integrate_frame(const InstanceFrame& frame);
   std::unique_ptr<Impl> impl_;
 };
 
