@@ -510,7 +510,7 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
       restore_vector(s.block_keys, n, caps[2]);
       restore_vector(s.block_coords, 3 * n, caps[3]);
     }
-    truncate_blocks(s, blocks_before, table_slots);
+    truncate_blocks(s, blocks_before, table_slots, exact);
   };
   // Out of memory anywhere in steps 2-4 (lists, scratch, blocks): all-zero scratch bits (claimed
   // bits may not be listed yet) and the old blocks, without allocating; capacity gained stays.
@@ -708,7 +708,7 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
     }
   } catch (const std::bad_alloc&) {
     if (!s.dense && s.block_count() != blocks_before)
-      truncate_blocks(s, blocks_before, table_slots);
+      truncate_blocks(s, blocks_before, table_slots, false);
     throw Error(ErrorCode::kOutOfMemory,
                 "occupancy update ran out of memory; no block or voxel changed");
   }
@@ -756,13 +756,24 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   return stats;
 }
 
-void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots) {
+void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots, bool exact) {
   const std::size_t n = static_cast<std::size_t>(blocks);
   s.log_odds.resize(n * kOccBlockVoxels);
   s.bits.resize(n * kOccBlockWords);
   if (s.dense) return;
   s.block_keys.resize(n);
   s.block_coords.resize(3 * n);
+  if (exact && s.table.bytes() != BlockHash::bytes_for(slots)) {
+    try {  // a table of exactly `slots` slots (the arrays it grew into go)
+      BlockHash t;
+      t.reset(slots);
+      for (std::int64_t b = 0; b < blocks; ++b)
+        t.insert(s.block_keys[b], static_cast<std::int32_t>(b));
+      s.table = std::move(t);
+      return;
+    } catch (const std::bad_alloc&) {  // then in the arrays it has
+    }
+  }
   s.table.reset(slots);
   for (std::int64_t b = 0; b < blocks; ++b)
     s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
@@ -781,7 +792,7 @@ OccupancySnapshot occupancy_snapshot(const OccupancyStore& s) {
 }
 
 void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap, bool exact) {
-  truncate_blocks(s, snap.blocks, snap.slots);
+  truncate_blocks(s, snap.blocks, snap.slots, exact);
   std::copy(snap.log_odds.begin(), snap.log_odds.end(), s.log_odds.begin());
   if (!exact) return;
   try {  // each step leaves the store valid when it throws; what is done stays done
@@ -789,13 +800,6 @@ void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap, bool ex
     restore_vector(s.bits, s.bits.size(), snap.caps[1]);
     restore_vector(s.block_keys, s.block_keys.size(), snap.caps[2]);
     restore_vector(s.block_coords, s.block_coords.size(), snap.caps[3]);
-    if (!s.dense && s.table.bytes() != BlockHash::bytes_for(snap.slots)) {
-      BlockHash t;
-      t.reset(snap.slots);
-      for (std::int64_t b = 0; b < snap.blocks; ++b)
-        t.insert(s.block_keys[b], static_cast<std::int32_t>(b));
-      s.table = std::move(t);
-    }
   } catch (const std::bad_alloc&) {
   }
 }

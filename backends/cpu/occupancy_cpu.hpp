@@ -169,9 +169,10 @@ bool block_window(const OccupancyStore& s, const float o[3], const std::vector<f
                   BlockWindow& win, std::vector<std::int32_t>& table);
 
 /// Back to the first `blocks` blocks: the arrays shrink to them and a sparse store's table is
-/// rebuilt with `slots` slots (its size when it held them, no more than now: the table's arrays
-/// are reused). Allocates nothing; capacity stays. Scratch bits must be zero.
-void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots);
+/// rebuilt with `slots` slots (its size when it held them, no more than now). Without `exact`
+/// the table's arrays are reused: allocates nothing, capacity stays. With it, a table grown
+/// since gets arrays of exactly that size where they can be had. Scratch bits must be zero.
+void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots, bool exact);
 
 /// What an update can change in a store: its voxel values, how many blocks it has, and the
 /// capacity of its arrays (which memory_bytes() reports). For undoing an update that succeeded,

@@ -236,8 +236,11 @@ void occupancy(fuzz::Input& in) {
         const pilekit::DepthImage d = im.depth(in);
         m.insert_depth(d, intrinsics(in), camera_pose(in), update_options(in));
       }
-    } catch (const pilekit::Error&) {
-      if (occupancy_digest(m) != before) std::abort();
+    } catch (const pilekit::Error& e) {
+      if (occupancy_digest(m) != before) {
+        std::fprintf(stderr, "refused update changed the map: %s\n", e.what());
+        std::abort();
+      }
     }
   }
   m.count(pilekit::VoxelState::kOccupied);
