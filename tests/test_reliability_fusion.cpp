@@ -87,17 +87,7 @@ std::uint64_t instance_digest(const InstanceMap& m) {
   return d.value();
 }
 
-// A frame of scene s for an instance map: `labels` (same size as the depth) with one class.
-InstanceFrame instance_frame(const testdata::SyntheticScene& s,
-                             const std::vector<std::int32_t>& labels) {
-  InstanceFrame f;
-  f.depth = DepthImage(s.depth_f32());
-  f.labels = image_view(labels.data(), s.rows, s.cols);
-  f.class_ids = {3};
-  f.intrinsics = s.K;
-  f.T_W_C = s.T_W_C;
-  return f;
-}
+using testdata::instance_frame;
 
 std::vector<std::int32_t> mask_labels(const testdata::SyntheticScene& s) {
   return std::vector<std::int32_t>(s.mask.begin(), s.mask.end());

@@ -145,16 +145,7 @@ std::uint64_t instance_digest(const InstanceMap& m) {
 
 struct InstanceInputs {
   std::vector<std::int32_t> labels;
-  InstanceFrame frame() const {
-    const auto& s = scene();
-    InstanceFrame f;
-    f.depth = DepthImage(s.depth_f32());
-    f.labels = image_view(labels.data(), s.rows, s.cols);
-    f.class_ids = {3};
-    f.intrinsics = s.K;
-    f.T_W_C = s.T_W_C;
-    return f;
-  }
+  InstanceFrame frame() const { return testdata::instance_frame(scene(), labels); }
 };
 
 InstanceInputs instance_inputs() {

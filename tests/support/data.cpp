@@ -179,5 +179,15 @@ void render_scene(SyntheticScene& s) {
   }
 }
 
+InstanceFrame instance_frame(const SyntheticScene& s, const std::vector<std::int32_t>& labels) {
+  InstanceFrame f;
+  f.depth = DepthImage(s.depth_f32());
+  f.labels = image_view(labels.data(), s.rows, s.cols);
+  f.class_ids = {3};
+  f.intrinsics = s.K;
+  f.T_W_C = s.T_W_C;
+  return f;
+}
+
 }  // namespace testdata
 }  // namespace pilekit

@@ -69,6 +69,10 @@ SyntheticScene make_synthetic_scene(unsigned seed = 0, int rows = 480, int cols 
 /// (Re-)renders depth and mask of `s` from its camera, intrinsics and boxes.
 void render_scene(SyntheticScene& s);
 
+/// An InstanceMap frame of scene s: its float depth, camera and `labels` (rows x cols, kept by
+/// reference), with class 3 for its one label unless class_ids are set afterwards.
+InstanceFrame instance_frame(const SyntheticScene& s, const std::vector<std::int32_t>& labels);
+
 /// A camera pose at `eye` looking at `target` (z forward, y down in the image).
 Transform look_at(const Eigen::Vector3d& eye, const Eigen::Vector3d& target);
 
