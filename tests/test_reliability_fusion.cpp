@@ -284,6 +284,28 @@ std::string out_of_memory_scenario() {
   f.depth = DepthImage(image_view<const float>(wall.data(), 240, 320));
   f.intrinsics = s.K;
   f.T_W_C = s.T_W_C;
+  // A TSDF volume that holds the scene, then a 4096 x 4096 16-bit frame with depth only in a
+  // 16 x 16 patch 0.3 m away: its few new blocks fit (in the pools' last chunk, or a new chunk
+  // of about 1 MiB), then the voxel pass's image in metres (64 MiB) does not. The new blocks
+  // are given back: the volume is as before.
+  TsdfVolume vol2(tsdf_config(TsdfStorage::kBlockSparse)),
+      vol2_twin(tsdf_config(TsdfStorage::kBlockSparse));
+  TsdfFrame scene_frame;
+  scene_frame.depth = DepthImage(s.depth_f32());
+  scene_frame.intrinsics = s.K;
+  scene_frame.T_W_C = s.T_W_C;
+  vol2.integrate(scene_frame);
+  vol2_twin.integrate(scene_frame);
+  std::vector<std::uint16_t> big(std::size_t{4096} * 4096, 0);
+  for (int v = 0; v < 16; ++v)
+    for (int u = 0; u < 16; ++u)
+      big[std::size_t(static_cast<int>(s.K.cy) + v) * 4096 + static_cast<int>(s.K.cx) + u] = 300;
+  TsdfFrame big_frame;
+  big_frame.depth = DepthImage(image_view<const std::uint16_t>(big.data(), 4096, 4096));
+  big_frame.intrinsics = s.K;
+  big_frame.T_W_C = s.T_W_C;
+  const std::int64_t vol2_blocks = vol2.block_count();
+  const std::size_t vol2_bytes = vol2.memory_bytes();
   // An instance map whose background already holds the frame's blocks (a first frame without
   // instances) and whose instance grid would need ~3e4 blocks at 0.5 mm (~70 MiB): the instance
   // update runs out of memory, and the background, updated after it, is not touched either.
@@ -342,6 +364,8 @@ std::string out_of_memory_scenario() {
           "dense occupancy update: not kOutOfMemory");
     check(testdata::ThrowsError([&] { vol.integrate(f); }, ErrorCode::kOutOfMemory),
           "TSDF integrate: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { vol2.integrate(big_frame); }, ErrorCode::kOutOfMemory),
+          "TSDF integrate (voxel pass): not kOutOfMemory");
     check(testdata::ThrowsError([&] { proj.insert_depth(far_depth, s.K, s.T_W_C, po); },
                                 ErrorCode::kOutOfMemory),
           "projective occupancy update: not kOutOfMemory");
@@ -364,6 +388,12 @@ std::string out_of_memory_scenario() {
   check(map.memory_bytes() >= bytes_before, "sparse map memory shrank");
   check(occupancy_digest(dense) == dense_before, "dense map changed");
   check(vol.block_count() == 0, "TSDF volume kept blocks");
+  check(vol2.block_count() == vol2_blocks && vol2.memory_bytes() == vol2_bytes,
+        "TSDF volume 2 kept the frame's blocks");
+  vol2.integrate(big_frame);  // without the cap: the frame adds blocks, as on the twin
+  vol2_twin.integrate(big_frame);
+  check(vol2.block_count() > vol2_blocks, "TSDF volume 2: the patch adds no block");
+  check(tsdf_digest(vol2) == tsdf_digest(vol2_twin), "TSDF volume 2 differs from its twin");
   // no scratch bit left set: the next updates give what they give on twins that never failed
   const auto& s2 = scenes()[1];
   map.insert_depth(DepthImage(s2.depth_f32()), s2.K, s2.T_W_C);

@@ -271,6 +271,7 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
     fail(ErrorCode::kOutOfMemory,
          "listing the frame's TSDF blocks ran out of memory; the volume is unchanged");
   }
+  const cpu::TsdfStoreMark mark = cpu::tsdf_mark(v.store);
   if (sign > 0 && !v.store.dense) {
     if (missing > 0) {
       const std::size_t total = static_cast<std::size_t>(v.store.block_count() + missing);
@@ -290,8 +291,8 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
   try {
     cpu::tsdf_update(v.store, p, frame, ids, sign);
   } catch (const std::bad_alloc&) {  // before any voxel is written (its lists and images)
-    fail(ErrorCode::kOutOfMemory,
-         "integrate ran out of memory; no voxel changed (blocks allocated for the frame stay)");
+    if (!v.store.dense) cpu::tsdf_give_back(v.store, mark);  // the frame's new blocks go
+    fail(ErrorCode::kOutOfMemory, "integrate ran out of memory; the volume is unchanged");
   }
 }
 }  // namespace

@@ -268,9 +268,7 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
   const std::size_t total = n + fresh;
   // Allocate everything first: a failed allocation gives back what this call added to the pools
   // (the hash and the key list only reserve, which leaves their contents as they were).
-  const std::size_t chunks[3] = {store.tsdf.chunk_count(), store.color.chunk_count(),
-                                 store.label.chunk_count()};
-  const std::size_t blocks[3] = {store.tsdf.size(), store.color.size(), store.label.size()};
+  const TsdfStoreMark mark = tsdf_mark(store);
   try {
     store.keys.reserve(total);
     store.hash.reserve(total);
@@ -278,9 +276,7 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
     if (store.with_color) store.color.resize(total);
     if (store.with_labels) store.label.resize(total);
   } catch (...) {
-    store.tsdf.shrink_to(blocks[0], chunks[0]);
-    store.color.shrink_to(blocks[1], chunks[1]);
-    store.label.shrink_to(blocks[2], chunks[2]);
+    tsdf_give_back(store, mark);
     throw;
   }
   for (std::size_t i = 0; i < keys.size(); ++i) {
@@ -289,6 +285,30 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys,
     store.keys.push_back(keys[i]);
     ids[i] = static_cast<std::int64_t>(n++);
   }
+}
+
+TsdfStoreMark tsdf_mark(const TsdfStore& store) {
+  TsdfStoreMark m;
+  m.blocks = store.keys.size();
+  m.pool_blocks[0] = store.tsdf.size();
+  m.pool_blocks[1] = store.color.size();
+  m.pool_blocks[2] = store.label.size();
+  m.chunks[0] = store.tsdf.chunk_count();
+  m.chunks[1] = store.color.chunk_count();
+  m.chunks[2] = store.label.chunk_count();
+  m.slots = store.hash.slots();
+  return m;
+}
+
+void tsdf_give_back(TsdfStore& store, const TsdfStoreMark& mark) {
+  store.tsdf.shrink_to(mark.pool_blocks[0], mark.chunks[0]);
+  store.color.shrink_to(mark.pool_blocks[1], mark.chunks[1]);
+  store.label.shrink_to(mark.pool_blocks[2], mark.chunks[2]);
+  if (store.keys.size() == mark.blocks) return;
+  store.keys.resize(mark.blocks);
+  store.hash.reset(mark.slots);
+  for (std::size_t b = 0; b < mark.blocks; ++b)
+    store.hash.insert(store.keys[b], static_cast<std::int32_t>(b));
 }
 
 void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys) {

@@ -35,6 +35,17 @@ struct TsdfStore {
   std::size_t chunk_blocks() const { return tsdf.chunk_blocks(); }
 };
 
+/// A sparse store's block count, pool chunks and hash size, to go back to (tsdf_give_back).
+struct TsdfStoreMark {
+  std::size_t blocks = 0, slots = 0;
+  std::size_t pool_blocks[3] = {0, 0, 0}, chunks[3] = {0, 0, 0};  // tsdf, color, label
+};
+TsdfStoreMark tsdf_mark(const TsdfStore& store);
+/// Back to the blocks of `mark` (taken before blocks were added, and no voxel of the added blocks
+/// written since): the pools free the chunks added since, the key list shrinks and the hash is
+/// rebuilt in its arrays at its old size. Allocates nothing; the hash's grown arrays stay.
+void tsdf_give_back(TsdfStore& store, const TsdfStoreMark& mark);
+
 /// Sorted unique block keys touched by the truncation band of a frame (dense: only those inside
 /// the box).
 std::vector<std::uint64_t> tsdf_touched_blocks(const TsdfStore& store,

@@ -118,8 +118,8 @@ struct TsdfRendering {
 
 /// A TSDF volume on one device. Move-only. Every operation validates all arguments first and
 /// throws pilekit::Error leaving the volume unchanged. Running out of host memory in integrate is
-/// kOutOfMemory with no voxel changed (blocks allocated for the frame before the failure may
-/// stay, unobserved).
+/// kOutOfMemory with the volume unchanged (blocks allocated for the frame before the failure are
+/// given back).
 ///
 /// Devices: every operation runs on the CPU. On a CUDA device only dense volumes exist (a
 /// block-sparse config is refused with kUnsupported); integrate, deintegrate, reset, clear_box and
