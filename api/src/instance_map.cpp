@@ -339,19 +339,22 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   // grid unchanged when it fails (the background's cap, or running out of memory); the mapped
   // instances it updated before are then put back from snapshots of their voxels taken here, and
   // new instances are dropped. The lists that take the new instances are grown here, so that
-  // adding them cannot fail.
-  std::vector<cpu::OccupancySnapshot> snaps;
-  try {
-    m.instances.reserve(m.instances.size() + new_classes.size());
-    m.classes.reserve(m.classes.size() + new_classes.size());
-    snaps.resize(n_inst);
-    for (int i = 0; i < n_inst; ++i)
-      if (!inst_pts[i].empty()) snaps[i] = cpu::occupancy_snapshot(m.instances[i].impl().store);
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory,
-         "instance map: no memory for the instance grids' snapshots; map unchanged");
-  }
+  // adding them cannot fail (running out of memory before the first update: kOutOfMemory from
+  // integrate, the map unchanged).
+  m.instances.reserve(m.instances.size() + new_classes.size());
+  m.classes.reserve(m.classes.size() + new_classes.size());
+  std::vector<cpu::OccupancySnapshot> snaps(n_inst);
+  for (int i = 0; i < n_inst; ++i)
+    if (!inst_pts[i].empty()) snaps[i] = cpu::occupancy_snapshot(m.instances[i].impl().store);
   int updated = 0;  // mapped instances [0, updated) may have changed
+  // The grid that failed is unchanged; the ones before it go back. After a refusal (the
+  // background's cap: "map unchanged") their arrays' capacities too; out of memory, without
+  // allocating (capacity gained may stay, as for a single map).
+  const auto restore = [&](bool exact) {
+    for (int i = 0; i < updated; ++i)
+      if (!inst_pts[i].empty())
+        cpu::occupancy_restore(m.instances[i].impl().store, snaps[i], exact);
+  };
   try {
     for (int i = 0; i < n_total; ++i) {
       OccupancyMap& g = i < n_inst ? m.instances[i] : fresh[i - n_inst];
@@ -364,20 +367,11 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
     res.background = cpu::occupancy_insert_points(
         m.background.impl().store, pts.data(), static_cast<std::int64_t>(pts.size() / 3), 3, t,
         static_cast<float>(cfg.max_range), false, end_free.data(), false);
-  } catch (...) {
-    // The grid that failed is unchanged; the ones before it go back. After a refusal (the
-    // background's cap: "map unchanged") their arrays' capacities too; out of memory, without
-    // allocating (capacity gained may stay, as for a single map).
-    bool refused = false;
-    try {
-      throw;
-    } catch (const Error& e) {
-      refused = e.code() != ErrorCode::kOutOfMemory;
-    } catch (...) {
-    }
-    for (int i = 0; i < updated; ++i)
-      if (!inst_pts[i].empty())
-        cpu::occupancy_restore(m.instances[i].impl().store, snaps[i], refused);
+  } catch (const Error& e) {
+    restore(e.code() != ErrorCode::kOutOfMemory);
+    throw;
+  } catch (...) {  // (std::bad_alloc: integrate reports kOutOfMemory)
+    restore(false);
     throw;
   }
   for (std::size_t k = 0; k < new_classes.size(); ++k) {

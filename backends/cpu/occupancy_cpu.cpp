@@ -494,31 +494,16 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   }
 
   // 2. Sparse: allocate the blocks the segments reach (refused as a whole past the cap).
-  const std::int64_t blocks_before = s.block_count();
-  // what a failed update must restore besides the contents (memory_bytes reports capacities)
-  const std::size_t caps[4] = {s.log_odds.capacity(), s.bits.capacity(), s.block_keys.capacity(),
-                               s.block_coords.capacity()};
-  const std::size_t table_slots = s.table.slots();
-  // Back to the blocks the map had before this update (the table rebuilt at its old size, which
-  // reuses its arrays). With `exact`, the arrays' capacities too (memory_bytes() reports them);
-  // that allocates, so not after running out of memory.
-  const auto give_back_blocks = [&](bool exact) {
-    const std::size_t n = static_cast<std::size_t>(blocks_before);
-    if (exact) {
-      restore_vector(s.log_odds, n * kOccBlockVoxels, caps[0]);
-      restore_vector(s.bits, n * kOccBlockWords, caps[1]);
-      restore_vector(s.block_keys, n, caps[2]);
-      restore_vector(s.block_coords, 3 * n, caps[3]);
-    }
-    truncate_blocks(s, blocks_before, table_slots, exact);
-  };
+  // what a failed update goes back to (blocks, table size, capacities: memory_bytes reports them)
+  const OccupancyMark mark = occupancy_mark(s);
+  const std::int64_t blocks_before = mark.blocks;
   // Out of memory anywhere in steps 2-4 (lists, scratch, blocks): all-zero scratch bits (claimed
   // bits may not be listed yet) and the old blocks, without allocating; capacity gained stays.
   // Then kOutOfMemory: no block or voxel changed.
   const auto out_of_memory = [&]() {
     std::fill(s.bits.begin(), s.bits.end(), std::uint64_t{0});
     s.carve.slots.clear();
-    if (!s.dense && s.block_count() != blocks_before) give_back_blocks(false);
+    if (!s.dense && s.block_count() != blocks_before) occupancy_give_back(s, mark, false);
     return Error(ErrorCode::kOutOfMemory,
                  "occupancy update ran out of memory; no block or voxel changed");
   };
@@ -641,7 +626,7 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
           clear_bits(bits, hits[c], blocks_before * kOccBlockVoxels);
           clear_bits(bits, misses[c], blocks_before * kOccBlockVoxels);
         }
-        give_back_blocks(true);
+        occupancy_give_back(s, mark, true);
         throw;
       }
       bits = s.bits.data();
@@ -670,8 +655,8 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
                                           const float r_wc[9], const float t_wc[3], float band,
                                           float max_range, int pixel_stride) {
   OccupancyUpdateStats stats;
-  const std::int64_t blocks_before = s.block_count();
-  const std::size_t table_slots = s.table.slots();
+  const OccupancyMark mark = occupancy_mark(s);
+  const std::int64_t blocks_before = mark.blocks;
   // Everything this update allocates comes before its first voxel changes: running out of memory
   // gives back the blocks it added (unobserved so far), allocating nothing, then kOutOfMemory.
   // (allocate_blocks reports its own failures with the store unchanged.)
@@ -707,8 +692,7 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
       allocate_for_rays(s, q0v, q1, hit, m);
     }
   } catch (const std::bad_alloc&) {
-    if (!s.dense && s.block_count() != blocks_before)
-      truncate_blocks(s, blocks_before, table_slots, false);
+    if (!s.dense && s.block_count() != blocks_before) occupancy_give_back(s, mark, false);
     throw Error(ErrorCode::kOutOfMemory,
                 "occupancy update ran out of memory; no block or voxel changed");
   }
@@ -756,6 +740,12 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   return stats;
 }
 
+namespace {
+
+/// Back to the first `blocks` blocks: the arrays shrink to them and a sparse store's table is
+/// rebuilt with `slots` slots (its size when it held them, no more than now). Without `exact`
+/// the table's arrays are reused: allocates nothing. With it, a table grown since gets arrays of
+/// exactly that size where they can be had.
 void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots, bool exact) {
   const std::size_t n = static_cast<std::size_t>(blocks);
   s.log_odds.resize(n * kOccBlockVoxels);
@@ -779,29 +769,41 @@ void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots, 
     s.table.insert(s.block_keys[b], static_cast<std::int32_t>(b));
 }
 
+}  // namespace
+
+OccupancyMark occupancy_mark(const OccupancyStore& s) {
+  OccupancyMark mark;
+  mark.blocks = s.block_count();
+  mark.slots = s.table.slots();
+  mark.caps[0] = s.log_odds.capacity();
+  mark.caps[1] = s.bits.capacity();
+  mark.caps[2] = s.block_keys.capacity();
+  mark.caps[3] = s.block_coords.capacity();
+  return mark;
+}
+
+void occupancy_give_back(OccupancyStore& s, const OccupancyMark& mark, bool exact) {
+  truncate_blocks(s, mark.blocks, mark.slots, exact);
+  if (!exact) return;
+  try {  // each step leaves the store valid when it throws; what is done stays done
+    restore_vector(s.log_odds, s.log_odds.size(), mark.caps[0]);
+    restore_vector(s.bits, s.bits.size(), mark.caps[1]);
+    restore_vector(s.block_keys, s.block_keys.size(), mark.caps[2]);
+    restore_vector(s.block_coords, s.block_coords.size(), mark.caps[3]);
+  } catch (const std::bad_alloc&) {
+  }
+}
+
 OccupancySnapshot occupancy_snapshot(const OccupancyStore& s) {
   OccupancySnapshot snap;
+  snap.mark = occupancy_mark(s);
   snap.log_odds = s.log_odds;
-  snap.blocks = s.block_count();
-  snap.slots = s.table.slots();
-  snap.caps[0] = s.log_odds.capacity();
-  snap.caps[1] = s.bits.capacity();
-  snap.caps[2] = s.block_keys.capacity();
-  snap.caps[3] = s.block_coords.capacity();
   return snap;
 }
 
 void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap, bool exact) {
-  truncate_blocks(s, snap.blocks, snap.slots, exact);
+  occupancy_give_back(s, snap.mark, exact);
   std::copy(snap.log_odds.begin(), snap.log_odds.end(), s.log_odds.begin());
-  if (!exact) return;
-  try {  // each step leaves the store valid when it throws; what is done stays done
-    restore_vector(s.log_odds, s.log_odds.size(), snap.caps[0]);
-    restore_vector(s.bits, s.bits.size(), snap.caps[1]);
-    restore_vector(s.block_keys, s.block_keys.size(), snap.caps[2]);
-    restore_vector(s.block_coords, s.block_coords.size(), snap.caps[3]);
-  } catch (const std::bad_alloc&) {
-  }
 }
 
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n) {

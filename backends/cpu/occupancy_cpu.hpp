@@ -168,25 +168,28 @@ std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, Block
 bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
                   BlockWindow& win, std::vector<std::int32_t>& table);
 
-/// Back to the first `blocks` blocks: the arrays shrink to them and a sparse store's table is
-/// rebuilt with `slots` slots (its size when it held them, no more than now). Without `exact`
-/// the table's arrays are reused: allocates nothing, capacity stays. With it, a table grown
-/// since gets arrays of exactly that size where they can be had. Scratch bits must be zero.
-void truncate_blocks(OccupancyStore& s, std::int64_t blocks, std::size_t slots, bool exact);
-
-/// What an update can change in a store: its voxel values, how many blocks it has, and the
-/// capacity of its arrays (which memory_bytes() reports). For undoing an update that succeeded,
-/// when an update of another store it goes with fails (InstanceMap).
-struct OccupancySnapshot {
-  std::vector<float> log_odds;
+/// A store's block count, table size and array capacities (which memory_bytes() reports), to go
+/// back to after an update adds blocks (occupancy_give_back).
+struct OccupancyMark {
   std::int64_t blocks = 0;
   std::size_t slots = 0;
   std::size_t caps[4] = {0, 0, 0, 0};  // log_odds, bits, block_keys, block_coords
 };
+OccupancyMark occupancy_mark(const OccupancyStore& s);
+/// Back to the mark's blocks (the blocks added since drop; the table is rebuilt at its old size).
+/// Scratch bits must be zero. Without `exact`, allocates nothing and capacity gained stays; with
+/// it, the capacities go back too where the memory for that can be had (smaller arrays).
+void occupancy_give_back(OccupancyStore& s, const OccupancyMark& mark, bool exact);
+
+/// What an update can change in a store: its blocks (the mark) and its voxel values. For undoing
+/// an update that succeeded, when an update of another store it goes with fails (InstanceMap).
+struct OccupancySnapshot {
+  OccupancyMark mark;
+  std::vector<float> log_odds;
+};
 OccupancySnapshot occupancy_snapshot(const OccupancyStore& s);
-/// Back to the snapshot's blocks and voxel values, between updates (scratch bits zero). Without
-/// `exact`, allocates nothing and capacity the update gained stays; with it, the capacities go
-/// back too where the memory for that can be had (it allocates smaller arrays).
+/// Back to the snapshot's blocks and voxel values, between updates (occupancy_give_back, then
+/// the values).
 void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap, bool exact);
 
 /// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
