@@ -14,6 +14,7 @@
 #include <random>
 
 #include "backends/cpu/cpu_info.hpp"
+#include "kernels/tsdf.hpp"
 #include "pilekit/pilekit.hpp"
 #include "reference/tsdf_reference.hpp"
 #include "support/data.hpp"
@@ -285,6 +286,34 @@ TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
       EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
     }
   }
+}
+
+TEST(Tsdf, BlocksAtTheKeyRangeEdgeDoNotDependOnTheTarget) {
+  // Block keys hold coordinates in [-(2^20 - 1), 2^20 - 1) per axis; band samples beyond are
+  // dropped. The vector block finding leaves out the per-sample range tests for rows whose
+  // samples all lie well inside, so a scene straddling the edge must still give the blocks of the
+  // scalar rule (kernels::tsdf_pixel_blocks) on every target.
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  const double edge = (kernels::kTsdfBlockLimit - 1) * 8 * c.voxel_size;  // metres from the origin
+  c.origin = Eigen::Vector3d(-edge + 0.02, -0.4, 0.2);  // x > 0.02 m is beyond the last block
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  const std::vector<Transform> views = ring_views(centre, 3, 0.5);
+  auto run = [&](std::int64_t target, const TsdfConfig& cfg) {
+    const testdata::ForceSimdTarget force(target);
+    TsdfVolume vol(cfg);
+    for (const Transform& T : views) vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+    return vol.memory_bytes();
+  };
+  const std::size_t want = run(HWY_SCALAR, c);
+  // the edge cut part of the scene away (the same scene with the usual origin has more blocks)
+  ASSERT_GT(want, 0u);
+  EXPECT_LT(want, run(HWY_SCALAR, small_config(TsdfStorage::kBlockSparse)));
+  int ran = 0;
+  for (std::int64_t t : testdata::usable_x86_vector_targets()) {
+    ++ran;
+    EXPECT_EQ(run(t, c), want) << hwy::TargetName(t);
+  }
+  EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
 }
 
 TEST(Tsdf, DenseEqualsSparse) {

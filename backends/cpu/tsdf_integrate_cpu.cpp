@@ -15,6 +15,7 @@
 // clang-format on
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <type_traits>
 #include <vector>
@@ -157,6 +158,27 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
 #endif
 }
 
+// True when the band samples of every usable pixel of row v lie within kTsdfBlockLimit - 3 blocks
+// of the origin on every axis. A sample is dir(rx) z + t with rx in the row's range and z in
+// [0, max_depth + truncation]: bilinear in (rx, z), so its extremes are at the four corners,
+// evaluated here in double. Two blocks of margin cover the float rounding of the samples (far
+// below a block at these coordinates) and of sample depths a few ulps past the band's far end.
+bool RowSamplesInRange(const kernels::TsdfFrameParams& p, int v, int cols) {
+  const double zmax = double(p.max_depth) + double(p.truncation);
+  if (!(zmax < 1e6)) return false;
+  const double ry = (double(v) - p.cy) / p.fy;
+  const double rxs[2] = {(0.0 - p.cx) / p.fx, (double(cols - 1) - p.cx) / p.fx};
+  const double lim = double(kernels::kTsdfBlockLimit - 3);
+  for (const double rx : rxs)
+    for (const double z : {0.0, zmax})
+      for (int a = 0; a < 3; ++a) {
+        const double dir = p.r_wc[3 * a] * rx + p.r_wc[3 * a + 1] * ry + p.r_wc[3 * a + 2];
+        const double b = (dir * z + p.t_wc[a] - p.origin[a]) * p.inv_block;
+        if (!(std::fabs(b) < lim)) return false;
+      }
+  return true;
+}
+
 // The blocks the truncation bands of one image row pass through (kernels::tsdf_pixel_blocks for
 // every valid pixel), with SIMD lanes = pixels: the samples' block coordinates as vectors (the
 // kernels/tsdf_lanes.inc functions tsdf_pixel_blocks is built from), then vector compares drop
@@ -215,6 +237,9 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   for (int i = 0; i < 9; ++i) R[i] = hn::Set(df, p.r_wc[i]);
   for (int i = 0; i < 3; ++i) T[i] = hn::Set(df, p.t_wc[i]), O[i] = hn::Set(df, p.origin[i]);
   const auto inv_block = hn::Set(df, p.inv_block);
+  // Whether every band sample of this row's usable pixels is in the key range on every axis, so
+  // the per-sample range tests can be left out (the same blocks either way).
+  const bool row_in_range = RowSamplesInRange(p, v, cols);
   // The row above's samples (memo): usable when it was row v - 1 with the same layout.
   const int groups = (cols + L - 1) / L;
   bool above = false;
@@ -275,14 +300,14 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       const auto live = hn::Lt(fk, nf);
       const auto last = hn::Eq(fk, hn::Sub(nf, one));
       const auto z = hn::IfThenElse(last, z1, tsdf_band_depth(z0, vstep, fk));
-      hn::Vec<decltype(di)> b[3];
+      hn::Vec<decltype(df)> bf[3];
       auto ok = live;
       for (int a = 0; a < 3; ++a) {
-        const auto w = tsdf_ray_point(dir[a], z, T[a]);
-        const auto bf = tsdf_block_coord(w, O[a], inv_block);
-        ok = hn::And(ok, tsdf_block_axis_in_range(bf, nlim, vlim));
-        b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf));
+        bf[a] = tsdf_block_coord(tsdf_ray_point(dir[a], z, T[a]), O[a], inv_block);
+        if (!row_in_range) ok = hn::And(ok, tsdf_block_axis_in_range(bf[a], nlim, vlim));
       }
+      hn::Vec<decltype(di)> b[3];
+      for (int a = 0; a < 3; ++a) b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf[a]));
       // the same sample of the pixel above, then this one in its place
       auto same_up = hn::FirstN(di, 0);
       if (mb && k < ms) {
@@ -310,14 +335,15 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
                                          hn::TableLookupLanes(b[a], tup));
         same = hn::And(same, hn::Eq(b[a], left));
         same_prev = hn::And(same_prev, hn::Eq(b[a], pb[a]));
-        hn::Store(b[a], di, bk[a]);
-        pb[a] = b[a];
       }
       pok = hn::RebindMask(di, ok);
       const auto fresh = hn::AndNot(hn::Or(hn::Or(same, same_prev), same_up), pok);
       std::uint8_t bits[8] = {0};
       hn::StoreMaskBits(di, fresh, bits);
       std::uint32_t m = static_cast<std::uint32_t>(bits[0]) | (static_cast<std::uint32_t>(bits[1]) << 8);
+      for (int a = 0; a < 3; ++a) pb[a] = b[a];
+      if (m == 0) continue;
+      for (int a = 0; a < 3; ++a) hn::Store(b[a], di, bk[a]);
       while (m != 0) {
         const int j = __builtin_ctz(m);
         m &= m - 1;
