@@ -105,17 +105,17 @@ PK_HD void tsdf_pixel_blocks(const TsdfFrameParams& p, int u, int v, float d, Em
   const float step = tsdf_band_step(p.voxel_size);
   const int n = static_cast<int>(tsdf_band_samples(z0, z1, step, 1.0f));
   const float* R = p.r_wc;
-  const float dx = tsdf_ray_dir(R[0], R[1], R[2], rx, ry);
-  const float dy = tsdf_ray_dir(R[3], R[4], R[5], rx, ry);
-  const float dz = tsdf_ray_dir(R[6], R[7], R[8], rx, ry);
+  float dir[3], org[3];
+  for (int a = 0; a < 3; ++a) {
+    dir[a] = tsdf_ray_dir_blocks(tsdf_ray_dir(R[3 * a], R[3 * a + 1], R[3 * a + 2], rx, ry),
+                                 p.inv_block);
+    org[a] = tsdf_ray_origin_blocks(p.t_wc[a], p.origin[a], p.inv_block);
+  }
   for (int k = 0; k < n; ++k) {
     const float z = k == n - 1 ? z1 : tsdf_band_depth(z0, step, static_cast<float>(k));
-    const float xw = tsdf_ray_point(dx, z, p.t_wc[0]);
-    const float yw = tsdf_ray_point(dy, z, p.t_wc[1]);
-    const float zw = tsdf_ray_point(dz, z, p.t_wc[2]);
-    const float bx = tsdf_block_coord(xw, p.origin[0], p.inv_block);
-    const float by = tsdf_block_coord(yw, p.origin[1], p.inv_block);
-    const float bz = tsdf_block_coord(zw, p.origin[2], p.inv_block);
+    const float bx = tsdf_sample_block(dir[0], z, org[0]);
+    const float by = tsdf_sample_block(dir[1], z, org[1]);
+    const float bz = tsdf_sample_block(dir[2], z, org[2]);
     if (!tsdf_block_in_range(bx, by, bz)) continue;
     emit(static_cast<int>(bx), static_cast<int>(by), static_cast<int>(bz));
   }

@@ -134,15 +134,21 @@ template <typename V>
 PK_HD V tsdf_ray_dir(V r0, V r1, V r2, V rx, V ry) {
   return r0 * rx + r1 * ry + r2;
 }
-/// One world coordinate of a band sample at depth z on the ray with direction coordinate dir.
+/// A ray direction coordinate in blocks per metre of depth: dir / block size.
 template <typename V>
-PK_HD V tsdf_ray_point(V dir, V z, V t) {
-  return dir * z + t;
+PK_HD V tsdf_ray_dir_blocks(V dir, V inv_block) {
+  return dir * inv_block;
 }
-/// Block coordinate (floored, as a float) of a world coordinate.
+/// The camera centre's coordinate in blocks from the grid origin: (t - origin) / block size.
 template <typename V>
-PK_HD V tsdf_block_coord(V w, V origin, V inv_block) {
-  return lane_floor((w - origin) * inv_block);
+PK_HD V tsdf_ray_origin_blocks(V t, V origin, V inv_block) {
+  return (t - origin) * inv_block;
+}
+/// Block coordinate (floored, as a float) on one axis of the band sample at depth z:
+/// floor(dir_blocks z + origin_blocks), the sample dir z + t in blocks from the grid origin.
+template <typename V>
+PK_HD V tsdf_sample_block(V dir_blocks, V z, V origin_blocks) {
+  return lane_floor(dir_blocks * z + origin_blocks);
 }
 /// True where a block coordinate on one axis lies in [-lim, lim) (kTsdfBlockLimit - 1 as lim).
 template <typename V>

@@ -233,9 +233,10 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   const auto trunc = hn::Set(df, p.truncation), zfloor = hn::Set(df, kernels::kTsdfMinCameraZ);
   const auto one = hn::Set(df, 1.0f), zero = hn::Zero(df);
   const auto dmin = hn::Set(df, p.min_depth), dmax = hn::Set(df, p.max_depth);
-  hn::Vec<decltype(df)> R[9], T[3], O[3];
+  hn::Vec<decltype(df)> R[9], O[3];  // O: the camera centre in blocks from the grid origin
   for (int i = 0; i < 9; ++i) R[i] = hn::Set(df, p.r_wc[i]);
-  for (int i = 0; i < 3; ++i) T[i] = hn::Set(df, p.t_wc[i]), O[i] = hn::Set(df, p.origin[i]);
+  for (int i = 0; i < 3; ++i)
+    O[i] = hn::Set(df, tsdf_ray_origin_blocks(p.t_wc[i], p.origin[i], p.inv_block));
   const auto inv_block = hn::Set(df, p.inv_block);
   // Whether every band sample of this row's usable pixels is in the key range on every axis, so
   // the per-sample range tests can be left out (the same blocks either way).
@@ -287,7 +288,9 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     const auto rx = tsdf_ray_coord(hn::ConvertTo(df, IotaFrom(di, u0)), cx, fx);
     const auto z0 = tsdf_band_near(d, trunc, zfloor), z1 = tsdf_band_far(d, trunc);
     hn::Vec<decltype(df)> dir[3];
-    for (int a = 0; a < 3; ++a) dir[a] = tsdf_ray_dir(R[3 * a], R[3 * a + 1], R[3 * a + 2], rx, ry);
+    for (int a = 0; a < 3; ++a)
+      dir[a] = tsdf_ray_dir_blocks(tsdf_ray_dir(R[3 * a], R[3 * a + 1], R[3 * a + 2], rx, ry),
+                                   inv_block);
     // samples per pixel (as float, exact for these small counts); 0 for invalid pixels
     const auto nf = hn::IfThenElseZero(valid, tsdf_band_samples(z0, z1, vstep, one));
     const int nmax = static_cast<int>(hn::GetLane(hn::MaxOfLanes(df, nf)));
@@ -303,7 +306,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       hn::Vec<decltype(df)> bf[3];
       auto ok = live;
       for (int a = 0; a < 3; ++a) {
-        bf[a] = tsdf_block_coord(tsdf_ray_point(dir[a], z, T[a]), O[a], inv_block);
+        bf[a] = tsdf_sample_block(dir[a], z, O[a]);
         if (!row_in_range) ok = hn::And(ok, tsdf_block_axis_in_range(bf[a], nlim, vlim));
       }
       hn::Vec<decltype(di)> b[3];
