@@ -212,8 +212,16 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   const hn::RebindToSigned<decltype(df)> di;
   const int L = static_cast<int>(hn::Lanes(df));
   alignas(64) float dep[kMax];
-  // block coordinates of the lanes (read back for the lanes that go on to the cache)
-  alignas(64) std::int32_t bk[3][kMax] = {};
+  // block coordinates of the lanes that go on to the cache, compressed into a buffer that is
+  // emitted in order when full and at the end of the row (a branch per sample vector on whether
+  // any lane goes on was taken about half the time, unpredictably)
+  constexpr int kBuf = 512;
+  alignas(64) std::int32_t fb[3][kBuf + kMax];
+  int nfb = 0;
+  const auto flush = [&]() {
+    for (int i = 0; i < nfb; ++i) emit(fb[0][i], fb[1][i], fb[2][i]);
+    nfb = 0;
+  };
   // In registers, each lane's left neighbour: the vector moved up one lane, and lane 0 from
   // the last lane of the previous sample's vector (a store and an unaligned reload one lane
   // over would stall on store forwarding).
@@ -341,19 +349,15 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       }
       pok = hn::RebindMask(di, ok);
       const auto fresh = hn::AndNot(hn::Or(hn::Or(same, same_prev), same_up), pok);
-      std::uint8_t bits[8] = {0};
-      hn::StoreMaskBits(di, fresh, bits);
-      std::uint32_t m = static_cast<std::uint32_t>(bits[0]) | (static_cast<std::uint32_t>(bits[1]) << 8);
-      for (int a = 0; a < 3; ++a) pb[a] = b[a];
-      if (m == 0) continue;
-      for (int a = 0; a < 3; ++a) hn::Store(b[a], di, bk[a]);
-      while (m != 0) {
-        const int j = __builtin_ctz(m);
-        m &= m - 1;
-        emit(bk[0][j], bk[1][j], bk[2][j]);
+      for (int a = 0; a < 3; ++a) {
+        hn::StoreU(hn::Compress(b[a], fresh), di, fb[a] + nfb);
+        pb[a] = b[a];
       }
+      nfb += static_cast<int>(hn::CountTrue(di, fresh));
+      if (nfb > kBuf) flush();
     }
   }
+  flush();
 #endif
 }
 
