@@ -6,6 +6,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstring>
+#include <memory>
 #include <type_traits>
 
 #include "backends/cpu/parallel_for.hpp"
@@ -147,20 +148,20 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
   // 16-bit depth integrates from metres converted once per frame (kernels::tsdf_depth_value, so
   // the same values; the float path below reads them with one gather per vector of voxels)
   kernels::TsdfFrameData<float> fm{};
-  std::vector<float> metres;
+  std::unique_ptr<float[]> metres;  // (not zero-filled first: every value is written)
   if (std::is_same<DepthT, std::uint16_t>::value && sign > 0 && !refs.empty()) {
     const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
-    metres.resize(static_cast<std::size_t>(rows * cols));
+    metres.reset(new float[static_cast<std::size_t>(rows * cols)]);
     parallel_for(
         rows,
         [&](std::int64_t v) {
           const DepthT* row = depth.data + v * depth.strides[0];
           float* out = &metres[static_cast<std::size_t>(v * cols)];
-          for (std::int64_t u = 0; u < cols; ++u)
-            out[u] = kernels::tsdf_depth_value(row[u], p.depth_scale);
+          if constexpr (std::is_same<DepthT, std::uint16_t>::value)
+            tsdf_depth_metres(row, cols, p.depth_scale, out);  // (rows are contiguous)
         },
         16);
-    fm.depth = metres.data();
+    fm.depth = metres.get();
     fm.depth_stride = cols;
     fm.color = fd.color;
     fm.color_stride_row = fd.color_stride_row;

@@ -75,6 +75,8 @@ void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
                           const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next);
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
                           const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next);
+/// Metres of n raw 16-bit depth values (kernels::tsdf_depth_value, as vectors: the same bits).
+void tsdf_depth_metres(const std::uint16_t* raw, std::int64_t n, float scale, float* out);
 /// The block coordinates of one image row's band samples, kept by tsdf_row_blocks for the next
 /// row, which drops a sample whose block is the same sample's of the pixel above (that block is
 /// in `out` already). Reuse one per sequence of rows; `v` = -2 forgets the row.

@@ -361,6 +361,23 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
 #endif
 }
 
+void DepthMetresU16(const std::uint16_t* HWY_RESTRICT raw, std::int64_t n, float scale,
+                    float* HWY_RESTRICT out) {
+  std::int64_t i = 0;
+#if HWY_TARGET != HWY_SCALAR
+  const hn::ScalableTag<float> df;
+  const hn::RebindToSigned<decltype(df)> di;
+  const hn::Rebind<std::uint16_t, decltype(df)> d16;
+  const std::int64_t L = static_cast<std::int64_t>(hn::Lanes(df));
+  const auto zero = hn::Zero(df), invalid = hn::Set(df, 65535.0f), vs = hn::Set(df, scale);
+  for (; i + L <= n; i += L) {
+    const auto r = hn::ConvertTo(df, hn::PromoteTo(di, hn::LoadU(d16, raw + i)));
+    hn::StoreU(tsdf_u16_depth_metres(r, zero, invalid, vs), df, out + i);
+  }
+#endif
+  for (; i < n; ++i) out[i] = kernels::tsdf_depth_value(raw[i], scale);
+}
+
 void RowBlocksU16(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
                   const int* dense_nb, std::uint64_t* cache, int cache_mask,
                   std::vector<std::uint64_t>& out, TsdfRowMemo* memo) {
@@ -432,6 +449,11 @@ HWY_EXPORT(IntegrateBlockF32);
 HWY_EXPORT(RowBlocksU16);
 HWY_EXPORT(ColumnMasks);
 HWY_EXPORT(RowBlocksF32);
+HWY_EXPORT(DepthMetresU16);
+
+void tsdf_depth_metres(const std::uint16_t* raw, std::int64_t n, float scale, float* out) {
+  HWY_DYNAMIC_DISPATCH(DepthMetresU16)(raw, n, scale, out);
+}
 
 void tsdf_column_masks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t* neg) {
   HWY_DYNAMIC_DISPATCH(ColumnMasks)(blk, obs, neg);
