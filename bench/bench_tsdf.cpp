@@ -2,6 +2,9 @@
 // open3d (t::geometry::VoxelBlockGrid on the CPU, same frames, same process).
 //   TsdfIntegrate/kitchen_{5mm,1cm}: one 640 x 480 frame per iteration, cycling over the first
 //     kFrames frames (block allocation included; after the first cycle few blocks are new);
+//     pilekit_cpu measures the sdf along the pixel's ray (SdfMode::kAlongRay, the default),
+//     pilekit_cpu_along_z along the camera z axis (SdfMode::kAlongZ: depth - z, as Open3D's
+//     VoxelBlockGrid::Integrate computes it, so that case is the like-for-like comparison);
 //   TsdfMesh/kitchen_{5mm,1cm}: marching cubes of the volume holding all kFrames frames.
 // Counters: volume_MB (voxel memory of the volume), peak_rss_MB (process peak resident set so
 // far: the Open3D and pilekit cases share the process, so run one filter at a time for a clean
@@ -49,8 +52,9 @@ double peak_rss_mb() {
   return ru.ru_maxrss / 1024.0;
 }
 
-TsdfConfig config(double voxel) {
+TsdfConfig config(double voxel, SdfMode mode = SdfMode::kAlongRay) {
   TsdfConfig c;
+  c.sdf_mode = mode;
   c.storage = TsdfStorage::kBlockSparse;
   c.voxel_size = voxel;
   c.truncation = kTruncation;
@@ -65,10 +69,10 @@ TsdfFrame frame(const Kitchen& k, int i) {
   return f;
 }
 
-void BM_integrate_cpu(benchmark::State& st, double voxel) {
+void BM_integrate_cpu(benchmark::State& st, double voxel, SdfMode mode) {
   const Kitchen* k = kitchen();
   if (!k) return st.SkipWithError("7-Scenes frames not found");
-  TsdfVolume vol(config(voxel));
+  TsdfVolume vol(config(voxel, mode));
   for (int i = 0; i < kFrames; ++i) vol.integrate(frame(*k, i));  // warm-up
   int i = 0;
   for (auto _ : st) {
@@ -167,12 +171,20 @@ void BM_mesh_open3d(benchmark::State& st, double voxel) {
 
 }  // namespace
 
-BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm, 0.005)
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm, 0.005, SdfMode::kAlongRay)
     ->Name("TsdfIntegrate/kitchen_5mm/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
-BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm, 0.01)
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm, 0.01, SdfMode::kAlongRay)
     ->Name("TsdfIntegrate/kitchen_1cm/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm_along_z, 0.005, SdfMode::kAlongZ)
+    ->Name("TsdfIntegrate/kitchen_5mm/pilekit_cpu_along_z")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm_along_z, 0.01, SdfMode::kAlongZ)
+    ->Name("TsdfIntegrate/kitchen_1cm/pilekit_cpu_along_z")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 BENCHMARK_CAPTURE(BM_mesh_cpu, kitchen_5mm, 0.005)
