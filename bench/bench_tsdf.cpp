@@ -4,7 +4,10 @@
 //     kFrames frames (block allocation included; after the first cycle few blocks are new);
 //     pilekit_cpu measures the sdf along the pixel's ray (SdfMode::kAlongRay, the default),
 //     pilekit_cpu_along_z along the camera z axis (SdfMode::kAlongZ: depth - z, as Open3D's
-//     VoxelBlockGrid::Integrate computes it, so that case is the like-for-like comparison);
+//     VoxelBlockGrid::Integrate computes it), and pilekit_cpu_open3d_settings also finds blocks
+//     from every 4th pixel of every 4th row (block_stride 4, as Open3D's
+//     GetUniqueBlockCoordinates does: its down_factor 4), the like-for-like case (it finds fewer
+//     blocks than the default: compare volume_MB);
 //   TsdfMesh/kitchen_{5mm,1cm}: marching cubes of the volume holding all kFrames frames.
 // Counters: volume_MB (voxel memory of the volume), peak_rss_MB (process peak resident set so
 // far: the Open3D and pilekit cases share the process, so run one filter at a time for a clean
@@ -52,9 +55,10 @@ double peak_rss_mb() {
   return ru.ru_maxrss / 1024.0;
 }
 
-TsdfConfig config(double voxel, SdfMode mode = SdfMode::kAlongRay) {
+TsdfConfig config(double voxel, SdfMode mode = SdfMode::kAlongRay, int block_stride = 1) {
   TsdfConfig c;
   c.sdf_mode = mode;
+  c.block_stride = block_stride;
   c.storage = TsdfStorage::kBlockSparse;
   c.voxel_size = voxel;
   c.truncation = kTruncation;
@@ -69,10 +73,10 @@ TsdfFrame frame(const Kitchen& k, int i) {
   return f;
 }
 
-void BM_integrate_cpu(benchmark::State& st, double voxel, SdfMode mode) {
+void BM_integrate_cpu(benchmark::State& st, double voxel, SdfMode mode, int block_stride) {
   const Kitchen* k = kitchen();
   if (!k) return st.SkipWithError("7-Scenes frames not found");
-  TsdfVolume vol(config(voxel, mode));
+  TsdfVolume vol(config(voxel, mode, block_stride));
   for (int i = 0; i < kFrames; ++i) vol.integrate(frame(*k, i));  // warm-up
   int i = 0;
   for (auto _ : st) {
@@ -171,20 +175,28 @@ void BM_mesh_open3d(benchmark::State& st, double voxel) {
 
 }  // namespace
 
-BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm, 0.005, SdfMode::kAlongRay)
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm, 0.005, SdfMode::kAlongRay, 1)
     ->Name("TsdfIntegrate/kitchen_5mm/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
-BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm, 0.01, SdfMode::kAlongRay)
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm, 0.01, SdfMode::kAlongRay, 1)
     ->Name("TsdfIntegrate/kitchen_1cm/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
-BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm_along_z, 0.005, SdfMode::kAlongZ)
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm_along_z, 0.005, SdfMode::kAlongZ, 1)
     ->Name("TsdfIntegrate/kitchen_5mm/pilekit_cpu_along_z")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
-BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm_along_z, 0.01, SdfMode::kAlongZ)
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm_along_z, 0.01, SdfMode::kAlongZ, 1)
     ->Name("TsdfIntegrate/kitchen_1cm/pilekit_cpu_along_z")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm_o3d, 0.005, SdfMode::kAlongZ, 4)
+    ->Name("TsdfIntegrate/kitchen_5mm/pilekit_cpu_open3d_settings")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm_o3d, 0.01, SdfMode::kAlongZ, 4)
+    ->Name("TsdfIntegrate/kitchen_1cm/pilekit_cpu_open3d_settings")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 BENCHMARK_CAPTURE(BM_mesh_cpu, kitchen_5mm, 0.005)

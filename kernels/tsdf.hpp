@@ -52,6 +52,7 @@ struct TsdfFrameParams {
   float max_weight;
   float min_depth, max_depth;  ///< measured depths outside [min, max] are ignored [m]
   int along_ray;               ///< 1: sdf along the viewing ray, 0: along the camera z axis
+  int block_stride;  ///< block finding reads the pixels (u, v) with u and v multiples of it
 };
 
 PK_HD std::uint64_t tsdf_block_key(int bx, int by, int bz) {

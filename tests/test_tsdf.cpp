@@ -178,6 +178,108 @@ TEST(Tsdf, MatchesScalarReference) {
   EXPECT_LE(off, both / 1000) << off << " of " << both;
 }
 
+TEST(Tsdf, BlockStrideMatchesTheScalarReference) {
+  // Block finding from every 4th pixel of every 4th row: the reference marks the blocks of the
+  // band rule from those pixels only and updates their voxels.
+  TsdfConfig c = small_config(TsdfStorage::kDense);
+  c.block_stride = 4;
+  TsdfVolume vol(c), full(small_config(TsdfStorage::kDense));
+  reference::TsdfRefGrid g;
+  g.nx = g.ny = g.nz = 80;
+  g.origin = c.origin;
+  g.voxel = c.voxel_size;
+  g.trunc = c.truncation;
+  g.max_weight = c.max_weight;
+  g.tsdf.assign(80 * 80 * 80, 0.0);
+  g.weight.assign(80 * 80 * 80, 0.0);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 3, 0.5)) {
+    // a sphere and a thin rod close to the camera: a band only some pixels see
+    std::vector<float> depth = render_sphere(T, centre, 0.15);
+    for (int v = 0; v < kRows; ++v)
+      for (int u = 70; u < 72; ++u) depth[v * kCols + u] = 0.35f;
+    std::vector<std::uint16_t> mm(depth.size());
+    for (std::size_t i = 0; i < depth.size(); ++i)
+      mm[i] = static_cast<std::uint16_t>(std::lround(depth[i] * 1000.0));
+    TsdfFrame f;
+    f.depth = DepthImage(image_view<const std::uint16_t>(mm.data(), kRows, kCols), 0.001);
+    f.intrinsics = kK;
+    f.T_W_C = T;
+    vol.integrate(f);
+    full.integrate(f);
+    const std::size_t marked =
+        reference::tsdf_integrate_reference(g, mm, kRows, kCols, kK, T, 0.001, 4);
+    // the same blocks as the rule marks from those pixels (a sparse volume of this frame alone)
+    TsdfConfig cs = c;
+    cs.storage = TsdfStorage::kBlockSparse;
+    TsdfVolume one(cs);
+    one.integrate(f);
+    EXPECT_EQ(static_cast<std::size_t>(one.block_count()), marked);
+  }
+  std::int64_t both = 0, off = 0, observed = 0, observed_full = 0;
+  for (int x = 0; x < 80; ++x)
+    for (int y = 0; y < 80; ++y)
+      for (int z = 0; z < 80; ++z) {
+        TsdfVoxelValue v, w;
+        ASSERT_TRUE(vol.voxel(Eigen::Vector3i(x, y, z), &v));
+        ASSERT_TRUE(full.voxel(Eigen::Vector3i(x, y, z), &w));
+        observed += v.weight > 0;
+        observed_full += w.weight > 0;
+        const std::size_t i = g.index(x, y, z);
+        if (v.weight == 0 && g.weight[i] == 0) continue;
+        ++both;
+        if (v.weight != g.weight[i] || std::fabs(v.tsdf - g.tsdf[i]) > 1e-4) ++off;
+      }
+  EXPECT_GT(both, 10000);
+  EXPECT_LE(off, both / 1000) << off << " of " << both;
+  // the stride left blocks out (the rod's bands run through blocks only its pixels mark)
+  EXPECT_LT(observed, observed_full);
+}
+
+TEST(Tsdf, BlockStrideGivesASubsetOfTheBlocksOnEveryTarget) {
+  // One frame: a strided volume holds a subset of the full volume's blocks, with the same voxel
+  // values in each (a voxel's update does not depend on which blocks are marked), and the same
+  // blocks and voxels on every SIMD target as on the scalar one (which runs the scalar rule).
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  c.voxel_size = 0.004;  // 3.2 cm blocks, about 8 pixels across at 0.5 m: strides miss some
+  c.truncation = 0.016;
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  const Transform T = ring_views(centre, 2, 0.5)[1];
+  const std::vector<float> depth = render_sphere(T, centre, 0.15, 0.8);
+  auto run = [&](std::int64_t target, int stride) {
+    const testdata::ForceSimdTarget force(target);
+    TsdfConfig cs = c;
+    cs.block_stride = stride;
+    TsdfVolume vol(cs);
+    vol.integrate(frame_of(depth, T));
+    return std::make_pair(vol.block_count(), observed_voxels(vol, cs));
+  };
+  const auto all = run(HWY_SCALAR, 1);
+  for (int stride : {2, 5}) {
+    const auto want = run(HWY_SCALAR, stride);
+    EXPECT_LT(want.first, all.first) << "stride " << stride;
+    EXPECT_GT(want.first, all.first / 2) << "stride " << stride;
+    for (const auto& kv : want.second) {
+      auto it = all.second.find(kv.first);
+      ASSERT_NE(it, all.second.end());
+      EXPECT_EQ(std::memcmp(&kv.second.tsdf, &it->second.tsdf, 4), 0);
+      EXPECT_EQ(kv.second.weight, it->second.weight);
+    }
+    for (std::int64_t t : testdata::usable_x86_vector_targets()) {
+      const auto got = run(t, stride);
+      EXPECT_EQ(got.first, want.first) << hwy::TargetName(t) << " stride " << stride;
+      EXPECT_TRUE(got.second.size() == want.second.size() &&
+                  std::equal(got.second.begin(), got.second.end(), want.second.begin(),
+                             [](const auto& a, const auto& b) {
+                               return a.first == b.first &&
+                                      std::memcmp(&a.second.tsdf, &b.second.tsdf, 4) == 0 &&
+                                      a.second.weight == b.second.weight;
+                             }))
+          << hwy::TargetName(t) << " stride " << stride;
+    }
+  }
+}
+
 // every voxel of a dense 54^3 volume with weight > 0: index -> value
 std::map<std::tuple<int, int, int>, TsdfVoxelValue> box_voxels(const TsdfVolume& vol) {
   std::map<std::tuple<int, int, int>, TsdfVoxelValue> m;
@@ -622,6 +724,7 @@ TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
   TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
   c.with_labels = true;
   c.num_labels = 3;
+  c.block_stride = 3;
   TsdfVolume vol(c);
   const Eigen::Vector3d centre(0, 0, 0.6);
   for (const Transform& T : ring_views(centre, 3, 0.5))
@@ -630,6 +733,7 @@ TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
   vol.save(path);
   const TsdfVolume back = TsdfVolume::load(path);
   EXPECT_EQ(back.config().voxel_size, c.voxel_size);
+  EXPECT_EQ(back.config().block_stride, 3);
   const auto a = observed_voxels(vol, c), b = observed_voxels(back, c);
   ASSERT_EQ(a.size(), b.size());
   for (const auto& kv : a) {
@@ -716,6 +820,10 @@ TEST(TsdfBadInput, Config) {
                           ErrorCode::kInvalidArgument, "truncation"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.max_weight = 0.5; }),
                           ErrorCode::kInvalidArgument, "max_weight"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.block_stride = 0; }),
+                          ErrorCode::kInvalidArgument, "block_stride"));
+  EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.block_stride = 17; }),
+                          ErrorCode::kInvalidArgument, "block_stride"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) {
                             c.with_labels = true;
                             c.num_labels = 0;

@@ -41,6 +41,8 @@ TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
     bad("min_depth must be finite and >= 0, got " + str(c.min_depth));
   if (!(std::isfinite(c.max_depth) && c.max_depth > c.min_depth && c.max_depth <= 1e4))
     bad("max_depth must be finite, > min_depth and <= 1e4, got " + str(c.max_depth));
+  if (!(c.block_stride >= 1 && c.block_stride <= 16))
+    bad("block_stride must be in [1, 16], got " + str(c.block_stride));
   if (c.with_labels && !(c.num_labels >= 1 && c.num_labels <= 65536))
     bad("num_labels must be in [1, 65536] with labels, got " + str(c.num_labels));
   if (!c.with_labels) c.num_labels = 0;
@@ -187,6 +189,7 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
   p.min_depth = static_cast<float>(c.min_depth);
   p.max_depth = static_cast<float>(c.max_depth);
   p.along_ray = c.sdf_mode == SdfMode::kAlongRay ? 1 : 0;
+  p.block_stride = c.block_stride;
   return p;
 }
 

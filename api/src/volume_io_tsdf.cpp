@@ -2,7 +2,8 @@
 //   magic "PKTSDF\r\n" (8 bytes), u32 version, u32 header bytes (from the start, = 128),
 //   u32 storage, u32 sdf_mode, u32 flags (1 colour, 2 labels), u32 num_labels,
 //   f64 voxel_size, truncation, max_weight, origin[3], min_depth, max_depth,
-//   i32 dims[3], u32 reserved, u64 block count, zero padding to 128 bytes;
+//   i32 dims[3], u32 block_stride (0 in files written before it existed: read as 1),
+//   u64 block count, zero padding to 128 bytes;
 //   per block with any weight > 0 (sorted by key): u64 key, 512 x (f32 tsdf, f32 weight),
 //   [512 x 3 f32 colour], [512 x (u16 label, u16 confidence)];
 //   u32 CRC-32 (IEEE) of every byte before it.
@@ -88,6 +89,7 @@ std::vector<unsigned char> serialize(const TsdfVolume::Impl& v) {
                        c.origin[1],  c.origin[2],  c.min_depth,  c.max_depth};
   for (int i = 0; i < 8; ++i) put<double>(out, 32 + 8 * i, d[i]);
   for (int i = 0; i < 3; ++i) put<std::int32_t>(out, 96 + 4 * i, c.dims[i]);
+  put<std::uint32_t>(out, 108, static_cast<std::uint32_t>(c.block_stride));
   put<std::uint64_t>(out, 112, ids.size());
   std::size_t at = kHeaderBytes;
   for (std::int64_t id : ids) {
@@ -191,6 +193,9 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
   c.min_depth = get<double>(b, 80);
   c.max_depth = get<double>(b, 88);
   for (int i = 0; i < 3; ++i) c.dims[i] = get<std::int32_t>(b, 96 + 4 * i);
+  const std::uint32_t stride = get<std::uint32_t>(b, 108);
+  if (stride > 16) parse_fail("bad block_stride " + str(stride));
+  c.block_stride = stride == 0 ? 1 : static_cast<int>(stride);
   c.memory_cap_bytes = cap;
   c.device = device;
   const std::uint64_t nblocks = get<std::uint64_t>(b, 112);

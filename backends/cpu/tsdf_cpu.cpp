@@ -111,7 +111,9 @@ void radix_sort(std::vector<std::uint64_t>& keys) {
 template <typename DepthT>
 std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels::TsdfFrameParams& p,
                                           ImageView<const DepthT> depth) {
-  const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
+  // rows 0, s, 2s, ... (the pixels of a row likewise, in tsdf_row_blocks)
+  const std::int64_t s = p.block_stride;
+  const std::int64_t rows = (depth.shape[0] + s - 1) / s, cols = depth.shape[1];
   const int chunks = chunk_count(rows);
   std::vector<std::vector<std::uint64_t>> parts(chunks);
   parallel_chunks(rows, chunks, [&](int c, std::int64_t r0, std::int64_t r1) {
@@ -120,8 +122,8 @@ std::vector<std::uint64_t> touched_blocks(const TsdfStore& store, const kernels:
     std::fill(cache, cache + kCache, BlockHash::kEmpty);
     std::vector<std::uint64_t>& out = parts[c];
     thread_local TsdfRowMemo memo;  // reused: no allocation per frame
-    memo.v = -2;
-    for (std::int64_t v = r0; v < r1; ++v) {
+    memo.v = TsdfRowMemo::kNoRow;
+    for (std::int64_t v = r0 * s; v < r1 * s; v += s) {
       const DepthT* row = depth.data + v * depth.strides[0];
       tsdf_row_blocks(p, row, static_cast<int>(v), static_cast<int>(cols),
                       store.dense ? store.nb : nullptr, cache, kCache - 1, out, &memo);

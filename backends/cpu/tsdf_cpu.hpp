@@ -2,6 +2,7 @@
 // CPU backend of the TSDF volume: storage (dense block-major array or hashed blocks, both as
 // 8^3 blocks) and the loops over pixels, blocks and voxels. Arguments are validated by api/src.
 #include <cstdint>
+#include <limits>
 #include <vector>
 
 #include "backends/cpu/block_hash.hpp"
@@ -79,19 +80,22 @@ void tsdf_integrate_block(const kernels::TsdfFrameParams& p, const kernels::Tsdf
 void tsdf_depth_metres(const std::uint16_t* raw, std::int64_t n, float scale, float* out);
 /// The block coordinates of one image row's band samples, kept by tsdf_row_blocks for the next
 /// row, which drops a sample whose block is the same sample's of the pixel above (that block is
-/// in `out` already). Reuse one per sequence of rows; `v` = -2 forgets the row.
+/// in `out` already). Reuse one per sequence of rows; `v` = kNoRow forgets the row (no row minus
+/// a block stride equals it, so a stale memo is never taken for the row above).
 struct TsdfRowMemo {
   static constexpr int kSamples = 16;  // samples per pixel held (later ones are not compared)
-  int v = -2;                          // the image row held
+  static constexpr int kNoRow = std::numeric_limits<int>::min();
+  int v = kNoRow;  // the image row held
   int cols = 0, stride = 0;
   std::vector<std::int32_t> b;  // [sample < kSamples][x, y, z, ok][stride]
   std::vector<std::int32_t> n;  // per group of SIMD lanes: the samples held
 };
 /// Appends the blocks the truncation bands of image row v pass through (kernels::
-/// tsdf_pixel_blocks of every valid pixel, SIMD lanes = pixels); dense_nb: the dense box in
+/// tsdf_pixel_blocks of every valid pixel u that is a multiple of p.block_stride, SIMD lanes =
+/// those pixels; the caller visits the rows that are multiples of it); dense_nb: the dense box in
 /// blocks, or null. `cache` (cache_mask + 1 entries) skips keys seen recently; keys may repeat.
-/// memo (nullable): the previous row's samples. It is used when it holds row v - 1; the caller
-/// must reset it (v = -2) whenever the frame, the parameters or `out` change.
+/// memo (nullable): the previous row's samples. It is used when it holds row v - block_stride; the
+/// caller must reset it (v = kNoRow) whenever the frame, the parameters or `out` change.
 void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const std::uint16_t* row, int v, int cols,
                      const int* dense_nb, std::uint64_t* cache, int cache_mask,
                      std::vector<std::uint64_t>& out, TsdfRowMemo* memo);

@@ -199,9 +199,10 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     cache[slot] = k;
     out.push_back(k);
   };
+  const int stride = p.block_stride;
 #if HWY_TARGET == HWY_SCALAR
   (void)memo;
-  for (int u = 0; u < cols; ++u) {
+  for (int u = 0; u < cols; u += stride) {
     const float d = kernels::tsdf_depth_value(row[u], p.depth_scale);
     if (!kernels::tsdf_depth_usable(d, p.min_depth, p.max_depth, 0.0f)) continue;
     kernels::tsdf_pixel_blocks(p, u, v, d, emit);
@@ -249,19 +250,21 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   // Whether every band sample of this row's usable pixels is in the key range on every axis, so
   // the per-sample range tests can be left out (the same blocks either way).
   const bool row_in_range = RowSamplesInRange(p, v, cols);
-  // The row above's samples (memo): usable when it was row v - 1 with the same layout.
-  const int groups = (cols + L - 1) / L;
+  // Lanes are the pixels u = (u0 + lane) * stride, u0 < n (the row's pixels at that stride).
+  const int n = (cols + stride - 1) / stride;
+  // The row above's samples (memo): usable when it was row v - stride with the same layout.
+  const int groups = (n + L - 1) / L;
   bool above = false;
   std::int32_t* mb = nullptr;
   std::int32_t* mn = nullptr;
   int ms = 0, mstride = 0;
   if (memo) {
-    const int stride = groups * L;
-    above = memo->v == v - 1 && memo->cols == cols && memo->stride == stride;
+    const int mst = groups * L;
+    above = memo->v == v - stride && memo->cols == n && memo->stride == mst;
     if (!above) {
-      memo->cols = cols;
-      memo->stride = stride;
-      const std::size_t size = std::size_t(TsdfRowMemo::kSamples) * 4 * stride;
+      memo->cols = n;
+      memo->stride = mst;
+      const std::size_t size = std::size_t(TsdfRowMemo::kSamples) * 4 * mst;
       if (memo->b.size() < size) memo->b.resize(size);
       memo->n.assign(groups, 0);
     }
@@ -269,14 +272,14 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     mb = memo->b.data();
     mn = memo->n.data();
     ms = TsdfRowMemo::kSamples;
-    mstride = stride;
+    mstride = mst;
   }
-  for (int u0 = 0; u0 < cols; u0 += L) {
+  for (int u0 = 0; u0 < n; u0 += L) {
     const int g = u0 / L;
     const int held = above ? mn[g] : 0;  // samples of the row above held for these lanes
     if (mn) mn[g] = 0;
     hn::Vec<decltype(df)> d;
-    if (u0 + L <= cols) {
+    if (stride == 1 && u0 + L <= cols) {
       // kernels::tsdf_depth_value as vectors (the same kernels/tsdf_lanes.inc functions)
       if constexpr (std::is_same<DepthT, std::uint16_t>::value) {
         const hn::Rebind<std::uint16_t, decltype(df)> d16;
@@ -288,12 +291,14 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       }
     } else {
       for (int j = 0; j < L; ++j)
-        dep[j] = u0 + j < cols ? kernels::tsdf_depth_value(row[u0 + j], p.depth_scale) : 0.0f;
+        dep[j] =
+            u0 + j < n ? kernels::tsdf_depth_value(row[(u0 + j) * stride], p.depth_scale) : 0.0f;
       d = hn::Load(df, dep);
     }
     const auto valid = tsdf_depth_usable(d, dmin, dmax, zero);
     if (hn::AllFalse(df, valid)) continue;
-    const auto rx = tsdf_ray_coord(hn::ConvertTo(df, IotaFrom(di, u0)), cx, fx);
+    const auto pu = stride == 1 ? IotaFrom(di, u0) : hn::Mul(IotaFrom(di, u0), hn::Set(di, stride));
+    const auto rx = tsdf_ray_coord(hn::ConvertTo(df, pu), cx, fx);
     const auto z0 = tsdf_band_near(d, trunc, zfloor), z1 = tsdf_band_far(d, trunc);
     hn::Vec<decltype(df)> dir[3];
     for (int a = 0; a < 3; ++a)

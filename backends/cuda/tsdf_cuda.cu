@@ -57,9 +57,11 @@ void update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame
   std::uint8_t* flags = s.flags.data();
   const int nb0 = s.nb[0], nb1 = s.nb[1], nb2 = s.nb[2];
   const DepthT* d = depth.data;
-  const std::int64_t cols = depth.shape[1], st = depth.strides[0];
-  parallel_for(depth.shape[0] * cols, [=] __device__(std::int64_t i) {
-    const int v = static_cast<int>(i / cols), u = static_cast<int>(i % cols);
+  // the pixels (u, v) with u and v multiples of the block stride
+  const std::int64_t st = depth.strides[0], bs = p.block_stride;
+  const std::int64_t pr = (depth.shape[0] + bs - 1) / bs, pc = (depth.shape[1] + bs - 1) / bs;
+  parallel_for(pr * pc, [=] __device__(std::int64_t i) {
+    const int v = static_cast<int>(i / pc * bs), u = static_cast<int>(i % pc * bs);
     const float z = kernels::tsdf_depth_value(d[v * st + u], p.depth_scale);
     if (!kernels::tsdf_depth_usable(z, p.min_depth, p.max_depth, 0.0f)) return;
     kernels::tsdf_pixel_blocks(p, u, v, z, [&](int bx, int by, int bz) {

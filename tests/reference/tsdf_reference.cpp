@@ -9,9 +9,9 @@
 namespace pilekit {
 namespace reference {
 
-void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm, int rows,
-                              int cols, const CameraIntrinsics& K, const Transform& T_W_C,
-                              double depth_scale) {
+std::size_t tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm,
+                                     int rows, int cols, const CameraIntrinsics& K,
+                                     const Transform& T_W_C, double depth_scale, int block_stride) {
   // the blocks to update: the library's documented band rule
   kernels::TsdfFrameParams p{};
   p.fx = static_cast<float>(K.fx);
@@ -27,8 +27,8 @@ void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& 
   p.inv_block = static_cast<float>(1.0 / (8.0 * g.voxel));
   p.truncation = static_cast<float>(g.trunc);
   std::set<std::tuple<int, int, int>> blocks;
-  for (int v = 0; v < rows; ++v)
-    for (int u = 0; u < cols; ++u) {
+  for (int v = 0; v < rows; v += block_stride)
+    for (int u = 0; u < cols; u += block_stride) {
       const std::uint16_t raw = depth_mm[static_cast<std::size_t>(v) * cols + u];
       if (raw == 0 || raw == 65535) continue;
       const float d = static_cast<float>(raw) * static_cast<float>(depth_scale);
@@ -63,6 +63,7 @@ void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& 
       g.weight[i] = std::min(w + 1, g.max_weight);
     }
   }
+  return blocks.size();
 }
 
 }  // namespace reference

@@ -22,10 +22,13 @@ struct TsdfRefGrid {
   }
 };
 
-/// Integrates a uint16 depth frame (millimetres) into the reference grid.
-void tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm, int rows,
-                              int cols, const CameraIntrinsics& K, const Transform& T_W_C,
-                              double depth_scale = 0.001);
+/// Integrates a uint16 depth frame (millimetres) into the reference grid: the voxels of the
+/// blocks the band rule marks from the pixels whose u and v are multiples of block_stride.
+/// Returns how many blocks it marked (inside the grid or not).
+std::size_t tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint16_t>& depth_mm,
+                                     int rows, int cols, const CameraIntrinsics& K,
+                                     const Transform& T_W_C, double depth_scale = 0.001,
+                                     int block_stride = 1);
 
 }  // namespace reference
 }  // namespace pilekit

@@ -72,6 +72,12 @@ struct TsdfConfig {
   int num_labels = 0;       ///< with_labels: labels in frames must be < num_labels (<= 65536)
   double min_depth = 0.0;   ///< measured depths below are ignored [m]
   double max_depth = 10.0;  ///< measured depths above are ignored [m]
+  /// Block finding reads every block_stride-th pixel of every block_stride-th row, in [1, 16]
+  /// (1: every pixel, the default; Open3D's VoxelBlockGrid reads every 4th). A larger stride
+  /// finds a frame's blocks faster but leaves out blocks that only skipped pixels' truncation
+  /// bands pass through (small or thin structures, depth edges, near the camera), so their
+  /// voxels miss that frame. The voxel update reads every pixel either way.
+  int block_stride = 1;
   /// Largest voxel memory the volume may hold [bytes]; a dense volume above it is refused at
   /// construction, a sparse volume refuses (with no change) an integrate that would grow past it.
   std::size_t memory_cap_bytes = std::size_t{4} << 30;
