@@ -239,26 +239,56 @@ TEST(Tsdf, BlockStrideMatchesTheScalarReference) {
 TEST(Tsdf, BlockStrideGivesASubsetOfTheBlocksOnEveryTarget) {
   // One frame: a strided volume holds a subset of the full volume's blocks, with the same voxel
   // values in each (a voxel's update does not depend on which blocks are marked), and the same
-  // blocks and voxels on every SIMD target as on the scalar one (which runs the scalar rule).
+  // blocks and voxels on every SIMD target as on the scalar one (which runs the scalar rule);
+  // de-integrating the frame leaves every voxel unobserved. Strides 2 and 5 divide the image's
+  // 160 columns, 3 and 7 leave a tail.
+  if (!testdata::scalar_target_usable()) GTEST_SKIP() << "no HWY_SCALAR target compiled";
   TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
-  c.voxel_size = 0.004;  // 3.2 cm blocks, about 8 pixels across at 0.5 m: strides miss some
+  c.voxel_size = 0.004;  // 3.2 cm blocks, about 10 pixels across at 0.5 m: strides miss some
   c.truncation = 0.016;
   const Eigen::Vector3d centre(0, 0, 0.6);
-  const Transform T = ring_views(centre, 2, 0.5)[1];
-  const std::vector<float> depth = render_sphere(T, centre, 0.15, 0.8);
+  const Transform T = ring_views(centre, 2, 0.5)[0];
+  const std::vector<float> depth = render_sphere(T, centre, 0.15, 0.85);
+  // the voxels of the box around the sphere (the plane behind it is left out of the scan)
+  const Eigen::Vector3i lo =
+      ((Eigen::Vector3d(-0.16, -0.16, 0.44) - c.origin) / c.voxel_size).array().floor().cast<int>();
+  const Eigen::Vector3i hi =
+      ((Eigen::Vector3d(0.16, 0.16, 0.76) - c.origin) / c.voxel_size).array().ceil().cast<int>();
+  using Voxels = std::map<std::tuple<int, int, int>, TsdfVoxelValue>;
+  auto scan = [&](const TsdfVolume& vol) {
+    Voxels m;
+    TsdfVoxelValue v;
+    for (int x = lo.x(); x < hi.x(); ++x)
+      for (int y = lo.y(); y < hi.y(); ++y)
+        for (int z = lo.z(); z < hi.z(); ++z)
+          if (vol.voxel(Eigen::Vector3i(x, y, z), &v) && v.weight > 0) m[{x, y, z}] = v;
+    return m;
+  };
+  auto same = [](const Voxels& a, const Voxels& b) {
+    return a.size() == b.size() &&
+           std::equal(a.begin(), a.end(), b.begin(), [](const auto& x, const auto& y) {
+             return x.first == y.first && std::memcmp(&x.second.tsdf, &y.second.tsdf, 4) == 0 &&
+                    x.second.weight == y.second.weight;
+           });
+  };
   auto run = [&](std::int64_t target, int stride) {
     const testdata::ForceSimdTarget force(target);
     TsdfConfig cs = c;
     cs.block_stride = stride;
     TsdfVolume vol(cs);
     vol.integrate(frame_of(depth, T));
-    return std::make_pair(vol.block_count(), observed_voxels(vol, cs));
+    auto out = std::make_pair(vol.block_count(), scan(vol));
+    vol.deintegrate(frame_of(depth, T));
+    EXPECT_TRUE(scan(vol).empty()) << "stride " << stride << ": de-integration";
+    return out;
   };
   const auto all = run(HWY_SCALAR, 1);
-  for (int stride : {2, 5}) {
+  ASSERT_GT(all.second.size(), 5000u);
+  for (int stride : {2, 3, 5, 7}) {
     const auto want = run(HWY_SCALAR, stride);
     EXPECT_LT(want.first, all.first) << "stride " << stride;
     EXPECT_GT(want.first, all.first / 2) << "stride " << stride;
+    EXPECT_GT(want.second.size(), all.second.size() / 2) << "stride " << stride;
     for (const auto& kv : want.second) {
       auto it = all.second.find(kv.first);
       ASSERT_NE(it, all.second.end());
@@ -268,14 +298,7 @@ TEST(Tsdf, BlockStrideGivesASubsetOfTheBlocksOnEveryTarget) {
     for (std::int64_t t : testdata::usable_x86_vector_targets()) {
       const auto got = run(t, stride);
       EXPECT_EQ(got.first, want.first) << hwy::TargetName(t) << " stride " << stride;
-      EXPECT_TRUE(got.second.size() == want.second.size() &&
-                  std::equal(got.second.begin(), got.second.end(), want.second.begin(),
-                             [](const auto& a, const auto& b) {
-                               return a.first == b.first &&
-                                      std::memcmp(&a.second.tsdf, &b.second.tsdf, 4) == 0 &&
-                                      a.second.weight == b.second.weight;
-                             }))
-          << hwy::TargetName(t) << " stride " << stride;
+      EXPECT_TRUE(same(got.second, want.second)) << hwy::TargetName(t) << " stride " << stride;
     }
   }
 }
@@ -393,27 +416,37 @@ TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
 TEST(Tsdf, BlocksAtTheKeyRangeEdgeDoNotDependOnTheTarget) {
   // Block keys hold coordinates in [-(2^20 - 1), 2^20 - 1) per axis; band samples beyond are
   // dropped. The vector block finding leaves out the per-sample range tests for rows whose
-  // samples all lie well inside, so a scene straddling the edge must still give the blocks of the
-  // scalar rule (kernels::tsdf_pixel_blocks) on every target.
+  // samples all lie more than 1024 blocks inside (the scenes of the other tests, whose targets
+  // must agree too), so the rows of a scene straddling the edge keep them and must still give
+  // the blocks of the scalar rule (kernels::tsdf_pixel_blocks) on every target. The edge runs
+  // across the image rows: the rows looking up cross it.
+  if (!testdata::scalar_target_usable()) GTEST_SKIP() << "no HWY_SCALAR target compiled";
   TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  c.max_depth = 1.2;
   const double edge = (kernels::kTsdfBlockLimit - 1) * 8 * c.voxel_size;  // metres from the origin
-  c.origin = Eigen::Vector3d(-edge + 0.02, -0.4, 0.2);  // x > 0.02 m is beyond the last block
+  c.origin = Eigen::Vector3d(-0.4, -edge + 0.05, 0.2);  // y > 0.05 m is beyond the last block
   const Eigen::Vector3d centre(0, 0, 0.6);
-  const std::vector<Transform> views = ring_views(centre, 3, 0.5);
+  std::vector<Transform> views;
+  for (const double x : {-0.15, 0.0, 0.15})
+    views.push_back(testdata::look_at(Eigen::Vector3d(x, -0.25, 0.1), centre));
   auto run = [&](std::int64_t target, const TsdfConfig& cfg) {
     const testdata::ForceSimdTarget force(target);
     TsdfVolume vol(cfg);
     for (const Transform& T : views) vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
-    return vol.memory_bytes();
+    return std::make_pair(vol.block_count(), vol.extract_mesh().vertices);
   };
-  const std::size_t want = run(HWY_SCALAR, c);
+  const auto want = run(HWY_SCALAR, c);
   // the edge cut part of the scene away (the same scene with the usual origin has more blocks)
-  ASSERT_GT(want, 0u);
-  EXPECT_LT(want, run(HWY_SCALAR, small_config(TsdfStorage::kBlockSparse)));
+  TsdfConfig usual = small_config(TsdfStorage::kBlockSparse);
+  usual.max_depth = c.max_depth;
+  ASSERT_GT(want.first, 0);
+  EXPECT_LT(want.first, run(HWY_SCALAR, usual).first);
   int ran = 0;
   for (std::int64_t t : testdata::usable_x86_vector_targets()) {
     ++ran;
-    EXPECT_EQ(run(t, c), want) << hwy::TargetName(t);
+    const auto got = run(t, c);
+    EXPECT_EQ(got.first, want.first) << hwy::TargetName(t);
+    EXPECT_TRUE(got.second == want.second) << hwy::TargetName(t) << ": mesh";
   }
   EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
 }
@@ -760,6 +793,28 @@ TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
                           ErrorCode::kParseError, "short"));
   EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path + ".does-not-exist"); }, ErrorCode::kIoError,
                           "cannot open"));
+  // the block stride's header word (offset 108), with the checksum rewritten: 0, as files written
+  // before the field existed hold, loads as 1; 17 is refused
+  auto with_stride_word = [&](std::uint32_t w) {
+    std::vector<char> b = bytes;
+    std::memcpy(b.data() + 108, &w, 4);
+    std::uint32_t crc = 0xFFFFFFFFu;
+    for (std::size_t i = 0; i + 4 < b.size(); ++i) {
+      crc ^= static_cast<unsigned char>(b[i]);
+      for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
+    }
+    crc ^= 0xFFFFFFFFu;
+    std::memcpy(b.data() + b.size() - 4, &crc, 4);
+    return b;
+  };
+  const std::vector<char> same_stride = with_stride_word(3);
+  EXPECT_EQ(std::memcmp(same_stride.data(), bytes.data(), bytes.size()), 0)  // (the CRC as saved)
+      << "header word 108 or the checksum is not where this test expects";
+  const std::vector<char> legacy = with_stride_word(0);
+  EXPECT_EQ(TsdfVolume::load_from_memory(legacy.data(), legacy.size()).config().block_stride, 1);
+  const std::vector<char> bad = with_stride_word(17);
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load_from_memory(bad.data(), bad.size()); },
+                          ErrorCode::kParseError, "block_stride"));
   std::remove(path.c_str());
 }
 

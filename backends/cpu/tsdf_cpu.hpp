@@ -86,7 +86,7 @@ struct TsdfRowMemo {
   static constexpr int kSamples = 16;  // samples per pixel held (later ones are not compared)
   static constexpr int kNoRow = std::numeric_limits<int>::min();
   int v = kNoRow;  // the image row held
-  int cols = 0, stride = 0;
+  int cols = 0, stride = 0;     // the row's pixels at the block stride; lanes per sample
   std::vector<std::int32_t> b;  // [sample < kSamples][x, y, z, ok][stride]
   std::vector<std::int32_t> n;  // per group of SIMD lanes: the samples held
 };

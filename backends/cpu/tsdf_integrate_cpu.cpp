@@ -158,17 +158,18 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
 #endif
 }
 
-// True when the band samples of every usable pixel of row v lie within kTsdfBlockLimit - 3 blocks
-// of the origin on every axis. A sample is dir(rx) z + t with rx in the row's range and z in
-// [0, max_depth + truncation]: bilinear in (rx, z), so its extremes are at the four corners,
-// evaluated here in double. Two blocks of margin cover the float rounding of the samples (far
-// below a block at these coordinates) and of sample depths a few ulps past the band's far end.
+// True when the band samples of every usable pixel of row v lie within kTsdfBlockLimit - 1 - 1024
+// blocks of the origin on every axis. A sample is dir(rx) z + t with rx in the row's range and z
+// in [0, max_depth + truncation]: bilinear in (rx, z), so its extremes are at the four corners,
+// evaluated here in double. The margin covers the float rounding of the samples' block
+// coordinates (dir_blocks z + origin_blocks: near 2^20 blocks one float ulp is 1/8 block, and the
+// error bound is under two blocks) and of sample depths a few ulps past the band's far end.
 bool RowSamplesInRange(const kernels::TsdfFrameParams& p, int v, int cols) {
   const double zmax = double(p.max_depth) + double(p.truncation);
   if (!(zmax < 1e6)) return false;
   const double ry = (double(v) - p.cy) / p.fy;
   const double rxs[2] = {(0.0 - p.cx) / p.fx, (double(cols - 1) - p.cx) / p.fx};
-  const double lim = double(kernels::kTsdfBlockLimit - 3);
+  const double lim = double(kernels::kTsdfBlockLimit - 1 - 1024);
   for (const double rx : rxs)
     for (const double z : {0.0, zmax})
       for (int a = 0; a < 3; ++a) {
@@ -180,10 +181,11 @@ bool RowSamplesInRange(const kernels::TsdfFrameParams& p, int v, int cols) {
 }
 
 // The blocks the truncation bands of one image row pass through (kernels::tsdf_pixel_blocks for
-// every valid pixel), with SIMD lanes = pixels: the samples' block coordinates as vectors (the
-// kernels/tsdf_lanes.inc functions tsdf_pixel_blocks is built from), then vector compares drop
-// the lanes whose left neighbour, own previous sample or (with memo) the same sample of the pixel
-// above had the same block; the others meet the caller's direct-mapped cache and `out`.
+// every valid pixel whose column is a multiple of p.block_stride), with SIMD lanes = pixels: the
+// samples' block coordinates as vectors (the kernels/tsdf_lanes.inc functions tsdf_pixel_blocks is
+// built from), then vector compares drop the lanes whose left neighbour, own previous sample or
+// (with memo) the same sample of the pixel above had the same block; the others meet the caller's
+// direct-mapped cache and `out`.
 template <typename DepthT>
 void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int cols,
                 const int* dense_nb, std::uint64_t* cache, int cache_mask,

@@ -13,7 +13,8 @@
 ///
 /// Integration of a frame (depth, optional colour and labels, intrinsics, T_W_C):
 ///   1. every valid pixel marks the blocks its truncation band passes through (the ray sampled
-///      every half block between depths d - trunc and d + trunc);
+///      every half block between depths d - trunc and d + trunc); with TsdfConfig::block_stride
+///      s > 1 only the pixels whose column and row are multiples of s;
 ///   2. every voxel of a marked block is projected into the image (nearest pixel); with the
 ///      measured depth d and the voxel's camera-frame point (x, y, z):
 ///      sdf = d - z (SdfMode::kAlongZ) or (d - z) |(x, y, z)| / z (kAlongRay, the distance along
