@@ -146,6 +146,13 @@ void tsdf(fuzz::Input& in) {
   c.num_labels = in.small(-1, 4);
   if (in.bit()) c.min_depth = in.real(), c.max_depth = in.real(0.1);
   c.memory_cap_bytes = cap(in);
+  // the block stride from the input's last byte, read without consuming it (so the corpus keeps
+  // its meaning): 0xB0..0xBF give 0 (refused) .. 15, 0xA0 16, 0xA1 17 (refused), others 1
+  if (in.n > 0) {
+    const std::uint8_t last = in.d[in.n - 1];
+    if ((last & 0xF0) == 0xB0) c.block_stride = last - 0xB0;
+    if (last == 0xA0 || last == 0xA1) c.block_stride = 16 + (last - 0xA0);
+  }
   pilekit::TsdfVolume v(c);
   const int ops = in.small(1, 4);
   for (int op = 0; op < ops; ++op) {
