@@ -3,9 +3,11 @@
 // writes the marching-cubes mesh as binary PLY plus a JSON timing summary.
 //
 //   fuse_frames [--in DIR] [--out PREFIX] [--voxel M] [--trunc M] [--max-frames N]
+//               [--block-stride S]
 //
 // Defaults: the 7-Scenes frames of the data folder, out/fuse (out/fuse.ply, out/fuse.json),
-// 5 mm voxels, 4 cm truncation, all frames.
+// 5 mm voxels, 4 cm truncation, all frames, blocks found from every pixel (--block-stride 4:
+// every 4th pixel of every 4th row, as Open3D's VoxelBlockGrid; faster, may miss thin parts).
 #include <sys/stat.h>
 
 #include <chrono>
@@ -59,7 +61,7 @@ void write_ply(const std::string& path, const TsdfMesh& m) {
 int main(int argc, char** argv) {
   std::string in = testdata::sevenscenes_dir(), prefix = "out/fuse";
   double voxel = 0.005, trunc = 0.04;
-  int max_frames = -1;
+  int max_frames = -1, block_stride = 1;
   for (int i = 1; i + 1 < argc; i += 2) {
     const std::string a = argv[i];
     if (a == "--in")
@@ -72,6 +74,8 @@ int main(int argc, char** argv) {
       trunc = std::atof(argv[i + 1]);
     else if (a == "--max-frames")
       max_frames = std::atoi(argv[i + 1]);
+    else if (a == "--block-stride")
+      block_stride = std::atoi(argv[i + 1]);
     else {
       std::fprintf(stderr, "unknown option %s\n", a.c_str());
       return 2;
@@ -91,6 +95,7 @@ int main(int argc, char** argv) {
     c.truncation = trunc;
     c.with_color = true;
     c.max_depth = 4.0;
+    c.block_stride = block_stride;  // (a bad value is refused by the volume, naming the field)
     TsdfVolume vol(c);
     double integrate_ms = 0;
     for (std::size_t i = 0; i < frames.size(); ++i) {
@@ -120,7 +125,8 @@ int main(int argc, char** argv) {
     const double write_ms = ms_since(t_write);
     std::ofstream js(prefix + ".json");
     js << "{\n  \"frames\": " << frames.size() << ",\n  \"voxel_size_m\": " << voxel
-       << ",\n  \"truncation_m\": " << trunc << ",\n  \"blocks\": " << vol.block_count()
+       << ",\n  \"truncation_m\": " << trunc << ",\n  \"block_stride\": " << block_stride
+       << ",\n  \"blocks\": " << vol.block_count()
        << ",\n  \"volume_bytes\": " << vol.memory_bytes() << ",\n  \"load_ms\": " << load_ms
        << ",\n  \"integrate_ms_total\": " << integrate_ms << ",\n  \"integrate_ms_per_frame\": "
        << (frames.empty() ? 0.0 : integrate_ms / frames.size()) << ",\n  \"mesh_ms\": " << mesh_ms
