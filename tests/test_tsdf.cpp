@@ -137,10 +137,8 @@ TEST(Tsdf, PlaneSdfValuesAlongZ) {
   }
 }
 
-TEST(Tsdf, MatchesScalarReference) {
-  TsdfConfig c = small_config(TsdfStorage::kDense);
-  c.max_weight = 3;  // the cap is hit on the 4th frame
-  TsdfVolume vol(c);
+// The 80^3 reference grid of small_config's dense box, with c's parameters.
+reference::TsdfRefGrid reference_grid(const TsdfConfig& c) {
   reference::TsdfRefGrid g;
   g.nx = g.ny = g.nz = 80;
   g.origin = c.origin;
@@ -149,30 +147,57 @@ TEST(Tsdf, MatchesScalarReference) {
   g.max_weight = c.max_weight;
   g.tsdf.assign(80 * 80 * 80, 0.0);
   g.weight.assign(80 * 80 * 80, 0.0);
-  const Eigen::Vector3d centre(0, 0, 0.6);
-  for (const Transform& T : ring_views(centre, 5, 0.5)) {
-    std::vector<float> depth = render_sphere(T, centre, 0.15);
-    std::vector<std::uint16_t> mm(depth.size());
-    for (std::size_t i = 0; i < depth.size(); ++i)
-      mm[i] = static_cast<std::uint16_t>(std::lround(depth[i] * 1000.0));
-    TsdfFrame f;
-    f.depth = DepthImage(image_view<const std::uint16_t>(mm.data(), kRows, kCols), 0.001);
-    f.intrinsics = kK;
-    f.T_W_C = T;
-    vol.integrate(f);
-    reference::tsdf_integrate_reference(g, mm, kRows, kCols, kK, T);
-  }
+  return g;
+}
+
+// A float depth image in millimetres, and the 16-bit frame that views it.
+std::vector<std::uint16_t> millimetres(const std::vector<float>& depth) {
+  std::vector<std::uint16_t> mm(depth.size());
+  for (std::size_t i = 0; i < depth.size(); ++i)
+    mm[i] = static_cast<std::uint16_t>(std::lround(depth[i] * 1000.0));
+  return mm;
+}
+TsdfFrame mm_frame(const std::vector<std::uint16_t>& mm, const Transform& T) {
+  TsdfFrame f;
+  f.depth = DepthImage(image_view<const std::uint16_t>(mm.data(), kRows, kCols), 0.001);
+  f.intrinsics = kK;
+  f.T_W_C = T;
+  return f;
+}
+
+// Voxels a dense 80^3 volume or the reference observes, and how many of them differ (weight, or
+// tsdf by more than 1e-4); every voxel of the box must be allocated.
+std::pair<std::int64_t, std::int64_t> compare_with_reference(const TsdfVolume& vol,
+                                                             const reference::TsdfRefGrid& g) {
   std::int64_t both = 0, off = 0;
   for (int x = 0; x < 80; ++x)
     for (int y = 0; y < 80; ++y)
       for (int z = 0; z < 80; ++z) {
         TsdfVoxelValue v;
-        ASSERT_TRUE(vol.voxel(Eigen::Vector3i(x, y, z), &v));
+        if (!vol.voxel(Eigen::Vector3i(x, y, z), &v)) {
+          ADD_FAILURE() << "voxel " << x << " " << y << " " << z << " is not allocated";
+          return {both, off};
+        }
         const std::size_t i = g.index(x, y, z);
         if (v.weight == 0 && g.weight[i] == 0) continue;
         ++both;
         if (v.weight != g.weight[i] || std::fabs(v.tsdf - g.tsdf[i]) > 1e-4) ++off;
       }
+  return {both, off};
+}
+
+TEST(Tsdf, MatchesScalarReference) {
+  TsdfConfig c = small_config(TsdfStorage::kDense);
+  c.max_weight = 3;  // the cap is hit on the 4th frame
+  TsdfVolume vol(c);
+  reference::TsdfRefGrid g = reference_grid(c);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 5, 0.5)) {
+    const std::vector<std::uint16_t> mm = millimetres(render_sphere(T, centre, 0.15));
+    vol.integrate(mm_frame(mm, T));
+    reference::tsdf_integrate_reference(g, mm, kRows, kCols, kK, T);
+  }
+  const auto [both, off] = compare_with_reference(vol, g);
   EXPECT_GT(both, 20000);
   // float32 vs double may pick a neighbouring pixel where a voxel projects onto a pixel border
   EXPECT_LE(off, both / 1000) << off << " of " << both;
@@ -184,27 +209,15 @@ TEST(Tsdf, BlockStrideMatchesTheScalarReference) {
   TsdfConfig c = small_config(TsdfStorage::kDense);
   c.block_stride = 4;
   TsdfVolume vol(c), full(small_config(TsdfStorage::kDense));
-  reference::TsdfRefGrid g;
-  g.nx = g.ny = g.nz = 80;
-  g.origin = c.origin;
-  g.voxel = c.voxel_size;
-  g.trunc = c.truncation;
-  g.max_weight = c.max_weight;
-  g.tsdf.assign(80 * 80 * 80, 0.0);
-  g.weight.assign(80 * 80 * 80, 0.0);
+  reference::TsdfRefGrid g = reference_grid(c);
   const Eigen::Vector3d centre(0, 0, 0.6);
   for (const Transform& T : ring_views(centre, 3, 0.5)) {
     // a sphere and a thin rod close to the camera: a band only some pixels see
     std::vector<float> depth = render_sphere(T, centre, 0.15);
     for (int v = 0; v < kRows; ++v)
       for (int u = 70; u < 72; ++u) depth[v * kCols + u] = 0.35f;
-    std::vector<std::uint16_t> mm(depth.size());
-    for (std::size_t i = 0; i < depth.size(); ++i)
-      mm[i] = static_cast<std::uint16_t>(std::lround(depth[i] * 1000.0));
-    TsdfFrame f;
-    f.depth = DepthImage(image_view<const std::uint16_t>(mm.data(), kRows, kCols), 0.001);
-    f.intrinsics = kK;
-    f.T_W_C = T;
+    const std::vector<std::uint16_t> mm = millimetres(depth);
+    const TsdfFrame f = mm_frame(mm, T);
     vol.integrate(f);
     full.integrate(f);
     const std::size_t marked =
@@ -216,24 +229,18 @@ TEST(Tsdf, BlockStrideMatchesTheScalarReference) {
     one.integrate(f);
     EXPECT_EQ(static_cast<std::size_t>(one.block_count()), marked);
   }
-  std::int64_t both = 0, off = 0, observed = 0, observed_full = 0;
-  for (int x = 0; x < 80; ++x)
-    for (int y = 0; y < 80; ++y)
-      for (int z = 0; z < 80; ++z) {
-        TsdfVoxelValue v, w;
-        ASSERT_TRUE(vol.voxel(Eigen::Vector3i(x, y, z), &v));
-        ASSERT_TRUE(full.voxel(Eigen::Vector3i(x, y, z), &w));
-        observed += v.weight > 0;
-        observed_full += w.weight > 0;
-        const std::size_t i = g.index(x, y, z);
-        if (v.weight == 0 && g.weight[i] == 0) continue;
-        ++both;
-        if (v.weight != g.weight[i] || std::fabs(v.tsdf - g.tsdf[i]) > 1e-4) ++off;
-      }
+  const auto [both, off] = compare_with_reference(vol, g);
   EXPECT_GT(both, 10000);
   EXPECT_LE(off, both / 1000) << off << " of " << both;
   // the stride left blocks out (the rod's bands run through blocks only its pixels mark)
-  EXPECT_LT(observed, observed_full);
+  const auto observed = [](const TsdfVolume& v) {
+    std::int64_t n = 0;
+    TsdfVoxelValue x;
+    for (int i = 0; i < 80 * 80 * 80; ++i)
+      n += v.voxel(Eigen::Vector3i(i / 6400, (i / 80) % 80, i % 80), &x) && x.weight > 0;
+    return n;
+  };
+  EXPECT_LT(observed(vol), observed(full));
 }
 
 TEST(Tsdf, BlockStrideGivesASubsetOfTheBlocksOnEveryTarget) {
