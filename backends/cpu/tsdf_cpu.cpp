@@ -151,26 +151,27 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
   // the same values; the float path below reads them with one gather per vector of voxels)
   kernels::TsdfFrameData<float> fm{};
   std::unique_ptr<float[]> metres;  // (not zero-filled first: every value is written)
-  if (std::is_same<DepthT, std::uint16_t>::value && sign > 0 && !refs.empty()) {
-    const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
-    metres.reset(new float[static_cast<std::size_t>(rows * cols)]);
-    parallel_for(
-        rows,
-        [&](std::int64_t v) {
-          const DepthT* row = depth.data + v * depth.strides[0];
-          float* out = &metres[static_cast<std::size_t>(v * cols)];
-          if constexpr (std::is_same<DepthT, std::uint16_t>::value)
-            tsdf_depth_metres(row, cols, p.depth_scale, out);  // (rows are contiguous)
-        },
-        16);
-    fm.depth = metres.get();
-    fm.depth_stride = cols;
-    fm.color = fd.color;
-    fm.color_stride_row = fd.color_stride_row;
-    fm.color_stride_col = fd.color_stride_col;
-    fm.color_stride_ch = fd.color_stride_ch;
-    fm.labels = fd.labels;
-    fm.labels_stride = fd.labels_stride;
+  if constexpr (std::is_same<DepthT, std::uint16_t>::value) {
+    if (sign > 0 && !refs.empty()) {
+      const std::int64_t rows = depth.shape[0], cols = depth.shape[1];
+      metres.reset(new float[static_cast<std::size_t>(rows * cols)]);
+      parallel_for(
+          rows,
+          [&](std::int64_t v) {
+            const DepthT* row = depth.data + v * depth.strides[0];
+            tsdf_depth_metres(row, cols, p.depth_scale,  // (rows are contiguous)
+                              &metres[static_cast<std::size_t>(v * cols)]);
+          },
+          16);
+      fm.depth = metres.get();
+      fm.depth_stride = cols;
+      fm.color = fd.color;
+      fm.color_stride_row = fd.color_stride_row;
+      fm.color_stride_col = fd.color_stride_col;
+      fm.color_stride_ch = fd.color_stride_ch;
+      fm.labels = fd.labels;
+      fm.labels_stride = fd.labels_stride;
+    }
   }
   parallel_for(
       static_cast<std::int64_t>(refs.size()),
@@ -180,10 +181,10 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
           // a task runs consecutive indices: the next block is most often i + 1's
           const std::size_t n = static_cast<std::size_t>(i) + 1;
           const TsdfVoxel* next = n < refs.size() ? refs[n].tsdf : nullptr;
-          if (fm.depth != nullptr)
-            tsdf_integrate_block(p, fm, r, next);
-          else
+          if constexpr (std::is_same<DepthT, float>::value)
             tsdf_integrate_block(p, fd, r, next);
+          else
+            tsdf_integrate_block(p, fm, r, next);  // (the metres of the 16-bit frame)
           return;
         }
         for (int l = 0; l < kTsdfBlockVoxels; ++l) kernels::tsdf_update_voxel(p, fd, r, l, sign);

@@ -67,13 +67,11 @@ void tsdf_allocate(TsdfStore& store, const std::vector<std::uint64_t>& keys);
 /// tsdf_find_blocks / tsdf_allocate; -1 ids are skipped).
 void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame& frame,
                  const std::vector<std::int64_t>& ids, int sign);
-/// Integrates (sign 1) a frame into one block with SIMD lanes = voxels (tsdf_integrate_cpu.cpp);
+/// Integrates (sign 1) a frame, with depth in metres, into one block with SIMD lanes = voxels
+/// (tsdf_integrate_cpu.cpp; 16-bit frames are converted first, tsdf_depth_metres);
 /// bit-identical to kernels::tsdf_update_voxel over the block's voxels. `next` (may be null): the
 /// voxels of the block the caller integrates next, prefetched while this one runs (a block's 4 KiB
 /// are otherwise read at the latency of the last-level cache: the volume does not fit in L2).
-void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
-                          const kernels::TsdfFrameData<std::uint16_t>& f,
-                          const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next);
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
                           const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next);
 /// Metres of n raw 16-bit depth values (kernels::tsdf_depth_value, as vectors: the same bits).
@@ -85,7 +83,7 @@ void tsdf_depth_metres(const std::uint16_t* raw, std::int64_t n, float scale, fl
 struct TsdfRowMemo {
   static constexpr int kSamples = 16;  // samples per pixel held (later ones are not compared)
   static constexpr int kNoRow = std::numeric_limits<int>::min();
-  int v = kNoRow;  // the image row held
+  int v = kNoRow;               // the image row held
   int cols = 0, stride = 0;     // the row's pixels at the block stride; lanes per sample
   std::vector<std::int32_t> b;  // [sample < kSamples][x, y, z, ok][stride]
   std::vector<std::int32_t> n;  // per group of SIMD lanes: the samples held

@@ -4,9 +4,8 @@
 // kernels/tsdf_lanes.inc that the scalar tsdf_observe / tsdf_fuse are built from (the library is
 // built without FMA contraction), so the result is bit-identical to tsdf_update_voxel. Depth in
 // metres (float images, and 16-bit images converted once per frame by tsdf_cpu.cpp) is read with
-// one gather per vector; other depth types, and images too large for 32-bit gather indices, are
-// read per lane. Colour and labels, when present, are fused per observed voxel by
-// kernels::tsdf_fuse_extras.
+// one gather per vector; images too large for 32-bit gather indices are read per lane. Colour and
+// labels, when present, are fused per observed voxel by kernels::tsdf_fuse_extras.
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE
@@ -34,9 +33,8 @@ namespace hn = hwy::HWY_NAMESPACE;
 #include "backends/cpu/hwy_lanes.inc"
 #include "kernels/tsdf_lanes.inc"
 
-template <typename DepthT>
-void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<DepthT>& f,
-                     const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
+void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
+                       const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
 #if HWY_TARGET == HWY_SCALAR
   (void)next;
   for (int l = 0; l < kernels::kTsdfBlockVoxels; ++l) kernels::tsdf_update_voxel(p, f, blk, l, 1);
@@ -96,8 +94,8 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   // kG vectors per step: all are projected and all depth reads issued before the
   // data-dependent branches on which voxels are observed (a mispredicted branch then no longer
   // holds back the other vectors' gathers).
-  constexpr int kG =
-      4;  // vectors per step (4: 3-6 % faster than 2, which was 7-10 % faster than 1)
+  // (4 vectors per step: 3-6 % faster than 2, which was 7-10 % faster than 1)
+  constexpr int kG = 4;
   static_assert((kSlab / kMax) % kG == 0, "a group of vectors never straddles two x slabs");
   using V = hn::Vec<decltype(d)>;
   using VI = hn::Vec<decltype(di)>;
@@ -112,7 +110,7 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
     // (the indices of the masked-off lanes are pixel 0), other depth types and images too large
     // for 32-bit indices per lane.
     const auto depth_at = [&](M valid, VI ui, VI vi) -> V {
-      if constexpr (kGather && std::is_same<DepthT, float>::value) {
+      if constexpr (kGather) {
         const auto raw = hn::GatherIndex(d, reinterpret_cast<const float*>(f.depth),
                                          hn::Add(hn::Mul(vi, vstride), ui));
         return tsdf_float_depth_metres(raw, zero, huge);  // kernels::tsdf_depth_value(float)
@@ -194,11 +192,9 @@ void IntegrateBlockT(const kernels::TsdfFrameParams& p, const kernels::TsdfFrame
   };
   using Yes = std::true_type;
   using No = std::false_type;
-  bool gathered = false;
-  if constexpr (std::is_same<DepthT, float>::value) gathered = gather_ok;
-  if (gathered && extras)
+  if (gather_ok && extras)
     run(Yes{}, Yes{});
-  else if (gathered)
+  else if (gather_ok)
     run(Yes{}, No{});
   else if (extras)
     run(No{}, Yes{});
@@ -481,16 +477,6 @@ void ColumnMasks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t*
 #endif
 }
 
-void IntegrateBlockU16(const kernels::TsdfFrameParams& p,
-                       const kernels::TsdfFrameData<std::uint16_t>& f,
-                       const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
-  IntegrateBlockT(p, f, blk, next);
-}
-void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
-                       const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
-  IntegrateBlockT(p, f, blk, next);
-}
-
 // NOLINTNEXTLINE(google-readability-namespace-comments)
 }  // namespace HWY_NAMESPACE
 }  // namespace cpu
@@ -501,7 +487,6 @@ HWY_AFTER_NAMESPACE();
 namespace pilekit {
 namespace cpu {
 
-HWY_EXPORT(IntegrateBlockU16);
 HWY_EXPORT(IntegrateBlockF32);
 HWY_EXPORT(RowBlocksU16);
 HWY_EXPORT(ColumnMasks);
@@ -526,11 +511,6 @@ void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v,
   HWY_DYNAMIC_DISPATCH(RowBlocksF32)(p, row, v, cols, dense_nb, cache, cache_mask, out, memo);
 }
 
-void tsdf_integrate_block(const kernels::TsdfFrameParams& p,
-                          const kernels::TsdfFrameData<std::uint16_t>& f,
-                          const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
-  HWY_DYNAMIC_DISPATCH(IntegrateBlockU16)(p, f, blk, next);
-}
 void tsdf_integrate_block(const kernels::TsdfFrameParams& p, const kernels::TsdfFrameData<float>& f,
                           const kernels::TsdfBlockRef& blk, const kernels::TsdfVoxel* next) {
   HWY_DYNAMIC_DISPATCH(IntegrateBlockF32)(p, f, blk, next);
