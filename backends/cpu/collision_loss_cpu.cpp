@@ -233,11 +233,11 @@ std::int32_t CullPoints(const Frame& f, const CullArgs& c) {
     const auto set = hn::Ne(hn::And(hn::operator>>(bits, bit), hn::Set(du, 1u)), hn::Zero(du));
     const auto keep = hn::And(valid, hn::RebindMask(d, set));
     if (hn::AllFalse(d, keep)) continue;
-    const std::size_t nk = hn::CompressStore(l[0], keep, d, c.lx + kept);
-    hn::CompressStore(l[1], keep, d, c.ly + kept);
-    hn::CompressStore(l[2], keep, d, c.lz + kept);
-    hn::CompressStore(IotaFrom(di, c.first_id + i), hn::RebindMask(di, keep), di, c.id + kept);
-    hn::CompressStore(hn::Set(di, c.slot), hn::RebindMask(di, keep), di, c.slot_out + kept);
+    const std::size_t nk = PkCompressStore(l[0], keep, d, c.lx + kept);
+    PkCompressStore(l[1], keep, d, c.ly + kept);
+    PkCompressStore(l[2], keep, d, c.lz + kept);
+    PkCompressStore(IotaFrom(di, c.first_id + i), hn::RebindMask(di, keep), di, c.id + kept);
+    PkCompressStore(hn::Set(di, c.slot), hn::RebindMask(di, keep), di, c.slot_out + kept);
     kept += static_cast<std::int32_t>(nk);
   }
   return kept;
@@ -541,7 +541,7 @@ HWY_INLINE V Slope(D d, V dist, int dense) {
 // a compress in registers plus a plain store is cheaper than the masked compress-store.
 template <class D, class V, class M>
 HWY_INLINE void CompressTo(V v, M m, D d, hwy::HWY_NAMESPACE::TFromD<D>* p) {
-  hn::StoreU(hn::Compress(v, m), d, p);
+  hn::StoreU(PkCompress(v, m), d, p);
 }
 
 std::int32_t ListPass1(const ListPass1Args& a) {
@@ -882,11 +882,11 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
     hn::Vec<decltype(d)> ox, oy, oz;
     PointGradient(d, hn::GatherIndex(d, p.lox, qs), hn::GatherIndex(d, p.loy, qs),
                   hn::GatherIndex(d, p.loz, qs), cx, cy, cz, up_nt, p.dense, p.pitch, ox, oy, oz);
-    hn::CompressStore(ox, from_other, d, p.ogx + no);
-    hn::CompressStore(oy, from_other, d, p.ogy + no);
-    hn::CompressStore(oz, from_other, d, p.ogz + no);
+    PkCompressStore(ox, from_other, d, p.ogx + no);
+    PkCompressStore(oy, from_other, d, p.ogy + no);
+    PkCompressStore(oz, from_other, d, p.ogz + no);
     no += static_cast<std::int32_t>(
-        hn::CompressStore(qs, hn::RebindMask(di, from_other), di, p.oq + no));
+        PkCompressStore(qs, hn::RebindMask(di, from_other), di, p.oq + no));
   }
   return no;
 }

@@ -40,6 +40,7 @@ namespace cpu {
 namespace HWY_NAMESPACE {
 namespace hn = hwy::HWY_NAMESPACE;
 
+#include "backends/cpu/hwy_lanes.inc"
 // The shared lane-generic math, compiled for this target (see the .inc file's header).
 #include "kernels/heightmap_lanes.inc"
 
@@ -91,14 +92,14 @@ struct GridLanes {
     const auto ok_u = hn::RebindMask(du, ok);
     // Compress in registers and store whole vectors (the arrays have a vector of slack): AVX-512's
     // compress-to-memory form is microcoded and slow on Intel cores.
-    hn::StoreU(hn::Compress(cell, ok_u), du, out->cell + n);
-    hn::StoreU(hn::Compress(ord, ok_u), du, out->ord + n);
+    hn::StoreU(PkCompress(cell, ok_u), du, out->cell + n);
+    hn::StoreU(PkCompress(ord, ok_u), du, out->ord + n);
     n += hn::CountTrue(du, ok_u);
     if (mask) {
       const auto mm = hn::And(ok_u, hn::Ne(hn::PromoteTo(du, hn::LoadU(du8, mask)), hn::Zero(du)));
       if (!hn::AllFalse(du, mm)) {
-        hn::StoreU(hn::Compress(cell, mm), du, out->mcell + mn);
-        hn::StoreU(hn::Compress(ord, mm), du, out->mord + mn);
+        hn::StoreU(PkCompress(cell, mm), du, out->mcell + mn);
+        hn::StoreU(PkCompress(ord, mm), du, out->mord + mn);
         mn += hn::CountTrue(du, mm);
       }
     }

@@ -15,6 +15,73 @@ template <class D, typename T>
 HWY_INLINE hn::Vec<D> IotaFrom(D d, T first) {
   return hn::Add(hn::Iota(d, 0), hn::Set(d, static_cast<hn::TFromD<D>>(first)));
 }
+// Compress of 32-bit lanes without Highway 1.0.3's per-call table copy. On AVX2, SSE4 and SSSE3,
+// Highway 1.0.3 (Debian 12's libhwy) declares the Compress index tables as non-static constexpr
+// locals; indexed at run time, GCC rebuilds them on the stack on every call (1 KiB on AVX2,
+// 256 bytes on SSE4, a `rep movsq` each time; google/highway#1139, fixed in 1.0.4). On an AMD
+// Zen 3 that copy was two thirds of the TSDF's block finding. PkCompress keeps the same
+// nibble-packed permutation (lane l of entry m: the l-th set lane of mask m, then the clear
+// lanes, in order) in a static table, broadcasts the entry and shifts each lane's nibble out.
+// Other targets (AVX-512's native compress, EMU128, scalar) and other lane sizes use Highway's.
+#undef PILEKIT_HWY_TABLE_COMPRESS
+#if HWY_TARGET == HWY_AVX2 || HWY_TARGET == HWY_SSE4 || HWY_TARGET == HWY_SSSE3
+#define PILEKIT_HWY_TABLE_COMPRESS 1
+struct PkCompressTable {
+  std::uint32_t packed[256];
+  constexpr PkCompressTable() : packed() {
+    for (unsigned m = 0; m < 256; ++m) {
+      std::uint32_t p = 0;
+      unsigned n = 0;
+      for (unsigned set = 2; set-- > 0;)  // the set lanes first, then the clear ones
+        for (unsigned l = 0; l < 8; ++l)
+          if (((m >> l) & 1u) == set) p |= l << (4 * n++);
+      packed[m] = p;
+    }
+  }
+};
+static constexpr PkCompressTable kPkCompressTable{};
+#else
+#define PILEKIT_HWY_TABLE_COMPRESS 0
+#endif
+
+/// hn::Compress: the lanes of m first, in order (the other lanes follow, also in order).
+template <class V, class M>
+HWY_INLINE V PkCompress(V v, M m) {
+#if PILEKIT_HWY_TABLE_COMPRESS
+  using D = hn::DFromV<V>;
+  constexpr std::size_t kN = hn::MaxLanes(D());
+  if constexpr (sizeof(hn::TFromV<V>) == 4 && kN * 4 == HWY_MAX_BYTES) {
+    const D d;
+    const hn::RebindToUnsigned<D> du;
+    std::uint8_t bits[8] = {0};
+    hn::StoreMaskBits(d, m, bits);
+    const auto packed = hn::Set(du, kPkCompressTable.packed[bits[0]]);
+    const auto idx = hn::And(packed >> hn::ShiftLeft<2>(hn::Iota(du, 0)), hn::Set(du, 7));
+    return hn::TableLookupLanes(v, hn::IndicesFromVec(d, idx));
+  } else {
+    return hn::Compress(v, m);
+  }
+#else
+  return hn::Compress(v, m);
+#endif
+}
+
+/// hn::CompressStore: stores the lanes of m at p and returns their count. On the table targets
+/// it writes a whole vector, as Highway's own CompressStore there does (callers keep a vector
+/// of slack past the stored lanes); on the others it is Highway's.
+template <class V, class M, class D>
+HWY_INLINE std::size_t PkCompressStore(V v, M m, D d, hn::TFromD<D>* p) {
+#if PILEKIT_HWY_TABLE_COMPRESS
+  if constexpr (sizeof(hn::TFromD<D>) == 4 && hn::MaxLanes(D()) * 4 == HWY_MAX_BYTES) {
+    hn::StoreU(PkCompress(v, m), d, p);
+    return hn::CountTrue(d, m);
+  } else {
+    return hn::CompressStore(v, m, d, p);
+  }
+#else
+  return hn::CompressStore(v, m, d, p);
+#endif
+}
 template <class V>
 HWY_INLINE V lane_min(V a, V b) {
   return hn::Min(a, b);

@@ -190,7 +190,7 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     const MI fresh = hn::And(valid, hn::RebindMask(di, hn::Eq(mark, hn::Zero(du))));
     // Voxels not yet in the task's set are queued (no branch on the gather's result, so the
     // walk's steps keep overlapping) and set in batches; a voxel queued twice is set once.
-    pend_n += hn::CompressStore(hn::Add(hn::ShiftLeft<3 * S>(vblk), off), fresh, di, pend + pend_n);
+    pend_n += PkCompressStore(hn::Add(hn::ShiftLeft<3 * S>(vblk), off), fresh, di, pend + pend_n);
     if (pend_n > kPending - N) flush();
     if (s.dense) continue;
     const MI lost = hn::AndNot(has, emit);

@@ -403,7 +403,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       pok = hn::RebindMask(di, ok);
       const auto fresh = hn::AndNot(hn::Or(hn::Or(same, same_prev), same_up), pok);
       for (int a = 0; a < 3; ++a) {
-        hn::StoreU(hn::Compress(b[a], fresh), di, fb[a] + nfb);
+        hn::StoreU(PkCompress(b[a], fresh), di, fb[a] + nfb);
         pb[a] = b[a];
       }
       nfb += static_cast<int>(hn::CountTrue(di, fresh));
