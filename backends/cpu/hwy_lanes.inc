@@ -44,7 +44,7 @@ static constexpr PkCompressTable kPkCompressTable{};
 #define PILEKIT_HWY_TABLE_COMPRESS 0
 #endif
 
-/// hn::Compress: the lanes of m first, in order (the other lanes follow, also in order).
+/// hn::Compress: the lanes of m first, in order (what the other lanes hold differs by target).
 template <class V, class M>
 HWY_INLINE V PkCompress(V v, M m) {
 #if PILEKIT_HWY_TABLE_COMPRESS
