@@ -1,13 +1,13 @@
 // Exact ray carving with SIMD lanes = rays (Highway, runtime dispatch). Each lane runs OccDda's
 // stepping (same float operations, same axis choice, same stopping rule) on its own ray and takes
 // the chunk's next ray when its ray ends. The voxels the lanes step into are recorded in the
-// task's own bit set (CarveLocal, one bit per voxel): one gather reads all lanes' bits, the lanes
-// whose voxel is not yet set are queued and set in batches with plain stores (no atomic
-// read-modify-write, the set is the task's alone). occupancy_insert_points merges the tasks' sets
-// afterwards into the shared claim bits, so each voxel is claimed once, after the hits. Block
-// indices: vector arithmetic for dense boxes; for block-sparse maps a gather from a table over the
-// rays' bounding box (BlockWindow), a hash lookup per lane outside it. The set of voxels is the one
-// OccDda's scalar loop emits, so the update is the same.
+// task's own bit set (CarveLocal, one bit per voxel, by cell of the window over the rays' blocks:
+// the cell is vector arithmetic, so one gather reads all lanes' bits), the lanes whose voxel is
+// not yet set are queued and set in batches with plain stores (no atomic read-modify-write, the
+// set is the task's alone). occupancy_insert_points merges the tasks' sets afterwards into the
+// shared claim bits, looking each cell's block up once, so each voxel is claimed once, after the
+// hits. Voxels outside the window are claimed one by one after a hash lookup. The set of voxels
+// is the one OccDda's scalar loop emits, so the update is the same.
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE
@@ -76,9 +76,8 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
   std::uint32_t* lw = local.words.data();
   std::uint8_t* touched = local.touched.data();
 
-  // Scratch for the scalar parts: voxel keys and block coordinates of some lanes.
+  // Scratch for the scalar parts: voxel keys of some lanes.
   alignas(64) std::int32_t kx[kMaxLanes], ky[kMaxLanes], kz[kMaxLanes];
-  alignas(64) std::int32_t cbx[kMaxLanes], cby[kMaxLanes], cbz[kMaxLanes];
   // Bit l set when lane l of m is true.
   auto lanes_of = [&](MI m) {
     std::uint8_t b[8] = {0};
@@ -106,17 +105,17 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     }
     return false;
   };
-  // Queue of storage voxel indices (block * 512 + offset) still to set in `local`; kMaxLanes of
+  // Queue of window voxel indices (cell * 512 + offset) still to set in `local`; kMaxLanes of
   // slack for CompressStore, which may write a whole vector.
   alignas(64) std::int32_t pend[kPending + kMaxLanes];
   std::size_t pend_n = 0;
   auto flush = [&] {
     for (std::size_t j = 0; j < pend_n; ++j) {
-      const std::int32_t b = pend[j] >> (3 * S), off = pend[j] & (kernels::kOccBlockVoxels - 1);
-      lw[(b << CarveLocal::kWordShift) + (off >> 5)] |= std::uint32_t{1} << (off & 31);
-      if (!touched[b]) {
-        touched[b] = 1;
-        local.list.push_back(b);
+      const std::int32_t c = pend[j] >> (3 * S), off = pend[j] & (kernels::kOccBlockVoxels - 1);
+      lw[(c << CarveLocal::kWordShift) + (off >> 5)] |= std::uint32_t{1} << (off & 31);
+      if (!touched[c]) {
+        touched[c] = 1;
+        local.list.push_back(c);
       }
     }
     pend_n = 0;
@@ -130,7 +129,6 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
   VF vtx = hn::Zero(df), vty = vtx, vtz = vtx, vdx = vtx, vdy = vtx, vdz = vtx;
   VI vkx = zero, vky = zero, vkz = zero, vex = zero, vey = zero, vez = zero;
   VI vsx = zero, vsy = zero, vsz = zero, vb = zero;
-  VI vblk = m1;
   const VI lane = hn::Iota(di, 0);
   kernels::OccDda d;
   for (int l = 0; l < N && refill(d); ++l)
@@ -156,49 +154,37 @@ void CarveRays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* b
     const MI emit = hn::AndNot(stop, active);
     if (hn::AllFalse(di, emit)) continue;
     const VI bx = hn::ShiftRight<S>(vkx), by = hn::ShiftRight<S>(vky), bz = hn::ShiftRight<S>(vkz);
-    // Block index per lane: in the window by arithmetic (dense box) or a gather from the window's
-    // table (sparse); outside it a scalar lookup (dense: no block).
+    // The lane's window cell (a dense store's window is its box: the cell is the block).
     const VI rx = hn::Sub(bx, wx0), ry = hn::Sub(by, wy0), rz = hn::Sub(bz, wz0);
     const MI in = hn::And(
         hn::And(hn::And(hn::Gt(rx, m1), hn::Lt(rx, wnx)), hn::And(hn::Gt(ry, m1), hn::Lt(ry, wny))),
         hn::And(hn::Gt(rz, m1), hn::Lt(rz, wnz)));
     const VI cell = hn::Add((hn::Add(rx * wny, ry)) * wnz, rz);
-    if (win.table == nullptr) {
-      vblk = hn::IfThenElse(in, cell, m1);
-    } else {
-      vblk = hn::GatherIndex(di, win.table, hn::IfThenElseZero(in, cell));
-      const MI outside = hn::AndNot(in, emit);
-      if (!hn::AllFalse(di, outside)) {
-        hn::Store(bx, di, cbx), hn::Store(by, di, cby), hn::Store(bz, di, cbz);
-        for (std::uint32_t f = lanes_of(outside); f != 0; f &= f - 1) {
-          const int l = __builtin_ctz(f);
-          const auto b = static_cast<std::int32_t>(s.block_index(cbx[l], cby[l], cbz[l]));
-          vblk = hn::IfThenElse(hn::Eq(lane, hn::Set(di, l)), hn::Set(di, b), vblk);
-        }
-      }
-    }
     const VI off =
         hn::Or(hn::Or(hn::ShiftLeft<2 * S>(hn::And(vkx, e7)), hn::ShiftLeft<S>(hn::And(vky, e7))),
                hn::And(vkz, e7));
-    const MI has = hn::Gt(vblk, m1);
-    const MI valid = hn::And(emit, has);
+    // The lanes' bits in the task's set, by window cell: no block lookup before the gather.
+    const MI inside = hn::And(in, emit);
     const VI widx = hn::IfThenElseZero(
-        valid, hn::Add(hn::ShiftLeft<CarveLocal::kWordShift>(vblk), hn::ShiftRight<5>(off)));
+        inside, hn::Add(hn::ShiftLeft<CarveLocal::kWordShift>(cell), hn::ShiftRight<5>(off)));
     const auto w = hn::GatherIndex(du, lw, widx);
     const auto sh = hn::BitCast(du, hn::And(off, hn::Set(di, 31)));
     const auto mark = hn::And(w >> sh, hn::Set(du, 1));
-    const MI fresh = hn::And(valid, hn::RebindMask(di, hn::Eq(mark, hn::Zero(du))));
+    const MI fresh = hn::And(inside, hn::RebindMask(di, hn::Eq(mark, hn::Zero(du))));
     // Voxels not yet in the task's set are queued (no branch on the gather's result, so the
     // walk's steps keep overlapping) and set in batches; a voxel queued twice is set once.
-    pend_n += PkCompressStore(hn::Add(hn::ShiftLeft<3 * S>(vblk), off), fresh, di, pend + pend_n);
+    pend_n += PkCompressStore(hn::Add(hn::ShiftLeft<3 * S>(cell), off), fresh, di, pend + pend_n);
     if (pend_n > kPending - N) flush();
+    // Lanes outside the window (float drift past its margin, or every lane of a sparse store
+    // whose rays' box was too large for a window) are claimed one by one; outside a dense
+    // store's box there is no block.
     if (s.dense) continue;
-    const MI lost = hn::AndNot(has, emit);
-    if (std::uint32_t f = lanes_of(lost)) {
+    if (std::uint32_t f = lanes_of(hn::AndNot(in, emit))) {
       hn::Store(vkx, di, kx), hn::Store(vky, di, ky), hn::Store(vkz, di, kz);
       for (; f != 0; f &= f - 1) {
         const int l = __builtin_ctz(f);
-        overflow.insert(overflow.end(), {kx[l], ky[l], kz[l]});
+        const int k[3] = {kx[l], ky[l], kz[l]};
+        claim_key(s, bits, k, true, out, overflow);
       }
     }
   }

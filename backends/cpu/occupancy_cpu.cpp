@@ -62,16 +62,17 @@ inline std::uint64_t spread_pairs(std::uint32_t m) {
   return x;
 }
 
-/// Exactly `slots` scratch sets for the carving pass, sized to the store's blocks (new words
+/// Exactly `slots` scratch sets for the carving pass, sized to `cells` window cells (new words
 /// zero).
-void size_carve_pool(OccupancyStore& s, int slots) {
+void size_carve_pool(OccupancyStore& s, int slots, std::int64_t cells) {
   auto& pool = s.carve.slots;
   if (static_cast<int>(pool.size()) > slots) pool.resize(slots);
   while (static_cast<int>(pool.size()) < slots) pool.push_back(std::make_unique<CarveLocal>());
-  const std::size_t nb = static_cast<std::size_t>(s.block_count());
+  // at least one cell: the walk's gathers read word 0 for lanes outside the window
+  const std::size_t nc = static_cast<std::size_t>(std::max<std::int64_t>(cells, 1));
   for (auto& l : pool) {
-    if (l->words.size() < nb * CarveLocal::kWords) l->words.resize(nb * CarveLocal::kWords, 0);
-    if (l->touched.size() < nb) l->touched.resize(nb, 0);
+    l->words.reserve(nc * CarveLocal::kWords);
+    if (l->touched.size() < nc) l->touched.resize(nc, 0);
   }
 }
 
@@ -107,46 +108,65 @@ CarveLocal& acquire_carve(OccupancyStore& s) {
 
 /// The carving tasks' voxel sets into the shared claim bits: every voxel some task's rays passed
 /// that no claim of this update holds yet (a hit, a ray's start voxel, an instance end voxel) is
-/// claimed as a miss and listed, once; the scratch is zero again afterwards. Blocks in parallel
-/// (each block's claim words are this pass's alone: plain stores).
-void merge_carve(OccupancyStore& s, std::uint64_t* bits,
-                 std::vector<std::vector<std::int64_t>>& misses) {
+/// claimed as a miss and listed, once; the voxels of window cells without a block go to overflow
+/// (sparse). The scratch is zero again afterwards. Cells in parallel (each block's claim words are
+/// this pass's alone: plain stores).
+void merge_carve(OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
+                 std::vector<std::vector<std::int64_t>>& misses,
+                 std::vector<std::vector<std::int64_t>>& overflow) {
   // local word j and claim word j of a block hold the same 32 voxels
   static_assert(CarveLocal::kWords == kOccBlockWords, "one local word per claim word");
   auto& pool = s.carve.slots;
-  std::vector<std::int32_t> blocks;
+  std::vector<std::int32_t> cells;
   for (auto& l : pool) {
-    for (std::int32_t b : l->list) {
-      l->touched[b] = 0;
-      blocks.push_back(b);
+    for (std::int32_t c : l->list) {
+      l->touched[c] = 0;
+      cells.push_back(c);
     }
     l->list.clear();
   }
-  std::sort(blocks.begin(), blocks.end());
-  blocks.erase(std::unique(blocks.begin(), blocks.end()), blocks.end());
-  parallel_chunks(static_cast<std::int64_t>(blocks.size()), static_cast<int>(misses.size()),
-                  [&](int c, std::int64_t b0, std::int64_t e0) {
-                    for (std::int64_t i = b0; i < e0; ++i) {
-                      const std::int64_t b = blocks[i];
-                      for (int j = 0; j < CarveLocal::kWords; ++j) {
-                        std::uint32_t m = 0;
-                        for (auto& l : pool) {
-                          std::uint32_t& w = l->words[b * CarveLocal::kWords + j];
-                          m |= w;
-                          w = 0;
-                        }
-                        if (m == 0) continue;
-                        std::uint64_t& w = bits[b * kOccBlockWords + j];
-                        const std::uint64_t held = (w | (w >> 1)) & 0x5555555555555555ull;
-                        const std::uint64_t fresh = spread_pairs(m) & ~held;
-                        if (fresh == 0) continue;
-                        w |= fresh * kMissBit;
-                        for (std::uint64_t f = fresh; f != 0; f &= f - 1)
-                          misses[c].push_back(b * kOccBlockVoxels + j * 32 +
-                                              (__builtin_ctzll(f) >> 1));
-                      }
-                    }
-                  });
+  std::sort(cells.begin(), cells.end());
+  cells.erase(std::unique(cells.begin(), cells.end()), cells.end());
+  parallel_chunks(
+      static_cast<std::int64_t>(cells.size()), static_cast<int>(misses.size()),
+      [&](int c, std::int64_t b0, std::int64_t e0) {
+        for (std::int64_t i = b0; i < e0; ++i) {
+          const std::int64_t cell = cells[i];
+          // a dense store's window is its box, whose cells are its blocks
+          const std::int64_t b = win.table != nullptr ? win.table[cell] : cell;
+          for (int j = 0; j < CarveLocal::kWords; ++j) {
+            std::uint32_t m = 0;
+            for (auto& l : pool) {
+              std::uint32_t& w = l->words.data()[cell * CarveLocal::kWords + j];
+              m |= w;
+              w = 0;
+            }
+            if (m == 0) continue;
+            if (b < 0) {  // no block: voxel keys for the overflow pass
+              const std::int64_t rz = cell % win.n[2], ry = (cell / win.n[2]) % win.n[1],
+                                 rx = cell / (std::int64_t{win.n[2]} * win.n[1]);
+              for (std::uint32_t f = m; f != 0; f &= f - 1) {
+                const int off = j * 32 + __builtin_ctz(f);
+                overflow[c].insert(
+                    overflow[c].end(),
+                    {(win.lo[0] + rx) * kernels::kOccBlockEdge + (off >> (2 * kOccBlockShift)),
+                     (win.lo[1] + ry) * kernels::kOccBlockEdge +
+                         ((off >> kOccBlockShift) & (kernels::kOccBlockEdge - 1)),
+                     (win.lo[2] + rz) * kernels::kOccBlockEdge +
+                         (off & (kernels::kOccBlockEdge - 1))});
+              }
+              continue;
+            }
+            std::uint64_t& w = bits[b * kOccBlockWords + j];
+            const std::uint64_t held = (w | (w >> 1)) & 0x5555555555555555ull;
+            const std::uint64_t fresh = spread_pairs(m) & ~held;
+            if (fresh == 0) continue;
+            w |= fresh * kMissBit;
+            for (std::uint64_t f = fresh; f != 0; f &= f - 1)
+              misses[c].push_back(b * kOccBlockVoxels + j * 32 + (__builtin_ctzll(f) >> 1));
+          }
+        }
+      });
 }
 
 /// Caches the last block looked up by one ray.
@@ -358,12 +378,13 @@ std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, Block
   return cells;
 }
 
-/// The block window of the SIMD carving pass: for a dense store the box itself; for a sparse one
-/// a table of block indices over the blocks of the rays' bounding box (plus one block of margin
-/// for float drift; the pass looks anything outside up in the hash table), built when it costs at
-/// most 64 cells per allocated block or 2^18 cells, else empty. False when the pass's 32-bit
-/// indices could overflow: its queued voxel indices are block * 512 + offset, so below 2^22
-/// blocks (then the per-voxel loop runs).
+/// The block window of the SIMD carving pass, whose cells index the tasks' voxel sets: for a
+/// dense store the box itself (cell = block); for a sparse one the blocks of the rays' bounding
+/// box (plus one block of margin for float drift; the pass looks anything outside up in the hash
+/// table), with a table of their block indices for the merge, when it costs at most 64 cells per
+/// allocated block or 2^18 cells, else empty. False when the pass's 32-bit indices could
+/// overflow: its queued voxel indices are cell * 512 + offset, so below 2^22 blocks (then the
+/// per-voxel loop runs).
 bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
                   BlockWindow& win, std::vector<std::int32_t>& table) {
   constexpr std::int64_t kLimit = std::int64_t{1} << 22;
@@ -547,7 +568,9 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
     std::vector<std::int32_t> win_table;
     const bool simd = !hits_only && !early_exit && block_window(s, o, q1, win, win_table);
     // a scratch set per task that can run at once
-    if (simd) size_carve_pool(s, max_concurrent_tasks(chunks));
+    if (simd)
+      size_carve_pool(s, max_concurrent_tasks(chunks),
+                      std::int64_t{win.n[0]} * win.n[1] * win.n[2]);
     if (!hits_only) {
       try {
         parallel_chunks(m, chunks, [&](int c, std::int64_t b, std::int64_t e) {
@@ -600,7 +623,7 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
             }
           }
         });
-        if (simd) merge_carve(s, bits, misses);
+        if (simd) merge_carve(s, win, bits, misses, overflow);
       } catch (...) {
         s.carve.slots.clear();  // (half-filled or half-merged sets: the pool starts from zero)
         throw;

@@ -5,8 +5,10 @@
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
+#include <cstdlib>
 #include <limits>
 #include <memory>
+#include <new>
 #include <vector>
 
 #include "backends/cpu/block_hash.hpp"
@@ -19,25 +21,48 @@ namespace cpu {
 /// Voxel storage shared by both layouts: blocks of 512 voxels, block b's voxel k at b * 512 + k.
 constexpr int kOccBlockWords = kernels::kOccBlockVoxels * 2 / 64;  // 16 scratch words per block
 
-/// Scratch of one task of the SIMD carving pass: one bit per voxel for the voxels its rays passed
-/// (block b's voxels in words b * kWords .. b * kWords + kWords - 1, bit k % 32 of word k / 32) and
-/// the blocks it touched; all zero between updates. Tasks take a free one from the store's pool, so
-/// no voxel claim of the pass needs an atomic read-modify-write; the sets are merged after the
-/// pass.
+/// Scratch of one task of the SIMD carving pass: one bit per voxel for the voxels its rays passed,
+/// by cell of the pass's BlockWindow (cell c's voxels in words c * kWords .. c * kWords + kWords -
+/// 1, bit k % 32 of word k / 32; for a dense store the cells are its blocks) and the cells it
+/// touched; all zero between updates. Indexed by cell rather than by block, the lanes' word
+/// indices need no block lookup first: the walk's one gather reads the bits directly, and the
+/// cell's block is looked up once per cell when the sets are merged. Tasks take a free one from
+/// the store's pool, so no voxel claim of the pass needs an atomic read-modify-write; the sets are
+/// merged after the pass.
 struct CarveLocal {
-  static constexpr int kWords = kernels::kOccBlockVoxels / 32;  // 32-bit words per block
+  static constexpr int kWords = kernels::kOccBlockVoxels / 32;  // 32-bit words per cell
   static constexpr int kWordShift = 4;                          // log2(kWords)
-  static_assert(kWords == 1 << kWordShift, "one bit per voxel of a block");
-  std::vector<std::uint32_t> words;
-  std::vector<std::uint8_t> touched;  // per block
-  std::vector<std::int32_t> list;     // the blocks with touched set
+  static_assert(kWords == 1 << kWordShift, "one bit per voxel of a cell");
+  /// Zero-filled words (calloc: the pages of cells no ray of the task reaches are never touched)
+  struct Words {
+    std::uint32_t* p = nullptr;
+    std::size_t n = 0;
+    Words() = default;
+    Words(const Words&) = delete;
+    Words& operator=(const Words&) = delete;
+    ~Words() { std::free(p); }
+    /// At least n zero words (the old ones, all zero, are given back when it grows).
+    void reserve(std::size_t count) {
+      if (count <= n) return;
+      void* q = std::calloc(count, sizeof(std::uint32_t));
+      if (q == nullptr) throw std::bad_alloc();
+      std::free(p);
+      p = static_cast<std::uint32_t*>(q);
+      n = count;
+    }
+    std::uint32_t* data() { return p; }
+  };
+  Words words;
+  std::vector<std::uint8_t> touched;  // per cell
+  std::vector<std::int32_t> list;     // the cells with touched set
   std::atomic<bool> busy{false};
 };
 
 /// The pool of CarveLocal scratch a map keeps between updates: one set per task that can run at
 /// once (the worker threads; one per chunk, up to 64, in ThreadSanitizer builds), each 65 bytes
-/// per block plus the vectors' spare capacity. Workspace: not counted in memory_cap_bytes or
-/// memory_bytes(). A copy of a store starts with none.
+/// per window cell (the store's blocks when dense; the rays' box, at most 64 cells per block or
+/// 2^18 cells, when sparse), of which only the cells a task's rays reach are touched. Workspace:
+/// not counted in memory_cap_bytes or memory_bytes(). A copy of a store starts with none.
 struct CarvePool {
   std::vector<std::unique_ptr<CarveLocal>> slots;
   CarvePool() = default;
@@ -110,12 +135,12 @@ struct BlockWindow {
 };
 
 /// The exact carving pass over rays [begin, end) from o to q1 (voxel units, 3 per ray), SIMD lanes
-/// = rays: every voxel OccDda emits after a ray's start voxel is set in `local` (its words and
-/// touched blocks sized to the store's blocks); each ray's start voxel, and for hit[i] == 2 its
-/// end voxel, is claimed as a miss in `bits` (first claims appended to out as storage indices);
-/// sparse voxels without a block go to overflow (x, y, z). Blocks outside `win` are looked up
-/// one by one. Needs block indices below 2^22 (32-bit queued voxel indices) and window cells
-/// below 2^26.
+/// = rays: every voxel OccDda emits after a ray's start voxel inside `win` is set in `local` (by
+/// window cell; its words and touched cells sized to the window's cells); each ray's start voxel,
+/// and for hit[i] == 2 its end voxel, and every voxel outside `win` is claimed as a miss in `bits`
+/// (first claims appended to out as storage indices, blocks outside the window looked up one by
+/// one); sparse voxels outside the window without a block go to overflow (x, y, z). Needs window
+/// cells below 2^22 (32-bit queued voxel indices).
 void carve_rays(const OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
                 CarveLocal& local, const float o[3], const float* q1, const std::uint8_t* hit,
                 std::int64_t begin, std::int64_t end, std::vector<std::int64_t>& out,
