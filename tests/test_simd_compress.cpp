@@ -23,10 +23,10 @@ namespace hn = hwy::HWY_NAMESPACE;
 
 namespace {
 /// Wrong results of PkCompress and PkCompressStore of lanes of type T over every mask of a
-/// vector of up to 16 lanes.
-template <typename T>
+/// vector of up to kCap lanes (below a full vector: Highway's compress on every target).
+template <typename T, std::size_t kCap>
 std::int64_t CheckType() {
-  const hn::CappedTag<T, 16> d;
+  const hn::CappedTag<T, kCap> d;
   const hn::RebindToUnsigned<decltype(d)> du;
   const std::size_t n = hn::Lanes(d);
   alignas(64) T in[16], out[32], stored[32];
@@ -56,7 +56,11 @@ std::int64_t CheckType() {
 /// The number of wrong results (0 when right); the target that ran in *target.
 std::int64_t CheckCompress(std::int64_t* target) {
   *target = HWY_TARGET;
-  return CheckType<std::int32_t>() + CheckType<std::uint32_t>() + CheckType<float>();
+  std::int64_t bad = 0;
+  bad += CheckType<std::int32_t, 16>() + CheckType<std::uint32_t, 16>() + CheckType<float, 16>();
+  bad += CheckType<std::int32_t, 8>() + CheckType<float, 8>();
+  bad += CheckType<std::int32_t, 4>() + CheckType<float, 4>();
+  return bad;
 }
 
 // NOLINTNEXTLINE(google-readability-namespace-comments)

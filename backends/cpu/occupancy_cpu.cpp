@@ -138,6 +138,7 @@ void merge_carve(OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
             std::uint32_t m = 0;
             for (auto& l : pool) {
               std::uint32_t& w = l->words.data()[cell * CarveLocal::kWords + j];
+              if (w == 0) continue;  // (no store: a slot's untouched zero pages stay unmapped)
               m |= w;
               w = 0;
             }
@@ -388,9 +389,14 @@ std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, Block
 bool block_window(const OccupancyStore& s, const float o[3], const std::vector<float>& q1,
                   BlockWindow& win, std::vector<std::int32_t>& table) {
   constexpr std::int64_t kLimit = std::int64_t{1} << 22;
-  if (s.block_count() == 0 || s.block_count() >= kLimit) return false;  // gathers read word 0
+  // (a sparse store's cells are counted below; the block limit is the dense store's, whose cells
+  // are its blocks, and kept for sparse stores, which pass it only past 2^31 voxels)
+  if (s.block_count() == 0 || s.block_count() >= kLimit) return false;
   if (s.dense) {
-    for (int a = 0; a < 3; ++a) win.n[a] = s.nb[a];
+    for (int a = 0; a < 3; ++a) {
+      win.lo[a] = 0;
+      win.n[a] = s.nb[a];
+    }
     win.table = nullptr;
     return true;
   }
