@@ -107,8 +107,8 @@ void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFra
   const auto run = [&](auto gather_tag, auto extras_tag) {
     constexpr bool kGather = decltype(gather_tag)::value, kExtras = decltype(extras_tag)::value;
     // The measured depth of each valid lane's pixel (0 elsewhere): float depth with one gather
-    // (the indices of the masked-off lanes are pixel 0), other depth types and images too large
-    // for 32-bit indices per lane.
+    // (the indices of the masked-off lanes are pixel 0), images too large for 32-bit indices per
+    // lane.
     const auto depth_at = [&](M valid, VI ui, VI vi) -> V {
       if constexpr (kGather) {
         const auto raw = hn::GatherIndex(d, reinterpret_cast<const float*>(f.depth),
