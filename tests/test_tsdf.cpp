@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 #include <hwy/targets.h>
 #include <signal.h>
+#include <sys/mman.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -418,6 +419,100 @@ TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
       EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
     }
   }
+}
+
+TEST(Tsdf, DepthRowsTooFarApartForGathersAreReadPerLane) {
+  // The vector voxel loop reads float depth with one 32-bit-indexed gather per vector; when
+  // rows x row stride reaches 2^31 elements it reads each lane's pixel instead. That path needs
+  // an image spanning 8 GiB of addresses: the rows here lie 2^31 / rows elements (rounded up to
+  // whole pages) apart in an address range reserved without backing, so only the pages of the
+  // 120 rows are touched (under 1 MiB). Every voxel must equal the one the same frames give from
+  // a contiguous image, with and without colour and labels, on every target.
+  const std::int64_t page = sysconf(_SC_PAGESIZE) / std::int64_t(sizeof(float));
+  const std::int64_t stride = ((std::int64_t{1} << 31) / kRows + page) / page * page;
+  ASSERT_GE(stride * kRows, std::int64_t{1} << 31);
+  const std::size_t bytes = std::size_t(stride) * kRows * sizeof(float);
+  void* mem = mmap(nullptr, bytes, PROT_READ | PROT_WRITE,
+                   MAP_PRIVATE | MAP_ANONYMOUS | MAP_NORESERVE, -1, 0);
+  if (mem == MAP_FAILED) GTEST_SKIP() << "cannot reserve " << bytes << " bytes of addresses";
+  struct Unmap {
+    void* p;
+    std::size_t n;
+    ~Unmap() { munmap(p, n); }
+  } unmap{mem, bytes};
+  float* far_rows = static_cast<float*>(mem);
+  TsdfConfig c = small_config(TsdfStorage::kDense);
+  c.voxel_size = 0.015;
+  c.dims = {54, 54, 54};
+  c.max_weight = 3;
+  c.with_color = true;
+  c.with_labels = true;
+  c.num_labels = 4;
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  const std::vector<Transform> views = ring_views(centre, 4, 0.5);
+  std::vector<std::vector<float>> depth;
+  std::vector<std::vector<std::uint16_t>> labels;
+  std::vector<std::vector<std::uint8_t>> rgb;
+  for (std::size_t k = 0; k < views.size(); ++k) {
+    depth.push_back(render_sphere(views[k], centre, 0.15, 0.85));
+    std::vector<std::uint16_t> l(depth.back().size());
+    std::vector<std::uint8_t> col(3 * l.size());
+    for (std::size_t i = 0; i < l.size(); ++i) {
+      l[i] = static_cast<std::uint16_t>((i / 29 + k) % 4);
+      for (int ch = 0; ch < 3; ++ch)
+        col[3 * i + ch] = static_cast<std::uint8_t>((i * (ch + 5) + k) % 253);
+    }
+    labels.push_back(l);
+    rgb.push_back(col);
+  }
+  for (const SdfMode mode : {SdfMode::kAlongRay, SdfMode::kAlongZ})
+    for (const bool extras : {false, true}) {
+      TsdfConfig cfg = c;
+      cfg.sdf_mode = mode;
+      cfg.with_color = cfg.with_labels = extras;
+      auto run = [&](std::int64_t target, bool far) {
+        const testdata::ForceSimdTarget force(target);
+        TsdfVolume vol(cfg);
+        for (std::size_t k = 0; k < views.size(); ++k) {
+          TsdfFrame f = frame_of(depth[k], views[k]);
+          if (far) {
+            for (int v = 0; v < kRows; ++v)
+              std::copy_n(depth[k].data() + v * kCols, kCols, far_rows + v * stride);
+            f.depth =
+                DepthImage(image_view<const float>(far_rows, kRows, kCols, Device::cpu(), stride));
+          }
+          if (extras) {
+            f.color = TensorView<const std::uint8_t, 3>(rgb[k].data(), {kRows, kCols, 3},
+                                                        {kCols * 3, 3, 1});
+            f.labels = image_view<const std::uint16_t>(labels[k].data(), kRows, kCols);
+          }
+          vol.integrate(f);
+        }
+        return box_voxels(vol);
+      };
+      int ran = 0;
+      for (std::int64_t t : testdata::usable_x86_vector_targets()) {
+        ++ran;
+        const auto want = run(t, false);
+        ASSERT_GT(want.size(), 5000u);
+        const auto got = run(t, true);
+        ASSERT_EQ(got.size(), want.size()) << hwy::TargetName(t);
+        std::int64_t bad = 0;
+        for (const auto& kv : want) {
+          const auto it = got.find(kv.first);
+          if (it == got.end()) {
+            ++bad;
+            continue;
+          }
+          const TsdfVoxelValue& x = kv.second;
+          const TsdfVoxelValue& y = it->second;
+          bad += std::memcmp(&x.tsdf, &y.tsdf, 4) != 0 || x.weight != y.weight || x.r != y.r ||
+                 x.g != y.g || x.b != y.b || x.label != y.label || x.confidence != y.confidence;
+        }
+        EXPECT_EQ(bad, 0) << hwy::TargetName(t) << " mode " << int(mode) << " extras " << extras;
+      }
+      EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
+    }
 }
 
 TEST(Tsdf, BlocksAtTheKeyRangeEdgeDoNotDependOnTheTarget) {
