@@ -553,6 +553,52 @@ TEST(Tsdf, BlocksAtTheKeyRangeEdgeDoNotDependOnTheTarget) {
   EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
 }
 
+TEST(Tsdf, BlockFindingGivesTheSameBlocksWithPackedAndSeparateComparisons) {
+  // The vector block finding compares a sample's block with its neighbours' as one packed key
+  // (coordinates mod 1024) when a row's samples, and the row above's, span under 1000 blocks per
+  // axis, and as three coordinates otherwise. The same frames with max_depth 3 m (packed keys:
+  // 3 m is 25 blocks of 12 cm) and 300 m (2,500 blocks: three coordinates) must allocate the same
+  // blocks, with the same mesh, on every target, equal to the scalar rule.
+  if (!testdata::scalar_target_usable()) GTEST_SKIP() << "no HWY_SCALAR target compiled";
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  const std::vector<Transform> views = ring_views(centre, 5, 0.5);
+  std::vector<std::vector<float>> depth;
+  for (const Transform& T : views) {
+    depth.push_back(render_sphere(T, centre, 0.15, 0.85));
+    for (float& d : depth.back())
+      if (d > 2.5f) d = 0.0f;  // the same valid pixels under both depth limits
+  }
+  auto run = [&](std::int64_t target, double max_depth, int block_stride) {
+    const testdata::ForceSimdTarget force(target);
+    TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+    c.voxel_size = 0.015;
+    c.max_depth = max_depth;
+    c.block_stride = block_stride;
+    TsdfVolume vol(c);
+    for (std::size_t k = 0; k < views.size(); ++k) vol.integrate(frame_of(depth[k], views[k]));
+    return std::make_pair(vol.block_count(), vol.extract_mesh().vertices);
+  };
+  for (const int block_stride : {1, 3}) {
+    const auto want = run(HWY_SCALAR, 3.0, block_stride);
+    ASSERT_GT(want.first, 50);
+    ASSERT_GT(want.second.size(), 1000u);
+    const auto want_far = run(HWY_SCALAR, 300.0, block_stride);
+    EXPECT_EQ(want_far.first, want.first);
+    int ran = 0;
+    for (std::int64_t t : testdata::usable_x86_vector_targets()) {
+      ++ran;
+      for (const double max_depth : {3.0, 300.0}) {
+        const auto got = run(t, max_depth, block_stride);
+        EXPECT_EQ(got.first, want.first)
+            << hwy::TargetName(t) << " max_depth " << max_depth << " stride " << block_stride;
+        EXPECT_TRUE(got.second == want.second)
+            << hwy::TargetName(t) << " max_depth " << max_depth << " stride " << block_stride;
+      }
+    }
+    EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
+  }
+}
+
 TEST(Tsdf, DenseEqualsSparse) {
   TsdfVolume dense(small_config(TsdfStorage::kDense));
   TsdfVolume sparse(small_config(TsdfStorage::kBlockSparse));

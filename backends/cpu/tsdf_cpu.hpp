@@ -85,7 +85,10 @@ struct TsdfRowMemo {
   static constexpr int kNoRow = std::numeric_limits<int>::min();
   int v = kNoRow;               // the image row held
   int cols = 0, stride = 0;     // the row's pixels at the block stride; lanes per sample
-  std::vector<std::int32_t> b;  // [sample < kSamples][x, y, z, ok][stride]
+  bool packed = false;          // b holds packed blocks (below) instead of x, y, z, ok
+  // [sample < kSamples][x, y, z, ok][stride], or packed: [sample < kSamples][key][stride] with
+  // key = the block's coordinates mod 1024 in 10 bits each (1 << 30: no block)
+  std::vector<std::int32_t> b;
   std::vector<std::int32_t> n;  // per group of SIMD lanes: the samples held
 };
 /// Appends the blocks the truncation bands of image row v pass through (kernels::

@@ -17,6 +17,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <type_traits>
 #include <vector>
 
@@ -225,6 +226,33 @@ bool RowSamplesInRange(const kernels::TsdfFrameParams& p, int v, int cols) {
   return true;
 }
 
+// True when the band samples of every usable pixel of rows v and v - stride (when >= 0) lie
+// within 1000 blocks of each other on every axis (bilinear in rx and z for each row, as in
+// RowSamplesInRange, so the corners bound them; the margin to 1024 covers the samples' float
+// rounding). Two such samples have the same block exactly when their coordinates agree mod
+// 1024, so RowBlocksT compares them as one packed 30-bit key instead of three coordinates.
+bool RowSamplesPackable(const kernels::TsdfFrameParams& p, int v, int stride, int cols) {
+  const double zmax = double(p.max_depth) + double(p.truncation);
+  if (!(zmax < 1e6)) return false;
+  const double rxs[2] = {(0.0 - p.cx) / p.fx, (double(cols - 1) - p.cx) / p.fx};
+  const int rows[2] = {v, v - stride >= 0 ? v - stride : v};
+  for (int a = 0; a < 3; ++a) {
+    double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+    for (const int r : rows) {
+      const double ry = (double(r) - p.cy) / p.fy;
+      for (const double rx : rxs)
+        for (const double z : {0.0, zmax}) {
+          const double dir = p.r_wc[3 * a] * rx + p.r_wc[3 * a + 1] * ry + p.r_wc[3 * a + 2];
+          const double b = (dir * z + p.t_wc[a] - p.origin[a]) * p.inv_block;
+          lo = std::min(lo, b);
+          hi = std::max(hi, b);
+        }
+    }
+    if (!(hi - lo < 1000.0)) return false;
+  }
+  return true;
+}
+
 // The blocks the truncation bands of one image row pass through (kernels::tsdf_pixel_blocks for
 // every valid pixel whose column is a multiple of p.block_stride), with SIMD lanes = pixels: the
 // samples' block coordinates as vectors (the kernels/tsdf_lanes.inc functions tsdf_pixel_blocks is
@@ -297,6 +325,9 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   // Whether every band sample of this row's usable pixels is in the key range on every axis, so
   // the per-sample range tests can be left out (the same blocks either way).
   const bool row_in_range = RowSamplesInRange(p, v, cols);
+  // Whether this row's samples and the row above's compare as packed keys (one vector per
+  // comparison instead of three; the same blocks go on).
+  const bool packed = RowSamplesPackable(p, v, stride, cols);
   // Lanes are the pixels u = (u0 + lane) * stride, u0 < n (the row's pixels at that stride).
   const int n = (cols + stride - 1) / stride;
   // The row above's samples (memo): usable when it was row v - stride with the same layout.
@@ -307,10 +338,12 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   int ms = 0, mstride = 0;
   if (memo) {
     const int mst = groups * L;
-    above = memo->v == v - stride && memo->cols == n && memo->stride == mst;
+    above =
+        memo->v == v - stride && memo->cols == n && memo->stride == mst && memo->packed == packed;
     if (!above) {
       memo->cols = n;
       memo->stride = mst;
+      memo->packed = packed;
       const std::size_t size = std::size_t(TsdfRowMemo::kSamples) * 4 * mst;
       if (memo->b.size() < size) memo->b.resize(size);
       memo->n.assign(groups, 0);
@@ -358,6 +391,8 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
     // the same lane's block at the previous sample (half a block nearer: often the same block)
     hn::Vec<decltype(di)> pb[3] = {hn::Zero(di), hn::Zero(di), hn::Zero(di)};
     auto pok = hn::FirstN(di, 0);  // no lane yet
+    const auto nokey = hn::Set(di, std::int32_t{1} << 30), m10 = hn::Set(di, 1023);
+    auto pkey = nokey;  // packed: the previous sample's keys
     for (int k = 0; k < nmax; ++k) {
       const auto fk = hn::Set(df, static_cast<float>(k));
       const auto live = hn::Lt(fk, nf);
@@ -371,6 +406,35 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       }
       hn::Vec<decltype(di)> b[3];
       for (int a = 0; a < 3; ++a) b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf[a]));
+      if (packed) {
+        // the same tests as below on one key per lane (lanes without a block hold nokey, which
+        // no block's key equals)
+        const auto oki = hn::RebindMask(di, ok);
+        const auto key =
+            hn::IfThenElse(oki,
+                           hn::Or(hn::Or(hn::And(b[0], m10), hn::ShiftLeft<10>(hn::And(b[1], m10))),
+                                  hn::ShiftLeft<20>(hn::And(b[2], m10))),
+                           nokey);
+        auto same_up = hn::FirstN(di, 0);
+        if (mb && k < ms) {
+          std::int32_t* slot = mb + std::size_t(k) * mstride + u0;
+          if (k < held) same_up = hn::Eq(key, hn::LoadU(di, slot));
+          hn::StoreU(key, di, slot);
+        }
+        if (hn::AllFalse(df, ok)) {
+          pkey = key;
+          continue;
+        }
+        const auto left = hn::IfThenElse(lane0, hn::TableLookupLanes(pkey, tlast),
+                                         hn::TableLookupLanes(key, tup));
+        const auto fresh =
+            hn::AndNot(hn::Or(hn::Or(hn::Eq(key, left), hn::Eq(key, pkey)), same_up), oki);
+        pkey = key;
+        for (int a = 0; a < 3; ++a) hn::StoreU(PkCompress(b[a], fresh), di, fb[a] + nfb);
+        nfb += static_cast<int>(hn::CountTrue(di, fresh));
+        if (nfb > kBuf) flush();
+        continue;
+      }
       // the same sample of the pixel above, then this one in its place
       auto same_up = hn::FirstN(di, 0);
       if (mb && k < ms) {
