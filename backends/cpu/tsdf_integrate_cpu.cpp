@@ -288,15 +288,35 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   const hn::RebindToSigned<decltype(df)> di;
   const int L = static_cast<int>(hn::Lanes(df));
   alignas(64) float dep[kMax];
-  // block coordinates of the lanes that go on to the cache, compressed into a buffer that is
-  // emitted in order when full and at the end of the row (a branch per sample vector on whether
-  // any lane goes on was taken about half the time, unpredictably)
+  // block coordinates of every sample vector, stored whole into a buffer with one bit per lane
+  // (fm) set where the lane goes on to the cache; the set lanes are emitted in order when the
+  // buffer is full and at the end of the row. (A branch per sample vector on whether any lane
+  // goes on was taken about half the time, unpredictably; compressing the lanes instead cost
+  // three permutes and a table lookup per vector on AVX2.) Element i of fb is bit i of fm.
   constexpr int kBuf = 512;
-  alignas(64) std::int32_t fb[3][kBuf + kMax];
+  static_assert(kBuf % 64 == 0 && 64 % kMax == 0, "a vector's bits never straddle two words");
+  alignas(64) std::int32_t fb[3][kBuf];
+  std::uint64_t fm[kBuf / 64] = {};
   int nfb = 0;
   const auto flush = [&]() {
-    for (int i = 0; i < nfb; ++i) emit(fb[0][i], fb[1][i], fb[2][i]);
+    for (int w = 0; w < (nfb + 63) / 64; ++w) {
+      for (std::uint64_t bits = fm[w]; bits; bits &= bits - 1) {
+        const int i = 64 * w + __builtin_ctzll(bits);
+        emit(fb[0][i], fb[1][i], fb[2][i]);
+      }
+      fm[w] = 0;
+    }
     nfb = 0;
+  };
+  // stores one sample vector's blocks and the bits of its lanes that go on
+  const auto keep = [&](const hn::Vec<decltype(di)>* b, hn::Mask<decltype(di)> fresh) {
+    for (int a = 0; a < 3; ++a) hn::StoreU(b[a], di, fb[a] + nfb);
+    std::uint8_t bits[8] = {};
+    hn::StoreMaskBits(di, fresh, bits);
+    const std::uint64_t m = std::uint64_t{bits[0]} | std::uint64_t{bits[1]} << 8;
+    fm[nfb / 64] |= m << (nfb % 64);
+    nfb += L;
+    if (nfb == kBuf) flush();
   };
   // In registers, each lane's left neighbour: the vector moved up one lane, and lane 0 from
   // the last lane of the previous sample's vector (a store and an unaligned reload one lane
@@ -430,9 +450,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
         const auto fresh =
             hn::AndNot(hn::Or(hn::Or(hn::Eq(key, left), hn::Eq(key, pkey)), same_up), oki);
         pkey = key;
-        for (int a = 0; a < 3; ++a) hn::StoreU(PkCompress(b[a], fresh), di, fb[a] + nfb);
-        nfb += static_cast<int>(hn::CountTrue(di, fresh));
-        if (nfb > kBuf) flush();
+        keep(b, fresh);
         continue;
       }
       // the same sample of the pixel above, then this one in its place
@@ -466,12 +484,8 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
       }
       pok = hn::RebindMask(di, ok);
       const auto fresh = hn::AndNot(hn::Or(hn::Or(same, same_prev), same_up), pok);
-      for (int a = 0; a < 3; ++a) {
-        hn::StoreU(PkCompress(b[a], fresh), di, fb[a] + nfb);
-        pb[a] = b[a];
-      }
-      nfb += static_cast<int>(hn::CountTrue(di, fresh));
-      if (nfb > kBuf) flush();
+      keep(b, fresh);
+      for (int a = 0; a < 3; ++a) pb[a] = b[a];
     }
   }
   flush();
