@@ -556,46 +556,96 @@ TEST(Tsdf, BlocksAtTheKeyRangeEdgeDoNotDependOnTheTarget) {
 TEST(Tsdf, BlockFindingGivesTheSameBlocksWithPackedAndSeparateComparisons) {
   // The vector block finding compares a sample's block with its neighbours' as one packed key
   // (coordinates mod 1024) when a row's samples, and the row above's, span under 1000 blocks per
-  // axis, and as three coordinates otherwise. The same frames with max_depth 3 m (packed keys:
-  // 3 m is 25 blocks of 12 cm) and 300 m (2,500 blocks: three coordinates) must allocate the same
-  // blocks, with the same mesh, on every target, equal to the scalar rule.
+  // axis, and as three coordinates otherwise. The same frames must allocate the same blocks, with
+  // the same mesh, on every target, equal to the scalar rule, with max_depth 3 m (every row
+  // packed), 300 m (none) and a limit at which each view's rows are split between the two. A
+  // row's span grows with max_depth at a rate set by its rays' directions: the cameras here have
+  // a narrow horizontal field (fx = 600) and are pitched, so the widest axis's span depends on the
+  // row. (Only the blocks matter, so the depth images are the sphere renders of other views.) At
+  // 5 mm a row's 160 pixels have 5 samples each, so the block buffer (512 entries) fills and is
+  // flushed within rows.
   if (!testdata::scalar_target_usable()) GTEST_SKIP() << "no HWY_SCALAR target compiled";
+  const CameraIntrinsics K{600.0, 150.0, 79.5, 59.5};
   const Eigen::Vector3d centre(0, 0, 0.6);
-  const std::vector<Transform> views = ring_views(centre, 5, 0.5);
+  const std::vector<Transform> renders = ring_views(centre, 2, 0.5);
+  std::vector<Transform> views(2, Transform::Identity());
+  views[0].linear() = Eigen::AngleAxisd(60 * M_PI / 180, Eigen::Vector3d::UnitX()).matrix();
+  views[1].linear() = (Eigen::AngleAxisd(30 * M_PI / 180, Eigen::Vector3d::UnitY()) *
+                       Eigen::AngleAxisd(-50 * M_PI / 180, Eigen::Vector3d::UnitX()))
+                          .matrix();
+  views[1].translation() = Eigen::Vector3d(0.1, -0.05, 0.02);
   std::vector<std::vector<float>> depth;
-  for (const Transform& T : views) {
+  for (const Transform& T : renders) {
     depth.push_back(render_sphere(T, centre, 0.15, 0.85));
     for (float& d : depth.back())
-      if (d > 2.5f) d = 0.0f;  // the same valid pixels under both depth limits
+      if (d > 2.5f) d = 0.0f;  // the same valid pixels under every depth limit
   }
-  auto run = [&](std::int64_t target, double max_depth, int block_stride) {
+  const TsdfConfig base = small_config(TsdfStorage::kBlockSparse);
+  // The depth limit at which row v of a view stops being packed (the library's bound, restated:
+  // the samples' box from the corners rx = first / last column, rows v and v - 1, z = 0 and z =
+  // max_depth + truncation, in blocks).
+  auto row_limit = [&](const Transform& T, double voxel, int v) {
+    double widest = 0;
+    for (int a = 0; a < 3; ++a) {
+      double lo = 0, hi = 0;  // z = 0: the camera centre, relative to itself
+      for (const int r : {v, std::max(v - 1, 0)})
+        for (const double u : {0.0, double(kCols - 1)}) {
+          const Eigen::Vector3d ray((u - K.cx) / K.fx, (r - K.cy) / K.fy, 1.0);
+          const double dir = (T.linear() * ray)[a];
+          lo = std::min(lo, dir);
+          hi = std::max(hi, dir);
+        }
+      widest = std::max(widest, hi - lo);
+    }
+    return 1000.0 * (8 * voxel) / widest - base.truncation;
+  };
+  auto run = [&](std::int64_t target, double voxel, double max_depth, int block_stride) {
     const testdata::ForceSimdTarget force(target);
-    TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
-    c.voxel_size = 0.015;
+    TsdfConfig c = base;
+    c.voxel_size = voxel;
     c.max_depth = max_depth;
     c.block_stride = block_stride;
     TsdfVolume vol(c);
-    for (std::size_t k = 0; k < views.size(); ++k) vol.integrate(frame_of(depth[k], views[k]));
+    for (std::size_t k = 0; k < views.size(); ++k) {
+      TsdfFrame f = frame_of(depth[k], views[k]);
+      f.intrinsics = K;
+      vol.integrate(f);
+    }
     return std::make_pair(vol.block_count(), vol.extract_mesh().vertices);
   };
-  for (const int block_stride : {1, 3}) {
-    const auto want = run(HWY_SCALAR, 3.0, block_stride);
-    ASSERT_GT(want.first, 50);
-    ASSERT_GT(want.second.size(), 1000u);
-    const auto want_far = run(HWY_SCALAR, 300.0, block_stride);
-    EXPECT_EQ(want_far.first, want.first);
-    int ran = 0;
-    for (std::int64_t t : testdata::usable_x86_vector_targets()) {
-      ++ran;
-      for (const double max_depth : {3.0, 300.0}) {
-        const auto got = run(t, max_depth, block_stride);
-        EXPECT_EQ(got.first, want.first)
-            << hwy::TargetName(t) << " max_depth " << max_depth << " stride " << block_stride;
-        EXPECT_TRUE(got.second == want.second)
-            << hwy::TargetName(t) << " max_depth " << max_depth << " stride " << block_stride;
-      }
+  for (const double voxel : {0.015, 0.005}) {
+    // one limit between the rows' limits of both views
+    double split_lo = 0, split_hi = 1e9;
+    for (const Transform& T : views) {
+      std::vector<double> limits;
+      for (int v = 0; v < kRows; ++v) limits.push_back(row_limit(T, voxel, v));
+      std::sort(limits.begin(), limits.end());
+      split_lo = std::max(split_lo, limits[kRows / 4]);
+      split_hi = std::min(split_hi, limits[kRows * 3 / 4]);
     }
-    EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
+    ASSERT_LT(1.02 * split_lo, split_hi) << "no depth limit splits both views' rows";
+    const double split = 0.5 * (split_lo + split_hi);
+    ASSERT_GT(split, 3.0);
+    ASSERT_LT(split, 300.0);
+    for (const int block_stride : {1, 3}) {
+      const auto want = run(HWY_SCALAR, voxel, 3.0, block_stride);
+      ASSERT_GT(want.first, 20);
+      ASSERT_GT(want.second.size(), 500u);
+      int ran = 0;
+      for (std::int64_t t : testdata::usable_x86_vector_targets()) {
+        ++ran;
+        for (const double max_depth : {3.0, split, 300.0}) {
+          const auto got = run(t, voxel, max_depth, block_stride);
+          EXPECT_EQ(got.first, want.first)
+              << hwy::TargetName(t) << " voxel " << voxel << " max_depth " << max_depth
+              << " stride " << block_stride;
+          EXPECT_TRUE(got.second == want.second)
+              << hwy::TargetName(t) << " voxel " << voxel << " max_depth " << max_depth
+              << " stride " << block_stride;
+        }
+      }
+      EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
+    }
   }
 }
 
