@@ -292,8 +292,10 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
   // (fm) set where the lane goes on to the cache; the set lanes are emitted in order when the
   // buffer is full and at the end of the row. (A branch per sample vector on whether any lane
   // goes on was taken about half the time, unpredictably; compressing the lanes instead cost
-  // three permutes and a table lookup per vector on AVX2.) Element i of fb is bit i of fm.
+  // three permutes and a table lookup per vector on AVX2.) Element i of fb is bit i % 64 of
+  // fm[i / 64].
   constexpr int kBuf = 512;
+  // (lane counts are powers of two up to kMax, so they divide 64 too)
   static_assert(kBuf % 64 == 0 && 64 % kMax == 0, "a vector's bits never straddle two words");
   alignas(64) std::int32_t fb[3][kBuf];
   std::uint64_t fm[kBuf / 64] = {};
