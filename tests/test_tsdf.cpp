@@ -322,6 +322,24 @@ std::map<std::tuple<int, int, int>, TsdfVoxelValue> box_voxels(const TsdfVolume&
   return m;
 }
 
+// Voxels of `want` missing from `got` or different in any field (tsdf compared bit for bit).
+std::int64_t unequal_voxels(const std::map<std::tuple<int, int, int>, TsdfVoxelValue>& want,
+                            const std::map<std::tuple<int, int, int>, TsdfVoxelValue>& got) {
+  std::int64_t bad = 0;
+  for (const auto& kv : want) {
+    const auto it = got.find(kv.first);
+    if (it == got.end()) {
+      ++bad;
+      continue;
+    }
+    const TsdfVoxelValue& x = kv.second;
+    const TsdfVoxelValue& y = it->second;
+    bad += std::memcmp(&x.tsdf, &y.tsdf, 4) != 0 || x.weight != y.weight || x.r != y.r ||
+           x.g != y.g || x.b != y.b || x.label != y.label || x.confidence != y.confidence;
+  }
+  return bad;
+}
+
 TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
   // The CPU backend integrates a block with SIMD lanes = voxels; Highway's scalar target runs the
   // per-voxel kernels::tsdf_update_voxel. Every voxel (tsdf, weight, colour, label) must be
@@ -400,20 +418,8 @@ TEST(Tsdf, IntegrationBitIdenticalOnEverySimdTarget) {
           const auto& a = phase ? want.second : want.first;
           const auto& b = phase ? got.second : got.first;
           ASSERT_EQ(a.size(), b.size()) << hwy::TargetName(t);
-          std::int64_t bad = 0;
-          for (const auto& kv : a) {
-            auto it = b.find(kv.first);
-            if (it == b.end()) {
-              ++bad;
-              continue;
-            }
-            const TsdfVoxelValue& x = kv.second;
-            const TsdfVoxelValue& y = it->second;
-            bad += std::memcmp(&x.tsdf, &y.tsdf, 4) != 0 || x.weight != y.weight || x.r != y.r ||
-                   x.g != y.g || x.b != y.b || x.label != y.label || x.confidence != y.confidence;
-          }
-          EXPECT_EQ(bad, 0) << hwy::TargetName(t) << " mode " << int(mode) << " u16 " << u16
-                            << " phase " << phase;
+          EXPECT_EQ(unequal_voxels(a, b), 0) << hwy::TargetName(t) << " mode " << int(mode)
+                                             << " u16 " << u16 << " phase " << phase;
         }
       }
       EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
@@ -497,19 +503,8 @@ TEST(Tsdf, DepthRowsTooFarApartForGathersAreReadPerLane) {
         ASSERT_GT(want.size(), 5000u);
         const auto got = run(t, true);
         ASSERT_EQ(got.size(), want.size()) << hwy::TargetName(t);
-        std::int64_t bad = 0;
-        for (const auto& kv : want) {
-          const auto it = got.find(kv.first);
-          if (it == got.end()) {
-            ++bad;
-            continue;
-          }
-          const TsdfVoxelValue& x = kv.second;
-          const TsdfVoxelValue& y = it->second;
-          bad += std::memcmp(&x.tsdf, &y.tsdf, 4) != 0 || x.weight != y.weight || x.r != y.r ||
-                 x.g != y.g || x.b != y.b || x.label != y.label || x.confidence != y.confidence;
-        }
-        EXPECT_EQ(bad, 0) << hwy::TargetName(t) << " mode " << int(mode) << " extras " << extras;
+        EXPECT_EQ(unequal_voxels(want, got), 0)
+            << hwy::TargetName(t) << " mode " << int(mode) << " extras " << extras;
       }
       EXPECT_GE(ran, 1) << "no SIMD target compiled and supported";
     }
