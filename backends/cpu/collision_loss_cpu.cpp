@@ -127,6 +127,7 @@ struct Pass2Args {
   float *gx, *gy, *gz, *mx, *my, *mz;
   float *ogx, *ogy, *ogz;
   std::int32_t* oq;
+  const float* rows;  // own points as rows of 8: lsx, lsy, lsz, px, py, pz, 2 unused
 };
 
 }  // namespace collision_detail
@@ -862,16 +863,54 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
                                      hn::LoadU(d, p.selfv + i), va, vb, vc);
     const auto cx = hn::LoadU(d, p.cx + i), cy = hn::LoadU(d, p.cy + i),
                cz = hn::LoadU(d, p.cz + i);
+    // the arg-min points' index-space and model coordinates
+    hn::Vec<decltype(d)> pt[6];
+#if HWY_TARGET == HWY_AVX2
+    {
+      // AVX2 (8 lanes): the points' rows of 8 floats, transposed (22 shuffles), instead of six
+      // gathers (on Zen 3 three of them took 6 % of the whole loss)
+      alignas(32) std::int32_t qi[8];
+      hn::Store(q, di, qi);
+      hn::Vec<decltype(d)> r[8];
+      for (int j = 0; j < 8; ++j) r[j] = hn::Load(d, p.rows + 8 * std::size_t(qi[j]));
+      const hn::Repartition<double, decltype(d)> dd;
+      hn::Vec<decltype(d)> s[8];  // s[4h + k]: field k (low block) and k + 4 (high) of rows 4h..
+      for (int h = 0; h < 2; ++h) {
+        const auto t0 = hn::InterleaveLower(d, r[4 * h], r[4 * h + 1]);
+        const auto t1 = hn::InterleaveUpper(d, r[4 * h], r[4 * h + 1]);
+        const auto t2 = hn::InterleaveLower(d, r[4 * h + 2], r[4 * h + 3]);
+        const auto t3 = hn::InterleaveUpper(d, r[4 * h + 2], r[4 * h + 3]);
+        s[4 * h] =
+            hn::BitCast(d, hn::InterleaveLower(dd, hn::BitCast(dd, t0), hn::BitCast(dd, t2)));
+        s[4 * h + 1] =
+            hn::BitCast(d, hn::InterleaveUpper(dd, hn::BitCast(dd, t0), hn::BitCast(dd, t2)));
+        s[4 * h + 2] =
+            hn::BitCast(d, hn::InterleaveLower(dd, hn::BitCast(dd, t1), hn::BitCast(dd, t3)));
+        s[4 * h + 3] =
+            hn::BitCast(d, hn::InterleaveUpper(dd, hn::BitCast(dd, t1), hn::BitCast(dd, t3)));
+      }
+      for (int k = 0; k < 4; ++k) pt[k] = hn::ConcatLowerLower(d, s[4 + k], s[k]);
+      for (int k = 0; k < 2; ++k) pt[4 + k] = hn::ConcatUpperUpper(d, s[4 + k], s[k]);
+    }
+#else
+    {
+      pt[0] = hn::GatherIndex(d, p.lsx, q);
+      pt[1] = hn::GatherIndex(d, p.lsy, q);
+      pt[2] = hn::GatherIndex(d, p.lsz, q);
+      pt[3] = hn::GatherIndex(d, p.px, q);
+      pt[4] = hn::GatherIndex(d, p.py, q);
+      pt[5] = hn::GatherIndex(d, p.pz, q);
+    }
+#endif
     hn::Vec<decltype(d)> gx, gy, gz;
-    PointGradient(d, hn::GatherIndex(d, p.lsx, q), hn::GatherIndex(d, p.lsy, q),
-                  hn::GatherIndex(d, p.lsz, q), cx, cy, cz, up, p.dense, p.pitch, gx, gy, gz);
+    PointGradient(d, pt[0], pt[1], pt[2], cx, cy, cz, up, p.dense, p.pitch, gx, gy, gz);
     // padding lanes have win = wsurf = 0, so up = 0 and the gradient is 0 there
     hn::StoreU(gx, d, p.gx + i);
     hn::StoreU(gy, d, p.gy + i);
     hn::StoreU(gz, d, p.gz + i);
-    hn::StoreU(hn::GatherIndex(d, p.px, q), d, p.mx + i);
-    hn::StoreU(hn::GatherIndex(d, p.py, q), d, p.my + i);
-    hn::StoreU(hn::GatherIndex(d, p.pz, q), d, p.mz + i);
+    hn::StoreU(pt[3], d, p.mx + i);
+    hn::StoreU(pt[4], d, p.my + i);
+    hn::StoreU(pt[5], d, p.mz + i);
     // the no-entry value came from another object's point
     const auto qo = hn::LoadU(di, p.vqo + i);
     const auto up_nt = occ_other_upstream(occ, win, va);
@@ -992,6 +1031,15 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
   const std::int32_t count = G.count, padded = round_up(count, kPartials);
   G.acc.assign((G.reach.size() + 1) * 12, 0.0);
   LineVector<float>* t = G.tmpf;
+  // the own points' rows (read by the 8-lane pass instead of gathers)
+  const std::int32_t P = s.offsets[m + 1] - b;
+  ensure(G.rows, 8 * std::size_t(P));
+  for (std::int32_t q = 0; q < P; ++q) {
+    float* r = G.rows.data() + 8 * std::size_t(q);
+    r[0] = G.lsx[q], r[1] = G.lsy[q], r[2] = G.lsz[q];
+    r[3] = s.px[b + q], r[4] = s.py[b + q], r[5] = s.pz[b + q];
+    r[6] = r[7] = 0.0f;
+  }
   const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)(
       {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
        float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
@@ -1000,7 +1048,7 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
        &s.px[b],       &s.py[b],       &s.pz[b],         G.lox.data(),     G.loy.data(),
        G.loz.data(),   t[0].data(),    t[1].data(),      t[2].data(),      t[3].data(),
        t[4].data(),    t[5].data(),    t[6].data(),      t[7].data(),      t[8].data(),
-       G.tmpi.data()});
+       G.tmpi.data(),  G.rows.data()});
   // this object's points: 16 partial sums per accumulator, then summed in order
   double part[12][kPartials] = {};
   const float* gv[3] = {t[0].data(), t[1].data(), t[2].data()};
