@@ -96,6 +96,7 @@ struct ListPass1Args {
   std::uint64_t* key_self;           // reset to empty where read
   const std::uint64_t* key_other;    // the other objects' keys
   const float *w_in, *w_surf;        // of this object's points (local index)
+  const float* w_pair;               // the same as pairs
   const float *self, *other, *free;  // contiguous n^3 grids; other and free nullable
   // outputs: the list (room for the touched bits + kSlack)
   // vqo: the other objects' arg-min point where its occupancy sets the no-entry value (beats
@@ -641,8 +642,31 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         const auto qs = hn::BitCast(di, hn::IfThenElseZero(m, q));
         const auto occ = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2s), a.dense));
         const auto nt = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2o), a.dense));
+#if HWY_TARGET == HWY_AVX2
+        // (w_in, w_surf) of the 8 lanes' points as 8 pair loads, deinterleaved, instead of two
+        // gathers (slow on Zen 3)
+        hn::Vec<decltype(df)> win_all, wsurf_all;
+        {
+          alignas(32) std::int32_t qi[8];
+          hn::Store(qs, di, qi);
+          const double* w = reinterpret_cast<const double*>(a.w_pair);
+          const auto pair2 = [&](int i, int j) {  // the pairs of points qi[i], qi[j]
+            return _mm_loadh_pd(_mm_load_sd(w + qi[i]), w + qi[j]);
+          };
+          // lanes (pairs) 0, 1 | 4, 5 and 2, 3 | 6, 7, so that one shuffle per output orders them
+          const __m256 p0 = _mm256_castpd_ps(
+              _mm256_insertf128_pd(_mm256_castpd128_pd256(pair2(0, 1)), pair2(4, 5), 1));
+          const __m256 p1 = _mm256_castpd_ps(
+              _mm256_insertf128_pd(_mm256_castpd128_pd256(pair2(2, 3)), pair2(6, 7), 1));
+          win_all = hn::Vec<decltype(df)>{_mm256_shuffle_ps(p0, p1, 0x88)};
+          wsurf_all = hn::Vec<decltype(df)>{_mm256_shuffle_ps(p0, p1, 0xDD)};
+        }
+        const auto win = hn::IfThenElseZero(mf, win_all);
+        const auto wsurf = hn::IfThenElseZero(mf, wsurf_all);
+#else
         const auto win = hn::IfThenElseZero(mf, hn::GatherIndex(df, a.w_in, qs));
         const auto wsurf = hn::IfThenElseZero(mf, hn::GatherIndex(df, a.w_surf, qs));
+#endif
         const float* fs = a.self + k0;
         const float* fo = a.other ? a.other + k0 : nullptr;
         const float* ff = a.free ? a.free + k0 : nullptr;
@@ -1075,6 +1099,7 @@ static kernels::LossCoefficients mean_coefficients(const kernels::LossSums& S, i
 void layout_scene(CollisionScene& s) {
   const std::size_t P = s.px.size();
   s.hom.resize(4 * P);
+  s.w_pair.resize(2 * P);
   const int B = CollisionScene::kCullBlock;
   s.block_offsets.assign(s.N + 1, 0);
   for (int n = 0; n < s.N; ++n)
@@ -1091,6 +1116,8 @@ void layout_scene(CollisionScene& s) {
 void finish_object(CollisionScene& s, int n) {
   const float* p[3] = {s.px.data(), s.py.data(), s.pz.data()};
   for (std::int32_t q = s.offsets[n]; q < s.offsets[n + 1]; ++q) {
+    s.w_pair[2 * std::size_t(q)] = s.w_in[q];
+    s.w_pair[2 * std::size_t(q) + 1] = s.w_surf[q];
     s.hom[4 * std::size_t(q)] = 1.0f;
     for (int a = 0; a < 3; ++a) s.hom[4 * std::size_t(q) + 1 + a] = p[a][q];
   }
@@ -1333,6 +1360,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         la.key_other = X.key_other.data();
         la.w_in = w_in;
         la.w_surf = &s.w_surf[b];
+        la.w_pair = &s.w_pair[2 * std::size_t(b)];
         la.self = s.self[m];
         la.other = s.other[m];
         la.free = s.free[m];
