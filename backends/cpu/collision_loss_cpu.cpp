@@ -96,7 +96,7 @@ struct ListPass1Args {
   std::uint64_t* key_self;           // reset to empty where read
   const std::uint64_t* key_other;    // the other objects' keys
   const float *w_in, *w_surf;        // of this object's points (local index)
-  const float* w_pair;               // the same as pairs
+  const double* w_pair;              // the same as pairs (each pair's bytes as one double)
   const float *self, *other, *free;  // contiguous n^3 grids; other and free nullable
   // outputs: the list (room for the touched bits + kSlack)
   // vqo: the other objects' arg-min point where its occupancy sets the no-entry value (beats
@@ -649,7 +649,7 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         {
           alignas(32) std::int32_t qi[8];
           hn::Store(qs, di, qi);
-          const double* w = reinterpret_cast<const double*>(a.w_pair);
+          const double* w = a.w_pair;
           const auto pair2 = [&](int i, int j) {  // the pairs of points qi[i], qi[j]
             return _mm_loadh_pd(_mm_load_sd(w + qi[i]), w + qi[j]);
           };
@@ -1099,7 +1099,7 @@ static kernels::LossCoefficients mean_coefficients(const kernels::LossSums& S, i
 void layout_scene(CollisionScene& s) {
   const std::size_t P = s.px.size();
   s.hom.resize(4 * P);
-  s.w_pair.resize(2 * P);
+  s.w_pair.resize(P);
   const int B = CollisionScene::kCullBlock;
   s.block_offsets.assign(s.N + 1, 0);
   for (int n = 0; n < s.N; ++n)
@@ -1116,8 +1116,8 @@ void layout_scene(CollisionScene& s) {
 void finish_object(CollisionScene& s, int n) {
   const float* p[3] = {s.px.data(), s.py.data(), s.pz.data()};
   for (std::int32_t q = s.offsets[n]; q < s.offsets[n + 1]; ++q) {
-    s.w_pair[2 * std::size_t(q)] = s.w_in[q];
-    s.w_pair[2 * std::size_t(q) + 1] = s.w_surf[q];
+    const float pair[2] = {s.w_in[q], s.w_surf[q]};
+    std::memcpy(&s.w_pair[q], pair, sizeof(double));
     s.hom[4 * std::size_t(q)] = 1.0f;
     for (int a = 0; a < 3; ++a) s.hom[4 * std::size_t(q) + 1 + a] = p[a][q];
   }
@@ -1360,7 +1360,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         la.key_other = X.key_other.data();
         la.w_in = w_in;
         la.w_surf = &s.w_surf[b];
-        la.w_pair = &s.w_pair[2 * std::size_t(b)];
+        la.w_pair = &s.w_pair[b];
         la.self = s.self[m];
         la.other = s.other[m];
         la.free = s.free[m];

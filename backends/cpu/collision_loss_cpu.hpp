@@ -49,7 +49,8 @@ struct CollisionScene {
   LineVector<float> hom;              // the same points as (1, x, y, z), 4 floats per point
   std::vector<std::int32_t> offsets;  // N + 1
   LineVector<float> w_in, w_surf;       // per point
-  LineVector<float> w_pair;             // the same as (w_in, w_surf) pairs (finish_object)
+  // the same as (w_in, w_surf) pairs, each pair's 8 bytes as one double (finish_object)
+  LineVector<double> w_pair;
   std::vector<float> radius;            // max |x_M| per object (bounding sphere about the origin)
   std::vector<kernels::VoxGrid> grids;  // per object
   std::vector<const float*> self, other, free;  // contiguous n^3 host grids; other/free nullable
