@@ -128,7 +128,8 @@ struct Pass2Args {
   float *gx, *gy, *gz, *mx, *my, *mz;
   float *ogx, *ogy, *ogz;
   std::int32_t* oq;
-  const float* rows;  // own points as rows of 8: lsx, lsy, lsz, px, py, pz, 2 unused
+  std::int32_t points;  // own points (local indices 0 .. points - 1)
+  float* rows;  // AVX2 scratch: own points as rows of 8 (lsx, lsy, lsz, px, py, pz, 2 unused)
 };
 
 }  // namespace collision_detail
@@ -879,6 +880,15 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
   const std::int32_t L = static_cast<std::int32_t>(hn::Lanes(d));
   const auto va = hn::Set(d, p.a), vb = hn::Set(d, p.b), vc = hn::Set(d, p.c);
   std::int32_t no = 0;
+#if HWY_TARGET == HWY_AVX2
+  // the own points' rows, read below instead of six gathers
+  for (std::int32_t q = 0; q < p.points; ++q) {
+    float* r = p.rows + 8 * std::size_t(q);
+    r[0] = p.lsx[q], r[1] = p.lsy[q], r[2] = p.lsz[q];
+    r[3] = p.px[q], r[4] = p.py[q], r[5] = p.pz[q];
+    r[6] = r[7] = 0.0f;
+  }
+#endif
   for (std::int32_t i = 0; i < p.padded; i += L) {
     const auto q = hn::LoadU(di, p.vq + i);
     const auto occ = hn::LoadU(d, p.occ + i), win = hn::LoadU(d, p.win + i);
@@ -1055,24 +1065,46 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
   const std::int32_t count = G.count, padded = round_up(count, kPartials);
   G.acc.assign((G.reach.size() + 1) * 12, 0.0);
   LineVector<float>* t = G.tmpf;
-  // the own points' rows (read by the 8-lane pass instead of gathers)
   const std::int32_t P = s.offsets[m + 1] - b;
-  ensure(G.rows, 8 * std::size_t(P));
-  for (std::int32_t q = 0; q < P; ++q) {
-    float* r = G.rows.data() + 8 * std::size_t(q);
-    r[0] = G.lsx[q], r[1] = G.lsy[q], r[2] = G.lsz[q];
-    r[3] = s.px[b + q], r[4] = s.py[b + q], r[5] = s.pz[b + q];
-    r[6] = r[7] = 0.0f;
-  }
-  const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)(
-      {count,          padded,         s.mode.dense,     s.grids[m].pitch, float(c.a),
-       float(c.b),     float(c.c),     G.vq.data(),      G.vqo.data(),     G.occ.data(),
-       G.win.data(),   G.wsurf.data(), G.noentry.data(), G.selfv.data(),   G.vc[0].data(),
-       G.vc[1].data(), G.vc[2].data(), G.lsx.data(),     G.lsy.data(),     G.lsz.data(),
-       &s.px[b],       &s.py[b],       &s.pz[b],         G.lox.data(),     G.loy.data(),
-       G.loz.data(),   t[0].data(),    t[1].data(),      t[2].data(),      t[3].data(),
-       t[4].data(),    t[5].data(),    t[6].data(),      t[7].data(),      t[8].data(),
-       G.tmpi.data(),  G.rows.data()});
+  ensure(G.rows, 8 * std::size_t(P));  // (filled by the AVX2 pass only)
+  const std::int32_t no = HWY_DYNAMIC_DISPATCH(VoxelPass2)({count,
+                                                            padded,
+                                                            s.mode.dense,
+                                                            s.grids[m].pitch,
+                                                            float(c.a),
+                                                            float(c.b),
+                                                            float(c.c),
+                                                            G.vq.data(),
+                                                            G.vqo.data(),
+                                                            G.occ.data(),
+                                                            G.win.data(),
+                                                            G.wsurf.data(),
+                                                            G.noentry.data(),
+                                                            G.selfv.data(),
+                                                            G.vc[0].data(),
+                                                            G.vc[1].data(),
+                                                            G.vc[2].data(),
+                                                            G.lsx.data(),
+                                                            G.lsy.data(),
+                                                            G.lsz.data(),
+                                                            &s.px[b],
+                                                            &s.py[b],
+                                                            &s.pz[b],
+                                                            G.lox.data(),
+                                                            G.loy.data(),
+                                                            G.loz.data(),
+                                                            t[0].data(),
+                                                            t[1].data(),
+                                                            t[2].data(),
+                                                            t[3].data(),
+                                                            t[4].data(),
+                                                            t[5].data(),
+                                                            t[6].data(),
+                                                            t[7].data(),
+                                                            t[8].data(),
+                                                            G.tmpi.data(),
+                                                            P,
+                                                            G.rows.data()});
   // this object's points: 16 partial sums per accumulator, then summed in order
   double part[12][kPartials] = {};
   const float* gv[3] = {t[0].data(), t[1].data(), t[2].data()};

@@ -80,7 +80,8 @@ class CollisionWorkspace {
   void prepare(const CollisionScene& s);
   struct Grid {
     LineVector<float> lsx, lsy, lsz;  // this object's points in grid index space
-    // the backward pass's rows per own point: index space x, y, z, model frame x, y, z, 2 unused
+    // the AVX2 backward pass's rows per own point: index space x, y, z, model frame x, y, z,
+    // 2 unused
     LineVector<float> rows;
     LineVector<float> lox, loy, loz;  // other objects' points that can matter
     LineVector<std::int32_t> oid;     // their global point index
