@@ -204,51 +204,53 @@ void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFra
 #endif
 }
 
-// True when the band samples of every usable pixel of row v lie within kTsdfBlockLimit - 1 - 1024
-// blocks of the origin on every axis. A sample is dir(rx) z + t with rx in the row's range and z
-// in [0, max_depth + truncation]: bilinear in (rx, z), so its extremes are at the four corners,
-// evaluated here in double. The margin covers the float rounding of the samples' block
-// coordinates (dir_blocks z + origin_blocks: near 2^20 blocks one float ulp is 1/8 block, and the
-// error bound is under two blocks) and of sample depths a few ulps past the band's far end.
-bool RowSamplesInRange(const kernels::TsdfFrameParams& p, int v, int cols) {
+// The box (block coordinates from the grid origin, per axis) of the band samples of every usable
+// pixel of row v: a sample is dir(rx) z + t with rx in the row's range and z in
+// [0, max_depth + truncation], bilinear in (rx, z), so its extremes are at the four corners,
+// evaluated here in double. False when the depth range is too large or a corner is not finite.
+bool RowSampleBox(const kernels::TsdfFrameParams& p, int v, int cols, double lo[3], double hi[3]) {
   const double zmax = double(p.max_depth) + double(p.truncation);
   if (!(zmax < 1e6)) return false;
   const double ry = (double(v) - p.cy) / p.fy;
   const double rxs[2] = {(0.0 - p.cx) / p.fx, (double(cols - 1) - p.cx) / p.fx};
-  const double lim = double(kernels::kTsdfBlockLimit - 1 - 1024);
-  for (const double rx : rxs)
-    for (const double z : {0.0, zmax})
-      for (int a = 0; a < 3; ++a) {
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = std::numeric_limits<double>::infinity(), hi[a] = -lo[a];
+    for (const double rx : rxs)
+      for (const double z : {0.0, zmax}) {
         const double dir = p.r_wc[3 * a] * rx + p.r_wc[3 * a + 1] * ry + p.r_wc[3 * a + 2];
         const double b = (dir * z + p.t_wc[a] - p.origin[a]) * p.inv_block;
-        if (!(std::fabs(b) < lim)) return false;
+        if (!std::isfinite(b)) return false;
+        lo[a] = std::min(lo[a], b);
+        hi[a] = std::max(hi[a], b);
       }
+  }
   return true;
 }
 
-// True when the band samples of every usable pixel of rows v and v - stride (when >= 0) lie
-// within 1000 blocks of each other on every axis (bilinear in rx and z for each row, as in
-// RowSamplesInRange, so the corners bound them; the margin to 1024 covers the samples' float
+// True when row v's samples (RowSampleBox) lie within kTsdfBlockLimit - 1 - 1024 blocks of the
+// origin on every axis. The margin covers the float rounding of the samples' block coordinates
+// (dir_blocks z + origin_blocks: near 2^20 blocks one float ulp is 1/8 block, and the error bound
+// is under two blocks) and of sample depths a few ulps past the band's far end.
+bool RowSamplesInRange(const kernels::TsdfFrameParams& p, int v, int cols) {
+  double lo[3], hi[3];
+  if (!RowSampleBox(p, v, cols, lo, hi)) return false;
+  const double lim = double(kernels::kTsdfBlockLimit - 1 - 1024);
+  for (int a = 0; a < 3; ++a)
+    if (!(lo[a] > -lim && hi[a] < lim)) return false;
+  return true;
+}
+
+// True when the samples of rows v and v - stride (when >= 0) lie within 1000 blocks of each other
+// on every axis (the union of their RowSampleBox; the margin to 1024 covers the samples' float
 // rounding). Two such samples have the same block exactly when their coordinates agree mod
 // 1024, so RowBlocksT compares them as one packed 30-bit key instead of three coordinates.
 bool RowSamplesPackable(const kernels::TsdfFrameParams& p, int v, int stride, int cols) {
-  const double zmax = double(p.max_depth) + double(p.truncation);
-  if (!(zmax < 1e6)) return false;
-  const double rxs[2] = {(0.0 - p.cx) / p.fx, (double(cols - 1) - p.cx) / p.fx};
-  const int rows[2] = {v, v - stride >= 0 ? v - stride : v};
+  double lo[3], hi[3], alo[3], ahi[3];
+  if (!RowSampleBox(p, v, cols, lo, hi)) return false;
+  if (v - stride >= 0 && !RowSampleBox(p, v - stride, cols, alo, ahi)) return false;
   for (int a = 0; a < 3; ++a) {
-    double lo = std::numeric_limits<double>::infinity(), hi = -lo;
-    for (const int r : rows) {
-      const double ry = (double(r) - p.cy) / p.fy;
-      for (const double rx : rxs)
-        for (const double z : {0.0, zmax}) {
-          const double dir = p.r_wc[3 * a] * rx + p.r_wc[3 * a + 1] * ry + p.r_wc[3 * a + 2];
-          const double b = (dir * z + p.t_wc[a] - p.origin[a]) * p.inv_block;
-          lo = std::min(lo, b);
-          hi = std::max(hi, b);
-        }
-    }
-    if (!(hi - lo < 1000.0)) return false;
+    if (v - stride >= 0) lo[a] = std::min(lo[a], alo[a]), hi[a] = std::max(hi[a], ahi[a]);
+    if (!(hi[a] - lo[a] < 1000.0)) return false;
   }
   return true;
 }
