@@ -927,14 +927,12 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
       for (int k = 0; k < 2; ++k) pt[4 + k] = hn::ConcatUpperUpper(d, s[4 + k], s[k]);
     }
 #else
-    {
-      pt[0] = hn::GatherIndex(d, p.lsx, q);
-      pt[1] = hn::GatherIndex(d, p.lsy, q);
-      pt[2] = hn::GatherIndex(d, p.lsz, q);
-      pt[3] = hn::GatherIndex(d, p.px, q);
-      pt[4] = hn::GatherIndex(d, p.py, q);
-      pt[5] = hn::GatherIndex(d, p.pz, q);
-    }
+    pt[0] = hn::GatherIndex(d, p.lsx, q);
+    pt[1] = hn::GatherIndex(d, p.lsy, q);
+    pt[2] = hn::GatherIndex(d, p.lsz, q);
+    pt[3] = hn::GatherIndex(d, p.px, q);
+    pt[4] = hn::GatherIndex(d, p.py, q);
+    pt[5] = hn::GatherIndex(d, p.pz, q);
 #endif
     hn::Vec<decltype(d)> gx, gy, gz;
     PointGradient(d, pt[0], pt[1], pt[2], cx, cy, cz, up, p.dense, p.pitch, gx, gy, gz);
