@@ -60,6 +60,14 @@ PK_HD int occ_voxel_offset(int x, int y, int z) {
   return ((x & m) << (2 * kOccBlockShift)) | ((y & m) << kOccBlockShift) | (z & m);
 }
 
+/// The voxel key (x, y, z) of offset `off` (occ_voxel_offset) in block (bx, by, bz).
+PK_HD void occ_voxel_key(int bx, int by, int bz, int off, int key[3]) {
+  const int m = kOccBlockEdge - 1;
+  key[0] = bx * kOccBlockEdge + (off >> (2 * kOccBlockShift));
+  key[1] = by * kOccBlockEdge + ((off >> kOccBlockShift) & m);
+  key[2] = bz * kOccBlockEdge + (off & m);
+}
+
 #include "kernels/occ_dda_lanes.inc"
 
 /// Traversal of the voxels a segment q0 -> q1 (voxel units) passes, OctoMap's computeRayKeys

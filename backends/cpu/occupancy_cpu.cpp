@@ -147,14 +147,11 @@ void merge_carve(OccupancyStore& s, const BlockWindow& win, std::uint64_t* bits,
               const std::int64_t rz = cell % win.n[2], ry = (cell / win.n[2]) % win.n[1],
                                  rx = cell / (std::int64_t{win.n[2]} * win.n[1]);
               for (std::uint32_t f = m; f != 0; f &= f - 1) {
-                const int off = j * 32 + __builtin_ctz(f);
-                overflow[c].insert(
-                    overflow[c].end(),
-                    {(win.lo[0] + rx) * kernels::kOccBlockEdge + (off >> (2 * kOccBlockShift)),
-                     (win.lo[1] + ry) * kernels::kOccBlockEdge +
-                         ((off >> kOccBlockShift) & (kernels::kOccBlockEdge - 1)),
-                     (win.lo[2] + rz) * kernels::kOccBlockEdge +
-                         (off & (kernels::kOccBlockEdge - 1))});
+                int k[3];
+                kernels::occ_voxel_key(
+                    static_cast<int>(win.lo[0] + rx), static_cast<int>(win.lo[1] + ry),
+                    static_cast<int>(win.lo[2] + rz), j * 32 + __builtin_ctz(f), k);
+                overflow[c].insert(overflow[c].end(), {k[0], k[1], k[2]});
               }
               continue;
             }
@@ -742,12 +739,11 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
       int bc[3];
       s.block_of(b, bc);
       for (int k = 0; k < kOccBlockVoxels; ++k) {
-        const int ix = (bc[0] * kernels::kOccBlockEdge) + (k >> (2 * kOccBlockShift));
-        const int iy = (bc[1] * kernels::kOccBlockEdge) + ((k >> kOccBlockShift) & 7);
-        const int iz = (bc[2] * kernels::kOccBlockEdge) + (k & 7);
-        const float c[3] = {s.origin[0] + (static_cast<float>(ix) + 0.5f) * s.voxel,
-                            s.origin[1] + (static_cast<float>(iy) + 0.5f) * s.voxel,
-                            s.origin[2] + (static_cast<float>(iz) + 0.5f) * s.voxel};
+        int key[3];
+        kernels::occ_voxel_key(bc[0], bc[1], bc[2], k, key);
+        const float c[3] = {s.origin[0] + (static_cast<float>(key[0]) + 0.5f) * s.voxel,
+                            s.origin[1] + (static_cast<float>(key[1]) + 0.5f) * s.voxel,
+                            s.origin[2] + (static_cast<float>(key[2]) + 0.5f) * s.voxel};
         const int r = kernels::occ_projective(c, rcw, tcw, fx, fy, cx, cy, rows, cols, band,
                                               max_range, depth_at);
         float* l = L + b * kOccBlockVoxels + k;

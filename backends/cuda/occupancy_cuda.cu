@@ -331,12 +331,11 @@ struct ProjectivePhase {
     const int bz = static_cast<int>(b % box.nb[2]);
     const int by = static_cast<int>((b / box.nb[2]) % box.nb[1]);
     const int bx = static_cast<int>(b / (static_cast<std::int64_t>(box.nb[1]) * box.nb[2]));
-    const int ix = (bx * kernels::kOccBlockEdge) + (k >> (2 * kOccBlockShift));
-    const int iy = (by * kernels::kOccBlockEdge) + ((k >> kOccBlockShift) & 7);
-    const int iz = (bz * kernels::kOccBlockEdge) + (k & 7);
-    const float c[3] = {box.origin[0] + (static_cast<float>(ix) + 0.5f) * box.voxel,
-                        box.origin[1] + (static_cast<float>(iy) + 0.5f) * box.voxel,
-                        box.origin[2] + (static_cast<float>(iz) + 0.5f) * box.voxel};
+    int key[3];
+    kernels::occ_voxel_key(bx, by, bz, k, key);
+    const float c[3] = {box.origin[0] + (static_cast<float>(key[0]) + 0.5f) * box.voxel,
+                        box.origin[1] + (static_cast<float>(key[1]) + 0.5f) * box.voxel,
+                        box.origin[2] + (static_cast<float>(key[2]) + 0.5f) * box.voxel};
     const DepthAt at{depth, cols};
     const int r =
         kernels::occ_projective(c, cw.r, cw.t, fx, fy, cx, cy, rows, cols, band, max_range, at);
