@@ -62,11 +62,26 @@ constexpr int kSpanKeys = H == 1 ? 4 : 8;
 /// i * scatter_stride(count) (kind first, then base: UnscatterPoints reads those two).
 constexpr int kScatterArrays = 8;
 inline std::size_t scatter_stride(std::int32_t count) { return std::size_t(count) + kSlack; }
-/// Offsets of a window's (2H + 1)^2 rows from its first voxel in an n^3 grid.
+/// The arg-min key arrays hold voxel (x, y, z) at x * key_slab(n) + y * n + z: each x slab is
+/// padded by kKeySlabPad keys. Unpadded, the rows of one window that are one x apart lie n^2 keys
+/// apart, which for n = 32 (and every multiple of 16) is a multiple of 4 KiB: a row's load then
+/// looks like the store just made to the row one slab over (same address bits 0-11), and waits.
+/// 40 keys (5 cache lines, so rows keep their alignment) moves nearby rows' distances off 4 KiB
+/// multiples. A pad of 40 to 264 keys measured alike; 0 and 8 were slower (a stand-alone model
+/// of the scatter's row updates on Zen 3: 9.3 ns per point unpadded, 8.2 padded; shuffled points:
+/// 11 against 7).
+constexpr int kKeySlabPad = 40;
+inline std::ptrdiff_t key_slab(int n) { return std::ptrdiff_t(n) * n + kKeySlabPad; }
+/// The key of the voxel with linear index k (x n^2 + y n + z) of an n^3 grid.
+inline std::ptrdiff_t key_of_voxel(int n, std::ptrdiff_t k) {
+  return k + k / (std::ptrdiff_t(n) * n) * kKeySlabPad;
+}
+/// Offsets of a window's (2H + 1)^2 rows from its first voxel in the key arrays.
 template <int H>
 void window_row_offsets(int n, std::ptrdiff_t* off) {
   for (int a = 0; a <= 2 * H; ++a)
-    for (int b = 0; b <= 2 * H; ++b) off[a * (2 * H + 1) + b] = std::ptrdiff_t(a * n + b) * n;
+    for (int b = 0; b <= 2 * H; ++b)
+      off[a * (2 * H + 1) + b] = a * key_slab(n) + std::ptrdiff_t(b) * n;
 }
 /// Key of an empty voxel: distance 4 voxels^2 (the truncation), index 0.
 constexpr std::uint64_t kEmptyKey = std::uint64_t{0x40800000u} << 32;
@@ -337,6 +352,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
     const auto cmin = hn::Set(di, -H - 1), cmax = hn::Set(di, n + H);  // exclusive
     const auto imin = hn::Set(di, H - 1), imax = hn::Set(di, n - H);   // exclusive
     const auto zero = hn::Zero(di), nm1 = hn::Set(di, n - 1), vn = hn::Set(di, n);
+    const auto vslab = hn::Set(di, static_cast<std::int32_t>(collision_detail::key_slab(n)));
     const float* in[3] = {lx, ly, lz};
     for (std::int32_t i = 0; i < count; i += L) {
       // lanes past count read the slack (finite garbage) and are never used
@@ -368,8 +384,9 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
       const auto zs = hn::Add(
           hn::Sub(z0, zl),
           hn::IfThenElseZero(hn::Gt(zl, hn::Set(di, kSpan - 2 * H - 1)), hn::Set(di, kSpan / 2)));
-      hn::StoreU(hn::Add(hn::Mul(hn::Add(hn::Mul(hn::Sub(c[0], h), vn), hn::Sub(c[1], h)), vn), zs),
-                 di, base + i);
+      hn::StoreU(
+          hn::Add(hn::Add(hn::Mul(hn::Sub(c[0], h), vslab), hn::Mul(hn::Sub(c[1], h), vn)), zs), di,
+          base + i);
       hn::StoreU(hn::Sub(c[2], zs), di, zspan + i);
       hn::StoreU(hn::Add(hn::Mul(hn::Add(hn::Mul(k[0], vn), k[1]), hn::Set(di, words)),
                          hn::ShiftRight<5>(k[2])),
@@ -445,7 +462,8 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
       const float l[3] = {lx[q], ly[q], lz[q]};
       kernels::for_each_window_voxel(g, mode, l, [&](int k, float dd) {
         const std::uint64_t v = kernels::pack_argmin_key(dd, q);
-        if (v < key[k]) key[k] = v;
+        std::uint64_t& kk = key[collision_detail::key_of_voxel(n, k)];
+        if (v < kk) kk = v;
       });
     }
   }
@@ -501,8 +519,9 @@ void UnscatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
     }
 #endif
     const float l[3] = {lx[q], ly[q], lz[q]};
-    kernels::for_each_window_voxel(g, mode, l,
-                                   [&](int k, float) { key[k] = collision_detail::kEmptyKey; });
+    kernels::for_each_window_voxel(g, mode, l, [&](int k, float) {
+      key[collision_detail::key_of_voxel(g.n, k)] = collision_detail::kEmptyKey;
+    });
   }
 }
 
@@ -558,14 +577,15 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         const int z = 32 * i + __builtin_ctz(bits);
         bits &= bits - 1;
         const std::int32_t k = static_cast<std::int32_t>(r * n + z);
-        const std::uint64_t v = a.key_self[k];
+        const std::ptrdiff_t kk = collision_detail::key_of_voxel(n, k);
+        const std::uint64_t v = a.key_self[kk];
         if (v == collision_detail::kEmptyKey) continue;
-        a.key_self[k] = collision_detail::kEmptyKey;
+        a.key_self[kk] = collision_detail::kEmptyKey;
         const std::uint32_t q = static_cast<std::uint32_t>(v);
         const std::uint32_t dbits = static_cast<std::uint32_t>(v >> 32);
         float d2s, d2o;
         std::memcpy(&d2s, &dbits, sizeof(float));
-        const std::uint64_t vo = a.key_other[k];
+        const std::uint64_t vo = a.key_other[kk];
         const std::uint32_t dob = static_cast<std::uint32_t>(vo >> 32);
         std::memcpy(&d2o, &dob, sizeof(float));
         const bool has_other = d2o < kFar;
@@ -609,6 +629,10 @@ std::int32_t ListPass1(const ListPass1Args& a) {
   float tail[3][32];  // a partial chunk's fused values (the grids have no slack)
   for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
     const auto fr0 = hn::Set(df, float(r / n)), fr1 = hn::Set(df, float(r % n));
+    // the row's first key (the key arrays' slabs are padded)
+    std::uint64_t* const ks = a.key_self + (r / n) * collision_detail::key_slab(n) + (r % n) * n;
+    const std::uint64_t* const ko =
+        a.key_other + (r / n) * collision_detail::key_slab(n) + (r % n) * n;
     for (int i = 0; i < words; ++i) {
       const std::uint32_t bits = a.touch[r * words + i];
       if (!bits) continue;
@@ -619,21 +643,22 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         const std::size_t k0 = r * n + z0;
         const bool whole = z0 + L <= n;
         const auto t = hn::Ne(hn::And(hn::Set(du, cb), hn::Shl(one, lane)), zero);
-        // keys k0 .. k0 + L - 1 as two halves of 64-bit lanes (the key arrays have slack)
-        const auto lo = hn::BitCast(du, hn::LoadU(d64, a.key_self + k0));
-        const auto hi = hn::BitCast(du, hn::LoadU(d64, a.key_self + k0 + L64));
+        // keys z0 .. z0 + L - 1 of the row as two halves of 64-bit lanes (the key arrays have
+        // slack)
+        const auto lo = hn::BitCast(du, hn::LoadU(d64, ks + z0));
+        const auto hi = hn::BitCast(du, hn::LoadU(d64, ks + z0 + L64));
         const auto q = hn::ConcatEven(du, hi, lo);
         const auto dbits = hn::ConcatOdd(du, hi, lo);
         const auto m = hn::And(t, hn::Or(hn::Ne(dbits, empty_hi), hn::Ne(q, empty_lo)));
         if (hn::AllFalse(du, m)) continue;
         if (whole) {
-          hn::StoreU(empty64, d64, a.key_self + k0);
-          hn::StoreU(empty64, d64, a.key_self + k0 + L64);
+          hn::StoreU(empty64, d64, ks + z0);
+          hn::StoreU(empty64, d64, ks + z0 + L64);
         } else {
-          for (int z = z0; z < n; ++z) a.key_self[r * n + z] = collision_detail::kEmptyKey;
+          for (int z = z0; z < n; ++z) ks[z] = collision_detail::kEmptyKey;
         }
-        const auto olo = hn::BitCast(du, hn::LoadU(d64, a.key_other + k0));
-        const auto ohi = hn::BitCast(du, hn::LoadU(d64, a.key_other + k0 + L64));
+        const auto olo = hn::BitCast(du, hn::LoadU(d64, ko + z0));
+        const auto ohi = hn::BitCast(du, hn::LoadU(d64, ko + z0 + L64));
         const auto qo = hn::BitCast(di, hn::ConcatEven(du, ohi, olo));
         const auto d2o = hn::BitCast(df, hn::ConcatOdd(du, ohi, olo));
         const auto mf = hn::RebindMask(df, m);
@@ -1186,7 +1211,7 @@ CollisionWorkspace::Scratch& CollisionWorkspace::acquire(int n) {
     if (S.n != n || S.dirty) {
       // slack past the last voxel: vector rows of the scatter read and write (unchanged) a few
       // lanes past the window
-      const std::size_t nv = std::size_t(n) * n * n + kSlack;
+      const std::size_t nv = std::size_t(n) * collision_detail::key_slab(n) + kSlack;
       S.n = n;
       S.words = (n + 31) / 32;
       S.key_self.assign(nv, collision_detail::kEmptyKey);
