@@ -835,23 +835,37 @@ void AccumulateOthers(const float* HWY_RESTRICT gx, const float* HWY_RESTRICT gy
   }
 }
 
-// part[j] += double(a[i + j] * b[i + j]) (* double(c[i + j]) when c is given; the product of a
-// and b in float) over blocks of kPartials (count a multiple of kPartials).
-void AccumulatePartials(const float* HWY_RESTRICT a, const float* HWY_RESTRICT b,
-                        const float* HWY_RESTRICT c, std::int32_t count,
-                        double* HWY_RESTRICT part) {
+// The loss sums of a grid's list as kPartials partial sums each, over blocks of kPartials
+// (count a multiple of kPartials): part[0][j] += double(occ win) * double(noentry),
+// part[1][j] += double(occ win), part[2][j] += double(occ wsurf) * double(selfv) (the products of
+// two weights in float). Every partial adds its terms in list order; the partials' vectors are
+// independent chains, so the loop is not bound by the add latency.
+void AccumulateLossSums(const float* HWY_RESTRICT occ, const float* HWY_RESTRICT win,
+                        const float* HWY_RESTRICT noentry, const float* HWY_RESTRICT wsurf,
+                        const float* HWY_RESTRICT selfv, std::int32_t count,
+                        double (*HWY_RESTRICT part)[kPartials]) {
   const hn::ScalableTag<double> dd;
   const hn::Rebind<float, decltype(dd)> df;
+  constexpr int kL = static_cast<int>(hn::MaxLanes(dd));
+  constexpr int kGroups = kPartials / kL > 0 ? kPartials / kL : 1;
   const int L = static_cast<int>(hn::Lanes(dd));
-  for (int j = 0; j < kPartials; j += L) {
-    auto acc = hn::LoadU(dd, part + j);
-    for (std::int32_t i = 0; i < count; i += kPartials) {
-      const auto va =
-          hn::PromoteTo(dd, hn::Mul(hn::LoadU(df, a + i + j), hn::LoadU(df, b + i + j)));
-      acc = hn::Add(acc, c ? hn::Mul(va, hn::PromoteTo(dd, hn::LoadU(df, c + i + j))) : va);
+  const int groups = kPartials / L;
+  hn::Vec<decltype(dd)> acc[3][kGroups];
+  for (int k = 0; k < 3; ++k)
+    for (int j = 0; j < groups; ++j) acc[k][j] = hn::LoadU(dd, part[k] + j * L);
+  for (std::int32_t i = 0; i < count; i += kPartials) {
+    for (int j = 0; j < groups; ++j) {
+      const std::int32_t e = i + j * L;
+      const auto o = hn::LoadU(df, occ + e);
+      const auto t = hn::PromoteTo(dd, hn::Mul(o, hn::LoadU(df, win + e)));
+      acc[0][j] = hn::Add(acc[0][j], hn::Mul(t, hn::PromoteTo(dd, hn::LoadU(df, noentry + e))));
+      acc[1][j] = hn::Add(acc[1][j], t);
+      const auto u = hn::PromoteTo(dd, hn::Mul(o, hn::LoadU(df, wsurf + e)));
+      acc[2][j] = hn::Add(acc[2][j], hn::Mul(u, hn::PromoteTo(dd, hn::LoadU(df, selfv + e))));
     }
-    hn::StoreU(acc, dd, part + j);
   }
+  for (int k = 0; k < 3; ++k)
+    for (int j = 0; j < groups; ++j) hn::StoreU(acc[k][j], dd, part[k] + j * L);
 }
 
 // The 12 pose accumulators of one object's points: part[i] (t) += g_i, part[3 + 3i + j] (R) +=
@@ -1006,7 +1020,7 @@ HWY_EXPORT(ScatterWindowed);
 HWY_EXPORT(ScatterDense);
 HWY_EXPORT(UnscatterWindowed);
 HWY_EXPORT(UnscatterDense);
-HWY_EXPORT(AccumulatePartials);
+HWY_EXPORT(AccumulateLossSums);
 HWY_EXPORT(Accumulate12);
 HWY_EXPORT(ListPass1);
 HWY_EXPORT(VoxelPass2);
@@ -1439,12 +1453,9 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         G.count = count;
         double part[3][kPartials] = {};
         // num+ = sum (occ win) noentry, den+ = sum occ win, num- = sum (occ wsurf) self
-        const float* occ = G.occ.data();
-        HWY_DYNAMIC_DISPATCH(AccumulatePartials)
-        (occ, G.win.data(), G.noentry.data(), padded, part[0]);
-        HWY_DYNAMIC_DISPATCH(AccumulatePartials)(occ, G.win.data(), nullptr, padded, part[1]);
-        HWY_DYNAMIC_DISPATCH(AccumulatePartials)
-        (occ, G.wsurf.data(), G.selfv.data(), padded, part[2]);
+        HWY_DYNAMIC_DISPATCH(AccumulateLossSums)
+        (G.occ.data(), G.win.data(), G.noentry.data(), G.wsurf.data(), G.selfv.data(), padded,
+         part);
         kernels::LossSums& S = G.sums;
         S = kernels::LossSums{};
         S.pos_num = sum_partials(part[0]);
