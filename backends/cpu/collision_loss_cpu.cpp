@@ -119,6 +119,7 @@ struct ListPass1Args {
   std::int32_t *vq, *vqo;
   float *cx, *cy, *cz;
   float *occ, *win, *wsurf, *noentry, *selfv;
+  float* dist;  // the own arg-min point's distance in voxels (pass 2 reads it)
 };
 
 /// Arguments of the block test (BlocksReach): an object's culling blocks (model-frame box
@@ -136,6 +137,7 @@ struct Pass2Args {
   float pitch, a, b, c;  // loss coefficients dL/dnum+, dL/dden+, dL/dnum-
   const std::int32_t *vq, *vqo;
   const float *occ, *win, *wsurf, *noentry, *selfv;
+  const float* dist;             // the own arg-min point's distance (ListPass1)
   const float *cx, *cy, *cz;     // voxel coordinates
   const float *lsx, *lsy, *lsz;  // own points, index space
   const float *px, *py, *pz;     // own points, model frame
@@ -590,7 +592,8 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         std::memcpy(&d2o, &dob, sizeof(float));
         const bool has_other = d2o < kFar;
         const kernels::VoxelizeMode mode{a.dense};
-        const float occ = kernels::occupancy_from_distance(std::sqrt(d2s), mode);
+        const float dist = std::sqrt(d2s);
+        const float occ = kernels::occupancy_from_distance(dist, mode);
         const float nt = kernels::occupancy_from_distance(std::sqrt(d2o), mode);
         const float win = a.w_in[q], wsurf = a.w_surf[q];
         float impen = a.other ? a.other[k] : 0.0f;
@@ -608,6 +611,7 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         a.wsurf[count] = wsurf;
         a.noentry[count] = kernels::occ_noentry(nt, impen);
         a.selfv[count] = selfv;
+        a.dist[count] = dist;
         ++count;
       }
     }
@@ -666,7 +670,8 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         const auto d2s = hn::BitCast(df, dbits);
         const auto has_other = hn::And(mi, hn::RebindMask(di, hn::Lt(d2o, far)));
         const auto qs = hn::BitCast(di, hn::IfThenElseZero(m, q));
-        const auto occ = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2s), a.dense));
+        const auto dist = hn::Sqrt(d2s);
+        const auto occ = hn::IfThenElseZero(mf, Occupancy(df, dist, a.dense));
         const auto nt = hn::IfThenElseZero(mf, Occupancy(df, hn::Sqrt(d2o), a.dense));
 #if HWY_TARGET == HWY_AVX2
         // (w_in, w_surf) of the 8 lanes' points as 8 pair loads, deinterleaved, instead of two
@@ -726,6 +731,7 @@ std::int32_t ListPass1(const ListPass1Args& a) {
         CompressTo(wsurf, mf, df, a.wsurf + count);
         CompressTo(noentry, mf, df, a.noentry + count);
         CompressTo(selfv, mf, df, a.selfv + count);
+        CompressTo(dist, mf, df, a.dist + count);
         count += static_cast<std::int32_t>(hn::CountTrue(df, mf));
       }
     }
@@ -897,13 +903,12 @@ void Accumulate12(const float* const* HWY_RESTRICT g, const float* const* HWY_RE
 // zeros where there is no gradient) and the other object's point where the no-entry value came
 // from it (compressed to og*, oq). Returns the number of other entries.
 
+// kernels::occupancy_point_gradient, lane-wise (the same .inc text; the early returns there are
+// the `ok` mask here), from the differences dx, dy, dz (point - voxel centre) and their distance
+// (occ_window_distance).
 template <class D, class V>
-HWY_INLINE void PointGradient(D d, V lx, V ly, V lz, V cx, V cy, V cz, V up, int dense, float pitch,
-                              V& gx, V& gy, V& gz) {
-  // kernels::occupancy_point_gradient, lane-wise (the same .inc text; the early returns there
-  // are the `ok` mask here)
-  const auto dx = hn::Sub(lx, cx), dy = hn::Sub(ly, cy), dz = hn::Sub(lz, cz);
-  const auto dist = occ_window_distance(dx, dy, dz);
+HWY_INLINE void GradientAtDistance(D d, V dx, V dy, V dz, V dist, V up, int dense, float pitch,
+                                   V& gx, V& gy, V& gz) {
   const auto slope = Slope(d, dist, dense);
   const auto ok = hn::And(hn::Gt(dist, hn::Zero(d)), hn::Ne(slope, hn::Zero(d)));
   const auto safe = hn::IfThenElse(ok, dist, hn::Set(d, 1.0f));
@@ -911,6 +916,14 @@ HWY_INLINE void PointGradient(D d, V lx, V ly, V lz, V cx, V cy, V cz, V up, int
   gx = hn::Mul(f, dx);
   gy = hn::Mul(f, dy);
   gz = hn::Mul(f, dz);
+}
+
+// The same from the point (index space) and the voxel centre.
+template <class D, class V>
+HWY_INLINE void PointGradient(D d, V lx, V ly, V lz, V cx, V cy, V cz, V up, int dense, float pitch,
+                              V& gx, V& gy, V& gz) {
+  const auto dx = hn::Sub(lx, cx), dy = hn::Sub(ly, cy), dz = hn::Sub(lz, cz);
+  GradientAtDistance(d, dx, dy, dz, occ_window_distance(dx, dy, dz), up, dense, pitch, gx, gy, gz);
 }
 
 std::int32_t VoxelPass2(const Pass2Args& p) {
@@ -973,8 +986,12 @@ std::int32_t VoxelPass2(const Pass2Args& p) {
     pt[4] = hn::GatherIndex(d, p.py, q);
     pt[5] = hn::GatherIndex(d, p.pz, q);
 #endif
+    // the own point's distance as ListPass1 took it from the key: the key's squared distance
+    // is (dx^2 + dy^2) + dz^2 of these same differences (the scatter's l - (c + o), rounded
+    // once as l - cx is), so this is occ_window_distance(dx, dy, dz) bit for bit
     hn::Vec<decltype(d)> gx, gy, gz;
-    PointGradient(d, pt[0], pt[1], pt[2], cx, cy, cz, up, p.dense, p.pitch, gx, gy, gz);
+    GradientAtDistance(d, hn::Sub(pt[0], cx), hn::Sub(pt[1], cy), hn::Sub(pt[2], cz),
+                       hn::LoadU(d, p.dist + i), up, p.dense, p.pitch, gx, gy, gz);
     // padding lanes have win = wsurf = 0, so up = 0 and the gradient is 0 there
     hn::StoreU(gx, d, p.gx + i);
     hn::StoreU(gy, d, p.gy + i);
@@ -1118,6 +1135,7 @@ static void backward_grid(const CollisionScene& s, CollisionWorkspace::Grid& G, 
                                                             G.wsurf.data(),
                                                             G.noentry.data(),
                                                             G.selfv.data(),
+                                                            G.dist.data(),
                                                             G.vc[0].data(),
                                                             G.vc[1].data(),
                                                             G.vc[2].data(),
@@ -1320,7 +1338,7 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         const std::size_t cap = round_up(static_cast<std::int32_t>(bound), kPartials) + kSlack;
         for (auto* v : {&G.vq, &G.vqo, &G.tmpi}) ensure(*v, cap);
         for (auto& v : G.vc) ensure(v, cap);
-        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv}) ensure(*v, cap);
+        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.dist}) ensure(*v, cap);
         for (auto& v : G.tmpf) ensure(v, cap);
         // Voxels whose no-entry value can enter the loss: those with inside weight. Their arg-min
         // point has inside weight and its clamped centre lies within h, so every other point
@@ -1443,12 +1461,13 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
         la.wsurf = G.wsurf.data();
         la.noentry = G.noentry.data();
         la.selfv = G.selfv.data();
+        la.dist = G.dist.data();
         const std::int32_t count = HWY_DYNAMIC_DISPATCH(ListPass1)(la);
         const std::int32_t padded = round_up(count, kPartials);
         std::fill(G.vq.begin() + count, G.vq.begin() + padded, 0);
         std::fill(G.vqo.begin() + count, G.vqo.begin() + padded, kernels::kNoPoint);
         for (auto& v : G.vc) std::fill(v.begin() + count, v.begin() + padded, 0.0f);
-        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv})
+        for (auto* v : {&G.occ, &G.win, &G.wsurf, &G.noentry, &G.selfv, &G.dist})
           std::fill(v->begin() + count, v->begin() + padded, 0.0f);
         G.count = count;
         double part[3][kPartials] = {};

@@ -92,7 +92,7 @@ class CollisionWorkspace {
     std::int32_t count = 0;
     LineVector<std::int32_t> vq, vqo;
     LineVector<float> vc[3];  // voxel coordinates
-    LineVector<float> occ, win, wsurf, noentry, selfv;
+    LineVector<float> occ, win, wsurf, noentry, selfv, dist;
     LineVector<float> tmpf[9];  // scratch of the SIMD passes
     LineVector<std::int32_t> tmpi;
     std::vector<double> acc;  // (1 + reach) x 12: dL/dt (3), dL/dR (9, row-major); slot 0 = self
