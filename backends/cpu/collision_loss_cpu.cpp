@@ -170,6 +170,12 @@ using collision_detail::kPartials;
 using collision_detail::ListPass1Args;
 using collision_detail::Pass2Args;
 
+// round(l) = floor(l + 0.5) as int32, for lanes the caller has zeroed where l is out of range.
+template <class DI, class VF>
+HWY_INLINE hn::Vec<DI> RoundInRange(DI di, VF l) {
+  return ConvertInRange(di, hn::Floor(hn::Add(l, hn::Set(hn::RebindToFloat<DI>(), 0.5f))));
+}
+
 // Model points -> continuous grid indices (world = R x + t, l = (world - o) / s - 0.5), for
 // `count` points; writes whole vectors (outputs need kSlack room).
 void ToIndexSpace(const float* HWY_RESTRICT x, const float* HWY_RESTRICT y,
@@ -240,7 +246,7 @@ std::int32_t CullPoints(const Frame& f, const CullArgs& c) {
       valid = hn::And(valid, hn::And(hn::Gt(l[a], lo), hn::Lt(l[a], hi)));
       // garbage lanes (outside the window range) are clamped to keep the conversion in range
       const auto lc = hn::IfThenElse(valid, l[a], hn::Zero(d));
-      const auto ci = hn::ConvertTo(di, hn::Floor(hn::Add(lc, hn::Set(d, 0.5f))));
+      const auto ci = RoundInRange(di, lc);
       valid = hn::And(valid, hn::RebindMask(d, hn::And(hn::Gt(ci, cmin), hn::Lt(ci, cmax))));
       k[a] = hn::Min(hn::Max(ci, zero), nm1);
     }
@@ -365,7 +371,7 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
         const auto l = hn::LoadU(d, in[a] + i);
         reach = hn::And(reach, hn::And(hn::Gt(l, lo), hn::Lt(l, hi)));
         const auto lc = hn::IfThenElseZero(reach, l);
-        c[a] = hn::ConvertTo(di, hn::Floor(hn::Add(lc, hn::Set(d, 0.5f))));
+        c[a] = RoundInRange(di, lc);
         reach = hn::And(reach, hn::RebindMask(d, hn::And(hn::Gt(c[a], cmin), hn::Lt(c[a], cmax))));
         inner = hn::And(inner, hn::And(hn::Gt(c[a], imin), hn::Lt(c[a], imax)));
         k[a] = hn::Min(hn::Max(c[a], zero), nm1);

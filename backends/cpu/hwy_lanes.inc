@@ -15,6 +15,20 @@ template <class D, typename T>
 HWY_INLINE hn::Vec<D> IotaFrom(D d, T first) {
   return hn::Add(hn::Iota(d, 0), hn::Set(d, static_cast<hn::TFromD<D>>(first)));
 }
+/// float -> int32 (truncation) for lanes the caller knows to be in int32 range, e.g. indices it
+/// has bounds-checked and zeroed elsewhere. On AVX2 one vcvttps2dq: Highway 1.0's ConvertTo adds
+/// a saturation fix-up for out-of-range lanes (four more instructions, with a blend), which in
+/// the collision loss's per-point passes measured 3-4 % of the whole loss on Zen 3.
+template <class DI, class VF>
+HWY_INLINE hn::Vec<DI> ConvertInRange(DI di, VF v) {
+#if HWY_TARGET == HWY_AVX2
+  static_assert(sizeof(v.raw) == 32, "AVX2: whole 256-bit vectors");
+  (void)di;
+  return hn::Vec<DI>{_mm256_cvttps_epi32(v.raw)};
+#else
+  return hn::ConvertTo(di, v);
+#endif
+}
 // Compress of 32-bit lanes without Highway 1.0.3's per-call table copy. On AVX2, SSE4 and SSSE3,
 // Highway 1.0.3 (Debian 12's libhwy) declares the Compress index tables as non-static constexpr
 // locals; indexed at run time, GCC rebuilds them on the stack on every call (1 KiB on AVX2,

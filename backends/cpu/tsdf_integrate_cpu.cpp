@@ -177,8 +177,8 @@ void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFra
         const auto uf = lane_floor(tsdf_pixel_coord(fx, c[h][0], inv_z[h], cx, half));
         const auto vf = lane_floor(tsdf_pixel_coord(fy, c[h][1], inv_z[h], cy, half));
         valid[h] = hn::And(valid[h], tsdf_in_image(uf, vf, zero, cols, rows));
-        ui[h] = hn::ConvertTo(di, hn::IfThenElseZero(valid[h], uf));
-        vi[h] = hn::ConvertTo(di, hn::IfThenElseZero(valid[h], vf));
+        ui[h] = ConvertInRange(di, hn::IfThenElseZero(valid[h], uf));
+        vi[h] = ConvertInRange(di, hn::IfThenElseZero(valid[h], vf));
       }
       if (none_valid(valid)) continue;
       V dv[kG];
@@ -429,7 +429,7 @@ void RowBlocksT(const kernels::TsdfFrameParams& p, const DepthT* row, int v, int
         if (!row_in_range) ok = hn::And(ok, tsdf_block_axis_in_range(bf[a], nlim, vlim));
       }
       hn::Vec<decltype(di)> b[3];
-      for (int a = 0; a < 3; ++a) b[a] = hn::ConvertTo(di, hn::IfThenElseZero(ok, bf[a]));
+      for (int a = 0; a < 3; ++a) b[a] = ConvertInRange(di, hn::IfThenElseZero(ok, bf[a]));
       if (packed) {
         // the same tests as below on one key per lane (lanes without a block hold nokey, which
         // no block's key equals)
