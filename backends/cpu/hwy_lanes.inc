@@ -19,9 +19,19 @@ HWY_INLINE hn::Vec<D> IotaFrom(D d, T first) {
 /// has bounds-checked and zeroed elsewhere. On AVX2 one vcvttps2dq: Highway 1.0's ConvertTo adds
 /// a saturation fix-up for out-of-range lanes (four more instructions, with a blend), which in
 /// the collision loss's per-point passes measured 3-4 % of the whole loss on Zen 3.
+/// AVX-512 targets (not on the machines that measured this) likewise, for 512- and 256-bit
+/// vectors.
 template <class DI, class VF>
 HWY_INLINE hn::Vec<DI> ConvertInRange(DI di, VF v) {
-#if HWY_TARGET == HWY_AVX2
+#if HWY_ARCH_X86 && HWY_TARGET <= HWY_AVX3
+  if constexpr (sizeof(v.raw) == 64) {
+    return hn::Vec<DI>{_mm512_cvttps_epi32(v.raw)};
+  } else if constexpr (sizeof(v.raw) == 32) {
+    return hn::Vec<DI>{_mm256_cvttps_epi32(v.raw)};
+  } else {
+    return hn::ConvertTo(di, v);
+  }
+#elif HWY_TARGET == HWY_AVX2
   static_assert(sizeof(v.raw) == 32, "AVX2: whole 256-bit vectors");
   (void)di;
   return hn::Vec<DI>{_mm256_cvttps_epi32(v.raw)};
