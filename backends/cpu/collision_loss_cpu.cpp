@@ -338,7 +338,11 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   static_assert(2 * H + 1 <= kSpan / 2 + 1, "a window row fits a span from a multiple of kSpan/2");
   // 1. Per point, as vectors: the tests of the scalar kernels (window_reaches_grid, centre in
   // [-H, n + H)), whether the whole window is inside the grid, its first row's span (below), the
-  // centre voxel's mask word and bit, and l - centre (exact: |l - c| <= 0.5 <= |l| there).
+  // centre voxel's mask word and bit, and l - centre. That difference is exact (Sterbenz: c =
+  // floor(l + 0.5) is within 0.5 of l, and c = 0 or |c| >= 1), except for the one float
+  // l = 0.5 - 2^-25, where l + 0.5 rounds up to 1. l = fl(t - 0.5f) (ToIndexSpace, CullPoints) is
+  // never that value: for l in [0.25, 0.5), t is in [0.75, 1), a multiple of 2^-24, and so is
+  // t - 0.5. VoxelPass2 relies on this too (its distances are the keys').
   // scratch: collision_detail::kScatterArrays arrays of scatter_stride(count), written out here
   // (with the call and a shared span helper, GCC laid out this function's loop differently and
   // the loss measured 3-6 % slower single-threaded).

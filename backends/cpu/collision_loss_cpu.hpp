@@ -104,8 +104,9 @@ class CollisionWorkspace {
     std::atomic<bool> busy{false};
     int n = 0;           // grid size the arrays are laid out for
     bool dirty = false;  // a use stopped half-way: reinitialise
-    // n^3 (+ slack) arg-min keys: squared distance (voxels^2) bits << 32 | local point index
-    // (64-byte aligned: a window row's span starts at a multiple of 2 keys, 4 for the dense
+    // arg-min keys of the n^3 voxels, x slabs padded (collision_detail::key_slab; + slack):
+    // squared distance (voxels^2) bits << 32 | local point index (64-byte aligned, and the pad is
+    // whole cache lines: a window row's span starts at a multiple of 2 keys, 4 for the dense
     // variant, from its row's start, so for n a multiple of 8 the spans split cache lines less
     // often; see ScatterPoints)
     LineVector<std::uint64_t> key_self, key_other;
