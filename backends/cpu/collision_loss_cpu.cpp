@@ -317,6 +317,18 @@ void BlocksReach(const Frame& f, const collision_detail::BlockArgs& b) {
   }
 }
 
+#if HWY_TARGET != HWY_SCALAR
+// The vectors that read and write a window row's span of kSpanKeys<H> keys (ScatterPoints,
+// UnscatterPoints): kChunks vectors of D64, each of at most kL keys.
+template <int H>
+struct SpanVectors {
+  static constexpr int kRow = collision_detail::kSpanKeys<H>;
+  using D64 = hn::CappedTag<std::uint64_t, kRow>;
+  static constexpr int kL = static_cast<int>(hn::MaxLanes(D64()));
+  static constexpr int kChunks = kRow / kL > 0 ? kRow / kL : 1;
+};
+#endif
+
 // Arg-min scatter of points (grid index space, local indices 0..count-1) into packed keys
 // (squared distance bits << 32 | index, kernels::pack_argmin_key): the smallest key is the
 // smallest distance and, among equal distances, the smallest index, whatever the order of the
@@ -409,14 +421,12 @@ void ScatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
   }
   // 2. The scatter, in point order (the key minimum does not depend on the order).
 #if HWY_TARGET != HWY_SCALAR   // (no 64-bit keys as 32-bit lane pairs there: scalar path)
-  constexpr int kRow = kSpan;  // keys covering one window row of 2H + 1 voxels
-  const hn::CappedTag<std::uint64_t, kRow> d64;
+  const typename SpanVectors<H>::D64 d64;  // keys covering one window row of 2H + 1 voxels
   // the same vector as (index, distance) 32-bit lane pairs: little-endian, the low word of key
   // t is lane 2t, the high word lane 2t + 1
   const hn::Repartition<float, decltype(d64)> d;
   const hn::RebindToUnsigned<decltype(d)> du;
-  constexpr int kL = static_cast<int>(hn::MaxLanes(d64));
-  constexpr int kChunks = kRow / kL > 0 ? kRow / kL : 1;
+  constexpr int kChunks = SpanVectors<H>::kChunks;
   const int L = static_cast<int>(hn::Lanes(d64));
   const auto inf = hn::Set(d, std::numeric_limits<float>::infinity());
   const auto lane = hn::ShiftRight<1>(hn::Iota(du, 0u));  // key index t of each 32-bit lane
@@ -506,11 +516,8 @@ void UnscatterPoints(const float* HWY_RESTRICT lx, const float* HWY_RESTRICT ly,
 #if HWY_TARGET != HWY_SCALAR
   const int n = g.n;
   const std::int32_t* base = scratch + collision_detail::scatter_stride(count);
-  // ScatterPoints' span vectors
-  constexpr int kRow = collision_detail::kSpanKeys<H>;
-  const hn::CappedTag<std::uint64_t, kRow> d64;
-  constexpr int kL = static_cast<int>(hn::MaxLanes(d64));
-  constexpr int kChunks = kRow / kL > 0 ? kRow / kL : 1;
+  const typename SpanVectors<H>::D64 d64;  // ScatterPoints' span vectors
+  constexpr int kChunks = SpanVectors<H>::kChunks;
   const int L = static_cast<int>(hn::Lanes(d64));
   const auto empty = hn::Set(d64, collision_detail::kEmptyKey);
   std::ptrdiff_t row_off[(2 * H + 1) * (2 * H + 1)];

@@ -68,13 +68,23 @@ static constexpr PkCompressTable kPkCompressTable{};
 #define PILEKIT_HWY_TABLE_COMPRESS 0
 #endif
 
+/// Whether PkCompress and PkCompressStore use kPkCompressTable for vectors of D: whole vectors of
+/// 32-bit lanes on the table targets.
+template <class D>
+constexpr bool PkTableCompress() {
+#if PILEKIT_HWY_TABLE_COMPRESS
+  return sizeof(hn::TFromD<D>) == 4 && hn::MaxLanes(D()) * 4 == HWY_MAX_BYTES;
+#else
+  return false;
+#endif
+}
+
 /// hn::Compress: the lanes of m first, in order (what the other lanes hold differs by target).
 template <class V, class M>
 HWY_INLINE V PkCompress(V v, M m) {
 #if PILEKIT_HWY_TABLE_COMPRESS
   using D = hn::DFromV<V>;
-  constexpr std::size_t kN = hn::MaxLanes(D());
-  if constexpr (sizeof(hn::TFromV<V>) == 4 && kN * 4 == HWY_MAX_BYTES) {
+  if constexpr (PkTableCompress<D>()) {
     const D d;
     const hn::RebindToUnsigned<D> du;
     std::uint8_t bits[8] = {0};
@@ -95,16 +105,12 @@ HWY_INLINE V PkCompress(V v, M m) {
 /// of slack past the stored lanes); on the others it is Highway's.
 template <class V, class M, class D>
 HWY_INLINE std::size_t PkCompressStore(V v, M m, D d, hn::TFromD<D>* p) {
-#if PILEKIT_HWY_TABLE_COMPRESS
-  if constexpr (sizeof(hn::TFromD<D>) == 4 && hn::MaxLanes(D()) * 4 == HWY_MAX_BYTES) {
+  if constexpr (PkTableCompress<D>()) {
     hn::StoreU(PkCompress(v, m), d, p);
     return hn::CountTrue(d, m);
   } else {
     return hn::CompressStore(v, m, d, p);
   }
-#else
-  return hn::CompressStore(v, m, d, p);
-#endif
 }
 template <class V>
 HWY_INLINE V lane_min(V a, V b) {
