@@ -68,6 +68,11 @@ PK_HD void occ_voxel_key(int bx, int by, int bz, int off, int key[3]) {
   key[2] = bz * kOccBlockEdge + (off & m);
 }
 
+/// World coordinate of the centre of voxel `key` (origin o, voxel size s): o + (key + 0.5) s.
+PK_HD void occ_voxel_centre(const float origin[3], float voxel, const int key[3], float c[3]) {
+  for (int a = 0; a < 3; ++a) c[a] = origin[a] + (static_cast<float>(key[a]) + 0.5f) * voxel;
+}
+
 #include "kernels/occ_dda_lanes.inc"
 
 /// Traversal of the voxels a segment q0 -> q1 (voxel units) passes, OctoMap's computeRayKeys

@@ -741,9 +741,8 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
       for (int k = 0; k < kOccBlockVoxels; ++k) {
         int key[3];
         kernels::occ_voxel_key(bc[0], bc[1], bc[2], k, key);
-        const float c[3] = {s.origin[0] + (static_cast<float>(key[0]) + 0.5f) * s.voxel,
-                            s.origin[1] + (static_cast<float>(key[1]) + 0.5f) * s.voxel,
-                            s.origin[2] + (static_cast<float>(key[2]) + 0.5f) * s.voxel};
+        float c[3];
+        kernels::occ_voxel_centre(s.origin, s.voxel, key, c);
         const int r = kernels::occ_projective(c, rcw, tcw, fx, fy, cx, cy, rows, cols, band,
                                               max_range, depth_at);
         float* l = L + b * kOccBlockVoxels + k;

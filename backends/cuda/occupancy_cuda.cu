@@ -333,9 +333,8 @@ struct ProjectivePhase {
     const int bx = static_cast<int>(b / (static_cast<std::int64_t>(box.nb[1]) * box.nb[2]));
     int key[3];
     kernels::occ_voxel_key(bx, by, bz, k, key);
-    const float c[3] = {box.origin[0] + (static_cast<float>(key[0]) + 0.5f) * box.voxel,
-                        box.origin[1] + (static_cast<float>(key[1]) + 0.5f) * box.voxel,
-                        box.origin[2] + (static_cast<float>(key[2]) + 0.5f) * box.voxel};
+    float c[3];
+    kernels::occ_voxel_centre(box.origin, box.voxel, key, c);
     const DepthAt at{depth, cols};
     const int r =
         kernels::occ_projective(c, cw.r, cw.t, fx, fy, cx, cy, rows, cols, band, max_range, at);
