@@ -67,14 +67,18 @@ inline std::size_t scatter_stride(std::int32_t count) { return std::size_t(count
 /// apart, which for n = 32 (and every multiple of 16) is a multiple of 4 KiB: a row's load then
 /// looks like the store just made to the row one slab over (same address bits 0-11), and waits.
 /// 40 keys (5 cache lines, so rows keep their alignment) moves nearby rows' distances off 4 KiB
-/// multiples. A pad of 40 to 264 keys measured alike; 0 and 8 were slower (a stand-alone model
-/// of the scatter's row updates on Zen 3: 9.3 ns per point unpadded, 8.2 padded; shuffled points:
-/// 11 against 7).
+/// multiples. A stand-alone model of the scatter's row updates on Zen 3 (ns per point, best of 3):
+/// points in lattice order 9.1 unpadded, 7.7-8.4 with pads of 8 to 264 keys; points shuffled
+/// 10.2 unpadded, 9.2 with 8, 6.6-7.5 with 24 to 264. A pad of 4 was slower than none.
 constexpr int kKeySlabPad = 40;
 inline std::ptrdiff_t key_slab(int n) { return std::ptrdiff_t(n) * n + kKeySlabPad; }
 /// The key of the voxel with linear index k (x n^2 + y n + z) of an n^3 grid.
 inline std::ptrdiff_t key_of_voxel(int n, std::ptrdiff_t k) {
   return k + k / (std::ptrdiff_t(n) * n) * kKeySlabPad;
+}
+/// The key of the first voxel (z = 0) of row r = x n + y.
+inline std::ptrdiff_t key_of_row(int n, std::size_t r) {
+  return std::ptrdiff_t(r / n) * key_slab(n) + std::ptrdiff_t(r % n) * n;
 }
 /// Offsets of a window's (2H + 1)^2 rows from its first voxel in the key arrays.
 template <int H>
@@ -590,13 +594,14 @@ std::int32_t ListPass1(const ListPass1Args& a) {
   std::int32_t count = 0;
 #if HWY_TARGET == HWY_SCALAR
   for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
+    const std::ptrdiff_t row_key = collision_detail::key_of_row(n, r);
     for (int i = 0; i < words; ++i) {
       std::uint32_t bits = a.touch[r * words + i];
       while (bits) {
         const int z = 32 * i + __builtin_ctz(bits);
         bits &= bits - 1;
         const std::int32_t k = static_cast<std::int32_t>(r * n + z);
-        const std::ptrdiff_t kk = collision_detail::key_of_voxel(n, k);
+        const std::ptrdiff_t kk = row_key + z;
         const std::uint64_t v = a.key_self[kk];
         if (v == collision_detail::kEmptyKey) continue;
         a.key_self[kk] = collision_detail::kEmptyKey;
@@ -651,9 +656,9 @@ std::int32_t ListPass1(const ListPass1Args& a) {
   for (std::size_t r = 0; r < std::size_t(n) * n; ++r) {
     const auto fr0 = hn::Set(df, float(r / n)), fr1 = hn::Set(df, float(r % n));
     // the row's first key (the key arrays' slabs are padded)
-    std::uint64_t* const ks = a.key_self + (r / n) * collision_detail::key_slab(n) + (r % n) * n;
-    const std::uint64_t* const ko =
-        a.key_other + (r / n) * collision_detail::key_slab(n) + (r % n) * n;
+    const std::ptrdiff_t row_key = collision_detail::key_of_row(n, r);
+    std::uint64_t* const ks = a.key_self + row_key;
+    const std::uint64_t* const ko = a.key_other + row_key;
     for (int i = 0; i < words; ++i) {
       const std::uint32_t bits = a.touch[r * words + i];
       if (!bits) continue;
