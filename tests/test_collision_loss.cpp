@@ -327,6 +327,51 @@ TEST(CollisionLoss, BitIdenticalOnEverySimdTarget) {
     }
 }
 
+TEST(CollisionLoss, StridedAndContiguousInputsGiveTheSameBits) {
+  // Contiguous points and sdf values are packed with vectors
+  // (backends/cpu/collision_scene_cpu.cpp), strided views with scalar loops; per-call scenes come
+  // from a pool, so a scene reused after a larger or a failed one must be rebuilt whole. All give
+  // the same bits.
+  const reference::Scene s = reference::random_scene(6, 333, 32, 21);  // 333: partial vectors
+  const CollisionLossResult want = collision_loss(s.objects(), s.fused());
+  ASSERT_GT(want.positive.maxCoeff(), 0.0) << "scene has no intersection: test is vacuous";
+  // the same points and sdf values as padded rows (xyzw) and every other float
+  std::vector<std::vector<float>> p4(s.N), sdf2(s.N);
+  std::vector<CollisionObject> strided = s.objects();
+  for (int n = 0; n < s.N; ++n) {
+    const std::size_t k = s.sdf[n].size();
+    p4[n].assign(4 * k, -7.0f);
+    sdf2[n].assign(2 * k, std::nanf(""));  // the skipped floats must never be read
+    for (std::size_t i = 0; i < k; ++i) {
+      for (int a = 0; a < 3; ++a) p4[n][4 * i + a] = s.points[n][3 * i + a];
+      sdf2[n][2 * i] = s.sdf[n][i];
+    }
+    strided[n].points = points_view<const float>(p4[n].data(), std::int64_t(k), 4);
+    strided[n].sdf = ArrayView<const float>(sdf2[n].data(), {std::int64_t(k)}, {2});
+  }
+  const CollisionLossResult got = collision_loss(strided, s.fused());
+  EXPECT_EQ(std::memcmp(&got.loss, &want.loss, sizeof(double)), 0)
+      << got.loss << " vs " << want.loss;
+  EXPECT_TRUE((got.gradient.array() == want.gradient.array()).all());
+  // a smaller scene, then one refused half-way (a NaN sdf value inside a vector and past the
+  // last whole vector), then the first scene again
+  const reference::Scene small = reference::random_scene(2, 50, 8, 3);
+  EXPECT_TRUE(std::isfinite(collision_loss(small.objects(), small.fused()).loss));
+  for (int bad : {37, 330}) {
+    reference::Scene broken = s;
+    broken.sdf[4][bad] = std::nanf("");
+    EXPECT_TRUE(ThrowsError([&] { collision_loss(broken.objects(), broken.fused()); },
+                            ErrorCode::kInvalidArgument,
+                            "objects[4].sdf[" + std::to_string(bad) + "]"));
+  }
+  const CollisionLossResult again = collision_loss(s.objects(), s.fused());
+  EXPECT_EQ(std::memcmp(&again.loss, &want.loss, sizeof(double)), 0);
+  EXPECT_TRUE((again.gradient.array() == want.gradient.array()).all());
+  const RefineResult ra = refine_poses(s.objects(), s.fused()),
+                     rb = refine_poses(strided, s.fused());
+  EXPECT_EQ(ra.loss_history, rb.loss_history);
+}
+
 TEST(RefinePoses, ReducesLossAndIntersection) {
   const reference::Scene s = reference::random_scene(6, 300, 32, 21);
   RefineOptions o;

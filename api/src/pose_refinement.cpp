@@ -78,10 +78,25 @@ void check_options(const CollisionLossOptions& o) {
     fail(ErrorCode::kInvalidArgument, "options.normalization is not a LossNormalization");
 }
 
-// Weights of n sdf values (strided view), NaN/inf rejected.
+// Weights of n sdf values (strided view), NaN/inf rejected. With w_pair (contiguous values
+// only), also the (w_in, w_surf) pairs of cpu::CollisionScene::w_pair.
 void form_weights(ArrayView<const float> sdf, double offset, const std::string& name, float* w_in,
-                  float* w_surf) {
+                  float* w_surf, double* w_pair = nullptr) {
   const std::int64_t n = sdf.shape[0];
+  if (sdf.strides[0] == 1) {  // vectors (the same values as the loops below)
+    const std::int64_t bad = cpu::first_non_finite(sdf.data, n);
+    if (bad >= 0)
+      fail(ErrorCode::kInvalidArgument,
+           name + "[" + str(bad) + "] is not finite (" + str(sdf.data[bad]) + ")");
+    const float max_in = cpu::max_clamped_sdf(sdf.data, n, float(offset));
+    if (w_pair) {
+      cpu::sdf_weights_contiguous(sdf.data, n, float(offset), max_in, w_in, w_surf, w_pair);
+      return;
+    }
+    for (std::int64_t i = 0; i < n; ++i)
+      kernels::sdf_weights(sdf.data[i], float(offset), max_in, &w_in[i], &w_surf[i]);
+    return;
+  }
   float max_in = 0;
   for (std::int64_t i = 0; i < n; ++i) {
     const float v = sdf.data[i * sdf.strides[0]];
@@ -102,7 +117,9 @@ void check_points(PointsView<const float> p, const std::string& name, Device dev
   if (p.shape[0] > kMaxPoints) fail(ErrorCode::kResourceLimit, name + " has more than 2^28 points");
 }
 
-bool all_finite(const float* p, std::int64_t n);
+// True when none of n contiguous floats is inf or NaN (the caller looks for the first bad value
+// only when there is one).
+bool all_finite(const float* p, std::int64_t n) { return cpu::first_non_finite(p, n) < 0; }
 
 void check_points_finite(PointsView<const float> p, const std::string& name) {
   if (p.strides[0] == 3 && p.strides[1] == 1 && all_finite(p.data, 3 * p.shape[0])) return;
@@ -110,18 +127,6 @@ void check_points_finite(PointsView<const float> p, const std::string& name) {
     for (int a = 0; a < 3; ++a)
       if (!std::isfinite(p.data[i * p.strides[0] + a * p.strides[1]]))
         fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at point " + str(i));
-}
-
-// True when none of n contiguous floats is inf or NaN (branch-free, so the compiler vectorizes it;
-// the caller looks for the first bad value only when there is one).
-bool all_finite(const float* p, std::int64_t n) {
-  std::uint32_t bad = 0;
-  for (std::int64_t i = 0; i < n; ++i) {
-    std::uint32_t u;
-    std::memcpy(&u, p + i, sizeof(u));
-    bad |= static_cast<std::uint32_t>((u & 0x7f800000u) == 0x7f800000u);
-  }
-  return bad == 0;
 }
 
 // Precomputed "all values finite" of a grid view (-1: not scanned, check_grid_view scans).
@@ -155,16 +160,7 @@ void check_grid_view(GridView<const float> v, int size, const std::string& name,
 
 // Sum of n values in double, as 16 interleaved partial sums added in a fixed order (a sequential
 // double sum of a 32^3 grid is bound by the add latency).
-double grid_sum(const float* p, std::int64_t n) {
-  double part[16] = {};
-  std::int64_t i = 0;
-  for (; i + 16 <= n; i += 16)
-    for (int j = 0; j < 16; ++j) part[j] += p[i + j];
-  for (; i < n; ++i) part[0] += p[i];
-  double s = 0;
-  for (double x : part) s += x;
-  return s;
-}
+double grid_sum(const float* p, std::int64_t n) { return cpu::sum_in_16(p, n); }
 
 void check_pose(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::string& name) {
   if (!q.allFinite()) fail(ErrorCode::kInvalidArgument, name + ".quaternion_xyzw is not finite");
@@ -177,9 +173,12 @@ void check_pose(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::s
     fail(ErrorCode::kInvalidArgument, name + ".translation is larger than 1e6 m");
 }
 
-cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
-                                const std::vector<FusedGrids>& grids,
-                                const CollisionLossOptions& options) {
+// Validates the inputs and fills `s` (every member; a scene from an earlier call, whole or left
+// half-filled by an error, keeps only its arrays' memory: the per-call loss and refinement take
+// their scene from a pool, which spares them the allocation, zero-filling and page faults of
+// about 1 MB of arrays per call).
+void build_scene(const std::vector<CollisionObject>& objects, const std::vector<FusedGrids>& grids,
+                 const CollisionLossOptions& options, cpu::CollisionScene& s) {
   check_options(options);
   if (objects.empty()) fail(ErrorCode::kInvalidArgument, "objects is empty");
   if (grids.size() != objects.size())
@@ -240,7 +239,6 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
     total += o.points.shape[0];
     if (total > kMaxPoints) fail(ErrorCode::kResourceLimit, "objects have more than 2^28 points");
   }
-  cpu::CollisionScene s;
   const int N = static_cast<int>(objects.size());
   s.N = N;
   s.mode = to_kernel(options.variant);
@@ -251,6 +249,11 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
   s.w_in.resize(total);
   s.w_surf.resize(total);
   s.offsets.assign(N + 1, 0);
+  s.grids.clear();
+  s.self.clear();
+  s.other.clear();
+  s.free.clear();
+  s.self_sum.clear();
   for (int n = 0; n < N; ++n) {
     s.offsets[n + 1] = static_cast<std::int32_t>(s.offsets[n] + objects[n].points.shape[0]);
     s.grids.push_back(to_kernel(objects[n].grid));
@@ -270,11 +273,21 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
         const int n = static_cast<int>(ni);
         const CollisionObject& o = objects[n];
         const std::int64_t b = s.offsets[n], k = o.points.shape[0];
+        // contiguous points and sdf values: vector loops, which also write hom and w_pair
+        const bool packed =
+            o.points.strides[0] == 3 && o.points.strides[1] == 1 && o.sdf.strides[0] == 1;
         try {
           form_weights(o.sdf, options.sdf_offset, "objects[" + str(n) + "].sdf", &s.w_in[b],
-                       &s.w_surf[b]);
+                       &s.w_surf[b], packed ? &s.w_pair[b] : nullptr);
         } catch (...) {
           errors[n] = std::current_exception();
+          return;
+        }
+        if (packed) {
+          const double r2 = cpu::pack_points_contiguous(o.points.data, k, &s.px[b], &s.py[b],
+                                                        &s.pz[b], &s.hom[4 * std::size_t(b)]);
+          s.radius[n] = static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6);
+          cpu::finish_object(s, n, true);
           return;
         }
         double r2 = 0;
@@ -293,6 +306,13 @@ cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
       1);
   for (const std::exception_ptr& e : errors)
     if (e) std::rethrow_exception(e);
+}
+
+cpu::CollisionScene build_scene(const std::vector<CollisionObject>& objects,
+                                const std::vector<FusedGrids>& grids,
+                                const CollisionLossOptions& options) {
+  cpu::CollisionScene s;
+  build_scene(objects, grids, options, s);
   return s;
 }
 
@@ -315,35 +335,43 @@ void check_loss_device(Op op, Device device) {
 }
 
 // Scratch grids are reused across calls (allocating and clearing 4 x N x 32^3 arrays would cost
-// more than the loss): a small pool, so concurrent and nested calls each get their own.
-class WorkspacePool {
+// more than the loss), and so are the per-call scenes' arrays: small pools, so concurrent and
+// nested calls each get their own.
+template <class T>
+class Pool {
  public:
-  std::unique_ptr<cpu::CollisionWorkspace> take() {
+  std::unique_ptr<T> take() {
     std::lock_guard<std::mutex> lock(mutex_);
-    if (free_.empty()) return std::make_unique<cpu::CollisionWorkspace>();
+    if (free_.empty()) return std::make_unique<T>();
     auto w = std::move(free_.back());
     free_.pop_back();
     return w;
   }
-  void give(std::unique_ptr<cpu::CollisionWorkspace> w) {
+  void give(std::unique_ptr<T> w) {
     std::lock_guard<std::mutex> lock(mutex_);
     if (free_.size() < 4) free_.push_back(std::move(w));
   }
 
  private:
   std::mutex mutex_;
-  std::vector<std::unique_ptr<cpu::CollisionWorkspace>> free_;
+  std::vector<std::unique_ptr<T>> free_;
 };
 
-WorkspacePool& pool() {
-  static WorkspacePool p;
+template <class T>
+Pool<T>& pool() {
+  static Pool<T> p;
   return p;
 }
 
-struct PooledWorkspace {
-  std::unique_ptr<cpu::CollisionWorkspace> w = pool().take();
-  ~PooledWorkspace() { pool().give(std::move(w)); }
+// A pooled object, given back when this goes out of scope.
+template <class T>
+struct Pooled {
+  std::unique_ptr<T> w = pool<T>().take();
+  ~Pooled() { pool<T>().give(std::move(w)); }
 };
+
+using PooledWorkspace = Pooled<cpu::CollisionWorkspace>;
+using PooledScene = Pooled<cpu::CollisionScene>;
 
 double finite_loss(double loss) {
   if (!std::isfinite(loss)) fail(ErrorCode::kBackendError, "collision loss is not finite");
@@ -419,7 +447,9 @@ CollisionLossResult loss_on(const std::vector<CollisionObject>& objects,
                             const std::vector<FusedGrids>& grids,
                             const CollisionLossOptions& options, Device device, int emulate) {
   check_loss_device(Op::kCollisionLoss, device);
-  const cpu::CollisionScene s = build_scene(objects, grids, options);
+  PooledScene ps;
+  build_scene(objects, grids, options, *ps.w);
+  const cpu::CollisionScene& s = *ps.w;
   const std::vector<double> poses = pack_poses(objects);
   std::vector<double> grad(7 * s.N);
   std::vector<kernels::LossSums> sums(s.N);
@@ -449,7 +479,9 @@ RefineResult refine_on(const std::vector<CollisionObject>& objects,
       fail(ErrorCode::kInvalidArgument, "options.early_stop_window must be >= 1");
     detail::check_finite(o.early_stop_threshold, "options.early_stop_threshold");
   }
-  const cpu::CollisionScene s = build_scene(objects, grids, o.loss);
+  PooledScene ps;
+  build_scene(objects, grids, o.loss, *ps.w);
+  const cpu::CollisionScene& s = *ps.w;
   const int N = s.N;
   std::vector<double> x = pack_poses(objects), g(7 * N), m1(7 * N, 0.0), m2(7 * N, 0.0);
   RefineResult r;

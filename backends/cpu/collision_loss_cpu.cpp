@@ -1222,9 +1222,9 @@ void layout_scene(CollisionScene& s) {
     for (auto* v : {&s.block_c[a], &s.block_e[a], &s.block_m[a]}) v->assign(nb, 0.0);
 }
 
-void finish_object(CollisionScene& s, int n) {
+void finish_object(CollisionScene& s, int n, bool packed) {
   const float* p[3] = {s.px.data(), s.py.data(), s.pz.data()};
-  for (std::int32_t q = s.offsets[n]; q < s.offsets[n + 1]; ++q) {
+  for (std::int32_t q = s.offsets[n]; q < s.offsets[n + 1] && !packed; ++q) {
     const float pair[2] = {s.w_in[q], s.w_surf[q]};
     std::memcpy(&s.w_pair[q], pair, sizeof(double));
     s.hom[4 * std::size_t(q)] = 1.0f;

@@ -65,9 +65,28 @@ struct CollisionScene {
 
 /// Sizes `hom` and the culling blocks of a scene whose offsets and points are sized.
 void layout_scene(CollisionScene& s);
-/// Fills object n's `hom` and culling blocks (after layout_scene and once its points are set;
-/// objects may be finished in parallel).
-void finish_object(CollisionScene& s, int n);
+/// Fills object n's `hom` and `w_pair` (unless `packed`: pack_points_contiguous and
+/// sdf_weights_contiguous wrote them) and its culling blocks, after layout_scene and once its
+/// points are set; objects may be finished in parallel.
+void finish_object(CollisionScene& s, int n, bool packed = false);
+
+// Vector loops of the scene packing (backends/cpu/collision_scene_cpu.cpp), each with the same
+// results, bit for bit, as the scalar loop it stands for:
+/// The index of the first of n contiguous floats that is inf or NaN, or -1.
+std::int64_t first_non_finite(const float* p, std::int64_t n);
+/// The sum in double of n contiguous floats as 16 interleaved partial sums (float i goes to
+/// partial i % 16, the last n % 16 to partial 0), then the partials added in order.
+double sum_in_16(const float* p, std::int64_t n);
+/// max(0, max_i (sdf_i + offset)) of n contiguous finite values.
+float max_clamped_sdf(const float* sdf, std::int64_t n, float offset);
+/// kernels::sdf_weights of n contiguous values into w_in and w_surf, and their pairs into w_pair
+/// (CollisionScene::w_pair's layout).
+void sdf_weights_contiguous(const float* sdf, std::int64_t n, float offset, float max_in,
+                            float* w_in, float* w_surf, double* w_pair);
+/// n contiguous (x, y, z) points into px, py, pz and hom (1, x, y, z); returns the largest
+/// (x^2 + y^2) + z^2 in double.
+double pack_points_contiguous(const float* xyz, std::int64_t n, float* px, float* py, float* pz,
+                              float* hom);
 
 /// Scratch memory reused across evaluations (refinement iterations). Not thread-safe.
 /// Per target grid: the continuous indices of the points scattered, the list of touched voxels
