@@ -363,11 +363,18 @@ Pool<T>& pool() {
   return p;
 }
 
+// Whether a used object goes back to its pool: scenes of more than 2^20 points (28 MB of
+// arrays) are freed instead, so one large call does not pin its memory for the process's life.
+bool worth_keeping(const cpu::CollisionWorkspace&) { return true; }
+bool worth_keeping(const cpu::CollisionScene& s) { return s.px.capacity() <= (1u << 20); }
+
 // A pooled object, given back when this goes out of scope.
 template <class T>
 struct Pooled {
   std::unique_ptr<T> w = pool<T>().take();
-  ~Pooled() { pool<T>().give(std::move(w)); }
+  ~Pooled() {
+    if (worth_keeping(*w)) pool<T>().give(std::move(w));
+  }
 };
 
 using PooledWorkspace = Pooled<cpu::CollisionWorkspace>;
