@@ -149,7 +149,7 @@ PK_HD bool tsdf_observe(const TsdfFrameParams& p, const DepthT* depth, std::int6
   float sdf = tsdf_sdf_along_z(d, zc);
   if (p.along_ray) sdf = tsdf_sdf_along_ray(sdf, xc, yc, zc, inv_z);
   if (tsdf_behind_band(sdf, -p.truncation)) return false;
-  *tsdf = tsdf_normalised(sdf, p.inv_truncation, 1.0f);
+  *tsdf = tsdf_normalised(sdf, p.inv_truncation, 1.0f, -1.0f);
   *pu = u;
   *pv = v;
   return true;
@@ -170,7 +170,7 @@ PK_HD bool tsdf_unfuse(TsdfVoxel& v, float tsdf) {
     v.weight = 0.0f;
     return false;
   }
-  v.tsdf = tsdf_average_out(v.tsdf, w, tsdf, 1.0f);
+  v.tsdf = tsdf_average_out(v.tsdf, w, tsdf, 1.0f, -1.0f, 1.0f);
   v.weight = w - 1.0f;
   return true;
 }
@@ -184,9 +184,9 @@ PK_HD void tsdf_unfuse_color(TsdfColor& c, float w_before, float r, float g, flo
     c.r = c.g = c.b = 0.0f;
     return;
   }
-  c.r = tsdf_average_out(c.r, w_before, r, 1.0f);
-  c.g = tsdf_average_out(c.g, w_before, g, 1.0f);
-  c.b = tsdf_average_out(c.b, w_before, b, 1.0f);
+  c.r = tsdf_average_out(c.r, w_before, r, 1.0f, 0.0f, 255.0f);
+  c.g = tsdf_average_out(c.g, w_before, g, 1.0f, 0.0f, 255.0f);
+  c.b = tsdf_average_out(c.b, w_before, b, 1.0f, 0.0f, 255.0f);
 }
 /// Label vote: the same label gains confidence (up to cap), another label takes one away and
 /// replaces the stored label when the confidence would drop to 0.

@@ -80,10 +80,12 @@ template <typename V>
 PK_HD auto tsdf_behind_band(V sdf, V neg_truncation) {
   return sdf < neg_truncation;
 }
-/// The normalised observation min(sdf / truncation, 1) (a NaN sdf gives 1).
+/// The normalised observation sdf / truncation clamped to [-1, 1] (a NaN sdf gives 1). The lower
+/// clamp matters for sdf = -truncation exactly, whose product with the rounded 1 / truncation is
+/// -1 - 2^-23 for some truncations (0.026 m, 0.052 m, ...).
 template <typename V>
-PK_HD V tsdf_normalised(V sdf, V inv_truncation, V one) {
-  return lane_min(sdf * inv_truncation, one);
+PK_HD V tsdf_normalised(V sdf, V inv_truncation, V one, V neg_one) {
+  return lane_max(lane_min(sdf * inv_truncation, one), neg_one);
 }
 /// Running average with one unit of weight: (value * w + x) / (w + 1); also the colour channels.
 template <typename V>
@@ -95,10 +97,12 @@ template <typename V>
 PK_HD V tsdf_weight_in(V w, V one, V max_weight) {
   return lane_min(w + one, max_weight);
 }
-/// Inverse of tsdf_average_in for w > 1: (value * w - x) / (w - 1).
+/// Inverse of tsdf_average_in for w > 1: (value * w - x) / (w - 1), clamped to [lo, hi], the
+/// range the averages stay in (in float the inverse can land a few ulps outside it: 1.00000012
+/// after two observations of 1 and one of -0.005 took the last one out).
 template <typename V>
-PK_HD V tsdf_average_out(V value, V w, V x, V one) {
-  return (value * w - x) / (w - one);
+PK_HD V tsdf_average_out(V value, V w, V x, V one, V lo, V hi) {
+  return lane_min(lane_max((value * w - x) / (w - one), lo), hi);
 }
 
 // ---- block marking: samples of a pixel's truncation band -----------------------------------

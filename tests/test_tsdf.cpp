@@ -757,6 +757,51 @@ TEST(Tsdf, DeintegrateRestoresTheVolume) {
     }
 }
 
+// Undoing a running average in float lands a few ulps past the stored range (e.g. two frames of
+// free space, tsdf 1, and one at -0.005: taking the last one out gave 1.00000012), and a frame's
+// sdf of exactly minus the truncation normalised to below -1 for some truncations; save() then
+// wrote files that load() refused as out of range. Values stay in [-1, 1] (colour in [0, 255]).
+TEST(Tsdf, DeintegratedVolumeSavesAndLoads) {
+  for (const double trunc : {0.04, 0.026}) {
+    TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+    c.truncation = trunc;
+    c.with_color = true;
+    TsdfVolume vol(c);
+    const Eigen::Vector3d centre(0, 0, 0.6);
+    const auto views = ring_views(centre, 6, 0.5);
+    std::mt19937 rng(7);
+    std::vector<std::uint8_t> rgb(kRows * kCols * 3);
+    for (auto& x : rgb) x = static_cast<std::uint8_t>(rng() % 256);
+    std::vector<TsdfFrame> frames;
+    std::vector<std::vector<float>> depths;
+    for (int i = 0; i < 6; ++i) {
+      std::vector<float> d = render_sphere(views[i], centre, 0.12 + 0.01 * i, 0.75);
+      std::uniform_real_distribution<float> jitter(-0.004f, 0.004f);
+      for (float& x : d)
+        if (x > 0) x += jitter(rng);
+      depths.push_back(std::move(d));
+    }
+    for (int i = 0; i < 6; ++i) {
+      TsdfFrame f = frame_of(depths[i], views[i]);
+      f.color = TensorView<const std::uint8_t, 3>(rgb.data(), {kRows, kCols, 3}, {kCols * 3, 3, 1});
+      frames.push_back(f);
+      vol.integrate(f);
+    }
+    for (int i : {5, 2, 4}) vol.deintegrate(frames[i]);
+    const auto seen = observed_voxels(vol, c);
+    ASSERT_GT(seen.size(), 1000u);
+    for (const auto& kv : seen) {
+      ASSERT_TRUE(kv.second.tsdf >= -1.0f && kv.second.tsdf <= 1.0f) << kv.second.tsdf;
+      ASSERT_TRUE(kv.second.r >= 0.0f && kv.second.r <= 255.0f) << kv.second.r;
+    }
+    const std::string path = testing::TempDir() + "/pilekit_deintegrated.tsdf";
+    vol.save(path);
+    const TsdfVolume back = TsdfVolume::load(path);
+    EXPECT_EQ(observed_voxels(back, c).size(), seen.size());
+    std::remove(path.c_str());
+  }
+}
+
 TEST(Tsdf, ClearBoxAndReset) {
   TsdfConfig c = small_config(TsdfStorage::kDense);
   TsdfVolume vol(c);

@@ -49,6 +49,7 @@ void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFra
   const bool extras =
       (blk.color != nullptr && f.color != nullptr) || (blk.label != nullptr && f.labels != nullptr);
   const auto half = hn::Set(d, 0.5f), one = hn::Set(d, 1.0f), zero = hn::Zero(d);
+  const auto neg_one = hn::Set(d, -1.0f);
   const auto vs = hn::Set(d, p.voxel_size);
   const auto seven = hn::Set(di, 7);
   const hn::Vec<decltype(d)> org[3] = {hn::Set(d, p.origin[0]), hn::Set(d, p.origin[1]),
@@ -129,7 +130,7 @@ void IntegrateBlockF32(const kernels::TsdfFrameParams& p, const kernels::TsdfFra
     // The running average of the observed lanes (then colour and labels per lane).
     const auto update = [&](int l, M valid, V sdf, VI ui, VI vi) {
       if (hn::AllFalse(d, valid)) return;
-      const auto t = tsdf_normalised(sdf, inv_trunc, one);
+      const auto t = tsdf_normalised(sdf, inv_trunc, one, neg_one);
       float* pv = reinterpret_cast<float*>(blk.tsdf + l);
       V ts, ws;
       hn::LoadInterleaved2(d, pv, ts, ws);
