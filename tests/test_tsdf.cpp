@@ -4,6 +4,7 @@
 #include <hwy/targets.h>
 #include <signal.h>
 #include <sys/mman.h>
+#include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -13,6 +14,7 @@
 #include <fstream>
 #include <map>
 #include <random>
+#include <thread>
 
 #include "backends/cpu/cpu_info.hpp"
 #include "kernels/tsdf.hpp"
@@ -1096,6 +1098,43 @@ TEST(Tsdf, KilledSaveLeavesThePreviousFileIntact) {
 }
 
 // ---- bad input: clear error, volume unchanged ----------------------------------------------
+
+// Found by a review: load() checked a sparse volume's cap without the pools' 64-block chunks
+// (so memory_bytes() could exceed memory_cap_bytes after a load), opened the path before checking
+// it is a regular file (a FIFO blocked forever), and concurrent saves to one path shared one
+// temporary file.
+TEST(Tsdf, LoadHonoursTheCapAndRefusesNonRegularFilesAndSavesDoNotCollide) {
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  TsdfVolume vol(c);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  for (const Transform& T : ring_views(centre, 2, 0.5))
+    vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+  const std::size_t blocks = static_cast<std::size_t>(vol.block_count());
+  ASSERT_NE(blocks % 64, 0u) << "choose a scene whose block count is not a whole chunk";
+  const std::string path = ::testing::TempDir() + "/pk_tsdf_cap.pktsdf";
+  vol.save(path);
+  const std::size_t exact = blocks * 512 * vol.bytes_per_voxel();
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path, Device::cpu(), exact); },
+                          ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  const TsdfVolume back = TsdfVolume::load(path, Device::cpu(), vol.memory_bytes());
+  EXPECT_EQ(back.block_count(), vol.block_count());
+  EXPECT_LE(back.memory_bytes(), back.config().memory_cap_bytes);
+  // a FIFO is refused at once (a test that hangs here has the bug)
+  const std::string fifo = ::testing::TempDir() + "/pk_tsdf_fifo";
+  ::unlink(fifo.c_str());
+  ASSERT_EQ(::mkfifo(fifo.c_str(), 0600), 0);
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(fifo); }, ErrorCode::kIoError, "regular file"));
+  ::unlink(fifo.c_str());
+  // saves from several threads to one path: the file in place is always one whole save
+  std::vector<std::thread> threads;
+  for (int t = 0; t < 4; ++t)
+    threads.emplace_back([&] {
+      for (int i = 0; i < 5; ++i) vol.save(path);
+    });
+  for (auto& t : threads) t.join();
+  EXPECT_EQ(TsdfVolume::load(path).block_count(), vol.block_count());
+  std::remove(path.c_str());
+}
 
 TEST(TsdfBadInput, Config) {
   auto make = [](auto edit) {

@@ -193,13 +193,13 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
   return p;
 }
 
-std::size_t sparse_bytes_for(const TsdfVolume::Impl& v, std::size_t blocks) {
+}  // namespace
+
+std::size_t detail::tsdf_sparse_bytes(const TsdfVolume::Impl& v, std::size_t blocks) {
   const std::size_t chunk = v.store.chunk_blocks();
   const std::size_t cap_blocks = (blocks + chunk - 1) / chunk * chunk;
   return cap_blocks * kernels::kTsdfBlockVoxels * TsdfVolume::bytes_per_voxel(v.config);
 }
-
-}  // namespace
 
 TsdfVolume::TsdfVolume(const TsdfConfig& config) {
   const TsdfConfig c = detail::check_tsdf_config(config);
@@ -278,7 +278,7 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
   if (sign > 0 && !v.store.dense) {
     if (missing > 0) {
       const std::size_t total = static_cast<std::size_t>(v.store.block_count() + missing);
-      const std::size_t need = sparse_bytes_for(v, total);
+      const std::size_t need = detail::tsdf_sparse_bytes(v, total);
       if (need > v.config.memory_cap_bytes || total > (std::size_t{1} << 31) - 1)
         fail(ErrorCode::kResourceLimit,
              "integrate would grow the sparse volume to " + str(total) + " blocks (" + str(need) +

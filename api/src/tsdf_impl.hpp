@@ -48,6 +48,9 @@ namespace detail {
 TsdfConfig check_tsdf_config(const TsdfConfig& c, ErrorCode code = ErrorCode::kInvalidArgument);
 /// Grid parameters (float32) of a configuration.
 kernels::TsdfGridParams tsdf_grid_params(const TsdfConfig& c);
+/// Voxel bytes a sparse volume holds with `blocks` blocks (its pools grow in whole chunks): what
+/// integrate and load check against memory_cap_bytes, and what memory_bytes() reports.
+std::size_t tsdf_sparse_bytes(const TsdfVolume::Impl& v, std::size_t blocks);
 }  // namespace detail
 
 }  // namespace pilekit

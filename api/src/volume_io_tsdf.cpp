@@ -13,6 +13,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cerrno>
 #include <cmath>
 #include <cstring>
@@ -118,10 +119,24 @@ std::vector<unsigned char> serialize(const TsdfVolume::Impl& v) {
 }  // namespace
 
 void TsdfVolume::save(const std::string& path) const {
-  const std::vector<unsigned char> bytes = serialize(*impl_);
-  const std::string tmp = path + ".tmp." + std::to_string(::getpid());
-  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-  if (fd < 0) fail(ErrorCode::kIoError, "cannot create " + tmp + ": " + std::strerror(errno));
+  std::vector<unsigned char> bytes;
+  try {
+    bytes = serialize(*impl_);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "save: no memory for the file's " + str(memory_bytes()) +
+                                      "-byte image; nothing was written");
+  }
+  // a temporary file of this call's own (O_EXCL), so saves to one path from several threads or
+  // processes never write into each other's file; the rename then puts one of them in place
+  static std::atomic<unsigned> serial{0};
+  std::string tmp;
+  int fd = -1;
+  for (int attempt = 0; fd < 0; ++attempt) {
+    tmp = path + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(serial++);
+    fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
+    if (fd < 0 && (errno != EEXIST || attempt >= 100))
+      fail(ErrorCode::kIoError, "cannot create " + tmp + ": " + std::strerror(errno));
+  }
   std::size_t done = 0;
   while (done < bytes.size()) {
     const ssize_t w = ::write(fd, bytes.data() + done, bytes.size() - done);
@@ -134,7 +149,9 @@ void TsdfVolume::save(const std::string& path) const {
     }
     done += static_cast<std::size_t>(w);
   }
-  if (::fsync(fd) != 0 || ::close(fd) != 0) {
+  const bool synced = ::fsync(fd) == 0;
+  const bool closed = ::close(fd) == 0;  // (closed whether or not the sync worked)
+  if (!synced || !closed) {
     ::unlink(tmp.c_str());
     fail(ErrorCode::kIoError, "flushing " + tmp + " failed");
   }
@@ -153,11 +170,19 @@ void TsdfVolume::save(const std::string& path) const {
 }
 
 TsdfVolume TsdfVolume::load(const std::string& path, Device device, std::size_t cap) {
-  std::ifstream in(path, std::ios::binary);
+  // a regular file, checked before opening (opening a FIFO would wait for a writer)
   struct stat st;
-  if (!in || ::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode))
-    fail(ErrorCode::kIoError, "cannot open TSDF volume file " + path);
-  std::vector<unsigned char> bytes(static_cast<std::size_t>(st.st_size));
+  if (::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode))
+    fail(ErrorCode::kIoError, "cannot open TSDF volume file " + path + " (not a regular file)");
+  std::ifstream in(path, std::ios::binary);
+  if (!in) fail(ErrorCode::kIoError, "cannot open TSDF volume file " + path);
+  std::vector<unsigned char> bytes;
+  try {
+    bytes.resize(static_cast<std::size_t>(st.st_size));
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory,
+         "no memory to read the " + str(st.st_size) + "-byte file " + path);
+  }
   in.read(reinterpret_cast<char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
   if (static_cast<std::size_t>(in.gcount()) != bytes.size())
     fail(ErrorCode::kIoError, "reading " + path + " failed");
@@ -217,6 +242,7 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
   if (payload % bb != 0 || payload / bb != nblocks)
     parse_fail("payload size does not match the block count " + str(nblocks));
   const std::size_t bpv = bytes_per_voxel(c);
+  // (a first bound before anything is allocated; the exact one, with the pools' chunks, below)
   if (c.storage == TsdfStorage::kBlockSparse &&
       static_cast<double>(nblocks) * 512.0 * static_cast<double>(bpv) > static_cast<double>(cap))
     fail(ErrorCode::kResourceLimit, "the volume in the file needs more than memory_cap_bytes");
@@ -228,6 +254,12 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
   host_config.device = Device::cpu();
   TsdfVolume vol(host_config);  // dense cap checked here
   Impl& v = *vol.impl_;
+  if (!v.store.dense && detail::tsdf_sparse_bytes(v, static_cast<std::size_t>(nblocks)) > cap)
+    fail(ErrorCode::kResourceLimit,
+         "the volume in the file needs " +
+             str(detail::tsdf_sparse_bytes(v, static_cast<std::size_t>(nblocks))) + " bytes (its " +
+             str(nblocks) + " blocks in whole pool chunks), more than " +
+             "memory_cap_bytes = " + str(cap));
   std::vector<std::uint64_t> keys(static_cast<std::size_t>(nblocks));
   for (std::size_t i = 0; i < keys.size(); ++i) {
     keys[i] = get<std::uint64_t>(b, kHeaderBytes + i * bb);
