@@ -202,6 +202,29 @@ TEST(InstanceMap, MaskWithoutDepthGetsNoInstance) {
   EXPECT_EQ(map.instance_count(), n);
 }
 
+// A mask whose depths all lie beyond max_range fuses nothing either: -1 in every frame (it once
+// made a new, empty instance each frame, which no later frame could match).
+TEST(InstanceMap, MaskBeyondMaxRangeGetsNoInstance) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMapConfig cfg = pile_config();
+  cfg.max_range = 1.0;
+  InstanceMap map(cfg);
+  LabelledView v = render(boxes, eyes()[0]);
+  std::int64_t moved = 0;
+  for (std::size_t k = 0; k < v.labels.size(); ++k)
+    if (v.labels[k] == 2 && v.depth[k] > 0) v.depth[k] += 1.0f, ++moved;
+  ASSERT_GT(moved, 100);
+  for (int frame = 0; frame < 3; ++frame) {
+    const InstanceFusionResult r = map.integrate(frame_of(v, n));
+    EXPECT_EQ(r.instance_of_label[1], -1) << "frame " << frame;
+    EXPECT_EQ(r.created[1], 0) << "frame " << frame;
+    for (int k = 0; k < n; ++k)
+      if (k != 1) EXPECT_GE(r.instance_of_label[k], 0) << k;
+    EXPECT_EQ(map.instance_count(), n - 1) << "frame " << frame;
+  }
+}
+
 TEST(InstanceMap, TrackingMatchesByIouAndCreatesAMovedBoxAnew) {
   auto boxes = pile();
   const int n = static_cast<int>(boxes.size());

@@ -196,18 +196,60 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
                                          static_cast<float>(cfg.render_invalid_range),
                                          rendered[i].data());
   }
+  // The used pixels' points (before the tracking, which needs to know which masks have any).
+  float r[9], t[3];
+  for (int a = 0; a < 3; ++a) {
+    for (int b = 0; b < 3; ++b) r[3 * a + b] = cam.r_wc[3 * a + b];
+    t[a] = cam.t_wc[a];
+  }
+  // Back-projection of the used pixels in parallel (code per pixel: -1 skipped, 0 background
+  // only, l > 0 mask l), then a serial pass that keeps image order in every list.
+  const int prow = (rows + stride - 1) / stride, pcol = (cols + stride - 1) / stride;
+  const std::size_t n_px = static_cast<std::size_t>(prow) * pcol;
+  std::vector<float> px_p(3 * n_px);
+  std::vector<std::int32_t> px_code(n_px);
+  const float mr2 = static_cast<float>(cfg.max_range) * static_cast<float>(cfg.max_range);
+  cpu::parallel_for(
+      prow,
+      [&](std::int64_t pv) {
+        const int v = static_cast<int>(pv) * stride;
+        for (int pu = 0; pu < pcol; ++pu) {
+          const int u = pu * stride;
+          const std::size_t k = static_cast<std::size_t>(pv) * pcol + pu;
+          const std::int32_t l = label_at(v, u);
+          const float z = depth[static_cast<std::size_t>(v) * cols + u];
+          if (l == cfg.uncertain_label || !(z > 0.0f)) {
+            px_code[k] = -1;
+            continue;
+          }
+          kernels::occ_backproject(float(u), float(v), z, cam.fx, cam.fy, cam.cx, cam.cy, r, t,
+                                   &px_p[3 * k]);
+          px_code[k] = l > 0 ? l : 0;
+        }
+      },
+      8);
+  // Beyond max range an end point is no hit in the background; nor in its instance.
+  auto in_range = [&](const float* p) {
+    if (!(cfg.max_range > 0)) return true;
+    const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
+    return dx * dx + dy * dy + dz * dz <= mr2;
+  };
   std::vector<std::int64_t> mask_area(n_labels + 1, 0), rend_area(n_inst, 0);
-  // pixels of each mask with a depth (> 0): a mask without any has nothing to fuse (-1)
+  // pixels of each mask with a point to fuse: a depth (> 0), within max_range, and not the
+  // uncertain label. A mask without any gets -1: given an instance, it would add an empty grid
+  // that no later frame can match (found by a review: objects seen only beyond max_range made a
+  // new, empty instance every frame).
   std::vector<std::int64_t> with_depth(n_labels + 1, 0);
   std::vector<std::int64_t> inter(static_cast<std::size_t>(n_labels + 1) * std::max(n_inst, 1), 0);
   for (int v = 0; v < rows; v += stride)
     for (int u = 0; u < cols; u += stride) {
       const std::int32_t l = label_at(v, u);
-      if (l > 0 && l <= n_labels) {
-        ++mask_area[l];
-        with_depth[l] += depth[static_cast<std::size_t>(v) * cols + u] > 0.0f;
-      }
+      if (l > 0 && l <= n_labels) ++mask_area[l];
     }
+  for (std::size_t k = 0; k < n_px; ++k) {
+    const std::int32_t l = px_code[k];
+    if (l > 0 && l <= n_labels && in_range(&px_p[3 * k])) ++with_depth[l];
+  }
   // Each rendered mask is 0 outside its pixel box (whose corner lies on the stride lattice):
   // only the box is counted. Uncertain pixels are in neither mask.
   for (int i = 0; i < n_inst; ++i) {
@@ -257,44 +299,7 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   }
 
   // ---- points: background rays (end free for instance pixels), instance end points ------------
-  float r[9], t[3];
-  for (int a = 0; a < 3; ++a) {
-    for (int b = 0; b < 3; ++b) r[3 * a + b] = cam.r_wc[3 * a + b];
-    t[a] = cam.t_wc[a];
-  }
   const int n_total = n_inst + static_cast<int>(new_classes.size());
-  // Back-projection of the used pixels in parallel (code per pixel: -1 skipped, 0 background
-  // only, l > 0 mask l), then a serial pass that keeps image order in every list.
-  const int prow = (rows + stride - 1) / stride, pcol = (cols + stride - 1) / stride;
-  const std::size_t n_px = static_cast<std::size_t>(prow) * pcol;
-  std::vector<float> px_p(3 * n_px);
-  std::vector<std::int32_t> px_code(n_px);
-  const float mr2 = static_cast<float>(cfg.max_range) * static_cast<float>(cfg.max_range);
-  cpu::parallel_for(
-      prow,
-      [&](std::int64_t pv) {
-        const int v = static_cast<int>(pv) * stride;
-        for (int pu = 0; pu < pcol; ++pu) {
-          const int u = pu * stride;
-          const std::size_t k = static_cast<std::size_t>(pv) * pcol + pu;
-          const std::int32_t l = label_at(v, u);
-          const float z = depth[static_cast<std::size_t>(v) * cols + u];
-          if (l == cfg.uncertain_label || !(z > 0.0f)) {
-            px_code[k] = -1;
-            continue;
-          }
-          kernels::occ_backproject(float(u), float(v), z, cam.fx, cam.fy, cam.cx, cam.cy, r, t,
-                                   &px_p[3 * k]);
-          px_code[k] = l > 0 ? l : 0;
-        }
-      },
-      8);
-  // Beyond max range an end point is no hit in the background; nor in its instance.
-  auto in_range = [&](const float* p) {
-    if (!(cfg.max_range > 0)) return true;
-    const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
-    return dx * dx + dy * dy + dz * dz <= mr2;
-  };
   std::size_t n_pts = 0;
   std::vector<std::size_t> n_inst_pts(n_total, 0);
   for (std::size_t k = 0; k < n_px; ++k) {
