@@ -387,13 +387,37 @@ TEST(OccupancyBadInput, UpdatesLeaveTheMapUnchanged) {
   EXPECT_EQ(blocks, m.block_count());
 }
 
+// memory_bytes() reports the arrays' capacity, and that stays within the cap: growing a sparse
+// map once held twice the first update's voxels (the vectors' doubling), past the cap.
+TEST(Occupancy, SparseMemoryStaysWithinTheCap) {
+  const auto s = testdata::make_synthetic_scene(12);
+  OccupancyMapConfig c = scene_config(OccupancyStorage::kBlockSparse);
+  Transform moved = s.T_W_C;
+  moved.translation() += Eigen::Vector3d(0.05, 0.03, 0.0);
+  OccupancyMap probe(c);
+  probe.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  const std::int64_t first = probe.block_count();
+  probe.insert_depth(DepthImage(s.depth_u16()), s.K, moved);
+  const std::int64_t both = probe.block_count();
+  ASSERT_GT(both, first);
+  ASSERT_LT(both, 2 * first) << "the second view must add fewer blocks than the first holds";
+  c.memory_cap_bytes = static_cast<std::uint64_t>(both + 8) * (512 * 4 + 128 + 68) + 1024 * 12;
+  OccupancyMap m(c);
+  m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
+  EXPECT_LE(m.memory_bytes(), c.memory_cap_bytes);
+  m.insert_depth(DepthImage(s.depth_u16()), s.K, moved);
+  EXPECT_EQ(m.block_count(), both);
+  EXPECT_LE(m.memory_bytes(), c.memory_cap_bytes);
+}
+
 TEST(OccupancyBadInput, SparseGrowthPastTheCapIsRefusedUnchanged) {
   const auto s = testdata::make_synthetic_scene(12);
   OccupancyMapConfig c = scene_config(OccupancyStorage::kBlockSparse);
   OccupancyMap probe(c);
   probe.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
   // A cap that holds the first view's blocks but not a second, shifted view's.
-  c.memory_cap_bytes = probe.block_count() * (512 * 4 + 128 + 48) + 10;  // bytes per block
+  // bytes per block (voxels, table), and the block table's first 1024 slots
+  c.memory_cap_bytes = probe.block_count() * (512 * 4 + 128 + 68) + 1024 * 12 + 10;
   OccupancyMap m(c);
   m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
   EXPECT_EQ(m.block_count(), probe.block_count());

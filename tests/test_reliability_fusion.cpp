@@ -212,7 +212,8 @@ TEST(ReliabilityFusion, InstanceMapRefusedBackgroundLeavesTheInstanceGridsUnchan
   ASSERT_GT(twin.background().block_count(), first);
 
   c.background.memory_cap_bytes =
-      static_cast<std::uint64_t>(first) * (kOccBytesPerBlock + kOccTableBytesPerBlock);
+      static_cast<std::uint64_t>(first) * (kOccBytesPerBlock + kOccTableBytesPerBlock) +
+      kOccTableFixedBytes;
   InstanceMap map(c);
   map.integrate(instance_frame(a, la));
   ASSERT_EQ(map.background().block_count(), first);

@@ -85,7 +85,9 @@ void OccupancyMap::Impl::init(const OccupancyMapConfig& c, Device d) {
              occupancy_log_odds(c.model.clamp_min), occupancy_log_odds(c.model.clamp_max)};
   s.occupied_log_odds = occupancy_log_odds(c.model.occupied_threshold);
   const std::uint64_t per_block = kOccBytesPerBlock + kOccTableBytesPerBlock;
-  s.cap_blocks = c.memory_cap_bytes / per_block;
+  s.cap_blocks = c.memory_cap_bytes > kOccTableFixedBytes
+                     ? (c.memory_cap_bytes - kOccTableFixedBytes) / per_block
+                     : 0;
   // Storage indices must stay below 2^31 blocks of voxels.
   s.cap_blocks =
       std::min<std::uint64_t>(s.cap_blocks, (std::uint64_t{1} << 31) / kernels::kOccBlockVoxels);

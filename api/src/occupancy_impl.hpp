@@ -24,7 +24,11 @@ struct OccupancyCudaDeleter {
 
 // Bytes per 8^3 block: float log-odds and 2 scratch bits per voxel (4.25 bytes per voxel).
 constexpr std::uint64_t kOccBytesPerBlock = kernels::kOccBlockVoxels * sizeof(float) + 128;
-constexpr std::uint64_t kOccTableBytesPerBlock = 48;  // hash slots (2x), key, coordinates
+// The block table's bytes per block at most: hash slots (12 bytes each; at most 4 per block, as
+// the table doubles when half full), the key (8) and the coordinates (12).
+constexpr std::uint64_t kOccTableBytesPerBlock = 4 * 12 + 8 + 12;
+// ... plus the table's first 1024 slots, which it holds however few blocks there are.
+constexpr std::uint64_t kOccTableFixedBytes = 1024 * 12;
 
 struct OccupancyMap::Impl {
   OccupancyMapConfig cfg;

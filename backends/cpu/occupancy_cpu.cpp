@@ -223,10 +223,20 @@ void allocate_blocks(OccupancyStore& s, const std::vector<std::uint64_t>& keys,
   // and voxel as it was (the table and the key lists only reserved; capacity they gained stays,
   // which memory_bytes() reports), reported as kOutOfMemory.
   const std::size_t voxels = s.log_odds.size(), words = s.bits.size();
+  // The arrays grow by doubling (repeated updates copy each voxel O(1) times), but never past
+  // the cap: memory_bytes() reports their capacity, which must stay within memory_cap_bytes (a
+  // plain resize could double a 0.6-cap array to 1.2 caps).
+  const auto grow = [&](auto& v, std::size_t n, std::uint64_t per_block) {
+    if (n <= v.capacity()) return;
+    const std::size_t most = static_cast<std::size_t>(s.cap_blocks * per_block);
+    v.reserve(std::max(n, std::min(most, 2 * v.capacity())));
+  };
   try {
     s.table.reserve(static_cast<std::size_t>(total));
-    s.block_keys.reserve(static_cast<std::size_t>(total));
-    s.block_coords.reserve(3 * static_cast<std::size_t>(total));
+    grow(s.block_keys, static_cast<std::size_t>(total), 1);
+    grow(s.block_coords, 3 * static_cast<std::size_t>(total), 3);
+    grow(s.log_odds, total * kOccBlockVoxels, kOccBlockVoxels);
+    grow(s.bits, total * kOccBlockWords, kOccBlockWords);
     s.log_odds.resize(total * kOccBlockVoxels, kNan);
     s.bits.resize(total * kOccBlockWords, std::uint64_t{0});
   } catch (const std::bad_alloc&) {

@@ -28,7 +28,9 @@
 /// allocated on demand (unbounded within |i| < 2^20). Both give identical values for voxels inside
 /// a dense box. Memory is capped (memory_cap_bytes): a dense box beyond the cap is refused at
 /// construction and a sparse update that would grow past it is refused, map unchanged, before
-/// any voxel changes (ErrorCode::kResourceLimit). The CPU's ray carving also keeps a workspace
+/// any voxel changes (ErrorCode::kResourceLimit). A sparse map's memory_bytes() stays within the
+/// cap: 2,244 bytes per block at most (voxels, scratch bits, block table) plus the table's first
+/// 12 KiB. The CPU's ray carving also keeps a workspace
 /// between updates outside the cap: 65 bytes per 512-voxel block per worker thread.
 ///
 /// Determinism: the result of an update does not depend on the thread count or scheduling (each
