@@ -74,6 +74,37 @@ TEST(ModelPoints, BadInput) {
   f[4] = 99;
   EXPECT_TRUE(ThrowsError([&] { model_points_from_triangles(v, f, 0.01); },
                           ErrorCode::kInvalidArgument, "triangles"));
+  // a pitch giving more points than the collision loss takes (833^3 > 2^28) is refused before the
+  // points' memory is taken (it once listed them all, 24 bytes each, then failed elsewhere)
+  box_mesh(1.0, 1.0, 1.0, v, f);
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_triangles(v, f, 0.0012); },
+                          ErrorCode::kResourceLimit, "2^28"));
+  EXPECT_EQ(model_points_from_triangles(v, f, 0.05).size(), 20 * 20 * 20);
+}
+
+// Found by a review: a quaternion whose norm overflows to inf passed the check and normalised to
+// all zeros (the identity); a NaN or negative convergence_translation silently disabled the stop.
+TEST(Icp, HugeQuaternionsAndBadConvergenceAreRefused) {
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  box_mesh(0.04, 0.05, 0.06, v, f);
+  const ModelPoints m = model_points_from_triangles(v, f, 0.01);
+  const auto P = points_view(m.points.data(), m.size());
+  const Eigen::Vector3d t(0.1, 0.2, 0.3);
+  const Eigen::Vector4d id(0, 0, 0, 1), huge(1e200, 0, 0, 0);
+  EXPECT_TRUE(
+      ThrowsError([&] { pose_add(P, huge, t, id, t); }, ErrorCode::kInvalidArgument, "quaternion"));
+  EXPECT_TRUE(ThrowsError([&] { pose_add_s(P, id, t, huge, t); }, ErrorCode::kInvalidArgument,
+                          "quaternion"));
+  EXPECT_TRUE(ThrowsError([&] { icp(P, P, huge, t); }, ErrorCode::kInvalidArgument, "quaternion"));
+  EXPECT_NEAR(pose_add(P, Eigen::Vector4d(1e6, 0, 0, 0), t, Eigen::Vector4d(1, 0, 0, 0), t), 0.0,
+              1e-9);  // large but representable: the same rotation
+  for (const double c : {std::nan(""), -1.0, double(INFINITY)}) {
+    IcpOptions o;
+    o.convergence_translation = c;
+    EXPECT_TRUE(ThrowsError([&] { icp(P, P, id, t, o); }, ErrorCode::kInvalidArgument,
+                            "options.convergence_translation"));
+  }
 }
 
 // Mesh files the fuzzer (tests/fuzz/fuzz_mesh_load) found to take the whole process down inside

@@ -85,8 +85,12 @@ Eigen::Matrix3d rot(const Eigen::Vector4d& q) {
 }
 
 void check_quat(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::string& name) {
-  if (!q.allFinite() || !(q.norm() > 1e-12))
-    fail(ErrorCode::kInvalidArgument, name + " quaternion must be finite with norm > 0");
+  // (a norm beyond 1e12 is refused too: one past ~1e154 overflows to inf, and the normalised
+  // quaternion would then be all zeros, i.e. the identity)
+  const double n = q.norm();
+  if (!q.allFinite() || !(n > 1e-12) || !(n < 1e12))
+    fail(ErrorCode::kInvalidArgument,
+         name + " quaternion must be finite with norm in (1e-12, 1e12), got norm " + str(n));
   if (!t.allFinite()) fail(ErrorCode::kInvalidArgument, name + " translation must be finite");
 }
 
@@ -108,8 +112,29 @@ std::vector<Vec3> to_vec3(PointsView<const float> p, const std::string& name) {
 
 }  // namespace
 
+namespace {
+
+constexpr std::size_t kMaxModelPoints = std::size_t{1} << 28;
+
+ModelPoints solid_model_points(const std::vector<float>& vertices,
+                               const std::vector<std::int32_t>& triangles, double pitch);
+
+}  // namespace
+
 ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
                                         const std::vector<std::int32_t>& triangles, double pitch) {
+  try {
+    return solid_model_points(vertices, triangles, pitch);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "model points: out of memory voxelizing the mesh at pitch " +
+                                      str(pitch) + "; use a coarser pitch");
+  }
+}
+
+namespace {
+
+ModelPoints solid_model_points(const std::vector<float>& vertices,
+                               const std::vector<std::int32_t>& triangles, double pitch) {
   detail::check_positive(pitch, "pitch");
   if (vertices.empty() || vertices.size() % 3 != 0)
     fail(ErrorCode::kInvalidArgument, "vertices must be a non-empty multiple of 3 floats");
@@ -168,17 +193,43 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
                                                                   w * c.z());
       }
   }
+  // Inside voxels counted first (a pitch can give up to 2^30; more than 2^28 points are refused
+  // before their memory is taken), then listed.
+  const auto inside_at = [&](const std::vector<double>& z, int k) {
+    const double pz = origin.z() + (k + 0.5) * pitch;
+    return (z.end() - std::upper_bound(z.begin(), z.end(), pz)) % 2 == 1;
+  };
+  // per column from its crossings (between two consecutive crossings every voxel is on the same
+  // side), so the count costs no pass over all nx ny nz voxels; bounds rounded outwards by one
+  // voxel, an upper bound for the limit (the list below is exact)
+  std::size_t count = 0;
+  for (std::vector<double>& z : crossings) {
+    std::sort(z.begin(), z.end());
+    if (z.size() % 2 == 1)  // (an open mesh) below the first crossing: z.size() above, odd
+      count += static_cast<std::size_t>(
+          std::min(double(nz), std::max(0.0, std::ceil((z[0] - origin.z()) / pitch - 0.5) + 2)));
+    for (std::size_t m = 0; m + 1 < z.size(); ++m) {
+      if ((z.size() - 1 - m) % 2 == 0) continue;  // voxels in [z_m, z_m+1) have z.size()-1-m above
+      const double k0 = std::floor((z[m] - origin.z()) / pitch - 0.5) - 1;
+      const double k1 = std::ceil((z[m + 1] - origin.z()) / pitch - 0.5) + 1;
+      const double lo = std::max(0.0, k0), hi = std::min(double(nz - 1), k1);
+      if (hi >= lo) count += static_cast<std::size_t>(hi - lo + 1);
+    }
+  }
+  if (count > kMaxModelPoints)
+    fail(ErrorCode::kResourceLimit, "pitch " + str(pitch) + " gives about " + str(count) +
+                                        " model points, more than 2^28 (the collision loss's "
+                                        "limit); use a coarser pitch");
   std::vector<Vec3> inside;
+  inside.reserve(count);  // (at least the exact count)
   for (int i = 0; i < nx; ++i)
     for (int j = 0; j < ny; ++j) {
-      std::vector<double>& z = crossings[static_cast<std::size_t>(i) * ny + j];
-      std::sort(z.begin(), z.end());
-      for (int k = 0; k < nz; ++k) {
-        const double pz = origin.z() + (k + 0.5) * pitch;
-        const auto above = z.end() - std::upper_bound(z.begin(), z.end(), pz);
-        if (above % 2 == 1)
-          inside.emplace_back(origin.x() + (i + 0.5) * pitch, origin.y() + (j + 0.5) * pitch, pz);
-      }
+      const std::vector<double>& z = crossings[static_cast<std::size_t>(i) * ny + j];
+      if (z.empty()) continue;
+      for (int k = 0; k < nz; ++k)
+        if (inside_at(z, k))
+          inside.emplace_back(origin.x() + (i + 0.5) * pitch, origin.y() + (j + 0.5) * pitch,
+                              origin.z() + (k + 0.5) * pitch);
     }
   // Exact distance to the nearest triangle, through a uniform bucket grid of the triangles'
   // bounding boxes searched in growing rings until no closer triangle can exist.
@@ -241,6 +292,8 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
   return out;
 }
 
+}  // namespace
+
 namespace {
 
 /// Triangles of an imported scene (every mesh, node transforms applied) voxelized at `pitch`;
@@ -292,6 +345,10 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
   if (o.max_iterations < 0 || o.max_iterations > 10000)
     fail(ErrorCode::kInvalidArgument, "options.max_iterations must be in [0, 10000]");
   detail::check_positive(o.max_correspondence_distance, "options.max_correspondence_distance");
+  if (!(o.convergence_translation >= 0) || !std::isfinite(o.convergence_translation))
+    fail(ErrorCode::kInvalidArgument,
+         "options.convergence_translation must be finite and >= 0, got " +
+             str(o.convergence_translation));
   if (o.point_to_plane && (o.normal_neighbours < 3 || o.normal_neighbours > 100))
     fail(ErrorCode::kInvalidArgument, "options.normal_neighbours must be in [3, 100]");
   const std::vector<Vec3> X = to_vec3(model_points, "model_points");

@@ -201,13 +201,16 @@ struct ModelPoints {
 /// Loads a closed triangle mesh (any format assimp reads; units m) and voxelizes it solid at
 /// `pitch`: voxel centres of a grid aligned to the mesh's bounding box, kept when inside by ray
 /// parity along z (own code, no Embree), with the exact distance to the nearest triangle as SDF.
-/// Throws kIoError / kParseError / kInvalidArgument.
+/// Throws kIoError / kParseError / kInvalidArgument; kResourceLimit when the pitch gives more than
+/// 1024 voxels along an axis or more than 2^28 points (the collision loss's limit), kOutOfMemory
+/// when the voxelization runs out of memory.
 ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch);
 
 /// Same, from the bytes of a mesh file in memory (`size` bytes at `data`, not kept). `format_hint`
 /// is the file extension that picks assimp's importer ("obj", "ply", "stl", "dae", ...; up to 16
 /// letters or digits, empty = guess from the content). Throws kInvalidArgument (empty buffer, bad
-/// hint, pitch), kParseError (assimp cannot read it, no triangles), kResourceLimit (see above).
+/// hint, pitch), kParseError (assimp cannot read it, no triangles), kResourceLimit and
+/// kOutOfMemory (as above).
 ModelPoints model_points_from_mesh_memory(const void* data, std::size_t size,
                                           const std::string& format_hint, double pitch);
 
@@ -221,7 +224,7 @@ struct IcpOptions {
   int max_iterations = 30;
   double max_correspondence_distance = 0.02;  ///< m
   int normal_neighbours = 10;                 ///< k of the PCA normals of the observed points
-  double convergence_translation = 1e-6;      ///< m; stop when an update moves less
+  double convergence_translation = 1e-6;      ///< m (finite, >= 0); stop when an update moves less
 };
 
 /// Result of icp().
