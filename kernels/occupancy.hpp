@@ -41,9 +41,11 @@ PK_HD int occ_floor(float x) {
 /// Voxel-unit coordinate q = (p - o) * inv_s (float, per axis).
 PK_HD float occ_to_grid(float p, float o, float inv_s) { return (p - o) * inv_s; }
 
-/// True when the grid coordinate is finite and within the key range.
+/// True when the grid coordinate is finite and its voxel floor(q) within the key range
+/// |i| < kOccMaxKey (q in [-kOccMaxKey + 1, kOccMaxKey): -kOccMaxKey + 0.5 once floored to the
+/// key -kOccMaxKey, which the maps' lookups refuse).
 PK_HD bool occ_in_key_range(float q) {
-  return q > -static_cast<float>(kOccMaxKey) && q < static_cast<float>(kOccMaxKey);
+  return q >= -static_cast<float>(kOccMaxKey - 1) && q < static_cast<float>(kOccMaxKey);
 }
 
 /// Packs block coordinates (21 bits each, two's complement) into one 64-bit key.

@@ -354,6 +354,16 @@ TEST(OccupancyBadInput, UpdatesLeaveTheMapUnchanged) {
   bad.linear() *= 2.0;
   EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, bad); },
                           ErrorCode::kInvalidArgument, "T_W_C"));
+  bad = s.T_W_C;  // finite as a double, inf as the float the kernels use
+  bad(0, 3) = 1e39;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, bad); },
+                          ErrorCode::kInvalidArgument, "1e9 m"));
+  {
+    const std::vector<float> p = {0.1f, 0.1f, 0.1f};
+    EXPECT_TRUE(
+        ThrowsError([&] { m.insert_points(points_view(p.data(), 1), Eigen::Vector3d(0, 1e39, 0)); },
+                    ErrorCode::kInvalidArgument, "sensor_origin_W"));
+  }
   CameraIntrinsics K = s.K;
   K.fx = 0;
   EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), K, s.T_W_C); },
@@ -431,6 +441,24 @@ TEST(OccupancyBadInput, SparseGrowthPastTheCapIsRefusedUnchanged) {
   // The map still works after the refusal.
   m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C);
   EXPECT_EQ(m.block_count(), probe.block_count());
+}
+
+// The key range is |i| < 2^20 on every path: a point floored to -2^20 was inserted (and listed)
+// but state() and key_of() did not know the voxel (found by a review).
+TEST(Occupancy, KeyRangeEdgeIsTheSameForInsertAndLookup) {
+  OccupancyMapConfig c;
+  c.voxel_size = 1.0;
+  c.origin = Eigen::Vector3d::Zero();
+  OccupancyMap m(c);
+  const std::vector<float> p = {-1048575.5f, 0.5f, 0.5f, -1048574.5f, 0.5f, 0.5f};
+  m.insert_points(points_view(p.data(), 2), Eigen::Vector3d(-1048570.5, 0.5, 0.5));
+  for (const OccupancyVoxel& v : m.observed_voxels()) {
+    EXPECT_GT(v.key.x(), -1048576) << "a voxel outside the key range was written";
+    EXPECT_NE(m.state_at(v.key), VoxelState::kUnknown) << v.key.transpose();
+  }
+  EXPECT_EQ(m.state_at(Eigen::Vector3i(-1048575, 0, 0)), VoxelState::kOccupied);
+  EXPECT_TRUE(ThrowsError([&] { m.key_of(Eigen::Vector3d(-1048575.5, 0.5, 0.5)); },
+                          ErrorCode::kInvalidArgument, "key range"));
 }
 
 TEST(OccupancyBadInput, OctomapExport) {

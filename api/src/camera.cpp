@@ -1,6 +1,7 @@
 #include "pilekit/camera.hpp"
 
 #include <cmath>
+#include <string>
 
 #include "api/src/validate.hpp"
 
@@ -36,6 +37,12 @@ void check_rigid(const Transform& T, const std::string& name) {
          name +
              " is not a rigid transform within 1e-3 (need finite entries, last row 0 0 0 1, "
              "|R R^T - I| <= 1e-3, det R > 0)");
+  // The kernels compute in float: a translation finite as a double can be inf as a float (and
+  // its square is inf from 1.8e19), which turned rays into NaN (found by a review).
+  if (!(T.translation().cwiseAbs().maxCoeff() <= 1e9))
+    fail(ErrorCode::kInvalidArgument, name + " has a translation beyond 1e9 m (" +
+                                          std::to_string(T.translation().cwiseAbs().maxCoeff()) +
+                                          ")");
 }
 
 }  // namespace detail
