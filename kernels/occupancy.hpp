@@ -213,7 +213,12 @@ PK_HD int occ_projective(const float c[3], const float rcw[9], const float tcw[3
   if (col < 0 || col >= cols || row < 0 || row >= rows) return kOccNone;
   const float d = depth_at(row, col);
   if (!(d > 0.0f)) return kOccNone;
-  if (max_range > 0.0f && d > max_range) return pc[2] < max_range ? kOccMiss : kOccNone;
+  if (max_range > 0.0f) {
+    // max_range is a ray length, as in ray carving: the measured point lies d |c| / c_z along
+    // this voxel's ray (a surface at z = 0.95 m seen 30 degrees off axis is 1.1 m away)
+    const float dist = sqrtf(pc[0] * pc[0] + pc[1] * pc[1] + pc[2] * pc[2]);
+    if (d * (dist / pc[2]) > max_range) return dist < max_range ? kOccMiss : kOccNone;
+  }
   if (pc[2] < d - band) return kOccMiss;
   if (pc[2] <= d + band) return kOccHit;
   return kOccNone;

@@ -254,6 +254,34 @@ TEST(Occupancy, ProjectiveMatchesReferenceBitExact) {
   EXPECT_GT(m.count(VoxelState::kOccupied), 500);
 }
 
+// max_range is a ray length in both modes (the projective mode once compared it with the depth
+// along z): a plane at z = 0.95 m under max_range = 1 m is a hit on the axis and not touched
+// where its points are more than 1 m away.
+TEST(Occupancy, ProjectiveMaxRangeIsARayLength) {
+  OccupancyMapConfig c;
+  c.voxel_size = 0.02;
+  c.origin = Eigen::Vector3d(-1.0, -1.0, 0.0);
+  c.storage = OccupancyStorage::kDense;
+  c.dense_dims = Eigen::Vector3i(100, 100, 60);
+  OccupancyMap m(c);
+  const int rows = 480, cols = 640;
+  CameraIntrinsics K;
+  K.fx = K.fy = 500;
+  K.cx = 320;
+  K.cy = 240;
+  std::vector<float> depth(static_cast<std::size_t>(rows) * cols, 0.95f);
+  OccupancyUpdateOptions o;
+  o.mode = OccupancyUpdateMode::kProjective;
+  o.max_range = 1.0;
+  m.insert_depth(DepthImage(image_view<const float>(depth.data(), rows, cols)), K,
+                 Transform::Identity(), o);
+  EXPECT_EQ(m.state(Eigen::Vector3d(0.0, 0.0, 0.95)), VoxelState::kOccupied);
+  // pixel (600, 440): the plane's point there is 0.95 * |(0.56, 0.4, 1)| = 1.15 m away
+  const Eigen::Vector3d corner(0.56 * 0.95, 0.4 * 0.95, 0.95);
+  EXPECT_EQ(m.state(corner), VoxelState::kUnknown);
+  EXPECT_EQ(m.state(corner * 0.8), VoxelState::kFree);  // 0.92 m along the ray: a miss
+}
+
 TEST(Occupancy, ProjectiveAndRayCarvingAgreeOnMostVoxels) {
   // Not the same semantics (see occupancy.hpp); on a frontal scene they should mostly agree.
   const auto s = testdata::make_synthetic_scene(8);

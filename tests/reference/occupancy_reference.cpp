@@ -234,8 +234,9 @@ void projective_update(RefOccupancy& m, const std::vector<float>& depth, int row
         const float d = depth[static_cast<std::size_t>(row) * cols + col];
         if (!(d > 0)) continue;
         int r = 0;
-        if (max_range > 0 && d > max_range)
-          r = p[2] < max_range ? 2 : 0;
+        const float dist = std::sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]);
+        if (max_range > 0 && d * (dist / p[2]) > max_range)  // max_range along the ray
+          r = dist < max_range ? 2 : 0;
         else if (p[2] < d - band)
           r = 2;
         else if (p[2] <= d + band)

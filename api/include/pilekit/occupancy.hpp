@@ -20,7 +20,9 @@
 ///    block-sparse: the allocated blocks plus the blocks the rays reach) is projected into the
 ///    depth image (nearest pixel) and compared along the camera z axis: in front of the measured
 ///    depth by more than `projective_band` it is a miss, within the band a hit, behind it is not
-///    touched. Cost grows with the voxels in view, not with the rays; surfaces seen at grazing
+///    touched. max_range is a ray length here too: where the measured point lies beyond it, the
+///    voxels nearer than max_range along their ray are misses and the others are not touched.
+///    Cost grows with the voxels in view, not with the rays; surfaces seen at grazing
 ///    angles and voxels between pixels can differ from ray carving, and it needs a depth image.
 ///
 /// Storage (OccupancyStorage): kDense, a bounded box allocated at construction (voxels outside it
