@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <limits>
 #include <new>
+#include <stdexcept>
 
 #include "api/src/occupancy_cuda_emulated.hpp"
 #include "api/src/occupancy_impl.hpp"
@@ -333,6 +334,9 @@ OccupancyUpdateStats OccupancyMap::Impl::insert_depth(const DepthImage& depth,
     } catch (const std::bad_alloc&) {
       fail(ErrorCode::kOutOfMemory,
            "occupancy update ran out of memory converting the depth image; map unchanged");
+    } catch (const std::length_error&) {  // (a vector larger than the address space allows)
+      fail(ErrorCode::kOutOfMemory,
+           "occupancy update: the depth image's points do not fit in memory; map unchanged");
     }
   };
   if (o.mode == OccupancyUpdateMode::kRayCarving) {

@@ -892,7 +892,8 @@ std::vector<float> depth_to_points(const DepthImage& depth, const CameraIntrinsi
   const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
               cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
   std::vector<float> pts;
-  pts.reserve(3 * static_cast<std::size_t>((rows / stride + 1) * (cols / stride + 1)));
+  pts.reserve(3 * static_cast<std::size_t>(rows / stride + 1) *
+              static_cast<std::size_t>(cols / stride + 1));  // (in size_t: no int overflow)
   for (int v = 0; v < rows; v += stride)
     for (int u = 0; u < cols; u += stride) {
       const float z = d[static_cast<std::size_t>(v) * cols + u];
