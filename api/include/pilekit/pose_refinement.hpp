@@ -62,6 +62,9 @@ struct VoxelizeOutput {
 /// `sdf` (n, m, positive inside; may be empty when surface/inside are not requested) into
 /// `grid`. Voxel value: occupancy of the nearest point (arg-min distance; ties go to the smallest
 /// point index), so the result does not depend on thread scheduling. All views on `device`.
+/// Non-finite points or sdf values are kInvalidArgument on the CPU; on a CUDA device the values
+/// of device-resident views are not scanned (that would take a pass over device memory): a
+/// non-finite point reaches no voxel there, and non-finite gradients pass into grad_points.
 void voxelize_points(PointsView<const float> points, ArrayView<const float> sdf,
                      const VoxelGridSpec& grid, const CollisionLossOptions& options,
                      const VoxelizeOutput& out, Device device = Device::cpu());
