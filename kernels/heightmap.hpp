@@ -96,9 +96,11 @@ PK_HD void finalize_cell(std::uint32_t height_max, std::uint32_t masked_max, flo
 }
 
 /// Safety-metric contribution of one cell: returns |dh| when the cell changed (|dh| > threshold
-/// and not excluded), 0 otherwise; *state = 0 excluded, 1 compared unchanged, 2 changed.
+/// and not excluded), 0 otherwise; *state = 0 excluded, 1 compared unchanged, 2 changed. A NaN
+/// height (no height) leaves the cell out like an excluded one (it once counted as compared and
+/// unchanged, which lowered the changed fraction).
 PK_HD float difference_cell(float before, float after, bool excluded, float threshold, int* state) {
-  if (excluded) {
+  if (excluded || before != before || after != after) {
     *state = 0;
     return 0.0f;
   }

@@ -218,6 +218,25 @@ TEST(Heightmap, SevenScenesFramesMatchReferenceBitExact) {
   EXPECT_GT(count_observed(fused), 25000u);  // 27,818 of 65,536 cells are seen by these frames
 }
 
+// A NaN height is no height: the cell is left out like an excluded one (it once counted as
+// compared and unchanged).
+TEST(HeightmapDifferenceMetric, NanCellsAreNotCompared) {
+  const int rows = 8, cols = 8;
+  std::vector<float> before(rows * cols, 0.1f), after(before);
+  after[3] = 0.2f;  // changed
+  after[4] = std::nanf("");
+  before[5] = std::nanf("");
+  std::vector<std::uint8_t> changed(rows * cols, 9);
+  const auto d = heightmap_difference(image_view<const float>(before.data(), rows, cols),
+                                      image_view<const float>(after.data(), rows, cols), {}, {},
+                                      0.004, 0.01, image_view(changed.data(), rows, cols));
+  EXPECT_EQ(d.compared_cells, rows * cols - 2);
+  EXPECT_EQ(d.changed_cells, 1);
+  EXPECT_NEAR(d.changed_fraction_percent, 100.0 / (rows * cols - 2), 1e-9);
+  EXPECT_EQ(changed[4], 0);
+  EXPECT_EQ(changed[5], 0);
+}
+
 TEST(HeightmapDifferenceMetric, CountsChangedCellsAndVolume) {
   const int rows = 32, cols = 40;
   std::vector<float> before(rows * cols, 0.1f), after(before);

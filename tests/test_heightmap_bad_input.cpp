@@ -1084,6 +1084,30 @@ TEST(BadInputControl, ValidFillHolesModifiesHeight) {
 
 }  // namespace
 
+// z_min / z_max are float32 in the kernels: out of its range, or equal once rounded, is refused
+// (found by a review: -1e39 gave +inf heights, z_min + 1e-10 an empty heightmap); a float32 depth
+// image does not use depth_scale, so its value does not matter.
+TEST(BadInputFloat32Range, HeightRangeAndUnusedDepthScale) {
+  const auto s = pilekit::testdata::make_synthetic_scene(1, 60, 80);
+  std::vector<float> h(128 * 128, -7.0f);
+  const pilekit::HeightmapOutput out{pilekit::image_view(h.data(), 128, 128), {}, {}};
+  const pilekit::DepthFrame frame{pilekit::DepthImage(s.depth_u16()), {}, s.K, s.T_W_C};
+  for (const auto& zz : {std::pair<double, double>{-1e39, 0.3}, {0.1, 0.1 + 1e-10}}) {
+    pilekit::HeightmapSpec spec = pilekit::HeightmapSpec::safepicking(0, 0);
+    spec.z_min = zz.first;
+    spec.z_max = zz.second;
+    EXPECT_TRUE(
+        pilekit::testdata::ThrowsError([&] { pilekit::heightmap_from_depth({frame}, spec, out); },
+                                       pilekit::ErrorCode::kInvalidArgument, "spec.z_m"))
+        << zz.first << " " << zz.second;
+    for (float v : h) ASSERT_EQ(v, -7.0f);
+  }
+  pilekit::DepthImage f32(pilekit::image_view<const float>(s.depth_m.data(), s.rows, s.cols));
+  f32.depth_scale = 0;
+  EXPECT_NO_THROW(pilekit::heightmap_from_depth({pilekit::DepthFrame{f32, {}, s.K, s.T_W_C}},
+                                                pilekit::HeightmapSpec::safepicking(0, 0), out));
+}
+
 // Values that are valid doubles but under- or overflow the float32 kernels are refused too.
 TEST(BadInputFloat32Range, RefusedWithNamedArgumentAndNoWrite) {
   const auto s = pilekit::testdata::make_synthetic_scene(1, 60, 80);

@@ -55,6 +55,13 @@ void check_spec(const HeightmapSpec& s) {
   if (!(s.z_max > s.z_min))
     fail(ErrorCode::kInvalidArgument,
          "spec.z_max (" + str(s.z_max) + ") must be > spec.z_min (" + str(s.z_min) + ")");
+  // the kernels use them as float32: finite there, and still ordered (found by a review: z_min =
+  // -1e39 became -inf and every height +inf; z_max = z_min + 1e-10 gave an empty heightmap)
+  if (!(std::fabs(s.z_min) <= 1e30 && std::fabs(s.z_max) <= 1e30))
+    fail(ErrorCode::kInvalidArgument, "spec.z_min / spec.z_max must be within +-1e30 m (float32)");
+  if (!(static_cast<float>(s.z_max) > static_cast<float>(s.z_min)))
+    fail(ErrorCode::kInvalidArgument, "spec.z_max (" + str(s.z_max) + ") must be > spec.z_min (" +
+                                          str(s.z_min) + ") in float32 too");
   if (!(s.cell_size >= 1e-9 && s.cell_size <= 1e9))
     fail(ErrorCode::kInvalidArgument,
          "spec.cell_size must be in [1e-9, 1e9] m, got " + str(s.cell_size));
@@ -112,12 +119,14 @@ kernels::HeightmapParams frame_params(const DepthFrame& f, const HeightmapSpec& 
 // The kernels run in float32: values that pass the double checks but under- or overflow there
 // (fx = 1e-300, a translation of 1e300, ...) are refused here, naming the argument.
 bool normal_float(float v) { return std::isfinite(v) && std::fabs(v) >= 1e-30f; }
-void check_float32(const kernels::HeightmapParams& p, const std::string& name) {
+// (depth_scale only matters for uint16 depth)
+void check_float32(const kernels::HeightmapParams& p, const std::string& name,
+                   bool uses_depth_scale) {
   if (!normal_float(p.fx) || !normal_float(p.fy))
     fail(ErrorCode::kInvalidArgument, name + ".intrinsics.fx/fy is out of float32 range");
   if (!std::isfinite(p.cx) || !std::isfinite(p.cy))
     fail(ErrorCode::kInvalidArgument, name + ".intrinsics.cx/cy is out of float32 range");
-  if (!normal_float(p.depth_scale))
+  if (uses_depth_scale && !normal_float(p.depth_scale))
     fail(ErrorCode::kInvalidArgument, name + ".depth.depth_scale is out of float32 range");
   for (float t : p.t)
     if (!std::isfinite(t) || std::fabs(t) > 1e15f)
@@ -205,7 +214,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
     detail::check_intrinsics(f.intrinsics, name + ".intrinsics");
     detail::check_rigid(f.T_W_C, name + ".T_W_C");
     params.push_back(frame_params(f, spec));
-    check_float32(params.back(), name);
+    check_float32(params.back(), name, has_u16);
   }
   build_with_holes(spec, dev, out, [&](const HeightmapOutput& o) {
     if (dev.is_cpu()) {

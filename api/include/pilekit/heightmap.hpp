@@ -134,8 +134,9 @@ struct HeightmapDifference {
 };
 
 /// Compares `before` and `after` (same shape, same device), excluding cells where `exclude_before`
-/// or `exclude_after` (optional target masks) is non-zero. A cell changed when |after - before| >
-/// threshold. `changed_mask` (optional) receives 1 for changed cells, 0 elsewhere.
+/// or `exclude_after` (optional target masks) is non-zero, and cells where either height is NaN.
+/// A cell changed when |after - before| > threshold. `changed_mask` (optional) receives 1 for
+/// changed cells, 0 elsewhere.
 HeightmapDifference heightmap_difference(ImageView<const float> before,
                                          ImageView<const float> after,
                                          ImageView<const std::uint8_t> exclude_before,
