@@ -123,7 +123,11 @@ PK_HD void cholesky6_solve(typename L::V A[6][6], typename L::V b[][6], int nrhs
   V d = L::set(1.0);
   for (int i = 0; i < 6; ++i) {
     for (int k = 0; k < i; ++k) A[i][i] = A[i][i] - A[i][k] * A[i][k];
-    d = d * A[i][i];
+    // A pivot <= 0 (a rank-deficient matrix: J J^T of a chain of fewer than 6 joints, or at a
+    // singularity) makes the determinant 0 for good. (Multiplying in the raw pivot, a negative
+    // round-off times the next pivot, itself huge and negative after the clamp below, gave a
+    // huge positive det, and so no damping; found by a review.)
+    d = d * L::max(A[i][i], L::set(0.0));
     const V lii = L::sqrt(L::max(A[i][i], L::set(1e-300)));
     const V inv = L::set(1.0) / lii;
     A[i][i] = lii;

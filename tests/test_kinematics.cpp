@@ -2,6 +2,10 @@
 
 #include <gtest/gtest.h>
 
+#include <cmath>
+#include <string>
+
+#include "kernels/kinematics.hpp"
 #include "pilekit/pilekit.hpp"
 
 using namespace pilekit;
@@ -50,4 +54,50 @@ TEST(KinematicsLimits, SingleTargetAndOneIterationStillReturnAResult) {
   const double pe = (arm.fk(r.q.col(0)).translation() - arm.fk(q).translation()).norm();
   EXPECT_NEAR(r.position_error[0], pe, 1e-9);
   EXPECT_EQ(r.seeds_tried[0], 1);
+}
+
+// Found by a review of the IK code.
+TEST(KinematicsLimits, DegenerateSettingsAreRefused) {
+  IkOptions o;
+  o.limit_shrink = 1e-17;  // the shrunk range rounded to 0: a NaN limit gradient
+  EXPECT_THROW(IkSolver(KinematicChain::panda(), o), Error);
+  o.limit_shrink = 1e-6;
+  EXPECT_NO_THROW(IkSolver(KinematicChain::panda(), o));
+  const KinematicChain arm = KinematicChain::panda();
+  Eigen::VectorXd lo = arm.lower(), hi = arm.upper();
+  lo[0] = -1e200;  // the limit weights square the range
+  EXPECT_THROW(arm.with_limits(lo, hi), Error);
+}
+
+// A rank-deficient J J^T (a chain of fewer than 6 joints) has manipulability 0, so the damping
+// is on: the Cholesky's determinant once came out huge (a clamped negative pivot times the next).
+TEST(KinematicsLimits, RankDeficientManipulabilityIsZero) {
+  using L = kernels::ScalarLanes;
+  // J J^T of a 4-column Jacobian
+  double J[6][4];
+  for (int r = 0; r < 6; ++r)
+    for (int c = 0; c < 4; ++c) J[r][c] = std::sin(1.0 + 3.0 * r + 7.0 * c);
+  double A[6][6];
+  for (int r = 0; r < 6; ++r)
+    for (int k = 0; k < 6; ++k) {
+      A[r][k] = 0;
+      for (int c = 0; c < 4; ++c) A[r][k] += J[r][c] * J[k][c];
+    }
+  double det = -1, none[1][6];
+  kernels::cholesky6_solve<L>(A, none, 0, &det);
+  EXPECT_TRUE(det >= 0 && det < 1e-20) << det;
+}
+
+// A URDF axis is a direction: one whose norm overflows (1e200) is still that direction.
+TEST(KinematicsLimits, HugeUrdfAxisIsNormalised) {
+  const std::string urdf = R"(<robot name="r">
+  <link name="a"/><link name="b"/>
+  <joint name="j" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="1e200 0 0"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+</robot>)";
+  const KinematicChain c = KinematicChain::from_urdf_string(urdf, "a", "b");
+  ASSERT_EQ(c.dof(), 1);
+  EXPECT_NEAR(c.joints()[0].axis.x(), 1.0, 1e-12);
+  EXPECT_EQ(c.joints()[0].axis.y(), 0.0);
 }

@@ -90,8 +90,12 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
     cj.type = j.type == urdf::Joint::PRISMATIC ? JointType::kPrismatic : JointType::kRevolute;
     cj.origin = origin;
     cj.axis = Eigen::Vector3d(j.axis.x, j.axis.y, j.axis.z);
-    if (!(cj.axis.norm() > 0))
-      fail(ErrorCode::kParseError, "joint '" + j.name + "' has a zero axis");
+    // scaled by its largest component first: the norm of an axis like (1e200, 0, 0) overflows,
+    // and normalize() then gave (0, 0, 0) (found by a review)
+    const double big = cj.axis.cwiseAbs().maxCoeff();
+    if (!(big > 0) || !std::isfinite(big))
+      fail(ErrorCode::kParseError, "joint '" + j.name + "' has a zero or non-finite axis");
+    cj.axis /= big;
     cj.axis.normalize();
     double l = -M_PI, u = M_PI;
     if (j.type != urdf::Joint::CONTINUOUS) {
@@ -200,9 +204,11 @@ KinematicChain KinematicChain::with_limits(const Eigen::VectorXd& lower,
     fail(ErrorCode::kShapeMismatch, "limits have " + str(lower.size()) + " / " + str(upper.size()) +
                                         " values for " + str(dof()) + " joints");
   for (int i = 0; i < dof(); ++i)
-    if (!(std::isfinite(lower[i]) && std::isfinite(upper[i]) && lower[i] < upper[i]))
+    // (bounded: the limit weights square the range, which must stay finite)
+    if (!(std::isfinite(lower[i]) && std::isfinite(upper[i]) && lower[i] < upper[i] &&
+          std::fabs(lower[i]) <= 1e6 && std::fabs(upper[i]) <= 1e6))
       fail(ErrorCode::kInvalidArgument, "limits of joint " + str(i) + " ('" + joints_[i].name +
-                                            "') must be finite with lower < upper, got [" +
+                                            "') must be within +-1e6 with lower < upper, got [" +
                                             str(lower[i]) + ", " + str(upper[i]) + "]");
   KinematicChain c = *this;
   c.lower_ = lower;

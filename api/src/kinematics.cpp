@@ -136,9 +136,11 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
     fail(ErrorCode::kResourceLimit,
          "options.max_iterations x options.max_seeds = " + str(o.max_iterations) + " x " +
              str(o.max_seeds) + " exceeds the limit (each <= 1e5, product <= 1e8)");
-  if (!(o.limit_shrink > 0 && o.limit_shrink <= 1))
+  // (at least 1e-6: a shrunk range that rounds to 0 made the limit gradient 0 / 0 = NaN, and
+  // every iterate jumped to the lower limits; found by a review)
+  if (!(o.limit_shrink >= 1e-6 && o.limit_shrink <= 1))
     fail(ErrorCode::kInvalidArgument,
-         "options.limit_shrink must be in (0, 1], got " + str(o.limit_shrink));
+         "options.limit_shrink must be in [1e-6, 1], got " + str(o.limit_shrink));
   detail::check_positive(o.manipulability_limit, "options.manipulability_limit");
   if (!(std::isfinite(o.damping_gain) && o.damping_gain >= 0))
     fail(ErrorCode::kInvalidArgument, "options.damping_gain must be finite and >= 0");

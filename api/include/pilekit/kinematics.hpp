@@ -117,7 +117,7 @@ struct IkOptions {
   std::uint64_t rng_seed = 0;         ///< fixed: results are reproducible
   Eigen::MatrixXd given_seeds;        ///< dof x S, for IkSeeding::kGiven
   bool free_tool_z_rotation = false;  ///< ignore rotation about the tool z axis (suction grasps)
-  /// Joint limits shrunk about their centres, in (0, 1]: seeds are drawn inside the shrunk
+  /// Joint limits shrunk about their centres, in [1e-6, 1]: seeds are drawn inside the shrunk
   /// limits and the joint-limit weights / null-space avoidance keep away from them; iterates are
   /// clamped to the real limits, so solutions near a limit are still found and never leave it.
   double limit_shrink = 0.96;
