@@ -361,6 +361,14 @@ TEST(NetworkModels, BitIdenticalForOneAndTwoThreads) {
     EXPECT_EQ(net.score(ob, ActionSet::thesis729()).data, q1.data);
     EXPECT_EQ(s.score(hm, obj, grasps, poses).data, s1.data);
   });
+  // BF16 products too (the header promises it): with 2 objects the chunks' first steps hold
+  // 256 tokens on one thread and 242 on two, which once took differently rounded paths
+  QNetworkOptions bf;
+  bf.precision = Precision::kBF16;
+  const QObservation ob2 = ref::random_observation(2, 65);
+  Tensor b1;
+  one.execute([&] { b1 = net.score(ob2, ActionSet::thesis729(), bf); });
+  two.execute([&] { EXPECT_EQ(net.score(ob2, ActionSet::thesis729(), bf).data, b1.data); });
 }
 
 TEST(NetworkBadInput, StateDictProblemsNameTheTensor) {

@@ -177,18 +177,12 @@ void encoder_layer_serial_bf16(float* x, std::int64_t B, int L, const nn::Encode
   const std::int64_t T = B * L, Tp = round_up32(T);
   float* qkv = scratch;
   float* att = qkv + Tp * 3 * E;
-  // Products that add into x: straight into x when T fills whole 32-row blocks (the GEMM writes
-  // every row it computes), else through c.
-  const bool direct = T == Tp;
+  // Products that add into x, always through c: x + (product + bias). (Straight into x when T
+  // filled whole 32-row blocks, (x + bias) + product, rounded differently, and T depends on how
+  // the actions are chunked, i.e. on the thread count; found by a review.)
   auto add_into_x = [&](const cpu::Bf16Weight& wt, const float* bias) {
-    if (direct) {
-      for (std::int64_t t = 0; t < T; ++t)
-        for (int j = 0; j < E; ++j) x[t * E + j] += bias[j];
-      cpu::bf16_gemm_serial(Tp, a, wt, x, E, true);
-    } else {
-      cpu::bf16_gemm_serial(Tp, a, wt, c, E);
-      add_bias_rows(T, E, c, bias, x, true);
-    }
+    cpu::bf16_gemm_serial(Tp, a, wt, c, E);
+    add_bias_rows(T, E, c, bias, x, true);
   };
   cpu::bf16_round_rows(T, E, x, E, nullptr, false, a, E);
   const float* in_b = w.self_attn.in_proj_bias.data.data();
