@@ -185,12 +185,25 @@ TEST(SafetensorsBadInput, MalformedEntriesNameTheTensor) {
        R"("w":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}})",
        12, ErrorCode::kParseError, "overlaps"},
       {R"({"__metadata__":{"a":1}})", 0, ErrorCode::kParseError, "__metadata__"},
+      // one name twice: the first entry was dropped unchecked (found by a review)
+      {R"({"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},)"
+       R"("w":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})",
+       8, ErrorCode::kParseError, "'w' appears twice"},
   };
   for (const Case& c : cases) {
     const auto b = image(c.header, c.data);
     EXPECT_TRUE(ThrowsError([&] { parse_safetensors(b.data(), b.size()); }, c.code, c.needle))
         << c.header;
   }
+}
+
+// A tensor name that is not UTF-8 cannot go into the JSON header: a pilekit::Error, not
+// nlohmann's exception.
+TEST(SafetensorsBadInput, NonUtf8NameIsRefused) {
+  TensorDict d;
+  d["ok"] = Tensor({1});
+  d["bad\xff"] = Tensor({1});
+  EXPECT_TRUE(ThrowsError([&] { serialize_safetensors(d); }, ErrorCode::kInvalidArgument, "UTF-8"));
 }
 
 TEST(SafetensorsBadInput, FailedWriteLeavesTheOldFile) {

@@ -7,6 +7,7 @@
 #include <fstream>
 #include <limits>
 #include <nlohmann/json.hpp>
+#include <set>
 #include <utility>
 
 #include "api/src/validate.hpp"
@@ -163,9 +164,22 @@ TensorDict parse_safetensors(const void* bytes, std::size_t size) {
                                      " points past the end of the file (" + str(size - 8) +
                                      " bytes after the length)");
   const char* hb = reinterpret_cast<const char*>(p + 8);
-  nlohmann::json header = nlohmann::json::parse(hb, hb + n, nullptr, /*allow_exceptions=*/false);
+  // Duplicate names: JSON objects keep the last of equal keys, so a second "w" would replace the
+  // first unchecked (found by a review); the parse callback sees every top-level key.
+  std::set<std::string> names;
+  std::string duplicate;
+  const nlohmann::json::parser_callback_t on_key = [&](int depth, nlohmann::json::parse_event_t ev,
+                                                       nlohmann::json& parsed) {
+    if (ev == nlohmann::json::parse_event_t::key && depth == 1 && duplicate.empty() &&
+        parsed.is_string() && !names.insert(parsed.get<std::string>()).second)
+      duplicate = parsed.get<std::string>();
+    return true;
+  };
+  nlohmann::json header = nlohmann::json::parse(hb, hb + n, on_key, /*allow_exceptions=*/false);
   if (header.is_discarded())
     fail(ErrorCode::kParseError, "safetensors: the header is not valid JSON");
+  if (!duplicate.empty())
+    fail(ErrorCode::kParseError, "safetensors: tensor '" + duplicate + "' appears twice");
   if (!header.is_object())
     fail(ErrorCode::kParseError, "safetensors: the header is not a JSON object");
   const std::uint64_t data_size = size - 8 - n;
@@ -302,6 +316,7 @@ std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, Stora
   nlohmann::json header = nlohmann::json::object();
   std::uint64_t offset = 0;
   const int es = element_size(dtype);
+  std::string last_name;
   for (const auto& kv : tensors) {
     const Tensor& t = kv.second;
     if (kv.first == "__metadata__")
@@ -315,6 +330,13 @@ std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, Stora
                                           str(t.data.size()) + " values for shape " +
                                           t.shape_str());
     const std::uint64_t bytes = static_cast<std::uint64_t>(t.numel()) * es;
+    try {  // the header is JSON, whose strings must be UTF-8 (dump() throws otherwise)
+      (void)nlohmann::json(kv.first).dump();
+    } catch (const nlohmann::json::exception&) {
+      fail(ErrorCode::kInvalidArgument,
+           "serialize_safetensors: a tensor name is not valid UTF-8 (after '" + last_name + "')");
+    }
+    last_name = kv.first;
     header[kv.first] = {{"dtype", dtype_name(dtype)},
                         {"shape", t.shape},
                         {"data_offsets", {offset, offset + bytes}}};
