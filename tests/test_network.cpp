@@ -8,6 +8,7 @@
 
 #include <cmath>
 #include <iostream>
+#include <limits>
 #include <random>
 
 #include "backends/cpu/bf16_cpu.hpp"
@@ -460,6 +461,24 @@ TEST(NetworkBadInput, WrongObservationsAreRejectedAndNothingChanges) {
         nn::max_pool2d(Tensor({1, 1, 4, 4}), 2, 0);
       },
       ErrorCode::kInvalidArgument, "stride"));
+  // found by a review: 2 * INT_MAX padding wrapped to -2 (the output was the bias alone, or
+  // -inf), and the im2col buffer had no bound (this one would be 17 TB)
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        nn::conv2d(Tensor({1, 1, 5, 5}), Tensor({1, 1, 3, 3}), Tensor(), 1,
+                   std::numeric_limits<int>::max());
+      },
+      ErrorCode::kInvalidArgument, "padding"));
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        nn::max_pool2d(Tensor({1, 1, 4, 4}), 3, 1, std::numeric_limits<int>::max());
+      },
+      ErrorCode::kInvalidArgument, "padding"));
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        nn::conv2d(Tensor({1, 1, 2048, 2048}), Tensor({1, 1, 1024, 1024}), Tensor(), 1, 512);
+      },
+      ErrorCode::kResourceLimit, "im2col"));
 }
 
 TEST(NetworkModels, NaNInputsPropagateAsDocumented) {

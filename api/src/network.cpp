@@ -216,6 +216,11 @@ kernels::Conv2dShape window_shape(const Tensor& x, int kh, int kw, int stride, i
                                   const char* who) {
   if (stride < 1) fail(ErrorCode::kInvalidArgument, std::string(who) + ": stride must be >= 1");
   if (pad < 0) fail(ErrorCode::kInvalidArgument, std::string(who) + ": padding must be >= 0");
+  // (2 * pad in int overflowed for pad near INT_MAX, and the window test then passed; found by a
+  // review)
+  if (pad > (1 << 20))
+    fail(ErrorCode::kInvalidArgument,
+         std::string(who) + ": padding must be <= 2^20, got " + str(pad));
   kernels::Conv2dShape s{};
   s.c_in = static_cast<int>(x.shape[1]);
   s.h = static_cast<int>(x.shape[2]);
@@ -224,11 +229,16 @@ kernels::Conv2dShape window_shape(const Tensor& x, int kh, int kw, int stride, i
   s.kw = kw;
   s.stride = stride;
   s.pad = pad;
-  if (s.h + 2 * pad < kh || s.w + 2 * pad < kw)
+  if (std::int64_t{s.h} + 2 * pad < kh || std::int64_t{s.w} + 2 * pad < kw)
     fail(ErrorCode::kInvalidArgument, std::string(who) + ": window " + str(kh) + " x " + str(kw) +
                                           " larger than the padded input " + x.shape_str());
-  s.oh = (s.h + 2 * pad - kh) / stride + 1;
-  s.ow = (s.w + 2 * pad - kw) / stride + 1;
+  const std::int64_t oh = (std::int64_t{s.h} + 2 * pad - kh) / stride + 1,
+                     ow = (std::int64_t{s.w} + 2 * pad - kw) / stride + 1;
+  if (oh * ow > detail::kMaxViewElements)
+    fail(ErrorCode::kResourceLimit, std::string(who) + ": output of " + str(oh) + " x " + str(ow) +
+                                        " per channel is more than 2^31-1 elements");
+  s.oh = static_cast<int>(oh);
+  s.ow = static_cast<int>(ow);
   return s;
 }
 
@@ -265,6 +275,13 @@ Tensor conv2d(const Tensor& x, const Tensor& weight, const Tensor& bias, int str
       window_shape(x, static_cast<int>(weight.shape[2]), static_cast<int>(weight.shape[3]), stride,
                    padding, "conv2d");
   s.c_out = static_cast<int>(weight.shape[0]);
+  // the output and the im2col matrix (c_in kh kw x oh ow floats) are bounded like views
+  const std::int64_t P = std::int64_t{s.oh} * s.ow;
+  const std::int64_t K = std::int64_t{s.c_in} * s.kh * s.kw;
+  if (x.shape[0] * s.c_out * P > detail::kMaxViewElements || K * P > detail::kMaxViewElements)
+    fail(ErrorCode::kResourceLimit,
+         "conv2d: x " + x.shape_str() + " with weight " + weight.shape_str() +
+             " needs more than 2^31-1 elements of output or im2col buffer");
   Tensor y({x.shape[0], s.c_out, s.oh, s.ow});
   cpu::conv2d(x.data.data(), static_cast<int>(x.shape[0]), s, weight.data.data(),
               bias.data.empty() ? nullptr : bias.data.data(), y.data.data(), false);
@@ -275,7 +292,7 @@ static Tensor pool(const Tensor& x, int kernel, int stride, int padding, bool ma
   const char* who = max ? "max_pool2d" : "avg_pool2d";
   check_positive_dims(x, 4, std::string(who) + ": x");
   if (kernel < 1) fail(ErrorCode::kInvalidArgument, std::string(who) + ": kernel must be >= 1");
-  if (2 * padding > kernel)
+  if (2 * std::int64_t{padding} > kernel)
     fail(ErrorCode::kInvalidArgument, std::string(who) + ": padding must be <= kernel / 2");
   kernels::Conv2dShape s = window_shape(x, kernel, kernel, stride, padding, who);
   Tensor y({x.shape[0], x.shape[1], s.oh, s.ow});
