@@ -3,6 +3,8 @@
 
 #include <cholmod.h>
 
+#include <new>
+#include <string>
 #include <vector>
 
 #include "api/src/validate.hpp"
@@ -43,7 +45,22 @@ struct Cholmod {
 
 }  // namespace
 
+namespace {
+std::int64_t fill_holes(ImageView<float> height, ImageView<const std::uint8_t> observed);
+}  // namespace
+
 std::int64_t fill_heightmap_holes(ImageView<float> height, ImageView<const std::uint8_t> observed) {
+  try {
+    return fill_holes(height, observed);
+  } catch (const std::bad_alloc&) {  // (the heights are written last: unchanged)
+    detail::fail(ErrorCode::kOutOfMemory,
+                 "fill_heightmap_holes: out of memory for the " + std::to_string(height.shape[0]) +
+                     " x " + std::to_string(height.shape[1]) + " grid's system; height unchanged");
+  }
+}
+
+namespace {
+std::int64_t fill_holes(ImageView<float> height, ImageView<const std::uint8_t> observed) {
   detail::check_view(height, "height");
   detail::check_view(observed, "observed");
   detail::check_shape(observed, height.shape[0], height.shape[1], "observed");
@@ -130,5 +147,6 @@ std::int64_t fill_heightmap_holes(ImageView<float> height, ImageView<const std::
       if (unknown[r * cols + c] >= 0) h(r, c) = static_cast<float>(x[unknown[r * cols + c]]);
   return m;
 }
+}  // namespace
 
 }  // namespace pilekit

@@ -3,6 +3,8 @@
 #include "pilekit/heightmap.hpp"
 
 #include <cmath>
+#include <new>
+#include <utility>
 
 #include "api/src/validate.hpp"
 #include "backends/cpu/heightmap_cpu.hpp"
@@ -138,6 +140,24 @@ void check_float32(const kernels::HeightmapParams& p, const std::string& name,
 // filling, which needs the observed grid even when the caller did not ask for it.
 template <typename Build>
 void build_with_holes(const HeightmapSpec& spec, Device dev, const HeightmapOutput& out,
+                      Build&& build);
+
+// Running out of host memory (the per-chunk point lists of very wide images, the hole filling's
+// system) is kOutOfMemory, not std::bad_alloc (found by a review).
+template <typename Build>
+void build_heightmap(const HeightmapSpec& spec, Device dev, const HeightmapOutput& out,
+                     Build&& build) {
+  try {
+    build_with_holes(spec, dev, out, std::forward<Build>(build));
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory,
+         "heightmap: out of host memory (the outputs may be partly "
+         "written)");
+  }
+}
+
+template <typename Build>
+void build_with_holes(const HeightmapSpec& spec, Device dev, const HeightmapOutput& out,
                       Build&& build) {
   if (!spec.fill_holes) {
     build(out);
@@ -216,7 +236,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
     params.push_back(frame_params(f, spec));
     check_float32(params.back(), name, has_u16);
   }
-  build_with_holes(spec, dev, out, [&](const HeightmapOutput& o) {
+  build_heightmap(spec, dev, out, [&](const HeightmapOutput& o) {
     if (dev.is_cpu()) {
       cpu::heightmap_from_depth(frames, params, o);
     } else {
@@ -246,7 +266,7 @@ void heightmap_from_points(PointsView<const float> points_W,
     detail::check_device(point_mask, dev, "point_mask");
   }
   const kernels::HeightmapParams p = grid_params(spec);
-  build_with_holes(spec, dev, out, [&](const HeightmapOutput& o) {
+  build_heightmap(spec, dev, out, [&](const HeightmapOutput& o) {
     if (dev.is_cpu()) {
       cpu::heightmap_from_points(points_W, point_mask, p, o);
     } else {
