@@ -194,8 +194,9 @@ enum OccProjective : int { kOccNone = 0, kOccHit = 1, kOccMiss = 2 };
 /// Projective test of a voxel centre c (world, metres): transformed into the camera by the
 /// row-major rotation rcw[9] and translation tcw[3] (T_C_W), projected to the nearest pixel, and
 /// compared along the camera z axis with that pixel's depth d: z < d - band is a miss,
-/// |z - d| <= band a hit, farther is untouched. With max_range > 0 a pixel with d > max_range
-/// gives misses for z < max_range and no hit. depth_at(row, col) returns the depth in metres or a
+/// |z - d| <= band a hit, farther is untouched. With max_range > 0, where the measured point
+/// lies beyond max_range along the voxel's ray, voxels nearer than max_range along it are
+/// misses and there is no hit. depth_at(row, col) returns the depth in metres or a
 /// value <= 0 for invalid pixels.
 template <typename DepthAt>
 PK_HD int occ_projective(const float c[3], const float rcw[9], const float tcw[3], float fx,

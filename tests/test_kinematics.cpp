@@ -65,7 +65,7 @@ TEST(KinematicsLimits, DegenerateSettingsAreRefused) {
   EXPECT_NO_THROW(IkSolver(KinematicChain::panda(), o));
   const KinematicChain arm = KinematicChain::panda();
   Eigen::VectorXd lo = arm.lower(), hi = arm.upper();
-  lo[0] = -1e200;  // the limit weights square the range
+  lo[0] = -1e200;  // the limit weights take powers of the range
   EXPECT_THROW(arm.with_limits(lo, hi), Error);
 }
 
@@ -100,4 +100,8 @@ TEST(KinematicsLimits, HugeUrdfAxisIsNormalised) {
   ASSERT_EQ(c.dof(), 1);
   EXPECT_NEAR(c.joints()[0].axis.x(), 1.0, 1e-12);
   EXPECT_EQ(c.joints()[0].axis.y(), 0.0);
+  // "no limit" written as +-1e10 still loads (the bound on limits is 1e30)
+  std::string wide = urdf;
+  wide.replace(wide.find("lower=\"-1\" upper=\"1\""), 20, "lower=\"-1e10\" upper=\"1e10\"");
+  EXPECT_EQ(KinematicChain::from_urdf_string(wide, "a", "b").upper()[0], 1e10);
 }

@@ -95,7 +95,8 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
     const double big = cj.axis.cwiseAbs().maxCoeff();
     if (!(big > 0) || !std::isfinite(big))
       fail(ErrorCode::kParseError, "joint '" + j.name + "' has a zero or non-finite axis");
-    cj.axis /= big;
+    const double norm = cj.axis.norm();
+    if (!(std::isfinite(norm) && norm > 1e-150)) cj.axis /= big;  // (else the same bits as before)
     cj.axis.normalize();
     double l = -M_PI, u = M_PI;
     if (j.type != urdf::Joint::CONTINUOUS) {
@@ -204,11 +205,12 @@ KinematicChain KinematicChain::with_limits(const Eigen::VectorXd& lower,
     fail(ErrorCode::kShapeMismatch, "limits have " + str(lower.size()) + " / " + str(upper.size()) +
                                         " values for " + str(dof()) + " joints");
   for (int i = 0; i < dof(); ++i)
-    // (bounded: the limit weights square the range, which must stay finite)
+    // (bounded: the limit weights take up to the 4th power of the range, which must stay
+    // finite; URDFs write "no limit" as +-1e10 and such)
     if (!(std::isfinite(lower[i]) && std::isfinite(upper[i]) && lower[i] < upper[i] &&
-          std::fabs(lower[i]) <= 1e6 && std::fabs(upper[i]) <= 1e6))
+          std::fabs(lower[i]) <= 1e30 && std::fabs(upper[i]) <= 1e30))
       fail(ErrorCode::kInvalidArgument, "limits of joint " + str(i) + " ('" + joints_[i].name +
-                                            "') must be within +-1e6 with lower < upper, got [" +
+                                            "') must be within +-1e30 with lower < upper, got [" +
                                             str(lower[i]) + ", " + str(upper[i]) + "]");
   KinematicChain c = *this;
   c.lower_ = lower;

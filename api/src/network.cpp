@@ -278,7 +278,8 @@ Tensor conv2d(const Tensor& x, const Tensor& weight, const Tensor& bias, int str
   // the output and the im2col matrix (c_in kh kw x oh ow floats) are bounded like views
   const std::int64_t P = std::int64_t{s.oh} * s.ow;
   const std::int64_t K = std::int64_t{s.c_in} * s.kh * s.kw;
-  if (x.shape[0] * s.c_out * P > detail::kMaxViewElements || K * P > detail::kMaxViewElements)
+  const double limit = static_cast<double>(detail::kMaxViewElements);  // (double: no overflow)
+  if (static_cast<double>(x.shape[0]) * s.c_out * P > limit || static_cast<double>(K) * P > limit)
     fail(ErrorCode::kResourceLimit,
          "conv2d: x " + x.shape_str() + " with weight " + weight.shape_str() +
              " needs more than 2^31-1 elements of output or im2col buffer");

@@ -210,8 +210,10 @@ ModelPoints solid_model_points(const std::vector<float>& vertices,
           std::min(double(nz), std::max(0.0, std::ceil((z[0] - origin.z()) / pitch - 0.5) + 2)));
     for (std::size_t m = 0; m + 1 < z.size(); ++m) {
       if ((z.size() - 1 - m) % 2 == 0) continue;  // voxels in [z_m, z_m+1) have z.size()-1-m above
-      const double k0 = std::floor((z[m] - origin.z()) / pitch - 0.5) - 1;
-      const double k1 = std::ceil((z[m + 1] - origin.z()) / pitch - 0.5) + 1;
+      // k with z_m <= origin + (k + 0.5) pitch < z_m+1, one voxel of margin each side for the
+      // rounding of that expression (at most 2 voxels over the exact count per interval)
+      const double k0 = std::ceil((z[m] - origin.z()) / pitch - 0.5) - 1;
+      const double k1 = std::floor((z[m + 1] - origin.z()) / pitch - 0.5) + 1;
       const double lo = std::max(0.0, k0), hi = std::min(double(nz - 1), k1);
       if (hi >= lo) count += static_cast<std::size_t>(hi - lo + 1);
     }

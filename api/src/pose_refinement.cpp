@@ -347,12 +347,16 @@ class Pool {
     free_.pop_back();
     return w;
   }
-  void give(std::unique_ptr<T> w) {
+  // (called from destructors, also while an exception unwinds: never throws, as free_ holds
+  // room for kKept entries from the start)
+  void give(std::unique_ptr<T> w) noexcept {
     std::lock_guard<std::mutex> lock(mutex_);
-    if (free_.size() < 4) free_.push_back(std::move(w));
+    if (free_.size() < kKept) free_.push_back(std::move(w));
   }
+  Pool() { free_.reserve(kKept); }
 
  private:
+  static constexpr std::size_t kKept = 4;
   std::mutex mutex_;
   std::vector<std::unique_ptr<T>> free_;
 };
@@ -363,8 +367,9 @@ Pool<T>& pool() {
   return p;
 }
 
-// Whether a used object goes back to its pool: scenes of more than 2^20 points (28 MB of
-// arrays) are freed instead, so one large call does not pin its memory for the process's life.
+// Whether a used object goes back to its pool: scenes of more than 2^20 points (about 48 MB of
+// arrays: 44 bytes a point and the culling blocks) are freed instead, so one large call does
+// not pin its memory for the process's life.
 bool worth_keeping(const cpu::CollisionWorkspace&) { return true; }
 bool worth_keeping(const cpu::CollisionScene& s) { return s.px.capacity() <= (1u << 20); }
 

@@ -7,7 +7,8 @@
 //   per block with any weight > 0 (sorted by key): u64 key, 512 x (f32 tsdf, f32 weight),
 //   [512 x 3 f32 colour], [512 x (u16 label, u16 confidence)];
 //   u32 CRC-32 (IEEE) of every byte before it.
-// Writes go to <path>.tmp.<pid> in the same directory, fsync, rename, fsync of the directory.
+// Writes go to <path>.tmp.<pid>.<n> (created with O_EXCL, one per save) in the same
+// directory, fsync, rename, fsync of the directory.
 #include <fcntl.h>
 #include <sys/stat.h>
 #include <unistd.h>
