@@ -59,3 +59,15 @@ template <typename V>
 PK_HD V occ_gradient_factor(V upstream, V slope, V d, V pitch) {
   return upstream * slope / (d * pitch);
 }
+
+/// Per-point weights from the signed distance (positive inside): v = sdf + offset, and `max_in`
+/// the largest max(v, 0) of the object's points. Inside weight max(v, 0) / max_in (0 when no
+/// point is inside), surface weight 1 - inside weight where v >= 0, else 0.
+template <typename V>
+PK_HD V sdf_inside_weight(V v, V max_in, V zero) {
+  return lane_select(max_in > zero, lane_select(v > zero, v, zero) / max_in, zero);
+}
+template <typename V>
+PK_HD V sdf_surface_weight(V v, V w_in, V zero, V one) {
+  return lane_select(v >= zero, one - w_in, zero);
+}

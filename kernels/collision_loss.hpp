@@ -122,13 +122,14 @@ PK_HD void quaternion_gradient(const T q[4], const T gR[9], T gq[4]) {
 
 /// Per-point weights from the signed distance (positive inside) and the largest clamped value
 /// max_q max(sdf_q + offset, 0) (`max_in`): inside weight and surface weight (constants).
+/// (collision_lanes.inc's sdf_inside_weight and sdf_surface_weight, which the CPU's vector
+/// packing runs too.)
 template <typename T>
 PK_HD void sdf_weights(T sdf, T offset, T max_in, T* w_in, T* w_surf) {
   const T v = sdf + offset;
-  const T clamped = v > T(0) ? v : T(0);
-  const T win = max_in > T(0) ? clamped / max_in : T(0);
+  const T win = sdf_inside_weight(v, max_in, T(0));
   *w_in = win;
-  *w_surf = v >= T(0) ? T(1) - win : T(0);
+  *w_surf = sdf_surface_weight(v, win, T(0), T(1));
 }
 
 /// False when the point's window cannot reach the grid, and for non-finite indices (checked on

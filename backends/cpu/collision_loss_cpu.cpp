@@ -1224,7 +1224,7 @@ void layout_scene(CollisionScene& s) {
 
 void finish_object(CollisionScene& s, int n, bool packed) {
   const float* p[3] = {s.px.data(), s.py.data(), s.pz.data()};
-  for (std::int32_t q = s.offsets[n]; q < s.offsets[n + 1] && !packed; ++q) {
+  for (std::int32_t q = s.offsets[n]; !packed && q < s.offsets[n + 1]; ++q) {
     const float pair[2] = {s.w_in[q], s.w_surf[q]};
     std::memcpy(&s.w_pair[q], pair, sizeof(double));
     s.hom[4 * std::size_t(q)] = 1.0f;

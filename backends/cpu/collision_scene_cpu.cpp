@@ -2,8 +2,8 @@
 // of the fused grids, and the points and weights of objects whose arrays are contiguous (the
 // common case; api/src/pose_refinement.cpp keeps scalar loops for strided views). Every result
 // has the same bits as the scalar loops: the sums keep their 16 partial sums in the same order,
-// maxima are exact, and the weights are the operations of kernels::sdf_weights (no FMA
-// contraction in this library).
+// maxima are exact, and the weights are kernels::sdf_weights' lane functions of
+// kernels/collision_lanes.inc (no FMA contraction in this library).
 
 // clang-format off
 #undef HWY_TARGET_INCLUDE
@@ -23,6 +23,10 @@ namespace pilekit {
 namespace cpu {
 namespace HWY_NAMESPACE {
 namespace hn = hwy::HWY_NAMESPACE;
+
+// The shared lane-generic math, compiled for this target (see the .inc files' headers).
+#include "backends/cpu/hwy_lanes.inc"
+#include "kernels/collision_lanes.inc"
 
 constexpr int kSumPartials = 16;
 
@@ -103,13 +107,11 @@ void SdfWeights(const float* HWY_RESTRICT sdf, std::int64_t n, float offset, flo
   const std::int64_t L = static_cast<std::int64_t>(hn::Lanes(d));
   const auto off = hn::Set(d, offset), vmax = hn::Set(d, max_in), one = hn::Set(d, 1.0f);
   const auto zero = hn::Zero(d);
-  const bool some_in = max_in > 0.0f;
   float* pair = reinterpret_cast<float*>(w_pair);  // (w_in, w_surf) float pairs
   for (; i + L <= n; i += L) {
     const auto v = hn::Add(hn::LoadU(d, sdf + i), off);
-    const auto clamped = hn::IfThenElseZero(hn::Gt(v, zero), v);
-    const auto win = some_in ? hn::Div(clamped, vmax) : zero;
-    const auto wsurf = hn::IfThenElseZero(hn::Ge(v, zero), hn::Sub(one, win));
+    const auto win = sdf_inside_weight(v, vmax, zero);  // kernels::sdf_weights' lanes
+    const auto wsurf = sdf_surface_weight(v, win, zero, one);
     hn::StoreU(win, d, w_in + i);
     hn::StoreU(wsurf, d, w_surf + i);
     hn::StoreInterleaved2(win, wsurf, d, pair + 2 * i);
