@@ -244,7 +244,13 @@ std::vector<double> add_s_per_object(const Scene& s, const std::vector<Pose>& po
   return out;
 }
 
-std::vector<Pose> run_icc(const Scene& s, const std::vector<Pose>& init) {
+// Adam steps taken and early stops over all ICC runs
+struct IccSteps {
+  long steps = 0;
+  int runs = 0, stopped_early = 0;
+};
+
+std::vector<Pose> run_icc(const Scene& s, const std::vector<Pose>& init, IccSteps& steps) {
   const int N = int(s.objs.size());
   std::vector<CollisionObject> o(N);
   std::vector<FusedGrids> f(N);
@@ -260,6 +266,9 @@ std::vector<Pose> run_icc(const Scene& s, const std::vector<Pose>& init) {
     f[n].pitch = g.pitch;
   }
   const RefineResult r = refine_poses(o, f);
+  steps.steps += r.iterations;
+  ++steps.runs;
+  steps.stopped_early += r.stopped_early;
   std::vector<Pose> out(N);
   for (int n = 0; n < N; ++n) {
     const Eigen::Vector4d& q = r.quaternions_xyzw[n];
@@ -330,6 +339,7 @@ int main(int argc, char** argv) {
   std::vector<double> add_s[4];
   double inter[4] = {0, 0, 0, 0};
   int objects_total = 0, icc_reduced = 0;
+  IccSteps icc_steps;
   for (int sc = 0; sc < scenes; ++sc) {
     Scene s;
     const int n_obj = 5 + int(rng() % 3);
@@ -392,7 +402,7 @@ int main(int argc, char** argv) {
       init[n].q = Eigen::Quaterniond(Eigen::AngleAxisd(10.0 * M_PI / 180, axis)) * s.truth[n].q;
       init[n].t = s.truth[n].t + 0.015 * Eigen::Vector3d(N01(rng), N01(rng), N01(rng));
     }
-    const std::vector<Pose> icc = run_icc(s, init);
+    const std::vector<Pose> icc = run_icc(s, init, icc_steps);
     const std::vector<Pose> icp_only = run_icp(s, init);
     const std::vector<Pose> both = run_icp(s, icc);
     const std::vector<Pose>* res[4] = {&init, &icc, &icp_only, &both};
@@ -416,5 +426,8 @@ int main(int argc, char** argv) {
                 pose_auc(add_s[k], 0.1), pose_accuracy(add_s[k], 0.02), inter[k]);
   }
   std::printf("ICC reduced the intersection in %d of %d scenes\n", icc_reduced, scenes);
+  std::printf("ICC: %.1f Adam steps per scene on average, early stop in %d of %d scenes\n",
+              icc_steps.runs ? double(icc_steps.steps) / icc_steps.runs : 0.0,
+              icc_steps.stopped_early, icc_steps.runs);
   return inter[1] < inter[0] ? 0 : 1;
 }

@@ -7,6 +7,7 @@
 #include <hwy/targets.h>
 #include <tbb/task_arena.h>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <cstdio>
@@ -399,6 +400,27 @@ TEST(RefinePoses, ReducesLossAndIntersection) {
   }
 }
 
+// MoreFusion's loss observer (its ROS refinement node), restated: a window of the last `window`
+// deltas that fills from the start, tested after every step; `patience` consecutive passes stop.
+// Returns the number of Adam steps after which it stops the loss history h, or -1.
+static int observer_stop(const std::vector<double>& h, int window, double threshold, int patience,
+                         bool full_window) {
+  std::vector<double> deltas;
+  int passed = 0;
+  for (std::size_t i = 0; i < h.size(); ++i) {
+    if (i > 0) {
+      deltas.push_back(std::fabs(h[i - 1] - h[i]));
+      if (static_cast<int>(deltas.size()) > window) deltas.erase(deltas.begin());
+      if (!full_window || static_cast<int>(deltas.size()) == window) {
+        const double max_delta = *std::max_element(deltas.begin(), deltas.end());
+        passed = max_delta < threshold ? passed + 1 : 0;
+      }
+    }
+    if (passed >= patience) return static_cast<int>(i) + 1;  // stops after the step of loss i
+  }
+  return -1;
+}
+
 TEST(RefinePoses, EarlyStopFollowsTheRule) {
   const reference::Scene s = reference::random_scene(3, 200, 16, 2);
   RefineOptions o;
@@ -406,13 +428,68 @@ TEST(RefinePoses, EarlyStopFollowsTheRule) {
   o.early_stop_threshold = 0.5;  // large: the rule must fire as soon as it can
   const RefineResult r = refine_poses(s.objects(), s.fused(), o);
   ASSERT_TRUE(r.stopped_early);
-  // fires after window + patience evaluations when every delta is below the threshold
-  EXPECT_EQ(static_cast<int>(r.loss_history.size()), o.early_stop_window + o.early_stop_patience);
+  // the window fills from the start: the 2nd, 3rd and 4th losses give 3 passing tests
+  EXPECT_EQ(r.iterations, o.early_stop_patience + 1);
+  EXPECT_EQ(static_cast<int>(r.loss_history.size()), r.iterations + 1);
+  o.early_stop_full_window = true;  // only full windows: after window + patience steps
+  const RefineResult rf = refine_poses(s.objects(), s.fused(), o);
+  ASSERT_TRUE(rf.stopped_early);
+  EXPECT_EQ(rf.iterations, o.early_stop_window + o.early_stop_patience);
+  EXPECT_EQ(static_cast<int>(rf.loss_history.size()), rf.iterations + 1);
+  o.early_stop_full_window = false;
   o.early_stop_threshold = 0;  // never fires
   o.max_iterations = 15;
   const RefineResult r2 = refine_poses(s.objects(), s.fused(), o);
   EXPECT_FALSE(r2.stopped_early);
   EXPECT_EQ(r2.iterations, 15);
+  EXPECT_EQ(r2.loss_history.size(), 16u);
+}
+
+TEST(RefinePoses, EarlyStopMatchesMoreFusionsObserver) {
+  const reference::Scene s = reference::random_scene(4, 300, 16, 5);
+  RefineOptions full;
+  full.max_iterations = 40;
+  full.early_stop_patience = 0;
+  const RefineResult all = refine_poses(s.objects(), s.fused(), full);
+  ASSERT_EQ(all.loss_history.size(), 41u);
+  // thresholds around the history's own deltas, so that some stop mid-run
+  std::vector<double> d;
+  for (std::size_t i = 1; i < all.loss_history.size(); ++i)
+    d.push_back(std::fabs(all.loss_history[i] - all.loss_history[i - 1]));
+  std::sort(d.begin(), d.end());
+  int mid_run = 0;
+  for (const bool fw : {false, true})
+    for (const double th :
+         {d[d.size() / 4], d[d.size() / 2], d[3 * d.size() / 4], d.back(), 0.009, 1.0}) {
+      SCOPED_TRACE(testing::Message() << "threshold " << th << " full_window " << fw);
+      RefineOptions o;
+      o.max_iterations = 40;
+      o.early_stop_threshold = th;
+      o.early_stop_full_window = fw;
+      const RefineResult r = refine_poses(s.objects(), s.fused(), o);
+      const int expect =
+          observer_stop(all.loss_history, o.early_stop_window, th, o.early_stop_patience, fw);
+      if (expect < 0 || expect >= o.max_iterations) {
+        EXPECT_FALSE(r.stopped_early);
+        EXPECT_EQ(r.iterations, o.max_iterations);
+        continue;
+      }
+      ++mid_run;
+      ASSERT_TRUE(r.stopped_early);
+      ASSERT_EQ(r.iterations, expect);
+      ASSERT_EQ(static_cast<int>(r.loss_history.size()), expect + 1);
+      for (int i = 0; i < expect; ++i) EXPECT_EQ(r.loss_history[i], all.loss_history[i]) << i;
+      // the returned poses are those after `expect` steps, and the last loss is theirs
+      RefineOptions fixed = full;
+      fixed.max_iterations = expect;
+      const RefineResult ref = refine_poses(s.objects(), s.fused(), fixed);
+      EXPECT_EQ(r.loss_history.back(), ref.loss_history.back());
+      for (std::size_t n = 0; n < r.translations.size(); ++n) {
+        EXPECT_EQ(r.translations[n], ref.translations[n]);
+        EXPECT_EQ(r.quaternions_xyzw[n], ref.quaternions_xyzw[n]);
+      }
+    }
+  EXPECT_GE(mid_run, 3);  // the thresholds above must exercise the rule
 }
 
 // ---- bad input: ErrorCode, argument named, nothing modified ----------------------------------

@@ -503,19 +503,6 @@ RefineResult refine_on(const std::vector<CollisionObject>& objects,
     for (int it = 0; it < o.max_iterations; ++it) {
       const double loss = finite_loss(loss_at(x.data(), g.data(), nullptr));
       r.loss_history.push_back(loss);
-      // early stop on the history so far (before stepping again)
-      if (o.early_stop_patience > 0 &&
-          static_cast<int>(r.loss_history.size()) > o.early_stop_window) {
-        double max_delta = 0;
-        const std::size_t L = r.loss_history.size();
-        for (std::size_t j = L - o.early_stop_window; j < L; ++j)
-          max_delta = std::max(max_delta, std::fabs(r.loss_history[j] - r.loss_history[j - 1]));
-        calm = max_delta < o.early_stop_threshold ? calm + 1 : 0;
-        if (calm >= o.early_stop_patience) {
-          r.stopped_early = true;
-          break;
-        }
-      }
       b1t *= o.adam_beta1;
       b2t *= o.adam_beta2;
       for (int i = 0; i < 7 * N; ++i) {
@@ -531,9 +518,22 @@ RefineResult refine_on(const std::vector<CollisionObject>& objects,
         if (!(qn > 1e-12)) fail(ErrorCode::kBackendError, "refinement drove a quaternion to zero");
       }
       ++r.iterations;
+      // early stop after the step, on the deltas of the history so far (MoreFusion's order)
+      const std::size_t L = r.loss_history.size();
+      const std::size_t deltas = std::min<std::size_t>(L - 1, o.early_stop_window);
+      if (o.early_stop_patience > 0 && deltas > 0 &&
+          (!o.early_stop_full_window || deltas == static_cast<std::size_t>(o.early_stop_window))) {
+        double max_delta = 0;
+        for (std::size_t j = L - deltas; j < L; ++j)
+          max_delta = std::max(max_delta, std::fabs(r.loss_history[j] - r.loss_history[j - 1]));
+        calm = max_delta < o.early_stop_threshold ? calm + 1 : 0;
+        if (calm >= o.early_stop_patience) {
+          r.stopped_early = true;
+          break;
+        }
+      }
     }
-    if (!r.stopped_early)
-      r.loss_history.push_back(finite_loss(loss_at(x.data(), nullptr, nullptr)));
+    r.loss_history.push_back(finite_loss(loss_at(x.data(), nullptr, nullptr)));
   });
   for (int n = 0; n < N; ++n) {
     Eigen::Vector4d q(x[7 * n], x[7 * n + 1], x[7 * n + 2], x[7 * n + 3]);

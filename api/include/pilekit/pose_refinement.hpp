@@ -168,19 +168,28 @@ struct RefineOptions {
   double lr_quaternion = 0.01;
   double lr_translation = 0.001;
   double adam_beta1 = 0.9, adam_beta2 = 0.999, adam_eps = 1e-8;
-  /// Early stop: when max |delta loss| over the last `early_stop_window` steps is below
-  /// `early_stop_threshold` for `early_stop_patience` consecutive steps. Disabled if patience <= 0.
+  /// Early stop (KERNEL_SPEC section 3), as MoreFusion's code runs it: after each Adam step, the
+  /// largest |delta loss| over the last `early_stop_window` deltas of the loss history is tested
+  /// against `early_stop_threshold`; `early_stop_patience` consecutive passes stop the
+  /// refinement. The window fills from the start: with 3 losses it holds their 2 deltas (so the
+  /// earliest stop is after `early_stop_patience + 1` steps). Disabled if patience <= 0.
   int early_stop_window = 10;
   double early_stop_threshold = 0.009;
   int early_stop_patience = 3;
+  /// true: test only full windows (`early_stop_window` deltas), the stricter reading of the
+  /// spec's sentence; the earliest stop is then after `early_stop_window + early_stop_patience`
+  /// steps.
+  bool early_stop_full_window = false;
 };
 
 /// Result of refine_poses.
 struct RefineResult {
   std::vector<Eigen::Vector4d> quaternions_xyzw;  ///< normalised, w >= 0
   std::vector<Eigen::Vector3d> translations;
-  std::vector<double> loss_history;  ///< loss at the start of each iteration, then the final loss
-  int iterations = 0;                ///< Adam steps taken
+  /// Loss at the start of each iteration, then the loss at the returned poses
+  /// (iterations + 1 values).
+  std::vector<double> loss_history;
+  int iterations = 0;  ///< Adam steps taken
   bool stopped_early = false;
 };
 
