@@ -434,6 +434,43 @@ TEST(ReliabilityFusion, OutOfMemoryUpdatesLeaveBlocksAndVoxelsUnchanged) {
       ::testing::ExitedWithCode(0), "scenario: ok");
 }
 
+// Scores whose outputs alone need more memory than the process may take (an address-space cap
+// 32 MiB above its current size): kOutOfMemory naming the call, not std::bad_alloc.
+TEST(ReliabilityNetwork, OutOfMemoryScoresAreKOutOfMemory) {
+  const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 5));
+  QObservation ob;
+  ob.heightmap.assign(2 * 128 * 128, 0.05f);
+  ob.objects.assign(2 * QNetwork::kObjectFeatures, 0.1f);
+  const ActionSet many =
+      ActionSet::from_values(std::vector<float>(std::size_t{6} << 23, 0.01f));  // 2^23 actions
+  const ReorientScorer scorer(reference::random_scorer(false, 42),
+                              ReorientScorer::Kind::kReorientable);
+  const std::vector<float> hm(128 * 128, 0.02f), f = scorer.encode(hm);
+  ScorerObject obj{std::vector<float>(14, 0.1f)};
+  const std::vector<float> grasps(4096 * 6, 0.1f), poses(4096 * 7, 0.1f);  // 2^24 rows
+  QNetworkOptions bf16;
+  bf16.precision = Precision::kBF16;
+  ScorerOptions sbf16;
+  sbf16.precision = Precision::kBF16;
+  // the worker threads exist before the cap (small calls on every path)
+  const Tensor q_small = net.score(ob, ActionSet::code486());
+  (void)net.score(ob, ActionSet::code486(), bf16);
+  (void)scorer.score_encoded(f, obj, std::vector<float>(grasps.begin(), grasps.begin() + 6 * 64),
+                             poses);
+  testdata::AddressSpaceCap cap(std::uint64_t{32} << 20);
+  if (!cap.active()) GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
+  EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many); }, ErrorCode::kOutOfMemory,
+                                    "QNetwork::score"));
+  EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many, bf16); }, ErrorCode::kOutOfMemory,
+                                    "QNetwork::score"));
+  EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses); },
+                                    ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
+  EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses, sbf16); },
+                                    ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
+  // and the network still scores what fits
+  EXPECT_EQ(net.score(ob, ActionSet::code486()).data, q_small.data);
+}
+
 TEST(ReliabilityNetwork, ConcurrentScoresOnOneNetworkMatchSequentialResults) {
   const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 5));
   QObservation ob;
