@@ -6,6 +6,7 @@
 #include <random>
 
 #include "pilekit/pilekit.hpp"
+#include "support/odd_chain.hpp"
 
 using namespace pilekit;
 
@@ -23,25 +24,29 @@ Eigen::MatrixXd random_configs(const KinematicChain& c, int n, unsigned seed) {
 TEST(KinematicsCuda, BatchedFkMatchesCpu) {
   if (!Device::cuda(0).is_available())
     GTEST_SKIP() << "no CUDA device: CUDA kinematics tests skipped";
-  const KinematicChain chain = KinematicChain::panda(KinematicChain::panda_suction_tool());
-  const int B = 1000, dof = chain.dof();
-  const Eigen::MatrixXd q = random_configs(chain, B, 3);
-  // Row-major SoA host copy (row j = joint j of every configuration).
-  std::vector<double> qh(static_cast<std::size_t>(dof) * B);
-  for (int j = 0; j < dof; ++j)
-    for (int b = 0; b < B; ++b) qh[j * B + b] = q(j, b);
-  std::vector<double> pos(3 * B), rot(9 * B), jac(6 * dof * B);
-  forward_kinematics(chain, image_view<const double>(qh.data(), dof, B),
-                     image_view(pos.data(), 3, B), image_view(rot.data(), 9, B),
-                     image_view(jac.data(), 6 * dof, B));
-  const Device gpu = Device::cuda(0);
-  auto qd = DeviceBuffer<double>::from_host(qh, gpu);
-  DeviceBuffer<double> pd(3 * B, gpu), rd(9 * B, gpu), jd(6 * dof * B, gpu);
-  forward_kinematics(chain, qd.image(dof, B), pd.image(3, B), rd.image(9, B), jd.image(6 * dof, B));
-  const auto pg = pd.to_host(), rg = rd.to_host(), jg = jd.to_host();
-  for (int i = 0; i < 3 * B; ++i) ASSERT_NEAR(pg[i], pos[i], 1e-12);
-  for (int i = 0; i < 9 * B; ++i) ASSERT_NEAR(rg[i], rot[i], 1e-12);
-  for (int i = 0; i < 6 * dof * B; ++i) ASSERT_NEAR(jg[i], jac[i], 1e-12);
+  // the Panda (z-axis joints) and a chain with general axes and prismatic joints
+  for (const KinematicChain& chain :
+       {KinematicChain::panda(KinematicChain::panda_suction_tool()), testdata::odd_chain()}) {
+    const int B = 1000, dof = chain.dof();
+    const Eigen::MatrixXd q = random_configs(chain, B, 3);
+    // Row-major SoA host copy (row j = joint j of every configuration).
+    std::vector<double> qh(static_cast<std::size_t>(dof) * B);
+    for (int j = 0; j < dof; ++j)
+      for (int b = 0; b < B; ++b) qh[j * B + b] = q(j, b);
+    std::vector<double> pos(3 * B), rot(9 * B), jac(6 * dof * B);
+    forward_kinematics(chain, image_view<const double>(qh.data(), dof, B),
+                       image_view(pos.data(), 3, B), image_view(rot.data(), 9, B),
+                       image_view(jac.data(), 6 * dof, B));
+    const Device gpu = Device::cuda(0);
+    auto qd = DeviceBuffer<double>::from_host(qh, gpu);
+    DeviceBuffer<double> pd(3 * B, gpu), rd(9 * B, gpu), jd(6 * dof * B, gpu);
+    forward_kinematics(chain, qd.image(dof, B), pd.image(3, B), rd.image(9, B),
+                       jd.image(6 * dof, B));
+    const auto pg = pd.to_host(), rg = rd.to_host(), jg = jd.to_host();
+    for (int i = 0; i < 3 * B; ++i) ASSERT_NEAR(pg[i], pos[i], 1e-12);
+    for (int i = 0; i < 9 * B; ++i) ASSERT_NEAR(rg[i], rot[i], 1e-12);
+    for (int i = 0; i < 6 * dof * B; ++i) ASSERT_NEAR(jg[i], jac[i], 1e-12);
+  }
 }
 
 TEST(KinematicsCuda, IkSolvesTheSameTargetsAsCpu) {

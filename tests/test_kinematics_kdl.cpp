@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "support/data.hpp"
+#include "support/odd_chain.hpp"
 
 #ifdef PILEKIT_HAVE_KDL
 #include <kdl/chain.hpp>
@@ -408,6 +409,83 @@ TEST(Kinematics, BatchedFkMatchesScalarChain) {
       check_batched_fk(c, B, true, 0, name.c_str());
       check_batched_fk(c, B, false, 0, name.c_str());
     }
+}
+
+KinematicChain odd_chain() { return testdata::odd_chain(); }
+
+TEST(Kinematics, GeneralAxesAndPrismaticJoints) {
+  const KinematicChain c = odd_chain();
+  ASSERT_EQ(c.dof(), 7);
+  EXPECT_EQ(c.joints()[1].type, JointType::kPrismatic);
+  EXPECT_EQ(c.joints()[3].type, JointType::kPrismatic);
+  // the scalar chain's Jacobian against central differences of its FK
+  const Eigen::MatrixXd q = random_configs(c.lower(), c.upper(), 100, 31337);
+  const double h = 1e-6;
+  double worst = 0;
+  for (int i = 0; i < q.cols(); ++i) {
+    const Eigen::MatrixXd J = c.jacobian(q.col(i));
+    for (int j = 0; j < c.dof(); ++j) {
+      Eigen::VectorXd qp = q.col(i), qm = q.col(i);
+      qp[j] += h;
+      qm[j] -= h;
+      const Transform Tp = c.fk(qp), Tm = c.fk(qm);
+      const Eigen::Vector3d v = (Tp.translation() - Tm.translation()) / (2 * h);
+      const Eigen::Vector3d w = rotation_log(Tp.linear() * Tm.linear().transpose()) / (2 * h);
+      worst = std::max(worst, (J.col(j).head<3>() - v).cwiseAbs().maxCoeff());
+      worst = std::max(worst, (J.col(j).tail<3>() - w).cwiseAbs().maxCoeff());
+    }
+  }
+  EXPECT_LE(worst, 1e-6);
+  // a prismatic joint moves the tool along its axis, without rotating it
+  Eigen::VectorXd q0 = c.mid_limits(), q1 = q0;
+  q1[3] += 0.1;
+  const Transform T0 = c.fk(q0), T1 = c.fk(q1);
+  EXPECT_LE(rotation_angle(T0.linear(), T1.linear()), 1e-12);
+  EXPECT_NEAR((T1.translation() - T0.translation()).norm(), 0.1, 1e-12);
+  // the batched kernel (vector lanes and scalar tails) against the scalar chain
+  for (int B : {1, 7, 64, 1000}) {
+    check_batched_fk(c, B, true, 0, "odd chain");
+    check_batched_fk(c, B, false, 0, "odd chain");
+  }
+  check_batched_fk(c, 64, true, 3, "odd chain, padded rows");
+#ifdef PILEKIT_HAVE_KDL
+  // and against KDL (kdl_parser reads the same URDF)
+  KDL::Tree tree;
+  ASSERT_TRUE(kdl_parser::treeFromString(testdata::kOddChainUrdf, tree));
+  KDL::Chain kc;
+  ASSERT_TRUE(tree.getChain("base", "tip", kc));
+  KDL::ChainFkSolverPos_recursive fk(kc);
+  double worst_p = 0, worst_r = 0;
+  for (int i = 0; i < q.cols(); ++i) {
+    KDL::Frame f;
+    ASSERT_GE(fk.JntToCart(to_kdl(q.col(i)), f), 0);
+    const Transform ref = from_kdl(f), got = c.fk(q.col(i));
+    worst_p = std::max(worst_p, (got.translation() - ref.translation()).norm());
+    worst_r = std::max(worst_r, rotation_angle(got.linear(), ref.linear()));
+  }
+  EXPECT_LE(worst_p, 1e-9);
+  EXPECT_LE(worst_r, 1e-9);
+#endif
+}
+
+TEST(KinematicsIk, GeneralAxesAndPrismaticJointsSolveReachableTargets) {
+  const KinematicChain c = odd_chain();
+  // targets from configurations inside the shrunk limits, so each has a solution the seeds can
+  // reach
+  const Eigen::VectorXd mid = c.mid_limits(), half = 0.5 * (c.upper() - c.lower());
+  const Eigen::MatrixXd q = random_configs(mid - 0.9 * half, mid + 0.9 * half, 500, 2718);
+  std::vector<Transform> T;
+  for (int i = 0; i < q.cols(); ++i) T.push_back(c.fk(q.col(i)));
+  const IkSolver solver(c);
+  const IkResult r = solver.solve(T);
+  int ok = 0;
+  for (int i = 0; i < q.cols(); ++i) {
+    if (!r.success[i]) continue;
+    ++ok;
+    EXPECT_EQ(check_solution(c, r.q.col(i), T[i], 1e-3, 1 * kDeg), "") << "target " << i;
+  }
+  std::printf("[ ik       ] odd chain: %d / %d solved\n", ok, int(q.cols()));
+  EXPECT_GE(ok, 475);  // 95 %
 }
 
 TEST(Kinematics, BatchedFkPaddedRowStrides) {
