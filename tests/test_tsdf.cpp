@@ -832,6 +832,47 @@ TEST(Tsdf, ClearBoxAndReset) {
   EXPECT_EQ(vol.extract_mesh().triangle_count(), 0u);
 }
 
+// clear_box's faces are exact in the volume's own (double) geometry, also far from the origin,
+// where float voxel centres are 6e-5 m apart: a face 1e-6 m past a voxel centre leaves that voxel
+// out, a face on a centre takes it in; faces far outside the volume clamp.
+TEST(Tsdf, ClearBoxFacesAreExactFarFromTheOrigin) {
+  for (const TsdfStorage storage : {TsdfStorage::kDense, TsdfStorage::kBlockSparse}) {
+    TsdfConfig c = small_config(storage);
+    c.origin += Eigen::Vector3d(1000.3, -999.7, 500.1);
+    TsdfVolume vol(c);
+    const Eigen::Vector3d centre = c.origin + Eigen::Vector3d(0.4, 0.4, 0.4);
+    for (const Transform& T : ring_views(centre, 6, 0.5))
+      vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+    const auto before = observed_voxels(vol, c);
+    auto voxel_centre = [&](int a, int i) { return c.origin[a] + (i + 0.5) * c.voxel_size; };
+    const int x0 = 31, x1 = 50;  // the voxels to clear along x
+    const Eigen::Vector3d lo(voxel_centre(0, x0 - 1) + 1e-6, -1e12, -1e12),
+        hi(voxel_centre(0, x1), 1e12, 1e12);
+    vol.clear_box(lo, hi);
+    const auto after = observed_voxels(vol, c);
+    std::size_t cleared = 0, kept_at_faces = 0;
+    for (const auto& [k, v] : before) {
+      const int x = std::get<0>(k);
+      const bool inside = x >= x0 && x <= x1;
+      if (inside) {
+        EXPECT_EQ(after.count(k), 0u) << "voxel x " << x << " kept";
+        ++cleared;
+      } else {
+        ASSERT_EQ(after.count(k), 1u) << "voxel x " << x << " cleared";
+        EXPECT_EQ(after.at(k).tsdf, v.tsdf);
+        EXPECT_EQ(after.at(k).weight, v.weight);
+        kept_at_faces += x == x0 - 1 || x == x1 + 1;
+      }
+    }
+    EXPECT_GT(cleared, 100u);
+    EXPECT_GT(kept_at_faces, 10u);  // the faces' neighbours are observed, and stay
+    // a box between two voxel centres clears nothing
+    vol.clear_box(Eigen::Vector3d(voxel_centre(0, 60) + 1e-6, -1e12, -1e12),
+                  Eigen::Vector3d(voxel_centre(0, 61) - 1e-6, 1e12, 1e12));
+    EXPECT_EQ(observed_voxels(vol, c).size(), after.size());
+  }
+}
+
 TEST(Tsdf, RaycastSphereDepthNormalsColourLabels) {
   TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
   c.with_color = true;

@@ -330,15 +330,44 @@ void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi)
       fail(ErrorCode::kInvalidArgument, "clear_box: lo and hi must be finite");
     if (!(lo[a] <= hi[a])) fail(ErrorCode::kInvalidArgument, "clear_box: need lo <= hi per axis");
   }
-  const float l[3] = {static_cast<float>(lo[0]), static_cast<float>(lo[1]),
-                      static_cast<float>(lo[2])};
-  const float h[3] = {static_cast<float>(hi[0]), static_cast<float>(hi[1]),
-                      static_cast<float>(hi[2])};
+  // The box as inclusive voxel index ranges, in double: voxel i's centre is o + (i + 0.5) s
+  // (the config's origin and voxel size), and the ranges hold exactly the centres c with
+  // lo <= c <= hi (the first estimate is moved until the boundary tests hold). The kernels then
+  // compare integers, with no float rounding of the centres (which at origins far from 0 moved
+  // a face by up to a voxel).
+  const TsdfConfig& c = impl_->config;
+  constexpr double kLimit = 1 << 30;  // beyond every block a volume can hold
+  int l[3], h[3];
+  for (int a = 0; a < 3; ++a) {
+    const double o = c.origin[a], s = c.voxel_size;
+    auto centre = [&](double i) { return o + (i + 0.5) * s; };
+    double il = std::ceil((lo[a] - o) / s - 0.5), ih = std::floor((hi[a] - o) / s - 0.5);
+    if (il > -kLimit && il < kLimit)
+      for (int k = 0; k < 4; ++k) {
+        if (centre(il - 1) >= lo[a])
+          il -= 1;
+        else if (centre(il) < lo[a])
+          il += 1;
+        else
+          break;
+      }
+    if (ih > -kLimit && ih < kLimit)
+      for (int k = 0; k < 4; ++k) {
+        if (centre(ih + 1) <= hi[a])
+          ih += 1;
+        else if (centre(ih) > hi[a])
+          ih -= 1;
+        else
+          break;
+      }
+    if (!(il <= ih)) return;  // no voxel centre in the box (this also catches NaN: none here)
+    l[a] = static_cast<int>(std::max(il, -kLimit));
+    h[a] = static_cast<int>(std::min(ih, kLimit));
+  }
 #ifdef PILEKIT_HAS_CUDA
-  if (impl_->gpu)
-    return cuda::tsdf_clear_box(*impl_->gpu, detail::tsdf_grid_params(impl_->config), l, h);
+  if (impl_->gpu) return cuda::tsdf_clear_box(*impl_->gpu, l, h);
 #endif
-  cpu::tsdf_clear_box(impl_->store, detail::tsdf_grid_params(impl_->config), l, h);
+  cpu::tsdf_clear_box(impl_->store, l, h);
 }
 
 bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {

@@ -164,8 +164,8 @@ class TsdfVolume {
   void deintegrate(const TsdfFrame& frame);
   /// Sets every voxel to its initial state (weight 0); a sparse volume frees its blocks.
   void reset();
-  /// Sets every voxel whose centre lies in the closed box [lo, hi] to its initial state. Blocks
-  /// stay allocated.
+  /// Sets every voxel whose centre o + (i + 0.5) s (config origin and voxel size, in double) lies
+  /// in the closed box [lo, hi] to its initial state. Blocks stay allocated.
   void clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi);
 
   /// The voxel with global index i; false (and *out untouched) when it is not allocated.
