@@ -37,12 +37,14 @@ void check_rigid(const Transform& T, const std::string& name) {
          name +
              " is not a rigid transform within 1e-3 (need finite entries, last row 0 0 0 1, "
              "|R R^T - I| <= 1e-3, det R > 0)");
-  // The kernels compute in float: a translation finite as a double can be inf as a float (and
-  // its square is inf from 1.8e19), which turned rays into NaN (found by a review).
-  if (!(T.translation().cwiseAbs().maxCoeff() <= 1e9))
-    fail(ErrorCode::kInvalidArgument, name + " has a translation beyond 1e9 m (" +
-                                          std::to_string(T.translation().cwiseAbs().maxCoeff()) +
-                                          ")");
+  check_position(T.translation(), name + "'s translation");
+}
+
+void check_position(const Eigen::Vector3d& p, const std::string& name) {
+  for (int a = 0; a < 3; ++a) check_finite(p[a], name.c_str());
+  if (!(p.cwiseAbs().maxCoeff() <= kMaxPositionMetres))
+    fail(ErrorCode::kInvalidArgument,
+         name + " is beyond 1e9 m (" + std::to_string(p.cwiseAbs().maxCoeff()) + ")");
 }
 
 }  // namespace detail

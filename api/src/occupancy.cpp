@@ -262,9 +262,7 @@ OccupancyUpdateStats OccupancyMap::insert_points(PointsView<const float> points_
   if (points_W.shape[1] != 3)
     fail(ErrorCode::kShapeMismatch,
          "points_W has " + str(points_W.shape[1]) + " columns, expected 3 (x, y, z)");
-  for (int a = 0; a < 3; ++a) detail::check_finite(sensor_origin_W[a], "sensor_origin_W");
-  if (!(sensor_origin_W.cwiseAbs().maxCoeff() <= 1e9))  // (finite as a float, see check_rigid)
-    fail(ErrorCode::kInvalidArgument, "sensor_origin_W is beyond 1e9 m");
+  detail::check_position(sensor_origin_W, "sensor_origin_W");
   detail::check_update_options(options, "options");
   if (options.mode == OccupancyUpdateMode::kProjective)
     fail(ErrorCode::kInvalidArgument,

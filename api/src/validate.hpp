@@ -86,6 +86,12 @@ void check_shape(const TensorView<T, N>& v, std::int64_t rows, std::int64_t cols
 void check_device_usable(Op op, Device device, const std::string& name);
 
 void check_intrinsics(const CameraIntrinsics& K, const std::string& name);
+/// Positions (camera translations, sensor origins) the float kernels take: finite, |x| <= 1e9 m
+/// per axis (a double finite as such can be inf as a float, and its square is inf from 1.8e19,
+/// which turned rays into NaN; found by a review).
+constexpr double kMaxPositionMetres = 1e9;
+void check_position(const Eigen::Vector3d& p, const std::string& name);
+/// Rigid within 1e-3 and a translation check_position accepts.
 void check_rigid(const Transform& T, const std::string& name);
 
 }  // namespace detail
