@@ -457,17 +457,19 @@ TEST(ReliabilityNetwork, OutOfMemoryScoresAreKOutOfMemory) {
   (void)net.score(ob, ActionSet::code486(), bf16);
   (void)scorer.score_encoded(f, obj, std::vector<float>(grasps.begin(), grasps.begin() + 6 * 64),
                              poses);
-  testdata::AddressSpaceCap cap(std::uint64_t{32} << 20);
-  if (!cap.active()) GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
-  EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many); }, ErrorCode::kOutOfMemory,
-                                    "QNetwork::score"));
-  EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many, bf16); }, ErrorCode::kOutOfMemory,
-                                    "QNetwork::score"));
-  EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses); },
-                                    ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
-  EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses, sbf16); },
-                                    ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
-  // and the network still scores what fits
+  {
+    testdata::AddressSpaceCap cap(std::uint64_t{32} << 20);
+    if (!cap.active()) GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
+    EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many); }, ErrorCode::kOutOfMemory,
+                                      "QNetwork::score"));
+    EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many, bf16); }, ErrorCode::kOutOfMemory,
+                                      "QNetwork::score"));
+    EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses); },
+                                      ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
+    EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses, sbf16); },
+                                      ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
+  }
+  // and the network still scores (the cap lifted)
   EXPECT_EQ(net.score(ob, ActionSet::code486()).data, q_small.data);
 }
 

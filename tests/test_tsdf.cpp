@@ -866,7 +866,15 @@ TEST(Tsdf, ClearBoxFacesAreExactFarFromTheOrigin) {
     }
     EXPECT_GT(cleared, 100u);
     EXPECT_GT(kept_at_faces, 10u);  // the faces' neighbours are observed, and stay
-    // a box between two voxel centres clears nothing
+    // a box between two voxel centres clears nothing, nor do boxes wholly beyond one side (far
+    // beyond the int range of voxel indices too)
+    ASSERT_TRUE(std::any_of(before.begin(), before.end(),
+                            [](const auto& kv) { return std::get<0>(kv.first) == 60; }));
+    ASSERT_TRUE(std::any_of(before.begin(), before.end(),
+                            [](const auto& kv) { return std::get<0>(kv.first) == 61; }));
+    vol.clear_box(Eigen::Vector3d(1e8, -1e12, -1e12), Eigen::Vector3d(2e8, 1e12, 1e12));
+    vol.clear_box(Eigen::Vector3d(-2e8, -1e12, -1e12), Eigen::Vector3d(-1e8, 1e12, 1e12));
+    vol.clear_box(Eigen::Vector3d(-1e12, -1e12, 1e300), Eigen::Vector3d(1e12, 1e12, 1e300));
     vol.clear_box(Eigen::Vector3d(voxel_centre(0, 60) + 1e-6, -1e12, -1e12),
                   Eigen::Vector3d(voxel_centre(0, 61) - 1e-6, 1e12, 1e12));
     EXPECT_EQ(observed_voxels(vol, c).size(), after.size());

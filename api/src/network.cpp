@@ -640,7 +640,14 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
     fail(ErrorCode::kUnsupported,
          "QNetwork::score: options.precision = kBF16 runs on the CPU only, device is " +
              device.str());
-  if (device.is_cuda()) return detail::QNetworkCuda::score(*this, ob, actions, n, device);
+  if (device.is_cuda()) {
+    try {  // (host buffers: the output and the per-call preparation)
+      return detail::QNetworkCuda::score(*this, ob, actions, n, device);
+    } catch (const std::bad_alloc&) {
+      fail(ErrorCode::kOutOfMemory,
+           "QNetwork::score: out of host memory for " + str(actions.size()) + " actions");
+    }
+  }
   return score(ob, actions, options);
 }
 

@@ -521,7 +521,8 @@ RefineResult refine_on(const std::vector<CollisionObject>& objects,
       // early stop after the step, on the deltas of the history so far (MoreFusion's order)
       const std::size_t L = r.loss_history.size();
       const std::size_t deltas = std::min<std::size_t>(L - 1, o.early_stop_window);
-      if (o.early_stop_patience > 0 && deltas > 0 &&
+      // (not after the last step: stopped_early means fewer than max_iterations steps)
+      if (o.early_stop_patience > 0 && deltas > 0 && r.iterations < o.max_iterations &&
           (!o.early_stop_full_window || deltas == static_cast<std::size_t>(o.early_stop_window))) {
         double max_delta = 0;
         for (std::size_t j = L - deltas; j < L; ++j)

@@ -361,8 +361,10 @@ void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi)
           break;
       }
     if (!(il <= ih)) return;  // no voxel centre in the box (this also catches NaN: none here)
-    l[a] = static_cast<int>(std::max(il, -kLimit));
-    h[a] = static_cast<int>(std::min(ih, kLimit));
+    // both ends clamped (a box wholly beyond one side becomes [2^30, 2^30] or [-2^30, -2^30],
+    // which holds no voxel; a range outside int would be undefined as a cast)
+    l[a] = static_cast<int>(std::clamp(il, -kLimit, kLimit));
+    h[a] = static_cast<int>(std::clamp(ih, -kLimit, kLimit));
   }
 #ifdef PILEKIT_HAS_CUDA
   if (impl_->gpu) return cuda::tsdf_clear_box(*impl_->gpu, l, h);
