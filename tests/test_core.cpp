@@ -395,6 +395,41 @@ TEST(CoreBuffer, ViewsOfTheWholeBuffer) {
   const PointsView<float> p = b.points(3, 4);
   EXPECT_EQ(p.shape[0], 3);
   EXPECT_EQ(p.strides[0], 4);
+  EXPECT_EQ(b.points(4).shape[0], 4);  // the last point ends at element 12
+  EXPECT_EQ(b.image(0, 5).shape[0], 0);
+  EXPECT_EQ(b.points(0).shape[0], 0);
+}
+
+// Views and typed copies that do not fit the buffer are refused: a view past the end would let
+// a kernel write out of bounds, and n * sizeof(T) wrapped around to a small copy (found by a
+// review).
+TEST(CoreBuffer, ShapesAndCountsBeyondTheBufferAreRefused) {
+  DeviceBuffer<float> b(12, Device::cpu());
+  for (const auto& [r, c] : std::vector<std::pair<std::int64_t, std::int64_t>>{
+           {4, 4}, {13, 1}, {1, 13}, {-1, 3}, {3, -1}, {std::int64_t{1} << 40, std::int64_t{1} << 40}})
+    EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.image(r, c); }, ErrorCode::kShapeMismatch,
+                                               "DeviceBuffer::image"))
+        << r << " x " << c;
+  for (const auto& [n, st] : std::vector<std::pair<std::int64_t, std::int64_t>>{
+           {5, 3}, {4, 4}, {1, 2}, {-1, 3}, {std::int64_t{1} << 62, 3}})
+    EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.points(n, st); },
+                                               ErrorCode::kShapeMismatch, "DeviceBuffer::points"))
+        << n << " points, stride " << st;
+  DeviceBuffer<float> two(2, Device::cpu());
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { two.points(1); }, ErrorCode::kShapeMismatch));
+  const std::vector<float> init = {1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12};
+  b.copy_from_host(init.data(), init.size());
+  std::vector<float> src(16, -1.0f);
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.copy_from_host(src.data(), 13); },
+                                             ErrorCode::kInvalidArgument, "size()"));
+  // (SIZE_MAX / 4 + 2) * 4 wraps around to 4 bytes: refused on the count
+  const std::size_t wraps = std::numeric_limits<std::size_t>::max() / sizeof(float) + 2;
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.copy_from_host(src.data(), wraps); },
+                                             ErrorCode::kInvalidArgument));
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.copy_to_host(src.data(), wraps); },
+                                             ErrorCode::kInvalidArgument));
+  EXPECT_EQ(b.to_host(), init);
+  EXPECT_EQ(src, std::vector<float>(16, -1.0f));
 }
 
 TEST(CoreBuffer, CopyRangeErrorsThrowAndLeaveContentsUnchanged) {

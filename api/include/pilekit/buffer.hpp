@@ -5,6 +5,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <limits>
+#include <new>
 #include <string>
 #include <utility>
 #include <vector>
@@ -76,21 +77,52 @@ class DeviceBuffer {
   std::size_t size() const noexcept { return n_; }
   Device device() const noexcept { return raw_.device(); }
 
-  void copy_from_host(const T* src, std::size_t n) { raw_.copy_from_host(src, n * sizeof(T)); }
-  void copy_to_host(T* dst, std::size_t n) const { raw_.copy_to_host(dst, n * sizeof(T)); }
+  /// Copies the first n elements (n <= size(), else kInvalidArgument).
+  void copy_from_host(const T* src, std::size_t n) {
+    check_count(n, "copy_from_host");
+    raw_.copy_from_host(src, n * sizeof(T));
+  }
+  void copy_to_host(T* dst, std::size_t n) const {
+    check_count(n, "copy_to_host");
+    raw_.copy_to_host(dst, n * sizeof(T));
+  }
+  /// A host copy (kOutOfMemory when the host has no room for it).
   std::vector<T> to_host() const {
-    std::vector<T> out(n_);
+    std::vector<T> out;
+    try {
+      out.resize(n_);
+    } catch (const std::bad_alloc&) {
+      throw Error(ErrorCode::kOutOfMemory, "DeviceBuffer::to_host: no host memory for " +
+                                               std::to_string(n_) + " elements");
+    }
     copy_to_host(out.data(), n_);
     return out;
   }
   void zero() { raw_.zero(); }
 
-  /// Views of the whole buffer.
+  /// Views of the buffer's first elements: all of them (view), rows x cols (image) or n points
+  /// `point_stride` elements apart (points). A negative size, a stride below 3, or a shape that
+  /// needs more elements than size() is kShapeMismatch.
   ArrayView<T> view() { return array_view(data(), static_cast<std::int64_t>(n_), device()); }
   ImageView<T> image(std::int64_t rows, std::int64_t cols) {
+    if (rows < 0 || cols < 0 ||
+        (rows > 0 && cols > 0 &&
+         static_cast<std::uint64_t>(rows) > n_ / static_cast<std::uint64_t>(cols)))
+      throw Error(ErrorCode::kShapeMismatch, "DeviceBuffer::image: rows x cols = " +
+                                                 std::to_string(rows) + " x " +
+                                                 std::to_string(cols) + " does not fit " +
+                                                 std::to_string(n_) + " elements");
     return image_view(data(), rows, cols, device());
   }
   PointsView<T> points(std::int64_t n, std::int64_t point_stride = 3) {
+    // the last point's 3 values end at (n - 1) * point_stride + 3
+    if (n < 0 || point_stride < 3 ||
+        (n > 0 && (n_ < 3 || static_cast<std::uint64_t>(n - 1) >
+                                 (n_ - 3) / static_cast<std::uint64_t>(point_stride))))
+      throw Error(ErrorCode::kShapeMismatch,
+                  "DeviceBuffer::points: n = " + std::to_string(n) + " points, point_stride = " +
+                      std::to_string(point_stride) + " do not fit " + std::to_string(n_) +
+                      " elements (point_stride must be >= 3)");
     return points_view(data(), n, point_stride, device());
   }
 
@@ -101,6 +133,12 @@ class DeviceBuffer {
                                                  " elements of " + std::to_string(sizeof(T)) +
                                                  " bytes overflow size_t");
     return n * sizeof(T);
+  }
+  void check_count(std::size_t n, const char* who) const {
+    if (n > n_)
+      throw Error(ErrorCode::kInvalidArgument, std::string("DeviceBuffer::") + who + ": n = " +
+                                                   std::to_string(n) + " exceeds size() = " +
+                                                   std::to_string(n_));
   }
   RawBuffer raw_;
   std::size_t n_ = 0;
