@@ -354,6 +354,16 @@ TEST(ReliabilityCollision, RobotModelBadInputMatrixLeavesTheModelUnchanged) {
   v << 0, 1, 0, 0, 0, 1, 0, 0, 0;
   Eigen::Matrix3Xi f(3, 1);
   f << 0, 1, 3;
+  // values finite but far too large (a review: prismatic values of 1e300 made link positions
+  // inf and a pair's distance NaN; FCL's bounding volumes square coordinates)
+  Eigen::VectorXd huge_q = home;
+  huge_q[1] = 1e300;
+  Eigen::MatrixXd qs_huge = qs;
+  qs_huge(4, 3) = -1e12;
+  Eigen::Matrix3Xd v_far = v;
+  v_far(2, 1) = 1e200;
+  Eigen::Matrix3Xi f_ok(3, 1);
+  f_ok << 0, 1, 2;
   const std::string tiny_urdf =
       R"(<robot name="r"><link name="a"/><link name="b"/><joint name="j" type="revolute">)"
       R"(<parent link="a"/><child link="b"/><axis xyz="0 0 1"/>)"
@@ -381,12 +391,21 @@ TEST(ReliabilityCollision, RobotModelBadInputMatrixLeavesTheModelUnchanged) {
       {"check 8 rows", ErrorCode::kShapeMismatch, "qs",
        [&] { m.check(Eigen::MatrixXd::Zero(8, 4)); }},
       {"check infinite joint", ErrorCode::kInvalidArgument, "qs", [&] { m.check(qs_inf); }},
+      {"check joint beyond 1e9", ErrorCode::kInvalidArgument, "qs", [&] { m.check(qs_huge); }},
+      {"self_collision joint 1e300", ErrorCode::kInvalidArgument, "q",
+       [&] { m.self_collision(huge_q); }},
+      {"link_meshes joint 1e300", ErrorCode::kInvalidArgument, "q",
+       [&] { m.link_meshes(huge_q); }},
+      {"box of size 1e300", ErrorCode::kInvalidArgument, "size[0]",
+       [&] { m.add_box(box, Eigen::Vector3d(1e300, 0.1, 0.1)); }},
+      {"mesh vertex at 1e200", ErrorCode::kInvalidArgument, "vertices",
+       [&] { m.add_mesh(v_far, f_ok, Transform::Identity()); }},
       {"URDF missing", ErrorCode::kIoError, "no_such.urdf",
        [&] { RobotCollisionModel::from_urdf_file("/nonexistent/no_such.urdf", chain); }},
       {"chain of another robot", ErrorCode::kInvalidArgument, "base link",
        [&] { RobotCollisionModel::from_urdf_file(urdf, other); }},
   };
-  EXPECT_EQ(expect_bad_input_matrix(rows, state), 13);
+  EXPECT_EQ(expect_bad_input_matrix(rows, state), 18);
   EXPECT_EQ(m.scene_size(), 1);
 }
 

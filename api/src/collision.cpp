@@ -16,6 +16,7 @@
 #include <cmath>
 #include <fstream>
 #include <map>
+#include <new>
 #include <set>
 #include <string>
 #include <tuple>
@@ -36,6 +37,11 @@ using detail::str;
 namespace {
 
 using GeometryPtr = std::shared_ptr<fcl::CollisionGeometryd>;
+
+/// Joint values the checks take (rad or m): finite and within 1e9.
+constexpr double kMaxJointValue = 1e9;
+/// Vertices and triangles of one collision mesh file, all its nodes' instances together.
+constexpr std::size_t kMaxMeshElements = std::size_t{1} << 26;
 
 /// One collision element of a link, rigidly attached to an "anchor" frame that the chain poses.
 struct LinkGeometry {
@@ -112,10 +118,16 @@ std::string resolve_mesh_path(const std::string& filename, const std::string& ur
 
 void collect_triangles(const aiScene* scene, const aiNode* node, const aiMatrix4x4& parent,
                        const Eigen::Vector3d& scale, std::vector<fcl::Vector3d>& vertices,
-                       std::vector<fcl::Triangle>& triangles) {
+                       std::vector<fcl::Triangle>& triangles, const std::string& path) {
   const aiMatrix4x4 T = parent * node->mTransformation;
   for (unsigned m = 0; m < node->mNumMeshes; ++m) {
     const aiMesh* mesh = scene->mMeshes[node->mMeshes[m]];
+    // a node tree can instance one mesh many times: the totals are bounded before appending
+    // (FCL counts in int)
+    if (vertices.size() + mesh->mNumVertices > kMaxMeshElements ||
+        triangles.size() + mesh->mNumFaces > kMaxMeshElements)
+      fail(ErrorCode::kResourceLimit, "collision mesh '" + path +
+                                          "' has more than 2^26 vertices or triangles");
     const std::size_t first = vertices.size();
     for (unsigned v = 0; v < mesh->mNumVertices; ++v) {
       const aiVector3D p = T * mesh->mVertices[v];
@@ -129,7 +141,7 @@ void collect_triangles(const aiScene* scene, const aiNode* node, const aiMatrix4
     }
   }
   for (unsigned c = 0; c < node->mNumChildren; ++c)
-    collect_triangles(scene, node->mChildren[c], T, scale, vertices, triangles);
+    collect_triangles(scene, node->mChildren[c], T, scale, vertices, triangles, path);
 }
 
 /// An OBBRSS BVH over the triangles, with its local AABB (used for the bounding-sphere cull).
@@ -153,12 +165,13 @@ GeometryPtr load_mesh(const std::string& path, const Eigen::Vector3d& scale) {
          "cannot load collision mesh '" + path + "': " + std::string(importer.GetErrorString()));
   std::vector<fcl::Vector3d> vertices;
   std::vector<fcl::Triangle> triangles;
-  collect_triangles(scene, scene->mRootNode, aiMatrix4x4(), scale, vertices, triangles);
+  collect_triangles(scene, scene->mRootNode, aiMatrix4x4(), scale, vertices, triangles, path);
   if (triangles.empty())
-    fail(ErrorCode::kIoError, "collision mesh '" + path + "' has no triangles");
+    fail(ErrorCode::kParseError, "collision mesh '" + path + "' has no triangles");
   for (const fcl::Vector3d& v : vertices)
-    if (!v.allFinite())
-      fail(ErrorCode::kIoError, "collision mesh '" + path + "' has a non-finite vertex");
+    if (!(v.allFinite() && v.cwiseAbs().maxCoeff() <= detail::kMaxPositionMetres))
+      fail(ErrorCode::kParseError,
+           "collision mesh '" + path + "' has a non-finite vertex or one beyond 1e9 m");
   return make_bvh(vertices, triangles, "mesh '" + path + "'");
 }
 
@@ -189,7 +202,9 @@ Transform held_joint_motion(const urdf::Joint& j) {
 inline bool spheres_overlap(const fcl::CollisionGeometryd& a, const Transform& Ta,
                             const fcl::CollisionGeometryd& b, const Transform& Tb) {
   const double r = a.aabb_radius + b.aabb_radius;
-  return ((Ta * a.aabb_center) - (Tb * b.aabb_center)).squaredNorm() <= r * r;
+  // written so that a NaN distance keeps the pair (conservative; q and positions are bounded,
+  // so it does not arise from valid input)
+  return !(((Ta * a.aabb_center) - (Tb * b.aabb_center)).squaredNorm() > r * r);
 }
 
 inline bool intersects(const fcl::CollisionGeometryd& a, const Transform& Ta,
@@ -217,6 +232,9 @@ struct RobotCollisionModel::Impl {
       fail(ErrorCode::kShapeMismatch,
            "q has " + str(q.size()) + " values for a chain of " + str(chain.dof()) + " joints");
     if (!q.allFinite()) fail(ErrorCode::kInvalidArgument, "q has a non-finite value");
+    // prismatic values of 1e300 made link positions inf, and inf - inf a NaN distance
+    if (q.size() > 0 && !(q.cwiseAbs().maxCoeff() <= kMaxJointValue))
+      fail(ErrorCode::kInvalidArgument, "q has a value beyond 1e9 (rad or m)");
   }
 
   /// T_base_geometry of every geometry at q (q already validated).
@@ -299,6 +317,7 @@ auto& checked(const P& impl) {
 
 RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_path,
                                                         const KinematicChain& chain) {
+  try {
   if (!file_exists(urdf_path))
     fail(ErrorCode::kIoError, "cannot open URDF file '" + urdf_path + "'");
   // owned so that a model with a link loop is freed too
@@ -466,23 +485,31 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
   for (const auto& p : candidates)
     if (!disabled.count(p)) impl->pairs.push_back(p);
   return RobotCollisionModel(std::move(impl));
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::from_urdf_file: out of memory");
+  }
 }
 
 void RobotCollisionModel::add_box(const Transform& T_base_box, const Eigen::Vector3d& size) {
+  try {
   Impl& m = checked(impl_);
   detail::check_rigid(T_base_box, "T_base_box");
   for (int k = 0; k < 3; ++k)
-    if (!(std::isfinite(size[k]) && size[k] > 0))
+    if (!(std::isfinite(size[k]) && size[k] > 0 && size[k] <= detail::kMaxPositionMetres))
       fail(ErrorCode::kInvalidArgument,
-           "box size[" + str(k) + "] must be finite and > 0, got " + str(size[k]));
+           "box size[" + str(k) + "] must be in (0, 1e9] m, got " + str(size[k]));
   GeometryPtr box = std::make_shared<fcl::Boxd>(size.x(), size.y(), size.z());
   box->computeLocalAABB();
   m.add_obstacle(std::move(box), T_base_box);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::add_box: out of memory");
+  }
 }
 
 void RobotCollisionModel::add_mesh(const Eigen::Matrix3Xd& vertices,
                                    const Eigen::Matrix3Xi& triangles,
                                    const Transform& T_base_mesh) {
+  try {
   Impl& m = checked(impl_);
   if (vertices.cols() < 3)
     fail(ErrorCode::kInvalidArgument,
@@ -490,6 +517,8 @@ void RobotCollisionModel::add_mesh(const Eigen::Matrix3Xd& vertices,
   if (triangles.cols() < 1)
     fail(ErrorCode::kInvalidArgument, "triangles has no columns (a mesh needs >= 1 triangle)");
   if (!vertices.allFinite()) fail(ErrorCode::kInvalidArgument, "vertices has a non-finite value");
+  if (!(vertices.cwiseAbs().maxCoeff() <= detail::kMaxPositionMetres))
+    fail(ErrorCode::kInvalidArgument, "vertices has a coordinate beyond 1e9 m");
   const int lo = triangles.minCoeff(), hi = triangles.maxCoeff();
   if (lo < 0 || hi >= vertices.cols())
     fail(ErrorCode::kInvalidArgument, "triangles has an index outside [0, " +
@@ -502,6 +531,9 @@ void RobotCollisionModel::add_mesh(const Eigen::Matrix3Xd& vertices,
   for (Eigen::Index i = 0; i < triangles.cols(); ++i)
     t.emplace_back(triangles(0, i), triangles(1, i), triangles(2, i));
   m.add_obstacle(make_bvh(v, t, "an obstacle mesh"), T_base_mesh);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::add_mesh: out of memory");
+  }
 }
 
 void RobotCollisionModel::clear_scene() { checked(impl_).scene.clear(); }
@@ -543,6 +575,7 @@ bool RobotCollisionModel::scene_collision(const Eigen::VectorXd& q) const {
 
 std::vector<std::pair<std::string, std::string>> RobotCollisionModel::colliding_pairs(
     const Eigen::VectorXd& q) const {
+  try {
   const Impl& m = checked(impl_);
   m.check_q(q);
   const std::vector<Transform> P = m.geometry_poses(q);
@@ -554,6 +587,9 @@ std::vector<std::pair<std::string, std::string>> RobotCollisionModel::colliding_
       if (m.link_hits_obstacle(l, m.scene[o], P))
         out.emplace_back(m.link_names[l], "scene:" + str(o));
   return out;
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::colliding_pairs: out of memory");
+  }
 }
 
 namespace {
@@ -565,6 +601,7 @@ bool has_link_mesh(const fcl::CollisionGeometryd* geom) {
 }  // namespace
 
 std::vector<Transform> RobotCollisionModel::link_mesh_poses(const Eigen::VectorXd& q) const {
+  try {
   const Impl& m = checked(impl_);
   m.check_q(q);
   const std::vector<Transform> P = m.geometry_poses(q);
@@ -572,10 +609,14 @@ std::vector<Transform> RobotCollisionModel::link_mesh_poses(const Eigen::VectorX
   for (std::size_t g = 0; g < m.geoms.size(); ++g)
     if (has_link_mesh(m.geoms[g].geometry.get())) out.push_back(P[g]);
   return out;
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::link_mesh_poses: out of memory");
+  }
 }
 
 std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
     const Eigen::VectorXd& q) const {
+  try {
   const Impl& m = checked(impl_);
   m.check_q(q);
   const std::vector<Transform> P = m.geometry_poses(q);
@@ -614,20 +655,29 @@ std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
     out.push_back(std::move(lm));
   }
   return out;
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::link_meshes: out of memory");
+  }
 }
 
 std::vector<std::uint8_t> RobotCollisionModel::check(const Eigen::MatrixXd& qs, bool self,
                                                      bool scene) const {
+  try {
   const Impl& m = checked(impl_);
   if (qs.rows() != m.chain.dof())
     fail(ErrorCode::kShapeMismatch,
          "qs has " + str(qs.rows()) + " rows for a chain of " + str(m.chain.dof()) + " joints");
   if (!qs.allFinite()) fail(ErrorCode::kInvalidArgument, "qs has a non-finite value");
+  if (qs.size() > 0 && !(qs.cwiseAbs().maxCoeff() <= kMaxJointValue))
+    fail(ErrorCode::kInvalidArgument, "qs has a value beyond 1e9 (rad or m)");
   std::vector<std::uint8_t> out(static_cast<std::size_t>(qs.cols()), 0);
   cpu::parallel_for(
       qs.cols(), [&](std::int64_t b) { out[b] = m.in_collision(qs.col(b), self, scene) ? 1 : 0; },
       8);
   return out;
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::check: out of memory");
+  }
 }
 
 }  // namespace pilekit

@@ -19,13 +19,21 @@ namespace pilekit {
 /// Collision geometry of a robot described by a URDF, posed by a KinematicChain of that URDF.
 /// Links checked: the chain's base, each joint's child link, and every link attached to one of
 /// them by fixed joints or by joints outside the chain (e.g. panda_hand and the fingers, held at
-/// their lower limit). Self-collision pairs: all link pairs that are not parent and child in the
-/// URDF tree. Thread safety: const member functions may run concurrently.
+/// their lower limit). Self-collision pairs: all pairs of links with geometry except (1) adjacent
+/// ones, where links without collision geometry are seen through (panda_link7 and panda_hand are
+/// adjacent through panda_link8), and (2) pairs whose geometry intersects both at the chain's
+/// mid-limits configuration and at the zero configuration clamped into the limits (coarse hulls
+/// that touch in ordinary poses, and rigidly attached links that always touch), as MoveIt's
+/// setup assistant disables them; checked_pairs() lists the pairs kept. Joint values must be
+/// finite and within 1e9 (rad or m). Thread safety: const member functions may run concurrently.
 class RobotCollisionModel {
  public:
   /// Loads the collision meshes named in `urdf_path` (paths relative to the URDF's folder, or
-  /// package:// paths resolved against it). Throws kIoError / kParseError / kInvalidArgument
-  /// (the chain's links are not in this URDF).
+  /// package:// paths resolved against it). Throws kIoError (a file cannot be opened or read),
+  /// kParseError (the URDF, or a mesh's contents: no triangles, a non-finite vertex or one beyond
+  /// 1e9 m), kInvalidArgument (the chain's links are not in this URDF), kResourceLimit (a mesh of
+  /// more than 2^26 vertices or triangles), kBackendError (FCL cannot build a mesh's BVH) or
+  /// kOutOfMemory.
   static RobotCollisionModel from_urdf_file(const std::string& urdf_path,
                                             const KinematicChain& chain);
   RobotCollisionModel(RobotCollisionModel&&) noexcept;
