@@ -1039,6 +1039,11 @@ std::vector<FillCase> fill_cases() {
        [](FillSetup& s) { s.vo.device = Device::cuda(0); },
        DM,
        {"observed"}},
+      // an observed rim cell that is not finite would make the whole hole NaN (a review)
+      {"rim_height_nan", [](FillSetup& s) { s.height[4 * kFCols + 4] = NAN; }, IA,
+       {"height(4, 4)", "not finite"}},
+      {"rim_height_inf", [](FillSetup& s) { s.height[8 * kFCols + 7] = INFINITY; }, IA,
+       {"height(8, 7)"}},
       // Host views only (supports(kHeightmapFillHoles, cuda) is false), whether or not a GPU
       // exists.
       {"views_on_cuda",
@@ -1056,9 +1061,9 @@ class BadInputFillHoles : public ::testing::TestWithParam<FillCase> {};
 TEST_P(BadInputFillHoles, ThrowsNamesArgumentAndWritesNothing) {
   const FillCase& c = GetParam();
   FillSetup s;
+  c.mutate(s);
   const std::vector<float> height_before = s.height;
   const std::vector<std::uint8_t> observed_before = s.observed;
-  c.mutate(s);
   EXPECT_TRUE(ThrowsError([&] { (void)fill_heightmap_holes(s.vh, s.vo); }, c.code, c.needles));
   ASSERT_EQ(s.height.size(), height_before.size());
   EXPECT_EQ(std::memcmp(s.height.data(), height_before.data(), s.height.size() * sizeof(float)), 0)

@@ -3,6 +3,8 @@
 
 #include <cholmod.h>
 
+#include <cmath>
+#include <limits>
 #include <new>
 #include <string>
 #include <vector>
@@ -37,7 +39,10 @@ struct Cholmod {
   void check(const void* result, const char* step) {
     if (!result || c.status < CHOLMOD_OK)
       detail::fail(
-          c.status == CHOLMOD_OUT_OF_MEMORY ? ErrorCode::kOutOfMemory : ErrorCode::kBackendError,
+          c.status == CHOLMOD_OUT_OF_MEMORY ? ErrorCode::kOutOfMemory
+          : c.status == CHOLMOD_TOO_LARGE
+              ? ErrorCode::kResourceLimit  // (its int indices: the factor's fill-in)
+              : ErrorCode::kBackendError,
           std::string("fill_heightmap_holes: CHOLMOD ") + step + " failed (status " +
               detail::str(c.status) + ")");
   }
@@ -102,6 +107,12 @@ std::int64_t fill_holes(ImageView<float> height, ImageView<const std::uint8_t> o
     for (std::int64_t c = 0; c < cols; ++c)
       if (!obs(r, c) && !outside[r * cols + c]) unknown[r * cols + c] = m++;
   if (m == 0) return 0;
+  // CHOLMOD's int interface: the triplet holds up to 3 m entries
+  if (m > std::numeric_limits<int>::max() / 3)
+    detail::fail(ErrorCode::kResourceLimit, "fill_heightmap_holes: " + std::to_string(m) +
+                                                " hole cells (limit " +
+                                                std::to_string(std::numeric_limits<int>::max() / 3) +
+                                                "); height unchanged");
 
   // 5-point Laplacian over the unknowns, known neighbours moved to the right-hand side. Enclosed
   // cells never touch the border, so each has 4 neighbours and the matrix is SPD.
@@ -125,7 +136,14 @@ std::int64_t fill_holes(ImageView<float> height, ImageView<const std::uint8_t> o
         const std::int64_t rr = r + dr[n], cc = c + dc[n];
         const std::int64_t j = unknown[rr * cols + cc];
         if (j < 0) {
-          bx[k] += h(rr, cc);
+          const float v = h(rr, cc);
+          if (!std::isfinite(v))  // it would make the whole hole NaN
+            detail::fail(ErrorCode::kInvalidArgument,
+                         "fill_heightmap_holes: height(" + std::to_string(rr) + ", " +
+                             std::to_string(cc) +
+                             "), an observed cell at a hole's rim, is not finite; height "
+                             "unchanged");
+          bx[k] += v;
         } else if (j < k) {
           Ti[nz] = static_cast<int>(k), Tj[nz] = static_cast<int>(j), Tx[nz] = -1.0, ++nz;
         }

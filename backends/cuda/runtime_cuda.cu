@@ -29,10 +29,15 @@ void* malloc_device(std::size_t bytes, int device) {
 }
 
 void free_device(void* ptr, int device) noexcept {
+  // noexcept (destructors call it): every status is checked and a failure is swallowed, with the
+  // runtime's sticky last error cleared, so that it is not reported later by an unrelated
+  // kernel's cudaGetLastError; the current device is put back only when it was switched (with
+  // unified addressing cudaFree frees the allocation whichever device is current).
   int previous = 0;
-  if (cudaGetDevice(&previous) == cudaSuccess && previous != device) cudaSetDevice(device);
-  cudaFree(ptr);
-  if (previous != device) cudaSetDevice(previous);
+  const bool known = cudaGetDevice(&previous) == cudaSuccess;
+  const bool switched = known && previous != device && cudaSetDevice(device) == cudaSuccess;
+  if (cudaFree(ptr) != cudaSuccess) (void)cudaGetLastError();
+  if (switched && cudaSetDevice(previous) != cudaSuccess) (void)cudaGetLastError();
 }
 
 void copy_host_to_device(void* dst, const void* src, std::size_t bytes, int device) {

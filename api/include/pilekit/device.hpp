@@ -41,7 +41,8 @@ class Device {
   int index_ = 0;
 };
 
-/// Number of CUDA devices usable now (0 without the CUDA backend or without a working driver).
+/// Number of usable CUDA devices (0 without the CUDA backend or without a working driver), as the
+/// driver reported it at the first call: it is asked once per process.
 int cuda_device_count();
 
 /// True when this library was compiled with the CUDA backend.

@@ -122,7 +122,9 @@ Heightmap make_heightmap(PointsView<const float> points_W, ArrayView<const std::
 /// Fills, in place, the empty cells (observed == 0) of `height` that belong to a 4-connected
 /// empty region not touching the border, by solving the discrete Laplace equation with the
 /// observed cells as boundary values (sparse Cholesky, SuiteSparse CHOLMOD). Returns the number of
-/// cells filled. Host (CPU) views only.
+/// cells filled. Host (CPU) views only. An observed cell at a hole's rim that is not finite is
+/// kInvalidArgument, a system too large for CHOLMOD's int indices kResourceLimit; `height` is
+/// unchanged on any error.
 std::int64_t fill_heightmap_holes(ImageView<float> height, ImageView<const std::uint8_t> observed);
 
 /// Real-world safety metric (SafePicking §4.5.3) between heightmaps before and after a task.
