@@ -279,26 +279,32 @@ TEST(Kinematics, ReferenceFkValues) {
 
 // ---- (c) Jacobian vs finite differences and vs KDL ---------------------------------------------
 
+// Largest |J - central difference of fk| over the columns of q (h = 1e-6).
+double worst_fd_jacobian_error(const KinematicChain& c, const Eigen::MatrixXd& q) {
+  const double h = 1e-6;
+  double worst = 0;
+  for (int i = 0; i < q.cols(); ++i) {
+    const Eigen::MatrixXd J = c.jacobian(q.col(i));
+    for (int j = 0; j < c.dof(); ++j) {
+      Eigen::VectorXd qp = q.col(i), qm = q.col(i);
+      qp[j] += h;
+      qm[j] -= h;
+      const Transform Tp = c.fk(qp), Tm = c.fk(qm);
+      const Eigen::Vector3d v = (Tp.translation() - Tm.translation()) / (2 * h);
+      const Eigen::Vector3d w = rotation_log(Tp.linear() * Tm.linear().transpose()) / (2 * h);
+      worst = std::max(worst, (J.col(j).head<3>() - v).cwiseAbs().maxCoeff());
+      worst = std::max(worst, (J.col(j).tail<3>() - w).cwiseAbs().maxCoeff());
+    }
+  }
+  return worst;
+}
+
 TEST(Kinematics, JacobianMatchesCentralDifferences) {
   for (const Transform& tool : {Transform::Identity(), KinematicChain::panda_suction_tool()}) {
     const KinematicChain c = KinematicChain::panda(tool);
     const Eigen::MatrixXd q = random_configs(c.lower(), c.upper(), 100, 777);
-    const double h = 1e-6;
-    double worst = 0;
-    for (int i = 0; i < q.cols(); ++i) {
-      const Eigen::MatrixXd J = c.jacobian(q.col(i));
-      ASSERT_EQ(J.cols(), 7);
-      for (int j = 0; j < 7; ++j) {
-        Eigen::VectorXd qp = q.col(i), qm = q.col(i);
-        qp[j] += h;
-        qm[j] -= h;
-        const Transform Tp = c.fk(qp), Tm = c.fk(qm);
-        const Eigen::Vector3d v = (Tp.translation() - Tm.translation()) / (2 * h);
-        const Eigen::Vector3d w = rotation_log(Tp.linear() * Tm.linear().transpose()) / (2 * h);
-        worst = std::max(worst, (J.col(j).head<3>() - v).cwiseAbs().maxCoeff());
-        worst = std::max(worst, (J.col(j).tail<3>() - w).cwiseAbs().maxCoeff());
-      }
-    }
+    ASSERT_EQ(c.jacobian(q.col(0)).cols(), 7);
+    const double worst = worst_fd_jacobian_error(c, q);
     EXPECT_LE(worst, 1e-6);
     std::printf("[ fd jac   ] worst |J - FD| = %.3g\n", worst);
   }
@@ -420,22 +426,7 @@ TEST(Kinematics, GeneralAxesAndPrismaticJoints) {
   EXPECT_EQ(c.joints()[3].type, JointType::kPrismatic);
   // the scalar chain's Jacobian against central differences of its FK
   const Eigen::MatrixXd q = random_configs(c.lower(), c.upper(), 100, 31337);
-  const double h = 1e-6;
-  double worst = 0;
-  for (int i = 0; i < q.cols(); ++i) {
-    const Eigen::MatrixXd J = c.jacobian(q.col(i));
-    for (int j = 0; j < c.dof(); ++j) {
-      Eigen::VectorXd qp = q.col(i), qm = q.col(i);
-      qp[j] += h;
-      qm[j] -= h;
-      const Transform Tp = c.fk(qp), Tm = c.fk(qm);
-      const Eigen::Vector3d v = (Tp.translation() - Tm.translation()) / (2 * h);
-      const Eigen::Vector3d w = rotation_log(Tp.linear() * Tm.linear().transpose()) / (2 * h);
-      worst = std::max(worst, (J.col(j).head<3>() - v).cwiseAbs().maxCoeff());
-      worst = std::max(worst, (J.col(j).tail<3>() - w).cwiseAbs().maxCoeff());
-    }
-  }
-  EXPECT_LE(worst, 1e-6);
+  EXPECT_LE(worst_fd_jacobian_error(c, q), 1e-6);
   // a prismatic joint moves the tool along its axis, without rotating it
   Eigen::VectorXd q0 = c.mid_limits(), q1 = q0;
   q1[3] += 0.1;
