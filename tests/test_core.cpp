@@ -411,10 +411,16 @@ TEST(CoreBuffer, ShapesAndCountsBeyondTheBufferAreRefused) {
                                                "DeviceBuffer::image"))
         << r << " x " << c;
   for (const auto& [n, st] : std::vector<std::pair<std::int64_t, std::int64_t>>{
-           {5, 3}, {4, 4}, {1, 2}, {-1, 3}, {std::int64_t{1} << 62, 3}})
+           {5, 3}, {4, 4}, {-1, 3}, {std::int64_t{1} << 62, 3}})
     EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.points(n, st); },
                                                ErrorCode::kShapeMismatch, "DeviceBuffer::points"))
         << n << " points, stride " << st;
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.points(1, 2); }, ErrorCode::kBadStride,
+                                             "point_stride"));
+  // exact fits with a stride above 3: the last point ends at (n - 1) * stride + 3
+  DeviceBuffer<float> eleven(11, Device::cpu()), ten(10, Device::cpu());
+  EXPECT_EQ(eleven.points(3, 4).shape[0], 3);
+  EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { ten.points(3, 4); }, ErrorCode::kShapeMismatch));
   DeviceBuffer<float> two(2, Device::cpu());
   EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { two.points(1); }, ErrorCode::kShapeMismatch));
   const std::vector<float> init = {1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12};

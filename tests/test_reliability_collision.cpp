@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdio>
 #include <fstream>
 #include <random>
 #include <string>
@@ -369,6 +370,14 @@ TEST(ReliabilityCollision, RobotModelBadInputMatrixLeavesTheModelUnchanged) {
       R"(<parent link="a"/><child link="b"/><axis xyz="0 0 1"/>)"
       R"(<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>)";
   const KinematicChain other = KinematicChain::from_urdf_string(tiny_urdf, "a", "b");
+  // the same robot with a 1e300 m collision box on link b (FCL's bounding volumes would be inf)
+  const std::string huge_box_urdf = ::testing::TempDir() + "pilekit_huge_box.urdf";
+  std::ofstream(huge_box_urdf)
+      << R"(<robot name="r"><link name="a"/><link name="b"><collision><geometry>)"
+      << R"(<box size="1e300 0.1 0.1"/></geometry></collision></link>)"
+      << R"(<joint name="j" type="revolute"><parent link="a"/><child link="b"/>)"
+      << R"(<axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>)"
+      << "</robot>";
   const std::vector<BadInputRow> rows = {
       {"disable unknown link_a", ErrorCode::kInvalidArgument, "link_a",
        [&] { m.disable_pair("no_such_link", "panda_link3"); }},
@@ -394,8 +403,7 @@ TEST(ReliabilityCollision, RobotModelBadInputMatrixLeavesTheModelUnchanged) {
       {"check joint beyond 1e9", ErrorCode::kInvalidArgument, "qs", [&] { m.check(qs_huge); }},
       {"self_collision joint 1e300", ErrorCode::kInvalidArgument, "q",
        [&] { m.self_collision(huge_q); }},
-      {"link_meshes joint 1e300", ErrorCode::kInvalidArgument, "q",
-       [&] { m.link_meshes(huge_q); }},
+      {"link_meshes joint 1e300", ErrorCode::kInvalidArgument, "q", [&] { m.link_meshes(huge_q); }},
       {"box of size 1e300", ErrorCode::kInvalidArgument, "size[0]",
        [&] { m.add_box(box, Eigen::Vector3d(1e300, 0.1, 0.1)); }},
       {"mesh vertex at 1e200", ErrorCode::kInvalidArgument, "vertices",
@@ -404,8 +412,11 @@ TEST(ReliabilityCollision, RobotModelBadInputMatrixLeavesTheModelUnchanged) {
        [&] { RobotCollisionModel::from_urdf_file("/nonexistent/no_such.urdf", chain); }},
       {"chain of another robot", ErrorCode::kInvalidArgument, "base link",
        [&] { RobotCollisionModel::from_urdf_file(urdf, other); }},
+      {"URDF box of 1e300 m", ErrorCode::kParseError, "box size x",
+       [&] { RobotCollisionModel::from_urdf_file(huge_box_urdf, other); }},
   };
-  EXPECT_EQ(expect_bad_input_matrix(rows, state), 18);
+  EXPECT_EQ(expect_bad_input_matrix(rows, state), 19);
+  std::remove(huge_box_urdf.c_str());
   EXPECT_EQ(m.scene_size(), 1);
 }
 

@@ -126,8 +126,8 @@ void collect_triangles(const aiScene* scene, const aiNode* node, const aiMatrix4
     // (FCL counts in int)
     if (vertices.size() + mesh->mNumVertices > kMaxMeshElements ||
         triangles.size() + mesh->mNumFaces > kMaxMeshElements)
-      fail(ErrorCode::kResourceLimit, "collision mesh '" + path +
-                                          "' has more than 2^26 vertices or triangles");
+      fail(ErrorCode::kResourceLimit,
+           "collision mesh '" + path + "' has more than 2^26 vertices or triangles");
     const std::size_t first = vertices.size();
     for (unsigned v = 0; v < mesh->mNumVertices; ++v) {
       const aiVector3D p = T * mesh->mVertices[v];
@@ -161,7 +161,7 @@ GeometryPtr load_mesh(const std::string& path, const Eigen::Vector3d& scale) {
   Assimp::Importer importer;
   const aiScene* scene = detail::import_mesh_file(importer, path);
   if (scene == nullptr || scene->mRootNode == nullptr)
-    fail(ErrorCode::kIoError,
+    fail(ErrorCode::kParseError,  // the file exists (checked above): its contents are bad
          "cannot load collision mesh '" + path + "': " + std::string(importer.GetErrorString()));
   std::vector<fcl::Vector3d> vertices;
   std::vector<fcl::Triangle> triangles;
@@ -176,8 +176,14 @@ GeometryPtr load_mesh(const std::string& path, const Eigen::Vector3d& scale) {
 }
 
 void check_positive_dim(double v, const std::string& what) {
-  if (!(std::isfinite(v) && v > 0))
-    fail(ErrorCode::kParseError, what + " must be finite and > 0, got " + str(v));
+  if (!(std::isfinite(v) && v > 0 && v <= detail::kMaxPositionMetres))
+    fail(ErrorCode::kParseError, what + " must be in (0, 1e9] m, got " + str(v));
+}
+
+/// A URDF pose or held joint value the checks can use: finite and within 1e9 (m or rad).
+void check_urdf_value(double v, const std::string& what) {
+  if (!(std::isfinite(v) && std::fabs(v) <= detail::kMaxPositionMetres))
+    fail(ErrorCode::kParseError, what + " must be finite and within 1e9, got " + str(v));
 }
 
 /// Motion of a joint outside the chain, held at its lower limit (0 when it has none, e.g.
@@ -191,9 +197,11 @@ Transform held_joint_motion(const urdf::Joint& j) {
   Eigen::Vector3d axis(j.axis.x, j.axis.y, j.axis.z);
   if (!(axis.norm() > 0) || value == 0.0) return M;
   axis.normalize();
-  if (j.type == urdf::Joint::PRISMATIC)
+  if (j.type == urdf::Joint::PRISMATIC) {
+    // (a revolute joint's angle may be anything finite; a held slide moves its links that far)
+    check_urdf_value(value, "the lower limit of held prismatic joint '" + j.name + "'");
     M.translation() = value * axis;
-  else
+  } else
     M.linear() = Eigen::AngleAxisd(value, axis).toRotationMatrix();
   return M;
 }
@@ -202,8 +210,8 @@ Transform held_joint_motion(const urdf::Joint& j) {
 inline bool spheres_overlap(const fcl::CollisionGeometryd& a, const Transform& Ta,
                             const fcl::CollisionGeometryd& b, const Transform& Tb) {
   const double r = a.aabb_radius + b.aabb_radius;
-  // written so that a NaN distance keeps the pair (conservative; q and positions are bounded,
-  // so it does not arise from valid input)
+  // written so that a NaN distance keeps the pair (conservative: joint values, URDF and scene
+  // sizes and positions are bounded by 1e9, so it should not arise)
   return !(((Ta * a.aabb_center) - (Tb * b.aabb_center)).squaredNorm() > r * r);
 }
 
@@ -318,173 +326,177 @@ auto& checked(const P& impl) {
 RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_path,
                                                         const KinematicChain& chain) {
   try {
-  if (!file_exists(urdf_path))
-    fail(ErrorCode::kIoError, "cannot open URDF file '" + urdf_path + "'");
-  // owned so that a model with a link loop is freed too
-  const detail::UrdfModel model =
-      detail::UrdfModel::parse(urdf_path, true, "URDF '" + urdf_path + "'");
-  const std::string robot =
-      "' is not a link of robot '" + model->getName() + "' (" + urdf_path + ")";
-  if (!model->getLink(chain.base_link()))
-    fail(ErrorCode::kInvalidArgument, "the chain's base link '" + chain.base_link() + robot);
-  if (!model->getLink(chain.tip_link()))
-    fail(ErrorCode::kInvalidArgument, "the chain's tip link '" + chain.tip_link() + robot);
-  for (const ChainJoint& j : chain.joints())
-    if (!model->getLink(j.child_link))
-      fail(ErrorCode::kInvalidArgument, "the chain's link '" + j.child_link + robot);
+    if (!file_exists(urdf_path))
+      fail(ErrorCode::kIoError, "cannot open URDF file '" + urdf_path + "'");
+    // owned so that a model with a link loop is freed too
+    const detail::UrdfModel model =
+        detail::UrdfModel::parse(urdf_path, true, "URDF '" + urdf_path + "'");
+    const std::string robot =
+        "' is not a link of robot '" + model->getName() + "' (" + urdf_path + ")";
+    if (!model->getLink(chain.base_link()))
+      fail(ErrorCode::kInvalidArgument, "the chain's base link '" + chain.base_link() + robot);
+    if (!model->getLink(chain.tip_link()))
+      fail(ErrorCode::kInvalidArgument, "the chain's tip link '" + chain.tip_link() + robot);
+    for (const ChainJoint& j : chain.joints())
+      if (!model->getLink(j.child_link))
+        fail(ErrorCode::kInvalidArgument, "the chain's link '" + j.child_link + robot);
 
-  auto impl = std::make_unique<Impl>(chain);
-  const int dof = chain.dof();
+    auto impl = std::make_unique<Impl>(chain);
+    const int dof = chain.dof();
 
-  // Anchors: links whose pose the chain gives (base, each joint's child, tip).
-  std::vector<std::string> anchor_links = {chain.base_link()};
-  for (const ChainJoint& j : chain.joints()) anchor_links.push_back(j.child_link);
-  anchor_links.push_back(chain.tip_link());
-  std::unordered_map<std::string, int> anchor_of;
-  for (int a = 0; a < static_cast<int>(anchor_links.size()); ++a)
-    anchor_of.emplace(anchor_links[a], a);  // first wins (tip == last child: same pose)
+    // Anchors: links whose pose the chain gives (base, each joint's child, tip).
+    std::vector<std::string> anchor_links = {chain.base_link()};
+    for (const ChainJoint& j : chain.joints()) anchor_links.push_back(j.child_link);
+    anchor_links.push_back(chain.tip_link());
+    std::unordered_map<std::string, int> anchor_of;
+    for (int a = 0; a < static_cast<int>(anchor_links.size()); ++a)
+      anchor_of.emplace(anchor_links[a], a);  // first wins (tip == last child: same pose)
 
-  // Every link below an anchor that is reached without passing another anchor is attached to it
-  // by joints outside the chain (fixed ones, or moving ones held at their lower limit).
-  const std::string urdf_dir = parent_dir(urdf_path);
-  std::map<std::tuple<std::string, double, double, double>, GeometryPtr> mesh_cache;
-  std::set<std::string> visited;
-  struct Pending {
-    urdf::LinkConstSharedPtr link;
-    Transform T_anchor_link;
-  };
-  for (int a = 0; a < static_cast<int>(anchor_links.size()); ++a) {
-    if (anchor_of.at(anchor_links[a]) != a) continue;
-    std::vector<Pending> stack = {{model->getLink(anchor_links[a]), Transform::Identity()}};
-    while (!stack.empty()) {
-      const Pending cur = stack.back();
-      stack.pop_back();
-      const urdf::Link& link = *cur.link;
-      if (!visited.insert(link.name).second) continue;
-      std::vector<urdf::CollisionSharedPtr> collisions = link.collision_array;
-      if (collisions.empty() && link.collision) collisions.push_back(link.collision);
-      int link_index = -1;
-      for (const urdf::CollisionSharedPtr& c : collisions) {
-        if (!c || !c->geometry) continue;
-        const std::string what = "collision geometry of link '" + link.name + "'";
-        GeometryPtr geometry;
-        switch (c->geometry->type) {
-          case urdf::Geometry::MESH: {
-            const auto& mesh = static_cast<const urdf::Mesh&>(*c->geometry);
-            const Eigen::Vector3d scale(mesh.scale.x, mesh.scale.y, mesh.scale.z);
-            for (int k = 0; k < 3; ++k)
-              if (!(std::isfinite(scale[k]) && scale[k] != 0))
-                fail(ErrorCode::kParseError, "mesh scale of " + what +
-                                                 " must be finite and "
-                                                 "non-zero, got " +
-                                                 str(scale[k]));
-            const std::string path = resolve_mesh_path(mesh.filename, urdf_dir);
-            GeometryPtr& cached =
-                mesh_cache[std::make_tuple(path, scale.x(), scale.y(), scale.z())];
-            if (!cached) cached = load_mesh(path, scale);
-            geometry = cached;
-            break;
-          }
-          case urdf::Geometry::BOX: {
-            const auto& box = static_cast<const urdf::Box&>(*c->geometry);
-            check_positive_dim(box.dim.x, "box size x of " + what);
-            check_positive_dim(box.dim.y, "box size y of " + what);
-            check_positive_dim(box.dim.z, "box size z of " + what);
-            geometry = std::make_shared<fcl::Boxd>(box.dim.x, box.dim.y, box.dim.z);
-            break;
-          }
-          case urdf::Geometry::CYLINDER: {
-            const auto& cyl = static_cast<const urdf::Cylinder&>(*c->geometry);
-            check_positive_dim(cyl.radius, "cylinder radius of " + what);
-            check_positive_dim(cyl.length, "cylinder length of " + what);
-            geometry = std::make_shared<fcl::Cylinderd>(cyl.radius, cyl.length);
-            break;
-          }
-          case urdf::Geometry::SPHERE: {
-            const auto& sphere = static_cast<const urdf::Sphere&>(*c->geometry);
-            check_positive_dim(sphere.radius, "sphere radius of " + what);
-            geometry = std::make_shared<fcl::Sphered>(sphere.radius);
-            break;
-          }
-          default:
-            fail(ErrorCode::kParseError, what + " has an unknown type");
-        }
-        geometry->computeLocalAABB();
-        if (link_index < 0) {
-          link_index = static_cast<int>(impl->link_names.size());
-          impl->link_names.push_back(link.name);
-          impl->link_geoms.emplace_back();
-        }
-        impl->link_geoms[link_index].push_back(static_cast<int>(impl->geoms.size()));
-        impl->geoms.push_back(
-            LinkGeometry{geometry, link_index, a, cur.T_anchor_link * to_transform(c->origin)});
-      }
-      // Children in reverse so that the stack visits them in the URDF's order.
-      for (auto it = link.child_joints.rbegin(); it != link.child_joints.rend(); ++it) {
-        const urdf::Joint& j = **it;
-        if (anchor_of.count(j.child_link_name)) continue;  // posed by the chain itself
-        const urdf::LinkConstSharedPtr child = model->getLink(j.child_link_name);
-        if (!child) continue;
-        stack.push_back(
-            {child, cur.T_anchor_link * to_transform(j.parent_to_joint_origin_transform) *
-                        held_joint_motion(j)});
-      }
-    }
-  }
-
-  // Adjacent pairs: parent and child in the URDF tree, where links without collision geometry
-  // are seen through (as MoveIt's setup assistant does): two links with geometry are adjacent
-  // when the tree path between them passes only through links without geometry. For the Panda,
-  // panda_link7 and panda_hand are adjacent through the geometry-less panda_link8.
-  const int n = static_cast<int>(impl->link_names.size());
-  std::set<std::pair<int, int>> adjacent;
-  {
-    auto has_geometry = [&](const urdf::Link& l) {
-      return !l.collision_array.empty() || static_cast<bool>(l.collision);
+    // Every link below an anchor that is reached without passing another anchor is attached to it
+    // by joints outside the chain (fixed ones, or moving ones held at their lower limit).
+    const std::string urdf_dir = parent_dir(urdf_path);
+    std::map<std::tuple<std::string, double, double, double>, GeometryPtr> mesh_cache;
+    std::set<std::string> visited;
+    struct Pending {
+      urdf::LinkConstSharedPtr link;
+      Transform T_anchor_link;
     };
-    for (int i = 0; i < n; ++i) {
-      std::vector<urdf::LinkConstSharedPtr> frontier = {model->getLink(impl->link_names[i])};
-      std::set<std::string> seen = {impl->link_names[i]};
-      while (!frontier.empty()) {
-        const urdf::LinkConstSharedPtr l = frontier.back();
-        frontier.pop_back();
-        std::vector<urdf::LinkConstSharedPtr> neighbours;
-        if (l->getParent()) neighbours.push_back(l->getParent());
-        for (const urdf::LinkSharedPtr& c : l->child_links) neighbours.push_back(c);
-        for (const urdf::LinkConstSharedPtr& nb : neighbours) {
-          if (!seen.insert(nb->name).second) continue;
-          if (has_geometry(*nb)) {
-            const int k = impl->link_index(nb->name);
-            if (k >= 0) adjacent.emplace(std::min(i, k), std::max(i, k));
-          } else {
-            frontier.push_back(nb);
+    for (int a = 0; a < static_cast<int>(anchor_links.size()); ++a) {
+      if (anchor_of.at(anchor_links[a]) != a) continue;
+      std::vector<Pending> stack = {{model->getLink(anchor_links[a]), Transform::Identity()}};
+      while (!stack.empty()) {
+        const Pending cur = stack.back();
+        stack.pop_back();
+        const urdf::Link& link = *cur.link;
+        if (!visited.insert(link.name).second) continue;
+        std::vector<urdf::CollisionSharedPtr> collisions = link.collision_array;
+        if (collisions.empty() && link.collision) collisions.push_back(link.collision);
+        int link_index = -1;
+        for (const urdf::CollisionSharedPtr& c : collisions) {
+          if (!c || !c->geometry) continue;
+          const std::string what = "collision geometry of link '" + link.name + "'";
+          GeometryPtr geometry;
+          switch (c->geometry->type) {
+            case urdf::Geometry::MESH: {
+              const auto& mesh = static_cast<const urdf::Mesh&>(*c->geometry);
+              const Eigen::Vector3d scale(mesh.scale.x, mesh.scale.y, mesh.scale.z);
+              for (int k = 0; k < 3; ++k)
+                if (!(std::isfinite(scale[k]) && scale[k] != 0))
+                  fail(ErrorCode::kParseError, "mesh scale of " + what +
+                                                   " must be finite and "
+                                                   "non-zero, got " +
+                                                   str(scale[k]));
+              const std::string path = resolve_mesh_path(mesh.filename, urdf_dir);
+              GeometryPtr& cached =
+                  mesh_cache[std::make_tuple(path, scale.x(), scale.y(), scale.z())];
+              if (!cached) cached = load_mesh(path, scale);
+              geometry = cached;
+              break;
+            }
+            case urdf::Geometry::BOX: {
+              const auto& box = static_cast<const urdf::Box&>(*c->geometry);
+              check_positive_dim(box.dim.x, "box size x of " + what);
+              check_positive_dim(box.dim.y, "box size y of " + what);
+              check_positive_dim(box.dim.z, "box size z of " + what);
+              geometry = std::make_shared<fcl::Boxd>(box.dim.x, box.dim.y, box.dim.z);
+              break;
+            }
+            case urdf::Geometry::CYLINDER: {
+              const auto& cyl = static_cast<const urdf::Cylinder&>(*c->geometry);
+              check_positive_dim(cyl.radius, "cylinder radius of " + what);
+              check_positive_dim(cyl.length, "cylinder length of " + what);
+              geometry = std::make_shared<fcl::Cylinderd>(cyl.radius, cyl.length);
+              break;
+            }
+            case urdf::Geometry::SPHERE: {
+              const auto& sphere = static_cast<const urdf::Sphere&>(*c->geometry);
+              check_positive_dim(sphere.radius, "sphere radius of " + what);
+              geometry = std::make_shared<fcl::Sphered>(sphere.radius);
+              break;
+            }
+            default:
+              fail(ErrorCode::kParseError, what + " has an unknown type");
+          }
+          geometry->computeLocalAABB();
+          const urdf::Vector3& cp = c->origin.position;
+          check_urdf_value(cp.x, "collision origin x of " + what);
+          check_urdf_value(cp.y, "collision origin y of " + what);
+          check_urdf_value(cp.z, "collision origin z of " + what);
+          if (link_index < 0) {
+            link_index = static_cast<int>(impl->link_names.size());
+            impl->link_names.push_back(link.name);
+            impl->link_geoms.emplace_back();
+          }
+          impl->link_geoms[link_index].push_back(static_cast<int>(impl->geoms.size()));
+          impl->geoms.push_back(
+              LinkGeometry{geometry, link_index, a, cur.T_anchor_link * to_transform(c->origin)});
+        }
+        // Children in reverse so that the stack visits them in the URDF's order.
+        for (auto it = link.child_joints.rbegin(); it != link.child_joints.rend(); ++it) {
+          const urdf::Joint& j = **it;
+          if (anchor_of.count(j.child_link_name)) continue;  // posed by the chain itself
+          const urdf::LinkConstSharedPtr child = model->getLink(j.child_link_name);
+          if (!child) continue;
+          stack.push_back(
+              {child, cur.T_anchor_link * to_transform(j.parent_to_joint_origin_transform) *
+                          held_joint_motion(j)});
+        }
+      }
+    }
+
+    // Adjacent pairs: parent and child in the URDF tree, where links without collision geometry
+    // are seen through (as MoveIt's setup assistant does): two links with geometry are adjacent
+    // when the tree path between them passes only through links without geometry. For the Panda,
+    // panda_link7 and panda_hand are adjacent through the geometry-less panda_link8.
+    const int n = static_cast<int>(impl->link_names.size());
+    std::set<std::pair<int, int>> adjacent;
+    {
+      auto has_geometry = [&](const urdf::Link& l) {
+        return !l.collision_array.empty() || static_cast<bool>(l.collision);
+      };
+      for (int i = 0; i < n; ++i) {
+        std::vector<urdf::LinkConstSharedPtr> frontier = {model->getLink(impl->link_names[i])};
+        std::set<std::string> seen = {impl->link_names[i]};
+        while (!frontier.empty()) {
+          const urdf::LinkConstSharedPtr l = frontier.back();
+          frontier.pop_back();
+          std::vector<urdf::LinkConstSharedPtr> neighbours;
+          if (l->getParent()) neighbours.push_back(l->getParent());
+          for (const urdf::LinkSharedPtr& c : l->child_links) neighbours.push_back(c);
+          for (const urdf::LinkConstSharedPtr& nb : neighbours) {
+            if (!seen.insert(nb->name).second) continue;
+            if (has_geometry(*nb)) {
+              const int k = impl->link_index(nb->name);
+              if (k >= 0) adjacent.emplace(std::min(i, k), std::max(i, k));
+            } else {
+              frontier.push_back(nb);
+            }
           }
         }
       }
     }
-  }
-  std::vector<std::pair<int, int>> candidates;
-  for (int i = 0; i < n; ++i)
-    for (int k = i + 1; k < n; ++k)
-      if (!adjacent.count({i, k})) candidates.emplace_back(i, k);
+    std::vector<std::pair<int, int>> candidates;
+    for (int i = 0; i < n; ++i)
+      for (int k = i + 1; k < n; ++k)
+        if (!adjacent.count({i, k})) candidates.emplace_back(i, k);
 
-  // Default disabled pairs (like MoveIt's "Default" reason): the coarse hulls of some non-adjacent
-  // links touch in ordinary poses, so every candidate pair that intersects BOTH at the chain's
-  // mid-limits configuration AND at the zero configuration clamped into the limits is never
-  // checked. Pairs rigidly attached to each other (e.g. the two fingers) intersect either always
-  // or never, so this also drops those that always do.
-  const Eigen::VectorXd mid = chain.mid_limits();
-  const Eigen::VectorXd zero =
-      Eigen::VectorXd::Zero(dof).cwiseMax(chain.lower()).cwiseMin(chain.upper());
-  const auto at_mid = impl->self_hits(candidates, impl->geometry_poses(mid), true);
-  const auto at_zero = impl->self_hits(candidates, impl->geometry_poses(zero), true);
-  const std::set<std::pair<int, int>> zero_set(at_zero.begin(), at_zero.end());
-  std::set<std::pair<int, int>> disabled;
-  for (const auto& p : at_mid)
-    if (zero_set.count(p)) disabled.insert(p);
-  for (const auto& p : candidates)
-    if (!disabled.count(p)) impl->pairs.push_back(p);
-  return RobotCollisionModel(std::move(impl));
+    // Default disabled pairs (like MoveIt's "Default" reason): the coarse hulls of some
+    // non-adjacent links touch in ordinary poses, so every candidate pair that intersects BOTH at
+    // the chain's mid-limits configuration AND at the zero configuration clamped into the limits is
+    // never checked. Pairs rigidly attached to each other (e.g. the two fingers) intersect either
+    // always or never, so this also drops those that always do.
+    const Eigen::VectorXd mid = chain.mid_limits();
+    const Eigen::VectorXd zero =
+        Eigen::VectorXd::Zero(dof).cwiseMax(chain.lower()).cwiseMin(chain.upper());
+    const auto at_mid = impl->self_hits(candidates, impl->geometry_poses(mid), true);
+    const auto at_zero = impl->self_hits(candidates, impl->geometry_poses(zero), true);
+    const std::set<std::pair<int, int>> zero_set(at_zero.begin(), at_zero.end());
+    std::set<std::pair<int, int>> disabled;
+    for (const auto& p : at_mid)
+      if (zero_set.count(p)) disabled.insert(p);
+    for (const auto& p : candidates)
+      if (!disabled.count(p)) impl->pairs.push_back(p);
+    return RobotCollisionModel(std::move(impl));
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::from_urdf_file: out of memory");
   }
@@ -492,15 +504,15 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
 
 void RobotCollisionModel::add_box(const Transform& T_base_box, const Eigen::Vector3d& size) {
   try {
-  Impl& m = checked(impl_);
-  detail::check_rigid(T_base_box, "T_base_box");
-  for (int k = 0; k < 3; ++k)
-    if (!(std::isfinite(size[k]) && size[k] > 0 && size[k] <= detail::kMaxPositionMetres))
-      fail(ErrorCode::kInvalidArgument,
-           "box size[" + str(k) + "] must be in (0, 1e9] m, got " + str(size[k]));
-  GeometryPtr box = std::make_shared<fcl::Boxd>(size.x(), size.y(), size.z());
-  box->computeLocalAABB();
-  m.add_obstacle(std::move(box), T_base_box);
+    Impl& m = checked(impl_);
+    detail::check_rigid(T_base_box, "T_base_box");
+    for (int k = 0; k < 3; ++k)
+      if (!(std::isfinite(size[k]) && size[k] > 0 && size[k] <= detail::kMaxPositionMetres))
+        fail(ErrorCode::kInvalidArgument,
+             "box size[" + str(k) + "] must be in (0, 1e9] m, got " + str(size[k]));
+    GeometryPtr box = std::make_shared<fcl::Boxd>(size.x(), size.y(), size.z());
+    box->computeLocalAABB();
+    m.add_obstacle(std::move(box), T_base_box);
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::add_box: out of memory");
   }
@@ -510,27 +522,28 @@ void RobotCollisionModel::add_mesh(const Eigen::Matrix3Xd& vertices,
                                    const Eigen::Matrix3Xi& triangles,
                                    const Transform& T_base_mesh) {
   try {
-  Impl& m = checked(impl_);
-  if (vertices.cols() < 3)
-    fail(ErrorCode::kInvalidArgument,
-         "vertices has " + str(vertices.cols()) + " columns (a mesh needs >= 3 vertices)");
-  if (triangles.cols() < 1)
-    fail(ErrorCode::kInvalidArgument, "triangles has no columns (a mesh needs >= 1 triangle)");
-  if (!vertices.allFinite()) fail(ErrorCode::kInvalidArgument, "vertices has a non-finite value");
-  if (!(vertices.cwiseAbs().maxCoeff() <= detail::kMaxPositionMetres))
-    fail(ErrorCode::kInvalidArgument, "vertices has a coordinate beyond 1e9 m");
-  const int lo = triangles.minCoeff(), hi = triangles.maxCoeff();
-  if (lo < 0 || hi >= vertices.cols())
-    fail(ErrorCode::kInvalidArgument, "triangles has an index outside [0, " +
-                                          str(vertices.cols() - 1) + "]: " + str(lo < 0 ? lo : hi));
-  detail::check_rigid(T_base_mesh, "T_base_mesh");
-  std::vector<fcl::Vector3d> v(vertices.cols());
-  for (Eigen::Index i = 0; i < vertices.cols(); ++i) v[i] = vertices.col(i);
-  std::vector<fcl::Triangle> t;
-  t.reserve(triangles.cols());
-  for (Eigen::Index i = 0; i < triangles.cols(); ++i)
-    t.emplace_back(triangles(0, i), triangles(1, i), triangles(2, i));
-  m.add_obstacle(make_bvh(v, t, "an obstacle mesh"), T_base_mesh);
+    Impl& m = checked(impl_);
+    if (vertices.cols() < 3)
+      fail(ErrorCode::kInvalidArgument,
+           "vertices has " + str(vertices.cols()) + " columns (a mesh needs >= 3 vertices)");
+    if (triangles.cols() < 1)
+      fail(ErrorCode::kInvalidArgument, "triangles has no columns (a mesh needs >= 1 triangle)");
+    if (!vertices.allFinite()) fail(ErrorCode::kInvalidArgument, "vertices has a non-finite value");
+    if (!(vertices.cwiseAbs().maxCoeff() <= detail::kMaxPositionMetres))
+      fail(ErrorCode::kInvalidArgument, "vertices has a coordinate beyond 1e9 m");
+    const int lo = triangles.minCoeff(), hi = triangles.maxCoeff();
+    if (lo < 0 || hi >= vertices.cols())
+      fail(ErrorCode::kInvalidArgument, "triangles has an index outside [0, " +
+                                            str(vertices.cols() - 1) +
+                                            "]: " + str(lo < 0 ? lo : hi));
+    detail::check_rigid(T_base_mesh, "T_base_mesh");
+    std::vector<fcl::Vector3d> v(vertices.cols());
+    for (Eigen::Index i = 0; i < vertices.cols(); ++i) v[i] = vertices.col(i);
+    std::vector<fcl::Triangle> t;
+    t.reserve(triangles.cols());
+    for (Eigen::Index i = 0; i < triangles.cols(); ++i)
+      t.emplace_back(triangles(0, i), triangles(1, i), triangles(2, i));
+    m.add_obstacle(make_bvh(v, t, "an obstacle mesh"), T_base_mesh);
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::add_mesh: out of memory");
   }
@@ -543,50 +556,68 @@ int RobotCollisionModel::scene_size() const {
 }
 
 void RobotCollisionModel::disable_pair(const std::string& link_a, const std::string& link_b) {
-  Impl& m = checked(impl_);
-  const int a = m.link_index(link_a), b = m.link_index(link_b);
-  if (a < 0) fail(ErrorCode::kInvalidArgument, "link_a '" + link_a + "' has no collision geometry");
-  if (b < 0) fail(ErrorCode::kInvalidArgument, "link_b '" + link_b + "' has no collision geometry");
-  if (a == b) fail(ErrorCode::kInvalidArgument, "link_a and link_b are both '" + link_a + "'");
-  const std::pair<int, int> p(std::min(a, b), std::max(a, b));
-  m.pairs.erase(std::remove(m.pairs.begin(), m.pairs.end(), p), m.pairs.end());
+  try {
+    Impl& m = checked(impl_);
+    const int a = m.link_index(link_a), b = m.link_index(link_b);
+    if (a < 0)
+      fail(ErrorCode::kInvalidArgument, "link_a '" + link_a + "' has no collision geometry");
+    if (b < 0)
+      fail(ErrorCode::kInvalidArgument, "link_b '" + link_b + "' has no collision geometry");
+    if (a == b) fail(ErrorCode::kInvalidArgument, "link_a and link_b are both '" + link_a + "'");
+    const std::pair<int, int> p(std::min(a, b), std::max(a, b));
+    m.pairs.erase(std::remove(m.pairs.begin(), m.pairs.end(), p), m.pairs.end());
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::disable_pair: out of memory");
+  }
 }
 
 std::vector<std::string> RobotCollisionModel::links() const { return checked(impl_).link_names; }
 
 std::vector<std::pair<std::string, std::string>> RobotCollisionModel::checked_pairs() const {
-  const Impl& m = checked(impl_);
-  std::vector<std::pair<std::string, std::string>> out;
-  for (const auto& p : m.pairs) out.emplace_back(m.link_names[p.first], m.link_names[p.second]);
-  return out;
+  try {
+    const Impl& m = checked(impl_);
+    std::vector<std::pair<std::string, std::string>> out;
+    for (const auto& p : m.pairs) out.emplace_back(m.link_names[p.first], m.link_names[p.second]);
+    return out;
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::checked_pairs: out of memory");
+  }
 }
 
 bool RobotCollisionModel::self_collision(const Eigen::VectorXd& q) const {
-  const Impl& m = checked(impl_);
-  m.check_q(q);
-  return m.in_collision(q, true, false);
+  try {
+    const Impl& m = checked(impl_);
+    m.check_q(q);
+    return m.in_collision(q, true, false);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::self_collision: out of memory");
+  }
 }
 
 bool RobotCollisionModel::scene_collision(const Eigen::VectorXd& q) const {
-  const Impl& m = checked(impl_);
-  m.check_q(q);
-  return m.in_collision(q, false, true);
+  try {
+    const Impl& m = checked(impl_);
+    m.check_q(q);
+    return m.in_collision(q, false, true);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::scene_collision: out of memory");
+  }
 }
 
 std::vector<std::pair<std::string, std::string>> RobotCollisionModel::colliding_pairs(
     const Eigen::VectorXd& q) const {
   try {
-  const Impl& m = checked(impl_);
-  m.check_q(q);
-  const std::vector<Transform> P = m.geometry_poses(q);
-  std::vector<std::pair<std::string, std::string>> out;
-  for (const auto& p : m.self_hits(m.pairs, P, true))
-    out.emplace_back(m.link_names[p.first], m.link_names[p.second]);
-  for (int l = 0; l < static_cast<int>(m.link_names.size()); ++l)
-    for (int o = 0; o < static_cast<int>(m.scene.size()); ++o)
-      if (m.link_hits_obstacle(l, m.scene[o], P))
-        out.emplace_back(m.link_names[l], "scene:" + str(o));
-  return out;
+    const Impl& m = checked(impl_);
+    m.check_q(q);
+    const std::vector<Transform> P = m.geometry_poses(q);
+    std::vector<std::pair<std::string, std::string>> out;
+    for (const auto& p : m.self_hits(m.pairs, P, true))
+      out.emplace_back(m.link_names[p.first], m.link_names[p.second]);
+    for (int l = 0; l < static_cast<int>(m.link_names.size()); ++l)
+      for (int o = 0; o < static_cast<int>(m.scene.size()); ++o)
+        if (m.link_hits_obstacle(l, m.scene[o], P))
+          out.emplace_back(m.link_names[l], "scene:" + str(o));
+    return out;
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::colliding_pairs: out of memory");
   }
@@ -602,13 +633,13 @@ bool has_link_mesh(const fcl::CollisionGeometryd* geom) {
 
 std::vector<Transform> RobotCollisionModel::link_mesh_poses(const Eigen::VectorXd& q) const {
   try {
-  const Impl& m = checked(impl_);
-  m.check_q(q);
-  const std::vector<Transform> P = m.geometry_poses(q);
-  std::vector<Transform> out;
-  for (std::size_t g = 0; g < m.geoms.size(); ++g)
-    if (has_link_mesh(m.geoms[g].geometry.get())) out.push_back(P[g]);
-  return out;
+    const Impl& m = checked(impl_);
+    m.check_q(q);
+    const std::vector<Transform> P = m.geometry_poses(q);
+    std::vector<Transform> out;
+    for (std::size_t g = 0; g < m.geoms.size(); ++g)
+      if (has_link_mesh(m.geoms[g].geometry.get())) out.push_back(P[g]);
+    return out;
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::link_mesh_poses: out of memory");
   }
@@ -617,44 +648,44 @@ std::vector<Transform> RobotCollisionModel::link_mesh_poses(const Eigen::VectorX
 std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
     const Eigen::VectorXd& q) const {
   try {
-  const Impl& m = checked(impl_);
-  m.check_q(q);
-  const std::vector<Transform> P = m.geometry_poses(q);
-  std::vector<LinkMesh> out;
-  for (std::size_t g = 0; g < m.geoms.size(); ++g) {
-    const fcl::CollisionGeometryd* geom = m.geoms[g].geometry.get();
-    std::vector<Eigen::Vector3d> v;
-    std::vector<Eigen::Vector3i> f;
-    if (const auto* bvh = dynamic_cast<const fcl::BVHModel<fcl::OBBRSSd>*>(geom)) {
-      for (int i = 0; i < bvh->num_vertices; ++i) v.push_back(bvh->vertices[i]);
-      for (int i = 0; i < bvh->num_tris; ++i) {
-        const fcl::Triangle& t = bvh->tri_indices[i];
-        f.emplace_back(int(t[0]), int(t[1]), int(t[2]));
+    const Impl& m = checked(impl_);
+    m.check_q(q);
+    const std::vector<Transform> P = m.geometry_poses(q);
+    std::vector<LinkMesh> out;
+    for (std::size_t g = 0; g < m.geoms.size(); ++g) {
+      const fcl::CollisionGeometryd* geom = m.geoms[g].geometry.get();
+      std::vector<Eigen::Vector3d> v;
+      std::vector<Eigen::Vector3i> f;
+      if (const auto* bvh = dynamic_cast<const fcl::BVHModel<fcl::OBBRSSd>*>(geom)) {
+        for (int i = 0; i < bvh->num_vertices; ++i) v.push_back(bvh->vertices[i]);
+        for (int i = 0; i < bvh->num_tris; ++i) {
+          const fcl::Triangle& t = bvh->tri_indices[i];
+          f.emplace_back(int(t[0]), int(t[1]), int(t[2]));
+        }
+      } else if (const auto* box = dynamic_cast<const fcl::Boxd*>(geom)) {
+        for (int c = 0; c < 8; ++c)
+          v.emplace_back((c & 1 ? 0.5 : -0.5) * box->side[0], (c & 2 ? 0.5 : -0.5) * box->side[1],
+                         (c & 4 ? 0.5 : -0.5) * box->side[2]);
+        // two triangles per face, wound outwards
+        const int faces[6][4] = {{0, 2, 6, 4}, {1, 5, 7, 3}, {0, 4, 5, 1},
+                                 {2, 3, 7, 6}, {0, 1, 3, 2}, {4, 6, 7, 5}};
+        for (const auto& q4 : faces) {
+          f.emplace_back(q4[0], q4[1], q4[2]);
+          f.emplace_back(q4[0], q4[2], q4[3]);
+        }
+      } else {
+        continue;
       }
-    } else if (const auto* box = dynamic_cast<const fcl::Boxd*>(geom)) {
-      for (int c = 0; c < 8; ++c)
-        v.emplace_back((c & 1 ? 0.5 : -0.5) * box->side[0], (c & 2 ? 0.5 : -0.5) * box->side[1],
-                       (c & 4 ? 0.5 : -0.5) * box->side[2]);
-      // two triangles per face, wound outwards
-      const int faces[6][4] = {{0, 2, 6, 4}, {1, 5, 7, 3}, {0, 4, 5, 1},
-                               {2, 3, 7, 6}, {0, 1, 3, 2}, {4, 6, 7, 5}};
-      for (const auto& q4 : faces) {
-        f.emplace_back(q4[0], q4[1], q4[2]);
-        f.emplace_back(q4[0], q4[2], q4[3]);
-      }
-    } else {
-      continue;
+      LinkMesh lm;
+      lm.link = m.link_names[m.geoms[g].link];
+      lm.pose = P[g];
+      lm.vertices.resize(3, static_cast<Eigen::Index>(v.size()));
+      for (std::size_t i = 0; i < v.size(); ++i) lm.vertices.col(i) = P[g] * v[i];
+      lm.triangles.resize(3, static_cast<Eigen::Index>(f.size()));
+      for (std::size_t i = 0; i < f.size(); ++i) lm.triangles.col(i) = f[i];
+      out.push_back(std::move(lm));
     }
-    LinkMesh lm;
-    lm.link = m.link_names[m.geoms[g].link];
-    lm.pose = P[g];
-    lm.vertices.resize(3, static_cast<Eigen::Index>(v.size()));
-    for (std::size_t i = 0; i < v.size(); ++i) lm.vertices.col(i) = P[g] * v[i];
-    lm.triangles.resize(3, static_cast<Eigen::Index>(f.size()));
-    for (std::size_t i = 0; i < f.size(); ++i) lm.triangles.col(i) = f[i];
-    out.push_back(std::move(lm));
-  }
-  return out;
+    return out;
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::link_meshes: out of memory");
   }
@@ -663,18 +694,18 @@ std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
 std::vector<std::uint8_t> RobotCollisionModel::check(const Eigen::MatrixXd& qs, bool self,
                                                      bool scene) const {
   try {
-  const Impl& m = checked(impl_);
-  if (qs.rows() != m.chain.dof())
-    fail(ErrorCode::kShapeMismatch,
-         "qs has " + str(qs.rows()) + " rows for a chain of " + str(m.chain.dof()) + " joints");
-  if (!qs.allFinite()) fail(ErrorCode::kInvalidArgument, "qs has a non-finite value");
-  if (qs.size() > 0 && !(qs.cwiseAbs().maxCoeff() <= kMaxJointValue))
-    fail(ErrorCode::kInvalidArgument, "qs has a value beyond 1e9 (rad or m)");
-  std::vector<std::uint8_t> out(static_cast<std::size_t>(qs.cols()), 0);
-  cpu::parallel_for(
-      qs.cols(), [&](std::int64_t b) { out[b] = m.in_collision(qs.col(b), self, scene) ? 1 : 0; },
-      8);
-  return out;
+    const Impl& m = checked(impl_);
+    if (qs.rows() != m.chain.dof())
+      fail(ErrorCode::kShapeMismatch,
+           "qs has " + str(qs.rows()) + " rows for a chain of " + str(m.chain.dof()) + " joints");
+    if (!qs.allFinite()) fail(ErrorCode::kInvalidArgument, "qs has a non-finite value");
+    if (qs.size() > 0 && !(qs.cwiseAbs().maxCoeff() <= kMaxJointValue))
+      fail(ErrorCode::kInvalidArgument, "qs has a value beyond 1e9 (rad or m)");
+    std::vector<std::uint8_t> out(static_cast<std::size_t>(qs.cols()), 0);
+    cpu::parallel_for(
+        qs.cols(), [&](std::int64_t b) { out[b] = m.in_collision(qs.col(b), self, scene) ? 1 : 0; },
+        8);
+    return out;
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::check: out of memory");
   }

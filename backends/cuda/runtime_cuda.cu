@@ -29,15 +29,21 @@ void* malloc_device(std::size_t bytes, int device) {
 }
 
 void free_device(void* ptr, int device) noexcept {
-  // noexcept (destructors call it): every status is checked and a failure is swallowed, with the
-  // runtime's sticky last error cleared, so that it is not reported later by an unrelated
-  // kernel's cudaGetLastError; the current device is put back only when it was switched (with
-  // unified addressing cudaFree frees the allocation whichever device is current).
+  // noexcept (destructors call it): every status is checked and a failure is swallowed, and the
+  // thread's last-error slot is reset after one, so that a later cudaGetLastError after an
+  // unrelated kernel does not report it (a sticky error, a broken context, stays whatever is
+  // done). The current device is put back only when it was switched (with unified addressing
+  // cudaFree frees the allocation whichever device is current).
   int previous = 0;
-  const bool known = cudaGetDevice(&previous) == cudaSuccess;
-  const bool switched = known && previous != device && cudaSetDevice(device) == cudaSuccess;
-  if (cudaFree(ptr) != cudaSuccess) (void)cudaGetLastError();
-  if (switched && cudaSetDevice(previous) != cudaSuccess) (void)cudaGetLastError();
+  bool failed = cudaGetDevice(&previous) != cudaSuccess;
+  bool switched = false;
+  if (!failed && previous != device) {
+    switched = cudaSetDevice(device) == cudaSuccess;
+    failed = !switched;
+  }
+  failed = cudaFree(ptr) != cudaSuccess || failed;
+  if (switched) failed = cudaSetDevice(previous) != cudaSuccess || failed;
+  if (failed) (void)cudaGetLastError();
 }
 
 void copy_host_to_device(void* dst, const void* src, std::size_t bytes, int device) {

@@ -101,8 +101,8 @@ class DeviceBuffer {
   void zero() { raw_.zero(); }
 
   /// Views of the buffer's first elements: all of them (view), rows x cols (image) or n points
-  /// `point_stride` elements apart (points). A negative size, a stride below 3, or a shape that
-  /// needs more elements than size() is kShapeMismatch.
+  /// `point_stride` elements apart (points). A negative size or a shape that needs more elements
+  /// than size() is kShapeMismatch, a point stride below 3 kBadStride.
   ArrayView<T> view() { return array_view(data(), static_cast<std::int64_t>(n_), device()); }
   ImageView<T> image(std::int64_t rows, std::int64_t cols) {
     if (rows < 0 || cols < 0 ||
@@ -115,14 +115,16 @@ class DeviceBuffer {
     return image_view(data(), rows, cols, device());
   }
   PointsView<T> points(std::int64_t n, std::int64_t point_stride = 3) {
+    if (point_stride < 3)
+      throw Error(ErrorCode::kBadStride, "DeviceBuffer::points: point_stride = " +
+                                             std::to_string(point_stride) + " (must be >= 3)");
     // the last point's 3 values end at (n - 1) * point_stride + 3
-    if (n < 0 || point_stride < 3 ||
-        (n > 0 && (n_ < 3 || static_cast<std::uint64_t>(n - 1) >
-                                 (n_ - 3) / static_cast<std::uint64_t>(point_stride))))
+    if (n < 0 || (n > 0 && (n_ < 3 || static_cast<std::uint64_t>(n - 1) >
+                                          (n_ - 3) / static_cast<std::uint64_t>(point_stride))))
       throw Error(ErrorCode::kShapeMismatch,
-                  "DeviceBuffer::points: n = " + std::to_string(n) + " points, point_stride = " +
-                      std::to_string(point_stride) + " do not fit " + std::to_string(n_) +
-                      " elements (point_stride must be >= 3)");
+                  "DeviceBuffer::points: n = " + std::to_string(n) +
+                      " points, point_stride = " + std::to_string(point_stride) + " do not fit " +
+                      std::to_string(n_) + " elements");
     return points_view(data(), n, point_stride, device());
   }
 
