@@ -405,16 +405,18 @@ TEST(CoreBuffer, ViewsOfTheWholeBuffer) {
 // review).
 TEST(CoreBuffer, ShapesAndCountsBeyondTheBufferAreRefused) {
   DeviceBuffer<float> b(12, Device::cpu());
-  for (const auto& [r, c] : std::vector<std::pair<std::int64_t, std::int64_t>>{
+  // (pairs, not structured bindings: C++17 lambdas cannot capture those)
+  for (const auto& rc : std::vector<std::pair<std::int64_t, std::int64_t>>{
            {4, 4}, {13, 1}, {1, 13}, {-1, 3}, {3, -1}, {std::int64_t{1} << 40, std::int64_t{1} << 40}})
-    EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.image(r, c); }, ErrorCode::kShapeMismatch,
+    EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.image(rc.first, rc.second); },
+                                               ErrorCode::kShapeMismatch,
                                                "DeviceBuffer::image"))
-        << r << " x " << c;
-  for (const auto& [n, st] : std::vector<std::pair<std::int64_t, std::int64_t>>{
+        << rc.first << " x " << rc.second;
+  for (const auto& ns : std::vector<std::pair<std::int64_t, std::int64_t>>{
            {5, 3}, {4, 4}, {-1, 3}, {std::int64_t{1} << 62, 3}})
-    EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.points(n, st); },
+    EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.points(ns.first, ns.second); },
                                                ErrorCode::kShapeMismatch, "DeviceBuffer::points"))
-        << n << " points, stride " << st;
+        << ns.first << " points, stride " << ns.second;
   EXPECT_TRUE(pilekit::testdata::ThrowsError([&] { b.points(1, 2); }, ErrorCode::kBadStride,
                                              "point_stride"));
   // exact fits with a stride above 3: the last point ends at (n - 1) * stride + 3
