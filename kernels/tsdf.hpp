@@ -77,6 +77,16 @@ PK_HD bool tsdf_block_in_range(float bx, float by, float bz) {
 }
 
 /// Metres of a raw uint16 depth value, 0 when invalid (0 and 65535).
+/// An inclusive box of voxel indices [lo, hi] per axis (clear_box: the host turns the metric box
+/// into these ranges).
+struct TsdfIndexBox {
+  int lo[3], hi[3];
+};
+PK_HD bool tsdf_voxel_in_box(int ix, int iy, int iz, const TsdfIndexBox& b) {
+  return ix >= b.lo[0] && iy >= b.lo[1] && iz >= b.lo[2] && ix <= b.hi[0] && iy <= b.hi[1] &&
+         iz <= b.hi[2];
+}
+
 PK_HD float tsdf_depth_value(std::uint16_t raw, float scale) {
   return tsdf_u16_depth_metres(static_cast<float>(raw), 0.0f, 65535.0f, scale);
 }

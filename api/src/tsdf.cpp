@@ -337,7 +337,7 @@ void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi)
   // a face by up to a voxel).
   const TsdfConfig& c = impl_->config;
   constexpr double kLimit = 1 << 30;  // beyond every block a volume can hold
-  int l[3], h[3];
+  kernels::TsdfIndexBox box;
   for (int a = 0; a < 3; ++a) {
     const double o = c.origin[a], s = c.voxel_size;
     auto centre = [&](double i) { return o + (i + 0.5) * s; };
@@ -363,13 +363,13 @@ void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi)
     if (!(il <= ih)) return;  // no voxel centre in the box (this also catches NaN: none here)
     // both ends clamped (a box wholly beyond one side becomes [2^30, 2^30] or [-2^30, -2^30],
     // which holds no voxel; a range outside int would be undefined as a cast)
-    l[a] = static_cast<int>(std::clamp(il, -kLimit, kLimit));
-    h[a] = static_cast<int>(std::clamp(ih, -kLimit, kLimit));
+    box.lo[a] = static_cast<int>(std::clamp(il, -kLimit, kLimit));
+    box.hi[a] = static_cast<int>(std::clamp(ih, -kLimit, kLimit));
   }
 #ifdef PILEKIT_HAS_CUDA
-  if (impl_->gpu) return cuda::tsdf_clear_box(*impl_->gpu, l, h);
+  if (impl_->gpu) return cuda::tsdf_clear_box(*impl_->gpu, box);
 #endif
-  cpu::tsdf_clear_box(impl_->store, l, h);
+  cpu::tsdf_clear_box(impl_->store, box);
 }
 
 bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {

@@ -330,18 +330,17 @@ void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const Tsdf
     update(store, p, frame, frame.depth.f32, ids, sign);
 }
 
-void tsdf_clear_box(TsdfStore& store, const int lo[3], const int hi[3]) {
+void tsdf_clear_box(TsdfStore& store, const kernels::TsdfIndexBox& box) {
   parallel_for(
       store.block_count(),
       [&](std::int64_t id) {
         TsdfBlockRef r = store.ref(id);
         for (int a = 0; a < 3; ++a)
-          if (r.b[a] * 8 + 7 < lo[a] || r.b[a] * 8 > hi[a]) return;  // the block misses the box
+          if (r.b[a] * 8 + 7 < box.lo[a] || r.b[a] * 8 > box.hi[a]) return;  // the block misses the box
         for (int l = 0; l < kTsdfBlockVoxels; ++l) {
           const int ix = r.b[0] * 8 + (l >> 6), iy = r.b[1] * 8 + ((l >> 3) & 7),
                     iz = r.b[2] * 8 + (l & 7);
-          if (ix < lo[0] || iy < lo[1] || iz < lo[2] || ix > hi[0] || iy > hi[1] || iz > hi[2])
-            continue;
+          if (!kernels::tsdf_voxel_in_box(ix, iy, iz, box)) continue;
           r.tsdf[l] = TsdfVoxel{0.0f, 0.0f};
           if (r.color) r.color[l] = TsdfColor{0.0f, 0.0f, 0.0f};
           if (r.label) r.label[l] = TsdfLabel{0, 0};

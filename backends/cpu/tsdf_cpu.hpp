@@ -106,9 +106,9 @@ void tsdf_row_blocks(const kernels::TsdfFrameParams& p, const float* row, int v,
 /// Marching cubes' corner tests of a block's 64 columns (x << 3 | y): bit z of obs[c] is
 /// weight > 0, of neg[c] tsdf < 0.
 void tsdf_column_masks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::uint8_t* neg);
-/// Resets every voxel whose global index lies in [lo, hi] per axis (inclusive; TsdfVolume::
+/// Resets every voxel whose global index lies in `box` (inclusive; TsdfVolume::
 /// clear_box turns its box into these index ranges).
-void tsdf_clear_box(TsdfStore& store, const int lo[3], const int hi[3]);
+void tsdf_clear_box(TsdfStore& store, const kernels::TsdfIndexBox& box);
 /// Marching cubes (see TsdfVolume::extract_mesh).
 TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams& g);
 /// Ray casting (see TsdfVolume::raycast). r_wc row-major camera->world rotation, t_wc position.

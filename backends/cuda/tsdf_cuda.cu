@@ -106,20 +106,19 @@ void tsdf_reset(TsdfCudaStore& s) {
   if (s.with_labels) s.label.zero();
 }
 
-void tsdf_clear_box(TsdfCudaStore& s, const int lo[3], const int hi[3]) {
+void tsdf_clear_box(TsdfCudaStore& s, const kernels::TsdfIndexBox& box) {
   DeviceGuard guard(s.device);
   kernels::TsdfVoxel* tsdf = s.tsdf.data();
   kernels::TsdfColor* color = s.with_color ? s.color.data() : nullptr;
   kernels::TsdfLabel* label = s.with_labels ? s.label.data() : nullptr;
   const int nb1 = s.nb[1], nb2 = s.nb[2];
-  const int l0 = lo[0], l1 = lo[1], l2 = lo[2], h0 = hi[0], h1 = hi[1], h2 = hi[2];
   parallel_for(s.blocks() * kTsdfBlockVoxels, [=] __device__(std::int64_t i) {
     const std::int64_t blk = i / kTsdfBlockVoxels;
     const int l = static_cast<int>(i % kTsdfBlockVoxels);
     const int ix = static_cast<int>(blk / (static_cast<std::int64_t>(nb1) * nb2)) * 8 + (l >> 6);
     const int iy = static_cast<int>((blk / nb2) % nb1) * 8 + ((l >> 3) & 7);
     const int iz = static_cast<int>(blk % nb2) * 8 + (l & 7);
-    if (ix < l0 || iy < l1 || iz < l2 || ix > h0 || iy > h1 || iz > h2) return;
+    if (!kernels::tsdf_voxel_in_box(ix, iy, iz, box)) return;
     tsdf[i] = kernels::TsdfVoxel{0.0f, 0.0f};
     if (color) color[i] = kernels::TsdfColor{0.0f, 0.0f, 0.0f};
     if (label) label[i] = kernels::TsdfLabel{0, 0};

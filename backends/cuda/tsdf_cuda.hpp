@@ -31,8 +31,8 @@ std::uint32_t tsdf_max_label(ImageView<const std::uint16_t> labels, int device);
 /// Integrates (sign 1) or de-integrates (sign -1) a frame whose views are on the store's device.
 void tsdf_update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f, int sign);
 void tsdf_reset(TsdfCudaStore& s);
-/// Resets every voxel whose index lies in [lo, hi] per axis (inclusive).
-void tsdf_clear_box(TsdfCudaStore& s, const int lo[3], const int hi[3]);
+/// Resets every voxel whose index lies in `box` (inclusive).
+void tsdf_clear_box(TsdfCudaStore& s, const kernels::TsdfIndexBox& box);
 /// Copies the whole volume to host arrays of blocks() x 512 elements (colour/label may be null).
 void tsdf_download(const TsdfCudaStore& s, kernels::TsdfVoxel* tsdf, kernels::TsdfColor* color,
                    kernels::TsdfLabel* label);
