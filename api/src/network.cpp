@@ -137,15 +137,14 @@ void encoder_layer_serial(float* x, std::int64_t B, int L, const PackedLayer& p,
   float* qkv = scratch;
   float* att = qkv + T * 3 * E;
   float* hid = att + T * E;
-  cpu::gemm_wt_serial(T, 3 * E, E, x, E, p.in_t, w.self_attn.in_proj_bias.data.data(), qkv,
-                      3 * E, false);
+  cpu::gemm_wt_serial(T, 3 * E, E, x, E, p.in_t, w.self_attn.in_proj_bias.data.data(), qkv, 3 * E,
+                      false);
   cpu::attention_serial(qkv, B, L, E, heads, att);
-  cpu::gemm_wt_serial(T, E, E, att, E, p.out_t, w.self_attn.out_proj_bias.data.data(), x, E,
-                      false, true);
+  cpu::gemm_wt_serial(T, E, E, att, E, p.out_t, w.self_attn.out_proj_bias.data.data(), x, E, false,
+                      true);
   cpu::layer_norm_rows_serial(x, T, E, w.norm1_weight.data.data(), w.norm1_bias.data.data(), w.eps);
   cpu::gemm_wt_serial(T, F, E, x, E, p.l1_t, w.linear1_bias.data.data(), hid, F, true);
-  cpu::gemm_wt_serial(T, E, F, hid, F, p.l2_t, w.linear2_bias.data.data(), x, E, false,
-                      true);
+  cpu::gemm_wt_serial(T, E, F, hid, F, p.l2_t, w.linear2_bias.data.data(), x, E, false, true);
   cpu::layer_norm_rows_serial(x, T, E, w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps);
 }
 
@@ -447,8 +446,8 @@ Tensor HeightmapEncoder::encode(const float* images, int n) const {
   // One image per task, each on one thread: the five fused Conv3x3 + ReLU + MaxPool2 blocks
   // (cpu::conv3x3_relu_maxpool2), then Conv3x3 32->64 + ReLU (im2col, 16 x 288, and the GEMM)
   // and AvgPool4. No intermediate is larger than the first block's pooled output.
-  const std::int64_t in_size = static_cast<std::int64_t>(channels_) * kHeightmapSize *
-                               kHeightmapSize;
+  const std::int64_t in_size =
+      static_cast<std::int64_t>(channels_) * kHeightmapSize * kHeightmapSize;
   Tensor out({n, kEncoderFeatures});
   cpu::parallel_for(
       n,
@@ -457,8 +456,8 @@ Tensor HeightmapEncoder::encode(const float* images, int n) const {
         std::vector<float> cur(images + b * in_size, images + (b + 1) * in_size), next;
         for (int l = 0; l < 5; ++l) {
           next.resize(static_cast<std::size_t>(kEncoderChannels[l]) * (size / 2) * (size / 2));
-          if (!cpu::conv3x3_relu_maxpool2(cur.data(), c, size, w_[l].data.data(),
-                                          b_[l].data.data(), kEncoderChannels[l], next.data()))
+          if (!cpu::conv3x3_relu_maxpool2(cur.data(), c, size, w_[l].data.data(), b_[l].data.data(),
+                                          kEncoderChannels[l], next.data()))
             fail(ErrorCode::kBackendError,  // sizes 128 .. 8: cannot happen
                  "HeightmapEncoder::encode: no encoder block for size " + str(size));
           cur.swap(next);
@@ -657,146 +656,142 @@ Tensor QNetwork::score(const QObservation& ob, const ActionSet& actions,
   // Out of host memory in any buffer (the inputs' sizes are bounded by the checks above, the
   // buffers they need only by the machine) is kOutOfMemory, not std::bad_alloc.
   try {
-    return [&]() -> Tensor {
-      const bool bf16 = options.precision == Precision::kBF16;
-      const int E = kModel;
-      const bool hm = variant_ != QNetworkVariant::kPoseOnly;
-      const bool obj = variant_ != QNetworkVariant::kHeightmapOnly;
-      const std::int64_t A = actions.size();
-      // ---- action-independent work, once per observation
-      float raw_term[kModel] = {};
-      if (hm) {
-        const Tensor h = encoder_.encode(ob.heightmap.data(), 1);
-        float raw[kModel];
-        matvec(raw_w_, h.data.data(), raw, false);
-        for (int i = 0; i < E; ++i) raw[i] = kernels::relu(raw[i] + raw_b_.data[i]);
-        matvec(fuse_w_raw_, raw, raw_term, false);
-        for (int i = 0; i < E; ++i) raw_term[i] += fuse_b_.data[i];
+    const bool bf16 = options.precision == Precision::kBF16;
+    const int E = kModel;
+    const bool hm = variant_ != QNetworkVariant::kPoseOnly;
+    const bool obj = variant_ != QNetworkVariant::kHeightmapOnly;
+    const std::int64_t A = actions.size();
+    // ---- action-independent work, once per observation
+    float raw_term[kModel] = {};
+    if (hm) {
+      const Tensor h = encoder_.encode(ob.heightmap.data(), 1);
+      float raw[kModel];
+      matvec(raw_w_, h.data.data(), raw, false);
+      for (int i = 0; i < E; ++i) raw[i] = kernels::relu(raw[i] + raw_b_.data[i]);
+      matvec(fuse_w_raw_, raw, raw_term, false);
+      for (int i = 0; i < E; ++i) raw_term[i] += fuse_b_.data[i];
+    }
+    std::vector<float> obj_term;
+    if (obj) {
+      obj_term.resize(static_cast<std::size_t>(n) * E);
+      for (std::int64_t i = 0; i < n; ++i) {
+        matvec(obj_w_obj_, ob.objects.data() + i * kObjectFeatures, obj_term.data() + i * E, false);
+        for (int c = 0; c < E; ++c) obj_term[i * E + c] += obj_b_.data[c];
       }
-      std::vector<float> obj_term;
-      if (obj) {
-        obj_term.resize(static_cast<std::size_t>(n) * E);
-        for (std::int64_t i = 0; i < n; ++i) {
-          matvec(obj_w_obj_, ob.objects.data() + i * kObjectFeatures, obj_term.data() + i * E,
-                 false);
-          for (int c = 0; c < E; ++c) obj_term[i * E + c] += obj_b_.data[c];
-        }
+    }
+    // (GemmBackend::kBlas, the benchmarks' OpenBLAS comparison, keeps the row path below.)
+    if (!bf16 && cpu::gemm_backend() == cpu::GemmBackend::kHighway) {
+      // ---- FP32: everything per action in blocks of SIMD-width actions, lanes = actions, each
+      // block through every layer on one thread (cpu::qnet_lanes).
+      std::vector<cpu::QLanesLayer> lw;
+      for (std::size_t l = 0; l < layers_.size(); ++l) {
+        const nn::EncoderLayerWeights& w = layers_[l];
+        lw.push_back({packed_->in_t[l].data(), w.self_attn.in_proj_bias.data.data(),
+                      packed_->out_t[l].data(), w.self_attn.out_proj_bias.data.data(),
+                      w.norm1_weight.data.data(), w.norm1_bias.data.data(), packed_->l1_t[l].data(),
+                      w.linear1_bias.data.data(), packed_->l2_t[l].data(),
+                      w.linear2_bias.data.data(), w.norm2_weight.data.data(),
+                      w.norm2_bias.data.data(), w.eps});
       }
-      // (GemmBackend::kBlas, the benchmarks' OpenBLAS comparison, keeps the row path below.)
-      if (!bf16 && cpu::gemm_backend() == cpu::GemmBackend::kHighway) {
-        // ---- FP32: everything per action in blocks of SIMD-width actions, lanes = actions, each
-        // block through every layer on one thread (cpu::qnet_lanes).
-        std::vector<cpu::QLanesLayer> lw;
-        for (std::size_t l = 0; l < layers_.size(); ++l) {
-          const nn::EncoderLayerWeights& w = layers_[l];
-          lw.push_back({packed_->in_t[l].data(), w.self_attn.in_proj_bias.data.data(),
-                        packed_->out_t[l].data(), w.self_attn.out_proj_bias.data.data(),
-                        w.norm1_weight.data.data(), w.norm1_bias.data.data(),
-                        packed_->l1_t[l].data(), w.linear1_bias.data.data(),
-                        packed_->l2_t[l].data(), w.linear2_bias.data.data(),
-                        w.norm2_weight.data.data(), w.norm2_bias.data.data(), w.eps});
-        }
-        cpu::QLanesModel m{};
-        m.tokens = static_cast<int>(n);
-        m.E = E;
-        m.F = kFeedForward;
-        m.heads = kHeads;
-        m.obj_term = obj ? obj_term.data() : nullptr;
-        m.act_w = obj ? obj_w_act_.data.data() : act_w_.data.data();
-        m.act_b = obj ? nullptr : act_b_.data.data();
-        m.act_relu = !obj;
-        m.fuse_t = hm ? packed_->fuse_t.data() : nullptr;
-        m.raw_term = raw_term;
-        m.layers = lw.data();
-        m.num_layers = static_cast<int>(lw.size());
-        m.q_w = q_w_.data.data();
-        m.q_b = q_b_.data.data();
-        Tensor q({A, 2});
-        // Fixed parts, whole 16-action blocks: each action's arithmetic is independent of the
-        // split.
-        const std::int64_t blocks = (A + 15) / 16;
-        const int chunks =
-            static_cast<int>(std::min<std::int64_t>(blocks, std::max(1, cpu::thread_count())));
-        std::atomic<bool> ok{true};
-        cpu::parallel_chunks(blocks, chunks, [&](int, std::int64_t b, std::int64_t e) {
-          if (!cpu::qnet_lanes(m, actions.values.data(), b * 16, std::min(A, e * 16),
-                               q.data.data()))
-            ok = false;
-        });
-        if (ok) return q;
-        // else: a SIMD target without the lanes kernel, the row path below.
-      }
-      const std::int64_t T = A * n;
-      std::vector<float> x(static_cast<std::size_t>(T) * E), act(static_cast<std::size_t>(A) * E);
-      if (obj) {
-        // ---- per action: the action half of fc_obj, then the tokens
-        cpu::gemm_bt(A, E, 6, actions.values.data(), 6, obj_w_act_.data.data(), nullptr, act.data(),
-                     E, false);
-        float* tok = hm ? act.data() : x.data();
-        std::vector<float> tokens;
-        if (hm) {
-          tokens.resize(static_cast<std::size_t>(T) * E);
-          tok = tokens.data();
-        }
-        cpu::parallel_for(
-            T,
-            [&](std::int64_t t) {
-              const std::int64_t a = t / n, i = t % n;
-              for (int c = 0; c < E; ++c)
-                tok[t * E + c] = kernels::relu(obj_term[i * E + c] + act[a * E + c]);
-            },
-            512);
-        if (hm) cpu::gemm_bt(T, E, E, tok, E, fuse_w_tok_.data.data(), raw_term, x.data(), E, true);
-      } else {
-        cpu::gemm_bt(A, E, 6, actions.values.data(), 6, act_w_.data.data(), act_b_.data.data(),
-                     act.data(), E, true);
-        cpu::gemm_bt(A, E, E, act.data(), E, fuse_w_tok_.data.data(), raw_term, x.data(), E, true);
-      }
-      // ---- the transformer, mean and head: fixed chunks of actions, each on one thread through
-      // every layer (cache-resident, no synchronisation between layers).
-      std::vector<PackedLayer> packed;
-      for (std::size_t l = 0; l < layers_.size(); ++l)
-        packed.push_back({&layers_[l], packed_->in_t[l].data(), packed_->out_t[l].data(),
-                          packed_->l1_t[l].data(), packed_->l2_t[l].data()});
-      const std::vector<float> q_t = transposed(q_w_);
+      cpu::QLanesModel m{};
+      m.tokens = static_cast<int>(n);
+      m.E = E;
+      m.F = kFeedForward;
+      m.heads = kHeads;
+      m.obj_term = obj ? obj_term.data() : nullptr;
+      m.act_w = obj ? obj_w_act_.data.data() : act_w_.data.data();
+      m.act_b = obj ? nullptr : act_b_.data.data();
+      m.act_relu = !obj;
+      m.fuse_t = hm ? packed_->fuse_t.data() : nullptr;
+      m.raw_term = raw_term;
+      m.layers = lw.data();
+      m.num_layers = static_cast<int>(lw.size());
+      m.q_w = q_w_.data.data();
+      m.q_b = q_b_.data.data();
       Tensor q({A, 2});
-      const std::int64_t per_sub = std::max<std::int64_t>(1, 256 / n);  // ~256 tokens per step
-      const int chunks = static_cast<int>(
-          std::min<std::int64_t>((A + per_sub - 1) / per_sub, 4 * cpu::thread_count()));
-      const std::int64_t Tp = round_up32(per_sub * n);
-      cpu::parallel_chunks(A, chunks, [&](int, std::int64_t b, std::int64_t e) {
-        // Written before read: no need to zero (a measurable memset per chunk otherwise).
-        std::unique_ptr<float[]> scratch(
-            new float[static_cast<std::size_t>(Tp) * (4 * E + kFeedForward)]);
-        std::vector<float> mean(static_cast<std::size_t>(per_sub) * E);
-        std::vector<std::uint16_t> abuf;
-        std::vector<float> cbuf;
-        if (bf16) {
-          abuf.assign(static_cast<std::size_t>(Tp) * std::max(E, kFeedForward), 0);
-          cbuf.resize(static_cast<std::size_t>(Tp) * std::max(3 * E, kFeedForward));
-        }
-        for (std::int64_t a0 = b; a0 < e; a0 += per_sub) {
-          const std::int64_t m = std::min(per_sub, e - a0);
-          float* xs = x.data() + a0 * n * E;
-          if (bf16)
-            for (std::size_t l = 0; l < layers_.size(); ++l)
-              encoder_layer_serial_bf16(xs, m, static_cast<int>(n), layers_[l], packed_->layers[l],
-                                        kHeads, scratch.get(), abuf.data(), cbuf.data());
-          else
-            for (const PackedLayer& p : packed)
-              encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.get());
-          for (std::int64_t a = 0; a < m; ++a)
-            for (int c = 0; c < E; ++c) {
-              float acc = 0.0f;
-              for (std::int64_t i = 0; i < n; ++i) acc += xs[(a * n + i) * E + c];
-              mean[a * E + c] = acc / static_cast<float>(n);
-            }
-          cpu::gemm_wt_serial(m, 2, E, mean.data(), E, q_t.data(), q_b_.data.data(),
-                              q.data.data() + a0 * 2, 2, false);
-        }
+      // Fixed parts, whole 16-action blocks: each action's arithmetic is independent of the
+      // split.
+      const std::int64_t blocks = (A + 15) / 16;
+      const int chunks =
+          static_cast<int>(std::min<std::int64_t>(blocks, std::max(1, cpu::thread_count())));
+      std::atomic<bool> ok{true};
+      cpu::parallel_chunks(blocks, chunks, [&](int, std::int64_t b, std::int64_t e) {
+        if (!cpu::qnet_lanes(m, actions.values.data(), b * 16, std::min(A, e * 16), q.data.data()))
+          ok = false;
       });
-      return q;
-    }();
+      if (ok) return q;
+      // else: a SIMD target without the lanes kernel, the row path below.
+    }
+    const std::int64_t T = A * n;
+    std::vector<float> x(static_cast<std::size_t>(T) * E), act(static_cast<std::size_t>(A) * E);
+    if (obj) {
+      // ---- per action: the action half of fc_obj, then the tokens
+      cpu::gemm_bt(A, E, 6, actions.values.data(), 6, obj_w_act_.data.data(), nullptr, act.data(),
+                   E, false);
+      float* tok = hm ? act.data() : x.data();
+      std::vector<float> tokens;
+      if (hm) {
+        tokens.resize(static_cast<std::size_t>(T) * E);
+        tok = tokens.data();
+      }
+      cpu::parallel_for(
+          T,
+          [&](std::int64_t t) {
+            const std::int64_t a = t / n, i = t % n;
+            for (int c = 0; c < E; ++c)
+              tok[t * E + c] = kernels::relu(obj_term[i * E + c] + act[a * E + c]);
+          },
+          512);
+      if (hm) cpu::gemm_bt(T, E, E, tok, E, fuse_w_tok_.data.data(), raw_term, x.data(), E, true);
+    } else {
+      cpu::gemm_bt(A, E, 6, actions.values.data(), 6, act_w_.data.data(), act_b_.data.data(),
+                   act.data(), E, true);
+      cpu::gemm_bt(A, E, E, act.data(), E, fuse_w_tok_.data.data(), raw_term, x.data(), E, true);
+    }
+    // ---- the transformer, mean and head: fixed chunks of actions, each on one thread through
+    // every layer (cache-resident, no synchronisation between layers).
+    std::vector<PackedLayer> packed;
+    for (std::size_t l = 0; l < layers_.size(); ++l)
+      packed.push_back({&layers_[l], packed_->in_t[l].data(), packed_->out_t[l].data(),
+                        packed_->l1_t[l].data(), packed_->l2_t[l].data()});
+    const std::vector<float> q_t = transposed(q_w_);
+    Tensor q({A, 2});
+    const std::int64_t per_sub = std::max<std::int64_t>(1, 256 / n);  // ~256 tokens per step
+    const int chunks = static_cast<int>(
+        std::min<std::int64_t>((A + per_sub - 1) / per_sub, 4 * cpu::thread_count()));
+    const std::int64_t Tp = round_up32(per_sub * n);
+    cpu::parallel_chunks(A, chunks, [&](int, std::int64_t b, std::int64_t e) {
+      // Written before read: no need to zero (a measurable memset per chunk otherwise).
+      std::unique_ptr<float[]> scratch(
+          new float[static_cast<std::size_t>(Tp) * (4 * E + kFeedForward)]);
+      std::vector<float> mean(static_cast<std::size_t>(per_sub) * E);
+      std::vector<std::uint16_t> abuf;
+      std::vector<float> cbuf;
+      if (bf16) {
+        abuf.assign(static_cast<std::size_t>(Tp) * std::max(E, kFeedForward), 0);
+        cbuf.resize(static_cast<std::size_t>(Tp) * std::max(3 * E, kFeedForward));
+      }
+      for (std::int64_t a0 = b; a0 < e; a0 += per_sub) {
+        const std::int64_t m = std::min(per_sub, e - a0);
+        float* xs = x.data() + a0 * n * E;
+        if (bf16)
+          for (std::size_t l = 0; l < layers_.size(); ++l)
+            encoder_layer_serial_bf16(xs, m, static_cast<int>(n), layers_[l], packed_->layers[l],
+                                      kHeads, scratch.get(), abuf.data(), cbuf.data());
+        else
+          for (const PackedLayer& p : packed)
+            encoder_layer_serial(xs, m, static_cast<int>(n), p, kHeads, scratch.get());
+        for (std::int64_t a = 0; a < m; ++a)
+          for (int c = 0; c < E; ++c) {
+            float acc = 0.0f;
+            for (std::int64_t i = 0; i < n; ++i) acc += xs[(a * n + i) * E + c];
+            mean[a * E + c] = acc / static_cast<float>(n);
+          }
+        cpu::gemm_wt_serial(m, 2, E, mean.data(), E, q_t.data(), q_b_.data.data(),
+                            q.data.data() + a0 * 2, 2, false);
+      }
+    });
+    return q;
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory,
          "QNetwork::score: out of memory for " + str(actions.size()) + " actions");
@@ -957,69 +952,63 @@ Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerOb
   // Out of host memory in any buffer (the inputs' sizes are bounded by the checks above, the
   // buffers they need only by the machine) is kOutOfMemory, not std::bad_alloc.
   try {
-    return [&]() -> Tensor {
-      const int H = kHidden;
-      const std::int64_t G = static_cast<std::int64_t>(grasps.size() / 6);
-      const std::int64_t P = static_cast<std::int64_t>(poses.size() / 7);
-      const int outs = kind_ == Kind::kPickable ? 1 : 4;
-      // First layer, split per input block: scene + object once, grasps G times, poses P times.
-      std::vector<float> c(H), gt(static_cast<std::size_t>(G) * H),
-          pt(static_cast<std::size_t>(P) * H);
-      matvec(w1_scene_, f.data(), c.data(), false);
-      matvec(w1_obj_, object.values.data(), c.data(), true);
-      for (int i = 0; i < H; ++i) c[i] += b1_.data[i];
-      cpu::gemm_bt(G, H, 6, grasps.data(), 6, w1_grasp_.data.data(), nullptr, gt.data(), H, false);
-      cpu::gemm_bt(P, H, 7, poses.data(), 7, w1_pose_.data.data(), c.data(), pt.data(), H, false);
-      Tensor out(kind_ == Kind::kPickable ? std::vector<std::int64_t>{P, G, 1}
-                                          : std::vector<std::int64_t>{P, G, 4});
-      const std::int64_t rows = P * G;
+    const int H = kHidden;
+    const std::int64_t G = static_cast<std::int64_t>(grasps.size() / 6);
+    const std::int64_t P = static_cast<std::int64_t>(poses.size() / 7);
+    const int outs = kind_ == Kind::kPickable ? 1 : 4;
+    // First layer, split per input block: scene + object once, grasps G times, poses P times.
+    std::vector<float> c(H), gt(static_cast<std::size_t>(G) * H),
+        pt(static_cast<std::size_t>(P) * H);
+    matvec(w1_scene_, f.data(), c.data(), false);
+    matvec(w1_obj_, object.values.data(), c.data(), true);
+    for (int i = 0; i < H; ++i) c[i] += b1_.data[i];
+    cpu::gemm_bt(G, H, 6, grasps.data(), 6, w1_grasp_.data.data(), nullptr, gt.data(), H, false);
+    cpu::gemm_bt(P, H, 7, poses.data(), 7, w1_pose_.data.data(), c.data(), pt.data(), H, false);
+    Tensor out(kind_ == Kind::kPickable ? std::vector<std::int64_t>{P, G, 1}
+                                        : std::vector<std::int64_t>{P, G, 4});
+    const std::int64_t rows = P * G;
 #ifdef PILEKIT_HAS_CUDA
-      if (device.is_cuda()) {
-        cuda::scorer_mlp(device.index(), pt.data(), P, gt.data(), G, w2_.data.data(),
-                         b2_.data.data(), w3_.data.data(), b3_.data.data(), head_w_.data.data(),
-                         head_b_.data.data(), outs, kind_ == Kind::kPickable ? 1 : 3,
-                         out.data.data());
-        return out;
-      }
-#endif
-      if (options.precision == Precision::kBF16) {
-        cpu::scorer_mlp_bf16(pt.data(), P, gt.data(), G, H, bf16_->w2, b2_.data.data(), bf16_->w3,
-                             b3_.data.data(), head_w_.data.data(), head_b_.data.data(), outs,
-                             kind_ == Kind::kPickable ? 1 : 3, out.data.data());
-        return out;
-      }
-      // Fixed chunks of rows, each on one thread through every layer, in sub-blocks of 1024 rows
-      // (two 512 KB activation buffers that stay in L2).
-      constexpr std::int64_t kSub = 1024;
-      const std::vector<float> w2t = transposed(w2_), w3t = transposed(w3_),
-                               ht = transposed(head_w_);
-      const int chunks = static_cast<int>(
-          std::min<std::int64_t>((rows + kSub - 1) / kSub, 4 * cpu::thread_count()));
-      cpu::parallel_chunks(rows, chunks, [&](int, std::int64_t b, std::int64_t e) {
-        std::vector<float> h1(static_cast<std::size_t>(kSub) * H), h2(h1.size());
-        for (std::int64_t r0 = b; r0 < e; r0 += kSub) {
-          const std::int64_t m = std::min(kSub, e - r0);
-          for (std::int64_t i = 0; i < m; ++i) {
-            const std::int64_t r = r0 + i, p = r / G, g = r % G;
-            const float* pa = pt.data() + p * H;
-            const float* gb = gt.data() + g * H;
-            float* y = h1.data() + i * H;
-            for (int j = 0; j < H; ++j) y[j] = kernels::relu(pa[j] + gb[j]);
-          }
-          cpu::gemm_wt_serial(m, H, H, h1.data(), H, w2t.data(), b2_.data.data(), h2.data(), H,
-                              true);
-          cpu::gemm_wt_serial(m, H, H, h2.data(), H, w3t.data(), b3_.data.data(), h1.data(), H,
-                              true);
-          float* o = out.data.data() + r0 * outs;
-          cpu::gemm_wt_serial(m, outs, H, h1.data(), H, ht.data(), head_b_.data.data(), o, outs,
-                              false);
-          const int sig = kind_ == Kind::kPickable ? 1 : 3;
-          for (std::int64_t i = 0; i < m; ++i)
-            for (int k = 0; k < sig; ++k) o[i * outs + k] = kernels::sigmoid(o[i * outs + k]);
-        }
-      });
+    if (device.is_cuda()) {
+      cuda::scorer_mlp(device.index(), pt.data(), P, gt.data(), G, w2_.data.data(), b2_.data.data(),
+                       w3_.data.data(), b3_.data.data(), head_w_.data.data(), head_b_.data.data(),
+                       outs, kind_ == Kind::kPickable ? 1 : 3, out.data.data());
       return out;
-    }();
+    }
+#endif
+    if (options.precision == Precision::kBF16) {
+      cpu::scorer_mlp_bf16(pt.data(), P, gt.data(), G, H, bf16_->w2, b2_.data.data(), bf16_->w3,
+                           b3_.data.data(), head_w_.data.data(), head_b_.data.data(), outs,
+                           kind_ == Kind::kPickable ? 1 : 3, out.data.data());
+      return out;
+    }
+    // Fixed chunks of rows, each on one thread through every layer, in sub-blocks of 1024 rows
+    // (two 512 KB activation buffers that stay in L2).
+    constexpr std::int64_t kSub = 1024;
+    const std::vector<float> w2t = transposed(w2_), w3t = transposed(w3_), ht = transposed(head_w_);
+    const int chunks =
+        static_cast<int>(std::min<std::int64_t>((rows + kSub - 1) / kSub, 4 * cpu::thread_count()));
+    cpu::parallel_chunks(rows, chunks, [&](int, std::int64_t b, std::int64_t e) {
+      std::vector<float> h1(static_cast<std::size_t>(kSub) * H), h2(h1.size());
+      for (std::int64_t r0 = b; r0 < e; r0 += kSub) {
+        const std::int64_t m = std::min(kSub, e - r0);
+        for (std::int64_t i = 0; i < m; ++i) {
+          const std::int64_t r = r0 + i, p = r / G, g = r % G;
+          const float* pa = pt.data() + p * H;
+          const float* gb = gt.data() + g * H;
+          float* y = h1.data() + i * H;
+          for (int j = 0; j < H; ++j) y[j] = kernels::relu(pa[j] + gb[j]);
+        }
+        cpu::gemm_wt_serial(m, H, H, h1.data(), H, w2t.data(), b2_.data.data(), h2.data(), H, true);
+        cpu::gemm_wt_serial(m, H, H, h2.data(), H, w3t.data(), b3_.data.data(), h1.data(), H, true);
+        float* o = out.data.data() + r0 * outs;
+        cpu::gemm_wt_serial(m, outs, H, h1.data(), H, ht.data(), head_b_.data.data(), o, outs,
+                            false);
+        const int sig = kind_ == Kind::kPickable ? 1 : 3;
+        for (std::int64_t i = 0; i < m; ++i)
+          for (int k = 0; k < sig; ++k) o[i * outs + k] = kernels::sigmoid(o[i * outs + k]);
+      }
+    });
+    return out;
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded: out of memory for " +
                                       str(grasps.size() / 6) + " grasps x " +
