@@ -468,6 +468,10 @@ TEST(ReliabilityNetwork, OutOfMemoryScoresAreKOutOfMemory) {
                                       ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
     EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses, sbf16); },
                                       ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
+    // score() names itself, not the score_encoded() it runs on
+    EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score(hm, obj, grasps, poses); },
+                                      ErrorCode::kOutOfMemory,
+                                      "ReorientScorer::score: out of memory"));
   }
   // and the network still scores (the cap lifted)
   EXPECT_EQ(net.score(ob, ActionSet::code486()).data, q_small.data);

@@ -448,38 +448,44 @@ Tensor HeightmapEncoder::encode(const float* images, int n) const {
   // and AvgPool4. No intermediate is larger than the first block's pooled output.
   const std::int64_t in_size =
       static_cast<std::int64_t>(channels_) * kHeightmapSize * kHeightmapSize;
-  Tensor out({n, kEncoderFeatures});
-  cpu::parallel_for(
-      n,
-      [&](std::int64_t b) {
-        int c = channels_, size = kHeightmapSize;
-        std::vector<float> cur(images + b * in_size, images + (b + 1) * in_size), next;
-        for (int l = 0; l < 5; ++l) {
-          next.resize(static_cast<std::size_t>(kEncoderChannels[l]) * (size / 2) * (size / 2));
-          if (!cpu::conv3x3_relu_maxpool2(cur.data(), c, size, w_[l].data.data(), b_[l].data.data(),
-                                          kEncoderChannels[l], next.data()))
-            fail(ErrorCode::kBackendError,  // sizes 128 .. 8: cannot happen
-                 "HeightmapEncoder::encode: no encoder block for size " + str(size));
-          cur.swap(next);
-          c = kEncoderChannels[l];
-          size /= 2;
-        }
-        // Last block: size 4, c = 32 -> 64 channels, then the mean of the 16 positions.
-        kernels::Conv2dShape s{c, size, size, kEncoderFeatures, 3, 3, 1, 1, size, size};
-        const int K = c * 9, P = size * size;
-        std::vector<float> col(static_cast<std::size_t>(K) * P), y(kEncoderFeatures * P);
-        for (int k = 0; k < K; ++k)
-          for (int p = 0; p < P; ++p) col[k * P + p] = kernels::im2col_value(cur.data(), s, k, p);
-        cpu::gemm_wt_serial(kEncoderFeatures, P, K, w_[5].data.data(), K, col.data(), nullptr,
-                            y.data(), P, false);
-        for (int co = 0; co < kEncoderFeatures; ++co) {
-          float acc = 0.0f;
-          for (int p = 0; p < P; ++p) acc += kernels::relu(y[co * P + p] + b_[5].data[co]);
-          out.data[b * kEncoderFeatures + co] = acc / static_cast<float>(P);
-        }
-      },
-      1);
-  return out;
+  // Out of host memory (the output, a task's activations) is kOutOfMemory, not std::bad_alloc.
+  try {
+    Tensor out({n, kEncoderFeatures});
+    cpu::parallel_for(
+        n,
+        [&](std::int64_t b) {
+          int c = channels_, size = kHeightmapSize;
+          std::vector<float> cur(images + b * in_size, images + (b + 1) * in_size), next;
+          for (int l = 0; l < 5; ++l) {
+            next.resize(static_cast<std::size_t>(kEncoderChannels[l]) * (size / 2) * (size / 2));
+            if (!cpu::conv3x3_relu_maxpool2(cur.data(), c, size, w_[l].data.data(),
+                                            b_[l].data.data(), kEncoderChannels[l], next.data()))
+              fail(ErrorCode::kBackendError,  // sizes 128 .. 8: cannot happen
+                   "HeightmapEncoder::encode: no encoder block for size " + str(size));
+            cur.swap(next);
+            c = kEncoderChannels[l];
+            size /= 2;
+          }
+          // Last block: size 4, c = 32 -> 64 channels, then the mean of the 16 positions.
+          kernels::Conv2dShape s{c, size, size, kEncoderFeatures, 3, 3, 1, 1, size, size};
+          const int K = c * 9, P = size * size;
+          std::vector<float> col(static_cast<std::size_t>(K) * P), y(kEncoderFeatures * P);
+          for (int k = 0; k < K; ++k)
+            for (int p = 0; p < P; ++p) col[k * P + p] = kernels::im2col_value(cur.data(), s, k, p);
+          cpu::gemm_wt_serial(kEncoderFeatures, P, K, w_[5].data.data(), K, col.data(), nullptr,
+                              y.data(), P, false);
+          for (int co = 0; co < kEncoderFeatures; ++co) {
+            float acc = 0.0f;
+            for (int p = 0; p < P; ++p) acc += kernels::relu(y[co * P + p] + b_[5].data[co]);
+            out.data[b * kEncoderFeatures + co] = acc / static_cast<float>(P);
+          }
+        },
+        1);
+    return out;
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory,
+         "HeightmapEncoder::encode: out of memory for " + str(n) + " images");
+  }
 }
 
 std::vector<float> HeightmapEncoder::encode(const Tensor& image) const {
@@ -935,7 +941,8 @@ Tensor ReorientScorer::score(const std::vector<float>& heightmap, const ScorerOb
   check_scorer_rows(object, grasps, poses, "ReorientScorer::score");
   detail::check_device_usable(Op::kReorientScorerRows, device, "ReorientScorer::score: device");
   check_scorer_options(options, device, "ReorientScorer::score");
-  return score_encoded(encode(heightmap), object, grasps, poses, options, device);
+  return score_rows("ReorientScorer::score", encode(heightmap), object, grasps, poses, options,
+                    device);
 }
 
 Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerObject& object,
@@ -949,6 +956,13 @@ Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerOb
   detail::check_device_usable(Op::kReorientScorerRows, device,
                               "ReorientScorer::score_encoded: device");
   check_scorer_options(options, device, "ReorientScorer::score_encoded");
+  return score_rows("ReorientScorer::score_encoded", f, object, grasps, poses, options, device);
+}
+
+Tensor ReorientScorer::score_rows(const char* who, const std::vector<float>& f,
+                                  const ScorerObject& object, const std::vector<float>& grasps,
+                                  const std::vector<float>& poses, const ScorerOptions& options,
+                                  Device device) const {
   // Out of host memory in any buffer (the inputs' sizes are bounded by the checks above, the
   // buffers they need only by the machine) is kOutOfMemory, not std::bad_alloc.
   try {
@@ -1010,7 +1024,7 @@ Tensor ReorientScorer::score_encoded(const std::vector<float>& f, const ScorerOb
     });
     return out;
   } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded: out of memory for " +
+    fail(ErrorCode::kOutOfMemory, std::string(who) + ": out of memory for " +
                                       str(grasps.size() / 6) + " grasps x " +
                                       str(poses.size() / 7) + " poses");
   }

@@ -102,7 +102,7 @@ class HeightmapEncoder {
   int channels() const { return channels_; }
   /// Encodes n images (n x C x 128 x 128 floats, contiguous) into n x 64 features. Throws
   /// kNullPointer (images null), kInvalidArgument (n < 1), kResourceLimit (n x 4 x 128 x 128
-  /// activations beyond 2^31-1).
+  /// activations beyond 2^31-1), kOutOfMemory.
   Tensor encode(const float* images, int n) const;
   /// Encodes one C x 128 x 128 (or 1 x C x 128 x 128) tensor into a 64-vector.
   std::vector<float> encode(const Tensor& image) const;
@@ -312,6 +312,11 @@ class ReorientScorer {
                const ScorerOptions& options, Device device = Device::cpu()) const;
 
  private:
+  // The rows' scores for validated arguments; `who` names the public function in errors.
+  Tensor score_rows(const char* who, const std::vector<float>& scene_feature,
+                    const ScorerObject& object, const std::vector<float>& grasps,
+                    const std::vector<float>& poses, const ScorerOptions& options,
+                    Device device) const;
   Kind kind_;
   HeightmapEncoder encoder_;
   Tensor w1_scene_, w1_obj_, w1_grasp_, w1_pose_, b1_, w2_, b2_, w3_, b3_, head_w_, head_b_;
