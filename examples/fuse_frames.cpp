@@ -8,17 +8,19 @@
 // Defaults: the 7-Scenes frames of the data folder, out/fuse (out/fuse.ply, out/fuse.json),
 // 5 mm voxels, 4 cm truncation, all frames, blocks found from every pixel (--block-stride 4:
 // every 4th pixel of every 4th row, as Open3D's VoxelBlockGrid; faster, may miss thin parts).
-#include <sys/stat.h>
-
+// Exit status: 0 done, 1 a failure (unreadable frames, a volume error, an output that could not
+// be written), 2 a bad command line.
 #include <chrono>
 #include <cstdio>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <string>
 #include <vector>
 
+#include "examples/cli.hpp"
 #include "pilekit/pilekit.hpp"
 #include "support/data.hpp"
 
@@ -55,6 +57,8 @@ void write_ply(const std::string& path, const TsdfMesh& m) {
     out.put(static_cast<char>(three));
     out.write(reinterpret_cast<const char*>(&m.triangles[3 * t]), 12);
   }
+  out.close();  // (the last buffered block is written here)
+  if (!out) throw Error(ErrorCode::kIoError, "cannot write " + path + " (disk full?)");
 }
 }  // namespace
 
@@ -62,34 +66,56 @@ int main(int argc, char** argv) {
   std::string in = testdata::sevenscenes_dir(), prefix = "out/fuse";
   double voxel = 0.005, trunc = 0.04;
   int max_frames = -1, block_stride = 1;
-  for (int i = 1; i + 1 < argc; i += 2) {
-    const std::string a = argv[i];
-    if (a == "--in")
-      in = argv[i + 1];
-    else if (a == "--out")
-      prefix = argv[i + 1];
-    else if (a == "--voxel")
-      voxel = std::atof(argv[i + 1]);
-    else if (a == "--trunc")
-      trunc = std::atof(argv[i + 1]);
-    else if (a == "--max-frames")
-      max_frames = std::atoi(argv[i + 1]);
-    else if (a == "--block-stride")
-      block_stride = std::atoi(argv[i + 1]);
-    else {
-      std::fprintf(stderr, "unknown option %s\n", a.c_str());
-      return 2;
+  pilekit_examples::Cli cli(
+      argc, argv,
+      "usage: fuse_frames [--in DIR] [--out PREFIX] [--voxel M] [--trunc M] [--max-frames N]\n"
+      "                   [--block-stride S]\n"
+      "  writes PREFIX.ply (binary mesh) and PREFIX.json (timings); defaults: the 7-Scenes\n"
+      "  frames under PILEKIT_DATA, out/fuse, 5 mm voxels, 4 cm truncation, all frames,\n"
+      "  block stride 1\n");
+  try {
+    while (cli.next()) {
+      if (cli.is("--in"))
+        in = cli.value();
+      else if (cli.is("--out"))
+        prefix = cli.value();
+      else if (cli.is("--voxel"))
+        voxel = cli.real(1e-4, 1.0);
+      else if (cli.is("--trunc"))
+        trunc = cli.real(1e-4, 10.0);
+      else if (cli.is("--max-frames"))
+        max_frames = static_cast<int>(cli.integer(1, 1000000));
+      else if (cli.is("--block-stride"))
+        block_stride = static_cast<int>(cli.integer(1, 64));
+      else
+        cli.unknown();
     }
+  } catch (const pilekit_examples::CliError& e) {
+    return cli.fail(e);
+  }
+  if (cli.help()) return 0;
+  if (prefix.empty() || prefix.back() == '/') {
+    std::fprintf(stderr,
+                 "fuse_frames: --out is a file prefix (PREFIX.ply, PREFIX.json), not '%s'\n",
+                 prefix.c_str());
+    return 2;
   }
   if (in.empty()) {
     std::fprintf(stderr, "no input folder (--in DIR; the 7-Scenes data was not found)\n");
     return 2;
   }
   try {
+    // the output folder first: a bad --out fails before the work
+    const std::filesystem::path parent = std::filesystem::path(prefix).parent_path();
+    std::error_code ec;
+    if (!parent.empty()) std::filesystem::create_directories(parent, ec);
+    if (ec)
+      throw Error(ErrorCode::kIoError, "cannot create " + parent.string() + ": " + ec.message());
     const auto t_load = Clock::now();
     const std::vector<testdata::RgbdFrame> frames = testdata::load_rgbd_folder(in, max_frames);
     const CameraIntrinsics K = testdata::load_intrinsics(in + "/camera-intrinsics.txt");
     const double load_ms = ms_since(t_load);
+    if (frames.empty()) throw Error(ErrorCode::kIoError, "no frames in " + in);
     TsdfConfig c;
     c.voxel_size = voxel;
     c.truncation = trunc;
@@ -118,8 +144,6 @@ int main(int argc, char** argv) {
     const auto t_mesh = Clock::now();
     const TsdfMesh mesh = vol.extract_mesh();
     const double mesh_ms = ms_since(t_mesh);
-    const std::size_t slash = prefix.find_last_of('/');
-    if (slash != std::string::npos) ::mkdir(prefix.substr(0, slash).c_str(), 0755);
     const auto t_write = Clock::now();
     write_ply(prefix + ".ply", mesh);
     const double write_ms = ms_since(t_write);
@@ -133,9 +157,11 @@ int main(int argc, char** argv) {
        << ",\n  \"write_ply_ms\": " << write_ms << ",\n  \"vertices\": " << mesh.vertex_count()
        << ",\n  \"triangles\": " << mesh.triangle_count()
        << ",\n  \"threads\": " << cpu_thread_count() << "\n}\n";
+    js.close();
+    if (!js) throw Error(ErrorCode::kIoError, "cannot write " + prefix + ".json");
     std::printf("wrote %s.ply (%zu vertices, %zu triangles) and %s.json\n", prefix.c_str(),
                 mesh.vertex_count(), mesh.triangle_count(), prefix.c_str());
-  } catch (const Error& e) {
+  } catch (const std::exception& e) {  // pilekit::Error, and OpenCV's or the library's others
     std::fprintf(stderr, "\nfuse_frames: %s\n", e.what());
     return 1;
   }

@@ -15,6 +15,7 @@
 #include <string>
 #include <vector>
 
+#include "examples/cli.hpp"
 #include "pilekit/pilekit.hpp"
 #include "support/data.hpp"
 
@@ -156,6 +157,10 @@ void kitchen() {
   }
   std::printf("\n[2] 7-Scenes redkitchen (%s)\n", dir.c_str());
   const auto frames = testdata::load_rgbd_folder(dir);
+  if (frames.empty()) {
+    std::printf("    no frames in %s: real-data part skipped\n", dir.c_str());
+    return;
+  }
   const CameraIntrinsics K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
   const HeightmapSpec spec = testdata::kitchen_spec(frames);  // 256 x 256 x 1 cm along world z
   std::vector<DepthFrame> views;
@@ -181,9 +186,10 @@ void kitchen() {
   std::printf("    wrote %s\n", save_float("kitchen_heightmap_1frame", one.height.data(), 256, 256,
                                            lo, hi, one.observed.data(), 2)
                                     .c_str());
-  std::printf("    wrote %s\n", save_float("kitchen_heightmap_33frames", all.height.data(), 256,
-                                           256, lo, hi, all.observed.data(), 2)
-                                    .c_str());
+  std::printf("    wrote %s\n",
+              save_float("kitchen_heightmap_" + std::to_string(frames.size()) + "frames",
+                         all.height.data(), 256, 256, lo, hi, all.observed.data(), 2)
+                  .c_str());
 }
 
 void grasp_ik() {
@@ -241,14 +247,18 @@ void grasp_ik() {
 }  // namespace
 
 int main(int argc, char** argv) {
-  for (int i = 1; i < argc; ++i) {
-    if (!std::strcmp(argv[i], "--out") && i + 1 < argc)
-      g_out = argv[++i];
-    else {
-      std::fprintf(stderr, "usage: %s [--out DIR]\n", argv[0]);
-      return 2;
+  pilekit_examples::Cli cli(argc, argv, "usage: pilekit_demo [--out DIR]\n");
+  try {
+    while (cli.next()) {
+      if (cli.is("--out"))
+        g_out = cli.value();
+      else
+        cli.unknown();
     }
+  } catch (const pilekit_examples::CliError& e) {
+    return cli.fail(e);
   }
+  if (cli.help()) return 0;
   try {
     mkdirs(g_out);
     std::printf(
@@ -258,7 +268,7 @@ int main(int argc, char** argv) {
     kitchen();
     grasp_ik();
     std::printf("\nPNGs are in %s/\n", g_out.c_str());
-  } catch (const Error& e) {
+  } catch (const std::exception& e) {  // pilekit::Error, and OpenCV's or the library's others
     std::fprintf(stderr, "demo failed: %s\n", e.what());
     return 1;
   }

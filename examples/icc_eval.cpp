@@ -14,6 +14,9 @@
 // only the other objects' estimates and the ground as no-entry.
 //
 // Usage: pilekit_icc_eval [--scenes N] [--data DIR] [--seed S]
+// Defaults: 50 scenes, PILEKIT_DATA/ycb, seed 1. Exit status: 0 when ICC reduced the total
+// intersection (and when the YCB meshes are not there: nothing to evaluate, said on stdout), 1
+// when it did not or on an error (a missing or malformed mesh), 2 for a bad command line.
 
 #include <btBulletDynamicsCommon.h>
 
@@ -26,10 +29,12 @@
 #include <memory>
 #include <random>
 #include <sstream>
+#include <stdexcept>
 #include <string>
 #include <unordered_map>
 #include <vector>
 
+#include "examples/cli.hpp"
 #include "pilekit/pose_refinement.hpp"
 
 using namespace pilekit;
@@ -53,6 +58,7 @@ struct Model {
 
 std::vector<std::vector<btVector3>> load_vhacd(const std::string& path) {
   std::ifstream f(path);
+  if (!f) throw std::runtime_error("cannot open " + path);
   std::vector<btVector3> v;
   std::vector<std::vector<int>> groups;
   std::string line;
@@ -69,7 +75,11 @@ std::vector<std::vector<btVector3>> load_vhacd(const std::string& path) {
     if (tag == "f") {
       if (groups.empty()) groups.emplace_back();
       std::string idx;
-      while (s >> idx) groups.back().push_back(std::stoi(idx) - 1);
+      while (s >> idx) {
+        const int i = std::stoi(idx);  // (not a number: std::invalid_argument)
+        if (i < 1) throw std::runtime_error(path + ": face index " + idx + " (only 1-based)");
+        groups.back().push_back(i - 1);
+      }
     }
   }
   std::vector<std::vector<btVector3>> hulls;
@@ -78,6 +88,7 @@ std::vector<std::vector<btVector3>> load_vhacd(const std::string& path) {
     for (int i : g) h.push_back(v.at(i));
     if (h.size() >= 4) hulls.push_back(h);
   }
+  if (hulls.empty()) throw std::runtime_error(path + " holds no convex part");
   return hulls;
 }
 
@@ -309,19 +320,30 @@ double median(std::vector<double> v) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
+// The evaluation (main reports its exceptions).
+static int run(int argc, char** argv) {
   int scenes = 50;
   unsigned seed = 1;
   std::string data = PILEKIT_DEFAULT_DATA "/ycb";
   if (const char* env = std::getenv("PILEKIT_DATA")) data = std::string(env) + "/ycb";
-  for (int i = 1; i + 1 < argc; ++i) {
-    if (!std::strcmp(argv[i], "--scenes"))
-      scenes = std::atoi(argv[++i]);
-    else if (!std::strcmp(argv[i], "--data"))
-      data = argv[++i];
-    else if (!std::strcmp(argv[i], "--seed"))
-      seed = unsigned(std::atoi(argv[++i]));
+  pilekit_examples::Cli cli(argc, argv,
+                            "usage: pilekit_icc_eval [--scenes N] [--data DIR] [--seed S]\n"
+                            "  defaults: 50 scenes, PILEKIT_DATA/ycb, seed 1\n");
+  try {
+    while (cli.next()) {
+      if (cli.is("--scenes"))
+        scenes = static_cast<int>(cli.integer(1, 100000));
+      else if (cli.is("--data"))
+        data = cli.value();
+      else if (cli.is("--seed"))
+        seed = static_cast<unsigned>(cli.integer(0, 4294967295LL));
+      else
+        cli.unknown();
+    }
+  } catch (const pilekit_examples::CliError& e) {
+    return cli.fail(e);
   }
+  if (cli.help()) return 0;
   if (!std::ifstream(data + "/003_cracker_box/textured.obj").good()) {
     std::printf("YCB meshes not found in %s: nothing to evaluate\n", data.c_str());
     return 0;
@@ -430,4 +452,13 @@ int main(int argc, char** argv) {
               icc_steps.runs ? double(icc_steps.steps) / icc_steps.runs : 0.0,
               icc_steps.stopped_early, icc_steps.runs);
   return inter[1] < inter[0] ? 0 : 1;
+}
+
+int main(int argc, char** argv) {
+  try {
+    return run(argc, argv);
+  } catch (const std::exception& e) {  // pilekit::Error, a malformed mesh, Bullet set-up
+    std::fprintf(stderr, "pilekit_icc_eval: %s\n", e.what());
+    return 1;
+  }
 }

@@ -14,6 +14,8 @@
 // in Bullet, the arm's collision meshes as kinematic bodies and the suction cup sealed only on
 // the target's surface, and is scored by the SafePicking safety metrics. Writes PNGs, PLY and
 // summary.json to --out and a table to stdout.
+#include <tbb/parallel_for.h>
+
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <chrono>
@@ -32,8 +34,7 @@
 #include <string>
 #include <vector>
 
-#include <tbb/parallel_for.h>
-
+#include "examples/cli.hpp"
 #include "examples/pick/planner.hpp"
 #include "examples/sim/frame_io.hpp"
 #include "examples/sim/renderer.hpp"
@@ -808,48 +809,42 @@ int main(int argc, char** argv) {
   Options o;
   if (const char* d = std::getenv("PILEKIT_DATA")) o.data = d;
   if (o.data.empty()) o.data = PILEKIT_DEFAULT_DATA;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    const bool has_value = i + 1 < argc;
-    auto value = [&]() { return std::string(argv[++i]); };
-    try {
-      if (a == "--piles" && has_value)
-        o.piles = std::stoi(value());
-      else if (a == "--objects" && has_value)
-        o.objects = std::stoi(value());
-      else if (a == "--seed" && has_value)
-        o.seed = static_cast<unsigned>(std::stoul(value()));
-      else if (a == "--ycb" && has_value)
-        o.ycb = value();
-      else if (a == "--target" && has_value)
-        o.target_class = value();
-      else if (a == "--data" && has_value)
-        o.data = value();
-      else if (a == "--out" && has_value)
-        o.out = value();
-      else if (a == "--noise" && has_value)
-        o.noise = std::stod(value());
-      else if (a == "--qnet-weights" && has_value)
-        o.qnet_weights = value();
-      else if (a == "--qnet-random" && has_value)
-        o.qnet_random = std::stoi(value());
-      else if (a == "--pixel-stride" && has_value)
-        o.pixel_stride = std::stoi(value());
-      else {
-        std::cerr << "usage: pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR]"
-                     " [--target CLASS] [--data DIR] [--out DIR] [--noise METRES]"
-                     " [--qnet-weights FILE.safetensors] [--qnet-random SEED] [--pixel-stride N]\n";
-        return 2;
-      }
-    } catch (const std::exception&) {
-      std::cerr << "bad value for " << a << "\n";
-      return 2;
+  pilekit_examples::Cli cli(
+      argc, argv,
+      "usage: pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR]"
+      " [--target CLASS] [--data DIR] [--out DIR] [--noise METRES]"
+      " [--qnet-weights FILE.safetensors] [--qnet-random SEED] [--pixel-stride N]\n");
+  try {
+    while (cli.next()) {
+      if (cli.is("--piles"))
+        o.piles = static_cast<int>(cli.integer(1, 1000));
+      else if (cli.is("--objects"))
+        o.objects = static_cast<int>(cli.integer(1, 20));
+      else if (cli.is("--seed"))
+        o.seed = static_cast<unsigned>(cli.integer(0, 4294967295LL));
+      else if (cli.is("--ycb"))
+        o.ycb = cli.value();
+      else if (cli.is("--target"))
+        o.target_class = cli.value();
+      else if (cli.is("--data"))
+        o.data = cli.value();
+      else if (cli.is("--out"))
+        o.out = cli.value();
+      else if (cli.is("--noise"))
+        o.noise = cli.real(0.0, 0.05);
+      else if (cli.is("--qnet-weights"))
+        o.qnet_weights = cli.value();
+      else if (cli.is("--qnet-random"))
+        o.qnet_random = static_cast<int>(cli.integer(0, 2147483647LL));
+      else if (cli.is("--pixel-stride"))
+        o.pixel_stride = static_cast<int>(cli.integer(1, 16));
+      else
+        cli.unknown();
     }
+  } catch (const pilekit_examples::CliError& e) {
+    return cli.fail(e);
   }
-  if (o.piles < 1 || o.objects < 1 || o.objects > 20 || o.pixel_stride < 1 || o.pixel_stride > 16) {
-    std::cerr << "--piles must be >= 1, --objects in 1..20, --pixel-stride in 1..16\n";
-    return 2;
-  }
+  if (cli.help()) return 0;
   try {
     fs::create_directories(o.out);
     const std::vector<ObjectModel> models =
@@ -1301,7 +1296,13 @@ int main(int argc, char** argv) {
         "--qnet-weights FILE, or with --qnet-random SEED as a plumbing check only",
         "initial object poses are ground truth plus noise, standing in for a pose estimator",
         "instance masks are rendered ground truth: there is no learned detector"};
-    std::ofstream(o.out + "/summary.json") << summary.dump(2) << "\n";
+    {
+      const std::string path = o.out + "/summary.json";
+      std::ofstream js(path);
+      js << summary.dump(2) << "\n";
+      js.close();
+      if (!js) throw std::runtime_error("cannot write '" + path + "'");
+    }
     std::printf("wrote %s/summary.json\n", o.out.c_str());
     return 0;
   } catch (const MissingData& e) {

@@ -10,6 +10,7 @@
 #include <opencv2/imgproc.hpp>
 #include <string>
 
+#include "examples/cli.hpp"
 #include "examples/sim/frame_io.hpp"
 #include "examples/sim/renderer.hpp"
 #include "examples/sim/world.hpp"
@@ -22,28 +23,25 @@ int main(int argc, char** argv) {
   std::string ycb, out = "out/sim";
   int objects = 8;
   unsigned seed = 1;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    auto next = [&]() -> std::string {
-      if (i + 1 >= argc) {
-        std::cerr << a << " needs a value\n";
-        std::exit(2);
-      }
-      return argv[++i];
-    };
-    if (a == "--ycb")
-      ycb = next();
-    else if (a == "--objects")
-      objects = std::stoi(next());
-    else if (a == "--seed")
-      seed = static_cast<unsigned>(std::stoul(next()));
-    else if (a == "--out")
-      out = next();
-    else {
-      std::cerr << "usage: pilekit_sim_views [--ycb DIR] [--objects N] [--seed S] [--out DIR]\n";
-      return 2;
+  pilekit_examples::Cli cli(
+      argc, argv, "usage: pilekit_sim_views [--ycb DIR] [--objects N] [--seed S] [--out DIR]\n");
+  try {
+    while (cli.next()) {
+      if (cli.is("--ycb"))
+        ycb = cli.value();
+      else if (cli.is("--objects"))
+        objects = static_cast<int>(cli.integer(1, 20));
+      else if (cli.is("--seed"))
+        seed = static_cast<unsigned>(cli.integer(0, 4294967295LL));
+      else if (cli.is("--out"))
+        out = cli.value();
+      else
+        cli.unknown();
     }
+  } catch (const pilekit_examples::CliError& e) {
+    return cli.fail(e);
   }
+  if (cli.help()) return 0;
   try {
     const std::vector<ObjectModel> models = ycb.empty() ? procedural_models() : ycb_models(ycb);
     std::filesystem::create_directories(out);

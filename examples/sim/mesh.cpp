@@ -166,6 +166,7 @@ void write_ply(const std::string& path, const std::vector<Eigen::Vector3f>& vert
     out.write(reinterpret_cast<const char*>(&three), 1);
     out.write(reinterpret_cast<const char*>(t.data()), 12);
   }
+  out.close();  // (the last buffered block is written here)
   if (!out) throw std::runtime_error("error writing '" + path + "'");
 }
 
