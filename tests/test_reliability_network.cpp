@@ -225,6 +225,7 @@ TEST(ReliabilityNetwork, ModelBadInputMatrixLeavesModelsAndInputsUnchanged) {
   TensorDict misshaped = s_dict;
   misshaped["mlp.2.weight"] = Tensor({128, 127});
   const Tensor img_wrong({2, 128, 128});
+  const Tensor img_hwc({128, 128, 1}), img_batch2({2, 1, 64, 128});  // the right element count
   const std::vector<float> pixels(128 * 128, 0.0f);
   std::vector<BadInputRow> rows = {
       {"QNetwork missing tensor", ErrorCode::kParseError, "fc_q.weight",
@@ -271,6 +272,10 @@ TEST(ReliabilityNetwork, ModelBadInputMatrixLeavesModelsAndInputsUnchanged) {
        [&] { HeightmapEncoder e(s_dict, "encoder.", 2); }},
       {"encoder image shape", ErrorCode::kShapeMismatch, "image",
        [&] { encoder.encode(img_wrong); }},
+      {"encode HWC image", ErrorCode::kShapeMismatch, "[128, 128, 1]",
+       [&] { encoder.encode(img_hwc); }},
+      {"encode batch of 2 halves", ErrorCode::kShapeMismatch, "[2, 1, 64, 128]",
+       [&] { encoder.encode(img_batch2); }},
       {"encoder null images", ErrorCode::kNullPointer, "images",
        [&] { encoder.encode(nullptr, 1); }},
       {"encoder n = 0", ErrorCode::kInvalidArgument, "n = 0",

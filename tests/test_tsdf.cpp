@@ -1216,14 +1216,15 @@ TEST(TsdfBadInput, Config) {
                           ErrorCode::kResourceLimit, "memory_cap_bytes"));
   EXPECT_TRUE(ThrowsError(make([](TsdfConfig& c) { c.memory_cap_bytes = 1000; }),
                           ErrorCode::kResourceLimit, "memory_cap_bytes"));
-  // a block-sparse volume has no CUDA backend; without a GPU the device itself is refused first
+  // a block-sparse volume has no CUDA backend: refused whether or not a GPU is there (a build
+  // without CUDA refuses the device itself)
   EXPECT_TRUE(
       ThrowsError(make([](TsdfConfig& c) {
                     c.storage = TsdfStorage::kBlockSparse;
                     c.device = Device::cuda(0);
                   }),
-                  cuda_device_count() > 0 ? ErrorCode::kUnsupported : ErrorCode::kDeviceUnavailable,
-                  "config."));
+                  built_with_cuda() ? ErrorCode::kUnsupported : ErrorCode::kDeviceUnavailable,
+                  built_with_cuda() ? "config.storage" : "config.device"));
 }
 
 class TsdfFrameBadInput : public ::testing::Test {

@@ -491,7 +491,11 @@ Tensor HeightmapEncoder::encode(const float* images, int n) const {
 std::vector<float> HeightmapEncoder::encode(const Tensor& image) const {
   const std::int64_t expect =
       static_cast<std::int64_t>(channels_) * kHeightmapSize * kHeightmapSize;
-  if (static_cast<std::int64_t>(image.data.size()) != expect || image.numel() != expect)
+  const std::vector<std::int64_t>& sh = image.shape;
+  const std::size_t lead = sh.size() == 4 ? 1 : 0;  // an optional leading batch of 1
+  const bool chw = (sh.size() == 3 || (sh.size() == 4 && sh[0] == 1)) && sh[lead] == channels_ &&
+                   sh[lead + 1] == kHeightmapSize && sh[lead + 2] == kHeightmapSize;
+  if (!chw || static_cast<std::int64_t>(image.data.size()) != expect)
     fail(ErrorCode::kShapeMismatch, "HeightmapEncoder::encode: image " + image.shape_str() +
                                         " is not " + str(channels_) + " x 128 x 128");
   return encode(image.data.data(), 1).data;

@@ -203,17 +203,19 @@ std::size_t detail::tsdf_sparse_bytes(const TsdfVolume::Impl& v, std::size_t blo
 
 TsdfVolume::TsdfVolume(const TsdfConfig& config) {
   const TsdfConfig c = detail::check_tsdf_config(config);
+  // Before the availability check, so that the refusal does not depend on the machine (as the
+  // occupancy map's).
+  if (c.device.is_cuda() && built_with_cuda() && c.storage != TsdfStorage::kDense)
+    fail(ErrorCode::kUnsupported,
+         "config.storage: block-sparse TSDF volumes have no CUDA backend; use "
+         "TsdfStorage::kDense on config.device = " +
+             c.device.str());
   detail::check_device_usable(Op::kTsdfIntegrate, c.device, "config.device");
   auto impl = std::make_unique<Impl>();
   impl->config = c;
   const int nb[3] = {c.dims[0] / 8, c.dims[1] / 8, c.dims[2] / 8};
   try {
     if (c.device.is_cuda()) {
-      if (c.storage != TsdfStorage::kDense)
-        fail(ErrorCode::kUnsupported,
-             "config.storage: block-sparse TSDF volumes have no CUDA backend; use "
-             "TsdfStorage::kDense on config.device = " +
-                 c.device.str());
 #ifdef PILEKIT_HAS_CUDA
       impl->gpu = std::make_unique<cuda::TsdfCudaStore>();
       cuda::tsdf_init(*impl->gpu, c.device.index(), nb, c.with_color, c.with_labels);

@@ -129,7 +129,8 @@ struct IkOptions {
   double max_rotation_step = 0.5;  ///< radians: rotation error clipped per iteration
   double max_position_step = 0.2;  ///< metres: position error clipped per iteration (ours)
 
-  /// Tolerances of 1e-5 m and 1e-5 rad.
+  /// Tolerances of 1e-5 m and 1e-5 rad, and max_iterations 100 (the defaults: 1 mm, 1 degree,
+  /// 50).
   static IkOptions strict();
 };
 

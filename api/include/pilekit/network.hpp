@@ -104,7 +104,8 @@ class HeightmapEncoder {
   /// kNullPointer (images null), kInvalidArgument (n < 1), kResourceLimit (n x 4 x 128 x 128
   /// activations beyond 2^31-1), kOutOfMemory.
   Tensor encode(const float* images, int n) const;
-  /// Encodes one C x 128 x 128 (or 1 x C x 128 x 128) tensor into a 64-vector.
+  /// Encodes one C x 128 x 128 (or 1 x C x 128 x 128) tensor into a 64-vector; other shapes
+  /// (a 128 x 128 x C image, say) are kShapeMismatch.
   std::vector<float> encode(const Tensor& image) const;
 
  private:
@@ -226,8 +227,9 @@ class QNetwork {
   QNetworkVariant variant() const { return variant_; }
 
   /// Q-values, A x 2 (row a: continue, terminate for action a). Throws kShapeMismatch for a
-  /// heightmap or object array of the wrong size, kResourceLimit for more than 8 objects,
-  /// kInvalidArgument for zero objects or an empty action set.
+  /// heightmap or object array of the wrong size, kResourceLimit for more than 8 objects or
+  /// 2^24 actions, kInvalidArgument for zero objects (variants that read objects; kHeightmapOnly
+  /// ignores them) or an empty action set, kOutOfMemory.
   Tensor score(const QObservation& observation, const ActionSet& actions) const;
   /// The same with options (options.precision = Precision::kBF16: see QNetworkOptions).
   Tensor score(const QObservation& observation, const ActionSet& actions,

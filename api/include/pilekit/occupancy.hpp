@@ -126,9 +126,10 @@ struct OccupancyVoxel {
 /// config.storage); inputs are views on that device; ray carving (exact, not early_exit: that is
 /// refused with kUnsupported) and the projective mode run on the GPU and give the CPU's values bit
 /// for bit. Queries read a host mirror that the first query after an update downloads (4 bytes
-/// per voxel, once); updates themselves transfer nothing. memory_bytes() counts the voxel storage,
-/// which a CUDA map holds on the device and once more as the host mirror; device workspace
-/// (about 25 bytes per ray plus 4 per claimed voxel, kept between updates) is extra.
+/// per voxel, once); updates themselves transfer only a few counters. memory_bytes() counts the
+/// voxel storage, which a CUDA map holds on the device and once more as the host mirror; device
+/// workspace (about 30 bytes per ray, 12 more per strided pixel of depth input and 16 more per
+/// point with discretize, plus 4 per claimed voxel; kept between updates) is extra.
 /// Not synchronised: one writer at a time; const queries may run concurrently with each other.
 /// A CPU update (either mode) that runs out of host memory throws kOutOfMemory with every block
 /// and voxel as before (capacity reserved by then may stay, which memory_bytes() counts).

@@ -129,9 +129,10 @@ struct TsdfRendering {
 /// given back).
 ///
 /// Devices: every operation runs on the CPU. On a CUDA device only dense volumes exist (a
-/// block-sparse config is refused with kUnsupported); integrate, deintegrate, reset, clear_box and
-/// raycast run on the GPU (frame views must then be in that GPU's memory); extract_mesh, save and
-/// voxel copy the whole volume to the host first and run on the CPU.
+/// block-sparse config is refused with kUnsupported whether or not a GPU is there; a build without
+/// CUDA refuses the device itself, kDeviceUnavailable); integrate, deintegrate, reset, clear_box
+/// and raycast run on the GPU (frame views must then be in that GPU's memory); extract_mesh, save
+/// and voxel copy the whole volume to the host first and run on the CPU.
 class TsdfVolume {
  public:
   /// Allocates (dense) or prepares (sparse) a volume. Throws kInvalidArgument for a bad config
@@ -149,16 +150,20 @@ class TsdfVolume {
   std::size_t bytes_per_voxel() const;
   /// The configuration (dims as rounded up).
   const TsdfConfig& config() const;
-  /// Voxel bytes held now (allocated blocks x 512 x bytes_per_voxel).
+  /// Voxel bytes held now: block capacity x 512 x bytes_per_voxel (a sparse volume allocates
+  /// blocks in chunks of 64, so this is rounded up to whole chunks; dense: all blocks).
   std::size_t memory_bytes() const;
   /// Allocated blocks (dense: all of them).
   std::int64_t block_count() const;
 
   /// Fuses one frame (see the file comment for the exact update). Throws, leaving the volume
-  /// unchanged, for: bad views or sizes (colour/labels not matching the depth), labels >=
-  /// num_labels, non-finite or non-rigid T_W_C, bad intrinsics, colour/labels given to a volume
-  /// without them (kInvalidArgument), sparse growth past the memory cap (kResourceLimit); out of
-  /// host memory: kOutOfMemory (see the class comment).
+  /// unchanged, for: no depth image or a null view (kNullPointer); colour or labels whose size
+  /// does not match the depth (kShapeMismatch); image rows not contiguous, strides[1] != 1
+  /// (kBadStride); views on another device (kDeviceMismatch); labels >= num_labels, non-finite
+  /// or non-rigid T_W_C, bad intrinsics, a depth_scale outside [1e-9, 1e3], colour/labels given
+  /// to a volume without them (kInvalidArgument); depth images beyond 65535 x 65535 and sparse
+  /// growth past the memory cap (kResourceLimit); out of host memory: kOutOfMemory (see the class
+  /// comment).
   void integrate(const TsdfFrame& frame);
   /// Removes a frame integrated before, with the same inputs (see the file comment).
   void deintegrate(const TsdfFrame& frame);
@@ -178,9 +183,10 @@ class TsdfVolume {
   TsdfMesh extract_mesh() const;
 
   /// Renders the surface (first + to - crossing of the trilinearly interpolated tsdf) seen by a
-  /// camera of `rows` x `cols` pixels with `intrinsics` at T_W_C, between depths min_depth and
-  /// max_depth [m] along each pixel's ray. rows x cols is limited to 2^26 pixels (kResourceLimit
-  /// beyond, refused before allocating the images).
+  /// camera of `rows` x `cols` pixels with `intrinsics` at T_W_C, searched along each pixel's ray
+  /// between camera z depths min_depth and max_depth [m] (the rendered depth is camera z too).
+  /// rows and cols in [1, 65535] (kInvalidArgument), rows x cols at most 2^26 pixels
+  /// (kResourceLimit beyond, refused before allocating the images).
   TsdfRendering raycast(const CameraIntrinsics& intrinsics, const Transform& T_W_C, int rows,
                         int cols, double min_depth = 0.1, double max_depth = 5.0) const;
 
