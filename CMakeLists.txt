@@ -157,14 +157,19 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc DESTINATION ${CMAKE_INSTALL
 
 # ---- tests, bench, examples -----------------------------------------------------------------
 if(PILEKIT_BUILD_TESTS OR PILEKIT_BUILD_BENCH OR PILEKIT_BUILD_EXAMPLES)
-  find_package(OpenCVLite REQUIRED)
+  if(PILEKIT_BUILD_EXAMPLES)
+    find_package(OpenCVLite REQUIRED)  # the examples' images (colour, PNG output)
+  endif()
+  # 16-bit depth PNGs in the test support: libpng directly, so the test and benchmark binaries
+  # need no OpenCV (third_party_notes/libpng.md)
+  find_package(PNG REQUIRED)
   # Shared helpers for tests, bench and examples: data loading (7-Scenes) and scalar references.
   add_library(pilekit_testsupport STATIC tests/support/data.cpp tests/reference/heightmap_reference.cpp
     tests/reference/tsdf_reference.cpp tests/reference/network_reference.cpp
     tests/reference/occupancy_reference.cpp tests/reference/collision_loss_reference.cpp)
   target_include_directories(pilekit_testsupport PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/tests
     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
-  target_link_libraries(pilekit_testsupport PUBLIC pilekit::pilekit OpenCVLite::OpenCVLite)
+  target_link_libraries(pilekit_testsupport PUBLIC pilekit::pilekit PRIVATE PNG::PNG)
   target_compile_options(pilekit_testsupport PRIVATE -ffp-contract=off)
   target_compile_definitions(pilekit_testsupport PUBLIC
     PILEKIT_DEFAULT_DATA="${CMAKE_CURRENT_SOURCE_DIR}/../shared/data")

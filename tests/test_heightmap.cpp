@@ -2,11 +2,14 @@
 // truth on a synthetic scene, on the real 7-Scenes frames, and the safety metric / hole filling.
 
 #include <gtest/gtest.h>
+#include <sys/stat.h>
 #include <tbb/global_control.h>
 #include <tbb/parallel_for.h>
 
 #include <cmath>
 #include <cstring>
+#include <fstream>
+#include <iterator>
 #include <random>
 #include <thread>
 
@@ -367,6 +370,52 @@ TEST(HeightmapThreads, ConcurrentAndNestedCallsMatchSequentialResults) {
     for (int i = 0; i < 6; ++i) {
       expect_same(threaded[i], sequential[i], "std::thread");
       expect_same(nested[i], sequential[i], "nested in tbb");
+    }
+  }
+}
+
+// The test support's 16-bit PNG reader (libpng): the first 7-Scenes depth frame decodes to the
+// values OpenCV's imread gave (sum, valid count and a position-weighted checksum, read with
+// OpenCV 4.6 when the reader was changed), and a truncated or foreign file is kParseError, not a
+// crash (libpng's error path longjmps).
+TEST(TestSupport, DepthPngReaderDecodesAndRefusesBrokenFiles) {
+  const std::string dir = testdata::sevenscenes_dir();
+  if (dir.empty())
+    GTEST_SKIP() << "7-Scenes frames not found under PILEKIT_DATA=" << testdata::data_dir();
+  const auto frames = testdata::load_rgbd_folder(dir, 1);
+  ASSERT_EQ(frames.size(), 1u);
+  const testdata::RgbdFrame& f = frames[0];
+  ASSERT_EQ(f.stem, "frame-000150");
+  ASSERT_EQ(f.rows, 480);
+  ASSERT_EQ(f.cols, 640);
+  std::uint64_t sum = 0, valid = 0, weighted = 0;
+  for (std::size_t i = 0; i < f.depth.size(); ++i) {
+    sum += f.depth[i];
+    valid += f.depth[i] != 0;
+    weighted += static_cast<std::uint64_t>(f.depth[i]) * (i + 1) % 1000003;
+  }
+  EXPECT_EQ(sum, 489973122u);
+  EXPECT_EQ(valid, 270326u);
+  EXPECT_EQ(weighted, 135329428287u);
+  // broken copies in a folder of their own
+  std::ifstream in(dir + "/frame-000150.depth.png", std::ios::binary);
+  const std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  ASSERT_GT(bytes.size(), 1000u);
+  const std::string pose = dir + "/frame-000150.pose.txt";
+  for (const auto& broken :
+       {bytes.substr(0, bytes.size() / 2), bytes.substr(0, 40), std::string("not a png at all")}) {
+    const std::string tmp =
+        ::testing::TempDir() + "pilekit_png_" + std::to_string(broken.size()) + "/";
+    ::mkdir(tmp.c_str(), 0755);
+    std::ofstream(tmp + "frame-000150.depth.png", std::ios::binary) << broken;
+    std::ifstream pin(pose);
+    std::ofstream(tmp + "frame-000150.pose.txt") << pin.rdbuf();
+    try {
+      testdata::load_rgbd_folder(tmp);
+      ADD_FAILURE() << broken.size() << "-byte file loaded";
+    } catch (const Error& e) {
+      EXPECT_EQ(e.code(), ErrorCode::kParseError) << e.what();
+      EXPECT_NE(std::string(e.what()).find("is not a 16-bit depth PNG"), std::string::npos);
     }
   }
 }

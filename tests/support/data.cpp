@@ -1,15 +1,16 @@
 #include "support/data.hpp"
 
 #include <dirent.h>
+#include <png.h>
 #include <sys/stat.h>
 
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
 #include <cstdlib>
 #include <fstream>
 #include <limits>
-#include <opencv2/core.hpp>
-#include <opencv2/imgcodecs.hpp>
+#include <memory>
 #include <random>
 
 namespace pilekit {
@@ -57,6 +58,49 @@ CameraIntrinsics load_intrinsics(const std::string& file) {
   return CameraIntrinsics::from_matrix(K);
 }
 
+namespace {
+// Reads the image of an opened 16-bit greyscale PNG into *out (libpng's errors longjmp back to
+// the setjmp here: this function modifies no local after it, and the buffers live in the
+// caller's frame, so nothing is left indeterminate or un-destroyed).
+bool decode_png_u16(png_structp png, png_infop info, std::FILE* file, int* rows, int* cols,
+                    std::vector<std::uint16_t>* out, std::vector<png_bytep>* row_ptrs) {
+  if (setjmp(png_jmpbuf(png)) != 0) return false;
+  png_init_io(png, file);
+  png_read_info(png, info);
+  const png_uint_32 w = png_get_image_width(png, info), h = png_get_image_height(png, info);
+  if (png_get_bit_depth(png, info) != 16 || png_get_color_type(png, info) != PNG_COLOR_TYPE_GRAY ||
+      png_get_interlace_type(png, info) != PNG_INTERLACE_NONE || w == 0 || h == 0 || w > 65535 ||
+      h > 65535)
+    return false;
+  png_set_swap(png);  // PNG samples are big-endian
+  out->assign(static_cast<std::size_t>(w) * h, 0);
+  row_ptrs->resize(h);
+  for (png_uint_32 r = 0; r < h; ++r)
+    (*row_ptrs)[r] = reinterpret_cast<png_bytep>(out->data() + static_cast<std::size_t>(r) * w);
+  png_read_image(png, row_ptrs->data());
+  png_read_end(png, nullptr);
+  *rows = static_cast<int>(h);
+  *cols = static_cast<int>(w);
+  return true;
+}
+
+// One 16-bit greyscale PNG (7-Scenes depth, millimetres) through libpng, the library OpenCV's
+// PNG reader runs on: the test and benchmark binaries then need no OpenCV (whose imgcodecs pulls
+// in some 140 libraries). False for any other kind of PNG or a read error.
+bool read_png_u16(const std::string& path, int* rows, int* cols, std::vector<std::uint16_t>* out) {
+  std::unique_ptr<std::FILE, int (*)(std::FILE*)> file(std::fopen(path.c_str(), "rb"),
+                                                       &std::fclose);
+  if (!file) return false;
+  png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr, nullptr);
+  if (!png) return false;
+  png_infop info = png_create_info_struct(png);
+  std::vector<png_bytep> row_ptrs;
+  const bool ok = info && decode_png_u16(png, info, file.get(), rows, cols, out, &row_ptrs);
+  png_destroy_read_struct(&png, info ? &info : nullptr, nullptr);
+  return ok;
+}
+}  // namespace
+
 std::vector<RgbdFrame> load_rgbd_folder(const std::string& dir, int max_frames) {
   DIR* d = ::opendir(dir.c_str());
   if (!d) throw Error(ErrorCode::kIoError, "cannot open folder " + dir);
@@ -76,15 +120,8 @@ std::vector<RgbdFrame> load_rgbd_folder(const std::string& dir, int max_frames) 
     RgbdFrame f;
     f.stem = s;
     const std::string depth_file = dir + "/" + s + suffix;
-    cv::Mat m = cv::imread(depth_file, cv::IMREAD_UNCHANGED);
-    if (m.empty() || m.type() != CV_16UC1)
+    if (!read_png_u16(depth_file, &f.rows, &f.cols, &f.depth))
       throw Error(ErrorCode::kParseError, depth_file + " is not a 16-bit depth PNG");
-    f.rows = m.rows;
-    f.cols = m.cols;
-    f.depth.resize(static_cast<std::size_t>(m.rows) * m.cols);
-    for (int r = 0; r < m.rows; ++r)
-      std::copy(m.ptr<std::uint16_t>(r), m.ptr<std::uint16_t>(r) + m.cols,
-                f.depth.begin() + r * m.cols);
     f.T_W_C = transform_from_matrix(load_matrix4(dir + "/" + s + ".pose.txt"));
     frames.push_back(std::move(f));
   }
