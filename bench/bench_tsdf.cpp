@@ -8,15 +8,22 @@
 //     from every 4th pixel of every 4th row (block_stride 4, as Open3D's
 //     GetUniqueBlockCoordinates does: its down_factor 4), the like-for-like case (it finds fewer
 //     blocks than the default: compare volume_MB);
-//   TsdfMesh/kitchen_{5mm,1cm}: marching cubes of the volume holding all kFrames frames.
+//   TsdfMesh/kitchen_{5mm,1cm}: marching cubes of the volume holding all kFrames frames;
+//   TsdfIntegrate/kitchen_{5mm,1cm}_dense/{pilekit_cpu,pilekit_cuda}: the same frames into a dense
+//     volume (the only storage CUDA has) over the box of the frames' points (depth <= 3 m) widened
+//     by the truncation, along the ray; pilekit_cuda is registered only with a CUDA device, its
+//     depth images uploaded once outside the timed loop (integrate returns after the GPU's work).
 // Counters: volume_MB (voxel memory of the volume), peak_rss_MB (process peak resident set so
 // far: the Open3D and pilekit cases share the process, so run one filter at a time for a clean
 // figure).
 #include <benchmark/benchmark.h>
 #include <sys/resource.h>
 
+#include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <string>
+#include <vector>
 
 #include "support/data.hpp"
 
@@ -104,6 +111,75 @@ void BM_mesh_cpu(benchmark::State& st, double voxel) {
   st.counters["volume_MB"] = vol.memory_bytes() / 1048576.0;
   st.counters["peak_rss_MB"] = peak_rss_mb();
 }
+
+// A dense volume over the box of the frames' points (depth <= kDepthMax), widened by the
+// truncation and a voxel on every side.
+TsdfConfig dense_config(const Kitchen& k, double voxel) {
+  Eigen::Vector3d lo = Eigen::Vector3d::Constant(1e30), hi = -lo;
+  for (const auto& f : k.frames)
+    for (int v = 0; v < f.rows; ++v)
+      for (int u = 0; u < f.cols; ++u) {
+        const double d = f.depth[static_cast<std::size_t>(v) * f.cols + u] * 0.001;
+        if (!(d > 0.0 && d <= kDepthMax)) continue;
+        const Eigen::Vector3d p =
+            f.T_W_C * Eigen::Vector3d((u - k.K.cx) / k.K.fx * d, (v - k.K.cy) / k.K.fy * d, d);
+        lo = lo.cwiseMin(p);
+        hi = hi.cwiseMax(p);
+      }
+  TsdfConfig c = config(voxel);
+  c.storage = TsdfStorage::kDense;
+  const double margin = kTruncation + voxel;
+  c.origin = lo - Eigen::Vector3d::Constant(margin);
+  for (int a = 0; a < 3; ++a)
+    c.dims[a] = (static_cast<int>(std::ceil((hi[a] - lo[a] + 2 * margin) / voxel)) + 7) / 8 * 8;
+  return c;
+}
+
+void BM_integrate_dense(benchmark::State& st, double voxel, bool cuda) {
+  const Kitchen* k = kitchen();
+  if (!k) return st.SkipWithError("7-Scenes frames not found");
+  TsdfConfig c = dense_config(*k, voxel);
+  if (cuda) c.device = Device::cuda(0);
+  TsdfVolume vol(c);
+  std::vector<DeviceBuffer<std::uint16_t>> bufs;  // the frames on the volume's device
+  std::vector<TsdfFrame> frames;
+  for (int i = 0; i < kFrames; ++i) {
+    TsdfFrame f = frame(*k, i);
+    if (cuda) {
+      const auto& fr = k->frames[i];
+      bufs.push_back(DeviceBuffer<std::uint16_t>::from_host(fr.depth, c.device));
+      f.depth =
+          DepthImage(ImageView<const std::uint16_t>(bufs.back().image(fr.rows, fr.cols)), 0.001);
+    }
+    frames.push_back(f);
+  }
+  for (const TsdfFrame& f : frames) vol.integrate(f);  // warm-up (and the CUDA context)
+  int i = 0;
+  for (auto _ : st) {
+    vol.integrate(frames[i]);
+    i = (i + 1) % kFrames;
+  }
+  st.SetItemsProcessed(st.iterations() * 640 * 480);
+  st.counters["volume_MB"] = vol.memory_bytes() / 1048576.0;
+  st.counters["voxels_M"] = static_cast<double>(c.dims[0]) * c.dims[1] * c.dims[2] / 1e6;
+}
+
+const int kCudaRegistered = [] {
+  if (!Device::cuda(0).is_available()) {
+    std::fprintf(stderr,
+                 "pilekit_bench: no CUDA device, TsdfIntegrate pilekit_cuda benchmarks "
+                 "skipped\n");
+    return 0;
+  }
+  for (const double voxel : {0.005, 0.01}) {
+    const std::string name = std::string("TsdfIntegrate/kitchen_") +
+                             (voxel < 0.0075 ? "5mm" : "1cm") + "_dense/pilekit_cuda";
+    benchmark::RegisterBenchmark(name.c_str(), BM_integrate_dense, voxel, true)
+        ->Unit(benchmark::kMillisecond)
+        ->UseRealTime();
+  }
+  return 1;
+}();
 
 #ifdef PILEKIT_HAVE_OPEN3D
 namespace o3c = open3d::core;
@@ -197,6 +273,14 @@ BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_5mm_o3d, 0.005, SdfMode::kAlongZ, 4)
     ->UseRealTime();
 BENCHMARK_CAPTURE(BM_integrate_cpu, kitchen_1cm_o3d, 0.01, SdfMode::kAlongZ, 4)
     ->Name("TsdfIntegrate/kitchen_1cm/pilekit_cpu_open3d_settings")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_dense, kitchen_5mm_dense, 0.005, false)
+    ->Name("TsdfIntegrate/kitchen_5mm_dense/pilekit_cpu")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_integrate_dense, kitchen_1cm_dense, 0.01, false)
+    ->Name("TsdfIntegrate/kitchen_1cm_dense/pilekit_cpu")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 BENCHMARK_CAPTURE(BM_mesh_cpu, kitchen_5mm, 0.005)
