@@ -128,6 +128,10 @@ TsdfConfig dense_config(const Kitchen& k, double voxel) {
       }
   TsdfConfig c = config(voxel);
   c.storage = TsdfStorage::kDense;
+  if (!(lo.x() <= hi.x())) {  // no point: dims 0, which the caller reports
+    c.dims = {0, 0, 0};
+    return c;
+  }
   const double margin = kTruncation + voxel;
   c.origin = lo - Eigen::Vector3d::Constant(margin);
   for (int a = 0; a < 3; ++a)
@@ -139,6 +143,7 @@ void BM_integrate_dense(benchmark::State& st, double voxel, bool cuda) {
   const Kitchen* k = kitchen();
   if (!k) return st.SkipWithError("7-Scenes frames not found");
   TsdfConfig c = dense_config(*k, voxel);
+  if (c.dims[0] == 0) return st.SkipWithError("no depth point within range in the frames");
   if (cuda) c.device = Device::cuda(0);
   TsdfVolume vol(c);
   std::vector<DeviceBuffer<std::uint16_t>> bufs;  // the frames on the volume's device

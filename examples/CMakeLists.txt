@@ -64,27 +64,32 @@ add_executable(fuse_frames fuse_frames.cpp)
 target_link_libraries(fuse_frames PRIVATE pilekit_testsupport OpenCVLite::OpenCVLite)
 target_include_directories(fuse_frames PRIVATE ${PROJECT_SOURCE_DIR})
 if(PILEKIT_BUILD_TESTS)
-  # Command lines: a bad one is exit status 2 with a message naming the option (the message only
-  # appears on that path), --help prints the usage; an output that cannot be created is an error.
-  add_test(NAME fuse_frames_bad_number COMMAND fuse_frames --max-frames abc)
-  set_tests_properties(fuse_frames_bad_number PROPERTIES
-                       PASS_REGULAR_EXPRESSION "--max-frames must be an integer in 1\\.\\.1000000, not 'abc'")
-  add_test(NAME fuse_frames_missing_value COMMAND fuse_frames --max-frames)
-  set_tests_properties(fuse_frames_missing_value PROPERTIES PASS_REGULAR_EXPRESSION "--max-frames needs a value")
-  add_test(NAME fuse_frames_stray_argument COMMAND fuse_frames --max-frames 1 extra)
-  set_tests_properties(fuse_frames_stray_argument PROPERTIES PASS_REGULAR_EXPRESSION "unexpected argument 'extra'")
-  add_test(NAME fuse_frames_help COMMAND fuse_frames --help)
-  set_tests_properties(fuse_frames_help PROPERTIES PASS_REGULAR_EXPRESSION "^usage: fuse_frames")
-  add_test(NAME fuse_frames_bad_out COMMAND fuse_frames --in /nonexistent --out /dev/null/x/fuse)
-  set_tests_properties(fuse_frames_bad_out PROPERTIES PASS_REGULAR_EXPRESSION "cannot create /dev/null/x")
-  add_test(NAME pilekit_demo_unknown_option COMMAND pilekit_demo --bogus)
-  set_tests_properties(pilekit_demo_unknown_option PROPERTIES PASS_REGULAR_EXPRESSION "unknown option --bogus")
-  add_test(NAME pick_demo_trailing_characters COMMAND pilekit_pick_demo --piles 2x)
-  set_tests_properties(pick_demo_trailing_characters PROPERTIES PASS_REGULAR_EXPRESSION "--piles must be an integer in 1\\.\\.1000, not '2x'")
-  add_test(NAME pick_demo_bad_noise COMMAND pilekit_pick_demo --noise nan)
-  set_tests_properties(pick_demo_bad_noise PROPERTIES PASS_REGULAR_EXPRESSION "--noise must be a number in \\[0, 0\\.05\\]")
-  add_test(NAME sim_views_bad_number COMMAND pilekit_sim_views --objects abc)
-  set_tests_properties(sim_views_bad_number PROPERTIES PASS_REGULAR_EXPRESSION "--objects must be an integer in 1\\.\\.20")
+  # Command lines: a bad one is exit status 2 with a message naming the option, --help prints the
+  # usage with status 0, an output folder that cannot be created is status 1 (the status and the
+  # output both checked, cmake/expect_run.cmake).
+  function(pilekit_cli_test name target rc regex)
+    string(JOIN " " args ${ARGN})
+    add_test(NAME ${name} COMMAND ${CMAKE_COMMAND} -DPROG=$<TARGET_FILE:${target}> "-DARGS=${args}"
+             -DRC=${rc} "-DREGEX=${regex}" -P ${PROJECT_SOURCE_DIR}/cmake/expect_run.cmake)
+  endfunction()
+  pilekit_cli_test(fuse_frames_bad_number fuse_frames 2
+                   "--max-frames must be an integer in 1\\.\\.1000000, not 'abc'" --max-frames abc)
+  pilekit_cli_test(fuse_frames_missing_value fuse_frames 2 "--max-frames needs a value" --max-frames)
+  pilekit_cli_test(fuse_frames_option_as_value fuse_frames 2 "--out needs a value" --out --help)
+  pilekit_cli_test(fuse_frames_stray_argument fuse_frames 2 "unexpected argument 'extra'"
+                   --max-frames 1 extra)
+  pilekit_cli_test(fuse_frames_help fuse_frames 0 "^usage: fuse_frames" --help)
+  pilekit_cli_test(fuse_frames_bad_out fuse_frames 1 "cannot create /dev/null/x"
+                   --in /nonexistent --out /dev/null/x/fuse)
+  pilekit_cli_test(pilekit_demo_unknown_option pilekit_demo 2 "unknown option --bogus" --bogus)
+  pilekit_cli_test(pick_demo_trailing_characters pilekit_pick_demo 2
+                   "--piles must be an integer in 1\\.\\.1000, not '2x'" --piles 2x)
+  pilekit_cli_test(pick_demo_bad_noise pilekit_pick_demo 2
+                   "--noise must be a number in \\[0, 0\\.05\\], not 'nan'" --noise nan)
+  pilekit_cli_test(pick_demo_noise_underflow pilekit_pick_demo 2 "--noise must be a number"
+                   --noise 1e-400)
+  pilekit_cli_test(sim_views_bad_number pilekit_sim_views 2
+                   "--objects must be an integer in 1\\.\\.20, not 'abc'" --objects abc)
 endif()
 # ICC evaluation on Bullet-settled YCB piles (needs libbullet-dev).
 find_package(Bullet QUIET)
@@ -95,10 +100,9 @@ if(BULLET_FOUND)
   target_include_directories(pilekit_icc_eval PRIVATE ${PROJECT_SOURCE_DIR})
   if(PILEKIT_BUILD_TESTS)
     add_test(NAME icc_eval_short COMMAND pilekit_icc_eval --scenes 1)
-    add_test(NAME icc_eval_no_scenes COMMAND pilekit_icc_eval --scenes 0)
-    set_tests_properties(icc_eval_no_scenes PROPERTIES PASS_REGULAR_EXPRESSION "--scenes must be an integer in 1\\.\\.100000, not '0'")
-    add_test(NAME icc_eval_unknown_option COMMAND pilekit_icc_eval --bogus)
-    set_tests_properties(icc_eval_unknown_option PROPERTIES PASS_REGULAR_EXPRESSION "unknown option --bogus")
+    pilekit_cli_test(icc_eval_no_scenes pilekit_icc_eval 2
+                     "--scenes must be an integer in 1\\.\\.100000, not '0'" --scenes 0)
+    pilekit_cli_test(icc_eval_unknown_option pilekit_icc_eval 2 "unknown option --bogus" --bogus)
   endif()
 else()
   message(STATUS "pilekit: Bullet not found, pilekit_icc_eval is not built")

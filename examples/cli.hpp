@@ -14,6 +14,7 @@
 //   } catch (const pilekit_examples::CliError& e) { return cli.fail(e); }
 //   if (cli.help()) return 0;
 
+#include <cctype>
 #include <cerrno>
 #include <cmath>
 #include <cstdio>
@@ -48,9 +49,11 @@ class Cli {
     return true;
   }
   bool is(const char* name) const { return flag_ == name; }
-  /// The current option's value (the next argument).
+  /// The current option's value (the next argument; one that is itself an option, "--x", is not
+  /// taken: a forgotten value then reads as "needs a value", not as the next option's name).
   std::string value() {
-    if (i_ + 1 >= argc_) throw CliError(flag_ + " needs a value");
+    if (i_ + 1 >= argc_ || std::strncmp(argv_[i_ + 1], "--", 2) == 0)
+      throw CliError(flag_ + " needs a value");
     return argv_[++i_];
   }
   /// The value as an integer in [lo, hi].
@@ -59,7 +62,7 @@ class Cli {
     errno = 0;
     char* end = nullptr;
     const long long x = std::strtoll(v.c_str(), &end, 10);
-    if (v.empty() || *end != '\0' || errno == ERANGE || x < lo || x > hi)
+    if (!plain_number(v) || *end != '\0' || errno == ERANGE || x < lo || x > hi)
       throw CliError(flag_ + " must be an integer in " + std::to_string(lo) + ".." +
                      std::to_string(hi) + ", not '" + v + "'");
     return x;
@@ -67,9 +70,11 @@ class Cli {
   /// The value as a finite number in [lo, hi].
   double real(double lo, double hi) {
     const std::string v = value();
+    errno = 0;
     char* end = nullptr;
-    const double x = std::strtod(v.c_str(), &end);
-    if (v.empty() || *end != '\0' || !std::isfinite(x) || x < lo || x > hi)
+    const double x = std::strtod(v.c_str(), &end);  // (ERANGE: overflow, or underflow to ~0)
+    if (!plain_number(v) || *end != '\0' || errno == ERANGE || !std::isfinite(x) || x < lo ||
+        x > hi)
       throw CliError(flag_ + " must be a number in [" + num(lo) + ", " + num(hi) + "], not '" + v +
                      "'");
     return x;
@@ -77,12 +82,24 @@ class Cli {
   [[noreturn]] void unknown() const { throw CliError("unknown option " + flag_); }
   /// Prints the error and the usage to stderr; returns the exit status 2.
   int fail(const CliError& e) const {
-    std::fprintf(stderr, "%s: %s\n%s", argv_[0], e.what(), usage_.c_str());
+    std::fprintf(stderr, "%s: %s\n%s", argc_ > 0 ? argv_[0] : "", e.what(), usage_.c_str());
     return 2;
   }
   bool help() const { return help_; }
 
  private:
+  // Digits with an optional leading '-', a decimal point and an exponent: no leading space or
+  // '+', no hexadecimal, "inf" or "nan" (which strtod would take).
+  static bool plain_number(const std::string& v) {
+    if (v.empty() ||
+        !(std::isdigit(static_cast<unsigned char>(v[0])) || v[0] == '-' || v[0] == '.'))
+      return false;
+    for (const char c : v)
+      if (!(std::isdigit(static_cast<unsigned char>(c)) || c == '-' || c == '+' || c == '.' ||
+            c == 'e' || c == 'E'))
+        return false;
+    return true;
+  }
   static std::string num(double x) {
     char b[32];
     std::snprintf(b, sizeof b, "%g", x);

@@ -91,13 +91,15 @@ bool read_png_u16(const std::string& path, int* rows, int* cols, std::vector<std
   std::unique_ptr<std::FILE, int (*)(std::FILE*)> file(std::fopen(path.c_str(), "rb"),
                                                        &std::fclose);
   if (!file) return false;
-  png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr, nullptr);
-  if (!png) return false;
-  png_infop info = png_create_info_struct(png);
+  struct Reader {  // destroys libpng's structs on every way out (a bad_alloc of the buffers too)
+    png_structp png = png_create_read_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr, nullptr);
+    png_infop info = png ? png_create_info_struct(png) : nullptr;
+    ~Reader() {
+      if (png) png_destroy_read_struct(&png, info ? &info : nullptr, nullptr);
+    }
+  } r;
   std::vector<png_bytep> row_ptrs;
-  const bool ok = info && decode_png_u16(png, info, file.get(), rows, cols, out, &row_ptrs);
-  png_destroy_read_struct(&png, info ? &info : nullptr, nullptr);
-  return ok;
+  return r.png && r.info && decode_png_u16(r.png, r.info, file.get(), rows, cols, out, &row_ptrs);
 }
 }  // namespace
 
