@@ -411,7 +411,19 @@ TEST(PoseMetrics, AddAddsAucAccuracy) {
   const Eigen::Vector4d r = quat(Eigen::AngleAxisd(0.3, Eigen::Vector3d::UnitZ()));
   EXPECT_LE(pose_add_s(P, r, d, id, z), pose_add(P, r, d, id, z) + 1e-12);
   EXPECT_NEAR(pose_add_s(P, id, z, id, z), 0.0, 1e-12);
-  EXPECT_NEAR(pose_auc({0.0, 0.05, 0.2}), 0.5, 1e-12);
+  // VOCap (MoreFusion's ycb_video_add_auc): kept errors 0 and 0.05 of 3, accuracies 1/3, 2/3;
+  // steps (0, 0.05] at 2/3 and (0.05, 0.1] at 2/3: (0.05 * 2/3 + 0.05 * 2/3) / 0.1 = 2/3 (the
+  // exact integral of P(error < th) is 0.5)
+  EXPECT_NEAR(pose_auc({0.0, 0.05, 0.2}), 2.0 / 3.0, 1e-12);
+  EXPECT_NEAR(pose_auc({0.05}), 1.0, 1e-12);  // one error: 1 from its left end on
+  EXPECT_NEAR(pose_auc({0.2, 0.3}), 0.0, 1e-12);
+  EXPECT_NEAR(pose_auc({0.02, 0.06}, 0.1), (0.02 * 0.5 + 0.04 * 1.0 + 0.04 * 1.0) / 0.1, 1e-12);
+  EXPECT_NEAR(pose_auc({0.06, 0.02}, 0.1), pose_auc({0.02, 0.06}, 0.1), 0.0);  // order-free
+  EXPECT_TRUE(ThrowsError(
+      [] {
+        pose_auc({0.01, -0.001});
+      },
+      ErrorCode::kInvalidArgument, "negative"));
   EXPECT_NEAR(pose_accuracy({0.0, 0.01, 0.03, 0.019}), 0.75, 1e-12);
   EXPECT_TRUE(ThrowsError([] { pose_auc({}); }, ErrorCode::kInvalidArgument, "errors"));
 }

@@ -532,13 +532,26 @@ double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q
 double pose_auc(const std::vector<double>& errors, double max_threshold) {
   detail::check_positive(max_threshold, "max_threshold");
   if (errors.empty()) fail(ErrorCode::kInvalidArgument, "errors is empty");
-  // exact integral of accuracy(th) = P(error < th) over [0, max]: sum_i max(0, max - e_i)
-  double s = 0;
   for (double e : errors) {
     if (std::isnan(e)) fail(ErrorCode::kInvalidArgument, "errors has a NaN");
-    s += std::max(0.0, max_threshold - std::max(e, 0.0));
+    if (e < 0) fail(ErrorCode::kInvalidArgument, "errors has a negative value");
   }
-  return s / (errors.size() * max_threshold);
+  // YCB-Video's VOCap, as MoreFusion's ycb_video_add_auc calls it: the errors <= max, sorted,
+  // d_1..d_k, with accuracies i / n (n all errors); the area of the step curve that is i / n on
+  // (d_{i-1}, d_i] (d_0 = 0) and k / n on (d_k, max], over max. (It exceeds the exact integral of
+  // P(error < th) by d_k / (n max): each step is credited from its left end.)
+  std::vector<double> d;
+  for (double e : errors)
+    if (e <= max_threshold) d.push_back(e);
+  std::sort(d.begin(), d.end());
+  const double n = static_cast<double>(errors.size());
+  double area = 0, prev = 0;
+  for (std::size_t i = 0; i < d.size(); ++i) {
+    area += (d[i] - prev) * ((i + 1) / n);
+    prev = d[i];
+  }
+  area += (max_threshold - prev) * (d.size() / n);
+  return area / max_threshold;
 }
 
 double pose_accuracy(const std::vector<double>& errors, double threshold) {

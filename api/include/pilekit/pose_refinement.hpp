@@ -263,8 +263,11 @@ double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
 /// ADD-S: mean distance from each point under pose 1 to the nearest point under pose 2 (m).
 double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q1,
                   const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2);
-/// Area under the accuracy-threshold curve for thresholds in [0, max_threshold] (YCB-Video
-/// VOCap style), in [0, 1]. Errors in m.
+/// Area under the accuracy-threshold curve for thresholds in [0, max_threshold], in [0, 1], as
+/// YCB-Video's VOCap computes it (MoreFusion's ycb_video_add_auc, so figures compare with the
+/// published tables): with the errors <= max sorted, d_1..d_k, the curve is i / n on
+/// (d_{i-1}, d_i] and k / n up to max. That is the exact integral of P(error < th) plus
+/// d_k / (n max). Errors in m; kInvalidArgument for none, a NaN or a negative one.
 double pose_auc(const std::vector<double>& errors, double max_threshold = 0.1);
 /// Fraction of errors below `threshold` (m).
 double pose_accuracy(const std::vector<double>& errors, double threshold = 0.02);
