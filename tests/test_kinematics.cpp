@@ -3,10 +3,13 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <random>
 #include <string>
+#include <vector>
 
 #include "kernels/kinematics.hpp"
 #include "pilekit/pilekit.hpp"
+#include "support/expect_error.hpp"
 
 using namespace pilekit;
 
@@ -104,4 +107,68 @@ TEST(KinematicsLimits, HugeUrdfAxisIsNormalised) {
   std::string wide = urdf;
   wide.replace(wide.find("lower=\"-1\" upper=\"1\""), 20, "lower=\"-1e10\" upper=\"1e10\"");
   EXPECT_EQ(KinematicChain::from_urdf_string(wide, "a", "b").upper()[0], 1e10);
+}
+
+// Joint values far beyond one turn (a "no limit" revolute joint written as +-1e10 seeds there):
+// the vector lanes reduce them by whole turns instead of returning NaN, so batched FK agrees
+// with the scalar chain in every lane, and IK with random seeds in such limits still solves.
+TEST(KinematicsLimits, HugeJointValuesReduceByWholeTurns) {
+  std::string urdf = R"(<robot name="r">
+  <link name="a"/><link name="b"/><link name="c"/><link name="d"/>
+  <joint name="j1" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-1e10" upper="1e10" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="b"/><child link="c"/>
+    <origin xyz="0 0 0.2" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-1e10" upper="1e10" effort="1" velocity="1"/></joint>
+  <joint name="j3" type="revolute"><parent link="c"/><child link="d"/>
+    <origin xyz="0.2 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-1e10" upper="1e10" effort="1" velocity="1"/></joint>
+</robot>)";
+  const KinematicChain c = KinematicChain::from_urdf_string(urdf, "a", "d");
+  ASSERT_EQ(c.dof(), 3);
+  constexpr int B = 16;  // whole vectors on every target, and a scalar check of each lane
+  std::vector<double> q(3 * B), pos(3 * B), rot(9 * B);
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> U(-1e10, 1e10);
+  for (auto& v : q) v = U(rng);
+  q[0] = 2e6;  // just past the old bound
+  forward_kinematics(c, image_view<const double>(q.data(), 3, B), image_view(pos.data(), 3, B),
+                     image_view(rot.data(), 9, B));
+  for (int b = 0; b < B; ++b) {
+    const Eigen::Vector3d qb(q[b], q[B + b], q[2 * B + b]);
+    const Eigen::Vector3d p = c.fk(qb).translation();
+    for (int a = 0; a < 3; ++a) {
+      ASSERT_TRUE(std::isfinite(pos[a * B + b])) << "lane " << b;
+      // at |q| ~ 1e10 one ulp of q is ~2e-6 rad, and the reduction may differ by as much
+      EXPECT_NEAR(pos[a * B + b], p[a], 1e-4) << "lane " << b << " axis " << a;
+    }
+  }
+  IkOptions o;
+  o.seeding = IkSeeding::kRandom;
+  std::vector<Transform> targets;
+  for (int t = 0; t < 8; ++t)
+    targets.push_back(c.fk(Eigen::Vector3d(0.3 * t, 0.5, -0.4 - 0.1 * t)));
+  const IkResult r = IkSolver(c, o).solve(targets);
+  int solved = 0;
+  for (int t = 0; t < 8; ++t) solved += r.success[t] ? 1 : 0;
+  EXPECT_GE(solved, 6) << "random seeds in +-1e10 limits";
+}
+
+// A mimic joint on the path would be a free joint the robot does not have: refused, naming it.
+TEST(KinematicsLimits, MimicJointOnThePathIsRefused) {
+  const std::string urdf = R"(<robot name="r">
+  <link name="a"/><link name="b"/><link name="c"/>
+  <joint name="j1" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="b"/><child link="c"/>
+    <origin xyz="0 0 0.2" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/>
+    <mimic joint="j1" multiplier="2" offset="0"/></joint>
+</robot>)";
+  EXPECT_TRUE(testdata::ThrowsError([&] { KinematicChain::from_urdf_string(urdf, "a", "c"); },
+                                    ErrorCode::kUnsupported,
+                                    std::vector<std::string>{"j2", "mimics joint 'j1'"}));
+  EXPECT_EQ(KinematicChain::from_urdf_string(urdf, "a", "b").dof(), 1);  // off the path: fine
 }

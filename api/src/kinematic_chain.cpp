@@ -84,6 +84,12 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
         j.type == urdf::Joint::UNKNOWN)
       fail(ErrorCode::kInvalidArgument,
            "joint '" + j.name + "' on the path is floating/planar: not a serial chain");
+    // A mimic joint follows another joint: as a joint of its own it would be a free degree of
+    // freedom the robot does not have (FK, the Jacobian and IK would all be wrong).
+    if (j.mimic)
+      fail(ErrorCode::kUnsupported, "joint '" + j.name + "' on the path mimics joint '" +
+                                        j.mimic->joint_name +
+                                        "': mimic joints are not supported in kinematic chains");
     ChainJoint cj;
     cj.name = j.name;
     cj.child_link = j.child_link_name;

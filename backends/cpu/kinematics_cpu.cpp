@@ -41,13 +41,21 @@ struct VecLanes {
   static HWY_INLINE V atan(V x) { return hn::Atan(D(), x); }
   static HWY_INLINE void sincos(V x, V* s, V* c) {
     // Highway's range reduction converts x / pi to an integer: NaN, infinite or huge lanes would
-    // make that conversion undefined (UBSan finds it on the emulated target), so such lanes are
-    // evaluated at 0 and come out NaN. |x| <= 1e6 rad covers every real joint value.
-    const M ok = hn::Le(hn::Abs(x), hn::Set(D(), 1e6));
-    const V xs = hn::IfThenElseZero(ok, x);
+    // make that conversion undefined (UBSan finds it on the emulated target). Finite lanes beyond
+    // 1e6 rad (joints with "no limit" limits of 1e10, as some URDFs write, seed there) are first
+    // reduced by whole turns, x - 2 pi round(x / 2 pi), in double: as exact as the joint value
+    // itself is at that size. NaN and infinite lanes are evaluated at 0 and come out NaN.
+    const V ax = hn::Abs(x);
+    const M finite = hn::Lt(ax, hn::Set(D(), std::numeric_limits<double>::infinity()));
+    const M big = hn::And(finite, hn::Gt(ax, hn::Set(D(), 1e6)));
+    const V two_pi = hn::Set(D(), 6.283185307179586),
+            inv_two_pi = hn::Set(D(), 1.0 / 6.283185307179586);
+    const V turns = hn::Round(hn::Mul(hn::IfThenElseZero(big, x), inv_two_pi));
+    const V xr = hn::IfThenElse(big, hn::NegMulAdd(turns, two_pi, x), x);
+    const V xs = hn::IfThenElseZero(finite, xr);
     const V nan = hn::Set(D(), std::numeric_limits<double>::quiet_NaN());
-    *s = hn::IfThenElse(ok, hn::Sin(D(), xs), nan);
-    *c = hn::IfThenElse(ok, hn::Cos(D(), xs), nan);
+    *s = hn::IfThenElse(finite, hn::Sin(D(), xs), nan);
+    *c = hn::IfThenElse(finite, hn::Cos(D(), xs), nan);
   }
   static HWY_INLINE M lt(V a, V b) { return hn::Lt(a, b); }
   static HWY_INLINE M le(V a, V b) { return hn::Le(a, b); }

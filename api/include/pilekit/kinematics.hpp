@@ -33,8 +33,9 @@ struct ChainJoint {
 class KinematicChain {
  public:
   /// Parses `urdf_path` (urdfdom) and builds the chain base_link -> tip_link. Limits come from the
-  /// URDF's <limit> (continuous joints get [-pi, pi]). Throws kIoError, kParseError (URDF does
-  /// not parse), kInvalidArgument (unknown link names; a path that is not serial from base to tip).
+  /// URDF's <limit> (continuous joints get [-pi, pi] and are clamped there, not wrapped). Throws
+  /// kIoError, kParseError (URDF does not parse), kInvalidArgument (unknown link names; a path
+  /// that is not serial from base to tip), kUnsupported (a mimic joint on the path).
   static KinematicChain from_urdf_file(const std::string& urdf_path, const std::string& base_link,
                                        const std::string& tip_link,
                                        const Transform& tool = Transform::Identity());
