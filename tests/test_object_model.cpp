@@ -80,6 +80,19 @@ TEST(ModelPoints, BadInput) {
   EXPECT_TRUE(ThrowsError([&] { model_points_from_triangles(v, f, 0.0012); },
                           ErrorCode::kResourceLimit, "2^28"));
   EXPECT_EQ(model_points_from_triangles(v, f, 0.05).size(), 20 * 20 * 20);
+  // a hollow box (1 mm walls: an inner box 1 mm in from each face) holds no voxel centre at
+  // 3 cm (4 per axis, at 5, 35, 65 and 95 mm: all in the cavity): refused, not zero points
+  box_mesh(0.1, 0.1, 0.1, v, f);
+  std::vector<float> vi;
+  std::vector<std::int32_t> fi;
+  box_mesh(0.098, 0.098, 0.098, vi, fi);
+  for (std::size_t i = 0; i < vi.size(); ++i) vi[i] += 0.001f;
+  for (std::int32_t& k : fi) k += 8;
+  v.insert(v.end(), vi.begin(), vi.end());
+  f.insert(f.end(), fi.begin(), fi.end());
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_triangles(v, f, 0.03); },
+                          ErrorCode::kInvalidArgument, "no voxel centre"));
+  EXPECT_GT(model_points_from_triangles(v, f, 0.0008).size(), 0);  // finer than the walls
 }
 
 // Found by a review: a quaternion whose norm overflows to inf passed the check and normalised to

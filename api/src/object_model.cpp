@@ -233,6 +233,11 @@ ModelPoints solid_model_points(const std::vector<float>& vertices,
           inside.emplace_back(origin.x() + (i + 0.5) * pitch, origin.y() + (j + 0.5) * pitch,
                               origin.z() + (k + 0.5) * pitch);
     }
+  if (inside.empty())  // the collision loss would refuse the object later, for a reason less clear
+    fail(ErrorCode::kInvalidArgument,
+         "no voxel centre at pitch " + str(pitch) +
+             " lies inside the mesh (a part or shell thinner than the pitch, or an open mesh); "
+             "use a finer pitch");
   // Exact distance to the nearest triangle, through a uniform bucket grid of the triangles'
   // bounding boxes searched in growing rings until no closer triangle can exist.
   const double cell = std::max(2.0 * pitch, (hi - lo).norm() / 64.0);

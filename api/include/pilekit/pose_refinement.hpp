@@ -213,7 +213,9 @@ struct ModelPoints {
 /// Loads a closed triangle mesh (any format assimp reads; units m) and voxelizes it solid at
 /// `pitch`: voxel centres of a grid aligned to the mesh's bounding box, kept when inside by ray
 /// parity along z (own code, no Embree), with the exact distance to the nearest triangle as SDF.
-/// Throws kIoError / kParseError / kInvalidArgument; kResourceLimit when the pitch gives more than
+/// The mesh must be closed: parity is not checked, so an open one can fill or hollow columns.
+/// Throws kIoError / kParseError / kInvalidArgument (also when no voxel centre lies inside: a
+/// part thinner than the pitch); kResourceLimit when the pitch gives more than
 /// 1024 voxels along an axis or more than 2^28 points (the collision loss's limit), kOutOfMemory
 /// when the voxelization runs out of memory.
 ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch);
