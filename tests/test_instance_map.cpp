@@ -587,7 +587,7 @@ TEST(InstanceMapBadInput, ErrorsLeaveTheMapUnchanged) {
       ThrowsError([&] { map.integrate(f); }, ErrorCode::kInvalidArgument, "frame.intrinsics.fy"));
   // Memory cap of instance grids.
   InstanceMapConfig small = pile_config();
-  small.instance_memory_cap_bytes = 4000;  // one block
+  small.instance_memory_cap_bytes = 14532;  // one block: the pile's instances need more
   InstanceMap tiny(small);
   EXPECT_TRUE(ThrowsError([&] { tiny.integrate(frame_of(v, n)); }, ErrorCode::kResourceLimit,
                           "instance_memory_cap_bytes"));
@@ -598,6 +598,16 @@ TEST(InstanceMapBadInput, ErrorsLeaveTheMapUnchanged) {
   InstanceMapConfig c = pile_config();
   c.background.voxel_size = 0;
   EXPECT_TRUE(ThrowsError([&] { InstanceMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
+  c = pile_config();
+  c.instance_voxel_size = 1e-40;  // its float inverse is infinite: every point would be dropped
+  EXPECT_TRUE(
+      ThrowsError([&] { InstanceMap m(c); }, ErrorCode::kInvalidArgument, "instance_voxel_size"));
+  c = pile_config();
+  c.instance_memory_cap_bytes = 10000;  // no block: every frame with a mask would be refused
+  EXPECT_TRUE(ThrowsError([&] { InstanceMap m(c); }, ErrorCode::kInvalidArgument,
+                          "instance_memory_cap_bytes"));
+  c.instance_memory_cap_bytes = 14532;  // exactly one block
+  EXPECT_NO_THROW(InstanceMap m(c));
   c = pile_config();
   c.uncertain_label = 0;
   EXPECT_TRUE(

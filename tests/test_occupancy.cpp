@@ -341,6 +341,10 @@ TEST(OccupancyBadInput, Config) {
   EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
   c.voxel_size = NAN;
   EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
+  c.voxel_size = 1e-40;  // positive, but its float inverse is infinite
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "[1e-5, 100]"));
+  c.voxel_size = 1e3;
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "voxel_size"));
   c = OccupancyMapConfig{};
   c.model.prob_hit = 1.0;
   EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "prob_hit"));

@@ -39,6 +39,10 @@ namespace detail {
 
 void check_occupancy_config(const OccupancyMapConfig& c) {
   check_positive(c.voxel_size, "config.voxel_size");
+  // (as the TSDF's: a float inverse of a tiny size is infinite, and every point was dropped)
+  if (!(c.voxel_size >= 1e-5 && c.voxel_size <= 100))
+    fail(ErrorCode::kInvalidArgument,
+         "config.voxel_size must be in [1e-5, 100] m, got " + str(c.voxel_size));
   for (int a = 0; a < 3; ++a) check_finite(c.origin[a], "config.origin");
   const OccupancySensorModel& m = c.model;
   const double ps[5] = {m.prob_hit, m.prob_miss, m.clamp_min, m.clamp_max, m.occupied_threshold};

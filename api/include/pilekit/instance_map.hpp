@@ -7,7 +7,8 @@
 /// instance. Per frame (depth, instance-label image, class id per label, intrinsics, T_W_C):
 ///  1. Tracking: each mapped instance's grid is ray cast into the camera (a pixel is in the
 ///     rendered mask when its ray meets an occupied voxel of that instance before 1.1 x the
-///     pixel's measured depth, or before 1 m where the depth is invalid). Each detected mask
+///     pixel's measured depth, or before camera z = 1 m where the depth is invalid: depths and
+///     ray ends are camera z, not distance along the ray). Each detected mask
 ///     (label l) is compared with every rendered mask of the same class: IoU = |M_l and R_i| /
 ///     |M_l or R_i|, coverage = |M_l and R_i| / |R_i|, counted over the pixels used (every
 ///     pixel_stride-th row and column) that are not labelled uncertain (those are in neither mask:
@@ -48,10 +49,10 @@ struct InstanceMapConfig {
     c.voxel_size = 0.01;
     return c;
   }();
-  /// Pitch of each instance's grid [m]; <= 0: the background's voxel size. Instance grids share
-  /// the background's origin and sensor model and are always block-sparse.
+  /// Pitch of each instance's grid [m], in [1e-5, 100]; <= 0: the background's voxel size.
+  /// Instance grids share the background's origin and sensor model and are always block-sparse.
   double instance_voxel_size = -1.0;
-  /// Memory cap of each instance grid [bytes].
+  /// Memory cap of each instance grid [bytes]; at least one block's (about 14.5 KB).
   std::uint64_t instance_memory_cap_bytes = std::uint64_t{256} << 20;
   /// Label value of "uncertain" pixels (eroded mask borders), skipped entirely. Must not be in
   /// [0, number of labels].
@@ -66,8 +67,8 @@ struct InstanceMapConfig {
   int pixel_stride = 1;
   /// Ray-carving max range [m] for the background (<= 0: none).
   double max_range = -1.0;
-  /// Tracking: rendered rays end at render_depth_factor x measured depth, or at
-  /// render_invalid_range [m] for invalid depth pixels.
+  /// Tracking: rendered rays end at camera z = render_depth_factor x measured depth, or at
+  /// camera z = render_invalid_range [m] for invalid depth pixels.
   double render_depth_factor = 1.1;
   double render_invalid_range = 1.0;
 };

@@ -69,7 +69,7 @@ enum class VoxelState : std::uint8_t { kUnknown = 0, kFree = 1, kOccupied = 2 };
 
 /// Geometry, storage and sensor model of an OccupancyMap.
 struct OccupancyMapConfig {
-  double voxel_size = 0.02;                          ///< s [m], > 0
+  double voxel_size = 0.02;                          ///< s [m], in [1e-5, 100]
   Eigen::Vector3d origin = Eigen::Vector3d::Zero();  ///< o [m], world frame
   OccupancyStorage storage = OccupancyStorage::kBlockSparse;
   /// Dense only: voxels along x, y, z from the origin (each >= 1; rounded up to multiples of 8).
