@@ -398,6 +398,19 @@ TEST(RefinePoses, ReducesLossAndIntersection) {
     EXPECT_NEAR(q.norm(), 1.0, 1e-12);
     EXPECT_GE(q[3], 0.0);
   }
+  // The initial quaternions' scale does not change the refinement (they are normalised first;
+  // scaling by 2 and back is exact, so the runs agree bit for bit). Adam on the raw values made
+  // a quaternion of norm 2 rotate half as fast.
+  std::vector<CollisionObject> scaled = s.objects();
+  for (auto& ob : scaled) ob.quaternion_xyzw *= 2.0;
+  std::vector<CollisionObject> unit = s.objects();
+  for (auto& ob : unit) ob.quaternion_xyzw.normalize();
+  const RefineResult r2 = refine_poses(scaled, s.fused(), o), r1 = refine_poses(unit, s.fused(), o);
+  EXPECT_EQ(r2.loss_history, r1.loss_history);
+  for (int n = 0; n < s.N; ++n) {
+    EXPECT_EQ(r2.quaternions_xyzw[n], r1.quaternions_xyzw[n]);
+    EXPECT_EQ(r2.translations[n], r1.translations[n]);
+  }
 }
 
 // MoreFusion's loss observer (its ROS refinement node), restated: a window of the last `window`

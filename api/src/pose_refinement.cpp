@@ -496,6 +496,15 @@ RefineResult refine_on(const std::vector<CollisionObject>& objects,
   const cpu::CollisionScene& s = *ps.w;
   const int N = s.N;
   std::vector<double> x = pack_poses(objects), g(7 * N), m1(7 * N, 0.0), m2(7 * N, 0.0);
+  // Adam's steps are about lr per component whatever the gradient's size, so the rotation a step
+  // makes scales as 1 / |q|: initial quaternions are normalised (MoreFusion starts from unit
+  // ones), except those within 1e-12 of unit norm, which keep their bits.
+  for (int n = 0; n < N; ++n) {
+    double qn = 0;
+    for (int i = 0; i < 4; ++i) qn += x[7 * n + i] * x[7 * n + i];
+    if (std::fabs(qn - 1.0) > 1e-12)
+      for (int i = 0; i < 4; ++i) x[7 * n + i] /= std::sqrt(qn);
+  }
   RefineResult r;
   with_loss_function(s, device, emulate, [&](const LossFunction& loss_at) {
     int calm = 0;

@@ -194,7 +194,9 @@ struct RefineResult {
 };
 
 /// Jointly refines the poses of all objects by Adam on collision_loss (grids stay fixed). The
-/// objects' own poses are the initial values; nothing passed in is modified. On
+/// objects' own poses are the initial values, their quaternions scaled to unit norm first (Adam
+/// steps are about lr per component, so a quaternion of norm 2 would rotate half as fast);
+/// the iterates are then left unnormalised, as in MoreFusion. Nothing passed in is modified. On
 /// Device::cuda(i) the scene is uploaded once and every iteration's loss and gradient run on the
 /// GPU (see collision_loss); Adam, the loss history and the early stop run on the host on the
 /// N x 7 gradient, exactly as on the CPU.
