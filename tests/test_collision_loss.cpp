@@ -398,18 +398,22 @@ TEST(RefinePoses, ReducesLossAndIntersection) {
     EXPECT_NEAR(q.norm(), 1.0, 1e-12);
     EXPECT_GE(q[3], 0.0);
   }
-  // The initial quaternions' scale does not change the refinement (they are normalised first;
-  // scaling by 2 and back is exact, so the runs agree bit for bit). Adam on the raw values made
-  // a quaternion of norm 2 rotate half as fast.
-  std::vector<CollisionObject> scaled = s.objects();
-  for (auto& ob : scaled) ob.quaternion_xyzw *= 2.0;
-  std::vector<CollisionObject> unit = s.objects();
-  for (auto& ob : unit) ob.quaternion_xyzw.normalize();
-  const RefineResult r2 = refine_poses(scaled, s.fused(), o), r1 = refine_poses(unit, s.fused(), o);
-  EXPECT_EQ(r2.loss_history, r1.loss_history);
+  // The initial quaternions' scale does not change the refinement (they are normalised first).
+  // Norms 2 and 1/2 normalise to the same bits (sqrt(4 a) = 2 sqrt(a) exactly), so those runs
+  // agree bit for bit; unit inputs agree to rounding. Adam on the raw values made a quaternion
+  // of norm 2 rotate half as fast as one of norm 1, and one of norm 1/2 twice as fast.
+  const auto scaled_by = [&](double k) {
+    std::vector<CollisionObject> v = s.objects();
+    for (auto& ob : v) ob.quaternion_xyzw = ob.quaternion_xyzw.normalized() * k;
+    return refine_poses(v, s.fused(), o);
+  };
+  const RefineResult r2 = scaled_by(2.0), rh = scaled_by(0.5), r1 = scaled_by(1.0);
+  EXPECT_EQ(r2.loss_history, rh.loss_history);
   for (int n = 0; n < s.N; ++n) {
-    EXPECT_EQ(r2.quaternions_xyzw[n], r1.quaternions_xyzw[n]);
-    EXPECT_EQ(r2.translations[n], r1.translations[n]);
+    EXPECT_EQ(r2.quaternions_xyzw[n], rh.quaternions_xyzw[n]);
+    EXPECT_EQ(r2.translations[n], rh.translations[n]);
+    EXPECT_LT((r2.quaternions_xyzw[n] - r1.quaternions_xyzw[n]).norm(), 1e-6);
+    EXPECT_LT((r2.translations[n] - r1.translations[n]).norm(), 1e-7);
   }
 }
 
