@@ -70,6 +70,11 @@ TEST(KinematicsLimits, DegenerateSettingsAreRefused) {
   Eigen::VectorXd lo = arm.lower(), hi = arm.upper();
   lo[0] = -1e200;  // the limit weights take powers of the range
   EXPECT_THROW(arm.with_limits(lo, hi), Error);
+  lo[0] = 0.0, hi[0] = 1e-100;  // its 4th power underflows: NaN weights (a review finding)
+  EXPECT_TRUE(testdata::ThrowsError([&] { arm.with_limits(lo, hi); }, ErrorCode::kInvalidArgument,
+                                    "upper - lower >= 1e-9"));
+  hi[0] = 1e-9;
+  EXPECT_NO_THROW(arm.with_limits(lo, hi));
 }
 
 // A rank-deficient J J^T (a chain of fewer than 6 joints) has manipulability 0, so the damping

@@ -212,12 +212,14 @@ KinematicChain KinematicChain::with_limits(const Eigen::VectorXd& lower,
                                         " values for " + str(dof()) + " joints");
   for (int i = 0; i < dof(); ++i)
     // (bounded: the limit weights take up to the 4th power of the range, which must stay
-    // finite; URDFs write "no limit" as +-1e10 and such)
-    if (!(std::isfinite(lower[i]) && std::isfinite(upper[i]) && lower[i] < upper[i] &&
+    // finite and nonzero: above about 1e30 it overflows, below about 1e-77 it underflows and
+    // the weights were NaN; URDFs write "no limit" as +-1e10 and such)
+    if (!(std::isfinite(lower[i]) && std::isfinite(upper[i]) && upper[i] - lower[i] >= 1e-9 &&
           std::fabs(lower[i]) <= 1e30 && std::fabs(upper[i]) <= 1e30))
-      fail(ErrorCode::kInvalidArgument, "limits of joint " + str(i) + " ('" + joints_[i].name +
-                                            "') must be within +-1e30 with lower < upper, got [" +
-                                            str(lower[i]) + ", " + str(upper[i]) + "]");
+      fail(ErrorCode::kInvalidArgument,
+           "limits of joint " + str(i) + " ('" + joints_[i].name +
+               "') must be within +-1e30 with upper - lower >= 1e-9, got [" + str(lower[i]) + ", " +
+               str(upper[i]) + "]");
   KinematicChain c = *this;
   c.lower_ = lower;
   c.upper_ = upper;

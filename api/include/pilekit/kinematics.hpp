@@ -63,7 +63,7 @@ class KinematicChain {
   const Eigen::VectorXd& upper() const { return upper_; }
   Eigen::VectorXd mid_limits() const { return 0.5 * (lower_ + upper_); }
 
-  /// A copy with other joint limits (each lower < upper, finite, size dof()).
+  /// A copy with other joint limits (size dof(); finite, within +-1e30, upper - lower >= 1e-9).
   KinematicChain with_limits(const Eigen::VectorXd& lower, const Eigen::VectorXd& upper) const;
   /// A copy with another tool transform (rigid).
   KinematicChain with_tool(const Transform& tool) const;
