@@ -107,7 +107,9 @@ void BM_refine_torch(benchmark::State& st) {
   const torch::Tensor init = torch_peer::poses_tensor(scene(), torch::kFloat32);
   double first = 0, last = 0;
   for (auto _ : st) {
-    torch::Tensor q = init.slice(1, 0, 4).clone().requires_grad_(true);
+    // unit initial quaternions, as refine_poses normalises them (the scene's have norms 0.8-1.2)
+    torch::Tensor q0 = init.slice(1, 0, 4);
+    torch::Tensor q = (q0 / q0.norm(2, 1, true)).detach().clone().requires_grad_(true);
     torch::Tensor t = init.slice(1, 4, 7).clone().requires_grad_(true);
     std::vector<torch::optim::OptimizerParamGroup> groups;
     groups.emplace_back(std::vector<torch::Tensor>{q},

@@ -109,9 +109,9 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
       if (!j.limits) fail(ErrorCode::kParseError, "joint '" + j.name + "' has no <limit>");
       l = j.limits->lower;
       u = j.limits->upper;
-      if (!(l < u))
+      if (!(u - l >= 1e-9))  // (with_limits' bound, as a parse error of the file)
         fail(ErrorCode::kParseError, "joint '" + j.name + "' has <limit lower=" + str(l) +
-                                         " upper=" + str(u) + ">: need lower < upper");
+                                         " upper=" + str(u) + ">: need upper - lower >= 1e-9");
     }
     lo.push_back(l);
     hi.push_back(u);

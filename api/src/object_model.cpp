@@ -314,7 +314,12 @@ ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiSc
   std::vector<std::int32_t> f;
   collect(scene, scene->mRootNode, aiMatrix4x4(), v, f);
   if (f.empty()) fail(ErrorCode::kParseError, what + " has no triangles");
-  return model_points_from_triangles(v, f, pitch);
+  try {
+    return model_points_from_triangles(v, f, pitch);
+  } catch (const Error& e) {  // the voxelization's errors name the mesh too
+    if (e.code() != ErrorCode::kInvalidArgument && e.code() != ErrorCode::kResourceLimit) throw;
+    fail(e.code(), what + ": " + e.message());
+  }
 }
 
 }  // namespace

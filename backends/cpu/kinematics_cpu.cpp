@@ -41,12 +41,14 @@ struct VecLanes {
   static HWY_INLINE V atan(V x) { return hn::Atan(D(), x); }
   static HWY_INLINE void sincos(V x, V* s, V* c) {
     // Highway's range reduction converts x / pi to an integer: NaN, infinite or huge lanes would
-    // make that conversion undefined (UBSan finds it on the emulated target). Finite lanes beyond
-    // 1e6 rad (joints with "no limit" limits of 1e10, as some URDFs write, seed there) are first
-    // reduced by whole turns, x - 2 pi round(x / 2 pi), in double: as exact as the joint value
-    // itself is at that size. NaN and infinite lanes are evaluated at 0 and come out NaN.
+    // make that conversion undefined (UBSan finds it on the emulated target) or saturate it.
+    // Lanes beyond 1e6 rad up to 1e15 (joints with "no limit" limits of 1e10, as some URDFs
+    // write, seed there) are first reduced by whole turns, x - 2 pi round(x / 2 pi), in double:
+    // within |x| 1e-16 of the exact reduction, which at 1e15 is 0.1 rad, about what one ulp of
+    // such a joint value already is. Lanes beyond 1e15 rad, NaN and infinite ones are evaluated
+    // at 0 and come out NaN.
     const V ax = hn::Abs(x);
-    const M finite = hn::Lt(ax, hn::Set(D(), std::numeric_limits<double>::infinity()));
+    const M finite = hn::Le(ax, hn::Set(D(), 1e15));  // (false for NaN)
     const M big = hn::And(finite, hn::Gt(ax, hn::Set(D(), 1e6)));
     const V two_pi = hn::Set(D(), 6.283185307179586),
             inv_two_pi = hn::Set(D(), 1.0 / 6.283185307179586);

@@ -64,6 +64,9 @@ class KinematicChain {
   Eigen::VectorXd mid_limits() const { return 0.5 * (lower_ + upper_); }
 
   /// A copy with other joint limits (size dof(); finite, within +-1e30, upper - lower >= 1e-9).
+  /// Batched FK and IK on the CPU evaluate revolute joints beyond 1e15 rad as NaN (their
+  /// vector sine and cosine reduce angles up to there; random IK seeds are drawn within the
+  /// limits, so keep "no limit" limits below that, e.g. the URDF habit of +-1e10).
   KinematicChain with_limits(const Eigen::VectorXd& lower, const Eigen::VectorXd& upper) const;
   /// A copy with another tool transform (rigid).
   KinematicChain with_tool(const Transform& tool) const;

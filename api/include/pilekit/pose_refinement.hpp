@@ -230,7 +230,8 @@ ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch);
 ModelPoints model_points_from_mesh_memory(const void* data, std::size_t size,
                                           const std::string& format_hint, double pitch);
 
-/// Same, from vertices (v x 3) and triangles (f x 3 vertex indices) in memory.
+/// Same, from vertices (v x 3) and triangles (f x 3 vertex indices) in memory. Both also throw
+/// kInvalidArgument when no voxel centre lies inside at the pitch.
 ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
                                         const std::vector<std::int32_t>& triangles, double pitch);
 
