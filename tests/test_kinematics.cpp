@@ -118,30 +118,23 @@ TEST(KinematicsLimits, HugeUrdfAxisIsNormalised) {
 // the vector lanes reduce them by whole turns instead of returning NaN, so batched FK agrees
 // with the scalar chain in every lane, and IK with random seeds in such limits still solves.
 TEST(KinematicsLimits, HugeJointValuesReduceByWholeTurns) {
-  std::string urdf = R"(<robot name="r">
-  <link name="a"/><link name="b"/><link name="c"/><link name="d"/>
-  <joint name="j1" type="revolute"><parent link="a"/><child link="b"/>
-    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/>
-    <limit lower="-1e10" upper="1e10" effort="1" velocity="1"/></joint>
-  <joint name="j2" type="revolute"><parent link="b"/><child link="c"/>
-    <origin xyz="0 0 0.2" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-1e10" upper="1e10" effort="1" velocity="1"/></joint>
-  <joint name="j3" type="revolute"><parent link="c"/><child link="d"/>
-    <origin xyz="0.2 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
-    <limit lower="-1e10" upper="1e10" effort="1" velocity="1"/></joint>
-</robot>)";
-  const KinematicChain c = KinematicChain::from_urdf_string(urdf, "a", "d");
-  ASSERT_EQ(c.dof(), 3);
+  // the Panda with the URDF habit of +-1e10 for "no limit" (HugeUrdfAxisIsNormalised loads such
+  // limits from a URDF)
+  const KinematicChain panda = KinematicChain::panda();
+  const KinematicChain c =
+      panda.with_limits(Eigen::VectorXd::Constant(7, -1e10), Eigen::VectorXd::Constant(7, 1e10));
+  const int dof = c.dof();
   constexpr int B = 16;  // whole vectors on every target, and a scalar check of each lane
-  std::vector<double> q(3 * B), pos(3 * B), rot(9 * B);
+  std::vector<double> q(dof * B), pos(3 * B), rot(9 * B);
   std::mt19937 rng(5);
   std::uniform_real_distribution<double> U(-1e10, 1e10);
   for (auto& v : q) v = U(rng);
   q[0] = 2e6;  // just past the old bound
-  forward_kinematics(c, image_view<const double>(q.data(), 3, B), image_view(pos.data(), 3, B),
+  forward_kinematics(c, image_view<const double>(q.data(), dof, B), image_view(pos.data(), 3, B),
                      image_view(rot.data(), 9, B));
   for (int b = 0; b < B; ++b) {
-    const Eigen::Vector3d qb(q[b], q[B + b], q[2 * B + b]);
+    Eigen::VectorXd qb(dof);
+    for (int j = 0; j < dof; ++j) qb[j] = q[j * B + b];
     const Eigen::Vector3d p = c.fk(qb).translation();
     for (int a = 0; a < 3; ++a) {
       ASSERT_TRUE(std::isfinite(pos[a * B + b])) << "lane " << b;
@@ -153,7 +146,7 @@ TEST(KinematicsLimits, HugeJointValuesReduceByWholeTurns) {
   o.seeding = IkSeeding::kRandom;
   std::vector<Transform> targets;
   for (int t = 0; t < 8; ++t)
-    targets.push_back(c.fk(Eigen::Vector3d(0.3 * t, 0.5, -0.4 - 0.1 * t)));
+    targets.push_back(c.fk(panda.mid_limits() + Eigen::VectorXd::Constant(dof, 0.05 * (t + 1))));
   const IkResult r = IkSolver(c, o).solve(targets);
   int solved = 0;
   for (int t = 0; t < 8; ++t) solved += r.success[t] ? 1 : 0;
