@@ -200,11 +200,11 @@ PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const type
 /// One iteration of the authors' weighted SR-inverse IK for a lane: evaluates the error at q
 /// (written to err[0] = position [m], err[1] = rotation [rad]); when it is not yet within the
 /// tolerances, q += W J^T (J W J^T + k I)^-1 e - gain (I - J# J) g, clamped to the limits.
-/// target: 12 x stride (row-major R, then p). prev_dh: |dH/dq| of the previous iteration.
+/// target: 12 x stride (row-major R, then p). prev_off: |q - centre of the shrunk limits| of the previous iteration (0 before the first).
 /// may_update: 1 where q may take the step, 0 where only the error is wanted (last evaluation).
 template <class L>
 PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const double* target,
-                         double* q, double* prev_dh, double* err, const double* may_update,
+                         double* q, double* prev_off, double* err, const double* may_update,
                          std::int64_t stride) {
   using V = typename L::V;
   using M = typename L::M;
@@ -233,7 +233,10 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     if (o.free_tool_z) J[5][j] = L::set(0.0);
   }
   // Joint-limit weights (Chan and Dubey): H = sum (u-l)^2 / (4 (u-q)(q-l)); a joint moving
-  // towards a limit (|dH/dq| growing) gets weight 1 / (1 + |dH/dq|), otherwise 1. Both the
+  // towards a limit (|dH/dq| growing) gets weight 1 / (1 + |dH/dq|), otherwise 1. Within the
+  // (shrunk) limits |dH/dq| grows exactly when |q - centre| does, and that is what we compare:
+  // beyond them (q may lie between the shrunk and the real limits) |dH/dq| of the clamped
+  // distances grew as the joint came back, so it was frozen there (ours). Both the
   // weights and the null-space motion fade out as the pose converges (full strength beyond
   // 1 cm / 0.1 rad): they serve the path from the seed, and near the solution they would stall
   // the last iterations against a limit or keep them from converging quadratically (ours).
@@ -247,10 +250,11 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     const V dh = L::set(range * range) * (qv[j] + qv[j] - L::set(c.upper[j] + c.lower[j])) /
                  (L::set(4.0) * du * du * dl * dl);
     const V adh = L::abs(dh);
-    const V prev = L::load(prev_dh + j * stride);
+    const V off = L::abs(qv[j] - L::set(0.5 * (c.upper[j] + c.lower[j])));
+    const V prev = L::load(prev_off + j * stride);
     const V w_limit = L::set(1.0) - fade * (L::set(1.0) - L::set(1.0) / (L::set(1.0) + adh));
-    wgt[j] = L::select(L::lt(prev, adh), w_limit, L::set(1.0));
-    L::store(adh, prev_dh + j * stride);
+    wgt[j] = L::select(L::lt(prev, off), w_limit, L::set(1.0));
+    L::store(off, prev_off + j * stride);
     g[j] = dh / (L::set(1.0) + adh);  // bounded gradient for the null-space term (ours)
   }
   // A = J W J^T (+ k I); manipulability from J J^T.

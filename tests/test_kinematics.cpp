@@ -170,3 +170,44 @@ TEST(KinematicsLimits, MimicJointOnThePathIsRefused) {
                                     std::vector<std::string>{"j2", "mimics joint 'j1'"}));
   EXPECT_EQ(KinematicChain::from_urdf_string(urdf, "a", "b").dof(), 1);  // off the path: fine
 }
+
+// A joint between its shrunk and its real limit (a given seed there, or an iterate clamped to
+// the real limit) that moves back towards the centre is not moving towards a limit, so it keeps
+// its full weight in the task. It was frozen: |dH/dq| of the clamped distances grew on the way
+// back, so only the null-space term (0.01 rad per iteration) moved it.
+TEST(KinematicsLimits, JointBeyondTheShrunkLimitsIsFreeToComeBack) {
+  using L = kernels::ScalarLanes;
+  // One revolute joint about z with the tip 1 m along x; real limits [-1, 1], shrunk [-0.5, 0.5].
+  kernels::ChainParams c{};
+  c.dof = 1;
+  for (int k = 0; k < 9; ++k) c.origin_r[0][k] = c.tip_r[k] = k % 4 == 0 ? 1.0 : 0.0;
+  c.axis[0][2] = 1.0;
+  c.axis_is_z[0] = 1;
+  c.tip_p[0] = 1.0;
+  c.lower[0] = -0.5, c.upper[0] = 0.5, c.q_min[0] = -1.0, c.q_max[0] = 1.0;
+  const IkOptions d;
+  const kernels::IkStepParams o{1e-6,
+                                1e-6,
+                                d.manipulability_limit,
+                                d.damping_gain,
+                                d.null_space_gain,
+                                d.max_rotation_step,
+                                d.max_position_step,
+                                0};
+  const double goal = 0.2;
+  const double target[12] = {
+      std::cos(goal), -std::sin(goal), 0, std::sin(goal), std::cos(goal), 0, 0, 0, 1,
+      std::cos(goal), std::sin(goal),  0};
+  for (const double seed : {0.95, -0.95, 0.3}) {
+    double q = seed, prev = 0, err[2];
+    const double may_update = 1.0;
+    int it = 0;
+    for (; it < 12; ++it) {
+      kernels::ik_step_lanes<L>(c, o, target, &q, &prev, err, &may_update, 1);
+      if (err[0] < 1e-6 && err[1] < 1e-6) break;
+    }
+    // Frozen, the seed 0.95 would still be near 0.95 - 0.01 * 12 after 12 iterations.
+    EXPECT_LT(it, 12) << "seed " << seed << ": q " << q << " error " << err[0] << " m";
+    EXPECT_NEAR(q, goal, 1e-5) << "seed " << seed;
+  }
+}

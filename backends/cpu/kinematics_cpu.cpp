@@ -83,11 +83,11 @@ void FkBlock(const ChainParams& c, std::int64_t n, const double* q, std::int64_t
 
 // One IK iteration over `n` lanes (a multiple of Lanes()) stored with row stride `stride`.
 void IkStepBlock(const ChainParams& c, const IkStepParams& o, const double* target, double* q,
-                 double* prev_dh, double* err, const double* may_update, std::int64_t n,
+                 double* prev_off, double* err, const double* may_update, std::int64_t n,
                  std::int64_t stride) {
   const std::int64_t N = static_cast<std::int64_t>(Lanes());
   for (std::int64_t i = 0; i + N <= n; i += N)
-    HWY_NAMESPACE::ik_step_lanes<VecLanes>(c, o, target + i, q + i, prev_dh + i, err + i,
+    HWY_NAMESPACE::ik_step_lanes<VecLanes>(c, o, target + i, q + i, prev_off + i, err + i,
                                            may_update + i, stride);
 }
 
@@ -146,7 +146,7 @@ class IkLaneBlock {
         N_(vector_lanes),
         dof_(p.chain.dof) {
     q_.assign(static_cast<std::size_t>(dof_) * L_, 0.0);
-    dh_.assign(q_.size(), 0.0);
+    off_.assign(q_.size(), 0.0);
     tgt_.assign(12 * static_cast<std::size_t>(L_), 0.0);
     err_.assign(2 * static_cast<std::size_t>(L_), 0.0);
     upd_.assign(static_cast<std::size_t>(L_), 1.0);
@@ -160,7 +160,7 @@ class IkLaneBlock {
     while (active_ > 0) {
       for (int i = 0; i < n_; ++i) upd_[i] = lane_it_[i] < p_.max_iterations ? 1.0 : 0.0;
       HWY_DYNAMIC_DISPATCH(IkStepBlock)
-      (p_.chain, p_.step, tgt_.data(), q_.data(), dh_.data(), err_.data(), upd_.data(), n_, L_);
+      (p_.chain, p_.step, tgt_.data(), q_.data(), off_.data(), err_.data(), upd_.data(), n_, L_);
       for (int i = 0; i < n_; ++i)
         if (lane_t_[i] >= 0) after_step(i);
       // Out of new targets: pack the lanes still working into the first vectors, so the long
@@ -183,7 +183,7 @@ class IkLaneBlock {
       if (lane_t_[i] < 0) continue;
       if (k != i) {
         for (int j = 0; j < dof_; ++j)
-          q_[j * L_ + k] = q_[j * L_ + i], dh_[j * L_ + k] = dh_[j * L_ + i];
+          q_[j * L_ + k] = q_[j * L_ + i], off_[j * L_ + k] = off_[j * L_ + i];
         for (int r = 0; r < 12; ++r) tgt_[r * L_ + k] = tgt_[r * L_ + i];
         lane_t_[k] = lane_t_[i], lane_k_[k] = lane_k_[i], lane_it_[k] = lane_it_[i];
         best_[k] = std::move(best_[i]);
@@ -216,7 +216,7 @@ class IkLaneBlock {
     for (int j = 0; j < dof_; ++j) {
       q_[j * L_ + i] = kernels::ik_seed_value(p_.seeding, p_.rng_seed, p_.given, p_.n_given, dof_,
                                               p_.chain, t, lane_k_[i], j);
-      dh_[j * L_ + i] = 0.0;
+      off_[j * L_ + i] = 0.0;
     }
     lane_it_[i] = 0;
   }
@@ -272,7 +272,7 @@ class IkLaneBlock {
   std::int64_t next_, end_;
   int L_, n_, N_, dof_;  // lane capacity (row stride), lanes stepped, vector width, joints
   int active_ = 0;
-  std::vector<double> q_, dh_, tgt_, err_, upd_;
+  std::vector<double> q_, off_, tgt_, err_, upd_;
   std::vector<std::int64_t> lane_t_;
   std::vector<int> lane_k_, lane_it_;
   std::vector<Best> best_ = std::vector<Best>(static_cast<std::size_t>(L_));

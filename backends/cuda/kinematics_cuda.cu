@@ -73,7 +73,7 @@ void ik_solve(int device, const kernels::IkProblem& p, const kernels::IkOutput& 
   int* it_out = iters.ptr;
   int* sd_out = seeds.ptr;
   parallel_for(T, [=] __device__(std::int64_t t) {
-    double target[12], qv[kernels::kMaxChainDof], dh[kernels::kMaxChainDof], err[2],
+    double target[12], qv[kernels::kMaxChainDof], off[kernels::kMaxChainDof], err[2],
         best_q[kernels::kMaxChainDof];
     for (int r = 0; r < 12; ++r) target[r] = tg[r * T + t];
     bool best_ok = false;
@@ -82,12 +82,12 @@ void ik_solve(int device, const kernels::IkProblem& p, const kernels::IkOutput& 
     for (; k < max_seeds; ++k) {
       for (int j = 0; j < dof; ++j) {
         qv[j] = kernels::ik_seed_value(seeding, rng, gv, n_given, dof, c, t, k, j);
-        dh[j] = 0.0;
+        off[j] = 0.0;
       }
       bool ok = false;
       for (int it = 0;; ++it) {
         const double may_update = it < max_it ? 1.0 : 0.0;
-        kernels::ik_step_lanes<ScalarLanes>(c, o, target, qv, dh, err, &may_update, 1);
+        kernels::ik_step_lanes<ScalarLanes>(c, o, target, qv, off, err, &may_update, 1);
         ok = err[0] < o.position_tolerance && err[1] < o.rotation_tolerance;
         if (ok || it >= max_it) break;
         ++total_it;
