@@ -90,6 +90,12 @@ struct ScalarLanes {
 
 #include "kernels/kinematics_lanes.inc"
 
+/// The error by which attempts are compared (kSmallestError, and the best unsuccessful attempt):
+/// each error in units of its tolerance, so metres and radians are not added (ours).
+PK_HD double ik_error_score(double position_error, double rotation_error, const IkStepParams& o) {
+  return position_error / o.position_tolerance + rotation_error / o.rotation_tolerance;
+}
+
 /// Counter-based random numbers (splitmix64), so seed k of target t is the same on every backend
 /// and for any scheduling of the work.
 PK_HD std::uint64_t splitmix64(std::uint64_t x) {

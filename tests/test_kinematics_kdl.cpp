@@ -739,6 +739,43 @@ TEST(KinematicsIk, ClosestToReferenceIsNoFartherThanFirstSuccess) {
               strictly_closer, compared);
 }
 
+// kSmallestError tries every seed and keeps the smallest error, each error in units of its
+// tolerance (metres and radians are not added): never larger than the first success's.
+TEST(KinematicsIk, SmallestErrorIsNoLargerThanFirstSuccess) {
+  const auto& t = ik_targets();
+  const std::vector<Transform> targets(t.T.begin() + 3200, t.T.begin() + 3400);
+  IkOptions first;
+  first.position_tolerance = 1e-2;  // loose tolerances: the seeds' errors differ widely
+  first.rotation_tolerance = 5 * kDeg;
+  first.max_seeds = 8;
+  IkOptions smallest = first;
+  smallest.keep = IkKeep::kSmallestError;
+  const IkResult a = IkSolver(preset(), first).solve(targets);
+  const IkResult b = IkSolver(preset(), smallest).solve(targets);
+  const auto scaled = [&](const IkResult& r, int i) {
+    return r.position_error[i] / first.position_tolerance +
+           r.rotation_error[i] / first.rotation_tolerance;
+  };
+  int compared = 0, strictly_smaller = 0;
+  for (int i = 0; i < static_cast<int>(targets.size()); ++i) {
+    ASSERT_EQ(b.seeds_tried[i], smallest.max_seeds) << "target " << i;
+    if (a.success[i]) {
+      EXPECT_TRUE(b.success[i]) << "target " << i;
+    }
+    if (!(a.success[i] && b.success[i])) continue;
+    ++compared;
+    const std::string why = check_solution(preset(), b.q.col(i), targets[i],
+                                           first.position_tolerance, first.rotation_tolerance);
+    EXPECT_TRUE(why.empty()) << "target " << i << ": " << why;
+    EXPECT_LE(scaled(b, i), scaled(a, i) + 1e-12) << "target " << i;
+    strictly_smaller += scaled(b, i) < scaled(a, i) - 1e-9;
+  }
+  EXPECT_GE(compared, 195);
+  EXPECT_GT(strictly_smaller, compared / 2);
+  std::printf("[ ik       ] smallest-error strictly smaller on %d of %d targets\n",
+              strictly_smaller, compared);
+}
+
 TEST(KinematicsIk, GivenExactSeedConvergesImmediately) {
   // Generating configurations inside the shrunk (96 %) limits, so the seed is a valid one.
   const KinematicChain& c = preset();

@@ -232,7 +232,7 @@ class IkLaneBlock {
     }
     // The attempt ends: q (not updated when ok) is the attempt's result.
     Best& b = best_[i];
-    double score = perr + rerr;  // unsuccessful attempts: the smallest combined error is kept
+    double score = kernels::ik_error_score(perr, rerr, p_.step);  // smallest (scaled) error kept
     if (ok) {
       if (p_.keep == 2) {
         score = 0;

@@ -92,7 +92,7 @@ void ik_solve(int device, const kernels::IkProblem& p, const kernels::IkOutput& 
         if (ok || it >= max_it) break;
         ++total_it;
       }
-      double score = err[0] + err[1];
+      double score = kernels::ik_error_score(err[0], err[1], o);
       if (ok && keep == 2) {
         score = 0;
         for (int j = 0; j < dof; ++j) score += (qv[j] - ref[j]) * (qv[j] - ref[j]);

@@ -107,7 +107,8 @@ enum class IkSeeding {
 /// Which solution is kept per target.
 enum class IkKeep {
   kFirstSuccess,        ///< stop at the first seed that meets the tolerances (fastest)
-  kSmallestError,       ///< try every seed, keep the successful one with the smallest error
+  kSmallestError,       ///< try every seed, keep the successful one with the smallest error,
+                        ///< position / position_tolerance + rotation / rotation_tolerance
   kClosestToReference,  ///< try every seed, keep the successful one nearest IkOptions::reference
 };
 
@@ -141,7 +142,8 @@ struct IkOptions {
 /// Per-target results (T targets).
 struct IkResult {
   std::vector<std::uint8_t> success;   ///< 1 when q(:, t) meets the tolerances
-  Eigen::MatrixXd q;                   ///< dof x T; the best attempt even when unsuccessful
+  Eigen::MatrixXd q;  ///< dof x T; the best attempt even when unsuccessful (smallest error as
+                      ///< kSmallestError measures it)
   std::vector<double> position_error;  ///< metres
   std::vector<double> rotation_error;  ///< radians (about the free axis excluded when set)
   std::vector<int> iterations;         ///< total iterations spent on the target, all seeds
