@@ -191,10 +191,38 @@ PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const type
   const V scale = L::select(L::lt(s, L::set(1e-12)), L::set(1.0), angle / L::max(s, small));
   *err_pos = np;
   *err_rot = angle;
+  // Beyond pi/2 (c < 0) the skew part w = sin(angle) u loses the axis u as the angle nears pi
+  // (at pi it is rounding noise, and IK never turned: a review found it), so the axis comes from
+  // the symmetric part there: Sym(Re) = c I + (1 - c) u u^T, its column of the largest diagonal
+  // is (1 - c) u_i u, the sign of u is that of w (either is right at pi) (ours).
+  V u[3];
+  if (o.free_tool_z) {
+    // z_t = -z: any axis perpendicular to z turns it; x is taken
+    const typename L::M tiny = L::lt(s, L::set(1e-12));
+    const V inv = L::set(1.0) / L::max(s, small);
+    u[0] = L::select(tiny, L::set(1.0), w[0] * inv);
+    u[1] = L::select(tiny, L::set(0.0), w[1] * inv);
+    u[2] = L::set(0.0);
+  } else {
+    const V d0 = Re[0] - c, d1 = Re[4] - c, d2 = Re[8] - c;
+    const V s01 = (Re[1] + Re[3]) * L::set(0.5), s02 = (Re[2] + Re[6]) * L::set(0.5),
+            s12 = (Re[5] + Re[7]) * L::set(0.5);
+    const typename L::M m0 = L::land(L::le(d1, d0), L::le(d2, d0)), m1 = L::le(d2, d1);
+    V col[3];
+    col[0] = L::select(m0, d0, L::select(m1, s01, s02));
+    col[1] = L::select(m0, s01, L::select(m1, d1, s12));
+    col[2] = L::select(m0, s02, L::select(m1, s12, d2));
+    const V n = L::sqrt(col[0] * col[0] + col[1] * col[1] + col[2] * col[2]);
+    const V dot = col[0] * w[0] + col[1] * w[1] + col[2] * w[2];
+    const V inv = L::select(L::lt(dot, L::set(0.0)), L::set(-1.0), L::set(1.0)) / L::max(n, small);
+    for (int r = 0; r < 3; ++r) u[r] = col[r] * inv;
+  }
+  const typename L::M back = L::lt(c, L::set(0.0));
+  const V turn = L::min(angle, L::set(o.max_rotation_step));
   // Clip the steps.
   const V kp = L::min(L::set(1.0), L::set(o.max_position_step) / L::max(np, small));
   const V kr = L::min(scale, L::set(o.max_rotation_step) / L::max(s, small));
-  for (int r = 0; r < 3; ++r) e[r] = ep[r] * kp, e[3 + r] = w[r] * kr;
+  for (int r = 0; r < 3; ++r) e[r] = ep[r] * kp, e[3 + r] = L::select(back, u[r] * turn, w[r] * kr);
 }
 
 /// One iteration of the authors' weighted SR-inverse IK for a lane: evaluates the error at q

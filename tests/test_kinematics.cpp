@@ -211,3 +211,46 @@ TEST(KinematicsLimits, JointBeyondTheShrunkLimitsIsFreeToComeBack) {
     EXPECT_NEAR(q, goal, 1e-5) << "seed " << seed;
   }
 }
+
+// A rotation error of exactly pi has no skew part (sin pi is rounding noise), so the rotation
+// correction was zero and IK never turned; the axis now comes from the symmetric part. One joint,
+// the tip 1 m along x. About z, with the target turned by pi about z: the position error is
+// along the radius at the seed, so only the rotation can start the joint. About x, with the tool
+// z axis free and the target's z flipped (turned about x): the position is already right, and
+// z x z_t = 0 gave no axis.
+TEST(KinematicsLimits, RotationErrorOfPiIsCorrected) {
+  using L = kernels::ScalarLanes;
+  const IkOptions d;
+  for (const int free_z : {0, 1}) {
+    kernels::ChainParams c{};
+    c.dof = 1;
+    for (int k = 0; k < 9; ++k) c.origin_r[0][k] = c.tip_r[k] = k % 4 == 0 ? 1.0 : 0.0;
+    c.axis[0][free_z ? 0 : 2] = 1.0;
+    c.axis_is_z[0] = !free_z;
+    c.tip_p[0] = 1.0;
+    c.lower[0] = -3.9, c.upper[0] = 3.9, c.q_min[0] = -4.0, c.q_max[0] = 4.0;
+    const kernels::IkStepParams o{1e-6,
+                                  1e-6,
+                                  d.manipulability_limit,
+                                  d.damping_gain,
+                                  d.null_space_gain,
+                                  d.max_rotation_step,
+                                  d.max_position_step,
+                                  free_z};
+    const double turned_z[12] = {-1, 0, 0, 0, -1, 0, 0, 0, 1, 1, 0, 0};
+    const double turned_x[12] = {1, 0, 0, 0, -1, 0, 0, 0, -1, 1, 0, 0};
+    double target[12];
+    for (int k = 0; k < 12; ++k) target[k] = free_z ? turned_x[k] : turned_z[k];
+    if (!free_z) target[9] = -1.0;  // the tip turned with it
+    double q = 0, prev = 0, err[2];
+    const double may_update = 1.0;
+    kernels::ik_step_lanes<L>(c, o, target, &q, &prev, err, &may_update, 1);
+    EXPECT_NEAR(err[1], M_PI, 1e-12) << "free z " << free_z;
+    EXPECT_GT(std::abs(q), 0.1) << "free z " << free_z << ": the first step turns the joint";
+    for (int it = 0; it < 30 && !(err[0] < 1e-6 && err[1] < 1e-6); ++it)
+      kernels::ik_step_lanes<L>(c, o, target, &q, &prev, err, &may_update, 1);
+    EXPECT_LT(err[0], 1e-6) << "free z " << free_z;
+    EXPECT_LT(err[1], 1e-6) << "free z " << free_z;
+    EXPECT_NEAR(std::abs(q), M_PI, 1e-5) << "free z " << free_z;
+  }
+}
