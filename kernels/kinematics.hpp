@@ -30,6 +30,7 @@ struct ChainParams {
   double upper[kMaxChainDof];
   double q_min[kMaxChainDof];
   double q_max[kMaxChainDof];
+  int wrap[kMaxChainDof];  // continuous, range a whole turn: q wraps by turns into [q_min, q_max]
 };
 
 /// Constants of one IK iteration (IkOptions converted once).
@@ -74,6 +75,7 @@ struct ScalarLanes {
   PK_HD static void store(V v, double* p) { *p = v; }
   PK_HD static V sqrt(V x) { return ::sqrt(x); }
   PK_HD static V abs(V x) { return ::fabs(x); }
+  PK_HD static V floor(V x) { return ::floor(x); }
   PK_HD static V min(V a, V b) { return a < b ? a : b; }
   PK_HD static V max(V a, V b) { return a > b ? a : b; }
   PK_HD static V atan(V x) { return ::atan(x); }

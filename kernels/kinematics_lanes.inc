@@ -227,7 +227,8 @@ PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const type
 
 /// One iteration of the authors' weighted SR-inverse IK for a lane: evaluates the error at q
 /// (written to err[0] = position [m], err[1] = rotation [rad]); when it is not yet within the
-/// tolerances, q += W J^T (J W J^T + k I)^-1 e - gain (I - J# J) g, clamped to the limits.
+/// tolerances, q += W J^T (J W J^T + k I)^-1 e - gain (I - J# J) g, clamped to the limits
+/// (wrapped by whole turns for ChainParams::wrap joints).
 /// target: 12 x stride (row-major R, then p). prev_off: |q - centre of the shrunk limits| of the previous iteration (0 before the first).
 /// may_update: 1 where q may take the step, 0 where only the error is wanted (last evaluation).
 template <class L>
@@ -284,6 +285,7 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     wgt[j] = L::select(L::lt(prev, off), w_limit, L::set(1.0));
     L::store(off, prev_off + j * stride);
     g[j] = dh / (L::set(1.0) + adh);  // bounded gradient for the null-space term (ours)
+    if (c.wrap[j]) wgt[j] = L::set(1.0), g[j] = L::set(0.0);  // no limits on a wrapping joint
   }
   // A = J W J^T (+ k I); manipulability from J J^T.
   V A[6][6], A0[6][6];
@@ -321,7 +323,14 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     V a = L::set(0.0), b = L::set(0.0);
     for (int r = 0; r < 6; ++r) a = a + J[r][j] * rhs[0][r], b = b + J[r][j] * rhs[1][r];
     const V dq = wgt[j] * a - ns_gain * (g[j] - wgt[j] * b);
-    const V qn = L::min(L::max(qv[j] + dq, L::set(c.q_min[j])), L::set(c.q_max[j]));
+    V qn;
+    if (c.wrap[j]) {
+      const double turn = 6.283185307179586;
+      const V x = qv[j] + dq - L::set(c.q_min[j]);
+      qn = L::set(c.q_min[j]) + (x - L::set(turn) * L::floor(x * L::set(1.0 / turn)));
+    } else {
+      qn = L::min(L::max(qv[j] + dq, L::set(c.q_min[j])), L::set(c.q_max[j]));
+    }
     L::store(L::select(keep, qv[j], qn), q + j * stride);
   }
 }

@@ -254,3 +254,41 @@ TEST(KinematicsLimits, RotationErrorOfPiIsCorrected) {
     EXPECT_NEAR(std::abs(q), M_PI, 1e-5) << "free z " << free_z;
   }
 }
+
+// A URDF continuous joint wraps: from 3.0 rad to a target at -3.0 rad the short way is forward
+// through pi. Clamped at pi (as before) the joint stopped there, 0.14 rad short. Given a range
+// below a whole turn it is clamped again.
+TEST(KinematicsLimits, ContinuousJointWrapsThroughPi) {
+  const std::string urdf = R"(<robot name="r">
+  <link name="a"/><link name="b"/><link name="c"/>
+  <joint name="j" type="continuous"><parent link="a"/><child link="b"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/></joint>
+  <joint name="tip" type="fixed"><parent link="b"/><child link="c"/>
+    <origin xyz="1 0 0" rpy="0 0 0"/></joint>
+</robot>)";
+  const KinematicChain chain = KinematicChain::from_urdf_string(urdf, "a", "c");
+  ASSERT_EQ(chain.dof(), 1);
+  EXPECT_TRUE(chain.joints()[0].continuous);
+  EXPECT_DOUBLE_EQ(chain.upper()[0], M_PI);
+  Eigen::VectorXd goal(1);
+  goal << -3.0;
+  const std::vector<Transform> target{chain.fk(goal)};
+  IkOptions o = IkOptions::strict();
+  o.seeding = IkSeeding::kGiven;
+  o.given_seeds = Eigen::MatrixXd::Constant(1, 1, 3.0);
+  o.max_seeds = 1;
+  o.max_iterations = 20;
+  const IkResult r = IkSolver(chain, o).solve(target);
+  EXPECT_EQ(r.success[0], 1) << "q " << r.q(0, 0) << ", rotation error " << r.rotation_error[0];
+  EXPECT_NEAR(r.q(0, 0), -3.0, 1e-4);
+  EXPECT_LE(r.iterations[0], 10);  // the short way: 0.28 rad, not 6 rad back through 0
+
+  // limited to [-pi, 3.1]: clamped, so the forward path stops at 3.1
+  Eigen::VectorXd lo(1), hi(1);
+  lo << -M_PI;
+  hi << 3.1;
+  const IkResult c = IkSolver(chain.with_limits(lo, hi), o).solve(target);
+  EXPECT_LE(c.q(0, 0), 3.1);
+  EXPECT_GE(c.q(0, 0), -M_PI);
+  if (c.success[0]) EXPECT_GT(c.iterations[0], r.iterations[0]);
+}

@@ -95,6 +95,7 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
     cj.child_link = j.child_link_name;
     cj.type = j.type == urdf::Joint::PRISMATIC ? JointType::kPrismatic : JointType::kRevolute;
     cj.origin = origin;
+    cj.continuous = j.type == urdf::Joint::CONTINUOUS;
     cj.axis = Eigen::Vector3d(j.axis.x, j.axis.y, j.axis.z);
     // scaled by its largest component first: the norm of an axis like (1e200, 0, 0) overflows,
     // and normalize() then gave (0, 0, 0) (found by a review)

@@ -54,7 +54,9 @@ kernels::ChainParams chain_params(const KinematicChain& chain, double shrink) {
     c.prismatic[j] = jt.type == JointType::kPrismatic;
     c.axis_is_z[j] = jt.axis == Eigen::Vector3d::UnitZ();
     const double mid = 0.5 * (chain.lower()[j] + chain.upper()[j]);
-    const double half = 0.5 * (chain.upper()[j] - chain.lower()[j]) * shrink;
+    // a continuous joint over a whole turn wraps: no limits to keep away from, seeds anywhere
+    c.wrap[j] = jt.continuous && chain.upper()[j] - chain.lower()[j] >= 2 * M_PI * (1 - 1e-12);
+    const double half = 0.5 * (chain.upper()[j] - chain.lower()[j]) * (c.wrap[j] ? 1.0 : shrink);
     c.lower[j] = std::max(chain.lower()[j], mid - half);  // never outside the limits by rounding
     c.upper[j] = std::min(chain.upper()[j], mid + half);
     c.q_min[j] = chain.lower()[j];

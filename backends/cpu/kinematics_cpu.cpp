@@ -36,6 +36,7 @@ struct VecLanes {
   static HWY_INLINE void store(V v, double* p) { hn::StoreU(v, D(), p); }
   static HWY_INLINE V sqrt(V x) { return hn::Sqrt(x); }
   static HWY_INLINE V abs(V x) { return hn::Abs(x); }
+  static HWY_INLINE V floor(V x) { return hn::Floor(x); }
   static HWY_INLINE V min(V a, V b) { return hn::Min(a, b); }
   static HWY_INLINE V max(V a, V b) { return hn::Max(a, b); }
   static HWY_INLINE V atan(V x) { return hn::Atan(D(), x); }

@@ -27,13 +27,16 @@ struct ChainJoint {
   JointType type = JointType::kRevolute;
   Transform origin = Transform::Identity();  ///< parent link (or previous joint) -> joint frame
   Eigen::Vector3d axis = Eigen::Vector3d::UnitZ();  ///< unit axis in the joint frame
+  /// A URDF continuous joint: limits [-pi, pi]; while its range is a whole turn, IK wraps it
+  /// by whole turns into [lower, upper] instead of clamping it and has no joint-limit cost on it.
+  bool continuous = false;
 };
 
 /// A serial chain between two links, plus a fixed tool transform after the last link.
 class KinematicChain {
  public:
   /// Parses `urdf_path` (urdfdom) and builds the chain base_link -> tip_link. Limits come from the
-  /// URDF's <limit> (continuous joints get [-pi, pi] and are clamped there, not wrapped). Throws
+  /// URDF's <limit> (continuous joints get [-pi, pi], and IK wraps them: ChainJoint). Throws
   /// kIoError, kParseError (URDF does not parse), kInvalidArgument (unknown link names; a path
   /// that is not serial from base to tip), kUnsupported (a mimic joint on the path).
   static KinematicChain from_urdf_file(const std::string& urdf_path, const std::string& base_link,
@@ -64,6 +67,7 @@ class KinematicChain {
   Eigen::VectorXd mid_limits() const { return 0.5 * (lower_ + upper_); }
 
   /// A copy with other joint limits (size dof(); finite, within +-1e30, upper - lower >= 1e-9).
+  /// A continuous joint given a range narrower than a whole turn (2 pi) is clamped to it.
   /// Batched FK and IK on the CPU evaluate revolute joints beyond 1e15 rad as NaN (their
   /// vector sine and cosine reduce angles up to there; random IK seeds are drawn within the
   /// limits, so keep "no limit" limits below that, e.g. the URDF habit of +-1e10).
