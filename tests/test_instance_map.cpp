@@ -225,6 +225,34 @@ TEST(InstanceMap, MaskBeyondMaxRangeGetsNoInstance) {
   }
 }
 
+// Nor does a mask whose points lie outside the instance grids' key range (2^20 voxels from the
+// origin: 10.5 m at 1e-5 m voxels): their updates skip such points, so an instance made for them
+// had no voxel, and a new one came every frame. The background still takes the rays.
+TEST(InstanceMap, MaskOutsideTheInstanceKeyRangeGetsNoInstance) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMapConfig cfg = pile_config();
+  cfg.background.origin = Eigen::Vector3d(20.0, -0.4, -0.1);  // the pile is 20 m from it
+  cfg.instance_voxel_size = 1e-5;
+  InstanceMap map(cfg);
+  const LabelledView v = render(boxes, eyes()[0]);
+  for (int frame = 0; frame < 2; ++frame) {
+    const InstanceFusionResult r = map.integrate(frame_of(v, n));
+    for (int k = 0; k < n; ++k) {
+      EXPECT_EQ(r.instance_of_label[k], -1) << "frame " << frame << ", mask " << k + 1;
+      EXPECT_EQ(r.created[k], 0) << "frame " << frame << ", mask " << k + 1;
+    }
+    EXPECT_EQ(map.instance_count(), 0) << "frame " << frame;
+    EXPECT_GT(r.background.rays, 1000) << "frame " << frame;
+  }
+  // The same scene at the instance grids' default voxel size is fused as usual.
+  cfg.instance_voxel_size = -1.0;
+  InstanceMap usual(cfg);
+  const InstanceFusionResult r = usual.integrate(frame_of(v, n));
+  for (int k = 0; k < n; ++k) EXPECT_GE(r.instance_of_label[k], 0) << "mask " << k + 1;
+  EXPECT_EQ(usual.instance_count(), n);
+}
+
 TEST(InstanceMap, TrackingMatchesByIouAndCreatesAMovedBoxAnew) {
   auto boxes = pile();
   const int n = static_cast<int>(boxes.size());

@@ -239,8 +239,17 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
         }
       },
       8);
-  // Beyond max range an end point is no hit in the background; nor in its instance.
+  // Beyond max range an end point is no hit in the background; nor in its instance. Nor is one
+  // whose voxel key lies outside the instance grids' key range (2^20 voxels from the origin:
+  // 10 m at 1e-5 m voxels), which their update skips: counted, such points made instances
+  // without a voxel (found by a review).
+  float inst_origin[3];
+  for (int a = 0; a < 3; ++a) inst_origin[a] = static_cast<float>(m.instance_cfg.origin[a]);
+  const float inst_inv = static_cast<float>(1.0 / m.instance_cfg.voxel_size);
   auto in_range = [&](const float* p) {
+    for (int a = 0; a < 3; ++a)
+      if (!kernels::occ_in_key_range(kernels::occ_to_grid(p[a], inst_origin[a], inst_inv)))
+        return false;
     if (!(cfg.max_range > 0)) return true;
     const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
     return dx * dx + dy * dy + dz * dz <= mr2;

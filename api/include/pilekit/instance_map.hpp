@@ -88,7 +88,8 @@ struct InstanceFrame {
 /// What integrate() decided for each mask.
 struct InstanceFusionResult {
   /// instance_of_label[l - 1]: the instance id mask l was fused into, or -1 when mask l has no
-  /// valid pixel in this frame or all of its points lie beyond max_range.
+  /// valid pixel in this frame or all of its points lie beyond max_range or outside the instance
+  /// grids' key range (2^20 voxels from the origin along any axis).
   std::vector<int> instance_of_label;
   std::vector<double> iou;            ///< best IoU against a rendered instance (0 when none)
   std::vector<double> coverage;       ///< coverage of that instance's rendered mask
