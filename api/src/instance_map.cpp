@@ -193,19 +193,15 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   const std::vector<float> depth = cpu::depth_to_metres(f.depth);
   const cpu::FrameCamera cam = frame_camera(f.intrinsics, f.T_W_C, rows, cols);
   const int n_inst = static_cast<int>(m.instances.size());
-  std::vector<std::vector<std::uint8_t>> rendered(n_inst);
-  std::vector<cpu::PixelBox> boxes(n_inst);
+  // Which instances take part (their mask is rendered below, once the masks' areas are known).
+  std::vector<std::uint8_t> rendered(n_inst, 0);
   for (int i = 0; i < n_inst; ++i) {
+    bool wanted = true;
     if (cfg.match_class) {
-      bool wanted = false;
+      wanted = false;
       for (int c : f.class_ids) wanted = wanted || c == m.classes[i];
-      if (!wanted) continue;
     }
-    rendered[i].assign(static_cast<std::size_t>(rows) * cols, 0);
-    boxes[i] = cpu::render_instance_mask(m.instances[i].impl().store, depth.data(), cam, stride,
-                                         static_cast<float>(cfg.render_depth_factor),
-                                         static_cast<float>(cfg.render_invalid_range),
-                                         rendered[i].data());
+    rendered[i] = wanted;
   }
   // The used pixels' points (before the tracking, which needs to know which masks have any).
   float r[9], t[3];
@@ -270,19 +266,29 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
     const std::int32_t l = px_code[k];
     if (l > 0 && l <= n_labels && in_range(&px_p[3 * k])) ++with_depth[l];
   }
-  // Each rendered mask is 0 outside its pixel box (whose corner lies on the stride lattice):
-  // only the box is counted. Uncertain pixels are in neither mask.
+  // Each instance's mask is rendered into one image-sized buffer, counted, and cleared: one
+  // buffer for all instances (one each took rows x cols bytes per instance: 3 GB for 10,000
+  // instances of a 640 x 480 frame). A rendered mask is 0 outside its pixel box (whose corner
+  // lies on the stride lattice): only the box is counted. Uncertain pixels are in neither mask.
+  std::vector<std::uint8_t> mask(n_inst > 0 ? static_cast<std::size_t>(rows) * cols : 0, 0);
   for (int i = 0; i < n_inst; ++i) {
-    const cpu::PixelBox& b = boxes[i];
-    if (rendered[i].empty() || b.empty()) continue;
-    for (int v = b.v0; v <= b.v1; v += stride)
+    if (!rendered[i]) continue;
+    const cpu::PixelBox b =
+        cpu::render_instance_mask(m.instances[i].impl().store, depth.data(), cam, stride,
+                                  static_cast<float>(cfg.render_depth_factor),
+                                  static_cast<float>(cfg.render_invalid_range), mask.data());
+    if (b.empty()) continue;
+    for (int v = b.v0; v <= b.v1; v += stride) {
+      std::uint8_t* row = &mask[static_cast<std::size_t>(v) * cols];
       for (int u = b.u0; u <= b.u1; u += stride) {
-        if (!rendered[i][static_cast<std::size_t>(v) * cols + u]) continue;
+        if (!row[u]) continue;
         const std::int32_t l = label_at(v, u);
         if (l == cfg.uncertain_label) continue;
         ++rend_area[i];
         if (l > 0 && l <= n_labels) ++inter[static_cast<std::size_t>(l) * n_inst + i];
       }
+      std::fill(row + b.u0, row + b.u1 + 1, std::uint8_t{0});
+    }
   }
   InstanceFusionResult res;
   res.instance_of_label.assign(n_labels, -1);
@@ -295,7 +301,7 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
     int best = -1;
     double best_iou = -1, best_cov = 0;
     for (int i = 0; i < n_inst; ++i) {
-      if (rendered[i].empty() || (cfg.match_class && m.classes[i] != f.class_ids[l - 1])) continue;
+      if (!rendered[i] || (cfg.match_class && m.classes[i] != f.class_ids[l - 1])) continue;
       const double in = static_cast<double>(inter[static_cast<std::size_t>(l) * n_inst + i]);
       const double uni = static_cast<double>(mask_area[l] + rend_area[i]) - in;
       const double iou = uni > 0 ? in / uni : 0.0;
