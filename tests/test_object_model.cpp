@@ -411,6 +411,61 @@ TEST(Icp, PointToPointStepTurnsAReflectionIntoARotation) {
   EXPECT_LT((r.translation - Tu.topRightCorner<3, 1>()).norm(), 1e-9);
 }
 
+// Collinear matches (a thin rod) fix the rod's line but not the turn about it. The SVD's
+// rotation took an arbitrary turn about the line there (its other singular vectors are
+// arbitrary); the step is now the least rotation that aligns the lines.
+TEST(Icp, CollinearPointToPointMatchesTakeTheLeastTurn) {
+  const Eigen::Vector3d dir = Eigen::Vector3d(1, 2, -0.5).normalized();
+  const Eigen::Matrix3d R_true =
+      Eigen::AngleAxisd(0.03, Eigen::Vector3d(0.3, -1, 2).normalized()).toRotationMatrix();
+  const Eigen::Vector3d t_true(0.001, -0.002, 0.0015);
+  std::vector<float> model, obs;
+  for (int i = 0; i <= 60; ++i) {
+    const Eigen::Vector3d y =
+        R_true * Eigen::Vector3d(0.1, 0.1, 0.1) + 0.001 * i * (R_true * dir) + t_true;
+    const Eigen::Vector3d m = Eigen::Vector3d(0.1, 0.1, 0.1) + 0.001 * i * dir;
+    model.insert(model.end(), {float(m.x()), float(m.y()), float(m.z())});
+    obs.insert(obs.end(), {float(y.x()), float(y.y()), float(y.z())});
+  }
+  IcpOptions o;
+  o.point_to_plane = false;
+  o.max_correspondence_distance = 0.01;
+  for (const int iterations : {1, 30}) {
+    o.max_iterations = iterations;
+    const IcpResult r = icp(points_view(model.data(), 61), points_view(obs.data(), 61),
+                            Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero(), o);
+    ASSERT_GE(r.iterations, 1);
+    const Eigen::Quaterniond q(r.quaternion_xyzw[3], r.quaternion_xyzw[0], r.quaternion_xyzw[1],
+                               r.quaternion_xyzw[2]);
+    const Eigen::Matrix3d R = q.toRotationMatrix();
+    // the rod's direction is aligned (up to the matching's own error) ...
+    EXPECT_GT((R * dir).dot(R_true * dir), std::cos(0.01)) << iterations;
+    // ... and the turn is no larger than needed: at most the true rotation's angle (0.03 rad),
+    // not a turn about the rod
+    EXPECT_LT(Eigen::AngleAxisd(R).angle(), 0.0301) << iterations;
+  }
+}
+
+// Observed points whose neighbours lie on a line (a wire) have no normal: point-to-plane gets
+// no constraint from them and leaves the pose where it is. Arbitrary PCA normals (some vector
+// of the null space) moved it.
+TEST(Icp, PointToPlaneTakesNoConstraintFromPointsWithoutANormal) {
+  const Eigen::Vector3d dir = Eigen::Vector3d(1, 2, -0.5).normalized();
+  std::vector<float> model, obs;
+  for (int i = 0; i <= 60; ++i) {
+    const Eigen::Vector3d m = Eigen::Vector3d(0.1, 0.1, 0.1) + 0.001 * i * dir;
+    const Eigen::Vector3d y = m + Eigen::Vector3d(0.002, -0.001, 0.001);
+    model.insert(model.end(), {float(m.x()), float(m.y()), float(m.z())});
+    obs.insert(obs.end(), {float(y.x()), float(y.y()), float(y.z())});
+  }
+  const IcpResult r = icp(points_view(model.data(), 61), points_view(obs.data(), 61),
+                          Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero(), IcpOptions{});
+  EXPECT_EQ(r.iterations, 0);
+  EXPECT_EQ(r.translation, Eigen::Vector3d::Zero());
+  EXPECT_EQ(r.quaternion_xyzw, Eigen::Vector4d(0, 0, 0, 1));
+  EXPECT_EQ(r.inliers, 61);  // the matches are still counted for the rmse
+}
+
 TEST(PoseMetrics, AddAddsAucAccuracy) {
   std::vector<float> p;
   std::mt19937 rng(1);

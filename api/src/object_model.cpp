@@ -386,7 +386,12 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
             C += e * e.transpose();
           }
           Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es(C);
-          normals[i] = es.eigenvectors().col(0);
+          // Neighbours that coincide or lie on a line leave the normal undefined (the solver
+          // returns some vector of a 2- or 3-D null space): no normal, so the point gives no
+          // constraint (a review found arbitrary normals steering the update).
+          const Eigen::Vector3d ev = es.eigenvalues();  // ascending
+          const bool defined = ev[2] > 0 && ev[1] > 1e-8 * ev[2];
+          normals[i] = defined ? Vec3(es.eigenvectors().col(0)) : Vec3::Zero();
         },
         16);
   }
@@ -484,9 +489,21 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
       const Vec3 mp = S.sp / m, my = S.sy / m;  // centroids, about c
       const Eigen::Matrix3d sigma = S.H / m - my * mp.transpose();
       const Eigen::JacobiSVD<Eigen::Matrix3d> svd(sigma, Eigen::ComputeFullU | Eigen::ComputeFullV);
-      Eigen::Vector3d d = Eigen::Vector3d::Ones();
-      if (svd.matrixU().determinant() * svd.matrixV().determinant() < 0) d[2] = -1;
-      dR = svd.matrixU() * d.asDiagonal() * svd.matrixV().transpose();
+      const Vec3 sv = svd.singularValues();  // descending
+      if (!(sv[0] > 0)) {
+        dR.setIdentity();  // all matches at one point: a translation only
+      } else if (sv[1] <= 1e-9 * sv[0]) {
+        // Collinear matches fix the line, not the turn about it: U and V's other columns are
+        // arbitrary there, and the SVD's rotation carried an arbitrary twist (up to pi with the
+        // reflection fix). The least turn that takes the line's direction v1 onto u1 (ours).
+        dR = Eigen::Quaterniond::FromTwoVectors(Vec3(svd.matrixV().col(0)),
+                                                Vec3(svd.matrixU().col(0)))
+                 .toRotationMatrix();
+      } else {
+        Eigen::Vector3d d = Eigen::Vector3d::Ones();
+        if (svd.matrixU().determinant() * svd.matrixV().determinant() < 0) d[2] = -1;
+        dR = svd.matrixU() * d.asDiagonal() * svd.matrixV().transpose();
+      }
       dt = (my + c) - dR * (mp + c);
       if (!dR.allFinite() || !dt.allFinite()) break;
     }

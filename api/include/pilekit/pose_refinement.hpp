@@ -255,9 +255,12 @@ struct IcpResult {
 
 /// Rigid ICP of model points (model frame) onto observed points (world), starting at the pose
 /// (q, t) = T_W_M: nearest observed point per model point (exact, through a uniform grid of the
-/// observed points), correspondences beyond max_correspondence_distance dropped; point-to-plane (normals of the observed points) or
-/// point-to-point (closed form) updates, solved with Eigen. Point sets above 2^26 points are
-/// kResourceLimit (also for pose_add and pose_add_s).
+/// observed points), correspondences beyond max_correspondence_distance dropped; point-to-plane
+/// (normals of the observed points) or point-to-point (closed form) updates, solved with Eigen.
+/// An observed point whose normal_neighbours nearest coincide or lie on a line has no normal
+/// and constrains nothing in point-to-plane; collinear point-to-point matches take the least
+/// rotation that aligns their lines (the turn about the line is not observable). Point sets
+/// above 2^26 points are kResourceLimit (also for pose_add and pose_add_s).
 IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,
               const Eigen::Vector4d& quaternion_xyzw, const Eigen::Vector3d& translation,
               const IcpOptions& options = {});
