@@ -56,15 +56,7 @@ const Kitchen& kitchen() {
     k.frames = testdata::load_rgbd_folder(dir, 1);
     k.K = testdata::load_intrinsics(dir + "/camera-intrinsics.txt");
     const auto& f = k.frames[0];
-    for (int v = 0; v < f.rows; v += kStride)
-      for (int u = 0; u < f.cols; u += kStride) {
-        const std::uint16_t d = f.depth[v * f.cols + u];
-        if (d == 0 || d == 65535) continue;
-        const double z = d * 0.001;
-        const Eigen::Vector3d p =
-            f.T_W_C * Eigen::Vector3d((u - k.K.cx) / k.K.fx * z, (v - k.K.cy) / k.K.fy * z, z);
-        for (int a = 0; a < 3; ++a) k.points.push_back(static_cast<float>(p[a]));
-      }
+    k.points = testdata::world_points(f, k.K, kStride);
     k.origin = f.T_W_C.translation();
     k.ok = true;
     return k;

@@ -116,16 +116,14 @@ void BM_mesh_cpu(benchmark::State& st, double voxel) {
 // truncation and a voxel on every side.
 TsdfConfig dense_config(const Kitchen& k, double voxel) {
   Eigen::Vector3d lo = Eigen::Vector3d::Constant(1e30), hi = -lo;
-  for (const auto& f : k.frames)
-    for (int v = 0; v < f.rows; ++v)
-      for (int u = 0; u < f.cols; ++u) {
-        const double d = f.depth[static_cast<std::size_t>(v) * f.cols + u] * 0.001;
-        if (!(d > 0.0 && d <= kDepthMax)) continue;
-        const Eigen::Vector3d p =
-            f.T_W_C * Eigen::Vector3d((u - k.K.cx) / k.K.fx * d, (v - k.K.cy) / k.K.fy * d, d);
-        lo = lo.cwiseMin(p);
-        hi = hi.cwiseMax(p);
-      }
+  for (const auto& f : k.frames) {
+    const std::vector<float> pts = testdata::world_points(f, k.K, 1, kDepthMax);
+    for (std::size_t i = 0; i < pts.size(); i += 3) {
+      const Eigen::Vector3d p(pts[i], pts[i + 1], pts[i + 2]);
+      lo = lo.cwiseMin(p);
+      hi = hi.cwiseMax(p);
+    }
+  }
   TsdfConfig c = config(voxel);
   c.storage = TsdfStorage::kDense;
   if (!(lo.x() <= hi.x())) {  // no point: dims 0, which the caller reports

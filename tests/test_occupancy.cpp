@@ -36,19 +36,6 @@ OccupancyMapConfig scene_config(OccupancyStorage storage, double voxel = 0.02) {
   return c;
 }
 
-std::vector<float> scene_points(const testdata::SyntheticScene& s, int stride) {
-  std::vector<float> pts;
-  for (int v = 0; v < s.rows; v += stride)
-    for (int u = 0; u < s.cols; u += stride) {
-      const float z = s.depth_m[static_cast<std::size_t>(v) * s.cols + u];
-      if (!(z > 0)) continue;
-      const Eigen::Vector3d pc((u - s.K.cx) / s.K.fx * z, (v - s.K.cy) / s.K.fy * z, z);
-      const Eigen::Vector3d pw = s.T_W_C * pc;
-      for (int a = 0; a < 3; ++a) pts.push_back(static_cast<float>(pw[a]));
-    }
-  return pts;
-}
-
 ::testing::AssertionResult same_as_reference(const OccupancyMap& m,
                                              const reference::RefOccupancy& ref) {
   const std::vector<OccupancyVoxel> got = m.observed_voxels();
@@ -157,7 +144,7 @@ TEST(Occupancy, RayCarvingMatchesReferenceBitExact) {
   for (bool discretize : {false, true})
     for (double max_range : {-1.0, 0.8}) {
       const auto s = testdata::make_synthetic_scene(4);
-      const std::vector<float> pts = scene_points(s, 3);
+      const std::vector<float> pts = testdata::world_points(s, 3);
       const Eigen::Vector3d org = s.T_W_C.translation();
       const float orgf[3] = {float(org[0]), float(org[1]), float(org[2])};
       for (OccupancyStorage st : {OccupancyStorage::kBlockSparse, OccupancyStorage::kDense}) {

@@ -52,19 +52,6 @@ struct Scan {
   OccupancyUpdateOptions o;
 };
 
-std::vector<float> scene_points(const testdata::SyntheticScene& s, int stride) {
-  std::vector<float> pts;
-  for (int v = 0; v < s.rows; v += stride)
-    for (int u = 0; u < s.cols; u += stride) {
-      const float z = s.depth_m[static_cast<std::size_t>(v) * s.cols + u];
-      if (!(z > 0)) continue;
-      const Eigen::Vector3d pw =
-          s.T_W_C * Eigen::Vector3d((u - s.K.cx) / s.K.fx * z, (v - s.K.cy) / s.K.fy * z, z);
-      for (int a = 0; a < 3; ++a) pts.push_back(static_cast<float>(pw[a]));
-    }
-  return pts;
-}
-
 testdata::SyntheticScene view(unsigned seed, const Eigen::Vector3d& eye) {
   testdata::SyntheticScene s = testdata::make_synthetic_scene(seed, 120, 160);
   s.T_W_C = testdata::look_at(eye, Eigen::Vector3d(0, 0, 0));
@@ -83,7 +70,7 @@ std::vector<Scan> scans() {
   const testdata::SyntheticScene far = view(5, Eigen::Vector3d(0.4, 0.35, 0.6));  // outside
   Scan s;
   s.name = "points";
-  s.pts = scene_points(a, 1);
+  s.pts = testdata::world_points(a, 1);
   for (float bad : {NAN, INFINITY, 1e30f}) s.pts.insert(s.pts.end(), {bad, 0.1f, 0.1f});
   s.origin = a.T_W_C.translation();
   out.push_back(s);
@@ -93,7 +80,7 @@ std::vector<Scan> scans() {
   s.name = "points discretize";
   s.o = {};
   s.o.discretize = true;
-  s.pts = scene_points(b, 1);
+  s.pts = testdata::world_points(b, 1);
   s.origin = b.T_W_C.translation();
   out.push_back(s);
   s.name = "points discretize max_range";
@@ -102,7 +89,7 @@ std::vector<Scan> scans() {
   s.name = "points column-strided, sensor outside the box";
   s.o = {};
   s.input = Input::kPointsStrided;
-  s.pts = scene_points(far, 1);
+  s.pts = testdata::world_points(far, 1);
   s.origin = far.T_W_C.translation();
   out.push_back(s);
   s = Scan{};
@@ -140,7 +127,7 @@ std::vector<Scan> scans() {
   s.name = "points again after projective";
   s.input = Input::kPoints;
   s.o = {};
-  s.pts = scene_points(a, 2);
+  s.pts = testdata::world_points(a, 2);
   s.origin = a.T_W_C.translation();
   out.push_back(s);
   return out;

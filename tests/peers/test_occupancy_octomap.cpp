@@ -35,15 +35,7 @@ std::vector<Cloud> kitchen_clouds(int every, int stride) {
     const auto& f = frames[i];
     Cloud c;
     c.origin = f.T_W_C.translation();
-    for (int v = 0; v < f.rows; v += stride)
-      for (int u = 0; u < f.cols; u += stride) {
-        const std::uint16_t d = f.depth[v * f.cols + u];
-        if (d == 0 || d == 65535) continue;
-        const double z = d * 0.001;
-        const Eigen::Vector3d p =
-            f.T_W_C * Eigen::Vector3d((u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z);
-        for (int a = 0; a < 3; ++a) c.xyz.push_back(static_cast<float>(p[a]));
-      }
+    c.xyz = testdata::world_points(f, K, stride);
     out.push_back(std::move(c));
   }
   return out;

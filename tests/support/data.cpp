@@ -218,6 +218,38 @@ void render_scene(SyntheticScene& s) {
   }
 }
 
+namespace {
+// depth(u, v) in metres, <= 0 where invalid
+template <class Depth>
+std::vector<float> back_project(int rows, int cols, const CameraIntrinsics& K, const Transform& T,
+                                int stride, double max_depth, Depth depth) {
+  std::vector<float> out;
+  for (int v = 0; v < rows; v += stride)
+    for (int u = 0; u < cols; u += stride) {
+      const double z = depth(u, v);
+      if (!(z > 0.0 && z <= max_depth)) continue;
+      const Eigen::Vector3d p =
+          T * Eigen::Vector3d((u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z);
+      for (int a = 0; a < 3; ++a) out.push_back(static_cast<float>(p[a]));
+    }
+  return out;
+}
+}  // namespace
+
+std::vector<float> world_points(const RgbdFrame& f, const CameraIntrinsics& K, int stride,
+                                double max_depth) {
+  return back_project(f.rows, f.cols, K, f.T_W_C, stride, max_depth, [&](int u, int v) {
+    const std::uint16_t d = f.depth[static_cast<std::size_t>(v) * f.cols + u];
+    return d == 65535 ? 0.0 : d * 0.001;
+  });
+}
+
+std::vector<float> world_points(const SyntheticScene& s, int stride) {
+  return back_project(s.rows, s.cols, s.K, s.T_W_C, stride, 1e30, [&](int u, int v) {
+    return static_cast<double>(s.depth_m[static_cast<std::size_t>(v) * s.cols + u]);
+  });
+}
+
 InstanceFrame instance_frame(const SyntheticScene& s, const std::vector<std::int32_t>& labels) {
   InstanceFrame f;
   f.depth = DepthImage(s.depth_f32());

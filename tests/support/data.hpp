@@ -1,6 +1,6 @@
 #pragma once
 // Test, bench and example support: the data folder, the 7-Scenes loader and a synthetic
-// tabletop scene rendered analytically. Not part of the library (it uses OpenCV).
+// tabletop scene rendered analytically. Not part of the library (it reads PNGs with libpng).
 
 #include <cstdint>
 #include <string>
@@ -72,6 +72,12 @@ void render_scene(SyntheticScene& s);
 /// An InstanceMap frame of scene s: its float depth, camera and `labels` (rows x cols, kept by
 /// reference), with class 3 for its one label unless class_ids are set afterwards.
 InstanceFrame instance_frame(const SyntheticScene& s, const std::vector<std::int32_t>& labels);
+
+/// World points (x, y, z floats, metres) of the pixels on every `stride`-th row and column with
+/// a valid depth (7-Scenes: not 0 or 65535 mm; synthetic: > 0), up to max_depth metres along z.
+std::vector<float> world_points(const RgbdFrame& f, const CameraIntrinsics& K, int stride = 1,
+                                double max_depth = 1e30);
+std::vector<float> world_points(const SyntheticScene& s, int stride = 1);
 
 /// A camera pose at `eye` looking at `target` (z forward, y down in the image).
 Transform look_at(const Eigen::Vector3d& eye, const Eigen::Vector3d& target);
