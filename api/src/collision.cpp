@@ -325,7 +325,7 @@ auto& checked(const P& impl) {
 
 RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_path,
                                                         const KinematicChain& chain) {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::from_urdf_file", [&] {
     if (!file_exists(urdf_path))
       fail(ErrorCode::kIoError, "cannot open URDF file '" + urdf_path + "'");
     // owned so that a model with a link loop is freed too
@@ -497,13 +497,11 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
     for (const auto& p : candidates)
       if (!disabled.count(p)) impl->pairs.push_back(p);
     return RobotCollisionModel(std::move(impl));
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::from_urdf_file: out of memory");
-  }
+  });
 }
 
 void RobotCollisionModel::add_box(const Transform& T_base_box, const Eigen::Vector3d& size) {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::add_box", [&] {
     Impl& m = checked(impl_);
     detail::check_rigid(T_base_box, "T_base_box");
     for (int k = 0; k < 3; ++k)
@@ -513,15 +511,13 @@ void RobotCollisionModel::add_box(const Transform& T_base_box, const Eigen::Vect
     GeometryPtr box = std::make_shared<fcl::Boxd>(size.x(), size.y(), size.z());
     box->computeLocalAABB();
     m.add_obstacle(std::move(box), T_base_box);
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::add_box: out of memory");
-  }
+  });
 }
 
 void RobotCollisionModel::add_mesh(const Eigen::Matrix3Xd& vertices,
                                    const Eigen::Matrix3Xi& triangles,
                                    const Transform& T_base_mesh) {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::add_mesh", [&] {
     Impl& m = checked(impl_);
     if (vertices.cols() < 3)
       fail(ErrorCode::kInvalidArgument,
@@ -544,9 +540,7 @@ void RobotCollisionModel::add_mesh(const Eigen::Matrix3Xd& vertices,
     for (Eigen::Index i = 0; i < triangles.cols(); ++i)
       t.emplace_back(triangles(0, i), triangles(1, i), triangles(2, i));
     m.add_obstacle(make_bvh(v, t, "an obstacle mesh"), T_base_mesh);
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::add_mesh: out of memory");
-  }
+  });
 }
 
 void RobotCollisionModel::clear_scene() { checked(impl_).scene.clear(); }
@@ -556,7 +550,7 @@ int RobotCollisionModel::scene_size() const {
 }
 
 void RobotCollisionModel::disable_pair(const std::string& link_a, const std::string& link_b) {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::disable_pair", [&] {
     Impl& m = checked(impl_);
     const int a = m.link_index(link_a), b = m.link_index(link_b);
     if (a < 0)
@@ -566,47 +560,39 @@ void RobotCollisionModel::disable_pair(const std::string& link_a, const std::str
     if (a == b) fail(ErrorCode::kInvalidArgument, "link_a and link_b are both '" + link_a + "'");
     const std::pair<int, int> p(std::min(a, b), std::max(a, b));
     m.pairs.erase(std::remove(m.pairs.begin(), m.pairs.end(), p), m.pairs.end());
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::disable_pair: out of memory");
-  }
+  });
 }
 
 std::vector<std::string> RobotCollisionModel::links() const { return checked(impl_).link_names; }
 
 std::vector<std::pair<std::string, std::string>> RobotCollisionModel::checked_pairs() const {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::checked_pairs", [&] {
     const Impl& m = checked(impl_);
     std::vector<std::pair<std::string, std::string>> out;
     for (const auto& p : m.pairs) out.emplace_back(m.link_names[p.first], m.link_names[p.second]);
     return out;
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::checked_pairs: out of memory");
-  }
+  });
 }
 
 bool RobotCollisionModel::self_collision(const Eigen::VectorXd& q) const {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::self_collision", [&] {
     const Impl& m = checked(impl_);
     m.check_q(q);
     return m.in_collision(q, true, false);
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::self_collision: out of memory");
-  }
+  });
 }
 
 bool RobotCollisionModel::scene_collision(const Eigen::VectorXd& q) const {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::scene_collision", [&] {
     const Impl& m = checked(impl_);
     m.check_q(q);
     return m.in_collision(q, false, true);
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::scene_collision: out of memory");
-  }
+  });
 }
 
 std::vector<std::pair<std::string, std::string>> RobotCollisionModel::colliding_pairs(
     const Eigen::VectorXd& q) const {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::colliding_pairs", [&] {
     const Impl& m = checked(impl_);
     m.check_q(q);
     const std::vector<Transform> P = m.geometry_poses(q);
@@ -618,9 +604,7 @@ std::vector<std::pair<std::string, std::string>> RobotCollisionModel::colliding_
         if (m.link_hits_obstacle(l, m.scene[o], P))
           out.emplace_back(m.link_names[l], "scene:" + str(o));
     return out;
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::colliding_pairs: out of memory");
-  }
+  });
 }
 
 namespace {
@@ -632,7 +616,7 @@ bool has_link_mesh(const fcl::CollisionGeometryd* geom) {
 }  // namespace
 
 std::vector<Transform> RobotCollisionModel::link_mesh_poses(const Eigen::VectorXd& q) const {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::link_mesh_poses", [&] {
     const Impl& m = checked(impl_);
     m.check_q(q);
     const std::vector<Transform> P = m.geometry_poses(q);
@@ -640,14 +624,12 @@ std::vector<Transform> RobotCollisionModel::link_mesh_poses(const Eigen::VectorX
     for (std::size_t g = 0; g < m.geoms.size(); ++g)
       if (has_link_mesh(m.geoms[g].geometry.get())) out.push_back(P[g]);
     return out;
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::link_mesh_poses: out of memory");
-  }
+  });
 }
 
 std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
     const Eigen::VectorXd& q) const {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::link_meshes", [&] {
     const Impl& m = checked(impl_);
     m.check_q(q);
     const std::vector<Transform> P = m.geometry_poses(q);
@@ -686,14 +668,12 @@ std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
       out.push_back(std::move(lm));
     }
     return out;
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::link_meshes: out of memory");
-  }
+  });
 }
 
 std::vector<std::uint8_t> RobotCollisionModel::check(const Eigen::MatrixXd& qs, bool self,
                                                      bool scene) const {
-  try {
+  return detail::out_of_memory_as_error("RobotCollisionModel::check", [&] {
     const Impl& m = checked(impl_);
     if (qs.rows() != m.chain.dof())
       fail(ErrorCode::kShapeMismatch,
@@ -706,9 +686,7 @@ std::vector<std::uint8_t> RobotCollisionModel::check(const Eigen::MatrixXd& qs, 
         qs.cols(), [&](std::int64_t b) { out[b] = m.in_collision(qs.col(b), self, scene) ? 1 : 0; },
         8);
     return out;
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "RobotCollisionModel::check: out of memory");
-  }
+  });
 }
 
 }  // namespace pilekit

@@ -3,6 +3,7 @@
 // naming the argument, before any state changes.
 
 #include <cmath>
+#include <new>
 #include <sstream>
 #include <string>
 
@@ -18,6 +19,18 @@ namespace detail {
 constexpr std::int64_t kMaxViewElements = (std::int64_t{1} << 31) - 1;
 
 [[noreturn]] inline void fail(ErrorCode code, const std::string& msg) { throw Error(code, msg); }
+
+/// Runs f() and returns its result; std::bad_alloc becomes kOutOfMemory "who: out of memory".
+/// For entry points whose whole body is one step that cannot be half done (the others catch
+/// around the step they roll back, with a message naming what ran out).
+template <typename F>
+auto out_of_memory_as_error(const char* who, F&& f) -> decltype(f()) {
+  try {
+    return f();
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, std::string(who) + ": out of memory");
+  }
+}
 
 template <typename T>
 std::string str(const T& v) {
