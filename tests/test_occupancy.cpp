@@ -241,6 +241,35 @@ TEST(Occupancy, ProjectiveMatchesReferenceBitExact) {
   EXPECT_GT(m.count(VoxelState::kOccupied), 500);
 }
 
+// The projective update skips blocks that lie behind the camera, project outside the image or
+// lie beyond every depth; the voxels must be those of the per-voxel test everywhere. A box much
+// larger than the view, the camera inside it, seen from three poses (one looking sideways
+// across the box, one with the table beyond a near max_range).
+TEST(Occupancy, ProjectiveBlockSkippingChangesNothing) {
+  OccupancyMapConfig c;
+  c.voxel_size = 0.02;
+  c.origin = Eigen::Vector3d(-1.5, -1.5, -0.5);
+  c.storage = OccupancyStorage::kDense;
+  c.dense_dims = Eigen::Vector3i(150, 150, 100);
+  OccupancyMap m(c);
+  reference::RefOccupancy ref(c);
+  const float band = 0.8660254f * 0.02f;
+  const Eigen::Vector3d eyes[3] = {{0.05, -0.12, 0.75}, {1.2, 0.3, 0.2}, {-0.6, -0.9, 1.1}};
+  for (int k = 0; k < 3; ++k) {
+    testdata::SyntheticScene s = testdata::make_synthetic_scene(3 + k, 240, 320, eyes[k]);
+    OccupancyUpdateOptions o;
+    o.mode = OccupancyUpdateMode::kProjective;
+    o.max_range = k == 2 ? 0.9 : -1.0;
+    const OccupancyUpdateStats st = m.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C, o);
+    if (k < 2) EXPECT_GT(st.hit_voxels, 100) << k;
+    EXPECT_GT(st.miss_voxels, 1000) << k;  // (view 2: misses only, the table lies beyond)
+    reference::projective_update(ref, s.depth_m, s.rows, s.cols, s.K, s.T_W_C, band,
+                                 static_cast<float>(o.max_range), {0, 0, 0},
+                                 {c.dense_dims[0] - 1, c.dense_dims[1] - 1, c.dense_dims[2] - 1});
+    EXPECT_TRUE(same_as_reference(m, ref)) << "after view " << k;
+  }
+}
+
 // max_range is a ray length in both modes (the projective mode once compared it with the depth
 // along z): a plane at z = 0.95 m under max_range = 1 m is a hit on the axis and not touched
 // where its points are more than 1 m away.
