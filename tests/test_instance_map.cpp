@@ -245,6 +245,23 @@ TEST(InstanceMap, MaskOutsideTheInstanceKeyRangeGetsNoInstance) {
     EXPECT_EQ(map.instance_count(), 0) << "frame " << frame;
     EXPECT_GT(r.background.rays, 1000) << "frame " << frame;
   }
+  // The pile inside the instance key range but the camera beyond it (10.49 m at 1e-5 m voxels):
+  // the instance grids take end points only, which need no ray from the camera, so every mask
+  // is fused with voxels (the update once returned on the camera's key, leaving instances
+  // without a voxel).
+  {
+    InstanceMapConfig near = pile_config();
+    near.background.origin = Eigen::Vector3d(-0.4, -0.4, -10.3);  // camera at z = 10.8 from it
+    near.instance_voxel_size = 1e-5;
+    InstanceMap nm(near);
+    const InstanceFusionResult r = nm.integrate(frame_of(v, n));
+    ASSERT_EQ(nm.instance_count(), n);
+    for (int k = 0; k < n; ++k) {
+      ASSERT_GE(r.instance_of_label[k], 0) << "mask " << k + 1;
+      EXPECT_GT(nm.instance(r.instance_of_label[k]).count(VoxelState::kOccupied), 100)
+          << "mask " << k + 1;
+    }
+  }
   // The same scene at the instance grids' default voxel size is fused as usual.
   cfg.instance_voxel_size = -1.0;
   InstanceMap usual(cfg);

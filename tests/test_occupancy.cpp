@@ -441,8 +441,61 @@ TEST(OccupancyBadInput, UpdatesLeaveTheMapUnchanged) {
   o.mode = OccupancyUpdateMode::kProjective;
   EXPECT_TRUE(ThrowsError([&] { m.insert_points(points_view(pts, 1), Eigen::Vector3d::Zero(), o); },
                           ErrorCode::kInvalidArgument, "kProjective"));
+  // Values the kernels take in float, bounded so that the float is what was meant (a review
+  // found each of these accepted: max_range 1e-46 became 0, "no limit"; 1e300 inf; a band or a
+  // depth scale of 1e39 inf, every voxel in view a hit or a miss; fx 1e39 sent every ray along
+  // the axis).
+  for (const double r : {1e-46, 1e-7, 1e300}) {
+    o = {};
+    o.max_range = r;
+    EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o); },
+                            ErrorCode::kInvalidArgument, "max_range"))
+        << r;
+  }
+  o = {};
+  o.mode = OccupancyUpdateMode::kProjective;
+  o.projective_band = 1e39;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o); },
+                          ErrorCode::kInvalidArgument, "projective_band"));
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16(), 1e39), s.K, s.T_W_C); },
+                          ErrorCode::kInvalidArgument, "depth_scale"));
+  K = s.K;
+  K.fx = 1e39;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), K, s.T_W_C); },
+                          ErrorCode::kInvalidArgument, "intrinsics.fx"));
+  K = s.K;
+  K.cy = -1e20;
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), K, s.T_W_C); },
+                          ErrorCode::kInvalidArgument, "intrinsics.cy"));
+  // A sensor whose voxel lies beyond the key range (2^20 voxels: 21 km at 2 cm) has no rays to
+  // trace; the update did nothing and reported success.
+  {
+    const std::vector<float> p = {0.1f, 0.1f, 0.1f};
+    EXPECT_TRUE(ThrowsError(
+        [&] { m.insert_points(points_view(p.data(), 1), Eigen::Vector3d(25000, 0, 0)); },
+        ErrorCode::kInvalidArgument, "key range"));
+    bad = s.T_W_C;
+    bad(2, 3) = -25000;
+    EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, bad); },
+                            ErrorCode::kInvalidArgument, "key range"));
+  }
   EXPECT_TRUE(same_voxels(before, m.observed_voxels()));
   EXPECT_EQ(blocks, m.block_count());
+}
+
+// The configuration's float values and sizes: an origin beyond 1e9 m (inf as the store's float)
+// and a sparse cap that holds no block are refused.
+TEST(OccupancyBadInput, ConfigBounds) {
+  OccupancyMapConfig c;
+  c.origin = Eigen::Vector3d(1e39, 0, 0);
+  EXPECT_TRUE(
+      ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "config.origin"));
+  c = OccupancyMapConfig{};
+  c.memory_cap_bytes = 14000;  // below 12 KiB + one block (2,244 B)
+  EXPECT_TRUE(
+      ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "memory_cap_bytes"));
+  c.memory_cap_bytes = 14532;
+  EXPECT_NO_THROW(OccupancyMap m(c));
 }
 
 // memory_bytes() reports the arrays' capacity, and that stays within the cap: growing a sparse

@@ -29,6 +29,16 @@ void check_intrinsics(const CameraIntrinsics& K, const std::string& name) {
   check_positive(K.fy, (name + ".fy").c_str());
   check_finite(K.cx, (name + ".cx").c_str());
   check_finite(K.cy, (name + ".cy").c_str());
+  // The kernels take them in float: bounded so that the float is what was meant (fx = 1e39 was
+  // inf there, and every ray went along the optical axis; 1e-40 was 0).
+  const double v[4] = {K.fx, K.fy, K.cx, K.cy};
+  const char* what[4] = {".fx", ".fy", ".cx", ".cy"};
+  for (int i = 0; i < 4; ++i)
+    if (!(std::fabs(v[i]) <= 1e9) || (i < 2 && v[i] < 1e-6))
+      fail(ErrorCode::kInvalidArgument,
+           name + what[i] + " = " + str(v[i]) +
+               (i < 2 ? " (focal lengths must be in [1e-6, 1e9] pixels)"
+                      : " (principal point coordinates must be within +-1e9 pixels)"));
 }
 
 void check_rigid(const Transform& T, const std::string& name) {

@@ -143,6 +143,8 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   detail::check_shape(f.labels, f.depth.rows(), f.depth.cols(), "frame.labels");
   detail::check_intrinsics(f.intrinsics, "frame.intrinsics");
   detail::check_rigid(f.T_W_C, "frame.T_W_C");
+  detail::check_sensor_in_key_range(m.background.impl().store, f.T_W_C.translation(),
+                                    "frame.T_W_C's translation");
   if (f.class_ids.size() > static_cast<std::size_t>(kMaxLabels))
     fail(ErrorCode::kResourceLimit, "frame.class_ids has " + str(f.class_ids.size()) +
                                         " labels, more than the limit of " + str(kMaxLabels));

@@ -43,7 +43,9 @@ void check_occupancy_config(const OccupancyMapConfig& c) {
   if (!(c.voxel_size >= 1e-5 && c.voxel_size <= 100))
     fail(ErrorCode::kInvalidArgument,
          "config.voxel_size must be in [1e-5, 100] m, got " + str(c.voxel_size));
-  for (int a = 0; a < 3; ++a) check_finite(c.origin[a], "config.origin");
+  // (within 1e9 m, as every position: the store holds it in float, where 1e39 was inf and every
+  // point was dropped)
+  check_position(c.origin, "config.origin");
   const OccupancySensorModel& m = c.model;
   const double ps[5] = {m.prob_hit, m.prob_miss, m.clamp_min, m.clamp_max, m.occupied_threshold};
   const char* names[5] = {"config.model.prob_hit", "config.model.prob_miss",
@@ -60,12 +62,23 @@ void check_occupancy_config(const OccupancyMapConfig& c) {
       if (c.dense_dims[a] < 1)
         fail(ErrorCode::kInvalidArgument,
              "config.dense_dims[" + str(a) + "] = " + str(c.dense_dims[a]) + " (must be >= 1)");
+    // Dense keys count from the box's origin, but the kernels take world coordinates in float:
+    // within 2^20 voxels of the world origin their resolution is at most 0.06 voxel, as it is
+    // over a sparse map's whole key range. A box farther out is refused (a review asked why).
     const double v = c.voxel_size;
     for (int a = 0; a < 3; ++a)
       if (std::abs(c.origin[a] / v) + c.dense_dims[a] >= kernels::kOccMaxKey)
         fail(ErrorCode::kInvalidArgument,
-             "config.dense_dims / config.origin reach beyond the key "
-             "range |i| < 2^20 voxels");
+             "config.dense_dims / config.origin reach beyond the key range: the box must lie "
+             "within 2^20 voxels of the world origin along each axis (world coordinates are "
+             "float32; farther out they resolve less than 1/16 voxel)");
+  } else if (c.memory_cap_bytes <
+             kOccTableFixedBytes + kOccBytesPerBlock + kOccTableBytesPerBlock) {
+    // (accepted, such a map refused every update that reaches a voxel)
+    fail(ErrorCode::kInvalidArgument,
+         "config.memory_cap_bytes = " + str(c.memory_cap_bytes) +
+             " holds no block of a block-sparse map (it needs at least " +
+             str(kOccTableFixedBytes + kOccBytesPerBlock + kOccTableBytesPerBlock) + " bytes)");
   }
 }
 
@@ -216,13 +229,27 @@ namespace detail {
 
 void check_update_options(const OccupancyUpdateOptions& o, const char* name) {
   const std::string n(name);
-  if (std::isnan(o.max_range) || std::isinf(o.max_range))
-    fail(ErrorCode::kInvalidArgument, n + ".max_range must be finite (<= 0 for no limit)");
+  // (bounded: the kernels take it in float, where 1e-46 became 0, "no limit", and 1e300 inf)
+  if (!(o.max_range <= 0 || (o.max_range >= 1e-6 && o.max_range <= kMaxPositionMetres)))
+    fail(ErrorCode::kInvalidArgument, n + ".max_range = " + str(o.max_range) +
+                                          " (must be <= 0 for no limit, or in [1e-6, 1e9] m)");
   if (o.pixel_stride < 1)
     fail(ErrorCode::kInvalidArgument,
          n + ".pixel_stride = " + str(o.pixel_stride) + " (must be >= 1)");
-  if (!std::isfinite(o.projective_band))
-    fail(ErrorCode::kInvalidArgument, n + ".projective_band must be finite");
+  if (!(std::isfinite(o.projective_band) && o.projective_band <= kMaxPositionMetres))
+    fail(ErrorCode::kInvalidArgument, n + ".projective_band = " + str(o.projective_band) +
+                                          " (must be <= 1e9 m; <= 0 for the default)");
+}
+
+void check_sensor_in_key_range(const cpu::OccupancyStore& s, const Eigen::Vector3d& p,
+                               const std::string& name) {
+  for (int a = 0; a < 3; ++a)
+    if (!kernels::occ_in_key_range(
+            kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel)))
+      fail(ErrorCode::kInvalidArgument,
+           name + " lies outside the map's key range (2^20 voxels, " +
+               str(double(kernels::kOccMaxKey) * s.voxel) +
+               " m, from config.origin along each axis): its rays cannot be traced");
 }
 
 void check_cuda_options(const OccupancyUpdateOptions& o) {
@@ -240,6 +267,9 @@ void check_depth_image(const DepthImage& depth, Device device, const std::string
     check_view(depth.u16, name + ".u16");
     check_device(depth.u16, device, name + ".u16");
     check_positive(depth.depth_scale, (name + ".depth_scale").c_str());
+    if (!(depth.depth_scale >= 1e-9 && depth.depth_scale <= 1e3))  // (as the TSDF's)
+      fail(ErrorCode::kInvalidArgument,
+           name + ".depth_scale must be in [1e-9, 1e3], got " + str(depth.depth_scale));
   } else {
     check_view(depth.f32, name + ".f32");
     check_device(depth.f32, device, name + ".f32");
@@ -267,6 +297,7 @@ OccupancyUpdateStats OccupancyMap::insert_points(PointsView<const float> points_
     fail(ErrorCode::kShapeMismatch,
          "points_W has " + str(points_W.shape[1]) + " columns, expected 3 (x, y, z)");
   detail::check_position(sensor_origin_W, "sensor_origin_W");
+  detail::check_sensor_in_key_range(impl_->store, sensor_origin_W, "sensor_origin_W");
   detail::check_update_options(options, "options");
   if (options.mode == OccupancyUpdateMode::kProjective)
     fail(ErrorCode::kInvalidArgument,
@@ -286,7 +317,13 @@ OccupancyUpdateStats OccupancyMap::insert_points(PointsView<const float> points_
   if (points_W.strides[1] == 1)
     return impl_->insert_points(points_W.data, points_W.shape[0], points_W.strides[0],
                                 sensor_origin_W, options);
-  std::vector<float> packed(3 * points_W.shape[0]);
+  std::vector<float> packed;
+  try {
+    packed.resize(3 * static_cast<std::size_t>(points_W.shape[0]));
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory,
+         "occupancy update ran out of memory packing points_W's strided columns; map unchanged");
+  }
   for (std::int64_t i = 0; i < points_W.shape[0]; ++i)
     for (int a = 0; a < 3; ++a)
       packed[3 * i + a] = points_W.data[i * points_W.strides[0] + a * points_W.strides[1]];
@@ -368,6 +405,7 @@ OccupancyUpdateStats OccupancyMap::insert_depth(const DepthImage& depth,
   detail::check_depth_image(depth, impl_->device, "depth");
   detail::check_intrinsics(intrinsics, "intrinsics");
   detail::check_rigid(T_W_C, "T_W_C");
+  detail::check_sensor_in_key_range(impl_->store, T_W_C.translation(), "T_W_C's translation");
   detail::check_update_options(options, "options");
   if (impl_->gpu && options.mode == OccupancyUpdateMode::kRayCarving)
     detail::check_cuda_options(options);

@@ -66,6 +66,9 @@ struct OccupancyMap::Impl {
 namespace detail {
 void check_occupancy_config(const OccupancyMapConfig& c);
 void check_update_options(const OccupancyUpdateOptions& o, const char* name);
+/// A sensor position whose voxel lies outside the key range of store s: kInvalidArgument.
+void check_sensor_in_key_range(const cpu::OccupancyStore& s, const Eigen::Vector3d& p,
+                               const std::string& name);
 /// Options a CUDA map refuses (kUnsupported): early_exit.
 void check_cuda_options(const OccupancyUpdateOptions& o);
 void check_depth_image(const DepthImage& depth, Device device, const std::string& name);

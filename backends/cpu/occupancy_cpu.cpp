@@ -475,7 +475,11 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
                                              bool early_exit) {
   OccupancyUpdateStats stats;
   float o[3];
-  if (!grid_point(s, origin_W, o) || n <= 0) return stats;
+  // Without rays or a range the origin is not used (instance grids: their key range can end
+  // nearer than the camera); otherwise the API refuses an origin outside the key range.
+  const bool origin_used = !hits_only || max_range > 0;
+  if (n <= 0 || (!grid_point(s, origin_W, o) && origin_used)) return stats;
+  if (!origin_used) o[0] = o[1] = o[2] = 0.0f;
   const float max_vox = max_range > 0 ? max_range * s.inv_voxel : -1.0f;
 
   // 1. Segment ends in voxel units (parallel), and the hit flag after the max-range rule.

@@ -11,7 +11,8 @@ namespace pilekit {
 using Transform = Eigen::Isometry3d;
 
 /// Pinhole camera: u = fx x/z + cx, v = fy y/z + cy; pixel (0, 0) is the centre of the top-left
-/// pixel; x right, y down, z forward (OpenCV convention). Focal lengths and centre in pixels.
+/// pixel; x right, y down, z forward (OpenCV convention). Focal lengths and centre in pixels:
+/// every operation refuses fx, fy outside [1e-6, 1e9] and cx, cy beyond +-1e9 (kInvalidArgument).
 struct CameraIntrinsics {
   double fx = 0, fy = 0, cx = 0, cy = 0;
 

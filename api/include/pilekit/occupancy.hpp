@@ -7,7 +7,9 @@
 /// Each voxel holds a log-odds value L or "unknown" (never updated). Hit: L += log(p_hit /
 /// (1 - p_hit)), miss: L += log(p_miss / (1 - p_miss)), then L is clamped to the log-odds of
 /// [clamp_min, clamp_max]. A voxel is occupied when its probability is > occupied_threshold, free
-/// when it is observed and not occupied, unknown otherwise.
+/// when it is observed and not occupied, unknown otherwise (KERNEL_SPEC's "p > 0.5"; OctoMap's
+/// isNodeOccupied tests >=, so a voxel exactly at the threshold, e.g. one hit with the threshold
+/// set to prob_hit, is free here and occupied in an exported .bt).
 ///
 /// Two update modes (OccupancyUpdateMode):
 ///  - kRayCarving (default), OctoMap's insertPointCloud semantics: for every point a 3-D DDA from
@@ -22,7 +24,9 @@
 ///    depth by more than `projective_band` it is a miss, within the band a hit, behind it is not
 ///    touched. max_range is a ray length here too: where the measured point lies beyond it, the
 ///    voxels nearer than max_range along their ray are misses and the others are not touched.
-///    Cost grows with the voxels in view, not with the rays; surfaces seen at grazing
+///    Blocks of 8^3 voxels that lie behind the camera, project outside the image or lie beyond
+///    every valid depth are skipped whole (the CPU backend; the same voxels as testing each):
+///    cost grows with the voxels in view, not with the rays; surfaces seen at grazing
 ///    angles and voxels between pixels can differ from ray carving, and it needs a depth image.
 ///
 /// Storage (OccupancyStorage): kDense, a bounded box allocated at construction (voxels outside it
@@ -32,8 +36,11 @@
 /// construction and a sparse update that would grow past it is refused, map unchanged, before
 /// any voxel changes (ErrorCode::kResourceLimit). A sparse map's memory_bytes() stays within the
 /// cap: 2,244 bytes per block at most (voxels, scratch bits, block table) plus the table's first
-/// 12 KiB. The CPU's ray carving also keeps a workspace
-/// between updates outside the cap: 65 bytes per 512-voxel block per worker thread.
+/// 12 KiB; a sparse cap must hold at least one block (14,532 bytes). The CPU's ray carving also
+/// keeps a workspace between updates outside the cap, per worker thread: 65 bytes per cell of
+/// its block window (dense: a cell per block; sparse: the box of the rays' blocks, at most
+/// max(2^18, 64 x blocks) cells, so up to about 17 MB even for a small map), grown as needed and
+/// not shrunk.
 ///
 /// Determinism: the result of an update does not depend on the thread count or scheduling (each
 /// voxel receives one order-independent update per call).
@@ -85,7 +92,9 @@ enum class OccupancyUpdateMode { kRayCarving, kProjective };
 /// Options of one update.
 struct OccupancyUpdateOptions {
   OccupancyUpdateMode mode = OccupancyUpdateMode::kRayCarving;
-  /// Rays longer than this [m] are shortened to it and carry no hit; <= 0: no limit.
+  /// Rays longer than this [m] are shortened to it and carry no hit; <= 0: no limit (OctoMap's
+  /// negative max_range is no limit, but its 0 cuts every ray to nothing). Otherwise in
+  /// [1e-6, 1e9].
   double max_range = -1.0;
   /// Ray-carving depth updates use every pixel_stride-th row and column (MoreFusion used 2);
   /// >= 1. The projective mode compares every voxel with the full image (the stride only thins
@@ -103,13 +112,15 @@ struct OccupancyUpdateOptions {
   /// on the CPU: it runs a scalar walk, and the exact carving's SIMD walk measured 1.7-2.2x
   /// faster on the 7-Scenes benchmark frame (bench/RESULTS.md). Off by default.
   bool early_exit = false;
-  /// Projective mode: half thickness of the hit band along z [m]; <= 0 means 0.5 * sqrt(3) * s.
+  /// Projective mode: half thickness of the hit band along z [m], at most 1e9; <= 0 means
+  /// 0.5 * sqrt(3) * s.
   double projective_band = -1.0;
 };
 
 /// Counts after an update (what changed in this call).
 struct OccupancyUpdateStats {
-  std::int64_t rays = 0;         ///< rays cast (points used)
+  std::int64_t rays = 0;  ///< rays cast: points used (discretize: distinct end voxels; 0 in the
+                          ///< projective mode)
   std::int64_t hit_voxels = 0;   ///< distinct voxels updated as hits
   std::int64_t miss_voxels = 0;  ///< distinct voxels updated as misses
   std::int64_t new_blocks = 0;   ///< blocks allocated (block-sparse)
@@ -147,13 +158,16 @@ class OccupancyMap {
   OccupancyMap& operator=(const OccupancyMap& other);
 
   /// Inserts world-frame points (n x 3 float, metres) measured from `sensor_origin_W`. Non-finite
-  /// points are skipped. The projective mode needs a depth image and is refused here.
+  /// points and points whose voxel lies outside the key range (|i| < 2^20) are skipped. A sensor
+  /// origin outside the key range is kInvalidArgument (its rays cannot be traced). The
+  /// projective mode needs a depth image and is refused here.
   OccupancyUpdateStats insert_points(PointsView<const float> points_W,
                                      const Eigen::Vector3d& sensor_origin_W,
                                      const OccupancyUpdateOptions& options = {});
   /// Inserts one depth image seen by a pinhole camera at T_W_C (camera to world); the sensor
-  /// origin is T_W_C's translation. Invalid depth is skipped (uint16 0 / 65535, float <= 0 or
-  /// non-finite).
+  /// origin is T_W_C's translation (outside the key range: kInvalidArgument, as for
+  /// insert_points). Invalid depth is skipped (uint16 0 / 65535, float <= 0 or non-finite);
+  /// depth_scale must be in [1e-9, 1e3].
   OccupancyUpdateStats insert_depth(const DepthImage& depth, const CameraIntrinsics& intrinsics,
                                     const Transform& T_W_C,
                                     const OccupancyUpdateOptions& options = {});
@@ -195,7 +209,9 @@ class OccupancyMap {
   /// Writes the map as an OctoMap binary tree (.bt, occupied/free bits, readable by octovis and
   /// octomap::OcTree::readBinary) at the map's resolution. The map's origin must be a multiple of
   /// the voxel size on every axis so that voxels coincide with OctoMap's cells
-  /// (kInvalidArgument otherwise). Builds without liboctomap throw kUnsupported.
+  /// (kInvalidArgument otherwise), and every observed voxel within OctoMap's key range (16-bit
+  /// keys: 2^15 voxels either side of the world origin; kInvalidArgument otherwise). Builds
+  /// without liboctomap throw kUnsupported.
   void save_octomap_bt(const std::string& path) const;
   /// True when this build can write .bt files (liboctomap was found at configure time).
   static bool octomap_export_available() noexcept;
