@@ -16,7 +16,8 @@ constexpr int kMaxChainDof = 12;
 
 /// A chain flattened for kernels: per joint the fixed origin (row-major R, p), the unit axis,
 /// the kind; the fixed tip transform (tip offset * tool); for IK the shrunk limits (seeds and
-/// the joint-limit cost) and the real limits (the clamp: solutions never leave them).
+/// the joint-limit cost) and the real limits (the clamp: solutions never leave them; wrapping
+/// joints are moved back by whole turns instead, and their limits are not shrunk).
 struct ChainParams {
   int dof;
   double origin_r[kMaxChainDof][9];
@@ -44,7 +45,7 @@ struct IkStepParams {
 /// A batched IK problem as every backend receives it (plain data, host pointers): T targets
 /// (12 x T SoA: row-major R then p), seeds and the selection rule.
 struct IkProblem {
-  ChainParams chain;  // limits already shrunk
+  ChainParams chain;  // limits already shrunk (not those of wrapping joints)
   IkStepParams step;
   int max_iterations, max_seeds;
   int seeding;  // 0 mid then random, 1 random, 2 given
@@ -91,6 +92,19 @@ struct ScalarLanes {
 };
 
 #include "kernels/kinematics_lanes.inc"
+
+/// Squared distance of q (stride apart) to the reference, wrapping joints by the shorter way
+/// round (kClosestToReference).
+PK_HD double ik_reference_distance2(const ChainParams& c, const double* q, std::int64_t stride,
+                                    const double* ref) {
+  double s = 0;
+  for (int j = 0; j < c.dof; ++j) {
+    double d = q[j * stride] - ref[j];
+    if (c.wrap[j]) d = ::remainder(d, 6.283185307179586);
+    s += d * d;
+  }
+  return s;
+}
 
 /// The error by which attempts are compared (kSmallestError, and the best unsuccessful attempt):
 /// each error in units of its tolerance, so metres and radians are not added (ours).

@@ -197,11 +197,13 @@ PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const type
   // is (1 - c) u_i u, the sign of u is that of w (either is right at pi) (ours).
   V u[3];
   if (o.free_tool_z) {
-    // z_t = -z: any axis perpendicular to z turns it; x is taken
+    // z_t = -z: any axis perpendicular to z turns it; (x + y) / sqrt 2 is taken, so that a
+    // chain that can turn the tool about only one of x and y still starts (a review found x
+    // alone left a chain turning about y stuck)
     const typename L::M tiny = L::lt(s, L::set(1e-12));
     const V inv = L::set(1.0) / L::max(s, small);
-    u[0] = L::select(tiny, L::set(1.0), w[0] * inv);
-    u[1] = L::select(tiny, L::set(0.0), w[1] * inv);
+    u[0] = L::select(tiny, L::set(0.7071067811865476), w[0] * inv);
+    u[1] = L::select(tiny, L::set(0.7071067811865476), w[1] * inv);
     u[2] = L::set(0.0);
   } else {
     const V d0 = Re[0] - c, d1 = Re[4] - c, d2 = Re[8] - c;
@@ -325,9 +327,16 @@ PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const doub
     const V dq = wgt[j] * a - ns_gain * (g[j] - wgt[j] * b);
     V qn;
     if (c.wrap[j]) {
+      // Whole turns back only when the iterate leaves the range (a range wider than a turn keeps
+      // the iterate where it is), then clamped against the rounding of the shift.
       const double turn = 6.283185307179586;
-      const V x = qv[j] + dq - L::set(c.q_min[j]);
-      qn = L::set(c.q_min[j]) + (x - L::set(turn) * L::floor(x * L::set(1.0 / turn)));
+      const V x = qv[j] + dq;
+      const V above = L::max(L::set(0.0), x - L::set(c.q_max[j]));
+      const V below = L::max(L::set(0.0), L::set(c.q_min[j]) - x);
+      const V up = L::set(0.0) - L::floor(L::set(0.0) - above * L::set(1.0 / turn));  // ceil
+      const V down = L::set(0.0) - L::floor(L::set(0.0) - below * L::set(1.0 / turn));
+      qn = x + (down - up) * L::set(turn);
+      qn = L::min(L::max(qn, L::set(c.q_min[j])), L::set(c.q_max[j]));
     } else {
       qn = L::min(L::max(qv[j] + dq, L::set(c.q_min[j])), L::set(c.q_max[j]));
     }

@@ -217,16 +217,21 @@ TEST(KinematicsLimits, JointBeyondTheShrunkLimitsIsFreeToComeBack) {
 // the tip 1 m along x. About z, with the target turned by pi about z: the position error is
 // along the radius at the seed, so only the rotation can start the joint. About x, with the tool
 // z axis free and the target's z flipped (turned about x): the position is already right, and
-// z x z_t = 0 gave no axis.
+// z x z_t = 0 gave no axis. About y, tool z free: a turn about x alone (the first fix) is in the
+// null space of this chain and left it stuck (found by a review).
 TEST(KinematicsLimits, RotationErrorOfPiIsCorrected) {
   using L = kernels::ScalarLanes;
   const IkOptions d;
-  for (const int free_z : {0, 1}) {
+  // (free tool z, joint axis): about z; about x and about y with the tool z free (a chain that
+  // turns the tool about y only: the turn taken must not be about x alone)
+  const int cases[3][2] = {{0, 2}, {1, 0}, {1, 1}};
+  for (const auto& cs : cases) {
+    const int free_z = cs[0], axis = cs[1];
     kernels::ChainParams c{};
     c.dof = 1;
     for (int k = 0; k < 9; ++k) c.origin_r[0][k] = c.tip_r[k] = k % 4 == 0 ? 1.0 : 0.0;
-    c.axis[0][free_z ? 0 : 2] = 1.0;
-    c.axis_is_z[0] = !free_z;
+    c.axis[0][axis] = 1.0;
+    c.axis_is_z[0] = axis == 2;
     c.tip_p[0] = 1.0;
     c.lower[0] = -3.9, c.upper[0] = 3.9, c.q_min[0] = -4.0, c.q_max[0] = 4.0;
     const kernels::IkStepParams o{1e-6,
@@ -237,21 +242,22 @@ TEST(KinematicsLimits, RotationErrorOfPiIsCorrected) {
                                   d.max_rotation_step,
                                   d.max_position_step,
                                   free_z};
-    const double turned_z[12] = {-1, 0, 0, 0, -1, 0, 0, 0, 1, 1, 0, 0};
-    const double turned_x[12] = {1, 0, 0, 0, -1, 0, 0, 0, -1, 1, 0, 0};
-    double target[12];
-    for (int k = 0; k < 12; ++k) target[k] = free_z ? turned_x[k] : turned_z[k];
-    if (!free_z) target[9] = -1.0;  // the tip turned with it
+    // the tool turned by pi about the joint axis (row-major R, then the tip's position)
+    double target[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 1, 0, 0};
+    for (int k = 0; k < 3; ++k)
+      if (k != axis) target[4 * k] = -1.0;
+    if (axis != 0) target[9] = -1.0;  // the tip turned with it
     double q = 0, prev = 0, err[2];
     const double may_update = 1.0;
     kernels::ik_step_lanes<L>(c, o, target, &q, &prev, err, &may_update, 1);
-    EXPECT_NEAR(err[1], M_PI, 1e-12) << "free z " << free_z;
-    EXPECT_GT(std::abs(q), 0.1) << "free z " << free_z << ": the first step turns the joint";
-    for (int it = 0; it < 30 && !(err[0] < 1e-6 && err[1] < 1e-6); ++it)
+    const std::string what = "free z " + std::to_string(free_z) + ", axis " + std::to_string(axis);
+    EXPECT_NEAR(err[1], M_PI, 1e-12) << what;
+    EXPECT_GT(std::abs(q), 0.05) << what << ": the first step turns the joint";
+    for (int it = 0; it < 40 && !(err[0] < 1e-6 && err[1] < 1e-6); ++it)
       kernels::ik_step_lanes<L>(c, o, target, &q, &prev, err, &may_update, 1);
-    EXPECT_LT(err[0], 1e-6) << "free z " << free_z;
-    EXPECT_LT(err[1], 1e-6) << "free z " << free_z;
-    EXPECT_NEAR(std::abs(q), M_PI, 1e-5) << "free z " << free_z;
+    EXPECT_LT(err[0], 1e-6) << what;
+    EXPECT_LT(err[1], 1e-6) << what;
+    EXPECT_NEAR(std::abs(q), M_PI, 1e-5) << what;
   }
 }
 
@@ -282,6 +288,31 @@ TEST(KinematicsLimits, ContinuousJointWrapsThroughPi) {
   EXPECT_EQ(r.success[0], 1) << "q " << r.q(0, 0) << ", rotation error " << r.rotation_error[0];
   EXPECT_NEAR(r.q(0, 0), -3.0, 1e-4);
   EXPECT_LE(r.iterations[0], 10);  // the short way: 0.28 rad, not 6 rad back through 0
+
+  // A range wider than a turn keeps the iterate where it is: from 0.4 to a target at 0.5 in
+  // [-10, 10] the answer is 0.5 (a modulo into [lower, lower + 2 pi) gave 0.5 - 2 pi).
+  {
+    Eigen::VectorXd lo(1), hi(1), g(1);
+    lo << -10.0;
+    hi << 10.0;
+    g << 0.5;
+    IkOptions w = o;
+    w.given_seeds = Eigen::MatrixXd::Constant(1, 1, 0.4);
+    const KinematicChain wide = chain.with_limits(lo, hi);
+    const IkResult rw = IkSolver(wide, w).solve({wide.fk(g)});
+    EXPECT_EQ(rw.success[0], 1);
+    EXPECT_NEAR(rw.q(0, 0), 0.5, 1e-4);
+  }
+  // kClosestToReference measures a wrapping joint the short way round: -3.08 is 0.10 from 3.1
+  // (the plain difference, 6.18, made a branch across pi lose to any nearer-looking one).
+  {
+    kernels::ChainParams c{};
+    c.dof = 2;
+    c.wrap[0] = 1;
+    const double q[2] = {-3.08, -3.08}, ref[2] = {3.1, 3.1};
+    const double d0 = 2 * M_PI - 6.18;
+    EXPECT_NEAR(kernels::ik_reference_distance2(c, q, 1, ref), d0 * d0 + 6.18 * 6.18, 1e-9);
+  }
 
   // limited to [-pi, 3.1]: clamped, so the forward path stops at 3.1
   Eigen::VectorXd lo(1), hi(1);

@@ -235,13 +235,7 @@ class IkLaneBlock {
     Best& b = best_[i];
     double score = kernels::ik_error_score(perr, rerr, p_.step);  // smallest (scaled) error kept
     if (ok) {
-      if (p_.keep == 2) {
-        score = 0;
-        for (int j = 0; j < dof_; ++j) {
-          const double d = q_[j * L_ + i] - p_.reference[j];
-          score += d * d;
-        }
-      }
+      if (p_.keep == 2) score = kernels::ik_reference_distance2(p_.chain, &q_[i], L_, p_.reference);
     }
     // The first attempt is always kept, so a result exists even if no error is finite.
     if (lane_k_[i] == 0 || (ok && !b.success) || (ok == b.success && score < b.score)) {

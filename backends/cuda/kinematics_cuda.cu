@@ -93,10 +93,7 @@ void ik_solve(int device, const kernels::IkProblem& p, const kernels::IkOutput& 
         ++total_it;
       }
       double score = kernels::ik_error_score(err[0], err[1], o);
-      if (ok && keep == 2) {
-        score = 0;
-        for (int j = 0; j < dof; ++j) score += (qv[j] - ref[j]) * (qv[j] - ref[j]);
-      }
+      if (ok && keep == 2) score = kernels::ik_reference_distance2(c, qv, 1, ref);
       if (k == 0 || (ok && !best_ok) || (ok == best_ok && score < best_score)) {
         best_ok = ok, best_score = score, best_pe = err[0], best_re = err[1];
         for (int j = 0; j < dof; ++j) best_q[j] = qv[j];

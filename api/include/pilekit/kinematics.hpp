@@ -27,8 +27,10 @@ struct ChainJoint {
   JointType type = JointType::kRevolute;
   Transform origin = Transform::Identity();  ///< parent link (or previous joint) -> joint frame
   Eigen::Vector3d axis = Eigen::Vector3d::UnitZ();  ///< unit axis in the joint frame
-  /// A URDF continuous joint: limits [-pi, pi]; while its range is a whole turn, IK wraps it
-  /// by whole turns into [lower, upper] instead of clamping it and has no joint-limit cost on it.
+  /// A URDF continuous joint: limits [-pi, pi]. While its range spans at least a whole turn, IK
+  /// moves an iterate that leaves the range back by whole turns (instead of clamping it), gives
+  /// it no joint-limit cost, draws its seeds over the whole range (no limit_shrink), and
+  /// kClosestToReference measures its distance the shorter way round.
   bool continuous = false;
 };
 
@@ -114,6 +116,7 @@ enum class IkKeep {
   kSmallestError,       ///< try every seed, keep the successful one with the smallest error,
                         ///< position / position_tolerance + rotation / rotation_tolerance
   kClosestToReference,  ///< try every seed, keep the successful one nearest IkOptions::reference
+                        ///< (continuous joints: the shorter way round)
 };
 
 /// Options of the damped-least-squares IK (defaults = the authors' solver, KERNEL_SPEC §5).
@@ -129,6 +132,7 @@ struct IkOptions {
   /// Joint limits shrunk about their centres, in [1e-6, 1]: seeds are drawn inside the shrunk
   /// limits and the joint-limit weights / null-space avoidance keep away from them; iterates are
   /// clamped to the real limits, so solutions near a limit are still found and never leave it.
+  /// (Continuous joints over a whole turn are not shrunk and wrap: ChainJoint::continuous.)
   double limit_shrink = 0.96;
   IkKeep keep = IkKeep::kFirstSuccess;
   Eigen::VectorXd reference;          ///< dof, for IkKeep::kClosestToReference
