@@ -752,14 +752,19 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   // affine map; the projection keeps convexity in front of the camera). Skipped when the block
   // lies behind the camera, or its projection outside the image, or nearer than nothing: its
   // nearest z beyond the farthest valid depth + band (then there is no hit, and no miss: with
-  // max_range, a miss needs its voxel nearer than the measured point). Margins (1 mm, 2 pixels)
-  // cover the float rounding of the per-voxel test. Valid pixels' depths can exceed max_range:
-  // the farthest depth is taken over all of them.
+  // max_range, a miss needs its voxel nearer than the measured point). The margins cover the
+  // float rounding of the per-voxel test, which grows with the magnitudes R entering it (|c| +
+  // |t|): 1 mm + 1e-6 R along z, 2 pixels + 1e-6 R (f + image size) / z in the image (a
+  // review: fixed margins fell short tens of metres from the origin). Valid pixels' depths can
+  // exceed max_range: the farthest depth is taken over all of them.
   float far_depth = 0.0f;
   for (std::int64_t i = 0; i < static_cast<std::int64_t>(rows) * cols; ++i)
     if (depth_m[i] > far_depth) far_depth = depth_m[i];  // (false for NaN)
+  const double t_mag = std::fabs(tcw[0]) + std::fabs(tcw[1]) + std::fabs(tcw[2]);
+  const double px_scale = std::max(fx, fy) + std::max(rows, cols);
   const auto skip_block = [&](const int bc[3]) {
     double zmin = 1e300, zmax = -1e300, umin = 1e300, umax = -1e300, vmin = 1e300, vmax = -1e300;
+    double R = t_mag;
     bool in_front = true;
     for (int corner = 0; corner < 8; ++corner) {
       double c[3], pc[3];
@@ -768,6 +773,7 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
             bc[a] * kernels::kOccBlockEdge + ((corner >> a) & 1 ? kernels::kOccBlockEdge - 1 : 0);
         c[a] = double(s.origin[a]) + (key + 0.5) * double(s.voxel);
       }
+      R = std::max(R, t_mag + std::fabs(c[0]) + std::fabs(c[1]) + std::fabs(c[2]));
       for (int a = 0; a < 3; ++a)
         pc[a] = rcw[3 * a] * c[0] + rcw[3 * a + 1] * c[1] + rcw[3 * a + 2] * c[2] + tcw[a];
       zmin = std::min(zmin, pc[2]);
@@ -780,10 +786,12 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
         in_front = false;
       }
     }
-    if (zmax < -1e-3) return true;                                    // behind the camera
-    if (zmin > double(far_depth) + double(band) + 1e-3) return true;  // beyond every depth
+    const double mz = 1e-3 + 1e-6 * R;
+    if (zmax < -mz) return true;                                    // behind the camera
+    if (zmin > double(far_depth) + double(band) + mz) return true;  // beyond every depth
     if (!in_front) return false;  // straddles the camera plane: the image bound does not hold
-    return umax < -2.5 || vmax < -2.5 || umin > cols + 1.5 || vmin > rows + 1.5;
+    const double m = 2.0 + 1e-6 * R * px_scale / zmin;
+    return umax < -0.5 - m || vmax < -0.5 - m || umin > cols - 0.5 + m || vmin > rows - 0.5 + m;
   };
   const int chunks =
       static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(kMaxChunks, nb)));
