@@ -171,6 +171,36 @@ TEST(KinematicsLimits, MimicJointOnThePathIsRefused) {
   EXPECT_EQ(KinematicChain::from_urdf_string(urdf, "a", "b").dof(), 1);  // off the path: fine
 }
 
+namespace {
+
+// A kernel chain of one revolute joint about axis 0/1/2 (x/y/z) with the tip 1 m along x; shrunk
+// limits +-shrunk, real limits +-real.
+kernels::ChainParams one_joint_chain(int axis, double shrunk, double real) {
+  kernels::ChainParams c{};
+  c.dof = 1;
+  for (int k = 0; k < 9; ++k) c.origin_r[0][k] = c.tip_r[k] = k % 4 == 0 ? 1.0 : 0.0;
+  c.axis[0][axis] = 1.0;
+  c.axis_is_z[0] = axis == 2;
+  c.tip_p[0] = 1.0;
+  c.lower[0] = -shrunk, c.upper[0] = shrunk, c.q_min[0] = -real, c.q_max[0] = real;
+  return c;
+}
+
+// The default options' step constants, with 1e-6 tolerances.
+kernels::IkStepParams step_params(int free_z) {
+  const IkOptions d;
+  return {1e-6,
+          1e-6,
+          d.manipulability_limit,
+          d.damping_gain,
+          d.null_space_gain,
+          d.max_rotation_step,
+          d.max_position_step,
+          free_z};
+}
+
+}  // namespace
+
 // A joint between its shrunk and its real limit (a given seed there, or an iterate clamped to
 // the real limit) that moves back towards the centre is not moving towards a limit, so it keeps
 // its full weight in the task. It was frozen: |dH/dq| of the clamped distances grew on the way
@@ -178,22 +208,8 @@ TEST(KinematicsLimits, MimicJointOnThePathIsRefused) {
 TEST(KinematicsLimits, JointBeyondTheShrunkLimitsIsFreeToComeBack) {
   using L = kernels::ScalarLanes;
   // One revolute joint about z with the tip 1 m along x; real limits [-1, 1], shrunk [-0.5, 0.5].
-  kernels::ChainParams c{};
-  c.dof = 1;
-  for (int k = 0; k < 9; ++k) c.origin_r[0][k] = c.tip_r[k] = k % 4 == 0 ? 1.0 : 0.0;
-  c.axis[0][2] = 1.0;
-  c.axis_is_z[0] = 1;
-  c.tip_p[0] = 1.0;
-  c.lower[0] = -0.5, c.upper[0] = 0.5, c.q_min[0] = -1.0, c.q_max[0] = 1.0;
-  const IkOptions d;
-  const kernels::IkStepParams o{1e-6,
-                                1e-6,
-                                d.manipulability_limit,
-                                d.damping_gain,
-                                d.null_space_gain,
-                                d.max_rotation_step,
-                                d.max_position_step,
-                                0};
+  const kernels::ChainParams c = one_joint_chain(2, 0.5, 1.0);
+  const kernels::IkStepParams o = step_params(0);
   const double goal = 0.2;
   const double target[12] = {
       std::cos(goal), -std::sin(goal), 0, std::sin(goal), std::cos(goal), 0, 0, 0, 1,
@@ -221,27 +237,13 @@ TEST(KinematicsLimits, JointBeyondTheShrunkLimitsIsFreeToComeBack) {
 // null space of this chain and left it stuck (found by a review).
 TEST(KinematicsLimits, RotationErrorOfPiIsCorrected) {
   using L = kernels::ScalarLanes;
-  const IkOptions d;
   // (free tool z, joint axis): about z; about x and about y with the tool z free (a chain that
   // turns the tool about y only: the turn taken must not be about x alone)
   const int cases[3][2] = {{0, 2}, {1, 0}, {1, 1}};
   for (const auto& cs : cases) {
     const int free_z = cs[0], axis = cs[1];
-    kernels::ChainParams c{};
-    c.dof = 1;
-    for (int k = 0; k < 9; ++k) c.origin_r[0][k] = c.tip_r[k] = k % 4 == 0 ? 1.0 : 0.0;
-    c.axis[0][axis] = 1.0;
-    c.axis_is_z[0] = axis == 2;
-    c.tip_p[0] = 1.0;
-    c.lower[0] = -3.9, c.upper[0] = 3.9, c.q_min[0] = -4.0, c.q_max[0] = 4.0;
-    const kernels::IkStepParams o{1e-6,
-                                  1e-6,
-                                  d.manipulability_limit,
-                                  d.damping_gain,
-                                  d.null_space_gain,
-                                  d.max_rotation_step,
-                                  d.max_position_step,
-                                  free_z};
+    const kernels::ChainParams c = one_joint_chain(axis, 3.9, 4.0);
+    const kernels::IkStepParams o = step_params(free_z);
     // the tool turned by pi about the joint axis (row-major R, then the tip's position)
     double target[12] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 1, 0, 0};
     for (int k = 0; k < 3; ++k)
