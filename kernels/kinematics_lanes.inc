@@ -231,7 +231,8 @@ PK_HD void pose_error(const IkStepParams& o, const ChainFrames<L>& f, const type
 /// (written to err[0] = position [m], err[1] = rotation [rad]); when it is not yet within the
 /// tolerances, q += W J^T (J W J^T + k I)^-1 e - gain (I - J# J) g, clamped to the limits
 /// (wrapped by whole turns for ChainParams::wrap joints).
-/// target: 12 x stride (row-major R, then p). prev_off: |q - centre of the shrunk limits| of the previous iteration (0 before the first).
+/// target: 12 x stride (row-major R, then p). prev_off: |q - centre of the shrunk limits| of the
+/// previous iteration (0 before the first).
 /// may_update: 1 where q may take the step, 0 where only the error is wanted (last evaluation).
 template <class L>
 PK_HD void ik_step_lanes(const ChainParams& c, const IkStepParams& o, const double* target,

@@ -106,6 +106,8 @@ class InstanceMap {
   InstanceMap& operator=(InstanceMap&&) noexcept;
 
   /// Tracks the frame's masks against the map, then fuses the frame (see the file comment).
+  /// A camera outside the background's key range (2^20 voxels from its origin) is
+  /// kInvalidArgument, the map unchanged, as for OccupancyMap::insert_depth.
   InstanceFusionResult integrate(const InstanceFrame& frame);
 
   /// Renders instance `id`'s mask by ray casting its grid into the camera (tracking's rule): a
