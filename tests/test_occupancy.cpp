@@ -420,6 +420,9 @@ TEST(OccupancyBadInput, UpdatesLeaveTheMapUnchanged) {
   o.pixel_stride = 0;
   EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o); },
                           ErrorCode::kInvalidArgument, "pixel_stride"));
+  o.pixel_stride = 65537;  // (added to pixel coordinates in int)
+  EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o); },
+                          ErrorCode::kInvalidArgument, "pixel_stride"));
   o = {};
   o.max_range = INFINITY;
   EXPECT_TRUE(ThrowsError([&] { m.insert_depth(DepthImage(s.depth_u16()), s.K, s.T_W_C, o); },

@@ -54,11 +54,18 @@ void check_instance_config(const InstanceMapConfig& c) {
     fail(ErrorCode::kInvalidArgument, "config.iou_threshold must be in [0, 1]");
   if (!(c.coverage_threshold >= 0 && c.coverage_threshold <= 1))
     fail(ErrorCode::kInvalidArgument, "config.coverage_threshold must be in [0, 1]");
-  if (c.pixel_stride < 1) fail(ErrorCode::kInvalidArgument, "config.pixel_stride must be >= 1");
-  if (!std::isfinite(c.max_range))
-    fail(ErrorCode::kInvalidArgument, "config.max_range must be finite (<= 0 for none)");
+  if (c.pixel_stride < 1 || c.pixel_stride > 65536)  // (the pixel loops add it in int)
+    fail(ErrorCode::kInvalidArgument,
+         "config.pixel_stride = " + str(c.pixel_stride) + " (must be in [1, 65536])");
+  // (bounded as the occupancy update's: the kernels take them in float)
+  if (!(c.max_range <= 0 || (c.max_range >= 1e-6 && c.max_range <= 1e9)))
+    fail(ErrorCode::kInvalidArgument, "config.max_range = " + str(c.max_range) +
+                                          " (must be <= 0 for none, or in [1e-6, 1e9] m)");
   detail::check_positive(c.render_depth_factor, "config.render_depth_factor");
   detail::check_positive(c.render_invalid_range, "config.render_invalid_range");
+  if (!(c.render_depth_factor <= 1e6 && c.render_invalid_range <= 1e9))
+    fail(ErrorCode::kInvalidArgument,
+         "config.render_depth_factor must be <= 1e6 and config.render_invalid_range <= 1e9 m");
   if (c.uncertain_label == 0)
     fail(ErrorCode::kInvalidArgument, "config.uncertain_label must not be 0 (0 = no instance)");
 }

@@ -233,9 +233,9 @@ void check_update_options(const OccupancyUpdateOptions& o, const char* name) {
   if (!(o.max_range <= 0 || (o.max_range >= 1e-6 && o.max_range <= kMaxPositionMetres)))
     fail(ErrorCode::kInvalidArgument, n + ".max_range = " + str(o.max_range) +
                                           " (must be <= 0 for no limit, or in [1e-6, 1e9] m)");
-  if (o.pixel_stride < 1)
+  if (o.pixel_stride < 1 || o.pixel_stride > 65536)  // (the pixel loops add it in int)
     fail(ErrorCode::kInvalidArgument,
-         n + ".pixel_stride = " + str(o.pixel_stride) + " (must be >= 1)");
+         n + ".pixel_stride = " + str(o.pixel_stride) + " (must be in [1, 65536])");
   if (!(std::isfinite(o.projective_band) && o.projective_band <= kMaxPositionMetres))
     fail(ErrorCode::kInvalidArgument, n + ".projective_band = " + str(o.projective_band) +
                                           " (must be <= 1e9 m; <= 0 for the default)");

@@ -708,8 +708,8 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
     if (!s.dense) {
       // The blocks the rays of the (strided) pixels reach, up to the measured depth + band.
       std::vector<float> pts;
-      for (int v = 0; v < rows; v += pixel_stride)
-        for (int u = 0; u < cols; u += pixel_stride) {
+      for (std::int64_t v = 0; v < rows; v += pixel_stride)
+        for (std::int64_t u = 0; u < cols; u += pixel_stride) {
           float d = depth_m[static_cast<std::int64_t>(v) * cols + u];
           if (!(d > 0.0f)) continue;
           if (max_range > 0.0f && d > max_range) d = max_range;
@@ -946,8 +946,8 @@ std::vector<float> depth_to_points(const DepthImage& depth, const CameraIntrinsi
   std::vector<float> pts;
   pts.reserve(3 * static_cast<std::size_t>(rows / stride + 1) *
               static_cast<std::size_t>(cols / stride + 1));  // (in size_t: no int overflow)
-  for (int v = 0; v < rows; v += stride)
-    for (int u = 0; u < cols; u += stride) {
+  for (std::int64_t v = 0; v < rows; v += stride)
+    for (std::int64_t u = 0; u < cols; u += stride) {
       const float z = d[static_cast<std::size_t>(v) * cols + u];
       if (!(z > 0.0f)) continue;
       float p[3];

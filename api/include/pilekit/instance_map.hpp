@@ -63,12 +63,13 @@ struct InstanceMapConfig {
   /// eq. 3.2, matches on IoU alone; set false for that, e.g. with a detector that confuses
   /// classes, where a misclassified mask would otherwise start a duplicate instance).
   bool match_class = true;
-  /// Use every pixel_stride-th row and column (MoreFusion: 2), >= 1. Tracking uses the same pixels.
+  /// Use every pixel_stride-th row and column (MoreFusion: 2), in [1, 65536]. Tracking uses the
+  /// same pixels.
   int pixel_stride = 1;
-  /// Ray-carving max range [m] for the background (<= 0: none).
+  /// Ray-carving max range [m] for the background (<= 0: none; else in [1e-6, 1e9]).
   double max_range = -1.0;
   /// Tracking: rendered rays end at camera z = render_depth_factor x measured depth, or at
-  /// camera z = render_invalid_range [m] for invalid depth pixels.
+  /// camera z = render_invalid_range [m] for invalid depth pixels (> 0; at most 1e6 and 1e9).
   double render_depth_factor = 1.1;
   double render_invalid_range = 1.0;
 };

@@ -98,7 +98,7 @@ struct OccupancyUpdateOptions {
   double max_range = -1.0;
   /// Ray-carving depth updates use every pixel_stride-th row and column (MoreFusion used 2);
   /// >= 1. The projective mode compares every voxel with the full image (the stride only thins
-  /// the rays that choose which sparse blocks to allocate).
+  /// the rays that choose which sparse blocks to allocate). At most 65536.
   int pixel_stride = 1;
   /// Ray carving: rays go to the centres of the distinct end voxels instead of to every point
   /// (OctoMap's insertPointCloud(..., discretize = true)): far fewer rays, slightly different free
