@@ -45,11 +45,11 @@ void check_instance_config(const InstanceMapConfig& c) {
          "or in [1e-5, 100] m, got " +
              str(c.instance_voxel_size));
   // Below one block every frame with a mask would be refused whole, the background's update too.
-  const std::uint64_t one_block = kOccTableFixedBytes + kOccBytesPerBlock + kOccTableBytesPerBlock;
-  if (c.instance_memory_cap_bytes < one_block)
+  if (c.instance_memory_cap_bytes < kOccMinSparseCapBytes)
     fail(ErrorCode::kInvalidArgument,
          "config.instance_memory_cap_bytes = " + str(c.instance_memory_cap_bytes) +
-             " holds no block of an instance grid (" + str(one_block) + " bytes at least)");
+             " holds no block of an instance grid (" + str(kOccMinSparseCapBytes) +
+             " bytes at least)");
   if (!(c.iou_threshold >= 0 && c.iou_threshold <= 1))
     fail(ErrorCode::kInvalidArgument, "config.iou_threshold must be in [0, 1]");
   if (!(c.coverage_threshold >= 0 && c.coverage_threshold <= 1))

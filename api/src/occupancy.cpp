@@ -72,13 +72,12 @@ void check_occupancy_config(const OccupancyMapConfig& c) {
              "config.dense_dims / config.origin reach beyond the key range: the box must lie "
              "within 2^20 voxels of the world origin along each axis (world coordinates are "
              "float32; farther out they resolve less than 1/16 voxel)");
-  } else if (c.memory_cap_bytes <
-             kOccTableFixedBytes + kOccBytesPerBlock + kOccTableBytesPerBlock) {
+  } else if (c.memory_cap_bytes < kOccMinSparseCapBytes) {
     // (accepted, such a map refused every update that reaches a voxel)
     fail(ErrorCode::kInvalidArgument,
          "config.memory_cap_bytes = " + str(c.memory_cap_bytes) +
              " holds no block of a block-sparse map (it needs at least " +
-             str(kOccTableFixedBytes + kOccBytesPerBlock + kOccTableBytesPerBlock) + " bytes)");
+             str(kOccMinSparseCapBytes) + " bytes)");
   }
 }
 

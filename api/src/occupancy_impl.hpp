@@ -29,6 +29,9 @@ constexpr std::uint64_t kOccBytesPerBlock = kernels::kOccBlockVoxels * sizeof(fl
 constexpr std::uint64_t kOccTableBytesPerBlock = 4 * 12 + 8 + 12;
 // ... plus the table's first 1024 slots, which it holds however few blocks there are.
 constexpr std::uint64_t kOccTableFixedBytes = 1024 * 12;
+/// The smallest cap of a block-sparse map that holds one block (14,532 bytes).
+constexpr std::uint64_t kOccMinSparseCapBytes =
+    kOccTableFixedBytes + kOccBytesPerBlock + kOccTableBytesPerBlock;
 
 struct OccupancyMap::Impl {
   OccupancyMapConfig cfg;
