@@ -48,6 +48,16 @@ PK_HD bool occ_in_key_range(float q) {
   return q >= -static_cast<float>(kOccMaxKey - 1) && q < static_cast<float>(kOccMaxKey);
 }
 
+/// Grid coordinates q of the world point p in a map with origin o and inverse voxel size inv_s;
+/// false when a coordinate is non-finite or outside the key range (q is then partly written).
+PK_HD bool occ_grid_point(const float p[3], const float o[3], float inv_s, float q[3]) {
+  for (int a = 0; a < 3; ++a) {
+    q[a] = occ_to_grid(p[a], o[a], inv_s);
+    if (!occ_in_key_range(q[a])) return false;  // also false for NaN
+  }
+  return true;
+}
+
 /// Packs block coordinates (21 bits each, two's complement) into one 64-bit key.
 PK_HD std::uint64_t occ_pack_block(int bx, int by, int bz) {
   const std::uint64_t m = (std::uint64_t{1} << 21) - 1;
@@ -223,6 +233,64 @@ PK_HD int occ_projective(const float c[3], const float rcw[9], const float tcw[3
   if (pc[2] < d - band) return kOccMiss;
   if (pc[2] <= d + band) return kOccHit;
   return kOccNone;
+}
+
+namespace detail {
+PK_HD double occ_absd(double x) { return x < 0.0 ? -x : x; }
+PK_HD double occ_mind(double a, double b) { return b < a ? b : a; }
+PK_HD double occ_maxd(double a, double b) { return b > a ? b : a; }
+}  // namespace detail
+
+/// True when no voxel centre of the block bc (keys 8 bc .. 8 bc + 7 along each axis, in a map of
+/// this origin and voxel size) can be a hit or a miss of occ_projective with these arguments;
+/// far_depth is the largest depth of the image's valid pixels (all of them, also those beyond
+/// max_range; 0 when there is none). Ours: the same voxels change, and most of a dense box lies
+/// outside the view. The centres lie in the box of the block's corner centres, whose camera-frame
+/// image is the convex hull of the corners' (an affine map; the projection keeps convexity in
+/// front of the camera). Skipped when the block lies behind the camera, or its projection outside
+/// the image, or nearer than nothing: its nearest z beyond far_depth + band (then there is no
+/// hit, and no miss: with max_range, a miss needs its voxel nearer than the measured point). The
+/// margins cover the float rounding of the per-voxel test, which grows with the magnitudes R
+/// entering it (|c| + |t|): 1 mm + 1e-6 R along z, 2 pixels + 1e-6 R (f + image size) / z in the
+/// image (a review: fixed margins fell short tens of metres from the origin). Double precision,
+/// once per block.
+PK_HD bool occ_projective_skip_block(const int bc[3], const float origin[3], float voxel,
+                                     const float rcw[9], const float tcw[3], float fx, float fy,
+                                     float cx, float cy, int rows, int cols, float band,
+                                     float far_depth) {
+  using detail::occ_absd;
+  using detail::occ_maxd;
+  using detail::occ_mind;
+  const double t_mag = occ_absd(tcw[0]) + occ_absd(tcw[1]) + occ_absd(tcw[2]);
+  const double px_scale = occ_maxd(fx, fy) + (rows > cols ? rows : cols);
+  double zmin = 1e300, zmax = -1e300, umin = 1e300, umax = -1e300, vmin = 1e300, vmax = -1e300;
+  double R = t_mag;
+  bool in_front = true;
+  for (int corner = 0; corner < 8; ++corner) {
+    double c[3], pc[3];
+    for (int a = 0; a < 3; ++a) {
+      const int key = bc[a] * kOccBlockEdge + ((corner >> a) & 1 ? kOccBlockEdge - 1 : 0);
+      c[a] = double(origin[a]) + (key + 0.5) * double(voxel);
+    }
+    R = occ_maxd(R, t_mag + occ_absd(c[0]) + occ_absd(c[1]) + occ_absd(c[2]));
+    for (int a = 0; a < 3; ++a)
+      pc[a] = rcw[3 * a] * c[0] + rcw[3 * a + 1] * c[1] + rcw[3 * a + 2] * c[2] + tcw[a];
+    zmin = occ_mind(zmin, pc[2]);
+    zmax = occ_maxd(zmax, pc[2]);
+    if (pc[2] > 1e-3) {
+      const double u = fx * pc[0] / pc[2] + cx, v = fy * pc[1] / pc[2] + cy;
+      umin = occ_mind(umin, u), umax = occ_maxd(umax, u);
+      vmin = occ_mind(vmin, v), vmax = occ_maxd(vmax, v);
+    } else {
+      in_front = false;
+    }
+  }
+  const double mz = 1e-3 + 1e-6 * R;
+  if (zmax < -mz) return true;                                    // behind the camera
+  if (zmin > double(far_depth) + double(band) + mz) return true;  // beyond every depth
+  if (!in_front) return false;  // straddles the camera plane: the image bound does not hold
+  const double m = 2.0 + 1e-6 * R * px_scale / zmin;
+  return umax < -0.5 - m || vmax < -0.5 - m || umin > cols - 0.5 + m || vmin > rows - 0.5 + m;
 }
 
 }  // namespace kernels

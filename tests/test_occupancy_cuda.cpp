@@ -264,6 +264,41 @@ TEST(OccupancyCuda, KernelsEmulatedOnTheHostMatchTheCpu) {
   }
 }
 
+// The projective pass skips the blocks none of whose voxels can change, on both backends
+// (kernels::occ_projective_skip_block, with the largest depth reduced on the device): a box of
+// 3 x 3 x 2 m around the cameras, most of it out of view, behind a camera or beyond the depths;
+// three views, one with max_range. The CPU map is checked against the scalar reference in
+// test_occupancy.cpp (Occupancy.ProjectiveBlockSkippingChangesNothing).
+TEST(OccupancyCuda, ProjectiveBlockSkippingMatchesTheCpu) {
+  if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
+  OccupancyMapConfig c;
+  c.voxel_size = 0.02;
+  c.origin = Eigen::Vector3d(-1.5, -1.5, -0.5);
+  c.storage = OccupancyStorage::kDense;
+  c.dense_dims = Eigen::Vector3i(150, 150, 100);
+  std::vector<std::pair<std::string, OccupancyMap>> maps;
+  maps.emplace_back("emulated", detail::occupancy_map_cuda_emulated(c));
+  maps.emplace_back("emulated, descending", detail::occupancy_map_cuda_emulated(c, true));
+  if (Device::cuda(0).is_available()) maps.emplace_back("cuda:0", OccupancyMap(c, Device::cuda(0)));
+  OccupancyMap cpu(c);
+  const Eigen::Vector3d eyes[3] = {{0.05, -0.12, 0.75}, {1.2, 0.3, 0.2}, {-0.6, -0.9, 1.1}};
+  for (int k = 0; k < 3; ++k) {
+    Scan s;
+    s.input = Input::kDepthF32;
+    s.scene = testdata::make_synthetic_scene(3 + k, 240, 320, eyes[k]);
+    s.o.mode = OccupancyUpdateMode::kProjective;
+    s.o.max_range = k == 2 ? 0.9 : -1.0;
+    const OccupancyUpdateStats want = apply(cpu, s);
+    EXPECT_GT(want.miss_voxels, 1000) << k;
+    for (auto& [name, m] : maps) {
+      const OccupancyUpdateStats got = apply(m, s);
+      EXPECT_EQ(got.hit_voxels, want.hit_voxels) << name << ", view " << k;
+      EXPECT_EQ(got.miss_voxels, want.miss_voxels) << name << ", view " << k;
+      EXPECT_TRUE(SameVoxels(m, cpu)) << name << ", after view " << k;
+    }
+  }
+}
+
 TEST(OccupancyCuda, EmulatedMapCopiesMovesAndClears) {
   if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
   const std::vector<Scan> all = scans();

@@ -252,9 +252,8 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   for (int a = 0; a < 3; ++a) inst_origin[a] = static_cast<float>(m.instance_cfg.origin[a]);
   const float inst_inv = static_cast<float>(1.0 / m.instance_cfg.voxel_size);
   auto in_range = [&](const float* p) {
-    for (int a = 0; a < 3; ++a)
-      if (!kernels::occ_in_key_range(kernels::occ_to_grid(p[a], inst_origin[a], inst_inv)))
-        return false;
+    float q[3];
+    if (!kernels::occ_grid_point(p, inst_origin, inst_inv, q)) return false;
     if (!(cfg.max_range > 0)) return true;
     const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
     return dx * dx + dy * dy + dz * dz <= mr2;

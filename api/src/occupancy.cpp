@@ -242,13 +242,14 @@ void check_update_options(const OccupancyUpdateOptions& o, const char* name) {
 
 void check_sensor_in_key_range(const cpu::OccupancyStore& s, const Eigen::Vector3d& p,
                                const std::string& name) {
-  for (int a = 0; a < 3; ++a)
-    if (!kernels::occ_in_key_range(
-            kernels::occ_to_grid(static_cast<float>(p[a]), s.origin[a], s.inv_voxel)))
-      fail(ErrorCode::kInvalidArgument,
-           name + " lies outside the map's key range (2^20 voxels, " +
-               str(double(kernels::kOccMaxKey) * s.voxel) +
-               " m, from config.origin along each axis): its rays cannot be traced");
+  const float pf[3] = {static_cast<float>(p[0]), static_cast<float>(p[1]),
+                       static_cast<float>(p[2])};
+  float q[3];
+  if (!kernels::occ_grid_point(pf, s.origin, s.inv_voxel, q))
+    fail(ErrorCode::kInvalidArgument,
+         name + " lies outside the map's key range (2^20 voxels, " +
+             str(double(kernels::kOccMaxKey) * s.voxel) +
+             " m, from config.origin along each axis): its rays cannot be traced");
 }
 
 void check_cuda_options(const OccupancyUpdateOptions& o) {

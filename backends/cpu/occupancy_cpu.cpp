@@ -186,13 +186,9 @@ struct BlockCursor {
   }
 };
 
-/// Grid coordinates of point i; false when non-finite or out of the key range.
+/// Grid coordinates of point p; false when non-finite or out of the key range.
 inline bool grid_point(const OccupancyStore& s, const float* p, float q[3]) {
-  for (int a = 0; a < 3; ++a) {
-    q[a] = kernels::occ_to_grid(p[a], s.origin[a], s.inv_voxel);
-    if (!kernels::occ_in_key_range(q[a])) return false;  // also false for NaN
-  }
-  return true;
+  return kernels::occ_grid_point(p, s.origin, s.inv_voxel, q);
 }
 
 /// Shrinks v back to `size` elements and exactly `cap` capacity (a failed update's rollback: the
@@ -746,60 +742,19 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   float* L = s.log_odds.data();
   const kernels::OccModel m = s.model;
   auto depth_at = [&](int r, int c) { return depth_m[static_cast<std::int64_t>(r) * cols + c]; };
-  // A block none of whose voxel centres can be a hit or a miss is skipped (ours; the same
-  // results, and most of a dense box lies outside the view): the centres lie in the box of the
-  // block's corner centres, whose camera-frame image is the convex hull of the corners' (an
-  // affine map; the projection keeps convexity in front of the camera). Skipped when the block
-  // lies behind the camera, or its projection outside the image, or nearer than nothing: its
-  // nearest z beyond the farthest valid depth + band (then there is no hit, and no miss: with
-  // max_range, a miss needs its voxel nearer than the measured point). The margins cover the
-  // float rounding of the per-voxel test, which grows with the magnitudes R entering it (|c| +
-  // |t|): 1 mm + 1e-6 R along z, 2 pixels + 1e-6 R (f + image size) / z in the image (a
-  // review: fixed margins fell short tens of metres from the origin). Valid pixels' depths can
-  // exceed max_range: the farthest depth is taken over all of them.
+  // Blocks none of whose voxels can change are skipped (kernels::occ_projective_skip_block).
   float far_depth = 0.0f;
   for (std::int64_t i = 0; i < static_cast<std::int64_t>(rows) * cols; ++i)
     if (depth_m[i] > far_depth) far_depth = depth_m[i];  // (false for NaN)
-  const double t_mag = std::fabs(tcw[0]) + std::fabs(tcw[1]) + std::fabs(tcw[2]);
-  const double px_scale = std::max(fx, fy) + std::max(rows, cols);
-  const auto skip_block = [&](const int bc[3]) {
-    double zmin = 1e300, zmax = -1e300, umin = 1e300, umax = -1e300, vmin = 1e300, vmax = -1e300;
-    double R = t_mag;
-    bool in_front = true;
-    for (int corner = 0; corner < 8; ++corner) {
-      double c[3], pc[3];
-      for (int a = 0; a < 3; ++a) {
-        const int key =
-            bc[a] * kernels::kOccBlockEdge + ((corner >> a) & 1 ? kernels::kOccBlockEdge - 1 : 0);
-        c[a] = double(s.origin[a]) + (key + 0.5) * double(s.voxel);
-      }
-      R = std::max(R, t_mag + std::fabs(c[0]) + std::fabs(c[1]) + std::fabs(c[2]));
-      for (int a = 0; a < 3; ++a)
-        pc[a] = rcw[3 * a] * c[0] + rcw[3 * a + 1] * c[1] + rcw[3 * a + 2] * c[2] + tcw[a];
-      zmin = std::min(zmin, pc[2]);
-      zmax = std::max(zmax, pc[2]);
-      if (pc[2] > 1e-3) {
-        const double u = fx * pc[0] / pc[2] + cx, v = fy * pc[1] / pc[2] + cy;
-        umin = std::min(umin, u), umax = std::max(umax, u);
-        vmin = std::min(vmin, v), vmax = std::max(vmax, v);
-      } else {
-        in_front = false;
-      }
-    }
-    const double mz = 1e-3 + 1e-6 * R;
-    if (zmax < -mz) return true;                                    // behind the camera
-    if (zmin > double(far_depth) + double(band) + mz) return true;  // beyond every depth
-    if (!in_front) return false;  // straddles the camera plane: the image bound does not hold
-    const double m = 2.0 + 1e-6 * R * px_scale / zmin;
-    return umax < -0.5 - m || vmax < -0.5 - m || umin > cols - 0.5 + m || vmin > rows - 0.5 + m;
-  };
   const int chunks =
       static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(kMaxChunks, nb)));
   parallel_chunks(nb, chunks, [&](int ch, std::int64_t b0, std::int64_t b1) {
     for (std::int64_t b = b0; b < b1; ++b) {
       int bc[3];
       s.block_of(b, bc);
-      if (skip_block(bc)) continue;
+      if (kernels::occ_projective_skip_block(bc, s.origin, s.voxel, rcw, tcw, fx, fy, cx, cy, rows,
+                                             cols, band, far_depth))
+        continue;
       for (int k = 0; k < kOccBlockVoxels; ++k) {
         int key[3];
         kernels::occ_voxel_key(bc[0], bc[1], bc[2], k, key);

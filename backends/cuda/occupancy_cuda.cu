@@ -29,7 +29,9 @@ constexpr std::uint64_t kHitBit = 1, kMissBit = 2;
 // Per-ray flag: end voxel beyond max range (no hit), end voxel a hit, no ray (invalid point).
 constexpr std::uint8_t kRayNoEnd = 0, kRayHit = 1, kRaySkip = 3;
 // Device counters of one update.
-enum Counter : int { kRays = 0, kBound, kHits, kMisses, kCounterCount };
+// kFarDepth: the largest valid depth of a projective update, as the bits of a positive float
+// (whose order is the unsigned order of its bits).
+enum Counter : int { kRays = 0, kBound, kHits, kMisses, kFarDepth, kCounterCount };
 
 // ---- atomics: device atomics on the GPU, plain operations in the sequential emulation ---------
 
@@ -50,6 +52,38 @@ PK_HD std::uint64_t atomic_or(std::uint64_t* p, std::uint64_t v) {
   const std::uint64_t old = *p;
   *p = old | v;
   return old;
+#endif
+}
+
+PK_HD ull atomic_max(ull* p, ull v) {
+#ifdef __CUDA_ARCH__
+  // most threads see a larger value already and need no atomic
+  if (*reinterpret_cast<const volatile ull*>(p) >= v) return v;
+  return atomicMax(p, v);
+#else
+  const ull old = *p;
+  if (v > old) *p = v;
+  return old;
+#endif
+}
+
+PK_HD unsigned float_bits(float f) {
+#ifdef __CUDA_ARCH__
+  return __float_as_uint(f);
+#else
+  unsigned u;
+  std::memcpy(&u, &f, sizeof u);
+  return u;
+#endif
+}
+
+PK_HD float bits_float(unsigned u) {
+#ifdef __CUDA_ARCH__
+  return __uint_as_float(u);
+#else
+  float f;
+  std::memcpy(&f, &u, sizeof f);
+  return f;
 #endif
 }
 
@@ -103,11 +137,7 @@ PK_HD std::int64_t voxel_index(const Box& b, int x, int y, int z) {
 // Grid coordinates of a world point; false when non-finite or outside the key range (the CPU
 // backend's grid_point).
 PK_HD bool grid_point(const Box& b, const float p[3], float q[3]) {
-  for (int a = 0; a < 3; ++a) {
-    q[a] = kernels::occ_to_grid(p[a], b.origin[a], b.inv_voxel);
-    if (!kernels::occ_in_key_range(q[a])) return false;
-  }
-  return true;
+  return kernels::occ_grid_point(p, b.origin, b.inv_voxel, q);
 }
 
 // The CPU backend's claim: true when this call is the first to mark voxel v in this update.
@@ -309,6 +339,38 @@ struct DepthMetresPhase {
   PK_HD void operator()(std::int64_t j) const { out[j] = src.metres(j / cols, j % cols); }
 };
 
+// Element = pixel: the largest valid depth into counters[kFarDepth] (cpu::occupancy_projective's
+// far_depth: every pixel with a depth > 0, also beyond max_range).
+struct FarDepthPhase {
+  const float* depth;
+  ull* counters;
+  PK_HD void operator()(std::int64_t j) const {
+    const float d = depth[j];
+    if (d > 0.0f) atomic_max(counters + kFarDepth, float_bits(d));  // (false for NaN)
+  }
+};
+
+// Element = block of the box: 1 where none of its voxels can change
+// (kernels::occ_projective_skip_block, as the CPU backend skips them).
+struct BlockSkipPhase {
+  Box box;
+  Pose cw;  // T_C_W
+  float fx, fy, cx, cy, band;
+  int rows, cols;
+  const ull* counters;
+  std::uint8_t* skip;
+  PK_HD void operator()(std::int64_t b) const {
+    const int bc[3] = {static_cast<int>(b / (static_cast<std::int64_t>(box.nb[1]) * box.nb[2])),
+                       static_cast<int>((b / box.nb[2]) % box.nb[1]),
+                       static_cast<int>(b % box.nb[2])};
+    const float far_depth = bits_float(static_cast<unsigned>(counters[kFarDepth]));
+    skip[b] = kernels::occ_projective_skip_block(bc, box.origin, box.voxel, cw.r, cw.t, fx, fy, cx,
+                                                 cy, rows, cols, band, far_depth)
+                  ? 1
+                  : 0;
+  }
+};
+
 struct DepthAt {
   const float* d;
   int cols;
@@ -323,10 +385,12 @@ struct ProjectivePhase {
   float fx, fy, cx, cy, band, max_range;
   int rows, cols;
   const float* depth;
+  const std::uint8_t* skip;
   float* L;
   ull* counters;
   PK_HD void operator()(std::int64_t i) const {
     const std::int64_t b = i / kOccBlockVoxels;
+    if (skip[b]) return;
     const int k = static_cast<int>(i % kOccBlockVoxels);
     const int bz = static_cast<int>(b % box.nb[2]);
     const int by = static_cast<int>((b / box.nb[2]) % box.nb[1]);
@@ -370,7 +434,7 @@ struct OccupancyCuda::Impl {
   DeviceBuffer<ull> counters;
   DeviceBuffer<ull> hash;
   DeviceBuffer<float> pts, qp, q1, depth;
-  DeviceBuffer<std::uint8_t> ok, hit;
+  DeviceBuffer<std::uint8_t> ok, hit, skip;
   DeviceBuffer<std::int32_t> hit_list, miss_list;
 
   Device dev() const { return emulate ? Device::cpu() : Device::cuda(device); }
@@ -589,6 +653,12 @@ OccCudaStats OccupancyCuda::projective(const OccCudaDepth& depth, float fx, floa
   ph.L = s.L.data();
   ph.counters = s.counters.data();
   s.counters.zero();
+  s.run(rows * cols, FarDepthPhase{s.depth.data(), s.counters.data()});
+  const std::int64_t nb = s.nvox / kOccBlockVoxels;
+  s.ensure(s.skip, nb);
+  s.run(nb, BlockSkipPhase{s.box, ph.cw, fx, fy, cx, cy, band, ph.rows, ph.cols, s.counters.data(),
+                           s.skip.data()});
+  ph.skip = s.skip.data();
   s.run(s.nvox, ph);
   s.sync();
   ull c[kCounterCount];
@@ -615,7 +685,7 @@ std::uint64_t OccupancyCuda::device_bytes() const {
   const Impl& s = *impl_;
   return s.L.size() * 4 + s.bits.size() * 8 + s.counters.size() * 8 + s.hash.size() * 8 +
          (s.pts.size() + s.qp.size() + s.q1.size() + s.depth.size()) * 4 + s.ok.size() +
-         s.hit.size() + (s.hit_list.size() + s.miss_list.size()) * 4;
+         s.hit.size() + s.skip.size() + (s.hit_list.size() + s.miss_list.size()) * 4;
 }
 
 }  // namespace cuda
