@@ -629,6 +629,34 @@ TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
   EXPECT_EQ(sum.load(), 499500);
 }
 
+// The loops that change a map in place run every chunk once, also when the parallel loop stops
+// early (oneTBB cannot allocate a task: std::bad_alloc after the chunks it started): a stand-in
+// loop runs chunks 0, 3 and 5 of 8, then throws; the rest run on the calling thread.
+TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
+  for (int fail_at : {-1, 0, 3, 8}) {
+    std::vector<int> runs(8, 0);
+    std::vector<std::int64_t> covered(100, 0);
+    auto f = [&](int c, std::int64_t b, std::int64_t e) {
+      ++runs[c];
+      for (std::int64_t i = b; i < e; ++i) ++covered[i];
+    };
+    cpu::run_every_chunk(100, 8, f, [&](std::int64_t n, int chunks, const auto& g) {
+      int started = 0;
+      for (int c : {0, 3, 5, 1, 2, 4, 6, 7}) {
+        if (started++ == fail_at) throw std::bad_alloc();
+        g(c, n * c / chunks, n * (c + 1) / chunks);
+      }
+    });
+    EXPECT_EQ(runs, std::vector<int>(8, 1)) << "fail at " << fail_at;
+    EXPECT_EQ(covered, std::vector<std::int64_t>(100, 1)) << "fail at " << fail_at;
+  }
+  std::atomic<std::int64_t> sum{0};
+  cpu::parallel_chunks_all(1000, 7, [&](int, std::int64_t b, std::int64_t e) {
+    for (std::int64_t i = b; i < e; ++i) sum += i;
+  });
+  EXPECT_EQ(sum.load(), 499500);
+}
+
 // ---- block indexes: a failed allocation leaves them as they were -------------------------------
 
 namespace pilekit {

@@ -341,15 +341,13 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
   const int parts = static_cast<int>(hits.size());
   std::uint64_t* bits = s.bits.data();
   const std::int64_t nv = static_cast<std::int64_t>(s.log_odds.size());
-  parallel_for(
-      parts,
-      [&](std::int64_t c) {
-        for (std::int64_t v : hits[c]) L[v] = kernels::occ_update(L[v], m.hit, m.lmin, m.lmax);
-        for (std::int64_t v : misses[c]) L[v] = kernels::occ_update(L[v], m.miss, m.lmin, m.lmax);
-        clear_bits(bits, hits[c], nv);
-        clear_bits(bits, misses[c], nv);
-      },
-      1);
+  // (every part runs, also where oneTBB cannot start its task: the map never keeps half an update)
+  parallel_chunks_all(parts, parts, [&](int c, std::int64_t, std::int64_t) {
+    for (std::int64_t v : hits[c]) L[v] = kernels::occ_update(L[v], m.hit, m.lmin, m.lmax);
+    for (std::int64_t v : misses[c]) L[v] = kernels::occ_update(L[v], m.miss, m.lmin, m.lmax);
+    clear_bits(bits, hits[c], nv);
+    clear_bits(bits, misses[c], nv);
+  });
   for (int c = 0; c < parts; ++c) {
     st.hit_voxels += static_cast<std::int64_t>(hits[c].size());
     st.miss_voxels += static_cast<std::int64_t>(misses[c].size());
@@ -748,7 +746,8 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
     if (depth_m[i] > far_depth) far_depth = depth_m[i];  // (false for NaN)
   const int chunks =
       static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(kMaxChunks, nb)));
-  parallel_chunks(nb, chunks, [&](int ch, std::int64_t b0, std::int64_t b1) {
+  // (every chunk runs, also where oneTBB cannot start its task: never half an update)
+  parallel_chunks_all(nb, chunks, [&](int ch, std::int64_t b0, std::int64_t b1) {
     for (std::int64_t b = b0; b < b1; ++b) {
       int bc[3];
       s.block_of(b, bc);

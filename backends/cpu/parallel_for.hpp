@@ -36,8 +36,17 @@ void parallel_chunks(std::int64_t n, int chunks, F&& f) {
       errors[static_cast<std::size_t>(c)] = std::current_exception();
     }
   };
+  // A thread that cannot be started (std::system_error, or no memory for the vector) leaves its
+  // chunks and the later ones to this thread: the same chunks, each run once. (Before, the
+  // exception left started threads joinable: std::terminate.)
   std::vector<std::thread> workers;
-  for (int c = 1; c < chunks; ++c) workers.emplace_back(run, c);
+  int started = 1;
+  try {
+    workers.reserve(static_cast<std::size_t>(chunks - 1));
+    for (; started < chunks; ++started) workers.emplace_back(run, started);
+  } catch (...) {
+  }
+  for (int c = started; c < chunks; ++c) run(c);
   run(0);
   for (auto& w : workers) w.join();
   for (const std::exception_ptr& e : errors)
@@ -86,6 +95,36 @@ inline int max_concurrent_tasks(int chunks) {
   return std::max(1, std::min(chunks, thread_count()));
 }
 #endif
+
+/// Runs f(chunk, begin, end) for every chunk of `run_chunks(n, chunks, g)`'s split exactly once,
+/// also when that loop throws before it ran them all (oneTBB cannot allocate a task: it cancels
+/// the chunks not started, waits for the running ones and rethrows std::bad_alloc): the chunks it
+/// did not run then run on this thread. f must not throw. The run_chunks argument is for tests.
+template <typename F, typename RunChunks>
+void run_every_chunk(std::int64_t n, int chunks, F&& f, RunChunks&& run_chunks) {
+  if (n <= 0 || chunks <= 0) return;
+  std::vector<unsigned char> done;
+  try {
+    done.assign(static_cast<std::size_t>(chunks), 0);
+    run_chunks(n, chunks, [&](int c, std::int64_t b, std::int64_t e) {
+      f(c, b, e);
+      done[static_cast<std::size_t>(c)] = 1;  // (one writer per element; read after the join)
+    });
+    return;
+  } catch (...) {  // not from f: the loop's own failure (or no memory for the flags: done is empty)
+  }
+  for (int c = 0; c < chunks; ++c)
+    if (done.empty() || !done[static_cast<std::size_t>(c)])
+      f(c, n * c / chunks, n * (c + 1) / chunks);
+}
+
+/// parallel_chunks for the steps that change a map in place and must not stop half done: every
+/// chunk runs, on this thread where the parallel loop could not start it (run_every_chunk).
+template <typename F>
+void parallel_chunks_all(std::int64_t n, int chunks, F&& f) {
+  run_every_chunk(n, chunks, f,
+                  [](std::int64_t n2, int c2, const auto& g) { parallel_chunks(n2, c2, g); });
+}
 
 }  // namespace cpu
 }  // namespace pilekit
