@@ -684,6 +684,16 @@ OccupancyUpdateStats occupancy_insert_points(OccupancyStore& s, const float* pts
   return stats;
 }
 
+namespace {
+
+/// The projective loop's camera and map constants.
+struct Cam {
+  float rcw[9], tcw[3], origin[3], voxel, fx, fy, cx, cy, band, max_range;
+  int rows, cols;
+};
+
+}  // namespace
+
 OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_m, int rows,
                                           int cols, float fx, float fy, float cx, float cy,
                                           const float r_wc[9], const float t_wc[3], float band,
@@ -739,7 +749,6 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   const std::int64_t nb = s.block_count();
   float* L = s.log_odds.data();
   const kernels::OccModel m = s.model;
-  auto depth_at = [&](int r, int c) { return depth_m[static_cast<std::int64_t>(r) * cols + c]; };
   // Blocks none of whose voxels can change are skipped (kernels::occ_projective_skip_block).
   float far_depth = 0.0f;
   for (std::int64_t i = 0; i < static_cast<std::int64_t>(rows) * cols; ++i)
@@ -748,29 +757,48 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
       static_cast<int>(std::max<std::int64_t>(1, std::min<std::int64_t>(kMaxChunks, nb)));
   // (every chunk runs, also where oneTBB cannot start its task: never half an update)
   parallel_chunks_all(nb, chunks, [&](int ch, std::int64_t b0, std::int64_t b1) {
+    // The loop's inputs as locals: the log-odds stores could alias captured floats, which the
+    // compiler then reloads after every update.
+    Cam local{{},        {},   {s.origin[0], s.origin[1], s.origin[2]},
+              s.voxel,   fx,   fy,
+              cx,        cy,   band,
+              max_range, rows, cols};
+    std::copy(rcw, rcw + 9, local.rcw);
+    std::copy(tcw, tcw + 3, local.tcw);
+    const kernels::OccModel mod = m;
+    float* const Lc = L;
+    const float* const dm = depth_m;
+    const auto at = [dm, cc = local.cols](int r, int c) {
+      return dm[static_cast<std::int64_t>(r) * cc + c];
+    };
+    std::int64_t hits = 0, misses = 0;
     for (std::int64_t b = b0; b < b1; ++b) {
       int bc[3];
       s.block_of(b, bc);
-      if (kernels::occ_projective_skip_block(bc, s.origin, s.voxel, rcw, tcw, fx, fy, cx, cy, rows,
-                                             cols, band, far_depth))
+      if (kernels::occ_projective_skip_block(bc, local.origin, local.voxel, local.rcw, local.tcw,
+                                             local.fx, local.fy, local.cx, local.cy, local.rows,
+                                             local.cols, local.band, far_depth))
         continue;
+      float* const lb = Lc + b * kOccBlockVoxels;
       for (int k = 0; k < kOccBlockVoxels; ++k) {
         int key[3];
         kernels::occ_voxel_key(bc[0], bc[1], bc[2], k, key);
         float c[3];
-        kernels::occ_voxel_centre(s.origin, s.voxel, key, c);
-        const int r = kernels::occ_projective(c, rcw, tcw, fx, fy, cx, cy, rows, cols, band,
-                                              max_range, depth_at);
-        float* l = L + b * kOccBlockVoxels + k;
+        kernels::occ_voxel_centre(local.origin, local.voxel, key, c);
+        const int r =
+            kernels::occ_projective(c, local.rcw, local.tcw, local.fx, local.fy, local.cx, local.cy,
+                                    local.rows, local.cols, local.band, local.max_range, at);
         if (r == kernels::kOccHit) {
-          *l = kernels::occ_update(*l, m.hit, m.lmin, m.lmax);
-          ++nh[ch];
+          lb[k] = kernels::occ_update(lb[k], mod.hit, mod.lmin, mod.lmax);
+          ++hits;
         } else if (r == kernels::kOccMiss) {
-          *l = kernels::occ_update(*l, m.miss, m.lmin, m.lmax);
-          ++nm[ch];
+          lb[k] = kernels::occ_update(lb[k], mod.miss, mod.lmin, mod.lmax);
+          ++misses;
         }
       }
     }
+    nh[ch] = hits;
+    nm[ch] = misses;
   });
   for (int c = 0; c < chunks; ++c) {
     stats.hit_voxels += nh[c];
