@@ -629,9 +629,9 @@ TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
   EXPECT_EQ(sum.load(), 499500);
 }
 
-// The loops that change a map in place run every chunk once, also when the parallel loop stops
-// early (oneTBB cannot allocate a task: std::bad_alloc after the chunks it started): a stand-in
-// loop runs chunks 0, 3 and 5 of 8, then throws; the rest run on the calling thread.
+// The loops that change a map in place run every chunk (element) once, also when the parallel
+// loop stops early (oneTBB cannot allocate a task: std::bad_alloc after the chunks it started): a
+// stand-in loop runs chunks 0, 3 and 5 of 8, then throws; the rest run on the calling thread.
 TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
   for (int fail_at : {-1, 0, 3, 8}) {
     std::vector<int> runs(8, 0);
@@ -654,6 +654,24 @@ TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
   cpu::parallel_chunks_all(1000, 7, [&](int, std::int64_t b, std::int64_t e) {
     for (std::int64_t i = b; i < e; ++i) sum += i;
   });
+  EXPECT_EQ(sum.load(), 499500);
+  // Per element: a stand-in loop that runs the odd elements below 40, then throws.
+  for (bool fail : {false, true}) {
+    std::vector<int> runs(100, 0);
+    cpu::run_every_element(
+        100, [&](std::int64_t i) { ++runs[i]; },
+        [&](std::int64_t n, const auto& g) {
+          for (std::int64_t i = 1; i < n; i += 2) {
+            if (fail && i > 40) throw std::bad_alloc();
+            g(i);
+          }
+          for (std::int64_t i = 0; i < n; i += 2) g(i);
+        });
+    EXPECT_EQ(runs, std::vector<int>(100, 1)) << "fail " << fail;
+  }
+  sum = 0;
+  cpu::parallel_for_all(
+      1000, [&](std::int64_t i) { sum += i; }, 16);
   EXPECT_EQ(sum.load(), 499500);
 }
 

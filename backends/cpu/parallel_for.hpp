@@ -126,5 +126,33 @@ void parallel_chunks_all(std::int64_t n, int chunks, F&& f) {
                   [](std::int64_t n2, int c2, const auto& g) { parallel_chunks(n2, c2, g); });
 }
 
+/// Runs f(i) for every i in [0, n) exactly once, also when `run_loop(n, g)` (a loop calling
+/// g(i)) throws before it called g for all (as run_every_chunk). f must not throw. One byte per
+/// element records which ran. The run_loop argument is for tests.
+template <typename F, typename RunLoop>
+void run_every_element(std::int64_t n, F&& f, RunLoop&& run_loop) {
+  if (n <= 0) return;
+  std::vector<unsigned char> done;
+  try {
+    done.assign(static_cast<std::size_t>(n), 0);
+    run_loop(n, [&](std::int64_t i) {
+      f(i);
+      done[static_cast<std::size_t>(i)] = 1;
+    });
+    return;
+  } catch (...) {  // not from f: the loop's own failure (or no memory for the flags: done is empty)
+  }
+  for (std::int64_t i = 0; i < n; ++i)
+    if (done.empty() || !done[static_cast<std::size_t>(i)]) f(i);
+}
+
+/// parallel_for for the loops that change a volume in place and must not stop half done: every
+/// f(i) runs once, on this thread where the parallel loop could not start its task
+/// (run_every_element). The same scheduling as parallel_for.
+template <typename F>
+void parallel_for_all(std::int64_t n, F&& f, std::int64_t grain = 1024) {
+  run_every_element(n, f, [grain](std::int64_t n2, const auto& g) { parallel_for(n2, g, grain); });
+}
+
 }  // namespace cpu
 }  // namespace pilekit

@@ -173,7 +173,8 @@ void update(TsdfStore& store, const kernels::TsdfFrameParams& p, const TsdfFrame
       fm.labels_stride = fd.labels_stride;
     }
   }
-  parallel_for(
+  // (every block runs, also where oneTBB cannot start a task: never half a frame)
+  parallel_for_all(
       static_cast<std::int64_t>(refs.size()),
       [&](std::int64_t i) {
         const TsdfBlockRef& r = refs[static_cast<std::size_t>(i)];
@@ -331,12 +332,13 @@ void tsdf_update(TsdfStore& store, const kernels::TsdfFrameParams& p, const Tsdf
 }
 
 void tsdf_clear_box(TsdfStore& store, const kernels::TsdfIndexBox& box) {
-  parallel_for(
+  parallel_for_all(
       store.block_count(),
       [&](std::int64_t id) {
         TsdfBlockRef r = store.ref(id);
         for (int a = 0; a < 3; ++a)
-          if (r.b[a] * 8 + 7 < box.lo[a] || r.b[a] * 8 > box.hi[a]) return;  // the block misses the box
+          if (r.b[a] * 8 + 7 < box.lo[a] || r.b[a] * 8 > box.hi[a])
+            return;  // the block misses the box
         for (int l = 0; l < kTsdfBlockVoxels; ++l) {
           const int ix = r.b[0] * 8 + (l >> 6), iy = r.b[1] * 8 + ((l >> 3) & 7),
                     iz = r.b[2] * 8 + (l & 7);
