@@ -646,6 +646,7 @@ TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
         if (started++ == fail_at) throw std::bad_alloc();
         g(c, n * c / chunks, n * (c + 1) / chunks);
       }
+      if (fail_at == 8) throw std::bad_alloc();  // after all of them
     });
     EXPECT_EQ(runs, std::vector<int>(8, 1)) << "fail at " << fail_at;
     EXPECT_EQ(covered, std::vector<std::int64_t>(100, 1)) << "fail at " << fail_at;
@@ -669,6 +670,27 @@ TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
         });
     EXPECT_EQ(runs, std::vector<int>(100, 1)) << "fail " << fail;
   }
+  // A loop that returns without running everything (a cancelled task group): the rest run here.
+  std::vector<int> runs(50, 0);
+  cpu::run_every_element(
+      50, [&](std::int64_t i) { ++runs[i]; },
+      [&](std::int64_t n, const auto& g) {
+        for (std::int64_t i = 0; i < n; i += 3) g(i);
+      });
+  EXPECT_EQ(runs, std::vector<int>(50, 1));
+  // An exception of the body itself reaches the caller; its element is not run again.
+  std::fill(runs.begin(), runs.end(), 0);
+  EXPECT_THROW(cpu::run_every_element(
+                   50,
+                   [&](std::int64_t i) {
+                     ++runs[i];
+                     if (i == 7) throw std::range_error("element 7");
+                   },
+                   [&](std::int64_t n, const auto& g) {
+                     for (std::int64_t i = 0; i < n; ++i) g(i);
+                   }),
+               std::range_error);
+  EXPECT_EQ(runs, std::vector<int>(50, 1));
   sum = 0;
   cpu::parallel_for_all(
       1000, [&](std::int64_t i) { sum += i; }, 16);

@@ -688,7 +688,7 @@ namespace {
 
 /// The projective loop's camera and map constants.
 struct Cam {
-  float rcw[9], tcw[3], origin[3], voxel, fx, fy, cx, cy, band, max_range;
+  float rcw[9], tcw[3], origin[3], voxel, fx, fy, cx, cy, band, max_range, far_depth;
   int rows, cols;
 };
 
@@ -759,12 +759,14 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   parallel_chunks_all(nb, chunks, [&](int ch, std::int64_t b0, std::int64_t b1) {
     // The loop's inputs as locals: the log-odds stores could alias captured floats, which the
     // compiler then reloads after every update.
-    Cam local{{},        {},   {s.origin[0], s.origin[1], s.origin[2]},
-              s.voxel,   fx,   fy,
-              cx,        cy,   band,
-              max_range, rows, cols};
+    Cam local;
     std::copy(rcw, rcw + 9, local.rcw);
     std::copy(tcw, tcw + 3, local.tcw);
+    std::copy(s.origin, s.origin + 3, local.origin);
+    local.voxel = s.voxel;
+    local.fx = fx, local.fy = fy, local.cx = cx, local.cy = cy;
+    local.band = band, local.max_range = max_range, local.far_depth = far_depth;
+    local.rows = rows, local.cols = cols;
     const kernels::OccModel mod = m;
     float* const Lc = L;
     const float* const dm = depth_m;
@@ -777,7 +779,7 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
       s.block_of(b, bc);
       if (kernels::occ_projective_skip_block(bc, local.origin, local.voxel, local.rcw, local.tcw,
                                              local.fx, local.fy, local.cx, local.cy, local.rows,
-                                             local.cols, local.band, far_depth))
+                                             local.cols, local.band, local.far_depth))
         continue;
       float* const lb = Lc + b * kOccBlockVoxels;
       for (int k = 0; k < kOccBlockVoxels; ++k) {

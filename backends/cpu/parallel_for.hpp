@@ -6,6 +6,7 @@
 #include <tbb/task_arena.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <exception>
 #include <thread>
@@ -22,39 +23,44 @@ inline int thread_count() {
   return static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
 }
 
-// A chunk's exception is caught on its thread and rethrown here after every thread has joined
-// (the lowest chunk's first), as oneTBB rethrows a task's exception in the caller: an exception
-// leaving a std::thread's function would call std::terminate.
+// At most thread_count() threads (this one included) take the chunks in turn from a shared
+// counter. A chunk's exception is caught on its thread and rethrown here after every thread has
+// joined (the lowest chunk's first), as oneTBB rethrows a task's exception in the caller: an
+// exception leaving a std::thread's function would call std::terminate. A thread that cannot be
+// started (std::system_error, or no memory for the vector) leaves its share to the others: each
+// chunk still runs once. (Before, one thread per chunk; a failed start left the started threads
+// joinable: std::terminate.)
 template <typename F>
 void parallel_chunks(std::int64_t n, int chunks, F&& f) {
   if (n <= 0 || chunks <= 0) return;
   std::vector<std::exception_ptr> errors(static_cast<std::size_t>(chunks));
-  auto run = [&](int c) {
-    try {
-      f(c, n * c / chunks, n * (c + 1) / chunks);
-    } catch (...) {
-      errors[static_cast<std::size_t>(c)] = std::current_exception();
+  std::atomic<int> next{0};
+  auto work = [&]() {
+    for (int c = next.fetch_add(1); c < chunks; c = next.fetch_add(1)) {
+      try {
+        f(c, n * c / chunks, n * (c + 1) / chunks);
+      } catch (...) {
+        errors[static_cast<std::size_t>(c)] = std::current_exception();
+      }
     }
   };
-  // A thread that cannot be started (std::system_error, or no memory for the vector) leaves its
-  // chunks and the later ones to this thread: the same chunks, each run once. (Before, the
-  // exception left started threads joinable: std::terminate.)
   std::vector<std::thread> workers;
-  int started = 1;
   try {
-    workers.reserve(static_cast<std::size_t>(chunks - 1));
-    for (; started < chunks; ++started) workers.emplace_back(run, started);
+    const int extra = std::min(chunks, thread_count()) - 1;
+    workers.reserve(static_cast<std::size_t>(std::max(extra, 0)));
+    for (int t = 0; t < extra; ++t) workers.emplace_back(work);
   } catch (...) {
   }
-  for (int c = started; c < chunks; ++c) run(c);
-  run(0);
+  work();
   for (auto& w : workers) w.join();
   for (const std::exception_ptr& e : errors)
     if (e) std::rethrow_exception(e);
 }
 
 /// Most calls of one parallel_chunks(n, chunks, f) that can run at the same time.
-inline int max_concurrent_tasks(int chunks) { return std::max(1, chunks); }
+inline int max_concurrent_tasks(int chunks) {
+  return std::max(1, std::min(chunks, thread_count()));
+}
 
 template <typename F>
 void parallel_for(std::int64_t n, F&& f, std::int64_t grain = 1024) {
@@ -96,26 +102,55 @@ inline int max_concurrent_tasks(int chunks) {
 }
 #endif
 
+namespace detail {
+
+/// Calls each(k) once for every k in [0, count): first through run_loop(g), a parallel loop
+/// calling g(k) for all k, or, when it stops early, for some; then here, on this thread, for
+/// those it did not reach. A loop stops early where oneTBB cannot allocate a task (it cancels the
+/// tasks not started, waits for the running ones and rethrows std::bad_alloc) or where the
+/// caller's task group is cancelled (then it returns normally): the flags are read either way.
+/// An exception of each(k) itself reaches the caller after the loop; that k is not run again.
+/// One byte per k records which ran (without memory for them, every k runs here).
+template <typename Each, typename RunLoop>
+void each_once(std::int64_t count, const Each& each, const RunLoop& run_loop) {
+  if (count <= 0) return;
+  std::vector<unsigned char> done;
+  std::exception_ptr body_error;
+  std::atomic<bool> body_failed{false};
+  try {
+    done.assign(static_cast<std::size_t>(count), 0);
+    run_loop([&](std::int64_t k) {
+      try {
+        each(k);
+      } catch (...) {
+        if (!body_failed.exchange(true)) body_error = std::current_exception();
+      }
+      done[static_cast<std::size_t>(k)] = 1;  // (one writer per element; read after the join)
+    });
+  } catch (...) {  // the loop's own failure, or no memory for the flags (done is empty)
+  }
+  if (body_error) std::rethrow_exception(body_error);
+  for (std::int64_t k = 0; k < count; ++k)
+    if (done.empty() || !done[static_cast<std::size_t>(k)]) each(k);
+}
+
+}  // namespace detail
+
 /// Runs f(chunk, begin, end) for every chunk of `run_chunks(n, chunks, g)`'s split exactly once,
-/// also when that loop throws before it ran them all (oneTBB cannot allocate a task: it cancels
-/// the chunks not started, waits for the running ones and rethrows std::bad_alloc): the chunks it
-/// did not run then run on this thread. f must not throw. The run_chunks argument is for tests.
+/// also when that loop stops before it ran them all (detail::each_once). The run_chunks
+/// argument is for tests.
 template <typename F, typename RunChunks>
 void run_every_chunk(std::int64_t n, int chunks, F&& f, RunChunks&& run_chunks) {
   if (n <= 0 || chunks <= 0) return;
-  std::vector<unsigned char> done;
-  try {
-    done.assign(static_cast<std::size_t>(chunks), 0);
-    run_chunks(n, chunks, [&](int c, std::int64_t b, std::int64_t e) {
-      f(c, b, e);
-      done[static_cast<std::size_t>(c)] = 1;  // (one writer per element; read after the join)
-    });
-    return;
-  } catch (...) {  // not from f: the loop's own failure (or no memory for the flags: done is empty)
-  }
-  for (int c = 0; c < chunks; ++c)
-    if (done.empty() || !done[static_cast<std::size_t>(c)])
-      f(c, n * c / chunks, n * (c + 1) / chunks);
+  detail::each_once(
+      chunks,
+      [&](std::int64_t k) {
+        const int c = static_cast<int>(k);
+        f(c, n * c / chunks, n * (c + 1) / chunks);
+      },
+      [&](const auto& g) {
+        run_chunks(n, chunks, [&](int c, std::int64_t, std::int64_t) { g(c); });
+      });
 }
 
 /// parallel_chunks for the steps that change a map in place and must not stop half done: every
@@ -127,23 +162,11 @@ void parallel_chunks_all(std::int64_t n, int chunks, F&& f) {
 }
 
 /// Runs f(i) for every i in [0, n) exactly once, also when `run_loop(n, g)` (a loop calling
-/// g(i)) throws before it called g for all (as run_every_chunk). f must not throw. One byte per
-/// element records which ran. The run_loop argument is for tests.
+/// g(i)) stops before it called g for all (detail::each_once). The run_loop argument is for
+/// tests.
 template <typename F, typename RunLoop>
 void run_every_element(std::int64_t n, F&& f, RunLoop&& run_loop) {
-  if (n <= 0) return;
-  std::vector<unsigned char> done;
-  try {
-    done.assign(static_cast<std::size_t>(n), 0);
-    run_loop(n, [&](std::int64_t i) {
-      f(i);
-      done[static_cast<std::size_t>(i)] = 1;
-    });
-    return;
-  } catch (...) {  // not from f: the loop's own failure (or no memory for the flags: done is empty)
-  }
-  for (std::int64_t i = 0; i < n; ++i)
-    if (done.empty() || !done[static_cast<std::size_t>(i)]) f(i);
+  detail::each_once(n, f, [&](const auto& g) { run_loop(n, g); });
 }
 
 /// parallel_for for the loops that change a volume in place and must not stop half done: every

@@ -1,8 +1,8 @@
 // CUDA backend of the dense occupancy map (see occupancy_cuda.hpp). Every phase is a functor with
 // a PK_HD operator()(element index): on the device one thread per element (grid-stride), in the
 // host emulation a loop over the elements. Atomics (claim words, list counters, the discretize
-// hash set) are the device's atomics on the GPU and plain read-modify-writes in the sequential
-// emulation, where they are exact.
+// hash set, the projective pass's largest depth) are the device's atomics on the GPU and plain
+// read-modify-writes in the sequential emulation, where they are exact.
 #include <cooperative_groups.h>
 
 #include <algorithm>
@@ -55,15 +55,13 @@ PK_HD std::uint64_t atomic_or(std::uint64_t* p, std::uint64_t v) {
 #endif
 }
 
-PK_HD ull atomic_max(ull* p, ull v) {
+PK_HD void atomic_max(ull* p, ull v) {
 #ifdef __CUDA_ARCH__
-  // most threads see a larger value already and need no atomic
-  if (*reinterpret_cast<const volatile ull*>(p) >= v) return v;
-  return atomicMax(p, v);
+  // most threads see a value as large already and need no atomic (the value only grows)
+  if (*reinterpret_cast<const volatile ull*>(p) >= v) return;
+  atomicMax(p, v);
 #else
-  const ull old = *p;
-  if (v > old) *p = v;
-  return old;
+  if (v > *p) *p = v;
 #endif
 }
 
@@ -630,7 +628,9 @@ OccCudaStats OccupancyCuda::projective(const OccCudaDepth& depth, float fx, floa
   Impl& s = *impl_;
   const Impl::Scope scope(s);
   const std::int64_t rows = depth.rows, cols = depth.cols;
+  const std::int64_t nb = s.nvox / kOccBlockVoxels;
   s.ensure(s.depth, rows * cols);
+  s.ensure(s.skip, nb);
   s.run(rows * cols, DepthMetresPhase{depth_source(depth), cols, s.depth.data()});
   // T_C_W from T_W_C, as cpu::occupancy_projective forms it.
   ProjectivePhase ph{};
@@ -654,8 +654,6 @@ OccCudaStats OccupancyCuda::projective(const OccCudaDepth& depth, float fx, floa
   ph.counters = s.counters.data();
   s.counters.zero();
   s.run(rows * cols, FarDepthPhase{s.depth.data(), s.counters.data()});
-  const std::int64_t nb = s.nvox / kOccBlockVoxels;
-  s.ensure(s.skip, nb);
   s.run(nb, BlockSkipPhase{s.box, ph.cw, fx, fy, cx, cy, band, ph.rows, ph.cols, s.counters.data(),
                            s.skip.data()});
   ph.skip = s.skip.data();
