@@ -25,7 +25,7 @@
 ///    touched. max_range is a ray length here too: where the measured point lies beyond it, the
 ///    voxels nearer than max_range along their ray are misses and the others are not touched.
 ///    Blocks of 8^3 voxels that lie behind the camera, project outside the image or lie beyond
-///    every valid depth are skipped whole (the CPU backend; the same voxels as testing each):
+///    every valid depth are skipped whole (both backends; the same voxels as testing each):
 ///    cost grows with the voxels in view, not with the rays; surfaces seen at grazing
 ///    angles and voxels between pixels can differ from ray carving, and it needs a depth image.
 ///
