@@ -51,14 +51,37 @@ PK_HD float conv2d_at(const float* img, const float* weight, const float* bias,
   return acc + (bias ? bias[co] : 0.0f);
 }
 
+/// The part of the pooling window of output (oy, ox) that lies inside the image: rows
+/// top + dy for dy in [y0, y1), columns left + dx for dx in [x0, x1) (the padding holds nothing
+/// to read; clipped, the loops visit the same elements in the same order, and a window much
+/// larger than the image costs the image, not the window; found by a review: a kernel of 2^21
+/// over a 1 x 1 input looped 4.4e12 times).
+struct PoolWindow {
+  int top, left, y0, y1, x0, x1;
+};
+
+PK_HD PoolWindow pool_window(const Conv2dShape& s, int oy, int ox) {
+  const std::int64_t top = std::int64_t{oy} * s.stride - s.pad,
+                     left = std::int64_t{ox} * s.stride - s.pad;
+  const std::int64_t ye = std::int64_t{s.h} - top, xe = std::int64_t{s.w} - left;
+  PoolWindow w;
+  w.top = static_cast<int>(top);  // (in [-pad, h): pools have pad <= kernel / 2)
+  w.left = static_cast<int>(left);
+  w.y0 = top < 0 ? static_cast<int>(-top) : 0;
+  w.x0 = left < 0 ? static_cast<int>(-left) : 0;
+  w.y1 = ye < s.kh ? static_cast<int>(ye) : s.kh;
+  w.x1 = xe < s.kw ? static_cast<int>(xe) : s.kw;
+  return w;
+}
+
 /// Max over one pooling window of channel c (padding counts as -inf, as in PyTorch); NaN wins.
 PK_HD float max_pool_at(const float* img, const Conv2dShape& s, int c, int oy, int ox) {
   float m = -INFINITY;
-  for (int dy = 0; dy < s.kh; ++dy)
-    for (int dx = 0; dx < s.kw; ++dx) {
-      const int y = oy * s.stride - s.pad + dy, x = ox * s.stride - s.pad + dx;
-      if (y < 0 || y >= s.h || x < 0 || x >= s.w) continue;
-      const float v = img[(static_cast<std::int64_t>(c) * s.h + y) * s.w + x];
+  const PoolWindow w = pool_window(s, oy, ox);
+  for (int dy = w.y0; dy < w.y1; ++dy)
+    for (int dx = w.x0; dx < w.x1; ++dx) {
+      const float v =
+          img[(static_cast<std::int64_t>(c) * s.h + (w.top + dy)) * s.w + (w.left + dx)];
       if (v > m || v != v) m = v;
       if (m != m) return m;
     }
@@ -66,16 +89,15 @@ PK_HD float max_pool_at(const float* img, const Conv2dShape& s, int c, int oy, i
 }
 
 /// Mean over one pooling window of channel c; padding counts as zeros and the divisor is the
-/// full window (PyTorch's default count_include_pad=True).
+/// full window (PyTorch's default count_include_pad=True), formed in float (kh kw in int
+/// overflowed for kernels above 46340).
 PK_HD float avg_pool_at(const float* img, const Conv2dShape& s, int c, int oy, int ox) {
   float acc = 0.0f;
-  for (int dy = 0; dy < s.kh; ++dy)
-    for (int dx = 0; dx < s.kw; ++dx) {
-      const int y = oy * s.stride - s.pad + dy, x = ox * s.stride - s.pad + dx;
-      if (y < 0 || y >= s.h || x < 0 || x >= s.w) continue;
-      acc += img[(static_cast<std::int64_t>(c) * s.h + y) * s.w + x];
-    }
-  return acc / static_cast<float>(s.kh * s.kw);
+  const PoolWindow w = pool_window(s, oy, ox);
+  for (int dy = w.y0; dy < w.y1; ++dy)
+    for (int dx = w.x0; dx < w.x1; ++dx)
+      acc += img[(static_cast<std::int64_t>(c) * s.h + (w.top + dy)) * s.w + (w.left + dx)];
+  return acc / (static_cast<float>(s.kh) * static_cast<float>(s.kw));
 }
 
 /// Dot product of two length-n rows.

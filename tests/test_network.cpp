@@ -91,6 +91,32 @@ TEST(NetworkLayers, PoolsReluSigmoid) {
     EXPECT_NEAR(s.data[i], 1.0 / (1.0 + std::exp(-static_cast<double>(x.data[i]))), 1e-6);
 }
 
+// Windows far larger than the image (allowed: kernel <= size + 2 padding): the loops cover the
+// image, not the window, and the mean divides by the whole window in float (kh kw in int
+// overflowed past 46340; a kernel of 2^21 looped 4.4e12 times).
+TEST(NetworkLayers, PoolWindowsMuchLargerThanTheImage) {
+  Tensor x({1, 2, 1, 1});
+  x.data = {3.0f, -2.0f};
+  const int k = 46341, pad = 23170;
+  const Tensor a = nn::avg_pool2d(x, k, 1, pad);
+  ASSERT_EQ(a.shape, (std::vector<std::int64_t>{1, 2, 1, 1}));
+  const float div = static_cast<float>(k) * static_cast<float>(k);
+  EXPECT_EQ(a.data[0], 3.0f / div);
+  EXPECT_EQ(a.data[1], -2.0f / div);
+  const Tensor m = nn::max_pool2d(x, (1 << 21) + 1, 1, 1 << 20);
+  ASSERT_EQ(m.shape, (std::vector<std::int64_t>{1, 2, 1, 1}));
+  EXPECT_EQ(m.data, x.data);
+  // a 5 x 4 image, kernel 9, padding 4: 25 windows each reaching past every side
+  const Tensor y = random_tensor({1, 1, 5, 4}, 40);
+  for (bool max : {true, false}) {
+    const Tensor got = max ? nn::max_pool2d(y, 9, 1, 4) : nn::avg_pool2d(y, 9, 1, 4);
+    int oh, ow;
+    const ref::Vec want = ref::pool2d(as_vec(y), 1, 5, 4, 9, 1, 4, max, &oh, &ow);
+    EXPECT_EQ(got.shape, (std::vector<std::int64_t>{1, 1, oh, ow}));
+    EXPECT_TRUE(Close(got.data, want)) << (max ? "max" : "avg");
+  }
+}
+
 TEST(NetworkLayers, LinearAndLayerNorm) {
   const Tensor x = random_tensor({37, 19}, 5, 3.0f);
   const Tensor w = random_tensor({23, 19}, 6), b = random_tensor({23}, 7);

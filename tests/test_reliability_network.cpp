@@ -106,6 +106,8 @@ TEST(ReliabilityNetwork, LayerBadInputMatrixLeavesInputsUnchanged) {
   att_bad.in_proj_weight = random_tensor({3 * 8, 7}, 11);
   nn::EncoderLayerWeights l1_bad = layer, eps_bad = layer, n2_bad = layer;
   l1_bad.linear1_weight = random_tensor({16, 7}, 21);
+  nn::EncoderLayerWeights l1_short = layer;  // the right shape, one value (a review: read 16 x 8)
+  l1_short.linear1_weight.data.resize(1);
   eps_bad.eps = 0.0f;
   n2_bad.norm2_weight = random_tensor({7}, 22);
   const std::vector<std::uint8_t> mask5(5, 0);
@@ -165,6 +167,8 @@ TEST(ReliabilityNetwork, LayerBadInputMatrixLeavesInputsUnchanged) {
        [&] { nn::multihead_self_attention(tokens, {}, att_bad, 2); }},
       {"encoder layer linear1", ErrorCode::kShapeMismatch, "linear1.weight",
        [&] { nn::transformer_encoder_layer(tokens, {}, l1_bad, 2); }},
+      {"encoder layer linear1 values short", ErrorCode::kShapeMismatch, "linear1.weight",
+       [&] { nn::transformer_encoder_layer(tokens, {}, l1_short, 2); }},
       {"encoder layer eps 0", ErrorCode::kInvalidArgument, "eps",
        [&] { nn::transformer_encoder_layer(tokens, {}, eps_bad, 2); }},
       {"encoder layer norm2", ErrorCode::kShapeMismatch, "norm2.weight",
@@ -194,7 +198,7 @@ TEST(ReliabilityNetwork, LayerBadInputMatrixLeavesInputsUnchanged) {
     add(add(d, att.in_proj_weight), layer.linear2_weight);
     return d.value();
   };
-  EXPECT_EQ(expect_bad_input_matrix(rows, state), 30);
+  EXPECT_EQ(expect_bad_input_matrix(rows, state), 31);
   // NaN is not refused by the layers (documented): it propagates.
   Tensor xn = x;
   xn.data[0] = NAN;

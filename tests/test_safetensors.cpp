@@ -177,8 +177,16 @@ TEST(SafetensorsBadInput, MalformedEntriesNameTheTensor) {
        "'w'"},
       {R"({"w":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})", 4, ErrorCode::kParseError,
        "'w'"},
-      {R"({"w":{"dtype":"F32","shape":[4294967296,4294967296],"data_offsets":[0,4]}})", 4,
+      {R"({"w":{"dtype":"F32","shape":[65536,65536],"data_offsets":[0,4]}})", 4,
        ErrorCode::kParseError, "'w'"},
+      // a dimension beyond a Tensor's 2^31-1 elements, also in an empty tensor (it loaded as
+      // [INT64_MAX, 0] for [2^64 - 1, 0] before; found by a review)
+      {R"({"w":{"dtype":"F32","shape":[4294967296,4294967296],"data_offsets":[0,4]}})", 4,
+       ErrorCode::kResourceLimit, "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[18446744073709551615,0],"data_offsets":[0,0]}})", 0,
+       ErrorCode::kResourceLimit, "'w'"},
+      {R"({"w":{"dtype":"F32","shape":[2147483648,0],"data_offsets":[0,0]}})", 0,
+       ErrorCode::kResourceLimit, "'w'"},
       {R"({"w":{"dtype":"F32","shape":[1,1,1,1,1,1,1,1,1],"data_offsets":[0,4]}})", 4,
        ErrorCode::kResourceLimit, "'w'"},
       {R"({"u":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},)"
@@ -204,6 +212,27 @@ TEST(SafetensorsBadInput, NonUtf8NameIsRefused) {
   d["ok"] = Tensor({1});
   d["bad\xff"] = Tensor({1});
   EXPECT_TRUE(ThrowsError([&] { serialize_safetensors(d); }, ErrorCode::kInvalidArgument, "UTF-8"));
+}
+
+// Reading a directory is kIoError (it sized as about 2^63 bytes on some file systems and threw
+// std::bad_alloc); writing never touches a user's <path>.tmp (the temporary file is this call's
+// own) and leaves no temporary file behind.
+TEST(SafetensorsBadInput, DirectoriesAndTemporaryFiles) {
+  EXPECT_TRUE(ThrowsError([&] { read_safetensors(::testing::TempDir()); }, ErrorCode::kIoError,
+                          "not a regular file"));
+  const std::string path = ::testing::TempDir() + "/pilekit_st_tmp.safetensors";
+  {
+    std::ofstream user(path + ".tmp");
+    user << "the user's file";
+  }
+  write_safetensors(path, sample_dict(6));
+  std::ifstream user(path + ".tmp");
+  std::string text;
+  std::getline(user, text);
+  EXPECT_EQ(text, "the user's file");
+  EXPECT_EQ(read_safetensors(path).size(), sample_dict(6).size());
+  std::remove((path + ".tmp").c_str());
+  std::remove(path.c_str());
 }
 
 TEST(SafetensorsBadInput, FailedWriteLeavesTheOldFile) {

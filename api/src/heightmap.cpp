@@ -70,6 +70,10 @@ void check_spec(const HeightmapSpec& s) {
   const double half_x = 0.5 * s.cols * s.cell_size, half_y = 0.5 * s.rows * s.cell_size;
   if (!(std::fabs(s.center_x) + half_x < 1e30 && std::fabs(s.center_y) + half_y < 1e30))
     fail(ErrorCode::kInvalidArgument, "spec extent does not fit in float32");
+  // (any other value read as kAbsoluteZ before; found by a review)
+  if (s.value_mode != ValueMode::kRelativeToZMin && s.value_mode != ValueMode::kAbsoluteZ)
+    fail(ErrorCode::kInvalidArgument,
+         "spec.value_mode is " + str(static_cast<int>(s.value_mode)) + ", not a ValueMode");
 }
 
 // Checks the outputs and returns their common device.

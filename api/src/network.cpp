@@ -397,6 +397,8 @@ Tensor transformer_encoder_layer(const Tensor& x, const std::vector<std::uint8_t
     fail(ErrorCode::kShapeMismatch,
          "transformer_encoder_layer: linear1.weight has shape " + w.linear1_weight.shape_str());
   const std::int64_t F = w.linear1_weight.shape[0];
+  // (also the value count: Tensor's fields are public, and gemm reads F x E of them)
+  expect_shape(w.linear1_weight, {F, E}, "transformer_encoder_layer: linear1.weight");
   expect_shape(w.linear1_bias, {F}, "transformer_encoder_layer: linear1.bias");
   expect_shape(w.linear2_weight, {E, F}, "transformer_encoder_layer: linear2.weight");
   expect_shape(w.linear2_bias, {E}, "transformer_encoder_layer: linear2.bias");

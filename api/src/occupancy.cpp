@@ -6,8 +6,10 @@
 #include <cstdio>
 #include <limits>
 #include <new>
+#include <sstream>
 #include <stdexcept>
 
+#include "api/src/file_io.hpp"
 #include "api/src/occupancy_cuda_emulated.hpp"
 #include "api/src/occupancy_impl.hpp"
 #include "api/src/validate.hpp"
@@ -569,15 +571,10 @@ void OccupancyMap::save_octomap_bt(const std::string& path) const {
     tree.setNodeValue(key, v.log_odds, true);
   }
   tree.updateInnerOccupancy();
-  const std::string tmp = path + ".tmp";
-  if (!tree.writeBinary(tmp)) {
-    std::remove(tmp.c_str());
-    fail(ErrorCode::kIoError, "save_octomap_bt: cannot write " + tmp);
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    std::remove(tmp.c_str());
-    fail(ErrorCode::kIoError, "save_octomap_bt: cannot rename " + tmp + " to " + path);
-  }
+  std::ostringstream bt;
+  if (!tree.writeBinary(bt)) fail(ErrorCode::kIoError, "save_octomap_bt: OctoMap could not write");
+  const std::string bytes = bt.str();
+  detail::write_file_atomically(path, bytes.data(), bytes.size(), "save_octomap_bt");
 #endif
 }
 

@@ -10,6 +10,7 @@
 #include <set>
 #include <utility>
 
+#include "api/src/file_io.hpp"
 #include "api/src/validate.hpp"
 
 namespace pilekit {
@@ -148,7 +149,9 @@ struct Entry {
 
 }  // namespace
 
-TensorDict parse_safetensors(const void* bytes, std::size_t size) {
+namespace {
+
+TensorDict parse(const void* bytes, std::size_t size) {
   const auto* p = static_cast<const std::uint8_t*>(bytes);
   if (p == nullptr && size != 0) fail(ErrorCode::kNullPointer, "safetensors: null data pointer");
   if (size < 8)
@@ -227,9 +230,13 @@ TensorDict parse_safetensors(const void* bytes, std::size_t size) {
       if (!dim.is_number_unsigned())
         fail(ErrorCode::kParseError, who + " has a shape entry that is not a non-negative integer");
       const std::uint64_t v = dim.get<std::uint64_t>();
+      // (a Tensor's limits; also for empty tensors, whose other sizes could exceed int64)
+      if (v > static_cast<std::uint64_t>(detail::kMaxViewElements))
+        fail(ErrorCode::kResourceLimit,
+             who + " has a dimension of " + str(v) + " (at most 2^31-1 elements per tensor)");
       if (v > data_size || (v != 0 && numel > data_size / v)) {
         numel = data_size + 1;  // larger than anything the file can hold
-        en.shape.push_back(static_cast<std::int64_t>(std::min<std::uint64_t>(v, INT64_MAX)));
+        en.shape.push_back(static_cast<std::int64_t>(v));
         continue;
       }
       numel *= v;
@@ -254,6 +261,9 @@ TensorDict parse_safetensors(const void* bytes, std::size_t size) {
                                        (numel > data_size ? std::string("more than the file holds")
                                                           : str(numel * element_size(en.dtype))) +
                                        " (" + dtype_name(en.dtype) + ")");
+    if (numel > static_cast<std::uint64_t>(detail::kMaxViewElements))
+      fail(ErrorCode::kResourceLimit,
+           who + " has " + str(numel) + " elements (a Tensor holds at most 2^31-1)");
     entries.push_back(std::move(en));
   }
   // No two tensors may share bytes.
@@ -295,7 +305,16 @@ TensorDict parse_safetensors(const void* bytes, std::size_t size) {
   return out;
 }
 
-TensorDict read_safetensors(const std::string& path) {
+}  // namespace
+
+TensorDict parse_safetensors(const void* bytes, std::size_t size) {
+  // (the header's DOM and the tensors allocate in proportion to the input)
+  return detail::out_of_memory_as_error("parse_safetensors", [&] { return parse(bytes, size); });
+}
+
+namespace {
+
+TensorDict read_file(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   if (!f) fail(ErrorCode::kIoError, "read_safetensors: cannot open '" + path + "'");
   f.seekg(0, std::ios::end);
@@ -310,6 +329,13 @@ TensorDict read_safetensors(const std::string& path) {
   } catch (const Error& e) {
     throw Error(e.code(), e.message() + " (file '" + path + "')");
   }
+}
+
+}  // namespace
+
+TensorDict read_safetensors(const std::string& path) {
+  (void)detail::regular_file_size(path, "read_safetensors");
+  return detail::out_of_memory_as_error("read_safetensors", [&] { return read_file(path); });
 }
 
 std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, StorageDtype dtype) {
@@ -366,23 +392,9 @@ std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, Stora
 }
 
 void write_safetensors(const std::string& path, const TensorDict& tensors, StorageDtype dtype) {
-  const std::vector<std::uint8_t> bytes = serialize_safetensors(tensors, dtype);
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    if (!f) fail(ErrorCode::kIoError, "write_safetensors: cannot create '" + tmp + "'");
-    f.write(reinterpret_cast<const char*>(bytes.data()),
-            static_cast<std::streamsize>(bytes.size()));
-    f.flush();
-    if (!f) {
-      std::remove(tmp.c_str());
-      fail(ErrorCode::kIoError, "write_safetensors: cannot write '" + tmp + "'");
-    }
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    std::remove(tmp.c_str());
-    fail(ErrorCode::kIoError, "write_safetensors: cannot rename '" + tmp + "' to '" + path + "'");
-  }
+  const std::vector<std::uint8_t> bytes = detail::out_of_memory_as_error(
+      "write_safetensors", [&] { return serialize_safetensors(tensors, dtype); });
+  detail::write_file_atomically(path, bytes.data(), bytes.size(), "write_safetensors");
 }
 
 }  // namespace pilekit

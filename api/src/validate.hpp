@@ -60,6 +60,9 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
     if (v.strides[k] <= 0)
       fail(ErrorCode::kBadStride,
            name + " has strides[" + str(k) + "] = " + str(v.strides[k]) + " (must be >= 1)");
+    // (before the overlap test, whose products would overflow beyond these)
+    if (v.shape[k] > kMaxViewElements || v.strides[k] > kMaxViewElements)
+      fail(ErrorCode::kResourceLimit, name + " is larger than the limit of 2^31-1 elements");
   }
   for (int k = 0; k + 1 < N; ++k) {
     // Row-major without overlap: one step along k must skip the whole extent along k+1.
@@ -71,8 +74,6 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
   }
   std::int64_t extent = 1;
   for (int k = 0; k < N; ++k) {
-    if (v.shape[k] > kMaxViewElements || v.strides[k] > kMaxViewElements)
-      fail(ErrorCode::kResourceLimit, name + " is larger than the limit of 2^31-1 elements");
     extent += (v.shape[k] - 1) * v.strides[k];
     if (extent > kMaxViewElements)
       fail(ErrorCode::kResourceLimit, name + " spans more than the limit of 2^31-1 elements");

@@ -21,6 +21,7 @@
 #include <fstream>
 #include <vector>
 
+#include "api/src/file_io.hpp"
 #include "api/src/tsdf_impl.hpp"
 #include "api/src/validate.hpp"
 
@@ -127,62 +128,19 @@ void TsdfVolume::save(const std::string& path) const {
     fail(ErrorCode::kOutOfMemory, "save: no memory for the file's " + str(memory_bytes()) +
                                       "-byte image; nothing was written");
   }
-  // a temporary file of this call's own (O_EXCL), so saves to one path from several threads or
-  // processes never write into each other's file; the rename then puts one of them in place
-  static std::atomic<unsigned> serial{0};
-  std::string tmp;
-  int fd = -1;
-  for (int attempt = 0; fd < 0; ++attempt) {
-    tmp = path + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(serial++);
-    fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
-    if (fd < 0 && (errno != EEXIST || attempt >= 100))
-      fail(ErrorCode::kIoError, "cannot create " + tmp + ": " + std::strerror(errno));
-  }
-  std::size_t done = 0;
-  while (done < bytes.size()) {
-    const ssize_t w = ::write(fd, bytes.data() + done, bytes.size() - done);
-    if (w < 0) {
-      if (errno == EINTR) continue;
-      const std::string err = std::strerror(errno);
-      ::close(fd);
-      ::unlink(tmp.c_str());
-      fail(ErrorCode::kIoError, "writing " + tmp + " failed: " + err);
-    }
-    done += static_cast<std::size_t>(w);
-  }
-  const bool synced = ::fsync(fd) == 0;
-  const bool closed = ::close(fd) == 0;  // (closed whether or not the sync worked)
-  if (!synced || !closed) {
-    ::unlink(tmp.c_str());
-    fail(ErrorCode::kIoError, "flushing " + tmp + " failed");
-  }
-  if (::rename(tmp.c_str(), path.c_str()) != 0) {
-    const std::string err = std::strerror(errno);
-    ::unlink(tmp.c_str());
-    fail(ErrorCode::kIoError, "renaming " + tmp + " to " + path + " failed: " + err);
-  }
-  const std::size_t slash = path.find_last_of('/');
-  const std::string dir = slash == std::string::npos ? "." : path.substr(0, slash + 1);
-  const int dfd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
-  if (dfd >= 0) {
-    ::fsync(dfd);
-    ::close(dfd);
-  }
+  detail::write_file_atomically(path, bytes.data(), bytes.size(), "save");
 }
 
 TsdfVolume TsdfVolume::load(const std::string& path, Device device, std::size_t cap) {
   // a regular file, checked before opening (opening a FIFO would wait for a writer)
-  struct stat st;
-  if (::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode))
-    fail(ErrorCode::kIoError, "cannot open TSDF volume file " + path + " (not a regular file)");
+  const std::uint64_t size = detail::regular_file_size(path, "TsdfVolume::load");
   std::ifstream in(path, std::ios::binary);
   if (!in) fail(ErrorCode::kIoError, "cannot open TSDF volume file " + path);
   std::vector<unsigned char> bytes;
   try {
-    bytes.resize(static_cast<std::size_t>(st.st_size));
+    bytes.resize(static_cast<std::size_t>(size));
   } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory,
-         "no memory to read the " + str(st.st_size) + "-byte file " + path);
+    fail(ErrorCode::kOutOfMemory, "no memory to read the " + str(size) + "-byte file " + path);
   }
   in.read(reinterpret_cast<char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
   if (static_cast<std::size_t>(in.gcount()) != bytes.size())

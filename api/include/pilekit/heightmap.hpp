@@ -35,11 +35,14 @@ enum class ValueMode {
 struct HeightmapSpec {
   double center_x = 0.0;     ///< world x of the heightmap centre [m]
   double center_y = 0.0;     ///< world y of the heightmap centre [m]
-  double cell_size = 0.004;  ///< cell edge [m], > 0
+  double cell_size = 0.004;  ///< cell edge [m], in [1e-9, 1e9]
   int rows = 128;            ///< cells along y, >= 1 (rows, cols <= 16384 and rows * cols <= 2^22)
   int cols = 128;            ///< cells along x, >= 1
   double z_min = -0.05;      ///< lowest kept z [m] (inclusive)
   double z_max = 0.5;        ///< highest kept z [m] (exclusive), > z_min
+  // (also checked, kInvalidArgument: |z_min|, |z_max| <= 1e30, z_max > z_min once rounded to
+  // float, the extent (rows, cols x cell_size about the centre) finite in float, and value_mode
+  // one of the ValueMode values)
   ValueMode value_mode = ValueMode::kRelativeToZMin;
   /// Fill empty cells enclosed by observed cells by solving Laplace's equation (off by default,
   /// as the original systems did not inpaint). Filled cells get no target-mask bit.
@@ -96,7 +99,9 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
                           const HeightmapOutput& out);
 
 /// Builds a heightmap from world-frame points (n x 3 float), with an optional per-point target
-/// mask (n, non-zero = target). Same conventions and guarantees as heightmap_from_depth.
+/// mask (n, non-zero = target). Same conventions and guarantees as heightmap_from_depth. An empty
+/// cloud (n = 0) is refused (kInvalidArgument, as every empty view): a caller whose filtered
+/// cloud can come out empty handles that case itself (a heightmap with no cell observed).
 void heightmap_from_points(PointsView<const float> points_W,
                            ArrayView<const std::uint8_t> point_mask, const HeightmapSpec& spec,
                            const HeightmapOutput& out);
@@ -137,8 +142,10 @@ struct HeightmapDifference {
 
 /// Compares `before` and `after` (same shape, same device), excluding cells where `exclude_before`
 /// or `exclude_after` (optional target masks) is non-zero, and cells where either height is NaN.
-/// A cell changed when |after - before| > threshold. `changed_mask` (optional) receives 1 for
-/// changed cells, 0 elsewhere.
+/// A cell changed when |after - before| > threshold. Infinite heights are compared like any
+/// other: the same infinity on both sides is unchanged (|dh| is NaN, not > threshold), an
+/// infinity on one side is changed and makes volume_litres infinite. `changed_mask` (optional)
+/// receives 1 for changed cells, 0 elsewhere.
 HeightmapDifference heightmap_difference(ImageView<const float> before,
                                          ImageView<const float> after,
                                          ImageView<const std::uint8_t> exclude_before,

@@ -296,7 +296,7 @@ class ReorientScorer {
   /// P x G x H with H = 1 (pickable probability) or
   /// H = 4 (graspable, placeable, reorientable probabilities, trajectory length [rad]).
   /// grasps G x 6, poses P x 7 (row-major). Throws kShapeMismatch / kInvalidArgument for wrong
-  /// sizes or empty sets, kResourceLimit beyond 2^29 rows (P x G).
+  /// sizes or empty sets, kResourceLimit for 2^29 rows (P x G) or more.
   Tensor score_encoded(const std::vector<float>& scene_feature, const ScorerObject& object,
                        const std::vector<float>& grasps, const std::vector<float>& poses,
                        Device device = Device::cpu()) const;

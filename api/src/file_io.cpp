@@ -1,0 +1,68 @@
+#include "api/src/file_io.hpp"
+
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <cerrno>
+#include <cstring>
+
+#include "api/src/validate.hpp"
+
+namespace pilekit {
+namespace detail {
+
+void write_file_atomically(const std::string& path, const void* data, std::size_t size,
+                           const std::string& who) {
+  static std::atomic<unsigned> serial{0};
+  std::string tmp;
+  int fd = -1;
+  for (int attempt = 0; fd < 0; ++attempt) {
+    tmp = path + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(serial++);
+    fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
+    if (fd < 0 && (errno != EEXIST || attempt >= 100))
+      fail(ErrorCode::kIoError, who + ": cannot create " + tmp + ": " + std::strerror(errno));
+  }
+  const unsigned char* bytes = static_cast<const unsigned char*>(data);
+  std::size_t done = 0;
+  while (done < size) {
+    const ssize_t w = ::write(fd, bytes + done, size - done);
+    if (w < 0) {
+      if (errno == EINTR) continue;
+      const std::string err = std::strerror(errno);
+      ::close(fd);
+      ::unlink(tmp.c_str());
+      fail(ErrorCode::kIoError, who + ": writing " + tmp + " failed: " + err);
+    }
+    done += static_cast<std::size_t>(w);
+  }
+  const bool synced = ::fsync(fd) == 0;
+  const bool closed = ::close(fd) == 0;  // (closed whether or not the sync worked)
+  if (!synced || !closed) {
+    ::unlink(tmp.c_str());
+    fail(ErrorCode::kIoError, who + ": flushing " + tmp + " failed");
+  }
+  if (::rename(tmp.c_str(), path.c_str()) != 0) {
+    const std::string err = std::strerror(errno);
+    ::unlink(tmp.c_str());
+    fail(ErrorCode::kIoError, who + ": renaming " + tmp + " to " + path + " failed: " + err);
+  }
+  const std::size_t slash = path.find_last_of('/');
+  const std::string dir = slash == std::string::npos ? "." : path.substr(0, slash + 1);
+  const int dfd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (dfd >= 0) {
+    ::fsync(dfd);
+    ::close(dfd);
+  }
+}
+
+std::uint64_t regular_file_size(const std::string& path, const std::string& who) {
+  struct stat st;
+  if (::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode))
+    fail(ErrorCode::kIoError, who + ": cannot open " + path + " (not a regular file)");
+  return static_cast<std::uint64_t>(st.st_size);
+}
+
+}  // namespace detail
+}  // namespace pilekit
