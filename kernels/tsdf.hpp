@@ -282,6 +282,9 @@ PK_HD void tsdf_fuse_extras(const TsdfFrameParams& p, const TsdfFrameData<DepthT
     const std::uint16_t cap = static_cast<std::uint16_t>(fminf(p.max_weight, 65535.0f));
     if (sign > 0)
       tsdf_fuse_label(blk.label[local], l, cap);
+    else if (!(blk.tsdf[local].weight > 0.0f))
+      blk.label[local] = TsdfLabel{0, 0};  // unobserved again: no label (as colour and tsdf;
+                                           // after a replacement the un-votes left one)
     else
       tsdf_unfuse_label(blk.label[local], l, cap);
   }

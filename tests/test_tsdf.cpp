@@ -759,6 +759,41 @@ TEST(Tsdf, DeintegrateRestoresTheVolume) {
     }
 }
 
+// A voxel de-integrated back to weight 0 has no label, also after a replacement vote: label 3
+// then label 5 (which replaces it: (5, 1)); taking 3 out counts against 5 ((5, 2)), taking 5 out
+// left (5, 1) on an unobserved voxel before (found by a review), which later frames then
+// out-voted wrongly.
+TEST(Tsdf, DeintegrationToZeroWeightClearsTheLabel) {
+  TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
+  c.with_labels = true;
+  c.num_labels = 8;
+  TsdfVolume vol(c);
+  const Eigen::Vector3d centre(0, 0, 0.6);
+  const auto views = ring_views(centre, 1, 0.5);
+  const std::vector<float> depth = render_sphere(views[0], centre, 0.15);
+  std::vector<std::uint16_t> three(kRows * kCols, 3), five(kRows * kCols, 5);
+  auto frame = [&](const std::vector<std::uint16_t>& labels) {
+    TsdfFrame f = frame_of(depth, views[0]);
+    f.labels = image_view<const std::uint16_t>(labels.data(), kRows, kCols);
+    return f;
+  };
+  vol.integrate(frame(three));
+  vol.integrate(frame(five));
+  vol.deintegrate(frame(three));
+  vol.deintegrate(frame(five));
+  EXPECT_EQ(observed_voxels(vol, c).size(), 0u);
+  int checked = 0;
+  TsdfVoxelValue v;
+  for (int x = 0; x < 80; ++x)
+    for (int z = 0; z < 80; z += 3)
+      if (vol.voxel(Eigen::Vector3i(x, 40, z), &v)) {
+        ++checked;
+        EXPECT_EQ(v.label, 0) << x << " " << z;
+        EXPECT_EQ(v.confidence, 0) << x << " " << z;
+      }
+  EXPECT_GT(checked, 0);
+}
+
 // Undoing a running average in float lands a few ulps past the stored range (e.g. two frames of
 // free space, tsdf 1, and one at -0.005: taking the last one out gave 1.00000012), and a frame's
 // sdf of exactly minus the truncation normalised to below -1 for some truncations; save() then

@@ -6,11 +6,14 @@
 #include <atomic>
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <memory>
+#include <string>
 #include <type_traits>
 
 #include "backends/cpu/parallel_for.hpp"
 #include "kernels/marching_cubes.hpp"
+#include "pilekit/error.hpp"
 
 namespace pilekit {
 namespace cpu {
@@ -87,18 +90,18 @@ namespace {
 void radix_sort(std::vector<std::uint64_t>& keys) {
   const std::size_t n = keys.size();
   if (n < 2) return;
-  std::vector<std::uint32_t> count(8 * 256, 0);
+  std::vector<std::size_t> count(8 * 256, 0);  // (size_t: 2^32 keys wrapped 32-bit counts)
   for (const std::uint64_t k : keys)
     for (int d = 0; d < 8; ++d) ++count[256 * d + ((k >> (8 * d)) & 255)];
   std::vector<std::uint64_t> tmp(n);
   std::uint64_t* src = keys.data();
   std::uint64_t* dst = tmp.data();
   for (int d = 0; d < 8; ++d) {
-    std::uint32_t* c = &count[256 * d];
+    std::size_t* c = &count[256 * d];
     if (c[(src[0] >> (8 * d)) & 255] == n) continue;  // every key has this digit
-    std::uint32_t sum = 0;
+    std::size_t sum = 0;
     for (int b = 0; b < 256; ++b) {
-      const std::uint32_t v = c[b];
+      const std::size_t v = c[b];
       c[b] = sum;
       sum += v;
     }
@@ -491,6 +494,13 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
     nv += vert_count[static_cast<std::size_t>(id)];
     nt += tri_count[static_cast<std::size_t>(id)];
   }
+  // the mesh's indices are int32 (found by a review: beyond 2^31 - 1 vertices they wrapped)
+  if (nv > std::numeric_limits<std::int32_t>::max() ||
+      nt > std::numeric_limits<std::int32_t>::max() / 3)
+    throw Error(ErrorCode::kResourceLimit,
+                "extract_mesh: " + std::to_string(nv) + " vertices and " + std::to_string(nt) +
+                    " triangles; a mesh holds at most 2^31 - 1 vertices and (2^31 - 1) / 3 "
+                    "triangles (int32 indices)");
   TsdfMesh mesh;
   mesh.vertices.resize(static_cast<std::size_t>(nv) * 3);
   mesh.normals.assign(static_cast<std::size_t>(nv) * 3, 0.0f);

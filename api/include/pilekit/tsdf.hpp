@@ -5,11 +5,13 @@
 /// marching-cubes meshing, ray-cast rendering, and crash-safe save/load.
 ///
 /// Grid: origin o, voxel size s; voxel index i = floor((p - o) / s), voxel centre o + (i + 0.5) s
-/// (KERNEL_SPEC section 0). Voxels are grouped into blocks of 8 x 8 x 8. Two storages, same
-/// results bit for bit on the same inputs:
+/// (KERNEL_SPEC section 0). Voxels are grouped into blocks of 8 x 8 x 8. Two storages, the same
+/// voxels and meshes bit for bit on the same inputs (ray casts can differ in the last bits: the
+/// rays are clipped to different boxes, so their samples lie at different points):
 ///   - TsdfStorage::kDense: a bounded box [o, o + dims s) with dims rounded up to multiples of 8,
 ///     allocated once;
-///   - TsdfStorage::kBlockSparse: unbounded, blocks allocated on first touch (hashed).
+///   - TsdfStorage::kBlockSparse: blocks allocated on first touch (hashed), within 2^20 blocks of
+///     the origin along each axis (+-42 km at 5 mm; band samples beyond are dropped).
 ///
 /// Integration of a frame (depth, optional colour and labels, intrinsics, T_W_C):
 ///   1. every valid pixel marks the blocks its truncation band passes through (the ray sampled
@@ -21,7 +23,9 @@
 ///      the viewing ray); voxels with sdf < -truncation (hidden behind the surface) are skipped;
 ///      tsdf = min(1, sdf / truncation) in [-1, 1];
 ///   3. running average tsdf <- (tsdf w + tsdf_new) / (w + 1), w <- min(w + 1, max_weight);
-///      colour is averaged with the same weights; labels vote (same label: confidence + 1 up to
+///      colour is averaged with the same weights (so in a colour volume every frame should carry
+///      colour: a frame without it adds weight but no colour, which darkens the average);
+///      labels vote (same label: confidence + 1 up to
 ///      the cap, another label: confidence - 1, replaced when it would reach 0).
 /// Invalid depth (0, 65535 for uint16; <= 0 / NaN / inf for float) and depths outside
 /// [min_depth, max_depth] are ignored. Arithmetic is float32 without FMA on every backend.
@@ -30,7 +34,8 @@
 /// to the same voxels. It is the exact inverse in real arithmetic while no voxel's weight hit the
 /// cap; in float32 it restores the tsdf and colour to within rounding (a few ulps per frame),
 /// the weight exactly, and a voxel whose weight returns to 0 is exactly (0, 0) again. Label
-/// confidences are restored exactly unless a label was replaced in between. Once a voxel's
+/// confidences are restored exactly unless a label was replaced in between; a voxel whose weight
+/// returns to 0 has no label again (0, 0). Once a voxel's
 /// weight was capped, de-integration is only approximate (the cap loses information).
 #include <array>
 #include <cstddef>
@@ -49,7 +54,7 @@ namespace pilekit {
 /// How voxels are stored.
 enum class TsdfStorage {
   kDense,        ///< bounded box, allocated at construction
-  kBlockSparse,  ///< hashed 8^3 blocks, allocated on first touch, unbounded
+  kBlockSparse,  ///< hashed 8^3 blocks, allocated on first touch (|block index| < 2^20)
 };
 
 /// Which distance the projective SDF measures.
@@ -194,9 +199,11 @@ class TsdfVolume {
   /// it. Written to a temporary file in the same directory, flushed, then renamed over `path`, so
   /// a crash leaves either the old or the new file. Throws kIoError.
   void save(const std::string& path) const;
-  /// Reads a file written by save(). Throws kIoError (unreadable) or kParseError (not a pilekit
-  /// TSDF file, unsupported version, truncated, checksum mismatch, inconsistent header), and
-  /// kResourceLimit when the volume would exceed `memory_cap_bytes`.
+  /// Reads a file written by save(). Throws kIoError (unreadable, not a regular file) or
+  /// kParseError (not a pilekit TSDF file, unsupported version, truncated, checksum mismatch,
+  /// inconsistent header), kResourceLimit when the volume would exceed `memory_cap_bytes`,
+  /// kOutOfMemory, and for `device` the constructor's device errors (kDeviceUnavailable,
+  /// kUnsupported: a sparse volume on CUDA).
   static TsdfVolume load(const std::string& path, Device device = Device::cpu(),
                          std::size_t memory_cap_bytes = std::size_t{4} << 30);
   /// Same from bytes in memory (what load() reads).
