@@ -3,6 +3,8 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <thread>
+#include <vector>
 
 #include "pilekit/pilekit.hpp"
 #include "support/data.hpp"
@@ -53,6 +55,45 @@ TEST(TsdfCuda, DenseMatchesCpuBitForBit) {
   gpu_vol.deintegrate(fg);
   cpu_vol.deintegrate(fc);
   EXPECT_EQ(cpu_vol.extract_mesh().vertices, gpu_vol.extract_mesh().vertices);
+}
+
+// The const reads of a CUDA volume go through one host copy, downloaded once per change under a
+// lock: concurrent reads agree with a sequential one (each read rebuilt the copy unlocked before,
+// freeing the memory another read was using), and a read after an update sees the update.
+TEST(TsdfCuda, ConcurrentReadsShareOneHostCopy) {
+  if (cuda_device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  const auto scene = testdata::make_synthetic_scene(8, 240, 320);
+  TsdfConfig c;
+  c.storage = TsdfStorage::kDense;
+  c.voxel_size = 0.004;
+  c.truncation = 0.02;
+  c.origin = Eigen::Vector3d(-0.3, -0.3, -0.05);
+  c.dims = {152, 152, 80};
+  c.device = Device::cuda(0);
+  TsdfVolume vol(c);
+  auto depth_d = DeviceBuffer<std::uint16_t>::from_host(scene.depth_mm, c.device);
+  TsdfFrame f;
+  f.depth =
+      DepthImage(ImageView<const std::uint16_t>(depth_d.image(scene.rows, scene.cols)), 0.001);
+  f.intrinsics = scene.K;
+  f.T_W_C = scene.T_W_C;
+  vol.integrate(f);
+  const TsdfMesh want = vol.extract_mesh();
+  ASSERT_GT(want.triangle_count(), 1000u);
+  std::vector<std::thread> threads;
+  std::vector<int> same(4, 0);
+  for (int t = 0; t < 4; ++t)
+    threads.emplace_back([&, t] {
+      int ok = 1;
+      for (int k = 0; k < 3; ++k) ok &= vol.extract_mesh().vertices == want.vertices ? 1 : 0;
+      TsdfVoxelValue v;
+      ok &= vol.voxel(Eigen::Vector3i(76, 76, 20), &v) ? 1 : 0;
+      same[t] = ok;
+    });
+  for (auto& th : threads) th.join();
+  EXPECT_EQ(same, std::vector<int>(4, 1));
+  vol.clear_box(Eigen::Vector3d(-1, -1, -1), Eigen::Vector3d(1, 1, 1));
+  EXPECT_EQ(vol.extract_mesh().triangle_count(), 0u);  // the copy followed the device
 }
 
 TEST(TsdfCuda, SparseIsRefused) {

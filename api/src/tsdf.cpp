@@ -262,6 +262,7 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
   const kernels::TsdfFrameParams p = check_frame(v, frame);
 #ifdef PILEKIT_HAS_CUDA
   if (v.gpu) {
+    v.device_changed();
     cuda::tsdf_update(*v.gpu, p, frame, sign);
     return;
   }
@@ -308,7 +309,10 @@ void TsdfVolume::deintegrate(const TsdfFrame& frame) { integrate_impl(*impl_, fr
 void TsdfVolume::reset() {
   const TsdfConfig& c = impl_->config;
 #ifdef PILEKIT_HAS_CUDA
-  if (impl_->gpu) return cuda::tsdf_reset(*impl_->gpu);
+  if (impl_->gpu) {
+    impl_->device_changed();
+    return cuda::tsdf_reset(*impl_->gpu);
+  }
 #endif
   if (c.storage == TsdfStorage::kDense) {
     const std::int64_t n = impl_->store.block_count();
@@ -369,7 +373,10 @@ void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi)
     box.hi[a] = static_cast<int>(std::clamp(ih, -kLimit, kLimit));
   }
 #ifdef PILEKIT_HAS_CUDA
-  if (impl_->gpu) return cuda::tsdf_clear_box(*impl_->gpu, box);
+  if (impl_->gpu) {
+    impl_->device_changed();
+    return cuda::tsdf_clear_box(*impl_->gpu, box);
+  }
 #endif
   cpu::tsdf_clear_box(impl_->store, box);
 }

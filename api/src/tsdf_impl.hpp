@@ -2,6 +2,8 @@
 // TsdfVolume's state, shared by api/src/tsdf.cpp (operations) and api/src/volume_io_tsdf.cpp
 // (save/load).
 #include <memory>
+#include <mutex>
+#include <new>
 
 #include "backends/cpu/tsdf_cpu.hpp"
 #include "kernels/tsdf.hpp"
@@ -15,8 +17,14 @@ namespace pilekit {
 
 struct TsdfVolume::Impl {
   TsdfConfig config;  // dims rounded up to multiples of 8
-  // CPU volumes: the storage. CUDA volumes: a host copy, refreshed by host() when needed.
+  // CPU volumes: the storage. CUDA volumes: a host copy, downloaded by host() on the first read
+  // after a change (mirror_stale, set by every update of the device volume), under a lock: the
+  // const reads (voxel, extract_mesh, save) may run at the same time on one volume. (Before, each
+  // read rebuilt the copy unlocked: two concurrent reads freed each other's memory; found by a
+  // review.)
   mutable cpu::TsdfStore store;
+  mutable std::mutex mirror_mutex;
+  mutable bool mirror_stale = true;
 #ifdef PILEKIT_HAS_CUDA
   std::unique_ptr<cuda::TsdfCudaStore> gpu;
 #endif
@@ -27,15 +35,30 @@ struct TsdfVolume::Impl {
     return false;
 #endif
   }
-  /// The voxels in host memory (a CUDA volume is copied to the host first).
+  /// Marks the host copy of a CUDA volume out of date (every update of the device volume).
+  void device_changed() {
+    const std::lock_guard<std::mutex> lock(mirror_mutex);
+    mirror_stale = true;
+  }
+  /// The voxels in host memory (a CUDA volume's copy is downloaded first when out of date;
+  /// kOutOfMemory when it cannot be allocated).
   const cpu::TsdfStore& host() const {
 #ifdef PILEKIT_HAS_CUDA
     if (gpu) {
-      store.init(true, gpu->nb, config.with_color, config.with_labels);
-      const bool any = store.block_count() > 0;
-      cuda::tsdf_download(*gpu, any ? store.tsdf.block(0) : nullptr,
-                          any && config.with_color ? store.color.block(0) : nullptr,
-                          any && config.with_labels ? store.label.block(0) : nullptr);
+      const std::lock_guard<std::mutex> lock(mirror_mutex);
+      if (mirror_stale) {
+        try {
+          store.init(true, gpu->nb, config.with_color, config.with_labels);
+        } catch (const std::bad_alloc&) {
+          throw Error(ErrorCode::kOutOfMemory,
+                      "TsdfVolume: no host memory for the copy of the CUDA volume");
+        }
+        const bool any = store.block_count() > 0;
+        cuda::tsdf_download(*gpu, any ? store.tsdf.block(0) : nullptr,
+                            any && config.with_color ? store.color.block(0) : nullptr,
+                            any && config.with_labels ? store.label.block(0) : nullptr);
+        mirror_stale = false;
+      }
     }
 #endif
     return store;
