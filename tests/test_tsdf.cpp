@@ -12,6 +12,7 @@
 #include <cmath>
 #include <cstdio>
 #include <fstream>
+#include <functional>
 #include <map>
 #include <random>
 #include <thread>
@@ -757,6 +758,35 @@ TEST(Tsdf, DeintegrateRestoresTheVolume) {
       EXPECT_EQ(v.tsdf, 0.0f);
       EXPECT_EQ(v.r, 0.0f);
     }
+}
+
+// A moved-from volume throws kInvalidArgument on every call (it dereferenced a null state
+// before; found by a review) and can be assigned to again.
+TEST(Tsdf, MovedFromVolumeRefusesCalls) {
+  TsdfVolume a(small_config(TsdfStorage::kDense));
+  TsdfVolume b = std::move(a);
+  EXPECT_GE(b.block_count(), 0);
+  const std::vector<float> depth(kRows * kCols, 0.5f);
+  const TsdfFrame f = frame_of(depth, Transform::Identity());
+  TsdfVoxelValue v;
+  const std::vector<std::function<void()>> calls = {
+      [&] { a.integrate(f); },
+      [&] { a.deintegrate(f); },
+      [&] { a.reset(); },
+      [&] { a.clear_box(Eigen::Vector3d::Zero(), Eigen::Vector3d::Ones()); },
+      [&] { (void)a.voxel(Eigen::Vector3i::Zero(), &v); },
+      [&] { (void)a.extract_mesh(); },
+      [&] { (void)a.raycast(CameraIntrinsics{}, Transform::Identity(), 4, 4); },
+      [&] { a.save(testing::TempDir() + "/pilekit_moved_from.tsdf"); },
+      [&] { (void)a.memory_bytes(); },
+      [&] { (void)a.block_count(); },
+      [&] { (void)a.config(); },
+      [&] { (void)a.bytes_per_voxel(); },
+  };
+  for (std::size_t i = 0; i < calls.size(); ++i)
+    EXPECT_TRUE(ThrowsError(calls[i], ErrorCode::kInvalidArgument, "moved from")) << "call " << i;
+  a = std::move(b);
+  EXPECT_GT(a.memory_bytes(), 0u);
 }
 
 // A voxel de-integrated back to weight 0 has no label, also after a replacement vote: label 3

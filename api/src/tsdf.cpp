@@ -240,9 +240,16 @@ std::size_t TsdfVolume::bytes_per_voxel(const TsdfConfig& c) {
   return sizeof(kernels::TsdfVoxel) + (c.with_color ? sizeof(kernels::TsdfColor) : 0) +
          (c.with_labels ? sizeof(kernels::TsdfLabel) : 0);
 }
-std::size_t TsdfVolume::bytes_per_voxel() const { return bytes_per_voxel(impl_->config); }
-const TsdfConfig& TsdfVolume::config() const { return impl_->config; }
+std::size_t TsdfVolume::bytes_per_voxel() const {
+  detail::check_tsdf_live(impl_.get());
+  return bytes_per_voxel(impl_->config);
+}
+const TsdfConfig& TsdfVolume::config() const {
+  detail::check_tsdf_live(impl_.get());
+  return impl_->config;
+}
 std::size_t TsdfVolume::memory_bytes() const {
+  detail::check_tsdf_live(impl_.get());
 #ifdef PILEKIT_HAS_CUDA
   if (impl_->gpu)
     return static_cast<std::size_t>(impl_->gpu->blocks()) * kernels::kTsdfBlockVoxels *
@@ -251,6 +258,7 @@ std::size_t TsdfVolume::memory_bytes() const {
   return impl_->store.capacity_blocks() * kernels::kTsdfBlockVoxels * bytes_per_voxel();
 }
 std::int64_t TsdfVolume::block_count() const {
+  detail::check_tsdf_live(impl_.get());
 #ifdef PILEKIT_HAS_CUDA
   if (impl_->gpu) return impl_->gpu->blocks();
 #endif
@@ -303,10 +311,17 @@ void integrate_impl(TsdfVolume::Impl& v, const TsdfFrame& frame, int sign) {
 }
 }  // namespace
 
-void TsdfVolume::integrate(const TsdfFrame& frame) { integrate_impl(*impl_, frame, 1); }
-void TsdfVolume::deintegrate(const TsdfFrame& frame) { integrate_impl(*impl_, frame, -1); }
+void TsdfVolume::integrate(const TsdfFrame& frame) {
+  detail::check_tsdf_live(impl_.get());
+  integrate_impl(*impl_, frame, 1);
+}
+void TsdfVolume::deintegrate(const TsdfFrame& frame) {
+  detail::check_tsdf_live(impl_.get());
+  integrate_impl(*impl_, frame, -1);
+}
 
 void TsdfVolume::reset() {
+  detail::check_tsdf_live(impl_.get());
   const TsdfConfig& c = impl_->config;
 #ifdef PILEKIT_HAS_CUDA
   if (impl_->gpu) {
@@ -331,6 +346,7 @@ void TsdfVolume::reset() {
 }
 
 void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi) {
+  detail::check_tsdf_live(impl_.get());
   for (int a = 0; a < 3; ++a) {
     if (!std::isfinite(lo[a]) || !std::isfinite(hi[a]))
       fail(ErrorCode::kInvalidArgument, "clear_box: lo and hi must be finite");
@@ -382,6 +398,7 @@ void TsdfVolume::clear_box(const Eigen::Vector3d& lo, const Eigen::Vector3d& hi)
 }
 
 bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {
+  detail::check_tsdf_live(impl_.get());
   if (out == nullptr) fail(ErrorCode::kNullPointer, "voxel: out is null");
   const int bx = i[0] >> 3, by = i[1] >> 3, bz = i[2] >> 3;
   const cpu::TsdfStore& s = impl_->host();
@@ -408,6 +425,7 @@ bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {
 }
 
 TsdfMesh TsdfVolume::extract_mesh() const {
+  detail::check_tsdf_live(impl_.get());
   return cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config));
 }
 
@@ -416,6 +434,7 @@ constexpr std::int64_t kMaxRaycastPixels = std::int64_t{1} << 26;
 
 TsdfRendering TsdfVolume::raycast(const CameraIntrinsics& K, const Transform& T_W_C, int rows,
                                   int cols, double min_depth, double max_depth) const {
+  detail::check_tsdf_live(impl_.get());
   detail::check_intrinsics(K, "intrinsics");
   check_camera_pose(T_W_C, "T_W_C");
   if (rows < 1 || cols < 1 || rows > 65535 || cols > 65535)

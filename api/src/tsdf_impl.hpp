@@ -74,6 +74,10 @@ kernels::TsdfGridParams tsdf_grid_params(const TsdfConfig& c);
 /// Voxel bytes a sparse volume holds with `blocks` blocks (its pools grow in whole chunks): what
 /// integrate and load check against memory_cap_bytes, and what memory_bytes() reports.
 std::size_t tsdf_sparse_bytes(const TsdfVolume::Impl& v, std::size_t blocks);
+/// kInvalidArgument for a moved-from volume (null state), as RobotCollisionModel's.
+inline void check_tsdf_live(const TsdfVolume::Impl* v) {
+  if (v == nullptr) throw Error(ErrorCode::kInvalidArgument, "TsdfVolume was moved from");
+}
 }  // namespace detail
 
 }  // namespace pilekit

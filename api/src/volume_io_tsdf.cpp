@@ -121,6 +121,7 @@ std::vector<unsigned char> serialize(const TsdfVolume::Impl& v) {
 }  // namespace
 
 void TsdfVolume::save(const std::string& path) const {
+  detail::check_tsdf_live(impl_.get());
   std::vector<unsigned char> bytes;
   try {
     bytes = serialize(*impl_);

@@ -137,13 +137,16 @@ struct TsdfRendering {
 /// block-sparse config is refused with kUnsupported whether or not a GPU is there; a build without
 /// CUDA refuses the device itself, kDeviceUnavailable); integrate, deintegrate, reset, clear_box
 /// and raycast run on the GPU (frame views must then be in that GPU's memory); extract_mesh, save
-/// and voxel copy the whole volume to the host first and run on the CPU.
+/// and voxel read a host copy of the whole volume, downloaded by the first of them after each
+/// change (and kept: host memory of the volume's size besides memory_bytes()), on the CPU.
 class TsdfVolume {
  public:
   /// Allocates (dense) or prepares (sparse) a volume. Throws kInvalidArgument for a bad config
   /// (naming the field) and kResourceLimit when a dense volume exceeds config.memory_cap_bytes.
   explicit TsdfVolume(const TsdfConfig& config);
   ~TsdfVolume();
+  /// A moved-from volume may only be assigned to or destroyed; any other call throws
+  /// kInvalidArgument.
   TsdfVolume(TsdfVolume&&) noexcept;
   TsdfVolume& operator=(TsdfVolume&&) noexcept;
   TsdfVolume(const TsdfVolume&) = delete;
