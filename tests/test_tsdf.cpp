@@ -1230,6 +1230,9 @@ TEST(Tsdf, LoadHonoursTheCapAndRefusesNonRegularFilesAndSavesDoNotCollide) {
   const std::size_t exact = blocks * 512 * vol.bytes_per_voxel();
   EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path, Device::cpu(), exact); },
                           ErrorCode::kResourceLimit, "memory_cap_bytes"));
+  // a file larger than any volume within the cap can need: refused before it is read
+  EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path, Device::cpu(), exact / 2); },
+                          ErrorCode::kResourceLimit, "can need"));
   const TsdfVolume back = TsdfVolume::load(path, Device::cpu(), vol.memory_bytes());
   EXPECT_EQ(back.block_count(), vol.block_count());
   EXPECT_LE(back.memory_bytes(), back.config().memory_cap_bytes);

@@ -135,6 +135,17 @@ void TsdfVolume::save(const std::string& path) const {
 TsdfVolume TsdfVolume::load(const std::string& path, Device device, std::size_t cap) {
   // a regular file, checked before opening (opening a FIFO would wait for a writer)
   const std::uint64_t size = detail::regular_file_size(path, "TsdfVolume::load");
+  // A file too large for any volume within the cap is refused before it is read (it was read
+  // whole first; found by a review): a stored block is its voxels as in memory plus an 8-byte
+  // key, and holds at least 4,096 bytes of them (tsdf and weight), so a volume within the cap
+  // has at most cap (1 + 8 / 4096) bytes of blocks, besides the 128-byte header and the 4-byte
+  // checksum.
+  const std::uint64_t c64 = static_cast<std::uint64_t>(cap);
+  const std::uint64_t most = 132 + c64 + c64 / 512;
+  if (size > most)
+    fail(ErrorCode::kResourceLimit,
+         "TSDF volume file " + path + " has " + str(size) +
+             " bytes: more than any volume within memory_cap_bytes = " + str(cap) + " can need");
   std::ifstream in(path, std::ios::binary);
   if (!in) fail(ErrorCode::kIoError, "cannot open TSDF volume file " + path);
   std::vector<unsigned char> bytes;

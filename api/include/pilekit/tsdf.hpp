@@ -204,7 +204,8 @@ class TsdfVolume {
   void save(const std::string& path) const;
   /// Reads a file written by save(). Throws kIoError (unreadable, not a regular file) or
   /// kParseError (not a pilekit TSDF file, unsupported version, truncated, checksum mismatch,
-  /// inconsistent header), kResourceLimit when the volume would exceed `memory_cap_bytes`,
+  /// inconsistent header), kResourceLimit when the volume would exceed `memory_cap_bytes` (a
+  /// file larger than any such volume is refused before it is read),
   /// kOutOfMemory, and for `device` the constructor's device errors (kDeviceUnavailable,
   /// kUnsupported: a sparse volume on CUDA).
   static TsdfVolume load(const std::string& path, Device device = Device::cpu(),
