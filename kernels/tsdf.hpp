@@ -397,7 +397,7 @@ PK_HD bool tsdf_clip_ray(const float* o, const float* d, const float* lo, const 
 /// Marches the unit ray o + t d for t in [t_min, t_max] and returns the first + to - zero
 /// crossing of the trilinear tsdf, refined by two false-position steps. Step: max(voxel, 0.5 tsdf
 /// * truncation) where the tsdf is
-/// known, one voxel where it is not (half a block inside unallocated blocks).
+/// known, one voxel where it is not; inside an unallocated block, to where the ray leaves it.
 template <typename Acc>
 PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o, const float* d,
                          float t_min, float t_max, TsdfHit* hit) {
@@ -416,7 +416,23 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
       const bool empty =
           !tsdf_block_in_range(ix * 0.125f, iy * 0.125f, iz * 0.125f) ||
           acc.voxel(static_cast<int>(ix), static_cast<int>(iy), static_cast<int>(iz)) == nullptr;
-      const float next = t + (empty ? 0.5f * kTsdfBlockSide * min_step : min_step);
+      float next = t + min_step;
+      if (empty) {
+        // to where the ray leaves this block, plus a hundredth of a voxel (a fixed half-block
+        // jump could land up to 4 voxels into the next allocated block, behind a surface near
+        // its face: with a truncation under about 4 voxels a sparse cast missed surfaces; found
+        // by a review)
+        const float bs = kTsdfBlockSide * g.voxel_size;
+        const float p[3] = {x, y, z},
+                    bi[3] = {floorf(ix * 0.125f), floorf(iy * 0.125f), floorf(iz * 0.125f)};
+        float te = 3.0e38f;
+        for (int a = 0; a < 3; ++a) {
+          if (d[a] == 0.0f) continue;
+          const float lo = g.origin[a] + bi[a] * bs;
+          te = fminf(te, t + ((d[a] > 0.0f ? lo + bs : lo) - p[a]) / d[a]);
+        }
+        next = fmaxf(te, t) + 0.01f * min_step;
+      }
       if (!(next > t)) return false;  // far out, a step no longer moves t: give up
       t = next;
       continue;

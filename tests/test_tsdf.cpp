@@ -1076,6 +1076,29 @@ TEST(Tsdf, RaycastMatchesScalarMarch) {
   EXPECT_GE(agree, both * 90 / 100) << agree << " of " << both;
 }
 
+// Through unallocated blocks a cast goes to where the ray leaves the block. A fixed half-block
+// jump landed up to 4 voxels into the next allocated block, behind surfaces near its face: with
+// a truncation of 2 voxels the sparse volume missed many of the dense volume's hits (found by a
+// review). Both storages hold the same voxels, so they find the same surfaces.
+TEST(Tsdf, SparseRaycastFindsSurfacesNearBlockFaces) {
+  const Eigen::Vector3d centre(0.0, 0, 0.6);
+  const std::vector<Transform> views = ring_views(centre, 3, 0.5);
+  int hits[2] = {0, 0}, k = 0;
+  for (const TsdfStorage storage : {TsdfStorage::kDense, TsdfStorage::kBlockSparse}) {
+    TsdfConfig c = small_config(storage);
+    c.truncation = 0.02;  // 2 voxels
+    TsdfVolume vol(c);
+    for (const Transform& T : views) vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
+    for (const Transform& T : views) {
+      const TsdfRendering r = vol.raycast(kK, T, kRows, kCols, 0.1, 2.0);
+      for (float d : r.depth) hits[k] += d > 0.0f;
+    }
+    ++k;
+  }
+  EXPECT_GT(hits[0], 3 * kRows * kCols / 10);
+  EXPECT_GE(hits[1], hits[0] * 99 / 100) << "dense " << hits[0] << ", sparse " << hits[1];
+}
+
 // Rays are clipped to the box of the allocated blocks. A far range then changes nothing, and a
 // cast whose steps no longer move t (tiny voxels, kilometres of range) ends: before the clip,
 // the second raycast below never returned (found by the fusion fuzz target).
