@@ -269,6 +269,13 @@ template <typename DepthT>
 PK_HD void tsdf_fuse_extras(const TsdfFrameParams& p, const TsdfFrameData<DepthT>& f,
                             const TsdfBlockRef& blk, int local, int sign, float w_before, int u,
                             int v) {
+  if (sign < 0 && !(blk.tsdf[local].weight > 0.0f)) {
+    // unobserved again: no colour and no label, also when this frame carries neither (after a
+    // replacement vote the un-votes left a label; found by a review)
+    if (blk.color != nullptr) blk.color[local] = TsdfColor{0.0f, 0.0f, 0.0f};
+    if (blk.label != nullptr) blk.label[local] = TsdfLabel{0, 0};
+    return;
+  }
   if (blk.color != nullptr && f.color != nullptr) {
     const std::uint8_t* c = f.color + v * f.color_stride_row + u * f.color_stride_col;
     const float r = c[0], g = c[f.color_stride_ch], b = c[2 * f.color_stride_ch];
@@ -282,9 +289,6 @@ PK_HD void tsdf_fuse_extras(const TsdfFrameParams& p, const TsdfFrameData<DepthT
     const std::uint16_t cap = static_cast<std::uint16_t>(fminf(p.max_weight, 65535.0f));
     if (sign > 0)
       tsdf_fuse_label(blk.label[local], l, cap);
-    else if (!(blk.tsdf[local].weight > 0.0f))
-      blk.label[local] = TsdfLabel{0, 0};  // unobserved again: no label (as colour and tsdf;
-                                           // after a replacement the un-votes left one)
     else
       tsdf_unfuse_label(blk.label[local], l, cap);
   }
@@ -409,7 +413,7 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
     float f;
     if (!tsdf_trilinear(g, acc, x, y, z, &f)) {
       have_prev = false;
-      // inside an unallocated block: nothing to find there, take half a block at once
+      // inside an unallocated block: nothing to find there, leave it at once
       const float ix = floorf((x - g.origin[0]) * g.inv_voxel);
       const float iy = floorf((y - g.origin[1]) * g.inv_voxel);
       const float iz = floorf((z - g.origin[2]) * g.inv_voxel);
@@ -431,7 +435,9 @@ PK_HD bool tsdf_cast_ray(const TsdfGridParams& g, const Acc& acc, const float* o
           const float lo = g.origin[a] + bi[a] * bs;
           te = fminf(te, t + ((d[a] > 0.0f ? lo + bs : lo) - p[a]) / d[a]);
         }
-        next = fmaxf(te, t) + 0.01f * min_step;
+        // (from a face, where rounding leaves the exit at or behind t, one voxel: no deeper
+        // than marching, and never a crawl of hundredths far from the origin)
+        next = te - t > 0.01f * min_step ? te + 0.01f * min_step : t + min_step;
       }
       if (!(next > t)) return false;  // far out, a step no longer moves t: give up
       t = next;

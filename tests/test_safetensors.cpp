@@ -1,6 +1,7 @@
 // safetensors reader/writer: round trips in F32/BF16/F16, conversions against the IEEE
 // definitions, and every malformed-file case the reader must reject (issue 6, issue 8).
 
+#include <dirent.h>
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -231,6 +232,14 @@ TEST(SafetensorsBadInput, DirectoriesAndTemporaryFiles) {
   std::getline(user, text);
   EXPECT_EQ(text, "the user's file");
   EXPECT_EQ(read_safetensors(path).size(), sample_dict(6).size());
+  int leftovers = 0;  // no <path>.tmp.<pid>.<n> stays
+  if (DIR* dir = ::opendir(::testing::TempDir().c_str())) {
+    const std::string prefix = "pilekit_st_tmp.safetensors.tmp.";
+    while (const dirent* e = ::readdir(dir))
+      leftovers += std::string(e->d_name).rfind(prefix, 0) == 0;
+    ::closedir(dir);
+  }
+  EXPECT_EQ(leftovers, 0);
   std::remove((path + ".tmp").c_str());
   std::remove(path.c_str());
 }

@@ -822,6 +822,17 @@ TEST(Tsdf, DeintegrationToZeroWeightClearsTheLabel) {
         EXPECT_EQ(v.confidence, 0) << x << " " << z;
       }
   EXPECT_GT(checked, 0);
+  // also when the de-integrated frame carries no labels
+  vol.integrate(frame(three));
+  vol.deintegrate(frame_of(depth, views[0]));
+  checked = 0;
+  for (int x = 0; x < 80; ++x)
+    for (int z = 0; z < 80; z += 3)
+      if (vol.voxel(Eigen::Vector3i(x, 40, z), &v)) {
+        checked += v.label == 0 && v.confidence == 0 ? 1 : 0;
+        EXPECT_EQ(v.label, 0) << "no labels, " << x << " " << z;
+      }
+  EXPECT_GT(checked, 0);
 }
 
 // Undoing a running average in float lands a few ulps past the stored range (e.g. two frames of
@@ -1095,6 +1106,7 @@ TEST(Tsdf, SparseRaycastFindsSurfacesNearBlockFaces) {
     }
     ++k;
   }
+  std::printf("ray cast hits at a 2-voxel truncation: dense %d, sparse %d\n", hits[0], hits[1]);
   EXPECT_GT(hits[0], 3 * kRows * kCols / 10);
   EXPECT_GE(hits[1], hits[0] * 99 / 100) << "dense " << hits[0] << ", sparse " << hits[1];
 }

@@ -80,6 +80,8 @@ TEST(TsdfCuda, ConcurrentReadsShareOneHostCopy) {
   vol.integrate(f);
   const TsdfMesh want = vol.extract_mesh();
   ASSERT_GT(want.triangle_count(), 1000u);
+  vol.deintegrate(f);  // the copy is stale again: the threads race to download it
+  vol.integrate(f);
   std::vector<std::thread> threads;
   std::vector<int> same(4, 0);
   for (int t = 0; t < 4; ++t)

@@ -59,7 +59,9 @@ void write_file_atomically(const std::string& path, const void* data, std::size_
 
 std::uint64_t regular_file_size(const std::string& path, const std::string& who) {
   struct stat st;
-  if (::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode))
+  if (::stat(path.c_str(), &st) != 0)
+    fail(ErrorCode::kIoError, who + ": cannot open " + path + ": " + std::strerror(errno));
+  if (!S_ISREG(st.st_mode))
     fail(ErrorCode::kIoError, who + ": cannot open " + path + " (not a regular file)");
   return static_cast<std::uint64_t>(st.st_size);
 }

@@ -13,7 +13,9 @@ namespace detail {
 /// a temporary file of this call's own (<path>.tmp.<pid>.<n>, created with O_EXCL, so writers to
 /// one path from several threads or processes never write into each other's file, and a user's
 /// <path>.tmp is never touched), fsync, rename over `path`, fsync of the directory. Errors are
-/// kIoError naming `who` and the file; the temporary file is removed on every failure.
+/// kIoError naming `who` and the file; the temporary file is removed on every failure (a killed
+/// process leaves its own behind). The new file has mode 0644 (less the umask): replacing a file
+/// does not keep its permissions.
 void write_file_atomically(const std::string& path, const void* data, std::size_t size,
                            const std::string& who);
 

@@ -571,9 +571,12 @@ void OccupancyMap::save_octomap_bt(const std::string& path) const {
     tree.setNodeValue(key, v.log_odds, true);
   }
   tree.updateInnerOccupancy();
-  std::ostringstream bt;
-  if (!tree.writeBinary(bt)) fail(ErrorCode::kIoError, "save_octomap_bt: OctoMap could not write");
-  const std::string bytes = bt.str();
+  const std::string bytes = detail::out_of_memory_as_error("save_octomap_bt", [&] {
+    std::ostringstream bt;
+    if (!tree.writeBinary(bt))
+      fail(ErrorCode::kIoError, "save_octomap_bt: OctoMap could not write the tree");
+    return bt.str();
+  });
   detail::write_file_atomically(path, bytes.data(), bytes.size(), "save_octomap_bt");
 #endif
 }

@@ -7,15 +7,10 @@
 //   per block with any weight > 0 (sorted by key): u64 key, 512 x (f32 tsdf, f32 weight),
 //   [512 x 3 f32 colour], [512 x (u16 label, u16 confidence)];
 //   u32 CRC-32 (IEEE) of every byte before it.
-// Writes go to <path>.tmp.<pid>.<n> (created with O_EXCL, one per save) in the same
-// directory, fsync, rename, fsync of the directory.
-#include <fcntl.h>
-#include <sys/stat.h>
-#include <unistd.h>
-
+// Writes go through detail::write_file_atomically (api/src/file_io.hpp): <path>.tmp.<pid>.<n>
+// (created with O_EXCL, one per save) in the same directory, fsync, rename, fsync of the
+// directory.
 #include <algorithm>
-#include <atomic>
-#include <cerrno>
 #include <cmath>
 #include <cstring>
 #include <fstream>
@@ -141,7 +136,8 @@ TsdfVolume TsdfVolume::load(const std::string& path, Device device, std::size_t 
   // has at most cap (1 + 8 / 4096) bytes of blocks, besides the 128-byte header and the 4-byte
   // checksum.
   const std::uint64_t c64 = static_cast<std::uint64_t>(cap);
-  const std::uint64_t most = 132 + c64 + c64 / 512;
+  const std::uint64_t most =
+      c64 >= (std::uint64_t{1} << 62) ? ~std::uint64_t{0} : 132 + c64 + c64 / 512;
   if (size > most)
     fail(ErrorCode::kResourceLimit,
          "TSDF volume file " + path + " has " + str(size) +

@@ -109,7 +109,8 @@ namespace detail {
 /// those it did not reach. A loop stops early where oneTBB cannot allocate a task (it cancels the
 /// tasks not started, waits for the running ones and rethrows std::bad_alloc) or where the
 /// caller's task group is cancelled (then it returns normally): the flags are read either way.
-/// An exception of each(k) itself reaches the caller after the loop; that k is not run again.
+/// An exception of each(k) itself reaches the caller after the loop and the rest; that k is not
+/// run again.
 /// One byte per k records which ran (without memory for them, every k runs here).
 template <typename Each, typename RunLoop>
 void each_once(std::int64_t count, const Each& each, const RunLoop& run_loop) {
@@ -129,9 +130,10 @@ void each_once(std::int64_t count, const Each& each, const RunLoop& run_loop) {
     });
   } catch (...) {  // the loop's own failure, or no memory for the flags (done is empty)
   }
-  if (body_error) std::rethrow_exception(body_error);
+  // (the rest first, then a body's exception: every element still runs once)
   for (std::int64_t k = 0; k < count; ++k)
     if (done.empty() || !done[static_cast<std::size_t>(k)]) each(k);
+  if (body_error) std::rethrow_exception(body_error);
 }
 
 }  // namespace detail

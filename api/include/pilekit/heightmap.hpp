@@ -39,10 +39,10 @@ struct HeightmapSpec {
   int rows = 128;            ///< cells along y, >= 1 (rows, cols <= 16384 and rows * cols <= 2^22)
   int cols = 128;            ///< cells along x, >= 1
   double z_min = -0.05;      ///< lowest kept z [m] (inclusive)
-  double z_max = 0.5;        ///< highest kept z [m] (exclusive), > z_min
-  // (also checked, kInvalidArgument: |z_min|, |z_max| <= 1e30, z_max > z_min once rounded to
-  // float, the extent (rows, cols x cell_size about the centre) finite in float, and value_mode
-  // one of the ValueMode values)
+  /// highest kept z [m] (exclusive), > z_min. Also checked (kInvalidArgument): |z_min|, |z_max|
+  /// <= 1e30, z_max > z_min once rounded to float, |centre| + half the extent < 1e30 m along x
+  /// and y, and value_mode one of the ValueMode values.
+  double z_max = 0.5;
   ValueMode value_mode = ValueMode::kRelativeToZMin;
   /// Fill empty cells enclosed by observed cells by solving Laplace's equation (off by default,
   /// as the original systems did not inpaint). Filled cells get no target-mask bit.

@@ -50,11 +50,13 @@ constexpr int kMaxSafetensorsRank = 8;
 /// length within the file and within kMaxSafetensorsHeaderBytes, valid JSON, each entry's dtype
 /// (F32, BF16 or F16; others are kUnsupported), shape (non-negative, rank <= 8, no overflow),
 /// data_offsets (begin <= end, inside the data area, end - begin == numel * element size, no two
-/// tensors overlapping). Throws pilekit::Error (kParseError, kUnsupported or kResourceLimit) whose
-/// message names the offending tensor.
+/// tensors overlapping), and a Tensor's limits (no dimension and no element count beyond
+/// 2^31 - 1: kResourceLimit). Throws pilekit::Error (kParseError, kUnsupported or
+/// kResourceLimit) whose message names the offending tensor, and kOutOfMemory.
 TensorDict parse_safetensors(const void* bytes, std::size_t size);
 
-/// Reads and parses a safetensors file (kIoError when it cannot be read).
+/// Reads and parses a safetensors file (kIoError when it cannot be read or is not a regular
+/// file; kOutOfMemory).
 TensorDict read_safetensors(const std::string& path);
 
 /// Serialises tensors to a safetensors image in `dtype` (names in map order, data packed in the

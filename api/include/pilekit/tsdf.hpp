@@ -187,7 +187,8 @@ class TsdfVolume {
   /// Marching cubes on the tsdf zero level over cells whose 8 corner voxels (voxel centres) all
   /// have weight > 0. Vertices on shared cell edges are shared; vertex colour is interpolated
   /// along the edge, the label is that of the nearer end; normals are area-weighted face normals.
-  /// Output order is deterministic (blocks by coordinates).
+  /// Output order is deterministic (blocks by coordinates). kResourceLimit for a mesh beyond
+  /// int32 indices (2^31 - 1 vertices or (2^31 - 1) / 3 triangles).
   TsdfMesh extract_mesh() const;
 
   /// Renders the surface (first + to - crossing of the trilinearly interpolated tsdf) seen by a
