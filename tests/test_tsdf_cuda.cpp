@@ -12,15 +12,21 @@
 namespace pilekit {
 namespace {
 
-TEST(TsdfCuda, DenseMatchesCpuBitForBit) {
-  if (cuda_device_count() == 0) GTEST_SKIP() << "no CUDA device";
-  const auto scene = testdata::make_synthetic_scene(7, 240, 320);
+// A dense 0.61 x 0.61 x 0.32 m box at 4 mm around the synthetic scenes' objects (on the CPU).
+TsdfConfig scene_box() {
   TsdfConfig c;
   c.storage = TsdfStorage::kDense;
   c.voxel_size = 0.004;
   c.truncation = 0.02;
   c.origin = Eigen::Vector3d(-0.3, -0.3, -0.05);
   c.dims = {152, 152, 80};
+  return c;
+}
+
+TEST(TsdfCuda, DenseMatchesCpuBitForBit) {
+  if (cuda_device_count() == 0) GTEST_SKIP() << "no CUDA device";
+  const auto scene = testdata::make_synthetic_scene(7, 240, 320);
+  TsdfConfig c = scene_box();
   c.with_labels = true;
   c.num_labels = 2;
   TsdfVolume cpu_vol(c);
@@ -63,12 +69,7 @@ TEST(TsdfCuda, DenseMatchesCpuBitForBit) {
 TEST(TsdfCuda, ConcurrentReadsShareOneHostCopy) {
   if (cuda_device_count() == 0) GTEST_SKIP() << "no CUDA device";
   const auto scene = testdata::make_synthetic_scene(8, 240, 320);
-  TsdfConfig c;
-  c.storage = TsdfStorage::kDense;
-  c.voxel_size = 0.004;
-  c.truncation = 0.02;
-  c.origin = Eigen::Vector3d(-0.3, -0.3, -0.05);
-  c.dims = {152, 152, 80};
+  TsdfConfig c = scene_box();
   c.device = Device::cuda(0);
   TsdfVolume vol(c);
   auto depth_d = DeviceBuffer<std::uint16_t>::from_host(scene.depth_mm, c.device);
