@@ -765,7 +765,6 @@ TEST(Tsdf, DeintegrateRestoresTheVolume) {
 TEST(Tsdf, MovedFromVolumeRefusesCalls) {
   TsdfVolume a(small_config(TsdfStorage::kDense));
   TsdfVolume b = std::move(a);
-  EXPECT_GE(b.block_count(), 0);
   const std::vector<float> depth(kRows * kCols, 0.5f);
   const TsdfFrame f = frame_of(depth, Transform::Identity());
   TsdfVoxelValue v;

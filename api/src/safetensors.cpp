@@ -314,15 +314,12 @@ TensorDict parse_safetensors(const void* bytes, std::size_t size) {
 
 namespace {
 
-TensorDict read_file(const std::string& path) {
+/// Reads the `len`-byte regular file `path` (its size from detail::regular_file_size) and parses it.
+TensorDict read_file(const std::string& path, std::uint64_t len) {
   std::ifstream f(path, std::ios::binary);
   if (!f) fail(ErrorCode::kIoError, "read_safetensors: cannot open '" + path + "'");
-  f.seekg(0, std::ios::end);
-  const std::streamoff len = f.tellg();
-  if (len < 0) fail(ErrorCode::kIoError, "read_safetensors: cannot size '" + path + "'");
-  f.seekg(0, std::ios::beg);
   std::vector<std::uint8_t> buf(static_cast<std::size_t>(len));
-  if (len > 0 && !f.read(reinterpret_cast<char*>(buf.data()), len))
+  if (len > 0 && !f.read(reinterpret_cast<char*>(buf.data()), static_cast<std::streamsize>(len)))
     fail(ErrorCode::kIoError, "read_safetensors: cannot read '" + path + "'");
   try {
     return parse_safetensors(buf.data(), buf.size());
@@ -334,8 +331,8 @@ TensorDict read_file(const std::string& path) {
 }  // namespace
 
 TensorDict read_safetensors(const std::string& path) {
-  (void)detail::regular_file_size(path, "read_safetensors");
-  return detail::out_of_memory_as_error("read_safetensors", [&] { return read_file(path); });
+  const std::uint64_t len = detail::regular_file_size(path, "read_safetensors");
+  return detail::out_of_memory_as_error("read_safetensors", [&] { return read_file(path, len); });
 }
 
 std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, StorageDtype dtype) {
