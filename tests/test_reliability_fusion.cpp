@@ -434,9 +434,16 @@ TEST(ReliabilityFusion, OutOfMemoryUpdatesLeaveBlocksAndVoxelsUnchanged) {
       ::testing::ExitedWithCode(0), "scenario: ok");
 }
 
+namespace {
+
 // Scores whose outputs alone need more memory than the process may take (an address-space cap
-// 32 MiB above its current size): kOutOfMemory naming the call, not std::bad_alloc.
-TEST(ReliabilityNetwork, OutOfMemoryScoresAreKOutOfMemory) {
+// 32 MiB above its current size): kOutOfMemory naming the call, not std::bad_alloc. Returns the
+// failed checks ("" when all hold).
+std::string network_out_of_memory_scenario() {
+  std::string failed;
+  const auto check = [&](const ::testing::AssertionResult& ok, const char* what) {
+    if (!ok) failed += std::string(what) + ": " + ok.message() + "; ";
+  };
   const QNetwork net(reference::random_qnetwork(QNetworkVariant::kFusion, 5));
   QObservation ob;
   ob.heightmap.assign(2 * 128 * 128, 0.05f);
@@ -459,22 +466,49 @@ TEST(ReliabilityNetwork, OutOfMemoryScoresAreKOutOfMemory) {
                              poses);
   {
     testdata::AddressSpaceCap cap(std::uint64_t{32} << 20);
-    if (!cap.active()) GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
-    EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many); }, ErrorCode::kOutOfMemory,
-                                      "QNetwork::score"));
-    EXPECT_TRUE(testdata::ThrowsError([&] { net.score(ob, many, bf16); }, ErrorCode::kOutOfMemory,
-                                      "QNetwork::score"));
-    EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses); },
-                                      ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
-    EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses, sbf16); },
-                                      ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"));
+    if (!cap.active()) return "address-space cap unavailable";
+    check(testdata::ThrowsError([&] { net.score(ob, many); }, ErrorCode::kOutOfMemory,
+                                "QNetwork::score"),
+          "QNetwork::score (f32)");
+    check(testdata::ThrowsError([&] { net.score(ob, many, bf16); }, ErrorCode::kOutOfMemory,
+                                "QNetwork::score"),
+          "QNetwork::score (bf16)");
+    check(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses); },
+                                ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"),
+          "ReorientScorer::score_encoded (f32)");
+    check(testdata::ThrowsError([&] { scorer.score_encoded(f, obj, grasps, poses, sbf16); },
+                                ErrorCode::kOutOfMemory, "ReorientScorer::score_encoded"),
+          "ReorientScorer::score_encoded (bf16)");
     // score() names itself, not the score_encoded() it runs on
-    EXPECT_TRUE(testdata::ThrowsError([&] { scorer.score(hm, obj, grasps, poses); },
-                                      ErrorCode::kOutOfMemory,
-                                      "ReorientScorer::score: out of memory"));
+    check(testdata::ThrowsError([&] { scorer.score(hm, obj, grasps, poses); },
+                                ErrorCode::kOutOfMemory, "ReorientScorer::score: out of memory"),
+          "ReorientScorer::score");
   }
   // and the network still scores (the cap lifted)
-  EXPECT_EQ(net.score(ob, ActionSet::code486()).data, q_small.data);
+  check(net.score(ob, ActionSet::code486()).data == q_small.data ? ::testing::AssertionSuccess()
+                                                                 : ::testing::AssertionFailure(),
+        "scores changed after the cap");
+  return failed;
+}
+
+}  // namespace
+
+// In a fresh process (the "threadsafe" death-test style starts the test binary afresh): run
+// after other tests in one process, the allocator could hold freed memory that met the 32 MiB
+// outputs under the cap, and the test failed about half the time after the Tsdf and Occupancy
+// tests.
+TEST(ReliabilityNetwork, OutOfMemoryScoresAreKOutOfMemory) {
+  if (!testdata::AddressSpaceCap(std::uint64_t{1} << 30).active())
+    GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  EXPECT_EXIT(
+      {
+        const std::string failed = network_out_of_memory_scenario();
+        std::fprintf(stderr, "scenario: %s\n", failed.empty() ? "ok" : failed.c_str());
+        std::fflush(stderr);
+        std::_Exit(failed.empty() ? 0 : 1);
+      },
+      ::testing::ExitedWithCode(0), "scenario: ok");
 }
 
 TEST(ReliabilityNetwork, ConcurrentScoresOnOneNetworkMatchSequentialResults) {

@@ -956,6 +956,52 @@ TEST(Tsdf, ClearBoxFacesAreExactFarFromTheOrigin) {
   }
 }
 
+// A volume 10 km from the world's 0 fuses, casts and meshes as the same volume near it: the
+// kernels work relative to config.origin. With float world coordinates (the library before),
+// voxel centres there rounded by up to 0.5 mm, and the tsdf values moved by up to 1/80.
+TEST(Tsdf, FarFromTheWorldOriginMatchesTheSameSceneNearIt) {
+  const Eigen::Vector3d shift(1e4, -1e4, 5e3);
+  for (const TsdfStorage storage : {TsdfStorage::kDense, TsdfStorage::kBlockSparse}) {
+    const TsdfConfig near_c = small_config(storage);
+    TsdfConfig far_c = near_c;
+    far_c.origin += shift;
+    TsdfVolume near_v(near_c), far_v(far_c);
+    const Eigen::Vector3d centre = near_c.origin + Eigen::Vector3d(0.4, 0.4, 0.4);
+    for (const Transform& T : ring_views(centre, 6, 0.5)) {
+      const std::vector<float> d = render_sphere(T, centre, 0.15);
+      near_v.integrate(frame_of(d, T));
+      far_v.integrate(frame_of(d, Eigen::Translation3d(shift) * T));
+    }
+    const auto a = observed_voxels(near_v, near_c), b = observed_voxels(far_v, far_c);
+    ASSERT_GT(a.size(), 1000u);
+    ASSERT_EQ(a.size(), b.size());
+    for (const auto& [k, v] : a) {
+      ASSERT_EQ(b.count(k), 1u);
+      EXPECT_NEAR(b.at(k).tsdf, v.tsdf, 1e-5);
+      EXPECT_EQ(b.at(k).weight, v.weight);
+    }
+    const Transform T = testdata::look_at(centre + Eigen::Vector3d(0.1, -0.2, -0.45), centre);
+    const TsdfRendering ra = near_v.raycast(kK, T, kRows, kCols, 0.1, 2.0),
+                        rb = far_v.raycast(kK, Eigen::Translation3d(shift) * T, kRows, kCols, 0.1,
+                                           2.0);
+    int hits = 0;
+    for (int i = 0; i < kRows * kCols; ++i) {
+      ASSERT_EQ(ra.depth[i] > 0, rb.depth[i] > 0) << i;
+      hits += ra.depth[i] > 0;
+      EXPECT_NEAR(rb.depth[i], ra.depth[i], 1e-5);
+      EXPECT_NEAR(rb.normals[3 * i + 2], ra.normals[3 * i + 2], 1e-4);
+    }
+    EXPECT_GT(hits, 1000);
+    const TsdfMesh ma = near_v.extract_mesh(), mb = far_v.extract_mesh();
+    ASSERT_GT(ma.vertex_count(), 1000u);
+    ASSERT_EQ(ma.vertex_count(), mb.vertex_count());
+    EXPECT_EQ(ma.triangles, mb.triangles);
+    // world vertices, rounded once to float: within half a float ulp at 1e4 (0.49 mm)
+    for (std::size_t i = 0; i < ma.vertices.size(); ++i)
+      EXPECT_NEAR(mb.vertices[i], ma.vertices[i] + shift[i % 3], 6e-4) << i;
+  }
+}
+
 TEST(Tsdf, RaycastSphereDepthNormalsColourLabels) {
   TsdfConfig c = small_config(TsdfStorage::kBlockSparse);
   c.with_color = true;

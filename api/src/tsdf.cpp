@@ -68,9 +68,13 @@ TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
   return c;
 }
 
+// The kernels see the volume in its own frame: world coordinates minus config.origin, taken in
+// double on the host (camera translations here, mesh vertices in extract_mesh). In float world
+// coordinates, 1e4 m from 0 a voxel centre rounded by 1 mm, a fifth of a 5 mm voxel (found by a
+// review); relative to the origin the rounding is that of the scene's own extent.
 kernels::TsdfGridParams tsdf_grid_params(const TsdfConfig& c) {
   kernels::TsdfGridParams g{};
-  for (int a = 0; a < 3; ++a) g.origin[a] = static_cast<float>(c.origin[a]);
+  for (int a = 0; a < 3; ++a) g.origin[a] = 0.0f;
   g.voxel_size = static_cast<float>(c.voxel_size);
   g.inv_voxel = static_cast<float>(1.0 / c.voxel_size);
   g.truncation = static_cast<float>(c.truncation);
@@ -166,7 +170,8 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
   p.cy = static_cast<float>(f.intrinsics.cy);
   p.depth_scale = static_cast<float>(f.depth.depth_scale);
   const Eigen::Matrix3d R = f.T_W_C.linear();
-  const Eigen::Vector3d t = f.T_W_C.translation();
+  // the camera in the volume's own frame (see tsdf_grid_params)
+  const Eigen::Vector3d t = f.T_W_C.translation() - c.origin;
   const Eigen::Matrix3d Rt = R.transpose();
   const Eigen::Vector3d tc = -(Rt * t);
   for (int i = 0; i < 3; ++i) {
@@ -176,7 +181,7 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
     }
     p.t_wc[i] = static_cast<float>(t[i]);
     p.t_cw[i] = static_cast<float>(tc[i]);
-    p.origin[i] = static_cast<float>(c.origin[i]);
+    p.origin[i] = 0.0f;
   }
   p.rows = static_cast<int>(rows);
   p.cols = static_cast<int>(cols);
@@ -426,7 +431,13 @@ bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {
 
 TsdfMesh TsdfVolume::extract_mesh() const {
   detail::check_tsdf_live(impl_.get());
-  return cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config));
+  TsdfMesh mesh = cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config));
+  // the vertices from the volume's own frame to the world, in double (one rounding to float)
+  const Eigen::Vector3d& o = impl_->config.origin;
+  if (o != Eigen::Vector3d::Zero())
+    for (std::size_t i = 0; i < mesh.vertices.size(); ++i)
+      mesh.vertices[i] = static_cast<float>(static_cast<double>(mesh.vertices[i]) + o[i % 3]);
+  return mesh;
 }
 
 // 2^26 pixels (e.g. 8192 x 8192): about 1.3 GB of output images, refused beyond.
@@ -448,7 +459,8 @@ TsdfRendering TsdfVolume::raycast(const CameraIntrinsics& K, const Transform& T_
   float r[9], t[3];
   for (int i = 0; i < 3; ++i) {
     for (int j = 0; j < 3; ++j) r[3 * i + j] = static_cast<float>(T_W_C.linear()(i, j));
-    t[i] = static_cast<float>(T_W_C.translation()[i]);
+    // the camera in the volume's own frame (see tsdf_grid_params)
+    t[i] = static_cast<float>(T_W_C.translation()[i] - impl_->config.origin[i]);
   }
 #ifdef PILEKIT_HAS_CUDA
   if (impl_->gpu)

@@ -20,8 +20,9 @@ std::size_t tsdf_integrate_reference(TsdfRefGrid& g, const std::vector<std::uint
   p.cy = static_cast<float>(K.cy);
   for (int i = 0; i < 3; ++i) {
     for (int j = 0; j < 3; ++j) p.r_wc[3 * i + j] = static_cast<float>(T_W_C.linear()(i, j));
-    p.t_wc[i] = static_cast<float>(T_W_C.translation()[i]);
-    p.origin[i] = static_cast<float>(g.origin[i]);
+    // the band rule works in the volume's own frame (camera minus origin, in double)
+    p.t_wc[i] = static_cast<float>(T_W_C.translation()[i] - g.origin[i]);
+    p.origin[i] = 0.0f;
   }
   p.voxel_size = static_cast<float>(g.voxel);
   p.inv_block = static_cast<float>(1.0 / (8.0 * g.voxel));

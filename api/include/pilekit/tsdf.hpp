@@ -12,6 +12,10 @@
 ///     allocated once;
 ///   - TsdfStorage::kBlockSparse: blocks allocated on first touch (hashed), within 2^20 blocks of
 ///     the origin along each axis (+-42 km at 5 mm; band samples beyond are dropped).
+/// The kernels work in float32 in the volume's own frame (p - o, formed in double on the host),
+/// so precision depends on the distance from o, not from the world's 0: put o near the scene
+/// (a volume 10 km from the world origin fuses as one at 0). Mesh vertices come back in world
+/// coordinates, rounded once to float.
 ///
 /// Integration of a frame (depth, optional colour and labels, intrinsics, T_W_C):
 ///   1. every valid pixel marks the blocks its truncation band passes through (the ray sampled
