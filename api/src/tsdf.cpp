@@ -70,8 +70,8 @@ TsdfConfig check_tsdf_config(const TsdfConfig& in, ErrorCode code) {
 
 // The kernels see the volume in its own frame: world coordinates minus config.origin, taken in
 // double on the host (camera translations here, mesh vertices in extract_mesh). In float world
-// coordinates, 1e4 m from 0 a voxel centre rounded by 1 mm, a fifth of a 5 mm voxel (found by a
-// review); relative to the origin the rounding is that of the scene's own extent.
+// coordinates, 1e4 m from 0 a voxel centre rounded by up to 0.5 mm, a tenth of a 5 mm voxel (a
+// review finding); relative to the origin the rounding is that of the scene's own extent.
 kernels::TsdfGridParams tsdf_grid_params(const TsdfConfig& c) {
   kernels::TsdfGridParams g{};
   for (int a = 0; a < 3; ++a) g.origin[a] = 0.0f;
