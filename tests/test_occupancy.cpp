@@ -263,6 +263,10 @@ TEST(Occupancy, ProjectiveBlockSkippingChangesNothing) {
     const OccupancyUpdateStats st = m.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C, o);
     if (k < 2) EXPECT_GT(st.hit_voxels, 100) << k;
     EXPECT_GT(st.miss_voxels, 1000) << k;  // (view 2: misses only, the table lies beyond)
+    // the skip does its work: most of the box lies outside each view
+    // (3574-4188 of the 4693 blocks skipped)
+    EXPECT_GT(st.skipped_blocks, m.block_count() / 2) << k;
+    EXPECT_LT(st.skipped_blocks, m.block_count()) << k;
     reference::projective_update(ref, s.depth_m, s.rows, s.cols, s.K, s.T_W_C, band,
                                  static_cast<float>(o.max_range), {0, 0, 0},
                                  {c.dense_dims[0] - 1, c.dense_dims[1] - 1, c.dense_dims[2] - 1});

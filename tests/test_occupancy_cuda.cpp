@@ -290,10 +290,14 @@ TEST(OccupancyCuda, ProjectiveBlockSkippingMatchesTheCpu) {
     s.o.max_range = k == 2 ? 0.9 : -1.0;
     const OccupancyUpdateStats want = apply(cpu, s);
     EXPECT_GT(want.miss_voxels, 1000) << k;
+    EXPECT_GT(want.skipped_blocks, cpu.block_count() / 2) << k;
     for (auto& [name, m] : maps) {
       const OccupancyUpdateStats got = apply(m, s);
       EXPECT_EQ(got.hit_voxels, want.hit_voxels) << name << ", view " << k;
       EXPECT_EQ(got.miss_voxels, want.miss_voxels) << name << ", view " << k;
+      // the same blocks skipped (not only the same voxels: a device that skipped none would
+      // give those too)
+      EXPECT_EQ(got.skipped_blocks, want.skipped_blocks) << name << ", view " << k;
       EXPECT_TRUE(SameVoxels(m, cpu)) << name << ", after view " << k;
     }
   }

@@ -139,6 +139,7 @@ OccupancyUpdateStats from_cuda(const cuda::OccCudaStats& c) {
   s.rays = c.rays;
   s.hit_voxels = c.hit_voxels;
   s.miss_voxels = c.miss_voxels;
+  s.skipped_blocks = c.skipped_blocks;
   return s;
 }
 #endif

@@ -705,10 +705,11 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
   // gives back the blocks it added (unobserved so far), allocating nothing, then kOutOfMemory.
   // (allocate_blocks reports its own failures with the store unchanged.)
   constexpr int kMaxChunks = 256;
-  std::vector<std::int64_t> nh, nm;
+  std::vector<std::int64_t> nh, nm, ns;
   try {
     nh.assign(kMaxChunks, 0);
     nm.assign(kMaxChunks, 0);
+    ns.assign(kMaxChunks, 0);
     if (!s.dense) {
       // The blocks the rays of the (strided) pixels reach, up to the measured depth + band.
       std::vector<float> pts;
@@ -773,14 +774,16 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
     const auto at = [dm, cc = local.cols](int r, int c) {
       return dm[static_cast<std::int64_t>(r) * cc + c];
     };
-    std::int64_t hits = 0, misses = 0;
+    std::int64_t hits = 0, misses = 0, skipped = 0;
     for (std::int64_t b = b0; b < b1; ++b) {
       int bc[3];
       s.block_of(b, bc);
       if (kernels::occ_projective_skip_block(bc, local.origin, local.voxel, local.rcw, local.tcw,
                                              local.fx, local.fy, local.cx, local.cy, local.rows,
-                                             local.cols, local.band, local.far_depth))
+                                             local.cols, local.band, local.far_depth)) {
+        ++skipped;
         continue;
+      }
       float* const lb = Lc + b * kOccBlockVoxels;
       for (int k = 0; k < kOccBlockVoxels; ++k) {
         int key[3];
@@ -801,10 +804,12 @@ OccupancyUpdateStats occupancy_projective(OccupancyStore& s, const float* depth_
     }
     nh[ch] = hits;
     nm[ch] = misses;
+    ns[ch] = skipped;
   });
   for (int c = 0; c < chunks; ++c) {
     stats.hit_voxels += nh[c];
     stats.miss_voxels += nm[c];
+    stats.skipped_blocks += ns[c];
   }
   stats.new_blocks = s.block_count() - blocks_before;
   return stats;

@@ -30,8 +30,8 @@ constexpr std::uint64_t kHitBit = 1, kMissBit = 2;
 constexpr std::uint8_t kRayNoEnd = 0, kRayHit = 1, kRaySkip = 3;
 // Device counters of one update.
 // kFarDepth: the largest valid depth of a projective update, as the bits of a positive float
-// (whose order is the unsigned order of its bits).
-enum Counter : int { kRays = 0, kBound, kHits, kMisses, kFarDepth, kCounterCount };
+// (whose order is the unsigned order of its bits). kSkipped: blocks the projective update skips.
+enum Counter : int { kRays = 0, kBound, kHits, kMisses, kFarDepth, kSkipped, kCounterCount };
 
 // ---- atomics: device atomics on the GPU, plain operations in the sequential emulation ---------
 
@@ -355,17 +355,17 @@ struct BlockSkipPhase {
   Pose cw;  // T_C_W
   float fx, fy, cx, cy, band;
   int rows, cols;
-  const ull* counters;
+  ull* counters;
   std::uint8_t* skip;
   PK_HD void operator()(std::int64_t b) const {
     const int bc[3] = {static_cast<int>(b / (static_cast<std::int64_t>(box.nb[1]) * box.nb[2])),
                        static_cast<int>((b / box.nb[2]) % box.nb[1]),
                        static_cast<int>(b % box.nb[2])};
     const float far_depth = bits_float(static_cast<unsigned>(counters[kFarDepth]));
-    skip[b] = kernels::occ_projective_skip_block(bc, box.origin, box.voxel, cw.r, cw.t, fx, fy, cx,
-                                                 cy, rows, cols, band, far_depth)
-                  ? 1
-                  : 0;
+    const bool skipped = kernels::occ_projective_skip_block(
+        bc, box.origin, box.voxel, cw.r, cw.t, fx, fy, cx, cy, rows, cols, band, far_depth);
+    skip[b] = skipped ? 1 : 0;
+    if (skipped) atomic_add(counters + kSkipped, 1);
   }
 };
 
@@ -664,6 +664,7 @@ OccCudaStats OccupancyCuda::projective(const OccCudaDepth& depth, float fx, floa
   OccCudaStats stats;
   stats.hit_voxels = static_cast<std::int64_t>(c[kHits]);
   stats.miss_voxels = static_cast<std::int64_t>(c[kMisses]);
+  stats.skipped_blocks = static_cast<std::int64_t>(c[kSkipped]);
   return stats;
 }
 

@@ -34,7 +34,7 @@ struct OccCudaGrid {
 
 /// Counts of one update (OccCudaStats without new_blocks, which is 0 for dense maps).
 struct OccCudaStats {
-  std::int64_t rays = 0, hit_voxels = 0, miss_voxels = 0;
+  std::int64_t rays = 0, hit_voxels = 0, miss_voxels = 0, skipped_blocks = 0;
 };
 
 /// A depth image in device memory: exactly one of u16 (scaled by `scale` to metres; 0 and 65535

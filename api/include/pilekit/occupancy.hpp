@@ -124,6 +124,9 @@ struct OccupancyUpdateStats {
   std::int64_t hit_voxels = 0;   ///< distinct voxels updated as hits
   std::int64_t miss_voxels = 0;  ///< distinct voxels updated as misses
   std::int64_t new_blocks = 0;   ///< blocks allocated (block-sparse)
+  /// Projective mode: blocks left out whole because none of their voxels can change (behind the
+  /// camera, projecting outside the image, or beyond every valid depth); 0 in the ray modes.
+  std::int64_t skipped_blocks = 0;
 };
 
 /// One observed voxel: its key i and its log-odds value.
