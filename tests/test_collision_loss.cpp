@@ -272,6 +272,39 @@ TEST(CollisionLoss, GradientReachesOtherObjects) {
   EXPECT_GT(r.gradient.row(0).tail<3>().norm(), 1e-3);
 }
 
+// A pile 10 km from the world's 0 gives the loss and gradients of the same pile near it: the
+// kernels work in the scene's frame (world minus the first grid's origin, in double). With float
+// world coordinates (before), translations there rounded to 1 mm, about a tenth of these grids'
+// pitch: the loss moved by 0.1-0.3 %, the gradients by 10-17 % of their largest component, and
+// the refined translations by 0.4-1.5 mm.
+TEST(CollisionLoss, FarFromTheWorldOriginMatchesTheSamePileNearIt) {
+  const Eigen::Vector3d shift(1e4, -1e4, 5e3);
+  for (VoxelizeVariant v : kVariants) {
+    const reference::Scene near_s = reference::random_scene(4, 120, 12, 3);
+    reference::Scene far_s = near_s;
+    for (int n = 0; n < far_s.N; ++n) {
+      far_s.t[n] += shift;
+      far_s.grids[n].origin += shift;
+    }
+    const CollisionLossOptions o = opts(v, LossNormalization::kPerObjectMean);
+    const CollisionLossResult a = collision_loss(near_s.objects(), near_s.fused(), o),
+                              b = collision_loss(far_s.objects(), far_s.fused(), o);
+    ASSERT_GT(a.positive.maxCoeff(), 0.0);  // the piles intersect
+    EXPECT_NEAR(b.loss, a.loss, 1e-6 * std::fabs(a.loss)) << int(v);
+    EXPECT_LE((b.gradient - a.gradient).cwiseAbs().maxCoeff(),
+              1e-5 * a.gradient.cwiseAbs().maxCoeff())
+        << int(v);
+    // and a refinement moves the far pile as the near one
+    RefineOptions ro;
+    ro.loss = o;
+    const RefineResult ra = refine_poses(near_s.objects(), near_s.fused(), ro),
+                       rb = refine_poses(far_s.objects(), far_s.fused(), ro);
+    ASSERT_EQ(ra.translations.size(), rb.translations.size());
+    for (std::size_t n = 0; n < ra.translations.size(); ++n)
+      EXPECT_LE((rb.translations[n] - shift - ra.translations[n]).norm(), 1e-6) << n;
+  }
+}
+
 TEST(CollisionLoss, BitIdenticalForOneAndTwoThreads) {
   const reference::Scene s = reference::random_scene(10, 400, 32, 4);
   auto run = [&](int threads) {
@@ -555,6 +588,24 @@ TEST(CollisionLossBadInput, RejectsAndModifiesNothing) {
     s.sdf[1][7] = std::nanf("");
     EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument, "objects[1].sdf[7]"));
     s.sdf[1][7] = orig.sdf[1][7];
+    // fused values outside [0, 1] (a negative self grid made L- silently 0, other = 5 gave
+    // L+ > 1), and a model point beyond 1e6 m (its bounding radius overflowed a float)
+    s.self[1][3] = -1.0f;
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument,
+                            std::vector<std::string>{"grids[1].self", "voxel 3", "[0, 1]"}));
+    s.self[1][3] = orig.self[1][3];
+    s.other[0][5] = 5.0f;
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument,
+                            std::vector<std::string>{"grids[0].other", "voxel 5", "[0, 1]"}));
+    s.other[0][5] = orig.other[0][5];
+    s.free[1][0] = std::nanf("");
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument,
+                            std::vector<std::string>{"grids[1].free", "non-finite"}));
+    s.free[1][0] = orig.free[1][0];
+    s.points[0][4] = 3e38f;
+    EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kInvalidArgument,
+                            std::vector<std::string>{"objects[0].points", "1e6 m"}));
+    s.points[0][4] = orig.points[0][4];
     g.pop_back();
     EXPECT_TRUE(ThrowsError(make(o, g), ErrorCode::kShapeMismatch, "grids"));
     EXPECT_TRUE(ThrowsError(make({}, {}), ErrorCode::kInvalidArgument, "objects"));
@@ -565,6 +616,7 @@ TEST(CollisionLossBadInput, RejectsAndModifiesNothing) {
   EXPECT_EQ(s.sdf, orig.sdf);
   EXPECT_EQ(s.self, orig.self);
   EXPECT_EQ(s.other, orig.other);
+  EXPECT_EQ(s.free, orig.free);
 }
 
 // An sdf offset past float's range made the weights inf / inf: a finite loss (0) with NaN

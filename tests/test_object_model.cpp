@@ -5,6 +5,7 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <fstream>
 #include <limits>
 #include <random>
@@ -223,6 +224,68 @@ TEST(ModelPoints, FromMemoryMatchesTriangles) {
   EXPECT_TRUE(
       ThrowsError([&] { model_points_from_mesh_memory(junk.data(), junk.size(), "obj", 0.01); },
                   ErrorCode::kParseError, "mesh in memory"));
+}
+
+namespace {
+
+std::string base64(const std::string& in) {
+  static const char* k = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+  std::string out;
+  std::size_t i = 0;
+  for (; i + 2 < in.size(); i += 3) {
+    const unsigned v = (static_cast<unsigned char>(in[i]) << 16) |
+                       (static_cast<unsigned char>(in[i + 1]) << 8) |
+                       static_cast<unsigned char>(in[i + 2]);
+    for (int s = 18; s >= 0; s -= 6) out += k[(v >> s) & 63];
+  }
+  if (i < in.size()) {
+    unsigned v = static_cast<unsigned char>(in[i]) << 16;
+    if (i + 1 < in.size()) v |= static_cast<unsigned char>(in[i + 1]) << 8;
+    out += k[(v >> 18) & 63];
+    out += k[(v >> 12) & 63];
+    out += i + 1 < in.size() ? k[(v >> 6) & 63] : '=';
+    out += '=';
+  }
+  return out;
+}
+
+// A glTF 2.0 scene whose `nodes` nodes all instance one mesh of `vertices` distinct vertices
+// (unindexed triangles), in one JSON string with the buffer as a data URI.
+std::string instanced_gltf(int nodes, int vertices) {
+  std::string buf(static_cast<std::size_t>(vertices) * 12, '\0');
+  for (int i = 0; i < vertices; ++i) {
+    const float p[3] = {1e-4f * i, i % 3 == 1 ? 0.01f : 0.0f, i % 3 == 2 ? 0.01f : 0.0f};
+    std::memcpy(&buf[static_cast<std::size_t>(i) * 12], p, 12);
+  }
+  std::string j = R"({"asset":{"version":"2.0"},"scene":0,"scenes":[{"nodes":[)";
+  for (int n = 0; n < nodes; ++n) j += (n ? "," : "") + std::to_string(n);
+  j += R"(]}],"nodes":[)";
+  for (int n = 0; n < nodes; ++n) j += n ? R"(,{"mesh":0})" : R"({"mesh":0})";
+  j += R"(],"meshes":[{"primitives":[{"attributes":{"POSITION":0},"mode":4}]}],)";
+  j += R"("accessors":[{"bufferView":0,"componentType":5126,"count":)" + std::to_string(vertices) +
+       R"(,"type":"VEC3","min":[0,0,0],"max":[)" + std::to_string(1e-4 * vertices) +
+       R"(,0.01,0.01]}],"bufferViews":[{"buffer":0,"byteLength":)" + std::to_string(buf.size()) +
+       R"(}],"buffers":[{"byteLength":)" + std::to_string(buf.size()) +
+       R"(,"uri":"data:application/octet-stream;base64,)" + base64(buf) + R"("}]})";
+  return j;
+}
+
+}  // namespace
+
+// A small file whose nodes instance one mesh thousands of times is refused before its triangles
+// are collected (they held 2^26+ vertices: about 0.8 GB, then int32 indices past 2^31 on bigger
+// trees; found by a review). The same mesh instanced twice is read and collected: its flat strip
+// then holds no voxel centre, which is the voxelization's error, not the bound's.
+TEST(ModelPoints, InstancedMeshBeyondTheVertexBoundIsRefused) {
+  const std::string few = instanced_gltf(2, 16386);
+  EXPECT_TRUE(
+      ThrowsError([&] { model_points_from_mesh_memory(few.data(), few.size(), "gltf", 0.002); },
+                  ErrorCode::kInvalidArgument, "no voxel centre"));
+  const std::string many = instanced_gltf(4096, 16386);  // 67,117,056 vertices > 2^26
+  EXPECT_LT(many.size(), 400000u);
+  EXPECT_TRUE(
+      ThrowsError([&] { model_points_from_mesh_memory(many.data(), many.size(), "gltf", 0.002); },
+                  ErrorCode::kResourceLimit, std::vector<std::string>{"mesh in memory", "2^26"}));
 }
 
 // The SDF's ring search over the triangle buckets visits only each ring's shell; distances up to

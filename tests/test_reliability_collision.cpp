@@ -493,3 +493,89 @@ TEST(ReliabilityLimits, CollisionFamilyRefusesOversizedRequestsBeforeAllocating)
       },
       ErrorCode::kInvalidArgument, "grid.size"));
 }
+
+namespace {
+
+// Calls whose packed copies of 2^22 points (tens of MB) cannot be had under an address-space
+// cap 16 MiB above the process's size: kOutOfMemory naming the call, not std::bad_alloc (before,
+// these entry points let bad_alloc escape; found by a review). Returns the failed checks.
+std::string collision_out_of_memory_scenario() {
+  std::string failed;
+  const auto check = [&](const ::testing::AssertionResult& ok, const char* what) {
+    if (!ok) failed += std::string(what) + ": " + ok.message() + "; ";
+  };
+  const std::int64_t n = std::int64_t{1} << 22;
+  std::vector<float> pts(static_cast<std::size_t>(3 * n)), sdf(static_cast<std::size_t>(n));
+  for (std::int64_t i = 0; i < n; ++i) {
+    pts[3 * i] = 0.01f * static_cast<float>(i % 97) / 97.0f;
+    pts[3 * i + 1] = 0.01f * static_cast<float>(i % 89) / 89.0f;
+    pts[3 * i + 2] = 0.01f * static_cast<float>(i % 83) / 83.0f;
+    sdf[i] = 0.001f;
+  }
+  const reference::Scene s = reference::random_scene(1, 10, 8, 43);
+  std::vector<CollisionObject> o = s.objects();
+  o[0].points = points_view(pts.data(), n);
+  o[0].sdf = array_view(sdf.data(), n);
+  const std::vector<FusedGrids> g = s.fused();
+  std::vector<float> out(512, 0.0f);
+  const PointsView<const float> few = points_view(pts.data(), 1000);
+  {
+    testdata::AddressSpaceCap cap(std::uint64_t{16} << 20);
+    if (!cap.active()) return "address-space cap unavailable";
+    using testdata::ThrowsError;
+    check(ThrowsError([&] { collision_loss(o, g); }, ErrorCode::kOutOfMemory, "collision_loss"),
+          "collision_loss");
+    check(ThrowsError([&] { refine_poses(o, g); }, ErrorCode::kOutOfMemory, "refine_poses"),
+          "refine_poses");
+    check(
+        ThrowsError([&] { CollisionProblem p(o, g); }, ErrorCode::kOutOfMemory, "CollisionProblem"),
+        "CollisionProblem");
+    check(ThrowsError(
+              [&] {
+                voxelize_points(o[0].points, o[0].sdf, o[0].grid, {},
+                                {grid_view(out.data(), 8, 8, 8), {}, {}});
+              },
+              ErrorCode::kOutOfMemory, "voxelize_points"),
+          "voxelize_points");
+    check(ThrowsError(
+              [&] { icp(few, o[0].points, Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero()); },
+              ErrorCode::kOutOfMemory, "icp"),
+          "icp");
+    check(ThrowsError(
+              [&] {
+                pose_add(o[0].points, Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero(),
+                         Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero());
+              },
+              ErrorCode::kOutOfMemory, "pose_add"),
+          "pose_add");
+    check(ThrowsError(
+              [&] {
+                pose_add_s(o[0].points, Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero(),
+                           Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero());
+              },
+              ErrorCode::kOutOfMemory, "pose_add_s"),
+          "pose_add_s");
+  }
+  // and the calls work on small inputs once the cap is lifted
+  check(collision_loss(s.objects(), g).gradient.allFinite() ? ::testing::AssertionSuccess()
+                                                            : ::testing::AssertionFailure(),
+        "collision_loss after the cap");
+  return failed;
+}
+
+}  // namespace
+
+// In a fresh process (the "threadsafe" death-test style), as the other address-space-cap tests.
+TEST(ReliabilityCollision, OutOfMemoryIsKOutOfMemoryNamingTheCall) {
+  if (!testdata::AddressSpaceCap(std::uint64_t{1} << 30).active())
+    GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  EXPECT_EXIT(
+      {
+        const std::string failed = collision_out_of_memory_scenario();
+        std::fprintf(stderr, "scenario: %s\n", failed.empty() ? "ok" : failed.c_str());
+        std::fflush(stderr);
+        std::_Exit(failed.empty() ? 0 : 1);
+      },
+      ::testing::ExitedWithCode(0), "scenario: ok");
+}

@@ -61,11 +61,32 @@ double point_triangle_d2(const Vec3& p, const Vec3& a, const Vec3& b, const Vec3
   return (p - (a + ab * v + ac * w)).squaredNorm();
 }
 
+// At most 2^26 vertices and triangles per imported mesh (as collision meshes): a node tree can
+// instance one mesh many times, and a small file then held billions (std::bad_alloc, or int32
+// indices past 2^31; found by a review). The totals are bounded before appending.
+constexpr std::size_t kMaxMeshElements = std::size_t{1} << 26;
+
+// Vertices and faces of every mesh instance under `node` (saturating at 2^62: a tree of shared
+// subtrees is counted per path, as collect appends).
+void count_instances(const aiScene* scene, const aiNode* node, std::size_t* nv, std::size_t* nf) {
+  constexpr std::size_t kCap = std::size_t{1} << 62;
+  for (unsigned i = 0; i < node->mNumMeshes && *nv < kCap && *nf < kCap; ++i) {
+    const aiMesh* m = scene->mMeshes[node->mMeshes[i]];
+    *nv += m->mNumVertices;
+    *nf += m->mNumFaces;
+  }
+  for (unsigned i = 0; i < node->mNumChildren && *nv < kCap && *nf < kCap; ++i)
+    count_instances(scene, node->mChildren[i], nv, nf);
+}
+
 void collect(const aiScene* scene, const aiNode* node, const aiMatrix4x4& parent,
-             std::vector<float>& v, std::vector<std::int32_t>& f) {
+             std::vector<float>& v, std::vector<std::int32_t>& f, const std::string& what) {
   const aiMatrix4x4 T = parent * node->mTransformation;
   for (unsigned i = 0; i < node->mNumMeshes; ++i) {
     const aiMesh* m = scene->mMeshes[node->mMeshes[i]];
+    if (v.size() / 3 + m->mNumVertices > kMaxMeshElements ||
+        f.size() / 3 + m->mNumFaces > kMaxMeshElements)
+      fail(ErrorCode::kResourceLimit, what + " has more than 2^26 vertices or triangles");
     const std::int32_t base = static_cast<std::int32_t>(v.size() / 3);
     for (unsigned k = 0; k < m->mNumVertices; ++k) {
       const aiVector3D p = T * m->mVertices[k];
@@ -77,7 +98,8 @@ void collect(const aiScene* scene, const aiNode* node, const aiMatrix4x4& parent
       for (int j = 0; j < 3; ++j) f.push_back(base + static_cast<std::int32_t>(face.mIndices[j]));
     }
   }
-  for (unsigned i = 0; i < node->mNumChildren; ++i) collect(scene, node->mChildren[i], T, v, f);
+  for (unsigned i = 0; i < node->mNumChildren; ++i)
+    collect(scene, node->mChildren[i], T, v, f, what);
 }
 
 Eigen::Matrix3d rot(const Eigen::Vector4d& q) {
@@ -310,9 +332,19 @@ ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiSc
   if (scene == nullptr || scene->mRootNode == nullptr)
     fail(ErrorCode::kParseError,
          "cannot load " + what + ": " + std::string(importer.GetErrorString()));
+  // the totals over every node's mesh instances, bounded before anything is collected
+  std::size_t nv = 0, nf = 0;
+  count_instances(scene, scene->mRootNode, &nv, &nf);
+  if (nv > kMaxMeshElements || nf > kMaxMeshElements)
+    fail(ErrorCode::kResourceLimit, what + " has " + str(nv) + " vertices and " + str(nf) +
+                                        " faces over its node instances, more than 2^26");
   std::vector<float> v;
   std::vector<std::int32_t> f;
-  collect(scene, scene->mRootNode, aiMatrix4x4(), v, f);
+  try {
+    collect(scene, scene->mRootNode, aiMatrix4x4(), v, f, what);
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory, what + ": out of memory collecting its triangles");
+  }
   if (f.empty()) fail(ErrorCode::kParseError, what + " has no triangles");
   try {
     return model_points_from_triangles(v, f, pitch);
@@ -353,207 +385,214 @@ ModelPoints model_points_from_mesh_memory(const void* data, std::size_t size,
 IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,
               const Eigen::Vector4d& quaternion_xyzw, const Eigen::Vector3d& translation,
               const IcpOptions& o) {
-  check_quat(quaternion_xyzw, translation, "initial pose");
-  if (o.max_iterations < 0 || o.max_iterations > 10000)
-    fail(ErrorCode::kInvalidArgument, "options.max_iterations must be in [0, 10000]");
-  detail::check_positive(o.max_correspondence_distance, "options.max_correspondence_distance");
-  if (!(o.convergence_translation >= 0) || !std::isfinite(o.convergence_translation))
-    fail(ErrorCode::kInvalidArgument,
-         "options.convergence_translation must be finite and >= 0, got " +
-             str(o.convergence_translation));
-  if (o.point_to_plane && (o.normal_neighbours < 3 || o.normal_neighbours > 100))
-    fail(ErrorCode::kInvalidArgument, "options.normal_neighbours must be in [3, 100]");
-  const std::vector<Vec3> X = to_vec3(model_points, "model_points");
-  const std::vector<Vec3> Y = to_vec3(observed, "observed");
-  // exact nearest neighbours through a uniform grid (same results and ties as a brute-force scan)
-  const detail::PointGrid grid(Y);
-  // normals of the observed points: PCA of the k nearest neighbours
-  std::vector<Vec3> normals;
-  if (o.point_to_plane) {
-    normals.resize(Y.size());
-    const int k = std::min<int>(o.normal_neighbours, static_cast<int>(Y.size()));
-    cpu::parallel_for(
-        static_cast<std::int64_t>(Y.size()),
-        [&](std::int64_t i) {
-          thread_local std::vector<std::pair<double, std::uint32_t>> d;
-          grid.knn(Y[i], k, d);
-          Vec3 mean = Vec3::Zero();
-          for (int j = 0; j < k; ++j) mean += Y[d[j].second];
-          mean /= k;
-          Eigen::Matrix3d C = Eigen::Matrix3d::Zero();
-          for (int j = 0; j < k; ++j) {
-            const Vec3 e = Y[d[j].second] - mean;
-            C += e * e.transpose();
-          }
-          Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es(C);
-          // Neighbours that coincide or lie on a line leave the normal undefined (the solver
-          // returns some vector of a 2- or 3-D null space): no normal, so the point gives no
-          // constraint (a review found arbitrary normals steering the update).
-          const Eigen::Vector3d ev = es.eigenvalues();  // ascending
-          const bool defined = ev[2] > 0 && ev[1] > 1e-8 * ev[2];
-          normals[i] = defined ? Vec3(es.eigenvectors().col(0)) : Vec3::Zero();
-        },
-        16);
-  }
-  Eigen::Matrix3d R = rot(quaternion_xyzw);
-  Vec3 t = translation;
-  IcpResult r;
-  const double max_d2 = o.max_correspondence_distance * o.max_correspondence_distance;
-  // Exact nearest neighbours each iteration; the previous iteration's match is the search hint
-  // (same result, ties included, but only the few cells around the hint's distance are read).
-  // The sums of the update (point-to-plane normal equations, or the point-to-point centroids and
-  // cross-covariance) are formed in the same parallel pass, per fixed chunk of points in point
-  // order, then added in chunk order: the same result for any number of threads.
-  std::vector<std::int64_t> match(X.size(), -1);
-  std::vector<double> dist2(X.size());
-  constexpr std::int64_t kChunk = 128;
-  const std::int64_t n_x = static_cast<std::int64_t>(X.size());
-  const std::int64_t chunks = (n_x + kChunk - 1) / kChunk;
-  struct Partial {
-    std::int64_t m = 0;
-    Vec3 sp = Vec3::Zero(), sy = Vec3::Zero();    // sums of p - c and y - c
-    Eigen::Matrix3d H = Eigen::Matrix3d::Zero();  // sum of (y - c)(p - c)^T
-    Eigen::Matrix<double, 6, 6> A = Eigen::Matrix<double, 6, 6>::Zero();
-    Eigen::Matrix<double, 6, 1> b = Eigen::Matrix<double, 6, 1>::Zero();
-  };
-  std::vector<Partial> part(static_cast<std::size_t>(chunks));
-  // Point-to-point sums are taken about c, the moved points' centroid at the iteration's start
-  // (matches lie within the correspondence distance of them), so that the one-pass
-  // cross-covariance does not cancel digits when the object sits far from the origin.
-  Vec3 x_mean = Vec3::Zero();
-  for (const Vec3& x : X) x_mean += x;
-  if (!X.empty()) x_mean /= static_cast<double>(X.size());
-  Vec3 c = Vec3::Zero();
-  auto correspond = [&](bool accumulate) {
-    cpu::parallel_for(
-        chunks,
-        [&](std::int64_t k) {
-          Partial P;
-          const std::int64_t e = std::min(n_x, (k + 1) * kChunk);
-          for (std::int64_t i = k * kChunk; i < e; ++i) {
-            const Vec3 p = R * X[i] + t;
-            const auto nn = grid.nearest(p, match[i], max_d2);
-            match[i] = nn.first;
-            dist2[i] = nn.second;
-            if (!accumulate || nn.first < 0 || nn.second > max_d2) continue;
-            const Vec3& y = Y[nn.first];
-            if (o.point_to_plane) {
-              const Vec3& n = normals[nn.first];
-              Eigen::Matrix<double, 6, 1> J;
-              J << p.cross(n), n;
-              const double res = (p - y).dot(n);
-              P.A += J * J.transpose();
-              P.b -= J * res;
-            } else {
-              const Vec3 dp = p - c, dy = y - c;
-              ++P.m;
-              P.sp += dp;
-              P.sy += dy;
-              P.H += dy * dp.transpose();
-            }
-          }
-          part[k] = P;
-        },
-        1);
-  };
-  for (int it = 0; it < o.max_iterations; ++it) {
-    c = R * x_mean + t;
-    correspond(true);
-    Partial S;
-    for (const Partial& P : part) {
-      S.m += P.m;
-      S.sp += P.sp;
-      S.sy += P.sy;
-      S.H += P.H;
-      S.A += P.A;
-      S.b += P.b;
-    }
-    Eigen::Matrix3d dR = Eigen::Matrix3d::Identity();
-    Vec3 dt = Vec3::Zero();
+  return detail::out_of_memory_as_error("icp", [&] {
+    check_quat(quaternion_xyzw, translation, "initial pose");
+    if (o.max_iterations < 0 || o.max_iterations > 10000)
+      fail(ErrorCode::kInvalidArgument, "options.max_iterations must be in [0, 10000]");
+    detail::check_positive(o.max_correspondence_distance, "options.max_correspondence_distance");
+    if (!(o.convergence_translation >= 0) || !std::isfinite(o.convergence_translation))
+      fail(ErrorCode::kInvalidArgument,
+           "options.convergence_translation must be finite and >= 0, got " +
+               str(o.convergence_translation));
+    if (o.point_to_plane && (o.normal_neighbours < 3 || o.normal_neighbours > 100))
+      fail(ErrorCode::kInvalidArgument, "options.normal_neighbours must be in [3, 100]");
+    const std::vector<Vec3> X = to_vec3(model_points, "model_points");
+    const std::vector<Vec3> Y = to_vec3(observed, "observed");
+    // exact nearest neighbours through a uniform grid (same results and ties as a brute-force scan)
+    const detail::PointGrid grid(Y);
+    // normals of the observed points: PCA of the k nearest neighbours
+    std::vector<Vec3> normals;
     if (o.point_to_plane) {
-      Eigen::Matrix<double, 6, 6>& A = S.A;
-      if (A.trace() == 0) break;
-      // Light damping: a partial view (e.g. one planar face) leaves directions unconstrained,
-      // where the undamped normal equations are singular and a step can run away.
-      A.diagonal().array() += 1e-6 * A.trace() / 6;
-      const Eigen::Matrix<double, 6, 1> x = A.ldlt().solve(S.b);
-      if (!x.allFinite()) break;
-      const Vec3 w = x.head<3>();
-      if (w.norm() > 0) dR = Eigen::AngleAxisd(w.norm(), w.normalized()).toRotationMatrix();
-      dt = x.tail<3>();
-    } else {
-      if (S.m < 3) break;
-      // Least-squares rigid motion (Kabsch / Umeyama without scale): the SVD of the
-      // cross-covariance, with the reflection case flipped to a rotation.
-      const double m = static_cast<double>(S.m);
-      const Vec3 mp = S.sp / m, my = S.sy / m;  // centroids, about c
-      const Eigen::Matrix3d sigma = S.H / m - my * mp.transpose();
-      const Eigen::JacobiSVD<Eigen::Matrix3d> svd(sigma, Eigen::ComputeFullU | Eigen::ComputeFullV);
-      const Vec3 sv = svd.singularValues();  // descending
-      if (!(sv[0] > 0)) {
-        dR.setIdentity();  // all matches at one point: a translation only
-      } else if (sv[1] <= 1e-9 * sv[0]) {
-        // Collinear matches fix the line, not the turn about it: U and V's other columns are
-        // arbitrary there, and the SVD's rotation carried an arbitrary twist (up to pi with the
-        // reflection fix). The least turn that takes the line's direction v1 onto u1 (ours).
-        dR = Eigen::Quaterniond::FromTwoVectors(Vec3(svd.matrixV().col(0)),
-                                                Vec3(svd.matrixU().col(0)))
-                 .toRotationMatrix();
-      } else {
-        Eigen::Vector3d d = Eigen::Vector3d::Ones();
-        if (svd.matrixU().determinant() * svd.matrixV().determinant() < 0) d[2] = -1;
-        dR = svd.matrixU() * d.asDiagonal() * svd.matrixV().transpose();
-      }
-      dt = (my + c) - dR * (mp + c);
-      if (!dR.allFinite() || !dt.allFinite()) break;
+      normals.resize(Y.size());
+      const int k = std::min<int>(o.normal_neighbours, static_cast<int>(Y.size()));
+      cpu::parallel_for(
+          static_cast<std::int64_t>(Y.size()),
+          [&](std::int64_t i) {
+            thread_local std::vector<std::pair<double, std::uint32_t>> d;
+            grid.knn(Y[i], k, d);
+            Vec3 mean = Vec3::Zero();
+            for (int j = 0; j < k; ++j) mean += Y[d[j].second];
+            mean /= k;
+            Eigen::Matrix3d C = Eigen::Matrix3d::Zero();
+            for (int j = 0; j < k; ++j) {
+              const Vec3 e = Y[d[j].second] - mean;
+              C += e * e.transpose();
+            }
+            Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> es(C);
+            // Neighbours that coincide or lie on a line leave the normal undefined (the solver
+            // returns some vector of a 2- or 3-D null space): no normal, so the point gives no
+            // constraint (a review found arbitrary normals steering the update).
+            const Eigen::Vector3d ev = es.eigenvalues();  // ascending
+            const bool defined = ev[2] > 0 && ev[1] > 1e-8 * ev[2];
+            normals[i] = defined ? Vec3(es.eigenvectors().col(0)) : Vec3::Zero();
+          },
+          16);
     }
-    const Vec3 t_new = dR * t + dt;
-    R = dR * R;
-    const double moved = (t_new - t).norm();
-    t = t_new;
-    ++r.iterations;
-    if (moved < o.convergence_translation && Eigen::AngleAxisd(dR).angle() < 1e-6) break;
-  }
-  correspond(false);
-  double sum = 0;
-  for (std::size_t i = 0; i < X.size(); ++i)
-    if (match[i] >= 0 && dist2[i] <= max_d2) sum += dist2[i], ++r.inliers;
-  r.rmse = r.inliers ? std::sqrt(sum / r.inliers) : 0.0;
-  Eigen::Quaterniond q(R);
-  q.normalize();
-  if (q.w() < 0) q.coeffs() = -q.coeffs();
-  r.quaternion_xyzw = Eigen::Vector4d(q.x(), q.y(), q.z(), q.w());
-  r.translation = t;
-  return r;
+    Eigen::Matrix3d R = rot(quaternion_xyzw);
+    Vec3 t = translation;
+    IcpResult r;
+    const double max_d2 = o.max_correspondence_distance * o.max_correspondence_distance;
+    // Exact nearest neighbours each iteration; the previous iteration's match is the search hint
+    // (same result, ties included, but only the few cells around the hint's distance are read).
+    // The sums of the update (point-to-plane normal equations, or the point-to-point centroids and
+    // cross-covariance) are formed in the same parallel pass, per fixed chunk of points in point
+    // order, then added in chunk order: the same result for any number of threads.
+    std::vector<std::int64_t> match(X.size(), -1);
+    std::vector<double> dist2(X.size());
+    constexpr std::int64_t kChunk = 128;
+    const std::int64_t n_x = static_cast<std::int64_t>(X.size());
+    const std::int64_t chunks = (n_x + kChunk - 1) / kChunk;
+    struct Partial {
+      std::int64_t m = 0;
+      Vec3 sp = Vec3::Zero(), sy = Vec3::Zero();    // sums of p - c and y - c
+      Eigen::Matrix3d H = Eigen::Matrix3d::Zero();  // sum of (y - c)(p - c)^T
+      Eigen::Matrix<double, 6, 6> A = Eigen::Matrix<double, 6, 6>::Zero();
+      Eigen::Matrix<double, 6, 1> b = Eigen::Matrix<double, 6, 1>::Zero();
+    };
+    std::vector<Partial> part(static_cast<std::size_t>(chunks));
+    // Point-to-point sums are taken about c, the moved points' centroid at the iteration's start
+    // (matches lie within the correspondence distance of them), so that the one-pass
+    // cross-covariance does not cancel digits when the object sits far from the origin.
+    Vec3 x_mean = Vec3::Zero();
+    for (const Vec3& x : X) x_mean += x;
+    if (!X.empty()) x_mean /= static_cast<double>(X.size());
+    Vec3 c = Vec3::Zero();
+    auto correspond = [&](bool accumulate) {
+      cpu::parallel_for(
+          chunks,
+          [&](std::int64_t k) {
+            Partial P;
+            const std::int64_t e = std::min(n_x, (k + 1) * kChunk);
+            for (std::int64_t i = k * kChunk; i < e; ++i) {
+              const Vec3 p = R * X[i] + t;
+              const auto nn = grid.nearest(p, match[i], max_d2);
+              match[i] = nn.first;
+              dist2[i] = nn.second;
+              if (!accumulate || nn.first < 0 || nn.second > max_d2) continue;
+              const Vec3& y = Y[nn.first];
+              if (o.point_to_plane) {
+                const Vec3& n = normals[nn.first];
+                Eigen::Matrix<double, 6, 1> J;
+                J << p.cross(n), n;
+                const double res = (p - y).dot(n);
+                P.A += J * J.transpose();
+                P.b -= J * res;
+              } else {
+                const Vec3 dp = p - c, dy = y - c;
+                ++P.m;
+                P.sp += dp;
+                P.sy += dy;
+                P.H += dy * dp.transpose();
+              }
+            }
+            part[k] = P;
+          },
+          1);
+    };
+    for (int it = 0; it < o.max_iterations; ++it) {
+      c = R * x_mean + t;
+      correspond(true);
+      Partial S;
+      for (const Partial& P : part) {
+        S.m += P.m;
+        S.sp += P.sp;
+        S.sy += P.sy;
+        S.H += P.H;
+        S.A += P.A;
+        S.b += P.b;
+      }
+      Eigen::Matrix3d dR = Eigen::Matrix3d::Identity();
+      Vec3 dt = Vec3::Zero();
+      if (o.point_to_plane) {
+        Eigen::Matrix<double, 6, 6>& A = S.A;
+        if (A.trace() == 0) break;
+        // Light damping: a partial view (e.g. one planar face) leaves directions unconstrained,
+        // where the undamped normal equations are singular and a step can run away.
+        A.diagonal().array() += 1e-6 * A.trace() / 6;
+        const Eigen::Matrix<double, 6, 1> x = A.ldlt().solve(S.b);
+        if (!x.allFinite()) break;
+        const Vec3 w = x.head<3>();
+        if (w.norm() > 0) dR = Eigen::AngleAxisd(w.norm(), w.normalized()).toRotationMatrix();
+        dt = x.tail<3>();
+      } else {
+        if (S.m < 3) break;
+        // Least-squares rigid motion (Kabsch / Umeyama without scale): the SVD of the
+        // cross-covariance, with the reflection case flipped to a rotation.
+        const double m = static_cast<double>(S.m);
+        const Vec3 mp = S.sp / m, my = S.sy / m;  // centroids, about c
+        const Eigen::Matrix3d sigma = S.H / m - my * mp.transpose();
+        const Eigen::JacobiSVD<Eigen::Matrix3d> svd(sigma,
+                                                    Eigen::ComputeFullU | Eigen::ComputeFullV);
+        const Vec3 sv = svd.singularValues();  // descending
+        if (!(sv[0] > 0)) {
+          dR.setIdentity();  // all matches at one point: a translation only
+        } else if (sv[1] <= 1e-9 * sv[0]) {
+          // Collinear matches fix the line, not the turn about it: U and V's other columns are
+          // arbitrary there, and the SVD's rotation carried an arbitrary twist (up to pi with the
+          // reflection fix). The least turn that takes the line's direction v1 onto u1 (ours).
+          dR = Eigen::Quaterniond::FromTwoVectors(Vec3(svd.matrixV().col(0)),
+                                                  Vec3(svd.matrixU().col(0)))
+                   .toRotationMatrix();
+        } else {
+          Eigen::Vector3d d = Eigen::Vector3d::Ones();
+          if (svd.matrixU().determinant() * svd.matrixV().determinant() < 0) d[2] = -1;
+          dR = svd.matrixU() * d.asDiagonal() * svd.matrixV().transpose();
+        }
+        dt = (my + c) - dR * (mp + c);
+        if (!dR.allFinite() || !dt.allFinite()) break;
+      }
+      const Vec3 t_new = dR * t + dt;
+      R = dR * R;
+      const double moved = (t_new - t).norm();
+      t = t_new;
+      ++r.iterations;
+      if (moved < o.convergence_translation && Eigen::AngleAxisd(dR).angle() < 1e-6) break;
+    }
+    correspond(false);
+    double sum = 0;
+    for (std::size_t i = 0; i < X.size(); ++i)
+      if (match[i] >= 0 && dist2[i] <= max_d2) sum += dist2[i], ++r.inliers;
+    r.rmse = r.inliers ? std::sqrt(sum / r.inliers) : 0.0;
+    Eigen::Quaterniond q(R);
+    q.normalize();
+    if (q.w() < 0) q.coeffs() = -q.coeffs();
+    r.quaternion_xyzw = Eigen::Vector4d(q.x(), q.y(), q.z(), q.w());
+    r.translation = t;
+    return r;
+  });
 }
 
 double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
                 const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2) {
-  check_quat(q1, t1, "pose 1");
-  check_quat(q2, t2, "pose 2");
-  const std::vector<Vec3> X = to_vec3(model_points, "model_points");
-  const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
-  double s = 0;
-  for (const Vec3& x : X) s += ((R1 * x + t1) - (R2 * x + t2)).norm();
-  return s / X.size();
+  return detail::out_of_memory_as_error("pose_add", [&] {
+    check_quat(q1, t1, "pose 1");
+    check_quat(q2, t2, "pose 2");
+    const std::vector<Vec3> X = to_vec3(model_points, "model_points");
+    const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
+    double s = 0;
+    for (const Vec3& x : X) s += ((R1 * x + t1) - (R2 * x + t2)).norm();
+    return s / X.size();
+  });
 }
 
 double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q1,
                   const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2) {
-  check_quat(q1, t1, "pose 1");
-  check_quat(q2, t2, "pose 2");
-  const std::vector<Vec3> X = to_vec3(model_points, "model_points");
-  const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
-  std::vector<Vec3> B(X.size());
-  for (std::size_t i = 0; i < X.size(); ++i) B[i] = R2 * X[i] + t2;
-  const detail::PointGrid grid(B);
-  std::vector<double> d(X.size());
-  cpu::parallel_for(
-      static_cast<std::int64_t>(X.size()),
-      [&](std::int64_t i) { d[i] = std::sqrt(grid.nearest(R1 * X[i] + t1).second); }, 64);
-  double s = 0;
-  for (double v : d) s += v;  // fixed order
-  return s / X.size();
+  return detail::out_of_memory_as_error("pose_add_s", [&] {
+    check_quat(q1, t1, "pose 1");
+    check_quat(q2, t2, "pose 2");
+    const std::vector<Vec3> X = to_vec3(model_points, "model_points");
+    const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
+    std::vector<Vec3> B(X.size());
+    for (std::size_t i = 0; i < X.size(); ++i) B[i] = R2 * X[i] + t2;
+    const detail::PointGrid grid(B);
+    std::vector<double> d(X.size());
+    cpu::parallel_for(
+        static_cast<std::int64_t>(X.size()),
+        [&](std::int64_t i) { d[i] = std::sqrt(grid.nearest(R1 * X[i] + t1).second); }, 64);
+    double s = 0;
+    for (double v : d) s += v;  // fixed order
+    return s / X.size();
+  });
 }
 
 double pose_auc(const std::vector<double>& errors, double max_threshold) {

@@ -48,11 +48,12 @@ void check_grid_spec(const VoxelGridSpec& g, const std::string& name) {
     fail(ErrorCode::kInvalidArgument, name + " does not fit in float32 index arithmetic");
 }
 
-kernels::VoxGrid to_kernel(const VoxelGridSpec& g) {
+// The grid for the kernels, its origin minus `shift` (in double; a collision scene's frame).
+kernels::VoxGrid to_kernel(const VoxelGridSpec& g, const Eigen::Vector3d& shift = {0, 0, 0}) {
   kernels::VoxGrid k;
-  k.ox = static_cast<float>(g.origin.x());
-  k.oy = static_cast<float>(g.origin.y());
-  k.oz = static_cast<float>(g.origin.z());
+  k.ox = static_cast<float>(g.origin.x() - shift.x());
+  k.oy = static_cast<float>(g.origin.y() - shift.y());
+  k.oz = static_cast<float>(g.origin.z() - shift.z());
   k.pitch = static_cast<float>(g.pitch);
   k.n = g.size;
   return k;
@@ -129,8 +130,8 @@ void check_points_finite(PointsView<const float> p, const std::string& name) {
         fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at point " + str(i));
 }
 
-// Precomputed "all values finite" of a grid view (-1: not scanned, check_grid_view scans).
-using FiniteFlag = signed char;
+// Precomputed "all values in [0, 1]" of a grid view (-1: not scanned, check_grid_view scans).
+using RangeFlag = signed char;
 
 // True when v looks like a grid check_grid_view would accept up to its value scan, so the scan
 // can run early (in parallel); anything else is left to check_grid_view's own checks.
@@ -140,7 +141,7 @@ bool scannable(GridView<const float> v, int size) {
 }
 
 void check_grid_view(GridView<const float> v, int size, const std::string& name, bool required,
-                     FiniteFlag finite = -1) {
+                     RangeFlag finite = -1) {
   if (v.empty()) {
     if (required) fail(ErrorCode::kNullPointer, name + " is required");
     return;
@@ -152,10 +153,17 @@ void check_grid_view(GridView<const float> v, int size, const std::string& name,
                                         " x " + str(v.shape[2]) + " but the object's grid is " +
                                         str(size) + "^3");
   if (!v.is_contiguous()) fail(ErrorCode::kBadStride, name + " must be contiguous (z fastest)");
-  if (finite == 1 || (finite < 0 && all_finite(v.data, v.size()))) return;
-  for (std::int64_t k = 0; k < v.size(); ++k)
-    if (!std::isfinite(v.data[k]))
+  // values in [0, 1] as documented (a negative self grid made sum(self) <= 0 and L- silently 0;
+  // other = 5 gave L+ > 1; found by a review)
+  if (finite == 1 || (finite < 0 && cpu::first_outside_unit(v.data, v.size()) < 0)) return;
+  for (std::int64_t k = 0; k < v.size(); ++k) {
+    const float x = v.data[k];
+    if (!std::isfinite(x))
       fail(ErrorCode::kInvalidArgument, name + " has a non-finite value at voxel " + str(k));
+    if (!(x >= 0.0f && x <= 1.0f))
+      fail(ErrorCode::kInvalidArgument,
+           name + " has the value " + str(x) + " at voxel " + str(k) + ", outside [0, 1]");
+  }
 }
 
 // Sum of n values in double, as 16 interleaved partial sums added in a fixed order (a sequential
@@ -171,6 +179,16 @@ void check_pose(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::s
          name + ".quaternion_xyzw has norm " + str(n) + " (must be in (1e-6, 1e6))");
   if (t.cwiseAbs().maxCoeff() > 1e6)
     fail(ErrorCode::kInvalidArgument, name + ".translation is larger than 1e6 m");
+}
+
+// Model points within 1e6 m of the model origin, as translations (r2: the largest squared norm of
+// object n's points): beyond, the bounding radius overflowed its float cast (found by a review).
+bool check_radius(double r2, int n, std::vector<std::exception_ptr>& errors) {
+  if (r2 <= 1e12) return true;
+  errors[n] = std::make_exception_ptr(
+      Error(ErrorCode::kInvalidArgument,
+            "objects[" + str(n) + "].points has a point farther than 1e6 m from the model origin"));
+  return false;
 }
 
 // Validates the inputs and fills `s` (every member; a scene from an earlier call, whole or left
@@ -189,7 +207,7 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
   // the sums of the self grids run first, over the CPU threads; errors are still reported in
   // argument order by the checks below.
   const std::size_t N0 = objects.size();
-  std::vector<FiniteFlag> finite(3 * N0, -1);
+  std::vector<RangeFlag> finite(3 * N0, -1);
   std::vector<double> self_sum(N0, 0.0);
   cpu::parallel_for(
       static_cast<std::int64_t>(3 * N0),
@@ -200,14 +218,14 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
         const GridView<const float>& v = *views[j % 3];
         if (size < 1 || size > kMaxGridSize || !scannable(v, size)) return;
         if (j % 3 == 0) {
-          // one pass over the self grid: the sum is finite exactly when every value is (an inf or
-          // NaN makes it inf or NaN; finite floats cannot overflow a double sum of at most 256^3
-          // values); check_grid_view finds the bad voxel for the message
-          const double sum = grid_sum(v.data, v.size());
-          finite[j] = std::isfinite(sum) ? 1 : 0;
-          if (finite[j] == 1) self_sum[i] = sum;
+          // one pass over the self grid: its sum and the range test; check_grid_view finds the
+          // bad voxel for the message
+          bool in_unit = false;
+          const double sum = cpu::sum_in_16_unit(v.data, v.size(), &in_unit);
+          finite[j] = in_unit ? 1 : 0;
+          if (in_unit) self_sum[i] = sum;
         } else {
-          finite[j] = all_finite(v.data, v.size()) ? 1 : 0;
+          finite[j] = cpu::first_outside_unit(v.data, v.size()) < 0 ? 1 : 0;
         }
       },
       1);
@@ -254,9 +272,12 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
   s.other.clear();
   s.free.clear();
   s.self_sum.clear();
+  // the scene frame: world minus the first grid's origin (a pile's grids and poses lie near it)
+  const Eigen::Vector3d shift = objects[0].grid.origin;
+  for (int a = 0; a < 3; ++a) s.shift[a] = shift[a];
   for (int n = 0; n < N; ++n) {
     s.offsets[n + 1] = static_cast<std::int32_t>(s.offsets[n] + objects[n].points.shape[0]);
-    s.grids.push_back(to_kernel(objects[n].grid));
+    s.grids.push_back(to_kernel(objects[n].grid, shift));
     s.self.push_back(grids[n].self.data);
     s.other.push_back(grids[n].other.empty() ? nullptr : grids[n].other.data);
     s.free.push_back(grids[n].free.empty() ? nullptr : grids[n].free.data);
@@ -286,6 +307,7 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
         if (packed) {
           const double r2 = cpu::pack_points_contiguous(o.points.data, k, &s.px[b], &s.py[b],
                                                         &s.pz[b], &s.hom[4 * std::size_t(b)]);
+          if (!check_radius(r2, n, errors)) return;
           s.radius[n] = static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6);
           cpu::finish_object(s, n, true);
           return;
@@ -300,6 +322,7 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
           }
           r2 = std::max(r2, double(x[0]) * x[0] + double(x[1]) * x[1] + double(x[2]) * x[2]);
         }
+        if (!check_radius(r2, n, errors)) return;
         s.radius[n] = static_cast<float>(std::sqrt(r2) * (1 + 1e-5) + 1e-6);
         cpu::finish_object(s, n);
       },
@@ -411,6 +434,7 @@ cuda::CollisionSceneView scene_view(const cpu::CollisionScene& s) {
   v.other = s.other.data();
   v.free = s.free.data();
   v.self_sum = s.self_sum.data();
+  for (int a = 0; a < 3; ++a) v.shift[a] = s.shift[a];
   return v;
 }
 #endif
@@ -560,13 +584,15 @@ RefineResult refine_on(const std::vector<CollisionObject>& objects,
 CollisionLossResult collision_loss(const std::vector<CollisionObject>& objects,
                                    const std::vector<FusedGrids>& grids,
                                    const CollisionLossOptions& options, Device device) {
-  return loss_on(objects, grids, options, device, 0);
+  return detail::out_of_memory_as_error(
+      "collision_loss", [&] { return loss_on(objects, grids, options, device, 0); });
 }
 
 RefineResult refine_poses(const std::vector<CollisionObject>& objects,
                           const std::vector<FusedGrids>& grids, const RefineOptions& o,
                           Device device) {
-  return refine_on(objects, grids, o, device, 0);
+  return detail::out_of_memory_as_error("refine_poses",
+                                        [&] { return refine_on(objects, grids, o, device, 0); });
 }
 
 struct CollisionProblem::Impl {
@@ -583,32 +609,34 @@ struct CollisionProblem::Impl {
 CollisionProblem::CollisionProblem(const std::vector<CollisionObject>& objects,
                                    const std::vector<FusedGrids>& grids,
                                    const CollisionLossOptions& options, Device device) {
-  check_loss_device(Op::kCollisionLoss, device);
-  auto m = std::make_unique<Impl>();
-  m->s = build_scene(objects, grids, options);
-  m->initial = pack_poses(objects);
-  m->device = device;
-  const int N = m->s.N;
-  m->self.resize(N);
-  m->other.resize(N);
-  m->free.resize(N);
-  for (int n = 0; n < N; ++n) {
-    const std::size_t size = static_cast<std::size_t>(m->s.grids[n].n);
-    const std::size_t count = size * size * size;
-    auto own = [&](const float*& p, std::vector<float>& copy) {
-      if (p == nullptr) return;
-      copy.assign(p, p + count);
-      p = copy.data();
-    };
-    own(m->s.self[n], m->self[n]);
-    own(m->s.other[n], m->other[n]);
-    own(m->s.free[n], m->free[n]);
-  }
+  detail::out_of_memory_as_error("CollisionProblem", [&] {
+    check_loss_device(Op::kCollisionLoss, device);
+    auto m = std::make_unique<Impl>();
+    m->s = build_scene(objects, grids, options);
+    m->initial = pack_poses(objects);
+    m->device = device;
+    const int N = m->s.N;
+    m->self.resize(N);
+    m->other.resize(N);
+    m->free.resize(N);
+    for (int n = 0; n < N; ++n) {
+      const std::size_t size = static_cast<std::size_t>(m->s.grids[n].n);
+      const std::size_t count = size * size * size;
+      auto own = [&](const float*& p, std::vector<float>& copy) {
+        if (p == nullptr) return;
+        copy.assign(p, p + count);
+        p = copy.data();
+      };
+      own(m->s.self[n], m->self[n]);
+      own(m->s.other[n], m->other[n]);
+      own(m->s.free[n], m->free[n]);
+    }
 #ifdef PILEKIT_HAS_CUDA
-  if (device.is_cuda())
-    m->cuda = std::make_unique<cuda::CollisionLossCuda>(scene_view(m->s), device.index());
+    if (device.is_cuda())
+      m->cuda = std::make_unique<cuda::CollisionLossCuda>(scene_view(m->s), device.index());
 #endif
-  impl_ = std::move(m);
+    impl_ = std::move(m);
+  });
 }
 
 CollisionProblem::~CollisionProblem() = default;
@@ -637,33 +665,35 @@ Eigen::MatrixXd CollisionProblem::initial_poses() const {
 }
 
 CollisionLossResult CollisionProblem::evaluate(const Eigen::MatrixXd& poses) const {
-  check_not_moved_from(impl_.get());
-  Impl& m = *impl_;
-  const int N = m.s.N;
-  if (poses.rows() != N || poses.cols() != 7)
-    fail(ErrorCode::kShapeMismatch, "poses is " + str(poses.rows()) + " x " + str(poses.cols()) +
-                                        ", expected " + str(N) +
-                                        " x 7 (qx, qy, qz, qw, tx, ty, tz per object)");
-  std::vector<double> x(7 * N);
-  for (int n = 0; n < N; ++n) {
-    const Eigen::Vector4d q = poses.row(n).head<4>().transpose();
-    const Eigen::Vector3d t = poses.row(n).tail<3>().transpose();
-    check_pose(q, t, "poses row " + str(n));
-    for (int i = 0; i < 7; ++i) x[7 * n + i] = poses(n, i);
-  }
-  std::vector<double> grad(7 * N);
-  std::vector<kernels::LossSums> sums(N);
-  double loss = 0;
+  return detail::out_of_memory_as_error("CollisionProblem::evaluate", [&] {
+    check_not_moved_from(impl_.get());
+    Impl& m = *impl_;
+    const int N = m.s.N;
+    if (poses.rows() != N || poses.cols() != 7)
+      fail(ErrorCode::kShapeMismatch, "poses is " + str(poses.rows()) + " x " + str(poses.cols()) +
+                                          ", expected " + str(N) +
+                                          " x 7 (qx, qy, qz, qw, tx, ty, tz per object)");
+    std::vector<double> x(7 * N);
+    for (int n = 0; n < N; ++n) {
+      const Eigen::Vector4d q = poses.row(n).head<4>().transpose();
+      const Eigen::Vector3d t = poses.row(n).tail<3>().transpose();
+      check_pose(q, t, "poses row " + str(n));
+      for (int i = 0; i < 7; ++i) x[7 * n + i] = poses(n, i);
+    }
+    std::vector<double> grad(7 * N);
+    std::vector<kernels::LossSums> sums(N);
+    double loss = 0;
 #ifdef PILEKIT_HAS_CUDA
-  if (m.cuda) {
-    std::lock_guard<std::mutex> lock(m.cuda_mutex);
-    loss = m.cuda->evaluate(x.data(), grad.data(), sums.data());
-    return loss_result(loss, grad, sums);
-  }
+    if (m.cuda) {
+      std::lock_guard<std::mutex> lock(m.cuda_mutex);
+      loss = m.cuda->evaluate(x.data(), grad.data(), sums.data());
+      return loss_result(loss, grad, sums);
+    }
 #endif
-  PooledWorkspace pw;
-  loss = cpu::collision_loss(m.s, x.data(), grad.data(), sums.data(), *pw.w);
-  return loss_result(loss, grad, sums);
+    PooledWorkspace pw;
+    loss = cpu::collision_loss(m.s, x.data(), grad.data(), sums.data(), *pw.w);
+    return loss_result(loss, grad, sums);
+  });
 }
 
 namespace detail {
@@ -794,29 +824,31 @@ std::vector<float> packed_points(PointsView<const float> p) {
 void voxelize_points(PointsView<const float> points, ArrayView<const float> sdf,
                      const VoxelGridSpec& grid, const CollisionLossOptions& options,
                      const VoxelizeOutput& out, Device device) {
-  const bool weights = !out.surface.empty() || !out.inside.empty();
-  check_grid_spec(grid, "grid");  // first: the output shapes are checked against grid.size
-  check_out_grid(out.grid, grid.size, device, "out.grid", true);
-  check_out_grid(out.surface, grid.size, device, "out.surface", false);
-  check_out_grid(out.inside, grid.size, device, "out.inside", false);
-  detail::check_device_usable(Op::kVoxelizePoints, device, "device");
-  VoxelizeArgs a = check_voxelize(points, sdf, grid, options, weights, device);
-  const kernels::VoxGrid g = to_kernel(grid);
-  const kernels::VoxelizeMode mode = to_kernel(options.variant);
+  return detail::out_of_memory_as_error("voxelize_points", [&] {
+    const bool weights = !out.surface.empty() || !out.inside.empty();
+    check_grid_spec(grid, "grid");  // first: the output shapes are checked against grid.size
+    check_out_grid(out.grid, grid.size, device, "out.grid", true);
+    check_out_grid(out.surface, grid.size, device, "out.surface", false);
+    check_out_grid(out.inside, grid.size, device, "out.inside", false);
+    detail::check_device_usable(Op::kVoxelizePoints, device, "device");
+    VoxelizeArgs a = check_voxelize(points, sdf, grid, options, weights, device);
+    const kernels::VoxGrid g = to_kernel(grid);
+    const kernels::VoxelizeMode mode = to_kernel(options.variant);
 #ifdef PILEKIT_HAS_CUDA
-  if (device.is_cuda()) {
-    cuda::voxelize(device.index(), points, sdf, float(options.sdf_offset), g, mode, out);
-    return;
-  }
+    if (device.is_cuda()) {
+      cuda::voxelize(device.index(), points, sdf, float(options.sdf_offset), g, mode, out);
+      return;
+    }
 #endif
-  const std::vector<float> p = packed_points(points);
-  const std::int64_t nv = out.grid.size();
-  std::vector<float> gr(nv), su(weights ? nv : 0), in(weights ? nv : 0);
-  cpu::voxelize(p.data(), 3, points.shape[0], a.w_in.data(), a.w_surf.data(), g, mode, gr.data(),
-                weights ? su.data() : nullptr, weights ? in.data() : nullptr);
-  scatter_to(gr, out.grid);
-  scatter_to(su, out.surface);
-  scatter_to(in, out.inside);
+    const std::vector<float> p = packed_points(points);
+    const std::int64_t nv = out.grid.size();
+    std::vector<float> gr(nv), su(weights ? nv : 0), in(weights ? nv : 0);
+    cpu::voxelize(p.data(), 3, points.shape[0], a.w_in.data(), a.w_surf.data(), g, mode, gr.data(),
+                  weights ? su.data() : nullptr, weights ? in.data() : nullptr);
+    scatter_to(gr, out.grid);
+    scatter_to(su, out.surface);
+    scatter_to(in, out.inside);
+  });
 }
 
 void voxelize_points_backward(PointsView<const float> points, ArrayView<const float> sdf,
@@ -824,41 +856,43 @@ void voxelize_points_backward(PointsView<const float> points, ArrayView<const fl
                               GridView<const float> grad_grid, GridView<const float> grad_surface,
                               GridView<const float> grad_inside, PointsView<float> grad_points,
                               Device device) {
-  const bool weights = !grad_surface.empty() || !grad_inside.empty();
-  check_grid_spec(grid, "grid");
-  check_out_grid(grad_grid, grid.size, device, "grad_grid", false);
-  check_out_grid(grad_surface, grid.size, device, "grad_surface", false);
-  check_out_grid(grad_inside, grid.size, device, "grad_inside", false);
-  check_points(PointsView<const float>(grad_points), "grad_points", device);
-  detail::check_device_usable(Op::kVoxelizePoints, device, "device");
-  VoxelizeArgs a = check_voxelize(points, sdf, grid, options, weights, device);
-  if (grad_points.shape[0] != points.shape[0])
-    fail(ErrorCode::kShapeMismatch, "grad_points has " + str(grad_points.shape[0]) +
-                                        " rows but points has " + str(points.shape[0]));
-  const kernels::VoxGrid g = to_kernel(grid);
-  const kernels::VoxelizeMode mode = to_kernel(options.variant);
+  return detail::out_of_memory_as_error("voxelize_points_backward", [&] {
+    const bool weights = !grad_surface.empty() || !grad_inside.empty();
+    check_grid_spec(grid, "grid");
+    check_out_grid(grad_grid, grid.size, device, "grad_grid", false);
+    check_out_grid(grad_surface, grid.size, device, "grad_surface", false);
+    check_out_grid(grad_inside, grid.size, device, "grad_inside", false);
+    check_points(PointsView<const float>(grad_points), "grad_points", device);
+    detail::check_device_usable(Op::kVoxelizePoints, device, "device");
+    VoxelizeArgs a = check_voxelize(points, sdf, grid, options, weights, device);
+    if (grad_points.shape[0] != points.shape[0])
+      fail(ErrorCode::kShapeMismatch, "grad_points has " + str(grad_points.shape[0]) +
+                                          " rows but points has " + str(points.shape[0]));
+    const kernels::VoxGrid g = to_kernel(grid);
+    const kernels::VoxelizeMode mode = to_kernel(options.variant);
 #ifdef PILEKIT_HAS_CUDA
-  if (device.is_cuda()) {
-    cuda::voxelize_backward(device.index(), points, sdf, float(options.sdf_offset), g, mode,
-                            grad_grid, grad_surface, grad_inside, grad_points);
-    return;
-  }
+    if (device.is_cuda()) {
+      cuda::voxelize_backward(device.index(), points, sdf, float(options.sdf_offset), g, mode,
+                              grad_grid, grad_surface, grad_inside, grad_points);
+      return;
+    }
 #endif
-  if (device.is_cpu()) {
-    for (const auto* v : {&grad_grid, &grad_surface, &grad_inside})
-      for (float x : gather(*v))
-        if (!std::isfinite(x)) fail(ErrorCode::kInvalidArgument, "a gradient grid is not finite");
-  }
-  const std::vector<float> p = packed_points(points);
-  const std::vector<float> gg = gather(grad_grid), gs = gather(grad_surface),
-                           gi = gather(grad_inside);
-  std::vector<float> out(3 * points.shape[0]);
-  cpu::voxelize_backward(p.data(), 3, points.shape[0], a.w_in.data(), a.w_surf.data(), g, mode,
-                         gg.empty() ? nullptr : gg.data(), gs.empty() ? nullptr : gs.data(),
-                         gi.empty() ? nullptr : gi.data(), out.data(), 3);
-  for (std::int64_t i = 0; i < points.shape[0]; ++i)
-    for (int c = 0; c < 3; ++c)
-      grad_points.data[i * grad_points.strides[0] + c * grad_points.strides[1]] = out[3 * i + c];
+    if (device.is_cpu()) {
+      for (const auto* v : {&grad_grid, &grad_surface, &grad_inside})
+        for (float x : gather(*v))
+          if (!std::isfinite(x)) fail(ErrorCode::kInvalidArgument, "a gradient grid is not finite");
+    }
+    const std::vector<float> p = packed_points(points);
+    const std::vector<float> gg = gather(grad_grid), gs = gather(grad_surface),
+                             gi = gather(grad_inside);
+    std::vector<float> out(3 * points.shape[0]);
+    cpu::voxelize_backward(p.data(), 3, points.shape[0], a.w_in.data(), a.w_surf.data(), g, mode,
+                           gg.empty() ? nullptr : gg.data(), gs.empty() ? nullptr : gs.data(),
+                           gi.empty() ? nullptr : gi.data(), out.data(), 3);
+    for (std::int64_t i = 0; i < points.shape[0]; ++i)
+      for (int c = 0; c < 3; ++c)
+        grad_points.data[i * grad_points.strides[0] + c * grad_points.strides[1]] = out[3 * i + c];
+  });
 }
 
 }  // namespace pilekit

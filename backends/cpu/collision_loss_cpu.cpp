@@ -1287,13 +1287,14 @@ double collision_loss(const CollisionScene& s, const double* poses, double* grad
   ws.prepare(s);
   const kernels::VoxelizeMode mode = s.mode;
   const int h = mode.half_window();
-  // 1. Rotation and translation of every object (float, as the kernels).
+  // 1. Rotation and translation of every object (float, as the kernels; the translation in the
+  // scene frame).
   std::vector<collision_detail::Frame> pose(N);
   for (int n = 0; n < N; ++n) {
     const float q[4] = {float(poses[7 * n]), float(poses[7 * n + 1]), float(poses[7 * n + 2]),
                         float(poses[7 * n + 3])};
     kernels::rotation_from_quaternion(q, pose[n].R);
-    for (int a = 0; a < 3; ++a) pose[n].t[a] = float(poses[7 * n + 4 + a]);
+    for (int a = 0; a < 3; ++a) pose[n].t[a] = float(poses[7 * n + 4 + a] - s.shift[a]);
   }
 
   // 2. Per grid: voxelize this object and the others that matter, loss sums, backward inputs.

@@ -52,7 +52,11 @@ struct CollisionScene {
   // the same as (w_in, w_surf) pairs, each pair's 8 bytes as one double (finish_object)
   LineVector<double> w_pair;
   std::vector<float> radius;            // max |x_M| per object (bounding sphere about the origin)
-  std::vector<kernels::VoxGrid> grids;  // per object
+  std::vector<kernels::VoxGrid> grids;  // per object, in the scene frame (below)
+  // The scene frame: world coordinates minus `shift` (the first object's grid origin), formed in
+  // double before the cast to float, for the grid origins here and the translations of every
+  // evaluation; a pile 10 km from the world's 0 computes as one near it.
+  double shift[3] = {0.0, 0.0, 0.0};
   std::vector<const float*> self, other, free;  // contiguous n^3 host grids; other/free nullable
   std::vector<double> self_sum;                 // sum(self) per object (den-)
   // culling blocks: runs of kCullBlock consecutive points of one object, with their model-frame
@@ -77,6 +81,10 @@ std::int64_t first_non_finite(const float* p, std::int64_t n);
 /// The sum in double of n contiguous floats as 16 interleaved partial sums (float i goes to
 /// partial i % 16, the last n % 16 to partial 0), then the partials added in order.
 double sum_in_16(const float* p, std::int64_t n);
+/// The index of the first of n contiguous floats outside [0, 1] (NaN included), or -1.
+std::int64_t first_outside_unit(const float* p, std::int64_t n);
+/// sum_in_16, and in *in_unit whether every value lies in [0, 1] (NaN does not).
+double sum_in_16_unit(const float* p, std::int64_t n, bool* in_unit);
 /// max(0, max_i (sdf_i + offset)) of n contiguous finite values.
 float max_clamped_sdf(const float* sdf, std::int64_t n, float offset);
 /// kernels::sdf_weights of n contiguous values into w_in and w_surf, and their pairs into w_pair

@@ -58,6 +58,69 @@ std::int64_t FirstNonFinite(const float* HWY_RESTRICT p, std::int64_t n) {
   return -1;
 }
 
+// The first of n floats outside [0, 1] (NaN included), or -1.
+std::int64_t FirstOutsideUnit(const float* HWY_RESTRICT p, std::int64_t n) {
+  std::int64_t i = 0;
+#if HWY_TARGET != HWY_SCALAR
+  const hn::ScalableTag<float> d;
+  const std::int64_t L = static_cast<std::int64_t>(hn::Lanes(d));
+  const auto zero = hn::Zero(d), one = hn::Set(d, 1.0f);
+  // 4 vectors per step, one branch
+  for (; i + 4 * L <= n; i += 4 * L) {
+    auto in = hn::Ge(hn::LoadU(d, p + i), zero);
+    for (int k = 0; k < 4; ++k) {
+      const auto v = hn::LoadU(d, p + i + k * L);
+      in = hn::And(in, hn::And(hn::Ge(v, zero), hn::Le(v, one)));
+    }
+    if (!hn::AllTrue(d, in)) break;  // the scalar loop finds it
+  }
+#endif
+  for (; i < n; ++i)
+    if (!(p[i] >= 0.0f && p[i] <= 1.0f)) return i;
+  return -1;
+}
+
+// SumIn16, and whether every value lies in [0, 1] (one pass: the fused self grids).
+double SumIn16Unit(const float* HWY_RESTRICT p, std::int64_t n, bool* in_unit) {
+  double part[kSumPartials] = {};
+  bool ok = true;
+  std::int64_t i = 0;
+#if HWY_TARGET != HWY_SCALAR
+  const hn::ScalableTag<double> dd;
+  const hn::Rebind<float, decltype(dd)> df;
+  constexpr int kMaxL = static_cast<int>(hn::MaxLanes(dd));
+  static_assert(kSumPartials % kMaxL == 0, "the partial sums are whole vectors");
+  const int L = static_cast<int>(hn::Lanes(dd));
+  const int groups = kSumPartials / L;
+  const auto zero = hn::Zero(df), one = hn::Set(df, 1.0f);
+  auto in = hn::Ge(one, zero);  // all true
+  hn::Vec<decltype(dd)> acc[kSumPartials];
+  for (int j = 0; j < groups; ++j) acc[j] = hn::Zero(dd);
+  for (; i + kSumPartials <= n; i += kSumPartials)
+    for (int j = 0; j < groups; ++j) {
+      const auto v = hn::LoadU(df, p + i + j * L);
+      in = hn::And(in, hn::And(hn::Ge(v, zero), hn::Le(v, one)));
+      acc[j] = hn::Add(acc[j], hn::PromoteTo(dd, v));
+    }
+  for (int j = 0; j < groups; ++j) hn::StoreU(acc[j], dd, part + j * L);
+  ok = hn::AllTrue(df, in);
+#else
+  for (; i + kSumPartials <= n; i += kSumPartials)
+    for (int j = 0; j < kSumPartials; ++j) {
+      part[j] += p[i + j];
+      ok = ok && p[i + j] >= 0.0f && p[i + j] <= 1.0f;
+    }
+#endif
+  for (; i < n; ++i) {
+    part[0] += p[i];
+    ok = ok && p[i] >= 0.0f && p[i] <= 1.0f;
+  }
+  *in_unit = ok;
+  double s = 0;
+  for (const double x : part) s += x;
+  return s;
+}
+
 double SumIn16(const float* HWY_RESTRICT p, std::int64_t n) {
   double part[kSumPartials] = {};
   std::int64_t i = 0;
@@ -175,6 +238,8 @@ namespace cpu {
 
 HWY_EXPORT(FirstNonFinite);
 HWY_EXPORT(SumIn16);
+HWY_EXPORT(FirstOutsideUnit);
+HWY_EXPORT(SumIn16Unit);
 HWY_EXPORT(MaxClampedSdf);
 HWY_EXPORT(SdfWeights);
 HWY_EXPORT(PackPoints);
@@ -183,6 +248,12 @@ std::int64_t first_non_finite(const float* p, std::int64_t n) {
   return HWY_DYNAMIC_DISPATCH(FirstNonFinite)(p, n);
 }
 double sum_in_16(const float* p, std::int64_t n) { return HWY_DYNAMIC_DISPATCH(SumIn16)(p, n); }
+std::int64_t first_outside_unit(const float* p, std::int64_t n) {
+  return HWY_DYNAMIC_DISPATCH(FirstOutsideUnit)(p, n);
+}
+double sum_in_16_unit(const float* p, std::int64_t n, bool* in_unit) {
+  return HWY_DYNAMIC_DISPATCH(SumIn16Unit)(p, n, in_unit);
+}
 float max_clamped_sdf(const float* sdf, std::int64_t n, float offset) {
   return HWY_DYNAMIC_DISPATCH(MaxClampedSdf)(sdf, n, offset);
 }

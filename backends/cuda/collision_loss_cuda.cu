@@ -464,6 +464,7 @@ struct CollisionLossCuda::Impl {
   std::vector<std::int32_t> offsets;
   std::vector<float> radius;
   std::vector<kernels::VoxGrid> grids;
+  double shift[3] = {0.0, 0.0, 0.0};  // the scene frame (CollisionSceneView::shift)
   std::vector<double> self_sum;
   std::vector<std::int64_t> vox_off;
   // scene arrays (host; on the GPU only until uploaded)
@@ -498,6 +499,7 @@ struct CollisionLossCuda::Impl {
     offsets.assign(s.offsets, s.offsets + N + 1);
     radius.assign(s.radius, s.radius + N);
     grids.assign(s.grids, s.grids + N);
+    for (int a = 0; a < 3; ++a) shift[a] = s.shift[a];
     self_sum.assign(s.self_sum, s.self_sum + N);
     const std::int64_t P = offsets[N];
     px.assign(s.px, s.px + P);
@@ -557,7 +559,7 @@ struct CollisionLossCuda::Impl {
       const float q[4] = {float(poses[7 * n]), float(poses[7 * n + 1]), float(poses[7 * n + 2]),
                           float(poses[7 * n + 3])};
       kernels::rotation_from_quaternion(q, &frames[12 * n]);
-      for (int a = 0; a < 3; ++a) frames[12 * n + 9 + a] = float(poses[7 * n + 4 + a]);
+      for (int a = 0; a < 3; ++a) frames[12 * n + 9 + a] = float(poses[7 * n + 4 + a] - shift[a]);
     }
     pair_obj.clear();
     pair_grid.clear();

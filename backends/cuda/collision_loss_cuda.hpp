@@ -44,6 +44,9 @@ struct CollisionSceneView {
   const float* const* other = nullptr;      ///< per object, contiguous n^3 or null (= 0)
   const float* const* free = nullptr;       ///< per object, contiguous n^3 or null (= 0)
   const double* self_sum = nullptr;         ///< per object, sum(self) (den-)
+  /// the scene frame: `grids` are in world coordinates minus this, and so are the translations
+  /// the evaluations cast to float (cpu::CollisionScene::shift)
+  double shift[3] = {0.0, 0.0, 0.0};
 };
 
 /// The collision loss of one scene on a CUDA device (or emulated on the host), evaluated at many

@@ -89,7 +89,8 @@ struct CollisionObject {
 };
 
 /// Fused grids of one object, each grid.size^3 in that object's grid: `self` (occupied by this
-/// object), `other` (occupied by other instances) and `free` (free space), values in [0, 1].
+/// object), `other` (occupied by other instances) and `free` (free space), values in [0, 1]
+/// (others, NaN and inf are refused with kInvalidArgument naming the grid and voxel).
 /// Impenetrable = max(other, free). `other` and `free` may be empty (= 0). Host memory.
 struct FusedGrids {
   GridView<const float> self, other, free;
@@ -113,6 +114,11 @@ struct CollisionLossResult {
 /// (or batch sums, see LossNormalization). Gradients cover every object's pose, including
 /// through the other objects' grids. An object whose sum(inside) or sum(self) is 0 contributes 0
 /// for that term. Deterministic: bit-identical for any thread count.
+///
+/// Precision: the kernels work in float32 in the scene's frame, world coordinates minus the
+/// first object's grid origin (formed in double), so a pile far from the world's 0 computes as
+/// one near it. Model points must lie within 1e6 m of their model origin. Running out of memory
+/// is kOutOfMemory naming the call, as for every function of this header.
 ///
 /// Inputs (points, sdf, fused grids) are host memory on every device; `device` says where the
 /// work runs. On Device::cuda(i) (supports(Op::kCollisionLoss, cuda)) the validated scene is
