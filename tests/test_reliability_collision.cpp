@@ -11,6 +11,7 @@
 #include <random>
 #include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
 #include "pilekit/collision.hpp"
@@ -541,20 +542,17 @@ std::string collision_out_of_memory_scenario() {
               [&] { icp(few, o[0].points, Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero()); },
               ErrorCode::kOutOfMemory, "icp"),
           "icp");
-    check(ThrowsError(
-              [&] {
-                pose_add(o[0].points, Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero(),
-                         Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero());
-              },
-              ErrorCode::kOutOfMemory, "pose_add"),
-          "pose_add");
-    check(ThrowsError(
-              [&] {
-                pose_add_s(o[0].points, Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero(),
-                           Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero());
-              },
-              ErrorCode::kOutOfMemory, "pose_add_s"),
-          "pose_add_s");
+    using Metric =
+        double (*)(PointsView<const float>, const Eigen::Vector4d&, const Eigen::Vector3d&,
+                   const Eigen::Vector4d&, const Eigen::Vector3d&);
+    const std::pair<Metric, const char*> metrics[] = {{pose_add, "pose_add"},
+                                                      {pose_add_s, "pose_add_s"}};
+    for (const auto& [metric, name] : metrics) {
+      const Eigen::Vector4d q(0, 0, 0, 1);
+      const Eigen::Vector3d t = Eigen::Vector3d::Zero();
+      check(ThrowsError([&] { metric(o[0].points, q, t, q, t); }, ErrorCode::kOutOfMemory, name),
+            name);
+    }
   }
   // and the calls work on small inputs once the cap is lifted
   check(collision_loss(s.objects(), g).gradient.allFinite() ? ::testing::AssertionSuccess()
@@ -565,17 +563,7 @@ std::string collision_out_of_memory_scenario() {
 
 }  // namespace
 
-// In a fresh process (the "threadsafe" death-test style), as the other address-space-cap tests.
+// In a fresh process, as the other address-space-cap tests.
 TEST(ReliabilityCollision, OutOfMemoryIsKOutOfMemoryNamingTheCall) {
-  if (!testdata::AddressSpaceCap(std::uint64_t{1} << 30).active())
-    GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
-  GTEST_FLAG_SET(death_test_style, "threadsafe");
-  EXPECT_EXIT(
-      {
-        const std::string failed = collision_out_of_memory_scenario();
-        std::fprintf(stderr, "scenario: %s\n", failed.empty() ? "ok" : failed.c_str());
-        std::fflush(stderr);
-        std::_Exit(failed.empty() ? 0 : 1);
-      },
-      ::testing::ExitedWithCode(0), "scenario: ok");
+  testdata::expect_scenario_in_fresh_process(collision_out_of_memory_scenario);
 }

@@ -421,17 +421,7 @@ std::string out_of_memory_scenario() {
 // update gives what it gives on a twin that never failed (no scratch bit left set). A death
 // test in the "threadsafe" style, which starts the test binary afresh for the scenario.
 TEST(ReliabilityFusion, OutOfMemoryUpdatesLeaveBlocksAndVoxelsUnchanged) {
-  if (!testdata::AddressSpaceCap(std::uint64_t{1} << 30).active())
-    GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
-  GTEST_FLAG_SET(death_test_style, "threadsafe");
-  EXPECT_EXIT(
-      {
-        const std::string failed = out_of_memory_scenario();
-        std::fprintf(stderr, "scenario: %s\n", failed.empty() ? "ok" : failed.c_str());
-        std::fflush(stderr);
-        std::_Exit(failed.empty() ? 0 : 1);
-      },
-      ::testing::ExitedWithCode(0), "scenario: ok");
+  testdata::expect_scenario_in_fresh_process(out_of_memory_scenario);
 }
 
 namespace {
@@ -498,17 +488,7 @@ std::string network_out_of_memory_scenario() {
 // outputs under the cap, and the test failed about half the time after the Tsdf and Occupancy
 // tests.
 TEST(ReliabilityNetwork, OutOfMemoryScoresAreKOutOfMemory) {
-  if (!testdata::AddressSpaceCap(std::uint64_t{1} << 30).active())
-    GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
-  GTEST_FLAG_SET(death_test_style, "threadsafe");
-  EXPECT_EXIT(
-      {
-        const std::string failed = network_out_of_memory_scenario();
-        std::fprintf(stderr, "scenario: %s\n", failed.empty() ? "ok" : failed.c_str());
-        std::fflush(stderr);
-        std::_Exit(failed.empty() ? 0 : 1);
-      },
-      ::testing::ExitedWithCode(0), "scenario: ok");
+  testdata::expect_scenario_in_fresh_process(network_out_of_memory_scenario);
 }
 
 TEST(ReliabilityNetwork, ConcurrentScoresOnOneNetworkMatchSequentialResults) {

@@ -122,29 +122,8 @@ double SumIn16Unit(const float* HWY_RESTRICT p, std::int64_t n, bool* in_unit) {
 }
 
 double SumIn16(const float* HWY_RESTRICT p, std::int64_t n) {
-  double part[kSumPartials] = {};
-  std::int64_t i = 0;
-#if HWY_TARGET != HWY_SCALAR
-  const hn::ScalableTag<double> dd;
-  const hn::Rebind<float, decltype(dd)> df;
-  constexpr int kMaxL = static_cast<int>(hn::MaxLanes(dd));
-  static_assert(kSumPartials % kMaxL == 0, "the partial sums are whole vectors");
-  const int L = static_cast<int>(hn::Lanes(dd));
-  const int groups = kSumPartials / L;
-  hn::Vec<decltype(dd)> acc[kSumPartials];
-  for (int j = 0; j < groups; ++j) acc[j] = hn::Zero(dd);
-  for (; i + kSumPartials <= n; i += kSumPartials)
-    for (int j = 0; j < groups; ++j)
-      acc[j] = hn::Add(acc[j], hn::PromoteTo(dd, hn::LoadU(df, p + i + j * L)));
-  for (int j = 0; j < groups; ++j) hn::StoreU(acc[j], dd, part + j * L);
-#else
-  for (; i + kSumPartials <= n; i += kSumPartials)
-    for (int j = 0; j < kSumPartials; ++j) part[j] += p[i + j];
-#endif
-  for (; i < n; ++i) part[0] += p[i];
-  double s = 0;
-  for (const double x : part) s += x;
-  return s;
+  bool in_unit;  // (the range test costs a compare per vector; one loop for both)
+  return SumIn16Unit(p, n, &in_unit);
 }
 
 float MaxClampedSdf(const float* HWY_RESTRICT sdf, std::int64_t n, float offset) {

@@ -83,5 +83,23 @@ class AddressSpaceCap {
   bool active_ = false;
 };
 
+/// Runs `scenario` (it returns the checks that failed, "" when all hold) in a fresh process: the
+/// "threadsafe" death-test style starts the test binary afresh for the calling test, so
+/// address-space caps meet an allocator that earlier tests in this process did not leave holding
+/// freed memory. Skips where the cap is unavailable (sanitizer builds).
+inline void expect_scenario_in_fresh_process(const std::function<std::string()>& scenario) {
+  if (!AddressSpaceCap(std::uint64_t{1} << 30).active())
+    GTEST_SKIP() << "address-space cap unavailable (sanitizer build)";
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  EXPECT_EXIT(
+      {
+        const std::string failed = scenario();
+        std::fprintf(stderr, "scenario: %s\n", failed.empty() ? "ok" : failed.c_str());
+        std::fflush(stderr);
+        std::_Exit(failed.empty() ? 0 : 1);
+      },
+      ::testing::ExitedWithCode(0), "scenario: ok");
+}
+
 }  // namespace testdata
 }  // namespace pilekit
