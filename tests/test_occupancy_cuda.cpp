@@ -250,7 +250,19 @@ TEST(OccupancyCuda, BadInputOnTheGpuLeavesTheMapUnchanged) {
                           Eigen::Vector3d::Zero(), o);
       },
       ErrorCode::kUnsupported, "early_exit"));
+  // a view labelled cuda:0 over host memory is refused before a kernel reads it (the fault lost
+  // the CUDA context for the whole process)
+  o.early_exit = false;
+  EXPECT_TRUE(ThrowsError(
+      [&] {
+        gpu.insert_points(PointsView<const float>(pts.data(), {1, 3}, {3, 1}, Device::cuda(0)),
+                          Eigen::Vector3d::Zero(), o);
+      },
+      ErrorCode::kDeviceMismatch, std::vector<std::string>{"points_W", "host memory"}));
   EXPECT_EQ(before.size(), gpu.observed_voxels().size());
+  // and the map still updates
+  gpu.insert_points(PointsView<const float>(dev.data(), {1, 3}, {3, 1}, Device::cuda(0)),
+                    Eigen::Vector3d::Zero(), o);
 }
 
 // The CUDA kernels' phase functions run on the host: the whole pipeline (points -> rays, hash set,

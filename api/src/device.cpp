@@ -3,6 +3,9 @@
 #include <tbb/info.h>
 #include <tbb/task_arena.h>
 
+#include <algorithm>
+#include <vector>
+
 #include "api/src/validate.hpp"
 #include "backends/cpu/cpu_info.hpp"
 #include "backends/cpu/parallel_for.hpp"
@@ -31,7 +34,39 @@ bool built_with_cuda() noexcept {
 
 bool Device::is_available() const {
   if (is_cpu()) return index_ == 0;
-  return index_ >= 0 && index_ < cuda_device_count();
+  if (!(index_ >= 0 && index_ < cuda_device_count())) return false;
+#ifdef PILEKIT_HAS_CUDA
+  // A device older than the build's kernels has none to run (its first launch failed with
+  // cudaErrorNoKernelImageForDevice, as kBackendError; found by a review): not available.
+  // Asked once per device (up to 64 of them).
+  static const std::vector<int> capability = [] {
+    std::vector<int> c(static_cast<std::size_t>(std::min(cuda_device_count(), 64)));
+    for (std::size_t i = 0; i < c.size(); ++i) c[i] = cuda::compute_capability(static_cast<int>(i));
+    return c;
+  }();
+  if (index_ < static_cast<int>(capability.size()) &&
+      capability[static_cast<std::size_t>(index_)] < cuda::kMinComputeCapability)
+    return false;
+#endif
+  return true;
+}
+
+void detail::check_device_memory(const void* p, Device device, const std::string& name) {
+#ifdef PILEKIT_HAS_CUDA
+  // (on a device that is not there the operation reports kDeviceUnavailable; the runtime could
+  // not classify the memory anyway)
+  if (!device.is_available()) return;
+  const int where = cuda::pointer_device(p);
+  if (where == cuda::kAnyDevice || where == device.index()) return;
+  detail::fail(ErrorCode::kDeviceMismatch,
+               name + " is labelled " + device.str() + " but its memory is " +
+                   (where == cuda::kHostMemory ? std::string("host memory")
+                                               : "on " + Device::cuda(where).str()));
+#else
+  (void)p;
+  (void)device;
+  (void)name;
+#endif
 }
 
 std::string Device::str() const {

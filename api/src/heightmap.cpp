@@ -351,8 +351,12 @@ HeightmapDifference heightmap_difference(ImageView<const float> before,
         cpu::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
   } else {
 #ifdef PILEKIT_HAS_CUDA
-    sums =
-        cuda::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
+    // (its host copies of the per-cell values can run out of memory; the CPU path allocates
+    // nothing)
+    sums = detail::out_of_memory_as_error("heightmap_difference", [&] {
+      return cuda::heightmap_difference(before, after, exclude_before, exclude_after, thr,
+                                        changed_mask);
+    });
 #endif
   }
   HeightmapDifference r;

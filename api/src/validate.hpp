@@ -81,11 +81,18 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
 }
 
 /// Checks that `view` is on `device`.
+/// A view labelled `device` (a CUDA device) must point at memory that device can read: its own
+/// device memory, managed memory or mapped pinned host memory (kDeviceMismatch otherwise; a
+/// host pointer, or memory of another GPU, faulted in the kernels and lost the context for the
+/// whole process; found by a review). device.cpp; no-op without the CUDA backend.
+void check_device_memory(const void* p, Device device, const std::string& name);
+
 template <typename T, int N>
 void check_device(const TensorView<T, N>& v, Device device, const std::string& name) {
   if (v.device != device)
     fail(ErrorCode::kDeviceMismatch,
          name + " is on " + v.device.str() + " but the operation runs on " + device.str());
+  if (device.is_cuda() && v.data != nullptr) check_device_memory(v.data, device, name);
 }
 
 template <typename T, int N>

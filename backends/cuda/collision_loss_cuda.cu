@@ -59,9 +59,14 @@ struct Weights {
 void upload_weights(ArrayView<const float> sdf, std::int64_t n, float offset, Weights& w) {
   std::vector<float> s(n, 0.0f), wi(n, 0.0f), ws(n, 0.0f);
   if (!sdf.empty()) {
-    for (std::int64_t i = 0; i < n; ++i)
-      PK_CUDA_CHECK(
-          cudaMemcpy(&s[i], sdf.data + i * sdf.strides[0], sizeof(float), cudaMemcpyDeviceToHost));
+    // one copy (it was one 4-byte cudaMemcpy per point; found by a review)
+    if (sdf.strides[0] == 1)
+      PK_CUDA_CHECK(cudaMemcpy(s.data(), sdf.data, n * sizeof(float), cudaMemcpyDeviceToHost));
+    else
+      PK_CUDA_CHECK(cudaMemcpy2D(s.data(), sizeof(float), sdf.data,
+                                 static_cast<std::size_t>(sdf.strides[0]) * sizeof(float),
+                                 sizeof(float), static_cast<std::size_t>(n),
+                                 cudaMemcpyDeviceToHost));
     float max_in = 0;
     for (std::int64_t i = 0; i < n; ++i) {
       if (!std::isfinite(s[i]))
@@ -432,13 +437,16 @@ struct DeviceVec {
   DeviceVec(const DeviceVec&) = delete;
   DeviceVec& operator=(const DeviceVec&) = delete;
   ~DeviceVec() {
-    if (ptr) cudaFree(ptr);
+    if (ptr) release_status(cudaFree(ptr));
   }
   void reserve(std::size_t n) {
     if (n <= cap && ptr) return;
-    if (ptr) PK_CUDA_CHECK(cudaFree(ptr));
+    // forgotten before the free is checked: a failing cudaFree (an earlier launch's error)
+    // left a freed pointer that the next reserve reused (found by a review)
+    T* old = ptr;
     ptr = nullptr;
     cap = 0;
+    if (old) PK_CUDA_CHECK(cudaFree(old));
     PK_CUDA_CHECK(cudaMalloc(&ptr, std::max<std::size_t>(n, 1) * sizeof(T)));
     cap = std::max<std::size_t>(n, 1);
   }

@@ -29,6 +29,13 @@ inline void check_status(cudaError_t status, const char* what) {
 namespace pilekit {
 namespace cuda {
 
+/// For calls whose failure cannot be reported (destructors, clean-up before a rethrow): the
+/// status is dropped and the thread's last-error slot cleared, so that a later launch check does
+/// not report it as its own (found by a review).
+inline void release_status(cudaError_t status) noexcept {
+  if (status != cudaSuccess) (void)cudaGetLastError();
+}
+
 /// Makes `device` current for the scope and restores the previous device after.
 class DeviceGuard {
  public:
@@ -36,7 +43,7 @@ class DeviceGuard {
     PK_CUDA_CHECK(cudaGetDevice(&previous_));
     if (previous_ != device) PK_CUDA_CHECK(cudaSetDevice(device));
   }
-  ~DeviceGuard() { cudaSetDevice(previous_); }
+  ~DeviceGuard() { release_status(cudaSetDevice(previous_)); }
   DeviceGuard(const DeviceGuard&) = delete;
   DeviceGuard& operator=(const DeviceGuard&) = delete;
 
@@ -48,7 +55,7 @@ class DeviceGuard {
 struct DeviceFloats {
   float* ptr = nullptr;
   explicit DeviceFloats(std::size_t n) { PK_CUDA_CHECK(cudaMalloc(&ptr, n * sizeof(float) + 4)); }
-  ~DeviceFloats() { cudaFree(ptr); }
+  ~DeviceFloats() { release_status(cudaFree(ptr)); }
   DeviceFloats(const DeviceFloats&) = delete;
   DeviceFloats& operator=(const DeviceFloats&) = delete;
   void upload(const float* src, std::size_t n) {

@@ -9,6 +9,20 @@ namespace cuda {
 
 /// Devices usable now; any runtime error (no driver, driver too old) counts as 0.
 int device_count() noexcept;
+/// The oldest compute capability (major * 10 + minor) this build has kernels for: the lowest of
+/// CMake's CUDA architectures (SASS there, PTX that newer devices JIT; CMakeLists.txt).
+#ifdef PILEKIT_CUDA_MIN_CC
+constexpr int kMinComputeCapability = PILEKIT_CUDA_MIN_CC;
+#else
+constexpr int kMinComputeCapability = 0;
+#endif
+/// Device `device`'s compute capability (major * 10 + minor), 0 when the runtime cannot say.
+int compute_capability(int device) noexcept;
+/// Where the memory at `p` is, for the views' device check: the device index of device memory,
+/// kAnyDevice for managed memory and mapped (pinned) host memory, kHostMemory for ordinary host
+/// memory (and whatever the runtime cannot classify).
+constexpr int kAnyDevice = -2, kHostMemory = -1;
+int pointer_device(const void* p) noexcept;
 void* malloc_device(std::size_t bytes, int device);  // throws Error
 void free_device(void* ptr, int device) noexcept;
 void copy_host_to_device(void* dst, const void* src, std::size_t bytes, int device);

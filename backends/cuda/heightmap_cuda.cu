@@ -25,12 +25,12 @@ struct Accumulators {
     PK_CUDA_CHECK(cudaMalloc(&hmax, 2 * cells * sizeof(unsigned int)));
     const cudaError_t s = cudaMemsetAsync(hmax, 0, 2 * cells * sizeof(unsigned int));
     if (s != cudaSuccess) {
-      cudaFree(hmax);
+      release_status(cudaFree(hmax));
       PK_CUDA_CHECK(s);
     }
     mmax = hmax + cells;
   }
-  ~Accumulators() { cudaFree(hmax); }
+  ~Accumulators() { release_status(cudaFree(hmax)); }
   Accumulators(const Accumulators&) = delete;
   Accumulators& operator=(const Accumulators&) = delete;
   unsigned int* hmax = nullptr;
@@ -130,7 +130,7 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
   PK_CUDA_CHECK(cudaMalloc(&adh, n * sizeof(float)));
   const cudaError_t s = cudaMalloc(&state, n);
   if (s != cudaSuccess) {
-    cudaFree(adh);
+    release_status(cudaFree(adh));
     PK_CUDA_CHECK(s);
   }
   std::vector<float> h_adh;
@@ -160,12 +160,12 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
     PK_CUDA_CHECK(cudaMemcpy(h_adh.data(), adh, n * sizeof(float), cudaMemcpyDeviceToHost));
     PK_CUDA_CHECK(cudaMemcpy(h_state.data(), state, n, cudaMemcpyDeviceToHost));
   } catch (...) {
-    cudaFree(adh);
-    cudaFree(state);
+    release_status(cudaFree(adh));
+    release_status(cudaFree(state));
     throw;
   }
-  cudaFree(adh);
-  cudaFree(state);
+  release_status(cudaFree(adh));
+  release_status(cudaFree(state));
   kernels::DifferenceSums sums;
   for (std::int64_t i = 0; i < n; ++i) sums.add(h_state[i], h_adh[i]);
   return sums;

@@ -31,8 +31,13 @@ struct Cublas {
   cublasHandle_t h = nullptr;
   Cublas() {
     PK_CUBLAS_CHECK(cublasCreate(&h));
-    // Plain FP32 (no TF32 tensor-core rounding), to stay within 1e-4 of the CPU.
-    PK_CUBLAS_CHECK(cublasSetMathMode(h, CUBLAS_DEFAULT_MATH));
+    // Plain FP32 (no TF32 tensor-core rounding), to stay within 1e-4 of the CPU. (The handle is
+    // destroyed when this fails: the destructor does not run for a throwing constructor.)
+    const cublasStatus_t s = cublasSetMathMode(h, CUBLAS_DEFAULT_MATH);
+    if (s != CUBLAS_STATUS_SUCCESS) {
+      cublasDestroy(h);
+      PK_CUBLAS_CHECK(s);
+    }
   }
   ~Cublas() { cublasDestroy(h); }
 };

@@ -476,6 +476,7 @@ struct OccupancyCuda::Impl {
   }
   void fill_unknown() {
     run(nvox, FillPhase{L.data(), std::numeric_limits<float>::quiet_NaN()});
+    bits.zero();  // (claim bits a failed update left set: clear() gives a usable map)
     sync();
   }
 
@@ -568,24 +569,35 @@ OccCudaStats OccupancyCuda::Impl::carve(const float* p, std::int64_t n, std::int
   const std::int64_t cap_miss = std::min<std::int64_t>(static_cast<std::int64_t>(c[kBound]), nvox);
   ensure(hit_list, std::min<std::int64_t>(R, nvox));
   ensure(miss_list, cap_miss);
-  // 3. Hits, then 4. misses (a kernel boundary between them on the device).
-  run(R, HitPhase{box, q1.data(), hit.data(), bits.data(), hit_list.data(), counters.data()});
-  CarvePhase carve_rays{box,         {o[0], o[1], o[2]}, q1.data(), hit.data(),
-                        bits.data(), miss_list.data(),   cap_miss,  counters.data()};
-  run(R, carve_rays);
-  read_counters(c);
-  const std::int64_t nh = static_cast<std::int64_t>(c[kHits]);
-  const std::int64_t nm = static_cast<std::int64_t>(c[kMisses]);
-  if (nm > cap_miss)  // cannot happen (see the bound); the claim words are then left set
-    throw Error(ErrorCode::kBackendError,
-                "occupancy CUDA: miss list overflow (" + std::to_string(nm) + " > " +
-                    std::to_string(cap_miss) + "); the map must be cleared");
-  // 5. One update per claimed voxel.
-  run(nh + nm, ApplyPhase{L.data(), bits.data(), hit_list.data(), nh, miss_list.data(), model});
-  sync();
-  stats.hit_voxels = nh;
-  stats.miss_voxels = nm;
-  return stats;
+  // 3. Hits, then 4. misses (a kernel boundary between them on the device), then 5. the
+  // updates, which reset the claim bits; a failure between leaves them set, so they are zeroed
+  // then (best effort: a broken context fails that too), and clear() zeroes them as well.
+  try {
+    run(R, HitPhase{box, q1.data(), hit.data(), bits.data(), hit_list.data(), counters.data()});
+    CarvePhase carve_rays{box,         {o[0], o[1], o[2]}, q1.data(), hit.data(),
+                          bits.data(), miss_list.data(),   cap_miss,  counters.data()};
+    run(R, carve_rays);
+    read_counters(c);
+    const std::int64_t nh = static_cast<std::int64_t>(c[kHits]);
+    const std::int64_t nm = static_cast<std::int64_t>(c[kMisses]);
+    if (nm > cap_miss)  // cannot happen (see the bound); the claim words are then left set
+      throw Error(ErrorCode::kBackendError,
+                  "occupancy CUDA: miss list overflow (" + std::to_string(nm) + " > " +
+                      std::to_string(cap_miss) + "); the map must be cleared");
+    // 5. One update per claimed voxel.
+    run(nh + nm, ApplyPhase{L.data(), bits.data(), hit_list.data(), nh, miss_list.data(), model});
+    sync();
+    stats.hit_voxels = nh;
+    stats.miss_voxels = nm;
+    return stats;
+  } catch (...) {
+    try {
+      bits.zero();
+      sync();
+    } catch (...) {
+    }
+    throw;
+  }
 }
 
 OccCudaStats OccupancyCuda::insert_points(const float* pts, std::int64_t n, std::int64_t s0,

@@ -15,6 +15,34 @@ int device_count() noexcept {
   return n;
 }
 
+int compute_capability(int device) noexcept {
+  int major = 0, minor = 0;
+  if (cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device) != cudaSuccess ||
+      cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, device) != cudaSuccess) {
+    (void)cudaGetLastError();
+    return 0;
+  }
+  return 10 * major + minor;
+}
+
+int pointer_device(const void* p) noexcept {
+  cudaPointerAttributes a{};
+  if (cudaPointerGetAttributes(&a, p) != cudaSuccess) {
+    (void)cudaGetLastError();
+    return kHostMemory;
+  }
+  switch (a.type) {
+    case cudaMemoryTypeDevice:
+      return a.device;
+    case cudaMemoryTypeManaged:
+      return kAnyDevice;
+    case cudaMemoryTypeHost:  // pinned: the device reads it where it is mapped at the same address
+      return a.devicePointer == p ? kAnyDevice : kHostMemory;
+    default:
+      return kHostMemory;
+  }
+}
+
 void* malloc_device(std::size_t bytes, int device) {
   DeviceGuard g(device);
   void* p = nullptr;

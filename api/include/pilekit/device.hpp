@@ -23,8 +23,15 @@ class Device {
   bool is_cuda() const noexcept { return type_ == Type::kCuda; }
 
   /// True when the device exists and can run work now. The CPU is always available; a CUDA
-  /// device is available when this build has the CUDA backend and the runtime reports at least
-  /// index+1 devices (any runtime error, e.g. no driver, counts as "no GPU").
+  /// device is available when this build has the CUDA backend, the runtime reports at least
+  /// index+1 devices (any runtime error, e.g. no driver, counts as "no GPU") and its compute
+  /// capability is at least the oldest of the build's CUDA architectures (8.0 by default:
+  /// CMAKE_CUDA_ARCHITECTURES 80 90).
+  ///
+  /// CUDA work runs on the device's legacy default stream. Inputs that the caller produced on a
+  /// non-blocking stream must be synchronised before the call. A view labelled Device::cuda(i)
+  /// must point at memory device i can read (its device memory, managed memory, or mapped pinned
+  /// host memory); anything else is refused with kDeviceMismatch before a kernel runs.
   bool is_available() const;
 
   /// "cpu" or "cuda:N".
