@@ -2,10 +2,13 @@
 // either side, so integration, clearing and ray casting agree bit for bit. Skips without a GPU.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <thread>
 #include <vector>
 
+#include "api/src/tsdf_cuda_emulated.hpp"
 #include "pilekit/pilekit.hpp"
 #include "support/data.hpp"
 
@@ -61,6 +64,84 @@ TEST(TsdfCuda, DenseMatchesCpuBitForBit) {
   gpu_vol.deintegrate(fg);
   cpu_vol.deintegrate(fc);
   EXPECT_EQ(cpu_vol.extract_mesh().vertices, gpu_vol.extract_mesh().vertices);
+}
+
+// Every voxel (tsdf, weight, colour, label) of two dense volumes of scene_box()'s dims, bit for
+// bit; returns the number of observed voxels (weight > 0), or -1 at the first difference.
+std::int64_t same_voxels(const TsdfVolume& a, const TsdfVolume& b) {
+  const TsdfConfig& c = a.config();
+  std::int64_t observed = 0;
+  for (int x = 0; x < c.dims[0]; ++x)
+    for (int y = 0; y < c.dims[1]; ++y)
+      for (int z = 0; z < c.dims[2]; ++z) {
+        TsdfVoxelValue va, vb;
+        const Eigen::Vector3i k(x, y, z);
+        if (a.voxel(k, &va) != b.voxel(k, &vb)) return -1;
+        if (std::memcmp(&va.tsdf, &vb.tsdf, 4) != 0 || va.weight != vb.weight || va.r != vb.r ||
+            va.g != vb.g || va.b != vb.b || va.label != vb.label || va.confidence != vb.confidence)
+          return -1;
+        observed += va.weight > 0;
+      }
+  return observed;
+}
+
+// The CUDA backend's phases (block marking, voxel update, clear_box, ray casting) run on the
+// host: the same voxels, meshes and renderings as the CPU backend, bit for bit, in ascending and
+// descending element order (u16 and float depth, colour, labels, de-integration). Before, the
+// TSDF CUDA code was device lambdas that nothing on a machine without a GPU could run.
+TEST(TsdfCuda, KernelsEmulatedOnTheHostMatchTheCpu) {
+  if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
+  TsdfConfig c = scene_box();
+  c.with_color = true;
+  c.with_labels = true;
+  c.num_labels = 2;
+  const auto s1 = testdata::make_synthetic_scene(7, 240, 320);
+  const auto s2 = testdata::make_synthetic_scene(9, 240, 320, Eigen::Vector3d(0.3, 0.1, 0.6));
+  std::vector<std::uint8_t> rgb(static_cast<std::size_t>(s1.rows) * s1.cols * 3);
+  for (std::size_t i = 0; i < rgb.size(); ++i) rgb[i] = static_cast<std::uint8_t>((i * 37) % 251);
+  const std::vector<std::uint16_t> labels(s1.mask.begin(), s1.mask.end());
+  TsdfFrame f1;
+  f1.depth = DepthImage(s1.depth_u16(), 0.001);
+  f1.color =
+      TensorView<const std::uint8_t, 3>(rgb.data(), {s1.rows, s1.cols, 3}, {s1.cols * 3, 3, 1});
+  f1.labels = image_view<const std::uint16_t>(labels.data(), s1.rows, s1.cols);
+  f1.intrinsics = s1.K;
+  f1.T_W_C = s1.T_W_C;
+  TsdfFrame f2;
+  f2.depth = DepthImage(s2.depth_f32());
+  f2.intrinsics = s2.K;
+  f2.T_W_C = s2.T_W_C;
+  for (const bool reverse : {false, true}) {
+    TsdfVolume cpu_vol(c);
+    TsdfVolume emu = detail::tsdf_volume_cuda_emulated(c, reverse);
+    const char* order = reverse ? "descending" : "ascending";
+    for (TsdfVolume* v : {&cpu_vol, &emu}) {
+      v->integrate(f1);
+      v->integrate(f2);
+    }
+    const std::int64_t observed = same_voxels(cpu_vol, emu);
+    EXPECT_GT(observed, 100000) << order;
+    const TsdfRendering ra = cpu_vol.raycast(s1.K, s1.T_W_C, 240, 320, 0.1, 2.0),
+                        rb = emu.raycast(s1.K, s1.T_W_C, 240, 320, 0.1, 2.0);
+    EXPECT_GT(std::count_if(ra.depth.begin(), ra.depth.end(), [](float d) { return d > 0; }), 20000)
+        << order;
+    EXPECT_EQ(ra.depth, rb.depth) << order;
+    EXPECT_EQ(ra.normals, rb.normals) << order;
+    EXPECT_EQ(ra.colors, rb.colors) << order;
+    EXPECT_EQ(ra.labels, rb.labels) << order;
+    const TsdfMesh ma = cpu_vol.extract_mesh(), mb = emu.extract_mesh();
+    EXPECT_GT(ma.triangle_count(), 1000u) << order;
+    EXPECT_EQ(ma.vertices, mb.vertices) << order;
+    EXPECT_EQ(ma.colors, mb.colors) << order;
+    EXPECT_EQ(ma.labels, mb.labels) << order;
+    for (TsdfVolume* v : {&cpu_vol, &emu}) {
+      v->deintegrate(f1);
+      v->clear_box(Eigen::Vector3d(-0.3, -0.3, -0.05), Eigen::Vector3d(-0.1, 0.3, 0.3));
+    }
+    const std::int64_t after = same_voxels(cpu_vol, emu);
+    EXPECT_GT(after, 10000) << order;
+    EXPECT_LT(after, observed) << order;
+  }
 }
 
 // The const reads of a CUDA volume go through one host copy, downloaded once per change under a

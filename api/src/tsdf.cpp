@@ -5,6 +5,7 @@
 #include <cmath>
 #include <new>
 
+#include "api/src/tsdf_cuda_emulated.hpp"
 #include "api/src/tsdf_impl.hpp"
 #include "api/src/validate.hpp"
 
@@ -237,6 +238,30 @@ TsdfVolume::TsdfVolume(const TsdfConfig& config) {
 }
 
 TsdfVolume::TsdfVolume(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+
+TsdfVolume detail::tsdf_volume_cuda_emulated(const TsdfConfig& config, bool reverse) {
+#ifndef PILEKIT_HAS_CUDA
+  (void)config;
+  (void)reverse;
+  fail(ErrorCode::kUnsupported, "tsdf_volume_cuda_emulated: pilekit was built without CUDA");
+#else
+  TsdfConfig cpu_config = config;
+  cpu_config.device = Device::cpu();
+  const TsdfConfig c = detail::check_tsdf_config(cpu_config);
+  if (c.storage != TsdfStorage::kDense)
+    fail(ErrorCode::kUnsupported, "config.storage: emulated CUDA volumes are dense");
+  auto impl = std::make_unique<TsdfVolume::Impl>();
+  impl->config = c;
+  const int nb[3] = {c.dims[0] / 8, c.dims[1] / 8, c.dims[2] / 8};
+  impl->gpu = std::make_unique<cuda::TsdfCudaStore>();
+  impl->gpu->emulate = true;
+  impl->gpu->reverse = reverse;
+  cuda::tsdf_init(*impl->gpu, 0, nb, c.with_color, c.with_labels);
+  const int none[3] = {0, 0, 0};
+  impl->store.init(false, none, c.with_color, c.with_labels);
+  return TsdfVolume(std::move(impl));
+#endif
+}
 TsdfVolume::~TsdfVolume() = default;
 TsdfVolume::TsdfVolume(TsdfVolume&&) noexcept = default;
 TsdfVolume& TsdfVolume::operator=(TsdfVolume&&) noexcept = default;

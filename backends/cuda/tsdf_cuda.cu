@@ -1,7 +1,10 @@
 // CUDA backend of the dense TSDF volume: one thread per pixel marks the blocks its truncation
 // band touches (plain stores of 1: every writer stores the same value), then one thread per voxel
 // of the marked blocks runs kernels::tsdf_update_voxel; one thread per pixel casts rays.
+// The phases are functors with PK_HD call operators: a store made with `emulate` runs them on
+// the host, one element after the other, on host buffers (tests on machines without a GPU).
 #include <algorithm>
+#include <memory>
 #include <vector>
 
 #include "backends/cuda/cuda_check.cuh"
@@ -13,14 +16,39 @@ namespace cuda {
 
 using kernels::kTsdfBlockVoxels;
 
+namespace {
+
+// The device of a store for the scope of a call (nothing when emulated).
+struct Scope {
+  std::unique_ptr<DeviceGuard> guard;
+  explicit Scope(const TsdfCudaStore& s) {
+    if (!s.emulate) guard = std::make_unique<DeviceGuard>(s.device);
+  }
+};
+
+// Runs f(i) for i in [0, n): a kernel, or on the host in ascending or descending order.
+template <typename F>
+void run(const TsdfCudaStore& s, std::int64_t n, const F& f) {
+  if (!s.emulate) return parallel_for(n, f);
+  for (std::int64_t i = 0; i < n; ++i) f(s.reverse ? n - 1 - i : i);
+}
+
+void sync(const TsdfCudaStore& s) {
+  if (!s.emulate) PK_CUDA_CHECK(cudaDeviceSynchronize());
+}
+
+}  // namespace
+
+Device TsdfCudaStore::dev() const { return emulate ? Device::cpu() : Device::cuda(device); }
+
 void tsdf_init(TsdfCudaStore& s, int device, const int nb[3], bool color, bool labels) {
-  DeviceGuard guard(device);
   s.device = device;
+  const Scope scope(s);
   for (int a = 0; a < 3; ++a) s.nb[a] = nb[a];
   s.with_color = color;
   s.with_labels = labels;
   const std::size_t n = static_cast<std::size_t>(s.blocks());
-  const Device dev = Device::cuda(device);
+  const Device dev = s.dev();
   s.tsdf = DeviceBuffer<kernels::TsdfVoxel>(n * kTsdfBlockVoxels, dev);
   if (color) s.color = DeviceBuffer<kernels::TsdfColor>(n * kTsdfBlockVoxels, dev);
   if (labels) s.label = DeviceBuffer<kernels::TsdfLabel>(n * kTsdfBlockVoxels, dev);
@@ -44,129 +72,115 @@ std::uint32_t tsdf_max_label(ImageView<const std::uint16_t> labels, int device) 
 }
 
 namespace {
-// camera pose passed by value into the ray-casting lambda
+// camera pose passed by value into the ray-casting phase
 struct RayPose {
   float r[9], t[3];
   float lo[3], hi[3];  // the box the rays are clipped to
 };
 
+// The voxel arrays of a store (colour and label null when absent).
+struct Voxels {
+  kernels::TsdfVoxel* tsdf;
+  kernels::TsdfColor* color;
+  kernels::TsdfLabel* label;
+  int nb1, nb2;
+};
+Voxels voxels_of(TsdfCudaStore& s) {
+  return {s.tsdf.data(), s.with_color ? s.color.data() : nullptr,
+          s.with_labels ? s.label.data() : nullptr, s.nb[1], s.nb[2]};
+}
+
+// Element = pixel (u, v) with u and v multiples of the block stride: flags the blocks its band
+// passes through.
 template <typename DepthT>
-void update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
-            ImageView<const DepthT> depth, int sign) {
-  PK_CUDA_CHECK(cudaMemsetAsync(s.flags.data(), 0, s.flags.size()));
-  std::uint8_t* flags = s.flags.data();
-  const int nb0 = s.nb[0], nb1 = s.nb[1], nb2 = s.nb[2];
-  const DepthT* d = depth.data;
-  // the pixels (u, v) with u and v multiples of the block stride
-  const std::int64_t st = depth.strides[0], bs = p.block_stride;
-  const std::int64_t pr = (depth.shape[0] + bs - 1) / bs, pc = (depth.shape[1] + bs - 1) / bs;
-  parallel_for(pr * pc, [=] __device__(std::int64_t i) {
+struct MarkBlocksPhase {
+  kernels::TsdfFrameParams p;
+  const DepthT* d;
+  std::int64_t st, bs, pc;
+  int nb0, nb1, nb2;
+  std::uint8_t* flags;
+  PK_HD void operator()(std::int64_t i) const {
     const int v = static_cast<int>(i / pc * bs), u = static_cast<int>(i % pc * bs);
     const float z = kernels::tsdf_depth_value(d[v * st + u], p.depth_scale);
     if (!kernels::tsdf_depth_usable(z, p.min_depth, p.max_depth, 0.0f)) return;
-    kernels::tsdf_pixel_blocks(p, u, v, z, [&](int bx, int by, int bz) {
+    kernels::tsdf_pixel_blocks(p, u, v, z, [this](int bx, int by, int bz) {
       if (bx < 0 || by < 0 || bz < 0 || bx >= nb0 || by >= nb1 || bz >= nb2) return;
       flags[(static_cast<std::int64_t>(bx) * nb1 + by) * nb2 + bz] = 1;
     });
-  });
-  const auto fd = kernels::tsdf_frame_data<DepthT>(depth, f.color, f.labels);
-  kernels::TsdfVoxel* tsdf = s.tsdf.data();
-  kernels::TsdfColor* color = s.with_color ? s.color.data() : nullptr;
-  kernels::TsdfLabel* label = s.with_labels ? s.label.data() : nullptr;
-  parallel_for(s.blocks() * kTsdfBlockVoxels, [=] __device__(std::int64_t i) {
+  }
+};
+
+// Element = voxel of the box: kernels::tsdf_update_voxel where its block is flagged.
+template <typename DepthT>
+struct UpdatePhase {
+  kernels::TsdfFrameParams p;
+  kernels::TsdfFrameData<DepthT> fd;
+  Voxels vx;
+  const std::uint8_t* flags;
+  int sign;
+  PK_HD void operator()(std::int64_t i) const {
     const std::int64_t blk = i / kTsdfBlockVoxels;
     if (!flags[blk]) return;
     kernels::TsdfBlockRef r;
     const std::int64_t off = blk * kTsdfBlockVoxels;
-    r.tsdf = tsdf + off;
-    r.color = color ? color + off : nullptr;
-    r.label = label ? label + off : nullptr;
-    r.b[0] = static_cast<int>(blk / (static_cast<std::int64_t>(nb1) * nb2));
-    r.b[1] = static_cast<int>((blk / nb2) % nb1);
-    r.b[2] = static_cast<int>(blk % nb2);
+    r.tsdf = vx.tsdf + off;
+    r.color = vx.color ? vx.color + off : nullptr;
+    r.label = vx.label ? vx.label + off : nullptr;
+    r.b[0] = static_cast<int>(blk / (static_cast<std::int64_t>(vx.nb1) * vx.nb2));
+    r.b[1] = static_cast<int>((blk / vx.nb2) % vx.nb1);
+    r.b[2] = static_cast<int>(blk % vx.nb2);
     kernels::tsdf_update_voxel(p, fd, r, static_cast<int>(i % kTsdfBlockVoxels), sign);
-  });
-  PK_CUDA_CHECK(cudaDeviceSynchronize());
-}
-}  // namespace
+  }
+};
 
-void tsdf_update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
-                 int sign) {
-  DeviceGuard guard(s.device);
-  if (!f.depth.u16.empty())
-    update(s, p, f, f.depth.u16, sign);
-  else
-    update(s, p, f, f.depth.f32, sign);
-}
-
-void tsdf_reset(TsdfCudaStore& s) {
-  DeviceGuard guard(s.device);
-  s.tsdf.zero();
-  if (s.with_color) s.color.zero();
-  if (s.with_labels) s.label.zero();
+template <typename DepthT>
+void update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
+            ImageView<const DepthT> depth, int sign) {
+  s.flags.zero();
+  // the pixels (u, v) with u and v multiples of the block stride
+  const std::int64_t bs = p.block_stride;
+  const std::int64_t pr = (depth.shape[0] + bs - 1) / bs, pc = (depth.shape[1] + bs - 1) / bs;
+  run(s, pr * pc,
+      MarkBlocksPhase<DepthT>{p, depth.data, depth.strides[0], bs, pc, s.nb[0], s.nb[1], s.nb[2],
+                              s.flags.data()});
+  run(s, s.blocks() * kTsdfBlockVoxels,
+      UpdatePhase<DepthT>{p, kernels::tsdf_frame_data<DepthT>(depth, f.color, f.labels),
+                          voxels_of(s), s.flags.data(), sign});
+  sync(s);
 }
 
-void tsdf_clear_box(TsdfCudaStore& s, const kernels::TsdfIndexBox& box) {
-  DeviceGuard guard(s.device);
-  kernels::TsdfVoxel* tsdf = s.tsdf.data();
-  kernels::TsdfColor* color = s.with_color ? s.color.data() : nullptr;
-  kernels::TsdfLabel* label = s.with_labels ? s.label.data() : nullptr;
-  const int nb1 = s.nb[1], nb2 = s.nb[2];
-  parallel_for(s.blocks() * kTsdfBlockVoxels, [=] __device__(std::int64_t i) {
+// Element = voxel of the box: reset where its index lies in the box.
+struct ClearBoxPhase {
+  Voxels vx;
+  kernels::TsdfIndexBox box;
+  PK_HD void operator()(std::int64_t i) const {
     const std::int64_t blk = i / kTsdfBlockVoxels;
     const int l = static_cast<int>(i % kTsdfBlockVoxels);
-    const int ix = static_cast<int>(blk / (static_cast<std::int64_t>(nb1) * nb2)) * 8 + (l >> 6);
-    const int iy = static_cast<int>((blk / nb2) % nb1) * 8 + ((l >> 3) & 7);
-    const int iz = static_cast<int>(blk % nb2) * 8 + (l & 7);
+    const int ix =
+        static_cast<int>(blk / (static_cast<std::int64_t>(vx.nb1) * vx.nb2)) * 8 + (l >> 6);
+    const int iy = static_cast<int>((blk / vx.nb2) % vx.nb1) * 8 + ((l >> 3) & 7);
+    const int iz = static_cast<int>(blk % vx.nb2) * 8 + (l & 7);
     if (!kernels::tsdf_voxel_in_box(ix, iy, iz, box)) return;
-    tsdf[i] = kernels::TsdfVoxel{0.0f, 0.0f};
-    if (color) color[i] = kernels::TsdfColor{0.0f, 0.0f, 0.0f};
-    if (label) label[i] = kernels::TsdfLabel{0, 0};
-  });
-  PK_CUDA_CHECK(cudaDeviceSynchronize());
-}
+    vx.tsdf[i] = kernels::TsdfVoxel{0.0f, 0.0f};
+    if (vx.color) vx.color[i] = kernels::TsdfColor{0.0f, 0.0f, 0.0f};
+    if (vx.label) vx.label[i] = kernels::TsdfLabel{0, 0};
+  }
+};
 
-void tsdf_download(const TsdfCudaStore& s, kernels::TsdfVoxel* tsdf, kernels::TsdfColor* color,
-                   kernels::TsdfLabel* label) {
-  DeviceGuard guard(s.device);
-  s.tsdf.copy_to_host(tsdf, s.tsdf.size());
-  if (s.with_color && color) s.color.copy_to_host(color, s.color.size());
-  if (s.with_labels && label) s.label.copy_to_host(label, s.label.size());
-}
-
-void tsdf_upload(TsdfCudaStore& s, const kernels::TsdfVoxel* tsdf, const kernels::TsdfColor* color,
-                 const kernels::TsdfLabel* label) {
-  DeviceGuard guard(s.device);
-  s.tsdf.copy_from_host(tsdf, s.tsdf.size());
-  if (s.with_color && color) s.color.copy_from_host(color, s.color.size());
-  if (s.with_labels && label) s.label.copy_from_host(label, s.label.size());
-}
-
-TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams& g,
-                           const CameraIntrinsics& K, const float r_wc[9], const float t_wc[3],
-                           int rows, int cols, float min_depth, float max_depth) {
-  DeviceGuard guard(s.device);
-  const Device dev = Device::cuda(s.device);
-  const std::size_t n = static_cast<std::size_t>(rows) * cols;
-  DeviceBuffer<float> depth(n, dev), normals(n * 3, dev);
-  DeviceBuffer<std::uint8_t> colors(s.with_color ? n * 3 : 1, dev);
-  DeviceBuffer<std::uint16_t> labels(s.with_labels ? n : 1, dev);
-  float* dp = depth.data();
-  float* np = normals.data();
-  std::uint8_t* cp = s.with_color ? colors.data() : nullptr;
-  std::uint16_t* lp = s.with_labels ? labels.data() : nullptr;
-  kernels::TsdfDenseAccessor acc{s.tsdf.data(), {0, 0, 0}, {s.nb[0], s.nb[1], s.nb[2]}};
-  const kernels::TsdfColor* vc = s.with_color ? s.color.data() : nullptr;
-  const kernels::TsdfLabel* vl = s.with_labels ? s.label.data() : nullptr;
-  const float fx = static_cast<float>(K.fx), fy = static_cast<float>(K.fy),
-              cx = static_cast<float>(K.cx), cy = static_cast<float>(K.cy);
+// Element = pixel: one ray (cpu::tsdf_raycast's loop body).
+struct RaycastPhase {
+  kernels::TsdfGridParams g;
+  kernels::TsdfDenseAccessor acc;
+  const kernels::TsdfColor* vc;
+  const kernels::TsdfLabel* vl;
   RayPose pose;
-  // the dense box: rays are cast only where it is (as the CPU backend does)
-  const int bmin[3] = {0, 0, 0};
-  kernels::tsdf_block_box(g, bmin, s.nb, pose.lo, pose.hi);
-  for (int i = 0; i < 9; ++i) pose.r[i] = r_wc[i];
-  for (int i = 0; i < 3; ++i) pose.t[i] = t_wc[i];
-  parallel_for(static_cast<std::int64_t>(n), [=] __device__(std::int64_t i) {
+  float fx, fy, cx, cy, min_depth, max_depth;
+  int cols;
+  float* dp;
+  float* np;
+  std::uint8_t* cp;
+  std::uint16_t* lp;
+  PK_HD void operator()(std::int64_t i) const {
     const int v = static_cast<int>(i / cols), u = static_cast<int>(i % cols);
     dp[i] = 0.0f;
     np[3 * i] = np[3 * i + 1] = np[3 * i + 2] = 0.0f;
@@ -193,8 +207,81 @@ TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams
         cp[3 * i + a] = static_cast<std::uint8_t>(fminf(255.0f, fmaxf(0.0f, c3[a] + 0.5f)));
     }
     if (lp) lp[i] = vl[vi].label;
-  });
-  PK_CUDA_CHECK(cudaDeviceSynchronize());
+  }
+};
+
+}  // namespace
+
+void tsdf_update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
+                 int sign) {
+  const Scope scope(s);
+  if (!f.depth.u16.empty())
+    update(s, p, f, f.depth.u16, sign);
+  else
+    update(s, p, f, f.depth.f32, sign);
+}
+
+void tsdf_reset(TsdfCudaStore& s) {
+  const Scope scope(s);
+  s.tsdf.zero();
+  if (s.with_color) s.color.zero();
+  if (s.with_labels) s.label.zero();
+}
+
+void tsdf_clear_box(TsdfCudaStore& s, const kernels::TsdfIndexBox& box) {
+  const Scope scope(s);
+  run(s, s.blocks() * kTsdfBlockVoxels, ClearBoxPhase{voxels_of(s), box});
+  sync(s);
+}
+
+void tsdf_download(const TsdfCudaStore& s, kernels::TsdfVoxel* tsdf, kernels::TsdfColor* color,
+                   kernels::TsdfLabel* label) {
+  const Scope scope(s);
+  s.tsdf.copy_to_host(tsdf, s.tsdf.size());
+  if (s.with_color && color) s.color.copy_to_host(color, s.color.size());
+  if (s.with_labels && label) s.label.copy_to_host(label, s.label.size());
+}
+
+void tsdf_upload(TsdfCudaStore& s, const kernels::TsdfVoxel* tsdf, const kernels::TsdfColor* color,
+                 const kernels::TsdfLabel* label) {
+  const Scope scope(s);
+  s.tsdf.copy_from_host(tsdf, s.tsdf.size());
+  if (s.with_color && color) s.color.copy_from_host(color, s.color.size());
+  if (s.with_labels && label) s.label.copy_from_host(label, s.label.size());
+}
+
+TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams& g,
+                           const CameraIntrinsics& K, const float r_wc[9], const float t_wc[3],
+                           int rows, int cols, float min_depth, float max_depth) {
+  const Scope scope(s);
+  const Device dev = s.dev();
+  const std::size_t n = static_cast<std::size_t>(rows) * cols;
+  DeviceBuffer<float> depth(n, dev), normals(n * 3, dev);
+  DeviceBuffer<std::uint8_t> colors(s.with_color ? n * 3 : 1, dev);
+  DeviceBuffer<std::uint16_t> labels(s.with_labels ? n : 1, dev);
+  RaycastPhase ph{};
+  ph.g = g;
+  ph.acc = kernels::TsdfDenseAccessor{s.tsdf.data(), {0, 0, 0}, {s.nb[0], s.nb[1], s.nb[2]}};
+  ph.vc = s.with_color ? s.color.data() : nullptr;
+  ph.vl = s.with_labels ? s.label.data() : nullptr;
+  ph.fx = static_cast<float>(K.fx);
+  ph.fy = static_cast<float>(K.fy);
+  ph.cx = static_cast<float>(K.cx);
+  ph.cy = static_cast<float>(K.cy);
+  ph.min_depth = min_depth;
+  ph.max_depth = max_depth;
+  ph.cols = cols;
+  ph.dp = depth.data();
+  ph.np = normals.data();
+  ph.cp = s.with_color ? colors.data() : nullptr;
+  ph.lp = s.with_labels ? labels.data() : nullptr;
+  // the dense box: rays are cast only where it is (as the CPU backend does)
+  const int bmin[3] = {0, 0, 0};
+  kernels::tsdf_block_box(g, bmin, s.nb, ph.pose.lo, ph.pose.hi);
+  for (int i = 0; i < 9; ++i) ph.pose.r[i] = r_wc[i];
+  for (int i = 0; i < 3; ++i) ph.pose.t[i] = t_wc[i];
+  run(s, static_cast<std::int64_t>(n), ph);
+  sync(s);
   TsdfRendering out;
   out.rows = rows;
   out.cols = cols;

@@ -15,6 +15,11 @@ namespace cuda {
 /// A dense block-major volume of nb[0] x nb[1] x nb[2] blocks on one GPU.
 struct TsdfCudaStore {
   int device = 0;
+  /// Host emulation (set before tsdf_init): the buffers are host memory and every phase runs on
+  /// the host, element after element, in ascending or (`reverse`) descending order; no CUDA call.
+  bool emulate = false, reverse = false;
+  /// The buffers' device: Device::cuda(device), or Device::cpu() when emulated.
+  Device dev() const;
   int nb[3] = {0, 0, 0};
   bool with_color = false, with_labels = false;
   DeviceBuffer<kernels::TsdfVoxel> tsdf;

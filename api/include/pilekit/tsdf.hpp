@@ -132,6 +132,13 @@ struct TsdfRendering {
   std::vector<std::uint16_t> labels;  ///< 1 per pixel (with_labels), else empty
 };
 
+class TsdfVolume;
+namespace detail {
+/// Tests only (api/src/tsdf_cuda_emulated.hpp): a dense volume on the CUDA backend's code, run on
+/// the host.
+TsdfVolume tsdf_volume_cuda_emulated(const TsdfConfig& config, bool reverse);
+}  // namespace detail
+
 /// A TSDF volume on one device. Move-only. Every operation validates all arguments first and
 /// throws pilekit::Error leaving the volume unchanged. Running out of host memory in integrate is
 /// kOutOfMemory with the volume unchanged (blocks allocated for the frame before the failure are
@@ -223,6 +230,7 @@ class TsdfVolume {
   struct Impl;
 
  private:
+  friend TsdfVolume detail::tsdf_volume_cuda_emulated(const TsdfConfig& config, bool reverse);
   explicit TsdfVolume(std::unique_ptr<Impl> impl);
   std::unique_ptr<Impl> impl_;
 };
