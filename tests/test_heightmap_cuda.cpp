@@ -3,8 +3,10 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cstring>
 
+#include "api/src/heightmap_cuda_emulated.hpp"
 #include "reference/heightmap_reference.hpp"
 #include "support/data.hpp"
 
@@ -141,4 +143,70 @@ TEST(HeightmapCuda, HoleFillingAndDifferenceMatchCpu) {
   EXPECT_EQ(dg.changed_cells, dc.changed_cells);
   EXPECT_EQ(dg.volume_litres, dc.volume_litres);
   EXPECT_EQ(changed.to_host(), changed_cpu);
+}
+
+// The CUDA backend's phases run on the host (detail::HeightmapCudaEmulation, ascending and
+// descending element order): the same heightmaps and differences as the CPU backend, bit for
+// bit, for u16 depth with a mask, two float views, points, hole filling and a difference.
+// Before, this code was device lambdas that nothing on a machine without a GPU could run.
+TEST(HeightmapCuda, KernelsEmulatedOnTheHostMatchTheCpu) {
+  if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
+  const auto s = testdata::make_synthetic_scene(21);
+  const auto a = testdata::make_synthetic_scene(22, 331, 637);
+  const auto b = testdata::make_synthetic_scene(22, 331, 637, Eigen::Vector3d(-0.2, 0.1, 0.6));
+  const std::vector<float> xyz =
+      reference::backproject(DepthFrame{DepthImage(a.depth_f32()), {}, a.K, a.T_W_C});
+  const std::int64_t n = static_cast<std::int64_t>(xyz.size() / 3);
+  std::vector<std::uint8_t> point_mask(static_cast<std::size_t>(n));
+  for (std::int64_t i = 0; i < n; ++i) point_mask[i] = i % 3 == 0;
+  HeightmapSpec holes = HeightmapSpec::safepicking(0, 0);
+  holes.fill_holes = true;
+  const auto all = [&] {
+    std::vector<Heightmap> out;
+    for (auto spec : {HeightmapSpec::safepicking(0, 0), HeightmapSpec::reorientbot(0.03, 0.01)})
+      out.push_back(make_heightmap(
+          {DepthFrame{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C}}, spec));
+    out.push_back(make_heightmap({DepthFrame{DepthImage(a.depth_f32()), {}, a.K, a.T_W_C},
+                                  DepthFrame{DepthImage(b.depth_f32()), {}, b.K, b.T_W_C}},
+                                 HeightmapSpec::safepicking(0, 0)));
+    out.push_back(make_heightmap(points_view<const float>(xyz.data(), n),
+                                 array_view<const std::uint8_t>(point_mask.data(), n),
+                                 HeightmapSpec::safepicking(0, 0)));
+    out.push_back(make_heightmap({DepthFrame{DepthImage(s.depth_u16()), {}, s.K, s.T_W_C}}, holes));
+    return out;
+  };
+  const std::vector<Heightmap> want = all();
+  std::vector<float> after = want[0].height;
+  for (std::size_t i = 0; i < after.size(); i += 11) after[i] += 0.03f;
+  const auto diff = [&](std::vector<std::uint8_t>& changed) {
+    return heightmap_difference(image_view<const float>(want[0].height.data(), 128, 128),
+                                image_view<const float>(after.data(), 128, 128),
+                                image_view<const std::uint8_t>(want[1].mask.data(), 128, 128), {},
+                                0.004, 0.01, image_view(changed.data(), 128, 128));
+  };
+  std::vector<std::uint8_t> changed_cpu(128 * 128);
+  const HeightmapDifference dc = diff(changed_cpu);
+  ASSERT_GT(dc.changed_cells, 100);
+  for (const bool reverse : {false, true}) {
+    const detail::HeightmapCudaEmulation emulate(reverse);
+    const std::vector<Heightmap> got = all();
+    ASSERT_EQ(got.size(), want.size());
+    for (std::size_t k = 0; k < got.size(); ++k) {
+      ASSERT_EQ(got[k].height.size(), want[k].height.size());
+      EXPECT_EQ(std::memcmp(got[k].height.data(), want[k].height.data(),
+                            got[k].height.size() * sizeof(float)),
+                0)
+          << "case " << k << (reverse ? ", descending" : "");
+      EXPECT_EQ(got[k].mask, want[k].mask) << "case " << k;
+      EXPECT_EQ(got[k].observed, want[k].observed) << "case " << k;
+    }
+    std::vector<std::uint8_t> changed(128 * 128);
+    const HeightmapDifference dg = diff(changed);
+    EXPECT_EQ(dg.changed_cells, dc.changed_cells);
+    EXPECT_EQ(dg.compared_cells, dc.compared_cells);
+    EXPECT_EQ(dg.volume_litres, dc.volume_litres);
+    EXPECT_EQ(changed, changed_cpu);
+  }
+  // (the masked cells of case 0 and the observed cells of every case are what the test sees)
+  EXPECT_GT(std::count(want[0].mask.begin(), want[0].mask.end(), 1), 50);
 }

@@ -520,6 +520,10 @@ std::string collision_out_of_memory_scenario() {
   const std::vector<FusedGrids> g = s.fused();
   std::vector<float> out(512, 0.0f);
   const PointsView<const float> few = points_view(pts.data(), 1000);
+  // the worker threads exist before the cap (on many cores their stacks alone would exceed it;
+  // found by a review): small calls on the threaded paths
+  (void)collision_loss(s.objects(), g);
+  (void)icp(few, few, Eigen::Vector4d(0, 0, 0, 1), Eigen::Vector3d::Zero());
   {
     testdata::AddressSpaceCap cap(std::uint64_t{16} << 20);
     if (!cap.active()) return "address-space cap unavailable";

@@ -6,6 +6,7 @@
 #include <new>
 #include <utility>
 
+#include "api/src/heightmap_cuda_emulated.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/heightmap_cpu.hpp"
 #include "pilekit/buffer.hpp"
@@ -35,6 +36,33 @@ HeightmapSpec HeightmapSpec::reorientbot(double pile_x, double pile_y) {
   s.value_mode = ValueMode::kAbsoluteZ;
   return s;
 }
+
+namespace {
+// HeightmapCudaEmulation's state on this thread: 0 none, 1 ascending, 2 descending.
+thread_local int g_cuda_emulation = 0;
+}  // namespace
+
+detail::HeightmapCudaEmulation::HeightmapCudaEmulation(bool reverse) : previous_(g_cuda_emulation) {
+#ifndef PILEKIT_HAS_CUDA
+  (void)reverse;
+  fail(ErrorCode::kUnsupported, "HeightmapCudaEmulation: pilekit was built without CUDA");
+#else
+  g_cuda_emulation = reverse ? 2 : 1;
+#endif
+}
+detail::HeightmapCudaEmulation::~HeightmapCudaEmulation() { g_cuda_emulation = previous_; }
+
+#ifdef PILEKIT_HAS_CUDA
+namespace {
+// How a CUDA backend call runs: on the GPU, or emulated for a CPU call under the test hook.
+cuda::CudaRun cuda_run(Device dev) {
+  cuda::CudaRun r;
+  r.emulate = dev.is_cpu();
+  r.reverse = g_cuda_emulation == 2;
+  return r;
+}
+}  // namespace
+#endif
 
 namespace {
 
@@ -241,11 +269,11 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
     check_float32(params.back(), name, has_u16);
   }
   build_heightmap(spec, dev, out, [&](const HeightmapOutput& o) {
-    if (dev.is_cpu()) {
+    if (dev.is_cpu() && g_cuda_emulation == 0) {
       cpu::heightmap_from_depth(frames, params, o);
     } else {
 #ifdef PILEKIT_HAS_CUDA
-      cuda::heightmap_from_depth(frames, params, o);
+      cuda::heightmap_from_depth(frames, params, o, cuda_run(dev));
 #endif
     }
   });
@@ -271,11 +299,11 @@ void heightmap_from_points(PointsView<const float> points_W,
   }
   const kernels::HeightmapParams p = grid_params(spec);
   build_heightmap(spec, dev, out, [&](const HeightmapOutput& o) {
-    if (dev.is_cpu()) {
+    if (dev.is_cpu() && g_cuda_emulation == 0) {
       cpu::heightmap_from_points(points_W, point_mask, p, o);
     } else {
 #ifdef PILEKIT_HAS_CUDA
-      cuda::heightmap_from_points(points_W, point_mask, p, o);
+      cuda::heightmap_from_points(points_W, point_mask, p, o, cuda_run(dev));
 #endif
     }
   });
@@ -346,7 +374,7 @@ HeightmapDifference heightmap_difference(ImageView<const float> before,
     fail(ErrorCode::kInvalidArgument, "threshold must be finite and >= 0, got " + str(threshold));
   kernels::DifferenceSums sums;
   const float thr = static_cast<float>(threshold);
-  if (dev.is_cpu()) {
+  if (dev.is_cpu() && g_cuda_emulation == 0) {
     sums =
         cpu::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
   } else {
@@ -355,7 +383,7 @@ HeightmapDifference heightmap_difference(ImageView<const float> before,
     // nothing)
     sums = detail::out_of_memory_as_error("heightmap_difference", [&] {
       return cuda::heightmap_difference(before, after, exclude_before, exclude_after, thr,
-                                        changed_mask);
+                                        changed_mask, cuda_run(dev));
     });
 #endif
   }

@@ -60,13 +60,16 @@ void upload_weights(ArrayView<const float> sdf, std::int64_t n, float offset, We
   std::vector<float> s(n, 0.0f), wi(n, 0.0f), ws(n, 0.0f);
   if (!sdf.empty()) {
     // one copy (it was one 4-byte cudaMemcpy per point; found by a review)
-    if (sdf.strides[0] == 1)
+    const std::size_t pitch = static_cast<std::size_t>(sdf.strides[0]) * sizeof(float);
+    if (sdf.strides[0] == 1) {
       PK_CUDA_CHECK(cudaMemcpy(s.data(), sdf.data, n * sizeof(float), cudaMemcpyDeviceToHost));
-    else
-      PK_CUDA_CHECK(cudaMemcpy2D(s.data(), sizeof(float), sdf.data,
-                                 static_cast<std::size_t>(sdf.strides[0]) * sizeof(float),
-                                 sizeof(float), static_cast<std::size_t>(n),
+    } else if (pitch >= (std::size_t{1} << 30)) {  // beyond cudaMemcpy2D's pitch limit (2^31)
+      for (std::int64_t i = 0; i < n; ++i)
+        PK_CUDA_CHECK(cudaMemcpy(&s[i], sdf.data + i * sdf.strides[0], sizeof(float),
                                  cudaMemcpyDeviceToHost));
+    } else
+      PK_CUDA_CHECK(cudaMemcpy2D(s.data(), sizeof(float), sdf.data, pitch, sizeof(float),
+                                 static_cast<std::size_t>(n), cudaMemcpyDeviceToHost));
     float max_in = 0;
     for (std::int64_t i = 0; i < n; ++i) {
       if (!std::isfinite(s[i]))

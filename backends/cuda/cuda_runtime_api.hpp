@@ -10,7 +10,9 @@ namespace cuda {
 /// Devices usable now; any runtime error (no driver, driver too old) counts as 0.
 int device_count() noexcept;
 /// The oldest compute capability (major * 10 + minor) this build has kernels for: the lowest of
-/// CMake's CUDA architectures (SASS there, PTX that newer devices JIT; CMakeLists.txt).
+/// CMake's CUDA architectures (CMakeLists.txt). The default list (80 90) embeds SASS and PTX,
+/// which newer devices JIT; a list of "-real" architectures only (no PTX) leaves devices newer
+/// than its highest entry without kernels, which this gate does not see.
 #ifdef PILEKIT_CUDA_MIN_CC
 constexpr int kMinComputeCapability = PILEKIT_CUDA_MIN_CC;
 #else

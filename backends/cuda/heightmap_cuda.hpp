@@ -9,16 +9,24 @@
 namespace pilekit {
 namespace cuda {
 
+/// How a call runs: on the views' GPU, or (`emulate`, tests) on the host with host views, every
+/// phase's elements in ascending or (`reverse`) descending order.
+struct CudaRun {
+  bool emulate = false, reverse = false;
+};
+
 void heightmap_from_depth(const std::vector<DepthFrame>& frames,
                           const std::vector<kernels::HeightmapParams>& params,
-                          const HeightmapOutput& out);
+                          const HeightmapOutput& out, const CudaRun& run = {});
 void heightmap_from_points(PointsView<const float> points, ArrayView<const std::uint8_t> mask,
-                           const kernels::HeightmapParams& params, const HeightmapOutput& out);
+                           const kernels::HeightmapParams& params, const HeightmapOutput& out,
+                           const CudaRun& run = {});
 kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
                                              ImageView<const float> after,
                                              ImageView<const std::uint8_t> ex_before,
                                              ImageView<const std::uint8_t> ex_after,
-                                             float threshold, ImageView<std::uint8_t> changed_mask);
+                                             float threshold, ImageView<std::uint8_t> changed_mask,
+                                             const CudaRun& run = {});
 
 }  // namespace cuda
 }  // namespace pilekit

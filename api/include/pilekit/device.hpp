@@ -30,8 +30,9 @@ class Device {
   ///
   /// CUDA work runs on the device's legacy default stream. Inputs that the caller produced on a
   /// non-blocking stream must be synchronised before the call. A view labelled Device::cuda(i)
-  /// must point at memory device i can read (its device memory, managed memory, or mapped pinned
-  /// host memory); anything else is refused with kDeviceMismatch before a kernel runs.
+  /// must point at device i's own memory, managed memory, or mapped pinned host memory; anything
+  /// else is refused with kDeviceMismatch before a kernel runs, also memory a GPU could reach
+  /// otherwise (pageable host memory on HMM/ATS systems, a peer GPU's memory with P2P).
   bool is_available() const;
 
   /// "cpu" or "cuda:N".
