@@ -254,8 +254,8 @@ TsdfVolume detail::tsdf_volume_cuda_emulated(const TsdfConfig& config, bool reve
   impl->config = c;
   const int nb[3] = {c.dims[0] / 8, c.dims[1] / 8, c.dims[2] / 8};
   impl->gpu = std::make_unique<cuda::TsdfCudaStore>();
-  impl->gpu->emulate = true;
-  impl->gpu->reverse = reverse;
+  impl->gpu->mode.emulate = true;
+  impl->gpu->mode.reverse = reverse;
   cuda::tsdf_init(*impl->gpu, 0, nb, c.with_color, c.with_labels);
   const int none[3] = {0, 0, 0};
   impl->store.init(false, none, c.with_color, c.with_labels);

@@ -31,25 +31,6 @@ PK_HD void fold_point(unsigned int* hmax, unsigned int* mmax, std::int32_t cell,
   if (masked) atomic_max_u32(mmax + cell, o);
 }
 
-// The device for the scope of a call (nothing when emulated).
-struct Scope {
-  std::unique_ptr<DeviceGuard> guard;
-  Scope(const CudaRun& r, int device) {
-    if (!r.emulate) guard = std::make_unique<DeviceGuard>(device);
-  }
-};
-
-// Runs f(i) for i in [0, n): a kernel, or on the host in ascending or descending order.
-template <typename F>
-void run(const CudaRun& r, std::int64_t n, const F& f) {
-  if (!r.emulate) return parallel_for(n, f);
-  for (std::int64_t i = 0; i < n; ++i) f(r.reverse ? n - 1 - i : i);
-}
-
-void sync(const CudaRun& r) {
-  if (!r.emulate) PK_CUDA_CHECK(cudaDeviceSynchronize());
-}
-
 // `n` elements of T in device memory (host memory when emulated), zeroed, freed at scope exit.
 template <typename T>
 struct Scratch {
@@ -155,11 +136,12 @@ struct Accumulators {
 
 void finalize(const CudaRun& r, const Accumulators& a, const kernels::HeightmapParams& p,
               const HeightmapOutput& out) {
-  run(r, static_cast<std::int64_t>(a.cells),
+  run_phases(
+      r, static_cast<std::int64_t>(a.cells),
       FinalizePhase{a.hmax, a.mmax, p.cols, out.height.data, out.mask.data, out.observed.data,
                     out.height.strides[0], out.height.strides[1], out.mask.strides[0],
                     out.mask.strides[1], out.observed.strides[0], out.observed.strides[1]});
-  sync(r);
+  sync_phases(r);
 }
 
 // Element = cell of the difference: |dh| and state, the changed mask.
@@ -187,7 +169,7 @@ struct DifferencePhase {
 void heightmap_from_depth(const std::vector<DepthFrame>& frames,
                           const std::vector<kernels::HeightmapParams>& params,
                           const HeightmapOutput& out, const CudaRun& r) {
-  const Scope scope(r, out.height.device.index());
+  const PhaseDevice scope(r, out.height.device.index());
   const kernels::HeightmapParams p0 = params.front();
   Accumulators acc(r, static_cast<std::size_t>(p0.rows) * p0.cols);
   for (std::size_t i = 0; i < frames.size(); ++i) {
@@ -205,7 +187,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames,
     ph.ms1 = f.mask.strides[1];
     ph.hmax = acc.hmax;
     ph.mmax = acc.mmax;
-    run(r, f.depth.rows() * ph.width, ph);
+    run_phases(r, f.depth.rows() * ph.width, ph);
   }
   finalize(r, acc, p0, out);
 }
@@ -213,11 +195,11 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames,
 void heightmap_from_points(PointsView<const float> points, ArrayView<const std::uint8_t> mask,
                            const kernels::HeightmapParams& p, const HeightmapOutput& out,
                            const CudaRun& r) {
-  const Scope scope(r, out.height.device.index());
+  const PhaseDevice scope(r, out.height.device.index());
   Accumulators acc(r, static_cast<std::size_t>(p.rows) * p.cols);
-  run(r, points.shape[0],
-      PointsPhase{p, points.data, points.strides[0], points.strides[1], mask.data, mask.strides[0],
-                  acc.hmax, acc.mmax});
+  run_phases(r, points.shape[0],
+             PointsPhase{p, points.data, points.strides[0], points.strides[1], mask.data,
+                         mask.strides[0], acc.hmax, acc.mmax});
   finalize(r, acc, p, out);
 }
 
@@ -227,7 +209,7 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
                                              ImageView<const std::uint8_t> ex_after,
                                              float threshold, ImageView<std::uint8_t> changed_mask,
                                              const CudaRun& r) {
-  const Scope scope(r, before.device.index());
+  const PhaseDevice scope(r, before.device.index());
   const std::int64_t rows = before.shape[0], cols = before.shape[1], n = rows * cols;
   // Per-cell |dh| and state on the device (the shared kernel), then a fixed-order double sum on
   // the host, the same order as the CPU backend, so both report identical figures.
@@ -255,7 +237,7 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
   ph.threshold = threshold;
   ph.adh = adh.ptr;
   ph.state = state.ptr;
-  run(r, n, ph);
+  run_phases(r, n, ph);
   adh.copy_to_host(h_adh.data(), static_cast<std::size_t>(n));
   state.copy_to_host(h_state.data(), static_cast<std::size_t>(n));
   kernels::DifferenceSums sums;

@@ -3,17 +3,12 @@
 
 #include <vector>
 
+#include "backends/cuda/cuda_run.hpp"
 #include "kernels/heightmap.hpp"
 #include "pilekit/heightmap.hpp"
 
 namespace pilekit {
 namespace cuda {
-
-/// How a call runs: on the views' GPU, or (`emulate`, tests) on the host with host views, every
-/// phase's elements in ascending or (`reverse`) descending order.
-struct CudaRun {
-  bool emulate = false, reverse = false;
-};
 
 void heightmap_from_depth(const std::vector<DepthFrame>& frames,
                           const std::vector<kernels::HeightmapParams>& params,

@@ -5,8 +5,10 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <memory>
 
 #include "backends/cuda/cuda_check.cuh"
+#include "backends/cuda/cuda_run.hpp"
 
 namespace pilekit {
 namespace cuda {
@@ -27,6 +29,27 @@ void parallel_for(std::int64_t n, F f, cudaStream_t stream = 0) {
   grid_stride_kernel<<<static_cast<unsigned>(blocks), kThreads, 0, stream>>>(n, f);
   PK_CUDA_CHECK(cudaGetLastError());
 }
+
+/// Runs f(i) for i in [0, n): as a kernel, or (emulated) on the host in ascending or descending
+/// order.
+template <typename F>
+void run_phases(const CudaRun& r, std::int64_t n, const F& f) {
+  if (!r.emulate) return parallel_for(n, f);
+  for (std::int64_t i = 0; i < n; ++i) f(r.reverse ? n - 1 - i : i);
+}
+
+/// Waits for the device's work (nothing to wait for when emulated).
+inline void sync_phases(const CudaRun& r) {
+  if (!r.emulate) PK_CUDA_CHECK(cudaDeviceSynchronize());
+}
+
+/// `device` current for the scope of a call (nothing when emulated).
+struct PhaseDevice {
+  std::unique_ptr<DeviceGuard> guard;
+  PhaseDevice(const CudaRun& r, int device) {
+    if (!r.emulate) guard = std::make_unique<DeviceGuard>(device);
+  }
+};
 
 }  // namespace cuda
 }  // namespace pilekit

@@ -16,34 +16,11 @@ namespace cuda {
 
 using kernels::kTsdfBlockVoxels;
 
-namespace {
-
-// The device of a store for the scope of a call (nothing when emulated).
-struct Scope {
-  std::unique_ptr<DeviceGuard> guard;
-  explicit Scope(const TsdfCudaStore& s) {
-    if (!s.emulate) guard = std::make_unique<DeviceGuard>(s.device);
-  }
-};
-
-// Runs f(i) for i in [0, n): a kernel, or on the host in ascending or descending order.
-template <typename F>
-void run(const TsdfCudaStore& s, std::int64_t n, const F& f) {
-  if (!s.emulate) return parallel_for(n, f);
-  for (std::int64_t i = 0; i < n; ++i) f(s.reverse ? n - 1 - i : i);
-}
-
-void sync(const TsdfCudaStore& s) {
-  if (!s.emulate) PK_CUDA_CHECK(cudaDeviceSynchronize());
-}
-
-}  // namespace
-
-Device TsdfCudaStore::dev() const { return emulate ? Device::cpu() : Device::cuda(device); }
+Device TsdfCudaStore::dev() const { return mode.emulate ? Device::cpu() : Device::cuda(device); }
 
 void tsdf_init(TsdfCudaStore& s, int device, const int nb[3], bool color, bool labels) {
   s.device = device;
-  const Scope scope(s);
+  const PhaseDevice scope(s.mode, s.device);
   for (int a = 0; a < 3; ++a) s.nb[a] = nb[a];
   s.with_color = color;
   s.with_labels = labels;
@@ -140,13 +117,13 @@ void update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame
   // the pixels (u, v) with u and v multiples of the block stride
   const std::int64_t bs = p.block_stride;
   const std::int64_t pr = (depth.shape[0] + bs - 1) / bs, pc = (depth.shape[1] + bs - 1) / bs;
-  run(s, pr * pc,
-      MarkBlocksPhase<DepthT>{p, depth.data, depth.strides[0], bs, pc, s.nb[0], s.nb[1], s.nb[2],
-                              s.flags.data()});
-  run(s, s.blocks() * kTsdfBlockVoxels,
-      UpdatePhase<DepthT>{p, kernels::tsdf_frame_data<DepthT>(depth, f.color, f.labels),
-                          voxels_of(s), s.flags.data(), sign});
-  sync(s);
+  run_phases(s.mode, pr * pc,
+             MarkBlocksPhase<DepthT>{p, depth.data, depth.strides[0], bs, pc, s.nb[0], s.nb[1],
+                                     s.nb[2], s.flags.data()});
+  run_phases(s.mode, s.blocks() * kTsdfBlockVoxels,
+             UpdatePhase<DepthT>{p, kernels::tsdf_frame_data<DepthT>(depth, f.color, f.labels),
+                                 voxels_of(s), s.flags.data(), sign});
+  sync_phases(s.mode);
 }
 
 // Element = voxel of the box: reset where its index lies in the box.
@@ -214,7 +191,7 @@ struct RaycastPhase {
 
 void tsdf_update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f,
                  int sign) {
-  const Scope scope(s);
+  const PhaseDevice scope(s.mode, s.device);
   if (!f.depth.u16.empty())
     update(s, p, f, f.depth.u16, sign);
   else
@@ -222,21 +199,21 @@ void tsdf_update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const Tsdf
 }
 
 void tsdf_reset(TsdfCudaStore& s) {
-  const Scope scope(s);
+  const PhaseDevice scope(s.mode, s.device);
   s.tsdf.zero();
   if (s.with_color) s.color.zero();
   if (s.with_labels) s.label.zero();
 }
 
 void tsdf_clear_box(TsdfCudaStore& s, const kernels::TsdfIndexBox& box) {
-  const Scope scope(s);
-  run(s, s.blocks() * kTsdfBlockVoxels, ClearBoxPhase{voxels_of(s), box});
-  sync(s);
+  const PhaseDevice scope(s.mode, s.device);
+  run_phases(s.mode, s.blocks() * kTsdfBlockVoxels, ClearBoxPhase{voxels_of(s), box});
+  sync_phases(s.mode);
 }
 
 void tsdf_download(const TsdfCudaStore& s, kernels::TsdfVoxel* tsdf, kernels::TsdfColor* color,
                    kernels::TsdfLabel* label) {
-  const Scope scope(s);
+  const PhaseDevice scope(s.mode, s.device);
   s.tsdf.copy_to_host(tsdf, s.tsdf.size());
   if (s.with_color && color) s.color.copy_to_host(color, s.color.size());
   if (s.with_labels && label) s.label.copy_to_host(label, s.label.size());
@@ -244,7 +221,7 @@ void tsdf_download(const TsdfCudaStore& s, kernels::TsdfVoxel* tsdf, kernels::Ts
 
 void tsdf_upload(TsdfCudaStore& s, const kernels::TsdfVoxel* tsdf, const kernels::TsdfColor* color,
                  const kernels::TsdfLabel* label) {
-  const Scope scope(s);
+  const PhaseDevice scope(s.mode, s.device);
   s.tsdf.copy_from_host(tsdf, s.tsdf.size());
   if (s.with_color && color) s.color.copy_from_host(color, s.color.size());
   if (s.with_labels && label) s.label.copy_from_host(label, s.label.size());
@@ -253,7 +230,7 @@ void tsdf_upload(TsdfCudaStore& s, const kernels::TsdfVoxel* tsdf, const kernels
 TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams& g,
                            const CameraIntrinsics& K, const float r_wc[9], const float t_wc[3],
                            int rows, int cols, float min_depth, float max_depth) {
-  const Scope scope(s);
+  const PhaseDevice scope(s.mode, s.device);
   const Device dev = s.dev();
   const std::size_t n = static_cast<std::size_t>(rows) * cols;
   DeviceBuffer<float> depth(n, dev), normals(n * 3, dev);
@@ -280,8 +257,8 @@ TsdfRendering tsdf_raycast(const TsdfCudaStore& s, const kernels::TsdfGridParams
   kernels::tsdf_block_box(g, bmin, s.nb, ph.pose.lo, ph.pose.hi);
   for (int i = 0; i < 9; ++i) ph.pose.r[i] = r_wc[i];
   for (int i = 0; i < 3; ++i) ph.pose.t[i] = t_wc[i];
-  run(s, static_cast<std::int64_t>(n), ph);
-  sync(s);
+  run_phases(s.mode, static_cast<std::int64_t>(n), ph);
+  sync_phases(s.mode);
   TsdfRendering out;
   out.rows = rows;
   out.cols = cols;

@@ -5,6 +5,7 @@
 // dense CUDA volume is bit-identical to a dense CPU volume (no FMA on either side).
 #include <cstdint>
 
+#include "backends/cuda/cuda_run.hpp"
 #include "kernels/tsdf.hpp"
 #include "pilekit/buffer.hpp"
 #include "pilekit/tsdf.hpp"
@@ -15,9 +16,9 @@ namespace cuda {
 /// A dense block-major volume of nb[0] x nb[1] x nb[2] blocks on one GPU.
 struct TsdfCudaStore {
   int device = 0;
-  /// Host emulation (set before tsdf_init): the buffers are host memory and every phase runs on
-  /// the host, element after element, in ascending or (`reverse`) descending order; no CUDA call.
-  bool emulate = false, reverse = false;
+  /// Host emulation (set before tsdf_init; CudaRun): the buffers are host memory and every phase
+  /// runs on the host.
+  CudaRun mode;
   /// The buffers' device: Device::cuda(device), or Device::cpu() when emulated.
   Device dev() const;
   int nb[3] = {0, 0, 0};
