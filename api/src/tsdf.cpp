@@ -456,13 +456,11 @@ bool TsdfVolume::voxel(const Eigen::Vector3i& i, TsdfVoxelValue* out) const {
 
 TsdfMesh TsdfVolume::extract_mesh() const {
   detail::check_tsdf_live(impl_.get());
-  TsdfMesh mesh = cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config));
   // the vertices from the volume's own frame to the world, in double (one rounding to float)
   const Eigen::Vector3d& o = impl_->config.origin;
-  if (o != Eigen::Vector3d::Zero())
-    for (std::size_t i = 0; i < mesh.vertices.size(); ++i)
-      mesh.vertices[i] = static_cast<float>(static_cast<double>(mesh.vertices[i]) + o[i % 3]);
-  return mesh;
+  const double world_origin[3] = {o[0], o[1], o[2]};
+  return cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config),
+                                world_origin);
 }
 
 // 2^26 pixels (e.g. 8192 x 8192): about 1.3 GB of output images, refused beyond.

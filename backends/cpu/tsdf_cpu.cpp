@@ -354,7 +354,8 @@ void tsdf_clear_box(TsdfStore& store, const kernels::TsdfIndexBox& box) {
       4);
 }
 
-TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams& g) {
+TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams& g,
+                           const double world_origin[3]) {
   const kernels::McTable& table = mc_table();
   const std::int64_t nblocks = store.block_count();
   // deterministic order: blocks by key
@@ -532,8 +533,9 @@ TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams
             const int gi[3] = {b[0] * 8 + lx, b[1] * 8 + ly, b[2] * 8 + lz};
             float* out = &mesh.vertices[static_cast<std::size_t>(v) * 3];
             for (int a = 0; a < 3; ++a) {
-              out[a] = g.origin[a] + (static_cast<float>(gi[a]) + 0.5f) * g.voxel_size;
-              if (a == axis) out[a] += t * g.voxel_size;
+              float local = g.origin[a] + (static_cast<float>(gi[a]) + 0.5f) * g.voxel_size;
+              if (a == axis) local += t * g.voxel_size;
+              out[a] = static_cast<float>(world_origin[a] + static_cast<double>(local));
             }
             if (store.with_color) {
               const TsdfColor& c0 = store.color.block(static_cast<std::size_t>(id))[l];

@@ -110,7 +110,10 @@ void tsdf_column_masks(const kernels::TsdfVoxel* blk, std::uint8_t* obs, std::ui
 /// clear_box turns its box into these index ranges).
 void tsdf_clear_box(TsdfStore& store, const kernels::TsdfIndexBox& box);
 /// Marching cubes (see TsdfVolume::extract_mesh).
-TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams& g);
+/// `world_origin`: added to the vertices in double (one rounding to float), from the volume's own
+/// frame (g's) to the world.
+TsdfMesh tsdf_extract_mesh(const TsdfStore& store, const kernels::TsdfGridParams& g,
+                           const double world_origin[3]);
 /// Ray casting (see TsdfVolume::raycast). r_wc row-major camera->world rotation, t_wc position.
 TsdfRendering tsdf_raycast(const TsdfStore& store, const kernels::TsdfGridParams& g,
                            const CameraIntrinsics& K, const float r_wc[9], const float t_wc[3],
