@@ -551,7 +551,9 @@ std::string collision_out_of_memory_scenario() {
                    const Eigen::Vector4d&, const Eigen::Vector3d&);
     const std::pair<Metric, const char*> metrics[] = {{pose_add, "pose_add"},
                                                       {pose_add_s, "pose_add_s"}};
-    for (const auto& [metric, name] : metrics) {
+    for (const auto& entry : metrics) {  // (clang 14 cannot capture structured bindings)
+      const Metric metric = entry.first;
+      const char* const name = entry.second;
       const Eigen::Vector4d q(0, 0, 0, 1);
       const Eigen::Vector3d t = Eigen::Vector3d::Zero();
       check(ThrowsError([&] { metric(o[0].points, q, t, q, t); }, ErrorCode::kOutOfMemory, name),
