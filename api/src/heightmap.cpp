@@ -52,8 +52,12 @@ detail::HeightmapCudaEmulation::HeightmapCudaEmulation(bool reverse) : previous_
 }
 detail::HeightmapCudaEmulation::~HeightmapCudaEmulation() { g_cuda_emulation = previous_; }
 
-#ifdef PILEKIT_HAS_CUDA
 namespace {
+
+// True where the CPU backend runs the call: host views, and no HeightmapCudaEmulation.
+bool on_cpu_backend(Device dev) { return dev.is_cpu() && g_cuda_emulation == 0; }
+
+#ifdef PILEKIT_HAS_CUDA
 // How a CUDA backend call runs: on the GPU, or emulated for a CPU call under the test hook.
 cuda::CudaRun cuda_run(Device dev) {
   cuda::CudaRun r;
@@ -61,10 +65,7 @@ cuda::CudaRun cuda_run(Device dev) {
   r.reverse = g_cuda_emulation == 2;
   return r;
 }
-}  // namespace
 #endif
-
-namespace {
 
 constexpr int kMaxSide = 16384;
 constexpr std::int64_t kMaxCells = std::int64_t{1}
@@ -269,7 +270,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames, const Heightmap
     check_float32(params.back(), name, has_u16);
   }
   build_heightmap(spec, dev, out, [&](const HeightmapOutput& o) {
-    if (dev.is_cpu() && g_cuda_emulation == 0) {
+    if (on_cpu_backend(dev)) {
       cpu::heightmap_from_depth(frames, params, o);
     } else {
 #ifdef PILEKIT_HAS_CUDA
@@ -299,7 +300,7 @@ void heightmap_from_points(PointsView<const float> points_W,
   }
   const kernels::HeightmapParams p = grid_params(spec);
   build_heightmap(spec, dev, out, [&](const HeightmapOutput& o) {
-    if (dev.is_cpu() && g_cuda_emulation == 0) {
+    if (on_cpu_backend(dev)) {
       cpu::heightmap_from_points(points_W, point_mask, p, o);
     } else {
 #ifdef PILEKIT_HAS_CUDA
@@ -374,7 +375,7 @@ HeightmapDifference heightmap_difference(ImageView<const float> before,
     fail(ErrorCode::kInvalidArgument, "threshold must be finite and >= 0, got " + str(threshold));
   kernels::DifferenceSums sums;
   const float thr = static_cast<float>(threshold);
-  if (dev.is_cpu() && g_cuda_emulation == 0) {
+  if (on_cpu_backend(dev)) {
     sums =
         cpu::heightmap_difference(before, after, exclude_before, exclude_after, thr, changed_mask);
   } else {

@@ -63,7 +63,7 @@ double point_triangle_d2(const Vec3& p, const Vec3& a, const Vec3& b, const Vec3
 
 // At most 2^26 vertices and triangles per imported mesh (as collision meshes): a node tree can
 // instance one mesh many times, and a small file then held billions (std::bad_alloc, or int32
-// indices past 2^31; found by a review). The totals are bounded before appending.
+// indices past 2^31; found by a review). count_instances bounds the totals before collect.
 constexpr std::size_t kMaxMeshElements = std::size_t{1} << 26;
 
 // Vertices and faces of every mesh instance under `node` (saturating at 2^62: a tree of shared
@@ -80,13 +80,10 @@ void count_instances(const aiScene* scene, const aiNode* node, std::size_t* nv, 
 }
 
 void collect(const aiScene* scene, const aiNode* node, const aiMatrix4x4& parent,
-             std::vector<float>& v, std::vector<std::int32_t>& f, const std::string& what) {
+             std::vector<float>& v, std::vector<std::int32_t>& f) {
   const aiMatrix4x4 T = parent * node->mTransformation;
   for (unsigned i = 0; i < node->mNumMeshes; ++i) {
     const aiMesh* m = scene->mMeshes[node->mMeshes[i]];
-    if (v.size() / 3 + m->mNumVertices > kMaxMeshElements ||
-        f.size() / 3 + m->mNumFaces > kMaxMeshElements)
-      fail(ErrorCode::kResourceLimit, what + " has more than 2^26 vertices or triangles");
     const std::int32_t base = static_cast<std::int32_t>(v.size() / 3);
     for (unsigned k = 0; k < m->mNumVertices; ++k) {
       const aiVector3D p = T * m->mVertices[k];
@@ -98,8 +95,7 @@ void collect(const aiScene* scene, const aiNode* node, const aiMatrix4x4& parent
       for (int j = 0; j < 3; ++j) f.push_back(base + static_cast<std::int32_t>(face.mIndices[j]));
     }
   }
-  for (unsigned i = 0; i < node->mNumChildren; ++i)
-    collect(scene, node->mChildren[i], T, v, f, what);
+  for (unsigned i = 0; i < node->mNumChildren; ++i) collect(scene, node->mChildren[i], T, v, f);
 }
 
 Eigen::Matrix3d rot(const Eigen::Vector4d& q) {
@@ -341,7 +337,7 @@ ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiSc
   std::vector<float> v;
   std::vector<std::int32_t> f;
   try {
-    collect(scene, scene->mRootNode, aiMatrix4x4(), v, f, what);
+    collect(scene, scene->mRootNode, aiMatrix4x4(), v, f);
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, what + ": out of memory collecting its triangles");
   }

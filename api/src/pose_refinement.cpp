@@ -141,7 +141,7 @@ bool scannable(GridView<const float> v, int size) {
 }
 
 void check_grid_view(GridView<const float> v, int size, const std::string& name, bool required,
-                     RangeFlag finite = -1) {
+                     RangeFlag in_range = -1) {
   if (v.empty()) {
     if (required) fail(ErrorCode::kNullPointer, name + " is required");
     return;
@@ -155,7 +155,7 @@ void check_grid_view(GridView<const float> v, int size, const std::string& name,
   if (!v.is_contiguous()) fail(ErrorCode::kBadStride, name + " must be contiguous (z fastest)");
   // values in [0, 1] as documented (a negative self grid made sum(self) <= 0 and L- silently 0;
   // other = 5 gave L+ > 1; found by a review)
-  if (finite == 1 || (finite < 0 && cpu::first_outside_unit(v.data, v.size()) < 0)) return;
+  if (in_range == 1 || (in_range < 0 && cpu::first_outside_unit(v.data, v.size()) < 0)) return;
   for (std::int64_t k = 0; k < v.size(); ++k) {
     const float x = v.data[k];
     if (!std::isfinite(x))
@@ -207,7 +207,7 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
   // the sums of the self grids run first, over the CPU threads; errors are still reported in
   // argument order by the checks below.
   const std::size_t N0 = objects.size();
-  std::vector<RangeFlag> finite(3 * N0, -1);
+  std::vector<RangeFlag> in_range(3 * N0, -1);
   std::vector<double> self_sum(N0, 0.0);
   cpu::parallel_for(
       static_cast<std::int64_t>(3 * N0),
@@ -222,10 +222,10 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
           // bad voxel for the message
           bool in_unit = false;
           const double sum = cpu::sum_in_16_unit(v.data, v.size(), &in_unit);
-          finite[j] = in_unit ? 1 : 0;
+          in_range[j] = in_unit ? 1 : 0;
           if (in_unit) self_sum[i] = sum;
         } else {
-          finite[j] = cpu::first_outside_unit(v.data, v.size()) < 0 ? 1 : 0;
+          in_range[j] = cpu::first_outside_unit(v.data, v.size()) < 0 ? 1 : 0;
         }
       },
       1);
@@ -250,10 +250,10 @@ void build_scene(const std::vector<CollisionObject>& objects, const std::vector<
       fail(ErrorCode::kShapeMismatch, gname + ".pitch = " + str(grids[i].pitch) +
                                           " does not match " + name +
                                           ".grid.pitch = " + str(o.grid.pitch));
-    check_grid_view(grids[i].self, o.grid.size, gname + ".self", true, finite[3 * i]);
-    check_grid_view(grids[i].other, o.grid.size, gname + ".other", false, finite[3 * i + 1]);
-    check_grid_view(grids[i].free, o.grid.size, gname + ".free", false, finite[3 * i + 2]);
-    if (finite[3 * i] != 1) self_sum[i] = grid_sum(grids[i].self.data, grids[i].self.size());
+    check_grid_view(grids[i].self, o.grid.size, gname + ".self", true, in_range[3 * i]);
+    check_grid_view(grids[i].other, o.grid.size, gname + ".other", false, in_range[3 * i + 1]);
+    check_grid_view(grids[i].free, o.grid.size, gname + ".free", false, in_range[3 * i + 2]);
+    if (in_range[3 * i] != 1) self_sum[i] = grid_sum(grids[i].self.data, grids[i].self.size());
     total += o.points.shape[0];
     if (total > kMaxPoints) fail(ErrorCode::kResourceLimit, "objects have more than 2^28 points");
   }

@@ -80,13 +80,13 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
   }
 }
 
-/// Checks that `view` is on `device`.
 /// A view labelled `device` (a CUDA device) must point at memory that device can read: its own
 /// device memory, managed memory or mapped pinned host memory (kDeviceMismatch otherwise; a
 /// host pointer, or memory of another GPU, faulted in the kernels and lost the context for the
 /// whole process; found by a review). device.cpp; no-op without the CUDA backend.
 void check_device_memory(const void* p, Device device, const std::string& name);
 
+/// Checks that `view` is on `device` (and, on a CUDA device, that its memory is readable there).
 template <typename T, int N>
 void check_device(const TensorView<T, N>& v, Device device, const std::string& name) {
   if (v.device != device)

@@ -4,13 +4,12 @@
 // The phases are functors with PK_HD call operators: with CudaRun::emulate they run on the host,
 // one element after the other, on host memory (tests on machines without a GPU).
 
-#include <algorithm>
-#include <memory>
 #include <vector>
 
 #include "backends/cuda/cuda_check.cuh"
 #include "backends/cuda/heightmap_cuda.hpp"
 #include "backends/cuda/parallel_for.cuh"
+#include "pilekit/buffer.hpp"
 
 namespace pilekit {
 namespace cuda {
@@ -31,38 +30,8 @@ PK_HD void fold_point(unsigned int* hmax, unsigned int* mmax, std::int32_t cell,
   if (masked) atomic_max_u32(mmax + cell, o);
 }
 
-// `n` elements of T in device memory (host memory when emulated), zeroed, freed at scope exit.
-template <typename T>
-struct Scratch {
-  Scratch(const CudaRun& r, std::size_t n) : emulate(r.emulate) {
-    if (emulate) {
-      host.assign(n, T{});
-      ptr = host.data();
-      return;
-    }
-    PK_CUDA_CHECK(cudaMalloc(&ptr, std::max<std::size_t>(n, 1) * sizeof(T)));
-    const cudaError_t s = cudaMemsetAsync(ptr, 0, std::max<std::size_t>(n, 1) * sizeof(T));
-    if (s != cudaSuccess) {
-      release_status(cudaFree(ptr));
-      PK_CUDA_CHECK(s);
-    }
-  }
-  ~Scratch() {
-    if (!emulate) release_status(cudaFree(ptr));
-  }
-  Scratch(const Scratch&) = delete;
-  Scratch& operator=(const Scratch&) = delete;
-  /// Copies the n elements to `dst` (host).
-  void copy_to_host(T* dst, std::size_t n) const {
-    if (emulate)
-      std::copy(ptr, ptr + n, dst);
-    else
-      PK_CUDA_CHECK(cudaMemcpy(dst, ptr, n * sizeof(T), cudaMemcpyDeviceToHost));
-  }
-  bool emulate;
-  std::vector<T> host;
-  T* ptr = nullptr;
-};
+// Where a call's scratch lives: the views' GPU, or host memory when emulated.
+Device scratch_device(const CudaRun& r, Device views) { return r.emulate ? Device::cpu() : views; }
 
 // Element = pixel of one frame: its ordered height folded into its cell.
 struct DepthPhase {
@@ -124,12 +93,13 @@ struct FinalizePhase {
 
 // The two per-cell maxima (all points, masked points) in one zeroed allocation.
 struct Accumulators {
-  Accumulators(const CudaRun& r, std::size_t cells) : cells(cells), mem(r, 2 * cells) {
-    hmax = mem.ptr;
+  Accumulators(Device dev, std::size_t cells) : cells(cells), mem(2 * cells, dev) {
+    mem.zero();
+    hmax = mem.data();
     mmax = hmax + cells;
   }
   std::size_t cells;
-  Scratch<unsigned int> mem;
+  DeviceBuffer<unsigned int> mem;
   unsigned int* hmax = nullptr;
   unsigned int* mmax = nullptr;
 };
@@ -171,7 +141,8 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames,
                           const HeightmapOutput& out, const CudaRun& r) {
   const PhaseDevice scope(r, out.height.device.index());
   const kernels::HeightmapParams p0 = params.front();
-  Accumulators acc(r, static_cast<std::size_t>(p0.rows) * p0.cols);
+  Accumulators acc(scratch_device(r, out.height.device),
+                   static_cast<std::size_t>(p0.rows) * p0.cols);
   for (std::size_t i = 0; i < frames.size(); ++i) {
     const DepthFrame& f = frames[i];
     const std::uint16_t* du16 = f.depth.u16.data;
@@ -196,7 +167,7 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
                            const kernels::HeightmapParams& p, const HeightmapOutput& out,
                            const CudaRun& r) {
   const PhaseDevice scope(r, out.height.device.index());
-  Accumulators acc(r, static_cast<std::size_t>(p.rows) * p.cols);
+  Accumulators acc(scratch_device(r, out.height.device), static_cast<std::size_t>(p.rows) * p.cols);
   run_phases(r, points.shape[0],
              PointsPhase{p, points.data, points.strides[0], points.strides[1], mask.data,
                          mask.strides[0], acc.hmax, acc.mmax});
@@ -213,8 +184,9 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
   const std::int64_t rows = before.shape[0], cols = before.shape[1], n = rows * cols;
   // Per-cell |dh| and state on the device (the shared kernel), then a fixed-order double sum on
   // the host, the same order as the CPU backend, so both report identical figures.
-  Scratch<float> adh(r, static_cast<std::size_t>(n));
-  Scratch<std::uint8_t> state(r, static_cast<std::size_t>(n));
+  const Device dev = scratch_device(r, before.device);
+  DeviceBuffer<float> adh(static_cast<std::size_t>(n), dev);
+  DeviceBuffer<std::uint8_t> state(static_cast<std::size_t>(n), dev);
   std::vector<float> h_adh(static_cast<std::size_t>(n));
   std::vector<std::uint8_t> h_state(static_cast<std::size_t>(n));
   DifferencePhase ph{};
@@ -235,8 +207,8 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
   ph.cs0 = changed_mask.strides[0];
   ph.cs1 = changed_mask.strides[1];
   ph.threshold = threshold;
-  ph.adh = adh.ptr;
-  ph.state = state.ptr;
+  ph.adh = adh.data();
+  ph.state = state.data();
   run_phases(r, n, ph);
   adh.copy_to_host(h_adh.data(), static_cast<std::size_t>(n));
   state.copy_to_host(h_state.data(), static_cast<std::size_t>(n));

@@ -424,7 +424,7 @@ struct OccupancyCuda::Impl {
   Box box{};
   kernels::OccModel model{};
   int device = 0;
-  bool emulate = false, reverse = false;
+  CudaRun mode;  // on the GPU, or emulated on the host (cuda_run.hpp)
   std::int64_t nvox = 0;
   DeviceBuffer<float> L;
   DeviceBuffer<std::uint64_t> bits;
@@ -435,28 +435,19 @@ struct OccupancyCuda::Impl {
   DeviceBuffer<std::uint8_t> ok, hit, skip;
   DeviceBuffer<std::int32_t> hit_list, miss_list;
 
-  Device dev() const { return emulate ? Device::cpu() : Device::cuda(device); }
+  Device dev() const { return mode.emulate ? Device::cpu() : Device::cuda(device); }
 
   // Makes the store's device current for the scope (nothing in the emulation).
   struct Scope {
-    std::unique_ptr<DeviceGuard> guard;
-    explicit Scope(const Impl& s) {
-      if (!s.emulate) guard = std::make_unique<DeviceGuard>(s.device);
-    }
+    PhaseDevice device;
+    explicit Scope(const Impl& s) : device(s.mode, s.device) {}
   };
 
   template <class F>
   void run(std::int64_t n, const F& f) {
-    if (n <= 0) return;
-    if (!emulate) {
-      parallel_for(n, f);
-      return;
-    }
-    for (std::int64_t i = 0; i < n; ++i) f(reverse ? n - 1 - i : i);
+    run_phases(mode, n, f);
   }
-  void sync() {
-    if (!emulate) PK_CUDA_CHECK(cudaDeviceSynchronize());
-  }
+  void sync() { sync_phases(mode); }
   template <class T>
   void ensure(DeviceBuffer<T>& b, std::int64_t n) {
     const std::size_t want = static_cast<std::size_t>(std::max<std::int64_t>(n, 1));
@@ -497,8 +488,8 @@ OccupancyCuda::OccupancyCuda(const OccCudaGrid& g, int device, bool emulate, boo
   s.box.inv_voxel = g.inv_voxel;
   s.model = g.model;
   s.device = device;
-  s.emulate = emulate;
-  s.reverse = reverse;
+  s.mode.emulate = emulate;
+  s.mode.reverse = reverse;
   s.nvox = std::int64_t{g.nb[0]} * g.nb[1] * g.nb[2] * kOccBlockVoxels;
   const Impl::Scope scope(s);
   s.allocate();
@@ -513,13 +504,12 @@ std::unique_ptr<OccupancyCuda> OccupancyCuda::clone() const {
   c->box = s.box;
   c->model = s.model;
   c->device = s.device;
-  c->emulate = s.emulate;
-  c->reverse = s.reverse;
+  c->mode = s.mode;
   c->nvox = s.nvox;
   const Impl::Scope scope(s);
   c->allocate();
   const std::size_t bytes = static_cast<std::size_t>(s.nvox) * sizeof(float);
-  if (s.emulate)
+  if (s.mode.emulate)
     std::memcpy(c->L.data(), s.L.data(), bytes);
   else
     PK_CUDA_CHECK(cudaMemcpy(c->L.data(), s.L.data(), bytes, cudaMemcpyDeviceToDevice));
