@@ -158,7 +158,7 @@ void voxelize(int device, PointsView<const float> points, ArrayView<const float>
     if (ins)
       ins[offset_of(st.i, gn, static_cast<int>(v))] = id == kernels::kNoPoint ? 0.0f : occ * wi[id];
   });
-  PK_CUDA_CHECK(cudaDeviceSynchronize());
+  sync_library_stream();
 }
 
 void voxelize_backward(int device, PointsView<const float> points, ArrayView<const float> sdf,
@@ -201,7 +201,7 @@ void voxelize_backward(int device, PointsView<const float> points, ArrayView<con
     });
     for (int a = 0; a < 3; ++a) out[q * o0 + a * o1] = gp[a];
   });
-  PK_CUDA_CHECK(cudaDeviceSynchronize());
+  sync_library_stream();
 }
 
 // ---- collision loss -----------------------------------------------------------------------

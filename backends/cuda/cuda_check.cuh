@@ -36,6 +36,13 @@ inline void release_status(cudaError_t status) noexcept {
   if (status != cudaSuccess) (void)cudaGetLastError();
 }
 
+/// Waits for the library's own work on the current device: every kernel and copy of the library
+/// runs on the legacy default stream (these translation units are compiled without
+/// --default-stream per-thread), so waiting for that stream is enough. Unlike
+/// cudaDeviceSynchronize it does not wait for the caller's unrelated non-blocking streams (other
+/// threads' work included); the public pilekit::synchronize(Device) still waits for the device.
+inline void sync_library_stream() { check_status(cudaStreamSynchronize(cudaStreamLegacy), "cudaStreamSynchronize"); }
+
 /// Makes `device` current for the scope and restores the previous device after.
 class DeviceGuard {
  public:

@@ -23,7 +23,7 @@ void forward_kinematics(int device, const kernels::ChainParams& c, std::int64_t 
     kernels::fk_lanes<ScalarLanes>(c, q + i, qs, pos + i, ps, rot + i, rs, jac ? jac + i : nullptr,
                                    js);
   });
-  PK_CUDA_CHECK(cudaDeviceSynchronize());
+  sync_library_stream();
 }
 
 namespace {
@@ -110,7 +110,7 @@ void ik_solve(int device, const kernels::IkProblem& p, const kernels::IkOutput& 
     it_out[t] = total_it;
     sd_out[t] = k;
   });
-  PK_CUDA_CHECK(cudaDeviceSynchronize());
+  sync_library_stream();
   success.download(out.success);
   q.download(out.q);
   perr.download(out.position_error);

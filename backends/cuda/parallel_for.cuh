@@ -40,7 +40,7 @@ void run_phases(const CudaRun& r, std::int64_t n, const F& f) {
 
 /// Waits for the device's work (nothing to wait for when emulated).
 inline void sync_phases(const CudaRun& r) {
-  if (!r.emulate) PK_CUDA_CHECK(cudaDeviceSynchronize());
+  if (!r.emulate) sync_library_stream();
 }
 
 /// `device` current for the scope of a call (nothing when emulated).
