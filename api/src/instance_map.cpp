@@ -445,16 +445,17 @@ SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
   g.free.assign(n, 0);
   g.unknown.assign(n, 0);
   std::vector<cpu::SurroundingSource> src;
-  src.push_back({&map.background().impl().store, 2});
+  src.push_back(cpu::surrounding_source(map.background().impl().store, 2));
   const double org[3] = {g.origin[0], g.origin[1], g.origin[2]};
   const double end[3] = {org[0] + o.grid_size * g.pitch, org[1] + o.grid_size * g.pitch,
                          org[2] + o.grid_size * g.pitch};
-  // Other instances whose blocks miss the grid's box contribute nothing: left out (in a pile
-  // most of them), so each cell looks up only the grids near it.
+  // Other instances whose blocks' box misses the grid's box contribute nothing: left out (in a
+  // pile most of them), so each cell looks up only the grids near it. (Each store's blocks are
+  // walked once, for the box both tests use.)
   for (int i = 0; i < map.instance_count(); ++i) {
-    const auto& store = map.instance(i).impl().store;
-    if (i == target || cpu::store_overlaps_box(store, org, end))
-      src.push_back({&store, i == target ? 0 : 1});
+    const cpu::SurroundingSource s =
+        cpu::surrounding_source(map.instance(i).impl().store, i == target ? 0 : 1);
+    if (i == target || cpu::source_overlaps_box(s, org, end)) src.push_back(s);
   }
   cpu::sample_surrounding(src, org, g.pitch, o.grid_size, occupancy_log_odds(o.other_threshold),
                           o.ground_no_entry, o.ground_z, g.self.data(), g.other.data(),

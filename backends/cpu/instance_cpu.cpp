@@ -174,20 +174,22 @@ void render_mask_rows_scalar(const MaskRender& r, std::int64_t row_begin, std::i
   }
 }
 
-bool store_overlaps_box(const OccupancyStore& s, const double lo[3], const double hi[3]) {
+SurroundingSource surrounding_source(const OccupancyStore& s, int role) {
+  SurroundingSource src{&s, role, {0, 0, 0}, {0, 0, 0}};
+  block_box(s, src.lo, src.hi);
+  return src;
+}
+
+bool source_overlaps_box(const SurroundingSource& src, const double lo[3], const double hi[3]) {
+  const OccupancyStore& s = *src.store;
+  if (s.block_count() == 0) return false;
   const double edge = static_cast<double>(kernels::kOccBlockEdge) * s.voxel;
-  for (std::int64_t b = 0; b < s.block_count(); ++b) {
-    int bc[3];
-    s.block_of(b, bc);
-    bool overlap = true;
-    for (int k = 0; k < 3 && overlap; ++k) {
-      const double b0 = s.origin[k] + bc[k] * edge;
-      // padded by a voxel: the sampler rounds cell centres in float
-      overlap = b0 <= hi[k] + s.voxel && b0 + edge >= lo[k] - s.voxel;
-    }
-    if (overlap) return true;
+  for (int k = 0; k < 3; ++k) {
+    const double b0 = s.origin[k] + src.lo[k] * edge, b1 = s.origin[k] + src.hi[k] * edge;
+    // padded by a voxel: the sampler rounds cell centres in float
+    if (!(b0 <= hi[k] + s.voxel && b1 >= lo[k] - s.voxel)) return false;
   }
-  return false;
+  return true;
 }
 
 void sample_surrounding(const std::vector<SurroundingSource>& sources, const double origin[3],
@@ -204,10 +206,9 @@ void sample_surrounding(const std::vector<SurroundingSource>& sources, const dou
   std::vector<std::uint8_t> has(3 * S * GA, 0);
   for (std::size_t si = 0; si < S; ++si) {
     const OccupancyStore& s = *sources[si].store;
-    const std::int64_t nb = s.block_count();
-    if (nb == 0) continue;
-    int lo[3], hi[3];
-    block_box(s, lo, hi);
+    if (s.block_count() == 0) continue;
+    const int* lo = sources[si].lo;
+    const int* hi = sources[si].hi;
     for (int a = 0; a < 3; ++a)
       for (int i = 0; i < G; ++i) {
         const double p = origin[a] + (i + 0.5) * pitch;

@@ -92,14 +92,19 @@ struct PixelBox {
 PixelBox render_instance_mask(const OccupancyStore& s, const float* depth_m, const FrameCamera& cam,
                           int stride, float depth_factor, float invalid_range, std::uint8_t* out);
 
-/// True when some allocated block of `s` overlaps the world box [lo, hi] (m) padded by a voxel.
-bool store_overlaps_box(const OccupancyStore& s, const double lo[3], const double hi[3]);
-
 /// One grid's lookup for the surrounding sampler.
 struct SurroundingSource {
   const OccupancyStore* store;
-  int role;  // 0 = self, 1 = other, 2 = background
+  int role;          // 0 = self, 1 = other, 2 = background
+  int lo[3], hi[3];  // box [lo, hi) of the store's blocks (block coordinates; empty: lo > hi)
 };
+
+/// A source with its block box (one walk over the store's blocks).
+SurroundingSource surrounding_source(const OccupancyStore& s, int role);
+
+/// True when the source's block box overlaps the world box [lo, hi] (m) padded by a voxel. (A
+/// source whose box overlaps but none of whose blocks does adds nothing to any cell.)
+bool source_overlaps_box(const SurroundingSource& src, const double lo[3], const double hi[3]);
 
 /// Fills G^3 cells of the four channels (see pilekit::SurroundingGrids).
 void sample_surrounding(const std::vector<SurroundingSource>& sources, const double origin[3],
