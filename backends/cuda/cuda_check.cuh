@@ -41,7 +41,9 @@ inline void release_status(cudaError_t status) noexcept {
 /// --default-stream per-thread), so waiting for that stream is enough. Unlike
 /// cudaDeviceSynchronize it does not wait for the caller's unrelated non-blocking streams (other
 /// threads' work included); the public pilekit::synchronize(Device) still waits for the device.
-inline void sync_library_stream() { check_status(cudaStreamSynchronize(cudaStreamLegacy), "cudaStreamSynchronize"); }
+inline void sync_library_stream() {
+  check_status(cudaStreamSynchronize(cudaStreamLegacy), "cudaStreamSynchronize");
+}
 
 /// Makes `device` current for the scope and restores the previous device after.
 class DeviceGuard {
