@@ -144,6 +144,47 @@ TEST(TsdfCuda, KernelsEmulatedOnTheHostMatchTheCpu) {
   }
 }
 
+// The label maximum that validates frame.labels runs the CUDA backend's phase when emulated: a
+// label image read through a row stride wider than the image, its largest label in the last
+// pixel, is refused the same way as on the CPU, and the volumes stay unchanged; the largest
+// allowed label passes.
+TEST(TsdfCuda, EmulatedLabelMaximumReadsThroughTheRowStride) {
+  if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
+  TsdfConfig c = scene_box();
+  c.with_labels = true;
+  c.num_labels = 3;
+  const auto s = testdata::make_synthetic_scene(7, 120, 160);
+  const std::int64_t pitch = s.cols + 7;
+  std::vector<std::uint16_t> labels(static_cast<std::size_t>(s.rows * pitch), 9);  // padding
+  for (std::int64_t r = 0; r < s.rows; ++r)
+    for (std::int64_t u = 0; u < s.cols; ++u)
+      labels[static_cast<std::size_t>(r * pitch + u)] =
+          s.mask[static_cast<std::size_t>(r * s.cols + u)];
+  const std::size_t last = static_cast<std::size_t>((s.rows - 1) * pitch + s.cols - 1);
+  TsdfFrame f;
+  f.depth = DepthImage(s.depth_u16(), 0.001);
+  f.labels = ImageView<const std::uint16_t>(labels.data(), {s.rows, s.cols}, {pitch, 1});
+  f.intrinsics = s.K;
+  f.T_W_C = s.T_W_C;
+  TsdfVolume cpu_vol(c);
+  TsdfVolume emu = detail::tsdf_volume_cuda_emulated(c);
+  for (TsdfVolume* v : {&cpu_vol, &emu}) {
+    labels[last] = 3;  // = num_labels: refused
+    try {
+      v->integrate(f);
+      ADD_FAILURE() << "label 3 accepted";
+    } catch (const Error& e) {
+      EXPECT_EQ(e.code(), ErrorCode::kInvalidArgument);
+      EXPECT_NE(std::string(e.what()).find("frame.labels holds label 3"), std::string::npos)
+          << e.what();
+    }
+    EXPECT_EQ(v->extract_mesh().triangle_count(), 0u);
+    labels[last] = 2;  // the largest allowed (the padding's 9s are never read)
+    EXPECT_NO_THROW(v->integrate(f));
+  }
+  EXPECT_GT(same_voxels(cpu_vol, emu), 10000);
+}
+
 // The const reads of a CUDA volume go through one host copy, downloaded once per change under a
 // lock: concurrent reads agree with a sequential one (each read rebuilt the copy unlocked before,
 // freeing the memory another read was using), and a read after an update sees the update.

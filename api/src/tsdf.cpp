@@ -140,7 +140,7 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
     detail::check_shape(f.labels, rows, cols, "frame.labels");
     if (f.labels.strides[1] != 1) fail(ErrorCode::kBadStride, "frame.labels needs strides[1] == 1");
     std::uint32_t max_label = 0;
-    if (c.device.is_cpu()) {
+    if (!v.on_gpu()) {
       for (std::int64_t r = 0; r < rows; ++r) {
         const std::uint16_t* row = f.labels.data + r * f.labels.strides[0];
         for (std::int64_t u = 0; u < cols; ++u)
@@ -148,7 +148,8 @@ kernels::TsdfFrameParams check_frame(const TsdfVolume::Impl& v, const TsdfFrame&
       }
     } else {
 #ifdef PILEKIT_HAS_CUDA
-      max_label = cuda::tsdf_max_label(f.labels, c.device.index());
+      // (also an emulated CUDA volume's: its phase runs on the host)
+      max_label = cuda::tsdf_max_label(*v.gpu, f.labels);
 #endif
     }
     if (max_label >= static_cast<std::uint32_t>(c.num_labels))

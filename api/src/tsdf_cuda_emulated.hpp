@@ -2,7 +2,7 @@
 // A TsdfVolume whose operations run the CUDA backend's phase functors on the host
 // (backends/cuda/tsdf_cuda.cu with host buffers, one element after the other), for tests on
 // machines without a GPU. The volume takes host views and reports Device::cpu(), so validation
-// is the CPU volume's (the label maximum too: cuda::tsdf_max_label is not emulated); the updates,
+// is the CPU volume's, except the label maximum (cuda::tsdf_max_label, emulated too); the updates,
 // the host copy, meshing and save are the CUDA volume's path. Not part of the public API.
 
 #include "pilekit/tsdf.hpp"

@@ -15,14 +15,6 @@ namespace pilekit {
 namespace cuda {
 namespace {
 
-PK_HD void atomic_max_u32(unsigned int* p, unsigned int v) {
-#ifdef __CUDA_ARCH__
-  atomicMax(p, v);
-#else
-  if (v > *p) *p = v;  // (the emulation runs one element at a time)
-#endif
-}
-
 PK_HD void fold_point(unsigned int* hmax, unsigned int* mmax, std::int32_t cell, float value,
                       bool masked) {
   const unsigned int o = kernels::ordered_bits(value);

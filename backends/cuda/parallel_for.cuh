@@ -9,6 +9,7 @@
 
 #include "backends/cuda/cuda_check.cuh"
 #include "backends/cuda/cuda_run.hpp"
+#include "kernels/pk_hd.hpp"
 
 namespace pilekit {
 namespace cuda {
@@ -36,6 +37,15 @@ template <typename F>
 void run_phases(const CudaRun& r, std::int64_t n, const F& f) {
   if (!r.emulate) return parallel_for(n, f);
   for (std::int64_t i = 0; i < n; ++i) f(r.reverse ? n - 1 - i : i);
+}
+
+/// atomicMax in a kernel; a plain maximum when emulated (one element at a time).
+PK_HD void atomic_max_u32(unsigned int* p, unsigned int v) {
+#ifdef __CUDA_ARCH__
+  atomicMax(p, v);
+#else
+  if (v > *p) *p = v;
+#endif
 }
 
 /// Waits for the device's work (nothing to wait for when emulated).

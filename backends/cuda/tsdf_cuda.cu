@@ -33,18 +33,26 @@ void tsdf_init(TsdfCudaStore& s, int device, const int nb[3], bool color, bool l
   tsdf_reset(s);
 }
 
-std::uint32_t tsdf_max_label(ImageView<const std::uint16_t> labels, int device) {
-  DeviceGuard guard(device);
-  DeviceBuffer<unsigned int> m(1, Device::cuda(device));
+namespace {
+// Element = pixel: its label folded into the maximum.
+struct MaxLabelPhase {
+  const std::uint16_t* l;
+  std::int64_t cols, st;
+  unsigned int* m;
+  PK_HD void operator()(std::int64_t i) const {
+    atomic_max_u32(m, static_cast<unsigned int>(l[(i / cols) * st + i % cols]));
+  }
+};
+}  // namespace
+
+std::uint32_t tsdf_max_label(const TsdfCudaStore& s, ImageView<const std::uint16_t> labels) {
+  const PhaseDevice scope(s.mode, s.device);
+  DeviceBuffer<unsigned int> m(1, s.dev());
   m.zero();
-  unsigned int* mp = m.data();
-  const std::uint16_t* l = labels.data;
-  const std::int64_t cols = labels.shape[1], st = labels.strides[0];
-  parallel_for(labels.shape[0] * cols, [=] __device__(std::int64_t i) {
-    atomicMax(mp, static_cast<unsigned int>(l[(i / cols) * st + i % cols]));
-  });
+  run_phases(s.mode, labels.shape[0] * labels.shape[1],
+             MaxLabelPhase{labels.data, labels.shape[1], labels.strides[0], m.data()});
   unsigned int h = 0;
-  m.copy_to_host(&h, 1);
+  m.copy_to_host(&h, 1);  // (waits for the kernel)
   return h;
 }
 

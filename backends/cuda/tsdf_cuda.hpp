@@ -32,8 +32,8 @@ struct TsdfCudaStore {
 
 /// Allocates and zeroes the store.
 void tsdf_init(TsdfCudaStore& s, int device, const int nb[3], bool color, bool labels);
-/// Largest label in a device label image.
-std::uint32_t tsdf_max_label(ImageView<const std::uint16_t> labels, int device);
+/// Largest label in a label image on the store's device (host memory when emulated).
+std::uint32_t tsdf_max_label(const TsdfCudaStore& s, ImageView<const std::uint16_t> labels);
 /// Integrates (sign 1) or de-integrates (sign -1) a frame whose views are on the store's device.
 void tsdf_update(TsdfCudaStore& s, const kernels::TsdfFrameParams& p, const TsdfFrame& f, int sign);
 void tsdf_reset(TsdfCudaStore& s);
