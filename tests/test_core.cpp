@@ -2,6 +2,8 @@
 // CPU backend's info; plus a GPU round trip when a CUDA device is present.
 
 #include <gtest/gtest.h>
+#include <tbb/parallel_for.h>
+#include <tbb/task_group.h>
 
 #include <atomic>
 #include <cmath>
@@ -19,6 +21,7 @@
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/pilekit.hpp"
 #include "support/bad_input_matrix.hpp"
+#include "support/data.hpp"
 #include "support/expect_error.hpp"
 
 using namespace pilekit;
@@ -632,6 +635,79 @@ TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
 // The loops that change a map in place run every chunk (element) once, also when the parallel
 // loop stops early (oneTBB cannot allocate a task: std::bad_alloc after the chunks it started): a
 // stand-in loop runs chunks 0, 3 and 5 of 8, then throws; the rest run on the calling thread.
+// A loop started by a task whose group is being cancelled (a caller's tbb::parallel_for over
+// several volumes, one of whose iterations threw) runs to its end: the library's loops run in
+// isolated contexts. Bound to the caller's cancelled context, tbb::parallel_for returned at
+// once with none of its tasks run (found by a review).
+TEST(ParallelFor, LoopsInACancelledTaskGroupRunToTheEnd) {
+#ifdef PILEKIT_STD_THREADS
+  GTEST_SKIP() << "ThreadSanitizer builds run the loops on std::threads (no oneTBB contexts)";
+#endif
+  std::atomic<std::int64_t> elements{0}, chunk_elements{0}, tasks{0};
+  tbb::task_group_context outer;
+  tbb::parallel_for(
+      0, 1,
+      [&](int) {
+        outer.cancel_group_execution();
+        cpu::parallel_for(
+            100000, [&](std::int64_t) { ++elements; }, 16);
+        cpu::parallel_chunks(100000, 64,
+                             [&](int, std::int64_t b, std::int64_t e) { chunk_elements += e - b; });
+        ++tasks;
+      },
+      outer);
+  EXPECT_EQ(tasks.load(), 1);
+  EXPECT_TRUE(outer.is_group_execution_cancelled());
+  EXPECT_EQ(elements.load(), 100000);
+  EXPECT_EQ(chunk_elements.load(), 100000);
+}
+
+// The same inside the library: a TSDF volume and an occupancy map updated, and a mesh extracted,
+// by a task whose group is cancelled equal those of an ordinary call. Before, the block list and
+// the depth conversion came back empty there: the volume stayed empty (or fused unconverted
+// depth) and the map's update returned half done.
+TEST(ParallelFor, VolumesUpdatedInACancelledTaskGroupMatchOrdinaryCalls) {
+#ifdef PILEKIT_STD_THREADS
+  GTEST_SKIP() << "ThreadSanitizer builds run the loops on std::threads (no oneTBB contexts)";
+#endif
+  const auto s = testdata::make_synthetic_scene(3, 240, 320);
+  TsdfConfig c;
+  c.voxel_size = 0.004;
+  c.truncation = 0.02;
+  TsdfFrame f;
+  f.depth = DepthImage(s.depth_u16(), 0.001);
+  f.intrinsics = s.K;
+  f.T_W_C = s.T_W_C;
+  OccupancyMapConfig oc;
+  oc.voxel_size = 0.01;
+  TsdfVolume a(c), b(c);
+  OccupancyMap oa(oc), ob(oc);
+  a.integrate(f);
+  oa.insert_depth(f.depth, s.K, s.T_W_C);
+  TsdfMesh mb;
+  tbb::task_group_context outer;
+  tbb::parallel_for(
+      0, 1,
+      [&](int) {
+        outer.cancel_group_execution();
+        b.integrate(f);
+        ob.insert_depth(f.depth, s.K, s.T_W_C);
+        mb = b.extract_mesh();
+      },
+      outer);
+  const TsdfMesh ma = a.extract_mesh();
+  EXPECT_GT(ma.triangle_count(), 1000u);
+  EXPECT_EQ(ma.vertices, mb.vertices);
+  EXPECT_EQ(ma.triangles, mb.triangles);
+  const auto va = oa.observed_voxels(), vb = ob.observed_voxels();
+  EXPECT_GT(va.size(), 1000u);
+  ASSERT_EQ(va.size(), vb.size());
+  for (std::size_t i = 0; i < va.size(); ++i) {
+    ASSERT_EQ(va[i].key, vb[i].key) << i;
+    ASSERT_EQ(va[i].log_odds, vb[i].log_odds) << i;
+  }
+}
+
 TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
   for (int fail_at : {-1, 0, 3, 8}) {
     std::vector<int> runs(8, 0);

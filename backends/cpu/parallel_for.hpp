@@ -4,6 +4,7 @@
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 #include <tbb/task_arena.h>
+#include <tbb/task_group.h>
 
 #include <algorithm>
 #include <atomic>
@@ -71,14 +72,26 @@ void parallel_for(std::int64_t n, F&& f, std::int64_t grain = 1024) {
   });
 }
 #else
+// Every loop runs in its own isolated task_group_context. Bound to the caller's context (oneTBB's
+// default), a loop started inside a task group that is being cancelled (a caller's
+// tbb::parallel_for over several volumes, one of whose iterations threw) returns at once with
+// some or all of its tasks never run, and the library's steps that read a loop's results (block
+// lists, depth conversions, lookups) went on with half of them (found by a review). Isolated, a
+// loop runs to its end or throws; the caller's cancellation reaches it only through the
+// caller's own tasks. (Isolation from cancellation only: the tasks still run in the caller's
+// arena, and a body's exception still cancels the loop's own tasks and reaches the caller.)
+
 /// Calls f(i) for i in [0, n), spread over the worker threads.
 template <typename F>
 void parallel_for(std::int64_t n, F&& f, std::int64_t grain = 1024) {
   if (n <= 0) return;
-  tbb::parallel_for(tbb::blocked_range<std::int64_t>(0, n, std::max<std::int64_t>(grain, 1)),
-                    [&](const tbb::blocked_range<std::int64_t>& r) {
-                      for (std::int64_t i = r.begin(); i != r.end(); ++i) f(i);
-                    });
+  tbb::task_group_context ctx(tbb::task_group_context::isolated);
+  tbb::parallel_for(
+      tbb::blocked_range<std::int64_t>(0, n, std::max<std::int64_t>(grain, 1)),
+      [&](const tbb::blocked_range<std::int64_t>& r) {
+        for (std::int64_t i = r.begin(); i != r.end(); ++i) f(i);
+      },
+      ctx);
 }
 
 /// Splits [0, n) into `chunks` contiguous, fixed parts and calls f(chunk, begin, end) for each in
@@ -87,10 +100,14 @@ void parallel_for(std::int64_t n, F&& f, std::int64_t grain = 1024) {
 template <typename F>
 void parallel_chunks(std::int64_t n, int chunks, F&& f) {
   if (n <= 0 || chunks <= 0) return;
-  tbb::parallel_for(0, chunks, [&](int c) {
-    const std::int64_t b = n * c / chunks, e = n * (c + 1) / chunks;
-    f(c, b, e);
-  });
+  tbb::task_group_context ctx(tbb::task_group_context::isolated);
+  tbb::parallel_for(
+      0, chunks,
+      [&](int c) {
+        const std::int64_t b = n * c / chunks, e = n * (c + 1) / chunks;
+        f(c, b, e);
+      },
+      ctx);
 }
 
 /// Worker threads available to this call (oneTBB's arena concurrency).
@@ -107,8 +124,9 @@ namespace detail {
 /// Calls each(k) once for every k in [0, count): first through run_loop(g), a parallel loop
 /// calling g(k) for all k, or, when it stops early, for some; then here, on this thread, for
 /// those it did not reach. A loop stops early where oneTBB cannot allocate a task (it cancels the
-/// tasks not started, waits for the running ones and rethrows std::bad_alloc) or where the
-/// caller's task group is cancelled (then it returns normally): the flags are read either way.
+/// tasks not started, waits for the running ones and rethrows std::bad_alloc), or where a
+/// run_loop not isolated from the caller's task group (parallel_for and parallel_chunks are)
+/// sees it cancelled (then it returns normally): the flags are read either way.
 /// An exception of each(k) itself reaches the caller after the loop and the rest; that k is not
 /// run again.
 /// One byte per k records which ran (without memory for them, every k runs here).
