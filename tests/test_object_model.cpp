@@ -226,6 +226,55 @@ TEST(ModelPoints, FromMemoryMatchesTriangles) {
                   ErrorCode::kParseError, "mesh in memory"));
 }
 
+// A COLLADA file whose asset says Z_UP loads with its coordinates as authored: assimp's loader
+// turned it Y-up with a root rotation ((x, y, z) -> (x, z, -y)), so a box 0.06 m along y and
+// 0.08 m along z came out 0.08 along y and 0.06 along z below the xz plane (a review finding;
+// URDF meshes are commonly Blender-exported Z_UP .dae). A directory is kIoError, as a missing
+// file (it "opened" as an ifstream and failed later as kParseError).
+TEST(ObjectModel, ColladaZUpKeepsTheAuthoredAxesAndADirectoryIsAnIoError) {
+  std::vector<float> v;
+  std::vector<std::int32_t> f;
+  box_mesh(0.04, 0.06, 0.08, v, f);
+  std::string pos, idx;
+  for (float x : v) pos += std::to_string(x) + " ";
+  for (std::int32_t i : f) idx += std::to_string(i) + " ";
+  const std::string dae =
+      "<?xml version=\"1.0\" encoding=\"utf-8\"?>\n"
+      "<COLLADA xmlns=\"http://www.collada.org/2005/11/COLLADASchema\" version=\"1.4.1\">\n"
+      "<asset><unit name=\"meter\" meter=\"1\"/><up_axis>Z_UP</up_axis></asset>\n"
+      "<library_geometries><geometry id=\"g\" name=\"g\"><mesh>\n"
+      "<source id=\"p\"><float_array id=\"pa\" count=\"" +
+      std::to_string(v.size()) + "\">" + pos +
+      "</float_array><technique_common><accessor source=\"#pa\" count=\"" +
+      std::to_string(v.size() / 3) +
+      "\" stride=\"3\"><param name=\"X\" type=\"float\"/><param name=\"Y\" type=\"float\"/>"
+      "<param name=\"Z\" type=\"float\"/></accessor></technique_common></source>\n"
+      "<vertices id=\"v\"><input semantic=\"POSITION\" source=\"#p\"/></vertices>\n"
+      "<triangles count=\"" +
+      std::to_string(f.size() / 3) +
+      "\"><input semantic=\"VERTEX\" source=\"#v\" offset=\"0\"/><p>" + idx +
+      "</p></triangles>\n</mesh></geometry></library_geometries>\n"
+      "<library_visual_scenes><visual_scene id=\"s\"><node id=\"n\"><instance_geometry "
+      "url=\"#g\"/></node></visual_scene></library_visual_scenes>\n"
+      "<scene><instance_visual_scene url=\"#s\"/></scene></COLLADA>\n";
+  const ModelPoints expect = model_points_from_triangles(v, f, 0.01);
+  const ModelPoints m = model_points_from_mesh_memory(dae.data(), dae.size(), "dae", 0.01);
+  ASSERT_GT(expect.size(), 10);
+  ASSERT_EQ(m.size(), expect.size());
+  float hi[3] = {-1e9f, -1e9f, -1e9f}, ehi[3] = {-1e9f, -1e9f, -1e9f};
+  for (std::int64_t i = 0; i < m.size(); ++i) {
+    EXPECT_NEAR(m.sdf[i], expect.sdf[i], 1e-6);
+    for (int a = 0; a < 3; ++a) {
+      EXPECT_NEAR(m.points[3 * i + a], expect.points[3 * i + a], 1e-6);
+      hi[a] = std::max(hi[a], m.points[3 * i + a]);
+      ehi[a] = std::max(ehi[a], expect.points[3 * i + a]);
+    }
+  }
+  for (int a = 0; a < 3; ++a) EXPECT_NEAR(hi[a], ehi[a], 1e-6) << a;
+  EXPECT_TRUE(ThrowsError([&] { model_points_from_mesh(testing::TempDir(), 0.01); },
+                          ErrorCode::kIoError, "cannot open mesh"));
+}
+
 namespace {
 
 std::string base64(const std::string& in) {

@@ -8,6 +8,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <fstream>
 #include <string>
 #include <thread>
 #include <vector>
@@ -16,6 +17,7 @@
 #include "pilekit/instance_map.hpp"
 #include "pilekit/network.hpp"
 #include "pilekit/occupancy.hpp"
+#include "pilekit/pose_refinement.hpp"
 #include "pilekit/tsdf.hpp"
 #include "reference/network_reference.hpp"
 #include "support/bad_input_matrix.hpp"
@@ -414,6 +416,113 @@ std::string out_of_memory_scenario() {
 }
 
 }  // namespace
+
+namespace {
+
+// The scenario of ReadsAndConstructionOutOfMemoryAreKOutOfMemory ("" when every check holds).
+std::string read_out_of_memory_scenario() {
+  std::string failed;
+  const auto check = [&](bool ok, const char* what) {
+    if (!ok) failed += std::string(what) + "; ";
+  };
+  const auto& s = scenes()[0];
+  // Built before the cap: a dense map with >1e6 observed voxels, a dense TSDF volume of 2^15
+  // blocks holding the scene, an instance map with one instance, a 4096 x 4096 depth image and
+  // 4e6 pose errors.
+  OccupancyMapConfig dc;
+  dc.storage = OccupancyStorage::kDense;
+  dc.voxel_size = 0.02;
+  dc.origin = Eigen::Vector3d(-2.56, -2.56, -2.56);
+  dc.dense_dims = Eigen::Vector3i(256, 256, 256);
+  OccupancyMap dense(dc);
+  std::vector<float> ball;
+  for (int i = 0; i < 200000; ++i) {
+    const double z = 1.0 - 2.0 * (i + 0.5) / 200000, r = std::sqrt(1 - z * z), b = 2.39996 * i;
+    ball.push_back(static_cast<float>(2.4 * r * std::cos(b)));
+    ball.push_back(static_cast<float>(2.4 * r * std::sin(b)));
+    ball.push_back(static_cast<float>(2.4 * z));
+  }
+  dense.insert_points(points_view<const float>(ball.data(), 200000), Eigen::Vector3d::Zero());
+  const std::uint64_t dense_before = occupancy_digest(dense);
+  TsdfConfig tc = tsdf_config(TsdfStorage::kDense);
+  tc.voxel_size = 0.005;
+  tc.dims = {256, 256, 256};
+  tc.origin = Eigen::Vector3d(-0.64, -0.64, -0.3);
+  TsdfVolume vol(tc);
+  TsdfFrame f;
+  f.depth = DepthImage(s.depth_f32());
+  f.intrinsics = s.K;
+  f.T_W_C = s.T_W_C;
+  vol.integrate(f);
+  const std::uint64_t vol_before = tsdf_digest(vol);
+  InstanceMapConfig ic;
+  ic.background.voxel_size = 0.02;
+  InstanceMap imap(ic);
+  std::vector<std::int32_t> all(s.depth_m.size(), 1);
+  imap.integrate(instance_frame(s, all));
+  const std::uint64_t imap_before = instance_digest(imap);
+  const std::vector<std::uint16_t> big(std::size_t{4096} * 4096, 1000);
+  const DepthImage big_depth(image_view<const std::uint16_t>(big.data(), 4096, 4096), 0.001);
+  const std::vector<double> errors(4000000, 0.01);
+  OccupancyMapConfig huge = dc;
+  huge.dense_dims = Eigen::Vector3i(512, 512, 512);  // ~570 MB
+  huge.memory_cap_bytes = std::uint64_t{64} << 30;
+  InstanceMapConfig huge_ic = ic;
+  huge_ic.background = huge;
+  const std::string bt = testing::TempDir() + "/pilekit_oom_read.bt";
+  std::remove(bt.c_str());
+  {
+    testdata::AddressSpaceCap cap(std::uint64_t{16} << 20);
+    if (!cap.active()) return "address-space cap unavailable";
+    check(testdata::ThrowsError([&] { OccupancyMap m(huge); }, ErrorCode::kOutOfMemory,
+                                "OccupancyMap"),
+          "dense OccupancyMap constructor: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { InstanceMap m(huge_ic); }, ErrorCode::kOutOfMemory),
+          "InstanceMap constructor (dense background): not kOutOfMemory");
+    check(testdata::ThrowsError([&] { (void)dense.observed_voxels(); }, ErrorCode::kOutOfMemory,
+                                "observed_voxels"),
+          "observed_voxels: not kOutOfMemory");
+    if (OccupancyMap::octomap_export_available())
+      check(testdata::ThrowsError([&] { dense.save_octomap_bt(bt); }, ErrorCode::kOutOfMemory),
+            "save_octomap_bt: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { (void)vol.extract_mesh(); }, ErrorCode::kOutOfMemory,
+                                "extract_mesh"),
+          "extract_mesh: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { (void)vol.raycast(s.K, s.T_W_C, 8192, 8192); },
+                                ErrorCode::kOutOfMemory, "raycast"),
+          "raycast: not kOutOfMemory");
+    check(testdata::ThrowsError(
+              [&] {
+                SurroundingGridOptions o;
+                o.grid_size = 256;
+                (void)surrounding_grids(imap, 0, Eigen::Vector3d(0, 0, 0.05), 0.2, o);
+              },
+              ErrorCode::kOutOfMemory, "surrounding_grids"),
+          "surrounding_grids: not kOutOfMemory");
+    check(testdata::ThrowsError([&] { (void)imap.render_mask(0, big_depth, s.K, s.T_W_C); },
+                                ErrorCode::kOutOfMemory, "render_mask"),
+          "render_mask: not kOutOfMemory");
+    check(
+        testdata::ThrowsError([&] { (void)pose_auc(errors); }, ErrorCode::kOutOfMemory, "pose_auc"),
+        "pose_auc: not kOutOfMemory");
+  }
+  check(occupancy_digest(dense) == dense_before, "dense map changed");
+  check(tsdf_digest(vol) == vol_before, "TSDF volume changed");
+  check(instance_digest(imap) == imap_before, "instance map changed");
+  check(!std::ifstream(bt).good(), "save_octomap_bt left a file");
+  check(vol.extract_mesh().triangle_count() > 1000, "no mesh without the cap");
+  check(pose_auc(errors) > 0.8, "pose_auc without the cap");
+  return failed;
+}
+
+}  // namespace
+
+// Constructors and reads whose allocations grow with the map, the image or the input (an
+// address-space cap 16 MiB above the process's size): kOutOfMemory naming the call, not
+// std::bad_alloc (found by two reviews), and every object as before. A fresh process, as above.
+TEST(ReliabilityFusion, ReadsAndConstructionOutOfMemoryAreKOutOfMemory) {
+  testdata::expect_scenario_in_fresh_process(read_out_of_memory_scenario);
+}
 
 // Updates that need far more memory than the process may take (an address-space cap 16 MiB
 // above its current size; memory caps high enough that kResourceLimit does not refuse them

@@ -8,13 +8,11 @@
 #include <assimp/postprocess.h>
 #include <assimp/scene.h>
 #include <fcl/fcl.h>
-#include <sys/stat.h>
 
 #include <Eigen/SVD>
 #include <algorithm>
 #include <assimp/Importer.hpp>
 #include <cmath>
-#include <fstream>
 #include <map>
 #include <new>
 #include <set>
@@ -24,6 +22,7 @@
 #include <utility>
 #include <vector>
 
+#include "api/src/file_io.hpp"
 #include "api/src/mesh_import.hpp"
 #include "api/src/urdf_model.hpp"
 #include "api/src/validate.hpp"
@@ -76,12 +75,7 @@ Transform orthonormalized(const Transform& T) {
   return out;
 }
 
-/// True for a readable regular file (a directory opens as an ifstream on Linux, so check).
-bool file_exists(const std::string& path) {
-  struct stat st;
-  if (::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) return false;
-  return static_cast<bool>(std::ifstream(path));
-}
+bool file_exists(const std::string& path) { return detail::readable_regular_file(path); }
 
 std::string parent_dir(const std::string& path) {
   const std::size_t slash = path.find_last_of('/');

@@ -7,6 +7,7 @@
 #include <atomic>
 #include <cerrno>
 #include <cstring>
+#include <fstream>
 
 #include "api/src/validate.hpp"
 
@@ -64,6 +65,12 @@ std::uint64_t regular_file_size(const std::string& path, const std::string& who)
   if (!S_ISREG(st.st_mode))
     fail(ErrorCode::kIoError, who + ": cannot open " + path + " (not a regular file)");
   return static_cast<std::uint64_t>(st.st_size);
+}
+
+bool readable_regular_file(const std::string& path) {
+  struct stat st;
+  if (::stat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) return false;
+  return static_cast<bool>(std::ifstream(path));
 }
 
 }  // namespace detail

@@ -24,5 +24,8 @@ void write_file_atomically(const std::string& path, const void* data, std::size_
 /// file systems).
 std::uint64_t regular_file_size(const std::string& path, const std::string& who);
 
+/// True for a readable regular file (a directory opens as an ifstream on Linux, so check).
+bool readable_regular_file(const std::string& path);
+
 }  // namespace detail
 }  // namespace pilekit

@@ -90,7 +90,8 @@ cpu::FrameCamera frame_camera(const CameraIntrinsics& K, const Transform& T, int
 InstanceMap::InstanceMap(const InstanceMapConfig& config, Device device) {
   check_instance_config(config);
   detail::check_device_usable(Op::kInstanceFusion, device, "device");
-  impl_ = std::make_unique<Impl>(config, device);
+  impl_ = detail::out_of_memory_as_error("InstanceMap",
+                                         [&] { return std::make_unique<Impl>(config, device); });
 }
 InstanceMap::~InstanceMap() = default;
 InstanceMap::InstanceMap(InstanceMap&&) noexcept = default;
@@ -122,13 +123,15 @@ std::vector<std::uint8_t> InstanceMap::render_mask(int id, const DepthImage& dep
   detail::check_intrinsics(K, "intrinsics");
   detail::check_rigid(T_W_C, "T_W_C");
   const int rows = static_cast<int>(depth.rows()), cols = static_cast<int>(depth.cols());
-  const std::vector<float> d = cpu::depth_to_metres(depth);
-  std::vector<std::uint8_t> out(static_cast<std::size_t>(rows) * cols, 0);
-  cpu::render_instance_mask(inst.impl().store, d.data(), frame_camera(K, T_W_C, rows, cols),
-                            impl_->cfg.pixel_stride,
-                            static_cast<float>(impl_->cfg.render_depth_factor),
-                            static_cast<float>(impl_->cfg.render_invalid_range), out.data());
-  return out;
+  return detail::out_of_memory_as_error("render_mask", [&] {
+    const std::vector<float> d = cpu::depth_to_metres(depth);
+    std::vector<std::uint8_t> out(static_cast<std::size_t>(rows) * cols, 0);
+    cpu::render_instance_mask(inst.impl().store, d.data(), frame_camera(K, T_W_C, rows, cols),
+                              impl_->cfg.pixel_stride,
+                              static_cast<float>(impl_->cfg.render_depth_factor),
+                              static_cast<float>(impl_->cfg.render_invalid_range), out.data());
+    return out;
+  });
 }
 
 InstanceFusionResult InstanceMap::integrate(const InstanceFrame& f) {
@@ -435,32 +438,34 @@ SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
   if (!(o.other_threshold > 0 && o.other_threshold < 1))
     fail(ErrorCode::kInvalidArgument, "options.other_threshold must be in (0, 1)");
   detail::check_finite(o.ground_z, "options.ground_z");
-  SurroundingGrids g;
-  g.grid_size = o.grid_size;
-  g.pitch = object_diagonal / o.grid_size;
-  g.origin = center_W - Eigen::Vector3d::Constant(0.5 * o.grid_size * g.pitch);
-  const std::size_t n = static_cast<std::size_t>(o.grid_size) * o.grid_size * o.grid_size;
-  g.self.assign(n, 0);
-  g.other.assign(n, 0);
-  g.free.assign(n, 0);
-  g.unknown.assign(n, 0);
-  std::vector<cpu::SurroundingSource> src;
-  src.push_back(cpu::surrounding_source(map.background().impl().store, 2));
-  const double org[3] = {g.origin[0], g.origin[1], g.origin[2]};
-  const double end[3] = {org[0] + o.grid_size * g.pitch, org[1] + o.grid_size * g.pitch,
-                         org[2] + o.grid_size * g.pitch};
-  // Other instances whose blocks' box misses the grid's box contribute nothing: left out (in a
-  // pile most of them), so each cell looks up only the grids near it. (Each store's blocks are
-  // walked once, for the box both tests use.)
-  for (int i = 0; i < map.instance_count(); ++i) {
-    const cpu::SurroundingSource s =
-        cpu::surrounding_source(map.instance(i).impl().store, i == target ? 0 : 1);
-    if (i == target || cpu::source_overlaps_box(s, org, end)) src.push_back(s);
-  }
-  cpu::sample_surrounding(src, org, g.pitch, o.grid_size, occupancy_log_odds(o.other_threshold),
-                          o.ground_no_entry, o.ground_z, g.self.data(), g.other.data(),
-                          g.free.data(), g.unknown.data());
-  return g;
+  return detail::out_of_memory_as_error("surrounding_grids", [&] {
+    SurroundingGrids g;
+    g.grid_size = o.grid_size;
+    g.pitch = object_diagonal / o.grid_size;
+    g.origin = center_W - Eigen::Vector3d::Constant(0.5 * o.grid_size * g.pitch);
+    const std::size_t n = static_cast<std::size_t>(o.grid_size) * o.grid_size * o.grid_size;
+    g.self.assign(n, 0);
+    g.other.assign(n, 0);
+    g.free.assign(n, 0);
+    g.unknown.assign(n, 0);
+    std::vector<cpu::SurroundingSource> src;
+    src.push_back(cpu::surrounding_source(map.background().impl().store, 2));
+    const double org[3] = {g.origin[0], g.origin[1], g.origin[2]};
+    const double end[3] = {org[0] + o.grid_size * g.pitch, org[1] + o.grid_size * g.pitch,
+                           org[2] + o.grid_size * g.pitch};
+    // Other instances whose blocks' box misses the grid's box contribute nothing: left out (in a
+    // pile most of them), so each cell looks up only the grids near it. (Each store's blocks are
+    // walked once, for the box both tests use.)
+    for (int i = 0; i < map.instance_count(); ++i) {
+      const cpu::SurroundingSource s =
+          cpu::surrounding_source(map.instance(i).impl().store, i == target ? 0 : 1);
+      if (i == target || cpu::source_overlaps_box(s, org, end)) src.push_back(s);
+    }
+    cpu::sample_surrounding(src, org, g.pitch, o.grid_size, occupancy_log_odds(o.other_threshold),
+                            o.ground_no_entry, o.ground_z, g.self.data(), g.other.data(),
+                            g.free.data(), g.unknown.data());
+    return g;
+  });
 }
 
 }  // namespace pilekit

@@ -3,6 +3,7 @@
 
 #include "api/src/mesh_import.hpp"
 
+#include <assimp/config.h>
 #include <assimp/postprocess.h>
 
 #include <exception>
@@ -57,6 +58,11 @@ const aiScene* finish(Assimp::Importer& importer, const aiScene* read) {
 template <typename Read>
 const aiScene* guarded(Assimp::Importer& importer, const std::string& what, Read&& read) {
   try {
+    // Coordinates as authored: assimp's COLLADA loader otherwise turns a Z_UP file into Y-up
+    // with a rotation in the root node (every point (x, y, z) -> (x, z, -y)). URDF and ROS take
+    // mesh coordinates as authored (MoveIt's geometric_shapes drops that rotation too), and so does
+    // the library's z-up world (found by a review). Unit scaling is kept.
+    importer.SetPropertyBool(AI_CONFIG_IMPORT_COLLADA_IGNORE_UP_DIRECTION, true);
     return finish(importer, read());
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory, "out of memory reading " + what);

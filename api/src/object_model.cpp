@@ -11,9 +11,9 @@
 #include <assimp/Importer.hpp>
 #include <cctype>
 #include <cmath>
-#include <fstream>
 #include <limits>
 
+#include "api/src/file_io.hpp"
 #include "api/src/mesh_import.hpp"
 #include "api/src/point_grid.hpp"
 #include "api/src/validate.hpp"
@@ -354,7 +354,7 @@ ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiSc
 
 ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch) {
   detail::check_positive(pitch, "pitch");
-  if (!std::ifstream(mesh_path).good())
+  if (!detail::readable_regular_file(mesh_path))  // (a directory "opens" as an ifstream)
     fail(ErrorCode::kIoError, "cannot open mesh '" + mesh_path + "'");
   Assimp::Importer importer;
   const aiScene* scene = detail::import_mesh_file(importer, mesh_path);
@@ -602,18 +602,20 @@ double pose_auc(const std::vector<double>& errors, double max_threshold) {
   // d_1..d_k, with accuracies i / n (n all errors); the area of the step curve that is i / n on
   // (d_{i-1}, d_i] (d_0 = 0) and k / n on (d_k, max], over max. (It exceeds the exact integral of
   // P(error < th) by d_k / (n max): each step is credited from its left end.)
-  std::vector<double> d;
-  for (double e : errors)
-    if (e <= max_threshold) d.push_back(e);
-  std::sort(d.begin(), d.end());
-  const double n = static_cast<double>(errors.size());
-  double area = 0, prev = 0;
-  for (std::size_t i = 0; i < d.size(); ++i) {
-    area += (d[i] - prev) * ((i + 1) / n);
-    prev = d[i];
-  }
-  area += (max_threshold - prev) * (d.size() / n);
-  return area / max_threshold;
+  return detail::out_of_memory_as_error("pose_auc", [&] {
+    std::vector<double> d;
+    for (double e : errors)
+      if (e <= max_threshold) d.push_back(e);
+    std::sort(d.begin(), d.end());
+    const double n = static_cast<double>(errors.size());
+    double area = 0, prev = 0;
+    for (std::size_t i = 0; i < d.size(); ++i) {
+      area += (d[i] - prev) * ((i + 1) / n);
+      prev = d[i];
+    }
+    area += (max_threshold - prev) * (d.size() / n);
+    return area / max_threshold;
+  });
 }
 
 double pose_accuracy(const std::vector<double>& errors, double threshold) {

@@ -169,7 +169,7 @@ OccupancyMap::OccupancyMap(const OccupancyMapConfig& config, Device device) {
       fail(ErrorCode::kResourceLimit, "config.dense_dims: more than 2^31 voxels");
   }
   auto impl = std::make_unique<Impl>();
-  impl->init(config, device);
+  detail::out_of_memory_as_error("OccupancyMap", [&] { impl->init(config, device); });
 #ifdef PILEKIT_HAS_CUDA
   if (device.is_cuda())
     impl->gpu.reset(new cuda::OccupancyCuda(cuda_grid(impl->store), device.index()));
@@ -458,45 +458,47 @@ VoxelState OccupancyMap::state_at(const Eigen::Vector3i& key) const {
 }
 
 std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
-  const cpu::OccupancyStore& s = impl_->host();
-  const std::int64_t nb = s.block_count();
-  // Emitted in key order without sorting the voxels: the blocks are sorted by their coordinates,
-  // then within one slab of blocks with the same bx the keys run x, then the rows of blocks with
-  // the same by, then y, then the row's blocks in bz order, then z.
-  std::vector<std::array<int, 3>> bc(static_cast<std::size_t>(nb));
-  std::vector<std::int64_t> order(static_cast<std::size_t>(nb));
-  for (std::int64_t b = 0; b < nb; ++b) {
-    s.block_of(b, bc[b].data());
-    order[b] = b;
-  }
-  std::sort(order.begin(), order.end(),
-            [&](std::int64_t a, std::int64_t b) { return bc[a] < bc[b]; });
-  constexpr int E = kernels::kOccBlockEdge;
-  std::vector<OccupancyVoxel> out;
-  const std::size_t n = order.size();
-  for (std::size_t i = 0; i < n;) {
-    std::size_t j = i;  // slab [i, j): the same bx
-    while (j < n && bc[order[j]][0] == bc[order[i]][0]) ++j;
-    for (int x = 0; x < E; ++x)
-      for (std::size_t r = i; r < j;) {
-        std::size_t e = r;  // row [r, e): the same by
-        while (e < j && bc[order[e]][1] == bc[order[r]][1]) ++e;
-        for (int y = 0; y < E; ++y)
-          for (std::size_t t = r; t < e; ++t) {
-            const std::int64_t b = order[t];
-            const float* l =
-                &s.log_odds[b * kernels::kOccBlockVoxels + kernels::occ_voxel_offset(x, y, 0)];
-            for (int z = 0; z < E; ++z) {
-              if (std::isnan(l[z])) continue;
-              out.push_back(
-                  {Eigen::Vector3i(bc[b][0] * E + x, bc[b][1] * E + y, bc[b][2] * E + z), l[z]});
+  return detail::out_of_memory_as_error("observed_voxels", [&] {
+    const cpu::OccupancyStore& s = impl_->host();
+    const std::int64_t nb = s.block_count();
+    // Emitted in key order without sorting the voxels: the blocks are sorted by their coordinates,
+    // then within one slab of blocks with the same bx the keys run x, then the rows of blocks with
+    // the same by, then y, then the row's blocks in bz order, then z.
+    std::vector<std::array<int, 3>> bc(static_cast<std::size_t>(nb));
+    std::vector<std::int64_t> order(static_cast<std::size_t>(nb));
+    for (std::int64_t b = 0; b < nb; ++b) {
+      s.block_of(b, bc[b].data());
+      order[b] = b;
+    }
+    std::sort(order.begin(), order.end(),
+              [&](std::int64_t a, std::int64_t b) { return bc[a] < bc[b]; });
+    constexpr int E = kernels::kOccBlockEdge;
+    std::vector<OccupancyVoxel> out;
+    const std::size_t n = order.size();
+    for (std::size_t i = 0; i < n;) {
+      std::size_t j = i;  // slab [i, j): the same bx
+      while (j < n && bc[order[j]][0] == bc[order[i]][0]) ++j;
+      for (int x = 0; x < E; ++x)
+        for (std::size_t r = i; r < j;) {
+          std::size_t e = r;  // row [r, e): the same by
+          while (e < j && bc[order[e]][1] == bc[order[r]][1]) ++e;
+          for (int y = 0; y < E; ++y)
+            for (std::size_t t = r; t < e; ++t) {
+              const std::int64_t b = order[t];
+              const float* l =
+                  &s.log_odds[b * kernels::kOccBlockVoxels + kernels::occ_voxel_offset(x, y, 0)];
+              for (int z = 0; z < E; ++z) {
+                if (std::isnan(l[z])) continue;
+                out.push_back(
+                    {Eigen::Vector3i(bc[b][0] * E + x, bc[b][1] * E + y, bc[b][2] * E + z), l[z]});
+              }
             }
-          }
-        r = e;
-      }
-    i = j;
-  }
-  return out;
+          r = e;
+        }
+      i = j;
+    }
+    return out;
+  });
 }
 
 std::int64_t OccupancyMap::count(VoxelState st) const {
@@ -554,31 +556,33 @@ void OccupancyMap::save_octomap_bt(const std::string& path) const {
            "so that voxels coincide with OctoMap cells");
   }
   if (path.empty()) fail(ErrorCode::kInvalidArgument, "save_octomap_bt: path is empty");
-  const std::vector<OccupancyVoxel> vox = observed_voxels();
-  octomap::OcTree tree(c.voxel_size);
-  tree.setOccupancyThres(c.model.occupied_threshold);
-  tree.setProbHit(c.model.prob_hit);
-  tree.setProbMiss(c.model.prob_miss);
-  tree.setClampingThresMin(c.model.clamp_min);
-  tree.setClampingThresMax(c.model.clamp_max);
-  for (const OccupancyVoxel& v : vox) {
-    const Eigen::Vector3d p = center_of(v.key);
-    octomap::OcTreeKey key;
-    if (!tree.coordToKeyChecked(octomap::point3d(static_cast<float>(p[0]), static_cast<float>(p[1]),
-                                                 static_cast<float>(p[2])),
-                                key))
-      fail(ErrorCode::kInvalidArgument,
-           "save_octomap_bt: voxel " + str(v.key.transpose()) + " lies outside OctoMap's range");
-    tree.setNodeValue(key, v.log_odds, true);
-  }
-  tree.updateInnerOccupancy();
-  const std::string bytes = detail::out_of_memory_as_error("save_octomap_bt", [&] {
+  // (OctoMap's nodes and the serialised tree: bad_alloc is kOutOfMemory naming this call)
+  detail::out_of_memory_as_error("save_octomap_bt", [&] {
+    const std::vector<OccupancyVoxel> vox = observed_voxels();
+    octomap::OcTree tree(c.voxel_size);
+    tree.setOccupancyThres(c.model.occupied_threshold);
+    tree.setProbHit(c.model.prob_hit);
+    tree.setProbMiss(c.model.prob_miss);
+    tree.setClampingThresMin(c.model.clamp_min);
+    tree.setClampingThresMax(c.model.clamp_max);
+    for (const OccupancyVoxel& v : vox) {
+      const Eigen::Vector3d p = center_of(v.key);
+      octomap::OcTreeKey key;
+      if (!tree.coordToKeyChecked(
+              octomap::point3d(static_cast<float>(p[0]), static_cast<float>(p[1]),
+                               static_cast<float>(p[2])),
+              key))
+        fail(ErrorCode::kInvalidArgument,
+             "save_octomap_bt: voxel " + str(v.key.transpose()) + " lies outside OctoMap's range");
+      tree.setNodeValue(key, v.log_odds, true);
+    }
+    tree.updateInnerOccupancy();
     std::ostringstream bt;
     if (!tree.writeBinary(bt))
       fail(ErrorCode::kIoError, "save_octomap_bt: OctoMap could not write the tree");
-    return bt.str();
+    const std::string bytes = bt.str();
+    detail::write_file_atomically(path, bytes.data(), bytes.size(), "save_octomap_bt");
   });
-  detail::write_file_atomically(path, bytes.data(), bytes.size(), "save_octomap_bt");
 #endif
 }
 

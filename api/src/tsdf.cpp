@@ -460,8 +460,10 @@ TsdfMesh TsdfVolume::extract_mesh() const {
   // the vertices from the volume's own frame to the world, in double (one rounding to float)
   const Eigen::Vector3d& o = impl_->config.origin;
   const double world_origin[3] = {o[0], o[1], o[2]};
-  return cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config),
-                                world_origin);
+  return detail::out_of_memory_as_error("extract_mesh", [&] {
+    return cpu::tsdf_extract_mesh(impl_->host(), detail::tsdf_grid_params(impl_->config),
+                                  world_origin);
+  });
 }
 
 // 2^26 pixels (e.g. 8192 x 8192): about 1.3 GB of output images, refused beyond.
@@ -486,13 +488,15 @@ TsdfRendering TsdfVolume::raycast(const CameraIntrinsics& K, const Transform& T_
     // the camera in the volume's own frame (see tsdf_grid_params)
     t[i] = static_cast<float>(T_W_C.translation()[i] - impl_->config.origin[i]);
   }
+  return detail::out_of_memory_as_error("raycast", [&] {
 #ifdef PILEKIT_HAS_CUDA
-  if (impl_->gpu)
-    return cuda::tsdf_raycast(*impl_->gpu, detail::tsdf_grid_params(impl_->config), K, r, t, rows,
-                              cols, static_cast<float>(min_depth), static_cast<float>(max_depth));
+    if (impl_->gpu)
+      return cuda::tsdf_raycast(*impl_->gpu, detail::tsdf_grid_params(impl_->config), K, r, t, rows,
+                                cols, static_cast<float>(min_depth), static_cast<float>(max_depth));
 #endif
-  return cpu::tsdf_raycast(impl_->store, detail::tsdf_grid_params(impl_->config), K, r, t, rows,
-                           cols, static_cast<float>(min_depth), static_cast<float>(max_depth));
+    return cpu::tsdf_raycast(impl_->store, detail::tsdf_grid_params(impl_->config), K, r, t, rows,
+                             cols, static_cast<float>(min_depth), static_cast<float>(max_depth));
+  });
 }
 
 }  // namespace pilekit

@@ -227,7 +227,8 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
              str(detail::tsdf_sparse_bytes(v, static_cast<std::size_t>(nblocks))) + " bytes (its " +
              str(nblocks) + " blocks in whole pool chunks), more than " +
              "memory_cap_bytes = " + str(cap));
-  std::vector<std::uint64_t> keys(static_cast<std::size_t>(nblocks));
+  std::vector<std::uint64_t> keys = detail::out_of_memory_as_error(
+      "load", [&] { return std::vector<std::uint64_t>(static_cast<std::size_t>(nblocks)); });
   for (std::size_t i = 0; i < keys.size(); ++i) {
     keys[i] = get<std::uint64_t>(b, kHeaderBytes + i * bb);
     if (i > 0 && keys[i] <= keys[i - 1]) parse_fail("block keys are not strictly increasing");

@@ -165,7 +165,8 @@ struct SurroundingGrids {
 
 /// Surrounding grids of instance `target` (MoreFusion fig. 3.3): G^3 cells centred at `center_W`
 /// with pitch = object_diagonal / G. Throws kInvalidArgument for a bad id, diagonal <= 0,
-/// non-finite centre or G out of range. Cells whose centre lies outside a grid's key range
+/// non-finite centre or G out of range, kOutOfMemory when the four G^3 channels do not fit.
+/// Cells whose centre lies outside a grid's key range
 /// (|i| >= 2^20 voxels: a far centre or a huge diagonal) hold nothing of that grid.
 SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
                                    const Eigen::Vector3d& center_W, double object_diagonal,

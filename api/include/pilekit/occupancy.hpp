@@ -152,7 +152,7 @@ class OccupancyMap {
   /// Validates `config` (voxel size, model probabilities, dense box within the memory cap) and
   /// allocates a dense box. Throws pilekit::Error (kInvalidArgument, kResourceLimit,
   /// kUnsupported for a device without this operation or block-sparse storage on CUDA,
-  /// kDeviceUnavailable, kOutOfMemory for device memory).
+  /// kDeviceUnavailable, kOutOfMemory for host or device memory).
   explicit OccupancyMap(const OccupancyMapConfig& config, Device device = Device::cpu());
   ~OccupancyMap();
   OccupancyMap(OccupancyMap&&) noexcept;
@@ -188,7 +188,8 @@ class OccupancyMap {
   VoxelState state_at(const Eigen::Vector3i& key) const;
   /// State of the voxel holding world point p.
   VoxelState state(const Eigen::Vector3d& p_W) const { return state_at(key_of(p_W)); }
-  /// Every observed voxel, sorted by key (x, then y, then z).
+  /// Every observed voxel, sorted by key (x, then y, then z). kOutOfMemory when the list (16
+  /// bytes per voxel) does not fit.
   std::vector<OccupancyVoxel> observed_voxels() const;
   /// Number of voxels in each state among the stored ones (unknown counts stored-but-unknown).
   std::int64_t count(VoxelState s) const;
@@ -214,7 +215,7 @@ class OccupancyMap {
   /// the voxel size on every axis so that voxels coincide with OctoMap's cells
   /// (kInvalidArgument otherwise), and every observed voxel within OctoMap's key range (16-bit
   /// keys: 2^15 voxels either side of the world origin; kInvalidArgument otherwise). Builds
-  /// without liboctomap throw kUnsupported.
+  /// without liboctomap throw kUnsupported; out of host memory, kOutOfMemory (no file written).
   void save_octomap_bt(const std::string& path) const;
   /// True when this build can write .bt files (liboctomap was found at configure time).
   static bool octomap_export_available() noexcept;

@@ -199,14 +199,16 @@ class TsdfVolume {
   /// have weight > 0. Vertices on shared cell edges are shared; vertex colour is interpolated
   /// along the edge, the label is that of the nearer end; normals are area-weighted face normals.
   /// Output order is deterministic (blocks by coordinates). kResourceLimit for a mesh beyond
-  /// int32 indices (2^31 - 1 vertices or (2^31 - 1) / 3 triangles).
+  /// int32 indices (2^31 - 1 vertices or (2^31 - 1) / 3 triangles); kOutOfMemory when host memory
+  /// runs out (the scratch is about 3.3 KB per allocated block, surface or not).
   TsdfMesh extract_mesh() const;
 
   /// Renders the surface (first + to - crossing of the trilinearly interpolated tsdf) seen by a
   /// camera of `rows` x `cols` pixels with `intrinsics` at T_W_C, searched along each pixel's ray
   /// between camera z depths min_depth and max_depth [m] (the rendered depth is camera z too).
   /// rows and cols in [1, 65535] (kInvalidArgument), rows x cols at most 2^26 pixels
-  /// (kResourceLimit beyond, refused before allocating the images).
+  /// (kResourceLimit beyond, refused before allocating the images); kOutOfMemory when the images
+  /// (21 bytes per pixel) do not fit.
   TsdfRendering raycast(const CameraIntrinsics& intrinsics, const Transform& T_W_C, int rows,
                         int cols, double min_depth = 0.1, double max_depth = 5.0) const;
 
