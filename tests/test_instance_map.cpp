@@ -232,7 +232,10 @@ TEST(InstanceMap, MaskOutsideTheInstanceKeyRangeGetsNoInstance) {
   const auto boxes = pile();
   const int n = static_cast<int>(boxes.size());
   InstanceMapConfig cfg = pile_config();
-  cfg.background.origin = Eigen::Vector3d(20.0, -0.4, -0.1);  // the pile is 20 m from it
+  // Just inside the origin bound (2^20 voxels from the world origin: 10.48576 m at 1e-5 m; a
+  // farther origin is refused), 1048570 voxels below the table: the pile's points, at z > 60 um,
+  // lie beyond the instance grids' key range.
+  cfg.background.origin = Eigen::Vector3d(-0.4, -0.4, -10.4857);
   cfg.instance_voxel_size = 1e-5;
   InstanceMap map(cfg);
   const LabelledView v = render(boxes, eyes()[0]);

@@ -16,6 +16,7 @@
 #include "api/src/occupancy_impl.hpp"
 #include "backends/cpu/cpu_info.hpp"
 #include "kernels/occupancy.hpp"
+#include "pilekit/instance_map.hpp"
 #include "reference/occupancy_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
@@ -503,6 +504,30 @@ TEST(OccupancyBadInput, ConfigBounds) {
       ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "memory_cap_bytes"));
   c.memory_cap_bytes = 14532;
   EXPECT_NO_THROW(OccupancyMap m(c));
+  // A block-sparse origin 2^20 voxels or more from the world origin: its float world keys would
+  // step by several voxels (1e6 m at 1 cm: 6; a review finding). Just inside is accepted.
+  c = OccupancyMapConfig{};
+  c.voxel_size = 0.01;
+  c.origin = Eigen::Vector3d(0, 1e6, 0);
+  EXPECT_TRUE(ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument,
+                          std::vector<std::string>{"config.origin[1]", "local frame"}));
+  c.origin = Eigen::Vector3d(0, 0, -10485.76);  // exactly 2^20 voxels
+  EXPECT_TRUE(
+      ThrowsError([&] { OccupancyMap m(c); }, ErrorCode::kInvalidArgument, "config.origin[2]"));
+  c.origin = Eigen::Vector3d(10485.0, 0, -10485.0);
+  EXPECT_NO_THROW(OccupancyMap m(c));
+  InstanceMapConfig ic;
+  ic.background.origin = Eigen::Vector3d(2e6, 0, 0);
+  EXPECT_TRUE(ThrowsError([&] { InstanceMap m(ic); }, ErrorCode::kInvalidArgument, "origin"));
+  // The background passes at 1 cm, its instance grids at 1 mm do not: refused when the map is
+  // made, not at the first instance.
+  ic.background.voxel_size = 0.01;
+  ic.background.origin = Eigen::Vector3d(2000, 0, 0);
+  ic.instance_voxel_size = 0.001;
+  EXPECT_TRUE(ThrowsError([&] { InstanceMap m(ic); }, ErrorCode::kInvalidArgument,
+                          std::vector<std::string>{"instance grids", "config.origin[0]"}));
+  ic.instance_voxel_size = 0.002;
+  EXPECT_NO_THROW(InstanceMap m(ic));
 }
 
 // memory_bytes() reports the arrays' capacity, and that stays within the cap: growing a sparse

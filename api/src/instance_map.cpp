@@ -14,6 +14,18 @@ namespace pilekit {
 using detail::fail;
 using detail::str;
 
+namespace {
+/// The configuration of every instance grid: the background's origin and model, block-sparse,
+/// at instance_voxel_size when set, under instance_memory_cap_bytes.
+OccupancyMapConfig instance_grid_config(const InstanceMapConfig& c) {
+  OccupancyMapConfig g = c.background;
+  g.storage = OccupancyStorage::kBlockSparse;
+  if (c.instance_voxel_size > 0) g.voxel_size = c.instance_voxel_size;
+  g.memory_cap_bytes = c.instance_memory_cap_bytes;
+  return g;
+}
+}  // namespace
+
 struct InstanceMap::Impl {
   InstanceMapConfig cfg;
   Device device;
@@ -22,12 +34,8 @@ struct InstanceMap::Impl {
   std::vector<int> classes;
   OccupancyMapConfig instance_cfg;
 
-  Impl(const InstanceMapConfig& c, Device d) : cfg(c), device(d), background(c.background, d) {
-    instance_cfg = c.background;
-    instance_cfg.storage = OccupancyStorage::kBlockSparse;
-    if (c.instance_voxel_size > 0) instance_cfg.voxel_size = c.instance_voxel_size;
-    instance_cfg.memory_cap_bytes = c.instance_memory_cap_bytes;
-  }
+  Impl(const InstanceMapConfig& c, Device d)
+      : cfg(c), device(d), background(c.background, d), instance_cfg(instance_grid_config(c)) {}
 };
 
 namespace {
@@ -50,6 +58,14 @@ void check_instance_config(const InstanceMapConfig& c) {
          "config.instance_memory_cap_bytes = " + str(c.instance_memory_cap_bytes) +
              " holds no block of an instance grid (" + str(kOccMinSparseCapBytes) +
              " bytes at least)");
+  // The instance grids' own configuration too (their finer voxels put the same origin farther
+  // out in voxels), here rather than when the first instance appears in an integrate.
+  try {
+    detail::check_occupancy_config(instance_grid_config(c));
+  } catch (const Error& e) {
+    fail(e.code(),
+         "the instance grids (config.background at config.instance_voxel_size): " + e.message());
+  }
   if (!(c.iou_threshold >= 0 && c.iou_threshold <= 1))
     fail(ErrorCode::kInvalidArgument, "config.iou_threshold must be in [0, 1]");
   if (!(c.coverage_threshold >= 0 && c.coverage_threshold <= 1))

@@ -74,7 +74,21 @@ void check_occupancy_config(const OccupancyMapConfig& c) {
              "config.dense_dims / config.origin reach beyond the key range: the box must lie "
              "within 2^20 voxels of the world origin along each axis (world coordinates are "
              "float32; farther out they resolve less than 1/16 voxel)");
-  } else if (c.memory_cap_bytes < kOccMinSparseCapBytes) {
+  } else {
+    // Sparse keys count from config.origin, but the kernels take world coordinates in float too:
+    // an origin 1e6 m out at 1 cm gave keys in steps of 6 voxels, silently (a review finding).
+    // Within 2^20 voxels of the world origin the map resolves at least 1/16 voxel near its
+    // origin and 1/8 at the far end of its key range; farther origins are refused.
+    const double v = c.voxel_size;
+    for (int a = 0; a < 3; ++a)
+      if (!(std::abs(c.origin[a] / v) < kernels::kOccMaxKey))
+        fail(ErrorCode::kInvalidArgument,
+             "config.origin[" + str(a) + "] = " + str(c.origin[a]) +
+                 " m lies 2^20 voxels or more from the world origin: world coordinates are "
+                 "float32, so keys there would be coarser than 1/16 voxel (express the map in a "
+                 "local frame)");
+  }
+  if (c.storage != OccupancyStorage::kDense && c.memory_cap_bytes < kOccMinSparseCapBytes) {
     // (accepted, such a map refused every update that reaches a voxel)
     fail(ErrorCode::kInvalidArgument,
          "config.memory_cap_bytes = " + str(c.memory_cap_bytes) +
