@@ -51,6 +51,7 @@ struct Model {
   std::string name;
   ModelPoints solid;                          // at pitch
   std::vector<float> surface;                 // solid points with sdf < pitch, subsampled to <= 600
+  std::vector<float> metric;  // ADD-S points: a shell at pitch / 4 (sdf < pitch / 4), ~4000
   double pitch = 0;                           // bbox diagonal / 32
   Eigen::Vector3d centre_offset;              // mean of the solid points (model frame)
   std::vector<std::vector<btVector3>> hulls;  // convex parts for Bullet
@@ -116,6 +117,20 @@ Model load_model(const std::string& dir, const std::string& name) {
   const std::size_t n = surf.size() / 3, step = std::max<std::size_t>(1, n / 600);
   for (std::size_t i = 0; i < n; i += step)
     m.surface.insert(m.surface.end(), surf.begin() + 3 * i, surf.begin() + 3 * i + 3);
+  // ADD-S needs points dense on the surface (MoreFusion and PoseCNN use the model's surface
+  // points): it measures each point's distance to the other pose's surface, and with the ~600
+  // above, about 1.4 cm apart on the cracker box, a point's nearest is mostly its own, so errors
+  // read nearer ADD (ICC's mean 3.95 mm on them, 3.06 mm on this shell; bench/
+  // RESULTS_collision_loss.md). Every (n / 4000)-th shell point: 4,000 to 6,000 per model.
+  const double fine = m.pitch / 4;
+  const ModelPoints dense = model_points_from_mesh(mesh, fine);
+  std::vector<float> shell;
+  for (std::int64_t i = 0; i < dense.size(); ++i)
+    if (dense.sdf[i] < fine)
+      shell.insert(shell.end(), dense.points.begin() + 3 * i, dense.points.begin() + 3 * i + 3);
+  const std::size_t ns = shell.size() / 3, mstep = std::max<std::size_t>(1, ns / 4000);
+  for (std::size_t i = 0; i < ns; i += mstep)
+    m.metric.insert(m.metric.end(), shell.begin() + 3 * i, shell.begin() + 3 * i + 3);
   m.hulls = load_vhacd(dir + "/" + name + "/textured_vhacd.obj");
   return m;
 }
@@ -248,9 +263,10 @@ double intersection(const Scene& s, const std::vector<Pose>& poses) {
 std::vector<double> add_s_per_object(const Scene& s, const std::vector<Pose>& poses) {
   std::vector<double> out;
   for (std::size_t n = 0; n < s.objs.size(); ++n) {
-    const auto& p = s.objs[n]->surface;
-    out.push_back(pose_add_s(points_view(p.data(), std::int64_t(p.size() / 3)), xyzw(poses[n].q),
-                             poses[n].t, xyzw(s.truth[n].q), s.truth[n].t));
+    // the true pose first: the mean runs over the true points (MoreFusion's average_distance)
+    const auto& p = s.objs[n]->metric;
+    out.push_back(pose_add_s(points_view(p.data(), std::int64_t(p.size() / 3)), xyzw(s.truth[n].q),
+                             s.truth[n].t, xyzw(poses[n].q), poses[n].t));
   }
   return out;
 }
@@ -351,9 +367,11 @@ static int run(int argc, char** argv) {
   std::vector<Model> models;
   for (const char* name : kObjects) models.push_back(load_model(data, name));
   for (const Model& m : models)
-    std::printf("model %-22s pitch %.4f m, %lld solid points, %zu surface points, %zu hulls\n",
-                m.name.c_str(), m.pitch, (long long)m.solid.size(), m.surface.size() / 3,
-                m.hulls.size());
+    std::printf(
+        "model %-22s pitch %.4f m, %lld solid points, %zu surface points, %zu ADD-S points, "
+        "%zu hulls\n",
+        m.name.c_str(), m.pitch, (long long)m.solid.size(), m.surface.size() / 3,
+        m.metric.size() / 3, m.hulls.size());
   std::mt19937 rng(seed);
   std::uniform_real_distribution<double> U(-1, 1);
   std::normal_distribution<double> N01(0, 1);

@@ -590,13 +590,17 @@ Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
   clock.stop();
   out.pipeline_ms =
       std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_start).count();
-  // Evaluation against the true poses (not part of the timed pipeline).
+  // Evaluation against the true poses (not part of the timed pipeline): ADD-S over the 2,000
+  // surface samples (the solid model points are voxel centres inside the object, where an
+  // estimate's points always find a near neighbour: the error read as the lattice spacing), the
+  // true pose first (the mean runs over the true points, as MoreFusion's average_distance).
   for (int i = 0; i < n; ++i) {
-    if (points[i].size() == 0) points[i] = model_points_of(pile.models[i]);
-    const auto pv = pilekit::points_view<const float>(points[i].points.data(), points[i].size());
+    const std::vector<float>& surface = surface_samples_of(pile.models[i]);
+    const auto pv =
+        pilekit::points_view<const float>(surface.data(), std::int64_t(surface.size() / 3));
     auto err = [&](const Eigen::Isometry3d& T) {
-      return pilekit::pose_add_s(pv, quat_xyzw(T), T.translation(), quat_xyzw(pile.poses[i]),
-                                 pile.poses[i].translation());
+      return pilekit::pose_add_s(pv, quat_xyzw(pile.poses[i]), pile.poses[i].translation(),
+                                 quat_xyzw(T), T.translation());
     };
     out.add_s_initial.push_back(err(out.initial[i]));
     out.add_s_icc.push_back(err(after_icc[i]));

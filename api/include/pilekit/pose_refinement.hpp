@@ -274,7 +274,11 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
 /// ADD: mean distance between the model points under two poses (m).
 double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
                 const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2);
-/// ADD-S: mean distance from each point under pose 1 to the nearest point under pose 2 (m).
+/// ADD-S: mean distance from each point under pose 1 to the nearest point under pose 2 (m). Pass
+/// the true pose first, as MoreFusion's and PoseCNN's evaluations do (their mean runs over the
+/// true points); the two orders differ for asymmetric objects. Use points dense on the surface:
+/// sparse points read errors nearer ADD, and interior points (solid voxel centres) find a near
+/// neighbour inside the object whatever the error (it reads as about the lattice spacing).
 double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q1,
                   const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2);
 /// Area under the accuracy-threshold curve for thresholds in [0, max_threshold], in [0, 1], as
