@@ -238,6 +238,27 @@ TEST(ReliabilityFusion, InstanceMapRefusedBackgroundLeavesTheInstanceGridsUnchan
 
 namespace {
 
+// A dense 256^3 box at 2 cm about the world origin, and 200,000 points on a sphere of radius
+// 2.4 m in it (rays from the centre carve millions of distinct voxels).
+OccupancyMapConfig dense_box_config() {
+  OccupancyMapConfig dc;
+  dc.storage = OccupancyStorage::kDense;
+  dc.voxel_size = 0.02;
+  dc.origin = Eigen::Vector3d(-2.56, -2.56, -2.56);
+  dc.dense_dims = Eigen::Vector3i(256, 256, 256);
+  return dc;
+}
+std::vector<float> sphere_points() {
+  std::vector<float> ball;
+  for (int i = 0; i < 200000; ++i) {
+    const double z = 1.0 - 2.0 * (i + 0.5) / 200000, r = std::sqrt(1 - z * z), b = 2.39996 * i;
+    ball.push_back(static_cast<float>(2.4 * r * std::cos(b)));
+    ball.push_back(static_cast<float>(2.4 * r * std::sin(b)));
+    ball.push_back(static_cast<float>(2.4 * z));
+  }
+  return ball;
+}
+
 // The scenario of OutOfMemoryUpdatesLeaveBlocksAndVoxelsUnchanged; returns what failed ("" if
 // nothing). Runs in a freshly started copy of the test binary (see the test), where no earlier
 // test has left freed heap behind that would let the updates below fit under the cap.
@@ -263,19 +284,9 @@ std::string out_of_memory_scenario() {
   }
   // A dense box allocates no block: what runs out there is the update's voxel lists (millions
   // of distinct voxels), after the carving has claimed scratch bits.
-  OccupancyMapConfig dc;
-  dc.storage = OccupancyStorage::kDense;
-  dc.voxel_size = 0.02;
-  dc.origin = Eigen::Vector3d(-2.56, -2.56, -2.56);
-  dc.dense_dims = Eigen::Vector3i(256, 256, 256);
+  const OccupancyMapConfig dc = dense_box_config();
   OccupancyMap dense(dc), dense_twin(dc);
-  std::vector<float> ball;
-  for (int i = 0; i < 200000; ++i) {
-    const double z = 1.0 - 2.0 * (i + 0.5) / 200000, r = std::sqrt(1 - z * z), b = 2.39996 * i;
-    ball.push_back(static_cast<float>(2.4 * r * std::cos(b)));
-    ball.push_back(static_cast<float>(2.4 * r * std::sin(b)));
-    ball.push_back(static_cast<float>(2.4 * z));
-  }
+  const std::vector<float> ball = sphere_points();
   const auto ball_view = points_view<const float>(ball.data(), 200000);
   TsdfConfig tc = tsdf_config(TsdfStorage::kBlockSparse);
   tc.voxel_size = 0.005;
@@ -429,19 +440,9 @@ std::string read_out_of_memory_scenario() {
   // Built before the cap: a dense map with >1e6 observed voxels, a dense TSDF volume of 2^15
   // blocks holding the scene, an instance map with one instance, a 4096 x 4096 depth image and
   // 4e6 pose errors.
-  OccupancyMapConfig dc;
-  dc.storage = OccupancyStorage::kDense;
-  dc.voxel_size = 0.02;
-  dc.origin = Eigen::Vector3d(-2.56, -2.56, -2.56);
-  dc.dense_dims = Eigen::Vector3i(256, 256, 256);
+  const OccupancyMapConfig dc = dense_box_config();
   OccupancyMap dense(dc);
-  std::vector<float> ball;
-  for (int i = 0; i < 200000; ++i) {
-    const double z = 1.0 - 2.0 * (i + 0.5) / 200000, r = std::sqrt(1 - z * z), b = 2.39996 * i;
-    ball.push_back(static_cast<float>(2.4 * r * std::cos(b)));
-    ball.push_back(static_cast<float>(2.4 * r * std::sin(b)));
-    ball.push_back(static_cast<float>(2.4 * z));
-  }
+  const std::vector<float> ball = sphere_points();
   dense.insert_points(points_view<const float>(ball.data(), 200000), Eigen::Vector3d::Zero());
   const std::uint64_t dense_before = occupancy_digest(dense);
   TsdfConfig tc = tsdf_config(TsdfStorage::kDense);
