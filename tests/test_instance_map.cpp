@@ -228,6 +228,48 @@ TEST(InstanceMap, MaskBeyondMaxRangeGetsNoInstance) {
 // Nor does a mask whose points lie outside the instance grids' key range (2^20 voxels from the
 // origin: 10.5 m at 1e-5 m voxels): their updates skip such points, so an instance made for them
 // had no voxel, and a new one came every frame. The background still takes the rays.
+// A point at max_range to within float rounding is an end point in both grids or in neither:
+// the instance side used to compare world metres (|p - t|^2 <= max_range^2) and the background
+// voxel units (|q - q0|^2 > (max_range / s)^2), rounded differently, so some depths made an
+// instance hit whose background voxel stayed unknown, or the other way round (a review
+// finding: on the old code 9 of these 25 cameras and ranges disagreed at one to three
+// depths, either way). One pixel at the principal point, depths 64 float steps either side of
+// max_range.
+TEST(InstanceMap, PointsAtMaxRangeAreEndPointsInBothGridsOrNeither) {
+  InstanceMapConfig cfg;
+  cfg.background.voxel_size = 0.01;
+  cfg.pixel_stride = 1;
+  CameraIntrinsics K;
+  K.fx = K.fy = 500;
+  K.cx = K.cy = 0;
+  const std::int32_t label = 1;
+  int in = 0, out = 0;
+  for (int trial = 0; trial < 25; ++trial) {
+    Transform T = Transform::Identity();
+    T.translation() = Eigen::Vector3d(0.1235, 0.0565, 0.0131 + 0.0377 * trial);
+    cfg.max_range = 0.7 + 0.0173 * trial;
+    float z = static_cast<float>(cfg.max_range);
+    for (int k = 0; k < 64; ++k) z = std::nextafter(z, 0.0f);
+    for (int k = 0; k < 128; ++k, z = std::nextafter(z, 2.0f)) {
+      InstanceMap map(cfg);
+      InstanceFrame f;
+      f.depth = DepthImage(image_view<const float>(&z, 1, 1));
+      f.labels = image_view<const std::int32_t>(&label, 1, 1);
+      f.class_ids = {3};
+      f.intrinsics = K;
+      f.T_W_C = T;
+      const InstanceFusionResult r = map.integrate(f);
+      const bool instance_hit = r.instance_of_label[0] >= 0;
+      const Eigen::Vector3d p = T.translation() + Eigen::Vector3d(0, 0, z);
+      const bool background_end = map.background().state(p) != VoxelState::kUnknown;
+      EXPECT_EQ(instance_hit, background_end) << "trial " << trial << ", step " << k;
+      (instance_hit ? in : out) += 1;
+    }
+  }
+  EXPECT_GT(in, 100);
+  EXPECT_GT(out, 100);
+}
+
 TEST(InstanceMap, MaskOutsideTheInstanceKeyRangeGetsNoInstance) {
   const auto boxes = pile();
   const int n = static_cast<int>(boxes.size());

@@ -243,7 +243,6 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   const std::size_t n_px = static_cast<std::size_t>(prow) * pcol;
   std::vector<float> px_p(3 * n_px);
   std::vector<std::int32_t> px_code(n_px);
-  const float mr2 = static_cast<float>(cfg.max_range) * static_cast<float>(cfg.max_range);
   cpu::parallel_for(
       prow,
       [&](std::int64_t pv) {
@@ -267,15 +266,27 @@ InstanceFusionResult InstanceMap::integrate_frame(const InstanceFrame& f) {
   // whose voxel key lies outside the instance grids' key range (2^20 voxels from the origin:
   // 10 m at 1e-5 m voxels), which their update skips: counted, such points made instances
   // without a voxel (found by a review).
+  // The range test is the background's own (kernels::occ_ray_end in its voxel units, the same
+  // float operations), so a point at max_range to within rounding is an end point in both grids
+  // or in neither (a world-metre test here disagreed at some depths; found by a review).
   float inst_origin[3];
   for (int a = 0; a < 3; ++a) inst_origin[a] = static_cast<float>(m.instance_cfg.origin[a]);
   const float inst_inv = static_cast<float>(1.0 / m.instance_cfg.voxel_size);
+  const cpu::OccupancyStore& bg = m.background.impl().store;
+  const float max_range_f = static_cast<float>(cfg.max_range);
+  const float max_vox = max_range_f > 0 ? max_range_f * bg.inv_voxel : -1.0f;
+  float bg_cam[3];
+  const bool bg_cam_ok = kernels::occ_grid_point(t, bg.origin, bg.inv_voxel, bg_cam);
   auto in_range = [&](const float* p) {
     float q[3];
     if (!kernels::occ_grid_point(p, inst_origin, inst_inv, q)) return false;
     if (!(cfg.max_range > 0)) return true;
+    float qb[3], q1[3];
+    if (bg_cam_ok && kernels::occ_grid_point(p, bg.origin, bg.inv_voxel, qb))
+      return kernels::occ_ray_end(bg_cam, qb, max_vox, q1);
+    // (a point the background cannot hold: by distance in metres)
     const float dx = p[0] - t[0], dy = p[1] - t[1], dz = p[2] - t[2];
-    return dx * dx + dy * dy + dz * dz <= mr2;
+    return dx * dx + dy * dy + dz * dz <= max_range_f * max_range_f;
   };
   std::vector<std::int64_t> mask_area(n_labels + 1, 0), rend_area(n_inst, 0);
   // pixels of each mask with a point to fuse: a depth (> 0), within max_range, and not the
