@@ -632,9 +632,6 @@ TEST(ParallelFor, ChunkExceptionReachesTheCaller) {
   EXPECT_EQ(sum.load(), 499500);
 }
 
-// The loops that change a map in place run every chunk (element) once, also when the parallel
-// loop stops early (oneTBB cannot allocate a task: std::bad_alloc after the chunks it started): a
-// stand-in loop runs chunks 0, 3 and 5 of 8, then throws; the rest run on the calling thread.
 // A loop started by a task whose group is being cancelled (a caller's tbb::parallel_for over
 // several volumes, one of whose iterations threw) runs to its end: the library's loops run in
 // isolated contexts. Bound to the caller's cancelled context, tbb::parallel_for returned at
@@ -708,6 +705,9 @@ TEST(ParallelFor, VolumesUpdatedInACancelledTaskGroupMatchOrdinaryCalls) {
   }
 }
 
+// The loops that change a map in place run every chunk (element) once, also when the parallel
+// loop stops early (oneTBB cannot allocate a task: std::bad_alloc after the chunks it started): a
+// stand-in loop runs chunks 0, 3 and 5 of 8, then throws; the rest run on the calling thread.
 TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
   for (int fail_at : {-1, 0, 3, 8}) {
     std::vector<int> runs(8, 0);

@@ -478,13 +478,15 @@ std::string read_out_of_memory_scenario() {
     check(testdata::ThrowsError([&] { OccupancyMap m(huge); }, ErrorCode::kOutOfMemory,
                                 "OccupancyMap"),
           "dense OccupancyMap constructor: not kOutOfMemory");
-    check(testdata::ThrowsError([&] { InstanceMap m(huge_ic); }, ErrorCode::kOutOfMemory),
+    check(testdata::ThrowsError([&] { InstanceMap m(huge_ic); }, ErrorCode::kOutOfMemory,
+                                "OccupancyMap"),
           "InstanceMap constructor (dense background): not kOutOfMemory");
     check(testdata::ThrowsError([&] { (void)dense.observed_voxels(); }, ErrorCode::kOutOfMemory,
                                 "observed_voxels"),
           "observed_voxels: not kOutOfMemory");
     if (OccupancyMap::octomap_export_available())
-      check(testdata::ThrowsError([&] { dense.save_octomap_bt(bt); }, ErrorCode::kOutOfMemory),
+      check(testdata::ThrowsError([&] { dense.save_octomap_bt(bt); }, ErrorCode::kOutOfMemory,
+                                  "save_octomap_bt"),
             "save_octomap_bt: not kOutOfMemory");
     check(testdata::ThrowsError([&] { (void)vol.extract_mesh(); }, ErrorCode::kOutOfMemory,
                                 "extract_mesh"),

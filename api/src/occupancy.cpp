@@ -65,8 +65,8 @@ void check_occupancy_config(const OccupancyMapConfig& c) {
         fail(ErrorCode::kInvalidArgument,
              "config.dense_dims[" + str(a) + "] = " + str(c.dense_dims[a]) + " (must be >= 1)");
     // Dense keys count from the box's origin, but the kernels take world coordinates in float:
-    // within 2^20 voxels of the world origin their resolution is at most 0.06 voxel, as it is
-    // over a sparse map's whole key range. A box farther out is refused (a review asked why).
+    // within 2^20 voxels of the world origin their resolution is at most 0.06 voxel. A box
+    // farther out is refused (a review asked why).
     const double v = c.voxel_size;
     for (int a = 0; a < 3; ++a)
       if (std::abs(c.origin[a] / v) + c.dense_dims[a] >= kernels::kOccMaxKey)
@@ -471,48 +471,53 @@ VoxelState OccupancyMap::state_at(const Eigen::Vector3i& key) const {
   return impl_->state_of(log_odds_at(key));
 }
 
-std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
-  return detail::out_of_memory_as_error("observed_voxels", [&] {
-    const cpu::OccupancyStore& s = impl_->host();
-    const std::int64_t nb = s.block_count();
-    // Emitted in key order without sorting the voxels: the blocks are sorted by their coordinates,
-    // then within one slab of blocks with the same bx the keys run x, then the rows of blocks with
-    // the same by, then y, then the row's blocks in bz order, then z.
-    std::vector<std::array<int, 3>> bc(static_cast<std::size_t>(nb));
-    std::vector<std::int64_t> order(static_cast<std::size_t>(nb));
-    for (std::int64_t b = 0; b < nb; ++b) {
-      s.block_of(b, bc[b].data());
-      order[b] = b;
-    }
-    std::sort(order.begin(), order.end(),
-              [&](std::int64_t a, std::int64_t b) { return bc[a] < bc[b]; });
-    constexpr int E = kernels::kOccBlockEdge;
-    std::vector<OccupancyVoxel> out;
-    const std::size_t n = order.size();
-    for (std::size_t i = 0; i < n;) {
-      std::size_t j = i;  // slab [i, j): the same bx
-      while (j < n && bc[order[j]][0] == bc[order[i]][0]) ++j;
-      for (int x = 0; x < E; ++x)
-        for (std::size_t r = i; r < j;) {
-          std::size_t e = r;  // row [r, e): the same by
-          while (e < j && bc[order[e]][1] == bc[order[r]][1]) ++e;
-          for (int y = 0; y < E; ++y)
-            for (std::size_t t = r; t < e; ++t) {
-              const std::int64_t b = order[t];
-              const float* l =
-                  &s.log_odds[b * kernels::kOccBlockVoxels + kernels::occ_voxel_offset(x, y, 0)];
-              for (int z = 0; z < E; ++z) {
-                if (std::isnan(l[z])) continue;
-                out.push_back(
-                    {Eigen::Vector3i(bc[b][0] * E + x, bc[b][1] * E + y, bc[b][2] * E + z), l[z]});
-              }
+namespace {
+// Every observed voxel of a store in key order (observed_voxels, save_octomap_bt).
+std::vector<OccupancyVoxel> observed_voxels_of(const cpu::OccupancyStore& s) {
+  const std::int64_t nb = s.block_count();
+  // Emitted in key order without sorting the voxels: the blocks are sorted by their coordinates,
+  // then within one slab of blocks with the same bx the keys run x, then the rows of blocks with
+  // the same by, then y, then the row's blocks in bz order, then z.
+  std::vector<std::array<int, 3>> bc(static_cast<std::size_t>(nb));
+  std::vector<std::int64_t> order(static_cast<std::size_t>(nb));
+  for (std::int64_t b = 0; b < nb; ++b) {
+    s.block_of(b, bc[b].data());
+    order[b] = b;
+  }
+  std::sort(order.begin(), order.end(),
+            [&](std::int64_t a, std::int64_t b) { return bc[a] < bc[b]; });
+  constexpr int E = kernels::kOccBlockEdge;
+  std::vector<OccupancyVoxel> out;
+  const std::size_t n = order.size();
+  for (std::size_t i = 0; i < n;) {
+    std::size_t j = i;  // slab [i, j): the same bx
+    while (j < n && bc[order[j]][0] == bc[order[i]][0]) ++j;
+    for (int x = 0; x < E; ++x)
+      for (std::size_t r = i; r < j;) {
+        std::size_t e = r;  // row [r, e): the same by
+        while (e < j && bc[order[e]][1] == bc[order[r]][1]) ++e;
+        for (int y = 0; y < E; ++y)
+          for (std::size_t t = r; t < e; ++t) {
+            const std::int64_t b = order[t];
+            const float* l =
+                &s.log_odds[b * kernels::kOccBlockVoxels + kernels::occ_voxel_offset(x, y, 0)];
+            for (int z = 0; z < E; ++z) {
+              if (std::isnan(l[z])) continue;
+              out.push_back(
+                  {Eigen::Vector3i(bc[b][0] * E + x, bc[b][1] * E + y, bc[b][2] * E + z), l[z]});
             }
-          r = e;
-        }
-      i = j;
-    }
-    return out;
-  });
+          }
+        r = e;
+      }
+    i = j;
+  }
+  return out;
+}
+}  // namespace
+
+std::vector<OccupancyVoxel> OccupancyMap::observed_voxels() const {
+  const cpu::OccupancyStore& s = impl_->host();
+  return detail::out_of_memory_as_error("observed_voxels", [&] { return observed_voxels_of(s); });
 }
 
 std::int64_t OccupancyMap::count(VoxelState st) const {
@@ -572,7 +577,7 @@ void OccupancyMap::save_octomap_bt(const std::string& path) const {
   if (path.empty()) fail(ErrorCode::kInvalidArgument, "save_octomap_bt: path is empty");
   // (OctoMap's nodes and the serialised tree: bad_alloc is kOutOfMemory naming this call)
   detail::out_of_memory_as_error("save_octomap_bt", [&] {
-    const std::vector<OccupancyVoxel> vox = observed_voxels();
+    const std::vector<OccupancyVoxel> vox = observed_voxels_of(impl_->host());
     octomap::OcTree tree(c.voxel_size);
     tree.setOccupancyThres(c.model.occupied_threshold);
     tree.setProbHit(c.model.prob_hit);

@@ -36,13 +36,15 @@ inline void release_status(cudaError_t status) noexcept {
   if (status != cudaSuccess) (void)cudaGetLastError();
 }
 
-/// Waits for the library's own work on the current device: every kernel and copy of the library
-/// runs on the legacy default stream (these translation units are compiled without
-/// --default-stream per-thread), so waiting for that stream is enough. Unlike
-/// cudaDeviceSynchronize it does not wait for the caller's unrelated non-blocking streams (other
-/// threads' work included); the public pilekit::synchronize(Device) still waits for the device.
+/// Waits for the library's own work on the current device: every kernel, copy and cuBLAS call of
+/// the library goes to stream 0 (parallel_for's default), so waiting for that stream is enough.
+/// Stream 0 is the legacy default stream in these translation units (nothing compiles them with
+/// --default-stream per-thread; were it set, 0 would name the per-thread stream for both). Unlike
+/// cudaDeviceSynchronize it does not wait for the caller's work on non-blocking streams; the
+/// legacy stream is shared by every host thread, so other threads' library calls on the device
+/// are still waited for. The public pilekit::synchronize(Device) waits for the whole device.
 inline void sync_library_stream() {
-  check_status(cudaStreamSynchronize(cudaStreamLegacy), "cudaStreamSynchronize");
+  check_status(cudaStreamSynchronize(0), "cudaStreamSynchronize");
 }
 
 /// Makes `device` current for the scope and restores the previous device after.

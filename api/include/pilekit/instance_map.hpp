@@ -50,7 +50,9 @@ struct InstanceMapConfig {
     return c;
   }();
   /// Pitch of each instance's grid [m], in [1e-5, 100]; <= 0: the background's voxel size.
-  /// Instance grids share the background's origin and sensor model and are always block-sparse.
+  /// Instance grids share the background's origin and sensor model and are always block-sparse;
+  /// the origin must lie within 2^20 instance voxels of the world origin too (checked when the
+  /// map is made).
   double instance_voxel_size = -1.0;
   /// Memory cap of each instance grid [bytes]; at least one block's (about 14.5 KB).
   std::uint64_t instance_memory_cap_bytes = std::uint64_t{256} << 20;

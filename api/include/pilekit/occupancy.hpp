@@ -77,7 +77,9 @@ enum class VoxelState : std::uint8_t { kUnknown = 0, kFree = 1, kOccupied = 2 };
 /// Geometry, storage and sensor model of an OccupancyMap.
 struct OccupancyMapConfig {
   double voxel_size = 0.02;                          ///< s [m], in [1e-5, 100]
-  Eigen::Vector3d origin = Eigen::Vector3d::Zero();  ///< o [m], world frame
+  /// o [m], world frame. Within 2^20 voxels of the world origin on every axis (the kernels take
+  /// world coordinates in float32; dense boxes must lie there whole): farther is kInvalidArgument.
+  Eigen::Vector3d origin = Eigen::Vector3d::Zero();
   OccupancyStorage storage = OccupancyStorage::kBlockSparse;
   /// Dense only: voxels along x, y, z from the origin (each >= 1; rounded up to multiples of 8).
   Eigen::Vector3i dense_dims = Eigen::Vector3i(256, 256, 256);
@@ -149,7 +151,8 @@ struct OccupancyVoxel {
 /// and voxel as before (capacity reserved by then may stay, which memory_bytes() counts).
 class OccupancyMap {
  public:
-  /// Validates `config` (voxel size, model probabilities, dense box within the memory cap) and
+  /// Validates `config` (voxel size, model probabilities, origin within 2^20 voxels of the world
+  /// origin, dense box within the memory cap) and
   /// allocates a dense box. Throws pilekit::Error (kInvalidArgument, kResourceLimit,
   /// kUnsupported for a device without this operation or block-sparse storage on CUDA,
   /// kDeviceUnavailable, kOutOfMemory for host or device memory).
