@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstring>
 #include <random>
 #include <string>
 #include <vector>
@@ -151,6 +152,35 @@ TEST(KinematicsLimits, HugeJointValuesReduceByWholeTurns) {
   int solved = 0;
   for (int t = 0; t < 8; ++t) solved += r.success[t] ? 1 : 0;
   EXPECT_GE(solved, 6) << "random seeds in +-1e10 limits";
+}
+
+// A configuration's pose and Jacobian do not depend on its place in the batch, bit for bit: the
+// batch's tail (B % lanes) ran the scalar lanes (libm sin / cos) while whole vectors ran
+// Highway's, which differ in the last bits (a review finding). Each of 37 random
+// configurations alone (a batch of 1: all tail) against its column of the batch.
+TEST(Kinematics, BatchedFkDoesNotDependOnTheBatchPosition) {
+  const KinematicChain c = KinematicChain::panda();
+  const int dof = c.dof();
+  constexpr int B = 37;
+  std::vector<double> q(dof * B), pos(3 * B), rot(9 * B), jac(6 * dof * B);
+  std::mt19937 rng(11);
+  for (int j = 0; j < dof; ++j) {
+    std::uniform_real_distribution<double> U(c.lower()[j], c.upper()[j]);
+    for (int b = 0; b < B; ++b) q[j * B + b] = U(rng);
+  }
+  forward_kinematics(c, image_view<const double>(q.data(), dof, B), image_view(pos.data(), 3, B),
+                     image_view(rot.data(), 9, B), image_view(jac.data(), 6 * dof, B));
+  int differ = 0;
+  for (int b = 0; b < B; ++b) {
+    std::vector<double> q1(dof), p1(3), r1(9), j1(6 * dof);
+    for (int j = 0; j < dof; ++j) q1[j] = q[j * B + b];
+    forward_kinematics(c, image_view<const double>(q1.data(), dof, 1), image_view(p1.data(), 3, 1),
+                       image_view(r1.data(), 9, 1), image_view(j1.data(), 6 * dof, 1));
+    for (int a = 0; a < 3; ++a) differ += std::memcmp(&p1[a], &pos[a * B + b], 8) != 0;
+    for (int k = 0; k < 9; ++k) differ += std::memcmp(&r1[k], &rot[k * B + b], 8) != 0;
+    for (int r = 0; r < 6 * dof; ++r) differ += std::memcmp(&j1[r], &jac[r * B + b], 8) != 0;
+  }
+  EXPECT_EQ(differ, 0);
 }
 
 // A mimic joint on the path would be a free joint the robot does not have: refused, naming it.

@@ -126,9 +126,25 @@ void forward_kinematics(const kernels::ChainParams& c, std::int64_t B, const dou
         HWY_DYNAMIC_DISPATCH(FkBlock)
         (c, n, q + i0, qs, pos + i0, ps, rot + i0, rs, jac ? jac + i0 : nullptr, js);
       });
-  for (std::int64_t i = full; i < B; ++i)  // tail: the same kernel, one double per lane
-    kernels::fk_lanes<kernels::ScalarLanes>(c, q + i, qs, pos + i, ps, rot + i, rs,
-                                            jac ? jac + i : nullptr, js);
+  // The tail (B % N configurations) runs as one vector too, padded with copies of its last
+  // configuration: the vector sine and cosine (Highway's) differ from libm's in the last bits,
+  // so a scalar tail made a configuration's result depend on its place in the batch (found by
+  // a review).
+  const std::int64_t t = B - full;
+  if (t == 0) return;
+  const int dof = c.dof;
+  std::vector<double> tq(static_cast<std::size_t>(dof) * N), tp(3 * N), tr(9 * N),
+      tj(jac ? static_cast<std::size_t>(6 * dof) * N : 0);
+  for (int j = 0; j < dof; ++j)
+    for (std::int64_t l = 0; l < N; ++l) tq[j * N + l] = q[j * qs + full + std::min(l, t - 1)];
+  HWY_DYNAMIC_DISPATCH(FkBlock)
+  (c, N, tq.data(), N, tp.data(), N, tr.data(), N, jac ? tj.data() : nullptr, N);
+  for (std::int64_t l = 0; l < t; ++l) {
+    for (int r = 0; r < 3; ++r) pos[r * ps + full + l] = tp[r * N + l];
+    for (int k = 0; k < 9; ++k) rot[k * rs + full + l] = tr[k * N + l];
+    if (jac)
+      for (int r = 0; r < 6 * dof; ++r) jac[r * js + full + l] = tj[r * N + l];
+  }
 }
 
 namespace {
