@@ -1,7 +1,7 @@
 find_package(benchmark REQUIRED)
 file(GLOB PILEKIT_BENCH_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/bench_*.cpp)
 add_executable(pilekit_bench ${PILEKIT_BENCH_SOURCES})
-target_link_libraries(pilekit_bench PRIVATE pilekit_testsupport pilekit_kdl_peer pilekit_torch_peer pilekit_open3d_peer pilekit_octomap_peer benchmark::benchmark benchmark::benchmark_main)
+target_link_libraries(pilekit_bench PRIVATE pilekit_testsupport pilekit_kdl_peer pilekit_torch_peer pilekit_open3d_peer pilekit_octomap_peer benchmark::benchmark benchmark::benchmark_main TBB::tbb)
 target_include_directories(pilekit_bench PRIVATE ${PROJECT_SOURCE_DIR})
 target_compile_options(pilekit_bench PRIVATE -ffp-contract=off)
 target_compile_definitions(pilekit_bench PRIVATE PILEKIT_BUILD_TYPE="${CMAKE_BUILD_TYPE}")

@@ -3,6 +3,11 @@
 // bench/ratio_table.py can compute any ratio from --benchmark_format=json. Every case sets
 // items_per_second = targets (or configurations) attempted per second, which makes ratios
 // comparable although the KDL cases run on a prefix of the targets only.
+// Not like for like, and stated with the figures: KDL runs on one thread (its solvers are serial)
+// while pilekit_cpu uses every core (counter threads); and KDL's solvers keep their defaults
+// (LMA: eps 1e-5, 500 iterations; NR_JL: eps 1e-6, 100 iterations), stricter than pilekit's
+// default success test (1 mm / 1 degree, 50 iterations per seed) and so slower on seeds that
+// fail. IK/panda_10k_targets_strict/pilekit_cpu (1e-5 m / 1e-5 rad) is the closer comparison.
 
 #include <benchmark/benchmark.h>
 

@@ -1,13 +1,17 @@
 // Occupancy benchmarks on the first 7-Scenes redkitchen frame. Names <Kernel>/<case>/<impl>,
 // impl = pilekit_cpu | octomap, so bench/ratio_table.py prints the ratios. Both run in this
 // process on the same float points (every 2nd row and column of the frame: about 67k points) at
-// the same resolution; OctoMap is the Debian liboctomap (insertPointCloud, OpenMP as built).
+// the same resolution; OctoMap is the Debian liboctomap (insertPointCloud), which runs on one
+// thread: that build has no OpenMP (no libgomp among its needed libraries), while pilekit uses
+// every core (counter threads). The .../pilekit_cpu_1thread cases run pilekit in a oneTBB arena of
+// one thread: the like-for-like ratio against OctoMap.
 //
 //   Occupancy/insert_67k_2cm/*            fresh map per iteration (sparse blocks allocated inside)
 //   Occupancy/insert_67k_2cm_steady/*     into a map that already holds the frame (dense box for
 //                                         pilekit), the per-frame cost of a running map
 //   Occupancy/insert_67k_2cm_discretize/* one ray per distinct end voxel (OctoMap's discretize)
 //   .../pilekit_cpu_early_exit            the approximate early-exit carving (see occupancy.hpp)
+//   .../pilekit_cpu_1thread               exact carving on one thread (fresh and steady)
 //   Occupancy/projective_2cm/pilekit_cpu  the projective mode on the same frame (dense box)
 //   .../pilekit_cuda                      dense box on Device::cuda(0) (steady and projective;
 //                                         registered only with a CUDA device): inputs uploaded
@@ -16,13 +20,18 @@
 //                                         mirror that queries read is not refreshed here)
 //   InstanceFusion/10_instances_1cm/*     InstanceMap::integrate of a frame with 10 masks (tracking
 //                                         + fusion) vs a single background occupancy update of
-//                                         the same pixels (impl single_occupancy_update)
+//                                         the same pixels (impl single_occupancy_update; the
+//                                         masks' uncertain borders, which instance fusion skips,
+//                                         are invalid depth there too)
 // Counters: rays, voxels updated, peak_rss_mb (the process's high-water mark after the run).
 
 #include <benchmark/benchmark.h>
 #include <sys/resource.h>
+#include <tbb/task_arena.h>
 
 #include <cstdio>
+#include <set>
+#include <tuple>
 
 #include "support/data.hpp"
 
@@ -93,9 +102,8 @@ void counters(benchmark::State& st, const OccupancyUpdateStats& s) {
   st.counters["peak_rss_mb"] = peak_rss_mb();
 }
 
-void BM_insert_pilekit(benchmark::State& st, bool steady, bool discretize, bool early_exit) {
+void insert_pilekit(benchmark::State& st, bool steady, bool discretize, bool early_exit) {
   const Kitchen& k = kitchen();
-  if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
   const PointsView<const float> pts = points_view(k.points.data(), k.points.size() / 3);
   OccupancyUpdateOptions o;
   o.discretize = discretize;
@@ -115,6 +123,18 @@ void BM_insert_pilekit(benchmark::State& st, bool steady, bool discretize, bool 
     }
   }
   counters(st, s);
+}
+
+void BM_insert_pilekit(benchmark::State& st, bool steady, bool discretize, bool early_exit) {
+  if (!kitchen().ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  insert_pilekit(st, steady, discretize, early_exit);
+}
+
+// The same on one thread: a oneTBB arena of one (the library's thread_count() reports 1 inside).
+void BM_insert_pilekit_1thread(benchmark::State& st, bool steady) {
+  if (!kitchen().ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
+  tbb::task_arena one(1);
+  one.execute([&] { insert_pilekit(st, steady, false, false); });
 }
 
 // Listing every observed voxel in key order (export, comparison with a peer) after one frame:
@@ -151,10 +171,24 @@ void BM_insert_octomap(benchmark::State& st, bool steady, bool discretize) {
       octomap::OcTree tree(kVoxel);
       tree.insertPointCloud(cloud, org, -1, false, discretize);
       benchmark::DoNotOptimize(tree.size());
-      st.counters["map_mb"] = tree.memoryUsage() / 1048576.0;
     }
+    // (outside the timed loop: memoryUsage() walks the whole tree)
+    octomap::OcTree tree(kVoxel);
+    tree.insertPointCloud(cloud, org, -1, false, discretize);
+    st.counters["map_mb"] = tree.memoryUsage() / 1048576.0;
   }
-  st.counters["rays"] = static_cast<double>(cloud.size());
+  // rays cast: one per point, or with discretize one per distinct end voxel (as pilekit counts)
+  std::size_t rays = cloud.size();
+  if (discretize) {
+    octomap::OcTree keys(kVoxel);
+    std::set<std::tuple<int, int, int>> ends;
+    for (std::size_t i = 0; i < cloud.size(); ++i) {
+      octomap::OcTreeKey key;
+      if (keys.coordToKeyChecked(cloud[i], key)) ends.insert({key[0], key[1], key[2]});
+    }
+    rays = ends.size();
+  }
+  st.counters["rays"] = static_cast<double>(rays);
   st.counters["peak_rss_mb"] = peak_rss_mb();
 }
 #endif
@@ -273,12 +307,18 @@ void BM_instance_single_update(benchmark::State& st) {
   const Kitchen& k = kitchen();
   if (!k.ok) return st.SkipWithError("7-Scenes data not found (PILEKIT_DATA)");
   const auto& f = k.frames[0];
+  // the pixels instance fusion uses: its uncertain mask borders (label -1) are skipped there
+  const LabelledFrame& lf = labelled();
+  std::vector<std::uint16_t> depth = f.depth;
+  for (std::size_t i = 0; i < depth.size(); ++i)
+    if (lf.labels[i] == -1) depth[i] = 0;
+  const DepthImage d(image_view<const std::uint16_t>(depth.data(), f.rows, f.cols));
   OccupancyMap m(instance_config().background);
   OccupancyUpdateOptions o;
   o.pixel_stride = kStride;
-  m.insert_depth(DepthImage(f.view()), k.K, f.T_W_C, o);
+  m.insert_depth(d, k.K, f.T_W_C, o);
   OccupancyUpdateStats s;
-  for (auto _ : st) s = m.insert_depth(DepthImage(f.view()), k.K, f.T_W_C, o);
+  for (auto _ : st) s = m.insert_depth(d, k.K, f.T_W_C, o);
   counters(st, s);
 }
 
@@ -298,6 +338,14 @@ BENCHMARK_CAPTURE(BM_insert_pilekit, steady, true, false, false)
     ->UseRealTime();
 BENCHMARK_CAPTURE(BM_insert_pilekit, steady_ee, true, false, true)
     ->Name("Occupancy/insert_67k_2cm_steady/pilekit_cpu_early_exit")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_pilekit_1thread, fresh, false)
+    ->Name("Occupancy/insert_67k_2cm/pilekit_cpu_1thread")
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+BENCHMARK_CAPTURE(BM_insert_pilekit_1thread, steady, true)
+    ->Name("Occupancy/insert_67k_2cm_steady/pilekit_cpu_1thread")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 BENCHMARK_CAPTURE(BM_insert_pilekit, discretize, false, true, false)

@@ -4,7 +4,11 @@
 For each <Kernel>/<case>, every impl's time per iteration and, as "x pilekit_cpu", how many
 times faster pilekit_cpu is than it (> 1: pilekit_cpu is faster). When both report
 items_per_second (e.g. targets or configurations per second, for runs over different batch
-sizes), the ratio is of those rates; otherwise of the times. Suffixes Google Benchmark appends
+sizes), the ratio is of those rates, both on wall-clock time: Google Benchmark divides by the
+benchmark thread's CPU time unless the run uses real time (a "real_time" name suffix), which
+for multi-threaded code (pilekit's oneTBB, LibTorch's OpenMP) is not the elapsed time, so the
+rate is recomputed from the items per iteration and the real time. Otherwise the ratio is of
+the (real) times. Suffixes Google Benchmark appends
 (real_time, iterations:N, ...) are ignored. Uses the median aggregate when the run had
 repetitions, else the single run.
 """
@@ -32,8 +36,13 @@ def load(path):
         key, impl = "/".join(parts[:-1]), parts[-1]
         unit = b.get("time_unit", "ns")
         scale = {"ns": 1e-3, "us": 1.0, "ms": 1e3, "s": 1e6}[unit]
+        rate = b.get("items_per_second")
+        if rate:  # items per iteration, then per second of real time
+            real = "real_time" in name.split("/")
+            per_iter = rate * (b["real_time"] if real else b["cpu_time"]) * scale * 1e-6
+            rate = per_iter / (b["real_time"] * scale * 1e-6)
         if agg == "median" or impl not in rows.get(key, {}):
-            rows.setdefault(key, OrderedDict())[impl] = (b["real_time"] * scale, b.get("items_per_second"))
+            rows.setdefault(key, OrderedDict())[impl] = (b["real_time"] * scale, rate)
     return data.get("context", {}), rows
 
 
