@@ -82,10 +82,12 @@ inline torch::Tensor rotation(const torch::Tensor& q4) {
       .reshape({3, 3});
 }
 
-/// Voxelizes world points (P x 3) into grid m: occupancy grid (G^3, differentiable) and each
-/// voxel's arg-min point index (-1 none, no gradient).
+/// Voxelizes world points (P x 3) into grid m: occupancy grid (G^3, differentiable) and, with
+/// `with_arg`, each voxel's arg-min point index (-1 none, no gradient; undefined without: the
+/// other objects' voxelizations need only the grid, and a user's port would not compute it).
 inline std::pair<torch::Tensor, torch::Tensor> voxelize(const TorchScene& t, int m,
-                                                        const torch::Tensor& world) {
+                                                        const torch::Tensor& world,
+                                                        bool with_arg = true) {
   const int G = t.G;
   torch::Tensor l = (world - t.origin[m]) / t.pitch[m] - 0.5;  // (P, 3)
   torch::Tensor centre = torch::floor(l.detach() + 0.5);
@@ -100,6 +102,7 @@ inline std::pair<torch::Tensor, torch::Tensor> voxelize(const TorchScene& t, int
   const std::int64_t nv = std::int64_t{G} * G * G;
   torch::Tensor grid = torch::zeros({nv}, occ.options())
                            .scatter_reduce(0, lin.reshape({-1}), occ.reshape({-1}), "amax", true);
+  if (!with_arg) return {grid, torch::Tensor()};
   // arg-min point: among entries at the voxel's smallest distance, the smallest point index
   // (the dense occupancy saturates at 1, so the max occupancy would not identify it)
   torch::NoGradGuard ng;
@@ -133,7 +136,7 @@ inline torch::Tensor collision_loss(const TorchScene& t, const torch::Tensor& po
     torch::Tensor inside = grid * w_in, surface = grid * w_s;
     std::vector<torch::Tensor> others;
     for (int n = 0; n < t.N; ++n)
-      if (n != m) others.push_back(voxelize(t, m, world[n]).first);
+      if (n != m) others.push_back(voxelize(t, m, world[n], false).first);
     torch::Tensor nontarget =
         others.empty() ? torch::zeros_like(grid) : std::get<0>(torch::stack(others).max(0));
     torch::Tensor noentry = torch::maximum(nontarget, t.impen[m]);
