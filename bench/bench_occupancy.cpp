@@ -1,10 +1,11 @@
 // Occupancy benchmarks on the first 7-Scenes redkitchen frame. Names <Kernel>/<case>/<impl>,
 // impl = pilekit_cpu | octomap, so bench/ratio_table.py prints the ratios. Both run in this
 // process on the same float points (every 2nd row and column of the frame: about 67k points) at
-// the same resolution; OctoMap is the Debian liboctomap (insertPointCloud), which runs on one
-// thread: that build has no OpenMP (no libgomp among its needed libraries), while pilekit uses
-// every core (counter threads). The .../pilekit_cpu_1thread cases run pilekit in a oneTBB arena of
-// one thread: the like-for-like ratio against OctoMap.
+// the same resolution; OctoMap is the Debian liboctomap (insertPointCloud). Its update is a header
+// template instantiated in this binary, parallel only when compiled with OpenMP (-fopenmp, which
+// this binary is not; the Debian library has none either): its counter threads says which, and
+// pilekit uses every core (counter threads). The .../pilekit_cpu_1thread cases run pilekit in a
+// oneTBB arena of one thread: the like-for-like ratio against a one-thread OctoMap.
 //
 //   Occupancy/insert_67k_2cm/*            fresh map per iteration (sparse blocks allocated inside)
 //   Occupancy/insert_67k_2cm_steady/*     into a map that already holds the frame (dense box for
@@ -37,6 +38,9 @@
 
 #ifdef PILEKIT_HAVE_OCTOMAP
 #include <octomap/OcTree.h>
+#endif
+#ifdef _OPENMP
+#include <omp.h>
 #endif
 
 using namespace pilekit;
@@ -189,6 +193,11 @@ void BM_insert_octomap(benchmark::State& st, bool steady, bool discretize) {
     rays = ends.size();
   }
   st.counters["rays"] = static_cast<double>(rays);
+#ifdef _OPENMP
+  st.counters["threads"] = omp_get_max_threads();
+#else
+  st.counters["threads"] = 1;  // (OctoMap's update compiled without OpenMP: serial)
+#endif
   st.counters["peak_rss_mb"] = peak_rss_mb();
 }
 #endif

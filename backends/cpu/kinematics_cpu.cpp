@@ -133,12 +133,25 @@ void forward_kinematics(const kernels::ChainParams& c, std::int64_t B, const dou
   const std::int64_t t = B - full;
   if (t == 0) return;
   const int dof = c.dof;
-  std::vector<double> tq(static_cast<std::size_t>(dof) * N), tp(3 * N), tr(9 * N),
-      tj(jac ? static_cast<std::size_t>(6 * dof) * N : 0);
+  // Scratch on the stack for up to 16 lanes (AVX-512 has 8 doubles): no allocation per call
+  // for small batches; wider targets take the heap.
+  constexpr std::int64_t kStackLanes = 16;
+  constexpr std::size_t kStack = (kernels::kMaxChainDof + 3 + 9 + 6 * kernels::kMaxChainDof) *
+                                 static_cast<std::size_t>(kStackLanes);
+  alignas(64) double stack[kStack];
+  std::vector<double> heap;
+  const std::size_t need = static_cast<std::size_t>(dof + 3 + 9 + 6 * dof) * N;
+  double* tq = stack;
+  if (N > kStackLanes || need > kStack) {
+    heap.resize(need);
+    tq = heap.data();
+  }
+  double* tp = tq + static_cast<std::size_t>(dof) * N;
+  double* tr = tp + 3 * N;
+  double* tj = tr + 9 * N;
   for (int j = 0; j < dof; ++j)
     for (std::int64_t l = 0; l < N; ++l) tq[j * N + l] = q[j * qs + full + std::min(l, t - 1)];
-  HWY_DYNAMIC_DISPATCH(FkBlock)
-  (c, N, tq.data(), N, tp.data(), N, tr.data(), N, jac ? tj.data() : nullptr, N);
+  HWY_DYNAMIC_DISPATCH(FkBlock)(c, N, tq, N, tp, N, tr, N, jac ? tj : nullptr, N);
   for (std::int64_t l = 0; l < t; ++l) {
     for (int r = 0; r < 3; ++r) pos[r * ps + full + l] = tp[r * N + l];
     for (int k = 0; k < 9; ++k) rot[k * rs + full + l] = tr[k * N + l];
