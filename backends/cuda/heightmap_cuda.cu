@@ -22,9 +22,6 @@ PK_HD void fold_point(unsigned int* hmax, unsigned int* mmax, std::int32_t cell,
   if (masked) atomic_max_u32(mmax + cell, o);
 }
 
-// Where a call's scratch lives: the views' GPU, or host memory when emulated.
-Device scratch_device(const CudaRun& r, Device views) { return r.emulate ? Device::cpu() : views; }
-
 // Element = pixel of one frame: its ordered height folded into its cell.
 struct DepthPhase {
   kernels::HeightmapParams p;
@@ -133,7 +130,7 @@ void heightmap_from_depth(const std::vector<DepthFrame>& frames,
                           const HeightmapOutput& out, const CudaRun& r) {
   const PhaseDevice scope(r, out.height.device.index());
   const kernels::HeightmapParams p0 = params.front();
-  Accumulators acc(scratch_device(r, out.height.device),
+  Accumulators acc(buffer_device(r, out.height.device),
                    static_cast<std::size_t>(p0.rows) * p0.cols);
   for (std::size_t i = 0; i < frames.size(); ++i) {
     const DepthFrame& f = frames[i];
@@ -159,7 +156,7 @@ void heightmap_from_points(PointsView<const float> points, ArrayView<const std::
                            const kernels::HeightmapParams& p, const HeightmapOutput& out,
                            const CudaRun& r) {
   const PhaseDevice scope(r, out.height.device.index());
-  Accumulators acc(scratch_device(r, out.height.device), static_cast<std::size_t>(p.rows) * p.cols);
+  Accumulators acc(buffer_device(r, out.height.device), static_cast<std::size_t>(p.rows) * p.cols);
   run_phases(r, points.shape[0],
              PointsPhase{p, points.data, points.strides[0], points.strides[1], mask.data,
                          mask.strides[0], acc.hmax, acc.mmax});
@@ -176,7 +173,7 @@ kernels::DifferenceSums heightmap_difference(ImageView<const float> before,
   const std::int64_t rows = before.shape[0], cols = before.shape[1], n = rows * cols;
   // Per-cell |dh| and state on the device (the shared kernel), then a fixed-order double sum on
   // the host, the same order as the CPU backend, so both report identical figures.
-  const Device dev = scratch_device(r, before.device);
+  const Device dev = buffer_device(r, before.device);
   DeviceBuffer<float> adh(static_cast<std::size_t>(n), dev);
   DeviceBuffer<std::uint8_t> state(static_cast<std::size_t>(n), dev);
   std::vector<float> h_adh(static_cast<std::size_t>(n));

@@ -435,7 +435,7 @@ struct OccupancyCuda::Impl {
   DeviceBuffer<std::uint8_t> ok, hit, skip;
   DeviceBuffer<std::int32_t> hit_list, miss_list;
 
-  Device dev() const { return mode.emulate ? Device::cpu() : Device::cuda(device); }
+  Device dev() const { return buffer_device(mode, Device::cuda(device)); }
 
   // Makes the store's device current for the scope (nothing in the emulation).
   struct Scope {

@@ -10,6 +10,7 @@
 #include "backends/cuda/cuda_check.cuh"
 #include "backends/cuda/cuda_run.hpp"
 #include "kernels/pk_hd.hpp"
+#include "pilekit/device.hpp"
 
 namespace pilekit {
 namespace cuda {
@@ -38,6 +39,9 @@ void run_phases(const CudaRun& r, std::int64_t n, const F& f) {
   if (!r.emulate) return parallel_for(n, f);
   for (std::int64_t i = 0; i < n; ++i) f(r.reverse ? n - 1 - i : i);
 }
+
+/// Where a call's buffers live: device `d`, or host memory when emulated.
+inline Device buffer_device(const CudaRun& r, Device d) { return r.emulate ? Device::cpu() : d; }
 
 /// atomicMax in a kernel; a plain maximum when emulated (one element at a time).
 PK_HD void atomic_max_u32(unsigned int* p, unsigned int v) {

@@ -16,7 +16,7 @@ namespace cuda {
 
 using kernels::kTsdfBlockVoxels;
 
-Device TsdfCudaStore::dev() const { return mode.emulate ? Device::cpu() : Device::cuda(device); }
+Device TsdfCudaStore::dev() const { return buffer_device(mode, Device::cuda(device)); }
 
 void tsdf_init(TsdfCudaStore& s, int device, const int nb[3], bool color, bool labels) {
   s.device = device;
