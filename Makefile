@@ -43,7 +43,7 @@ test-asan: deps
 # libFuzzer targets (ASan + UBSan build) over the corpus kept in tests/fuzz/corpus: `make fuzz`
 # runs each for FUZZ_SECONDS and grows the corpus; the smoke in `make test` runs each briefly.
 FUZZ_SECONDS ?= 60
-FUZZ_TARGETS = urdf_chain heightmap_args volume_load safetensors mesh_load kinematics_args fusion_args \
+FUZZ_TARGETS = urdf_chain heightmap_args volume_load occupancy_load safetensors mesh_load kinematics_args fusion_args \
   collision_args network_args
 # LeakSanitizer skips assimp's own leaks (tests/fuzz/lsan.supp).
 FUZZ_ENV = LSAN_OPTIONS=suppressions=$(CURDIR)/tests/fuzz/lsan.supp

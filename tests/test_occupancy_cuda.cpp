@@ -9,7 +9,10 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdio>
 #include <cstring>
+#include <fstream>
+#include <iterator>
 #include <string>
 #include <vector>
 
@@ -396,4 +399,48 @@ TEST(OccupancyCuda, SupportsFollowsTheBuild) {
   EXPECT_EQ(supports(Op::kOccupancyUpdate, Device::cuda(0)), built_with_cuda());
   EXPECT_FALSE(supports(Op::kInstanceFusion, Device::cuda(0)));
   EXPECT_FALSE(supports(Op::kSurroundingGrids, Device::cuda(0)));
+}
+
+// OccupancyMap::load onto CUDA: the file's voxels are uploaded into the device store (emulated on
+// every build with CUDA, and on a GPU when there is one), then the map updates as the CPU map it
+// was saved from.
+TEST(OccupancyCuda, LoadedMapsHoldTheFilesVoxelsAndUpdateAsTheCpu) {
+  if (!built_with_cuda()) GTEST_SKIP() << "pilekit was built without the CUDA backend";
+  const std::vector<Scan> all = scans();
+  ASSERT_GE(all.size(), 3u);
+  OccupancyMap cpu(box_config());
+  apply(cpu, all[0]);
+  apply(cpu, all[1]);
+  const std::string path = ::testing::TempDir() + "/pk_occ_cuda_load.pkocc";
+  cpu.save(path);
+  std::ifstream in(path, std::ios::binary);
+  const std::vector<char> bytes((std::istreambuf_iterator<char>(in)),
+                                std::istreambuf_iterator<char>());
+  std::vector<std::pair<std::string, OccupancyMap>> maps;
+  maps.emplace_back("emulated", detail::occupancy_load_cuda_emulated(bytes.data(), bytes.size()));
+  if (Device::cuda(0).is_available())
+    maps.emplace_back("cuda:0", OccupancyMap::load(path, Device::cuda(0)));
+  std::remove(path.c_str());
+  for (auto& [what, m] : maps) {
+    EXPECT_TRUE(SameVoxels(m, cpu)) << what << ": as loaded";
+  }
+  for (std::size_t k = 2; k < all.size(); ++k) {
+    apply(cpu, all[k]);
+    for (auto& [what, m] : maps) {
+      apply(m, all[k]);
+      EXPECT_TRUE(SameVoxels(m, cpu)) << what << ": " << all[k].name;
+    }
+  }
+  // a block-sparse file cannot go onto CUDA
+  OccupancyMapConfig sparse = box_config();
+  sparse.storage = OccupancyStorage::kBlockSparse;
+  OccupancyMap s(sparse);
+  apply(s, all[0]);
+  s.save(path);
+  std::ifstream sin(path, std::ios::binary);
+  const std::vector<char> sb((std::istreambuf_iterator<char>(sin)),
+                             std::istreambuf_iterator<char>());
+  std::remove(path.c_str());
+  EXPECT_TRUE(ThrowsError([&] { detail::occupancy_load_cuda_emulated(sb.data(), sb.size()); },
+                          ErrorCode::kUnsupported, "storage"));
 }

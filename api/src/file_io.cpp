@@ -73,5 +73,44 @@ bool readable_regular_file(const std::string& path) {
   return static_cast<bool>(std::ifstream(path));
 }
 
+std::uint32_t crc32(const unsigned char* p, std::size_t n) {
+  static const std::vector<std::uint32_t> table = [] {
+    std::vector<std::uint32_t> t(256);
+    for (std::uint32_t i = 0; i < 256; ++i) {
+      std::uint32_t c = i;
+      for (int k = 0; k < 8; ++k) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+      t[i] = c;
+    }
+    return t;
+  }();
+  std::uint32_t c = 0xFFFFFFFFu;
+  for (std::size_t i = 0; i < n; ++i) c = table[(c ^ p[i]) & 0xFF] ^ (c >> 8);
+  return c ^ 0xFFFFFFFFu;
+}
+
+std::vector<unsigned char> read_whole_file(const std::string& path, std::uint64_t most,
+                                           std::uint64_t cap, const std::string& who,
+                                           const std::string& what) {
+  // a regular file, checked before opening (opening a FIFO would wait for a writer)
+  const std::uint64_t size = regular_file_size(path, who);
+  if (size > most)
+    fail(ErrorCode::kResourceLimit, what + " " + path + " has " + std::to_string(size) +
+                                        " bytes: more than anything within memory_cap_bytes = " +
+                                        std::to_string(cap) + " can need");
+  std::ifstream in(path, std::ios::binary);
+  if (!in) fail(ErrorCode::kIoError, "cannot open " + what + " " + path);
+  std::vector<unsigned char> bytes;
+  try {
+    bytes.resize(static_cast<std::size_t>(size));
+  } catch (const std::bad_alloc&) {
+    fail(ErrorCode::kOutOfMemory,
+         "no memory to read the " + std::to_string(size) + "-byte file " + path);
+  }
+  in.read(reinterpret_cast<char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
+  if (static_cast<std::size_t>(in.gcount()) != bytes.size())
+    fail(ErrorCode::kIoError, "reading " + path + " failed");
+  return bytes;
+}
+
 }  // namespace detail
 }  // namespace pilekit

@@ -4,7 +4,9 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <cstring>
 #include <string>
+#include <vector>
 
 namespace pilekit {
 namespace detail {
@@ -26,6 +28,31 @@ std::uint64_t regular_file_size(const std::string& path, const std::string& who)
 
 /// True for a readable regular file (a directory opens as an ifstream on Linux, so check).
 bool readable_regular_file(const std::string& path);
+
+/// CRC-32 (IEEE 802.3, reflected, as zlib's crc32) of n bytes: the checksum that ends the
+/// library's volume files (TsdfVolume::save, OccupancyMap::save).
+std::uint32_t crc32(const unsigned char* p, std::size_t n);
+
+/// A value's bytes into / out of a little-endian byte image (the library's file layouts; the
+/// hosts it builds for are little-endian).
+template <typename T>
+void put_bytes(std::vector<unsigned char>& b, std::size_t at, T v) {
+  std::memcpy(b.data() + at, &v, sizeof(T));
+}
+template <typename T>
+T get_bytes(const unsigned char* b, std::size_t at) {
+  T v;
+  std::memcpy(&v, b + at, sizeof(T));
+  return v;
+}
+
+/// Reads the whole regular file `path` (a `what`, e.g. "TSDF volume file") for the loader `who`:
+/// kIoError when it is not a readable regular file or the read fails; kResourceLimit, before
+/// anything is read, when it has more than `most` bytes, the most that an object within the
+/// loader's memory cap `cap` can need; kOutOfMemory when its bytes do not fit in memory.
+std::vector<unsigned char> read_whole_file(const std::string& path, std::uint64_t most,
+                                           std::uint64_t cap, const std::string& who,
+                                           const std::string& what);
 
 }  // namespace detail
 }  // namespace pilekit

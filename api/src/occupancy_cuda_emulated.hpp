@@ -5,6 +5,8 @@
 // (validation, the host mirror, queries, copies) is the CUDA map's path. Not part of the public
 // API.
 
+#include <cstddef>
+
 #include "pilekit/occupancy.hpp"
 
 namespace pilekit {
@@ -14,6 +16,10 @@ namespace detail {
 /// phase's elements in descending order (results must be bit-identical to ascending). kUnsupported
 /// in a build without CUDA.
 OccupancyMap occupancy_map_cuda_emulated(const OccupancyMapConfig& config, bool reverse = false);
+
+/// OccupancyMap::load_from_memory into a map made by occupancy_map_cuda_emulated (the CUDA load's
+/// path: the voxels are uploaded into the emulated store).
+OccupancyMap occupancy_load_cuda_emulated(const void* data, std::size_t size);
 
 }  // namespace detail
 }  // namespace pilekit

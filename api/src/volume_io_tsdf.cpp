@@ -13,7 +13,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
-#include <fstream>
 #include <vector>
 
 #include "api/src/file_io.hpp"
@@ -31,30 +30,14 @@ constexpr char kMagic[8] = {'P', 'K', 'T', 'S', 'D', 'F', '\r', '\n'};
 constexpr std::uint32_t kVersion = 1;
 constexpr std::size_t kHeaderBytes = 128;
 
-std::uint32_t crc32(const unsigned char* p, std::size_t n) {
-  static const std::vector<std::uint32_t> table = [] {
-    std::vector<std::uint32_t> t(256);
-    for (std::uint32_t i = 0; i < 256; ++i) {
-      std::uint32_t c = i;
-      for (int k = 0; k < 8; ++k) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
-      t[i] = c;
-    }
-    return t;
-  }();
-  std::uint32_t c = 0xFFFFFFFFu;
-  for (std::size_t i = 0; i < n; ++i) c = table[(c ^ p[i]) & 0xFF] ^ (c >> 8);
-  return c ^ 0xFFFFFFFFu;
-}
-
+using detail::crc32;
 template <typename T>
 void put(std::vector<unsigned char>& b, std::size_t at, T v) {
-  std::memcpy(b.data() + at, &v, sizeof(T));
+  detail::put_bytes(b, at, v);
 }
 template <typename T>
 T get(const unsigned char* b, std::size_t at) {
-  T v;
-  std::memcpy(&v, b + at, sizeof(T));
-  return v;
+  return detail::get_bytes<T>(b, at);
 }
 
 std::size_t block_bytes(const TsdfConfig& c) {
@@ -128,8 +111,6 @@ void TsdfVolume::save(const std::string& path) const {
 }
 
 TsdfVolume TsdfVolume::load(const std::string& path, Device device, std::size_t cap) {
-  // a regular file, checked before opening (opening a FIFO would wait for a writer)
-  const std::uint64_t size = detail::regular_file_size(path, "TsdfVolume::load");
   // A file too large for any volume within the cap is refused before it is read (it was read
   // whole first; found by a review): a stored block is its voxels as in memory plus an 8-byte
   // key, and holds at least 4,096 bytes of them (tsdf and weight), so a volume within the cap
@@ -138,21 +119,8 @@ TsdfVolume TsdfVolume::load(const std::string& path, Device device, std::size_t 
   const std::uint64_t c64 = static_cast<std::uint64_t>(cap);
   const std::uint64_t most =
       c64 >= (std::uint64_t{1} << 62) ? ~std::uint64_t{0} : 132 + c64 + c64 / 512;
-  if (size > most)
-    fail(ErrorCode::kResourceLimit,
-         "TSDF volume file " + path + " has " + str(size) +
-             " bytes: more than any volume within memory_cap_bytes = " + str(cap) + " can need");
-  std::ifstream in(path, std::ios::binary);
-  if (!in) fail(ErrorCode::kIoError, "cannot open TSDF volume file " + path);
-  std::vector<unsigned char> bytes;
-  try {
-    bytes.resize(static_cast<std::size_t>(size));
-  } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "no memory to read the " + str(size) + "-byte file " + path);
-  }
-  in.read(reinterpret_cast<char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
-  if (static_cast<std::size_t>(in.gcount()) != bytes.size())
-    fail(ErrorCode::kIoError, "reading " + path + " failed");
+  const std::vector<unsigned char> bytes =
+      detail::read_whole_file(path, most, c64, "TsdfVolume::load", "TSDF volume file");
   return load_from_memory(bytes.data(), bytes.size(), device, cap);
 }
 

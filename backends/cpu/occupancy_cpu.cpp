@@ -357,6 +357,13 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
 
 }  // namespace
 
+void occupancy_allocate_blocks(OccupancyStore& s, const std::vector<std::int32_t>& coords) {
+  std::vector<std::uint64_t> keys(coords.size() / 3);
+  for (std::size_t i = 0; i < keys.size(); ++i)
+    keys[i] = kernels::occ_pack_block(coords[3 * i], coords[3 * i + 1], coords[3 * i + 2]);
+  allocate_blocks(s, keys, coords);
+}
+
 std::int64_t ray_block_box(const float o[3], const std::vector<float>& q1, BlockWindow& win) {
   // floor and the shift are monotonic: the extreme blocks are those of the extreme coordinates
   float flo[3] = {o[0], o[1], o[2]}, fhi[3] = {o[0], o[1], o[2]};

@@ -217,6 +217,11 @@ OccupancySnapshot occupancy_snapshot(const OccupancyStore& s);
 /// the values).
 void occupancy_restore(OccupancyStore& s, const OccupancySnapshot& snap, bool exact);
 
+/// Allocates the blocks with coordinates (bx, by, bz) at coords[3 i..3 i + 2] (unique, none
+/// allocated yet) in a sparse store, in that order, every voxel unknown (OccupancyMap::load).
+/// Throws kResourceLimit past cap_blocks or kOutOfMemory, with the store unchanged.
+void occupancy_allocate_blocks(OccupancyStore& s, const std::vector<std::int32_t>& coords);
+
 /// Blocks a hits-only update of n packed points would add to a sparse store (0 for dense).
 std::int64_t new_blocks_for_points(const OccupancyStore& s, const float* pts, std::int64_t n);
 

@@ -680,6 +680,11 @@ void OccupancyCuda::download(float* log_odds) const {
   impl_->L.copy_to_host(log_odds, static_cast<std::size_t>(impl_->nvox));
 }
 
+void OccupancyCuda::upload(const float* log_odds) {
+  const Impl::Scope scope(*impl_);
+  impl_->L.copy_from_host(log_odds, static_cast<std::size_t>(impl_->nvox));
+}
+
 std::int64_t OccupancyCuda::voxels() const { return impl_->nvox; }
 
 std::uint64_t OccupancyCuda::device_bytes() const {

@@ -78,6 +78,9 @@ class OccupancyCuda {
   void clear();
   /// Copies the log-odds of every voxel (voxels() floats, storage order) to host memory.
   void download(float* log_odds) const;
+  /// Replaces the log-odds of every voxel with voxels() floats (storage order) from host memory
+  /// (OccupancyMap::load; the scratch bits stay zero).
+  void upload(const float* log_odds);
   std::int64_t voxels() const;
   /// Device bytes held now: the voxels plus the workspace.
   std::uint64_t device_bytes() const;

@@ -1,5 +1,5 @@
 # libFuzzer targets (clang only): built with -fsanitize=fuzzer on top of the build's sanitizers.
-set(PILEKIT_FUZZ_TARGETS urdf_chain heightmap_args volume_load safetensors mesh_load
+set(PILEKIT_FUZZ_TARGETS urdf_chain heightmap_args volume_load occupancy_load safetensors mesh_load
     kinematics_args fusion_args collision_args)
 # The network fuzzer builds its random-weight models with the test reference's helpers, which
 # exist when tests, bench or examples are configured.

@@ -44,6 +44,7 @@
 ///
 /// Determinism: the result of an update does not depend on the thread count or scheduling (each
 /// voxel receives one order-independent update per call).
+#include <cstddef>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -222,6 +223,33 @@ class OccupancyMap {
   void save_octomap_bt(const std::string& path) const;
   /// True when this build can write .bt files (liboctomap was found at configure time).
   static bool octomap_export_available() noexcept;
+
+  /// Writes the whole map to `path`, to be read back by load(): the configuration (storage,
+  /// voxel size, origin, dense_dims, sensor model; not memory_cap_bytes) and the log-odds of every
+  /// allocated block (dense: of every block that holds an observed voxel; a sparse map keeps its
+  /// unobserved blocks, which the projective mode updates), behind a versioned header and
+  /// followed by a CRC-32 of
+  /// every byte before it. Written like TsdfVolume::save (a temporary file of this call's own in
+  /// the same directory, flushed, renamed over `path`), so a crash leaves the old file or the new
+  /// one. Unlike a .bt export it keeps the log-odds values and needs no liboctomap. A CUDA map
+  /// writes its host mirror (downloaded first when stale). Throws kIoError; kOutOfMemory when the
+  /// file's image (about 2 KB per stored block) does not fit (nothing is written).
+  void save(const std::string& path) const;
+  /// Reads a file written by save() into a new map on `device` whose cap is `memory_cap_bytes`:
+  /// every voxel's log-odds bit for bit (unknown stays unknown), so queries and later updates
+  /// give what they give on the saved map. Throws kIoError (unreadable, not a regular file),
+  /// kParseError (not a pilekit occupancy file, unsupported version, truncated, checksum
+  /// mismatch, an inconsistent header, blocks out of order or outside the map, log-odds outside
+  /// the sensor model's clamps), kResourceLimit when the map needs more than memory_cap_bytes (a
+  /// file larger than any such map is refused before it is read), kOutOfMemory, and the
+  /// constructor's device errors (kDeviceUnavailable; kUnsupported for a block-sparse map on
+  /// CUDA).
+  static OccupancyMap load(const std::string& path, Device device = Device::cpu(),
+                           std::uint64_t memory_cap_bytes = std::uint64_t{2} << 30);
+  /// Same from bytes in memory (what load() reads).
+  static OccupancyMap load_from_memory(const void* data, std::size_t size,
+                                       Device device = Device::cpu(),
+                                       std::uint64_t memory_cap_bytes = std::uint64_t{2} << 30);
 
   /// Implementation detail (backends reach the storage through it).
   struct Impl;

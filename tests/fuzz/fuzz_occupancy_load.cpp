@@ -1,0 +1,54 @@
+// Fuzz target: bytes -> OccupancyMap::load_from_memory, then queries, an update and a save and
+// load of whatever loads. The first input byte picks the mode: odd = the rest is a file body and
+// the target appends its correct CRC-32 (so mutations reach the header and payload checks behind
+// the checksum); even = the rest is fed as is (checksum, truncation, magic). Any outcome other
+// than a map or a pilekit::Error (a crash, a sanitizer report, another exception) is a finding.
+#include <unistd.h>
+
+#include <cstdint>
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include "pilekit/pilekit.hpp"
+
+namespace {
+std::uint32_t crc32(const std::uint8_t* p, std::size_t n) {
+  std::uint32_t c = 0xFFFFFFFFu;
+  for (std::size_t i = 0; i < n; ++i) {
+    c ^= p[i];
+    for (int k = 0; k < 8; ++k) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+  }
+  return c ^ 0xFFFFFFFFu;
+}
+}  // namespace
+
+extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
+  if (size < 1 || size > 1 << 16) return 0;
+  std::vector<std::uint8_t> bytes(data + 1, data + size);
+  if (data[0] & 1) {
+    const std::uint32_t c = crc32(bytes.data(), bytes.size());
+    for (int k = 0; k < 4; ++k) bytes.push_back(static_cast<std::uint8_t>(c >> (8 * k)));
+  }
+  try {
+    // a 64 MiB cap keeps huge dense headers from allocating
+    pilekit::OccupancyMap m = pilekit::OccupancyMap::load_from_memory(
+        bytes.data(), bytes.size(), pilekit::Device::cpu(), std::uint64_t{64} << 20);
+    const std::vector<pilekit::OccupancyVoxel> v = m.observed_voxels();
+    for (std::size_t i = 0; i < v.size() && i < 64; ++i) (void)m.state_at(v[i].key);
+    (void)m.count(pilekit::VoxelState::kOccupied);
+    // one short ray from the map's origin, a few voxels long
+    const Eigen::Vector3d o = m.config().origin;
+    const double s = m.config().voxel_size;
+    const float pt[3] = {static_cast<float>(o[0] + 3.5 * s), static_cast<float>(o[1] + 2.5 * s),
+                         static_cast<float>(o[2] + 4.5 * s)};
+    m.insert_points(pilekit::points_view(pt, 1), o + Eigen::Vector3d::Constant(0.5 * s));
+    static const std::string path =
+        "/tmp/fuzz_occupancy_load_" + std::to_string(::getpid()) + ".pkocc";
+    m.save(path);
+    pilekit::OccupancyMap::load(path);
+    std::remove(path.c_str());
+  } catch (const pilekit::Error&) {
+  }
+  return 0;
+}
