@@ -6,8 +6,12 @@
 #include <hwy/targets.h>
 
 #include <cmath>
+#include <cstdio>
 #include <cstring>
+#include <fstream>
+#include <iterator>
 #include <set>
+#include <string>
 
 #include "backends/cpu/cpu_info.hpp"
 #include "reference/occupancy_reference.hpp"
@@ -711,4 +715,158 @@ TEST(InstanceMapBadInput, ErrorsLeaveTheMapUnchanged) {
   o.grid_size = 0;
   EXPECT_TRUE(ThrowsError([&] { surrounding_grids(map, 0, Eigen::Vector3d::Zero(), 0.2, o); },
                           ErrorCode::kInvalidArgument, "grid_size"));
+}
+
+// ---- save / load -----------------------------------------------------------------------------
+
+namespace {
+std::vector<unsigned char> read_bytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::vector<unsigned char>((std::istreambuf_iterator<char>(in)),
+                                    std::istreambuf_iterator<char>());
+}
+// The bytes with a value written at `at` and the trailing CRC-32 recomputed.
+template <typename T>
+std::vector<unsigned char> with_value(std::vector<unsigned char> b, std::size_t at, T v) {
+  std::memcpy(b.data() + at, &v, sizeof(T));
+  std::uint32_t crc = 0xFFFFFFFFu;
+  for (std::size_t i = 0; i + 4 < b.size(); ++i) {
+    crc ^= b[i];
+    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
+  }
+  crc ^= 0xFFFFFFFFu;
+  std::memcpy(b.data() + b.size() - 4, &crc, 4);
+  return b;
+}
+}  // namespace
+
+// A map saved after four views and loaded holds the same instances, classes and voxels, and the
+// remaining views track and fuse into it exactly as into the map it was saved from.
+TEST(InstanceMap, SavedAndLoadedMapsTrackAndFuseAsTheOriginal) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMapConfig cfg = pile_config();
+  cfg.instance_voxel_size = 0.005;
+  cfg.pixel_stride = 2;
+  cfg.iou_threshold = 0.35;
+  cfg.match_class = false;
+  cfg.max_range = 2.0;
+  InstanceMap map(cfg);
+  const std::vector<Eigen::Vector3d> e = eyes();
+  for (int k = 0; k < 4; ++k) map.integrate(frame_of(render(boxes, e[k]), n));
+  ASSERT_EQ(map.instance_count(), n);
+  const std::string path = ::testing::TempDir() + "/pk_instance_map.pkins";
+  map.save(path);
+  InstanceMap back = InstanceMap::load(path);
+  ASSERT_EQ(back.instance_count(), map.instance_count());
+  EXPECT_EQ(back.config().instance_voxel_size, cfg.instance_voxel_size);
+  EXPECT_EQ(back.config().pixel_stride, cfg.pixel_stride);
+  EXPECT_EQ(back.config().iou_threshold, cfg.iou_threshold);
+  EXPECT_EQ(back.config().match_class, cfg.match_class);
+  EXPECT_EQ(back.config().max_range, cfg.max_range);
+  EXPECT_EQ(back.config().background.origin, cfg.background.origin);
+  EXPECT_TRUE(same_voxels(back.background().observed_voxels(), map.background().observed_voxels()));
+  for (int id = 0; id < n; ++id) {
+    EXPECT_EQ(back.class_of(id), map.class_of(id));
+    EXPECT_EQ(back.instance(id).config().voxel_size, 0.005);
+    EXPECT_TRUE(
+        same_voxels(back.instance(id).observed_voxels(), map.instance(id).observed_voxels()))
+        << "instance " << id;
+  }
+  for (std::size_t k = 4; k < e.size(); ++k) {
+    const LabelledView v = render(boxes, e[k]);
+    const InstanceFusionResult a = map.integrate(frame_of(v, n)),
+                               b = back.integrate(frame_of(v, n));
+    EXPECT_EQ(a.instance_of_label, b.instance_of_label) << "view " << k;
+    EXPECT_EQ(a.iou, b.iou) << "view " << k;
+    EXPECT_EQ(a.created, b.created) << "view " << k;
+  }
+  EXPECT_TRUE(same_voxels(back.background().observed_voxels(), map.background().observed_voxels()));
+  for (int id = 0; id < map.instance_count(); ++id)
+    EXPECT_TRUE(
+        same_voxels(back.instance(id).observed_voxels(), map.instance(id).observed_voxels()))
+        << "instance " << id << " after the later views";
+  // an empty map round-trips too
+  InstanceMap(cfg).save(path);
+  EXPECT_EQ(InstanceMap::load(path).instance_count(), 0);
+  std::remove(path.c_str());
+}
+
+TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
+  const auto boxes = pile();
+  const int n = static_cast<int>(boxes.size());
+  InstanceMap map(pile_config());
+  map.integrate(frame_of(render(boxes, eyes()[0]), n));
+  ASSERT_GE(map.instance_count(), 2);
+  const std::string path = ::testing::TempDir() + "/pk_instance_bad.pkins";
+  map.save(path);
+  const std::vector<unsigned char> bytes = read_bytes(path);
+  ASSERT_EQ(with_value<std::uint32_t>(bytes, 8, 1), bytes) << "version word or checksum moved";
+  const auto parse = [](const std::vector<unsigned char>& b, const char* needle) {
+    return ThrowsError([&] { InstanceMap::load_from_memory(b.data(), b.size()); },
+                       ErrorCode::kParseError, needle);
+  };
+  EXPECT_TRUE(parse(std::vector<unsigned char>(bytes.begin(), bytes.end() - 50), "checksum"));
+  std::vector<unsigned char> flip = bytes;
+  flip[flip.size() / 3] ^= 0x04;
+  EXPECT_TRUE(parse(flip, "checksum"));
+  std::vector<unsigned char> foreign = bytes;
+  foreign[2] = 'X';
+  EXPECT_TRUE(parse(foreign, "magic"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 8, 3), "version 3"));
+  EXPECT_TRUE(parse(with_value<double>(bytes, 24, 1.5), "iou_threshold"));
+  EXPECT_TRUE(parse(with_value<std::int32_t>(bytes, 64, 0), "uncertain_label"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 68, 2), "match_class"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 100, 1), "padding"));
+  // one instance more than the file holds, one fewer (bytes left over)
+  const auto count = static_cast<std::uint64_t>(map.instance_count());
+  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, count + 1), "truncated before instance"));
+  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, ~std::uint64_t{0}), "too large"));
+  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, count - 1), "after the last instance"));
+  // an embedded grid that OccupancyMap::load refuses: the background's first byte
+  EXPECT_TRUE(parse(with_value<std::uint8_t>(bytes, 128 + 8, 'X'), "background grid"));
+  // a grid of another geometry: the first instance's grid is the background's own file (dense
+  // or at another pitch would be refused the same way), here a sparse grid at 2 cm
+  OccupancyMapConfig other = pile_config().background;
+  other.voxel_size = 0.02;
+  const std::string grid_path = ::testing::TempDir() + "/pk_instance_grid.pkocc";
+  OccupancyMap(other).save(grid_path);
+  const std::vector<unsigned char> grid = read_bytes(grid_path);
+  std::remove(grid_path.c_str());
+  const std::uint64_t bg = [&] {
+    std::uint64_t v;
+    std::memcpy(&v, bytes.data() + 128, 8);
+    return v;
+  }();
+  const std::size_t first = 128 + 8 + static_cast<std::size_t>(bg);  // instance 0's class
+  std::uint64_t len0;
+  std::memcpy(&len0, bytes.data() + first + 8, 8);
+  std::vector<unsigned char> swapped(bytes.begin(), bytes.begin() + first + 8);
+  const std::uint64_t glen = grid.size();
+  swapped.insert(swapped.end(), reinterpret_cast<const unsigned char*>(&glen),
+                 reinterpret_cast<const unsigned char*>(&glen) + 8);
+  swapped.insert(swapped.end(), grid.begin(), grid.end());
+  swapped.insert(swapped.end(), bytes.begin() + first + 16 + static_cast<std::size_t>(len0),
+                 bytes.end());
+  EXPECT_TRUE(parse(with_value<std::uint8_t>(swapped, 0, 'P'), "not the configuration's"));
+  // an occupancy map file is not an instance map file
+  OccupancyMap(other).save(grid_path);
+  EXPECT_TRUE(ThrowsError([&] { InstanceMap::load(grid_path); }, ErrorCode::kParseError, "magic"));
+  std::remove(grid_path.c_str());
+  // caps: the loader's, each grid within its own
+  EXPECT_TRUE(
+      ThrowsError([&] { InstanceMap::load(path, Device::cpu(), std::uint64_t{2} << 30, 1000); },
+                  ErrorCode::kInvalidArgument, "instance_memory_cap_bytes"));
+  EXPECT_TRUE(ThrowsError([&] { InstanceMap::load(path, Device::cpu(), 20000); },
+                          ErrorCode::kResourceLimit, "background grid"));
+  const InstanceMap capped =
+      InstanceMap::load(path, Device::cpu(), std::uint64_t{1} << 30, std::uint64_t{32} << 20);
+  EXPECT_EQ(capped.config().background.memory_cap_bytes, std::uint64_t{1} << 30);
+  EXPECT_EQ(capped.config().instance_memory_cap_bytes, std::uint64_t{32} << 20);
+  EXPECT_EQ(capped.instance(0).config().memory_cap_bytes, std::uint64_t{32} << 20);
+  EXPECT_TRUE(ThrowsError([&] { InstanceMap::load(path + ".missing"); }, ErrorCode::kIoError,
+                          "cannot open"));
+  EXPECT_TRUE(ThrowsError([&] { map.save("/nonexistent-dir/m.pkins"); }, ErrorCode::kIoError,
+                          "/nonexistent-dir/m.pkins"));
+  std::remove(path.c_str());
 }

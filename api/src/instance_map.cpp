@@ -2,8 +2,12 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <new>
+#include <string>
+#include <vector>
 
+#include "api/src/file_io.hpp"
 #include "api/src/occupancy_impl.hpp"
 #include "api/src/validate.hpp"
 #include "backends/cpu/instance_cpu.hpp"
@@ -493,6 +497,173 @@ SurroundingGrids surrounding_grids(const InstanceMap& map, int target,
                             g.free.data(), g.unknown.data());
     return g;
   });
+}
+
+// ---- save / load ----------------------------------------------------------------------------
+// File layout (little-endian), version 1:
+//   magic "PKINSM\r\n" (8 bytes), u32 version, u32 header bytes (from the start, = 128),
+//   f64 instance_voxel_size, iou_threshold, coverage_threshold, max_range, render_depth_factor,
+//   render_invalid_range, i32 uncertain_label, u32 match_class (0 / 1), i32 pixel_stride, u32 0,
+//   u64 instance count, zero padding to 128 bytes;
+//   u64 n, then n bytes: the background grid as OccupancyMap::save writes it;
+//   per instance in id order: i32 class id, u32 0, u64 n, then n bytes: its grid, as above;
+//   u32 CRC-32 (IEEE) of every byte before it.
+
+namespace {
+
+constexpr char kInstanceMagic[8] = {'P', 'K', 'I', 'N', 'S', 'M', '\r', '\n'};
+constexpr std::uint32_t kInstanceVersion = 1;
+constexpr std::size_t kInstanceHeader = 128;
+
+[[noreturn]] void instance_parse_fail(const std::string& msg) {
+  fail(ErrorCode::kParseError, "instance map file: " + msg);
+}
+
+std::vector<unsigned char> instance_file_bytes(const InstanceMap::Impl& m) {
+  std::vector<std::vector<unsigned char>> grids;
+  grids.push_back(detail::occupancy_file_bytes(m.background));
+  for (const OccupancyMap& g : m.instances) grids.push_back(detail::occupancy_file_bytes(g));
+  std::size_t total = kInstanceHeader + 4 + 8;
+  for (std::size_t i = 0; i < grids.size(); ++i) total += grids[i].size() + (i > 0 ? 16 : 0);
+  std::vector<unsigned char> out(total, 0);
+  const InstanceMapConfig& c = m.cfg;
+  std::memcpy(out.data(), kInstanceMagic, 8);
+  detail::put_bytes<std::uint32_t>(out, 8, kInstanceVersion);
+  detail::put_bytes<std::uint32_t>(out, 12, kInstanceHeader);
+  const double d[6] = {c.instance_voxel_size, c.iou_threshold,       c.coverage_threshold,
+                       c.max_range,           c.render_depth_factor, c.render_invalid_range};
+  for (int i = 0; i < 6; ++i) detail::put_bytes<double>(out, 16 + 8 * i, d[i]);
+  detail::put_bytes<std::int32_t>(out, 64, c.uncertain_label);
+  detail::put_bytes<std::uint32_t>(out, 68, c.match_class ? 1 : 0);
+  detail::put_bytes<std::int32_t>(out, 72, c.pixel_stride);
+  detail::put_bytes<std::uint64_t>(out, 80, m.instances.size());
+  std::size_t at = kInstanceHeader;
+  for (std::size_t i = 0; i < grids.size(); ++i) {
+    if (i > 0) {
+      detail::put_bytes<std::int32_t>(out, at, m.classes[i - 1]);
+      at += 8;
+    }
+    detail::put_bytes<std::uint64_t>(out, at, grids[i].size());
+    at += 8;
+    std::memcpy(out.data() + at, grids[i].data(), grids[i].size());
+    at += grids[i].size();
+  }
+  detail::put_bytes<std::uint32_t>(out, at, detail::crc32(out.data(), at));
+  return out;
+}
+
+/// One embedded grid file at b + at (its u64 length first), loaded with `cap`; its parse errors
+/// become the instance map file's, naming the grid.
+OccupancyMap load_grid(const unsigned char* b, std::size_t end, std::size_t& at, std::uint64_t cap,
+                       const std::string& name) {
+  if (end - at < 8) instance_parse_fail("truncated before " + name);
+  const std::uint64_t n = detail::get_bytes<std::uint64_t>(b, at);
+  at += 8;
+  if (n > end - at) instance_parse_fail(name + " runs past the end of the file");
+  try {
+    OccupancyMap g =
+        OccupancyMap::load_from_memory(b + at, static_cast<std::size_t>(n), Device::cpu(), cap);
+    at += static_cast<std::size_t>(n);
+    return g;
+  } catch (const Error& e) {
+    if (e.code() == ErrorCode::kParseError) instance_parse_fail(name + ": " + e.message());
+    fail(e.code(), name + ": " + e.message());
+  }
+}
+
+bool same_grid_geometry(const OccupancyMapConfig& a, const OccupancyMapConfig& b) {
+  return a.storage == b.storage && a.voxel_size == b.voxel_size && a.origin == b.origin &&
+         (a.storage == OccupancyStorage::kBlockSparse || a.dense_dims == b.dense_dims) &&
+         a.model.prob_hit == b.model.prob_hit && a.model.prob_miss == b.model.prob_miss &&
+         a.model.clamp_min == b.model.clamp_min && a.model.clamp_max == b.model.clamp_max &&
+         a.model.occupied_threshold == b.model.occupied_threshold;
+}
+
+}  // namespace
+
+void InstanceMap::save(const std::string& path) const {
+  if (path.empty()) fail(ErrorCode::kInvalidArgument, "save: path is empty");
+  const std::vector<unsigned char> bytes = detail::out_of_memory_as_error(
+      "InstanceMap::save (nothing was written)", [&] { return instance_file_bytes(*impl_); });
+  detail::write_file_atomically(path, bytes.data(), bytes.size(), "InstanceMap::save");
+}
+
+InstanceMap InstanceMap::load(const std::string& path, Device device, std::uint64_t background_cap,
+                              std::uint64_t instance_cap) {
+  const std::vector<unsigned char> bytes = detail::read_whole_file(
+      path, ~std::uint64_t{0}, ~std::uint64_t{0}, "InstanceMap::load", "instance map file");
+  return load_from_memory(bytes.data(), bytes.size(), device, background_cap, instance_cap);
+}
+
+InstanceMap InstanceMap::load_from_memory(const void* data, std::size_t size, Device device,
+                                          std::uint64_t background_cap,
+                                          std::uint64_t instance_cap) {
+  if (data == nullptr && size > 0) fail(ErrorCode::kNullPointer, "load_from_memory: data is null");
+  const unsigned char* b = static_cast<const unsigned char*>(data);
+  if (size < kInstanceHeader + 4)
+    instance_parse_fail("too short (" + str(size) + " bytes) to hold a header");
+  if (std::memcmp(b, kInstanceMagic, 8) != 0)
+    instance_parse_fail("not a pilekit instance map file (bad magic)");
+  const std::uint32_t version = detail::get_bytes<std::uint32_t>(b, 8);
+  if (version != kInstanceVersion) instance_parse_fail("unsupported version " + str(version));
+  if (detail::get_bytes<std::uint32_t>(b, 12) != kInstanceHeader)
+    instance_parse_fail("bad header size");
+  if (detail::crc32(b, size - 4) != detail::get_bytes<std::uint32_t>(b, size - 4))
+    instance_parse_fail("checksum mismatch (corrupt or truncated)");
+  if (instance_cap < kOccMinSparseCapBytes)
+    fail(ErrorCode::kInvalidArgument, "load: instance_memory_cap_bytes = " + str(instance_cap) +
+                                          " holds no block of an instance grid (it needs at "
+                                          "least " +
+                                          str(kOccMinSparseCapBytes) + " bytes)");
+  InstanceMapConfig c;
+  c.instance_voxel_size = detail::get_bytes<double>(b, 16);
+  c.iou_threshold = detail::get_bytes<double>(b, 24);
+  c.coverage_threshold = detail::get_bytes<double>(b, 32);
+  c.max_range = detail::get_bytes<double>(b, 40);
+  c.render_depth_factor = detail::get_bytes<double>(b, 48);
+  c.render_invalid_range = detail::get_bytes<double>(b, 56);
+  c.uncertain_label = detail::get_bytes<std::int32_t>(b, 64);
+  const std::uint32_t match = detail::get_bytes<std::uint32_t>(b, 68);
+  if (match > 1) instance_parse_fail("bad match_class");
+  c.match_class = match == 1;
+  c.pixel_stride = detail::get_bytes<std::int32_t>(b, 72);
+  const std::uint64_t count = detail::get_bytes<std::uint64_t>(b, 80);
+  for (std::size_t i = 76; i < kInstanceHeader; ++i)
+    if ((i < 80 || i >= 88) && b[i] != 0) instance_parse_fail("non-zero header padding");
+  c.instance_memory_cap_bytes = instance_cap;
+  const std::size_t end = size - 4;
+  std::size_t at = kInstanceHeader;
+  OccupancyMap background = load_grid(b, end, at, background_cap, "the background grid");
+  c.background = background.config();
+  try {
+    check_instance_config(c);
+  } catch (const Error& e) {
+    instance_parse_fail("inconsistent header: " + e.message());
+  }
+  // (each instance takes at least 24 bytes of the file: its class, padding and grid length)
+  if (count > (end - at) / 24) instance_parse_fail("instance count " + str(count) + " too large");
+  const OccupancyMapConfig grid_cfg = instance_grid_config(c);
+  std::vector<OccupancyMap> instances;
+  std::vector<int> classes;
+  for (std::uint64_t i = 0; i < count; ++i) {
+    const std::string name = "instance " + str(i);
+    if (end - at < 8) instance_parse_fail("truncated before " + name);
+    classes.push_back(detail::get_bytes<std::int32_t>(b, at));
+    if (detail::get_bytes<std::uint32_t>(b, at + 4) != 0)
+      instance_parse_fail(name + ": non-zero padding");
+    at += 8;
+    instances.push_back(load_grid(b, end, at, instance_cap, name));
+    if (!same_grid_geometry(instances.back().config(), grid_cfg))
+      instance_parse_fail(name +
+                          "'s grid is not the configuration's (block-sparse, the "
+                          "background's origin and sensor model, instance_voxel_size)");
+  }
+  if (at != end) instance_parse_fail("bytes after the last instance");
+  InstanceMap map(c, device);
+  map.impl_->background = std::move(background);
+  map.impl_->instances = std::move(instances);
+  map.impl_->classes = std::move(classes);
+  return map;
 }
 
 }  // namespace pilekit

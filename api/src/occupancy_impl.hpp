@@ -7,6 +7,7 @@
 #include <memory>
 #include <mutex>
 #include <tuple>
+#include <vector>
 
 #include "backends/cpu/occupancy_cpu.hpp"
 #include "pilekit/occupancy.hpp"
@@ -75,6 +76,9 @@ void check_sensor_in_key_range(const cpu::OccupancyStore& s, const Eigen::Vector
 /// Options a CUDA map refuses (kUnsupported): early_exit.
 void check_cuda_options(const OccupancyUpdateOptions& o);
 void check_depth_image(const DepthImage& depth, Device device, const std::string& name);
+/// The bytes OccupancyMap::save writes for `m` (api/src/volume_io_occupancy.cpp; InstanceMap's
+/// files hold its grids so).
+std::vector<unsigned char> occupancy_file_bytes(const OccupancyMap& m);
 }  // namespace detail
 
 }  // namespace pilekit

@@ -195,11 +195,19 @@ OccupancyMap load_bytes(const void* data, std::size_t size, std::uint64_t cap, M
 
 }  // namespace
 
+namespace detail {
+
+std::vector<unsigned char> occupancy_file_bytes(const OccupancyMap& m) {
+  return serialize(m.impl().cfg, m.impl().host());
+}
+
+}  // namespace detail
+
 void OccupancyMap::save(const std::string& path) const {
   if (path.empty()) fail(ErrorCode::kInvalidArgument, "save: path is empty");
   const std::vector<unsigned char> bytes =
       detail::out_of_memory_as_error("OccupancyMap::save (nothing was written)",
-                                     [&] { return serialize(impl_->cfg, impl_->host()); });
+                                     [&] { return detail::occupancy_file_bytes(*this); });
   detail::write_file_atomically(path, bytes.data(), bytes.size(), "OccupancyMap::save");
 }
 

@@ -1,12 +1,15 @@
 // Fuzz target: bytes -> OccupancyMap::load_from_memory, then queries, an update and a save and
-// load of whatever loads. The first input byte picks the mode: odd = the rest is a file body and
-// the target appends its correct CRC-32 (so mutations reach the header and payload checks behind
-// the checksum); even = the rest is fed as is (checksum, truncation, magic). Any outcome other
-// than a map or a pilekit::Error (a crash, a sanitizer report, another exception) is a finding.
+// load of whatever loads; bytes that start with the instance map magic go to
+// InstanceMap::load_from_memory instead (then a save and load). The first input byte picks the
+// mode: odd = the rest is a file body and the target appends its correct CRC-32 (so mutations reach
+// the header and payload checks behind the checksum); even = the rest is fed as is (checksum,
+// truncation, magic). Any outcome other than a map or a pilekit::Error (a crash, a sanitizer
+// report, another exception) is a finding.
 #include <unistd.h>
 
 #include <cstdint>
 #include <cstdio>
+#include <cstring>
 #include <string>
 #include <vector>
 
@@ -31,6 +34,19 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
     for (int k = 0; k < 4; ++k) bytes.push_back(static_cast<std::uint8_t>(c >> (8 * k)));
   }
   try {
+    if (bytes.size() >= 6 && std::memcmp(bytes.data(), "PKINSM", 6) == 0) {
+      // an instance map file: its grids go through the occupancy loader, then its own checks
+      pilekit::InstanceMap im =
+          pilekit::InstanceMap::load_from_memory(bytes.data(), bytes.size(), pilekit::Device::cpu(),
+                                                 std::uint64_t{64} << 20, std::uint64_t{16} << 20);
+      for (int id = 0; id < im.instance_count(); ++id) (void)im.instance(id).observed_voxels();
+      static const std::string ipath =
+          "/tmp/fuzz_occupancy_load_" + std::to_string(::getpid()) + ".pkins";
+      im.save(ipath);
+      pilekit::InstanceMap::load(ipath);
+      std::remove(ipath.c_str());
+      return 0;
+    }
     // a 64 MiB cap keeps huge dense headers from allocating
     pilekit::OccupancyMap m = pilekit::OccupancyMap::load_from_memory(
         bytes.data(), bytes.size(), pilekit::Device::cpu(), std::uint64_t{64} << 20);

@@ -33,8 +33,10 @@
 /// of memory, capacity they gained may stay). Each frame copies the voxels of the mapped instances
 /// it updates for that (instance grids are object-sized: on the 10-instance benchmark this was not
 /// measurable).
+#include <cstddef>
 #include <cstdint>
 #include <memory>
+#include <string>
 #include <vector>
 
 #include "pilekit/occupancy.hpp"
@@ -128,6 +130,34 @@ class InstanceMap {
   /// The background grid.
   const OccupancyMap& background() const;
   const InstanceMapConfig& config() const;
+
+  /// Writes the whole map to `path`, to be read back by load(): the configuration (memory caps
+  /// aside), the background grid, and every instance's class id and grid in id order, each grid
+  /// as OccupancyMap::save writes it (its own header and CRC-32), behind a versioned header and
+  /// followed by a CRC-32 of every byte before it. Written crash-safely as OccupancyMap::save.
+  /// Throws kIoError; kOutOfMemory when the file's image does not fit (nothing is written).
+  void save(const std::string& path) const;
+  /// Reads a file written by save() into a new map on `device`: the same instances (ids and
+  /// classes) and every grid's voxels bit for bit, so tracking and fusion of later frames give
+  /// what they give on the saved map. The memory caps are the loader's, as for
+  /// OccupancyMap::load: config().background.memory_cap_bytes = background_memory_cap_bytes and
+  /// config().instance_memory_cap_bytes = instance_memory_cap_bytes, and each grid must fit its
+  /// cap as loaded (kResourceLimit; a cap below one block of a sparse grid is
+  /// kInvalidArgument). The file is read whole. Throws kIoError (unreadable, not a regular
+  /// file), kParseError (not a pilekit instance map file, unsupported version, truncated,
+  /// checksum mismatch, an inconsistent header, a grid file that OccupancyMap::load refuses or
+  /// whose geometry is not the configuration's), kOutOfMemory, and the constructor's device
+  /// errors.
+  static InstanceMap load(const std::string& path, Device device = Device::cpu(),
+                          std::uint64_t background_memory_cap_bytes = std::uint64_t{2} << 30,
+                          std::uint64_t instance_memory_cap_bytes = std::uint64_t{256} << 20);
+  /// Same from bytes in memory (what load() reads).
+  static InstanceMap load_from_memory(const void* data, std::size_t size,
+                                      Device device = Device::cpu(),
+                                      std::uint64_t background_memory_cap_bytes = std::uint64_t{2}
+                                                                                  << 30,
+                                      std::uint64_t instance_memory_cap_bytes = std::uint64_t{256}
+                                                                                << 20);
 
   struct Impl;
   const Impl& impl() const { return *impl_; }
