@@ -1,13 +1,17 @@
 // fuse_frames: fuses a folder of RGB-D frames in the 7-Scenes layout (frame-NNNNNN.depth.png,
-// .color.png, .pose.txt, camera-intrinsics.txt) into a block-sparse TSDF volume with colour, and
-// writes the marching-cubes mesh as binary PLY plus a JSON timing summary.
+// .color.png, .pose.txt, camera-intrinsics.txt) into a block-sparse TSDF volume with colour and
+// a block-sparse log-odds occupancy map (OctoMap's ray carving), and writes the marching-cubes
+// mesh as binary PLY, the occupancy map (PREFIX.pkocc, and PREFIX.bt for octovis when pilekit
+// was built with liboctomap) and a JSON timing summary.
 //
 //   fuse_frames [--in DIR] [--out PREFIX] [--voxel M] [--trunc M] [--max-frames N]
-//               [--block-stride S]
+//               [--block-stride S] [--occ-voxel M] [--save-tsdf]
 //
-// Defaults: the 7-Scenes frames of the data folder, out/fuse (out/fuse.ply, out/fuse.json),
-// 5 mm voxels, 4 cm truncation, all frames, blocks found from every pixel (--block-stride 4:
-// every 4th pixel of every 4th row, as Open3D's VoxelBlockGrid; faster, may miss thin parts).
+// Defaults: the 7-Scenes frames of the data folder, out/fuse (out/fuse.ply, out/fuse.json,
+// out/fuse.pkocc), 5 mm voxels, 4 cm truncation, all frames, blocks found from every pixel
+// (--block-stride 4: every 4th pixel of every 4th row, as Open3D's VoxelBlockGrid; faster, may
+// miss thin parts), 2 cm occupancy voxels (--occ-voxel 0: no occupancy map). --save-tsdf also
+// writes the volume as PREFIX.pktsdf (TsdfVolume::load reads it back).
 // Exit status: 0 done, 1 a failure (unreadable frames, a volume error, an output that could not
 // be written), 2 a bad command line.
 #include <chrono>
@@ -15,6 +19,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <memory>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <string>
@@ -64,15 +69,17 @@ void write_ply(const std::string& path, const TsdfMesh& m) {
 
 int main(int argc, char** argv) {
   std::string in = testdata::sevenscenes_dir(), prefix = "out/fuse";
-  double voxel = 0.005, trunc = 0.04;
+  double voxel = 0.005, trunc = 0.04, occ_voxel = 0.02;
   int max_frames = -1, block_stride = 1;
+  bool save_tsdf = false;
   pilekit_examples::Cli cli(
       argc, argv,
       "usage: fuse_frames [--in DIR] [--out PREFIX] [--voxel M] [--trunc M] [--max-frames N]\n"
-      "                   [--block-stride S]\n"
-      "  writes PREFIX.ply (binary mesh) and PREFIX.json (timings); defaults: the 7-Scenes\n"
-      "  frames under PILEKIT_DATA, out/fuse, 5 mm voxels, 4 cm truncation, all frames,\n"
-      "  block stride 1\n");
+      "                   [--block-stride S] [--occ-voxel M] [--save-tsdf]\n"
+      "  writes PREFIX.ply (binary mesh), PREFIX.pkocc (occupancy map; PREFIX.bt too when\n"
+      "  built with liboctomap), PREFIX.json (timings) and with --save-tsdf PREFIX.pktsdf;\n"
+      "  defaults: the 7-Scenes frames under PILEKIT_DATA, out/fuse, 5 mm voxels, 4 cm\n"
+      "  truncation, all frames, block stride 1, 2 cm occupancy voxels (0: no occupancy map)\n");
   try {
     while (cli.next()) {
       if (cli.is("--in"))
@@ -87,6 +94,10 @@ int main(int argc, char** argv) {
         max_frames = static_cast<int>(cli.integer(1, 1000000));
       else if (cli.is("--block-stride"))
         block_stride = static_cast<int>(cli.integer(1, 64));
+      else if (cli.is("--occ-voxel"))
+        occ_voxel = cli.real(0.0, 1.0);
+      else if (cli.is("--save-tsdf"))
+        save_tsdf = true;
       else
         cli.unknown();
     }
@@ -123,7 +134,14 @@ int main(int argc, char** argv) {
     c.max_depth = 4.0;
     c.block_stride = block_stride;  // (a bad value is refused by the volume, naming the field)
     TsdfVolume vol(c);
-    double integrate_ms = 0;
+    double integrate_ms = 0, occupancy_ms = 0;
+    // (a size the map refuses, e.g. --occ-voxel 1e-6, is an error naming config.voxel_size)
+    std::unique_ptr<OccupancyMap> occ;
+    if (occ_voxel > 0) {
+      OccupancyMapConfig oc;
+      oc.voxel_size = occ_voxel;
+      occ = std::make_unique<OccupancyMap>(oc);
+    }
     for (std::size_t i = 0; i < frames.size(); ++i) {
       const testdata::RgbdFrame& f = frames[i];
       cv::Mat rgb = cv::imread(in + "/" + f.stem + ".color.png", cv::IMREAD_COLOR);
@@ -139,7 +157,13 @@ int main(int argc, char** argv) {
       const auto t0 = Clock::now();
       vol.integrate(tf);
       integrate_ms += ms_since(t0);
-      progress(static_cast<int>(i + 1), static_cast<int>(frames.size()), integrate_ms);
+      if (occ) {
+        const auto t1 = Clock::now();
+        occ->insert_depth(tf.depth, K, f.T_W_C);
+        occupancy_ms += ms_since(t1);
+      }
+      progress(static_cast<int>(i + 1), static_cast<int>(frames.size()),
+               integrate_ms + occupancy_ms);
     }
     const auto t_mesh = Clock::now();
     const TsdfMesh mesh = vol.extract_mesh();
@@ -147,6 +171,19 @@ int main(int argc, char** argv) {
     const auto t_write = Clock::now();
     write_ply(prefix + ".ply", mesh);
     const double write_ms = ms_since(t_write);
+    std::vector<std::string> written = {prefix + ".ply"};
+    if (occ) {
+      occ->save(prefix + ".pkocc");
+      written.push_back(prefix + ".pkocc");
+      if (OccupancyMap::octomap_export_available()) {  // (origin 0: voxels are OctoMap's)
+        occ->save_octomap_bt(prefix + ".bt");
+        written.push_back(prefix + ".bt");
+      }
+    }
+    if (save_tsdf) {
+      vol.save(prefix + ".pktsdf");
+      written.push_back(prefix + ".pktsdf");
+    }
     std::ofstream js(prefix + ".json");
     js << "{\n  \"frames\": " << frames.size() << ",\n  \"voxel_size_m\": " << voxel
        << ",\n  \"truncation_m\": " << trunc << ",\n  \"block_stride\": " << block_stride
@@ -155,12 +192,21 @@ int main(int argc, char** argv) {
        << ",\n  \"integrate_ms_total\": " << integrate_ms << ",\n  \"integrate_ms_per_frame\": "
        << (frames.empty() ? 0.0 : integrate_ms / frames.size()) << ",\n  \"mesh_ms\": " << mesh_ms
        << ",\n  \"write_ply_ms\": " << write_ms << ",\n  \"vertices\": " << mesh.vertex_count()
-       << ",\n  \"triangles\": " << mesh.triangle_count()
-       << ",\n  \"threads\": " << cpu_thread_count() << "\n}\n";
+       << ",\n  \"triangles\": " << mesh.triangle_count();
+    if (occ)
+      js << ",\n  \"occupancy_voxel_size_m\": " << occ_voxel
+         << ",\n  \"occupancy_ms_total\": " << occupancy_ms
+         << ",\n  \"occupancy_ms_per_frame\": " << occupancy_ms / frames.size()
+         << ",\n  \"occupied_voxels\": " << occ->count(VoxelState::kOccupied)
+         << ",\n  \"free_voxels\": " << occ->count(VoxelState::kFree)
+         << ",\n  \"occupancy_bytes\": " << occ->memory_bytes();
+    js << ",\n  \"threads\": " << cpu_thread_count() << "\n}\n";
     js.close();
     if (!js) throw Error(ErrorCode::kIoError, "cannot write " + prefix + ".json");
-    std::printf("wrote %s.ply (%zu vertices, %zu triangles) and %s.json\n", prefix.c_str(),
-                mesh.vertex_count(), mesh.triangle_count(), prefix.c_str());
+    written.push_back(prefix + ".json");
+    std::printf("%zu vertices, %zu triangles; wrote", mesh.vertex_count(), mesh.triangle_count());
+    for (const std::string& w : written) std::printf(" %s", w.c_str());
+    std::printf("\n");
   } catch (const std::exception& e) {  // pilekit::Error, and OpenCV's or the library's others
     std::fprintf(stderr, "\nfuse_frames: %s\n", e.what());
     return 1;
