@@ -740,6 +740,18 @@ std::vector<unsigned char> with_value(std::vector<unsigned char> b, std::size_t 
 }
 }  // namespace
 
+namespace {
+::testing::AssertionResult SameIds(const InstanceMap& a, const InstanceMap& b) {
+  if (a.instance_count() != b.instance_count())
+    return ::testing::AssertionFailure() << a.instance_count() << " vs " << b.instance_count();
+  for (int id = 0; id < a.instance_count(); ++id)
+    if (a.class_of(id) != b.class_of(id) ||
+        !same_voxels(a.instance(id).observed_voxels(), b.instance(id).observed_voxels()))
+      return ::testing::AssertionFailure() << "instance " << id << " differs";
+  return ::testing::AssertionSuccess();
+}
+}  // namespace
+
 // A map saved after four views and loaded holds the same instances, classes and voxels, and the
 // remaining views track and fuse into it exactly as into the map it was saved from.
 TEST(InstanceMap, SavedAndLoadedMapsTrackAndFuseAsTheOriginal) {
@@ -751,6 +763,9 @@ TEST(InstanceMap, SavedAndLoadedMapsTrackAndFuseAsTheOriginal) {
   cfg.iou_threshold = 0.35;
   cfg.match_class = false;
   cfg.max_range = 2.0;
+  cfg.coverage_threshold = 0.85;
+  cfg.render_depth_factor = 1.2;
+  cfg.render_invalid_range = 0.9;
   InstanceMap map(cfg);
   const std::vector<Eigen::Vector3d> e = eyes();
   for (int k = 0; k < 4; ++k) map.integrate(frame_of(render(boxes, e[k]), n));
@@ -765,6 +780,13 @@ TEST(InstanceMap, SavedAndLoadedMapsTrackAndFuseAsTheOriginal) {
   EXPECT_EQ(back.config().match_class, cfg.match_class);
   EXPECT_EQ(back.config().max_range, cfg.max_range);
   EXPECT_EQ(back.config().background.origin, cfg.background.origin);
+  EXPECT_EQ(back.config().background.storage, cfg.background.storage);
+  EXPECT_EQ(back.config().background.voxel_size, cfg.background.voxel_size);
+  EXPECT_EQ(back.config().background.model.prob_hit, cfg.background.model.prob_hit);
+  EXPECT_EQ(back.config().coverage_threshold, cfg.coverage_threshold);
+  EXPECT_EQ(back.config().render_depth_factor, cfg.render_depth_factor);
+  EXPECT_EQ(back.config().render_invalid_range, cfg.render_invalid_range);
+
   EXPECT_TRUE(same_voxels(back.background().observed_voxels(), map.background().observed_voxels()));
   for (int id = 0; id < n; ++id) {
     EXPECT_EQ(back.class_of(id), map.class_of(id));
@@ -786,9 +808,13 @@ TEST(InstanceMap, SavedAndLoadedMapsTrackAndFuseAsTheOriginal) {
     EXPECT_TRUE(
         same_voxels(back.instance(id).observed_voxels(), map.instance(id).observed_voxels()))
         << "instance " << id << " after the later views";
-  // an empty map round-trips too
-  InstanceMap(cfg).save(path);
-  EXPECT_EQ(InstanceMap::load(path).instance_count(), 0);
+  // an empty map round-trips too (another uncertain label: the views above use -1)
+  InstanceMapConfig empty = cfg;
+  empty.uncertain_label = -3;
+  InstanceMap(empty).save(path);
+  const InstanceMap none = InstanceMap::load(path);
+  EXPECT_EQ(none.instance_count(), 0);
+  EXPECT_EQ(none.config().uncertain_label, -3);
   std::remove(path.c_str());
 }
 
@@ -820,8 +846,8 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
   EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 100, 1), "padding"));
   // one instance more than the file holds, one fewer (bytes left over)
   const auto count = static_cast<std::uint64_t>(map.instance_count());
-  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, count + 1), "truncated before instance"));
-  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, ~std::uint64_t{0}), "too large"));
+  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, count + 1), "truncated in instance"));
+  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, ~std::uint64_t{0}), "more than the file"));
   EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 80, count - 1), "after the last instance"));
   // an embedded grid that OccupancyMap::load refuses: the background's first byte
   EXPECT_TRUE(parse(with_value<std::uint8_t>(bytes, 128 + 8, 'X'), "background grid"));
@@ -864,6 +890,27 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
   EXPECT_EQ(capped.config().background.memory_cap_bytes, std::uint64_t{1} << 30);
   EXPECT_EQ(capped.config().instance_memory_cap_bytes, std::uint64_t{32} << 20);
   EXPECT_EQ(capped.instance(0).config().memory_cap_bytes, std::uint64_t{32} << 20);
+  // the same refusals through load(), which reads the file grid by grid and checks the checksum
+  // at the end
+  const auto file_parse = [&](const std::vector<unsigned char>& b, const char* needle) {
+    const std::string p = path + ".edited";
+    std::ofstream(p, std::ios::binary)
+        .write(reinterpret_cast<const char*>(b.data()), static_cast<std::streamsize>(b.size()));
+    const auto r = ThrowsError([&] { InstanceMap::load(p); }, ErrorCode::kParseError, needle);
+    std::remove(p.c_str());
+    return r;
+  };
+  EXPECT_TRUE(file_parse(flip, "checksum"));
+  EXPECT_TRUE(file_parse(std::vector<unsigned char>(bytes.begin(), bytes.end() - 50), "truncated"));
+  EXPECT_TRUE(file_parse(foreign, "magic"));
+  EXPECT_TRUE(file_parse(std::vector<unsigned char>(bytes.begin(), bytes.begin() + 64), "short"));
+  EXPECT_TRUE(file_parse(with_value<std::uint64_t>(bytes, 80, count - 1), "after the last"));
+  // a byte outside every grid (instance 0's class) changed without its CRC: only the file's own
+  // checksum, checked at the end, sees it
+  std::vector<unsigned char> cls = bytes;
+  cls[first] ^= 0x01;
+  EXPECT_TRUE(file_parse(cls, "checksum"));
+  EXPECT_TRUE(SameIds(InstanceMap::load(path), map));
   EXPECT_TRUE(ThrowsError([&] { InstanceMap::load(path + ".missing"); }, ErrorCode::kIoError,
                           "cannot open"));
   EXPECT_TRUE(ThrowsError([&] { map.save("/nonexistent-dir/m.pkins"); }, ErrorCode::kIoError,

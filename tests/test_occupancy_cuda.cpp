@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "api/src/occupancy_cuda_emulated.hpp"
+#include "api/src/occupancy_impl.hpp"
 #include "pilekit/buffer.hpp"
 #include "pilekit/occupancy.hpp"
 #include "support/data.hpp"
@@ -422,6 +423,9 @@ TEST(OccupancyCuda, LoadedMapsHoldTheFilesVoxelsAndUpdateAsTheCpu) {
     maps.emplace_back("cuda:0", OccupancyMap::load(path, Device::cuda(0)));
   std::remove(path.c_str());
   for (auto& [what, m] : maps) {
+    // the host mirror is what the load filled: mark it stale, so that the comparison reads the
+    // device store (what the upload wrote) back
+    m.impl().mirror_stale.store(true);
     EXPECT_TRUE(SameVoxels(m, cpu)) << what << ": as loaded";
   }
   for (std::size_t k = 2; k < all.size(); ++k) {

@@ -12,6 +12,7 @@
 #include <cstring>
 #include <fstream>
 #include <iterator>
+#include <limits>
 #include <string>
 #include <vector>
 
@@ -190,7 +191,11 @@ TEST(OccupancyFile, BadFilesAreRefused) {
   std::vector<unsigned char> dup = bytes;
   std::memcpy(dup.data() + kHeader + kBlock, dup.data() + kHeader, 12);
   EXPECT_TRUE(parse(edited<std::uint8_t>(dup, 0, 'P'), "increasing"));
+  // the key range's blocks are [-2^17, 2^17) (keys |i| < 2^20)
   EXPECT_TRUE(parse(edited<std::int32_t>(bytes, kHeader, 1 << 17), "key range"));
+  EXPECT_TRUE(parse(edited<std::int32_t>(bytes, kHeader, -(1 << 17) - 1), "key range"));
+  EXPECT_EQ(load(edited<std::int32_t>(bytes, kHeader, -(1 << 17))).block_count(),
+            static_cast<std::int64_t>(nblocks));
   EXPECT_TRUE(parse(edited<std::uint32_t>(bytes, kHeader + 12, 1), "block padding"));
   // log-odds beyond the clamps, and infinity
   EXPECT_TRUE(parse(edited<float>(bytes, kHeader + 16, 3.0f), "clamps"));  // lmax = 2.944
@@ -202,6 +207,15 @@ TEST(OccupancyFile, BadFilesAreRefused) {
   const OccupancyMap nan_map = load(edited<float>(bytes, kHeader + 16, std::nanf("7")));
   EXPECT_TRUE(std::isnan(nan_map.log_odds_at(k0)));
   EXPECT_EQ(nan_map.state_at(k0), VoxelState::kUnknown);
+  // ... stored as the one quiet NaN of unknown voxels: saved again, the voxel's bytes are those
+  // of a fresh map's unknown voxel, not the file's
+  const std::string nan_path = path + ".nan";
+  nan_map.save(nan_path);
+  const std::vector<unsigned char> again = file_bytes(nan_path);
+  std::remove(nan_path.c_str());
+  const float quiet = std::numeric_limits<float>::quiet_NaN();
+  ASSERT_GE(again.size(), kHeader + 20);
+  EXPECT_EQ(std::memcmp(again.data() + kHeader + 16, &quiet, 4), 0);
   // a TSDF volume file is not an occupancy map, nor the other way round
   TsdfConfig tc;
   tc.voxel_size = 0.01;
@@ -245,7 +259,7 @@ TEST(OccupancyFile, LoadHonoursTheCapAndSaveErrorsWriteNothing) {
   // a cap that holds the file's bytes but not its blocks' memory (2,244 bytes a block and the
   // table's 12 KiB)
   EXPECT_TRUE(ThrowsError([&] { OccupancyMap::load(path, Device::cpu(), size); },
-                          ErrorCode::kResourceLimit, "memory_cap_bytes"));
+                          ErrorCode::kResourceLimit, "the map in the file has"));
   // a file longer than any map within the cap can need: refused before it is read
   EXPECT_TRUE(ThrowsError([&] { OccupancyMap::load(path, Device::cpu(), size / 2); },
                           ErrorCode::kResourceLimit, "can need"));

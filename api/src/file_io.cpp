@@ -73,7 +73,7 @@ bool readable_regular_file(const std::string& path) {
   return static_cast<bool>(std::ifstream(path));
 }
 
-std::uint32_t crc32(const unsigned char* p, std::size_t n) {
+std::uint32_t crc32(const unsigned char* p, std::size_t n, std::uint32_t previous) {
   static const std::vector<std::uint32_t> table = [] {
     std::vector<std::uint32_t> t(256);
     for (std::uint32_t i = 0; i < 256; ++i) {
@@ -83,7 +83,7 @@ std::uint32_t crc32(const unsigned char* p, std::size_t n) {
     }
     return t;
   }();
-  std::uint32_t c = 0xFFFFFFFFu;
+  std::uint32_t c = previous ^ 0xFFFFFFFFu;
   for (std::size_t i = 0; i < n; ++i) c = table[(c ^ p[i]) & 0xFF] ^ (c >> 8);
   return c ^ 0xFFFFFFFFu;
 }

@@ -30,8 +30,9 @@ std::uint64_t regular_file_size(const std::string& path, const std::string& who)
 bool readable_regular_file(const std::string& path);
 
 /// CRC-32 (IEEE 802.3, reflected, as zlib's crc32) of n bytes: the checksum that ends the
-/// library's volume files (TsdfVolume::save, OccupancyMap::save).
-std::uint32_t crc32(const unsigned char* p, std::size_t n);
+/// library's volume and map files (TsdfVolume, OccupancyMap, InstanceMap). Chains as zlib's:
+/// crc32(b, nb, crc32(a, na)) is the CRC-32 of a followed by b.
+std::uint32_t crc32(const unsigned char* p, std::size_t n, std::uint32_t previous = 0);
 
 /// A value's bytes into / out of a little-endian byte image (the library's file layouts; the
 /// hosts it builds for are little-endian).

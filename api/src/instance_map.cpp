@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <fstream>
 #include <new>
 #include <string>
 #include <vector>
@@ -40,6 +41,9 @@ struct InstanceMap::Impl {
 
   Impl(const InstanceMapConfig& c, Device d)
       : cfg(c), device(d), background(c.background, d), instance_cfg(instance_grid_config(c)) {}
+  /// With a background grid made already (InstanceMap::load).
+  Impl(const InstanceMapConfig& c, Device d, OccupancyMap&& bg)
+      : cfg(c), device(d), background(std::move(bg)), instance_cfg(instance_grid_config(c)) {}
 };
 
 namespace {
@@ -552,25 +556,6 @@ std::vector<unsigned char> instance_file_bytes(const InstanceMap::Impl& m) {
   return out;
 }
 
-/// One embedded grid file at b + at (its u64 length first), loaded with `cap`; its parse errors
-/// become the instance map file's, naming the grid.
-OccupancyMap load_grid(const unsigned char* b, std::size_t end, std::size_t& at, std::uint64_t cap,
-                       const std::string& name) {
-  if (end - at < 8) instance_parse_fail("truncated before " + name);
-  const std::uint64_t n = detail::get_bytes<std::uint64_t>(b, at);
-  at += 8;
-  if (n > end - at) instance_parse_fail(name + " runs past the end of the file");
-  try {
-    OccupancyMap g =
-        OccupancyMap::load_from_memory(b + at, static_cast<std::size_t>(n), Device::cpu(), cap);
-    at += static_cast<std::size_t>(n);
-    return g;
-  } catch (const Error& e) {
-    if (e.code() == ErrorCode::kParseError) instance_parse_fail(name + ": " + e.message());
-    fail(e.code(), name + ": " + e.message());
-  }
-}
-
 bool same_grid_geometry(const OccupancyMapConfig& a, const OccupancyMapConfig& b) {
   return a.storage == b.storage && a.voxel_size == b.voxel_size && a.origin == b.origin &&
          (a.storage == OccupancyStorage::kBlockSparse || a.dense_dims == b.dense_dims) &&
@@ -588,11 +573,185 @@ void InstanceMap::save(const std::string& path) const {
   detail::write_file_atomically(path, bytes.data(), bytes.size(), "InstanceMap::save");
 }
 
+/// Where a load reads an instance map file from: bytes in memory (the whole file, its checksum
+/// checked before anything is parsed) or a file read piece by piece (a grid's bytes only after
+/// its length was checked against its cap, so a file of any size costs no more memory than the
+/// map it holds; the checksum accumulated and checked at the end).
+class InstanceMap::Source {
+ public:
+  virtual ~Source() = default;
+  /// The next n bytes (valid until the next call); kParseError naming `what` when the file ends
+  /// (before its checksum) first.
+  virtual const unsigned char* take(std::uint64_t n, const std::string& what) = 0;
+  /// Bytes left before the checksum.
+  virtual std::uint64_t left() const = 0;
+  /// After the last part: kParseError unless the checksum matches.
+  virtual void finish() = 0;
+};
+
+namespace {
+
+class MemorySource final : public InstanceMap::Source {
+ public:
+  MemorySource(const unsigned char* b, std::size_t size) : b_(b), end_(size - 4) {}
+  const unsigned char* take(std::uint64_t n, const std::string& what) override {
+    if (n > end_ - at_) instance_parse_fail("truncated in " + what);
+    const unsigned char* p = b_ + at_;
+    at_ += n;
+    return p;
+  }
+  std::uint64_t left() const override { return end_ - at_; }
+  void finish() override {}  // (checked before parsing)
+
+ private:
+  const unsigned char* b_;
+  std::uint64_t at_ = 0, end_;
+};
+
+class FileSource final : public InstanceMap::Source {
+ public:
+  FileSource(const std::string& path, std::uint64_t size)
+      : in_(path, std::ios::binary), path_(path), left_(size - 4) {
+    if (!in_) fail(ErrorCode::kIoError, "cannot open instance map file " + path);
+  }
+  const unsigned char* take(std::uint64_t n, const std::string& what) override {
+    if (n > left_) instance_parse_fail("truncated in " + what);
+    buf_.resize(static_cast<std::size_t>(n));
+    read(buf_.data(), n);
+    crc_ = detail::crc32(buf_.data(), buf_.size(), crc_);
+    left_ -= n;
+    return buf_.data();
+  }
+  std::uint64_t left() const override { return left_; }
+  void finish() override {
+    unsigned char c[4];
+    read(c, 4);
+    if (detail::get_bytes<std::uint32_t>(c, 0) != crc_)
+      instance_parse_fail("checksum mismatch (corrupt or truncated)");
+  }
+
+ private:
+  void read(unsigned char* p, std::uint64_t n) {
+    in_.read(reinterpret_cast<char*>(p), static_cast<std::streamsize>(n));
+    if (static_cast<std::uint64_t>(in_.gcount()) != n)
+      fail(ErrorCode::kIoError, "reading " + path_ + " failed");
+  }
+  std::ifstream in_;
+  std::string path_;
+  std::uint64_t left_;
+  std::uint32_t crc_ = 0;
+  std::vector<unsigned char> buf_;
+};
+
+/// Magic, version and header size of the first kInstanceHeader bytes.
+void check_instance_magic(const unsigned char* h) {
+  if (std::memcmp(h, kInstanceMagic, 8) != 0)
+    instance_parse_fail("not a pilekit instance map file (bad magic)");
+  const std::uint32_t version = detail::get_bytes<std::uint32_t>(h, 8);
+  if (version != kInstanceVersion) instance_parse_fail("unsupported version " + str(version));
+  if (detail::get_bytes<std::uint32_t>(h, 12) != kInstanceHeader)
+    instance_parse_fail("bad header size");
+}
+
+/// One embedded grid (its u64 length, then its file), loaded under `cap` (the loader's argument
+/// `cap_name`): a length beyond any grid within the cap is refused before its bytes are read;
+/// the grid's parse errors become the instance map file's, naming the grid.
+OccupancyMap load_grid(InstanceMap::Source& src, std::uint64_t cap, const std::string& name,
+                       const char* cap_name) {
+  const std::uint64_t n = detail::get_bytes<std::uint64_t>(src.take(8, name), 0);
+  // (a stored block takes fewer bytes than in memory, see OccupancyMap::load)
+  const std::uint64_t most = cap >= (std::uint64_t{1} << 62) ? ~std::uint64_t{0} : 132 + cap;
+  if (n > most)
+    fail(ErrorCode::kResourceLimit, name + " has " + str(n) + " bytes: more than any grid within " +
+                                        cap_name + " = " + str(cap) + " can need");
+  const unsigned char* p = src.take(n, name);
+  try {
+    return OccupancyMap::load_from_memory(p, static_cast<std::size_t>(n), Device::cpu(), cap);
+  } catch (const Error& e) {
+    if (e.code() == ErrorCode::kParseError) instance_parse_fail(name + ": " + e.message());
+    fail(e.code(), name + " (" + cap_name + " = " + str(cap) + "): " + e.message());
+  }
+}
+
+}  // namespace
+
+InstanceMap::InstanceMap(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+
+InstanceMap InstanceMap::load_parts(Source& src, Device device, std::uint64_t background_cap,
+                                    std::uint64_t instance_cap) {
+  if (instance_cap < kOccMinSparseCapBytes)
+    fail(ErrorCode::kInvalidArgument, "load: instance_memory_cap_bytes = " + str(instance_cap) +
+                                          " holds no block of an instance grid (it needs at "
+                                          "least " +
+                                          str(kOccMinSparseCapBytes) + " bytes)");
+  detail::check_device_usable(Op::kInstanceFusion, device, "device");
+  return detail::out_of_memory_as_error("InstanceMap::load", [&] {
+    const unsigned char* h = src.take(kInstanceHeader, "the header");
+    check_instance_magic(h);
+    InstanceMapConfig c;
+    c.instance_voxel_size = detail::get_bytes<double>(h, 16);
+    c.iou_threshold = detail::get_bytes<double>(h, 24);
+    c.coverage_threshold = detail::get_bytes<double>(h, 32);
+    c.max_range = detail::get_bytes<double>(h, 40);
+    c.render_depth_factor = detail::get_bytes<double>(h, 48);
+    c.render_invalid_range = detail::get_bytes<double>(h, 56);
+    c.uncertain_label = detail::get_bytes<std::int32_t>(h, 64);
+    const std::uint32_t match = detail::get_bytes<std::uint32_t>(h, 68);
+    if (match > 1) instance_parse_fail("bad match_class");
+    c.match_class = match == 1;
+    c.pixel_stride = detail::get_bytes<std::int32_t>(h, 72);
+    const std::uint64_t count = detail::get_bytes<std::uint64_t>(h, 80);
+    for (std::size_t i = 76; i < kInstanceHeader; ++i)
+      if ((i < 80 || i >= 88) && h[i] != 0) instance_parse_fail("non-zero header padding");
+    c.instance_memory_cap_bytes = instance_cap;
+    // The header's own fields first (with the default background), before the background is
+    // read: a bad threshold costs no allocation.
+    try {
+      check_instance_config(c);
+    } catch (const Error& e) {
+      instance_parse_fail("inconsistent header: " + e.message());
+    }
+    // (each instance takes at least 148 bytes: class, padding, length and an empty grid)
+    if (count > src.left() / 148)
+      instance_parse_fail("instance count " + str(count) + " is more than the file can hold");
+    OccupancyMap background =
+        load_grid(src, background_cap, "the background grid", "background_memory_cap_bytes");
+    c.background = background.config();
+    try {
+      check_instance_config(c);
+    } catch (const Error& e) {
+      instance_parse_fail("inconsistent header: " + e.message());
+    }
+    const OccupancyMapConfig grid_cfg = instance_grid_config(c);
+    auto impl = std::make_unique<Impl>(c, device, std::move(background));
+    for (std::uint64_t i = 0; i < count; ++i) {
+      const std::string name = "instance " + str(i);
+      const unsigned char* r = src.take(8, name);
+      const std::int32_t class_id = detail::get_bytes<std::int32_t>(r, 0);
+      if (detail::get_bytes<std::uint32_t>(r, 4) != 0)
+        instance_parse_fail(name + ": non-zero padding");
+      OccupancyMap g = load_grid(src, instance_cap, name, "instance_memory_cap_bytes");
+      if (!same_grid_geometry(g.config(), grid_cfg))
+        instance_parse_fail(name +
+                            "'s grid is not the configuration's (block-sparse, the "
+                            "background's origin and sensor model, instance_voxel_size)");
+      impl->instances.push_back(std::move(g));
+      impl->classes.push_back(class_id);
+    }
+    if (src.left() != 0) instance_parse_fail("bytes after the last instance");
+    src.finish();
+    return InstanceMap(std::move(impl));
+  });
+}
+
 InstanceMap InstanceMap::load(const std::string& path, Device device, std::uint64_t background_cap,
                               std::uint64_t instance_cap) {
-  const std::vector<unsigned char> bytes = detail::read_whole_file(
-      path, ~std::uint64_t{0}, ~std::uint64_t{0}, "InstanceMap::load", "instance map file");
-  return load_from_memory(bytes.data(), bytes.size(), device, background_cap, instance_cap);
+  // (a regular file, checked before opening: opening a FIFO would wait for a writer)
+  const std::uint64_t size = detail::regular_file_size(path, "InstanceMap::load");
+  if (size < kInstanceHeader + 4)
+    instance_parse_fail("too short (" + str(size) + " bytes) to hold a header");
+  FileSource src(path, size);
+  return load_parts(src, device, background_cap, instance_cap);
 }
 
 InstanceMap InstanceMap::load_from_memory(const void* data, std::size_t size, Device device,
@@ -602,68 +761,11 @@ InstanceMap InstanceMap::load_from_memory(const void* data, std::size_t size, De
   const unsigned char* b = static_cast<const unsigned char*>(data);
   if (size < kInstanceHeader + 4)
     instance_parse_fail("too short (" + str(size) + " bytes) to hold a header");
-  if (std::memcmp(b, kInstanceMagic, 8) != 0)
-    instance_parse_fail("not a pilekit instance map file (bad magic)");
-  const std::uint32_t version = detail::get_bytes<std::uint32_t>(b, 8);
-  if (version != kInstanceVersion) instance_parse_fail("unsupported version " + str(version));
-  if (detail::get_bytes<std::uint32_t>(b, 12) != kInstanceHeader)
-    instance_parse_fail("bad header size");
+  check_instance_magic(b);
   if (detail::crc32(b, size - 4) != detail::get_bytes<std::uint32_t>(b, size - 4))
     instance_parse_fail("checksum mismatch (corrupt or truncated)");
-  if (instance_cap < kOccMinSparseCapBytes)
-    fail(ErrorCode::kInvalidArgument, "load: instance_memory_cap_bytes = " + str(instance_cap) +
-                                          " holds no block of an instance grid (it needs at "
-                                          "least " +
-                                          str(kOccMinSparseCapBytes) + " bytes)");
-  InstanceMapConfig c;
-  c.instance_voxel_size = detail::get_bytes<double>(b, 16);
-  c.iou_threshold = detail::get_bytes<double>(b, 24);
-  c.coverage_threshold = detail::get_bytes<double>(b, 32);
-  c.max_range = detail::get_bytes<double>(b, 40);
-  c.render_depth_factor = detail::get_bytes<double>(b, 48);
-  c.render_invalid_range = detail::get_bytes<double>(b, 56);
-  c.uncertain_label = detail::get_bytes<std::int32_t>(b, 64);
-  const std::uint32_t match = detail::get_bytes<std::uint32_t>(b, 68);
-  if (match > 1) instance_parse_fail("bad match_class");
-  c.match_class = match == 1;
-  c.pixel_stride = detail::get_bytes<std::int32_t>(b, 72);
-  const std::uint64_t count = detail::get_bytes<std::uint64_t>(b, 80);
-  for (std::size_t i = 76; i < kInstanceHeader; ++i)
-    if ((i < 80 || i >= 88) && b[i] != 0) instance_parse_fail("non-zero header padding");
-  c.instance_memory_cap_bytes = instance_cap;
-  const std::size_t end = size - 4;
-  std::size_t at = kInstanceHeader;
-  OccupancyMap background = load_grid(b, end, at, background_cap, "the background grid");
-  c.background = background.config();
-  try {
-    check_instance_config(c);
-  } catch (const Error& e) {
-    instance_parse_fail("inconsistent header: " + e.message());
-  }
-  // (each instance takes at least 24 bytes of the file: its class, padding and grid length)
-  if (count > (end - at) / 24) instance_parse_fail("instance count " + str(count) + " too large");
-  const OccupancyMapConfig grid_cfg = instance_grid_config(c);
-  std::vector<OccupancyMap> instances;
-  std::vector<int> classes;
-  for (std::uint64_t i = 0; i < count; ++i) {
-    const std::string name = "instance " + str(i);
-    if (end - at < 8) instance_parse_fail("truncated before " + name);
-    classes.push_back(detail::get_bytes<std::int32_t>(b, at));
-    if (detail::get_bytes<std::uint32_t>(b, at + 4) != 0)
-      instance_parse_fail(name + ": non-zero padding");
-    at += 8;
-    instances.push_back(load_grid(b, end, at, instance_cap, name));
-    if (!same_grid_geometry(instances.back().config(), grid_cfg))
-      instance_parse_fail(name +
-                          "'s grid is not the configuration's (block-sparse, the "
-                          "background's origin and sensor model, instance_voxel_size)");
-  }
-  if (at != end) instance_parse_fail("bytes after the last instance");
-  InstanceMap map(c, device);
-  map.impl_->background = std::move(background);
-  map.impl_->instances = std::move(instances);
-  map.impl_->classes = std::move(classes);
-  return map;
+  MemorySource src(b, size);
+  return load_parts(src, device, background_cap, instance_cap);
 }
 
 }  // namespace pilekit

@@ -138,9 +138,10 @@ OccupancyMap load_bytes(const void* data, std::size_t size, std::uint64_t cap, M
     parse_fail("payload size does not match the block count " + str(nblocks));
   const std::size_t n = static_cast<std::size_t>(nblocks);
   // Block coordinates: strictly increasing, inside the dense box or the key range.
-  const int e = kernels::kOccBlockEdge;
-  const int box[3] = {(c.dense_dims[0] + e - 1) / e, (c.dense_dims[1] + e - 1) / e,
-                      (c.dense_dims[2] + e - 1) / e};
+  // (in 64 bits: a sparse map's dense_dims are not checked and may be near INT_MAX)
+  const std::int64_t e = kernels::kOccBlockEdge;
+  const std::int64_t box[3] = {(c.dense_dims[0] + e - 1) / e, (c.dense_dims[1] + e - 1) / e,
+                               (c.dense_dims[2] + e - 1) / e};
   std::vector<std::int32_t> coords =
       detail::out_of_memory_as_error("load", [&] { return std::vector<std::int32_t>(3 * n); });
   for (std::size_t i = 0; i < n; ++i) {

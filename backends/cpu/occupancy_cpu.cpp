@@ -358,7 +358,14 @@ OccupancyUpdateStats apply_lists(OccupancyStore& s, std::vector<std::vector<std:
 }  // namespace
 
 void occupancy_allocate_blocks(OccupancyStore& s, const std::vector<std::int32_t>& coords) {
-  std::vector<std::uint64_t> keys(coords.size() / 3);
+  std::vector<std::uint64_t> keys;
+  try {
+    keys.resize(coords.size() / 3);
+  } catch (const std::bad_alloc&) {
+    throw Error(ErrorCode::kOutOfMemory, "occupancy map: allocating " +
+                                             std::to_string(coords.size() / 3) +
+                                             " blocks failed; no block or voxel changed");
+  }
   for (std::size_t i = 0; i < keys.size(); ++i)
     keys[i] = kernels::occ_pack_block(coords[3 * i], coords[3 * i + 1], coords[3 * i + 2]);
   allocate_blocks(s, keys, coords);

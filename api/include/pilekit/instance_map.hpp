@@ -135,7 +135,8 @@ class InstanceMap {
   /// aside), the background grid, and every instance's class id and grid in id order, each grid
   /// as OccupancyMap::save writes it (its own header and CRC-32), behind a versioned header and
   /// followed by a CRC-32 of every byte before it. Written crash-safely as OccupancyMap::save.
-  /// Throws kIoError; kOutOfMemory when the file's image does not fit (nothing is written).
+  /// Throws kInvalidArgument for an empty path, kIoError; kOutOfMemory when the file's image does
+  /// not fit (nothing is written).
   void save(const std::string& path) const;
   /// Reads a file written by save() into a new map on `device`: the same instances (ids and
   /// classes) and every grid's voxels bit for bit, so tracking and fusion of later frames give
@@ -143,11 +144,14 @@ class InstanceMap {
   /// OccupancyMap::load: config().background.memory_cap_bytes = background_memory_cap_bytes and
   /// config().instance_memory_cap_bytes = instance_memory_cap_bytes, and each grid must fit its
   /// cap as loaded (kResourceLimit; a cap below one block of a sparse grid is
-  /// kInvalidArgument). The file is read whole. Throws kIoError (unreadable, not a regular
-  /// file), kParseError (not a pilekit instance map file, unsupported version, truncated,
-  /// checksum mismatch, an inconsistent header, a grid file that OccupancyMap::load refuses or
-  /// whose geometry is not the configuration's), kOutOfMemory, and the constructor's device
-  /// errors.
+  /// kInvalidArgument). load() reads the file grid by grid and refuses a grid whose length is
+  /// beyond any grid within its cap before reading it (so a file costs about the memory of the
+  /// map it holds; its checksum is checked at the end); load_from_memory checks the checksum
+  /// first. Throws kIoError (unreadable, not a regular file), kParseError (not a pilekit
+  /// instance map file, unsupported version, truncated, checksum mismatch, an inconsistent
+  /// header, a grid file that OccupancyMap::load refuses or whose geometry is not the
+  /// configuration's), kResourceLimit, kOutOfMemory, and the constructor's device errors (the
+  /// device is checked first).
   static InstanceMap load(const std::string& path, Device device = Device::cpu(),
                           std::uint64_t background_memory_cap_bytes = std::uint64_t{2} << 30,
                           std::uint64_t instance_memory_cap_bytes = std::uint64_t{256} << 20);
@@ -161,8 +165,12 @@ class InstanceMap {
 
   struct Impl;
   const Impl& impl() const { return *impl_; }
+  class Source;  ///< implementation detail: load()'s reader (bytes in memory, or a file)
 
  private:
+  explicit InstanceMap(std::unique_ptr<Impl> impl);
+  static InstanceMap load_parts(Source& src, Device device, std::uint64_t background_cap,
+                                std::uint64_t instance_cap);
   InstanceFusionResult integrate_frame(const InstanceFrame& frame);
   std::unique_ptr<Impl> impl_;
 };

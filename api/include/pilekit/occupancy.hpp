@@ -232,8 +232,9 @@ class OccupancyMap {
   /// every byte before it. Written like TsdfVolume::save (a temporary file of this call's own in
   /// the same directory, flushed, renamed over `path`), so a crash leaves the old file or the new
   /// one. Unlike a .bt export it keeps the log-odds values and needs no liboctomap. A CUDA map
-  /// writes its host mirror (downloaded first when stale). Throws kIoError; kOutOfMemory when the
-  /// file's image (about 2 KB per stored block) does not fit (nothing is written).
+  /// writes its host mirror (downloaded first when stale). Throws kInvalidArgument for an empty
+  /// path, kIoError; kOutOfMemory when the file's image (about 2 KB per stored block) does not
+  /// fit (nothing is written).
   void save(const std::string& path) const;
   /// Reads a file written by save() into a new map on `device` whose cap is `memory_cap_bytes`:
   /// every voxel's log-odds bit for bit (unknown stays unknown), so queries and later updates
@@ -241,7 +242,8 @@ class OccupancyMap {
   /// kParseError (not a pilekit occupancy file, unsupported version, truncated, checksum
   /// mismatch, an inconsistent header, blocks out of order or outside the map, log-odds outside
   /// the sensor model's clamps), kResourceLimit when the map needs more than memory_cap_bytes (a
-  /// file larger than any such map is refused before it is read), kOutOfMemory, and the
+  /// file larger than any such map is refused before it is read), kInvalidArgument when a
+  /// block-sparse map's memory_cap_bytes holds no block (14,532 bytes), kOutOfMemory, and the
   /// constructor's device errors (kDeviceUnavailable; kUnsupported for a block-sparse map on
   /// CUDA).
   static OccupancyMap load(const std::string& path, Device device = Device::cpu(),
