@@ -9,6 +9,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <fstream>
+#include <iterator>
 #include <string>
 #include <thread>
 #include <vector>
@@ -149,6 +150,80 @@ TEST(ReliabilityFusion, ConcurrentTsdfQueriesAndIndependentVolumes) {
     EXPECT_EQ(meshes[t].vertices, ref_mesh.vertices);
     EXPECT_EQ(own[t], expected);
   }
+}
+
+namespace {
+std::vector<unsigned char> file_of(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::vector<unsigned char>((std::istreambuf_iterator<char>(in)),
+                                    std::istreambuf_iterator<char>());
+}
+}  // namespace
+
+// save is a const call: threads saving one occupancy map and one instance map (to one path and
+// to their own), with others querying them and others loading what was saved, all get the
+// single-threaded bytes and voxels.
+TEST(ReliabilityFusion, ConcurrentSavesAndLoadsOfOccupancyAndInstanceMaps) {
+  OccupancyMapConfig oc;
+  oc.voxel_size = 0.01;
+  OccupancyMap occ(oc);
+  for (const auto& s : scenes()) occ.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C);
+  InstanceMapConfig ic;
+  ic.background.voxel_size = 0.02;
+  InstanceMap inst(ic);
+  const std::vector<std::int32_t> labels = mask_labels(scenes()[0]);
+  inst.integrate(instance_frame(scenes()[0], labels));
+  ASSERT_EQ(inst.instance_count(), 1);
+  const std::string dir = ::testing::TempDir();
+  occ.save(dir + "/pk_rel_occ_ref.pkocc");
+  inst.save(dir + "/pk_rel_inst_ref.pkins");
+  const std::vector<unsigned char> occ_ref = file_of(dir + "/pk_rel_occ_ref.pkocc"),
+                                   inst_ref = file_of(dir + "/pk_rel_inst_ref.pkins");
+  const std::uint64_t occ_digest = occupancy_digest(occ), inst_digest = instance_digest(inst);
+  std::vector<std::vector<unsigned char>> own_occ(2), own_inst(2);
+  std::vector<std::uint64_t> queried(2), loaded_occ(2), loaded_inst(2);
+  std::vector<std::thread> threads;
+  for (int t = 0; t < 2; ++t)
+    threads.emplace_back([&, t] {  // saves of the shared maps: to one path, then to its own
+      for (int i = 0; i < 3; ++i) {
+        occ.save(dir + "/pk_rel_occ_shared.pkocc");
+        inst.save(dir + "/pk_rel_inst_shared.pkins");
+      }
+      const std::string mine = dir + "/pk_rel_own_" + std::to_string(t);
+      occ.save(mine + ".pkocc");
+      inst.save(mine + ".pkins");
+      own_occ[t] = file_of(mine + ".pkocc");
+      own_inst[t] = file_of(mine + ".pkins");
+      std::remove((mine + ".pkocc").c_str());
+      std::remove((mine + ".pkins").c_str());
+    });
+  for (int t = 0; t < 2; ++t)
+    threads.emplace_back([&, t] {  // const queries of the shared maps meanwhile
+      queried[t] = occupancy_digest(occ) ^ instance_digest(inst);
+    });
+  for (int t = 0; t < 2; ++t)
+    threads.emplace_back([&, t] {  // loads from the reference bytes
+      loaded_occ[t] =
+          occupancy_digest(OccupancyMap::load_from_memory(occ_ref.data(), occ_ref.size()));
+      loaded_inst[t] =
+          instance_digest(InstanceMap::load_from_memory(inst_ref.data(), inst_ref.size()));
+    });
+  for (auto& th : threads) th.join();
+  for (int t = 0; t < 2; ++t) {
+    EXPECT_EQ(own_occ[t], occ_ref);
+    EXPECT_EQ(own_inst[t], inst_ref);
+    EXPECT_EQ(queried[t], occ_digest ^ inst_digest);
+    EXPECT_EQ(loaded_occ[t], occ_digest);
+    EXPECT_EQ(loaded_inst[t], inst_digest);
+  }
+  // the file in place after the racing saves is one whole save
+  EXPECT_EQ(file_of(dir + "/pk_rel_occ_shared.pkocc"), occ_ref);
+  EXPECT_EQ(file_of(dir + "/pk_rel_inst_shared.pkins"), inst_ref);
+  EXPECT_EQ(occupancy_digest(OccupancyMap::load(dir + "/pk_rel_occ_shared.pkocc")), occ_digest);
+  EXPECT_EQ(instance_digest(InstanceMap::load(dir + "/pk_rel_inst_shared.pkins")), inst_digest);
+  for (const char* f : {"/pk_rel_occ_ref.pkocc", "/pk_rel_inst_ref.pkins",
+                        "/pk_rel_occ_shared.pkocc", "/pk_rel_inst_shared.pkins"})
+    std::remove((dir + f).c_str());
 }
 
 TEST(ReliabilityFusion, RefusedTsdfAndOccupancyUpdatesLeaveEveryVoxelUnchanged) {
