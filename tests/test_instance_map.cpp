@@ -17,6 +17,7 @@
 #include "reference/occupancy_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 #include "support/simd_targets.hpp"
 
 using namespace pilekit;
@@ -719,26 +720,8 @@ TEST(InstanceMapBadInput, ErrorsLeaveTheMapUnchanged) {
 
 // ---- save / load -----------------------------------------------------------------------------
 
-namespace {
-std::vector<unsigned char> read_bytes(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::vector<unsigned char>((std::istreambuf_iterator<char>(in)),
-                                    std::istreambuf_iterator<char>());
-}
-// The bytes with a value written at `at` and the trailing CRC-32 recomputed.
-template <typename T>
-std::vector<unsigned char> with_value(std::vector<unsigned char> b, std::size_t at, T v) {
-  std::memcpy(b.data() + at, &v, sizeof(T));
-  std::uint32_t crc = 0xFFFFFFFFu;
-  for (std::size_t i = 0; i + 4 < b.size(); ++i) {
-    crc ^= b[i];
-    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
-  }
-  crc ^= 0xFFFFFFFFu;
-  std::memcpy(b.data() + b.size() - 4, &crc, 4);
-  return b;
-}
-}  // namespace
+using testdata::read_file_bytes;
+using testdata::with_value;
 
 namespace {
 ::testing::AssertionResult SameIds(const InstanceMap& a, const InstanceMap& b) {
@@ -826,7 +809,7 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
   ASSERT_GE(map.instance_count(), 2);
   const std::string path = ::testing::TempDir() + "/pk_instance_bad.pkins";
   map.save(path);
-  const std::vector<unsigned char> bytes = read_bytes(path);
+  const std::vector<unsigned char> bytes = read_file_bytes(path);
   ASSERT_EQ(with_value<std::uint32_t>(bytes, 8, 1), bytes) << "version word or checksum moved";
   const auto parse = [](const std::vector<unsigned char>& b, const char* needle) {
     return ThrowsError([&] { InstanceMap::load_from_memory(b.data(), b.size()); },
@@ -857,7 +840,7 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
   other.voxel_size = 0.02;
   const std::string grid_path = ::testing::TempDir() + "/pk_instance_grid.pkocc";
   OccupancyMap(other).save(grid_path);
-  const std::vector<unsigned char> grid = read_bytes(grid_path);
+  const std::vector<unsigned char> grid = read_file_bytes(grid_path);
   std::remove(grid_path.c_str());
   const std::uint64_t bg = [&] {
     std::uint64_t v;

@@ -20,6 +20,7 @@
 #include "pilekit/tsdf.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 using testdata::ThrowsError;
@@ -63,26 +64,8 @@ void insert(OccupancyMap& m, const testdata::SyntheticScene& s, bool projective 
   return ::testing::AssertionSuccess();
 }
 
-std::vector<unsigned char> file_bytes(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::vector<unsigned char>((std::istreambuf_iterator<char>(in)),
-                                    std::istreambuf_iterator<char>());
-}
-
-// The bytes with a value written at `at` and the trailing CRC-32 recomputed (so the edit reaches
-// the checks behind the checksum).
-template <typename T>
-std::vector<unsigned char> edited(std::vector<unsigned char> b, std::size_t at, T v) {
-  std::memcpy(b.data() + at, &v, sizeof(T));
-  std::uint32_t crc = 0xFFFFFFFFu;
-  for (std::size_t i = 0; i + 4 < b.size(); ++i) {
-    crc ^= b[i];
-    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
-  }
-  crc ^= 0xFFFFFFFFu;
-  std::memcpy(b.data() + b.size() - 4, &crc, 4);
-  return b;
-}
+using testdata::read_file_bytes;
+using testdata::with_value;
 
 OccupancyMap load(const std::vector<unsigned char>& b) {
   return OccupancyMap::load_from_memory(b.data(), b.size());
@@ -134,7 +117,7 @@ TEST(OccupancyFile, RoundTripKeepsEveryVoxelAndLaterUpdatesAgree) {
     const std::string path2 = path + ".2";
     m.save(path);
     back.save(path2);
-    EXPECT_EQ(file_bytes(path), file_bytes(path2)) << what;
+    EXPECT_EQ(read_file_bytes(path), read_file_bytes(path2)) << what;
     std::remove(path.c_str());
     std::remove(path2.c_str());
   }
@@ -145,7 +128,7 @@ TEST(OccupancyFile, EmptyMapsRoundTrip) {
        {OccupancyStorage::kDense, OccupancyStorage::kBlockSparse}) {
     const std::string path = ::testing::TempDir() + "/pk_occ_empty.pkocc";
     OccupancyMap(map_config(storage)).save(path);
-    EXPECT_EQ(file_bytes(path).size(), kHeader + 4);
+    EXPECT_EQ(read_file_bytes(path).size(), kHeader + 4);
     OccupancyMap back = OccupancyMap::load(path);
     EXPECT_EQ(back.observed_voxels().size(), 0u);
     EXPECT_EQ(back.config().storage, storage);
@@ -158,13 +141,13 @@ TEST(OccupancyFile, BadFilesAreRefused) {
   insert(m, view(1, Eigen::Vector3d(0.05, -0.12, 0.75)));
   const std::string path = ::testing::TempDir() + "/pk_occ_bad.pkocc";
   m.save(path);
-  const std::vector<unsigned char> bytes = file_bytes(path);
+  const std::vector<unsigned char> bytes = read_file_bytes(path);
   const std::size_t nblocks = (bytes.size() - kHeader - 4) / kBlock;
   ASSERT_GE(nblocks, 2u);
   ASSERT_EQ(bytes.size(), kHeader + nblocks * kBlock + 4);
   // the untouched bytes load; the test's CRC is the file's
   EXPECT_TRUE(SameVoxels(load(bytes), m));
-  ASSERT_EQ(edited<std::uint32_t>(bytes, 8, 1), bytes) << "version word or checksum moved";
+  ASSERT_EQ(with_value<std::uint32_t>(bytes, 8, 1), bytes) << "version word or checksum moved";
   const auto parse = [](const std::vector<unsigned char>& b, const char* needle) {
     return ThrowsError([&] { load(b); }, ErrorCode::kParseError, needle);
   };
@@ -177,41 +160,41 @@ TEST(OccupancyFile, BadFilesAreRefused) {
   foreign[0] = 'X';
   EXPECT_TRUE(parse(foreign, "magic"));
   EXPECT_TRUE(parse(std::vector<unsigned char>(bytes.begin(), bytes.begin() + 20), "short"));
-  EXPECT_TRUE(parse(edited<std::uint32_t>(bytes, 8, 2), "version 2"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 8, 2), "version 2"));
   // header fields that no map has: storage 2, flags, voxel size 0, a clamp above 1, padding
-  EXPECT_TRUE(parse(edited<std::uint32_t>(bytes, 16, 2), "storage"));
-  EXPECT_TRUE(parse(edited<std::uint32_t>(bytes, 20, 1), "flags"));
-  EXPECT_TRUE(parse(edited<double>(bytes, 24, 0.0), "voxel_size"));
-  EXPECT_TRUE(parse(edited<double>(bytes, 80, 1.5), "clamp_max"));
-  EXPECT_TRUE(parse(edited<std::uint32_t>(bytes, 124, 7), "padding"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 16, 2), "storage"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 20, 1), "flags"));
+  EXPECT_TRUE(parse(with_value<double>(bytes, 24, 0.0), "voxel_size"));
+  EXPECT_TRUE(parse(with_value<double>(bytes, 80, 1.5), "clamp_max"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, 124, 7), "padding"));
   // a block count the payload does not hold
-  EXPECT_TRUE(parse(edited<std::uint64_t>(bytes, 112, nblocks + 1), "block count"));
+  EXPECT_TRUE(parse(with_value<std::uint64_t>(bytes, 112, nblocks + 1), "block count"));
   // blocks out of order (the second block's coordinates set to the first's), outside the key
   // range, non-zero block padding
   std::vector<unsigned char> dup = bytes;
   std::memcpy(dup.data() + kHeader + kBlock, dup.data() + kHeader, 12);
-  EXPECT_TRUE(parse(edited<std::uint8_t>(dup, 0, 'P'), "increasing"));
+  EXPECT_TRUE(parse(with_value<std::uint8_t>(dup, 0, 'P'), "increasing"));
   // the key range's blocks are [-2^17, 2^17) (keys |i| < 2^20)
-  EXPECT_TRUE(parse(edited<std::int32_t>(bytes, kHeader, 1 << 17), "key range"));
-  EXPECT_TRUE(parse(edited<std::int32_t>(bytes, kHeader, -(1 << 17) - 1), "key range"));
-  EXPECT_EQ(load(edited<std::int32_t>(bytes, kHeader, -(1 << 17))).block_count(),
+  EXPECT_TRUE(parse(with_value<std::int32_t>(bytes, kHeader, 1 << 17), "key range"));
+  EXPECT_TRUE(parse(with_value<std::int32_t>(bytes, kHeader, -(1 << 17) - 1), "key range"));
+  EXPECT_EQ(load(with_value<std::int32_t>(bytes, kHeader, -(1 << 17))).block_count(),
             static_cast<std::int64_t>(nblocks));
-  EXPECT_TRUE(parse(edited<std::uint32_t>(bytes, kHeader + 12, 1), "block padding"));
+  EXPECT_TRUE(parse(with_value<std::uint32_t>(bytes, kHeader + 12, 1), "block padding"));
   // log-odds beyond the clamps, and infinity
-  EXPECT_TRUE(parse(edited<float>(bytes, kHeader + 16, 3.0f), "clamps"));  // lmax = 2.944
-  EXPECT_TRUE(parse(edited<float>(bytes, kHeader + 16, -1e30f), "clamps"));
+  EXPECT_TRUE(parse(with_value<float>(bytes, kHeader + 16, 3.0f), "clamps"));  // lmax = 2.944
+  EXPECT_TRUE(parse(with_value<float>(bytes, kHeader + 16, -1e30f), "clamps"));
   // any NaN is unknown: the first block's first voxel set to a NaN of other bits
   std::int32_t bc[3];
   std::memcpy(bc, bytes.data() + kHeader, 12);
   const Eigen::Vector3i k0(bc[0] * 8, bc[1] * 8, bc[2] * 8);
-  const OccupancyMap nan_map = load(edited<float>(bytes, kHeader + 16, std::nanf("7")));
+  const OccupancyMap nan_map = load(with_value<float>(bytes, kHeader + 16, std::nanf("7")));
   EXPECT_TRUE(std::isnan(nan_map.log_odds_at(k0)));
   EXPECT_EQ(nan_map.state_at(k0), VoxelState::kUnknown);
   // ... stored as the one quiet NaN of unknown voxels: saved again, the voxel's bytes are those
   // of a fresh map's unknown voxel, not the file's
   const std::string nan_path = path + ".nan";
   nan_map.save(nan_path);
-  const std::vector<unsigned char> again = file_bytes(nan_path);
+  const std::vector<unsigned char> again = read_file_bytes(nan_path);
   std::remove(nan_path.c_str());
   const float quiet = std::numeric_limits<float>::quiet_NaN();
   ASSERT_GE(again.size(), kHeader + 20);
@@ -240,11 +223,11 @@ TEST(OccupancyFile, DenseBlocksMustLieInTheBox) {
   insert(m, view(1, Eigen::Vector3d(0.05, -0.12, 0.75)));
   const std::string path = ::testing::TempDir() + "/pk_occ_dense_box.pkocc";
   m.save(path);
-  const std::vector<unsigned char> bytes = file_bytes(path);
+  const std::vector<unsigned char> bytes = read_file_bytes(path);
   std::remove(path.c_str());
   // block x = 8 is the first past the 64-voxel box; -1 the first before it
   for (const std::int32_t bx : {8, -1})
-    EXPECT_TRUE(ThrowsError([&] { load(edited<std::int32_t>(bytes, kHeader, bx)); },
+    EXPECT_TRUE(ThrowsError([&] { load(with_value<std::int32_t>(bytes, kHeader, bx)); },
                             ErrorCode::kParseError, "dense box"));
   EXPECT_TRUE(SameVoxels(load(bytes), m));
 }
@@ -254,7 +237,7 @@ TEST(OccupancyFile, LoadHonoursTheCapAndSaveErrorsWriteNothing) {
   insert(m, view(1, Eigen::Vector3d(0.05, -0.12, 0.75)));
   const std::string path = ::testing::TempDir() + "/pk_occ_cap.pkocc";
   m.save(path);
-  const std::uint64_t size = file_bytes(path).size();
+  const std::uint64_t size = read_file_bytes(path).size();
   const std::uint64_t blocks = (size - kHeader - 4) / kBlock;
   // a cap that holds the file's bytes but not its blocks' memory (2,244 bytes a block and the
   // table's 12 KiB)
@@ -266,7 +249,7 @@ TEST(OccupancyFile, LoadHonoursTheCapAndSaveErrorsWriteNothing) {
   // a cap below one block of a sparse map
   EXPECT_TRUE(ThrowsError(
       [&] {
-        const std::vector<unsigned char> b = file_bytes(path);
+        const std::vector<unsigned char> b = read_file_bytes(path);
         OccupancyMap::load_from_memory(b.data(), b.size(), Device::cpu(), 1000);
       },
       ErrorCode::kInvalidArgument, "memory_cap_bytes"));

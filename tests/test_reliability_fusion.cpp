@@ -25,6 +25,7 @@
 #include "support/data.hpp"
 #include "support/digest.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 using testdata::Digest;
@@ -152,13 +153,7 @@ TEST(ReliabilityFusion, ConcurrentTsdfQueriesAndIndependentVolumes) {
   }
 }
 
-namespace {
-std::vector<unsigned char> file_of(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::vector<unsigned char>((std::istreambuf_iterator<char>(in)),
-                                    std::istreambuf_iterator<char>());
-}
-}  // namespace
+using testdata::read_file_bytes;
 
 // save is a const call: threads saving one occupancy map and one instance map (to one path and
 // to their own), with others querying them and others loading what was saved, all get the
@@ -177,8 +172,8 @@ TEST(ReliabilityFusion, ConcurrentSavesAndLoadsOfOccupancyAndInstanceMaps) {
   const std::string dir = ::testing::TempDir();
   occ.save(dir + "/pk_rel_occ_ref.pkocc");
   inst.save(dir + "/pk_rel_inst_ref.pkins");
-  const std::vector<unsigned char> occ_ref = file_of(dir + "/pk_rel_occ_ref.pkocc"),
-                                   inst_ref = file_of(dir + "/pk_rel_inst_ref.pkins");
+  const std::vector<unsigned char> occ_ref = read_file_bytes(dir + "/pk_rel_occ_ref.pkocc"),
+                                   inst_ref = read_file_bytes(dir + "/pk_rel_inst_ref.pkins");
   const std::uint64_t occ_digest = occupancy_digest(occ), inst_digest = instance_digest(inst);
   std::vector<std::vector<unsigned char>> own_occ(2), own_inst(2);
   std::vector<std::uint64_t> queried(2), loaded_occ(2), loaded_inst(2);
@@ -192,8 +187,8 @@ TEST(ReliabilityFusion, ConcurrentSavesAndLoadsOfOccupancyAndInstanceMaps) {
       const std::string mine = dir + "/pk_rel_own_" + std::to_string(t);
       occ.save(mine + ".pkocc");
       inst.save(mine + ".pkins");
-      own_occ[t] = file_of(mine + ".pkocc");
-      own_inst[t] = file_of(mine + ".pkins");
+      own_occ[t] = read_file_bytes(mine + ".pkocc");
+      own_inst[t] = read_file_bytes(mine + ".pkins");
       std::remove((mine + ".pkocc").c_str());
       std::remove((mine + ".pkins").c_str());
     });
@@ -217,8 +212,8 @@ TEST(ReliabilityFusion, ConcurrentSavesAndLoadsOfOccupancyAndInstanceMaps) {
     EXPECT_EQ(loaded_inst[t], inst_digest);
   }
   // the file in place after the racing saves is one whole save
-  EXPECT_EQ(file_of(dir + "/pk_rel_occ_shared.pkocc"), occ_ref);
-  EXPECT_EQ(file_of(dir + "/pk_rel_inst_shared.pkins"), inst_ref);
+  EXPECT_EQ(read_file_bytes(dir + "/pk_rel_occ_shared.pkocc"), occ_ref);
+  EXPECT_EQ(read_file_bytes(dir + "/pk_rel_inst_shared.pkins"), inst_ref);
   EXPECT_EQ(occupancy_digest(OccupancyMap::load(dir + "/pk_rel_occ_shared.pkocc")), occ_digest);
   EXPECT_EQ(instance_digest(InstanceMap::load(dir + "/pk_rel_inst_shared.pkins")), inst_digest);
   for (const char* f : {"/pk_rel_occ_ref.pkocc", "/pk_rel_inst_ref.pkins",

@@ -14,25 +14,11 @@
 #include <vector>
 
 #include "pilekit/pilekit.hpp"
-
-namespace {
-std::uint32_t crc32(const std::uint8_t* p, std::size_t n) {
-  std::uint32_t c = 0xFFFFFFFFu;
-  for (std::size_t i = 0; i < n; ++i) {
-    c ^= p[i];
-    for (int k = 0; k < 8; ++k) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
-  }
-  return c ^ 0xFFFFFFFFu;
-}
-}  // namespace
+#include "support/file_bytes.hpp"
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
   if (size < 1 || size > 1 << 16) return 0;
-  std::vector<std::uint8_t> bytes(data + 1, data + size);
-  if (data[0] & 1) {
-    const std::uint32_t c = crc32(bytes.data(), bytes.size());
-    for (int k = 0; k < 4; ++k) bytes.push_back(static_cast<std::uint8_t>(c >> (8 * k)));
-  }
+  const std::vector<unsigned char> bytes = pilekit::testdata::fuzz_file_bytes(data, size);
   try {
     if (bytes.size() >= 6 && std::memcmp(bytes.data(), "PKINSM", 6) == 0) {
       // an instance map file: its grids go through the occupancy loader, then its own checks
