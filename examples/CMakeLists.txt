@@ -81,6 +81,8 @@ if(PILEKIT_BUILD_TESTS)
   pilekit_cli_test(fuse_frames_help fuse_frames 0 "^usage: fuse_frames" --help)
   pilekit_cli_test(fuse_frames_bad_occ_voxel fuse_frames 2
                    "--occ-voxel must be a number in \\[0, 1\\], not '-1'" --occ-voxel -1)
+  pilekit_cli_test(fuse_frames_tiny_occ_voxel fuse_frames 2
+                   "--occ-voxel must be 0 \\(no map\\) or in" --occ-voxel 1e-6)
   pilekit_cli_test(fuse_frames_bad_out fuse_frames 1 "cannot create /dev/null/x"
                    --in /nonexistent --out /dev/null/x/fuse)
   pilekit_cli_test(pilekit_demo_unknown_option pilekit_demo 2 "unknown option --bogus" --bogus)

@@ -94,9 +94,11 @@ int main(int argc, char** argv) {
         max_frames = static_cast<int>(cli.integer(1, 1000000));
       else if (cli.is("--block-stride"))
         block_stride = static_cast<int>(cli.integer(1, 64));
-      else if (cli.is("--occ-voxel"))
+      else if (cli.is("--occ-voxel")) {
         occ_voxel = cli.real(0.0, 1.0);
-      else if (cli.is("--save-tsdf"))
+        if (occ_voxel > 0 && occ_voxel < 1e-5)  // (the smallest voxel an occupancy map takes)
+          throw pilekit_examples::CliError("--occ-voxel must be 0 (no map) or in [1e-5, 1]");
+      } else if (cli.is("--save-tsdf"))
         save_tsdf = true;
       else
         cli.unknown();
@@ -135,7 +137,6 @@ int main(int argc, char** argv) {
     c.block_stride = block_stride;  // (a bad value is refused by the volume, naming the field)
     TsdfVolume vol(c);
     double integrate_ms = 0, occupancy_ms = 0;
-    // (a size the map refuses, e.g. --occ-voxel 1e-6, is an error naming config.voxel_size)
     std::unique_ptr<OccupancyMap> occ;
     if (occ_voxel > 0) {
       OccupancyMapConfig oc;
@@ -176,8 +177,12 @@ int main(int argc, char** argv) {
       occ->save(prefix + ".pkocc");
       written.push_back(prefix + ".pkocc");
       if (OccupancyMap::octomap_export_available()) {  // (origin 0: voxels are OctoMap's)
-        occ->save_octomap_bt(prefix + ".bt");
-        written.push_back(prefix + ".bt");
+        try {
+          occ->save_octomap_bt(prefix + ".bt");
+          written.push_back(prefix + ".bt");
+        } catch (const Error& e) {  // (e.g. voxels beyond OctoMap's 16-bit keys at tiny sizes)
+          std::fprintf(stderr, "fuse_frames: no %s.bt: %s\n", prefix.c_str(), e.what());
+        }
       }
     }
     if (save_tsdf) {

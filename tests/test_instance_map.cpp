@@ -753,7 +753,8 @@ TEST(InstanceMap, SavedAndLoadedMapsTrackAndFuseAsTheOriginal) {
   const std::vector<Eigen::Vector3d> e = eyes();
   for (int k = 0; k < 4; ++k) map.integrate(frame_of(render(boxes, e[k]), n));
   ASSERT_EQ(map.instance_count(), n);
-  const std::string path = ::testing::TempDir() + "/pk_instance_map.pkins";
+  const std::string path =
+      testdata::unique_temp_path(::testing::TempDir(), "pk_instance_map.pkins");
   map.save(path);
   InstanceMap back = InstanceMap::load(path);
   ASSERT_EQ(back.instance_count(), map.instance_count());
@@ -807,7 +808,8 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
   InstanceMap map(pile_config());
   map.integrate(frame_of(render(boxes, eyes()[0]), n));
   ASSERT_GE(map.instance_count(), 2);
-  const std::string path = ::testing::TempDir() + "/pk_instance_bad.pkins";
+  const std::string path =
+      testdata::unique_temp_path(::testing::TempDir(), "pk_instance_bad.pkins");
   map.save(path);
   const std::vector<unsigned char> bytes = read_file_bytes(path);
   ASSERT_EQ(with_value<std::uint32_t>(bytes, 8, 1), bytes) << "version word or checksum moved";
@@ -838,7 +840,8 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
   // or at another pitch would be refused the same way), here a sparse grid at 2 cm
   OccupancyMapConfig other = pile_config().background;
   other.voxel_size = 0.02;
-  const std::string grid_path = ::testing::TempDir() + "/pk_instance_grid.pkocc";
+  const std::string grid_path =
+      testdata::unique_temp_path(::testing::TempDir(), "pk_instance_grid.pkocc");
   OccupancyMap(other).save(grid_path);
   const std::vector<unsigned char> grid = read_file_bytes(grid_path);
   std::remove(grid_path.c_str());
@@ -867,7 +870,8 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
       ThrowsError([&] { InstanceMap::load(path, Device::cpu(), std::uint64_t{2} << 30, 1000); },
                   ErrorCode::kInvalidArgument, "instance_memory_cap_bytes"));
   EXPECT_TRUE(ThrowsError([&] { InstanceMap::load(path, Device::cpu(), 20000); },
-                          ErrorCode::kResourceLimit, "background grid"));
+                          ErrorCode::kResourceLimit,
+                          std::vector<std::string>{"background grid", "can need"}));
   const InstanceMap capped =
       InstanceMap::load(path, Device::cpu(), std::uint64_t{1} << 30, std::uint64_t{32} << 20);
   EXPECT_EQ(capped.config().background.memory_cap_bytes, std::uint64_t{1} << 30);
@@ -884,7 +888,9 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
     return r;
   };
   EXPECT_TRUE(file_parse(flip, "checksum"));
-  EXPECT_TRUE(file_parse(std::vector<unsigned char>(bytes.begin(), bytes.end() - 50), "truncated"));
+  // (truncated: the last grid's length runs past the end, found before its bytes are read)
+  EXPECT_TRUE(
+      file_parse(std::vector<unsigned char>(bytes.begin(), bytes.end() - 50), "past the end"));
   EXPECT_TRUE(file_parse(foreign, "magic"));
   EXPECT_TRUE(file_parse(std::vector<unsigned char>(bytes.begin(), bytes.begin() + 64), "short"));
   EXPECT_TRUE(file_parse(with_value<std::uint64_t>(bytes, 80, count - 1), "after the last"));
@@ -893,6 +899,9 @@ TEST(InstanceMap, BadInstanceMapFilesAreRefused) {
   std::vector<unsigned char> cls = bytes;
   cls[first] ^= 0x01;
   EXPECT_TRUE(file_parse(cls, "checksum"));
+  // a grid length beyond the rest of the file, refused before any of it is read
+  EXPECT_TRUE(file_parse(with_value<std::uint64_t>(bytes, 128, std::uint64_t{1} << 40),
+                         "background grid runs past the end"));
   EXPECT_TRUE(SameIds(InstanceMap::load(path), map));
   EXPECT_TRUE(ThrowsError([&] { InstanceMap::load(path + ".missing"); }, ErrorCode::kIoError,
                           "cannot open"));

@@ -22,6 +22,7 @@
 #include "pilekit/occupancy.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 using testdata::ThrowsError;
@@ -412,7 +413,8 @@ TEST(OccupancyCuda, LoadedMapsHoldTheFilesVoxelsAndUpdateAsTheCpu) {
   OccupancyMap cpu(box_config());
   apply(cpu, all[0]);
   apply(cpu, all[1]);
-  const std::string path = ::testing::TempDir() + "/pk_occ_cuda_load.pkocc";
+  const std::string path =
+      testdata::unique_temp_path(::testing::TempDir(), "pk_occ_cuda_load.pkocc");
   cpu.save(path);
   std::ifstream in(path, std::ios::binary);
   const std::vector<char> bytes((std::istreambuf_iterator<char>(in)),

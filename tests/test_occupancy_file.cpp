@@ -84,7 +84,8 @@ TEST(OccupancyFile, RoundTripKeepsEveryVoxelAndLaterUpdatesAgree) {
     OccupancyMap m(c);
     insert(m, view(1, eyes[0]));
     insert(m, view(2, eyes[1]), /*projective=*/true);
-    const std::string path = ::testing::TempDir() + "/pk_occ_roundtrip_" + what + ".pkocc";
+    const std::string path =
+        testdata::unique_temp_path(::testing::TempDir(), "pk_occ_roundtrip_") + what + ".pkocc";
     m.save(path);
     OccupancyMap back = OccupancyMap::load(path);
     EXPECT_GT(m.observed_voxels().size(), 10000u) << what;
@@ -126,7 +127,7 @@ TEST(OccupancyFile, RoundTripKeepsEveryVoxelAndLaterUpdatesAgree) {
 TEST(OccupancyFile, EmptyMapsRoundTrip) {
   for (const OccupancyStorage storage :
        {OccupancyStorage::kDense, OccupancyStorage::kBlockSparse}) {
-    const std::string path = ::testing::TempDir() + "/pk_occ_empty.pkocc";
+    const std::string path = testdata::unique_temp_path(::testing::TempDir(), "pk_occ_empty.pkocc");
     OccupancyMap(map_config(storage)).save(path);
     EXPECT_EQ(read_file_bytes(path).size(), kHeader + 4);
     OccupancyMap back = OccupancyMap::load(path);
@@ -139,7 +140,7 @@ TEST(OccupancyFile, EmptyMapsRoundTrip) {
 TEST(OccupancyFile, BadFilesAreRefused) {
   OccupancyMap m(map_config(OccupancyStorage::kBlockSparse));
   insert(m, view(1, Eigen::Vector3d(0.05, -0.12, 0.75)));
-  const std::string path = ::testing::TempDir() + "/pk_occ_bad.pkocc";
+  const std::string path = testdata::unique_temp_path(::testing::TempDir(), "pk_occ_bad.pkocc");
   m.save(path);
   const std::vector<unsigned char> bytes = read_file_bytes(path);
   const std::size_t nblocks = (bytes.size() - kHeader - 4) / kBlock;
@@ -202,7 +203,8 @@ TEST(OccupancyFile, BadFilesAreRefused) {
   // a TSDF volume file is not an occupancy map, nor the other way round
   TsdfConfig tc;
   tc.voxel_size = 0.01;
-  const std::string tsdf_path = ::testing::TempDir() + "/pk_occ_bad.pktsdf";
+  const std::string tsdf_path =
+      testdata::unique_temp_path(::testing::TempDir(), "pk_occ_bad.pktsdf");
   TsdfVolume(tc).save(tsdf_path);
   EXPECT_TRUE(ThrowsError([&] { OccupancyMap::load(tsdf_path); }, ErrorCode::kParseError,
                           "not a pilekit occupancy map file"));
@@ -221,7 +223,8 @@ TEST(OccupancyFile, BadFilesAreRefused) {
 TEST(OccupancyFile, DenseBlocksMustLieInTheBox) {
   OccupancyMap m(map_config(OccupancyStorage::kDense));
   insert(m, view(1, Eigen::Vector3d(0.05, -0.12, 0.75)));
-  const std::string path = ::testing::TempDir() + "/pk_occ_dense_box.pkocc";
+  const std::string path =
+      testdata::unique_temp_path(::testing::TempDir(), "pk_occ_dense_box.pkocc");
   m.save(path);
   const std::vector<unsigned char> bytes = read_file_bytes(path);
   std::remove(path.c_str());
@@ -235,7 +238,7 @@ TEST(OccupancyFile, DenseBlocksMustLieInTheBox) {
 TEST(OccupancyFile, LoadHonoursTheCapAndSaveErrorsWriteNothing) {
   OccupancyMap m(map_config(OccupancyStorage::kBlockSparse));
   insert(m, view(1, Eigen::Vector3d(0.05, -0.12, 0.75)));
-  const std::string path = ::testing::TempDir() + "/pk_occ_cap.pkocc";
+  const std::string path = testdata::unique_temp_path(::testing::TempDir(), "pk_occ_cap.pkocc");
   m.save(path);
   const std::uint64_t size = read_file_bytes(path).size();
   const std::uint64_t blocks = (size - kHeader - 4) / kBlock;

@@ -5,6 +5,7 @@
 #include <gtest/gtest.h>
 #include <tbb/task_arena.h>
 
+#include <atomic>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -169,11 +170,11 @@ TEST(ReliabilityFusion, ConcurrentSavesAndLoadsOfOccupancyAndInstanceMaps) {
   const std::vector<std::int32_t> labels = mask_labels(scenes()[0]);
   inst.integrate(instance_frame(scenes()[0], labels));
   ASSERT_EQ(inst.instance_count(), 1);
-  const std::string dir = ::testing::TempDir();
-  occ.save(dir + "/pk_rel_occ_ref.pkocc");
-  inst.save(dir + "/pk_rel_inst_ref.pkins");
-  const std::vector<unsigned char> occ_ref = read_file_bytes(dir + "/pk_rel_occ_ref.pkocc"),
-                                   inst_ref = read_file_bytes(dir + "/pk_rel_inst_ref.pkins");
+  const std::string dir = testdata::unique_temp_path(::testing::TempDir(), "");  // (a prefix)
+  occ.save(dir + "pk_rel_occ_ref.pkocc");
+  inst.save(dir + "pk_rel_inst_ref.pkins");
+  const std::vector<unsigned char> occ_ref = read_file_bytes(dir + "pk_rel_occ_ref.pkocc"),
+                                   inst_ref = read_file_bytes(dir + "pk_rel_inst_ref.pkins");
   const std::uint64_t occ_digest = occupancy_digest(occ), inst_digest = instance_digest(inst);
   std::vector<std::vector<unsigned char>> own_occ(2), own_inst(2);
   std::vector<std::uint64_t> queried(2), loaded_occ(2), loaded_inst(2);
@@ -181,10 +182,10 @@ TEST(ReliabilityFusion, ConcurrentSavesAndLoadsOfOccupancyAndInstanceMaps) {
   for (int t = 0; t < 2; ++t)
     threads.emplace_back([&, t] {  // saves of the shared maps: to one path, then to its own
       for (int i = 0; i < 3; ++i) {
-        occ.save(dir + "/pk_rel_occ_shared.pkocc");
-        inst.save(dir + "/pk_rel_inst_shared.pkins");
+        occ.save(dir + "pk_rel_occ_shared.pkocc");
+        inst.save(dir + "pk_rel_inst_shared.pkins");
       }
-      const std::string mine = dir + "/pk_rel_own_" + std::to_string(t);
+      const std::string mine = dir + "pk_rel_own_" + std::to_string(t);
       occ.save(mine + ".pkocc");
       inst.save(mine + ".pkins");
       own_occ[t] = read_file_bytes(mine + ".pkocc");
@@ -212,13 +213,71 @@ TEST(ReliabilityFusion, ConcurrentSavesAndLoadsOfOccupancyAndInstanceMaps) {
     EXPECT_EQ(loaded_inst[t], inst_digest);
   }
   // the file in place after the racing saves is one whole save
-  EXPECT_EQ(read_file_bytes(dir + "/pk_rel_occ_shared.pkocc"), occ_ref);
-  EXPECT_EQ(read_file_bytes(dir + "/pk_rel_inst_shared.pkins"), inst_ref);
-  EXPECT_EQ(occupancy_digest(OccupancyMap::load(dir + "/pk_rel_occ_shared.pkocc")), occ_digest);
-  EXPECT_EQ(instance_digest(InstanceMap::load(dir + "/pk_rel_inst_shared.pkins")), inst_digest);
-  for (const char* f : {"/pk_rel_occ_ref.pkocc", "/pk_rel_inst_ref.pkins",
-                        "/pk_rel_occ_shared.pkocc", "/pk_rel_inst_shared.pkins"})
+  EXPECT_EQ(read_file_bytes(dir + "pk_rel_occ_shared.pkocc"), occ_ref);
+  EXPECT_EQ(read_file_bytes(dir + "pk_rel_inst_shared.pkins"), inst_ref);
+  EXPECT_EQ(occupancy_digest(OccupancyMap::load(dir + "pk_rel_occ_shared.pkocc")), occ_digest);
+  EXPECT_EQ(instance_digest(InstanceMap::load(dir + "pk_rel_inst_shared.pkins")), inst_digest);
+  for (const char* f : {"pk_rel_occ_ref.pkocc", "pk_rel_inst_ref.pkins", "pk_rel_occ_shared.pkocc",
+                        "pk_rel_inst_shared.pkins"})
     std::remove((dir + f).c_str());
+}
+
+// Loads of a path that another thread keeps replacing with maps of two sizes read one whole file
+// each time (the size comes from the opened file, not from a stat of the path before opening).
+TEST(ReliabilityFusion, LoadsBesideSavesOfAnotherSizeReadOneWholeFile) {
+  OccupancyMapConfig oc;
+  oc.voxel_size = 0.01;
+  OccupancyMap small(oc), big(oc);
+  small.insert_depth(DepthImage(scenes()[0].depth_f32()), scenes()[0].K, scenes()[0].T_W_C);
+  for (const auto& s : scenes()) big.insert_depth(DepthImage(s.depth_f32()), s.K, s.T_W_C);
+  InstanceMapConfig ic;
+  ic.background.voxel_size = 0.02;
+  InstanceMap one(ic), two(ic);
+  const std::vector<std::int32_t> la = mask_labels(scenes()[0]), lb = mask_labels(scenes()[1]);
+  one.integrate(instance_frame(scenes()[0], la));
+  two.integrate(instance_frame(scenes()[0], la));
+  two.integrate(instance_frame(scenes()[1], lb));
+  const std::string prefix = testdata::unique_temp_path(::testing::TempDir(), "pk_rel_swap");
+  const std::string occ_path = prefix + ".pkocc", inst_path = prefix + ".pkins";
+  small.save(occ_path);
+  big.save(prefix + ".big.pkocc");
+  ASSERT_NE(read_file_bytes(occ_path).size(), read_file_bytes(prefix + ".big.pkocc").size());
+  std::remove((prefix + ".big.pkocc").c_str());
+  one.save(inst_path);
+  const std::uint64_t occ_digests[2] = {occupancy_digest(small), occupancy_digest(big)};
+  const std::uint64_t inst_digests[2] = {instance_digest(one), instance_digest(two)};
+  std::atomic<bool> done{false};
+  std::atomic<int> loads{0}, failures{0};
+  std::vector<std::string> errors(2);
+  std::vector<std::thread> threads;
+  threads.emplace_back([&] {
+    for (int i = 0; i < 40; ++i) {
+      (i % 2 ? big : small).save(occ_path);
+      (i % 2 ? two : one).save(inst_path);
+    }
+    done = true;
+  });
+  for (int t = 0; t < 2; ++t)
+    threads.emplace_back([&, t] {
+      while (!done || loads < 8) {
+        try {
+          const std::uint64_t a = occupancy_digest(OccupancyMap::load(occ_path));
+          const std::uint64_t b = instance_digest(InstanceMap::load(inst_path));
+          if ((a != occ_digests[0] && a != occ_digests[1]) ||
+              (b != inst_digests[0] && b != inst_digests[1]))
+            ++failures;
+        } catch (const Error& e) {
+          ++failures;
+          errors[t] = e.what();
+        }
+        ++loads;
+      }
+    });
+  for (auto& th : threads) th.join();
+  EXPECT_EQ(failures.load(), 0) << errors[0] << " / " << errors[1];
+  EXPECT_GE(loads.load(), 8);
+  std::remove(occ_path.c_str());
+  std::remove(inst_path.c_str());
 }
 
 TEST(ReliabilityFusion, RefusedTsdfAndOccupancyUpdatesLeaveEveryVoxelUnchanged) {

@@ -88,17 +88,43 @@ std::uint32_t crc32(const unsigned char* p, std::size_t n, std::uint32_t previou
   return c ^ 0xFFFFFFFFu;
 }
 
+ReadableFile::ReadableFile(const std::string& path, const std::string& who) : path_(path) {
+  fd_ = ::open(path.c_str(), O_RDONLY | O_NONBLOCK | O_CLOEXEC);
+  if (fd_ < 0)
+    fail(ErrorCode::kIoError, who + ": cannot open " + path + ": " + std::strerror(errno));
+  struct stat st;
+  if (::fstat(fd_, &st) != 0 || !S_ISREG(st.st_mode)) {
+    ::close(fd_);
+    fd_ = -1;
+    fail(ErrorCode::kIoError, who + ": cannot open " + path + " (not a regular file)");
+  }
+  size_ = static_cast<std::uint64_t>(st.st_size);
+}
+
+ReadableFile::~ReadableFile() {
+  if (fd_ >= 0) ::close(fd_);
+}
+
+void ReadableFile::read(void* p, std::size_t n) {
+  unsigned char* out = static_cast<unsigned char*>(p);
+  std::size_t done = 0;
+  while (done < n) {
+    const ssize_t r = ::read(fd_, out + done, n - done);
+    if (r < 0 && errno == EINTR) continue;
+    if (r <= 0) fail(ErrorCode::kIoError, "reading " + path_ + " failed");
+    done += static_cast<std::size_t>(r);
+  }
+}
+
 std::vector<unsigned char> read_whole_file(const std::string& path, std::uint64_t most,
                                            std::uint64_t cap, const std::string& who,
                                            const std::string& what) {
-  // a regular file, checked before opening (opening a FIFO would wait for a writer)
-  const std::uint64_t size = regular_file_size(path, who);
+  ReadableFile f(path, who);
+  const std::uint64_t size = f.size();
   if (size > most)
     fail(ErrorCode::kResourceLimit, what + " " + path + " has " + std::to_string(size) +
                                         " bytes: more than anything within memory_cap_bytes = " +
                                         std::to_string(cap) + " can need");
-  std::ifstream in(path, std::ios::binary);
-  if (!in) fail(ErrorCode::kIoError, "cannot open " + what + " " + path);
   std::vector<unsigned char> bytes;
   try {
     bytes.resize(static_cast<std::size_t>(size));
@@ -106,9 +132,7 @@ std::vector<unsigned char> read_whole_file(const std::string& path, std::uint64_
     fail(ErrorCode::kOutOfMemory,
          "no memory to read the " + std::to_string(size) + "-byte file " + path);
   }
-  in.read(reinterpret_cast<char*>(bytes.data()), static_cast<std::streamsize>(bytes.size()));
-  if (static_cast<std::size_t>(in.gcount()) != bytes.size())
-    fail(ErrorCode::kIoError, "reading " + path + " failed");
+  f.read(bytes.data(), bytes.size());
   return bytes;
 }
 

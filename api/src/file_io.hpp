@@ -29,6 +29,27 @@ std::uint64_t regular_file_size(const std::string& path, const std::string& who)
 /// True for a readable regular file (a directory opens as an ifstream on Linux, so check).
 bool readable_regular_file(const std::string& path);
 
+/// A regular file open for reading, its size taken from the open descriptor (fstat), so that a
+/// file renamed over the path by a concurrent write_file_atomically is either the one read, whole,
+/// or not opened at all (a stat of the path before opening could see the other file's size).
+/// Opened with O_NONBLOCK, so that a FIFO does not wait for a writer before it is refused.
+class ReadableFile {
+ public:
+  /// kIoError naming `who` and the path: cannot open, or not a regular file.
+  ReadableFile(const std::string& path, const std::string& who);
+  ~ReadableFile();
+  ReadableFile(const ReadableFile&) = delete;
+  ReadableFile& operator=(const ReadableFile&) = delete;
+  std::uint64_t size() const { return size_; }
+  /// The next n bytes into p; kIoError naming the path when a read fails or the file ends first.
+  void read(void* p, std::size_t n);
+
+ private:
+  int fd_ = -1;
+  std::uint64_t size_ = 0;
+  std::string path_;
+};
+
 /// CRC-32 (IEEE 802.3, reflected, as zlib's crc32) of n bytes: the checksum that ends the
 /// library's volume and map files (TsdfVolume, OccupancyMap, InstanceMap). Chains as zlib's:
 /// crc32(b, nb, crc32(a, na)) is the CRC-32 of a followed by b.

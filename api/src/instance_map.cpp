@@ -3,7 +3,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
-#include <fstream>
 #include <new>
 #include <string>
 #include <vector>
@@ -610,14 +609,17 @@ class MemorySource final : public InstanceMap::Source {
 
 class FileSource final : public InstanceMap::Source {
  public:
-  FileSource(const std::string& path, std::uint64_t size)
-      : in_(path, std::ios::binary), path_(path), left_(size - 4) {
-    if (!in_) fail(ErrorCode::kIoError, "cannot open instance map file " + path);
+  explicit FileSource(const std::string& path) : file_(path, "InstanceMap::load") {
+    if (file_.size() < kInstanceHeader + 4)
+      instance_parse_fail("too short (" + str(file_.size()) + " bytes) to hold a header");
+    left_ = file_.size() - 4;
   }
   const unsigned char* take(std::uint64_t n, const std::string& what) override {
     if (n > left_) instance_parse_fail("truncated in " + what);
+    // (a large grid's buffer is given back before the small reads that follow it)
+    if (buf_.capacity() > 2 * n + 4096) std::vector<unsigned char>().swap(buf_);
     buf_.resize(static_cast<std::size_t>(n));
-    read(buf_.data(), n);
+    file_.read(buf_.data(), buf_.size());
     crc_ = detail::crc32(buf_.data(), buf_.size(), crc_);
     left_ -= n;
     return buf_.data();
@@ -625,20 +627,14 @@ class FileSource final : public InstanceMap::Source {
   std::uint64_t left() const override { return left_; }
   void finish() override {
     unsigned char c[4];
-    read(c, 4);
+    file_.read(c, 4);
     if (detail::get_bytes<std::uint32_t>(c, 0) != crc_)
       instance_parse_fail("checksum mismatch (corrupt or truncated)");
   }
 
  private:
-  void read(unsigned char* p, std::uint64_t n) {
-    in_.read(reinterpret_cast<char*>(p), static_cast<std::streamsize>(n));
-    if (static_cast<std::uint64_t>(in_.gcount()) != n)
-      fail(ErrorCode::kIoError, "reading " + path_ + " failed");
-  }
-  std::ifstream in_;
-  std::string path_;
-  std::uint64_t left_;
+  detail::ReadableFile file_;  // (its size from the open file: see ReadableFile)
+  std::uint64_t left_ = 0;
   std::uint32_t crc_ = 0;
   std::vector<unsigned char> buf_;
 };
@@ -659,6 +655,7 @@ void check_instance_magic(const unsigned char* h) {
 OccupancyMap load_grid(InstanceMap::Source& src, std::uint64_t cap, const std::string& name,
                        const char* cap_name) {
   const std::uint64_t n = detail::get_bytes<std::uint64_t>(src.take(8, name), 0);
+  if (n > src.left()) instance_parse_fail(name + " runs past the end of the file");
   // (a stored block takes fewer bytes than in memory, see OccupancyMap::load)
   const std::uint64_t most = cap >= (std::uint64_t{1} << 62) ? ~std::uint64_t{0} : 132 + cap;
   if (n > most)
@@ -675,7 +672,7 @@ OccupancyMap load_grid(InstanceMap::Source& src, std::uint64_t cap, const std::s
 
 }  // namespace
 
-InstanceMap::InstanceMap(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+InstanceMap::InstanceMap(std::unique_ptr<Impl> impl, FromParts) : impl_(std::move(impl)) {}
 
 InstanceMap InstanceMap::load_parts(Source& src, Device device, std::uint64_t background_cap,
                                     std::uint64_t instance_cap) {
@@ -740,17 +737,13 @@ InstanceMap InstanceMap::load_parts(Source& src, Device device, std::uint64_t ba
     }
     if (src.left() != 0) instance_parse_fail("bytes after the last instance");
     src.finish();
-    return InstanceMap(std::move(impl));
+    return InstanceMap(std::move(impl), FromParts{});
   });
 }
 
 InstanceMap InstanceMap::load(const std::string& path, Device device, std::uint64_t background_cap,
                               std::uint64_t instance_cap) {
-  // (a regular file, checked before opening: opening a FIFO would wait for a writer)
-  const std::uint64_t size = detail::regular_file_size(path, "InstanceMap::load");
-  if (size < kInstanceHeader + 4)
-    instance_parse_fail("too short (" + str(size) + " bytes) to hold a header");
-  FileSource src(path, size);
+  FileSource src(path);
   return load_parts(src, device, background_cap, instance_cap);
 }
 

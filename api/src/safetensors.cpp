@@ -314,13 +314,10 @@ TensorDict parse_safetensors(const void* bytes, std::size_t size) {
 
 namespace {
 
-/// Reads the `len`-byte regular file `path` (its size from detail::regular_file_size) and parses it.
-TensorDict read_file(const std::string& path, std::uint64_t len) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) fail(ErrorCode::kIoError, "read_safetensors: cannot open '" + path + "'");
-  std::vector<std::uint8_t> buf(static_cast<std::size_t>(len));
-  if (len > 0 && !f.read(reinterpret_cast<char*>(buf.data()), static_cast<std::streamsize>(len)))
-    fail(ErrorCode::kIoError, "read_safetensors: cannot read '" + path + "'");
+/// Reads the regular file opened as `f` (its size from the open descriptor) and parses it.
+TensorDict read_file(const std::string& path, detail::ReadableFile& f) {
+  std::vector<std::uint8_t> buf(static_cast<std::size_t>(f.size()));
+  f.read(buf.data(), buf.size());
   try {
     return parse_safetensors(buf.data(), buf.size());
   } catch (const Error& e) {
@@ -331,8 +328,8 @@ TensorDict read_file(const std::string& path, std::uint64_t len) {
 }  // namespace
 
 TensorDict read_safetensors(const std::string& path) {
-  const std::uint64_t len = detail::regular_file_size(path, "read_safetensors");
-  return detail::out_of_memory_as_error("read_safetensors", [&] { return read_file(path, len); });
+  detail::ReadableFile f(path, "read_safetensors");
+  return detail::out_of_memory_as_error("read_safetensors", [&] { return read_file(path, f); });
 }
 
 std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, StorageDtype dtype) {

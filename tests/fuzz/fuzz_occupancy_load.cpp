@@ -9,7 +9,10 @@
 
 #include <cstdint>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
+#include <fstream>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -21,14 +24,34 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   const std::vector<unsigned char> bytes = pilekit::testdata::fuzz_file_bytes(data, size);
   try {
     if (bytes.size() >= 6 && std::memcmp(bytes.data(), "PKINSM", 6) == 0) {
-      // an instance map file: its grids go through the occupancy loader, then its own checks
-      pilekit::InstanceMap im =
-          pilekit::InstanceMap::load_from_memory(bytes.data(), bytes.size(), pilekit::Device::cpu(),
-                                                 std::uint64_t{64} << 20, std::uint64_t{16} << 20);
-      for (int id = 0; id < im.instance_count(); ++id) (void)im.instance(id).observed_voxels();
+      // an instance map file: its grids go through the occupancy loader, then its own checks;
+      // the same bytes through a file too (load reads it grid by grid, its checksum last): the
+      // two readers must accept and refuse the same inputs
       static const std::string ipath =
           "/tmp/fuzz_occupancy_load_" + std::to_string(::getpid()) + ".pkins";
-      im.save(ipath);
+      {
+        std::ofstream f(ipath, std::ios::binary);
+        f.write(reinterpret_cast<const char*>(bytes.data()),
+                static_cast<std::streamsize>(bytes.size()));
+      }
+      const std::uint64_t caps[2] = {std::uint64_t{64} << 20, std::uint64_t{16} << 20};
+      bool from_file = true;
+      try {
+        pilekit::InstanceMap::load(ipath, pilekit::Device::cpu(), caps[0], caps[1]);
+      } catch (const pilekit::Error&) {
+        from_file = false;
+      }
+      std::remove(ipath.c_str());
+      std::unique_ptr<pilekit::InstanceMap> im;
+      try {
+        im = std::make_unique<pilekit::InstanceMap>(pilekit::InstanceMap::load_from_memory(
+            bytes.data(), bytes.size(), pilekit::Device::cpu(), caps[0], caps[1]));
+      } catch (const pilekit::Error&) {
+      }
+      if (from_file != (im != nullptr)) std::abort();
+      if (!im) return 0;
+      for (int id = 0; id < im->instance_count(); ++id) (void)im->instance(id).observed_voxels();
+      im->save(ipath);
       pilekit::InstanceMap::load(ipath);
       std::remove(ipath.c_str());
       return 0;

@@ -4,6 +4,8 @@
 // and the loader fuzzers. The CRC-32 here is written out bit by bit, independently of the
 // library's table-driven one.
 
+#include <unistd.h>
+
 #include <cstddef>
 #include <cstdint>
 #include <cstring>
@@ -22,6 +24,12 @@ inline std::uint32_t crc32_bitwise(const unsigned char* p, std::size_t n) {
     for (int k = 0; k < 8; ++k) c = (c >> 1) ^ (0xEDB88320u & (0u - (c & 1u)));
   }
   return c ^ 0xFFFFFFFFu;
+}
+
+/// dir/<pid>_name: a temporary file name of this process's own (the sanitizer and normal test
+/// binaries may run at the same time, e.g. under make -j).
+inline std::string unique_temp_path(const std::string& dir, const std::string& name) {
+  return dir + "/" + std::to_string(::getpid()) + "_" + name;
 }
 
 /// The bytes of the file at `path` (empty when it cannot be read).

@@ -145,13 +145,13 @@ class InstanceMap {
   /// config().instance_memory_cap_bytes = instance_memory_cap_bytes, and each grid must fit its
   /// cap as loaded (kResourceLimit; a cap below one block of a sparse grid is
   /// kInvalidArgument). load() reads the file grid by grid and refuses a grid whose length is
-  /// beyond any grid within its cap before reading it (so a file costs about the memory of the
-  /// map it holds; its checksum is checked at the end); load_from_memory checks the checksum
-  /// first. Throws kIoError (unreadable, not a regular file), kParseError (not a pilekit
-  /// instance map file, unsupported version, truncated, checksum mismatch, an inconsistent
+  /// beyond the rest of the file or any grid within its cap before reading it (so a file costs
+  /// about the memory of the map it holds plus one grid's bytes; its checksum is checked at the
+  /// end); load_from_memory checks the checksum first. The caps and the device are checked before
+  /// the header's fields. Throws kIoError (unreadable, not a regular file), kParseError (not a
+  /// pilekit instance map file, unsupported version, truncated, checksum mismatch, an inconsistent
   /// header, a grid file that OccupancyMap::load refuses or whose geometry is not the
-  /// configuration's), kResourceLimit, kOutOfMemory, and the constructor's device errors (the
-  /// device is checked first).
+  /// configuration's), kResourceLimit, kOutOfMemory, and the constructor's device errors.
   static InstanceMap load(const std::string& path, Device device = Device::cpu(),
                           std::uint64_t background_memory_cap_bytes = std::uint64_t{2} << 30,
                           std::uint64_t instance_memory_cap_bytes = std::uint64_t{256} << 20);
@@ -168,7 +168,8 @@ class InstanceMap {
   class Source;  ///< implementation detail: load()'s reader (bytes in memory, or a file)
 
  private:
-  explicit InstanceMap(std::unique_ptr<Impl> impl);
+  struct FromParts {};  // (a tag: a one-argument constructor would make InstanceMap({}) ambiguous)
+  InstanceMap(std::unique_ptr<Impl> impl, FromParts);
   static InstanceMap load_parts(Source& src, Device device, std::uint64_t background_cap,
                                 std::uint64_t instance_cap);
   InstanceFusionResult integrate_frame(const InstanceFrame& frame);
