@@ -109,7 +109,7 @@ int main(int argc, char** argv) {
   if (cli.help()) return 0;
   if (prefix.empty() || prefix.back() == '/') {
     std::fprintf(stderr,
-                 "fuse_frames: --out is a file prefix (PREFIX.ply, PREFIX.json), not '%s'\n",
+                 "fuse_frames: --out is a file prefix (PREFIX.ply, PREFIX.json, ...), not '%s'\n",
                  prefix.c_str());
     return 2;
   }

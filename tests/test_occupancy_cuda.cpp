@@ -416,9 +416,7 @@ TEST(OccupancyCuda, LoadedMapsHoldTheFilesVoxelsAndUpdateAsTheCpu) {
   const std::string path =
       testdata::unique_temp_path(::testing::TempDir(), "pk_occ_cuda_load.pkocc");
   cpu.save(path);
-  std::ifstream in(path, std::ios::binary);
-  const std::vector<char> bytes((std::istreambuf_iterator<char>(in)),
-                                std::istreambuf_iterator<char>());
+  const std::vector<unsigned char> bytes = testdata::read_file_bytes(path);
   std::vector<std::pair<std::string, OccupancyMap>> maps;
   maps.emplace_back("emulated", detail::occupancy_load_cuda_emulated(bytes.data(), bytes.size()));
   if (Device::cuda(0).is_available())
@@ -443,9 +441,7 @@ TEST(OccupancyCuda, LoadedMapsHoldTheFilesVoxelsAndUpdateAsTheCpu) {
   OccupancyMap s(sparse);
   apply(s, all[0]);
   s.save(path);
-  std::ifstream sin(path, std::ios::binary);
-  const std::vector<char> sb((std::istreambuf_iterator<char>(sin)),
-                             std::istreambuf_iterator<char>());
+  const std::vector<unsigned char> sb = testdata::read_file_bytes(path);
   std::remove(path.c_str());
   EXPECT_TRUE(ThrowsError([&] { detail::occupancy_load_cuda_emulated(sb.data(), sb.size()); },
                           ErrorCode::kUnsupported, "storage"));

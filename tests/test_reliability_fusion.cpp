@@ -251,7 +251,10 @@ TEST(ReliabilityFusion, LoadsBesideSavesOfAnotherSizeReadOneWholeFile) {
   std::vector<std::string> errors(2);
   std::vector<std::thread> threads;
   threads.emplace_back([&] {
+    // (each pair of saves waits for a load after the previous pair: loads and saves interleave
+    // however the threads are scheduled)
     for (int i = 0; i < 40; ++i) {
+      while (loads.load() < i / 2 + 1) std::this_thread::yield();
       (i % 2 ? big : small).save(occ_path);
       (i % 2 ? two : one).save(inst_path);
     }
@@ -259,7 +262,7 @@ TEST(ReliabilityFusion, LoadsBesideSavesOfAnotherSizeReadOneWholeFile) {
   });
   for (int t = 0; t < 2; ++t)
     threads.emplace_back([&, t] {
-      while (!done || loads < 8) {
+      while (!done) {
         try {
           const std::uint64_t a = occupancy_digest(OccupancyMap::load(occ_path));
           const std::uint64_t b = instance_digest(InstanceMap::load(inst_path));
@@ -274,8 +277,8 @@ TEST(ReliabilityFusion, LoadsBesideSavesOfAnotherSizeReadOneWholeFile) {
       }
     });
   for (auto& th : threads) th.join();
-  EXPECT_EQ(failures.load(), 0) << errors[0] << " / " << errors[1];
-  EXPECT_GE(loads.load(), 8);
+  EXPECT_EQ(failures.load(), 0) << errors[0] << " / " << errors[1] << " (" << loads.load()
+                                << " loads)";
   std::remove(occ_path.c_str());
   std::remove(inst_path.c_str());
 }

@@ -88,7 +88,11 @@ std::uint32_t crc32(const unsigned char* p, std::size_t n, std::uint32_t previou
   return c ^ 0xFFFFFFFFu;
 }
 
-ReadableFile::ReadableFile(const std::string& path, const std::string& who) : path_(path) {
+ReadableFile::ReadableFile(const std::string& path, const std::string& who)
+    : path_(path), who_(who) {
+  // Refused before opening when the path is not a regular file (opening a device node or a FIFO
+  // can have effects of its own); the opened file's fstat below is what counts, though.
+  regular_file_size(path, who);
   fd_ = ::open(path.c_str(), O_RDONLY | O_NONBLOCK | O_CLOEXEC);
   if (fd_ < 0)
     fail(ErrorCode::kIoError, who + ": cannot open " + path + ": " + std::strerror(errno));
@@ -111,7 +115,10 @@ void ReadableFile::read(void* p, std::size_t n) {
   while (done < n) {
     const ssize_t r = ::read(fd_, out + done, n - done);
     if (r < 0 && errno == EINTR) continue;
-    if (r <= 0) fail(ErrorCode::kIoError, "reading " + path_ + " failed");
+    if (r < 0)
+      fail(ErrorCode::kIoError, who_ + ": reading " + path_ + " failed: " + std::strerror(errno));
+    if (r == 0)
+      fail(ErrorCode::kIoError, who_ + ": reading " + path_ + " failed: the file ended early");
     done += static_cast<std::size_t>(r);
   }
 }

@@ -32,7 +32,9 @@ bool readable_regular_file(const std::string& path);
 /// A regular file open for reading, its size taken from the open descriptor (fstat), so that a
 /// file renamed over the path by a concurrent write_file_atomically is either the one read, whole,
 /// or not opened at all (a stat of the path before opening could see the other file's size).
-/// Opened with O_NONBLOCK, so that a FIFO does not wait for a writer before it is refused.
+/// A path that is not a regular file is refused before it is opened (regular_file_size); the
+/// opened file is checked again (O_NONBLOCK, so that a FIFO swapped in meanwhile does not wait
+/// for a writer).
 class ReadableFile {
  public:
   /// kIoError naming `who` and the path: cannot open, or not a regular file.
@@ -47,7 +49,7 @@ class ReadableFile {
  private:
   int fd_ = -1;
   std::uint64_t size_ = 0;
-  std::string path_;
+  std::string path_, who_;
 };
 
 /// CRC-32 (IEEE 802.3, reflected, as zlib's crc32) of n bytes: the checksum that ends the

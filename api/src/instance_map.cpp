@@ -656,9 +656,7 @@ OccupancyMap load_grid(InstanceMap::Source& src, std::uint64_t cap, const std::s
                        const char* cap_name) {
   const std::uint64_t n = detail::get_bytes<std::uint64_t>(src.take(8, name), 0);
   if (n > src.left()) instance_parse_fail(name + " runs past the end of the file");
-  // (a stored block takes fewer bytes than in memory, see OccupancyMap::load)
-  const std::uint64_t most = cap >= (std::uint64_t{1} << 62) ? ~std::uint64_t{0} : 132 + cap;
-  if (n > most)
+  if (n > detail::occupancy_file_bound(cap))
     fail(ErrorCode::kResourceLimit, name + " has " + str(n) + " bytes: more than any grid within " +
                                         cap_name + " = " + str(cap) + " can need");
   const unsigned char* p = src.take(n, name);

@@ -76,6 +76,12 @@ void check_sensor_in_key_range(const cpu::OccupancyStore& s, const Eigen::Vector
 /// Options a CUDA map refuses (kUnsupported): early_exit.
 void check_cuda_options(const OccupancyUpdateOptions& o);
 void check_depth_image(const DepthImage& depth, Device device, const std::string& name);
+/// The most bytes an occupancy map file of a map within `cap` can have: a stored block takes
+/// 2,064 bytes and at least 2,176 in memory, so no more than the 128-byte header, the checksum
+/// and the cap (OccupancyMap::load, and each grid of an InstanceMap file).
+inline std::uint64_t occupancy_file_bound(std::uint64_t cap) {
+  return cap >= (std::uint64_t{1} << 62) ? ~std::uint64_t{0} : 132 + cap;
+}
 /// The bytes OccupancyMap::save writes for `m` (api/src/volume_io_occupancy.cpp; InstanceMap's
 /// files hold its grids so).
 std::vector<unsigned char> occupancy_file_bytes(const OccupancyMap& m);

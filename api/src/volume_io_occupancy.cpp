@@ -213,11 +213,8 @@ void OccupancyMap::save(const std::string& path) const {
 }
 
 OccupancyMap OccupancyMap::load(const std::string& path, Device device, std::uint64_t cap) {
-  // A stored block takes 2,064 bytes and at least 2,176 in memory, so no file of a map within the
-  // cap is longer than the header, the checksum and the cap.
-  const std::uint64_t most = cap >= (std::uint64_t{1} << 62) ? ~std::uint64_t{0} : 132 + cap;
-  const std::vector<unsigned char> bytes =
-      detail::read_whole_file(path, most, cap, "OccupancyMap::load", "occupancy map file");
+  const std::vector<unsigned char> bytes = detail::read_whole_file(
+      path, detail::occupancy_file_bound(cap), cap, "OccupancyMap::load", "occupancy map file");
   return load_from_memory(bytes.data(), bytes.size(), device, cap);
 }
 

@@ -147,8 +147,9 @@ class InstanceMap {
   /// kInvalidArgument). load() reads the file grid by grid and refuses a grid whose length is
   /// beyond the rest of the file or any grid within its cap before reading it (so a file costs
   /// about the memory of the map it holds plus one grid's bytes; its checksum is checked at the
-  /// end); load_from_memory checks the checksum first. The caps and the device are checked before
-  /// the header's fields. Throws kIoError (unreadable, not a regular file), kParseError (not a
+  /// end); load_from_memory checks the checksum first. After the magic, version and header size
+  /// (and in memory the checksum), the caps and the device are checked before the other header
+  /// fields. Throws kIoError (unreadable, not a regular file), kParseError (not a
   /// pilekit instance map file, unsupported version, truncated, checksum mismatch, an inconsistent
   /// header, a grid file that OccupancyMap::load refuses or whose geometry is not the
   /// configuration's), kResourceLimit, kOutOfMemory, and the constructor's device errors.

@@ -243,7 +243,8 @@ class OccupancyMap {
   /// mismatch, an inconsistent header, blocks out of order or outside the map, log-odds outside
   /// the sensor model's clamps), kResourceLimit when the map needs more than memory_cap_bytes (a
   /// file larger than any such map is refused before it is read), kInvalidArgument when a
-  /// block-sparse map's memory_cap_bytes holds no block (14,532 bytes), kOutOfMemory, and the
+  /// block-sparse map's memory_cap_bytes holds no block (14,532 bytes; load() of a path usually
+  /// meets the file-size bound first, kResourceLimit), kOutOfMemory, and the
   /// constructor's device errors (kDeviceUnavailable; kUnsupported for a block-sparse map on
   /// CUDA).
   static OccupancyMap load(const std::string& path, Device device = Device::cpu(),
