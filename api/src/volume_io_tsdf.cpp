@@ -31,14 +31,8 @@ constexpr std::uint32_t kVersion = 1;
 constexpr std::size_t kHeaderBytes = 128;
 
 using detail::crc32;
-template <typename T>
-void put(std::vector<unsigned char>& b, std::size_t at, T v) {
-  detail::put_bytes(b, at, v);
-}
-template <typename T>
-T get(const unsigned char* b, std::size_t at) {
-  return detail::get_bytes<T>(b, at);
-}
+using detail::get_bytes;
+using detail::put_bytes;
 
 std::size_t block_bytes(const TsdfConfig& c) {
   return 8 + kernels::kTsdfBlockVoxels * TsdfVolume::bytes_per_voxel(c);
@@ -60,22 +54,22 @@ std::vector<unsigned char> serialize(const TsdfVolume::Impl& v) {
   const std::size_t bb = block_bytes(c);
   std::vector<unsigned char> out(kHeaderBytes + ids.size() * bb + 4, 0);
   std::memcpy(out.data(), kMagic, 8);
-  put<std::uint32_t>(out, 8, kVersion);
-  put<std::uint32_t>(out, 12, kHeaderBytes);
-  put<std::uint32_t>(out, 16, c.storage == TsdfStorage::kDense ? 0 : 1);
-  put<std::uint32_t>(out, 20, c.sdf_mode == SdfMode::kAlongRay ? 0 : 1);
-  put<std::uint32_t>(out, 24, (c.with_color ? 1u : 0u) | (c.with_labels ? 2u : 0u));
-  put<std::uint32_t>(out, 28, static_cast<std::uint32_t>(c.num_labels));
+  put_bytes<std::uint32_t>(out, 8, kVersion);
+  put_bytes<std::uint32_t>(out, 12, kHeaderBytes);
+  put_bytes<std::uint32_t>(out, 16, c.storage == TsdfStorage::kDense ? 0 : 1);
+  put_bytes<std::uint32_t>(out, 20, c.sdf_mode == SdfMode::kAlongRay ? 0 : 1);
+  put_bytes<std::uint32_t>(out, 24, (c.with_color ? 1u : 0u) | (c.with_labels ? 2u : 0u));
+  put_bytes<std::uint32_t>(out, 28, static_cast<std::uint32_t>(c.num_labels));
   const double d[9] = {c.voxel_size, c.truncation, c.max_weight, c.origin[0],
                        c.origin[1],  c.origin[2],  c.min_depth,  c.max_depth};
-  for (int i = 0; i < 8; ++i) put<double>(out, 32 + 8 * i, d[i]);
-  for (int i = 0; i < 3; ++i) put<std::int32_t>(out, 96 + 4 * i, c.dims[i]);
-  put<std::uint32_t>(out, 108, static_cast<std::uint32_t>(c.block_stride));
-  put<std::uint64_t>(out, 112, ids.size());
+  for (int i = 0; i < 8; ++i) put_bytes<double>(out, 32 + 8 * i, d[i]);
+  for (int i = 0; i < 3; ++i) put_bytes<std::int32_t>(out, 96 + 4 * i, c.dims[i]);
+  put_bytes<std::uint32_t>(out, 108, static_cast<std::uint32_t>(c.block_stride));
+  put_bytes<std::uint64_t>(out, 112, ids.size());
   std::size_t at = kHeaderBytes;
   for (std::int64_t id : ids) {
     const std::size_t i = static_cast<std::size_t>(id);
-    put<std::uint64_t>(out, at, s.keys[i]);
+    put_bytes<std::uint64_t>(out, at, s.keys[i]);
     at += 8;
     std::memcpy(out.data() + at, s.tsdf.block(i), 512 * sizeof(kernels::TsdfVoxel));
     at += 512 * sizeof(kernels::TsdfVoxel);
@@ -88,7 +82,7 @@ std::vector<unsigned char> serialize(const TsdfVolume::Impl& v) {
       at += 512 * sizeof(kernels::TsdfLabel);
     }
   }
-  put<std::uint32_t>(out, at, crc32(out.data(), at));
+  put_bytes<std::uint32_t>(out, at, crc32(out.data(), at));
   return out;
 }
 
@@ -130,35 +124,36 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
   const unsigned char* b = static_cast<const unsigned char*>(data);
   if (size < kHeaderBytes + 4) parse_fail("too short (" + str(size) + " bytes) to hold a header");
   if (std::memcmp(b, kMagic, 8) != 0) parse_fail("not a pilekit TSDF file (bad magic)");
-  const std::uint32_t version = get<std::uint32_t>(b, 8);
+  const std::uint32_t version = get_bytes<std::uint32_t>(b, 8);
   if (version != kVersion) parse_fail("unsupported version " + str(version));
-  if (get<std::uint32_t>(b, 12) != kHeaderBytes) parse_fail("bad header size");
-  const std::uint32_t crc_stored = get<std::uint32_t>(b, size - 4);
+  if (get_bytes<std::uint32_t>(b, 12) != kHeaderBytes) parse_fail("bad header size");
+  const std::uint32_t crc_stored = get_bytes<std::uint32_t>(b, size - 4);
   if (crc32(b, size - 4) != crc_stored) parse_fail("checksum mismatch (corrupt or truncated)");
   TsdfConfig c;
-  const std::uint32_t storage = get<std::uint32_t>(b, 16), mode = get<std::uint32_t>(b, 20),
-                      flags = get<std::uint32_t>(b, 24);
+  const std::uint32_t storage = get_bytes<std::uint32_t>(b, 16),
+                      mode = get_bytes<std::uint32_t>(b, 20),
+                      flags = get_bytes<std::uint32_t>(b, 24);
   if (storage > 1 || mode > 1 || flags > 3) parse_fail("bad storage, mode or flags");
   c.storage = storage == 0 ? TsdfStorage::kDense : TsdfStorage::kBlockSparse;
   c.sdf_mode = mode == 0 ? SdfMode::kAlongRay : SdfMode::kAlongZ;
   c.with_color = flags & 1;
   c.with_labels = flags & 2;
-  const std::uint32_t nl = get<std::uint32_t>(b, 28);
+  const std::uint32_t nl = get_bytes<std::uint32_t>(b, 28);
   if (nl > 65536) parse_fail("bad num_labels");
   c.num_labels = static_cast<int>(nl);
-  c.voxel_size = get<double>(b, 32);
-  c.truncation = get<double>(b, 40);
-  c.max_weight = get<double>(b, 48);
-  for (int i = 0; i < 3; ++i) c.origin[i] = get<double>(b, 56 + 8 * i);
-  c.min_depth = get<double>(b, 80);
-  c.max_depth = get<double>(b, 88);
-  for (int i = 0; i < 3; ++i) c.dims[i] = get<std::int32_t>(b, 96 + 4 * i);
-  const std::uint32_t stride = get<std::uint32_t>(b, 108);
+  c.voxel_size = get_bytes<double>(b, 32);
+  c.truncation = get_bytes<double>(b, 40);
+  c.max_weight = get_bytes<double>(b, 48);
+  for (int i = 0; i < 3; ++i) c.origin[i] = get_bytes<double>(b, 56 + 8 * i);
+  c.min_depth = get_bytes<double>(b, 80);
+  c.max_depth = get_bytes<double>(b, 88);
+  for (int i = 0; i < 3; ++i) c.dims[i] = get_bytes<std::int32_t>(b, 96 + 4 * i);
+  const std::uint32_t stride = get_bytes<std::uint32_t>(b, 108);
   if (stride > 16) parse_fail("bad block_stride " + str(stride));
   c.block_stride = stride == 0 ? 1 : static_cast<int>(stride);
   c.memory_cap_bytes = cap;
   c.device = device;
-  const std::uint64_t nblocks = get<std::uint64_t>(b, 112);
+  const std::uint64_t nblocks = get_bytes<std::uint64_t>(b, 112);
   for (std::size_t i = 120; i < kHeaderBytes; ++i)
     if (b[i] != 0) parse_fail("non-zero header padding");
   TsdfConfig checked;
@@ -198,7 +193,7 @@ TsdfVolume TsdfVolume::load_from_memory(const void* data, std::size_t size, Devi
   std::vector<std::uint64_t> keys = detail::out_of_memory_as_error(
       "load", [&] { return std::vector<std::uint64_t>(static_cast<std::size_t>(nblocks)); });
   for (std::size_t i = 0; i < keys.size(); ++i) {
-    keys[i] = get<std::uint64_t>(b, kHeaderBytes + i * bb);
+    keys[i] = get_bytes<std::uint64_t>(b, kHeaderBytes + i * bb);
     if (i > 0 && keys[i] <= keys[i - 1]) parse_fail("block keys are not strictly increasing");
     int bc[3];
     kernels::tsdf_key_to_block(keys[i], bc);
