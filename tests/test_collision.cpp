@@ -18,6 +18,7 @@
 
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 
@@ -40,7 +41,8 @@ bool file_exists(const std::string& path) { return static_cast<bool>(std::ifstre
 
 /// Writes `text` to a file in the test temp folder and returns its path.
 std::string write_temp(const std::string& name, const std::string& text) {
-  const std::string path = ::testing::TempDir() + "pilekit_collision_" + name;
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_collision_" + name;
   std::ofstream(path) << text;
   return path;
 }

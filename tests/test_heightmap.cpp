@@ -15,6 +15,7 @@
 
 #include "reference/heightmap_reference.hpp"
 #include "support/data.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 
@@ -404,8 +405,8 @@ TEST(TestSupport, DepthPngReaderDecodesAndRefusesBrokenFiles) {
   const std::string pose = dir + "/frame-000150.pose.txt";
   for (const auto& broken :
        {bytes.substr(0, bytes.size() / 2), bytes.substr(0, 40), std::string("not a png at all")}) {
-    const std::string tmp =
-        ::testing::TempDir() + "pilekit_png_" + std::to_string(broken.size()) + "/";
+    const std::string tmp = testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_png_" +
+                            std::to_string(broken.size()) + "/";
     ::mkdir(tmp.c_str(), 0755);
     std::ofstream(tmp + "frame-000150.depth.png", std::ios::binary) << broken;
     std::ifstream pin(pose);

@@ -17,6 +17,7 @@
 #include "pilekit/pilekit.hpp"
 #include "reference/network_reference.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 
 namespace pilekit {
 namespace {
@@ -346,7 +347,8 @@ TEST(NetworkModels, LoadsFromSafetensorsInEveryStorageType) {
   const ActionSet a =
       ActionSet::from_values(std::vector<float>(all.values.begin(), all.values.begin() + 60));
   const Tensor q32 = QNetwork(sd).score(ob, a);
-  const std::string path = ::testing::TempDir() + "/pilekit_qnet.safetensors";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_qnet.safetensors";
   for (StorageDtype dt : {StorageDtype::kF32, StorageDtype::kBF16, StorageDtype::kF16}) {
     write_safetensors(path, sd, dt);
     const Tensor q = QNetwork::from_safetensors(path).score(ob, a);

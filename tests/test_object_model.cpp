@@ -17,6 +17,7 @@
 #include "pilekit/pose_refinement.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 using pilekit::testdata::ThrowsError;
@@ -183,7 +184,8 @@ TEST(ModelPoints, MalformedMeshFilesRaiseErrors) {
         [&] { model_points_from_mesh_memory(c.first.data(), c.first.size(), c.second, 0.05); },
         ErrorCode::kParseError, "mesh in memory"))
         << c.second;
-    const std::string path = ::testing::TempDir() + "/pilekit_malformed." + c.second;
+    const std::string path =
+        testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_malformed." + c.second;
     std::ofstream(path, std::ios::binary).write(c.first.data(), c.first.size());
     EXPECT_TRUE(
         ThrowsError([&] { model_points_from_mesh(path, 0.05); }, ErrorCode::kParseError, path))

@@ -20,6 +20,7 @@
 #include "reference/occupancy_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 #include "support/simd_targets.hpp"
 
 using namespace pilekit;
@@ -599,12 +600,14 @@ TEST(OccupancyBadInput, OctomapExport) {
   c.origin = Eigen::Vector3d(0.005, 0, 0);  // not a multiple of 2 cm
   OccupancyMap m(c);
   if (!OccupancyMap::octomap_export_available()) {
-    EXPECT_TRUE(ThrowsError([&] { m.save_octomap_bt("/tmp/x.bt"); }, ErrorCode::kUnsupported,
-                            "liboctomap"));
+    EXPECT_TRUE(ThrowsError(
+        [&] { m.save_octomap_bt(testdata::unique_temp_path(::testing::TempDir(), "x.bt")); },
+        ErrorCode::kUnsupported, "liboctomap"));
     return;
   }
-  EXPECT_TRUE(
-      ThrowsError([&] { m.save_octomap_bt("/tmp/x.bt"); }, ErrorCode::kInvalidArgument, "origin"));
+  EXPECT_TRUE(ThrowsError(
+      [&] { m.save_octomap_bt(testdata::unique_temp_path(::testing::TempDir(), "x.bt")); },
+      ErrorCode::kInvalidArgument, "origin"));
   OccupancyMap ok{OccupancyMapConfig{}};
   EXPECT_TRUE(ThrowsError([&] { ok.save_octomap_bt("/nonexistent-dir/x.bt"); }, ErrorCode::kIoError,
                           "/nonexistent-dir/x.bt"));

@@ -20,6 +20,7 @@
 #include "support/bad_input_matrix.hpp"
 #include "support/data.hpp"
 #include "support/digest.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 using testdata::BadInputRow;
@@ -372,7 +373,8 @@ TEST(ReliabilityCollision, RobotModelBadInputMatrixLeavesTheModelUnchanged) {
       R"(<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>)";
   const KinematicChain other = KinematicChain::from_urdf_string(tiny_urdf, "a", "b");
   // the same robot with a 1e300 m collision box on link b (FCL's bounding volumes would be inf)
-  const std::string huge_box_urdf = ::testing::TempDir() + "pilekit_huge_box.urdf";
+  const std::string huge_box_urdf =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_huge_box.urdf";
   std::ofstream(huge_box_urdf)
       << R"(<robot name="r"><link name="a"/><link name="b"><collision><geometry>)"
       << R"(<box size="1e300 0.1 0.1"/></geometry></collision></link>)"

@@ -602,7 +602,7 @@ std::string read_out_of_memory_scenario() {
   huge.memory_cap_bytes = std::uint64_t{64} << 30;
   InstanceMapConfig huge_ic = ic;
   huge_ic.background = huge;
-  const std::string bt = testing::TempDir() + "/pilekit_oom_read.bt";
+  const std::string bt = testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_oom_read.bt";
   std::remove(bt.c_str());
   {
     testdata::AddressSpaceCap cap(std::uint64_t{16} << 20);

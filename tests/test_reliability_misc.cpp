@@ -25,6 +25,7 @@
 #include "support/bad_input_matrix.hpp"
 #include "support/data.hpp"
 #include "support/digest.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 using testdata::BadInputRow;
@@ -43,7 +44,7 @@ const testdata::SyntheticScene& scene() {
 }
 
 std::string temp_path(const std::string& name) {
-  return ::testing::TempDir() + "pilekit_reliability_misc_" + name;
+  return testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_reliability_misc_" + name;
 }
 
 std::vector<std::uint8_t> read_bytes(const std::string& path) {

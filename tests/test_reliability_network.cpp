@@ -18,6 +18,7 @@
 #include "reference/network_reference.hpp"
 #include "support/bad_input_matrix.hpp"
 #include "support/digest.hpp"
+#include "support/file_bytes.hpp"
 
 using namespace pilekit;
 using testdata::BadInputRow;
@@ -307,7 +308,8 @@ TEST(ReliabilityNetwork, SafetensorsBadInputMatrixLeavesTensorsAndFilesUnchanged
   TensorDict dict;
   dict["a.weight"] = random_tensor({3, 4}, 61);
   dict["a.bias"] = random_tensor({3}, 62);
-  const std::string path = ::testing::TempDir() + "pilekit_reliability_net.safetensors";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_reliability_net.safetensors";
   write_safetensors(path, dict);
   auto file_bytes = [&] {
     std::ifstream f(path, std::ios::binary);

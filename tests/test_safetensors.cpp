@@ -14,6 +14,7 @@
 
 #include "pilekit/pilekit.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 
 namespace pilekit {
 namespace {
@@ -93,7 +94,8 @@ TEST(Safetensors, HalfConversionsAreExactOnEveryBitPattern) {
 
 TEST(Safetensors, ReadsWhatItWritesThroughAFile) {
   const TensorDict d = sample_dict(3);
-  const std::string path = ::testing::TempDir() + "/pilekit_st_roundtrip.safetensors";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_st_roundtrip.safetensors";
   write_safetensors(path, d);
   const TensorDict r = read_safetensors(path);
   EXPECT_EQ(r.at("a.weight").data, d.at("a.weight").data);
@@ -136,7 +138,8 @@ TEST(SafetensorsBadInput, TruncatedAndOversizedHeaders) {
                           ErrorCode::kIoError, "cannot open"));
   // a corrupt file: the parse error names the file, with the "pilekit: <code>: " prefix once
   {
-    const std::string path = testing::TempDir() + "/pilekit_corrupt.safetensors";
+    const std::string path =
+        testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_corrupt.safetensors";
     {
       std::ofstream f(path, std::ios::binary);
       f.write(reinterpret_cast<const char*>(good.data()), static_cast<std::streamsize>(good.size() - 1));
@@ -221,7 +224,8 @@ TEST(SafetensorsBadInput, NonUtf8NameIsRefused) {
 TEST(SafetensorsBadInput, DirectoriesAndTemporaryFiles) {
   EXPECT_TRUE(ThrowsError([&] { read_safetensors(::testing::TempDir()); }, ErrorCode::kIoError,
                           "not a regular file"));
-  const std::string path = ::testing::TempDir() + "/pilekit_st_tmp.safetensors";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_st_tmp.safetensors";
   {
     std::ofstream user(path + ".tmp");
     user << "the user's file";
@@ -234,7 +238,7 @@ TEST(SafetensorsBadInput, DirectoriesAndTemporaryFiles) {
   EXPECT_EQ(read_safetensors(path).size(), sample_dict(6).size());
   int leftovers = 0;  // no <path>.tmp.<pid>.<n> stays
   if (DIR* dir = ::opendir(::testing::TempDir().c_str())) {
-    const std::string prefix = "pilekit_st_tmp.safetensors.tmp.";
+    const std::string prefix = path.substr(path.rfind('/') + 1) + ".tmp.";
     while (const dirent* e = ::readdir(dir))
       leftovers += std::string(e->d_name).rfind(prefix, 0) == 0;
     ::closedir(dir);
@@ -245,7 +249,8 @@ TEST(SafetensorsBadInput, DirectoriesAndTemporaryFiles) {
 }
 
 TEST(SafetensorsBadInput, FailedWriteLeavesTheOldFile) {
-  const std::string path = ::testing::TempDir() + "/pilekit_st_keep.safetensors";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_st_keep.safetensors";
   const TensorDict d = sample_dict(5);
   write_safetensors(path, d);
   TensorDict bad = d;

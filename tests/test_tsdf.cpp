@@ -23,6 +23,7 @@
 #include "reference/tsdf_reference.hpp"
 #include "support/data.hpp"
 #include "support/expect_error.hpp"
+#include "support/file_bytes.hpp"
 #include "support/simd_targets.hpp"
 
 namespace pilekit {
@@ -776,7 +777,9 @@ TEST(Tsdf, MovedFromVolumeRefusesCalls) {
       [&] { (void)a.voxel(Eigen::Vector3i::Zero(), &v); },
       [&] { (void)a.extract_mesh(); },
       [&] { (void)a.raycast(CameraIntrinsics{}, Transform::Identity(), 4, 4); },
-      [&] { a.save(testing::TempDir() + "/pilekit_moved_from.tsdf"); },
+      [&] {
+        a.save(testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_moved_from.tsdf");
+      },
       [&] { (void)a.memory_bytes(); },
       [&] { (void)a.block_count(); },
       [&] { (void)a.config(); },
@@ -871,7 +874,8 @@ TEST(Tsdf, DeintegratedVolumeSavesAndLoads) {
       ASSERT_TRUE(kv.second.tsdf >= -1.0f && kv.second.tsdf <= 1.0f) << kv.second.tsdf;
       ASSERT_TRUE(kv.second.r >= 0.0f && kv.second.r <= 255.0f) << kv.second.r;
     }
-    const std::string path = testing::TempDir() + "/pilekit_deintegrated.tsdf";
+    const std::string path =
+        testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_deintegrated.tsdf";
     vol.save(path);
     const TsdfVolume back = TsdfVolume::load(path);
     EXPECT_EQ(observed_voxels(back, c).size(), seen.size());
@@ -1196,7 +1200,8 @@ TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
   const Eigen::Vector3d centre(0, 0, 0.6);
   for (const Transform& T : ring_views(centre, 3, 0.5))
     vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
-  const std::string path = ::testing::TempDir() + "/pk_tsdf_roundtrip.pktsdf";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pk_tsdf_roundtrip.pktsdf";
   vol.save(path);
   const TsdfVolume back = TsdfVolume::load(path);
   EXPECT_EQ(back.config().voxel_size, c.voxel_size);
@@ -1253,7 +1258,8 @@ TEST(Tsdf, SaveLoadRoundTripAndRejectsCorruptFiles) {
 }
 
 TEST(Tsdf, KilledSaveLeavesThePreviousFileIntact) {
-  const std::string path = ::testing::TempDir() + "/pk_tsdf_crash.pktsdf";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pk_tsdf_crash.pktsdf";
   TsdfConfig small = small_config(TsdfStorage::kBlockSparse);
   TsdfVolume first(small);
   const Eigen::Vector3d centre(0, 0, 0.6);
@@ -1305,7 +1311,8 @@ TEST(Tsdf, LoadHonoursTheCapAndRefusesNonRegularFilesAndSavesDoNotCollide) {
     vol.integrate(frame_of(render_sphere(T, centre, 0.15), T));
   const std::size_t blocks = static_cast<std::size_t>(vol.block_count());
   ASSERT_NE(blocks % 64, 0u) << "choose a scene whose block count is not a whole chunk";
-  const std::string path = ::testing::TempDir() + "/pk_tsdf_cap.pktsdf";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pk_tsdf_cap.pktsdf";
   vol.save(path);
   const std::size_t exact = blocks * 512 * vol.bytes_per_voxel();
   EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(path, Device::cpu(), exact); },
@@ -1317,7 +1324,7 @@ TEST(Tsdf, LoadHonoursTheCapAndRefusesNonRegularFilesAndSavesDoNotCollide) {
   EXPECT_EQ(back.block_count(), vol.block_count());
   EXPECT_LE(back.memory_bytes(), back.config().memory_cap_bytes);
   // a FIFO is refused at once (a test that hangs here has the bug)
-  const std::string fifo = ::testing::TempDir() + "/pk_tsdf_fifo";
+  const std::string fifo = testdata::unique_temp_prefix(::testing::TempDir()) + "pk_tsdf_fifo";
   ::unlink(fifo.c_str());
   ASSERT_EQ(::mkfifo(fifo.c_str(), 0600), 0);
   EXPECT_TRUE(ThrowsError([&] { TsdfVolume::load(fifo); }, ErrorCode::kIoError, "regular file"));

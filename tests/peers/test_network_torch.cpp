@@ -11,6 +11,7 @@
 
 #include "peers/torch_models.hpp"
 #include "pilekit/pilekit.hpp"
+#include "support/file_bytes.hpp"
 #endif
 
 namespace pilekit {
@@ -38,7 +39,9 @@ double g_worst = 0;  // largest relative difference seen by Close(), printed per
   return ::testing::AssertionSuccess() << "worst relative difference " << worst;
 }
 
-std::string temp_file(const char* name) { return ::testing::TempDir() + "/" + name; }
+std::string temp_file(const char* name) {
+  return testdata::unique_temp_path(::testing::TempDir(), name);
+}
 
 QObservation observation(int n, unsigned seed) {
   std::mt19937 rng(seed);

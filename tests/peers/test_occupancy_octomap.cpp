@@ -11,6 +11,7 @@
 #include <cstdio>
 
 #include "support/data.hpp"
+#include "support/file_bytes.hpp"
 
 #ifdef PILEKIT_HAVE_OCTOMAP
 #include <octomap/OcTree.h>
@@ -143,7 +144,8 @@ TEST(OccupancyOctoMap, BtExportReadsBackWithTheSameStates) {
   OccupancyMap m(c);
   for (const Cloud& cl : clouds)
     m.insert_points(points_view(cl.xyz.data(), cl.xyz.size() / 3), cl.origin);
-  const std::string path = ::testing::TempDir() + "pilekit_occupancy_export.bt";
+  const std::string path =
+      testdata::unique_temp_prefix(::testing::TempDir()) + "pilekit_occupancy_export.bt";
   m.save_octomap_bt(path);
   octomap::OcTree tree(0.1);
   ASSERT_TRUE(tree.readBinary(path));

@@ -32,6 +32,9 @@ inline std::string unique_temp_path(const std::string& dir, const std::string& n
   return dir + "/" + std::to_string(::getpid()) + "_" + name;
 }
 
+/// dir/<pid>_: the prefix of unique_temp_path(dir, name).
+inline std::string unique_temp_prefix(const std::string& dir) { return unique_temp_path(dir, ""); }
+
 /// The bytes of the file at `path` (empty when it cannot be read).
 inline std::vector<unsigned char> read_file_bytes(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
