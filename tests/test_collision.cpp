@@ -10,6 +10,7 @@
 #include <cstdint>
 #include <fstream>
 #include <limits>
+#include <map>
 #include <random>
 #include <set>
 #include <string>
@@ -619,4 +620,40 @@ TEST(CollisionPandaPreset, MatchesTheUrdfChain) {
   const Transform T0 = preset.fk(Eigen::VectorXd::Zero(7));
   EXPECT_LT((T0.translation() - Eigen::Vector3d(0.088, 0, 0.926)).norm(), 1e-9);
   EXPECT_LT((T0.linear() - Eigen::Vector3d(1, -1, -1).asDiagonal().toDenseMatrix()).norm(), 1e-9);
+}
+
+// URDF boxes come back wound outwards: every box mesh of link_meshes encloses a positive signed
+// volume equal to its size (they were wound inwards, -volume, before; found by a review).
+TEST(CollisionToy, BoxMeshesAreWoundOutwards) {
+  const std::string urdf = write_temp("toy_winding.urdf", kToyUrdf);
+  const KinematicChain chain = KinematicChain::from_urdf_file(urdf, "base", "arm");
+  const RobotCollisionModel m = RobotCollisionModel::from_urdf_file(urdf, chain);
+  std::map<std::string, double> volume;
+  for (const auto& lm : m.link_meshes(Eigen::VectorXd::Constant(1, 0.3))) {
+    double v = 0;
+    for (int f = 0; f < lm.triangles.cols(); ++f) {
+      const Eigen::Vector3d a = lm.vertices.col(lm.triangles(0, f)),
+                            b = lm.vertices.col(lm.triangles(1, f)),
+                            c = lm.vertices.col(lm.triangles(2, f));
+      v += a.dot(b.cross(c)) / 6.0;
+    }
+    volume[lm.link] = v;
+  }
+  ASSERT_EQ(volume.count("base"), 1u);
+  ASSERT_EQ(volume.count("slider"), 1u);
+  EXPECT_NEAR(volume["base"], 0.2 * 0.2 * 0.1, 1e-12);
+  EXPECT_NEAR(volume["slider"], 0.05 * 0.05 * 0.05, 1e-12);
+}
+
+// A held joint's origin is bounded like every other URDF position (1e9 m): at 1e17 m rounding
+// erased the links' offsets and the pair filter dropped real pairs (found by a review).
+TEST(CollisionToy, HeldJointOriginBeyondTheBoundIsAParseError) {
+  std::string xml = kToyUrdf;
+  const std::string from = "<origin xyz=\"0 0.3 0.1\"/>";
+  ASSERT_NE(xml.find(from), std::string::npos);
+  xml.replace(xml.find(from), from.size(), "<origin xyz=\"0 1e17 0.1\"/>");
+  const std::string urdf = write_temp("toy_far_held.urdf", xml);
+  const KinematicChain chain = KinematicChain::from_urdf_file(urdf, "base", "arm");
+  EXPECT_TRUE(ThrowsError([&] { RobotCollisionModel::from_urdf_file(urdf, chain); },
+                          ErrorCode::kParseError, "held joint 'slide'"));
 }

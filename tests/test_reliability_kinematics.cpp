@@ -15,6 +15,7 @@
 
 #include "pilekit/collision.hpp"
 #include "pilekit/kinematics.hpp"
+#include "support/bad_input_matrix.hpp"
 #include "support/data.hpp"
 #include "support/digest.hpp"
 #include "support/expect_error.hpp"
@@ -42,6 +43,12 @@ Digest digest_of(const IkSolver& s) {
   const IkOptions& o = s.options();
   d.pod(o.position_tolerance).pod(o.rotation_tolerance).pod(o.max_iterations).pod(o.max_seeds);
   d.pod(o.seeding).pod(o.rng_seed).pod(o.free_tool_z_rotation).pod(o.limit_shrink).pod(o.keep);
+  d.pod(o.manipulability_limit).pod(o.damping_gain).pod(o.null_space_gain);
+  d.pod(o.max_rotation_step).pod(o.max_position_step);
+  d.pod(o.given_seeds.rows()).pod(o.given_seeds.cols()).pod(o.reference.size());
+  d.bytes(o.given_seeds.data(), sizeof(double) * o.given_seeds.size());
+  d.bytes(o.reference.data(), sizeof(double) * o.reference.size());
+  d.pod(s.device().index()).pod(s.device().is_cpu());
   return d;
 }
 
@@ -212,4 +219,82 @@ TEST(ReliabilityCollision, ConcurrentChecksAndIndependentModelsMatchSequentialRe
   EXPECT_EQ(out[1], ref_a);
   EXPECT_EQ(out[2], ref_b);
   EXPECT_EQ(out[3], ref_b);
+}
+
+// IkOptions' enums are checked like its numbers: an unknown keep fell through to "closest to
+// reference" without a reference and the kernel read through a null pointer (a crash); an unknown
+// seeding drew random seeds (found by a review).
+TEST(ReliabilityKinematics, IkSolverRefusesUnknownEnumValues) {
+  IkOptions bad_keep;
+  bad_keep.keep = static_cast<IkKeep>(3);
+  EXPECT_TRUE(testdata::ThrowsError([&] { IkSolver(chain(), bad_keep); },
+                                    ErrorCode::kInvalidArgument, "options.keep"));
+  IkOptions bad_seeding;
+  bad_seeding.seeding = static_cast<IkSeeding>(7);
+  EXPECT_TRUE(testdata::ThrowsError([&] { IkSolver(chain(), bad_seeding); },
+                                    ErrorCode::kInvalidArgument, "options.seeding"));
+  IkOptions ok;  // every real value still builds
+  for (IkKeep k : {IkKeep::kFirstSuccess, IkKeep::kSmallestError, IkKeep::kClosestToReference})
+    for (IkSeeding sd : {IkSeeding::kMidThenRandom, IkSeeding::kRandom, IkSeeding::kGiven}) {
+      ok.keep = k;
+      ok.seeding = sd;
+      ok.reference = KinematicChain::panda_home();
+      ok.given_seeds = KinematicChain::panda_home();
+      EXPECT_NO_THROW(IkSolver(chain(), ok));
+    }
+}
+
+namespace {
+// A one-joint URDF chain a -> b whose joint has the given origin and limit attributes.
+std::string one_joint_urdf(const std::string& origin, const std::string& limit) {
+  return "<robot name=\"r\"><link name=\"a\"/><link name=\"b\"/>"
+         "<joint name=\"j\" type=\"revolute\"><parent link=\"a\"/><child link=\"b\"/>"
+         "<origin " +
+         origin + "/><axis xyz=\"0 0 1\"/><limit " + limit +
+         " effort=\"1\" velocity=\"1\"/></joint></robot>";
+}
+}  // namespace
+
+// Joint origins are bounded like tools and collision origins (1e9 m), and URDF limits beyond
+// +-1e30 are a parse error of the file like the other limit errors (they came back as
+// kInvalidArgument from with_limits; found by a review).
+TEST(ReliabilityKinematics, UrdfJointOriginsAndLimitsAreRangeChecked) {
+  const std::string lim = "lower=\"-1\" upper=\"1\"";
+  EXPECT_NO_THROW(
+      KinematicChain::from_urdf_string(one_joint_urdf("xyz=\"1e9 0 0\"", lim), "a", "b"));
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] { KinematicChain::from_urdf_string(one_joint_urdf("xyz=\"1e17 0 0\"", lim), "a", "b"); },
+      ErrorCode::kParseError, "joint 'j' has origin x"));
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        KinematicChain::from_urdf_string(one_joint_urdf("xyz=\"0 0 -1e300\"", lim), "a", "b");
+      },
+      ErrorCode::kParseError, "joint 'j' has origin z"));
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        KinematicChain::from_urdf_string(
+            one_joint_urdf("xyz=\"0 0 0\"", "lower=\"-1e31\" upper=\"1\""), "a", "b");
+      },
+      ErrorCode::kParseError, "within +-1e30"));
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        KinematicChain::from_urdf_string(one_joint_urdf("xyz=\"0 0 0\"", "lower=\"1\" upper=\"0\""),
+                                         "a", "b");
+      },
+      ErrorCode::kParseError, "upper - lower >= 1e-9"));
+}
+
+// Out of memory in IkSolver::solve is kOutOfMemory naming the call (a raw std::bad_alloc escaped
+// before; found by a review). 400k targets need 38 MB of the solver's own arrays.
+TEST(ReliabilityKinematics, IkSolveOutOfMemoryIsAnError) {
+  testdata::expect_scenario_in_fresh_process([] {
+    const IkSolver solver(chain());
+    const std::vector<Transform> targets(400000, chain().fk(KinematicChain::panda_home()));
+    testdata::AddressSpaceCap cap(std::uint64_t{8} << 20);
+    if (!cap.active()) return std::string("address-space cap unavailable");
+    return testdata::ThrowsError([&] { solver.solve(targets); }, ErrorCode::kOutOfMemory,
+                                 "IkSolver::solve")
+               ? std::string()
+               : std::string("IkSolver::solve: not kOutOfMemory");
+  });
 }

@@ -431,6 +431,10 @@ RobotCollisionModel RobotCollisionModel::from_urdf_file(const std::string& urdf_
           if (anchor_of.count(j.child_link_name)) continue;  // posed by the chain itself
           const urdf::LinkConstSharedPtr child = model->getLink(j.child_link_name);
           if (!child) continue;
+          const urdf::Vector3& jp = j.parent_to_joint_origin_transform.position;
+          check_urdf_value(jp.x, "origin x of held joint '" + j.name + "'");
+          check_urdf_value(jp.y, "origin y of held joint '" + j.name + "'");
+          check_urdf_value(jp.z, "origin z of held joint '" + j.name + "'");
           stack.push_back(
               {child, cur.T_anchor_link * to_transform(j.parent_to_joint_origin_transform) *
                           held_joint_motion(j)});
@@ -643,8 +647,9 @@ std::vector<RobotCollisionModel::LinkMesh> RobotCollisionModel::link_meshes(
           v.emplace_back((c & 1 ? 0.5 : -0.5) * box->side[0], (c & 2 ? 0.5 : -0.5) * box->side[1],
                          (c & 4 ? 0.5 : -0.5) * box->side[2]);
         // two triangles per face, wound outwards
-        const int faces[6][4] = {{0, 2, 6, 4}, {1, 5, 7, 3}, {0, 4, 5, 1},
-                                 {2, 3, 7, 6}, {0, 1, 3, 2}, {4, 6, 7, 5}};
+        // (they were wound inwards before; found by a review)
+        const int faces[6][4] = {{0, 4, 6, 2}, {1, 3, 7, 5}, {0, 1, 5, 4},
+                                 {2, 6, 7, 3}, {0, 2, 3, 1}, {4, 5, 7, 6}};
         for (const auto& q4 : faces) {
           f.emplace_back(q4[0], q4[1], q4[2]);
           f.emplace_back(q4[0], q4[2], q4[3]);

@@ -42,6 +42,22 @@ Transform to_transform(const urdf::Pose& p) {
   return T;
 }
 
+/// A joint origin the chain can use: a finite rotation and a translation within 1e9 m, the bound
+/// of every other position (tools, collision origins). (1e17 m passed before, and rounding then
+/// erased the links' offsets: FK, IK and the collision model's pair filter went wrong; found by
+/// a review.)
+void check_joint_origin(const urdf::Joint& j) {
+  const urdf::Pose& p = j.parent_to_joint_origin_transform;
+  const double xyz[3] = {p.position.x, p.position.y, p.position.z};
+  for (int i = 0; i < 3; ++i)
+    if (!(std::isfinite(xyz[i]) && std::fabs(xyz[i]) <= detail::kMaxPositionMetres))
+      fail(ErrorCode::kParseError, "joint '" + j.name + "' has origin " + "xyz"[i] + " = " +
+                                       str(xyz[i]) + ": must be finite and within 1e9 m");
+  if (!(std::isfinite(p.rotation.x) && std::isfinite(p.rotation.y) && std::isfinite(p.rotation.z) &&
+        std::isfinite(p.rotation.w)))
+    fail(ErrorCode::kParseError, "joint '" + j.name + "' has a non-finite origin rotation");
+}
+
 KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, const std::string& base,
                                 const std::string& tip, const Transform& tool) {
   if (!model) fail(ErrorCode::kParseError, "URDF does not parse");
@@ -75,6 +91,7 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
   Transform pending = Transform::Identity();  // fixed transforms since the last moving joint
   for (auto it = path.rbegin(); it != path.rend(); ++it) {
     const urdf::Joint& j = **it;
+    check_joint_origin(j);
     const Transform origin = pending * to_transform(j.parent_to_joint_origin_transform);
     if (j.type == urdf::Joint::FIXED) {
       pending = origin;
@@ -110,9 +127,12 @@ KinematicChain chain_from_model(const urdf::ModelInterfaceSharedPtr& model, cons
       if (!j.limits) fail(ErrorCode::kParseError, "joint '" + j.name + "' has no <limit>");
       l = j.limits->lower;
       u = j.limits->upper;
-      if (!(u - l >= 1e-9))  // (with_limits' bound, as a parse error of the file)
+      // (with_limits' bounds, as a parse error of the file: the +-1e30 bound came back as
+      // kInvalidArgument from with_limits before; found by a review)
+      if (!(u - l >= 1e-9 && std::fabs(l) <= 1e30 && std::fabs(u) <= 1e30))
         fail(ErrorCode::kParseError, "joint '" + j.name + "' has <limit lower=" + str(l) +
-                                         " upper=" + str(u) + ">: need upper - lower >= 1e-9");
+                                         " upper=" + str(u) +
+                                         ">: need both within +-1e30 and upper - lower >= 1e-9");
     }
     lo.push_back(l);
     hi.push_back(u);
@@ -154,16 +174,21 @@ KinematicChain KinematicChain::from_urdf_file(const std::string& path, const std
     fail(ErrorCode::kIoError, "URDF file '" + path + "' does not exist or is not a regular file");
   std::ifstream in(path);
   if (!in) fail(ErrorCode::kIoError, "cannot open URDF file '" + path + "'");
-  std::stringstream ss;
-  ss << in.rdbuf();
-  return from_urdf_string(ss.str(), base, tip, tool);
+  const std::string text = detail::out_of_memory_as_error("KinematicChain::from_urdf_file", [&] {
+    std::stringstream ss;
+    ss << in.rdbuf();
+    return ss.str();
+  });
+  return from_urdf_string(text, base, tip, tool);
 }
 
 KinematicChain KinematicChain::from_urdf_string(const std::string& xml, const std::string& base,
                                                 const std::string& tip, const Transform& tool) {
-  // owned so that a model with a link loop is freed too
-  const detail::UrdfModel model = detail::UrdfModel::parse(xml, false, "URDF");
-  return chain_from_model(model.get(), base, tip, tool);
+  return detail::out_of_memory_as_error("KinematicChain::from_urdf_string", [&] {
+    // owned so that a model with a link loop is freed too
+    const detail::UrdfModel model = detail::UrdfModel::parse(xml, false, "URDF");
+    return chain_from_model(model.get(), base, tip, tool);
+  });
 }
 
 KinematicChain KinematicChain::panda(const Transform& tool) {

@@ -98,8 +98,11 @@ void forward_kinematics(const KinematicChain& chain, ImageView<const double> q,
   if (!jacobian.empty()) check_soa(jacobian, 6 * chain.dof(), B, dev, "jacobian");
   const kernels::ChainParams c = chain_params(chain, 1.0);
   if (dev.is_cpu()) {
-    cpu::forward_kinematics(c, B, q.data, q.strides[0], position.data, position.strides[0],
-                            rotation.data, rotation.strides[0], jacobian.data, jacobian.strides[0]);
+    detail::out_of_memory_as_error("forward_kinematics", [&] {
+      cpu::forward_kinematics(c, B, q.data, q.strides[0], position.data, position.strides[0],
+                              rotation.data, rotation.strides[0], jacobian.data,
+                              jacobian.strides[0]);
+    });
   } else {
 #ifdef PILEKIT_HAS_CUDA
     cuda::forward_kinematics(dev.index(), c, B, q.data, q.strides[0], position.data,
@@ -126,6 +129,17 @@ std::int64_t IkResult::solved() const {
 IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
     : chain_(std::move(chain)), options_(std::move(options)), device_(device) {
   const IkOptions& o = options_;
+  // (an unknown keep fell through to "closest to reference" without a reference, and the
+  // kernel then read through a null pointer; an unknown seeding drew random seeds; found by a
+  // review)
+  if (o.seeding != IkSeeding::kMidThenRandom && o.seeding != IkSeeding::kRandom &&
+      o.seeding != IkSeeding::kGiven)
+    fail(ErrorCode::kInvalidArgument,
+         "options.seeding is not an IkSeeding (value " + str(static_cast<int>(o.seeding)) + ")");
+  if (o.keep != IkKeep::kFirstSuccess && o.keep != IkKeep::kSmallestError &&
+      o.keep != IkKeep::kClosestToReference)
+    fail(ErrorCode::kInvalidArgument,
+         "options.keep is not an IkKeep (value " + str(static_cast<int>(o.keep)) + ")");
   detail::check_positive(o.position_tolerance, "options.position_tolerance");
   detail::check_positive(o.rotation_tolerance, "options.rotation_tolerance");
   if (o.max_iterations < 1)
@@ -176,52 +190,58 @@ IkSolver::IkSolver(KinematicChain chain, IkOptions options, Device device)
 }
 
 IkResult IkSolver::solve(const std::vector<Transform>& targets) const {
-  if (targets.empty()) fail(ErrorCode::kInvalidArgument, "targets is empty");
-  const std::int64_t T = static_cast<std::int64_t>(targets.size());
-  std::vector<double> soa(12 * static_cast<std::size_t>(T));
-  for (std::int64_t t = 0; t < T; ++t) {
-    if (!targets[t].matrix().allFinite())
-      fail(ErrorCode::kInvalidArgument, "targets[" + str(t) + "] has a non-finite entry");
-    detail::check_rigid(targets[t], "targets[" + str(t) + "]");
-    for (int i = 0; i < 3; ++i) {
-      for (int j = 0; j < 3; ++j) soa[(3 * i + j) * T + t] = targets[t].linear()(i, j);
-      soa[(9 + i) * T + t] = targets[t].translation()[i];
+  // (a raw std::bad_alloc escaped before; found by a review)
+  return detail::out_of_memory_as_error("IkSolver::solve", [&] {
+    if (targets.empty()) fail(ErrorCode::kInvalidArgument, "targets is empty");
+    const std::int64_t T = static_cast<std::int64_t>(targets.size());
+    std::vector<double> soa(12 * static_cast<std::size_t>(T));
+    for (std::int64_t t = 0; t < T; ++t) {
+      if (!targets[t].matrix().allFinite())
+        fail(ErrorCode::kInvalidArgument, "targets[" + str(t) + "] has a non-finite entry");
+      detail::check_rigid(targets[t], "targets[" + str(t) + "]");
+      for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) soa[(3 * i + j) * T + t] = targets[t].linear()(i, j);
+        soa[(9 + i) * T + t] = targets[t].translation()[i];
+      }
     }
-  }
-  const IkOptions& o = options_;
-  kernels::IkProblem p{};
-  p.chain = chain_params(chain_, o.limit_shrink);
-  p.step = {o.position_tolerance,   o.rotation_tolerance,
-            o.manipulability_limit, o.damping_gain,
-            o.null_space_gain,      o.max_rotation_step,
-            o.max_position_step,    o.free_tool_z_rotation ? 1 : 0};
-  p.max_iterations = o.max_iterations;
-  p.max_seeds = o.max_seeds;
-  p.seeding = o.seeding == IkSeeding::kMidThenRandom ? 0 : o.seeding == IkSeeding::kRandom ? 1 : 2;
-  p.rng_seed = o.rng_seed;
-  p.given = o.seeding == IkSeeding::kGiven ? o.given_seeds.data() : nullptr;
-  p.n_given = o.seeding == IkSeeding::kGiven ? static_cast<int>(o.given_seeds.cols()) : 0;
-  p.keep = o.keep == IkKeep::kFirstSuccess ? 0 : o.keep == IkKeep::kSmallestError ? 1 : 2;
-  p.reference = o.keep == IkKeep::kClosestToReference ? o.reference.data() : nullptr;
-  p.T = T;
-  p.targets = soa.data();
-  IkResult r;
-  r.success.assign(T, 0);
-  r.q.resize(chain_.dof(), T);
-  r.position_error.assign(T, 0);
-  r.rotation_error.assign(T, 0);
-  r.iterations.assign(T, 0);
-  r.seeds_tried.assign(T, 0);
-  const kernels::IkOutput out{r.success.data(),        r.q.data(),          r.position_error.data(),
-                              r.rotation_error.data(), r.iterations.data(), r.seeds_tried.data()};
-  if (device_.is_cpu()) {
-    cpu::ik_solve(p, out);
-  } else {
+    const IkOptions& o = options_;
+    kernels::IkProblem p{};
+    p.chain = chain_params(chain_, o.limit_shrink);
+    p.step = {o.position_tolerance,   o.rotation_tolerance,
+              o.manipulability_limit, o.damping_gain,
+              o.null_space_gain,      o.max_rotation_step,
+              o.max_position_step,    o.free_tool_z_rotation ? 1 : 0};
+    p.max_iterations = o.max_iterations;
+    p.max_seeds = o.max_seeds;
+    p.seeding = o.seeding == IkSeeding::kMidThenRandom ? 0
+                : o.seeding == IkSeeding::kRandom      ? 1
+                                                       : 2;
+    p.rng_seed = o.rng_seed;
+    p.given = o.seeding == IkSeeding::kGiven ? o.given_seeds.data() : nullptr;
+    p.n_given = o.seeding == IkSeeding::kGiven ? static_cast<int>(o.given_seeds.cols()) : 0;
+    p.keep = o.keep == IkKeep::kFirstSuccess ? 0 : o.keep == IkKeep::kSmallestError ? 1 : 2;
+    p.reference = o.keep == IkKeep::kClosestToReference ? o.reference.data() : nullptr;
+    p.T = T;
+    p.targets = soa.data();
+    IkResult r;
+    r.success.assign(T, 0);
+    r.q.resize(chain_.dof(), T);
+    r.position_error.assign(T, 0);
+    r.rotation_error.assign(T, 0);
+    r.iterations.assign(T, 0);
+    r.seeds_tried.assign(T, 0);
+    const kernels::IkOutput out{r.success.data(),        r.q.data(),
+                                r.position_error.data(), r.rotation_error.data(),
+                                r.iterations.data(),     r.seeds_tried.data()};
+    if (device_.is_cpu()) {
+      cpu::ik_solve(p, out);
+    } else {
 #ifdef PILEKIT_HAS_CUDA
-    cuda::ik_solve(device_.index(), p, out);
+      cuda::ik_solve(device_.index(), p, out);
 #endif
-  }
-  return r;
+    }
+    return r;
+  });
 }
 
 }  // namespace pilekit

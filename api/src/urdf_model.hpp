@@ -43,6 +43,8 @@ class UrdfModel {
     urdf::ModelInterfaceSharedPtr parsed;
     try {
       parsed = from_file ? urdf::parseURDFFile(text) : urdf::parseURDF(text);
+    } catch (const std::bad_alloc&) {  // (was reported as a parse error; found by a review)
+      fail(ErrorCode::kOutOfMemory, label + ": out of memory while parsing");
     } catch (const std::exception& e) {
       fail(ErrorCode::kParseError, label + " does not parse: " + e.what());
     }

@@ -31,7 +31,7 @@ namespace {
 template <typename T>
 struct DeviceArray {
   explicit DeviceArray(std::size_t n) : n(n) { PK_CUDA_CHECK(cudaMalloc(&ptr, n * sizeof(T) + 1)); }
-  ~DeviceArray() { cudaFree(ptr); }
+  ~DeviceArray() { release_status(cudaFree(ptr)); }
   DeviceArray(const DeviceArray&) = delete;
   DeviceArray& operator=(const DeviceArray&) = delete;
   void upload(const T* src) {

@@ -39,8 +39,11 @@ class KinematicChain {
  public:
   /// Parses `urdf_path` (urdfdom) and builds the chain base_link -> tip_link. Limits come from the
   /// URDF's <limit> (continuous joints get [-pi, pi], and IK wraps them: ChainJoint). Throws
-  /// kIoError, kParseError (URDF does not parse), kInvalidArgument (unknown link names; a path
-  /// that is not serial from base to tip), kUnsupported (a mimic joint on the path).
+  /// kIoError, kParseError (the URDF does not parse; on the path: a zero or non-finite axis, a
+  /// missing <limit>, limits outside +-1e30 or less than 1e-9 apart, a joint origin that is not
+  /// finite or beyond 1e9 m), kInvalidArgument (unknown link names; a path that is not serial
+  /// from base to tip; a tool that is not rigid), kUnsupported (a mimic joint on the path),
+  /// kOutOfMemory.
   static KinematicChain from_urdf_file(const std::string& urdf_path, const std::string& base_link,
                                        const std::string& tip_link,
                                        const Transform& tool = Transform::Identity());
@@ -162,9 +165,13 @@ struct IkResult {
 /// Batched IK solver for one chain on one device.
 class IkSolver {
  public:
-  /// Validates the options against the chain (kInvalidArgument / kShapeMismatch on bad ones).
+  /// Validates the options against the chain: kInvalidArgument (a value out of range, an
+  /// unknown seeding or keep, a given seed outside the limits), kShapeMismatch (given_seeds or
+  /// reference of the wrong size), kResourceLimit (max_iterations x max_seeds over its bound, a
+  /// chain of more than 12 joints), kDeviceUnavailable / kUnsupported (the device).
   IkSolver(KinematicChain chain, IkOptions options = {}, Device device = Device::cpu());
-  /// Solves T_base_tool targets. Throws on non-finite or non-rigid targets or an empty list.
+  /// Solves T_base_tool targets. Throws kInvalidArgument on non-finite or non-rigid targets or
+  /// an empty list, kOutOfMemory when the results do not fit.
   IkResult solve(const std::vector<Transform>& targets) const;
   const KinematicChain& chain() const { return chain_; }
   const IkOptions& options() const { return options_; }
