@@ -5,6 +5,7 @@
 #include <sys/stat.h>
 #include <tbb/global_control.h>
 #include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
 
 #include <cmath>
 #include <cstring>
@@ -164,15 +165,14 @@ TEST(Heightmap, BitIdenticalForOneAndTwoThreadsAndAcrossRuns) {
   DepthFrame f{DepthImage(s.depth_u16()), s.mask_view(), s.K, s.T_W_C};
   const HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
   Heightmap one, two, again;
-  {
-    tbb::global_control gc(tbb::global_control::max_allowed_parallelism, 1);
-    one = make_heightmap({f}, spec);
-  }
-  {
-    tbb::global_control gc(tbb::global_control::max_allowed_parallelism, 2);
+  // Arenas, not global_control: the library's chunking reads the arena's concurrency, which
+  // global_control does not change (the split was the same in both runs before; found by a
+  // review). Four is more threads than CI's two cores: the chunks still follow it.
+  tbb::task_arena(1).execute([&] { one = make_heightmap({f}, spec); });
+  tbb::task_arena(4).execute([&] {
     two = make_heightmap({f}, spec);
     again = make_heightmap({f}, spec);
-  }
+  });
   expect_same(one, two, "1 vs 2 threads");
   expect_same(two, again, "run to run");
 }

@@ -1151,3 +1151,46 @@ TEST(BadInputFloat32Range, RefusedWithNamedArgumentAndNoWrite) {
     for (float v : h) ASSERT_EQ(v, -7.0f) << c.what;
   }
 }
+
+// An empty cloud is the documented kInvalidArgument, also from an empty std::vector (whose
+// data() is null: it came back as kNullPointer; found by a review).
+TEST(HeightmapBadInput, EmptyCloudFromAnEmptyVectorIsInvalidArgument) {
+  const HeightmapSpec spec = HeightmapSpec::reorientbot(0, 0);
+  const std::vector<float> none;
+  EXPECT_TRUE(
+      ThrowsError([&] { make_heightmap(points_view<const float>(none.data(), 0), {}, spec); },
+                  ErrorCode::kInvalidArgument, "points_W is empty"));
+}
+
+// Heights -0 and +0 are equal: a masked point at z = -0 beside an unmasked one at +0 sets the
+// cell's mask bit (masked points win ties), and the stored height is +0. ordered_bits ranked -0
+// below +0 before (found by a review). Pairs at the start (vector lanes) and at the end (the
+// scalar tail) of a 33-point cloud.
+TEST(HeightmapBadInput, NegativeZeroHeightTiesWithPositiveZero) {
+  const HeightmapSpec spec = HeightmapSpec::reorientbot(0, 0);
+  std::vector<float> xyz(33 * 3, 0.0f);
+  std::vector<std::uint8_t> mask(33, 0);
+  for (int i = 0; i < 33; ++i) xyz[3 * i + 2] = 0.25f;  // filler: one cell, z = 0.25, unmasked
+  for (int i = 0; i < 33; ++i) xyz[3 * i] = 0.1f, xyz[3 * i + 1] = 0.002f;
+  // cell A (x = -0.102): masked -0 first, unmasked +0 second; cell B (x = 0.202): the other order
+  xyz[0] = -0.102f, xyz[2] = -0.0f, mask[0] = 1;
+  xyz[3] = -0.102f, xyz[5] = 0.0f;
+  xyz[31 * 3] = 0.202f, xyz[31 * 3 + 2] = 0.0f;
+  xyz[32 * 3] = 0.202f, xyz[32 * 3 + 2] = -0.0f, mask[32] = 1;
+  const Heightmap h = make_heightmap(points_view<const float>(xyz.data(), 33),
+                                     array_view<const std::uint8_t>(mask.data(), 33), spec);
+  // cell of (x, 0.002): mid-cell coordinates, so float rounding cannot move them
+  const auto cell = [&](float x) {
+    const double x_min = spec.center_x - spec.cols * spec.cell_size / 2;
+    const double y_min = spec.center_y - spec.rows * spec.cell_size / 2;
+    return static_cast<int>(std::floor((0.002 - y_min) / spec.cell_size)) * spec.cols +
+           static_cast<int>(std::floor((x - x_min) / spec.cell_size));
+  };
+  for (float x : {-0.102f, 0.202f}) {
+    const int c = cell(x);
+    EXPECT_EQ(h.observed[c], 1) << x;
+    EXPECT_EQ(h.mask[c], 1) << x;
+    EXPECT_EQ(h.height[c], 0.0f) << x;
+    EXPECT_FALSE(std::signbit(h.height[c])) << x;
+  }
+}

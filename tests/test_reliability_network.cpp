@@ -5,6 +5,7 @@
 // refused before allocating.
 #include <gtest/gtest.h>
 
+#include <cfenv>
 #include <cmath>
 #include <cstdio>
 #include <fstream>
@@ -13,6 +14,7 @@
 #include <thread>
 #include <vector>
 
+#include "pilekit/heightmap.hpp"
 #include "pilekit/network.hpp"
 #include "pilekit/safetensors.hpp"
 #include "reference/network_reference.hpp"
@@ -421,4 +423,107 @@ TEST(ReliabilityLimits, NetworkFamilyRefusesOversizedRequestsBeforeAllocating) {
   // 2^20 heightmaps claimed over one: refused on the count, nothing is read.
   EXPECT_TRUE(testdata::ThrowsError([&] { encoder.encode(hm.data(), 1 << 20); },
                                     ErrorCode::kResourceLimit, "n = 1048576"));
+}
+
+// Enum arguments are checked: an unknown QNetworkVariant was built as kFusion and reported as
+// itself, an unknown ReorientScorer::Kind scored as reorientable (found by a review). The check
+// comes before any weight is read, so an empty state_dict is enough.
+TEST(ReliabilityNetwork, UnknownVariantsAndKindsAreRefused) {
+  EXPECT_TRUE(testdata::ThrowsError([] { QNetwork(TensorDict{}, static_cast<QNetworkVariant>(7)); },
+                                    ErrorCode::kInvalidArgument, "variant"));
+  EXPECT_TRUE(testdata::ThrowsError(
+      [] { ReorientScorer(TensorDict{}, static_cast<ReorientScorer::Kind>(7)); },
+      ErrorCode::kInvalidArgument, "kind"));
+  // (a real value gets as far as the weights)
+  EXPECT_TRUE(testdata::ThrowsError([] { QNetwork(TensorDict{}, QNetworkVariant::kPoseOnly); },
+                                    ErrorCode::kParseError, "missing tensor"));
+  // d_model / d_ff out of range (3 * INT_MAX overflowed int before)
+  EXPECT_TRUE(testdata::ThrowsError(
+      [] { nn::EncoderLayerWeights::from_state_dict({}, "", 2147483647, 64); },
+      ErrorCode::kInvalidArgument, "d_model"));
+  EXPECT_TRUE(testdata::ThrowsError([] { nn::EncoderLayerWeights::from_state_dict({}, "", 32, 0); },
+                                    ErrorCode::kInvalidArgument, "d_ff"));
+}
+
+namespace {
+// A safetensors file with the given header text and 8 data bytes.
+std::vector<std::uint8_t> safetensors_with_header(const std::string& header) {
+  std::vector<std::uint8_t> b(8);
+  for (int i = 0; i < 8; ++i) b[i] = static_cast<std::uint8_t>(header.size() >> (8 * i));
+  b.insert(b.end(), header.begin(), header.end());
+  b.resize(b.size() + 8, 0);
+  return b;
+}
+}  // namespace
+
+// A field given twice inside one entry is refused like a tensor given twice (JSON keeps the last
+// of equal keys, so "data_offsets" twice silently read the second range before; found by a
+// review). Keys of __metadata__ too.
+TEST(ReliabilityNetwork, SafetensorsEntryFieldsGivenTwiceAreRefused) {
+  const std::string good = R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},)"
+                           R"("b":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}})";
+  const std::vector<std::uint8_t> ok = safetensors_with_header(good);
+  EXPECT_EQ(parse_safetensors(ok.data(), ok.size()).size(), 2u);
+  const std::vector<std::uint8_t> twice = safetensors_with_header(
+      R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4],"data_offsets":[4,8]}})");
+  EXPECT_TRUE(testdata::ThrowsError([&] { parse_safetensors(twice.data(), twice.size()); },
+                                    ErrorCode::kParseError, "tensor 'a' has field 'data_offsets'"));
+  const std::vector<std::uint8_t> meta = safetensors_with_header(
+      R"({"__metadata__":{"k":"1","k":"2"},"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})");
+  EXPECT_TRUE(testdata::ThrowsError([&] { parse_safetensors(meta.data(), meta.size()); },
+                                    ErrorCode::kParseError, "field 'k' twice"));
+}
+
+// float_to_f16 rounds to nearest even whatever the caller's rounding mode (its subnormal branch
+// followed the mode through std::nearbyint; found by a review).
+TEST(ReliabilityNetwork, HalfConversionIgnoresTheRoundingMode) {
+  const float tie_down = std::ldexp(1.25f, -24), tie_even = std::ldexp(1.5f, -24),
+              above = std::ldexp(1.75f, -24), normal = 1.0f + std::ldexp(1.0f, -12);
+  const std::uint16_t expect[4] = {float_to_f16(tie_down), float_to_f16(tie_even),
+                                   float_to_f16(above), float_to_f16(normal)};
+  EXPECT_EQ(expect[0], 0x0001);                            // 1.25 ulp -> 1
+  EXPECT_EQ(expect[1], 0x0002);                            // 1.5 ulp: tie -> 2 (even)
+  EXPECT_EQ(expect[2], 0x0002);                            // 1.75 ulp -> 2
+  EXPECT_EQ(float_to_f16(std::ldexp(2.5f, -24)), 0x0002);  // tie -> 2 (even)
+  const int before = std::fegetround();
+  for (int mode : {FE_UPWARD, FE_DOWNWARD, FE_TOWARDZERO}) {
+    ASSERT_EQ(std::fesetround(mode), 0);
+    const std::uint16_t got[4] = {float_to_f16(tie_down), float_to_f16(tie_even),
+                                  float_to_f16(above), float_to_f16(normal)};
+    std::fesetround(before);
+    for (int i = 0; i < 4; ++i) EXPECT_EQ(got[i], expect[i]) << "mode " << mode << " value " << i;
+  }
+}
+
+// Out of memory in the layer functions, serialize_safetensors and
+// make_heightmap is kOutOfMemory naming the call (a raw std::bad_alloc escaped before; found by a
+// review). A fresh process under an address-space cap of 32 MB over what it holds.
+TEST(ReliabilityNetwork, LayerSerializeAndHeightmapOutOfMemoryIsAnError) {
+  testdata::expect_scenario_in_fresh_process([] {
+    std::string failed;
+    const auto check = [&](bool ok, const char* what) {
+      if (!ok) failed += std::string(what) + "; ";
+    };
+    const Tensor big({std::int64_t{64} << 20});  // 256 MB
+    const TensorDict dict = {{"w", big}};
+    testdata::AddressSpaceCap cap(std::uint64_t{32} << 20);
+    if (!cap.active()) return std::string("address-space cap unavailable");
+    check(testdata::ThrowsError([&] { nn::relu(big); }, ErrorCode::kOutOfMemory, "nn::relu"),
+          "nn::relu");
+    check(testdata::ThrowsError([&] { nn::sigmoid(big); }, ErrorCode::kOutOfMemory, "nn::sigmoid"),
+          "nn::sigmoid");
+    check(testdata::ThrowsError([&] { serialize_safetensors(dict); }, ErrorCode::kOutOfMemory,
+                                "serialize_safetensors"),
+          "serialize_safetensors");
+    HeightmapSpec spec;
+    spec.rows = spec.cols = 2048;  // 24 MB of cells, with the 32 MB cap's other uses
+    const float p[3] = {0, 0, 0};
+    {
+      const Tensor hold({std::int64_t{4} << 20});  // 16 MB more held: the heightmap cannot fit
+      check(testdata::ThrowsError([&] { make_heightmap(points_view<const float>(p, 1), {}, spec); },
+                                  ErrorCode::kOutOfMemory, "make_heightmap"),
+            "make_heightmap");
+    }
+    return failed;
+  });
 }

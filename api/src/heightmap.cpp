@@ -287,6 +287,9 @@ void heightmap_from_points(PointsView<const float> points_W,
   const Device dev = check_output(out, spec);
   detail::check_device_usable(Op::kHeightmapFromPoints, dev, "out.height");
   check_fill_holes_on(dev, spec, out);
+  // (before check_view: an empty std::vector's data() is null, and the documented
+  // kInvalidArgument came back as kNullPointer; found by a review)
+  if (points_W.shape[0] == 0) fail(ErrorCode::kInvalidArgument, "points_W is empty (n = 0)");
   detail::check_view(points_W, "points_W");
   if (points_W.shape[1] != 3)
     fail(ErrorCode::kShapeMismatch, "points_W must be n x 3, got n x " + str(points_W.shape[1]));
@@ -329,15 +332,18 @@ Heightmap allocate(const HeightmapSpec& spec) {
 }
 }  // namespace
 
+// (allocate's std::bad_alloc escaped raw; found by a review)
 Heightmap make_heightmap(const std::vector<DepthFrame>& frames, const HeightmapSpec& spec) {
-  Heightmap h = allocate(spec);
+  check_spec(spec);
+  Heightmap h = detail::out_of_memory_as_error("make_heightmap", [&] { return allocate(spec); });
   heightmap_from_depth(frames, spec, h.view());
   return h;
 }
 
 Heightmap make_heightmap(PointsView<const float> points_W, ArrayView<const std::uint8_t> point_mask,
                          const HeightmapSpec& spec) {
-  Heightmap h = allocate(spec);
+  check_spec(spec);
+  Heightmap h = detail::out_of_memory_as_error("make_heightmap", [&] { return allocate(spec); });
   heightmap_from_points(points_W, point_mask, spec, h.view());
   return h;
 }

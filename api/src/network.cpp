@@ -248,57 +248,63 @@ kernels::Conv2dShape window_shape(const Tensor& x, int kh, int kw, int stride, i
 namespace nn {
 
 Tensor linear(const Tensor& x, const Tensor& weight, const Tensor& bias) {
-  check_positive_dims(x, 2, "linear: x");
-  check_positive_dims(weight, 2, "linear: weight");
-  if (weight.shape[1] != x.shape[1])
-    fail(ErrorCode::kShapeMismatch,
-         "linear: weight " + weight.shape_str() + " does not match x " + x.shape_str());
-  if (!bias.data.empty() || !bias.shape.empty())
-    expect_shape(bias, {weight.shape[0]}, "linear: bias");
-  Tensor y({x.shape[0], weight.shape[0]});
-  cpu::gemm_bt(x.shape[0], static_cast<int>(weight.shape[0]), static_cast<int>(x.shape[1]),
-               x.data.data(), x.shape[1], weight.data.data(),
-               bias.data.empty() ? nullptr : bias.data.data(), y.data.data(), weight.shape[0],
-               false);
-  return y;
+  return detail::out_of_memory_as_error("nn::linear", [&] {
+    check_positive_dims(x, 2, "linear: x");
+    check_positive_dims(weight, 2, "linear: weight");
+    if (weight.shape[1] != x.shape[1])
+      fail(ErrorCode::kShapeMismatch,
+           "linear: weight " + weight.shape_str() + " does not match x " + x.shape_str());
+    if (!bias.data.empty() || !bias.shape.empty())
+      expect_shape(bias, {weight.shape[0]}, "linear: bias");
+    Tensor y({x.shape[0], weight.shape[0]});
+    cpu::gemm_bt(x.shape[0], static_cast<int>(weight.shape[0]), static_cast<int>(x.shape[1]),
+                 x.data.data(), x.shape[1], weight.data.data(),
+                 bias.data.empty() ? nullptr : bias.data.data(), y.data.data(), weight.shape[0],
+                 false);
+    return y;
+  });
 }
 
 Tensor conv2d(const Tensor& x, const Tensor& weight, const Tensor& bias, int stride, int padding) {
-  check_positive_dims(x, 4, "conv2d: x");
-  check_positive_dims(weight, 4, "conv2d: weight");
-  if (weight.shape[1] != x.shape[1])
-    fail(ErrorCode::kShapeMismatch, "conv2d: weight " + weight.shape_str() +
-                                        " does not match the channels of x " + x.shape_str());
-  if (!bias.data.empty() || !bias.shape.empty())
-    expect_shape(bias, {weight.shape[0]}, "conv2d: bias");
-  kernels::Conv2dShape s =
-      window_shape(x, static_cast<int>(weight.shape[2]), static_cast<int>(weight.shape[3]), stride,
-                   padding, "conv2d");
-  s.c_out = static_cast<int>(weight.shape[0]);
-  // the output and the im2col matrix (c_in kh kw x oh ow floats) are bounded like views
-  const std::int64_t P = std::int64_t{s.oh} * s.ow;
-  const std::int64_t K = std::int64_t{s.c_in} * s.kh * s.kw;
-  const double limit = static_cast<double>(detail::kMaxViewElements);  // (double: no overflow)
-  if (static_cast<double>(x.shape[0]) * s.c_out * P > limit || static_cast<double>(K) * P > limit)
-    fail(ErrorCode::kResourceLimit,
-         "conv2d: x " + x.shape_str() + " with weight " + weight.shape_str() +
-             " needs more than 2^31-1 elements of output or im2col buffer");
-  Tensor y({x.shape[0], s.c_out, s.oh, s.ow});
-  cpu::conv2d(x.data.data(), static_cast<int>(x.shape[0]), s, weight.data.data(),
-              bias.data.empty() ? nullptr : bias.data.data(), y.data.data(), false);
-  return y;
+  return detail::out_of_memory_as_error("nn::conv2d", [&] {
+    check_positive_dims(x, 4, "conv2d: x");
+    check_positive_dims(weight, 4, "conv2d: weight");
+    if (weight.shape[1] != x.shape[1])
+      fail(ErrorCode::kShapeMismatch, "conv2d: weight " + weight.shape_str() +
+                                          " does not match the channels of x " + x.shape_str());
+    if (!bias.data.empty() || !bias.shape.empty())
+      expect_shape(bias, {weight.shape[0]}, "conv2d: bias");
+    kernels::Conv2dShape s =
+        window_shape(x, static_cast<int>(weight.shape[2]), static_cast<int>(weight.shape[3]),
+                     stride, padding, "conv2d");
+    s.c_out = static_cast<int>(weight.shape[0]);
+    // the output and the im2col matrix (c_in kh kw x oh ow floats) are bounded like views
+    const std::int64_t P = std::int64_t{s.oh} * s.ow;
+    const std::int64_t K = std::int64_t{s.c_in} * s.kh * s.kw;
+    const double limit = static_cast<double>(detail::kMaxViewElements);  // (double: no overflow)
+    if (static_cast<double>(x.shape[0]) * s.c_out * P > limit || static_cast<double>(K) * P > limit)
+      fail(ErrorCode::kResourceLimit,
+           "conv2d: x " + x.shape_str() + " with weight " + weight.shape_str() +
+               " needs more than 2^31-1 elements of output or im2col buffer");
+    Tensor y({x.shape[0], s.c_out, s.oh, s.ow});
+    cpu::conv2d(x.data.data(), static_cast<int>(x.shape[0]), s, weight.data.data(),
+                bias.data.empty() ? nullptr : bias.data.data(), y.data.data(), false);
+    return y;
+  });
 }
 
 static Tensor pool(const Tensor& x, int kernel, int stride, int padding, bool max) {
-  const char* who = max ? "max_pool2d" : "avg_pool2d";
-  check_positive_dims(x, 4, std::string(who) + ": x");
-  if (kernel < 1) fail(ErrorCode::kInvalidArgument, std::string(who) + ": kernel must be >= 1");
-  if (2 * std::int64_t{padding} > kernel)
-    fail(ErrorCode::kInvalidArgument, std::string(who) + ": padding must be <= kernel / 2");
-  kernels::Conv2dShape s = window_shape(x, kernel, kernel, stride, padding, who);
-  Tensor y({x.shape[0], x.shape[1], s.oh, s.ow});
-  cpu::pool2d(x.data.data(), static_cast<int>(x.shape[0]), s, max, y.data.data());
-  return y;
+  return detail::out_of_memory_as_error(max ? "nn::max_pool2d" : "nn::avg_pool2d", [&] {
+    const char* who = max ? "max_pool2d" : "avg_pool2d";
+    check_positive_dims(x, 4, std::string(who) + ": x");
+    if (kernel < 1) fail(ErrorCode::kInvalidArgument, std::string(who) + ": kernel must be >= 1");
+    if (2 * std::int64_t{padding} > kernel)
+      fail(ErrorCode::kInvalidArgument, std::string(who) + ": padding must be <= kernel / 2");
+    kernels::Conv2dShape s = window_shape(x, kernel, kernel, stride, padding, who);
+    Tensor y({x.shape[0], x.shape[1], s.oh, s.ow});
+    cpu::pool2d(x.data.data(), static_cast<int>(x.shape[0]), s, max, y.data.data());
+    return y;
+  });
 }
 
 Tensor max_pool2d(const Tensor& x, int kernel, int stride, int padding) {
@@ -309,28 +315,34 @@ Tensor avg_pool2d(const Tensor& x, int kernel, int stride, int padding) {
 }
 
 Tensor relu(const Tensor& x) {
-  Tensor y = x;
-  for (float& v : y.data) v = kernels::relu(v);
-  return y;
+  return detail::out_of_memory_as_error("nn::relu", [&] {
+    Tensor y = x;
+    for (float& v : y.data) v = kernels::relu(v);
+    return y;
+  });
 }
 
 Tensor sigmoid(const Tensor& x) {
-  Tensor y = x;
-  cpu::sigmoid_inplace(y.data.data(), static_cast<std::int64_t>(y.data.size()));
-  return y;
+  return detail::out_of_memory_as_error("nn::sigmoid", [&] {
+    Tensor y = x;
+    cpu::sigmoid_inplace(y.data.data(), static_cast<std::int64_t>(y.data.size()));
+    return y;
+  });
 }
 
 Tensor layer_norm(const Tensor& x, const Tensor& gamma, const Tensor& beta, float eps) {
-  if (x.shape.empty()) fail(ErrorCode::kShapeMismatch, "layer_norm: x is a scalar");
-  check_positive_dims(x, x.shape.size(), "layer_norm: x");
-  const std::int64_t n = x.shape.back();
-  expect_shape(gamma, {n}, "layer_norm: gamma");
-  expect_shape(beta, {n}, "layer_norm: beta");
-  if (!(eps > 0)) fail(ErrorCode::kInvalidArgument, "layer_norm: eps must be > 0");
-  Tensor y = x;
-  cpu::layer_norm_rows(y.data.data(), y.numel() / n, static_cast<int>(n), gamma.data.data(),
-                       beta.data.data(), eps);
-  return y;
+  return detail::out_of_memory_as_error("nn::layer_norm", [&] {
+    if (x.shape.empty()) fail(ErrorCode::kShapeMismatch, "layer_norm: x is a scalar");
+    check_positive_dims(x, x.shape.size(), "layer_norm: x");
+    const std::int64_t n = x.shape.back();
+    expect_shape(gamma, {n}, "layer_norm: gamma");
+    expect_shape(beta, {n}, "layer_norm: beta");
+    if (!(eps > 0)) fail(ErrorCode::kInvalidArgument, "layer_norm: eps must be > 0");
+    Tensor y = x;
+    cpu::layer_norm_rows(y.data.data(), y.numel() / n, static_cast<int>(n), gamma.data.data(),
+                         beta.data.data(), eps);
+    return y;
+  });
 }
 
 static void check_attention(const AttentionWeights& w, std::int64_t E, const std::string& who) {
@@ -354,23 +366,31 @@ static void check_tokens(const Tensor& x, const std::vector<std::uint8_t>& mask,
 
 Tensor multihead_self_attention(const Tensor& x, const std::vector<std::uint8_t>& mask,
                                 const AttentionWeights& w, int heads) {
-  check_tokens(x, mask, heads, "multihead_self_attention");
-  const std::int64_t B = x.shape[0], L = x.shape[1], E = x.shape[2];
-  check_attention(w, E, "multihead_self_attention: ");
-  std::vector<float> qkv(static_cast<std::size_t>(B * L * 3 * E)),
-      att(static_cast<std::size_t>(B * L * E));
-  cpu::gemm_bt(B * L, static_cast<int>(3 * E), static_cast<int>(E), x.data.data(), E,
-               w.in_proj_weight.data.data(), w.in_proj_bias.data.data(), qkv.data(), 3 * E, false);
-  cpu::attention(qkv.data(), B, static_cast<int>(L), static_cast<int>(E), heads,
-                 mask.empty() ? nullptr : mask.data(), att.data());
-  Tensor y(x.shape);
-  cpu::gemm_bt(B * L, static_cast<int>(E), static_cast<int>(E), att.data(), E,
-               w.out_proj_weight.data.data(), w.out_proj_bias.data.data(), y.data.data(), E, false);
-  return y;
+  return detail::out_of_memory_as_error("nn::multihead_self_attention", [&] {
+    check_tokens(x, mask, heads, "multihead_self_attention");
+    const std::int64_t B = x.shape[0], L = x.shape[1], E = x.shape[2];
+    check_attention(w, E, "multihead_self_attention: ");
+    std::vector<float> qkv(static_cast<std::size_t>(B * L * 3 * E)),
+        att(static_cast<std::size_t>(B * L * E));
+    cpu::gemm_bt(B * L, static_cast<int>(3 * E), static_cast<int>(E), x.data.data(), E,
+                 w.in_proj_weight.data.data(), w.in_proj_bias.data.data(), qkv.data(), 3 * E,
+                 false);
+    cpu::attention(qkv.data(), B, static_cast<int>(L), static_cast<int>(E), heads,
+                   mask.empty() ? nullptr : mask.data(), att.data());
+    Tensor y(x.shape);
+    cpu::gemm_bt(B * L, static_cast<int>(E), static_cast<int>(E), att.data(), E,
+                 w.out_proj_weight.data.data(), w.out_proj_bias.data.data(), y.data.data(), E,
+                 false);
+    return y;
+  });
 }
 
 EncoderLayerWeights EncoderLayerWeights::from_state_dict(const TensorDict& dict,
                                                          const std::string& prefix, int E, int F) {
+  // (3 * E overflowed int for E near INT_MAX; found by a review)
+  if (E < 1 || F < 1 || E > (1 << 20) || F > (1 << 20))
+    fail(ErrorCode::kInvalidArgument, "EncoderLayerWeights::from_state_dict: d_model = " + str(E) +
+                                          " and d_ff = " + str(F) + " must be in [1, 2^20]");
   ParamReader r(dict, "TransformerEncoderLayer '" + prefix + "'");
   EncoderLayerWeights w;
   w.self_attn.in_proj_weight = r.get(prefix + "self_attn.in_proj_weight", {3 * E, E});
@@ -390,27 +410,30 @@ EncoderLayerWeights EncoderLayerWeights::from_state_dict(const TensorDict& dict,
 
 Tensor transformer_encoder_layer(const Tensor& x, const std::vector<std::uint8_t>& mask,
                                  const EncoderLayerWeights& w, int heads) {
-  check_tokens(x, mask, heads, "transformer_encoder_layer");
-  const std::int64_t B = x.shape[0], L = x.shape[1], E = x.shape[2];
-  check_attention(w.self_attn, E, "transformer_encoder_layer: self_attn.");
-  if (w.linear1_weight.shape.size() != 2 || w.linear1_weight.shape[1] != E)
-    fail(ErrorCode::kShapeMismatch,
-         "transformer_encoder_layer: linear1.weight has shape " + w.linear1_weight.shape_str());
-  const std::int64_t F = w.linear1_weight.shape[0];
-  // (also the value count: Tensor's fields are public, and gemm reads F x E of them)
-  expect_shape(w.linear1_weight, {F, E}, "transformer_encoder_layer: linear1.weight");
-  expect_shape(w.linear1_bias, {F}, "transformer_encoder_layer: linear1.bias");
-  expect_shape(w.linear2_weight, {E, F}, "transformer_encoder_layer: linear2.weight");
-  expect_shape(w.linear2_bias, {E}, "transformer_encoder_layer: linear2.bias");
-  expect_shape(w.norm1_weight, {E}, "transformer_encoder_layer: norm1.weight");
-  expect_shape(w.norm1_bias, {E}, "transformer_encoder_layer: norm1.bias");
-  expect_shape(w.norm2_weight, {E}, "transformer_encoder_layer: norm2.weight");
-  expect_shape(w.norm2_bias, {E}, "transformer_encoder_layer: norm2.bias");
-  if (!(w.eps > 0)) fail(ErrorCode::kInvalidArgument, "transformer_encoder_layer: eps must be > 0");
-  Tensor y = x;
-  encoder_layer_inplace(y.data.data(), B, static_cast<int>(L), w, heads,
-                        mask.empty() ? nullptr : mask.data());
-  return y;
+  return detail::out_of_memory_as_error("nn::transformer_encoder_layer", [&] {
+    check_tokens(x, mask, heads, "transformer_encoder_layer");
+    const std::int64_t B = x.shape[0], L = x.shape[1], E = x.shape[2];
+    check_attention(w.self_attn, E, "transformer_encoder_layer: self_attn.");
+    if (w.linear1_weight.shape.size() != 2 || w.linear1_weight.shape[1] != E)
+      fail(ErrorCode::kShapeMismatch,
+           "transformer_encoder_layer: linear1.weight has shape " + w.linear1_weight.shape_str());
+    const std::int64_t F = w.linear1_weight.shape[0];
+    // (also the value count: Tensor's fields are public, and gemm reads F x E of them)
+    expect_shape(w.linear1_weight, {F, E}, "transformer_encoder_layer: linear1.weight");
+    expect_shape(w.linear1_bias, {F}, "transformer_encoder_layer: linear1.bias");
+    expect_shape(w.linear2_weight, {E, F}, "transformer_encoder_layer: linear2.weight");
+    expect_shape(w.linear2_bias, {E}, "transformer_encoder_layer: linear2.bias");
+    expect_shape(w.norm1_weight, {E}, "transformer_encoder_layer: norm1.weight");
+    expect_shape(w.norm1_bias, {E}, "transformer_encoder_layer: norm1.bias");
+    expect_shape(w.norm2_weight, {E}, "transformer_encoder_layer: norm2.weight");
+    expect_shape(w.norm2_bias, {E}, "transformer_encoder_layer: norm2.bias");
+    if (!(w.eps > 0))
+      fail(ErrorCode::kInvalidArgument, "transformer_encoder_layer: eps must be > 0");
+    Tensor y = x;
+    encoder_layer_inplace(y.data.data(), B, static_cast<int>(L), w, heads,
+                          mask.empty() ? nullptr : mask.data());
+    return y;
+  });
 }
 
 }  // namespace nn
@@ -541,6 +564,11 @@ struct QNetworkPackedWeights {
 }  // namespace detail
 
 QNetwork::QNetwork(const TensorDict& sd, QNetworkVariant variant) : variant_(variant) {
+  // (an unknown variant was built as kFusion and reported as itself; found by a review)
+  if (variant != QNetworkVariant::kFusion && variant != QNetworkVariant::kHeightmapOnly &&
+      variant != QNetworkVariant::kPoseOnly)
+    fail(ErrorCode::kInvalidArgument, "QNetwork: variant is not a QNetworkVariant (value " +
+                                          str(static_cast<int>(variant)) + ")");
   ParamReader r(sd, "QNetwork");
   const int E = kModel;
   const bool hm = variant != QNetworkVariant::kPoseOnly;
@@ -847,6 +875,9 @@ struct ScorerBf16Weights {
 }  // namespace detail
 
 ReorientScorer::ReorientScorer(const TensorDict& sd, Kind kind) : kind_(kind) {
+  if (kind != Kind::kPickable && kind != Kind::kReorientable)
+    fail(ErrorCode::kInvalidArgument, "ReorientScorer: kind is not a ReorientScorer::Kind (value " +
+                                          str(static_cast<int>(kind)) + ")");
   ParamReader r(sd, kind == Kind::kPickable ? "PickableScorer" : "ReorientableScorer");
   encoder_ = HeightmapEncoder(sd, "encoder.", 1);
   for (int l = 0; l < 6; ++l) {

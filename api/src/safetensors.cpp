@@ -117,9 +117,14 @@ std::uint16_t float_to_f16(float v) noexcept {
   if (a > 0x7F800000u) return sign | 0x7E00;   // NaN
   if (a >= 0x477FF000u) return sign | 0x7C00;  // rounds to >= 65520: inf
   if (a < 0x38800000u) {                       // below the smallest normal half (2^-14)
-    // Subnormal half: value / 2^-24, rounded to nearest even (exact in float arithmetic).
+    // Subnormal half: value / 2^-24 (exact), rounded to nearest even in integer arithmetic:
+    // std::nearbyint followed the caller's rounding mode (found by a review). The truncation and
+    // m - i are exact.
     const float m = std::fabs(v) * 16777216.0f;
-    return sign | static_cast<std::uint16_t>(std::nearbyint(m));
+    std::uint32_t i = static_cast<std::uint32_t>(m);
+    const float frac = m - static_cast<float>(i);
+    if (frac > 0.5f || (frac == 0.5f && (i & 1u))) ++i;
+    return sign | static_cast<std::uint16_t>(i);
   }
   std::uint32_t r = a - (112u << 23);  // rebias exponent 127 -> 15
   r += 0xFFF + ((r >> 13) & 1);
@@ -169,13 +174,22 @@ TensorDict parse(const void* bytes, std::size_t size) {
   const char* hb = reinterpret_cast<const char*>(p + 8);
   // Duplicate names: JSON objects keep the last of equal keys, so a second "w" would replace the
   // first unchecked (found by a review); the parse callback sees every top-level key.
-  std::set<std::string> names;
-  std::string duplicate;
+  // The same holds for an entry's own fields ("data_offsets" twice: the last won; found by a
+  // review) and __metadata__'s keys: `fields` holds the keys of the entry being parsed.
+  std::set<std::string> names, fields;
+  std::string current, duplicate, duplicate_field;
   const nlohmann::json::parser_callback_t on_key = [&](int depth, nlohmann::json::parse_event_t ev,
                                                        nlohmann::json& parsed) {
-    if (ev == nlohmann::json::parse_event_t::key && depth == 1 && duplicate.empty() &&
-        parsed.is_string() && !names.insert(parsed.get<std::string>()).second)
-      duplicate = parsed.get<std::string>();
+    if (ev != nlohmann::json::parse_event_t::key || !parsed.is_string() || !duplicate.empty() ||
+        !duplicate_field.empty())
+      return true;
+    if (depth == 1) {
+      current = parsed.get<std::string>();
+      fields.clear();
+      if (!names.insert(current).second) duplicate = current;
+    } else if (depth == 2 && !fields.insert(parsed.get<std::string>()).second) {
+      duplicate_field = parsed.get<std::string>();
+    }
     return true;
   };
   nlohmann::json header = nlohmann::json::parse(hb, hb + n, on_key, /*allow_exceptions=*/false);
@@ -183,6 +197,9 @@ TensorDict parse(const void* bytes, std::size_t size) {
     fail(ErrorCode::kParseError, "safetensors: the header is not valid JSON");
   if (!duplicate.empty())
     fail(ErrorCode::kParseError, "safetensors: tensor '" + duplicate + "' appears twice");
+  if (!duplicate_field.empty())
+    fail(ErrorCode::kParseError,
+         "safetensors: tensor '" + current + "' has field '" + duplicate_field + "' twice");
   if (!header.is_object())
     fail(ErrorCode::kParseError, "safetensors: the header is not a JSON object");
   const std::uint64_t data_size = size - 8 - n;
@@ -333,56 +350,58 @@ TensorDict read_safetensors(const std::string& path) {
 }
 
 std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, StorageDtype dtype) {
-  nlohmann::json header = nlohmann::json::object();
-  std::uint64_t offset = 0;
-  const int es = element_size(dtype);
-  std::string last_name;
-  for (const auto& kv : tensors) {
-    const Tensor& t = kv.second;
-    if (kv.first == "__metadata__")
-      fail(ErrorCode::kInvalidArgument, "serialize_safetensors: '__metadata__' is reserved");
-    for (std::int64_t s : t.shape)
-      if (s < 0)
+  return detail::out_of_memory_as_error("serialize_safetensors", [&] {
+    nlohmann::json header = nlohmann::json::object();
+    std::uint64_t offset = 0;
+    const int es = element_size(dtype);
+    std::string last_name;
+    for (const auto& kv : tensors) {
+      const Tensor& t = kv.second;
+      if (kv.first == "__metadata__")
+        fail(ErrorCode::kInvalidArgument, "serialize_safetensors: '__metadata__' is reserved");
+      for (std::int64_t s : t.shape)
+        if (s < 0)
+          fail(ErrorCode::kInvalidArgument,
+               "serialize_safetensors: tensor '" + kv.first + "' has a negative size");
+      if (static_cast<std::int64_t>(t.data.size()) != t.numel())
+        fail(ErrorCode::kShapeMismatch, "serialize_safetensors: tensor '" + kv.first + "' has " +
+                                            str(t.data.size()) + " values for shape " +
+                                            t.shape_str());
+      const std::uint64_t bytes = static_cast<std::uint64_t>(t.numel()) * es;
+      try {  // the header is JSON, whose strings must be UTF-8 (dump() throws otherwise)
+        (void)nlohmann::json(kv.first).dump();
+      } catch (const nlohmann::json::exception&) {
         fail(ErrorCode::kInvalidArgument,
-             "serialize_safetensors: tensor '" + kv.first + "' has a negative size");
-    if (static_cast<std::int64_t>(t.data.size()) != t.numel())
-      fail(ErrorCode::kShapeMismatch, "serialize_safetensors: tensor '" + kv.first + "' has " +
-                                          str(t.data.size()) + " values for shape " +
-                                          t.shape_str());
-    const std::uint64_t bytes = static_cast<std::uint64_t>(t.numel()) * es;
-    try {  // the header is JSON, whose strings must be UTF-8 (dump() throws otherwise)
-      (void)nlohmann::json(kv.first).dump();
-    } catch (const nlohmann::json::exception&) {
-      fail(ErrorCode::kInvalidArgument,
-           "serialize_safetensors: a tensor name is not valid UTF-8 (after '" + last_name + "')");
+             "serialize_safetensors: a tensor name is not valid UTF-8 (after '" + last_name + "')");
+      }
+      last_name = kv.first;
+      header[kv.first] = {{"dtype", dtype_name(dtype)},
+                          {"shape", t.shape},
+                          {"data_offsets", {offset, offset + bytes}}};
+      offset += bytes;
     }
-    last_name = kv.first;
-    header[kv.first] = {{"dtype", dtype_name(dtype)},
-                        {"shape", t.shape},
-                        {"data_offsets", {offset, offset + bytes}}};
-    offset += bytes;
-  }
-  std::string h = header.dump();
-  while (h.size() % 8 != 0) h += ' ';
-  std::vector<std::uint8_t> out(8 + h.size() + offset);
-  const std::uint64_t n = h.size();
-  for (int i = 0; i < 8; ++i) out[i] = static_cast<std::uint8_t>(n >> (8 * i));
-  std::memcpy(out.data() + 8, h.data(), h.size());
-  std::uint8_t* dst = out.data() + 8 + h.size();
-  for (const auto& kv : tensors) {
-    for (float v : kv.second.data) {
-      if (dtype == StorageDtype::kF32) {
-        std::uint32_t u;
-        std::memcpy(&u, &v, 4);
-        for (int i = 0; i < 4; ++i) *dst++ = static_cast<std::uint8_t>(u >> (8 * i));
-      } else {
-        const std::uint16_t b = dtype == StorageDtype::kBF16 ? float_to_bf16(v) : float_to_f16(v);
-        *dst++ = static_cast<std::uint8_t>(b);
-        *dst++ = static_cast<std::uint8_t>(b >> 8);
+    std::string h = header.dump();
+    while (h.size() % 8 != 0) h += ' ';
+    std::vector<std::uint8_t> out(8 + h.size() + offset);
+    const std::uint64_t n = h.size();
+    for (int i = 0; i < 8; ++i) out[i] = static_cast<std::uint8_t>(n >> (8 * i));
+    std::memcpy(out.data() + 8, h.data(), h.size());
+    std::uint8_t* dst = out.data() + 8 + h.size();
+    for (const auto& kv : tensors) {
+      for (float v : kv.second.data) {
+        if (dtype == StorageDtype::kF32) {
+          std::uint32_t u;
+          std::memcpy(&u, &v, 4);
+          for (int i = 0; i < 4; ++i) *dst++ = static_cast<std::uint8_t>(u >> (8 * i));
+        } else {
+          const std::uint16_t b = dtype == StorageDtype::kBF16 ? float_to_bf16(v) : float_to_f16(v);
+          *dst++ = static_cast<std::uint8_t>(b);
+          *dst++ = static_cast<std::uint8_t>(b >> 8);
+        }
       }
     }
-  }
-  return out;
+    return out;
+  });
 }
 
 void write_safetensors(const std::string& path, const TensorDict& tensors, StorageDtype dtype) {

@@ -22,6 +22,8 @@ struct Tensor {
   Tensor() = default;
   /// A zero-filled tensor of the given shape. Both constructors throw kInvalidArgument for a
   /// negative dimension and kResourceLimit for more than 2^31 - 1 elements (before allocating).
+  /// Out of memory, this constructor throws std::bad_alloc, as the std::vector it fills does:
+  /// the library functions that build Tensors turn that into kOutOfMemory naming themselves.
   explicit Tensor(std::vector<std::int64_t> s);
   /// A tensor of the given shape holding `values` (size must match; throws kShapeMismatch).
   Tensor(std::vector<std::int64_t> s, std::vector<float> values);
