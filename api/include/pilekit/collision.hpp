@@ -25,7 +25,9 @@ namespace pilekit {
 /// mid-limits configuration and at the zero configuration clamped into the limits (coarse hulls
 /// that touch in ordinary poses, and rigidly attached links that always touch), as MoveIt's
 /// setup assistant disables them; checked_pairs() lists the pairs kept. Joint values must be
-/// finite and within 1e9 (rad or m). Thread safety: const member functions may run concurrently.
+/// finite and within 1e9 (rad or m): a chain whose continuous or "unlimited" joints have limits
+/// beyond that (KinematicChain allows up to 1e30) can give IK solutions this model refuses; wrap
+/// such joints into [-pi, pi] first. Thread safety: const member functions may run concurrently.
 class RobotCollisionModel {
  public:
   /// Loads the collision meshes named in `urdf_path` (paths relative to the URDF's folder, or
