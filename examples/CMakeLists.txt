@@ -27,23 +27,46 @@ target_link_libraries(pilekit_pick_demo PRIVATE pilekit_pick pilekit_testsupport
 
 if(PILEKIT_BUILD_TESTS)
   # Smoke runs: one small pile through the whole pipeline, and the sensing front end; each must
-  # finish and write its outputs. A bad data folder must give a clear error and a non-zero exit.
-  add_test(NAME pick_demo_smoke COMMAND pilekit_pick_demo --piles 1 --objects 5 --seed 3
-           --out ${CMAKE_CURRENT_BINARY_DIR}/pick_smoke)
-  add_test(NAME pick_demo_qnet_random_smoke COMMAND pilekit_pick_demo --piles 1 --objects 5 --seed 3
-           --qnet-random 1 --out ${CMAKE_CURRENT_BINARY_DIR}/pick_qnet_smoke)
-  set_tests_properties(pick_demo_qnet_random_smoke PROPERTIES PASS_REGULAR_EXPRESSION "qnet +[0-9]+/1")
-  add_test(NAME pick_demo_missing_weights COMMAND pilekit_pick_demo --qnet-weights /nonexistent.safetensors
-           --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
-  set_tests_properties(pick_demo_missing_weights PROPERTIES PASS_REGULAR_EXPRESSION "error: Q-network weights .* not found")
+  # finish with exit 0 and write a summary.json that parses. A bad data folder, weights file, YCB
+  # folder or target must give a clear error and its exit status (cmake/expect_run.cmake checks
+  # both). Without the data folder (Panda URDF) the demo exits 77: the runs that need it are then
+  # reported as skipped.
+  function(pilekit_cli_test name target rc regex)
+    string(JOIN " " args ${ARGN})
+    add_test(NAME ${name} COMMAND ${CMAKE_COMMAND} -DPROG=$<TARGET_FILE:${target}> "-DARGS=${args}"
+             -DRC=${rc} "-DREGEX=${regex}" -P ${PROJECT_SOURCE_DIR}/cmake/expect_run.cmake)
+  endfunction()
+  function(pilekit_pick_test name rc regex json)
+    string(JOIN " " args ${ARGN})
+    set(json_arg)
+    if(json)
+      set(json_arg -DJSON=${json})
+    endif()
+    add_test(NAME ${name} COMMAND ${CMAKE_COMMAND} -DPROG=$<TARGET_FILE:pilekit_pick_demo>
+             "-DARGS=${args}" -DRC=${rc} "-DREGEX=${regex}" -DSKIP_RC=77 ${json_arg}
+             -P ${PROJECT_SOURCE_DIR}/cmake/expect_run.cmake)
+    set_tests_properties(${name} PROPERTIES SKIP_REGULAR_EXPRESSION "pilekit-test-skipped")
+  endfunction()
+  set(pick_dir ${CMAKE_CURRENT_BINARY_DIR})
+  pilekit_pick_test(pick_demo_smoke 0 "wrote [^\n]*summary\\.json" ${pick_dir}/pick_smoke/summary.json
+                    --piles 1 --objects 5 --seed 3 --out ${pick_dir}/pick_smoke)
+  pilekit_pick_test(pick_demo_qnet_random_smoke 0 "qnet +[0-9]+/1"
+                    ${pick_dir}/pick_qnet_smoke/summary.json
+                    --piles 1 --objects 5 --seed 3 --qnet-random 1 --out ${pick_dir}/pick_qnet_smoke)
+  pilekit_pick_test(pick_demo_missing_weights 1 "error: Q-network weights .* not found" ""
+                    --qnet-weights /nonexistent.safetensors --out ${pick_dir}/pick_bad)
   file(WRITE ${CMAKE_CURRENT_BINARY_DIR}/corrupt.safetensors "not a safetensors file\n")
-  add_test(NAME pick_demo_corrupt_weights COMMAND pilekit_pick_demo
-           --qnet-weights ${CMAKE_CURRENT_BINARY_DIR}/corrupt.safetensors --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
-  set_tests_properties(pick_demo_corrupt_weights PROPERTIES
-                       PASS_REGULAR_EXPRESSION "^error: pilekit: [A-Za-z]+: safetensors: [^\n]*corrupt.safetensors")
-  # Without the data folder (Panda URDF) the demo exits 77: these four are then skipped.
-  set_tests_properties(pick_demo_smoke pick_demo_qnet_random_smoke pick_demo_missing_weights
-                       pick_demo_corrupt_weights PROPERTIES SKIP_RETURN_CODE 77)
+  pilekit_pick_test(pick_demo_corrupt_weights 1
+                    "error: pilekit: [A-Za-z]+: safetensors: [^\n]*corrupt\\.safetensors" ""
+                    --qnet-weights ${pick_dir}/corrupt.safetensors --out ${pick_dir}/pick_bad)
+  # (these three fail before the data folder is needed, or are about it: no skip)
+  pilekit_cli_test(pick_demo_bad_data pilekit_pick_demo 77 "error: Panda URDF not found"
+                   --data /nonexistent --out ${pick_dir}/pick_bad)
+  pilekit_cli_test(pick_demo_unknown_target pilekit_pick_demo 2
+                   "is not a class of the object set; classes: "
+                   --target no_such_class --out ${pick_dir}/pick_bad_target)
+  pilekit_cli_test(pick_demo_bad_ycb pilekit_pick_demo 1 "error: YCB folder .* does not exist"
+                   --ycb /nonexistent --out ${pick_dir}/pick_bad)
   # The simulated world itself: ray hits, kinematic bodies pushing objects, suction.
   find_package(GTest REQUIRED)
   include(GoogleTest)
@@ -51,12 +74,6 @@ if(PILEKIT_BUILD_TESTS)
   target_link_libraries(pilekit_sim_tests PRIVATE pilekit_sim GTest::gtest GTest::gtest_main)
   gtest_discover_tests(pilekit_sim_tests DISCOVERY_TIMEOUT 60)
   add_test(NAME sim_views_smoke COMMAND pilekit_sim_views --objects 4 --out ${CMAKE_CURRENT_BINARY_DIR}/sim_smoke)
-  add_test(NAME pick_demo_bad_data COMMAND pilekit_pick_demo --data /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
-  set_tests_properties(pick_demo_bad_data PROPERTIES PASS_REGULAR_EXPRESSION "error: Panda URDF not found")
-  add_test(NAME pick_demo_unknown_target COMMAND pilekit_pick_demo --target no_such_class --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
-  set_tests_properties(pick_demo_unknown_target PROPERTIES PASS_REGULAR_EXPRESSION "is not a class of the object set; classes: ")
-  add_test(NAME pick_demo_bad_ycb COMMAND pilekit_pick_demo --ycb /nonexistent --out ${CMAKE_CURRENT_BINARY_DIR}/pick_bad)
-  set_tests_properties(pick_demo_bad_ycb PROPERTIES PASS_REGULAR_EXPRESSION "error: YCB folder .* does not exist")
 endif()
 
 # Fuse a 7-Scenes-layout folder into a TSDF: binary PLY mesh + JSON timings.
@@ -67,11 +84,6 @@ if(PILEKIT_BUILD_TESTS)
   # Command lines: a bad one is exit status 2 with a message naming the option, --help prints the
   # usage with status 0, an output folder that cannot be created is status 1 (the status and the
   # output both checked, cmake/expect_run.cmake).
-  function(pilekit_cli_test name target rc regex)
-    string(JOIN " " args ${ARGN})
-    add_test(NAME ${name} COMMAND ${CMAKE_COMMAND} -DPROG=$<TARGET_FILE:${target}> "-DARGS=${args}"
-             -DRC=${rc} "-DREGEX=${regex}" -P ${PROJECT_SOURCE_DIR}/cmake/expect_run.cmake)
-  endfunction()
   pilekit_cli_test(fuse_frames_bad_number fuse_frames 2
                    "--max-frames must be an integer in 1\\.\\.1000000, not 'abc'" --max-frames abc)
   pilekit_cli_test(fuse_frames_missing_value fuse_frames 2 "--max-frames needs a value" --max-frames)
@@ -83,6 +95,11 @@ if(PILEKIT_BUILD_TESTS)
                    "--occ-voxel must be a number in \\[0, 1\\], not '-1'" --occ-voxel -1)
   pilekit_cli_test(fuse_frames_tiny_occ_voxel fuse_frames 2
                    "--occ-voxel must be 0 \\(no map\\) or in" --occ-voxel 1e-6)
+  pilekit_cli_test(fuse_frames_block_stride_range fuse_frames 2
+                   "--block-stride must be an integer in 1\\.\\.16, not '17'" --block-stride 17)
+  pilekit_cli_test(fuse_frames_trunc_too_wide fuse_frames 2 "--trunc 5 is more than 1024 voxels"
+                   --voxel 0.001 --trunc 5)
+  pilekit_cli_test(fuse_frames_out_is_a_folder fuse_frames 2 "--out is a file prefix" --out .)
   pilekit_cli_test(fuse_frames_bad_out fuse_frames 1 "cannot create /dev/null/x"
                    --in /nonexistent --out /dev/null/x/fuse)
   pilekit_cli_test(pilekit_demo_unknown_option pilekit_demo 2 "unknown option --bogus" --bogus)
@@ -104,6 +121,9 @@ if(BULLET_FOUND)
   target_include_directories(pilekit_icc_eval PRIVATE ${PROJECT_SOURCE_DIR})
   if(PILEKIT_BUILD_TESTS)
     add_test(NAME icc_eval_short COMMAND pilekit_icc_eval --scenes 1)
+    set_tests_properties(icc_eval_short PROPERTIES SKIP_RETURN_CODE 77)
+    pilekit_cli_test(icc_eval_bad_data pilekit_icc_eval 1 "YCB meshes not found in /nonexistent"
+                     --data /nonexistent)
     pilekit_cli_test(icc_eval_no_scenes pilekit_icc_eval 2
                      "--scenes must be an integer in 1\\.\\.100000, not '0'" --scenes 0)
     pilekit_cli_test(icc_eval_unknown_option pilekit_icc_eval 2 "unknown option --bogus" --bogus)

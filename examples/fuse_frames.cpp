@@ -93,7 +93,7 @@ int main(int argc, char** argv) {
       else if (cli.is("--max-frames"))
         max_frames = static_cast<int>(cli.integer(1, 1000000));
       else if (cli.is("--block-stride"))
-        block_stride = static_cast<int>(cli.integer(1, 64));
+        block_stride = static_cast<int>(cli.integer(1, 16));  // (TsdfConfig's range)
       else if (cli.is("--occ-voxel")) {
         occ_voxel = cli.real(0.0, 1.0);
         if (occ_voxel > 0 && occ_voxel < 1e-5)  // (the smallest voxel an occupancy map takes)
@@ -107,7 +107,22 @@ int main(int argc, char** argv) {
     return cli.fail(e);
   }
   if (cli.help()) return 0;
-  if (prefix.empty() || prefix.back() == '/') {
+  // The volume's bounds, as command-line errors before any frame is read (they failed after the
+  // load with exit 1 before; found by a review).
+  if (trunc > 1024 * voxel) {
+    std::fprintf(stderr, "fuse_frames: --trunc %g is more than 1024 voxels of %g m\n", trunc,
+                 voxel);
+    return 2;
+  }
+  if (trunc < voxel)
+    std::fprintf(stderr,
+                 "fuse_frames: warning: --trunc %g is below one voxel (%g m): few voxels get a "
+                 "value and the mesh may be empty\n",
+                 trunc, voxel);
+  const std::string base = std::filesystem::path(prefix).filename().string();
+  std::error_code dir_ec;
+  if (prefix.empty() || prefix.back() == '/' || base == "." || base == ".." ||
+      std::filesystem::is_directory(prefix, dir_ec)) {
     std::fprintf(stderr,
                  "fuse_frames: --out is a file prefix (PREFIX.ply, PREFIX.json, ...), not '%s'\n",
                  prefix.c_str());
@@ -134,7 +149,7 @@ int main(int argc, char** argv) {
     c.truncation = trunc;
     c.with_color = true;
     c.max_depth = 4.0;
-    c.block_stride = block_stride;  // (a bad value is refused by the volume, naming the field)
+    c.block_stride = block_stride;  // (in the volume's range: checked with the arguments)
     TsdfVolume vol(c);
     double integrate_ms = 0, occupancy_ms = 0;
     std::unique_ptr<OccupancyMap> occ;

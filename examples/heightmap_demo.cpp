@@ -9,6 +9,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <filesystem>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -25,14 +26,12 @@ namespace {
 
 std::string g_out = "out/demo";
 
+/// Creates the folder (and its parents); an error says why (mkdir's errors were ignored before,
+/// and the PNGs' writes failed later without the reason; found by a review).
 void mkdirs(const std::string& path) {
-  std::string p;
-  for (std::size_t i = 0; i <= path.size(); ++i) {
-    if (i == path.size() || path[i] == '/') {
-      if (!p.empty()) ::mkdir(p.c_str(), 0755);
-    }
-    if (i < path.size()) p += path[i];
-  }
+  std::error_code ec;
+  std::filesystem::create_directories(path, ec);
+  if (ec) throw Error(ErrorCode::kIoError, "cannot create " + path + ": " + ec.message());
 }
 
 // Colour-mapped float image (0 = black for empty), scaled to [lo, hi], enlarged for viewing.
@@ -259,6 +258,10 @@ int main(int argc, char** argv) {
     return cli.fail(e);
   }
   if (cli.help()) return 0;
+  if (g_out.empty()) {  // ("" + "/" + name wrote into the root folder; found by a review)
+    std::fprintf(stderr, "pilekit_demo: --out needs a folder, not an empty string\n");
+    return 2;
+  }
   try {
     mkdirs(g_out);
     std::printf(

@@ -63,30 +63,41 @@ std::vector<std::vector<btVector3>> load_vhacd(const std::string& path) {
   std::vector<btVector3> v;
   std::vector<std::vector<int>> groups;
   std::string line;
-  while (std::getline(f, line)) {
+  // (a short "v" line left coordinates uninitialised, and a bad index said only "stoi" or
+  // "vector::_M_range_check"; found by a review)
+  for (int line_no = 1; std::getline(f, line); ++line_no) {
+    const std::string where = path + ":" + std::to_string(line_no);
     std::istringstream s(line);
     std::string tag;
     s >> tag;
     if (tag == "o") groups.emplace_back();
     if (tag == "v") {
       double x, y, z;
-      s >> x >> y >> z;
+      if (!(s >> x >> y >> z)) throw std::runtime_error(where + ": a vertex needs x y z");
       v.emplace_back(x, y, z);
     }
     if (tag == "f") {
       if (groups.empty()) groups.emplace_back();
       std::string idx;
       while (s >> idx) {
-        const int i = std::stoi(idx);  // (not a number: std::invalid_argument)
-        if (i < 1) throw std::runtime_error(path + ": face index " + idx + " (only 1-based)");
-        groups.back().push_back(i - 1);
+        std::size_t used = 0;
+        long i = 0;
+        try {
+          i = std::stol(idx, &used);
+        } catch (const std::exception&) {
+          used = 0;
+        }
+        if (used == 0 || i < 1 || i > static_cast<long>(v.size()))
+          throw std::runtime_error(where + ": face index '" + idx + "' is not one of the " +
+                                   std::to_string(v.size()) + " vertices so far (1-based)");
+        groups.back().push_back(static_cast<int>(i - 1));
       }
     }
   }
   std::vector<std::vector<btVector3>> hulls;
   for (const auto& g : groups) {
     std::vector<btVector3> h;
-    for (int i : g) h.push_back(v.at(i));
+    for (int i : g) h.push_back(v[i]);
     if (h.size() >= 4) hulls.push_back(h);
   }
   if (hulls.empty()) throw std::runtime_error(path + " holds no convex part");
@@ -342,6 +353,7 @@ static int run(int argc, char** argv) {
   unsigned seed = 1;
   std::string data = PILEKIT_DEFAULT_DATA "/ycb";
   if (const char* env = std::getenv("PILEKIT_DATA")) data = std::string(env) + "/ycb";
+  bool data_given = false;
   pilekit_examples::Cli cli(argc, argv,
                             "usage: pilekit_icc_eval [--scenes N] [--data DIR] [--seed S]\n"
                             "  defaults: 50 scenes, PILEKIT_DATA/ycb, seed 1\n");
@@ -349,9 +361,10 @@ static int run(int argc, char** argv) {
     while (cli.next()) {
       if (cli.is("--scenes"))
         scenes = static_cast<int>(cli.integer(1, 100000));
-      else if (cli.is("--data"))
+      else if (cli.is("--data")) {
         data = cli.value();
-      else if (cli.is("--seed"))
+        data_given = true;
+      } else if (cli.is("--seed"))
         seed = static_cast<unsigned>(cli.integer(0, 4294967295LL));
       else
         cli.unknown();
@@ -360,9 +373,12 @@ static int run(int argc, char** argv) {
     return cli.fail(e);
   }
   if (cli.help()) return 0;
+  // A folder named with --data must hold the meshes (exit 1); the default one may be absent
+  // (exit 77, which the ctest entry reports as skipped). Both exited 0 before, so the test passed
+  // without data (found by a review).
   if (!std::ifstream(data + "/003_cracker_box/textured.obj").good()) {
-    std::printf("YCB meshes not found in %s: nothing to evaluate\n", data.c_str());
-    return 0;
+    std::fprintf(stderr, "YCB meshes not found in %s: nothing to evaluate\n", data.c_str());
+    return data_given ? 1 : 77;
   }
   std::vector<Model> models;
   for (const char* name : kObjects) models.push_back(load_model(data, name));

@@ -1,9 +1,11 @@
 // Reference robot pipeline: an end-to-end simulated pick from a pile.
 //
 //   pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR] [--target CLASS]
-//                     [--data DIR] [--out DIR] [--noise METRES] [--pixel-stride N]
+//                     [--data DIR] [--out DIR] [--noise K] [--pixel-stride N]
 //                     [--qnet-weights FILE.safetensors] [--qnet-random SEED]
 // Exit codes: 0 done, 1 error, 2 bad arguments, 77 data folder (Panda URDF) not found.
+// --noise K: depth noise sigma = K d^2 (K metres of noise at 1 m; default 0.001).
+// A pile that does not settle or whose viewpoints are out of reach is skipped (in summary.json).
 //
 // Per pile: Bullet settles a pile on a table; a Franka Panda with a suction tool moves a wrist
 // RGB-D camera (rendered with Embree) to viewpoints reached with pilekit IK; pilekit builds
@@ -433,7 +435,7 @@ struct Perception {
 };
 
 /// Fuses the views into an InstanceMap with the rendered masks, perturbs the true poses (standing
-/// in for a pose estimator: 1 cm, ~6 degrees), then refines them jointly by ICC in each object's
+/// in for a pose estimator: 6 mm, ~6 degrees), then refines them jointly by ICC in each object's
 /// surrounding grids and per object by point-to-plane ICP on its observed points.
 Perception perceive(const Pile& pile, const std::vector<RgbdFrame>& views,
                     const std::vector<Eigen::Isometry3d>& T_W_Cs, int pixel_stride,
@@ -711,6 +713,7 @@ struct ExecResult {
   double path_length = 0;       ///< rad
   double heightmap_changed_percent = 0;  ///< cells of the heightmap that changed (before/after)
   double heightmap_changed_litres = 0;   ///< volume of the change
+  bool executed = false;                 ///< a plan was found and run (else no motion figures)
   std::vector<Eigen::Isometry3d> final_poses;
 };
 
@@ -816,8 +819,11 @@ int main(int argc, char** argv) {
   pilekit_examples::Cli cli(
       argc, argv,
       "usage: pilekit_pick_demo [--piles N] [--objects N] [--seed S] [--ycb DIR]"
-      " [--target CLASS] [--data DIR] [--out DIR] [--noise METRES]"
-      " [--qnet-weights FILE.safetensors] [--qnet-random SEED] [--pixel-stride N]\n");
+      " [--target CLASS] [--data DIR] [--out DIR] [--noise K]"
+      " [--qnet-weights FILE.safetensors] [--qnet-random SEED] [--pixel-stride N]\n"
+      "  defaults: --piles 3 --objects 8 --seed 7, procedural objects, --out out/demo,\n"
+      "  --noise 0.001 (depth noise sigma = K d^2: K metres at 1 m), --pixel-stride 2\n"
+      "  exit codes: 0 done, 1 error, 2 bad arguments, 77 data folder (Panda URDF) not found\n");
   try {
     while (cli.next()) {
       if (cli.is("--piles"))
@@ -850,7 +856,6 @@ int main(int argc, char** argv) {
   }
   if (cli.help()) return 0;
   try {
-    fs::create_directories(o.out);
     const std::vector<ObjectModel> models =
         o.ycb.empty() ? pilekit_sim::procedural_models() : pilekit_sim::ycb_models(o.ycb);
     if (!o.target_class.empty()) {
@@ -869,6 +874,9 @@ int main(int argc, char** argv) {
       }
     }
     Robot robot = make_robot(o.data);
+    // (after the arguments, the object set and the data folder are known good: a bad option
+    // left an empty output folder behind before; found by a review)
+    fs::create_directories(o.out);
     std::mt19937 rng(o.seed);
     pilekit_pick::JointPlanner::seed(o.seed);  // RRT-Connect's plans repeat from run to run
     nlohmann::json summary;
@@ -876,7 +884,10 @@ int main(int argc, char** argv) {
                           {"objects", o.objects},
                           {"seed", o.seed},
                           {"ycb", o.ycb.empty() ? "procedural" : o.ycb},
-                          {"noise_m", o.noise},
+                          {"noise_sigma_at_1m_m", o.noise},
+                          {"pixel_stride", o.pixel_stride},
+                          {"target", o.target_class.empty() ? "most occluded" : o.target_class},
+                          {"data", o.data},
                           {"cpu_threads", pilekit::cpu_thread_count()},
                           {"simd", pilekit::cpu_simd_target()}};
     std::vector<std::string> methods = {"naive", "heuristic", "rrt_connect"};
@@ -912,7 +923,11 @@ int main(int argc, char** argv) {
         clock.start("physics: pile");
         const int attempts = pilekit_sim::build_pile(world, models, popt, rng);
         clock.stop();
-        if (attempts == 0) throw std::runtime_error("no pile settled within 5 attempts");
+        if (attempts == 0) {  // (ended the whole run before; found by a review)
+          progress(p, o.piles, "no pile settled within 5 attempts; pile skipped");
+          summary["piles"].push_back({{"skipped", "no pile settled within 5 attempts"}});
+          continue;
+        }
         for (int i = 0; i < world.num_objects(); ++i) {
           pile.models.push_back(world.object_model(i));
           pile.poses.push_back(world.object_pose(i));
@@ -945,7 +960,11 @@ int main(int argc, char** argv) {
         T_W_Cs.push_back(robot.chain.fk(*q) * T_tcp_cam());  // the pose actually reached
       }
       clock.stop();
-      if (T_W_Cs.empty()) throw std::runtime_error("no viewpoint is reachable");
+      if (T_W_Cs.empty()) {
+        progress(p, o.piles, "no viewpoint is reachable; pile skipped");
+        summary["piles"].push_back({{"skipped", "no viewpoint is reachable"}});
+        continue;
+      }
       std::vector<RgbdFrame> views;
       clock.start("sensing: render");
       for (const auto& T : T_W_Cs)
@@ -1230,44 +1249,58 @@ int main(int argc, char** argv) {
           pilekit_sim::write_ply(prefix + "_end_" + method + ".ply", V, F, C);
         }
         pj["methods"][method]["success"] = r.success;
+        pj["methods"][method]["executed"] = path.has_value();
         if (!r.failure.empty()) pj["methods"][method]["failure"] = r.failure;
-        pj["methods"][method]["translation_sum_m"] = r.translation_sum;
-        pj["methods"][method]["max_velocity_sum_mps"] = r.max_velocity_sum;
-        pj["methods"][method]["path_length_rad"] = r.path_length;
-        if (path) {
+        if (path) {  // (a run with no plan never moved: no motion figures, not zeros)
+          pj["methods"][method]["translation_sum_m"] = r.translation_sum;
+          pj["methods"][method]["max_velocity_sum_mps"] = r.max_velocity_sum;
+          pj["methods"][method]["path_length_rad"] = r.path_length;
           pj["methods"][method]["heightmap_changed_percent"] = r.heightmap_changed_percent;
           pj["methods"][method]["heightmap_changed_litres"] = r.heightmap_changed_litres;
         }
+        r.executed = path.has_value();
         results[method].push_back(r);
       }
       summary["piles"].push_back(pj);
     }
 
     // Table and summary.
-    std::printf("\n%-12s %8s %14s %16s %12s %12s %10s\n", "method", "success", "translation[m]",
-                "max velocity[m/s]", "path [rad]", "hm changed%", "hm litres");
+    // Means over the executed runs only: a run without a plan never moved, and its zeros made a
+    // failing method look safer (found by a review).
+    std::printf("\n%-12s %8s %8s %14s %16s %12s %12s %10s\n", "method", "success", "executed",
+                "translation[m]", "max velocity[m/s]", "path [rad]", "hm changed%", "hm litres");
     for (const std::string& m : methods) {
       const auto& rs = results[m];
-      int ok = 0;
+      int ok = 0, executed = 0;
       double tr = 0, vel = 0, len = 0, hmc = 0, hml = 0;
       for (const auto& r : rs) {
         ok += r.success;
+        if (!r.executed) continue;
+        ++executed;
         tr += r.translation_sum;
         vel += r.max_velocity_sum;
         len += r.path_length;
         hmc += r.heightmap_changed_percent;
         hml += r.heightmap_changed_litres;
       }
-      const double n = std::max<size_t>(1, rs.size());
-      std::printf("%-12s %5d/%-2zu %14.4f %16.4f %12.3f %12.2f %10.3f\n", m.c_str(), ok, rs.size(),
-                  tr / n, vel / n, len / n, hmc / n, hml / n);
+      const double n = executed;
+      if (executed > 0)
+        std::printf("%-12s %5d/%-2zu %5d/%-2zu %14.4f %16.4f %12.3f %12.2f %10.3f\n", m.c_str(), ok,
+                    rs.size(), executed, rs.size(), tr / n, vel / n, len / n, hmc / n, hml / n);
+      else
+        std::printf("%-12s %5d/%-2zu %5d/%-2zu %14s %16s %12s %12s %10s\n", m.c_str(), ok,
+                    rs.size(), executed, rs.size(), "-", "-", "-", "-", "-");
+      const auto mean = [&](double sum) {
+        return executed > 0 ? nlohmann::json(sum / n) : nlohmann::json(nullptr);
+      };
       summary["methods"][m] = {{"success", ok},
                                {"runs", rs.size()},
-                               {"mean_translation_sum_m", tr / n},
-                               {"mean_max_velocity_sum_mps", vel / n},
-                               {"mean_path_length_rad", len / n},
-                               {"mean_heightmap_changed_percent", hmc / n},
-                               {"mean_heightmap_changed_litres", hml / n}};
+                               {"executed", executed},
+                               {"mean_translation_sum_m", mean(tr)},
+                               {"mean_max_velocity_sum_mps", mean(vel)},
+                               {"mean_path_length_rad", mean(len)},
+                               {"mean_heightmap_changed_percent", mean(hmc)},
+                               {"mean_heightmap_changed_litres", mean(hml)}};
     }
     std::printf("\nwall time per stage (all piles):\n");
     for (const auto& [name, ms] : clock.totals()) {
@@ -1301,11 +1334,19 @@ int main(int argc, char** argv) {
         "initial object poses are ground truth plus noise, standing in for a pose estimator",
         "instance masks are rendered ground truth: there is no learned detector"};
     {
-      const std::string path = o.out + "/summary.json";
-      std::ofstream js(path);
-      js << summary.dump(2) << "\n";
+      // Dumped before the file is opened (invalid UTF-8 in a path is replaced, not thrown: an
+      // empty summary.json was left before), written to a temporary file and renamed.
+      const std::string text =
+          summary.dump(2, ' ', false, nlohmann::json::error_handler_t::replace) + "\n";
+      const std::string path = o.out + "/summary.json", tmp = path + ".tmp";
+      std::ofstream js(tmp);
+      js << text;
       js.close();
-      if (!js) throw std::runtime_error("cannot write '" + path + "'");
+      if (!js) throw std::runtime_error("cannot write '" + tmp + "'");
+      std::error_code ec;
+      fs::rename(tmp, path, ec);
+      if (ec)
+        throw std::runtime_error("cannot rename '" + tmp + "' to '" + path + "': " + ec.message());
     }
     std::printf("wrote %s/summary.json\n", o.out.c_str());
     return 0;
