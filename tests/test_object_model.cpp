@@ -382,33 +382,46 @@ TEST(Icp, RecoversAPerturbedPose) {
   const std::int64_t n = static_cast<std::int64_t>(pts.size() / 3);
   const Eigen::Vector4d q_true =
       quat(Eigen::AngleAxisd(0.4, Eigen::Vector3d(1, 2, 3).normalized()));
-  const Eigen::Vector3d t_true(0.3, -0.1, 0.5);
-  const Eigen::Matrix3d R =
-      Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]).toRotationMatrix();
-  const std::int64_t nobs = static_cast<std::int64_t>(dense.size() / 3);
-  std::vector<float> obs(dense.size());
-  for (std::int64_t i = 0; i < nobs; ++i) {
-    const Eigen::Vector3d y =
-        R * Eigen::Vector3d(dense[3 * i], dense[3 * i + 1], dense[3 * i + 2]) + t_true;
-    for (int a = 0; a < 3; ++a) obs[3 * i + a] = float(y[a]);
-  }
-  const Eigen::Quaterniond dq(Eigen::AngleAxisd(0.08, Eigen::Vector3d(0, 1, 1).normalized()));
-  const Eigen::Quaterniond q0 = dq * Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]);
-  const Eigen::Vector4d q_init(q0.x(), q0.y(), q0.z(), q0.w());
-  const Eigen::Vector3d t_init = t_true + Eigen::Vector3d(0.008, -0.006, 0.005);
-  for (bool plane : {true, false}) {
-    IcpOptions o;
-    o.point_to_plane = plane;
-    o.max_iterations = plane ? 50 : 300;  // point-to-point slides slowly along faces
-    o.max_correspondence_distance = 0.03;
-    const IcpResult r =
-        icp(points_view(pts.data(), n), points_view(obs.data(), nobs), q_init, t_init, o);
-    const double before = pose_add(points_view(pts.data(), n), q_init, t_init, q_true, t_true);
-    const double after =
-        pose_add(points_view(pts.data(), n), r.quaternion_xyzw, r.translation, q_true, t_true);
-    EXPECT_GT(before, 0.01);
-    EXPECT_LT(after, plane ? 1e-3 : 2e-3) << (plane ? "point-to-plane" : "point-to-point");
-    EXPECT_LT(r.rmse, 1.5e-3);
+  // Also far from the world origin: point-to-plane was linearised about the origin and stopped
+  // converging at 10 m (found by a review); the updates are now taken about the points' centroid.
+  std::vector<float> obs;
+  std::int64_t nobs = 0;
+  Eigen::Vector4d q_init;
+  Eigen::Vector3d t_init;
+  for (double offset : {0.0, 10.0, 30.0}) {
+    const Eigen::Vector3d t_true =
+        Eigen::Vector3d(0.3, -0.1, 0.5) + offset * Eigen::Vector3d(1, 1, 0);
+    const Eigen::Matrix3d R =
+        Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]).toRotationMatrix();
+    nobs = static_cast<std::int64_t>(dense.size() / 3);
+    obs.assign(dense.size(), 0.0f);
+    for (std::int64_t i = 0; i < nobs; ++i) {
+      const Eigen::Vector3d y =
+          R * Eigen::Vector3d(dense[3 * i], dense[3 * i + 1], dense[3 * i + 2]) + t_true;
+      for (int a = 0; a < 3; ++a) obs[3 * i + a] = float(y[a]);
+    }
+    const Eigen::Quaterniond dq(Eigen::AngleAxisd(0.08, Eigen::Vector3d(0, 1, 1).normalized()));
+    const Eigen::Quaterniond q0 =
+        dq * Eigen::Quaterniond(q_true[3], q_true[0], q_true[1], q_true[2]);
+    q_init = Eigen::Vector4d(q0.x(), q0.y(), q0.z(), q0.w());
+    t_init = t_true + Eigen::Vector3d(0.008, -0.006, 0.005);
+    for (bool plane : {true, false}) {
+      IcpOptions o;
+      o.point_to_plane = plane;
+      o.max_iterations = plane ? 50 : 300;  // point-to-point slides slowly along faces
+      o.max_correspondence_distance = 0.03;
+      const IcpResult r =
+          icp(points_view(pts.data(), n), points_view(obs.data(), nobs), q_init, t_init, o);
+      const double before = pose_add(points_view(pts.data(), n), q_init, t_init, q_true, t_true);
+      const double after =
+          pose_add(points_view(pts.data(), n), r.quaternion_xyzw, r.translation, q_true, t_true);
+      EXPECT_GT(before, 0.01);
+      EXPECT_LT(after, plane ? 1e-3 : 2e-3)
+          << (plane ? "point-to-plane" : "point-to-point") << " at " << offset << " m";
+      EXPECT_LT(r.rmse, 1.5e-3) << offset;
+      if (plane)
+        EXPECT_LT(r.iterations, o.max_iterations) << "no convergence at " << offset << " m";
+    }
   }
   EXPECT_TRUE(ThrowsError(
       [&] {

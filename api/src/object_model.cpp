@@ -468,8 +468,11 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
               const Vec3& y = Y[nn.first];
               if (o.point_to_plane) {
                 const Vec3& n = normals[nn.first];
+                // linearised about c (p' = dR (p - c) + c + dt): about the world origin, the
+                // damping below grew with |p|^2 and swamped the turn of an object far away (at
+                // 10 m ICP no longer converged in 50 iterations; found by a review)
                 Eigen::Matrix<double, 6, 1> J;
-                J << p.cross(n), n;
+                J << (p - c).cross(n), n;
                 const double res = (p - y).dot(n);
                 P.A += J * J.transpose();
                 P.b -= J * res;
@@ -509,7 +512,7 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
         if (!x.allFinite()) break;
         const Vec3 w = x.head<3>();
         if (w.norm() > 0) dR = Eigen::AngleAxisd(w.norm(), w.normalized()).toRotationMatrix();
-        dt = x.tail<3>();
+        dt = c + x.tail<3>() - dR * c;  // the motion about c as dR p + dt
       } else {
         if (S.m < 3) break;
         // Least-squares rigid motion (Kabsch / Umeyama without scale): the SVD of the
@@ -539,7 +542,8 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
       }
       const Vec3 t_new = dR * t + dt;
       R = dR * R;
-      const double moved = (t_new - t).norm();
+      // how far the points' centroid moved (|t_new - t| also held t's turn about the origin)
+      const double moved = (dR * c + dt - c).norm();
       t = t_new;
       ++r.iterations;
       if (moved < o.convergence_translation && Eigen::AngleAxisd(dR).angle() < 1e-6) break;

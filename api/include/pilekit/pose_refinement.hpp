@@ -247,7 +247,9 @@ struct IcpOptions {
   int max_iterations = 30;
   double max_correspondence_distance = 0.02;  ///< m
   int normal_neighbours = 10;                 ///< k of the PCA normals of the observed points
-  double convergence_translation = 1e-6;      ///< m (finite, >= 0); stop when an update moves less
+  /// m (finite, >= 0): stop when an update moves the moved model points' centroid less than this
+  /// and turns them less than 1e-6 rad
+  double convergence_translation = 1e-6;
 };
 
 /// Result of icp().
