@@ -9,6 +9,14 @@ option(PILEKIT_BUILD_BENCH "Build the Google Benchmark suite" ON)
 option(PILEKIT_BUILD_EXAMPLES "Build the examples" ON)
 option(PILEKIT_BUILD_FUZZ "Build the libFuzzer targets (clang)" OFF)
 option(BUILD_SHARED_LIBS "Build pilekit as a shared library" ON)
+if(NOT BUILD_SHARED_LIBS)
+  # (found by a review: a static library's export names its private dependencies, which
+  # pilekitConfig.cmake does not look up)
+  message(WARNING "pilekit: a static build works inside this build tree; its installed CMake "
+                  "package and pkg-config file do not list the private dependencies (oneTBB, "
+                  "Highway, CHOLMOD, FCL, assimp, ...), so downstream projects must link them "
+                  "themselves")
+endif()
 set(PILEKIT_SANITIZE "" CACHE STRING "Sanitizers for every target, e.g. address,undefined or thread (clang or gcc)")
 if(PILEKIT_SANITIZE)
   add_compile_options(-fsanitize=${PILEKIT_SANITIZE} -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
@@ -28,8 +36,19 @@ endif()
 list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
 
 # ---- CUDA detection -------------------------------------------------------------------------
+# AUTO / ON / OFF in any case, and CMake's boolean spellings; anything else is an error (only
+# upper-case ON and OFF were recognised before, so -DPILEKIT_WITH_CUDA=off built CUDA; found by
+# a review).
+string(TOUPPER "${PILEKIT_WITH_CUDA}" pilekit_cuda_mode)
+if(pilekit_cuda_mode MATCHES "^(ON|YES|Y|TRUE|1)$")
+  set(pilekit_cuda_mode ON)
+elseif(pilekit_cuda_mode MATCHES "^(OFF|NO|N|FALSE|0)$")
+  set(pilekit_cuda_mode OFF)
+elseif(NOT pilekit_cuda_mode STREQUAL "AUTO")
+  message(FATAL_ERROR "PILEKIT_WITH_CUDA must be AUTO, ON or OFF, not '${PILEKIT_WITH_CUDA}'")
+endif()
 set(PILEKIT_HAS_CUDA OFF)
-if(NOT PILEKIT_WITH_CUDA STREQUAL "OFF")
+if(NOT pilekit_cuda_mode STREQUAL "OFF")
   if(NOT CMAKE_CUDA_COMPILER AND EXISTS /usr/local/cuda/bin/nvcc)
     set(CMAKE_CUDA_COMPILER /usr/local/cuda/bin/nvcc)
   endif()
@@ -44,7 +63,7 @@ if(NOT PILEKIT_WITH_CUDA STREQUAL "OFF")
     set(CMAKE_CUDA_STANDARD_REQUIRED ON)
     find_package(CUDAToolkit REQUIRED)
     set(PILEKIT_HAS_CUDA ON)
-  elseif(PILEKIT_WITH_CUDA STREQUAL "ON")
+  elseif(pilekit_cuda_mode STREQUAL "ON")
     message(FATAL_ERROR "PILEKIT_WITH_CUDA=ON but no CUDA compiler was found")
   endif()
 endif()
@@ -165,6 +184,23 @@ write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/pilekitConfigVersio
 install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekitConfig.cmake
               ${CMAKE_CURRENT_BINARY_DIR}/pilekitConfigVersion.cmake
         DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/pilekit)
+# The .pc file finds its prefix from its own folder (${pcfiledir}), so `cmake --install --prefix P`
+# gives a working file: CMAKE_INSTALL_PREFIX, filled in at configure time, left /usr/local in it
+# (found by a review). Absolute install dirs are written as they are.
+if(IS_ABSOLUTE "${CMAKE_INSTALL_LIBDIR}")
+  set(PILEKIT_PC_PREFIX "${CMAKE_INSTALL_PREFIX}")
+  set(PILEKIT_PC_LIBDIR "${CMAKE_INSTALL_LIBDIR}")
+else()
+  file(RELATIVE_PATH pilekit_pc_up "/p/${CMAKE_INSTALL_LIBDIR}/pkgconfig" "/p")
+  string(REGEX REPLACE "/$" "" pilekit_pc_up "${pilekit_pc_up}")
+  set(PILEKIT_PC_PREFIX "\${pcfiledir}/${pilekit_pc_up}")
+  set(PILEKIT_PC_LIBDIR "\${prefix}/${CMAKE_INSTALL_LIBDIR}")
+endif()
+if(IS_ABSOLUTE "${CMAKE_INSTALL_INCLUDEDIR}")
+  set(PILEKIT_PC_INCLUDEDIR "${CMAKE_INSTALL_INCLUDEDIR}")
+else()
+  set(PILEKIT_PC_INCLUDEDIR "\${prefix}/${CMAKE_INSTALL_INCLUDEDIR}")
+endif()
 configure_file(cmake/pilekit.pc.in ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc @ONLY)
 install(FILES ${CMAKE_CURRENT_BINARY_DIR}/pilekit.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)
 

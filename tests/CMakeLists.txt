@@ -42,5 +42,6 @@ add_test(NAME public_headers_self_contained
 # pkg-config, then run.
 add_test(NAME downstream_find_package
   COMMAND ${CMAKE_COMMAND} -DBUILD_DIR=${PROJECT_BINARY_DIR} -DSOURCE_DIR=${CMAKE_CURRENT_SOURCE_DIR}/downstream
-          -DWORK_DIR=${CMAKE_CURRENT_BINARY_DIR}/downstream_work -P ${CMAKE_CURRENT_SOURCE_DIR}/downstream/run.cmake)
+          -DWORK_DIR=${CMAKE_CURRENT_BINARY_DIR}/downstream_work -DCXX=${CMAKE_CXX_COMPILER}
+          -P ${CMAKE_CURRENT_SOURCE_DIR}/downstream/run.cmake)
 set_tests_properties(downstream_find_package PROPERTIES TIMEOUT 600)

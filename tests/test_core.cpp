@@ -767,6 +767,29 @@ TEST(ParallelFor, EveryChunkRunsOnceWhenTheLoopFails) {
                    }),
                std::range_error);
   EXPECT_EQ(runs, std::vector<int>(50, 1));
+  // A loop that fails and bodies that throw, both in the loop (element 0) and in the elements run
+  // after it (5): every element still runs once and the first error arrives (an exception in the
+  // run after the loop escaped at once before, leaving 6..9 unrun; found by a review).
+  std::vector<int> ten(10, 0);
+  try {
+    cpu::run_every_element(
+        10,
+        [&](std::int64_t i) {
+          ++ten[i];
+          if (i == 0) throw std::range_error("element 0");
+          if (i == 5) throw std::logic_error("element 5");
+        },
+        [&](std::int64_t, const auto& g) {
+          g(0);
+          g(1);
+          throw std::bad_alloc();
+        });
+    ADD_FAILURE() << "no exception";
+  } catch (const std::range_error&) {
+  } catch (...) {
+    ADD_FAILURE() << "not the first error";
+  }
+  EXPECT_EQ(ten, std::vector<int>(10, 1));
   sum = 0;
   cpu::parallel_for_all(
       1000, [&](std::int64_t i) { sum += i; }, 16);
@@ -819,3 +842,29 @@ TEST(BlockIndex, FailedGrowthLeavesTheTablesAsTheyWere) {
 
 }  // namespace
 }  // namespace pilekit
+
+// ---- view helpers (found by a review) ---------------------------------------------------------
+
+// image_view takes -1 as "dense"; any other stride goes to the checks (a negative row stride was
+// made dense, so a bottom-up image read the wrong pixels without an error). A size-1 dimension's
+// stride is not an overlap (as in is_contiguous). Products that overflow saturate, so the checks
+// see a size beyond the limit instead of a wrapped one.
+TEST(Views, StridesAreCheckedNotRewritten) {
+  std::vector<float> a(6, 1.0f), b(6, 1.0f);
+  const auto dense = image_view<const float>(a.data(), 2, 3);
+  EXPECT_EQ(dense.strides[0], 3);
+  const auto bottom_up = image_view<const float>(a.data() + 3, 2, 3, Device::cpu(), -3);
+  EXPECT_EQ(bottom_up.strides[0], -3);
+  EXPECT_TRUE(
+      testdata::ThrowsError([&] { heightmap_difference(bottom_up, dense, {}, {}, 0.004, 0.01); },
+                            ErrorCode::kBadStride, "before"));
+  // one row, any row stride: a valid view
+  const ImageView<const float> one_row(b.data(), {1, 4}, {1, 1});
+  EXPECT_TRUE(one_row.is_contiguous());
+  EXPECT_NO_THROW(heightmap_difference(one_row, one_row, {}, {}, 0.004, 0.01));
+  const auto huge =
+      grid_view<const float>(a.data(), 1, std::int64_t{1} << 32, std::int64_t{1} << 32);
+  EXPECT_EQ(huge.strides[0], INT64_MAX);
+  EXPECT_EQ(huge.size(), INT64_MAX);
+  EXPECT_EQ(contiguous_strides<3>({1, std::int64_t{1} << 40, std::int64_t{1} << 40})[0], INT64_MAX);
+}

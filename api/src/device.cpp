@@ -44,9 +44,12 @@ bool Device::is_available() const {
     for (std::size_t i = 0; i < c.size(); ++i) c[i] = cuda::compute_capability(static_cast<int>(i));
     return c;
   }();
-  if (index_ < static_cast<int>(capability.size()) &&
-      capability[static_cast<std::size_t>(index_)] < cuda::kMinComputeCapability)
-    return false;
+  // (beyond the first 64 devices, asked each time: they skipped the check before; found by a
+  // review)
+  const int cc = index_ < static_cast<int>(capability.size())
+                     ? capability[static_cast<std::size_t>(index_)]
+                     : cuda::compute_capability(index_);
+  if (cc < cuda::kMinComputeCapability) return false;
 #endif
   return true;
 }

@@ -17,10 +17,16 @@ namespace detail {
 void write_file_atomically(const std::string& path, const void* data, std::size_t size,
                            const std::string& who) {
   static std::atomic<unsigned> serial{0};
+  const std::size_t slash = path.find_last_of('/');
+  const std::string dir = slash == std::string::npos ? "." : path.substr(0, slash + 1);
+  // <path>.tmp.<pid>.<n>, with the file name cut to 200 bytes first: a valid name near NAME_MAX
+  // (255) made the temporary's too long (found by a review)
+  const std::size_t base_begin = slash == std::string::npos ? 0 : slash + 1;
+  const std::string stem = path.size() - base_begin > 200 ? path.substr(0, base_begin + 200) : path;
   std::string tmp;
   int fd = -1;
   for (int attempt = 0; fd < 0; ++attempt) {
-    tmp = path + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(serial++);
+    tmp = stem + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(serial++);
     fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
     if (fd < 0 && (errno != EEXIST || attempt >= 100))
       fail(ErrorCode::kIoError, who + ": cannot create " + tmp + ": " + std::strerror(errno));
@@ -39,22 +45,29 @@ void write_file_atomically(const std::string& path, const void* data, std::size_
     done += static_cast<std::size_t>(w);
   }
   const bool synced = ::fsync(fd) == 0;
+  const std::string sync_err = synced ? "" : std::strerror(errno);
   const bool closed = ::close(fd) == 0;  // (closed whether or not the sync worked)
   if (!synced || !closed) {
+    const std::string err = synced ? std::strerror(errno) : sync_err;
     ::unlink(tmp.c_str());
-    fail(ErrorCode::kIoError, who + ": flushing " + tmp + " failed");
+    fail(ErrorCode::kIoError, who + ": flushing " + tmp + " failed: " + err);
   }
   if (::rename(tmp.c_str(), path.c_str()) != 0) {
     const std::string err = std::strerror(errno);
     ::unlink(tmp.c_str());
     fail(ErrorCode::kIoError, who + ": renaming " + tmp + " to " + path + " failed: " + err);
   }
-  const std::size_t slash = path.find_last_of('/');
-  const std::string dir = slash == std::string::npos ? "." : path.substr(0, slash + 1);
+  // The rename made durable. An I/O error here is reported (the new file is in place, but a
+  // crash may still lose the rename: it was ignored before; found by a review); a folder that
+  // cannot be opened or a file system without directory fsync (EINVAL) is not an error.
   const int dfd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
   if (dfd >= 0) {
-    ::fsync(dfd);
+    const bool dir_synced = ::fsync(dfd) == 0 || errno != EIO;
     ::close(dfd);
+    if (!dir_synced)
+      fail(ErrorCode::kIoError, who + ": " + path +
+                                    " was replaced, but syncing its folder failed (I/O error): "
+                                    "a crash now may leave the old file");
   }
 }
 
@@ -129,15 +142,16 @@ std::vector<unsigned char> read_whole_file(const std::string& path, std::uint64_
   ReadableFile f(path, who);
   const std::uint64_t size = f.size();
   if (size > most)
-    fail(ErrorCode::kResourceLimit, what + " " + path + " has " + std::to_string(size) +
-                                        " bytes: more than anything within memory_cap_bytes = " +
-                                        std::to_string(cap) + " can need");
+    fail(ErrorCode::kResourceLimit,
+         who + ": " + what + " " + path + " has " + std::to_string(size) +
+             " bytes: more than anything within memory_cap_bytes = " + std::to_string(cap) +
+             " can need");
   std::vector<unsigned char> bytes;
   try {
     bytes.resize(static_cast<std::size_t>(size));
   } catch (const std::bad_alloc&) {
     fail(ErrorCode::kOutOfMemory,
-         "no memory to read the " + std::to_string(size) + "-byte file " + path);
+         who + ": no memory to read the " + std::to_string(size) + "-byte file " + path);
   }
   f.read(bytes.data(), bytes.size());
   return bytes;

@@ -65,8 +65,10 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
       fail(ErrorCode::kResourceLimit, name + " is larger than the limit of 2^31-1 elements");
   }
   for (int k = 0; k + 1 < N; ++k) {
-    // Row-major without overlap: one step along k must skip the whole extent along k+1.
-    if (v.strides[k] < v.shape[k + 1] * v.strides[k + 1])
+    // Row-major without overlap: one step along k must skip the whole extent along k+1. (Not for
+    // a dimension of size 1, whose stride is never stepped, as in is_contiguous(); found by a
+    // review.)
+    if (v.shape[k] > 1 && v.strides[k] < v.shape[k + 1] * v.strides[k + 1])
       fail(ErrorCode::kBadStride, name + " has strides[" + str(k) + "] = " + str(v.strides[k]) +
                                       " smaller than shape[" + str(k + 1) + "] * strides[" +
                                       str(k + 1) + "] = " + str(v.shape[k + 1] * v.strides[k + 1]) +

@@ -148,9 +148,17 @@ void each_once(std::int64_t count, const Each& each, const RunLoop& run_loop) {
     });
   } catch (...) {  // the loop's own failure, or no memory for the flags (done is empty)
   }
-  // (the rest first, then a body's exception: every element still runs once)
-  for (std::int64_t k = 0; k < count; ++k)
-    if (done.empty() || !done[static_cast<std::size_t>(k)]) each(k);
+  // (the rest first, then a body's exception: every element still runs once; an exception here
+  // is kept like one in the loop, so the remaining elements still run and the first error is the
+  // one reported: it escaped at once before, leaving the rest unrun; found by a review)
+  for (std::int64_t k = 0; k < count; ++k) {
+    if (!done.empty() && done[static_cast<std::size_t>(k)]) continue;
+    try {
+      each(k);
+    } catch (...) {
+      if (!body_error) body_error = std::current_exception();
+    }
+  }
   if (body_error) std::rethrow_exception(body_error);
 }
 

@@ -38,3 +38,16 @@ if(rc)
   message(FATAL_ERROR "pkg-config pilekit failed: ${rc}")
 endif()
 message(STATUS "pkg-config pilekit: ${flags}")
+# The flags must build and run the same program (the file named /usr/local before the install
+# prefix was taken from its folder; found by a review).
+separate_arguments(flag_list UNIX_COMMAND "${flags}")
+execute_process(COMMAND ${CXX} -std=c++17 ${SOURCE_DIR}/main.cpp ${flag_list}
+                        -o ${WORK_DIR}/downstream_pc RESULT_VARIABLE rc)
+if(rc)
+  message(FATAL_ERROR "downstream build with the pkg-config flags failed: ${rc}")
+endif()
+execute_process(COMMAND ${CMAKE_COMMAND} -E env LD_LIBRARY_PATH=${libdir} ${WORK_DIR}/downstream_pc
+                RESULT_VARIABLE rc)
+if(rc)
+  message(FATAL_ERROR "downstream program built with pkg-config failed: ${rc}")
+endif()

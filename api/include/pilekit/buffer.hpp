@@ -7,6 +7,7 @@
 #include <limits>
 #include <new>
 #include <string>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -21,7 +22,8 @@ namespace pilekit {
 class RawBuffer {
  public:
   RawBuffer() = default;
-  /// Allocates `bytes` on `device`. Throws kDeviceUnavailable, kOutOfMemory or kResourceLimit.
+  /// Allocates `bytes` on `device`. Throws kDeviceUnavailable, kOutOfMemory or kResourceLimit,
+  /// or kBackendError for another CUDA failure (selecting the device, cudaMalloc).
   RawBuffer(std::size_t bytes, Device device);
   ~RawBuffer();
   RawBuffer(RawBuffer&& other) noexcept;
@@ -51,6 +53,9 @@ class RawBuffer {
 /// Typed owning array of `size()` elements of trivially copyable T on one device.
 template <typename T>
 class DeviceBuffer {
+  static_assert(std::is_trivially_copyable<T>::value,
+                "DeviceBuffer holds trivially copyable elements (it copies bytes)");
+
  public:
   DeviceBuffer() = default;
   /// n elements on `device`. Throws kResourceLimit when n * sizeof(T) overflows.

@@ -12,6 +12,15 @@
 
 namespace pilekit {
 
+namespace detail {
+/// a * b, or INT64_MAX when the product overflows (the view checks then refuse the size as
+/// kResourceLimit instead of seeing a wrapped value; found by a review).
+inline std::int64_t saturating_mul(std::int64_t a, std::int64_t b) {
+  std::int64_t r;
+  return __builtin_mul_overflow(a, b, &r) ? INT64_MAX : r;
+}
+}  // namespace detail
+
 /// N-dimensional strided view. `strides[k]` is the distance, in elements of T, between
 /// neighbours along dimension k. Index order is row-major by convention (last index fastest).
 template <typename T, int N>
@@ -40,7 +49,7 @@ struct TensorView {
   /// Number of elements (product of the shape).
   std::int64_t size() const {
     std::int64_t n = 1;
-    for (int k = 0; k < N; ++k) n *= shape[k];
+    for (int k = 0; k < N; ++k) n = detail::saturating_mul(n, shape[k]);
     return n;
   }
   /// True when the view holds no data pointer (an optional argument left out).
@@ -63,7 +72,7 @@ std::array<std::int64_t, N> contiguous_strides(const std::array<std::int64_t, N>
   std::int64_t s = 1;
   for (int k = N - 1; k >= 0; --k) {
     st[k] = s;
-    s *= shape[k];
+    s = detail::saturating_mul(s, shape[k]);
   }
   return st;
 }
@@ -92,11 +101,13 @@ ArrayView<T> array_view(T* data, std::int64_t n, Device device = Device::cpu()) 
   return ArrayView<T>(data, {n}, {1}, device);
 }
 
-/// A contiguous image view of `rows` x `cols`, or with a row stride of `row_stride` elements.
+/// A contiguous image view of `rows` x `cols` (row_stride -1, the default), or with a row stride
+/// of `row_stride` elements (any other value, checked like every stride: a negative one was
+/// silently made dense before; found by a review).
 template <typename T>
 ImageView<T> image_view(T* data, std::int64_t rows, std::int64_t cols,
                         Device device = Device::cpu(), std::int64_t row_stride = -1) {
-  return ImageView<T>(data, {rows, cols}, {row_stride < 0 ? cols : row_stride, 1}, device);
+  return ImageView<T>(data, {rows, cols}, {row_stride == -1 ? cols : row_stride, 1}, device);
 }
 
 /// A view of `n` points stored as consecutive xyz triples (point_stride = 3) or padded rows.
@@ -110,7 +121,7 @@ PointsView<T> points_view(T* data, std::int64_t n, std::int64_t point_stride = 3
 template <typename T>
 GridView<T> grid_view(T* data, std::int64_t nx, std::int64_t ny, std::int64_t nz,
                       Device device = Device::cpu()) {
-  return GridView<T>(data, {nx, ny, nz}, {ny * nz, nz, 1}, device);
+  return GridView<T>(data, {nx, ny, nz}, {detail::saturating_mul(ny, nz), nz, 1}, device);
 }
 
 }  // namespace pilekit
