@@ -575,3 +575,65 @@ std::string collision_out_of_memory_scenario() {
 TEST(ReliabilityCollision, OutOfMemoryIsKOutOfMemoryNamingTheCall) {
   testdata::expect_scenario_in_fresh_process(collision_out_of_memory_scenario);
 }
+
+// Refinement keeps its iterates where the loss is defined: learning rates large enough to throw
+// the poses beyond 1e6 m are kBackendError (it returned such poses before, which collision_loss
+// then refused; found by a review).
+TEST(ReliabilityCollision, RefinementThatLeavesTheLossRangeIsAnError) {
+  const reference::Scene s = reference::random_scene(3, 200, 16, 5);
+  RefineOptions ro;
+  ro.lr_translation = 1e7;
+  EXPECT_TRUE(testdata::ThrowsError([&] { refine_poses(s.objects(), s.fused(), ro); },
+                                    ErrorCode::kBackendError, "learning rates are too large"));
+  ro.lr_translation = 0.001;
+  EXPECT_NO_THROW(refine_poses(s.objects(), s.fused(), ro));
+}
+
+// Metrics refuse what they cannot measure: a negative error (pose_accuracy counted it as accurate;
+// pose_auc refused it) and translations beyond 1e9 m (pose_add returned inf); messages name the
+// arguments (found by a review).
+TEST(ReliabilityCollision, PoseMetricsRefuseNegativeErrorsAndHugeTranslations) {
+  EXPECT_TRUE(testdata::ThrowsError(
+      [] {
+        pose_accuracy({-1.0, 0.5}, 0.02);
+      },
+      ErrorCode::kInvalidArgument, "negative"));
+  const std::vector<float> pts = {0, 0, 0, 0.1f, 0, 0};
+  const Eigen::Vector4d q(0, 0, 0, 1);
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        pose_add(points_view(pts.data(), 2), q, Eigen::Vector3d(1e308, 0, 0), q,
+                 Eigen::Vector3d::Zero());
+      },
+      ErrorCode::kInvalidArgument, "(q1, t1)"));
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        pose_add_s(points_view(pts.data(), 2), q, Eigen::Vector3d::Zero(), q,
+                   Eigen::Vector3d(0, -2e9, 0));
+      },
+      ErrorCode::kInvalidArgument, "(q2, t2)"));
+  EXPECT_NEAR(pose_add(points_view(pts.data(), 2), q, Eigen::Vector3d(1e8, 0, 0), q,
+                       Eigen::Vector3d(1e8, 0, 0)),
+              0.0, 1e-12);
+}
+
+// A mesh whose header asks for more memory than there is: kOutOfMemory (assimp catches the
+// std::bad_alloc itself, and it was reported as a parse error; found by a review). A 40-byte OFF
+// file claiming 400M vertices, in a fresh process under an address-space cap.
+TEST(ReliabilityCollision, MeshAskingForTooMuchMemoryIsOutOfMemory) {
+  testdata::expect_scenario_in_fresh_process([] {
+    const std::string off = "OFF\n400000000 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n";
+    testdata::AddressSpaceCap cap(std::uint64_t{256} << 20);
+    if (!cap.active()) return std::string("address-space cap unavailable");
+    try {
+      model_points_from_mesh_memory(off.data(), off.size(), "off", 0.01);
+      return std::string("no error");
+    } catch (const Error& e) {
+      const std::string m = e.what();
+      return e.code() == ErrorCode::kOutOfMemory &&
+                     m.find("out of memory reading mesh in memory") != std::string::npos
+                 ? std::string()
+                 : "not kOutOfMemory naming the mesh: " + m;
+    }
+  });
+}

@@ -110,6 +110,9 @@ void check_quat(const Eigen::Vector4d& q, const Eigen::Vector3d& t, const std::s
     fail(ErrorCode::kInvalidArgument,
          name + " quaternion must be finite with norm in (1e-12, 1e12), got norm " + str(n));
   if (!t.allFinite()) fail(ErrorCode::kInvalidArgument, name + " translation must be finite");
+  // (finite translations near 1e308 made pose_add return inf; found by a review)
+  if (t.cwiseAbs().maxCoeff() > detail::kMaxPositionMetres)
+    fail(ErrorCode::kInvalidArgument, name + " translation is larger than 1e9 m");
 }
 
 std::vector<Vec3> to_vec3(PointsView<const float> p, const std::string& name) {
@@ -144,8 +147,9 @@ ModelPoints model_points_from_triangles(const std::vector<float>& vertices,
   try {
     return solid_model_points(vertices, triangles, pitch);
   } catch (const std::bad_alloc&) {
-    fail(ErrorCode::kOutOfMemory, "model points: out of memory voxelizing the mesh at pitch " +
-                                      str(pitch) + "; use a coarser pitch");
+    fail(ErrorCode::kOutOfMemory,
+         "model_points_from_triangles: out of memory voxelizing the mesh at pitch " + str(pitch) +
+             "; use a coarser pitch");
   }
 }
 
@@ -325,9 +329,14 @@ namespace {
 /// `what` names the source in errors.
 ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiScene* scene,
                                     const std::string& what, double pitch) {
-  if (scene == nullptr || scene->mRootNode == nullptr)
-    fail(ErrorCode::kParseError,
-         "cannot load " + what + ": " + std::string(importer.GetErrorString()));
+  if (scene == nullptr || scene->mRootNode == nullptr) {
+    // assimp catches an allocation failure itself and reports it as its error text: out of
+    // memory, not a malformed file (found by a review)
+    const std::string why = importer.GetErrorString();
+    if (why.find("bad_alloc") != std::string::npos)
+      fail(ErrorCode::kOutOfMemory, "out of memory reading " + what + ": " + why);
+    fail(ErrorCode::kParseError, "cannot load " + what + ": " + why);
+  }
   // the totals over every node's mesh instances, bounded before anything is collected
   std::size_t nv = 0, nf = 0;
   count_instances(scene, scene->mRootNode, &nv, &nf);
@@ -345,7 +354,9 @@ ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiSc
   try {
     return model_points_from_triangles(v, f, pitch);
   } catch (const Error& e) {  // the voxelization's errors name the mesh too
-    if (e.code() != ErrorCode::kInvalidArgument && e.code() != ErrorCode::kResourceLimit) throw;
+    if (e.code() != ErrorCode::kInvalidArgument && e.code() != ErrorCode::kResourceLimit &&
+        e.code() != ErrorCode::kOutOfMemory)
+      throw;
     fail(e.code(), what + ": " + e.message());
   }
 }
@@ -356,9 +367,12 @@ ModelPoints model_points_from_mesh(const std::string& mesh_path, double pitch) {
   detail::check_positive(pitch, "pitch");
   if (!detail::readable_regular_file(mesh_path))  // (a directory "opens" as an ifstream)
     fail(ErrorCode::kIoError, "cannot open mesh '" + mesh_path + "'");
-  Assimp::Importer importer;
-  const aiScene* scene = detail::import_mesh_file(importer, mesh_path);
-  return model_points_from_scene(importer, scene, "mesh '" + mesh_path + "'", pitch);
+  // (the importer's own construction allocates: a raw std::bad_alloc escaped; found by a review)
+  return detail::out_of_memory_as_error("model_points_from_mesh", [&] {
+    Assimp::Importer importer;
+    const aiScene* scene = detail::import_mesh_file(importer, mesh_path);
+    return model_points_from_scene(importer, scene, "mesh '" + mesh_path + "'", pitch);
+  });
 }
 
 ModelPoints model_points_from_mesh_memory(const void* data, std::size_t size,
@@ -372,17 +386,19 @@ ModelPoints model_points_from_mesh_memory(const void* data, std::size_t size,
     fail(ErrorCode::kInvalidArgument,
          "format_hint must be a file extension of at most 16 letters or digits, got '" +
              format_hint + "'");
-  Assimp::Importer importer;
-  const aiScene* scene = detail::import_mesh_memory(importer, data, size, format_hint);
-  return model_points_from_scene(importer, scene,
-                                 "mesh in memory (format hint '" + format_hint + "')", pitch);
+  return detail::out_of_memory_as_error("model_points_from_mesh_memory", [&] {
+    Assimp::Importer importer;
+    const aiScene* scene = detail::import_mesh_memory(importer, data, size, format_hint);
+    return model_points_from_scene(importer, scene,
+                                   "mesh in memory (format hint '" + format_hint + "')", pitch);
+  });
 }
 
 IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,
               const Eigen::Vector4d& quaternion_xyzw, const Eigen::Vector3d& translation,
               const IcpOptions& o) {
   return detail::out_of_memory_as_error("icp", [&] {
-    check_quat(quaternion_xyzw, translation, "initial pose");
+    check_quat(quaternion_xyzw, translation, "initial pose (quaternion_xyzw, translation):");
     if (o.max_iterations < 0 || o.max_iterations > 10000)
       fail(ErrorCode::kInvalidArgument, "options.max_iterations must be in [0, 10000]");
     detail::check_positive(o.max_correspondence_distance, "options.max_correspondence_distance");
@@ -565,8 +581,8 @@ IcpResult icp(PointsView<const float> model_points, PointsView<const float> obse
 double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
                 const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2) {
   return detail::out_of_memory_as_error("pose_add", [&] {
-    check_quat(q1, t1, "pose 1");
-    check_quat(q2, t2, "pose 2");
+    check_quat(q1, t1, "pose 1 (q1, t1):");
+    check_quat(q2, t2, "pose 2 (q2, t2):");
     const std::vector<Vec3> X = to_vec3(model_points, "model_points");
     const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
     double s = 0;
@@ -578,8 +594,8 @@ double pose_add(PointsView<const float> model_points, const Eigen::Vector4d& q1,
 double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q1,
                   const Eigen::Vector3d& t1, const Eigen::Vector4d& q2, const Eigen::Vector3d& t2) {
   return detail::out_of_memory_as_error("pose_add_s", [&] {
-    check_quat(q1, t1, "pose 1");
-    check_quat(q2, t2, "pose 2");
+    check_quat(q1, t1, "pose 1 (q1, t1):");
+    check_quat(q2, t2, "pose 2 (q2, t2):");
     const std::vector<Vec3> X = to_vec3(model_points, "model_points");
     const Eigen::Matrix3d R1 = rot(q1), R2 = rot(q2);
     std::vector<Vec3> B(X.size());
@@ -628,6 +644,8 @@ double pose_accuracy(const std::vector<double>& errors, double threshold) {
   std::size_t k = 0;
   for (double e : errors) {
     if (std::isnan(e)) fail(ErrorCode::kInvalidArgument, "errors has a NaN");
+    // (as pose_auc: a negative error counted as accurate before; found by a review)
+    if (e < 0) fail(ErrorCode::kInvalidArgument, "errors has a negative value");
     k += e < threshold;
   }
   return double(k) / errors.size();

@@ -549,6 +549,16 @@ RefineResult refine_on(const std::vector<CollisionObject>& objects,
         double qn = 0;
         for (int i = 0; i < 4; ++i) qn += x[7 * n + i] * x[7 * n + i];
         if (!(qn > 1e-12)) fail(ErrorCode::kBackendError, "refinement drove a quaternion to zero");
+        // Iterates stay where the loss is defined (check_pose's bounds): a huge learning rate
+        // evaluated the kernels at 2e7 m before and returned poses the loss then refused (found
+        // by a review).
+        const double tmax =
+            std::max({std::fabs(x[7 * n + 4]), std::fabs(x[7 * n + 5]), std::fabs(x[7 * n + 6])});
+        if (!(qn < 1e12) || !(tmax <= 1e6))
+          fail(ErrorCode::kBackendError,
+               "refinement drove object " + str(n) +
+                   "'s pose outside the loss's range (quaternion norm < 1e6, |translation| <= 1e6 "
+                   "m): the learning rates are too large");
       }
       ++r.iterations;
       // early stop after the step, on the deltas of the history so far (MoreFusion's order)

@@ -222,6 +222,10 @@ struct ModelPoints {
 /// `pitch`: voxel centres of a grid aligned to the mesh's bounding box, kept when inside by ray
 /// parity along z (own code, no Embree), with the exact distance to the nearest triangle as SDF.
 /// The mesh must be closed: parity is not checked, so an open one can fill or hollow columns.
+/// Inside is decided by the parity of crossings, so closed parts must not overlap: a region
+/// inside two parts (e.g. two boxes meshed separately, or a convex decomposition whose parts
+/// overlap) counts as outside, and distances are then taken to the hidden inner faces too.
+/// Merge such parts into one closed surface first (found by a review; not changed).
 /// Throws kIoError / kParseError / kInvalidArgument (also when no voxel centre lies inside: a
 /// part thinner than the pitch); kResourceLimit when the pitch gives more than
 /// 1024 voxels along an axis or more than 2^28 points (the collision loss's limit), kOutOfMemory
