@@ -2,6 +2,7 @@
 // CPU backend's info; plus a GPU round trip when a CUDA device is present.
 
 #include <gtest/gtest.h>
+#include <hwy/targets.h>
 #include <tbb/parallel_for.h>
 #include <tbb/task_group.h>
 
@@ -18,6 +19,7 @@
 #include <vector>
 
 #include "backends/cpu/block_hash.hpp"
+#include "backends/cpu/cpu_info.hpp"
 #include "backends/cpu/parallel_for.hpp"
 #include "pilekit/pilekit.hpp"
 #include "support/bad_input_matrix.hpp"
@@ -582,7 +584,13 @@ TEST(CoreBuffer, SynchronizeCpuIsANoOp) { EXPECT_NO_THROW(synchronize(Device::cp
 
 TEST(CoreCpu, ThreadCountAndSimdTarget) {
   EXPECT_GE(cpu_thread_count(), 1);
-  EXPECT_FALSE(cpu_simd_target().empty());
+  // On a CPU with AVX2, where the AVX2 target is compiled, the dispatched target is AVX2 or an
+  // AVX-512 one (it could fall back to "scalar" unnoticed before; found by a review).
+  const std::string t = cpu_simd_target();
+  EXPECT_FALSE(t.empty());
+  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+      (cpu::compiled_simd_targets() & HWY_AVX2) != 0)
+    EXPECT_TRUE(t == "AVX2" || t.rfind("AVX3", 0) == 0 || t.rfind("AVX10", 0) == 0) << t;
 }
 
 // ---- CUDA
