@@ -9,6 +9,7 @@
 #include "api/src/heightmap_cuda_emulated.hpp"
 #include "reference/heightmap_reference.hpp"
 #include "support/data.hpp"
+#include "support/expect_error.hpp"
 
 using namespace pilekit;
 
@@ -209,4 +210,30 @@ TEST(HeightmapCuda, KernelsEmulatedOnTheHostMatchTheCpu) {
   }
   // (the masked cells of case 0 and the observed cells of every case are what the test sees)
   EXPECT_GT(std::count(want[0].mask.begin(), want[0].mask.end(), 1), 50);
+}
+
+// Views labelled cuda:0 over host memory are refused before a kernel touches them, for the view
+// the device is read from too (out.height, and heightmap_difference's before: only the other
+// views were checked, and the kernel's fault lost the CUDA context; found by a review). Needs a
+// GPU: not run on the machines without one.
+TEST(HeightmapCuda, HostMemoryLabelledCudaIsRefused) {
+  SKIP_WITHOUT_GPU();
+  const Device gpu = Device::cuda(0);
+  const HeightmapSpec spec = HeightmapSpec::safepicking(0, 0);
+  std::vector<float> host(128 * 128, 0.0f), pts = {0, 0, 0.1f};
+  auto dpts = DeviceBuffer<float>::from_host(pts, gpu);
+  const ImageView<float> fake(host.data(), {128, 128}, {128, 1}, gpu);
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        heightmap_from_points(PointsView<const float>(dpts.data(), {1, 3}, {3, 1}, gpu), {}, spec,
+                              {fake, {}, {}});
+      },
+      ErrorCode::kDeviceMismatch, "out.height"));
+  auto a = DeviceBuffer<float>::from_host(host, gpu);
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        heightmap_difference(ImageView<const float>(host.data(), {128, 128}, {128, 1}, gpu),
+                             a.image(128, 128), {}, {}, 0.004, 0.01);
+      },
+      ErrorCode::kDeviceMismatch, "before"));
 }

@@ -6,6 +6,7 @@
 #include <random>
 
 #include "pilekit/pilekit.hpp"
+#include "support/expect_error.hpp"
 #include "support/odd_chain.hpp"
 
 using namespace pilekit;
@@ -67,4 +68,22 @@ TEST(KinematicsCuda, IkSolvesTheSameTargetsAsCpu) {
     ASSERT_LT((T.translation() - targets[t].translation()).norm(), 1e-3);
     ASSERT_LT(Eigen::AngleAxisd(T.linear().transpose() * targets[t].linear()).angle(), 0.01745329);
   }
+}
+
+// q labelled cuda:0 over host memory is refused before the kernel reads it (only the outputs'
+// memory was checked; found by a review). Needs a GPU: not run on the machines without one.
+TEST(KinematicsCuda, HostMemoryLabelledCudaIsRefused) {
+  if (!Device::cuda(0).is_available())
+    GTEST_SKIP() << "no CUDA device: CUDA kinematics tests skipped";
+  const KinematicChain chain = KinematicChain::panda();
+  const int B = 4;
+  std::vector<double> qh(7 * B, 0.0);
+  const Device gpu = Device::cuda(0);
+  DeviceBuffer<double> pd(3 * B, gpu), rd(9 * B, gpu);
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        forward_kinematics(chain, ImageView<const double>(qh.data(), {7, B}, {B, 1}, gpu),
+                           pd.image(3, B), rd.image(9, B));
+      },
+      ErrorCode::kDeviceMismatch, "q"));
 }

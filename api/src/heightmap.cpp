@@ -110,6 +110,8 @@ Device check_output(const HeightmapOutput& out, const HeightmapSpec& s) {
   detail::check_view(out.height, "out.height");
   detail::check_shape(out.height, s.rows, s.cols, "out.height");
   const Device dev = out.height.device;
+  // (the memory itself: host memory labelled cuda:0 faulted the kernel; found by a review)
+  detail::check_device(out.height, dev, "out.height");
   if (!out.mask.empty()) {
     detail::check_view(out.mask, "out.mask");
     detail::check_shape(out.mask, s.rows, s.cols, "out.mask");
@@ -356,6 +358,7 @@ HeightmapDifference heightmap_difference(ImageView<const float> before,
                                          ImageView<std::uint8_t> changed_mask) {
   detail::check_view(before, "before");
   const Device dev = before.device;
+  detail::check_device(before, dev, "before");  // (the memory itself; found by a review)
   detail::check_device_usable(Op::kHeightmapDifference, dev, "before");
   const std::int64_t rows = before.shape[0], cols = before.shape[1];
   detail::check_view(after, "after");

@@ -86,6 +86,8 @@ void forward_kinematics(const KinematicChain& chain, ImageView<const double> q,
                         ImageView<double> jacobian) {
   detail::check_view(q, "q");
   const Device dev = q.device;
+  // (the memory itself: host memory labelled cuda:0 faulted the kernel; found by a review)
+  detail::check_device(q, dev, "q");
   detail::check_device_usable(Op::kForwardKinematics, dev, "q");
   const std::int64_t B = q.shape[1];
   if (q.shape[0] != chain.dof())

@@ -728,12 +728,16 @@ CollisionLossCuda::CollisionLossCuda(const CollisionSceneView& scene, int device
 
 CollisionLossCuda::~CollisionLossCuda() {
   if (impl_ && impl_->dev) {
-    // free on the scene's device (restoring the caller's), errors ignored in a destructor
-    int previous = 0;
-    const bool switched =
-        cudaGetDevice(&previous) == cudaSuccess && cudaSetDevice(impl_->device) == cudaSuccess;
-    impl_->dev.reset();
-    if (switched) cudaSetDevice(previous);
+    // free on the scene's device (restoring the caller's), errors dropped with their status
+    // cleared (DeviceGuard): a failed switch left an error pending that the next launch check
+    // reported as its own (found by a review)
+    try {
+      DeviceGuard g(impl_->device);
+      impl_->dev.reset();
+    } catch (...) {
+      impl_->dev.reset();
+      (void)cudaGetLastError();
+    }
   }
 }
 

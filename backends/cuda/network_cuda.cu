@@ -35,11 +35,16 @@ struct Cublas {
     // destroyed when this fails: the destructor does not run for a throwing constructor.)
     const cublasStatus_t s = cublasSetMathMode(h, CUBLAS_DEFAULT_MATH);
     if (s != CUBLAS_STATUS_SUCCESS) {
-      cublasDestroy(h);
+      (void)cublasDestroy(h);
       PK_CUBLAS_CHECK(s);
     }
   }
-  ~Cublas() { cublasDestroy(h); }
+  // (status dropped, and any runtime error its frees left pending cleared, so that the next
+  // launch check does not report it as its own; found by a review)
+  ~Cublas() {
+    (void)cublasDestroy(h);
+    (void)cudaGetLastError();
+  }
 };
 
 // Y (m x n, row-major) = X (m x k) W^T with W n x k row-major: column-major Y^T = W X^T.

@@ -94,20 +94,35 @@ void synchronize(int device) {
   PK_CUDA_CHECK(cudaDeviceSynchronize());
 }
 
+namespace {
+// cudaMemcpy2D refuses pitches beyond the device's memPitch (about 2^31 bytes); the views allow
+// row strides up to 2^31 - 1 elements, so larger pitches go row by row (found by a review).
+constexpr std::size_t kMaxCopyPitch = (std::size_t{1} << 31) - 1;
+
+void copy_2d(void* dst, std::size_t dst_pitch, const void* src, std::size_t src_pitch,
+             std::size_t width_bytes, std::size_t rows, cudaMemcpyKind kind) {
+  if (dst_pitch <= kMaxCopyPitch && src_pitch <= kMaxCopyPitch) {
+    PK_CUDA_CHECK(cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, kind));
+    return;
+  }
+  for (std::size_t r = 0; r < rows; ++r)
+    PK_CUDA_CHECK(cudaMemcpy(static_cast<char*>(dst) + r * dst_pitch,
+                             static_cast<const char*>(src) + r * src_pitch, width_bytes, kind));
+}
+}  // namespace
+
 void copy_2d_device_to_host(void* dst, std::size_t dst_pitch, const void* src,
                             std::size_t src_pitch, std::size_t width_bytes, std::size_t rows,
                             int device) {
   DeviceGuard g(device);
-  PK_CUDA_CHECK(
-      cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyDeviceToHost));
+  copy_2d(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyDeviceToHost);
 }
 
 void copy_2d_host_to_device(void* dst, std::size_t dst_pitch, const void* src,
                             std::size_t src_pitch, std::size_t width_bytes, std::size_t rows,
                             int device) {
   DeviceGuard g(device);
-  PK_CUDA_CHECK(
-      cudaMemcpy2D(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyHostToDevice));
+  copy_2d(dst, dst_pitch, src, src_pitch, width_bytes, rows, cudaMemcpyHostToDevice);
 }
 
 }  // namespace cuda
