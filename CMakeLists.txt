@@ -40,7 +40,9 @@ list(APPEND CMAKE_MODULE_PATH "${CMAKE_CURRENT_SOURCE_DIR}/cmake")
 # upper-case ON and OFF were recognised before, so -DPILEKIT_WITH_CUDA=off built CUDA; found by
 # a review).
 string(TOUPPER "${PILEKIT_WITH_CUDA}" pilekit_cuda_mode)
-if(pilekit_cuda_mode MATCHES "^(ON|YES|Y|TRUE|1)$")
+if(pilekit_cuda_mode STREQUAL "")
+  set(pilekit_cuda_mode AUTO)
+elseif(pilekit_cuda_mode MATCHES "^(ON|YES|Y|TRUE|1)$")
   set(pilekit_cuda_mode ON)
 elseif(pilekit_cuda_mode MATCHES "^(OFF|NO|N|FALSE|0)$")
   set(pilekit_cuda_mode OFF)

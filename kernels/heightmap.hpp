@@ -40,10 +40,11 @@ PK_HD float depth_u16_to_m(std::uint16_t d, float scale) {
 PK_HD bool depth_valid(float z) { return z > 0.0f && z < 3.402823466e+38f; }
 
 /// Order-preserving map of float bits to uint32 (a < b <=> key(a) < key(b) for non-NaN floats).
-/// -0 is mapped as +0 (v + 0 is +0 for both zeros), so equal heights compare equal and a masked
-/// point at -0 still wins over an unmasked one at +0 (found by a review).
+/// -0 is mapped as +0 (in any rounding mode: v + 0 stays -0 when rounding down), so equal
+/// heights compare equal and a masked point at -0 still wins over an unmasked one at +0 (found by
+/// a review).
 PK_HD std::uint32_t ordered_bits(float v) {
-  v = v + 0.0f;
+  v = v == 0.0f ? 0.0f : v;
   std::uint32_t b;
   std::memcpy(&b, &v, sizeof b);
   return (b & 0x80000000u) ? ~b : (b | 0x80000000u);

@@ -18,6 +18,7 @@
 #include <utility>
 #include <vector>
 
+#include "api/src/validate.hpp"
 #include "backends/cpu/block_hash.hpp"
 #include "backends/cpu/cpu_info.hpp"
 #include "backends/cpu/parallel_for.hpp"
@@ -584,12 +585,12 @@ TEST(CoreBuffer, SynchronizeCpuIsANoOp) { EXPECT_NO_THROW(synchronize(Device::cp
 
 TEST(CoreCpu, ThreadCountAndSimdTarget) {
   EXPECT_GE(cpu_thread_count(), 1);
-  // On a CPU with AVX2, where the AVX2 target is compiled, the dispatched target is AVX2 or an
-  // AVX-512 one (it could fall back to "scalar" unnoticed before; found by a review).
+  // On a CPU Highway finds AVX2-capable, with that target compiled, the dispatched target is AVX2
+  // or an AVX-512 one (it could fall back to "scalar" unnoticed before; found by a review).
   const std::string t = cpu_simd_target();
   EXPECT_FALSE(t.empty());
-  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
-      (cpu::compiled_simd_targets() & HWY_AVX2) != 0)
+  // (Highway's own detection: its AVX2 target needs more than avx2 and fma, e.g. BMI2, F16C)
+  if ((hwy::SupportedTargets() & cpu::compiled_simd_targets() & HWY_AVX2) != 0)
     EXPECT_TRUE(t == "AVX2" || t.rfind("AVX3", 0) == 0 || t.rfind("AVX10", 0) == 0) << t;
 }
 
@@ -875,4 +876,17 @@ TEST(Views, StridesAreCheckedNotRewritten) {
   EXPECT_EQ(huge.strides[0], INT64_MAX);
   EXPECT_EQ(huge.size(), INT64_MAX);
   EXPECT_EQ(contiguous_strides<3>({1, std::int64_t{1} << 40, std::int64_t{1} << 40})[0], INT64_MAX);
+  // A size-1 dimension between two stepped ones does not hide their overlap: 4 x 1 x 3 with
+  // strides (1, 1, 1) overlaps (found by the session's diff review); with (3, 1, 1) it does not.
+  std::vector<std::uint8_t> px(12);
+  EXPECT_TRUE(testdata::ThrowsError(
+      [&] {
+        detail::check_view(TensorView<const std::uint8_t, 3>(px.data(), {4, 1, 3}, {1, 1, 1}),
+                           "colour");
+      },
+      ErrorCode::kBadStride, "rows overlap"));
+  EXPECT_NO_THROW(detail::check_view(
+      TensorView<const std::uint8_t, 3>(px.data(), {4, 1, 3}, {3, 1, 1}), "colour"));
+  EXPECT_NO_THROW(detail::check_view(
+      TensorView<const std::uint8_t, 3>(px.data(), {4, 1, 3}, {3, 7, 1}), "colour"));
 }

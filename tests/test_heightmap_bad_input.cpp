@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <cfenv>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -1177,20 +1178,26 @@ TEST(HeightmapBadInput, NegativeZeroHeightTiesWithPositiveZero) {
   xyz[3] = -0.102f, xyz[5] = 0.0f;
   xyz[31 * 3] = 0.202f, xyz[31 * 3 + 2] = 0.0f;
   xyz[32 * 3] = 0.202f, xyz[32 * 3 + 2] = -0.0f, mask[32] = 1;
-  const Heightmap h = make_heightmap(points_view<const float>(xyz.data(), 33),
-                                     array_view<const std::uint8_t>(mask.data(), 33), spec);
-  // cell of (x, 0.002): mid-cell coordinates, so float rounding cannot move them
-  const auto cell = [&](float x) {
-    const double x_min = spec.center_x - spec.cols * spec.cell_size / 2;
-    const double y_min = spec.center_y - spec.rows * spec.cell_size / 2;
-    return static_cast<int>(std::floor((0.002 - y_min) / spec.cell_size)) * spec.cols +
-           static_cast<int>(std::floor((x - x_min) / spec.cell_size));
-  };
-  for (float x : {-0.102f, 0.202f}) {
-    const int c = cell(x);
-    EXPECT_EQ(h.observed[c], 1) << x;
-    EXPECT_EQ(h.mask[c], 1) << x;
-    EXPECT_EQ(h.height[c], 0.0f) << x;
-    EXPECT_FALSE(std::signbit(h.height[c])) << x;
+  // in every rounding mode (v + 0 stays -0 when rounding down; found by the diff review)
+  const int before = std::fegetround();
+  for (int mode : {FE_TONEAREST, FE_DOWNWARD, FE_UPWARD, FE_TOWARDZERO}) {
+    ASSERT_EQ(std::fesetround(mode), 0);
+    const Heightmap h = make_heightmap(points_view<const float>(xyz.data(), 33),
+                                       array_view<const std::uint8_t>(mask.data(), 33), spec);
+    std::fesetround(before);
+    // cell of (x, 0.002): mid-cell coordinates, so float rounding cannot move them
+    const auto cell = [&](float x) {
+      const double x_min = spec.center_x - spec.cols * spec.cell_size / 2;
+      const double y_min = spec.center_y - spec.rows * spec.cell_size / 2;
+      return static_cast<int>(std::floor((0.002 - y_min) / spec.cell_size)) * spec.cols +
+             static_cast<int>(std::floor((x - x_min) / spec.cell_size));
+    };
+    for (float x : {-0.102f, 0.202f}) {
+      const int c = cell(x);
+      EXPECT_EQ(h.observed[c], 1) << x << " mode " << mode;
+      EXPECT_EQ(h.mask[c], 1) << x << " mode " << mode;
+      EXPECT_EQ(h.height[c], 0.0f) << x;
+      EXPECT_FALSE(std::signbit(h.height[c])) << x << " mode " << mode;
+    }
   }
 }

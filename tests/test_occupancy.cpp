@@ -1009,3 +1009,20 @@ TEST(Occupancy, SupportsCpuAndDenseCuda) {
   EXPECT_STREQ(to_string(Op::kInstanceFusion), "instance_fusion");
   EXPECT_STREQ(to_string(Op::kSurroundingGrids), "surrounding_grids");
 }
+
+// Unknown enum values are refused: an update mode (insert_points carved rays with it, insert_depth
+// ran projective) and a storage (it became block-sparse); found by the session's diff review.
+TEST(Occupancy, UnknownModeAndStorageAreRefused) {
+  OccupancyMapConfig bad;
+  bad.storage = static_cast<OccupancyStorage>(5);
+  EXPECT_TRUE(
+      ThrowsError([&] { OccupancyMap m(bad); }, ErrorCode::kInvalidArgument, "config.storage"));
+  OccupancyMap m{OccupancyMapConfig{}};
+  const std::vector<float> pts = {0.5f, 0.0f, 0.0f};
+  OccupancyUpdateOptions o;
+  o.mode = static_cast<OccupancyUpdateMode>(3);
+  EXPECT_TRUE(ThrowsError(
+      [&] { m.insert_points(points_view<const float>(pts.data(), 1), Eigen::Vector3d::Zero(), o); },
+      ErrorCode::kInvalidArgument, "options.mode"));
+  EXPECT_EQ(m.observed_voxels().size(), 0u);
+}

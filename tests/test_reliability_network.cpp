@@ -527,3 +527,15 @@ TEST(ReliabilityNetwork, LayerSerializeAndHeightmapOutOfMemoryIsAnError) {
     return failed;
   });
 }
+
+// An unknown StorageDtype is refused (it was written as F16; found by the session's diff review).
+TEST(ReliabilityNetwork, UnknownStorageDtypeIsRefused) {
+  const TensorDict d = {{"w", Tensor({2}, {1.0f, 2.0f})}};
+  EXPECT_TRUE(testdata::ThrowsError([&] { serialize_safetensors(d, static_cast<StorageDtype>(9)); },
+                                    ErrorCode::kInvalidArgument, "dtype"));
+  EXPECT_EQ(parse_safetensors(serialize_safetensors(d, StorageDtype::kF16).data(),
+                              serialize_safetensors(d, StorageDtype::kF16).size())
+                .at("w")
+                .data,
+            d.at("w").data);
+}

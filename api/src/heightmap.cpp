@@ -214,15 +214,16 @@ void build_with_holes(const HeightmapSpec& spec, Device dev, const HeightmapOutp
   const std::size_t rows = spec.rows, cols = spec.cols;
   std::vector<float> h(rows * cols);
   std::vector<std::uint8_t> ob(rows * cols);
-  cuda::copy_2d_device_to_host(h.data(), cols * sizeof(float), o.height.data,
-                               o.height.strides[0] * sizeof(float), cols * sizeof(float), rows,
-                               dev.index());
-  cuda::copy_2d_device_to_host(ob.data(), cols, o.observed.data, o.observed.strides[0], cols, rows,
-                               dev.index());
+  // (one row: its stride is free and may be below the width, which cudaMemcpy2D refuses)
+  const std::size_t hp = rows == 1 ? cols : static_cast<std::size_t>(o.height.strides[0]);
+  const std::size_t op = rows == 1 ? cols : static_cast<std::size_t>(o.observed.strides[0]);
+  cuda::copy_2d_device_to_host(h.data(), cols * sizeof(float), o.height.data, hp * sizeof(float),
+                               cols * sizeof(float), rows, dev.index());
+  cuda::copy_2d_device_to_host(ob.data(), cols, o.observed.data, op, cols, rows, dev.index());
   fill_heightmap_holes(image_view(h.data(), spec.rows, spec.cols),
                        image_view<const std::uint8_t>(ob.data(), spec.rows, spec.cols));
-  cuda::copy_2d_host_to_device(o.height.data, o.height.strides[0] * sizeof(float), h.data(),
-                               cols * sizeof(float), cols * sizeof(float), rows, dev.index());
+  cuda::copy_2d_host_to_device(o.height.data, hp * sizeof(float), h.data(), cols * sizeof(float),
+                               cols * sizeof(float), rows, dev.index());
 #endif
 }
 

@@ -333,7 +333,10 @@ ModelPoints model_points_from_scene(const Assimp::Importer& importer, const aiSc
     // assimp catches an allocation failure itself and reports it as its error text: out of
     // memory, not a malformed file (found by a review)
     const std::string why = importer.GetErrorString();
-    if (why.find("bad_alloc") != std::string::npos)
+    const std::string prefix =
+        "std::exception: ";  // (matched exactly: file names can say anything)
+    const std::string bare = why.rfind(prefix, 0) == 0 ? why.substr(prefix.size()) : why;
+    if (bare == "std::bad_alloc")
       fail(ErrorCode::kOutOfMemory, "out of memory reading " + what + ": " + why);
     fail(ErrorCode::kParseError, "cannot load " + what + ": " + why);
   }

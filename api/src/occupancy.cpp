@@ -59,6 +59,10 @@ void check_occupancy_config(const OccupancyMapConfig& c) {
            std::string(names[i]) + " must be a probability in (0, 1), got " + str(ps[i]));
   if (!(m.clamp_min < m.clamp_max))
     fail(ErrorCode::kInvalidArgument, "config.model.clamp_min must be < config.model.clamp_max");
+  // (an unknown storage became block-sparse; found by a review)
+  if (c.storage != OccupancyStorage::kDense && c.storage != OccupancyStorage::kBlockSparse)
+    fail(ErrorCode::kInvalidArgument, "config.storage is not an OccupancyStorage (value " +
+                                          str(static_cast<int>(c.storage)) + ")");
   if (c.storage == OccupancyStorage::kDense) {
     for (int a = 0; a < 3; ++a)
       if (c.dense_dims[a] < 1)
@@ -245,6 +249,11 @@ namespace detail {
 
 void check_update_options(const OccupancyUpdateOptions& o, const char* name) {
   const std::string n(name);
+  // (an unknown mode carved rays in insert_points but ran projective in insert_depth; found by a
+  // review)
+  if (o.mode != OccupancyUpdateMode::kRayCarving && o.mode != OccupancyUpdateMode::kProjective)
+    fail(ErrorCode::kInvalidArgument,
+         n + ".mode is not an OccupancyUpdateMode (value " + str(static_cast<int>(o.mode)) + ")");
   // (bounded: the kernels take it in float, where 1e-46 became 0, "no limit", and 1e300 inf)
   if (!(o.max_range <= 0 || (o.max_range >= 1e-6 && o.max_range <= kMaxPositionMetres)))
     fail(ErrorCode::kInvalidArgument, n + ".max_range = " + str(o.max_range) +

@@ -187,7 +187,7 @@ TensorDict parse(const void* bytes, std::size_t size) {
       current = parsed.get<std::string>();
       fields.clear();
       if (!names.insert(current).second) duplicate = current;
-    } else if (depth == 2 && !fields.insert(parsed.get<std::string>()).second) {
+    } else if (depth == 2 && !current.empty() && !fields.insert(parsed.get<std::string>()).second) {
       duplicate_field = parsed.get<std::string>();
     }
     return true;
@@ -350,6 +350,10 @@ TensorDict read_safetensors(const std::string& path) {
 }
 
 std::vector<std::uint8_t> serialize_safetensors(const TensorDict& tensors, StorageDtype dtype) {
+  // (an unknown dtype was written as F16; found by a review)
+  if (dtype != StorageDtype::kF32 && dtype != StorageDtype::kBF16 && dtype != StorageDtype::kF16)
+    fail(ErrorCode::kInvalidArgument, "serialize_safetensors: dtype is not a StorageDtype (value " +
+                                          str(static_cast<int>(dtype)) + ")");
   return detail::out_of_memory_as_error("serialize_safetensors", [&] {
     nlohmann::json header = nlohmann::json::object();
     std::uint64_t offset = 0;

@@ -65,14 +65,18 @@ void check_view(const TensorView<T, N>& v, const std::string& name) {
       fail(ErrorCode::kResourceLimit, name + " is larger than the limit of 2^31-1 elements");
   }
   for (int k = 0; k + 1 < N; ++k) {
-    // Row-major without overlap: one step along k must skip the whole extent along k+1. (Not for
-    // a dimension of size 1, whose stride is never stepped, as in is_contiguous(); found by a
-    // review.)
-    if (v.shape[k] > 1 && v.strides[k] < v.shape[k + 1] * v.strides[k + 1])
+    // Row-major without overlap: one step along k must skip the whole extent of the next
+    // dimension j > k that is stepped. Dimensions of size 1 are never stepped, so their strides
+    // are free (as in is_contiguous()) and the chain of checks passes over them (found by a
+    // review; comparing against a size-1 neighbour's free stride let overlapping rows through).
+    if (v.shape[k] == 1) continue;
+    int j = k + 1;
+    while (j < N && v.shape[j] == 1) ++j;
+    if (j == N) break;
+    if (v.strides[k] < v.shape[j] * v.strides[j])
       fail(ErrorCode::kBadStride, name + " has strides[" + str(k) + "] = " + str(v.strides[k]) +
-                                      " smaller than shape[" + str(k + 1) + "] * strides[" +
-                                      str(k + 1) + "] = " + str(v.shape[k + 1] * v.strides[k + 1]) +
-                                      " (rows overlap)");
+                                      " smaller than shape[" + str(j) + "] * strides[" + str(j) +
+                                      "] = " + str(v.shape[j] * v.strides[j]) + " (rows overlap)");
   }
   std::int64_t extent = 1;
   for (int k = 0; k < N; ++k) {

@@ -85,7 +85,8 @@ struct GridLanes {
     ok = hn::And(ok, hn::And(hn::Ge(gr, zero), hn::Lt(gr, rows_f)));
     if (hn::AllFalse(df, ok)) return;
     const auto cell = CellIndex(du, gc, gr, cols_f);
-    const auto bits = hn::BitCast(du, hn::Add(z - offset, zero));  // (-0 as +0: ordered_bits)
+    const auto value = z - offset;
+    const auto bits = hn::BitCast(du, hn::IfThenZeroElse(hn::Eq(value, zero), value));  // (-0: +0)
     const auto flip =
         hn::Or(hn::BitCast(du, hn::ShiftRight<31>(hn::BitCast(di, bits))), hn::Set(du, 0x80000000u));
     const auto ord = hn::Xor(bits, flip);  // kernels::ordered_bits, lane-wise

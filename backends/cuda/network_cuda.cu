@@ -39,11 +39,10 @@ struct Cublas {
       PK_CUBLAS_CHECK(s);
     }
   }
-  // (status dropped, and any runtime error its frees left pending cleared, so that the next
-  // launch check does not report it as its own; found by a review)
+  // (a failed destroy's status dropped, and the runtime error its frees may have left pending
+  // cleared, so that the next launch check does not report it as its own; found by a review)
   ~Cublas() {
-    (void)cublasDestroy(h);
-    (void)cudaGetLastError();
+    if (cublasDestroy(h) != CUBLAS_STATUS_SUCCESS) (void)cudaGetLastError();
   }
 };
 

@@ -52,7 +52,7 @@ Heightmap scatter(std::vector<Sample>& samples, const HeightmapSpec& spec) {
   h.mask.assign(n, 0);
   h.observed.assign(n, 0);
   for (const Sample& s : samples) {
-    h.height[s.cell] = s.value;
+    h.height[s.cell] = s.value == 0.0f ? 0.0f : s.value;  // (-0 stored as +0, as the library)
     h.mask[s.cell] = s.mask;
     h.observed[s.cell] = 1;
   }

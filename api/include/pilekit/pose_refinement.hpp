@@ -205,7 +205,9 @@ struct RefineResult {
 /// the iterates are then left unnormalised, as in MoreFusion. Nothing passed in is modified. On
 /// Device::cuda(i) the scene is uploaded once and every iteration's loss and gradient run on the
 /// GPU (see collision_loss); Adam, the loss history and the early stop run on the host on the
-/// N x 7 gradient, exactly as on the CPU.
+/// N x 7 gradient, exactly as on the CPU. Iterates that leave the loss's range (a quaternion norm
+/// outside (1e-6, 1e6), a translation beyond 1e6 m: learning rates far too large) stop the call
+/// with kBackendError.
 RefineResult refine_poses(const std::vector<CollisionObject>& objects,
                           const std::vector<FusedGrids>& grids, const RefineOptions& options = {},
                           Device device = Device::cpu());
@@ -272,7 +274,9 @@ struct IcpResult {
 /// An observed point whose normal_neighbours nearest coincide or lie on a line has no normal
 /// and constrains nothing in point-to-plane; collinear point-to-point matches take the least
 /// rotation that aligns their lines (the turn about the line is not observable). Point sets
-/// above 2^26 points are kResourceLimit (also for pose_add and pose_add_s).
+/// above 2^26 points are kResourceLimit (also for pose_add and pose_add_s). Poses (here and in
+/// pose_add, pose_add_s) need a finite quaternion with norm in (1e-12, 1e12) and a finite
+/// translation within 1e9 m (kInvalidArgument).
 IcpResult icp(PointsView<const float> model_points, PointsView<const float> observed,
               const Eigen::Vector4d& quaternion_xyzw, const Eigen::Vector3d& translation,
               const IcpOptions& options = {});
@@ -293,7 +297,7 @@ double pose_add_s(PointsView<const float> model_points, const Eigen::Vector4d& q
 /// (d_{i-1}, d_i] and k / n up to max. That is the exact integral of P(error < th) plus
 /// d_k / (n max). Errors in m; kInvalidArgument for none, a NaN or a negative one.
 double pose_auc(const std::vector<double>& errors, double max_threshold = 0.1);
-/// Fraction of errors below `threshold` (m).
+/// Fraction of errors below `threshold` (m); kInvalidArgument for none, a NaN or a negative one.
 double pose_accuracy(const std::vector<double>& errors, double threshold = 0.02);
 
 }  // namespace pilekit
