@@ -337,7 +337,6 @@ Heightmap allocate(const HeightmapSpec& spec) {
 
 // (allocate's std::bad_alloc escaped raw; found by a review)
 Heightmap make_heightmap(const std::vector<DepthFrame>& frames, const HeightmapSpec& spec) {
-  check_spec(spec);
   Heightmap h = detail::out_of_memory_as_error("make_heightmap", [&] { return allocate(spec); });
   heightmap_from_depth(frames, spec, h.view());
   return h;
@@ -345,7 +344,6 @@ Heightmap make_heightmap(const std::vector<DepthFrame>& frames, const HeightmapS
 
 Heightmap make_heightmap(PointsView<const float> points_W, ArrayView<const std::uint8_t> point_mask,
                          const HeightmapSpec& spec) {
-  check_spec(spec);
   Heightmap h = detail::out_of_memory_as_error("make_heightmap", [&] { return allocate(spec); });
   heightmap_from_points(points_W, point_mask, spec, h.view());
   return h;
